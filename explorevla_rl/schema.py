@@ -1,0 +1,158 @@
+"""The contract between the parts: every TensorDict key, its dtype and shape, and the axis letters.
+
+Axis letters used in shape comments all over the package:
+
+    B  scenes in a batch              G  group size (candidates per scene)
+    N  rows = B * G                   T  past frames (+1 for the current frame)
+    F  future frames                  P  trajectory poses (8 at 0.5 s)
+    A  agents (tracked + static)      K  codebook size
+    M  tokens per image               S  ego-status features
+    Q  polygons                       V  vertices per polygon
+    C  centerline points              L  traffic lights
+    R  reference-trajectory poses     H, W  image height and width
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl import schema
+    >>> schema.ACTION_KEY
+    'action'
+    >>> schema.ego_state_features(torch.tensor([[5.0, 0.0]]), torch.tensor([[0.5, 0.0]]),
+    ...                           torch.tensor([1])).shape
+    torch.Size([1, 8])
+    >>> schema.check_shape(torch.zeros(4, 8, 3), (None, 8, 3), key="action")
+    >>> schema.check_shape(torch.zeros(4, 7, 3), (None, 8, 3), key="action")
+    Traceback (most recent call last):
+    ...
+    ValueError: 'action' has shape (4, 7, 3), expected (N, 8, 3) ...
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from enum import IntEnum
+
+import torch
+
+# --------------------------------------------------------------------------------------------------
+# Trajectory sampling (NAVSIM's default `Trajectory`: 8 poses at 0.5 s, rear-axle frame of the current pose)
+NUM_POSES = 8
+POSE_INTERVAL_S = 0.5
+# Ego history kept in a scene: 4 states at 2 Hz (t0 - 1.5 s ... t0)
+NUM_EGO_HISTORY = 4
+EGO_HISTORY_INTERVAL_S = 0.5
+# Agents / traffic lights are stored at 10 Hz for t = 0 .. 5 s (51 frames)
+NUM_CONTEXT_FRAMES = 51
+CONTEXT_INTERVAL_S = 0.1
+
+
+class PoseIndex(IntEnum):
+    """Columns of a pose ``[..., 3]``."""
+
+    X = 0
+    Y = 1
+    HEADING = 2
+
+
+class Command(IntEnum):
+    """The driving command (NAVSIM's one-hot order)."""
+
+    LEFT = 0
+    STRAIGHT = 1
+    RIGHT = 2
+    UNKNOWN = 3
+
+
+COMMAND_TEXT = {
+    Command.LEFT: "turn left",
+    Command.STRAIGHT: "go straight",
+    Command.RIGHT: "turn right",
+    Command.UNKNOWN: "follow the road",
+}
+
+
+class AgentClass(IntEnum):
+    """Object classes of the PDM context (nuPlan's tracked-object types that NAVSIM uses)."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    BICYCLE = 2
+    TRAFFIC_CONE = 3
+    BARRIER = 4
+    CZONE_SIGN = 5
+    GENERIC_OBJECT = 6
+
+
+#: classes that are nuPlan ``Agent`` s (carry a velocity; an at-fault hit scores NC 0, not 0.5)
+AGENT_CLASSES = (AgentClass.VEHICLE, AgentClass.PEDESTRIAN, AgentClass.BICYCLE)
+
+
+class MapLayer(IntEnum):
+    """Polygon layers of NAVSIM's ``PDMDrivableMap``."""
+
+    ROADBLOCK = 0
+    LANE = 1
+    LANE_CONNECTOR = 2
+    INTERSECTION = 3
+    CARPARK_AREA = 4
+
+
+#: layers whose union is the drivable area (DAC)
+DRIVABLE_LAYERS = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_AREA)
+#: layers used by the multiple-lanes test and the on-route test
+LANE_LAYERS = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
+
+SOURCES = ("synthetic", "navsim", "nuscenes", "reference")
+
+# --------------------------------------------------------------------------------------------------
+# TensorDict keys (TorchRL conventions; `torchrl.data.vla` names for the observation)
+IMAGE_KEY = ("observation", "image")  # uint8 [N, T+1, 3, H, W]: past and current front frames
+STATE_KEY = ("observation", "state")  # float32 [N, S]: ego status, see `ego_state_features`
+LANGUAGE_KEY = "language_instruction"  # NonTensor str [N]: the command as text
+COMMAND_KEY = ("observation", "command")  # int64 [N]: `Command`
+SCENE_INDEX_KEY = "scene_index"  # int64 [N]: row of the scene in its dataset
+GROUP_ID_KEY = "group_id"  # int64 [N]: rows of one group share it (adjacent rows)
+ACTION_KEY = "action"  # float32 [N, P, 3]: x, y, heading in the current rear-axle frame
+ACTION_LOG_PROB_KEY = "action_log_prob"  # float32 [N]: log-prob under the sampling policy
+REF_ACTION_LOG_PROB_KEY = "ref_action_log_prob"  # float32 [N]: log-prob under the reference policy
+ADVANTAGE_KEY = "advantage"  # float32 [N]
+REWARD_KEY = ("next", "reward")  # float32 [N, 1]
+REWARD_TERMS_KEY = ("next", "reward_terms")  # sub-TensorDict: float32 [N] per term name
+GATE_OPEN_KEY = ("next", "reward_terms", "gate_open")  # bool [N]
+DONE_KEY = "done"  # bool [N, 1]
+TERMINATED_KEY = "terminated"  # bool [N, 1]
+
+#: ego-status feature layout of ``STATE_KEY``: v_x, v_y (m/s), a_x, a_y (m/s^2), command one-hot (4)
+STATE_FEATURES = ("velocity_x_mps", "velocity_y_mps", "acceleration_x_mps2", "acceleration_y_mps2",
+                  "command_left", "command_straight", "command_right", "command_unknown")
+STATE_DIM = len(STATE_FEATURES)
+
+
+def ego_state_features(velocity_mps: torch.Tensor, acceleration_mps2: torch.Tensor,
+                       command: torch.Tensor) -> torch.Tensor:
+    """Build the ``("observation", "state")`` vector.
+
+    Shapes:
+        velocity_mps [..., 2], acceleration_mps2 [..., 2] (body frame), command [...] int -> [..., 8]
+    """
+    one_hot = torch.nn.functional.one_hot(command.long(), num_classes=len(Command))
+    return torch.cat([velocity_mps.float(), acceleration_mps2.float(), one_hot.float()], dim=-1)
+
+
+def _fmt(expected: Sequence[int | None]) -> str:
+    return "(" + ", ".join("N" if e is None else str(e) for e in expected) + ")"
+
+
+def check_shape(tensor: torch.Tensor, expected: Sequence[int | None], *, key: str,
+                dtype: torch.dtype | None = None, hint: str = "") -> None:
+    """Raise a ``ValueError`` naming ``key`` when ``tensor`` does not match ``expected``.
+
+    ``None`` in ``expected`` matches any size.
+    """
+    if not isinstance(tensor, torch.Tensor):
+        raise TypeError(f"{key!r} must be a torch.Tensor of shape {_fmt(expected)}, got {type(tensor).__name__}")
+    ok = tensor.ndim == len(expected) and all(e is None or s == e for s, e in zip(tensor.shape, expected))
+    if not ok:
+        raise ValueError(f"{key!r} has shape {tuple(tensor.shape)}, expected {_fmt(expected)} "
+                         f"(axis letters in explorevla_rl.schema). {hint}".rstrip())
+    if dtype is not None and tensor.dtype != dtype:
+        raise ValueError(f"{key!r} has dtype {tensor.dtype}, expected {dtype}. {hint}".rstrip())
