@@ -1,0 +1,182 @@
+"""Atomic training checkpoints: trainable parameters, optimizer, RNG states, normalizer and run position.
+
+A checkpoint is one ``torch.save`` file written to ``<path>.tmp``, flushed and fsync-ed, then moved over
+``path`` with `os.replace` (atomic on POSIX), and the directory entry is fsync-ed: a run killed at any
+instant leaves either the previous checkpoint or the new one, never a torn file. Files load with
+``torch.load(weights_only=True)``: the RNG states are stored as tensors and plain Python values.
+
+Only parameters that train (``requires_grad``; the LoRA adapters and optionally the head) are stored; the
+frozen base comes from the stage-1 checkpoint the run started from.
+
+Example:
+    >>> import tempfile, torch
+    >>> from pathlib import Path
+    >>> from explorevla_rl.training.checkpoint import save_training_state, load_training_state
+    >>> model = torch.nn.Linear(2, 2)
+    >>> opt = torch.optim.AdamW(model.parameters(), lr=0.1)
+    >>> path = Path(tempfile.mkdtemp()) / "last.pt"
+    >>> save_training_state(path, model=model, optimizer=opt, position={"step": 3})
+    PosixPath('...last.pt')
+    >>> with torch.no_grad():
+    ...     _ = model.weight.zero_()
+    >>> load_training_state(path, model=model, optimizer=opt)["position"]
+    {'step': 3}
+    >>> bool(model.weight.abs().sum() > 0)
+    True
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "explorevla-rl/grpo-checkpoint"
+FORMAT_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------------
+# RNG states
+def rng_state() -> dict[str, Any]:
+    """The torch (CPU and every CUDA device), numpy and Python RNG states, as checkpoint-safe values."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": py_version, "state": list(py_state), "gauss_next": py_gauss},
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore what `rng_state` returned."""
+    torch.set_rng_state(state["torch"])
+    np_state = state["numpy"]
+    np.random.set_state((np_state["kind"], np_state["keys"].numpy().astype(np.uint32), np_state["pos"],
+                         np_state["has_gauss"], np_state["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["state"]), py["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        cuda_states = state["cuda"]
+        if len(cuda_states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda_states)
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters
+def trainable_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Detached CPU copies of the parameters that train (``requires_grad``), by name."""
+    return {name: p.detach().to("cpu", copy=True) for name, p in model.named_parameters() if p.requires_grad}
+
+
+def load_trainable_state_dict(model: torch.nn.Module, state: Mapping[str, torch.Tensor], *,
+                              source: str = "checkpoint") -> None:
+    """Copy ``state`` into the model's parameters of the same names; every trainable one must be there."""
+    params = dict(model.named_parameters())
+    missing = sorted(n for n, p in params.items() if p.requires_grad and n not in state)
+    unknown = sorted(n for n in state if n not in params)
+    if missing or unknown:
+        raise ValueError(f"{source}: parameters do not match the model (missing {missing[:5]}"
+                         f"{'...' if len(missing) > 5 else ''}, unknown {unknown[:5]}"
+                         f"{'...' if len(unknown) > 5 else ''}); was the checkpoint written with the same "
+                         "stage-1 model and LoRA settings (lora_rank, lora_alpha, lora_target_modules, "
+                         "train_head)?")
+    with torch.no_grad():
+        for name, value in state.items():
+            target = params[name]
+            if target.shape != value.shape:
+                raise ValueError(f"{source}: parameter {name!r} has shape {tuple(value.shape)}, the "
+                                 f"model's has {tuple(target.shape)}; the LoRA settings differ from the "
+                                 "checkpoint's")
+            target.copy_(value.to(target.device, target.dtype))
+
+
+# --------------------------------------------------------------------------------------------------
+# Atomic file writes
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def save_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
+                        optimizer: torch.optim.Optimizer | None = None, normalizer: Any = None,
+                        position: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
+                        include_rng: bool = True) -> Path:
+    """Write a training checkpoint atomically and return its path.
+
+    Args:
+        model: its trainable parameters are stored.
+        optimizer: its ``state_dict`` is stored.
+        normalizer: anything with ``state_dict()`` (the entropy normalizer of the exploration bonus).
+        position: where the run is (step, frames, sampler state...), plain values or tensors.
+        config: the run configuration as a dict (stored for `explorevla-rl eval` and for checks on resume).
+    """
+    payload: dict[str, Any] = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "trainable": trainable_state_dict(model),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "normalizer": normalizer.state_dict() if normalizer is not None else None,
+        "position": dict(position or {}),
+        "config": dict(config or {}),
+        "rng": rng_state() if include_rng else None,
+    }
+    return atomic_torch_save(payload, path)
+
+
+def read_training_state(path: str | os.PathLike, *,
+                        map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint file as a dict (no model needed), checking its format."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}; train with `explorevla-rl grpo --out-dir DIR` "
+                                "first")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, ValueError) as err:
+        raise ValueError(f"{path}: not a readable training checkpoint ({err}); delete it to start "
+                         "afresh") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"{path}: not an explorevla-rl GRPO checkpoint (format {found!r}, "
+                         f"expected {FORMAT!r})")
+    if payload.get("format_version", 0) > FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format version {payload['format_version']} is newer than this "
+                         f"library's {FORMAT_VERSION}; upgrade explorevla-rl")
+    return payload
+
+
+def load_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
+                        optimizer: torch.optim.Optimizer | None = None, normalizer: Any = None,
+                        restore_rng: bool = True) -> dict[str, Any]:
+    """Restore a checkpoint into ``model`` (and optimizer, normalizer, RNGs); return the payload dict."""
+    payload = read_training_state(path)
+    load_trainable_state_dict(model, payload["trainable"], source=str(path))
+    if optimizer is not None and payload["optimizer"] is not None:
+        optimizer.load_state_dict(payload["optimizer"])
+    if normalizer is not None and payload["normalizer"] is not None:
+        normalizer.load_state_dict(payload["normalizer"])
+    if restore_rng and payload["rng"] is not None:
+        set_rng_state(payload["rng"])
+    return payload

@@ -1,0 +1,205 @@
+"""The GRPO run's configuration: one validated dataclass and two presets.
+
+Numbers from the paper come from `explorevla_rl.defaults`; everything else (batch sizes, how often to
+evaluate) is a run setting. `paper` keeps the paper's values; `small_cpu` is the preset the main job uses
+on a 2-core CPU with the synthetic world (a larger learning rate and a smaller LoRA rank, because the
+model is tiny and the run is a few dozen steps).
+
+Example:
+    >>> from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
+    >>> paper().group_size, paper().learning_rate, paper().safety_delta
+    (8, 3e-06, 0.9)
+    >>> small_cpu(steps=3).steps
+    3
+    >>> GRPOConfig(group_size=6, batch_size=32)
+    Traceback (most recent call last):
+    ...
+    ValueError: batch_size=32 is not a multiple of group_size=6: each collection holds whole groups...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from explorevla_rl import defaults
+
+REWARDS = ("safety_gated", "pdms", "bonus")
+PDM_VERSIONS = ("v1", "v2")
+KL_ESTIMATORS = ("k3", "analytic")
+ADVANTAGE_SCALES = ("group", "batch", "none")
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
+
+
+@dataclass
+class GRPOConfig:
+    """Every setting of a GRPO run (stage 2), checked when built.
+
+    Rows are trajectories: one collection holds ``batch_size`` rows, i.e. ``batch_size // group_size``
+    scenes with ``group_size`` sampled trajectories each. Minibatches hold whole groups.
+    """
+
+    # ---- data and inputs
+    scenes: str = "runs/grpo_navsim/scenes"  #: dataset directory (`SceneDataset`)
+    stage1_checkpoint: str = "runs/grpo_navsim/stage1"  #: `world_model.load_checkpoint` path
+    out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
+    train_split: str = "train"
+    eval_split: str = "test"
+    # ---- sampling
+    group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
+    batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
+    minibatch_size: int = 2 * defaults.GROUP_SIZE  #: rows per gradient step (whole groups)
+    steps: int = 100  #: collections (each followed by `epochs` passes of minibatch updates)
+    epochs: int = 1  #: K passes over each collection
+    # ---- optimisation
+    learning_rate: float = defaults.STAGE2_LR
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
+    clip_epsilon: float = defaults.CLIP_EPSILON
+    clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
+    kl_coef: float = defaults.KL_COEF
+    kl_estimator: str = "k3"
+    advantage_scale: str = "group"  #: "group" (GRPO), "none" (Dr. GRPO) or "batch"
+    # ---- LoRA
+    lora_rank: int = defaults.LORA_RANK
+    lora_alpha: float = defaults.LORA_ALPHA
+    lora_target_modules: tuple[str, ...] | None = None  #: None = the model's default list
+    train_head: bool = True  #: also train the trajectory head
+    # ---- reward
+    reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
+    pdm_version: str = "v1"
+    safety_delta: float = defaults.SAFETY_DELTA
+    bonus_weight: float = defaults.BONUS_WEIGHT
+    # ---- evaluation, logging, checkpoints
+    eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
+    eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
+    checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
+    logger: str = "csv"
+    exp_name: str = "grpo"
+    progress: bool = True  #: tqdm progress bar
+    # ---- run control
+    seed: int = 0
+    device: str = "auto"  #: "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
+    resume: bool = False  #: continue from ``out_dir/checkpoints/last.pt`` when it exists
+    stop_after: int | None = None  #: stop this invocation after so many steps (resume later)
+    extra: dict[str, Any] = field(default_factory=dict)  #: free-form notes stored with the run
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lora_target_modules, list):
+            self.lora_target_modules = tuple(self.lora_target_modules)
+        _positive_int(self, "group_size", "steps", "epochs", "batch_size", "minibatch_size", "lora_rank")
+        if self.group_size < 2:
+            raise ValueError(f"group_size={self.group_size}: a group of one trajectory has zero advantage; "
+                             "set group_size >= 2 (the paper uses 8)")
+        if self.batch_size % self.group_size:
+            nearest = self.group_size * max(1, self.batch_size // self.group_size)
+            raise ValueError(f"batch_size={self.batch_size} is not a multiple of group_size="
+                             f"{self.group_size}: each collection holds whole groups; set batch_size to a "
+                             f"multiple of {self.group_size} (e.g. {nearest})")
+        if self.minibatch_size % self.group_size:
+            raise ValueError(f"minibatch_size={self.minibatch_size} is not a multiple of group_size="
+                             f"{self.group_size}: groups are never split across minibatches; set "
+                             f"minibatch_size to a multiple of {self.group_size}")
+        if self.batch_size % self.minibatch_size:
+            raise ValueError(f"minibatch_size={self.minibatch_size} does not divide batch_size="
+                             f"{self.batch_size}; "
+                             f"set minibatch_size to a divisor of {self.batch_size} that is a multiple of "
+                             f"{self.group_size}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate={self.learning_rate} must be > 0 (the paper uses "
+                             f"{defaults.STAGE2_LR})")
+        for name in ("weight_decay", "kl_coef", "bonus_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        if not self.max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm={self.max_grad_norm} must be > 0")
+        for name in ("clip_epsilon", "clip_epsilon_high"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value < 1:
+                raise ValueError(f"{name}={value} must lie in (0, 1) (the paper uses "
+                                 f"{defaults.CLIP_EPSILON})")
+        if not 0 <= self.safety_delta <= 1:
+            raise ValueError(f"safety_delta={self.safety_delta} must lie in [0, 1]: it is a PDM score "
+                             "threshold")
+        if self.lora_alpha <= 0:
+            raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
+        _choice(self, "reward", REWARDS)
+        _choice(self, "pdm_version", PDM_VERSIONS)
+        _choice(self, "kl_estimator", KL_ESTIMATORS)
+        _choice(self, "advantage_scale", ADVANTAGE_SCALES)
+        _choice(self, "logger", LOGGERS)
+        for name in ("eval_every", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0 (0 switches it off)")
+        for name in ("eval_max_scenes", "stop_after"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name}={value} must be >= 1 or None")
+        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
+            raise ValueError(f"device={self.device!r} is not a device; use 'auto', 'cpu', 'cuda' or "
+                             "'cuda:<index>'")
+
+    # ----------------------------------------------------------------------------------------------
+    @property
+    def scenes_per_batch(self) -> int:
+        """Scenes (groups) per collection."""
+        return self.batch_size // self.group_size
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return Path(self.out_dir) / "checkpoints" / "last.pt"
+
+    def replace(self, **changes: Any) -> GRPOConfig:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        if out["lora_target_modules"] is not None:
+            out["lora_target_modules"] = list(out["lora_target_modules"])
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> GRPOConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown GRPOConfig field(s) {unknown}; known fields: {sorted(known)}")
+        return cls(**values)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _positive_int(config: GRPOConfig, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}={value!r} must be a positive integer")
+
+
+def _choice(config: GRPOConfig, name: str, allowed: tuple[str, ...]) -> None:
+    if getattr(config, name) not in allowed:
+        raise ValueError(f"{name}={getattr(config, name)!r} is not one of {allowed}")
+
+
+def paper(**overrides: Any) -> GRPOConfig:
+    """The paper's stage-2 settings (G = 8, lr 3e-6, clip 0.1, KL 0.01, delta 0.9, lambda 0.5, rank 32)."""
+    return GRPOConfig(**overrides)
+
+
+def small_cpu(**overrides: Any) -> GRPOConfig:
+    """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
+
+    Keeps the paper's group size, clip range, KL coefficient, gate and bonus weight; a tiny model trained
+    for tens of steps needs a far larger step size than 3e-6 and a LoRA rank below its width.
+    """
+    values: dict[str, Any] = dict(
+        batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
+        learning_rate=1e-3, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+    )
+    values.update(overrides)
+    return GRPOConfig(**values)

@@ -1,0 +1,109 @@
+import os
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from explorevla_rl.training import checkpoint as ckpt
+
+
+def _model():
+    torch.manual_seed(1)
+    m = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    m[0].weight.requires_grad_(False)  # frozen base: not stored
+    return m
+
+
+def _step(model, opt):
+    loss = model(torch.randn(5, 3)).pow(2).sum()
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
+def test_round_trip_restores_parameters_optimizer_and_rngs(tmp_path):
+    model = _model()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    _step(model, opt)
+    path = ckpt.save_training_state(tmp_path / "c" / "last.pt", model=model, optimizer=opt,
+                                    position={"step": 7, "frames": 56}, config={"seed": 0})
+    assert path.is_file() and not (tmp_path / "c" / "last.pt.tmp").exists()
+    expected_next = (torch.rand(3), np.random.rand(2), random.random())
+    _step(model, opt)  # continue past the checkpoint
+
+    other = _model()
+    other_opt = torch.optim.AdamW([p for p in other.parameters() if p.requires_grad], lr=0.1)
+    payload = ckpt.load_training_state(path, model=other, optimizer=other_opt)
+    assert payload["position"] == {"step": 7, "frames": 56} and payload["config"] == {"seed": 0}
+    assert set(payload["trainable"]) == {"0.bias", "1.weight", "1.bias"}
+    # the RNGs continue exactly where they were when the checkpoint was written
+    assert torch.equal(torch.rand(3), expected_next[0])
+    assert np.array_equal(np.random.rand(2), expected_next[1])
+    assert random.random() == expected_next[2]
+    # one more identical step from the restored state gives identical parameters
+    ckpt.load_training_state(path, model=other, optimizer=other_opt)
+    torch.manual_seed(5)
+    _step(other, other_opt)
+    ref = _model()
+    ref_opt = torch.optim.AdamW([p for p in ref.parameters() if p.requires_grad], lr=0.1)
+    ckpt.load_training_state(path, model=ref, optimizer=ref_opt)
+    torch.manual_seed(5)
+    _step(ref, ref_opt)
+    for a, b in zip(other.parameters(), ref.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_normalizer_state_is_saved_and_restored(tmp_path):
+    class Norm:
+        def __init__(self, lo):
+            self.lo = lo
+
+        def state_dict(self):
+            return {"lo": torch.tensor(self.lo)}
+
+        def load_state_dict(self, state):
+            self.lo = float(state["lo"])
+
+    model = _model()
+    path = ckpt.save_training_state(tmp_path / "n.pt", model=model, normalizer=Norm(0.25))
+    restored = Norm(0.0)
+    ckpt.load_training_state(path, model=model, normalizer=restored)
+    assert restored.lo == 0.25
+
+
+def test_mismatched_model_is_reported_with_names(tmp_path):
+    path = ckpt.save_training_state(tmp_path / "a.pt", model=_model())
+    with pytest.raises(ValueError, match=r"missing \['bias', 'weight'\].*unknown \['0.bias'"):
+        ckpt.load_training_state(path, model=torch.nn.Linear(3, 4))
+    wide = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 3))
+    wide[0].weight.requires_grad_(False)
+    with pytest.raises(ValueError, match=r"'1.weight' has shape \(2, 4\)"):
+        ckpt.load_training_state(path, model=wide)
+
+
+def test_bad_files_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        ckpt.read_training_state(tmp_path / "missing.pt")
+    torn = tmp_path / "torn.pt"
+    torn.write_bytes(b"PK\x03\x04 not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable training checkpoint"):
+        ckpt.read_training_state(torn)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(ValueError, match="not an explorevla-rl GRPO checkpoint"):
+        ckpt.read_training_state(other)
+
+
+def test_an_interrupted_write_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    model = _model()
+    path = ckpt.save_training_state(tmp_path / "last.pt", model=model, position={"step": 1})
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError, match="disk full"):
+        ckpt.save_training_state(path, model=model, position={"step": 2})
+    monkeypatch.undo()
+    assert ckpt.read_training_state(path)["position"] == {"step": 1}

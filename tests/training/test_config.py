@@ -1,0 +1,48 @@
+import pytest
+
+from explorevla_rl import defaults
+from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
+
+
+def test_paper_preset_uses_the_paper_defaults():
+    c = paper()
+    assert (c.group_size, c.kl_coef, c.clip_epsilon, c.safety_delta, c.bonus_weight, c.lora_rank,
+            c.learning_rate) == (defaults.GROUP_SIZE, defaults.KL_COEF, defaults.CLIP_EPSILON,
+                                 defaults.SAFETY_DELTA, defaults.BONUS_WEIGHT, defaults.LORA_RANK,
+                                 defaults.STAGE2_LR)
+
+
+def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
+    c = small_cpu(steps=5, seed=3)
+    assert c.steps == 5 and c.seed == 3
+    assert c.group_size == defaults.GROUP_SIZE and c.safety_delta == defaults.SAFETY_DELTA
+    assert c.scenes_per_batch * c.group_size == c.batch_size
+
+
+@pytest.mark.parametrize(("changes", "match"), [
+    (dict(group_size=6, batch_size=32), r"batch_size=32 is not a multiple of group_size=6.*e\.g\. 30"),
+    (dict(minibatch_size=12, batch_size=48), r"minibatch_size=12 is not a multiple of group_size=8"),
+    (dict(minibatch_size=24, batch_size=32), r"minibatch_size=24 does not divide batch_size=32"),
+    (dict(group_size=1, batch_size=4, minibatch_size=4), r"group_size=1.*>= 2"),
+    (dict(learning_rate=0.0), r"learning_rate=0.0 must be > 0"),
+    (dict(clip_epsilon=1.5), r"clip_epsilon=1.5 must lie in \(0, 1\)"),
+    (dict(safety_delta=1.2), r"safety_delta=1.2"),
+    (dict(reward="l2"), r"reward='l2' is not one of"),
+    (dict(kl_estimator="k2"), r"kl_estimator='k2'"),
+    (dict(device="gpu0"), r"device='gpu0'"),
+    (dict(steps=0), r"steps=0 must be a positive integer"),
+    (dict(eval_every=-1), r"eval_every=-1 must be >= 0"),
+])
+def test_bad_values_name_the_field(changes, match):
+    with pytest.raises(ValueError, match=match):
+        GRPOConfig(**changes)
+
+
+def test_replace_validates_and_dict_round_trip():
+    c = small_cpu(lora_target_modules=["q_proj", "v_proj"])
+    assert c.lora_target_modules == ("q_proj", "v_proj")
+    assert GRPOConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="batch_size=20"):
+        c.replace(batch_size=20)
+    with pytest.raises(ValueError, match=r"unknown GRPOConfig field\(s\) \['colour'\]"):
+        GRPOConfig.from_dict({"colour": 1})
