@@ -92,7 +92,7 @@ def summarize(scores: TensorDictBase, *, version: str = "v1") -> dict[str, Any]:
                          "use select_best or index the candidate dimension first")
     out: dict[str, Any] = {}
     rename = {"score": score_name(version)}
-    for key in scores:
+    for key in scores.keys():  # noqa: SIM118 (iterating a TensorDict walks its rows)
         if key in _NOT_SCORES or not isinstance(key, str):
             continue
         value = scores[key]
