@@ -1,0 +1,72 @@
+"""Pure maths of the training diagnostics (no state, no TorchRL).
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.training.functional import group_center, bonus_share
+    >>> gid = torch.tensor([0, 0, 1, 1])
+    >>> group_center(torch.tensor([1.0, 3.0, 5.0, 5.0]), gid).tolist()
+    [-1.0, 1.0, 0.0, 0.0]
+    >>> quality = torch.tensor([0.9, 1.0, 0.5, 0.5]); bonus = torch.tensor([0.0, 0.2, 0.3, 0.1])
+    >>> round(float(bonus_share(quality, bonus, gid)), 4)
+    0.8
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def group_mean(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` over the rows sharing each row's ``group_id``.
+
+    Shapes:
+        values [N], group_id int64 [N] -> [N]
+    """
+    if values.shape != group_id.shape or values.ndim != 1:
+        raise ValueError(f"values {tuple(values.shape)} and group_id {tuple(group_id.shape)} must both "
+                         "be [N]")
+    _, inverse = torch.unique(group_id, return_inverse=True)  # [N] -> 0..num_groups-1
+    num_groups = int(inverse.max()) + 1 if inverse.numel() else 0
+    sums = values.new_zeros(num_groups).index_add_(0, inverse, values)  # [num_groups]
+    counts = values.new_zeros(num_groups).index_add_(0, inverse, torch.ones_like(values))
+    return (sums / counts)[inverse]
+
+
+def group_center(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """``values`` minus their group mean (the numerator of the group-relative advantage).
+
+    Shapes:
+        values [N], group_id [N] -> [N]
+    """
+    return values - group_mean(values, group_id)
+
+
+def bonus_share(quality: torch.Tensor, bonus: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """How much of the advantage signal comes from the (gated, weighted) bonus, in [0, 1].
+
+    With the reward R = Q + B split into its quality part Q (PDMS) and bonus part B, and ~ the
+    within-group centring, share = sum |B~| / (sum |Q~| + sum |B~|). Group std scaling divides both parts
+    alike, so the share is the same for every advantage scaling. 0 when the bonus is constant within
+    every group; 1 when the quality is. 0 when both are (no signal at all).
+
+    Shapes:
+        quality [N], bonus [N], group_id [N] -> []
+    """
+    q = group_center(quality.double(), group_id).abs().sum()
+    b = group_center(bonus.double(), group_id).abs().sum()
+    total = q + b
+    return torch.where(total > 0, b / total.clamp_min(torch.finfo(total.dtype).tiny), total.new_zeros(()))
+
+
+def zero_variance_fraction(reward: torch.Tensor, group_id: torch.Tensor, *,
+                           atol: float = 1e-8) -> torch.Tensor:
+    """Fraction of groups whose rewards are all equal (they give zero advantage).
+
+    Shapes:
+        reward [N], group_id [N] -> []
+    """
+    spread = group_center(reward.double(), group_id).abs()  # [N]
+    _, inverse = torch.unique(group_id, return_inverse=True)
+    num_groups = int(inverse.max()) + 1 if inverse.numel() else 0
+    max_spread = spread.new_zeros(num_groups).scatter_reduce_(0, inverse, spread, reduce="amax")
+    return (max_spread <= atol).double().mean() if num_groups else spread.new_zeros(())
