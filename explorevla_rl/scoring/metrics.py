@@ -1,0 +1,532 @@
+"""The PDM sub-metrics as pure functions over batched tensors (NAVSIM v1.1 PDMS and v2.2 EPDMS).
+
+Every function works on ``n`` rows (proposals) with their simulated states ``[n, 41, 11]`` (in a local
+frame: global minus the scene origin, float64) and a per-row ``scene_index`` into a `MetricContext`, the
+per-scene data prepared once by `build_context`. Nothing loops over proposals or agents.
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.scoring import metrics
+    >>> metrics.driving_direction(torch.zeros(2, 41), torch.ones(2, 41, dtype=torch.bool)).tolist()
+    [1.0, 1.0]
+    >>> far = torch.ones(1, 41, dtype=torch.bool)
+    >>> metrics.lane_keeping(far, torch.zeros(1, 41, dtype=torch.bool)).tolist()
+    [0.0]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+
+from explorevla_rl import schema
+from explorevla_rl.scoring import geometry
+from explorevla_rl.scoring.geometry import OBB
+
+__all__ = [
+    "EgoAreaIndex",
+    "MetricContext",
+    "build_context",
+    "driving_direction",
+    "ego_areas",
+    "ego_progress",
+    "human_filter",
+    "lane_keeping",
+    "lane_keeping_far",
+    "no_at_fault_collision",
+    "progress_raw",
+    "time_to_collision",
+    "traffic_light_compliance",
+]
+
+NUM_STATES = 41
+DT_S = 0.1
+STOPPED_EGO_SPEED_MPS = 5e-2  # NC: ego (and track) stopped at <= 0.05 m/s
+STOPPED_TTC_SPEED_MPS = 5e-3  # TTC: steps below 0.005 m/s are skipped
+AHEAD_DEG, BEHIND_DEG = 30.0, 150.0
+TTC_OFFSETS = (0, 3, 6, 9)  # projection steps (x 0.1 s)
+TTC_STEPS = {"v1": 41, "v2": 32}  # v1 steps 0..40, v2 0..31 (num_poses - 9)
+DDC_HORIZON = 10  # window of 11 samples
+DDC_COMPLY_M, DDC_VIOLATE_M = 2.0, 6.0
+PROGRESS_MIN_M = 5.0
+LK_DEVIATION_M = 0.5
+LK_STEPS = math.ceil(2.0 / DT_S - 1e-9)  # 20 consecutive steps
+CONTEXT_FRAMES = {"v1": 51, "v2": 41}  # v1 observation 0..5 s, v2 0..4 s
+
+
+class EgoAreaIndex(IntEnum):
+    """Columns of the ego-area flags."""
+
+    MULTIPLE_LANES = 0
+    NON_DRIVABLE_AREA = 1
+    ONCOMING_TRAFFIC = 2
+
+
+# point columns of the per-step point groups passed to the polygon test
+_CORNERS, _CENTER, _REAR = slice(0, 4), 4, 5
+
+
+@dataclass
+class MetricContext:
+    """Per-scene data the metrics read, prepared once per batch of scenes (local frame, float64).
+
+    Shapes:
+        origin [B, 2]; agent_obb fields [B, A, F]; agent_present bool [B, A, F]; agent_radius [B, A];
+        agent_is_agent, agent_stopped bool [B, A]; polygons: `geometry.PolygonSet`;
+        polygon_layer int64 [B, Q];
+        polygon_on_route bool [B, Q]; centerline [B, C, 2]; centerline_valid bool [B, C];
+        light_start / light_end [B, L, V, 2]; light_edge_valid bool [B, L, V]; light_box [B, L, 4];
+        light_active bool [B, L, 41]
+    """
+
+    version: str
+    origin: torch.Tensor
+    agent_obb: OBB
+    agent_present: torch.Tensor
+    agent_radius: torch.Tensor
+    agent_is_agent: torch.Tensor
+    agent_stopped: torch.Tensor
+    polygons: geometry.PolygonSet
+    polygon_layer: torch.Tensor
+    polygon_on_route: torch.Tensor
+    centerline: torch.Tensor
+    centerline_valid: torch.Tensor
+    light_start: torch.Tensor
+    light_end: torch.Tensor
+    light_edge_valid: torch.Tensor
+    light_box: torch.Tensor
+    light_active: torch.Tensor
+
+
+def build_context(scenes, *, version: str) -> MetricContext:
+    """Prepare the per-scene tensors of a batch of scenes ``[B]`` for ``version`` ("v1" or "v2").
+
+    v2 removes every track whose frame-0 box intersects the initial ego box (log-replay traffic); the
+    collision classification reads each track's first appearance within the version's frames.
+    """
+    if version not in CONTEXT_FRAMES:
+        raise ValueError(f"version must be 'v1' or 'v2', got {version!r}")
+    F = CONTEXT_FRAMES[version]
+    origin = scenes.ego_pose[:, -1, :2].clone()  # [B, 2]
+    B = origin.shape[0]
+    shift = origin[:, None, None, :]
+    # agents
+    pose = scenes.agent_pose[:, :, :F].clone()  # [B, A, F, 3]
+    pose[..., :2] = pose[..., :2] - shift
+    size = scenes.agent_size_m  # [B, A, 3]
+    obb = OBB.from_pose(
+        pose, size[:, :, None, 0].expand_as(pose[..., 0]), size[:, :, None, 1].expand_as(pose[..., 0])
+    )
+    present = scenes.agent_present[:, :, :F] & scenes.agent_valid[:, :, None]
+    if version == "v2" and present.shape[1]:
+        ego0 = geometry.ego_obb(torch.cat([torch.zeros_like(origin), scenes.ego_pose[:, -1, 2:]], -1))  # [B]
+        first = OBB(
+            obb.cx[:, :, 0],
+            obb.cy[:, :, 0],
+            obb.cos[:, :, 0],
+            obb.sin[:, :, 0],
+            obb.half_length[:, :, 0],
+            obb.half_width[:, :, 0],
+        )
+        ego0b = OBB(
+            ego0.cx[:, None],
+            ego0.cy[:, None],
+            ego0.cos[:, None],
+            ego0.sin[:, None],
+            ego0.half_length,
+            ego0.half_width,
+        )
+        overlap = geometry.obb_intersects(ego0b, first) & present[:, :, 0]
+        present = present & ~overlap[:, :, None]
+    first_idx = present.to(torch.int64).argmax(-1)  # [B, A] first appearance
+    vel = torch.gather(
+        scenes.agent_velocity_mps[:, :, :F], 2, first_idx[..., None, None].expand(-1, -1, 1, 2)
+    )
+    speed = torch.hypot(vel[..., 0, 0], vel[..., 0, 1])
+    cls = scenes.agent_class
+    is_agent = torch.zeros_like(cls, dtype=torch.bool)
+    for c in schema.AGENT_CLASSES:
+        is_agent = is_agent | (cls == int(c))
+    stopped = ~is_agent | (speed <= STOPPED_EGO_SPEED_MPS)
+    radius = torch.hypot(size[..., 0], size[..., 1]) / 2.0
+    # polygons
+    Q = scenes.polygon_xy.shape[1]
+    poly_xy = scenes.polygon_xy - origin[:, None, None, :]
+    poly_valid = scenes.polygon_layer >= 0
+    polygons = geometry.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid)
+    # centerline
+    centerline = scenes.centerline[..., :2] - origin[:, None, :]
+    # traffic lights: on-route red lane connectors
+    L = scenes.light_polygon_index.shape[1]
+    V = poly_xy.shape[2]
+    li = scenes.light_polygon_index.clamp(min=0, max=max(Q - 1, 0))  # [B, L]
+    if L and Q:
+        lxy = torch.gather(poly_xy, 1, li[..., None, None].expand(B, L, V, 2))  # [B, L, V, 2]
+        lnv = torch.gather(scenes.polygon_num_vertices, 1, li)
+        on_route = torch.gather(scenes.polygon_on_route, 1, li)
+    else:
+        lxy = poly_xy.new_zeros(B, L, V, 2)
+        lnv = torch.zeros(B, L, dtype=torch.int64, device=origin.device)
+        on_route = torch.zeros(B, L, dtype=torch.bool, device=origin.device)
+    idx = torch.arange(V, device=origin.device)
+    nxt = torch.where(idx + 1 < lnv[..., None], idx + 1, torch.zeros_like(idx))
+    lend = torch.gather(lxy, 2, nxt[..., None].expand(B, L, V, 2))
+    ledge_ok = idx < lnv[..., None]
+    inf = torch.tensor(float("inf"), dtype=lxy.dtype, device=lxy.device)
+    lo = torch.where(ledge_ok[..., None], lxy, inf).amin(2)
+    hi = torch.where(ledge_ok[..., None], lxy, -inf).amax(2)
+    active = scenes.light_red[:, :, :NUM_STATES] & (scenes.light_valid & on_route & (lnv > 0))[..., None]
+    return MetricContext(
+        version=version,
+        origin=origin,
+        agent_obb=obb,
+        agent_present=present,
+        agent_radius=radius,
+        agent_is_agent=is_agent,
+        agent_stopped=stopped,
+        polygons=polygons,
+        polygon_layer=scenes.polygon_layer,
+        polygon_on_route=scenes.polygon_on_route & poly_valid,
+        centerline=centerline,
+        centerline_valid=scenes.centerline_valid,
+        light_start=lxy,
+        light_end=lend,
+        light_edge_valid=ledge_ok,
+        light_box=torch.cat([lo, hi], -1),
+        light_active=active,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# ego areas
+def ego_areas(
+    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Multiple-lanes / non-drivable / oncoming flags and intersection flags of every step.
+
+    Shapes:
+        states [n, 41, 11] (local) -> areas bool [n, 41, 3] (`EgoAreaIndex`),
+        center_in_intersection bool [n, 41], rear_axle_in_intersection bool [n, 41]
+    """
+    corners, center = geometry.ego_footprint(states[..., :3])
+    points = torch.cat([corners, center[..., None, :], states[..., None, :2]], -2)  # [n, 41, 6, 2]
+    inside = geometry.points_in_polygon_set(points, scene_index, ctx.polygons)  # [n, 41, Q, 6]
+    layer = ctx.polygon_layer[scene_index][:, None, :]  # [n, 1, Q]
+    lane = (layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))
+    drivable = torch.zeros_like(lane)
+    for lay in schema.DRIVABLE_LAYERS:
+        drivable = drivable | (layer == int(lay))
+    inter = layer == int(schema.MapLayer.INTERSECTION)
+    on_route = ctx.polygon_on_route[scene_index][:, None, :] & lane
+    corners_in = inside[..., _CORNERS]  # [n, 41, Q, 4]
+    lane_count = (corners_in & lane[..., None]).sum(-1)  # [n, 41, Q]
+    multiple = ((lane_count > 0).sum(-1) > 1) & ~(lane_count == 4).any(-1)
+    covered = (corners_in & drivable[..., None]).any(-2).sum(-1)  # [n, 41]
+    non_drivable = covered < 4
+    oncoming = ~(inside[..., _CENTER] & on_route).any(-1)
+    center_inter = (inside[..., _CENTER] & inter).any(-1)
+    rear_inter = (inside[..., _REAR] & inter).any(-1)
+    return torch.stack([multiple, non_drivable, oncoming], -1), center_inter, rear_inter
+
+
+# --------------------------------------------------------------------------------------------------
+# collisions
+def _relative_angle(pose: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> torch.Tensor:
+    """nuPlan's ``get_agent_relative_angle``: arccos(heading . unit(agent - ego)); NaN when coincident."""
+    vx, vy = cx - pose[..., 0], cy - pose[..., 1]
+    norm = torch.hypot(vx, vy)
+    return torch.arccos(torch.cos(pose[..., 2]) * (vx / norm) + torch.sin(pose[..., 2]) * (vy / norm))
+
+
+def _agent_at(
+    ctx: MetricContext, scene_index: torch.Tensor, frames: torch.Tensor
+) -> tuple[OBB, torch.Tensor]:
+    """Agent boxes and presence of each row's scene at ``frames``.
+
+    Shapes:
+        scene_index [n], frames int64 [M] -> OBB fields [n, M, A], present [n, M, A]
+    """
+    o = ctx.agent_obb
+
+    def take(x):
+        return x[scene_index][:, :, frames].transpose(1, 2)
+
+    return (
+        OBB(take(o.cx), take(o.cy), take(o.cos), take(o.sin), take(o.half_length), take(o.half_width)),
+        take(ctx.agent_present),
+    )
+
+
+def _contacts(
+    ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext
+) -> tuple[torch.Tensor, OBB]:
+    """Which agents' boxes (at ``frames``) the ego boxes intersect; exact test only on close pairs.
+
+    Shapes:
+        ego fields [n, M], frames int64 [M] -> contact bool [n, M, A], agents OBB fields [n, M, A]
+    """
+    agents, present = _agent_at(ctx, scene_index, frames)
+    n, M, A = present.shape
+    contact = torch.zeros(n, M, A, dtype=torch.bool, device=present.device)
+    if A == 0 or n == 0:
+        return contact, agents
+    ego_r = math.hypot(geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M)
+    reach = ego_r + ctx.agent_radius[scene_index][:, None, :] + 1e-6  # [n, 1, A]
+    dx = agents.cx - ego.cx[..., None]
+    dy = agents.cy - ego.cy[..., None]
+    near = present & (dx * dx + dy * dy <= reach * reach)
+    r, m, a = near.nonzero(as_tuple=True)
+    if r.numel():
+        e = OBB(ego.cx[r, m], ego.cy[r, m], ego.cos[r, m], ego.sin[r, m], ego.half_length, ego.half_width)
+        g = OBB(
+            agents.cx[r, m, a],
+            agents.cy[r, m, a],
+            agents.cos[r, m, a],
+            agents.sin[r, m, a],
+            agents.half_length[r, m, a],
+            agents.half_width[r, m, a],
+        )
+        contact[r, m, a] = geometry.obb_intersects(e, g)
+    return contact, agents
+
+
+def _first_true(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Index of the first True along dim 1 and whether there is one. mask [n, M, A] -> [n, A], [n, A]."""
+    return mask.to(torch.int8).argmax(1), mask.any(1)
+
+
+def no_at_fault_collision(
+    states: torch.Tensor, areas: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """NC in {0, 0.5, 1} and the step of the first at-fault collision (inf when none).
+
+    Each track's first contact decides: not at fault (ego stopped, rear hit, lateral hit outside multiple
+    lanes / non-drivable area) ignores the track afterwards; at fault gives 0 (agents) or 0.5 (static
+    objects).
+
+    Shapes:
+        states [n, 41, 11], areas bool [n, 41, 3] -> nc [n], collision_time_idx [n]
+    """
+    n = states.shape[0]
+    frames = torch.arange(NUM_STATES, device=states.device)
+    ego = geometry.ego_obb(states[..., :3])
+    contact, agents = _contacts(ego, scene_index, frames, ctx)  # [n, 41, A]
+    t_first, hit = _first_true(contact)  # [n, A]
+    A = contact.shape[-1]
+    if A == 0:
+        return states.new_ones(n), states.new_full((n,), math.inf)
+    rows = torch.arange(n, device=states.device)[:, None].expand(n, A)
+    aidx = torch.arange(A, device=states.device)[None].expand(n, A)
+    st = states[rows, t_first]  # [n, A, 11]
+    speed = torch.hypot(st[..., 3], st[..., 4])
+    ax, ay = agents.cx[rows, t_first, aidx], agents.cy[rows, t_first, aidx]
+    angle = _relative_angle(st[..., :3], ax, ay)
+    cos, sin = torch.cos(st[..., 2]), torch.sin(st[..., 2])
+    front = geometry.EGO_REAR_AXLE_TO_CENTER_M + geometry.EGO_HALF_LENGTH_M
+    bumper = OBB(st[..., 0] + front * cos, st[..., 1] + front * sin, cos, sin, 0.0, geometry.EGO_HALF_WIDTH_M)
+    g = OBB(
+        ax,
+        ay,
+        agents.cos[rows, t_first, aidx],
+        agents.sin[rows, t_first, aidx],
+        agents.half_length[rows, t_first, aidx],
+        agents.half_width[rows, t_first, aidx],
+    )
+    front_hit = geometry.obb_intersects(bumper, g)
+    ml_nd = (
+        areas[rows, t_first, EgoAreaIndex.MULTIPLE_LANES]
+        | areas[rows, t_first, EgoAreaIndex.NON_DRIVABLE_AREA]
+    )
+    ego_stopped = speed <= STOPPED_EGO_SPEED_MPS
+    track_stopped = ctx.agent_stopped[scene_index]
+    rear = angle > math.radians(BEHIND_DEG)
+    at_fault = hit & ~ego_stopped & (track_stopped | (~rear & (front_hit | ml_nd)))
+    value = torch.where(ctx.agent_is_agent[scene_index], 0.0, 0.5).to(states.dtype)
+    nc = torch.where(at_fault, value, torch.ones_like(value)).amin(-1)
+    t = torch.where(at_fault, t_first.to(states.dtype), torch.full_like(value, math.inf)).amin(-1)
+    return nc, t
+
+
+def time_to_collision(
+    states: torch.Tensor,
+    areas: torch.Tensor,
+    rear_in_intersection: torch.Tensor,
+    scene_index: torch.Tensor,
+    ctx: MetricContext,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """TTC in {0, 1} and the first violating step (inf when none).
+
+    The ego box at step i is moved along its heading by speed x {0, 0.3, 0.6, 0.9} s and tested against
+    frame i + k; each track's first hit in (i, k) order decides (v1 steps 0..40, v2 0..31).
+
+    Shapes:
+        states [n, 41, 11], areas bool [n, 41, 3], rear_in_intersection bool [n, 41] -> ttc [n], idx [n]
+    """
+    n = states.shape[0]
+    S = TTC_STEPS[ctx.version]
+    K = len(TTC_OFFSETS)
+    device = states.device
+    st = states[:, :S]
+    speed = torch.hypot(st[..., 3], st[..., 4])  # [n, S]
+    ego = geometry.ego_obb(st[..., :3])
+    offs = torch.tensor(TTC_OFFSETS, dtype=states.dtype, device=device) * DT_S  # [K]
+    shift = speed[..., None] * offs  # [n, S, K]
+    proj = OBB(
+        (ego.cx[..., None] + ego.cos[..., None] * shift).reshape(n, S * K),
+        (ego.cy[..., None] + ego.sin[..., None] * shift).reshape(n, S * K),
+        ego.cos[..., None].expand(n, S, K).reshape(n, S * K),
+        ego.sin[..., None].expand(n, S, K).reshape(n, S * K),
+        ego.half_length,
+        ego.half_width,
+    )
+    frames = (torch.arange(S, device=device)[:, None] + torch.tensor(TTC_OFFSETS, device=device)).reshape(-1)
+    contact, agents = _contacts(proj, scene_index, frames, ctx)  # [n, S*K, A]
+    A = contact.shape[-1]
+    if A == 0:
+        return states.new_ones(n), states.new_full((n,), math.inf)
+    moving = (speed >= STOPPED_TTC_SPEED_MPS)[..., None].expand(n, S, K).reshape(n, S * K)
+    contact = contact & moving[..., None]
+    j_first, hit = _first_true(contact)  # [n, A]
+    i_first = torch.div(j_first, K, rounding_mode="floor")
+    rows = torch.arange(n, device=device)[:, None].expand(n, A)
+    aidx = torch.arange(A, device=device)[None].expand(n, A)
+    pose = st[rows, i_first, :3]
+    angle = _relative_angle(pose, agents.cx[rows, j_first, aidx], agents.cy[rows, j_first, aidx])
+    flags = (
+        areas[rows, i_first, EgoAreaIndex.MULTIPLE_LANES]
+        | areas[rows, i_first, EgoAreaIndex.NON_DRIVABLE_AREA]
+    )
+    flags = flags | rear_in_intersection[rows, i_first]
+    ahead = angle < math.radians(AHEAD_DEG)
+    behind = angle > math.radians(BEHIND_DEG)
+    violation = hit & (ahead | (flags & ~behind))
+    ttc = torch.where(violation.any(-1), 0.0, 1.0).to(states.dtype)
+    idx = torch.where(violation, i_first.to(states.dtype), torch.full_like(pose[..., 0], math.inf)).amin(-1)
+    return ttc, idx
+
+
+# --------------------------------------------------------------------------------------------------
+# map-based metrics
+def drivable_area(areas: torch.Tensor) -> torch.Tensor:
+    """DAC in {0, 1}: 0 when any corner leaves the drivable area at any step. areas [n, 41, 3] -> [n]."""
+    return torch.where(areas[..., EgoAreaIndex.NON_DRIVABLE_AREA].any(-1), 0.0, 1.0).to(torch.float64)
+
+
+def center_steps(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Box centres ``[n, 41, 2]`` and per-step centre displacement ``[n, 41]`` (0 at step 0)."""
+    _, center = geometry.ego_footprint(states[..., :3])
+    step = torch.linalg.vector_norm(center[:, 1:] - center[:, :-1], dim=-1)
+    return center, torch.cat([step.new_zeros(step.shape[0], 1), step], 1)
+
+
+def driving_direction(step_m: torch.Tensor, counted: torch.Tensor) -> torch.Tensor:
+    """DDC in {0, 0.5, 1} from the centre displacement of counted (oncoming) steps over 11-sample windows.
+
+    ``counted`` is the oncoming flag (v1) or oncoming and not in an intersection (v2.1+).
+
+    Shapes:
+        step_m [n, 41], counted bool [n, 41] -> [n]
+    """
+    step = torch.where(counted, step_m, torch.zeros_like(step_m))
+    padded = torch.cat([step.new_zeros(step.shape[0], DDC_HORIZON), step], 1)
+    window = padded.unfold(1, DDC_HORIZON + 1, 1).sum(-1)  # [n, 41]
+    worst = window.amax(-1)
+    return torch.where(worst < DDC_COMPLY_M, 1.0, torch.where(worst < DDC_VIOLATE_M, 0.5, 0.0)).to(
+        step_m.dtype
+    )
+
+
+def traffic_light_compliance(
+    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+) -> torch.Tensor:
+    """TLC in {0, 1}: 0 when the ego box touches an on-route red lane connector at any step.
+
+    Shapes:
+        states [n, 41, 11] -> [n]
+    """
+    n = states.shape[0]
+    out = states.new_ones(n)
+    L = ctx.light_active.shape[1]
+    if L == 0 or n == 0:
+        return out
+    corners, _ = geometry.ego_footprint(states[..., :3])  # [n, 41, 4, 2]
+    lo, hi = corners.amin(-2), corners.amax(-2)  # [n, 41, 2]
+    box = ctx.light_box[scene_index]  # [n, L, 4]
+    active = ctx.light_active[scene_index].transpose(1, 2)  # [n, 41, L]
+    cand = (
+        active
+        & (lo[..., None, 0] <= box[:, None, :, 2])
+        & (hi[..., None, 0] >= box[:, None, :, 0])
+        & (lo[..., None, 1] <= box[:, None, :, 3])
+        & (hi[..., None, 1] >= box[:, None, :, 1])
+    )
+    r, t, li = cand.nonzero(as_tuple=True)
+    if r.numel() == 0:
+        return out
+    sc = scene_index[r]
+    hit = geometry.box_intersects_polygon(
+        corners[r, t], ctx.light_start[sc, li], ctx.light_end[sc, li], ctx.light_edge_valid[sc, li]
+    )
+    bad = torch.zeros(n, dtype=torch.int32, device=states.device).index_add_(0, r, hit.to(torch.int32)) > 0
+    return torch.where(bad, torch.zeros_like(out), out)
+
+
+def lane_keeping_far(center: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
+    """Whether the box centre is more than 0.5 m from the centerline. center [n, 41, 2] -> bool [n, 41]."""
+    near = geometry.polyline_distance_within(
+        center, scene_index, ctx.centerline, ctx.centerline_valid, LK_DEVIATION_M
+    )
+    return ~near
+
+
+def lane_keeping(far: torch.Tensor, in_intersection: torch.Tensor) -> torch.Tensor:
+    """LK in {0, 1}: 0 after 20 consecutive far steps; intersection steps are skipped (no reset).
+
+    Shapes:
+        far, in_intersection bool [n, 41] -> [n]
+    """
+    counted_far = far & ~in_intersection
+    reset = ~far & ~in_intersection
+    total = torch.cumsum(counted_far.to(torch.int64), 1)  # far steps so far
+    base = torch.cummax(torch.where(reset, total, torch.zeros_like(total)), 1).values
+    run = total - base
+    return torch.where((run >= LK_STEPS).any(-1), 0.0, 1.0).to(torch.float64)
+
+
+def progress_raw(center: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
+    """Progress along the centerline from the first to the last box centre, clipped at 0.
+
+    Shapes:
+        center [n, 41, 2] -> [n] metres
+    """
+    ends = torch.stack([center[:, 0], center[:, -1]], 1)  # [n, 2, 2]
+    s = geometry.polyline_project(ends, ctx.centerline[scene_index], ctx.centerline_valid[scene_index])
+    return (s[:, 1] - s[:, 0]).clamp(min=0.0)
+
+
+def ego_progress(
+    raw_m: torch.Tensor, multiplier: torch.Tensor, ref_masked_m: torch.Tensor, *, version: str
+) -> torch.Tensor:
+    """EP normalised per candidate against the reference's masked progress (pairwise, as the benchmark).
+
+    v1: ``masked / max(ref, masked)`` if that max > 5 m else 1 (0 where the multiplier is 0);
+    v2: ``clip(raw / max(ref, masked), 0, 1)`` if max > 5 m else 1.
+
+    Shapes:
+        raw_m, multiplier, ref_masked_m [...] -> [...]
+    """
+    masked = raw_m * multiplier
+    m = torch.maximum(ref_masked_m, masked)
+    safe = torch.where(m > PROGRESS_MIN_M, m, torch.ones_like(m))
+    if version == "v1":
+        below = torch.where(multiplier == 0.0, 0.0, 1.0).to(raw_m.dtype)
+        return torch.where(m > PROGRESS_MIN_M, masked / safe, below)
+    return torch.where(m > PROGRESS_MIN_M, (raw_m / safe).clamp(0.0, 1.0), torch.ones_like(m))
+
+
+def human_filter(agent: torch.Tensor, human: torch.Tensor) -> torch.Tensor:
+    """v2.2 false-positive filter: a metric the human scores exactly 0 becomes 1 for the agent."""
+    return torch.where(human == 0.0, torch.ones_like(agent), agent)
