@@ -1,0 +1,146 @@
+"""The reward-term contract, and the helpers every term shares.
+
+A reward term is any callable ``term(td, scenes) -> Tensor [N] float32`` with a ``name`` attribute:
+``td`` is the step TensorDict ``[N]`` (observation keys and ``"action"`` at its root, as in
+`explorevla_rl.schema`), ``scenes`` the `Scene` batch ``[N]`` of its rows (rows of one group share a
+scene). Terms hold no state between calls.
+
+A term may also report extra per-row entries (sub-scores, flags): subclass `RewardTerm`, list them in
+``extra_outputs`` (name -> dtype) and return them from ``evaluate``. `RewardModule` writes the main value
+and every extra under ``("next", "reward_terms", <name>)``.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from explorevla_rl.rewards.base import RewardTerm, group_size_of
+    >>> class Forward(RewardTerm):
+    ...     name = "forward"
+    ...     def __call__(self, td, scenes):
+    ...         return td["action"][:, -1, 0].float()
+    >>> td = TensorDict(action=torch.ones(4, 8, 3), group_id=torch.tensor([0, 0, 1, 1]), batch_size=[4])
+    >>> Forward()(td, None)
+    tensor([1., 1., 1., 1.])
+    >>> Forward().evaluate(td, None)["forward"].shape
+    torch.Size([4])
+    >>> group_size_of(td)
+    2
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Protocol, runtime_checkable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from explorevla_rl import schema
+from explorevla_rl.scenes.scene import Scene
+
+
+@runtime_checkable
+class RewardFn(Protocol):
+    """What `RewardModule` accepts: a named callable ``(td [N], scenes [N]) -> Tensor [N] float32``."""
+
+    name: str
+
+    def __call__(self, td: TensorDictBase, scenes: Scene) -> torch.Tensor: ...
+
+
+class RewardTerm:
+    """Base class for reward terms with extra outputs (optional: any `RewardFn` is a valid term).
+
+    Subclasses set ``name`` and implement ``__call__``; those reporting more than one value per row
+    override ``evaluate`` and declare the extra entries in ``extra_outputs``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> class Zero(RewardTerm):
+        ...     name = "zero"
+        ...     def __call__(self, td, scenes):
+        ...         return torch.zeros(td.shape[0])
+        >>> Zero().outputs()
+        {'zero': torch.float32}
+    """
+
+    name: str = ""
+    #: extra per-row entries that ``evaluate`` writes beside ``name`` (entry name -> dtype)
+    extra_outputs: ClassVar[dict[str, torch.dtype]] = {}
+
+    def __call__(self, td: TensorDictBase, scenes: Scene) -> torch.Tensor:
+        return self.evaluate(td, scenes)[self.name]
+
+    def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
+        """The main value under ``name`` plus the ``extra_outputs``, each ``[N]``."""
+        value = check_term_output(self(td, scenes), td.shape[0], name=self.name)
+        return TensorDict({self.name: value}, batch_size=td.shape[:1])
+
+    def outputs(self) -> dict[str, torch.dtype]:
+        """Every entry this term writes (its ``name`` first) and its dtype."""
+        return {self.name: torch.float32, **self.extra_outputs}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
+
+
+def term_name(term: object) -> str:
+    """The ``name`` of a term, with an error saying how to fix a term that has none."""
+    name = getattr(term, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"reward term {term!r} has no `name` (a non-empty str attribute); every term needs "
+                        "one so that its value can be written under ('next', 'reward_terms', name)")
+    return name
+
+
+def term_outputs(term: object) -> dict[str, torch.dtype]:
+    """The entries a term writes: `RewardTerm.outputs` or, for a plain callable, its name as float32."""
+    if isinstance(term, RewardTerm):
+        return term.outputs()
+    return {term_name(term): torch.float32}
+
+
+def evaluate_term(term: object, td: TensorDictBase, scenes: Scene) -> TensorDict:
+    """Run one term; a plain callable's value is checked and wrapped as ``{name: value}``."""
+    if isinstance(term, RewardTerm):
+        out = term.evaluate(td, scenes)
+        expected = set(term.outputs())
+        if set(out.keys()) != expected:
+            raise ValueError(f"reward term {term.name!r} returned entries {sorted(out.keys())}, but declares "
+                             f"{sorted(expected)} (its name and `extra_outputs`)")
+        return out
+    name = term_name(term)
+    value = check_term_output(term(td, scenes), td.shape[0], name=name)
+    return TensorDict({name: value}, batch_size=td.shape[:1])
+
+
+def check_term_output(value: object, num_rows: int, *, name: str) -> torch.Tensor:
+    """Check a term's value is a tensor ``[N]`` and return it as float32."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"reward term {name!r} returned {type(value).__name__}; a term returns a float "
+                        f"torch.Tensor of shape [{num_rows}] (one value per row)")
+    if value.shape != (num_rows,):
+        raise ValueError(f"reward term {name!r} returned shape {tuple(value.shape)}, expected ({num_rows},) "
+                         "(one value per row; squeeze a trailing 1)")
+    return value.to(torch.float32)
+
+
+def group_size_of(td: TensorDictBase) -> int:
+    """The group size G of a step TensorDict ``[N]`` whose groups are adjacent, equal-sized runs.
+
+    Reads ``"group_id"``; returns 1 (every row its own group) when it is missing or the rows are not
+    laid out as ``[N // G, G]`` blocks, so that callers stay correct, only less batched.
+    """
+    if schema.GROUP_ID_KEY not in td:
+        return 1
+    gid = td.get(schema.GROUP_ID_KEY).reshape(-1)  # [N]
+    n = gid.shape[0]
+    if n == 0:
+        return 1
+    change = torch.nonzero(gid[1:] != gid[:-1]).flatten()
+    g = int(change[0]) + 1 if change.numel() else n
+    if n % g:
+        return 1
+    blocks = gid.reshape(n // g, g)  # [B, G]
+    same_within = bool((blocks == blocks[:, :1]).all())
+    distinct_between = bool((blocks[1:, 0] != blocks[:-1, 0]).all()) if blocks.shape[0] > 1 else True
+    return g if same_within and distinct_between else 1

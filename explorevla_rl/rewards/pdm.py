@@ -1,0 +1,77 @@
+"""`PDMReward`: NAVSIM's PDM score (v1 PDMS or v2 EPDMS) of each row's trajectory, as a reward term.
+
+Example:
+    >>> from explorevla_rl.rewards.pdm import PDMReward
+    >>> term = PDMReward("v1")
+    >>> term.name, sorted(term.outputs())
+    ('pdms', ['comfort', 'dac', 'ddc', 'ep', 'invalid', 'nc', 'pdms', 'ttc'])
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from explorevla_rl import schema
+from explorevla_rl.rewards.base import RewardTerm, group_size_of
+from explorevla_rl.scenes.scene import Scene
+
+#: sub-scores of each version that the scorer reports and this term passes through
+SUBSCORES: dict[str, tuple[str, ...]] = {
+    "v1": ("nc", "dac", "ddc", "ep", "ttc", "comfort"),
+    "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
+}
+_NAMES = {"v1": "pdms", "v2": "epdms"}
+
+
+class PDMReward(RewardTerm):
+    """The PDM score of every row (``explorevla_rl.scoring.PDMScorer``), rows of a group scored together.
+
+    Rows of one group (adjacent rows sharing ``"group_id"``) share a scene, so the scorer sees
+    ``scenes [B]`` and proposals ``[B, G, P, 3]``. Writes the score under ``name`` (``"pdms"`` for v1,
+    ``"epdms"`` for v2), ``"invalid"`` (rows the scorer refused, e.g. non-finite poses: score 0) and,
+    with ``subscores=True``, each sub-score under its NAVSIM name (``"nc"``, ``"dac"``, ...).
+
+    Shapes:
+        td [N] ("action" [N, 8, 3]), scenes [N] -> entries [N] (float32; ``invalid`` bool)
+
+    Example:
+        >>> PDMReward("v2", subscores=False).outputs()
+        {'epdms': torch.float32, 'invalid': torch.bool}
+    """
+
+    extra_outputs: ClassVar[dict[str, torch.dtype]] = {}
+
+    def __init__(self, version: str = "v1", *, subscores: bool = True, human_filter: bool = False,
+                 chunk_size: int = 4096, interval_s: float = schema.POSE_INTERVAL_S,
+                 name: str | None = None) -> None:
+        if version not in _NAMES:
+            raise ValueError(f"PDMReward version must be one of {sorted(_NAMES)}, got {version!r}")
+        from explorevla_rl.scoring import PDMScorer
+
+        self.version = version
+        self.name = name or _NAMES[version]
+        self.interval_s = float(interval_s)
+        self.subscores = SUBSCORES[version] if subscores else ()
+        self.scorer = PDMScorer(version=version, human_filter=human_filter, chunk_size=chunk_size)
+        self.extra_outputs = {"invalid": torch.bool, **{s: torch.float32 for s in self.subscores}}
+
+    def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
+        action = td.get(schema.ACTION_KEY)  # [N, P, 3]
+        n = action.shape[0]
+        g = group_size_of(td)
+        b = n // g
+        device = scenes.ego_pose.device
+        proposals = action.to(device=device, dtype=torch.float64)
+        proposals = proposals.reshape(b, g, *action.shape[1:])  # [B, G, P, 3]
+        out = self.scorer(scenes[::g], proposals, interval_s=self.interval_s)  # [B, G]
+        result = TensorDict({self.name: out["score"].reshape(n).to(torch.float32),
+                             "invalid": out["invalid"].reshape(n).bool()}, batch_size=[n])
+        for sub in self.subscores:
+            result.set(sub, out[sub].reshape(n).to(torch.float32))
+        return result.to(action.device)
+
+    def __repr__(self) -> str:
+        return f"PDMReward(version={self.version!r}, name={self.name!r})"
