@@ -1,0 +1,341 @@
+"""Checking and salvaging scene logs: a linear scan of every MCAP record, with every CRC checked.
+
+The mcap reader has no recovery mode and never checks the summary or data-section CRCs, so `scan_log`
+walks the records itself: the magic, each record's length prefix, every chunk (decompressed, CRC checked),
+the data-section CRC in ``DataEnd``, the summary CRC in the footer, the closing magic. `check_log` then
+decodes every scene. `salvage_log` writes a new, valid, indexed file from every intact chunk of a damaged
+one (a damaged chunk is skipped by its length prefix; a cut file keeps every chunk before the cut).
+
+Example:
+    >>> import tempfile, os
+    >>> from explorevla_rl.scenes.scene import Scene
+    >>> from explorevla_rl.scenes.mcap_io import write_log
+    >>> from explorevla_rl.scenes.mcap_check import check_log, salvage_log
+    >>> path = os.path.join(tempfile.mkdtemp(), "log.mcap")
+    >>> write_log(path, [Scene.blank(token="a"), Scene.blank(token="b")], log_name="log")
+    >>> check_log(path)
+    []
+    >>> data = open(path, "rb").read()
+    >>> _ = open(path, "wb").write(data[: len(data) // 2])       # cut the file in half
+    >>> print(check_log(path)[0].problem)                        # doctest: +ELLIPSIS
+    the file was cut short: ...
+    >>> report = salvage_log(path, path + ".salvaged")
+    >>> report.scenes_kept, check_log(path + ".salvaged")
+    (2, [])
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import mmap
+import os
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+
+from explorevla_rl.scenes import mcap_io
+from explorevla_rl.scenes.errors import SceneFormatError
+from explorevla_rl.scenes.proto import scene_v1
+from explorevla_rl.scenes.scene import FORMAT_VERSION
+
+_OPCODES = {int(op) for op in Opcode}
+
+
+@dataclass
+class Problem:
+    """One damaged place in a file."""
+
+    file: str
+    offset: int | None
+    record: str
+    problem: str
+
+    def __str__(self) -> str:
+        where = f"byte offset {self.offset}" if self.offset is not None else "offset unknown"
+        return f"{self.file}: {self.record} at {where}: {self.problem}"
+
+
+@dataclass
+class ScanReport:
+    """What a linear scan of one file found (``messages``, ``schemas``... only from intact records)."""
+
+    file: str
+    size: int
+    problems: list[Problem] = field(default_factory=list)
+    chunks_total: int = 0
+    chunks_ok: int = 0
+    messages: list[Message] = field(default_factory=list)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    @property
+    def first_problem(self) -> Problem | None:
+        return self.problems[0] if self.problems else None
+
+
+def _parse(opcode: int, body: bytes):
+    stream = ReadDataStream(io.BytesIO(body))
+    kinds = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.CHUNK: Chunk}
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    return kinds[opcode].read(stream)
+
+
+def scan_log(path: str | os.PathLike, *, collect: bool = False) -> ScanReport:
+    """Walk every record of ``path``; with ``collect`` keep the records of intact chunks for salvage."""
+    path = Path(path)
+    file = str(path)
+    size = path.stat().st_size
+    report = ScanReport(file=file, size=size)
+    if size == 0:
+        report.problems.append(Problem(file, 0, "header", "the file is empty"))
+        return report
+    with open(path, "rb") as stream, mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        _scan(data, report, collect)
+    return report
+
+
+def _scan(data, report: ScanReport, collect: bool) -> None:
+    file, size, add = report.file, report.size, report.problems.append
+    if data[:8] != mcap_io.MAGIC:
+        add(Problem(file, 0, "magic", "bad magic bytes: not an MCAP file"))
+        return
+    pos, in_summary, summary_start, footer_seen, data_problem = 8, False, None, False, False
+    while pos < size:
+        if size - pos < 9:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    "record header",
+                    f"the file was cut short: {size - pos} bytes left where a 9-byte record header starts",
+                )
+            )
+            return
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        name = Opcode(opcode).name if opcode in _OPCODES else f"0x{opcode:02x}"
+        if opcode not in _OPCODES:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    "record",
+                    f"unknown record opcode {name}: a damaged byte, or a damaged length in the record before",
+                )
+            )
+            return
+        end = pos + 9 + length
+        if end > size:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    f"{name} record",
+                    f"the file was cut short: the record needs {length} bytes, "
+                    f"the file ends {size - pos - 9} bytes after its header",
+                )
+            )
+            return
+        body = bytes(data[pos + 9 : end])
+        if opcode == Opcode.CHUNK:
+            number = report.chunks_total
+            report.chunks_total += 1
+            try:
+                records = breakup_chunk(_parse(opcode, body), validate_crc=True)
+            except mcap_io.DECODE_ERRORS as err:
+                add(Problem(file, pos, f"chunk {number}", f"damaged chunk ({type(err).__name__}: {err})"))
+                data_problem = True
+            else:
+                report.chunks_ok += 1
+                if collect:
+                    for record in records:
+                        _keep(report, record)
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.MESSAGE):
+            try:
+                record = _parse(opcode, body)
+            except mcap_io.DECODE_ERRORS as err:
+                add(Problem(file, pos, f"{name} record", f"unreadable ({err})"))
+                data_problem = data_problem or not in_summary
+            else:
+                if collect or opcode == Opcode.METADATA:
+                    _keep(report, record, in_summary=in_summary)
+        elif opcode == Opcode.DATA_END:
+            (stored,) = struct.unpack_from("<I", data, pos + 9)
+            if stored != 0 and stored != zlib.crc32(data[:pos]) and not data_problem:
+                add(
+                    Problem(
+                        file,
+                        pos,
+                        "data section",
+                        "data-section CRC mismatch: a byte between the start of "
+                        "the file and this offset changed (header, metadata or "
+                        "an index record)",
+                    )
+                )
+            in_summary, summary_start = True, end
+        elif opcode == Opcode.FOOTER:
+            footer_seen = True
+            start, _, stored = struct.unpack_from("<QQI", data, pos + 9)
+            crc_from = start if start else summary_start
+            if stored != 0 and crc_from is not None and stored != zlib.crc32(data[crc_from : pos + 25]):
+                add(
+                    Problem(
+                        file,
+                        crc_from,
+                        "summary",
+                        "summary CRC mismatch: the index at the end of the file is damaged",
+                    )
+                )
+            if data[end:] != mcap_io.MAGIC:
+                add(
+                    Problem(
+                        file,
+                        end,
+                        "closing magic",
+                        f"expected the 8 magic bytes after the footer, found {size - end} other bytes",
+                    )
+                )
+            return
+        pos = end
+    if not footer_seen:
+        add(Problem(file, size, "footer", "the file was cut short: it ends without a footer"))
+
+
+def _keep(report: ScanReport, record, *, in_summary: bool = False) -> None:
+    if isinstance(record, Message):
+        if not in_summary:
+            report.messages.append(record)
+    elif isinstance(record, Schema):
+        report.schemas.setdefault(record.id, record)
+    elif isinstance(record, Channel):
+        report.channels.setdefault(record.id, record)
+    elif isinstance(record, Metadata):
+        report.metadata.setdefault(record.name, dict(record.metadata))
+
+
+def check_log(path: str | os.PathLike) -> list[Problem]:
+    """Every problem of one log: damaged records (by byte offset), then unreadable scenes; ``[]`` if sound."""
+    report = scan_log(path)
+    if report.problems:
+        return report.problems
+    try:
+        with mcap_io.LogReader(path) as reader:
+            for _ in reader:
+                pass
+    except SceneFormatError as err:
+        return [Problem(str(path), err.offset, err.record or "file", err.problem)]
+    return []
+
+
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class SalvageReport:
+    """What `salvage_log` kept."""
+
+    source: str
+    out: str
+    chunks_total: int
+    chunks_kept: int
+    messages_kept: int
+    scenes_kept: int
+    scenes_expected: int | None
+    problems: list[Problem]
+
+
+def _known_channels() -> tuple[dict[int, Schema], dict[int, Channel]]:
+    """Schemas and channels exactly as `mcap_io.register_layout` numbers them (for files that lost them)."""
+    schemas, channels = {}, {}
+    for i, (topic, name, data) in enumerate(mcap_io._layout(), start=1):
+        schemas[i] = Schema(id=i, name=name, encoding="protobuf", data=data)
+        channels[i] = Channel(id=i, topic=topic, message_encoding="protobuf", schema_id=i, metadata={})
+    return schemas, channels
+
+
+def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageReport:
+    """Copy every message of every intact chunk of ``path`` into a new valid scene log ``out`` (atomic).
+
+    The new file's scene index lists the scenes whose training messages all survived.
+    """
+    report = scan_log(path, collect=True)
+    info = report.metadata.get(mcap_io.LOG_METADATA, {})
+    version = int(info.get("format_version", FORMAT_VERSION))
+    if version > FORMAT_VERSION:
+        raise SceneFormatError(
+            str(path),
+            f"file {path} was written with format version {version}, this library reads <= {FORMAT_VERSION}",
+            record="metadata",
+            hint="upgrade explorevla-rl",
+        )
+    known_schemas, known_channels = _known_channels()
+    channels = dict(known_channels) | report.channels
+    schemas = dict(known_schemas) | report.schemas
+    topic_of = {cid: c.topic for cid, c in channels.items()}
+    by_time: dict[int, dict[str, Message]] = {}
+    for message in report.messages:
+        by_time.setdefault(message.log_time, {})[topic_of.get(message.channel_id, "")] = message
+    tokens, times = [], []
+    for t in sorted(by_time):
+        found = by_time[t]
+        if mcap_io.STATE_TOPIC in found and mcap_io.SENSORS_TOPIC in found:
+            tokens.append(scene_v1.SceneState.FromString(found[mcap_io.STATE_TOPIC].data).token)
+            times.append(t)
+    scenes_expected = int(info["num_scenes"]) if "num_scenes" in info else None
+
+    def fill(stream) -> None:
+        writer = mcap_io.open_writer(stream)
+        new_schema = {
+            sid: writer.register_schema(name=s.name, encoding=s.encoding, data=s.data)
+            for sid, s in sorted(schemas.items())
+        }
+        new_channel = {
+            cid: writer.register_channel(
+                topic=c.topic,
+                message_encoding=c.message_encoding,
+                schema_id=new_schema.get(c.schema_id, 0),
+                metadata=c.metadata,
+            )
+            for cid, c in sorted(channels.items())
+        }
+        log_info = {
+            "format_version": str(version),
+            "log_name": info.get("log_name", Path(path).stem),
+            "num_scenes": str(len(tokens)),
+            "library": mcap_io.LIBRARY,
+        }
+        writer.add_metadata(mcap_io.LOG_METADATA, log_info)
+        writer.add_metadata(
+            mcap_io.SCENES_METADATA, {"tokens": json.dumps(tokens), "log_time_ns": json.dumps(times)}
+        )
+        for name, values in report.metadata.items():
+            if name not in (mcap_io.LOG_METADATA, mcap_io.SCENES_METADATA):
+                writer.add_metadata(name, values)
+        for m in report.messages:
+            if m.channel_id in new_channel:
+                writer.add_message(
+                    new_channel[m.channel_id],
+                    log_time=m.log_time,
+                    data=m.data,
+                    publish_time=m.publish_time,
+                    sequence=m.sequence,
+                )
+        writer.finish()
+
+    mcap_io.atomic_write(Path(out), fill)
+    return SalvageReport(
+        source=str(path),
+        out=str(out),
+        chunks_total=report.chunks_total,
+        chunks_kept=report.chunks_ok,
+        messages_kept=len(report.messages),
+        scenes_kept=len(tokens),
+        scenes_expected=scenes_expected,
+        problems=report.problems,
+    )

@@ -1,0 +1,1 @@
+"""Protobuf schemas of the scene-log training channels, built at runtime (no generated code)."""
