@@ -1,0 +1,92 @@
+from typing import ClassVar
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical, Unbounded
+
+from explorevla_rl.rewards.base import RewardTerm
+from explorevla_rl.rewards.gate import SafetyGatedReward
+from explorevla_rl.rewards.module import RewardModule
+
+
+class Const:
+    def __init__(self, name, value):
+        self.name, self.value = name, value
+
+    def __call__(self, td, scenes):
+        return torch.full((td.shape[0],), float(self.value))
+
+
+class WithExtras(RewardTerm):
+    name = "main"
+    extra_outputs: ClassVar[dict] = {"flag": torch.bool, "invalid": torch.bool}
+
+    def evaluate(self, td, scenes):
+        n = td.shape[0]
+        return TensorDict(main=torch.arange(n).float(), flag=torch.ones(n, dtype=torch.bool),
+                          invalid=torch.arange(n) == 0, batch_size=[n])
+
+
+def td_of(n, action=None):
+    return TensorDict(action=torch.zeros(n, 8, 3) if action is None else action, batch_size=[n])
+
+
+def test_weighted_sum_and_terms_written():
+    out = RewardModule([Const("a", 1.0), Const("b", 3.0)], weights=[2.0, -0.5])(td_of(4), None)
+    assert out["reward"].shape == (4, 1) and out["reward"].dtype == torch.float32
+    torch.testing.assert_close(out["reward"], torch.full((4, 1), 0.5))
+    assert out["reward_terms", "a"].tolist() == [1.0] * 4 and out["reward_terms", "b"].tolist() == [3.0] * 4
+    assert not out["reward_terms", "gate_open"].any() and not out["reward_terms", "invalid"].any()
+
+
+def test_extras_of_a_term_are_kept_and_its_invalid_wins():
+    out = RewardModule([WithExtras()])(td_of(3), None)
+    assert out["reward_terms", "flag"].all()
+    assert out["reward_terms", "invalid"].tolist() == [True, False, False]
+    assert out["reward"].squeeze(-1).tolist() == [0.0, 1.0, 2.0]
+
+
+def test_gate_open_comes_from_the_gated_term():
+    q = Const("q", 0.95)
+    gated = SafetyGatedReward(quality=q, bonus=Const("b", 1.0))
+    out = RewardModule([gated])(td_of(2), None)
+    assert out["reward_terms", "gate_open"].all()
+    torch.testing.assert_close(out["reward"].squeeze(-1), torch.full((2,), 1.45))
+
+
+def test_non_finite_actions_get_zero_reward_whatever_the_terms():
+    action = torch.zeros(3, 8, 3)
+    action[1, 0, 2] = float("-inf")
+    out = RewardModule([Const("a", 5.0)])(td_of(3, action), None)
+    assert out["reward"].squeeze(-1).tolist() == [5.0, 0.0, 5.0]
+    assert out["reward_terms", "invalid"].tolist() == [False, True, False]
+
+
+def test_spec_matches_output():
+    module = RewardModule([WithExtras(), Const("a", 1.0)])
+    spec = module.reward_spec((3,))
+    out = module(td_of(3), None)
+    assert spec.is_in(out)
+    assert isinstance(spec["reward_terms", "flag"], Categorical) and isinstance(spec["reward"], Unbounded)
+    assert set(spec["reward_terms"].keys()) == set(out["reward_terms"].keys())
+
+
+@pytest.mark.parametrize("terms, weights, match", [
+    ([], None, "at least one reward term"),
+    ([Const("a", 1), Const("a", 2)], None, "'a' is written by both"),
+    ([Const("a", 1)], [1.0, 2.0], "1 terms but 2 weights"),
+    ([lambda td, s: td], None, "has no `name`"),
+])
+def test_bad_compositions(terms, weights, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        RewardModule(terms, weights=weights)
+
+
+@pytest.mark.parametrize("value, match", [(torch.zeros(2, 1), r"shape \(2, 1\), expected \(2,\)"),
+                                          ([0.0, 1.0], "returned list")])
+def test_bad_term_output(value, match):
+    bad = lambda td, scenes: value  # noqa: E731
+    bad.name = "bad"
+    with pytest.raises((ValueError, TypeError), match=match):
+        RewardModule([bad])(td_of(2), None)
