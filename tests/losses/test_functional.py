@@ -98,8 +98,8 @@ def test_group_advantages_hand_values_all_scales():
     assert torch.allclose(group.advantage, torch.tensor([-1.0, 0.0, 1.0, 0.0, 0.0, -2 / s, 2 / s, 0.0]))
     eps = 0.5
     group_eps = F.group_advantages(REWARDS, GROUPS, scale="group", eps=eps)
-    assert torch.allclose(group_eps.advantage,
-                          torch.tensor([-1 / 1.5, 0.0, 1 / 1.5, 0.0, 0.0, -2 / (s + eps), 2 / (s + eps), 0.0]))
+    expected = [-1 / 1.5, 0.0, 1 / 1.5, 0.0, 0.0, -2 / (s + eps), 2 / (s + eps), 0.0]
+    assert torch.allclose(group_eps.advantage, torch.tensor(expected))
     batch_std = float(REWARDS.std())
     batch = F.group_advantages(REWARDS, GROUPS, scale="batch", eps=1e-6)
     assert torch.allclose(batch.advantage, none.advantage / (batch_std + 1e-6))
