@@ -1,0 +1,137 @@
+"""Evaluate a driving policy on a scene split with the PDM scorer: the paper's tables as a dict.
+
+`evaluate` plans one trajectory per scene (the policy's mean, TorchRL's DETERMINISTIC exploration
+type), scores it with `explorevla_rl.scoring.PDMScorer` (v1 PDMS or v2 EPDMS) and averages every
+sub-score over the scenes. With ``best_of_n=N`` it also samples N trajectories per scene and keeps
+the one the scorer ranks highest (the paper's dagger rows, an oracle upper bound).
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.eval.evaluate import as_policy
+    >>> from tensordict import TensorDict
+    >>> policy = as_policy(lambda td: td.set("action", torch.zeros(td.shape[0], 8, 3)))
+    >>> policy(TensorDict(batch_size=[2]))["action"].shape
+    torch.Size([2, 8, 3])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from explorevla_rl import defaults, schema
+from explorevla_rl.eval.tables import select_best, summarize
+
+
+def as_policy(actor_or_policy: Any) -> Callable[[TensorDictBase], TensorDictBase]:
+    """A callable ``td -> td`` writing ``"action"``: an actor, a model with ``plan`` or a function."""
+    if callable(getattr(actor_or_policy, "plan", None)):
+        from explorevla_rl.policies import make_trajectory_actor
+
+        return make_trajectory_actor(actor_or_policy)
+    if not callable(actor_or_policy):
+        raise TypeError(f"evaluate needs a TorchRL actor, a model with plan(image, state, command) or a "
+                        f"callable td -> td writing 'action'; got {type(actor_or_policy).__name__}")
+    return actor_or_policy
+
+
+def _policy_device(policy: Any) -> torch.device | None:
+    params = getattr(policy, "parameters", None)
+    if params is None:
+        return None
+    first = next(iter(params()), None)
+    return first.device if first is not None else None
+
+
+@torch.no_grad()
+def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *,
+                      num_samples: int | None = None) -> torch.Tensor:
+    """The policy's trajectories for a scene batch.
+
+    ``num_samples=None``: the deterministic trajectory (the Gaussian's mean); else ``num_samples``
+    sampled ones per scene.
+
+    Shapes:
+        scenes Scene [B] -> [B, P, 3] (deterministic) or [B, num_samples, P, 3] float32, policy's device
+    """
+    from explorevla_rl.envs.scene_replay import scene_observation
+
+    obs = scene_observation(scenes)  # [B]
+    b = obs.shape[0]
+    if num_samples is not None:
+        obs = obs[torch.arange(b).repeat_interleave(num_samples)]  # [B * n]
+    device = _policy_device(policy)
+    if device is not None:
+        obs = obs.to(device)
+    mode = ExplorationType.DETERMINISTIC if num_samples is None else ExplorationType.RANDOM
+    with set_exploration_type(mode):
+        out = policy(obs)
+    action = out.get(schema.ACTION_KEY)
+    schema.check_shape(action, (obs.shape[0], schema.NUM_POSES, 3), key=schema.ACTION_KEY,
+                       hint="the policy must write one trajectory [8, 3] per row")
+    if num_samples is not None:
+        action = action.reshape(b, num_samples, schema.NUM_POSES, 3)  # [B, n, P, 3]
+    return action
+
+
+def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_n: int | None = None,
+             split: str | None = None, batch_size: int = 16, max_scenes: int | None = None,
+             return_trajectories: bool = False) -> dict[str, Any]:
+    """Score a policy on every scene of ``scenes`` (a `SceneDataset`, a `Scene` batch or a dataset path).
+
+    Args:
+        version: ``"v1"`` (PDMS: NC, DAC, TTC, comfort, EP) or ``"v2"`` (EPDMS).
+        best_of_n: also report the best of N sampled trajectories per scene, chosen by the scorer
+            (``defaults.BEST_OF_N`` = 6 in the paper); ``None`` skips it.
+        split: which split when ``scenes`` is a path.
+        batch_size: scenes scored per forward.
+        max_scenes: only the first so many scenes.
+        return_trajectories: also return ``"trajectories"`` ``[B, P, 3]`` and ``"tokens"`` (not JSON).
+
+    Returns:
+        ``{"version", "num_scenes", "num_invalid", <score name>, <every sub-score>, ...}`` with means in
+        [0, 1] (`explorevla_rl.eval.tables.summarize`), plus ``"best_of_<N>"``: the same for the
+        best-of-N rows.
+    """
+    from explorevla_rl.envs.source import as_scene_source
+    from explorevla_rl.scoring import PDMScorer
+
+    if best_of_n is not None and best_of_n < 1:
+        raise ValueError(f"best_of_n={best_of_n} must be >= 1 (the paper uses {defaults.BEST_OF_N}) or None")
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size} must be >= 1")
+    policy = as_policy(actor_or_policy)
+    source = as_scene_source(scenes, split=split)
+    total = len(source) if max_scenes is None else min(len(source), int(max_scenes))
+    scorer = PDMScorer(version=version)
+    mean_scores, best_scores, trajectories, tokens = [], [], [], []
+    was_training = getattr(policy, "training", False)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    try:
+        for start in range(0, total, batch_size):
+            batch = source.batch(list(range(start, min(start + batch_size, total))))  # Scene [b]
+            plan = plan_trajectories(policy, batch)  # [b, P, 3]
+            proposals = plan.to(batch.ego_pose.device, torch.float64)[:, None]  # [b, 1, P, 3]
+            mean_scores.append(scorer(batch, proposals)[:, 0])  # [b]
+            if best_of_n is not None:
+                samples = plan_trajectories(policy, batch, num_samples=best_of_n)  # [b, n, P, 3]
+                scores = scorer(batch, samples.to(batch.ego_pose.device, torch.float64))  # [b, n]
+                best_scores.append(select_best(scores)[0])  # [b]
+            if return_trajectories:
+                trajectories.append(plan.cpu())
+                tokens.extend(list(batch.token))
+    finally:
+        if was_training and hasattr(policy, "train"):
+            policy.train()
+    out: dict[str, Any] = {"version": version, **summarize(torch.cat(mean_scores), version=version)}
+    if best_of_n is not None:
+        out[f"best_of_{best_of_n}"] = summarize(torch.cat(best_scores), version=version)
+    if return_trajectories:
+        out["trajectories"] = torch.cat(trajectories)
+        out["tokens"] = tokens
+    return out

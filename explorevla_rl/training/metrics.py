@@ -1,0 +1,121 @@
+"""The scalars a GRPO step logs (defined in docs/metrics.md, "Training scalars"), and a policy timer.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from explorevla_rl.training.metrics import reward_scalars
+    >>> rows = TensorDict({("next", "reward"): torch.tensor([[1.0], [0.5]]),
+    ...                    ("next", "reward_terms", "pdms"): torch.tensor([1.0, 0.5]),
+    ...                    ("next", "reward_terms", "gate_open"): torch.tensor([True, False]),
+    ...                    "group_id": torch.tensor([0, 0]), "advantage": torch.tensor([1.0, -1.0])},
+    ...                   batch_size=[2])
+    >>> s = reward_scalars(rows, quality=rows["next", "reward_terms", "pdms"], bonus=torch.zeros(2))
+    >>> s["reward/total"], s["reward/pdms"], s["reward/gate_open"], s["advantage/bonus_share"]
+    (0.75, 0.75, 0.5, 0.0)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from explorevla_rl import schema
+from explorevla_rl.training import functional as F
+
+
+def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor, bonus: torch.Tensor) -> dict[str, float]:
+    """Means of the reward and of every reward term, the gate-open fraction, and advantage diagnostics.
+
+    Float terms are averaged (``reward/<name>``); bool terms (``gate_open``, ``invalid``) give the
+    fraction of rows where they are True.
+
+    Shapes:
+        rows [N] with ("next", "reward") [N, 1], ("next", "reward_terms", *) [N], "group_id" [N],
+        "advantage" [N]; quality, bonus [N] (the two parts of the reward, R = quality + bonus)
+    """
+    out: dict[str, float] = {"reward/total": float(rows.get(schema.REWARD_KEY).float().mean())}
+    terms = rows.get(schema.REWARD_TERMS_KEY)
+    for key in sorted(terms.keys(include_nested=True, leaves_only=True), key=str):
+        value = terms.get(key)
+        name = key if isinstance(key, str) else "/".join(key)
+        out[f"reward/{name}"] = float(value.double().mean())
+    group_id = rows.get(schema.GROUP_ID_KEY)
+    out["advantage/bonus_share"] = float(F.bonus_share(quality, bonus, group_id))
+    out["advantage/zero_variance_groups"] = float(F.zero_variance_fraction(
+        rows.get(schema.REWARD_KEY).reshape(-1), group_id))
+    if schema.ADVANTAGE_KEY in rows:
+        out["advantage/abs_mean"] = float(rows.get(schema.ADVANTAGE_KEY).abs().mean())
+    return out
+
+
+#: GRPOLoss outputs -> logged names
+_LOSS_NAMES = {"loss_objective": "loss/objective", "loss_kl": "loss/kl", "loss_entropy": "loss/entropy",
+               "kl_ref": "policy/kl_ref", "kl_approx": "policy/kl_approx",
+               "clip_fraction": "policy/clip_fraction",
+               "ess": "policy/ess", "entropy": "policy/entropy", "ratio_mean": "policy/ratio_mean",
+               "ratio_max": "policy/ratio_max"}
+
+
+def loss_scalars(outputs: Sequence[TensorDictBase], grad_norms: Sequence[torch.Tensor]) -> dict[str, float]:
+    """Means over a step's minibatch updates of the loss outputs and of the pre-clip gradient norm.
+
+    ``policy/ratio_max`` is the maximum over the updates, every other entry the mean.
+    """
+    if not outputs:
+        raise ValueError("loss_scalars needs the outputs of at least one minibatch update")
+    out: dict[str, float] = {}
+    for key, name in _LOSS_NAMES.items():
+        values = [float(o.get(key)) for o in outputs if key in o]
+        if values:
+            out[name] = max(values) if key == "ratio_max" else sum(values) / len(values)
+    out["loss/total"] = sum(out.get(n, 0.0) for n in ("loss/objective", "loss/kl", "loss/entropy"))
+    out["optim/grad_norm"] = float(torch.stack([g.detach().float().cpu() for g in grad_norms]).mean())
+    return out
+
+
+class ForwardTimer:
+    """Wall time spent in a module's forward calls, accumulated until `reset` (CUDA-synchronised).
+
+    Example:
+        >>> import torch
+        >>> timer = ForwardTimer(torch.nn.Linear(2, 2))
+        >>> _ = timer.module(torch.ones(1, 2))
+        >>> timer.seconds > 0, timer.calls
+        (True, 1)
+        >>> timer.remove()
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+        self.seconds = 0.0
+        self.calls = 0
+        self._start: float | None = None
+        self._handles = [module.register_forward_pre_hook(self._pre),
+                         module.register_forward_hook(self._post)]
+
+    @staticmethod
+    def _sync() -> None:
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            torch.cuda.synchronize()
+
+    def _pre(self, module: nn.Module, args: object) -> None:
+        self._sync()
+        self._start = time.perf_counter()
+
+    def _post(self, module: nn.Module, args: object, output: object) -> None:
+        self._sync()
+        if self._start is not None:
+            self.seconds += time.perf_counter() - self._start
+            self.calls += 1
+            self._start = None
+
+    def reset(self) -> None:
+        self.seconds, self.calls = 0.0, 0
+
+    def remove(self) -> None:
+        for handle in self._handles:
+            handle.remove()

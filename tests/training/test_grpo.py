@@ -1,0 +1,132 @@
+"""The GRPO loop end to end on a tiny model and hand-made scenes (test-only reward and evaluation)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from explorevla_rl.scenes.scene import Scene, stack_scenes
+from explorevla_rl.training.checkpoint import read_training_state
+from explorevla_rl.training.config import small_cpu
+from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.world_model.checkpoint import save_checkpoint
+from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+from explorevla_rl.world_model.model import UnifiedModel
+
+IMAGE_HW = (16, 16)
+
+
+def _stage1(path):
+    torch.manual_seed(0)
+    cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=IMAGE_HW, codebook_size=16), dim=16, num_layers=1,
+                      num_heads=2)
+    return save_checkpoint(path, UnifiedModel(cfg))
+
+
+def _scenes():
+    return stack_scenes([Scene.blank(token=f"s{i}", image_hw=IMAGE_HW) for i in range(6)])
+
+
+def progress_reward(td, scenes):
+    """Toy quality term: closeness of the x coordinates to 1, 2, ..., 8 m (higher is better)."""
+    target = torch.arange(1, 9, dtype=td["action"].dtype, device=td["action"].device)
+    return -(td["action"][:, :, 0] - target).pow(2).mean(-1)
+
+
+progress_reward.name = "pdms"  # read as the quality part by the loop's logging
+
+
+def _eval(actor, config):
+    return {"pdms": 0.5}
+
+
+def _config(tmp_path, **changes):
+    values = dict(group_size=4, batch_size=8, minibatch_size=4, steps=4, epochs=2, reward="pdms",
+                  out_dir=str(tmp_path / "run"), stage1_checkpoint=str(tmp_path / "stage1"), lora_rank=2,
+                  lora_alpha=4, checkpoint_every=2, progress=False, learning_rate=1e-2)
+    values.update(changes)
+    return small_cpu(**values)
+
+
+def _train(config):
+    return train_grpo(config, scenes=_scenes(), reward=[progress_reward], eval_fn=_eval)
+
+
+def _trainable(path):
+    return read_training_state(path)["trainable"]
+
+
+def test_loop_logs_every_scalar_and_improves_the_toy_reward(tmp_path):
+    _stage1(tmp_path / "stage1")
+    summary = _train(_config(tmp_path, steps=6, checkpoint_every=0, epochs=1, minibatch_size=8))
+    history = summary["history"]
+    assert [h["step"] for h in history] == [1, 2, 3, 4, 5, 6]
+    for key in ("reward/total", "reward/pdms", "reward/gate_open", "advantage/bonus_share", "policy/kl_ref",
+                "policy/clip_fraction", "optim/learning_rate", "perf/scenes_per_s", "optim/grad_norm"):
+        assert key in history[0], key
+    assert history[0]["policy/ratio_max"] == pytest.approx(1.0, abs=1e-6)  # one update per step: ratio 1
+    assert history[0]["advantage/bonus_share"] == 0.0  # PDMS-only reward: no bonus
+    assert history[-1]["reward/total"] > history[0]["reward/total"]
+    csv = tmp_path / "run" / "logs" / "grpo" / "scalars" / "reward" / "total.csv"
+    assert len(csv.read_text().splitlines()) == 6
+    saved = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert set(saved["evals"]) == {"0", "6"} and saved["steps"] == 6
+
+
+def test_interrupted_and_resumed_run_ends_with_identical_parameters(tmp_path):
+    _stage1(tmp_path / "stage1")
+    straight = _train(_config(tmp_path, out_dir=str(tmp_path / "straight")))
+    # stop after 3 steps without a clean shutdown: the last checkpoint is the one of step 2
+    first = _train(_config(tmp_path, out_dir=str(tmp_path / "killed"), stop_after=3))
+    assert first["stopped_early"] and read_training_state(first["checkpoint"])["position"]["step"] == 2
+    resumed = _train(_config(tmp_path, out_dir=str(tmp_path / "killed"), resume=True))
+    assert [h["step"] for h in resumed["history"]] == [1, 2, 3, 4]
+    a, b = _trainable(straight["checkpoint"]), _trainable(resumed["checkpoint"])
+    assert a.keys() == b.keys() and len(a) > 0
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    # and the run really trained: the adapters moved away from their initial values
+    assert any(float(v.abs().sum()) > 0 for k, v in a.items() if "lora_B" in k)
+
+
+def test_resume_refuses_a_checkpoint_of_other_settings(tmp_path):
+    _stage1(tmp_path / "stage1")
+    _train(_config(tmp_path, steps=2))
+    with pytest.raises(ValueError, match=r"written with group_size=4, this run has group_size=2"):
+        _train(_config(tmp_path, steps=3, group_size=2, minibatch_size=4, resume=True))
+
+
+_SCRIPT = textwrap.dedent('''
+    import sys, torch
+    sys.path.insert(0, {tests!r})
+    from test_grpo import _config, _train
+    import pathlib
+    config = _config(pathlib.Path({tmp!r}), out_dir={out!r}, steps=6, checkpoint_every=1, resume=True)
+    _train(config)
+''')
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
+    _stage1(tmp_path / "stage1")
+    straight = _train(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, checkpoint_every=1))
+    out = tmp_path / "killed"
+    script = _SCRIPT.format(tests=os.path.dirname(__file__), tmp=str(tmp_path), out=str(out))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env)
+    ckpt = out / "checkpoints" / "last.pt"
+    while proc.poll() is None:  # kill as soon as a mid-run checkpoint exists
+        if ckpt.exists() and read_training_state(ckpt)["position"]["step"] >= 2:
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    subprocess.run([sys.executable, "-c", script], env=env, check=True)
+    a, b = _trainable(straight["checkpoint"]), _trainable(ckpt)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
