@@ -1,0 +1,237 @@
+"""The paper's bonus analysis (Table 3, Figure 3 left) for a trained world model, and sample pictures.
+
+On straight-driving test scenes the expert trajectory is perturbed in the paper's two ways: a speed
+change along the same path and a direction change to a different path (`perturbations`). For each the
+table gives the L2 error to the expert (metres, mean over poses) and the exploration bonus (the
+checkpoint's `EntropyNormalizer` applied to the single-pass token entropy), mean and standard deviation.
+The paper reports L2 5.82 / 2.15 m and bonus 0.04 / 0.29 (speed / direction): speed changes are the
+larger deviation but the smaller bonus, because moving faster or slower along the road shows views the
+model has seen, while turning away points the camera at views it has not.
+
+Example:
+    >>> from explorevla_rl.world_model.analysis import format_table
+    >>> row = {"l2_mean": 5.8, "l2_std": 2.0, "bonus_mean": 0.04, "bonus_std": 0.03, "entropy_mean": 1.0,
+    ...        "entropy_std": 0.1}
+    >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[0])
+    | perturbation | L2 error (m) | bonus | raw entropy (nats) |
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from explorevla_rl.world_model.checkpoint import load_checkpoint
+from explorevla_rl.world_model.data import SceneArrays, load_scene_arrays
+from explorevla_rl.world_model.entropy import decode_future, token_entropy
+from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.perturbations import (
+    direction_change,
+    l2_error,
+    sample_direction_angles,
+    sample_speed_factors,
+    speed_change,
+)
+
+__all__ = ["analyze_bonus", "format_table", "plot_future_samples", "straight_scenes"]
+
+
+def straight_scenes(arrays: SceneArrays, *, scene_type: str = "straight") -> torch.Tensor:
+    """Rows of the scenes of ``scene_type`` (the synthetic world's road type). Shapes: -> int64 [n]."""
+    rows = [i for i, t in enumerate(arrays.scene_type) if t == scene_type]
+    if not rows:
+        raise ValueError(
+            f"no {scene_type!r} scenes in this split (scene types present: "
+            f"{sorted(set(arrays.scene_type))}); generate more scenes or pass another scene_type"
+        )
+    return torch.tensor(rows)
+
+
+def _stats(l2: torch.Tensor, bonus: torch.Tensor, entropy: torch.Tensor) -> dict[str, float]:
+    return {
+        "l2_mean": float(l2.mean()),
+        "l2_std": float(l2.std()),
+        "bonus_mean": float(bonus.mean()),
+        "bonus_std": float(bonus.std()),
+        "entropy_mean": float(entropy.mean()),
+        "entropy_std": float(entropy.std()),
+    }
+
+
+@torch.no_grad()
+def analyze_bonus(
+    scenes: str | Path,
+    checkpoint: str | Path,
+    *,
+    split: str = "test",
+    scene_type: str = "straight",
+    samples_per_scene: int = 4,
+    seed: int = 0,
+    max_scenes: int | None = None,
+    json_out: str | Path | None = None,
+    plot: str | Path | None = None,
+    device: str = "cpu",
+    chunk: int = 16,
+) -> dict[str, Any]:
+    """Table 3 for a checkpoint: L2 and bonus (mean, std) of speed and direction perturbations.
+
+    Returns ``{"num_scenes", "samples_per_scene", "speed": {...}, "direction": {...}, "expert": {...}}``
+    (each perturbation: ``l2_mean, l2_std, bonus_mean, bonus_std, entropy_mean, entropy_std``); writes it
+    as JSON to ``json_out`` and the scatter plot of bonus against L2 to ``plot`` when given.
+    """
+    model, normalizer = load_checkpoint(checkpoint, device=device)
+    if normalizer is None:
+        raise ValueError(
+            f"checkpoint {checkpoint} has no calibrated EntropyNormalizer; train it with "
+            "explorevla-rl train-stage1 (which calibrates and stores one)"
+        )
+    normalizer.training = False
+    arrays = load_scene_arrays(scenes, split=split)
+    rows = straight_scenes(arrays, scene_type=scene_type)
+    if max_scenes is not None:
+        rows = rows[:max_scenes]
+    data = arrays.select(rows)
+    n, k = len(data), samples_per_scene
+    gen = torch.Generator().manual_seed(seed)
+    expert = data.expert.double()  # [n, P, 3]
+    speed = speed_change(expert[:, None].expand(n, k, -1, -1), sample_speed_factors((n, k), generator=gen))
+    direction = direction_change(
+        expert[:, None].expand(n, k, -1, -1), sample_direction_angles((n, k), generator=gen)
+    )
+    candidates = torch.cat([expert[:, None], speed, direction], dim=1).float()  # [n, 1 + 2k, P, 3]
+    entropy = torch.cat(
+        [
+            token_entropy(
+                model,
+                data.image[sl].to(device),
+                data.state[sl].to(device),
+                data.command[sl].to(device),
+                candidates[sl].to(device),
+            ).cpu()
+            for sl in (slice(s, s + chunk) for s in range(0, n, chunk))
+        ]
+    )  # [n, 1 + 2k]
+    bonus = normalizer(entropy)
+    l2 = l2_error(candidates, candidates[:, :1])  # [n, 1 + 2k]
+    result = {
+        "num_scenes": n,
+        "samples_per_scene": k,
+        "split": split,
+        "scene_type": scene_type,
+        "speed": _stats(l2[:, 1 : 1 + k], bonus[:, 1 : 1 + k], entropy[:, 1 : 1 + k]),
+        "direction": _stats(l2[:, 1 + k :], bonus[:, 1 + k :], entropy[:, 1 + k :]),
+        "expert": {
+            "bonus_mean": float(bonus[:, 0].mean()),
+            "bonus_std": float(bonus[:, 0].std()),
+            "entropy_mean": float(entropy[:, 0].mean()),
+            "entropy_std": float(entropy[:, 0].std()),
+        },
+        "normalizer": normalizer.state_dict(),
+    }
+    if json_out is not None:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(result, indent=2))
+    if plot is not None:
+        _scatter(
+            l2[:, 1 : 1 + k].flatten(),
+            bonus[:, 1 : 1 + k].flatten(),
+            l2[:, 1 + k :].flatten(),
+            bonus[:, 1 + k :].flatten(),
+            Path(plot),
+        )
+    return result
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """Markdown Table 3 (mean +/- std per perturbation type)."""
+    lines = ["| perturbation | L2 error (m) | bonus | raw entropy (nats) |", "|---|---|---|---|"]
+    for name in ("speed", "direction"):
+        r = result[name]
+        lines.append(
+            f"| {name} change | {r['l2_mean']:.2f} +/- {r['l2_std']:.2f} | {r['bonus_mean']:.3f} +/- "
+            f"{r['bonus_std']:.3f} | {r['entropy_mean']:.4f} +/- {r['entropy_std']:.4f} |"
+        )
+    lines.append(f"\n{result['num_scenes']} straight-driving scenes.")
+    return "\n".join(lines)
+
+
+def _scatter(
+    l2_speed: torch.Tensor, b_speed: torch.Tensor, l2_dir: torch.Tensor, b_dir: torch.Tensor, path: Path
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
+    ax.scatter(l2_speed.numpy(), b_speed.numpy(), s=10, alpha=0.6, label="speed change")
+    ax.scatter(l2_dir.numpy(), b_dir.numpy(), s=10, alpha=0.6, label="direction change")
+    ax.set_xlabel("L2 error to expert (m)")
+    ax.set_ylabel("exploration bonus")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend()
+    ax.set_title("Bonus vs. deviation (straight scenes)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def plot_future_samples(
+    model: UnifiedModel, data: SceneArrays, out_png: str | Path, *, num_rows: int = 4, steps: int = 8
+) -> Path:
+    """The paper's Figure 7 layout: per scene, the current frame, the true and the predicted future
+    frame (0.5 s, expert trajectory), for RGB and depth (predicted: greedy MaskGIT decoding, then the
+    tokenizer's decoder)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(num_rows, len(data))
+    device = next(model.parameters()).device
+    part = data.select(torch.arange(n))
+    rgb, depth = decode_future(
+        model,
+        part.image.to(device),
+        part.state.to(device),
+        part.command.to(device),
+        part.expert[:, None].to(device),
+        steps=steps,
+    )
+    titles = [
+        "current RGB",
+        "true future RGB",
+        "predicted future RGB",
+        "true future depth",
+        "predicted future depth",
+    ]
+    fig, axes = plt.subplots(n, 5, figsize=(15, 2.1 * n), dpi=110, squeeze=False)
+    dmax = model.config.tokenizer.depth_max_m
+    for i in range(n):
+        panels = [
+            part.image[i, -1].permute(1, 2, 0).numpy(),
+            part.future_image[i].permute(1, 2, 0).numpy(),
+            rgb[i, 0].permute(1, 2, 0).cpu().numpy(),
+            part.future_depth_m[i].clamp(max=dmax).numpy(),
+            depth[i, 0].cpu().numpy(),
+        ]
+        for j, (ax, img) in enumerate(zip(axes[i], panels)):
+            if j < 3:
+                ax.imshow(img)
+            else:
+                ax.imshow(img, cmap="magma_r", vmin=0.0, vmax=min(dmax, 40.0))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(titles[j], fontsize=9)
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

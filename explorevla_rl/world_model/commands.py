@@ -1,0 +1,179 @@
+"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``.
+
+Example:
+    >>> import argparse
+    >>> from explorevla_rl.world_model.commands import register
+    >>> parser = argparse.ArgumentParser()
+    >>> register(parser.add_subparsers(dest="command"))
+    >>> args = parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--resume"])
+    >>> args.resume, args.preset, args.func.__name__
+    (True, 'small', '_train_stage1')
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _stage1_config(args: argparse.Namespace):
+    from explorevla_rl.world_model.config import Stage1Config
+
+    overrides = {
+        k: v
+        for k, v in {
+            "pretrain_steps": args.pretrain_steps,
+            "sft_steps": args.sft_steps,
+            "batch_size": args.batch_size,
+            "lr": args.lr,
+            "tokenizer_steps": args.tokenizer_steps,
+            "seed": args.seed,
+            "device": args.device,
+            "tokenizer_checkpoint": args.tokenizer,
+        }.items()
+        if v is not None
+    }
+    common = dict(resume=args.resume, progress=not args.no_progress)
+    if args.preset == "paper":
+        return Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
+    return Stage1Config(scenes=args.scenes, out=args.out, **common, **overrides)
+
+
+def _train_stage1(args: argparse.Namespace) -> int:
+    from explorevla_rl.world_model.checkpoint import read_extra
+    from explorevla_rl.world_model.stage1 import train_stage1
+
+    out = train_stage1(_stage1_config(args))
+    extra = read_extra(out)
+    print(json.dumps({k: v for k, v in extra.items() if not isinstance(v, dict)}, indent=2))
+    print(f"checkpoint: {out}")
+    return 0
+
+
+def _train_tokenizer(args: argparse.Namespace) -> int:
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.config import TokenizerConfig
+    from explorevla_rl.world_model.data import load_scene_arrays
+    from explorevla_rl.world_model.tokenizer_training import (
+        fit_tokenizer,
+        reconstruction_metrics,
+        training_frames,
+    )
+
+    config = TokenizerConfig.paper() if args.preset == "paper" else TokenizerConfig()
+    train = load_scene_arrays(args.scenes, split="train")
+    test = load_scene_arrays(args.scenes, split="test")
+    rgb, depth = training_frames(train)
+    tok, _ = fit_tokenizer(
+        rgb,
+        depth,
+        config,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        device=args.device,
+        progress=not args.no_progress,
+    )
+    metrics = reconstruction_metrics(tok, *training_frames(test))
+    save_tokenizer(args.out, tok, extra={"steps": args.steps, "test": metrics})
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _analyze_bonus(args: argparse.Namespace) -> int:
+    from explorevla_rl.world_model.analysis import analyze_bonus, format_table
+
+    result = analyze_bonus(
+        args.scenes,
+        args.checkpoint,
+        split=args.split,
+        scene_type=args.scene_type,
+        samples_per_scene=args.samples_per_scene,
+        seed=args.seed,
+        max_scenes=args.max_scenes,
+        json_out=args.json,
+        plot=args.plot,
+        device=args.device,
+    )
+    print(format_table(result))
+    return 0
+
+
+def _sample_futures(args: argparse.Namespace) -> int:
+    import torch
+
+    from explorevla_rl.world_model.analysis import plot_future_samples
+    from explorevla_rl.world_model.checkpoint import load_checkpoint
+    from explorevla_rl.world_model.data import load_scene_arrays
+
+    model, _ = load_checkpoint(args.checkpoint, device=args.device)
+    data = load_scene_arrays(args.scenes, split=args.split)
+    gen = torch.Generator().manual_seed(args.seed)
+    rows = torch.randperm(len(data), generator=gen)[: args.rows]
+    print(plot_future_samples(model, data.select(rows), args.out, num_rows=args.rows))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the world-model commands to the ``explorevla-rl`` parser."""
+    p = subparsers.add_parser("train-tokenizer", help="train the LFQ image tokenizer (RGB + depth)")
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--out", type=Path, required=True, help="tokenizer checkpoint directory")
+    p.add_argument("--preset", choices=("small", "paper"), default="small")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train_tokenizer)
+
+    p = subparsers.add_parser("train-stage1", help="stage 1: tokenizer, world-model pre-training, SFT")
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory (train/test splits)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory (created; resumable)")
+    p.add_argument(
+        "--preset",
+        choices=("small", "paper"),
+        default="small",
+        help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5",
+    )
+    p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
+    p.add_argument("--tokenizer", type=Path, default=None, help="use this tokenizer checkpoint")
+    p.add_argument("--pretrain-steps", type=int, default=None)
+    p.add_argument("--sft-steps", type=int, default=None)
+    p.add_argument("--tokenizer-steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train_stage1)
+
+    p = subparsers.add_parser(
+        "analyze-bonus", help="the paper's Table 3: bonus of speed vs direction changes"
+    )
+    p.add_argument("--scenes", type=Path, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--json", type=Path, default=None, help="write the table as JSON here")
+    p.add_argument("--plot", type=Path, default=None, help="write the bonus-vs-L2 scatter plot (png) here")
+    p.add_argument("--split", default="test")
+    p.add_argument("--scene-type", default="straight")
+    p.add_argument("--samples-per-scene", type=int, default=4)
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_analyze_bonus)
+
+    p = subparsers.add_parser("sample-futures", help="picture: current, true and predicted future frames")
+    p.add_argument("--scenes", type=Path, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="png path")
+    p.add_argument("--split", default="test")
+    p.add_argument("--rows", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_sample_futures)

@@ -1,0 +1,115 @@
+"""Pure maths of the world model: the cosine mask schedule, random masking, categorical entropy, losses.
+
+No state, no modules: everything takes tensors and returns tensors.
+
+Example:
+    >>> import math, torch
+    >>> from explorevla_rl.world_model import functional as F
+    >>> float(F.cosine_mask_ratio(torch.tensor(0.0))), round(float(F.cosine_mask_ratio(torch.tensor(1.0))), 6)
+    (1.0, 0.0)
+    >>> h = F.categorical_entropy(torch.zeros(2, 256))
+    >>> torch.allclose(h, torch.full((2,), math.log(256)))
+    True
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "categorical_entropy",
+    "cosine_mask_ratio",
+    "gaussian_nll",
+    "log_normalize_depth",
+    "log_unnormalize_depth",
+    "masked_token_loss",
+    "random_token_mask",
+]
+
+
+def cosine_mask_ratio(t: torch.Tensor) -> torch.Tensor:
+    """Show-o / MaskGIT cosine schedule: the fraction of tokens masked at time ``t`` in [0, 1].
+
+    Shapes:
+        t [...] -> [...] (cos(pi t / 2): 1 at t = 0, 0 at t = 1)
+    """
+    return torch.cos(0.5 * math.pi * t)
+
+
+def random_token_mask(
+    num_rows: int,
+    num_tokens: int,
+    *,
+    ratio: torch.Tensor,
+    generator: torch.Generator | None = None,
+    device: torch.device | None = None,
+) -> torch.Tensor:
+    """Mask ``round(num_tokens * ratio)`` (at least 1) uniformly chosen positions per row.
+
+    Shapes:
+        ratio [R] (fraction per row) -> bool [R, num_tokens] (True = masked)
+    """
+    device = ratio.device if device is None else device
+    count = torch.clamp(
+        torch.round(num_tokens * ratio.to(device).float()), min=1, max=num_tokens
+    ).long()  # [R]
+    scores = torch.rand(num_rows, num_tokens, generator=generator).to(device)
+    rank = scores.argsort(dim=-1).argsort(dim=-1)  # [R, M]: the rank of each position's random score
+    return rank < count[:, None]
+
+
+def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Entropy in nats of the categorical distributions ``softmax(logits)`` over the last axis.
+
+    Computed in float32 as ``logsumexp(z) - sum(softmax(z) * z)``; lies in ``[0, log K]``.
+
+    Shapes:
+        logits [..., K] -> [...]
+    """
+    z = logits.float()
+    log_p = torch.log_softmax(z, dim=-1)
+    return -(log_p.exp() * log_p).sum(dim=-1)
+
+
+def masked_token_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy over the masked positions (Show-o's t2i loss: no shift, masked positions only).
+
+    Shapes:
+        logits [R, M, K], targets int64 [R, M], mask bool [R, M] -> scalar
+    """
+    ce = torch.nn.functional.cross_entropy(logits.flatten(0, 1).float(), targets.flatten(), reduction="none")
+    weight = mask.flatten().float()
+    return (ce * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def gaussian_nll(loc: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean negative log-likelihood of ``target`` under independent Normals (per element, in nats).
+
+    Shapes:
+        loc, log_std, target [..., P, 3] -> scalar
+    """
+    z = (target - loc) * torch.exp(-log_std)
+    return (0.5 * z.square() + log_std + 0.5 * math.log(2 * math.pi)).mean()
+
+
+def log_normalize_depth(depth_m: torch.Tensor, *, depth_min_m: float, depth_max_m: float) -> torch.Tensor:
+    """Metric depth to [-1, 1]: ``2 (ln d - ln d_min) / (ln d_max - ln d_min) - 1`` after clipping.
+
+    Shapes:
+        depth_m [...] -> [...]
+    """
+    d = depth_m.float().clamp(depth_min_m, depth_max_m)
+    lo, hi = math.log(depth_min_m), math.log(depth_max_m)
+    return 2.0 * (torch.log(d) - lo) / (hi - lo) - 1.0
+
+
+def log_unnormalize_depth(value: torch.Tensor, *, depth_min_m: float, depth_max_m: float) -> torch.Tensor:
+    """Inverse of `log_normalize_depth` (values outside [-1, 1] are clipped first).
+
+    Shapes:
+        value [...] -> depth_m [...]
+    """
+    lo, hi = math.log(depth_min_m), math.log(depth_max_m)
+    return torch.exp((value.float().clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo) + lo)

@@ -1,0 +1,366 @@
+"""The unified planning-and-generation model: one transformer that plans and imagines the future.
+
+Sequence (fixed length; see `ModelConfig`)::
+
+    [command text | ego MLP | frames (T+1 blocks) | trajectory slot (P) | future RGB | future depth]
+     causal         causal    full in each block    full                 full         full
+
+The first three parts are the *prefix*: under the omni-attention rule nothing in it attends to later
+positions, so `prefix` computes its keys/values once per scene and both heads reuse them:
+
+* planning: the trajectory slot holds P learned queries; the trajectory head (an MLP on their hidden
+  states) gives a Gaussian over the P x 3 waypoints (``loc``, ``log_std``);
+* world model: the slot holds the embedding of a trajectory; future RGB and depth positions hold code
+  embeddings or the mask token, and two linear heads give the code logits (no shift, as in Show-o).
+  The G candidates of a scene run as G suffixes over the one shared prefix.
+
+The image tokenizer is held frozen inside the model (``model.tokenizer``).
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+    >>> from explorevla_rl.world_model.model import UnifiedModel
+    >>> tok = TokenizerConfig(image_hw=(16, 32), codebook_size=16)
+    >>> cfg = ModelConfig(tokenizer=tok, dim=32, num_layers=1, num_heads=2)
+    >>> model = UnifiedModel(cfg).eval()
+    >>> image = torch.zeros(2, 2, 3, 16, 32, dtype=torch.uint8)
+    >>> state, command = torch.zeros(2, 8), torch.tensor([1, 0])
+    >>> loc, log_std = model.plan(image, state, command)
+    >>> loc.shape, log_std.shape
+    (torch.Size([2, 8, 3]), torch.Size([2, 8, 3]))
+    >>> rgb, depth = model.future_logits(image, state, command, torch.zeros(2, 3, 8, 3))
+    >>> rgb.shape, depth.shape
+    (torch.Size([2, 3, 8, 16]), torch.Size([2, 3, 8, 16]))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from explorevla_rl import schema
+from explorevla_rl.world_model.attention import Segment, SequenceLayout
+from explorevla_rl.world_model.config import ModelConfig
+from explorevla_rl.world_model.layers import KV, Block, fourier_features
+from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+__all__ = ["LORA_TARGET_MODULES", "Prefix", "UnifiedModel", "command_text_vocabulary"]
+
+LORA_TARGET_MODULES = ("q_proj", "k_proj", "v_proj", "out_proj", "fc1", "fc2")
+_PAD, _BOS = "<pad>", "<bos>"
+
+
+def command_text_vocabulary() -> list[str]:
+    """The word vocabulary of the command texts (`schema.COMMAND_TEXT`), specials first."""
+    words = sorted({w for text in schema.COMMAND_TEXT.values() for w in text.split()})
+    return [_PAD, _BOS, *words]
+
+
+@dataclass
+class Prefix:
+    """Keys/values of the shared prefix ``[text | ego | frames]`` for each layer, and its padding.
+
+    Shapes:
+        kv: per layer (k, v) [B, H, Lp, D/H]; key_padding bool [B, Lp]
+    """
+
+    kv: list[KV]
+    key_padding: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.key_padding.shape[0]
+
+    def repeat_interleave(self, repeats: int) -> Prefix:
+        """Each scene's prefix repeated for its ``repeats`` candidates (rows b*G .. b*G+G-1)."""
+        kv = [(k.repeat_interleave(repeats, 0), v.repeat_interleave(repeats, 0)) for k, v in self.kv]
+        return Prefix(kv=kv, key_padding=self.key_padding.repeat_interleave(repeats, 0))
+
+
+class UnifiedModel(nn.Module):
+    """Show-o-style unified model: a trajectory head and masked-token heads over one transformer.
+
+    Shapes:
+        plan: image uint8 [N, T+1, 3, H, W], state [N, S], command int64 [N] -> loc, log_std [N, P, 3]
+        future_logits: image [B, ...], state [B, S], command [B], trajectories [B, G, P, 3] ->
+            rgb_logits, depth_logits [B, G, M, K]
+
+    Example:
+        >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+        >>> cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=(16, 16), codebook_size=16), dim=16,
+        ...                   num_layers=1, num_heads=2)
+        >>> UnifiedModel(cfg).lora_target_modules()
+        ['q_proj', 'k_proj', 'v_proj', 'out_proj', 'fc1', 'fc2']
+    """
+
+    def __init__(self, config: ModelConfig, *, tokenizer: ImageTokenizer | None = None) -> None:
+        super().__init__()
+        self.config = config
+        tc = config.tokenizer
+        self.tokenizer = ImageTokenizer(tc) if tokenizer is None else tokenizer
+        self.tokenizer.requires_grad_(False)
+        self.tokenizer.eval()
+        K, M, D, P = tc.codebook_size, tc.tokens_per_frame, config.dim, config.num_poses
+        self.codebook_size, self.tokens_per_frame, self.mask_id = K, M, K
+
+        segments = [Segment("text", config.text_len), Segment("ego", 1)]
+        segments += [Segment(f"frame{i}", M, full=True) for i in range(config.num_frames)]
+        self.prefix_layout = SequenceLayout(tuple(segments))
+        traj = Segment("trajectory", P, full=True)
+        self.plan_layout = SequenceLayout((*segments, traj))
+        future = (
+            [Segment("future", 2 * M, full=True)]
+            if config.joint_future_block
+            else [Segment("future_rgb", M, full=True), Segment("future_depth", M, full=True)]
+        )
+        self.layout = SequenceLayout((*segments, traj, *future))
+
+        vocab = command_text_vocabulary()
+        table = torch.zeros(len(schema.Command), config.text_len, dtype=torch.int64)
+        for cmd, text in schema.COMMAND_TEXT.items():
+            ids = [vocab.index(_BOS)] + [vocab.index(w) for w in text.split()]
+            if len(ids) > config.text_len:
+                raise ValueError(
+                    f"ModelConfig.text_len={config.text_len} is too short for {text!r} "
+                    f"({len(ids)} tokens with BOS)"
+                )
+            table[int(cmd), : len(ids)] = torch.tensor(ids)
+        self.register_buffer("command_tokens", table, persistent=False)  # [4, text_len]
+
+        self.text_embed = nn.Embedding(len(vocab), D)
+        self.rgb_embed = nn.Embedding(K + 1, D)  # + mask token
+        self.depth_embed = nn.Embedding(K + 1, D)
+        self.pos_embed = nn.Parameter(torch.zeros(self.layout.length, D))
+        self.ego_mlp = nn.Sequential(nn.Linear(config.state_dim, D), nn.GELU(), nn.Linear(D, D))
+        traj_in = 3 * (1 + 2 * 4)
+        self.traj_mlp = nn.Sequential(nn.Linear(traj_in, D), nn.GELU(), nn.Linear(D, D))
+        self.plan_queries = nn.Parameter(torch.zeros(P, D))
+        self.blocks = nn.ModuleList(
+            Block(
+                dim=D,
+                num_heads=config.num_heads,
+                mlp_ratio=config.mlp_ratio,
+                dropout=config.dropout,
+                implementation=config.attn_implementation,
+            )
+            for _ in range(config.num_layers)
+        )
+        self.norm = nn.LayerNorm(D)
+        self.rgb_head = nn.Linear(D, K)
+        self.depth_head = nn.Linear(D, K)
+        self.traj_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 6))
+        self.register_buffer("pose_scale", torch.tensor(config.pose_scale), persistent=False)
+        self.apply(self._init_weights)
+        nn.init.normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.plan_queries, std=0.02)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
+
+    def train(self, mode: bool = True) -> UnifiedModel:
+        super().train(mode)
+        self.tokenizer.eval()  # the tokenizer stays frozen
+        return self
+
+    def lora_target_modules(self) -> list[str]:
+        """Default peft ``target_modules``: the attention and MLP ``nn.Linear`` layers of every block."""
+        return list(LORA_TARGET_MODULES)
+
+    # ---- inputs ---------------------------------------------------------------------------------
+    @torch.no_grad()
+    def frame_codes(self, image: torch.Tensor) -> torch.Tensor:
+        """Tokenize past+current frames. Shapes: uint8 [N, T+1, 3, H, W] -> int64 [N, T+1, M]."""
+        c = self.config
+        h, w = c.tokenizer.image_hw
+        schema.check_shape(
+            image,
+            (None, c.num_frames, 3, h, w),
+            key="image",
+            dtype=torch.uint8,
+            hint="past and current frames, uint8, at TokenizerConfig.image_hw",
+        )
+        N = image.shape[0]
+        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N*(T+1), M]
+        return codes.view(N, c.num_frames, -1)
+
+    def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:
+        schema.check_shape(
+            state, (n, self.config.state_dim), key="state", hint="ego status from schema.ego_state_features"
+        )
+        schema.check_shape(command, (n,), key="command", hint="int64 schema.Command per row")
+        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= len(schema.Command)):
+            raise ValueError(
+                f"'command' values must be in [0, {len(schema.Command) - 1}] (schema.Command), "
+                f"got range [{int(command.min())}, {int(command.max())}]"
+            )
+
+    def embed_trajectory(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """Shapes: [..., P, 3] (x m, y m, heading rad) -> [..., P, D]."""
+        x = trajectories.to(self.pos_embed.dtype) / self.pose_scale
+        return self.traj_mlp(fourier_features(x, num_frequencies=4))
+
+    # ---- prefix ---------------------------------------------------------------------------------
+    def prefix(self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> Prefix:
+        """Run ``[text | ego | frames]`` once and keep each layer's keys/values.
+
+        Shapes:
+            frame_codes int64 [B, T+1, M], state [B, S], command int64 [B] -> Prefix (Lp positions)
+        """
+        B = frame_codes.shape[0]
+        self._check_state(state, command, B)
+        text_ids = self.command_tokens[command.long()]  # [B, text_len]
+        x = torch.cat(
+            [
+                self.text_embed(text_ids),
+                self.ego_mlp(state.to(self.pos_embed.dtype))[:, None],
+                self.rgb_embed(frame_codes.flatten(1)),
+            ],
+            dim=1,
+        )  # [B, Lp, D]
+        Lp = self.prefix_layout.length
+        if x.shape[1] != Lp:
+            raise ValueError(f"frame_codes give {x.shape[1]} prefix positions, the layout expects {Lp}")
+        x = x + self.pos_embed[:Lp]
+        key_padding = torch.zeros(B, Lp, dtype=torch.bool, device=x.device)
+        key_padding[:, : self.config.text_len] = text_ids == 0
+        mask = self.prefix_layout.additive_mask(key_padding=key_padding, device=x.device)
+        kv: list[KV] = []
+        for block in self.blocks:
+            x, layer_kv = block(x, mask=mask)
+            kv.append(layer_kv)
+        return Prefix(kv=kv, key_padding=key_padding)
+
+    def _suffix(self, prefix: Prefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
+        """Run suffix embeddings ``x [R, Ls, D]`` (R = a multiple of the prefix batch) over the prefix."""
+        R, Ls, _ = x.shape
+        B, Lp = prefix.batch_size, self.prefix_layout.length
+        if R % B:
+            raise ValueError(f"{R} suffix rows cannot share a prefix of {B} scenes")
+        shared = prefix.repeat_interleave(R // B) if R != B else prefix
+        x = x + self.pos_embed[Lp : Lp + Ls]
+        padding = torch.cat([shared.key_padding, shared.key_padding.new_zeros(R, Ls)], dim=1)  # [R, Lp+Ls]
+        mask = layout.additive_mask(key_padding=padding, rows=slice(Lp, Lp + Ls), device=x.device)
+        for block, past in zip(self.blocks, shared.kv):
+            x, _ = block(x, mask=mask, past_kv=past)
+        return self.norm(x)
+
+    # ---- heads ----------------------------------------------------------------------------------
+    def plan_from_prefix(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gaussian trajectory head on the plan queries. Shapes: -> loc, log_std [B, P, 3]."""
+        B = prefix.batch_size
+        h = self._suffix(prefix, self.plan_queries.expand(B, -1, -1), self.plan_layout)  # [B, P, D]
+        out = self.traj_head(h)  # [B, P, 6]
+        loc = out[..., :3] * self.pose_scale
+        c = self.config
+        log_std = out[..., 3:].clamp(c.log_std_min, c.log_std_max)
+        return loc, log_std
+
+    def future_logits_from_prefix(
+        self,
+        prefix: Prefix,
+        trajectories: torch.Tensor,
+        rgb_codes: torch.Tensor | None = None,
+        depth_codes: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Code logits of the future frames for each candidate trajectory.
+
+        ``rgb_codes``/``depth_codes`` int64 [B, G, M] are the (partly masked, ``mask_id`` = K) inputs at the
+        future positions; ``None`` masks them all (the single-pass entropy setting).
+
+        Shapes:
+            trajectories [B, G, P, 3] -> rgb_logits, depth_logits [B, G, M, K]
+        """
+        B = prefix.batch_size
+        P, M = self.config.num_poses, self.tokens_per_frame
+        schema.check_shape(
+            trajectories,
+            (B, None, P, 3),
+            key="trajectories",
+            hint="B scenes x G candidates x P poses x (x, y, heading)",
+        )
+        G = trajectories.shape[1]
+        device = trajectories.device
+        if rgb_codes is None:
+            rgb_codes = torch.full((B, G, M), self.mask_id, dtype=torch.long, device=device)
+        if depth_codes is None:
+            depth_codes = torch.full((B, G, M), self.mask_id, dtype=torch.long, device=device)
+        schema.check_shape(rgb_codes, (B, G, M), key="rgb_codes")
+        schema.check_shape(depth_codes, (B, G, M), key="depth_codes")
+        x = torch.cat(
+            [
+                self.embed_trajectory(trajectories.flatten(0, 1)),
+                self.rgb_embed(rgb_codes.flatten(0, 1)),
+                self.depth_embed(depth_codes.flatten(0, 1)),
+            ],
+            dim=1,
+        )  # [B*G, P+2M, D]
+        h = self._suffix(prefix, x, self.layout)  # [B*G, P+2M, D]
+        rgb = self.rgb_head(h[:, P : P + M]).view(B, G, M, -1)
+        depth = self.depth_head(h[:, P + M :]).view(B, G, M, -1)
+        return rgb, depth
+
+    # ---- public API -----------------------------------------------------------------------------
+    def plan(
+        self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Plan from the observation. Shapes: image uint8 [N, T+1, 3, H, W] -> loc, log_std [N, P, 3]."""
+        return self.plan_from_prefix(self.prefix(self.frame_codes(image), state, command))
+
+    def future_logits(
+        self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor, trajectories: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Future RGB/depth code logits with all future tokens masked, the prefix computed once per scene.
+
+        Shapes:
+            image [B, T+1, 3, H, W], state [B, S], command [B], trajectories [B, G, P, 3] ->
+            rgb_logits, depth_logits [B, G, M, K]
+        """
+        prefix = self.prefix(self.frame_codes(image), state, command)
+        return self.future_logits_from_prefix(prefix, trajectories)
+
+    def full_sequence_logits(
+        self,
+        frame_codes: torch.Tensor,
+        state: torch.Tensor,
+        command: torch.Tensor,
+        trajectories: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reference path without prefix sharing: one full forward per row (all future tokens masked).
+
+        Used to check the prefix-shared path and as the benchmark's baseline.
+
+        Shapes:
+            frame_codes [R, T+1, M], state [R, S], command [R], trajectories [R, P, 3] -> [R, M, K] x 2
+        """
+        R, P, M = frame_codes.shape[0], self.config.num_poses, self.tokens_per_frame
+        self._check_state(state, command, R)
+        text_ids = self.command_tokens[command.long()]
+        masked = torch.full((R, M), self.mask_id, dtype=torch.long, device=frame_codes.device)
+        x = torch.cat(
+            [
+                self.text_embed(text_ids),
+                self.ego_mlp(state.to(self.pos_embed.dtype))[:, None],
+                self.rgb_embed(frame_codes.flatten(1)),
+                self.embed_trajectory(trajectories),
+                self.rgb_embed(masked),
+                self.depth_embed(masked),
+            ],
+            dim=1,
+        )  # [R, L, D]
+        x = x + self.pos_embed
+        key_padding = torch.zeros(R, self.layout.length, dtype=torch.bool, device=x.device)
+        key_padding[:, : self.config.text_len] = text_ids == 0
+        mask = self.layout.additive_mask(key_padding=key_padding, device=x.device)
+        for block in self.blocks:
+            x, _ = block(x, mask=mask)
+        h = self.norm(x)
+        start = self.layout.offset("trajectory") + P
+        return self.rgb_head(h[:, start : start + M]), self.depth_head(h[:, start + M :])

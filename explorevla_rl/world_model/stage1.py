@@ -1,0 +1,326 @@
+"""Stage 1 (imitation) of the unified model: tokenizer, pre-training, supervised fine-tuning, calibration.
+
+Reads top to bottom:
+
+1. load the train and test splits into memory; train the tokenizer unless one is given (or resumed);
+   tokenize every frame once;
+2. pre-training (``pretrain_steps``): the ground-truth trajectory is the input, masked-token loss on the
+   future RGB and depth tokens (cosine mask schedule); the plan head is not trained;
+3. SFT (``sft_steps``): the same image loss plus the trajectory loss of the plan queries
+   (Gaussian NLL + ``l1_weight`` x L1 in normalized units);
+4. calibrate the `EntropyNormalizer` on train scenes (expert vs. perturbed trajectories), measure test
+   metrics, save the final checkpoint.
+
+Every ``checkpoint_every`` steps the model (``model.safetensors`` + ``config.json``) and the trainer state
+(``trainer_state.pt``: optimizer, scheduler, step) are written atomically; ``resume=True`` continues from
+them. Losses go to ``OUT/logs/stage1/scalars/*.csv`` (TorchRL ``CSVLogger``).
+
+Example:
+    >>> from explorevla_rl.world_model.stage1 import Stage1Config, lr_factor
+    >>> round(lr_factor(0, total=100, warmup=10), 2), round(lr_factor(100, total=100, warmup=10), 2)
+    (0.1, 0.1)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+from explorevla_rl.world_model import functional as WF
+from explorevla_rl.world_model.checkpoint import (
+    CONFIG,
+    load_checkpoint,
+    load_tokenizer,
+    read_extra,
+    save_checkpoint,
+    save_tokenizer,
+)
+from explorevla_rl.world_model.config import Stage1Config
+from explorevla_rl.world_model.data import TokenizedScenes, load_scene_arrays, tokenize_arrays
+from explorevla_rl.world_model.entropy import prefix_entropy
+from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.normalizer import EntropyNormalizer
+from explorevla_rl.world_model.perturbations import (
+    direction_change,
+    sample_direction_angles,
+    sample_speed_factors,
+    speed_change,
+)
+from explorevla_rl.world_model.tokenizer_training import (
+    fit_tokenizer,
+    reconstruction_metrics,
+    training_frames,
+)
+
+__all__ = [
+    "Stage1Config",
+    "calibrate_normalizer",
+    "evaluate_stage1",
+    "lr_factor",
+    "stage1_loss",
+    "train_stage1",
+]
+
+TRAINER_STATE = "trainer_state.pt"
+
+
+def lr_factor(step: int, *, total: int, warmup: int) -> float:
+    """Linear warm-up to 1 over ``warmup`` steps, then cosine decay to 0.1 at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(total - warmup, 1))
+    return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def stage1_loss(
+    model: UnifiedModel,
+    batch: TokenizedScenes,
+    *,
+    train_trajectory: bool,
+    generator: torch.Generator,
+    traj_loss_weight: float = 1.0,
+    image_loss_weight: float = 1.0,
+    l1_weight: float = 1.0,
+) -> dict[str, torch.Tensor]:
+    """Stage-1 loss of one batch (``loss`` plus detached diagnostics).
+
+    The image loss is Show-o's masked-token cross-entropy: per row a time t ~ U(0, 1), mask ratio
+    cos(pi t / 2) of the future RGB and of the future depth tokens, loss on the masked positions only, with
+    the ground-truth trajectory as input. With ``train_trajectory`` the plan head's Gaussian NLL and L1
+    (coordinates divided by ``ModelConfig.pose_scale``) are added.
+    """
+    R, M, K = len(batch), model.tokens_per_frame, model.mask_id
+    device = batch.frame_codes.device
+    prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
+    ratio = WF.cosine_mask_ratio(torch.rand(R, generator=generator)).to(device)
+    mask_rgb = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
+    mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
+    rgb_in = torch.where(mask_rgb, K, batch.future_rgb)  # [R, M]
+    depth_in = torch.where(mask_depth, K, batch.future_depth)
+    rgb_logits, depth_logits = model.future_logits_from_prefix(
+        prefix, batch.expert[:, None], rgb_in[:, None], depth_in[:, None]
+    )  # [R, 1, M, K]
+    rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb)
+    depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth)
+    image_loss = 0.5 * (rgb_loss + depth_loss)
+    out = {
+        "rgb_loss": rgb_loss.detach(),
+        "depth_loss": depth_loss.detach(),
+        "image_loss": image_loss.detach(),
+    }
+    loss = image_loss_weight * image_loss
+    if train_trajectory:
+        loc, log_std = model.plan_from_prefix(prefix)
+        nll = WF.gaussian_nll(loc, log_std, batch.expert)
+        l1 = ((loc - batch.expert).abs() / model.pose_scale).mean()
+        loss = loss + traj_loss_weight * (nll + l1_weight * l1)
+        out.update(
+            traj_nll=nll.detach(),
+            traj_l1=l1.detach(),
+            plan_ade_m=(loc - batch.expert)[..., :2].norm(dim=-1).mean().detach(),
+        )
+    out["loss"] = loss
+    return out
+
+
+@torch.no_grad()
+def calibrate_normalizer(
+    model: UnifiedModel, data: TokenizedScenes, *, seed: int = 0, chunk: int = 32
+) -> tuple[EntropyNormalizer, dict[str, float]]:
+    """Global bounds: low from expert entropies, high from perturbed ones (a speed and a direction change
+    per scene)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)
+    n = len(data)
+    factors = sample_speed_factors((n,), generator=gen)
+    angles = sample_direction_angles((n,), generator=gen)
+    expert = data.expert.double()
+    candidates = torch.stack(
+        [expert, speed_change(expert, factors), direction_change(expert, angles)], 1
+    ).float()
+    entropies = []
+    for start in range(0, n, chunk):
+        rows = torch.arange(start, min(start + chunk, n))
+        part = data.select(rows)
+        prefix = model.prefix(part.frame_codes, part.state, part.command)
+        entropies.append(prefix_entropy(model, prefix, candidates[rows].to(part.frame_codes.device)).cpu())
+    h = torch.cat(entropies)  # [n, 3]
+    norm = EntropyNormalizer()
+    norm.calibrate(h[:, 0], h[:, 1:])
+    stats = {
+        "calib_entropy_expert": float(h[:, 0].mean()),
+        "calib_entropy_speed": float(h[:, 1].mean()),
+        "calib_entropy_direction": float(h[:, 2].mean()),
+        "calib_low": norm.low,
+        "calib_high": norm.high,
+    }
+    return norm, stats
+
+
+@torch.no_grad()
+def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 32) -> dict[str, float]:
+    """Test metrics: single-pass (all masked) cross-entropy and token accuracy of the future frames given
+    the expert trajectory, and the plan's average displacement error."""
+    model.eval()
+    ce, acc, ade, n = 0.0, 0.0, 0.0, 0
+    for start in range(0, len(data), chunk):
+        part = data.select(torch.arange(start, min(start + chunk, len(data))))
+        prefix = model.prefix(part.frame_codes, part.state, part.command)
+        rgb, depth = model.future_logits_from_prefix(prefix, part.expert[:, None])
+        logits = torch.cat([rgb[:, 0], depth[:, 0]], dim=1)  # [R, 2M, K]
+        target = torch.cat([part.future_rgb, part.future_depth], dim=1)
+        ce += float(
+            torch.nn.functional.cross_entropy(logits.flatten(0, 1), target.flatten(), reduction="sum")
+        )
+        acc += float((logits.argmax(-1) == target).float().sum())
+        loc, _ = model.plan_from_prefix(prefix)
+        ade += float((loc - part.expert)[..., :2].norm(dim=-1).mean(-1).sum())
+        n += len(part)
+    tokens = n * 2 * model.tokens_per_frame
+    return {"test_future_ce": ce / tokens, "test_future_token_acc": acc / tokens, "test_plan_ade_m": ade / n}
+
+
+def _save_trainer_state(path: Path, state: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train_stage1(config: Stage1Config) -> Path:
+    """Run stage 1 end to end (or resume it); returns the checkpoint directory ``config.out``."""
+    out, device = config.out, torch.device(config.device)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs"))
+    train = load_scene_arrays(config.scenes, split="train")
+    test = load_scene_arrays(config.scenes, split="test")
+    mc = config.model
+    if tuple(train.image.shape[-2:]) != mc.tokenizer.image_hw or train.image.shape[1] != mc.num_frames:
+        raise ValueError(
+            f"scenes in {config.scenes} have frames {tuple(train.image.shape[1:])}, the model config "
+            f"expects {mc.num_frames} frames of {mc.tokenizer.image_hw}: set ModelConfig.num_frames "
+            "and TokenizerConfig.image_hw to match the dataset"
+        )
+
+    # 1. tokenizer --------------------------------------------------------------------------------
+    tok_dir = out / "tokenizer"
+    if config.tokenizer_checkpoint is not None:
+        tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
+    elif config.resume and (tok_dir / CONFIG).is_file():
+        tokenizer = load_tokenizer(tok_dir, device=device)
+    else:
+        rgb, depth = training_frames(train)
+        tokenizer, history = fit_tokenizer(
+            rgb,
+            depth,
+            mc.tokenizer,
+            steps=config.tokenizer_steps,
+            batch_size=config.batch_size,
+            lr=config.tokenizer_lr,
+            seed=config.seed,
+            device=device,
+            progress=config.progress,
+        )
+        for i, h in enumerate(history):
+            if i % config.log_every == 0 or i == len(history) - 1:
+                for k, v in h.items():
+                    logger.log_scalar(f"tokenizer_{k}", v, step=i)
+        t_rgb, t_depth = training_frames(test)
+        save_tokenizer(
+            tok_dir,
+            tokenizer,
+            extra={
+                "steps": config.tokenizer_steps,
+                "test": reconstruction_metrics(tokenizer, t_rgb, t_depth),
+            },
+        )
+    if tokenizer.config != mc.tokenizer:
+        raise ValueError(
+            f"the tokenizer checkpoint's config {tokenizer.config} differs from "
+            f"ModelConfig.tokenizer {mc.tokenizer}"
+        )
+    train_tokens = tokenize_arrays(tokenizer, train).to(device)
+    test_tokens = tokenize_arrays(tokenizer, test).to(device)
+
+    # 2.-3. pre-training and SFT -----------------------------------------------------------------------
+    total = config.pretrain_steps + config.sft_steps
+    state_path = out / TRAINER_STATE
+    if config.resume and state_path.is_file() and (out / CONFIG).is_file():
+        model, _ = load_checkpoint(out, device=device)
+        trainer_state = torch.load(state_path, map_location=device, weights_only=False)
+    else:
+        model, trainer_state = UnifiedModel(mc, tokenizer=tokenizer).to(device), None
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, betas=(0.9, 0.98))
+    warmup = max(1, min(50, total // 10))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total=total, warmup=warmup))
+    start = 0
+    if trainer_state is not None:
+        opt.load_state_dict(trainer_state["optimizer"])
+        sched.load_state_dict(trainer_state["scheduler"])
+        start = int(trainer_state["step"])
+
+    def checkpoint(step: int, normalizer: EntropyNormalizer | None = None, **extra: Any) -> None:
+        save_checkpoint(out, model, normalizer, extra={"step": step, "total_steps": total, **extra})
+        _save_trainer_state(
+            state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+        )
+
+    model.train()
+    bar = tqdm(range(start, total), desc="stage1", initial=start, total=total, disable=not config.progress)
+    t0 = time.perf_counter()
+    for step in bar:
+        gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
+        rows = torch.randint(0, len(train_tokens), (config.batch_size,), generator=gen).to(device)
+        sft = step >= config.pretrain_steps
+        losses = stage1_loss(
+            model,
+            train_tokens.select(rows),
+            train_trajectory=sft,
+            generator=gen,
+            traj_loss_weight=config.traj_loss_weight,
+            image_loss_weight=config.image_loss_weight,
+            l1_weight=config.l1_weight,
+        )
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        opt.step()
+        sched.step()
+        if step % config.log_every == 0 or step == total - 1:
+            for k, v in losses.items():
+                logger.log_scalar(k, float(v), step=step)
+            logger.log_scalar("grad_norm", float(grad_norm), step=step)
+            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+            logger.log_scalar("phase_sft", float(sft), step=step)
+            bar.set_postfix(phase="sft" if sft else "pretrain", loss=f"{float(losses['loss']):.3f}")
+        if (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
+            checkpoint(step + 1, complete=False)
+    train_seconds = time.perf_counter() - t0
+
+    # 4. calibration, test metrics, final checkpoint -------------------------------------------------
+    calib = train_tokens.select(
+        torch.arange(min(config.calibration_scenes, len(train_tokens)), device=device)
+    )
+    normalizer, calib_stats = calibrate_normalizer(model, calib, seed=config.seed)
+    metrics = evaluate_stage1(model, test_tokens)
+    previous = read_extra(out) if (out / CONFIG).is_file() and start > 0 else {}
+    checkpoint(
+        total,
+        normalizer,
+        complete=True,
+        **metrics,
+        **calib_stats,
+        train_seconds=train_seconds + float(previous.get("train_seconds", 0.0)),
+    )
+    for k, v in {**metrics, **calib_stats}.items():
+        logger.log_scalar(k, float(v), step=total)
+    model.eval()
+    return out

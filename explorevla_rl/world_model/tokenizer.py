@@ -1,0 +1,171 @@
+"""Image tokenizer: a small convolutional encoder/decoder around vector-quantize-pytorch's `LFQ`.
+
+Two tokenizers of the same shape: one for RGB (uint8 -> [-1, 1]) and one for depth (metric depth,
+clipped and log-normalized to [-1, 1], one channel), each with its own ``2^bits`` codebook. Each factor 2
+of ``downsample`` is one stride-2 stage; the latent has ``log2 K`` channels, quantized by LFQ to
+``{-1, 1}^bits`` (index MSB-first), flattened row-major over the token grid.
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.world_model.config import TokenizerConfig
+    >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
+    >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)).eval()
+    >>> codes = tok.encode_rgb(torch.zeros(2, 3, 16, 32, dtype=torch.uint8))
+    >>> codes.shape, codes.dtype, int(codes.max()) < 16
+    (torch.Size([2, 8]), torch.int64, True)
+    >>> tok.decode_rgb(codes).shape, tok.decode_depth(tok.encode_depth(torch.ones(2, 16, 32))).shape
+    (torch.Size([2, 3, 16, 32]), torch.Size([2, 16, 32]))
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from vector_quantize_pytorch import LFQ
+
+from explorevla_rl.world_model import functional as WF
+from explorevla_rl.world_model.config import TokenizerConfig
+
+__all__ = ["FrameTokenizer", "ImageTokenizer"]
+
+
+def _block(c_in: int, c_out: int) -> nn.Sequential:
+    groups = 8 if c_out % 8 == 0 else 1
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(groups, c_out), nn.SiLU())
+
+
+class FrameTokenizer(nn.Module):
+    """Encoder -> LFQ -> decoder for images with ``in_channels`` channels in [-1, 1].
+
+    Shapes:
+        encode: x [N, C, H, W] -> indices int64 [N, M] (M = H/ds * W/ds)
+        decode: indices [N, M] -> x_hat [N, C, H, W]
+
+    Example:
+        >>> import torch
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> ft = FrameTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16), in_channels=1)
+        >>> recon, indices, aux = ft(torch.zeros(1, 1, 16, 16))
+        >>> recon.shape, indices.shape
+        (torch.Size([1, 1, 16, 16]), torch.Size([1, 4]))
+    """
+
+    def __init__(self, config: TokenizerConfig, *, in_channels: int) -> None:
+        super().__init__()
+        self.config = config
+        chans = [min(config.base_channels * 2**i, config.max_channels) for i in range(config.num_stages + 1)]
+        enc: list[nn.Module] = [nn.Conv2d(in_channels, chans[0], 3, padding=1)]
+        for i in range(config.num_stages):
+            enc += [_block(chans[i], chans[i]), nn.Conv2d(chans[i], chans[i + 1], 4, stride=2, padding=1)]
+        enc += [_block(chans[-1], chans[-1]), nn.Conv2d(chans[-1], config.codebook_bits, 1)]
+        self.encoder = nn.Sequential(*enc)
+        dec: list[nn.Module] = [
+            nn.Conv2d(config.codebook_bits, chans[-1], 3, padding=1),
+            _block(chans[-1], chans[-1]),
+        ]
+        for i in reversed(range(config.num_stages)):
+            dec += [
+                nn.Upsample(scale_factor=2, mode="nearest"),
+                nn.Conv2d(chans[i + 1], chans[i], 3, padding=1),
+                _block(chans[i], chans[i]),
+            ]
+        dec += [nn.Conv2d(chans[0], in_channels, 3, padding=1)]
+        self.decoder = nn.Sequential(*dec)
+        self.quantizer = LFQ(
+            dim=config.codebook_bits,
+            codebook_size=config.codebook_size,
+            entropy_loss_weight=config.entropy_loss_weight,
+            commitment_loss_weight=config.commitment_loss_weight,
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Reconstruction [N, C, H, W], indices [N, M] and the LFQ auxiliary loss (0 in eval mode)."""
+        z = self.encoder(x)  # [N, bits, h, w]
+        quantized, indices, aux = self.quantizer(z)
+        return self.decoder(quantized), indices.flatten(1), aux
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        _, indices, _ = self.quantizer(self.encoder(x))
+        return indices.flatten(1)  # [N, h*w]
+
+    def decode(self, indices: torch.Tensor) -> torch.Tensor:
+        h, w = self.config.tokens_hw
+        if indices.shape[-1] != h * w:
+            raise ValueError(
+                f"decode expects {h * w} indices per frame ({h} x {w} grid), got {indices.shape[-1]}"
+            )
+        codes = self.quantizer.indices_to_codes(indices.reshape(-1, h, w))  # [N, bits, h, w]
+        return self.decoder(codes)
+
+
+class ImageTokenizer(nn.Module):
+    """The RGB and depth tokenizers of the world model (frozen inside `UnifiedModel`).
+
+    Shapes:
+        encode_rgb: uint8 [N, 3, H, W] -> int64 [N, M];  decode_rgb: [N, M] -> float [N, 3, H, W] in [0, 1]
+        encode_depth: float depth_m [N, H, W] -> int64 [N, M];  decode_depth: [N, M] -> depth_m [N, H, W]
+
+    Example:
+        >>> import torch
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
+        >>> tok.encode_depth(torch.full((1, 16, 16), 5.0)).shape
+        torch.Size([1, 4])
+    """
+
+    def __init__(self, config: TokenizerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.rgb = FrameTokenizer(config, in_channels=3)
+        self.depth = FrameTokenizer(config, in_channels=1)
+
+    # ---- normalization -------------------------------------------------------------------------
+    def rgb_to_unit(self, image: torch.Tensor) -> torch.Tensor:
+        self._check_hw(image, "rgb image")
+        return image.float() / 127.5 - 1.0  # [N, 3, H, W] in [-1, 1]
+
+    def depth_to_unit(self, depth_m: torch.Tensor) -> torch.Tensor:
+        self._check_hw(depth_m, "depth map")
+        c = self.config
+        return WF.log_normalize_depth(depth_m, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m)[:, None]
+
+    def _check_hw(self, x: torch.Tensor, what: str) -> None:
+        if tuple(x.shape[-2:]) != self.config.image_hw:
+            raise ValueError(
+                f"{what} has size {tuple(x.shape[-2:])}, the tokenizer was built for "
+                f"{self.config.image_hw} (TokenizerConfig.image_hw)"
+            )
+
+    # ---- codes ---------------------------------------------------------------------------------
+    def encode_rgb(self, image: torch.Tensor) -> torch.Tensor:
+        return self.rgb.encode(self.rgb_to_unit(image))
+
+    def decode_rgb(self, indices: torch.Tensor) -> torch.Tensor:
+        return ((self.rgb.decode(indices) + 1.0) * 0.5).clamp(0.0, 1.0)
+
+    def encode_depth(self, depth_m: torch.Tensor) -> torch.Tensor:
+        return self.depth.encode(self.depth_to_unit(depth_m))
+
+    def decode_depth(self, indices: torch.Tensor) -> torch.Tensor:
+        c = self.config
+        unit = self.depth.decode(indices)[:, 0]
+        return WF.log_unnormalize_depth(unit, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m)
+
+    def loss(self, image: torch.Tensor, depth_m: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Training loss: L1 reconstruction of both modalities plus the LFQ auxiliary losses.
+
+        Shapes:
+            image uint8 [N, 3, H, W], depth_m [N, H, W] -> dict of scalars (``loss`` is the total)
+        """
+        x_rgb, x_depth = self.rgb_to_unit(image), self.depth_to_unit(depth_m)
+        rec_rgb, _, aux_rgb = self.rgb(x_rgb)
+        rec_depth, _, aux_depth = self.depth(x_depth)
+        l1_rgb = (rec_rgb - x_rgb).abs().mean()
+        l1_depth = (rec_depth - x_depth).abs().mean()
+        total = l1_rgb + l1_depth + aux_rgb + aux_depth
+        return {
+            "loss": total,
+            "l1_rgb": l1_rgb.detach(),
+            "l1_depth": l1_depth.detach(),
+            "lfq_aux": (aux_rgb + aux_depth).detach(),
+        }

@@ -1,0 +1,53 @@
+import json
+
+import pytest
+import torch
+
+from explorevla_rl.world_model.checkpoint import (
+    load_checkpoint,
+    load_tokenizer,
+    save_checkpoint,
+    save_tokenizer,
+)
+from explorevla_rl.world_model.entropy import token_entropy
+from explorevla_rl.world_model.normalizer import EntropyNormalizer
+
+from .conftest import tiny_inputs
+
+
+def test_round_trip_gives_identical_outputs(tiny_model, tmp_path):
+    norm = EntropyNormalizer()
+    norm.calibrate(torch.tensor([1.0, 1.2]), torch.tensor([2.0, 2.5]))
+    save_checkpoint(tmp_path / "ckpt", tiny_model, norm, extra={"step": 3})
+    model, loaded_norm = load_checkpoint(tmp_path / "ckpt")
+    image, state, command, traj = tiny_inputs()
+    assert torch.equal(tiny_model.plan(image, state, command)[0], model.plan(image, state, command)[0])
+    h0 = token_entropy(tiny_model, image, state, command, traj)
+    h1 = token_entropy(model, image, state, command, traj)
+    assert torch.equal(h0, h1)
+    assert loaded_norm.state_dict() == norm.state_dict()
+    assert not list(tmp_path.glob("ckpt/*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_tokenizer_round_trip(tiny_model, tmp_path):
+    save_tokenizer(tmp_path / "tok", tiny_model.tokenizer)
+    tok = load_tokenizer(tmp_path / "tok")
+    image = tiny_inputs()[0][:, 0]
+    assert torch.equal(tok.encode_rgb(image), tiny_model.tokenizer.encode_rgb(image))
+
+
+def test_clear_errors(tiny_model, tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a unified_model checkpoint"):
+        load_checkpoint(tmp_path)
+    save_tokenizer(tmp_path / "tok", tiny_model.tokenizer)
+    with pytest.raises(ValueError, match="holds a 'tokenizer' checkpoint"):
+        load_checkpoint(tmp_path / "tok")
+    (tmp_path / "tok" / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="invalid JSON at line 1"):
+        load_tokenizer(tmp_path / "tok")
+    save_checkpoint(tmp_path / "c", tiny_model)
+    meta = json.loads((tmp_path / "c" / "config.json").read_text())
+    meta["format_version"] = 99
+    (tmp_path / "c" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format_version 99"):
+        load_checkpoint(tmp_path / "c")

@@ -1,0 +1,65 @@
+import math
+
+import pytest
+import torch
+
+from explorevla_rl.world_model.entropy import decode_future, token_entropy
+
+from .conftest import tiny_inputs
+
+
+def test_uniform_heads_give_log_k(tiny_model):
+    for head in (tiny_model.rgb_head, tiny_model.depth_head):
+        torch.nn.init.zeros_(head.weight)
+        torch.nn.init.zeros_(head.bias)
+    image, state, command, traj = tiny_inputs(B=2, G=3)
+    h = token_entropy(tiny_model, image, state, command, traj)
+    assert h.shape == (2, 3)
+    assert torch.allclose(h, torch.full((2, 3), math.log(16)), atol=1e-5)
+
+
+def test_shared_prefix_equals_independent_forwards(tiny_model):
+    image, state, command, traj = tiny_inputs(B=2, G=5)
+    batched = token_entropy(tiny_model, image, state, command, traj, candidate_chunk=2)
+    single = torch.stack(
+        [
+            torch.cat(
+                [
+                    token_entropy(
+                        tiny_model,
+                        image[b : b + 1],
+                        state[b : b + 1],
+                        command[b : b + 1],
+                        traj[b : b + 1, g : g + 1],
+                    )
+                    for g in range(5)
+                ],
+                dim=1,
+            )[0]
+            for b in range(2)
+        ]
+    )
+    assert torch.allclose(batched, single, atol=1e-5)
+
+
+def test_restores_training_mode_and_has_no_grad(tiny_model):
+    tiny_model.train()
+    image, state, command, traj = tiny_inputs()
+    h = token_entropy(tiny_model, image, state, command, traj)
+    assert tiny_model.training and not h.requires_grad
+
+
+def test_iterative_mode_is_deterministic_and_bounded(tiny_model):
+    image, state, command, traj = tiny_inputs(B=1, G=2)
+    a = token_entropy(tiny_model, image, state, command, traj, mode="iterative", steps=3)
+    b = token_entropy(tiny_model, image, state, command, traj, mode="iterative", steps=3)
+    assert torch.equal(a, b) and (a >= 0).all() and (a <= math.log(16) + 1e-5).all()
+    with pytest.raises(ValueError, match="mode must be"):
+        token_entropy(tiny_model, image, state, command, traj, mode="cfg")
+
+
+def test_decode_future_shapes(tiny_model):
+    image, state, command, traj = tiny_inputs(B=1, G=2)
+    rgb, depth = decode_future(tiny_model, image, state, command, traj, steps=2)
+    assert rgb.shape == (1, 2, 3, 16, 32) and depth.shape == (1, 2, 16, 32)
+    assert (rgb >= 0).all() and (rgb <= 1).all()

@@ -1,0 +1,52 @@
+import math
+
+import torch
+
+from explorevla_rl.world_model import functional as WF
+
+
+def test_uniform_entropy_is_log_k():
+    for K in (2, 256, 8192):
+        assert torch.allclose(WF.categorical_entropy(torch.full((3, K), 1.7)), torch.full((3,), math.log(K)))
+
+
+def test_one_hot_entropy_is_zero_and_known_value():
+    logits = torch.full((1, 16), -1e4)
+    logits[0, 3] = 0.0
+    assert float(WF.categorical_entropy(logits)) < 1e-6
+    p = torch.tensor([0.5, 0.25, 0.25])
+    expected = -(p * p.log()).sum()
+    assert torch.allclose(WF.categorical_entropy(p.log()), expected)
+
+
+def test_cosine_schedule():
+    t = torch.tensor([0.0, 0.5, 1.0])
+    assert torch.allclose(WF.cosine_mask_ratio(t), torch.tensor([1.0, math.cos(math.pi / 4), 0.0]), atol=1e-7)
+
+
+def test_random_mask_counts():
+    g = torch.Generator().manual_seed(0)
+    mask = WF.random_token_mask(3, 10, ratio=torch.tensor([0.0, 0.35, 1.0]), generator=g)
+    assert mask.sum(-1).tolist() == [1, 4, 10]  # at least one, round(3.5)=4, all
+
+
+def test_masked_token_loss_only_masked_positions():
+    logits = torch.randn(2, 4, 5)
+    targets = torch.randint(0, 5, (2, 4))
+    mask = torch.tensor([[True, False, False, False], [False, False, True, True]])
+    ce = torch.nn.functional.cross_entropy(logits[mask], targets[mask])
+    assert torch.allclose(WF.masked_token_loss(logits, targets, mask), ce)
+
+
+def test_gaussian_nll_matches_torch():
+    loc, log_std, x = torch.randn(4, 8, 3), torch.randn(4, 8, 3) * 0.3, torch.randn(4, 8, 3)
+    ref = -torch.distributions.Normal(loc, log_std.exp()).log_prob(x).mean()
+    assert torch.allclose(WF.gaussian_nll(loc, log_std, x), ref, atol=1e-6)
+
+
+def test_depth_normalization_round_trip():
+    d = torch.tensor([1.0, 5.0, 80.0, 200.0])
+    u = WF.log_normalize_depth(d, depth_min_m=1.0, depth_max_m=80.0)
+    assert torch.allclose(u[[0, 2]], torch.tensor([-1.0, 1.0]))
+    back = WF.log_unnormalize_depth(u, depth_min_m=1.0, depth_max_m=80.0)
+    assert torch.allclose(back, torch.tensor([1.0, 5.0, 80.0, 80.0]), rtol=1e-5)

@@ -1,0 +1,73 @@
+import pytest
+import torch
+
+from explorevla_rl.world_model.model import UnifiedModel
+
+from .conftest import tiny_config, tiny_inputs
+
+
+def test_plan_shapes_and_log_std_bounds(tiny_model):
+    image, state, command, _ = tiny_inputs(B=3)
+    loc, log_std = tiny_model.plan(image, state, command)
+    assert loc.shape == (3, 8, 3) and log_std.shape == (3, 8, 3)
+    c = tiny_model.config
+    assert (log_std >= c.log_std_min).all() and (log_std <= c.log_std_max).all()
+
+
+def test_future_logits_shapes_and_trajectory_dependence(tiny_model):
+    image, state, command, traj = tiny_inputs(B=2, G=3)
+    rgb, depth = tiny_model.future_logits(image, state, command, traj)
+    K, M = 16, 8
+    assert rgb.shape == (2, 3, M, K) and depth.shape == (2, 3, M, K)
+    assert not torch.allclose(rgb[:, 0], rgb[:, 1])  # conditioned on the trajectory
+
+
+def test_prefix_shared_logits_equal_full_forward(tiny_model):
+    image, state, command, traj = tiny_inputs(B=2, G=4)
+    with torch.no_grad():
+        rgb, depth = tiny_model.future_logits(image, state, command, traj)
+        codes = tiny_model.frame_codes(image).repeat_interleave(4, 0)
+        rgb_ref, depth_ref = tiny_model.full_sequence_logits(
+            codes, state.repeat_interleave(4, 0), command.repeat_interleave(4, 0), traj.flatten(0, 1)
+        )
+    assert torch.allclose(rgb.flatten(0, 1), rgb_ref, atol=1e-5)
+    assert torch.allclose(depth.flatten(0, 1), depth_ref, atol=1e-5)
+
+
+def test_lora_targets_are_linear_layers(tiny_model):
+    names = tiny_model.lora_target_modules()
+    found = {n.rsplit(".", 1)[-1] for n, m in tiny_model.named_modules() if isinstance(m, torch.nn.Linear)}
+    assert set(names) <= found
+
+
+def test_tokenizer_is_frozen_and_stays_eval(tiny_model):
+    tiny_model.train()
+    assert not tiny_model.tokenizer.training
+    assert not any(p.requires_grad for p in tiny_model.tokenizer.parameters())
+
+
+def test_input_errors(tiny_model):
+    image, state, command, traj = tiny_inputs(B=2)
+    with pytest.raises(ValueError, match="'image' has shape"):
+        tiny_model.plan(image[:, :1], state, command)
+    with pytest.raises(ValueError, match="'state' has shape"):
+        tiny_model.plan(image, state[:, :5], command)
+    with pytest.raises(ValueError, match=r"schema\.Command"):
+        tiny_model.plan(image, state, torch.tensor([0, 7]))
+    with pytest.raises(ValueError, match="'trajectories' has shape"):
+        tiny_model.future_logits(image, state, command, traj[:, :, :5])
+    with pytest.raises(ValueError, match="text_len=1 is too short"):
+        UnifiedModel(tiny_config(text_len=1))
+
+
+def test_peft_lora_wraps_the_model(tiny_model):
+    from peft import LoraConfig, get_peft_model
+
+    image, state, command, _ = tiny_inputs(B=1)
+    ref = tiny_model.plan(image, state, command)[0]
+    peft_model = get_peft_model(
+        tiny_model, LoraConfig(r=4, lora_alpha=8, target_modules=tiny_model.lora_target_modules())
+    )
+    with torch.no_grad():
+        out = peft_model.base_model.model.plan(image, state, command)[0]
+    assert torch.allclose(ref, out, atol=1e-6)  # LoRA B = 0 at init
