@@ -1,0 +1,304 @@
+"""Front-camera RGB and metric depth of any `Scene`, by per-pixel ray casting (numpy, vectorized).
+
+A pinhole camera sits on the ego (1.6 m ahead of the rear axle, 1.6 m high, looking forward). Each pixel's
+ray hits either an agent box (slab test, Lambert shading), the ground plane (asphalt inside ROADBLOCK /
+INTERSECTION polygons, a lighter tone on CARPARK_AREA, grass elsewhere, white lane markings: solid on
+the road edge, dashed between lanes) or the sky. Depth is the camera z-depth in metres, capped at
+`MAX_DEPTH_M`. Only the scene's own data is used (map polygons, agents at the frame), so the same
+function draws the future frame for any trajectory.
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.scenes.synthetic.world import generate_scene
+    >>> from explorevla_rl.scenes.synthetic.render import render_future
+    >>> scene = generate_scene(seed=0, road_type="straight", image_hw=(16, 28))
+    >>> rgb, depth = render_future(scene, scene.expert_poses)
+    >>> bool(torch.equal(rgb, scene.future_image[0])), rgb.dtype, depth.shape
+    (True, torch.uint8, torch.Size([16, 28]))
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from explorevla_rl import schema
+from explorevla_rl.scenes.synthetic.geometry import to_local, wrap_angle
+
+CAMERA_X_M = 1.6  # camera position in the rear-axle frame
+CAMERA_Z_M = 1.6
+HFOV_DEG = 64.0
+MAX_DEPTH_M = 100.0
+_VIEW_M = 110.0  # map polygons beyond this distance are not drawn
+
+_SKY_TOP = np.array([70.0, 120.0, 200.0])
+_SKY_HORIZON = np.array([180.0, 205.0, 230.0])
+_GRASS = np.array([86.0, 122.0, 64.0])
+_ASPHALT = np.array([78.0, 78.0, 84.0])
+_CARPARK = np.array([112.0, 106.0, 98.0])
+_MARKING = np.array([235.0, 235.0, 225.0])
+_CLASS_COLOUR = {
+    schema.AgentClass.VEHICLE: (40.0, 90.0, 200.0), schema.AgentClass.PEDESTRIAN: (220.0, 60.0, 60.0),
+    schema.AgentClass.BICYCLE: (230.0, 160.0, 40.0), schema.AgentClass.TRAFFIC_CONE: (250.0, 120.0, 20.0),
+    schema.AgentClass.BARRIER: (200.0, 200.0, 60.0), schema.AgentClass.CZONE_SIGN: (250.0, 200.0, 0.0),
+    schema.AgentClass.GENERIC_OBJECT: (150.0, 150.0, 150.0),
+}
+_LIGHT_DIR = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
+# camera axes (x right, y down, z forward) expressed in the rear-axle frame (x forward, y left, z up)
+_CAM_TO_EGO_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def camera_intrinsics(image_hw: tuple[int, int]) -> np.ndarray:
+    """Pinhole matrix ``[3, 3]`` (square pixels, principal point at the centre)."""
+    h, w = image_hw
+    f = (w / 2) / np.tan(np.deg2rad(HFOV_DEG) / 2)
+    return np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
+
+
+def camera_extrinsics() -> np.ndarray:
+    """Camera -> rear-axle transform ``[4, 4]``."""
+    m = np.eye(4)
+    m[:3, :3] = _CAM_TO_EGO_ROT
+    m[:3, 3] = [CAMERA_X_M, 0.0, CAMERA_Z_M]
+    return m
+
+
+def _rays(image_hw: tuple[int, int]) -> np.ndarray:
+    """Ray directions ``[H*W, 3]`` in the rear-axle frame, scaled so that the camera z component is 1."""
+    h, w = image_hw
+    k = camera_intrinsics(image_hw)
+    v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    d_cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1)
+    return d_cam.reshape(-1, 3) @ _CAM_TO_EGO_ROT.T
+
+
+def _points_in_polygons(pts: np.ndarray, rings: list[np.ndarray]) -> np.ndarray:
+    """Even-odd test of points ``[P, 2]`` against polygons -> bool [P, Q]."""
+    if not rings:
+        return np.zeros((len(pts), 0), dtype=bool)
+    a = np.concatenate(rings)
+    b = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
+    owner = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
+    px, py = pts[:, 0:1], pts[:, 1:2]
+    straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
+    dy = b[:, 1] - a[:, 1]
+    dy = np.where(np.abs(dy) < 1e-12, 1e-12, dy)
+    x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[:, 0] - a[:, 0])[None] / dy[None]
+    crossing = (straddle & (px < x_cross)).astype(np.float32)
+    onehot = np.zeros((len(a), len(rings)), dtype=np.float32)
+    onehot[np.arange(len(a)), owner] = 1.0
+    return (crossing @ onehot).astype(np.int64) % 2 == 1
+
+
+def _local_map(scene, ego_pose: np.ndarray) -> dict:
+    """Map polygons in the ego frame, by layer, plus the lane-marking segments."""
+    xy = scene.polygon_xy.numpy()
+    nv = scene.polygon_num_vertices.numpy()
+    layer = scene.polygon_layer.numpy()
+    rings: dict[int, list[np.ndarray]] = {int(m): [] for m in schema.MapLayer}
+    for q in range(len(nv)):
+        if layer[q] < 0 or nv[q] < 3:
+            continue
+        ring = to_local(ego_pose, xy[q, : nv[q]])
+        if np.hypot(ring[:, 0], ring[:, 1]).min() > _VIEW_M and not _contains_origin(ring):
+            continue
+        rings[int(layer[q])].append(ring)
+    road = rings[schema.MapLayer.ROADBLOCK] + rings[schema.MapLayer.INTERSECTION]
+    drivable = road + rings[schema.MapLayer.CARPARK_AREA]
+    segments, dashed = _marking_segments(rings[schema.MapLayer.LANE], drivable)
+    return {"drivable": road,
+            "carpark": rings[schema.MapLayer.CARPARK_AREA], "segments": segments, "dashed": dashed}
+
+
+def _contains_origin(ring: np.ndarray) -> bool:
+    return bool(_points_in_polygons(np.zeros((1, 2)), [ring])[0, 0])
+
+
+def _marking_segments(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Lane edges along the driving direction (edges across a lane, at its ends, are left out).
+
+    Returns segments [S, 2, 2] and dashed [S] (True between lanes, False on the road edge)."""
+    segs = []
+    for ring in lanes:
+        a, b = ring, np.roll(ring, -1, axis=0)
+        d = b - a
+        length = np.hypot(d[:, 0], d[:, 1])
+        u = d / np.maximum(length, 1e-9)[:, None]
+        cos_prev = np.abs((u * np.roll(u, 1, axis=0)).sum(-1))
+        cos_next = np.abs((u * np.roll(u, -1, axis=0)).sum(-1))
+        across = (cos_prev < 0.5) & (cos_next < 0.5)
+        if len(ring) == 4:  # a rectangle: its two short sides are the ends
+            across = length <= np.sort(length)[1] + 1e-9
+        keep = ~across & (length > 1e-6)
+        segs.append(np.stack([a[keep], b[keep]], axis=1))
+    if not segs:
+        return np.zeros((0, 2, 2)), np.zeros(0, dtype=bool)
+    seg = np.concatenate(segs)
+    # drop duplicates (shared edges appear in both lanes)
+    key = np.round(np.sort(seg.reshape(-1, 4)[:, [0, 1, 2, 3]].reshape(-1, 2, 2), axis=1).reshape(-1, 4), 3)
+    _, first = np.unique(key, axis=0, return_index=True)
+    seg = seg[np.sort(first)]
+    mid = seg.mean(axis=1)
+    d = seg[:, 1] - seg[:, 0]
+    n = np.stack([-d[:, 1], d[:, 0]], axis=-1) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    probe = np.concatenate([mid + 0.4 * n, mid - 0.4 * n])
+    inside = _points_in_polygons(probe, drivable).any(-1) if drivable else np.zeros(len(probe), dtype=bool)
+    dashed = inside[: len(seg)] & inside[len(seg):]
+    return seg, dashed
+
+
+def _agents_at(scene, frame_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Agent poses [A, 3] (global), sizes [A, 3], classes [A] at a 10 Hz frame (constant-velocity
+    extrapolation before frame 0 and after the last frame)."""
+    T = scene.agent_pose.shape[-2]
+    k = int(np.clip(frame_index, 0, T - 1))
+    pose = scene.agent_pose[:, k].numpy().copy()
+    dt = (frame_index - k) * schema.CONTEXT_INTERVAL_S
+    pose[:, :2] += dt * scene.agent_velocity_mps[:, k].numpy()
+    present = scene.agent_present[:, k].numpy() & scene.agent_valid.numpy()
+    return pose[present], scene.agent_size_m.numpy()[present], scene.agent_class.numpy()[present], present
+
+
+def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index: int, *,
+                  image_hw: tuple[int, int],
+                  local_map: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw the front camera at ``ego_pose_global`` (rear axle, ``[3]`` f64) and 10 Hz frame ``frame_index``.
+
+    Shapes:
+        -> rgb uint8 [3, H, W], depth_m float32 [H, W]
+    """
+    ego = np.asarray(torch.as_tensor(ego_pose_global, dtype=torch.float64).cpu().numpy(), dtype=np.float64)
+    h, w = image_hw
+    lm = local_map if local_map is not None else _local_map(scene, ego)
+    rays = _rays(image_hw)  # [P, 3]
+    origin = np.array([CAMERA_X_M, 0.0, CAMERA_Z_M])
+    depth = np.full(len(rays), MAX_DEPTH_M)
+    # sky gradient by elevation
+    elev = np.clip(rays[:, 2] / np.hypot(rays[:, 0], rays[:, 1]), 0.0, 0.6) / 0.6
+    rgb = _SKY_HORIZON[None] * (1 - elev[:, None]) + _SKY_TOP[None] * elev[:, None]
+    # ground
+    ground = rays[:, 2] < -1e-6
+    t_ground = np.where(ground, -CAMERA_Z_M / np.where(ground, rays[:, 2], -1.0), np.inf)
+    ground &= t_ground < MAX_DEPTH_M * 1.5
+    gi = np.nonzero(ground)[0]
+    gp = origin[None, :2] + t_ground[gi, None] * rays[gi, :2]  # [G, 2] ego frame
+    colour = np.repeat(_GRASS[None], len(gi), axis=0)
+    world = gp @ np.array([[np.cos(ego[2]), np.sin(ego[2])], [-np.sin(ego[2]), np.cos(ego[2])]]) + ego[:2]
+    checker = (np.floor(world[:, 0] / 3.0) + np.floor(world[:, 1] / 3.0)) % 2
+    colour = colour * (0.92 + 0.08 * checker)[:, None]
+    if lm["carpark"]:
+        colour[_points_in_polygons(gp, lm["carpark"]).any(-1)] = _CARPARK
+    if lm["drivable"]:
+        colour[_points_in_polygons(gp, lm["drivable"]).any(-1)] = _ASPHALT
+    seg = lm["segments"]
+    if len(seg):  # only segments in the view, only road points nearer than 70 m
+        keep = (seg[..., 0].max(1) > 0.0) & (seg[..., 0].min(1) < 70.0)
+        keep &= (np.abs(seg[..., 1]).min(1) < 0.7 * np.maximum(seg[..., 0].max(1), 0.0) + 8.0)
+        seg = seg[keep]
+        dashed = lm["dashed"][keep]
+        near = (t_ground[gi] < 70.0) & (colour[:, 0] == _ASPHALT[0])
+    if len(seg) and near.any():
+        sub = np.nonzero(near)[0]
+        gq = gp[sub]
+        a, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+        len2 = np.maximum((d**2).sum(-1), 1e-12)
+        rel = gq[:, None, :] - a[None]
+        tt = np.clip((rel * d[None]).sum(-1) / len2[None], 0.0, 1.0)
+        dist = np.hypot(*np.moveaxis(rel - tt[..., None] * d[None], -1, 0))  # [G', S]
+        along = tt * np.sqrt(len2)[None]
+        on_dash = ~dashed[None] | ((np.floor(along / 3.0) % 3) == 0)
+        footprint = t_ground[gi[sub]] / camera_intrinsics(image_hw)[0, 0] * 1.5  # metres per pixel
+        half = np.maximum(0.08, footprint / 2)[:, None]
+        strength = (np.clip(0.08 / half, 0.0, 1.0) * ((dist < half) & on_dash)).max(-1)
+        colour[sub] = colour[sub] * (1 - strength[:, None]) + _MARKING[None] * strength[:, None]
+    rgb[gi] = colour
+    depth[gi] = np.minimum(t_ground[gi], MAX_DEPTH_M)
+    # agent boxes
+    pose, size, cls, _ = _agents_at(scene, frame_index)
+    if len(pose):
+        centre = to_local(ego, pose[:, :2])  # [A, 2]
+        yaw = wrap_angle(pose[:, 2] - ego[2])
+        c, s = np.cos(yaw), np.sin(yaw)
+        o = origin[None, :2] - centre  # ray origin relative to each box [A, 2]
+        ox = c * o[:, 0] + s * o[:, 1]
+        oy = -s * o[:, 0] + c * o[:, 1]
+        dx = c[:, None] * rays[None, :, 0] + s[:, None] * rays[None, :, 1]  # [A, P]
+        dy = -s[:, None] * rays[None, :, 0] + c[:, None] * rays[None, :, 1]
+        dz = np.broadcast_to(rays[None, :, 2], dx.shape)
+        lo = np.stack([-size[:, 0] / 2, -size[:, 1] / 2, np.zeros(len(size))], -1)  # [A, 3]
+        hi = np.stack([size[:, 0] / 2, size[:, 1] / 2, size[:, 2]], -1)
+        ro = np.stack([ox, oy, np.full_like(ox, CAMERA_Z_M)], -1)  # [A, 3]
+        rd = np.stack([dx, dy, dz], -1)  # [A, P, 3]
+        safe = np.where(np.abs(rd) < 1e-12, 1e-12, rd)
+        t1 = (lo[:, None] - ro[:, None]) / safe
+        t2 = (hi[:, None] - ro[:, None]) / safe
+        tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
+        t_near, axis = tmin.max(-1), tmin.argmax(-1)  # [A, P]
+        t_far = tmax.min(-1)
+        hit = (t_near <= t_far) & (t_near > 0.05)
+        t_hit = np.where(hit, t_near, np.inf)
+        best = t_hit.argmin(0)  # [P]
+        t_best = t_hit[best, np.arange(len(rays))]
+        front = t_best < depth
+        if front.any():
+            idx = np.nonzero(front)[0]
+            b = best[idx]
+            ax = axis[b, idx]
+            sign = -np.sign(rd[b, idx, ax])  # the face normal points against the ray
+            normal_local = np.zeros((len(idx), 3))
+            normal_local[np.arange(len(idx)), ax] = sign
+            nx = c[b] * normal_local[:, 0] - s[b] * normal_local[:, 1]
+            ny = s[b] * normal_local[:, 0] + c[b] * normal_local[:, 1]
+            lam = nx * _LIGHT_DIR[0] + ny * _LIGHT_DIR[1] + normal_local[:, 2] * _LIGHT_DIR[2]
+            lam = np.clip(lam, 0.0, 1.0)
+            base = np.array([_CLASS_COLOUR[schema.AgentClass(int(k))] for k in cls])[b]
+            rgb[idx] = base * (0.45 + 0.55 * lam)[:, None]
+            depth[idx] = t_best[idx]
+    img = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(h, w, 3).transpose(2, 0, 1)
+    depth_img = depth.reshape(h, w).astype(np.float32)
+    return torch.from_numpy(np.ascontiguousarray(img)), torch.from_numpy(depth_img)
+
+
+def pose_at(trajectory: np.ndarray, t_s: float, *, interval_s: float) -> np.ndarray:
+    """Interpolate a rear-axle-frame trajectory ``[P, 3]`` (poses at ``interval_s * (1..P)``, the origin at
+    t = 0) at time ``t_s`` -> [3]."""
+    poses = np.concatenate([np.zeros((1, 3)), trajectory], axis=0)
+    times = interval_s * np.arange(len(poses))
+    heading = np.unwrap(poses[:, 2])
+    return np.array([np.interp(t_s, times, poses[:, 0]), np.interp(t_s, times, poses[:, 1]),
+                     wrap_angle(np.interp(t_s, times, heading))])
+
+
+def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: float = 0.5,
+                  interval_s: float = schema.POSE_INTERVAL_S,
+                  image_hw: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The camera frame ``horizon_s`` ahead if the ego drives ``trajectory`` (``[P, 3]``, current rear-axle
+    frame, poses every ``interval_s``). Works for any scene and any trajectory."""
+    traj = torch.as_tensor(trajectory, dtype=torch.float64).cpu().numpy()
+    if traj.ndim != 2 or traj.shape[1] != 3:
+        raise ValueError(f"trajectory has shape {tuple(traj.shape)}, expected (P, 3) in the rear-axle frame")
+    rel = pose_at(traj, horizon_s, interval_s=interval_s)
+    ego0 = scene.ego_pose_global().numpy()
+    c, s = np.cos(ego0[2]), np.sin(ego0[2])
+    pose = np.array([ego0[0] + c * rel[0] - s * rel[1], ego0[1] + s * rel[0] + c * rel[1],
+                     wrap_angle(ego0[2] + rel[2])])
+    hw = image_hw if image_hw is not None else tuple(scene.future_image.shape[-2:])
+    frame = round(horizon_s / schema.CONTEXT_INTERVAL_S)
+    return render_camera(scene, pose, frame, image_hw=hw)
+
+
+def render_scene_frames(scene, *, image_hw: tuple[int, int]) -> None:
+    """Fill a scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames in place."""
+    past_frame = -round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)
+    images, depths = [], []
+    for pose, frame in ((scene.ego_pose[-2], past_frame), (scene.ego_pose[-1], 0)):
+        rgb, depth = render_camera(scene, pose, frame, image_hw=image_hw)
+        images.append(rgb)
+        depths.append(depth)
+    scene.camera_image = torch.stack(images)
+    scene.camera_depth_m = torch.stack(depths)
+    rgb, depth = render_future(scene, scene.expert_poses, image_hw=image_hw)
+    scene.future_image = rgb[None]
+    scene.future_depth_m = depth[None]
+    scene.camera_intrinsics = torch.tensor(camera_intrinsics(image_hw), dtype=torch.float32)
+    scene.camera_extrinsics = torch.tensor(camera_extrinsics(), dtype=torch.float32)
