@@ -1,0 +1,274 @@
+"""A decode-once cache of scenes: every scene padded to common sizes, stacked, stored as a tensordict memmap.
+
+Layout of a cache directory::
+
+    meta.json      format version, cache layout version, source hash, sizes, scene count, skipped files
+    strings.json   per scene: identity strings, token lists (unpadded) and its own sizes
+    tensors/       the tensor fields of the stacked ``Scene [N]`` (`tensordict` memmap, one file per field)
+
+`SceneCache.build` writes it into a temporary directory and renames it into place, under a file lock, so
+concurrent processes build it once and never see half a cache. `SceneCache.gather` returns a padded
+``Scene [B]`` equal to ``stack_scenes(scenes, sizes)``; `SceneCache.scene` returns one scene unpadded, equal
+to the scene as written.
+
+Example:
+    >>> import tempfile
+    >>> from explorevla_rl.scenes.scene import Scene
+    >>> from explorevla_rl.scenes.cache import SceneCache
+    >>> scenes = [Scene.blank(num_agents=1, token="a"), Scene.blank(num_agents=3, token="b")]
+    >>> cache = SceneCache.build(tempfile.mkdtemp() + "/c", scenes, sizes={"A": 3, "Q": 0, "V": 4, "C": 2,
+    ...                          "L": 0, "R": 50}, source_hash="h")
+    >>> batch = cache.gather([1, 0])
+    >>> batch.batch_size, batch.agent_valid.sum(-1).tolist(), list(batch.token)
+    (torch.Size([2]), [3, 1], ['b', 'a'])
+    >>> cache.scene(0).agent_pose.shape
+    torch.Size([1, 51, 3])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict
+
+from explorevla_rl.scenes.proto import scene_v1
+from explorevla_rl.scenes.scene import _PAD_VALUES, _VARIABLE_DIMS, FORMAT_VERSION, Scene
+
+CACHE_LAYOUT_VERSION = 1
+_STRINGS = tuple(name for _, name, repeated in scene_v1.STATE_STRINGS if not repeated)
+_TOKEN_LISTS = {"agent_tokens": "A", "polygon_tokens": "Q"}
+_TENSOR_FIELDS = tuple(name for _, name, _ in scene_v1.STATE_TENSORS + scene_v1.SENSOR_TENSORS)
+
+
+def _padded_shape(value: torch.Tensor, name: str, sizes: Mapping[str, int]) -> list[int]:
+    shape = list(value.shape)
+    for dim, group in _VARIABLE_DIMS.get(name, ()):
+        shape[dim] = sizes[group]
+    return shape
+
+
+def _own_sizes(scene: Scene) -> dict[str, int]:
+    out = {}
+    for name, dims in _VARIABLE_DIMS.items():
+        for dim, group in dims:
+            out[group] = getattr(scene, name).shape[dim]
+    return out
+
+
+@contextlib.contextmanager
+def build_lock(directory: Path):
+    """An exclusive lock beside ``directory`` (held while one process builds it)."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    with open(directory.with_name(directory.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+class SceneCache:
+    """Padded, stacked scenes in a memmap; random gathers of a batch without decoding anything.
+
+    Build with `SceneCache.build`, open with `SceneCache.load` (or `SceneCache.load_if_valid`).
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> path = tempfile.mkdtemp() + "/cache"
+        >>> sizes = {"A": 0, "Q": 0, "V": 4, "C": 2, "L": 0, "R": 50}
+        >>> _ = SceneCache.build(path, [Scene.blank(token="x")], sizes=sizes, source_hash="abc")
+        >>> SceneCache.load_if_valid(path, source_hash="abc").tokens
+        ['x']
+        >>> SceneCache.load_if_valid(path, source_hash="other") is None
+        True
+    """
+
+    def __init__(
+        self, directory: str | os.PathLike, *, meta: dict, strings: dict, tensors: TensorDict
+    ) -> None:
+        self.directory = Path(directory)
+        self.meta = meta
+        self.sizes: dict[str, int] = dict(meta["sizes"])
+        self.tokens: list[str] = list(strings["token"])
+        self._strings = strings
+        self._tensors = tensors
+        self._objects: dict[str, list[NonTensorData | None]] = {}
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    # ---------------------------------------------------------------------------------------------
+    @classmethod
+    def build(
+        cls,
+        directory: str | os.PathLike,
+        scenes: Iterable[Scene],
+        *,
+        sizes: Mapping[str, int],
+        source_hash: str,
+        num_scenes: int | None = None,
+        rows: Iterable[int] | None = None,
+        extra_meta: Mapping | None = None,
+    ) -> SceneCache:
+        """Write the cache of ``scenes`` (unbatched) padded to ``sizes``; returns it opened.
+
+        ``scenes`` may be a generator (``num_scenes`` then sizes the memmap; default: ``len(scenes)``);
+        ``rows`` (parallel to ``scenes``) places each scene at its row, so scenes can come in any order.
+        """
+        directory = Path(directory)
+        if num_scenes is None:
+            scenes = list(scenes)
+            num_scenes = len(scenes)
+        if num_scenes == 0:
+            raise ValueError(f"cannot cache zero scenes at {directory}: the dataset (split) is empty")
+        tmp = directory.with_name(f"{directory.name}.building-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        try:
+            rows = range(num_scenes) if rows is None else rows
+            strings = cls._fill(tmp, zip(rows, scenes), num_scenes, dict(sizes))
+            meta = {
+                "format_version": FORMAT_VERSION,
+                "cache_layout_version": CACHE_LAYOUT_VERSION,
+                "source_hash": source_hash,
+                "num_scenes": num_scenes,
+                "sizes": dict(sizes),
+                **(extra_meta or {}),
+            }
+            (tmp / "strings.json").write_text(json.dumps(strings))
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+            if directory.exists():
+                shutil.rmtree(directory)
+            os.replace(tmp, directory)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return cls.load(directory)
+
+    @staticmethod
+    def _fill(tmp: Path, pairs, num_scenes: int, sizes: dict[str, int]) -> dict:
+        names = (*_STRINGS, *_TOKEN_LISTS, "sizes")
+        strings: dict[str, list] = {name: [None] * num_scenes for name in names}
+        memmap = None
+        for row, scene in pairs:
+            if not 0 <= row < num_scenes or strings["token"][row] is not None:
+                raise ValueError(
+                    f"row {row} is outside the {num_scenes} rows of the cache at {tmp} or given twice"
+                )
+            if memmap is None:
+                template = {
+                    name: torch.zeros(
+                        _padded_shape(getattr(scene, name), name, sizes), dtype=getattr(scene, name).dtype
+                    )
+                    for name in _TENSOR_FIELDS
+                }
+                # a sparse file per field (zeros), then the fields padded with -1 filled in place
+                memmap = TensorDict(template, batch_size=[]).expand(num_scenes).memmap_like(tmp / "tensors")
+                for name, value in _PAD_VALUES.items():
+                    memmap.get(name).fill_(value)
+            own = _own_sizes(scene)
+            for group, n in own.items():
+                if n > sizes[group]:
+                    raise ValueError(
+                        f"scene {scene.token!r} has {n} entries on axis {group}, more than the "
+                        f"cache's {sizes[group]}: recompute the dataset sizes"
+                    )
+            for name in _TENSOR_FIELDS:
+                value = getattr(scene, name)
+                target = memmap.get(name)[row]
+                if list(target.shape) != _padded_shape(value, name, sizes):
+                    raise ValueError(
+                        f"scene {scene.token!r}: field {name!r} has shape {tuple(value.shape)}, the "
+                        f"cache holds {tuple(target.shape)} (every scene of a dataset needs the same "
+                        f"image size and frame counts)"
+                    )
+                target[tuple(slice(0, n) for n in value.shape)] = value
+            for name in _STRINGS:
+                strings[name][row] = str(getattr(scene, name))
+            for name in _TOKEN_LISTS:
+                strings[name][row] = [str(t) for t in getattr(scene, name)]
+            strings["sizes"][row] = own
+        missing = [row for row, token in enumerate(strings["token"]) if token is None]
+        if missing:
+            raise ValueError(
+                f"{len(missing)} of the {num_scenes} rows of the cache at {tmp} got no scene "
+                f"(first: row {missing[0]})"
+            )
+        return strings
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> SceneCache:
+        directory = Path(directory)
+        meta = json.loads((directory / "meta.json").read_text())
+        strings = json.loads((directory / "strings.json").read_text())
+        tensors = TensorDict.load_memmap(directory / "tensors")
+        return cls(directory, meta=meta, strings=strings, tensors=tensors)
+
+    @classmethod
+    def load_if_valid(cls, directory: str | os.PathLike, *, source_hash: str) -> SceneCache | None:
+        """The cache at ``directory`` if it exists and was built from sources with ``source_hash``."""
+        meta_path = Path(directory) / "meta.json"
+        if not meta_path.is_file():
+            return None
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError:
+            return None  # a foreign or damaged meta file: the caller rebuilds the cache
+        if (
+            meta.get("source_hash") != source_hash
+            or meta.get("format_version") != FORMAT_VERSION
+            or meta.get("cache_layout_version") != CACHE_LAYOUT_VERSION
+        ):
+            return None
+        return cls.load(directory)
+
+    # ---------------------------------------------------------------------------------------------
+    def _object(self, name: str, i: int) -> NonTensorData:
+        objects = self._objects.setdefault(name, [None] * len(self))
+        obj = objects[i]
+        if obj is None:
+            value = self._strings[name][i]
+            if name in _TOKEN_LISTS:
+                value = value + [""] * (self.sizes[_TOKEN_LISTS[name]] - len(value))
+            obj = objects[i] = NonTensorData(value)
+        return obj
+
+    def gather(self, indices: Sequence[int] | torch.Tensor) -> Scene:
+        """Scenes ``indices`` as one padded ``Scene [B]`` (the cache's sizes on every variable axis)."""
+        index = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
+        if index.numel() and (int(index.min()) < -len(self) or int(index.max()) >= len(self)):
+            raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
+        index = index % max(len(self), 1)
+        out = self._tensors[index]
+        rows = index.tolist()
+        for name in (*_STRINGS, *_TOKEN_LISTS):
+            out._set_str(
+                name, NonTensorStack(*[self._object(name, i) for i in rows]), inplace=False, validated=True
+            )
+        return Scene.from_tensordict(out)
+
+    def scene(self, i: int) -> Scene:
+        """Scene ``i`` unpadded: its own sizes, exactly as written."""
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"scene index {i} out of range for a cache of {len(self)} scenes")
+        i = i % len(self)
+        own = self._strings["sizes"][i]
+        fields = {}
+        for name in _TENSOR_FIELDS:
+            value = self._tensors.get(name)[i]
+            for dim, group in _VARIABLE_DIMS.get(name, ()):
+                value = value.narrow(dim, 0, own[group])
+            fields[name] = value.clone()
+        td = TensorDict(fields, batch_size=[])
+        for name in _STRINGS:
+            td.set_non_tensor(name, self._strings[name][i])
+        for name in _TOKEN_LISTS:
+            td.set_non_tensor(name, list(self._strings[name][i]))
+        return Scene.from_tensordict(td)

@@ -1,0 +1,374 @@
+"""A scene dataset on disk: one MCAP log per ``log_name`` under ``logs/``, an ``index.json`` beside them,
+and a memmap cache under ``cache/`` built on first use.
+
+``index.json`` (sorted keys, no wall-clock time: the same scenes give the same bytes)::
+
+    {"format_version": 1, "sizes": {"A": .., "Q": .., "V": .., "C": .., "L": .., "R": ..},
+     "scenes": [{"token", "file", "log_name", "start_ns", "end_ns", "split", "scene_type", "source"}, ...]}
+
+Scenes are listed split by split, each split in the order it was given; ``sizes`` are the largest sizes
+over the whole dataset, so batches of every split have the same shapes.
+
+Example:
+    >>> import tempfile, warnings
+    >>> from explorevla_rl.scenes.scene import Scene
+    >>> from explorevla_rl.scenes.dataset import SceneDataset, write_dataset
+    >>> def scene(token, log, agents):
+    ...     s = Scene.blank(num_agents=agents, token=token); s.log_name = log; return s
+    >>> root = write_dataset(tempfile.mkdtemp(), {"train": [scene("a", "l1", 1), scene("b", "l2", 3)],
+    ...                                           "test": [scene("c", "l1", 2)]})
+    >>> ds = SceneDataset(root)
+    >>> len(ds), ds.tokens, ds.splits
+    (3, ['a', 'b', 'c'], ['train', 'train', 'test'])
+    >>> ds["c"].data_split, ds.batch([0, 2]).agent_pose.shape
+    ('test', torch.Size([2, 3, 51, 3]))
+    >>> len(SceneDataset(root, split="test"))
+    1
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import warnings
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+
+from explorevla_rl.scenes.cache import SceneCache, build_lock
+from explorevla_rl.scenes.errors import SceneFormatError
+from explorevla_rl.scenes.mcap_io import LogReader, log_times_ns, write_log
+from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
+
+INDEX_FILE = "index.json"
+LOGS_DIR = "logs"
+CACHE_DIR = "cache"
+_LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_SIZE_GROUPS = ("A", "Q", "V", "C", "L", "R")
+
+
+def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequence[Scene]]) -> Path:
+    """Write ``scenes_by_split`` (split name -> unbatched scenes) as a dataset under ``out_dir``.
+
+    Scenes are grouped by ``log_name`` into ``logs/<log_name>.mcap`` (in time order within a log); a scene
+    with an empty ``data_split`` gets its split's name, one naming another split is refused. ``index.json``
+    is written last, atomically. Returns ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    by_log: dict[str, list[Scene]] = {}
+    entries: list[dict] = []
+    seen: set[str] = set()
+    frames = None
+    for split, scenes in scenes_by_split.items():
+        for scene in scenes:
+            where = f"scene {scene.token!r} of split {split!r}"
+            if scene.data_split not in ("", split):
+                raise ValueError(
+                    f"{where} has data_split {scene.data_split!r}: set it to {split!r} or list the "
+                    f"scene under {scene.data_split!r}"
+                )
+            if not _LOG_NAME.match(scene.log_name or ""):
+                raise ValueError(
+                    f"{where} has log_name {scene.log_name!r}: every scene needs a log_name made of "
+                    f"letters, digits, '.', '_' or '-' (it names the file logs/<log_name>.mcap)"
+                )
+            if scene.token in seen:
+                raise ValueError(f"{where}: token {scene.token!r} appears twice in the dataset")
+            shape = (tuple(scene.camera_image.shape), tuple(scene.future_image.shape))
+            if frames is not None and shape != frames:
+                raise ValueError(
+                    f"{where} has camera/future frames of shape {shape}, other scenes {frames}: "
+                    f"one dataset holds one image size and frame count"
+                )
+            frames, _ = shape, seen.add(scene.token)
+            if scene.data_split == "":
+                scene = scene.clone(recurse=False)
+                scene.data_split = split
+            by_log.setdefault(scene.log_name, []).append(scene)
+            entries.append(
+                {
+                    "token": scene.token,
+                    "log_name": scene.log_name,
+                    "split": split,
+                    "scene_type": scene.scene_type,
+                    "source": scene.source,
+                }
+            )
+    if not entries:
+        raise ValueError(f"no scenes given to write under {out_dir}")
+    times: dict[str, int] = {}
+    for log_name in sorted(by_log):
+        scenes = sorted(by_log[log_name], key=lambda s: int(s.timestamp_us))  # stable: ties keep their order
+        write_log(out_dir / LOGS_DIR / f"{log_name}.mcap", scenes, log_name=log_name)
+        times.update(zip((s.token for s in scenes), log_times_ns(scenes)))
+    for entry in entries:
+        entry["file"] = f"{LOGS_DIR}/{entry['log_name']}.mcap"
+        entry["start_ns"] = entry["end_ns"] = times[entry["token"]]
+    sizes = scene_sizes([s for scenes in by_log.values() for s in scenes])
+    index = {
+        "format_version": FORMAT_VERSION,
+        "sizes": {g: sizes.get(g, 0) for g in _SIZE_GROUPS},
+        "scenes": entries,
+    }
+    tmp = out_dir / (INDEX_FILE + ".partial")
+    tmp.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, out_dir / INDEX_FILE)
+    return out_dir
+
+
+def load_index(path: str | os.PathLike) -> dict:
+    """The parsed ``index.json`` of the dataset at ``path`` (errors say where they looked)."""
+    root = Path(path)
+    index_path = root / INDEX_FILE
+    if not index_path.is_file():
+        found = sorted(root.glob(f"{LOGS_DIR}/*.mcap")) if root.is_dir() else []
+        state = (
+            "does not exist"
+            if not root.exists()
+            else f"has {len(found)} .mcap logs but no {INDEX_FILE}"
+            if found
+            else "holds no scene dataset"
+        )
+        raise FileNotFoundError(
+            f"no scene dataset at {root}: looked for {index_path}, the directory {state}. "
+            f"Create one with `explorevla-rl scenes generate --out {root}` or write_dataset()"
+        )
+    try:
+        index = json.loads(index_path.read_text())
+        version = int(index["format_version"])
+        index["scenes"], index["sizes"]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise SceneFormatError(
+            index_path,
+            f"unreadable dataset index ({type(err).__name__}: {err})",
+            hint="rewrite the dataset with write_dataset / `scenes generate`",
+        ) from err
+    if version > FORMAT_VERSION:
+        raise SceneFormatError(
+            index_path,
+            f"file {index_path} was written with format version {version}, "
+            f"this library reads <= {FORMAT_VERSION}",
+            hint="upgrade explorevla-rl",
+        )
+    return index
+
+
+class SceneDataset:
+    """The scenes of a dataset directory (all splits, or one), by index or token, singly or in batches.
+
+    Args:
+        path: the dataset directory (holding ``index.json`` and ``logs/``).
+        split: keep only this split (``None``: every split, in index order).
+        cache: read through the memmap cache under ``path/cache/<split or all>/`` (built on first read,
+            rebuilt when a log or the index changes); ``False`` decodes MCAP on every read.
+        skip_bad_files: check every file's records and CRCs on opening and leave out damaged or missing files
+            (counted in a warning); by default a damaged file raises `SceneFormatError` when read.
+
+    ``ds[i]`` and ``ds["token"]`` give a scene exactly as written; ``ds.batch(indices)`` gives ``Scene [B]``
+    padded to the dataset-wide ``ds.sizes`` (the token lists of a cached batch are plain lists per scene).
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> s = Scene.blank(token="t0"); s.log_name = "log"
+        >>> ds = SceneDataset(write_dataset(tempfile.mkdtemp(), {"train": [s]}), split="train")
+        >>> ds[0].token, ds.scene_types, ds.batch([0, 0]).batch_size
+        ('t0', [''], torch.Size([2]))
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        split: str | None = None,
+        *,
+        cache: bool = True,
+        skip_bad_files: bool = False,
+        max_open_files: int = 32,
+    ) -> None:
+        self.path = Path(path)
+        self.split = split
+        self.use_cache = cache
+        self.max_open_files = max_open_files
+        index = load_index(self.path)
+        entries = index["scenes"]
+        available = sorted({e["split"] for e in entries})
+        if split is not None:
+            entries = [e for e in entries if e["split"] == split]
+            if not entries:
+                raise ValueError(f"no split {split!r} in the dataset at {self.path}: it has {available}")
+        self.sizes: dict[str, int] = {g: int(index["sizes"].get(g, 0)) for g in _SIZE_GROUPS}
+        self.available_splits = available
+        self.skipped_files: list[str] = []
+        if skip_bad_files:
+            entries = self._drop_bad_files(entries)
+        if not entries:
+            raise ValueError(f"no readable scenes left in the dataset at {self.path} (split {split!r})")
+        self._entries = entries
+        self.tokens: list[str] = [e["token"] for e in entries]
+        self._position = {token: i for i, token in enumerate(self.tokens)}
+        self._readers: OrderedDict[str, LogReader] = OrderedDict()
+        self._cache: SceneCache | None = None
+
+    # ---------------------------------------------------------------------------------------------
+    def _drop_bad_files(self, entries: list[dict]) -> list[dict]:
+        from explorevla_rl.scenes.mcap_check import check_log
+
+        bad: dict[str, str] = {}
+        for file in sorted({e["file"] for e in entries}):
+            full = self.path / file
+            problems = check_log(full) if full.is_file() else [f"{full}: the file is missing"]
+            if problems:
+                bad[file] = str(problems[0])
+        if bad:
+            kept = [e for e in entries if e["file"] not in bad]
+            warnings.warn(
+                f"{self.path}: skipped {len(bad)} damaged or missing file(s) holding "
+                f"{len(entries) - len(kept)} scene(s): "
+                + "; ".join(bad.values())
+                + f". Run `explorevla-rl scenes check {self.path}` for details",
+                stacklevel=3,
+            )
+            self.skipped_files = sorted(bad)
+            entries = kept
+        return entries
+
+    @property
+    def splits(self) -> list[str]:
+        """The split of each scene, parallel to ``tokens``."""
+        return [e["split"] for e in self._entries]
+
+    @property
+    def scene_types(self) -> list[str]:
+        return [e["scene_type"] for e in self._entries]
+
+    @property
+    def sources(self) -> list[str]:
+        return [e["source"] for e in self._entries]
+
+    @property
+    def files(self) -> list[str]:
+        """The log file of each scene, relative to ``path``."""
+        return [e["file"] for e in self._entries]
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __repr__(self) -> str:
+        return (
+            f"SceneDataset({str(self.path)!r}, split={self.split!r}, scenes={len(self)}, sizes={self.sizes})"
+        )
+
+    def __getstate__(self) -> dict:  # open files and memmaps are reopened lazily in each worker
+        state = dict(self.__dict__)
+        state["_readers"], state["_cache"] = OrderedDict(), None
+        return state
+
+    # ---------------------------------------------------------------------------------------------
+    def _reader(self, file: str) -> LogReader:
+        reader = self._readers.get(file)
+        if reader is None:
+            reader = self._readers[file] = LogReader(self.path / file)
+            while len(self._readers) > self.max_open_files:
+                self._readers.popitem(last=False)[1].close()
+        self._readers.move_to_end(file)
+        return reader
+
+    def _index_of(self, key: int | str) -> int:
+        if isinstance(key, str):
+            if key not in self._position:
+                raise KeyError(f"no scene {key!r} in {self!r}")
+            return self._position[key]
+        i = int(key)
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"scene index {i} out of range for {len(self)} scenes")
+        return i % len(self)
+
+    def read(self, key: int | str) -> Scene:
+        """Scene ``key`` decoded from its MCAP log (never the cache)."""
+        entry = self._entries[self._index_of(key)]
+        return self._reader(entry["file"]).read(entry["token"])
+
+    def __getitem__(self, key: int | str) -> Scene:
+        i = self._index_of(key)
+        return self.cache().scene(i) if self.use_cache else self.read(i)
+
+    def batch(self, indices: Sequence[int] | torch.Tensor) -> Scene:
+        """Scenes ``indices`` as ``Scene [B]`` padded to ``self.sizes``."""
+        if self.use_cache:
+            return self.cache().gather(indices)
+        rows = torch.as_tensor(indices, dtype=torch.int64).reshape(-1).tolist()
+        return stack_scenes([self.read(i) for i in rows], sizes=self.sizes)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    # ---------------------------------------------------------------------------------------------
+    @property
+    def cache_dir(self) -> Path:
+        return self.path / CACHE_DIR / (self.split or "all")
+
+    def source_hash(self) -> str:
+        """Hash of what the cache is built from: the index, every log's size and mtime, the kept scenes."""
+        digest = hashlib.sha256((self.path / INDEX_FILE).read_bytes())
+        for file in sorted(set(self.files)):
+            stat = (self.path / file).stat()
+            digest.update(f"{file}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+        digest.update(json.dumps(self.tokens).encode())
+        return digest.hexdigest()
+
+    def cache(self) -> SceneCache:
+        """The memmap cache of this dataset (split), built now if missing or out of date."""
+        if self._cache is None:
+            source_hash = self.source_hash()
+            cache = SceneCache.load_if_valid(self.cache_dir, source_hash=source_hash)
+            if cache is None:
+                with build_lock(self.cache_dir):
+                    cache = SceneCache.load_if_valid(
+                        self.cache_dir, source_hash=source_hash
+                    )  # built meanwhile?
+                    if cache is None:
+                        cache = self._build_cache(source_hash)
+            self._cache = cache
+        return self._cache
+
+    def _build_cache(self, source_hash: str) -> SceneCache:
+        # read each log once, front to back (its scenes are in log-time order), one scene in memory at a time
+        rows = sorted(range(len(self)), key=lambda i: (self.files[i], self._entries[i]["start_ns"]))
+
+        def in_file_order():
+            expected = iter(rows)
+            for file in sorted(set(self.files)):
+                wanted = {self.tokens[i] for i in rows if self.files[i] == file}
+                with LogReader(self.path / file) as reader:
+                    missing = sorted(wanted - set(reader.tokens))
+                    if missing:
+                        raise SceneFormatError(
+                            self.path / INDEX_FILE,
+                            f"{len(missing)} indexed scene(s) are not in {file}, e.g. {missing[:3]}",
+                            hint="rewrite the dataset (index and logs) with write_dataset",
+                        )
+                    for scene in reader:
+                        if scene.token in wanted:
+                            row = next(expected)
+                            if self.tokens[row] != scene.token:
+                                raise SceneFormatError(
+                                    self.path / file,
+                                    f"scene {scene.token!r} comes where the index puts {self.tokens[row]!r}",
+                                    hint="rewrite the dataset with write_dataset",
+                                )
+                            yield scene
+
+        return SceneCache.build(
+            self.cache_dir,
+            in_file_order(),
+            sizes=self.sizes,
+            rows=rows,
+            source_hash=source_hash,
+            num_scenes=len(self),
+            extra_meta={"split": self.split, "skipped_files": self.skipped_files},
+        )

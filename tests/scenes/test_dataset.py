@@ -1,0 +1,102 @@
+import hashlib
+import json
+import pickle
+
+import pytest
+import torch
+
+from explorevla_rl.scenes import SceneDataset, read_log, write_dataset
+
+from .io_factories import assert_scenes_equal, random_scene
+
+
+def _splits():
+    train = [random_scene(i, log_name=f"log_{i % 2}", num_agents=1 + i, split="train") for i in range(4)]
+    test = [random_scene(10 + i, log_name="log_1", num_polygons=6, split="") for i in range(2)]
+    return {"train": train, "test": test}
+
+
+@pytest.fixture
+def dataset_dir(tmp_path):
+    return write_dataset(tmp_path / "ds", _splits())
+
+
+def test_layout_and_index(dataset_dir):
+    assert sorted(p.name for p in (dataset_dir / "logs").iterdir()) == ["log_0.mcap", "log_1.mcap"]
+    index = json.loads((dataset_dir / "index.json").read_text())
+    entries = {e["token"]: e for e in index["scenes"]}
+    assert [e["token"] for e in index["scenes"]] == [f"tok_{i}" for i in (0, 1, 2, 3, 10, 11)]
+    assert entries["tok_3"] == {"token": "tok_3", "file": "logs/log_1.mcap", "log_name": "log_1",
+                                "start_ns": 3 * 500_000_000, "end_ns": 3 * 500_000_000, "split": "train",
+                                "scene_type": "curve", "source": "synthetic"}
+    assert entries["tok_10"]["split"] == "test"
+    assert index["sizes"] == {"A": 4, "Q": 6, "V": 5, "C": 7, "L": 2, "R": 9}
+    in_log_1 = [s.token for s in read_log(dataset_dir / "logs/log_1.mcap")]
+    assert in_log_1 == ["tok_1", "tok_3", "tok_10", "tok_11"]  # time order within a log
+
+
+def test_indexing_by_int_and_token_gives_the_written_scene(dataset_dir):
+    originals = {s.token: s for scenes in _splits().values() for s in scenes}
+    for cache in (False, True):
+        ds = SceneDataset(dataset_dir, cache=cache)
+        assert len(ds) == 6 and ds.tokens[-1] == "tok_11"
+        assert ds.splits == ["train"] * 4 + ["test"] * 2
+        assert ds.scene_types == ["straight", "curve", "straight", "curve", "straight", "curve"]
+        for i, token in enumerate(ds.tokens):
+            expected = originals[token].clone()
+            if expected.data_split == "":
+                expected.data_split = "test"  # filled in from the split it was listed under
+            assert_scenes_equal(expected, ds[i])
+            assert_scenes_equal(expected, ds[token])
+        assert_scenes_equal(ds[-1], ds["tok_11"])
+        with pytest.raises(IndexError, match="out of range for 6 scenes"):
+            ds[6]
+        with pytest.raises(KeyError, match="no scene 'missing'"):
+            ds["missing"]
+
+
+def test_split_filter_and_common_batch_shapes(dataset_dir):
+    train, test = SceneDataset(dataset_dir, split="train"), SceneDataset(dataset_dir, split="test")
+    assert train.tokens == ["tok_0", "tok_1", "tok_2", "tok_3"] and test.tokens == ["tok_10", "tok_11"]
+    a, b = train.batch([0, 1]), test.batch(torch.tensor([1]))
+    assert a.agent_pose.shape[1:] == b.agent_pose.shape[1:] == (4, 51, 3)
+    assert a.polygon_xy.shape[1:] == b.polygon_xy.shape[1:] == (6, 5, 2)
+    with pytest.raises(ValueError, match=r"no split 'val'.*\['test', 'train'\]"):
+        SceneDataset(dataset_dir, split="val")
+
+
+def test_missing_or_empty_directory_says_where_it_looked(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no scene dataset at .*nothing.*looked for .*json.*not"):
+        SceneDataset(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"empty/index.json.*holds no scene dataset.*scenes generate"):
+        SceneDataset(tmp_path / "empty")
+
+
+def test_write_dataset_refuses_bad_input(tmp_path):
+    scene = random_scene(0, split="test")
+    with pytest.raises(ValueError, match="data_split 'test': set it to 'train'"):
+        write_dataset(tmp_path / "a", {"train": [scene]})
+    nameless = random_scene(1, log_name="")
+    with pytest.raises(ValueError, match="needs a log_name"):
+        write_dataset(tmp_path / "a", {"train": [nameless]})
+    with pytest.raises(ValueError, match="appears twice"):
+        write_dataset(tmp_path / "a", {"train": [random_scene(2)], "test": [random_scene(2, split="test")]})
+    with pytest.raises(ValueError, match="one image size"):
+        write_dataset(tmp_path / "a", {"train": [random_scene(3), random_scene(4, image_hw=(4, 4))]})
+
+
+def test_same_scenes_give_identical_files(tmp_path):
+    def digest(root):
+        files = sorted(p for p in root.rglob("*") if p.is_file())
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+    first, second = write_dataset(tmp_path / "a", _splits()), write_dataset(tmp_path / "b", _splits())
+    assert digest(first) == digest(second)
+
+
+def test_dataset_pickles_without_open_files(dataset_dir):
+    ds = SceneDataset(dataset_dir, cache=False)
+    first = ds[0]
+    clone = pickle.loads(pickle.dumps(ds))
+    assert_scenes_equal(first, clone[0])
