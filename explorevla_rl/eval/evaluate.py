@@ -98,7 +98,7 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         best-of-N rows.
     """
     from explorevla_rl.envs.source import as_scene_source
-    from explorevla_rl.scoring import PDMScorer
+    from explorevla_rl.scoring.scorer import PDMScorer
 
     if best_of_n is not None and best_of_n < 1:
         raise ValueError(f"best_of_n={best_of_n} must be >= 1 (the paper uses {defaults.BEST_OF_N}) or None")
