@@ -8,7 +8,8 @@ Example:
     'merge'
 """
 
+from explorevla_rl.scenes.synthetic.generate import generate_dataset
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
 from explorevla_rl.scenes.synthetic.world import generate_scene
 
-__all__ = ["ROAD_TYPES", "generate_scene"]
+__all__ = ["ROAD_TYPES", "generate_dataset", "generate_scene"]

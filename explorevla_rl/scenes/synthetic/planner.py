@@ -41,7 +41,7 @@ class IDMParams:
     speed_factor: float = 1.0
     jerk_up_mps3: float = 2.5
     jerk_down_mps3: float = 6.0
-    a_min_mps2: float = -4.0
+    a_min_mps2: float = -3.2
     front_m: float = EGO_FRONT_M  # reference point (rear axle) to front bumper
     commit_decel_mps2: float = 3.0  # a light needing more than this to stop is driven through
 

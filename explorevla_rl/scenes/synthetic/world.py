@@ -203,8 +203,11 @@ def _history(road: RoadMap, v0: float, a0: float) -> tuple[np.ndarray, np.ndarra
 
 
 def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64, 112), split: str = "train",
-                   log_name: str | None = None, timestamp_us: int | None = None) -> Scene:
-    """One synthetic scene of ``road_type`` (one of `ROAD_TYPES`) from ``seed``."""
+                   log_name: str | None = None, timestamp_us: int | None = None,
+                   token: str | None = None) -> Scene:
+    """One synthetic scene of ``road_type`` (one of `ROAD_TYPES`) from ``seed``.
+
+    ``log_name``, ``timestamp_us`` and ``token`` default to values derived from the seed."""
     w = build_world(seed=seed, road_type=road_type)
     road, agents, expert, reference = w["road"], w["agents"], w["expert"], w["reference"]
     rng: np.random.Generator = w["rng"]
@@ -237,7 +240,7 @@ def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64
         a_pose[i, :, 2] = wrap_angle(a.pose[:, 2] + g[2])
         a_vel[i] = np.stack([c * a.velocity_mps[:, 0] - s_ * a.velocity_mps[:, 1],
                              s_ * a.velocity_mps[:, 0] + c * a.velocity_mps[:, 1]], axis=-1)
-    token = scene_token(seed)
+    token = token if token is not None else scene_token(seed)
     lights = road.lights
     red = w["red_by_group"]
     command = schema.Command(road.command)

@@ -1,0 +1,101 @@
+"""Write a synthetic dataset: a train and a test split of procedural scenes, grouped into logs.
+
+Each scene's seed is derived from ``(seed, index)`` with `numpy.random.SeedSequence`, so the same
+arguments give byte-identical files whatever the number of worker processes.
+
+Example:
+    >>> import tempfile
+    >>> from explorevla_rl.scenes.synthetic.generate import generate_dataset, plan_dataset
+    >>> [(p.split, p.road_type, p.log_name) for p in plan_dataset(num_scenes=3, seed=7, test_fraction=0.34)]
+    ... # doctest: +NORMALIZE_WHITESPACE
+    [('train', 'straight', 'synthetic-s7-train-000'), ('train', 'curve', 'synthetic-s7-train-000'),
+     ('test', 'intersection', 'synthetic-s7-test-000')]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
+from explorevla_rl.scenes.synthetic.world import BASE_TIME_US, generate_scene
+
+SCENES_PER_LOG = 20
+SCENE_SPACING_US = 20_000_000  # scenes of a log are 20 s apart (never "adjacent" frames)
+
+
+@dataclass(frozen=True)
+class ScenePlan:
+    """What to generate for one dataset index."""
+
+    index: int
+    seed: int
+    road_type: str
+    split: str
+    log_name: str
+    timestamp_us: int
+    token: str
+
+
+def scene_seed(seed: int, index: int) -> int:
+    """The per-scene seed derived from the dataset seed and the scene index."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+def plan_dataset(*, num_scenes: int, seed: int, test_fraction: float = 0.2) -> list[ScenePlan]:
+    """The per-scene plan: road types cycle through `ROAD_TYPES`; the last scenes form the test split."""
+    if num_scenes < 1:
+        raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
+    if not 0.0 <= test_fraction < 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
+    n_test = round(num_scenes * test_fraction)
+    if test_fraction > 0 and num_scenes >= 2:
+        n_test = min(max(n_test, 1), num_scenes - 1)
+    plans = []
+    for i in range(num_scenes):
+        split = "train" if i < num_scenes - n_test else "test"
+        j = i if split == "train" else i - (num_scenes - n_test)
+        log = j // SCENES_PER_LOG
+        token = hashlib.sha1(f"explorevla-synthetic:{seed}:{i}".encode()).hexdigest()[:16]
+        plans.append(ScenePlan(index=i, seed=scene_seed(seed, i), road_type=ROAD_TYPES[i % len(ROAD_TYPES)],
+                               split=split, log_name=f"synthetic-s{seed}-{split}-{log:03d}",
+                               timestamp_us=BASE_TIME_US + (j % SCENES_PER_LOG) * SCENE_SPACING_US,
+                               token=token))
+    return plans
+
+
+def _make(args: tuple[ScenePlan, tuple[int, int]]) -> Scene:
+    plan, image_hw = args
+    return generate_scene(seed=plan.seed, road_type=plan.road_type, image_hw=image_hw, split=plan.split,
+                          log_name=plan.log_name, timestamp_us=plan.timestamp_us, token=plan.token)
+
+
+def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 112), workers: int = 1,
+                    progress: bool = False) -> list[Scene]:
+    """Generate the planned scenes (in plan order), with ``workers`` processes."""
+    jobs = [(p, tuple(image_hw)) for p in plans]
+    if workers <= 1:
+        return [_make(j) for j in tqdm(jobs, disable=not progress, desc="scenes", unit="scene")]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(tqdm(pool.map(_make, jobs, chunksize=8), total=len(jobs), disable=not progress,
+                         desc="scenes", unit="scene"))
+
+
+def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
+                     image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
+    """Generate ``num_scenes`` scenes and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
+    from explorevla_rl.scenes.dataset import write_dataset
+
+    plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction)
+    scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress)
+    by_split: dict[str, list[Scene]] = {"train": [], "test": []}
+    for plan, scene in zip(plans, scenes):
+        by_split[plan.split].append(scene)
+    return write_dataset(out_dir, {k: v for k, v in by_split.items() if v})
