@@ -49,7 +49,7 @@ class PDMReward(RewardTerm):
                  name: str | None = None) -> None:
         if version not in _NAMES:
             raise ValueError(f"PDMReward version must be one of {sorted(_NAMES)}, got {version!r}")
-        from explorevla_rl.scoring import PDMScorer
+        from explorevla_rl.scoring.scorer import PDMScorer
 
         self.version = version
         self.name = name or _NAMES[version]

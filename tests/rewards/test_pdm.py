@@ -1,0 +1,77 @@
+import itertools
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from explorevla_rl import schema
+from explorevla_rl.envs import SceneReplayEnv
+from explorevla_rl.rewards import PDMReward, RewardModule
+from explorevla_rl.rewards.pdm import SUBSCORES
+from explorevla_rl.scenes.reference import case_to_scene, expected_outputs, load_cases
+from explorevla_rl.scenes.scene import stack_scenes
+
+ASSET = os.path.join(os.path.dirname(__file__), "..", "assets", "pdm_cases_public.jsonl.gz")
+B, G = 4, 8
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """B reference cases with G proposals of 8 x 0.5 s: scenes [B], proposals [B, G, 8, 3], official."""
+    def plain(case):
+        samplings = {(p["sampling"]["num_poses"], p["sampling"]["interval_length"])
+                     for p in case["proposals"]}
+        return samplings == {(8, 0.5)} and len(case["proposals"]) == G
+
+    cases = list(itertools.islice((c for c in load_cases(ASSET) if plain(c)), B))
+    scenes = stack_scenes([case_to_scene(c) for c in cases])
+    proposals = torch.tensor([[p["poses"] for p in c["proposals"]] for c in cases], dtype=torch.float64)
+    official = [expected_outputs(c) for c in cases]
+    return scenes, proposals, official
+
+
+def test_default_env_reward_is_the_official_pdms(reference):
+    scenes, proposals, official = reference
+    env = SceneReplayEnv(scenes, num_scenes=B, group_size=G, sampling="sequential")
+    td = env.reset()
+    assert td[schema.SCENE_INDEX_KEY].tolist() == torch.arange(B).repeat_interleave(G).tolist()
+    td["action"] = proposals.reshape(B * G, 8, 3).float()
+    out = env.step(td)["next"]
+    expected = torch.stack([o["v1/score"] for o in official]).flatten()
+    torch.testing.assert_close(out["reward"].squeeze(-1).double(), expected, atol=1e-6, rtol=0)
+    terms = out["reward_terms"]
+    torch.testing.assert_close(terms["pdms"].double(), expected, atol=1e-6, rtol=0)
+    for sub in SUBSCORES["v1"]:
+        official_sub = torch.stack([o[f"v1/{sub}"] for o in official]).flatten()
+        torch.testing.assert_close(terms[sub].double(), official_sub, atol=1e-6, rtol=0)
+    assert not terms["invalid"].any() and not terms["gate_open"].any()
+
+
+def test_nan_rows_are_invalid_and_score_zero_inside_a_batch(reference):
+    scenes, proposals, official = reference
+    action = proposals.reshape(B * G, 8, 3).float().clone()
+    action[3, 5, 0] = float("nan")
+    td = TensorDict(action=action, group_id=torch.arange(B).repeat_interleave(G), batch_size=[B * G])
+    out = RewardModule([PDMReward("v1")])(td, scenes[torch.arange(B).repeat_interleave(G)])
+    invalid = out["reward_terms", "invalid"]
+    assert invalid.tolist() == [i == 3 for i in range(B * G)]
+    assert out["reward"][3].item() == 0.0
+    expected = torch.stack([o["v1/score"] for o in official]).flatten()
+    reward = out["reward"].squeeze(-1).double()
+    torch.testing.assert_close(reward[~invalid], expected[~invalid], atol=1e-6, rtol=0)
+
+
+def test_ungrouped_rows_score_the_same(reference):
+    scenes, proposals, _ = reference
+    rows = torch.arange(B).repeat_interleave(G)
+    action = proposals.reshape(B * G, 8, 3).float()
+    grouped = PDMReward("v1", subscores=False)(TensorDict(action=action, group_id=rows, batch_size=[B * G]),
+                                               scenes[rows])
+    flat = PDMReward("v1", subscores=False)(TensorDict(action=action, batch_size=[B * G]), scenes[rows])
+    torch.testing.assert_close(flat, grouped, atol=1e-6, rtol=0)
+
+
+def test_version_is_checked():
+    with pytest.raises(ValueError, match="version must be one of"):
+        PDMReward("v3")
