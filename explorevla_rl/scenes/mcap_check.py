@@ -138,7 +138,7 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
                 Problem(
                     file,
                     pos,
-                    f"{name} record",
+                    f"{name.lower()} record",
                     f"the file was cut short: the record needs {length} bytes, "
                     f"the file ends {size - pos - 9} bytes after its header",
                 )
@@ -162,7 +162,7 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
             try:
                 record = _parse(opcode, body)
             except mcap_io.DECODE_ERRORS as err:
-                add(Problem(file, pos, f"{name} record", f"unreadable ({err})"))
+                add(Problem(file, pos, f"{name.lower()} record", f"unreadable ({err})"))
                 data_problem = data_problem or not in_summary
             else:
                 if collect or opcode == Opcode.METADATA:
