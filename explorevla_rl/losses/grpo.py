@@ -240,6 +240,14 @@ class GRPOLoss(LossModule):
         self._check_keys(tensordict, [*self.actor_network.in_keys, keys.action, keys.action_log_prob,
                                       keys.advantage], "GRPOLoss")
         action = tensordict.get(keys.action).detach()  # data, even if sampled with rsample under grad
+        # the reference first: its no-grad activations are freed before the policy's graph is built,
+        # so the KL term adds no activation memory at the peak
+        ref_dist, ref_lp = None, None
+        if self.kl_coef > 0:
+            if self.kl_estimator == "analytic":
+                ref_dist = self.reference_distribution(tensordict)
+            elif keys.ref_action_log_prob not in tensordict.keys(include_nested=True):
+                ref_lp = self.reference_distribution(tensordict).log_prob(action)  # [*R]
         dist = self.actor_network.get_dist(self._actor_inputs(tensordict))
         new_lp = dist.log_prob(action)  # [*R]
         rows = new_lp.shape
@@ -252,19 +260,18 @@ class GRPOLoss(LossModule):
         out = {"loss_objective": -self._reduce_loss(gain, tensordict)}
 
         if self.kl_coef > 0:
-            if self.kl_estimator == "analytic":
-                ref_dist = self.reference_distribution(tensordict)
+            if ref_dist is not None:
                 loc, scale, event_dims = _normal_params(dist)
                 ref_loc, ref_scale, _ = _normal_params(ref_dist)
                 kl = F.gaussian_kl(loc, scale, ref_loc, ref_scale, event_dims=event_dims)  # [*R]
             else:
-                if keys.ref_action_log_prob in tensordict.keys(include_nested=True):
+                if ref_lp is None:
                     ref_lp = self._row_tensor(tensordict, keys.ref_action_log_prob, rows).detach()
-                else:
-                    ref_lp = self.reference_distribution(tensordict).log_prob(action)  # [*R]
+                elif ref_lp.shape != rows:
+                    raise ValueError(f"reference log-prob has shape {tuple(ref_lp.shape)}, the policy's "
+                                     f"{tuple(rows)}: reference_actor must have the actor's distribution")
                 kl = F.k3_kl(ref_lp, new_lp)  # [*R]
-            kl_reduced = self._reduce_loss(kl, tensordict)
-            out["loss_kl"] = self.kl_coef * kl_reduced
+            out["loss_kl"] = self.kl_coef * self._reduce_loss(kl, tensordict)
         else:
             out["loss_kl"] = self._reduce_loss(torch.zeros_like(new_lp), tensordict)
 
