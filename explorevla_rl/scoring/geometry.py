@@ -20,6 +20,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -209,26 +210,38 @@ def _ray_cross_and_boundary(px, py, ax, ay, bx, by) -> tuple[torch.Tensor, torch
 
 @dataclass
 class PolygonSet:
-    """Padded polygons of a batch of scenes, cut into bundles of a few consecutive edges for sparse tests.
+    """Padded polygons of a batch of scenes, prepared for sparse strict point-in-polygon queries.
+
+    Convex polygons with at most ``max_convex_edges`` edges are stored as half-planes (inside iff
+    ``a x + b y + c > 0`` for every edge); the others are cut into bundles of a few consecutive edges for
+    ray casting.
 
     Shapes:
-        edge_start, edge_end [B, U, E, 2]; bundle_polygon int64 [B, U]; bundle_box [B, U, 4] (xmin, ymin,
-        xmax, ymax; empty for padding); num_polygons Q.
+        polygon_box [B, Q, 4] (xmin, ymin, xmax, ymax; empty for padding); convex bool [B, Q];
+        halfplanes [B, Q, Ec, 3]; edge_start, edge_end [B, U, E, 2]; bundle_polygon int64 [B, U];
+        bundle_box [B, U, 4]
 
     Example:
         >>> import torch
         >>> square = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]], dtype=torch.float64)
         >>> ps = PolygonSet.build(square[None], torch.tensor([[4]]), torch.tensor([[True]]))
         >>> pts = torch.tensor([[[[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]]]], dtype=torch.float64)  # [n, T, K, 2]
-        >>> points_in_polygon_set(pts, torch.tensor([0]), ps)[0, 0, 0].tolist()
-        [True, False, False]
+        >>> flat, q, inside = points_in_polygon_set(pts, torch.tensor([0]), ps)
+        >>> flat.tolist(), q.tolist(), inside.tolist()
+        ([0], [0], [[True, False, False]])
     """
 
+    polygon_box: torch.Tensor
+    convex: torch.Tensor
+    halfplanes: torch.Tensor
     edge_start: torch.Tensor
     edge_end: torch.Tensor
     bundle_polygon: torch.Tensor
     bundle_box: torch.Tensor
-    num_polygons: int
+
+    @property
+    def num_polygons(self) -> int:
+        return self.polygon_box.shape[1]
 
     @classmethod
     def build(
@@ -237,100 +250,172 @@ class PolygonSet:
         num_vertices: torch.Tensor,
         valid: torch.Tensor,
         *,
-        edges_per_bundle: int = 8,
+        edges_per_bundle: int = 4,
+        max_convex_edges: int = 8,
     ) -> PolygonSet:
         """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``."""
         B, Q, V, _ = polygon_xy.shape
-        E = edges_per_bundle
-        idx = torch.arange(V, device=polygon_xy.device)
+        device, dtype = polygon_xy.device, polygon_xy.dtype
+        idx = torch.arange(V, device=device)
         nv = num_vertices.clamp(min=1)[..., None]  # [B, Q, 1]
         nxt = torch.where(idx + 1 < nv, idx + 1, torch.zeros_like(idx))  # ring closure
         start = polygon_xy
         end = torch.gather(polygon_xy, 2, nxt[..., None].expand(B, Q, V, 2))
-        edge_ok = (idx < nv) & valid[..., None]  # [B, Q, V]
-        nb = -(-V // E)  # bundles per polygon
-        pad = nb * E - V
-        if pad:
-            start = torch.cat([start, start[:, :, -1:].expand(B, Q, pad, 2)], 2)
-            end = torch.cat([end, end[:, :, -1:].expand(B, Q, pad, 2)], 2)
-            edge_ok = torch.cat([edge_ok, edge_ok.new_zeros(B, Q, pad)], 2)
-        # invalid edges -> degenerate at a far point, never crossing, never touching a real point
-        far = torch.full_like(start, float("inf"))
-        start = torch.where(edge_ok[..., None], start, far).reshape(B, Q * nb, E, 2)
-        end = torch.where(edge_ok[..., None], end, far).reshape(B, Q * nb, E, 2)
-        ok = edge_ok.reshape(B, Q * nb, E)
-        big = torch.tensor(float("inf"), dtype=polygon_xy.dtype, device=polygon_xy.device)
-        lo = torch.where(ok[..., None], torch.minimum(start, end), big).amin(2)  # [B, U, 2]
-        hi = torch.where(ok[..., None], torch.maximum(start, end), -big).amax(2)
-        box = torch.cat([lo, hi], -1)  # [B, U, 4]
-        bundle_polygon = torch.arange(Q, device=polygon_xy.device).repeat_interleave(nb).expand(B, -1)
-        keep = ok.any(-1).any(0)  # drop bundles that are padding in every scene
-        return cls(
-            start[:, keep].contiguous(),
-            end[:, keep].contiguous(),
-            bundle_polygon[:, keep].contiguous(),
-            box[:, keep].contiguous(),
-            Q,
+        d = end - start  # [B, Q, V, 2]
+        edge_ok = (idx < nv) & valid[..., None] & (d.abs().sum(-1) > 0)  # real, non-degenerate edges
+        inf = torch.tensor(float("inf"), dtype=dtype, device=device)
+        lo = torch.where(edge_ok[..., None], start, inf).amin(2)
+        hi = torch.where(edge_ok[..., None], start, -inf).amax(2)
+        polygon_box = torch.cat([lo, hi], -1)  # [B, Q, 4]
+        # convexity: consecutive real edges all turn the same way, and the turns add up to one loop
+        order = torch.where(edge_ok, idx, torch.full_like(idx, V)).sort(-1).values  # real edges first
+        count = edge_ok.sum(-1, keepdim=True)  # [B, Q, 1]
+        pos = torch.arange(V, device=device)
+        cur_i = order.clamp(max=V - 1)
+        nxt_i = torch.gather(order, 2, torch.where(pos + 1 < count, pos + 1, torch.zeros_like(pos))).clamp(
+            max=V - 1
         )
+        d_cur = torch.gather(d, 2, cur_i[..., None].expand(B, Q, V, 2))
+        d_nxt = torch.gather(d, 2, nxt_i[..., None].expand(B, Q, V, 2))
+        turn_ok = pos < count
+        cross = d_cur[..., 0] * d_nxt[..., 1] - d_cur[..., 1] * d_nxt[..., 0]
+        dot = (d_cur * d_nxt).sum(-1)
+        turn = torch.where(turn_ok, torch.atan2(cross, dot), torch.zeros_like(cross))
+        total = turn.sum(-1)
+        same = (torch.where(turn_ok, cross, torch.zeros_like(cross)) >= 0).all(-1) | (
+            torch.where(turn_ok, cross, torch.zeros_like(cross)) <= 0
+        ).all(-1)
+        convex = (
+            same
+            & ((total.abs() - 2 * math.pi).abs() < 1e-6)
+            & (count[..., 0] <= max_convex_edges)
+            & (count[..., 0] >= 3)
+            & valid
+        )
+        # half-planes of convex polygons, oriented so that inside is positive
+        sign = torch.sign(total)[..., None]  # +1 counter-clockwise
+        a_x, a_y = torch.gather(start, 2, cur_i[..., None].expand(B, Q, V, 2)).unbind(-1)
+        hp = torch.stack(
+            [-sign * d_cur[..., 1], sign * d_cur[..., 0], sign * (d_cur[..., 1] * a_x - d_cur[..., 0] * a_y)],
+            -1,
+        )  # [B, Q, V, 3]
+        Ec = min(max_convex_edges, V)
+        first = hp[:, :, :1].expand(B, Q, V, 3)
+        hp = torch.where(turn_ok[..., None], hp, first)[:, :, :Ec].contiguous()  # pad with edge 0
+        # ray-casting bundles of the other polygons
+        E = edges_per_bundle
+        ray = edge_ok & ~convex[..., None]
+        nb = -(-V // E)
+        pad = nb * E - V
+        s, e_ = start, end
+        if pad:
+            s = torch.cat([s, s[:, :, -1:].expand(B, Q, pad, 2)], 2)
+            e_ = torch.cat([e_, e_[:, :, -1:].expand(B, Q, pad, 2)], 2)
+            ray = torch.cat([ray, ray.new_zeros(B, Q, pad)], 2)
+        far = torch.full_like(s, float("inf"))
+        s = torch.where(ray[..., None], s, far).reshape(B, Q * nb, E, 2)
+        e_ = torch.where(ray[..., None], e_, far).reshape(B, Q * nb, E, 2)
+        ok = ray.reshape(B, Q * nb, E)
+        blo = torch.where(ok[..., None], torch.minimum(s, e_), inf).amin(2)
+        bhi = torch.where(ok[..., None], torch.maximum(s, e_), -inf).amax(2)
+        bundle_polygon = torch.arange(Q, device=device).repeat_interleave(nb).expand(B, -1)
+        keep = ok.any(-1).any(0)  # drop bundles that are empty in every scene
+        return cls(
+            polygon_box=polygon_box,
+            convex=convex,
+            halfplanes=hp,
+            edge_start=s[:, keep].contiguous(),
+            edge_end=e_[:, keep].contiguous(),
+            bundle_polygon=bundle_polygon[:, keep].contiguous(),
+            bundle_box=torch.cat([blo, bhi], -1)[:, keep].contiguous(),
+        )
+
+
+_BLOCK = 1 << 16  # rows of the exact tests processed at once (keeps temporaries in cache)
 
 
 def points_in_polygon_set(
     points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Strict point-in-polygon for groups of nearby points against every polygon of their scene.
 
-    Points are grouped (e.g. the corners and centre of one box at one time step); bundles of polygon edges
-    are first filtered by the groups' bounding boxes, so the exact ray-casting test only runs where a
-    crossing is possible.
+    Points come in groups (e.g. the corners, centre and rear axle of one ego box at one step). Only
+    (group, polygon) pairs whose bounding boxes overlap are tested exactly, so the answer is sparse: every
+    pair not listed has all its points outside.
 
     Shapes:
-        points [n, T, K, 2], scene_index int64 [n] -> inside bool [n, T, Q, K]
+        points [n, T, K, 2], scene_index int64 [n] -> group int64 [M] (flat index n * T + t),
+        polygon int64 [M], inside bool [M, K]
     """
     n, T, K, _ = points.shape
-    Q = polygons.num_polygons
     device = points.device
-    inside_count = torch.zeros(n * T * Q * K, dtype=torch.int32, device=device)
-    if n == 0 or polygons.bundle_box.shape[1] == 0 or Q == 0:
-        return inside_count.reshape(n, T, Q, K).bool()
     grp_lo, grp_hi = points.amin(2), points.amax(2)  # [n, T, 2]
-    row_lo, row_hi = grp_lo.amin(1), grp_hi.amax(1)  # [n, 2]
-    bbox = polygons.bundle_box[scene_index]  # [n, U, 4]
-    # a +x ray from p can cross a bundle only if p.y is in its y-range and p.x <= its xmax
-    cand = (
-        (row_lo[:, None, 1] <= bbox[..., 3])
-        & (row_hi[:, None, 1] >= bbox[..., 1])
-        & (row_lo[:, None, 0] <= bbox[..., 2])
-    )  # [n, U]
-    r1, u1 = cand.nonzero(as_tuple=True)
-    if r1.numel() == 0:
-        return inside_count.reshape(n, T, Q, K).bool()
-    b1 = bbox[r1, u1]  # [P1, 4]
-    glo, ghi = grp_lo[r1], grp_hi[r1]  # [P1, T, 2]
-    cand_t = (
-        (glo[..., 1] <= b1[:, None, 3]) & (ghi[..., 1] >= b1[:, None, 1]) & (glo[..., 0] <= b1[:, None, 2])
-    )
-    p2, t2 = cand_t.nonzero(as_tuple=True)
-    if p2.numel() == 0:
-        return inside_count.reshape(n, T, Q, K).bool()
-    rows, bundles = r1[p2], u1[p2]
-    scenes = scene_index[rows]
-    pts = points[rows, t2]  # [P2, K, 2]
-    a = polygons.edge_start[scenes, bundles]  # [P2, E, 2]
-    b = polygons.edge_end[scenes, bundles]
-    cross, on_edge = _ray_cross_and_boundary(
-        pts[:, :, None, 0],
-        pts[:, :, None, 1],
-        a[:, None, :, 0],
-        a[:, None, :, 1],
-        b[:, None, :, 0],
-        b[:, None, :, 1],
-    )  # [P2, K, E]
-    value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (1 << 20)  # [P2, K]
-    q = polygons.bundle_polygon[scenes, bundles]
-    flat = ((rows * T + t2) * Q + q)[:, None] * K + torch.arange(K, device=device)  # [P2, K]
-    inside_count.index_add_(0, flat.reshape(-1), value.reshape(-1))
-    count = inside_count.reshape(n, T, Q, K)
-    return ((count % 2) == 1) & (count < (1 << 20))
+    box = polygons.polygon_box[scene_index]  # [n, Q, 4]
+    overlap = (
+        (grp_lo[:, :, None, 0] <= box[:, None, :, 2])
+        & (grp_hi[:, :, None, 0] >= box[:, None, :, 0])
+        & (grp_lo[:, :, None, 1] <= box[:, None, :, 3])
+        & (grp_hi[:, :, None, 1] >= box[:, None, :, 1])
+    )  # [n, T, Q]
+    flat_pts = points.reshape(n * T, K, 2)
+    groups, polys, insides = [], [], []
+    # convex polygons: half-plane tests
+    conv = overlap & polygons.convex[scene_index][:, None, :]
+    r, t, q = conv.nonzero(as_tuple=True)
+    g = r * T + t
+    for i in range(0, g.numel(), _BLOCK):
+        gi, ri, qi = g[i : i + _BLOCK], r[i : i + _BLOCK], q[i : i + _BLOCK]
+        hp = polygons.halfplanes[scene_index[ri], qi]  # [k, Ec, 3]
+        p = flat_pts[gi]  # [k, K, 2]
+        val = torch.baddbmm(hp[:, None, :, 2], p, hp[..., :2].transpose(1, 2))  # [k, K, Ec]
+        insides.append(val.amin(-1) > 0)
+        groups.append(gi)
+        polys.append(qi)
+    # other polygons: ray casting over edge bundles, crossing parities merged per (group, polygon)
+    U = polygons.bundle_box.shape[1]
+    if U:
+        bb = polygons.bundle_box[scene_index]  # [n, U, 4]
+        bq = polygons.bundle_polygon[scene_index]  # [n, U]
+        poly_ok = torch.gather(overlap, 2, bq[:, None, :].expand(n, T, U))  # [n, T, U]
+        cand = (
+            poly_ok
+            & (grp_lo[..., None, 1] <= bb[:, None, :, 3])
+            & (grp_hi[..., None, 1] >= bb[:, None, :, 1])
+            & (grp_lo[..., None, 0] <= bb[:, None, :, 2])
+        )
+        r, t, u = cand.nonzero(as_tuple=True)
+        if r.numel():
+            g = r * T + t
+            q = bq[r, u]
+            Q = polygons.num_polygons
+            key = g * Q + q
+            uniq, inv = torch.unique(key, return_inverse=True)
+            counts = torch.zeros(uniq.numel(), K, dtype=torch.int32, device=device)
+            for i in range(0, g.numel(), _BLOCK):
+                sl = slice(i, i + _BLOCK)
+                sc = scene_index[r[sl]]
+                a = polygons.edge_start[sc, u[sl]]  # [k, E, 2]
+                b = polygons.edge_end[sc, u[sl]]
+                p = flat_pts[g[sl]]  # [k, K, 2]
+                cross, on_edge = _ray_cross_and_boundary(
+                    p[:, :, None, 0],
+                    p[:, :, None, 1],
+                    a[:, None, :, 0],
+                    a[:, None, :, 1],
+                    b[:, None, :, 0],
+                    b[:, None, :, 1],
+                )
+                value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (
+                    1 << 20
+                )  # [k, K]
+                counts.index_add_(0, inv[sl], value)
+            insides.append(((counts % 2) == 1) & (counts < (1 << 20)))
+            groups.append(torch.div(uniq, Q, rounding_mode="floor"))
+            polys.append(uniq % Q)
+    if not groups:
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        return empty, empty, torch.zeros(0, K, dtype=torch.bool, device=device)
+    return torch.cat(groups), torch.cat(polys), torch.cat(insides)
 
 
 def box_intersects_polygon(
@@ -383,26 +468,88 @@ def _segment_projection(points, seg_a, seg_b):
     return t, (diff * diff).sum(-1)
 
 
-def polyline_project(points: torch.Tensor, polyline: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Arc length along a polyline to the closest point (shapely ``LineString.project``).
-
-    Ties go to the first closest segment, as GEOS; invalid (padding) vertices must come last.
+def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
+    """Split each polyline into groups of ``width`` segments with their bounding boxes.
 
     Shapes:
-        points [..., M, 2], polyline [..., C, 2], valid bool [..., C] -> arc length [..., M]
+        polyline [B, C, 2], valid [B, C] -> a, b [B, ng, W, 2], ok [B, ng, W], lo, hi [B, ng, 2],
+        index [B, ng, W]
     """
-    a, b = polyline[..., :-1, :], polyline[..., 1:, :]  # [..., S, 2]
-    seg_ok = valid[..., :-1] & valid[..., 1:]
-    seg_len = torch.where(seg_ok, torch.linalg.vector_norm(b - a, dim=-1), torch.zeros_like(a[..., 0]))
-    start = torch.cumsum(seg_len, -1) - seg_len  # [..., S]
-    t, dist2 = _segment_projection(
-        points[..., :, None, :], a[..., None, :, :], b[..., None, :, :]
-    )  # [..., M, S]
-    dist = torch.sqrt(dist2)
-    dist = torch.where(seg_ok[..., None, :], dist, torch.full_like(dist, float("inf")))
-    best = dist.argmin(-1, keepdim=True)  # first minimum
-    measure = start[..., None, :] + seg_len[..., None, :] * t
-    return torch.gather(measure, -1, best).squeeze(-1)
+    B = polyline.shape[0]
+    a, b = polyline[:, :-1], polyline[:, 1:]  # [B, S, 2]
+    ok = valid[:, :-1] & valid[:, 1:]
+    S = a.shape[1]
+    ng = -(-S // width)
+    pad = ng * width - S
+    index = torch.arange(ng * width, device=polyline.device).expand(B, -1)
+    if pad:
+        a = torch.cat([a, a[:, -1:].expand(B, pad, 2)], 1)
+        b = torch.cat([b, b[:, -1:].expand(B, pad, 2)], 1)
+        ok = torch.cat([ok, ok.new_zeros(B, pad)], 1)
+    a, b, ok = a.reshape(B, ng, width, 2), b.reshape(B, ng, width, 2), ok.reshape(B, ng, width)
+    inf = torch.tensor(float("inf"), dtype=polyline.dtype, device=polyline.device)
+    lo = torch.where(ok[..., None], torch.minimum(a, b), inf).amin(2)  # [B, ng, 2]
+    hi = torch.where(ok[..., None], torch.maximum(a, b), -inf).amax(2)
+    return a, b, ok, lo, hi, index.reshape(B, ng, width)
+
+
+def polyline_project(
+    points: torch.Tensor,
+    scene_index: torch.Tensor,
+    polyline: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    segments_per_group: int = 16,
+) -> torch.Tensor:
+    """Arc length along each scene's polyline to the closest point (shapely ``LineString.project``).
+
+    Ties go to the first closest segment, as GEOS; invalid (padding) vertices must come last. Segment groups
+    whose bounding box is farther than the best upper bound are skipped; the result is exact.
+
+    Shapes:
+        points [n, M, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> arc length [n, M]
+    """
+    n, Mp, _ = points.shape
+    seg_len_all = torch.where(
+        valid[:, :-1] & valid[:, 1:],
+        torch.linalg.vector_norm(polyline[:, 1:] - polyline[:, :-1], dim=-1),
+        polyline.new_zeros(()),
+    )  # [B, S]
+    start_all = torch.cumsum(seg_len_all, -1) - seg_len_all
+    a, b, ok, lo, hi, seg_index = _segment_groups(polyline, valid, segments_per_group)
+    S = seg_len_all.shape[1]
+    flat = points.reshape(n * Mp, 2)
+    sc = scene_index.repeat_interleave(Mp)
+    glo, ghi = lo[sc], hi[sc]  # [nM, ng, 2]
+    gap = torch.clamp(glo - flat[:, None], min=0) + torch.clamp(flat[:, None] - ghi, min=0)
+    lower = torch.linalg.vector_norm(gap, dim=-1)  # distance to the group box
+    far = torch.maximum((flat[:, None] - glo).abs(), (flat[:, None] - ghi).abs())
+    upper = torch.linalg.vector_norm(far, dim=-1)  # every point of the box is within this
+    upper = torch.where(torch.isfinite(lower), upper, torch.full_like(upper, float("inf")))
+    best = upper.amin(-1, keepdim=True)
+    pi, gi = (lower <= best).nonzero(as_tuple=True)
+    s2 = sc[pi]
+    t, d2 = _segment_projection(flat[pi][:, None], a[s2, gi], b[s2, gi])  # [P, W]
+    dist = torch.where(ok[s2, gi], torch.sqrt(d2), torch.full_like(d2, float("inf")))
+    idx = seg_index[s2, gi]  # [P, W]
+    dist_f, idx_f, t_f, pi_f = (
+        dist.reshape(-1),
+        idx.reshape(-1),
+        t.reshape(-1),
+        pi.repeat_interleave(segments_per_group),
+    )
+    dmin = torch.full((n * Mp,), float("inf"), dtype=points.dtype, device=points.device)
+    dmin = dmin.scatter_reduce(0, pi_f, dist_f, reduce="amin")
+    is_min = dist_f == dmin[pi_f]
+    first = torch.full((n * Mp,), S, dtype=torch.int64, device=points.device).scatter_reduce(
+        0, pi_f[is_min], idx_f[is_min], reduce="amin"
+    )  # first closest segment
+    pick = is_min & (idx_f == first[pi_f])
+    t_best = torch.zeros(n * Mp, dtype=points.dtype, device=points.device)
+    t_best[pi_f[pick]] = t_f[pick]
+    seg = first.clamp(max=S - 1)
+    measure = start_all[sc, seg] + seg_len_all[sc, seg] * t_best
+    return measure.reshape(n, Mp)
 
 
 def polyline_distance_within(
@@ -423,33 +570,23 @@ def polyline_distance_within(
         points [n, T, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> bool [n, T]
     """
     n, T, _ = points.shape
-    B, C, _ = polyline.shape
     out = torch.zeros(n * T, dtype=torch.int32, device=points.device)
-    if C < 2 or n == 0:
+    if polyline.shape[1] < 2 or n == 0:
         return out.reshape(n, T) > 0
-    a, b = polyline[:, :-1], polyline[:, 1:]  # [B, S, 2]
-    seg_ok = valid[:, :-1] & valid[:, 1:]
-    S = a.shape[1]
-    W = segments_per_group
-    ng = -(-S // W)
-    pad = ng * W - S
-    if pad:
-        a = torch.cat([a, a[:, -1:].expand(B, pad, 2)], 1)
-        b = torch.cat([b, b[:, -1:].expand(B, pad, 2)], 1)
-        seg_ok = torch.cat([seg_ok, seg_ok.new_zeros(B, pad)], 1)
-    a, b, seg_ok = a.reshape(B, ng, W, 2), b.reshape(B, ng, W, 2), seg_ok.reshape(B, ng, W)
-    inf = torch.tensor(float("inf"), dtype=polyline.dtype, device=polyline.device)
-    lo = torch.where(seg_ok[..., None], torch.minimum(a, b), inf).amin(2) - threshold  # [B, ng, 2]
-    hi = torch.where(seg_ok[..., None], torch.maximum(a, b), -inf).amax(2) + threshold
-    flat_pts = points.reshape(n * T, 2)
-    flat_scene = scene_index.repeat_interleave(T)
-    glo, ghi = lo[flat_scene], hi[flat_scene]  # [nT, ng, 2]
-    cand = ((flat_pts[:, None] >= glo) & (flat_pts[:, None] <= ghi)).all(-1)  # [nT, ng]
-    pi, gi = cand.nonzero(as_tuple=True)
-    if pi.numel() == 0:
+    a, b, ok, lo, hi, _ = _segment_groups(polyline, valid, segments_per_group)
+    lo, hi = lo - threshold, hi + threshold
+    row_lo, row_hi = points.amin(1), points.amax(1)  # [n, 2]
+    glo, ghi = lo[scene_index], hi[scene_index]  # [n, ng, 2]
+    cand = ((row_hi[:, None] >= glo) & (row_lo[:, None] <= ghi)).all(-1)  # [n, ng]
+    r, g = cand.nonzero(as_tuple=True)
+    if r.numel() == 0:
         return out.reshape(n, T) > 0
-    sc = flat_scene[pi]
-    _, dist2 = _segment_projection(flat_pts[pi][:, None], a[sc, gi], b[sc, gi])  # [P, W]
-    near = ((torch.sqrt(dist2) <= threshold) & seg_ok[sc, gi]).any(-1)
-    out.index_add_(0, pi, near.to(torch.int32))
+    p = points[r]  # [P, T, 2]
+    inbox = ((p >= glo[r, g][:, None]) & (p <= ghi[r, g][:, None])).all(-1)  # [P, T]
+    k, t = inbox.nonzero(as_tuple=True)
+    rr, gg = r[k], g[k]
+    sc = scene_index[rr]
+    _, dist2 = _segment_projection(points[rr, t][:, None], a[sc, gg], b[sc, gg])  # [P2, W]
+    near = ((torch.sqrt(dist2) <= threshold) & ok[sc, gg]).any(-1)
+    out.index_add_(0, rr * T + t, near.to(torch.int32))
     return out.reshape(n, T) > 0

@@ -211,24 +211,39 @@ def ego_areas(
         states [n, 41, 11] (local) -> areas bool [n, 41, 3] (`EgoAreaIndex`),
         center_in_intersection bool [n, 41], rear_axle_in_intersection bool [n, 41]
     """
+    n = states.shape[0]
     corners, center = geometry.ego_footprint(states[..., :3])
     points = torch.cat([corners, center[..., None, :], states[..., None, :2]], -2)  # [n, 41, 6, 2]
-    inside = geometry.points_in_polygon_set(points, scene_index, ctx.polygons)  # [n, 41, Q, 6]
-    layer = ctx.polygon_layer[scene_index][:, None, :]  # [n, 1, Q]
+    group, poly, inside = geometry.points_in_polygon_set(
+        points, scene_index, ctx.polygons
+    )  # [M], [M], [M, 6]
+    scene = scene_index[torch.div(group, NUM_STATES, rounding_mode="floor")]
+    layer = ctx.polygon_layer[scene, poly]  # [M]
     lane = (layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))
     drivable = torch.zeros_like(lane)
     for lay in schema.DRIVABLE_LAYERS:
         drivable = drivable | (layer == int(lay))
     inter = layer == int(schema.MapLayer.INTERSECTION)
-    on_route = ctx.polygon_on_route[scene_index][:, None, :] & lane
-    corners_in = inside[..., _CORNERS]  # [n, 41, Q, 4]
-    lane_count = (corners_in & lane[..., None]).sum(-1)  # [n, 41, Q]
-    multiple = ((lane_count > 0).sum(-1) > 1) & ~(lane_count == 4).any(-1)
-    covered = (corners_in & drivable[..., None]).any(-2).sum(-1)  # [n, 41]
-    non_drivable = covered < 4
-    oncoming = ~(inside[..., _CENTER] & on_route).any(-1)
-    center_inter = (inside[..., _CENTER] & inter).any(-1)
-    rear_inter = (inside[..., _REAR] & inter).any(-1)
+    on_route = ctx.polygon_on_route[scene, poly] & lane
+    size = n * NUM_STATES
+
+    def count(mask: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(size, dtype=torch.int32, device=states.device).index_add_(
+            0, group, mask.to(torch.int32)
+        )
+
+    lane_corners = (inside[:, _CORNERS].sum(-1)) * lane  # [M]
+    multiple = (count(lane_corners > 0) > 1) & (count(lane_corners == 4) == 0)
+    covered = torch.zeros(size, 4, dtype=torch.int32, device=states.device).index_add_(
+        0, group, (inside[:, _CORNERS] & drivable[:, None]).to(torch.int32)
+    )
+    non_drivable = (covered > 0).sum(-1) < 4
+    oncoming = count(inside[:, _CENTER] & on_route) == 0
+    center_inter = count(inside[:, _CENTER] & inter) > 0
+    rear_inter = count(inside[:, _REAR] & inter) > 0
+    multiple, non_drivable, oncoming, center_inter, rear_inter = (
+        x.reshape(n, NUM_STATES) for x in (multiple, non_drivable, oncoming, center_inter, rear_inter)
+    )
     return torch.stack([multiple, non_drivable, oncoming], -1), center_inter, rear_inter
 
 
@@ -503,7 +518,7 @@ def progress_raw(center: torch.Tensor, scene_index: torch.Tensor, ctx: MetricCon
         center [n, 41, 2] -> [n] metres
     """
     ends = torch.stack([center[:, 0], center[:, -1]], 1)  # [n, 2, 2]
-    s = geometry.polyline_project(ends, ctx.centerline[scene_index], ctx.centerline_valid[scene_index])
+    s = geometry.polyline_project(ends, scene_index, ctx.centerline, ctx.centerline_valid)
     return (s[:, 1] - s[:, 0]).clamp(min=0.0)
 
 
