@@ -1,0 +1,271 @@
+"""``explorevla-rl score-cases FILE``: score NAVSIM reference cases and compare with the official numbers.
+
+Every proposal is scored with v1 (PDMS) and v2 (EPDMS, raw and human-filtered); every sub-score, final
+score, simulated state and internal (progress, first collision / TTC step, ego areas, comfort flags) is
+compared with the stored official output. Discrete values must match exactly, continuous ones within
+``1e-6``. The command prints one table row per metric and exits 1 on any mismatch.
+
+Example:
+    >>> import argparse
+    >>> from explorevla_rl.scoring.commands import register
+    >>> parser = argparse.ArgumentParser(prog="explorevla-rl")
+    >>> register(parser.add_subparsers(dest="command"))
+    >>> parser.parse_args(["score-cases", "cases.jsonl.gz", "--repeat", "2"]).repeat
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
+from explorevla_rl.scenes.scene import Scene, stack_scenes
+from explorevla_rl.scoring.scorer import PDMScorer
+
+__all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"]
+
+TOLERANCE = 1e-6
+#: (label, scorer version, human filter, expected-output prefix)
+MODES = (("v1", "v1", False, "v1"), ("v2", "v2", False, "v2/raw"), ("v2_hf", "v2", True, "v2/human_filtered"))
+_DISCRETE_V1 = ("nc", "dac", "ddc", "ttc", "comfort")
+_CONT_V1 = ("ep", "score")
+_DISCRETE_V2 = ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc", "ec", "multiplicative_metrics_prod")
+_CONT_V2 = ("ep", "pdm_score_without_ec", "epdms")
+
+
+@dataclass
+class MetricRow:
+    """One line of the comparison table."""
+
+    metric: str
+    cases: int
+    values: int
+    mismatches: int
+    max_abs_diff: float
+
+
+def _score_mode(
+    scenes: Sequence[Scene],
+    cases: Sequence[dict],
+    version: str,
+    human_filter: bool,
+    *,
+    chunk_size: int,
+    device: torch.device,
+) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
+    """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
+    scorer = PDMScorer(version, human_filter=human_filter, chunk_size=chunk_size, return_internals=True)
+    out: dict[tuple[int, int], dict[str, torch.Tensor]] = {}
+    for group in case_proposals(cases):
+        batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
+        prev = None if group.prev_poses is None or version == "v1" else group.prev_poses.to(device)
+        res = scorer(batch, group.poses.to(device), interval_s=group.interval_s, prev_proposals=prev).cpu()
+        for b, c in enumerate(group.case_index):
+            for g in range(group.poses.shape[1]):
+                if group.valid[b, g]:
+                    out[(c, int(group.proposal_index[b, g]))] = {k: res[k][b, g] for k in res.keys()}  # noqa: SIM118
+    return out
+
+
+def _row(metric: str, mine: torch.Tensor, expected: torch.Tensor, *, exact: bool, cases: int) -> MetricRow:
+    """Compare per proposal; ``inf`` (none) in ours equals ``NaN`` (null) in the reference."""
+    mine, expected = mine.to(torch.float64), expected.to(torch.float64)
+    none_mine = torch.isinf(mine) | torch.isnan(mine)
+    none_exp = torch.isnan(expected)
+    diff = (mine - expected).abs()
+    diff = torch.where(none_mine & none_exp, torch.zeros_like(diff), diff)
+    diff = torch.where(none_mine ^ none_exp, torch.full_like(diff, math.inf), diff)
+    per = diff.reshape(diff.shape[0], -1).amax(-1) if diff.ndim > 1 else diff
+    bad = per > (0.0 if exact else TOLERANCE)
+    return MetricRow(
+        metric, cases, int(per.numel()), int(bad.sum()), float(per.max()) if per.numel() else 0.0
+    )
+
+
+def check_cases(
+    cases: Sequence[dict], *, chunk_size: int = 4096, device: str | torch.device = "cpu"
+) -> list[MetricRow]:
+    """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
+    device = torch.device(device)
+    scenes = [case_to_scene(c) for c in cases]
+    expected = [expected_outputs(c) for c in cases]
+    keys = [(c, j) for c, case in enumerate(cases) for j in range(len(case["proposals"]))]
+    n_cases = len(cases)
+
+    def exp(name: str) -> torch.Tensor:
+        return torch.cat([e[name] for e in expected])
+
+    rows: list[MetricRow] = []
+    for label, version, human_filter, prefix in MODES:
+        res = _score_mode(scenes, cases, version, human_filter, chunk_size=chunk_size, device=device)
+
+        def mine(name: str, res=res) -> torch.Tensor:
+            return torch.stack([res[k][name] for k in keys])
+
+        discrete, continuous = (_DISCRETE_V1, _CONT_V1) if version == "v1" else (_DISCRETE_V2, _CONT_V2)
+        for m in discrete:
+            rows.append(_row(f"{label}/{m}", mine(m), exp(f"{prefix}/{m}"), exact=True, cases=n_cases))
+        for m in continuous:
+            rows.append(_row(f"{label}/{m}", mine(m), exp(f"{prefix}/{m}"), exact=False, cases=n_cases))
+        if human_filter:
+            continue
+        ver = version
+        rows.append(
+            _row(
+                f"{label}/progress_raw",
+                mine("progress_raw"),
+                exp(f"{ver}/progress_raw"),
+                exact=False,
+                cases=n_cases,
+            )
+        )
+        rows.append(
+            _row(
+                f"{label}/ref_progress_raw",
+                mine("reference_progress_raw"),
+                exp(f"{ver}/ref_progress_raw"),
+                exact=False,
+                cases=n_cases,
+            )
+        )
+        for m in ("collision_time_idx", "ttc_time_idx"):
+            rows.append(_row(f"{label}/{m}", mine(m), exp(f"{ver}/{m}"), exact=True, cases=n_cases))
+        rows.append(
+            _row(f"{label}/sim_states", mine("states"), exp("sim_states"), exact=False, cases=n_cases)
+        )
+        if version == "v1":
+            rows.append(
+                _row("v1/ego_areas", mine("ego_areas"), exp("v1/ego_areas"), exact=True, cases=n_cases)
+            )
+            rows.append(
+                _row(
+                    "v1/comfort_flags",
+                    mine("comfort_flags"),
+                    exp("v1/comfort_flags"),
+                    exact=True,
+                    cases=n_cases,
+                )
+            )
+        else:
+            rows.append(
+                _row(
+                    "v2/prev_sim_states",
+                    mine("prev_states"),
+                    exp("prev_sim_states"),
+                    exact=False,
+                    cases=n_cases,
+                )
+            )
+    return rows
+
+
+def throughput(
+    cases: Sequence[dict], *, repeat: int, chunk_size: int = 4096, device: str | torch.device = "cpu"
+) -> tuple[dict, int]:
+    """Score all proposals replicated ``repeat`` times as one batch per sampling; proposals/s per version.
+
+    Returns ``({"v1": {...}, "v2": {...}}, mismatches)`` where mismatches counts replicated scores that
+    differ from the single-copy scores (a batch must give the same numbers as each proposal alone).
+    """
+    device = torch.device(device)
+    scenes = [case_to_scene(c) for c in cases]
+    groups = case_proposals(cases)
+    result, mismatches = {}, 0
+    for version in ("v1", "v2"):
+        scorer = PDMScorer(version, chunk_size=chunk_size)
+        total, seconds = 0, 0.0
+        for group in groups:
+            batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
+            poses = group.poses.to(device)
+            prev = None if version == "v1" or group.prev_poses is None else group.prev_poses.to(device)
+            single = scorer(batch, poses, interval_s=group.interval_s, prev_proposals=prev)["score"]
+            big = poses.repeat(1, repeat, 1, 1)  # [B, G * R, P, 3]
+            big_prev = None if prev is None else prev.repeat(1, repeat, 1, 1)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            start = time.perf_counter()
+            scores = scorer(batch, big, interval_s=group.interval_s, prev_proposals=big_prev)["score"]
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            seconds += time.perf_counter() - start
+            valid = group.valid.to(device).repeat(1, repeat)
+            total += int(valid.sum())
+            diff = (scores - single.repeat(1, repeat)).abs()
+            mismatches += int(((diff > TOLERANCE) & valid).sum())
+        result[version] = {
+            "proposals": total,
+            "seconds": seconds,
+            "proposals_per_s": total / max(seconds, 1e-12),
+        }
+    return result, mismatches
+
+
+def format_table(rows: Sequence[MetricRow]) -> str:
+    """The comparison table as text (one line per metric)."""
+    width = max(len(r.metric) for r in rows) if rows else 6
+    lines = [f"{'metric':<{width}}  {'cases':>5}  {'values':>6}  {'mismatches':>10}  {'max |diff|':>10}"]
+    for r in rows:
+        lines.append(
+            f"{r.metric:<{width}}  {r.cases:>5}  {r.values:>6}  {r.mismatches:>10}  {r.max_abs_diff:>10.3g}"
+        )
+    return "\n".join(lines)
+
+
+def score_cases(args: argparse.Namespace) -> int:
+    """Entry point of ``score-cases``; returns 0 when every value matches, 1 otherwise."""
+    cases = list(load_cases(args.file))
+    if not cases:
+        raise ValueError(f"{args.file}: no cases found (expected one JSON object per line)")
+    rows = check_cases(cases, chunk_size=args.chunk_size, device=args.device)
+    print(format_table(rows))
+    mismatches = sum(r.mismatches for r in rows)
+    report: dict = {"cases": len(cases), "mismatches": mismatches, "rows": [r.__dict__ for r in rows]}
+    if args.repeat:
+        speed, speed_mismatches = throughput(
+            cases, repeat=args.repeat, chunk_size=args.chunk_size, device=args.device
+        )
+        mismatches += speed_mismatches
+        report.update(speed)
+        report["mismatches"] = mismatches
+        report["repeat"] = args.repeat
+        for version in ("v1", "v2"):
+            s = speed[version]
+            print(
+                f"{version}: {s['proposals']} proposals in {s['seconds']:.3f} s = {s['proposals_per_s']:.0f} "
+                f"proposals/s (x{args.repeat} batch; {speed_mismatches} differ from single scoring)"
+            )
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(report, fh, indent=2)
+    print(
+        f"{len(cases)} cases: {'OK, every value matches' if mismatches == 0 else f'{mismatches} MISMATCHES'}"
+    )
+    return 0 if mismatches == 0 else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``score-cases`` to the ``explorevla-rl`` command."""
+    p = subparsers.add_parser(
+        "score-cases",
+        help="score NAVSIM reference cases and compare with the official numbers",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("file", help="reference cases, .jsonl or .jsonl.gz (one case per line)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=0,
+        metavar="R",
+        help="also score all proposals replicated R times as one batch and report proposals/s",
+    )
+    p.add_argument("--json", default=None, metavar="OUT", help="write the comparison and throughput as JSON")
+    p.add_argument("--chunk-size", type=int, default=4096, help="proposals scored together (default 4096)")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
+    p.set_defaults(func=score_cases)
