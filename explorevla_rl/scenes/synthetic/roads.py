@@ -304,8 +304,13 @@ def _connector_path(entry: np.ndarray, exit_: np.ndarray) -> Path:
     pieces = [(fwd - size, (0.0, 0.0)), (length / 2, (0.0, kmax)), (length / 2, (kmax, 0.0)),
               (abs(lat) - size, (0.0, 0.0))]
     pieces = [(L, k) for L, k in pieces if L > 1e-6]
-    return integrate_curvature(entry, lengths_m=[p[0] for p in pieces], curvatures=[p[1] for p in pieces],
+    path = integrate_curvature(entry, lengths_m=[p[0] for p in pieces], curvatures=[p[1] for p in pieces],
                                step_m=0.1)
+    # remove the (sub-millimetre) integration error so the connector meets its lanes exactly
+    u = (path.s / path.length_m)[:, None]
+    heading_err = np.arctan2(np.sin(exit_[2] - path.heading[-1]), np.cos(exit_[2] - path.heading[-1]))
+    return Path(xy=path.xy + u * (exit_[:2] - path.xy[-1]), s=path.s,
+                heading=path.heading + u[:, 0] * heading_err)
 
 
 def build_intersection(rng: np.random.Generator) -> RoadMap:
