@@ -100,6 +100,7 @@ class SceneCache:
         self.tokens: list[str] = list(strings["token"])
         self._strings = strings
         self._tensors = tensors
+        self._fields = [(name, tensors.get(name).as_subclass(torch.Tensor)) for name in _TENSOR_FIELDS]
         self._objects: dict[str, list[NonTensorData | None]] = {}
 
     def __len__(self) -> int:
@@ -246,7 +247,9 @@ class SceneCache:
         if index.numel() and (int(index.min()) < -len(self) or int(index.max()) >= len(self)):
             raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
         index = index % max(len(self), 1)
-        out = self._tensors[index]
+        # index_select per field: about 2x faster than indexing the memmap TensorDict at once
+        out = TensorDict({name: torch.index_select(value, 0, index) for name, value in self._fields},
+                         batch_size=[index.numel()])
         rows = index.tolist()
         for name in (*_STRINGS, *_TOKEN_LISTS):
             out._set_str(

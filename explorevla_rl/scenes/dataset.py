@@ -163,8 +163,9 @@ class SceneDataset:
     Args:
         path: the dataset directory (holding ``index.json`` and ``logs/``).
         split: keep only this split (``None``: every split, in index order).
-        cache: read through the memmap cache under ``path/cache/<split or all>/`` (built on first read,
-            rebuilt when a log or the index changes); ``False`` decodes MCAP on every read.
+        cache: read batches through the memmap cache under ``path/cache/<split or all>/`` (built by the
+            first ``batch`` call, rebuilt when a log or the index changes; single scenes come from it once it
+            exists, from MCAP before); ``False`` decodes MCAP on every read.
         skip_bad_files: check every file's records and CRCs on opening and leave out damaged or missing files
             (counted in a warning); by default a damaged file raises `SceneFormatError` when read.
 
@@ -212,6 +213,7 @@ class SceneDataset:
         self._position = {token: i for i, token in enumerate(self.tokens)}
         self._readers: OrderedDict[str, LogReader] = OrderedDict()
         self._cache: SceneCache | None = None
+        self._cache_looked = False
 
     # ---------------------------------------------------------------------------------------------
     def _drop_bad_files(self, entries: list[dict]) -> list[dict]:
@@ -264,7 +266,7 @@ class SceneDataset:
 
     def __getstate__(self) -> dict:  # open files and memmaps are reopened lazily in each worker
         state = dict(self.__dict__)
-        state["_readers"], state["_cache"] = OrderedDict(), None
+        state["_readers"], state["_cache"], state["_cache_looked"] = OrderedDict(), None, False
         return state
 
     # ---------------------------------------------------------------------------------------------
@@ -294,7 +296,17 @@ class SceneDataset:
 
     def __getitem__(self, key: int | str) -> Scene:
         i = self._index_of(key)
-        return self.cache().scene(i) if self.use_cache else self.read(i)
+        cache = self._ready_cache()
+        return cache.scene(i) if cache is not None else self.read(i)
+
+    def _ready_cache(self) -> SceneCache | None:
+        """The cache if it is open or valid on disk (a single-scene read never starts a build)."""
+        if not self.use_cache:
+            return None
+        if self._cache is None and not self._cache_looked:
+            self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
+            self._cache_looked = True
+        return self._cache
 
     def batch(self, indices: Sequence[int] | torch.Tensor) -> Scene:
         """Scenes ``indices`` as ``Scene [B]`` padded to ``self.sizes``."""

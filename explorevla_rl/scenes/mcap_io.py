@@ -46,7 +46,6 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, MetadataIndex, Schema
-from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -255,6 +254,47 @@ def read_record(buffer: bytes, file: str, offset: int, expected: int):
     return kinds[expected].read(stream)
 
 
+def chunk_messages(
+    buffer: bytes, *, validate_crc: bool = True, decompressor: zstandard.ZstdDecompressor | None = None
+) -> dict[int, dict[int, memoryview]]:
+    """Decompress the chunk record ``buffer`` (opcode first), check its CRC, and index its messages.
+
+    Returns log time -> channel id -> message data (views into the decompressed chunk). The python mcap
+    reader builds a record object per message; walking the 9-byte record headers with ``struct`` is faster.
+    Raises ``ValueError`` (CRC, layout), ``struct.error`` or ``zstandard.ZstdError`` on a damaged chunk.
+    """
+    opcode, length = struct.unpack_from("<BQ", buffer, 0)
+    if opcode != Opcode.CHUNK or 9 + length > len(buffer):
+        raise ValueError(f"expected a chunk record, found opcode 0x{opcode:02x} of {length} bytes")
+    _, _, raw_size, crc, name_len = struct.unpack_from("<QQQII", buffer, 9)
+    compression = bytes(buffer[41 : 41 + name_len]).decode()
+    (data_len,) = struct.unpack_from("<Q", buffer, 41 + name_len)
+    data = memoryview(buffer)[49 + name_len : 49 + name_len + data_len]
+    if len(data) != data_len:
+        raise ValueError(f"chunk data cut short: {len(data)} of {data_len} bytes")
+    if compression == "zstd":
+        raw = (decompressor or zstandard.ZstdDecompressor()).decompress(data, max_output_size=raw_size)
+    elif compression == "":
+        raw = bytes(data)
+    else:
+        raise ValueError(f"chunk compression {compression!r} is not one this library writes (zstd)")
+    if len(raw) != raw_size:
+        raise ValueError(f"chunk decompressed to {len(raw)} bytes, its header says {raw_size}")
+    if validate_crc and crc != 0 and zlib.crc32(raw) != crc:
+        raise ValueError(f"chunk CRC mismatch: stored {crc:#010x}, computed {zlib.crc32(raw):#010x}")
+    view, pos, out = memoryview(raw), 0, {}
+    while pos < raw_size:
+        opcode, length = struct.unpack_from("<BQ", raw, pos)
+        end = pos + 9 + length
+        if end > raw_size:
+            raise ValueError(f"record at byte {pos} of the chunk overruns it")
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time = struct.unpack_from("<HIQ", raw, pos + 9)
+            out.setdefault(log_time, {})[channel_id] = view[pos + 9 + 22 : end]
+        pos = end
+    return out
+
+
 class LogReader:
     """Random access to the scenes of one log file, CRCs checked.
 
@@ -281,9 +321,10 @@ class LogReader:
         self.file = str(self.path)
         self.validate_crcs = validate_crcs
         self._cached_chunks = cached_chunks
-        self._chunks: OrderedDict[int, dict[int, dict[int, Message]]] = OrderedDict()
+        self._chunks: OrderedDict[int, dict[int, dict[int, memoryview]]] = OrderedDict()
         self._stream = None
         self._pid = None
+        self._zstd: tuple[int, zstandard.ZstdDecompressor] | None = None
         try:
             self._open()
         except BaseException:
@@ -459,30 +500,32 @@ class LogReader:
         self._stream = None
         self._chunks.clear()
 
-    def _chunk(self, number: int) -> dict[int, dict[int, Message]]:
-        """Messages of chunk ``number`` (in offset order): log time -> channel id -> message."""
+    def _chunk(self, number: int) -> dict[int, dict[int, memoryview]]:
+        """Messages of chunk ``number`` (in offset order): log time -> channel id -> message data."""
         if number in self._chunks:
             self._chunks.move_to_end(number)
             return self._chunks[number]
         index = self.chunk_indexes[number]
         buffer = self._read_at(index.chunk_start_offset, index.chunk_length)
         try:
-            chunk = read_record(buffer, self.file, index.chunk_start_offset, Opcode.CHUNK)
-            records = breakup_chunk(chunk, validate_crc=self.validate_crcs)
+            by_time = chunk_messages(
+                buffer, validate_crc=self.validate_crcs, decompressor=self._decompressor()
+            )
         except DECODE_ERRORS as err:
             raise self._damaged(
                 f"chunk {number} is damaged ({err})",
                 offset=index.chunk_start_offset,
                 record=f"chunk {number} of {len(self.chunk_indexes)}",
             ) from err
-        by_time: dict[int, dict[int, Message]] = {}
-        for record in records:
-            if isinstance(record, Message):
-                by_time.setdefault(record.log_time, {})[record.channel_id] = record
         self._chunks[number] = by_time
         while len(self._chunks) > self._cached_chunks:
             self._chunks.popitem(last=False)
         return by_time
+
+    def _decompressor(self) -> zstandard.ZstdDecompressor:
+        if self._zstd is None or self._zstd[0] != os.getpid():
+            self._zstd = (os.getpid(), zstandard.ZstdDecompressor())
+        return self._zstd[1]
 
     def _chunks_at(self, log_time_ns: int) -> list[int]:
         return [
@@ -491,7 +534,7 @@ class LogReader:
             if c.message_start_time <= log_time_ns <= c.message_end_time
         ]
 
-    def _decode(self, token: str, found: dict[int, Message], offset: int | None) -> Scene:
+    def _decode(self, token: str, found: dict[int, memoryview], offset: int | None) -> Scene:
         for channel_id, topic in ((self._state_id, STATE_TOPIC), (self._sensors_id, SENSORS_TOPIC)):
             if channel_id not in found:
                 raise SceneFormatError(
@@ -502,7 +545,7 @@ class LogReader:
                     hint=SALVAGE_HINT.format(file=self.file),
                 )
         try:
-            scene = decode_scene(found[self._state_id].data, found[self._sensors_id].data)
+            scene = decode_scene(found[self._state_id], found[self._sensors_id])
             scene.validate()
         except (ValueError, TypeError, DecodeError) as err:
             raise SceneFormatError(
@@ -527,7 +570,7 @@ class LogReader:
         if token not in self._time_of:
             raise KeyError(f"{self.file}: no scene {token!r} in this log ({len(self.tokens)} scenes)")
         t = self._time_of[token]
-        found: dict[int, Message] = {}
+        found: dict[int, memoryview] = {}
         numbers = self._chunks_at(t)
         for number in numbers:
             found.update(self._chunk(number).get(t, {}))
@@ -536,7 +579,7 @@ class LogReader:
 
     def __iter__(self) -> Iterator[Scene]:
         """All scenes in write order, reading each chunk once."""
-        pending: dict[int, dict[int, Message]] = {}
+        pending: dict[int, dict[int, memoryview]] = {}
         first_offset: dict[int, int] = {}
         for number, index in enumerate(self.chunk_indexes):
             for t, found in self._chunk(number).items():

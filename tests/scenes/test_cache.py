@@ -55,8 +55,12 @@ def test_cache_location_meta_and_built_once(tmp_path):
     built_at = meta_path.stat().st_mtime_ns
     SceneDataset(root, split="train").batch([1, 2])
     assert meta_path.stat().st_mtime_ns == built_at  # reused, not rebuilt
-    SceneDataset(root)[0]
+    fresh = SceneDataset(root)
+    fresh[0]  # one scene never starts a cache build
+    assert not (root / "cache" / "all").exists()
+    fresh.batch([0])
     assert (root / "cache" / "all" / "meta.json").is_file()
+    assert fresh._ready_cache() is fresh.cache()  # single scenes now come from the cache
 
 
 def test_cache_rebuilds_when_the_files_change(tmp_path):

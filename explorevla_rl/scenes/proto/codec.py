@@ -12,6 +12,8 @@ Example:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -46,15 +48,20 @@ def encode_scene(scene: Scene) -> tuple[bytes, bytes]:
     return state.SerializeToString(deterministic=True), sensors.SerializeToString(deterministic=True)
 
 
+_NUMPY_DTYPES = {
+    torch.float64: np.float64, torch.float32: np.float32, torch.int64: np.int64, torch.bool: np.bool_
+}
+
+
 def _read_array(source, dtype: torch.dtype, name: str) -> torch.Tensor:
     shape = tuple(source.shape)
     if dtype == torch.uint8:
         flat = np.frombuffer(source.data, dtype=np.uint8)
     else:
-        flat = np.array(source.values, dtype=torch.empty((), dtype=dtype).numpy().dtype)
-    if flat.size != int(np.prod(shape, dtype=np.int64)):
+        flat = np.array(source.values, dtype=_NUMPY_DTYPES[dtype])
+    if flat.size != math.prod(shape):
         raise ValueError(f"field {name!r} holds {flat.size} values for shape {shape}")
-    return torch.from_numpy(flat.reshape(shape).copy())
+    return torch.from_numpy(flat.reshape(shape).copy() if dtype == torch.uint8 else flat.reshape(shape))
 
 
 def decode_scene(state_bytes: bytes, sensors_bytes: bytes) -> Scene:
