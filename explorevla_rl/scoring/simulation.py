@@ -27,8 +27,6 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
-from explorevla_rl.scoring.trajectory import principal_value
-
 __all__ = [
     "NUM_STEPS",
     "WHEEL_BASE_M",
@@ -36,7 +34,9 @@ __all__ = [
     "fit_curvature_profile",
     "fit_velocity_profile",
     "initial_state",
+    "principal_value",
     "simulate",
+    "wrap_angle",
 ]
 
 # Pacifica (nuPlan get_pacifica_parameters) and the tracker / motion-model defaults (spec section 2.3).
@@ -56,6 +56,29 @@ STOPPING_VELOCITY_MPS = 0.2
 MAX_STEERING_RAD = math.pi / 3
 ACCEL_TIME_CONSTANT_S = 0.2
 STEERING_TIME_CONSTANT_S = 0.05
+# one-step longitudinal LQR gain: -(q B) / (q B^2 + r) with B = N dt
+LON_GAIN = -1.0 / (Q_LON * (HORIZON * DT_S) ** 2 + R_LON) * (HORIZON * DT_S) * Q_LON
+ACCEL_ALPHA = DT_MODEL_S / (DT_MODEL_S + ACCEL_TIME_CONSTANT_S)
+STEER_ALPHA = DT_MODEL_S / (DT_MODEL_S + STEERING_TIME_CONSTANT_S)
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(angle_rad: Tensor) -> Tensor:
+    """``atan2(sin a, cos a)`` (NAVSIM ``normalize_angle``) to round-off, as ``a - 2 pi round(a / 2 pi)``.
+
+    Four cheap elementwise ops instead of three transcendental ones, in the hot loop.
+    """
+    return angle_rad - _TWO_PI * torch.round(angle_rad / _TWO_PI)
+
+
+def principal_value(angle_rad: Tensor) -> Tensor:
+    """nuPlan ``principal_value`` (wrap to ``[-pi, pi)``) to round-off: ``a - 2 pi floor((a + pi) / 2 pi)``.
+
+    Cheaper than ``torch.remainder`` in the hot loop.
+    """
+    return angle_rad - _TWO_PI * torch.floor((angle_rad + math.pi) / _TWO_PI)
 
 
 class StateIndex(IntEnum):
@@ -133,36 +156,53 @@ def initial_state(
 # Reference profiles (batch_lqr_utils.get_velocity_curvature_profiles_with_derivatives_from_poses)
 
 
-def _integration_weights(num: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    """``w = (dt, dt^2, ..., dt^2)``: column weights of both least-squares design matrices."""
-    w = torch.full((num,), DT_S**2, dtype=dtype, device=device)
+def _integration_weights(num: int) -> Tensor:
+    """``w = (dt, dt^2, ..., dt^2)``: column weights of both least-squares design matrices (float64, CPU)."""
+    w = torch.full((num,), DT_S**2, dtype=torch.float64)
     w[0] = DT_S
     return w
 
 
 @functools.lru_cache(maxsize=16)
-def _velocity_solver(num: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    """``pinv(A^T A + lambda R^T R)`` of the velocity fit; ``A^T A`` is proposal-independent.
+def _velocity_operator(num: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """Constant ``[M, M]`` map from along-heading displacements to the fitted velocity profile.
 
-    ``(A^T A)[j, k] = w_j w_k (M - max(j, k))`` because every displacement row pair contributes
-    ``cos^2 + sin^2 = 1``. ``R`` is NAVSIM's ``_make_banded_difference_matrix`` result (its +1 band is
-    overwritten): ``R[r, r + 1] = -1`` for ``r < M - 2`` and ``R[M - 3, M - 1] = +1``.
+    The velocity fit solves ``(A^T A + lambda R^T R) z = A^T y`` with ``z = (v_0, a_0, ..., a_{M-2})``.
+    ``A^T A`` does not depend on the proposal: ``(A^T A)[j, k] = w_j w_k (M - max(j, k))`` because
+    every displacement row pair contributes ``cos^2 + sin^2 = 1``; and ``A^T y = w * revcumsum(s)``
+    with ``s_i = cos(theta_i) dx_i + sin(theta_i) dy_i``. So ``v = s @ G`` with one constant ``G``
+    that folds the reverse cumsum, the pseudo-inverse and the profile integration together.
     """
+    w = _integration_weights(num)
+    solver = torch.linalg.pinv(_velocity_normal(num))  # [M, M]: z = solver @ (A^T y)
+    rev_cumsum = torch.triu(torch.ones(num, num, dtype=torch.float64))  # (A^T y)_j = w_j sum_{i >= j} s_i
+    integrate = torch.zeros(num, num, dtype=torch.float64)  # v_i = v_0 + dt sum_{j < i} a_j
+    integrate[0, :] = 1.0
+    integrate[1:, 1:] = DT_S * torch.triu(torch.ones(num - 1, num - 1, dtype=torch.float64))
+    operator = rev_cumsum.T @ torch.diag(w) @ solver.T @ integrate  # s [.., M] @ operator -> v [.., M]
+    return operator.to(device=device, dtype=dtype)
+
+
+def _velocity_normal(num: int) -> Tensor:
+    """``A^T A + lambda R^T R`` of the velocity fit (float64, CPU); see :func:`_velocity_operator`."""
+    w = _integration_weights(num)
     j = torch.arange(num, dtype=torch.float64)
-    w = _integration_weights(num, torch.device("cpu"), torch.float64)
     ata = w[:, None] * w[None, :] * (num - torch.maximum(j[:, None], j[None, :]))
+    reg = _banded_regularizer(num)
+    return ata + JERK_PENALTY * reg.T @ reg
+
+
+def _banded_regularizer(num: int) -> Tensor:
+    """NAVSIM's jerk regularizer: ``[0 | _make_banded_difference_matrix(M - 2)]``, quirk included.
+
+    Its +1 band is overwritten by the -1 band except in the last row: ``R[r, r + 1] = -1`` for
+    ``r < M - 2`` and ``R[M - 3, M - 1] = +1``.
+    """
     reg = torch.zeros((num - 2, num), dtype=torch.float64)
     rows = torch.arange(num - 2)
     reg[rows, rows + 1] = -1.0
     reg[num - 3, num - 1] = 1.0
-    normal = ata + JERK_PENALTY * reg.T @ reg
-    return torch.linalg.pinv(normal).to(device=device, dtype=dtype)
-
-
-def _profile(initial: Tensor, derivatives: Tensor) -> Tensor:
-    """``initial + [0, cumsum(derivatives * dt)]``, NAVSIM's profile integration."""
-    cumsum = torch.cumsum(derivatives * DT_S, dim=-1)
-    return initial[..., None] + torch.nn.functional.pad(cumsum, (1, 0))
+    return reg
 
 
 def fit_velocity_profile(reference: Tensor) -> Tensor:
@@ -173,48 +213,55 @@ def fit_velocity_profile(reference: Tensor) -> Tensor:
     """
     d = torch.diff(reference[..., :2], dim=-2)  # [..., M, 2]
     heading = reference[..., :-1, 2]
-    num = d.shape[-2]
-    w = _integration_weights(num, reference.device, reference.dtype)
     along = torch.cos(heading) * d[..., 0] + torch.sin(heading) * d[..., 1]  # [..., M]
-    rhs = w * torch.flip(torch.cumsum(torch.flip(along, (-1,)), dim=-1), (-1,))  # A^T y, [..., M]
-    solver = _velocity_solver(num, reference.device, reference.dtype)
-    z = rhs @ solver.T  # [..., M]
-    return _profile(z[..., 0], z[..., 1:])
+    return along @ _velocity_operator(along.shape[-1], reference.device, reference.dtype)
 
 
 def fit_curvature_profile(reference: Tensor, velocity: Tensor) -> Tensor:
     """Least-squares curvature profile given the fitted velocities (initial curvature + rates).
 
-    ``(C^T C)[j, k] = w_j w_k sum_{i >= max(j, k)} v_i^2``; ``Q = diag(1e-10, 1e-2, ...)``. The batched
-    symmetric positive-definite systems are solved by Cholesky.
+    NAVSIM solves ``(C^T C + Q) x = C^T dtheta`` with ``C[i, 0] = dt v_i``, ``C[i, j] = dt^2 v_i``
+    (``1 <= j <= i``), ``Q = diag(1e-10, 1e-2, ...)``, then integrates ``kappa_i = x_0 + dt sum x_1..i``.
+    With ``W = diag(w)`` and ``U`` the upper-triangular matrix of ones, ``C^T C = W U D U^T W``
+    (``D = diag(v^2)``), so the system becomes the symmetric tridiagonal
+    ``(D + U^-1 W^-1 Q W^-1 U^-T) z = v * dtheta`` and the integrated profile is exactly ``z / dt``.
+    The tridiagonal systems are solved by the Thomas algorithm (weakly diagonally dominant, so no
+    pivoting is needed), batched; non-finite inputs propagate to NaN rows.
 
     Shapes:
         reference ``[..., N, 3]``, velocity ``[..., M]`` with ``M = N - 1``; returns ``[..., M]`` (1/m).
     """
-    dtheta = torch.diff(reference[..., 2], dim=-1)
-    dtheta = torch.atan2(torch.sin(dtheta), torch.cos(dtheta))  # [..., M]
-    num = dtheta.shape[-1]
-    device, dtype = reference.device, reference.dtype
-    w = _integration_weights(num, device, dtype)
-    suffix_v2 = torch.flip(torch.cumsum(torch.flip(velocity * velocity, (-1,)), dim=-1), (-1,))  # [..., M]
-    idx = torch.arange(num, device=device)
-    max_idx = torch.maximum(idx[:, None], idx[None, :])  # [M, M]
-    normal = (w[:, None] * w[None, :]) * suffix_v2[..., max_idx]  # [..., M, M]
-    diag = torch.full((num,), CURVATURE_RATE_PENALTY, dtype=dtype, device=device)
-    diag[0] = INITIAL_CURVATURE_PENALTY
-    normal = normal + torch.diag(diag)
-    rhs = w * torch.flip(torch.cumsum(torch.flip(velocity * dtheta, (-1,)), dim=-1), (-1,))  # C^T dtheta
-    lead = normal.shape[:-2]
-    # rows with non-finite inputs (NaN poses) are solved as identity systems and returned as NaN, so
-    # that one bad proposal neither fails the batch nor forces a host synchronisation
-    finite = torch.isfinite(normal).all(dim=-1).all(dim=-1) & torch.isfinite(rhs).all(dim=-1)  # [...]
-    eye = torch.eye(num, dtype=dtype, device=device)
-    normal = torch.where(finite[..., None, None], normal, eye)
-    chol, _ = torch.linalg.cholesky_ex(normal.reshape(-1, num, num))
-    sol = torch.cholesky_solve(torch.where(finite[..., None], rhs, 0.0).reshape(-1, num, 1), chol)[..., 0]
-    sol = torch.where(finite.reshape(-1, 1), sol, float("nan"))  # [R, M]
-    sol = sol.reshape(*lead, num)
-    return _profile(sol[..., 0], sol[..., 1:])
+    heading_t = reference[..., 2].movedim(-1, 0)  # [N, ...]
+    return _curvature_time_major(heading_t, velocity.movedim(-1, 0)).movedim(0, -1)
+
+
+def _curvature_time_major(heading_t: Tensor, velocity_t: Tensor) -> Tensor:
+    """:func:`fit_curvature_profile` on time-major tensors: heading ``[N, ...]``, velocity ``[M, ...]``."""
+    dtheta = wrap_angle(torch.diff(heading_t, dim=0))  # [M, ...]
+    num = dtheta.shape[0]
+    w = _integration_weights(num).tolist()
+    q_scaled = [INITIAL_CURVATURE_PENALTY / w[0] ** 2] + [CURVATURE_RATE_PENALTY / wj**2 for wj in w[1:]]
+    rhs = velocity_t * dtheta  # [M, ...]
+    offsets = [q_scaled[m] + (q_scaled[m + 1] if m + 1 < num else 0.0) for m in range(num)]
+    diag = velocity_t * velocity_t  # D; the regularizer adds `offsets` on the diagonal
+    # T[m, m + 1] = T[m + 1, m] = -q_scaled[m + 1]; Thomas forward sweep then back substitution
+    upper = [-q for q in q_scaled[1:]]
+    c_prime: list[Tensor] = []
+    d_prime: list[Tensor] = []
+    denom = diag[0] + offsets[0]
+    c_prime.append(upper[0] / denom)
+    d_prime.append(rhs[0] / denom)
+    for m in range(1, num):
+        lower = upper[m - 1]
+        denom = diag[m] + offsets[m] - lower * c_prime[m - 1]
+        if m < num - 1:
+            c_prime.append(upper[m] / denom)
+        d_prime.append((rhs[m] - lower * d_prime[m - 1]) / denom)
+    z = [d_prime[-1]]
+    for m in range(num - 2, -1, -1):
+        z.append(d_prime[m] - c_prime[m] * z[-1])
+    z.reverse()
+    return torch.stack(z, dim=0) / DT_S  # [M, ...]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -255,101 +302,137 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
     reference = reference.expand(*lead, NUM_STEPS + 1, 3)
     initial = initial.expand(*lead, len(StateIndex))
 
-    velocity_profile = fit_velocity_profile(reference)  # [..., 40]
-    curvature_profile = fit_curvature_profile(reference, velocity_profile)  # [..., 40]
-    last = velocity_profile.shape[-1] - 1
-    steps = torch.arange(NUM_STEPS, device=reference.device)
-    k = torch.arange(HORIZON, device=reference.device)
-    kappa_idx = torch.clamp(steps[:, None] + k[None, :], max=last)  # [40, 10]
-    kappa_seq = curvature_profile[..., kappa_idx]  # [..., 40, 10]
-    ref_idx = torch.clamp(steps + HORIZON, max=last)
-    v_ref_all = velocity_profile[..., ref_idx]  # [..., 40]
-    ref_sin, ref_cos = torch.sin(reference[..., 2]), torch.cos(reference[..., 2])
+    reference = reference.reshape(-1, NUM_STEPS + 1, 3)  # [R, 41, 3]
+    initial = initial.reshape(-1, len(StateIndex))  # [R, 11]
+    device = reference.device
 
-    out = reference.new_empty((*lead, NUM_STEPS + 1, len(StateIndex)))
-    out[..., 0, :] = initial
-    x, y, h = initial[..., 0], initial[..., 1], initial[..., 2]
-    v, a, delta = initial[..., 3], initial[..., 5], initial[..., 7]
-    omega = initial[..., 9]
+    # time-major copies so that every per-step slice is contiguous
+    ref_t = reference.permute(1, 2, 0).contiguous()  # [41, 3, R]
+    ref_x, ref_y, ref_h = ref_t[:, 0], ref_t[:, 1], ref_t[:, 2]
+    ref_sin, ref_cos = torch.sin(ref_h), torch.cos(ref_h)  # [41, R]
+    along = ref_cos[:-1] * torch.diff(ref_x, dim=0) + ref_sin[:-1] * torch.diff(ref_y, dim=0)  # [40, R]
+    operator = _velocity_operator(NUM_STEPS, device, dtype)  # [40, 40]
+    velocity_t = operator.T @ along  # [40, R]
+    v_ref_all = velocity_t[_reference_index(device)]  # [40, R]: lookahead reference velocity per step
+    curvature_t = _curvature_time_major(ref_h, velocity_t)  # [40, R]
+    moments = _curvature_moments(curvature_t)  # [5, 40, R], premultiplied by -dt and -dt^2
+    poly = _lateral_polynomials(device, dtype)  # [4, 5]
 
-    dt = DT_S
-    lon_gain = -1.0 / (HORIZON * dt * Q_LON * (HORIZON * dt) + R_LON) * (HORIZON * dt) * Q_LON
-    q0, q1, q2 = Q_LAT
-    accel_alpha = DT_MODEL_S / (DT_MODEL_S + ACCEL_TIME_CONSTANT_S)
-    steer_alpha = DT_MODEL_S / (DT_MODEL_S + STEERING_TIME_CONSTANT_S)
-
+    x, y, h = initial[:, 0], initial[:, 1], initial[:, 2]
+    v, a, delta = initial[:, 3], initial[:, 5], initial[:, 7]
+    omega = initial[:, 9]
+    tan_delta = torch.tan(delta)
+    zeros = torch.zeros_like(x)
+    rows = [initial]  # 41 x [R, 11]
+    stop_gain = -STOPPING_GAIN - LON_GAIN
     for i in range(NUM_STEPS):
         # tracking errors against the reference pose at the same index
-        dx = x - reference[..., i, 0]
-        dy = y - reference[..., i, 1]
-        e_lat = -dx * ref_sin[..., i] + dy * ref_cos[..., i]
-        dh = h - reference[..., i, 2]
-        e_head = torch.atan2(torch.sin(dh), torch.cos(dh))
-        v_ref = v_ref_all[..., i]
+        dx, dy = x - ref_x[i], y - ref_y[i]
+        e_lat = dy * ref_cos[i] - dx * ref_sin[i]
+        e_head = wrap_angle(h - ref_h[i])
+        v_ref = v_ref_all[i]
 
-        stop = (v_ref <= STOPPING_VELOCITY_MPS) & (v <= STOPPING_VELOCITY_MPS)
-        a_cmd = torch.where(stop, -STOPPING_GAIN * (v - v_ref), lon_gain * (v - v_ref))
+        # longitudinal: stopping P-controller or one-step LQR on the velocity 10 steps ahead
+        moving = ((v_ref > STOPPING_VELOCITY_MPS) | (v > STOPPING_VELOCITY_MPS)).to(dtype)
+        v_err = v - v_ref
+        a_cmd = v_err * (LON_GAIN + (1.0 - moving) * stop_gain)
 
-        # lateral: compose the 10-step linearized dynamics (upper unitriangular Phi, input Gamma, affine c)
-        a_dt = a_cmd * dt
-        u = v
-        cum = torch.zeros_like(v)
-        p = torch.zeros_like(v)
-        q = torch.zeros_like(v)
-        r = torch.zeros_like(v)
-        g0 = torch.zeros_like(v)
-        g1 = torch.zeros_like(v)
-        g2 = torch.zeros_like(v)
-        c0 = torch.zeros_like(v)
-        c1 = torch.zeros_like(v)
-        for step in range(HORIZON):
-            if step > 0:
-                cum = cum + a_dt
-                u = v + cum
-            alpha = u * dt
-            beta = u * dt / WHEEL_BASE_M
-            affine = -u * kappa_seq[..., i, step] * dt
-            q = q + alpha * r
-            p = p + alpha
-            r = r + beta
-            g0 = g0 + alpha * g1
-            g1 = g1 + beta * g2
-            g2 = g2 + dt
-            c0 = c0 + alpha * c1
-            c1 = c1 + affine
-        e0 = e_lat + p * e_head + q * delta + c0
-        e1 = e_head + r * delta + c1
-        e2 = delta
-        e1 = torch.atan2(torch.sin(e1), torch.cos(e1))
-        e2 = torch.atan2(torch.sin(e2), torch.cos(e2))
-        bq0, bq1, bq2 = g0 * q0, g1 * q1, g2 * q2
-        inv = -1.0 / (bq0 * g0 + bq1 * g1 + bq2 * g2 + R_LAT)
-        tail = bq0 * e0 + bq1 * e1 + bq2 * e2
-        steer_rate_cmd = torch.where(stop, torch.zeros_like(v), inv * tail)
+        # lateral: the 10-step composition of x_{k+1} = A_k x_k + B u + g_k, with the linearization
+        # speeds u_k = v + k a dt, in closed form: Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1 are linear in
+        # (v, A, v^2, v A, A^2) with A = a dt, the affine terms too with per-step curvature moments
+        acc = a_cmd * DT_S
+        terms = torch.stack([v, acc, v * v, v * acc, acc * acc])  # [5, R]
+        phi_01, phi_02, gamma_0, gamma_1 = poly @ terms  # [4, R]
+        weighted = moments[:, i] * terms  # [5, R]
+        aff_1 = weighted[0] + weighted[1]
+        aff_0 = weighted[2] + weighted[3] + weighted[4]
+        e0 = e_lat + phi_01 * e_head + phi_02 * delta + aff_0
+        e1 = wrap_angle(e_head + phi_01 * delta / WHEEL_BASE_M + aff_1)
+        # one-step LQR on the composed system; the steering-angle error has weight 0 in Q_lat
+        weighted_1 = Q_LAT[1] * gamma_1
+        steer_cmd = (Q_LAT[0] * gamma_0 * e0 + weighted_1 * e1) / (
+            Q_LAT[0] * gamma_0 * gamma_0 + weighted_1 * gamma_1 + R_LAT
+        )  # minus the command; the sign is folded into the steering lag below
 
         # kinematic bicycle with first-order lags (the old state on every right-hand side)
-        a_new = accel_alpha * (a_cmd - a) + a
-        ideal_delta = DT_MODEL_S * steer_rate_cmd + delta
-        steer_rate = (steer_alpha * (ideal_delta - delta) + delta - delta) / DT_MODEL_S
-        x_new = x + v * torch.cos(h) * DT_MODEL_S
-        y_new = y + v * torch.sin(h) * DT_MODEL_S
-        h_new = principal_value(h + v * torch.tan(delta) / WHEEL_BASE_M * DT_MODEL_S)
-        v_new = v + a_new * DT_MODEL_S
-        delta_new = torch.clamp(delta + steer_rate * DT_MODEL_S, -MAX_STEERING_RAD, MAX_STEERING_RAD)
-        omega_new = v_new * torch.tan(delta_new) / WHEEL_BASE_M
+        a_new = ACCEL_ALPHA * (a_cmd - a) + a
+        steer_rate = (-STEER_ALPHA * steer_cmd) * moving
+        v_dt = v * DT_MODEL_S
+        x = x + v_dt * torch.cos(h)
+        y = y + v_dt * torch.sin(h)
+        h = principal_value(h + v_dt * tan_delta / WHEEL_BASE_M)
+        v = v + a_new * DT_MODEL_S
+        delta = torch.clamp(delta + steer_rate * DT_MODEL_S, -MAX_STEERING_RAD, MAX_STEERING_RAD)
+        tan_delta = torch.tan(delta)
+        omega_new = v * tan_delta / WHEEL_BASE_M
         omega_dot = (omega_new - omega) / DT_MODEL_S
+        a, omega = a_new, omega_new
+        rows.append(torch.stack([x, y, h, v, zeros, a, zeros, delta, steer_rate, omega, omega_dot], dim=-1))
+    return torch.stack(rows, dim=1).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
 
-        row = out[..., i + 1, :]
-        row[..., 0] = x_new
-        row[..., 1] = y_new
-        row[..., 2] = h_new
-        row[..., 3] = v_new
-        row[..., 4] = 0.0
-        row[..., 5] = a_new
-        row[..., 6] = 0.0
-        row[..., 7] = delta_new
-        row[..., 8] = steer_rate
-        row[..., 9] = omega_new
-        row[..., 10] = omega_dot
-        x, y, h, v, a, delta, omega = x_new, y_new, h_new, v_new, a_new, delta_new, omega_new
-    return out
+
+@functools.lru_cache(maxsize=16)
+def _lateral_polynomials(device: torch.device, dtype: torch.dtype) -> Tensor:
+    """``[4, 5]`` coefficients of ``Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1`` over ``(v, A, v^2, vA, A^2)``.
+
+    Composing ``A_k = I + alpha_k E_01 + beta_k E_12`` (``alpha_k = dt u_k``, ``beta_k = alpha_k / L``,
+    ``u_k = v + k A``) and ``Gamma <- A_k Gamma + (0, 0, dt)`` over k = 0..9 gives
+    ``Phi[0, 1] = sum_k alpha_k``, ``Phi[1, 2] = Phi[0, 1] / L``, ``Phi[0, 2] = sum_{j<k} alpha_k beta_j``,
+    ``Gamma_0 = sum_{j<k} alpha_k beta_j (j dt)``, ``Gamma_1 = sum_k beta_k (k dt)``, ``Gamma_2 = 10 dt``.
+    """
+    ks = range(HORIZON)
+    pairs = [(j, k) for k in ks for j in range(k)]
+    scale_q = DT_S**2 / WHEEL_BASE_M
+    scale_g = DT_S**3 / WHEEL_BASE_M
+    rows = [
+        [DT_S * HORIZON, DT_S * sum(ks), 0.0, 0.0, 0.0],
+        [
+            0.0,
+            0.0,
+            scale_q * len(pairs),
+            scale_q * sum(j + k for j, k in pairs),
+            scale_q * sum(j * k for j, k in pairs),
+        ],
+        [
+            0.0,
+            0.0,
+            scale_g * sum(j for j, _ in pairs),
+            scale_g * sum(j * (j + k) for j, k in pairs),
+            scale_g * sum(j * j * k for j, k in pairs),
+        ],
+        [scale_q * sum(ks), scale_q * sum(k * k for k in ks), 0.0, 0.0, 0.0],
+    ]
+    return torch.tensor(rows, dtype=torch.float64).to(device=device, dtype=dtype)
+
+
+@functools.lru_cache(maxsize=16)
+def _reference_index(device: torch.device) -> Tensor:
+    """``min(i + 10, 39)``: the lookahead index of the reference velocity at step i."""
+    return torch.clamp(torch.arange(NUM_STEPS) + HORIZON, max=NUM_STEPS - 1).to(device)
+
+
+@functools.lru_cache(maxsize=16)
+def _moment_weights(device: torch.device, dtype: torch.dtype) -> Tensor:
+    """``[5, 10]`` weights ``f(k) = 1, k, n_k, n_k k + s_k, k s_k``, n_k = 9 - k, s_k = sum_{l>k} l."""
+    ks = range(HORIZON)
+    n = [HORIZON - 1 - k for k in ks]
+    s = [sum(range(k + 1, HORIZON)) for k in ks]
+    rows = [[1.0] * HORIZON, list(map(float, ks)), n, [n[k] * k + s[k] for k in ks], [k * s[k] for k in ks]]
+    # aff_1 = -dt (v m0 + A m1), aff_0 = -dt^2 (v^2 m2 + v A m3 + A^2 m4)
+    scale = torch.tensor([-DT_S, -DT_S, -(DT_S**2), -(DT_S**2), -(DT_S**2)], dtype=torch.float64)
+    return (scale[:, None] * torch.tensor(rows, dtype=torch.float64)).to(device=device, dtype=dtype)
+
+
+def _curvature_moments(curvature_t: Tensor) -> Tensor:
+    """Five weighted sums of the lookahead curvatures at every step (the lateral affine terms).
+
+    At step i the tracker linearizes over ``kappa_{min(i + k, 39)}``, k = 0..9 (the tail padded with the
+    lookahead curvature).
+
+    Shapes:
+        curvature_t ``[40, R]`` (time-major); returns ``[5, 40, R]``.
+    """
+    padded = torch.cat([curvature_t, curvature_t[-1:].expand(HORIZON - 1, -1)], dim=0)  # [49, R]
+    windows = torch.stack([padded[k : k + NUM_STEPS] for k in range(HORIZON)])  # [10, 40, R]
+    weights = _moment_weights(curvature_t.device, curvature_t.dtype)
+    return (weights @ windows.reshape(HORIZON, -1)).reshape(5, NUM_STEPS, -1)

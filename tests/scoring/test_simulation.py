@@ -10,7 +10,7 @@ from _cases import group_by_sampling, load_cases
 from explorevla_rl.scoring.simulation import (
     NUM_STEPS,
     StateIndex,
-    _velocity_solver,
+    _velocity_normal,
     fit_curvature_profile,
     fit_velocity_profile,
     initial_state,
@@ -129,11 +129,28 @@ def _navsim_velocity_normal(headings):
     return a.T @ a + 1e-4 * reg.T @ reg
 
 
-def test_velocity_solver_equals_navsim_design_with_the_banded_quirk():
+def test_velocity_normal_matrix_equals_navsim_design_with_the_banded_quirk():
     headings = np.random.default_rng(1).uniform(-math.pi, math.pi, 40)
-    navsim = np.linalg.pinv(_navsim_velocity_normal(headings))
-    ours = _velocity_solver(40, torch.device("cpu"), F64).numpy()
-    np.testing.assert_allclose(ours, navsim, rtol=1e-9, atol=1e-9 * np.abs(navsim).max())
+    navsim = _navsim_velocity_normal(headings)
+    np.testing.assert_allclose(_velocity_normal(40).numpy(), navsim, rtol=0, atol=1e-15)
+
+
+def test_velocity_fit_matches_the_literal_least_squares():
+    rng = np.random.default_rng(3)
+    poses = np.cumsum(rng.normal(size=(41, 3)) * [0.8, 0.8, 0.1], axis=0)
+    dt = 0.1
+    d = np.diff(poses[:, :2], axis=0)
+    headings = poses[:-1, 2]
+    m = 40
+    col = np.zeros(2 * m)
+    col[0::2], col[1::2] = np.cos(headings), np.sin(headings)
+    a = np.repeat(col[:, None] * dt**2, m, axis=1)
+    a[:, 0] = col * dt
+    a[np.repeat(np.triu(np.ones((m, m), dtype=bool), k=1), 2, axis=0)] = 0.0
+    z = np.linalg.pinv(_navsim_velocity_normal(headings)) @ a.T @ d.reshape(-1)
+    expected = z[0] + np.concatenate([[0.0], np.cumsum(z[1:] * dt)])
+    ours = fit_velocity_profile(torch.tensor(poses)).numpy()
+    np.testing.assert_allclose(ours, expected, atol=1e-9, rtol=1e-9)
 
 
 def test_curvature_fit_matches_the_literal_least_squares():
