@@ -1,0 +1,62 @@
+"""The reference check: every output of all 200 public cases against the official NAVSIM numbers."""
+
+import gzip
+import json
+
+import pytest
+
+from explorevla_rl.cli import main
+from explorevla_rl.scoring.commands import check_cases, format_table
+
+
+@pytest.fixture(scope="module")
+def rows(public_cases):
+    return check_cases(public_cases)
+
+
+def test_all_public_cases_match_official_navsim(rows):
+    bad = [r for r in rows if r.mismatches]
+    assert not bad, "\n" + format_table(bad)
+    names = {r.metric for r in rows}
+    for required in (
+        "v1/score",
+        "v1/ego_areas",
+        "v1/comfort_flags",
+        "v2/epdms",
+        "v2/ec",
+        "v2_hf/epdms",
+        "v2/prev_sim_states",
+        "v1/sim_states",
+        "v2/ttc_time_idx",
+    ):
+        assert required in names
+    assert all(r.cases == 200 and r.values == 1600 for r in rows)
+
+
+def _write(path, cases):
+    with gzip.open(path, "wt", encoding="utf-8") as fh:
+        for c in cases:
+            fh.write(json.dumps(c) + "\n")
+
+
+def test_command_passes_and_writes_json(public_cases, tmp_path, capsys):
+    path = tmp_path / "few.jsonl.gz"
+    _write(path, public_cases[:3])
+    out_json = tmp_path / "out.json"
+    assert main(["score-cases", str(path), "--repeat", "2", "--json", str(out_json)]) == 0
+    report = json.loads(out_json.read_text())
+    assert report["mismatches"] == 0
+    assert report["v1"]["proposals"] == 48 and report["v1"]["proposals_per_s"] > 0
+    assert report["v2"]["proposals_per_s"] > 0
+    text = capsys.readouterr().out
+    assert "v2_hf/epdms" in text and "every value matches" in text
+
+
+def test_command_fails_on_a_changed_reference(public_cases, tmp_path, capsys):
+    case = json.loads(json.dumps(public_cases[0]))
+    case["proposals"][2]["v1"]["nc"] = 0.5 if case["proposals"][2]["v1"]["nc"] != 0.5 else 1.0
+    path = tmp_path / "bad.jsonl.gz"
+    _write(path, [case])
+    assert main(["score-cases", str(path)]) == 1
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("v1/nc "))
+    assert line.split()[3] == "1"  # one mismatch

@@ -1,0 +1,150 @@
+"""PDMScorer: invalid proposals, batch = single, chunking, EC weights, argument errors."""
+
+import math
+
+import pytest
+import torch
+
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene
+from explorevla_rl.scenes.scene import stack_scenes
+from explorevla_rl.scoring import InvalidReason, PDMScorer
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def small(public_cases):
+    """Six cases (8 x 0.5 s proposals only), with an agent, a static object, a red light."""
+    picked = [c for c in public_cases if all(p["sampling"]["num_poses"] == 8 for p in c["proposals"])]
+    kinds = {}
+    for c in picked:
+        kinds.setdefault(c["scene_type"], c)
+    cases = [
+        kinds[k] for k in ("lead_vehicle", "static_obstacle", "red_light", "offroad", "curve", "comfort")
+    ]
+    group = case_proposals(cases)[0]
+    return stack_scenes([case_to_scene(c) for c in cases]), group.poses, group.prev_poses, cases
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_invalid_rows_score_zero_and_others_unchanged(small, version):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer(version)
+    clean = scorer(scenes, poses)
+    bad = poses.clone()
+    bad[0, 1, 3, 0] = float("nan")
+    bad[2, 5, 7, 2] = float("inf")
+    out = scorer(scenes, bad)
+    assert out["invalid"].sum().item() == 2
+    assert out["invalid_reason"][0, 1].item() == InvalidReason.NON_FINITE
+    assert out["invalid_reason"][2, 5].item() == InvalidReason.NON_FINITE
+    for key in out.keys():  # noqa: SIM118 (TensorDict)
+        if out[key].is_floating_point():
+            assert not torch.isnan(out[key][out["invalid"]]).any(), key
+    assert out["score"][0, 1].item() == 0.0 and out["score"][2, 5].item() == 0.0
+    keep = ~out["invalid"]
+    assert torch.equal(out["score"][keep], clean["score"][keep])
+
+
+def test_strict_names_the_rows(small):
+    scenes, poses, _, _ = small
+    bad = poses.clone()
+    bad[1, 2, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"\(scene 1, proposal 2\): NON_FINITE"):
+        PDMScorer("v1", strict=True)(scenes, bad)
+
+
+def test_wrong_pose_width_is_invalid_not_an_error(small):
+    scenes, poses, _, _ = small
+    out = PDMScorer("v1")(scenes, poses[..., :2])
+    assert out["invalid"].all() and (out["invalid_reason"] == InvalidReason.WRONG_SHAPE).all()
+    assert (out["score"] == 0).all()
+
+
+def test_shape_and_argument_errors(small):
+    scenes, poses, _, _ = small
+    with pytest.raises(ValueError, match=r"\[B, G, P, 3\]"):
+        PDMScorer("v1")(scenes, poses[0])
+    with pytest.raises(ValueError, match="6 scenes"):
+        PDMScorer("v1")(scenes, poses[:2])
+    with pytest.raises(ValueError, match="'v1' \\(PDMS\\) or 'v2'"):
+        PDMScorer("v3")
+    with pytest.raises(ValueError, match="human_filter"):
+        PDMScorer("v1", human_filter=True)
+    with pytest.raises(ValueError, match="chunk_size"):
+        PDMScorer("v2", chunk_size=0)
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_batch_equals_single_and_chunking(small, version):
+    scenes, poses, prev, _ = small
+    full = PDMScorer(version)(scenes, poses, prev_proposals=prev)
+    chunked = PDMScorer(version, chunk_size=5)(scenes, poses, prev_proposals=prev)
+    for key in full.keys():  # noqa: SIM118 (TensorDict)
+        assert torch.equal(full[key].nan_to_num(-1), chunked[key].nan_to_num(-1)), key
+    one = PDMScorer(version)
+    for b, g in [(0, 0), (1, 3), (4, 7), (5, 2)]:
+        single = one(
+            scenes[b : b + 1],
+            poses[b : b + 1, g : g + 1],
+            prev_proposals=None if prev is None else prev[b : b + 1, g : g + 1],
+        )
+        assert single["score"].item() == pytest.approx(full["score"][b, g].item(), abs=1e-12)
+        assert single["ep"].item() == pytest.approx(full["ep"][b, g].item(), abs=1e-12)
+
+
+def test_ec_missing_uses_fourteen_weights(small):
+    scenes, poses, prev, _ = small
+    without = PDMScorer("v2")(scenes, poses)
+    assert torch.isnan(without["ec"]).all()
+    assert torch.allclose(without["score"], without["pdm_score_without_ec"])
+    with_ec = PDMScorer("v2")(scenes, poses, prev_proposals=prev)
+    assert not torch.isnan(with_ec["ec"]).any()
+    w = with_ec
+    expected = (
+        w["multiplicative_metrics_prod"]
+        * (5 * w["ep"] + 5 * w["ttc"] + 2 * w["lk"] + 2 * w["hc"] + 2 * w["ec"])
+        / 16
+    )
+    assert torch.allclose(w["score"], expected)
+
+
+def test_v1_score_formula(small):
+    scenes, poses, _, _ = small
+    o = PDMScorer("v1")(scenes, poses)
+    expected = o["nc"] * o["dac"] * (5 * o["ep"] + 5 * o["ttc"] + 2 * o["comfort"]) / 12
+    assert torch.allclose(o["score"], expected)
+    assert o["score"].dtype == F64 and tuple(o.batch_size) == tuple(poses.shape[:2])
+
+
+def test_scores_match_reference_for_small_batch(small):
+    scenes, poses, prev, cases = small
+    v1 = PDMScorer("v1")(scenes, poses)["score"]
+    v2 = PDMScorer("v2", human_filter=True)(scenes, poses, prev_proposals=prev)["score"]
+    ref1 = torch.tensor([[p["v1"]["score"] for p in c["proposals"]] for c in cases], dtype=F64)
+    ref2 = torch.tensor(
+        [[p["v2"]["human_filtered"]["epdms"] for p in c["proposals"]] for c in cases], dtype=F64
+    )
+    assert (v1 - ref1).abs().max().item() < 1e-6
+    assert (v2 - ref2).abs().max().item() < 1e-6
+
+
+def test_hand_built_scene_runs_unbatched(road):
+    scene = road()
+    poses = torch.stack(
+        [2.5 * torch.arange(1, 9, dtype=F64), torch.zeros(8, dtype=F64), torch.zeros(8, dtype=F64)], -1
+    )
+    out = PDMScorer("v2", human_filter=True)(scene, poses[None, None])
+    assert out["score"].shape == (1, 1) and out["score"].item() > 0.9
+    assert out["ep"].item() == pytest.approx(1.0, abs=1e-3)  # the same as the reference
+    assert not math.isnan(out["score"].item())
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu(small):
+    scenes, poses, prev, _ = small
+    cpu = PDMScorer("v2")(scenes, poses, prev_proposals=prev)
+    gpu = PDMScorer("v2")(scenes.to("cuda"), poses.cuda(), prev_proposals=prev.cuda())
+    assert gpu["score"].device.type == "cuda"
+    assert torch.allclose(cpu["score"], gpu["score"].cpu(), atol=1e-9)
