@@ -2,7 +2,7 @@
 
 Each measurement is one ``bench_*`` function taking the shared `Context` and returning a dict of numbers;
 `MEASUREMENTS` lists them in the order they run. Add a measurement by writing a function and appending it
-there (scene generation speed, ``bench_generate``, belongs to the synthetic world and goes in the marked place).
+there (scene generation speed, ``bench_generate``, belongs to the synthetic world: the marked place).
 
 Measurements (median and p90 over repeats, warm page cache):
 
@@ -11,6 +11,7 @@ Measurements (median and p90 over repeats, warm page cache):
   decompresses its chunk, checks its CRC and decodes the scene); target < 5 ms;
 * ``read_one_dataset``: the same through ``SceneDataset.read`` (readers kept open per file);
 * ``cached_batch``: ``SceneDataset.batch`` of 256 random scenes from the memmap cache; target < 20 ms;
+* ``copy_floor``: cloning a buffer of the batch's size (the memory-bandwidth floor of a gather);
 * ``decoded_batch``: the same 256 scenes decoded from MCAP and padded with ``stack_scenes`` (no cache), the
   baseline the cache replaces;
 * ``cache_build``: building the cache of the whole dataset once.
@@ -37,7 +38,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes import LogReader, Scene, SceneDataset, stack_scenes, write_dataset
+from explorevla_rl.scenes import LogReader, Scene, SceneDataset, write_dataset
 
 
 @dataclass
@@ -54,7 +55,10 @@ class Context:
 
 def _stats_ms(times_s: list[float]) -> dict[str, float]:
     ordered = sorted(times_s)
-    return {"median_ms": 1e3 * statistics.median(ordered), "p90_ms": 1e3 * ordered[int(0.9 * (len(ordered) - 1))]}
+    return {
+        "median_ms": 1e3 * statistics.median(ordered),
+        "p90_ms": 1e3 * ordered[int(0.9 * (len(ordered) - 1))],
+    }
 
 
 def _time(fn: Callable[[], object], repeats: int, *, warmup: int = 2) -> dict[str, float]:
@@ -74,13 +78,23 @@ def bench_scene(seed: int, *, image_hw: tuple[int, int], log_name: str) -> Scene
     smooth images plus noise (compresses about like rendered frames)."""
     gen = torch.Generator().manual_seed(seed)
     h, w = image_hw
-    scene = Scene.blank(num_agents=30, num_polygons=60, num_vertices=20, num_centerline=120, num_lights=4,
-                        num_reference=50, image_hw=image_hw, token=f"bench_{seed:06d}")
+    scene = Scene.blank(
+        num_agents=30,
+        num_polygons=60,
+        num_vertices=20,
+        num_centerline=120,
+        num_lights=4,
+        num_reference=50,
+        image_hw=image_hw,
+        token=f"bench_{seed:06d}",
+    )
     ramp = torch.linspace(0, 200, w).expand(h, w)
     noise = torch.randint(0, 24, (2, 3, h, w), generator=gen)
     scene.camera_image = (ramp + noise).clamp(0, 255).to(torch.uint8)
     scene.future_image = scene.camera_image[-1:].clone()
-    scene.camera_depth_m = (torch.linspace(80, 2, h)[:, None].expand(2, h, w) + torch.rand(2, h, w, generator=gen))
+    scene.camera_depth_m = torch.linspace(80, 2, h)[:, None].expand(2, h, w) + torch.rand(
+        2, h, w, generator=gen
+    )
     scene.future_depth_m = scene.camera_depth_m[-1:].clone()
     scene.agent_pose = torch.randn(30, schema.NUM_CONTEXT_FRAMES, 3, generator=gen, dtype=torch.float64) * 30
     scene.agent_present = torch.ones(30, schema.NUM_CONTEXT_FRAMES, dtype=torch.bool)
@@ -92,7 +106,9 @@ def bench_scene(seed: int, *, image_hw: tuple[int, int], log_name: str) -> Scene
 
 
 def make_dataset(root: Path, *, num_scenes: int, per_log: int, image_hw: tuple[int, int]) -> Path:
-    scenes = [bench_scene(i, image_hw=image_hw, log_name=f"log_{i // per_log:04d}") for i in range(num_scenes)]
+    scenes = [
+        bench_scene(i, image_hw=image_hw, log_name=f"log_{i // per_log:04d}") for i in range(num_scenes)
+    ]
     cut = int(0.8 * num_scenes)
     for s in scenes[cut:]:
         s.data_split = "test"
@@ -137,15 +153,28 @@ def bench_cache_build(ctx: Context) -> dict:
 def bench_cached_batch(ctx: Context) -> dict:
     ds = SceneDataset(ctx.root)
     ds.cache()
-    rows = [torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(ctx.repeats + 2)]
+    rows = [
+        torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(ctx.repeats + 2)
+    ]
     it = iter(rows)
     return _time(lambda: ds.batch(next(it)), ctx.repeats)
+
+
+def bench_copy_floor(ctx: Context) -> dict:
+    """Copying as many bytes as a cached batch gathers (this machine's memory-bandwidth floor)."""
+    ds = SceneDataset(ctx.root)
+    cache = ds.cache()
+    row_bytes = sum(v[0].numel() * v.element_size() for _, v in cache._fields)
+    source = torch.ones(row_bytes * ctx.batch_size, dtype=torch.uint8)
+    return {**_time(source.clone, ctx.repeats), "mib": row_bytes * ctx.batch_size / 2**20}
 
 
 def bench_decoded_batch(ctx: Context) -> dict:
     ds = SceneDataset(ctx.root, cache=False)
     repeats = max(3, ctx.repeats // 10)
-    rows = iter([torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(repeats + 1)])
+    rows = iter(
+        [torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(repeats + 1)]
+    )
     return _time(lambda: ds.batch(next(rows)), repeats, warmup=1)
 
 
@@ -153,8 +182,12 @@ def decode_only_batch(ctx: Context) -> dict:
     """Decoding the 256 scenes without padding/stacking (how much of ``decoded_batch`` is MCAP)."""
     ds = SceneDataset(ctx.root, cache=False)
     repeats = max(3, ctx.repeats // 10)
-    rows = iter([torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator).tolist()
-                 for _ in range(repeats + 1)])
+    rows = iter(
+        [
+            torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator).tolist()
+            for _ in range(repeats + 1)
+        ]
+    )
     return _time(lambda: [ds.read(i) for i in next(rows)], repeats, warmup=1)
 
 
@@ -164,6 +197,7 @@ MEASUREMENTS: list[Callable[[Context], dict]] = [
     bench_read_one_dataset,
     bench_cache_build,
     bench_cached_batch,
+    bench_copy_floor,
     decode_only_batch,
     bench_decoded_batch,
     # --- scene generation speed (bench_generate, synthetic world) goes here ---
@@ -186,8 +220,12 @@ def main() -> None:
         start = time.perf_counter()
         make_dataset(workdir, num_scenes=args.scenes, per_log=args.per_log, image_hw=tuple(args.hw))
         print(f"wrote {args.scenes} scenes in {time.perf_counter() - start:.1f} s to {workdir}")
-    ctx = Context(root=workdir, num_scenes=len(SceneDataset(workdir, cache=False)), repeats=args.repeats,
-                  image_hw=tuple(args.hw))
+    ctx = Context(
+        root=workdir,
+        num_scenes=len(SceneDataset(workdir, cache=False)),
+        repeats=args.repeats,
+        image_hw=tuple(args.hw),
+    )
     results = {}
     for fn in MEASUREMENTS:
         results[fn.__name__] = fn(ctx)
@@ -208,8 +246,10 @@ def main() -> None:
         ]
         for name, values in results.items():
             other = ", ".join(f"{k} {v:.1f}" for k, v in values.items() if not k.endswith("_ms"))
-            lines.append(f"| {name} | {values.get('median_ms', float('nan')):.2f} | "
-                         f"{values.get('p90_ms', float('nan')):.2f} | {other} |")
+            lines.append(
+                f"| {name} | {values.get('median_ms', float('nan')):.2f} | "
+                f"{values.get('p90_ms', float('nan')):.2f} | {other} |"
+            )
         lines += ["", f"Cached batch of {ctx.batch_size} vs decoded from MCAP: {speedup:.0f}x.", ""]
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         with open(args.markdown, "a") as out:

@@ -58,7 +58,7 @@ def _transform(scene, log_time_ns: int) -> FrameTransform:
     return msg
 
 
-def _agents(scene, log_time_ns: int) -> SceneUpdate:
+def _agents(scene, log_time_ns: int, agent_tokens: list[str]) -> SceneUpdate:
     msg = SceneUpdate()
     deletion = msg.deletions.add(type=1)  # ALL: each scene replaces the previous boxes
     _set_time(deletion.timestamp, log_time_ns)
@@ -68,7 +68,7 @@ def _agents(scene, log_time_ns: int) -> SceneUpdate:
         scene.agent_size_m.tolist(),
         scene.agent_class.tolist(),
     )
-    for i, token in enumerate(scene.agent_tokens):
+    for i, token in enumerate(agent_tokens):
         if not shown[i]:
             continue
         entity = msg.entities.add(frame_id=MAP_FRAME, id=str(token) or f"agent_{i}")
@@ -98,15 +98,21 @@ def _image(scene, log_time_ns: int) -> CompressedImage | None:
         return None
     rgb = np.ascontiguousarray(frames[-1].permute(1, 2, 0).cpu().numpy())  # [H, W, 3]
     buffer = io.BytesIO()
-    Image.fromarray(rgb, mode="RGB").save(buffer, format="png")
+    Image.fromarray(rgb, mode="RGB").save(buffer, format="png", compress_level=1)  # fast, still lossless
     msg = CompressedImage(frame_id=CAMERA_FRAME, format="png", data=buffer.getvalue())
     _set_time(msg.timestamp, log_time_ns)
     return msg
 
 
-def viewer_messages(scene, *, log_time_ns: int) -> list[tuple[str, bytes]]:
-    """``(topic, serialized message)`` for the viewer channels of one unbatched scene."""
-    out = [("/tf", _transform(scene, log_time_ns)), ("/agents", _agents(scene, log_time_ns))]
+def viewer_messages(
+    scene, *, log_time_ns: int, agent_tokens: list[str] | None = None
+) -> list[tuple[str, bytes]]:
+    """``(topic, serialized message)`` for the viewer channels of one unbatched scene.
+
+    ``agent_tokens`` (default: ``scene.agent_tokens``) saves a second read of the token list.
+    """
+    tokens = list(scene.agent_tokens) if agent_tokens is None else agent_tokens
+    out = [("/tf", _transform(scene, log_time_ns)), ("/agents", _agents(scene, log_time_ns, tokens))]
     image = _image(scene, log_time_ns)
     if image is not None:
         out.append(("/camera/front", image))
