@@ -28,6 +28,7 @@ from explorevla_rl.world_model.checkpoint import load_checkpoint
 from explorevla_rl.world_model.data import SceneArrays, load_scene_arrays
 from explorevla_rl.world_model.entropy import decode_future, token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
     direction_change,
     l2_error,
@@ -36,7 +37,7 @@ from explorevla_rl.world_model.perturbations import (
     speed_change,
 )
 
-__all__ = ["analyze_bonus", "format_table", "plot_future_samples", "straight_scenes"]
+__all__ = ["analyze_bonus", "bonus_table", "format_table", "plot_future_samples", "straight_scenes"]
 
 
 def straight_scenes(arrays: SceneArrays, *, scene_type: str = "straight") -> torch.Tensor:
@@ -74,7 +75,6 @@ def analyze_bonus(
     json_out: str | Path | None = None,
     plot: str | Path | None = None,
     device: str = "cpu",
-    chunk: int = 16,
 ) -> dict[str, Any]:
     """Table 3 for a checkpoint: L2 and bonus (mean, std) of speed and direction perturbations.
 
@@ -88,8 +88,40 @@ def analyze_bonus(
             f"checkpoint {checkpoint} has no calibrated EntropyNormalizer; train it with "
             "explorevla-rl train-stage1 (which calibrates and stores one)"
         )
-    normalizer.training = False
     arrays = load_scene_arrays(scenes, split=split)
+    result = bonus_table(
+        model,
+        normalizer,
+        arrays,
+        scene_type=scene_type,
+        samples_per_scene=samples_per_scene,
+        seed=seed,
+        max_scenes=max_scenes,
+        plot=plot,
+    )
+    result["split"] = split
+    if json_out is not None:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(json.dumps(result, indent=2))
+    return result
+
+
+@torch.no_grad()
+def bonus_table(
+    model: UnifiedModel,
+    normalizer: EntropyNormalizer,
+    arrays: SceneArrays,
+    *,
+    scene_type: str = "straight",
+    samples_per_scene: int = 4,
+    seed: int = 0,
+    max_scenes: int | None = None,
+    plot: str | Path | None = None,
+    chunk: int = 16,
+) -> dict[str, Any]:
+    """`analyze_bonus` on scenes already in memory (the model's device is used)."""
+    device = next(model.parameters()).device
+    normalizer.training = False
     rows = straight_scenes(arrays, scene_type=scene_type)
     if max_scenes is not None:
         rows = rows[:max_scenes]
@@ -97,10 +129,9 @@ def analyze_bonus(
     n, k = len(data), samples_per_scene
     gen = torch.Generator().manual_seed(seed)
     expert = data.expert.double()  # [n, P, 3]
-    speed = speed_change(expert[:, None].expand(n, k, -1, -1), sample_speed_factors((n, k), generator=gen))
-    direction = direction_change(
-        expert[:, None].expand(n, k, -1, -1), sample_direction_angles((n, k), generator=gen)
-    )
+    many = expert[:, None].expand(n, k, -1, -1)  # [n, k, P, 3]
+    speed = speed_change(many, sample_speed_factors((n, k), generator=gen))
+    direction = direction_change(many, sample_direction_angles((n, k), generator=gen))
     candidates = torch.cat([expert[:, None], speed, direction], dim=1).float()  # [n, 1 + 2k, P, 3]
     entropy = torch.cat(
         [
@@ -119,7 +150,6 @@ def analyze_bonus(
     result = {
         "num_scenes": n,
         "samples_per_scene": k,
-        "split": split,
         "scene_type": scene_type,
         "speed": _stats(l2[:, 1 : 1 + k], bonus[:, 1 : 1 + k], entropy[:, 1 : 1 + k]),
         "direction": _stats(l2[:, 1 + k :], bonus[:, 1 + k :], entropy[:, 1 + k :]),
@@ -131,9 +161,6 @@ def analyze_bonus(
         },
         "normalizer": normalizer.state_dict(),
     }
-    if json_out is not None:
-        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_out).write_text(json.dumps(result, indent=2))
     if plot is not None:
         _scatter(
             l2[:, 1 : 1 + k].flatten(),

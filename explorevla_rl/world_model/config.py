@@ -1,14 +1,14 @@
 """Validated configuration dataclasses of the world model: tokenizer, unified model, stage-1 training.
 
-The defaults are small enough to train on a laptop CPU in minutes (64 x 112 images, 8x downsampling,
-a 256-code LFQ codebook, a 4-layer d=128 transformer). ``paper()`` presets hold the paper's scale
+The defaults are small enough to train on a laptop CPU in minutes (64 x 112 images, 16 x 16 patches as in
+the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer). ``paper()`` presets hold the paper's scale
 (256 x 448 images, 16 x 16 patches, K = 8192, stage-1 learning rate 3e-5), read from `explorevla_rl.defaults`.
 
 Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> tok = TokenizerConfig()
     >>> tok.tokens_hw, tok.codebook_size
-    ((8, 14), 256)
+    ((4, 7), 256)
     >>> ModelConfig.paper().tokenizer.tokens_hw
     (16, 28)
     >>> TokenizerConfig(codebook_size=300)
@@ -46,12 +46,12 @@ class TokenizerConfig:
     """
 
     image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
-    downsample: int = 8
+    downsample: int = 16
     codebook_size: int = 256
-    base_channels: int = 16
+    base_channels: int = 8
     max_channels: int = 64
     depth_min_m: float = 1.0
-    depth_max_m: float = 80.0
+    depth_max_m: float = 100.0
     entropy_loss_weight: float = 0.1
     commitment_loss_weight: float = 0.25
 
@@ -197,6 +197,7 @@ class Stage1Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     tokenizer_checkpoint: Path | None = None
     tokenizer_steps: int = 300
+    tokenizer_batch_size: int = 8
     tokenizer_lr: float = 2e-3
     pretrain_steps: int = 500
     sft_steps: int = 300
@@ -208,6 +209,11 @@ class Stage1Config:
     traj_loss_weight: float = 1.0
     l1_weight: float = 1.0
     calibration_scenes: int = 64
+    #: counterfactual futures (synthetic scenes: rendered with `render_future`), see `counterfactuals`
+    counterfactuals_per_scene: int = 0
+    counterfactual_fraction: float = 0.5
+    counterfactual_speed_range: tuple[float, float] = (0.5, 1.6)
+    counterfactual_max_angle_rad: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
@@ -232,6 +238,15 @@ class Stage1Config:
         for name in ("tokenizer_steps", "pretrain_steps", "sft_steps", "calibration_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Stage1Config.{name} must be >= 0, got {getattr(self, name)}")
+        self.counterfactual_speed_range = tuple(float(v) for v in self.counterfactual_speed_range)
+        if not 0.0 <= self.counterfactual_fraction <= 1.0:
+            raise ValueError(
+                f"Stage1Config.counterfactual_fraction must be in [0, 1], got {self.counterfactual_fraction}"
+            )
+        if self.counterfactuals_per_scene < 0 or self.counterfactual_max_angle_rad < 0:
+            raise ValueError(
+                "Stage1Config.counterfactuals_per_scene and counterfactual_max_angle_rad must be >= 0"
+            )
         if self.pretrain_steps + self.sft_steps == 0:
             raise ValueError("Stage1Config needs pretrain_steps + sft_steps > 0")
 

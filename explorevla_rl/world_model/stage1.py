@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,8 @@ from explorevla_rl.world_model.checkpoint import (
     save_tokenizer,
 )
 from explorevla_rl.world_model.config import Stage1Config
-from explorevla_rl.world_model.data import TokenizedScenes, load_scene_arrays, tokenize_arrays
+from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
+from explorevla_rl.world_model.data import SceneArrays, TokenizedScenes, load_scene_arrays, tokenize_arrays
 from explorevla_rl.world_model.entropy import prefix_entropy
 from explorevla_rl.world_model.model import UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
@@ -53,6 +55,7 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
+from explorevla_rl.world_model.tokenizer import ImageTokenizer
 from explorevla_rl.world_model.tokenizer_training import (
     fit_tokenizer,
     reconstruction_metrics,
@@ -69,6 +72,7 @@ __all__ = [
 ]
 
 TRAINER_STATE = "trainer_state.pt"
+COUNTERFACTUALS = "counterfactuals.pt"
 
 
 def lr_factor(step: int, *, total: int, warmup: int) -> float:
@@ -85,6 +89,7 @@ def stage1_loss(
     *,
     train_trajectory: bool,
     generator: torch.Generator,
+    world_trajectory: torch.Tensor | None = None,
     traj_loss_weight: float = 1.0,
     image_loss_weight: float = 1.0,
     l1_weight: float = 1.0,
@@ -93,8 +98,10 @@ def stage1_loss(
 
     The image loss is Show-o's masked-token cross-entropy: per row a time t ~ U(0, 1), mask ratio
     cos(pi t / 2) of the future RGB and of the future depth tokens, loss on the masked positions only, with
-    the ground-truth trajectory as input. With ``train_trajectory`` the plan head's Gaussian NLL and L1
-    (coordinates divided by ``ModelConfig.pose_scale``) are added.
+    the ground-truth trajectory as input (or ``world_trajectory`` [R, P, 3], the trajectory whose future
+    ``batch.future_rgb/future_depth`` hold, e.g. a counterfactual). With ``train_trajectory`` the plan
+    head's Gaussian NLL and L1 against ``batch.expert`` (coordinates divided by
+    ``ModelConfig.pose_scale``) are added.
     """
     R, M, K = len(batch), model.tokens_per_frame, model.mask_id
     device = batch.frame_codes.device
@@ -105,7 +112,10 @@ def stage1_loss(
     rgb_in = torch.where(mask_rgb, K, batch.future_rgb)  # [R, M]
     depth_in = torch.where(mask_depth, K, batch.future_depth)
     rgb_logits, depth_logits = model.future_logits_from_prefix(
-        prefix, batch.expert[:, None], rgb_in[:, None], depth_in[:, None]
+        prefix,
+        (batch.expert if world_trajectory is None else world_trajectory)[:, None],
+        rgb_in[:, None],
+        depth_in[:, None],
     )  # [R, 1, M, K]
     rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb)
     depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth)
@@ -193,14 +203,89 @@ def _save_trainer_state(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def train_stage1(config: Stage1Config) -> Path:
-    """Run stage 1 end to end (or resume it); returns the checkpoint directory ``config.out``."""
+def _counterfactual_tokens(
+    config: Stage1Config, tokenizer: ImageTokenizer, train: SceneArrays, scenes: Sequence | None
+) -> dict[str, torch.Tensor]:
+    """Render and tokenize ``counterfactuals_per_scene`` futures per train scene (cached in OUT)."""
+    cache = config.out / COUNTERFACTUALS
+    if config.resume and cache.is_file():
+        return torch.load(cache, weights_only=True)
+    if scenes is None:
+        from explorevla_rl.scenes import SceneDataset
+
+        ds = SceneDataset(config.scenes, split="train")
+        scenes = [ds[int(i)] for i in train.indices]
+    gen = torch.Generator().manual_seed(config.seed + 17)
+    traj = counterfactual_trajectories(
+        train.expert,
+        per_scene=config.counterfactuals_per_scene,
+        speed_range=config.counterfactual_speed_range,
+        max_angle_rad=config.counterfactual_max_angle_rad,
+        generator=gen,
+    )
+    rgb, depth = render_counterfactuals(scenes, traj)  # [N, k, 3, H, W], [N, k, H, W]
+    device = next(tokenizer.parameters()).device
+    with torch.no_grad():
+        n, k = traj.shape[:2]
+        rgb_codes = torch.cat([tokenizer.encode_rgb(c.to(device)).cpu() for c in rgb.flatten(0, 1).split(64)])
+        depth_codes = torch.cat(
+            [tokenizer.encode_depth(c.to(device)).cpu() for c in depth.flatten(0, 1).split(64)]
+        )
+    out = {"trajectory": traj.float(), "rgb": rgb_codes.view(n, k, -1), "depth": depth_codes.view(n, k, -1)}
+    tmp = cache.with_name(cache.name + ".tmp")
+    torch.save(out, tmp)
+    os.replace(tmp, cache)
+    return out
+
+
+def _mix_counterfactuals(
+    batch: TokenizedScenes,
+    rows: torch.Tensor,
+    cf: dict[str, torch.Tensor] | None,
+    fraction: float,
+    generator: torch.Generator,
+) -> tuple[TokenizedScenes, torch.Tensor]:
+    """Swap a ``fraction`` of the rows' future targets for a random counterfactual of the same scene."""
+    if cf is None or fraction == 0.0:
+        return batch, batch.expert
+    R, k = len(batch), cf["trajectory"].shape[1]
+    use = torch.rand(R, generator=generator) < fraction  # [R]
+    pick = torch.randint(0, k, (R,), generator=generator)
+    src = rows.cpu()
+    device = batch.frame_codes.device
+    use_d = use.to(device)
+    traj = torch.where(use_d[:, None, None], cf["trajectory"][src, pick].to(device), batch.expert)
+    rgb = torch.where(use_d[:, None], cf["rgb"][src, pick].to(device), batch.future_rgb)
+    depth = torch.where(use_d[:, None], cf["depth"][src, pick].to(device), batch.future_depth)
+    mixed = TokenizedScenes(
+        frame_codes=batch.frame_codes,
+        future_rgb=rgb,
+        future_depth=depth,
+        state=batch.state,
+        command=batch.command,
+        expert=batch.expert,
+    )
+    return mixed, traj
+
+
+def train_stage1(
+    config: Stage1Config,
+    *,
+    train_arrays: SceneArrays | None = None,
+    test_arrays: SceneArrays | None = None,
+    train_scenes: Sequence | None = None,
+) -> Path:
+    """Run stage 1 end to end (or resume it); returns the checkpoint directory ``config.out``.
+
+    The train/test splits are read from ``config.scenes`` unless given as ``train_arrays``/``test_arrays``
+    (``train_scenes``: the matching unbatched scenes, for rendering counterfactual futures).
+    """
     out, device = config.out, torch.device(config.device)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs"))
-    train = load_scene_arrays(config.scenes, split="train")
-    test = load_scene_arrays(config.scenes, split="test")
+    train = load_scene_arrays(config.scenes, split="train") if train_arrays is None else train_arrays
+    test = load_scene_arrays(config.scenes, split="test") if test_arrays is None else test_arrays
     mc = config.model
     if tuple(train.image.shape[-2:]) != mc.tokenizer.image_hw or train.image.shape[1] != mc.num_frames:
         raise ValueError(
@@ -222,7 +307,7 @@ def train_stage1(config: Stage1Config) -> Path:
             depth,
             mc.tokenizer,
             steps=config.tokenizer_steps,
-            batch_size=config.batch_size,
+            batch_size=config.tokenizer_batch_size,
             lr=config.tokenizer_lr,
             seed=config.seed,
             device=device,
@@ -247,6 +332,11 @@ def train_stage1(config: Stage1Config) -> Path:
             f"ModelConfig.tokenizer {mc.tokenizer}"
         )
     train_tokens = tokenize_arrays(tokenizer, train).to(device)
+    cf = (
+        _counterfactual_tokens(config, tokenizer, train, train_scenes)
+        if config.counterfactuals_per_scene > 0
+        else None
+    )
     test_tokens = tokenize_arrays(tokenizer, test).to(device)
 
     # 2.-3. pre-training and SFT -----------------------------------------------------------------------
@@ -280,11 +370,15 @@ def train_stage1(config: Stage1Config) -> Path:
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
         rows = torch.randint(0, len(train_tokens), (config.batch_size,), generator=gen).to(device)
         sft = step >= config.pretrain_steps
+        batch, world_trajectory = _mix_counterfactuals(
+            train_tokens.select(rows), rows, cf, config.counterfactual_fraction, gen
+        )
         losses = stage1_loss(
             model,
-            train_tokens.select(rows),
+            batch,
             train_trajectory=sft,
             generator=gen,
+            world_trajectory=world_trajectory,
             traj_loss_weight=config.traj_loss_weight,
             image_loss_weight=config.image_loss_weight,
             l1_weight=config.l1_weight,
@@ -296,11 +390,11 @@ def train_stage1(config: Stage1Config) -> Path:
         sched.step()
         if step % config.log_every == 0 or step == total - 1:
             for k, v in losses.items():
-                logger.log_scalar(k, float(v), step=step)
+                logger.log_scalar(k, float(v.detach()), step=step)
             logger.log_scalar("grad_norm", float(grad_norm), step=step)
             logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
             logger.log_scalar("phase_sft", float(sft), step=step)
-            bar.set_postfix(phase="sft" if sft else "pretrain", loss=f"{float(losses['loss']):.3f}")
+            bar.set_postfix(phase="sft" if sft else "pretrain", loss=f"{float(losses['loss'].detach()):.3f}")
         if (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
             checkpoint(step + 1, complete=False)
     train_seconds = time.perf_counter() - t0

@@ -3,7 +3,7 @@
 Training frames are every past, current and future frame of the training scenes; the loss is L1
 reconstruction plus LFQ's entropy and commitment terms (`ImageTokenizer.loss`); AdamW with a cosine
 decay. Quality: PSNR of RGB (dB, images in [0, 1]) and absolute relative error of depth over pixels whose
-true depth lies inside the tokenizer's depth range.
+true depth lies inside the tokenizer's depth range (the far bound, the sky, excluded).
 
 Example:
     >>> import torch
@@ -105,7 +105,7 @@ def reconstruction_metrics(
         mse = (rec - img.float() / 255.0).square().flatten(1).mean(-1).clamp(min=1e-10)
         psnr.append(10.0 * torch.log10(1.0 / mse))
         d_hat = tokenizer.decode_depth(tokenizer.encode_depth(d))
-        valid = (d >= c.depth_min_m) & (d <= c.depth_max_m)
+        valid = (d >= c.depth_min_m) & (d < c.depth_max_m)  # the sky sits at the far bound
         absrel_sum += float(((d_hat - d).abs() / d.clamp(min=1e-6))[valid].sum())
         absrel_count += int(valid.sum())
     return {

@@ -1,0 +1,92 @@
+import csv
+
+import torch
+
+from explorevla_rl.scenes.scene import Scene, stack_scenes
+from explorevla_rl.world_model.checkpoint import load_checkpoint, read_extra
+from explorevla_rl.world_model.config import Stage1Config
+from explorevla_rl.world_model.data import SceneArrays, tokenize_arrays
+from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.stage1 import TRAINER_STATE, stage1_loss, train_stage1
+
+from .conftest import tiny_config
+
+
+def tiny_arrays(n: int = 8, seed: int = 0) -> SceneArrays:
+    g = torch.Generator().manual_seed(seed)
+    scenes = []
+    for i in range(n):
+        s = Scene.blank(image_hw=(16, 32), token=f"s{i}")
+        s.camera_image = torch.randint(0, 256, (2, 3, 16, 32), generator=g, dtype=torch.uint8)
+        s.camera_depth_m = torch.rand(2, 16, 32, generator=g) * 30 + 1
+        s.future_image = torch.randint(0, 256, (1, 3, 16, 32), generator=g, dtype=torch.uint8)
+        s.future_depth_m = torch.rand(1, 16, 32, generator=g) * 30 + 1
+        speed = 2.0 + 8.0 * float(torch.rand((), generator=g))
+        s.expert_poses = torch.stack(
+            [torch.arange(1, 9.0) * speed * 0.5, torch.zeros(8), torch.zeros(8)], -1
+        ).double()
+        s.ego_velocity_mps = torch.tensor([[speed, 0.0]] * 4, dtype=torch.float64)
+        s.command = torch.tensor(i % 4)
+        s.scene_type = "straight" if i % 2 == 0 else "curve"
+        scenes.append(s)
+    return SceneArrays.from_scenes(stack_scenes(scenes))
+
+
+def _config(tmp_path, **kw):
+    values = dict(
+        scenes=tmp_path / "unused",
+        out=tmp_path / "ckpt",
+        model=tiny_config(),
+        tokenizer_steps=2,
+        pretrain_steps=3,
+        sft_steps=3,
+        batch_size=4,
+        checkpoint_every=2,
+        log_every=1,
+        calibration_scenes=4,
+        progress=False,
+    )
+    values.update(kw)
+    return Stage1Config(**values)
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config()).train()
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays())
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(8):
+        out = stage1_loss(model, batch, train_trajectory=True, generator=torch.Generator().manual_seed(1))
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["loss"].detach()))
+    assert losses[-1] < losses[0] - 0.5
+    assert {"rgb_loss", "depth_loss", "traj_nll", "traj_l1", "plan_ade_m"} <= set(out)
+
+
+def test_pretraining_trains_no_trajectory_loss():
+    model = UnifiedModel(tiny_config())
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays(4))
+    out = stage1_loss(model, batch, train_trajectory=False, generator=torch.Generator().manual_seed(0))
+    out["loss"].backward()
+    assert "traj_nll" not in out
+    assert model.traj_head[0].weight.grad is None  # the plan head is untouched in pre-training
+
+
+def test_train_stage1_runs_logs_and_resumes(tmp_path):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
+    _, normalizer = load_checkpoint(out)
+    assert normalizer is not None and normalizer.calibrated
+    extra = read_extra(out)
+    assert extra["complete"] and extra["step"] == 6 and "test_future_ce" in extra
+    assert (out / "tokenizer" / "config.json").is_file()
+    assert torch.load(out / TRAINER_STATE, weights_only=False)["step"] == 6
+    # resume with two more SFT steps: it continues at step 6 instead of starting over
+    train_stage1(_config(tmp_path, sft_steps=5, resume=True), train_arrays=train, test_arrays=test)
+    assert read_extra(out)["step"] == 8
+    with open(out / "logs" / "stage1" / "scalars" / "loss.csv") as fh:
+        steps = [int(row[0]) for row in csv.reader(fh)]
+    assert steps == list(range(8))
