@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--markdown", type=Path, default=None, help="write the table to this file")
+    parser.add_argument("--append", action="store_true", help="append to --markdown instead of replacing it")
     parser.add_argument("--variant", choices=VARIANTS, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.variant is not None:
@@ -179,10 +180,15 @@ def main(argv: list[str] | None = None) -> int:
         machine = (f"{os.cpu_count()}-core {platform.machine()} CPU, no GPU" if args.device == "cpu"
                    else args.device)
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(
-            f"# GRPO step memory\n\n"
-            f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC\n"
-            f"- machine: {machine}\n- command: `{command.strip()}`\n- {header}\n\n{table}\n")
+        title = f"UnifiedModel dim={args.dim}, {args.layers} layers, {base['rows']} rows, {args.device}"
+        section = (f"## {title}\n\n"
+                   f"- setup: {header}\n"
+                   f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC\n"
+                   f"- machine: {machine}\n- command: `{command.strip()}`\n\n{table}\n")
+        if args.append and args.markdown.exists():
+            args.markdown.write_text(args.markdown.read_text() + "\n" + section)
+        else:
+            args.markdown.write_text("# GRPO step memory\n\n" + section)
     return 0
 
 

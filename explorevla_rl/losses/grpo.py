@@ -78,7 +78,8 @@ class GRPOLoss(LossModule):
         clip_epsilon_high: DAPO's Clip-Higher upper bound; default ``clip_epsilon``.
         kl_coef: the KL weight beta; 0 skips the reference entirely (no extra forward).
         kl_estimator: ``"k3"`` or ``"analytic"``.
-        reference_actor: a separate reference policy (e.g. a frozen copy when the actor has no adapters).
+        reference_actor: a separate reference policy (e.g. a frozen copy when the actor has no adapters);
+            it is only ever evaluated under ``torch.no_grad()``.
         entropy_coef: weight of the entropy bonus.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-row ``loss_*`` entries).
 
@@ -166,15 +167,15 @@ class GRPOLoss(LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        if self._out_keys is None:
-            keys = ["loss_objective", "loss_kl"]
-            if self.entropy_coef > 0:
-                keys.append("loss_entropy")
-            keys += ["clip_fraction", "kl_approx", "ess", "entropy", "ratio_mean", "ratio_max"]
-            if self.kl_coef > 0:
-                keys.append("kl_ref")
-            self._out_keys = keys
-        return self._out_keys
+        if self._out_keys is not None:
+            return self._out_keys
+        keys = ["loss_objective", "loss_kl"]  # follows kl_coef / entropy_coef when they are changed
+        if self.entropy_coef > 0:
+            keys.append("loss_entropy")
+        keys += ["clip_fraction", "kl_approx", "ess", "entropy", "ratio_mean", "ratio_max"]
+        if self.kl_coef > 0:
+            keys.append("kl_ref")
+        return keys
 
     @out_keys.setter
     def out_keys(self, values: list[str]) -> None:

@@ -49,7 +49,7 @@ def test_hand_computed_values():
     k3 = sum(math.exp(d) - d - 1 for d in REF_DIFFS) / 4
     assert float(out["kl_ref"]) == pytest.approx(k3, abs=1e-5)
     assert float(out["loss_kl"]) == pytest.approx(0.01 * k3, abs=1e-7)
-    entropy = actor.get_dist(td.clone()).entropy().mean()
+    entropy = actor.get_dist(td.clone()).entropy().mean().detach()
     assert float(out["entropy"]) == pytest.approx(float(entropy), abs=1e-5)
     assert "loss_entropy" not in out
 
@@ -175,6 +175,8 @@ def test_no_kl_skips_reference():
     loss = GRPOLoss(actor, kl_coef=0.0)
     out = loss(td)
     assert float(out["loss_kl"]) == 0.0 and "kl_ref" not in out and "kl_ref" not in loss.out_keys
+    loss.kl_coef = 0.5  # a schedule may change the coefficient; the declared outputs follow
+    assert "kl_ref" in loss.out_keys
 
 
 def test_missing_reference_and_bad_arguments():
@@ -203,3 +205,20 @@ def test_loss_on_collector_shaped_batch():
     td["advantage"] = torch.randn(3, 2, 1)
     out = GRPOLoss(actor)(td)
     assert float(out["ratio_mean"]) == 1.0 and out["loss_objective"].shape == ()
+
+
+def test_without_kl_matches_torchrl_clip_ppo():
+    """With kl_coef=0 and a precomputed advantage the objective is PPO's: compare with TorchRL's own."""
+    from torchrl.objectives import ClipPPOLoss
+
+    actor = make_trajectory_actor(TinyPlanner())
+    with torch.no_grad():
+        td = actor(tiny_observation(8))
+    td["action_log_prob"] = td["action_log_prob"] + 0.3 * torch.randn(8)
+    td["advantage"] = torch.randn(8, 1)
+    ppo = ClipPPOLoss(actor, None, clip_epsilon=0.1, entropy_bonus=False, functional=False)(td.clone())
+    ours = GRPOLoss(actor, kl_coef=0.0)(td.clone())
+    assert 0 < float(ours["clip_fraction"]) < 1
+    for theirs, mine in [("loss_objective", "loss_objective"), ("clip_fraction", "clip_fraction"),
+                         ("ESS", "ess"), ("kl_approx", "kl_approx"), ("mean_ratio", "ratio_mean")]:
+        assert torch.allclose(ppo[theirs].detach(), ours[mine].detach(), atol=1e-6), mine
