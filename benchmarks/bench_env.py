@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import logging
 import os
 import platform
 import tempfile
 import time
 
 import torch
+from tensordict import is_non_tensor
 from torchrl.collectors import Collector, RandomPolicy
+from torchrl.envs.utils import check_env_specs
 
 from explorevla_rl import schema
 from explorevla_rl.envs import SceneReplayEnv
@@ -50,6 +53,36 @@ class Timed(RewardTerm):
         out = evaluate_term(self.term, td, scenes)
         self.seconds += time.perf_counter() - start
         return out
+
+
+def spec_check(dataset: SceneDataset) -> list[str]:
+    """Run `check_env_specs` on the default env (PDMS v1, B = 4, G = 8) and return its log and the keys."""
+    records: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record.getMessage())
+
+    logger = logging.getLogger("torchrl")
+    handler = Keep()
+    logger.addHandler(handler)
+    try:
+        env = SceneReplayEnv(dataset, num_scenes=4, group_size=8, seed=0)
+        check_env_specs(env)
+        check_env_specs(env, break_when_any_done="both")
+        rollout = env.rollout(1)
+    finally:
+        logger.removeHandler(handler)
+    lines = ["```", *[f"torchrl INFO: {r}" for r in records], "```", "",
+             "| key | shape | dtype |", "|---|---|---|"]
+    for key in sorted(rollout.keys(include_nested=True), key=str):
+        value = rollout.get(key)
+        if is_non_tensor(value):
+            lines.append(f"| `{key}` | {tuple(value.shape)} | str (NonTensor) |")
+        elif isinstance(value, torch.Tensor):
+            lines.append(f"| `{key}` | {tuple(value.shape)} | {value.dtype} |")
+    print("\n".join(lines), flush=True)
+    return lines
 
 
 def baselines(dataset: SceneDataset, *, frames: int) -> list[str]:
@@ -131,6 +164,7 @@ def main() -> None:
         path = args.scenes or generate_dataset(tmp, num_scenes=args.num_scenes, seed=0, test_fraction=0.0)
         dataset = SceneDataset(path)
         print(f"{len(dataset)} scenes from {path}", flush=True)
+        specs = spec_check(dataset)
         base = baselines(dataset, frames=args.frames)
         speed = throughput(dataset, repeats=args.repeats)
     if args.out:
@@ -144,6 +178,7 @@ def main() -> None:
             f"start, {os.getloadavg()[0]:.1f} at the end)",
             f"- command: `{command}`",
             f"- scenes: {len(dataset)} synthetic scenes (seed 0, 64 x 112 images)", "",
+            "## `check_env_specs` on the default env (PDMS v1, 4 scenes x 8 candidates)", "", *specs, "",
             "## Baseline policies through a TorchRL Collector (reward = PDMS v1)", "", *base, "",
             "## env.step throughput (G = 8 candidates per scene; mean of the timed steps after a warm-up)",
             "",
