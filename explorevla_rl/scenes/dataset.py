@@ -364,7 +364,7 @@ class SceneDataset:
                             f"{len(missing)} indexed scene(s) are not in {file}, e.g. {missing[:3]}",
                             hint="rewrite the dataset (index and logs) with write_dataset",
                         )
-                    for scene in reader:
+                    for scene in reader.scenes(wanted):
                         if scene.token in wanted:
                             row = next(expected)
                             if self.tokens[row] != scene.token:

@@ -31,12 +31,13 @@ Example:
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import struct
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -578,15 +579,36 @@ class LogReader:
         return self._decode(token, found, offset)
 
     def __iter__(self) -> Iterator[Scene]:
-        """All scenes in write order, reading each chunk once."""
+        return self.scenes()
+
+    def scenes(self, tokens: Collection[str] | None = None) -> Iterator[Scene]:
+        """The scenes (all, or those in ``tokens``) in write order, reading each chunk once, front to back.
+
+        A scene is decoded as soon as no later chunk can hold part of it, so memory stays at a few chunks.
+        """
+        order = list(zip(self.tokens, self.log_times_ns))
+        if any(a[1] >= b[1] for a, b in itertools.pairwise(order)):  # not from write_log: no streaming
+            order.sort(key=lambda item: item[1])
+        # the earliest time any chunk from k on can hold, for each k (chunks are in file order)
+        later_start = [c.message_start_time for c in self.chunk_indexes] + [1 << 64]
+        for k in range(len(self.chunk_indexes) - 1, -1, -1):
+            later_start[k] = min(later_start[k], later_start[k + 1])
         pending: dict[int, dict[int, memoryview]] = {}
         first_offset: dict[int, int] = {}
+        position = 0
         for number, index in enumerate(self.chunk_indexes):
             for t, found in self._chunk(number).items():
                 pending.setdefault(t, {}).update(found)
                 first_offset.setdefault(t, index.chunk_start_offset)
-        for token, t in zip(self.tokens, self.log_times_ns):
-            yield self._decode(token, pending.get(t, {}), first_offset.get(t))
+            while position < len(order) and order[position][1] < later_start[number + 1]:
+                token, t = order[position]
+                position += 1
+                found = pending.pop(t, {})
+                if tokens is None or token in tokens:
+                    yield self._decode(token, found, first_offset.get(t))
+        for token, t in order[position:]:  # indexed scenes with no message at all
+            if tokens is None or token in tokens:
+                yield self._decode(token, pending.pop(t, {}), first_offset.get(t))
 
     def read_all(self) -> list[Scene]:
         return list(self)

@@ -1,4 +1,5 @@
 import hashlib
+import itertools
 import math
 
 import pytest
@@ -150,3 +151,18 @@ def test_batched_scene_is_written_scene_by_scene(tmp_path):
     back = read_log(tmp_path / "b.mcap")
     assert [s.token for s in back] == ["tok_0", "tok_1"]
     assert torch.equal(back[1].agent_pose, batch.agent_pose[1])
+
+
+def test_multi_chunk_log_streams_every_scene_once_in_order(tmp_path):
+    scenes = [random_scene(i, image_hw=(64, 112)) for i in range(14)]  # incompressible: several chunks
+    path = tmp_path / "big.mcap"
+    write_log(path, scenes, log_name="log_a")
+    with LogReader(path, cached_chunks=1) as reader:
+        assert len(reader.chunk_indexes) >= 3
+        spans = [(c.message_start_time, c.message_end_time) for c in reader.chunk_indexes]
+        assert any(a[1] == b[0] for a, b in itertools.pairwise(spans))  # a scene split over two chunks
+        back = list(reader)
+        assert len(back) == len(scenes)
+        for a, b in zip(scenes, back):
+            assert_scenes_equal(a, b)
+        assert [s.token for s in reader.scenes({"tok_9", "tok_3"})] == ["tok_3", "tok_9"]
