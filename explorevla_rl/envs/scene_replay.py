@@ -39,6 +39,8 @@ from explorevla_rl import schema
 from explorevla_rl.envs.sampling import SceneSampler, Shard, make_sampler
 from explorevla_rl.envs.source import SceneSource, as_scene_source
 from explorevla_rl.rewards.module import RewardModule
+from explorevla_rl.rewards.pdm import PDMReward
+from explorevla_rl.rewards.plugins import load_reward_term
 from explorevla_rl.scenes.scene import Scene
 
 #: bool [N]: True on rows that only pad the last batch of a sequential walk (do not count them)
@@ -68,8 +70,8 @@ class SceneReplayEnv(EnvBase):
     Args:
         scenes: a `SceneDataset`, a `Scene` batch ``[B]``, or a dataset directory (opened as a
             `SceneDataset`; ``split`` picks a split).
-        reward: a `RewardModule`, one reward term, or a list of terms; default
-            ``RewardModule([PDMReward("v1")])``.
+        reward: a `RewardModule`, one reward term, or a list of terms (a str item is loaded with
+            `load_reward_term`, e.g. ``"lane_centering"``); default ``RewardModule([PDMReward("v1")])``.
         num_scenes: scenes drawn per reset (B). group_size: rows per scene (G); batch ``[B * G]``.
         sampling: ``"random"`` (endless, reshuffled epochs) or ``"sequential"`` (one walk; see
             `exhausted` and `PADDING_KEY`).
@@ -78,7 +80,7 @@ class SceneReplayEnv(EnvBase):
         shard: ``(rank, world_size)``, ``(rank, world_size, worker, num_workers)`` or a `Shard`: the
             slice of scenes this env draws from, so that parallel envs never share a scene.
 
-    Keys (`explorevla_rl.schema`): observation ``IMAGE_KEY`` uint8 ``[N, T+1, 3, H, W]``,
+    Shapes (keys of `explorevla_rl.schema`, N = B * G): observation ``IMAGE_KEY`` uint8 ``[N, T+1, 3, H, W]``,
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
     ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `PADDING_KEY` bool ``[N]``; action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
@@ -121,14 +123,11 @@ class SceneReplayEnv(EnvBase):
     @staticmethod
     def _as_reward_module(reward: object) -> RewardModule:
         if reward is None:
-            from explorevla_rl.rewards.pdm import PDMReward
-
             return RewardModule([PDMReward("v1")])
         if isinstance(reward, RewardModule):
             return reward
-        if isinstance(reward, Sequence) and not isinstance(reward, str):
-            return RewardModule(list(reward))
-        return RewardModule([reward])
+        terms = list(reward) if isinstance(reward, Sequence) and not isinstance(reward, str) else [reward]
+        return RewardModule([load_reward_term(t) if isinstance(t, str) else t for t in terms])
 
     def _make_specs(self, probe: Scene) -> None:
         n = self.batch_size

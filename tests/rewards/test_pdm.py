@@ -75,3 +75,13 @@ def test_ungrouped_rows_score_the_same(reference):
 def test_version_is_checked():
     with pytest.raises(ValueError, match="version must be one of"):
         PDMReward("v3")
+
+
+def test_reward_by_name_is_loaded(reference):
+    scenes, proposals, official = reference
+    env = SceneReplayEnv(scenes, reward="pdm", num_scenes=B, group_size=G, sampling="sequential")
+    assert env.reward_module.names == ["pdms"]
+    td = env.reset().set("action", proposals.reshape(B * G, 8, 3).float())
+    expected = torch.stack([o["v1/score"] for o in official]).flatten()
+    reward = env.step(td)["next", "reward"].squeeze(-1).double()
+    torch.testing.assert_close(reward, expected, atol=1e-6, rtol=0)
