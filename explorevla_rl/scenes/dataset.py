@@ -41,7 +41,7 @@ import torch
 
 from explorevla_rl.scenes.cache import SceneCache, build_lock
 from explorevla_rl.scenes.errors import SceneFormatError
-from explorevla_rl.scenes.mcap_io import LogReader, log_times_ns, write_log
+from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
 
 INDEX_FILE = "index.json"
@@ -84,6 +84,7 @@ def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequ
                     f"{where} has camera/future frames of shape {shape}, other scenes {frames}: "
                     f"one dataset holds one image size and frame count"
                 )
+            check_scene(scene, None)  # every scene is checked before any file is replaced
             frames, _ = shape, seen.add(scene.token)
             if scene.data_split == "":
                 scene = scene.clone(recurse=False)

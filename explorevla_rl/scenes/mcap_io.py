@@ -131,7 +131,8 @@ def atomic_write(path: Path, fill) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # encoding
-def _check_scene(scene: Scene, file: str | None) -> None:
+def check_scene(scene: Scene, file: str | None) -> None:
+    """Raise `SceneFormatError` unless ``scene`` is one consistent scene with the dtypes the format stores."""
     if not isinstance(scene, Scene) or scene.batch_dims != 0:
         raise SceneFormatError(
             file,
@@ -183,7 +184,7 @@ def write_log(path: str | os.PathLike, scenes: Sequence[Scene], *, log_name: str
     scenes = list(scenes)
     tokens = []
     for scene in scenes:
-        _check_scene(scene, str(path))
+        check_scene(scene, str(path))
         if scene.log_name not in ("", log_name):
             raise SceneFormatError(
                 str(path),
@@ -340,9 +341,7 @@ class LogReader:
         return self._stream
 
     def _read_at(self, offset: int, size: int) -> bytes:
-        stream = self._handle()
-        stream.seek(offset)
-        return stream.read(size)
+        return os.pread(self._handle().fileno(), size, offset)  # no shared file position: thread-safe
 
     def _damaged(
         self, problem: str, *, offset: int | None = None, record: str | None = None

@@ -136,7 +136,7 @@ def test_newer_format_version_is_refused_by_name(tmp_path, monkeypatch):
 def test_inconsistent_scene_in_a_file_names_the_scene(tmp_path, monkeypatch):
     bad = random_scene(0, token="bad")
     bad.light_red = bad.light_red[:1]  # 1 light-state row for 2 lights
-    monkeypatch.setattr(mcap_io, "_check_scene", lambda scene, file: None)  # a writer without validation
+    monkeypatch.setattr(mcap_io, "check_scene", lambda scene, file: None)  # a writer without validation
     write_log(tmp_path / "bad.mcap", [random_scene(1), bad], log_name="log_a")
     monkeypatch.undo()
     with LogReader(tmp_path / "bad.mcap") as reader:

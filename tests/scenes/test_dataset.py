@@ -5,7 +5,7 @@ import pickle
 import pytest
 import torch
 
-from explorevla_rl.scenes import SceneDataset, read_log, write_dataset
+from explorevla_rl.scenes import SceneDataset, SceneFormatError, read_log, write_dataset
 
 from .io_factories import assert_scenes_equal, random_scene
 
@@ -100,3 +100,15 @@ def test_dataset_pickles_without_open_files(dataset_dir):
     first = ds[0]
     clone = pickle.loads(pickle.dumps(ds))
     assert_scenes_equal(first, clone[0])
+
+
+def test_a_failed_rewrite_loses_nothing(dataset_dir):
+    before = {p.name: p.read_bytes() for p in (dataset_dir / "logs").iterdir()}
+    index = (dataset_dir / "index.json").read_bytes()
+    splits = _splits()
+    bad = splits["test"][-1]
+    bad.polygon_layer = bad.polygon_layer[:2]  # inconsistent, in the last log written
+    with pytest.raises(SceneFormatError, match=r"scene 'tok_11'.*'polygon_layer' has 2 entries"):
+        write_dataset(dataset_dir, splits)
+    assert {p.name: p.read_bytes() for p in (dataset_dir / "logs").iterdir()} == before
+    assert (dataset_dir / "index.json").read_bytes() == index
