@@ -56,7 +56,7 @@ def test_hand_computed_values():
 
 def test_clip_epsilon_high_and_entropy_term():
     actor, td = _hand_batch()
-    out = GRPOLoss(actor, clip_epsilon=0.1, clip_epsilon_high=0.6, entropy_coef=0.5)(td)
+    out = GRPOLoss(actor, clip_epsilon=0.1, clip_epsilon_high=0.6, entropy_coef=0.5)(td).detach()
     gains = [min(r * a, min(max(r, 0.9), 1.6) * a) for r, a in zip(RATIOS, ADVANTAGES)]
     assert float(out["loss_objective"]) == pytest.approx(-sum(gains) / 4, abs=1e-5)
     assert float(out["clip_fraction"]) == pytest.approx(0.25)  # only 0.5 is outside [0.9, 1.6]
