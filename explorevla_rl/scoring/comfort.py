@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-from explorevla_rl.scoring.savgol import savgol, time_step_s
+from explorevla_rl.scoring.savgol import savgol, savgol_bank, time_step_s
 from explorevla_rl.scoring.simulation import StateIndex
 from explorevla_rl.scoring.trajectory import principal_value, unwrap_angles
 
@@ -56,8 +56,8 @@ DT_S = 0.1
 
 
 def round8(x: Tensor) -> Tensor:
-    """``np.round(x, 8)``: scale, round half to even, unscale."""
-    return torch.round(x * 1e8) / 1e8
+    """``np.round(x, 8)``: ``nearbyint(x * 1e8) / 1e8`` (half to even), the same arithmetic as NumPy."""
+    return torch.round(x, decimals=8)
 
 
 def phase_unwrap(heading_rad: Tensor) -> Tensor:
@@ -68,33 +68,36 @@ def phase_unwrap(heading_rad: Tensor) -> Tensor:
     return heading_rad - two_pi * adjust
 
 
-def _within(x: Tensor, low: float, high: float) -> Tensor:
-    return ((x > low) & (x < high)).all(dim=-1)
+_LOW = (
+    MIN_LON_ACCEL_MPS2,
+    -MAX_ABS_LAT_ACCEL_MPS2,
+    -MAX_ABS_MAG_JERK_MPS3,
+    -MAX_ABS_LON_JERK_MPS3,
+    -MAX_ABS_YAW_ACCEL_RPS2,
+    -MAX_ABS_YAW_RATE_RPS,
+)
+_HIGH = (
+    MAX_LON_ACCEL_MPS2,
+    MAX_ABS_LAT_ACCEL_MPS2,
+    MAX_ABS_MAG_JERK_MPS3,
+    MAX_ABS_LON_JERK_MPS3,
+    MAX_ABS_YAW_ACCEL_RPS2,
+    MAX_ABS_YAW_RATE_RPS,
+)
 
 
-def _yaw_signals(states: Tensor, *, yaw_accel_polyorder: int) -> tuple[Tensor, Tensor]:
-    n = states.shape[-2]
-    delta = time_step_s(n)
-    heading = phase_unwrap(states[..., StateIndex.HEADING])
-    yaw_rate = round8(savgol(heading, 5, 2, deriv=1, delta=delta))
-    yaw_accel = round8(savgol(heading, 5, yaw_accel_polyorder, deriv=2, delta=delta))
-    return yaw_rate, yaw_accel
+def _bounds_flags(signals: Tensor) -> Tensor:
+    """Strict bounds at every step: ``signals [..., 6, n]`` (flag order) -> bool ``[..., 6]``."""
+    low = signals.new_tensor(_LOW)[:, None]
+    high = signals.new_tensor(_HIGH)[:, None]
+    return ((signals > low) & (signals < high)).all(dim=-1)
 
 
-def _flags(
-    lon_accel: Tensor, lat_accel: Tensor, jerk: Tensor, lon_jerk: Tensor, yaw_accel: Tensor, yaw_rate: Tensor
-) -> Tensor:
-    return torch.stack(
-        [
-            _within(lon_accel, MIN_LON_ACCEL_MPS2, MAX_LON_ACCEL_MPS2),
-            _within(lat_accel, -MAX_ABS_LAT_ACCEL_MPS2, MAX_ABS_LAT_ACCEL_MPS2),
-            _within(jerk, -MAX_ABS_MAG_JERK_MPS3, MAX_ABS_MAG_JERK_MPS3),
-            _within(lon_jerk, -MAX_ABS_LON_JERK_MPS3, MAX_ABS_LON_JERK_MPS3),
-            _within(yaw_accel, -MAX_ABS_YAW_ACCEL_RPS2, MAX_ABS_YAW_ACCEL_RPS2),
-            _within(yaw_rate, -MAX_ABS_YAW_RATE_RPS, MAX_ABS_YAW_RATE_RPS),
-        ],
-        dim=-1,
-    )
+def _yaw_signals(heading_rad: Tensor, *, yaw_accel_polyorder: int) -> Tensor:
+    """``R8`` yaw acceleration and yaw rate (window 5) of ``heading [..., n]`` -> ``[..., 2, n]``."""
+    delta = time_step_s(heading_rad.shape[-1])
+    specs = ((5, yaw_accel_polyorder, 2), (5, 2, 1))
+    return round8(savgol_bank(phase_unwrap(heading_rad), specs, delta=delta))
 
 
 def _check_states(states: Tensor, name: str) -> None:
@@ -104,24 +107,41 @@ def _check_states(states: Tensor, name: str) -> None:
         )
 
 
+def _v1_flags(ax: Tensor, ay: Tensor, heading_rad: Tensor) -> Tensor:
+    n = ax.shape[-1]
+    delta = time_step_s(n)
+    whole = round8(savgol(torch.stack([ax, ay], dim=-2), n, 2))  # [..., 2, n]: lon, lat acceleration
+    smooth = round8(savgol(torch.stack([torch.hypot(ax, ay), ax], dim=-2), 8, 2))  # |a|, a_x (window 8)
+    jerks = round8(savgol(smooth, n, 2, deriv=1, delta=delta))  # [..., 2, n]: jerk, lon jerk
+    yaw = _yaw_signals(heading_rad, yaw_accel_polyorder=3)  # [..., 2, n]: yaw acc, yaw rate
+    return _bounds_flags(torch.cat([whole, jerks, yaw], dim=-2))
+
+
+def _v2_flags(ax: Tensor, ay: Tensor, omega: Tensor, omega_dot: Tensor, heading_rad: Tensor) -> Tensor:
+    n = ax.shape[-1]
+    delta = time_step_s(n)
+    ax_center = ax + REAR_AXLE_TO_CENTER_M * omega**2 + REAR_AXLE_TO_CENTER_M * omega_dot
+    smooth = round8(savgol(torch.stack([ax_center, ay, torch.hypot(ax, ay)], dim=-2), 8, 2))  # [..., 3, n]
+    jerks = round8(savgol(smooth[..., [2, 0], :], 15, 2, deriv=1, delta=delta))  # jerk, lon jerk
+    yaw = _yaw_signals(heading_rad, yaw_accel_polyorder=3)
+    return _bounds_flags(torch.cat([smooth[..., :2, :], jerks, yaw], dim=-2))
+
+
 def comfort_v1_flags(states: Tensor) -> Tensor:
     """The six NAVSIM v1.1 ``ego_is_comfortable`` flags (pass = True), in :data:`COMFORT_FLAG_NAMES` order.
+
+    v1 filters accelerations and jerk with a window of the whole length ``n`` (41): jerk is the
+    derivative of one quadratic fit.
 
     Shapes:
         states ``[..., T, 11]`` (T = 41 in the scorer); returns bool ``[..., 6]``.
     """
     _check_states(states, "states")
-    n = states.shape[-2]
-    delta = time_step_s(n)
-    ax = states[..., StateIndex.ACCELERATION_X]
-    ay = states[..., StateIndex.ACCELERATION_Y]
-    lon_accel = round8(savgol(ax, n, 2))
-    lat_accel = round8(savgol(ay, n, 2))
-    magnitude = round8(savgol(torch.hypot(ax, ay), 8, 2))
-    jerk = round8(savgol(magnitude, n, 2, deriv=1, delta=delta))
-    lon_jerk = round8(savgol(round8(savgol(ax, 8, 2)), n, 2, deriv=1, delta=delta))
-    yaw_rate, yaw_accel = _yaw_signals(states, yaw_accel_polyorder=3)
-    return _flags(lon_accel, lat_accel, jerk, lon_jerk, yaw_accel, yaw_rate)
+    return _v1_flags(
+        states[..., StateIndex.ACCELERATION_X],
+        states[..., StateIndex.ACCELERATION_Y],
+        states[..., StateIndex.HEADING],
+    )
 
 
 def comfort_v1(states: Tensor) -> Tensor:
@@ -147,20 +167,16 @@ def comfort_v2_flags(states: Tensor) -> Tensor:
         states ``[..., T, 11]``; returns bool ``[..., 6]``.
     """
     _check_states(states, "states")
-    n = states.shape[-2]
-    delta = time_step_s(n)
-    ax = states[..., StateIndex.ACCELERATION_X]
-    ay = states[..., StateIndex.ACCELERATION_Y]
-    omega = states[..., StateIndex.ANGULAR_VELOCITY]
-    omega_dot = states[..., StateIndex.ANGULAR_ACCELERATION]
-    ax_center = ax + REAR_AXLE_TO_CENTER_M * omega**2 + REAR_AXLE_TO_CENTER_M * omega_dot
-    lon_accel_8 = round8(savgol(ax_center, 8, 2))
-    lat_accel = round8(savgol(ay, 8, 2))
-    magnitude = round8(savgol(torch.hypot(ax, ay), 8, 2))
-    jerk = round8(savgol(magnitude, 15, 2, deriv=1, delta=delta))
-    lon_jerk = round8(savgol(lon_accel_8, 15, 2, deriv=1, delta=delta))
-    yaw_rate, yaw_accel = _yaw_signals(states, yaw_accel_polyorder=3)
-    return _flags(lon_accel_8, lat_accel, jerk, lon_jerk, yaw_accel, yaw_rate)
+    return _v2_flags(*(states[..., idx] for idx in _V2_COLUMNS))
+
+
+_V2_COLUMNS = (
+    StateIndex.ACCELERATION_X,
+    StateIndex.ACCELERATION_Y,
+    StateIndex.ANGULAR_VELOCITY,
+    StateIndex.ANGULAR_ACCELERATION,
+    StateIndex.HEADING,
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -287,11 +303,13 @@ def history_comfort(history: Tensor, history_valid: Tensor, states: Tensor) -> T
     valid = history_valid.expand(*lead, horizon).reshape(-1, horizon)
     sim = states.expand(*lead, *states.shape[-2:]).reshape(-1, *states.shape[-2:])
     counts = valid.sum(dim=-1)
+    hist_signals = hist[..., list(_V2_COLUMNS)]  # [R, H, 5]
+    sim_signals = sim[..., list(_V2_COLUMNS)]  # [R, 41, 5]
     out = torch.zeros(counts.shape, dtype=torch.bool, device=states.device)
     for count in torch.unique(counts).tolist():
         rows = (counts == count).nonzero(as_tuple=True)[0]
-        seq = torch.cat([hist[rows, :count], sim[rows]], dim=-2)
-        out[rows] = comfort_v2_flags(seq).all(dim=-1)
+        seq = torch.cat([hist_signals[rows, :count], sim_signals[rows]], dim=-2)  # [r, count + 41, 5]
+        out[rows] = _v2_flags(*seq.unbind(dim=-1)).all(dim=-1)
     return out.reshape(lead)
 
 
@@ -299,15 +317,13 @@ def history_comfort(history: Tensor, history_valid: Tensor, states: Tensor) -> T
 # v2 two-frame extended comfort
 
 
-def _ec_features(states: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    n = states.shape[-2]
-    delta = time_step_s(n)
-    ax = states[..., StateIndex.ACCELERATION_X]
-    ay = states[..., StateIndex.ACCELERATION_Y]
-    accel = round8(savgol(torch.hypot(ax, ay), 8, 2))
+def _ec_features(hypot_accel: Tensor, heading_rad: Tensor) -> Tensor:
+    """``[..., 4, n]``: acceleration magnitude, jerk, yaw rate, yaw acceleration (all ``R8``)."""
+    delta = time_step_s(hypot_accel.shape[-1])
+    accel = round8(savgol(hypot_accel, 8, 2))
     jerk = round8(savgol(accel, 15, 2, deriv=1, delta=delta))
-    yaw_rate, yaw_accel = _yaw_signals(states, yaw_accel_polyorder=2)
-    return accel, jerk, yaw_rate, yaw_accel
+    yaw_accel, yaw_rate = _yaw_signals(heading_rad, yaw_accel_polyorder=2).unbind(dim=-2)
+    return torch.stack([accel, jerk, yaw_rate, yaw_accel], dim=-2)
 
 
 def extended_comfort(states: Tensor, prev_states: Tensor, *, overlap: int = 5) -> Tensor:
@@ -336,12 +352,17 @@ def extended_comfort(states: Tensor, prev_states: Tensor, *, overlap: int = 5) -
             f"extended_comfort needs states and prev_states of the same length T and 0 < overlap < T, got "
             f"{tuple(states.shape)}, {tuple(prev_states.shape)}, overlap={overlap}"
         )
-    current = _ec_features(states[..., : num - overlap, :])
-    previous = _ec_features(prev_states[..., overlap:, :].to(states.dtype))
-    thresholds = (EC_ACCEL_MPS2, EC_JERK_MPS3, EC_YAW_RATE_RPS, EC_YAW_ACCEL_RPS2)
-    ok = None
-    for cur, prev, limit in zip(current, previous, thresholds):
-        rms = torch.sqrt(torch.mean((cur - prev) ** 2, dim=-1))
-        passed = rms <= limit
-        ok = passed if ok is None else ok & passed
-    return ok
+    lead = torch.broadcast_shapes(states.shape[:-2], prev_states.shape[:-2])
+    pair = torch.stack(
+        [
+            states[..., : num - overlap, :].expand(*lead, num - overlap, states.shape[-1]),
+            prev_states[..., overlap:, :]
+            .to(states.dtype)
+            .expand(*lead, num - overlap, prev_states.shape[-1]),
+        ]
+    )  # [2, ..., T - overlap, 11]
+    hypot_accel = torch.hypot(pair[..., StateIndex.ACCELERATION_X], pair[..., StateIndex.ACCELERATION_Y])
+    features = _ec_features(hypot_accel, pair[..., StateIndex.HEADING])  # [2, ..., 4, n]
+    rms = torch.sqrt(torch.mean((features[0] - features[1]) ** 2, dim=-1))  # [..., 4]
+    limits = rms.new_tensor((EC_ACCEL_MPS2, EC_JERK_MPS3, EC_YAW_RATE_RPS, EC_YAW_ACCEL_RPS2))
+    return (rms <= limits).all(dim=-1)

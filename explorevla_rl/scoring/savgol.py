@@ -16,7 +16,7 @@ import torch
 from scipy.signal import savgol_filter
 from torch import Tensor
 
-__all__ = ["savgol", "savgol_matrix", "time_step_s"]
+__all__ = ["savgol", "savgol_bank", "savgol_matrix", "time_step_s"]
 
 
 @functools.lru_cache(maxsize=128)
@@ -67,6 +67,31 @@ def savgol(x: Tensor, window: int, polyorder: int, deriv: int = 0, delta: float 
     """
     matrix = savgol_matrix(x.shape[-1], window, polyorder, deriv, delta, device=x.device, dtype=x.dtype)
     return x @ matrix.T
+
+
+@functools.lru_cache(maxsize=256)
+def _bank_matrix(
+    n: int, specs: tuple[tuple[int, int, int], ...], delta: float, device: torch.device, dtype: torch.dtype
+) -> Tensor:
+    mats = [_savgol_matrix_np(n, w, p, d, delta).T for w, p, d in specs]  # each [n, n], x @ M.T
+    return torch.from_numpy(np.concatenate(mats, axis=1)).to(device=device, dtype=dtype)  # [n, k * n]
+
+
+def savgol_bank(x: Tensor, specs: tuple[tuple[int, int, int], ...], delta: float = 1.0) -> Tensor:
+    """Several Savitzky-Golay filters ``(window, polyorder, deriv)`` of one signal in one matmul.
+
+    Shapes:
+        x ``[..., n]``; returns ``[..., k, n]`` for ``k = len(specs)``.
+
+    Example:
+        >>> x = torch.arange(41, dtype=torch.float64) ** 2 * 0.01
+        >>> out = savgol_bank(x, ((5, 2, 0), (5, 2, 1)), delta=0.1)
+        >>> out.shape, torch.allclose(out[1], savgol(x, 5, 2, deriv=1, delta=0.1))
+        (torch.Size([2, 41]), True)
+    """
+    n = x.shape[-1]
+    matrix = _bank_matrix(n, tuple(specs), float(delta), x.device, x.dtype)
+    return (x @ matrix).unflatten(-1, (len(specs), n))
 
 
 @functools.lru_cache(maxsize=64)
