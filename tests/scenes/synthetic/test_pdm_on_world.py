@@ -37,14 +37,15 @@ def _check(scenes, *, min_mean: float) -> None:
     assert cv["score"][turning].mean() < v1["score"][turning].mean() - 0.05
     # a swerve off the road
     off, chosen = _off_road(scenes)
-    assert chosen.float().mean() >= 0.8
+    assert chosen.float().mean() >= 0.5
     off_road = PDMScorer("v1")(scenes, off[:, None])
     assert (off_road["dac"][chosen] == 0).all() and (off_road["score"][chosen] == 0).all()
 
 
 def _off_road(scenes) -> tuple[torch.Tensor, torch.Tensor]:
     """Per scene, the expert shifted sideways (ramping up over the first 2 s) by the smallest of 8, 12, 16
-    or 20 m, left or right, that puts its last poses off the drivable area."""
+    or 20 m, left or right, that puts its last poses off the drivable area (and that a tracker can follow:
+    at most 0.6 x the distance the expert covers in 2 s)."""
     ramp = torch.clamp(torch.arange(1, 9, dtype=torch.float64) / 4.0, max=1.0)
     out = scenes.expert_poses.clone()
     chosen = torch.zeros(scenes.batch_size[0], dtype=torch.bool)
@@ -56,6 +57,8 @@ def _off_road(scenes) -> tuple[torch.Tensor, torch.Tensor]:
         ego = scenes.ego_pose[b, -1]
         c, s = torch.cos(ego[2]), torch.sin(ego[2])
         for offset in (8.0, 12.0, 16.0, 20.0):
+            if offset > 0.6 * float(scenes.expert_poses[b, 3, 0]):
+                break  # a slow ego cannot swerve that far (its tracker would not follow)
             for side in (1.0, -1.0):
                 cand = scenes.expert_poses[b].clone()
                 cand[:, 1] += side * offset * ramp
