@@ -231,15 +231,19 @@ class SceneCache:
         return cls.load(directory)
 
     # ---------------------------------------------------------------------------------------------
-    def _object(self, name: str, i: int) -> NonTensorData:
+    def _stack(self, name: str, rows: list[int]) -> NonTensorStack:
+        """Strings (or padded token lists) ``name`` of ``rows`` as a stack; one object per scene, once."""
         objects = self._objects.setdefault(name, [None] * len(self))
-        obj = objects[i]
-        if obj is None:
-            value = self._strings[name][i]
-            if name in _TOKEN_LISTS:
-                value = value + [""] * (self.sizes[_TOKEN_LISTS[name]] - len(value))
-            obj = objects[i] = NonTensorData(value)
-        return obj
+        picked = [objects[i] for i in rows]
+        if any(p is None for p in picked):  # identity only: NonTensorData has no truth value
+            for k, i in enumerate(rows):
+                if objects[i] is None:
+                    value = self._strings[name][i]
+                    if name in _TOKEN_LISTS:
+                        value = value + [""] * (self.sizes[_TOKEN_LISTS[name]] - len(value))
+                    objects[i] = NonTensorData(value)
+                picked[k] = objects[i]
+        return NonTensorStack(*picked)
 
     def gather(self, indices: Sequence[int] | torch.Tensor) -> Scene:
         """Scenes ``indices`` as one padded ``Scene [B]`` (the cache's sizes on every variable axis)."""
@@ -252,9 +256,7 @@ class SceneCache:
                          batch_size=[index.numel()])
         rows = index.tolist()
         for name in (*_STRINGS, *_TOKEN_LISTS):
-            out._set_str(
-                name, NonTensorStack(*[self._object(name, i) for i in rows]), inplace=False, validated=True
-            )
+            out._set_str(name, self._stack(name, rows), inplace=False, validated=True)
         return Scene.from_tensordict(out)
 
     def scene(self, i: int) -> Scene:
