@@ -125,6 +125,12 @@ class GroupAdvantages(NamedTuple):
     Shapes:
         advantage [N], zero_variance bool [N] (row belongs to a group whose rewards are all equal),
         num_zero_variance_groups int64 scalar, num_groups int64 scalar
+
+    Example:
+        >>> import torch
+        >>> out = group_advantages(torch.tensor([1.0, 1.0, 0.0, 2.0]), torch.tensor([0, 0, 1, 1]))
+        >>> out.zero_variance.tolist(), int(out.num_zero_variance_groups)
+        ([True, True, False, False], 1)
     """
 
     advantage: torch.Tensor

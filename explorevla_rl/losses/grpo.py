@@ -5,28 +5,7 @@ distributions). This loss treats one sampled trajectory as one "token": the impo
 ``exp(new - old)`` of the whole-trajectory log-probs from the actor's Gaussian, and the maths lives in
 `explorevla_rl.losses.functional`.
 
-Example:
-    >>> import torch
-    >>> from torch import nn
-    >>> from tensordict import TensorDict
-    >>> from explorevla_rl.losses import GRPOLoss
-    >>> from explorevla_rl.policies import make_trajectory_actor
-    >>> class Planner(nn.Module):
-    ...     def __init__(self):
-    ...         super().__init__()
-    ...         self.head = nn.Linear(8, 24)
-    ...     def plan(self, image, state, command):
-    ...         return self.head(state).view(-1, 8, 3), torch.zeros(state.shape[0], 8, 3)
-    >>> actor = make_trajectory_actor(Planner())
-    >>> td = TensorDict({("observation", "image"): torch.zeros(4, 2, 3, 8, 8, dtype=torch.uint8),
-    ...                  ("observation", "state"): torch.randn(4, 8),
-    ...                  ("observation", "command"): torch.ones(4, dtype=torch.int64),
-    ...                  "advantage": torch.tensor([1.0, -1.0, 0.5, -0.5])}, batch_size=[4])
-    >>> td = actor(td)
-    >>> td["ref_action_log_prob"] = td["action_log_prob"].detach()  # precomputed reference
-    >>> out = GRPOLoss(actor)(td)
-    >>> float(out["ratio_mean"]), float(out["loss_kl"].detach())  # same parameters: ratio 1, KL 0
-    (1.0, 0.0)
+See `GRPOLoss` for a runnable example.
 """
 
 from __future__ import annotations
@@ -91,6 +70,29 @@ class GRPOLoss(LossModule):
     the clip interval), ``kl_approx`` (``mean(old - new)``, the k1 KL to the sampling policy, as
     TorchRL's PPO), ``kl_ref`` (the mean KL to the reference, when computed), ``ess`` (normalised
     effective sample size of the ratios), ``entropy``, ``ratio_mean``, ``ratio_max``.
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> from tensordict import TensorDict
+        >>> from explorevla_rl.losses import GRPOLoss
+        >>> from explorevla_rl.policies import make_trajectory_actor
+        >>> class Planner(nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.head = nn.Linear(8, 24)
+        ...     def plan(self, image, state, command):
+        ...         return self.head(state).view(-1, 8, 3), torch.zeros(state.shape[0], 8, 3)
+        >>> actor = make_trajectory_actor(Planner())
+        >>> td = TensorDict({("observation", "image"): torch.zeros(4, 2, 3, 8, 8, dtype=torch.uint8),
+        ...                  ("observation", "state"): torch.randn(4, 8),
+        ...                  ("observation", "command"): torch.ones(4, dtype=torch.int64),
+        ...                  "advantage": torch.tensor([1.0, -1.0, 0.5, -0.5])}, batch_size=[4])
+        >>> td = actor(td)
+        >>> td["ref_action_log_prob"] = td["action_log_prob"].detach()  # precomputed reference
+        >>> out = GRPOLoss(actor)(td)
+        >>> float(out["ratio_mean"]), float(out["loss_kl"].detach())  # same parameters: ratio 1, KL 0
+        (1.0, 0.0)
     """
 
     @dataclass
