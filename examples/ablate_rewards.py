@@ -1,0 +1,108 @@
+"""Reward ablations on the synthetic world: the structure of the paper's Table 5 and Table 6.
+
+Table 5 compares the stage-1 policy with GRPO under three rewards: PDMS alone, the exploration bonus
+alone, and both (the safety-gated reward). Table 6 sweeps the safety threshold delta of the gated reward
+over 0, 0.3, 0.6 and 0.9. Every GRPO row starts from the same stage-1 checkpoint and is evaluated on the
+test split (mean trajectory); with several ``--seeds`` each cell is the mean and the table also gives the
+standard deviation of the PDMS. The scenes and stage 1 are shared with ``examples/grpo_navsim.py``
+(same ``--out``), and made if absent.
+
+    python examples/ablate_rewards.py --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+from explorevla_rl import defaults
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from grpo_navsim import grpo_config, parse_args, prepare_scenes, prepare_stage1
+
+from explorevla_rl.eval.evaluate import evaluate
+from explorevla_rl.eval.tables import COLUMNS, markdown_table, to_json
+from explorevla_rl.scenes.dataset import SceneDataset
+from explorevla_rl.training.builders import load_policy_model, resolve_device
+from explorevla_rl.training.grpo import train_grpo
+
+#: Table 5 rows: name -> GRPOConfig changes (None: the stage-1 policy itself)
+TABLE5 = {"stage 1": None, "PDMS reward": {"reward": "pdms"}, "bonus only": {"reward": "bonus"},
+          "PDMS + gated bonus": {"reward": "safety_gated"}}
+#: Table 6 rows: the safety threshold delta of the gated reward
+DELTAS = (0.0, 0.3, 0.6, 0.9)
+
+
+def _mean_rows(results: list[dict], version: str) -> dict:
+    """Per-column means over seeds, plus the PDMS standard deviation."""
+    names = [name for _, name, _ in COLUMNS[version]]
+    row = {n: statistics.fmean(r[n] for r in results) if all(r[n] is not None for r in results) else None
+           for n in names}
+    score = names[-1]
+    row[f"{score}_std"] = statistics.stdev(r[score] for r in results) if len(results) > 1 else 0.0
+    row["num_seeds"] = len(results)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--skip-delta-sweep", action="store_true")
+    own, rest = p.parse_known_args(argv)
+    args = parse_args(rest)
+    device = resolve_device(args.device)
+    scenes_dir = prepare_scenes(args)
+    stage1_dir = prepare_stage1(args, scenes_dir, device)
+    test_scenes = SceneDataset(scenes_dir, split="test")
+    version = "v1"
+
+    runs: dict[str, dict | None] = dict(TABLE5)
+    sweep = [] if own.skip_delta_sweep else [f"delta = {delta}" for delta in DELTAS]
+    for name, delta in zip(sweep, DELTAS):
+        if delta != defaults.SAFETY_DELTA:  # the default delta is Table 5's last row: not run twice
+            runs[name] = {"reward": "safety_gated", "safety_delta": delta}
+    results: dict[str, list[dict]] = {name: [] for name in runs}
+    for name, changes in runs.items():
+        for seed in own.seeds:
+            if changes is None:
+                checkpoint = stage1_dir
+            else:
+                tag = name.replace(" ", "_").replace("+", "plus").replace("=", "")
+                out_dir = args.out / "ablate" / f"{tag}_seed{seed}"
+                print(f"== {name}, seed {seed} -> {out_dir}")
+                config = grpo_config(args, scenes_dir, stage1_dir, out_dir, device=device, seed=seed,
+                                     eval_every=0, **changes)
+                checkpoint = Path(train_grpo(config)["checkpoint"])
+            torch.manual_seed(seed)
+            model = load_policy_model(checkpoint, device=device)
+            results[name].append(evaluate(model, test_scenes, version=version))
+    for name, delta in zip(sweep, DELTAS):
+        if delta == defaults.SAFETY_DELTA:
+            results[name] = results["PDMS + gated bonus"]
+    rows = {name: _mean_rows(r, version) for name, r in results.items()}
+    table5 = markdown_table({n: rows[n] for n in TABLE5}, version=version)
+    std = ", ".join(f"{n}: {rows[n]['pdms_std'] * 100:.1f}" for n in rows)
+    print("\nTable 5 (rewards), test split, mean over seeds", own.seeds)
+    print(table5)
+    text = f"Table 5 (rewards), seeds {own.seeds}\n\n{table5}\n"
+    if not own.skip_delta_sweep:
+        table6 = markdown_table({n: rows[n] for n in sweep}, version=version)
+        print("\nTable 6 (safety threshold delta of the gated reward)")
+        print(table6)
+        text += f"\nTable 6 (delta), seeds {own.seeds}\n\n{table6}\n"
+    print(f"\nPDMS std over seeds (x100): {std}")
+    text += f"\nPDMS std over seeds (x100): {std}\n"
+    (args.out / "ablation.md").write_text(text)
+    (args.out / "ablation.json").write_text(to_json({"seeds": own.seeds, "rows": rows, "runs": results,
+                                                     "command": " ".join(["python", *sys.argv])}))
+    print(f"wrote {args.out / 'ablation.md'} and {args.out / 'ablation.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

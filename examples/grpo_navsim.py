@@ -1,0 +1,196 @@
+"""The main job: post-train a stage-1 driving policy with GRPO and the safety-gated exploration reward.
+
+On a fresh clone, with no arguments, this script
+
+1. generates the synthetic scenes (train and test splits) if they are absent;
+2. trains stage 1 (tokenizer, world-model pre-training, planning fine-tuning), or loads the cached
+   checkpoint when a complete one is there;
+3. runs GRPO (stage 2) with R = PDMS + lambda * bonus where PDMS > delta;
+4. evaluates the stage-1 and stage-2 policies on the test split (PDMS and every sub-score, plus the
+   best-of-N rows), prints the table and writes ``metrics.json``;
+5. saves bird's-eye plots of stage-1 against stage-2 trajectories on the same test scenes.
+
+Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in about ten
+minutes on a 2-core CPU; ``--num-scenes``, ``--steps``, ``--model-size`` and ``--device cuda`` scale it.
+
+    python examples/grpo_navsim.py
+    python examples/grpo_navsim.py --num-scenes 2000 --steps 300 --model-size base --device cuda
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from explorevla_rl import defaults
+from explorevla_rl.eval.evaluate import evaluate
+from explorevla_rl.eval.plots import plot_comparison
+from explorevla_rl.eval.tables import markdown_table, to_json
+from explorevla_rl.scenes.dataset import SceneDataset
+from explorevla_rl.scenes.synthetic import generate_dataset
+from explorevla_rl.training.builders import load_policy_model, resolve_device
+from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
+from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.world_model.checkpoint import read_extra
+from explorevla_rl.world_model.config import ModelConfig, Stage1Config, TokenizerConfig
+from explorevla_rl.world_model.stage1 import train_stage1
+
+#: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
+MODEL_SIZES = {
+    "tiny": (dict(dim=64, num_layers=2, num_heads=4), defaults.IMAGE_HW_SMALL),
+    "small": (dict(dim=128, num_layers=4, num_heads=4), defaults.IMAGE_HW_SMALL),
+    "base": (dict(dim=256, num_layers=6, num_heads=8), defaults.IMAGE_HW_SMALL),
+    "paper": (None, defaults.IMAGE_HW_REAL),
+}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/grpo_navsim"), help="everything is written here")
+    p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
+    p.add_argument("--test-fraction", type=float, default=0.2)
+    p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny")
+    p.add_argument("--tokenizer-steps", type=int, default=150)
+    p.add_argument("--pretrain-steps", type=int, default=150)
+    p.add_argument("--sft-steps", type=int, default=250)
+    p.add_argument("--steps", type=int, default=30, help="GRPO steps (collections)")
+    p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
+    p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE)
+    p.add_argument("--learning-rate", type=float, default=None,
+                   help="GRPO learning rate (default: the small_cpu preset's)")
+    p.add_argument("--reward", choices=REWARDS, default="safety_gated")
+    p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N)
+    p.add_argument("--num-plots", type=int, default=6, help="test scenes to plot")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def prepare_scenes(args: argparse.Namespace) -> Path:
+    """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent."""
+    scenes_dir = args.out / "scenes"
+    if not (scenes_dir / "index.json").is_file():
+        print(f"[1/5] generating {args.num_scenes} synthetic scenes in {scenes_dir}")
+        generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
+                         test_fraction=args.test_fraction, image_hw=MODEL_SIZES[args.model_size][1],
+                         progress=not args.no_progress)
+    else:
+        print(f"[1/5] using the scenes in {scenes_dir}")
+    return scenes_dir
+
+
+def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.device) -> Path:
+    """Step 2: the stage-1 checkpoint under ``args.out / "stage1"``, trained unless a complete one exists."""
+    stage1_dir = args.out / "stage1"
+    if (stage1_dir / "config.json").is_file() and read_extra(stage1_dir).get("complete", False):
+        print(f"[2/5] using the stage-1 checkpoint in {stage1_dir}")
+        return stage1_dir
+    model_kwargs, image_hw = MODEL_SIZES[args.model_size]
+    if model_kwargs is None:
+        model_config = ModelConfig.paper()
+    else:
+        model_config = ModelConfig(tokenizer=TokenizerConfig(image_hw=image_hw), **model_kwargs)
+    print(f"[2/5] stage 1 ({args.model_size} model) -> {stage1_dir}")
+    train_stage1(Stage1Config(scenes=scenes_dir, out=stage1_dir, model=model_config,
+                              tokenizer_steps=args.tokenizer_steps, pretrain_steps=args.pretrain_steps,
+                              sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
+                              progress=not args.no_progress))
+    return stage1_dir
+
+
+def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, out_dir: Path, *,
+                device: torch.device, **changes: object) -> GRPOConfig:
+    """Step 3's settings: the ``small_cpu`` preset with the command line's sizes (and ``changes``)."""
+    scenes = args.scenes_per_step
+    minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
+    values: dict[str, object] = dict(
+        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir), steps=args.steps,
+        group_size=args.group_size, batch_size=scenes * args.group_size,
+        minibatch_size=minibatch_scenes * args.group_size, reward=args.reward, seed=args.seed,
+        device=str(device), resume=True, progress=not args.no_progress)
+    if args.learning_rate is not None:
+        values["learning_rate"] = args.learning_rate
+    values.update(changes)
+    return small_cpu(**values)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    device = resolve_device(args.device)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    timing: dict[str, float] = {}
+
+    # ---- 1. scenes (generated once)
+    t = time.perf_counter()
+    scenes_dir = prepare_scenes(args)
+    test_scenes = SceneDataset(scenes_dir, split="test")
+    print(f"      {len(SceneDataset(scenes_dir, split='train'))} train / {len(test_scenes)} test scenes")
+    timing["scenes_s"] = time.perf_counter() - t
+
+    # ---- 2. stage 1 (cached when complete)
+    t = time.perf_counter()
+    stage1_dir = prepare_stage1(args, scenes_dir, device)
+    timing["stage1_s"] = time.perf_counter() - t
+
+    # ---- 3. stage 2: GRPO with the safety-gated exploration reward
+    t = time.perf_counter()
+    config = grpo_config(args, scenes_dir, stage1_dir, out / "grpo", device=device)
+    print(f"[3/5] GRPO: {config.steps} steps x {config.scenes_per_batch} scenes x G={config.group_size}, "
+          f"reward={config.reward} (delta={config.safety_delta}, lambda={config.bonus_weight})")
+    summary = train_grpo(config)
+    timing["grpo_s"] = time.perf_counter() - t
+
+    # ---- 4. evaluation of both stages on the test split
+    t = time.perf_counter()
+    print(f"[4/5] evaluating on the test split ({len(test_scenes)} scenes, best of {args.best_of_n})")
+    results = {}
+    for name, checkpoint in (("stage1", stage1_dir), ("stage2", Path(summary["checkpoint"]))):
+        model = load_policy_model(checkpoint, device=device)
+        torch.manual_seed(args.seed)  # the same best-of-N draws for both stages
+        results[name] = evaluate(model, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
+                                 return_trajectories=True)
+    best = f"best_of_{args.best_of_n}"
+    table = markdown_table({"stage 1 (imitation)": results["stage1"], "stage 2 (GRPO)": results["stage2"],
+                            f"stage 1, best of {args.best_of_n}†": results["stage1"][best],
+                            f"stage 2, best of {args.best_of_n}†": results["stage2"][best]},
+                           version=config.pdm_version)
+    print(table)
+    print(f"† best of {args.best_of_n} samples per scene, chosen by the PDM scorer (an oracle upper bound)")
+    timing["eval_s"] = time.perf_counter() - t
+
+    # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
+    t = time.perf_counter()
+    k = min(args.num_plots, len(test_scenes))
+    plots = plot_comparison(test_scenes.batch(list(range(k))),
+                            {"stage 1": results["stage1"]["trajectories"][:k],
+                             "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots")
+    print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
+    timing["plots_s"] = time.perf_counter() - t
+
+    metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens")}
+               for name, r in results.items()}
+    metrics["grpo"] = {"steps": summary["steps"], "reward": config.reward,
+                       "config": dataclasses.asdict(config),
+                       "last_step": summary["history"][-1] if summary["history"] else None}
+    metrics["timing_s"] = timing
+    metrics["command"] = " ".join(["python", *sys.argv])
+    (out / "metrics.json").write_text(to_json(metrics))
+    (out / "table.md").write_text(table + "\n")
+    delta = metrics["stage2"]["pdms"] - metrics["stage1"]["pdms"] if config.pdm_version == "v1" else None
+    print(json.dumps({"stage1_pdms": metrics["stage1"].get("pdms"),
+                      "stage2_pdms": metrics["stage2"].get("pdms"), "delta": delta,
+                      "metrics": str(out / "metrics.json"), "timing_s": timing}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
