@@ -3,6 +3,7 @@
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 
 from explorevla_rl import defaults, schema
@@ -61,3 +62,29 @@ def test_collector_with_lora_actor_and_gated_bonus(dataset_dir):
     assert out["reward_terms", "gate_open"].any()
     expected = torch.where(q > defaults.SAFETY_DELTA, q + defaults.BONUS_WEIGHT * b, q)
     torch.testing.assert_close(out["reward"].squeeze(-1), expected)
+
+
+class HalfNaN(TensorDictModuleBase):
+    """Test policy: the expert on even rows, NaN trajectories on odd rows."""
+
+    def __init__(self, dataset_dir):
+        super().__init__()
+        self.expert = ExpertPolicy(SceneDataset(dataset_dir))
+        self.in_keys, self.out_keys = [schema.SCENE_INDEX_KEY], [schema.ACTION_KEY]
+
+    def forward(self, td):
+        td = self.expert(td)
+        td[schema.ACTION_KEY][1::2] = float("nan")
+        return td
+
+
+def test_nan_actions_inside_a_collector_run_score_zero(dataset_dir):
+    env = SceneReplayEnv(dataset_dir, num_scenes=2, group_size=2, seed=0)
+    collector = Collector(env, HalfNaN(dataset_dir), frames_per_batch=4, total_frames=8,
+                          auto_register_policy_transforms=False)
+    data = torch.cat([b.reshape(-1) for b in collector])
+    collector.shutdown()
+    invalid = data["next", "reward_terms", "invalid"]
+    assert invalid.tolist() == [False, True] * 4
+    assert (data["next", "reward"].squeeze(-1)[invalid] == 0).all()
+    assert (data["next", "reward"].squeeze(-1)[~invalid] > 0.5).all()
