@@ -252,8 +252,10 @@ class SceneCache:
             raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
         index = index % max(len(self), 1)
         # index_select per field: about 2x faster than indexing the memmap TensorDict at once
-        out = TensorDict({name: torch.index_select(value, 0, index) for name, value in self._fields},
-                         batch_size=[index.numel()])
+        out = TensorDict(
+            {name: torch.index_select(value, 0, index) for name, value in self._fields},
+            batch_size=[index.numel()],
+        )
         rows = index.tolist()
         for name in (*_STRINGS, *_TOKEN_LISTS):
             out._set_str(name, self._stack(name, rows), inplace=False, validated=True)

@@ -40,7 +40,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
-from explorevla_rl.scenes import mcap_io
+from explorevla_rl.scenes import mcap_io, mcap_records
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.proto import scene_v1
 from explorevla_rl.scenes.scene import FORMAT_VERSION
@@ -105,7 +105,7 @@ def scan_log(path: str | os.PathLike, *, collect: bool = False) -> ScanReport:
 
 def _scan(data, report: ScanReport, collect: bool) -> None:
     file, size, add = report.file, report.size, report.problems.append
-    if data[:8] != mcap_io.MAGIC:
+    if data[:8] != mcap_records.MAGIC:
         add(Problem(file, 0, "magic", "bad magic bytes: not an MCAP file"))
         return
     pos, in_summary, summary_start, footer_seen, data_problem = 8, False, None, False, False
@@ -150,7 +150,7 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
             report.chunks_total += 1
             try:
                 records = breakup_chunk(_parse(opcode, body), validate_crc=True)
-            except mcap_io.DECODE_ERRORS as err:
+            except mcap_records.DECODE_ERRORS as err:
                 add(Problem(file, pos, f"chunk {number}", f"damaged chunk ({type(err).__name__}: {err})"))
                 data_problem = True
             else:
@@ -161,7 +161,7 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.MESSAGE):
             try:
                 record = _parse(opcode, body)
-            except mcap_io.DECODE_ERRORS as err:
+            except mcap_records.DECODE_ERRORS as err:
                 add(Problem(file, pos, f"{name.lower()} record", f"unreadable ({err})"))
                 data_problem = data_problem or not in_summary
             else:
@@ -194,7 +194,7 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
                         "summary CRC mismatch: the index at the end of the file is damaged",
                     )
                 )
-            if data[end:] != mcap_io.MAGIC:
+            if data[end:] != mcap_records.MAGIC:
                 add(
                     Problem(
                         file,
@@ -253,7 +253,7 @@ class SalvageReport:
 def _known_channels() -> tuple[dict[int, Schema], dict[int, Channel]]:
     """Schemas and channels exactly as `mcap_io.register_layout` numbers them (for files that lost them)."""
     schemas, channels = {}, {}
-    for i, (topic, name, data) in enumerate(mcap_io._layout(), start=1):
+    for i, (topic, name, data) in enumerate(mcap_io.channel_layout(), start=1):
         schemas[i] = Schema(id=i, name=name, encoding="protobuf", data=data)
         channels[i] = Channel(id=i, topic=topic, message_encoding="protobuf", schema_id=i, metadata={})
     return schemas, channels
@@ -328,7 +328,7 @@ def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageRepor
                 )
         writer.finish()
 
-    mcap_io.atomic_write(Path(out), fill)
+    mcap_records.atomic_write(Path(out), fill)
     return SalvageReport(
         source=str(path),
         out=str(out),

@@ -30,7 +30,6 @@ Example:
 
 from __future__ import annotations
 
-import io
 import itertools
 import json
 import os
@@ -43,15 +42,21 @@ from pathlib import Path
 import torch
 import zstandard
 from google.protobuf.message import DecodeError
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, MetadataIndex, Schema
+from mcap.records import Channel, ChunkIndex, MetadataIndex, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from explorevla_rl import __version__
 from explorevla_rl.scenes.errors import SALVAGE_HINT, SceneFormatError
+from explorevla_rl.scenes.mcap_records import (
+    DECODE_ERRORS,
+    FOOTER_BYTES,
+    MAGIC,
+    atomic_write,
+    chunk_messages,
+    read_record,
+)
 from explorevla_rl.scenes.proto import scene_v1, viewer
 from explorevla_rl.scenes.proto.codec import decode_scene, encode_scene
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene
@@ -61,25 +66,11 @@ LOG_METADATA = "explorevla_rl/log"
 SCENES_METADATA = "explorevla_rl/scenes"
 STATE_TOPIC, SENSORS_TOPIC = "/explorevla/scene", "/explorevla/sensors"
 LIBRARY = f"explorevla-rl/{__version__}"
-MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
-#: what a damaged chunk or message can raise while being parsed
-DECODE_ERRORS = (
-    McapError,
-    ValueError,
-    zstandard.ZstdError,
-    struct.error,
-    EOFError,
-    IndexError,
-    KeyError,
-    OverflowError,
-    MemoryError,
-)
 
 
 # --------------------------------------------------------------------------------------------------
 # layout: the schemas and channels every log has, registered in this order (so their ids are fixed)
-def _layout() -> list[tuple[str, str, bytes]]:
+def channel_layout() -> list[tuple[str, str, bytes]]:
     """``(topic, schema name, schema data)`` for every channel, in registration order."""
     ours = scene_v1.file_descriptor_set()
     out = [(STATE_TOPIC, scene_v1.SCENE_STATE_NAME, ours), (SENSORS_TOPIC, scene_v1.SCENE_SENSORS_NAME, ours)]
@@ -92,7 +83,7 @@ def _layout() -> list[tuple[str, str, bytes]]:
 def register_layout(writer: Writer) -> dict[str, int]:
     """Register the schemas and channels of a scene log on ``writer``; returns topic -> channel id."""
     channels = {}
-    for topic, name, data in _layout():
+    for topic, name, data in channel_layout():
         schema_id = writer.register_schema(name=name, encoding="protobuf", data=data)
         channels[topic] = writer.register_channel(
             topic=topic, message_encoding="protobuf", schema_id=schema_id
@@ -112,21 +103,6 @@ def open_writer(stream) -> Writer:
     )
     writer.start(profile="", library=LIBRARY)
     return writer
-
-
-def atomic_write(path: Path, fill) -> None:
-    """Call ``fill(stream)`` on ``<path>.partial``, fsync, then rename onto ``path`` (never half a file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    try:
-        with open(tmp, "wb") as stream:
-            fill(stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -230,73 +206,6 @@ def write_log(path: str | os.PathLike, scenes: Sequence[Scene], *, log_name: str
 
 # --------------------------------------------------------------------------------------------------
 # reading
-def read_record(buffer: bytes, file: str, offset: int, expected: int):
-    """Parse the record starting at ``buffer[0]`` (opcode ``expected``) into its mcap record object."""
-    if len(buffer) < 9:
-        raise SceneFormatError(file, "record cut short", offset=offset, hint=SALVAGE_HINT.format(file=file))
-    opcode, length = struct.unpack_from("<BQ", buffer, 0)
-    if opcode != expected or 9 + length > len(buffer):
-        raise SceneFormatError(
-            file,
-            f"expected a {Opcode(expected).name} record, found opcode 0x{opcode:02x} of {length} bytes",
-            offset=offset,
-            hint=SALVAGE_HINT.format(file=file),
-        )
-    stream = ReadDataStream(io.BytesIO(buffer[9 : 9 + length]))
-    if expected == Opcode.MESSAGE:
-        return Message.read(stream, length)
-    kinds = {
-        Opcode.CHUNK: Chunk,
-        Opcode.METADATA: Metadata,
-        Opcode.SCHEMA: Schema,
-        Opcode.CHANNEL: Channel,
-        Opcode.CHUNK_INDEX: ChunkIndex,
-        Opcode.METADATA_INDEX: MetadataIndex,
-    }
-    return kinds[expected].read(stream)
-
-
-def chunk_messages(
-    buffer: bytes, *, validate_crc: bool = True, decompressor: zstandard.ZstdDecompressor | None = None
-) -> dict[int, dict[int, memoryview]]:
-    """Decompress the chunk record ``buffer`` (opcode first), check its CRC, and index its messages.
-
-    Returns log time -> channel id -> message data (views into the decompressed chunk). The python mcap
-    reader builds a record object per message; walking the 9-byte record headers with ``struct`` is faster.
-    Raises ``ValueError`` (CRC, layout), ``struct.error`` or ``zstandard.ZstdError`` on a damaged chunk.
-    """
-    opcode, length = struct.unpack_from("<BQ", buffer, 0)
-    if opcode != Opcode.CHUNK or 9 + length > len(buffer):
-        raise ValueError(f"expected a chunk record, found opcode 0x{opcode:02x} of {length} bytes")
-    _, _, raw_size, crc, name_len = struct.unpack_from("<QQQII", buffer, 9)
-    compression = bytes(buffer[41 : 41 + name_len]).decode()
-    (data_len,) = struct.unpack_from("<Q", buffer, 41 + name_len)
-    data = memoryview(buffer)[49 + name_len : 49 + name_len + data_len]
-    if len(data) != data_len:
-        raise ValueError(f"chunk data cut short: {len(data)} of {data_len} bytes")
-    if compression == "zstd":
-        raw = (decompressor or zstandard.ZstdDecompressor()).decompress(data, max_output_size=raw_size)
-    elif compression == "":
-        raw = bytes(data)
-    else:
-        raise ValueError(f"chunk compression {compression!r} is not one this library writes (zstd)")
-    if len(raw) != raw_size:
-        raise ValueError(f"chunk decompressed to {len(raw)} bytes, its header says {raw_size}")
-    if validate_crc and crc != 0 and zlib.crc32(raw) != crc:
-        raise ValueError(f"chunk CRC mismatch: stored {crc:#010x}, computed {zlib.crc32(raw):#010x}")
-    view, pos, out = memoryview(raw), 0, {}
-    while pos < raw_size:
-        opcode, length = struct.unpack_from("<BQ", raw, pos)
-        end = pos + 9 + length
-        if end > raw_size:
-            raise ValueError(f"record at byte {pos} of the chunk overruns it")
-        if opcode == Opcode.MESSAGE:
-            channel_id, _, log_time = struct.unpack_from("<HIQ", raw, pos + 9)
-            out.setdefault(log_time, {})[channel_id] = view[pos + 9 + 22 : end]
-        pos = end
-    return out
-
-
 class LogReader:
     """Random access to the scenes of one log file, CRCs checked.
 
@@ -363,9 +272,9 @@ class LogReader:
                 offset=0,
                 hint="pass a scene log written by explorevla-rl (.mcap)",
             )
-        footer_at = size - 8 - _FOOTER_BYTES
-        tail = self._read_at(footer_at, _FOOTER_BYTES + 8) if footer_at > 8 else b""
-        if len(tail) != _FOOTER_BYTES + 8 or tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
+        footer_at = size - 8 - FOOTER_BYTES
+        tail = self._read_at(footer_at, FOOTER_BYTES + 8) if footer_at > 8 else b""
+        if len(tail) != FOOTER_BYTES + 8 or tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
             from explorevla_rl.scenes.mcap_check import scan_log
 
             first = scan_log(self.path).first_problem

@@ -84,11 +84,16 @@ def test_cache_build_refuses_mismatched_scenes(tmp_path):
     with pytest.raises(ValueError, match="has 3 entries on axis A, more than the cache's 1"):
         SceneCache.build(tmp_path / "c", [random_scene(0, num_agents=3)], sizes=sizes, source_hash="x")
     with pytest.raises(ValueError, match="needs the same image size"):
-        SceneCache.build(tmp_path / "c", [random_scene(0, num_agents=1), random_scene(1, num_agents=1,
-                         image_hw=(2, 2))], sizes=sizes, source_hash="x")
+        SceneCache.build(
+            tmp_path / "c",
+            [random_scene(0, num_agents=1), random_scene(1, num_agents=1, image_hw=(2, 2))],
+            sizes=sizes,
+            source_hash="x",
+        )
     with pytest.raises(ValueError, match=r"1 of the 2 rows .* got no scene"):
-        SceneCache.build(tmp_path / "c", [random_scene(0, num_agents=1)], sizes=sizes, source_hash="x",
-                         num_scenes=2)
+        SceneCache.build(
+            tmp_path / "c", [random_scene(0, num_agents=1)], sizes=sizes, source_hash="x", num_scenes=2
+        )
     assert not (tmp_path / "c").exists()  # nothing half-built left behind
     cache = SceneCache.build(tmp_path / "c", [random_scene(0, num_agents=1)], sizes=sizes, source_hash="x")
     with pytest.raises(IndexError, match="out of range for a cache of 1"):

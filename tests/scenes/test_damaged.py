@@ -108,7 +108,7 @@ def test_missing_channel(tmp_path):
     with open(path, "wb") as stream:
         writer = mcap_io.open_writer(stream)
         channels = {}
-        for topic, name, data in mcap_io._layout():
+        for topic, name, data in mcap_io.channel_layout():
             if topic != mcap_io.SENSORS_TOPIC:
                 sid = writer.register_schema(name=name, encoding="protobuf", data=data)
                 channels[topic] = writer.register_channel(
@@ -199,3 +199,17 @@ def test_dataset_skips_bad_files_with_a_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert len(SceneDataset(root, split="train", skip_bad_files=False, cache=False)) == 6
+
+
+def test_salvage_without_the_chunk_holding_the_channel_records(tmp_path, big_log):
+    """Chunk 0 (it holds the channel records) damaged and the summary cut off: the known layout fills in."""
+    path, scenes, chunks = big_log
+    data = bytearray(path.read_bytes()[: chunks[2][0] + 10])
+    data[chunks[0][0] + chunks[0][1] // 2] ^= 0x08
+    report = salvage_log(_copy(tmp_path, path, bytes(data)), tmp_path / "out.mcap")
+    assert (report.chunks_total, report.chunks_kept) == (2, 1)
+    back = read_log(tmp_path / "out.mcap")
+    assert back and report.scenes_kept == len(back)
+    by_token = {s.token: s for s in scenes}
+    for scene in back:
+        assert_scenes_equal(by_token[scene.token], scene)

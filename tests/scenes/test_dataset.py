@@ -26,9 +26,16 @@ def test_layout_and_index(dataset_dir):
     index = json.loads((dataset_dir / "index.json").read_text())
     entries = {e["token"]: e for e in index["scenes"]}
     assert [e["token"] for e in index["scenes"]] == [f"tok_{i}" for i in (0, 1, 2, 3, 10, 11)]
-    assert entries["tok_3"] == {"token": "tok_3", "file": "logs/log_1.mcap", "log_name": "log_1",
-                                "start_ns": 3 * 500_000_000, "end_ns": 3 * 500_000_000, "split": "train",
-                                "scene_type": "curve", "source": "synthetic"}
+    assert entries["tok_3"] == {
+        "token": "tok_3",
+        "file": "logs/log_1.mcap",
+        "log_name": "log_1",
+        "start_ns": 3 * 500_000_000,
+        "end_ns": 3 * 500_000_000,
+        "split": "train",
+        "scene_type": "curve",
+        "source": "synthetic",
+    }
     assert entries["tok_10"]["split"] == "test"
     assert index["sizes"] == {"A": 4, "Q": 6, "V": 5, "C": 7, "L": 2, "R": 9}
     in_log_1 = [s.token for s in read_log(dataset_dir / "logs/log_1.mcap")]

@@ -49,7 +49,10 @@ def encode_scene(scene: Scene) -> tuple[bytes, bytes]:
 
 
 _NUMPY_DTYPES = {
-    torch.float64: np.float64, torch.float32: np.float32, torch.int64: np.int64, torch.bool: np.bool_
+    torch.float64: np.float64,
+    torch.float32: np.float32,
+    torch.int64: np.int64,
+    torch.bool: np.bool_,
 }
 
 

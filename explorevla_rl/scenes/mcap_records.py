@@ -1,0 +1,136 @@
+"""Low-level MCAP record handling shared by the scene-log reader, checker and salvager.
+
+`chunk_messages` decompresses one chunk record, checks its CRC and indexes its messages by log time and
+channel without building a record object per message; `read_record` parses one record at a known offset;
+`atomic_write` writes a file through ``<path>.partial`` and a rename.
+
+Example:
+    >>> import io
+    >>> from mcap.writer import Writer
+    >>> from explorevla_rl.scenes.mcap_records import MAGIC, chunk_messages
+    >>> stream = io.BytesIO()
+    >>> writer = Writer(stream)
+    >>> writer.start()
+    >>> channel = writer.register_channel(topic="/t", message_encoding="raw", schema_id=0)
+    >>> writer.add_message(channel, log_time=7, data=b"hello", publish_time=7)
+    >>> writer.finish()
+    >>> data = stream.getvalue()
+    >>> data[:8] == MAGIC
+    True
+    >>> start = data.index(b"\x06", 8 + 9 + 4 + 4)    # the chunk record after the header record
+    >>> {t: {c: bytes(m) for c, m in msgs.items()} for t, msgs in chunk_messages(data[start:]).items()}
+    {7: {1: b'hello'}}
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, MetadataIndex, Schema
+
+from explorevla_rl.scenes.errors import SALVAGE_HINT, SceneFormatError
+
+MAGIC = b"\x89MCAP0\r\n"
+FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
+#: what a damaged chunk or message can raise while being parsed
+DECODE_ERRORS = (
+    McapError,
+    ValueError,
+    zstandard.ZstdError,
+    struct.error,
+    EOFError,
+    IndexError,
+    KeyError,
+    OverflowError,
+    MemoryError,
+)
+
+
+def atomic_write(path: Path, fill) -> None:
+    """Call ``fill(stream)`` on ``<path>.partial``, fsync, then rename onto ``path`` (never half a file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        with open(tmp, "wb") as stream:
+            fill(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_record(buffer: bytes, file: str, offset: int, expected: int):
+    """Parse the record starting at ``buffer[0]`` (opcode ``expected``) into its mcap record object."""
+    if len(buffer) < 9:
+        raise SceneFormatError(file, "record cut short", offset=offset, hint=SALVAGE_HINT.format(file=file))
+    opcode, length = struct.unpack_from("<BQ", buffer, 0)
+    if opcode != expected or 9 + length > len(buffer):
+        raise SceneFormatError(
+            file,
+            f"expected a {Opcode(expected).name} record, found opcode 0x{opcode:02x} of {length} bytes",
+            offset=offset,
+            hint=SALVAGE_HINT.format(file=file),
+        )
+    stream = ReadDataStream(io.BytesIO(buffer[9 : 9 + length]))
+    if expected == Opcode.MESSAGE:
+        return Message.read(stream, length)
+    kinds = {
+        Opcode.CHUNK: Chunk,
+        Opcode.METADATA: Metadata,
+        Opcode.SCHEMA: Schema,
+        Opcode.CHANNEL: Channel,
+        Opcode.CHUNK_INDEX: ChunkIndex,
+        Opcode.METADATA_INDEX: MetadataIndex,
+    }
+    return kinds[expected].read(stream)
+
+
+def chunk_messages(
+    buffer: bytes, *, validate_crc: bool = True, decompressor: zstandard.ZstdDecompressor | None = None
+) -> dict[int, dict[int, memoryview]]:
+    """Decompress the chunk record ``buffer`` (opcode first), check its CRC, and index its messages.
+
+    Returns log time -> channel id -> message data (views into the decompressed chunk). The python mcap
+    reader builds a record object per message; walking the 9-byte record headers with ``struct`` is faster.
+    Raises ``ValueError`` (CRC, layout), ``struct.error`` or ``zstandard.ZstdError`` on a damaged chunk.
+    """
+    opcode, length = struct.unpack_from("<BQ", buffer, 0)
+    if opcode != Opcode.CHUNK or 9 + length > len(buffer):
+        raise ValueError(f"expected a chunk record, found opcode 0x{opcode:02x} of {length} bytes")
+    _, _, raw_size, crc, name_len = struct.unpack_from("<QQQII", buffer, 9)
+    compression = bytes(buffer[41 : 41 + name_len]).decode()
+    (data_len,) = struct.unpack_from("<Q", buffer, 41 + name_len)
+    data = memoryview(buffer)[49 + name_len : 49 + name_len + data_len]
+    if len(data) != data_len:
+        raise ValueError(f"chunk data cut short: {len(data)} of {data_len} bytes")
+    if compression == "zstd":
+        raw = (decompressor or zstandard.ZstdDecompressor()).decompress(data, max_output_size=raw_size)
+    elif compression == "":
+        raw = bytes(data)
+    else:
+        raise ValueError(f"chunk compression {compression!r} is not one this library writes (zstd)")
+    if len(raw) != raw_size:
+        raise ValueError(f"chunk decompressed to {len(raw)} bytes, its header says {raw_size}")
+    if validate_crc and crc != 0 and zlib.crc32(raw) != crc:
+        raise ValueError(f"chunk CRC mismatch: stored {crc:#010x}, computed {zlib.crc32(raw):#010x}")
+    view, pos, out = memoryview(raw), 0, {}
+    while pos < raw_size:
+        opcode, length = struct.unpack_from("<BQ", raw, pos)
+        end = pos + 9 + length
+        if end > raw_size:
+            raise ValueError(f"record at byte {pos} of the chunk overruns it")
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time = struct.unpack_from("<HIQ", raw, pos + 9)
+            out.setdefault(log_time, {})[channel_id] = view[pos + 9 + 22 : end]
+        pos = end
+    return out
