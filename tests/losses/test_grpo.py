@@ -222,3 +222,39 @@ def test_without_kl_matches_torchrl_clip_ppo():
     for theirs, mine in [("loss_objective", "loss_objective"), ("clip_fraction", "clip_fraction"),
                          ("ESS", "ess"), ("kl_approx", "kl_approx"), ("mean_ratio", "ratio_mean")]:
         assert torch.allclose(ppo[theirs].detach(), ours[mine].detach(), atol=1e-6), mine
+
+
+def test_grpo_updates_move_the_policy_towards_higher_reward():
+    """End to end on a toy bandit: sampling, group advantages, GRPO updates raise the reward."""
+    from torch import nn
+
+    from explorevla_rl.losses import GroupRelativeAdvantage
+
+    class Bias(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.loc = nn.Parameter(torch.zeros(8, 3))
+
+        def plan(self, image, state, command):
+            n = state.shape[0]
+            return self.loc.expand(n, -1, -1), torch.full((n, 8, 3), -1.0)
+
+    target = torch.ones(8, 3)
+    planner = Bias()
+    actor = make_trajectory_actor(planner)
+    loss = GRPOLoss(actor, kl_coef=0.0, clip_epsilon=0.2)
+    advantage = GroupRelativeAdvantage(scale="group")
+    opt = torch.optim.Adam(planner.parameters(), lr=0.05)
+    start = float((planner.loc.detach() - target).pow(2).mean())
+    for _ in range(30):
+        with torch.no_grad():
+            td = actor(tiny_observation(32))
+        td[("next", "reward")] = -(td["action"] - target).pow(2).mean(dim=(-1, -2)).unsqueeze(-1)
+        td["group_id"] = torch.arange(4).repeat_interleave(8)
+        td = advantage(td)
+        for _ in range(2):  # two epochs on the batch: the second one has ratios != 1
+            out = loss(td)
+            opt.zero_grad()
+            out["loss_objective"].backward()
+            opt.step()
+    assert float((planner.loc.detach() - target).pow(2).mean()) < 0.2 * start
