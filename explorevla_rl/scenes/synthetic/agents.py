@@ -234,7 +234,7 @@ def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
     # crossing (north-south) and oncoming (from the east) traffic, and traffic leaving westwards
     for lane in movements:
         src = lane.kind.split("_")[0]
-        if src == "W" or rng.random() > 0.35:
+        if src == "W" or rng.random() > 0.35 or _crosses_ego(road, lane):
             continue
         red0 = bool(red_by_group[_group(road, lane)][0])
         ahead = rng.uniform(-60.0, -6.0) if red0 else rng.uniform(-60.0, 10.0)
@@ -249,6 +249,16 @@ def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
                                      cls=veh, size_m=size, role="oncoming_leaving"))
     _pedestrians(road, rng, ego_xy, agents)
     return agents
+
+
+def _crosses_ego(road: RoadMap, lane: AgentLane) -> bool:
+    """Oncoming movements that cut across the ego's movement during the same green phase (the ego would
+    have to yield inside the intersection): left turns against a straight or right-turning ego, straight
+    and right-turning traffic against a left-turning ego."""
+    if not lane.kind.startswith("E_"):
+        return False
+    move = lane.kind.split("_", 1)[1]
+    return (move == "left") != (road.merge["turn"] == "left")
 
 
 def _group(road: RoadMap, lane: AgentLane) -> int:

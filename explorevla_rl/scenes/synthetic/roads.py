@@ -236,16 +236,16 @@ def build_merge(rng: np.random.Generator) -> RoadMap:
     total = _BEHIND_M + _LOOKAHEAD_M + 40.0
     ref = integrate_curvature(np.zeros(3), lengths_m=[total], curvatures=[(0.0, 0.0)])
     n_main = int(rng.integers(1, 3))
-    n_oncoming = int(rng.integers(0, 2))
+    n_oncoming = 1 if n_main == 1 else int(rng.integers(0, 2))  # room beside a single merged-into lane
     width = float(rng.uniform(3.4, 3.8))
     limit = float(rng.choice([13.9, 16.7, 19.4]))
     s_m0 = _BEHIND_M + rng.uniform(10.0, 40.0)
-    taper = rng.uniform(60.0, 100.0)
+    taper = rng.uniform(90.0, 140.0)
     s_m1 = s_m0 + taper
     main_edge = -n_main * width
 
-    def ramp_edge(s: np.ndarray) -> np.ndarray:
-        return main_edge - width * (1.0 - smoothstep((s - s_m0) / taper))
+    def ramp_edge(s: np.ndarray) -> np.ndarray:  # the edge starts to narrow after 30 % of the taper
+        return main_edge - width * (1.0 - smoothstep((s - s_m0 - 0.3 * taper) / (0.7 * taper)))
 
     main_offsets = [-k * width for k in range(n_main + 1)]
     b.corridor(ref, np.array([0.0, s_m0]), [*main_offsets, main_edge - width], on_route=True)
@@ -258,7 +258,7 @@ def build_merge(rng: np.random.Generator) -> RoadMap:
     lanes = [AgentLane(Path.from_xy(dense.offset(-(k + 0.5) * width), heading=dense.heading), "lane", k)
              for k in range(n_main)]
     # the ramp lane's path: its own centre, then a smooth shift onto the main road's right lane
-    shift = smoothstep((dense.s - s_m0) / (0.6 * taper))
+    shift = smoothstep((dense.s - s_m0) / (0.7 * taper))
     ramp_xy = dense.offset(-(n_main + 0.5) * width + width * shift)
     lanes.append(AgentLane(Path.from_xy(ramp_xy), "ramp", n_main))
     for k in range(n_oncoming):
