@@ -1,21 +1,23 @@
 """NAVSIM's PDM simulation: two-stage LQR tracker + kinematic bicycle model, batched over proposals.
 
-A faithful, vectorized re-implementation of ``PDMSimulator.simulate_proposals`` (``BatchLQRTracker`` and
+A vectorized re-implementation of ``PDMSimulator.simulate_proposals`` (``BatchLQRTracker`` and
 ``BatchKinematicBicycleModel``, identical in NAVSIM v1.1 and v2.2), float64 throughout:
 
 1. Fit a velocity profile (least squares over the 40 displacements, with NAVSIM's banded-matrix
    regularizer, which is *not* a difference operator) and a curvature profile (second least squares,
    weighted by the fitted velocities). The velocity system's normal matrix does not depend on the
-   proposal (``cos^2 + sin^2 = 1``), so its inverse is computed once; the curvature systems (one per
-   proposal) are solved in one batched call.
-2. For each of the 40 steps: a longitudinal one-step LQR on the velocity 10 steps ahead (or a stopping
-   P-controller), a lateral one-step LQR through the 10-step linearized lateral dynamics (composed as
-   unrolled elementwise ops), then one explicit-Euler bicycle step with first-order lags on
-   acceleration and steering.
+   proposal (``cos^2 + sin^2 = 1``), so the whole fit is one constant ``[40, 40]`` operator; the
+   curvature systems reduce exactly to symmetric tridiagonal ones, solved by a batched Thomas sweep.
+2. For each of the 40 steps: a longitudinal one-step LQR on the velocity 10 steps ahead (or the
+   stopping P-controller), a lateral one-step LQR through the 10-step linearized lateral dynamics (their
+   composition in closed form: polynomials in the speed and the commanded acceleration, with
+   per-step curvature moments), then one explicit-Euler bicycle step with first-order lags on
+   acceleration and steering (integrated with NAVSIM's ``TimePoint`` step, ``100000 us * 1e-6``).
 
-Only the time loop is a Python loop; every other operation is over the whole ``[...]`` batch, on the
-input's device. The arithmetic follows the official order of operations (e.g. the bicycle integrates
-with ``TimePoint`` deltas, ``100000 us * 1e-6``), so the states agree to floating-point round-off.
+Only the time loop is a Python loop; every other operation is over the whole batch, on the input's
+device. The reformulations are exact in real arithmetic; against the official code the states agree to
+round-off (checked to the 1e-8 storage rounding on all 200 reference cases, and to ~1e-12 against a
+literal NumPy transcription in ``benchmarks/bench_simulation.py``).
 """
 
 from __future__ import annotations
@@ -115,10 +117,11 @@ def initial_state(
         (body frame), steering_rad ``[...]``; returns ``[..., 11]`` in :class:`StateIndex` order.
 
     Example:
-        >>> s = initial_state(torch.tensor([1.0, 2.0, 0.5]), torch.tensor([5.0, 0.0]),
-        ...                   torch.tensor([0.2, 0.0]), torch.tensor(0.0))
+        >>> f64 = torch.float64
+        >>> s = initial_state(torch.tensor([1.0, 2.0, 0.5], dtype=f64), torch.tensor([5.0, 0.0], dtype=f64),
+        ...                   torch.tensor([0.25, 0.0], dtype=f64), torch.tensor(0.0, dtype=f64))
         >>> s.dtype, s.tolist()
-        (torch.float64, [1.0, 2.0, 0.5, 5.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0])
+        (torch.float64, [1.0, 2.0, 0.5, 5.0, 0.0, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0])
     """
     pose = torch.as_tensor(pose)
     dtype, device = torch.float64, pose.device
