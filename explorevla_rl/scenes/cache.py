@@ -63,10 +63,21 @@ def _own_sizes(scene: Scene) -> dict[str, int]:
 
 
 @contextlib.contextmanager
-def build_lock(directory: Path):
-    """An exclusive lock beside ``directory`` (held while one process builds it)."""
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    with open(directory.with_name(directory.name + ".lock"), "w") as lock:
+def build_lock(directory: Path, *, optional: bool = False):
+    """An exclusive lock beside ``directory`` (held while one process builds or opens it).
+
+    With ``optional``, a lock file that cannot be created (a read-only dataset, which nobody can be
+    building) means no lock instead of an error.
+    """
+    try:
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(directory.with_name(directory.name + ".lock"), "w")  # noqa: SIM115  (closed below)
+    except OSError:
+        if not optional:
+            raise
+        yield
+        return
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             yield

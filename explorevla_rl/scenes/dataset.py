@@ -305,8 +305,10 @@ class SceneDataset:
         if not self.use_cache:
             return None
         if self._cache is None and not self._cache_looked:
-            self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
             self._cache_looked = True
+            if (self.cache_dir / "meta.json").is_file():
+                with build_lock(self.cache_dir, optional=True):
+                    self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
         return self._cache
 
     def batch(self, indices: Sequence[int] | torch.Tensor) -> Scene:
@@ -338,14 +340,10 @@ class SceneDataset:
         """The memmap cache of this dataset (split), built now if missing or out of date."""
         if self._cache is None:
             source_hash = self.source_hash()
-            cache = SceneCache.load_if_valid(self.cache_dir, source_hash=source_hash)
-            if cache is None:
-                with build_lock(self.cache_dir):
-                    cache = SceneCache.load_if_valid(
-                        self.cache_dir, source_hash=source_hash
-                    )  # built meanwhile?
-                    if cache is None:
-                        cache = self._build_cache(source_hash)
+            with build_lock(self.cache_dir, optional=True):  # another process may be building it now
+                cache = SceneCache.load_if_valid(self.cache_dir, source_hash=source_hash)
+                if cache is None:
+                    cache = self._build_cache(source_hash)
             self._cache = cache
         return self._cache
 
