@@ -257,3 +257,20 @@ def test_cuda_matches_cpu():
     gpu = simulate(ref.cuda(), s0.cuda())
     assert gpu.device.type == "cuda"
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-9, rtol=0)
+
+
+def test_utm_scale_coordinates_give_the_same_motion():
+    cases = load_cases()
+    shift = torch.tensor([6.5e5, 4.9e6, 0.0], dtype=F64)  # UTM-like magnitudes
+    case_idx, slot_idx, poses = group_by_sampling(cases.proposal_sampling, cases.proposal_poses)[(8, 0.5)]
+    results = []
+    for offset in (torch.zeros(3, dtype=F64), shift):
+        ego = cases.ego_pose[case_idx] + offset
+        s0 = initial_state(
+            ego, cases.ego_velocity[case_idx], cases.ego_acceleration[case_idx], cases.ego_steering[case_idx]
+        )
+        states = simulate(resample_to_states(poses, ego, interval_s=0.5), s0)
+        states[..., :2] -= offset[:2]
+        results.append(states)
+    assert _max_state_diff(results[1], results[0]) < 1e-7
+    assert _max_state_diff(results[1], cases.sim_states[case_idx, slot_idx]) <= TOL
