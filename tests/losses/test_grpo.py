@@ -101,7 +101,7 @@ def test_first_step_ratio_exactly_one_with_lora():
     actor = make_trajectory_actor(model)
     td = _sampled(actor, n=6)
     td["advantage"] = torch.randn(6)
-    out = GRPOLoss(actor)(td)  # reference computed with the adapters disabled
+    out = GRPOLoss(actor)(td).detach()  # reference computed with the adapters disabled
     assert float(out["ratio_mean"]) == 1.0 and float(out["ratio_max"]) == 1.0
     assert float(out["clip_fraction"]) == 0.0 and float(out["ess"]) == pytest.approx(1.0)
     assert float(out["kl_ref"]) == 0.0 and float(out["loss_kl"]) == 0.0
