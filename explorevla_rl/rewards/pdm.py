@@ -17,7 +17,6 @@ from tensordict import TensorDict, TensorDictBase
 from explorevla_rl import schema
 from explorevla_rl.rewards.base import RewardTerm, group_size_of
 from explorevla_rl.scenes.scene import Scene
-from explorevla_rl.scoring.scorer import PDMScorer
 
 #: sub-scores of each version that the scorer reports and this term passes through
 SUBSCORES: dict[str, tuple[str, ...]] = {
@@ -50,6 +49,9 @@ class PDMReward(RewardTerm):
                  name: str | None = None) -> None:
         if version not in _NAMES:
             raise ValueError(f"PDMReward version must be one of {sorted(_NAMES)}, got {version!r}")
+        # imported here: the scorer pulls in scipy.signal (seconds), which envs with other rewards skip
+        from explorevla_rl.scoring.scorer import PDMScorer
+
         self.version = version
         self.name = name or _NAMES[version]
         self.interval_s = float(interval_s)
