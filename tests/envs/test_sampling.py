@@ -87,3 +87,7 @@ def test_sequential_shards_score_every_scene_exactly_once():
 def test_make_sampler_rejects_unknown_kind():
     with pytest.raises(ValueError, match="sampling must be one of"):
         make_sampler("shuffled", 3, batch_size=1)
+
+
+def test_shard_from_distributed_without_a_process_group():
+    assert Shard.from_distributed(worker=1, num_workers=2) == Shard(0, 1, 1, 2)
