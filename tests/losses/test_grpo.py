@@ -160,7 +160,7 @@ def test_analytic_kl():
         for p in trainable_parameters(actor):
             p.add_(0.05 * torch.randn_like(p))
     new, ref = actor.get_dist(td.clone()), reference.get_dist(td.clone())
-    expected = torch.distributions.kl_divergence(new, ref).mean()
+    expected = torch.distributions.kl_divergence(new, ref).mean().detach()
     for loss in (adapters_loss, GRPOLoss(actor, kl_estimator="analytic", reference_actor=reference)):
         assert float(loss(td)["kl_ref"]) == pytest.approx(float(expected), rel=1e-4)
     # the analytic KL ignores a precomputed reference log-prob
