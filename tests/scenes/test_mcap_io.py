@@ -90,13 +90,18 @@ def test_file_layout_chunks_crcs_and_foxglove_channels(tmp_path, scenes):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert meta["explorevla_rl/log"]["format_version"] == "1"
     assert meta["explorevla_rl/log"]["num_scenes"] == str(len(scenes))
-    assert all(len(v) == len(scenes) for v in decoded.values())
+    assert all(len(v) == len(scenes) for k, v in decoded.items() if k != "/tf")
     t, image = decoded["/camera/front"][1]
     assert image.format == "png" and image.data[:8] == b"\x89PNG\r\n\x1a\n"
     assert (
         t == scenes[1].timestamp_us.item() * 1000 == image.timestamp.seconds * 10**9 + image.timestamp.nanos
     )
-    _, tf = decoded["/tf"][3]
+    transforms = [msg for t, msg in decoded["/tf"] if t == decoded["/tf"][0][0]]
+    assert {(m.parent_frame_id, m.child_frame_id) for m in transforms} <= {
+        ("map", "ego"),
+        ("ego", "camera_front"),
+    }
+    tf = [msg for t, msg in decoded["/tf"] if msg.child_frame_id == "ego"][3]
     yaw = scenes[3].ego_pose[-1, 2].item()
     assert (tf.parent_frame_id, tf.child_frame_id) == ("map", "ego")
     assert tf.translation.x == pytest.approx(scenes[3].ego_pose[-1, 0].item())
@@ -166,3 +171,25 @@ def test_multi_chunk_log_streams_every_scene_once_in_order(tmp_path):
         for a, b in zip(scenes, back):
             assert_scenes_equal(a, b)
         assert [s.token for s in reader.scenes({"tok_9", "tok_3"})] == ["tok_3", "tok_9"]
+
+
+def test_camera_frame_transform_follows_the_extrinsics(tmp_path):
+    scene = Scene.blank(token="cam", image_hw=(4, 6))
+    yaw = 0.3
+    scene.camera_extrinsics = torch.tensor(
+        [
+            [math.cos(yaw), -math.sin(yaw), 0, 1.5],
+            [math.sin(yaw), math.cos(yaw), 0, 0.2],
+            [0, 0, 1, 1.6],
+            [0, 0, 0, 1],
+        ]
+    )
+    write_log(tmp_path / "c.mcap", [scene], log_name="c")
+    with open(tmp_path / "c.mcap", "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        camera = [
+            m for _, c, _, m in reader.iter_decoded_messages(topics=["/tf"]) if m.child_frame_id != "ego"
+        ]
+    assert len(camera) == 1 and camera[0].parent_frame_id == "ego"
+    assert camera[0].translation.x == pytest.approx(1.5) and camera[0].translation.z == pytest.approx(1.6)
+    assert 2 * math.atan2(camera[0].rotation.z, camera[0].rotation.w) == pytest.approx(yaw, abs=1e-6)

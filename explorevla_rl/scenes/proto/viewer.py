@@ -2,14 +2,15 @@
 
 * ``/camera/front`` ``foxglove.CompressedImage``: the current front frame as PNG (frame ``camera_front``);
 * ``/agents`` ``foxglove.SceneUpdate``: one cube per valid agent present at the scene time (frame ``map``);
-* ``/tf`` ``foxglove.FrameTransform``: ``map -> ego`` at the current rear-axle pose.
+* ``/tf`` ``foxglove.FrameTransform``: ``map -> ego`` at the current rear-axle pose, and
+  ``ego -> camera_front`` from the camera extrinsics.
 
 Example:
     >>> from explorevla_rl.scenes.scene import Scene
     >>> from explorevla_rl.scenes.proto import viewer
     >>> msgs = viewer.viewer_messages(Scene.blank(num_agents=2, image_hw=(4, 6)), log_time_ns=10**9)
     >>> [topic for topic, _ in msgs]
-    ['/tf', '/agents', '/camera/front']
+    ['/tf', '/tf', '/agents', '/camera/front']
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from PIL import Image
+from scipy.spatial.transform import Rotation
 
 from explorevla_rl import schema
 
@@ -55,6 +57,24 @@ def _transform(scene, log_time_ns: int) -> FrameTransform:
     _set_time(msg.timestamp, log_time_ns)
     msg.translation.x, msg.translation.y = x, y
     _set_yaw(msg.rotation, yaw)
+    return msg
+
+
+def _camera_transform(scene, log_time_ns: int) -> FrameTransform | None:
+    """``ego -> camera_front`` from the camera extrinsics (``None`` if they are not a proper rotation)."""
+    extrinsics = scene.camera_extrinsics.double().cpu().numpy()  # [4, 4] camera -> rear axle
+    rotation = extrinsics[:3, :3]
+    if (
+        not np.isfinite(extrinsics).all()
+        or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4)
+        or (np.linalg.det(rotation) <= 0)
+    ):
+        return None
+    msg = FrameTransform(parent_frame_id=EGO_FRAME, child_frame_id=CAMERA_FRAME)
+    _set_time(msg.timestamp, log_time_ns)
+    msg.translation.x, msg.translation.y, msg.translation.z = extrinsics[:3, 3].tolist()
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat().tolist()
+    msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = x, y, z, w
     return msg
 
 
@@ -112,7 +132,11 @@ def viewer_messages(
     ``agent_tokens`` (default: ``scene.agent_tokens``) saves a second read of the token list.
     """
     tokens = list(scene.agent_tokens) if agent_tokens is None else agent_tokens
-    out = [("/tf", _transform(scene, log_time_ns)), ("/agents", _agents(scene, log_time_ns, tokens))]
+    out = [("/tf", _transform(scene, log_time_ns))]
+    camera = _camera_transform(scene, log_time_ns)
+    if camera is not None:
+        out.append(("/tf", camera))
+    out.append(("/agents", _agents(scene, log_time_ns, tokens)))
     image = _image(scene, log_time_ns)
     if image is not None:
         out.append(("/camera/front", image))
