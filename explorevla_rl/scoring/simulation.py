@@ -319,15 +319,17 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
     v_ref_all = velocity_t[_reference_index(device)]  # [40, R]: lookahead reference velocity per step
     curvature_t = _curvature_time_major(ref_h, velocity_t)  # [40, R]
     moments = _curvature_moments(curvature_t)  # [5, 40, R], premultiplied by -dt and -dt^2
-    poly = _lateral_polynomials(device, dtype)  # [4, 5]
+    poly = _lateral_polynomials(device, dtype)  # [5, 5]
 
     x, y, h = initial[:, 0], initial[:, 1], initial[:, 2]
     v, a, delta = initial[:, 3], initial[:, 5], initial[:, 7]
     omega = initial[:, 9]
-    tan_delta = torch.tan(delta)
+    yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # v tan(delta) / L of the current state
     zeros = torch.zeros_like(x)
     rows = [initial]  # 41 x [R, 11]
-    stop_gain = -STOPPING_GAIN - LON_GAIN
+    # gain = LON_GAIN when moving, -STOPPING_GAIN when stopping
+    gain_slope, gain_stop = LON_GAIN + STOPPING_GAIN, -STOPPING_GAIN
+    q0, q1 = Q_LAT[0], Q_LAT[1]
     for i in range(NUM_STEPS):
         # tracking errors against the reference pose at the same index
         dx, dy = x - ref_x[i], y - ref_y[i]
@@ -338,23 +340,24 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         # longitudinal: stopping P-controller or one-step LQR on the velocity 10 steps ahead
         moving = ((v_ref > STOPPING_VELOCITY_MPS) | (v > STOPPING_VELOCITY_MPS)).to(dtype)
         v_err = v - v_ref
-        a_cmd = v_err * (LON_GAIN + (1.0 - moving) * stop_gain)
+        a_cmd = v_err * (moving * gain_slope + gain_stop)
 
         # lateral: the 10-step composition of x_{k+1} = A_k x_k + B u + g_k, with the linearization
         # speeds u_k = v + k a dt, in closed form: Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1 are linear in
         # (v, A, v^2, v A, A^2) with A = a dt, the affine terms too with per-step curvature moments
         acc = a_cmd * DT_S
         terms = torch.stack([v, acc, v * v, v * acc, acc * acc])  # [5, R]
-        phi_01, phi_02, gamma_0, gamma_1 = poly @ terms  # [4, R]
+        phi_01, phi_12, phi_02, gamma_0, gamma_1 = poly @ terms  # [5, R]
         weighted = moments[:, i] * terms  # [5, R]
         aff_1 = weighted[0] + weighted[1]
         aff_0 = weighted[2] + weighted[3] + weighted[4]
         e0 = e_lat + phi_01 * e_head + phi_02 * delta + aff_0
-        e1 = wrap_angle(e_head + phi_01 * delta / WHEEL_BASE_M + aff_1)
+        e1 = wrap_angle(e_head + phi_12 * delta + aff_1)
         # one-step LQR on the composed system; the steering-angle error has weight 0 in Q_lat
-        weighted_1 = Q_LAT[1] * gamma_1
-        steer_cmd = (Q_LAT[0] * gamma_0 * e0 + weighted_1 * e1) / (
-            Q_LAT[0] * gamma_0 * gamma_0 + weighted_1 * gamma_1 + R_LAT
+        weighted_0 = gamma_0 if q0 == 1.0 else q0 * gamma_0
+        weighted_1 = q1 * gamma_1
+        steer_cmd = (weighted_0 * e0 + weighted_1 * e1) / (
+            weighted_0 * gamma_0 + weighted_1 * gamma_1 + R_LAT
         )  # minus the command; the sign is folded into the steering lag below
 
         # kinematic bicycle with first-order lags (the old state on every right-hand side)
@@ -363,20 +366,19 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         v_dt = v * DT_MODEL_S
         x = x + v_dt * torch.cos(h)
         y = y + v_dt * torch.sin(h)
-        h = principal_value(h + v_dt * tan_delta / WHEEL_BASE_M)
+        h = principal_value(h + yaw_rate_kin * DT_MODEL_S)
         v = v + a_new * DT_MODEL_S
         delta = torch.clamp(delta + steer_rate * DT_MODEL_S, -MAX_STEERING_RAD, MAX_STEERING_RAD)
-        tan_delta = torch.tan(delta)
-        omega_new = v * tan_delta / WHEEL_BASE_M
-        omega_dot = (omega_new - omega) / DT_MODEL_S
-        a, omega = a_new, omega_new
+        yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # the new yaw rate, and the next heading rate
+        omega_dot = (yaw_rate_kin - omega) / DT_MODEL_S
+        a, omega = a_new, yaw_rate_kin
         rows.append(torch.stack([x, y, h, v, zeros, a, zeros, delta, steer_rate, omega, omega_dot], dim=-1))
     return torch.stack(rows, dim=1).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
 
 
 @functools.lru_cache(maxsize=16)
 def _lateral_polynomials(device: torch.device, dtype: torch.dtype) -> Tensor:
-    """``[4, 5]`` coefficients of ``Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1`` over ``(v, A, v^2, vA, A^2)``.
+    """``[5, 5]``: ``Phi[0, 1], Phi[1, 2], Phi[0, 2], Gamma_0, Gamma_1`` over ``(v, A, v^2, vA, A^2)``.
 
     Composing ``A_k = I + alpha_k E_01 + beta_k E_12`` (``alpha_k = dt u_k``, ``beta_k = alpha_k / L``,
     ``u_k = v + k A``) and ``Gamma <- A_k Gamma + (0, 0, dt)`` over k = 0..9 gives
@@ -389,6 +391,7 @@ def _lateral_polynomials(device: torch.device, dtype: torch.dtype) -> Tensor:
     scale_g = DT_S**3 / WHEEL_BASE_M
     rows = [
         [DT_S * HORIZON, DT_S * sum(ks), 0.0, 0.0, 0.0],
+        [DT_S * HORIZON / WHEEL_BASE_M, DT_S * sum(ks) / WHEEL_BASE_M, 0.0, 0.0, 0.0],
         [
             0.0,
             0.0,
