@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from explorevla_rl import schema
 from explorevla_rl.scenes.synthetic.geometry import to_local, wrap_angle
@@ -29,7 +30,8 @@ CAMERA_X_M = 1.6  # camera position in the rear-axle frame
 CAMERA_Z_M = 1.6
 HFOV_DEG = 64.0
 MAX_DEPTH_M = 100.0
-_VIEW_M = 110.0  # map polygons beyond this distance are not drawn
+_PIECE_M = 3.0  # lane markings are cut into pieces of at most this length for the nearest-piece search
+_MARK_NEIGHBOURS = 6
 
 _SKY_TOP = np.array([70.0, 120.0, 200.0])
 _SKY_HORIZON = np.array([180.0, 205.0, 230.0])
@@ -74,44 +76,54 @@ def _rays(image_hw: tuple[int, int]) -> np.ndarray:
 
 def _points_in_polygons(pts: np.ndarray, rings: list[np.ndarray]) -> np.ndarray:
     """Even-odd test of points ``[P, 2]`` against polygons -> bool [P, Q]."""
-    if not rings:
-        return np.zeros((len(pts), 0), dtype=bool)
-    a = np.concatenate(rings)
-    b = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
-    owner = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
-    px, py = pts[:, 0:1], pts[:, 1:2]
-    straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
-    dy = b[:, 1] - a[:, 1]
-    dy = np.where(np.abs(dy) < 1e-12, 1e-12, dy)
-    x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[:, 0] - a[:, 0])[None] / dy[None]
-    crossing = (straddle & (px < x_cross)).astype(np.float32)
-    onehot = np.zeros((len(a), len(rings)), dtype=np.float32)
-    onehot[np.arange(len(a)), owner] = 1.0
-    return (crossing @ onehot).astype(np.int64) % 2 == 1
+    out = np.zeros((len(pts), len(rings)), dtype=bool)
+    for q, ring in enumerate(rings):
+        lo, hi = ring.min(0), ring.max(0)
+        in_box = (pts[:, 0] >= lo[0]) & (pts[:, 0] <= hi[0]) & (pts[:, 1] >= lo[1]) & (pts[:, 1] <= hi[1])
+        cand = np.nonzero(in_box)[0]
+        if len(cand) == 0:
+            continue
+        a, b = ring, np.roll(ring, -1, axis=0)
+        px, py = pts[cand, 0:1], pts[cand, 1:2]
+        straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
+        dy = b[:, 1] - a[:, 1]
+        dy = np.where(np.abs(dy) < 1e-12, 1e-12, dy)
+        x_cross = a[None, :, 0] + (py - a[None, :, 1]) * ((b[:, 0] - a[:, 0]) / dy)[None]
+        out[cand, q] = (straddle & (px < x_cross)).sum(-1) % 2 == 1
+    return out
 
 
-def _local_map(scene, ego_pose: np.ndarray) -> dict:
-    """Map polygons in the ego frame, by layer, plus the lane-marking segments."""
+def scene_map(scene) -> dict:
+    """What the renderer draws of a scene's map, in global coordinates: road rings (ROADBLOCK and
+    INTERSECTION), carpark rings and the lane-marking segments ``[S, 2, 2]`` with their dashed flags."""
     xy = scene.polygon_xy.numpy()
     nv = scene.polygon_num_vertices.numpy()
     layer = scene.polygon_layer.numpy()
     rings: dict[int, list[np.ndarray]] = {int(m): [] for m in schema.MapLayer}
     for q in range(len(nv)):
-        if layer[q] < 0 or nv[q] < 3:
-            continue
-        ring = to_local(ego_pose, xy[q, : nv[q]])
-        if np.hypot(ring[:, 0], ring[:, 1]).min() > _VIEW_M and not _contains_origin(ring):
-            continue
-        rings[int(layer[q])].append(ring)
+        if layer[q] >= 0 and nv[q] >= 3:
+            rings[int(layer[q])].append(xy[q, : nv[q]])
     road = rings[schema.MapLayer.ROADBLOCK] + rings[schema.MapLayer.INTERSECTION]
     drivable = road + rings[schema.MapLayer.CARPARK_AREA]
     segments, dashed = _marking_segments(rings[schema.MapLayer.LANE], drivable)
-    return {"drivable": road,
-            "carpark": rings[schema.MapLayer.CARPARK_AREA], "segments": segments, "dashed": dashed}
-
-
-def _contains_origin(ring: np.ndarray) -> bool:
-    return bool(_points_in_polygons(np.zeros((1, 2)), [ring])[0, 0])
+    # pieces of at most _PIECE_M, indexed by their midpoints, remembering where along their segment they start
+    pieces, piece_dashed, piece_along = [], [], []
+    for (a, b), dash in zip(segments, dashed):
+        length = float(np.hypot(*(b - a)))
+        n = max(1, int(np.ceil(length / _PIECE_M)))
+        u = np.linspace(0.0, 1.0, n + 1)
+        pts = a[None] + u[:, None] * (b - a)[None]
+        pieces.append(np.stack([pts[:-1], pts[1:]], axis=1))
+        piece_dashed.append(np.full(n, dash))
+        piece_along.append(u[:-1] * length)
+    if pieces:
+        seg = np.concatenate(pieces)
+        out = {"segments": seg, "dashed": np.concatenate(piece_dashed), "along": np.concatenate(piece_along),
+               "tree": cKDTree(seg.mean(axis=1))}
+    else:
+        out = {"segments": np.zeros((0, 2, 2)), "dashed": np.zeros(0, dtype=bool), "along": np.zeros(0),
+               "tree": None}
+    return {"road": road, "carpark": rings[schema.MapLayer.CARPARK_AREA], **out}
 
 
 def _marking_segments(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -142,7 +154,7 @@ def _marking_segments(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tu
     d = seg[:, 1] - seg[:, 0]
     n = np.stack([-d[:, 1], d[:, 0]], axis=-1) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
     probe = np.concatenate([mid + 0.4 * n, mid - 0.4 * n])
-    inside = _points_in_polygons(probe, drivable).any(-1) if drivable else np.zeros(len(probe), dtype=bool)
+    inside = _points_in_polygons(probe, drivable).any(-1)
     dashed = inside[: len(seg)] & inside[len(seg):]
     return seg, dashed
 
@@ -161,15 +173,17 @@ def _agents_at(scene, frame_index: int) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index: int, *,
                   image_hw: tuple[int, int],
-                  local_map: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw the front camera at ``ego_pose_global`` (rear axle, ``[3]`` f64) and 10 Hz frame ``frame_index``.
+
+    ``map_data`` is `scene_map` of the scene (computed when not given).
 
     Shapes:
         -> rgb uint8 [3, H, W], depth_m float32 [H, W]
     """
     ego = np.asarray(torch.as_tensor(ego_pose_global, dtype=torch.float64).cpu().numpy(), dtype=np.float64)
     h, w = image_hw
-    lm = local_map if local_map is not None else _local_map(scene, ego)
+    md = map_data if map_data is not None else scene_map(scene)
     rays = _rays(image_hw)  # [P, 3]
     origin = np.array([CAMERA_X_M, 0.0, CAMERA_Z_M])
     depth = np.full(len(rays), MAX_DEPTH_M)
@@ -186,31 +200,31 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
     world = gp @ np.array([[np.cos(ego[2]), np.sin(ego[2])], [-np.sin(ego[2]), np.cos(ego[2])]]) + ego[:2]
     checker = (np.floor(world[:, 0] / 3.0) + np.floor(world[:, 1] / 3.0)) % 2
     colour = colour * (0.92 + 0.08 * checker)[:, None]
-    if lm["carpark"]:
-        colour[_points_in_polygons(gp, lm["carpark"]).any(-1)] = _CARPARK
-    if lm["drivable"]:
-        colour[_points_in_polygons(gp, lm["drivable"]).any(-1)] = _ASPHALT
-    seg = lm["segments"]
-    if len(seg):  # only segments in the view, only road points nearer than 70 m
-        keep = (seg[..., 0].max(1) > 0.0) & (seg[..., 0].min(1) < 70.0)
-        keep &= (np.abs(seg[..., 1]).min(1) < 0.7 * np.maximum(seg[..., 0].max(1), 0.0) + 8.0)
-        seg = seg[keep]
-        dashed = lm["dashed"][keep]
-        near = (t_ground[gi] < 70.0) & (colour[:, 0] == _ASPHALT[0])
-    if len(seg) and near.any():
-        sub = np.nonzero(near)[0]
-        gq = gp[sub]
-        a, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+    if md["carpark"]:
+        colour[_points_in_polygons(world, md["carpark"]).any(-1)] = _CARPARK
+    on_road = _points_in_polygons(world, md["road"]).any(-1)
+    colour[on_road] = _ASPHALT
+    near = np.nonzero(on_road & (t_ground[gi] < 70.0))[0]  # markings on road points nearer than 70 m
+    if md["tree"] is not None and len(near):
+        seg = md["segments"]
+        k = min(_MARK_NEIGHBOURS, len(seg))
+        # the nearest piece midpoints (a point within 0.5 m of a piece is within 2 m of its midpoint)
+        _, cand = md["tree"].query(world[near], k=k, distance_upper_bound=_PIECE_M / 2 + 0.5)
+        cand = np.asarray(cand).reshape(len(near), k)
+        valid = cand < len(seg)
+        cand = np.where(valid, cand, 0)
+        a = seg[cand, 0]  # [G', k, 2]
+        d = seg[cand, 1] - a
         len2 = np.maximum((d**2).sum(-1), 1e-12)
-        rel = gq[:, None, :] - a[None]
-        tt = np.clip((rel * d[None]).sum(-1) / len2[None], 0.0, 1.0)
-        dist = np.hypot(*np.moveaxis(rel - tt[..., None] * d[None], -1, 0))  # [G', S]
-        along = tt * np.sqrt(len2)[None]
-        on_dash = ~dashed[None] | ((np.floor(along / 3.0) % 3) == 0)
-        footprint = t_ground[gi[sub]] / camera_intrinsics(image_hw)[0, 0] * 1.5  # metres per pixel
+        rel = world[near][:, None, :] - a
+        tt = np.clip((rel * d).sum(-1) / len2, 0.0, 1.0)
+        dist = np.hypot(*np.moveaxis(rel - tt[..., None] * d, -1, 0))  # [G', k]
+        along = md["along"][cand] + tt * np.sqrt(len2)
+        on_dash = ~md["dashed"][cand] | ((np.floor(along / 3.0) % 3) == 0)
+        footprint = t_ground[gi[near]] / camera_intrinsics(image_hw)[0, 0] * 1.5  # metres per pixel
         half = np.maximum(0.08, footprint / 2)[:, None]
-        strength = (np.clip(0.08 / half, 0.0, 1.0) * ((dist < half) & on_dash)).max(-1)
-        colour[sub] = colour[sub] * (1 - strength[:, None]) + _MARKING[None] * strength[:, None]
+        strength = (np.clip(0.08 / half, 0.0, 1.0) * ((dist < half) & on_dash & valid)).max(-1)
+        colour[near] = colour[near] * (1 - strength[:, None]) + _MARKING[None] * strength[:, None]
     rgb[gi] = colour
     depth[gi] = np.minimum(t_ground[gi], MAX_DEPTH_M)
     # agent boxes
@@ -271,7 +285,8 @@ def pose_at(trajectory: np.ndarray, t_s: float, *, interval_s: float) -> np.ndar
 
 def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: float = 0.5,
                   interval_s: float = schema.POSE_INTERVAL_S,
-                  image_hw: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  image_hw: tuple[int, int] | None = None,
+                  map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The camera frame ``horizon_s`` ahead if the ego drives ``trajectory`` (``[P, 3]``, current rear-axle
     frame, poses every ``interval_s``). Works for any scene and any trajectory."""
     traj = torch.as_tensor(trajectory, dtype=torch.float64).cpu().numpy()
@@ -284,20 +299,21 @@ def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: fl
                      wrap_angle(ego0[2] + rel[2])])
     hw = image_hw if image_hw is not None else tuple(scene.future_image.shape[-2:])
     frame = round(horizon_s / schema.CONTEXT_INTERVAL_S)
-    return render_camera(scene, pose, frame, image_hw=hw)
+    return render_camera(scene, pose, frame, image_hw=hw, map_data=map_data)
 
 
 def render_scene_frames(scene, *, image_hw: tuple[int, int]) -> None:
     """Fill a scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames in place."""
     past_frame = -round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)
     images, depths = [], []
+    md = scene_map(scene)
     for pose, frame in ((scene.ego_pose[-2], past_frame), (scene.ego_pose[-1], 0)):
-        rgb, depth = render_camera(scene, pose, frame, image_hw=image_hw)
+        rgb, depth = render_camera(scene, pose, frame, image_hw=image_hw, map_data=md)
         images.append(rgb)
         depths.append(depth)
     scene.camera_image = torch.stack(images)
     scene.camera_depth_m = torch.stack(depths)
-    rgb, depth = render_future(scene, scene.expert_poses, image_hw=image_hw)
+    rgb, depth = render_future(scene, scene.expert_poses, image_hw=image_hw, map_data=md)
     scene.future_image = rgb[None]
     scene.future_depth_m = depth[None]
     scene.camera_intrinsics = torch.tensor(camera_intrinsics(image_hw), dtype=torch.float32)
