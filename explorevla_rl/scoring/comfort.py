@@ -293,23 +293,24 @@ def history_comfort(history: Tensor, history_valid: Tensor, states: Tensor) -> T
         raise ValueError(
             f"history_valid must be [..., H] = {tuple(history.shape[:-1])}, got {tuple(history_valid.shape)}"
         )
-    horizon = history.shape[-2]
+    horizon, num = history.shape[-2], states.shape[-2]
     lead = torch.broadcast_shapes(history.shape[:-2], states.shape[:-2])
-    hist = (
-        history.to(states.dtype)
-        .expand(*lead, horizon, history.shape[-1])
-        .reshape(-1, horizon, history.shape[-1])
-    )
-    valid = history_valid.expand(*lead, horizon).reshape(-1, horizon)
-    sim = states.expand(*lead, *states.shape[-2:]).reshape(-1, *states.shape[-2:])
-    counts = valid.sum(dim=-1)
-    hist_signals = hist[..., list(_V2_COLUMNS)]  # [R, H, 5]
-    sim_signals = sim[..., list(_V2_COLUMNS)]  # [R, 41, 5]
+    # only the five signals the checks read, flattened to rows: [R, H] and [R, 41] each
+    hist_signals = [
+        history[..., idx].to(states.dtype).expand(*lead, horizon).reshape(-1, horizon) for idx in _V2_COLUMNS
+    ]
+    sim_signals = [states[..., idx].expand(*lead, num).reshape(-1, num) for idx in _V2_COLUMNS]
+    counts = history_valid.expand(*lead, horizon).reshape(-1, horizon).sum(dim=-1)  # [R]
+    distinct = torch.unique(counts).tolist()
+    if len(distinct) == 1:  # the usual case: one history length for the whole batch
+        count = distinct[0]
+        seq = [torch.cat([hs[:, :count], ss], dim=-1) for hs, ss in zip(hist_signals, sim_signals)]
+        return _v2_flags(*seq).all(dim=-1).reshape(lead)
     out = torch.zeros(counts.shape, dtype=torch.bool, device=states.device)
-    for count in torch.unique(counts).tolist():
+    for count in distinct:
         rows = (counts == count).nonzero(as_tuple=True)[0]
-        seq = torch.cat([hist_signals[rows, :count], sim_signals[rows]], dim=-2)  # [r, count + 41, 5]
-        out[rows] = _v2_flags(*seq.unbind(dim=-1)).all(dim=-1)
+        seq = [torch.cat([hs[rows, :count], ss[rows]], dim=-1) for hs, ss in zip(hist_signals, sim_signals)]
+        out[rows] = _v2_flags(*seq).all(dim=-1)
     return out.reshape(lead)
 
 
@@ -353,16 +354,15 @@ def extended_comfort(states: Tensor, prev_states: Tensor, *, overlap: int = 5) -
             f"{tuple(states.shape)}, {tuple(prev_states.shape)}, overlap={overlap}"
         )
     lead = torch.broadcast_shapes(states.shape[:-2], prev_states.shape[:-2])
-    pair = torch.stack(
-        [
-            states[..., : num - overlap, :].expand(*lead, num - overlap, states.shape[-1]),
-            prev_states[..., overlap:, :]
-            .to(states.dtype)
-            .expand(*lead, num - overlap, prev_states.shape[-1]),
-        ]
-    )  # [2, ..., T - overlap, 11]
-    hypot_accel = torch.hypot(pair[..., StateIndex.ACCELERATION_X], pair[..., StateIndex.ACCELERATION_Y])
-    features = _ec_features(hypot_accel, pair[..., StateIndex.HEADING])  # [2, ..., 4, n]
+    seg = num - overlap
+    current = states[..., :seg, :]
+    previous = prev_states[..., overlap:, :].to(states.dtype)
+
+    def pair(idx: int) -> Tensor:  # [2, ..., T - overlap]: one signal of both segments
+        return torch.stack([current[..., idx].expand(*lead, seg), previous[..., idx].expand(*lead, seg)])
+
+    hypot_accel = torch.hypot(pair(StateIndex.ACCELERATION_X), pair(StateIndex.ACCELERATION_Y))
+    features = _ec_features(hypot_accel, pair(StateIndex.HEADING))  # [2, ..., 4, n]
     rms = torch.sqrt(torch.mean((features[0] - features[1]) ** 2, dim=-1))  # [..., 4]
     limits = rms.new_tensor((EC_ACCEL_MPS2, EC_JERK_MPS3, EC_YAW_RATE_RPS, EC_YAW_ACCEL_RPS2))
     return (rms <= limits).all(dim=-1)
