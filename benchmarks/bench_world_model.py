@@ -1,6 +1,6 @@
 """World-model speed: the exploration bonus with a shared prefix vs. independent forwards; a stage-1 step.
 
-Run: ``OMP_NUM_THREADS=2 python benchmarks/bench_world_model.py [--threads 2] [--repeats 3]``
+Run: ``OMP_NUM_THREADS=2 PYTHONPATH=. python benchmarks/bench_world_model.py [--threads 2] [--repeats 3]``
 
 1. token entropy for B = 8 scenes x G = 8 candidates:
    (a) `token_entropy` (prefix [text | ego | frames] computed once per scene, G suffixes over it);

@@ -33,6 +33,7 @@ def _stage1_config(args: argparse.Namespace):
             "seed": args.seed,
             "device": args.device,
             "tokenizer_checkpoint": args.tokenizer,
+            "counterfactuals_per_scene": args.counterfactuals,
         }.items()
         if v is not None
     }
@@ -148,6 +149,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tokenizer-steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
+    p.add_argument(
+        "--counterfactuals",
+        type=int,
+        default=None,
+        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only)",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--device", default=None)
     p.add_argument("--no-progress", action="store_true")
