@@ -1,8 +1,9 @@
 """Validated configuration dataclasses of the world model: tokenizer, unified model, stage-1 training.
 
-The defaults are small enough to train on a laptop CPU in minutes (64 x 112 images, 16 x 16 patches as in
-the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer). ``paper()`` presets hold the paper's scale
-(256 x 448 images, 16 x 16 patches, K = 8192, stage-1 learning rate 3e-5), read from `explorevla_rl.defaults`.
+The defaults are small enough to train on a laptop CPU in minutes: 64 x 112 images, 16 x 16 patches as
+in the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer. The
+``paper()`` presets hold the paper's scale (256 x 448 images, 16 x 16 patches, K = 8192, stage-1
+learning rate 3e-5), read from `explorevla_rl.defaults`.
 
 Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
