@@ -208,40 +208,45 @@ def _ray_cross_and_boundary(px, py, ax, ay, bx, by) -> tuple[torch.Tensor, torch
     return cross, on_edge
 
 
+def _scatter_extreme(size: int, index: torch.Tensor, values: torch.Tensor, reduce: str) -> torch.Tensor:
+    """Per-index min or max of ``values [M, 2]`` into ``[size, 2]`` (+-inf where an index has none)."""
+    fill = float("inf") if reduce == "amin" else -float("inf")
+    out = torch.full((size, values.shape[-1]), fill, dtype=values.dtype, device=values.device)
+    return out.scatter_reduce(0, index[:, None].expand_as(values), values, reduce=reduce, include_self=True)
+
+
 @dataclass
 class PolygonSet:
-    """Padded polygons of a batch of scenes, prepared for sparse strict point-in-polygon queries.
+    """Polygons of a batch of scenes, prepared for sparse strict point-in-polygon queries.
 
     Convex polygons with at most ``max_convex_edges`` edges are stored as half-planes (inside iff
-    ``a x + b y + c > 0`` for every edge); the others are cut into bundles of a few consecutive edges for
-    ray casting.
+    ``a x + b y + c > 0`` for every edge); the others as bundles of a few consecutive edges for ray
+    casting. Polygons are addressed by ``scene * Q + polygon``; only real vertices are processed.
 
     Shapes:
-        polygon_box [B, Q, 4] (xmin, ymin, xmax, ymax; empty for padding); convex bool [B, Q];
-        halfplanes [B, Q, Ec, 3]; edge_start, edge_end [B, U, E, 2]; bundle_polygon int64 [B, U];
-        bundle_box [B, U, 4]
+        polygon_box [B * Q, 4] (xmin, ymin, xmax, ymax; empty for padding); convex bool [B * Q];
+        halfplanes [3, B * Q, Ec] (a, b, c); bundle_first, bundle_count int64 [B * Q];
+        edge_start, edge_end [U, E, 2] (padding edges at infinity); bundle_box [U, 4]
 
     Example:
         >>> import torch
-        >>> square = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]], dtype=torch.float64)
-        >>> ps = PolygonSet.build(square[None], torch.tensor([[4]]), torch.tensor([[True]]))
+        >>> square = torch.tensor([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]], dtype=torch.float64)
+        >>> ps = PolygonSet.build(square[None, None], torch.tensor([[4]]), torch.tensor([[True]]))
         >>> pts = torch.tensor([[[[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]]]], dtype=torch.float64)  # [n, T, K, 2]
         >>> flat, q, inside = points_in_polygon_set(pts, torch.tensor([0]), ps)
         >>> flat.tolist(), q.tolist(), inside.tolist()
         ([0], [0], [[True, False, False]])
     """
 
+    num_polygons: int
     polygon_box: torch.Tensor
     convex: torch.Tensor
     halfplanes: torch.Tensor
+    bundle_first: torch.Tensor
+    bundle_count: torch.Tensor
     edge_start: torch.Tensor
     edge_end: torch.Tensor
-    bundle_polygon: torch.Tensor
     bundle_box: torch.Tensor
-
-    @property
-    def num_polygons(self) -> int:
-        return self.polygon_box.shape[1]
 
     @classmethod
     def build(
@@ -256,78 +261,71 @@ class PolygonSet:
         """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``."""
         B, Q, V, _ = polygon_xy.shape
         device, dtype = polygon_xy.device, polygon_xy.dtype
+        P = B * Q
+        Ec, E = max_convex_edges, edges_per_bundle
         idx = torch.arange(V, device=device)
-        nv = num_vertices.clamp(min=1)[..., None]  # [B, Q, 1]
-        nxt = torch.where(idx + 1 < nv, idx + 1, torch.zeros_like(idx))  # ring closure
-        start = polygon_xy
-        end = torch.gather(polygon_xy, 2, nxt[..., None].expand(B, Q, V, 2))
-        d = end - start  # [B, Q, V, 2]
-        edge_ok = (idx < nv) & valid[..., None] & (d.abs().sum(-1) > 0)  # real, non-degenerate edges
-        inf = torch.tensor(float("inf"), dtype=dtype, device=device)
-        lo = torch.where(edge_ok[..., None], start, inf).amin(2)
-        hi = torch.where(edge_ok[..., None], start, -inf).amax(2)
-        polygon_box = torch.cat([lo, hi], -1)  # [B, Q, 4]
-        # convexity: consecutive real edges all turn the same way, and the turns add up to one loop
-        order = torch.where(edge_ok, idx, torch.full_like(idx, V)).sort(-1).values  # real edges first
-        count = edge_ok.sum(-1, keepdim=True)  # [B, Q, 1]
-        pos = torch.arange(V, device=device)
-        cur_i = order.clamp(max=V - 1)
-        nxt_i = torch.gather(order, 2, torch.where(pos + 1 < count, pos + 1, torch.zeros_like(pos))).clamp(
-            max=V - 1
-        )
-        d_cur = torch.gather(d, 2, cur_i[..., None].expand(B, Q, V, 2))
-        d_nxt = torch.gather(d, 2, nxt_i[..., None].expand(B, Q, V, 2))
-        turn_ok = pos < count
-        cross = d_cur[..., 0] * d_nxt[..., 1] - d_cur[..., 1] * d_nxt[..., 0]
-        dot = (d_cur * d_nxt).sum(-1)
-        turn = torch.where(turn_ok, torch.atan2(cross, dot), torch.zeros_like(cross))
-        total = turn.sum(-1)
-        same = (torch.where(turn_ok, cross, torch.zeros_like(cross)) >= 0).all(-1) | (
-            torch.where(turn_ok, cross, torch.zeros_like(cross)) <= 0
-        ).all(-1)
+        nv = num_vertices.clamp(min=0, max=V)
+        real = (idx < nv[..., None]) & valid[..., None]  # [B, Q, V]
+        b, q, v = real.nonzero(as_tuple=True)  # sorted by polygon, then vertex
+        nxt = torch.where(v + 1 < nv[b, q], v + 1, torch.zeros_like(v))
+        start, end = polygon_xy[b, q, v], polygon_xy[b, q, nxt]  # [Ne, 2]
+        ok = (end != start).any(-1)  # drop zero-length edges
+        pid = (b * Q + q)[ok]
+        start, end = start[ok], end[ok]
+        d = end - start
+        lo = _scatter_extreme(P, pid, start, "amin")
+        hi = _scatter_extreme(P, pid, start, "amax")
+        count = torch.bincount(pid, minlength=P)  # edges per polygon
+        first = torch.cumsum(count, 0) - count
+        rank = torch.arange(pid.numel(), device=device) - first[pid]
+        nxt_e = torch.where(rank + 1 < count[pid], torch.arange(pid.numel(), device=device) + 1, first[pid])
+        dn = d[nxt_e]
+        cross = d[:, 0] * dn[:, 1] - d[:, 1] * dn[:, 0]
+        turn = torch.atan2(cross, (d * dn).sum(-1))
+        total = torch.zeros(P, dtype=dtype, device=device).index_add_(0, pid, turn)
+        npos = torch.bincount(pid[cross > 0], minlength=P)
+        nneg = torch.bincount(pid[cross < 0], minlength=P)
         convex = (
-            same
+            ((npos == 0) | (nneg == 0))
             & ((total.abs() - 2 * math.pi).abs() < 1e-6)
-            & (count[..., 0] <= max_convex_edges)
-            & (count[..., 0] >= 3)
-            & valid
+            & (count <= Ec)
+            & (count >= 3)
         )
-        # half-planes of convex polygons, oriented so that inside is positive
-        sign = torch.sign(total)[..., None]  # +1 counter-clockwise
-        a_x, a_y = torch.gather(start, 2, cur_i[..., None].expand(B, Q, V, 2)).unbind(-1)
-        hp = torch.stack(
-            [-sign * d_cur[..., 1], sign * d_cur[..., 0], sign * (d_cur[..., 1] * a_x - d_cur[..., 0] * a_y)],
-            -1,
-        )  # [B, Q, V, 3]
-        Ec = min(max_convex_edges, V)
-        first = hp[:, :, :1].expand(B, Q, V, 3)
-        hp = torch.where(turn_ok[..., None], hp, first)[:, :, :Ec].contiguous()  # pad with edge 0
+        # half-planes, oriented so that inside is positive; short rings repeat their first edge
+        sign = torch.sign(total)[pid]
+        hp_e = torch.stack(
+            [-sign * d[:, 1], sign * d[:, 0], sign * (d[:, 1] * start[:, 0] - d[:, 0] * start[:, 1])], -1
+        )  # [Ne, 3]
+        halfplanes = torch.zeros(P, Ec, 3, dtype=dtype, device=device)
+        has = count > 0
+        halfplanes[has] = hp_e[first[has]][:, None, :].expand(-1, Ec, 3)
+        conv_e = convex[pid] & (rank < Ec)
+        halfplanes[pid[conv_e], rank[conv_e]] = hp_e[conv_e]
+        used = int(count[convex].max()) if bool(convex.any()) else 1
+        halfplanes = halfplanes[:, :used].permute(2, 0, 1).contiguous()  # [3, P, Ec] (a, b, c planes)
         # ray-casting bundles of the other polygons
-        E = edges_per_bundle
-        ray = edge_ok & ~convex[..., None]
-        nb = -(-V // E)
-        pad = nb * E - V
-        s, e_ = start, end
-        if pad:
-            s = torch.cat([s, s[:, :, -1:].expand(B, Q, pad, 2)], 2)
-            e_ = torch.cat([e_, e_[:, :, -1:].expand(B, Q, pad, 2)], 2)
-            ray = torch.cat([ray, ray.new_zeros(B, Q, pad)], 2)
-        far = torch.full_like(s, float("inf"))
-        s = torch.where(ray[..., None], s, far).reshape(B, Q * nb, E, 2)
-        e_ = torch.where(ray[..., None], e_, far).reshape(B, Q * nb, E, 2)
-        ok = ray.reshape(B, Q * nb, E)
-        blo = torch.where(ok[..., None], torch.minimum(s, e_), inf).amin(2)
-        bhi = torch.where(ok[..., None], torch.maximum(s, e_), -inf).amax(2)
-        bundle_polygon = torch.arange(Q, device=device).repeat_interleave(nb).expand(B, -1)
-        keep = ok.any(-1).any(0)  # drop bundles that are empty in every scene
+        ray = ~convex[pid]
+        rpid, rrank = pid[ray], rank[ray]
+        nb = torch.div(count + E - 1, E, rounding_mode="floor") * (~convex)  # bundles per polygon
+        bundle_first = torch.cumsum(nb, 0) - nb
+        bid = bundle_first[rpid] + torch.div(rrank, E, rounding_mode="floor")
+        U = int(nb.sum())
+        edge_start = torch.full((U, E, 2), float("inf"), dtype=dtype, device=device)
+        edge_end = torch.full((U, E, 2), float("inf"), dtype=dtype, device=device)
+        edge_start[bid, rrank % E] = start[ray]
+        edge_end[bid, rrank % E] = end[ray]
+        blo = _scatter_extreme(U, bid, torch.minimum(start[ray], end[ray]), "amin")
+        bhi = _scatter_extreme(U, bid, torch.maximum(start[ray], end[ray]), "amax")
         return cls(
-            polygon_box=polygon_box,
+            num_polygons=Q,
+            polygon_box=torch.cat([lo, hi], -1),
             convex=convex,
-            halfplanes=hp,
-            edge_start=s[:, keep].contiguous(),
-            edge_end=e_[:, keep].contiguous(),
-            bundle_polygon=bundle_polygon[:, keep].contiguous(),
-            bundle_box=torch.cat([blo, bhi], -1)[:, keep].contiguous(),
+            halfplanes=halfplanes,
+            bundle_first=bundle_first,
+            bundle_count=nb,
+            edge_start=edge_start,
+            edge_end=edge_end,
+            bundle_box=torch.cat([blo, bhi], -1),
         )
 
 
@@ -348,73 +346,68 @@ def points_in_polygon_set(
         polygon int64 [M], inside bool [M, K]
     """
     n, T, K, _ = points.shape
+    Q = polygons.num_polygons
     device = points.device
     grp_lo, grp_hi = points.amin(2), points.amax(2)  # [n, T, 2]
-    box = polygons.polygon_box[scene_index]  # [n, Q, 4]
+    pids = scene_index[:, None] * Q + torch.arange(Q, device=device)  # [n, Q]
+    box = polygons.polygon_box[pids]  # [n, Q, 4]
     overlap = (
         (grp_lo[:, :, None, 0] <= box[:, None, :, 2])
         & (grp_hi[:, :, None, 0] >= box[:, None, :, 0])
         & (grp_lo[:, :, None, 1] <= box[:, None, :, 3])
         & (grp_hi[:, :, None, 1] >= box[:, None, :, 1])
     )  # [n, T, Q]
+    convex = polygons.convex[pids][:, None, :]  # [n, 1, Q]
     flat_pts = points.reshape(n * T, K, 2)
+    flat_lo, flat_hi = grp_lo.reshape(n * T, 2), grp_hi.reshape(n * T, 2)
     groups, polys, insides = [], [], []
     # convex polygons: half-plane tests
-    conv = overlap & polygons.convex[scene_index][:, None, :]
-    r, t, q = conv.nonzero(as_tuple=True)
+    r, t, q = (overlap & convex).nonzero(as_tuple=True)
     g = r * T + t
+    pid = scene_index[r] * Q + q
+    hx, hy, hc = polygons.halfplanes  # [P, Ec] each
+    px, py = flat_pts[..., 0].contiguous(), flat_pts[..., 1].contiguous()  # [nT, K]
     for i in range(0, g.numel(), _BLOCK):
-        gi, ri, qi = g[i : i + _BLOCK], r[i : i + _BLOCK], q[i : i + _BLOCK]
-        hp = polygons.halfplanes[scene_index[ri], qi]  # [k, Ec, 3]
-        p = flat_pts[gi]  # [k, K, 2]
-        val = torch.baddbmm(hp[:, None, :, 2], p, hp[..., :2].transpose(1, 2))  # [k, K, Ec]
-        insides.append(val.amin(-1) > 0)
-        groups.append(gi)
-        polys.append(qi)
-    # other polygons: ray casting over edge bundles, crossing parities merged per (group, polygon)
-    U = polygons.bundle_box.shape[1]
-    if U:
-        bb = polygons.bundle_box[scene_index]  # [n, U, 4]
-        bq = polygons.bundle_polygon[scene_index]  # [n, U]
-        poly_ok = torch.gather(overlap, 2, bq[:, None, :].expand(n, T, U))  # [n, T, U]
-        cand = (
-            poly_ok
-            & (grp_lo[..., None, 1] <= bb[:, None, :, 3])
-            & (grp_hi[..., None, 1] >= bb[:, None, :, 1])
-            & (grp_lo[..., None, 0] <= bb[:, None, :, 2])
-        )
-        r, t, u = cand.nonzero(as_tuple=True)
-        if r.numel():
-            g = r * T + t
-            q = bq[r, u]
-            Q = polygons.num_polygons
-            key = g * Q + q
-            uniq, inv = torch.unique(key, return_inverse=True)
-            counts = torch.zeros(uniq.numel(), K, dtype=torch.int32, device=device)
-            for i in range(0, g.numel(), _BLOCK):
-                sl = slice(i, i + _BLOCK)
-                sc = scene_index[r[sl]]
-                a = polygons.edge_start[sc, u[sl]]  # [k, E, 2]
-                b = polygons.edge_end[sc, u[sl]]
-                p = flat_pts[g[sl]]  # [k, K, 2]
-                cross, on_edge = _ray_cross_and_boundary(
-                    p[:, :, None, 0],
-                    p[:, :, None, 1],
-                    a[:, None, :, 0],
-                    a[:, None, :, 1],
-                    b[:, None, :, 0],
-                    b[:, None, :, 1],
-                )
-                value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (
-                    1 << 20
-                )  # [k, K]
-                counts.index_add_(0, inv[sl], value)
-            insides.append(((counts % 2) == 1) & (counts < (1 << 20)))
-            groups.append(torch.div(uniq, Q, rounding_mode="floor"))
-            polys.append(uniq % Q)
-    if not groups:
-        empty = torch.zeros(0, dtype=torch.int64, device=device)
-        return empty, empty, torch.zeros(0, K, dtype=torch.bool, device=device)
+        sl = slice(i, i + _BLOCK)
+        ps, gs = pid[sl], g[sl]
+        val = torch.addcmul(hc[ps][:, None, :], px[gs][:, :, None], hx[ps][:, None, :])  # [k, K, Ec]
+        val.addcmul_(py[gs][:, :, None], hy[ps][:, None, :])
+        insides.append(val.amin(-1) > 0)  # [k, K]
+    groups.append(g)
+    polys.append(q)
+    # other polygons: ray casting over the edge bundles a +x ray from the group can cross
+    r, t, q = (overlap & ~convex).nonzero(as_tuple=True)
+    if r.numel():
+        g = r * T + t
+        pid = scene_index[r] * Q + q
+        nb = polygons.bundle_count[pid]
+        trip = torch.repeat_interleave(torch.arange(g.numel(), device=device), nb)  # [X]
+        offset = torch.arange(trip.numel(), device=device) - (torch.cumsum(nb, 0) - nb)[trip]
+        bid = polygons.bundle_first[pid][trip] + offset
+        bb = polygons.bundle_box[bid]  # [X, 4]
+        glo, ghi = flat_lo[g[trip]], flat_hi[g[trip]]
+        keep = (glo[:, 1] <= bb[:, 3]) & (ghi[:, 1] >= bb[:, 1]) & (glo[:, 0] <= bb[:, 2])
+        trip, bid = trip[keep], bid[keep]
+        counts = torch.zeros(g.numel(), K, dtype=torch.int32, device=device)
+        for i in range(0, trip.numel(), _BLOCK):
+            sl = slice(i, i + _BLOCK)
+            a, b = polygons.edge_start[bid[sl]], polygons.edge_end[bid[sl]]  # [k, E, 2]
+            p = flat_pts[g[trip[sl]]]  # [k, K, 2]
+            cross, on_edge = _ray_cross_and_boundary(
+                p[:, :, None, 0],
+                p[:, :, None, 1],
+                a[:, None, :, 0],
+                a[:, None, :, 1],
+                b[:, None, :, 0],
+                b[:, None, :, 1],
+            )
+            value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (1 << 20)  # [k, K]
+            counts.index_add_(0, trip[sl], value)
+        insides.append(((counts % 2) == 1) & (counts < (1 << 20)))
+        groups.append(g)
+        polys.append(q)
+    if not insides:
+        insides.append(torch.zeros(0, K, dtype=torch.bool, device=device))
     return torch.cat(groups), torch.cat(polys), torch.cat(insides)
 
 
@@ -559,7 +552,7 @@ def polyline_distance_within(
     valid: torch.Tensor,
     threshold: float,
     *,
-    segments_per_group: int = 16,
+    segments_per_group: int = 4,
 ) -> torch.Tensor:
     """Whether each point lies within ``threshold`` of its scene's polyline (distance <= threshold).
 
