@@ -159,26 +159,33 @@ def _interp_plan(
     return lo.tolist(), hi.tolist(), span.tolist(), offset.tolist()
 
 
-def interpolate_knots(
-    values: Tensor, angles_rad: Tensor, knots_us: tuple[int, ...], queries_us: tuple[int, ...]
-) -> tuple[Tensor, Tensor]:
-    """Linear interpolation of ``values`` and unwrapped ``angles_rad`` at clipped query times.
+@functools.lru_cache(maxsize=256)
+def _interp_tensors(
+    knots: tuple[int, ...], queries: tuple[int, ...], device: torch.device, dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    lo, hi, span, offset = _interp_plan(knots, queries)
+    return (
+        torch.tensor(lo, device=device),
+        torch.tensor(hi, device=device),
+        torch.tensor(span, device=device, dtype=dtype)[:, None],
+        torch.tensor(offset, device=device, dtype=dtype)[:, None],
+    )
+
+
+def interpolate_knots(knot_poses: Tensor, knots_us: tuple[int, ...], queries_us: tuple[int, ...]) -> Tensor:
+    """Poses at clipped query times: linear in x, y and the unwrapped heading, heading wrapped back.
+
+    SciPy ``interp1d`` arithmetic: ``(y_hi - y_lo) / (t_hi - t_lo) * (t - t_lo) + y_lo`` with
+    ``searchsorted(side='left')`` brackets.
 
     Shapes:
-        values: ``[..., K, C]``, angles_rad: ``[..., K]``; returns ``([..., Q, C], [..., Q])``.
+        knot_poses ``[..., K, 3]`` at ``knots_us``; returns ``[..., Q, 3]``.
     """
-    lo, hi, span, offset = _interp_plan(knots_us, queries_us)
-    device, dtype = values.device, values.dtype
-    lo_t = torch.tensor(lo, device=device)
-    hi_t = torch.tensor(hi, device=device)
-    span_t = torch.tensor(span, device=device, dtype=dtype)
-    offset_t = torch.tensor(offset, device=device, dtype=dtype)
-    v_lo, v_hi = values[..., lo_t, :], values[..., hi_t, :]
-    out = (v_hi - v_lo) / span_t[:, None] * offset_t[:, None] + v_lo
-    unwrapped = unwrap_angles(angles_rad, dim=-1)
-    a_lo, a_hi = unwrapped[..., lo_t], unwrapped[..., hi_t]
-    ang = principal_value((a_hi - a_lo) / span_t * offset_t + a_lo)
-    return out, ang
+    lo, hi, span, offset = _interp_tensors(knots_us, queries_us, knot_poses.device, knot_poses.dtype)
+    unwrapped = torch.cat([knot_poses[..., :2], unwrap_angles(knot_poses[..., 2], dim=-1)[..., None]], dim=-1)
+    v_lo, v_hi = unwrapped.index_select(-2, lo), unwrapped.index_select(-2, hi)  # [..., Q, 3]
+    out = (v_hi - v_lo) / span * offset + v_lo
+    return torch.cat([out[..., :2], principal_value(out[..., 2:])], dim=-1)
 
 
 def resample_to_states(
@@ -218,5 +225,4 @@ def resample_to_states(
     lead = torch.broadcast_shapes(global_poses.shape[:-2], origin.shape[:-1])
     global_poses = global_poses.expand(*lead, num_poses, 3)
     knot_poses = torch.cat([origin.expand(*lead, 3)[..., None, :], global_poses], dim=-2)  # [..., P+1, 3]
-    xy, heading = interpolate_knots(knot_poses[..., :2], knot_poses[..., 2], knots, queries)
-    return torch.cat([xy, heading[..., None]], dim=-1)
+    return interpolate_knots(knot_poses, knots, queries)
