@@ -20,11 +20,12 @@ from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
 from explorevla_rl.scenes.synthetic.world import build_world, generate_scene
 
 
-def _per_scene(fn, seeds) -> float:
-    start = time.perf_counter()
+def _per_scene(fn, seeds) -> tuple[float, float]:
+    """Wall and CPU (process) seconds per call; CPU time is what a loaded shared machine does not inflate."""
+    start, cpu = time.perf_counter(), time.process_time()
     for s in seeds:
         fn(s)
-    return (time.perf_counter() - start) / len(seeds)
+    return (time.perf_counter() - start) / len(seeds), (time.process_time() - cpu) / len(seeds)
 
 
 def bench_generate(ctx) -> dict:
@@ -51,11 +52,15 @@ def main() -> None:
     hw = tuple(args.image_size)
     seeds = range(100, 100 + args.per_type)
     print(f"per scene, one process, image {hw[0]}x{hw[1]} ({args.per_type} scenes per road type)")
-    print(f"{'road type':<14}{'world ms':>10}{'full ms':>10}{'render share':>14}")
+    print(f"{'road type':<14}{'world ms':>10}{'full ms':>10}{'world cpu ms':>14}{'full cpu ms':>13}"
+          f"{'render share (cpu)':>20}")
     for road_type in ROAD_TYPES:
-        world = _per_scene(lambda s, rt=road_type: build_world(seed=s, road_type=rt), seeds)
-        full = _per_scene(lambda s, rt=road_type: generate_scene(seed=s, road_type=rt, image_hw=hw), seeds)
-        print(f"{road_type:<14}{world * 1e3:>10.1f}{full * 1e3:>10.1f}{(full - world) / full:>14.0%}")
+        world, world_cpu = _per_scene(lambda s, rt=road_type: build_world(seed=s, road_type=rt), seeds)
+        full, full_cpu = _per_scene(lambda s, rt=road_type: generate_scene(seed=s, road_type=rt, image_hw=hw),
+                                    seeds)
+        print(f"{road_type:<14}{world * 1e3:>10.1f}{full * 1e3:>10.1f}{world_cpu * 1e3:>14.1f}"
+              f"{full_cpu * 1e3:>13.1f}{(full_cpu - world_cpu) / full_cpu:>20.0%}")
+    print(f"(load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     results = {}
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:

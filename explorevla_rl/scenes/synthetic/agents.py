@@ -237,9 +237,11 @@ def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
         if src == "W" or rng.random() > 0.35 or _crosses_ego(road, lane):
             continue
         red0 = bool(red_by_group[_group(road, lane)][0])
-        ahead = rng.uniform(-60.0, -6.0) if red0 else rng.uniform(-60.0, 10.0)
+        v0 = limit * rng.uniform(0.5, 1.0)
+        # facing red: far enough back to stop comfortably (no red-light runners)
+        ahead = rng.uniform(-60.0, -6.0 - v0**2 / 4.0) if red0 else rng.uniform(-60.0, 10.0)
         role = "crossing" if src in ("N", "S") else "oncoming"
-        agents.append(drive(lane, lane.stop_s_m + ahead, limit * rng.uniform(0.5, 1.0), role))
+        agents.append(drive(lane, lane.stop_s_m + ahead, v0, role))
     for lane in movements:
         if lane.kind == "E_straight" and rng.random() < 0.4:
             s_ego = _lane_s(lane.path, ego_xy)
