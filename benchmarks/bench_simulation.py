@@ -13,6 +13,8 @@ Measured per batch size N (proposals, all different):
   ``fit_curvature_profile``);
 * ``simulate``: the whole ``simulate`` call (fits + the 40-step LQR / bicycle loop); ``loop`` = simulate
   minus fits;
+* ``simulate CPU``: the same call timed with the process CPU clock (robust to other jobs sharing the
+  cores, exact for one thread);
 * ``numpy_pairwise``: the baseline, one official-style call per proposal (timed on up to 64 proposals and
   scaled per proposal);
 * comfort on the simulated states (second table): ``comfort_v1``, ``history_comfort`` (a 14-state
@@ -170,20 +172,21 @@ def make_inputs(n: int, seed: int = 0):
     return poses, origin, s0
 
 
-def best_time_s(fn, repeats: int) -> float:
+def best_time_s(fn, repeats: int, clock=time.perf_counter) -> float:
     fn()
     best = math.inf
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return best
 
 
 def _row_line(row: dict) -> str:
     return (
         f"| {row['n']} | {row['resample_ms']:.2f} | {row['fits_ms']:.2f} | {row['loop_ms']:.2f} | "
-        f"{row['simulate_ms']:.2f} | {row['sim_per_s']:.0f} | {row['total_per_s']:.0f} | "
+        f"{row['simulate_ms']:.2f} | {row['simulate_cpu_ms']:.2f} | {row['sim_per_s']:.0f} | "
+        f"{row['total_per_s']:.0f} | "
         f"{row['numpy_per_s']:.0f} | {row['speedup']:.0f}x |"
     )
 
@@ -213,11 +216,11 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     header = (
-        "| N | resample ms | fits ms | loop ms | simulate ms | simulate proposals/s | "
+        "| N | resample ms | fits ms | loop ms | simulate ms | simulate CPU ms | simulate proposals/s | "
         "resample+simulate proposals/s | numpy pairwise proposals/s | speed-up |"
     )
     print(header)
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 10)
     for n in args.sizes:
         poses, origin, s0 = make_inputs(n)
         ref = resample_to_states(poses, origin, interval_s=0.5)
@@ -227,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             args.repeats,
         )
         t_sim = best_time_s(lambda: simulate(ref, s0), args.repeats)  # noqa: B023
+        t_sim_cpu = best_time_s(lambda: simulate(ref, s0), args.repeats, clock=time.process_time)  # noqa: B023
         m = min(n, args.baseline_max)
         ref_np, s0_np = ref[:m].numpy(), s0[:m].numpy()
         pair_ref = ref_np[0]
@@ -242,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             "fits_ms": 1e3 * t_fit,
             "loop_ms": 1e3 * max(t_sim - t_fit, 0.0),
             "simulate_ms": 1e3 * t_sim,
+            "simulate_cpu_ms": 1e3 * t_sim_cpu,
             "sim_per_s": n / t_sim,
             "total_per_s": n / (t_sim + t_res),
             "numpy_per_s": n / t_np,
@@ -292,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                 "design, 10-step einsum composition), one [reference, proposal] call per proposal as the "
                 f"official evaluation does; max |difference| to ours {max_diff:.1e}\n\n"
             )
-            fh.write(header + "\n|" + "---|" * 9 + "\n")
+            fh.write(header + "\n|" + "---|" * 10 + "\n")
             for row in rows:
                 fh.write(_row_line(row) + "\n")
             fh.write(f"\nShare of time at N={last['n']}: {share_line}.\n\n")
