@@ -87,21 +87,40 @@ def _ego_row(state: dict) -> tuple[list[float], list[float], list[float], float]
     )
 
 
+def _mapped_lights(case: dict, where: str) -> list[dict]:
+    """Traffic lights whose lane connector is a map polygon; an off-map light off the route is dropped
+    (NAVSIM only turns lights on route lanes into obstacles), an off-map light on the route is an error."""
+    tokens = {str(p["token"]) for p in case["map"]["polygons"]}
+    route = {str(t) for t in case["map"]["route_lane_ids"]}
+    lights = []
+    for light in case.get("traffic_lights", []):
+        lane = str(light["lane_connector_id"])
+        if lane in tokens:
+            lights.append(light)
+        elif lane in route:
+            raise ValueError(
+                f"{where}: the traffic light on route lane connector {lane!r} has no map polygon; every "
+                "on-route light needs the polygon of its lane connector among map.polygons"
+            )
+    return lights
+
+
 def case_to_scene(case: dict) -> Scene:
     """One reference case as a `Scene` (``source="reference"``, no camera data).
 
     Agents keep their 51 frames (10 Hz, 0..5 s) and their class; polygons keep their layer, and a polygon is
     on-route when its token is in ``route_lane_ids``; a traffic light points at the polygon with its lane
-    connector's token. ``ego_past`` gives the 4 history states (index 2 is the previous frame's start), the
+    connector's token (lights off the map and off the route are dropped). ``ego_past`` gives the 4 history
+    states (index 2 is the previous frame's start), the
     reference trajectory keeps its own interval and the human trajectory becomes the expert.
 
     Raises:
-        ValueError: a traffic light names a lane connector that is not among the map polygons.
+        ValueError: an on-route traffic light names a lane connector that is not among the map polygons.
     """
     where = f"case {case.get('case_id', '?')!r}"
     polygons = case["map"]["polygons"]
     agents = case["agents"]
-    lights = case.get("traffic_lights", [])
+    lights = _mapped_lights(case, where)
     num_vertices = max((len(p["exterior"]) for p in polygons), default=3)
     scene = Scene.blank(
         num_agents=len(agents),
@@ -181,12 +200,6 @@ def case_to_scene(case: dict) -> Scene:
     # traffic lights -> the polygon of their lane connector
     if lights:
         index = {t: q for q, t in enumerate(tokens)}
-        missing = [str(li["lane_connector_id"]) for li in lights if str(li["lane_connector_id"]) not in index]
-        if missing:
-            raise ValueError(
-                f"{where}: traffic lights on lane connectors {missing} that are not among the map "
-                "polygons; every light needs the polygon of its lane connector"
-            )
         scene.light_polygon_index = torch.tensor(
             [index[str(li["lane_connector_id"])] for li in lights], dtype=torch.int64
         )

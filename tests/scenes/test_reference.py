@@ -72,10 +72,13 @@ def test_case_to_scene_fields(cases):
     assert nv == [len(p["exterior"]) for p in case["map"]["polygons"]]
 
 
-def test_unknown_light_connector_is_an_error(cases):
+def test_lights_off_the_map(cases):
     case = json.loads(json.dumps(next(c for c in cases if c["traffic_lights"])))
+    n = len(case["traffic_lights"])
     case["traffic_lights"][0]["lane_connector_id"] = "no_such_lane"
-    with pytest.raises(ValueError, match="no_such_lane"):
+    assert case_to_scene(case).light_red.shape[0] == n - 1  # off the route: dropped, as NAVSIM ignores it
+    case["map"]["route_lane_ids"].append("no_such_lane")
+    with pytest.raises(ValueError, match="'no_such_lane' has no map polygon"):
         case_to_scene(case)
 
 
