@@ -274,3 +274,58 @@ def test_utm_scale_coordinates_give_the_same_motion():
         results.append(states)
     assert _max_state_diff(results[1], results[0]) < 1e-7
     assert _max_state_diff(results[1], cases.sim_states[case_idx, slot_idx]) <= TOL
+
+
+def _literal_navsim_simulate():
+    """The literal NumPy transcription of the official simulation kept in benchmarks/bench_simulation.py."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "bench_simulation.py"
+    spec = importlib.util.spec_from_file_location("_bench_simulation", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.numpy_simulate
+
+
+def test_matches_the_literal_official_algorithm_on_stress_inputs():
+    # beyond the reference cases: UTM coordinates, reversing, large tracking errors, nonzero initial
+    # steering and accelerations, steering saturation at pi / 3
+    numpy_simulate = _literal_navsim_simulate()
+    g = torch.Generator().manual_seed(5)
+    n = 96
+    t = torch.arange(1, 9, dtype=F64) * 0.5
+    speed = torch.rand(n, 1, generator=g, dtype=F64) * 45 - 3
+    poses = torch.stack(
+        [
+            speed * t + torch.randn(n, 8, generator=g, dtype=F64),
+            2 * torch.randn(n, 8, generator=g, dtype=F64).cumsum(-1),
+            0.6 * torch.randn(n, 8, generator=g, dtype=F64).cumsum(-1),
+        ],
+        dim=-1,
+    )
+    origin = torch.cat(
+        [
+            5e5 + 1e4 * torch.rand(n, 1, generator=g, dtype=F64),
+            4e6 + 1e4 * torch.rand(n, 1, generator=g, dtype=F64),
+            (torch.rand(n, 1, generator=g, dtype=F64) - 0.5) * 2 * math.pi,
+        ],
+        dim=-1,
+    )
+    ref = resample_to_states(poses, origin, interval_s=0.5)
+    start = origin + torch.cat(
+        [2 * torch.randn(n, 2, generator=g, dtype=F64), 0.3 * torch.randn(n, 1, generator=g, dtype=F64)], -1
+    )
+    velocity = torch.cat(
+        [speed.abs() * torch.rand(n, 1, generator=g, dtype=F64), torch.zeros(n, 1, dtype=F64)], -1
+    )
+    s0 = initial_state(
+        start,
+        velocity,
+        torch.randn(n, 2, generator=g, dtype=F64),
+        (torch.rand(n, generator=g, dtype=F64) - 0.5) * 1.5,
+    )
+    ours = simulate(ref, s0)
+    theirs = torch.from_numpy(numpy_simulate(ref.numpy(), s0.numpy()))
+    assert (ours[..., StateIndex.STEERING_ANGLE].abs() >= math.pi / 3 - 1e-12).any(dim=-1).sum() > 10
+    assert _max_state_diff(ours, theirs) < 1e-8
