@@ -58,6 +58,8 @@ def render_bev(scene, out_png: str | Path, *, trajectories: dict[str, torch.Tens
     if scene.batch_dims != 0:
         raise ValueError("render_bev takes one scene (batch_size []); index the batch first")
     out_png = Path(out_png)
+    if scene.device is not None and scene.device.type != "cpu":
+        scene = scene.to("cpu")
     ego = scene.ego_pose_global().numpy()
     fig = plt.figure(figsize=(12, 6.2))
     ax = fig.add_axes((0.03, 0.05, 0.45, 0.88))
@@ -101,7 +103,7 @@ def render_bev(scene, out_png: str | Path, *, trajectories: dict[str, torch.Tens
     trajs.update(trajectories or {})
     colours = iter(["#111111", "#9467bd", "#d62728", "#2ca02c", "#8c564b", "#e377c2"])
     for name, traj in trajs.items():
-        t = page(torch.as_tensor(traj, dtype=torch.float64).numpy()[:, :2])
+        t = page(torch.as_tensor(traj, dtype=torch.float64).detach().cpu().numpy()[:, :2])
         t = np.concatenate([np.zeros((1, 2)), t])
         ax.plot(t[:, 0], t[:, 1], marker="o" if len(t) <= 12 else None, ms=3, lw=1.4, color=next(colours),
                 zorder=6, label=name)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +78,12 @@ def _make(args: tuple[ScenePlan, tuple[int, int]]) -> Scene:
                           log_name=plan.log_name, timestamp_us=plan.timestamp_us, token=plan.token)
 
 
+def _make_pickled(args: tuple[ScenePlan, tuple[int, int]]) -> bytes:
+    # plain pickle bytes: torch's multiprocessing pickler would pass every tensor as a shared-memory file
+    # descriptor and run out of them on large datasets
+    return pickle.dumps(_make(args), protocol=pickle.HIGHEST_PROTOCOL)
+
+
 def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 112), workers: int = 1,
                     progress: bool = False) -> list[Scene]:
     """Generate the planned scenes (in plan order), with ``workers`` processes."""
@@ -84,8 +91,8 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
     if workers <= 1:
         return [_make(j) for j in tqdm(jobs, disable=not progress, desc="scenes", unit="scene")]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(tqdm(pool.map(_make, jobs, chunksize=8), total=len(jobs), disable=not progress,
-                         desc="scenes", unit="scene"))
+        return [pickle.loads(b) for b in tqdm(pool.map(_make_pickled, jobs, chunksize=4), total=len(jobs),
+                                              disable=not progress, desc="scenes", unit="scene")]
 
 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,

@@ -93,9 +93,16 @@ def _points_in_polygons(pts: np.ndarray, rings: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _on_cpu(scene):
+    """The scene with its tensors on the CPU (the renderer is numpy)."""
+    device = scene.device
+    return scene if device is None or device.type == "cpu" else scene.to("cpu")
+
+
 def scene_map(scene) -> dict:
     """What the renderer draws of a scene's map, in global coordinates: road rings (ROADBLOCK and
     INTERSECTION), carpark rings and the lane-marking segments ``[S, 2, 2]`` with their dashed flags."""
+    scene = _on_cpu(scene)
     xy = scene.polygon_xy.numpy()
     nv = scene.polygon_num_vertices.numpy()
     layer = scene.polygon_layer.numpy()
@@ -181,6 +188,8 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
     Shapes:
         -> rgb uint8 [3, H, W], depth_m float32 [H, W]
     """
+    device = scene.device if scene.device is not None else torch.device("cpu")
+    scene = _on_cpu(scene)
     ego = np.asarray(torch.as_tensor(ego_pose_global, dtype=torch.float64).cpu().numpy(), dtype=np.float64)
     h, w = image_hw
     md = map_data if map_data is not None else scene_map(scene)
@@ -270,7 +279,7 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
             depth[idx] = t_best[idx]
     img = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(h, w, 3).transpose(2, 0, 1)
     depth_img = depth.reshape(h, w).astype(np.float32)
-    return torch.from_numpy(np.ascontiguousarray(img)), torch.from_numpy(depth_img)
+    return torch.from_numpy(np.ascontiguousarray(img)).to(device), torch.from_numpy(depth_img).to(device)
 
 
 def pose_at(trajectory: np.ndarray, t_s: float, *, interval_s: float) -> np.ndarray:
@@ -293,7 +302,7 @@ def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: fl
     if traj.ndim != 2 or traj.shape[1] != 3:
         raise ValueError(f"trajectory has shape {tuple(traj.shape)}, expected (P, 3) in the rear-axle frame")
     rel = pose_at(traj, horizon_s, interval_s=interval_s)
-    ego0 = scene.ego_pose_global().numpy()
+    ego0 = scene.ego_pose_global().detach().cpu().numpy()
     c, s = np.cos(ego0[2]), np.sin(ego0[2])
     pose = np.array([ego0[0] + c * rel[0] - s * rel[1], ego0[1] + s * rel[0] + c * rel[1],
                      wrap_angle(ego0[2] + rel[2])])
