@@ -285,10 +285,15 @@ class PDMScorer:
             "ref_masked": ref_scores["progress_raw"] * ref_scores["_mult"],
         }
         if self.version == "v2":
+            # a scene without an increasing ego history has no past trajectory: HC = 1 (as NAVSIM with None)
+            times = scenes.ego_time_us
+            has_history = (times[:, 1:] > times[:, :-1]).all(-1)
+            grid = times[:, -1:] + torch.tensor([-1_500_000, -1_000_000, -500_000, 0], device=times.device)
+            times = torch.where(has_history[:, None], times, grid)
             hist, hist_valid = comfort_fn.history_states(
-                scenes.ego_time_us, scenes.ego_pose, scenes.ego_velocity_mps, scenes.ego_acceleration_mps2
+                times, scenes.ego_pose, scenes.ego_velocity_mps, scenes.ego_acceleration_mps2
             )
-            per["history"], per["history_valid"] = hist, hist_valid
+            per["history"], per["history_valid"], per["has_history"] = hist, hist_valid, has_history
             prev = 2  # the previous frame starts 0.5 s earlier (ego history index 2)
             per["prev_s0"] = initial_state(
                 scenes.ego_pose[:, prev],
@@ -378,6 +383,7 @@ class PDMScorer:
             hc = comfort_fn.history_comfort(
                 per["history"][scene_index], per["history_valid"][scene_index], states
             ).to(torch.float64)
+            hc = torch.where(per["has_history"][scene_index], hc, torch.ones_like(hc))
             ec = torch.full_like(ep, math.nan)
             if prev is not None:
                 ec, prev_states = self._extended_comfort(prev, states, scene_index, per, prev_interval_s)

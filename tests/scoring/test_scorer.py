@@ -148,3 +148,14 @@ def test_cuda_matches_cpu(small):
     gpu = PDMScorer("v2")(scenes.to("cuda"), poses.cuda(), prev_proposals=prev.cuda())
     assert gpu["score"].device.type == "cuda"
     assert torch.allclose(cpu["score"], gpu["score"].cpu(), atol=1e-9)
+
+
+def test_scene_without_history_scores_without_error(road):
+    scene = road()
+    scene.ego_time_us = torch.zeros(4, dtype=torch.int64)  # no usable past trajectory, no previous frame
+    poses = torch.zeros(1, 2, 8, 3, dtype=F64)
+    poses[0, 0, :, 0] = 2.5 * torch.arange(1, 9, dtype=F64)
+    out = PDMScorer("v2", human_filter=True)(scene, poses, prev_proposals=poses)
+    assert out["hc"].tolist() == [[1.0, 1.0]]  # NAVSIM: no past trajectory -> HC = 1
+    assert torch.isnan(out["ec"]).all()  # no adjacent previous frame
+    assert not torch.isnan(out["score"]).any()
