@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _cases import load_cases
+from ._cases import load_cases
 from scipy.signal import savgol_filter
 
 from explorevla_rl.scoring.comfort import (

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _cases import group_by_sampling, load_cases
+from ._cases import group_by_sampling, load_cases
 
 from explorevla_rl.scoring.simulation import (
     NUM_STEPS,
