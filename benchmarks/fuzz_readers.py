@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 
 import torch  # noqa: E402
 from fuzz import harness  # noqa: E402
+from fuzz.known_leaks import known_leak  # noqa: E402
 from fuzz.mutations import case_edit, damaged, mcap_boundaries  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, seed, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
@@ -158,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                 tally.leaks.items(), key=lambda kv: -kv[1][0]
             ):
                 total_leaks += count
-                print(f"  LEAK x{count}: {text}\n      first input: {described}")
+                bug = known_leak(text) or "NEW (not in tests/fuzz/known_leaks.py)"
+                print(f"  LEAK x{count} [{bug}]: {text}\n      first input: {described}")
     print(f"\n# {total_leaks} contract break(s) in total")
     return 1 if total_leaks else 0
 
