@@ -40,7 +40,7 @@ from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
 
 class Timed(RewardTerm):
-    """Wraps a reward term and accumulates its wall time (benchmark only)."""
+    """Wraps a reward term and accumulates its process CPU time (benchmark only)."""
 
     def __init__(self, term: object) -> None:
         self.term = term
@@ -49,9 +49,9 @@ class Timed(RewardTerm):
         self.seconds = 0.0
 
     def evaluate(self, td, scenes):
-        start = time.perf_counter()
+        start = time.process_time()
         out = evaluate_term(self.term, td, scenes)
-        self.seconds += time.perf_counter() - start
+        self.seconds += time.process_time() - start
         return out
 
 
@@ -106,21 +106,22 @@ def baselines(dataset: SceneDataset, *, frames: int) -> list[str]:
     return rows
 
 
-def timed_step(env: SceneReplayEnv, expert: ExpertPolicy, gen: torch.Generator) -> float:
-    """Seconds of one ``env.step`` on expert trajectories plus noise (so that the gate opens on some rows)."""
+def timed_step(env: SceneReplayEnv, expert: ExpertPolicy, gen: torch.Generator) -> tuple[float, float]:
+    """(wall s, process CPU s) of one ``env.step`` on expert trajectories plus noise (so that the gate
+    opens on some rows)."""
     td = expert(env.reset())
     action = td[schema.ACTION_KEY]
     td[schema.ACTION_KEY] = action + 0.3 * torch.randn(action.shape, generator=gen)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     env.step(td)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 def throughput(dataset: SceneDataset, *, repeats: int) -> list[str]:
     model = UnifiedModel(ModelConfig())  # default CPU-scale config (64 x 112 images)
     normalizer = EntropyNormalizer(mode="running")
-    rows = ["| N (B x G) | reward | step s | trajectories/s | PDMS share | bonus share | env + gate share |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| N (B x G) | reward | step wall s | step CPU s | trajectories/s (wall) | PDMS share "
+            "| bonus share | env + gate share |", "|---|---|---|---|---|---|---|---|"]
     group = 8
     for n in (64, 512):
         for label in ("PDMS", "PDMS + bonus"):
@@ -138,11 +139,14 @@ def throughput(dataset: SceneDataset, *, repeats: int) -> list[str]:
             timed_step(env, expert, gen)  # warm-up (caches, first-call costs)
             for part in parts:
                 part.seconds = 0.0
-            total = sum(timed_step(env, expert, gen) for _ in range(repeats))
-            step_s = total / repeats
-            pdm_share = pdm.seconds / total
-            bonus_share = parts[1].seconds / total if len(parts) > 1 else 0.0
-            rows.append(f"| {n} ({n // group} x {group}) | {label} | {step_s:.3f} | {n / step_s:.0f} | "
+            times = [timed_step(env, expert, gen) for _ in range(repeats)]
+            step_s = sum(t[0] for t in times) / repeats
+            total_cpu = sum(t[1] for t in times)
+            cpu_s = total_cpu / repeats
+            pdm_share = pdm.seconds / total_cpu
+            bonus_share = parts[1].seconds / total_cpu if len(parts) > 1 else 0.0
+            rows.append(f"| {n} ({n // group} x {group}) | {label} | {step_s:.3f} | {cpu_s:.3f} | "
+                        f"{n / step_s:.0f} | "
                         f"{100 * pdm_share:.1f}% | {100 * bonus_share:.1f}% | "
                         f"{100 * (1 - pdm_share - bonus_share):.1f}% |")
             print(rows[-1], flush=True)
@@ -183,8 +187,10 @@ def main() -> None:
             "## env.step throughput (G = 8 candidates per scene; mean of the timed steps after a warm-up)",
             "",
             "World model for the bonus: `UnifiedModel(ModelConfig())` (dim 128, 4 layers, 112 tokens per "
-            "frame), untrained weights; one batched `token_entropy` call per step. Shares are of the "
-            "timed `env.step` wall time; the rest is the env (scene gather, key copies) and the gate.", "",
+            "frame), untrained weights; one batched `token_entropy` call per step. CPU s is the process "
+            "CPU time of the step (both torch threads), less sensitive than the wall time to the other jobs "
+            "on the machine; the shares are of that CPU time (the rest is the env: scene gather, key copies, "
+            "the gate).", "",
             *speed, "",
         ]
         with open(args.out, "w") as f:
