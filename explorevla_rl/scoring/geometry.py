@@ -193,11 +193,18 @@ def segments_intersect(
 
 
 def _ray_cross_and_boundary(px, py, ax, ay, bx, by) -> tuple[torch.Tensor, torch.Tensor]:
-    """Crossings of the +x ray from p with edge a-b (PNPOLY rule) and whether p lies on the edge."""
+    """Crossings of the +x ray from p with edge a-b and whether p lies on the edge.
+
+    The crossing rule is PNPOLY's (the edge straddles p's y, half-open), with the side of p decided by the
+    sign of the orientation of (a, b, p) instead of a division.
+    """
+    dx, dy = bx - ax, by - ay
+    orient = dx * (py - ay) - dy * (px - ax)
     straddle = (ay > py) != (by > py)
-    x_cross = ax + (py - ay) * (bx - ax) / torch.where(straddle, by - ay, torch.ones_like(ay))
-    cross = straddle & (px < x_cross)
-    on_line = _orient(ax, ay, bx, by, px, py) == 0
+    cross = straddle & torch.where(dy > 0, orient > 0, orient < 0)
+    on_line = orient == 0
+    if not bool(on_line.any()):
+        return cross, on_line
     on_edge = (
         on_line
         & (px >= torch.minimum(ax, bx))
