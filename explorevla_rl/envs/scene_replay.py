@@ -173,12 +173,12 @@ class SceneReplayEnv(EnvBase):
         group = (self._num_resets * b + torch.arange(b)) * shard.count + shard.index
         self._num_resets += 1
         obs = scene_observation(scenes)  # [B]
-        rows = torch.arange(b, device=scenes.ego_pose.device).repeat_interleave(g)  # [N]
-        out = obs[rows]  # [N]
+        out = obs.repeat_interleave(g, dim=0)  # [N], rows of a group adjacent
         out.set(schema.SCENE_INDEX_KEY, index.repeat_interleave(g).to(out.device))
         out.set(schema.GROUP_ID_KEY, group.repeat_interleave(g).to(out.device))
         out.set(PADDING_KEY, padding.repeat_interleave(g).to(out.device))
-        self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes[rows])
+        # repeat_interleave, not indexing: it copies the scenes' str lists in one go
+        self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes.repeat_interleave(g, dim=0))
         return out if self.device is None else out.to(self.device)
 
     def _scenes_of(self, scene_index: torch.Tensor) -> Scene:
