@@ -21,14 +21,18 @@ KNOWN_LEAKS: dict[str, tuple[str, str]] = {
     "metadata-record": (
         r"last project frame explorevla_rl/scenes/mcap_records\.py:\d+ \(read_record",
         "LogReader._read_metadata (mcap_io.py) calls read_record without catching DECODE_ERRORS: a damaged "
-        "metadata record (length or string bytes) raises mcap's EndOfFile / UnicodeDecodeError, not "
-        "SceneFormatError; fix: read_record raises SceneFormatError(file, offset) on DECODE_ERRORS",
+        "metadata record (length or string bytes) raises mcap's EndOfFile, struct.error or "
+        "UnicodeDecodeError, not SceneFormatError; fix: read_record raises SceneFormatError(file, offset) "
+        "on DECODE_ERRORS",
     ),
     "salvage-trusts-damaged-summary": (
-        r"the salvaged file cannot be read: SceneFormatError: .*channel '/explorevla/\w+' has schema",
-        "salvage_log (mcap_check.py) copies Schema/Channel records from a summary section whose CRC failed "
-        "when the chunk holding the originals is damaged: the new file names a garbled schema and the reader "
-        "refuses it; fix: for the layout's topics prefer _known_channels() over summary-section records",
+        r"the salvaged file cannot be read: SceneFormatError: .*(channel '/explorevla/\w+' has schema"
+        r"|has no message on channel|missing channel)",
+        "salvage_log (mcap_check.py) copies Schema/Channel records from a summary section whose CRC failed: "
+        "a channel id changed there adds a second channel of the same topic, a garbled schema name or topic "
+        "replaces the layout's (when the chunk holding the originals is damaged); either goes into the new "
+        "file and the reader refuses it; fix: for the layout's topics prefer "
+        "_known_channels() over summary-section records",
     ),
     "gzip-errors": (
         r"undocumented exception: (BadGzipFile|EOFError|error|OSError): .*last project frame "
@@ -58,7 +62,7 @@ def known_leak(leak: str | None) -> str | None:
     if leak is None:
         return None
     for name, (pattern, _) in KNOWN_LEAKS.items():
-        if re.search(pattern, leak):
+        if re.search(pattern, leak, re.DOTALL):
             return name
     return None
 

@@ -69,6 +69,17 @@ def test_salvage_ignores_a_garbled_summary_schema(seed, tmp_path):
     assert read_log(tmp_path / "salvaged.mcap") == []
 
 
+@_xfail("salvage-trusts-damaged-summary")
+def test_salvage_ignores_a_changed_summary_channel_id(seed, tmp_path):
+    data = bytearray(seed.data)
+    topic = bytes(data).rindex(b"/explorevla/scene")  # its Channel record in the summary section
+    data[topic - 4 - 2 - 1] ^= 0x01  # high byte of the channel id (id u16, schema id u16, topic length u32)
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(data))
+    salvage_log(path, tmp_path / "salvaged.mcap")  # the chunk is intact: every scene survives
+    assert [s.token for s in read_log(tmp_path / "salvaged.mcap")] == [s.token for s in seed.scenes]
+
+
 @_xfail("gzip-errors")
 @pytest.mark.parametrize("damage", ["cut in half", "deflate stream overwritten", "not gzip"])
 def test_damaged_gzip_raises_value_error_naming_the_file(case, tmp_path, damage):
