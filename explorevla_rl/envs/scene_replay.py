@@ -85,7 +85,8 @@ class SceneReplayEnv(EnvBase):
     ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `PADDING_KEY` bool ``[N]``; action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
     ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. Group ids are unique
-    over resets and shards. Because the reward spec holds the terms too, use
+    over resets and shards. Every row ends after its one step, so every reset redraws the whole
+    batch. Because the reward spec holds the terms too, use
     ``schema.REWARD_KEY`` rather than ``env.reward_key``.
 
     Example:
