@@ -1,0 +1,684 @@
+"""A Hugging Face causal LM (Phi, as in Show-o) as the backbone of the unified model, loaded from local files.
+
+`HFUnifiedModel` has the interface of `explorevla_rl.world_model.model.UnifiedModel` (``plan``,
+``future_logits``, ``prefix`` / ``future_logits_from_prefix``, ``frame_codes``, ``lora_target_modules``,
+``tokens_per_frame``, ``mask_id``, ``tokenizer``), so the trajectory actor, `apply_lora`, `token_entropy`
+and `GRPOLoss` run on it unchanged. Sequence (fixed length, one token id space, Show-o style)::
+
+    [command text (text_len) | ego (1) | frames (M each) | trajectory slot (P) | future RGB | future depth]
+     causal                    causal    full per block    full                  full         full
+
+* text, image codes and the mask token are rows of the LM's own embedding matrix: image code ``c`` is
+  token ``rgb_code_offset + c`` (Show-o: ``llm_vocab_size + 10 + c``), the mask token is
+  ``mask_token_id`` (Show-o: ``vocab_size - 1``);
+* the ego status, the trajectory embedding, the P plan queries and the Gaussian trajectory head
+  (``traj_head``) are small modules added beside the LM;
+* the omni-attention rule is the additive 4D mask of `explorevla_rl.world_model.attention`; positions are
+  explicit ``position_ids`` (RoPE), so a scene's prefix runs once (``use_cache=True``) and its G candidates
+  run as G suffixes over the same keys/values (spec world_model.md section 1.6);
+* the code logits of the future positions are the LM head's code rows applied to the final hidden
+  states (no shift at image positions, as in Show-o; the mask and text columns are left out).
+
+Everything loads from local folders only (``local_files_only=True``); set ``HF_HUB_OFFLINE=1`` before
+importing transformers as well. See ``docs/real_backbone.md`` for the folder layouts.
+
+Example:
+    >>> import torch
+    >>> from transformers import PhiConfig, PhiForCausalLM
+    >>> from explorevla_rl.world_model.config import TokenizerConfig
+    >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
+    >>> from explorevla_rl.world_model.hf_backbone import BackboneConfig, HFUnifiedModel
+    >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), codebook_size=16))
+    >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=32, intermediate_size=64,
+    ...                               num_hidden_layers=1, num_attention_heads=2, pad_token_id=0))
+    >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, text_len=3,
+    ...                      command_token_ids=((1, 2), (1, 3), (1, 4), (1, 5)))
+    >>> model = HFUnifiedModel(lm, config=cfg, tokenizer=tok).eval()
+    >>> image = torch.zeros(2, 2, 3, 16, 32, dtype=torch.uint8)
+    >>> state, command = torch.zeros(2, 8), torch.tensor([1, 0])
+    >>> loc, log_std = model.plan(image, state, command)
+    >>> rgb, depth = model.future_logits(image, state, command, torch.zeros(2, 3, 8, 3))
+    >>> loc.shape, rgb.shape, model.lora_target_modules()
+    (torch.Size([2, 8, 3]), torch.Size([2, 3, 2, 16]), ['q_proj', 'k_proj', 'v_proj', 'dense', 'fc1', 'fc2'])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from explorevla_rl import defaults, schema
+from explorevla_rl.world_model.attention import Segment, SequenceLayout
+from explorevla_rl.world_model.checkpoint import atomic_write_bytes, load_tokenizer, save_tokenizer
+from explorevla_rl.world_model.layers import fourier_features
+from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+__all__ = [
+    "BackboneConfig",
+    "HFPrefix",
+    "HFUnifiedModel",
+    "ShowoCheckpoint",
+    "load_backbone",
+    "load_causal_lm",
+    "load_image_tokenizer",
+    "load_showo_checkpoint",
+    "save_backbone",
+    "tokenize_commands",
+]
+
+#: Show-o's new tokens between the text vocabulary and the image codes ([PAD] + 9 task/image specials)
+SHOWO_NUM_NEW_SPECIAL_TOKENS = 10
+BACKBONE_CONFIG, HEADS_WEIGHTS, LM_DIR, TOKENIZER_DIR = (
+    "backbone.json",
+    "heads.safetensors",
+    "lm",
+    "tokenizer",
+)
+FORMAT_VERSION = 1
+
+
+@dataclass
+class BackboneConfig:
+    """How the driving sequence maps onto a causal LM's token ids, plus the added heads' settings.
+
+    ``command_token_ids`` holds the text token ids of each `schema.Command` (index = command value), e.g.
+    from `tokenize_commands` with the LM's own text tokenizer; each is right-padded with ``pad_token_id``
+    to ``text_len`` (padding keys are masked). ``depth_code_offset`` defaults to ``rgb_code_offset``: one
+    image vocabulary for both modalities, as Show-o has one.
+    """
+
+    rgb_code_offset: int
+    mask_token_id: int
+    command_token_ids: tuple[tuple[int, ...], ...]
+    depth_code_offset: int | None = None
+    pad_token_id: int = 0
+    text_len: int = 8
+    num_frames: int = defaults.NUM_PAST_FRAMES + 1
+    state_dim: int = schema.STATE_DIM
+    num_poses: int = schema.NUM_POSES
+    joint_future_block: bool = False
+    pose_scale: tuple[float, float, float] = (20.0, 5.0, 0.5)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        self.command_token_ids = tuple(tuple(int(i) for i in ids) for ids in self.command_token_ids)
+        self.pose_scale = tuple(float(v) for v in self.pose_scale)
+        if self.depth_code_offset is None:
+            self.depth_code_offset = self.rgb_code_offset
+        if len(self.command_token_ids) != len(schema.Command):
+            raise ValueError(
+                f"BackboneConfig.command_token_ids needs one id list per schema.Command "
+                f"({len(schema.Command)}), got {len(self.command_token_ids)}"
+            )
+        for cmd, ids in enumerate(self.command_token_ids):
+            if not 0 < len(ids) <= self.text_len:
+                raise ValueError(
+                    f"BackboneConfig.command_token_ids[{cmd}] has {len(ids)} tokens; it needs "
+                    f"1 to text_len={self.text_len} (raise text_len)"
+                )
+        for name in ("text_len", "num_frames", "state_dim", "num_poses"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"BackboneConfig.{name} must be > 0, got {getattr(self, name)}")
+        if len(self.pose_scale) != 3 or min(self.pose_scale) <= 0:
+            raise ValueError(f"BackboneConfig.pose_scale must be 3 positive numbers, got {self.pose_scale}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError("BackboneConfig.log_std_min must be < log_std_max")
+
+    def check_vocabulary(self, *, vocab_size: int, codebook_size: int) -> None:
+        """Raise when the code ranges or the mask id do not fit an LM with ``vocab_size`` rows."""
+        for name in ("rgb_code_offset", "depth_code_offset"):
+            start = getattr(self, name)
+            if start < 0 or start + codebook_size > vocab_size:
+                raise ValueError(
+                    f"BackboneConfig.{name}={start} + codebook_size {codebook_size} exceeds the "
+                    f"LM vocabulary ({vocab_size} rows); resize_token_embeddings first"
+                )
+            if start <= self.mask_token_id < start + codebook_size:
+                raise ValueError(
+                    f"mask_token_id {self.mask_token_id} lies inside the {name} code range "
+                    f"[{start}, {start + codebook_size})"
+                )
+        if not 0 <= self.mask_token_id < vocab_size:
+            raise ValueError(
+                f"mask_token_id {self.mask_token_id} is outside the vocabulary [0, {vocab_size})"
+            )
+        used = [i for ids in self.command_token_ids for i in ids] + [self.pad_token_id]
+        if max(used) >= vocab_size or min(used) < 0:
+            raise ValueError(
+                f"command/pad token ids must be in [0, {vocab_size}), got range [{min(used)}, {max(used)}]"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def tokenize_commands(text_tokenizer: Any, *, bos_token_id: int | None = None) -> tuple[tuple[int, ...], ...]:
+    """Token ids of each `schema.COMMAND_TEXT` under an HF text tokenizer (optionally led by a BOS id).
+
+    Example:
+        >>> class Words:  # anything callable like an HF tokenizer
+        ...     def __call__(self, text, add_special_tokens=False):
+        ...         return {"input_ids": [len(w) for w in text.split()]}
+        >>> tokenize_commands(Words(), bos_token_id=1)[0]
+        (1, 4, 4)
+    """
+    table = []
+    for cmd in schema.Command:
+        ids = list(text_tokenizer(schema.COMMAND_TEXT[cmd], add_special_tokens=False)["input_ids"])
+        table.append(tuple(([] if bos_token_id is None else [bos_token_id]) + ids))
+    return tuple(table)
+
+
+@dataclass
+class HFPrefix:
+    """Keys/values of ``[text | ego | frames]`` per LM layer, and the padding of those keys.
+
+    Shapes:
+        kv: per layer (k, v) [B, H_kv, Lp, head_dim]; key_padding bool [B, Lp]
+    """
+
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
+    key_padding: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.key_padding.shape[0]
+
+
+def _cache_tensors(cache: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(keys, values) of each layer of a transformers ``DynamicCache`` (4.5x ``layers`` and 5.x)."""
+    if hasattr(cache, "layers"):
+        return [(layer.keys, layer.values) for layer in cache.layers]
+    return list(zip(cache.key_cache, cache.value_cache))
+
+
+class HFUnifiedModel(nn.Module):
+    """The unified planning-and-generation model on a Hugging Face causal LM (Phi).
+
+    Shapes:
+        plan: image uint8 [N, T+1, 3, H, W], state [N, S], command int64 [N] -> loc, log_std [N, P, 3]
+        future_logits: image [B, ...], state [B, S], command [B], trajectories [B, G, P, 3] ->
+            rgb_logits, depth_logits [B, G, M, K]
+
+    Args:
+        lm: a ``*ForCausalLM`` (``lm.base_model`` the decoder, ``lm.get_output_embeddings()`` the head).
+        config: the token-id mapping and head settings (`BackboneConfig`).
+        tokenizer: the frozen image tokenizer (`ImageTokenizer`, or any module with ``encode_rgb``,
+            ``decode_rgb``, ``encode_depth``, ``decode_depth`` and a ``config`` holding ``image_hw``,
+            ``codebook_size`` and ``tokens_per_frame``).
+
+    Example:
+        >>> from transformers import PhiConfig, PhiForCausalLM
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
+        >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=16, intermediate_size=32,
+        ...                               num_hidden_layers=1, num_attention_heads=2))
+        >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, command_token_ids=((1,),) * 4)
+        >>> HFUnifiedModel(lm, config=cfg, tokenizer=tok).prefix_layout.length  # 8 text + ego + 2 x 1
+        11
+    """
+
+    def __init__(self, lm: nn.Module, *, config: BackboneConfig, tokenizer: nn.Module) -> None:
+        super().__init__()
+        self.config = config
+        self.lm = lm
+        self.tokenizer = tokenizer
+        self.tokenizer.requires_grad_(False)
+        self.tokenizer.eval()
+        tc = tokenizer.config
+        K, M, P = tc.codebook_size, tc.tokens_per_frame, config.num_poses
+        self.codebook_size, self.tokens_per_frame, self.mask_id = K, M, K
+        config.check_vocabulary(vocab_size=lm.get_input_embeddings().num_embeddings, codebook_size=K)
+        D = lm.get_input_embeddings().embedding_dim
+
+        segments = [Segment("text", config.text_len), Segment("ego", 1)]
+        segments += [Segment(f"frame{i}", M, full=True) for i in range(config.num_frames)]
+        self.prefix_layout = SequenceLayout(tuple(segments))
+        traj = Segment("trajectory", P, full=True)
+        self.plan_layout = SequenceLayout((*segments, traj))
+        future = (
+            [Segment("future", 2 * M, full=True)]
+            if config.joint_future_block
+            else [Segment("future_rgb", M, full=True), Segment("future_depth", M, full=True)]
+        )
+        self.layout = SequenceLayout((*segments, traj, *future))
+        max_pos = getattr(lm.config, "max_position_embeddings", None)
+        if max_pos is not None and self.layout.length > max_pos:
+            raise ValueError(
+                f"the driving sequence has {self.layout.length} positions, the LM's "
+                f"max_position_embeddings is {max_pos}"
+            )
+
+        table = torch.full((len(schema.Command), config.text_len), config.pad_token_id, dtype=torch.int64)
+        padding = torch.ones(len(schema.Command), config.text_len, dtype=torch.bool)
+        for cmd, ids in enumerate(config.command_token_ids):
+            table[cmd, : len(ids)] = torch.tensor(ids)
+            padding[cmd, : len(ids)] = False
+        self.register_buffer("command_tokens", table, persistent=False)  # [4, text_len]
+        self.register_buffer("command_padding", padding, persistent=False)  # [4, text_len]
+
+        self.ego_mlp = nn.Sequential(nn.Linear(config.state_dim, D), nn.GELU(), nn.Linear(D, D))
+        self.traj_mlp = nn.Sequential(nn.Linear(3 * (1 + 2 * 4), D), nn.GELU(), nn.Linear(D, D))
+        self.plan_queries = nn.Parameter(torch.randn(P, D) * 0.02)
+        self.traj_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 6))
+        self.register_buffer("pose_scale", torch.tensor(config.pose_scale), persistent=False)
+        forward_params = inspect.signature(self.lm.base_model.forward).parameters
+        self._cache_kwarg = "cache" if "cache" in forward_params else "past_key_values"
+
+    def train(self, mode: bool = True) -> HFUnifiedModel:
+        super().train(mode)
+        self.tokenizer.eval()  # the tokenizer stays frozen
+        return self
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.lm.get_input_embeddings().weight.dtype
+
+    def lora_target_modules(self) -> list[str]:
+        """The leaf names of the ``nn.Linear`` layers inside the LM's decoder layers (Phi: ``q_proj``,
+        ``k_proj``, ``v_proj``, ``dense``, ``fc1``, ``fc2``), in module order; the LM head is left out."""
+        decoder = self.lm.base_model
+        lists = [n + "." for n, m in decoder.named_modules() if isinstance(m, nn.ModuleList) and n]
+        names: list[str] = []
+        for name, module in decoder.named_modules():
+            leaf = name.rsplit(".", 1)[-1]
+            if isinstance(module, nn.Linear) and any(name.startswith(p) for p in lists) and leaf not in names:
+                names.append(leaf)
+        if not names:
+            raise ValueError(
+                f"{type(self.lm).__name__} has no nn.Linear inside a decoder ModuleList; pass "
+                f"target_modules=[...] to apply_lora"
+            )
+        return names
+
+    # ---- inputs ---------------------------------------------------------------------------------
+    @torch.no_grad()
+    def frame_codes(self, image: torch.Tensor) -> torch.Tensor:
+        """Tokenize past+current frames. Shapes: uint8 [N, T+1, 3, H, W] -> int64 [N, T+1, M]."""
+        h, w = self.tokenizer.config.image_hw
+        T1 = self.config.num_frames
+        schema.check_shape(
+            image,
+            (None, T1, 3, h, w),
+            key="image",
+            dtype=torch.uint8,
+            hint="past and current frames, uint8, at the tokenizer's image_hw",
+        )
+        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N*(T+1), M]
+        return codes.view(image.shape[0], T1, -1)
+
+    def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:
+        schema.check_shape(
+            state, (n, self.config.state_dim), key="state", hint="ego status from schema.ego_state_features"
+        )
+        schema.check_shape(command, (n,), key="command", hint="int64 schema.Command per row")
+        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= len(schema.Command)):
+            raise ValueError(
+                f"'command' values must be in [0, {len(schema.Command) - 1}] (schema.Command), "
+                f"got range [{int(command.min())}, {int(command.max())}]"
+            )
+
+    def _embed_codes(self, codes: torch.Tensor, offset: int) -> torch.Tensor:
+        """Code (or ``mask_id``) indices [...] -> LM input embeddings [..., D]."""
+        ids = torch.where(codes == self.mask_id, self.config.mask_token_id, codes + offset)
+        return self.lm.get_input_embeddings()(ids)
+
+    def embed_trajectory(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """Shapes: [..., P, 3] (x m, y m, heading rad) -> [..., P, D]."""
+        x = trajectories.to(self.plan_queries.dtype) / self.pose_scale
+        return self.traj_mlp(fourier_features(x, num_frequencies=4)).to(self._dtype)
+
+    def _prefix_embeddings(
+        self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[text | ego | frames]`` embeddings [B, Lp, D] and key padding bool [B, Lp]."""
+        B = frame_codes.shape[0]
+        self._check_state(state, command, B)
+        text = self.lm.get_input_embeddings()(self.command_tokens[command.long()])  # [B, text_len, D]
+        ego = self.ego_mlp(state.to(self.plan_queries.dtype)).to(self._dtype)[:, None]  # [B, 1, D]
+        x = torch.cat([text, ego, self._embed_codes(frame_codes.flatten(1), self.config.rgb_code_offset)], 1)
+        Lp = self.prefix_layout.length
+        if x.shape[1] != Lp:
+            raise ValueError(f"frame_codes give {x.shape[1]} prefix positions, the layout expects {Lp}")
+        key_padding = torch.zeros(B, Lp, dtype=torch.bool, device=x.device)
+        key_padding[:, : self.config.text_len] = self.command_padding[command.long()]
+        return x, key_padding
+
+    def _run(self, x: torch.Tensor, mask: torch.Tensor, start: int, past: Any = None) -> Any:
+        """One decoder pass over embeddings ``x [R, L, D]`` at positions ``start .. start+L-1``."""
+        R, L, _ = x.shape
+        position_ids = torch.arange(start, start + L, device=x.device).expand(R, L)
+        return self.lm.base_model(
+            inputs_embeds=x,
+            attention_mask=mask.to(x.dtype),
+            position_ids=position_ids,
+            use_cache=True,
+            **{self._cache_kwarg: past},
+        )
+
+    # ---- prefix ---------------------------------------------------------------------------------
+    def prefix(self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> HFPrefix:
+        """Run ``[text | ego | frames]`` once and keep each layer's keys/values.
+
+        Shapes:
+            frame_codes int64 [B, T+1, M], state [B, S], command int64 [B] -> HFPrefix (Lp positions)
+        """
+        x, key_padding = self._prefix_embeddings(frame_codes, state, command)
+        mask = self.prefix_layout.additive_mask(key_padding=key_padding, dtype=x.dtype, device=x.device)
+        out = self._run(x, mask, 0)
+        return HFPrefix(kv=_cache_tensors(out.past_key_values), key_padding=key_padding)
+
+    def _suffix(self, prefix: HFPrefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
+        """Final hidden states [R, Ls, D] of suffix embeddings ``x [R, Ls, D]`` over the shared prefix."""
+        from transformers import DynamicCache
+
+        R, Ls, _ = x.shape
+        B, Lp = prefix.batch_size, self.prefix_layout.length
+        if R % B:
+            raise ValueError(f"{R} suffix rows cannot share a prefix of {B} scenes")
+        g = R // B
+        kv = [(k.repeat_interleave(g, 0), v.repeat_interleave(g, 0)) for k, v in prefix.kv]  # rows b*g+j
+        cache = DynamicCache(kv)
+        padding = torch.cat(
+            [prefix.key_padding.repeat_interleave(g, 0), prefix.key_padding.new_zeros(R, Ls)], dim=1
+        )  # [R, Lp+Ls]
+        mask = layout.additive_mask(
+            key_padding=padding, rows=slice(Lp, Lp + Ls), dtype=x.dtype, device=x.device
+        )  # [R, 1, Ls, Lp+Ls]
+        return self._run(x, mask, Lp, past=cache).last_hidden_state
+
+    # ---- heads ----------------------------------------------------------------------------------
+    def _gaussian(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.traj_head(h.to(self.plan_queries.dtype))  # [B, P, 6]
+        c = self.config
+        return out[..., :3] * self.pose_scale, out[..., 3:].clamp(c.log_std_min, c.log_std_max)
+
+    def plan_from_prefix(self, prefix: HFPrefix) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gaussian trajectory head on the plan queries. Shapes: -> loc, log_std [B, P, 3]."""
+        queries = self.plan_queries.to(self._dtype).expand(prefix.batch_size, -1, -1)  # [B, P, D]
+        return self._gaussian(self._suffix(prefix, queries, self.plan_layout))
+
+    def plan(
+        self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shapes: image uint8 [N, T+1, 3, H, W], state [N, S], command [N] -> loc, log_std [N, P, 3]."""
+        return self.plan_from_prefix(self.prefix(self.frame_codes(image), state, command))
+
+    def code_logits(self, hidden: torch.Tensor, offset: int) -> torch.Tensor:
+        """The LM head restricted to the K code rows from ``offset``. Shapes: [..., D] -> [..., K]."""
+        head = self.lm.get_output_embeddings()
+        rows = slice(offset, offset + self.codebook_size)
+        bias = None if head.bias is None else head.bias[rows]
+        return nn.functional.linear(hidden, head.weight[rows], bias)
+
+    def future_logits_from_prefix(
+        self,
+        prefix: HFPrefix,
+        trajectories: torch.Tensor,
+        rgb_codes: torch.Tensor | None = None,
+        depth_codes: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Code logits of the future frames for each candidate; ``None`` codes mask every position.
+
+        Shapes:
+            trajectories [B, G, P, 3], rgb_codes / depth_codes int64 [B, G, M] ->
+            rgb_logits, depth_logits [B, G, M, K]
+        """
+        B, P, M = prefix.batch_size, self.config.num_poses, self.tokens_per_frame
+        schema.check_shape(
+            trajectories,
+            (B, None, P, 3),
+            key="trajectories",
+            hint="B scenes x G candidates x P poses x (x, y, heading)",
+        )
+        G = trajectories.shape[1]
+        full = torch.full((B, G, M), self.mask_id, dtype=torch.long, device=trajectories.device)
+        rgb_codes = full if rgb_codes is None else rgb_codes
+        depth_codes = full if depth_codes is None else depth_codes
+        schema.check_shape(rgb_codes, (B, G, M), key="rgb_codes")
+        schema.check_shape(depth_codes, (B, G, M), key="depth_codes")
+        c = self.config
+        x = torch.cat(
+            [
+                self.embed_trajectory(trajectories.flatten(0, 1)),
+                self._embed_codes(rgb_codes.flatten(0, 1), c.rgb_code_offset),
+                self._embed_codes(depth_codes.flatten(0, 1), c.depth_code_offset),
+            ],
+            dim=1,
+        )  # [B*G, P+2M, D]
+        h = self._suffix(prefix, x, self.layout)[:, P:]  # [B*G, 2M, D]
+        rgb = self.code_logits(h[:, :M], c.rgb_code_offset)
+        depth = self.code_logits(h[:, M:], c.depth_code_offset)
+        return rgb.view(B, G, M, -1), depth.view(B, G, M, -1)
+
+    def future_logits(
+        self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor, trajectories: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """All future positions masked. Shapes: trajectories [B, G, P, 3] -> [B, G, M, K] x 2."""
+        return self.future_logits_from_prefix(
+            self.prefix(self.frame_codes(image), state, command), trajectories
+        )
+
+    def full_sequence_logits(
+        self,
+        frame_codes: torch.Tensor,
+        state: torch.Tensor,
+        command: torch.Tensor,
+        trajectories: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reference path without a cache: one full-sequence forward per row, future positions masked.
+
+        Shapes:
+            frame_codes [R, T+1, M], state [R, S], command [R], trajectories [R, P, 3] -> [R, M, K] x 2
+        """
+        x, key_padding = self._prefix_embeddings(frame_codes, state, command)
+        R, M, c = x.shape[0], self.tokens_per_frame, self.config
+        masked = torch.full((R, M), self.mask_id, dtype=torch.long, device=x.device)
+        x = torch.cat(
+            [
+                x,
+                self.embed_trajectory(trajectories),
+                self._embed_codes(masked, c.rgb_code_offset),
+                self._embed_codes(masked, c.depth_code_offset),
+            ],
+            dim=1,
+        )  # [R, L, D]
+        padding = torch.cat([key_padding, key_padding.new_zeros(R, x.shape[1] - key_padding.shape[1])], 1)
+        mask = self.layout.additive_mask(key_padding=padding, dtype=x.dtype, device=x.device)
+        h = self._run(x, mask, 0).last_hidden_state
+        start = self.layout.offset("trajectory") + c.num_poses
+        return (
+            self.code_logits(h[:, start : start + M], c.rgb_code_offset),
+            self.code_logits(h[:, start + M :], c.depth_code_offset),
+        )
+
+    def heads_state_dict(self) -> dict[str, torch.Tensor]:
+        """Weights of the modules added beside the LM (ego, trajectory embedding, plan queries, head)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(("lm.", "tokenizer."))}
+
+
+# ---- loading from local files ------------------------------------------------------------------
+def _local_dir(path: str | os.PathLike, what: str, needs: Sequence[str] = ("config.json",)) -> Path:
+    folder = Path(path)
+    if not folder.is_dir():
+        raise FileNotFoundError(
+            f"{what}: {str(path)!r} is not a local folder (models are loaded from local "
+            f"files only, never from the hub; download it first and pass its folder)"
+        )
+    for name in needs:
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"{what}: {folder} has no {name}")
+    return folder
+
+
+def load_causal_lm(
+    path: str | os.PathLike,
+    *,
+    dtype: torch.dtype = torch.float32,
+    attn_implementation: str = "sdpa",
+    device: torch.device | str = "cpu",
+) -> nn.Module:
+    """``AutoModelForCausalLM.from_pretrained(path, local_files_only=True)`` on a folder written by
+    ``save_pretrained`` (``config.json`` + ``model.safetensors``)."""
+    from transformers import AutoModelForCausalLM
+
+    folder = _local_dir(path, "causal LM")
+    lm = AutoModelForCausalLM.from_pretrained(
+        str(folder), local_files_only=True, dtype=dtype, attn_implementation=attn_implementation
+    )
+    return lm.to(device)
+
+
+def load_image_tokenizer(
+    path: str | os.PathLike,
+    *,
+    codebook_size: int | None = None,
+    image_hw: tuple[int, int] | None = None,
+    device: torch.device | str = "cpu",
+) -> ImageTokenizer:
+    """The frozen MAGVIT-v2-style LFQ tokenizer from a `save_tokenizer` folder, checked against the
+    expected scale (real scale: ``codebook_size=defaults.CODEBOOK_SIZE_REAL``,
+    ``image_hw=defaults.IMAGE_HW_REAL``)."""
+    tok = load_tokenizer(_local_dir(path, "image tokenizer"), device=device)
+    if codebook_size is not None and tok.config.codebook_size != codebook_size:
+        raise ValueError(
+            f"{path}: tokenizer codebook_size is {tok.config.codebook_size}, expected {codebook_size}"
+        )
+    if image_hw is not None and tuple(tok.config.image_hw) != tuple(image_hw):
+        raise ValueError(f"{path}: tokenizer image_hw is {tok.config.image_hw}, expected {tuple(image_hw)}")
+    return tok
+
+
+@dataclass
+class ShowoCheckpoint:
+    """A Show-o checkpoint's LM and its vocabulary layout (`load_showo_checkpoint`)."""
+
+    lm: nn.Module
+    llm_vocab_size: int
+    codebook_size: int
+    code_offset: int
+    mask_token_id: int
+    num_vq_tokens: int
+
+
+def load_showo_checkpoint(
+    path: str | os.PathLike,
+    *,
+    llm_config: str | os.PathLike | Any | None = None,
+    dtype: torch.dtype = torch.float32,
+    attn_implementation: str = "sdpa",
+    device: torch.device | str = "cpu",
+) -> ShowoCheckpoint:
+    """Load a Show-o checkpoint folder (``config.json`` + ``model.safetensors`` or ``pytorch_model.bin``).
+
+    Show-o's weights are a ``PhiForCausalLM`` stored under the prefix ``showo.`` (``showo.model.*``,
+    ``showo.lm_head.*``) with the embeddings resized to ``vocab_size``. The Phi config comes from
+    ``llm_config`` (a local folder with Phi's ``config.json``, or a ``PretrainedConfig``), else from the
+    checkpoint's ``llm_model_path`` when that is a local folder. Image code c is token
+    ``llm_vocab_size + 10 + c``; the mask token is ``vocab_size - 1``. Other top-level weights (the
+    optional CLIP projector ``mm_projector.*``) are not part of the LM and are ignored; missing LM
+    weights raise a ``ValueError`` naming them.
+    """
+    from transformers import AutoConfig, AutoModelForCausalLM, PretrainedConfig
+
+    folder = _local_dir(path, "Show-o checkpoint")
+    try:
+        meta = json.loads((folder / "config.json").read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{folder / 'config.json'}: invalid JSON at line {err.lineno}: {err.msg}") from err
+    for key in ("vocab_size", "llm_vocab_size"):
+        if key not in meta:
+            raise ValueError(f"{folder / 'config.json'} has no {key!r}: not a Show-o config")
+    if llm_config is None:
+        llm_config = meta.get("llm_model_path", "")
+    if not isinstance(llm_config, PretrainedConfig):
+        llm_config = AutoConfig.from_pretrained(
+            str(_local_dir(llm_config, "Show-o llm_model_path")), local_files_only=True
+        )
+    llm_config._attn_implementation = attn_implementation
+    lm = AutoModelForCausalLM.from_config(llm_config, attn_implementation=attn_implementation)
+    lm.resize_token_embeddings(int(meta["vocab_size"]))
+    if (folder / "model.safetensors").is_file():
+        state = load_file(str(folder / "model.safetensors"))
+    elif (folder / "pytorch_model.bin").is_file():
+        state = torch.load(folder / "pytorch_model.bin", map_location="cpu", weights_only=True)
+    else:
+        raise FileNotFoundError(f"{folder} has neither model.safetensors nor pytorch_model.bin")
+    lm_state = {k[len("showo.") :]: v for k, v in state.items() if k.startswith("showo.")}
+    missing, unexpected = lm.load_state_dict(lm_state, strict=False)
+    tied = {"lm_head.weight"} if getattr(llm_config, "tie_word_embeddings", False) else set()
+    missing = [k for k in missing if k not in tied]
+    if missing or unexpected:
+        raise ValueError(
+            f"{folder}: the showo.* weights do not fit {type(lm).__name__} (vocab_size "
+            f"{meta['vocab_size']}): missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )
+    codebook_size = int(meta.get("codebook_size", defaults.CODEBOOK_SIZE_REAL))
+    return ShowoCheckpoint(
+        lm=lm.to(device=device, dtype=dtype),
+        llm_vocab_size=int(meta["llm_vocab_size"]),
+        codebook_size=codebook_size,
+        code_offset=int(meta["llm_vocab_size"]) + SHOWO_NUM_NEW_SPECIAL_TOKENS,
+        mask_token_id=int(meta["vocab_size"]) - 1,
+        num_vq_tokens=int(meta.get("num_vq_tokens", 256)),
+    )
+
+
+def save_backbone(path: str | os.PathLike, model: HFUnifiedModel) -> Path:
+    """Write ``lm/`` (``save_pretrained``), ``tokenizer/``, ``heads.safetensors`` and ``backbone.json``
+    (last, so a folder with it is complete). Merge or save LoRA adapters separately (`save_adapters`)."""
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    model.lm.save_pretrained(str(out / LM_DIR))
+    if not isinstance(model.tokenizer, ImageTokenizer):
+        raise TypeError(
+            f"save_backbone saves ImageTokenizer tokenizers only, got {type(model.tokenizer).__name__}"
+        )
+    save_tokenizer(out / TOKENIZER_DIR, model.tokenizer)
+    tmp = out / (HEADS_WEIGHTS + ".tmp")
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.heads_state_dict().items()}, str(tmp))
+    os.replace(tmp, out / HEADS_WEIGHTS)
+    meta = {"kind": "hf_backbone", "format_version": FORMAT_VERSION, "backbone": model.config.to_dict()}
+    atomic_write_bytes(out / BACKBONE_CONFIG, json.dumps(meta, indent=2).encode())
+    return out
+
+
+def load_backbone(
+    path: str | os.PathLike,
+    *,
+    dtype: torch.dtype = torch.float32,
+    attn_implementation: str = "sdpa",
+    device: torch.device | str = "cpu",
+) -> HFUnifiedModel:
+    """Rebuild an `HFUnifiedModel` (eval mode) from a `save_backbone` folder, local files only."""
+    folder = _local_dir(path, "HF backbone", needs=(BACKBONE_CONFIG, HEADS_WEIGHTS))
+    meta = json.loads((folder / BACKBONE_CONFIG).read_text())
+    if meta.get("kind") != "hf_backbone" or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{folder / BACKBONE_CONFIG}: kind {meta.get('kind')!r} version "
+            f"{meta.get('format_version')}, expected 'hf_backbone' version {FORMAT_VERSION}"
+        )
+    lm = load_causal_lm(folder / LM_DIR, dtype=dtype, attn_implementation=attn_implementation)
+    model = HFUnifiedModel(
+        lm, config=BackboneConfig(**meta["backbone"]), tokenizer=load_tokenizer(folder / TOKENIZER_DIR)
+    )
+    heads = load_file(str(folder / HEADS_WEIGHTS))
+    expected = set(model.heads_state_dict())
+    if set(heads) != expected:
+        raise ValueError(
+            f"{folder / HEADS_WEIGHTS}: missing {sorted(expected - set(heads))}, unexpected "
+            f"{sorted(set(heads) - expected)}"
+        )
+    model.load_state_dict(heads, strict=False)
+    return model.to(device).eval()
