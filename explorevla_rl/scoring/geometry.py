@@ -231,7 +231,9 @@ class PolygonSet:
     casting. Polygons are addressed by ``scene * Q + polygon``; only real vertices are processed.
 
     Shapes:
-        polygon_box [B * Q, 4] (xmin, ymin, xmax, ymax; empty for padding); convex bool [B * Q];
+        polygon_box [B * Q, 4] (xmin, ymin, xmax, ymax; empty for padding); polygon_axis [B * Q, 2] (unit
+        direction of the longest edge) and polygon_span [B * Q, 4] (min / max along it and across it: an
+        oriented bounding box); convex bool [B * Q];
         halfplanes [3, B * Q, Ec] (a, b, c); bundle_first, bundle_count int64 [B * Q];
         edge_start, edge_end [U, E, 2] (padding edges at infinity); bundle_box [U, 4]
 
@@ -247,6 +249,8 @@ class PolygonSet:
 
     num_polygons: int
     polygon_box: torch.Tensor
+    polygon_axis: torch.Tensor
+    polygon_span: torch.Tensor
     convex: torch.Tensor
     halfplanes: torch.Tensor
     bundle_first: torch.Tensor
@@ -283,6 +287,23 @@ class PolygonSet:
         lo = _scatter_extreme(P, pid, start, "amin")
         hi = _scatter_extreme(P, pid, start, "amax")
         count = torch.bincount(pid, minlength=P)  # edges per polygon
+        # an oriented bounding box along each polygon's longest edge (tight for rotated lanes)
+        length = torch.linalg.vector_norm(d, dim=-1)
+        longest = torch.zeros(P, dtype=dtype, device=device).scatter_reduce(0, pid, length, "amax")
+        edge_id = torch.arange(pid.numel(), device=device)
+        is_long = length == longest[pid]
+        first_long = torch.full((P,), pid.numel(), dtype=torch.int64, device=device).scatter_reduce(
+            0, pid[is_long], edge_id[is_long], "amin"
+        )
+        has_edges = first_long < pid.numel()
+        axis = torch.zeros(P, 2, dtype=dtype, device=device)
+        axis[:, 0] = 1.0
+        pick = first_long[has_edges]
+        axis[has_edges] = d[pick] / length[pick, None]
+        normal = torch.stack([-axis[:, 1], axis[:, 0]], -1)
+        proj = torch.stack([(start * axis[pid]).sum(-1), (start * normal[pid]).sum(-1)], -1)  # [Ne, 2]
+        span_lo = _scatter_extreme(P, pid, proj, "amin")
+        span_hi = _scatter_extreme(P, pid, proj, "amax")
         first = torch.cumsum(count, 0) - count
         rank = torch.arange(pid.numel(), device=device) - first[pid]
         nxt_e = torch.where(rank + 1 < count[pid], torch.arange(pid.numel(), device=device) + 1, first[pid])
@@ -326,6 +347,8 @@ class PolygonSet:
         return cls(
             num_polygons=Q,
             polygon_box=torch.cat([lo, hi], -1),
+            polygon_axis=axis,
+            polygon_span=torch.cat([span_lo, span_hi], -1),
             convex=convex,
             halfplanes=halfplanes,
             bundle_first=bundle_first,
@@ -364,6 +387,17 @@ def points_in_polygon_set(
         & (grp_lo[:, :, None, 1] <= box[:, None, :, 3])
         & (grp_hi[:, :, None, 1] >= box[:, None, :, 1])
     )  # [n, T, Q]
+    # and the oriented boxes: every point of a group is within `radius` of the group's box centre
+    center = (grp_lo + grp_hi) / 2  # [n, T, 2]
+    radius = torch.linalg.vector_norm(grp_hi - grp_lo, dim=-1)[..., None] / 2 + 1e-9  # [n, T, 1]
+    axis = polygons.polygon_axis[pids]  # [n, Q, 2]
+    span = polygons.polygon_span[pids]  # [n, Q, 4]
+    along = (
+        center[..., None, 0] * axis[:, None, :, 0] + center[..., None, 1] * axis[:, None, :, 1]
+    )  # [n, T, Q]
+    across = center[..., None, 1] * axis[:, None, :, 0] - center[..., None, 0] * axis[:, None, :, 1]
+    overlap &= (along >= span[:, None, :, 0] - radius) & (along <= span[:, None, :, 2] + radius)
+    overlap &= (across >= span[:, None, :, 1] - radius) & (across <= span[:, None, :, 3] + radius)
     convex = polygons.convex[pids][:, None, :]  # [n, 1, Q]
     flat_pts = points.reshape(n * T, K, 2)
     flat_lo, flat_hi = grp_lo.reshape(n * T, 2), grp_hi.reshape(n * T, 2)
