@@ -25,7 +25,8 @@ from explorevla_rl.scenes.synthetic.geometry import Path, concat_paths, integrat
 from explorevla_rl.schema import Command, MapLayer
 
 ROAD_TYPES = ("straight", "curve", "intersection", "merge")
-_POLY_STEP_M = 2.0  # vertex spacing of polygons on curved road parts
+_SAGITTA_M = 0.01  # polygon chords deviate from the true curve by at most this much
+_TAPER_STEP_M = 5.0  # vertex spacing where a lane's width varies (the merge taper)
 _DENSE_STEP_M = 0.5  # spacing of lane centre paths and the route centerline
 _LOOKAHEAD_M = 170.0  # road length ahead of the ego
 _BEHIND_M = 60.0  # road length behind the ego
@@ -82,12 +83,14 @@ class RoadMap:
 
 # --------------------------------------------------------------------------------------------------
 def _grid(ref: Path, s_a: float, s_b: float) -> np.ndarray:
-    """Vertex arc lengths of a roadblock piece: ends only where straight, every 2 m where curved."""
+    """Vertex arc lengths of a roadblock piece: ends only where straight; where curved, spaced so that no
+    chord is more than 1 cm off the curve."""
     mask = (ref.s >= s_a) & (ref.s <= s_b)
     kappa = np.abs(ref.curvature()[mask]) if mask.any() else np.zeros(1)
     if kappa.size == 0 or kappa.max() < 1e-6:
         return np.array([s_a, s_b])
-    n = max(2, int(np.ceil((s_b - s_a) / _POLY_STEP_M)) + 1)
+    step = float(np.clip(np.sqrt(8.0 * _SAGITTA_M / kappa.max()), 1.0, 10.0))
+    n = max(2, int(np.ceil((s_b - s_a) / step)) + 1)
     return np.linspace(s_a, s_b, n)
 
 
@@ -132,7 +135,7 @@ class _Builder:
         for s_a, s_b in itertools.pairwise(breaks):
             s = _grid(ref, s_a, s_b)
             if any(callable(o) for o in offsets):
-                s = np.linspace(s_a, s_b, max(2, int(np.ceil((s_b - s_a) / _POLY_STEP_M)) + 1))
+                s = np.linspace(s_a, s_b, max(2, int(np.ceil((s_b - s_a) / _TAPER_STEP_M)) + 1))
             bounds = [_boundary(ref, s, o(s) if callable(o) else o) for o in offsets]
             if reverse:
                 bounds = [b[::-1] for b in bounds[::-1]]
@@ -350,7 +353,7 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
     lanes: list[AgentLane] = []
     lights: list[tuple[int, int]] = []
     ego_lane = {"left": 0, "straight": int(rng.integers(n_ew)), "right": n_ew - 1}[turn]
-    route, ego_stop, ego_movement = None, None, 0
+    route, ego_stop, ego_movement, conn_end = None, None, 0, 0.0
     ego_tokens: list[str] = []
     for src in order:
         i = order.index(src)
@@ -378,6 +381,7 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
                                        light=len(lights) - 1))
                 if src == "W" and dst == exit_arm and k_in == ego_lane:
                     route, ego_stop, ego_movement = full, (stop_s, group), len(lanes) - 1
+                    conn_end = stop_s + conn.length_m
                     ego_tokens = [b.polygons[lane_ids[("W", "in")][k_in]].token, b.polygons[idx].token,
                                   b.polygons[lane_ids[(dst, "out")][k_out]].token]
     # sidewalks along the ego's approach arm and the exit arm
@@ -397,7 +401,7 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
                    speed_limit_mps=speed, lane_width_m=width, agent_lanes=lanes, lights=lights,
                    ego_stop=ego_stop, ego_lane_index=ego_movement, ego_lane_tokens=ego_tokens)
     road.command = {"left": Command.LEFT, "straight": Command.STRAIGHT, "right": Command.RIGHT}[turn]
-    road.merge = {"turn": turn, "hx": hx, "hy": hy}
+    road.merge = {"turn": turn, "hx": hx, "hy": hy, "conn_end_s": conn_end}
     return road
 
 

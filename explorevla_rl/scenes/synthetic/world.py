@@ -21,8 +21,11 @@ from explorevla_rl import schema
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene
 from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
 from explorevla_rl.scenes.synthetic.geometry import (
+    EGO_FRONT_M,
+    EGO_REAR_M,
     EGO_WHEEL_BASE_M,
     EGO_WIDTH_M,
+    Path,
     apply_se2,
     box_corners,
     boxes_overlap,
@@ -136,11 +139,25 @@ def _plan(road: RoadMap, obstacles: Obstacles, params: IDMParams, *, v0: float, 
                     stop_line_m=stop, red=red0)
 
 
+def on_red_connector(road: RoadMap, plan: Plan, red: np.ndarray | None) -> np.ndarray:
+    """Frames ``[51]`` at which the ego footprint is on its (red) lane connector: front past the stop line,
+    rear not yet past the connector's end (the v2 traffic-light check)."""
+    if red is None or road.ego_stop is None:
+        return np.zeros(NUM_FRAMES, dtype=bool)
+    front = plan.s_m + EGO_FRONT_M
+    rear = plan.s_m - EGO_REAR_M
+    return red & (front > road.ego_stop[0]) & (rear < road.merge["conn_end_s"] + 0.5)
+
+
+def _on_red(road: RoadMap, plan: Plan, red: np.ndarray | None) -> bool:
+    return bool(on_red_connector(road, plan, red).any())
+
+
 def _initial_speed(road: RoadMap, rng: np.random.Generator, red_by_group: np.ndarray | None) -> float:
     v_lim = anticipated_speed(road.route, road.speed_limit_mps, decel_mps2=1.2)
     v = float(np.interp(road.ego_s_m, road.route.s, v_lim)) * rng.uniform(0.6, 1.0)
     if road.ego_stop is not None and red_by_group is not None and red_by_group[road.ego_stop[1]][:25].any():
-        gap = road.ego_stop[0] - road.ego_s_m - 4.049 - 3.0
+        gap = road.ego_stop[0] - road.ego_s_m - EGO_FRONT_M - 3.0
         v = min(v, float(np.sqrt(2 * 1.3 * max(gap, 0.0))))
     return max(v, 0.0)
 
@@ -179,7 +196,7 @@ def build_world(*, seed: int, road_type: str) -> dict:
             for plan in (expert, reference):
                 bad |= _conflicts(plan_poses(road.route, plan), plan.v_mps, corners, present)
             agents = [a for a, b in zip(agents, bad) if not b]
-        if red_by_group is None or not (expert.ran_light or reference.ran_light):
+        if red_by_group is None or not (_on_red(road, expert, red0) or _on_red(road, reference, red0)):
             break
         light_kind = "green"
         red_by_group = np.stack([np.zeros(NUM_FRAMES, dtype=bool), np.ones(NUM_FRAMES, dtype=bool)])
@@ -228,7 +245,10 @@ def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64
     poly_xy = np.zeros((len(polys), n_vert, 2))
     for i, p in enumerate(polys):
         poly_xy[i, : len(p.ring)] = apply_se2(g, p.ring)
-    centre = road.route.resample(1.0)
+    # the route centerline from 40 m behind to 160 m ahead of the ego (beyond any 5 s of driving), 1 m apart
+    s_c = np.arange(max(road.ego_s_m - 40.0, 0.0), min(road.ego_s_m + 160.0, road.route.length_m), 1.0)
+    xy_c, h_c = road.route.interp(s_c)
+    centre = Path(xy=xy_c, s=s_c - s_c[0], heading=h_c)
     centerline = np.concatenate([apply_se2(g, centre.xy), wrap_angle(centre.heading + g[2])[:, None]], -1)
     # agents
     A = len(agents)

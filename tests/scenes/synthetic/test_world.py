@@ -9,7 +9,7 @@ from shapely.geometry import Polygon
 from explorevla_rl import schema
 from explorevla_rl.scenes.synthetic.geometry import REAR_AXLE_TO_CENTER_M, boxes_overlap, ego_corners
 from explorevla_rl.scenes.synthetic.planner import plan_poses
-from explorevla_rl.scenes.synthetic.world import generate_scene
+from explorevla_rl.scenes.synthetic.world import generate_scene, on_red_connector
 from explorevla_rl.schema import MapLayer
 
 from .factories import cases, scene, world
@@ -90,10 +90,12 @@ def test_scene_fields_are_consistent(seed, road_type):
 @pytest.mark.parametrize("seed", range(12))
 def test_expert_stops_for_red_lights(seed):
     w = world(seed, "intersection")
-    road, plan, red = w["road"], w["expert"], w["red_by_group"]
+    road, red = w["road"], w["red_by_group"]
     stop_s, group = road.ego_stop
-    front = plan.s_m + 4.049
-    assert not (red[group] & (front > stop_s)).any()
+    for plan in (w["expert"], w["reference"]):
+        assert not on_red_connector(road, plan, red[group]).any()
+    if w["light_kind"] == "red":  # never past the stop line
+        assert (w["expert"].s_m + 4.049 < stop_s).all()
 
 
 def test_command_comes_from_the_route():
