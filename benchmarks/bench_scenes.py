@@ -10,15 +10,18 @@ Measurements (median and p90 over repeats, warm page cache):
 * ``read_one``: random read of one scene from MCAP through an open reader, no decoded chunk kept (every read
   decompresses its chunk, checks its CRC and decodes the scene); target < 5 ms;
 * ``read_one_dataset``: the same through ``SceneDataset.read`` (readers kept open per file);
-* ``cached_batch``: ``SceneDataset.batch`` of 256 random scenes from the memmap cache; target < 20 ms;
+* ``cached_batch_first``: the first three such batches after opening the dataset;
+* ``cached_batch``: ``SceneDataset.batch`` of 256 random scenes from the memmap cache after one pass over
+  the dataset (every later epoch); target < 20 ms;
 * ``copy_floor``: cloning a buffer of the batch's size (the memory-bandwidth floor of a gather);
 * ``decoded_batch``: the same 256 scenes decoded from MCAP and padded with ``stack_scenes`` (no cache), the
   baseline the cache replaces;
-* ``cache_build``: building the cache of the whole dataset once.
+* ``cache_build``: building the cache of the whole dataset once;
+* ``bench_generate`` (from ``bench_generate.py``, when the synthetic world is installed): scenes per second.
 
 Usage:
     python benchmarks/bench_scenes.py [--scenes 512] [--per-log 64] [--hw 64 112] [--repeats 30]
-        [--dataset DIR] [--markdown benchmarks/results/scenes_io.md]
+        [--synthetic] [--dataset DIR] [--markdown benchmarks/results/scenes_io.md]
 """
 
 from __future__ import annotations
@@ -62,14 +65,17 @@ def _stats_ms(times_s: list[float]) -> dict[str, float]:
 
 
 def _time(fn: Callable[[], object], repeats: int, *, warmup: int = 2) -> dict[str, float]:
+    """Wall-clock median and p90, plus the median process CPU time (``cpu_ms``), which other jobs on a
+    shared machine inflate much less than the wall clock."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - start)
-    return _stats_ms(times)
+        cpu.append(time.process_time() - start_cpu)
+    return {**_stats_ms(times), "cpu_ms": 1e3 * statistics.median(cpu)}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -150,9 +156,19 @@ def bench_cache_build(ctx: Context) -> dict:
     return {"total_s": elapsed, "scenes_per_s": ctx.num_scenes / elapsed}
 
 
-def bench_cached_batch(ctx: Context) -> dict:
+def bench_cached_batch_first(ctx: Context) -> dict:
+    """The first cached batches after opening (memmap pages, per-scene string objects made on first use)."""
     ds = SceneDataset(ctx.root)
     ds.cache()
+    rows = iter([torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(3)])
+    return _time(lambda: ds.batch(next(rows)), 3, warmup=0)
+
+
+def bench_cached_batch(ctx: Context) -> dict:
+    """Steady state: after one pass over the dataset (every later epoch of training)."""
+    ds = SceneDataset(ctx.root)
+    for start in range(0, len(ds), ctx.batch_size):
+        ds.batch(list(range(start, min(start + ctx.batch_size, len(ds)))))
     rows = [
         torch.randint(0, len(ds), (ctx.batch_size,), generator=ctx.generator) for _ in range(ctx.repeats + 2)
     ]
@@ -178,7 +194,7 @@ def bench_decoded_batch(ctx: Context) -> dict:
     return _time(lambda: ds.batch(next(rows)), repeats, warmup=1)
 
 
-def decode_only_batch(ctx: Context) -> dict:
+def bench_decode_only_batch(ctx: Context) -> dict:
     """Decoding the 256 scenes without padding/stacking (how much of ``decoded_batch`` is MCAP)."""
     ds = SceneDataset(ctx.root, cache=False)
     repeats = max(3, ctx.repeats // 10)
@@ -196,12 +212,21 @@ MEASUREMENTS: list[Callable[[Context], dict]] = [
     bench_read_one,
     bench_read_one_dataset,
     bench_cache_build,
+    bench_cached_batch_first,
     bench_cached_batch,
     bench_copy_floor,
-    decode_only_batch,
+    bench_decode_only_batch,
     bench_decoded_batch,
     # --- scene generation speed (bench_generate, synthetic world) goes here ---
 ]
+try:  # the synthetic world's measurement lives beside this script (benchmarks/bench_generate.py)
+    from bench_generate import bench_generate
+except ModuleNotFoundError as err:
+    if err.name not in ("bench_generate", "explorevla_rl.scenes.synthetic"):
+        raise
+    print(f"(no scene-generation measurement: {err})")
+else:
+    MEASUREMENTS.append(bench_generate)
 
 
 def main() -> None:
@@ -211,6 +236,11 @@ def main() -> None:
     parser.add_argument("--hw", type=int, nargs=2, default=(64, 112), metavar=("H", "W"))
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--dataset", default=None, help="use (or create) this dataset directory")
+    parser.add_argument(
+        "--synthetic",
+        action="store_true",
+        help="create the dataset with the synthetic world (generate_dataset) instead of bench scenes",
+    )
     parser.add_argument("--markdown", default=None, help="append the results table to this file")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -218,7 +248,12 @@ def main() -> None:
     workdir = Path(args.dataset) if args.dataset else Path(tempfile.mkdtemp(prefix="bench_scenes_"))
     if not (workdir / "index.json").is_file():
         start = time.perf_counter()
-        make_dataset(workdir, num_scenes=args.scenes, per_log=args.per_log, image_hw=tuple(args.hw))
+        if args.synthetic:
+            from explorevla_rl.scenes.synthetic.generate import generate_dataset
+
+            generate_dataset(workdir, num_scenes=args.scenes, seed=0, image_hw=tuple(args.hw))
+        else:
+            make_dataset(workdir, num_scenes=args.scenes, per_log=args.per_log, image_hw=tuple(args.hw))
         print(f"wrote {args.scenes} scenes in {time.perf_counter() - start:.1f} s to {workdir}")
     ctx = Context(
         root=workdir,
@@ -231,6 +266,7 @@ def main() -> None:
         results[fn.__name__] = fn(ctx)
         print(f"{fn.__name__:24s} " + "  ".join(f"{k}={v:.2f}" for k, v in results[fn.__name__].items()))
     speedup = results["bench_decoded_batch"]["median_ms"] / results["bench_cached_batch"]["median_ms"]
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end")
     print(f"cached batch of {ctx.batch_size} is {speedup:.0f}x faster than decoding it from MCAP")
 
     if args.markdown:
@@ -239,16 +275,18 @@ def main() -> None:
             f"{os.cpu_count()} CPUs visible, torch threads 1)",
             "",
             f"`python benchmarks/bench_scenes.py --scenes {args.scenes} --per-log {args.per_log} "
-            f"--hw {args.hw[0]} {args.hw[1]} --repeats {args.repeats}`",
+            f"--hw {args.hw[0]} {args.hw[1]} --repeats {args.repeats}{' --synthetic' * args.synthetic}`"
+            f" (load average {os.getloadavg()[0]:.1f})",
             "",
-            "| measurement | median ms | p90 ms | other |",
-            "|---|---|---|---|",
+            "| measurement | median ms | p90 ms | median CPU ms | other |",
+            "|---|---|---|---|---|",
         ]
         for name, values in results.items():
             other = ", ".join(f"{k} {v:.1f}" for k, v in values.items() if not k.endswith("_ms"))
+            cpu = values.get("cpu_ms", float("nan"))
             lines.append(
                 f"| {name} | {values.get('median_ms', float('nan')):.2f} | "
-                f"{values.get('p90_ms', float('nan')):.2f} | {other} |"
+                f"{values.get('p90_ms', float('nan')):.2f} | {cpu:.2f} | {other} |"
             )
         lines += ["", f"Cached batch of {ctx.batch_size} vs decoded from MCAP: {speedup:.0f}x.", ""]
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)

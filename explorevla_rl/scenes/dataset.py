@@ -85,7 +85,8 @@ def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequ
                     f"one dataset holds one image size and frame count"
                 )
             check_scene(scene, None)  # every scene is checked before any file is replaced
-            frames, _ = shape, seen.add(scene.token)
+            frames = shape
+            seen.add(scene.token)
             if scene.data_split == "":
                 scene = scene.clone(recurse=False)
                 scene.data_split = split
