@@ -265,12 +265,16 @@ def _agent_at(
         scene_index [n], frames int64 [M] -> OBB fields [n, M, A], present [n, M, A]
     """
     o = ctx.agent_obb
+    n, M, A = scene_index.shape[0], frames.shape[0], o.cx.shape[1]
 
-    def take(x):
-        return x[scene_index][:, :, frames].transpose(1, 2)
+    def take(x):  # [B, A, F] -> [n, M, A] in one gather
+        return x.transpose(1, 2)[scene_index[:, None], frames[None, :]]
+
+    def size(x):  # constant over frames
+        return x[:, :, 0][scene_index][:, None, :].expand(n, M, A)
 
     return (
-        OBB(take(o.cx), take(o.cy), take(o.cos), take(o.sin), take(o.half_length), take(o.half_width)),
+        OBB(take(o.cx), take(o.cy), take(o.cos), take(o.sin), size(o.half_length), size(o.half_width)),
         take(ctx.agent_present),
     )
 
