@@ -213,3 +213,17 @@ def test_salvage_without_the_chunk_holding_the_channel_records(tmp_path, big_log
     by_token = {s.token: s for s in scenes}
     for scene in back:
         assert_scenes_equal(by_token[scene.token], scene)
+
+
+def test_scene_format_error_survives_pickling():  # raised inside DataLoader workers
+    import pickle
+
+    err = SceneFormatError("a.mcap", "chunk CRC mismatch", offset=12, record="chunk 0", hint="salvage it")
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.file, back.offset, back.record, back.hint, str(back)) == (
+        "a.mcap",
+        12,
+        "chunk 0",
+        "salvage it",
+        str(err),
+    )
