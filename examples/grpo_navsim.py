@@ -28,6 +28,11 @@ from pathlib import Path
 
 import torch
 
+try:
+    import explorevla_rl  # noqa: F401  (installed with `pip install -e .`)
+except ModuleNotFoundError:  # a fresh clone run as `python examples/grpo_navsim.py` without installing
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from explorevla_rl import defaults
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
