@@ -35,8 +35,14 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import torch
+
+from explorevla_rl import schema
+
+if TYPE_CHECKING:
+    from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
     "AGENT_FIELDS",
@@ -49,6 +55,8 @@ __all__ = [
     "l2_per_step",
     "planning_metrics",
     "reduce_horizons",
+    "scene_planning_inputs",
+    "scene_planning_metrics",
     "table8",
 ]
 
@@ -248,6 +256,80 @@ def planning_metrics(
         row["num_samples"] = B
         out[protocol] = row
     return out
+
+
+def scene_planning_inputs(
+    scenes: Scene,
+    *,
+    num_steps: int = NUM_STEPS,
+    step_s: float = STEP_S,
+    classes: Sequence[int] = schema.AGENT_CLASSES,
+) -> dict[str, torch.Tensor]:
+    """Ground truth and agent boxes at the waypoint times of a batch of scenes, in the ego frame.
+
+    The human trajectory (``expert_poses``) is the ground truth; each agent's box at waypoint t is its
+    10 Hz pose at ``(t + 1) * step_s`` moved into the current rear-axle frame (x forward, y left), valid
+    where the agent is valid, present at that frame and of one of ``classes`` (default: vehicles,
+    pedestrians and bicycles, as ST-P3's vehicle and pedestrian occupancy; no static objects).
+
+    Shapes:
+        scenes Scene [B] -> gt [B, T, 3], gt_valid [B, T], agents [B, T, A, 5] (`AGENT_FIELDS`),
+        agents_valid [B, T, A]; float64
+    """
+    if scenes.batch_dims != 1:
+        raise ValueError(
+            f"scene_planning_inputs needs a batch of scenes (Scene [B], use stack_scenes), got "
+            f"batch_size {tuple(scenes.batch_size)}"
+        )
+    if num_steps > scenes.expert_poses.shape[-2]:
+        raise ValueError(f"num_steps={num_steps} exceeds the {scenes.expert_poses.shape[-2]} expert poses")
+    frames = [round((t + 1) * step_s / schema.CONTEXT_INTERVAL_S) for t in range(num_steps)]
+    if frames[-1] >= scenes.agent_pose.shape[-2]:
+        raise ValueError(
+            f"waypoint time {num_steps * step_s} s is past the agents' "
+            f"{scenes.agent_pose.shape[-2]} frames at {schema.CONTEXT_INTERVAL_S} s"
+        )
+    origin = scenes.ego_pose[:, -1].to(torch.float64)  # [B, 3] current rear axle, global
+    pose = scenes.agent_pose[:, :, frames].to(torch.float64).transpose(1, 2)  # [B, T, A, 3]
+    c, s = torch.cos(origin[:, 2])[:, None, None], torch.sin(origin[:, 2])[:, None, None]
+    dx, dy = pose[..., 0] - origin[:, None, None, 0], pose[..., 1] - origin[:, None, None, 1]
+    size = scenes.agent_size_m.to(torch.float64)[:, None].expand(-1, num_steps, -1, -1)  # [B, T, A, 3]
+    agents = torch.stack(
+        [
+            c * dx + s * dy,
+            -s * dx + c * dy,
+            pose[..., 2] - origin[:, None, None, 2],
+            size[..., 0],
+            size[..., 1],
+        ],
+        dim=-1,
+    )  # [B, T, A, 5]
+    wanted = torch.zeros_like(scenes.agent_valid)
+    for cls in classes:
+        wanted |= scenes.agent_class == int(cls)
+    valid = (scenes.agent_valid & wanted)[:, None] & scenes.agent_present[:, :, frames].transpose(1, 2)
+    gt = scenes.expert_poses[:, :num_steps].to(torch.float64)
+    gt_valid = scenes.has_expert.to(torch.bool)[:, None].expand(-1, num_steps)
+    return {"gt": gt, "gt_valid": gt_valid, "agents": agents, "agents_valid": valid}
+
+
+def scene_planning_metrics(pred: torch.Tensor, scenes: Scene, **kwargs) -> dict[str, dict[str, float]]:
+    """`planning_metrics` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
+
+    Keyword arguments go to `planning_metrics` (``ego_length_m``, ``ego_width_m``, ``use_heading``).
+    """
+    inputs = scene_planning_inputs(scenes)
+    T = inputs["gt"].shape[1]
+    if pred.ndim != 3 or pred.shape[0] != inputs["gt"].shape[0] or pred.shape[1] < T:
+        raise ValueError(f"pred has shape {tuple(pred.shape)}, expected [{inputs['gt'].shape[0]}, >= {T}, 3]")
+    return planning_metrics(
+        pred[:, :T].to(torch.float64),
+        inputs["gt"],
+        inputs["agents"],
+        inputs["agents_valid"],
+        gt_valid=inputs["gt_valid"],
+        **kwargs,
+    )
 
 
 def table8(

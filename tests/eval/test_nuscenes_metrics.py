@@ -139,3 +139,47 @@ def test_bad_inputs_raise_clear_errors():
         reduce_horizons(torch.zeros(6), protocol="vad")
     with pytest.raises(ValueError, match="not a waypoint time"):
         reduce_horizons(torch.zeros(6), protocol="stp3", horizons_s=(4.0,))
+
+
+def _scene():
+    from explorevla_rl import schema
+    from explorevla_rl.scenes.scene import Scene, stack_scenes
+
+    scene = Scene.blank(num_agents=2, token="n")
+    scene.ego_pose[-1] = torch.tensor([10.0, 5.0, math.pi / 2], dtype=torch.float64)  # heading north
+    scene.expert_poses[:, 0] = torch.arange(1, 9, dtype=torch.float64) * 2.0
+    scene.has_expert = torch.tensor(True)
+    for a, cls in enumerate((schema.AgentClass.VEHICLE, schema.AgentClass.TRAFFIC_CONE)):
+        scene.agent_class[a] = int(cls)
+        scene.agent_valid[a] = True
+        scene.agent_size_m[a] = torch.tensor([4.0, 2.0, 1.5], dtype=torch.float64)
+        scene.agent_present[a, 10] = True  # 1.0 s: frame 10 at 10 Hz
+        # global (7, 9) heading north = ego frame (4 forward, 3 left), yaw 0
+        scene.agent_pose[a, 10] = torch.tensor([7.0, 9.0, math.pi / 2], dtype=torch.float64)
+    return stack_scenes([scene])
+
+
+def test_scene_inputs_are_in_the_ego_frame():
+    from explorevla_rl.eval.nuscenes_metrics import scene_planning_inputs
+
+    inputs = scene_planning_inputs(_scene())
+    assert inputs["gt"].shape == (1, 6, 3) and inputs["gt_valid"].all()
+    torch.testing.assert_close(
+        inputs["agents"][0, 1, 0], torch.tensor([4.0, 3.0, 0.0, 4.0, 2.0], dtype=torch.float64)
+    )
+    # only the vehicle, only at 1.0 s (the cone is not an agent class)
+    assert inputs["agents_valid"][0].tolist() == [[False, False], [True, False]] + [[False, False]] * 4
+
+
+def test_scene_planning_metrics():
+    from explorevla_rl.eval.nuscenes_metrics import scene_planning_metrics
+
+    scenes = _scene()
+    pred = scenes.expert_poses.clone()
+    pred[0, 1, 1] = 2.0  # 2 m left at 1.0 s: ego y in [1.075, 2.925] meets the vehicle's [2, 4]
+    m = scene_planning_metrics(pred, scenes)
+    assert m["per_step"]["collision"] == [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    assert m["per_step"]["l2"] == pytest.approx([0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
+    assert m["uniad"]["collision_1s"] == 1.0 and m["stp3"]["collision_1s"] == 0.5
+    with pytest.raises(ValueError, match="pred has shape"):
+        scene_planning_metrics(pred[:, :4], scenes)
