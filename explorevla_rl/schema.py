@@ -149,7 +149,8 @@ def check_shape(tensor: torch.Tensor, expected: Sequence[int | None], *, key: st
     ``None`` in ``expected`` matches any size.
     """
     if not isinstance(tensor, torch.Tensor):
-        raise TypeError(f"{key!r} must be a torch.Tensor of shape {_fmt(expected)}, got {type(tensor).__name__}")
+        raise TypeError(f"{key!r} must be a torch.Tensor of shape {_fmt(expected)}, "
+                        f"got {type(tensor).__name__}")
     ok = tensor.ndim == len(expected) and all(e is None or s == e for s, e in zip(tensor.shape, expected))
     if not ok:
         raise ValueError(f"{key!r} has shape {tuple(tensor.shape)}, expected {_fmt(expected)} "

@@ -39,7 +39,7 @@ import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 
 from explorevla_rl.scenes.proto import scene_v1
-from explorevla_rl.scenes.scene import _PAD_VALUES, _VARIABLE_DIMS, FORMAT_VERSION, Scene
+from explorevla_rl.scenes.scene import PAD_VALUES, VARIABLE_DIMS, FORMAT_VERSION, Scene
 
 CACHE_LAYOUT_VERSION = 1
 _STRINGS = tuple(name for _, name, repeated in scene_v1.STATE_STRINGS if not repeated)
@@ -49,14 +49,14 @@ _TENSOR_FIELDS = tuple(name for _, name, _ in scene_v1.STATE_TENSORS + scene_v1.
 
 def _padded_shape(value: torch.Tensor, name: str, sizes: Mapping[str, int]) -> list[int]:
     shape = list(value.shape)
-    for dim, group in _VARIABLE_DIMS.get(name, ()):
+    for dim, group in VARIABLE_DIMS.get(name, ()):
         shape[dim] = sizes[group]
     return shape
 
 
 def _own_sizes(scene: Scene) -> dict[str, int]:
     out = {}
-    for name, dims in _VARIABLE_DIMS.items():
+    for name, dims in VARIABLE_DIMS.items():
         for dim, group in dims:
             out[group] = getattr(scene, name).shape[dim]
     return out
@@ -183,7 +183,7 @@ class SceneCache:
                 }
                 # a sparse file per field (zeros), then the fields padded with -1 filled in place
                 memmap = TensorDict(template, batch_size=[]).expand(num_scenes).memmap_like(tmp / "tensors")
-                for name, value in _PAD_VALUES.items():
+                for name, value in PAD_VALUES.items():
                     memmap.get(name).fill_(value)
             own = _own_sizes(scene)
             for group, n in own.items():
@@ -281,7 +281,7 @@ class SceneCache:
         fields = {}
         for name in _TENSOR_FIELDS:
             value = self._tensors.get(name)[i]
-            for dim, group in _VARIABLE_DIMS.get(name, ()):
+            for dim, group in VARIABLE_DIMS.get(name, ()):
                 value = value.narrow(dim, 0, own[group])
             fields[name] = value.clone()
         td = TensorDict(fields, batch_size=[])

@@ -35,7 +35,7 @@ FORMAT_VERSION = 1
 
 # Fields whose size varies between scenes: field -> tuple of (dim, size-group) padded by `stack_scenes`
 # (dims counted without the batch dim). Fields in one size-group share their size.
-_VARIABLE_DIMS: dict[str, tuple[tuple[int, str], ...]] = {
+VARIABLE_DIMS: dict[str, tuple[tuple[int, str], ...]] = {
     "agent_class": ((0, "A"),),
     "agent_size_m": ((0, "A"),),
     "agent_present": ((0, "A"),),
@@ -54,7 +54,7 @@ _VARIABLE_DIMS: dict[str, tuple[tuple[int, str], ...]] = {
     "reference_poses": ((0, "R"),),
     "reference_valid": ((0, "R"),),
 }
-_PAD_VALUES = {"polygon_layer": -1, "light_polygon_index": -1, "agent_class": -1}
+PAD_VALUES = {"polygon_layer": -1, "light_polygon_index": -1, "agent_class": -1}
 
 
 @tensorclass
@@ -73,9 +73,11 @@ class Scene:
         expert     expert_poses float64 [8, 3] (rear-axle frame, t = 0.5 .. 4.0 s); has_expert bool []
         agents     agent_class int64 [A] (`schema.AgentClass`); agent_size_m float64 [A, 3] (l, w, h);
                    agent_present bool [A, 51]; agent_pose float64 [A, 51, 3] (box centre, global);
-                   agent_velocity_mps float64 [A, 51, 2] (global); agent_valid bool [A]; agent_tokens [A] str
+                   agent_velocity_mps float64 [A, 51, 2] (global); agent_valid bool [A];
+                   agent_tokens [A] str
         map        polygon_xy float64 [Q, V, 2] (open rings, global); polygon_num_vertices int64 [Q];
-                   polygon_layer int64 [Q] (`schema.MapLayer`); polygon_on_route bool [Q]; polygon_tokens [Q] str
+                   polygon_layer int64 [Q] (`schema.MapLayer`); polygon_on_route bool [Q];
+                   polygon_tokens [Q] str
         route      centerline float64 [C, 3] (x, y, heading, global); centerline_valid bool [C]
         lights     light_polygon_index int64 [L] (into the polygons); light_red bool [L, 51]; light_valid bool [L]
         reference  reference_poses float64 [R, 3] (rear-axle frame, t = dt .. R*dt);
@@ -137,15 +139,30 @@ class Scene:
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
-    def blank(cls, *, num_agents: int = 0, num_polygons: int = 0, num_vertices: int = 4,
-              num_centerline: int = 2, num_lights: int = 0, num_reference: int = 50,
-              num_frames: int = 2, num_future: int = 1, image_hw: tuple[int, int] = (0, 0),
-              token: str = "empty") -> Scene:
+    def blank(
+        cls,
+        *,
+        num_agents: int = 0,
+        num_polygons: int = 0,
+        num_vertices: int = 4,
+        num_centerline: int = 2,
+        num_lights: int = 0,
+        num_reference: int = 50,
+        num_frames: int = 2,
+        num_future: int = 1,
+        image_hw: tuple[int, int] = (0, 0),
+        token: str = "empty",
+    ) -> Scene:
         """A scene of zeros with the given sizes (a factory for tests and for writers to fill)."""
         f64, T = torch.float64, schema.NUM_CONTEXT_FRAMES
         h, w = image_hw
         return cls(
-            token=token, log_name="", source="synthetic", data_split="", scene_type="", command_text="",
+            token=token,
+            log_name="",
+            source="synthetic",
+            data_split="",
+            scene_type="",
+            command_text="",
             timestamp_us=torch.zeros((), dtype=torch.int64),
             format_version=torch.tensor(FORMAT_VERSION, dtype=torch.int64),
             ego_time_us=torch.zeros(schema.NUM_EGO_HISTORY, dtype=torch.int64),
@@ -205,35 +222,49 @@ class Scene:
             return
         where = f"scene {self.token!r} (log {self.log_name!r})"
         sizes: dict[str, int] = {}
-        for name, dims in _VARIABLE_DIMS.items():
+        for name, dims in VARIABLE_DIMS.items():
             value = getattr(self, name)
             for dim, group in dims:
                 n = value.shape[dim]
                 if sizes.setdefault(group, n) != n:
-                    raise ValueError(f"{where}: field {name!r} has {n} entries along axis {group}, other fields "
-                                     f"of that axis have {sizes[group]}; every {group}-field must share its size")
+                    raise ValueError(
+                        f"{where}: field {name!r} has {n} entries along axis {group}, other fields "
+                        f"of that axis have {sizes[group]}; every {group}-field must share its size"
+                    )
         for name, count in (("agent_tokens", sizes["A"]), ("polygon_tokens", sizes["Q"])):
             if len(getattr(self, name)) != count:
-                raise ValueError(f"{where}: {name!r} has {len(getattr(self, name))} entries, expected {count}")
+                raise ValueError(
+                    f"{where}: {name!r} has {len(getattr(self, name))} entries, expected {count}"
+                )
         fixed = {
-            "ego_pose": (schema.NUM_EGO_HISTORY, 3), "ego_velocity_mps": (schema.NUM_EGO_HISTORY, 2),
-            "ego_acceleration_mps2": (schema.NUM_EGO_HISTORY, 2), "expert_poses": (schema.NUM_POSES, 3),
-            "camera_intrinsics": (3, 3), "camera_extrinsics": (4, 4),
+            "ego_pose": (schema.NUM_EGO_HISTORY, 3),
+            "ego_velocity_mps": (schema.NUM_EGO_HISTORY, 2),
+            "ego_acceleration_mps2": (schema.NUM_EGO_HISTORY, 2),
+            "expert_poses": (schema.NUM_POSES, 3),
+            "camera_intrinsics": (3, 3),
+            "camera_extrinsics": (4, 4),
         }
         for name, shape in fixed.items():
             if tuple(getattr(self, name).shape) != shape:
-                raise ValueError(f"{where}: field {name!r} has shape {tuple(getattr(self, name).shape)}, "
-                                 f"expected {shape}")
+                raise ValueError(
+                    f"{where}: field {name!r} has shape {tuple(getattr(self, name).shape)}, expected {shape}"
+                )
         for name in ("agent_present", "agent_pose", "agent_velocity_mps", "light_red"):
             if getattr(self, name).shape[1] != schema.NUM_CONTEXT_FRAMES:
-                raise ValueError(f"{where}: field {name!r} has {getattr(self, name).shape[1]} frames, expected "
-                                 f"{schema.NUM_CONTEXT_FRAMES} (10 Hz, 0..5 s)")
+                raise ValueError(
+                    f"{where}: field {name!r} has {getattr(self, name).shape[1]} frames, expected "
+                    f"{schema.NUM_CONTEXT_FRAMES} (10 Hz, 0..5 s)"
+                )
         if self.camera_image.shape[0] != self.camera_depth_m.shape[0]:
-            raise ValueError(f"{where}: {self.camera_image.shape[0]} camera frames but "
-                             f"{self.camera_depth_m.shape[0]} depth maps")
+            raise ValueError(
+                f"{where}: {self.camera_image.shape[0]} camera frames but "
+                f"{self.camera_depth_m.shape[0]} depth maps"
+            )
         max_vertices = int(self.polygon_num_vertices.max()) if self.polygon_num_vertices.numel() else 0
         if max_vertices > self.polygon_xy.shape[1]:
-            raise ValueError(f"{where}: polygon_num_vertices exceeds the {self.polygon_xy.shape[1]} stored vertices")
+            raise ValueError(
+                f"{where}: polygon_num_vertices exceeds the {self.polygon_xy.shape[1]} stored vertices"
+            )
         bad = (self.light_polygon_index[self.light_valid] >= sizes["Q"]).any() if sizes["L"] else False
         if bool(bad):
             raise ValueError(f"{where}: a traffic light points past the {sizes['Q']} polygons")
@@ -255,10 +286,10 @@ def pad_scene(scene: Scene, sizes: dict[str, int]) -> Scene:
     if scene.batch_dims != 0:
         raise ValueError("pad_scene takes one scene (batch_size []); index the batch first")
     fields = {}
-    for name, dims in _VARIABLE_DIMS.items():
+    for name, dims in VARIABLE_DIMS.items():
         value = getattr(scene, name)
         target = [(d, sizes[g]) for d, g in dims if g in sizes]
-        fields[name] = _pad_to(value, target, _PAD_VALUES.get(name, 0))
+        fields[name] = _pad_to(value, target, PAD_VALUES.get(name, 0))
     out = scene.clone(recurse=False)
     for name, value in fields.items():
         setattr(out, name, value)
@@ -273,7 +304,7 @@ def scene_sizes(scenes: Sequence[Scene]) -> dict[str, int]:
     """The largest size of each variable axis over ``scenes`` (unbatched)."""
     sizes: dict[str, int] = {}
     for s in scenes:
-        for name, dims in _VARIABLE_DIMS.items():
+        for name, dims in VARIABLE_DIMS.items():
             value = getattr(s, name)
             for dim, group in dims:
                 sizes[group] = max(sizes.get(group, 0), value.shape[dim])

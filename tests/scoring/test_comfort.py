@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from ._cases import load_cases
 from scipy.signal import savgol_filter
 
 from explorevla_rl.scoring.comfort import (
@@ -19,6 +18,8 @@ from explorevla_rl.scoring.comfort import (
 )
 from explorevla_rl.scoring.savgol import savgol, savgol_matrix, time_step_s
 from explorevla_rl.scoring.simulation import StateIndex
+
+from ._cases import load_cases
 
 F64 = torch.float64
 

@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from ._cases import group_by_sampling, load_cases
 
 from explorevla_rl.scoring.simulation import (
     NUM_STEPS,
@@ -17,6 +16,8 @@ from explorevla_rl.scoring.simulation import (
     simulate,
 )
 from explorevla_rl.scoring.trajectory import resample_to_states
+
+from ._cases import group_by_sampling, load_cases
 
 F64 = torch.float64
 TOL = 1e-6

@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from ._cases import group_by_sampling, load_cases
 
 from explorevla_rl.scoring.trajectory import (
     knot_times_us,
@@ -15,6 +14,8 @@ from explorevla_rl.scoring.trajectory import (
     resample_to_states,
     unwrap_angles,
 )
+
+from ._cases import group_by_sampling, load_cases
 
 F64 = torch.float64
 
