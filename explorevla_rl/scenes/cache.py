@@ -39,7 +39,7 @@ import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 
 from explorevla_rl.scenes.proto import scene_v1
-from explorevla_rl.scenes.scene import PAD_VALUES, VARIABLE_DIMS, FORMAT_VERSION, Scene
+from explorevla_rl.scenes.scene import FORMAT_VERSION, PAD_VALUES, VARIABLE_DIMS, Scene
 
 CACHE_LAYOUT_VERSION = 1
 _STRINGS = tuple(name for _, name, repeated in scene_v1.STATE_STRINGS if not repeated)

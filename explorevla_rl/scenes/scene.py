@@ -79,7 +79,8 @@ class Scene:
                    polygon_layer int64 [Q] (`schema.MapLayer`); polygon_on_route bool [Q];
                    polygon_tokens [Q] str
         route      centerline float64 [C, 3] (x, y, heading, global); centerline_valid bool [C]
-        lights     light_polygon_index int64 [L] (into the polygons); light_red bool [L, 51]; light_valid bool [L]
+        lights     light_polygon_index int64 [L] (into the polygons); light_red bool [L, 51];
+                   light_valid bool [L]
         reference  reference_poses float64 [R, 3] (rear-axle frame, t = dt .. R*dt);
                    reference_interval_s float64 []; reference_valid bool [R]
     Frame k of the 51 context frames is at t = k * 0.1 s.
