@@ -134,3 +134,16 @@ def test_agents_cover_every_kind_over_a_few_scenes():
 def test_unknown_road_type_is_refused():
     with pytest.raises(ValueError, match="choose one of"):
         generate_scene(seed=0, road_type="roundabout")
+
+
+@pytest.mark.parametrize(("seed", "road_type"), CASES)
+def test_expert_keeps_to_the_route_centerline(seed, road_type):
+    """The stored expert poses (rear axle) lie on the route centerline: it keeps its lane."""
+    s = scene(seed, road_type)
+    ego = s.ego_pose[-1].numpy()
+    c, sn = np.cos(ego[2]), np.sin(ego[2])
+    rel = s.expert_poses.numpy()
+    xy = ego[:2] + np.stack([c * rel[:, 0] - sn * rel[:, 1], sn * rel[:, 0] + c * rel[:, 1]], -1)
+    line = shapely.LineString(s.centerline[:, :2].numpy())
+    distance = shapely.distance(shapely.points(xy), line)
+    assert distance.max() < 0.05
