@@ -68,6 +68,7 @@ __all__ = [
     "HFPrefix",
     "HFUnifiedModel",
     "ShowoCheckpoint",
+    "backbone_from_showo",
     "load_backbone",
     "load_causal_lm",
     "load_image_tokenizer",
@@ -633,6 +634,47 @@ def load_showo_checkpoint(
         mask_token_id=int(meta["vocab_size"]) - 1,
         num_vq_tokens=int(meta.get("num_vq_tokens", 256)),
     )
+
+
+def backbone_from_showo(
+    path: str | os.PathLike,
+    *,
+    tokenizer: nn.Module,
+    text_tokenizer: Any = None,
+    command_token_ids: Sequence[Sequence[int]] | None = None,
+    llm_config: str | os.PathLike | Any | None = None,
+    dtype: torch.dtype = torch.float32,
+    attn_implementation: str = "sdpa",
+    device: torch.device | str = "cpu",
+    **config: Any,
+) -> HFUnifiedModel:
+    """An `HFUnifiedModel` on a Show-o checkpoint (`load_showo_checkpoint`) and an image tokenizer.
+
+    The command texts come from ``text_tokenizer`` (Phi's tokenizer, loaded locally with
+    ``AutoTokenizer.from_pretrained(dir, local_files_only=True)``; led by its BOS id) or from explicit
+    ``command_token_ids``. Padding uses Show-o's ``[PAD]`` (the first new token, ``llm_vocab_size``).
+    ``config`` overrides other `BackboneConfig` fields. The added ego, trajectory and head modules are
+    freshly initialised: train them in stage 1 before GRPO.
+    """
+    ckpt = load_showo_checkpoint(
+        path, llm_config=llm_config, dtype=dtype, attn_implementation=attn_implementation, device=device
+    )
+    if tokenizer.config.codebook_size != ckpt.codebook_size:
+        raise ValueError(
+            f"{path}: Show-o has {ckpt.codebook_size} image codes, the tokenizer "
+            f"{tokenizer.config.codebook_size} (TokenizerConfig.codebook_size)"
+        )
+    if command_token_ids is None:
+        if text_tokenizer is None:
+            raise ValueError("backbone_from_showo needs text_tokenizer= (Phi's, local) or command_token_ids=")
+        command_token_ids = tokenize_commands(text_tokenizer, bos_token_id=text_tokenizer.bos_token_id)
+    cfg = BackboneConfig(
+        rgb_code_offset=ckpt.code_offset,
+        mask_token_id=ckpt.mask_token_id,
+        command_token_ids=tuple(tuple(ids) for ids in command_token_ids),
+        **{"pad_token_id": ckpt.llm_vocab_size, **config},
+    )
+    return HFUnifiedModel(ckpt.lm, config=cfg, tokenizer=tokenizer).to(device)
 
 
 def save_backbone(path: str | os.PathLike, model: HFUnifiedModel) -> Path:

@@ -20,6 +20,7 @@ from explorevla_rl.world_model.hf_backbone import (
     SHOWO_NUM_NEW_SPECIAL_TOKENS,
     BackboneConfig,
     HFUnifiedModel,
+    backbone_from_showo,
     load_backbone,
     load_causal_lm,
     load_image_tokenizer,
@@ -146,6 +147,19 @@ def test_prefix_shared_logits_and_entropy_equal_independent_forwards(model):
     assert not torch.allclose(rgb[0, 0], rgb[0, 1])
 
 
+def test_eager_attention_gives_the_same_logits(phi_dir, text_tokenizer, model):
+    """The additive mask is honoured by eager attention too (a boolean one would be silently ignored)."""
+    eager = _model(load_causal_lm(phi_dir, attn_implementation="eager"), text_tokenizer)
+    assert eager.lm.config._attn_implementation == "eager"
+    eager.load_state_dict(model.state_dict())
+    image, state, command, traj = tiny_inputs(B=2, G=2)
+    with torch.no_grad():
+        for a, b in zip(
+            eager.future_logits(image, state, command, traj), model.future_logits(image, state, command, traj)
+        ):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
 def test_grpo_step_on_phi_changes_only_adapter_parameters(model):
     apply_lora(model, rank=4, alpha=8)
     actor = make_trajectory_actor(model)
@@ -207,8 +221,21 @@ def test_showo_checkpoint_round_trip(tmp_path, text_tokenizer):
         assert torch.equal(ckpt.lm.state_dict()[k], v), k
     ids = torch.tensor([[2, 3, 4, 30, 40]])
     torch.testing.assert_close(ckpt.lm(ids).logits, lm.eval()(ids).logits)
-    model = _model(ckpt.lm, text_tokenizer)
-    assert model.config.rgb_code_offset == ckpt.code_offset
+    model = backbone_from_showo(
+        tmp_path / "showo", tokenizer=_tokenizer(), text_tokenizer=text_tokenizer, text_len=4
+    )
+    assert (model.config.rgb_code_offset, model.config.mask_token_id) == (TEXT_VOCAB + 10, VOCAB - 1)
+    assert model.command_tokens[0].tolist() == [2, WORDS.index("turn"), WORDS.index("left"), TEXT_VOCAB]
+    image, state, command, traj = tiny_inputs(B=1, G=2)
+    with torch.no_grad():
+        assert model.future_logits(image, state, command, traj)[0].shape == (1, 2, 8, K)
+    with pytest.raises(ValueError, match="Show-o has 16 image codes, the tokenizer 8"):
+        small = TokenizerConfig(
+            image_hw=(16, 32), downsample=8, codebook_size=8, base_channels=8, max_channels=16
+        )
+        backbone_from_showo(
+            tmp_path / "showo", tokenizer=ImageTokenizer(small), text_tokenizer=text_tokenizer
+        )
     (tmp_path / "showo" / "model.safetensors").unlink()
     save_file(
         {"showo.lm_head.weight": lm.lm_head.weight.detach()}, str(tmp_path / "showo" / "model.safetensors")
