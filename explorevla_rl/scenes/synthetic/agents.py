@@ -36,6 +36,13 @@ class Agent:
 
     Shapes:
         size_m [3] (length, width, height); pose [51, 3] (box centre); velocity_mps [51, 2]; present [51]
+
+    Example:
+        >>> import numpy as np
+        >>> a = static(np.array([5.0, 1.0]), 0.0, cls=AgentClass.TRAFFIC_CONE,
+        ...            size_m=np.array([0.4, 0.4, 0.7]), role="closure")
+        >>> a.pose.shape, bool(a.present.all()), float(np.abs(a.velocity_mps).max())
+        ((51, 3), True, 0.0)
     """
 
     cls: AgentClass

@@ -34,7 +34,13 @@ SCENE_SPACING_US = 20_000_000  # scenes of a log are 20 s apart (never "adjacent
 
 @dataclass(frozen=True)
 class ScenePlan:
-    """What to generate for one dataset index."""
+    """What to generate for one dataset index.
+
+    Example:
+        >>> plan = plan_dataset(num_scenes=1, seed=0, test_fraction=0.0)[0]
+        >>> plan.road_type, plan.split, len(plan.token)
+        ('straight', 'train', 16)
+    """
 
     index: int
     seed: int

@@ -43,6 +43,11 @@ class Path:
 
     Shapes:
         xy [n, 2]; s [n] (m, from 0); heading [n] (rad, unwrapped)
+
+    Example:
+        >>> p = Path.from_xy(np.array([[0.0, 0.0], [3.0, 4.0]]))
+        >>> p.length_m, round(float(p.heading[0]), 4)
+        (5.0, 0.9273)
     """
 
     xy: np.ndarray

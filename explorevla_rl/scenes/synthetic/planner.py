@@ -31,7 +31,12 @@ AMBER_FRAMES = 20  # a light turning red within 2 s is braked for when the stop 
 
 @dataclass(frozen=True)
 class IDMParams:
-    """IDM constants (``speed_factor`` scales the speed limit)."""
+    """IDM constants (``speed_factor`` scales the speed limit).
+
+    Example:
+        >>> IDMParams(speed_factor=0.9).headway_s
+        1.5
+    """
 
     a_max_mps2: float = 1.5
     b_comf_mps2: float = 2.0
@@ -52,6 +57,10 @@ class Obstacles:
 
     Shapes:
         s_m [K, T] (rear face arc length), v_mps [K, T] (speed along the path), active bool [K, T]
+
+    Example:
+        >>> Obstacles.empty().active.shape
+        (0, 51)
     """
 
     s_m: np.ndarray
@@ -70,6 +79,11 @@ class Plan:
 
     Shapes:
         s_m, v_mps, a_mps2 [51]; ran_light: whether a red light was ignored (too late to stop)
+
+    Example:
+        >>> z = np.zeros(51)
+        >>> Plan(s_m=z, v_mps=z, a_mps2=z).ran_light
+        False
     """
 
     s_m: np.ndarray

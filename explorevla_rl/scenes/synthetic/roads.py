@@ -34,7 +34,12 @@ _BEHIND_M = 60.0  # road length behind the ego
 
 @dataclass
 class MapPolygon:
-    """One map polygon (open ring, road frame)."""
+    """One map polygon (open ring, road frame).
+
+    Example:
+        >>> MapPolygon("lane_0", MapLayer.LANE, np.zeros((4, 2))).on_route
+        False
+    """
 
     token: str
     layer: MapLayer
@@ -45,7 +50,13 @@ class MapPolygon:
 @dataclass
 class AgentLane:
     """A path agents can drive or walk along, with its kind (``"lane"``, ``"oncoming"``, ``"sidewalk"``,
-    ``"crossing"``), the side of the ego it is on and an optional stop line (arc length) and light."""
+    ``"crossing"``), the side of the ego it is on and an optional stop line (arc length) and light.
+
+    Example:
+        >>> lane = AgentLane(Path.from_xy(np.array([[0.0, 0.0], [10.0, 0.0]])), "lane")
+        >>> lane.kind, lane.stop_s_m
+        ('lane', None)
+    """
 
     path: Path
     kind: str
@@ -59,7 +70,12 @@ class RoadMap:
     """Map, route and lights of one scene in the road frame.
 
     Shapes:
-        route: dense `Path` (0.5 m); speed_limit_mps [n] on route.s; lights[i].red filled later ([51] bool)
+        route: dense `Path` (0.5 m); speed_limit_mps [n] on route.s
+
+    Example:
+        >>> road = build_road("intersection", np.random.default_rng(0))
+        >>> road.road_type, len(road.lights) == sum(p.layer == MapLayer.LANE_CONNECTOR for p in road.polygons)
+        ('intersection', True)
     """
 
     road_type: str
