@@ -73,7 +73,7 @@ def _mcap_runner(name: str, work: Path, seeds: dict, dataset: tuple[Path, list] 
         elif name == "log_reader":
             outcome = harness.fuzz_log_reader(target, seeds[key].scenes)
         else:
-            outcome = harness.fuzz_scenes_check(target, seeds[key].scenes, work)
+            outcome = harness.fuzz_scenes_check(target, seeds[key].scenes, work, intact=seeds[key].data)
         tally.add(outcome, described)
 
     return run

@@ -217,7 +217,9 @@ def run_scenes_check(path: Path, salvage: Path | None) -> tuple[int, str]:
     return code, text.getvalue()
 
 
-def fuzz_scenes_check(path: Path, originals: Sequence[Scene], workdir: Path) -> Outcome:
+def fuzz_scenes_check(
+    path: Path, originals: Sequence[Scene], workdir: Path, *, intact: bytes | None = None
+) -> Outcome:
     """``scenes check --salvage``: exit 0 only if the reader reads it all; on exit 1 a valid salvaged file."""
     target = Path(workdir) / "salvaged.mcap"
     target.unlink(missing_ok=True)
@@ -231,7 +233,9 @@ def fuzz_scenes_check(path: Path, originals: Sequence[Scene], workdir: Path) -> 
             return Outcome(
                 "scenes check", "LEAK exit 0 on a file the reader refuses", f"check passed, {reread}"
             )
-        return Outcome("scenes check", "exit 0 (sound; damage left the data intact)")
+        if intact is not None and path.read_bytes() == intact:
+            return Outcome("scenes check", "exit 0 (the damage left the bytes as they were)")
+        return Outcome("scenes check", "exit 0 on changed bytes that read as written")
     if code != 1:
         return Outcome(
             "scenes check", f"LEAK exit {code}", f"exit code {code}, expected 0 or 1: {text[-500:]}"

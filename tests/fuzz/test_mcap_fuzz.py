@@ -58,9 +58,12 @@ def _draw(data, seeds):
 def test_seeds_are_sound_and_the_oracles_pass_them(seeds, dataset, work):
     assert seeds["one_chunk"].num_chunks == 1 and seeds["four_chunks"].num_chunks >= 3
     for seed in seeds.values():
-        assert fuzz_read_log(seed.path, seed.scenes).leak is None
+        assert fuzz_read_log(seed.path, seed.scenes).label == "read every scene as written"
         assert fuzz_log_reader(seed.path, seed.scenes).label == "read every scene"
-        assert fuzz_scenes_check(seed.path, seed.scenes, work).label.startswith("exit 0")
+        outcome = fuzz_scenes_check(seed.path, seed.scenes, work, intact=seed.data)
+        assert outcome.label == "exit 0 (the damage left the bytes as they were)"
+    root, _ = dataset
+    assert (root / "logs" / "log_a.mcap").read_bytes() == seeds["one_chunk"].data  # damage offsets apply
     assert fuzz_dataset(*dataset).label == "kept the file, read as written"
 
 
@@ -111,7 +114,7 @@ def test_scenes_check_exits_1_and_salvage_writes_a_valid_file(seeds, work, data)
     seed, (bytes_, _) = _draw(data, seeds)
     path = work / "damaged.mcap"
     path.write_bytes(bytes_)
-    outcome = fuzz_scenes_check(path, seed.scenes, work)
+    outcome = fuzz_scenes_check(path, seed.scenes, work, intact=seed.data)
     assert_no_new_leak(outcome)  # an exit 0 is only accepted when read_log then reads every scene as written
 
 
