@@ -323,7 +323,7 @@ class PolygonSet:
         sign = torch.sign(total)[pid]
         hp_e = torch.stack(
             [-sign * d[:, 1], sign * d[:, 0], sign * (d[:, 1] * start[:, 0] - d[:, 0] * start[:, 1])], -1
-        )  # [Ne, 3]
+        ) / torch.linalg.vector_norm(d, dim=-1, keepdim=True)  # [Ne, 3], unit normals: values are distances
         halfplanes = torch.zeros(P, Ec, 3, dtype=dtype, device=device)
         has = count > 0
         halfplanes[has] = hp_e[first[has]][:, None, :].expand(-1, Ec, 3)
@@ -408,12 +408,22 @@ def points_in_polygon_set(
     pid = scene_index[r] * Q + q
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = flat_pts[..., 0].contiguous(), flat_pts[..., 1].contiguous()  # [nT, K]
+    cx, cy = center.reshape(n * T, 2).unbind(-1)
+    rad = radius.reshape(n * T)
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
         ps, gs = pid[sl], g[sl]
-        val = torch.addcmul(hc[ps][:, None, :], px[gs][:, :, None], hx[ps][:, None, :])  # [k, K, Ec]
-        val.addcmul_(py[gs][:, :, None], hy[ps][:, None, :])
-        insides.append(val.amin(-1) > 0)  # [k, K]
+        hxs, hys, hcs = hx[ps], hy[ps], hc[ps]  # [k, Ec]
+        # the group's circle decides most pairs: wholly inside every half-plane, or wholly outside one
+        near = (hcs + cx[gs, None] * hxs + cy[gs, None] * hys).amin(-1)  # signed distance of the centre
+        inside = (near > rad[gs])[:, None].expand(-1, K).clone()  # [k, K]
+        amb = ((near <= rad[gs]) & (near >= -rad[gs])).nonzero().flatten()
+        if amb.numel():
+            ga, pa = gs[amb], ps[amb]
+            val = torch.addcmul(hc[pa][:, None, :], px[ga][:, :, None], hx[pa][:, None, :])  # [k', K, Ec]
+            val.addcmul_(py[ga][:, :, None], hy[pa][:, None, :])
+            inside[amb] = val.amin(-1) > 0
+        insides.append(inside)
     groups.append(g)
     polys.append(q)
     # other polygons: ray casting over the edge bundles a +x ray from the group can cross

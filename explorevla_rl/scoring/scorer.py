@@ -212,6 +212,13 @@ class PDMScorer:
                     float(prev_interval_s),
                 )
             )
+        if not pieces:  # no proposals (G = 0)
+            empty = {k: proposals.new_zeros(0) for k in self._score_keys()}
+            empty["invalid"] = torch.zeros(0, dtype=torch.bool, device=device)
+            empty["invalid_reason"] = torch.zeros(0, dtype=torch.int64, device=device)
+            return TensorDict(
+                {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
+            )
         out = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}
         sim_bad = out.pop("_sim_bad")
         reason = reason.reshape(N).clone()

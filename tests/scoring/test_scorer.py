@@ -159,3 +159,9 @@ def test_scene_without_history_scores_without_error(road):
     assert out["hc"].tolist() == [[1.0, 1.0]]  # NAVSIM: no past trajectory -> HC = 1
     assert torch.isnan(out["ec"]).all()  # no adjacent previous frame
     assert not torch.isnan(out["score"]).any()
+
+
+def test_no_proposals_gives_an_empty_result(small):
+    scenes, poses, _, _ = small
+    out = PDMScorer("v1")(scenes, poses[:, :0])
+    assert tuple(out.batch_size) == (6, 0) and out["score"].numel() == 0
