@@ -139,7 +139,7 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
                                      limit * rng.uniform(0.6, 1.0),
                                      cls=veh, size_m=size, role="same_direction"))
     # a merging vehicle on the ramp ahead of the ego (when the ego is on the main road)
-    if road.road_type == "merge" and not road.merge["on_ramp"]:
+    if road.road_type == "merge" and not road.info["on_ramp"]:
         ramp = next(ln for ln in road.agent_lanes if ln.kind == "ramp")
         s_ego = _lane_s(ramp.path, ego_xy)
         size = _size(rng, veh)
@@ -267,7 +267,7 @@ def _crosses_ego(road: RoadMap, lane: AgentLane) -> bool:
     if not lane.kind.startswith("E_"):
         return False
     move = lane.kind.split("_", 1)[1]
-    return (move == "left") != (road.merge["turn"] == "left")
+    return (move == "left") != (road.info["turn"] == "left")
 
 
 def _group(road: RoadMap, lane: AgentLane) -> int:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.synthetic.geometry import EGO_FRONT_M, Path, box_corners
+from explorevla_rl.scenes.synthetic.geometry import EGO_FRONT_M, Path
 
 DT_S = schema.CONTEXT_INTERVAL_S
 NUM_FRAMES = schema.NUM_CONTEXT_FRAMES
@@ -195,11 +195,3 @@ def plan_poses(path: Path, plan: Plan) -> np.ndarray:
     """Rear-axle / centre poses ``[T, 3]`` of a plan along its path."""
     xy, h = path.interp(plan.s_m)
     return np.concatenate([xy, h[:, None]], axis=-1)
-
-
-def agent_corners_along(path: Path, s_center: np.ndarray, length_m: float, width_m: float,
-                        lateral_m: np.ndarray | float = 0.0) -> np.ndarray:
-    """Box corners ``[T, 4, 2]`` of an agent centred at arc lengths ``s_center [T]``."""
-    xy, h = path.interp(s_center)
-    n = np.stack([-np.sin(h), np.cos(h)], axis=-1)
-    return box_corners(xy + np.asarray(lateral_m)[..., None] * n, h, length_m, width_m)

@@ -90,11 +90,11 @@ class RoadMap:
     #: stop line of the ego on the route: (arc length of the stop line, phase group) or None
     ego_stop: tuple[float, int] | None = None
     command: Command = Command.STRAIGHT
-    #: lane tokens of the ego's own lane sequence (for "centre in its lane" checks)
-    ego_lane_tokens: list[str] = field(default_factory=list)
-    #: ego-lane paths usable for a lead vehicle (ahead of the ego)
+    #: index into agent_lanes of the ego's own lane (intersections: its movement)
     ego_lane_index: int = 0
-    merge: dict = field(default_factory=dict)
+    #: road-type details: merge {"on_ramp", "s_m0", "s_m1", "ramp_lane"}, intersection {"turn", "hx", "hy",
+    #: "conn_end_s" (arc length where the ego's lane connector ends)}
+    info: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -292,7 +292,7 @@ def build_merge(rng: np.random.Generator) -> RoadMap:
     speed = np.full(len(route.s), limit)
     road = RoadMap(road_type="merge", polygons=b.polygons, route=route, ego_s_m=ego_s, speed_limit_mps=speed,
                    lane_width_m=width, agent_lanes=lanes, ego_lane_index=ego_lane,
-                   merge={"on_ramp": on_ramp, "s_m0": s_m0, "s_m1": s_m1, "ramp_lane": n_main})
+                   info={"on_ramp": on_ramp, "s_m0": s_m0, "s_m1": s_m1, "ramp_lane": n_main})
     road.command = Command.STRAIGHT
     return road
 
@@ -370,7 +370,6 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
     lights: list[tuple[int, int]] = []
     ego_lane = {"left": 0, "straight": int(rng.integers(n_ew)), "right": n_ew - 1}[turn]
     route, ego_stop, ego_movement, conn_end = None, None, 0, 0.0
-    ego_tokens: list[str] = []
     for src in order:
         i = order.index(src)
         # travelling towards -u: straight = opposite arm, left = the arm counter-clockwise of the travel
@@ -398,8 +397,6 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
                 if src == "W" and dst == exit_arm and k_in == ego_lane:
                     route, ego_stop, ego_movement = full, (stop_s, group), len(lanes) - 1
                     conn_end = stop_s + conn.length_m
-                    ego_tokens = [b.polygons[lane_ids[("W", "in")][k_in]].token, b.polygons[idx].token,
-                                  b.polygons[lane_ids[(dst, "out")][k_out]].token]
     # sidewalks along the ego's approach arm and the exit arm
     for name in ("W", exit_arm):
         ang, h, n = arms[name]
@@ -415,9 +412,9 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
     speed = curve_speed_limit(kappa, limit)
     road = RoadMap(road_type="intersection", polygons=b.polygons, route=route, ego_s_m=float(ego_s),
                    speed_limit_mps=speed, lane_width_m=width, agent_lanes=lanes, lights=lights,
-                   ego_stop=ego_stop, ego_lane_index=ego_movement, ego_lane_tokens=ego_tokens)
+                   ego_stop=ego_stop, ego_lane_index=ego_movement)
     road.command = {"left": Command.LEFT, "straight": Command.STRAIGHT, "right": Command.RIGHT}[turn]
-    road.merge = {"turn": turn, "hx": hx, "hy": hy, "conn_end_s": conn_end}
+    road.info = {"turn": turn, "hx": hx, "hy": hy, "conn_end_s": conn_end}
     return road
 
 

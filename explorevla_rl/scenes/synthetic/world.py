@@ -146,7 +146,7 @@ def on_red_connector(road: RoadMap, plan: Plan, red: np.ndarray | None) -> np.nd
         return np.zeros(NUM_FRAMES, dtype=bool)
     front = plan.s_m + EGO_FRONT_M
     rear = plan.s_m - EGO_REAR_M
-    return red & (front > road.ego_stop[0]) & (rear < road.merge["conn_end_s"] + 0.5)
+    return red & (front > road.ego_stop[0]) & (rear < road.info["conn_end_s"] + 0.5)
 
 
 def _on_red(road: RoadMap, plan: Plan, red: np.ndarray | None) -> bool:

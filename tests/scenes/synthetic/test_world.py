@@ -7,7 +7,12 @@ import torch
 from shapely.geometry import Polygon
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.synthetic.geometry import REAR_AXLE_TO_CENTER_M, boxes_overlap, ego_corners
+from explorevla_rl.scenes.synthetic.geometry import (
+    REAR_AXLE_TO_CENTER_M,
+    box_corners,
+    boxes_overlap,
+    ego_corners,
+)
 from explorevla_rl.scenes.synthetic.planner import plan_poses
 from explorevla_rl.scenes.synthetic.world import generate_scene, on_red_connector
 from explorevla_rl.schema import MapLayer
@@ -54,8 +59,6 @@ def test_no_agent_touches_the_ego(seed, road_type):
     ego = ego_corners(s.ego_pose[-1].numpy())
     pose = s.agent_pose[:, 0].numpy()
     size = s.agent_size_m.numpy()
-    from explorevla_rl.scenes.synthetic.geometry import box_corners
-
     boxes = box_corners(pose[:, :2], pose[:, 2], size[:, 0], size[:, 1])
     hit = boxes_overlap(ego[None], boxes) & s.agent_present[:, 0].numpy()
     assert not hit.any()
@@ -102,7 +105,7 @@ def test_command_comes_from_the_route():
     commands = {}
     for seed in range(12):
         w = world(seed, "intersection")
-        commands.setdefault(w["road"].merge["turn"], set()).add(w["road"].command)
+        commands.setdefault(w["road"].info["turn"], set()).add(w["road"].command)
     assert commands.get("left", {schema.Command.LEFT}) == {schema.Command.LEFT}
     assert commands.get("right", {schema.Command.RIGHT}) == {schema.Command.RIGHT}
     assert commands.get("straight", {schema.Command.STRAIGHT}) == {schema.Command.STRAIGHT}
