@@ -1,0 +1,173 @@
+"""PDM scorer throughput: proposals per second for B x G in {1, 8, 64, 512, 4096}, v1 and v2, on CPU.
+
+Scenes are the public reference cases (8 x 0.5 s proposals), repeated to reach B scenes with G = 8
+proposals each (G = 1 for a single proposal). The ratio column compares with the official NAVSIM
+pipeline's time per proposal on the same machine class (one official ``pdm_score`` call per proposal,
+``official_timing.md`` of the reference set). A profile of the largest batch shows where the time goes.
+
+    python benchmarks/bench_pdm.py [--sizes 1 8 64 512 4096] [--repeats 3] [--threads 2] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import datetime
+import math
+import os
+import platform
+import pstats
+import statistics
+import sys
+import time
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases  # noqa: E402
+from explorevla_rl.scenes.scene import stack_scenes  # noqa: E402
+from explorevla_rl.scoring.scorer import PDMScorer  # noqa: E402
+
+ASSET = os.path.join(ROOT, "tests", "assets", "pdm_cases_public.jsonl.gz")
+
+# Official NAVSIM pipeline, seconds per proposal, pairwise protocol (one `pdm_score` call per proposal),
+# Intel Xeon, 2 logical CPUs, single process, Python 3.11.7.
+# Source: official_timing.md of the PDM reference set (table "pairwise s/proposal"):
+OFFICIAL_S_PER_PROPOSAL = {
+    "v1": 0.0211,  # v1, N = 1 (0.0236 at N = 8, 0.0215 at N = 64)
+    "v2": 0.0285,  # v2, N = 1 (0.0314 at N = 8, 0.0321 at N = 64; about 32 ms)
+}
+# stages reported by the profile (function name -> label)
+STAGES = {
+    "resample_to_states": "trajectory resampling",
+    "simulate": "LQR + bicycle simulation",
+    "build_context": "per-scene context",
+    "ego_areas": "ego areas (point in polygon)",
+    "no_at_fault_collision": "NC (box contacts)",
+    "time_to_collision": "TTC (projected contacts)",
+    "traffic_light_compliance": "TLC (box vs red polygons)",
+    "lane_keeping_far": "LK (distance to centerline)",
+    "progress_raw": "progress (projection)",
+    "comfort_v1": "comfort v1",
+    "history_comfort": "history comfort (v2)",
+    "history_states": "history states (v2)",
+}
+
+
+def build_inputs(size: int):
+    cases = list(load_cases(ASSET))
+    group = next(g for g in case_proposals(cases) if (g.num_poses, g.interval_s) == (8, 0.5))
+    scenes = [case_to_scene(cases[i]) for i in group.case_index]
+    G = 1 if size == 1 else 8
+    B = size // G
+    rows = [i % len(scenes) for i in range(B)]
+    batch = stack_scenes([scenes[i] for i in rows])
+    poses = group.poses[rows][:, :G]  # [B, G, 8, 3]
+    return batch, poses
+
+
+def time_call(scorer, scenes, poses, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and process CPU seconds of one call (after a warm-up call)."""
+    scorer(scenes, poses)  # warm-up (allocator, caches)
+    wall, cpu = [], []
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        scorer(scenes, poses)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def profile(scorer, scenes, poses) -> list[tuple[str, float]]:
+    prof = cProfile.Profile(time.process_time)
+    start = time.process_time()
+    prof.enable()
+    scorer(scenes, poses)
+    prof.disable()
+    total = time.process_time() - start
+    stats = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tt, ct, callers)}
+    out = [("total", total)]
+    for name, label in STAGES.items():
+        cum = sum(v[3] for k, v in stats.items() if k[2] == name and "explorevla_rl" in k[0])
+        if cum > 0:
+            out.append((label, cum))
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64, 512, 4096])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "pdm.md"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    lines = [
+        "| version | B x G | wall s / call | proposals / s | x official | CPU s / call | x official (CPU) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    load_before = os.getloadavg()
+    results = {}
+    for version in ("v1", "v2"):
+        scorer = PDMScorer(version)
+        for size in args.sizes:
+            scenes, poses = build_inputs(size)
+            repeats = args.repeats if size < 4096 else max(1, args.repeats - 1)
+            wall, cpu = time_call(scorer, scenes, poses, repeats)
+            n = poses.shape[0] * poses.shape[1]
+            rate = n / wall
+            results[(version, size)] = rate
+            official = OFFICIAL_S_PER_PROPOSAL[version]
+            line = (
+                f"| {version} | {size} | {wall:.4f} | {rate:,.0f} | {official * rate:,.0f} | {cpu:.4f} | "
+                f"{official * n / cpu:,.0f} |"
+            )
+            lines.append(line)
+            print(line, flush=True)
+    big = max(args.sizes)
+    scenes, poses = build_inputs(big)
+    prof_lines = []
+    for version in ("v1", "v2"):
+        prof_lines.append(
+            f"\nProfile, {version}, B x G = {big} (cProfile cumulative CPU seconds; nested stages overlap):\n"
+        )
+        prof_lines.append("| stage | seconds | share |")
+        prof_lines.append("|---|---|---|")
+        rows = profile(PDMScorer(version), scenes, poses)
+        total = rows[0][1]
+        for label, sec in rows:
+            prof_lines.append(f"| {label} | {sec:.3f} | {100 * sec / total:.0f}% |")
+    print("\n".join(prof_lines))
+    load = os.getloadavg()
+    header = [
+        "# PDM scorer throughput",
+        "",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
+        f"- machine: 2-core x86_64 CPU, no GPU ({os.cpu_count()} logical CPUs, torch threads = "
+        f"{args.threads}), shared with other jobs:",
+        f"  load average {load_before[0]:.1f} before, {load[0]:.1f} after; wall-clock",
+        "  rates are therefore pessimistic, the CPU-time columns estimate an idle machine",
+        f"- command: `python benchmarks/bench_pdm.py --threads {args.threads} --repeats {args.repeats}`",
+        f"- torch {torch.__version__}, float64, {platform.python_version()}; inputs: public reference cases",
+        "  (8 x 0.5 s proposals), G = 8 (G = 1 at B x G = 1); v2 raw (no human filter, no EC),",
+        "  as in the official timing",
+        "- official: NAVSIM pairwise protocol, 21.1 ms / proposal (v1), 28.5 ms (v2, N = 1;",
+        "  32.1 ms at N = 64), official_timing.md of the reference set (Intel Xeon, 2 logical CPUs)",
+        "",
+    ]
+    targets = [
+        "",
+        "Targets at B x G = 4096: v1 >= 20,000 proposals/s, v2 >= 14,000; measured (wall) "
+        f"v1 {results.get(('v1', 4096), math.nan):,.0f}, v2 {results.get(('v2', 4096), math.nan):,.0f}.",
+    ]
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(header + lines + targets + prof_lines) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
