@@ -378,7 +378,10 @@ class HFUnifiedModel(nn.Module):
         x, key_padding = self._prefix_embeddings(frame_codes, state, command)
         mask = self.prefix_layout.additive_mask(key_padding=key_padding, dtype=x.dtype, device=x.device)
         out = self._run(x, mask, 0)
-        return HFPrefix(kv=_cache_tensors(out.past_key_values), key_padding=key_padding)
+        cache = out.get("cache")  # transformers 5.x; 4.x names it past_key_values
+        if cache is None:
+            cache = out.past_key_values
+        return HFPrefix(kv=_cache_tensors(cache), key_padding=key_padding)
 
     def _suffix(self, prefix: HFPrefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
         """Final hidden states [R, Ls, D] of suffix embeddings ``x [R, Ls, D]`` over the shared prefix."""
