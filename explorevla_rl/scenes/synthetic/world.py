@@ -225,6 +225,9 @@ def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64
     """One synthetic scene of ``road_type`` (one of `ROAD_TYPES`) from ``seed``.
 
     ``log_name``, ``timestamp_us`` and ``token`` default to values derived from the seed."""
+    if len(image_hw) != 2 or min(int(image_hw[0]), int(image_hw[1])) < 1:
+        raise ValueError(f"image_hw must be (height, width) with both >= 1, got {tuple(image_hw)}")
+    image_hw = (int(image_hw[0]), int(image_hw[1]))
     w = build_world(seed=seed, road_type=road_type)
     road, agents, expert, reference = w["road"], w["agents"], w["expert"], w["reference"]
     rng: np.random.Generator = w["rng"]

@@ -139,6 +139,11 @@ def test_unknown_road_type_is_refused():
         generate_scene(seed=0, road_type="roundabout")
 
 
+def test_bad_image_size_is_refused():
+    with pytest.raises(ValueError, match=r"image_hw must be \(height, width\) with both >= 1, got \(0,"):
+        generate_scene(seed=0, road_type="straight", image_hw=(0, 112))
+
+
 @pytest.mark.parametrize(("seed", "road_type"), CASES)
 def test_expert_keeps_to_the_route_centerline(seed, road_type):
     """The stored expert poses (rear axle) lie on the route centerline: it keeps its lane."""
