@@ -160,6 +160,22 @@ def test_eager_attention_gives_the_same_logits(phi_dir, text_tokenizer, model):
             torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
+def test_bfloat16_lm(phi_dir, text_tokenizer, model):
+    half = _model(load_causal_lm(phi_dir, dtype=torch.bfloat16), text_tokenizer)
+    assert half.lm.dtype == torch.bfloat16 and half.plan_queries.dtype == torch.float32
+    half.load_state_dict(model.state_dict())
+    image, state, command, traj = tiny_inputs(B=2, G=2)
+    with torch.no_grad():
+        loc, _ = half.plan(image, state, command)
+        ref, _ = model.plan(image, state, command)
+    assert loc.dtype == torch.float32
+    torch.testing.assert_close(loc, ref, atol=0.05, rtol=0.05)
+    entropy = token_entropy(half, image, state, command, traj)
+    torch.testing.assert_close(
+        entropy, token_entropy(model, image, state, command, traj), atol=0.02, rtol=0.02
+    )
+
+
 def test_grpo_step_on_phi_changes_only_adapter_parameters(model):
     apply_lora(model, rank=4, alpha=8)
     actor = make_trajectory_actor(model)
