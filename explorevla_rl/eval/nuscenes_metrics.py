@@ -17,9 +17,13 @@ entries.
 Collision geometry, in our ego frame (x forward, y left, metres, waypoints relative to the current
 rear-axle pose): the ego box is axis-aligned in the ego frame at every waypoint (length along x, width
 along y, no heading rotation, as both protocols place it; ``use_heading=True`` rotates it by the
-waypoint heading instead), UniAD's size by default (4.084 m x 1.85 m); each agent is its oriented box at
-that future step. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV grid; here the test is exact
-(separating axes of the two rectangles), so numbers can differ from theirs on boxes that only graze.
+waypoint heading instead), UniAD's size by default (4.084 m x 1.85 m), its centre
+``ego_center_offset_m`` ahead of the waypoint (0.5 m, the shift of the box polygon in both codes'
+``evaluate_single_coll``; their waypoints are LiDAR-frame positions, about 0.94 m ahead of the rear
+axle on the nuScenes car, so about 1.44 m places the box as they do for rear-axle waypoints); each
+agent is its oriented box at that future step. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV grid;
+here the test is exact (separating axes of the two rectangles), so numbers can differ from theirs on
+boxes that only graze.
 
 Example:
     >>> import torch
@@ -47,6 +51,7 @@ if TYPE_CHECKING:
 __all__ = [
     "AGENT_FIELDS",
     "PROTOCOLS",
+    "UNIAD_EGO_CENTER_OFFSET_M",
     "UNIAD_EGO_LENGTH_M",
     "UNIAD_EGO_WIDTH_M",
     "box_corners",
@@ -61,9 +66,10 @@ __all__ = [
 ]
 
 PROTOCOLS = ("stp3", "uniad")
-#: the ego box of UniAD's planning metric (``PlanningMetric``: W 1.85 m, L 4.084 m)
+#: the ego box of UniAD's planning metric (``PlanningMetric``: W 1.85 m, L 4.084 m, centre 0.5 m ahead)
 UNIAD_EGO_LENGTH_M = 4.084
 UNIAD_EGO_WIDTH_M = 1.85
+UNIAD_EGO_CENTER_OFFSET_M = 0.5
 #: the last axis of the agents tensor: centre x, y (m, ego frame), yaw (rad), length, width (m)
 AGENT_FIELDS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m")
 NUM_STEPS = 6
@@ -145,6 +151,7 @@ def ego_collisions(
     *,
     ego_length_m: float = UNIAD_EGO_LENGTH_M,
     ego_width_m: float = UNIAD_EGO_WIDTH_M,
+    ego_center_offset_m: float = UNIAD_EGO_CENTER_OFFSET_M,
     use_heading: bool = False,
 ) -> torch.Tensor:
     """Does the ego box at waypoint t overlap any valid agent box at future step t.
@@ -172,8 +179,12 @@ def ego_collisions(
     if use_heading and traj.shape[-1] < 3:
         raise ValueError("use_heading=True needs waypoints with a heading: traj [B, T, 3]")
     yaw = traj[..., 2] if use_heading else torch.zeros_like(traj[..., 0])
+    forward = torch.stack([torch.cos(yaw), torch.sin(yaw)], dim=-1)  # [B, T, 2]
     ego = box_corners(
-        traj[..., :2], yaw, torch.full_like(yaw, ego_length_m), torch.full_like(yaw, ego_width_m)
+        traj[..., :2] + ego_center_offset_m * forward,
+        yaw,
+        torch.full_like(yaw, ego_length_m),
+        torch.full_like(yaw, ego_width_m),
     )  # [B, T, 4, 2]
     other = box_corners(agents[..., :2], agents[..., 2], agents[..., 3], agents[..., 4])  # [B, T, A, 4, 2]
     hit = boxes_overlap(ego[:, :, None], other)  # [B, T, A]
@@ -224,6 +235,7 @@ def planning_metrics(
     step_s: float = STEP_S,
     ego_length_m: float = UNIAD_EGO_LENGTH_M,
     ego_width_m: float = UNIAD_EGO_WIDTH_M,
+    ego_center_offset_m: float = UNIAD_EGO_CENTER_OFFSET_M,
     use_heading: bool = False,
 ) -> dict[str, dict[str, float]]:
     """L2 (m) and collision rate (fraction) at each horizon, for both protocols, over a batch of samples.
@@ -239,7 +251,12 @@ def planning_metrics(
     if B == 0:
         raise ValueError("planning_metrics needs at least one sample")
     l2 = l2_per_step(pred, gt, gt_valid).to(torch.float64).sum(0) / B  # [T]
-    kw = dict(ego_length_m=ego_length_m, ego_width_m=ego_width_m, use_heading=use_heading)
+    kw = dict(
+        ego_length_m=ego_length_m,
+        ego_width_m=ego_width_m,
+        ego_center_offset_m=ego_center_offset_m,
+        use_heading=use_heading,
+    )
     gt_hit = ego_collisions(gt, agents, agents_valid, **kw)  # [B, T]
     hit = ego_collisions(pred, agents, agents_valid, **kw) & ~gt_hit
     if gt_valid is not None:
@@ -316,7 +333,8 @@ def scene_planning_inputs(
 def scene_planning_metrics(pred: torch.Tensor, scenes: Scene, **kwargs) -> dict[str, dict[str, float]]:
     """`planning_metrics` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
 
-    Keyword arguments go to `planning_metrics` (``ego_length_m``, ``ego_width_m``, ``use_heading``).
+    Keyword arguments go to `planning_metrics` (``ego_length_m``, ``ego_width_m``,
+    ``ego_center_offset_m``, ``use_heading``).
     """
     inputs = scene_planning_inputs(scenes)
     T = inputs["gt"].shape[1]

@@ -19,15 +19,16 @@ FAR = [100.0, 100.0, 0.0, 1.0, 1.0]
 
 
 def _example():
-    """Ego box 4.084 x 1.85 m (half 2.042 x 0.925), axis-aligned; agents (x, y, yaw, length, width).
+    """Ego box 4.084 x 1.85 m (half 2.042 x 0.925), axis-aligned, centre 0.5 m ahead of the waypoint
+    (x from -1.542 to +2.542 around it); agents (x, y, yaw, length, width).
 
     Sample 0: gt (2k, 0), pred y offsets 0, .5, 1, 1, 2, 3  -> errors 0, .5, 1, 1, 2, 3.
       step 2: agent (6, 2.5) 4 x 2 m: pred (6, 1) reaches y 1.925 > 1.5 -> hit; gt (6, 0) does not.
       step 5: agent (12, 1.5) 4 x 2 m: gt (12, 0) reaches y 0.925 > 0.5 -> gt hits, so the step is excluded.
     Sample 1: gt (2k, 0), pred x + 1 for steps 0-4, (15, 4) at step 5 -> errors 1, 1, 1, 1, 1, 5.
-      step 0: agent (5.5, 0) 1 x 1 m: pred (3, 0) reaches x 5.042 > 5 -> hit; gt reaches 4.042.
+      step 0: agent (5.5, 0) 1 x 1 m: pred (3, 0) reaches x 5.542 > 5 -> hit; gt reaches 4.542.
       step 3: agent (11.5, 2.5) yaw 90 deg, 4 m long (along y), 1 m wide: x in [11, 12], y in [0.5, 4.5];
-              pred (9, 0) reaches x 11.042 -> hit; gt (8, 0) reaches 10.042; unrotated it would miss.
+              pred (9, 0) reaches x 11.542 -> hit; gt (8, 0) reaches 10.542; unrotated it would miss.
       step 5: an invalid agent on top of pred (15, 4): ignored.
     """
     k = torch.arange(1, 7, dtype=torch.float64) * 2.0
@@ -107,11 +108,20 @@ def test_separating_axes_beat_the_bounding_box():
     assert not boxes_overlap(square, square + torch.tensor([2.0, 0.0], dtype=torch.float64))  # touching
 
 
+def test_box_centre_offset():
+    traj = torch.zeros(1, 1, 2)
+    ahead = torch.tensor([[[[3.0, 0.0, 0.0, 1.0, 1.0]]]])  # x in [2.5, 3.5]
+    behind = torch.tensor([[[[-2.5, 0.0, 0.0, 1.0, 1.0]]]])  # x in [-3, -2]
+    assert ego_collisions(traj, ahead)[0, 0] and not ego_collisions(traj, behind)[0, 0]  # [-1.542, 2.542]
+    centred = dict(ego_center_offset_m=0.0)  # [-2.042, 2.042]
+    assert not ego_collisions(traj, ahead, **centred)[0, 0] and ego_collisions(traj, behind, **centred)[0, 0]
+
+
 def test_heading_option_rotates_the_ego_box():
     traj = torch.tensor([[[0.0, 0.0, math.pi / 2]]])
     agents = torch.tensor([[[[0.0, 1.8, 0.0, 1.0, 1.0]]]])  # y in [1.3, 2.3]
     assert not ego_collisions(traj, agents)[0, 0]
-    assert ego_collisions(traj, agents, use_heading=True)[0, 0]  # 4.084 m along y reaches 2.042
+    assert ego_collisions(traj, agents, use_heading=True)[0, 0]  # 4.084 m along y, 0.5 m ahead: up to 2.542
     with pytest.raises(ValueError, match="use_heading=True needs"):
         ego_collisions(traj[..., :2], agents, use_heading=True)
 
