@@ -13,7 +13,7 @@ Example:
     >>> row = {"l2_mean": 5.8, "l2_std": 2.0, "bonus_mean": 0.04, "bonus_std": 0.03, "entropy_mean": 1.0,
     ...        "entropy_std": 0.1}
     >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[0])
-    | perturbation | L2 error (m) | bonus | raw entropy (nats) |
+    | perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from typing import Any
 
 import torch
 
-from explorevla_rl.world_model.checkpoint import load_checkpoint
+from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers
 from explorevla_rl.world_model.data import SceneArrays, load_scene_arrays
-from explorevla_rl.world_model.entropy import decode_future, token_entropy
+from explorevla_rl.world_model.entropy import decode_future, entropy_gain, token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
@@ -51,15 +51,11 @@ def straight_scenes(arrays: SceneArrays, *, scene_type: str = "straight") -> tor
     return torch.tensor(rows)
 
 
-def _stats(l2: torch.Tensor, bonus: torch.Tensor, entropy: torch.Tensor) -> dict[str, float]:
-    return {
-        "l2_mean": float(l2.mean()),
-        "l2_std": float(l2.std()),
-        "bonus_mean": float(bonus.mean()),
-        "bonus_std": float(bonus.std()),
-        "entropy_mean": float(entropy.mean()),
-        "entropy_std": float(entropy.std()),
-    }
+def _stats(l2: torch.Tensor, values: dict[str, torch.Tensor]) -> dict[str, float]:
+    out = {"l2_mean": float(l2.mean()), "l2_std": float(l2.std())}
+    for name, v in values.items():
+        out[f"{name}_mean"], out[f"{name}_std"] = float(v.mean()), float(v.std())
+    return out
 
 
 @torch.no_grad()
@@ -75,24 +71,32 @@ def analyze_bonus(
     json_out: str | Path | None = None,
     plot: str | Path | None = None,
     device: str = "cpu",
+    signal: str = "entropy_gain",
 ) -> dict[str, Any]:
     """Table 3 for a checkpoint: L2 and bonus (mean, std) of speed and direction perturbations.
 
+    ``signal`` picks the bonus: ``"entropy_gain"`` (`entropy_gain` with its normalizer, the default) or
+    ``"entropy"`` (`token_entropy`); both are reported (``entropy_bonus_*``, ``gain_bonus_*``).
     Returns ``{"num_scenes", "samples_per_scene", "speed": {...}, "direction": {...}, "expert": {...}}``
-    (each perturbation: ``l2_mean, l2_std, bonus_mean, bonus_std, entropy_mean, entropy_std``); writes it
-    as JSON to ``json_out`` and the scatter plot of bonus against L2 to ``plot`` when given.
+    (each: ``l2_mean, l2_std, bonus_mean, bonus_std`` and the raw values); writes it as JSON to
+    ``json_out`` and the scatter plot of bonus against L2 to ``plot`` when given.
     """
-    model, normalizer = load_checkpoint(checkpoint, device=device)
-    if normalizer is None:
-        raise ValueError(
-            f"checkpoint {checkpoint} has no calibrated EntropyNormalizer; train it with "
-            "explorevla-rl train-stage1 (which calibrates and stores one)"
-        )
+    model, _ = load_checkpoint(checkpoint, device=device)
+    normalizers = load_normalizers(checkpoint)
+    for name in ("entropy", "entropy_gain"):
+        if name not in normalizers:
+            raise ValueError(
+                f"checkpoint {checkpoint} has no calibrated {name!r} normalizer (it has "
+                f"{sorted(normalizers)}); train it with explorevla-rl train-stage1, which "
+                "calibrates and stores both"
+            )
     arrays = load_scene_arrays(scenes, split=split)
     result = bonus_table(
         model,
-        normalizer,
+        normalizers["entropy"],
         arrays,
+        gain_normalizer=normalizers["entropy_gain"],
+        signal=signal,
         scene_type=scene_type,
         samples_per_scene=samples_per_scene,
         seed=seed,
@@ -112,6 +116,8 @@ def bonus_table(
     normalizer: EntropyNormalizer,
     arrays: SceneArrays,
     *,
+    gain_normalizer: EntropyNormalizer | None = None,
+    signal: str = "entropy",
     scene_type: str = "straight",
     samples_per_scene: int = 4,
     seed: int = 0,
@@ -119,9 +125,18 @@ def bonus_table(
     plot: str | Path | None = None,
     chunk: int = 16,
 ) -> dict[str, Any]:
-    """`analyze_bonus` on scenes already in memory (the model's device is used)."""
+    """`analyze_bonus` on scenes already in memory (the model's device is used).
+
+    ``normalizer`` maps `token_entropy`, ``gain_normalizer`` (optional) maps `entropy_gain`;
+    ``signal`` ("entropy" or "entropy_gain") says which one gives ``bonus_*``.
+    """
+    if signal not in ("entropy", "entropy_gain"):
+        raise ValueError(f"signal must be 'entropy' or 'entropy_gain', got {signal!r}")
+    if signal == "entropy_gain" and gain_normalizer is None:
+        raise ValueError(
+            "signal='entropy_gain' needs gain_normalizer (the checkpoint's 'entropy_gain' normalizer)"
+        )
     device = next(model.parameters()).device
-    normalizer.training = False
     rows = straight_scenes(arrays, scene_type=scene_type)
     if max_scenes is not None:
         rows = rows[:max_scenes]
@@ -133,40 +148,44 @@ def bonus_table(
     speed = speed_change(many, sample_speed_factors((n, k), generator=gen))
     direction = direction_change(many, sample_direction_angles((n, k), generator=gen))
     candidates = torch.cat([expert[:, None], speed, direction], dim=1).float()  # [n, 1 + 2k, P, 3]
-    entropy = torch.cat(
-        [
-            token_entropy(
-                model,
-                data.image[sl].to(device),
-                data.state[sl].to(device),
-                data.command[sl].to(device),
-                candidates[sl].to(device),
-            ).cpu()
-            for sl in (slice(s, s + chunk) for s in range(0, n, chunk))
-        ]
-    )  # [n, 1 + 2k]
-    bonus = normalizer(entropy)
+    entropy, gain = [], []
+    for sl in (slice(s, s + chunk) for s in range(0, n, chunk)):
+        inputs = (
+            data.image[sl].to(device),
+            data.state[sl].to(device),
+            data.command[sl].to(device),
+            candidates[sl].to(device),
+        )
+        entropy.append(token_entropy(model, *inputs).cpu())
+        gain.append(entropy_gain(model, *inputs).cpu())
+    entropy, gain = torch.cat(entropy), torch.cat(gain)  # [n, 1 + 2k]
+    normalizer.training = False
+    values = {"entropy": entropy, "entropy_gain": gain, "entropy_bonus": normalizer(entropy)}
+    if gain_normalizer is not None:
+        gain_normalizer.training = False
+        values["gain_bonus"] = gain_normalizer(gain)
+    values["bonus"] = values["entropy_bonus" if signal == "entropy" else "gain_bonus"]
     l2 = l2_error(candidates, candidates[:, :1])  # [n, 1 + 2k]
-    result = {
+    cols = {"expert": slice(0, 1), "speed": slice(1, 1 + k), "direction": slice(1 + k, 1 + 2 * k)}
+    result: dict[str, Any] = {
         "num_scenes": n,
         "samples_per_scene": k,
         "scene_type": scene_type,
-        "speed": _stats(l2[:, 1 : 1 + k], bonus[:, 1 : 1 + k], entropy[:, 1 : 1 + k]),
-        "direction": _stats(l2[:, 1 + k :], bonus[:, 1 + k :], entropy[:, 1 + k :]),
-        "expert": {
-            "bonus_mean": float(bonus[:, 0].mean()),
-            "bonus_std": float(bonus[:, 0].std()),
-            "entropy_mean": float(entropy[:, 0].mean()),
-            "entropy_std": float(entropy[:, 0].std()),
-        },
-        "normalizer": normalizer.state_dict(),
+        "signal": signal,
+    }
+    for name, col in cols.items():
+        result[name] = _stats(l2[:, col], {key: v[:, col] for key, v in values.items()})
+    result["normalizers"] = {
+        "entropy": normalizer.state_dict(),
+        "entropy_gain": None if gain_normalizer is None else gain_normalizer.state_dict(),
     }
     if plot is not None:
+        b = values["bonus"]
         _scatter(
-            l2[:, 1 : 1 + k].flatten(),
-            bonus[:, 1 : 1 + k].flatten(),
-            l2[:, 1 + k :].flatten(),
-            bonus[:, 1 + k :].flatten(),
+            l2[:, cols["speed"]].flatten(),
+            b[:, cols["speed"]].flatten(),
+            l2[:, cols["direction"]].flatten(),
+            b[:, cols["direction"]].flatten(),
             Path(plot),
         )
     return result
@@ -174,14 +193,25 @@ def bonus_table(
 
 def format_table(result: dict[str, Any]) -> str:
     """Markdown Table 3 (mean +/- std per perturbation type)."""
-    lines = ["| perturbation | L2 error (m) | bonus | raw entropy (nats) |", "|---|---|---|---|"]
+    lines = [
+        "| perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |",
+        "|---|---|---|---|---|",
+    ]
     for name in ("speed", "direction"):
         r = result[name]
+        gain = (
+            f"{r['entropy_gain_mean']:.4f} +/- {r['entropy_gain_std']:.4f}"
+            if "entropy_gain_mean" in r
+            else "-"
+        )
         lines.append(
             f"| {name} change | {r['l2_mean']:.2f} +/- {r['l2_std']:.2f} | {r['bonus_mean']:.3f} +/- "
-            f"{r['bonus_std']:.3f} | {r['entropy_mean']:.4f} +/- {r['entropy_std']:.4f} |"
+            f"{r['bonus_std']:.3f} | {r['entropy_mean']:.4f} +/- {r['entropy_std']:.4f} | {gain} |"
         )
-    lines.append(f"\n{result['num_scenes']} straight-driving scenes.")
+    lines.append(
+        f"\n{result['num_scenes']} straight-driving scenes, bonus from the "
+        f"{result.get('signal', 'entropy')!r} signal."
+    )
     return "\n".join(lines)
 
 

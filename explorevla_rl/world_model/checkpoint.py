@@ -9,7 +9,8 @@ Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> from explorevla_rl.world_model.model import UnifiedModel
     >>> from explorevla_rl.world_model.checkpoint import load_checkpoint, save_checkpoint
-    >>> cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=(16, 16), codebook_size=16), dim=16,
+    >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+    >>> cfg = ModelConfig(tokenizer=tiny, dim=16,
     ...                   num_layers=1, num_heads=2)
     >>> with tempfile.TemporaryDirectory() as d:
     ...     _ = save_checkpoint(d, UnifiedModel(cfg))
@@ -37,6 +38,7 @@ from explorevla_rl.world_model.tokenizer import ImageTokenizer
 __all__ = [
     "atomic_write_bytes",
     "load_checkpoint",
+    "load_normalizers",
     "load_tokenizer",
     "read_extra",
     "save_checkpoint",
@@ -108,12 +110,18 @@ def save_checkpoint(
     normalizer: EntropyNormalizer | None = None,
     *,
     extra: dict[str, Any] | None = None,
+    extra_normalizers: dict[str, EntropyNormalizer] | None = None,
 ) -> Path:
-    """Save the unified model (with its tokenizer) and the bonus normalizer. Returns the directory."""
+    """Save the unified model (with its tokenizer) and the bonus normalizer. Returns the directory.
+
+    ``extra_normalizers`` (name -> normalizer, e.g. ``{"entropy_gain": ...}``) are stored beside the main
+    one; `load_normalizers` returns them all.
+    """
     meta = {
         "kind": "unified_model",
         "model": model.config.to_dict(),
         "normalizer": None if normalizer is None else normalizer.state_dict(),
+        "normalizers": {k: v.state_dict() for k, v in (extra_normalizers or {}).items()},
         "extra": extra or {},
     }
     return _save(path, model, meta)
@@ -130,6 +138,16 @@ def load_checkpoint(
     model.to(device).eval()
     norm = None if meta.get("normalizer") is None else EntropyNormalizer.from_state_dict(meta["normalizer"])
     return model, norm
+
+
+def load_normalizers(path: str | os.PathLike) -> dict[str, EntropyNormalizer]:
+    """Every normalizer of a checkpoint, by signal name (the main one under its ``signal``)."""
+    meta = _read_config(Path(path), "unified_model")
+    out = {k: EntropyNormalizer.from_state_dict(v) for k, v in meta.get("normalizers", {}).items()}
+    if meta.get("normalizer") is not None:
+        main = EntropyNormalizer.from_state_dict(meta["normalizer"])
+        out[main.signal] = main
+    return out
 
 
 def save_tokenizer(

@@ -99,6 +99,7 @@ def _analyze_bonus(args: argparse.Namespace) -> int:
         json_out=args.json,
         plot=args.plot,
         device=args.device,
+        signal=args.signal,
     )
     print(format_table(result))
     return 0
@@ -169,6 +170,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, default=None, help="write the bonus-vs-L2 scatter plot (png) here")
     p.add_argument("--split", default="test")
     p.add_argument("--scene-type", default="straight")
+    p.add_argument(
+        "--signal",
+        choices=("entropy_gain", "entropy"),
+        default="entropy_gain",
+        help="bonus from the entropy gain over the model's own plan (default) or from the raw entropy",
+    )
     p.add_argument("--samples-per-scene", type=int, default=4)
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)

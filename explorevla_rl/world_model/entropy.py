@@ -11,7 +11,8 @@ Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> from explorevla_rl.world_model.model import UnifiedModel
     >>> from explorevla_rl.world_model.entropy import token_entropy
-    >>> cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=(16, 16), codebook_size=16), dim=16,
+    >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+    >>> cfg = ModelConfig(tokenizer=tiny, dim=16,
     ...                   num_layers=1, num_heads=2)
     >>> model = UnifiedModel(cfg)
     >>> h = token_entropy(model, torch.zeros(2, 2, 3, 16, 16, dtype=torch.uint8), torch.zeros(2, 8),
@@ -29,7 +30,7 @@ import torch
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.model import Prefix, UnifiedModel
 
-__all__ = ["decode_future", "prefix_entropy", "token_entropy"]
+__all__ = ["decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
 
 
 def _chunks(total: int, size: int) -> list[slice]:
@@ -65,6 +66,40 @@ def token_entropy(
         return prefix_entropy(
             model, prefix, trajectories, mode=mode, candidate_chunk=candidate_chunk, steps=steps
         )
+    finally:
+        model.train(was_training)
+
+
+@torch.no_grad()
+def entropy_gain(
+    model: UnifiedModel,
+    image: torch.Tensor,
+    state: torch.Tensor,
+    command: torch.Tensor,
+    trajectories: torch.Tensor,
+    *,
+    candidate_chunk: int = 64,
+) -> torch.Tensor:
+    """Token entropy of each candidate minus that of the model's own plan (its Gaussian mean) for the scene.
+
+    Same signature as `token_entropy`. Subtracting the scene's reference removes what differs from scene
+    to scene (how predictable the scene is at all) and keeps what the candidate adds: about 0 for a
+    candidate the model finds as predictable as its own plan, positive for one that leads to views it
+    cannot predict. The plan is one more suffix over the same shared prefix (plus the P plan queries).
+
+    Shapes:
+        image [B, T+1, 3, H, W], state [B, S], command [B], trajectories [B, G, P, 3] -> [B, G]
+    """
+    was_training = model.training
+    model.eval()
+    try:
+        prefix = model.prefix(model.frame_codes(image), state, command)
+        plan, _ = model.plan_from_prefix(prefix)  # [B, P, 3]
+        candidates = torch.cat(
+            [plan[:, None].to(trajectories.dtype), trajectories], dim=1
+        )  # [B, 1 + G, P, 3]
+        h = prefix_entropy(model, prefix, candidates, candidate_chunk=candidate_chunk)  # [B, 1 + G]
+        return h[:, 1:] - h[:, :1]
     finally:
         model.train(was_training)
 

@@ -20,7 +20,7 @@ Example:
     >>> import torch
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> from explorevla_rl.world_model.model import UnifiedModel
-    >>> tok = TokenizerConfig(image_hw=(16, 32), codebook_size=16)
+    >>> tok = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
     >>> cfg = ModelConfig(tokenizer=tok, dim=32, num_layers=1, num_heads=2)
     >>> model = UnifiedModel(cfg).eval()
     >>> image = torch.zeros(2, 2, 3, 16, 32, dtype=torch.uint8)
@@ -89,7 +89,8 @@ class UnifiedModel(nn.Module):
 
     Example:
         >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
-        >>> cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=(16, 16), codebook_size=16), dim=16,
+        >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+        >>> cfg = ModelConfig(tokenizer=tiny, dim=16,
         ...                   num_layers=1, num_heads=2)
         >>> UnifiedModel(cfg).lora_target_modules()
         ['q_proj', 'k_proj', 'v_proj', 'out_proj', 'fc1', 'fc2']

@@ -6,6 +6,8 @@ the ``high_percentile`` of the entropies of perturbed trajectories (or both from
 ``"running"`` mode every call while ``training`` is True moves the bounds towards the batch percentiles
 (exponential moving average with ``momentum``; the first batch sets them). Per-group min-max is not
 offered as a default: it puts an exact 0 and 1 in every group, so it cannot give the paper's scale.
+``signal`` names what the bounds were calibrated on: ``"entropy"`` (`token_entropy`, the default) or
+``"entropy_gain"`` (`entropy_gain`: the entropy above that of the model's own plan for the scene).
 
 Example:
     >>> import torch
@@ -20,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import torch
@@ -48,6 +51,7 @@ class EntropyNormalizer:
         high_percentile: float = 95.0,
         momentum: float = 0.99,
         eps: float = 1e-6,
+        signal: str = "entropy",
     ) -> None:
         if mode not in _MODES:
             raise ValueError(f"EntropyNormalizer mode must be one of {_MODES}, got {mode!r}")
@@ -58,7 +62,7 @@ class EntropyNormalizer:
             )
         if not 0.0 <= momentum < 1.0:
             raise ValueError(f"EntropyNormalizer momentum must be in [0, 1), got {momentum}")
-        self.mode, self.momentum, self.eps = mode, momentum, eps
+        self.mode, self.momentum, self.eps, self.signal = mode, momentum, eps, signal
         self.low_percentile, self.high_percentile = low_percentile, high_percentile
         self.low: float | None = None
         self.high: float | None = None
@@ -76,18 +80,28 @@ class EntropyNormalizer:
             raise ValueError("EntropyNormalizer got no finite entropies to calibrate on")
         return float(torch.quantile(flat, q / 100.0))
 
-    def calibrate(self, entropies: torch.Tensor, perturbed: torch.Tensor | None = None) -> None:
-        """Fix the bounds: low from ``entropies`` (expert), high from ``perturbed`` (or the same pool)."""
+    def calibrate(
+        self, entropies: torch.Tensor, perturbed: torch.Tensor | None = None, *, strict: bool = True
+    ) -> None:
+        """Fix the bounds: low from ``entropies`` (expert), high from ``perturbed`` (or the same pool).
+
+        A high bound below the low one (a model that is not more uncertain about perturbed trajectories)
+        raises, or with ``strict=False`` warns and collapses the range to the low bound (every bonus 0 or 1).
+        """
         high_pool = entropies if perturbed is None else perturbed
         low, high = (
             self._percentile(entropies, self.low_percentile),
             self._percentile(high_pool, self.high_percentile),
         )
         if high < low:
-            raise ValueError(
+            message = (
                 f"calibration gave high bound {high:.4g} below low bound {low:.4g}: the perturbed "
                 "entropies should exceed the expert ones; check the world model checkpoint"
             )
+            if strict:
+                raise ValueError(message)
+            warnings.warn(message, stacklevel=2)
+            high = low
         self.low, self.high = low, high
         self.count = int(entropies.numel() + (0 if perturbed is None else perturbed.numel()))
 
@@ -127,6 +141,7 @@ class EntropyNormalizer:
             "low": self.low,
             "high": self.high,
             "count": self.count,
+            "signal": self.signal,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -143,6 +158,7 @@ class EntropyNormalizer:
         self.low = None if state["low"] is None else float(state["low"])
         self.high = None if state["high"] is None else float(state["high"])
         self.count = int(state.get("count", 0))
+        self.signal = str(state.get("signal", "entropy"))
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> EntropyNormalizer:
@@ -151,4 +167,6 @@ class EntropyNormalizer:
         return norm
 
     def __repr__(self) -> str:
-        return f"EntropyNormalizer(mode={self.mode!r}, low={self.low}, high={self.high})"
+        return (
+            f"EntropyNormalizer(mode={self.mode!r}, signal={self.signal!r}, low={self.low}, high={self.high})"
+        )

@@ -143,9 +143,11 @@ def stage1_loss(
 @torch.no_grad()
 def calibrate_normalizer(
     model: UnifiedModel, data: TokenizedScenes, *, seed: int = 0, chunk: int = 32
-) -> tuple[EntropyNormalizer, dict[str, float]]:
+) -> tuple[EntropyNormalizer, EntropyNormalizer, dict[str, float]]:
     """Global bounds: low from expert entropies, high from perturbed ones (a speed and a direction change
-    per scene)."""
+    per scene). Returns the normalizer of `token_entropy` (signal ``"entropy"``), that of `entropy_gain`
+    (signal ``"entropy_gain"``: the same candidates minus the entropy of the model's own plan) and
+    summary statistics."""
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     n = len(data)
@@ -155,23 +157,35 @@ def calibrate_normalizer(
     candidates = torch.stack(
         [expert, speed_change(expert, factors), direction_change(expert, angles)], 1
     ).float()
-    entropies = []
+    entropies, plan_entropies = [], []
     for start in range(0, n, chunk):
         rows = torch.arange(start, min(start + chunk, n))
         part = data.select(rows)
         prefix = model.prefix(part.frame_codes, part.state, part.command)
-        entropies.append(prefix_entropy(model, prefix, candidates[rows].to(part.frame_codes.device)).cpu())
+        plan, _ = model.plan_from_prefix(prefix)  # [R, P, 3]
+        cand = torch.cat([plan[:, None], candidates[rows].to(plan.device)], dim=1)  # [R, 4, P, 3]
+        h_part = prefix_entropy(model, prefix, cand).cpu()
+        plan_entropies.append(h_part[:, 0])
+        entropies.append(h_part[:, 1:])
     h = torch.cat(entropies)  # [n, 3]
-    norm = EntropyNormalizer()
-    norm.calibrate(h[:, 0], h[:, 1:])
+    gain = h - torch.cat(plan_entropies)[:, None]  # [n, 3]
+    norm = EntropyNormalizer(signal="entropy")
+    norm.calibrate(h[:, 0], h[:, 1:], strict=False)
+    gain_norm = EntropyNormalizer(signal="entropy_gain")
+    gain_norm.calibrate(gain[:, 0], gain[:, 1:], strict=False)
     stats = {
+        "calib_gain_expert": float(gain[:, 0].mean()),
+        "calib_gain_speed": float(gain[:, 1].mean()),
+        "calib_gain_direction": float(gain[:, 2].mean()),
+        "calib_gain_low": gain_norm.low,
+        "calib_gain_high": gain_norm.high,
         "calib_entropy_expert": float(h[:, 0].mean()),
         "calib_entropy_speed": float(h[:, 1].mean()),
         "calib_entropy_direction": float(h[:, 2].mean()),
         "calib_low": norm.low,
         "calib_high": norm.high,
     }
-    return norm, stats
+    return norm, gain_norm, stats
 
 
 @torch.no_grad()
@@ -357,8 +371,19 @@ def train_stage1(
         sched.load_state_dict(trainer_state["scheduler"])
         start = int(trainer_state["step"])
 
-    def checkpoint(step: int, normalizer: EntropyNormalizer | None = None, **extra: Any) -> None:
-        save_checkpoint(out, model, normalizer, extra={"step": step, "total_steps": total, **extra})
+    def checkpoint(
+        step: int,
+        normalizer: EntropyNormalizer | None = None,
+        others: dict[str, EntropyNormalizer] | None = None,
+        **extra: Any,
+    ) -> None:
+        save_checkpoint(
+            out,
+            model,
+            normalizer,
+            extra={"step": step, "total_steps": total, **extra},
+            extra_normalizers=others,
+        )
         _save_trainer_state(
             state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
         )
@@ -403,12 +428,13 @@ def train_stage1(
     calib = train_tokens.select(
         torch.arange(min(config.calibration_scenes, len(train_tokens)), device=device)
     )
-    normalizer, calib_stats = calibrate_normalizer(model, calib, seed=config.seed)
+    normalizer, gain_normalizer, calib_stats = calibrate_normalizer(model, calib, seed=config.seed)
     metrics = evaluate_stage1(model, test_tokens)
     previous = read_extra(out) if (out / CONFIG).is_file() and start > 0 else {}
     checkpoint(
         total,
         normalizer,
+        {"entropy_gain": gain_normalizer},
         complete=True,
         **metrics,
         **calib_stats,

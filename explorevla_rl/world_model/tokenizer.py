@@ -44,7 +44,8 @@ class FrameTokenizer(nn.Module):
     Example:
         >>> import torch
         >>> from explorevla_rl.world_model.config import TokenizerConfig
-        >>> ft = FrameTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16), in_channels=1)
+        >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+        >>> ft = FrameTokenizer(tiny, in_channels=1)
         >>> recon, indices, aux = ft(torch.zeros(1, 1, 16, 16))
         >>> recon.shape, indices.shape
         (torch.Size([1, 1, 16, 16]), torch.Size([1, 4]))
@@ -108,7 +109,7 @@ class ImageTokenizer(nn.Module):
     Example:
         >>> import torch
         >>> from explorevla_rl.world_model.config import TokenizerConfig
-        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16))
         >>> tok.encode_depth(torch.full((1, 16, 16), 5.0)).shape
         torch.Size([1, 4])
     """

@@ -11,7 +11,8 @@ Example:
     >>> from explorevla_rl.world_model.tokenizer_training import fit_tokenizer
     >>> images = torch.randint(0, 255, (4, 3, 16, 16), dtype=torch.uint8)
     >>> depth = torch.rand(4, 16, 16) * 20 + 1
-    >>> tok, history = fit_tokenizer(images, depth, TokenizerConfig(image_hw=(16, 16), codebook_size=16),
+    >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+    >>> tok, history = fit_tokenizer(images, depth, tiny,
     ...                              steps=2, batch_size=2, progress=False)
     >>> len(history), sorted(history[0])
     (2, ['l1_depth', 'l1_rgb', 'lfq_aux', 'loss'])

@@ -14,18 +14,27 @@ def test_bonus_table_fields_and_l2(tiny_model, tmp_path):
     arrays = tiny_arrays(6)
     norm = EntropyNormalizer()
     norm.calibrate(torch.tensor([0.0]), torch.tensor([10.0]))
-    res = bonus_table(tiny_model, norm, arrays, samples_per_scene=3, plot=tmp_path / "scatter.png")
+    gain_norm = EntropyNormalizer(signal="entropy_gain")
+    gain_norm.calibrate(torch.tensor([0.0]), torch.tensor([1.0]))
+    res = bonus_table(
+        tiny_model,
+        norm,
+        arrays,
+        gain_normalizer=gain_norm,
+        signal="entropy_gain",
+        samples_per_scene=3,
+        plot=tmp_path / "scatter.png",
+    )
     assert res["num_scenes"] == 3  # the straight ones
     for kind in ("speed", "direction"):
-        assert set(res[kind]) == {
-            "l2_mean",
-            "l2_std",
-            "bonus_mean",
-            "bonus_std",
-            "entropy_mean",
-            "entropy_std",
-        }
+        assert {"l2_mean", "l2_std", "bonus_mean", "bonus_std", "entropy_mean", "entropy_gain_std"} <= set(
+            res[kind]
+        )
         assert 0.0 <= res[kind]["bonus_mean"] <= 1.0 and res[kind]["l2_mean"] > 0
+        assert res[kind]["bonus_mean"] == res[kind]["gain_bonus_mean"]
+    assert res["expert"]["l2_mean"] == 0.0
+    with pytest.raises(ValueError, match="needs gain_normalizer"):
+        bonus_table(tiny_model, norm, arrays, signal="entropy_gain")
     assert (tmp_path / "scatter.png").stat().st_size > 1000
     json.dumps(res)  # serializable for --json
     assert "| speed change |" in format_table(res)

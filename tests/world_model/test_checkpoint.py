@@ -5,6 +5,7 @@ import torch
 
 from explorevla_rl.world_model.checkpoint import (
     load_checkpoint,
+    load_normalizers,
     load_tokenizer,
     save_checkpoint,
     save_tokenizer,
@@ -18,7 +19,11 @@ from .conftest import tiny_inputs
 def test_round_trip_gives_identical_outputs(tiny_model, tmp_path):
     norm = EntropyNormalizer()
     norm.calibrate(torch.tensor([1.0, 1.2]), torch.tensor([2.0, 2.5]))
-    save_checkpoint(tmp_path / "ckpt", tiny_model, norm, extra={"step": 3})
+    gain = EntropyNormalizer(signal="entropy_gain")
+    gain.calibrate(torch.tensor([0.0]), torch.tensor([0.5]))
+    save_checkpoint(
+        tmp_path / "ckpt", tiny_model, norm, extra={"step": 3}, extra_normalizers={"entropy_gain": gain}
+    )
     model, loaded_norm = load_checkpoint(tmp_path / "ckpt")
     image, state, command, traj = tiny_inputs()
     assert torch.equal(tiny_model.plan(image, state, command)[0], model.plan(image, state, command)[0])
@@ -26,6 +31,8 @@ def test_round_trip_gives_identical_outputs(tiny_model, tmp_path):
     h1 = token_entropy(model, image, state, command, traj)
     assert torch.equal(h0, h1)
     assert loaded_norm.state_dict() == norm.state_dict()
+    both = load_normalizers(tmp_path / "ckpt")
+    assert set(both) == {"entropy", "entropy_gain"} and both["entropy_gain"].high == 0.5
     assert not list(tmp_path.glob("ckpt/*.tmp"))  # atomic writes leave no temporaries
 
 

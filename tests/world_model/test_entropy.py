@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from explorevla_rl.world_model.entropy import decode_future, token_entropy
+from explorevla_rl.world_model.entropy import decode_future, entropy_gain, token_entropy
 
 from .conftest import tiny_inputs
 
@@ -63,3 +63,13 @@ def test_decode_future_shapes(tiny_model):
     rgb, depth = decode_future(tiny_model, image, state, command, traj, steps=2)
     assert rgb.shape == (1, 2, 3, 16, 32) and depth.shape == (1, 2, 16, 32)
     assert (rgb >= 0).all() and (rgb <= 1).all()
+
+
+def test_entropy_gain_is_relative_to_the_plan(tiny_model):
+    image, state, command, traj = tiny_inputs(B=2, G=3)
+    plan, _ = tiny_model.plan(image, state, command)
+    cand = torch.cat([plan[:, None], traj], dim=1)  # the plan itself as the first candidate
+    gain = entropy_gain(tiny_model, image, state, command, cand)
+    assert torch.allclose(gain[:, 0], torch.zeros(2), atol=1e-5)
+    h = token_entropy(tiny_model, image, state, command, cand)
+    assert torch.allclose(gain, h - h[:, :1], atol=1e-5)

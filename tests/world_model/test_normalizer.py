@@ -55,3 +55,11 @@ def test_state_dict_round_trip():
     assert torch.equal(n(x), m(x)) and m.state_dict() == n.state_dict()
     with pytest.raises(KeyError, match="missing"):
         EntropyNormalizer().load_state_dict({"mode": "fixed"})
+
+
+def test_non_strict_calibration_warns_and_collapses():
+    n = EntropyNormalizer()
+    with pytest.warns(UserWarning, match="below low bound"):
+        n.calibrate(torch.tensor([5.0, 5.0]), torch.tensor([1.0, 1.0]), strict=False)
+    assert n.low == n.high == 5.0
+    assert n(torch.tensor([4.0, 6.0])).tolist() == [0.0, 1.0]

@@ -3,7 +3,7 @@ import csv
 import torch
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.world_model.checkpoint import load_checkpoint, read_extra
+from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers, read_extra
 from explorevla_rl.world_model.config import Stage1Config
 from explorevla_rl.world_model.data import SceneArrays, tokenize_arrays
 from explorevla_rl.world_model.model import UnifiedModel
@@ -79,7 +79,8 @@ def test_train_stage1_runs_logs_and_resumes(tmp_path):
     train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
     out = train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
     _, normalizer = load_checkpoint(out)
-    assert normalizer is not None and normalizer.calibrated
+    assert normalizer is not None and normalizer.calibrated and normalizer.signal == "entropy"
+    assert load_normalizers(out)["entropy_gain"].calibrated
     extra = read_extra(out)
     assert extra["complete"] and extra["step"] == 6 and "test_future_ce" in extra
     assert (out / "tokenizer" / "config.json").is_file()
