@@ -34,6 +34,13 @@ KNOWN_LEAKS: dict[str, tuple[str, str]] = {
         "file and the reader refuses it; fix: for the layout's topics prefer "
         "_known_channels() over summary-section records",
     ),
+    "salvage-metadata-int": (
+        r"the command crashed: ValueError: invalid literal for int\(\).*mcap_check\.py:\d+ \(salvage_log",
+        "salvage_log (mcap_check.py) does int(info['format_version']) (and int(info['num_scenes'])) on "
+        "metadata from outside any chunk: a damaged digit raises a bare ValueError naming no file and "
+        "`scenes check --salvage` crashes with a traceback; fix: on a non-integer value fall back to "
+        "FORMAT_VERSION / None and add a Problem",
+    ),
     "gzip-errors": (
         r"undocumented exception: (BadGzipFile|EOFError|error|OSError): .*last project frame "
         r"explorevla_rl/scenes/reference\.py:\d+ \(load_cases",

@@ -13,7 +13,7 @@ from explorevla_rl.scenes.mcap_check import check_log, salvage_log
 from explorevla_rl.scenes.mcap_io import LogReader, read_log
 from explorevla_rl.scenes.reference import case_to_scene, load_cases
 
-from .harness import mcap_seeds, mutate_case, reference_case, write_cases
+from .harness import mcap_seeds, mutate_case, reference_case, run_scenes_check, write_cases
 from .known_leaks import KNOWN_LEAKS, known_leak
 
 
@@ -32,7 +32,8 @@ def case():
 
 
 def test_every_known_leak_has_a_reproducer():
-    names = {"metadata-record", "salvage-trusts-damaged-summary", "gzip-errors", "non-utf8", "case-structure"}
+    names = {"metadata-record", "salvage-trusts-damaged-summary", "salvage-metadata-int", "gzip-errors"}
+    names |= {"non-utf8", "case-structure"}
     assert set(KNOWN_LEAKS) == names
     assert known_leak("message names no file: 'utf-8' codec can't decode byte 0xff") == "non-utf8"
 
@@ -78,6 +79,18 @@ def test_salvage_ignores_a_changed_summary_channel_id(seed, tmp_path):
     path.write_bytes(bytes(data))
     salvage_log(path, tmp_path / "salvaged.mcap")  # the chunk is intact: every scene survives
     assert [s.token for s in read_log(tmp_path / "salvaged.mcap")] == [s.token for s in seed.scenes]
+
+
+@_xfail("salvage-metadata-int")
+def test_scenes_check_salvage_survives_a_damaged_format_version(seed, tmp_path):
+    data = bytearray(seed.data)
+    key = bytes(data).index(b"format_version")  # in the log metadata record, outside any chunk
+    data[key + len(b"format_version") + 4] = ord("d")  # its value "1" (after a u32 length) becomes "d"
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(data))
+    code, text = run_scenes_check(path, tmp_path / "salvaged.mcap")
+    assert code == 1 and "DAMAGED" in text
+    assert check_log(tmp_path / "salvaged.mcap") == []
 
 
 @_xfail("gzip-errors")
