@@ -310,3 +310,27 @@ def test_real_scale_layout_fits_phi_positions():
             config=BackboneConfig(rgb_code_offset=50400, mask_token_id=0, command_token_ids=((1,),) * 4),
             tokenizer=tokenizer,
         )
+
+
+def test_exploration_bonus_runs_unchanged_on_phi(model):
+    from explorevla_rl.rewards.bonus import ExplorationBonus
+    from explorevla_rl.world_model.normalizer import EntropyNormalizer
+
+    image, state, command, traj = tiny_inputs(B=2, G=3)
+    entropy = token_entropy(model, image, state, command, traj)  # [B, G]
+    normalizer = EntropyNormalizer()
+    normalizer.calibrate(entropy)
+    td = TensorDict(
+        {
+            schema.IMAGE_KEY: image.repeat_interleave(3, 0),
+            schema.STATE_KEY: state.repeat_interleave(3, 0),
+            schema.COMMAND_KEY: command.repeat_interleave(3, 0),
+            schema.ACTION_KEY: traj.flatten(0, 1),
+            schema.GROUP_ID_KEY: torch.arange(2).repeat_interleave(3),
+        },
+        batch_size=[6],
+    )
+    out = ExplorationBonus(model, normalizer).evaluate(td, scenes=None)
+    torch.testing.assert_close(out["entropy"], entropy.flatten())
+    assert ((out["bonus"] >= 0) & (out["bonus"] <= 1)).all()
+    torch.testing.assert_close(out["bonus"], normalizer(entropy).flatten().float())
