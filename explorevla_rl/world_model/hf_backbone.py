@@ -682,14 +682,22 @@ def backbone_from_showo(
 
 def save_backbone(path: str | os.PathLike, model: HFUnifiedModel) -> Path:
     """Write ``lm/`` (``save_pretrained``), ``tokenizer/``, ``heads.safetensors`` and ``backbone.json``
-    (last, so a folder with it is complete). Merge or save LoRA adapters separately (`save_adapters`)."""
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
-    model.lm.save_pretrained(str(out / LM_DIR))
+    (last, so a folder with it is complete). A model with LoRA adapters is refused: save the base before
+    `apply_lora` and the adapters with `save_adapters`, or `merge_adapters` first."""
+    from explorevla_rl.policies.lora import has_adapters
+
+    if has_adapters(model):
+        raise ValueError(
+            "save_backbone got a model with LoRA adapters: save them with policies.save_adapters "
+            "(and the base model before apply_lora), or fold them in with policies.merge_adapters first"
+        )
     if not isinstance(model.tokenizer, ImageTokenizer):
         raise TypeError(
             f"save_backbone saves ImageTokenizer tokenizers only, got {type(model.tokenizer).__name__}"
         )
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    model.lm.save_pretrained(str(out / LM_DIR))
     save_tokenizer(out / TOKENIZER_DIR, model.tokenizer)
     tmp = out / (HEADS_WEIGHTS + ".tmp")
     save_file({k: v.detach().cpu().contiguous() for k, v in model.heads_state_dict().items()}, str(tmp))

@@ -269,6 +269,9 @@ def test_save_and_load_backbone_round_trip(tmp_path, model):
         torch.testing.assert_close(
             back.future_logits(image, state, command, traj), model.future_logits(image, state, command, traj)
         )
+    apply_lora(model, rank=2, alpha=4)
+    with pytest.raises(ValueError, match="LoRA adapters"):
+        save_backbone(tmp_path / "adapted", model)
 
 
 def test_image_tokenizer_scale_is_checked(tmp_path):
