@@ -379,33 +379,43 @@ def points_in_polygon_set(
     Q = polygons.num_polygons
     device = points.device
     grp_lo, grp_hi = points.amin(2), points.amax(2)  # [n, T, 2]
+    center = (grp_lo + grp_hi) / 2  # [n, T, 2]; every point of a group is within `radius` of it
+    radius = torch.linalg.vector_norm(grp_hi - grp_lo, dim=-1) / 2 + 1e-9  # [n, T]
+    # level 1: (row, polygon) pairs whose whole-row bounding boxes overlap
+    row_lo, row_hi = grp_lo.amin(1), grp_hi.amax(1)  # [n, 2]
     pids = scene_index[:, None] * Q + torch.arange(Q, device=device)  # [n, Q]
     box = polygons.polygon_box[pids]  # [n, Q, 4]
-    overlap = (
-        (grp_lo[:, :, None, 0] <= box[:, None, :, 2])
-        & (grp_hi[:, :, None, 0] >= box[:, None, :, 0])
-        & (grp_lo[:, :, None, 1] <= box[:, None, :, 3])
-        & (grp_hi[:, :, None, 1] >= box[:, None, :, 1])
-    )  # [n, T, Q]
-    # and the oriented boxes: every point of a group is within `radius` of the group's box centre
-    center = (grp_lo + grp_hi) / 2  # [n, T, 2]
-    radius = torch.linalg.vector_norm(grp_hi - grp_lo, dim=-1)[..., None] / 2 + 1e-9  # [n, T, 1]
-    axis = polygons.polygon_axis[pids]  # [n, Q, 2]
-    span = polygons.polygon_span[pids]  # [n, Q, 4]
-    along = (
-        center[..., None, 0] * axis[:, None, :, 0] + center[..., None, 1] * axis[:, None, :, 1]
-    )  # [n, T, Q]
-    across = center[..., None, 1] * axis[:, None, :, 0] - center[..., None, 0] * axis[:, None, :, 1]
-    overlap &= (along >= span[:, None, :, 0] - radius) & (along <= span[:, None, :, 2] + radius)
-    overlap &= (across >= span[:, None, :, 1] - radius) & (across <= span[:, None, :, 3] + radius)
-    convex = polygons.convex[pids][:, None, :]  # [n, 1, Q]
+    row_ok = (
+        (row_lo[:, None, 0] <= box[..., 2])
+        & (row_hi[:, None, 0] >= box[..., 0])
+        & (row_lo[:, None, 1] <= box[..., 3])
+        & (row_hi[:, None, 1] >= box[..., 1])
+    )  # [n, Q]
+    pr, pq = row_ok.nonzero(as_tuple=True)
+    pp = scene_index[pr] * Q + pq  # polygon id per pair
+    # level 2: per step, the axis-aligned and the oriented box of the polygon
+    b1 = polygons.polygon_box[pp][:, None, :]  # [P1, 1, 4]
+    glo, ghi, c, rad = grp_lo[pr], grp_hi[pr], center[pr], radius[pr]  # [P1, T, 2], [P1, T]
+    axis = polygons.polygon_axis[pp][:, None, :]  # [P1, 1, 2]
+    span = polygons.polygon_span[pp][:, None, :]  # [P1, 1, 4]
+    along = c[..., 0] * axis[..., 0] + c[..., 1] * axis[..., 1]  # [P1, T]
+    across = c[..., 1] * axis[..., 0] - c[..., 0] * axis[..., 1]
+    ok = (
+        (glo[..., 0] <= b1[..., 2])
+        & (ghi[..., 0] >= b1[..., 0])
+        & (glo[..., 1] <= b1[..., 3])
+        & (ghi[..., 1] >= b1[..., 1])
+        & (along >= span[..., 0] - rad)
+        & (along <= span[..., 2] + rad)
+        & (across >= span[..., 1] - rad)
+        & (across <= span[..., 3] + rad)
+    )  # [P1, T]
+    is_convex = polygons.convex[pp]  # [P1]
     flat_pts = points.reshape(n * T, K, 2)
-    flat_lo, flat_hi = grp_lo.reshape(n * T, 2), grp_hi.reshape(n * T, 2)
     groups, polys, insides = [], [], []
     # convex polygons: half-plane tests
-    r, t, q = (overlap & convex).nonzero(as_tuple=True)
-    g = r * T + t
-    pid = scene_index[r] * Q + q
+    k1, t = (ok & is_convex[:, None]).nonzero(as_tuple=True)
+    g, q, pid = pr[k1] * T + t, pq[k1], pp[k1]
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = flat_pts[..., 0].contiguous(), flat_pts[..., 1].contiguous()  # [nT, K]
     cx, cy = center.reshape(n * T, 2).unbind(-1)
@@ -427,23 +437,32 @@ def points_in_polygon_set(
     groups.append(g)
     polys.append(q)
     # other polygons: ray casting over the edge bundles a +x ray from the group can cross
-    r, t, q = (overlap & ~convex).nonzero(as_tuple=True)
-    if r.numel():
-        g = r * T + t
-        pid = scene_index[r] * Q + q
-        nb = polygons.bundle_count[pid]
-        trip = torch.repeat_interleave(torch.arange(g.numel(), device=device), nb)  # [X]
-        offset = torch.arange(trip.numel(), device=device) - (torch.cumsum(nb, 0) - nb)[trip]
-        bid = polygons.bundle_first[pid][trip] + offset
+    nc = (~is_convex & ok.any(1)).nonzero().flatten()  # non-convex (row, polygon) pairs
+    if nc.numel():
+        nb = polygons.bundle_count[pp[nc]]
+        pair = torch.repeat_interleave(torch.arange(nc.numel(), device=device), nb)  # [X]
+        offset = torch.arange(pair.numel(), device=device) - (torch.cumsum(nb, 0) - nb)[pair]
+        bid = polygons.bundle_first[pp[nc]][pair] + offset
         bb = polygons.bundle_box[bid]  # [X, 4]
-        glo, ghi = flat_lo[g[trip]], flat_hi[g[trip]]
-        keep = (glo[:, 1] <= bb[:, 3]) & (ghi[:, 1] >= bb[:, 1]) & (glo[:, 0] <= bb[:, 2])
-        trip, bid = trip[keep], bid[keep]
-        counts = torch.zeros(g.numel(), K, dtype=torch.int32, device=device)
-        for i in range(0, trip.numel(), _BLOCK):
+        rlo, rhi = row_lo[pr[nc]][pair], row_hi[pr[nc]][pair]  # whole-row boxes first
+        keep = (rlo[:, 1] <= bb[:, 3]) & (rhi[:, 1] >= bb[:, 1]) & (rlo[:, 0] <= bb[:, 2])
+        pair, bid, bb = pair[keep], bid[keep], bb[keep]
+        rows = pr[nc][pair]
+        glo_t, ghi_t = grp_lo[rows], grp_hi[rows]  # [X', T, 2]
+        step_ok = (
+            ok[nc][pair]
+            & (glo_t[..., 1] <= bb[:, None, 3])
+            & (ghi_t[..., 1] >= bb[:, None, 1])
+            & (glo_t[..., 0] <= bb[:, None, 2])
+        )  # [X', T]
+        x, t = step_ok.nonzero(as_tuple=True)
+        slot = pair[x] * T + t  # (pair, step) of each (pair, step, bundle)
+        bid_x, g_x = bid[x], rows[x] * T + t
+        counts = torch.zeros(nc.numel() * T, K, dtype=torch.int32, device=device)
+        for i in range(0, x.numel(), _BLOCK):
             sl = slice(i, i + _BLOCK)
-            a, b = polygons.edge_start[bid[sl]], polygons.edge_end[bid[sl]]  # [k, E, 2]
-            p = flat_pts[g[trip[sl]]]  # [k, K, 2]
+            a, b = polygons.edge_start[bid_x[sl]], polygons.edge_end[bid_x[sl]]  # [k, E, 2]
+            p = flat_pts[g_x[sl]]  # [k, K, 2]
             cross, on_edge = _ray_cross_and_boundary(
                 p[:, :, None, 0],
                 p[:, :, None, 1],
@@ -453,10 +472,12 @@ def points_in_polygon_set(
                 b[:, None, :, 1],
             )
             value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (1 << 20)  # [k, K]
-            counts.index_add_(0, trip[sl], value)
-        insides.append(((counts % 2) == 1) & (counts < (1 << 20)))
-        groups.append(g)
-        polys.append(q)
+            counts.index_add_(0, slot[sl], value)
+        kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step), crossed or not
+        c = counts[kp * T + tp]
+        insides.append(((c % 2) == 1) & (c < (1 << 20)))
+        groups.append(pr[nc][kp] * T + tp)
+        polys.append(pq[nc][kp])
     if not insides:
         insides.append(torch.zeros(0, K, dtype=torch.bool, device=device))
     return torch.cat(groups), torch.cat(polys), torch.cat(insides)
