@@ -243,7 +243,8 @@ def plot_future_samples(
 ) -> Path:
     """The paper's Figure 7 layout: per scene, the current frame, the true and the predicted future
     frame (0.5 s, expert trajectory), for RGB and depth (predicted: greedy MaskGIT decoding, then the
-    tokenizer's decoder)."""
+    tokenizer's decoder). The tokenizer's own reconstruction of the true future sits beside it, so that
+    what the tokenizer loses is not mistaken for what the world model gets wrong."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -260,25 +261,32 @@ def plot_future_samples(
         part.expert[:, None].to(device),
         steps=steps,
     )
+    tok = model.tokenizer
+    rgb_rec = tok.decode_rgb(tok.encode_rgb(part.future_image.to(device))).cpu()  # [n, 3, H, W]
+    depth_rec = tok.decode_depth(tok.encode_depth(part.future_depth_m.to(device))).cpu()  # [n, H, W]
     titles = [
         "current RGB",
         "true future RGB",
+        "true future, tokenized",
         "predicted future RGB",
         "true future depth",
+        "true depth, tokenized",
         "predicted future depth",
     ]
-    fig, axes = plt.subplots(n, 5, figsize=(15, 2.1 * n), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(n, 7, figsize=(19, 1.9 * n), dpi=110, squeeze=False)
     dmax = model.config.tokenizer.depth_max_m
     for i in range(n):
         panels = [
             part.image[i, -1].permute(1, 2, 0).numpy(),
             part.future_image[i].permute(1, 2, 0).numpy(),
+            rgb_rec[i].permute(1, 2, 0).numpy(),
             rgb[i, 0].permute(1, 2, 0).cpu().numpy(),
             part.future_depth_m[i].clamp(max=dmax).numpy(),
+            depth_rec[i].numpy(),
             depth[i, 0].cpu().numpy(),
         ]
         for j, (ax, img) in enumerate(zip(axes[i], panels)):
-            if j < 3:
+            if j < 4:
                 ax.imshow(img)
             else:
                 ax.imshow(img, cmap="magma_r", vmin=0.0, vmax=min(dmax, 40.0))

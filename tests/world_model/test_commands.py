@@ -1,0 +1,48 @@
+import pytest
+
+from explorevla_rl.cli import build_parser
+
+
+def test_world_model_commands_are_registered():
+    parser = build_parser()
+    args = parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--preset", "paper", "--resume"])
+    assert args.func.__name__ == "_train_stage1" and args.preset == "paper" and args.resume
+    args = parser.parse_args(
+        ["analyze-bonus", "--scenes", "d", "--checkpoint", "c", "--json", "t.json", "--plot", "p.png"]
+    )
+    assert str(args.json) == "t.json" and str(args.plot) == "p.png" and args.signal == "entropy_gain"
+    args = parser.parse_args(["train-tokenizer", "--scenes", "d", "--out", "t"])
+    assert args.steps == 300 and args.func.__name__ == "_train_tokenizer"
+    args = parser.parse_args(["sample-futures", "--scenes", "d", "--checkpoint", "c", "--out", "f.png"])
+    assert args.rows == 4
+
+
+def test_stage1_config_from_arguments(tmp_path):
+    from explorevla_rl import defaults
+    from explorevla_rl.world_model.commands import _stage1_config
+
+    parser = build_parser()
+    args = parser.parse_args(
+        [
+            "train-stage1",
+            "--scenes",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "c"),
+            "--sft-steps",
+            "7",
+            "--counterfactuals",
+            "2",
+        ]
+    )
+    cfg = _stage1_config(args)
+    assert cfg.sft_steps == 7 and cfg.counterfactuals_per_scene == 2 and cfg.lr == 1e-3
+    paper = _stage1_config(
+        parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--preset", "paper"])
+    )
+    assert paper.lr == defaults.STAGE1_LR and paper.model.tokenizer.image_hw == defaults.IMAGE_HW_REAL
+
+
+def test_missing_required_argument_exits():
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train-stage1", "--scenes", "d"])
