@@ -199,6 +199,9 @@ def test_grpo_step_on_phi_changes_only_adapter_parameters(model):
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert changed and changed <= names
     assert any("lora_B" in n for n in changed)
+    # the prefix keys/values carry gradients into the adapters of the prefix positions
+    prefix = model.prefix(model.frame_codes(image), state, command)
+    assert prefix.kv[0][0].requires_grad and prefix.kv[-1][1].requires_grad
     with adapters_disabled(model), torch.no_grad():  # the reference is the untouched base model
         ref_loc, _ = model.plan(image, state, command)
     with torch.no_grad():
