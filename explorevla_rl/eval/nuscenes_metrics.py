@@ -8,7 +8,8 @@ and UniAD's ``nuscenes_e2e_dataset.py``) compute per-step values over the 6 futu
   count as 0 but stay in the total, as UniAD multiplies by ``gt_trajs_mask``);
 * ``collision[t]``: the fraction of samples whose ego box at waypoint t overlaps another agent's box at
   that future step; steps where the *ground-truth* ego box already collides are not counted as
-  collisions (they stay in the total, as in ``PlanningMetric.evaluate_coll``).
+  collisions (they stay in the total, as in ``PlanningMetric.evaluate_coll``), nor are steps
+  without ground truth (``gt_valid`` False).
 
 They differ only in the temporal aggregation: ``"stp3"`` reports ``mean(value[:i+1])`` (the average up to
 the horizon), ``"uniad"`` reports ``value[i]`` (the value at the horizon). "Avg" averages the 1/2/3 s
