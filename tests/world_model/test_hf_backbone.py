@@ -340,3 +340,11 @@ def test_exploration_bonus_runs_unchanged_on_phi(model):
     torch.testing.assert_close(out["entropy"], entropy.flatten())
     assert ((out["bonus"] >= 0) & (out["bonus"] <= 1)).all()
     torch.testing.assert_close(out["bonus"], normalizer(entropy).flatten().float())
+    from explorevla_rl.world_model.entropy import entropy_gain
+
+    gain = entropy_gain(model, image, state, command, traj)  # minus the entropy of the model's own plan
+    with torch.no_grad():
+        plan_entropy = token_entropy(
+            model, image, state, command, model.plan(image, state, command)[0][:, None]
+        )
+    torch.testing.assert_close(gain, entropy - plan_entropy, atol=1e-5, rtol=1e-5)
