@@ -199,7 +199,7 @@ def small_cpu(**overrides: Any) -> GRPOConfig:
     """
     values: dict[str, Any] = dict(
         batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
-        learning_rate=1e-3, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        learning_rate=1e-4, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
     )
     values.update(overrides)
     return GRPOConfig(**values)
