@@ -1,0 +1,154 @@
+"""Batched polyline queries for the PDM scorer (pure torch, float64): projection (arc length) and distance.
+
+Segments are grouped with their bounding boxes, so the exact segment tests only run near each point.
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.scoring.polyline import polyline_project
+    >>> line = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]], dtype=torch.float64)  # [B, C, 2]
+    >>> pts = torch.tensor([[[4.0, 1.0], [11.0, 5.0]]], dtype=torch.float64)  # [n, M, 2]
+    >>> polyline_project(pts, torch.tensor([0]), line, torch.ones(1, 3, dtype=torch.bool)).tolist()
+    [[4.0, 15.0]]
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["polyline_distance_within", "polyline_project"]
+
+
+def _segment_projection(points, seg_a, seg_b):
+    """Closest-point parameter (clamped) and squared distance from points to segments (broadcast)."""
+    d = seg_b - seg_a
+    len2 = (d * d).sum(-1)
+    w = points - seg_a
+    t = torch.where(
+        len2 > 0, (w * d).sum(-1) / torch.where(len2 > 0, len2, torch.ones_like(len2)), torch.zeros_like(len2)
+    ).clamp(0.0, 1.0)
+    diff = w - t[..., None] * d
+    return t, (diff * diff).sum(-1)
+
+
+def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
+    """Split each polyline into groups of ``width`` segments with their bounding boxes.
+
+    Shapes:
+        polyline [B, C, 2], valid [B, C] -> a, b [B, ng, W, 2], ok [B, ng, W], lo, hi [B, ng, 2],
+        index [B, ng, W]
+    """
+    B = polyline.shape[0]
+    a, b = polyline[:, :-1], polyline[:, 1:]  # [B, S, 2]
+    ok = valid[:, :-1] & valid[:, 1:]
+    S = a.shape[1]
+    ng = -(-S // width)
+    pad = ng * width - S
+    index = torch.arange(ng * width, device=polyline.device).expand(B, -1)
+    if pad:
+        a = torch.cat([a, a[:, -1:].expand(B, pad, 2)], 1)
+        b = torch.cat([b, b[:, -1:].expand(B, pad, 2)], 1)
+        ok = torch.cat([ok, ok.new_zeros(B, pad)], 1)
+    a, b, ok = a.reshape(B, ng, width, 2), b.reshape(B, ng, width, 2), ok.reshape(B, ng, width)
+    inf = torch.tensor(float("inf"), dtype=polyline.dtype, device=polyline.device)
+    lo = torch.where(ok[..., None], torch.minimum(a, b), inf).amin(2)  # [B, ng, 2]
+    hi = torch.where(ok[..., None], torch.maximum(a, b), -inf).amax(2)
+    return a, b, ok, lo, hi, index.reshape(B, ng, width)
+
+
+def polyline_project(
+    points: torch.Tensor,
+    scene_index: torch.Tensor,
+    polyline: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    segments_per_group: int = 16,
+) -> torch.Tensor:
+    """Arc length along each scene's polyline to the closest point (shapely ``LineString.project``).
+
+    Ties go to the first closest segment, as GEOS; invalid (padding) vertices must come last. Segment groups
+    whose bounding box is farther than the best upper bound are skipped; the result is exact.
+
+    Shapes:
+        points [n, M, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> arc length [n, M]
+    """
+    n, Mp, _ = points.shape
+    seg_len_all = torch.where(
+        valid[:, :-1] & valid[:, 1:],
+        torch.linalg.vector_norm(polyline[:, 1:] - polyline[:, :-1], dim=-1),
+        polyline.new_zeros(()),
+    )  # [B, S]
+    start_all = torch.cumsum(seg_len_all, -1) - seg_len_all
+    a, b, ok, lo, hi, seg_index = _segment_groups(polyline, valid, segments_per_group)
+    S = seg_len_all.shape[1]
+    flat = points.reshape(n * Mp, 2)
+    sc = scene_index.repeat_interleave(Mp)
+    glo, ghi = lo[sc], hi[sc]  # [nM, ng, 2]
+    gap = torch.clamp(glo - flat[:, None], min=0) + torch.clamp(flat[:, None] - ghi, min=0)
+    lower = torch.linalg.vector_norm(gap, dim=-1)  # distance to the group box
+    far = torch.maximum((flat[:, None] - glo).abs(), (flat[:, None] - ghi).abs())
+    upper = torch.linalg.vector_norm(far, dim=-1)  # every point of the box is within this
+    upper = torch.where(torch.isfinite(lower), upper, torch.full_like(upper, float("inf")))
+    best = upper.amin(-1, keepdim=True)
+    pi, gi = (lower <= best).nonzero(as_tuple=True)
+    s2 = sc[pi]
+    t, d2 = _segment_projection(flat[pi][:, None], a[s2, gi], b[s2, gi])  # [P, W]
+    dist = torch.where(ok[s2, gi], torch.sqrt(d2), torch.full_like(d2, float("inf")))
+    idx = seg_index[s2, gi]  # [P, W]
+    dist_f, idx_f, t_f, pi_f = (
+        dist.reshape(-1),
+        idx.reshape(-1),
+        t.reshape(-1),
+        pi.repeat_interleave(segments_per_group),
+    )
+    dmin = torch.full((n * Mp,), float("inf"), dtype=points.dtype, device=points.device)
+    dmin = dmin.scatter_reduce(0, pi_f, dist_f, reduce="amin")
+    is_min = dist_f == dmin[pi_f]
+    first = torch.full((n * Mp,), S, dtype=torch.int64, device=points.device).scatter_reduce(
+        0, pi_f[is_min], idx_f[is_min], reduce="amin"
+    )  # first closest segment
+    pick = is_min & (idx_f == first[pi_f])
+    t_best = torch.zeros(n * Mp, dtype=points.dtype, device=points.device)
+    t_best[pi_f[pick]] = t_f[pick]
+    seg = first.clamp(max=S - 1)
+    measure = start_all[sc, seg] + seg_len_all[sc, seg] * t_best
+    return measure.reshape(n, Mp)
+
+
+def polyline_distance_within(
+    points: torch.Tensor,
+    scene_index: torch.Tensor,
+    polyline: torch.Tensor,
+    valid: torch.Tensor,
+    threshold: float,
+    *,
+    segments_per_group: int = 4,
+) -> torch.Tensor:
+    """Whether each point lies within ``threshold`` of its scene's polyline (distance <= threshold).
+
+    Segments are grouped; a group is tested exactly only where its bounding box grown by ``threshold``
+    contains the point.
+
+    Shapes:
+        points [n, T, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> bool [n, T]
+    """
+    n, T, _ = points.shape
+    out = torch.zeros(n * T, dtype=torch.int32, device=points.device)
+    if polyline.shape[1] < 2 or n == 0:
+        return out.reshape(n, T) > 0
+    a, b, ok, lo, hi, _ = _segment_groups(polyline, valid, segments_per_group)
+    lo, hi = lo - threshold, hi + threshold
+    row_lo, row_hi = points.amin(1), points.amax(1)  # [n, 2]
+    glo, ghi = lo[scene_index], hi[scene_index]  # [n, ng, 2]
+    cand = ((row_hi[:, None] >= glo) & (row_lo[:, None] <= ghi)).all(-1)  # [n, ng]
+    r, g = cand.nonzero(as_tuple=True)
+    if r.numel() == 0:
+        return out.reshape(n, T) > 0
+    p = points[r]  # [P, T, 2]
+    inbox = ((p >= glo[r, g][:, None]) & (p <= ghi[r, g][:, None])).all(-1)  # [P, T]
+    k, t = inbox.nonzero(as_tuple=True)
+    rr, gg = r[k], g[k]
+    sc = scene_index[rr]
+    _, dist2 = _segment_projection(points[rr, t][:, None], a[sc, gg], b[sc, gg])  # [P2, W]
+    near = ((torch.sqrt(dist2) <= threshold) & ok[sc, gg]).any(-1)
+    out.index_add_(0, rr * T + t, near.to(torch.int32))
+    return out.reshape(n, T) > 0
