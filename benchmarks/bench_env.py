@@ -163,6 +163,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="write a markdown report here")
     args = parser.parse_args()
     torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "2"))))
+    torch.manual_seed(0)  # the random policy samples from the global generator
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         path = args.scenes or generate_dataset(tmp, num_scenes=args.num_scenes, seed=0, test_fraction=0.0)
