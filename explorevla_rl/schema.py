@@ -118,6 +118,7 @@ ADVANTAGE_KEY = "advantage"  # float32 [N]
 REWARD_KEY = ("next", "reward")  # float32 [N, 1]
 REWARD_TERMS_KEY = ("next", "reward_terms")  # sub-TensorDict: float32 [N] per term name
 GATE_OPEN_KEY = ("next", "reward_terms", "gate_open")  # bool [N]
+PADDING_KEY = "padding"  # bool [N]: row only fills the last batch of a sequential walk (drop in evaluation)
 DONE_KEY = "done"  # bool [N, 1]
 TERMINATED_KEY = "terminated"  # bool [N, 1]
 
