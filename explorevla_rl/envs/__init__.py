@@ -12,7 +12,8 @@ Example:
 import gymnasium
 
 from explorevla_rl.envs.sampling import RandomSampler, SceneSampler, ScenesExhausted, SequentialSampler, Shard
-from explorevla_rl.envs.scene_replay import PADDING_KEY, SceneReplayEnv, scene_observation
+from explorevla_rl.envs.scene_replay import SceneReplayEnv, scene_observation
+from explorevla_rl.schema import PADDING_KEY
 
 GYM_ID = "explorevla_rl/SceneReplay-v0"
 

@@ -43,9 +43,6 @@ from explorevla_rl.rewards.pdm import PDMReward
 from explorevla_rl.rewards.plugins import load_reward_term
 from explorevla_rl.scenes.scene import Scene
 
-#: bool [N]: True on rows that only pad the last batch of a sequential walk (do not count them)
-PADDING_KEY = "padding"
-
 
 def scene_observation(scenes: Scene) -> TensorDict:
     """The observation entries of a scene batch ``[B]`` (image, state, command, language).
@@ -74,7 +71,7 @@ class SceneReplayEnv(EnvBase):
             `load_reward_term`, e.g. ``"lane_centering"``); default ``RewardModule([PDMReward("v1")])``.
         num_scenes: scenes drawn per reset (B). group_size: rows per scene (G); batch ``[B * G]``.
         sampling: ``"random"`` (endless, reshuffled epochs) or ``"sequential"`` (one walk; see
-            `exhausted` and `PADDING_KEY`).
+            `exhausted` and `schema.PADDING_KEY`).
         seed: seeds the scene draw; equal seeds give equal rollouts.
         device: where observations and rewards live (scenes are moved there for scoring).
         shard: ``(rank, world_size)``, ``(rank, world_size, worker, num_workers)`` or a `Shard`: the
@@ -82,7 +79,7 @@ class SceneReplayEnv(EnvBase):
 
     Shapes (keys of `explorevla_rl.schema`, N = B * G): observation ``IMAGE_KEY`` uint8 ``[N, T+1, 3, H, W]``,
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
-    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `PADDING_KEY` bool ``[N]``; action
+    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``; action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
     ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. Group ids are unique
     over resets and shards. Every row ends after its one step, so every reset redraws the whole
@@ -146,7 +143,7 @@ class SceneReplayEnv(EnvBase):
                schema.SCENE_INDEX_KEY: Bounded(low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64,
                                                device=dev),
                schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
-               PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
+               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
             shape=n, device=dev)
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
         self.reward_spec = self.reward_module.reward_spec(n, device=dev)
@@ -177,7 +174,7 @@ class SceneReplayEnv(EnvBase):
         out = obs.repeat_interleave(g, dim=0)  # [N], rows of a group adjacent
         out.set(schema.SCENE_INDEX_KEY, index.repeat_interleave(g).to(out.device))
         out.set(schema.GROUP_ID_KEY, group.repeat_interleave(g).to(out.device))
-        out.set(PADDING_KEY, padding.repeat_interleave(g).to(out.device))
+        out.set(schema.PADDING_KEY, padding.repeat_interleave(g).to(out.device))
         # repeat_interleave, not indexing: it copies the scenes' str lists in one go
         self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes.repeat_interleave(g, dim=0))
         return out if self.device is None else out.to(self.device)
@@ -203,7 +200,7 @@ class SceneReplayEnv(EnvBase):
         scenes = self._scenes_of(tensordict.get(schema.SCENE_INDEX_KEY))
         rewards = self.reward_module(tensordict, scenes)  # reward [N, 1], reward_terms [N]
         obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
-                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, PADDING_KEY]
+                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY]
         out = tensordict.select(*obs_keys)
         out.update(rewards.to(out.device))
         done = torch.ones(n, 1, dtype=torch.bool, device=out.device)
