@@ -16,17 +16,15 @@ from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.checkpoint import save_tokenizer
 from explorevla_rl.world_model.config import TokenizerConfig
 from explorevla_rl.world_model.entropy import token_entropy
-from explorevla_rl.world_model.hf_backbone import (
+from explorevla_rl.world_model.hf_backbone import BackboneConfig, HFUnifiedModel, tokenize_commands
+from explorevla_rl.world_model.hf_loading import (
     SHOWO_NUM_NEW_SPECIAL_TOKENS,
-    BackboneConfig,
-    HFUnifiedModel,
     backbone_from_showo,
     load_backbone,
     load_causal_lm,
     load_image_tokenizer,
     load_showo_checkpoint,
     save_backbone,
-    tokenize_commands,
 )
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 
