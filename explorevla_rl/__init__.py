@@ -13,3 +13,17 @@ Subpackages (one direction of data flow, see README):
 """
 
 __version__ = "0.1.0"
+
+#: gymnasium id of the single-scene env; registered on ``import explorevla_rl`` (gymnasium >= 1 has no
+#: plug-in discovery), so ``gymnasium.make(GYM_ID, scenes=PATH)`` works after importing the package.
+GYM_ID = "explorevla_rl/SceneReplay-v0"
+
+
+def _register_gymnasium_env() -> None:
+    import gymnasium
+
+    if GYM_ID not in gymnasium.registry:
+        gymnasium.register(id=GYM_ID, entry_point="explorevla_rl.envs.gym_env:SceneReplayGymEnv")
+
+
+_register_gymnasium_env()
