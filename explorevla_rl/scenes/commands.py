@@ -181,6 +181,21 @@ def salvage_dataset(root: str | Path, out: str | Path, problems: dict[str, list[
     return lines
 
 
+def _salvage(path: Path, target: Path, problems: dict[str, list[Problem]]) -> list[str]:
+    """Salvage the dataset or log ``path`` into ``target``; the lines to print."""
+    if path.is_dir():
+        return salvage_dataset(path, target, problems)
+    target = target / path.name if target.is_dir() or not target.suffix else target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    report = salvage_log(path, target)
+    lines = [
+        f"{path}: kept {report.chunks_kept}/{report.chunks_total} chunks, {report.scenes_kept} "
+        f"scenes -> {target}"
+    ]
+    found = {str(p) for p in problems.get(path.name, [])}
+    return lines + [str(p) for p in report.problems if str(p) not in found]
+
+
 def _check(args: argparse.Namespace) -> int:
     path = Path(args.path)
     try:
@@ -202,17 +217,11 @@ def _check(args: argparse.Namespace) -> int:
             print(f"ok      {path / file if path.is_dir() else path}")
     print(f"{len(problems) - len(damaged)} of {len(problems)} file(s) ok, {len(damaged)} damaged")
     if damaged and args.salvage:
-        if path.is_dir():
-            lines = salvage_dataset(path, args.salvage, problems)
-        else:
-            target = Path(args.salvage)
-            target = target / path.name if target.is_dir() or not target.suffix else target
-            target.parent.mkdir(parents=True, exist_ok=True)
-            report = salvage_log(path, target)
-            lines = [
-                f"{path}: kept {report.chunks_kept}/{report.chunks_total} chunks, {report.scenes_kept} "
-                f"scenes -> {target}"
-            ]
+        try:
+            lines = _salvage(path, Path(args.salvage), problems)
+        except SceneFormatError as err:  # e.g. a log of a newer format version: nothing this library can copy
+            print(f"error: cannot salvage: {err}", file=sys.stderr)
+            return 1
         print("\n".join(f"salvage {line}" for line in lines))
     elif damaged:
         print(f"to recover the intact chunks: explorevla-rl scenes check {path} --salvage OUT")

@@ -35,6 +35,7 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
@@ -75,6 +76,12 @@ class ScanReport:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: the data-section CRC in ``DataEnd`` matched (``None``: not stored, or the file ends before it)
+    data_crc_ok: bool | None = None
+    #: Schema / Channel records of the summary section, merged into ``schemas`` / ``channels`` only once the
+    #: footer's summary CRC matches them (a damaged summary can carry a changed id, name or topic)
+    summary_schemas: dict[int, Schema] = field(default_factory=dict)
+    summary_channels: dict[int, Channel] = field(default_factory=dict)
 
     @property
     def first_problem(self) -> Problem | None:
@@ -169,7 +176,8 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
                     _keep(report, record, in_summary=in_summary)
         elif opcode == Opcode.DATA_END:
             (stored,) = struct.unpack_from("<I", data, pos + 9)
-            if stored != 0 and stored != zlib.crc32(data[:pos]) and not data_problem:
+            report.data_crc_ok = None if stored == 0 else stored == zlib.crc32(data[:pos])
+            if report.data_crc_ok is False and not data_problem:
                 add(
                     Problem(
                         file,
@@ -185,7 +193,9 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
             footer_seen = True
             start, _, stored = struct.unpack_from("<QQI", data, pos + 9)
             crc_from = start if start else summary_start
-            if stored != 0 and crc_from is not None and stored != zlib.crc32(data[crc_from : pos + 25]):
+            checkable = stored != 0 and crc_from is not None
+            summary_ok = checkable and stored == zlib.crc32(data[crc_from : pos + 25])
+            if checkable and not summary_ok:
                 add(
                     Problem(
                         file,
@@ -194,6 +204,11 @@ def _scan(data, report: ScanReport, collect: bool) -> None:
                         "summary CRC mismatch: the index at the end of the file is damaged",
                     )
                 )
+            if summary_ok:  # records from the data section (CRC-checked chunks) come first
+                for sid, schema in report.summary_schemas.items():
+                    report.schemas.setdefault(sid, schema)
+                for cid, channel in report.summary_channels.items():
+                    report.channels.setdefault(cid, channel)
             if data[end:] != mcap_records.MAGIC:
                 add(
                     Problem(
@@ -214,9 +229,9 @@ def _keep(report: ScanReport, record, *, in_summary: bool = False) -> None:
         if not in_summary:
             report.messages.append(record)
     elif isinstance(record, Schema):
-        report.schemas.setdefault(record.id, record)
+        (report.summary_schemas if in_summary else report.schemas).setdefault(record.id, record)
     elif isinstance(record, Channel):
-        report.channels.setdefault(record.id, record)
+        (report.summary_channels if in_summary else report.channels).setdefault(record.id, record)
     elif isinstance(record, Metadata):
         report.metadata.setdefault(record.name, dict(record.metadata))
 
@@ -265,8 +280,18 @@ def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageRepor
     The new file's scene index lists the scenes whose training messages all survived.
     """
     report = scan_log(path, collect=True)
+    problems = list(report.problems)
     info = report.metadata.get(mcap_io.LOG_METADATA, {})
-    version = int(info.get("format_version", FORMAT_VERSION))
+    version = _metadata_int(report, info, "format_version", problems)
+    if version is not None and (version < 1 or (version > FORMAT_VERSION and _metadata_damaged(report))):
+        _metadata_problem(  # a version no writer uses, or a digit changed outside the chunks
+            report,
+            problems,
+            f"format_version {info['format_version']!r} is not one this library wrote, and the data-section "
+            f"CRC fails: salvaged as version {FORMAT_VERSION}",
+        )
+        version = None
+    version = FORMAT_VERSION if version is None else version
     if version > FORMAT_VERSION:
         raise SceneFormatError(
             str(path),
@@ -274,9 +299,8 @@ def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageRepor
             record="metadata",
             hint="upgrade explorevla-rl",
         )
-    known_schemas, known_channels = _known_channels()
-    channels = dict(known_channels) | report.channels
-    schemas = dict(known_schemas) | report.schemas
+    scenes_expected = _metadata_int(report, info, "num_scenes", problems)
+    schemas, channels = _layout_first(report)
     topic_of = {cid: c.topic for cid, c in channels.items()}
     by_time: dict[int, dict[str, Message]] = {}
     for message in report.messages:
@@ -285,9 +309,13 @@ def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageRepor
     for t in sorted(by_time):
         found = by_time[t]
         if mcap_io.STATE_TOPIC in found and mcap_io.SENSORS_TOPIC in found:
-            tokens.append(scene_v1.SceneState.FromString(found[mcap_io.STATE_TOPIC].data).token)
+            try:
+                token = scene_v1.SceneState.FromString(found[mcap_io.STATE_TOPIC].data).token
+            except DecodeError as err:  # only a message outside any chunk can be damaged and still parse
+                problems.append(Problem(report.file, None, f"message at log time {t}", f"unreadable ({err})"))
+                continue
+            tokens.append(token)
             times.append(t)
-    scenes_expected = int(info["num_scenes"]) if "num_scenes" in info else None
 
     def fill(stream) -> None:
         writer = mcap_io.open_writer(stream)
@@ -337,5 +365,42 @@ def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageRepor
         messages_kept=len(report.messages),
         scenes_kept=len(tokens),
         scenes_expected=scenes_expected,
-        problems=report.problems,
+        problems=problems,
     )
+
+
+def _metadata_damaged(report: ScanReport) -> bool:
+    """Whether a record outside the chunks changed: the data-section CRC fails while every chunk is intact."""
+    return report.data_crc_ok is False and report.chunks_ok == report.chunks_total
+
+
+def _metadata_problem(report: ScanReport, problems: list[Problem], problem: str) -> None:
+    problems.append(Problem(report.file, None, f"{mcap_io.LOG_METADATA} metadata", problem))
+
+
+def _metadata_int(report: ScanReport, info: dict[str, str], key: str, problems: list[Problem]) -> int | None:
+    """``int(info[key])``, or ``None`` (with a `Problem`) when it is missing or not an integer."""
+    if key not in info:
+        return None
+    try:
+        return int(info[key])
+    except ValueError:
+        _metadata_problem(report, problems, f"{key} {info[key]!r} is not an integer (a damaged record)")
+        return None
+
+
+def _layout_first(report: ScanReport) -> tuple[dict[int, Schema], dict[int, Channel]]:
+    """The schemas and channels to write: intact records over `_known_channels`, one channel per layout topic.
+
+    ``report`` holds only records from intact chunks and a summary whose CRC matched; a layout topic that
+    still appears under a second id (a record outside the chunks that parsed from damaged bytes) keeps the id
+    `mcap_io.register_layout` gives it, which is the id its messages carry.
+    """
+    known_schemas, known_channels = _known_channels()
+    schemas = dict(known_schemas) | report.schemas
+    channels = dict(known_channels) | report.channels
+    layout = {c.topic: cid for cid, c in known_channels.items()}
+    for cid, channel in list(channels.items()):
+        if channel.topic in layout and cid != layout[channel.topic] and layout[channel.topic] in channels:
+            del channels[cid]
+    return schemas, channels

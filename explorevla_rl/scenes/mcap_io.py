@@ -66,6 +66,7 @@ LOG_METADATA = "explorevla_rl/log"
 SCENES_METADATA = "explorevla_rl/scenes"
 STATE_TOPIC, SENSORS_TOPIC = "/explorevla/scene", "/explorevla/sensors"
 LIBRARY = f"explorevla-rl/{__version__}"
+DATA_END_BYTES = 1 + 8 + 4  # opcode, length, data-section CRC
 
 
 # --------------------------------------------------------------------------------------------------
@@ -206,6 +207,21 @@ def write_log(path: str | os.PathLike, scenes: Sequence[Scene], *, log_name: str
 
 # --------------------------------------------------------------------------------------------------
 # reading
+def _scene_index_problem(tokens: object, times_ns: object, num_scenes: str | None) -> str | None:
+    """What is wrong with a scene index read from the metadata (``None`` when it is consistent)."""
+    if not (isinstance(tokens, list) and all(isinstance(t, str) for t in tokens)):
+        return f"tokens is not a list of strings: {str(tokens)[:80]}"
+    if not (isinstance(times_ns, list) and all(type(t) is int for t in times_ns)):
+        return f"log_time_ns is not a list of integers: {str(times_ns)[:80]}"
+    if len(tokens) != len(times_ns):
+        return f"{len(tokens)} tokens but {len(times_ns)} log times"
+    if len(set(tokens)) != len(tokens):
+        return "a token appears twice"
+    if num_scenes is not None and num_scenes != str(len(tokens)):
+        return f"the log metadata says {num_scenes!r} scenes, the index lists {len(tokens)}"
+    return None
+
+
 class LogReader:
     """Random access to the scenes of one log file, CRCs checked.
 
@@ -290,6 +306,7 @@ class LogReader:
             raise self._damaged(
                 f"footer points the summary at byte {summary_start}", offset=footer_at, record="footer"
             )
+        self._summary_start = summary_start
         summary = self._read_at(summary_start, footer_at - summary_start)
         crc = zlib.crc32(tail[: 1 + 8 + 8 + 8], zlib.crc32(summary))
         if summary_crc != 0 and crc != summary_crc:
@@ -309,18 +326,17 @@ class LogReader:
         kinds = {Opcode.SCHEMA: self.schemas, Opcode.CHANNEL: self.channels}
         pos = 0
         while pos < len(summary):
+            if pos + 9 > len(summary):
+                raise self._damaged("summary record header cut short", offset=start + pos, record="summary")
             opcode, length = struct.unpack_from("<BQ", summary, pos)
             if pos + 9 + length > len(summary):
                 raise self._damaged(
                     "summary record overruns the summary", offset=start + pos, record="summary"
                 )
             if opcode in kinds or opcode in (Opcode.CHUNK_INDEX, Opcode.METADATA_INDEX):
-                try:
-                    record = read_record(summary[pos : pos + 9 + length], self.file, start + pos, opcode)
-                except DECODE_ERRORS as err:
-                    raise self._damaged(
-                        f"summary record unreadable: {err}", offset=start + pos, record="summary"
-                    ) from err
+                record = read_record(
+                    summary[pos : pos + 9 + length], self.file, start + pos, opcode, record="summary"
+                )
                 if opcode == Opcode.CHUNK_INDEX:
                     self.chunk_indexes.append(record)
                 elif opcode == Opcode.METADATA_INDEX:
@@ -356,7 +372,11 @@ class LogReader:
         self.metadata: dict[str, dict[str, str]] = {}
         for index in self.metadata_indexes:
             record = read_record(
-                self._read_at(index.offset, index.length), self.file, index.offset, Opcode.METADATA
+                self._read_at(index.offset, index.length),
+                self.file,
+                index.offset,
+                Opcode.METADATA,
+                record="metadata",
             )
             self.metadata[record.name] = dict(record.metadata)
         info = self.metadata.get(LOG_METADATA)
@@ -387,8 +407,29 @@ class LogReader:
                 record="metadata",
                 hint="upgrade explorevla-rl",
             )
+        problem = _scene_index_problem(self.tokens, self.log_times_ns, info.get("num_scenes"))
+        if problem:
+            raise self._damaged(f"scene index in the metadata is damaged: {problem}", record="metadata")
         self.log_name = info.get("log_name", "")
         self._time_of = dict(zip(self.tokens, self.log_times_ns))
+
+    def _data_section_crc_mismatch(self) -> bool:
+        """Whether the data-section CRC in ``DataEnd`` (just before the summary) disagrees with the bytes.
+
+        Reads the whole data section: only called on the error path, to tell a damaged scene index from a
+        token the log never held. ``False`` when the file stores no such CRC.
+        """
+        data_end = self._summary_start - DATA_END_BYTES
+        record = self._read_at(data_end, DATA_END_BYTES) if data_end >= len(MAGIC) else b""
+        if len(record) != DATA_END_BYTES or record[0] != Opcode.DATA_END:
+            return True  # the footer points the summary where no DataEnd record precedes it
+        (stored,) = struct.unpack_from("<I", record, 9)
+        if stored == 0:
+            return False
+        crc, block = 0, 1 << 22
+        for start in range(0, data_end, block):
+            crc = zlib.crc32(self._read_at(start, min(block, data_end - start)), crc)
+        return crc != stored
 
     # ---------------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -477,7 +518,17 @@ class LogReader:
     def read(self, token: str) -> Scene:
         """The scene ``token`` (``KeyError`` if the log has no such scene)."""
         if token not in self._time_of:
-            raise KeyError(f"{self.file}: no scene {token!r} in this log ({len(self.tokens)} scenes)")
+            if self._data_section_crc_mismatch():
+                raise self._damaged(
+                    f"no scene {token!r} in the scene index, and the data-section CRC does not match: the "
+                    "index (or another record outside the chunks) is damaged and may have lost that scene",
+                    record="metadata",
+                )
+            some = ", ".join(map(repr, self.tokens[:3])) + (", ..." if len(self.tokens) > 3 else "")
+            raise KeyError(
+                f"{self.file}: no scene {token!r} in this log; pass one of its {len(self.tokens)} tokens "
+                f"({some}; LogReader.tokens lists them all)"
+            )
         t = self._time_of[token]
         found: dict[int, memoryview] = {}
         numbers = self._chunks_at(t)

@@ -69,21 +69,29 @@ def atomic_write(path: Path, fill) -> None:
             tmp.unlink()
 
 
-def read_record(buffer: bytes, file: str, offset: int, expected: int):
-    """Parse the record starting at ``buffer[0]`` (opcode ``expected``) into its mcap record object."""
+def read_record(buffer: bytes, file: str, offset: int, expected: int, *, record: str | None = None):
+    """Parse the record starting at ``buffer[0]`` (opcode ``expected``) into its mcap record object.
+
+    ``offset`` is where ``buffer`` starts in ``file`` and ``record`` names the record in errors (default: the
+    opcode's name). Raises `SceneFormatError` naming the file, the record and the offset when the bytes are
+    cut short, carry another opcode, or do not parse (a damaged length or string field).
+    """
+    kind = Opcode(expected).name.lower().replace("_", " ")
+    where = record or f"{kind} record"
+
+    def damaged(problem: str) -> SceneFormatError:
+        return SceneFormatError(
+            file, problem, offset=offset, record=where, hint=SALVAGE_HINT.format(file=file)
+        )
+
     if len(buffer) < 9:
-        raise SceneFormatError(file, "record cut short", offset=offset, hint=SALVAGE_HINT.format(file=file))
+        raise damaged(f"{kind} record cut short: {len(buffer)} of at least 9 bytes")
     opcode, length = struct.unpack_from("<BQ", buffer, 0)
     if opcode != expected or 9 + length > len(buffer):
-        raise SceneFormatError(
-            file,
-            f"expected a {Opcode(expected).name} record, found opcode 0x{opcode:02x} of {length} bytes",
-            offset=offset,
-            hint=SALVAGE_HINT.format(file=file),
+        raise damaged(
+            f"expected a {Opcode(expected).name} record, found opcode 0x{opcode:02x} ({length} bytes)"
         )
     stream = ReadDataStream(io.BytesIO(buffer[9 : 9 + length]))
-    if expected == Opcode.MESSAGE:
-        return Message.read(stream, length)
     kinds = {
         Opcode.CHUNK: Chunk,
         Opcode.METADATA: Metadata,
@@ -92,7 +100,12 @@ def read_record(buffer: bytes, file: str, offset: int, expected: int):
         Opcode.CHUNK_INDEX: ChunkIndex,
         Opcode.METADATA_INDEX: MetadataIndex,
     }
-    return kinds[expected].read(stream)
+    try:
+        if expected == Opcode.MESSAGE:
+            return Message.read(stream, length)
+        return kinds[expected].read(stream)
+    except DECODE_ERRORS as err:  # UnicodeDecodeError is a ValueError; mcap's EndOfFile an McapError
+        raise damaged(f"{kind} record unreadable ({type(err).__name__}: {err})") from err
 
 
 def chunk_messages(

@@ -5,9 +5,8 @@ a reproducer in ``test_known_leaks.py`` marked ``xfail(strict=True)``: when the 
 reproducer passes, the strict xfail fails, and the entry (and the marker) must be deleted.
 
 Example:
-    >>> known_leak("undocumented exception: EndOfFile:  -- raised at mcap/data_stream.py:31 (read: ...), "
-    ...            "last project frame explorevla_rl/scenes/mcap_records.py:95 (read_record: ...)")
-    'metadata-record'
+    >>> known_leak(None) is None  # the reader kept its contract
+    True
     >>> known_leak("undocumented exception: KeyError: 'x' -- raised at somewhere_new.py:1") is None
     True
 """
@@ -18,29 +17,6 @@ import re
 
 #: name -> (pattern on `Outcome.leak`, what is wrong and the fix that would remove it)
 KNOWN_LEAKS: dict[str, tuple[str, str]] = {
-    "metadata-record": (
-        r"last project frame explorevla_rl/scenes/mcap_records\.py:\d+ \(read_record",
-        "LogReader._read_metadata (mcap_io.py) calls read_record without catching DECODE_ERRORS: a damaged "
-        "metadata record (length or string bytes) raises mcap's EndOfFile, struct.error or "
-        "UnicodeDecodeError, not SceneFormatError; fix: read_record raises SceneFormatError(file, offset) "
-        "on DECODE_ERRORS",
-    ),
-    "salvage-trusts-damaged-summary": (
-        r"the salvaged file cannot be read: SceneFormatError: .*(channel '/explorevla/\w+' has schema"
-        r"|has no message on channel|missing channel)",
-        "salvage_log (mcap_check.py) copies Schema/Channel records from a summary section whose CRC failed: "
-        "a channel id changed there adds a second channel of the same topic, a garbled schema name or topic "
-        "replaces the layout's (when the chunk holding the originals is damaged); either goes into the new "
-        "file and the reader refuses it; fix: for the layout's topics prefer "
-        "_known_channels() over summary-section records",
-    ),
-    "salvage-metadata-int": (
-        r"the command crashed: ValueError: invalid literal for int\(\).*mcap_check\.py:\d+ \(salvage_log",
-        "salvage_log (mcap_check.py) does int(info['format_version']) (and int(info['num_scenes'])) on "
-        "metadata from outside any chunk: a damaged digit raises a bare ValueError naming no file and "
-        "`scenes check --salvage` crashes with a traceback; fix: on a non-integer value fall back to "
-        "FORMAT_VERSION / None and add a Problem",
-    ),
     "gzip-errors": (
         r"undocumented exception: (BadGzipFile|EOFError|error|OSError): .*last project frame "
         r"explorevla_rl/scenes/reference\.py:\d+ \(load_cases",

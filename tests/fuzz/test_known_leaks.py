@@ -32,13 +32,11 @@ def case():
 
 
 def test_every_known_leak_has_a_reproducer():
-    names = {"metadata-record", "salvage-trusts-damaged-summary", "salvage-metadata-int", "gzip-errors"}
-    names |= {"non-utf8", "case-structure"}
+    names = {"gzip-errors", "non-utf8", "case-structure"}
     assert set(KNOWN_LEAKS) == names
     assert known_leak("message names no file: 'utf-8' codec can't decode byte 0xff") == "non-utf8"
 
 
-@_xfail("metadata-record")
 @pytest.mark.parametrize("damage", ["record length cut", "name not UTF-8"])
 def test_damaged_metadata_record_raises_scene_format_error(seed, tmp_path, damage):
     with LogReader(seed.path) as reader:
@@ -54,7 +52,6 @@ def test_damaged_metadata_record_raises_scene_format_error(seed, tmp_path, damag
         read_log(path)
 
 
-@_xfail("salvage-trusts-damaged-summary")
 def test_salvage_ignores_a_garbled_summary_schema(seed, tmp_path):
     data = bytearray(seed.data)
     with LogReader(seed.path) as reader:
@@ -70,7 +67,6 @@ def test_salvage_ignores_a_garbled_summary_schema(seed, tmp_path):
     assert read_log(tmp_path / "salvaged.mcap") == []
 
 
-@_xfail("salvage-trusts-damaged-summary")
 def test_salvage_ignores_a_changed_summary_channel_id(seed, tmp_path):
     data = bytearray(seed.data)
     topic = bytes(data).rindex(b"/explorevla/scene")  # its Channel record in the summary section
@@ -81,7 +77,6 @@ def test_salvage_ignores_a_changed_summary_channel_id(seed, tmp_path):
     assert [s.token for s in read_log(tmp_path / "salvaged.mcap")] == [s.token for s in seed.scenes]
 
 
-@_xfail("salvage-metadata-int")
 def test_scenes_check_salvage_survives_a_damaged_format_version(seed, tmp_path):
     data = bytearray(seed.data)
     key = bytes(data).index(b"format_version")  # in the log metadata record, outside any chunk

@@ -1,3 +1,4 @@
+import argparse
 import re
 import warnings
 
@@ -227,3 +228,136 @@ def test_scene_format_error_survives_pickling():  # raised inside DataLoader wor
         "salvage it",
         str(err),
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# regressions from fuzzing: damage outside the chunks (metadata records, the summary section)
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory):
+    """Three tiny scenes in one chunk: ``(path, bytes, scenes, metadata record offsets)``."""
+    path = tmp_path_factory.mktemp("small") / "small.mcap"
+    scenes = [
+        random_scene(i, num_agents=2, num_polygons=2, num_vertices=3, image_hw=(2, 3)) for i in range(3)
+    ]
+    write_log(path, scenes, log_name="log_a")
+    with LogReader(path) as reader:
+        offsets = [index.offset for index in reader.metadata_indexes]
+    return path, path.read_bytes(), scenes, offsets
+
+
+def _damage(tmp_path, data: bytes, edits: dict[int, int], name="damaged.mcap"):
+    data = bytearray(data)
+    for at, value in edits.items():
+        data[at] = value
+    return _copy(tmp_path, None, bytes(data), name)
+
+
+@pytest.mark.parametrize(
+    "which, field_at, value, cause",
+    [
+        (1, 1, 0x00, "EndOfFile"),  # low byte of the record length: the fields run past it
+        (0, 9 + 4, 0xFF, "UnicodeDecodeError"),  # first byte of the metadata name
+    ],
+)
+def test_damaged_metadata_record_names_file_record_and_offset(
+    tmp_path, small_log, which, field_at, value, cause
+):
+    _, data, _, offsets = small_log
+    damaged = _damage(tmp_path, data, {offsets[which] + field_at: value})
+    message = (
+        rf"damaged\.mcap: metadata record unreadable \({cause}.*\(metadata, byte offset {offsets[which]}\)"
+    )
+    with pytest.raises(SceneFormatError, match=message + r".*--salvage") as info:
+        read_log(damaged)
+    assert info.value.offset == offsets[which] and info.value.record == "metadata"
+    with pytest.raises(SceneFormatError, match=message):
+        LogReader(damaged)
+
+
+def test_a_token_changed_in_the_scene_index_is_a_format_error(tmp_path, small_log):
+    path, data, _, offsets = small_log
+    at = data.index(b'"tok_1"', offsets[1])  # in the tokens JSON list of the scenes metadata record
+    damaged = _damage(tmp_path, data, {at + 5: ord("x")})  # "tok_1" -> "tok_x"
+    with LogReader(damaged) as reader:
+        assert reader.tokens == ["tok_0", "tok_x", "tok_2"]
+        with pytest.raises(
+            SceneFormatError, match=r"damaged\.mcap: no scene 'tok_1' in the scene index.*data-"
+        ):
+            reader.read("tok_1")
+        with pytest.raises(SceneFormatError, match=r"the message at the time of scene 'tok_x' holds 'tok_1'"):
+            reader.read("tok_x")
+    unknown = r"small\.mcap: no scene 'nope' in this log; pass one of its 3 tokens"
+    with LogReader(path) as reader, pytest.raises(KeyError, match=unknown):  # intact: a plain unknown token
+        reader.read("nope")
+
+
+def test_inconsistent_scene_index_is_refused_on_opening(tmp_path, small_log):
+    _, data, _, _ = small_log
+    at = (
+        data.index(b"num_scenes", small_log[3][0]) + len(b"num_scenes") + 4
+    )  # its value "3", after a u32 length
+    with pytest.raises(
+        SceneFormatError, match=r"scene index in the metadata is damaged: .*'4' scenes.*lists 3"
+    ):
+        LogReader(_damage(tmp_path, data, {at: ord("4")}))
+
+
+def test_salvage_ignores_channel_records_of_a_damaged_summary(tmp_path, small_log):
+    _, data, scenes, _ = small_log
+    topic = data.rindex(b"/explorevla/scene")  # its Channel record in the summary section
+    damaged = _damage(tmp_path, data, {topic - 7: data[topic - 7] ^ 0x01})  # high byte of the channel id
+    report = scan_log(damaged, collect=True)
+    assert "summary CRC mismatch" in report.problems[0].problem
+    assert sorted(c.topic for c in report.channels.values()).count("/explorevla/scene") == 1
+    salvage_log(damaged, tmp_path / "salvaged.mcap")
+    assert check_log(tmp_path / "salvaged.mcap") == []
+    for a, b in zip(scenes, read_log(tmp_path / "salvaged.mcap"), strict=True):
+        assert_scenes_equal(a, b)
+
+
+def test_salvage_of_an_intact_summary_still_uses_its_channels(tmp_path, small_log):
+    """The only chunk (it holds the channel records) damaged: the CRC-checked summary supplies them."""
+    path, data, _, _ = small_log
+    with LogReader(path) as reader:
+        chunk = reader.chunk_indexes[0]
+    damaged = _damage(tmp_path, data, {chunk.chunk_start_offset + chunk.chunk_length // 2: 0})
+    report = scan_log(damaged, collect=True)
+    assert {c.topic for c in report.channels.values()} >= {mcap_io.STATE_TOPIC, mcap_io.SENSORS_TOPIC}
+    assert salvage_log(damaged, tmp_path / "salvaged.mcap").scenes_kept == 0
+    assert check_log(tmp_path / "salvaged.mcap") == [] and read_log(tmp_path / "salvaged.mcap") == []
+
+
+@pytest.mark.parametrize(
+    "key, value", [("format_version", "d"), ("num_scenes", "x"), ("format_version", "7")]
+)
+def test_salvage_survives_a_damaged_metadata_number(tmp_path, small_log, key, value):
+    from explorevla_rl.scenes.commands import register
+
+    _, data, scenes, offsets = small_log
+    at = data.index(key.encode(), offsets[0]) + len(key) + 4  # the value's first digit, after a u32 length
+    damaged = _damage(tmp_path, data, {at: ord(value)})
+    report = salvage_log(damaged, tmp_path / "salvaged.mcap")
+    assert any(f"{key} {value!r} is not" in p.problem for p in report.problems)
+    assert report.scenes_kept == 3 and report.scenes_expected == (3 if key == "format_version" else None)
+    with LogReader(tmp_path / "salvaged.mcap") as reader:
+        assert reader.format_version == 1 and reader.tokens == [s.token for s in scenes]
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["scenes", "check", str(damaged), "--salvage", str(tmp_path / "cli.mcap")])
+    assert args.func(args) == 1 and check_log(tmp_path / "cli.mcap") == []
+
+
+def test_scenes_check_cannot_salvage_a_newer_format_and_says_so(tmp_path, monkeypatch, capsys):
+    from explorevla_rl.scenes.commands import register
+
+    monkeypatch.setattr(mcap_io, "FORMAT_VERSION", 2)
+    write_log(tmp_path / "future.mcap", [random_scene(0)], log_name="log_a")
+    monkeypatch.undo()
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(
+        ["scenes", "check", str(tmp_path / "future.mcap"), "--salvage", str(tmp_path / "o")]
+    )
+    assert args.func(args) == 1
+    err = capsys.readouterr().err
+    assert "error: cannot salvage" in err and "format version 2" in err and "upgrade explorevla-rl" in err
