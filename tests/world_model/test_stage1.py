@@ -1,5 +1,6 @@
 import csv
 
+import pytest
 import torch
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
@@ -75,6 +76,7 @@ def test_pretraining_trains_no_trajectory_loss():
     assert model.traj_head[0].weight.grad is None  # the plan head is untouched in pre-training
 
 
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")  # a 6-step model is not calibratable
 def test_train_stage1_runs_logs_and_resumes(tmp_path):
     train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
     out = train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
