@@ -46,13 +46,14 @@ def token_entropy(
     trajectories: torch.Tensor,
     *,
     mode: str = "single_pass",
-    candidate_chunk: int = 64,
+    candidate_chunk: int = 16,
     steps: int = 8,
 ) -> torch.Tensor:
     """Mean entropy (nats) of the future RGB and depth token distributions for each candidate.
 
     Runs in eval mode and restores the model's mode. ``candidate_chunk`` bounds memory: at most that
-    many candidates of a scene run in one suffix batch (the prefix is still computed once).
+    many candidates of a scene run in one suffix batch (the prefix is still computed once); the logits
+    of one chunk are ``B x chunk x 2M x K`` floats (8 x 16 x 896 x 8192 x 4 B = 3.8 GB at the paper's scale).
 
     Shapes:
         image uint8 [B, T+1, 3, H, W], state [B, S], command int64 [B], trajectories [B, G, P, 3] -> [B, G]
@@ -78,7 +79,7 @@ def entropy_gain(
     command: torch.Tensor,
     trajectories: torch.Tensor,
     *,
-    candidate_chunk: int = 64,
+    candidate_chunk: int = 16,
 ) -> torch.Tensor:
     """Token entropy of each candidate minus that of the model's own plan (its Gaussian mean) for the scene.
 
@@ -111,7 +112,7 @@ def prefix_entropy(
     trajectories: torch.Tensor,
     *,
     mode: str = "single_pass",
-    candidate_chunk: int = 64,
+    candidate_chunk: int = 16,
     steps: int = 8,
 ) -> torch.Tensor:
     """`token_entropy` on an already computed scene prefix (``model.prefix``). Shapes: -> [B, G]."""
