@@ -277,18 +277,23 @@ def _known_channels() -> tuple[dict[int, Schema], dict[int, Channel]]:
 def salvage_log(path: str | os.PathLike, out: str | os.PathLike) -> SalvageReport:
     """Copy every message of every intact chunk of ``path`` into a new valid scene log ``out`` (atomic).
 
-    The new file's scene index lists the scenes whose training messages all survived.
+    The new file's scene index lists the scenes whose training messages all survived. A ``format_version``
+    or ``num_scenes`` that the damage made unreadable becomes `FORMAT_VERSION` / ``None``, with a `Problem`
+    in the report; a log of a newer format version (metadata intact) raises `SceneFormatError`.
     """
     report = scan_log(path, collect=True)
     problems = list(report.problems)
     info = report.metadata.get(mcap_io.LOG_METADATA, {})
     version = _metadata_int(report, info, "format_version", problems)
-    if version is not None and (version < 1 or (version > FORMAT_VERSION and _metadata_damaged(report))):
-        _metadata_problem(  # a version no writer uses, or a digit changed outside the chunks
+    if version is not None and version < 1:
+        _metadata_problem(report, problems, f"format_version {version} is not a format version (>= 1)")
+        version = None
+    elif version is not None and version > FORMAT_VERSION and _metadata_damaged(report):
+        _metadata_problem(
             report,
             problems,
-            f"format_version {info['format_version']!r} is not one this library wrote, and the data-section "
-            f"CRC fails: salvaged as version {FORMAT_VERSION}",
+            f"format_version {info['format_version']!r} is newer than this library's, but every chunk is "
+            "intact and the data-section CRC fails: a damaged digit",
         )
         version = None
     version = FORMAT_VERSION if version is None else version

@@ -516,7 +516,12 @@ class LogReader:
         return scene
 
     def read(self, token: str) -> Scene:
-        """The scene ``token`` (``KeyError`` if the log has no such scene)."""
+        """The scene ``token``.
+
+        Raises ``KeyError`` (naming the file and some of its tokens) if the log has no such scene, and
+        `SceneFormatError` if ``token`` is missing from an index whose data-section CRC fails (the index
+        was damaged) or its chunk or messages are damaged.
+        """
         if token not in self._time_of:
             if self._data_section_crc_mismatch():
                 raise self._damaged(

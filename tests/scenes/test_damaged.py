@@ -328,16 +328,21 @@ def test_salvage_of_an_intact_summary_still_uses_its_channels(tmp_path, small_lo
 
 
 @pytest.mark.parametrize(
-    "key, value", [("format_version", "d"), ("num_scenes", "x"), ("format_version", "7")]
+    "key, value, problem",
+    [
+        ("format_version", "d", "is not an integer"),  # once a bare ValueError traceback
+        ("num_scenes", "x", "is not an integer"),
+        ("format_version", "7", "is newer than this library's, but every chunk is intact"),
+    ],
 )
-def test_salvage_survives_a_damaged_metadata_number(tmp_path, small_log, key, value):
+def test_salvage_survives_a_damaged_metadata_number(tmp_path, small_log, key, value, problem):
     from explorevla_rl.scenes.commands import register
 
     _, data, scenes, offsets = small_log
     at = data.index(key.encode(), offsets[0]) + len(key) + 4  # the value's first digit, after a u32 length
     damaged = _damage(tmp_path, data, {at: ord(value)})
     report = salvage_log(damaged, tmp_path / "salvaged.mcap")
-    assert any(f"{key} {value!r} is not" in p.problem for p in report.problems)
+    assert any(p.problem.startswith(f"{key} {value!r} {problem}") for p in report.problems)
     assert report.scenes_kept == 3 and report.scenes_expected == (3 if key == "format_version" else None)
     with LogReader(tmp_path / "salvaged.mcap") as reader:
         assert reader.format_version == 1 and reader.tokens == [s.token for s in scenes]
