@@ -26,6 +26,7 @@ import gzip
 import json
 import math
 import os
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -34,7 +35,14 @@ import torch
 from explorevla_rl import schema
 from explorevla_rl.scenes.scene import Scene
 
-__all__ = ["ProposalGroup", "case_proposals", "case_to_scene", "expected_outputs", "load_cases"]
+__all__ = [
+    "CaseFormatError",
+    "ProposalGroup",
+    "case_proposals",
+    "case_to_scene",
+    "expected_outputs",
+    "load_cases",
+]
 
 _F64 = torch.float64
 _REQUIRED_KEYS = ("case_id", "ego", "ego_past", "map", "agents", "reference", "proposals")
@@ -45,62 +53,240 @@ def load_cases(path: str | os.PathLike) -> Iterator[dict]:
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: a line is not a JSON object with the case keys; the message names file and line.
+        ValueError: a line is not UTF-8, or not a JSON object with the case keys, or the gzip stream is
+            damaged; the message names file and line.
     """
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"reference case file {path!r} does not exist")
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt", encoding="utf-8") as fh:
-        for line_no, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                case = json.loads(line)
-            except json.JSONDecodeError as err:
-                raise ValueError(
-                    f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
-                    "each line must hold one JSON object (a reference case)"
-                ) from err
-            if not isinstance(case, dict):
-                raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
-            missing = [k for k in _REQUIRED_KEYS if k not in case]
-            if missing:
-                raise ValueError(
-                    f"{path}, line {line_no}: case is missing the keys {missing}; "
-                    f"a reference case has {list(_REQUIRED_KEYS)}"
-                )
-            yield case
+    compressed = path.endswith(".gz")
+    line_no = 0
+    with (gzip.open if compressed else open)(path, "rb") as fh:
+        try:
+            for line_no, raw in enumerate(fh, start=1):
+                yield from _parse_line(path, line_no, raw)
+        except (OSError, EOFError, zlib.error) as err:
+            what = "damaged gzip stream" if compressed else "read error"
+            tool = " (`gzip -t FILE` tests a copy)" if compressed else ""
+            raise ValueError(
+                f"{path}, line {line_no + 1}: {what} ({type(err).__name__}: {err}); the file is cut or "
+                f"corrupt: download or regenerate it{tool}"
+            ) from err
 
 
-def _f64(value) -> torch.Tensor:
-    return torch.tensor(value, dtype=_F64)
+def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
+    """The case on line ``line_no`` of ``path`` (nothing for a blank line)."""
+    try:
+        line = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{path}, line {line_no}: not UTF-8 (byte 0x{raw[err.start]:02x} at byte {err.start + 1} of the "
+            "line); reference case files are UTF-8 JSON lines: the file is damaged, regenerate it"
+        ) from err
+    if not line.strip():
+        return
+    try:
+        case = json.loads(line)
+    except json.JSONDecodeError as err:
+        raise ValueError(
+            f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
+            "each line must hold one JSON object (a reference case)"
+        ) from err
+    if not isinstance(case, dict):
+        raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
+    missing = [k for k in _REQUIRED_KEYS if k not in case]
+    if missing:
+        raise ValueError(
+            f"{path}, line {line_no}: case is missing the keys {missing}; "
+            f"a reference case has {list(_REQUIRED_KEYS)}"
+        )
+    yield case
 
 
-def _ego_row(state: dict) -> tuple[list[float], list[float], list[float], float]:
-    pose = [state["x"], state["y"], state["heading"]]
-    return (
-        pose,
-        [state["vx"], state["vy"]],
-        [state["ax"], state["ay"]],
-        float(state.get("tire_steering_angle", 0.0)),
-    )
+class CaseFormatError(ValueError):
+    """A reference case with a nested key missing, or holding a value of the wrong type, shape or range.
+
+    Attributes:
+        case_id: the case's ``case_id`` (``"?"`` when it has none).
+        key: the key path, e.g. ``"map.centerline"``, ``"agents[0].class"``.
+        problem: what is wrong with it and what it must hold.
+
+    Example:
+        >>> err = CaseFormatError("public_0007", "map.centerline",
+        ...                       "must be a list of [x, y, heading] rows, row 0 has 2 values")
+        >>> isinstance(err, ValueError), err.key
+        (True, 'map.centerline')
+        >>> print(err)
+        case 'public_0007': key map.centerline must be a list of [x, y, heading] rows, row 0 has 2 values
+    """
+
+    def __init__(self, case_id: str, key: str, problem: str) -> None:
+        self.case_id = case_id
+        self.key = key
+        self.problem = problem
+        super().__init__(f"case {case_id!r}: key {key} {problem}")
+
+    def __reduce__(self):  # keep the fields through pickling (DataLoader workers)
+        return (CaseFormatError, (self.case_id, self.key, self.problem))
 
 
-def _mapped_lights(case: dict, where: str) -> list[dict]:
-    """Traffic lights whose lane connector is a map polygon; an off-map light off the route is dropped
-    (NAVSIM only turns lights on route lanes into obstacles), an off-map light on the route is an error."""
-    tokens = {str(p["token"]) for p in case["map"]["polygons"]}
-    route = {str(t) for t in case["map"]["route_lane_ids"]}
+_Path = tuple[str | int, ...]
+_INT64_MAX = 2**63 - 1
+
+
+def _key(path: _Path) -> str:
+    """``("agents", 0, "class")`` -> ``"agents[0].class"``."""
+    text = ""
+    for part in path:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
+    return text
+
+
+def _describe(value) -> str:
+    if isinstance(value, dict):
+        return "an object"
+    if isinstance(value, list):
+        return f"a list of {len(value)} item{'' if len(value) == 1 else 's'}"
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+def _is_float(value) -> bool:
+    """A JSON number that fits a float64 (``True`` / ``False`` are not numbers here)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return not isinstance(value, int) or abs(value) < 2**1023
+
+
+class _Fields:
+    """Typed reads of one case's nested keys; each failure is a `CaseFormatError` naming the key path.
+
+    Every reader takes the parent (a dict, or a list for an item) and the full key path of the value.
+    """
+
+    def __init__(self, case_id: str) -> None:
+        self.case_id = case_id
+
+    def error(self, path: _Path, problem: str) -> CaseFormatError:
+        return CaseFormatError(self.case_id, _key(path), problem)
+
+    def get(self, parent: dict | list, path: _Path):
+        if isinstance(parent, dict) and path[-1] not in parent:
+            raise self.error(path, "is missing")
+        return parent[path[-1]]
+
+    def mapping(self, parent: dict | list, path: _Path) -> dict:
+        value = self.get(parent, path)
+        if not isinstance(value, dict):
+            raise self.error(path, f"must be a JSON object, got {_describe(value)}")
+        return value
+
+    def items(self, parent: dict | list, path: _Path) -> list:
+        value = self.get(parent, path)
+        if not isinstance(value, list):
+            raise self.error(path, f"must be a list, got {_describe(value)}")
+        return value
+
+    def number(self, parent: dict | list, path: _Path, *, unit: str = "") -> float:
+        value = self.get(parent, path)
+        if not _is_float(value):
+            raise self.error(path, f"must be a number{unit}, got {_describe(value)}")
+        if not math.isfinite(value):
+            raise self.error(path, f"must be a finite number{unit}, got {value}")
+        return float(value)
+
+    def integer(self, parent: dict | list, path: _Path, *, unit: str = "") -> int:
+        value = self.get(parent, path)
+        if isinstance(value, bool) or not isinstance(value, int) or abs(value) > _INT64_MAX:
+            raise self.error(path, f"must be an int64 integer{unit}, got {_describe(value)}")
+        return value
+
+    def name(self, parent: dict | list, path: _Path, enum) -> int:
+        value = self.get(parent, path)
+        if not isinstance(value, str) or value not in enum.__members__:
+            raise self.error(path, f"must be one of {list(enum.__members__)}, got {_describe(value)}")
+        return int(enum[value])
+
+    def rows(
+        self, parent: dict | list, path: _Path, columns: str, *, count: int | None = None
+    ) -> torch.Tensor:
+        """A list of rows of finite numbers, float64 ``[N, C]``; ``columns`` names a row's C values
+        (``"x, y, heading"``), ``count`` is the number N of rows expected (any when ``None``)."""
+        value = self.get(parent, path)
+        width = len(columns.split(","))
+        what = f"must be a list of [{columns}] rows" + ("" if count is None else f" ({count} of them)")
+        if not isinstance(value, list):
+            raise self.error(path, f"{what}, got {_describe(value)}")
+        if count is not None and len(value) != count:
+            raise self.error(path, f"{what}, got {len(value)} rows")
+        try:
+            out = torch.tensor(value, dtype=_F64)
+        except (TypeError, ValueError, RuntimeError, OverflowError) as err:
+            raise self.error(path, f"{what}, {_first_bad_row(value, width) or err}") from err
+        if not value:
+            return out.reshape(0, width)
+        if out.ndim != 2 or out.shape[1] != width:
+            raise self.error(
+                path, f"{what}, {_first_bad_row(value, width) or f'got shape {list(out.shape)}'}"
+            )
+        finite = torch.isfinite(out).all(dim=1)  # [N]
+        if not bool(finite.all()):
+            row = int((~finite).nonzero()[0])
+            raise self.error(path, f"{what} of finite numbers, row {row} is {value[row]}")
+        return out
+
+    def flags(self, parent: dict | list, path: _Path, count: int) -> torch.Tensor:
+        """A list of ``count`` 0/1 flags, bool ``[count]``."""
+        value = self.get(parent, path)
+        what = f"must be a list of {count} flags (0/1, 10 Hz, 0..5 s)"
+        if not isinstance(value, list) or len(value) != count:
+            raise self.error(path, f"{what}, got {_describe(value)}")
+        bad = next((i for i, v in enumerate(value) if not _is_float(v) or v not in (0, 1)), None)
+        if bad is not None:
+            raise self.error(path, f"{what}, item {bad} is {_describe(value[bad])}")
+        return torch.tensor(value, dtype=torch.bool)
+
+
+def _first_bad_row(value: list, width: int) -> str | None:
+    """Why ``value`` is not a list of rows of ``width`` numbers (``None`` when no row breaks the rule)."""
+    for i, row in enumerate(value):
+        if not isinstance(row, list):
+            return f"row {i} is {_describe(row)}"
+        if len(row) != width:
+            return f"row {i} has {len(row)} values"
+        for j, v in enumerate(row):
+            if not _is_float(v):
+                return f"row {i} value {j} is {_describe(v)}"
+    return None
+
+
+_EGO_VALUES = ("x", "y", "heading", "vx", "vy", "ax", "ay")
+
+
+def _ego_row(fields: _Fields, parent: dict | list, path: _Path) -> tuple[list[float], ...]:
+    """``([x, y, heading], [vx, vy], [ax, ay], steering)`` of one ego state object (finite numbers)."""
+    state = fields.mapping(parent, path)
+    x, y, heading, vx, vy, ax, ay = (fields.number(state, (*path, k)) for k in _EGO_VALUES)
+    steering = fields.number(state, (*path, "tire_steering_angle")) if "tire_steering_angle" in state else 0.0
+    return [x, y, heading], [vx, vy], [ax, ay], steering
+
+
+def _mapped_lights(fields: _Fields, case: dict, tokens: list[str], route: set[str]) -> list[tuple[int, dict]]:
+    """``(index, light)`` of the traffic lights whose lane connector is a map polygon; an off-map light off
+    the route is dropped (NAVSIM only turns lights on route lanes into obstacles), an off-map light on the
+    route is an error."""
     lights = []
-    for light in case.get("traffic_lights", []):
-        lane = str(light["lane_connector_id"])
-        if lane in tokens:
-            lights.append(light)
+    known = set(tokens)
+    listed = fields.items(case, ("traffic_lights",)) if "traffic_lights" in case else []
+    for i in range(len(listed)):
+        light = fields.mapping(listed, ("traffic_lights", i))
+        lane = str(fields.get(light, ("traffic_lights", i, "lane_connector_id")))
+        if lane in known:
+            lights.append((i, light))
         elif lane in route:
             raise ValueError(
-                f"{where}: the traffic light on route lane connector {lane!r} has no map polygon; every "
-                "on-route light needs the polygon of its lane connector among map.polygons"
+                f"case {fields.case_id!r}: the traffic light on route lane connector {lane!r} has no map "
+                "polygon; every on-route light needs the polygon of its lane connector among map.polygons"
             )
     return lights
 
@@ -115,103 +301,146 @@ def case_to_scene(case: dict) -> Scene:
     reference trajectory keeps its own interval and the human trajectory becomes the expert.
 
     Raises:
+        CaseFormatError: a key is missing or its value has the wrong type or shape, or a number that must
+            be finite (ego states, poses, map points) is NaN / inf; the message names the case and key path.
         ValueError: an on-route traffic light names a lane connector that is not among the map polygons.
+        TypeError: ``case`` is not a dict.
     """
-    where = f"case {case.get('case_id', '?')!r}"
-    polygons = case["map"]["polygons"]
-    agents = case["agents"]
-    lights = _mapped_lights(case, where)
-    num_vertices = max((len(p["exterior"]) for p in polygons), default=3)
+    if not isinstance(case, dict):
+        raise TypeError(f"case_to_scene takes one case (a dict from load_cases), got {type(case).__name__}")
+    fields = _Fields(str(case.get("case_id", "?")))
+    T = schema.NUM_CONTEXT_FRAMES
+
+    # read and check everything first: the map, the lights on it, the reference trajectory
+    case_map = fields.mapping(case, ("map",))
+    listed = fields.items(case_map, ("map", "polygons"))
+    polygons = [fields.mapping(listed, ("map", "polygons", q)) for q in range(len(listed))]
+    tokens = [str(fields.get(p, ("map", "polygons", q, "token"))) for q, p in enumerate(polygons)]
+    route = {str(t) for t in fields.items(case_map, ("map", "route_lane_ids"))}
+    rings = [fields.rows(p, ("map", "polygons", q, "exterior"), "x, y") for q, p in enumerate(polygons)]
+    for q, ring in enumerate(rings):
+        if len(ring) < 3:
+            raise fields.error(
+                ("map", "polygons", q, "exterior"), f"must hold 3 or more [x, y] rows, got {len(ring)}"
+            )
+    layers = [
+        fields.name(p, ("map", "polygons", q, "layer"), schema.MapLayer) for q, p in enumerate(polygons)
+    ]
+    centerline = fields.rows(case_map, ("map", "centerline"), "x, y, heading")
+    lights = _mapped_lights(fields, case, tokens, route)
+    reference = fields.mapping(case, ("reference",))
+    sampling = fields.mapping(reference, ("reference", "sampling"))
+    num_reference = fields.integer(sampling, ("reference", "sampling", "num_poses"))
+    reference_poses = fields.rows(reference, ("reference", "poses"), "x, y, heading", count=num_reference)
+    interval_s = fields.number(sampling, ("reference", "sampling", "interval_length"), unit=" (s)")
+    if num_reference < 1 or interval_s <= 0:
+        raise fields.error(
+            ("reference", "sampling"), f"must have positive num_poses and interval_length, got {sampling}"
+        )
+
     scene = Scene.blank(
-        num_agents=len(agents),
+        num_agents=len(fields.items(case, ("agents",))),
         num_polygons=len(polygons),
-        num_vertices=num_vertices,
-        num_centerline=len(case["map"]["centerline"]),
+        num_vertices=max((len(r) for r in rings), default=3),
+        num_centerline=len(centerline),
         num_lights=len(lights),
-        num_reference=case["reference"]["sampling"]["num_poses"],
-        token=str(case["case_id"]),
+        num_reference=num_reference,
+        token=fields.case_id,
     )
-    scene.log_name = str(case["case_id"])
+    scene.log_name = fields.case_id
     scene.source = "reference"
     scene.data_split = "reference"
     scene.scene_type = str(case.get("scene_type", ""))
 
     # ego: 4 history states t0-1.5 .. t0; the current one is `ego`, the previous frame's start is index 2
-    t0_us = int(case["ego"]["time_us"])
-    rows = [_ego_row(s) for s in case["ego_past"]]
-    if len(rows) != schema.NUM_EGO_HISTORY:
-        raise ValueError(f"{where}: 'ego_past' has {len(rows)} states, expected {schema.NUM_EGO_HISTORY}")
-    rows[-1] = _ego_row(case["ego"])
+    t0_us = fields.integer(fields.mapping(case, ("ego",)), ("ego", "time_us"), unit=" (microseconds)")
+    past = fields.items(case, ("ego_past",))
+    if len(past) != schema.NUM_EGO_HISTORY:
+        raise fields.error(
+            ("ego_past",),
+            f"has {len(past)} states, expected {schema.NUM_EGO_HISTORY} (t = -1.5, -1, -0.5, 0 s)",
+        )
+    rows = [_ego_row(fields, past, ("ego_past", i)) for i in range(len(past))]
+    times_us = [
+        t0_us + round(fields.number(s, ("ego_past", i, "t"), unit=" (s from ego.time_us)") * 1e6)
+        for i, s in enumerate(past)
+    ]
+    rows[-1] = _ego_row(fields, case, ("ego",))
     if "prev_ego" in case:
-        rows[2] = _ego_row(case["prev_ego"])
+        rows[2] = _ego_row(fields, case, ("prev_ego",))
+        times_us[2] = fields.integer(case["prev_ego"], ("prev_ego", "time_us"), unit=" (microseconds)")
+    if any(abs(t) > _INT64_MAX for t in times_us):
+        raise fields.error(("ego_past",), f"gives times past the int64 microseconds range: {times_us}")
     scene.timestamp_us = torch.tensor(t0_us, dtype=torch.int64)
-    scene.ego_time_us = torch.tensor(
-        [t0_us + round(float(s["t"]) * 1e6) for s in case["ego_past"]], dtype=torch.int64
-    )
-    if "prev_ego" in case:
-        scene.ego_time_us[2] = int(case["prev_ego"]["time_us"])
+    scene.ego_time_us = torch.tensor(times_us, dtype=torch.int64)
     scene.ego_pose = _f64([r[0] for r in rows])
     scene.ego_velocity_mps = _f64([r[1] for r in rows])
     scene.ego_acceleration_mps2 = _f64([r[2] for r in rows])
     scene.ego_steering_rad = _f64([r[3] for r in rows])
 
     # expert = logged human trajectory
-    human = case.get("human")
-    if human is not None and human.get("poses"):
-        scene.expert_poses = _f64(human["poses"])
+    if case.get("human") is not None and fields.mapping(case, ("human",)).get("poses"):
+        scene.expert_poses = fields.rows(
+            case["human"], ("human", "poses"), "x, y, heading", count=schema.NUM_POSES
+        )
         scene.has_expert = torch.tensor(True)
 
     # agents (tracked and static objects)
+    agents = [fields.mapping(case["agents"], ("agents", i)) for i in range(len(case["agents"]))]
     if agents:
+        where = [("agents", i) for i in range(len(agents))]
         scene.agent_class = torch.tensor(
-            [int(schema.AgentClass[a["class"]]) for a in agents], dtype=torch.int64
+            [fields.name(a, (*w, "class"), schema.AgentClass) for a, w in zip(agents, where)],
+            dtype=torch.int64,
         )
-        scene.agent_size_m = _f64([[a["length"], a["width"], a["height"]] for a in agents])
-        scene.agent_present = torch.tensor([a["present"] for a in agents], dtype=torch.bool)
-        scene.agent_pose = _f64([a["poses"] for a in agents])
-        scene.agent_velocity_mps = _f64([a["velocities"] for a in agents])
-        scene.agent_tokens = [str(a["token"]) for a in agents]
+        scene.agent_size_m = _f64(
+            [
+                [fields.number(a, (*w, k), unit=" (m)") for k in ("length", "width", "height")]
+                for a, w in zip(agents, where)
+            ]
+        )
+        scene.agent_present = torch.stack(
+            [fields.flags(a, (*w, "present"), T) for a, w in zip(agents, where)]
+        )
+        scene.agent_pose = torch.stack(
+            [fields.rows(a, (*w, "poses"), "x, y, heading", count=T) for a, w in zip(agents, where)]
+        )
+        scene.agent_velocity_mps = torch.stack(
+            [fields.rows(a, (*w, "velocities"), "vx, vy", count=T) for a, w in zip(agents, where)]
+        )
+        scene.agent_tokens = [str(fields.get(a, (*w, "token"))) for a, w in zip(agents, where)]
 
     # map polygons (open rings padded with their last vertex)
-    route = {str(t) for t in case["map"]["route_lane_ids"]}
-    tokens = [str(p["token"]) for p in polygons]
     if polygons:
-        xy = torch.zeros(len(polygons), num_vertices, 2, dtype=_F64)
-        for q, poly in enumerate(polygons):
-            ring = _f64(poly["exterior"])
-            xy[q, : len(ring)] = ring
-            xy[q, len(ring) :] = ring[-1]
-        scene.polygon_xy = xy
-        scene.polygon_num_vertices = torch.tensor([len(p["exterior"]) for p in polygons], dtype=torch.int64)
-        scene.polygon_layer = torch.tensor(
-            [int(schema.MapLayer[p["layer"]]) for p in polygons], dtype=torch.int64
-        )
+        for q, ring in enumerate(rings):
+            scene.polygon_xy[q, : len(ring)] = ring
+            scene.polygon_xy[q, len(ring) :] = ring[-1]
+        scene.polygon_num_vertices = torch.tensor([len(r) for r in rings], dtype=torch.int64)
+        scene.polygon_layer = torch.tensor(layers, dtype=torch.int64)
         lane_layers = {int(layer) for layer in schema.LANE_LAYERS}
         scene.polygon_on_route = torch.tensor(
-            [
-                t in route and int(schema.MapLayer[p["layer"]]) in lane_layers
-                for t, p in zip(tokens, polygons)
-            ],
-            dtype=torch.bool,
+            [t in route and layer in lane_layers for t, layer in zip(tokens, layers)], dtype=torch.bool
         )
         scene.polygon_tokens = tokens
-    scene.centerline = _f64(case["map"]["centerline"]).reshape(-1, 3)
+    scene.centerline = centerline
 
     # traffic lights -> the polygon of their lane connector
     if lights:
         index = {t: q for q, t in enumerate(tokens)}
         scene.light_polygon_index = torch.tensor(
-            [index[str(li["lane_connector_id"])] for li in lights], dtype=torch.int64
+            [index[str(li["lane_connector_id"])] for _, li in lights], dtype=torch.int64
         )
-        scene.light_red = torch.tensor([li["red"] for li in lights], dtype=torch.bool)
+        scene.light_red = torch.stack([fields.flags(li, ("traffic_lights", i, "red"), T) for i, li in lights])
 
     # reference (PDM-Closed stand-in) trajectory
-    scene.reference_poses = _f64(case["reference"]["poses"]).reshape(-1, 3)
-    scene.reference_interval_s = torch.tensor(
-        float(case["reference"]["sampling"]["interval_length"]), dtype=_F64
-    )
+    scene.reference_poses = reference_poses
+    scene.reference_interval_s = torch.tensor(interval_s, dtype=_F64)
     scene.validate()
     return scene
+
+
+def _f64(value) -> torch.Tensor:
+    return torch.tensor(value, dtype=_F64)
 
 
 @dataclass

@@ -16,28 +16,7 @@ from __future__ import annotations
 import re
 
 #: name -> (pattern on `Outcome.leak`, what is wrong and the fix that would remove it)
-KNOWN_LEAKS: dict[str, tuple[str, str]] = {
-    "gzip-errors": (
-        r"undocumented exception: (BadGzipFile|EOFError|error|OSError): .*last project frame "
-        r"explorevla_rl/scenes/reference\.py:\d+ \(load_cases",
-        "load_cases (reference.py) lets gzip.BadGzipFile, EOFError (cut .gz) and zlib.error escape from "
-        "iterating the file; fix: catch (OSError, EOFError, zlib.error) around the loop and raise ValueError "
-        "naming the file and the line reached",
-    ),
-    "non-utf8": (
-        r"^message names no file: 'utf-8' codec can't decode",
-        "load_cases (reference.py) lets UnicodeDecodeError (a ValueError) escape without the file or line; "
-        "fix: catch UnicodeDecodeError in the loop and raise ValueError(f'{path}, line {n}: not UTF-8 ...')",
-    ),
-    "case-structure": (
-        r"(undocumented exception: (KeyError|TypeError|IndexError|AttributeError|OverflowError|RuntimeError)"
-        r"|message names neither the case nor the key).*explorevla_rl/scenes/(reference|scene)\.py",
-        "case_to_scene (reference.py) indexes nested keys directly: a missing key, a value of the wrong type "
-        "or a ragged list raises KeyError / TypeError / IndexError, or torch's ValueError naming no key "
-        "(_f64); fix: name the key in _f64(value, key) and turn KeyError/TypeError/IndexError into "
-        "ValueError f'case {case_id!r}: key {key!r} ...'",
-    ),
-}
+KNOWN_LEAKS: dict[str, tuple[str, str]] = {}
 
 
 def known_leak(leak: str | None) -> str | None:

@@ -32,9 +32,9 @@ def case():
 
 
 def test_every_known_leak_has_a_reproducer():
-    names = {"gzip-errors", "non-utf8", "case-structure"}
+    names: set[str] = set()
     assert set(KNOWN_LEAKS) == names
-    assert known_leak("message names no file: 'utf-8' codec can't decode byte 0xff") == "non-utf8"
+    assert known_leak("message names no file: 'utf-8' codec can't decode byte 0xff") is None
 
 
 @pytest.mark.parametrize("damage", ["record length cut", "name not UTF-8"])
@@ -88,7 +88,6 @@ def test_scenes_check_salvage_survives_a_damaged_format_version(seed, tmp_path):
     assert check_log(tmp_path / "salvaged.mcap") == []
 
 
-@_xfail("gzip-errors")
 @pytest.mark.parametrize("damage", ["cut in half", "deflate stream overwritten", "not gzip"])
 def test_damaged_gzip_raises_value_error_naming_the_file(case, tmp_path, damage):
     data = write_cases(tmp_path / "intact.jsonl.gz", [case, case])
@@ -103,7 +102,6 @@ def test_damaged_gzip_raises_value_error_naming_the_file(case, tmp_path, damage)
         list(load_cases(path))
 
 
-@_xfail("non-utf8")
 def test_non_utf8_line_names_file_and_line(case, tmp_path):
     data = write_cases(tmp_path / "intact.jsonl", [case, case])
     second = data.index(b"\n") + 1
@@ -113,7 +111,6 @@ def test_non_utf8_line_names_file_and_line(case, tmp_path):
         list(load_cases(path))
 
 
-@_xfail("case-structure")
 @pytest.mark.parametrize(
     "keys, op, value, key",
     [

@@ -1,14 +1,23 @@
 """Reader of the PDM reference cases."""
 
+import copy
 import gzip
 import json
+import math
 import os
+import pickle
 
 import pytest
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
+from explorevla_rl.scenes.reference import (
+    CaseFormatError,
+    case_proposals,
+    case_to_scene,
+    expected_outputs,
+    load_cases,
+)
 
 ASSET = os.path.join(os.path.dirname(__file__), os.pardir, "assets", "pdm_cases_public.jsonl.gz")
 
@@ -100,3 +109,146 @@ def test_expected_outputs(cases):
     assert e["v1/score"].shape == (8,) and e["sim_states"].shape == (8, 41, 11)
     assert e["v1/ego_areas"].shape == (8, 41, 3) and e["v1/ego_areas"].dtype == torch.bool
     assert torch.isnan(e["v1/collision_time_idx"]).all()  # free road: no collision
+
+
+def _gz_lines(path, cases):
+    data = gzip.compress("".join(json.dumps(c) + "\n" for c in cases).encode(), mtime=0)
+    path.write_bytes(data)
+    return data
+
+
+def test_damaged_gzip_names_file_line_and_what_to_do(cases, tmp_path):
+    data = _gz_lines(tmp_path / "intact.jsonl.gz", cases[:2])
+    path = tmp_path / "cut.jsonl.gz"
+    path.write_bytes(data[: len(data) // 2])  # EOFError inside gzip
+    with pytest.raises(
+        ValueError, match=r"cut\.jsonl\.gz, line \d+: damaged gzip stream \(EOFError.*regenerate"
+    ):
+        list(load_cases(path))
+    path.write_bytes(b"zz" + data[2:])  # gzip.BadGzipFile: not a gzip file
+    with pytest.raises(ValueError, match=r"cut\.jsonl\.gz, line 1: damaged gzip stream \(BadGzipFile"):
+        list(load_cases(path))
+    path.write_bytes(data[:40] + b"\xff" * 30 + data[70:])  # zlib.error: invalid deflate data
+    with pytest.raises(
+        ValueError, match=r"cut\.jsonl\.gz, line 1: damaged gzip stream \((error|BadGzipFile)"
+    ):
+        list(load_cases(path))
+
+
+def test_cases_before_the_damage_are_yielded(cases, tmp_path):
+    text = json.dumps(cases[0]) + "\n" + json.dumps(cases[1]) + "\n"
+    data = gzip.compress(text.encode(), mtime=0)
+    path = tmp_path / "cut.jsonl.gz"
+    path.write_bytes(data[:-8])  # the CRC and length trailer gone: the stream is cut after both lines
+    reader = load_cases(path)
+    assert next(reader)["case_id"] == "public_0000"
+    with pytest.raises(ValueError, match=r"cut\.jsonl\.gz, line \d: damaged gzip stream"):
+        list(reader)
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".jsonl.gz"])
+def test_non_utf8_names_file_line_and_byte(cases, tmp_path, suffix):
+    first, second = (json.dumps(c).encode() + b"\n" for c in cases[:2])
+    data = first + second[:30] + b"\xff" + second[30:]
+    path = tmp_path / f"bad{suffix}"
+    path.write_bytes(gzip.compress(data) if suffix.endswith(".gz") else data)
+    with pytest.raises(ValueError, match=r"bad\.jsonl(\.gz)?, line 2: not UTF-8 \(byte 0xff at byte 31 "):
+        list(load_cases(path))
+
+
+def _edited(case, *keys, value=None, delete=False):
+    case = copy.deepcopy(case)
+    node = case
+    for key in keys[:-1]:
+        node = node[key]
+    if delete:
+        del node[keys[-1]]
+    else:
+        node[keys[-1]] = value
+    return case
+
+
+@pytest.fixture(scope="module")
+def full_case(cases):
+    return next(c for c in cases if c["traffic_lights"] and c["agents"] and "prev_ego" in c)
+
+
+def test_damaged_nested_keys_raise_case_format_error_naming_case_and_key(full_case):
+    case, cid = full_case, full_case["case_id"]
+    row0 = case["map"]["centerline"][0]
+    expectations = [
+        (
+            _edited(case, "map", "centerline", 0, value=row0[:2]),
+            rf"case '{cid}': key map\.centerline must be a list of \[x, y, heading\] rows, row 0 has 2 "
+            "values",
+        ),
+        (_edited(case, "ego", "time_us", delete=True), rf"case '{cid}': key ego\.time_us is missing"),
+        (_edited(case, "ego", "time_us", value=10**30), r"key ego\.time_us must be an int64 integer"),
+        (
+            _edited(case, "agents", 0, "class", value="UFO"),
+            r"key agents\[0\]\.class must be one of \['VEHICLE'",
+        ),
+        (
+            _edited(case, "agents", 0, "poses", value=case["agents"][0]["poses"][:50]),
+            r"key agents\[0\]\.poses must be a list of \[x, y, heading\] rows \(51 of them\), got 50 rows",
+        ),
+        (
+            _edited(case, "agents", 0, "present", 3, value="x"),
+            r"key agents\[0\]\.present must be a list of 51 flags.*item 3",
+        ),
+        (_edited(case, "agents", value=[None]), r"key agents\[0\] must be a JSON object, got NoneType None"),
+        (_edited(case, "ego_past", 2, value="x"), r"key ego_past\[2\] must be a JSON object, got str 'x'"),
+        (_edited(case, "ego_past", 1, "t", value=math.inf), r"key ego_past\[1\]\.t must be a finite number"),
+        (
+            _edited(case, "map", "polygons", 0, "exterior", value=[[0.0, 0.0]]),
+            r"key map\.polygons\[0\]\.exterior must hold 3 or more \[x, y\] rows, got 1",
+        ),
+        (
+            _edited(case, "map", "polygons", 0, "exterior", 1, 0, value="x"),
+            r"key map\.polygons\[0\]\.exterior must be a list of \[x, y\] rows, row 1 value 0 is str 'x'",
+        ),
+        (
+            _edited(case, "reference", "sampling", "num_poses", value=49),
+            r"key reference\.poses must be a list .*\(49 of them\), got 50 rows",
+        ),
+        (
+            _edited(case, "traffic_lights", 0, "red", value=None),
+            r"key traffic_lights\[0\]\.red must be a list of 51",
+        ),
+        (
+            _edited(case, "human", "poses", value=case["human"]["poses"][:7]),
+            r"key human\.poses .*\(8 of them\), got 7",
+        ),
+        (_edited(case, "ego_past", value=case["ego_past"][:3]), r"key ego_past has 3 states, expected 4"),
+    ]
+    for edited, pattern in expectations:
+        with pytest.raises(CaseFormatError, match=pattern):
+            case_to_scene(edited)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("where", [("ego", "x"), ("prev_ego", "heading"), ("ego_past", 0, "vx")])
+def test_non_finite_ego_state_is_a_damaged_case(full_case, where, value):
+    with pytest.raises(CaseFormatError, match=rf"key {where[0]}.*{where[-1]} must be a finite number.*got"):
+        case_to_scene(_edited(full_case, *where, value=value))
+
+
+def test_a_bool_is_not_an_ego_number(full_case):
+    with pytest.raises(CaseFormatError, match=r"key ego\.vy must be a number, got bool True"):
+        case_to_scene(_edited(full_case, "ego", "vy", value=True))
+
+
+def test_non_finite_map_point_names_its_row(full_case):
+    edited = _edited(full_case, "map", "centerline", 5, 1, value=math.nan)
+    with pytest.raises(CaseFormatError, match=r"key map\.centerline .* of finite numbers, row 5 is \[.*nan"):
+        case_to_scene(edited)
+
+
+def test_case_format_error_keeps_its_fields_through_pickling():
+    err = pickle.loads(pickle.dumps(CaseFormatError("c1", "map.centerline", "is missing")))
+    assert (err.case_id, err.key, err.problem, str(err)) == (
+        "c1",
+        "map.centerline",
+        "is missing",
+        "case 'c1': key map.centerline is missing",
+    )
