@@ -19,12 +19,12 @@ from pathlib import Path
 
 import torch
 
-from explorevla_rl import defaults
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+# the main job's helpers (importing it also makes the package importable from a fresh clone)
 from grpo_navsim import grpo_config, parse_args, prepare_scenes, prepare_stage1
 
+from explorevla_rl import defaults
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.tables import COLUMNS, markdown_table, to_json
 from explorevla_rl.scenes.dataset import SceneDataset
@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-delta-sweep", action="store_true")
     own, rest = p.parse_known_args(argv)
     args = parse_args(rest)
+    torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     scenes_dir = prepare_scenes(args)
     stage1_dir = prepare_stage1(args, scenes_dir, device)

@@ -75,6 +75,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--num-plots", type=int, default=6, help="test scenes to plot")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (1 is the fastest on a shared or 2-core machine: two threads that "
+                        "compete with other jobs made the tokenizer steps 10x slower)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -129,6 +132,7 @@ def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, ou
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
