@@ -27,6 +27,7 @@ import torch
 
 # polyline queries live in their own module; re-exported for callers of `geometry`
 from explorevla_rl.scoring.polyline import polyline_distance_within, polyline_project
+from explorevla_rl.scoring.spatial_index import EdgeStrips, points_in_strips, ray_cross_and_boundary
 
 __all__ = [
     "EGO_FRONT_LENGTH_M",
@@ -195,29 +196,6 @@ def segments_intersect(
     return straddle & overlap
 
 
-def _ray_cross_and_boundary(px, py, ax, ay, bx, by) -> tuple[torch.Tensor, torch.Tensor]:
-    """Crossings of the +x ray from p with edge a-b and whether p lies on the edge.
-
-    The crossing rule is PNPOLY's (the edge straddles p's y, half-open), with the side of p decided by the
-    sign of the orientation of (a, b, p) instead of a division.
-    """
-    dx, dy = bx - ax, by - ay
-    orient = dx * (py - ay) - dy * (px - ax)
-    straddle = (ay > py) != (by > py)
-    cross = straddle & torch.where(dy > 0, orient > 0, orient < 0)
-    on_line = orient == 0
-    if not bool(on_line.any()):
-        return cross, on_line
-    on_edge = (
-        on_line
-        & (px >= torch.minimum(ax, bx))
-        & (px <= torch.maximum(ax, bx))
-        & (py >= torch.minimum(ay, by))
-        & (py <= torch.maximum(ay, by))
-    )
-    return cross, on_edge
-
-
 def _scatter_extreme(size: int, index: torch.Tensor, values: torch.Tensor, reduce: str) -> torch.Tensor:
     """Per-index min or max of ``values [M, 2]`` into ``[size, 2]`` (+-inf where an index has none)."""
     fill = float("inf") if reduce == "amin" else -float("inf")
@@ -230,15 +208,16 @@ class PolygonSet:
     """Polygons of a batch of scenes, prepared for sparse strict point-in-polygon queries.
 
     Convex polygons with at most ``max_convex_edges`` edges are stored as half-planes (inside iff
-    ``a x + b y + c > 0`` for every edge); the others as bundles of a few consecutive edges for ray
-    casting. Polygons are addressed by ``scene * Q + polygon``; only real vertices are processed.
+    ``a x + b y + c > 0`` for every edge); the others by ray casting over the edges of the horizontal
+    strip a point falls in (`spatial_index.EdgeStrips`). Polygons are addressed by ``scene * Q + polygon``;
+    only real vertices are processed.
 
     Shapes:
         polygon_box [B * Q, 4] (xmin, ymin, xmax, ymax; empty for padding); polygon_axis [B * Q, 2] (unit
         direction of the longest edge) and polygon_span [B * Q, 4] (min / max along it and across it: an
         oriented bounding box); convex bool [B * Q];
-        halfplanes [3, B * Q, Ec] (a, b, c); bundle_first, bundle_count int64 [B * Q];
-        edge_start, edge_end [U, E, 2] (padding edges at infinity); bundle_box [U, 4]
+        halfplanes [3, B * Q, Ec] (a, b, c); ray_index int64 [B * Q] (row of each ray-cast polygon in
+        ``strips``, -1 for the others)
 
     Example:
         >>> import torch
@@ -256,11 +235,8 @@ class PolygonSet:
     polygon_span: torch.Tensor
     convex: torch.Tensor
     halfplanes: torch.Tensor
-    bundle_first: torch.Tensor
-    bundle_count: torch.Tensor
-    edge_start: torch.Tensor
-    edge_end: torch.Tensor
-    bundle_box: torch.Tensor
+    ray_index: torch.Tensor
+    strips: EdgeStrips
 
     @classmethod
     def build(
@@ -269,14 +245,14 @@ class PolygonSet:
         num_vertices: torch.Tensor,
         valid: torch.Tensor,
         *,
-        edges_per_bundle: int = 4,
+        strips_per_edge: float = 2.0,
         max_convex_edges: int = 8,
     ) -> PolygonSet:
         """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``."""
         B, Q, V, _ = polygon_xy.shape
         device, dtype = polygon_xy.device, polygon_xy.dtype
         P = B * Q
-        Ec, E = max_convex_edges, edges_per_bundle
+        Ec = max_convex_edges
         idx = torch.arange(V, device=device)
         nv = num_vertices.clamp(min=0, max=V)
         real = (idx < nv[..., None]) & valid[..., None]  # [B, Q, V]
@@ -334,19 +310,14 @@ class PolygonSet:
         halfplanes[pid[conv_e], rank[conv_e]] = hp_e[conv_e]
         used = int(count[convex].max()) if bool(convex.any()) else 1
         halfplanes = halfplanes[:, :used].permute(2, 0, 1).contiguous()  # [3, P, Ec] (a, b, c planes)
-        # ray-casting bundles of the other polygons
+        # ray casting for the other polygons, over the edges of the horizontal strip a point falls in
+        ray_poly = (~convex & (count > 0)).nonzero().flatten()  # [R]
+        ray_index = torch.full((P,), -1, dtype=torch.int64, device=device)
+        ray_index[ray_poly] = torch.arange(ray_poly.numel(), device=device)
         ray = ~convex[pid]
-        rpid, rrank = pid[ray], rank[ray]
-        nb = torch.div(count + E - 1, E, rounding_mode="floor") * (~convex)  # bundles per polygon
-        bundle_first = torch.cumsum(nb, 0) - nb
-        bid = bundle_first[rpid] + torch.div(rrank, E, rounding_mode="floor")
-        U = int(nb.sum())
-        edge_start = torch.full((U, E, 2), float("inf"), dtype=dtype, device=device)
-        edge_end = torch.full((U, E, 2), float("inf"), dtype=dtype, device=device)
-        edge_start[bid, rrank % E] = start[ray]
-        edge_end[bid, rrank % E] = end[ray]
-        blo = _scatter_extreme(U, bid, torch.minimum(start[ray], end[ray]), "amin")
-        bhi = _scatter_extreme(U, bid, torch.maximum(start[ray], end[ray]), "amax")
+        strips = EdgeStrips.build(
+            start[ray], end[ray], ray_index[pid[ray]], ray_poly.numel(), strips_per_edge=strips_per_edge
+        )
         return cls(
             num_polygons=Q,
             polygon_box=torch.cat([lo, hi], -1),
@@ -354,11 +325,8 @@ class PolygonSet:
             polygon_span=torch.cat([span_lo, span_hi], -1),
             convex=convex,
             halfplanes=halfplanes,
-            bundle_first=bundle_first,
-            bundle_count=nb,
-            edge_start=edge_start,
-            edge_end=edge_end,
-            bundle_box=torch.cat([blo, bhi], -1),
+            ray_index=ray_index,
+            strips=strips,
         )
 
 
@@ -439,48 +407,16 @@ def points_in_polygon_set(
         insides.append(inside)
     groups.append(g)
     polys.append(q)
-    # other polygons: ray casting over the edge bundles a +x ray from the group can cross
+    # other polygons: ray casting over the edges of each point's strip
     nc = (~is_convex & ok.any(1)).nonzero().flatten()  # non-convex (row, polygon) pairs
-    if nc.numel():
-        nb = polygons.bundle_count[pp[nc]]
-        pair = torch.repeat_interleave(torch.arange(nc.numel(), device=device), nb)  # [X]
-        offset = torch.arange(pair.numel(), device=device) - (torch.cumsum(nb, 0) - nb)[pair]
-        bid = polygons.bundle_first[pp[nc]][pair] + offset
-        bb = polygons.bundle_box[bid]  # [X, 4]
-        rlo, rhi = row_lo[pr[nc]][pair], row_hi[pr[nc]][pair]  # whole-row boxes first
-        keep = (rlo[:, 1] <= bb[:, 3]) & (rhi[:, 1] >= bb[:, 1]) & (rlo[:, 0] <= bb[:, 2])
-        pair, bid, bb = pair[keep], bid[keep], bb[keep]
-        rows = pr[nc][pair]
-        glo_t, ghi_t = grp_lo[rows], grp_hi[rows]  # [X', T, 2]
-        step_ok = (
-            ok[nc][pair]
-            & (glo_t[..., 1] <= bb[:, None, 3])
-            & (ghi_t[..., 1] >= bb[:, None, 1])
-            & (glo_t[..., 0] <= bb[:, None, 2])
-        )  # [X', T]
-        x, t = step_ok.nonzero(as_tuple=True)
-        slot = pair[x] * T + t  # (pair, step) of each (pair, step, bundle)
-        bid_x, g_x = bid[x], rows[x] * T + t
-        counts = torch.zeros(nc.numel() * T, K, dtype=torch.int32, device=device)
-        for i in range(0, x.numel(), _BLOCK):
-            sl = slice(i, i + _BLOCK)
-            a, b = polygons.edge_start[bid_x[sl]], polygons.edge_end[bid_x[sl]]  # [k, E, 2]
-            p = flat_pts[g_x[sl]]  # [k, K, 2]
-            cross, on_edge = _ray_cross_and_boundary(
-                p[:, :, None, 0],
-                p[:, :, None, 1],
-                a[:, None, :, 0],
-                a[:, None, :, 1],
-                b[:, None, :, 0],
-                b[:, None, :, 1],
-            )
-            value = cross.sum(-1, dtype=torch.int32) + on_edge.any(-1).to(torch.int32) * (1 << 20)  # [k, K]
-            counts.index_add_(0, slot[sl], value)
-        kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step), crossed or not
-        c = counts[kp * T + tp]
-        insides.append(((c % 2) == 1) & (c < (1 << 20)))
-        groups.append(pr[nc][kp] * T + tp)
-        polys.append(pq[nc][kp])
+    kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step)
+    g = pr[nc][kp] * T + tp
+    r = polygons.ray_index[pp[nc][kp]]  # [C]
+    for i in range(0, g.numel(), _BLOCK):
+        sl = slice(i, i + _BLOCK)
+        insides.append(points_in_strips(polygons.strips, r[sl], px[g[sl]], py[g[sl]]))  # [c, K]
+    groups.append(g)
+    polys.append(pq[nc][kp])
     if not insides:
         insides.append(torch.zeros(0, K, dtype=torch.bool, device=device))
     return torch.cat(groups), torch.cat(polys), torch.cat(insides)
@@ -503,7 +439,7 @@ def box_intersects_polygon(
     hit = (hit & edge_valid[:, None]).flatten(1).any(-1)
     # one box corner inside the polygon (ray casting over valid edges)
     c = corners[:, 0]
-    cross, _ = _ray_cross_and_boundary(
+    cross, _ = ray_cross_and_boundary(
         c[:, None, 0],
         c[:, None, 1],
         edge_start[..., 0],
