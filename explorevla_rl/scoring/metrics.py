@@ -256,60 +256,76 @@ def _relative_angle(pose: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> t
     return torch.arccos(torch.cos(pose[..., 2]) * (vx / norm) + torch.sin(pose[..., 2]) * (vy / norm))
 
 
-def _agent_at(
-    ctx: MetricContext, scene_index: torch.Tensor, frames: torch.Tensor
-) -> tuple[OBB, torch.Tensor]:
-    """Agent boxes and presence of each row's scene at ``frames``.
+def _agent_obb_at(ctx: MetricContext, scene_index: torch.Tensor, frame: torch.Tensor) -> OBB:
+    """Every agent's box of each row's scene at a per-(row, agent) frame.
 
     Shapes:
-        scene_index [n], frames int64 [M] -> OBB fields [n, M, A], present [n, M, A]
+        scene_index [n], frame int64 [n, A] -> OBB fields [n, A]
     """
     o = ctx.agent_obb
-    n, M, A = scene_index.shape[0], frames.shape[0], o.cx.shape[1]
-
-    def take(x):  # [B, A, F] -> [n, M, A] in one gather
-        return x.transpose(1, 2)[scene_index[:, None], frames[None, :]]
-
-    def size(x):  # constant over frames
-        return x[:, :, 0][scene_index][:, None, :].expand(n, M, A)
-
-    return (
-        OBB(take(o.cx), take(o.cy), take(o.cos), take(o.sin), size(o.half_length), size(o.half_width)),
-        take(ctx.agent_present),
+    n, A = frame.shape
+    b = scene_index[:, None].expand(n, A)
+    a = torch.arange(A, device=frame.device)[None].expand(n, A)
+    return OBB(
+        o.cx[b, a, frame],
+        o.cy[b, a, frame],
+        o.cos[b, a, frame],
+        o.sin[b, a, frame],
+        o.half_length[b, a, frame],
+        o.half_width[b, a, frame],
     )
 
 
-def _contacts(
-    ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext
-) -> tuple[torch.Tensor, OBB]:
+def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
     """Which agents' boxes (at ``frames``) the ego boxes intersect; exact test only on close pairs.
 
+    Three levels: (row, agent) pairs whose centre bounding boxes over all frames are within reach, then
+    (row, frame, agent) triples whose centres are within the sum of the bounding radii, then the
+    separating-axis test. The first two levels only skip pairs that cannot touch.
+
     Shapes:
-        ego fields [n, M], frames int64 [M] -> contact bool [n, M, A], agents OBB fields [n, M, A]
+        ego fields [n, M], frames int64 [M] -> contact bool [n, M, A]
     """
-    agents, present = _agent_at(ctx, scene_index, frames)
-    n, M, A = present.shape
-    contact = torch.zeros(n, M, A, dtype=torch.bool, device=present.device)
+    o = ctx.agent_obb
+    n, M, A = scene_index.shape[0], frames.shape[0], o.cx.shape[1]
+    device = frames.device
+    contact = torch.zeros(n, M, A, dtype=torch.bool, device=device)
     if A == 0 or n == 0:
-        return contact, agents
+        return contact
     ego_r = math.hypot(geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M)
-    reach = ego_r + ctx.agent_radius[scene_index][:, None, :] + 1e-6  # [n, 1, A]
-    dx = agents.cx - ego.cx[..., None]
-    dy = agents.cy - ego.cy[..., None]
-    near = present & (dx * dx + dy * dy <= reach * reach)
-    r, m, a = near.nonzero(as_tuple=True)
-    if r.numel():
-        e = OBB(ego.cx[r, m], ego.cy[r, m], ego.cos[r, m], ego.sin[r, m], ego.half_length, ego.half_width)
-        g = OBB(
-            agents.cx[r, m, a],
-            agents.cy[r, m, a],
-            agents.cos[r, m, a],
-            agents.sin[r, m, a],
-            agents.half_length[r, m, a],
-            agents.half_width[r, m, a],
-        )
-        contact[r, m, a] = geometry.obb_intersects(e, g)
-    return contact, agents
+    # level 1: (row, agent) bounding boxes of the centres over the frames, with a margin
+    present_f = ctx.agent_present[:, :, frames]  # [B, A, M]
+    inf = torch.tensor(float("inf"), dtype=o.cx.dtype, device=device)
+    acx, acy = o.cx[:, :, frames], o.cy[:, :, frames]  # [B, A, M]
+    a_lo = torch.stack([torch.where(present_f, c, inf).amin(-1) for c in (acx, acy)], -1)  # [B, A, 2]
+    a_hi = torch.stack([torch.where(present_f, c, -inf).amax(-1) for c in (acx, acy)], -1)
+    e_lo = torch.stack([ego.cx.amin(-1), ego.cy.amin(-1)], -1)  # [n, 2]
+    e_hi = torch.stack([ego.cx.amax(-1), ego.cy.amax(-1)], -1)
+    slack = (ego_r + ctx.agent_radius + 1e-6) * (1 + 1e-9) + 1e-6  # [B, A], above `reach` below
+    gap = torch.maximum(a_lo[scene_index] - e_hi[:, None], e_lo[:, None] - a_hi[scene_index])  # [n, A, 2]
+    r, a = (gap.amax(-1) <= slack[scene_index]).nonzero(as_tuple=True)  # [P]
+    if r.numel() == 0:
+        return contact
+    b = scene_index[r]
+    # level 2: centre distance within the sum of the bounding radii
+    reach = (ego_r + ctx.agent_radius[b, a] + 1e-6)[:, None]  # [P, 1]
+    dx = acx[b, a] - ego.cx[r]  # [P, M]
+    dy = acy[b, a] - ego.cy[r]
+    p, m = (present_f[b, a] & (dx * dx + dy * dy <= reach * reach)).nonzero(as_tuple=True)
+    if p.numel() == 0:
+        return contact
+    rp, ap, bp, fp = r[p], a[p], b[p], frames[m]
+    e = OBB(ego.cx[rp, m], ego.cy[rp, m], ego.cos[rp, m], ego.sin[rp, m], ego.half_length, ego.half_width)
+    g = OBB(
+        o.cx[bp, ap, fp],
+        o.cy[bp, ap, fp],
+        o.cos[bp, ap, fp],
+        o.sin[bp, ap, fp],
+        o.half_length[bp, ap, fp],
+        o.half_width[bp, ap, fp],
+    )
+    contact[rp, m, ap] = geometry.obb_intersects(e, g)
+    return contact
 
 
 def _first_true(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -332,28 +348,19 @@ def no_at_fault_collision(
     n = states.shape[0]
     frames = torch.arange(NUM_STATES, device=states.device)
     ego = geometry.ego_obb(states[..., :3])
-    contact, agents = _contacts(ego, scene_index, frames, ctx)  # [n, 41, A]
+    contact = _contacts(ego, scene_index, frames, ctx)  # [n, 41, A]
     t_first, hit = _first_true(contact)  # [n, A]
     A = contact.shape[-1]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
     rows = torch.arange(n, device=states.device)[:, None].expand(n, A)
-    aidx = torch.arange(A, device=states.device)[None].expand(n, A)
     st = states[rows, t_first]  # [n, A, 11]
     speed = torch.hypot(st[..., 3], st[..., 4])
-    ax, ay = agents.cx[rows, t_first, aidx], agents.cy[rows, t_first, aidx]
-    angle = _relative_angle(st[..., :3], ax, ay)
+    g = _agent_obb_at(ctx, scene_index, t_first)  # [n, A]
+    angle = _relative_angle(st[..., :3], g.cx, g.cy)
     cos, sin = torch.cos(st[..., 2]), torch.sin(st[..., 2])
     front = geometry.EGO_REAR_AXLE_TO_CENTER_M + geometry.EGO_HALF_LENGTH_M
     bumper = OBB(st[..., 0] + front * cos, st[..., 1] + front * sin, cos, sin, 0.0, geometry.EGO_HALF_WIDTH_M)
-    g = OBB(
-        ax,
-        ay,
-        agents.cos[rows, t_first, aidx],
-        agents.sin[rows, t_first, aidx],
-        agents.half_length[rows, t_first, aidx],
-        agents.half_width[rows, t_first, aidx],
-    )
     front_hit = geometry.obb_intersects(bumper, g)
     ml_nd = (
         areas[rows, t_first, EgoAreaIndex.MULTIPLE_LANES]
@@ -402,7 +409,7 @@ def time_to_collision(
         ego.half_width,
     )
     frames = (torch.arange(S, device=device)[:, None] + torch.tensor(TTC_OFFSETS, device=device)).reshape(-1)
-    contact, agents = _contacts(proj, scene_index, frames, ctx)  # [n, S*K, A]
+    contact = _contacts(proj, scene_index, frames, ctx)  # [n, S*K, A]
     A = contact.shape[-1]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
@@ -411,9 +418,9 @@ def time_to_collision(
     j_first, hit = _first_true(contact)  # [n, A]
     i_first = torch.div(j_first, K, rounding_mode="floor")
     rows = torch.arange(n, device=device)[:, None].expand(n, A)
-    aidx = torch.arange(A, device=device)[None].expand(n, A)
     pose = st[rows, i_first, :3]
-    angle = _relative_angle(pose, agents.cx[rows, j_first, aidx], agents.cy[rows, j_first, aidx])
+    g = _agent_obb_at(ctx, scene_index, frames[j_first])  # [n, A]
+    angle = _relative_angle(pose, g.cx, g.cy)
     flags = (
         areas[rows, i_first, EgoAreaIndex.MULTIPLE_LANES]
         | areas[rows, i_first, EgoAreaIndex.NON_DRIVABLE_AREA]
