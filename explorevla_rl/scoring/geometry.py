@@ -333,6 +333,11 @@ class PolygonSet:
 _BLOCK = 1 << 16  # rows of the exact tests processed at once (keeps temporaries in cache)
 
 
+def _rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for an int64 ``index [M]`` along dim 0 (``index_select``: much faster on CPU)."""
+    return torch.index_select(x, 0, index)
+
+
 def points_in_polygon_set(
     points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -355,7 +360,7 @@ def points_in_polygon_set(
     # level 1: (row, polygon) pairs whose whole-row bounding boxes overlap
     row_lo, row_hi = grp_lo.amin(1), grp_hi.amax(1)  # [n, 2]
     pids = scene_index[:, None] * Q + torch.arange(Q, device=device)  # [n, Q]
-    box = polygons.polygon_box[pids]  # [n, Q, 4]
+    box = _rows(polygons.polygon_box, pids.flatten()).reshape(n, Q, 4)
     row_ok = (
         (row_lo[:, None, 0] <= box[..., 2])
         & (row_hi[:, None, 0] >= box[..., 0])
@@ -365,10 +370,10 @@ def points_in_polygon_set(
     pr, pq = row_ok.nonzero(as_tuple=True)
     pp = scene_index[pr] * Q + pq  # polygon id per pair
     # level 2: per step, the axis-aligned and the oriented box of the polygon
-    b1 = polygons.polygon_box[pp][:, None, :]  # [P1, 1, 4]
-    glo, ghi, c, rad = grp_lo[pr], grp_hi[pr], center[pr], radius[pr]  # [P1, T, 2], [P1, T]
-    axis = polygons.polygon_axis[pp][:, None, :]  # [P1, 1, 2]
-    span = polygons.polygon_span[pp][:, None, :]  # [P1, 1, 4]
+    b1 = _rows(polygons.polygon_box, pp)[:, None, :]  # [P1, 1, 4]
+    glo, ghi, c, rad = (_rows(x, pr) for x in (grp_lo, grp_hi, center, radius))  # [P1, T, 2], [P1, T]
+    axis = _rows(polygons.polygon_axis, pp)[:, None, :]  # [P1, 1, 2]
+    span = _rows(polygons.polygon_span, pp)[:, None, :]  # [P1, 1, 4]
     along = c[..., 0] * axis[..., 0] + c[..., 1] * axis[..., 1]  # [P1, T]
     across = c[..., 1] * axis[..., 0] - c[..., 0] * axis[..., 1]
     ok = (
@@ -394,15 +399,18 @@ def points_in_polygon_set(
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
         ps, gs = pid[sl], g[sl]
-        hxs, hys, hcs = hx[ps], hy[ps], hc[ps]  # [k, Ec]
+        hxs, hys, hcs = _rows(hx, ps), _rows(hy, ps), _rows(hc, ps)  # [k, Ec]
         # the group's circle decides most pairs: wholly inside every half-plane, or wholly outside one
-        near = (hcs + cx[gs, None] * hxs + cy[gs, None] * hys).amin(-1)  # signed distance of the centre
-        inside = (near > rad[gs])[:, None].expand(-1, K).clone()  # [k, K]
-        amb = ((near <= rad[gs]) & (near >= -rad[gs])).nonzero().flatten()
+        rs = _rows(rad, gs)
+        near = (hcs + _rows(cx, gs)[:, None] * hxs + _rows(cy, gs)[:, None] * hys).amin(-1)  # centre distance
+        inside = (near > rs)[:, None].expand(-1, K).clone()  # [k, K]
+        amb = ((near <= rs) & (near >= -rs)).nonzero().flatten()
         if amb.numel():
-            ga, pa = gs[amb], ps[amb]
-            val = torch.addcmul(hc[pa][:, None, :], px[ga][:, :, None], hx[pa][:, None, :])  # [k', K, Ec]
-            val.addcmul_(py[ga][:, :, None], hy[pa][:, None, :])
+            ga = _rows(gs, amb)
+            val = torch.addcmul(
+                _rows(hcs, amb)[:, None, :], _rows(px, ga)[:, :, None], _rows(hxs, amb)[:, None, :]
+            )
+            val.addcmul_(_rows(py, ga)[:, :, None], _rows(hys, amb)[:, None, :])  # [k', K, Ec]
             inside[amb] = val.amin(-1) > 0
         insides.append(inside)
     groups.append(g)
@@ -414,7 +422,8 @@ def points_in_polygon_set(
     r = polygons.ray_index[pp[nc][kp]]  # [C]
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
-        insides.append(points_in_strips(polygons.strips, r[sl], px[g[sl]], py[g[sl]]))  # [c, K]
+        gs = g[sl]
+        insides.append(points_in_strips(polygons.strips, r[sl], _rows(px, gs), _rows(py, gs)))  # [c, K]
     groups.append(g)
     polys.append(pq[nc][kp])
     if not insides:
