@@ -191,7 +191,7 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
             rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
 
         # K epochs of minibatches of whole groups
-        outputs, grad_norms = [], []
+        outputs, grad_norms, skipped = [], [], 0
         for _epoch in range(config.epochs):
             for index in _minibatch_indices(config.scenes_per_batch, config.group_size, groups_per_minibatch,
                                             rows.device):
@@ -199,8 +199,12 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
                 loss = sum(value for key, value in out.items() if key.startswith("loss_"))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norms.append(torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm))
-                optimizer.step()
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                if bool(torch.isfinite(grad_norm)):
+                    optimizer.step()
+                else:  # an overflowing ratio or KL: skip the update rather than write NaN into the adapters
+                    skipped += 1
+                grad_norms.append(grad_norm)
                 outputs.append(out.detach())
         collector.update_policy_weights_()
         update_s = time.perf_counter() - t1
@@ -209,6 +213,7 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
         quality, bonus = builders.reward_parts(config, rows.get(schema.REWARD_TERMS_KEY))
         scalars = {**reward_scalars(rows, quality=quality, bonus=bonus), **loss_scalars(outputs, grad_norms),
                    "optim/learning_rate": float(optimizer.param_groups[0]["lr"]),
+                   "optim/skipped_updates": float(skipped),
                    "perf/collect_s": collect_s, "perf/sample_s": sample_s,
                    "perf/env_s": max(collect_s - sample_s, 0.0), "perf/update_s": update_s,
                    "perf/scenes_per_s": config.scenes_per_batch / max(collect_s + update_s, 1e-9)}

@@ -130,3 +130,18 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
     a, b = _trainable(straight["checkpoint"]), _trainable(ckpt)
     for name in a:
         assert torch.equal(a[name], b[name]), name
+
+
+def test_non_finite_updates_are_skipped_and_counted(tmp_path):
+    _stage1(tmp_path / "stage1")
+
+    def broken(td, scenes):  # a reward that overflows: every advantage, loss and gradient is NaN
+        return torch.full((td.shape[0],), float("nan"))
+
+    broken.name = "pdms"
+    config = _config(tmp_path, steps=2, checkpoint_every=0)
+    summary = train_grpo(config, scenes=_scenes(), reward=[broken], eval_fn=_eval)
+    assert [h["optim/skipped_updates"] for h in summary["history"]] == [4.0, 4.0]  # 2 epochs x 2 minibatches
+    trainable = _trainable(summary["checkpoint"])
+    assert all(bool(torch.isfinite(v).all()) for v in trainable.values())
+    assert all(float(v.abs().sum()) == 0 for k, v in trainable.items() if "lora_B" in k)  # never updated
