@@ -82,7 +82,7 @@ def polyline_project(
     S = seg_len_all.shape[1]
     flat = points.reshape(n * Mp, 2)
     sc = scene_index.repeat_interleave(Mp)
-    glo, ghi = lo[sc], hi[sc]  # [nM, ng, 2]
+    glo, ghi = torch.index_select(lo, 0, sc), torch.index_select(hi, 0, sc)  # [nM, ng, 2]
     gap = torch.clamp(glo - flat[:, None], min=0) + torch.clamp(flat[:, None] - ghi, min=0)
     lower = torch.linalg.vector_norm(gap, dim=-1)  # distance to the group box
     far = torch.maximum((flat[:, None] - glo).abs(), (flat[:, None] - ghi).abs())
@@ -90,10 +90,14 @@ def polyline_project(
     upper = torch.where(torch.isfinite(lower), upper, torch.full_like(upper, float("inf")))
     best = upper.amin(-1, keepdim=True)
     pi, gi = (lower <= best).nonzero(as_tuple=True)
-    s2 = sc[pi]
-    t, d2 = _segment_projection(flat[pi][:, None], a[s2, gi], b[s2, gi])  # [P, W]
-    dist = torch.where(ok[s2, gi], torch.sqrt(d2), torch.full_like(d2, float("inf")))
-    idx = seg_index[s2, gi]  # [P, W]
+    sg = sc[pi] * a.shape[1] + gi  # (scene, group) row of each pair
+
+    def rows(x):  # [B, ng, ...] -> [P, ...]
+        return torch.index_select(x.flatten(0, 1), 0, sg)
+
+    t, d2 = _segment_projection(torch.index_select(flat, 0, pi)[:, None], rows(a), rows(b))  # [P, W]
+    dist = torch.where(rows(ok), torch.sqrt(d2), torch.full_like(d2, float("inf")))
+    idx = rows(seg_index)  # [P, W]
     dist_f, idx_f, t_f, pi_f = (
         dist.reshape(-1),
         idx.reshape(-1),
@@ -147,8 +151,13 @@ def polyline_distance_within(
     inbox = ((p >= glo[r, g][:, None]) & (p <= ghi[r, g][:, None])).all(-1)  # [P, T]
     k, t = inbox.nonzero(as_tuple=True)
     rr, gg = r[k], g[k]
-    sc = scene_index[rr]
-    _, dist2 = _segment_projection(points[rr, t][:, None], a[sc, gg], b[sc, gg])  # [P2, W]
-    near = ((torch.sqrt(dist2) <= threshold) & ok[sc, gg]).any(-1)
+    sg = scene_index[rr] * a.shape[1] + gg  # (scene, group) row of each pair
+
+    def rows(x):  # [B, ng, ...] -> [P2, ...]
+        return torch.index_select(x.flatten(0, 1), 0, sg)
+
+    pts = torch.index_select(points.reshape(n * T, 2), 0, rr * T + t)
+    _, dist2 = _segment_projection(pts[:, None], rows(a), rows(b))  # [P2, W]
+    near = ((torch.sqrt(dist2) <= threshold) & rows(ok)).any(-1)
     out.index_add_(0, rr * T + t, near.to(torch.int32))
     return out.reshape(n, T) > 0
