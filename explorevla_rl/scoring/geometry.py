@@ -389,32 +389,35 @@ def points_in_polygon_set(
     is_convex = polygons.convex[pp]  # [P1]
     flat_pts = points.reshape(n * T, K, 2)
     groups, polys, insides = [], [], []
-    # convex polygons: half-plane tests
-    k1, t = (ok & is_convex[:, None]).nonzero(as_tuple=True)
-    g, q, pid = pr[k1] * T + t, pq[k1], pp[k1]
+    # convex polygons: half-plane tests. The group's circle decides most (pair, step)s: wholly inside
+    # every half-plane, or wholly outside one (then not listed); only the others test each point.
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = flat_pts[..., 0].contiguous(), flat_pts[..., 1].contiguous()  # [nT, K]
-    cx, cy = center.reshape(n * T, 2).unbind(-1)
-    rad = radius.reshape(n * T)
-    for i in range(0, g.numel(), _BLOCK):
-        sl = slice(i, i + _BLOCK)
-        ps, gs = pid[sl], g[sl]
-        hxs, hys, hcs = _rows(hx, ps), _rows(hy, ps), _rows(hc, ps)  # [k, Ec]
-        # the group's circle decides most pairs: wholly inside every half-plane, or wholly outside one
-        rs = _rows(rad, gs)
-        near = (hcs + _rows(cx, gs)[:, None] * hxs + _rows(cy, gs)[:, None] * hys).amin(-1)  # centre distance
-        inside = (near > rs)[:, None].expand(-1, K).clone()  # [k, K]
-        amb = ((near <= rs) & (near >= -rs)).nonzero().flatten()
+    cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
+    block = max(1, _BLOCK // T)
+    for i in range(0, cv.numel(), block):
+        ks = cv[i : i + block]
+        ps = _rows(pp, ks)
+        hxs, hys, hcs = (_rows(h, ps)[:, None, :] for h in (hx, hy, hc))  # [k, 1, Ec]
+        cs, rs = _rows(c, ks), _rows(rad, ks)  # [k, T, 2], [k, T]
+        csx, csy = cs[..., 0], cs[..., 1]
+        near = hcs[..., 0] + csx * hxs[..., 0] + csy * hys[..., 0]  # [k, T] centre distance (min over edges)
+        for e in range(1, hx.shape[-1]):
+            near = torch.minimum(near, hcs[..., e] + csx * hxs[..., e] + csy * hys[..., e])
+        flat = (_rows(ok, ks) & (near >= -rs)).flatten().nonzero().flatten()  # [k'] of k * T
+        k1, t = torch.div(flat, T, rounding_mode="floor"), flat % T
+        near, rs = _rows(near.flatten(), flat), _rows(rs.flatten(), flat)  # [k']
+        inside = (near > rs)[:, None].expand(-1, K).clone()  # [k', K]
+        g = _rows(pr, ks)[k1] * T + t
+        amb = (near <= rs).nonzero().flatten()
         if amb.numel():
-            ga = _rows(gs, amb)
-            val = torch.addcmul(
-                _rows(hcs, amb)[:, None, :], _rows(px, ga)[:, :, None], _rows(hxs, amb)[:, None, :]
-            )
-            val.addcmul_(_rows(py, ga)[:, :, None], _rows(hys, amb)[:, None, :])  # [k', K, Ec]
+            ga, ka = _rows(g, amb), _rows(k1, amb)
+            val = torch.addcmul(_rows(hcs, ka), _rows(px, ga)[:, :, None], _rows(hxs, ka))  # [k'', K, Ec]
+            val.addcmul_(_rows(py, ga)[:, :, None], _rows(hys, ka))
             inside[amb] = val.amin(-1) > 0
         insides.append(inside)
-    groups.append(g)
-    polys.append(q)
+        groups.append(g)
+        polys.append(_rows(pq, ks)[k1])
     # other polygons: ray casting over the edges of each point's strip
     nc = (~is_convex & ok.any(1)).nonzero().flatten()  # non-convex (row, polygon) pairs
     kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step)
