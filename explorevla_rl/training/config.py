@@ -2,8 +2,8 @@
 
 Numbers from the paper come from `explorevla_rl.defaults`; everything else (batch sizes, how often to
 evaluate) is a run setting. `paper` keeps the paper's values; `small_cpu` is the preset the main job uses
-on a 2-core CPU with the synthetic world (a larger learning rate and a smaller LoRA rank, because the
-model is tiny and the run is a few dozen steps).
+on a 2-core CPU with the synthetic world (smaller batches and LoRA rank, because the model is tiny and
+the run is a few dozen steps).
 
 Example:
     >>> from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
@@ -194,12 +194,14 @@ def paper(**overrides: Any) -> GRPOConfig:
 def small_cpu(**overrides: Any) -> GRPOConfig:
     """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
 
-    Keeps the paper's group size, clip range, KL coefficient, gate and bonus weight; a tiny model trained
-    for tens of steps needs a far larger step size than 3e-6 and a LoRA rank below its width.
+    Keeps the paper's group size, clip range, KL coefficient, gate, bonus weight and learning rate (3e-6:
+    a well-trained stage-1 policy is a sharp Gaussian, and 1e-5 or more made it drift or collapse within
+    tens of steps, see benchmarks/results/training.md); smaller batches and a LoRA rank below the tiny
+    model's width.
     """
     values: dict[str, Any] = dict(
         batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
-        learning_rate=1e-4, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        learning_rate=defaults.STAGE2_LR, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
     )
     values.update(overrides)
     return GRPOConfig(**values)
