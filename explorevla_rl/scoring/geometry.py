@@ -447,8 +447,17 @@ def box_intersects_polygon(
     """
     box_a = corners  # [K, 4, 2]
     box_b = corners.roll(-1, dims=1)
-    hit = segments_intersect(box_a[:, :, None], box_b[:, :, None], edge_start[:, None], edge_end[:, None])
-    hit = (hit & edge_valid[:, None]).flatten(1).any(-1)
+    # a box edge can only meet polygon edges whose bounding box overlaps the box's (same comparisons as the
+    # overlap test of `segments_intersect`), so only those pairs are tested
+    blo, bhi = corners.amin(1)[:, None], corners.amax(1)[:, None]  # [K, 1, 2]
+    elo, ehi = torch.minimum(edge_start, edge_end), torch.maximum(edge_start, edge_end)  # [K, V, 2]
+    near = edge_valid & ((elo <= bhi) & (blo <= ehi)).all(-1)  # [K, V]
+    k, v = near.nonzero(as_tuple=True)
+    pair_hit = segments_intersect(box_a[k], box_b[k], edge_start[k, v][:, None], edge_end[k, v][:, None]).any(
+        -1
+    )  # [P]
+    hit = torch.zeros(len(corners), dtype=torch.int32, device=corners.device)
+    hit = hit.index_add_(0, k, pair_hit.to(torch.int32)) > 0
     # one box corner inside the polygon (ray casting over valid edges)
     c = corners[:, 0]
     cross, _ = ray_cross_and_boundary(

@@ -171,6 +171,9 @@ def build_context(scenes, *, version: str) -> MetricContext:
         lxy = poly_xy.new_zeros(B, L, V, 2)
         lnv = torch.zeros(B, L, dtype=torch.int64, device=origin.device)
         on_route = torch.zeros(B, L, dtype=torch.bool, device=origin.device)
+    # light polygons only need their real vertices: cut the padding shared by all of them
+    V = min(max(int(lnv.max()), 1), V) if lnv.numel() else V
+    lxy = lxy[:, :, :V]  # [B, L, V', 2]
     idx = torch.arange(V, device=origin.device)
     nxt = torch.where(idx + 1 < lnv[..., None], idx + 1, torch.zeros_like(idx))
     lend = torch.gather(lxy, 2, nxt[..., None].expand(B, L, V, 2))
