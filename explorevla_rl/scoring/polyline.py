@@ -21,13 +21,17 @@ __all__ = ["polyline_distance_within", "polyline_project"]
 def _segment_projection(points, seg_a, seg_b):
     """Closest-point parameter (clamped) and squared distance from points to segments (broadcast)."""
     d = seg_b - seg_a
-    len2 = (d * d).sum(-1)
+    dx, dy = d[..., 0], d[..., 1]
+    len2 = dx * dx + dy * dy  # two-term sums written out (a size-2 reduction is slow; same value)
     w = points - seg_a
+    wx, wy = w[..., 0], w[..., 1]
     t = torch.where(
-        len2 > 0, (w * d).sum(-1) / torch.where(len2 > 0, len2, torch.ones_like(len2)), torch.zeros_like(len2)
+        len2 > 0,
+        (wx * dx + wy * dy) / torch.where(len2 > 0, len2, torch.ones_like(len2)),
+        torch.zeros_like(len2),
     ).clamp(0.0, 1.0)
-    diff = w - t[..., None] * d
-    return t, (diff * diff).sum(-1)
+    ex, ey = wx - t * dx, wy - t * dy
+    return t, ex * ex + ey * ey
 
 
 def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
@@ -148,7 +152,13 @@ def polyline_distance_within(
     if r.numel() == 0:
         return out.reshape(n, T) > 0
     p = points[r]  # [P, T, 2]
-    inbox = ((p >= glo[r, g][:, None]) & (p <= ghi[r, g][:, None])).all(-1)  # [P, T]
+    blo, bhi = glo[r, g][:, None], ghi[r, g][:, None]  # [P, 1, 2]
+    inbox = (
+        (p[..., 0] >= blo[..., 0])
+        & (p[..., 1] >= blo[..., 1])
+        & (p[..., 0] <= bhi[..., 0])
+        & (p[..., 1] <= bhi[..., 1])
+    )  # [P, T]
     k, t = inbox.nonzero(as_tuple=True)
     rr, gg = r[k], g[k]
     sg = scene_index[rr] * a.shape[1] + gg  # (scene, group) row of each pair
