@@ -151,13 +151,10 @@ def polyline_distance_within(
     r, g = cand.nonzero(as_tuple=True)
     if r.numel() == 0:
         return out.reshape(n, T) > 0
-    p = points[r]  # [P, T, 2]
-    blo, bhi = glo[r, g][:, None], ghi[r, g][:, None]  # [P, 1, 2]
+    px, py = (torch.index_select(points[..., i].contiguous(), 0, r) for i in (0, 1))  # [P, T]
+    blo, bhi = glo[r, g], ghi[r, g]  # [P, 2]
     inbox = (
-        (p[..., 0] >= blo[..., 0])
-        & (p[..., 1] >= blo[..., 1])
-        & (p[..., 0] <= bhi[..., 0])
-        & (p[..., 1] <= bhi[..., 1])
+        (px >= blo[:, 0, None]) & (py >= blo[:, 1, None]) & (px <= bhi[:, 0, None]) & (py <= bhi[:, 1, None])
     )  # [P, T]
     k, t = inbox.nonzero(as_tuple=True)
     rr, gg = r[k], g[k]
