@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Segment", "SequenceLayout"]
+__all__ = ["DrivingLayouts", "Segment", "SequenceLayout"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +123,47 @@ class SequenceLayout:
         mask = torch.zeros(ok.shape, dtype=dtype, device=ok.device)
         mask.masked_fill_(~ok, torch.finfo(dtype).min)
         return mask[:, None]  # [B, 1, Lq, L]
+
+
+@dataclass(frozen=True)
+class DrivingLayouts:
+    """The three sequence layouts of a unified driving model, which share their prefix.
+
+    * ``prefix``: ``[text | ego | frame_0 .. frame_{T}]`` (computed once per scene);
+    * ``plan``: prefix + ``[trajectory]`` (the plan queries);
+    * ``full``: prefix + ``[trajectory | future rgb | future depth]`` (or one joint future block).
+
+    Example:
+        >>> lay = DrivingLayouts.build(text_len=4, num_frames=2, tokens_per_frame=3, num_poses=8)
+        >>> lay.prefix.length, lay.plan.length, lay.full.length
+        (11, 19, 25)
+    """
+
+    prefix: SequenceLayout
+    plan: SequenceLayout
+    full: SequenceLayout
+
+    @classmethod
+    def build(
+        cls,
+        *,
+        text_len: int,
+        num_frames: int,
+        tokens_per_frame: int,
+        num_poses: int,
+        joint_future_block: bool = False,
+    ) -> DrivingLayouts:
+        M = tokens_per_frame
+        segments = [Segment("text", text_len), Segment("ego", 1)]
+        segments += [Segment(f"frame{i}", M, full=True) for i in range(num_frames)]
+        traj = Segment("trajectory", num_poses, full=True)
+        future = (
+            [Segment("future", 2 * M, full=True)]
+            if joint_future_block
+            else [Segment("future_rgb", M, full=True), Segment("future_depth", M, full=True)]
+        )
+        return cls(
+            prefix=SequenceLayout(tuple(segments)),
+            plan=SequenceLayout((*segments, traj)),
+            full=SequenceLayout((*segments, traj, *future)),
+        )

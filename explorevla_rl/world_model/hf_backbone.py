@@ -54,7 +54,7 @@ import torch
 from torch import nn
 
 from explorevla_rl import defaults, schema
-from explorevla_rl.world_model.attention import Segment, SequenceLayout
+from explorevla_rl.world_model.attention import DrivingLayouts, SequenceLayout
 from explorevla_rl.world_model.layers import fourier_features
 
 __all__ = [
@@ -221,17 +221,14 @@ class HFUnifiedModel(nn.Module):
         config.check_vocabulary(vocab_size=lm.get_input_embeddings().num_embeddings, codebook_size=K)
         D = lm.get_input_embeddings().embedding_dim
 
-        segments = [Segment("text", config.text_len), Segment("ego", 1)]
-        segments += [Segment(f"frame{i}", M, full=True) for i in range(config.num_frames)]
-        self.prefix_layout = SequenceLayout(tuple(segments))
-        traj = Segment("trajectory", P, full=True)
-        self.plan_layout = SequenceLayout((*segments, traj))
-        future = (
-            [Segment("future", 2 * M, full=True)]
-            if config.joint_future_block
-            else [Segment("future_rgb", M, full=True), Segment("future_depth", M, full=True)]
+        layouts = DrivingLayouts.build(
+            text_len=config.text_len,
+            num_frames=config.num_frames,
+            tokens_per_frame=M,
+            num_poses=P,
+            joint_future_block=config.joint_future_block,
         )
-        self.layout = SequenceLayout((*segments, traj, *future))
+        self.prefix_layout, self.plan_layout, self.layout = layouts.prefix, layouts.plan, layouts.full
         max_pos = getattr(lm.config, "max_position_embeddings", None)
         if max_pos is not None and self.layout.length > max_pos:
             raise ValueError(

@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from explorevla_rl import schema
-from explorevla_rl.world_model.attention import Segment, SequenceLayout
+from explorevla_rl.world_model.attention import DrivingLayouts, SequenceLayout
 from explorevla_rl.world_model.config import ModelConfig
 from explorevla_rl.world_model.layers import KV, Block, fourier_features
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
@@ -106,17 +106,14 @@ class UnifiedModel(nn.Module):
         K, M, D, P = tc.codebook_size, tc.tokens_per_frame, config.dim, config.num_poses
         self.codebook_size, self.tokens_per_frame, self.mask_id = K, M, K
 
-        segments = [Segment("text", config.text_len), Segment("ego", 1)]
-        segments += [Segment(f"frame{i}", M, full=True) for i in range(config.num_frames)]
-        self.prefix_layout = SequenceLayout(tuple(segments))
-        traj = Segment("trajectory", P, full=True)
-        self.plan_layout = SequenceLayout((*segments, traj))
-        future = (
-            [Segment("future", 2 * M, full=True)]
-            if config.joint_future_block
-            else [Segment("future_rgb", M, full=True), Segment("future_depth", M, full=True)]
+        layouts = DrivingLayouts.build(
+            text_len=config.text_len,
+            num_frames=config.num_frames,
+            tokens_per_frame=M,
+            num_poses=P,
+            joint_future_block=config.joint_future_block,
         )
-        self.layout = SequenceLayout((*segments, traj, *future))
+        self.prefix_layout, self.plan_layout, self.layout = layouts.prefix, layouts.plan, layouts.full
 
         vocab = command_text_vocabulary()
         table = torch.zeros(len(schema.Command), config.text_len, dtype=torch.int64)
