@@ -354,8 +354,10 @@ def points_in_polygon_set(
     n, T, K, _ = points.shape
     Q = polygons.num_polygons
     device = points.device
-    grp_lo, grp_hi = points.amin(2), points.amax(2)  # [n, T, 2]
-    center = (grp_lo + grp_hi) / 2  # [n, T, 2]; every point of a group is within `radius` of it
+    pts_x, pts_y = points[..., 0].contiguous(), points[..., 1].contiguous()  # [n, T, K]
+    lox, loy, hix, hiy = pts_x.amin(-1), pts_y.amin(-1), pts_x.amax(-1), pts_y.amax(-1)  # [n, T]
+    grp_lo, grp_hi = torch.stack([lox, loy], -1), torch.stack([hix, hiy], -1)  # [n, T, 2]
+    cenx, ceny = (lox + hix) / 2, (loy + hiy) / 2  # [n, T]; every point of a group is within `radius`
     radius = torch.linalg.vector_norm(grp_hi - grp_lo, dim=-1) / 2 + 1e-9  # [n, T]
     # level 1: (row, polygon) pairs whose whole-row bounding boxes overlap
     row_lo, row_hi = grp_lo.amin(1), grp_hi.amax(1)  # [n, 2]
@@ -369,38 +371,37 @@ def points_in_polygon_set(
     )  # [n, Q]
     pr, pq = row_ok.nonzero(as_tuple=True)
     pp = scene_index[pr] * Q + pq  # polygon id per pair
-    # level 2: per step, the axis-aligned and the oriented box of the polygon
-    b1 = _rows(polygons.polygon_box, pp)[:, None, :]  # [P1, 1, 4]
-    glo, ghi, c, rad = (_rows(x, pr) for x in (grp_lo, grp_hi, center, radius))  # [P1, T, 2], [P1, T]
-    axis = _rows(polygons.polygon_axis, pp)[:, None, :]  # [P1, 1, 2]
-    span = _rows(polygons.polygon_span, pp)[:, None, :]  # [P1, 1, 4]
-    along = c[..., 0] * axis[..., 0] + c[..., 1] * axis[..., 1]  # [P1, T]
-    across = c[..., 1] * axis[..., 0] - c[..., 0] * axis[..., 1]
+    # level 2: per step, the axis-aligned and the oriented box of the polygon (contiguous [P1, T] operands)
+    b1 = _rows(polygons.polygon_box, pp)  # [P1, 4]
+    glx, gly, ghx, ghy, cx, cy, rad = (_rows(x, pr) for x in (lox, loy, hix, hiy, cenx, ceny, radius))
+    axis = _rows(polygons.polygon_axis, pp)  # [P1, 2]
+    span = _rows(polygons.polygon_span, pp)  # [P1, 4]
+    ax0, ax1 = axis[:, 0, None], axis[:, 1, None]
+    along = cx * ax0 + cy * ax1  # [P1, T]
+    across = cy * ax0 - cx * ax1
     ok = (
-        (glo[..., 0] <= b1[..., 2])
-        & (ghi[..., 0] >= b1[..., 0])
-        & (glo[..., 1] <= b1[..., 3])
-        & (ghi[..., 1] >= b1[..., 1])
-        & (along >= span[..., 0] - rad)
-        & (along <= span[..., 2] + rad)
-        & (across >= span[..., 1] - rad)
-        & (across <= span[..., 3] + rad)
+        (glx <= b1[:, 2, None])
+        & (ghx >= b1[:, 0, None])
+        & (gly <= b1[:, 3, None])
+        & (ghy >= b1[:, 1, None])
+        & (along >= span[:, 0, None] - rad)
+        & (along <= span[:, 2, None] + rad)
+        & (across >= span[:, 1, None] - rad)
+        & (across <= span[:, 3, None] + rad)
     )  # [P1, T]
     is_convex = polygons.convex[pp]  # [P1]
-    flat_pts = points.reshape(n * T, K, 2)
     groups, polys, insides = [], [], []
     # convex polygons: half-plane tests. The group's circle decides most (pair, step)s: wholly inside
     # every half-plane, or wholly outside one (then not listed); only the others test each point.
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
-    px, py = flat_pts[..., 0].contiguous(), flat_pts[..., 1].contiguous()  # [nT, K]
+    px, py = pts_x.reshape(n * T, K), pts_y.reshape(n * T, K)
     cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
     block = max(1, _BLOCK // T)
     for i in range(0, cv.numel(), block):
         ks = cv[i : i + block]
         ps = _rows(pp, ks)
         hxs, hys, hcs = (_rows(h, ps)[:, None, :] for h in (hx, hy, hc))  # [k, 1, Ec]
-        cs, rs = _rows(c, ks), _rows(rad, ks)  # [k, T, 2], [k, T]
-        csx, csy = cs[..., 0], cs[..., 1]
+        csx, csy, rs = _rows(cx, ks), _rows(cy, ks), _rows(rad, ks)  # [k, T]
         near = hcs[..., 0] + csx * hxs[..., 0] + csy * hys[..., 0]  # [k, T] centre distance (min over edges)
         for e in range(1, hx.shape[-1]):
             near = torch.minimum(near, hcs[..., e] + csx * hxs[..., e] + csy * hys[..., e])
