@@ -159,7 +159,7 @@ def points_in_strips(
     point = torch.repeat_interleave(torch.arange(n * K, device=px.device), count)  # [Y]
     first = torch.cumsum(count, 0) - count
     chunk = strips.chunk_first[sid][point] + torch.arange(point.numel(), device=px.device) - first[point]
-    ax, ay, bx, by, dx, dy = torch.index_select(strips.chunks, 1, chunk)  # [6, Y, W]
+    ax, ay, bx, by, dx, dy = (torch.index_select(f, 0, chunk) for f in strips.chunks)  # 6 x [Y, W]
     cross, on_edge = ray_cross_and_boundary(
         torch.index_select(px.flatten(), 0, point)[:, None],
         torch.index_select(py.flatten(), 0, point)[:, None],
