@@ -28,8 +28,14 @@ import torch
 AdvantageScale = Literal["group", "batch", "none"]
 ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")
 
+#: largest log-difference fed to ``exp`` in the surrogate and the k3 term (``e^20 ~ 4.9e8``); beyond it the
+#: surrogate's unclipped ratio stops growing and k3 continues linearly, so neither overflows float32
+#: (``exp`` overflows past ~88) when a sharp Gaussian's log-prob moves by tens of nats
+MAX_LOG_DIFF = 20.0
+
 __all__ = [
     "ADVANTAGE_SCALES",
+    "MAX_LOG_DIFF",
     "GroupAdvantages",
     "clipped_surrogate",
     "effective_sample_size",
@@ -56,7 +62,10 @@ def clipped_surrogate(log_weight: torch.Tensor, advantage: torch.Tensor, *, eps_
     The clip is applied in log space (``log1p(-eps_low) <= log r <= log1p(eps_high)``), which is the
     same interval as TorchRL's ``ClipPPOLoss`` and avoids overflowing ``exp`` before the clamp.
     ``clipped`` is True where the ratio lies outside the trust region (TorchRL's ``clip_fraction``
-    definition), whether or not the ``min`` selected the clipped term.
+    definition), whether or not the ``min`` selected the clipped term. The unclipped ratio is
+    ``exp(min(log r, MAX_LOG_DIFF))``: identical below ``MAX_LOG_DIFF`` nats, and finite (with a zero
+    gradient, as a dual clip) above it, where ``exp`` would otherwise overflow to ``inf * A`` and NaN
+    gradients.
 
     Shapes:
         log_weight [*R], advantage [*R] -> (gain [*R], clipped bool [*R])
@@ -67,7 +76,8 @@ def clipped_surrogate(log_weight: torch.Tensor, advantage: torch.Tensor, *, eps_
         raise ValueError(f"eps_high must be >= 0, got {eps_high}")
     low, high = math.log1p(-eps_low), math.log1p(eps_high)
     clamped = log_weight.clamp(low, high)
-    gain = torch.minimum(log_weight.exp() * advantage, clamped.exp() * advantage)
+    ratio = log_weight.clamp(max=MAX_LOG_DIFF).exp()
+    gain = torch.minimum(ratio * advantage, clamped.exp() * advantage)
     return gain, clamped != log_weight
 
 
@@ -75,12 +85,16 @@ def k3_kl(ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
     """Schulman's k3 estimator of ``KL(pi || pi_ref)`` from samples of ``pi``.
 
     ``exp(ref - new) - (ref - new) - 1`` (computed with ``expm1``): non-negative, zero when equal.
+    Where ``d = ref - new`` exceeds ``MAX_LOG_DIFF`` (``K``) the exponential is continued by its tangent,
+    ``e^K (1 + d - K) - d - 1``: exact up to ``K``, then finite with a finite gradient ``e^K - 1`` that
+    still pulls the policy back towards the reference (a plain clamp of ``d`` would flip its sign).
 
     Shapes:
         ref_log_prob [*R], log_prob [*R] -> [*R]
     """
     diff = ref_log_prob - log_prob
-    return torch.expm1(diff) - diff
+    excess = (diff - MAX_LOG_DIFF).clamp_min(0.0)  # zero (with a zero gradient) below the cap
+    return torch.expm1(diff.clamp(max=MAX_LOG_DIFF)) + math.exp(MAX_LOG_DIFF) * excess - diff
 
 
 def gaussian_kl(loc_p: torch.Tensor, scale_p: torch.Tensor, loc_q: torch.Tensor, scale_q: torch.Tensor,

@@ -55,6 +55,29 @@ def test_k3_hand_values():
     assert kl[0] == 0.0 and (kl >= 0).all()
 
 
+def test_k3_and_surrogate_stay_finite_past_float32_exp_overflow():
+    # a sharp Gaussian whose log-prob moved by 100-1000 nats: exp(100) is inf in float32
+    d = torch.tensor([100.0, 1000.0, 19.0, -100.0], requires_grad=True)
+    kl = F.k3_kl(d, torch.zeros(4))
+    k = F.MAX_LOG_DIFF
+    expected = [math.exp(k) * (1 + x - k) - x - 1 for x in (100.0, 1000.0)] + [math.exp(19.0) - 20.0, 99.0]
+    assert torch.allclose(kl.double(), torch.tensor(expected, dtype=torch.float64), rtol=1e-6)
+    kl.sum().backward()
+    grad = d.grad
+    assert torch.isfinite(grad).all()
+    # the gradient keeps the sign of exp(d) - 1: it still pulls the policy back to the reference
+    assert torch.allclose(grad.double(), torch.tensor([math.expm1(k), math.expm1(k), math.expm1(19.0), -1.0],
+                                                      dtype=torch.float64), rtol=1e-6)
+
+    log_w = torch.tensor([200.0, 200.0, -200.0, 0.05], requires_grad=True)
+    adv = torch.tensor([-1.0, 1.0, 1.0, 0.0])
+    gain, clipped = F.clipped_surrogate(log_w, adv, eps_low=0.1, eps_high=0.1)
+    assert torch.allclose(gain, torch.tensor([-math.exp(k), 1.1, 0.0, 0.0]), rtol=1e-6)
+    assert clipped.tolist() == [True, True, True, False]
+    gain.sum().backward()
+    assert torch.isfinite(log_w.grad).all() and (log_w.grad == 0).all()
+
+
 def test_gaussian_kl_matches_torch_and_monte_carlo():
     g = torch.Generator().manual_seed(1)
     loc_p, loc_q = torch.randn(3, 8, 3, generator=g), torch.randn(3, 8, 3, generator=g)
