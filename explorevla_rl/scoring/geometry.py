@@ -247,8 +247,12 @@ class PolygonSet:
         *,
         strips_per_edge: float = 2.0,
         max_convex_edges: int = 8,
+        origin: torch.Tensor | None = None,
     ) -> PolygonSet:
-        """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``."""
+        """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``.
+
+        With ``origin [B, 2]`` the polygons are stored relative to it (only real vertices are shifted).
+        """
         B, Q, V, _ = polygon_xy.shape
         device, dtype = polygon_xy.device, polygon_xy.dtype
         P = B * Q
@@ -259,6 +263,8 @@ class PolygonSet:
         b, q, v = real.nonzero(as_tuple=True)  # sorted by polygon, then vertex
         nxt = torch.where(v + 1 < nv[b, q], v + 1, torch.zeros_like(v))
         start, end = polygon_xy[b, q, v], polygon_xy[b, q, nxt]  # [Ne, 2]
+        if origin is not None:
+            start, end = start - origin[b], end - origin[b]
         ok = (end != start).any(-1)  # drop zero-length edges
         pid = (b * Q + q)[ok]
         start, end = start[ok], end[ok]

@@ -154,9 +154,9 @@ def build_context(scenes, *, version: str) -> MetricContext:
     radius = torch.hypot(size[..., 0], size[..., 1]) / 2.0
     # polygons
     Q = scenes.polygon_xy.shape[1]
-    poly_xy = scenes.polygon_xy - origin[:, None, None, :]
+    poly_xy = scenes.polygon_xy  # global; shifted to the local frame vertex by vertex where used
     poly_valid = scenes.polygon_layer >= 0
-    polygons = geometry.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid)
+    polygons = geometry.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin)
     # centerline
     centerline = scenes.centerline[..., :2] - origin[:, None, :]
     # traffic lights: on-route red lane connectors
@@ -164,7 +164,7 @@ def build_context(scenes, *, version: str) -> MetricContext:
     V = poly_xy.shape[2]
     li = scenes.light_polygon_index.clamp(min=0, max=max(Q - 1, 0))  # [B, L]
     if L and Q:
-        lxy = torch.gather(poly_xy, 1, li[..., None, None].expand(B, L, V, 2))  # [B, L, V, 2]
+        lxy = torch.gather(poly_xy, 1, li[..., None, None].expand(B, L, V, 2)) - origin[:, None, None, :]
         lnv = torch.gather(scenes.polygon_num_vertices, 1, li)
         on_route = torch.gather(scenes.polygon_on_route, 1, li)
     else:
