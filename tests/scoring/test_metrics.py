@@ -182,3 +182,50 @@ def test_human_filter_only_on_zero():
     agent = torch.tensor([0.0, 0.5, 0.0, 1.0])
     human = torch.tensor([0.0, 0.5, 1.0, 0.0])
     assert M.human_filter(agent, human).tolist() == [1.0, 0.5, 0.0, 1.0]
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_pruned_contacts_equal_the_dense_box_test(public_cases, version):
+    """The (row, agent) and distance pruning of `_contacts` never drops a touching pair."""
+    from explorevla_rl.scenes.reference import case_to_scene
+    from explorevla_rl.scoring import geometry as G
+
+    scenes = stack_scenes([case_to_scene(c) for c in public_cases[:6]])
+    ctx = M.build_context(scenes, version=version)
+    o = ctx.agent_obb
+    g = torch.Generator().manual_seed(4)
+    n, frames = 12, torch.arange(0, 20, 2)
+    sid = torch.arange(n) % len(public_cases[:6])
+    A = o.cx.shape[1]
+    # ego boxes around agents' positions: many touch, some barely miss
+    pick = torch.randint(0, A, (n, len(frames)), generator=g)
+    base_x = o.cx[sid[:, None], pick, frames[None]]
+    base_y = o.cy[sid[:, None], pick, frames[None]]
+    finite = torch.isfinite(base_x) & torch.isfinite(base_y)
+    jitter = (torch.rand(2, n, len(frames), generator=g, dtype=F64) - 0.5) * 12.0
+    heading = torch.rand(n, len(frames), generator=g, dtype=F64) * 6.3
+    ego = G.OBB(
+        torch.where(finite, base_x, 0.0) + jitter[0],
+        torch.where(finite, base_y, 0.0) + jitter[1],
+        torch.cos(heading),
+        torch.sin(heading),
+        G.EGO_HALF_LENGTH_M,
+        G.EGO_HALF_WIDTH_M,
+    )
+    got = M._contacts(ego, sid, frames, ctx)  # [n, M, A]
+
+    def at(x):  # [B, A, F] -> [n, M, A]
+        return x[:, :, frames].transpose(1, 2)[sid]
+
+    agents = G.OBB(at(o.cx), at(o.cy), at(o.cos), at(o.sin), at(o.half_length), at(o.half_width))
+    e = G.OBB(
+        ego.cx[..., None],
+        ego.cy[..., None],
+        ego.cos[..., None],
+        ego.sin[..., None],
+        ego.half_length,
+        ego.half_width,
+    )
+    want = G.obb_intersects(e, agents) & at(ctx.agent_present)
+    assert int(want.sum()) > 5  # the test exercises real contacts
+    assert torch.equal(got, want)
