@@ -70,6 +70,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE)
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
+    p.add_argument("--min-log-std", type=float, default=None,
+                   help="floor on the policy's sampling log-std (default: the small_cpu preset's)")
     p.add_argument("--reward", choices=REWARDS, default="safety_gated")
     p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N)
     p.add_argument("--num-plots", type=int, default=6, help="test scenes to plot")
@@ -126,6 +128,8 @@ def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, ou
         device=str(device), resume=True, progress=not args.no_progress)
     if args.learning_rate is not None:
         values["learning_rate"] = args.learning_rate
+    if args.min_log_std is not None:
+        values["min_log_std"] = args.min_log_std
     values.update(changes)
     return small_cpu(**values)
 

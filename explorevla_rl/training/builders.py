@@ -11,6 +11,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,9 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     """The stage-1 unified model with fresh LoRA adapters, and its entropy normalizer.
 
     The normalizer comes from the stage-1 checkpoint when it stores calibrated bounds; otherwise a
-    running-mode normalizer is made (its state is checkpointed with the run).
+    running-mode normalizer is made (its state is checkpointed with the run). ``config.min_log_std``
+    raises the model's lower bound on the head's ``log_std`` (``model.config.log_std_min``), so the
+    policy and its reference (the same model, adapters disabled) sample with that floor.
     """
     from explorevla_rl.policies import apply_lora
     from explorevla_rl.world_model.checkpoint import load_checkpoint
@@ -56,9 +59,27 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
                target_modules=list(config.lora_target_modules) if config.lora_target_modules else None,
                train_head=config.train_head)
     model.to(device)
+    if config.min_log_std is not None:
+        set_min_log_std(model, config.min_log_std)
     if normalizer is None:
         normalizer = EntropyNormalizer(mode="running")
     return model, normalizer
+
+
+def set_min_log_std(model: nn.Module, min_log_std: float) -> None:
+    """Raise (or lower) the model's floor on the trajectory head's ``log_std``, in place.
+
+    The unified model (and the HF backbone) clamp ``log_std`` to ``[config.log_std_min,
+    config.log_std_max]`` in ``plan``; this replaces ``log_std_min``.
+    """
+    model_config = getattr(model, "config", None)
+    if model_config is None or not hasattr(model_config, "log_std_min"):
+        raise TypeError(f"{type(model).__name__} has no config.log_std_min to set min_log_std on; use the "
+                        "unified model (explorevla_rl.world_model.model.UnifiedModel) or min_log_std=None")
+    if not min_log_std < model_config.log_std_max:
+        raise ValueError(f"min_log_std={min_log_std} must be below the model's log_std_max="
+                         f"{model_config.log_std_max}")
+    model.config = dataclasses.replace(model_config, log_std_min=float(min_log_std))
 
 
 def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "cpu") -> nn.Module:
@@ -66,6 +87,7 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
 
     A GRPO checkpoint stores its config (which stage-1 checkpoint and which LoRA settings) and the
     trained adapter parameters; the stage-1 model is loaded, adapted the same way, and those are copied in.
+    The run's ``min_log_std`` is not applied (see `build_model`).
     """
     from explorevla_rl.training.checkpoint import load_trainable_state_dict, read_training_state
     from explorevla_rl.world_model.checkpoint import load_checkpoint
@@ -77,7 +99,9 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
         return model.eval()
     payload = read_training_state(path)
     config = GRPOConfig.from_dict(payload["config"])
-    model, _ = build_model(config, device)
+    # the sampling-std floor is a training-time exploration setting: the loaded policy samples (best-of-N)
+    # from its head's own std, bounded as the stage-1 model was; its mean is the same either way
+    model, _ = build_model(config.replace(min_log_std=None), device)
     load_trainable_state_dict(model, payload["trainable"], source=str(path))
     return model.eval()
 

@@ -68,6 +68,10 @@ class GRPOConfig:
     lora_alpha: float = defaults.LORA_ALPHA
     lora_target_modules: tuple[str, ...] | None = None  #: None = the model's default list
     train_head: bool = True  #: also train the trajectory head
+    #: floor on the policy's log_std (per coordinate, before exp); None keeps the stage-1 model's own
+    #: bound. A sharp stage-1 head has a tiny std, so G samples barely differ and log-probs move by tens
+    #: of nats per update; below the floor log_std gets no gradient (only the mean trains there)
+    min_log_std: float | None = None
     # ---- reward
     reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
     pdm_version: str = "v1"
@@ -124,6 +128,9 @@ class GRPOConfig:
         if not 0 <= self.safety_delta <= 1:
             raise ValueError(f"safety_delta={self.safety_delta} must lie in [0, 1]: it is a PDM score "
                              "threshold")
+        if self.min_log_std is not None and not -20.0 <= self.min_log_std <= 2.0:
+            raise ValueError(f"min_log_std={self.min_log_std} is not a plausible log standard deviation; "
+                             "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
         if self.lora_alpha <= 0:
             raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
         _choice(self, "reward", REWARDS)
@@ -194,14 +201,16 @@ def paper(**overrides: Any) -> GRPOConfig:
 def small_cpu(**overrides: Any) -> GRPOConfig:
     """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
 
-    Keeps the paper's group size, clip range, KL coefficient, gate, bonus weight and learning rate (3e-6:
-    a well-trained stage-1 policy is a sharp Gaussian, and 1e-5 or more made it drift or collapse within
-    tens of steps, see benchmarks/results/training.md); smaller batches and a LoRA rank below the tiny
-    model's width.
+    Keeps the paper's group size, clip range, KL coefficient, gate and bonus weight; smaller batches and
+    a LoRA rank below the tiny model's width. A well-trained stage-1 policy is a sharp Gaussian (std
+    ~0.04), so its G samples barely differ and the paper's lr 3e-6 did not move it in 30 steps; with a
+    floor on the sampling std (``min_log_std=-2.0``: std >= 0.135) the group spreads out and lr 1e-5
+    improves the test PDMS (89.9 -> 92.0 +- 0.4 over 3 GRPO seeds; lr 3e-5 or 60 steps overshoot), see
+    benchmarks/results/training.md. The paper's values stay in `paper`.
     """
     values: dict[str, Any] = dict(
         batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
-        learning_rate=defaults.STAGE2_LR, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        learning_rate=1e-5, min_log_std=-2.0, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
     )
     values.update(overrides)
     return GRPOConfig(**values)

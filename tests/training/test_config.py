@@ -17,6 +17,7 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     assert c.steps == 5 and c.seed == 3
     assert c.group_size == defaults.GROUP_SIZE and c.safety_delta == defaults.SAFETY_DELTA
     assert c.scenes_per_batch * c.group_size == c.batch_size
+    assert paper().min_log_std is None and c.min_log_std == -2.0 and c.learning_rate == 1e-5
 
 
 @pytest.mark.parametrize(("changes", "match"), [
@@ -32,6 +33,7 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(device="gpu0"), r"device='gpu0'"),
     (dict(steps=0), r"steps=0 must be a positive integer"),
     (dict(eval_every=-1), r"eval_every=-1 must be >= 0"),
+    (dict(min_log_std=5.0), r"min_log_std=5.0 is not a plausible log standard deviation"),
 ])
 def test_bad_values_name_the_field(changes, match):
     with pytest.raises(ValueError, match=match):
