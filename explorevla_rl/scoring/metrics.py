@@ -120,6 +120,7 @@ def build_context(scenes, *, version: str) -> MetricContext:
     obb = OBB.from_pose(
         pose, size[:, :, None, 0].expand_as(pose[..., 0]), size[:, :, None, 1].expand_as(pose[..., 0])
     )
+    obb = OBB(*(x.contiguous() for x in (obb.cx, obb.cy, obb.cos, obb.sin, obb.half_length, obb.half_width)))
     present = scenes.agent_present[:, :, :F] & scenes.agent_valid[:, :, None]
     if version == "v2" and present.shape[1]:
         ego0 = geometry.ego_obb(torch.cat([torch.zeros_like(origin), scenes.ego_pose[:, -1, 2:]], -1))  # [B]
@@ -259,6 +260,13 @@ def _relative_angle(pose: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> t
     return torch.arccos(torch.cos(pose[..., 2]) * (vx / norm) + torch.sin(pose[..., 2]) * (vy / norm))
 
 
+def _take_baf(x: torch.Tensor, b: torch.Tensor, a: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """``x[b, a, f]`` for ``x [B, A, F]`` and int64 indices of one shape, as one flat ``index_select``."""
+    B, A, F = x.shape
+    flat = ((b * A + a) * F + f).reshape(-1)
+    return torch.index_select(x.reshape(B * A * F), 0, flat).reshape(b.shape)
+
+
 def _agent_obb_at(ctx: MetricContext, scene_index: torch.Tensor, frame: torch.Tensor) -> OBB:
     """Every agent's box of each row's scene at a per-(row, agent) frame.
 
@@ -270,12 +278,7 @@ def _agent_obb_at(ctx: MetricContext, scene_index: torch.Tensor, frame: torch.Te
     b = scene_index[:, None].expand(n, A)
     a = torch.arange(A, device=frame.device)[None].expand(n, A)
     return OBB(
-        o.cx[b, a, frame],
-        o.cy[b, a, frame],
-        o.cos[b, a, frame],
-        o.sin[b, a, frame],
-        o.half_length[b, a, frame],
-        o.half_width[b, a, frame],
+        *(_take_baf(x, b, a, frame) for x in (o.cx, o.cy, o.cos, o.sin, o.half_length, o.half_width)),
     )
 
 
@@ -312,20 +315,20 @@ def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: Me
     b = scene_index[r]
     # level 2: centre distance within the sum of the bounding radii
     reach = (ego_r + ctx.agent_radius[b, a] + 1e-6)[:, None]  # [P, 1]
-    dx = acx[b, a] - ego.cx[r]  # [P, M]
-    dy = acy[b, a] - ego.cy[r]
-    p, m = (present_f[b, a] & (dx * dx + dy * dy <= reach * reach)).nonzero(as_tuple=True)
+    ba = b * A + a
+
+    def pair_rows(x):  # [B, A, M] -> [P, M]
+        return torch.index_select(x.reshape(-1, M), 0, ba)
+
+    dx = pair_rows(acx) - torch.index_select(ego.cx, 0, r)  # [P, M]
+    dy = pair_rows(acy) - torch.index_select(ego.cy, 0, r)
+    p, m = (pair_rows(present_f) & (dx * dx + dy * dy <= reach * reach)).nonzero(as_tuple=True)
     if p.numel() == 0:
         return contact
     rp, ap, bp, fp = r[p], a[p], b[p], frames[m]
     e = OBB(ego.cx[rp, m], ego.cy[rp, m], ego.cos[rp, m], ego.sin[rp, m], ego.half_length, ego.half_width)
     g = OBB(
-        o.cx[bp, ap, fp],
-        o.cy[bp, ap, fp],
-        o.cos[bp, ap, fp],
-        o.sin[bp, ap, fp],
-        o.half_length[bp, ap, fp],
-        o.half_width[bp, ap, fp],
+        *(_take_baf(x, bp, ap, fp) for x in (o.cx, o.cy, o.cos, o.sin, o.half_length, o.half_width)),
     )
     contact[rp, m, ap] = geometry.obb_intersects(e, g)
     return contact
