@@ -46,7 +46,9 @@ from explorevla_rl.training.metrics import ForwardTimer, loss_scalars, reward_sc
 #: fields that must be equal for a checkpoint to be resumed by a config
 RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
                  "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
-                 "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale")
+                 "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
+                 "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
+                 "min_log_std")
 
 
 def step_seed(seed: int, step: int) -> int:
