@@ -27,7 +27,11 @@ _COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="explorevla-rl", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="explorevla-rl",
+        description="RL post-training of driving policies on logged scenes: scene logs, NAVSIM PDM "
+        "scoring, the world model and its exploration bonus, GRPO, evaluation.",
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
         try:
