@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NOTEBOOK = Path(__file__).resolve().parents[2] / "examples" / "notebooks" / "exploration_bonus.ipynb"
@@ -15,7 +14,6 @@ def test_notebook_is_stored_without_outputs():
     assert code and all(not c.outputs and c.execution_count is None for c in code)
 
 
-@pytest.mark.slow
 def test_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("EXPLOREVLA_RUN", str(tmp_path / "no_run"))
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
