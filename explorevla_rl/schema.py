@@ -158,3 +158,18 @@ def check_shape(tensor: torch.Tensor, expected: Sequence[int | None], *, key: st
                          f"(axis letters in explorevla_rl.schema). {hint}".rstrip())
     if dtype is not None and tensor.dtype != dtype:
         raise ValueError(f"{key!r} has dtype {tensor.dtype}, expected {dtype}. {hint}".rstrip())
+
+
+def check_state_command(state: torch.Tensor, command: torch.Tensor, *, n: int,
+                        state_dim: int = STATE_DIM) -> None:
+    """Check ``("observation", "state")`` ``[n, state_dim]`` and ``("observation", "command")`` ``[n]``.
+
+    Raises a ``ValueError`` naming the key, or the command range, when they do not match.
+    """
+    check_shape(state, (n, state_dim), key="state", hint="ego status from schema.ego_state_features")
+    check_shape(command, (n,), key="command", hint="int64 schema.Command per row")
+    if command.numel() and (int(command.min()) < 0 or int(command.max()) >= len(Command)):
+        raise ValueError(
+            f"'command' values must be in [0, {len(Command) - 1}] (schema.Command), "
+            f"got range [{int(command.min())}, {int(command.max())}]"
+        )

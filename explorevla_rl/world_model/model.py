@@ -190,15 +190,7 @@ class UnifiedModel(nn.Module):
         return codes.view(N, c.num_frames, -1)
 
     def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:
-        schema.check_shape(
-            state, (n, self.config.state_dim), key="state", hint="ego status from schema.ego_state_features"
-        )
-        schema.check_shape(command, (n,), key="command", hint="int64 schema.Command per row")
-        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= len(schema.Command)):
-            raise ValueError(
-                f"'command' values must be in [0, {len(schema.Command) - 1}] (schema.Command), "
-                f"got range [{int(command.min())}, {int(command.max())}]"
-            )
+        schema.check_state_command(state, command, n=n, state_dim=self.config.state_dim)
 
     def embed_trajectory(self, trajectories: torch.Tensor) -> torch.Tensor:
         """Shapes: [..., P, 3] (x m, y m, heading rad) -> [..., P, D]."""
