@@ -1,0 +1,77 @@
+"""``explorevla-rl convert navsim``: NAVSIM/OpenScene pickles + sensor blobs + nuPlan maps -> MCAP scenes.
+
+Example:
+    >>> import argparse
+    >>> from explorevla_rl.convert.navsim_cli import add_parser
+    >>> parser = argparse.ArgumentParser(prog="convert")
+    >>> add_parser(parser.add_subparsers(dest="source"))
+    >>> args = parser.parse_args(["navsim", "--logs", "L", "--sensors", "S", "--maps", "M",
+    ...                           "--split", "navmini", "--out", "O"])
+    >>> args.split, args.image_size, args.reference, args.max_scenes
+    ('navmini', [64, 112], 'pdm-closed', None)
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from explorevla_rl import defaults
+
+SPLITS = ("navtrain", "navtest", "navmini", "trainval", "test", "mini")
+REFERENCES = ("pdm-closed", "human")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``navsim`` subcommand (its ``func`` returns an int exit code)."""
+    parser = subparsers.add_parser(
+        "navsim",
+        help="convert NAVSIM/OpenScene logs (pickles, CAM_F0 images, nuPlan maps) into scenes",
+        description="Read OpenScene frame pickles (LOGS/<log>.pkl, i.e. meta_datas/<split>), window them "
+        "as NAVSIM's scene filter does (4 history + 10 future frames at 2 Hz), and write one scene per "
+        "window: ego history, front camera frames resized to --image-size, depth (from --depth or "
+        "zeros), the 8-pose expert trajectory, agents at 10 Hz, the map excerpt, route and traffic "
+        "lights from the nuPlan maps, and a reference trajectory. See docs/navsim.md.",
+    )
+    parser.add_argument("--logs", required=True, metavar="DIR",
+                        help="folder of OpenScene log pickles (openscene-v1.1/meta_datas/<split>)")
+    parser.add_argument("--sensors", required=True, metavar="DIR",
+                        help="sensor blob root (openscene-v1.1/sensor_blobs/<split>); camera data_path "
+                        "entries are relative to it")
+    parser.add_argument("--maps", required=True, metavar="DIR",
+                        help="nuPlan maps root (holds nuplan-maps-v1.0.json and "
+                        "<map_name>/<version>/map.gpkg)")
+    parser.add_argument("--split", required=True, choices=SPLITS,
+                        help="scene split: navtrain/navtest/navmini use NAVSIM's filter settings; "
+                        "trainval/test/mini keep every window")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
+    parser.add_argument("--depth", default=None, metavar="DIR",
+                        help="depth-map root mirroring the sensor tree (docs/depth_maps.md); "
+                        "without it depth is all zeros")
+    parser.add_argument("--image-size", nargs=2, type=int, default=list(defaults.IMAGE_HW_SMALL),
+                        metavar=("H", "W"),
+                        help="camera frames are resized to H x W (default %(default)s, the CPU-scale "
+                        "size of the synthetic world; 256 448 is the paper's)")
+    parser.add_argument("--max-scenes", type=int, default=None, metavar="N",
+                        help="stop after N scenes (in log order)")
+    parser.add_argument("--reference", choices=REFERENCES, default="pdm-closed",
+                        help="reference trajectory: PDM-Closed's plan (default) or the logged human "
+                        "trajectory")
+    parser.add_argument("--split-name", default=None, metavar="NAME",
+                        help="dataset split name written to the index (default: --split)")
+    parser.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from explorevla_rl.convert.navsim import ConvertOptions, convert_navsim
+
+    options = ConvertOptions(
+        split=args.split,
+        image_hw=(int(args.image_size[0]), int(args.image_size[1])),
+        reference=args.reference,
+        max_scenes=args.max_scenes,
+        depth_root=args.depth,
+    )
+    summary = convert_navsim(logs_dir=args.logs, sensors_dir=args.sensors, maps_root=args.maps,
+                             out_dir=args.out, options=options, split_name=args.split_name)
+    print(summary.describe())
+    return 0
