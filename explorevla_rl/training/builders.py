@@ -154,10 +154,12 @@ def reward_parts(config: GRPOConfig, terms: Any) -> tuple[torch.Tensor, torch.Te
     return quality, terms.get("bonus_contribution")
 
 
-def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device) -> Any:
+def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device,
+              shard: tuple[int, int] = (0, 1)) -> Any:
     """`SceneReplayEnv` drawing ``scenes_per_batch`` scenes per reset, each repeated ``group_size`` times.
 
-    ``scenes=None`` opens ``config.train_split`` of the dataset at ``config.scenes``.
+    ``scenes=None`` opens ``config.train_split`` of the dataset at ``config.scenes``. ``shard`` is
+    ``(rank, world_size)`` of a distributed run: this rank draws only its slice of the scenes.
     """
     from explorevla_rl.envs import SceneReplayEnv
 
@@ -167,7 +169,7 @@ def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device
         split = None
     return SceneReplayEnv(scenes, reward=reward, num_scenes=config.scenes_per_batch,
                           group_size=config.group_size, sampling="random", seed=config.seed, device=device,
-                          split=split)
+                          split=split, shard=tuple(shard))
 
 
 def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps: int) -> Any:
@@ -182,6 +184,21 @@ def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps
     return Collector(env, actor, frames_per_batch=config.batch_size,
                      total_frames=num_steps * config.batch_size,
                      reset_at_each_iter=True, auto_register_policy_transforms=False)
+
+
+def seed_collection(env: Any, collector: Any, seed: int) -> None:
+    """Seed the scene draw of the next collection, in this process or in every collector worker.
+
+    In-process (``collector_workers=0``) this is ``env.set_seed(seed)``. With worker processes each
+    worker's env and torch RNG are seeded from ``seed`` (worker i gets the i-th seed of the chain TorchRL's
+    `MultiSyncCollector.set_seed` draws), so a fixed number of workers gives the same draw run to run.
+    """
+    from torchrl.collectors import Collector
+
+    if collector is None or isinstance(collector, Collector):  # in-process: the loop's env collects
+        env.set_seed(seed)
+        return
+    collector.set_seed(seed)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -32,6 +32,7 @@ PDM_VERSIONS = ("v1", "v2")
 KL_ESTIMATORS = ("k3", "analytic")
 ADVANTAGE_SCALES = ("group", "batch", "none")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
+COLLECTOR_BACKENDS = ("process", "ray")
 
 
 @dataclass
@@ -89,6 +90,11 @@ class GRPOConfig:
     device: str = "auto"  #: "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     resume: bool = False  #: continue from ``out_dir/checkpoints/last.pt`` when it exists
     stop_after: int | None = None  #: stop this invocation after so many steps (resume later)
+    #: reward workers: 0 scores in this process (TorchRL `Collector`); N >= 1 runs TorchRL's
+    #: `MultiSyncCollector` with N worker processes, each with its own env, scene shard and reward
+    collector_workers: int = 0
+    #: where the workers run: "process" (local processes) or "ray" (`Collector(backend="ray")`)
+    collector_backend: str = "process"
     extra: dict[str, Any] = field(default_factory=dict)  #: free-form notes stored with the run
 
     def __post_init__(self) -> None:
@@ -141,6 +147,17 @@ class GRPOConfig:
         for name in ("eval_every", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0 (0 switches it off)")
+        if (not isinstance(self.collector_workers, int) or isinstance(self.collector_workers, bool)
+                or self.collector_workers < 0):
+            raise ValueError(f"collector_workers={self.collector_workers!r} must be an int >= 0 (0: score "
+                             "rewards in the training process)")
+        if self.collector_workers and self.scenes_per_batch % self.collector_workers:
+            divisors = [n for n in range(1, self.scenes_per_batch + 1) if self.scenes_per_batch % n == 0]
+            raise ValueError(f"collector_workers={self.collector_workers} does not divide the "
+                             f"{self.scenes_per_batch} scenes of a collection (batch_size={self.batch_size} "
+                             f"/ group_size={self.group_size}): each worker scores whole groups; set "
+                             f"collector_workers to one of {divisors} or change batch_size")
+        _choice(self, "collector_backend", COLLECTOR_BACKENDS)
         for name in ("eval_max_scenes", "stop_after"):
             value = getattr(self, name)
             if value is not None and value < 1:
