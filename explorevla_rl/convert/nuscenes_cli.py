@@ -36,12 +36,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output dataset directory (logs/ + index.json)")
     parser.add_argument("--depth", type=Path, default=None, metavar="DIR",
-                        help="root of per-image depth maps (layout in docs/depth_maps.md); depth is all NaN "
-                        "(unknown) without it")
+                        help="root of per-image depth maps (layout in docs/depth_maps.md); depth is all zeros "
+                        "without it")
     parser.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
                         help="resize camera frames to H x W (default: the file's own size, 900 x 1600)")
     parser.add_argument("--max-scenes", type=int, default=None, metavar="N",
-                        help="convert only the first N nuScenes scenes of the split(s) (a quick look)")
+                        help="convert only the first N nuScenes scenes of each split (a quick look)")
     parser.add_argument("--splits", nargs="+", default=None, metavar="SPLIT",
                         help="which output splits to write (default: train val)")
     parser.set_defaults(func=_run)
