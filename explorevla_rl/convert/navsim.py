@@ -1,0 +1,557 @@
+"""NAVSIM/OpenScene windows -> `Scene` s, and the ``convert navsim`` driver.
+
+One NAVSIM scene (a `Window` of 4 history + 10 future frames at 2 Hz, token of frame 3) becomes one
+`Scene`:
+
+* ego: the 4 history poses (float64 global rear axle, yaw from the quaternion as NAVSIM takes it), their
+  body-frame velocity and acceleration (``ego_dynamic_state``), the command from the current frame's
+  one-hot ``driving_command``;
+* camera: CAM_F0 of the previous and current frame (and the +0.5 s frame as ``future_image``) resized to
+  the chosen size, intrinsics scaled to it, extrinsics camera -> rear axle (``lidar2ego @ sensor2lidar``),
+  depth from a `DepthSource` (zeros without one);
+* expert: frames 4..11 in the rear-axle frame of frame 3 (NAVSIM's ``Scene.get_future_trajectory(8)``);
+* agents: the 2 Hz boxes of frames 3..13 (ego frame -> global with each frame's ego pose; velocities
+  ``gt_velocity_3d[:2]`` read in the ego frame as NAVSIM does, rotated to global) interpolated to 10 Hz per
+  track token as NAVSIM's metric cache does (`interpolate_tracks`);
+* map, route, centerline and speed limit from the nuPlan map (``NuPlanMap.scene_map``), traffic lights red
+  per 10 Hz frame by zero-order hold of the 2 Hz ``traffic_lights`` (`lights_10hz`);
+* reference: PDM-Closed's plan (``with_pdm_closed_reference``) or the human trajectory.
+
+Example:
+    >>> import numpy as np
+    >>> from explorevla_rl.convert.navsim import interpolate_tracks
+    >>> box = lambda x: np.array([[x, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])  # seen at 0 s and 0.5 s only
+    >>> empty = 9 * [np.zeros((0, 7))]
+    >>> tracks = interpolate_tracks(
+    ...     boxes=[box(0.0), box(5.0)] + empty, names=[["vehicle"]] * 2 + 9 * [[]],
+    ...     velocities=[np.array([[10.0, 0.0, 0.0]])] * 2 + 9 * [np.zeros((0, 3))],
+    ...     track_tokens=[["a"]] * 2 + 9 * [[]], ego_poses=np.zeros((11, 3)))
+    >>> tracks.pose[0, :6, 0].tolist(), int(tracks.present[0].sum())
+    ([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], 6)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from explorevla_rl import defaults, schema
+from explorevla_rl.convert.depth import DepthSource
+from explorevla_rl.convert.openscene import (
+    SPLIT_FILTERS,
+    OpenSceneFormatError,
+    Window,
+    ego_pose,
+    load_log,
+    log_files,
+    quaternion_matrix,
+    to_global,
+    to_local,
+    window_log,
+    wrap_angle,
+)
+from explorevla_rl.scenes.dataset import write_dataset
+from explorevla_rl.scenes.scene import Scene
+
+__all__ = [
+    "CAMERA",
+    "ConvertOptions",
+    "ConvertSummary",
+    "Tracks",
+    "camera_calibration",
+    "convert_navsim",
+    "expert_poses",
+    "interpolate_tracks",
+    "lights_10hz",
+    "map_name",
+    "window_to_scene",
+]
+
+CAMERA = "CAM_F0"
+SIDECAR_FILE = "navsim_scenes.json"
+#: OpenScene ``map_location`` values NAVSIM renames to nuPlan map names
+MAP_NAMES = {"las_vegas": "us-nv-las-vegas-strip"}
+MAP_RADIUS_M = 100.0  # NAVSIM's metric-cache map radius
+_KEYFRAME_STEPS = round(schema.POSE_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per 2 Hz frame: 5
+_NUM_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // _KEYFRAME_STEPS + 1  # 2 Hz frames over 0..5 s: 11
+_F64 = torch.float64
+
+
+def map_name(map_location: str) -> str:
+    """The nuPlan map name of an OpenScene ``map_location`` (``las_vegas`` -> ``us-nv-las-vegas-strip``)."""
+    return MAP_NAMES.get(map_location, map_location)
+
+
+@dataclass(frozen=True)
+class ConvertOptions:
+    """What ``convert navsim`` writes.
+
+    Attributes:
+        split: the NAVSIM split (`SPLIT_FILTERS` key): windowing stride and route filter.
+        image_hw: camera frames are resized to this size (default the synthetic world's CPU scale).
+        reference: ``"pdm-closed"`` (PDM-Closed's plan, as NAVSIM's metric cache) or ``"human"``.
+        max_scenes: stop after this many scenes (``None``: all).
+        depth_root: folder of depth maps (`DepthSource`); ``None`` writes zero depth.
+        max_frame_gap_us: drop windows whose largest frame step exceeds this (``None`` keeps NAVSIM's
+            windows, gaps and all; every window's gap is in the sidecar either way).
+        tokens: keep only these scene tokens (NAVSIM's explicit token lists), ``None`` keeps all.
+    """
+
+    split: str = "navtrain"
+    image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
+    reference: str = "pdm-closed"
+    max_scenes: int | None = None
+    depth_root: str | os.PathLike | None = None
+    max_frame_gap_us: int | None = None
+    tokens: frozenset[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLIT_FILTERS:
+            raise ValueError(f"split {self.split!r} is not one of {sorted(SPLIT_FILTERS)}")
+        if self.reference not in ("pdm-closed", "human"):
+            raise ValueError(f"reference must be 'pdm-closed' or 'human', got {self.reference!r}")
+        if len(self.image_hw) != 2 or min(self.image_hw) < 1:
+            raise ValueError(f"image_hw must be two positive sizes (H, W), got {self.image_hw}")
+
+
+@dataclass
+class ConvertSummary:
+    """Counts of one conversion."""
+
+    out_dir: Path
+    split_name: str
+    num_logs: int = 0
+    num_windows: int = 0
+    num_scenes: int = 0
+    num_gap_windows: int = 0
+    num_dropped_for_gap: int = 0
+    per_log: dict[str, int] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        return (
+            f"wrote {self.num_scenes} scenes (split {self.split_name!r}) from {self.num_logs} logs to "
+            f"{self.out_dir}: {self.num_windows} NAVSIM windows, {self.num_gap_windows} of them spanning a "
+            f"dropped frame ({self.num_dropped_for_gap} dropped by --max-frame-gap)"
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# ego and expert
+def expert_poses(window: Window, *, num_poses: int = schema.NUM_POSES) -> np.ndarray:
+    """The future trajectory of NAVSIM's ``Scene.get_future_trajectory(num_poses)`` ``[P, 3]`` float64:
+    frames ``h .. h+P-1`` in the rear-axle frame of the current frame ``h-1``."""
+    h = window.num_history_frames
+    origin = ego_pose(window.current)
+    future = np.stack([ego_pose(f) for f in window.frames[h:h + num_poses]])  # [P, 3]
+    return to_local(origin, future)
+
+
+def _command(window: Window) -> int:
+    one_hot = np.asarray(window.current["driving_command"]).reshape(-1)
+    if one_hot.shape != (len(schema.Command),):
+        raise OpenSceneFormatError(
+            window.log_file, f"must be a one-hot of {len(schema.Command)} (left, straight, right, unknown), "
+            f"got shape {one_hot.shape}", frame=window.start + window.num_history_frames - 1,
+            key="driving_command")
+    return int(np.argmax(one_hot)) if one_hot.any() else int(schema.Command.UNKNOWN)
+
+
+# --------------------------------------------------------------------------------------------------
+# camera
+def camera_calibration(frame: dict, original_hw: tuple[int, int], image_hw: tuple[int, int],
+                       *, camera: str = CAMERA) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsics for the resized image and the camera -> rear-axle transform.
+
+    The pickle's ``cam_intrinsic`` puts pixel centres at integers (OpenCV); the library's camera model puts
+    pixel ``u`` 's centre at ``u + 0.5`` (as the synthetic renderer), so the principal point moves by half a
+    pixel before scaling: ``c' = (c + 0.5) * s``, ``f' = f * s`` with ``s = new size / original size``.
+
+    Returns:
+        intrinsics [3, 3] float64, extrinsics [4, 4] float64 (camera optical frame -> rear axle:
+        ``lidar2ego @ sensor2lidar``).
+    """
+    cam = frame["cams"][camera]
+    k = np.asarray(cam["cam_intrinsic"], dtype=np.float64).reshape(3, 3)
+    sy, sx = image_hw[0] / original_hw[0], image_hw[1] / original_hw[1]
+    scaled = k.copy()
+    scaled[0, :] = [k[0, 0] * sx, k[0, 1] * sx, (k[0, 2] + 0.5) * sx]
+    scaled[1, :] = [0.0, k[1, 1] * sy, (k[1, 2] + 0.5) * sy]
+    cam_to_lidar = np.eye(4)
+    cam_to_lidar[:3, :3] = np.asarray(cam["sensor2lidar_rotation"], dtype=np.float64).reshape(3, 3)
+    cam_to_lidar[:3, 3] = np.asarray(cam["sensor2lidar_translation"], dtype=np.float64).reshape(3)
+    lidar_to_ego = np.eye(4)
+    lidar_to_ego[:3, :3] = quaternion_matrix(frame["lidar2ego_rotation"])
+    lidar_to_ego[:3, 3] = np.asarray(frame["lidar2ego_translation"], dtype=np.float64).reshape(3)
+    return scaled, lidar_to_ego @ cam_to_lidar
+
+
+def _load_image(sensors_dir: Path, window: Window, index: int, image_hw: tuple[int, int]):
+    """``(uint8 [3, H, W], original (h, w), relative path)`` of the window's frame ``index`` camera."""
+    rel = window.frames[index]["cams"][CAMERA]["data_path"]
+    path = sensors_dir / rel
+    where = dict(frame=window.start + index, key=f"cams.{CAMERA}.data_path")
+    if not path.is_file():
+        raise OpenSceneFormatError(
+            window.log_file, f"names {rel!r}, which is not a file under --sensors {sensors_dir}: pass the "
+            "sensor_blobs/<split> folder of this log's split", **where)
+    try:
+        with Image.open(path) as image:
+            original_hw = (image.height, image.width)
+            image.draft("RGB", (image_hw[1], image_hw[0]))  # JPEG DCT scaling, never below the target size
+            rgb = image.convert("RGB").resize((image_hw[1], image_hw[0]), Image.Resampling.BILINEAR)
+    except OSError as err:
+        raise OpenSceneFormatError(path, f"is not a readable image ({err})", **where) from err
+    return torch.from_numpy(np.asarray(rgb).copy()).permute(2, 0, 1), original_hw, rel  # [3, H, W]
+
+
+# --------------------------------------------------------------------------------------------------
+# agents at 10 Hz
+@dataclass
+class Tracks:
+    """Objects of a scene at the 51 context frames (10 Hz, 0..5 s).
+
+    Shapes:
+        tokens [A] str; agent_class int64 [A]; size_m [A, 3] (l, w, h); present bool [A, 51];
+        pose [A, 51, 3] (box centre, global); velocity_mps [A, 51, 2] (global; 0 for static objects)
+    """
+
+    tokens: list[str]
+    agent_class: np.ndarray
+    size_m: np.ndarray
+    present: np.ndarray
+    pose: np.ndarray
+    velocity_mps: np.ndarray
+
+
+def interpolate_tracks(*, boxes: Sequence[np.ndarray], names: Sequence[Sequence[str]],
+                       velocities: Sequence[np.ndarray], track_tokens: Sequence[Sequence[str]],
+                       ego_poses: np.ndarray) -> Tracks:
+    """The 2 Hz boxes of the 11 keyframes (0, 0.5, .., 5 s) as tracks at 10 Hz, as NAVSIM's metric cache.
+
+    Boxes ``(x, y, z, l, w, h, yaw)`` are in each keyframe's ego frame and go to global with that frame's
+    ego pose; ``velocity[:2]`` is read in the ego frame (NAVSIM's reading) and rotated to global. Per track
+    token, (x, y, unwrapped heading, vx, vy) are interpolated linearly between the keyframes where the track
+    is seen, at every 10 Hz frame from its first to its last sighting; a track seen at one keyframe only
+    is present, unchanged, at all 51 frames (NAVSIM's quirk). Class and size come from the first sighting;
+    objects that are not agents (`schema.AGENT_CLASSES`) get zero velocity.
+
+    Shapes:
+        boxes K x [n_k, 7], velocities K x [n_k, 3], names / track_tokens K x [n_k], ego_poses [K, 3]
+        (K = 11) -> `Tracks` with A = number of distinct track tokens (order of first sighting)
+    """
+    num_keys = len(boxes)
+    if num_keys != _NUM_KEYFRAMES:
+        raise ValueError(
+            f"interpolate_tracks takes {_NUM_KEYFRAMES} keyframes (0..5 s at 2 Hz), got {num_keys}")
+    row: dict[str, int] = {}
+    first: list[tuple[int, int]] = []
+    for k in range(num_keys):
+        for i, token in enumerate(track_tokens[k]):
+            if token not in row:
+                row[token] = len(first)
+                first.append((k, i))
+    num_tracks = len(first)
+    state = np.zeros((num_tracks, num_keys, 5))  # [A, K, (x, y, heading, vx, vy)]
+    seen = np.zeros((num_tracks, num_keys), dtype=bool)
+    for k in range(num_keys):
+        if not len(track_tokens[k]):
+            continue
+        b = np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)
+        v = np.asarray(velocities[k], dtype=np.float64).reshape(-1, 3)
+        rows = np.array([row[t] for t in track_tokens[k]])
+        c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
+        state[rows, k, :3] = to_global(ego_poses[k], b[:, [0, 1, 6]])
+        state[rows, k, 3] = c * v[:, 0] - s * v[:, 1]
+        state[rows, k, 4] = s * v[:, 0] + c * v[:, 1]
+        seen[rows, k] = True
+    keys = np.arange(num_keys)
+    prev_seen = np.maximum.accumulate(np.where(seen, keys, -1), axis=1)  # [A, K] last sighting <= k, or -1
+    next_seen = np.flip(np.minimum.accumulate(np.flip(np.where(seen, keys, num_keys), 1), axis=1), 1)
+    first_key = np.array([f[0] for f in first], dtype=np.int64)
+    filled = np.where(prev_seen >= 0, prev_seen, first_key[:, None])  # [A, K] a seen keyframe for every k
+    state = np.take_along_axis(state, filled[..., None], axis=1)
+    state[..., 2] = np.unwrap(state[..., 2], axis=1)  # repeated headings add no turns: same as on sightings
+
+    u = np.arange(schema.NUM_CONTEXT_FRAMES) / _KEYFRAME_STEPS  # [51] time in keyframes
+    lo = prev_seen[:, np.floor(u).astype(int)]  # [A, 51]
+    hi = next_seen[:, np.ceil(u).astype(int)]
+    present = (lo >= 0) & (hi < num_keys)
+    lo_c, hi_c = np.clip(lo, 0, num_keys - 1), np.clip(hi, 0, num_keys - 1)
+    span = (hi_c - lo_c).astype(np.float64)
+    w = np.where(span > 0, (u[None] - lo_c) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [A, 51, 1]
+    s_lo = np.take_along_axis(state, lo_c[..., None], axis=1)  # [A, 51, 5]
+    s_hi = np.take_along_axis(state, hi_c[..., None], axis=1)
+    value = s_lo + w * (s_hi - s_lo)
+    single = seen.sum(axis=1) == 1  # [A]
+    value[single] = state[single, first_key[single]][:, None, :]
+    present[single] = True
+    value[..., 2] = wrap_angle(value[..., 2])
+
+    agent_class = np.array([_agent_class(names[k][i]) for k, i in first], dtype=np.int64)
+    size = np.array([np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)[i, 3:6] for k, i in first])
+    moving = np.isin(agent_class, [int(c) for c in schema.AGENT_CLASSES])
+    velocity = np.where(moving[:, None, None] & present[..., None], value[..., 3:5], 0.0)
+    pose = np.where(present[..., None], value[..., :3], 0.0)
+    return Tracks(tokens=list(row), agent_class=agent_class, size_m=size.reshape(num_tracks, 3),
+                  present=present, pose=pose, velocity_mps=velocity)
+
+
+def _agent_class(name: str) -> int:
+    key = str(name).upper()
+    if key not in schema.AgentClass.__members__:
+        raise ValueError(
+            f"unknown object class {name!r}: OpenScene names are "
+            f"{[c.lower() for c in schema.AgentClass.__members__]}"
+        )
+    return int(schema.AgentClass[key])
+
+
+def _window_tracks(window: Window) -> Tracks:
+    h = window.num_history_frames
+    keyframes = window.frames[h - 1:h - 1 + _NUM_KEYFRAMES]
+    if len(keyframes) != _NUM_KEYFRAMES:
+        raise ValueError(
+            f"{window.log_file}: scene {window.token} has {len(keyframes)} frames from the current one on, "
+            f"the 10 Hz agents need {_NUM_KEYFRAMES} (0..5 s): convert with 10 future frames"
+        )
+    try:
+        return interpolate_tracks(
+            boxes=[f["anns"]["gt_boxes"] for f in keyframes],
+            names=[f["anns"]["gt_names"] for f in keyframes],
+            velocities=[f["anns"]["gt_velocity_3d"] for f in keyframes],
+            track_tokens=[list(f["anns"]["track_tokens"]) for f in keyframes],
+            ego_poses=np.stack([ego_pose(f) for f in keyframes]))
+    except ValueError as err:
+        raise OpenSceneFormatError(window.log_file, f"{err} (scene {window.token})", key="anns") from err
+
+
+# --------------------------------------------------------------------------------------------------
+# traffic lights
+def lights_10hz(traffic_lights: Sequence[Sequence[tuple[int, bool]]],
+                lane_connector_polygon_index: dict[str, int]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Traffic lights of the 11 keyframes as ``(polygon index [L], red [L, 51], lane connector ids [L])``.
+
+    A light is a lane connector listed in some keyframe's ``traffic_lights`` whose polygon is in the map
+    excerpt (others cannot block anything and are left out); keyframe ``j`` 's status holds for frames
+    ``5 j .. 5 j + 4`` (zero-order hold, NAVSIM's ``_interpolate_traffic_light_status``); a connector not
+    listed at a keyframe is not red there.
+    """
+    ids: list[str] = []
+    for lights in traffic_lights:
+        for lane_connector_id, _ in lights:
+            key = str(int(lane_connector_id))
+            if key in lane_connector_polygon_index and key not in ids:
+                ids.append(key)
+    red_keys = np.zeros((len(ids), len(traffic_lights)), dtype=bool)
+    where = {key: i for i, key in enumerate(ids)}
+    for j, lights in enumerate(traffic_lights):
+        for lane_connector_id, is_red in lights:
+            i = where.get(str(int(lane_connector_id)))
+            if i is not None:
+                red_keys[i, j] = bool(is_red)
+    frame_key = np.minimum(np.arange(schema.NUM_CONTEXT_FRAMES) // _KEYFRAME_STEPS, len(traffic_lights) - 1)
+    index = np.array([lane_connector_polygon_index[key] for key in ids], dtype=np.int64)
+    return index, red_keys[:, frame_key], ids
+
+
+# --------------------------------------------------------------------------------------------------
+# one window -> one Scene
+def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map, image_hw: tuple[int, int],
+                    depth: DepthSource, data_split: str = "") -> Scene:
+    """The `Scene` of one NAVSIM window (reference = the human trajectory; see `convert_navsim`).
+
+    ``scene_map`` is the window's map excerpt (``NuPlanMap.scene_map`` around the current pose): polygons,
+    layers, tokens, on-route flags, centerline and lane connector -> polygon index.
+    """
+    sensors_dir = Path(sensors_dir)
+    h = window.num_history_frames
+    current = window.current
+    history = window.frames[:h]
+    poses = np.stack([ego_pose(f) for f in history])  # [4, 3]
+    dynamic = np.stack([np.asarray(f["ego_dynamic_state"], dtype=np.float64).reshape(4) for f in history])
+    tracks = _window_tracks(window)
+    expert = expert_poses(window)
+    command = _command(window)
+
+    past = [h - 1 - k for k in range(defaults.NUM_PAST_FRAMES, -1, -1)]  # previous .. current
+    future = [h - 1 + k for k in range(1, defaults.NUM_FUTURE_FRAMES + 1)]
+    images, depths, original_hw = [], [], None
+    for index in past + future:
+        image, original_hw, rel = _load_image(sensors_dir, window, index, image_hw)
+        images.append(image)
+        d = depth.load(rel, image_hw)
+        depths.append(torch.zeros(image_hw) if d is None else torch.from_numpy(d))
+    intrinsics, extrinsics = camera_calibration(current, original_hw, image_hw)
+
+    polygons = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in scene_map.polygon_xy]
+    traffic = [window.frames[h - 1 + j]["traffic_lights"] for j in range(_NUM_KEYFRAMES)]
+    light_index, light_red, _ = lights_10hz(traffic, scene_map.lane_connector_polygon_index)
+    centerline = np.asarray(scene_map.centerline, dtype=np.float64).reshape(-1, 3)
+
+    scene = Scene.blank(
+        num_agents=len(tracks.tokens), num_polygons=len(polygons),
+        num_vertices=max((len(p) for p in polygons), default=3), num_centerline=len(centerline),
+        num_lights=len(light_index), num_reference=schema.NUM_POSES, num_frames=len(past),
+        num_future=len(future), image_hw=image_hw, token=window.token,
+    )
+    scene.log_name = str(current["log_name"])
+    scene.source = "navsim"
+    scene.data_split = data_split
+    scene.command_text = schema.COMMAND_TEXT[schema.Command(command)]
+    scene.timestamp_us = torch.tensor(int(current["timestamp"]), dtype=torch.int64)
+    scene.ego_time_us = torch.tensor([int(f["timestamp"]) for f in history], dtype=torch.int64)
+    scene.ego_pose = torch.from_numpy(poses)
+    scene.ego_velocity_mps = torch.from_numpy(dynamic[:, :2].copy())
+    scene.ego_acceleration_mps2 = torch.from_numpy(dynamic[:, 2:].copy())
+    scene.command = torch.tensor(command, dtype=torch.int64)
+
+    scene.camera_image = torch.stack(images[:len(past)])
+    scene.camera_depth_m = torch.stack(depths[:len(past)]).float()
+    scene.future_image = torch.stack(images[len(past):])
+    scene.future_depth_m = torch.stack(depths[len(past):]).float()
+    scene.camera_intrinsics = torch.from_numpy(intrinsics).float()
+    scene.camera_extrinsics = torch.from_numpy(extrinsics).float()
+
+    scene.expert_poses = torch.from_numpy(expert)
+    scene.has_expert = torch.tensor(True)
+
+    scene.agent_class = torch.from_numpy(tracks.agent_class)
+    scene.agent_size_m = torch.from_numpy(tracks.size_m)
+    scene.agent_present = torch.from_numpy(tracks.present)
+    scene.agent_pose = torch.from_numpy(tracks.pose)
+    scene.agent_velocity_mps = torch.from_numpy(tracks.velocity_mps)
+    scene.agent_tokens = list(tracks.tokens)
+
+    for q, ring in enumerate(polygons):  # open rings padded with their last vertex
+        scene.polygon_xy[q, :len(ring)] = torch.from_numpy(ring)
+        scene.polygon_xy[q, len(ring):] = torch.from_numpy(ring[-1])
+    scene.polygon_num_vertices = torch.tensor([len(p) for p in polygons], dtype=torch.int64)
+    scene.polygon_layer = torch.tensor([int(x) for x in scene_map.polygon_layer], dtype=torch.int64)
+    scene.polygon_on_route = torch.tensor([bool(x) for x in scene_map.polygon_on_route], dtype=torch.bool)
+    scene.polygon_tokens = [str(t) for t in scene_map.polygon_tokens]
+    scene.centerline = torch.from_numpy(centerline.copy())
+
+    scene.light_polygon_index = torch.from_numpy(light_index)
+    scene.light_red = torch.from_numpy(light_red)
+
+    scene.reference_poses = torch.from_numpy(expert.copy())
+    scene.reference_interval_s = torch.tensor(schema.POSE_INTERVAL_S, dtype=_F64)
+    scene.validate()
+    return scene
+
+
+def _with_pdm_closed(scenes: list[Scene], speed_limits: list[float | None]) -> list[Scene]:
+    """``scenes`` with PDM-Closed's plan as the reference (batched; the scenes keep their own sizes)."""
+    from explorevla_rl.planning import with_pdm_closed_reference
+    from explorevla_rl.scenes.scene import stack_scenes
+
+    limits = torch.tensor([math.nan if v is None else float(v) for v in speed_limits], dtype=_F64)
+    planned = with_pdm_closed_reference(stack_scenes(scenes), speed_limit_mps=limits)
+    out = []
+    for i, scene in enumerate(scenes):
+        scene = scene.clone(recurse=False)
+        scene.reference_poses = planned.reference_poses[i].clone()
+        scene.reference_interval_s = planned.reference_interval_s[i].clone()
+        scene.reference_valid = planned.reference_valid[i].clone()
+        out.append(scene)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# the driver
+def _open_nuplan_map(maps_root: str | os.PathLike, name: str):
+    from explorevla_rl.convert.nuplan_map import NuPlanMap
+
+    return NuPlanMap.open(maps_root, name)
+
+
+def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLike,
+                   maps_root: str | os.PathLike, out_dir: str | os.PathLike,
+                   options: ConvertOptions = ConvertOptions(), split_name: str | None = None,
+                   open_map: Callable | None = None, progress: bool = True) -> ConvertSummary:
+    """Convert every log of ``logs_dir`` into a scene dataset at ``out_dir``; returns the counts.
+
+    Windows follow NAVSIM's scene filter of ``options.split``; each becomes a `Scene` (`window_to_scene`)
+    whose reference is PDM-Closed's plan or the human trajectory. Besides ``index.json`` and ``logs/``, the
+    dataset gets ``navsim_scenes.json``: per token the log, nuPlan scene token, the 14 frame tokens, the
+    largest frame gap (µs), map name, logged and corrected route roadblock ids, starting lane and speed limit.
+
+    ``open_map(maps_root, map_name)`` returns an object with ``scene_map(ego_pose=, route_roadblock_ids=,
+    radius_m=)`` (default ``NuPlanMap.open``).
+
+    Raises:
+        OpenSceneFormatError: a pickle or a sensor file it names is missing or malformed (file, frame, key).
+        FileNotFoundError: a folder does not exist.
+        ValueError: no window of any log passes the split's filter.
+    """
+    from tqdm import tqdm
+
+    split_filter = SPLIT_FILTERS[options.split]
+    split_name = split_name or options.split
+    open_map = open_map or _open_nuplan_map
+    depth = DepthSource(options.depth_root)
+    sensors_dir = Path(sensors_dir)
+    if not sensors_dir.is_dir():
+        raise FileNotFoundError(f"sensor folder {sensors_dir} does not exist: pass sensor_blobs/<split>")
+    summary = ConvertSummary(out_dir=Path(out_dir), split_name=split_name)
+    maps: dict[str, object] = {}
+    scenes: list[Scene] = []
+    limits: list[float | None] = []
+    sidecar: dict[str, dict] = {}
+    files = log_files(logs_dir)
+    for path in tqdm(files, desc="navsim logs", unit="log", disable=not progress):
+        if options.max_scenes is not None and len(scenes) >= options.max_scenes:
+            break
+        frames = load_log(path)
+        windows = window_log(frames, split_filter, log_file=str(path), tokens=options.tokens)
+        summary.num_logs += 1
+        summary.num_windows += len(windows)
+        for window in windows:
+            if options.max_scenes is not None and len(scenes) >= options.max_scenes:
+                break
+            gap = window.max_frame_gap_us > round(schema.POSE_INTERVAL_S * 1.5e6)
+            summary.num_gap_windows += int(gap)
+            if options.max_frame_gap_us is not None and window.max_frame_gap_us > options.max_frame_gap_us:
+                summary.num_dropped_for_gap += 1
+                continue
+            current = window.current
+            name = map_name(str(current["map_location"]))
+            if name not in maps:
+                maps[name] = open_map(maps_root, name)
+            excerpt = maps[name].scene_map(ego_pose=ego_pose(current),
+                                           route_roadblock_ids=[str(r) for r in current["roadblock_ids"]],
+                                           radius_m=MAP_RADIUS_M)
+            scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
+                                          image_hw=tuple(options.image_hw), depth=depth))
+            limits.append(getattr(excerpt, "speed_limit_mps", None))
+            summary.per_log[scenes[-1].log_name] = summary.per_log.get(scenes[-1].log_name, 0) + 1
+            sidecar[window.token] = {
+                "log_name": scenes[-1].log_name, "log_file": path.name,
+                "scene_token": str(current["scene_token"]),
+                "frame_tokens": [str(f["token"]) for f in window.frames],
+                "max_frame_gap_us": int(window.max_frame_gap_us), "map_name": name,
+                "route_roadblock_ids": [str(r) for r in current["roadblock_ids"]],
+                "corrected_route_roadblock_ids": list(getattr(excerpt, "route_roadblock_ids", [])),
+                "starting_lane_id": getattr(excerpt, "starting_lane_id", None),
+                "speed_limit_mps": limits[-1], "reference": options.reference,
+            }
+    if not scenes:
+        raise ValueError(
+            f"no scene in {len(files)} logs of {logs_dir} passes the {options.split!r} filter "
+            f"({split_filter.num_frames} frames, route required"
+            f"{', the given tokens' if options.tokens is not None else ''})"
+        )
+    if options.reference == "pdm-closed":
+        scenes = _with_pdm_closed(scenes, limits)
+    summary.num_scenes = len(scenes)
+    write_dataset(out_dir, {split_name: scenes})
+    (Path(out_dir) / SIDECAR_FILE).write_text(json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
+    return summary
