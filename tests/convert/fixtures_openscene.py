@@ -17,6 +17,7 @@ map) red in every frame. Driving command: straight, left at list entry 10.
 
 from __future__ import annotations
 
+import itertools
 import math
 import pickle
 from pathlib import Path
@@ -148,7 +149,7 @@ def build_frames() -> list[dict]:
             "ego2global": np.eye(4), "lidar2ego": np.eye(4), "lidar2global": np.eye(4),
             "anns": _annotations(index, ego),
         })
-    for a, b in zip(frames[:-1], frames[1:]):
+    for a, b in itertools.pairwise(frames):
         a["sample_next"] = b["token"]
     return frames
 

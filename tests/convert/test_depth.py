@@ -31,11 +31,11 @@ def test_png_is_millimetres_and_invalid_values_are_zero(tmp_path):
 
 def test_no_root_gives_none_and_missing_files_raise_or_zero(tmp_path):
     assert DepthSource(None).load("x/y.jpg", (2, 2)) is None
-    with pytest.raises(FileNotFoundError, match=r"no depth map for camera image 'x/y.jpg': looked for .*y\.npy"
-                                                r" and .*y\.png"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"no depth map for camera image 'x/y.jpg': looked for .*y\.npy and .*y\.png"):
         DepthSource(tmp_path).load("x/y.jpg", (2, 2))
     assert DepthSource(tmp_path, missing="zeros").load("x/y.jpg", (2, 3)).tolist() == [[0.0] * 3] * 2
-    with pytest.raises(FileNotFoundError, match="depth folder .* does not exist"):
+    with pytest.raises(FileNotFoundError, match=r"depth folder .* does not exist"):
         DepthSource(tmp_path / "absent")
     with pytest.raises(ValueError, match="missing must be 'error' or 'zeros'"):
         DepthSource(tmp_path, missing="skip")

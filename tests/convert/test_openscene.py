@@ -63,8 +63,8 @@ def test_windows_match_navsim_filter(frames, split):
 def test_window_counts_tokens_and_gaps_by_hand(frames):
     # navtrain: starts 0..15 (29 - 14 + 1 = 16), start 2 has an empty route at its current frame (entry 5)
     windows = window_log(frames, SPLIT_FILTERS["navtrain"])
-    assert [w.start for w in windows] == [0, 1] + list(range(3, 16))
-    assert windows[0].token == fx.frame_token(3) and windows[-1].token == fx.frame_token(18)  # entry 18 = recorded 18
+    assert [w.start for w in windows] == [0, 1, *list(range(3, 16))]
+    assert windows[0].token == fx.frame_token(3) and windows[-1].token == fx.frame_token(18)
     # the gap lies between entries 18 and 19: windows starting at 6..15 span it
     assert [w.start for w in windows if w.max_frame_gap_us == 1_000_000] == list(range(6, 16))
     assert {w.max_frame_gap_us for w in windows if w.start < 6} == {500_000}
@@ -122,7 +122,8 @@ def test_non_str_lidar_path_is_refused(tmp_path):
 
     frames = fx.build_frames()
     frames[2]["lidar_path"] = PurePosixPath(frames[2]["lidar_path"])
-    with pytest.raises(OpenSceneFormatError, match=r"frame 2: key lidar_path must be a str .* got PurePosixPath"):
+    with pytest.raises(OpenSceneFormatError,
+                       match=r"frame 2: key lidar_path must be a str .* got PurePosixPath"):
         load_log(_write(tmp_path, frames))
 
 
