@@ -1,0 +1,101 @@
+"""Scoring PDM-Closed's proposals for selection (``PDMScorer.score_proposals`` inside the planner).
+
+The unrolled proposals are simulated with the scorer's LQR tracker and bicycle model from the true ego
+state, then scored against the planner observation (`observation.scoring_scene`) with the sub-metrics of
+`explorevla_rl.scoring.metrics`. Unlike the benchmark call, all proposals of a scene are one scorer call,
+so ego progress is normalised by the largest masked progress over all of them (NAVSIM's MPC-style use).
+
+* v1 (NAVSIM v1.1): ``NC * DAC * (5 EP + 5 TTC + 2 C) / 12``; EP = masked / max masked if max > 5 m,
+  else 1 (0 where NC * DAC = 0).
+* v2 (NAVSIM v2.2 ``pdm_score``): ``NC * DAC * DDC * TLC * (5 EP + 5 TTC + 2 LK + 2 HC) / 14`` with HC = 1
+  (no past trajectory); EP = clip(raw / max masked, 0, 1) if max > 5 m, else 1.
+
+Example:
+    >>> import torch
+    >>> from explorevla_rl.planning.selection import select_best
+    >>> select_best(torch.tensor([[0.2, 0.9, 0.9], [0.0, 0.0, 0.0]], dtype=torch.float64)).tolist()
+    [1, 0]
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from explorevla_rl.scoring import comfort as comfort_fn
+from explorevla_rl.scoring import metrics as M
+from explorevla_rl.scoring.simulation import initial_state, simulate
+
+__all__ = ["score_proposals", "select_best"]
+
+V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}
+V2_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}
+
+
+def select_best(scores: Tensor) -> Tensor:
+    """Index of the best proposal per scene; ties go to the lowest index. scores [B, N] -> int64 [B]."""
+    best = scores.amax(-1, keepdim=True)
+    N = scores.shape[-1]
+    idx = torch.arange(N, device=scores.device).expand_as(scores)
+    return torch.where(scores == best, idx, torch.full_like(idx, N)).amin(-1)
+
+
+def initial_states(scenes) -> Tensor:
+    """The simulator's first state of each scene (logged t0 ego state). Returns [B, 11]."""
+    return initial_state(
+        scenes.ego_pose[:, -1],
+        scenes.ego_velocity_mps[:, -1],
+        scenes.ego_acceleration_mps2[:, -1],
+        scenes.ego_steering_rad[:, -1],
+    )
+
+
+def score_proposals(obs_scenes, proposals: Tensor, *, version: str) -> dict[str, Tensor]:
+    """Simulate and score ``N`` proposals per scene in one normalisation group per scene.
+
+    Shapes:
+        obs_scenes: `Scene` [B] (agents = planner observation); proposals [B, N, 41, 3] global poses at
+        0.1 s from t0 -> dict of [B, N] float64 ("score", "nc", "dac", "ddc", "ep", "ttc", "progress_raw",
+        and "comfort" (v1) or "tlc", "lk", "hc" (v2)) plus "states" [B, N, 41, 11]
+    """
+    if version not in ("v1", "v2"):
+        raise ValueError(f"version must be 'v1' (PDMS) or 'v2' (EPDMS), got {version!r}")
+    B, N = proposals.shape[:2]
+    ctx = M.build_context(obs_scenes, version=version)
+    s0 = initial_states(obs_scenes)  # [B, 11]
+    states = simulate(proposals, s0[:, None, :].expand(B, N, s0.shape[-1]))  # [B, N, 41, 11]
+    flat = states.reshape(B * N, *states.shape[2:])  # [n, 41, 11]
+    scene_index = torch.arange(B, device=proposals.device).repeat_interleave(N)
+    local = flat.clone()
+    local[..., :2] = local[..., :2] - ctx.origin[scene_index][:, None, :]
+    areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx)
+    nc, _ = M.no_at_fault_collision(local, areas, scene_index, ctx)
+    dac = M.drivable_area(areas)
+    ttc, _ = M.time_to_collision(local, areas, rear_inter, scene_index, ctx)
+    center, step = M.center_steps(local)
+    oncoming = areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC]
+    raw = M.progress_raw(center, scene_index, ctx)
+    out = {"nc": nc, "dac": dac, "ttc": ttc, "progress_raw": raw}
+    if version == "v1":
+        out["ddc"] = M.driving_direction(step, oncoming)
+        mult = nc * dac
+        out["comfort"] = comfort_fn.comfort_v1(flat).all(-1).to(torch.float64)
+    else:
+        out["ddc"] = M.driving_direction(step, oncoming & ~center_inter)
+        out["tlc"] = M.traffic_light_compliance(local, scene_index, ctx)
+        out["lk"] = M.lane_keeping(M.lane_keeping_far(center, scene_index, ctx), center_inter)
+        out["hc"] = torch.ones_like(nc)
+        mult = nc * dac * out["ddc"] * out["tlc"]
+    out = {k: v.reshape(B, N) for k, v in out.items()}
+    mult = mult.reshape(B, N)
+    group_max = (out["progress_raw"] * mult).amax(-1, keepdim=True).expand(B, N)  # over the N proposals
+    out["ep"] = M.ego_progress(out["progress_raw"], mult, group_max, version=version)
+    if version == "v1":
+        w = V1_WEIGHTS
+        weighted = w["ep"] * out["ep"] + w["ttc"] * out["ttc"] + w["comfort"] * out["comfort"]
+    else:
+        w = V2_WEIGHTS
+        weighted = w["ep"] * out["ep"] + w["ttc"] * out["ttc"] + w["lk"] * out["lk"] + w["hc"] * out["hc"]
+    out["score"] = mult * weighted / sum(w.values())
+    out["states"] = states
+    return out
