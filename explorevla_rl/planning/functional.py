@@ -53,7 +53,7 @@ __all__ = [
     "polygon_centroid",
     "polygon_distance",
     "polygon_edges",
-    "polyline_polygon_distance",
+    "polyline_polygon_within",
     "segment_distance",
     "shared_record_fill",
     "wrap_angle",
@@ -345,25 +345,35 @@ def polygon_distance(a: Tensor, na: Tensor, b: Tensor, nb: Tensor) -> Tensor:
     return torch.where(a_in_b | b_in_a, torch.zeros_like(d), d)
 
 
-def polyline_polygon_distance(line: Tensor, num_points: Tensor, poly: Tensor, num_vertices: Tensor) -> Tensor:
-    """Distance between a polyline (its first ``num_points >= 2`` vertices) and a polygon's area.
+def polyline_polygon_within(
+    line: Tensor, num_points: Tensor, poly: Tensor, num_vertices: Tensor, distance_m: float
+) -> Tensor:
+    """Whether a polyline (its first ``num_points >= 2`` vertices) comes within ``distance_m`` of a polygon.
+
+    Only (segment, edge) pairs whose bounding boxes are within ``distance_m`` are measured exactly.
 
     Shapes:
-        line [..., C, 2] (C >= 2), num_points [...], poly [..., V, 2], num_vertices [...] -> [...]
+        line [P, C, 2] (C >= 2), num_points [P], poly [P, V, 2], num_vertices [P] -> bool [P]
     """
-    sb, eb, vb = polygon_edges(poly, num_vertices)
+    sb, eb, vb = polygon_edges(poly, num_vertices)  # [P, V, 2]
     C = line.shape[-2]
     idx = torch.arange(C, device=line.device)
-    a0, a1 = line[..., :-1, :], line[..., 1:, :]  # [..., C-1, 2]
-    seg_ok = idx[:-1] < (num_points - 1)[..., None]
-    d = segment_distance(a0[..., :, None, :], a1[..., :, None, :], sb[..., None, :, :], eb[..., None, :, :])
-    d = (
-        torch.where(seg_ok[..., :, None] & vb[..., None, :], d, torch.full_like(d, math.inf))
-        .flatten(-2)
-        .amin(-1)
-    )
-    inside = points_in_polygon(line, poly, num_vertices) & (idx < num_points[..., None])
-    return torch.where(inside.any(-1), torch.zeros_like(d), d)
+    a0, a1 = line[:, :-1], line[:, 1:]  # [P, S, 2]
+    seg_ok = idx[:-1] < (num_points - 1)[:, None]
+    s_lo, s_hi = torch.minimum(a0, a1) - distance_m, torch.maximum(a0, a1) + distance_m
+    e_lo, e_hi = torch.minimum(sb, eb), torch.maximum(sb, eb)
+    near = (
+        seg_ok[:, :, None]
+        & vb[:, None, :]
+        & (s_lo[:, :, None] <= e_hi[:, None]).all(-1)
+        & (e_lo[:, None] <= s_hi[:, :, None]).all(-1)
+    )  # [P, S, V]
+    p, j, v = near.nonzero(as_tuple=True)
+    close = segment_distance(a0[p, j], a1[p, j], sb[p, v], eb[p, v]) <= distance_m
+    hit = torch.zeros(line.shape[0], dtype=torch.int32, device=line.device)
+    hit = hit.index_add_(0, p, close.to(torch.int32)) > 0
+    inside = points_in_polygon(line, poly, num_vertices) & (idx < num_points[:, None])
+    return hit | inside.any(-1)
 
 
 def polygon_centroid(poly: Tensor, num_vertices: Tensor) -> Tensor:

@@ -30,7 +30,14 @@ from torch import Tensor
 from explorevla_rl.planning import functional as F
 from explorevla_rl.planning.observation import build_observation, scoring_scene
 from explorevla_rl.planning.selection import score_proposals, select_best
-from explorevla_rl.planning.unroll import DT_S, OUTPUT_HORIZON_STEPS, build_corridor, init_unroll, run_steps
+from explorevla_rl.planning.unroll import (
+    DT_S,
+    OUTPUT_HORIZON_STEPS,
+    build_corridor,
+    init_unroll,
+    light_obstacles,
+    run_steps,
+)
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 
 __all__ = [
@@ -152,7 +159,10 @@ class PDMClosedPlanner:
         )
         horizon_m = targets.amax(-1).abs() * NUM_OUTPUT_STEPS * DT_S  # [B]
         corridor = build_corridor(path, state.progress_m[..., 0, 0], horizon_m)
-        run_steps(path, corridor, obs, state, targets, range(1, NUM_PROPOSAL_STEPS + 1), shared=True)
+        lights = light_obstacles(path, corridor, obs)
+        run_steps(
+            path, corridor, obs, state, targets, range(1, NUM_PROPOSAL_STEPS + 1), lights=lights, shared=True
+        )
         proposals = state.pose[..., : NUM_PROPOSAL_STEPS + 1, :].reshape(B, P * K, NUM_PROPOSAL_STEPS + 1, 3)
         scored = score_proposals(scoring_scene(scenes, obs), proposals, version=self.version)
         best = select_best(scored["score"])  # [B]
@@ -164,6 +174,7 @@ class PDMClosedPlanner:
             state,
             targets,
             range(NUM_PROPOSAL_STEPS + 1, NUM_OUTPUT_STEPS + 1),
+            lights=lights,
             shared=False,
         )
         full = state.pose.reshape(B, P * K, NUM_OUTPUT_STEPS + 1, 3)

@@ -29,7 +29,7 @@ from explorevla_rl.planning import functional as F
 from explorevla_rl.planning.observation import SAMPLE_STEP, PlannerObservation
 from explorevla_rl.scoring.geometry import EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, ego_footprint
 
-__all__ = ["Corridor", "UnrollState", "build_corridor", "init_unroll", "run_steps"]
+__all__ = ["Corridor", "UnrollState", "build_corridor", "init_unroll", "light_obstacles", "run_steps"]
 
 OUTPUT_HORIZON_STEPS = 50  # the corridor length uses the output trajectory's 50 steps
 DT_S = 0.1
@@ -175,18 +175,30 @@ def _in_corridor(corridor: Corridor, poly: Tensor, num_vertices: Tensor) -> Tens
     if b.numel() == 0:
         return out
     pol, nv = poly[b, o], num_vertices[b, o]
-    d_line = F.polyline_polygon_distance(corridor.line[b, p], corridor.num_points[b, p], pol, nv)
+    near_line = F.polyline_polygon_within(
+        corridor.line[b, p], corridor.num_points[b, p], pol, nv, EGO_HALF_WIDTH_M
+    )
     four = torch.full_like(nv, 4)
     d_start = F.polygon_distance(corridor.start_cap[b, p], four, pol, nv)
     d_end = F.polygon_distance(corridor.end_cap[b, p], four, pol, nv)
-    out[b, p, o] = (d_line <= EGO_HALF_WIDTH_M) | (d_start <= 0.0) | (d_end <= 0.0)
+    out[b, p, o] = near_line | (d_start <= 0.0) | (d_end <= 0.0)
     return out
 
 
-def light_candidates(corridor: Corridor, obs: PlannerObservation) -> Tensor:
-    """Red-light obstacles meeting each corridor (static, so once). Returns bool [B, P, L]."""
-    hit = _in_corridor(corridor, obs.light_xy, obs.light_num_vertices)
-    return hit & obs.light_valid[:, None]
+def light_obstacles(path: F.Path, corridor: Corridor, obs: PlannerObservation) -> tuple[Tensor, Tensor]:
+    """Red-light obstacles meeting each corridor and their centroid's progress (static, so once).
+
+    Shapes:
+        path [B, P] -> hit bool [B, P, L], progress_m [B, P, L] (-inf where not hit)
+    """
+    hit = _in_corridor(corridor, obs.light_xy, obs.light_num_vertices) & obs.light_valid[:, None]
+    B, P, L = hit.shape
+    progress = torch.full((B, P, L), -math.inf, dtype=obs.light_xy.dtype, device=obs.light_xy.device)
+    b, p, li = hit.nonzero(as_tuple=True)
+    if b.numel():
+        cen = F.polygon_centroid(obs.light_xy[b, li], obs.light_num_vertices[b, li])
+        progress[b, p, li] = F.path_project(F.path_rows(path, b * P + p), cen[:, None])[:, 0]
+    return hit, progress
 
 
 def _lead_update(
@@ -280,6 +292,7 @@ def run_steps(
     targets_mps: Tensor,
     steps: range,
     *,
+    lights: tuple[Tensor, Tensor],
     shared: bool = True,
 ) -> UnrollState:
     """Advance the unroll over ``steps`` (lead, IDM, pose per step), in place.
@@ -290,14 +303,7 @@ def run_steps(
     Shapes:
         path [B, P]; targets_mps [B, K] -> the same `UnrollState`
     """
-    lights_hit = light_candidates(corridor, obs)  # [B, P, L]
-    B, P = path.length_m.shape
-    L = obs.light_valid.shape[1]
-    light_progress = torch.full((B, P, L), -math.inf, dtype=state.pose.dtype, device=state.pose.device)
-    b, p, li = lights_hit.nonzero(as_tuple=True)
-    if b.numel():
-        cen = F.polygon_centroid(obs.light_xy[b, li], obs.light_num_vertices[b, li])
-        light_progress[b, p, li] = F.path_project(F.path_rows(path, b * P + p), cen[:, None])[:, 0]
+    lights_hit, light_progress = lights  # [B, P, L] each, from `light_obstacles`
     targets = targets_mps[:, None, :]  # [B, 1, K]
     for i in steps:
         if i % SAMPLE_STEP:
