@@ -3,7 +3,13 @@
 One call scores ``[B, G]`` proposals of ``B`` scenes. Per scene, the reference (PDM-Closed) trajectory is
 simulated and scored once, and every candidate's ego progress is normalised pairwise against it, as the
 benchmark does (one official call per proposal); a batch gives the same numbers as scoring each alone.
-Proposals are processed in chunks of ``chunk_size`` rows so memory stays bounded for any ``B x G``.
+
+The per-scene rows (the reference and, with the v2 human filter, the logged human trajectory) and the
+``B x G`` proposals are simulated and scored as one sequence of rows, cut into spans of at most
+``chunk_size`` rows so memory stays bounded for any ``B x G``; with ``num_workers > 1`` the spans are
+scored concurrently in threads (torch releases the GIL inside its kernels). Every metric is per row, so
+the cut changes no score (simulated states may differ by round-off, ~1e-18, where a BLAS product rounds
+differently for another number of rows).
 
 Example:
     >>> import os, torch
@@ -23,8 +29,11 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from enum import IntEnum
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -59,6 +68,8 @@ V2_KEYS = (
 #: metrics the v2 human filter may override (EC never)
 FILTERED = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 EC_MAX_GAP_S = 0.55  # one-stage adjacency (run_pdm_score_one_stage.infer_start_adjacent_mapping)
+#: fewest rows per concurrent span worth a thread (below it, one span is faster)
+MIN_ROWS_PER_WORKER = 256
 
 
 class InvalidReason(IntEnum):
@@ -101,6 +112,21 @@ def _resample_per_scene(
     return out
 
 
+class _Rows(NamedTuple):
+    """The proposals of one call as rows: poses [N, P, 3], prev [N, P', 3] or None, scene_index [N]."""
+
+    poses: torch.Tensor
+    prev: torch.Tensor | None
+    scene_index: torch.Tensor
+    interval_s: float
+    prev_interval_s: float
+
+
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    """``torch.cat`` that returns a single part as is (no copy)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
 class PDMScorer:
     """Score trajectories of a batch of scenes with NAVSIM's PDMS (``"v1"``) or EPDMS (``"v2"``).
 
@@ -108,7 +134,11 @@ class PDMScorer:
         version: ``"v1"`` (NAVSIM v1.1 PDMS) or ``"v2"`` (NAVSIM v2.2 EPDMS).
         human_filter: v2 only: a metric that the logged human trajectory scores 0 is set to 1 (v2.2 fix).
         strict: raise a ``ValueError`` naming the invalid rows instead of scoring them 0.
-        chunk_size: proposals simulated and scored together (memory is bounded by it).
+        chunk_size: rows (proposals and the per-scene reference rows) simulated and scored together
+            (memory is bounded by it).
+        num_workers: spans of rows scored concurrently in this many threads (1: in the calling thread).
+            2 uses both cores of a 2-core CPU; pair it with ``torch.set_num_threads(1)`` so the threads
+            do not also split each op. Results do not depend on it.
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``
             (inf = none), ``comfort_flags`` [B, G, 6] (v1) and ``prev_states`` (v2 with previous proposals).
@@ -136,6 +166,7 @@ class PDMScorer:
         human_filter: bool = False,
         strict: bool = False,
         chunk_size: int = 4096,
+        num_workers: int = 1,
         return_internals: bool = False,
     ) -> None:
         if version not in ("v1", "v2"):
@@ -146,10 +177,13 @@ class PDMScorer:
             )
         if int(chunk_size) < 1:
             raise ValueError(f"chunk_size must be a positive number of proposals, got {chunk_size}")
+        if int(num_workers) < 1:
+            raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
         self.version = version
         self.human_filter = bool(human_filter)
         self.strict = bool(strict)
         self.chunk_size = int(chunk_size)
+        self.num_workers = int(num_workers)
         self.return_internals = bool(return_internals)
 
     # ----------------------------------------------------------------------------------------------
@@ -186,8 +220,15 @@ class PDMScorer:
         reason = self._check(proposals)  # [B, G]
         if self.strict and bool((reason != InvalidReason.OK).any()):
             self._raise(reason)
-        per_scene = self._prepare(scenes)
         N = B * G
+        if N == 0:
+            empty = {k: proposals.new_zeros(0) for k in self._score_keys()}
+            empty["invalid"] = torch.zeros(0, dtype=torch.bool, device=device)
+            empty["invalid_reason"] = torch.zeros(0, dtype=torch.int64, device=device)
+            return TensorDict(
+                {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
+            )
+        per = self._prepare(scenes)
         scene_index = torch.arange(B, device=device).repeat_interleave(G)
         if reason.ndim == 2 and proposals.shape[-1] == 3 and proposals.shape[-2] >= 1:
             flat = proposals.reshape(N, proposals.shape[-2], 3)
@@ -199,27 +240,9 @@ class PDMScorer:
         prev_flat = None
         if prev_proposals is not None and prev_proposals.shape[-1] == 3 and prev_proposals.ndim == 4:
             prev_flat = prev_proposals.to(device=device, dtype=torch.float64).reshape(N, -1, 3)
-        pieces = []
-        for start in range(0, N, self.chunk_size):
-            rows = slice(start, min(start + self.chunk_size, N))
-            pieces.append(
-                self._score_rows(
-                    flat[rows],
-                    None if prev_flat is None else prev_flat[rows],
-                    scene_index[rows],
-                    per_scene,
-                    float(interval_s),
-                    float(prev_interval_s),
-                )
-            )
-        if not pieces:  # no proposals (G = 0)
-            empty = {k: proposals.new_zeros(0) for k in self._score_keys()}
-            empty["invalid"] = torch.zeros(0, dtype=torch.bool, device=device)
-            empty["invalid_reason"] = torch.zeros(0, dtype=torch.int64, device=device)
-            return TensorDict(
-                {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
-            )
-        out = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}
+        rows = _Rows(flat, prev_flat, scene_index, float(interval_s), float(prev_interval_s))
+        every, props = self._score_spans(rows, per)
+        out = self._finish(every, props, per, scene_index)
         sim_bad = out.pop("_sim_bad")
         reason = reason.reshape(N).clone()
         reason[(reason == InvalidReason.OK) & sim_bad] = InvalidReason.SIMULATION_FAILED
@@ -261,8 +284,8 @@ class PDMScorer:
 
     # ----------------------------------------------------------------------------------------------
     def _prepare(self, scenes: Scene) -> dict:
-        """Everything per scene: metric context, initial states, history, the reference's masked progress,
-        the human's zero flags (v2 filter)."""
+        """Everything per scene: metric context, initial states, history, and the resampled per-scene rows
+        (``extra``: the reference, then the human with the v2 filter) scored with the proposals."""
         ctx = M.build_context(scenes, version=self.version)
         B = scenes.batch_size[0]
         cur = -1
@@ -281,16 +304,7 @@ class PDMScorer:
             t0,
             ref_count,
         )
-        ref_states = simulate(ref, s0)  # [B, 41, 11]
-        ident = torch.arange(B, device=s0.device)
-        ref_scores = self._metrics(ref_states, ident, ctx)
-        per = {
-            "ctx": ctx,
-            "s0": s0,
-            "t0": t0,
-            "ref_progress": ref_scores["progress_raw"],
-            "ref_masked": ref_scores["progress_raw"] * ref_scores["_mult"],
-        }
+        per = {"ctx": ctx, "s0": s0, "t0": t0, "extra": [ref]}  # extra: per-scene rows [B, 41, 3] each
         if self.version == "v2":
             # a scene without an increasing ego history has no past trajectory: HC = 1 (as NAVSIM with None)
             times = scenes.ego_time_us
@@ -322,8 +336,8 @@ class PDMScorer:
                     t0,
                     eight,
                 )
-                h = self._metrics(simulate(human, s0), ident, ctx)
-                per["human_zero"] = {k: (h[k] == 0.0) & scenes.has_expert for k in FILTERED if k in h}
+                per["extra"].append(human)
+                per["has_expert"] = scenes.has_expert
         return per
 
     def _metrics(self, states: torch.Tensor, scene_index: torch.Tensor, ctx: M.MetricContext) -> dict:
@@ -356,30 +370,118 @@ class PDMScorer:
             out["_mult"] = nc * dac * out["ddc"] * out["tlc"]
         return out
 
-    def _score_rows(
+    def _score_spans(self, rows: _Rows, per: dict) -> tuple[dict, dict]:
+        """Score the per-scene rows then the proposals, in spans of at most ``chunk_size`` rows.
+
+        Returns the concatenated span results: ``every`` covers all ``E + N`` rows (``E`` per-scene rows
+        first), ``props`` only the ``N`` proposal rows.
+        """
+        B = per["s0"].shape[0]
+        extra = torch.cat(per["extra"]) if len(per["extra"]) > 1 else per["extra"][0]  # [E, 41, 3]
+        copies = len(per["extra"])
+        extra_index = torch.arange(B, device=extra.device).repeat(copies)  # [E]
+        total = extra.shape[0] + rows.poses.shape[0]
+        spans = self._spans(total)
+
+        def run(span: tuple[int, int]) -> tuple[dict, dict]:
+            return self._score_span(span, rows, per, extra, extra_index)
+
+        if self.num_workers > 1 and len(spans) > 1:
+            with ThreadPoolExecutor(max_workers=min(self.num_workers, len(spans))) as pool:
+                pieces = list(pool.map(run, spans))
+        else:
+            pieces = [run(span) for span in spans]
+        every = {k: _cat([p[0][k] for p in pieces]) for k in pieces[0][0]}
+        props = {k: _cat([p[1][k] for p in pieces if k in p[1]]) for k in pieces[-1][1]}
+        return every, props
+
+    def _spans(self, total: int) -> list[tuple[int, int]]:
+        """``[lo, hi)`` row spans of near-equal size, at most ``chunk_size`` rows each, and a multiple of
+        ``num_workers`` spans when every worker gets at least `MIN_ROWS_PER_WORKER` rows."""
+        count = math.ceil(total / self.chunk_size)
+        if self.num_workers > 1 and total >= self.num_workers * MIN_ROWS_PER_WORKER:
+            count = self.num_workers * math.ceil(count / self.num_workers)
+        edges = [total * j // count for j in range(count + 1)]
+        return [(lo, hi) for lo, hi in itertools.pairwise(edges) if hi > lo]
+
+    def _score_span(
         self,
-        poses: torch.Tensor,
-        prev: torch.Tensor | None,
-        scene_index: torch.Tensor,
+        span: tuple[int, int],
+        rows: _Rows,
         per: dict,
-        interval_s: float,
-        prev_interval_s: float,
-    ) -> dict:
-        ctx = per["ctx"]
-        t0 = per["t0"][scene_index]
-        s0 = per["s0"][scene_index]
-        ego_pose = torch.cat([ctx.origin[scene_index], s0[:, 2:3]], -1)  # current rear-axle pose
-        ref = self._resample_rows(poses, ego_pose, t0, interval_s)
-        states = simulate(ref, s0)  # [n, 41, 11] global
-        sim_bad = ~torch.isfinite(states).flatten(1).all(-1)
-        states = torch.where(sim_bad[:, None, None], s0[:, None, :].expand_as(states), states)
-        m = self._metrics(states, scene_index, ctx)
-        mult = m.pop("_mult")
-        ref_masked = per["ref_masked"][scene_index]
-        ep = M.ego_progress(m["progress_raw"], mult, ref_masked, version=self.version)
-        out = {"_sim_bad": sim_bad}
+        extra: torch.Tensor,
+        extra_index: torch.Tensor,
+    ) -> tuple[dict, dict]:
+        """Simulate and score rows ``[lo, hi)`` of ``[per-scene rows (E) | proposals (N)]``.
+
+        Shapes:
+            extra [E, 41, 3] global references, extra_index [E]; returns (metrics of all hi - lo rows,
+            comfort and internals of the proposal rows among them)
+        """
+        lo, hi = span
+        num_extra = extra.shape[0]
+        e_lo, e_hi = min(lo, num_extra), min(hi, num_extra)  # per-scene rows in the span
+        p_lo, p_hi = max(lo - num_extra, 0), max(hi - num_extra, 0)  # proposal rows in the span
+        refs, index = [], []
+        if e_hi > e_lo:
+            refs.append(extra[e_lo:e_hi])
+            index.append(extra_index[e_lo:e_hi])
+        if p_hi > p_lo:
+            p_index = rows.scene_index[p_lo:p_hi]
+            origin = torch.cat([per["ctx"].origin[p_index], per["s0"][p_index, 2:3]], -1)  # rear-axle pose
+            refs.append(
+                self._resample_rows(rows.poses[p_lo:p_hi], origin, per["t0"][p_index], rows.interval_s)
+            )
+            index.append(p_index)
+        scene_index = _cat(index)  # [n]
+        s0 = per["s0"][scene_index]  # [n, 11]
+        states = simulate(_cat(refs), s0)  # [n, 41, 11] global
+        n_extra = e_hi - e_lo
+        sim_bad = ~torch.isfinite(states).flatten(1).all(-1)  # [n]
+        if p_hi > p_lo:  # an untrackable proposal is scored from its initial state (and flagged)
+            replace = sim_bad.clone()
+            replace[:n_extra] = False
+            states = torch.where(replace[:, None, None], s0[:, None, :].expand_as(states), states)
+        every = self._metrics(states, scene_index, per["ctx"])
+        if not self.return_internals:
+            every.pop("ego_areas")
+        props: dict = {}
+        if p_hi == p_lo:
+            return every, props
+        mine = states[n_extra:]  # [m, 41, 11] proposal states
+        p_index = scene_index[n_extra:]
+        props["_sim_bad"] = sim_bad[n_extra:]
         if self.version == "v1":
-            flags = comfort_fn.comfort_v1(states)  # [n, 6]
+            props["comfort_flags"] = comfort_fn.comfort_v1(mine)  # [m, 6]
+        else:
+            hc = comfort_fn.history_comfort(per["history"][p_index], per["history_valid"][p_index], mine)
+            props["hc"] = torch.where(per["has_history"][p_index], hc, torch.ones_like(hc)).to(torch.float64)
+            if rows.prev is not None:
+                ec, prev_states = self._extended_comfort(
+                    rows.prev[p_lo:p_hi], mine, p_index, per, rows.prev_interval_s
+                )
+                props["ec"] = ec
+                if self.return_internals:
+                    props["prev_states"] = prev_states
+        if self.return_internals:
+            props["states"] = mine
+        return every, props
+
+    def _finish(self, every: dict, props: dict, per: dict, scene_index: torch.Tensor) -> dict:
+        """EP against each scene's reference, the aggregate scores and the output columns of the proposals.
+
+        Shapes:
+            every: per-row metrics ``[E + N]``, props: ``[N]``, scene_index ``[N]``; returns columns ``[N]``
+        """
+        B = per["s0"].shape[0]
+        E = B * len(per["extra"])
+        m = {k: v[E:] for k, v in every.items()}  # the proposals
+        ref_masked = (every["progress_raw"][:B] * every["_mult"][:B])[scene_index]
+        mult = m.pop("_mult")
+        ep = M.ego_progress(m["progress_raw"], mult, ref_masked, version=self.version)
+        out = {"_sim_bad": props["_sim_bad"]}
+        if self.version == "v1":
+            flags = props["comfort_flags"]
             c = flags.all(-1).to(torch.float64)
             w = V1_WEIGHTS
             score = mult * (w["ep"] * ep + w["ttc"] * m["ttc"] + w["comfort"] * c) / sum(w.values())
@@ -387,26 +489,15 @@ class PDMScorer:
             if self.return_internals:
                 out["comfort_flags"] = flags
         else:
-            hc = comfort_fn.history_comfort(
-                per["history"][scene_index], per["history_valid"][scene_index], states
-            ).to(torch.float64)
-            hc = torch.where(per["has_history"][scene_index], hc, torch.ones_like(hc))
-            ec = torch.full_like(ep, math.nan)
-            if prev is not None:
-                ec, prev_states = self._extended_comfort(prev, states, scene_index, per, prev_interval_s)
-            sub = {
-                "nc": m["nc"],
-                "dac": m["dac"],
-                "ddc": m["ddc"],
-                "tlc": m["tlc"],
-                "ep": ep,
-                "ttc": m["ttc"],
-                "lk": m["lk"],
-                "hc": hc,
-            }
+            ec = props["ec"] if "ec" in props else torch.full_like(ep, math.nan)
+            sub = {k: m[k] for k in ("nc", "dac", "ddc", "tlc")}
+            sub.update(ep=ep, ttc=m["ttc"], lk=m["lk"], hc=props["hc"])
             raw = self._aggregate_v2(sub, ec)
             if self.human_filter:
-                zero = {k: v[scene_index] for k, v in per["human_zero"].items()}
+                human = {k: v[B : 2 * B] for k, v in every.items()}
+                zero = {
+                    k: ((human[k] == 0.0) & per["has_expert"])[scene_index] for k in FILTERED if k in human
+                }
                 filtered = {
                     k: torch.where(zero[k], torch.ones_like(v), v) if k in zero else v for k, v in sub.items()
                 }
@@ -419,14 +510,14 @@ class PDMScorer:
             out.update(agg)
             out["ec"] = ec
             out["score"] = agg["epdms"]
-            if self.return_internals and prev is not None:
-                out["prev_states"] = prev_states
+            if self.return_internals and "prev_states" in props:
+                out["prev_states"] = props["prev_states"]
         if self.return_internals:
             out.update(
-                states=states,
+                states=props["states"],
                 ego_areas=m["ego_areas"],
                 progress_raw=m["progress_raw"],
-                reference_progress_raw=per["ref_progress"][scene_index],
+                reference_progress_raw=every["progress_raw"][:B][scene_index],
                 collision_time_idx=m["collision_time_idx"],
                 ttc_time_idx=m["ttc_time_idx"],
             )

@@ -1,5 +1,6 @@
 """PDMScorer: invalid proposals, batch = single, chunking, EC weights, argument errors."""
 
+import itertools
 import math
 
 import pytest
@@ -73,6 +74,8 @@ def test_shape_and_argument_errors(small):
         PDMScorer("v1", human_filter=True)
     with pytest.raises(ValueError, match="chunk_size"):
         PDMScorer("v2", chunk_size=0)
+    with pytest.raises(ValueError, match="num_workers must be a positive number of threads, got 0"):
+        PDMScorer("v1", num_workers=0)
 
 
 @pytest.mark.parametrize("version", ["v1", "v2"])
@@ -91,6 +94,44 @@ def test_batch_equals_single_and_chunking(small, version):
         )
         assert single["score"].item() == pytest.approx(full["score"][b, g].item(), abs=1e-12)
         assert single["ep"].item() == pytest.approx(full["ep"][b, g].item(), abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("version", "human_filter"), [("v1", False), ("v2", False), ("v2", True)], ids=["v1", "v2", "v2_hf"]
+)
+def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_filter):
+    scenes, poses, prev, _ = small
+    prev = None if version == "v1" else prev
+    kw = {"human_filter": human_filter, "return_internals": True}
+    full = PDMScorer(version, **kw)(scenes, poses, prev_proposals=prev)
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)
+    for chunk, workers in [(4096, 2), (7, 3), (13, 1)]:  # spans cross the reference / proposal boundary
+        split = PDMScorer(version, chunk_size=chunk, num_workers=workers, **kw)
+        assert len(split._spans(48 + 6 * (2 if human_filter else 1))) > 1
+        out = split(scenes, poses, prev_proposals=prev)
+        assert set(out.keys()) == set(full.keys())
+        for key in full.keys():  # noqa: SIM118 (TensorDict)
+            a, b = full[key].nan_to_num(-1), out[key].nan_to_num(-1)
+            if key in ("states", "prev_states", "progress_raw", "reference_progress_raw"):
+                # simulated internals: the BLAS product of the velocity fit may round per batch size
+                assert torch.allclose(a, b, rtol=0.0, atol=1e-12), (chunk, workers, key)
+            else:
+                assert torch.equal(a, b), (chunk, workers, key)
+
+
+@pytest.mark.parametrize(
+    ("total", "chunk", "workers"), [(1, 4096, 2), (600, 4096, 2), (9000, 4096, 2), (10, 3, 1)]
+)
+def test_spans_cover_the_rows_in_bounded_balanced_pieces(total, chunk, workers):
+    spans = PDMScorer("v1", chunk_size=chunk, num_workers=workers)._spans(total)
+    assert spans[0][0] == 0 and spans[-1][1] == total
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(spans))
+    sizes = [hi - lo for lo, hi in spans]
+    assert max(sizes) <= chunk and max(sizes) - min(sizes) <= 1
+    if total >= 256 * workers:
+        assert len(spans) % workers == 0
+    else:
+        assert len(spans) == math.ceil(total / chunk)
 
 
 def test_ec_missing_uses_fourteen_weights(small):
