@@ -79,6 +79,7 @@ CAMERA = "CAM_F0"
 SIDECAR_FILE = "navsim_scenes.json"
 #: OpenScene ``map_location`` values NAVSIM renames to nuPlan map names
 MAP_NAMES = {"las_vegas": "us-nv-las-vegas-strip"}
+VELOCITY_FRAMES = ("ego", "lidar")
 MAP_RADIUS_M = 100.0  # NAVSIM's metric-cache map radius
 _KEYFRAME_STEPS = round(schema.POSE_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per 2 Hz frame: 5
 _NUM_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // _KEYFRAME_STEPS + 1  # 2 Hz frames over 0..5 s: 11
@@ -103,6 +104,9 @@ class ConvertOptions:
         max_frame_gap_us: drop windows whose largest frame step exceeds this (``None`` keeps NAVSIM's
             windows, gaps and all; every window's gap is in the sidecar either way).
         tokens: keep only these scene tokens (NAVSIM's explicit token lists), ``None`` keeps all.
+        velocity_frame: how ``gt_velocity_3d`` is read: ``"ego"`` (NAVSIM's reading: its x, y are taken as
+            ego-frame, default, for parity) or ``"lidar"`` (the producer's actual frame: rotated by
+            ``lidar2ego`` into the ego frame first).
     """
 
     split: str = "navtrain"
@@ -112,12 +116,15 @@ class ConvertOptions:
     depth_root: str | os.PathLike | None = None
     max_frame_gap_us: int | None = None
     tokens: frozenset[str] | None = None
+    velocity_frame: str = "ego"
 
     def __post_init__(self) -> None:
         if self.split not in SPLIT_FILTERS:
             raise ValueError(f"split {self.split!r} is not one of {sorted(SPLIT_FILTERS)}")
         if self.reference not in ("pdm-closed", "human"):
             raise ValueError(f"reference must be 'pdm-closed' or 'human', got {self.reference!r}")
+        if self.velocity_frame not in VELOCITY_FRAMES:
+            raise ValueError(f"velocity_frame must be one of {VELOCITY_FRAMES}, got {self.velocity_frame!r}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 1:
             raise ValueError(f"image_hw must be two positive sizes (H, W), got {self.image_hw}")
 
@@ -308,13 +315,21 @@ def _agent_class(name: str) -> int:
     key = str(name).upper()
     if key not in schema.AgentClass.__members__:
         raise ValueError(
-            f"unknown object class {name!r}: OpenScene names are "
+            f"unknown object class {str(name)!r}: OpenScene names are "
             f"{[c.lower() for c in schema.AgentClass.__members__]}"
         )
     return int(schema.AgentClass[key])
 
 
-def _window_tracks(window: Window) -> Tracks:
+def _velocities(frame: dict, velocity_frame: str) -> np.ndarray:
+    """``gt_velocity_3d`` ``[n, 3]`` in the ego frame under the chosen reading."""
+    v = np.asarray(frame["anns"]["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3)
+    if velocity_frame == "lidar":
+        v = v @ quaternion_matrix(frame["lidar2ego_rotation"]).T  # [n, 3] lidar -> ego
+    return v
+
+
+def _window_tracks(window: Window, velocity_frame: str) -> Tracks:
     h = window.num_history_frames
     keyframes = window.frames[h - 1:h - 1 + _NUM_KEYFRAMES]
     if len(keyframes) != _NUM_KEYFRAMES:
@@ -322,11 +337,18 @@ def _window_tracks(window: Window) -> Tracks:
             f"{window.log_file}: scene {window.token} has {len(keyframes)} frames from the current one on, "
             f"the 10 Hz agents need {_NUM_KEYFRAMES} (0..5 s): convert with 10 future frames"
         )
+    known = {c.lower() for c in schema.AgentClass.__members__}
+    for j, f in enumerate(keyframes):
+        unknown = sorted({str(n) for n in f["anns"]["gt_names"]} - known)
+        if unknown:
+            raise OpenSceneFormatError(
+                window.log_file, f"holds unknown object classes {unknown}; OpenScene's are {sorted(known)}",
+                frame=window.start + h - 1 + j, key="anns.gt_names")
     try:
         return interpolate_tracks(
             boxes=[f["anns"]["gt_boxes"] for f in keyframes],
             names=[f["anns"]["gt_names"] for f in keyframes],
-            velocities=[f["anns"]["gt_velocity_3d"] for f in keyframes],
+            velocities=[_velocities(f, velocity_frame) for f in keyframes],
             track_tokens=[list(f["anns"]["track_tokens"]) for f in keyframes],
             ego_poses=np.stack([ego_pose(f) for f in keyframes]))
     except ValueError as err:
@@ -365,7 +387,7 @@ def lights_10hz(traffic_lights: Sequence[Sequence[tuple[int, bool]]],
 # --------------------------------------------------------------------------------------------------
 # one window -> one Scene
 def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map, image_hw: tuple[int, int],
-                    depth: DepthSource, data_split: str = "") -> Scene:
+                    depth: DepthSource, data_split: str = "", velocity_frame: str = "ego") -> Scene:
     """The `Scene` of one NAVSIM window (reference = the human trajectory; see `convert_navsim`).
 
     ``scene_map`` is the window's map excerpt (``NuPlanMap.scene_map`` around the current pose): polygons,
@@ -377,7 +399,7 @@ def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map
     history = window.frames[:h]
     poses = np.stack([ego_pose(f) for f in history])  # [4, 3]
     dynamic = np.stack([np.asarray(f["ego_dynamic_state"], dtype=np.float64).reshape(4) for f in history])
-    tracks = _window_tracks(window)
+    tracks = _window_tracks(window, velocity_frame)
     expert = expert_poses(window)
     command = _command(window)
 
@@ -530,7 +552,8 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
                                            route_roadblock_ids=[str(r) for r in current["roadblock_ids"]],
                                            radius_m=MAP_RADIUS_M)
             scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
-                                          image_hw=tuple(options.image_hw), depth=depth))
+                                          image_hw=tuple(options.image_hw), depth=depth,
+                                          velocity_frame=options.velocity_frame))
             limits.append(getattr(excerpt, "speed_limit_mps", None))
             summary.per_log[scenes[-1].log_name] = summary.per_log.get(scenes[-1].log_name, 0) + 1
             sidecar[window.token] = {

@@ -50,10 +50,11 @@ def recorded_time_s(index: int) -> float:
     return 0.5 * index
 
 
-def ego_state(index: int) -> dict:
-    """Global rear-axle pose, quaternion (with pitch and roll) and dynamics of recorded frame ``index``."""
+def ego_state(index: int, *, tilt: bool = True) -> dict:
+    """Global rear-axle pose, quaternion (with pitch and roll unless not ``tilt``) and dynamics of recorded
+    frame ``index``."""
     t = recorded_time_s(index)
-    yaw, pitch, roll = 0.01 * index, 0.01, 0.02
+    yaw, pitch, roll = 0.01 * index, 0.01 * tilt, 0.02 * tilt
     q = (Quaternion(axis=[0, 0, 1], angle=yaw) * Quaternion(axis=[0, 1, 0], angle=pitch)
          * Quaternion(axis=[1, 0, 0], angle=roll))
     return {
@@ -115,12 +116,16 @@ def camera_colour(index: int) -> tuple[int, int, int]:
     return (10 * index % 250, 100, 200)
 
 
-def build_frames() -> list[dict]:
-    """The 29 frame dicts of the log (recorded frame `DROPPED` left out)."""
+def build_frames(*, tilt: bool = True) -> list[dict]:
+    """The 29 frame dicts of the log (recorded frame `DROPPED` left out).
+
+    With ``tilt`` the ego has a small pitch and roll: the producer rotates boxes into the ego frame in 3D,
+    so NAVSIM's planar reading back to global differs from the objects' true positions by a few cm.
+    """
     frames = []
     recorded = [r for r in range(NUM_RECORDED) if r != DROPPED]
     for index, rec in enumerate(recorded):
-        ego = ego_state(rec)
+        ego = ego_state(rec, tilt=tilt)
         token = frame_token(rec)
         can_bus = np.zeros(18)
         can_bus[:3], can_bus[3:7] = ego["xyz"], ego["wxyz"]
