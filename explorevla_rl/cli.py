@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "explorevla_rl.world_model.commands",
     "explorevla_rl.training.commands",
     "explorevla_rl.eval.commands",
+    "explorevla_rl.convert.commands",
 )
 
 
@@ -30,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="explorevla-rl",
         description="RL post-training of driving policies on logged scenes: scene logs, NAVSIM PDM "
-        "scoring, the world model and its exploration bonus, GRPO, evaluation.",
+        "scoring, the world model and its exploration bonus, GRPO, evaluation, converters for real logs.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
