@@ -470,20 +470,25 @@ def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map
     return scene
 
 
-def _with_pdm_closed(scenes: list[Scene], speed_limits: list[float | None]) -> list[Scene]:
-    """``scenes`` with PDM-Closed's plan as the reference (batched; the scenes keep their own sizes)."""
+def _with_pdm_closed(scenes: list[Scene], speed_limits: list[float | None], *,
+                     batch_size: int = 64) -> list[Scene]:
+    """``scenes`` with PDM-Closed's plan as the reference, planned ``batch_size`` scenes at a time (each
+    scene keeps its own sizes; a missing speed limit is NaN: the planner's fallback)."""
     from explorevla_rl.planning import with_pdm_closed_reference
     from explorevla_rl.scenes.scene import stack_scenes
 
-    limits = torch.tensor([math.nan if v is None else float(v) for v in speed_limits], dtype=_F64)
-    planned = with_pdm_closed_reference(stack_scenes(scenes), speed_limit_mps=limits)
     out = []
-    for i, scene in enumerate(scenes):
-        scene = scene.clone(recurse=False)
-        scene.reference_poses = planned.reference_poses[i].clone()
-        scene.reference_interval_s = planned.reference_interval_s[i].clone()
-        scene.reference_valid = planned.reference_valid[i].clone()
-        out.append(scene)
+    for start in range(0, len(scenes), batch_size):
+        chunk = scenes[start:start + batch_size]
+        limits = torch.tensor([math.nan if v is None else float(v)
+                               for v in speed_limits[start:start + batch_size]], dtype=_F64)
+        planned = with_pdm_closed_reference(stack_scenes(chunk), speed_limit_mps=limits)
+        for i, scene in enumerate(chunk):
+            scene = scene.clone(recurse=False)
+            scene.reference_poses = planned.reference_poses[i].clone()
+            scene.reference_interval_s = planned.reference_interval_s[i].clone()
+            scene.reference_valid = planned.reference_valid[i].clone()
+            out.append(scene)
     return out
 
 

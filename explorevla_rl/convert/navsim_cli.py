@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from explorevla_rl import defaults
 
@@ -58,7 +59,43 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "trajectory")
     parser.add_argument("--split-name", default=None, metavar="NAME",
                         help="dataset split name written to the index (default: --split)")
+    parser.add_argument("--tokens", default=None, metavar="FILE",
+                        help="keep only the scene tokens listed in FILE (one per line, or a NAVSIM "
+                        "scene-filter yaml's 'tokens:' list items), e.g. navtrain's explicit token list")
+    parser.add_argument("--max-frame-gap-s", type=float, default=None, metavar="S",
+                        help="leave out windows whose frames are more than S seconds apart somewhere "
+                        "(windows spanning frames OpenScene dropped); default: keep them, as NAVSIM does")
+    parser.add_argument("--velocity-frame", choices=("ego", "lidar"), default="ego",
+                        help="read the boxes' gt_velocity_3d as ego-frame (NAVSIM's reading, default) or "
+                        "as the lidar frame the OpenScene producer wrote (rotated by lidar2ego)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_run)
+
+
+def read_tokens(path: str | Path) -> frozenset[str]:
+    """Scene tokens from a text file: one per line, or a NAVSIM scene-filter yaml whose ``tokens:`` key
+    lists them as ``- token`` items (its other keys, such as ``log_names:``, are skipped); ``#`` starts a
+    comment."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"token list {path} does not exist: pass a file with one scene token a line")
+    lines = [line.split("#", 1)[0].rstrip() for line in path.read_text().splitlines()]
+    is_yaml = any(line.strip() == "tokens:" for line in lines)
+    tokens, section = set(), None
+    for line in lines:
+        text = line.strip()
+        if text.endswith(":") and not text.startswith("-"):
+            section = text[:-1]
+            continue
+        if is_yaml and section != "tokens":
+            continue
+        text = text[1:].strip() if text.startswith("-") else text
+        if text and ":" not in text:
+            tokens.add(text.strip("'\""))
+    if not tokens:
+        raise ValueError(
+            f"token list {path} holds no token (one scene token a line, or a yaml 'tokens:' list)")
+    return frozenset(tokens)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -70,8 +107,12 @@ def _run(args: argparse.Namespace) -> int:
         reference=args.reference,
         max_scenes=args.max_scenes,
         depth_root=args.depth,
+        tokens=None if args.tokens is None else read_tokens(args.tokens),
+        max_frame_gap_us=None if args.max_frame_gap_s is None else round(args.max_frame_gap_s * 1e6),
+        velocity_frame=args.velocity_frame,
     )
     summary = convert_navsim(logs_dir=args.logs, sensors_dir=args.sensors, maps_root=args.maps,
-                             out_dir=args.out, options=options, split_name=args.split_name)
+                             out_dir=args.out, options=options, split_name=args.split_name,
+                             progress=not args.quiet)
     print(summary.describe())
     return 0

@@ -1,0 +1,101 @@
+"""``explorevla-rl convert navsim`` end to end: fixture pickles + JPEGs + the toy GeoPackage -> a dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from explorevla_rl import schema
+from explorevla_rl.cli import main
+from explorevla_rl.convert.navsim_cli import read_tokens
+from explorevla_rl.scenes.dataset import SceneDataset
+from tests.convert import fixtures_openscene as fx
+
+O_X, O_Y = fx.ORIGIN
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("navsim_cli")
+    return root, fx.write_dataset_inputs(root)
+
+
+def _args(d, out, *extra):
+    return ["convert", "navsim", "--logs", str(d["logs"]), "--sensors", str(d["sensors"]), "--maps",
+            str(d["maps"]), "--out", str(out), "--image-size", "16", "28", "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def pdm_closed(inputs):
+    root, d = inputs
+    assert main(_args(d, root / "out", "--split", "navtrain")) == 0
+    return SceneDataset(root / "out", cache=False)
+
+
+def test_drivable_polygons_route_and_lights_from_the_geopackage(pdm_closed):
+    scene = pdm_closed[fx.frame_token(3)]
+    # the map spec's toy map: tokens and layers in NAVSIM's drivable-map order
+    assert scene.polygon_tokens == ["100", "200", "1000", "2000", "3000", "400"]
+    layers = schema.MapLayer
+    assert scene.polygon_layer.tolist() == [layers.ROADBLOCK, layers.ROADBLOCK, layers.LANE, layers.LANE,
+                                            layers.LANE_CONNECTOR, layers.INTERSECTION]
+    assert scene.polygon_on_route.tolist() == [False, False, True, True, True, False]
+    ring = scene.polygon_xy[0, :4].numpy() - fx.ORIGIN  # roadblock 100: box x 0..50, y -2..2
+    assert sorted(map(tuple, np.round(ring, 6))) == [(0.0, -2.0), (0.0, 2.0), (50.0, -2.0), (50.0, 2.0)]
+    # centerline x = 0, 25, 50, 50, 60, 60, 110 at y = 0 (WGS84 storage: ~1e-9 m round-trip error)
+    np.testing.assert_allclose(scene.centerline[:, 0].numpy() - O_X, [0, 25, 50, 50, 60, 60, 110], atol=1e-6)
+    np.testing.assert_allclose(scene.centerline[:, 1].numpy(), O_Y, atol=1e-6)
+    assert scene.light_polygon_index.tolist() == [4]  # connector 3000; 9999 is not on the map
+    assert scene.light_red[0].tolist() == [True] * 35 + [False] * 16
+    side = json.loads((pdm_closed.path / "navsim_scenes.json").read_text())[fx.frame_token(3)]
+    assert side["speed_limit_mps"] == 13.4 and side["starting_lane_id"] == "1000"
+    assert side["corrected_route_roadblock_ids"] == fx.ROUTE
+
+
+def test_pdm_closed_reference_follows_the_centerline(pdm_closed):
+    scene = pdm_closed[fx.frame_token(3)]
+    assert scene.reference_poses.shape == (50, 3) and float(scene.reference_interval_s) == pytest.approx(0.1)
+    # in the rear-axle frame of the ego (heading 0.03 rad, 0.003 m left of the centerline y = 0), the
+    # centerline runs at heading -0.03: the plan moves forward along it
+    poses = scene.reference_poses.numpy()
+    assert np.all(np.diff(poses[:, 0]) > 0) and poses[-1, 0] > 10.0
+    np.testing.assert_allclose(poses[:, 2], -0.03, atol=1e-3)
+    lateral = -np.sin(-0.03) * poses[:, 0] + np.cos(-0.03) * poses[:, 1]  # offset from the centerline
+    np.testing.assert_allclose(lateral, lateral[0], atol=0.05)
+    assert len(pdm_closed) == 15
+
+
+def test_human_reference_and_navmini(inputs):
+    root, d = inputs
+    assert main(_args(d, root / "human", "--split", "navmini", "--reference", "human")) == 0
+    ds = SceneDataset(root / "human", cache=False)
+    assert ds.tokens == [fx.frame_token(3), fx.frame_token(17)]
+    scene = ds[0]
+    np.testing.assert_array_equal(scene.reference_poses.numpy(), scene.expert_poses.numpy())
+
+
+def test_token_list_and_gap_filter(inputs, tmp_path):
+    _, d = inputs
+    yaml = tmp_path / "navtrain.yaml"
+    yaml.write_text("log_names:\n  - " + fx.LOG_NAME + "\ntokens:\n  - " + fx.frame_token(4)
+                    + "\n  - '" + fx.frame_token(12) + "'  # spans the gap\nhas_route: true\n")
+    assert read_tokens(yaml) == {fx.frame_token(4), fx.frame_token(12)}
+    out = tmp_path / "out"
+    assert main(_args(d, out, "--split", "navtrain", "--reference", "human", "--tokens", str(yaml),
+                      "--max-frame-gap-s", "0.6")) == 0
+    assert SceneDataset(out, cache=False).tokens == [fx.frame_token(4)]
+    plain = tmp_path / "tokens.txt"
+    plain.write_text(fx.frame_token(5) + "\n# comment\n\n")
+    assert read_tokens(plain) == {fx.frame_token(5)}
+    (tmp_path / "empty.txt").write_text("# nothing\n")
+    with pytest.raises(ValueError, match="holds no token"):
+        read_tokens(tmp_path / "empty.txt")
+
+
+def test_bad_split_is_refused_by_argparse(inputs, capsys):
+    root, d = inputs
+    with pytest.raises(SystemExit):
+        main(_args(d, root / "x", "--split", "navhard"))
+    assert "invalid choice: 'navhard'" in capsys.readouterr().err
