@@ -21,8 +21,10 @@ along y, no heading rotation, as both protocols place it; ``use_heading=True`` r
 waypoint heading instead), UniAD's size by default (4.084 m x 1.85 m), its centre
 ``ego_center_offset_m`` ahead of the waypoint (0.5 m, the shift of the box polygon in both codes'
 ``evaluate_single_coll``; their waypoints are LiDAR-frame positions, about 0.94 m ahead of the rear
-axle on the nuScenes car, so about 1.44 m places the box as they do for rear-axle waypoints); each
-agent is its oriented box at that future step. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV grid;
+axle on the nuScenes car, so `REAR_AXLE_EGO_CENTER_OFFSET_M` = 1.44 m places the box as they do for
+rear-axle waypoints: `evaluate_planning` and ``explorevla-rl eval --metric nuscenes`` use that); each
+agent is its oriented box at that future step. L2 is measured between rear-axle positions, theirs
+between LiDAR positions: the two differ only where predicted and true headings differ. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV grid;
 here the test is exact (separating axes of the two rectangles), so numbers can differ from theirs on
 boxes that only graze.
 
@@ -40,7 +42,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -51,18 +53,24 @@ if TYPE_CHECKING:
 
 __all__ = [
     "AGENT_FIELDS",
+    "LIDAR_AHEAD_OF_REAR_AXLE_M",
     "PROTOCOLS",
+    "REAR_AXLE_EGO_CENTER_OFFSET_M",
     "UNIAD_EGO_CENTER_OFFSET_M",
     "UNIAD_EGO_LENGTH_M",
     "UNIAD_EGO_WIDTH_M",
     "box_corners",
     "boxes_overlap",
     "ego_collisions",
+    "evaluate_planning",
     "l2_per_step",
+    "metrics_from_sums",
     "planning_metrics",
+    "planning_step_sums",
     "reduce_horizons",
     "scene_planning_inputs",
     "scene_planning_metrics",
+    "scene_planning_step_sums",
     "table8",
 ]
 
@@ -75,6 +83,10 @@ UNIAD_EGO_CENTER_OFFSET_M = 0.5
 AGENT_FIELDS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m")
 NUM_STEPS = 6
 STEP_S = 0.5
+#: how far the nuScenes ``LIDAR_TOP`` sits ahead of the rear axle (its calibrated x, 0.94 m on every log)
+LIDAR_AHEAD_OF_REAR_AXLE_M = 0.94
+#: the ego box centre ahead of a rear-axle waypoint where ST-P3 / UniAD place it ahead of the lidar one
+REAR_AXLE_EGO_CENTER_OFFSET_M = UNIAD_EGO_CENTER_OFFSET_M + LIDAR_AHEAD_OF_REAR_AXLE_M
 
 
 def _check(t: torch.Tensor, name: str, ndim: int, last: int | None, hint: str) -> None:
@@ -225,33 +237,27 @@ def reduce_horizons(
     return out
 
 
-def planning_metrics(
+def planning_step_sums(
     pred: torch.Tensor,
     gt: torch.Tensor,
     agents: torch.Tensor,
     agents_valid: torch.Tensor | None = None,
     *,
     gt_valid: torch.Tensor | None = None,
-    horizons_s: Sequence[float] = (1.0, 2.0, 3.0),
-    step_s: float = STEP_S,
     ego_length_m: float = UNIAD_EGO_LENGTH_M,
     ego_width_m: float = UNIAD_EGO_WIDTH_M,
     ego_center_offset_m: float = UNIAD_EGO_CENTER_OFFSET_M,
     use_heading: bool = False,
-) -> dict[str, dict[str, float]]:
-    """L2 (m) and collision rate (fraction) at each horizon, for both protocols, over a batch of samples.
+) -> dict[str, torch.Tensor]:
+    """Per-step sums over a batch: ``"l2"`` (m) and ``"collision"`` (count), float64 ``[T]``, and ``"count"``.
 
-    Returns ``{"per_step": {"l2": [...], "collision": [...]}, "stp3": {...}, "uniad": {...}}`` where each
-    protocol dict has ``l2_1s, l2_2s, l2_3s, l2_avg, collision_1s, ..., collision_avg`` and ``num_samples``.
-    Accumulate several batches by concatenating them first (the metrics are sums over samples / total).
+    Sums of several batches add up; `metrics_from_sums` turns the total into the reported metrics.
 
     Shapes:
         pred, gt [B, T, 2 or 3], agents [B, T, A, 5], agents_valid [B, T, A], gt_valid bool [B, T]
     """
     B = pred.shape[0]
-    if B == 0:
-        raise ValueError("planning_metrics needs at least one sample")
-    l2 = l2_per_step(pred, gt, gt_valid).to(torch.float64).sum(0) / B  # [T]
+    l2 = l2_per_step(pred, gt, gt_valid).to(torch.float64).sum(0)  # [T]
     kw = dict(
         ego_length_m=ego_length_m,
         ego_width_m=ego_width_m,
@@ -262,7 +268,21 @@ def planning_metrics(
     hit = ego_collisions(pred, agents, agents_valid, **kw) & ~gt_hit
     if gt_valid is not None:
         hit = hit & gt_valid.to(torch.bool)
-    collision = hit.to(torch.float64).sum(0) / B  # [T]
+    collision = hit.to(torch.float64).sum(0)  # [T]
+    return {"l2": l2, "collision": collision, "count": torch.tensor(B, dtype=torch.int64)}
+
+
+def metrics_from_sums(
+    sums: Mapping[str, torch.Tensor],
+    *,
+    horizons_s: Sequence[float] = (1.0, 2.0, 3.0),
+    step_s: float = STEP_S,
+) -> dict[str, dict]:
+    """`planning_metrics`' output from `planning_step_sums` (of one batch or added over batches)."""
+    B = int(sums["count"])
+    if B == 0:
+        raise ValueError("planning_metrics needs at least one sample")
+    l2, collision = sums["l2"] / B, sums["collision"] / B  # [T]
     out: dict[str, dict] = {"per_step": {"l2": l2.tolist(), "collision": collision.tolist()}}
     for protocol in PROTOCOLS:
         row: dict[str, float] = {}
@@ -274,6 +294,34 @@ def planning_metrics(
         row["num_samples"] = B
         out[protocol] = row
     return out
+
+
+def planning_metrics(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    agents: torch.Tensor,
+    agents_valid: torch.Tensor | None = None,
+    *,
+    gt_valid: torch.Tensor | None = None,
+    horizons_s: Sequence[float] = (1.0, 2.0, 3.0),
+    step_s: float = STEP_S,
+    **box: float | bool,
+) -> dict[str, dict[str, float]]:
+    """L2 (m) and collision rate (fraction) at each horizon, for both protocols, over a batch of samples.
+
+    Returns ``{"per_step": {"l2": [...], "collision": [...]}, "stp3": {...}, "uniad": {...}}`` where each
+    protocol dict has ``l2_1s, l2_2s, l2_3s, l2_avg, collision_1s, ..., collision_avg`` and ``num_samples``.
+    The metrics are sums over samples / total: accumulate batches with `planning_step_sums` and
+    `metrics_from_sums`. ``box`` takes ``ego_length_m``, ``ego_width_m``, ``ego_center_offset_m``,
+    ``use_heading`` (see `ego_collisions`).
+
+    Shapes:
+        pred, gt [B, T, 2 or 3], agents [B, T, A, 5], agents_valid [B, T, A], gt_valid bool [B, T]
+    """
+    if pred.shape[0] == 0:
+        raise ValueError("planning_metrics needs at least one sample")
+    sums = planning_step_sums(pred, gt, agents, agents_valid, gt_valid=gt_valid, **box)
+    return metrics_from_sums(sums, horizons_s=horizons_s, step_s=step_s)
 
 
 def scene_planning_inputs(
@@ -331,24 +379,87 @@ def scene_planning_inputs(
     return {"gt": gt, "gt_valid": gt_valid, "agents": agents, "agents_valid": valid}
 
 
-def scene_planning_metrics(pred: torch.Tensor, scenes: Scene, **kwargs) -> dict[str, dict[str, float]]:
-    """`planning_metrics` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
-
-    Keyword arguments go to `planning_metrics` (``ego_length_m``, ``ego_width_m``,
-    ``ego_center_offset_m``, ``use_heading``).
-    """
+def scene_planning_step_sums(
+    pred: torch.Tensor, scenes: Scene, **box: float | bool
+) -> dict[str, torch.Tensor]:
+    """`planning_step_sums` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes."""
     inputs = scene_planning_inputs(scenes)
     T = inputs["gt"].shape[1]
     if pred.ndim != 3 or pred.shape[0] != inputs["gt"].shape[0] or pred.shape[1] < T:
         raise ValueError(f"pred has shape {tuple(pred.shape)}, expected [{inputs['gt'].shape[0]}, >= {T}, 3]")
-    return planning_metrics(
-        pred[:, :T].to(torch.float64),
-        inputs["gt"],
-        inputs["agents"],
-        inputs["agents_valid"],
-        gt_valid=inputs["gt_valid"],
-        **kwargs,
-    )
+    pred = pred[:, :T].to(device=inputs["gt"].device, dtype=torch.float64)
+    return planning_step_sums(pred, inputs["gt"], inputs["agents"], inputs["agents_valid"],
+                              gt_valid=inputs["gt_valid"], **box)
+
+
+def scene_planning_metrics(
+    pred: torch.Tensor, scenes: Scene, **box: float | bool
+) -> dict[str, dict[str, float]]:
+    """`planning_metrics` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
+
+    Keyword arguments go to `planning_step_sums` (``ego_length_m``, ``ego_width_m``,
+    ``ego_center_offset_m``, ``use_heading``).
+    """
+    return metrics_from_sums(scene_planning_step_sums(pred, scenes, **box))
+
+
+def evaluate_planning(
+    actor_or_policy: Any,
+    scenes: Any,
+    *,
+    split: str | None = None,
+    batch_size: int = 16,
+    max_scenes: int | None = None,
+    ego_center_offset_m: float = REAR_AXLE_EGO_CENTER_OFFSET_M,
+    **box: float | bool,
+) -> dict[str, Any]:
+    """nuScenes open-loop metrics of a policy's deterministic trajectories on a scene split.
+
+    ``actor_or_policy`` and ``scenes`` are as in `explorevla_rl.eval.evaluate.evaluate` (a TorchRL
+    actor, a model with ``plan`` or a callable ``td -> td``; a `SceneDataset`, a `Scene` batch or a
+    dataset path with ``split``). Our waypoints are rear-axle positions, so the ego box centre sits
+    `REAR_AXLE_EGO_CENTER_OFFSET_M` ahead of them by default (where ST-P3 and UniAD put it relative to
+    the rear axle); other ``box`` options go to `ego_collisions`.
+
+    Returns:
+        `planning_metrics`' output plus ``"num_scenes"``.
+
+    Example:
+        >>> import torch
+        >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
+        >>> scene = Scene.blank(token="s", image_hw=(4, 8))
+        >>> scene.expert_poses[:, 0] = torch.arange(1.0, 9.0); scene.has_expert = torch.tensor(True)
+        >>> def one_metre_short(td):  # x = 0 .. 7 m where the expert drove 1 .. 8 m
+        ...     return td.set("action", torch.stack([torch.arange(8.0), torch.zeros(8), torch.zeros(8)], -1)
+        ...                   .expand(td.shape[0], 8, 3))
+        >>> m = evaluate_planning(one_metre_short, stack_scenes([scene]))
+        >>> m["uniad"]["l2_3s"], m["num_scenes"]
+        (1.0, 1)
+    """
+    from explorevla_rl.envs.source import as_scene_source
+    from explorevla_rl.eval.evaluate import as_policy, plan_trajectories
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size} must be >= 1")
+    policy = as_policy(actor_or_policy)
+    source = as_scene_source(scenes, split=split)
+    total = len(source) if max_scenes is None else min(len(source), int(max_scenes))
+    sums: dict[str, torch.Tensor] | None = None
+    was_training = getattr(policy, "training", False)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    try:
+        for start in range(0, total, batch_size):
+            batch = source.batch(list(range(start, min(start + batch_size, total))))  # Scene [b]
+            plan = plan_trajectories(policy, batch)  # [b, P, 3]
+            part = scene_planning_step_sums(plan, batch, ego_center_offset_m=ego_center_offset_m, **box)
+            sums = part if sums is None else {k: sums[k] + part[k].to(sums[k].device) for k in sums}
+    finally:
+        if was_training and hasattr(policy, "train"):
+            policy.train()
+    if sums is None:
+        raise ValueError("evaluate_planning needs at least one scene (max_scenes >= 1)")
+    return {**metrics_from_sums(sums), "num_scenes": total}
 
 
 def table8(
