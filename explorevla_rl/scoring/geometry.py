@@ -45,6 +45,7 @@ __all__ = [
     "obb_intersects",
     "point_in_box",
     "points_in_polygon_set",
+    "polygon_pair_bits",
     "polyline_distance_within",
     "polyline_project",
     "segments_intersect",
@@ -345,26 +346,74 @@ def _rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def points_in_polygon_set(
-    points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet
+    points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet, *, bounds: OBB | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Strict point-in-polygon for groups of nearby points against every polygon of their scene.
 
     Points come in groups (e.g. the corners, centre and rear axle of one ego box at one step). Only
-    (group, polygon) pairs whose bounding boxes overlap are tested exactly, so the answer is sparse: every
-    pair not listed has all its points outside.
+    (group, polygon) pairs whose bounding boxes overlap are tested, so the answer is sparse: every
+    pair not listed has all its points outside. See `polygon_pair_bits` for ``bounds``.
 
     Shapes:
         points [n, T, K, 2], scene_index int64 [n] -> group int64 [M] (flat index n * T + t),
         polygon int64 [M], inside bool [M, K]
     """
+    K = points.shape[2]
+    group, pid, bits = polygon_pair_bits(points, scene_index, polygons, bounds=bounds)
+    shifts = torch.arange(K, device=points.device)
+    inside = ((bits[:, None] >> shifts) & 1) == 1  # [M, K]
+    return group, pid % polygons.num_polygons, inside
+
+
+def _bits(inside: torch.Tensor) -> torch.Tensor:
+    """Pack bool ``[M, K]`` into int64 ``[M]`` (bit k set when point k is inside)."""
+    K = inside.shape[-1]
+    weights = torch.tensor([1 << k for k in range(K)], dtype=torch.int64, device=inside.device)
+    return (inside.to(torch.int64) * weights).sum(-1)
+
+
+# rounding allowance of the group-level half-plane decisions, relative to the coordinate scale (the
+# rounding error of a point's half-plane value is below ~20 ulp = 5e-15 of it)
+_DECIDE_REL = 1e-10
+
+
+def polygon_pair_bits(
+    points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet, *, bounds: OBB | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Strict point-in-polygon of groups of points, packed: bit ``k`` of ``bits`` is point ``k`` inside.
+
+    ``bounds`` (optional, fields ``[n, T]``) are boxes that contain every point of their group up to
+    rounding (e.g. the ego box for its corners, centre and rear axle); without them the groups' axis-aligned
+    bounding boxes are used. A group whose box is inside every half-plane of a convex polygon by more than
+    a rounding allowance has all its points inside, one whose box is outside one half-plane by more than it
+    has none: only the other (group, convex polygon) pairs test each point, with the same arithmetic, so
+    the answer is the per-point answer. Non-convex polygons are ray cast point by point over the edges of
+    the point's strip (`spatial_index.EdgeStrips`).
+
+    Shapes:
+        points [n, T, K, 2] (K <= 62), scene_index int64 [n] -> group int64 [M] (flat index n * T + t),
+        polygon int64 [M] (flat ``scene * Q + polygon``), bits int64 [M]
+    """
     n, T, K, _ = points.shape
+    if K > 62:
+        raise ValueError(f"polygon_pair_bits packs at most 62 points per group, got K = {K}")
     Q = polygons.num_polygons
     device = points.device
+    full = (1 << K) - 1
     pts_x, pts_y = points[..., 0].contiguous(), points[..., 1].contiguous()  # [n, T, K]
     lox, loy, hix, hiy = pts_x.amin(-1), pts_y.amin(-1), pts_x.amax(-1), pts_y.amax(-1)  # [n, T]
     grp_lo, grp_hi = torch.stack([lox, loy], -1), torch.stack([hix, hiy], -1)  # [n, T, 2]
     cenx, ceny = (lox + hix) / 2, (loy + hiy) / 2  # [n, T]; every point of a group is within `radius`
     radius = torch.linalg.vector_norm(grp_hi - grp_lo, dim=-1) / 2 + 1e-9  # [n, T]
+    if bounds is None:
+        bounds = OBB(
+            cenx, ceny, torch.ones_like(cenx), torch.zeros_like(cenx), (hix - lox) / 2, (hiy - loy) / 2
+        )
+    half_l = torch.as_tensor(bounds.half_length, dtype=points.dtype, device=device).expand(n, T).contiguous()
+    half_w = torch.as_tensor(bounds.half_width, dtype=points.dtype, device=device).expand(n, T).contiguous()
+    bcx, bcy, bcos, bsin = (
+        x.expand(n, T).contiguous() for x in (bounds.cx, bounds.cy, bounds.cos, bounds.sin)
+    )
     # level 1: (row, polygon) pairs whose whole-row bounding boxes overlap
     row_lo, row_hi = grp_lo.amin(1), grp_hi.amax(1)  # [n, 2]
     pids = scene_index[:, None] * Q + torch.arange(Q, device=device)  # [n, Q]
@@ -396,35 +445,48 @@ def points_in_polygon_set(
         & (across <= span[:, 3, None] + rad)
     )  # [P1, T]
     is_convex = polygons.convex[pp]  # [P1]
-    groups, polys, insides = [], [], []
-    # convex polygons: half-plane tests. The group's circle decides most (pair, step)s: wholly inside
-    # every half-plane, or wholly outside one (then not listed); only the others test each point.
+    groups, polys, bits = [], [], []
+    # convex polygons: half-plane tests of the group's box decide most (pair, step)s; the others test
+    # every point
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = pts_x.reshape(n * T, K), pts_y.reshape(n * T, K)
+    scale = (bcx.abs() + bcy.abs() + half_l + half_w).amax() if n * T else points.new_zeros(())
+    allowance = _DECIDE_REL * (1.0 + scale + hc.abs().amax()) if hc.numel() else scale
     cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
     block = max(1, _BLOCK // T)
     for i in range(0, cv.numel(), block):
         ks = cv[i : i + block]
         ps = _rows(pp, ks)
-        hxs, hys, hcs = (_rows(h, ps)[:, None, :] for h in (hx, hy, hc))  # [k, 1, Ec]
-        csx, csy, rs = _rows(cx, ks), _rows(cy, ks), _rows(rad, ks)  # [k, T]
-        near = hcs[..., 0] + csx * hxs[..., 0] + csy * hys[..., 0]  # [k, T] centre distance (min over edges)
-        for e in range(1, hx.shape[-1]):
-            near = torch.minimum(near, hcs[..., e] + csx * hxs[..., e] + csy * hys[..., e])
-        flat = (_rows(ok, ks) & (near >= -rs)).flatten().nonzero().flatten()  # [k'] of k * T
-        k1, t = torch.div(flat, T, rounding_mode="floor"), flat % T
-        near, rs = _rows(near.flatten(), flat), _rows(rs.flatten(), flat)  # [k']
-        inside = (near > rs)[:, None].expand(-1, K).clone()  # [k', K]
-        g = _rows(pr, ks)[k1] * T + t
-        amb = (near <= rs).nonzero().flatten()
+        rk = _rows(pr, ks)
+        hxs, hys, hcs = (_rows(h, ps) for h in (hx, hy, hc))  # [k, Ec]
+        csx, csy, cos, sin, hl, hw = (_rows(x, rk) for x in (bcx, bcy, bcos, bsin, half_l, half_w))  # [k, T]
+        low = high = None
+        for e in range(hx.shape[-1]):
+            ex, ey, ec = hxs[:, e, None], hys[:, e, None], hcs[:, e, None]  # [k, 1]
+            v0 = torch.addcmul(torch.addcmul(ec, csx, ex), csy, ey)  # [k, T] box centre's value
+            support = torch.addcmul(
+                hl * torch.addcmul(ex * cos, ey, sin).abs(), hw, torch.addcmul(ey * cos, -ex, sin).abs()
+            )
+            lo_e, hi_e = v0 - support, v0 + support
+            low = lo_e if low is None else torch.minimum(low, lo_e)
+            high = hi_e if high is None else torch.minimum(high, hi_e)
+        listed = _rows(ok, ks) & (high >= -allowance)  # [k, T] not wholly outside one half-plane
+        flat = listed.flatten().nonzero().flatten()  # [k'] of k * T
+        k1 = torch.div(flat, T, rounding_mode="floor")
+        g = _rows(rk, k1) * T + flat % T
+        all_in = _rows(low.flatten(), flat) > allowance  # [k']
+        bit = torch.where(all_in, full, 0)
+        amb = (~all_in).nonzero().flatten()
         if amb.numel():
             ga, ka = _rows(g, amb), _rows(k1, amb)
-            val = torch.addcmul(_rows(hcs, ka), _rows(px, ga)[:, :, None], _rows(hxs, ka))  # [k'', K, Ec]
-            val.addcmul_(_rows(py, ga)[:, :, None], _rows(hys, ka))
-            inside[amb] = val.amin(-1) > 0
-        insides.append(inside)
+            h3 = (_rows(h, ka)[:, None, :] for h in (hcs, hxs, hys))  # [k'', 1, Ec]
+            hc3, hx3, hy3 = h3
+            val = torch.addcmul(hc3, _rows(px, ga)[:, :, None], hx3)  # [k'', K, Ec]
+            val.addcmul_(_rows(py, ga)[:, :, None], hy3)
+            bit[amb] = _bits(val.amin(-1) > 0)
+        bits.append(bit)
         groups.append(g)
-        polys.append(_rows(pq, ks)[k1])
+        polys.append(_rows(ps, k1))
     # other polygons: ray casting over the edges of each point's strip
     nc = (~is_convex & ok.any(1)).nonzero().flatten()  # non-convex (row, polygon) pairs
     kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step)
@@ -433,12 +495,12 @@ def points_in_polygon_set(
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
         gs = g[sl]
-        insides.append(points_in_strips(polygons.strips, r[sl], _rows(px, gs), _rows(py, gs)))  # [c, K]
+        bits.append(_bits(points_in_strips(polygons.strips, r[sl], _rows(px, gs), _rows(py, gs))))  # [c]
     groups.append(g)
-    polys.append(pq[nc][kp])
-    if not insides:
-        insides.append(torch.zeros(0, K, dtype=torch.bool, device=device))
-    return torch.cat(groups), torch.cat(polys), torch.cat(insides)
+    polys.append(pp[nc][kp])
+    if not bits:
+        bits.append(torch.zeros(0, dtype=torch.int64, device=device))
+    return torch.cat(groups), torch.cat(polys), torch.cat(bits)
 
 
 def box_intersects_polygon(

@@ -67,6 +67,28 @@ class EgoAreaIndex(IntEnum):
 
 # point columns of the per-step point groups passed to the polygon test
 _CORNERS, _CENTER, _REAR = slice(0, 4), 4, 5
+_NUM_POINTS = 6
+# polygon roles (bits of a role code) and the per-step counts ego_areas accumulates (fields)
+_LANE, _DRIVABLE, _INTERSECTION, _ROUTE_LANE = 1, 2, 4, 8
+_F_LANE_ANY, _F_LANE_ALL, _F_CORNER0, _F_ROUTE_CENTER, _F_INTER_CENTER, _F_INTER_REAR = 0, 1, 2, 6, 7, 8
+_NUM_FIELDS = 9
+
+
+def _area_fields() -> torch.Tensor:
+    """Which counts a (group, polygon) entry adds to, by role code and inside bits: bool ``[16, 64, 9]``."""
+    role = torch.arange(16)[:, None]  # [16, 1]
+    bits = torch.arange(1 << _NUM_POINTS)[None, :]  # [1, 64]
+    corners = bits & 15
+    lane, drivable = (role & _LANE) > 0, (role & _DRIVABLE) > 0
+    inter, route = (role & _INTERSECTION) > 0, (role & _ROUTE_LANE) > 0
+    center, rear = ((bits >> _CENTER) & 1) == 1, ((bits >> _REAR) & 1) == 1
+    fields = [lane & (corners > 0), lane & (corners == 15)]
+    fields += [drivable & (((corners >> c) & 1) == 1) for c in range(4)]
+    fields += [route & center, inter & center, inter & rear]
+    return torch.stack(torch.broadcast_tensors(*fields), -1)
+
+
+_AREA_FIELDS = _area_fields()
 
 
 @dataclass
@@ -211,40 +233,53 @@ def ego_areas(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Multiple-lanes / non-drivable / oncoming flags and intersection flags of every step.
 
+    Each (step, polygon) entry of the polygon test adds its contributions to nine per-step counts (lane
+    polygons holding a corner, lane polygons holding all four, drivable polygons holding corner c, on-route
+    lanes holding the centre, intersections holding the centre / the rear axle), packed as bit fields of
+    one or a few int64 words: a table lookup and one ``index_add_`` per word.
+
     Shapes:
         states [n, 41, 11] (local) -> areas bool [n, 41, 3] (`EgoAreaIndex`),
         center_in_intersection bool [n, 41], rear_axle_in_intersection bool [n, 41]
     """
     n = states.shape[0]
+    device = states.device
     corners, center = geometry.ego_footprint(states[..., :3])
     points = torch.cat([corners, center[..., None, :], states[..., None, :2]], -2)  # [n, 41, 6, 2]
-    group, poly, inside = geometry.points_in_polygon_set(
-        points, scene_index, ctx.polygons
-    )  # [M], [M], [M, 6]
-    scene = scene_index[torch.div(group, NUM_STATES, rounding_mode="floor")]
-    layer = ctx.polygon_layer[scene, poly]  # [M]
-    lane = (layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))
-    drivable = torch.zeros_like(lane)
+    group, pid, bits = geometry.polygon_pair_bits(
+        points, scene_index, ctx.polygons, bounds=geometry.ego_obb(states[..., :3])
+    )  # [M] each
+    layer = ctx.polygon_layer.reshape(-1)  # [B * Q]
+    role = ((layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))).to(
+        torch.int64
+    ) * _LANE
     for lay in schema.DRIVABLE_LAYERS:
-        drivable = drivable | (layer == int(lay))
-    inter = layer == int(schema.MapLayer.INTERSECTION)
-    on_route = ctx.polygon_on_route[scene, poly] & lane
+        role = role | (layer == int(lay)).to(torch.int64) * _DRIVABLE
+    role = role | (layer == int(schema.MapLayer.INTERSECTION)).to(torch.int64) * _INTERSECTION
+    role = role | (ctx.polygon_on_route.reshape(-1) & ((role & _LANE) > 0)).to(torch.int64) * _ROUTE_LANE
+    code = torch.index_select(role, 0, pid) * (1 << _NUM_POINTS) + bits  # [M]
+    # a count is at most the number of polygons of a scene: `width` bits per field
+    width = max(1, int(ctx.polygon_layer.shape[1]).bit_length())
+    per_word = 63 // width
     size = n * NUM_STATES
-
-    def count(mask: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(size, dtype=torch.int32, device=states.device).index_add_(
-            0, group, mask.to(torch.int32)
+    counts = []
+    fields = _AREA_FIELDS.to(device).reshape(-1, _NUM_FIELDS).to(torch.int64)  # [16 * 64, 9]
+    mask = (1 << width) - 1
+    for f0 in range(0, _NUM_FIELDS, per_word):
+        f = torch.arange(f0, min(f0 + per_word, _NUM_FIELDS), device=device)
+        table = (fields[:, f] << ((f - f0) * width)).sum(-1)  # [16 * 64]
+        word = torch.zeros(size, dtype=torch.int64, device=device).index_add_(
+            0, group, torch.index_select(table, 0, code)
         )
-
-    lane_corners = (inside[:, _CORNERS].sum(-1)) * lane  # [M]
-    multiple = (count(lane_corners > 0) > 1) & (count(lane_corners == 4) == 0)
-    covered = torch.zeros(size, 4, dtype=torch.int32, device=states.device).index_add_(
-        0, group, (inside[:, _CORNERS] & drivable[:, None]).to(torch.int32)
-    )
-    non_drivable = (covered > 0).sum(-1) < 4
-    oncoming = count(inside[:, _CENTER] & on_route) == 0
-    center_inter = count(inside[:, _CENTER] & inter) > 0
-    rear_inter = count(inside[:, _REAR] & inter) > 0
+        counts += [(word >> ((j - f0) * width)) & mask for j in f.tolist()]
+    multiple = (counts[_F_LANE_ANY] > 1) & (counts[_F_LANE_ALL] == 0)
+    covered = counts[_F_CORNER0] > 0
+    for c in range(1, 4):
+        covered = covered & (counts[_F_CORNER0 + c] > 0)
+    non_drivable = ~covered
+    oncoming = counts[_F_ROUTE_CENTER] == 0
+    center_inter = counts[_F_INTER_CENTER] > 0
+    rear_inter = counts[_F_INTER_REAR] > 0
     multiple, non_drivable, oncoming, center_inter, rear_inter = (
         x.reshape(n, NUM_STATES) for x in (multiple, non_drivable, oncoming, center_inter, rear_inter)
     )

@@ -1,0 +1,122 @@
+"""Packed point-in-polygon with group boxes: every point's answer equals shapely's strict contains."""
+
+import math
+
+import numpy as np
+import shapely
+import torch
+from shapely.geometry import Polygon
+
+from explorevla_rl.scoring import geometry as G
+
+F64 = torch.float64
+
+RINGS = [
+    [[0, 0], [4, 0], [4, 4], [0, 4]],  # axis-aligned square
+    [[10, 0], [14, 1], [13, 5], [9, 4]],  # rotated quad
+    [[0, 10], [3, 10], [6, 10], [6, 13], [0, 13]],  # collinear vertex on the bottom edge
+    [[20, 0], [23, 0], [25, 2], [25, 5], [22, 7], [19, 5], [18, 2]],  # heptagon
+    [[0, 20], [8, 20], [8, 22], [2, 22], [2, 28], [0, 28]],  # L: non-convex
+    [[10, 20], [20, 20], [20, 21], [11, 21], [11, 30], [10, 30]],  # thin non-convex, long edges
+]
+
+
+def _polygon_set(rings):
+    V = max(len(r) for r in rings)
+    xy = torch.zeros(1, len(rings), V, 2, dtype=F64)
+    for q, r in enumerate(rings):
+        t = torch.tensor(r, dtype=F64)
+        xy[0, q, : len(r)] = t
+        xy[0, q, len(r) :] = t[-1]
+    nv = torch.tensor([[len(r) for r in rings]])
+    return G.PolygonSet.build(xy, nv, torch.ones(1, len(rings), dtype=torch.bool))
+
+
+def _box_points(box: G.OBB) -> torch.Tensor:
+    """Corners, centre and a point on the rear half of the axis: ``[n, T, 6, 2]``."""
+    corners = box.corners()  # [n, T, 4, 2]
+    center = torch.stack([box.cx, box.cy], -1)
+    half = torch.as_tensor(box.half_length, dtype=F64)
+    rear = center - 0.5 * torch.stack([half * box.cos, half * box.sin], -1)
+    return torch.cat([corners, center[..., None, :], rear[..., None, :]], -2)
+
+
+def _dense(points, bounds, rings):
+    n, T, K, _ = points.shape
+    group, pid, bits = G.polygon_pair_bits(
+        points, torch.zeros(n, dtype=torch.int64), _polygon_set(rings), bounds=bounds
+    )
+    out = torch.zeros(n * T, len(rings), dtype=torch.int64)
+    out[group, pid] = bits
+    inside = ((out[..., None] >> torch.arange(K)) & 1) == 1
+    return inside.reshape(n, T, len(rings), K)
+
+
+def _reference(points, rings):
+    flat = points.reshape(-1, 2).numpy()
+    ref = np.stack([shapely.contains_xy(Polygon(r), flat[:, 0], flat[:, 1]) for r in rings])
+    return torch.from_numpy(ref).T.reshape(*points.shape[:2], points.shape[2], len(rings)).transpose(2, 3)
+
+
+def test_random_boxes_match_shapely_with_and_without_bounds():
+    g = torch.Generator().manual_seed(5)
+    n, T = 60, 25
+    pose = (
+        torch.rand(n, T, 3, generator=g, dtype=F64) * torch.tensor([28.0, 32.0, 2 * math.pi], dtype=F64) - 2
+    )
+    box = G.OBB.from_pose(pose, 1.0 + 2.0 * torch.rand(n, T, generator=g, dtype=F64), 0.8)
+    points = _box_points(box)
+    ref = _reference(points, RINGS)
+    assert 0 < int(ref.sum()) < ref.numel()
+    assert torch.equal(_dense(points, box, RINGS), ref)
+    assert torch.equal(_dense(points, None, RINGS), ref)
+    # the public wrapper agrees
+    group, poly, inside = G.points_in_polygon_set(
+        points, torch.zeros(n, dtype=torch.int64), _polygon_set(RINGS), bounds=box
+    )
+    dense = torch.zeros(n * T, len(RINGS), 6, dtype=torch.bool)
+    dense[group, poly] = inside
+    assert torch.equal(dense.reshape(n, T, len(RINGS), 6), ref)
+
+
+def test_boxes_wholly_inside_and_outside_are_decided_per_group():
+    """Boxes well inside a polygon give all bits; boxes far outside are not listed at all."""
+    box = G.OBB.from_pose(torch.tensor([[[2.0, 2.0, 0.3], [60.0, 60.0, 0.0]]], dtype=F64), 2.0, 1.0)
+    points = _box_points(box)
+    group, pid, bits = G.polygon_pair_bits(
+        points, torch.zeros(1, dtype=torch.int64), _polygon_set(RINGS[:1]), bounds=box
+    )
+    assert group.tolist() == [0] and pid.tolist() == [0] and bits.tolist() == [63]
+
+
+def test_boxes_touching_edges_and_vertices_are_outside_there():
+    """Axis-aligned boxes whose corners lie exactly on edges and vertices: those corners are outside."""
+    # inside the square with the left side on its left edge; corners on the vertices (0, 0) and (0, 4);
+    # a box on the collinear vertex (3, 10) of ring 2; a box straddling the inner corner (2, 22) of the L
+    poses = torch.tensor([[[1.0, 2.0, 0.0], [2.0, 2.0, 0.0], [3.0, 11.0, 0.0], [2.0, 22.0, 0.0]]], dtype=F64)
+    half = torch.tensor([[1.0, 2.0, 1.0, 1.0]], dtype=F64)
+    box = G.OBB(
+        poses[..., 0],
+        poses[..., 1],
+        torch.ones_like(half),
+        torch.zeros_like(half),
+        half,
+        torch.tensor([[2.0, 2.0, 1.0, 1.0]], dtype=F64),
+    )
+    points = _box_points(box)
+    ref = _reference(points, RINGS)
+    assert not bool(ref[0, 0, 0, :4].any())  # all four corners on the square's boundary
+    assert torch.equal(_dense(points, box, RINGS), ref)
+    assert torch.equal(_dense(points, None, RINGS), ref)
+
+
+def test_far_coordinates_keep_exact_answers():
+    """Large coordinates (UTM-like offsets) only widen the rounding allowance: answers stay exact."""
+    offset = torch.tensor([412_345.0, 5_678_901.0], dtype=F64)
+    rings = [[[x + float(offset[0]), y + float(offset[1])] for x, y in r] for r in RINGS]
+    g = torch.Generator().manual_seed(6)
+    pose = torch.rand(20, 10, 3, generator=g, dtype=F64) * torch.tensor([28.0, 32.0, 2 * math.pi], dtype=F64)
+    pose[..., :2] += offset
+    box = G.OBB.from_pose(pose, 3.0, 1.0)
+    points = _box_points(box)
+    assert torch.equal(_dense(points, box, rings), _reference(points, rings))
