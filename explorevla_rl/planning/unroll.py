@@ -111,7 +111,7 @@ def _unit(v: Tensor) -> Tensor:
 def build_corridor(path: F.Path, start_m: Tensor, length_m: Tensor) -> Corridor:
     """The path's vertices with ``start <= progress <= start + length``, buffered with square caps.
 
-    With fewer than 2 such vertices the substring is the interpolated segment (shapely ``substring``).
+    With fewer than 2 such vertices the substring also holds the interpolated ends (shapely ``substring``).
 
     Shapes:
         path [B, P]; start_m [B, P]; length_m [B] -> `Corridor`
@@ -129,19 +129,23 @@ def build_corridor(path: F.Path, start_m: Tensor, length_m: Tensor) -> Corridor:
     take = (first[..., None] + idx).clamp(max=C - 1)
     line = torch.gather(path.xy, -2, take[..., None].expand(*take.shape, 2))
     ends = F.path_interpolate(path, torch.stack([start_m, torch.minimum(end_m, path.length_m)], -1))[..., :2]
-    short = count < 2
-    width = max(C, 2)
-    if C < 2:
-        line = line.new_zeros(*line.shape[:-2], 2, 2)
-    fallback = torch.cat([ends, ends[..., -1:, :].expand(*ends.shape[:-2], width - 2, 2)], -2)
-    line = torch.where(short[..., None, None], fallback, line[..., :width, :])
-    num = torch.where(short, torch.full_like(count, 2), count)
+    width = max(C, 3)
+    if width > C:
+        line = torch.cat([line, line[..., -1:, :].expand(*line.shape[:-2], width - C, 2)], -2)
+    # shapely ``substring`` when fewer than 2 vertices are in range: [start, (the one vertex), end]
+    e0, e1 = ends[..., :1, :], ends[..., 1:, :]
+    pad = e1.expand(*e1.shape[:-2], width - 2, 2)
+    none_in = torch.cat([e0, e1, pad], -2)  # [..., width, 2]
+    one_in = torch.cat([e0, line[..., :1, :], e1, pad[..., 1:, :]], -2)
+    line = torch.where((count == 0)[..., None, None], none_in, line)
+    line = torch.where((count == 1)[..., None, None], one_in, line)
+    num = torch.where(count < 2, count + 2, count)
     last = torch.gather(line, -2, (num - 1)[..., None, None].expand(*num.shape, 1, 2))[..., 0, :]
     before = torch.gather(line, -2, (num - 2)[..., None, None].expand(*num.shape, 1, 2))[..., 0, :]
     w = EGO_HALF_WIDTH_M
     start_cap = _cap(line[..., 0, :], _unit(line[..., 0, :] - line[..., 1, :]), w)
     end_cap = _cap(last, _unit(last - before), w)
-    valid = idx[:width] < num[..., None]
+    valid = torch.arange(width, device=start_m.device) < num[..., None]
     inf = torch.tensor(math.inf, dtype=line.dtype, device=line.device)
     lo = torch.where(valid[..., None], line, inf).amin(-2) - 2.0 * w
     hi = torch.where(valid[..., None], line, -inf).amax(-2) + 2.0 * w
