@@ -13,7 +13,8 @@ Keyframes are taken as exactly 0.5 s apart, as ST-P3 and UniAD do (nuScenes keyf
   6th next keyframe) in the lidar frame of t0 (x points to the ego's right): ``x >= 2 m`` -> right,
   ``x <= -2 m`` -> left, else straight.
 * camera: ``CAM_FRONT`` keyframe images at t0 - 0.5 s and t0, the future frame at t0 + 0.5 s; resized to
-  ``image_hw`` (bilinear), the intrinsics scaled with them; extrinsics from ``calibrated_sensor``.
+  ``image_hw`` (bilinear), the intrinsics scaled with them (`scale_intrinsics`: pixel centres at
+  u + 0.5, as the library's camera model); extrinsics (camera -> rear axle) from ``calibrated_sensor``.
   Depth from `explorevla_rl.convert.depth.DepthSource` when a depth folder is given, else zeros.
 * agents: every instance annotated on a keyframe of t0 .. t0 + 5 s; its box (centre, yaw, size reordered
   from nuScenes' (w, l, h) to (l, w, h)) and velocity (``NuScenes.box_velocity``, global, NaN -> 0) at
@@ -50,7 +51,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from explorevla_rl import schema
+from explorevla_rl import defaults, schema
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -63,6 +64,7 @@ __all__ = [
     "convert_nuscenes",
     "driving_command",
     "interpolate_keyframes",
+    "scale_intrinsics",
     "scene_type_of",
     "split_scene_names",
     "to_local_frame",
@@ -73,6 +75,7 @@ LIDAR = "LIDAR_TOP"
 NUM_PAST = schema.NUM_EGO_HISTORY - 1  # keyframes before t0 in the ego history
 NUM_FUTURE = schema.NUM_POSES  # keyframes after t0 in the expert trajectory
 KEYFRAME_STEP_S = 0.5
+MAX_KEYFRAME_GAP_S = 0.75
 FRAMES_PER_KEYFRAME = round(KEYFRAME_STEP_S / schema.CONTEXT_INTERVAL_S)  # 5
 NUM_CONTEXT_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // FRAMES_PER_KEYFRAME + 1  # 11: t0 .. t0 + 5 s
 COMMAND_KEYFRAME = 6  # the command looks 3 s ahead
@@ -195,6 +198,29 @@ def interpolate_keyframes(values: np.ndarray, annotated: np.ndarray, *, angle_co
     return np.where(present[:, None], out, 0.0), present
 
 
+def scale_intrinsics(intrinsics: np.ndarray, *, original_hw: tuple[int, int], image_hw: tuple[int, int]
+                     ) -> np.ndarray:
+    """Intrinsics of a resized image, in the library's pixel convention (pixel u's centre at u + 0.5).
+
+    nuScenes (like OpenCV) puts pixel centres at integers, so the principal point first moves by half a
+    pixel: ``c' = (c + 0.5) * s``, ``f' = f * s`` with ``s = new size / original size`` per axis.
+
+    Shapes:
+        intrinsics [3, 3] -> [3, 3] float64
+
+    Example:
+        >>> k = np.array([[20.0, 0, 16], [0, 20, 8], [0, 0, 1]])
+        >>> scale_intrinsics(k, original_hw=(16, 32), image_hw=(8, 16)).tolist()
+        [[10.0, 0.0, 8.25], [0.0, 10.0, 4.25], [0.0, 0.0, 1.0]]
+    """
+    sy, sx = image_hw[0] / original_hw[0], image_hw[1] / original_hw[1]
+    k = np.asarray(intrinsics, dtype=np.float64)
+    out = k.copy()
+    out[0] = [k[0, 0] * sx, k[0, 1] * sx, (k[0, 2] + 0.5) * sx]
+    out[1] = [k[1, 0] * sy, k[1, 1] * sy, (k[1, 2] + 0.5) * sy]
+    return out
+
+
 def agent_class_of(category_name: str) -> schema.AgentClass:
     """`schema.AgentClass` of a nuScenes category (bicycles and motorcycles are BICYCLE; the rest of
     ``vehicle.*`` VEHICLE; everything without a match, e.g. animals, debris, GENERIC_OBJECT)."""
@@ -263,7 +289,7 @@ class NuScenesConverter:
         self.nusc = nusc
         self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.depth = DepthSource(depth_root)
-        self._images: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._images: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
 
     # ----------------------------------------------------------------------------------------------
     def keyframes(self, scene_record: dict) -> list[dict]:
@@ -279,6 +305,14 @@ class NuScenesConverter:
         """Sample tokens of the keyframes that become scenes (3 keyframes before, 8 after)."""
         keys = self.keyframes(scene_record)
         return [s["token"] for s in keys[NUM_PAST: len(keys) - NUM_FUTURE]]
+
+    def max_keyframe_gap_s(self, sample_token: str) -> float:
+        """The largest time between consecutive keyframes of a window (3 before .. 10 after), seconds."""
+        sample = self.nusc.get("sample", sample_token)
+        keys = self.keyframes(self.nusc.get("scene", sample["scene_token"]))
+        i0 = next(i for i, s in enumerate(keys) if s["token"] == sample_token)
+        times_us = [int(s["timestamp"]) for s in keys[max(i0 - NUM_PAST, 0): i0 + NUM_CONTEXT_KEYFRAMES]]
+        return max(np.diff(times_us), default=0) * 1e-6
 
     def convert(self, sample_token: str, *, split: str) -> Scene:
         """The scene of one keyframe (``sample_token`` must be one of `window_tokens`)."""
@@ -359,15 +393,18 @@ class NuScenesConverter:
         ahead = global_from_lidar(keys[i0 + COMMAND_KEYFRAME])[:, 3]  # [4] homogeneous lidar origin, global
         return float((np.linalg.inv(global_from_lidar(keys[i0])) @ ahead)[0])
 
-    def _image(self, sd: dict) -> tuple[np.ndarray, np.ndarray]:
-        """CAM_FRONT frame as uint8 [3, H, W] and its depth float32 [H, W] (cached per sample_data)."""
+    def _image(self, sd: dict) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        """CAM_FRONT frame as uint8 [3, H, W], its depth float32 [H, W] and the file's (h, w), cached."""
         if sd["token"] in self._images:
             return self._images[sd["token"]]
         path = Path(self.nusc.dataroot) / sd["filename"]
         try:
             with Image.open(path) as raw:
+                original_hw = (raw.height, raw.width)
+                if self.image_hw is not None:
+                    raw.draft("RGB", (self.image_hw[1], self.image_hw[0]))  # JPEG DCT scaling, never below
                 rgb = raw.convert("RGB")
-        except (FileNotFoundError, OSError) as err:
+        except OSError as err:  # FileNotFoundError included
             raise ConversionError(
                 f"{path}: cannot read the {CAMERA} image of sample_data {sd['token']!r} ({err}); the release "
                 "needs its samples/ folder beside the tables"
@@ -383,8 +420,8 @@ class NuScenesConverter:
         depth = np.zeros(hw, dtype=np.float32) if depth is None else depth.astype(np.float32)
         if len(self._images) > 64:  # windows of one scene share frames; keep a few scenes' worth
             self._images.clear()
-        self._images[sd["token"]] = (image, depth)
-        return image, depth
+        self._images[sd["token"]] = (image, depth, original_hw)
+        return self._images[sd["token"]]
 
     def _camera(self, samples: list[dict], token: str
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -405,9 +442,7 @@ class NuScenesConverter:
                 f"{intrinsics.shape}, expected 3 x 3"
             )
         h, w = images.shape[-2:]
-        if current.get("width") and current.get("height"):
-            intrinsics[0] *= w / float(current["width"])  # fx, cx scale with the width
-            intrinsics[1] *= h / float(current["height"])  # fy, cy with the height
+        intrinsics = scale_intrinsics(intrinsics, original_hw=frames[1][2], image_hw=(h, w))
         extrinsics = transform_matrix(cs["translation"], Quaternion(cs["rotation"]))  # camera -> ego body
         return images, depths, intrinsics.astype(np.float32), extrinsics.astype(np.float32)
 
@@ -471,14 +506,30 @@ def _open(dataroot: Path, version: str):
 
 
 def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str | os.PathLike,
-                     depth_root: str | os.PathLike | None = None, image_hw: tuple[int, int] | None = None,
-                     max_scenes: int | None = None, splits: list[str] | None = None) -> ConversionSummary:
+                     depth_root: str | os.PathLike | None = None,
+                     image_hw: tuple[int, int] | None = defaults.IMAGE_HW_SMALL,
+                     max_scenes: int | None = None, splits: list[str] | None = None,
+                     max_keyframe_gap_s: float = MAX_KEYFRAME_GAP_S, progress: bool = False
+                     ) -> ConversionSummary:
     """Convert the train/val keyframes of a nuScenes release into a scene dataset under ``out_dir``.
 
-    ``max_scenes`` keeps the first N nuScenes scenes of each split (in table order); ``splits`` picks
-    output splits (default both). All scenes are held in memory until `write_dataset` writes them:
-    convert v1.0-trainval with a small ``image_hw``.
+    Args:
+        image_hw: camera frame size (default the CPU-scale ``defaults.IMAGE_HW_SMALL``; the paper's is
+            ``defaults.IMAGE_HW_REAL``); ``None`` keeps the files' size (900 x 1600).
+        max_scenes: keep the first N nuScenes scenes of each split (in table order).
+        splits: output splits (default both, ``train`` and ``val``).
+        max_keyframe_gap_s: drop a keyframe whose window (3 before .. 10 after) has two consecutive
+            keyframes further apart than this (nuScenes keyframes are 0.5 s apart, give or take 0.05 s).
+        progress: a tqdm bar over the nuScenes scenes.
+
+    All scenes are held in memory until `write_dataset` writes them (about 0.15 MB a scene at
+    64 x 112, 2.4 MB at 256 x 448).
+
+    Raises:
+        ConversionError: a missing folder, table or image, an unknown split, or no scene at all.
     """
+    from tqdm import tqdm
+
     from explorevla_rl.scenes.dataset import write_dataset
 
     if version not in _SPLIT_NAMES:
@@ -494,8 +545,8 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
     by_split: dict[str, list[Scene]] = {split: [] for split in splits}
     taken = dict.fromkeys(splits, 0)
     notes: list[str] = []
-    outside, short = 0, 0
-    for record in nusc.scene:
+    outside, short, gaps = 0, 0, 0
+    for record in tqdm(nusc.scene, desc="nuscenes scenes", unit="scene", disable=not progress):
         split = split_of.get(record["name"])
         if split is None:
             outside += 1
@@ -505,13 +556,20 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
         taken[split] += 1
         tokens = converter.window_tokens(record)
         short += not tokens
-        by_split[split].extend(converter.convert(t, split=split) for t in tokens)
+        for token in tokens:
+            if converter.max_keyframe_gap_s(token) > max_keyframe_gap_s:
+                gaps += 1
+                continue
+            by_split[split].append(converter.convert(token, split=split))
     by_split = {split: scenes for split, scenes in by_split.items() if scenes}
     if not by_split:
         raise ConversionError(
             f"no scene of {Path(dataroot) / version} gave a keyframe with {NUM_PAST} keyframes before and "
             f"{NUM_FUTURE} after it in the splits {splits}"
         )
+    if gaps:
+        notes.append(f"{gaps} keyframes were dropped: their window has keyframes more than "
+                     f"{max_keyframe_gap_s} s apart")
     if outside:
         notes.append(f"{outside} nuScenes scenes are in none of the splits {splits} and were skipped")
     if short:

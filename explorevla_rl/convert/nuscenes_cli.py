@@ -17,6 +17,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from explorevla_rl import defaults
+from explorevla_rl.convert.nuscenes import MAX_KEYFRAME_GAP_S
+
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 
 
@@ -36,14 +39,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output dataset directory (logs/ + index.json)")
     parser.add_argument("--depth", type=Path, default=None, metavar="DIR",
-                        help="root of per-image depth maps (layout in docs/depth_maps.md); depth is all zeros "
-                        "without it")
-    parser.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=None,
-                        help="resize camera frames to H x W (default: the file's own size, 900 x 1600)")
+                        help="root of per-image depth maps (layout in docs/depth_maps.md); depth is all "
+                        "zeros without it")
+    parser.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"),
+                        default=list(defaults.IMAGE_HW_SMALL),
+                        help="camera frames are resized to H x W (default %(default)s, the CPU-scale size; "
+                        "256 448 is the paper's, 900 1600 the files' own)")
     parser.add_argument("--max-scenes", type=int, default=None, metavar="N",
                         help="convert only the first N nuScenes scenes of each split (a quick look)")
-    parser.add_argument("--splits", nargs="+", default=None, metavar="SPLIT",
+    parser.add_argument("--splits", nargs="+", default=None, metavar="SPLIT", choices=("train", "val"),
                         help="which output splits to write (default: train val)")
+    parser.add_argument("--max-keyframe-gap-s", type=float, default=MAX_KEYFRAME_GAP_S, metavar="S",
+                        help="drop keyframes whose window has keyframes more than S seconds apart (default "
+                        "%(default)s; nuScenes keyframes are 0.5 s apart)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_run)
 
 
@@ -53,14 +62,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.max_scenes is not None and args.max_scenes < 1:
         print(f"error: --max-scenes must be >= 1, got {args.max_scenes}", file=sys.stderr)
         return 2
-    if args.image_size is not None and min(args.image_size) < 1:
+    if min(args.image_size) < 1:
         print(f"error: --image-size H W must be positive, got {args.image_size}", file=sys.stderr)
         return 2
     try:
         summary = convert_nuscenes(
             args.dataroot, version=args.version, out_dir=args.out, depth_root=args.depth,
-            image_hw=None if args.image_size is None else tuple(args.image_size),
-            max_scenes=args.max_scenes, splits=args.splits,
+            image_hw=(int(args.image_size[0]), int(args.image_size[1])), max_scenes=args.max_scenes,
+            splits=args.splits, progress=not args.no_progress,
+            max_keyframe_gap_s=args.max_keyframe_gap_s,
         )
     except ConversionError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -30,7 +30,7 @@ def release(tmp_path_factory):
 @pytest.fixture(scope="module")
 def dataset(release, tmp_path_factory):
     out = tmp_path_factory.mktemp("converted")
-    summary = convert_nuscenes(release, version=fx.VERSION, out_dir=out)
+    summary = convert_nuscenes(release, version=fx.VERSION, out_dir=out, image_hw=None)  # the files' 16 x 32
     assert summary.scenes_per_split == {"train": 2, "val": 1}
     assert summary.num_nuscenes_scenes == 2
     return SceneDataset(out)
@@ -135,7 +135,8 @@ def test_camera_frames_and_calibration(dataset):
         mean = frame.float().mean(dim=(1, 2))
         np.testing.assert_allclose(mean.numpy(), fx.image_colour(fx.SCENE_A, keyframe), atol=3)
     assert float(a.camera_depth_m.abs().sum()) == 0.0
-    np.testing.assert_allclose(a.camera_intrinsics.numpy(), fx.CAMERA_INTRINSIC)
+    # pixel centres move from integers (nuScenes) to u + 0.5 (the library's camera model)
+    np.testing.assert_allclose(a.camera_intrinsics.numpy(), [[20, 0, 16.5], [0, 20, 8.5], [0, 0, 1]])
     ext = a.camera_extrinsics.numpy()
     np.testing.assert_allclose(ext[:3, 3], fx.CAMERA_XYZ, atol=1e-6)
     # optical z -> ego forward, optical x (right) -> ego -y, optical y (down) -> ego -z
@@ -191,7 +192,7 @@ def test_image_size_depth_and_split_options(release, tmp_path):
     b = SceneDataset(tmp_path / "out")["bsample03"]
     assert b.camera_image.shape == (2, 3, 8, 16)
     assert b.camera_depth_m[:, 0, 0].tolist() == [2.0, 3.0] and b.future_depth_m[0, 0, 0] == 4.0
-    np.testing.assert_allclose(b.camera_intrinsics.numpy(), [[10, 0, 8], [0, 10, 4], [0, 0, 1]])
+    np.testing.assert_allclose(b.camera_intrinsics.numpy(), [[10, 0, 8.25], [0, 10, 4.25], [0, 0, 1]])
     with pytest.raises(ConversionError, match="no depth map for camera image 'samples/CAM_FRONT/scene-0061"):
         convert_nuscenes(release, version=fx.VERSION, out_dir=tmp_path / "out2", depth_root=depth_root)
 
@@ -201,6 +202,23 @@ def test_max_scenes_keeps_the_first_per_split(release, tmp_path):
     assert summary.scenes_per_split == {"train": 2} and summary.num_nuscenes_scenes == 1
     index = json.loads((tmp_path / "index.json").read_text())
     assert sorted({e["log_name"] for e in index["scenes"]}) == ["scene-0061"]
+    assert SceneDataset(tmp_path)[0].camera_image.shape[-2:] == (64, 112)  # defaults.IMAGE_HW_SMALL
+
+
+def test_keyframe_gaps_drop_windows(tmp_path):
+    release = fx.write_nuscenes_fixture(tmp_path / "release")
+    table = release / fx.VERSION / "sample.json"
+    samples = json.loads(table.read_text())
+    for record in samples:
+        if record["token"] == fx.sample_token(fx.SCENE_A, 12):
+            record["timestamp"] += 500_000  # keyframes 11 -> 12 now 1.0 s apart: in both scene-A windows
+    table.write_text(json.dumps(samples))
+    summary = convert_nuscenes(release, version=fx.VERSION, out_dir=tmp_path / "out", image_hw=None)
+    assert summary.scenes_per_split == {"val": 1}
+    assert any(note.startswith("2 keyframes were dropped") for note in summary.notes)
+    kept = convert_nuscenes(release, version=fx.VERSION, out_dir=tmp_path / "out2", image_hw=None,
+                            max_keyframe_gap_s=1.5)
+    assert kept.scenes_per_split == {"train": 2, "val": 1}
 
 
 def test_clear_errors(release, tmp_path):
@@ -225,8 +243,8 @@ def test_command_line(release, tmp_path, capsys):
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     args = parser.parse_args(["convert", "nuscenes", "--dataroot", str(release), "--version", fx.VERSION,
-                              "--out", str(tmp_path / "out"), "--image-size", "8", "16"])
-    assert args.func(args) == 0
+                              "--out", str(tmp_path / "out"), "--image-size", "8", "16", "--no-progress"])
+    assert args.func(args) == 0 and args.max_keyframe_gap_s == 0.75
     assert "wrote 3 scenes (train: 2, val: 1) from 2 nuScenes scenes" in capsys.readouterr().out
     assert len(SceneDataset(tmp_path / "out")) == 3
     args = parser.parse_args(["convert", "nuscenes", "--dataroot", str(tmp_path / "none"), "--version",

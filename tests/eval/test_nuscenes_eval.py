@@ -24,7 +24,7 @@ from tests.convert import fixtures_nuscenes as fx
 def converted(tmp_path_factory):
     release = fx.write_nuscenes_fixture(tmp_path_factory.mktemp("nuscenes"))
     out = tmp_path_factory.mktemp("converted")
-    convert_nuscenes(release, version=fx.VERSION, out_dir=out)
+    convert_nuscenes(release, version=fx.VERSION, out_dir=out, image_hw=None)  # the files' 16 x 32
     return out
 
 
