@@ -12,22 +12,15 @@ One NAVSIM scene (a `Window` of 4 history + 10 future frames at 2 Hz, token of f
 * expert: frames 4..11 in the rear-axle frame of frame 3 (NAVSIM's ``Scene.get_future_trajectory(8)``);
 * agents: the 2 Hz boxes of frames 3..13 (ego frame -> global with each frame's ego pose; velocities
   ``gt_velocity_3d[:2]`` read in the ego frame as NAVSIM does, rotated to global) interpolated to 10 Hz per
-  track token as NAVSIM's metric cache does (`interpolate_tracks`);
+  track token as NAVSIM's metric cache does (`openscene.interpolate_tracks`);
 * map, route, centerline and speed limit from the nuPlan map (``NuPlanMap.scene_map``), traffic lights red
-  per 10 Hz frame by zero-order hold of the 2 Hz ``traffic_lights`` (`lights_10hz`);
+  per 10 Hz frame by zero-order hold of the 2 Hz ``traffic_lights`` (`openscene.lights_10hz`);
 * reference: PDM-Closed's plan (``with_pdm_closed_reference``) or the human trajectory.
 
 Example:
-    >>> import numpy as np
-    >>> from explorevla_rl.convert.navsim import interpolate_tracks
-    >>> box = lambda x: np.array([[x, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])  # seen at 0 s and 0.5 s only
-    >>> empty = 9 * [np.zeros((0, 7))]
-    >>> tracks = interpolate_tracks(
-    ...     boxes=[box(0.0), box(5.0)] + empty, names=[["vehicle"]] * 2 + 9 * [[]],
-    ...     velocities=[np.array([[10.0, 0.0, 0.0]])] * 2 + 9 * [np.zeros((0, 3))],
-    ...     track_tokens=[["a"]] * 2 + 9 * [[]], ego_poses=np.zeros((11, 3)))
-    >>> tracks.pose[0, :6, 0].tolist(), int(tracks.present[0].sum())
-    ([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], 6)
+    >>> from explorevla_rl.convert.navsim import ConvertOptions, map_name
+    >>> ConvertOptions(split="navmini", reference="human").image_hw, map_name("las_vegas")
+    ((64, 112), 'us-nv-las-vegas-strip')
 """
 
 from __future__ import annotations
@@ -35,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,17 +39,19 @@ from PIL import Image
 from explorevla_rl import defaults, schema
 from explorevla_rl.convert.depth import DepthSource
 from explorevla_rl.convert.openscene import (
+    NUM_KEYFRAMES,
     SPLIT_FILTERS,
     OpenSceneFormatError,
+    Tracks,
     Window,
     ego_pose,
+    interpolate_tracks,
+    lights_10hz,
     load_log,
     log_files,
     quaternion_matrix,
-    to_global,
     to_local,
     window_log,
-    wrap_angle,
 )
 from explorevla_rl.scenes.dataset import write_dataset
 from explorevla_rl.scenes.scene import Scene
@@ -65,12 +60,9 @@ __all__ = [
     "CAMERA",
     "ConvertOptions",
     "ConvertSummary",
-    "Tracks",
     "camera_calibration",
     "convert_navsim",
     "expert_poses",
-    "interpolate_tracks",
-    "lights_10hz",
     "map_name",
     "window_to_scene",
 ]
@@ -81,8 +73,6 @@ SIDECAR_FILE = "navsim_scenes.json"
 MAP_NAMES = {"las_vegas": "us-nv-las-vegas-strip"}
 VELOCITY_FRAMES = ("ego", "lidar")
 MAP_RADIUS_M = 100.0  # NAVSIM's metric-cache map radius
-_KEYFRAME_STEPS = round(schema.POSE_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per 2 Hz frame: 5
-_NUM_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // _KEYFRAME_STEPS + 1  # 2 Hz frames over 0..5 s: 11
 _F64 = torch.float64
 
 
@@ -107,6 +97,14 @@ class ConvertOptions:
         velocity_frame: how ``gt_velocity_3d`` is read: ``"ego"`` (NAVSIM's reading: its x, y are taken as
             ego-frame, default, for parity) or ``"lidar"`` (the producer's actual frame: rotated by
             ``lidar2ego`` into the ego frame first).
+
+    Example:
+        >>> ConvertOptions(split="navtest", image_hw=(256, 448)).reference
+        'pdm-closed'
+        >>> ConvertOptions(split="navhard")
+        Traceback (most recent call last):
+        ...
+        ValueError: split 'navhard' is not one of [...]
     """
 
     split: str = "navtrain"
@@ -131,7 +129,13 @@ class ConvertOptions:
 
 @dataclass
 class ConvertSummary:
-    """Counts of one conversion."""
+    """Counts of one conversion.
+
+    Example:
+        >>> summary = ConvertSummary(out_dir=Path("out"), split_name="navmini", num_logs=1, num_scenes=2)
+        >>> summary.describe().split(":")[0]
+        "wrote 2 scenes (split 'navmini') from 1 logs to out"
+    """
 
     out_dir: Path
     split_name: str
@@ -221,106 +225,6 @@ def _load_image(sensors_dir: Path, window: Window, index: int, image_hw: tuple[i
 
 # --------------------------------------------------------------------------------------------------
 # agents at 10 Hz
-@dataclass
-class Tracks:
-    """Objects of a scene at the 51 context frames (10 Hz, 0..5 s).
-
-    Shapes:
-        tokens [A] str; agent_class int64 [A]; size_m [A, 3] (l, w, h); present bool [A, 51];
-        pose [A, 51, 3] (box centre, global); velocity_mps [A, 51, 2] (global; 0 for static objects)
-    """
-
-    tokens: list[str]
-    agent_class: np.ndarray
-    size_m: np.ndarray
-    present: np.ndarray
-    pose: np.ndarray
-    velocity_mps: np.ndarray
-
-
-def interpolate_tracks(*, boxes: Sequence[np.ndarray], names: Sequence[Sequence[str]],
-                       velocities: Sequence[np.ndarray], track_tokens: Sequence[Sequence[str]],
-                       ego_poses: np.ndarray) -> Tracks:
-    """The 2 Hz boxes of the 11 keyframes (0, 0.5, .., 5 s) as tracks at 10 Hz, as NAVSIM's metric cache.
-
-    Boxes ``(x, y, z, l, w, h, yaw)`` are in each keyframe's ego frame and go to global with that frame's
-    ego pose; ``velocity[:2]`` is read in the ego frame (NAVSIM's reading) and rotated to global. Per track
-    token, (x, y, unwrapped heading, vx, vy) are interpolated linearly between the keyframes where the track
-    is seen, at every 10 Hz frame from its first to its last sighting; a track seen at one keyframe only
-    is present, unchanged, at all 51 frames (NAVSIM's quirk). Class and size come from the first sighting;
-    objects that are not agents (`schema.AGENT_CLASSES`) get zero velocity.
-
-    Shapes:
-        boxes K x [n_k, 7], velocities K x [n_k, 3], names / track_tokens K x [n_k], ego_poses [K, 3]
-        (K = 11) -> `Tracks` with A = number of distinct track tokens (order of first sighting)
-    """
-    num_keys = len(boxes)
-    if num_keys != _NUM_KEYFRAMES:
-        raise ValueError(
-            f"interpolate_tracks takes {_NUM_KEYFRAMES} keyframes (0..5 s at 2 Hz), got {num_keys}")
-    row: dict[str, int] = {}
-    first: list[tuple[int, int]] = []
-    for k in range(num_keys):
-        for i, token in enumerate(track_tokens[k]):
-            if token not in row:
-                row[token] = len(first)
-                first.append((k, i))
-    num_tracks = len(first)
-    state = np.zeros((num_tracks, num_keys, 5))  # [A, K, (x, y, heading, vx, vy)]
-    seen = np.zeros((num_tracks, num_keys), dtype=bool)
-    for k in range(num_keys):
-        if not len(track_tokens[k]):
-            continue
-        b = np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)
-        v = np.asarray(velocities[k], dtype=np.float64).reshape(-1, 3)
-        rows = np.array([row[t] for t in track_tokens[k]])
-        c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
-        state[rows, k, :3] = to_global(ego_poses[k], b[:, [0, 1, 6]])
-        state[rows, k, 3] = c * v[:, 0] - s * v[:, 1]
-        state[rows, k, 4] = s * v[:, 0] + c * v[:, 1]
-        seen[rows, k] = True
-    keys = np.arange(num_keys)
-    prev_seen = np.maximum.accumulate(np.where(seen, keys, -1), axis=1)  # [A, K] last sighting <= k, or -1
-    next_seen = np.flip(np.minimum.accumulate(np.flip(np.where(seen, keys, num_keys), 1), axis=1), 1)
-    first_key = np.array([f[0] for f in first], dtype=np.int64)
-    filled = np.where(prev_seen >= 0, prev_seen, first_key[:, None])  # [A, K] a seen keyframe for every k
-    state = np.take_along_axis(state, filled[..., None], axis=1)
-    state[..., 2] = np.unwrap(state[..., 2], axis=1)  # repeated headings add no turns: same as on sightings
-
-    u = np.arange(schema.NUM_CONTEXT_FRAMES) / _KEYFRAME_STEPS  # [51] time in keyframes
-    lo = prev_seen[:, np.floor(u).astype(int)]  # [A, 51]
-    hi = next_seen[:, np.ceil(u).astype(int)]
-    present = (lo >= 0) & (hi < num_keys)
-    lo_c, hi_c = np.clip(lo, 0, num_keys - 1), np.clip(hi, 0, num_keys - 1)
-    span = (hi_c - lo_c).astype(np.float64)
-    w = np.where(span > 0, (u[None] - lo_c) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [A, 51, 1]
-    s_lo = np.take_along_axis(state, lo_c[..., None], axis=1)  # [A, 51, 5]
-    s_hi = np.take_along_axis(state, hi_c[..., None], axis=1)
-    value = s_lo + w * (s_hi - s_lo)
-    single = seen.sum(axis=1) == 1  # [A]
-    value[single] = state[single, first_key[single]][:, None, :]
-    present[single] = True
-    value[..., 2] = wrap_angle(value[..., 2])
-
-    agent_class = np.array([_agent_class(names[k][i]) for k, i in first], dtype=np.int64)
-    size = np.array([np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)[i, 3:6] for k, i in first])
-    moving = np.isin(agent_class, [int(c) for c in schema.AGENT_CLASSES])
-    velocity = np.where(moving[:, None, None] & present[..., None], value[..., 3:5], 0.0)
-    pose = np.where(present[..., None], value[..., :3], 0.0)
-    return Tracks(tokens=list(row), agent_class=agent_class, size_m=size.reshape(num_tracks, 3),
-                  present=present, pose=pose, velocity_mps=velocity)
-
-
-def _agent_class(name: str) -> int:
-    key = str(name).upper()
-    if key not in schema.AgentClass.__members__:
-        raise ValueError(
-            f"unknown object class {str(name)!r}: OpenScene names are "
-            f"{[c.lower() for c in schema.AgentClass.__members__]}"
-        )
-    return int(schema.AgentClass[key])
-
-
 def _velocities(frame: dict, velocity_frame: str) -> np.ndarray:
     """``gt_velocity_3d`` ``[n, 3]`` in the ego frame under the chosen reading."""
     v = np.asarray(frame["anns"]["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3)
@@ -331,11 +235,11 @@ def _velocities(frame: dict, velocity_frame: str) -> np.ndarray:
 
 def _window_tracks(window: Window, velocity_frame: str) -> Tracks:
     h = window.num_history_frames
-    keyframes = window.frames[h - 1:h - 1 + _NUM_KEYFRAMES]
-    if len(keyframes) != _NUM_KEYFRAMES:
+    keyframes = window.frames[h - 1:h - 1 + NUM_KEYFRAMES]
+    if len(keyframes) != NUM_KEYFRAMES:
         raise ValueError(
             f"{window.log_file}: scene {window.token} has {len(keyframes)} frames from the current one on, "
-            f"the 10 Hz agents need {_NUM_KEYFRAMES} (0..5 s): convert with 10 future frames"
+            f"the 10 Hz agents need {NUM_KEYFRAMES} (0..5 s): convert with 10 future frames"
         )
     known = {c.lower() for c in schema.AgentClass.__members__}
     for j, f in enumerate(keyframes):
@@ -353,35 +257,6 @@ def _window_tracks(window: Window, velocity_frame: str) -> Tracks:
             ego_poses=np.stack([ego_pose(f) for f in keyframes]))
     except ValueError as err:
         raise OpenSceneFormatError(window.log_file, f"{err} (scene {window.token})", key="anns") from err
-
-
-# --------------------------------------------------------------------------------------------------
-# traffic lights
-def lights_10hz(traffic_lights: Sequence[Sequence[tuple[int, bool]]],
-                lane_connector_polygon_index: dict[str, int]) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Traffic lights of the 11 keyframes as ``(polygon index [L], red [L, 51], lane connector ids [L])``.
-
-    A light is a lane connector listed in some keyframe's ``traffic_lights`` whose polygon is in the map
-    excerpt (others cannot block anything and are left out); keyframe ``j`` 's status holds for frames
-    ``5 j .. 5 j + 4`` (zero-order hold, NAVSIM's ``_interpolate_traffic_light_status``); a connector not
-    listed at a keyframe is not red there.
-    """
-    ids: list[str] = []
-    for lights in traffic_lights:
-        for lane_connector_id, _ in lights:
-            key = str(int(lane_connector_id))
-            if key in lane_connector_polygon_index and key not in ids:
-                ids.append(key)
-    red_keys = np.zeros((len(ids), len(traffic_lights)), dtype=bool)
-    where = {key: i for i, key in enumerate(ids)}
-    for j, lights in enumerate(traffic_lights):
-        for lane_connector_id, is_red in lights:
-            i = where.get(str(int(lane_connector_id)))
-            if i is not None:
-                red_keys[i, j] = bool(is_red)
-    frame_key = np.minimum(np.arange(schema.NUM_CONTEXT_FRAMES) // _KEYFRAME_STEPS, len(traffic_lights) - 1)
-    index = np.array([lane_connector_polygon_index[key] for key in ids], dtype=np.int64)
-    return index, red_keys[:, frame_key], ids
 
 
 # --------------------------------------------------------------------------------------------------
@@ -414,7 +289,7 @@ def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map
     intrinsics, extrinsics = camera_calibration(current, original_hw, image_hw)
 
     polygons = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in scene_map.polygon_xy]
-    traffic = [window.frames[h - 1 + j]["traffic_lights"] for j in range(_NUM_KEYFRAMES)]
+    traffic = [window.frames[h - 1 + j]["traffic_lights"] for j in range(NUM_KEYFRAMES)]
     light_index, light_red, _ = lights_10hz(traffic, scene_map.lane_connector_polygon_index)
     centerline = np.asarray(scene_map.centerline, dtype=np.float64).reshape(-1, 3)
 
@@ -500,6 +375,38 @@ def _open_nuplan_map(maps_root: str | os.PathLike, name: str):
     return NuPlanMap.open(maps_root, name)
 
 
+def _excerpt(maps: dict, window: Window, *, open_map: Callable, maps_root: str | os.PathLike):
+    """``(map excerpt, map name)`` around the window's current pose (maps opened once per name)."""
+    current = window.current
+    name = map_name(str(current["map_location"]))
+    if name not in maps:
+        maps[name] = open_map(maps_root, name)
+    try:
+        excerpt = maps[name].scene_map(ego_pose=ego_pose(current),
+                                       route_roadblock_ids=[str(r) for r in current["roadblock_ids"]],
+                                       radius_m=MAP_RADIUS_M)
+    except ValueError as err:
+        frame = window.start + window.num_history_frames - 1
+        raise ValueError(f"{window.log_file}, frame {frame} (scene {window.token}, map {name!r}): the map "
+                         f"excerpt failed: {err}") from err
+    return excerpt, name
+
+
+def _sidecar_entry(window: Window, excerpt, *, map_name: str, reference: str) -> dict:
+    """What ``navsim_scenes.json`` records for one scene (JSON types only)."""
+    current = window.current
+    limit = getattr(excerpt, "speed_limit_mps", None)
+    return {
+        "log_name": str(current["log_name"]), "log_file": Path(window.log_file).name,
+        "scene_token": str(current["scene_token"]), "frame_tokens": [str(f["token"]) for f in window.frames],
+        "max_frame_gap_us": int(window.max_frame_gap_us), "map_name": map_name,
+        "route_roadblock_ids": [str(r) for r in current["roadblock_ids"]],
+        "corrected_route_roadblock_ids": [str(r) for r in getattr(excerpt, "route_roadblock_ids", [])],
+        "starting_lane_id": getattr(excerpt, "starting_lane_id", None),
+        "speed_limit_mps": None if limit is None else float(limit), "reference": reference,
+    }
+
+
 def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLike,
                    maps_root: str | os.PathLike, out_dir: str | os.PathLike,
                    options: ConvertOptions = ConvertOptions(), split_name: str | None = None,
@@ -517,7 +424,8 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
     Raises:
         OpenSceneFormatError: a pickle or a sensor file it names is missing or malformed (file, frame, key).
         FileNotFoundError: a folder does not exist.
-        ValueError: no window of any log passes the split's filter.
+        ValueError: no window of any log passes the split's filter, or a map excerpt fails (the message
+            names log, frame, scene and map).
     """
     from tqdm import tqdm
 
@@ -549,28 +457,14 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
             if options.max_frame_gap_us is not None and window.max_frame_gap_us > options.max_frame_gap_us:
                 summary.num_dropped_for_gap += 1
                 continue
-            current = window.current
-            name = map_name(str(current["map_location"]))
-            if name not in maps:
-                maps[name] = open_map(maps_root, name)
-            excerpt = maps[name].scene_map(ego_pose=ego_pose(current),
-                                           route_roadblock_ids=[str(r) for r in current["roadblock_ids"]],
-                                           radius_m=MAP_RADIUS_M)
+            excerpt, name = _excerpt(maps, window, open_map=open_map, maps_root=maps_root)
             scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
                                           image_hw=tuple(options.image_hw), depth=depth,
                                           velocity_frame=options.velocity_frame))
             limits.append(getattr(excerpt, "speed_limit_mps", None))
             summary.per_log[scenes[-1].log_name] = summary.per_log.get(scenes[-1].log_name, 0) + 1
-            sidecar[window.token] = {
-                "log_name": scenes[-1].log_name, "log_file": path.name,
-                "scene_token": str(current["scene_token"]),
-                "frame_tokens": [str(f["token"]) for f in window.frames],
-                "max_frame_gap_us": int(window.max_frame_gap_us), "map_name": name,
-                "route_roadblock_ids": [str(r) for r in current["roadblock_ids"]],
-                "corrected_route_roadblock_ids": list(getattr(excerpt, "route_roadblock_ids", [])),
-                "starting_lane_id": getattr(excerpt, "starting_lane_id", None),
-                "speed_limit_mps": limits[-1], "reference": options.reference,
-            }
+            sidecar[window.token] = _sidecar_entry(window, excerpt, map_name=name,
+                                                   reference=options.reference)
     if not scenes:
         raise ValueError(
             f"no scene in {len(files)} logs of {logs_dir} passes the {options.split!r} filter "

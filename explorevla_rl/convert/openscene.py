@@ -10,7 +10,9 @@ time gaps). NAVSIM cuts a log into scenes of ``num_history + num_future`` consec
 * `window_log` cuts it exactly as NAVSIM's ``filter_scenes`` does for a `SplitFilter`, and records the
   largest time gap inside each window (`Window.max_frame_gap_us`);
 * `ego_pose`, `quaternion_yaw`, `quaternion_matrix`, `to_local`, `to_global` are the frame geometry
-  (float64 throughout: UTM coordinates are ~4e6 m).
+  (float64 throughout: UTM coordinates are ~4e6 m);
+* `interpolate_tracks` and `lights_10hz` resample the 2 Hz boxes and traffic lights of 0..5 s to the
+  scenes' 51 frames at 10 Hz, as NAVSIM's metric cache does.
 
 Example:
     >>> from explorevla_rl.convert.openscene import SPLIT_FILTERS, window_log
@@ -20,6 +22,16 @@ Example:
     (7, '0000000000000003', 500000)
     >>> len(window_log(frames, SPLIT_FILTERS["navmini"]))   # non-overlapping windows of 14
     1
+    >>> import numpy as np
+    >>> from explorevla_rl.convert.openscene import interpolate_tracks
+    >>> box = lambda x: np.array([[x, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])  # seen at 0 s and 0.5 s only
+    >>> empty = 9 * [np.zeros((0, 7))]
+    >>> tracks = interpolate_tracks(
+    ...     boxes=[box(0.0), box(5.0)] + empty, names=[["vehicle"]] * 2 + 9 * [[]],
+    ...     velocities=[np.array([[10.0, 0.0, 0.0]])] * 2 + 9 * [np.zeros((0, 3))],
+    ...     track_tokens=[["a"]] * 2 + 9 * [[]], ego_poses=np.zeros((11, 3)))
+    >>> tracks.pose[0, :6, 0].tolist(), int(tracks.present[0].sum())
+    ([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], 6)
 """
 
 from __future__ import annotations
@@ -34,13 +46,19 @@ from pathlib import Path
 
 import numpy as np
 
+from explorevla_rl import schema
+
 __all__ = [
     "CAMERA_NAMES",
+    "NUM_KEYFRAMES",
     "SPLIT_FILTERS",
     "OpenSceneFormatError",
     "SplitFilter",
+    "Tracks",
     "Window",
     "ego_pose",
+    "interpolate_tracks",
+    "lights_10hz",
     "load_log",
     "log_files",
     "quaternion_matrix",
@@ -60,6 +78,8 @@ FRAME_KEYS = (
     "ego_dynamic_state", "traffic_lights", "driving_command", "cams",
 )
 CAMERA_KEYS = ("data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic")
+KEYFRAME_STEPS = round(schema.POSE_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per 2 Hz frame: 5
+NUM_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // KEYFRAME_STEPS + 1  # 2 Hz frames over 0..5 s: 11
 ANNOTATION_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "track_tokens")
 
 
@@ -102,6 +122,11 @@ class SplitFilter:
 
     ``frame_interval`` is the stride between window starts (NAVSIM's ``null`` means the window length:
     non-overlapping windows); ``data_split`` is the OpenScene split whose logs the filter reads.
+
+    Example:
+        >>> f = SPLIT_FILTERS["navmini"]
+        >>> f.data_split, f.num_frames, f.stride, SPLIT_FILTERS["navtrain"].stride
+        ('mini', 14, 14, 1)
     """
 
     data_split: str
@@ -135,6 +160,12 @@ class Window:
 
     ``token`` is the token of the last history frame (NAVSIM's ``initial_token``); ``max_frame_gap_us`` is
     the largest timestamp step inside the window (500 000 without dropped frames).
+
+    Example:
+        >>> frames = [{"token": str(i), "timestamp": 500_000 * i, "roadblock_ids": ["1"]} for i in range(14)]
+        >>> w = window_log(frames, SPLIT_FILTERS["navtest"])[0]
+        >>> w.token, w.current["token"], len(w.frames)
+        ('3', '3', 14)
     """
 
     log_file: str
@@ -315,3 +346,140 @@ def to_global(origin: np.ndarray, local: np.ndarray) -> np.ndarray:
     x = origin[0] + c * p[:, 0] - s * p[:, 1]
     y = origin[1] + s * p[:, 0] + c * p[:, 1]
     return np.stack([x, y, wrap_angle(p[:, 2] + origin[2])], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------------
+# agents and traffic lights at 10 Hz (NAVSIM's metric-cache resampling of the 2 Hz keyframes)
+@dataclass
+class Tracks:
+    """Objects of a scene at the 51 context frames (10 Hz, 0..5 s).
+
+    Shapes:
+        tokens [A] str; agent_class int64 [A]; size_m [A, 3] (l, w, h); present bool [A, 51];
+        pose [A, 51, 3] (box centre, global); velocity_mps [A, 51, 2] (global; 0 for static objects)
+
+    Example:
+        >>> import numpy as np
+        >>> t = Tracks(tokens=[], agent_class=np.zeros(0, dtype=np.int64), size_m=np.zeros((0, 3)),
+        ...            present=np.zeros((0, 51), dtype=bool), pose=np.zeros((0, 51, 3)),
+        ...            velocity_mps=np.zeros((0, 51, 2)))
+        >>> t.pose.shape
+        (0, 51, 3)
+    """
+
+    tokens: list[str]
+    agent_class: np.ndarray
+    size_m: np.ndarray
+    present: np.ndarray
+    pose: np.ndarray
+    velocity_mps: np.ndarray
+
+
+def interpolate_tracks(*, boxes: Sequence[np.ndarray], names: Sequence[Sequence[str]],
+                       velocities: Sequence[np.ndarray], track_tokens: Sequence[Sequence[str]],
+                       ego_poses: np.ndarray) -> Tracks:
+    """The 2 Hz boxes of the 11 keyframes (0, 0.5, .., 5 s) as tracks at 10 Hz, as NAVSIM's metric cache.
+
+    Boxes ``(x, y, z, l, w, h, yaw)`` are in each keyframe's ego frame and go to global with that frame's
+    ego pose; ``velocity[:2]`` is read in the ego frame (NAVSIM's reading) and rotated to global. Per track
+    token, (x, y, unwrapped heading, vx, vy) are interpolated linearly between the keyframes where the track
+    is seen, at every 10 Hz frame from its first to its last sighting; a track seen at one keyframe only
+    is present, unchanged, at all 51 frames (NAVSIM's quirk). Class and size come from the first sighting;
+    objects that are not agents (`schema.AGENT_CLASSES`) get zero velocity.
+
+    Shapes:
+        boxes K x [n_k, 7], velocities K x [n_k, 3], names / track_tokens K x [n_k], ego_poses [K, 3]
+        (K = 11) -> `Tracks` with A = number of distinct track tokens (order of first sighting)
+    """
+    num_keys = len(boxes)
+    if num_keys != NUM_KEYFRAMES:
+        raise ValueError(
+            f"interpolate_tracks takes {NUM_KEYFRAMES} keyframes (0..5 s at 2 Hz), got {num_keys}")
+    row: dict[str, int] = {}
+    first: list[tuple[int, int]] = []
+    for k in range(num_keys):
+        for i, token in enumerate(track_tokens[k]):
+            if token not in row:
+                row[token] = len(first)
+                first.append((k, i))
+    num_tracks = len(first)
+    state = np.zeros((num_tracks, num_keys, 5))  # [A, K, (x, y, heading, vx, vy)]
+    seen = np.zeros((num_tracks, num_keys), dtype=bool)
+    for k in range(num_keys):
+        if not len(track_tokens[k]):
+            continue
+        b = np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)
+        v = np.asarray(velocities[k], dtype=np.float64).reshape(-1, 3)
+        rows = np.array([row[t] for t in track_tokens[k]])
+        c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
+        state[rows, k, :3] = to_global(ego_poses[k], b[:, [0, 1, 6]])
+        state[rows, k, 3] = c * v[:, 0] - s * v[:, 1]
+        state[rows, k, 4] = s * v[:, 0] + c * v[:, 1]
+        seen[rows, k] = True
+    keys = np.arange(num_keys)
+    prev_seen = np.maximum.accumulate(np.where(seen, keys, -1), axis=1)  # [A, K] last sighting <= k, or -1
+    next_seen = np.flip(np.minimum.accumulate(np.flip(np.where(seen, keys, num_keys), 1), axis=1), 1)
+    first_key = np.array([f[0] for f in first], dtype=np.int64)
+    filled = np.where(prev_seen >= 0, prev_seen, first_key[:, None])  # [A, K] a seen keyframe for every k
+    state = np.take_along_axis(state, filled[..., None], axis=1)
+    state[..., 2] = np.unwrap(state[..., 2], axis=1)  # repeated headings add no turns: same as on sightings
+
+    u = np.arange(schema.NUM_CONTEXT_FRAMES) / KEYFRAME_STEPS  # [51] time in keyframes
+    lo = prev_seen[:, np.floor(u).astype(int)]  # [A, 51]
+    hi = next_seen[:, np.ceil(u).astype(int)]
+    present = (lo >= 0) & (hi < num_keys)
+    lo_c, hi_c = np.clip(lo, 0, num_keys - 1), np.clip(hi, 0, num_keys - 1)
+    span = (hi_c - lo_c).astype(np.float64)
+    w = np.where(span > 0, (u[None] - lo_c) / np.where(span > 0, span, 1.0), 0.0)[..., None]  # [A, 51, 1]
+    s_lo = np.take_along_axis(state, lo_c[..., None], axis=1)  # [A, 51, 5]
+    s_hi = np.take_along_axis(state, hi_c[..., None], axis=1)
+    value = s_lo + w * (s_hi - s_lo)
+    single = seen.sum(axis=1) == 1  # [A]
+    value[single] = state[single, first_key[single]][:, None, :]
+    present[single] = True
+    value[..., 2] = wrap_angle(value[..., 2])
+
+    agent_class = np.array([_agent_class(names[k][i]) for k, i in first], dtype=np.int64)
+    size = np.array([np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)[i, 3:6] for k, i in first])
+    moving = np.isin(agent_class, [int(c) for c in schema.AGENT_CLASSES])
+    velocity = np.where(moving[:, None, None] & present[..., None], value[..., 3:5], 0.0)
+    pose = np.where(present[..., None], value[..., :3], 0.0)
+    return Tracks(tokens=list(row), agent_class=agent_class, size_m=size.reshape(num_tracks, 3),
+                  present=present, pose=pose, velocity_mps=velocity)
+
+
+def _agent_class(name: str) -> int:
+    key = str(name).upper()
+    if key not in schema.AgentClass.__members__:
+        raise ValueError(
+            f"unknown object class {str(name)!r}: OpenScene names are "
+            f"{[c.lower() for c in schema.AgentClass.__members__]}"
+        )
+    return int(schema.AgentClass[key])
+
+
+def lights_10hz(traffic_lights: Sequence[Sequence[tuple[int, bool]]],
+                lane_connector_polygon_index: dict[str, int]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Traffic lights of the 11 keyframes as ``(polygon index [L], red [L, 51], lane connector ids [L])``.
+
+    A light is a lane connector listed in some keyframe's ``traffic_lights`` whose polygon is in the map
+    excerpt (others cannot block anything and are left out); keyframe ``j`` 's status holds for frames
+    ``5 j .. 5 j + 4`` (zero-order hold, NAVSIM's ``_interpolate_traffic_light_status``); a connector not
+    listed at a keyframe is not red there.
+    """
+    ids: list[str] = []
+    for lights in traffic_lights:
+        for lane_connector_id, _ in lights:
+            key = str(int(lane_connector_id))
+            if key in lane_connector_polygon_index and key not in ids:
+                ids.append(key)
+    red_keys = np.zeros((len(ids), len(traffic_lights)), dtype=bool)
+    where = {key: i for i, key in enumerate(ids)}
+    for j, lights in enumerate(traffic_lights):
+        for lane_connector_id, is_red in lights:
+            i = where.get(str(int(lane_connector_id)))
+            if i is not None:
+                red_keys[i, j] = bool(is_red)
+    frame_key = np.minimum(np.arange(schema.NUM_CONTEXT_FRAMES) // KEYFRAME_STEPS, len(traffic_lights) - 1)
+    index = np.array([lane_connector_polygon_index[key] for key in ids], dtype=np.int64)
+    return index, red_keys[:, frame_key], ids

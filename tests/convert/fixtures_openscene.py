@@ -235,3 +235,13 @@ class ToyMap:
         self.calls.append({"ego_pose": np.array(ego_pose), "route": list(route_roadblock_ids),
                            "radius_m": radius_m})
         return ToyMapExcerpt()
+
+
+def write_depth_maps(depth_root: Path, frames: list[dict]) -> None:
+    """16-bit PNG depth maps (millimetres) for CAM_F0 of every frame, as docs/depth_maps.md lays them out:
+    a ground-plane-like ramp from 60 m at the top row to 2 m at the bottom row, plus 0.1 m per list entry."""
+    rows = np.linspace(60.0, 2.0, IMAGE_HW[0])[:, None] * np.ones((1, IMAGE_HW[1]))
+    for index, frame in enumerate(frames):
+        path = depth_root / Path(frame["cams"]["CAM_F0"]["data_path"]).with_suffix(".png")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.round((rows + 0.1 * index) * 1000).astype(np.uint16)).save(path)

@@ -17,15 +17,8 @@ import torch
 from pyquaternion import Quaternion
 
 from explorevla_rl import schema
-from explorevla_rl.convert.navsim import (
-    SIDECAR_FILE,
-    ConvertOptions,
-    camera_calibration,
-    convert_navsim,
-    interpolate_tracks,
-    lights_10hz,
-)
-from explorevla_rl.convert.openscene import OpenSceneFormatError
+from explorevla_rl.convert.navsim import SIDECAR_FILE, ConvertOptions, camera_calibration, convert_navsim
+from explorevla_rl.convert.openscene import OpenSceneFormatError, interpolate_tracks, lights_10hz
 from explorevla_rl.scenes.dataset import SceneDataset
 from tests.convert import fixtures_openscene as fx
 
@@ -233,6 +226,18 @@ def test_depth_maps_are_read_per_frame(tmp_path):
             np.zeros((2, 2, 2), dtype=np.float32))
     with pytest.raises(ValueError, match=r"a \.npy depth map must be a 2-D float array"):
         _convert(tmp_path, max_scenes=1, depth_root=depth_root)
+
+
+def test_png_depth_maps_are_millimetres_resized(tmp_path):
+    frames = _inputs(tmp_path)
+    fx.write_depth_maps(tmp_path / "depth", frames)
+    _, ds = _convert(tmp_path, max_scenes=1, depth_root=tmp_path / "depth")
+    depth = ds[0].camera_depth_m.numpy()  # [2, 16, 28]: entries 2 and 3
+    # nearest-exact row r of 16 samples source row floor((r + 0.5) * 120 / 16) of the 60 m .. 2 m ramp
+    src = np.floor((np.arange(16) + 0.5) * 120 / 16).astype(int)
+    ramp = 60.0 - 58.0 * src / 119
+    np.testing.assert_allclose(depth[1, :, 0], np.round((ramp + 0.3) * 1000) / 1000, atol=1e-4)
+    np.testing.assert_allclose(depth[0, :, 5], np.round((ramp + 0.2) * 1000) / 1000, atol=1e-4)
 
 
 def test_filters_max_scenes_gap_and_tokens(tmp_path):
