@@ -551,8 +551,9 @@ def _write_toy_layers(path: Path, *, second_lane: bool, wgs84: bool) -> None:
                 pyogrio.raw.write(utm, wkb, [values[0]], ["fid"], layer=name, driver="GPKG",
                                   geometry_type=kind, crs=f"EPSG:{_TOY_EPSG}")
                 sql = f'SELECT fid, ST_Transform(geom, 4326) AS geom FROM "{name}"'
-                wkb = pyogrio.raw.read(utm, sql=sql)[2]
-                wkb = wkb if wkb is not None else np.empty(0, dtype=object)
+                _, fids, projected, _ = pyogrio.raw.read(utm, sql=sql, return_fids=True)  # in fid order
+                by_fid = dict(zip(fids.tolist(), projected if projected is not None else []))
+                wkb = np.array([by_fid[f] for f in values[0].tolist()], dtype=object)
             pyogrio.raw.write(path, wkb, list(values), list(names), field_mask=list(masks), layer=name,
                               driver="GPKG", geometry_type=kind, crs=crs)
     keys = np.array(["geographicCoordSystem", "projectedCoordSystem"], dtype=object)
