@@ -84,6 +84,12 @@ def test_constant_velocity_lags_the_accelerating_expert(converted):
     m = evaluate_planning(ConstantVelocityPolicy(), converted, split="train", batch_size=1)
     assert m["per_step"]["l2"] == pytest.approx([0.125 * n * (n + 1) for n in range(1, 7)])
     assert m["per_step"]["collision"] == [0.0] * 6 and m["num_scenes"] == 2
+    # scene B: the backward difference over 0.15 rad of a 20 m circle is the chord, 40 sin(0.075) m / 0.5 s
+    m = evaluate_planning(ConstantVelocityPolicy(), converted, split="val")
+    n = np.arange(1, 7)
+    step_m = 40 * math.sin(0.075)
+    want = np.hypot(step_m * n - 20 * np.sin(0.15 * n), 20 * (1 - np.cos(0.15 * n)))
+    assert m["per_step"]["l2"] == pytest.approx(want.tolist(), rel=1e-6)
 
 
 def test_batches_add_up_to_the_whole():
