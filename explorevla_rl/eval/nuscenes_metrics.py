@@ -23,10 +23,10 @@ waypoint heading instead), UniAD's size by default (4.084 m x 1.85 m), its centr
 ``evaluate_single_coll``; their waypoints are LiDAR-frame positions, about 0.94 m ahead of the rear
 axle on the nuScenes car, so `REAR_AXLE_EGO_CENTER_OFFSET_M` = 1.44 m places the box as they do for
 rear-axle waypoints: `evaluate_planning` and ``explorevla-rl eval --metric nuscenes`` use that); each
-agent is its oriented box at that future step. L2 is measured between rear-axle positions, theirs
-between LiDAR positions: the two differ only where predicted and true headings differ. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV grid;
-here the test is exact (separating axes of the two rectangles), so numbers can differ from theirs on
-boxes that only graze.
+agent is its oriented box at that future step. ST-P3 and UniAD rasterize the agents on a 0.5 m BEV
+grid; here the test is exact (separating axes of the two rectangles), so numbers can differ from theirs
+on boxes that only graze. L2 is measured between rear-axle positions, theirs between LiDAR positions:
+the two differ only where predicted and true headings differ.
 
 Example:
     >>> import torch
