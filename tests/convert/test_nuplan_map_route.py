@@ -18,7 +18,17 @@ from explorevla_rl.convert.nuplan_route import (
     roadblock_candidates,
     starting_lane,
 )
-from tests.convert.fixtures_map import OX, OY, FakeEdge, FakeGraph, at, literal_bfs, toy_map
+from tests.convert.fixtures_map import (
+    OX,
+    OY,
+    FakeEdge,
+    FakeGraph,
+    at,
+    literal_bfs,
+    toy_layers,
+    toy_map,
+    write_layers,
+)
 
 L = schema.MapLayer
 
@@ -229,3 +239,14 @@ def test_remove_route_loops_cuts_at_the_first_overlapping_connector():
     assert remove_route_loops(graph, ["r1", "c1", "r2", "c2", "c3", "r1"]) == ["r1", "c1", "r2", "c2"]
     assert remove_route_loops(graph, ["r1", "c1", "r2", "c4", "c2"]) == ["r1", "c1", "r2", "c4", "c2"]
     assert remove_route_loops(graph, ["c1", "r1"]) == ["c1", "r1"]
+
+
+def test_multipolygon_parts_become_rings_with_one_token(tmp_path):
+    two = shapely.MultiPolygon([shapely.box(49, -3, 55, 3), shapely.box(55, -3, 61, 3)])
+    layers = toy_layers(intersections=("MultiPolygon", ("fid",), [(two, 400)]))
+    path = write_layers(tmp_path / "m.gpkg", layers)
+    sm = NuPlanMap(gpkg_path=path, map_name="x").scene_map(ego_pose=at(10.0), route_roadblock_ids=["100"])
+    assert sm.polygon_tokens == ["100", "200", "1000", "2000", "3000", "400", "400"]
+    assert sm.polygon_layer[-2:] == [L.INTERSECTION, L.INTERSECTION]
+    assert [len(r) for r in sm.polygon_xy[-2:]] == [4, 4]
+    np.testing.assert_allclose(np.sort(np.unique(sm.polygon_xy[-1][:, 0])) - OX, [55, 61], atol=1e-6)
