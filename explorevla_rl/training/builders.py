@@ -12,7 +12,10 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
+import pickle
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -126,16 +129,60 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
     adapters disabled.
     """
     from explorevla_rl.policies import adapters_disabled
-    from explorevla_rl.rewards import ExplorationBonus, PDMReward, RewardModule, SafetyGatedReward
+    from explorevla_rl.rewards import ExplorationBonus
+
+    bonus = None
+    if config.reward != "pdms":
+        bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
+    reward = _combine_reward(config, bonus)
+    _CONFIG_REWARDS.add(reward)
+    return reward
+
+
+def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
+    """The reward of ``config.reward`` for a collector worker, which loads the stage-1 model itself.
+
+    The bonus needs only the frozen stage-1 world model (the policy with its adapters off is that model),
+    so a worker builds it from ``config.stage1_checkpoint`` with no adapters and no link to the learner.
+    The normalizer must be the checkpoint's calibrated (fixed) one: a running normalizer would move
+    apart in every worker and is refused by `check_collector_workers`.
+    """
+    from explorevla_rl.rewards import ExplorationBonus
+    from explorevla_rl.world_model.checkpoint import load_checkpoint
+
+    bonus = None
+    if config.reward != "pdms":
+        model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
+        model.requires_grad_(False)
+        if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
+            raise ValueError(_running_normalizer_message(config))
+        normalizer.training = False
+        bonus = ExplorationBonus(model, normalizer)
+    return _combine_reward(config, bonus)
+
+
+def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:
+    from explorevla_rl.rewards import PDMReward, RewardModule, SafetyGatedReward
 
     quality = PDMReward(config.pdm_version)
     if config.reward == "pdms":
         return RewardModule([quality])
-    bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
     if config.reward == "bonus":
         return RewardModule([bonus, quality], weights=[1.0, 0.0])
     return RewardModule([SafetyGatedReward(quality=quality, bonus=bonus, delta=config.safety_delta,
                                            weight=config.bonus_weight)])
+
+
+def _running_normalizer_message(config: GRPOConfig) -> str:
+    return (f"collector_workers={config.collector_workers} with reward={config.reward!r}: the stage-1 "
+            f"checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy normalizer, and a "
+            "running one would drift apart in each worker process; calibrate it in stage 1 "
+            "(`explorevla-rl train-stage1` does, see world_model.stage1.calibrate_normalizer), or set "
+            "collector_workers=0, or reward='pdms'")
+
+
+#: the reward modules `build_reward` made from a config: collector workers rebuild those from the config
+_CONFIG_REWARDS: weakref.WeakSet = weakref.WeakSet()
 
 
 def reward_parts(config: GRPOConfig, terms: Any) -> tuple[torch.Tensor, torch.Tensor]:
@@ -173,17 +220,127 @@ def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device
 
 
 def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps: int) -> Any:
-    """A TorchRL `Collector` yielding one collection (``batch_size`` rows, one env step) per iteration.
+    """A TorchRL collector yielding one collection (``batch_size`` rows, one env step) per iteration.
+
+    ``collector_workers=0``: a `Collector` stepping ``env`` in this process. ``collector_workers=N``:
+    ``Collector(..., num_collectors=N, sync=True)``, i.e. a `MultiSyncCollector` (or a `RayCollector`
+    with ``collector_backend="ray"``) whose N workers each build their own env over shard
+    ``(rank, world_size, worker, N)`` of ``env``'s scenes and their own reward (`make_worker_env`), draw
+    ``scenes_per_batch / N`` scenes each, sample with the shared policy and score there; the batch
+    stacks the workers' rows ``[N, batch_size / N, 1]``, so ``reshape(-1)`` still holds whole adjacent
+    groups. Call ``update_policy_weights_()`` after each update and ``shutdown()`` at the end.
 
     ``reset_at_each_iter=True``: each iteration draws its scenes with a reset at its start, so that the
-    draw depends only on the env's seed at that moment (which the loop sets per step, making resumed
-    runs draw the same scenes), never on what the previous iteration's automatic reset left behind.
+    draw depends only on the env's seed at that moment (which the loop sets per step through
+    `seed_collection`, making resumed runs draw the same scenes), never on what the previous iteration's
+    automatic reset left behind.
     """
     from torchrl.collectors import Collector
 
-    return Collector(env, actor, frames_per_batch=config.batch_size,
-                     total_frames=num_steps * config.batch_size,
-                     reset_at_each_iter=True, auto_register_policy_transforms=False)
+    common = dict(frames_per_batch=config.batch_size, total_frames=num_steps * config.batch_size,
+                  reset_at_each_iter=True)
+    if config.collector_workers == 0:
+        return Collector(env, actor, auto_register_policy_transforms=False, **common)
+    env_fns = worker_env_factories(config, env)
+    if config.collector_backend == "ray":
+        if importlib.util.find_spec("ray") is None:
+            raise ImportError("collector_backend='ray' needs the 'ray' package: pip install ray (or use "
+                              "collector_backend='process' for local worker processes)")
+        return Collector(env_fns, actor, backend="ray", num_collectors=len(env_fns), sync=True,
+                         backend_options={"collector_kwargs": {"auto_register_policy_transforms": False},
+                                          "remote_configs": {"num_cpus": 1}}, **common)
+    return Collector(env_fns, actor, num_collectors=len(env_fns), sync=True, cat_results="stack",
+                     auto_register_policy_transforms=False, **common)
+
+
+def worker_env_factories(config: GRPOConfig, env: Any) -> list[functools.partial]:
+    """One picklable env constructor per collector worker (`make_worker_env` with that worker's shard).
+
+    The workers read the scenes ``env`` reads (a dataset reopened by path and split, or the in-memory
+    `Scene` batch pickled along) and use ``env``'s reward: rebuilt from the config in each worker when
+    `build_reward` made it (`build_worker_reward`), else pickled along (it must pickle: module-level
+    functions and classes, no lambdas). Errors here, before any process starts, name what to change.
+    """
+    workers = config.collector_workers
+    check_collector_workers(config, env)
+    shard = env.sampler.shard
+    reward = None if env.reward_module in _CONFIG_REWARDS else env.reward_module
+    scenes, split = _worker_scenes(env.source)
+    for what, value in (("reward", reward), ("scenes", scenes)):
+        if value is None:
+            continue
+        try:
+            pickle.dumps(value)
+        except (pickle.PicklingError, TypeError, AttributeError) as err:
+            raise TypeError(f"collector_workers={workers}: the env's {what} ({type(value).__name__}) cannot "
+                            f"be sent to worker processes ({err}); use module-level functions or classes "
+                            "(no lambdas or local functions), or collector_workers=0") from err
+    device = None if env.device is None else str(env.device)
+    values = config.to_dict()
+    return [functools.partial(make_worker_env, values, rank=shard.rank, world_size=shard.world_size,
+                              worker=worker, device=device, scenes=scenes, split=split, reward=reward)
+            for worker in range(workers)]
+
+
+def check_collector_workers(config: GRPOConfig, env: Any) -> None:
+    """Refuse worker settings that cannot work, before any process starts (errors name the value)."""
+    workers = config.collector_workers
+    shard = env.sampler.shard
+    num_scenes, shards = len(env.source), shard.world_size * workers
+    if num_scenes < shards:
+        most = max(num_scenes // shard.world_size, 1)
+        raise ValueError(f"collector_workers={workers} x world_size={shard.world_size} = {shards} scene "
+                         f"shards, but the training scenes hold only {num_scenes}: every worker needs scenes "
+                         f"of its own; set collector_workers <= {most} or add scenes")
+    if env.reward_module in _CONFIG_REWARDS:
+        for normalizer in _bonus_normalizers(env.reward_module):
+            if normalizer.mode != "fixed" or not normalizer.calibrated:
+                raise ValueError(_running_normalizer_message(config))
+
+
+def _bonus_normalizers(reward: Any) -> list[Any]:
+    from explorevla_rl.rewards import ExplorationBonus
+
+    out = []
+    for term in reward.terms:
+        for part in (term, getattr(term, "bonus", None)):
+            if isinstance(part, ExplorationBonus):
+                out.append(part.normalizer)
+    return out
+
+
+def _worker_scenes(source: Any) -> tuple[Any, str | None]:
+    """``(scenes, split)`` a worker opens: a dataset path and split (reopened), a Scene batch, a source."""
+    from explorevla_rl.envs.source import SceneBatchSource
+    from explorevla_rl.scenes.dataset import SceneDataset
+
+    if isinstance(source, SceneDataset):
+        return str(source.path), source.split
+    if isinstance(source, SceneBatchSource):
+        return source.scenes, None
+    return source, None
+
+
+def make_worker_env(config_values: dict[str, Any], *, rank: int, world_size: int, worker: int,
+                    device: str | None, scenes: Any = None, split: str | None = None,
+                    reward: Any = None) -> Any:
+    """A collector worker's `SceneReplayEnv`: shard ``(rank, world_size, worker, collector_workers)``,
+    ``scenes_per_batch / collector_workers`` scenes per reset, the config's reward unless one is given.
+
+    Module-level and fed plain values, so that TorchRL can pickle it into a spawned worker process.
+    """
+    from explorevla_rl.envs import SceneReplayEnv, Shard
+
+    config = GRPOConfig.from_dict(config_values)
+    workers = config.collector_workers
+    if reward is None:
+        reward = build_worker_reward(config, device or "cpu")
+    if scenes is None:
+        scenes, split = config.scenes, config.train_split
+    return SceneReplayEnv(scenes, reward=reward, num_scenes=config.scenes_per_batch // workers,
+                          group_size=config.group_size, sampling="random",
+                          seed=config.seed * 1_000_003 + rank * workers + worker, device=device, split=split,
+                          shard=Shard(rank, world_size, worker, workers))
 
 
 def seed_collection(env: Any, collector: Any, seed: int) -> None:
