@@ -7,7 +7,8 @@ pickle holds 29 frames with a 1.0 s gap between list entries 18 and 19; list ent
 ``roadblock_ids``. Four objects, given here in global coordinates and written ego-frame as the producer does:
 
 * ``veh``: a vehicle at (O + (20 + 6 t, 1)), heading 0, 6 m/s along +x, in every frame;
-* ``ped``: a pedestrian at (O + (30, 3 - t)), walking -y at 1 m/s, missing from list entry 10;
+* ``ped``: a pedestrian at (O + (30, 6 - 0.2 t)) beside the road, walking -y at 0.2 m/s, missing from list
+  entry 10;
 * ``cone``: a traffic cone at O + (45, -3), only in list entry 8;
 * ``bike``: a bicycle at O + (10 + 2 t, -1.5) whose heading turns through +-pi (3.0 + 0.1 t, wrapped).
 
@@ -72,8 +73,9 @@ def object_states(index: int) -> list[tuple[str, str, np.ndarray, np.ndarray, np
     out = [("veh", "vehicle", np.array([ORIGIN[0] + 20 + 6 * t, ORIGIN[1] + 1.0, 0.8, 0.0]),
             np.array([4.5, 2.0, 1.6]), np.array([6.0, 0.0, 0.0]))]
     if index != 10:
-        out.append(("ped", "pedestrian", np.array([ORIGIN[0] + 30, ORIGIN[1] + 3 - t, 0.9, -math.pi / 2]),
-                    np.array([0.8, 0.8, 1.8]), np.array([0.0, -1.0, 0.0])))
+        out.append(("ped", "pedestrian", np.array([ORIGIN[0] + 30, ORIGIN[1] + 6 - 0.2 * t, 0.9,
+                                                  -math.pi / 2]),
+                    np.array([0.8, 0.8, 1.8]), np.array([0.0, -0.2, 0.0])))
     if index == 8:
         out.append(("cone", "traffic_cone", np.array([ORIGIN[0] + 45, ORIGIN[1] - 3, 0.3, 0.2]),
                     np.array([0.3, 0.3, 0.7]), np.zeros(3)))

@@ -57,7 +57,7 @@ def truth(track: str, time_s: float) -> np.ndarray:
     if track == "veh":
         return np.array([O_X + 20 + 6 * time_s, O_Y + 1.0, 0.0])
     if track == "ped":
-        return np.array([O_X + 30, O_Y + 3 - time_s, -math.pi / 2])
+        return np.array([O_X + 30, O_Y + 6 - 0.2 * time_s, -math.pi / 2])
     if track == "bike":
         heading = (3.0 + 0.1 * time_s + math.pi) % (2 * math.pi) - math.pi
         return np.array([O_X + 10 + 2 * time_s, O_Y - 1.5, heading])
@@ -166,7 +166,7 @@ def test_velocities_navsim_reading_and_lidar_reading(flat, tmp_path):
     # global velocity comes out rotated by -0.1 rad
     c, s = math.cos(0.1), math.sin(0.1)
     np.testing.assert_allclose(scene.agent_velocity_mps[0].numpy(), [[6 * c, -6 * s]] * 51, atol=1e-9)
-    np.testing.assert_allclose(scene.agent_velocity_mps[1].numpy(), [[-s, -c]] * 51, atol=1e-9)
+    np.testing.assert_allclose(scene.agent_velocity_mps[1].numpy(), [[-0.2 * s, -0.2 * c]] * 51, atol=1e-9)
     assert float(scene.agent_velocity_mps[3].abs().max()) == 0.0  # cones are static: no velocity
     _inputs(tmp_path, tilt=False)
     _, ds = _convert(tmp_path, max_scenes=1, velocity_frame="lidar")
