@@ -202,6 +202,10 @@ class DrivableMap:
 class SceneMap:
     """What one scene takes from the map: the drivable excerpt as open rings, route and centerline.
 
+    ``route_lane_ids`` are the corrected route's lanes and lane connectors (what ``polygon_on_route``
+    marks); ``logged_route_lane_ids`` those of the route as logged (NAVSIM v2 takes the red lights of its
+    evaluation from these).
+
     Shapes:
         polygon_xy: list of Q arrays [V, 2] float64 (open rings, global; a MultiPolygon gives one ring per
         part, all with its token); centerline [C, 3] float64 (x, y, heading, global).
@@ -226,6 +230,7 @@ class SceneMap:
     route_roadblock_ids: list[str]
     starting_lane_id: str | None
     route_lane_ids: list[str] = field(default_factory=list)
+    logged_route_lane_ids: list[str] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -548,6 +553,9 @@ def scene_map(nuplan_map: NuPlanMap, *, ego_pose, route_roadblock_ids: Sequence[
     if pose.shape != (3,) or not np.isfinite(pose).all():
         raise ValueError(f"ego_pose must be [x, y, heading] (3 finite float64, global rear axle), got "
                          f"shape {pose.shape}: {pose.tolist()}")
+    with warnings.catch_warnings():  # `correct_route` warns about unknown ids once
+        warnings.simplefilter("ignore")
+        logged = load_route(nuplan_map, route_roadblock_ids)
     route_ids = correct_route(nuplan_map, ego_pose=pose, route_roadblock_ids=route_roadblock_ids)
     lane_ids = route_lane_ids(nuplan_map, route_ids)
     center = pose[:2] + REAR_AXLE_TO_CENTER_M * np.array([np.cos(pose[2]), np.sin(pose[2])])
@@ -560,7 +568,8 @@ def scene_map(nuplan_map: NuPlanMap, *, ego_pose, route_roadblock_ids: Sequence[
     out = SceneMap(polygon_xy=[], polygon_layer=[], polygon_tokens=[], polygon_on_route=[],
                    centerline=centerline, lane_connector_polygon_index={},
                    speed_limit_mps=None if start is None else nuplan_map.edge(start).speed_limit_mps,
-                   route_roadblock_ids=route_ids, starting_lane_id=start, route_lane_ids=lane_ids)
+                   route_roadblock_ids=route_ids, starting_lane_id=start, route_lane_ids=lane_ids,
+                   logged_route_lane_ids=route_lane_ids(nuplan_map, logged))
     for token, layer, polygon in zip(drivable.tokens, drivable.layers, drivable.polygons):
         if layer == schema.MapLayer.LANE_CONNECTOR:
             out.lane_connector_polygon_index.setdefault(token, len(out.polygon_xy))

@@ -78,6 +78,8 @@ def test_route_fix_1_backward_search_prepends_the_blocks_behind(toy):
     assert correct_route(toy, ego_pose=at(10.0), route_roadblock_ids=["200"]) == ["100", "300", "200"]
     sm = toy.scene_map(ego_pose=at(10.0), route_roadblock_ids=["200"])
     assert sm.starting_lane_id == "1000" and len(sm.centerline) == 7
+    assert sm.route_lane_ids == ["1000", "3000", "2000"] and sm.logged_route_lane_ids == ["2000"]
+    assert sm.polygon_on_route == [False, False, True, True, True, False]
 
 
 def test_route_fix_2_fills_the_gap(toy):
@@ -122,6 +124,8 @@ def test_radius_limits_the_excerpt(toy):
 
 
 def test_candidates_within_3m_and_45deg(toy):
+    # the spec's case: the nearest baseline vertex is 10 m away, the fallback still picks roadblock 100
+    assert roadblock_candidates(toy, at(10.0), ["100", "300", "200"]) == ("100", ["100"])
     # nearest vertex (25, 0) is 1.12 m away, heading error 0: on-route candidate
     assert roadblock_candidates(toy, at(24.0, 0.5), ["100"]) == ("100", ["100"])
     # the same block off the route
