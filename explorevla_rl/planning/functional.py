@@ -282,12 +282,19 @@ def polygon_edges(poly: Tensor, num_vertices: Tensor) -> tuple[Tensor, Tensor, T
     return poly, end, idx < n
 
 
+def _point_segment_sq(px: Tensor, py: Tensor, ax: Tensor, ay: Tensor, dx: Tensor, dy: Tensor) -> Tensor:
+    """Squared distance of points to segments ``a + t d``, t in [0, 1] (components broadcast)."""
+    len2 = dx * dx + dy * dy
+    rx, ry = px - ax, py - ay
+    t = torch.where(len2 > 0, (rx * dx + ry * dy) / torch.where(len2 > 0, len2, 1.0), 0.0).clamp(0.0, 1.0)
+    ex, ey = rx - t * dx, ry - t * dy
+    return ex * ex + ey * ey
+
+
 def point_segment_distance(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
     """Distance of points to segments ``[a, b]`` (broadcast). Shapes: [..., 2] each -> [...]."""
     d = b - a
-    len2 = (d * d).sum(-1)
-    t = torch.where(len2 > 0, ((p - a) * d).sum(-1) / torch.where(len2 > 0, len2, 1.0), 0.0).clamp(0.0, 1.0)
-    return torch.linalg.vector_norm(p - (a + t[..., None] * d), dim=-1)
+    return torch.sqrt(_point_segment_sq(p[..., 0], p[..., 1], a[..., 0], a[..., 1], d[..., 0], d[..., 1]))
 
 
 def _cross(o: Tensor, a: Tensor, b: Tensor) -> Tensor:
@@ -301,16 +308,20 @@ def segment_distance(a0: Tensor, a1: Tensor, b0: Tensor, b1: Tensor) -> Tensor:
     d1, d2 = _cross(b0, b1, a0), _cross(b0, b1, a1)
     d3, d4 = _cross(a0, a1, b0), _cross(a0, a1, b1)
     crossing = (d1 * d2 < 0) & (d3 * d4 < 0)
-    ends = torch.stack(
-        [
-            point_segment_distance(a0, b0, b1),
-            point_segment_distance(a1, b0, b1),
-            point_segment_distance(b0, a0, a1),
-            point_segment_distance(b1, a0, a1),
-        ],
-        -1,
-    ).amin(-1)
-    return torch.where(crossing, torch.zeros_like(ends), ends)
+    ax, ay, bx, by = a0[..., 0], a0[..., 1], b0[..., 0], b0[..., 1]
+    adx, ady = a1[..., 0] - ax, a1[..., 1] - ay
+    bdx, bdy = b1[..., 0] - bx, b1[..., 1] - by
+    sq = torch.minimum(
+        torch.minimum(
+            _point_segment_sq(ax, ay, bx, by, bdx, bdy),
+            _point_segment_sq(ax + adx, ay + ady, bx, by, bdx, bdy),
+        ),
+        torch.minimum(
+            _point_segment_sq(bx, by, ax, ay, adx, ady),
+            _point_segment_sq(bx + bdx, by + bdy, ax, ay, adx, ady),
+        ),
+    )
+    return torch.where(crossing, torch.zeros_like(sq), torch.sqrt(sq))
 
 
 def points_in_polygon(points: Tensor, poly: Tensor, num_vertices: Tensor) -> Tensor:
@@ -350,7 +361,8 @@ def polyline_polygon_within(
 ) -> Tensor:
     """Whether a polyline (its first ``num_points >= 2`` vertices) comes within ``distance_m`` of a polygon.
 
-    Only (segment, edge) pairs whose bounding boxes are within ``distance_m`` are measured exactly.
+    Only segments whose bounding box (grown by ``distance_m``) meets the polygon's are measured against
+    the polygon's edges, and only vertices inside the polygon's bounding box are tested for containment.
 
     Shapes:
         line [P, C, 2] (C >= 2), num_points [P], poly [P, V, 2], num_vertices [P] -> bool [P]
@@ -358,22 +370,24 @@ def polyline_polygon_within(
     sb, eb, vb = polygon_edges(poly, num_vertices)  # [P, V, 2]
     C = line.shape[-2]
     idx = torch.arange(C, device=line.device)
-    a0, a1 = line[:, :-1], line[:, 1:]  # [P, S, 2]
-    seg_ok = idx[:-1] < (num_points - 1)[:, None]
-    s_lo, s_hi = torch.minimum(a0, a1) - distance_m, torch.maximum(a0, a1) + distance_m
-    e_lo, e_hi = torch.minimum(sb, eb), torch.maximum(sb, eb)
-    near = (
-        seg_ok[:, :, None]
-        & vb[:, None, :]
-        & (s_lo[:, :, None] <= e_hi[:, None]).all(-1)
-        & (e_lo[:, None] <= s_hi[:, :, None]).all(-1)
-    )  # [P, S, V]
-    p, j, v = near.nonzero(as_tuple=True)
-    close = segment_distance(a0[p, j], a1[p, j], sb[p, v], eb[p, v]) <= distance_m
+    inf = torch.tensor(math.inf, dtype=poly.dtype, device=poly.device)
+    p_lo = torch.where(vb[..., None], poly, inf).amin(-2)  # [P, 2]
+    p_hi = torch.where(vb[..., None], poly, -inf).amax(-2)
+    # a vertex inside the polygon settles the row (the common case: the path runs through the object)
+    in_box = (idx < num_points[:, None]) & (line >= p_lo[:, None]).all(-1) & (line <= p_hi[:, None]).all(-1)
+    q, k = in_box.nonzero(as_tuple=True)
+    inside = points_in_polygon(line[q, k][:, None], poly[q], num_vertices[q])[:, 0]
     hit = torch.zeros(line.shape[0], dtype=torch.int32, device=line.device)
-    hit = hit.index_add_(0, p, close.to(torch.int32)) > 0
-    inside = points_in_polygon(line, poly, num_vertices) & (idx < num_points[:, None])
-    return hit | inside.any(-1)
+    hit = hit.index_add_(0, q, inside.to(torch.int32)) > 0
+    a0, a1 = line[:, :-1], line[:, 1:]  # [P, S, 2]
+    seg_ok = (idx[:-1] < (num_points - 1)[:, None]) & ~hit[:, None]
+    s_lo, s_hi = torch.minimum(a0, a1) - distance_m, torch.maximum(a0, a1) + distance_m
+    near = seg_ok & (s_lo <= p_hi[:, None]).all(-1) & (p_lo[:, None] <= s_hi).all(-1)  # [P, S]
+    p, j = near.nonzero(as_tuple=True)
+    d = segment_distance(a0[p, j][:, None], a1[p, j][:, None], sb[p], eb[p])  # [M, V]
+    close = (torch.where(vb[p], d, torch.full_like(d, math.inf)) <= distance_m).any(-1)
+    near_hit = torch.zeros(line.shape[0], dtype=torch.int32, device=line.device)
+    return hit | (near_hit.index_add_(0, p, close.to(torch.int32)) > 0)
 
 
 def polygon_centroid(poly: Tensor, num_vertices: Tensor) -> Tensor:
