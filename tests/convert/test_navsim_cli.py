@@ -99,3 +99,17 @@ def test_bad_split_is_refused_by_argparse(inputs, capsys):
     with pytest.raises(SystemExit):
         main(_args(d, root / "x", "--split", "navhard"))
     assert "invalid choice: 'navhard'" in capsys.readouterr().err
+
+
+def test_pdm_closed_reference_is_the_planner_on_the_converted_scene(inputs, pdm_closed):
+    from explorevla_rl.planning import with_pdm_closed_reference
+    from explorevla_rl.scenes.scene import stack_scenes
+
+    root, d = inputs
+    assert main(_args(d, root / "human3", "--split", "navtrain", "--reference", "human",
+                      "--max-scenes", "3")) == 0
+    human = SceneDataset(root / "human3", cache=False)
+    planned = with_pdm_closed_reference(stack_scenes([human[i] for i in range(3)]), speed_limit_mps=13.4)
+    for i, token in enumerate(human.tokens):
+        np.testing.assert_allclose(pdm_closed[token].reference_poses.numpy(),
+                                   planned.reference_poses[i].numpy(), rtol=0, atol=1e-9)
