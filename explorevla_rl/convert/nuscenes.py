@@ -22,8 +22,8 @@ Keyframes are taken as exactly 0.5 s apart, as ST-P3 and UniAD do (nuScenes keyf
   shorter arc); ``agent_present`` is False where the instance is not annotated on both neighbours.
 * map: nuScenes has no route and no traffic-light states, and the polygons need the map expansion:
   scenes carry no polygons, no centerline, no lights and no reference trajectory (``Q = C = L = R = 0``).
-  They serve the nuScenes open-loop metrics (`explorevla_rl.eval.nuscenes_metrics`); PDM scores of them
-  are not meaningful.
+  They serve the nuScenes open-loop metrics (`explorevla_rl.eval.nuscenes_metrics`); without a drivable
+  area and a centerline they cannot be PDM-scored.
 * identity: token = sample token, log_name = the nuScenes scene name (one MCAP log per nuScenes scene),
   split from ``nuscenes.utils.splits.create_splits_scenes`` (``train``/``val``, or ``mini_train``/
   ``mini_val`` for v1.0-mini, written as ``train``/``val``), scene_type from the scene description
@@ -290,16 +290,19 @@ class NuScenesConverter:
         self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.depth = DepthSource(depth_root)
         self._images: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
+        self._keyframes: tuple[str, list[dict]] = ("", [])
 
     # ----------------------------------------------------------------------------------------------
     def keyframes(self, scene_record: dict) -> list[dict]:
-        """The sample records of a nuScenes scene, in time order."""
-        out, token = [], scene_record["first_sample_token"]
-        while token:
-            sample = self.nusc.get("sample", token)
-            out.append(sample)
-            token = sample["next"]
-        return out
+        """The sample records of a nuScenes scene, in time order (the last scene's list is kept)."""
+        if self._keyframes[0] != scene_record["token"]:
+            out, token = [], scene_record["first_sample_token"]
+            while token:
+                sample = self.nusc.get("sample", token)
+                out.append(sample)
+                token = sample["next"]
+            self._keyframes = (scene_record["token"], out)
+        return self._keyframes[1]
 
     def window_tokens(self, scene_record: dict) -> list[str]:
         """Sample tokens of the keyframes that become scenes (3 keyframes before, 8 after)."""

@@ -380,16 +380,24 @@ def scene_planning_inputs(
 
 
 def scene_planning_step_sums(
-    pred: torch.Tensor, scenes: Scene, **box: float | bool
+    pred: torch.Tensor,
+    scenes: Scene,
+    *,
+    ego_center_offset_m: float = REAR_AXLE_EGO_CENTER_OFFSET_M,
+    **box: float | bool,
 ) -> dict[str, torch.Tensor]:
-    """`planning_step_sums` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes."""
+    """`planning_step_sums` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
+
+    Scene waypoints are rear-axle positions, so the ego box centre defaults to
+    `REAR_AXLE_EGO_CENTER_OFFSET_M` ahead of them; ``box`` holds the other `ego_collisions` options.
+    """
     inputs = scene_planning_inputs(scenes)
     T = inputs["gt"].shape[1]
     if pred.ndim != 3 or pred.shape[0] != inputs["gt"].shape[0] or pred.shape[1] < T:
         raise ValueError(f"pred has shape {tuple(pred.shape)}, expected [{inputs['gt'].shape[0]}, >= {T}, 3]")
     pred = pred[:, :T].to(device=inputs["gt"].device, dtype=torch.float64)
     return planning_step_sums(pred, inputs["gt"], inputs["agents"], inputs["agents_valid"],
-                              gt_valid=inputs["gt_valid"], **box)
+                              gt_valid=inputs["gt_valid"], ego_center_offset_m=ego_center_offset_m, **box)
 
 
 def scene_planning_metrics(
@@ -397,8 +405,8 @@ def scene_planning_metrics(
 ) -> dict[str, dict[str, float]]:
     """`planning_metrics` of predicted trajectories ``pred [B, P >= 6, 3]`` (rear-axle frame) on scenes.
 
-    Keyword arguments go to `planning_step_sums` (``ego_length_m``, ``ego_width_m``,
-    ``ego_center_offset_m``, ``use_heading``).
+    Keyword arguments go to `scene_planning_step_sums` (``ego_length_m``, ``ego_width_m``,
+    ``ego_center_offset_m`` (default `REAR_AXLE_EGO_CENTER_OFFSET_M`), ``use_heading``).
     """
     return metrics_from_sums(scene_planning_step_sums(pred, scenes, **box))
 

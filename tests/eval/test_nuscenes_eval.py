@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from explorevla_rl.convert.nuscenes import convert_nuscenes
 from explorevla_rl.eval.nuscenes_metrics import (
@@ -62,6 +63,15 @@ def test_l2_and_collisions_by_hand_on_scene_a(converted):
     # rear 19.125 at t0 = 1.5 but meets 17.75 at t0 = 2.0; n = 3 still hits in both
     centred = evaluate_planning(_fast_policy, converted, split="train", ego_center_offset_m=0.0)
     assert centred["per_step"]["collision"] == [0.0, 0.5, 1.0, 0.0, 0.0, 0.0]
+    # the scene-level function defaults to the rear-axle offset too; the protocol-level one to UniAD's 0.5 m
+    from explorevla_rl.eval.nuscenes_metrics import scene_planning_metrics
+    from explorevla_rl.scenes.dataset import SceneDataset
+
+    scenes = SceneDataset(converted, split="train").batch([0, 1])
+    pred = _fast_policy(TensorDict(batch_size=[2]))["action"]
+    assert scene_planning_metrics(pred, scenes)["per_step"] == m["per_step"]
+    half_metre = scene_planning_metrics(pred, scenes, ego_center_offset_m=0.5)["per_step"]["collision"]
+    assert half_metre == [0.0, 0.5, 1.0, 0.0, 0.0, 0.0]  # n = 2: front 16 + 2.542 meets 17.75, not 19.125
     assert pytest.approx(1.44) == REAR_AXLE_EGO_CENTER_OFFSET_M and UNIAD_EGO_LENGTH_M == 4.084
 
 
