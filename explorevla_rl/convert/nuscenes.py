@@ -9,9 +9,9 @@ Keyframes are taken as exactly 0.5 s apart, as ST-P3 and UniAD do (nuScenes keyf
   ``LIDAR_TOP`` is the keyframe's clock). Velocity and acceleration are backward finite differences of
   those poses (a_k from v_k - v_{k-1}, the earliest entries copy the first difference that exists),
   rotated into each pose's body frame; nothing of the future enters them. Steering is not in the tables: 0.
-* command: the ST-P3 / UniAD (VAD converter) rule: the ``LIDAR_TOP`` sensor's position 3 s ahead (the
-  6th next keyframe) in the lidar frame of t0 (x points to the ego's right): ``x >= 2 m`` -> right,
-  ``x <= -2 m`` -> left, else straight.
+* command: the open-loop planning convention, as VAD's ``vad_nuscenes_converter.py`` derives it: the
+  ``LIDAR_TOP`` sensor's position 3 s ahead (the 6th next keyframe) in the lidar frame of t0 (x points
+  to the ego's right): ``x >= 2 m`` -> right, ``x <= -2 m`` -> left, else straight.
 * camera: ``CAM_FRONT`` keyframe images at t0 - 0.5 s and t0, the future frame at t0 + 0.5 s; resized to
   ``image_hw`` (bilinear), the intrinsics scaled with them (`scale_intrinsics`: pixel centres at
   u + 0.5, as the library's camera model); extrinsics (camera -> rear axle) from ``calibrated_sensor``.
