@@ -139,7 +139,7 @@ class EdgeStrips:
         fields = torch.cat([start[edge], end[edge], end[edge] - start[edge]], -1).T  # [6, X]
         chunks = torch.full((6, int(chunk_count.sum()), W), float("inf"), dtype=dtype, device=device)
         chunks[:, chunk_first[strip] + torch.div(slot, W, rounding_mode="floor"), slot % W] = fields
-        hull, gap = _free_gaps(start, end, edge, strip, slot, edge_count, polygon, strip_first, y0, height)
+        hull, gap = _free_gaps(chunks, chunk_first, chunk_count, S, y0, height)
         return cls(
             num_strips=S,
             strip_first=strip_first,
@@ -154,73 +154,56 @@ class EdgeStrips:
         )
 
 
-# most edges of one strip that the free-gap summary reads (strips with more are always ray cast)
-_GAP_EDGES = 16
 # half the listing margin: the slab over which edges' x-ranges are taken (covers every point of a strip)
 _CLIP = _MARGIN / 2
 # rounding allowance of the x-ranges, relative to the coordinate scale
 _GAP_REL = 1e-9
 
 
-def _free_gaps(start, end, edge, strip, slot, edge_count, polygon, strip_first, y0, height):
+def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height):
     """Hull ``[2, S]`` and widest inside free gap ``[2, S]`` of every strip (see the module docstring).
 
-    ``edge``, ``strip``, ``slot`` ``[X]`` list every (strip, edge) pair with the edge's rank in its strip.
+    Only strips whose edges fit in one chunk get a summary; the others decide nothing (always ray cast).
     """
-    S = edge_count.numel()
-    dtype, device = start.dtype, start.device
+    S = chunk_count.numel()
+    device = chunks.device
     inf = float("inf")
-    r = polygon[edge]  # [X]
-    k = (strip - strip_first[r]).to(dtype)
-    h = height[r]
-    lo_y, hi_y = y0[r] + (k - _CLIP) * h, y0[r] + (k + 1 + _CLIP) * h  # the strip's slab
-    a, b = start[edge], end[edge]  # [X, 2]
-    ya = torch.maximum(torch.minimum(a[:, 1], b[:, 1]), lo_y)
-    yb = torch.minimum(torch.maximum(a[:, 1], b[:, 1]), hi_y)
-    yb = torch.maximum(ya, yb)
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    R = num_strips.numel()
+    r = torch.repeat_interleave(torch.arange(R, device=device), num_strips)  # [S] polygon of each strip
+    k = (torch.arange(S, device=device) - (torch.cumsum(num_strips, 0) - num_strips)[r]).to(chunks.dtype)
+    h = height[r][:, None]
+    lo_y = y0[r][:, None] + (k[:, None] - _CLIP) * h  # [S, 1] the strip's slab
+    hi_y = lo_y + (1 + 2 * _CLIP) * h
+    ymid = y0[r][:, None] + (k[:, None] + 0.5) * h
+    ax, ay, bx, by, dx, dy = chunks[:, chunk_first.clamp(max=max(chunks.shape[1] - 1, 0))]  # [S, W] each
+    valid = torch.isfinite(ax) & (chunk_count == 1)[:, None]
+    ya = torch.maximum(torch.minimum(ay, by), lo_y)
+    yb = torch.maximum(torch.minimum(torch.maximum(ay, by), hi_y), ya)
     flat = dy == 0
     slope = dx / torch.where(flat, torch.ones_like(dy), dy)
-    xa, xb = a[:, 0] + (ya - a[:, 1]) * slope, a[:, 0] + (yb - a[:, 1]) * slope
-    x_lo = torch.where(flat, torch.minimum(a[:, 0], b[:, 0]), torch.minimum(xa, xb))
-    x_hi = torch.where(flat, torch.maximum(a[:, 0], b[:, 0]), torch.maximum(xa, xb))
-    scale = 1.0 + (start.abs().amax() if start.numel() else start.new_zeros(()))
-    allowance = _GAP_REL * scale
-    x_lo, x_hi = x_lo - allowance, x_hi + allowance
-    ymid = y0[r] + (k + 0.5) * h
-    straddle = ((a[:, 1] > ymid) != (b[:, 1] > ymid)).to(torch.int64)
-    # dense [S, W] per strip, sorted by the left end of the x-ranges
-    W = max(1, min(_GAP_EDGES, int(edge_count.max()) if S else 1))
-    keep = slot < W
-    lo_d = torch.full((S, W), inf, dtype=dtype, device=device)
-    hi_d = torch.full((S, W), -inf, dtype=dtype, device=device)
-    st_d = torch.zeros(S, W, dtype=torch.int64, device=device)
-    lo_d[strip[keep], slot[keep]] = x_lo[keep]
-    hi_d[strip[keep], slot[keep]] = x_hi[keep]
-    st_d[strip[keep], slot[keep]] = straddle[keep]
-    lo_d, order = torch.sort(lo_d, 1)
-    hi_d, st_d = torch.gather(hi_d, 1, order), torch.gather(st_d, 1, order)
-    reach = torch.cummax(hi_d, 1).values  # [S, W] right end of the first j + 1 ranges
-    # parity of the straddling edges right of gap j (between range j and j + 1): inside when odd
-    right = torch.flip(torch.cumsum(torch.flip(st_d, [1]), 1), [1])  # [S, W] sum over ranges >= j
-    g_lo, g_hi = reach[:, :-1], lo_d[:, 1:]  # [S, W - 1]
-    inside = ((right[:, 1:] % 2) == 1) & (g_hi > g_lo) & torch.isfinite(g_hi)
+    xa, xb = ax + (ya - ay) * slope, ax + (yb - ay) * slope
+    x_lo = torch.where(flat, torch.minimum(ax, bx), torch.minimum(xa, xb))
+    x_hi = torch.where(flat, torch.maximum(ax, bx), torch.maximum(xa, xb))
+    finite = torch.where(valid, ax.abs() + ay.abs(), torch.zeros_like(ax))
+    allowance = _GAP_REL * (1.0 + (finite.amax() if finite.numel() else 0.0))
+    x_lo = torch.where(valid, x_lo - allowance, torch.full_like(x_lo, inf))
+    x_hi = torch.where(valid, x_hi + allowance, torch.full_like(x_hi, -inf))
+    straddle = (((ay > ymid) != (by > ymid)) & valid).to(torch.int64)
+    x_lo, order = torch.sort(x_lo, 1)  # [S, W] by left end
+    x_hi, straddle = torch.gather(x_hi, 1, order), torch.gather(straddle, 1, order)
+    reach = torch.cummax(x_hi, 1).values  # [S, W] right end of the first j + 1 ranges
+    # straddling edges right of gap j (between ranges j and j + 1): the point is inside when odd
+    right = straddle.sum(1, keepdim=True) - torch.cumsum(straddle, 1)  # [S, W] edges after range j
+    g_lo, g_hi = reach[:, :-1], x_lo[:, 1:]  # [S, W - 1]
+    inside = ((right[:, :-1] % 2) == 1) & (g_hi > g_lo) & torch.isfinite(g_hi)
     width = torch.where(inside, g_hi - g_lo, torch.full_like(g_lo, -inf))
-    if W > 1:
-        best = width.argmax(1, keepdim=True)
-        has = torch.gather(inside, 1, best)[:, 0]
-        gap_lo = torch.where(has, torch.gather(g_lo, 1, best)[:, 0], torch.full_like(reach[:, 0], inf))
-        gap_hi = torch.where(has, torch.gather(g_hi, 1, best)[:, 0], torch.full_like(reach[:, 0], -inf))
-    else:
-        gap_lo = torch.full((S,), inf, dtype=dtype, device=device)
-        gap_hi = torch.full((S,), -inf, dtype=dtype, device=device)
-    hull_lo, hull_hi = lo_d[:, 0], reach[:, -1]
-    # strips with more edges than the summary reads, or with none, decide nothing
-    full = edge_count <= W
-    hull_lo = torch.where(full, hull_lo, torch.full_like(hull_lo, -inf))
-    hull_hi = torch.where(full, hull_hi, torch.full_like(hull_hi, inf))
-    gap_lo = torch.where(full, gap_lo, torch.full_like(gap_lo, inf))
-    gap_hi = torch.where(full, gap_hi, torch.full_like(gap_hi, -inf))
+    best = width.argmax(1, keepdim=True)  # [S, 1]
+    has = torch.gather(inside, 1, best)[:, 0]
+    gap_lo = torch.where(has, torch.gather(g_lo, 1, best)[:, 0], torch.full_like(has, inf, dtype=x_lo.dtype))
+    gap_hi = torch.where(has, torch.gather(g_hi, 1, best)[:, 0], torch.full_like(has, -inf, dtype=x_lo.dtype))
+    one = chunk_count == 1  # strips of more chunks (or none) decide nothing
+    hull_lo = torch.where(one, x_lo[:, 0], torch.full_like(gap_lo, -inf))
+    hull_hi = torch.where(one, reach[:, -1], torch.full_like(gap_lo, inf))
     return torch.stack([hull_lo, hull_hi]), torch.stack([gap_lo, gap_hi])
 
 
