@@ -56,7 +56,12 @@ _LOCATION_ALIASES = {"las_vegas": "us-nv-las-vegas-strip"}  # OpenScene's `map_l
 
 
 class MapFormatError(ValueError):
-    """A map folder, index or GeoPackage that is missing a file, layer or column, or holds bad values."""
+    """A map folder, index or GeoPackage that is missing a file, layer or column, or holds bad values.
+
+    Example:
+        >>> isinstance(MapFormatError("map.gpkg: layer 'meta' is missing"), ValueError)
+        True
+    """
 
 
 # GeoPackage table -> columns the reader needs (besides the fid and the geometry)

@@ -74,8 +74,14 @@ __all__ = [
     "starting_lane",
 ]
 
+
 class NuPlanLayer(IntEnum):
-    """The nuPlan devkit's ``SemanticMapLayer`` values of the layers this reader answers queries for."""
+    """The nuPlan devkit's ``SemanticMapLayer`` values of the layers this reader answers queries for.
+
+    Example:
+        >>> NuPlanLayer(17).name, int(NuPlanLayer.LANE_CONNECTOR)
+        ('ROADBLOCK', 11)
+    """
 
     LANE = 0
     INTERSECTION = 1
