@@ -407,10 +407,76 @@ def _sidecar_entry(window: Window, excerpt, *, map_name: str, reference: str) ->
     }
 
 
+@dataclass
+class _LogResult:
+    """The scenes of one log and what the summary and sidecar need of them."""
+
+    scenes: list[Scene] = field(default_factory=list)
+    speed_limits: list[float | None] = field(default_factory=list)
+    sidecar: dict[str, dict] = field(default_factory=dict)
+    num_windows: int = 0
+    num_gap_windows: int = 0
+    num_dropped_for_gap: int = 0
+
+
+def _convert_log(path: Path, *, options: ConvertOptions, sensors_dir: Path, maps_root: str | os.PathLike,
+                 open_map: Callable, max_scenes: int | None) -> _LogResult:
+    """Windows -> scenes (human reference) for one log pickle, at most ``max_scenes`` of them."""
+    depth = DepthSource(options.depth_root)
+    windows = window_log(load_log(path), SPLIT_FILTERS[options.split], log_file=str(path),
+                         tokens=options.tokens)
+    out = _LogResult(num_windows=len(windows))
+    maps: dict[str, object] = {}  # opened once per log (NuPlanMap.open caches the file per process)
+    for window in windows:
+        if max_scenes is not None and len(out.scenes) >= max_scenes:
+            break
+        out.num_gap_windows += int(window.max_frame_gap_us > round(schema.POSE_INTERVAL_S * 1.5e6))
+        if options.max_frame_gap_us is not None and window.max_frame_gap_us > options.max_frame_gap_us:
+            out.num_dropped_for_gap += 1
+            continue
+        excerpt, name = _excerpt(maps, window, open_map=open_map, maps_root=maps_root)
+        out.scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
+                                          image_hw=tuple(options.image_hw), depth=depth,
+                                          velocity_frame=options.velocity_frame))
+        out.speed_limits.append(getattr(excerpt, "speed_limit_mps", None))
+        out.sidecar[window.token] = _sidecar_entry(window, excerpt, map_name=name,
+                                                   reference=options.reference)
+    return out
+
+
+def _log_results(files: list[Path], *, workers: int, max_scenes: int | None, progress: bool, **kwargs):
+    """`_LogResult` of each log in order: in this process, or ``workers`` spawned processes (one log each)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(files), desc="navsim logs", unit="log", disable=not progress)
+    if workers <= 1:
+        total = 0
+        for path in files:
+            if max_scenes is not None and total >= max_scenes:
+                break
+            result = _convert_log(path, max_scenes=None if max_scenes is None else max_scenes - total,
+                                  **kwargs)
+            total += len(result.scenes)
+            bar.update()
+            yield result
+        bar.close()
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_convert_log, path, max_scenes=max_scenes, **kwargs) for path in files]
+        for future in futures:
+            yield future.result()
+            bar.update()
+    bar.close()
+
+
 def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLike,
                    maps_root: str | os.PathLike, out_dir: str | os.PathLike,
                    options: ConvertOptions = ConvertOptions(), split_name: str | None = None,
-                   open_map: Callable | None = None, progress: bool = True) -> ConvertSummary:
+                   open_map: Callable | None = None, workers: int = 1,
+                   progress: bool = True) -> ConvertSummary:
     """Convert every log of ``logs_dir`` into a scene dataset at ``out_dir``; returns the counts.
 
     Windows follow NAVSIM's scene filter of ``options.split``; each becomes a `Scene` (`window_to_scene`)
@@ -419,7 +485,9 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
     largest frame gap (µs), map name, logged and corrected route roadblock ids, starting lane and speed limit.
 
     ``open_map(maps_root, map_name)`` returns an object with ``scene_map(ego_pose=, route_roadblock_ids=,
-    radius_m=)`` (default ``NuPlanMap.open``).
+    radius_m=)`` (default ``NuPlanMap.open``). ``workers > 1`` converts that many logs at once in spawned
+    processes (``open_map`` must then be a module-level function); the result is the same scenes in the
+    same order (with ``max_scenes``, every log is converted and the first scenes are kept).
 
     Raises:
         OpenSceneFormatError: a pickle or a sensor file it names is missing or malformed (file, frame, key).
@@ -427,45 +495,35 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
         ValueError: no window of any log passes the split's filter, or a map excerpt fails (the message
             names log, frame, scene and map).
     """
-    from tqdm import tqdm
-
-    split_filter = SPLIT_FILTERS[options.split]
     split_name = split_name or options.split
-    open_map = open_map or _open_nuplan_map
-    depth = DepthSource(options.depth_root)
     sensors_dir = Path(sensors_dir)
     if not sensors_dir.is_dir():
         raise FileNotFoundError(f"sensor folder {sensors_dir} does not exist: pass sensor_blobs/<split>")
+    DepthSource(options.depth_root)  # a missing depth folder fails here, before any work
     summary = ConvertSummary(out_dir=Path(out_dir), split_name=split_name)
-    maps: dict[str, object] = {}
     scenes: list[Scene] = []
     limits: list[float | None] = []
     sidecar: dict[str, dict] = {}
     files = log_files(logs_dir)
-    for path in tqdm(files, desc="navsim logs", unit="log", disable=not progress):
-        if options.max_scenes is not None and len(scenes) >= options.max_scenes:
-            break
-        frames = load_log(path)
-        windows = window_log(frames, split_filter, log_file=str(path), tokens=options.tokens)
+    results = _log_results(files, workers=workers, max_scenes=options.max_scenes, progress=progress,
+                           options=options, sensors_dir=sensors_dir, maps_root=maps_root,
+                           open_map=open_map or _open_nuplan_map)
+    for result in results:
+        room = None if options.max_scenes is None else options.max_scenes - len(scenes)
+        if room is not None and room <= 0:
+            continue
         summary.num_logs += 1
-        summary.num_windows += len(windows)
-        for window in windows:
-            if options.max_scenes is not None and len(scenes) >= options.max_scenes:
-                break
-            gap = window.max_frame_gap_us > round(schema.POSE_INTERVAL_S * 1.5e6)
-            summary.num_gap_windows += int(gap)
-            if options.max_frame_gap_us is not None and window.max_frame_gap_us > options.max_frame_gap_us:
-                summary.num_dropped_for_gap += 1
-                continue
-            excerpt, name = _excerpt(maps, window, open_map=open_map, maps_root=maps_root)
-            scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
-                                          image_hw=tuple(options.image_hw), depth=depth,
-                                          velocity_frame=options.velocity_frame))
-            limits.append(getattr(excerpt, "speed_limit_mps", None))
-            summary.per_log[scenes[-1].log_name] = summary.per_log.get(scenes[-1].log_name, 0) + 1
-            sidecar[window.token] = _sidecar_entry(window, excerpt, map_name=name,
-                                                   reference=options.reference)
+        summary.num_windows += result.num_windows
+        summary.num_gap_windows += result.num_gap_windows
+        summary.num_dropped_for_gap += result.num_dropped_for_gap
+        kept = result.scenes[:room]
+        scenes += kept
+        limits += result.speed_limits[:len(kept)]
+        for scene in kept:
+            sidecar[scene.token] = result.sidecar[scene.token]
+            summary.per_log[scene.log_name] = summary.per_log.get(scene.log_name, 0) + 1
     if not scenes:
+        split_filter = SPLIT_FILTERS[options.split]
         raise ValueError(
             f"no scene in {len(files)} logs of {logs_dir} passes the {options.split!r} filter "
             f"({split_filter.num_frames} frames, route required"

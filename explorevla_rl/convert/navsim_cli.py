@@ -68,6 +68,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--velocity-frame", choices=("ego", "lidar"), default="ego",
                         help="read the boxes' gt_velocity_3d as ego-frame (NAVSIM's reading, default) or "
                         "as the lidar frame the OpenScene producer wrote (rotated by lidar2ego)")
+    parser.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="convert N logs at once in worker processes (default 1: this process)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_run)
 
@@ -113,6 +115,6 @@ def _run(args: argparse.Namespace) -> int:
     )
     summary = convert_navsim(logs_dir=args.logs, sensors_dir=args.sensors, maps_root=args.maps,
                              out_dir=args.out, options=options, split_name=args.split_name,
-                             progress=not args.quiet)
+                             workers=args.workers, progress=not args.quiet)
     print(summary.describe())
     return 0

@@ -109,8 +109,11 @@ def _annotations(index: int, ego: dict) -> dict:
     }
 
 
-def frame_token(rec: int) -> str:
-    return f"{0xABC000 + rec:016x}"
+TOKEN_BASE = 0xABC000
+
+
+def frame_token(rec: int, *, base: int = TOKEN_BASE) -> str:
+    return f"{base + rec:016x}"
 
 
 def camera_colour(index: int) -> tuple[int, int, int]:
@@ -118,7 +121,8 @@ def camera_colour(index: int) -> tuple[int, int, int]:
     return (10 * index % 250, 100, 200)
 
 
-def build_frames(*, tilt: bool = True) -> list[dict]:
+def build_frames(*, tilt: bool = True, log_name: str = LOG_NAME,
+                 token_base: int = TOKEN_BASE) -> list[dict]:
     """The 29 frame dicts of the log (recorded frame `DROPPED` left out).
 
     With ``tilt`` the ego has a small pitch and roll: the producer rotates boxes into the ego frame in 3D,
@@ -128,14 +132,14 @@ def build_frames(*, tilt: bool = True) -> list[dict]:
     recorded = [r for r in range(NUM_RECORDED) if r != DROPPED]
     for index, rec in enumerate(recorded):
         ego = ego_state(rec, tilt=tilt)
-        token = frame_token(rec)
+        token = frame_token(rec, base=token_base)
         can_bus = np.zeros(18)
         can_bus[:3], can_bus[3:7] = ego["xyz"], ego["wxyz"]
         command = np.array([0, 1, 0, 0]) if index != LEFT_ENTRY else np.array([1, 0, 0, 0])
         cams = {}
         for cam in CAMERA_NAMES:
             cams[cam] = {
-                "data_path": f"{LOG_NAME}/{cam}/{token}.jpg",
+                "data_path": f"{log_name}/{cam}/{token}.jpg",
                 "sensor2lidar_rotation": CAM_TO_LIDAR_R.copy(),
                 "sensor2lidar_translation": CAM_TO_LIDAR_T.copy(),
                 "cam_intrinsic": K.copy(),
@@ -143,10 +147,10 @@ def build_frames(*, tilt: bool = True) -> list[dict]:
             }
         frames.append({
             "token": token, "frame_idx": rec, "timestamp": T0_US + 500_000 * rec,
-            "log_name": LOG_NAME, "log_token": "4f2c8e1b0a9d7c65", "scene_name": "scene-0001",
+            "log_name": log_name, "log_token": "4f2c8e1b0a9d7c65", "scene_name": "scene-0001",
             "scene_token": "5e7a1b2c3d4f6a8b", "map_location": "las_vegas",
             "roadblock_ids": [] if index == EMPTY_ROUTE_ENTRY else list(ROUTE), "vehicle_name": "veh-35",
-            "can_bus": can_bus, "lidar_path": f"{LOG_NAME}/MergedPointCloud/{token}.pcd",
+            "can_bus": can_bus, "lidar_path": f"{log_name}/MergedPointCloud/{token}.pcd",
             "lidar2ego_translation": LIDAR2EGO_T.copy(), "lidar2ego_rotation": list(lidar2ego_rotation()),
             "ego2global_translation": ego["xyz"].copy(), "ego2global_rotation": ego["wxyz"].copy(),
             "ego_dynamic_state": list(ego["dynamic"]),

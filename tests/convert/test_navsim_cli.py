@@ -113,3 +113,28 @@ def test_pdm_closed_reference_is_the_planner_on_the_converted_scene(inputs, pdm_
     for i, token in enumerate(human.tokens):
         np.testing.assert_allclose(pdm_closed[token].reference_poses.numpy(),
                                    planned.reference_poses[i].numpy(), rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow  # ~20 s: two spawned worker processes import torch
+def test_workers_give_the_same_dataset(inputs, tmp_path):
+    _, d = inputs
+    second = "2021.06.01.10.00.00_veh-40_00001_00500"
+    frames = fx.build_frames(log_name=second, token_base=0xDEF000)
+    fx.write_log(tmp_path / "logs", frames, name=second)
+    fx.write_log(tmp_path / "logs", fx.build_frames())
+    fx.write_sensors(tmp_path / "sensors", frames)
+    fx.write_sensors(tmp_path / "sensors", fx.build_frames())
+    two = {"logs": tmp_path / "logs", "sensors": tmp_path / "sensors", "maps": d["maps"]}
+    common = ("--split", "navmini", "--reference", "human")
+    assert main(_args(two, tmp_path / "one", *common)) == 0
+    assert main(_args(two, tmp_path / "two", *common, "--workers", "2")) == 0
+    one, par = SceneDataset(tmp_path / "one", cache=False), SceneDataset(tmp_path / "two", cache=False)
+    assert one.tokens == par.tokens == [fx.frame_token(3), fx.frame_token(17),
+                                        fx.frame_token(3, base=0xDEF000), fx.frame_token(17, base=0xDEF000)]
+    for token in one.tokens:
+        a, b = one[token], par[token]
+        assert a.log_name == b.log_name
+        for name in ("ego_pose", "agent_pose", "camera_image", "polygon_xy", "light_red", "reference_poses"):
+            assert bool((getattr(a, name) == getattr(b, name)).all()), name
+    sidecars = [(tmp_path / name / "navsim_scenes.json").read_text() for name in ("one", "two")]
+    assert sidecars[0] == sidecars[1]
