@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from explorevla_rl import schema
 from explorevla_rl.convert.nuscenes import (
@@ -251,3 +253,36 @@ def test_command_line(release, tmp_path, capsys):
                               fx.VERSION, "--out", str(tmp_path / "o")])
     assert args.func(args) == 1
     assert "error: " in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# properties
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.booleans(), min_size=11, max_size=11),
+       st.lists(st.floats(-100, 100), min_size=11, max_size=11))
+def test_interpolation_hits_keyframes_and_stays_between_neighbours(annotated, values):
+    annotated = np.array(annotated)
+    v = np.where(annotated, np.array(values), np.nan)[:, None]  # [11, 1]
+    out, present = interpolate_keyframes(v, annotated)
+    assert present[::5].tolist() == annotated.tolist()  # frame 5 j is keyframe j
+    np.testing.assert_allclose(out[::5][annotated, 0], v[annotated, 0])
+    for k in np.flatnonzero(present):
+        lo, hi = v[k // 5, 0], v[min(k // 5 + 1, 10), 0] if k % 5 else v[k // 5, 0]
+        assert min(lo, hi) - 1e-9 <= out[k, 0] <= max(lo, hi) + 1e-9
+    assert not out[~present].any()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-1e5, 1e5), st.floats(-1e5, 1e5), st.floats(-math.pi, math.pi),
+       st.lists(st.tuples(st.floats(-200, 200), st.floats(-200, 200), st.floats(-math.pi, math.pi)),
+                min_size=1, max_size=5))
+def test_to_local_frame_preserves_distances_and_inverts(x0, y0, h0, local):
+    origin = np.array([x0, y0, h0])
+    local = np.array(local)
+    c, s = math.cos(h0), math.sin(h0)
+    world = np.stack([x0 + c * local[:, 0] - s * local[:, 1], y0 + s * local[:, 0] + c * local[:, 1],
+                      local[:, 2] + h0], -1)
+    back = to_local_frame(world, origin)
+    np.testing.assert_allclose(back[:, :2], local[:, :2], atol=1e-6)
+    dh = (back[:, 2] - local[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    np.testing.assert_allclose(dh, 0.0, atol=1e-9)
