@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,6 +74,7 @@ SIDECAR_FILE = "navsim_scenes.json"
 MAP_NAMES = {"las_vegas": "us-nv-las-vegas-strip"}
 VELOCITY_FRAMES = ("ego", "lidar")
 MAP_RADIUS_M = 100.0  # NAVSIM's metric-cache map radius
+_FRAME_CACHE_SIZE = 8  # decoded camera frames kept per log (a window uses 3 consecutive ones)
 _F64 = torch.float64
 
 
@@ -204,6 +206,24 @@ def camera_calibration(frame: dict, original_hw: tuple[int, int], image_hw: tupl
     return scaled, lidar_to_ego @ cam_to_lidar
 
 
+def _camera_frame(sensors_dir: Path, window: Window, index: int, image_hw: tuple[int, int],
+                  depth: DepthSource, cache: OrderedDict | None):
+    """``(image uint8 [3, H, W], depth float32 [H, W], original (h, w))`` of the window's frame ``index``,
+    from ``cache`` (keyed by image path, holding the last `_FRAME_CACHE_SIZE` frames) when it is there."""
+    key = window.frames[index]["cams"][CAMERA]["data_path"]
+    if cache is not None and key in cache:
+        cache.move_to_end(key)
+        return cache[key]
+    image, original_hw, rel = _load_image(sensors_dir, window, index, image_hw)
+    d = depth.load(rel, image_hw)
+    out = (image, torch.zeros(image_hw) if d is None else torch.from_numpy(d), original_hw)
+    if cache is not None:
+        cache[key] = out
+        while len(cache) > _FRAME_CACHE_SIZE:
+            cache.popitem(last=False)
+    return out
+
+
 def _load_image(sensors_dir: Path, window: Window, index: int, image_hw: tuple[int, int]):
     """``(uint8 [3, H, W], original (h, w), relative path)`` of the window's frame ``index`` camera."""
     rel = window.frames[index]["cams"][CAMERA]["data_path"]
@@ -262,11 +282,14 @@ def _window_tracks(window: Window, velocity_frame: str) -> Tracks:
 # --------------------------------------------------------------------------------------------------
 # one window -> one Scene
 def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map, image_hw: tuple[int, int],
-                    depth: DepthSource, data_split: str = "", velocity_frame: str = "ego") -> Scene:
+                    depth: DepthSource, data_split: str = "", velocity_frame: str = "ego",
+                    frame_cache: OrderedDict | None = None) -> Scene:
     """The `Scene` of one NAVSIM window (reference = the human trajectory; see `convert_navsim`).
 
     ``scene_map`` is the window's map excerpt (``NuPlanMap.scene_map`` around the current pose): polygons,
-    layers, tokens, on-route flags, centerline and lane connector -> polygon index.
+    layers, tokens, on-route flags, centerline and lane connector -> polygon index. ``frame_cache`` (an
+    empty ``OrderedDict`` shared by the windows of one log) keeps the last decoded camera frames, so that
+    overlapping windows decode each image once.
     """
     sensors_dir = Path(sensors_dir)
     h = window.num_history_frames
@@ -282,10 +305,9 @@ def window_to_scene(window: Window, *, sensors_dir: str | os.PathLike, scene_map
     future = [h - 1 + k for k in range(1, defaults.NUM_FUTURE_FRAMES + 1)]
     images, depths, original_hw = [], [], None
     for index in past + future:
-        image, original_hw, rel = _load_image(sensors_dir, window, index, image_hw)
+        image, d, original_hw = _camera_frame(sensors_dir, window, index, image_hw, depth, frame_cache)
         images.append(image)
-        d = depth.load(rel, image_hw)
-        depths.append(torch.zeros(image_hw) if d is None else torch.from_numpy(d))
+        depths.append(d)
     intrinsics, extrinsics = camera_calibration(current, original_hw, image_hw)
 
     polygons = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in scene_map.polygon_xy]
@@ -427,6 +449,7 @@ def _convert_log(path: Path, *, options: ConvertOptions, sensors_dir: Path, maps
                          tokens=options.tokens)
     out = _LogResult(num_windows=len(windows))
     maps: dict[str, object] = {}  # opened once per log (NuPlanMap.open caches the file per process)
+    frames: OrderedDict = OrderedDict()  # decoded camera frames shared by overlapping windows
     for window in windows:
         if max_scenes is not None and len(out.scenes) >= max_scenes:
             break
@@ -437,7 +460,7 @@ def _convert_log(path: Path, *, options: ConvertOptions, sensors_dir: Path, maps
         excerpt, name = _excerpt(maps, window, open_map=open_map, maps_root=maps_root)
         out.scenes.append(window_to_scene(window, sensors_dir=sensors_dir, scene_map=excerpt,
                                           image_hw=tuple(options.image_hw), depth=depth,
-                                          velocity_frame=options.velocity_frame))
+                                          velocity_frame=options.velocity_frame, frame_cache=frames))
         out.speed_limits.append(getattr(excerpt, "speed_limit_mps", None))
         out.sidecar[window.token] = _sidecar_entry(window, excerpt, map_name=name,
                                                    reference=options.reference)
