@@ -16,7 +16,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -49,11 +49,14 @@ def _policy_device(policy: Any) -> torch.device | None:
 
 @torch.no_grad()
 def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *,
-                      num_samples: int | None = None) -> torch.Tensor:
+                      num_samples: int | None = None,
+                      scene_index: Sequence[int] | torch.Tensor | None = None) -> torch.Tensor:
     """The policy's trajectories for a scene batch.
 
     ``num_samples=None``: the deterministic trajectory (the Gaussian's mean); else ``num_samples``
-    sampled ones per scene.
+    sampled ones per scene. ``scene_index`` (the scenes' indices in their source) is written to the
+    observation's ``"scene_index"``, as the env does, for policies that look scenes up by it
+    (`explorevla_rl.envs.baselines.ExpertPolicy`).
 
     Shapes:
         scenes Scene [B] -> [B, P, 3] (deterministic) or [B, num_samples, P, 3] float32, policy's device
@@ -62,6 +65,12 @@ def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes
 
     obs = scene_observation(scenes)  # [B]
     b = obs.shape[0]
+    if scene_index is not None:
+        index = torch.as_tensor(scene_index, dtype=torch.int64).reshape(-1)  # [B]
+        if index.shape[0] != b:
+            raise ValueError(f"scene_index has {index.shape[0]} entries for a batch of {b} scenes; pass one "
+                             "index per scene")
+        obs.set(schema.SCENE_INDEX_KEY, index)
     if num_samples is not None:
         obs = obs[torch.arange(b).repeat_interleave(num_samples)]  # [B * n]
     device = _policy_device(policy)
@@ -114,12 +123,14 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         policy.eval()
     try:
         for start in range(0, total, batch_size):
-            batch = source.batch(list(range(start, min(start + batch_size, total))))  # Scene [b]
-            plan = plan_trajectories(policy, batch)  # [b, P, 3]
+            index = list(range(start, min(start + batch_size, total)))
+            batch = source.batch(index)  # Scene [b]
+            plan = plan_trajectories(policy, batch, scene_index=index)  # [b, P, 3]
             proposals = plan.to(batch.ego_pose.device, torch.float64)[:, None]  # [b, 1, P, 3]
             mean_scores.append(scorer(batch, proposals)[:, 0])  # [b]
             if best_of_n is not None:
-                samples = plan_trajectories(policy, batch, num_samples=best_of_n)  # [b, n, P, 3]
+                samples = plan_trajectories(policy, batch, num_samples=best_of_n,
+                                            scene_index=index)  # [b, n, P, 3]
                 scores = scorer(batch, samples.to(batch.ego_pose.device, torch.float64))  # [b, n]
                 best_scores.append(select_best(scores)[0])  # [b]
             if return_trajectories:

@@ -458,8 +458,9 @@ def evaluate_planning(
         policy.eval()
     try:
         for start in range(0, total, batch_size):
-            batch = source.batch(list(range(start, min(start + batch_size, total))))  # Scene [b]
-            plan = plan_trajectories(policy, batch)  # [b, P, 3]
+            index = list(range(start, min(start + batch_size, total)))
+            batch = source.batch(index)  # Scene [b]
+            plan = plan_trajectories(policy, batch, scene_index=index)  # [b, P, 3]
             part = scene_planning_step_sums(plan, batch, ego_center_offset_m=ego_center_offset_m, **box)
             sums = part if sums is None else {k: sums[k] + part[k].to(sums[k].device) for k in sums}
     finally:

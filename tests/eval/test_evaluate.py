@@ -79,3 +79,19 @@ def test_bad_arguments(cases):
         evaluate(42, scenes)
     with pytest.raises(ValueError, match=r"'action' has shape \(4, 7, 3\)"):
         evaluate(lambda td: td.set("action", torch.zeros(td.shape[0], 7, 3)), scenes)
+
+
+def test_policies_that_look_scenes_up_by_index_see_the_source_indices(cases):
+    from explorevla_rl.envs.baselines import ExpertPolicy
+    from explorevla_rl.eval.evaluate import plan_trajectories
+    from explorevla_rl.scoring.scorer import PDMScorer
+
+    scenes = stack_scenes([case_to_scene(c) for c in cases])
+    out = evaluate(ExpertPolicy(scenes), scenes, batch_size=3, best_of_n=2)
+    direct = PDMScorer(version="v1")(scenes, scenes.expert_poses[:, None])["score"][:, 0]  # [B]
+    assert out["pdms"] == pytest.approx(float(direct.mean()), abs=1e-6)
+    assert out["best_of_2"]["pdms"] == pytest.approx(out["pdms"], abs=1e-6)  # the expert does not sample
+    plan = plan_trajectories(ExpertPolicy(scenes), scenes[1:3], scene_index=[1, 2])
+    assert torch.equal(plan, scenes.expert_poses[1:3].float())
+    with pytest.raises(ValueError, match="scene_index has 1 entries for a batch of 2 scenes"):
+        plan_trajectories(ExpertPolicy(scenes), scenes[1:3], scene_index=[1])
