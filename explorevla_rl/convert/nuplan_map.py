@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import pyogrio
+import pyogrio.errors
 import pyogrio.raw
 import shapely
 import shapely.affinity
@@ -193,7 +194,11 @@ def _read_table(path: Path, name: str, epsg: int) -> _Table:
     cols = "".join(f', "{c}"' for c in _COLUMNS[name])
     sql = (f'SELECT "{info["fid_column"] or "fid"}"{cols}, ST_Transform("{geometry_name}", {epsg}) AS geom '
            f'FROM "{name}"')
-    _, fids, wkb, values = pyogrio.raw.read(path, sql=sql, return_fids=True, force_2d=True)
+    try:
+        _, fids, wkb, values = pyogrio.raw.read(path, sql=sql, return_fids=True, force_2d=True)
+    except pyogrio.errors.CRSError as err:
+        raise MapFormatError(f"{path}: GDAL cannot reproject layer {name!r} to EPSG:{epsg} ({err}); check "
+                             "meta 'projectedCoordSystem' (a UTM zone such as 'epsg:32611')") from err
     geometry = shapely.from_wkb(wkb) if wkb is not None else np.empty(0, dtype=object)
     if len(geometry) and shapely.is_missing(geometry).any():
         bad = int(fids[np.flatnonzero(shapely.is_missing(geometry))[0]])

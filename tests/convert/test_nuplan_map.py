@@ -223,6 +223,10 @@ def test_missing_meta_layer_column_and_bad_crs_are_named(tmp_path):
     with pytest.raises(MapFormatError, match=r"crs.gpkg: meta 'projectedCoordSystem' is 'utm11n', expected "
                                              r"'epsg:<code>'"):
         NuPlanMap(gpkg_path=path, map_name="x")
+    path = write_layers(tmp_path / "zone.gpkg", toy_layers(), projected="epsg:999999")
+    with pytest.raises(MapFormatError, match=r"zone.gpkg: GDAL cannot reproject layer '\w+' "
+                                             r"to EPSG:999999 .*check meta 'projectedCoordSystem'"):
+        NuPlanMap(gpkg_path=path, map_name="x").block("100")
     path = write_layers(tmp_path / "nolayer.gpkg", toy_layers(lane_groups_polygons=None))
     m = NuPlanMap(gpkg_path=path, map_name="x")
     with pytest.raises(MapFormatError, match=r"nolayer.gpkg: layer 'lane_groups_polygons' is missing; a "
