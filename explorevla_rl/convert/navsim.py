@@ -424,6 +424,7 @@ def _sidecar_entry(window: Window, excerpt, *, map_name: str, reference: str) ->
         "max_frame_gap_us": int(window.max_frame_gap_us), "map_name": map_name,
         "route_roadblock_ids": [str(r) for r in current["roadblock_ids"]],
         "corrected_route_roadblock_ids": [str(r) for r in getattr(excerpt, "route_roadblock_ids", [])],
+        "logged_route_lane_ids": [str(r) for r in getattr(excerpt, "logged_route_lane_ids", [])],
         "starting_lane_id": getattr(excerpt, "starting_lane_id", None),
         "speed_limit_mps": None if limit is None else float(limit), "reference": reference,
     }

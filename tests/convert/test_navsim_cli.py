@@ -52,6 +52,7 @@ def test_drivable_polygons_route_and_lights_from_the_geopackage(pdm_closed):
     side = json.loads((pdm_closed.path / "navsim_scenes.json").read_text())[fx.frame_token(3)]
     assert side["speed_limit_mps"] == 13.4 and side["starting_lane_id"] == "1000"
     assert side["corrected_route_roadblock_ids"] == fx.ROUTE
+    assert set(side["logged_route_lane_ids"]) == {"1000", "3000", "2000"}
 
 
 def test_pdm_closed_reference_follows_the_centerline(pdm_closed):
