@@ -156,6 +156,8 @@ class EdgeStrips:
 
 # half the listing margin: the slab over which edges' x-ranges are taken (covers every point of a strip)
 _CLIP = _MARGIN / 2
+# strips of at most this many chunks get a free-gap summary (grouped by chunk count)
+_GAP_CHUNKS = (1, 2, 4)
 # rounding allowance of the x-ranges, relative to the coordinate scale
 _GAP_REL = 1e-9
 
@@ -163,20 +165,61 @@ _GAP_REL = 1e-9
 def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height):
     """Hull ``[2, S]`` and widest inside free gap ``[2, S]`` of every strip (see the module docstring).
 
-    Only strips whose edges fit in one chunk get a summary; the others decide nothing (always ray cast).
+    Strips of up to `_GAP_CHUNKS` chunks get a summary; the others decide nothing (always ray cast).
     """
     S = chunk_count.numel()
-    device = chunks.device
+    device, dtype = chunks.device, chunks.dtype
     inf = float("inf")
     R = num_strips.numel()
     r = torch.repeat_interleave(torch.arange(R, device=device), num_strips)  # [S] polygon of each strip
-    k = (torch.arange(S, device=device) - (torch.cumsum(num_strips, 0) - num_strips)[r]).to(chunks.dtype)
-    h = height[r][:, None]
-    lo_y = y0[r][:, None] + (k[:, None] - _CLIP) * h  # [S, 1] the strip's slab
-    hi_y = lo_y + (1 + 2 * _CLIP) * h
-    ymid = y0[r][:, None] + (k[:, None] + 0.5) * h
-    ax, ay, bx, by, dx, dy = chunks[:, chunk_first.clamp(max=max(chunks.shape[1] - 1, 0))]  # [S, W] each
-    valid = torch.isfinite(ax) & (chunk_count == 1)[:, None]
+    k = (torch.arange(S, device=device) - (torch.cumsum(num_strips, 0) - num_strips)[r]).to(dtype)
+    finite = chunks[:2].abs().nan_to_num(posinf=0.0).sum(0)  # [Y, W]
+    allowance = _GAP_REL * (1.0 + (finite.amax() if finite.numel() else 0.0))
+    hull = torch.stack(
+        [
+            torch.full((S,), -inf, dtype=dtype, device=device),
+            torch.full((S,), inf, dtype=dtype, device=device),
+        ]
+    )
+    gap = torch.stack(
+        [
+            torch.full((S,), inf, dtype=dtype, device=device),
+            torch.full((S,), -inf, dtype=dtype, device=device),
+        ]
+    )
+    prev = 0
+    for c in _GAP_CHUNKS:
+        sel = ((chunk_count > prev) & (chunk_count <= c)).nonzero().flatten()  # [S']
+        prev = c
+        if sel.numel() == 0:
+            continue
+        idx = chunk_first[sel, None] + torch.arange(c, device=device)  # [S', c]
+        use = torch.arange(c, device=device) < chunk_count[sel, None]
+        slots = chunks[:, idx.clamp(max=chunks.shape[1] - 1)]  # [6, S', c, W]
+        slots = torch.where(use[None, :, :, None], slots, torch.full_like(slots[:, :1], inf))
+        rs = r[sel]
+        h = height[rs][:, None]
+        lo_y = y0[rs][:, None] + (k[sel][:, None] - _CLIP) * h  # [S', 1] the strip's slab
+        hs, gs = _strip_summary(
+            slots.flatten(2),
+            lo_y,
+            lo_y + (1 + 2 * _CLIP) * h,
+            y0[rs][:, None] + (k[sel][:, None] + 0.5) * h,
+            allowance,
+        )
+        hull[:, sel], gap[:, sel] = hs, gs
+    return hull, gap
+
+
+def _strip_summary(slots, lo_y, hi_y, ymid, allowance):
+    """Hull and widest inside free gap ``[2, S']`` of strips from their edges ``slots [6, S', W']``.
+
+    ``lo_y, hi_y`` ``[S', 1]`` bound the strip's slab, ``ymid`` is a line inside it; padding edges are
+    at infinity.
+    """
+    inf = float("inf")
+    ax, ay, bx, by, dx, dy = slots  # [S', W'] each
+    valid = torch.isfinite(ax)
     ya = torch.maximum(torch.minimum(ay, by), lo_y)
     yb = torch.maximum(torch.minimum(torch.maximum(ay, by), hi_y), ya)
     flat = dy == 0
@@ -184,27 +227,22 @@ def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height):
     xa, xb = ax + (ya - ay) * slope, ax + (yb - ay) * slope
     x_lo = torch.where(flat, torch.minimum(ax, bx), torch.minimum(xa, xb))
     x_hi = torch.where(flat, torch.maximum(ax, bx), torch.maximum(xa, xb))
-    finite = torch.where(valid, ax.abs() + ay.abs(), torch.zeros_like(ax))
-    allowance = _GAP_REL * (1.0 + (finite.amax() if finite.numel() else 0.0))
     x_lo = torch.where(valid, x_lo - allowance, torch.full_like(x_lo, inf))
     x_hi = torch.where(valid, x_hi + allowance, torch.full_like(x_hi, -inf))
     straddle = (((ay > ymid) != (by > ymid)) & valid).to(torch.int64)
-    x_lo, order = torch.sort(x_lo, 1)  # [S, W] by left end
+    x_lo, order = torch.sort(x_lo, 1)  # [S', W'] by left end
     x_hi, straddle = torch.gather(x_hi, 1, order), torch.gather(straddle, 1, order)
-    reach = torch.cummax(x_hi, 1).values  # [S, W] right end of the first j + 1 ranges
+    reach = torch.cummax(x_hi, 1).values  # right end of the first j + 1 ranges
     # straddling edges right of gap j (between ranges j and j + 1): the point is inside when odd
-    right = straddle.sum(1, keepdim=True) - torch.cumsum(straddle, 1)  # [S, W] edges after range j
-    g_lo, g_hi = reach[:, :-1], x_lo[:, 1:]  # [S, W - 1]
+    right = straddle.sum(1, keepdim=True) - torch.cumsum(straddle, 1)  # edges after range j
+    g_lo, g_hi = reach[:, :-1], x_lo[:, 1:]  # [S', W' - 1]
     inside = ((right[:, :-1] % 2) == 1) & (g_hi > g_lo) & torch.isfinite(g_hi)
     width = torch.where(inside, g_hi - g_lo, torch.full_like(g_lo, -inf))
-    best = width.argmax(1, keepdim=True)  # [S, 1]
+    best = width.argmax(1, keepdim=True)  # [S', 1]
     has = torch.gather(inside, 1, best)[:, 0]
-    gap_lo = torch.where(has, torch.gather(g_lo, 1, best)[:, 0], torch.full_like(has, inf, dtype=x_lo.dtype))
-    gap_hi = torch.where(has, torch.gather(g_hi, 1, best)[:, 0], torch.full_like(has, -inf, dtype=x_lo.dtype))
-    one = chunk_count == 1  # strips of more chunks (or none) decide nothing
-    hull_lo = torch.where(one, x_lo[:, 0], torch.full_like(gap_lo, -inf))
-    hull_hi = torch.where(one, reach[:, -1], torch.full_like(gap_lo, inf))
-    return torch.stack([hull_lo, hull_hi]), torch.stack([gap_lo, gap_hi])
+    gap_lo = torch.where(has, torch.gather(g_lo, 1, best)[:, 0], torch.full_like(x_lo[:, 0], inf))
+    gap_hi = torch.where(has, torch.gather(g_hi, 1, best)[:, 0], torch.full_like(x_lo[:, 0], -inf))
+    return torch.stack([x_lo[:, 0], reach[:, -1]]), torch.stack([gap_lo, gap_hi])
 
 
 def points_in_strips(
