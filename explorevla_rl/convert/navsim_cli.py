@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from explorevla_rl import defaults
@@ -42,8 +43,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="nuPlan maps root (holds nuplan-maps-v1.0.json and "
                         "<map_name>/<version>/map.gpkg)")
     parser.add_argument("--split", required=True, choices=SPLITS,
-                        help="scene split: navtrain/navtest/navmini use NAVSIM's filter settings; "
-                        "trainval/test/mini keep every window")
+                        help="scene split: NAVSIM's scene filter of that name (navtrain/navtest: "
+                        "overlapping windows; navmini, trainval, test, mini: non-overlapping windows)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
     parser.add_argument("--depth", default=None, metavar="DIR",
                         help="depth-map root mirroring the sensor tree (docs/depth_maps.md); "
@@ -103,18 +104,33 @@ def read_tokens(path: str | Path) -> frozenset[str]:
 def _run(args: argparse.Namespace) -> int:
     from explorevla_rl.convert.navsim import ConvertOptions, convert_navsim
 
-    options = ConvertOptions(
-        split=args.split,
-        image_hw=(int(args.image_size[0]), int(args.image_size[1])),
-        reference=args.reference,
-        max_scenes=args.max_scenes,
-        depth_root=args.depth,
-        tokens=None if args.tokens is None else read_tokens(args.tokens),
-        max_frame_gap_us=None if args.max_frame_gap_s is None else round(args.max_frame_gap_s * 1e6),
-        velocity_frame=args.velocity_frame,
-    )
-    summary = convert_navsim(logs_dir=args.logs, sensors_dir=args.sensors, maps_root=args.maps,
-                             out_dir=args.out, options=options, split_name=args.split_name,
-                             workers=args.workers, progress=not args.quiet)
+    for bad, text in (
+        (args.max_scenes is not None and args.max_scenes < 1,
+         f"--max-scenes must be >= 1, got {args.max_scenes}"),
+        (min(args.image_size) < 1, f"--image-size H W must be positive, got {args.image_size}"),
+        (args.workers < 1, f"--workers must be >= 1, got {args.workers}"),
+        (args.max_frame_gap_s is not None and args.max_frame_gap_s < 0,
+         f"--max-frame-gap-s must be >= 0, got {args.max_frame_gap_s}"),
+    ):
+        if bad:
+            print(f"error: {text}", file=sys.stderr)
+            return 2
+    try:
+        options = ConvertOptions(
+            split=args.split,
+            image_hw=(int(args.image_size[0]), int(args.image_size[1])),
+            reference=args.reference,
+            max_scenes=args.max_scenes,
+            depth_root=args.depth,
+            tokens=None if args.tokens is None else read_tokens(args.tokens),
+            max_frame_gap_us=None if args.max_frame_gap_s is None else round(args.max_frame_gap_s * 1e6),
+            velocity_frame=args.velocity_frame,
+        )
+        summary = convert_navsim(logs_dir=args.logs, sensors_dir=args.sensors, maps_root=args.maps,
+                                 out_dir=args.out, options=options, split_name=args.split_name,
+                                 workers=args.workers, progress=not args.quiet)
+    except (FileNotFoundError, ValueError) as err:  # OpenSceneFormatError and MapFormatError are ValueErrors
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     print(summary.describe())
     return 0

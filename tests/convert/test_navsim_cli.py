@@ -139,3 +139,20 @@ def test_workers_give_the_same_dataset(inputs, tmp_path):
             assert bool((getattr(a, name) == getattr(b, name)).all()), name
     sidecars = [(tmp_path / name / "navsim_scenes.json").read_text() for name in ("one", "two")]
     assert sidecars[0] == sidecars[1]
+
+
+def test_errors_print_a_message_and_exit_nonzero(inputs, tmp_path, capsys):
+    _, d = inputs
+    assert main(_args(d, tmp_path / "x", "--split", "navtrain", "--max-scenes", "0")) == 2
+    assert "error: --max-scenes must be >= 1, got 0" in capsys.readouterr().err
+    assert main(_args(d, tmp_path / "x", "--split", "navtrain", "--workers", "0")) == 2
+    assert "error: --workers must be >= 1" in capsys.readouterr().err
+    empty = tmp_path / "sensors"
+    empty.mkdir()
+    bad = {**d, "sensors": empty}
+    assert main(_args(bad, tmp_path / "x", "--split", "navtrain", "--reference", "human")) == 1
+    err = capsys.readouterr().err
+    assert "frame 2: key cams.CAM_F0.data_path names" in err and "which is not a file under --sensors" in err
+    assert main(_args(d, tmp_path / "x", "--split", "navtrain", "--depth", str(tmp_path / "nodepth"))) == 1
+    assert "depth folder" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # nothing written on failure
