@@ -64,6 +64,84 @@ def toy_layers(**changes) -> dict:
     return layers
 
 
+# ---- a grid city (realistic topology: turns, parallel lanes, many blocks)
+SPACING_M = 100.0
+HALF_NODE_M = 10.0
+LANE_WIDTH_M = 4.0
+
+
+def grid_city_layers(n: int) -> dict[str, tuple[str, tuple[str, ...], list]]:
+    """Layers of an n x n grid city, in the format of `write_layers` (coordinates from (0, 0)).
+
+    Intersections (20 m boxes, 100 m apart) are joined by one-way roadblocks of two 4 m lanes (index 0 on
+    the left, right-hand traffic), each with a 5-vertex baseline; every turn but the U-turn is a roadblock
+    connector holding two lane connectors (lane k -> lane k; an L-shaped baseline for a turn).
+    """
+    rb, lanes, paths, rbc, lcs, lc_polys, inter = [], [], [], [], [], [], []
+    fid = iter(range(1, 10**9))
+    out_of: dict[tuple[int, int], list] = {}
+    in_of: dict[tuple[int, int], list] = {}
+    for i in range(n):
+        for j in range(n):
+            c = SPACING_M * np.array([i, j], dtype=np.float64)
+            inter.append((shapely.box(*(c - HALF_NODE_M), *(c + HALF_NODE_M)), next(fid)))
+            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                if not (0 <= i + di < n and 0 <= j + dj < n):
+                    continue
+                d, left = np.array([di, dj], float), np.array([-dj, di], float)
+                a, b = c + HALF_NODE_M * d, c + (SPACING_M - HALF_NODE_M) * d
+                block = next(fid)
+                corners = [a, b, b - 2 * LANE_WIDTH_M * left, a - 2 * LANE_WIDTH_M * left]
+                rb.append((shapely.Polygon(corners), block))
+                ends = []
+                for k in range(2):
+                    lane = next(fid)
+                    lo, hi = -(k + 1) * LANE_WIDTH_M, -k * LANE_WIDTH_M
+                    ring = [a + hi * left, b + hi * left, b + lo * left, a + lo * left]
+                    lanes.append((shapely.Polygon(ring), lane, lane, block, k, 13.4, None, None))
+                    mid = -(k + 0.5) * LANE_WIDTH_M * left
+                    path = [a + mid + s * (b - a) for s in np.linspace(0.0, 1.0, 5)]
+                    paths.append((shapely.LineString(path), next(fid), lane, None))
+                    ends.append((lane, path[0], path[-1]))
+                out_of.setdefault((i, j), []).append((block, d, ends))
+                in_of.setdefault((i + di, j + dj), []).append((block, d, ends))
+    for node, incoming in in_of.items():
+        for block_in, d_in, ends_in in incoming:
+            for block_out, d_out, ends_out in out_of.get(node, []):
+                if np.allclose(d_in, -d_out):
+                    continue  # no U-turns
+                connector = next(fid)
+                parts = []
+                for (lane_in, _, p_end), (lane_out, p_start, _) in zip(ends_in, ends_out):
+                    lc = next(fid)
+                    corner = p_end + d_in * float(np.dot(p_start - p_end, d_in))
+                    pts = [p_end, p_start] if np.allclose(d_in, d_out) else [p_end, corner, p_start]
+                    line = shapely.LineString(pts)
+                    poly = line.buffer(LANE_WIDTH_M / 2, cap_style="flat")
+                    lcs.append((line, lc, lane_in, lane_out, connector, 8.0, None))
+                    lc_polys.append((poly, next(fid), lc, None, None))
+                    paths.append((line, next(fid), None, lc))
+                    parts.append(poly)
+                rbc.append((shapely.union_all(parts), connector, block_in, block_out, None))
+    return {
+        "lane_groups_polygons": ("Polygon", ("fid",), rb),
+        "lane_group_connectors": ("Unknown", ("fid", "from_lane_group_fid", "to_lane_group_fid",
+                                              "intersection_fid"), rbc),
+        "lanes_polygons": ("Polygon", ("fid", "lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps",
+                                       "left_boundary_fid", "right_boundary_fid"), lanes),
+        "lane_connectors": ("LineString", ("fid", "exit_lane_fid", "entry_lane_fid",
+                                           "lane_group_connector_fid", "speed_limit_mps",
+                                           "traffic_light_stop_line_fids"), lcs),
+        "gen_lane_connectors_scaled_width_polygons": (
+            "Polygon", ("fid", "lane_connector_fid", "left_boundary_fid", "right_boundary_fid"), lc_polys),
+        "baseline_paths": ("LineString", ("fid", "lane_fid", "lane_connector_fid"), paths),
+        "intersections": ("Polygon", ("fid",), inter),
+        "carpark_areas": ("Polygon", ("fid",), []),
+        "stop_polygons": ("Polygon", ("fid", "stop_polygon_type_fid"), []),
+    }
+
+
+
 # ---- in-memory graphs for the searches (they only call `block` / `edge`)
 @dataclass
 class FakeBlock:

@@ -1,6 +1,7 @@
 """Route correction, starting lane, centerline and the scene excerpt on the verified toy map (and on small
 graphs for the searches), against the expected results of the map spec and hand-computed values."""
 
+import itertools
 import random
 
 import numpy as np
@@ -9,7 +10,7 @@ import shapely
 
 from explorevla_rl import schema
 from explorevla_rl.convert import nuplan_route
-from explorevla_rl.convert.nuplan_map import NuPlanMap, write_toy_maps_root
+from explorevla_rl.convert.nuplan_map import NuPlanLayer, NuPlanMap, write_toy_maps_root
 from explorevla_rl.convert.nuplan_route import (
     bfs_blocks,
     correct_route,
@@ -24,6 +25,7 @@ from tests.convert.fixtures_map import (
     FakeEdge,
     FakeGraph,
     at,
+    grid_city_layers,
     literal_bfs,
     toy_layers,
     toy_map,
@@ -254,3 +256,60 @@ def test_multipolygon_parts_become_rings_with_one_token(tmp_path):
     assert sm.polygon_layer[-2:] == [L.INTERSECTION, L.INTERSECTION]
     assert [len(r) for r in sm.polygon_xy[-2:]] == [4, 4]
     np.testing.assert_allclose(np.sort(np.unique(sm.polygon_xy[-1][:, 0])) - OX, [55, 61], atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# a 3 x 3 grid city: turns, two lanes per road, connectors left out of the logged route
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    path = write_layers(tmp_path_factory.mktemp("city") / "map.gpkg", grid_city_layers(3))
+    return NuPlanMap(gpkg_path=path, map_name="x")
+
+
+def _roadblock_at(m, x, y):
+    (block,) = m.containing_ids(at(x, y)[:2], NuPlanLayer.ROADBLOCK)
+    return block
+
+
+def test_city_route_through_a_left_turn(city):
+    east_1, east_2 = _roadblock_at(city, 50, -2), _roadblock_at(city, 150, -2)
+    north = _roadblock_at(city, 202, 50)  # (200, 0) -> (200, 100): lanes at x 200..208
+    sm = city.scene_map(ego_pose=at(20.0, -2.0), route_roadblock_ids=[east_1, east_2, north])
+    route = sm.route_roadblock_ids
+    assert len(route) == 5 and route[0::2] == [east_1, east_2, north]
+    for a, b in itertools.pairwise(route):
+        assert a in city.block(b).incoming_ids  # every gap filled by its connector
+    start = city.edge(sm.starting_lane_id)
+    assert start.roadblock_id == east_1 and start.lane_index == 0  # the left lane, y -4..0
+    # 3 lanes of 5 vertices, a straight connector (2) and the L-shaped left turn (3)
+    c = sm.centerline - np.array([OX, OY, 0.0])
+    assert c.shape == (20, 3)
+    np.testing.assert_allclose(c[0], [10.0, -2.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(c[-1], [202.0, 90.0, np.pi / 2], atol=1e-9)
+    # the junction vertex twice (end of lane 2, start of the turn), the turn's corner, its end
+    turn = [[190, -2, 0], [190, -2, 0], [202, -2, np.pi / 2], [202, 10, np.pi / 2]]
+    np.testing.assert_allclose(c[11:15], turn, atol=1e-9)
+    steps = np.hypot(*np.diff(c[:, :2], axis=0).T)
+    assert steps.max() <= 20.0 + 1e-9 and steps.sum() == pytest.approx(180 + 12 + 12 + 80)
+
+
+def test_city_starting_lane_follows_the_pose(city):
+    east_1 = _roadblock_at(city, 50, -2)
+    for y, index in ((-2.0, 0), (-6.0, 1)):
+        sm = city.scene_map(ego_pose=at(30.0, y), route_roadblock_ids=[east_1])
+        assert city.edge(sm.starting_lane_id).lane_index == index
+        np.testing.assert_allclose(sm.centerline[:, 1] - OY, y, atol=1e-9)
+
+
+def test_city_searches_match_the_literal_search(city):
+    rng = random.Random(1)
+    ids = [str(int(f)) for name in ("lane_groups_polygons", "lane_group_connectors")
+           for f in city.table(name).fids]
+    for _ in range(150):
+        start, target = rng.choice(ids), rng.choice(ids)
+        depth = rng.randint(1, 9)
+        for forward in (True, False):
+            assert bfs_blocks(city, start, [target], max_depth=depth, forward=forward) == literal_bfs(
+                city, start, [target], depth, forward)
