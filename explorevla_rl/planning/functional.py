@@ -361,8 +361,9 @@ def polyline_polygon_within(
 ) -> Tensor:
     """Whether a polyline (its first ``num_points >= 2`` vertices) comes within ``distance_m`` of a polygon.
 
-    Only segments whose bounding box (grown by ``distance_m``) meets the polygon's are measured against
-    the polygon's edges, and only vertices inside the polygon's bounding box are tested for containment.
+    Either the polyline's first vertex lies inside the polygon, or some segment comes within
+    ``distance_m`` of some edge (a polyline that enters, leaves or passes near the polygon); only segments
+    whose bounding box, grown by ``distance_m``, meets the polygon's are measured.
 
     Shapes:
         line [P, C, 2] (C >= 2), num_points [P], poly [P, V, 2], num_vertices [P] -> bool [P]
@@ -373,12 +374,7 @@ def polyline_polygon_within(
     inf = torch.tensor(math.inf, dtype=poly.dtype, device=poly.device)
     p_lo = torch.where(vb[..., None], poly, inf).amin(-2)  # [P, 2]
     p_hi = torch.where(vb[..., None], poly, -inf).amax(-2)
-    # a vertex inside the polygon settles the row (the common case: the path runs through the object)
-    in_box = (idx < num_points[:, None]) & (line >= p_lo[:, None]).all(-1) & (line <= p_hi[:, None]).all(-1)
-    q, k = in_box.nonzero(as_tuple=True)
-    inside = points_in_polygon(line[q, k][:, None], poly[q], num_vertices[q])[:, 0]
-    hit = torch.zeros(line.shape[0], dtype=torch.int32, device=line.device)
-    hit = hit.index_add_(0, q, inside.to(torch.int32)) > 0
+    hit = points_in_polygon(line[:, :1], poly, num_vertices)[:, 0]  # [P]
     a0, a1 = line[:, :-1], line[:, 1:]  # [P, S, 2]
     seg_ok = (idx[:-1] < (num_points - 1)[:, None]) & ~hit[:, None]
     s_lo, s_hi = torch.minimum(a0, a1) - distance_m, torch.maximum(a0, a1) + distance_m

@@ -27,6 +27,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -34,6 +35,7 @@ from torch import Tensor
 
 from explorevla_rl import schema
 from explorevla_rl.planning import functional as F
+from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.scoring.geometry import EGO_REAR_AXLE_TO_CENTER_M, ego_footprint
 
 __all__ = ["MAP_RADIUS_M", "NUM_SAMPLES", "PlannerObservation", "build_observation", "scoring_scene"]
@@ -43,6 +45,18 @@ SAMPLE_STEP = 2  # forecast resolution in 0.1 s steps
 NUM_SAMPLES = 26  # samples k = 0, 2, ..., 50
 NUM_FRAMES = 51  # steps 0..50 read sample i // 2
 DT_S = 0.1
+_SENSOR_FIELDS = {
+    "camera_image": (0, 3, 0, 0),
+    "camera_depth_m": (0, 0, 0),
+    "future_image": (0, 3, 0, 0),
+    "future_depth_m": (0, 0, 0),
+}
+_SENSOR_DTYPES = {
+    "camera_image": torch.uint8,
+    "camera_depth_m": torch.float32,
+    "future_image": torch.uint8,
+    "future_depth_m": torch.float32,
+}
 #: nearest objects kept per group: vehicles, pedestrians, bicycles, everything else (static)
 GROUP_CAPS = (50, 25, 10, 50)
 
@@ -154,6 +168,9 @@ def build_observation(scenes) -> PlannerObservation:
             & (scenes.light_polygon_index >= 0)
             & (light_nv >= 3)
         )
+        # keep only the vertices light polygons use (the map's largest polygon sets the padded size)
+        light_nv = torch.where(light_ok, light_nv, torch.zeros_like(light_nv))
+        light_xy = light_xy[:, :, : max(int(light_nv.max()), 1)]
         within = F.points_in_polygon(ego_corners[:, None].expand(-1, L, 4, 2), light_xy, light_nv).all(-1)
         light_ok = light_ok & ~within
     else:
@@ -174,7 +191,9 @@ def build_observation(scenes) -> PlannerObservation:
 
 
 def scoring_scene(scenes, obs: PlannerObservation):
-    """A copy of ``scenes`` whose agents and lights are the planner observation, for the proposal scorer.
+    """The scenes with their agents and lights replaced by the planner observation, for the proposal scorer.
+
+    Map, route and ego fields are shared with ``scenes`` (not copied); camera fields are left empty.
 
     Agents: the kept, non-ignored t0 detections, posed at their forecast with step i reading sample
     ``i // 2``, velocity frozen at t0 (the first appearance decides "stopped"). Lights: the t0 status held
@@ -183,10 +202,21 @@ def scoring_scene(scenes, obs: PlannerObservation):
     frame_sample = torch.arange(NUM_FRAMES, device=obs.box_center_xy.device) // SAMPLE_STEP  # [51]
     centers = obs.box_center_xy[:, :, frame_sample]  # [B, A, 51, 2]
     heading = obs.box_heading_rad[..., None, None].expand(*centers.shape[:-1], 1)
-    out = scenes.clone(recurse=False)
-    out.agent_pose = torch.cat([centers, heading], -1)
-    out.agent_present = obs.box_valid[..., None].expand(*centers.shape[:-1]).clone()
-    out.agent_velocity_mps = scenes.agent_velocity_mps[:, :, :1].expand(-1, -1, NUM_FRAMES, -1).clone()
-    out.agent_valid = obs.box_valid.clone()
-    out.light_red = scenes.light_red[:, :, :1].expand(-1, -1, NUM_FRAMES).clone()
-    return out
+    B = centers.shape[0]
+    values = {}
+    for field in dataclasses.fields(Scene):
+        if field.name in _SENSOR_FIELDS:  # not read by the scorer: empty, so nothing is copied
+            shape, dtype = _SENSOR_FIELDS[field.name], _SENSOR_DTYPES[field.name]
+            values[field.name] = torch.zeros(B, *shape, dtype=dtype, device=centers.device)
+        elif field.type in ("str", "list", str, list):  # identity strings, tokens: not read by the scorer
+            values[field.name] = None
+        else:
+            values[field.name] = getattr(scenes, field.name)
+    values.update(
+        agent_pose=torch.cat([centers, heading], -1),
+        agent_present=obs.box_valid[..., None].expand(*centers.shape[:-1]).clone(),
+        agent_velocity_mps=scenes.agent_velocity_mps[:, :, :1].expand(-1, -1, NUM_FRAMES, -1).clone(),
+        agent_valid=obs.box_valid.clone(),
+        light_red=scenes.light_red[:, :, :1].expand(-1, -1, NUM_FRAMES).clone(),
+    )
+    return Scene(**values, batch_size=[B])
