@@ -20,6 +20,7 @@ _EXPORTS = {
     "read_log": "explorevla_rl.scenes.mcap_io",
     "LogReader": "explorevla_rl.scenes.mcap_io",
     "write_dataset": "explorevla_rl.scenes.dataset",
+    "DatasetWriter": "explorevla_rl.scenes.dataset",
     "SceneDataset": "explorevla_rl.scenes.dataset",
 }
 __all__ = sorted(_EXPORTS)

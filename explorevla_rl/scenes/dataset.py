@@ -51,75 +51,158 @@ _LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _SIZE_GROUPS = ("A", "Q", "V", "C", "L", "R")
 
 
+class DatasetWriter:
+    """Write a dataset log by log, holding only the log being written in memory.
+
+    `write_log` checks one log's scenes and writes ``logs/<log_name>.mcap``; `close` writes
+    ``index.json`` (atomically, last). A stale ``index.json`` is removed before the first log is written,
+    so an interrupted conversion never leaves an index that lists files it did not finish; logs already
+    written stay complete (each is written atomically). Use it as a context manager: the index is written
+    only when the block ends without an exception.
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> def scene(token, log, t):
+        ...     s = Scene.blank(token=token); s.log_name = log; s.timestamp_us = torch.tensor(t); return s
+        >>> root = tempfile.mkdtemp()
+        >>> with DatasetWriter(root) as writer:
+        ...     writer.write_log([scene("a", "l1", 0), scene("b", "l1", 500_000)], split="train")
+        ...     writer.write_log([scene("c", "l2", 0)], split=["test"])
+        >>> SceneDataset(root).tokens, SceneDataset(root).splits
+        (['a', 'b', 'c'], ['train', 'train', 'test'])
+    """
+
+    def __init__(self, out_dir: str | os.PathLike) -> None:
+        self.out_dir = Path(out_dir)
+        self._entries: list[dict] = []
+        self._seen: set[str] = set()
+        self._logs: set[str] = set()
+        self._frames: tuple | None = None
+        self._sizes: dict[str, int] = {}
+        self._split_rank: dict[str, int] = {}
+        self._started = False
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+
+    def check(self, scene: Scene, split: str) -> Scene:
+        """Check one scene against the dataset so far; returns it with ``data_split`` filled in."""
+        where = f"scene {scene.token!r} of split {split!r}"
+        if scene.data_split not in ("", split):
+            raise ValueError(
+                f"{where} has data_split {scene.data_split!r}: set it to {split!r} or list the "
+                f"scene under {scene.data_split!r}"
+            )
+        if not _LOG_NAME.match(scene.log_name or ""):
+            raise ValueError(
+                f"{where} has log_name {scene.log_name!r}: every scene needs a log_name made of "
+                f"letters, digits, '.', '_' or '-' (it names the file logs/<log_name>.mcap)"
+            )
+        if scene.token in self._seen:
+            raise ValueError(f"{where}: token {scene.token!r} appears twice in the dataset")
+        shape = (tuple(scene.camera_image.shape), tuple(scene.future_image.shape))
+        if self._frames is not None and shape != self._frames:
+            raise ValueError(
+                f"{where} has camera/future frames of shape {shape}, other scenes {self._frames}: "
+                f"one dataset holds one image size and frame count"
+            )
+        check_scene(scene, None)
+        self._frames = shape
+        if scene.data_split == "":
+            scene = scene.clone(recurse=False)
+            scene.data_split = split
+        return scene
+
+    def write_log(self, scenes: Sequence[Scene], *, split: str | Sequence[str]) -> None:
+        """Check and write the scenes of one log (unbatched, any order: they are sorted by time).
+
+        ``split`` names the split of every scene, or one split per scene.
+        """
+        splits = [split] * len(scenes) if isinstance(split, str) else list(split)
+        if len(splits) != len(scenes):
+            raise ValueError(f"split lists {len(splits)} names for {len(scenes)} scenes; give one name or "
+                             "one per scene")
+        if not scenes:
+            return
+        log_names = sorted({s.log_name for s in scenes})
+        if len(log_names) != 1:
+            raise ValueError(f"write_log writes one log at a time, got scenes of logs {log_names}; call it "
+                             "once per log_name (write_dataset groups them for you)")
+        log_name = log_names[0]
+        if log_name in self._logs:
+            raise ValueError(f"log {log_name!r} was already written to {self.out_dir}: give all scenes of a "
+                             "log in one write_log call")
+        checked = [self.check(scene, name) for scene, name in zip(scenes, splits)]
+        if not self._started:  # the old index would list files this writer is replacing
+            (self.out_dir / INDEX_FILE).unlink(missing_ok=True)
+            self._started = True
+        ordered = sorted(checked, key=lambda s: int(s.timestamp_us))  # stable: ties keep their order
+        path = self.out_dir / LOGS_DIR / f"{log_name}.mcap"
+        write_log(path, ordered, log_name=log_name)
+        times = dict(zip((s.token for s in ordered), log_times_ns(ordered)))
+        for scene in checked:
+            self._split_rank.setdefault(scene.data_split, len(self._split_rank))
+            self._seen.add(scene.token)
+            self._entries.append({
+                "token": scene.token, "log_name": log_name, "split": scene.data_split,
+                "scene_type": scene.scene_type, "source": scene.source, "file": f"{LOGS_DIR}/{log_name}.mcap",
+                "start_ns": times[scene.token], "end_ns": times[scene.token],
+            })
+        for group, size in scene_sizes(checked).items():
+            self._sizes[group] = max(self._sizes.get(group, 0), size)
+        self._logs.add(log_name)
+
+    def close(self, *, order: Sequence[str] | None = None) -> Path:
+        """Write ``index.json``: scenes split by split (in order of first appearance), each split in the
+        order written, or in ``order`` (every token once). Returns ``out_dir``."""
+        if not self._entries:
+            raise ValueError(f"no scenes given to write under {self.out_dir}")
+        if order is None:
+            entries = sorted(self._entries, key=lambda e: self._split_rank[e["split"]])  # stable
+        else:
+            by_token = {e["token"]: e for e in self._entries}
+            if sorted(order) != sorted(by_token):
+                raise ValueError("order must list every written token exactly once")
+            entries = [by_token[token] for token in order]
+        index = {
+            "format_version": FORMAT_VERSION,
+            "sizes": {g: self._sizes.get(g, 0) for g in _SIZE_GROUPS},
+            "scenes": entries,
+        }
+        tmp = self.out_dir / (INDEX_FILE + ".partial")
+        tmp.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp, self.out_dir / INDEX_FILE)
+        return self.out_dir
+
+
 def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequence[Scene]]) -> Path:
     """Write ``scenes_by_split`` (split name -> unbatched scenes) as a dataset under ``out_dir``.
 
     Scenes are grouped by ``log_name`` into ``logs/<log_name>.mcap`` (in time order within a log); a scene
-    with an empty ``data_split`` gets its split's name, one naming another split is refused. ``index.json``
-    is written last, atomically. Returns ``out_dir``.
+    with an empty ``data_split`` gets its split's name, one naming another split is refused. Every scene is
+    checked before any file is replaced; ``index.json`` is written last, atomically. Returns ``out_dir``.
+    For more scenes than fit in memory, write log by log with `DatasetWriter`.
     """
-    out_dir = Path(out_dir)
-    by_log: dict[str, list[Scene]] = {}
-    entries: list[dict] = []
-    seen: set[str] = set()
-    frames = None
+    precheck = DatasetWriter(out_dir)
+    by_log: dict[str, list[tuple[str, Scene]]] = {}
+    order: list[str] = []
     for split, scenes in scenes_by_split.items():
         for scene in scenes:
-            where = f"scene {scene.token!r} of split {split!r}"
-            if scene.data_split not in ("", split):
-                raise ValueError(
-                    f"{where} has data_split {scene.data_split!r}: set it to {split!r} or list the "
-                    f"scene under {scene.data_split!r}"
-                )
-            if not _LOG_NAME.match(scene.log_name or ""):
-                raise ValueError(
-                    f"{where} has log_name {scene.log_name!r}: every scene needs a log_name made of "
-                    f"letters, digits, '.', '_' or '-' (it names the file logs/<log_name>.mcap)"
-                )
-            if scene.token in seen:
-                raise ValueError(f"{where}: token {scene.token!r} appears twice in the dataset")
-            shape = (tuple(scene.camera_image.shape), tuple(scene.future_image.shape))
-            if frames is not None and shape != frames:
-                raise ValueError(
-                    f"{where} has camera/future frames of shape {shape}, other scenes {frames}: "
-                    f"one dataset holds one image size and frame count"
-                )
-            check_scene(scene, None)  # every scene is checked before any file is replaced
-            frames = shape
-            seen.add(scene.token)
-            if scene.data_split == "":
-                scene = scene.clone(recurse=False)
-                scene.data_split = split
-            by_log.setdefault(scene.log_name, []).append(scene)
-            entries.append(
-                {
-                    "token": scene.token,
-                    "log_name": scene.log_name,
-                    "split": split,
-                    "scene_type": scene.scene_type,
-                    "source": scene.source,
-                }
-            )
-    if not entries:
+            precheck._seen.add(precheck.check(scene, split).token)
+            by_log.setdefault(scene.log_name, []).append((split, scene))
+            order.append(scene.token)
+    if not order:
         raise ValueError(f"no scenes given to write under {out_dir}")
-    times: dict[str, int] = {}
+    writer = DatasetWriter(out_dir)
     for log_name in sorted(by_log):
-        scenes = sorted(by_log[log_name], key=lambda s: int(s.timestamp_us))  # stable: ties keep their order
-        write_log(out_dir / LOGS_DIR / f"{log_name}.mcap", scenes, log_name=log_name)
-        times.update(zip((s.token for s in scenes), log_times_ns(scenes)))
-    for entry in entries:
-        entry["file"] = f"{LOGS_DIR}/{entry['log_name']}.mcap"
-        entry["start_ns"] = entry["end_ns"] = times[entry["token"]]
-    sizes = scene_sizes([s for scenes in by_log.values() for s in scenes])
-    index = {
-        "format_version": FORMAT_VERSION,
-        "sizes": {g: sizes.get(g, 0) for g in _SIZE_GROUPS},
-        "scenes": entries,
-    }
-    tmp = out_dir / (INDEX_FILE + ".partial")
-    tmp.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, out_dir / INDEX_FILE)
-    return out_dir
+        splits, scenes = zip(*by_log[log_name])
+        writer.write_log(list(scenes), split=list(splits))
+    return writer.close(order=order)
 
 
 def load_index(path: str | os.PathLike) -> dict:

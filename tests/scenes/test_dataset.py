@@ -119,3 +119,55 @@ def test_a_failed_rewrite_loses_nothing(dataset_dir):
         write_dataset(dataset_dir, splits)
     assert {p.name: p.read_bytes() for p in (dataset_dir / "logs").iterdir()} == before
     assert (dataset_dir / "index.json").read_bytes() == index
+
+
+def test_streaming_writer_gives_the_same_dataset_as_write_dataset(tmp_path):
+    from explorevla_rl.scenes import DatasetWriter
+
+    splits = _splits()
+    whole = write_dataset(tmp_path / "whole", splits)
+    by_log: dict[str, list] = {}
+    for split, scenes in splits.items():
+        for scene in scenes:
+            by_log.setdefault(scene.log_name, []).append((split, scene))
+    with DatasetWriter(tmp_path / "stream") as writer:
+        for log_name in sorted(by_log):
+            names, scenes = zip(*by_log[log_name])
+            writer.write_log(list(scenes), split=list(names))
+    a, b = SceneDataset(whole, cache=False), SceneDataset(tmp_path / "stream", cache=False)
+    # the stream lists each split's scenes in the order they were written (log by log)
+    assert b.tokens == ["tok_0", "tok_2", "tok_1", "tok_3", "tok_10", "tok_11"]
+    assert dict(zip(a.tokens, a.splits)) == dict(zip(b.tokens, b.splits))
+    for token in a.tokens:
+        assert_scenes_equal(a[token], b[token])
+    index_a = json.loads((whole / "index.json").read_text())
+    index_b = json.loads((tmp_path / "stream" / "index.json").read_text())
+    assert index_a["sizes"] == index_b["sizes"]
+    assert sorted(index_a["scenes"], key=str) == sorted(index_b["scenes"], key=str)
+
+
+def test_streaming_writer_errors_and_interruption(tmp_path):
+    from explorevla_rl.scenes import DatasetWriter
+
+    root = write_dataset(tmp_path / "ds", _splits())
+    assert (root / "index.json").exists()
+    one = random_scene(50, log_name="log_9", split="train")
+    with pytest.raises(RuntimeError, match="conversion failed"), DatasetWriter(root) as writer:
+        writer.write_log([one], split="train")
+        raise RuntimeError("conversion failed")
+    # the stale index (which listed logs this writer may have replaced) is gone; the new log is complete
+    assert not (root / "index.json").exists()
+    assert [s.token for s in read_log(root / "logs" / "log_9.mcap")] == ["tok_50"]
+    writer = DatasetWriter(tmp_path / "other")
+    writer.write_log([one], split="train")
+    with pytest.raises(ValueError, match="log 'log_9' was already written"):
+        writer.write_log([random_scene(51, log_name="log_9", split="train")], split="train")
+    with pytest.raises(ValueError, match="write_log writes one log at a time"):
+        writer.write_log([random_scene(52, log_name="a", split="train"),
+                          random_scene(53, log_name="b", split="train")], split="train")
+    with pytest.raises(ValueError, match="split lists 2 names for 1 scenes"):
+        writer.write_log([random_scene(54, log_name="c", split="train")], split=["train", "test"])
+    with pytest.raises(ValueError, match="token 'tok_50' appears twice"):
+        writer.write_log([random_scene(50, log_name="d", split="train")], split="train")
+    with pytest.raises(ValueError, match="no scenes given"):
+        DatasetWriter(tmp_path / "empty").close()
