@@ -255,7 +255,7 @@ def load_route(nuplan_map: NuPlanMap, roadblock_ids: Sequence[str]) -> list[str]
     """
     ids = list(dict.fromkeys(str(i) for i in roadblock_ids))
     known = [i for i in ids if nuplan_map.block(i) is not None]
-    unknown = [i for i in ids if i not in set(known)]
+    unknown = sorted(set(ids) - set(known), key=ids.index)
     if ids and not known:
         raise ValueError(f"none of the route roadblock ids {ids[:8]} exists in {nuplan_map.path}; check that "
                          "the log's map_location names this map")
