@@ -525,15 +525,15 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
             keyframes further apart than this (nuScenes keyframes are 0.5 s apart, give or take 0.05 s).
         progress: a tqdm bar over the nuScenes scenes.
 
-    All scenes are held in memory until `write_dataset` writes them (about 0.15 MB a scene at
-    64 x 112, 2.4 MB at 256 x 448).
+    Scenes are written log by log (one nuScenes scene is one log) with `DatasetWriter`, so memory holds
+    one nuScenes scene's keyframes at a time (about 0.15 MB a keyframe at 64 x 112, 2.4 MB at 256 x 448).
 
     Raises:
         ConversionError: a missing folder, table or image, an unknown split, or no scene at all.
     """
     from tqdm import tqdm
 
-    from explorevla_rl.scenes.dataset import write_dataset
+    from explorevla_rl.scenes.dataset import DatasetWriter
 
     if version not in _SPLIT_NAMES:
         raise ConversionError(f"version {version!r} is not one of {sorted(_SPLIT_NAMES)}")
@@ -545,7 +545,8 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
     nusc = _open(Path(dataroot), version)
     converter = NuScenesConverter(nusc=nusc, image_hw=image_hw, depth_root=depth_root)
     split_of = {name: split for split in splits for name in wanted[split]}
-    by_split: dict[str, list[Scene]] = {split: [] for split in splits}
+    writer = DatasetWriter(out_dir)
+    written = dict.fromkeys(splits, 0)
     taken = dict.fromkeys(splits, 0)
     notes: list[str] = []
     outside, short, gaps = 0, 0, 0
@@ -559,13 +560,15 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
         taken[split] += 1
         tokens = converter.window_tokens(record)
         short += not tokens
+        log: list[Scene] = []
         for token in tokens:
             if converter.max_keyframe_gap_s(token) > max_keyframe_gap_s:
                 gaps += 1
                 continue
-            by_split[split].append(converter.convert(token, split=split))
-    by_split = {split: scenes for split, scenes in by_split.items() if scenes}
-    if not by_split:
+            log.append(converter.convert(token, split=split))
+        writer.write_log(log, split=split)
+        written[split] += len(log)
+    if not any(written.values()):
         raise ConversionError(
             f"no scene of {Path(dataroot) / version} gave a keyframe with {NUM_PAST} keyframes before and "
             f"{NUM_FUTURE} after it in the splits {splits}"
@@ -580,6 +583,6 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
                      "and gave no scene")
     notes.append("no map expansion polygons, route, traffic lights or PDM-Closed reference: the scenes "
                  "are for the nuScenes L2 / collision metrics (explorevla-rl eval --metric nuscenes)")
-    write_dataset(out_dir, by_split)
-    return ConversionSummary(scenes_per_split={s: len(v) for s, v in by_split.items()},
+    writer.close()
+    return ConversionSummary(scenes_per_split={s: n for s, n in written.items() if n},
                              num_nuscenes_scenes=sum(taken.values()), notes=notes)
