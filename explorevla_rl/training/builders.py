@@ -44,9 +44,12 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     """The stage-1 unified model with fresh LoRA adapters, and its entropy normalizer.
 
     The normalizer comes from the stage-1 checkpoint when it stores calibrated bounds; otherwise a
-    running-mode normalizer is made (its state is checkpointed with the run). ``config.min_log_std``
-    raises the model's lower bound on the head's ``log_std`` (``model.config.log_std_min``), so the
-    policy and its reference (the same model, adapters disabled) sample with that floor.
+    running-mode normalizer is made (its state is checkpointed with the run). Settings that cannot fit the
+    model fail here, before scenes, env or collector are built: LoRA targets that match no module, and
+    (``resume=True``) a run checkpoint written for a model of another size (`check_checkpoint_fits`).
+    ``config.min_log_std`` raises the model's lower bound on the head's ``log_std``
+    (``model.config.log_std_min``), so the policy and its reference (the same model, adapters disabled)
+    sample with that floor.
     """
     from explorevla_rl.policies import apply_lora
     from explorevla_rl.world_model.checkpoint import load_checkpoint
@@ -58,15 +61,46 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
                                 "(`explorevla-rl train-stage1 --scenes DIR --out CKPT`) or run "
                                 "examples/grpo_navsim.py, which does both")
     model, normalizer = load_checkpoint(path, device=device)
-    apply_lora(model, rank=config.lora_rank, alpha=config.lora_alpha,
-               target_modules=list(config.lora_target_modules) if config.lora_target_modules else None,
-               train_head=config.train_head)
+    targets = list(config.lora_target_modules) if config.lora_target_modules else None
+    try:
+        apply_lora(model, rank=config.lora_rank, alpha=config.lora_alpha, target_modules=targets,
+                   train_head=config.train_head)
+    except ValueError as err:
+        raise ValueError(f"lora_target_modules={config.lora_target_modules!r}: {err}; set "
+                         "lora_target_modules (--lora-target-modules) to names from that list, or leave it "
+                         "unset for the model's default targets") from err
+    if config.resume and config.checkpoint_path.exists():
+        check_checkpoint_fits(config.checkpoint_path, model)
     model.to(device)
     if config.min_log_std is not None:
         set_min_log_std(model, config.min_log_std)
     if normalizer is None:
         normalizer = EntropyNormalizer(mode="running")
     return model, normalizer
+
+
+def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
+    """Refuse a GRPO checkpoint written for another model (size, LoRA settings), naming what differs.
+
+    The stored model config is compared field by field (``dim 16 vs 32``), then the trainable parameters'
+    names and shapes (which also catches other LoRA settings).
+    """
+    from explorevla_rl.training.checkpoint import check_model_config, read_training_state
+
+    payload = read_training_state(path)
+    check_model_config(payload, model, source=f"checkpoint {path}")
+    params = dict(model.named_parameters())
+    trainable = sorted(n for n, p in params.items() if p.requires_grad)
+    stored = payload["trainable"]
+    missing = [n for n in trainable if n not in stored]
+    unknown = sorted(n for n in stored if n not in params or not params[n].requires_grad)
+    reshaped = [f"{n} {tuple(stored[n].shape)} vs {tuple(params[n].shape)}" for n in trainable
+                if n in stored and tuple(stored[n].shape) != tuple(params[n].shape)]
+    if missing or unknown or reshaped:
+        raise ValueError(f"checkpoint {path} does not fit this model: missing {missing[:3]}, unknown "
+                         f"{unknown[:3]}, other shapes (checkpoint vs model) {reshaped[:3]}; resume with "
+                         "the stage-1 checkpoint and LoRA settings (lora_rank, lora_target_modules, "
+                         "train_head) it was trained with, or start a new out_dir")
 
 
 def set_min_log_std(model: nn.Module, min_log_std: float) -> None:
@@ -92,7 +126,11 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
     trained adapter parameters; the stage-1 model is loaded, adapted the same way, and those are copied in.
     The run's ``min_log_std`` is not applied (see `build_model`).
     """
-    from explorevla_rl.training.checkpoint import load_trainable_state_dict, read_training_state
+    from explorevla_rl.training.checkpoint import (
+        check_model_config,
+        load_trainable_state_dict,
+        read_training_state,
+    )
     from explorevla_rl.world_model.checkpoint import load_checkpoint
 
     device = resolve_device(device)
@@ -104,7 +142,9 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
     config = GRPOConfig.from_dict(payload["config"])
     # the sampling-std floor is a training-time exploration setting: the loaded policy samples (best-of-N)
     # from its head's own std, bounded as the stage-1 model was; its mean is the same either way
-    model, _ = build_model(config.replace(min_log_std=None), device)
+    model, _ = build_model(config.replace(min_log_std=None, resume=False), device)
+    check_model_config(payload, model, source=f"GRPO checkpoint {path} (stage1_checkpoint "
+                                              f"{config.stage1_checkpoint!r})")
     load_trainable_state_dict(model, payload["trainable"], source=str(path))
     return model.eval()
 
@@ -212,11 +252,27 @@ def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device
 
     if scenes is None:
         scenes, split = config.scenes, config.train_split
+        check_split(config.scenes, config.train_split, field="train_split")
     else:
         split = None
     return SceneReplayEnv(scenes, reward=reward, num_scenes=config.scenes_per_batch,
                           group_size=config.group_size, sampling="random", seed=config.seed, device=device,
                           split=split, shard=tuple(shard))
+
+
+def check_split(scenes: str | Path, split: str, *, field: str) -> None:
+    """Refuse a split the dataset at ``scenes`` does not have, naming the config field and the splits it has.
+
+    A path that is no dataset is left to `SceneReplayEnv` (whose errors say how to make one).
+    """
+    from explorevla_rl.scenes.dataset import load_index
+
+    if not (Path(scenes) / "index.json").is_file():
+        return
+    available = sorted({entry["split"] for entry in load_index(scenes)["scenes"]})
+    if split not in available:
+        raise ValueError(f"{field}={split!r}: the scene dataset at {str(scenes)!r} has no such split, only "
+                         f"{available}; set {field} (--{field.replace('_', '-')}) to one of them")
 
 
 def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps: int) -> Any:

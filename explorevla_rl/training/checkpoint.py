@@ -101,6 +101,67 @@ def load_trainable_state_dict(model: torch.nn.Module, state: Mapping[str, torch.
 
 
 # --------------------------------------------------------------------------------------------------
+# The model a checkpoint belongs to
+def model_config_of(model: torch.nn.Module) -> dict[str, Any] | None:
+    """The model's architecture settings as plain values (``model.config.to_dict()``), or None without one.
+
+    Example:
+        >>> model_config_of(torch.nn.Linear(2, 2)) is None
+        True
+    """
+    config = getattr(model, "config", None)
+    to_dict = getattr(config, "to_dict", None)
+    if not callable(to_dict):
+        return None
+    return _plain(to_dict())
+
+
+def _plain(value: Any) -> Any:
+    """Tuples as lists, recursively (what a stored config compares as)."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _flat(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+#: settings that change neither the parameters nor what they compute (a run may change them)
+_FREE_MODEL_FIELDS = ("log_std_min", "log_std_max", "attn_implementation")
+
+
+def check_model_config(payload: Mapping[str, Any], model: torch.nn.Module, *,
+                       source: str = "checkpoint") -> None:
+    """Refuse a checkpoint written for a model of another size or shape, naming each differing field.
+
+    Compares the ``model_config`` stored by `save_training_state` with ``model``'s (checkpoints without one,
+    or models without ``config.to_dict()``, are left to the parameter-shape check of
+    `load_trainable_state_dict`). The sampling-std bounds and the attention kernel may differ.
+    """
+    saved, mine = payload.get("model_config"), model_config_of(model)
+    if saved is None or mine is None:
+        return
+    saved_flat, mine_flat = _flat(_plain(saved)), _flat(mine)
+    names = sorted(set(saved_flat) | set(mine_flat))
+    differing = [f"{name} {saved_flat.get(name)!r} vs {mine_flat.get(name)!r}" for name in names
+                 if name.split(".")[-1] not in _FREE_MODEL_FIELDS
+                 and saved_flat.get(name) != mine_flat.get(name)]
+    if differing:
+        raise ValueError(f"{source} was written for another model: {', '.join(differing)} (checkpoint vs "
+                         "this model); set stage1_checkpoint to the stage-1 model the run was trained from, "
+                         "or start a new out_dir")
+
+
+# --------------------------------------------------------------------------------------------------
 # Atomic file writes
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory)."""
@@ -132,6 +193,9 @@ def save_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
         normalizer: anything with ``state_dict()`` (the entropy normalizer of the exploration bonus).
         position: where the run is (step, frames, sampler state...), plain values or tensors.
         config: the run configuration as a dict (stored for `explorevla-rl eval` and for checks on resume).
+
+    The model's architecture (``model.config.to_dict()``, when it has one) is stored too, so that loading
+    into a model of another size fails naming the differing fields (`check_model_config`).
     """
     payload: dict[str, Any] = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
@@ -140,6 +204,7 @@ def save_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
         "normalizer": normalizer.state_dict() if normalizer is not None else None,
         "position": dict(position or {}),
         "config": dict(config or {}),
+        "model_config": model_config_of(model),
         "rng": rng_state() if include_rng else None,
     }
     return atomic_torch_save(payload, path)
@@ -172,6 +237,7 @@ def load_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
                         restore_rng: bool = True) -> dict[str, Any]:
     """Restore a checkpoint into ``model`` (and optimizer, normalizer, RNGs); return the payload dict."""
     payload = read_training_state(path)
+    check_model_config(payload, model, source=str(path))
     load_trainable_state_dict(model, payload["trainable"], source=str(path))
     if optimizer is not None and payload["optimizer"] is not None:
         optimizer.load_state_dict(payload["optimizer"])

@@ -1,3 +1,4 @@
+import dataclasses
 import os
 import random
 
@@ -107,3 +108,22 @@ def test_an_interrupted_write_leaves_the_previous_checkpoint(tmp_path, monkeypat
         ckpt.save_training_state(path, model=model, position={"step": 2})
     monkeypatch.undo()
     assert ckpt.read_training_state(path)["position"] == {"step": 1}
+
+
+def test_a_model_of_another_size_is_refused_naming_the_fields(tmp_path):
+    from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+    from explorevla_rl.world_model.model import UnifiedModel
+
+    def unified(dim, layers):
+        tokenizer = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16, base_channels=8,
+                                    max_channels=16)
+        return UnifiedModel(ModelConfig(tokenizer=tokenizer, dim=dim, num_layers=layers, num_heads=2))
+
+    path = ckpt.save_training_state(tmp_path / "a.pt", model=unified(16, 1))
+    assert ckpt.read_training_state(path)["model_config"]["dim"] == 16
+    with pytest.raises(ValueError, match=r"written for another model: dim 16 vs 32, num_layers 1 vs 2 "
+                                         r"\(checkpoint vs this model\)"):
+        ckpt.load_training_state(path, model=unified(32, 2))
+    same = unified(16, 1)
+    same.config = dataclasses.replace(same.config, log_std_min=-2.0)  # a sampling bound is not the size
+    ckpt.check_model_config(ckpt.read_training_state(path), same)

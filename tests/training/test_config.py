@@ -34,6 +34,9 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(steps=0), r"steps=0 must be a positive integer"),
     (dict(eval_every=-1), r"eval_every=-1 must be >= 0"),
     (dict(min_log_std=5.0), r"min_log_std=5.0 is not a plausible log standard deviation"),
+    (dict(collector_workers=3), r"collector_workers=3 does not divide the 4 scenes of a collection"),
+    (dict(collector_workers=True), r"collector_workers=True must be an int >= 0"),
+    (dict(collector_backend="mpi"), r"collector_backend='mpi' is not one of \('process', 'ray'\)"),
 ])
 def test_bad_values_name_the_field(changes, match):
     with pytest.raises(ValueError, match=match):

@@ -23,8 +23,8 @@ from explorevla_rl.world_model.model import UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
 IMAGE_HW = (16, 32)
-OBS_KEYS = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY, schema.SCENE_INDEX_KEY,
-            schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.ACTION_KEY]
+OBS_KEYS = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
+            schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.ACTION_KEY]
 
 
 def make_run(root: Path, *, num_scenes: int = 8, calibrated: bool = True) -> tuple[Path, Path]:
@@ -115,7 +115,8 @@ def test_worker_settings_that_cannot_work_fail_before_any_process_starts(tmp_pat
     lam = lambda td, scenes: td["action"][:, 0, 0]  # noqa: E731
     lam.name = "lam"
     env = builders.build_env(config, None, [lam], torch.device("cpu"))
-    with pytest.raises(TypeError, match=r"the env's reward \(RewardModule\) cannot be sent to worker processes"):
+    with pytest.raises(TypeError, match=r"the env's reward \(RewardModule\) cannot be sent to worker "
+                                        r"processes"):
         builders.build_collector(config, env, actor, num_steps=1)
 
 
@@ -188,6 +189,7 @@ def test_two_workers_collect_whole_groups_scored_like_the_learner(run_files, tmp
     assert not torch.equal(first[schema.ACTION_KEY], second[schema.ACTION_KEY])
 
 
+@pytest.mark.slow
 def test_grpo_steps_with_two_reward_workers(run_files, tmp_path):
     from explorevla_rl.training.grpo import train_grpo
 

@@ -1,0 +1,78 @@
+"""Configuration errors fail before any work starts and name the value to change."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from explorevla_rl.training import builders
+from explorevla_rl.training.checkpoint import save_training_state
+from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.world_model.checkpoint import save_checkpoint
+from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+from explorevla_rl.world_model.model import UnifiedModel
+
+from .test_workers import IMAGE_HW, make_run, run_config
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(scope="module")
+def run_files(tmp_path_factory):
+    return make_run(tmp_path_factory.mktemp("errors"))
+
+
+def _stage1_of_width(path, dim):
+    tokenizer = TokenizerConfig(image_hw=IMAGE_HW, downsample=8, codebook_size=16, base_channels=8,
+                                max_channels=16)
+    return save_checkpoint(path, UnifiedModel(ModelConfig(tokenizer=tokenizer, dim=dim, num_layers=1,
+                                                          num_heads=2)))
+
+
+def _grpo_checkpoint(config):
+    """A GRPO checkpoint of ``config``'s model at ``config.checkpoint_path`` (as a run writes it)."""
+    model, _ = builders.build_model(config.replace(resume=False), CPU)
+    return save_training_state(config.checkpoint_path, model=model, position={"step": 1},
+                               config=config.to_dict())
+
+
+def test_a_lora_target_that_matches_nothing_fails_before_the_scenes_are_opened(run_files, tmp_path):
+    config = run_config(tmp_path, tmp_path / "missing_scenes", run_files[1],
+                        lora_target_modules=("no_such_proj",))
+    match = r"lora_target_modules=\('no_such_proj',\): LoRA target 'no_such_proj' matches no module"
+    with pytest.raises(ValueError, match=match):
+        train_grpo(config)  # the missing scenes directory would be the next error
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_resuming_with_a_stage1_model_of_another_size_names_the_fields(run_files, tmp_path):
+    scenes, _ = run_files
+    stage1 = _stage1_of_width(tmp_path / "stage1", 16)
+    config = run_config(tmp_path, scenes, stage1, resume=True)
+    path = _grpo_checkpoint(config)
+    builders.build_model(config, CPU)  # the same model: fine
+    shutil.rmtree(stage1)
+    _stage1_of_width(stage1, 32)  # the stage-1 directory now holds a wider model
+    with pytest.raises(ValueError, match=r"was written for another model: dim 16 vs 32 \(checkpoint vs this "
+                                         r"model\); set stage1_checkpoint"):
+        builders.build_model(config, CPU)
+    with pytest.raises(ValueError, match=r"GRPO checkpoint .*last.pt \(stage1_checkpoint .*\) was written "
+                                         r"for another model: dim 16 vs 32"):
+        builders.load_policy_model(path)
+
+
+def test_resuming_with_other_lora_settings_names_the_parameter_shapes(run_files, tmp_path):
+    config = run_config(tmp_path, *run_files, resume=True)
+    _grpo_checkpoint(config)
+    with pytest.raises(ValueError, match=r"does not fit this model: .*other shapes \(checkpoint vs model\) "
+                                         r"\[.*lora_A.* \(2, 16\) vs \(4, 16\)"):
+        builders.build_model(config.replace(lora_rank=4), CPU)
+
+
+def test_a_missing_train_split_names_the_field_and_the_splits(run_files, tmp_path):
+    config = run_config(tmp_path, *run_files, train_split="val")
+    with pytest.raises(ValueError, match=r"train_split='val': the scene dataset at .* has no such split, "
+                                         r"only \['test', 'train'\]; set train_split \(--train-split\)"):
+        builders.build_env(config, None, None, CPU)
