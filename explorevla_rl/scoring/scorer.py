@@ -41,7 +41,7 @@ from tensordict import TensorDict
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
-from explorevla_rl.scoring.simulation import initial_state, simulate
+from explorevla_rl.scoring.simulation import initial_state, simulate, simulate_time_major
 from explorevla_rl.scoring.trajectory import resample_to_states
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer"]
@@ -81,13 +81,6 @@ class InvalidReason(IntEnum):
     SIMULATION_FAILED = 3  # the tracker produced non-finite states
 
 
-def _local(states: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
-    """States with x, y relative to their scene origin. states [..., 41, 11], origin [..., 2]."""
-    out = states.clone()
-    out[..., :2] = out[..., :2] - origin[..., None, :]
-    return out
-
-
 def _resample_per_scene(
     poses: torch.Tensor,
     origin: torch.Tensor,
@@ -120,6 +113,16 @@ class _Rows(NamedTuple):
     scene_index: torch.Tensor
     interval_s: float
     prev_interval_s: float
+
+
+def _non_finite_rows(states: torch.Tensor) -> torch.Tensor:
+    """Rows holding a NaN or an infinity: ``x - x`` is 0 for every finite ``x`` and NaN otherwise, so the
+    row sum of ``states - states`` is NaN exactly there (a third of the time of ``isfinite(...).all``).
+
+    Shapes:
+        states [n, T, C] -> bool [n]
+    """
+    return torch.isnan((states - states).sum((1, 2)))
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
@@ -340,9 +343,9 @@ class PDMScorer:
                 per["has_expert"] = scenes.has_expert
         return per
 
-    def _metrics(self, states: torch.Tensor, scene_index: torch.Tensor, ctx: M.MetricContext) -> dict:
-        """Map- and agent-based sub-metrics of global ``states [n, 41, 11]`` (no EP, no comfort)."""
-        local = _local(states, ctx.origin[scene_index])
+    def _metrics(self, local: torch.Tensor, scene_index: torch.Tensor, ctx: M.MetricContext) -> dict:
+        """Map- and agent-based sub-metrics of ``local [n, 41, 11]`` states (x, y relative to the scene
+        origin; no EP, no comfort)."""
         areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx)
         nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx)
         dac = M.drivable_area(areas)
@@ -435,20 +438,23 @@ class PDMScorer:
             index.append(p_index)
         scene_index = _cat(index)  # [n]
         s0 = per["s0"][scene_index]  # [n, 11]
-        states = simulate(_cat(refs), s0)  # [n, 41, 11] global
+        states_t = simulate_time_major(_cat(refs), s0)  # [11, 41, n] global
         n_extra = e_hi - e_lo
-        sim_bad = ~torch.isfinite(states).flatten(1).all(-1)  # [n]
-        if p_hi > p_lo:  # an untrackable proposal is scored from its initial state (and flagged)
-            replace = sim_bad.clone()
-            replace[:n_extra] = False
-            states = torch.where(replace[:, None, None], s0[:, None, :].expand_as(states), states)
-        every = self._metrics(states, scene_index, per["ctx"])
+        sim_bad = torch.isnan((states_t - states_t).sum((0, 1)))  # [n]: x - x is NaN only for inf / NaN
+        replace = sim_bad.clone()
+        replace[:n_extra] = False  # an untrackable proposal is scored from its initial state (and flagged)
+        if bool(replace.any()):
+            states_t = torch.where(replace, s0.T[:, None, :], states_t)
+        origin_t = per["ctx"].origin[scene_index].T[:, None, :]  # [2, 1, n]
+        local = torch.cat([states_t[:2] - origin_t, states_t[2:]])  # [11, 41, n] in the scene frame
+        local = local.permute(2, 1, 0).contiguous()  # [n, 41, 11]: the one transposing copy
+        every = self._metrics(local, scene_index, per["ctx"])
         if not self.return_internals:
             every.pop("ego_areas")
         props: dict = {}
         if p_hi == p_lo:
             return every, props
-        mine = states[n_extra:]  # [m, 41, 11] proposal states
+        mine = local[n_extra:]  # [m, 41, 11] proposal states (comfort reads no position)
         p_index = scene_index[n_extra:]
         props["_sim_bad"] = sim_bad[n_extra:]
         if self.version == "v1":
@@ -464,7 +470,7 @@ class PDMScorer:
                 if self.return_internals:
                     props["prev_states"] = prev_states
         if self.return_internals:
-            props["states"] = mine
+            props["states"] = states_t[:, :, n_extra:].permute(2, 1, 0).contiguous()  # [m, 41, 11] global
         return every, props
 
     def _finish(self, every: dict, props: dict, per: dict, scene_index: torch.Tensor) -> dict:
@@ -568,7 +574,7 @@ class PDMScorer:
         prev = torch.where(finite[:, None, None], prev, torch.zeros_like(prev))
         ref = self._resample_rows(prev, per["prev_pose"][scene_index], per["prev_t"][scene_index], interval_s)
         prev_states = simulate(ref, per["prev_s0"][scene_index])
-        ok = finite & per["ec_ok"][scene_index] & torch.isfinite(prev_states).flatten(1).all(-1)
+        ok = finite & per["ec_ok"][scene_index] & ~_non_finite_rows(prev_states)
         ec = torch.full((states.shape[0],), math.nan, dtype=torch.float64, device=states.device)
         overlap = per["ec_overlap"][scene_index]
         for o in torch.unique(overlap[ok]).tolist():

@@ -38,6 +38,7 @@ __all__ = [
     "initial_state",
     "principal_value",
     "simulate",
+    "simulate_time_major",
     "wrap_angle",
 ]
 
@@ -289,6 +290,13 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         >>> states.shape, round(states[-1, StateIndex.X].item(), 3), round(states[-1, StateIndex.Y].item(), 9)
         (torch.Size([41, 11]), 20.0, 0.0)
     """
+    reference, initial, lead = _flat_inputs(reference, initial)
+    states_t = simulate_time_major(reference, initial)  # [11, 41, R]
+    return states_t.permute(2, 1, 0).contiguous().reshape(*lead, NUM_STEPS + 1, len(StateIndex))
+
+
+def _flat_inputs(reference: Tensor, initial: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    """Check, promote to float64 and broadcast: ``[R, 41, 3]``, ``[R, 11]`` and the leading shape."""
     if reference.ndim < 2 or reference.shape[-2:] != (NUM_STEPS + 1, 3):
         raise ValueError(
             f"simulate expects reference [..., {NUM_STEPS + 1}, 3] (x, y, heading at 10 Hz), got "
@@ -302,12 +310,30 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
     reference = reference.to(dtype)
     initial = initial.to(device=reference.device, dtype=dtype)
     lead = torch.broadcast_shapes(reference.shape[:-2], initial.shape[:-1])
-    reference = reference.expand(*lead, NUM_STEPS + 1, 3)
-    initial = initial.expand(*lead, len(StateIndex))
+    reference = reference.expand(*lead, NUM_STEPS + 1, 3).reshape(-1, NUM_STEPS + 1, 3)  # [R, 41, 3]
+    initial = initial.expand(*lead, len(StateIndex)).reshape(-1, len(StateIndex))  # [R, 11]
+    return reference, initial, lead
 
-    reference = reference.reshape(-1, NUM_STEPS + 1, 3)  # [R, 41, 3]
-    initial = initial.reshape(-1, len(StateIndex))  # [R, 11]
-    device = reference.device
+
+def simulate_time_major(reference: Tensor, initial: Tensor) -> Tensor:
+    """:func:`simulate` of rows, returned time-major (its cheapest layout: no transposing copy).
+
+    Shapes:
+        reference ``[R, 41, 3]`` global, initial ``[R, 11]``; returns ``[11, 41, R]``
+        (:class:`StateIndex`, step, row), step 0 = ``initial``.
+
+    Example:
+        >>> ref = torch.zeros(2, 41, 3, dtype=torch.float64)
+        >>> simulate_time_major(ref, torch.zeros(2, 11, dtype=torch.float64)).shape
+        torch.Size([11, 41, 2])
+    """
+    if reference.ndim != 3 or initial.ndim != 2:
+        raise ValueError(
+            f"simulate_time_major expects reference [R, 41, 3] and initial [R, 11], got "
+            f"{tuple(reference.shape)} and {tuple(initial.shape)}; use simulate for other shapes"
+        )
+    reference, initial, _ = _flat_inputs(reference, initial)
+    dtype, device = reference.dtype, reference.device
 
     # time-major copies so that every per-step slice is contiguous
     ref_t = reference.permute(1, 2, 0).contiguous()  # [41, 3, R]
@@ -321,26 +347,31 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
     moments = _curvature_moments(curvature_t)  # [5, 40, R], premultiplied by -dt and -dt^2
     poly = _lateral_polynomials(device, dtype)  # [5, 5]
 
+    # per-step operands as lists of contiguous [R] rows (indexing inside the loop costs an op per use)
+    ref_x_i, ref_y_i, ref_h_i = ref_x.unbind(0), ref_y.unbind(0), ref_h.unbind(0)
+    ref_cos_i, ref_sin_i = ref_cos.unbind(0), ref_sin.unbind(0)
+    v_ref_i = v_ref_all.unbind(0)
+    ref_moving_i = (v_ref_all > STOPPING_VELOCITY_MPS).unbind(0)  # [40] x [R]
+    moments_i = moments.permute(1, 0, 2).contiguous().unbind(0)  # [40] x [5, R]
+
     x, y, h = initial[:, 0], initial[:, 1], initial[:, 2]
     v, a, delta = initial[:, 3], initial[:, 5], initial[:, 7]
     omega = initial[:, 9]
     yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # v tan(delta) / L of the current state
-    zeros = torch.zeros_like(x)
-    rows = [initial]  # 41 x [R, 11]
-    # gain = LON_GAIN when moving, -STOPPING_GAIN when stopping
-    gain_slope, gain_stop = LON_GAIN + STOPPING_GAIN, -STOPPING_GAIN
+    # the nine non-zero state columns of steps 1..40, stacked once at the end
+    trace: list[list[Tensor]] = [[] for _ in range(9)]
+    # the longitudinal gain is LON_GAIN when moving, -STOPPING_GAIN when stopping
+    gain_moving = initial.new_tensor((LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN)  # 0-d, in dtype
+    gain_stop = initial.new_tensor(-STOPPING_GAIN)
     q0, q1 = Q_LAT[0], Q_LAT[1]
     for i in range(NUM_STEPS):
         # tracking errors against the reference pose at the same index
-        dx, dy = x - ref_x[i], y - ref_y[i]
-        e_lat = dy * ref_cos[i] - dx * ref_sin[i]
-        e_head = wrap_angle(h - ref_h[i])
-        v_ref = v_ref_all[i]
+        e_lat = (y - ref_y_i[i]) * ref_cos_i[i] - (x - ref_x_i[i]) * ref_sin_i[i]
+        e_head = wrap_angle(h - ref_h_i[i])
 
         # longitudinal: stopping P-controller or one-step LQR on the velocity 10 steps ahead
-        moving = ((v_ref > STOPPING_VELOCITY_MPS) | (v > STOPPING_VELOCITY_MPS)).to(dtype)
-        v_err = v - v_ref
-        a_cmd = v_err * (moving * gain_slope + gain_stop)
+        moving = ref_moving_i[i] | (v > STOPPING_VELOCITY_MPS)  # [R] bool
+        a_cmd = (v - v_ref_i[i]) * torch.where(moving, gain_moving, gain_stop)
 
         # lateral: the 10-step composition of x_{k+1} = A_k x_k + B u + g_k, with the linearization
         # speeds u_k = v + k a dt, in closed form: Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1 are linear in
@@ -348,11 +379,9 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         acc = a_cmd * DT_S
         terms = torch.stack([v, acc, v * v, v * acc, acc * acc])  # [5, R]
         phi_01, phi_12, phi_02, gamma_0, gamma_1 = poly @ terms  # [5, R]
-        weighted = moments[:, i] * terms  # [5, R]
-        aff_1 = weighted[0] + weighted[1]
-        aff_0 = weighted[2] + weighted[3] + weighted[4]
-        e0 = e_lat + phi_01 * e_head + phi_02 * delta + aff_0
-        e1 = wrap_angle(e_head + phi_12 * delta + aff_1)
+        w0, w1, w2, w3, w4 = moments_i[i] * terms  # [5, R]
+        e0 = e_lat + phi_01 * e_head + phi_02 * delta + (w2 + w3 + w4)
+        e1 = wrap_angle(e_head + phi_12 * delta + (w0 + w1))
         # one-step LQR on the composed system; the steering-angle error has weight 0 in Q_lat
         weighted_0 = gamma_0 if q0 == 1.0 else q0 * gamma_0
         weighted_1 = q1 * gamma_1
@@ -372,8 +401,28 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # the new yaw rate, and the next heading rate
         omega_dot = (yaw_rate_kin - omega) / DT_MODEL_S
         a, omega = a_new, yaw_rate_kin
-        rows.append(torch.stack([x, y, h, v, zeros, a, zeros, delta, steer_rate, omega, omega_dot], dim=-1))
-    return torch.stack(rows, dim=1).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
+        for column, value in zip(trace, (x, y, h, v, a, delta, steer_rate, omega, omega_dot), strict=True):
+            column.append(value)
+    initial_t = initial.T  # [11, R]
+    columns = [torch.stack([initial_t[idx], *values]) for idx, values in zip(_TRACED, trace, strict=True)]
+    zeros = initial.new_zeros(NUM_STEPS, reference.shape[0])  # velocity_y, acceleration_y after step 0
+    columns[4:4] = [torch.cat([initial_t[StateIndex.VELOCITY_Y, None], zeros])]
+    columns[6:6] = [torch.cat([initial_t[StateIndex.ACCELERATION_Y, None], zeros])]
+    return torch.stack(columns)  # [11, 41, R]: contiguous row copies
+
+
+#: the state columns the loop traces, in order (velocity_y and acceleration_y stay 0)
+_TRACED = (
+    StateIndex.X,
+    StateIndex.Y,
+    StateIndex.HEADING,
+    StateIndex.VELOCITY_X,
+    StateIndex.ACCELERATION_X,
+    StateIndex.STEERING_ANGLE,
+    StateIndex.STEERING_RATE,
+    StateIndex.ANGULAR_VELOCITY,
+    StateIndex.ANGULAR_ACCELERATION,
+)
 
 
 @functools.lru_cache(maxsize=16)
