@@ -447,6 +447,15 @@ class NuPlanMap:
         point = shapely.Point(float(xy[0]), float(xy[1]))
         return self._ids_of(table, NuPlanLayer(layer), table.tree.query(point, predicate="within"))
 
+    def containing_id(self, xy, layer: NuPlanLayer) -> str | None:
+        """The one id whose geometry contains the point, ``None`` if none (the devkit's
+        ``get_one_map_object``); a ``ValueError`` if several do."""
+        ids = self.containing_ids(xy, layer)
+        if len(ids) > 1:
+            raise ValueError(f"{len(ids)} {NuPlanLayer(layer).name} objects {ids} contain the point "
+                             f"({float(xy[0])}, {float(xy[1])}) in {self.path}; use containing_ids")
+        return ids[0] if ids else None
+
     def nearest_id(self, xy, layer: NuPlanLayer) -> tuple[str, float] | None:
         """``(id, distance_m)`` of the layer's geometry nearest the point (first in table order on ties),
         ``None`` for an empty layer."""

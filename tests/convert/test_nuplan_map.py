@@ -200,6 +200,17 @@ def test_containing_is_strict_interior(toy_utm):
     assert m.containing_ids(at(49.0)[:2], NuPlanLayer.LANE) == ["1000"]
     assert m.containing_ids(at(50.0)[:2], NuPlanLayer.LANE) == []
     assert m.containing_ids(at(55.0)[:2], NuPlanLayer.INTERSECTION) == ["400"]
+    assert m.containing_id(at(49.0)[:2], NuPlanLayer.LANE) == "1000"
+    assert m.containing_id(at(50.0)[:2], NuPlanLayer.LANE) is None
+
+
+def test_containing_id_refuses_several(tmp_path):
+    blocks = ("Polygon", ("fid",), [(shapely.box(0, -2, 50, 2), 100), (shapely.box(20, -2, 110, 2), 200)])
+    path = write_layers(tmp_path / "overlap.gpkg", toy_layers(lane_groups_polygons=blocks))
+    m = NuPlanMap(gpkg_path=path, map_name="x")
+    assert m.containing_id(at(10.0)[:2], NuPlanLayer.ROADBLOCK) == "100"
+    with pytest.raises(ValueError, match=r"2 ROADBLOCK objects \['100', '200'\] contain the point"):
+        m.containing_id(at(30.0)[:2], NuPlanLayer.ROADBLOCK)
 
 
 def test_nearest(toy):
