@@ -1,16 +1,18 @@
 """A tiny OpenScene log in the real formats: a pickled list of frame dicts with every key NAVSIM reads, a
 sensor folder of small JPEGs (8 cameras), and the toy nuPlan map of the map spec's section 7.
 
-The log has 30 recorded frames at 2 Hz along the toy map's +x lanes (origin O = (664000, 3999000), EPSG:32611,
-UTM-sized coordinates in float64). Recorded frame 19 is dropped (its sensor files "were missing"), so the
-pickle holds 29 frames with a 1.0 s gap between list entries 18 and 19; list entry 5 has no
-``roadblock_ids``. Four objects, given here in global coordinates and written ego-frame as the producer does:
+The log has 30 recorded frames at 2 Hz along the toy map's +x lanes (the ego at 4 m/s, swaying 0.2 m;
+origin O = (664000, 3999000), EPSG:32611, UTM-sized coordinates in float64). Recorded frame 19 is dropped
+(its sensor files "were missing"), so the pickle holds 29 frames with a 1.0 s gap between list entries 18
+and 19; list entry 5 has no ``roadblock_ids``. Four objects, given here in global coordinates and written
+ego-frame as the producer does:
 
 * ``veh``: a vehicle at (O + (20 + 6 t, 1)), heading 0, 6 m/s along +x, in every frame;
 * ``ped``: a pedestrian at (O + (30, 6 - 0.2 t)) beside the road, walking -y at 0.2 m/s, missing from list
   entry 10;
 * ``cone``: a traffic cone at O + (45, -3), only in list entry 8;
-* ``bike``: a bicycle at O + (10 + 2 t, -1.5) whose heading turns through +-pi (3.0 + 0.1 t, wrapped).
+* ``bike``: a bicycle at O + (10 + 2 t, -2.4) on the road's edge whose heading turns through +-pi
+  (3.0 + 0.1 t, wrapped).
 
 Traffic lights: lane connector 3000 red in list entries 0..9, not red after; lane connector 9999 (not on the
 map) red in every frame. Driving command: straight, left at list entry 10.
@@ -51,15 +53,27 @@ def recorded_time_s(index: int) -> float:
     return 0.5 * index
 
 
-def ego_state(index: int, *, tilt: bool = True) -> dict:
-    """Global rear-axle pose, quaternion (with pitch and roll unless not ``tilt``) and dynamics of recorded
-    frame ``index``."""
+SWAY_M, SWAY_PERIOD_S, SPEED_MPS = 0.2, 10.0, 4.0
+
+
+def ego_planar(index: int) -> np.ndarray:
+    """The designed global rear-axle pose (x, y, heading) of recorded frame ``index``: 4 m/s along +x,
+    swaying +-0.2 m across the lane with the heading of that path."""
     t = recorded_time_s(index)
-    yaw, pitch, roll = 0.01 * index, 0.01 * tilt, 0.02 * tilt
+    w = 2 * math.pi / SWAY_PERIOD_S
+    return np.array([ORIGIN[0] + 2.0 + SPEED_MPS * t, ORIGIN[1] + SWAY_M * math.sin(w * t),
+                     math.atan2(SWAY_M * w * math.cos(w * t), SPEED_MPS)])
+
+
+def ego_state(index: int, *, tilt: bool = True) -> dict:
+    """Global rear-axle position, quaternion (with pitch and roll unless not ``tilt``) and dynamics of
+    recorded frame ``index``."""
+    x, y, yaw = ego_planar(index)
+    pitch, roll = 0.01 * tilt, 0.02 * tilt
     q = (Quaternion(axis=[0, 0, 1], angle=yaw) * Quaternion(axis=[0, 1, 0], angle=pitch)
          * Quaternion(axis=[1, 0, 0], angle=roll))
     return {
-        "xyz": np.array([ORIGIN[0] + 2.0 + 4.0 * t, ORIGIN[1] + 0.001 * index, 10.0]),
+        "xyz": np.array([x, y, 10.0]),
         "wxyz": np.array(q.elements, dtype=np.float64),
         "dynamic": [4.0 + 0.01 * index, 0.1, 0.2, -0.05],
     }
@@ -80,7 +94,7 @@ def object_states(index: int) -> list[tuple[str, str, np.ndarray, np.ndarray, np
         out.append(("cone", "traffic_cone", np.array([ORIGIN[0] + 45, ORIGIN[1] - 3, 0.3, 0.2]),
                     np.array([0.3, 0.3, 0.7]), np.zeros(3)))
     heading = (3.0 + 0.1 * t + math.pi) % (2 * math.pi) - math.pi
-    out.append(("bike", "bicycle", np.array([ORIGIN[0] + 10 + 2 * t, ORIGIN[1] - 1.5, 0.7, heading]),
+    out.append(("bike", "bicycle", np.array([ORIGIN[0] + 10 + 2 * t, ORIGIN[1] - 2.4, 0.7, heading]),
                 np.array([1.8, 0.6, 1.5]), np.array([2.0, 0.0, 0.0])))
     return out
 

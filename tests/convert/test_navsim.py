@@ -60,7 +60,7 @@ def truth(track: str, time_s: float) -> np.ndarray:
         return np.array([O_X + 30, O_Y + 6 - 0.2 * time_s, -math.pi / 2])
     if track == "bike":
         heading = (3.0 + 0.1 * time_s + math.pi) % (2 * math.pi) - math.pi
-        return np.array([O_X + 10 + 2 * time_s, O_Y - 1.5, heading])
+        return np.array([O_X + 10 + 2 * time_s, O_Y - 2.4, heading])
     raise KeyError(track)
 
 
@@ -83,7 +83,7 @@ def test_counts_tokens_and_sidecar(flat):
 def test_ego_history_is_float64_global(flat):
     scene = flat["ds"][fx.frame_token(3)]
     assert scene.ego_pose.dtype == torch.float64
-    expected = [[O_X + 2 + 4 * 0.5 * i, O_Y + 0.001 * i, 0.01 * i] for i in range(4)]
+    expected = [fx.ego_planar(i) for i in range(4)]  # recorded frames 0..3
     np.testing.assert_allclose(scene.ego_pose.numpy(), expected, rtol=0, atol=1e-9)
     assert scene.ego_time_us.tolist() == [fx.T0_US + 500_000 * i for i in range(4)]
     assert int(scene.timestamp_us) == fx.T0_US + 1_500_000
@@ -96,7 +96,7 @@ def test_yaw_with_pitch_and_roll_is_pyquaternion_yaw(tmp_path):
     _, ds = _convert(tmp_path, max_scenes=1)
     expected = [Quaternion(fx.ego_state(i)["wxyz"]).yaw_pitch_roll[0] for i in range(4)]
     np.testing.assert_allclose(ds[0].ego_pose[:, 2].numpy(), expected, rtol=0, atol=1e-15)
-    assert abs(expected[0] - 0.0) > 1e-5  # pyquaternion's yaw differs from the heading 0 with roll+pitch
+    assert abs(expected[0] - fx.ego_planar(0)[2]) > 1e-5  # with roll and pitch, not the heading itself
 
 
 def test_command_from_the_current_frame(flat):
@@ -108,12 +108,12 @@ def test_command_from_the_current_frame(flat):
 
 def test_expert_is_the_future_in_the_current_rear_axle_frame(flat):
     scene = flat["ds"][fx.frame_token(3)]
-    x0, y0, h0 = O_X + 2 + 4 * 1.5, O_Y + 0.003, 0.03
+    x0, y0, h0 = fx.ego_planar(3)
     rows = []
     for i in range(4, 12):  # entries 4..11, recorded 4..11
-        dx, dy = (O_X + 2 + 4 * 0.5 * i) - x0, (O_Y + 0.001 * i) - y0
-        rows.append([math.cos(h0) * dx + math.sin(h0) * dy, -math.sin(h0) * dx + math.cos(h0) * dy,
-                     0.01 * i - h0])
+        x, y, h = fx.ego_planar(i)
+        dx, dy = x - x0, y - y0
+        rows.append([math.cos(h0) * dx + math.sin(h0) * dy, -math.sin(h0) * dx + math.cos(h0) * dy, h - h0])
     np.testing.assert_allclose(scene.expert_poses.numpy(), rows, rtol=0, atol=1e-9)
     assert bool(scene.has_expert)
     # human reference: the expert itself at 0.5 s

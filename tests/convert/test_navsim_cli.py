@@ -10,6 +10,7 @@ import pytest
 from explorevla_rl import schema
 from explorevla_rl.cli import main
 from explorevla_rl.convert.navsim_cli import read_tokens
+from explorevla_rl.convert.openscene import to_global
 from explorevla_rl.scenes.dataset import SceneDataset
 from tests.convert import fixtures_openscene as fx
 
@@ -58,13 +59,13 @@ def test_drivable_polygons_route_and_lights_from_the_geopackage(pdm_closed):
 def test_pdm_closed_reference_follows_the_centerline(pdm_closed):
     scene = pdm_closed[fx.frame_token(3)]
     assert scene.reference_poses.shape == (50, 3) and float(scene.reference_interval_s) == pytest.approx(0.1)
-    # in the rear-axle frame of the ego (heading 0.03 rad, 0.003 m left of the centerline y = 0), the
-    # centerline runs at heading -0.03: the plan moves forward along it
+    # PDM-Closed starts from the ego pose projected onto the centerline (y = 0, heading 0, global) and
+    # drives along it
     poses = scene.reference_poses.numpy()
     assert np.all(np.diff(poses[:, 0]) > 0) and poses[-1, 0] > 10.0
-    np.testing.assert_allclose(poses[:, 2], -0.03, atol=1e-3)
-    lateral = -np.sin(-0.03) * poses[:, 0] + np.cos(-0.03) * poses[:, 1]  # offset from the centerline
-    np.testing.assert_allclose(lateral, lateral[0], atol=0.05)
+    world = to_global(scene.ego_pose[3].numpy(), poses)
+    np.testing.assert_allclose(world[:, 1], O_Y, atol=0.02)
+    np.testing.assert_allclose(world[:, 2], 0.0, atol=1e-3)
     assert len(pdm_closed) == 15
 
 
@@ -156,3 +157,13 @@ def test_errors_print_a_message_and_exit_nonzero(inputs, tmp_path, capsys):
     assert main(_args(d, tmp_path / "x", "--split", "navtrain", "--depth", str(tmp_path / "nodepth"))) == 1
     assert "depth folder" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()  # nothing written on failure
+
+
+def test_converted_scenes_score_the_logged_drive_as_safe(pdm_closed):
+    from explorevla_rl.scoring.scorer import PDMScorer
+
+    scenes = pdm_closed.batch(list(range(6)))  # windows before the dropped frame
+    out = PDMScorer("v1")(scenes, scenes.expert_poses[:, None])
+    # the logged drive stays on the road (map, ego poses and frames agree) and hits nothing
+    assert out["dac"].flatten().tolist() == [1.0] * 6 and out["nc"].flatten().tolist() == [1.0] * 6
+    assert bool((out["ep"] > 0.5).all()) and bool((out["score"] > 0.8).all())

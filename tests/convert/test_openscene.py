@@ -86,7 +86,7 @@ def test_yaw_matches_pyquaternion_with_pitch_and_roll():
 def test_ego_pose_is_float64_global(frames):
     pose = ego_pose(frames[3])
     assert pose.dtype == np.float64
-    assert pose[0] == fx.ORIGIN[0] + 2.0 + 4.0 * 1.5 and pose[1] == fx.ORIGIN[1] + 0.003
+    assert pose[0] == fx.ORIGIN[0] + 2.0 + 4.0 * 1.5 and pose[1] == fx.ego_planar(3)[1]
     assert pose[2] == pytest.approx(Quaternion(fx.ego_state(3)["wxyz"]).yaw_pitch_roll[0], abs=1e-15)
 
 
