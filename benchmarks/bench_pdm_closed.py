@@ -121,6 +121,32 @@ def worst_table(plans, res, pdm_plan, n: int = 8) -> str:
     return "\n".join(rows)
 
 
+def diagnosis(scenes, res) -> str:
+    """Which sub-scores the references fail, and how many slower PDM-Closed plans wait at a light that
+    is red at t0 and green later (PDM-Closed knows only the t0 status; the generator plans with the log)."""
+    lines = []
+    for name in ("generator", "pdm_closed"):
+        counts: dict[str, int] = {}
+        for f in res[f"{name}_own_failed"]:
+            counts[f] = counts.get(f, 0) + 1
+        shown = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
+        lines.append(f"- {name} reference, scenes by failed sub-scores ('-' = none): {shown}")
+    li = scenes.light_polygon_index.clamp(min=0)
+    on_route = (
+        torch.gather(scenes.polygon_on_route, 1, li) & scenes.light_valid & (scenes.light_polygon_index >= 0)
+    )
+    red_then_green = (on_route & scenes.light_red[:, :, 0] & ~scenes.light_red[:, :, 40]).any(-1)
+    slower = res["pdm_closed_progress_m"] < res["generator_progress_m"] - 1.0
+    lines.append(
+        f"- PDM-Closed more than 1 m behind the generator: {int(slower.sum())} scenes, of which "
+        f"{int((slower & red_then_green).sum())} have an on-route light red at t0 that is green at 4 s "
+        f"(all scenes with such a light: {int(red_then_green.sum())})"
+    )
+    faster = res["pdm_closed_progress_m"] > res["generator_progress_m"] + 1.0
+    lines.append(f"- PDM-Closed more than 1 m ahead of the generator: {int(faster.sum())} scenes")
+    return "\n".join(lines)
+
+
 def throughput(scenes, limits, single: int, repeats: int) -> tuple[float, float]:
     planner = PDMClosedPlanner()
     B = scenes.batch_size[0]
@@ -187,6 +213,8 @@ def main() -> int:
             f"## Reference comparison, selection and scoring {version} (planning took {plan_s:.1f} s)",
             "",
             comparison_table(plans, res),
+            "",
+            diagnosis(scenes, res),
             "",
             "Largest progress differences:",
             "",
