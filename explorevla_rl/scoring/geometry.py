@@ -409,8 +409,14 @@ def polygon_pair_bits(
         bounds = OBB(
             cenx, ceny, torch.ones_like(cenx), torch.zeros_like(cenx), (hix - lox) / 2, (hiy - loy) / 2
         )
-    half_l = torch.as_tensor(bounds.half_length, dtype=points.dtype, device=device).expand(n, T).contiguous()
-    half_w = torch.as_tensor(bounds.half_width, dtype=points.dtype, device=device).expand(n, T).contiguous()
+    scalar_half = not torch.is_tensor(bounds.half_length) and not torch.is_tensor(bounds.half_width)
+    if scalar_half:  # one box size for every group (the ego): no [n, T] half-extent tensors
+        half_l, half_w = float(bounds.half_length), float(bounds.half_width)
+    else:
+        half_l, half_w = (
+            torch.as_tensor(h, dtype=points.dtype, device=device).expand(n, T).contiguous()
+            for h in (bounds.half_length, bounds.half_width)
+        )
     bcx, bcy, bcos, bsin = (
         x.expand(n, T).contiguous() for x in (bounds.cx, bounds.cy, bounds.cos, bounds.sin)
     )
@@ -426,24 +432,6 @@ def polygon_pair_bits(
     )  # [n, Q]
     pr, pq = row_ok.nonzero(as_tuple=True)
     pp = scene_index[pr] * Q + pq  # polygon id per pair
-    # level 2: per step, the axis-aligned and the oriented box of the polygon (contiguous [P1, T] operands)
-    b1 = _rows(polygons.polygon_box, pp)  # [P1, 4]
-    glx, gly, ghx, ghy, cx, cy, rad = (_rows(x, pr) for x in (lox, loy, hix, hiy, cenx, ceny, radius))
-    axis = _rows(polygons.polygon_axis, pp)  # [P1, 2]
-    span = _rows(polygons.polygon_span, pp)  # [P1, 4]
-    ax0, ax1 = axis[:, 0, None], axis[:, 1, None]
-    along = cx * ax0 + cy * ax1  # [P1, T]
-    across = cy * ax0 - cx * ax1
-    ok = (
-        (glx <= b1[:, 2, None])
-        & (ghx >= b1[:, 0, None])
-        & (gly <= b1[:, 3, None])
-        & (ghy >= b1[:, 1, None])
-        & (along >= span[:, 0, None] - rad)
-        & (along <= span[:, 2, None] + rad)
-        & (across >= span[:, 1, None] - rad)
-        & (across <= span[:, 3, None] + rad)
-    )  # [P1, T]
     is_convex = polygons.convex[pp]  # [P1]
     groups, polys, bits = [], [], []
     # convex polygons: half-plane tests of the group's box decide most (pair, step)s; the others test
@@ -459,18 +447,19 @@ def polygon_pair_bits(
         ps = _rows(pp, ks)
         rk = _rows(pr, ks)
         hxs, hys, hcs = (_rows(h, ps) for h in (hx, hy, hc))  # [k, Ec]
-        csx, csy, cos, sin, hl, hw = (_rows(x, rk) for x in (bcx, bcy, bcos, bsin, half_l, half_w))  # [k, T]
+        csx, csy, cos, sin = (_rows(x, rk) for x in (bcx, bcy, bcos, bsin))  # [k, T]
+        hl, hw = (half_l, half_w) if scalar_half else (_rows(half_l, rk), _rows(half_w, rk))
         low = high = None
         for e in range(hx.shape[-1]):
             ex, ey, ec = hxs[:, e, None], hys[:, e, None], hcs[:, e, None]  # [k, 1]
             v0 = torch.addcmul(torch.addcmul(ec, csx, ex), csy, ey)  # [k, T] box centre's value
-            support = torch.addcmul(
-                hl * torch.addcmul(ex * cos, ey, sin).abs(), hw, torch.addcmul(ey * cos, -ex, sin).abs()
-            )
+            along = torch.addcmul(ex * cos, ey, sin).abs() * hl  # [k, T] support of the box along the normal
+            across = torch.addcmul(ey * cos, -ex, sin).abs()
+            support = torch.add(along, across, alpha=hw) if scalar_half else torch.addcmul(along, across, hw)
             lo_e, hi_e = v0 - support, v0 + support
             low = lo_e if low is None else torch.minimum(low, lo_e)
             high = hi_e if high is None else torch.minimum(high, hi_e)
-        listed = _rows(ok, ks) & (high >= -allowance)  # [k, T] not wholly outside one half-plane
+        listed = high >= -allowance  # [k, T] not wholly outside one half-plane
         flat = listed.flatten().nonzero().flatten()  # [k'] of k * T
         k1 = torch.div(flat, T, rounding_mode="floor")
         g = _rows(rk, k1) * T + flat % T
@@ -487,17 +476,37 @@ def polygon_pair_bits(
         bits.append(bit)
         groups.append(g)
         polys.append(_rows(ps, k1))
-    # other polygons: ray casting over the edges of each point's strip
-    nc = (~is_convex & ok.any(1)).nonzero().flatten()  # non-convex (row, polygon) pairs
-    kp, tp = ok[nc].nonzero(as_tuple=True)  # every candidate (pair, step)
-    g = pr[nc][kp] * T + tp
-    r = polygons.ray_index[pp[nc][kp]]  # [C]
+    # other polygons: per step, the axis-aligned and the oriented box of the polygon, then ray casting over
+    # the edges of each point's strip
+    nc = (~is_convex).nonzero().flatten()  # non-convex (row, polygon) pairs
+    pr, pp = _rows(pr, nc), _rows(pp, nc)  # [P2]
+    b1 = _rows(polygons.polygon_box, pp)  # [P2, 4]
+    glx, gly, ghx, ghy, cx, cy, rad = (_rows(x, pr) for x in (lox, loy, hix, hiy, cenx, ceny, radius))
+    axis = _rows(polygons.polygon_axis, pp)  # [P2, 2]
+    span = _rows(polygons.polygon_span, pp)  # [P2, 4]
+    ax0, ax1 = axis[:, 0, None], axis[:, 1, None]
+    along = cx * ax0 + cy * ax1  # [P2, T]
+    across = cy * ax0 - cx * ax1
+    ok = (
+        (glx <= b1[:, 2, None])
+        & (ghx >= b1[:, 0, None])
+        & (gly <= b1[:, 3, None])
+        & (ghy >= b1[:, 1, None])
+        & (along >= span[:, 0, None] - rad)
+        & (along <= span[:, 2, None] + rad)
+        & (across >= span[:, 1, None] - rad)
+        & (across <= span[:, 3, None] + rad)
+    )  # [P2, T]
+    kp, tp = ok.nonzero(as_tuple=True)  # every candidate (pair, step)
+    g = _rows(pr, kp) * T + tp
+    pc = _rows(pp, kp)
+    r = _rows(polygons.ray_index, pc)  # [C]
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
         gs = g[sl]
         bits.append(_bits(points_in_strips(polygons.strips, r[sl], _rows(px, gs), _rows(py, gs))))  # [c]
     groups.append(g)
-    polys.append(pp[nc][kp])
+    polys.append(pc)
     if not bits:
         bits.append(torch.zeros(0, dtype=torch.int64, device=device))
     return torch.cat(groups), torch.cat(polys), torch.cat(bits)
