@@ -21,6 +21,7 @@ SECTIONS = (
     ("synthetic", "Synthetic world"),
     ("simulation", "Scoring: simulation"),
     ("pdm", "Scoring: PDM scorer"),
+    ("nuplan_map", "Real logs: nuPlan map reader"),
     ("pdm_closed", "Real logs: PDM-Closed reference planner"),
     ("nuscenes", "Real logs: nuScenes planning metrics"),
     ("env", "Env and rewards"),
