@@ -124,9 +124,13 @@ def test_expert_is_the_future_in_the_current_rear_axle_frame(flat):
 def test_camera_frames_intrinsics_and_extrinsics(flat):
     scene = flat["ds"][fx.frame_token(3)]
     assert scene.camera_image.shape == (2, 3, *HW) and scene.future_image.shape == (1, 3, *HW)
-    for image, entry in ((scene.camera_image[0], 2), (scene.camera_image[1], 3), (scene.future_image[0], 4)):
-        colour = torch.tensor(fx.camera_colour(entry), dtype=torch.float32)[:, None, None]
-        assert (image.float() - colour).abs().max() <= 3  # JPEG of a solid colour
+    for token, current in ((fx.frame_token(3), 3), (fx.frame_token(9), 9), (fx.frame_token(10), 10)):
+        # overlapping windows share decoded frames: each still gets its own previous/current/next frame
+        s = flat["ds"][token]
+        for image, entry in ((s.camera_image[0], current - 1), (s.camera_image[1], current),
+                             (s.future_image[0], current + 1)):
+            colour = torch.tensor(fx.camera_colour(entry), dtype=torch.float32)[:, None, None]
+            assert (image.float() - colour).abs().max() <= 3  # JPEG of a solid colour
     # K: f = 100, c = (99.5, 59.5) at 200 x 120 -> s = (28 / 200, 16 / 120); c' = (c + 0.5) s
     np.testing.assert_allclose(scene.camera_intrinsics.numpy(),
                                [[14.0, 0.0, 14.0], [0.0, 100 * 16 / 120, 8.0], [0.0, 0.0, 1.0]], rtol=1e-6)
