@@ -81,6 +81,12 @@ class Path(NamedTuple):
     Shapes:
         xy [..., C, 2]; heading_rad [..., C] (unwrapped); progress_m [..., C]; num_vertices int64 [...];
         length_m [...]
+
+    Example:
+        >>> poses = torch.tensor([[0.0, 0.0, 3.1], [1.0, 0.0, -3.1]], dtype=torch.float64)
+        >>> p = make_path(poses, torch.ones(2, dtype=torch.bool))
+        >>> [round(h, 4) for h in p.heading_rad.tolist()], p.num_vertices.item()
+        ([3.1, 3.1832], 2)
     """
 
     xy: Tensor

@@ -71,6 +71,12 @@ class PlannerObservation:
         box_is_agent bool [B, A]; box_speed_mps [B, A];
         light_xy [B, L, V, 2]; light_num_vertices int64 [B, L]; light_valid bool [B, L] (red at t0, on
         route, not ignored)
+
+    Example:
+        >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
+        >>> obs = build_observation(stack_scenes([Scene.blank(num_agents=2)]))
+        >>> obs.num_boxes, obs.box_corners(0).shape, obs.box_valid.tolist()  # blank agents are absent
+        (2, torch.Size([1, 2, 4, 2]), [[False, False]])
     """
 
     box_center_xy: Tensor

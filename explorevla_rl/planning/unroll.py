@@ -42,6 +42,11 @@ class UnrollState:
     Shapes:
         progress_m, speed_mps [B, P, K, T]; lead [B, P, K, T, 3] (progress_m, speed_mps, rear_m);
         pose [B, P, K, T, 3] (global x, y, heading on the path) with P paths, K policies, T steps
+
+    Example:
+        >>> z, z3 = torch.zeros(1, 3, 5, 51), torch.zeros(1, 3, 5, 51, 3)
+        >>> UnrollState(z, z, z3, z3).lead.shape
+        torch.Size([1, 3, 5, 51, 3])
     """
 
     progress_m: Tensor
@@ -57,6 +62,13 @@ class Corridor:
     Shapes:
         line [B, P, C, 2] (first ``num_points`` real, >= 2), num_points [B, P], start_cap / end_cap
         [B, P, 4, 2] (the square caps), box [B, P, 4] (x_lo, y_lo, x_hi, y_hi incl. the buffer)
+
+    Example:
+        >>> line = torch.tensor([[[[0.0, 0, 0], [50.0, 0, 0], [100.0, 0, 0]]]], dtype=torch.float64)
+        >>> path = F.make_path(line, torch.ones(1, 1, 3, dtype=torch.bool))
+        >>> c = build_corridor(path, torch.tensor([[10.0]], dtype=torch.float64), torch.tensor([60.0]))
+        >>> c.num_points.tolist(), c.line[0, 0, :3].tolist()  # [start, the one vertex in range, end]
+        ([[3]], [[10.0, 0.0], [50.0, 0.0], [70.0, 0.0]])
     """
 
     line: Tensor
