@@ -35,3 +35,12 @@ def test_eval_command_flags():
                                       "--best-of-n", "--out", "o"])
     assert (args.version, args.best_of_n, args.split, args.out) == ("v2", defaults.BEST_OF_N, "test", "o")
     assert isinstance(args.func, type(lambda: None)) and isinstance(args, argparse.Namespace)
+
+
+def test_collector_worker_flags():
+    config = config_from_args(_parse("--preset", "small_cpu", "--collector-workers", "2",
+                                     "--collector-backend", "ray"))
+    assert (config.collector_workers, config.collector_backend) == (2, "ray")
+    assert config_from_args(_parse()).collector_workers == 0  # in-process by default
+    with pytest.raises(ValueError, match=r"collector_workers=3 does not divide the 4 scenes of a collection"):
+        config_from_args(_parse("--collector-workers", "3"))
