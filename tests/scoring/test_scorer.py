@@ -202,6 +202,20 @@ def test_scene_without_history_scores_without_error(road):
     assert not torch.isnan(out["score"]).any()
 
 
+def test_scene_without_route_centerline_is_named(small, road):
+    poses = torch.zeros(1, 1, 8, 3, dtype=F64)
+    poses[..., 0] = 2.5 * torch.arange(1, 9, dtype=F64)
+    empty = road()
+    empty.token = "no_route"
+    empty.centerline, empty.centerline_valid = empty.centerline[:0], empty.centerline_valid[:0]  # C = 0
+    with pytest.raises(ValueError, match=r"1 scene\(s\) have no route centerline.*scene 0 \('no_route'\)"):
+        PDMScorer("v1")(empty, poses)
+    scenes, _, _, _ = small
+    batch = stack_scenes([scenes[0], empty, scenes[1]])  # padded: the middle scene has no valid point
+    with pytest.raises(ValueError, match=r"scene 1 \('no_route'\).*convert the scenes with a map"):
+        PDMScorer("v2")(batch, poses.expand(3, 1, 8, 3))
+
+
 def test_no_proposals_gives_an_empty_result(small):
     scenes, poses, _, _ = small
     out = PDMScorer("v1")(scenes, poses[:, :0])
