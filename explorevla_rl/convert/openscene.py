@@ -78,6 +78,9 @@ FRAME_KEYS = (
     "ego_dynamic_state", "traffic_lights", "driving_command", "cams",
 )
 CAMERA_KEYS = ("data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic")
+_FRAME_SHAPES = {"lidar2ego_translation": (3,), "lidar2ego_rotation": (4,), "ego2global_translation": (3,),
+                 "ego2global_rotation": (4,), "ego_dynamic_state": (4,), "driving_command": (4,)}
+_CAMERA_SHAPES = {"sensor2lidar_rotation": (3, 3), "sensor2lidar_translation": (3,), "cam_intrinsic": (3, 3)}
 KEYFRAME_STEPS = round(schema.POSE_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per 2 Hz frame: 5
 NUM_KEYFRAMES = (schema.NUM_CONTEXT_FRAMES - 1) // KEYFRAME_STEPS + 1  # 2 Hz frames over 0..5 s: 11
 ANNOTATION_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "track_tokens")
@@ -216,6 +219,11 @@ def load_log(path: str | os.PathLike, *, require_annotations: bool = True) -> li
         )
     for i, frame in enumerate(frames):
         _check_frame(path, i, frame, require_annotations)
+        if i and int(frame["timestamp"]) <= int(frames[i - 1]["timestamp"]):
+            raise OpenSceneFormatError(
+                path, f"is {frame['timestamp']}, not after the previous frame's "
+                f"{frames[i - 1]['timestamp']}; a log lists its frames in time order (microseconds)",
+                frame=i, key="timestamp")
     return frames
 
 
@@ -228,6 +236,10 @@ def _check_frame(path: Path, i: int, frame: dict, require_annotations: bool) -> 
             path, "must be a str (a path relative to the sensor root), got "
             f"{type(frame['lidar_path']).__name__}; convert it with str() when writing the pickle",
             frame=i, key="lidar_path")
+    for key, shape in _FRAME_SHAPES.items():
+        if np.shape(frame[key]) != shape:
+            raise OpenSceneFormatError(
+                path, f"has shape {np.shape(frame[key])}, expected {shape}", frame=i, key=key)
     cams = frame["cams"]
     for name in CAMERA_NAMES:
         if not isinstance(cams, dict) or name not in cams:
@@ -237,6 +249,10 @@ def _check_frame(path: Path, i: int, frame: dict, require_annotations: bool) -> 
         for key in CAMERA_KEYS:
             if key not in cams[name]:
                 raise OpenSceneFormatError(path, "is missing", frame=i, key=f"cams.{name}.{key}")
+        for key, shape in _CAMERA_SHAPES.items():
+            if np.shape(cams[name][key]) != shape:
+                raise OpenSceneFormatError(path, f"has shape {np.shape(cams[name][key])}, expected {shape}",
+                                           frame=i, key=f"cams.{name}.{key}")
         if not isinstance(cams[name]["data_path"], str):
             raise OpenSceneFormatError(
                 path, f"must be a str, got {type(cams[name]['data_path']).__name__}", frame=i,

@@ -277,7 +277,8 @@ def test_unknown_class_and_bad_command_are_named(tmp_path):
     frames = fx.build_frames()
     frames[3]["driving_command"] = np.array([0, 1, 0])
     fx.write_log(tmp_path / "logs", frames)
-    with pytest.raises(OpenSceneFormatError, match=r"frame 3: key driving_command must be a one-hot of 4"):
+    with pytest.raises(OpenSceneFormatError,
+                       match=r"frame 3: key driving_command has shape \(3,\), expected \(4,\)"):
         _convert(tmp_path)
 
 

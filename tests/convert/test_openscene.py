@@ -211,3 +211,19 @@ def test_vectorized_interpolation_equals_the_per_track_loop():
         dh = (tracks.pose[a, present, 2] - values[present, 2] + math.pi) % (2 * math.pi) - math.pi
         assert np.abs(dh).max() < 1e-9
         np.testing.assert_allclose(tracks.velocity_mps[a, present], values[present, 3:], atol=1e-9)
+
+
+def test_bad_shapes_and_time_order_are_named(tmp_path):
+    frames = fx.build_frames()
+    frames[6]["cams"]["CAM_F0"]["cam_intrinsic"] = np.eye(4)
+    with pytest.raises(OpenSceneFormatError,
+                       match=r"frame 6: key cams\.CAM_F0\.cam_intrinsic has shape \(4, 4\), expected \(3, "):
+        load_log(_write(tmp_path, frames))
+    frames = fx.build_frames()
+    frames[1]["ego2global_rotation"] = frames[1]["ego2global_rotation"][:3]
+    with pytest.raises(OpenSceneFormatError, match=r"frame 1: key ego2global_rotation has shape \(3,\)"):
+        load_log(_write(tmp_path, frames))
+    frames = fx.build_frames()
+    frames[9]["timestamp"] = frames[8]["timestamp"]
+    with pytest.raises(OpenSceneFormatError, match=r"frame 9: key timestamp is .* not after the previous"):
+        load_log(_write(tmp_path, frames))
