@@ -15,6 +15,13 @@ Every ``checkpoint_every`` steps the model (``model.safetensors`` + ``config.jso
 (``trainer_state.pt``: optimizer, scheduler, step) are written atomically; ``resume=True`` continues from
 them. Losses go to ``OUT/logs/stage1/scalars/*.csv`` (TorchRL ``CSVLogger``).
 
+Data parallel (``torchrun --nproc_per_node=W -m explorevla_rl.cli train-stage1 ...``): step s draws its
+``batch_size`` rows and masks from the step's generator on every rank; rank r trains on its contiguous
+share of the rows (``batch_size / W``) in `DistributedDataParallel`, whose gradient average is the whole
+batch's gradient (`stage1_loss` with ``shard``). Rank 0 trains the tokenizer, renders the
+counterfactuals, logs (losses averaged over ranks), writes checkpoints, calibrates and evaluates; every
+rank loads what it wrote. W ranks end with the parameters of one process, up to float rounding.
+
 Example:
     >>> from explorevla_rl.world_model.stage1 import Stage1Config, lr_factor
     >>> round(lr_factor(0, total=100, warmup=10), 2), round(lr_factor(100, total=100, warmup=10), 2)
@@ -23,17 +30,21 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import torch
 from torchrl.record.loggers import CSVLogger
 from tqdm.auto import tqdm
 
+from explorevla_rl import distributed
+from explorevla_rl.distributed.functional import shard_bounds
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.checkpoint import (
     CONFIG,
@@ -93,6 +104,7 @@ def stage1_loss(
     traj_loss_weight: float = 1.0,
     image_loss_weight: float = 1.0,
     l1_weight: float = 1.0,
+    shard: tuple[int, int] = (0, 1),
 ) -> dict[str, torch.Tensor]:
     """Stage-1 loss of one batch (``loss`` plus detached diagnostics).
 
@@ -102,13 +114,30 @@ def stage1_loss(
     ``batch.future_rgb/future_depth`` hold, e.g. a counterfactual). With ``train_trajectory`` the plan
     head's Gaussian NLL and L1 against ``batch.expert`` (coordinates divided by
     ``ModelConfig.pose_scale``) are added.
+
+    ``shard=(rank, world_size)``: the masks are drawn for the whole batch (so every rank draws what one
+    process draws) and the loss is computed on rank ``rank``'s contiguous share of the rows, scaled so that
+    the mean over ranks (`DistributedDataParallel`'s gradient average) is the whole batch's loss: the
+    token losses are divided by the whole batch's number of masked tokens. ``(0, 1)``: the whole batch.
+
+    Shapes:
+        batch [R] -> scalars; with ``shard`` R must be divisible by ``world_size``
     """
     R, M, K = len(batch), model.tokens_per_frame, model.mask_id
+    rank, world_size = shard
     device = batch.frame_codes.device
-    prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
     ratio = WF.cosine_mask_ratio(torch.rand(R, generator=generator)).to(device)
     mask_rgb = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
     mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
+    rgb_scale = depth_scale = 1.0
+    if world_size > 1:
+        start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
+        rgb_scale = world_size * _count_share(mask_rgb, start, stop)
+        depth_scale = world_size * _count_share(mask_depth, start, stop)
+        mine = torch.arange(start, stop, device=device)
+        batch, mask_rgb, mask_depth = batch.select(mine), mask_rgb[start:stop], mask_depth[start:stop]
+        world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
+    prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
     rgb_in = torch.where(mask_rgb, K, batch.future_rgb)  # [R, M]
     depth_in = torch.where(mask_depth, K, batch.future_depth)
     rgb_logits, depth_logits = model.future_logits_from_prefix(
@@ -117,8 +146,8 @@ def stage1_loss(
         rgb_in[:, None],
         depth_in[:, None],
     )  # [R, 1, M, K]
-    rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb)
-    depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth)
+    rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb) * rgb_scale
+    depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth) * depth_scale
     image_loss = 0.5 * (rgb_loss + depth_loss)
     out = {
         "rgb_loss": rgb_loss.detach(),
@@ -138,6 +167,38 @@ def stage1_loss(
         )
     out["loss"] = loss
     return out
+
+
+@contextlib.contextmanager
+def _lfq_local_statistics() -> Iterator[None]:
+    """Fit the tokenizer with LFQ's cross-process averaging off (rank 0 fits it alone).
+
+    vector-quantize-pytorch 1.34's LFQ, when ``torch.distributed`` is initialised, averages its batch code
+    distribution with ``torch.distributed.nn.all_reduce`` but discards that function's (out-of-place)
+    result and divides its own distribution by the world size, so its entropy loss would be wrong under
+    torchrun, and one rank calling it alone would wait forever for the others.
+    """
+    from vector_quantize_pytorch import lookup_free_quantization
+
+    with mock.patch.object(lookup_free_quantization, "is_distributed", lambda: False):
+        yield
+
+
+def _count_share(mask: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+    """Masked tokens of rows ``[start, stop)`` over those of the whole batch (1 when none is masked)."""
+    share = mask[start:stop].sum().clamp(min=1).double()
+    return (share / mask.sum().clamp(min=1).double()).float()
+
+
+class _Stage1Objective(torch.nn.Module):
+    """`stage1_loss` as a module's forward (what `DistributedDataParallel` wraps)."""
+
+    def __init__(self, model: UnifiedModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: TokenizedScenes, **kwargs: Any) -> dict[str, torch.Tensor]:
+        return stage1_loss(self.model, batch, **kwargs)
 
 
 @torch.no_grad()
@@ -288,16 +349,36 @@ def train_stage1(
     train_arrays: SceneArrays | None = None,
     test_arrays: SceneArrays | None = None,
     train_scenes: Sequence | None = None,
+    backend: str = "auto",
 ) -> Path:
     """Run stage 1 end to end (or resume it); returns the checkpoint directory ``config.out``.
 
     The train/test splits are read from ``config.scenes`` unless given as ``train_arrays``/``test_arrays``
-    (``train_scenes``: the matching unbatched scenes, for rendering counterfactual futures).
+    (``train_scenes``: the matching unbatched scenes, for rendering counterfactual futures). Under
+    ``torchrun`` (``WORLD_SIZE > 1``) the ranks train together (module docstring); ``backend``:
+    ``"auto"`` (NCCL on CUDA, gloo on CPU), ``"gloo"`` or ``"nccl"``.
     """
-    out, device = config.out, torch.device(config.device)
+    device = torch.device(config.device)
+    with distributed.distributed_session(backend=backend, device=device) as dist_info:
+        shard_bounds(config.batch_size, rank=dist_info.rank, world_size=dist_info.world_size,
+                     what="Stage1Config.batch_size rows")
+        return _train_stage1(config, dist_info, distributed.rank_device(device, dist_info.local_rank),
+                             train_arrays=train_arrays, test_arrays=test_arrays, train_scenes=train_scenes)
+
+
+def _train_stage1(
+    config: Stage1Config,
+    dist_info: distributed.DistInfo,
+    device: torch.device,
+    *,
+    train_arrays: SceneArrays | None,
+    test_arrays: SceneArrays | None,
+    train_scenes: Sequence | None,
+) -> Path:
+    out, main, world = config.out, dist_info.is_main, dist_info.world_size
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs"))
+    logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs")) if main else None
     train = load_scene_arrays(config.scenes, split="train") if train_arrays is None else train_arrays
     test = load_scene_arrays(config.scenes, split="test") if test_arrays is None else test_arrays
     mc = config.model
@@ -310,23 +391,26 @@ def train_stage1(
 
     # 1. tokenizer --------------------------------------------------------------------------------
     tok_dir = out / "tokenizer"
+    # rank 0's view of OUT decides for every rank (rank 0 may be writing there while the others look)
+    resume_tokenizer = distributed.broadcast_object(config.resume and (tok_dir / CONFIG).is_file())
     if config.tokenizer_checkpoint is not None:
         tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
-    elif config.resume and (tok_dir / CONFIG).is_file():
+    elif resume_tokenizer:
         tokenizer = load_tokenizer(tok_dir, device=device)
-    else:
+    elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it
         rgb, depth = training_frames(train)
-        tokenizer, history = fit_tokenizer(
-            rgb,
-            depth,
-            mc.tokenizer,
-            steps=config.tokenizer_steps,
-            batch_size=config.tokenizer_batch_size,
-            lr=config.tokenizer_lr,
-            seed=config.seed,
-            device=device,
-            progress=config.progress,
-        )
+        with _lfq_local_statistics():
+            tokenizer, history = fit_tokenizer(
+                rgb,
+                depth,
+                mc.tokenizer,
+                steps=config.tokenizer_steps,
+                batch_size=config.tokenizer_batch_size,
+                lr=config.tokenizer_lr,
+                seed=config.seed,
+                device=device,
+                progress=config.progress,
+            )
         for i, h in enumerate(history):
             if i % config.log_every == 0 or i == len(history) - 1:
                 for k, v in h.items():
@@ -340,23 +424,29 @@ def train_stage1(
                 "test": reconstruction_metrics(tokenizer, t_rgb, t_depth),
             },
         )
+        distributed.barrier()
+    else:
+        distributed.barrier()
+        tokenizer = load_tokenizer(tok_dir, device=device)
     if tokenizer.config != mc.tokenizer:
         raise ValueError(
             f"the tokenizer checkpoint's config {tokenizer.config} differs from "
             f"ModelConfig.tokenizer {mc.tokenizer}"
         )
     train_tokens = tokenize_arrays(tokenizer, train).to(device)
-    cf = (
-        _counterfactual_tokens(config, tokenizer, train, train_scenes)
-        if config.counterfactuals_per_scene > 0
-        else None
-    )
+    cf = None
+    if config.counterfactuals_per_scene > 0:  # rank 0 renders them into OUT; the others read them
+        if main:
+            cf = _counterfactual_tokens(config, tokenizer, train, train_scenes)
+        distributed.barrier()
+        if not main:
+            cf = torch.load(config.out / COUNTERFACTUALS, weights_only=True)
     test_tokens = tokenize_arrays(tokenizer, test).to(device)
 
     # 2.-3. pre-training and SFT -----------------------------------------------------------------------
     total = config.pretrain_steps + config.sft_steps
     state_path = out / TRAINER_STATE
-    if config.resume and state_path.is_file() and (out / CONFIG).is_file():
+    if distributed.broadcast_object(config.resume and state_path.is_file() and (out / CONFIG).is_file()):
         model, _ = load_checkpoint(out, device=device)
         trainer_state = torch.load(state_path, map_location=device, weights_only=False)
     else:
@@ -370,6 +460,11 @@ def train_stage1(
         opt.load_state_dict(trainer_state["optimizer"])
         sched.load_state_dict(trainer_state["scheduler"])
         start = int(trainer_state["step"])
+    objective = _Stage1Objective(model)
+    if world > 1:
+        objective = torch.nn.parallel.DistributedDataParallel(
+            objective, find_unused_parameters=True, broadcast_buffers=False
+        )  # pre-training leaves the plan head unused
 
     def checkpoint(
         step: int,
@@ -377,19 +472,23 @@ def train_stage1(
         others: dict[str, EntropyNormalizer] | None = None,
         **extra: Any,
     ) -> None:
-        save_checkpoint(
-            out,
-            model,
-            normalizer,
-            extra={"step": step, "total_steps": total, **extra},
-            extra_normalizers=others,
-        )
-        _save_trainer_state(
-            state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
-        )
+        if main:
+            save_checkpoint(
+                out,
+                model,
+                normalizer,
+                extra={"step": step, "total_steps": total, **extra},
+                extra_normalizers=others,
+            )
+            _save_trainer_state(
+                state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+            )
+        distributed.barrier()
 
     model.train()
-    bar = tqdm(range(start, total), desc="stage1", initial=start, total=total, disable=not config.progress)
+    bar = tqdm(
+        range(start, total), desc="stage1", initial=start, total=total, disable=not (config.progress and main)
+    )
     t0 = time.perf_counter()
     for step in bar:
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
@@ -398,8 +497,7 @@ def train_stage1(
         batch, world_trajectory = _mix_counterfactuals(
             train_tokens.select(rows), rows, cf, config.counterfactual_fraction, gen
         )
-        losses = stage1_loss(
-            model,
+        losses = objective(
             batch,
             train_trajectory=sft,
             generator=gen,
@@ -407,24 +505,33 @@ def train_stage1(
             traj_loss_weight=config.traj_loss_weight,
             image_loss_weight=config.image_loss_weight,
             l1_weight=config.l1_weight,
+            shard=dist_info.shard,
         )
         opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
+        losses["loss"].backward()  # under DDP the gradients are averaged over the ranks here
         grad_norm = torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         sched.step()
         if step % config.log_every == 0 or step == total - 1:
-            for k, v in losses.items():
-                logger.log_scalar(k, float(v.detach()), step=step)
-            logger.log_scalar("grad_norm", float(grad_norm), step=step)
-            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
-            logger.log_scalar("phase_sft", float(sft), step=step)
-            bar.set_postfix(phase="sft" if sft else "pretrain", loss=f"{float(losses['loss'].detach()):.3f}")
+            names = sorted(losses)
+            values = torch.stack([losses[k].detach().double().reshape(()) for k in names])
+            values = distributed.all_reduce(values) / world  # the whole batch's losses (mean over ranks)
+            if logger is not None:
+                for k, v in zip(names, values.tolist()):
+                    logger.log_scalar(k, v, step=step)
+                logger.log_scalar("grad_norm", float(grad_norm), step=step)
+                logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+                logger.log_scalar("phase_sft", float(sft), step=step)
+            bar.set_postfix(phase="sft" if sft else "pretrain", loss=f"{values[names.index('loss')]:.3f}")
         if (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
             checkpoint(step + 1, complete=False)
     train_seconds = time.perf_counter() - t0
 
-    # 4. calibration, test metrics, final checkpoint -------------------------------------------------
+    # 4. calibration, test metrics, final checkpoint (rank 0) ---------------------------------------
+    if not main:
+        distributed.barrier()  # the final checkpoint's
+        model.eval()
+        return out
     calib = train_tokens.select(
         torch.arange(min(config.calibration_scenes, len(train_tokens)), device=device)
     )

@@ -14,6 +14,7 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.training.checkpoint import read_training_state
 from explorevla_rl.training.config import small_cpu
 from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.training.guards import NonFiniteBatchWarning
 from explorevla_rl.world_model.checkpoint import save_checkpoint
 from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.model import UnifiedModel
@@ -132,16 +133,116 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
         assert torch.equal(a[name], b[name]), name
 
 
-def test_non_finite_updates_are_skipped_and_counted(tmp_path):
+def _initial_trainable(config):
+    """The trainable parameters a run starts from (built as the loop builds them)."""
+    from explorevla_rl.training import builders
+    from explorevla_rl.training.checkpoint import trainable_state_dict
+    from explorevla_rl.training.grpo import seed_everything
+
+    seed_everything(config.seed)
+    model, _ = builders.build_model(config, torch.device("cpu"))
+    return trainable_state_dict(model)
+
+
+def _assert_unchanged_and_finite(summary, config):
+    before, after = _initial_trainable(config), _trainable(summary["checkpoint"])
+    assert before.keys() == after.keys()
+    for name in before:
+        assert bool(torch.isfinite(after[name]).all()), name
+        assert torch.equal(before[name], after[name]), name
+
+
+def test_a_nan_reward_term_skips_the_batch_with_a_warning(tmp_path):
     _stage1(tmp_path / "stage1")
 
-    def broken(td, scenes):  # a reward that overflows: every advantage, loss and gradient is NaN
-        return torch.full((td.shape[0],), float("nan"))
+    def broken(td, scenes):  # a reward term that fails on two rows of every batch
+        out = torch.zeros(td.shape[0])
+        out[[2, 5]] = float("nan")
+        return out
 
-    broken.name = "pdms"
+    broken.name = "broken"
     config = _config(tmp_path, steps=2, checkpoint_every=0)
-    summary = train_grpo(config, scenes=_scenes(), reward=[broken], eval_fn=_eval)
+    expected = r"step 1: non-finite values in .*'broken'\) on 2 of 8 rows \(first rows \[2, 5\]\).*skipped"
+    with pytest.warns(NonFiniteBatchWarning, match=expected):
+        summary = train_grpo(config, scenes=_scenes(), reward=[progress_reward, broken], eval_fn=_eval)
+    assert [h["train/skipped_batches"] for h in summary["history"]] == [1.0, 2.0]  # counted over the run
+    assert [h["optim/skipped_updates"] for h in summary["history"]] == [0.0, 0.0]  # no update was tried
+    _assert_unchanged_and_finite(summary, config)
+
+
+def test_nan_model_output_is_caught_in_the_actions(tmp_path, monkeypatch):
+    from explorevla_rl.training import builders
+
+    _stage1(tmp_path / "stage1")
+    build_model = builders.build_model
+
+    def nan_model(config, device):  # the policy's mean trajectory is NaN on row 1 of every batch
+        model, normalizer = build_model(config, device)
+        plan = model.plan
+
+        def broken_plan(image, state, command):
+            loc, log_std = plan(image, state, command)
+            return loc.index_fill(0, torch.tensor([1]), float("nan")), log_std
+
+        model.plan = broken_plan
+        return model, normalizer
+
+    monkeypatch.setattr(builders, "build_model", nan_model)
+    config = _config(tmp_path, steps=1, checkpoint_every=0)
+    with pytest.warns(NonFiniteBatchWarning) as record:
+        summary = _train(config)
+    message = str(record[0].message)
+    assert message.startswith("step 1: non-finite values in 'action' on 1 of 8 rows (first rows [1])")
+    assert "'loc' on 1 of 8 rows" in message and "'action_log_prob' on 1 of 8 rows" in message
+    assert summary["history"][0]["train/skipped_batches"] == 1.0
+    monkeypatch.setattr(builders, "build_model", build_model)
+    _assert_unchanged_and_finite(summary, config)
+
+
+def test_non_finite_loss_outputs_skip_the_update(tmp_path, monkeypatch):
+    from explorevla_rl.losses import GRPOLoss
+
+    _stage1(tmp_path / "stage1")
+    forward = GRPOLoss.forward
+
+    def overflowing(self, td):  # a loss whose objective overflows on every minibatch
+        out = forward(self, td)
+        out["loss_objective"] = out["loss_objective"] * float("inf")
+        return out
+
+    monkeypatch.setattr(GRPOLoss, "forward", overflowing)
+    config = _config(tmp_path, steps=2, checkpoint_every=0)
+    with pytest.warns(NonFiniteBatchWarning, match=r"step 1: non-finite loss outputs in 'loss_objective'.*"
+                                                   r"the update is skipped"):
+        summary = _train(config)
+    monkeypatch.setattr(GRPOLoss, "forward", forward)
     assert [h["optim/skipped_updates"] for h in summary["history"]] == [4.0, 4.0]  # 2 epochs x 2 minibatches
-    trainable = _trainable(summary["checkpoint"])
-    assert all(bool(torch.isfinite(v).all()) for v in trainable.values())
-    assert all(float(v.abs().sum()) == 0 for k, v in trainable.items() if "lora_B" in k)  # never updated
+    assert [h["train/skipped_batches"] for h in summary["history"]] == [0.0, 0.0]
+    _assert_unchanged_and_finite(summary, config)
+
+
+def test_same_seed_same_history_and_parameters(tmp_path):
+    _stage1(tmp_path / "stage1")
+    runs = [_train(_config(tmp_path, out_dir=str(tmp_path / name), steps=3, checkpoint_every=0))
+            for name in ("a", "b")]
+    histories = [[{k: v for k, v in h.items() if not k.startswith("perf/")} for h in r["history"]]
+                 for r in runs]
+    assert histories[0] == histories[1]
+    a, b = (_trainable(r["checkpoint"]) for r in runs)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    other = _train(_config(tmp_path, out_dir=str(tmp_path / "c"), steps=3, checkpoint_every=0, seed=1))
+    assert other["history"][0]["reward/total"] != histories[0][0]["reward/total"]  # the seed matters
+
+
+def test_evaluation_does_not_change_training(tmp_path):
+    """Sampling noise and minibatch order come from per-step generators, not the global torch RNG."""
+    _stage1(tmp_path / "stage1")
+
+    def noisy_eval(actor, config):  # an evaluation that draws from the global RNG
+        return {"pdms": float(torch.rand(()))}
+
+    quiet = _train(_config(tmp_path, out_dir=str(tmp_path / "quiet"), steps=3, checkpoint_every=0))
+    noisy = train_grpo(_config(tmp_path, out_dir=str(tmp_path / "noisy"), steps=3, checkpoint_every=0,
+                               eval_every=1), scenes=_scenes(), reward=[progress_reward], eval_fn=noisy_eval)
+    a, b = _trainable(quiet["checkpoint"]), _trainable(noisy["checkpoint"])
+    assert all(torch.equal(a[name], b[name]) for name in a)

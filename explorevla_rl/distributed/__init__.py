@@ -1,0 +1,24 @@
+"""Data-parallel training on ``torch.distributed``: process group, rank shares, shared per-step draws.
+
+See docs/distributed.md for launching with ``torchrun`` on one node or several.
+"""
+
+from explorevla_rl.distributed.functional import combine_ess, rank_minibatch_rows, shard_bounds, split_seed
+from explorevla_rl.distributed.process_group import (
+    DistInfo,
+    all_gather_rows,
+    all_reduce,
+    any_rank,
+    barrier,
+    broadcast_object,
+    distributed_session,
+    info,
+    is_main,
+    rank_device,
+    resolve_backend,
+)
+from explorevla_rl.distributed.sampling import SharedNoisePolicy, StepShardSampler
+
+__all__ = ["DistInfo", "SharedNoisePolicy", "StepShardSampler", "all_gather_rows", "all_reduce", "any_rank",
+           "barrier", "broadcast_object", "combine_ess", "distributed_session", "info", "is_main",
+           "rank_device", "rank_minibatch_rows", "resolve_backend", "shard_bounds", "split_seed"]

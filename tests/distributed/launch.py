@@ -1,0 +1,41 @@
+"""Run `ddp_job` under ``torchrun`` in a subprocess with a timeout, never leaving processes behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+JOB = Path(__file__).with_name("ddp_job.py")
+REPO = Path(__file__).resolve().parents[2]
+
+
+def torchrun_job(kind: str, tmp: Path, out: Path, *, nproc: int = 2, timeout_s: float = 120.0) -> list[dict]:
+    """Launch ``ddp_job.py kind`` on ``nproc`` local ranks (gloo) with torchrun; ``nproc=0``: one plain
+    process without torchrun. Return each rank's result."""
+    result = tmp / f"{kind}_{nproc}_result"
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    env.update(OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    launcher = ([] if nproc == 0 else
+                ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}"])
+    cmd = [sys.executable, *launcher, str(JOB), kind, str(tmp), str(out), str(result)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        log, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        log, _ = proc.communicate()
+        tail = log.decode()[-4000:]
+        raise AssertionError(f"torchrun {kind} did not finish in {timeout_s} s:\n{tail}") from None
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    if proc.returncode != 0:
+        raise AssertionError(f"torchrun {kind} failed ({proc.returncode}):\n{log.decode()[-4000:]}")
+    return [torch.load(f"{result}.rank{r}.pt", weights_only=False) for r in range(max(nproc, 1))]

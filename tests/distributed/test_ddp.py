@@ -1,0 +1,60 @@
+"""Two gloo ranks under torchrun train what one process trains: GRPO and stage 1.
+
+Tolerance: the ranks compute the same sums in other groupings (each rank's forward sees half the rows,
+DDP adds two half-batch gradient means, the loss diagnostics are averaged over ranks), so float32 results
+agree to rounding, not bit for bit: parameters within 1e-5 absolute after a few Adam steps (observed
+differences are below 1e-6), logged scalars within 1e-5 relative or 1e-6 absolute (the GRPO objective is a
+mean of advantage-weighted ratios whose advantages sum to zero per group, so it sits near zero where only
+an absolute bound means anything). Both ranks end with the same parameters exactly (DDP hands them the
+same averaged gradients).
+"""
+
+import pytest
+import torch
+
+from . import ddp_job
+from .launch import torchrun_job
+
+PARAM_ATOL = 1e-5
+SCALAR_RTOL = 1e-5
+SCALAR_ATOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ddp")
+    ddp_job.make_stage1_checkpoint(tmp / "stage1")
+    ranks = torchrun_job("stage1,grpo", tmp, tmp / "two", nproc=2, timeout_s=150)
+    return tmp, ranks
+
+
+def _assert_same_params(one: dict, two: dict, *, atol: float) -> None:
+    assert one.keys() == two.keys() and one
+    for name, value in one.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(two[name], value, rtol=0.0, atol=atol, msg=name)
+        else:
+            assert torch.equal(two[name], value), name
+
+
+def test_two_rank_grpo_equals_one_process(runs):
+    tmp, ranks = runs
+    one = ddp_job.run_grpo(tmp, tmp / "one_grpo")
+    two = ranks[0]["grpo"]
+    _assert_same_params(one["trainable"], two["trainable"], atol=PARAM_ATOL)
+    _assert_same_params(ranks[1]["grpo"]["trainable"], two["trainable"], atol=0.0)  # ranks agree exactly
+    assert any(float(v.abs().sum()) > 0 for k, v in one["trainable"].items() if "lora_B" in k)  # it trained
+    assert [h["step"] for h in two["history"]] == [1, 2, 3]
+    for mine, theirs in zip(one["history"], two["history"], strict=True):
+        keys = {k for k in mine if not k.startswith("perf/")}
+        assert keys == {k for k in theirs if not k.startswith("perf/")}
+        for key in sorted(keys):
+            expected = pytest.approx(mine[key], rel=SCALAR_RTOL, abs=SCALAR_ATOL)
+            assert theirs[key] == expected, (mine["step"], key)
+
+
+def test_two_rank_stage1_equals_one_process(runs, tmp_path):
+    _, ranks = runs
+    one = ddp_job.run_stage1(tmp_path / "one_stage1")
+    _assert_same_params(one["params"], ranks[0]["stage1"]["params"], atol=PARAM_ATOL)
+    _assert_same_params(ranks[1]["stage1"]["params"], ranks[0]["stage1"]["params"], atol=0.0)
