@@ -5,7 +5,12 @@ proposals each (G = 1 for a single proposal). The ratio column compares with the
 pipeline's time per proposal on the same machine class (one official ``pdm_score`` call per proposal,
 ``official_timing.md`` of the reference set). A profile of the largest batch shows where the time goes.
 
-    python benchmarks/bench_pdm.py [--sizes 1 8 64 512 4096] [--repeats 3] [--threads 2] [--out FILE]
+Every setting ``TxW`` (T torch intra-op threads, W scorer worker threads, ``PDMScorer(num_workers=W)``)
+is timed side by side: for each version and size the settings take turns, call by call, so a change in
+the machine's load hits them alike. The markdown goes to stdout (and to ``--out`` when given).
+
+    python benchmarks/bench_pdm.py [--sizes 1 8 64 512 4096] [--repeats 3] [--settings 1x1 1x2]
+        [--out FILE]
 """
 
 from __future__ import annotations
@@ -13,7 +18,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import datetime
-import math
 import os
 import platform
 import pstats
@@ -42,7 +46,7 @@ OFFICIAL_S_PER_PROPOSAL = {
 # stages reported by the profile (function name -> label)
 STAGES = {
     "resample_to_states": "trajectory resampling",
-    "simulate": "LQR + bicycle simulation",
+    "simulate_time_major": "LQR + bicycle simulation",
     "build_context": "per-scene context",
     "ego_areas": "ego areas (point in polygon)",
     "no_at_fault_collision": "NC (box contacts)",
@@ -68,19 +72,39 @@ def build_inputs(size: int):
     return batch, poses
 
 
-def time_call(scorer, scenes, poses, repeats: int) -> tuple[float, float]:
-    """Median wall-clock and process CPU seconds of one call (after a warm-up call)."""
-    scorer(scenes, poses)  # warm-up (allocator, caches)
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w0, c0 = time.perf_counter(), time.process_time()
+def parse_setting(text: str) -> tuple[int, int]:
+    """``"TxW"`` -> (torch threads, scorer workers)."""
+    try:
+        threads, workers = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a setting is TxW (torch threads x scorer worker threads), e.g. 1x2; got {text!r}"
+        ) from None
+    if threads < 1 or workers < 1:
+        raise argparse.ArgumentTypeError(f"threads and workers must be >= 1, got {text!r}")
+    return threads, workers
+
+
+def time_settings(version, settings, scenes, poses, repeats: int) -> dict:
+    """Median wall-clock and process CPU seconds of one call per setting, the settings taking turns."""
+    scorers = {s: PDMScorer(version, num_workers=s[1]) for s in settings}
+    for setting, scorer in scorers.items():  # warm-up (allocator, caches, thread pools)
+        torch.set_num_threads(setting[0])
         scorer(scenes, poses)
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return statistics.median(wall), statistics.median(cpu)
+    wall = {s: [] for s in settings}
+    cpu = {s: [] for s in settings}
+    for _ in range(repeats):
+        for setting, scorer in scorers.items():
+            torch.set_num_threads(setting[0])
+            w0, c0 = time.perf_counter(), time.process_time()
+            scorer(scenes, poses)
+            wall[setting].append(time.perf_counter() - w0)
+            cpu[setting].append(time.process_time() - c0)
+    return {s: (statistics.median(wall[s]), statistics.median(cpu[s])) for s in settings}
 
 
 def profile(scorer, scenes, poses) -> list[tuple[str, float]]:
+    scorer(scenes, poses)  # warm-up
     prof = cProfile.Profile(time.process_time)
     start = time.process_time()
     prof.enable()
@@ -100,38 +124,47 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64, 512, 4096])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "pdm.md"))
+    parser.add_argument(
+        "--settings",
+        type=parse_setting,
+        nargs="+",
+        default=[(1, 1), (1, 2)],
+        help="TxW: T torch threads, W scorer worker threads (default: 1x1 1x2)",
+    )
+    parser.add_argument("--out", default=None, help="also write the markdown to this file")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    settings = list(dict.fromkeys(args.settings))
     lines = [
-        "| version | B x G | wall s / call | proposals / s | x official | CPU s / call | x official (CPU) |",
-        "|---|---|---|---|---|---|---|",
+        "| version | B x G | threads x workers | wall s / call | proposals / s | x official "
+        "| CPU s / call | x official (CPU) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     load_before = os.getloadavg()
     results = {}
     for version in ("v1", "v2"):
-        scorer = PDMScorer(version)
         for size in args.sizes:
             scenes, poses = build_inputs(size)
-            repeats = args.repeats if size < 4096 else max(1, args.repeats - 1)
-            wall, cpu = time_call(scorer, scenes, poses, repeats)
             n = poses.shape[0] * poses.shape[1]
-            rate = n / wall
-            results[(version, size)] = rate
             official = OFFICIAL_S_PER_PROPOSAL[version]
-            line = (
-                f"| {version} | {size} | {wall:.4f} | {rate:,.0f} | {official * rate:,.0f} | {cpu:.4f} | "
-                f"{official * n / cpu:,.0f} |"
-            )
-            lines.append(line)
-            print(line, flush=True)
+            timed = time_settings(version, settings, scenes, poses, args.repeats)
+            for (threads, workers), (wall, cpu) in timed.items():
+                rate = n / wall
+                results[(version, size, threads, workers)] = rate
+                line = (
+                    f"| {version} | {size} | {threads} x {workers} | {wall:.4f} | {rate:,.0f} | "
+                    f"{official * rate:,.0f} | {cpu:.4f} | {official * n / cpu:,.0f} |"
+                )
+                lines.append(line)
+                print(line, flush=True)
+    load_mid = os.getloadavg()
     big = max(args.sizes)
     scenes, poses = build_inputs(big)
+    torch.set_num_threads(1)
     prof_lines = []
     for version in ("v1", "v2"):
         prof_lines.append(
-            f"\nProfile, {version}, B x G = {big} (cProfile cumulative CPU seconds; nested stages overlap):\n"
+            f"\nProfile, {version}, B x G = {big}, 1 thread (cProfile cumulative CPU seconds; "
+            "the rest is the scorer's own glue and the small metrics):\n"
         )
         prof_lines.append("| stage | seconds | share |")
         prof_lines.append("|---|---|---|")
@@ -139,33 +172,43 @@ def main() -> int:
         total = rows[0][1]
         for label, sec in rows:
             prof_lines.append(f"| {label} | {sec:.3f} | {100 * sec / total:.0f}% |")
+        rest = total - sum(sec for _, sec in rows[1:])  # the stages do not call each other
+        prof_lines.append(f"| rest | {rest:.3f} | {100 * rest / total:.0f}% |")
     print("\n".join(prof_lines))
     load = os.getloadavg()
+    best = {
+        version: max(
+            (rate, f"{t} x {w}") for (v, s, t, w), rate in results.items() if v == version and s == 4096
+        )
+        for version in ("v1", "v2")
+        if any(v == version and s == 4096 for v, s, _, _ in results)
+    }
     header = [
-        "# PDM scorer throughput",
-        "",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
-        f"- machine: 2-core x86_64 CPU, no GPU ({os.cpu_count()} logical CPUs, torch threads = "
-        f"{args.threads}), shared with other jobs:",
-        f"  load average {load_before[0]:.1f} before, {load[0]:.1f} after; wall-clock",
-        "  rates are therefore pessimistic, the CPU-time columns estimate an idle machine",
-        f"- command: `python benchmarks/bench_pdm.py --threads {args.threads} --repeats {args.repeats}`",
+        f"- machine: 2-core x86_64 CPU, no GPU ({os.cpu_count()} logical CPUs), shared with other jobs:",
+        f"  load average {load_before[0]:.1f} before the table, {load_mid[0]:.1f} after it, "
+        f"{load[0]:.1f} after the profile",
+        f"- command: `python benchmarks/bench_pdm.py --repeats {args.repeats} --settings "
+        + " ".join(f"{t}x{w}" for t, w in settings)
+        + "`",
         f"- torch {torch.__version__}, float64, {platform.python_version()}; inputs: public reference cases",
         "  (8 x 0.5 s proposals), G = 8 (G = 1 at B x G = 1); v2 raw (no human filter, no EC),",
-        "  as in the official timing",
+        "  as in the official timing; threads x workers = torch intra-op threads x `PDMScorer(num_workers=)`",
         "- official: NAVSIM pairwise protocol, 21.1 ms / proposal (v1), 28.5 ms (v2, N = 1;",
         "  32.1 ms at N = 64), official_timing.md of the reference set (Intel Xeon, 2 logical CPUs)",
         "",
     ]
     targets = [
         "",
-        "Targets at B x G = 4096: v1 >= 20,000 proposals/s, v2 >= 14,000; measured (wall) "
-        f"v1 {results.get(('v1', 4096), math.nan):,.0f}, v2 {results.get(('v2', 4096), math.nan):,.0f}.",
+        "Targets at B x G = 4096: v1 >= 20,000 proposals/s, v2 >= 14,000; best measured (wall): "
+        + ", ".join(f"{v} {rate:,.0f} ({setting})" for v, (rate, setting) in best.items())
+        + ".",
     ]
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w", encoding="utf-8") as fh:
-        fh.write("\n".join(header + lines + targets + prof_lines) + "\n")
-    print(f"wrote {args.out}")
+    text = "\n".join(header + lines + targets + prof_lines) + "\n"
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        print(f"wrote {args.out}")
     return 0
 
 
