@@ -97,6 +97,19 @@ def _read_config(path: Path, kind: str) -> dict[str, Any]:
 
 def _load_weights(module: torch.nn.Module, path: Path, device: torch.device | str) -> None:
     state = load_file(str(path / WEIGHTS), device=str(device))
+    expected = module.state_dict()
+    reshaped = [f"{name} {tuple(value.shape)} vs {tuple(expected[name].shape)}"
+                for name, value in state.items()
+                if name in expected and tuple(value.shape) != tuple(expected[name].shape)]
+    if reshaped:
+        sizes = getattr(module, "config", None)
+        built = (f" (config: dim {sizes.dim}, num_layers {sizes.num_layers}, num_heads {sizes.num_heads})"
+                 if hasattr(sizes, "dim") else "")
+        raise ValueError(
+            f"{path / WEIGHTS} holds weights of another model size than {path / CONFIG} describes{built}: "
+            f"{', '.join(reshaped[:4])}{' ...' if len(reshaped) > 4 else ''} (file vs config); save the "
+            "checkpoint again with save_checkpoint, or restore the config.json written with these weights"
+        )
     missing, unexpected = module.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(

@@ -58,3 +58,14 @@ def test_clear_errors(tiny_model, tmp_path):
     (tmp_path / "c" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="format_version 99"):
         load_checkpoint(tmp_path / "c")
+
+
+def test_weights_of_another_model_size_name_the_tensors(tiny_model, tmp_path):
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    meta = json.loads((path / "config.json").read_text())
+    meta["model"]["dim"] = 16  # config.json now describes a narrower model than the weights
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"holds weights of another model size than .*config.json "
+                                         r"describes \(config: dim 16, num_layers 2, num_heads 4\): "
+                                         r".* \(32,\) vs \(16,\)"):
+        load_checkpoint(path)
