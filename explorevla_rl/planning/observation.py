@@ -138,9 +138,23 @@ def build_observation(scenes) -> PlannerObservation:
     ego_center = ego[:, :2] + EGO_REAR_AXLE_TO_CENTER_M * torch.stack(
         [torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1
     )
+    present = scenes.agent_present[:, :, 0] & scenes.agent_valid  # [B, A]
     pose0 = scenes.agent_pose[:, :, 0]  # [B, A, 3]
     vel0 = scenes.agent_velocity_mps[:, :, 0]  # [B, A, 2]
-    present = scenes.agent_present[:, :, 0] & scenes.agent_valid  # [B, A]
+    size = scenes.agent_size_m[..., :2]
+    finite = torch.cat([pose0, vel0, size], -1).isfinite().all(-1)
+    bad = (present & ~finite).nonzero().tolist()
+    if bad:
+        b, a = bad[0]
+        raise ValueError(
+            f"scene {scenes.token[b]!r} (batch index {b}): agent {a} is present at t0 with a non-finite "
+            f"pose, velocity or size ({len(bad)} such agents in the batch); fix Scene.agent_pose / "
+            "agent_velocity_mps / agent_size_m or mark the agent absent (agent_present)"
+        )
+    # absent agents are zeroed so that padding never reaches the geometry
+    pose0 = torch.where(present[..., None], pose0, torch.zeros_like(pose0))
+    vel0 = torch.where(present[..., None], vel0, torch.zeros_like(vel0))
+    size = torch.where(present[..., None], size, torch.zeros_like(size))
     dist = torch.linalg.vector_norm(pose0[..., :2] - ego_center[:, None], dim=-1)
     keep = present & (dist <= MAP_RADIUS_M)
     keep = _nearest_per_group(dist, _group_of(scenes.agent_class), keep)
@@ -150,7 +164,7 @@ def build_observation(scenes) -> PlannerObservation:
     times = torch.arange(NUM_SAMPLES, device=ego.device, dtype=ego.dtype) * (SAMPLE_STEP * DT_S)
     moving = torch.where(is_agent[..., None], vel0, torch.zeros_like(vel0))
     centers = F.forecast_centers(pose0[..., :2], pose0[..., 2], moving, times)  # [B, A, 26, 2]
-    half = scenes.agent_size_m[..., :2] / 2.0
+    half = size / 2.0
     # objects touching the ego footprint at t0 are ignored from the start
     ego_corners, _ = ego_footprint(ego)  # [B, 4, 2]
     corners0 = box_corners(pose0[..., :2], pose0[..., 2], half)  # [B, A, 4, 2]

@@ -72,3 +72,13 @@ def test_scoring_scene_holds_the_t0_light_status():
     scene.light_red[0, 5:] = False  # turns green later: the planner only knows t0
     scenes = stack_scenes([scene])
     assert scoring_scene(scenes, build_observation(scenes)).light_red.all()
+
+
+def test_a_present_agent_with_nan_pose_is_refused_and_absent_ones_are_ignored():
+    scene = straight_road(objects=[dict(x=20.0, y=0.0), dict(x=40.0, y=0.0)], token="bad-agent")
+    scene.agent_pose[1, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"'bad-agent'.*agent 1 is present at t0 with a non-finite"):
+        build_observation(stack_scenes([scene]))
+    scene.agent_present[1] = False
+    obs = build_observation(stack_scenes([scene]))
+    assert obs.box_valid.tolist() == [[True, False]] and obs.box_center_xy.isfinite().all()
