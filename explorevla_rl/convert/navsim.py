@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +54,7 @@ from explorevla_rl.convert.openscene import (
     to_local,
     window_log,
 )
-from explorevla_rl.scenes.dataset import write_dataset
+from explorevla_rl.scenes.dataset import DatasetWriter
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -489,9 +489,14 @@ def _log_results(files: list[Path], *, workers: int, max_scenes: int | None, pro
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_convert_log, path, max_scenes=max_scenes, **kwargs) for path in files]
-        for future in futures:
-            yield future.result()
+        # at most 2 logs per worker in flight, so finished logs do not pile up in memory
+        pending = deque(pool.submit(_convert_log, path, max_scenes=max_scenes, **kwargs)
+                        for path in files[:2 * workers])
+        for path in files[2 * workers:] + [None] * len(pending):
+            result = pending.popleft().result()
+            if path is not None:
+                pending.append(pool.submit(_convert_log, path, max_scenes=max_scenes, **kwargs))
+            yield result
             bar.update()
     bar.close()
 
@@ -525,15 +530,14 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
         raise FileNotFoundError(f"sensor folder {sensors_dir} does not exist: pass sensor_blobs/<split>")
     DepthSource(options.depth_root)  # a missing depth folder fails here, before any work
     summary = ConvertSummary(out_dir=Path(out_dir), split_name=split_name)
-    scenes: list[Scene] = []
-    limits: list[float | None] = []
+    writer = DatasetWriter(out_dir)  # log by log: one log's scenes in memory at a time
     sidecar: dict[str, dict] = {}
     files = log_files(logs_dir)
     results = _log_results(files, workers=workers, max_scenes=options.max_scenes, progress=progress,
                            options=options, sensors_dir=sensors_dir, maps_root=maps_root,
                            open_map=open_map or _open_nuplan_map)
     for result in results:
-        room = None if options.max_scenes is None else options.max_scenes - len(scenes)
+        room = None if options.max_scenes is None else options.max_scenes - summary.num_scenes
         if room is not None and room <= 0:
             continue
         summary.num_logs += 1
@@ -541,21 +545,22 @@ def convert_navsim(*, logs_dir: str | os.PathLike, sensors_dir: str | os.PathLik
         summary.num_gap_windows += result.num_gap_windows
         summary.num_dropped_for_gap += result.num_dropped_for_gap
         kept = result.scenes[:room]
-        scenes += kept
-        limits += result.speed_limits[:len(kept)]
+        if not kept:
+            continue
+        if options.reference == "pdm-closed":
+            kept = _with_pdm_closed(kept, result.speed_limits[:len(kept)])
+        writer.write_log(kept, split=split_name)
+        summary.num_scenes += len(kept)
         for scene in kept:
             sidecar[scene.token] = result.sidecar[scene.token]
             summary.per_log[scene.log_name] = summary.per_log.get(scene.log_name, 0) + 1
-    if not scenes:
+    if not summary.num_scenes:
         split_filter = SPLIT_FILTERS[options.split]
         raise ValueError(
             f"no scene in {len(files)} logs of {logs_dir} passes the {options.split!r} filter "
             f"({split_filter.num_frames} frames, route required"
             f"{', the given tokens' if options.tokens is not None else ''})"
         )
-    if options.reference == "pdm-closed":
-        scenes = _with_pdm_closed(scenes, limits)
-    summary.num_scenes = len(scenes)
-    write_dataset(out_dir, {split_name: scenes})
+    writer.close()
     (Path(out_dir) / SIDECAR_FILE).write_text(json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
     return summary
