@@ -22,6 +22,7 @@ SECTIONS = (
     ("simulation", "Scoring: simulation"),
     ("pdm", "Scoring: PDM scorer"),
     ("nuplan_map", "Real logs: nuPlan map reader"),
+    ("navsim", "Real logs: NAVSIM conversion"),
     ("pdm_closed", "Real logs: PDM-Closed reference planner"),
     ("nuscenes", "Real logs: nuScenes planning metrics"),
     ("env", "Env and rewards"),

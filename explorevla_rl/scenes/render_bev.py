@@ -112,7 +112,8 @@ def render_bev(scene, out_png: str | Path, *, trajectories: dict[str, torch.Tens
     ax.set_aspect("equal")
     ax.set_facecolor("#a8c99a")
     ax.legend(loc="lower right", fontsize=7)
-    ax.set_title(f"{scene.scene_type} | {scene.token} | command: {scene.command_text}", fontsize=9)
+    title = [scene.scene_type, scene.token, f"command: {scene.command_text}" if scene.command_text else ""]
+    ax.set_title(" | ".join(part for part in title if part), fontsize=9)
     ax.set_xlabel("-y (m, ego frame)")
     ax.set_ylabel("x (m, ego frame)")
     if scene.camera_image.numel():
