@@ -157,6 +157,9 @@ def build_corridor(path: F.Path, start_m: Tensor, length_m: Tensor) -> Corridor:
     w = EGO_HALF_WIDTH_M
     start_cap = _cap(line[..., 0, :], _unit(line[..., 0, :] - line[..., 1, :]), w)
     end_cap = _cap(last, _unit(last - before), w)
+    # keep only the columns some corridor uses (the corridor is much shorter than the route)
+    width = max(int(num.max()), 3) if num.numel() else 3
+    line = line[..., :width, :]
     valid = torch.arange(width, device=start_m.device) < num[..., None]
     inf = torch.tensor(math.inf, dtype=line.dtype, device=line.device)
     lo = torch.where(valid[..., None], line, inf).amin(-2) - 2.0 * w
@@ -191,13 +194,17 @@ def _in_corridor(corridor: Corridor, poly: Tensor, num_vertices: Tensor) -> Tens
     if b.numel() == 0:
         return out
     pol, nv = poly[b, o], num_vertices[b, o]
-    near_line = F.polyline_polygon_within(
-        corridor.line[b, p], corridor.num_points[b, p], pol, nv, EGO_HALF_WIDTH_M
-    )
-    four = torch.full_like(nv, 4)
-    d_start = F.polygon_distance(corridor.start_cap[b, p], four, pol, nv)
-    d_end = F.polygon_distance(corridor.end_cap[b, p], four, pol, nv)
-    out[b, p, o] = near_line | (d_start <= 0.0) | (d_end <= 0.0)
+    hit = F.polyline_polygon_within(corridor.line[b, p], corridor.num_points[b, p], pol, nv, EGO_HALF_WIDTH_M)
+    # the square caps, only for the rest whose bounding box meets the cap's
+    for cap in (corridor.start_cap, corridor.end_cap):
+        c = cap[b, p]  # [M, 4, 2]
+        c_lo, c_hi = c.amin(-2), c.amax(-2)
+        maybe = ~hit & (c_lo <= phi[b, o]).all(-1) & (plo[b, o] <= c_hi).all(-1)
+        m = maybe.nonzero()[:, 0]
+        if m.numel():
+            four = torch.full_like(nv[m], 4)
+            hit[m] = F.polygon_distance(c[m], four, pol[m], nv[m]) <= 0.0
+    out[b, p, o] = hit
     return out
 
 
