@@ -33,7 +33,7 @@ import json, os, statistics, sys, time
 import torch
 torch.set_num_threads(1)
 from explorevla_rl.scoring import metrics as M  # first: the package under test, not the tree's
-from explorevla_rl.scoring.scorer import PDMScorer, _local
+from explorevla_rl.scoring.scorer import PDMScorer
 from benchmarks.bench_pdm import build_inputs
 
 size, repeats, out_path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
@@ -43,7 +43,8 @@ states = PDMScorer("v1", return_internals=True)(scenes, poses)["states"].reshape
 si = torch.arange(B).repeat_interleave(G)
 ctx = M.build_context(scenes, version="v1")
 ctx2 = M.build_context(scenes, version="v2")
-local = _local(states, ctx.origin[si])
+local = states.clone()
+local[..., :2] = local[..., :2] - ctx.origin[si][:, None, :]  # x, y relative to the scene origin
 areas, c_in, r_in = M.ego_areas(local, si, ctx)
 center, _ = M.center_steps(local)
 calls = {

@@ -18,22 +18,6 @@ import torch
 __all__ = ["polyline_distance_within", "polyline_project"]
 
 
-def _segment_projection(points, seg_a, seg_b):
-    """Closest-point parameter (clamped) and squared distance from points to segments (broadcast)."""
-    d = seg_b - seg_a
-    dx, dy = d[..., 0], d[..., 1]
-    len2 = dx * dx + dy * dy  # two-term sums written out (a size-2 reduction is slow; same value)
-    w = points - seg_a
-    wx, wy = w[..., 0], w[..., 1]
-    t = torch.where(
-        len2 > 0,
-        (wx * dx + wy * dy) / torch.where(len2 > 0, len2, torch.ones_like(len2)),
-        torch.zeros_like(len2),
-    ).clamp(0.0, 1.0)
-    ex, ey = wx - t * dx, wy - t * dy
-    return t, ex * ex + ey * ey
-
-
 def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
     """Split each polyline into groups of ``width`` segments with their bounding boxes.
 
@@ -57,6 +41,29 @@ def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
     lo = torch.where(ok[..., None], torch.minimum(a, b), inf).amin(2)  # [B, ng, 2]
     hi = torch.where(ok[..., None], torch.maximum(a, b), -inf).amax(2)
     return a, b, ok, lo, hi, index.reshape(B, ng, width)
+
+
+def _segment_fields(a: torch.Tensor, b: torch.Tensor, ok: torch.Tensor, index: torch.Tensor) -> dict:
+    """Per-field contiguous rows ``[B * ng, W]`` of grouped segments: start, direction, squared length."""
+    d = b - a
+    dx, dy = d[..., 0], d[..., 1]
+    fields = {"ax": a[..., 0], "ay": a[..., 1], "dx": dx, "dy": dy, "len2": dx * dx + dy * dy, "ok": ok}
+    fields["index"] = index
+    return {k: v.flatten(0, 1).contiguous() for k, v in fields.items()}
+
+
+def _project_rows(px: torch.Tensor, py: torch.Tensor, f: dict, sg: torch.Tensor):
+    """Closest-point parameter (clamped) and squared distance of points ``px, py [P, 1]`` to the segment
+    rows ``sg [P]`` of fields ``f`` (per-axis operands ``[P, W]``; two-term sums written out)."""
+    ax, ay, dx, dy, len2 = (torch.index_select(f[k], 0, sg) for k in ("ax", "ay", "dx", "dy", "len2"))
+    wx, wy = px - ax, py - ay
+    pos = len2 > 0
+    t = torch.where(
+        pos, (wx * dx + wy * dy) / torch.where(pos, len2, torch.ones_like(len2)), torch.zeros_like(len2)
+    )
+    t = t.clamp(0.0, 1.0)
+    ex, ey = wx - t * dx, wy - t * dy
+    return t, ex * ex + ey * ey
 
 
 def polyline_project(
@@ -86,22 +93,26 @@ def polyline_project(
     S = seg_len_all.shape[1]
     flat = points.reshape(n * Mp, 2)
     sc = scene_index.repeat_interleave(Mp)
-    glo, ghi = torch.index_select(lo, 0, sc), torch.index_select(hi, 0, sc)  # [nM, ng, 2]
-    gap = torch.clamp(glo - flat[:, None], min=0) + torch.clamp(flat[:, None] - ghi, min=0)
-    lower = torch.linalg.vector_norm(gap, dim=-1)  # distance to the group box
-    far = torch.maximum((flat[:, None] - glo).abs(), (flat[:, None] - ghi).abs())
-    upper = torch.linalg.vector_norm(far, dim=-1)  # every point of the box is within this
-    upper = torch.where(torch.isfinite(lower), upper, torch.full_like(upper, float("inf")))
-    best = upper.amin(-1, keepdim=True)
-    pi, gi = (lower <= best).nonzero(as_tuple=True)
+    # bounds per point and group, per axis on contiguous [nM, ng] operands: the distance to the group's box
+    # (lower) and to its farthest corner (upper), squared; invalid groups are at infinity
+    gap2, far2 = None, None
+    for axis in (0, 1):
+        p = flat[:, axis, None]  # [nM, 1]
+        below = torch.index_select(lo[..., axis].contiguous(), 0, sc) - p  # [nM, ng]
+        above = p - torch.index_select(hi[..., axis].contiguous(), 0, sc)
+        gap = torch.maximum(below, above).clamp(min=0)
+        far = torch.maximum(below.abs(), above.abs())
+        gap2 = gap * gap if gap2 is None else gap2.addcmul_(gap, gap)
+        far2 = far * far if far2 is None else far2.addcmul_(far, far)
+    best = far2.amin(-1, keepdim=True)  # every point is within sqrt(best) of some segment
+    pi, gi = (gap2 <= best * (1 + 1e-9)).nonzero(as_tuple=True)  # slack: conservative under rounding
     sg = sc[pi] * a.shape[1] + gi  # (scene, group) row of each pair
 
-    def rows(x):  # [B, ng, ...] -> [P, ...]
-        return torch.index_select(x.flatten(0, 1), 0, sg)
-
-    t, d2 = _segment_projection(torch.index_select(flat, 0, pi)[:, None], rows(a), rows(b))  # [P, W]
-    dist = torch.where(rows(ok), torch.sqrt(d2), torch.full_like(d2, float("inf")))
-    idx = rows(seg_index)  # [P, W]
+    f = _segment_fields(a, b, ok, seg_index)
+    pts = torch.index_select(flat, 0, pi)  # [P, 2]
+    t, d2 = _project_rows(pts[:, 0, None], pts[:, 1, None], f, sg)  # [P, W]
+    dist = torch.where(torch.index_select(f["ok"], 0, sg), torch.sqrt(d2), torch.full_like(d2, float("inf")))
+    idx = torch.index_select(f["index"], 0, sg)  # [P, W]
     dist_f, idx_f, t_f, pi_f = (
         dist.reshape(-1),
         idx.reshape(-1),
@@ -159,12 +170,10 @@ def polyline_distance_within(
     k, t = inbox.nonzero(as_tuple=True)
     rr, gg = r[k], g[k]
     sg = scene_index[rr] * a.shape[1] + gg  # (scene, group) row of each pair
-
-    def rows(x):  # [B, ng, ...] -> [P2, ...]
-        return torch.index_select(x.flatten(0, 1), 0, sg)
-
-    pts = torch.index_select(points.reshape(n * T, 2), 0, rr * T + t)
-    _, dist2 = _segment_projection(pts[:, None], rows(a), rows(b))  # [P2, W]
-    near = ((torch.sqrt(dist2) <= threshold) & rows(ok)).any(-1)
-    out.index_add_(0, rr * T + t, near.to(torch.int32))
+    f = _segment_fields(a, b, ok, torch.zeros_like(ok, dtype=torch.int64))
+    pt = rr * T + t
+    px1, py1 = (torch.index_select(points[..., i].reshape(n * T), 0, pt)[:, None] for i in (0, 1))  # [P2, 1]
+    _, dist2 = _project_rows(px1, py1, f, sg)  # [P2, W]
+    near = ((torch.sqrt(dist2) <= threshold) & torch.index_select(f["ok"], 0, sg)).any(-1)
+    out.index_add_(0, pt, near.to(torch.int32))
     return out.reshape(n, T) > 0
