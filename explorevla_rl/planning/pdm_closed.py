@@ -28,11 +28,12 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from explorevla_rl.planning import functional as F
-from explorevla_rl.planning.observation import build_observation, scoring_scene
+from explorevla_rl.planning.observation import PlannerObservation, build_observation, scoring_scene
 from explorevla_rl.planning.selection import score_proposals, select_best
 from explorevla_rl.planning.unroll import (
     DT_S,
     OUTPUT_HORIZON_STEPS,
+    UnrollState,
     build_corridor,
     init_unroll,
     light_obstacles,
@@ -46,6 +47,7 @@ __all__ = [
     "NUM_PROPOSAL_STEPS",
     "SPEED_FRACTIONS",
     "PDMClosedPlanner",
+    "unroll_proposals",
     "with_pdm_closed_reference",
 ]
 
@@ -63,6 +65,35 @@ def _to_local(poses: Tensor, origin: Tensor) -> Tensor:
     dx, dy = poses[..., 0] - o[..., 0], poses[..., 1] - o[..., 1]
     c, s = torch.cos(o[..., 2]), torch.sin(o[..., 2])
     return torch.stack([c * dx + s * dy, -s * dx + c * dy, F.wrap_angle(poses[..., 2] - o[..., 2])], -1)
+
+
+def unroll_proposals(scenes: Scene, obs: PlannerObservation, targets_mps: Tensor) -> UnrollState:
+    """The IDM unrolls of all 3 paths x 5 policies: steps 1..40 with the lead record shared by the policies
+    of a path (the proposals), then steps 41..50 with one record per proposal (the output's extension,
+    which NAVSIM runs for the chosen proposal only; it does not change steps 0..40).
+
+    Shapes:
+        scenes [B]; targets_mps [B, 5] -> `UnrollState` with P = 3 paths, K = 5 policies, T = 51 steps
+    """
+    center = scenes.centerline.to(torch.float64)
+    offsets = torch.tensor(LATERAL_OFFSETS_M, dtype=center.dtype, device=center.device)
+    valid = scenes.centerline_valid[:, None].expand(-1, len(LATERAL_OFFSETS_M), -1)
+    path = F.make_path(F.offset_poses(center, offsets), valid)  # [B, 3]
+    state = init_unroll(
+        path,
+        scenes.ego_pose[:, -1, :2].to(center.dtype),
+        scenes.ego_velocity_mps[:, -1, 0].to(center.dtype),
+        num_policies=targets_mps.shape[-1],
+        num_steps=NUM_OUTPUT_STEPS + 1,
+    )
+    horizon_m = targets_mps.amax(-1).abs() * NUM_OUTPUT_STEPS * DT_S  # [B]
+    corridor = build_corridor(path, state.progress_m[..., 0, 0], horizon_m)
+    lights = light_obstacles(path, corridor, obs)
+    proposal_steps = range(1, NUM_PROPOSAL_STEPS + 1)
+    run_steps(path, corridor, obs, state, targets_mps, proposal_steps, lights=lights, shared=True)
+    extension = range(NUM_PROPOSAL_STEPS + 1, NUM_OUTPUT_STEPS + 1)
+    run_steps(path, corridor, obs, state, targets_mps, extension, lights=lights, shared=False)
+    return state
 
 
 class PDMClosedPlanner:
@@ -143,40 +174,13 @@ class PDMClosedPlanner:
         device, dtype = center.device, center.dtype
         limit = self._speed_limits(speed_limit_mps, B, center)
         targets = limit[:, None] * torch.tensor(SPEED_FRACTIONS, dtype=dtype, device=device)  # [B, 5]
-        offsets = torch.tensor(LATERAL_OFFSETS_M, dtype=dtype, device=device)
-        paths_poses = F.offset_poses(center, offsets)  # [B, 3, C, 3]
-        valid = scenes.centerline_valid[:, None].expand(-1, len(LATERAL_OFFSETS_M), -1)
-        path = F.make_path(paths_poses, valid)  # [B, 3]
         ego = scenes.ego_pose[:, -1].to(dtype)  # [B, 3]
         obs = build_observation(scenes)
-        K, P = len(SPEED_FRACTIONS), len(LATERAL_OFFSETS_M)
-        state = init_unroll(
-            path,
-            ego[:, :2],
-            scenes.ego_velocity_mps[:, -1, 0].to(dtype),
-            num_policies=K,
-            num_steps=NUM_OUTPUT_STEPS + 1,
-        )
-        horizon_m = targets.amax(-1).abs() * NUM_OUTPUT_STEPS * DT_S  # [B]
-        corridor = build_corridor(path, state.progress_m[..., 0, 0], horizon_m)
-        lights = light_obstacles(path, corridor, obs)
-        run_steps(
-            path, corridor, obs, state, targets, range(1, NUM_PROPOSAL_STEPS + 1), lights=lights, shared=True
-        )
+        state = unroll_proposals(scenes, obs, targets)
+        P, K = state.pose.shape[1:3]
         proposals = state.pose[..., : NUM_PROPOSAL_STEPS + 1, :].reshape(B, P * K, NUM_PROPOSAL_STEPS + 1, 3)
         scored = score_proposals(scoring_scene(scenes, obs), proposals, version=self.version)
         best = select_best(scored["score"])  # [B]
-        # extend every unroll to 5 s with one lead record per proposal, then keep the chosen one
-        run_steps(
-            path,
-            corridor,
-            obs,
-            state,
-            targets,
-            range(NUM_PROPOSAL_STEPS + 1, NUM_OUTPUT_STEPS + 1),
-            lights=lights,
-            shared=False,
-        )
         full = state.pose.reshape(B, P * K, NUM_OUTPUT_STEPS + 1, 3)
         chosen = full[torch.arange(B, device=device), best]  # [B, 51, 3]
         local = _to_local(chosen, ego)

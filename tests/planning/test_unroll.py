@@ -105,3 +105,41 @@ def test_red_light_is_a_lead_without_speed():
     run_steps(path, corridor, obs, state, TARGETS, range(1, 3), lights=lights)
     # distance from the ego box at x = 0.5 (front 4.549) to the connector starting at x = 30
     assert state.lead[0, 0, 4, 2].tolist() == pytest.approx([50.5 + 30.0 - (0.5 + EGO_FRONT_M), 0.0, 0.0])
+
+
+def test_batched_unroll_equals_the_shapely_loop_version():
+    """The vectorised unroll of a padded batch against a per-scene, per-proposal loop on shapely geometry."""
+    import numpy as np
+
+    from explorevla_rl import schema
+    from explorevla_rl.planning.pdm_closed import unroll_proposals
+    from explorevla_rl.scenes.synthetic import ROAD_TYPES, generate_scene
+    from tests.planning import loop_reference
+
+    scenes = [
+        generate_scene(seed=i, road_type=ROAD_TYPES[i % 4], image_hw=(4, 8)) for i in (0, 5, 6, 7, 10, 11)
+    ]
+    cone = dict(x=25.0, y=-1.0, length=0.5, width=0.5, cls=schema.AgentClass.TRAFFIC_CONE)
+    reversing = dict(x=30.0, y=0.5, heading=0.3, speed=-2.0)  # velocity against its heading
+    scenes += [
+        straight_road(objects=[cone, dict(x=60.0, y=0.0, speed=3.0)], origin=(1e5, -2e5)),
+        straight_road(objects=[reversing], red_light_x_m=(50.0, 60.0)),
+    ]
+    for s in scenes[-2:]:  # camera frames of the synthetic scenes' size, so that they stack
+        s.camera_image, s.camera_depth_m = scenes[0].camera_image.clone(), scenes[0].camera_depth_m.clone()
+        s.future_image, s.future_depth_m = scenes[0].future_image.clone(), scenes[0].future_depth_m.clone()
+    batch = stack_scenes(scenes)
+    limits = torch.tensor([10.0, 13.9, 8.3, 16.7, 11.1, 19.4, 10.0, 12.0], dtype=F64)
+    targets = limits[:, None] * torch.tensor([0.2, 0.4, 0.6, 0.8, 1.0], dtype=F64)
+    state = unroll_proposals(batch, build_observation(batch), targets)
+    object_leads = 0
+    for i, scene in enumerate(scenes):
+        progress, speed, lead, pose = loop_reference.unroll(scene, targets[i].numpy())
+        np.testing.assert_allclose(state.progress_m[i].reshape(15, 51).numpy(), progress, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(state.speed_mps[i].reshape(15, 51).numpy(), speed, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(state.lead[i].reshape(15, 51, 3).numpy(), lead, atol=1e-9, rtol=0)
+        mine = state.pose[i].reshape(15, 51, 3).numpy()
+        np.testing.assert_allclose(mine[..., :2], pose[..., :2], atol=1e-9, rtol=0)
+        np.testing.assert_allclose(np.sin(mine[..., 2] - pose[..., 2]), 0.0, atol=1e-9)
+        object_leads += int((lead[:, 2:, 2] == 0.0).sum())  # the object branch leaves the rear length 0
+    assert object_leads > 1000  # the scenes do exercise leads other than the free road
