@@ -59,3 +59,30 @@ def test_a_collision_zeroes_the_score_and_its_masked_progress():
     assert out["nc"][0].tolist() == [1.0, 0.0]
     assert out["score"][0, 1].item() == 0.0 and out["ep"][0, 1].item() == 0.0
     assert out["ep"][0, 0].item() == 1.0  # the only non-colliding proposal sets the maximum
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_sub_scores_equal_the_public_scorer_when_the_proposal_starts_at_the_ego(version):
+    """For proposals whose t0 pose is the ego pose, the composed selection scorer and `PDMScorer` agree."""
+    from explorevla_rl.planning.pdm_closed import _to_local
+    from explorevla_rl.scoring import PDMScorer
+
+    scenes = stack_scenes(
+        [
+            straight_road(
+                objects=[dict(x=20.0, y=0.0, speed=1.0), dict(x=35.0, y=3.0)], red_light_x_m=(40.0, 50.0)
+            )
+        ]
+    )
+    obs_scenes = scoring_scene(scenes, build_observation(scenes))
+    proposals = _straight_proposals([2.0, 5.0, 8.0, 12.0])  # from the ego pose (the origin), heading 0
+    mine = score_proposals(obs_scenes, proposals, version=version)
+    rel = _to_local(proposals, scenes.ego_pose[:, -1])[:, :, 1:]  # [1, 4, 40, 3] at t = 0.1 .. 4.0 s
+    theirs = PDMScorer(version, return_internals=True)(obs_scenes, rel, interval_s=0.1)
+    keys = ["nc", "dac", "ttc", "ddc"] + (["comfort"] if version == "v1" else ["tlc", "lk"])
+    for key in keys:
+        assert mine[key][0].tolist() == theirs[key][0].tolist(), key
+    assert mine["progress_raw"][0].tolist() == pytest.approx(theirs["progress_raw"][0].tolist(), abs=1e-9)
+    assert mine["nc"][0].tolist() != [1.0] * 4  # the fast proposals hit the slow vehicle
+    if version == "v2":
+        assert mine["tlc"][0].tolist() != [1.0] * 4  # and the fastest enters the red connector
