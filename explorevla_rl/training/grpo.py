@@ -292,7 +292,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     loss_fn: Callable[[TensorDictBase], TensorDictBase] = loss_module
     if world > 1:
         ddp = nn.parallel.DistributedDataParallel(_LossTerms(loss_module), find_unused_parameters=True,
-                                                  broadcast_buffers=False)
+                                                  forward_sync_buffers=False)
 
         def loss_fn(rows: TensorDictBase) -> TensorDictBase:
             return TensorDict(ddp(rows), batch_size=[])

@@ -463,7 +463,7 @@ def _train_stage1(
     objective = _Stage1Objective(model)
     if world > 1:
         objective = torch.nn.parallel.DistributedDataParallel(
-            objective, find_unused_parameters=True, broadcast_buffers=False
+            objective, find_unused_parameters=True, forward_sync_buffers=False
         )  # pre-training leaves the plan head unused
 
     def checkpoint(

@@ -54,6 +54,15 @@ def progress_reward(td, scenes):
 progress_reward.name = "pdms"
 
 
+def rank1_nan_reward(td, scenes):
+    """NaN on rank 1's rows only (the skip decision must reach rank 0 too)."""
+    bad = torch.distributed.is_initialized() and torch.distributed.get_rank() == 1
+    return torch.full((td.shape[0],), float("nan") if bad else 0.0)
+
+
+rank1_nan_reward.name = "rank1_nan"
+
+
 def no_eval(actor, config):
     return {"pdms": 0.5}
 
@@ -66,9 +75,9 @@ def grpo_config(tmp: Path, out: Path, **changes):
     return small_cpu(**values)
 
 
-def run_grpo(tmp: Path, out: Path, **changes) -> dict:
-    summary = train_grpo(grpo_config(tmp, out, **changes), scenes=scenes(), reward=[progress_reward],
-                         eval_fn=no_eval)
+def run_grpo(tmp: Path, out: Path, *, reward: list | None = None, **changes) -> dict:
+    summary = train_grpo(grpo_config(tmp, out, **changes), scenes=scenes(),
+                         reward=reward or [progress_reward], eval_fn=no_eval)
     trainable = read_training_state(summary["checkpoint"])["trainable"]
     return {"history": summary["history"], "trainable": trainable}
 
@@ -109,7 +118,7 @@ def run_stage1(out: Path, **changes) -> dict:
 
 
 def main(argv: list[str]) -> None:
-    """``ddp_job.py KINDS TMP OUT RESULT``: KINDS is ``grpo``, ``stage1`` or both (``stage1,grpo``)."""
+    """``ddp_job.py KINDS TMP OUT RESULT``: KINDS is a comma-separated list of the runs below."""
     kinds, tmp, out, result = argv[1].split(","), Path(argv[2]), Path(argv[3]), argv[4]
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", message="calibration gave high bound")  # a 4-step model
@@ -118,10 +127,21 @@ def main(argv: list[str]) -> None:
         for kind in kinds:
             if kind == "grpo":
                 payload[kind] = run_grpo(tmp, out / "grpo")
+            elif kind == "grpo_stop":  # killed-like after 2 of 4 steps, checkpoint every step
+                payload[kind] = run_grpo(tmp, out / "resumed", steps=4, checkpoint_every=1, stop_after=2)
+            elif kind == "grpo_resume":
+                payload[kind] = run_grpo(tmp, out / "resumed", steps=4, checkpoint_every=1, resume=True)
+            elif kind == "grpo_nan":
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    payload[kind] = run_grpo(tmp, out / "nan", steps=2, checkpoint_every=0,
+                                             reward=[progress_reward, rank1_nan_reward])
+                payload[kind]["warnings"] = [str(w.message) for w in caught]
             elif kind == "stage1":
                 payload[kind] = run_stage1(out / "stage1")
             else:
-                raise SystemExit(f"unknown job {kind!r}; use grpo, stage1 or stage1,grpo")
+                raise SystemExit(f"unknown job {kind!r}; use grpo, grpo_stop, grpo_resume, grpo_nan or "
+                                 "stage1")
     torch.save(payload, f"{result}.rank{os.environ.get('RANK', '0')}.pt")
 
 

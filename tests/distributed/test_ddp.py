@@ -58,3 +58,28 @@ def test_two_rank_stage1_equals_one_process(runs, tmp_path):
     one = ddp_job.run_stage1(tmp_path / "one_stage1")
     _assert_same_params(one["params"], ranks[0]["stage1"]["params"], atol=PARAM_ATOL)
     _assert_same_params(ranks[1]["stage1"]["params"], ranks[0]["stage1"]["params"], atol=0.0)
+
+
+@pytest.mark.slow
+def test_two_rank_grpo_stopped_and_resumed_equals_one_process(tmp_path):
+    ddp_job.make_stage1_checkpoint(tmp_path / "stage1")
+    torchrun_job("grpo_stop", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
+    ranks = torchrun_job("grpo_resume", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
+    resumed = ranks[0]["grpo_resume"]
+    one = ddp_job.run_grpo(tmp_path, tmp_path / "one", steps=4, checkpoint_every=1)
+    assert [h["step"] for h in resumed["history"]] == [1, 2, 3, 4]
+    _assert_same_params(one["trainable"], resumed["trainable"], atol=PARAM_ATOL)
+
+
+@pytest.mark.slow
+def test_a_bad_batch_on_one_rank_is_skipped_on_every_rank(tmp_path):
+    ddp_job.make_stage1_checkpoint(tmp_path / "stage1")
+    ranks = torchrun_job("grpo_nan", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
+    for rank in ranks:
+        run = rank["grpo_nan"]
+        assert [h["train/skipped_batches"] for h in run["history"]] == [1.0, 2.0]
+        assert all(float(v.abs().sum()) == 0 for k, v in run["trainable"].items() if "lora_B" in k)
+    # rank 0 reports it, with the rows of rank 1's share of the gathered batch (rows 8..15 of 16)
+    assert any("'rank1_nan') on 8 of 16 rows (first rows [8, 9, 10, 11, 12])" in w
+               for w in ranks[0]["grpo_nan"]["warnings"])
+    _assert_same_params(ranks[0]["grpo_nan"]["trainable"], ranks[1]["grpo_nan"]["trainable"], atol=0.0)
