@@ -52,3 +52,14 @@ def test_in_process_runs_with_the_same_seed_are_identical(run_files, tmp_path):
 def test_two_worker_runs_with_the_same_seed_are_identical(run_files, tmp_path):
     first = _run(tmp_path, run_files, "a", steps=3, seed=5, collector_workers=2)
     _assert_same(first, _run(tmp_path, run_files, "b", steps=3, seed=5, collector_workers=2))
+
+
+@pytest.mark.slow
+def test_a_two_worker_run_stopped_and_resumed_matches_the_uninterrupted_one(run_files, tmp_path):
+    straight = _run(tmp_path, run_files, "straight", steps=4, seed=3, collector_workers=2)
+    config = run_config(tmp_path, *run_files, out_dir=str(tmp_path / "stopped"), steps=4, seed=3,
+                        collector_workers=2, checkpoint_every=1)
+    first = train_grpo(config.replace(stop_after=2), eval_fn=_no_eval)
+    assert first["stopped_early"]
+    resumed = train_grpo(config.replace(resume=True), eval_fn=_no_eval)
+    _assert_same(straight, (resumed["history"], read_training_state(resumed["checkpoint"])["trainable"]))

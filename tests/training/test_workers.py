@@ -200,3 +200,22 @@ def test_grpo_steps_with_two_reward_workers(run_files, tmp_path):
     assert summary["history"][0]["reward/bonus"] > 0  # scored with the world model in the workers
     assert Path(summary["checkpoint"]).is_file()
     assert os.environ["OMP_NUM_THREADS"] == "1"
+
+
+@pytest.mark.slow
+def test_ray_workers_collect_whole_groups(run_files, tmp_path):
+    pytest.importorskip("ray")
+    config = run_config(tmp_path, *run_files, collector_workers=2, collector_backend="ray")
+    _, actor, env = _parts(config)
+    collector = builders.build_collector(config, env, actor, num_steps=1)
+    try:
+        assert type(collector).__name__ == "RayCollector"
+        builders.seed_collection(env, collector, 7)
+        rows = next(iter(collector)).reshape(-1)
+    finally:
+        collector.shutdown()
+    assert rows.batch_size == (config.batch_size,)
+    group_id = rows[schema.GROUP_ID_KEY].reshape(-1, config.group_size)  # [B, G]
+    assert bool((group_id == group_id[:, :1]).all())
+    torch.testing.assert_close(rows["next", "reward"], env.step(rows.select(*OBS_KEYS))["next", "reward"],
+                               rtol=1e-5, atol=1e-6)
