@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from explorevla_rl import schema
 from explorevla_rl.training.config import GRPOConfig
 
 
@@ -293,6 +294,7 @@ def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps
     """
     from torchrl.collectors import Collector
 
+    check_model_fits_scenes(actor, env)
     common = dict(frames_per_batch=config.batch_size, total_frames=num_steps * config.batch_size,
                   reset_at_each_iter=True)
     if config.collector_workers == 0:
@@ -307,6 +309,25 @@ def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps
                                           "remote_configs": {"num_cpus": 1}}, **common)
     return Collector(env_fns, actor, num_collectors=len(env_fns), sync=True, cat_results="stack",
                      auto_register_policy_transforms=False, **common)
+
+
+def check_model_fits_scenes(policy: nn.Module, env: Any) -> None:
+    """Refuse scenes whose camera frames the policy's model cannot read (another image size or frame count).
+
+    Looks for the unified model inside ``policy`` (a module with ``config.tokenizer.image_hw``); other
+    models are left to their own shape checks.
+    """
+    model_config = next((m.config for m in policy.modules()
+                         if hasattr(getattr(m, "config", None), "tokenizer")), None)
+    if model_config is None:
+        return
+    frames, _, height, width = env.observation_spec[schema.IMAGE_KEY].shape[-4:]
+    want_h, want_w = model_config.tokenizer.image_hw
+    if (height, width) != (want_h, want_w) or frames != model_config.num_frames:
+        raise ValueError(f"the scenes' camera frames are {frames} x {height}x{width} but the stage-1 model "
+                         f"was built for {model_config.num_frames} x {want_h}x{want_w} (num_frames x "
+                         "tokenizer.image_hw); use a stage-1 checkpoint trained on scenes of this size, or "
+                         f"generate the scenes with image_hw=({want_h}, {want_w})")
 
 
 def worker_env_factories(config: GRPOConfig, env: Any) -> list[functools.partial]:

@@ -76,3 +76,15 @@ def test_a_missing_train_split_names_the_field_and_the_splits(run_files, tmp_pat
     with pytest.raises(ValueError, match=r"train_split='val': the scene dataset at .* has no such split, "
                                          r"only \['test', 'train'\]; set train_split \(--train-split\)"):
         builders.build_env(config, None, None, CPU)
+
+
+def test_scenes_of_another_image_size_than_the_model_fail_before_collecting(run_files, tmp_path):
+    from explorevla_rl.scenes.synthetic.generate import generate_dataset
+
+    wide = generate_dataset(tmp_path / "wide", num_scenes=3, seed=1, test_fraction=0.34, image_hw=(16, 48))
+    config = run_config(tmp_path, wide, run_files[1])
+    model, normalizer = builders.build_model(config, CPU)
+    env = builders.build_env(config, None, builders.build_reward(config, model, normalizer), CPU)
+    with pytest.raises(ValueError, match=r"camera frames are 2 x 16x48 but the stage-1 model was built for "
+                                         r"2 x 16x32 \(num_frames x tokenizer.image_hw\)"):
+        builders.build_collector(config, env, builders.build_actor(model), num_steps=1)
