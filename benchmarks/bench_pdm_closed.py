@@ -37,6 +37,19 @@ from explorevla_rl.scenes.synthetic.generate import generate_scenes, plan_datase
 from explorevla_rl.scenes.synthetic.world import build_world  # noqa: E402
 from explorevla_rl.scoring import PDMScorer  # noqa: E402
 
+# Official NAVSIM v1.1, one `simulate_proposals` + one `score_proposals` call on N + 1 trajectories, seconds
+# per scene, Intel Xeon, 2 logical CPUs, single process (official_timing.md of the PDM reference set, table
+# "batched s/scene", v1). PDM-Closed's own call scores its 15 proposals (N + 1 = 15).
+OFFICIAL_BATCHED_V1_S = {8: 0.0581, 64: 0.2832}
+
+
+def official_selection_s(num_trajectories: int = 15) -> float:
+    """The official scorer's seconds for one batched call on ``num_trajectories`` (linear in N, 8 .. 64)."""
+    (n0, t0), (n1, t1) = sorted(OFFICIAL_BATCHED_V1_S.items())
+    n = num_trajectories - 1
+    return t0 + (t1 - t0) * (n - n0) / (n1 - n0)
+
+
 STAGES = {
     "build_observation": "planner observation",
     "build_corridor": "corridors",
@@ -229,6 +242,15 @@ def main() -> int:
         "|---|---|---|",
         f"| batched ({args.num_scenes} scenes per call) | {per_s:.1f} | {per_s / single_s:.1f}x |",
         f"| one scene per call ({min(args.single, args.num_scenes)} calls) | {single_s:.1f} | 1.0x |",
+        f"| official NAVSIM, scoring step alone (15 proposals, one batched call; the unroll not counted) | "
+        f"<= {1.0 / official_selection_s():.1f} | {single_s * official_selection_s():.2f}x |",
+        "",
+        "The official row is an upper bound for the official planner: "
+        f"{official_selection_s() * 1e3:.0f} ms per scene for `simulate_proposals` + `score_proposals` on 15 "
+        "trajectories, interpolated between N = 8 and N = 64 of the batched v1 timing in the reference "
+        "set's official_timing.md (same machine class), without the Python/shapely IDM unroll, observation "
+        "and map work that PDM-Closed also does. Our batched planner is "
+        f"{per_s * official_selection_s():.1f}x faster than that scoring step alone.",
         "",
         "Where a batched call spends its time (cProfile, cumulative):",
         "",
