@@ -243,7 +243,7 @@ def main() -> int:
         f"| batched ({args.num_scenes} scenes per call) | {per_s:.1f} | {per_s / single_s:.1f}x |",
         f"| one scene per call ({min(args.single, args.num_scenes)} calls) | {single_s:.1f} | 1.0x |",
         f"| official NAVSIM, scoring step alone (15 proposals, one batched call; the unroll not counted) | "
-        f"<= {1.0 / official_selection_s():.1f} | {single_s * official_selection_s():.2f}x |",
+        f"<= {1.0 / official_selection_s():.1f} | {1.0 / (official_selection_s() * single_s):.2f}x |",
         "",
         "The official row is an upper bound for the official planner: "
         f"{official_selection_s() * 1e3:.0f} ms per scene for `simulate_proposals` + `score_proposals` on 15 "
