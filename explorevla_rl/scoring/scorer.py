@@ -6,10 +6,10 @@ benchmark does (one official call per proposal); a batch gives the same numbers 
 
 The per-scene rows (the reference and, with the v2 human filter, the logged human trajectory) and the
 ``B x G`` proposals are simulated and scored as one sequence of rows, cut into spans of at most
-``chunk_size`` rows so memory stays bounded for any ``B x G``; with ``num_workers > 1`` the spans are
-scored concurrently in threads (torch releases the GIL inside its kernels). Every metric is per row, so
-the cut changes no score (simulated states may differ by round-off, ~1e-18, where a BLAS product rounds
-differently for another number of rows).
+``chunk_size`` rows so memory stays bounded for any ``B x G``. With ``num_workers > 1``, groups of scenes
+(or, for fewer scenes than workers, the spans) are scored concurrently in threads (torch releases the GIL
+inside its kernels). Every metric is per row, so no cut changes a score (simulated states may differ by
+round-off, ~1e-18, where a BLAS product rounds differently for another number of rows).
 
 Example:
     >>> import os, torch
@@ -42,7 +42,7 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring.simulation import initial_state, simulate, simulate_time_major
-from explorevla_rl.scoring.trajectory import resample_to_states
+from explorevla_rl.scoring.trajectory import resample_grouped
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer"]
 
@@ -81,30 +81,6 @@ class InvalidReason(IntEnum):
     SIMULATION_FAILED = 3  # the tracker produced non-finite states
 
 
-def _resample_per_scene(
-    poses: torch.Tensor,
-    origin: torch.Tensor,
-    interval_s: torch.Tensor,
-    time_us: torch.Tensor,
-    count: torch.Tensor,
-) -> torch.Tensor:
-    """Resample poses whose sampling may differ per scene (usually one group).
-
-    Shapes:
-        poses [B, P, 3], origin [B, 3], interval_s [B], time_us int64 [B], count int64 [B] -> [B, 41, 3]
-    """
-    out = poses.new_zeros(poses.shape[0], M.NUM_STATES, 3)
-    keys = torch.stack([interval_s.double(), time_us.double(), count.double()], -1).cpu()
-    for key in torch.unique(keys, dim=0):
-        sel = (keys == key).all(-1).nonzero().flatten().to(poses.device)
-        interval, t_us, c = float(key[0]), int(key[1]), int(key[2])
-        if c < 1:
-            out[sel] = origin[sel, None, :]
-            continue
-        out[sel] = resample_to_states(poses[sel, :c], origin[sel], interval_s=interval, origin_time_us=t_us)
-    return out
-
-
 class _Rows(NamedTuple):
     """The proposals of one call as rows: poses [N, P, 3], prev [N, P', 3] or None, scene_index [N]."""
 
@@ -113,16 +89,6 @@ class _Rows(NamedTuple):
     scene_index: torch.Tensor
     interval_s: float
     prev_interval_s: float
-
-
-def _non_finite_rows(states: torch.Tensor) -> torch.Tensor:
-    """Rows holding a NaN or an infinity: ``x - x`` is 0 for every finite ``x`` and NaN otherwise, so the
-    row sum of ``states - states`` is NaN exactly there (a third of the time of ``isfinite(...).all``).
-
-    Shapes:
-        states [n, T, C] -> bool [n]
-    """
-    return torch.isnan((states - states).sum((1, 2)))
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
@@ -139,9 +105,9 @@ class PDMScorer:
         strict: raise a ``ValueError`` naming the invalid rows instead of scoring them 0.
         chunk_size: rows (proposals and the per-scene reference rows) simulated and scored together
             (memory is bounded by it).
-        num_workers: spans of rows scored concurrently in this many threads (1: in the calling thread).
-            2 uses both cores of a 2-core CPU; pair it with ``torch.set_num_threads(1)`` so the threads
-            do not also split each op. Results do not depend on it.
+        num_workers: threads scoring groups of scenes (or row spans) concurrently (1: the calling thread
+            only); 2 uses both cores of a 2-core CPU: pair it with ``torch.set_num_threads(1)``. Results
+            do not depend on it.
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``
             (inf = none), ``comfort_flags`` [B, G, 6] (v1) and ``prev_states`` (v2 with previous proposals).
@@ -232,8 +198,6 @@ class PDMScorer:
                 {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
             )
         self._check_route(scenes)
-        per = self._prepare(scenes)
-        scene_index = torch.arange(B, device=device).repeat_interleave(G)
         if reason.ndim == 2 and proposals.shape[-1] == 3 and proposals.shape[-2] >= 1:
             flat = proposals.reshape(N, proposals.shape[-2], 3)
             flat = torch.where(
@@ -244,9 +208,28 @@ class PDMScorer:
         prev_flat = None
         if prev_proposals is not None and prev_proposals.shape[-1] == 3 and prev_proposals.ndim == 4:
             prev_flat = prev_proposals.to(device=device, dtype=torch.float64).reshape(N, -1, 3)
-        rows = _Rows(flat, prev_flat, scene_index, float(interval_s), float(prev_interval_s))
-        every, props = self._score_spans(rows, per)
-        out = self._finish(every, props, per, scene_index)
+        groups = self._scene_groups(B, G)
+        if len(groups) == 1:  # one group of scenes; its row spans may still run concurrently
+            out = self._score_scenes(
+                scenes, flat, prev_flat, G, float(interval_s), float(prev_interval_s), self.num_workers
+            )
+        else:  # whole groups of scenes (context build included) in concurrent threads
+
+            def run(group: tuple[int, int]) -> dict:
+                lo, hi = group[0] * G, group[1] * G
+                return self._score_scenes(
+                    scenes[group[0] : group[1]],
+                    flat[lo:hi],
+                    None if prev_flat is None else prev_flat[lo:hi],
+                    G,
+                    float(interval_s),
+                    float(prev_interval_s),
+                    1,
+                )
+
+            with ThreadPoolExecutor(max_workers=len(groups)) as pool:
+                parts = list(pool.map(run, groups))
+            out = {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
         sim_bad = out.pop("_sim_bad")
         reason = reason.reshape(N).clone()
         reason[(reason == InvalidReason.OK) & sim_bad] = InvalidReason.SIMULATION_FAILED
@@ -261,7 +244,6 @@ class PDMScorer:
             {k: v.reshape(B, G, *v.shape[1:]) for k, v in out.items()}, batch_size=[B, G], device=device
         )
 
-    # ----------------------------------------------------------------------------------------------
     def _score_keys(self) -> tuple[str, ...]:
         return V1_KEYS if self.version == "v1" else V2_KEYS
 
@@ -303,7 +285,6 @@ class PDMScorer:
             "poses (x, y, heading) in the rear-axle frame; use strict=False to score them 0"
         )
 
-    # ----------------------------------------------------------------------------------------------
     def _prepare(self, scenes: Scene) -> dict:
         """Everything per scene: metric context, initial states, history, and the resampled per-scene rows
         (``extra``: the reference, then the human with the v2 filter) scored with the proposals."""
@@ -318,7 +299,7 @@ class PDMScorer:
         )  # [B, 11]
         t0 = scenes.ego_time_us[:, cur]
         ref_count = scenes.reference_valid.sum(-1)
-        ref = _resample_per_scene(
+        ref = resample_grouped(
             scenes.reference_poses,
             scenes.ego_pose[:, cur],
             scenes.reference_interval_s.to(torch.float64),
@@ -350,7 +331,7 @@ class PDMScorer:
             per["ec_ok"] = (gap_s > 0) & (gap_s < EC_MAX_GAP_S)
             if self.human_filter:
                 eight = torch.full_like(t0, scenes.expert_poses.shape[-2])
-                human = _resample_per_scene(
+                human = resample_grouped(
                     scenes.expert_poses,
                     scenes.ego_pose[:, cur],
                     torch.full((B,), 0.5, dtype=torch.float64, device=s0.device),
@@ -391,7 +372,38 @@ class PDMScorer:
             out["_mult"] = nc * dac * out["ddc"] * out["tlc"]
         return out
 
-    def _score_spans(self, rows: _Rows, per: dict) -> tuple[dict, dict]:
+    def _scene_groups(self, num_scenes: int, per_scene: int) -> list[tuple[int, int]]:
+        """``[lo, hi)`` scene ranges scored in concurrent threads: ``num_workers`` near-equal groups when
+        there are enough scenes and rows (at least `MIN_ROWS_PER_WORKER` proposals each), else one."""
+        workers = min(self.num_workers, num_scenes)
+        if workers < 2 or num_scenes * per_scene < workers * MIN_ROWS_PER_WORKER:
+            return [(0, num_scenes)]
+        edges = [num_scenes * j // workers for j in range(workers + 1)]
+        return list(itertools.pairwise(edges))
+
+    def _score_scenes(
+        self,
+        scenes: Scene,
+        flat: torch.Tensor,
+        prev_flat: torch.Tensor | None,
+        per_scene: int,
+        interval_s: float,
+        prev_interval_s: float,
+        workers: int,
+    ) -> dict:
+        """Prepare, simulate and score ``b`` scenes with ``per_scene`` proposals each (rows scene-major).
+
+        Shapes:
+            flat [b * per_scene, P, 3], prev_flat [b * per_scene, P', 3] or None -> columns [b * per_scene]
+        """
+        per = self._prepare(scenes)
+        b = scenes.batch_size[0]
+        scene_index = torch.arange(b, device=flat.device).repeat_interleave(per_scene)
+        rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+        every, props = self._score_spans(rows, per, workers)
+        return self._finish(every, props, per, scene_index)
+
+    def _score_spans(self, rows: _Rows, per: dict, workers: int) -> tuple[dict, dict]:
         """Score the per-scene rows then the proposals, in spans of at most ``chunk_size`` rows.
 
         Returns the concatenated span results: ``every`` covers all ``E + N`` rows (``E`` per-scene rows
@@ -402,13 +414,13 @@ class PDMScorer:
         copies = len(per["extra"])
         extra_index = torch.arange(B, device=extra.device).repeat(copies)  # [E]
         total = extra.shape[0] + rows.poses.shape[0]
-        spans = self._spans(total)
+        spans = self._spans(total, workers)
 
         def run(span: tuple[int, int]) -> tuple[dict, dict]:
             return self._score_span(span, rows, per, extra, extra_index)
 
-        if self.num_workers > 1 and len(spans) > 1:
-            with ThreadPoolExecutor(max_workers=min(self.num_workers, len(spans))) as pool:
+        if workers > 1 and len(spans) > 1:
+            with ThreadPoolExecutor(max_workers=min(workers, len(spans))) as pool:
                 pieces = list(pool.map(run, spans))
         else:
             pieces = [run(span) for span in spans]
@@ -416,12 +428,12 @@ class PDMScorer:
         props = {k: _cat([p[1][k] for p in pieces if k in p[1]]) for k in pieces[-1][1]}
         return every, props
 
-    def _spans(self, total: int) -> list[tuple[int, int]]:
+    def _spans(self, total: int, workers: int = 1) -> list[tuple[int, int]]:
         """``[lo, hi)`` row spans of near-equal size, at most ``chunk_size`` rows each, and a multiple of
-        ``num_workers`` spans when every worker gets at least `MIN_ROWS_PER_WORKER` rows."""
+        ``workers`` spans when every worker gets at least `MIN_ROWS_PER_WORKER` rows."""
         count = math.ceil(total / self.chunk_size)
-        if self.num_workers > 1 and total >= self.num_workers * MIN_ROWS_PER_WORKER:
-            count = self.num_workers * math.ceil(count / self.num_workers)
+        if workers > 1 and total >= workers * MIN_ROWS_PER_WORKER:
+            count = workers * math.ceil(count / workers)
         edges = [total * j // count for j in range(count + 1)]
         return [(lo, hi) for lo, hi in itertools.pairwise(edges) if hi > lo]
 
@@ -450,9 +462,7 @@ class PDMScorer:
         if p_hi > p_lo:
             p_index = rows.scene_index[p_lo:p_hi]
             origin = torch.cat([per["ctx"].origin[p_index], per["s0"][p_index, 2:3]], -1)  # rear-axle pose
-            refs.append(
-                self._resample_rows(rows.poses[p_lo:p_hi], origin, per["t0"][p_index], rows.interval_s)
-            )
+            refs.append(resample_grouped(rows.poses[p_lo:p_hi], origin, rows.interval_s, per["t0"][p_index]))
             index.append(p_index)
         scene_index = _cat(index)  # [n]
         s0 = per["s0"][scene_index]  # [n, 11]
@@ -564,21 +574,6 @@ class PDMScorer:
             "epdms": epdms,
         }
 
-    def _resample_rows(
-        self, poses: torch.Tensor, origin: torch.Tensor, t0: torch.Tensor, interval_s: float
-    ) -> torch.Tensor:
-        """Resample rows whose current times may differ (grouped by time; one group in practice)."""
-        times = torch.unique(t0)
-        if times.numel() == 1:
-            return resample_to_states(poses, origin, interval_s=interval_s, origin_time_us=int(times[0]))
-        out = poses.new_zeros(poses.shape[0], M.NUM_STATES, 3)
-        for t in times.tolist():
-            sel = (t0 == t).nonzero().flatten()
-            out[sel] = resample_to_states(
-                poses[sel], origin[sel], interval_s=interval_s, origin_time_us=int(t)
-            )
-        return out
-
     def _extended_comfort(
         self,
         prev: torch.Tensor,
@@ -590,9 +585,9 @@ class PDMScorer:
         """EC from the previous frame's proposal simulated from the ego state 0.5 s earlier (NaN if none)."""
         finite = torch.isfinite(prev).flatten(1).all(-1)
         prev = torch.where(finite[:, None, None], prev, torch.zeros_like(prev))
-        ref = self._resample_rows(prev, per["prev_pose"][scene_index], per["prev_t"][scene_index], interval_s)
+        ref = resample_grouped(prev, per["prev_pose"][scene_index], interval_s, per["prev_t"][scene_index])
         prev_states = simulate(ref, per["prev_s0"][scene_index])
-        ok = finite & per["ec_ok"][scene_index] & ~_non_finite_rows(prev_states)
+        ok = finite & per["ec_ok"][scene_index] & ~torch.isnan((prev_states - prev_states).sum((1, 2)))
         ec = torch.full((states.shape[0],), math.nan, dtype=torch.float64, device=states.device)
         overlap = per["ec_overlap"][scene_index]
         for o in torch.unique(overlap[ok]).tolist():

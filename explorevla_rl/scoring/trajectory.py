@@ -31,6 +31,7 @@ __all__ = [
     "principal_value",
     "query_times_us",
     "relative_to_global",
+    "resample_grouped",
     "resample_to_states",
     "unwrap_angles",
 ]
@@ -226,3 +227,64 @@ def resample_to_states(
     global_poses = global_poses.expand(*lead, num_poses, 3)
     knot_poses = torch.cat([origin.expand(*lead, 3)[..., None, :], global_poses], dim=-2)  # [..., P+1, 3]
     return interpolate_knots(knot_poses, knots, queries)
+
+
+def resample_grouped(
+    poses_rel: Tensor,
+    origin: Tensor,
+    interval_s: float | Tensor,
+    origin_time_us: Tensor,
+    num_poses: Tensor | None = None,
+    *,
+    num_states: int = 41,
+) -> Tensor:
+    """:func:`resample_to_states` of rows whose sampling may differ: one call per distinct
+    ``(interval_s, origin_time_us, num_poses)`` (one in practice; the time grids are per group).
+
+    A row with ``num_poses`` 0 stays at its origin. ``num_poses`` (default: all ``P``) keeps the first
+    poses of each row.
+
+    Shapes:
+        poses_rel ``[n, P, 3]``, origin ``[n, 3]``, interval_s float or ``[n]``, origin_time_us int64
+        ``[n]``, num_poses int64 ``[n]`` or None; returns ``[n, num_states, 3]``.
+
+    Example:
+        >>> poses = torch.tensor([[[5.0, 0.0, 0.0], [10.0, 0.0, 0.0]]], dtype=torch.float64).expand(2, 2, 3)
+        >>> origin = torch.zeros(2, 3, dtype=torch.float64)
+        >>> out = resample_grouped(poses, origin, 0.5, torch.tensor([0, 700_000]), torch.tensor([2, 0]))
+        >>> out[0, -1].tolist(), out[1, -1].tolist()
+        ([10.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    """
+    n = poses_rel.shape[0]
+    if num_poses is None and not isinstance(interval_s, Tensor):
+        times = torch.unique(origin_time_us)
+        if times.numel() == 1:  # the usual case: one call, no gather
+            return resample_to_states(
+                poses_rel,
+                origin,
+                interval_s=float(interval_s),
+                origin_time_us=int(times[0]),
+                num_states=num_states,
+            )
+    if not isinstance(interval_s, Tensor):
+        interval_s = torch.full((n,), float(interval_s), dtype=torch.float64)
+    if num_poses is None:
+        num_poses = torch.full((n,), poses_rel.shape[-2], dtype=torch.int64)
+    keys = torch.stack(
+        [interval_s.double().cpu(), origin_time_us.double().cpu(), num_poses.double().cpu()], -1
+    )  # [n, 3]
+    out = poses_rel.new_zeros(n, num_states, 3)
+    for key in torch.unique(keys, dim=0):
+        sel = (keys == key).all(-1).nonzero().flatten().to(poses_rel.device)
+        interval, t_us, count = float(key[0]), int(key[1]), int(key[2])
+        if count < 1:
+            out[sel] = origin[sel, None, :].to(out.dtype)
+            continue
+        out[sel] = resample_to_states(
+            poses_rel[sel, :count],
+            origin[sel],
+            interval_s=interval,
+            origin_time_us=t_us,
+            num_states=num_states,
+        )
+    return out

@@ -105,25 +105,26 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
     kw = {"human_filter": human_filter, "return_internals": True}
     full = PDMScorer(version, **kw)(scenes, poses, prev_proposals=prev)
     monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)
-    for chunk, workers in [(4096, 2), (7, 3), (13, 1)]:  # spans cross the reference / proposal boundary
+    # (scenes, chunk, workers): scene groups in threads; groups cut in spans; one scene's spans in threads
+    for b, chunk, workers in [(6, 4096, 2), (6, 7, 3), (1, 5, 2), (6, 13, 1)]:
         split = PDMScorer(version, chunk_size=chunk, num_workers=workers, **kw)
-        assert len(split._spans(48 + 6 * (2 if human_filter else 1))) > 1
-        out = split(scenes, poses, prev_proposals=prev)
+        assert len(split._scene_groups(b, 8)) == min(b, workers)
+        out = split(scenes[:b], poses[:b], prev_proposals=None if prev is None else prev[:b])
         assert set(out.keys()) == set(full.keys())
         for key in full.keys():  # noqa: SIM118 (TensorDict)
-            a, b = full[key].nan_to_num(-1), out[key].nan_to_num(-1)
+            want, got = full[key][:b].nan_to_num(-1), out[key].nan_to_num(-1)
             if key in ("states", "prev_states", "progress_raw", "reference_progress_raw"):
                 # simulated internals: the BLAS product of the velocity fit may round per batch size
-                assert torch.allclose(a, b, rtol=0.0, atol=1e-12), (chunk, workers, key)
+                assert torch.allclose(want, got, rtol=0.0, atol=1e-12), (b, chunk, workers, key)
             else:
-                assert torch.equal(a, b), (chunk, workers, key)
+                assert torch.equal(want, got), (b, chunk, workers, key)
 
 
 @pytest.mark.parametrize(
     ("total", "chunk", "workers"), [(1, 4096, 2), (600, 4096, 2), (9000, 4096, 2), (10, 3, 1)]
 )
 def test_spans_cover_the_rows_in_bounded_balanced_pieces(total, chunk, workers):
-    spans = PDMScorer("v1", chunk_size=chunk, num_workers=workers)._spans(total)
+    spans = PDMScorer("v1", chunk_size=chunk)._spans(total, workers)
     assert spans[0][0] == 0 and spans[-1][1] == total
     assert all(a[1] == b[0] for a, b in itertools.pairwise(spans))
     sizes = [hi - lo for lo, hi in spans]

@@ -11,6 +11,7 @@ from explorevla_rl.scoring.trajectory import (
     principal_value,
     query_times_us,
     relative_to_global,
+    resample_grouped,
     resample_to_states,
     unwrap_angles,
 )
@@ -123,3 +124,26 @@ def test_output_follows_the_input_device_and_broadcasts_the_origin():
     origin = torch.rand(3, 1, 3, dtype=F64, device="meta")
     out = resample_to_states(poses, origin, interval_s=0.5)
     assert out.device.type == "meta" and out.shape == (3, 2, 41, 3)
+
+
+def test_grouped_resampling_equals_one_call_per_row():
+    g = torch.Generator().manual_seed(5)
+    poses = torch.cumsum(torch.rand(5, 8, 3, generator=g, dtype=F64), dim=1)  # [5, 8, 3]
+    origin = torch.rand(5, 3, generator=g, dtype=F64) * 100.0
+    times = torch.tensor([10_000_000, 10_000_000, 12_300_000, 10_000_000, 12_300_000])
+    interval = torch.tensor([0.5, 0.25, 0.5, 0.5, 0.5], dtype=F64)
+    count = torch.tensor([8, 8, 4, 0, 8])
+    out = resample_grouped(poses, origin, interval, times, count)
+    for i in range(5):
+        if count[i] == 0:  # no poses: the row stays at its origin
+            assert torch.equal(out[i], origin[i].expand(41, 3))
+            continue
+        one = resample_to_states(
+            poses[i : i + 1, : int(count[i])],
+            origin[i : i + 1],
+            interval_s=float(interval[i]),
+            origin_time_us=int(times[i]),
+        )
+        assert torch.equal(out[i], one[0]), i
+    same = resample_grouped(poses, origin, 0.5, torch.full((5,), 10_000_000))  # one group: one call
+    assert torch.equal(same, resample_to_states(poses, origin, interval_s=0.5, origin_time_us=10_000_000))
