@@ -154,8 +154,13 @@ def distributed_session(*, backend: str = "auto", device: torch.device | None = 
 # --------------------------------------------------------------------------------------------------
 # Collectives (identity in a single process)
 def _comm_device(tensor_device: torch.device) -> torch.device:
-    """NCCL reduces CUDA tensors; gloo is used with CPU tensors."""
-    return tensor_device if dist.get_backend() == "nccl" else torch.device("cpu")
+    """NCCL reduces CUDA tensors (a CPU tensor goes through this rank's current CUDA device); gloo is used
+    with CPU tensors."""
+    if dist.get_backend() != "nccl":
+        return torch.device("cpu")
+    if tensor_device.type == "cuda":
+        return tensor_device
+    return torch.device("cuda", torch.cuda.current_device())
 
 
 def barrier() -> None:
