@@ -317,22 +317,25 @@ def _agent_obb_at(ctx: MetricContext, scene_index: torch.Tensor, frame: torch.Te
     )
 
 
-def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
-    """Which agents' boxes (at ``frames``) the ego boxes intersect; exact test only on close pairs.
+def _contact_hits(
+    ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(row, column, agent) of every ego box (at column ``m``) that intersects an agent's box (at
+    ``frames[m]``); exact test only on close pairs.
 
     Three levels: (row, agent) pairs whose centre bounding boxes over all frames are within reach, then
     (row, frame, agent) triples whose centres are within the sum of the bounding radii, then the
     separating-axis test. The first two levels only skip pairs that cannot touch.
 
     Shapes:
-        ego fields [n, M], frames int64 [M] -> contact bool [n, M, A]
+        ego fields [n, M], frames int64 [M] -> row, column, agent int64 [H]
     """
     o = ctx.agent_obb
     n, M, A = scene_index.shape[0], frames.shape[0], o.cx.shape[1]
     device = frames.device
-    contact = torch.zeros(n, M, A, dtype=torch.bool, device=device)
+    none = torch.zeros(0, dtype=torch.int64, device=device)
     if A == 0 or n == 0:
-        return contact
+        return none, none, none
     ego_r = math.hypot(geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M)
     # level 1: (row, agent) bounding boxes of the centres over the frames, with a margin
     present_f = ctx.agent_present[:, :, frames]  # [B, A, M]
@@ -346,7 +349,7 @@ def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: Me
     gap = torch.maximum(a_lo[scene_index] - e_hi[:, None], e_lo[:, None] - a_hi[scene_index])  # [n, A, 2]
     r, a = (gap.amax(-1) <= slack[scene_index]).nonzero(as_tuple=True)  # [P]
     if r.numel() == 0:
-        return contact
+        return none, none, none
     b = scene_index[r]
     # level 2: centre distance within the sum of the bounding radii
     reach = (ego_r + ctx.agent_radius[b, a] + 1e-6)[:, None]  # [P, 1]
@@ -359,19 +362,40 @@ def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: Me
     dy = pair_rows(acy) - torch.index_select(ego.cy, 0, r)
     p, m = (pair_rows(present_f) & (dx * dx + dy * dy <= reach * reach)).nonzero(as_tuple=True)
     if p.numel() == 0:
-        return contact
+        return none, none, none
     rp, ap, bp, fp = r[p], a[p], b[p], frames[m]
     e = OBB(ego.cx[rp, m], ego.cy[rp, m], ego.cos[rp, m], ego.sin[rp, m], ego.half_length, ego.half_width)
     g = OBB(
         *(_take_baf(x, bp, ap, fp) for x in (o.cx, o.cy, o.cos, o.sin, o.half_length, o.half_width)),
     )
-    contact[rp, m, ap] = geometry.obb_intersects(e, g)
+    hit = geometry.obb_intersects(e, g).nonzero().flatten()
+    return rp[hit], m[hit], ap[hit]
+
+
+def _contacts(ego: OBB, scene_index: torch.Tensor, frames: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
+    """Dense `_contact_hits`: ego fields [n, M], frames int64 [M] -> contact bool [n, M, A]."""
+    r, m, a = _contact_hits(ego, scene_index, frames, ctx)
+    contact = torch.zeros(
+        scene_index.shape[0],
+        frames.shape[0],
+        ctx.agent_obb.cx.shape[1],
+        dtype=torch.bool,
+        device=frames.device,
+    )
+    contact[r, m, a] = True
     return contact
 
 
-def _first_true(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Index of the first True along dim 1 and whether there is one. mask [n, M, A] -> [n, A], [n, A]."""
-    return mask.to(torch.int8).argmax(1), mask.any(1)
+def _first_hit(
+    row: torch.Tensor, column: torch.Tensor, agent: torch.Tensor, n: int, A: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """First column of each (row, agent)'s hits and whether there is one -> int64 [n, A] (0 when none),
+    bool [n, A]."""
+    big = torch.iinfo(torch.int64).max
+    first = torch.full((n * A,), big, dtype=torch.int64, device=row.device)
+    first = first.scatter_reduce(0, row * A + agent, column, reduce="amin").reshape(n, A)
+    hit = first < big
+    return torch.where(hit, first, torch.zeros_like(first)), hit
 
 
 def no_at_fault_collision(
@@ -389,9 +413,8 @@ def no_at_fault_collision(
     n = states.shape[0]
     frames = torch.arange(NUM_STATES, device=states.device)
     ego = geometry.ego_obb(states[..., :3])
-    contact = _contacts(ego, scene_index, frames, ctx)  # [n, 41, A]
-    t_first, hit = _first_true(contact)  # [n, A]
-    A = contact.shape[-1]
+    A = ctx.agent_obb.cx.shape[1]
+    t_first, hit = _first_hit(*_contact_hits(ego, scene_index, frames, ctx), n, A)  # [n, A]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
     rows = torch.arange(n, device=states.device)[:, None].expand(n, A)
@@ -450,13 +473,13 @@ def time_to_collision(
         ego.half_width,
     )
     frames = (torch.arange(S, device=device)[:, None] + torch.tensor(TTC_OFFSETS, device=device)).reshape(-1)
-    contact = _contacts(proj, scene_index, frames, ctx)  # [n, S*K, A]
-    A = contact.shape[-1]
+    A = ctx.agent_obb.cx.shape[1]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
-    moving = (speed >= STOPPED_TTC_SPEED_MPS)[..., None].expand(n, S, K).reshape(n, S * K)
-    contact = contact & moving[..., None]
-    j_first, hit = _first_true(contact)  # [n, A]
+    r, j, a = _contact_hits(proj, scene_index, frames, ctx)  # [H]
+    moving = (speed >= STOPPED_TTC_SPEED_MPS).reshape(-1)  # [n * S]
+    keep = torch.index_select(moving, 0, r * S + torch.div(j, K, rounding_mode="floor")).nonzero().flatten()
+    j_first, hit = _first_hit(r[keep], j[keep], a[keep], n, A)  # [n, A]
     i_first = torch.div(j_first, K, rounding_mode="floor")
     rows = torch.arange(n, device=device)[:, None].expand(n, A)
     pose = st[rows, i_first, :3]

@@ -139,7 +139,10 @@ class EdgeStrips:
         fields = torch.cat([start[edge], end[edge], end[edge] - start[edge]], -1).T  # [6, X]
         chunks = torch.full((6, int(chunk_count.sum()), W), float("inf"), dtype=dtype, device=device)
         chunks[:, chunk_first[strip] + torch.div(slot, W, rounding_mode="floor"), slot % W] = fields
-        hull, gap = _free_gaps(chunks, chunk_first, chunk_count, S, y0, height)
+        scale = (start.abs().sum(-1).amax() if start.numel() else start.new_zeros(())) + (
+            end.abs().sum(-1).amax() if end.numel() else 0.0
+        )
+        hull, gap = _free_gaps(chunks, chunk_first, chunk_count, S, y0, height, scale)
         return cls(
             num_strips=S,
             strip_first=strip_first,
@@ -162,7 +165,7 @@ _GAP_CHUNKS = (1, 2, 4)
 _GAP_REL = 1e-9
 
 
-def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height):
+def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height, scale):
     """Hull ``[2, S]`` and widest inside free gap ``[2, S]`` of every strip (see the module docstring).
 
     Strips of up to `_GAP_CHUNKS` chunks get a summary; the others decide nothing (always ray cast).
@@ -173,8 +176,7 @@ def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height):
     R = num_strips.numel()
     r = torch.repeat_interleave(torch.arange(R, device=device), num_strips)  # [S] polygon of each strip
     k = (torch.arange(S, device=device) - (torch.cumsum(num_strips, 0) - num_strips)[r]).to(dtype)
-    finite = chunks[:2].abs().nan_to_num(posinf=0.0).sum(0)  # [Y, W]
-    allowance = _GAP_REL * (1.0 + (finite.amax() if finite.numel() else 0.0))
+    allowance = _GAP_REL * (1.0 + scale)  # scale: the largest |x| + |y| of a vertex
     hull = torch.stack(
         [
             torch.full((S,), -inf, dtype=dtype, device=device),
