@@ -2,6 +2,7 @@
 
 import functools
 
+import pytest
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ParallelEnv
@@ -50,6 +51,7 @@ def test_collector_yields_scored_one_step_episodes():
         assert batch["next", "reward_terms", "neg_l2"].shape == (2, 2)
 
 
+@pytest.mark.slow  # spawns 2 processes; tests/training/test_workers.py runs the same through build_collector
 def test_multisync_collector_two_workers():
     collector = MultiSyncCollector([env_factory(), env_factory()], ConstantVelocityPolicy(),
                                    frames_per_batch=8, total_frames=8,
