@@ -284,15 +284,11 @@ def _lead_update(
     best_box = best.clamp(max=max(A - 1, 0))
     chosen_is_box = has & (best < A)
     if A:
-        agent = torch.gather(obs.box_is_agent[:, None, None].expand(B, P, K, A), -1, best_box[..., None])[
-            ..., 0
-        ]
-        speed = torch.gather(obs.box_speed_mps[:, None, None].expand(B, P, K, A), -1, best_box[..., None])[
-            ..., 0
-        ]
-        heading = torch.gather(
-            obs.box_heading_rad[:, None, None].expand(B, P, K, A), -1, best_box[..., None]
-        )[..., 0]
+
+        def pick(x: Tensor) -> Tensor:  # [B, A] -> [B, P, K]: the chosen box's value
+            return torch.gather(x[:, None, None].expand(B, P, K, A), -1, best_box[..., None])[..., 0]
+
+        agent, speed, heading = pick(obs.box_is_agent), pick(obs.box_speed_mps), pick(obs.box_heading_rad)
     else:
         agent = torch.zeros_like(has)
         speed = heading = torch.zeros_like(best_d)
