@@ -157,12 +157,19 @@ class PDMClosedPlanner:
                 f"indices {bad[:5]}) have fewer. Fill Scene.centerline / centerline_valid "
                 "(global x, y, heading)"
             )
-        if not bool(torch.isfinite(scenes.centerline).all()) or not bool(
-            torch.isfinite(scenes.ego_pose).all()
-        ):
-            raise ValueError(
-                "PDM-Closed needs finite Scene.centerline and Scene.ego_pose values (found NaN/inf)"
-            )
+        finite = {
+            "centerline": (scenes.centerline.isfinite().all(-1) | ~scenes.centerline_valid).all(-1),
+            "ego_pose": scenes.ego_pose[:, -1].isfinite().all(-1),
+            "ego_velocity_mps": scenes.ego_velocity_mps[:, -1].isfinite().all(-1),
+            "ego_acceleration_mps2": scenes.ego_acceleration_mps2[:, -1].isfinite().all(-1),
+        }
+        for name, ok in finite.items():
+            bad = (~ok).nonzero()[:, 0].tolist()
+            if bad:
+                raise ValueError(
+                    f"PDM-Closed needs finite Scene.{name} values at t0; scenes "
+                    f"{[scenes.token[i] for i in bad[:5]]} (batch indices {bad[:5]}) hold NaN or inf"
+                )
 
     # ----------------------------------------------------------------------------------------------
     def plan(self, scenes: Scene, *, speed_limit_mps: Tensor | float | None = None) -> TensorDict:

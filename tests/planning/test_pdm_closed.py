@@ -159,3 +159,10 @@ def test_cuda_matches_cpu():
     assert gpu["poses"].device.type == "cuda"
     assert gpu["proposal_index"].cpu().tolist() == cpu["proposal_index"].tolist()
     torch.testing.assert_close(gpu["reference_poses"].cpu(), cpu["reference_poses"], atol=1e-8, rtol=0)
+
+
+def test_non_finite_ego_state_names_the_scene_and_field():
+    scene = straight_road(token="nan-speed")
+    scene.ego_velocity_mps[-1, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"Scene.ego_velocity_mps.*'nan-speed'"):
+        PDMClosedPlanner().plan(stack_scenes([straight_road(), scene]))
