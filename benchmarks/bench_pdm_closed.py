@@ -160,6 +160,32 @@ def diagnosis(scenes, res) -> str:
     return "\n".join(lines)
 
 
+def start_pose_effect(scenes, pdm_plan, res, version: str) -> str:
+    """How much the reference's t0 state matters: NAVSIM tracks [on-path t0 pose, plan] while a `Scene`
+    reference is tracked from [current ego pose, plan] (the scorer prepends the ego pose)."""
+    from explorevla_rl.planning.selection import score_proposals
+    from explorevla_rl.scoring.trajectory import relative_to_global
+
+    local = torch.cat([pdm_plan["start_pose"][:, None], pdm_plan["reference_poses"][:, :40]], 1)  # [B, 41, 3]
+    navsim_style = relative_to_global(local, scenes.ego_pose[:, -1])[:, None]  # [B, 1, 41, 3] global
+    scored = score_proposals(scenes, navsim_style, version=version)
+    ours = res["pdm_closed_progress_m"]
+    theirs = scored["progress_raw"][:, 0]
+    diff = (theirs - ours).abs()
+    offset = torch.linalg.vector_norm(pdm_plan["start_pose"][:, :2], dim=-1)
+    moved = offset > 1e-6
+    zero_ours = res["pdm_closed_own_score"] == 0
+    zero_theirs = scored["score"][:, 0] == 0
+    mean_offset = offset[moved].mean().item() if bool(moved.any()) else 0.0
+    return (
+        "- t0 pose of the reference: the on-path t0 pose differs from the ego pose in "
+        f"{int(moved.sum())} scenes (mean {mean_offset:.3f} m); tracking [on-path pose, plan] instead of "
+        f"[ego pose, plan] changes the reference's progress by {diff.mean().item():.3f} m on average (max "
+        f"{diff.max().item():.3f} m) and whether the reference scores 0 in "
+        f"{int((zero_ours != zero_theirs).sum())} scenes"
+    )
+
+
 def throughput(scenes, limits, single: int, repeats: int) -> tuple[float, float]:
     planner = PDMClosedPlanner()
     B = scenes.batch_size[0]
@@ -228,6 +254,7 @@ def main() -> int:
             comparison_table(plans, res),
             "",
             diagnosis(scenes, res),
+            start_pose_effect(scenes, pdm_plan, res, version),
             "",
             "Largest progress differences:",
             "",
