@@ -59,9 +59,16 @@ def _score_mode(
     *,
     chunk_size: int,
     device: torch.device,
+    num_workers: int = 1,
 ) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
     """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
-    scorer = PDMScorer(version, human_filter=human_filter, chunk_size=chunk_size, return_internals=True)
+    scorer = PDMScorer(
+        version,
+        human_filter=human_filter,
+        chunk_size=chunk_size,
+        num_workers=num_workers,
+        return_internals=True,
+    )
     out: dict[tuple[int, int], dict[str, torch.Tensor]] = {}
     for group in case_proposals(cases):
         batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
@@ -90,7 +97,11 @@ def _row(metric: str, mine: torch.Tensor, expected: torch.Tensor, *, exact: bool
 
 
 def check_cases(
-    cases: Sequence[dict], *, chunk_size: int = 4096, device: str | torch.device = "cpu"
+    cases: Sequence[dict],
+    *,
+    chunk_size: int = 4096,
+    device: str | torch.device = "cpu",
+    num_workers: int = 1,
 ) -> list[MetricRow]:
     """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
     device = torch.device(device)
@@ -104,7 +115,15 @@ def check_cases(
 
     rows: list[MetricRow] = []
     for label, version, human_filter, prefix in MODES:
-        res = _score_mode(scenes, cases, version, human_filter, chunk_size=chunk_size, device=device)
+        res = _score_mode(
+            scenes,
+            cases,
+            version,
+            human_filter,
+            chunk_size=chunk_size,
+            device=device,
+            num_workers=num_workers,
+        )
 
         def mine(name: str, res=res) -> torch.Tensor:
             return torch.stack([res[k][name] for k in keys])
@@ -167,7 +186,12 @@ def check_cases(
 
 
 def throughput(
-    cases: Sequence[dict], *, repeat: int, chunk_size: int = 4096, device: str | torch.device = "cpu"
+    cases: Sequence[dict],
+    *,
+    repeat: int,
+    chunk_size: int = 4096,
+    device: str | torch.device = "cpu",
+    num_workers: int = 1,
 ) -> tuple[dict, int]:
     """Score all proposals replicated ``repeat`` times as one batch per sampling; proposals/s per version.
 
@@ -179,7 +203,7 @@ def throughput(
     groups = case_proposals(cases)
     result, mismatches = {}, 0
     for version in ("v1", "v2"):
-        scorer = PDMScorer(version, chunk_size=chunk_size)
+        scorer = PDMScorer(version, chunk_size=chunk_size, num_workers=num_workers)
         total, seconds = 0, 0.0
         for group in groups:
             batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
@@ -223,13 +247,17 @@ def score_cases(args: argparse.Namespace) -> int:
     cases = list(load_cases(args.file))
     if not cases:
         raise ValueError(f"{args.file}: no cases found (expected one JSON object per line)")
-    rows = check_cases(cases, chunk_size=args.chunk_size, device=args.device)
+    rows = check_cases(cases, chunk_size=args.chunk_size, device=args.device, num_workers=args.workers)
     print(format_table(rows))
     mismatches = sum(r.mismatches for r in rows)
     report: dict = {"cases": len(cases), "mismatches": mismatches, "rows": [r.__dict__ for r in rows]}
     if args.repeat:
         speed, speed_mismatches = throughput(
-            cases, repeat=args.repeat, chunk_size=args.chunk_size, device=args.device
+            cases,
+            repeat=args.repeat,
+            chunk_size=args.chunk_size,
+            device=args.device,
+            num_workers=args.workers,
         )
         mismatches += speed_mismatches
         report.update(speed)
@@ -268,4 +296,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="OUT", help="write the comparison and throughput as JSON")
     p.add_argument("--chunk-size", type=int, default=4096, help="proposals scored together (default 4096)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="threads scoring groups of scenes concurrently (default 1; 2 uses both cores of a 2-core CPU)",
+    )
     p.set_defaults(func=score_cases)

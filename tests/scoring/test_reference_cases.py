@@ -52,6 +52,18 @@ def test_command_passes_and_writes_json(public_cases, tmp_path, capsys):
     assert "v2_hf/epdms" in text and "every value matches" in text
 
 
+def test_command_with_two_workers_matches_single_scoring(public_cases, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)  # threads at this size
+    path = tmp_path / "few.jsonl.gz"
+    _write(path, public_cases[:3])
+    out_json = tmp_path / "out.json"
+    assert main(["score-cases", str(path), "--repeat", "2", "--workers", "2", "--json", str(out_json)]) == 0
+    report = json.loads(out_json.read_text())
+    assert report["mismatches"] == 0 and report["v1"]["proposals"] == 48
+    assert report["v2"]["proposals_per_s"] > 0
+    assert "every value matches" in capsys.readouterr().out
+
+
 def test_command_fails_on_a_changed_reference(public_cases, tmp_path, capsys):
     case = json.loads(json.dumps(public_cases[0]))
     case["proposals"][2]["v1"]["nc"] = 0.5 if case["proposals"][2]["v1"]["nc"] != 0.5 else 1.0
