@@ -378,7 +378,11 @@ _DECIDE_REL = 1e-10
 
 
 def polygon_pair_bits(
-    points: torch.Tensor, scene_index: torch.Tensor, polygons: PolygonSet, *, bounds: OBB | None = None
+    points: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
+    scene_index: torch.Tensor,
+    polygons: PolygonSet,
+    *,
+    bounds: OBB | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Strict point-in-polygon of groups of points, packed: bit ``k`` of ``bits`` is point ``k`` inside.
 
@@ -390,17 +394,22 @@ def polygon_pair_bits(
     the answer is the per-point answer. Non-convex polygons are ray cast point by point over the edges of
     the point's strip (`spatial_index.EdgeStrips`).
 
+    ``points`` may also be given as contiguous ``(x, y)`` tensors ``[n, T, K]`` each.
+
     Shapes:
         points [n, T, K, 2] (K <= 62), scene_index int64 [n] -> group int64 [M] (flat index n * T + t),
         polygon int64 [M] (flat ``scene * Q + polygon``), bits int64 [M]
     """
-    n, T, K, _ = points.shape
+    if isinstance(points, tuple):
+        pts_x, pts_y = points
+    else:
+        pts_x, pts_y = points[..., 0].contiguous(), points[..., 1].contiguous()  # [n, T, K]
+    n, T, K = pts_x.shape
     if K > 62:
         raise ValueError(f"polygon_pair_bits packs at most 62 points per group, got K = {K}")
     Q = polygons.num_polygons
-    device = points.device
+    device = pts_x.device
     full = (1 << K) - 1
-    pts_x, pts_y = points[..., 0].contiguous(), points[..., 1].contiguous()  # [n, T, K]
     lox, loy, hix, hiy = pts_x.amin(-1), pts_y.amin(-1), pts_x.amax(-1), pts_y.amax(-1)  # [n, T]
     grp_lo, grp_hi = torch.stack([lox, loy], -1), torch.stack([hix, hiy], -1)  # [n, T, 2]
     cenx, ceny = (lox + hix) / 2, (loy + hiy) / 2  # [n, T]; every point of a group is within `radius`
@@ -414,7 +423,7 @@ def polygon_pair_bits(
         half_l, half_w = float(bounds.half_length), float(bounds.half_width)
     else:
         half_l, half_w = (
-            torch.as_tensor(h, dtype=points.dtype, device=device).expand(n, T).contiguous()
+            torch.as_tensor(h, dtype=pts_x.dtype, device=device).expand(n, T).contiguous()
             for h in (bounds.half_length, bounds.half_width)
         )
     bcx, bcy, bcos, bsin = (
@@ -438,7 +447,7 @@ def polygon_pair_bits(
     # every point
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = pts_x.reshape(n * T, K), pts_y.reshape(n * T, K)
-    scale = (bcx.abs() + bcy.abs() + half_l + half_w).amax() if n * T else points.new_zeros(())
+    scale = (bcx.abs() + bcy.abs() + half_l + half_w).amax() if n * T else pts_x.new_zeros(())
     allowance = _DECIDE_REL * (1.0 + scale + hc.abs().amax()) if hc.numel() else scale
     cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
     block = max(1, _BLOCK // T)

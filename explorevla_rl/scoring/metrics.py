@@ -244,11 +244,17 @@ def ego_areas(
     """
     n = states.shape[0]
     device = states.device
-    corners, center = geometry.ego_footprint(states[..., :3])
-    points = torch.cat([corners, center[..., None, :], states[..., None, :2]], -2)  # [n, 41, 6, 2]
-    group, pid, bits = geometry.polygon_pair_bits(
-        points, scene_index, ctx.polygons, bounds=geometry.ego_obb(states[..., :3])
-    )  # [M] each
+    # corners FL, RL, RR, FR, box centre and rear axle, per axis (the arithmetic of `ego_footprint`)
+    box = geometry.ego_obb(states[..., :3])  # fields [n, 41]
+    hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
+    lon, lat = (hl, -hl, -hl, hl), (hw, hw, -hw, -hw)
+    px = torch.stack(
+        [box.cx + lo * box.cos - la * box.sin for lo, la in zip(lon, lat)] + [box.cx, states[..., 0]], -1
+    )
+    py = torch.stack(
+        [box.cy + lo * box.sin + la * box.cos for lo, la in zip(lon, lat)] + [box.cy, states[..., 1]], -1
+    )
+    group, pid, bits = geometry.polygon_pair_bits((px, py), scene_index, ctx.polygons, bounds=box)  # [M] each
     layer = ctx.polygon_layer.reshape(-1)  # [B * Q]
     role = ((layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))).to(
         torch.int64
