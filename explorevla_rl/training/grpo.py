@@ -287,7 +287,9 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
                                                    rank=rank, world_size=world, seed=config.seed)
     # in-process sampling noise comes from a per-step generator (collector workers seed their own)
     policy = distributed.SharedNoisePolicy(actor, rank=rank, world_size=world) if in_process else actor
-    eval_fn = evaluate_on_split if eval_fn is None else eval_fn
+    if eval_fn is None:  # the default evaluation's split is checked before any work
+        builders.check_split(config.scenes, config.eval_split, field="eval_split")
+        eval_fn = evaluate_on_split
     loss_module = builders.build_loss(config, actor)
     loss_fn: Callable[[TensorDictBase], TensorDictBase] = loss_module
     if world > 1:

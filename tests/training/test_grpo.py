@@ -246,3 +246,19 @@ def test_evaluation_does_not_change_training(tmp_path):
                                eval_every=1), scenes=_scenes(), reward=[progress_reward], eval_fn=noisy_eval)
     a, b = _trainable(quiet["checkpoint"]), _trainable(noisy["checkpoint"])
     assert all(torch.equal(a[name], b[name]) for name in a)
+
+
+def test_a_missing_eval_split_fails_before_training(tmp_path):
+    from explorevla_rl.scenes.dataset import write_dataset
+
+    _stage1(tmp_path / "stage1")
+    train = []
+    for i in range(4):
+        scene = Scene.blank(token=f"s{i}", image_hw=IMAGE_HW)
+        scene.log_name = "log0"
+        train.append(scene)
+    scenes = write_dataset(tmp_path / "scenes", {"train": train})
+    config = _config(tmp_path, scenes=str(scenes), eval_split="val", steps=1)
+    with pytest.raises(ValueError, match=r"eval_split='val': the scene dataset .* only \['train'\]"):
+        train_grpo(config, reward=[progress_reward])
+    assert not config.checkpoint_path.exists()
