@@ -135,12 +135,20 @@ def worker(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     tmp, out = Path(args.tmp), Path(args.worker)
     config = _config(tmp, out, args)
+    clocks: list[tuple[float, float]] = []  # (CPU s, wall s) at the first and the last evaluation (rank 0)
+
+    def clock(actor, config) -> dict:
+        clocks.append((time.process_time(), time.perf_counter()))
+        return {}
+
     with distributed_session() as dist_info:
-        summary = train_grpo(config, eval_fn=lambda actor, config: {})
+        summary = train_grpo(config, eval_fn=clock)
         trainable = sum(p.numel() for p in _trainable_params(config))
         grad_reduce_s = _grad_all_reduce_s(trainable)
     if dist_info.is_main:
+        (cpu0, wall0), (cpu1, wall1) = clocks[0], clocks[-1]
         payload = {"history": summary["history"], "world_size": dist_info.world_size,
+                   "loop_cpu_s": cpu1 - cpu0, "loop_wall_s": wall1 - wall0,
                    "grad_all_reduce_s": grad_reduce_s,
                    "updates_per_step": config.epochs * (config.batch_size // config.minibatch_size)}
         if dist_info.world_size == 1:
@@ -186,7 +194,8 @@ def _per_step(run: dict) -> dict[str, float]:
     step_s = mean["perf/collect_s"] + mean["perf/update_s"]
     grad_s = run["grad_all_reduce_s"] * run["updates_per_step"]
     share = (mean["perf/comm_s"] + grad_s) / step_s
-    return {**mean, "step_s": step_s, "grad_comm_s": grad_s, "comm_share": share}
+    cpu_step_s = run["loop_cpu_s"] / len(run["history"])  # rank 0's CPU time per step, all steps
+    return {**mean, "step_s": step_s, "grad_comm_s": grad_s, "comm_share": share, "cpu_step_s": cpu_step_s}
 
 
 def paper_estimate(flops: dict[str, float], scenes_per_step: int) -> dict[str, float]:
@@ -253,13 +262,19 @@ def _report(args, stats, flops, estimate) -> list[str]:
         f"{flops['trainable'] / 1e6:.3f} M trainable), B = {b} scenes x G = 8 per step (over all ranks), "
         f"minibatch 16 rows, 1 epoch; means over steps 2..{args.steps}", "",
         "| processes | scenes / s | ratio | step s | collect s | update s | loop collectives s | "
-        "grad all-reduce s (timed apart) | communication share |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "grad all-reduce s (timed apart) | communication share | rank-0 CPU s / step | scenes / CPU s | "
+        "ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    cpu_rate = {n: b / s["cpu_step_s"] for n, s in stats.items()}
     for n, s in stats.items():
         lines.append(f"| {n} | {rate[n]:.2f} | {rate[n] / rate[1]:.2f} | {s['step_s']:.3f} | "
                      f"{s['perf/collect_s']:.3f} | {s['perf/update_s']:.3f} | {s['perf/comm_s']:.4f} | "
-                     f"{s['grad_comm_s']:.4f} | {100 * s['comm_share']:.1f}% |")
+                     f"{s['grad_comm_s']:.4f} | {100 * s['comm_share']:.1f}% | {s['cpu_step_s']:.3f} | "
+                     f"{cpu_rate[n]:.2f} | {cpu_rate[n] / cpu_rate[1]:.2f} |")
+    lines += ["", "Scenes / CPU s: the step's scenes over rank 0's CPU time per step (all steps, warm-up "
+              "included), what an idle core per process would give; on this shared machine the wall-clock "
+              "columns depend on the other jobs."]
     low, high = estimate["scenes_per_s"]
     glow, ghigh = estimate["gpu_scenes_per_s"]
     plow, phigh = estimate["pdm_scenes_per_s"]
