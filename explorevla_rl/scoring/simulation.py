@@ -247,17 +247,19 @@ def _curvature_time_major(heading_t: Tensor, velocity_t: Tensor) -> Tensor:
     q_scaled = [INITIAL_CURVATURE_PENALTY / w[0] ** 2] + [CURVATURE_RATE_PENALTY / wj**2 for wj in w[1:]]
     rhs = velocity_t * dtheta  # [M, ...]
     offsets = [q_scaled[m] + (q_scaled[m + 1] if m + 1 < num else 0.0) for m in range(num)]
-    diag = velocity_t * velocity_t  # D; the regularizer adds `offsets` on the diagonal
+    offsets_t = velocity_t.new_tensor(offsets).reshape(num, *([1] * (velocity_t.ndim - 1)))
+    diag = (velocity_t * velocity_t + offsets_t).unbind(0)  # D plus the regularizer's diagonal, [M] x [...]
+    rhs = rhs.unbind(0)
     # T[m, m + 1] = T[m + 1, m] = -q_scaled[m + 1]; Thomas forward sweep then back substitution
     upper = [-q for q in q_scaled[1:]]
     c_prime: list[Tensor] = []
     d_prime: list[Tensor] = []
-    denom = diag[0] + offsets[0]
+    denom = diag[0]
     c_prime.append(upper[0] / denom)
     d_prime.append(rhs[0] / denom)
     for m in range(1, num):
         lower = upper[m - 1]
-        denom = diag[m] + offsets[m] - lower * c_prime[m - 1]
+        denom = diag[m] - lower * c_prime[m - 1]
         if m < num - 1:
             c_prime.append(upper[m] / denom)
         d_prime.append((rhs[m] - lower * d_prime[m - 1]) / denom)
