@@ -139,9 +139,11 @@ def main(argv: list[str]) -> None:
                 payload[kind]["warnings"] = [str(w.message) for w in caught]
             elif kind == "stage1":
                 payload[kind] = run_stage1(out / "stage1")
+            elif kind == "stage1_more":  # resume the finished stage-1 run with 2 more SFT steps
+                payload[kind] = run_stage1(out / "stage1", sft_steps=4, resume=True)
             else:
-                raise SystemExit(f"unknown job {kind!r}; use grpo, grpo_stop, grpo_resume, grpo_nan or "
-                                 "stage1")
+                raise SystemExit(f"unknown job {kind!r}; use grpo, grpo_stop, grpo_resume, grpo_nan, "
+                                 "stage1 or stage1_more")
     torch.save(payload, f"{result}.rank{os.environ.get('RANK', '0')}.pt")
 
 

@@ -83,3 +83,13 @@ def test_a_bad_batch_on_one_rank_is_skipped_on_every_rank(tmp_path):
     assert any("'rank1_nan') on 8 of 16 rows (first rows [8, 9, 10, 11, 12])" in w
                for w in ranks[0]["grpo_nan"]["warnings"])
     _assert_same_params(ranks[0]["grpo_nan"]["trainable"], ranks[1]["grpo_nan"]["trainable"], atol=0.0)
+
+
+@pytest.mark.slow
+def test_two_rank_stage1_resumed_equals_one_process(tmp_path):
+    ranks = torchrun_job("stage1,stage1_more", tmp_path, tmp_path / "two", nproc=2, timeout_s=200)
+    ddp_job.run_stage1(tmp_path / "one" / "stage1")
+    one = ddp_job.run_stage1(tmp_path / "one" / "stage1", sft_steps=4, resume=True)
+    _assert_same_params(one["params"], ranks[0]["stage1_more"]["params"], atol=PARAM_ATOL)
+    log = tmp_path / "two" / "stage1" / "logs" / "stage1" / "scalars" / "loss.csv"
+    assert [int(line.split(",")[0]) for line in log.read_text().split()] == list(range(6))  # rank 0 logs
