@@ -377,6 +377,71 @@ def _bits(inside: torch.Tensor) -> torch.Tensor:
 _DECIDE_REL = 1e-10
 
 
+# steps per chunk of the convex test: a chunk's bounding box decides all its steps when it can
+_CHUNK_STEPS = 8
+
+
+def _halfplane_bounds(hx: torch.Tensor, hy: torch.Tensor, hc: torch.Tensor, box: OBB):
+    """Least value over the box of the smallest half-plane value, and the smallest over edges of the
+    box's largest value (the box is inside every half-plane when the first is > 0, outside one when the
+    second is < 0).
+
+    Shapes:
+        hx, hy, hc [k, Ec] (unit normals and offsets), box fields [k, L] (half extents may be floats)
+        -> low, high [k, L]
+    """
+    low = high = None
+    scalar = not torch.is_tensor(box.half_width)
+    for e in range(hx.shape[-1]):
+        ex, ey, ec = hx[:, e, None], hy[:, e, None], hc[:, e, None]  # [k, 1]
+        v0 = torch.addcmul(torch.addcmul(ec, box.cx, ex), box.cy, ey)  # [k, L] the box centre's value
+        along = torch.addcmul(ex * box.cos, ey, box.sin).abs() * box.half_length  # support along the normal
+        across = torch.addcmul(ey * box.cos, -ex, box.sin).abs()
+        support = (
+            torch.add(along, across, alpha=box.half_width)
+            if scalar
+            else along.addcmul_(across, box.half_width)
+        )
+        lo_e, hi_e = v0 - support, v0 + support
+        low = lo_e if low is None else torch.minimum(low, lo_e)
+        high = hi_e if high is None else torch.minimum(high, hi_e)
+    return low, high
+
+
+def _chunk_boxes(cx, cy, cos, sin, half_l, half_w, steps: int) -> OBB:
+    """Boxes holding the boxes of ``steps`` consecutive steps, oriented as each chunk's first step.
+
+    Shapes:
+        cx, cy, cos, sin [n, T]; half_l, half_w float or [n, T] -> fields [n, ceil(T / steps)]
+    """
+    n, T = cx.shape
+    C = -(-T // steps)
+    pad = C * steps - T
+
+    def chunks(x):  # [n, T] -> [n, C, steps], the last step repeated as padding
+        x = torch.as_tensor(x, dtype=cx.dtype, device=cx.device).expand(n, T)
+        return torch.cat([x, x[:, -1:].expand(n, pad)], 1).reshape(n, C, steps)
+
+    x, y, c, s, hl, hw = (chunks(v) for v in (cx, cy, cos, sin, half_l, half_w))
+    cr, sr = c[..., :1], s[..., :1]  # [n, C, 1] reference heading
+    dx, dy = x - x[..., :1], y - y[..., :1]
+    along, across = dx * cr + dy * sr, dy * cr - dx * sr  # centres in the chunk frame
+    cd, sd = (c * cr + s * sr).abs(), (s * cr - c * sr).abs()  # |cos|, |sin| of the heading change
+    ex, ey = hl * cd + hw * sd, hl * sd + hw * cd  # each step box's extents in the chunk frame
+    a_lo, a_hi = (along - ex).amin(-1), (along + ex).amax(-1)  # [n, C]
+    b_lo, b_hi = (across - ey).amin(-1), (across + ey).amax(-1)
+    am, bm = (a_lo + a_hi) / 2, (b_lo + b_hi) / 2
+    cr, sr = cr[..., 0], sr[..., 0]
+    return OBB(
+        x[..., 0] + am * cr - bm * sr,
+        y[..., 0] + am * sr + bm * cr,
+        cr,
+        sr,
+        (a_hi - a_lo) / 2,
+        (b_hi - b_lo) / 2,
+    )
+
+
 def polygon_pair_bits(
     points: torch.Tensor | tuple[torch.Tensor, torch.Tensor],
     scene_index: torch.Tensor,
@@ -447,44 +512,61 @@ def polygon_pair_bits(
     # every point
     hx, hy, hc = polygons.halfplanes  # [P, Ec] each
     px, py = pts_x.reshape(n * T, K), pts_y.reshape(n * T, K)
-    scale = (bcx.abs() + bcy.abs() + half_l + half_w).amax() if n * T else pts_x.new_zeros(())
+    chunk = _chunk_boxes(bcx, bcy, bcos, bsin, half_l, half_w, _CHUNK_STEPS)  # fields [n, C]
+    scale = (chunk.cx.abs() + chunk.cy.abs() + chunk.half_length + chunk.half_width).amax() if n * T else 0.0
     allowance = _DECIDE_REL * (1.0 + scale + hc.abs().amax()) if hc.numel() else scale
     cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
-    block = max(1, _BLOCK // T)
+    L = _CHUNK_STEPS
+    offsets = torch.arange(L, device=device)
+    flat_box = [x.reshape(-1) for x in (bcx, bcy, bcos, bsin)]  # [n * T]
+    block = max(1, _BLOCK // chunk.cx.shape[1])
     for i in range(0, cv.numel(), block):
         ks = cv[i : i + block]
         ps = _rows(pp, ks)
         rk = _rows(pr, ks)
         hxs, hys, hcs = (_rows(h, ps) for h in (hx, hy, hc))  # [k, Ec]
-        csx, csy, cos, sin = (_rows(x, rk) for x in (bcx, bcy, bcos, bsin))  # [k, T]
-        hl, hw = (half_l, half_w) if scalar_half else (_rows(half_l, rk), _rows(half_w, rk))
-        low = high = None
-        for e in range(hx.shape[-1]):
-            ex, ey, ec = hxs[:, e, None], hys[:, e, None], hcs[:, e, None]  # [k, 1]
-            v0 = torch.addcmul(torch.addcmul(ec, csx, ex), csy, ey)  # [k, T] box centre's value
-            along = torch.addcmul(ex * cos, ey, sin).abs() * hl  # [k, T] support of the box along the normal
-            across = torch.addcmul(ey * cos, -ex, sin).abs()
-            support = torch.add(along, across, alpha=hw) if scalar_half else torch.addcmul(along, across, hw)
-            lo_e, hi_e = v0 - support, v0 + support
-            low = lo_e if low is None else torch.minimum(low, lo_e)
-            high = hi_e if high is None else torch.minimum(high, hi_e)
-        listed = high >= -allowance  # [k, T] not wholly outside one half-plane
-        flat = listed.flatten().nonzero().flatten()  # [k'] of k * T
-        k1 = torch.div(flat, T, rounding_mode="floor")
-        g = _rows(rk, k1) * T + flat % T
-        all_in = _rows(low.flatten(), flat) > allowance  # [k']
-        bit = torch.where(all_in, full, 0)
-        amb = (~all_in).nonzero().flatten()
-        if amb.numel():
-            ga, ka = _rows(g, amb), _rows(k1, amb)
-            h3 = (_rows(h, ka)[:, None, :] for h in (hcs, hxs, hys))  # [k'', 1, Ec]
-            hc3, hx3, hy3 = h3
-            val = torch.addcmul(hc3, _rows(px, ga)[:, :, None], hx3)  # [k'', K, Ec]
-            val.addcmul_(_rows(py, ga)[:, :, None], hy3)
-            bit[amb] = _bits(val.amin(-1) > 0)
-        bits.append(bit)
-        groups.append(g)
-        polys.append(_rows(ps, k1))
+        # chunks of steps: wholly inside every half-plane (all bits), outside one (not listed), or neither
+        c_box = OBB(
+            *(
+                _rows(x, rk)
+                for x in (chunk.cx, chunk.cy, chunk.cos, chunk.sin, chunk.half_length, chunk.half_width)
+            )
+        )  # [k, C]
+        low_c, high_c = _halfplane_bounds(hxs, hys, hcs, c_box)  # [k, C]
+        inside_c = low_c > allowance
+        for keep, decided in ((inside_c, True), ((high_c >= -allowance) & ~inside_c, False)):
+            kc, cc = keep.nonzero(as_tuple=True)
+            steps = cc[:, None] * L + offsets  # [c, L]
+            real = steps < T
+            kk = kc[:, None].expand(-1, L)[real]  # [u] (pair, step) of the chunks' real steps
+            g = _rows(rk, kk) * T + steps[real]
+            if decided:
+                bits.append(torch.full_like(g, full))
+                groups.append(g)
+                polys.append(_rows(ps, kk))
+                continue
+            # the steps of undecided chunks: the same test per step box, then per point where still open
+            s_box = OBB(*(_rows(x, g)[:, None] for x in flat_box), half_l, half_w)  # [u, 1]
+            if not scalar_half:
+                s_box.half_length, s_box.half_width = (
+                    _rows(x.reshape(-1), g)[:, None] for x in (half_l, half_w)
+                )
+            he = [_rows(h, kk) for h in (hxs, hys, hcs)]  # [u, Ec]
+            low, high = _halfplane_bounds(*he, s_box)  # [u, 1]
+            sel = (high[:, 0] >= -allowance).nonzero().flatten()  # not wholly outside one half-plane
+            g, kk = _rows(g, sel), _rows(kk, sel)
+            all_in = _rows(low[:, 0], sel) > allowance
+            bit = torch.where(all_in, full, 0)
+            amb = (~all_in).nonzero().flatten()
+            if amb.numel():
+                ga, ka = _rows(g, amb), _rows(kk, amb)
+                hc3, hx3, hy3 = (_rows(h, ka)[:, None, :] for h in (hcs, hxs, hys))  # [k'', 1, Ec]
+                val = torch.addcmul(hc3, _rows(px, ga)[:, :, None], hx3)  # [k'', K, Ec]
+                val.addcmul_(_rows(py, ga)[:, :, None], hy3)
+                bit[amb] = _bits(val.amin(-1) > 0)
+            bits.append(bit)
+            groups.append(g)
+            polys.append(_rows(ps, kk))
     # other polygons: per step, the axis-aligned and the oriented box of the polygon, then ray casting over
     # the edges of each point's strip
     nc = (~is_convex).nonzero().flatten()  # non-convex (row, polygon) pairs

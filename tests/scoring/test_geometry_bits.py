@@ -120,3 +120,41 @@ def test_far_coordinates_keep_exact_answers():
     box = G.OBB.from_pose(pose, 3.0, 1.0)
     points = _box_points(box)
     assert torch.equal(_dense(points, box, rings), _reference(points, rings))
+
+
+def test_chunk_boxes_hold_every_step_box():
+    g = torch.Generator().manual_seed(7)
+    n, T = 30, 41
+    heading = torch.cumsum(torch.randn(n, T, generator=g, dtype=F64) * 0.2, 1)
+    x = torch.cumsum(torch.cos(heading), 1)
+    y = torch.cumsum(torch.sin(heading), 1)
+    box = G.OBB(x, y, torch.cos(heading), torch.sin(heading), 2.588, 1.1485)
+    chunk = G._chunk_boxes(box.cx, box.cy, box.cos, box.sin, box.half_length, box.half_width, 8)  # [n, 6]
+    corners = box.corners()  # [n, T, 4, 2]
+    c = torch.arange(T) // 8
+    dx, dy = corners[..., 0] - chunk.cx[:, c, None], corners[..., 1] - chunk.cy[:, c, None]
+    cos, sin = chunk.cos[:, c, None], chunk.sin[:, c, None]
+    along, across = dx * cos + dy * sin, dy * cos - dx * sin
+    assert bool((along.abs() <= chunk.half_length[:, c, None] + 1e-9).all())
+    assert bool((across.abs() <= chunk.half_width[:, c, None] + 1e-9).all())
+
+
+def test_driving_along_lanes_matches_shapely():
+    """Smooth 41-step trajectories along and across lane-like quads: whole chunks are decided inside."""
+    lanes = [
+        [[-50, -1.75], [300, -1.75], [300, 1.75], [-50, 1.75]],
+        [[-50, 1.75], [300, 1.75], [300, 5.25], [-50, 5.25]],
+        [[0, -1.75], [40, -1.75], [40, 30], [20, 31], [0, 1.75]],
+        [[60, -1.75], [62, -1.75], [62, 1.75], [60, 1.75]],  # a short quad crossed by the trajectories
+    ]
+    g = torch.Generator().manual_seed(8)
+    n, T = 40, 41
+    heading = torch.cumsum(torch.randn(n, T, generator=g, dtype=F64) * 0.01, 1)
+    speed = 0.5 + 1.5 * torch.rand(n, 1, generator=g, dtype=F64)
+    x = torch.cumsum(speed * torch.cos(heading), 1)
+    y = torch.cumsum(speed * torch.sin(heading), 1) + (torch.rand(n, 1, generator=g, dtype=F64) - 0.5) * 4
+    box = G.OBB(x, y, torch.cos(heading), torch.sin(heading), 2.588, 1.1485)
+    points = _box_points(box)
+    ref = _reference(points, lanes)
+    assert int(ref.all(-1).sum()) > 100  # many steps wholly inside a lane
+    assert torch.equal(_dense(points, box, lanes), ref)
