@@ -307,7 +307,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     start_step, history, evals = 0, [], {}
     ckpt_path = config.checkpoint_path
     resume_payload = None
-    if config.resume and ckpt_path.exists():
+    if distributed.broadcast_object(config.resume and ckpt_path.exists()):  # rank 0's view decides
         resume_payload = read_training_state(ckpt_path)
         _check_resumable(config, resume_payload["config"], ckpt_path)
         start_step = int(resume_payload["position"]["step"])
