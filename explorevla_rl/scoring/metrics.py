@@ -548,23 +548,28 @@ def traffic_light_compliance(
     L = ctx.light_active.shape[1]
     if L == 0 or n == 0:
         return out
-    corners, _ = geometry.ego_footprint(states[..., :3])  # [n, 41, 4, 2]
-    lo, hi = corners.amin(-2), corners.amax(-2)  # [n, 41, 2]
+    # the ego box's bounding box from its half extents, widened far above the corners' rounding error
+    ego = geometry.ego_obb(states[..., :3])  # fields [n, 41]
+    hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
+    ca, sa = ego.cos.abs(), ego.sin.abs()
+    slack = 1e-9 * (1.0 + ego.cx.abs() + ego.cy.abs())
+    ext_x, ext_y = hl * ca + hw * sa + slack, hl * sa + hw * ca + slack  # [n, 41]
     box = ctx.light_box[scene_index]  # [n, L, 4]
     active = ctx.light_active[scene_index].transpose(1, 2)  # [n, 41, L]
     cand = (
         active
-        & (lo[..., None, 0] <= box[:, None, :, 2])
-        & (hi[..., None, 0] >= box[:, None, :, 0])
-        & (lo[..., None, 1] <= box[:, None, :, 3])
-        & (hi[..., None, 1] >= box[:, None, :, 1])
+        & ((ego.cx - ext_x)[..., None] <= box[:, None, :, 2])
+        & ((ego.cx + ext_x)[..., None] >= box[:, None, :, 0])
+        & ((ego.cy - ext_y)[..., None] <= box[:, None, :, 3])
+        & ((ego.cy + ext_y)[..., None] >= box[:, None, :, 1])
     )
     r, t, li = cand.nonzero(as_tuple=True)
     if r.numel() == 0:
         return out
     sc = scene_index[r]
+    corners, _ = geometry.ego_footprint(states[r, t, :3])  # [K, 4, 2] of the candidates only
     hit = geometry.box_intersects_polygon(
-        corners[r, t], ctx.light_start[sc, li], ctx.light_end[sc, li], ctx.light_edge_valid[sc, li]
+        corners, ctx.light_start[sc, li], ctx.light_end[sc, li], ctx.light_edge_valid[sc, li]
     )
     bad = torch.zeros(n, dtype=torch.int32, device=states.device).index_add_(0, r, hit.to(torch.int32)) > 0
     return torch.where(bad, torch.zeros_like(out), out)
