@@ -136,9 +136,12 @@ class EdgeStrips:
         chunk_count = torch.div(edge_count + W - 1, W, rounding_mode="floor")
         chunk_first = torch.cumsum(chunk_count, 0) - chunk_count
         slot = torch.arange(strip.numel(), device=device) - (torch.cumsum(edge_count, 0) - edge_count)[strip]
-        fields = torch.cat([start[edge], end[edge], end[edge] - start[edge]], -1).T  # [6, X]
-        chunks = torch.full((6, int(chunk_count.sum()), W), float("inf"), dtype=dtype, device=device)
-        chunks[:, chunk_first[strip] + torch.div(slot, W, rounding_mode="floor"), slot % W] = fields
+        a, b = torch.index_select(start, 0, edge), torch.index_select(end, 0, edge)  # [X, 2]
+        fields = torch.cat([a, b, b - a], -1).T  # [6, X]
+        chunks = torch.full((6, int(chunk_count.sum()) * W), float("inf"), dtype=dtype, device=device)
+        # the slot-th edge of a strip fills chunk chunk_first + slot // W, column slot % W
+        chunks.index_copy_(1, torch.index_select(chunk_first, 0, strip) * W + slot, fields)
+        chunks = chunks.reshape(6, -1, W)
         scale = (start.abs().sum(-1).amax() if start.numel() else start.new_zeros(())) + (
             end.abs().sum(-1).amax() if end.numel() else 0.0
         )
@@ -195,18 +198,22 @@ def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height, scale):
         prev = c
         if sel.numel() == 0:
             continue
-        idx = chunk_first[sel, None] + torch.arange(c, device=device)  # [S', c]
-        use = torch.arange(c, device=device) < chunk_count[sel, None]
-        slots = chunks[:, idx.clamp(max=chunks.shape[1] - 1)]  # [6, S', c, W]
-        slots = torch.where(use[None, :, :, None], slots, torch.full_like(slots[:, :1], inf))
-        rs = r[sel]
-        h = height[rs][:, None]
-        lo_y = y0[rs][:, None] + (k[sel][:, None] - _CLIP) * h  # [S', 1] the strip's slab
+        if c == 1:  # most strips: their one chunk, no padding chunks
+            slots = torch.index_select(chunks, 1, torch.index_select(chunk_first, 0, sel))  # [6, S', W]
+        else:
+            idx = chunk_first[sel, None] + torch.arange(c, device=device)  # [S', c]
+            use = torch.arange(c, device=device) < chunk_count[sel, None]
+            slots = chunks[:, idx.clamp(max=chunks.shape[1] - 1)]  # [6, S', c, W]
+            slots = torch.where(use[None, :, :, None], slots, torch.full_like(slots[:, :1], inf)).flatten(2)
+        rs = torch.index_select(r, 0, sel)
+        h, base = torch.index_select(height, 0, rs)[:, None], torch.index_select(y0, 0, rs)[:, None]
+        ks = torch.index_select(k, 0, sel)[:, None]
+        lo_y = base + (ks - _CLIP) * h  # [S', 1] the strip's slab
         hs, gs = _strip_summary(
-            slots.flatten(2),
+            slots,
             lo_y,
             lo_y + (1 + 2 * _CLIP) * h,
-            y0[rs][:, None] + (k[sel][:, None] + 0.5) * h,
+            base + (ks + 0.5) * h,
             allowance,
         )
         hull[:, sel], gap[:, sel] = hs, gs
@@ -238,7 +245,7 @@ def _strip_summary(slots, lo_y, hi_y, ymid, allowance):
     # straddling edges right of gap j (between ranges j and j + 1): the point is inside when odd
     right = straddle.sum(1, keepdim=True) - torch.cumsum(straddle, 1)  # edges after range j
     g_lo, g_hi = reach[:, :-1], x_lo[:, 1:]  # [S', W' - 1]
-    inside = ((right[:, :-1] % 2) == 1) & (g_hi > g_lo) & torch.isfinite(g_hi)
+    inside = ((right[:, :-1] & 1) == 1) & (g_hi > g_lo) & torch.isfinite(g_hi)
     width = torch.where(inside, g_hi - g_lo, torch.full_like(g_lo, -inf))
     best = width.argmax(1, keepdim=True)  # [S', 1]
     has = torch.gather(inside, 1, best)[:, 0]
