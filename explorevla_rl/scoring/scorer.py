@@ -41,7 +41,7 @@ from tensordict import TensorDict
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
-from explorevla_rl.scoring.simulation import initial_state, simulate, simulate_time_major
+from explorevla_rl.scoring.simulation import initial_state, simulate
 from explorevla_rl.scoring.trajectory import resample_grouped
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer"]
@@ -466,16 +466,15 @@ class PDMScorer:
             index.append(p_index)
         scene_index = _cat(index)  # [n]
         s0 = per["s0"][scene_index]  # [n, 11]
-        states_t = simulate_time_major(_cat(refs), s0)  # [11, 41, n] global
+        states = simulate(_cat(refs), s0)  # [n, 41, 11] global
         n_extra = e_hi - e_lo
-        sim_bad = torch.isnan((states_t - states_t).sum((0, 1)))  # [n]: x - x is NaN only for inf / NaN
+        sim_bad = torch.isnan((states - states).sum((1, 2)))  # [n]: x - x is NaN only for inf / NaN
         replace = sim_bad.clone()
         replace[:n_extra] = False  # an untrackable proposal is scored from its initial state (and flagged)
         if bool(replace.any()):
-            states_t = torch.where(replace, s0.T[:, None, :], states_t)
-        origin_t = per["ctx"].origin[scene_index].T[:, None, :]  # [2, 1, n]
-        local = torch.cat([states_t[:2] - origin_t, states_t[2:]])  # [11, 41, n] in the scene frame
-        local = local.permute(2, 1, 0).contiguous()  # [n, 41, 11]: the one transposing copy
+            states = torch.where(replace[:, None, None], s0[:, None, :].expand_as(states), states)
+        local = states.clone()  # [n, 41, 11] with x, y in the scene frame
+        local[..., :2] -= per["ctx"].origin[scene_index][:, None, :]
         every = self._metrics(local, scene_index, per["ctx"])
         if not self.return_internals:
             every.pop("ego_areas")
@@ -498,7 +497,7 @@ class PDMScorer:
                 if self.return_internals:
                     props["prev_states"] = prev_states
         if self.return_internals:
-            props["states"] = states_t[:, :, n_extra:].permute(2, 1, 0).contiguous()  # [m, 41, 11] global
+            props["states"] = states[n_extra:]  # [m, 41, 11] global
         return every, props
 
     def _finish(self, every: dict, props: dict, per: dict, scene_index: torch.Tensor) -> dict:

@@ -38,7 +38,6 @@ __all__ = [
     "initial_state",
     "principal_value",
     "simulate",
-    "simulate_time_major",
     "wrap_angle",
 ]
 
@@ -293,8 +292,7 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         (torch.Size([41, 11]), 20.0, 0.0)
     """
     reference, initial, lead = _flat_inputs(reference, initial)
-    states_t = simulate_time_major(reference, initial)  # [11, 41, R]
-    return states_t.permute(2, 1, 0).contiguous().reshape(*lead, NUM_STEPS + 1, len(StateIndex))
+    return _simulate_rows(reference, initial).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
 
 
 def _flat_inputs(reference: Tensor, initial: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
@@ -317,24 +315,12 @@ def _flat_inputs(reference: Tensor, initial: Tensor) -> tuple[Tensor, Tensor, to
     return reference, initial, lead
 
 
-def simulate_time_major(reference: Tensor, initial: Tensor) -> Tensor:
-    """:func:`simulate` of rows, returned time-major (its cheapest layout: no transposing copy).
+def _simulate_rows(reference: Tensor, initial: Tensor) -> Tensor:
+    """:func:`simulate` of checked float64 rows.
 
     Shapes:
-        reference ``[R, 41, 3]`` global, initial ``[R, 11]``; returns ``[11, 41, R]``
-        (:class:`StateIndex`, step, row), step 0 = ``initial``.
-
-    Example:
-        >>> ref = torch.zeros(2, 41, 3, dtype=torch.float64)
-        >>> simulate_time_major(ref, torch.zeros(2, 11, dtype=torch.float64)).shape
-        torch.Size([11, 41, 2])
+        reference ``[R, 41, 3]``, initial ``[R, 11]``; returns ``[R, 41, 11]``.
     """
-    if reference.ndim != 3 or initial.ndim != 2:
-        raise ValueError(
-            f"simulate_time_major expects reference [R, 41, 3] and initial [R, 11], got "
-            f"{tuple(reference.shape)} and {tuple(initial.shape)}; use simulate for other shapes"
-        )
-    reference, initial, _ = _flat_inputs(reference, initial)
     dtype, device = reference.dtype, reference.device
 
     # time-major copies so that every per-step slice is contiguous
@@ -354,14 +340,14 @@ def simulate_time_major(reference: Tensor, initial: Tensor) -> Tensor:
     ref_cos_i, ref_sin_i = ref_cos.unbind(0), ref_sin.unbind(0)
     v_ref_i = v_ref_all.unbind(0)
     ref_moving_i = (v_ref_all > STOPPING_VELOCITY_MPS).unbind(0)  # [40] x [R]
-    moments_i = moments.permute(1, 0, 2).contiguous().unbind(0)  # [40] x [5, R]
+    moments_i = moments.unbind(1)  # [40] x [5, R] (row-contiguous views)
 
     x, y, h = initial[:, 0], initial[:, 1], initial[:, 2]
     v, a, delta = initial[:, 3], initial[:, 5], initial[:, 7]
     omega = initial[:, 9]
     yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # v tan(delta) / L of the current state
-    # the nine non-zero state columns of steps 1..40, stacked once at the end
-    trace: list[list[Tensor]] = [[] for _ in range(9)]
+    zeros = torch.zeros_like(x)
+    rows = [initial]  # 41 x [R, 11]
     # the longitudinal gain is LON_GAIN when moving, -STOPPING_GAIN when stopping
     gain_moving = initial.new_tensor((LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN)  # 0-d, in dtype
     gain_stop = initial.new_tensor(-STOPPING_GAIN)
@@ -403,28 +389,8 @@ def simulate_time_major(reference: Tensor, initial: Tensor) -> Tensor:
         yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # the new yaw rate, and the next heading rate
         omega_dot = (yaw_rate_kin - omega) / DT_MODEL_S
         a, omega = a_new, yaw_rate_kin
-        for column, value in zip(trace, (x, y, h, v, a, delta, steer_rate, omega, omega_dot), strict=True):
-            column.append(value)
-    initial_t = initial.T  # [11, R]
-    columns = [torch.stack([initial_t[idx], *values]) for idx, values in zip(_TRACED, trace, strict=True)]
-    zeros = initial.new_zeros(NUM_STEPS, reference.shape[0])  # velocity_y, acceleration_y after step 0
-    columns[4:4] = [torch.cat([initial_t[StateIndex.VELOCITY_Y, None], zeros])]
-    columns[6:6] = [torch.cat([initial_t[StateIndex.ACCELERATION_Y, None], zeros])]
-    return torch.stack(columns)  # [11, 41, R]: contiguous row copies
-
-
-#: the state columns the loop traces, in order (velocity_y and acceleration_y stay 0)
-_TRACED = (
-    StateIndex.X,
-    StateIndex.Y,
-    StateIndex.HEADING,
-    StateIndex.VELOCITY_X,
-    StateIndex.ACCELERATION_X,
-    StateIndex.STEERING_ANGLE,
-    StateIndex.STEERING_RATE,
-    StateIndex.ANGULAR_VELOCITY,
-    StateIndex.ANGULAR_ACCELERATION,
-)
+        rows.append(torch.stack([x, y, h, v, zeros, a, zeros, delta, steer_rate, omega, omega_dot], dim=-1))
+    return torch.stack(rows, dim=1)  # [R, 41, 11]
 
 
 @functools.lru_cache(maxsize=16)

@@ -14,7 +14,6 @@ from explorevla_rl.scoring.simulation import (
     fit_velocity_profile,
     initial_state,
     simulate,
-    simulate_time_major,
 )
 from explorevla_rl.scoring.trajectory import resample_to_states
 
@@ -83,7 +82,7 @@ def test_initial_state_layout_and_row_zero():
         initial_state(torch.zeros(3), torch.zeros(3), torch.zeros(2), torch.tensor(0.0))
 
 
-def test_time_major_core_is_simulate_transposed():
+def test_leading_dims_rows_and_the_initial_row():
     g = torch.Generator().manual_seed(3)
     t = torch.arange(41, dtype=F64) * 0.1
     speed = 2.0 + 10.0 * torch.rand(6, 1, generator=g, dtype=F64)
@@ -93,15 +92,15 @@ def test_time_major_core_is_simulate_transposed():
     s0[:, StateIndex.VELOCITY_X] = torch.tensor([0.0, 0.1, 3.0, 5.0, 8.0, 12.0], dtype=F64)  # incl. stopping
     s0[:, StateIndex.VELOCITY_Y] = 0.3  # kept at step 0 only
     s0[:, StateIndex.STEERING_ANGLE] = 0.02
-    states_t = simulate_time_major(ref, s0)
-    assert states_t.shape == (11, 41, 6) and states_t.is_contiguous()
-    assert torch.equal(states_t.permute(2, 1, 0), simulate(ref, s0))
-    assert torch.equal(states_t[:, 0].T, s0)
-    assert (states_t[StateIndex.VELOCITY_Y, 1:] == 0).all() and (
-        states_t[StateIndex.ACCELERATION_Y, 1:] == 0
+    states = simulate(ref.reshape(2, 3, 41, 3), s0.reshape(2, 3, 11))
+    assert states.shape == (2, 3, 41, 11) and states.is_contiguous()
+    flat = states.reshape(6, 41, 11)
+    assert torch.equal(flat[:, 0], s0)
+    assert (flat[:, 1:, StateIndex.VELOCITY_Y] == 0).all() and (
+        flat[:, 1:, StateIndex.ACCELERATION_Y] == 0
     ).all()
-    with pytest.raises(ValueError, match=r"simulate_time_major expects reference \[R, 41, 3\]"):
-        simulate_time_major(ref[0], s0[0])
+    for i in range(6):  # each row alone gives the same states (to the BLAS product's round-off)
+        assert torch.allclose(simulate(ref[i], s0[i]), flat[i], rtol=0.0, atol=1e-12)
 
 
 def _straight(speed_mps, heading_rad=0.0, origin=(0.0, 0.0)):
