@@ -262,10 +262,14 @@ class PolygonSet:
         nv = num_vertices.clamp(min=0, max=V)
         real = (idx < nv[..., None]) & valid[..., None]  # [B, Q, V]
         b, q, v = real.nonzero(as_tuple=True)  # sorted by polygon, then vertex
-        nxt = torch.where(v + 1 < nv[b, q], v + 1, torch.zeros_like(v))
-        start, end = polygon_xy[b, q, v], polygon_xy[b, q, nxt]  # [Ne, 2]
+        bq = b * Q + q
+        nxt = torch.where(v + 1 < torch.index_select(nv.reshape(-1), 0, bq), v + 1, torch.zeros_like(v))
+        flat_xy = polygon_xy.reshape(-1, 2)  # [B * Q * V, 2]
+        start = torch.index_select(flat_xy, 0, bq * V + v)  # [Ne, 2]
+        end = torch.index_select(flat_xy, 0, bq * V + nxt)
         if origin is not None:
-            start, end = start - origin[b], end - origin[b]
+            shift = torch.index_select(origin, 0, b)
+            start, end = start - shift, end - shift
         ok = (end != start).any(-1)  # drop zero-length edges
         pid = (b * Q + q)[ok]
         start, end = start[ok], end[ok]
