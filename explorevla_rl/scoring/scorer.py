@@ -69,7 +69,7 @@ V2_KEYS = (
 FILTERED = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 EC_MAX_GAP_S = 0.55  # one-stage adjacency (run_pdm_score_one_stage.infer_start_adjacent_mapping)
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
-MIN_ROWS_PER_WORKER = 256
+MIN_ROWS_PER_WORKER = 1024
 
 
 class InvalidReason(IntEnum):

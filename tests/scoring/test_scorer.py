@@ -9,6 +9,7 @@ import torch
 from explorevla_rl.scenes.reference import case_proposals, case_to_scene
 from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scoring import InvalidReason, PDMScorer
+from explorevla_rl.scoring.scorer import MIN_ROWS_PER_WORKER
 
 F64 = torch.float64
 
@@ -121,7 +122,8 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
 
 
 @pytest.mark.parametrize(
-    ("total", "chunk", "workers"), [(1, 4096, 2), (600, 4096, 2), (9000, 4096, 2), (10, 3, 1)]
+    ("total", "chunk", "workers"),
+    [(1, 4096, 2), (600, 4096, 2), (2100, 4096, 2), (9000, 4096, 2), (10, 3, 1)],
 )
 def test_spans_cover_the_rows_in_bounded_balanced_pieces(total, chunk, workers):
     spans = PDMScorer("v1", chunk_size=chunk)._spans(total, workers)
@@ -129,7 +131,7 @@ def test_spans_cover_the_rows_in_bounded_balanced_pieces(total, chunk, workers):
     assert all(a[1] == b[0] for a, b in itertools.pairwise(spans))
     sizes = [hi - lo for lo, hi in spans]
     assert max(sizes) <= chunk and max(sizes) - min(sizes) <= 1
-    if total >= 256 * workers:
+    if total >= MIN_ROWS_PER_WORKER * workers:
         assert len(spans) % workers == 0
     else:
         assert len(spans) == math.ceil(total / chunk)
