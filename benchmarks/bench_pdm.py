@@ -46,7 +46,7 @@ OFFICIAL_S_PER_PROPOSAL = {
 # stages reported by the profile (function name -> label)
 STAGES = {
     "resample_to_states": "trajectory resampling",
-    "simulate_time_major": "LQR + bicycle simulation",
+    "simulate": "LQR + bicycle simulation",
     "build_context": "per-scene context",
     "ego_areas": "ego areas (point in polygon)",
     "no_at_fault_collision": "NC (box contacts)",
@@ -54,6 +54,7 @@ STAGES = {
     "traffic_light_compliance": "TLC (box vs red polygons)",
     "lane_keeping_far": "LK (distance to centerline)",
     "progress_raw": "progress (projection)",
+    "center_steps": "box centres and steps (EP / DDC inputs)",
     "comfort_v1": "comfort v1",
     "history_comfort": "history comfort (v2)",
     "history_states": "history states (v2)",
