@@ -72,7 +72,7 @@ def polyline_project(
     polyline: torch.Tensor,
     valid: torch.Tensor,
     *,
-    segments_per_group: int = 16,
+    segments_per_group: int = 8,
 ) -> torch.Tensor:
     """Arc length along each scene's polyline to the closest point (shapely ``LineString.project``).
 
