@@ -83,6 +83,12 @@ def polyline_project(
         points [n, M, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> arc length [n, M]
     """
     n, Mp, _ = points.shape
+    if polyline.shape[1] < 2:
+        raise ValueError(
+            "polyline_project needs polylines of at least 2 points, got polyline of shape "
+            f"{tuple(polyline.shape)} [B, C, 2]; a scene without a route centerline has no progress "
+            "(convert it with a map)"
+        )
     seg_len_all = torch.where(
         valid[:, :-1] & valid[:, 1:],
         torch.linalg.vector_norm(polyline[:, 1:] - polyline[:, :-1], dim=-1),

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 import shapely
 import torch
 from shapely.geometry import Polygon
@@ -158,3 +159,13 @@ def test_driving_along_lanes_matches_shapely():
     ref = _reference(points, lanes)
     assert int(ref.all(-1).sum()) > 100  # many steps wholly inside a lane
     assert torch.equal(_dense(points, box, lanes), ref)
+
+
+def test_projection_onto_an_empty_polyline_names_the_shape():
+    with pytest.raises(ValueError, match=r"at least 2 points.*\(1, 1, 2\)"):
+        G.polyline_project(
+            torch.zeros(1, 2, 2, dtype=F64),
+            torch.zeros(1, dtype=torch.int64),
+            torch.zeros(1, 1, 2, dtype=F64),
+            torch.ones(1, 1, dtype=torch.bool),
+        )
