@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum
 
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scoring import geometry
+from explorevla_rl.scoring import area_polygons, geometry
+from explorevla_rl.scoring.area_flags import EgoAreaIndex, ego_areas
 from explorevla_rl.scoring.geometry import OBB
 
 __all__ = [
@@ -57,47 +57,13 @@ LK_STEPS = math.ceil(2.0 / DT_S - 1e-9)  # 20 consecutive steps
 CONTEXT_FRAMES = {"v1": 51, "v2": 41}  # v1 observation 0..5 s, v2 0..4 s
 
 
-class EgoAreaIndex(IntEnum):
-    """Columns of the ego-area flags."""
-
-    MULTIPLE_LANES = 0
-    NON_DRIVABLE_AREA = 1
-    ONCOMING_TRAFFIC = 2
-
-
-# point columns of the per-step point groups passed to the polygon test
-_CORNERS, _CENTER, _REAR = slice(0, 4), 4, 5
-_NUM_POINTS = 6
-# polygon roles (bits of a role code) and the per-step counts ego_areas accumulates (fields)
-_LANE, _DRIVABLE, _INTERSECTION, _ROUTE_LANE = 1, 2, 4, 8
-_F_LANE_ANY, _F_LANE_ALL, _F_CORNER0, _F_ROUTE_CENTER, _F_INTER_CENTER, _F_INTER_REAR = 0, 1, 2, 6, 7, 8
-_NUM_FIELDS = 9
-
-
-def _area_fields() -> torch.Tensor:
-    """Which counts a (group, polygon) entry adds to, by role code and inside bits: bool ``[16, 64, 9]``."""
-    role = torch.arange(16)[:, None]  # [16, 1]
-    bits = torch.arange(1 << _NUM_POINTS)[None, :]  # [1, 64]
-    corners = bits & 15
-    lane, drivable = (role & _LANE) > 0, (role & _DRIVABLE) > 0
-    inter, route = (role & _INTERSECTION) > 0, (role & _ROUTE_LANE) > 0
-    center, rear = ((bits >> _CENTER) & 1) == 1, ((bits >> _REAR) & 1) == 1
-    fields = [lane & (corners > 0), lane & (corners == 15)]
-    fields += [drivable & (((corners >> c) & 1) == 1) for c in range(4)]
-    fields += [route & center, inter & center, inter & rear]
-    return torch.stack(torch.broadcast_tensors(*fields), -1)
-
-
-_AREA_FIELDS = _area_fields()
-
-
 @dataclass
 class MetricContext:
     """Per-scene data the metrics read, prepared once per batch of scenes (local frame, float64).
 
     Shapes:
         origin [B, 2]; agent_obb fields [B, A, F]; agent_present bool [B, A, F]; agent_radius [B, A];
-        agent_is_agent, agent_stopped bool [B, A]; polygons: `geometry.PolygonSet`;
+        agent_is_agent, agent_stopped bool [B, A]; polygons: `area_polygons.PolygonSet`;
         polygon_layer int64 [B, Q];
         polygon_on_route bool [B, Q]; centerline [B, C, 2]; centerline_valid bool [B, C];
         light_start / light_end [B, L, V, 2]; light_edge_valid bool [B, L, V]; light_box [B, L, 4];
@@ -111,7 +77,7 @@ class MetricContext:
     agent_radius: torch.Tensor
     agent_is_agent: torch.Tensor
     agent_stopped: torch.Tensor
-    polygons: geometry.PolygonSet
+    polygons: area_polygons.PolygonSet
     polygon_layer: torch.Tensor
     polygon_on_route: torch.Tensor
     centerline: torch.Tensor
@@ -179,7 +145,7 @@ def build_context(scenes, *, version: str) -> MetricContext:
     Q = scenes.polygon_xy.shape[1]
     poly_xy = scenes.polygon_xy  # global; shifted to the local frame vertex by vertex where used
     poly_valid = scenes.polygon_layer >= 0
-    polygons = geometry.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin)
+    polygons = area_polygons.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin)
     # centerline
     centerline = scenes.centerline[..., :2] - origin[:, None, :]
     # traffic lights: on-route red lane connectors
@@ -224,72 +190,6 @@ def build_context(scenes, *, version: str) -> MetricContext:
         light_box=torch.cat([lo, hi], -1),
         light_active=active,
     )
-
-
-# --------------------------------------------------------------------------------------------------
-# ego areas
-def ego_areas(
-    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Multiple-lanes / non-drivable / oncoming flags and intersection flags of every step.
-
-    Each (step, polygon) entry of the polygon test adds its contributions to nine per-step counts (lane
-    polygons holding a corner, lane polygons holding all four, drivable polygons holding corner c, on-route
-    lanes holding the centre, intersections holding the centre / the rear axle), packed as bit fields of
-    one or a few int64 words: a table lookup and one ``index_add_`` per word.
-
-    Shapes:
-        states [n, 41, 11] (local) -> areas bool [n, 41, 3] (`EgoAreaIndex`),
-        center_in_intersection bool [n, 41], rear_axle_in_intersection bool [n, 41]
-    """
-    n = states.shape[0]
-    device = states.device
-    # corners FL, RL, RR, FR, box centre and rear axle, per axis (the arithmetic of `ego_footprint`)
-    box = geometry.ego_obb(states[..., :3])  # fields [n, 41]
-    hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
-    lon, lat = (hl, -hl, -hl, hl), (hw, hw, -hw, -hw)
-    px = torch.stack(
-        [box.cx + lo * box.cos - la * box.sin for lo, la in zip(lon, lat)] + [box.cx, states[..., 0]], -1
-    )
-    py = torch.stack(
-        [box.cy + lo * box.sin + la * box.cos for lo, la in zip(lon, lat)] + [box.cy, states[..., 1]], -1
-    )
-    group, pid, bits = geometry.polygon_pair_bits((px, py), scene_index, ctx.polygons, bounds=box)  # [M] each
-    layer = ctx.polygon_layer.reshape(-1)  # [B * Q]
-    role = ((layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))).to(
-        torch.int64
-    ) * _LANE
-    for lay in schema.DRIVABLE_LAYERS:
-        role = role | (layer == int(lay)).to(torch.int64) * _DRIVABLE
-    role = role | (layer == int(schema.MapLayer.INTERSECTION)).to(torch.int64) * _INTERSECTION
-    role = role | (ctx.polygon_on_route.reshape(-1) & ((role & _LANE) > 0)).to(torch.int64) * _ROUTE_LANE
-    code = torch.index_select(role, 0, pid) * (1 << _NUM_POINTS) + bits  # [M]
-    # a count is at most the number of polygons of a scene: `width` bits per field
-    width = max(1, int(ctx.polygon_layer.shape[1]).bit_length())
-    per_word = 63 // width
-    size = n * NUM_STATES
-    counts = []
-    fields = _AREA_FIELDS.to(device).reshape(-1, _NUM_FIELDS).to(torch.int64)  # [16 * 64, 9]
-    mask = (1 << width) - 1
-    for f0 in range(0, _NUM_FIELDS, per_word):
-        f = torch.arange(f0, min(f0 + per_word, _NUM_FIELDS), device=device)
-        table = (fields[:, f] << ((f - f0) * width)).sum(-1)  # [16 * 64]
-        word = torch.zeros(size, dtype=torch.int64, device=device).index_add_(
-            0, group, torch.index_select(table, 0, code)
-        )
-        counts += [(word >> ((j - f0) * width)) & mask for j in f.tolist()]
-    multiple = (counts[_F_LANE_ANY] > 1) & (counts[_F_LANE_ALL] == 0)
-    covered = counts[_F_CORNER0] > 0
-    for c in range(1, 4):
-        covered = covered & (counts[_F_CORNER0 + c] > 0)
-    non_drivable = ~covered
-    oncoming = counts[_F_ROUTE_CENTER] == 0
-    center_inter = counts[_F_INTER_CENTER] > 0
-    rear_inter = counts[_F_INTER_REAR] > 0
-    multiple, non_drivable, oncoming, center_inter, rear_inter = (
-        x.reshape(n, NUM_STATES) for x in (multiple, non_drivable, oncoming, center_inter, rear_inter)
-    )
-    return torch.stack([multiple, non_drivable, oncoming], -1), center_inter, rear_inter
 
 
 # --------------------------------------------------------------------------------------------------

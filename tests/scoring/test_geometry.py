@@ -7,6 +7,7 @@ import shapely
 import torch
 from shapely.geometry import LineString, Point, Polygon
 
+from explorevla_rl.scoring import area_polygons as AP
 from explorevla_rl.scoring import geometry as G
 
 F64 = torch.float64
@@ -73,13 +74,13 @@ def _polygon_set(rings):
         xy[0, q, : len(r)] = t
         xy[0, q, len(r) :] = t[-1]
     nv = torch.tensor([[len(r) for r in rings]])
-    return G.PolygonSet.build(xy, nv, torch.ones(1, len(rings), dtype=torch.bool))
+    return AP.PolygonSet.build(xy, nv, torch.ones(1, len(rings), dtype=torch.bool))
 
 
 def _dense(points, rings):
     """Dense [n, T, Q, K] answer from the sparse one."""
     n, T, K, _ = points.shape
-    group, poly, inside = G.points_in_polygon_set(
+    group, poly, inside = AP.points_in_polygon_set(
         points, torch.zeros(n, dtype=torch.int64), _polygon_set(rings)
     )
     out = torch.zeros(n * T, len(rings), K, dtype=torch.bool)

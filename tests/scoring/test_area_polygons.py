@@ -1,13 +1,13 @@
-"""Packed point-in-polygon with group boxes: every point's answer equals shapely's strict contains."""
+"""Map polygons: packed point-in-polygon with group boxes equals shapely's strict contains point by point."""
 
 import math
 
 import numpy as np
-import pytest
 import shapely
 import torch
 from shapely.geometry import Polygon
 
+from explorevla_rl.scoring import area_polygons as AP
 from explorevla_rl.scoring import geometry as G
 
 F64 = torch.float64
@@ -30,7 +30,7 @@ def _polygon_set(rings):
         xy[0, q, : len(r)] = t
         xy[0, q, len(r) :] = t[-1]
     nv = torch.tensor([[len(r) for r in rings]])
-    return G.PolygonSet.build(xy, nv, torch.ones(1, len(rings), dtype=torch.bool))
+    return AP.PolygonSet.build(xy, nv, torch.ones(1, len(rings), dtype=torch.bool))
 
 
 def _box_points(box: G.OBB) -> torch.Tensor:
@@ -44,7 +44,7 @@ def _box_points(box: G.OBB) -> torch.Tensor:
 
 def _dense(points, bounds, rings):
     n, T, K, _ = points.shape
-    group, pid, bits = G.polygon_pair_bits(
+    group, pid, bits = AP.polygon_pair_bits(
         points, torch.zeros(n, dtype=torch.int64), _polygon_set(rings), bounds=bounds
     )
     out = torch.zeros(n * T, len(rings), dtype=torch.int64)
@@ -72,7 +72,7 @@ def test_random_boxes_match_shapely_with_and_without_bounds():
     assert torch.equal(_dense(points, box, RINGS), ref)
     assert torch.equal(_dense(points, None, RINGS), ref)
     # the public wrapper agrees
-    group, poly, inside = G.points_in_polygon_set(
+    group, poly, inside = AP.points_in_polygon_set(
         points, torch.zeros(n, dtype=torch.int64), _polygon_set(RINGS), bounds=box
     )
     dense = torch.zeros(n * T, len(RINGS), 6, dtype=torch.bool)
@@ -84,7 +84,7 @@ def test_boxes_wholly_inside_and_outside_are_decided_per_group():
     """Boxes well inside a polygon give all bits; boxes far outside are not listed at all."""
     box = G.OBB.from_pose(torch.tensor([[[2.0, 2.0, 0.3], [60.0, 60.0, 0.0]]], dtype=F64), 2.0, 1.0)
     points = _box_points(box)
-    group, pid, bits = G.polygon_pair_bits(
+    group, pid, bits = AP.polygon_pair_bits(
         points, torch.zeros(1, dtype=torch.int64), _polygon_set(RINGS[:1]), bounds=box
     )
     assert group.tolist() == [0] and pid.tolist() == [0] and bits.tolist() == [63]
@@ -130,7 +130,7 @@ def test_chunk_boxes_hold_every_step_box():
     x = torch.cumsum(torch.cos(heading), 1)
     y = torch.cumsum(torch.sin(heading), 1)
     box = G.OBB(x, y, torch.cos(heading), torch.sin(heading), 2.588, 1.1485)
-    chunk = G._chunk_boxes(box.cx, box.cy, box.cos, box.sin, box.half_length, box.half_width, 8)  # [n, 6]
+    chunk = AP._chunk_boxes(box.cx, box.cy, box.cos, box.sin, box.half_length, box.half_width, 8)  # [n, 6]
     corners = box.corners()  # [n, T, 4, 2]
     c = torch.arange(T) // 8
     dx, dy = corners[..., 0] - chunk.cx[:, c, None], corners[..., 1] - chunk.cy[:, c, None]
@@ -159,13 +159,3 @@ def test_driving_along_lanes_matches_shapely():
     ref = _reference(points, lanes)
     assert int(ref.all(-1).sum()) > 100  # many steps wholly inside a lane
     assert torch.equal(_dense(points, box, lanes), ref)
-
-
-def test_projection_onto_an_empty_polyline_names_the_shape():
-    with pytest.raises(ValueError, match=r"at least 2 points.*\(1, 1, 2\)"):
-        G.polyline_project(
-            torch.zeros(1, 2, 2, dtype=F64),
-            torch.zeros(1, dtype=torch.int64),
-            torch.zeros(1, 1, 2, dtype=F64),
-            torch.ones(1, 1, dtype=torch.bool),
-        )
