@@ -26,6 +26,7 @@ STAGES = (
     "time_to_collision",
     "progress_raw",
     "lane_keeping_far",
+    "traffic_light_compliance",
 )
 
 _WORKER = r"""
@@ -54,6 +55,7 @@ calls = {
     "time_to_collision": lambda: M.time_to_collision(local, areas, r_in, si, ctx),
     "progress_raw": lambda: M.progress_raw(center, si, ctx),
     "lane_keeping_far": lambda: M.lane_keeping_far(center, si, ctx2),
+    "traffic_light_compliance": lambda: M.traffic_light_compliance(local, si, ctx2),
 }
 times, outputs = {}, {}
 for name, fn in calls.items():
