@@ -289,11 +289,12 @@ def polygon_pair_bits(
 
     ``bounds`` (optional, fields ``[n, T]``) are boxes that contain every point of their group up to
     rounding (e.g. the ego box for its corners, centre and rear axle); without them the groups' axis-aligned
-    bounding boxes are used. A group whose box is inside every half-plane of a convex polygon by more than
-    a rounding allowance has all its points inside, one whose box is outside one half-plane by more than it
-    has none: only the other (group, convex polygon) pairs test each point, with the same arithmetic, so
-    the answer is the per-point answer. Non-convex polygons are ray cast point by point over the edges of
-    the point's strip (`spatial_index.EdgeStrips`).
+    bounding boxes are used. Convex polygons: a box inside every half-plane by more than a rounding
+    allowance has all its points inside, one outside a half-plane by more than it has none; this is asked
+    first of a box holding `_CHUNK_STEPS` consecutive steps' boxes, then of each step's box, and only the
+    remaining (step, polygon) pairs test each point, with the same arithmetic, so the answer is the
+    per-point answer. Non-convex polygons (after a per-step bounding-box test) go point by point through
+    their strips' free gaps and ray casting (`spatial_index.points_in_strips`).
 
     ``points`` may also be given as contiguous ``(x, y)`` tensors ``[n, T, K]`` each.
 
