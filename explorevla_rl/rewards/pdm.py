@@ -18,10 +18,13 @@ from explorevla_rl import schema
 from explorevla_rl.rewards.base import RewardTerm, group_size_of
 from explorevla_rl.scenes.scene import Scene
 
-#: sub-scores of each version that the scorer reports and this term passes through
+#: sub-scores of each version that the scorer reports and this term passes through. v2's extended
+#: comfort (EC) compares the plan with the previous frame's plan, which a one-step env never has: the
+#: scorer reports it as NaN (unknown) and EPDMS is the score without EC, so EC is not passed through (a
+#: NaN reward term would make the loop's non-finite guard skip every batch).
 SUBSCORES: dict[str, tuple[str, ...]] = {
     "v1": ("nc", "dac", "ddc", "ep", "ttc", "comfort"),
-    "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
+    "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc"),
 }
 _NAMES = {"v1": "pdms", "v2": "epdms"}
 

@@ -48,6 +48,27 @@ def test_default_env_reward_is_the_official_pdms(reference):
     assert not terms["invalid"].any() and not terms["gate_open"].any()
 
 
+def test_v2_env_reward_terms_are_finite_and_official(reference):
+    """EC needs the previous frame's plan, which a one-step env never has: it is not a term (a NaN term
+    would make the GRPO loop's guard skip every batch), and EPDMS is the official score without EC."""
+    from explorevla_rl.training.guards import find_non_finite
+
+    scenes, proposals, official = reference
+    env = SceneReplayEnv(scenes, reward=[PDMReward("v2")], num_scenes=B, group_size=G,
+                         sampling="sequential")
+    td = env.reset()
+    td["action"] = proposals.reshape(B * G, 8, 3).float()
+    out = env.step(td)
+    assert find_non_finite(out) == []
+    terms = out["next", "reward_terms"]
+    assert "ec" not in set(terms.keys())
+    expected = torch.stack([o["v2/raw/pdm_score_without_ec"] for o in official]).flatten()
+    torch.testing.assert_close(terms["epdms"].double(), expected, atol=1e-6, rtol=0)
+    for sub in SUBSCORES["v2"]:
+        official_sub = torch.stack([o[f"v2/raw/{sub}"] for o in official]).flatten()
+        torch.testing.assert_close(terms[sub].double(), official_sub, atol=1e-6, rtol=0)
+
+
 def test_nan_rows_are_invalid_and_score_zero_inside_a_batch(reference):
     scenes, proposals, official = reference
     action = proposals.reshape(B * G, 8, 3).float().clone()
