@@ -262,3 +262,16 @@ def test_a_missing_eval_split_fails_before_training(tmp_path):
     with pytest.raises(ValueError, match=r"eval_split='val': the scene dataset .* only \['train'\]"):
         train_grpo(config, reward=[progress_reward])
     assert not config.checkpoint_path.exists()
+
+
+def test_a_v2_pdm_reward_trains_without_skipped_batches(tmp_path):
+    """EPDMS rewards are finite in a one-step env (no EC term), so no batch is skipped."""
+    from explorevla_rl.rewards import PDMReward
+    from explorevla_rl.scenes.synthetic import generate_scene
+
+    _stage1(tmp_path / "stage1")
+    scenes = stack_scenes([generate_scene(seed=i, road_type="straight", image_hw=IMAGE_HW) for i in range(2)])
+    config = _config(tmp_path, steps=2, checkpoint_every=0, epochs=1, pdm_version="v2")
+    history = train_grpo(config, scenes=scenes, reward=[PDMReward("v2")], eval_fn=_eval)["history"]
+    assert [h["train/skipped_batches"] for h in history] == [0.0, 0.0]
+    assert all(0.0 <= h["reward/epdms"] <= 1.0 for h in history), history[-1]
