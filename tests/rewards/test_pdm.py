@@ -106,3 +106,14 @@ def test_reward_by_name_is_loaded(reference):
     expected = torch.stack([o["v1/score"] for o in official]).flatten()
     reward = env.step(td)["next", "reward"].squeeze(-1).double()
     torch.testing.assert_close(reward, expected, atol=1e-6, rtol=0)
+
+
+def test_scorer_threads_give_the_same_reward(reference):
+    scenes, proposals, _ = reference
+    rows = torch.arange(B).repeat_interleave(G)
+    td = TensorDict(action=proposals.reshape(B * G, 8, 3).float(), group_id=rows, batch_size=[B * G])
+    threaded = PDMReward("v1", num_workers=2)
+    assert threaded.scorer.num_workers == 2
+    torch.testing.assert_close(threaded(td, scenes[rows]), PDMReward("v1")(td, scenes[rows]), atol=0, rtol=0)
+    with pytest.raises(ValueError, match="num_workers must be a positive number of threads"):
+        PDMReward("v1", num_workers=0)
