@@ -16,7 +16,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import torch
@@ -37,6 +37,34 @@ def as_policy(actor_or_policy: Any) -> Callable[[TensorDictBase], TensorDictBase
         raise TypeError(f"evaluate needs a TorchRL actor, a model with plan(image, state, command) or a "
                         f"callable td -> td writing 'action'; got {type(actor_or_policy).__name__}")
     return actor_or_policy
+
+
+def planned_batches(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *,
+                    split: str | None = None, batch_size: int = 16,
+                    max_scenes: int | None = None) -> Iterator[tuple[list[int], Any, torch.Tensor]]:
+    """``(indices, scenes [b], plan [b, P, 3])`` for consecutive batches of ``scenes``, in eval mode.
+
+    ``scenes`` is a `SceneDataset`, a `Scene` batch or a dataset path (``split`` picks a split);
+    ``max_scenes`` stops after that many. The policy's training mode is restored at the end, also when
+    the loop stops early or fails. The evaluation loops (`evaluate`, ``evaluate_planning``) are built on it.
+    """
+    from explorevla_rl.envs.source import as_scene_source
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size} must be >= 1")
+    source = as_scene_source(scenes, split=split)
+    total = len(source) if max_scenes is None else min(len(source), int(max_scenes))
+    was_training = getattr(policy, "training", False)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    try:
+        for start in range(0, total, batch_size):
+            index = list(range(start, min(start + batch_size, total)))
+            batch = source.batch(index)  # Scene [b]
+            yield index, batch, plan_trajectories(policy, batch, scene_index=index)  # [b, P, 3]
+    finally:
+        if was_training and hasattr(policy, "train"):
+            policy.train()
 
 
 def _policy_device(policy: Any) -> torch.device | None:
@@ -106,39 +134,27 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         [0, 1] (`explorevla_rl.eval.tables.summarize`), plus ``"best_of_<N>"``: the same for the
         best-of-N rows.
     """
-    from explorevla_rl.envs.source import as_scene_source
     from explorevla_rl.scoring.scorer import PDMScorer
 
     if best_of_n is not None and best_of_n < 1:
         raise ValueError(f"best_of_n={best_of_n} must be >= 1 (the paper uses {defaults.BEST_OF_N}) or None")
-    if batch_size < 1:
-        raise ValueError(f"batch_size={batch_size} must be >= 1")
     policy = as_policy(actor_or_policy)
-    source = as_scene_source(scenes, split=split)
-    total = len(source) if max_scenes is None else min(len(source), int(max_scenes))
     scorer = PDMScorer(version=version)
     mean_scores, best_scores, trajectories, tokens = [], [], [], []
-    was_training = getattr(policy, "training", False)
-    if hasattr(policy, "eval"):
-        policy.eval()
-    try:
-        for start in range(0, total, batch_size):
-            index = list(range(start, min(start + batch_size, total)))
-            batch = source.batch(index)  # Scene [b]
-            plan = plan_trajectories(policy, batch, scene_index=index)  # [b, P, 3]
-            proposals = plan.to(batch.ego_pose.device, torch.float64)[:, None]  # [b, 1, P, 3]
-            mean_scores.append(scorer(batch, proposals)[:, 0])  # [b]
-            if best_of_n is not None:
-                samples = plan_trajectories(policy, batch, num_samples=best_of_n,
-                                            scene_index=index)  # [b, n, P, 3]
-                scores = scorer(batch, samples.to(batch.ego_pose.device, torch.float64))  # [b, n]
-                best_scores.append(select_best(scores)[0])  # [b]
-            if return_trajectories:
-                trajectories.append(plan.cpu())
-                tokens.extend(list(batch.token))
-    finally:
-        if was_training and hasattr(policy, "train"):
-            policy.train()
+    for index, batch, plan in planned_batches(policy, scenes, split=split, batch_size=batch_size,
+                                              max_scenes=max_scenes):
+        proposals = plan.to(batch.ego_pose.device, torch.float64)[:, None]  # [b, 1, P, 3]
+        mean_scores.append(scorer(batch, proposals)[:, 0])  # [b]
+        if best_of_n is not None:
+            samples = plan_trajectories(policy, batch, num_samples=best_of_n,
+                                        scene_index=index)  # [b, n, P, 3]
+            scores = scorer(batch, samples.to(batch.ego_pose.device, torch.float64))  # [b, n]
+            best_scores.append(select_best(scores)[0])  # [b]
+        if return_trajectories:
+            trajectories.append(plan.cpu())
+            tokens.extend(list(batch.token))
+    if not mean_scores:
+        raise ValueError("evaluate needs at least one scene (max_scenes >= 1)")
     out: dict[str, Any] = {"version": version, **summarize(torch.cat(mean_scores), version=version)}
     if best_of_n is not None:
         out[f"best_of_{best_of_n}"] = summarize(torch.cat(best_scores), version=version)

@@ -444,28 +444,15 @@ def evaluate_planning(
         >>> m["uniad"]["l2_3s"], m["num_scenes"]
         (1.0, 1)
     """
-    from explorevla_rl.envs.source import as_scene_source
-    from explorevla_rl.eval.evaluate import as_policy, plan_trajectories
+    from explorevla_rl.eval.evaluate import as_policy, planned_batches
 
-    if batch_size < 1:
-        raise ValueError(f"batch_size={batch_size} must be >= 1")
-    policy = as_policy(actor_or_policy)
-    source = as_scene_source(scenes, split=split)
-    total = len(source) if max_scenes is None else min(len(source), int(max_scenes))
     sums: dict[str, torch.Tensor] | None = None
-    was_training = getattr(policy, "training", False)
-    if hasattr(policy, "eval"):
-        policy.eval()
-    try:
-        for start in range(0, total, batch_size):
-            index = list(range(start, min(start + batch_size, total)))
-            batch = source.batch(index)  # Scene [b]
-            plan = plan_trajectories(policy, batch, scene_index=index)  # [b, P, 3]
-            part = scene_planning_step_sums(plan, batch, ego_center_offset_m=ego_center_offset_m, **box)
-            sums = part if sums is None else {k: sums[k] + part[k].to(sums[k].device) for k in sums}
-    finally:
-        if was_training and hasattr(policy, "train"):
-            policy.train()
+    total = 0
+    for index, batch, plan in planned_batches(as_policy(actor_or_policy), scenes, split=split,
+                                              batch_size=batch_size, max_scenes=max_scenes):
+        part = scene_planning_step_sums(plan, batch, ego_center_offset_m=ego_center_offset_m, **box)
+        sums = part if sums is None else {k: sums[k] + part[k].to(sums[k].device) for k in sums}
+        total += len(index)
     if sums is None:
         raise ValueError("evaluate_planning needs at least one scene (max_scenes >= 1)")
     return {**metrics_from_sums(sums), "num_scenes": total}
