@@ -3,7 +3,8 @@
 Point-in-polygon is strict (a point on the boundary is outside, as GEOS ``contains`` / ``within``).
 Convex polygons are tested by half-planes, first for whole boxes holding a group of points (a chunk of
 steps, then one step), then point by point where a box straddles an edge; non-convex polygons through their
-horizontal edge strips (`spatial_index.EdgeStrips`). The group-level decisions only skip work: every answer
+edge strips (`spatial_index.EdgeStrips`; horizontal strips, or vertical ones for polygons that vertical lines
+cross less often, stored with x and y swapped). The group-level decisions only skip work: every answer
 is the per-point answer.
 
 Example:
@@ -50,7 +51,8 @@ class PolygonSet:
         direction of the longest edge) and polygon_span [B * Q, 4] (min / max along it and across it: an
         oriented bounding box); convex bool [B * Q];
         halfplanes [3, B * Q, Ec] (a, b, c); ray_index int64 [B * Q] (row of each ray-cast polygon in
-        ``strips``, -1 for the others)
+        ``strips``, -1 for the others); ray_swap bool [R] (the ray-cast polygon's strips are of its
+        mirror image: x and y swapped, for strips across the axis lines cross fewer edges along)
 
     Example:
         >>> import torch
@@ -69,6 +71,7 @@ class PolygonSet:
     convex: torch.Tensor
     halfplanes: torch.Tensor
     ray_index: torch.Tensor
+    ray_swap: torch.Tensor
     strips: EdgeStrips
 
     @classmethod
@@ -158,8 +161,22 @@ class PolygonSet:
         ray_index = torch.full((P,), -1, dtype=torch.int64, device=device)
         ray_index[ray_poly] = torch.arange(ray_poly.numel(), device=device)
         ray = ~convex[pid]
+        # strips across the axis that lines cross fewer edges along: a horizontal line crosses
+        # sum|dy| / y-range edges on average, a vertical one sum|dx| / x-range; a polygon whose vertical
+        # lines cross fewer is stored with x and y swapped (exact: the same test of the mirrored polygon)
+        ad = d.abs()
+        sum_d = torch.zeros(P, 2, dtype=dtype, device=device).index_add_(0, pid, ad)  # [P, 2]
+        extent = hi - lo  # [P, 2]
+        swap = sum_d[:, 1] * extent[:, 0] > sum_d[:, 0] * extent[:, 1]  # [P]
+        ray_swap = swap[ray_poly]  # [R]
+        swap_e = swap[pid[ray]][:, None]  # [Nr, 1]
+        rs, re = start[ray], end[ray]
         strips = EdgeStrips.build(
-            start[ray], end[ray], ray_index[pid[ray]], ray_poly.numel(), strips_per_edge=strips_per_edge
+            torch.where(swap_e, rs.flip(-1), rs),
+            torch.where(swap_e, re.flip(-1), re),
+            ray_index[pid[ray]],
+            ray_poly.numel(),
+            strips_per_edge=strips_per_edge,
         )
         return cls(
             num_polygons=Q,
@@ -169,6 +186,7 @@ class PolygonSet:
             convex=convex,
             halfplanes=halfplanes,
             ray_index=ray_index,
+            ray_swap=ray_swap,
             strips=strips,
         )
 
@@ -431,8 +449,11 @@ def polygon_pair_bits(
     r = _rows(polygons.ray_index, pc)  # [C]
     for i in range(0, g.numel(), _BLOCK):
         sl = slice(i, i + _BLOCK)
-        gs = g[sl]
-        bits.append(_bits(points_in_strips(polygons.strips, r[sl], _rows(px, gs), _rows(py, gs))))  # [c]
+        gs, rs = g[sl], r[sl]
+        x, y = _rows(px, gs), _rows(py, gs)  # [c, K]
+        swap = _rows(polygons.ray_swap, rs)[:, None]  # [c, 1] mirrored polygons take mirrored points
+        x, y = torch.where(swap, y, x), torch.where(swap, x, y)
+        bits.append(_bits(points_in_strips(polygons.strips, rs, x, y)))  # [c]
     groups.append(g)
     polys.append(pc)
     if not bits:

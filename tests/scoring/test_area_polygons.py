@@ -159,3 +159,40 @@ def test_driving_along_lanes_matches_shapely():
     ref = _reference(points, lanes)
     assert int(ref.all(-1).sum()) > 100  # many steps wholly inside a lane
     assert torch.equal(_dense(points, box, lanes), ref)
+
+
+def _wavy_lane(length: float, width: float, vertical: bool, offset=(0.0, 0.0)) -> list:
+    """A gently curved lane of ``length`` along x (or y): 2 x 21 boundary vertices, non-convex."""
+    s = np.linspace(0.0, length, 21)
+    c = 1.5 * np.sin(s / length * 2 * math.pi)
+    ring = [[u, v - width / 2] for u, v in zip(s, c)] + [[u, v + width / 2] for u, v in zip(s[::-1], c[::-1])]
+    if vertical:
+        ring = [[v, u] for u, v in ring]
+    return [[x + offset[0], y + offset[1]] for x, y in ring]
+
+
+def test_mirrored_strips_match_shapely():
+    """A lane along x is stored mirrored (strips across x), one along y is not: both equal shapely."""
+    for offset in ((0.0, 0.0), (412_345.0, 5_678_901.0)):
+        rings = [_wavy_lane(60.0, 3.5, False, offset), _wavy_lane(60.0, 3.5, True, offset)] + [
+            [[x + offset[0], y + offset[1]] for x, y in r] for r in RINGS[4:]
+        ]
+        ps = _polygon_set(rings)
+        assert ps.ray_swap.tolist()[:2] == [True, False]
+        g = torch.Generator().manual_seed(9)
+        n, T = 40, 41
+        pose = torch.rand(n, T, 3, generator=g, dtype=F64) * torch.tensor(
+            [64.0, 64.0, 2 * math.pi], dtype=F64
+        )
+        pose[..., :2] += torch.tensor(offset, dtype=F64) - 2.0
+        box = G.OBB.from_pose(pose, 2.588, 1.1485)
+        points = _box_points(box)
+        ref = _reference(points, rings)
+        assert int(ref[:, :, :2].sum()) > 100
+        assert torch.equal(_dense(points, box, rings), ref)
+        # points on the mirrored lane's vertices (outside) and near its edge midpoints: as shapely
+        ring = torch.tensor(rings[0], dtype=F64)
+        on = torch.cat([ring, (ring + ring.roll(-1, 0)) / 2])[None, :, None, :].expand(1, -1, 6, 2)
+        ref = _reference(on.contiguous(), rings)
+        assert not bool(ref[0, : len(ring), 0].any())
+        assert torch.equal(_dense(on.contiguous(), None, rings), ref)
