@@ -44,10 +44,13 @@ def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
 
 
 def _segment_fields(a: torch.Tensor, b: torch.Tensor, ok: torch.Tensor, index: torch.Tensor) -> dict:
-    """Per-field contiguous rows ``[B * ng, W]`` of grouped segments: start, direction, squared length."""
+    """Per-field contiguous rows ``[B * ng, W]`` of grouped segments: start, direction, squared length
+    (1 for zero-length segments, whose direction is 0: their closest point is the start either way)."""
     d = b - a
     dx, dy = d[..., 0], d[..., 1]
-    fields = {"ax": a[..., 0], "ay": a[..., 1], "dx": dx, "dy": dy, "len2": dx * dx + dy * dy, "ok": ok}
+    len2 = dx * dx + dy * dy
+    len2 = torch.where(len2 > 0, len2, torch.ones_like(len2))
+    fields = {"ax": a[..., 0], "ay": a[..., 1], "dx": dx, "dy": dy, "len2": len2, "ok": ok}
     fields["index"] = index
     return {k: v.flatten(0, 1).contiguous() for k, v in fields.items()}
 
@@ -57,11 +60,7 @@ def _project_rows(px: torch.Tensor, py: torch.Tensor, f: dict, sg: torch.Tensor)
     rows ``sg [P]`` of fields ``f`` (per-axis operands ``[P, W]``; two-term sums written out)."""
     ax, ay, dx, dy, len2 = (torch.index_select(f[k], 0, sg) for k in ("ax", "ay", "dx", "dy", "len2"))
     wx, wy = px - ax, py - ay
-    pos = len2 > 0
-    t = torch.where(
-        pos, (wx * dx + wy * dy) / torch.where(pos, len2, torch.ones_like(len2)), torch.zeros_like(len2)
-    )
-    t = t.clamp(0.0, 1.0)
+    t = (wx * dx + wy * dy).div_(len2).clamp_(0.0, 1.0)  # 0 on zero-length segments
     ex, ey = wx - t * dx, wy - t * dy
     return t, ex * ex + ey * ey
 
@@ -163,13 +162,19 @@ def polyline_distance_within(
     a, b, ok, lo, hi, _ = _segment_groups(polyline, valid, segments_per_group)
     lo, hi = lo - threshold, hi + threshold
     row_lo, row_hi = points.amin(1), points.amax(1)  # [n, 2]
-    glo, ghi = lo[scene_index], hi[scene_index]  # [n, ng, 2]
-    cand = ((row_hi[:, None] >= glo) & (row_lo[:, None] <= ghi)).all(-1)  # [n, ng]
+    cand = None
+    for axis in (0, 1):  # per axis on contiguous [n, ng] operands
+        glo = torch.index_select(lo[..., axis].contiguous(), 0, scene_index)  # [n, ng]
+        ghi = torch.index_select(hi[..., axis].contiguous(), 0, scene_index)
+        c = (row_hi[:, axis, None] >= glo) & (row_lo[:, axis, None] <= ghi)
+        cand = c if cand is None else cand & c
     r, g = cand.nonzero(as_tuple=True)
     if r.numel() == 0:
         return out.reshape(n, T) > 0
     px, py = (torch.index_select(points[..., i].contiguous(), 0, r) for i in (0, 1))  # [P, T]
-    blo, bhi = glo[r, g], ghi[r, g]  # [P, 2]
+    ng = lo.shape[1]
+    rows = torch.index_select(scene_index, 0, r) * ng + g  # (scene, group) row of each pair
+    blo, bhi = (torch.index_select(x.reshape(-1, 2), 0, rows) for x in (lo, hi))  # [P, 2]
     inbox = (
         (px >= blo[:, 0, None]) & (py >= blo[:, 1, None]) & (px <= bhi[:, 0, None]) & (py <= bhi[:, 1, None])
     )  # [P, T]
