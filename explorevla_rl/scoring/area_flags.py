@@ -80,13 +80,11 @@ def ego_areas(
     # corners FL, RL, RR, FR, box centre and rear axle, per axis (the arithmetic of `ego_footprint`)
     box = geometry.ego_obb(states[..., :3])  # fields [n, 41]
     hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
-    lon, lat = (hl, -hl, -hl, hl), (hw, hw, -hw, -hw)
-    px = torch.stack(
-        [box.cx + lo * box.cos - la * box.sin for lo, la in zip(lon, lat)] + [box.cx, states[..., 0]], -1
-    )
-    py = torch.stack(
-        [box.cy + lo * box.sin + la * box.cos for lo, la in zip(lon, lat)] + [box.cy, states[..., 1]], -1
-    )
+    lon = torch.tensor([hl, -hl, -hl, hl], dtype=states.dtype, device=device)  # [4]
+    lat = torch.tensor([hw, hw, -hw, -hw], dtype=states.dtype, device=device)
+    cx, cy, cos, sin = (x[..., None] for x in (box.cx, box.cy, box.cos, box.sin))  # [n, 41, 1]
+    px = torch.cat([cx + lon * cos - lat * sin, cx, states[..., 0, None]], -1)  # [n, 41, 6]
+    py = torch.cat([cy + lon * sin + lat * cos, cy, states[..., 1, None]], -1)
     group, pid, bits = polygon_pair_bits((px, py), scene_index, ctx.polygons, bounds=box)  # [M] each
     layer = ctx.polygon_layer.reshape(-1)  # [B * Q]
     role = ((layer == int(schema.MapLayer.LANE)) | (layer == int(schema.MapLayer.LANE_CONNECTOR))).to(
