@@ -129,7 +129,8 @@ class EdgeStrips:
         edge = torch.repeat_interleave(torch.arange(start.shape[0], device=device), count)  # [X]
         rank = torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
         strip = strip_first[polygon[edge]] + k_lo[edge] + rank  # [X]
-        strip, order = torch.sort(strip, stable=True)
+        strip, order = torch.sort(strip.to(torch.int32), stable=True)  # int32 keys sort about 2x faster
+        strip = strip.to(torch.int64)
         edge = edge[order]
         W = chunk_edges
         edge_count = torch.bincount(strip, minlength=int(S.sum()))  # [sum(S)]
