@@ -129,11 +129,15 @@ class EdgeStrips:
         edge = torch.repeat_interleave(torch.arange(start.shape[0], device=device), count)  # [X]
         rank = torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
         strip = strip_first[polygon[edge]] + k_lo[edge] + rank  # [X]
-        strip, order = torch.sort(strip.to(torch.int32), stable=True)  # int32 keys sort about 2x faster
-        strip = strip.to(torch.int64)
+        total = int(S.sum())
+        if total < 2**31:  # int32 keys sort about 2x faster
+            strip, order = torch.sort(strip.to(torch.int32), stable=True)
+            strip = strip.to(torch.int64)
+        else:
+            strip, order = torch.sort(strip, stable=True)
         edge = edge[order]
         W = chunk_edges
-        edge_count = torch.bincount(strip, minlength=int(S.sum()))  # [sum(S)]
+        edge_count = torch.bincount(strip, minlength=total)  # [sum(S)]
         chunk_count = torch.div(edge_count + W - 1, W, rounding_mode="floor")
         chunk_first = torch.cumsum(chunk_count, 0) - chunk_count
         slot = torch.arange(strip.numel(), device=device) - (torch.cumsum(edge_count, 0) - edge_count)[strip]
