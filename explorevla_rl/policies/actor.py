@@ -60,6 +60,12 @@ class TrajectoryGaussian(nn.Module):
     collector's ``[N, 1]`` batch works as well as ``[N]``. ``scale = exp(log_std)``, with ``log_std``
     optionally clamped to ``log_std_bounds``.
 
+    With ``share_identical_rows=True`` (the default), consecutive rows with the same observation (image,
+    state and command: the G rows of a GRPO group) run ``plan`` once and share its output, so sampling,
+    the reference log-probs and every update cost one forward per scene instead of one per trajectory.
+    Gradients are the same (the shared output's gradient is the sum over its rows); only dropout inside
+    the model, if any, would then be shared by the rows of a group.
+
     Shapes:
         image uint8 [*R, T+1, 3, H, W], state float32 [*R, S], command int64 [*R]
         -> loc [*R, P, 3], scale [*R, P, 3]
@@ -77,7 +83,8 @@ class TrajectoryGaussian(nn.Module):
         (torch.Size([2, 1, 8, 3]), 1.0)
     """
 
-    def __init__(self, model: nn.Module, *, log_std_bounds: tuple[float, float] | None = None) -> None:
+    def __init__(self, model: nn.Module, *, log_std_bounds: tuple[float, float] | None = None,
+                 share_identical_rows: bool = True) -> None:
         super().__init__()
         if not callable(getattr(model, "plan", None)):
             raise TypeError(f"{type(model).__name__} has no plan(image, state, command) -> (loc, log_std) "
@@ -86,6 +93,7 @@ class TrajectoryGaussian(nn.Module):
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds}")
         self.model = model
         self.log_std_bounds = log_std_bounds
+        self.share_identical_rows = bool(share_identical_rows)
 
     def forward(self, image: torch.Tensor, state: torch.Tensor,
                 command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,21 +103,45 @@ class TrajectoryGaussian(nn.Module):
                              f"{tuple(state.shape)}, command {tuple(command.shape)}; expected image "
                              f"[*R, T+1, 3, H, W], state [*R, S], command [*R]")
         n = rows.numel()
-        loc, log_std = self.model.plan(image.reshape(n, *image.shape[len(rows):]),  # [N, T+1, 3, H, W]
-                                       state.reshape(n, *state.shape[len(rows):]),  # [N, S]
-                                       command.reshape(n))  # [N]
+        image = image.reshape(n, *image.shape[len(rows):])  # [N, T+1, 3, H, W]
+        state = state.reshape(n, *state.shape[len(rows):])  # [N, S]
+        command = command.reshape(n)  # [N]
+        first, owner = (_first_of_runs(image, state, command) if self.share_identical_rows and n > 1
+                        else (None, None))
+        if first is not None and first.numel() < n:
+            loc, log_std = self.model.plan(image[first], state[first], command[first])  # [U, P, 3] each
+            m = first.numel()
+        else:
+            loc, log_std = self.model.plan(image, state, command)  # [N, P, 3] each
+            m, owner = n, None
         hint = "model.plan must return (loc, log_std), each [N, 8, 3]"
-        schema.check_shape(loc, (n, schema.NUM_POSES, 3), key="plan loc", hint=hint)
-        schema.check_shape(log_std, (n, schema.NUM_POSES, 3), key="plan log_std", hint=hint)
+        schema.check_shape(loc, (m, schema.NUM_POSES, 3), key="plan loc", hint=hint)
+        schema.check_shape(log_std, (m, schema.NUM_POSES, 3), key="plan log_std", hint=hint)
+        if owner is not None:
+            loc, log_std = loc.index_select(0, owner), log_std.index_select(0, owner)  # [N, P, 3] each
         if self.log_std_bounds is not None:
             log_std = log_std.clamp(*self.log_std_bounds)
         out_shape = (*rows, schema.NUM_POSES, 3)
         return loc.reshape(out_shape), log_std.exp().reshape(out_shape)  # [*R, P, 3] each
 
 
+def _first_of_runs(image: torch.Tensor, state: torch.Tensor,
+                   command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first row of each run of consecutive identical observations, and each row's run index.
+
+    Shapes:
+        image [N, ...], state [N, S], command [N] -> first int64 [U], owner int64 [N] (U runs)
+    """
+    same = (image[1:] == image[:-1]).flatten(1).all(1)  # [N-1]
+    same &= (state[1:] == state[:-1]).all(1) & (command[1:] == command[:-1])
+    starts = torch.cat([same.new_ones(1), ~same])  # [N]: row i starts a run
+    owner = starts.long().cumsum(0) - 1  # [N]
+    return starts.nonzero().squeeze(1), owner
+
+
 def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
                           log_std_bounds: tuple[float, float] | None = None,
-                          spec: Any = None) -> ProbabilisticActor:
+                          spec: Any = None, share_identical_rows: bool = True) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` reading the observation keys and writing ``action`` and ``action_log_prob``.
 
     Args:
@@ -120,13 +152,16 @@ def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
             ``set_exploration_type`` (as in collectors and losses) overrides it either way.
         log_std_bounds: optional clamp of ``log_std`` before ``exp``.
         spec: optional action spec (``Unbounded(shape=(8, 3))``...), passed to ``ProbabilisticActor``.
+        share_identical_rows: one ``plan`` call per run of identical consecutive observations
+            (`TrajectoryGaussian`).
 
     Keys: reads `schema.IMAGE_KEY`, `schema.STATE_KEY`, `schema.COMMAND_KEY`; writes ``"loc"``,
     ``"scale"``, `schema.ACTION_KEY` ``[*R, 8, 3]`` and `schema.ACTION_LOG_PROB_KEY` ``[*R]`` (also in
     deterministic mode, where it is the log-density at the mean). ``actor.get_dist(td)`` gives the
     ``IndependentNormal`` (event shape ``[8, 3]``) without sampling, which is what the loss uses.
     """
-    params = TensorDictModule(TrajectoryGaussian(model, log_std_bounds=log_std_bounds),
+    params = TensorDictModule(TrajectoryGaussian(model, log_std_bounds=log_std_bounds,
+                                                 share_identical_rows=share_identical_rows),
                               in_keys=[schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY],
                               out_keys=[LOC_KEY, SCALE_KEY])
     interaction = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM

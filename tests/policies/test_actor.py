@@ -117,3 +117,46 @@ def test_actor_in_torchrl_collector():
     # the stored log-prob is the actor's density of the stored action
     log_prob = actor.get_dist(flat.clone()).log_prob(flat["action"])
     assert torch.allclose(log_prob, flat["action_log_prob"], atol=1e-5)
+
+
+class _CountingPlanner(TinyPlanner):
+    """TinyPlanner that records how many rows each ``plan`` call received."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows_seen: list[int] = []
+
+    def plan(self, image, state, command):
+        self.rows_seen.append(state.shape[0])
+        return super().plan(image, state, command)
+
+
+def test_identical_consecutive_rows_share_one_plan_call_with_the_same_values_and_gradients():
+    torch.manual_seed(0)
+    scenes = tiny_observation(3, seed=1)
+    rows = scenes[torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 0, 0])]  # 4 runs; the last repeats 0
+    shared_model, plain_model = _CountingPlanner(), _CountingPlanner()
+    plain_model.load_state_dict(shared_model.state_dict())
+    shared = make_trajectory_actor(shared_model)
+    plain = make_trajectory_actor(plain_model, share_identical_rows=False)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a, b = shared(rows.clone()), plain(rows.clone())
+    assert shared_model.rows_seen == [4] and plain_model.rows_seen == [14]
+    torch.testing.assert_close(a["loc"], b["loc"], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(a["scale"], b["scale"], rtol=1e-6, atol=1e-6)
+    # the log-prob gradient through a shared plan equals the per-row one
+    action = torch.randn(14, schema.NUM_POSES, 3)
+    for actor, model in ((shared, shared_model), (plain, plain_model)):
+        model.zero_grad()
+        td = rows.clone()
+        td["action"] = action
+        actor.get_dist(td).log_prob(action).sum().backward()
+    for (name, p), q in zip(shared_model.named_parameters(), plain_model.parameters()):
+        scale = float(q.grad.abs().max()) + 1.0  # float32 sums in another order: relative agreement
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-5 * scale, msg=name)
+    # rows that differ only in the command are not merged
+    other = rows[:2].clone()
+    other[schema.COMMAND_KEY] = torch.tensor([0, 1])
+    shared_model.rows_seen.clear()
+    shared(other)
+    assert shared_model.rows_seen == [2]

@@ -176,13 +176,13 @@ def test_nan_model_output_is_caught_in_the_actions(tmp_path, monkeypatch):
     _stage1(tmp_path / "stage1")
     build_model = builders.build_model
 
-    def nan_model(config, device):  # the policy's mean trajectory is NaN on row 1 of every batch
+    def nan_model(config, device):  # the policy's mean trajectory is NaN on the last row of every call
         model, normalizer = build_model(config, device)
         plan = model.plan
 
         def broken_plan(image, state, command):
             loc, log_std = plan(image, state, command)
-            return loc.index_fill(0, torch.tensor([1]), float("nan")), log_std
+            return loc.index_fill(0, torch.tensor([loc.shape[0] - 1]), float("nan")), log_std
 
         model.plan = broken_plan
         return model, normalizer
@@ -191,9 +191,11 @@ def test_nan_model_output_is_caught_in_the_actions(tmp_path, monkeypatch):
     config = _config(tmp_path, steps=1, checkpoint_every=0)
     with pytest.warns(NonFiniteBatchWarning) as record:
         summary = _train(config)
-    message = str(record[0].message)
-    assert message.startswith("step 1: non-finite values in 'action' on 1 of 8 rows (first rows [1])")
-    assert "'loc' on 1 of 8 rows" in message and "'action_log_prob' on 1 of 8 rows" in message
+    message = next(str(w.message) for w in record if issubclass(w.category, NonFiniteBatchWarning))
+    # the blank scenes' observations are identical, so all 8 rows share one plan call (and its NaN row)
+    assert message.startswith("step 1: non-finite values in 'action' on 8 of 8 rows "
+                              "(first rows [0, 1, 2, 3, 4])")
+    assert "'loc' on 8 of 8 rows" in message and "'action_log_prob' on 8 of 8 rows" in message
     assert summary["history"][0]["train/skipped_batches"] == 1.0
     monkeypatch.setattr(builders, "build_model", build_model)
     _assert_unchanged_and_finite(summary, config)
