@@ -191,7 +191,8 @@ class PolygonSet:
         )
 
 
-_BLOCK = 1 << 16  # rows of the exact tests processed at once (keeps temporaries in cache)
+# rows of the exact tests processed at once: temporaries stay in cache (2^14 to 2^15 measured best)
+_BLOCK = 1 << 15
 
 
 def _rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
