@@ -191,8 +191,9 @@ class PolygonSet:
         )
 
 
-# rows of the exact tests processed at once: temporaries stay in cache (2^14 to 2^15 measured best)
-_BLOCK = 1 << 15
+# rows of the exact tests processed at once: temporaries stay in cache (2^13 to 2^15 measured best,
+# 2^16 about 5 % slower in the whole scorer, more when other jobs share the cache)
+_BLOCK = 1 << 14
 
 
 def _rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
