@@ -5,8 +5,8 @@ DDP adds two half-batch gradient means, the loss diagnostics are averaged over r
 agree to rounding, not bit for bit: parameters within 1e-5 absolute after a few Adam steps (observed
 differences are below 1e-6), logged scalars within 1e-5 relative or 1e-5 absolute (the GRPO objective and
 the KL estimates are means of differences of log-probabilities of magnitude ~1e2, whose float32 rounding is
-~1e-5 absolute, and they sit near zero where only an absolute bound means anything). Both ranks end with the same parameters exactly (DDP hands them the
-same averaged gradients).
+~1e-5 absolute, and they sit near zero where only an absolute bound means anything). Both ranks end with
+the same parameters exactly (DDP hands them the same averaged gradients).
 """
 
 import pytest
