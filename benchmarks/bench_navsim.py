@@ -8,7 +8,6 @@ map excerpt, scene assembly).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
 import sys
@@ -28,29 +27,9 @@ from explorevla_rl.convert.openscene import (
     SPLIT_FILTERS,
     ego_pose,
     interpolate_tracks,
-    to_global,
     window_log,
 )
-
-
-def loop_tracks(boxes, velocities, tokens, ego_poses):
-    """NAVSIM's way: one ``np.interp`` per track and state component over the keyframes where it is seen."""
-    out = {}
-    for token in dict.fromkeys(t for ts in tokens for t in ts):
-        times, states = [], []
-        for k in range(len(boxes)):
-            if token in tokens[k]:
-                i = tokens[k].index(token)
-                pose = to_global(ego_poses[k], boxes[k][i:i + 1, [0, 1, 6]])[0]
-                c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
-                v = velocities[k][i]
-                times.append(0.5 * k)
-                states.append([*pose, c * v[0] - s * v[1], s * v[0] + c * v[1]])
-        states = np.array(states)
-        states[:, 2] = np.unwrap(states[:, 2])
-        t = np.arange(51) * 0.1
-        out[token] = np.stack([np.interp(t, times, states[:, j]) for j in range(5)], axis=-1)
-    return out
+from tests.convert import fixtures_openscene as fx
 
 
 def random_keyframes(num_tracks: int, seed: int = 0):
@@ -88,13 +67,11 @@ def main() -> None:
     boxes, velocities, tokens, names, ego = random_keyframes(args.tracks)
     vec = median_s(lambda: interpolate_tracks(boxes=boxes, names=names, velocities=velocities,
                                               track_tokens=tokens, ego_poses=ego), args.repeats)
-    loop = median_s(lambda: loop_tracks(boxes, velocities, tokens, ego), args.repeats)
+    loop = median_s(lambda: fx.navsim_track_loop(boxes, velocities, tokens, ego), args.repeats)
     print(f"10 Hz tracks, {args.tracks} tracks x 11 keyframes: vectorized {vec * 1e3:.2f} ms, per-track loop "
           f"{loop * 1e3:.2f} ms, ratio {loop / vec:.1f}x")
 
     from PIL import Image
-
-    from tests.convert import fixtures_openscene as fx
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

@@ -30,7 +30,7 @@ from PIL import Image
 from pyquaternion import Quaternion
 
 from explorevla_rl import schema
-from explorevla_rl.convert.openscene import CAMERA_NAMES
+from explorevla_rl.convert.openscene import CAMERA_NAMES, to_global
 
 ORIGIN = np.array([664000.0, 3999000.0])
 LOG_NAME = "2021.05.12.22.00.38_veh-35_01008_01518"
@@ -265,3 +265,32 @@ def write_depth_maps(depth_root: Path, frames: list[dict]) -> None:
         path = depth_root / Path(frame["cams"]["CAM_F0"]["data_path"]).with_suffix(".png")
         path.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(np.round((rows + 0.1 * index) * 1000).astype(np.uint16)).save(path)
+
+
+def navsim_track_loop(boxes, velocities, tokens, ego_poses):
+    """NAVSIM's per-track loop (`StateInterpolator`): np.interp over the sightings, heading unwrapped.
+
+    The reference the vectorized `interpolate_tracks` is tested (and benchmarked) against: per track token,
+    ``(inside bool [51], values [51, 5])`` with values (x, y, heading, vx, vy) global at 10 Hz.
+    """
+    out = {}
+    for token in dict.fromkeys(t for ts in tokens for t in ts):
+        times, states = [], []
+        for k in range(len(boxes)):
+            if token in tokens[k]:
+                i = tokens[k].index(token)
+                pose = to_global(ego_poses[k], boxes[k][i:i + 1, [0, 1, 6]])[0]
+                c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
+                v = velocities[k][i]
+                times.append(0.5 * k)
+                states.append([*pose, c * v[0] - s * v[1], s * v[0] + c * v[1]])
+        states = np.array(states)
+        states[:, 2] = np.unwrap(states[:, 2])
+        t = np.arange(51) * 0.1
+        if len(times) == 1:
+            out[token] = (np.ones(51, dtype=bool), np.repeat(states, 51, axis=0))
+            continue
+        inside = (t >= times[0] - 1e-9) & (t <= times[-1] + 1e-9)
+        values = np.stack([np.interp(t, times, states[:, j]) for j in range(5)], axis=-1)
+        out[token] = (inside, values)
+    return out

@@ -156,31 +156,6 @@ def test_disagreeing_annotations_and_bad_pickles(tmp_path):
         log_files(tmp_path / "absent")
 
 
-def _reference_tracks(boxes, velocities, tokens, ego_poses):
-    """NAVSIM's per-track loop (`StateInterpolator`): np.interp over the sightings, heading unwrapped."""
-    out = {}
-    for token in dict.fromkeys(t for ts in tokens for t in ts):
-        times, states = [], []
-        for k in range(11):
-            if token in tokens[k]:
-                i = tokens[k].index(token)
-                pose = to_global(ego_poses[k], boxes[k][i:i + 1, [0, 1, 6]])[0]
-                c, s = math.cos(ego_poses[k, 2]), math.sin(ego_poses[k, 2])
-                v = velocities[k][i]
-                times.append(0.5 * k)
-                states.append([*pose, c * v[0] - s * v[1], s * v[0] + c * v[1]])
-        states = np.array(states)
-        states[:, 2] = np.unwrap(states[:, 2])
-        t = np.arange(51) * 0.1
-        if len(times) == 1:
-            out[token] = (np.ones(51, dtype=bool), np.repeat(states, 51, axis=0))
-            continue
-        inside = (t >= times[0] - 1e-9) & (t <= times[-1] + 1e-9)
-        values = np.stack([np.interp(t, times, states[:, j]) for j in range(5)], axis=-1)
-        out[token] = (inside, values)
-    return out
-
-
 def test_vectorized_interpolation_equals_the_per_track_loop():
     from explorevla_rl.convert.openscene import interpolate_tracks
 
@@ -202,7 +177,7 @@ def test_vectorized_interpolation_equals_the_per_track_loop():
     ego = np.column_stack([664000 + rng.normal(size=11), 3999000 + rng.normal(size=11), rng.normal(size=11)])
     tracks = interpolate_tracks(boxes=boxes, names=classes, velocities=velocities, track_tokens=tokens,
                                 ego_poses=ego)
-    expected = _reference_tracks(boxes, velocities, tokens, ego)
+    expected = fx.navsim_track_loop(boxes, velocities, tokens, ego)
     assert tracks.tokens == list(expected)
     for a, token in enumerate(tracks.tokens):
         present, values = expected[token]
