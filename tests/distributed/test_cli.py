@@ -1,8 +1,5 @@
 """``torchrun -m explorevla_rl.cli grpo`` on 2 gloo ranks trains what the same command trains alone."""
 
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -11,21 +8,9 @@ import torch
 
 from explorevla_rl.training.checkpoint import read_training_state
 
+from .launch import run_to_end
+
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _run(cmd, timeout_s=300):
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
-    env.update(OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    try:
-        log, _ = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 0, log.decode()[-4000:]
 
 
 @pytest.mark.slow
@@ -48,9 +33,9 @@ def test_torchrun_cli_grpo_equals_one_process(tmp_path, reward):
             "--stage1-checkpoint", str(tmp_path / "stage1"), "--steps", "2", "--group-size", "4",
             "--batch-size", "16", "--minibatch-size", "8", "--reward", reward, "--device", "cpu",
             "--logger", "none", "--no-progress", "--eval-max-scenes", "2", "--checkpoint-every", "0"]
-    _run([sys.executable, *args, "--out-dir", str(tmp_path / "one")])
-    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args,
-          "--out-dir", str(tmp_path / "two")])
+    run_to_end([sys.executable, *args, "--out-dir", str(tmp_path / "one")], timeout_s=300)
+    run_to_end([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args,
+                "--out-dir", str(tmp_path / "two")], timeout_s=300)
     one = read_training_state(tmp_path / "one" / "checkpoints" / "last.pt")
     two = read_training_state(tmp_path / "two" / "checkpoints" / "last.pt")
     assert one["trainable"].keys() == two["trainable"].keys()

@@ -21,14 +21,13 @@ from pathlib import Path
 import pytest
 import torch
 
-import explorevla_rl
 from explorevla_rl.training.checkpoint import read_training_state
+from tests.distributed.launch import REPO, child_env, run_to_end
 
 from .test_workers import make_run
 
 KILLS = 10
 STEPS = 30
-REPO = Path(explorevla_rl.__file__).resolve().parents[1]
 
 
 def grpo_command(scenes: Path, stage1: Path, out_dir: Path, *extra: str) -> list[str]:
@@ -38,27 +37,6 @@ def grpo_command(scenes: Path, stage1: Path, out_dir: Path, *extra: str) -> list
              "--eval-max-scenes 2 --device cpu --safety-delta 0.0 --learning-rate 1e-3").split()
     return [sys.executable, "-m", "explorevla_rl.cli", "grpo", "--scenes", str(scenes), "--stage1-checkpoint",
             str(stage1), "--out-dir", str(out_dir), *flags, *extra]
-
-
-def child_env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(
-        [str(REPO), os.environ.get("PYTHONPATH", "")])}
-
-
-def run_to_end(command: list[str], timeout_s: float = 600.0) -> float:
-    """Run ``command`` to completion (its own process group, killed on timeout); return its seconds."""
-    start = time.monotonic()
-    proc = subprocess.Popen(command, env=child_env(), cwd=REPO, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        _, err = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    if proc.returncode != 0:
-        raise AssertionError(f"{' '.join(command)} failed with {proc.returncode}:\n{err.decode()[-3000:]}")
-    return time.monotonic() - start
 
 
 def checkpoint_step(path: Path) -> int:
@@ -87,7 +65,9 @@ def wait_for_step(proc: subprocess.Popen, path: Path, past: int, timeout_s: floa
 @pytest.mark.slow
 def test_ten_sigkills_and_resumes_end_with_the_uninterrupted_parameters(tmp_path):
     scenes, stage1 = make_run(tmp_path)
-    straight_s = run_to_end(grpo_command(scenes, stage1, tmp_path / "straight"))
+    start = time.monotonic()
+    run_to_end(grpo_command(scenes, stage1, tmp_path / "straight"), timeout_s=600)
+    straight_s = time.monotonic() - start
     reference = read_training_state(tmp_path / "straight" / "checkpoints" / "last.pt")
     step_s = max(sum(h["perf/collect_s"] + h["perf/update_s"] for h in reference["position"]["history"])
                  / STEPS, 0.05)
@@ -123,7 +103,7 @@ def test_ten_sigkills_and_resumes_end_with_the_uninterrupted_parameters(tmp_path
         before = after
         if finished:
             break
-    run_to_end(command)
+    run_to_end(command, timeout_s=600)
     resumed = read_training_state(ckpt)
     assert resumed["position"]["step"] == STEPS
     assert [h["step"] for h in resumed["position"]["history"]] == list(range(1, STEPS + 1))
