@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import itertools
 import math
+import uuid
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import NamedTuple
 
@@ -43,8 +45,9 @@ from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring.simulation import initial_state, simulate
 from explorevla_rl.scoring.trajectory import resample_grouped
+from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields
 
-__all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer"]
+__all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
 V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}  # v1.1 PDMScorerConfig (driving direction weight 0)
 V2_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}  # v2.2 pdm_scorer.yaml
@@ -68,6 +71,8 @@ V2_KEYS = (
 #: metrics the v2 human filter may override (EC never)
 FILTERED = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 EC_MAX_GAP_S = 0.55  # one-stage adjacency (run_pdm_score_one_stage.infer_start_adjacent_mapping)
+#: how ``num_workers > 1`` run: threads of this process, or worker processes (CPU; `workers.py`)
+PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
 
@@ -89,6 +94,43 @@ class _Rows(NamedTuple):
     scene_index: torch.Tensor
     interval_s: float
     prev_interval_s: float
+
+
+@dataclass(eq=False)
+class PreparedScenes:
+    """Scenes prepared once for many `PDMScorer` calls (what NAVSIM keeps in its metric cache).
+
+    Holds each scene's metric context (agent boxes, map polygons with their edge strips, centerline,
+    lights), its initial and history states, and the scores of its per-scene rows: the reference
+    trajectory's progress (and, with the v2 human filter, the human trajectory's metrics). Scoring proposals
+    of prepared scenes simulates and scores only the proposals, with the same numbers as a plain call.
+    Made by `PDMScorer.prepare`; index its scenes with ``scene_index`` in the call.
+
+    Example:
+        >>> import os, torch
+        >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+        >>> from explorevla_rl.scenes.scene import stack_scenes
+        >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
+        >>> scorer = PDMScorer("v1")
+        >>> scenes = stack_scenes([case_to_scene(case)])
+        >>> prepared = scorer.prepare(scenes)
+        >>> poses = torch.tensor([[p["poses"] for p in case["proposals"]]], dtype=torch.float64)
+        >>> len(prepared), torch.equal(scorer(prepared, poses)["score"], scorer(scenes, poses)["score"])
+        (1, True)
+    """
+
+    version: str
+    human_filter: bool
+    per: dict
+    reference: dict
+    key: str = field(default_factory=lambda: uuid.uuid4().hex)
+
+    def __len__(self) -> int:
+        return int(self.per["s0"].shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.per["s0"].device
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
@@ -136,6 +178,7 @@ class PDMScorer:
         strict: bool = False,
         chunk_size: int = 4096,
         num_workers: int = 1,
+        parallel: str = "threads",
         return_internals: bool = False,
     ) -> None:
         if version not in ("v1", "v2"):
@@ -148,42 +191,56 @@ class PDMScorer:
             raise ValueError(f"chunk_size must be a positive number of proposals, got {chunk_size}")
         if int(num_workers) < 1:
             raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
+        if parallel not in PARALLEL:
+            raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
         self.version = version
         self.human_filter = bool(human_filter)
         self.strict = bool(strict)
         self.chunk_size = int(chunk_size)
         self.num_workers = int(num_workers)
+        self.parallel = parallel
         self.return_internals = bool(return_internals)
+        self._pool: ScoringProcesses | None = None
 
     # ----------------------------------------------------------------------------------------------
     def __call__(
         self,
-        scenes: Scene,
+        scenes: Scene | PreparedScenes,
         proposals: torch.Tensor,
         *,
+        scene_index: torch.Tensor | None = None,
         interval_s: float = 0.5,
         prev_proposals: torch.Tensor | None = None,
         prev_interval_s: float = 0.5,
     ) -> TensorDict:
-        if scenes.batch_dims == 0:
-            scenes = stack_scenes([scenes])
+        prepared = scenes if isinstance(scenes, PreparedScenes) else None
+        if prepared is None:
+            if scene_index is not None:
+                raise ValueError(
+                    "scene_index selects scenes of PreparedScenes (scorer.prepare(scenes)); "
+                    "with a Scene batch, pass the selected scenes (scenes[index]) instead"
+                )
+            if scenes.batch_dims == 0:
+                scenes = stack_scenes([scenes])
         if not isinstance(proposals, torch.Tensor) or proposals.ndim != 4:
             shape = (
                 tuple(proposals.shape) if isinstance(proposals, torch.Tensor) else type(proposals).__name__
             )
             raise ValueError(f"proposals must be a tensor [B, G, P, 3] (rear-axle frame), got {shape}")
         B, G = proposals.shape[:2]
-        if scenes.batch_size[0] != B:
+        device = proposals.device
+        if prepared is None and scenes.batch_size[0] != B:
             raise ValueError(
                 f"proposals cover {B} scenes but {scenes.batch_size[0]} scenes were given; "
                 "proposals must be [B, G, P, 3] with B = len(scenes)"
             )
+        if prepared is not None:
+            scene_index = self._check_prepared(prepared, scene_index, B, device)
         if prev_proposals is not None and tuple(prev_proposals.shape[:2]) != (B, G):
             raise ValueError(
                 f"prev_proposals must be [B={B}, G={G}, P, 3], got {tuple(prev_proposals.shape)}"
             )
-        device = proposals.device
-        if scenes.ego_pose.device != device:
+        if prepared is None and scenes.ego_pose.device != device:
             scenes = scenes.to(device)
         proposals = proposals.to(torch.float64)
         reason = self._check(proposals)  # [B, G]
@@ -197,7 +254,8 @@ class PDMScorer:
             return TensorDict(
                 {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
             )
-        self._check_route(scenes)
+        if prepared is None:
+            self._check_route(scenes)
         if reason.ndim == 2 and proposals.shape[-1] == 3 and proposals.shape[-2] >= 1:
             flat = proposals.reshape(N, proposals.shape[-2], 3)
             flat = torch.where(
@@ -208,28 +266,11 @@ class PDMScorer:
         prev_flat = None
         if prev_proposals is not None and prev_proposals.shape[-1] == 3 and prev_proposals.ndim == 4:
             prev_flat = prev_proposals.to(device=device, dtype=torch.float64).reshape(N, -1, 3)
-        groups = self._scene_groups(B, G)
-        if len(groups) == 1:  # one group of scenes; its row spans may still run concurrently
-            out = self._score_scenes(
-                scenes, flat, prev_flat, G, float(interval_s), float(prev_interval_s), self.num_workers
-            )
-        else:  # whole groups of scenes (context build included) in concurrent threads
-
-            def run(group: tuple[int, int]) -> dict:
-                lo, hi = group[0] * G, group[1] * G
-                return self._score_scenes(
-                    scenes[group[0] : group[1]],
-                    flat[lo:hi],
-                    None if prev_flat is None else prev_flat[lo:hi],
-                    G,
-                    float(interval_s),
-                    float(prev_interval_s),
-                    1,
-                )
-
-            with ThreadPoolExecutor(max_workers=len(groups)) as pool:
-                parts = list(pool.map(run, groups))
-            out = {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
+        times = (float(interval_s), float(prev_interval_s))
+        if prepared is None:
+            out = self._run_scenes(scenes, flat, prev_flat, G, times)
+        else:
+            out = self._run_prepared(prepared, flat, prev_flat, scene_index.repeat_interleave(G), times)
         sim_bad = out.pop("_sim_bad")
         reason = reason.reshape(N).clone()
         reason[(reason == InvalidReason.OK) & sim_bad] = InvalidReason.SIMULATION_FAILED
@@ -243,6 +284,180 @@ class PDMScorer:
         return TensorDict(
             {k: v.reshape(B, G, *v.shape[1:]) for k, v in out.items()}, batch_size=[B, G], device=device
         )
+
+    def prepare(self, scenes: Scene) -> PreparedScenes:
+        """Prepare ``scenes [B]`` once for many calls: `PreparedScenes` (metric context, initial states and
+        the per-scene rows' scores), on the scenes' device. Score them with ``scorer(prepared, proposals
+        [B', G, P, 3], scene_index=[B'])`` (``scene_index`` may be left out when ``B' = B``)."""
+        if scenes.batch_dims == 0:
+            scenes = stack_scenes([scenes])
+        self._check_route(scenes)
+        per = self._prepare(scenes)
+        extra, extra_index = self._extra_rows(per)
+        rows = _Rows(extra.new_zeros(0, 1, 3), None, extra_index[:0], 0.5, 0.5)
+        every, _ = self._score_spans(rows, per, extra, extra_index, 1)
+        reference = self._reference_terms(every, scenes.batch_size[0])
+        del per["extra"]
+        return PreparedScenes(self.version, self.human_filter, per, reference)
+
+    def close(self) -> None:
+        """Stop the worker processes of ``parallel="processes"`` (a later call starts new ones)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_pool"] = None  # processes stay with their owner
+        return state
+
+    def _check_prepared(
+        self, prepared: PreparedScenes, scene_index: torch.Tensor | None, B: int, device: torch.device
+    ) -> torch.Tensor:
+        """Check prepared scenes against this scorer and the proposals; the scene index ``[B]``."""
+        if (prepared.version, prepared.human_filter) != (self.version, self.human_filter):
+            raise ValueError(
+                f"the scenes were prepared for PDMScorer({prepared.version!r}, human_filter="
+                f"{prepared.human_filter}) but this scorer is PDMScorer({self.version!r}, human_filter="
+                f"{self.human_filter}); prepare them with this scorer: scorer.prepare(scenes)"
+            )
+        if prepared.device != device:
+            raise ValueError(
+                f"the scenes were prepared on {prepared.device} but the proposals are on {device}; "
+                "prepare scenes on the proposals' device: scorer.prepare(scenes.to(device))"
+            )
+        S = len(prepared)
+        if scene_index is None:
+            if B != S:
+                raise ValueError(
+                    f"proposals cover {B} scenes but {S} scenes were prepared; pass scene_index [B] "
+                    "(int64, which prepared scene each row of proposals belongs to)"
+                )
+            return torch.arange(S, device=device)
+        index = torch.as_tensor(scene_index, device=device)
+        if index.shape != (B,) or index.dtype not in (torch.int32, torch.int64):
+            raise ValueError(
+                f"scene_index must be an integer tensor [B={B}] of prepared scene indices, got "
+                f"{index.dtype} {tuple(index.shape)}"
+            )
+        if B and (int(index.min()) < 0 or int(index.max()) >= S):
+            raise ValueError(
+                f"scene_index must be in [0, {S}) (the number of prepared scenes), got values "
+                f"{int(index.min())}..{int(index.max())}"
+            )
+        return index.to(torch.int64)
+
+    def _processes(self, device: torch.device) -> ScoringProcesses | None:
+        """The worker processes of ``parallel="processes"`` on CPU (started on first use), else None."""
+        if self.parallel != "processes" or self.num_workers < 2 or device.type != "cpu":
+            return None
+        if self._pool is None:
+            self._pool = ScoringProcesses(self.num_workers - 1)
+        return self._pool
+
+    def _config(self) -> tuple:
+        """What a worker process needs to build an equal scorer (one that scores in its own thread)."""
+        return (
+            ("version", self.version),
+            ("human_filter", self.human_filter),
+            ("chunk_size", self.chunk_size),
+            ("return_internals", self.return_internals),
+        )
+
+    def _in_processes(self, pool: ScoringProcesses, requests: list, local) -> list[dict]:
+        """Send ``requests`` ``[(kind, payload)]`` to workers 0.., run ``local()`` here meanwhile; every
+        answer (``local``'s first) once all came back. A failure is raised after every worker answered."""
+        config = self._config()
+        sent = 0
+        try:
+            for worker, (kind, payload) in enumerate(requests):
+                pool.send(worker, kind, config, payload)
+                sent += 1
+            parts = [local()]
+        finally:
+            answers, error = [], None
+            for worker in range(sent):
+                try:
+                    answers.append(pool.receive(worker))
+                except RuntimeError as exc:  # every answer is read before raising (no stale answers)
+                    error = error or exc
+            if error is not None:
+                self.close()
+                raise error
+        return parts + answers
+
+    def _run_scenes(self, scenes: Scene, flat: torch.Tensor, prev_flat, G: int, times) -> dict:
+        """Score ``B`` scenes' ``[B * G]`` rows: in one group, or in groups of whole scenes (context build
+        included) in threads or processes."""
+        groups = self._scene_groups(scenes.batch_size[0], G)
+        if len(groups) == 1:  # one group of scenes; its row spans may still run concurrently
+            workers = 1 if self.parallel == "processes" else self.num_workers
+            return self._score_scenes(scenes, flat, prev_flat, G, *times, workers)
+
+        def rows(group: tuple[int, int]) -> tuple:
+            lo, hi = group[0] * G, group[1] * G
+            return flat[lo:hi], None if prev_flat is None else prev_flat[lo:hi]
+
+        pool = self._processes(flat.device)
+        if pool is not None:
+            requests = [
+                (
+                    "scenes",
+                    (scene_fields(scenes, *g), *(x if x is None else x.clone() for x in rows(g)), G, *times),
+                )
+                for g in groups[1:]
+            ]
+            first = groups[0]
+            parts = self._in_processes(
+                pool,
+                requests,
+                lambda: self._score_scenes(scenes[first[0] : first[1]], *rows(first), G, *times, 1),
+            )
+        else:
+
+            def run(group: tuple[int, int]) -> dict:
+                return self._score_scenes(scenes[group[0] : group[1]], *rows(group), G, *times, 1)
+
+            with ThreadPoolExecutor(max_workers=len(groups)) as pool_:
+                parts = list(pool_.map(run, groups))
+        return {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
+
+    def _run_prepared(
+        self, prepared: PreparedScenes, flat: torch.Tensor, prev_flat, scene_index: torch.Tensor, times
+    ) -> dict:
+        """Score ``[n]`` proposal rows of prepared scenes: in spans (threads), or in equal shares of rows
+        in processes."""
+        pool = self._processes(flat.device)
+        n = flat.shape[0]
+        shares = self.num_workers if n >= self.num_workers * MIN_ROWS_PER_WORKER else 1
+        if pool is None or shares < 2:
+            workers = 1 if pool is not None else self.num_workers
+            return self._score_prepared(prepared, flat, prev_flat, scene_index, *times, workers)
+        edges = [n * j // shares for j in range(shares + 1)]
+        spans = list(itertools.pairwise(edges))
+        config = self._config()
+        for worker in range(len(spans) - 1):
+            pool.keep(worker, config, prepared)
+
+        def cut(x, lo, hi):
+            return None if x is None else x[lo:hi].clone()
+
+        requests = [
+            (
+                "prepared",
+                (prepared.key, cut(flat, lo, hi), cut(prev_flat, lo, hi), cut(scene_index, lo, hi), *times),
+            )
+            for lo, hi in spans[1:]
+        ]
+        lo0, hi0 = spans[0]
+        parts = self._in_processes(
+            pool,
+            requests,
+            lambda: self._score_prepared(
+                prepared, flat[lo0:hi0], cut(prev_flat, lo0, hi0), scene_index[lo0:hi0], *times, 1
+            ),
+        )
+        return {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
 
     def _score_keys(self) -> tuple[str, ...]:
         return V1_KEYS if self.version == "v1" else V2_KEYS
@@ -391,7 +606,8 @@ class PDMScorer:
         prev_interval_s: float,
         workers: int,
     ) -> dict:
-        """Prepare, simulate and score ``b`` scenes with ``per_scene`` proposals each (rows scene-major).
+        """Prepare, simulate and score ``b`` scenes with ``per_scene`` proposals each (rows scene-major);
+        the per-scene rows (reference, human) are scored in the same spans as the proposals.
 
         Shapes:
             flat [b * per_scene, P, 3], prev_flat [b * per_scene, P', 3] or None -> columns [b * per_scene]
@@ -400,19 +616,61 @@ class PDMScorer:
         b = scenes.batch_size[0]
         scene_index = torch.arange(b, device=flat.device).repeat_interleave(per_scene)
         rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
-        every, props = self._score_spans(rows, per, workers)
-        return self._finish(every, props, per, scene_index)
+        extra, extra_index = self._extra_rows(per)
+        every, props = self._score_spans(rows, per, extra, extra_index, workers)
+        E = extra.shape[0]
+        reference = self._reference_terms({k: v[:E] for k, v in every.items()}, b)
+        return self._finish({k: v[E:] for k, v in every.items()}, props, per, reference, scene_index)
 
-    def _score_spans(self, rows: _Rows, per: dict, workers: int) -> tuple[dict, dict]:
-        """Score the per-scene rows then the proposals, in spans of at most ``chunk_size`` rows.
+    def _score_prepared(
+        self,
+        prepared: PreparedScenes,
+        flat: torch.Tensor,
+        prev_flat: torch.Tensor | None,
+        scene_index: torch.Tensor,
+        interval_s: float,
+        prev_interval_s: float,
+        workers: int,
+    ) -> dict:
+        """Simulate and score proposal rows of prepared scenes (their reference rows are already scored).
+
+        Shapes:
+            flat [n, P, 3], prev_flat [n, P', 3] or None, scene_index int64 [n] -> columns [n]
+        """
+        rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+        none = flat.new_zeros(0, M.NUM_STATES, 3)
+        every, props = self._score_spans(rows, prepared.per, none, scene_index[:0], workers)
+        return self._finish(every, props, prepared.per, prepared.reference, scene_index)
+
+    @staticmethod
+    def _extra_rows(per: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-scene rows ``[E, 41, 3]`` (global poses: the reference, then the human with the v2
+        filter) and their scene indices ``[E]``."""
+        extra = _cat(per["extra"])
+        B = per["s0"].shape[0]
+        return extra, torch.arange(B, device=extra.device).repeat(len(per["extra"]))
+
+    def _reference_terms(self, every: dict, num_scenes: int) -> dict:
+        """What proposals read of the per-scene rows' metrics ``every [E]``: the reference's masked and raw
+        progress ``[B]`` and, with the human filter, the human's filtered metrics ``[B]``."""
+        B = num_scenes
+        out = {
+            "masked": every["progress_raw"][:B] * every["_mult"][:B],
+            "raw": every["progress_raw"][:B],
+        }
+        if self.human_filter:
+            out["human"] = {k: every[k][B : 2 * B] for k in FILTERED if k in every}
+        return out
+
+    def _score_spans(
+        self, rows: _Rows, per: dict, extra: torch.Tensor, extra_index: torch.Tensor, workers: int
+    ) -> tuple[dict, dict]:
+        """Score the per-scene rows ``extra [E, 41, 3]`` then the proposals, in spans of at most
+        ``chunk_size`` rows.
 
         Returns the concatenated span results: ``every`` covers all ``E + N`` rows (``E`` per-scene rows
         first), ``props`` only the ``N`` proposal rows.
         """
-        B = per["s0"].shape[0]
-        extra = torch.cat(per["extra"]) if len(per["extra"]) > 1 else per["extra"][0]  # [E, 41, 3]
-        copies = len(per["extra"])
-        extra_index = torch.arange(B, device=extra.device).repeat(copies)  # [E]
         total = extra.shape[0] + rows.poses.shape[0]
         spans = self._spans(total, workers)
 
@@ -500,16 +758,15 @@ class PDMScorer:
             props["states"] = states[n_extra:]  # [m, 41, 11] global
         return every, props
 
-    def _finish(self, every: dict, props: dict, per: dict, scene_index: torch.Tensor) -> dict:
+    def _finish(self, m: dict, props: dict, per: dict, reference: dict, scene_index: torch.Tensor) -> dict:
         """EP against each scene's reference, the aggregate scores and the output columns of the proposals.
 
         Shapes:
-            every: per-row metrics ``[E + N]``, props: ``[N]``, scene_index ``[N]``; returns columns ``[N]``
+            m, props: per-proposal metrics ``[N]``, reference: `_reference_terms` ``[B]``, scene_index
+            ``[N]``; returns columns ``[N]``
         """
-        B = per["s0"].shape[0]
-        E = B * len(per["extra"])
-        m = {k: v[E:] for k, v in every.items()}  # the proposals
-        ref_masked = (every["progress_raw"][:B] * every["_mult"][:B])[scene_index]
+        m = dict(m)
+        ref_masked = reference["masked"][scene_index]
         mult = m.pop("_mult")
         ep = M.ego_progress(m["progress_raw"], mult, ref_masked, version=self.version)
         out = {"_sim_bad": props["_sim_bad"]}
@@ -527,10 +784,8 @@ class PDMScorer:
             sub.update(ep=ep, ttc=m["ttc"], lk=m["lk"], hc=props["hc"])
             raw = self._aggregate_v2(sub, ec)
             if self.human_filter:
-                human = {k: v[B : 2 * B] for k, v in every.items()}
-                zero = {
-                    k: ((human[k] == 0.0) & per["has_expert"])[scene_index] for k in FILTERED if k in human
-                }
+                human = reference["human"]
+                zero = {k: ((human[k] == 0.0) & per["has_expert"])[scene_index] for k in human}
                 filtered = {
                     k: torch.where(zero[k], torch.ones_like(v), v) if k in zero else v for k, v in sub.items()
                 }
@@ -550,7 +805,7 @@ class PDMScorer:
                 states=props["states"],
                 ego_areas=m["ego_areas"],
                 progress_raw=m["progress_raw"],
-                reference_progress_raw=every["progress_raw"][:B][scene_index],
+                reference_progress_raw=reference["raw"][scene_index],
                 collision_time_idx=m["collision_time_idx"],
                 ttc_time_idx=m["ttc_time_idx"],
             )

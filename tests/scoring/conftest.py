@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference import load_cases
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 
 F64 = torch.float64
@@ -155,3 +155,17 @@ def road():
 def along():
     """The `states_along` factory."""
     return states_along
+
+
+@pytest.fixture(scope="session")
+def small(public_cases):
+    """Six cases (8 x 0.5 s proposals only), with an agent, a static object, a red light."""
+    picked = [c for c in public_cases if all(p["sampling"]["num_poses"] == 8 for p in c["proposals"])]
+    kinds = {}
+    for c in picked:
+        kinds.setdefault(c["scene_type"], c)
+    cases = [
+        kinds[k] for k in ("lead_vehicle", "static_obstacle", "red_light", "offroad", "curve", "comfort")
+    ]
+    group = case_proposals(cases)[0]
+    return stack_scenes([case_to_scene(c) for c in cases]), group.poses, group.prev_poses, cases

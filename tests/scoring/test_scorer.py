@@ -6,26 +6,11 @@ import math
 import pytest
 import torch
 
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene
 from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scoring import InvalidReason, PDMScorer
 from explorevla_rl.scoring.scorer import MIN_ROWS_PER_WORKER
 
 F64 = torch.float64
-
-
-@pytest.fixture(scope="module")
-def small(public_cases):
-    """Six cases (8 x 0.5 s proposals only), with an agent, a static object, a red light."""
-    picked = [c for c in public_cases if all(p["sampling"]["num_poses"] == 8 for p in c["proposals"])]
-    kinds = {}
-    for c in picked:
-        kinds.setdefault(c["scene_type"], c)
-    cases = [
-        kinds[k] for k in ("lead_vehicle", "static_obstacle", "red_light", "offroad", "curve", "comfort")
-    ]
-    group = case_proposals(cases)[0]
-    return stack_scenes([case_to_scene(c) for c in cases]), group.poses, group.prev_poses, cases
 
 
 @pytest.mark.parametrize("version", ["v1", "v2"])

@@ -1,0 +1,223 @@
+"""Worker processes for `PDMScorer(parallel="processes")`: shares of one call scored on other CPU cores.
+
+Threads share one interpreter, and the scorer's many small torch calls contend for it; processes do not,
+so two processes on two cores score about twice as fast as one. A `ScoringProcesses` pool starts its
+processes on first use and keeps them: forked where the platform can (no re-import of the caller's main
+module, no start-up cost; each runs torch on one thread, as DataLoader workers do), else spawned. Each
+takes requests from its own queue and answers on its own queue. Tensors travel through shared memory
+(``torch.multiprocessing``), so a request carries handles, not copies. Prepared scenes (`PreparedScenes`)
+are sent to a process once and kept there (the latest `KEEP_PREPARED` of them), so later calls on them
+send only the proposals.
+
+A worker that raises sends its traceback back and the call raises it; a worker that dies (killed, out of
+memory) fails the call with its exit code; a worker whose parent is gone exits.
+
+Example:
+    >>> from explorevla_rl.scoring.workers import ScoringProcesses
+    >>> pool = ScoringProcesses(1)
+    >>> pool.num_processes, pool.started
+    (1, False)
+    >>> pool.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import traceback
+import weakref
+from collections import OrderedDict
+from types import SimpleNamespace
+from typing import Any
+
+import torch
+import torch.multiprocessing as mp
+
+__all__ = ["KEEP_PREPARED", "SCORED_FIELDS", "ScoringProcesses", "scene_fields"]
+
+#: prepared scene sets a worker keeps (least recently used dropped first)
+KEEP_PREPARED = 4
+#: seconds between liveness checks while waiting on a queue
+_POLL_S = 1.0
+#: the `Scene` fields the scorer reads (`PDMScorer._prepare`, `metrics.build_context`)
+SCORED_FIELDS = (
+    "ego_time_us",
+    "ego_pose",
+    "ego_velocity_mps",
+    "ego_acceleration_mps2",
+    "ego_steering_rad",
+    "expert_poses",
+    "has_expert",
+    "agent_class",
+    "agent_size_m",
+    "agent_present",
+    "agent_pose",
+    "agent_velocity_mps",
+    "agent_valid",
+    "polygon_xy",
+    "polygon_num_vertices",
+    "polygon_layer",
+    "polygon_on_route",
+    "centerline",
+    "centerline_valid",
+    "light_polygon_index",
+    "light_red",
+    "light_valid",
+    "reference_poses",
+    "reference_interval_s",
+    "reference_valid",
+)
+
+
+def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
+    """Scenes ``[lo, hi)`` of a batch as a dict of contiguous tensors of `SCORED_FIELDS` (no images, no
+    strings); polygon vertex padding beyond the longest real ring is cut."""
+    out = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
+    nv = out["polygon_num_vertices"]
+    if nv.numel():
+        out["polygon_xy"] = out["polygon_xy"][:, :, : max(int(nv.max()), 1)]
+    return {name: x.contiguous().clone() for name, x in out.items()}
+
+
+def _as_scenes(fields: dict[str, torch.Tensor]) -> SimpleNamespace:
+    """A stand-in for a `Scene` batch with the scored fields (what `PDMScorer._prepare` reads)."""
+    return SimpleNamespace(**fields, batch_size=torch.Size([fields["ego_pose"].shape[0]]))
+
+
+def _worker_main(requests, results, parent_pid: int) -> None:
+    """One worker process: answer requests until told to stop or the parent is gone."""
+    from explorevla_rl.scoring.scorer import PDMScorer
+
+    torch.set_num_threads(1)
+    scorers: dict[tuple, PDMScorer] = {}
+    prepared: OrderedDict[str, Any] = OrderedDict()
+    while True:
+        try:
+            message = requests.get(timeout=_POLL_S)
+        except queue.Empty:
+            if os.getppid() != parent_pid:
+                return
+            continue
+        if message is None:
+            return
+        kind, config, payload = message
+        try:
+            scorer = scorers.get(config)
+            if scorer is None:
+                scorer = scorers[config] = PDMScorer(**dict(config))
+            if kind == "keep":
+                key, value = payload
+                prepared[key] = value
+                while len(prepared) > KEEP_PREPARED:
+                    prepared.popitem(last=False)
+                answer = None
+            elif kind == "scenes":
+                fields, flat, prev, per_scene, interval_s, prev_interval_s = payload
+                answer = scorer._score_scenes(
+                    _as_scenes(fields), flat, prev, per_scene, interval_s, prev_interval_s, 1
+                )
+            elif kind == "prepared":
+                key, flat, prev, scene_index, interval_s, prev_interval_s = payload
+                prepared.move_to_end(key)
+                answer = scorer._score_prepared(
+                    prepared[key], flat, prev, scene_index, interval_s, prev_interval_s, 1
+                )
+            else:
+                raise ValueError(f"unknown request kind {kind!r}")
+            results.put(("ok", answer))
+        except Exception:  # sent back and raised by the caller, with this traceback
+            results.put(("error", traceback.format_exc()))
+
+
+def _stop(processes: list, requests: list) -> None:
+    for q in requests:
+        with contextlib.suppress(OSError, ValueError):  # a closed queue: its process is gone
+            q.put(None)
+    for p in processes:
+        p.join(timeout=5.0)
+        if p.is_alive():
+            p.terminate()
+
+
+class ScoringProcesses:
+    """``num_processes`` worker processes that score shares of `PDMScorer` calls (CPU tensors only).
+
+    Args:
+        num_processes: worker processes (the calling process scores a share too).
+
+    Example:
+        >>> pool = ScoringProcesses(2)
+        >>> pool.started
+        False
+        >>> pool.close()
+    """
+
+    def __init__(self, num_processes: int) -> None:
+        if int(num_processes) < 1:
+            raise ValueError(f"num_processes must be a positive number, got {num_processes}")
+        self.num_processes = int(num_processes)
+        self._processes: list = []
+        self._requests: list = []
+        self._results: list = []
+        self._kept: list[OrderedDict[str, None]] = []
+        self._finalizer = None
+
+    @property
+    def started(self) -> bool:
+        return bool(self._processes)
+
+    def _start(self) -> None:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        for _ in range(self.num_processes):
+            requests, results = ctx.Queue(), ctx.Queue()
+            proc = ctx.Process(target=_worker_main, args=(requests, results, os.getpid()), daemon=True)
+            proc.start()
+            self._processes.append(proc)
+            self._requests.append(requests)
+            self._results.append(results)
+            self._kept.append(OrderedDict())
+        self._finalizer = weakref.finalize(self, _stop, self._processes, self._requests)
+
+    def send(self, worker: int, kind: str, config: tuple, payload: tuple) -> None:
+        """Queue one request for ``worker``; `receive` returns its answer."""
+        if not self.started:
+            self._start()
+        self._requests[worker].put((kind, config, payload))
+
+    def keep(self, worker: int, config: tuple, prepared) -> None:
+        """Make sure ``worker`` holds ``prepared`` (sent once; the latest `KEEP_PREPARED` kept)."""
+        kept = self._kept[worker] if self.started else None
+        if kept is not None and prepared.key in kept:
+            kept.move_to_end(prepared.key)
+            return
+        self.send(worker, "keep", config, (prepared.key, prepared))
+        self.receive(worker)
+        kept = self._kept[worker]
+        kept[prepared.key] = None
+        while len(kept) > KEEP_PREPARED:
+            kept.popitem(last=False)
+
+    def receive(self, worker: int) -> Any:
+        """The answer to ``worker``'s oldest request; raises when it failed or the process died."""
+        while True:
+            try:
+                status, value = self._results[worker].get(timeout=_POLL_S)
+                break
+            except queue.Empty:
+                proc = self._processes[worker]
+                if not proc.is_alive():
+                    raise RuntimeError(
+                        f"PDM scoring worker process {worker} (pid {proc.pid}) died with exit code "
+                        f"{proc.exitcode}; the scorer starts new processes on its next call"
+                    ) from None
+        if status == "error":
+            raise RuntimeError(f"PDM scoring worker process {worker} failed:\n{value}")
+        return value
+
+    def close(self) -> None:
+        """Stop the processes (a later request starts new ones)."""
+        if self._finalizer is not None:
+            self._finalizer()
+        self._processes, self._requests, self._results, self._kept = [], [], [], []
+        self._finalizer = None

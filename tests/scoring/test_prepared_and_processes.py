@@ -1,0 +1,148 @@
+"""PDMScorer.prepare (scenes prepared once) and parallel="processes": the same numbers as a plain call."""
+
+import os
+import pickle
+import signal
+
+import pytest
+import torch
+
+from explorevla_rl.scoring import PDMScorer
+from explorevla_rl.scoring.workers import KEEP_PREPARED, ScoringProcesses
+
+KINDS = [("v1", False), ("v2", False), ("v2", True)]
+IDS = ["v1", "v2", "v2_hf"]
+#: simulated internals: the BLAS product of the velocity fit may round per batch size
+ROUNDED = ("states", "prev_states", "progress_raw", "reference_progress_raw")
+
+
+def assert_same(want, got, context):
+    assert set(got.keys()) == set(want.keys()), context
+    for key in want.keys():  # noqa: SIM118 (TensorDict)
+        a, b = want[key].nan_to_num(-1), got[key].nan_to_num(-1)
+        if key in ROUNDED:
+            assert torch.allclose(a, b, rtol=0.0, atol=1e-12), (context, key)
+        else:
+            assert torch.equal(a, b), (context, key)
+
+
+@pytest.mark.parametrize(("version", "human_filter"), KINDS, ids=IDS)
+def test_prepared_scenes_score_as_a_plain_call(small, version, human_filter):
+    scenes, poses, prev, _ = small
+    prev = None if version == "v1" else prev
+    scorer = PDMScorer(version, human_filter=human_filter, return_internals=True)
+    want = scorer(scenes, poses, prev_proposals=prev)
+    prepared = scorer.prepare(scenes)
+    assert len(prepared) == 6
+    assert_same(want, scorer(prepared, poses, prev_proposals=prev), "all scenes")
+    # any selection of prepared scenes, repeats and order included
+    pick = torch.tensor([3, 0, 3, 5])
+    got = scorer(prepared, poses[pick], scene_index=pick, prev_proposals=None if prev is None else prev[pick])
+    assert_same(want[pick], got, "selection")
+
+
+def test_prepared_scenes_errors_name_the_fix(small):
+    scenes, poses, _, _ = small
+    v1 = PDMScorer("v1")
+    prepared = v1.prepare(scenes)
+    with pytest.raises(ValueError, match=r"prepared for PDMScorer\('v1'.*scorer.prepare\(scenes\)"):
+        PDMScorer("v2")(prepared, poses)
+    with pytest.raises(ValueError, match="4 scenes but 6 scenes were prepared; pass scene_index"):
+        v1(prepared, poses[:4])
+    with pytest.raises(ValueError, match=r"scene_index must be in \[0, 6\).*0\.\.6"):
+        v1(prepared, poses[:2], scene_index=torch.tensor([0, 6]))
+    with pytest.raises(ValueError, match=r"scene_index must be an integer tensor \[B=2\]"):
+        v1(prepared, poses[:2], scene_index=torch.tensor([0.0, 1.0]))
+    with pytest.raises(ValueError, match=r"scene_index selects scenes of PreparedScenes.*scenes\[index\]"):
+        v1(scenes, poses, scene_index=torch.arange(6))
+
+
+def test_parallel_argument_is_checked():
+    with pytest.raises(ValueError, match=r"parallel must be one of \('threads', 'processes'\), got 'fork'"):
+        PDMScorer("v1", parallel="fork")
+    with pytest.raises(ValueError, match="num_processes must be a positive number, got 0"):
+        ScoringProcesses(0)
+
+
+@pytest.fixture
+def one_row_per_worker(monkeypatch):
+    """Split even the six-scene batch over the workers."""
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)
+
+
+@pytest.mark.parametrize(("version", "human_filter"), KINDS, ids=IDS)
+def test_processes_score_as_one_process(small, one_row_per_worker, version, human_filter):
+    scenes, poses, prev, _ = small
+    prev = None if version == "v1" else prev
+    kw = {"human_filter": human_filter, "return_internals": True}
+    want = PDMScorer(version, **kw)(scenes, poses, prev_proposals=prev)
+    scorer = PDMScorer(version, num_workers=3, parallel="processes", **kw)
+    try:
+        assert scorer._scene_groups(6, 8) == [(0, 2), (2, 4), (4, 6)]
+        assert_same(want, scorer(scenes, poses, prev_proposals=prev), "scene groups in processes")
+        assert scorer._pool.started and scorer._pool.num_processes == 2
+        prepared = scorer.prepare(scenes)
+        for _ in range(2):  # the second call finds the prepared scenes already in the workers
+            assert_same(want, scorer(prepared, poses, prev_proposals=prev), "prepared rows in processes")
+        assert all(prepared.key in kept for kept in scorer._pool._kept)
+    finally:
+        scorer.close()
+
+
+def test_a_failing_worker_raises_its_traceback_and_the_next_call_works(small, one_row_per_worker):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes")
+    try:
+        want = scorer(scenes, poses)
+        pool = scorer._pool
+        pool.send(0, "nonsense", scorer._config(), ())
+        failed = r"(?s)worker process 0 failed:\nTraceback.*unknown request kind 'nonsense'"
+        with pytest.raises(RuntimeError, match=failed):
+            pool.receive(0)
+        assert torch.equal(scorer(scenes, poses)["score"], want["score"])  # no stale answer in the queue
+    finally:
+        scorer.close()
+
+
+def test_a_killed_worker_fails_the_call_by_name_and_the_next_call_starts_new_ones(small, one_row_per_worker):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes")
+    try:
+        want = scorer(scenes, poses)
+        victim = scorer._pool._processes[0]
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.join(timeout=10)
+        died = rf"worker process 0 \(pid {victim.pid}\) died with exit code -9"
+        with pytest.raises(RuntimeError, match=died):
+            scorer(scenes, poses)
+        assert scorer._pool is None
+        assert torch.equal(scorer(scenes, poses)["score"], want["score"])
+    finally:
+        scorer.close()
+
+
+def test_workers_keep_only_the_latest_prepared_scenes(small, one_row_per_worker):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes")
+    try:
+        sets = [scorer.prepare(scenes) for _ in range(KEEP_PREPARED + 1)]
+        for prepared in sets:
+            scorer(prepared, poses)
+        assert list(scorer._pool._kept[0]) == [p.key for p in sets[1:]]
+        want = PDMScorer("v1")(scenes, poses)["score"]
+        assert torch.equal(scorer(sets[0], poses)["score"], want)  # dropped, so sent again
+    finally:
+        scorer.close()
+
+
+def test_a_scorer_pickles_without_its_processes(small, one_row_per_worker):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes")
+    try:
+        want = scorer(scenes, poses)["score"]
+        copy = pickle.loads(pickle.dumps(scorer))
+        assert copy._pool is None and copy.parallel == "processes"
+        assert torch.equal(copy(scenes, poses)["score"], want)
+        copy.close()
+    finally:
+        scorer.close()
