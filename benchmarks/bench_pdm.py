@@ -5,11 +5,15 @@ proposals each (G = 1 for a single proposal). The ratio column compares with the
 pipeline's time per proposal on the same machine class (one official ``pdm_score`` call per proposal,
 ``official_timing.md`` of the reference set). A profile of the largest batch shows where the time goes.
 
-Every setting ``TxW`` (T torch intra-op threads, W scorer worker threads, ``PDMScorer(num_workers=W)``)
-is timed side by side: for each version and size the settings take turns, call by call, so a change in
-the machine's load hits them alike. The markdown goes to stdout (and to ``--out`` when given).
+Every setting ``TxW`` (T torch intra-op threads, W scorer worker threads, ``PDMScorer(num_workers=W)``;
+``TxWp``: W worker processes, ``parallel="processes"``) is timed in two modes: ``plain`` calls pass the
+scenes, so each call builds their metric context and scores their reference rows; ``prepared`` calls
+pass `PreparedScenes` made once by ``PDMScorer.prepare`` (what NAVSIM's metric cache holds; the official
+timing, too, excludes building it), whose preparation time is reported beside. For each version and size
+the settings and modes take turns, call by call, so a change in the machine's load hits them alike. The
+markdown goes to stdout (and to ``--out`` when given).
 
-    python benchmarks/bench_pdm.py [--sizes 1 8 64 512 4096] [--repeats 3] [--settings 1x1 1x2]
+    python benchmarks/bench_pdm.py [--sizes 1 8 64 512 4096] [--repeats 3] [--settings 1x1 1x2 1x2p]
         [--out FILE]
 """
 
@@ -73,35 +77,56 @@ def build_inputs(size: int):
     return batch, poses
 
 
-def parse_setting(text: str) -> tuple[int, int]:
-    """``"TxW"`` -> (torch threads, scorer workers)."""
+MODES = ("plain", "prepared")
+
+
+def parse_setting(text: str) -> tuple[int, int, str]:
+    """``"TxW"`` -> (torch threads, scorer worker threads, "threads"); ``"TxWp"``: worker processes."""
+    body = text.lower()
+    parallel = "processes" if body.endswith("p") else "threads"
     try:
-        threads, workers = (int(part) for part in text.lower().split("x"))
+        threads, workers = (int(part) for part in body.rstrip("p").split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"a setting is TxW (torch threads x scorer worker threads), e.g. 1x2; got {text!r}"
+            "a setting is TxW (torch threads x scorer worker threads, e.g. 1x2) or TxWp (W worker "
+            f"processes, e.g. 1x2p); got {text!r}"
         ) from None
     if threads < 1 or workers < 1:
         raise argparse.ArgumentTypeError(f"threads and workers must be >= 1, got {text!r}")
-    return threads, workers
+    return threads, workers, parallel
 
 
-def time_settings(version, settings, scenes, poses, repeats: int) -> dict:
-    """Median wall-clock and process CPU seconds of one call per setting, the settings taking turns."""
-    scorers = {s: PDMScorer(version, num_workers=s[1]) for s in settings}
-    for setting, scorer in scorers.items():  # warm-up (allocator, caches, thread pools)
+def setting_name(setting: tuple[int, int, str]) -> str:
+    threads, workers, parallel = setting
+    return f"{threads} x {workers}" + (" processes" if parallel == "processes" and workers > 1 else "")
+
+
+def time_settings(version, settings, scenes, poses, repeats: int) -> tuple[dict, float]:
+    """Median wall-clock and process CPU seconds (the worker processes' CPU is not counted: see the
+    CPU column's note) of one call per (setting, mode), taking turns; and the seconds of one
+    ``prepare``."""
+    scorers = {s: PDMScorer(version, num_workers=s[1], parallel=s[2]) for s in settings}
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    prepared = PDMScorer(version).prepare(scenes)
+    prepare_s = time.perf_counter() - t0
+    inputs = {"plain": scenes, "prepared": prepared}
+    keys = [(s, m) for s in settings for m in MODES]
+    for setting, mode in keys:  # warm-up (allocator, caches, thread pools, worker processes)
         torch.set_num_threads(setting[0])
-        scorer(scenes, poses)
-    wall = {s: [] for s in settings}
-    cpu = {s: [] for s in settings}
+        scorers[setting](inputs[mode], poses)
+    wall = {k: [] for k in keys}
+    cpu = {k: [] for k in keys}
     for _ in range(repeats):
-        for setting, scorer in scorers.items():
+        for setting, mode in keys:
             torch.set_num_threads(setting[0])
             w0, c0 = time.perf_counter(), time.process_time()
-            scorer(scenes, poses)
-            wall[setting].append(time.perf_counter() - w0)
-            cpu[setting].append(time.process_time() - c0)
-    return {s: (statistics.median(wall[s]), statistics.median(cpu[s])) for s in settings}
+            scorers[setting](inputs[mode], poses)
+            wall[(setting, mode)].append(time.perf_counter() - w0)
+            cpu[(setting, mode)].append(time.process_time() - c0)
+    for scorer in scorers.values():
+        scorer.close()
+    return {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in keys}, prepare_s
 
 
 def profile(scorer, scenes, poses) -> list[tuple[str, float]]:
@@ -129,16 +154,17 @@ def main() -> int:
         "--settings",
         type=parse_setting,
         nargs="+",
-        default=[(1, 1), (1, 2)],
-        help="TxW: T torch threads, W scorer worker threads (default: 1x1 1x2)",
+        default=[(1, 1, "threads"), (1, 2, "threads"), (1, 2, "processes")],
+        help="TxW: T torch threads, W scorer worker threads; TxWp: W worker processes "
+        "(default: 1x1 1x2 1x2p)",
     )
     parser.add_argument("--out", default=None, help="also write the markdown to this file")
     args = parser.parse_args()
     settings = list(dict.fromkeys(args.settings))
     lines = [
-        "| version | B x G | threads x workers | wall s / call | proposals / s | x official "
-        "| CPU s / call | x official (CPU) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| version | B x G | threads x workers | scenes | wall s / call | proposals / s | x official "
+        "| CPU s / call (this process) | prepare s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     load_before = os.getloadavg()
     results = {}
@@ -147,13 +173,14 @@ def main() -> int:
             scenes, poses = build_inputs(size)
             n = poses.shape[0] * poses.shape[1]
             official = OFFICIAL_S_PER_PROPOSAL[version]
-            timed = time_settings(version, settings, scenes, poses, args.repeats)
-            for (threads, workers), (wall, cpu) in timed.items():
+            timed, prepare_s = time_settings(version, settings, scenes, poses, args.repeats)
+            for (setting, mode), (wall, cpu) in timed.items():
                 rate = n / wall
-                results[(version, size, threads, workers)] = rate
+                results[(version, size, setting, mode)] = rate
+                prep = f"{prepare_s:.4f}" if mode == "prepared" else ""
                 line = (
-                    f"| {version} | {size} | {threads} x {workers} | {wall:.4f} | {rate:,.0f} | "
-                    f"{official * rate:,.0f} | {cpu:.4f} | {official * n / cpu:,.0f} |"
+                    f"| {version} | {size} | {setting_name(setting)} | {mode} | {wall:.4f} | {rate:,.0f} | "
+                    f"{official * rate:,.0f} | {cpu:.4f} | {prep} |"
                 )
                 lines.append(line)
                 print(line, flush=True)
@@ -178,11 +205,14 @@ def main() -> int:
     print("\n".join(prof_lines))
     load = os.getloadavg()
     best = {
-        version: max(
-            (rate, f"{t} x {w}") for (v, s, t, w), rate in results.items() if v == version and s == 4096
+        (version, mode): max(
+            (rate, setting_name(setting))
+            for (v, size, setting, m), rate in results.items()
+            if v == version and size == 4096 and m == mode
         )
         for version in ("v1", "v2")
-        if any(v == version and s == 4096 for v, s, _, _ in results)
+        for mode in MODES
+        if any(v == version and size == 4096 and m == mode for v, size, _, m in results)
     }
     header = [
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
@@ -190,11 +220,15 @@ def main() -> int:
         f"  load average {load_before[0]:.1f} before the table, {load_mid[0]:.1f} after it, "
         f"{load[0]:.1f} after the profile",
         f"- command: `python benchmarks/bench_pdm.py --repeats {args.repeats} --settings "
-        + " ".join(f"{t}x{w}" for t, w in settings)
+        + " ".join(f"{t}x{w}" + ("p" if p == "processes" else "") for t, w, p in settings)
         + "`",
         f"- torch {torch.__version__}, float64, {platform.python_version()}; inputs: public reference cases",
         "  (8 x 0.5 s proposals), G = 8 (G = 1 at B x G = 1); v2 raw (no human filter, no EC),",
         "  as in the official timing; threads x workers = torch intra-op threads x `PDMScorer(num_workers=)`",
+        "  (threads, or worker processes with `parallel=\"processes\"`); scenes: `plain` = a Scene batch per",
+        "  call (context and reference rows built in the call), `prepared` = `PDMScorer.prepare` once",
+        "  (prepare s: its one-thread time for the whole batch, not in the call's time); the CPU column",
+        "  counts this process only (not the worker processes)",
         "- official: NAVSIM pairwise protocol, 21.1 ms / proposal (v1), 28.5 ms (v2, N = 1;",
         "  32.1 ms at N = 64), official_timing.md of the reference set (Intel Xeon, 2 logical CPUs)",
         "",
@@ -202,7 +236,7 @@ def main() -> int:
     targets = [
         "",
         "Targets at B x G = 4096: v1 >= 20,000 proposals/s, v2 >= 14,000; best measured (wall): "
-        + ", ".join(f"{v} {rate:,.0f} ({setting})" for v, (rate, setting) in best.items())
+        + ", ".join(f"{v} {mode} {rate:,.0f} ({setting})" for (v, mode), (rate, setting) in best.items())
         + ".",
     ]
     text = "\n".join(header + lines + targets + prof_lines) + "\n"

@@ -25,6 +25,7 @@ from explorevla_rl import schema
 from explorevla_rl.scoring import area_polygons, geometry
 from explorevla_rl.scoring.area_flags import EgoAreaIndex, ego_areas
 from explorevla_rl.scoring.geometry import OBB
+from explorevla_rl.scoring.polyline import PolylineIndex
 
 __all__ = [
     "EgoAreaIndex",
@@ -38,6 +39,7 @@ __all__ = [
     "lane_keeping_far",
     "no_at_fault_collision",
     "progress_raw",
+    "progress_start",
     "time_to_collision",
     "traffic_light_compliance",
 ]
@@ -54,6 +56,7 @@ DDC_COMPLY_M, DDC_VIOLATE_M = 2.0, 6.0
 PROGRESS_MIN_M = 5.0
 LK_DEVIATION_M = 0.5
 LK_STEPS = math.ceil(2.0 / DT_S - 1e-9)  # 20 consecutive steps
+PROJECT_GROUP, WITHIN_GROUP = 8, 4  # centerline segments per group: progress projection, LK distance
 CONTEXT_FRAMES = {"v1": 51, "v2": 41}  # v1 observation 0..5 s, v2 0..4 s
 
 
@@ -66,6 +69,9 @@ class MetricContext:
         agent_is_agent, agent_stopped bool [B, A]; polygons: `area_polygons.PolygonSet`;
         polygon_layer int64 [B, Q];
         polygon_on_route bool [B, Q]; centerline [B, C, 2]; centerline_valid bool [B, C];
+        centerline_project / centerline_within: `PolylineIndex` of the centerline for progress / LK
+        (None without a centerline; within: v2 only); start_progress_m [B] or None: the arc length of the
+        step-0 box centre, shared by every row of a scene (set by the scorer, which knows that state);
         light_start / light_end [B, L, V, 2]; light_edge_valid bool [B, L, V]; light_box [B, L, 4];
         light_active bool [B, L, 41]
     """
@@ -82,11 +88,14 @@ class MetricContext:
     polygon_on_route: torch.Tensor
     centerline: torch.Tensor
     centerline_valid: torch.Tensor
+    centerline_project: PolylineIndex | None
+    centerline_within: PolylineIndex | None
     light_start: torch.Tensor
     light_end: torch.Tensor
     light_edge_valid: torch.Tensor
     light_box: torch.Tensor
     light_active: torch.Tensor
+    start_progress_m: torch.Tensor | None = None
 
 
 def build_context(scenes, *, version: str) -> MetricContext:
@@ -148,6 +157,15 @@ def build_context(scenes, *, version: str) -> MetricContext:
     polygons = area_polygons.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin)
     # centerline
     centerline = scenes.centerline[..., :2] - origin[:, None, :]
+    has_line = centerline.shape[1] >= 2
+    line_project = (
+        PolylineIndex.build(centerline, scenes.centerline_valid, PROJECT_GROUP) if has_line else None
+    )
+    line_within = (
+        PolylineIndex.build(centerline, scenes.centerline_valid, WITHIN_GROUP)
+        if has_line and version == "v2"
+        else None
+    )
     # traffic lights: on-route red lane connectors
     L = scenes.light_polygon_index.shape[1]
     V = poly_xy.shape[2]
@@ -184,6 +202,8 @@ def build_context(scenes, *, version: str) -> MetricContext:
         polygon_on_route=scenes.polygon_on_route & poly_valid,
         centerline=centerline,
         centerline_valid=scenes.centerline_valid,
+        centerline_project=line_project,
+        centerline_within=line_within,
         light_start=lxy,
         light_end=lend,
         light_edge_valid=ledge_ok,
@@ -478,7 +498,13 @@ def traffic_light_compliance(
 def lane_keeping_far(center: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
     """Whether the box centre is more than 0.5 m from the centerline. center [n, 41, 2] -> bool [n, 41]."""
     near = geometry.polyline_distance_within(
-        center, scene_index, ctx.centerline, ctx.centerline_valid, LK_DEVIATION_M
+        center,
+        scene_index,
+        ctx.centerline,
+        ctx.centerline_valid,
+        LK_DEVIATION_M,
+        segments_per_group=WITHIN_GROUP,
+        index=ctx.centerline_within,
     )
     return ~near
 
@@ -500,12 +526,33 @@ def lane_keeping(far: torch.Tensor, in_intersection: torch.Tensor) -> torch.Tens
 def progress_raw(center: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
     """Progress along the centerline from the first to the last box centre, clipped at 0.
 
+    With ``ctx.start_progress_m`` (every row starts from its scene's initial state) only the last centre
+    is projected.
+
     Shapes:
         center [n, 41, 2] -> [n] metres
     """
+    kw = {"segments_per_group": PROJECT_GROUP, "index": ctx.centerline_project}
+    if ctx.start_progress_m is not None:
+        end = geometry.polyline_project(
+            center[:, -1:], scene_index, ctx.centerline, ctx.centerline_valid, **kw
+        )
+        return (end[:, 0] - torch.index_select(ctx.start_progress_m, 0, scene_index)).clamp(min=0.0)
     ends = torch.stack([center[:, 0], center[:, -1]], 1)  # [n, 2, 2]
-    s = geometry.polyline_project(ends, scene_index, ctx.centerline, ctx.centerline_valid)
+    s = geometry.polyline_project(ends, scene_index, ctx.centerline, ctx.centerline_valid, **kw)
     return (s[:, 1] - s[:, 0]).clamp(min=0.0)
+
+
+def progress_start(center0: torch.Tensor, ctx: MetricContext) -> torch.Tensor:
+    """Arc length of each scene's step-0 box centre (`MetricContext.start_progress_m`).
+
+    Shapes:
+        center0 [B, 1, 2] -> [B] metres
+    """
+    B = center0.shape[0]
+    scene = torch.arange(B, device=center0.device)
+    kw = {"segments_per_group": PROJECT_GROUP, "index": ctx.centerline_project}
+    return geometry.polyline_project(center0, scene, ctx.centerline, ctx.centerline_valid, **kw)[:, 0]
 
 
 def ego_progress(

@@ -13,9 +13,11 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-__all__ = ["polyline_distance_within", "polyline_project"]
+__all__ = ["PolylineIndex", "polyline_distance_within", "polyline_project"]
 
 
 def _segment_groups(polyline: torch.Tensor, valid: torch.Tensor, width: int):
@@ -55,6 +57,53 @@ def _segment_fields(a: torch.Tensor, b: torch.Tensor, ok: torch.Tensor, index: t
     return {k: v.flatten(0, 1).contiguous() for k, v in fields.items()}
 
 
+@dataclass
+class PolylineIndex:
+    """The per-scene part of the polyline queries, computed once: segment groups of ``width`` segments with
+    their boxes and contiguous fields, and each segment's length and start arc length.
+
+    Shapes:
+        lo, hi [B, ng, 2]; fields: rows [B * ng, W] (see `_segment_fields`); seg_len, seg_start [B, S]
+
+    Example:
+        >>> import torch
+        >>> line = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]], dtype=torch.float64)
+        >>> index = PolylineIndex.build(line, torch.ones(1, 3, dtype=torch.bool), 8)
+        >>> pts = torch.tensor([[[4.0, 1.0], [11.0, 5.0]]], dtype=torch.float64)
+        >>> polyline_project(pts, torch.tensor([0]), line, None, index=index).tolist()
+        [[4.0, 15.0]]
+    """
+
+    width: int
+    lo: torch.Tensor
+    hi: torch.Tensor
+    fields: dict
+    seg_len: torch.Tensor
+    seg_start: torch.Tensor
+
+    @classmethod
+    def build(cls, polyline: torch.Tensor, valid: torch.Tensor, width: int) -> PolylineIndex:
+        """From polylines ``[B, C, 2]`` (C >= 2) and their vertex validity ``[B, C]``."""
+        seg_len = torch.where(
+            valid[:, :-1] & valid[:, 1:],
+            torch.linalg.vector_norm(polyline[:, 1:] - polyline[:, :-1], dim=-1),
+            polyline.new_zeros(()),
+        )  # [B, S]
+        a, b, ok, lo, hi, seg_index = _segment_groups(polyline, valid, width)
+        return cls(
+            width=width,
+            lo=lo,
+            hi=hi,
+            fields=_segment_fields(a, b, ok, seg_index),
+            seg_len=seg_len,
+            seg_start=torch.cumsum(seg_len, -1) - seg_len,
+        )
+
+    @property
+    def num_groups(self) -> int:
+        return int(self.lo.shape[1])
+
+
 def _project_rows(px: torch.Tensor, py: torch.Tensor, f: dict, sg: torch.Tensor):
     """Closest-point parameter (clamped) and squared distance of points ``px, py [P, 1]`` to the segment
     rows ``sg [P]`` of fields ``f`` (per-axis operands ``[P, W]``; two-term sums written out)."""
@@ -69,14 +118,16 @@ def polyline_project(
     points: torch.Tensor,
     scene_index: torch.Tensor,
     polyline: torch.Tensor,
-    valid: torch.Tensor,
+    valid: torch.Tensor | None,
     *,
     segments_per_group: int = 8,
+    index: PolylineIndex | None = None,
 ) -> torch.Tensor:
     """Arc length along each scene's polyline to the closest point (shapely ``LineString.project``).
 
     Ties go to the first closest segment, as GEOS; invalid (padding) vertices must come last. Segment groups
-    whose bounding box is farther than the best upper bound are skipped; the result is exact.
+    whose bounding box is farther than the best upper bound are skipped; the result is exact. ``index``
+    (`PolylineIndex.build` of the same polylines) saves the per-scene work; ``valid`` is then unused.
 
     Shapes:
         points [n, M, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> arc length [n, M]
@@ -88,14 +139,10 @@ def polyline_project(
             f"{tuple(polyline.shape)} [B, C, 2]; a scene without a route centerline has no progress "
             "(convert it with a map)"
         )
-    seg_len_all = torch.where(
-        valid[:, :-1] & valid[:, 1:],
-        torch.linalg.vector_norm(polyline[:, 1:] - polyline[:, :-1], dim=-1),
-        polyline.new_zeros(()),
-    )  # [B, S]
-    start_all = torch.cumsum(seg_len_all, -1) - seg_len_all
-    a, b, ok, lo, hi, seg_index = _segment_groups(polyline, valid, segments_per_group)
-    S = seg_len_all.shape[1]
+    if index is None:
+        index = PolylineIndex.build(polyline, valid, segments_per_group)
+    lo, hi, f, ng = index.lo, index.hi, index.fields, index.num_groups
+    S = index.seg_len.shape[1]
     flat = points.reshape(n * Mp, 2)
     sc = scene_index.repeat_interleave(Mp)
     # bounds per point and group, per axis on contiguous [nM, ng] operands: the distance to the group's box
@@ -111,9 +158,8 @@ def polyline_project(
         far2 = far * far if far2 is None else far2.addcmul_(far, far)
     best = far2.amin(-1, keepdim=True)  # every point is within sqrt(best) of some segment
     pi, gi = (gap2 <= best * (1 + 1e-9)).nonzero(as_tuple=True)  # slack: conservative under rounding
-    sg = sc[pi] * a.shape[1] + gi  # (scene, group) row of each pair
+    sg = sc[pi] * ng + gi  # (scene, group) row of each pair
 
-    f = _segment_fields(a, b, ok, seg_index)
     pts = torch.index_select(flat, 0, pi)  # [P, 2]
     t, d2 = _project_rows(pts[:, 0, None], pts[:, 1, None], f, sg)  # [P, W]
     dist = torch.where(torch.index_select(f["ok"], 0, sg), torch.sqrt(d2), torch.full_like(d2, float("inf")))
@@ -122,7 +168,7 @@ def polyline_project(
         dist.reshape(-1),
         idx.reshape(-1),
         t.reshape(-1),
-        pi.repeat_interleave(segments_per_group),
+        pi.repeat_interleave(index.width),
     )
     dmin = torch.full((n * Mp,), float("inf"), dtype=points.dtype, device=points.device)
     dmin = dmin.scatter_reduce(0, pi_f, dist_f, reduce="amin")
@@ -134,7 +180,7 @@ def polyline_project(
     t_best = torch.zeros(n * Mp, dtype=points.dtype, device=points.device)
     t_best[pi_f[pick]] = t_f[pick]
     seg = first.clamp(max=S - 1)
-    measure = start_all[sc, seg] + seg_len_all[sc, seg] * t_best
+    measure = index.seg_start[sc, seg] + index.seg_len[sc, seg] * t_best
     return measure.reshape(n, Mp)
 
 
@@ -146,11 +192,12 @@ def polyline_distance_within(
     threshold: float,
     *,
     segments_per_group: int = 4,
+    index: PolylineIndex | None = None,
 ) -> torch.Tensor:
     """Whether each point lies within ``threshold`` of its scene's polyline (distance <= threshold).
 
     Segments are grouped; a group is tested exactly only where its bounding box grown by ``threshold``
-    contains the point.
+    contains the point. ``index`` (`PolylineIndex.build` of the same polylines) saves the per-scene work.
 
     Shapes:
         points [n, T, 2], scene_index int64 [n], polyline [B, C, 2], valid bool [B, C] -> bool [n, T]
@@ -159,8 +206,9 @@ def polyline_distance_within(
     out = torch.zeros(n * T, dtype=torch.int32, device=points.device)
     if polyline.shape[1] < 2 or n == 0:
         return out.reshape(n, T) > 0
-    a, b, ok, lo, hi, _ = _segment_groups(polyline, valid, segments_per_group)
-    lo, hi = lo - threshold, hi + threshold
+    if index is None:
+        index = PolylineIndex.build(polyline, valid, segments_per_group)
+    lo, hi = index.lo - threshold, index.hi + threshold
     row_lo, row_hi = points.amin(1), points.amax(1)  # [n, 2]
     cand = None
     for axis in (0, 1):  # per axis on contiguous [n, ng] operands
@@ -180,8 +228,8 @@ def polyline_distance_within(
     )  # [P, T]
     k, t = inbox.nonzero(as_tuple=True)
     rr, gg = r[k], g[k]
-    sg = scene_index[rr] * a.shape[1] + gg  # (scene, group) row of each pair
-    f = _segment_fields(a, b, ok, torch.zeros_like(ok, dtype=torch.int64))
+    sg = scene_index[rr] * ng + gg  # (scene, group) row of each pair
+    f = index.fields
     pt = rr * T + t
     px1, py1 = (torch.index_select(points[..., i].reshape(n * T), 0, pt)[:, None] for i in (0, 1))  # [P2, 1]
     _, dist2 = _project_rows(px1, py1, f, sg)  # [P2, W]

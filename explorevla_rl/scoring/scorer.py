@@ -521,6 +521,11 @@ class PDMScorer:
             t0,
             ref_count,
         )
+        # every row starts at its scene's initial state: project that box centre once per scene
+        local0 = s0[:, None, :].clone()  # [B, 1, 11], x, y in the scene frame (as the rows' states)
+        local0[..., :2] -= ctx.origin[:, None, :]
+        center0, _ = M.center_steps(local0)  # [B, 1, 2]
+        ctx.start_progress_m = M.progress_start(center0, ctx)  # [B]
         per = {"ctx": ctx, "s0": s0, "t0": t0, "extra": [ref]}  # extra: per-scene rows [B, 41, 3] each
         if self.version == "v2":
             # a scene without an increasing ego history has no past trajectory: HC = 1 (as NAVSIM with None)
