@@ -36,7 +36,8 @@ class PDMReward(RewardTerm):
     ``scenes [B]`` and proposals ``[B, G, P, 3]``. Writes the score under ``name`` (``"pdms"`` for v1,
     ``"epdms"`` for v2), ``"invalid"`` (rows the scorer refused, e.g. non-finite poses: score 0) and,
     with ``subscores=True``, each sub-score under its NAVSIM name (``"nc"``, ``"dac"``, ...).
-    ``num_workers`` scorer threads score groups of scenes concurrently (`PDMScorer`).
+    ``num_workers`` scorer threads (or worker processes with ``parallel="processes"``, faster on CPU for
+    batches of thousands of rows) score groups of scenes concurrently (`PDMScorer`).
 
     Shapes:
         td [N] ("action" [N, 8, 3]), scenes [N] -> entries [N] (float32; ``invalid`` bool)
@@ -49,8 +50,8 @@ class PDMReward(RewardTerm):
     extra_outputs: ClassVar[dict[str, torch.dtype]] = {}
 
     def __init__(self, version: str = "v1", *, subscores: bool = True, human_filter: bool = False,
-                 chunk_size: int = 4096, num_workers: int = 1, interval_s: float = schema.POSE_INTERVAL_S,
-                 name: str | None = None) -> None:
+                 chunk_size: int = 4096, num_workers: int = 1, parallel: str = "threads",
+                 interval_s: float = schema.POSE_INTERVAL_S, name: str | None = None) -> None:
         if version not in _NAMES:
             raise ValueError(f"PDMReward version must be one of {sorted(_NAMES)}, got {version!r}")
         # imported here: the scorer pulls in scipy.signal (seconds), which envs with other rewards skip
@@ -61,7 +62,7 @@ class PDMReward(RewardTerm):
         self.interval_s = float(interval_s)
         self.subscores = SUBSCORES[version] if subscores else ()
         self.scorer = PDMScorer(version=version, human_filter=human_filter, chunk_size=chunk_size,
-                                num_workers=num_workers)
+                                num_workers=num_workers, parallel=parallel)
         self.extra_outputs = {"invalid": torch.bool, **{s: torch.float32 for s in self.subscores}}
 
     def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:

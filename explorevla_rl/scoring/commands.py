@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,11 +28,12 @@ import torch
 
 from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
 from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.scoring.scorer import PDMScorer
+from explorevla_rl.scoring.scorer import PARALLEL, PDMScorer
 
 __all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"]
 
 TOLERANCE = 1e-6
+MAX_DEFAULT_WORKERS = 8
 #: (label, scorer version, human filter, expected-output prefix)
 MODES = (("v1", "v1", False, "v1"), ("v2", "v2", False, "v2/raw"), ("v2_hf", "v2", True, "v2/human_filtered"))
 _DISCRETE_V1 = ("nc", "dac", "ddc", "ttc", "comfort")
@@ -60,6 +62,7 @@ def _score_mode(
     chunk_size: int,
     device: torch.device,
     num_workers: int = 1,
+    parallel: str = "threads",
 ) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
     """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
     scorer = PDMScorer(
@@ -67,6 +70,7 @@ def _score_mode(
         human_filter=human_filter,
         chunk_size=chunk_size,
         num_workers=num_workers,
+        parallel=parallel,
         return_internals=True,
     )
     out: dict[tuple[int, int], dict[str, torch.Tensor]] = {}
@@ -78,6 +82,7 @@ def _score_mode(
             for g in range(group.poses.shape[1]):
                 if group.valid[b, g]:
                     out[(c, int(group.proposal_index[b, g]))] = {k: res[k][b, g] for k in res.keys()}  # noqa: SIM118
+    scorer.close()
     return out
 
 
@@ -102,6 +107,7 @@ def check_cases(
     chunk_size: int = 4096,
     device: str | torch.device = "cpu",
     num_workers: int = 1,
+    parallel: str = "threads",
 ) -> list[MetricRow]:
     """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
     device = torch.device(device)
@@ -123,6 +129,7 @@ def check_cases(
             chunk_size=chunk_size,
             device=device,
             num_workers=num_workers,
+            parallel=parallel,
         )
 
         def mine(name: str, res=res) -> torch.Tensor:
@@ -192,19 +199,34 @@ def throughput(
     chunk_size: int = 4096,
     device: str | torch.device = "cpu",
     num_workers: int = 1,
+    parallel: str = "threads",
 ) -> tuple[dict, int]:
     """Score all proposals replicated ``repeat`` times as one batch per sampling; proposals/s per version.
 
-    Returns ``({"v1": {...}, "v2": {...}}, mismatches)`` where mismatches counts replicated scores that
-    differ from the single-copy scores (a batch must give the same numbers as each proposal alone).
+    Each batch is scored twice: from its scenes (``proposals_per_s``: the call builds the scenes' metric
+    context and scores their reference rows) and from scenes prepared beforehand by `PDMScorer.prepare`
+    (``prepared_proposals_per_s``, as NAVSIM scores from its metric cache; ``prepare_seconds`` is the
+    preparation's time, not counted in the other). Returns ``({"v1": {...}, "v2": {...}}, mismatches)``
+    where mismatches counts replicated scores (either way) that differ from the single-copy scores (a
+    batch must give the same numbers as each proposal alone).
     """
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     groups = case_proposals(cases)
     result, mismatches = {}, 0
+
+    def timed(fn, *args, **kwargs):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        value = fn(*args, **kwargs)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return value, time.perf_counter() - start
+
     for version in ("v1", "v2"):
-        scorer = PDMScorer(version, chunk_size=chunk_size, num_workers=num_workers)
-        total, seconds = 0, 0.0
+        scorer = PDMScorer(version, chunk_size=chunk_size, num_workers=num_workers, parallel=parallel)
+        total, seconds, prepared_seconds, prepare_seconds = 0, 0.0, 0.0, 0.0
         for group in groups:
             batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
             poses = group.poses.to(device)
@@ -212,23 +234,34 @@ def throughput(
             single = scorer(batch, poses, interval_s=group.interval_s, prev_proposals=prev)["score"]
             big = poses.repeat(1, repeat, 1, 1)  # [B, G * R, P, 3]
             big_prev = None if prev is None else prev.repeat(1, repeat, 1, 1)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            start = time.perf_counter()
-            scores = scorer(batch, big, interval_s=group.interval_s, prev_proposals=big_prev)["score"]
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            seconds += time.perf_counter() - start
+            kw = {"interval_s": group.interval_s, "prev_proposals": big_prev}
+            out, s = timed(scorer, batch, big, **kw)
+            scores, seconds = out["score"], seconds + s
+            prepared, s = timed(scorer.prepare, batch)
+            prepare_seconds += s
+            out, s = timed(scorer, prepared, big, **kw)
+            from_prepared, prepared_seconds = out["score"], prepared_seconds + s
             valid = group.valid.to(device).repeat(1, repeat)
             total += int(valid.sum())
-            diff = (scores - single.repeat(1, repeat)).abs()
-            mismatches += int(((diff > TOLERANCE) & valid).sum())
+            for got in (scores, from_prepared):
+                diff = (got - single.repeat(1, repeat)).abs()
+                mismatches += int(((diff > TOLERANCE) & valid).sum())
+        scorer.close()
         result[version] = {
             "proposals": total,
             "seconds": seconds,
             "proposals_per_s": total / max(seconds, 1e-12),
+            "prepared_seconds": prepared_seconds,
+            "prepared_proposals_per_s": total / max(prepared_seconds, 1e-12),
+            "prepare_seconds": prepare_seconds,
         }
     return result, mismatches
+
+
+def default_workers() -> int:
+    """One scoring worker per CPU core this process may use, at most `MAX_DEFAULT_WORKERS`."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, MAX_DEFAULT_WORKERS))
 
 
 def format_table(rows: Sequence[MetricRow]) -> str:
@@ -247,7 +280,13 @@ def score_cases(args: argparse.Namespace) -> int:
     cases = list(load_cases(args.file))
     if not cases:
         raise ValueError(f"{args.file}: no cases found (expected one JSON object per line)")
-    rows = check_cases(cases, chunk_size=args.chunk_size, device=args.device, num_workers=args.workers)
+    rows = check_cases(
+        cases,
+        chunk_size=args.chunk_size,
+        device=args.device,
+        num_workers=args.workers,
+        parallel=args.parallel,
+    )
     print(format_table(rows))
     mismatches = sum(r.mismatches for r in rows)
     report: dict = {"cases": len(cases), "mismatches": mismatches, "rows": [r.__dict__ for r in rows]}
@@ -258,6 +297,7 @@ def score_cases(args: argparse.Namespace) -> int:
             chunk_size=args.chunk_size,
             device=args.device,
             num_workers=args.workers,
+            parallel=args.parallel,
         )
         mismatches += speed_mismatches
         report.update(speed)
@@ -267,7 +307,9 @@ def score_cases(args: argparse.Namespace) -> int:
             s = speed[version]
             print(
                 f"{version}: {s['proposals']} proposals in {s['seconds']:.3f} s = {s['proposals_per_s']:.0f} "
-                f"proposals/s (x{args.repeat} batch; {speed_mismatches} differ from single scoring)"
+                f"proposals/s; from prepared scenes {s['prepared_seconds']:.3f} s = "
+                f"{s['prepared_proposals_per_s']:.0f} proposals/s (prepared in {s['prepare_seconds']:.3f} s) "
+                f"(x{args.repeat} batch; {speed_mismatches} differ from single scoring)"
             )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
@@ -299,8 +341,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--workers",
         type=int,
-        default=1,
+        default=default_workers(),
         metavar="N",
-        help="threads scoring groups of scenes concurrently (default 1; 2 uses both cores of a 2-core CPU)",
+        help="processes (or threads) scoring shares of large batches concurrently on CPU (default: one per "
+        f"CPU core, at most {MAX_DEFAULT_WORKERS}: {default_workers()} here)",
+    )
+    p.add_argument(
+        "--parallel",
+        choices=PARALLEL,
+        default="processes",
+        help="how --workers run: worker processes (default; scale with the cores) or threads of this process",
     )
     p.set_defaults(func=score_cases)

@@ -373,7 +373,12 @@ class PDMScorer:
             for worker, (kind, payload) in enumerate(requests):
                 pool.send(worker, kind, config, payload)
                 sent += 1
-            parts = [local()]
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)  # this process scores one share, as each worker: one core each
+            try:
+                parts = [local()]
+            finally:
+                torch.set_num_threads(threads)
         finally:
             answers, error = [], None
             for worker in range(sent):

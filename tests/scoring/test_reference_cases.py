@@ -48,16 +48,20 @@ def test_command_passes_and_writes_json(public_cases, tmp_path, capsys):
     assert report["mismatches"] == 0
     assert report["v1"]["proposals"] == 48 and report["v1"]["proposals_per_s"] > 0
     assert report["v2"]["proposals_per_s"] > 0
+    assert report["v1"]["prepared_proposals_per_s"] > 0 and report["v2"]["prepare_seconds"] > 0
     text = capsys.readouterr().out
     assert "v2_hf/epdms" in text and "every value matches" in text
 
 
-def test_command_with_two_workers_matches_single_scoring(public_cases, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)  # threads at this size
+@pytest.mark.parametrize("parallel", ["processes", "threads"])
+def test_command_with_two_workers_matches_single_scoring(public_cases, tmp_path, capsys, monkeypatch,
+                                                         parallel):
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)  # split at this size
     path = tmp_path / "few.jsonl.gz"
     _write(path, public_cases[:3])
     out_json = tmp_path / "out.json"
-    assert main(["score-cases", str(path), "--repeat", "2", "--workers", "2", "--json", str(out_json)]) == 0
+    args = ["score-cases", str(path), "--repeat", "2", "--workers", "2", "--parallel", parallel]
+    assert main([*args, "--json", str(out_json)]) == 0
     report = json.loads(out_json.read_text())
     assert report["mismatches"] == 0 and report["v1"]["proposals"] == 48
     assert report["v2"]["proposals_per_s"] > 0
