@@ -45,7 +45,7 @@ from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring.simulation import initial_state, simulate
 from explorevla_rl.scoring.trajectory import resample_grouped
-from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields
+from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, to_wire
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
@@ -406,11 +406,7 @@ class PDMScorer:
         pool = self._processes(flat.device)
         if pool is not None:
             requests = [
-                (
-                    "scenes",
-                    (scene_fields(scenes, *g), *(x if x is None else x.clone() for x in rows(g)), G, *times),
-                )
-                for g in groups[1:]
+                ("scenes", (scene_fields(scenes, *g), to_wire(rows(g)), G, *times)) for g in groups[1:]
             ]
             first = groups[0]
             parts = self._in_processes(
@@ -450,7 +446,7 @@ class PDMScorer:
         requests = [
             (
                 "prepared",
-                (prepared.key, cut(flat, lo, hi), cut(prev_flat, lo, hi), cut(scene_index, lo, hi), *times),
+                (prepared.key, to_wire((flat[lo:hi], cut(prev_flat, lo, hi), scene_index[lo:hi])), *times),
             )
             for lo, hi in spans[1:]
         ]

@@ -4,10 +4,12 @@ Threads share one interpreter, and the scorer's many small torch calls contend f
 so two processes on two cores score about twice as fast as one. A `ScoringProcesses` pool starts its
 processes on first use and keeps them: forked where the platform can (no re-import of the caller's main
 module, no start-up cost; each runs torch on one thread, as DataLoader workers do), else spawned. Each
-takes requests from its own queue and answers on its own queue. Tensors travel through shared memory
-(``torch.multiprocessing``), so a request carries handles, not copies. Prepared scenes (`PreparedScenes`)
-are sent to a process once and kept there (the latest `KEEP_PREPARED` of them), so later calls on them
-send only the proposals.
+takes requests from its own queue and answers on its own queue. Large inputs (scene fields, prepared
+scenes) travel through shared memory (``torch.multiprocessing``), so a request carries handles, not
+copies; proposals and answers (a few hundred kB) are copied through the queue's pipe as NumPy arrays
+(`to_wire`), which costs far less than a shared-memory segment per tensor. Prepared scenes
+(`PreparedScenes`) are sent to a process once and kept there (the latest `KEEP_PREPARED` of them), so
+later calls on them send only the proposals.
 
 A worker that raises sends its traceback back and the call raises it; a worker that dies (killed, out of
 memory) fails the call with its exit code; a worker whose parent is gone exits.
@@ -31,10 +33,11 @@ from collections import OrderedDict
 from types import SimpleNamespace
 from typing import Any
 
+import numpy as np
 import torch
 import torch.multiprocessing as mp
 
-__all__ = ["KEEP_PREPARED", "SCORED_FIELDS", "ScoringProcesses", "scene_fields"]
+__all__ = ["KEEP_PREPARED", "SCORED_FIELDS", "ScoringProcesses", "from_wire", "scene_fields", "to_wire"]
 
 #: prepared scene sets a worker keeps (least recently used dropped first)
 KEEP_PREPARED = 4
@@ -80,6 +83,28 @@ def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
     return {name: x.contiguous().clone() for name, x in out.items()}
 
 
+def to_wire(value: Any) -> Any:
+    """CPU tensors in (nested dicts, lists, tuples of) ``value`` as NumPy arrays: pickled by value."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    if isinstance(value, dict):
+        return {k: to_wire(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(to_wire(v) for v in value)
+    return value
+
+
+def from_wire(value: Any) -> Any:
+    """The inverse of `to_wire` (NumPy arrays back to tensors, without a copy)."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value)
+    if isinstance(value, dict):
+        return {k: from_wire(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(from_wire(v) for v in value)
+    return value
+
+
 def _as_scenes(fields: dict[str, torch.Tensor]) -> SimpleNamespace:
     """A stand-in for a `Scene` batch with the scored fields (what `PDMScorer._prepare` reads)."""
     return SimpleNamespace(**fields, batch_size=torch.Size([fields["ego_pose"].shape[0]]))
@@ -113,19 +138,21 @@ def _worker_main(requests, results, parent_pid: int) -> None:
                     prepared.popitem(last=False)
                 answer = None
             elif kind == "scenes":
-                fields, flat, prev, per_scene, interval_s, prev_interval_s = payload
+                fields, rows, per_scene, interval_s, prev_interval_s = payload
+                flat, prev = from_wire(rows)
                 answer = scorer._score_scenes(
                     _as_scenes(fields), flat, prev, per_scene, interval_s, prev_interval_s, 1
                 )
             elif kind == "prepared":
-                key, flat, prev, scene_index, interval_s, prev_interval_s = payload
+                key, rows, interval_s, prev_interval_s = payload
+                flat, prev, scene_index = from_wire(rows)
                 prepared.move_to_end(key)
                 answer = scorer._score_prepared(
                     prepared[key], flat, prev, scene_index, interval_s, prev_interval_s, 1
                 )
             else:
                 raise ValueError(f"unknown request kind {kind!r}")
-            results.put(("ok", answer))
+            results.put(("ok", to_wire(answer)))
         except Exception:  # sent back and raised by the caller, with this traceback
             results.put(("error", traceback.format_exc()))
 
@@ -213,7 +240,7 @@ class ScoringProcesses:
                     ) from None
         if status == "error":
             raise RuntimeError(f"PDM scoring worker process {worker} failed:\n{value}")
-        return value
+        return from_wire(value)
 
     def close(self) -> None:
         """Stop the processes (a later request starts new ones)."""
