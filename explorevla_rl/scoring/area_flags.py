@@ -62,7 +62,7 @@ _AREA_FIELDS = _area_fields()
 
 
 def ego_areas(
-    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext, *, ego: geometry.OBB | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Multiple-lanes / non-drivable / oncoming flags and intersection flags of every step.
 
@@ -71,6 +71,8 @@ def ego_areas(
     lanes holding the centre, intersections holding the centre / the rear axle), packed as bit fields of
     one or a few int64 words: a table lookup and one ``index_add_`` per word.
 
+    ``ego`` (`geometry.ego_obb` of the states) saves recomputing the boxes.
+
     Shapes:
         states [n, 41, 11] (local) -> areas bool [n, 41, 3] (`EgoAreaIndex`),
         center_in_intersection bool [n, 41], rear_axle_in_intersection bool [n, 41]
@@ -78,7 +80,7 @@ def ego_areas(
     n = states.shape[0]
     device = states.device
     # corners FL, RL, RR, FR, box centre and rear axle, per axis (the arithmetic of `ego_footprint`)
-    box = geometry.ego_obb(states[..., :3])  # fields [n, 41]
+    box = geometry.ego_obb(states[..., :3]) if ego is None else ego  # fields [n, 41]
     hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
     lon = torch.tensor([hl, -hl, -hl, hl], dtype=states.dtype, device=device)  # [4]
     lat = torch.tensor([hw, hw, -hw, -hw], dtype=states.dtype, device=device)

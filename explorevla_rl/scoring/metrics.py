@@ -325,7 +325,12 @@ def _first_hit(
 
 
 def no_at_fault_collision(
-    states: torch.Tensor, areas: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+    states: torch.Tensor,
+    areas: torch.Tensor,
+    scene_index: torch.Tensor,
+    ctx: MetricContext,
+    *,
+    ego: OBB | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """NC in {0, 0.5, 1} and the step of the first at-fault collision (inf when none).
 
@@ -338,7 +343,7 @@ def no_at_fault_collision(
     """
     n = states.shape[0]
     frames = torch.arange(NUM_STATES, device=states.device)
-    ego = geometry.ego_obb(states[..., :3])
+    ego = geometry.ego_obb(states[..., :3]) if ego is None else ego
     A = ctx.agent_obb.cx.shape[1]
     t_first, hit = _first_hit(*_contact_hits(ego, scene_index, frames, ctx), n, A)  # [n, A]
     if A == 0:
@@ -372,6 +377,8 @@ def time_to_collision(
     rear_in_intersection: torch.Tensor,
     scene_index: torch.Tensor,
     ctx: MetricContext,
+    *,
+    ego: OBB | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """TTC in {0, 1} and the first violating step (inf when none).
 
@@ -387,7 +394,10 @@ def time_to_collision(
     device = states.device
     st = states[:, :S]
     speed = torch.hypot(st[..., 3], st[..., 4])  # [n, S]
-    ego = geometry.ego_obb(st[..., :3])
+    if ego is None:
+        ego = geometry.ego_obb(st[..., :3])
+    else:  # the first S steps of the whole trajectory's boxes
+        ego = OBB(*(x[:, :S] for x in (ego.cx, ego.cy, ego.cos, ego.sin)), ego.half_length, ego.half_width)
     offs = torch.tensor(TTC_OFFSETS, dtype=states.dtype, device=device) * DT_S  # [K]
     shift = speed[..., None] * offs  # [n, S, K]
     proj = OBB(
@@ -431,9 +441,13 @@ def drivable_area(areas: torch.Tensor) -> torch.Tensor:
     return torch.where(areas[..., EgoAreaIndex.NON_DRIVABLE_AREA].any(-1), 0.0, 1.0).to(torch.float64)
 
 
-def center_steps(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Box centres ``[n, 41, 2]`` and per-step centre displacement ``[n, 41]`` (0 at step 0)."""
-    _, center = geometry.ego_footprint(states[..., :3])
+def center_steps(states: torch.Tensor, *, ego: OBB | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Box centres ``[n, 41, 2]`` and per-step centre displacement ``[n, 41]`` (0 at step 0).
+
+    ``ego`` (`geometry.ego_obb` of the states, fields ``[n, 41]``) saves recomputing the centres.
+    """
+    ego = geometry.ego_obb(states[..., :3]) if ego is None else ego
+    center = torch.stack([ego.cx, ego.cy], -1)
     step = torch.linalg.vector_norm(center[:, 1:] - center[:, :-1], dim=-1)
     return center, torch.cat([step.new_zeros(step.shape[0], 1), step], 1)
 
@@ -456,7 +470,7 @@ def driving_direction(step_m: torch.Tensor, counted: torch.Tensor) -> torch.Tens
 
 
 def traffic_light_compliance(
-    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext
+    states: torch.Tensor, scene_index: torch.Tensor, ctx: MetricContext, *, ego: OBB | None = None
 ) -> torch.Tensor:
     """TLC in {0, 1}: 0 when the ego box touches an on-route red lane connector at any step.
 
@@ -469,7 +483,7 @@ def traffic_light_compliance(
     if L == 0 or n == 0:
         return out
     # the ego box's bounding box from its half extents, widened far above the corners' rounding error
-    ego = geometry.ego_obb(states[..., :3])  # fields [n, 41]
+    ego = geometry.ego_obb(states[..., :3]) if ego is None else ego  # fields [n, 41]
     hl, hw = geometry.EGO_HALF_LENGTH_M, geometry.EGO_HALF_WIDTH_M
     ca, sa = ego.cos.abs(), ego.sin.abs()
     slack = 1e-9 * (1.0 + ego.cx.abs() + ego.cy.abs())

@@ -42,6 +42,7 @@ from tensordict import TensorDict
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import comfort as comfort_fn
+from explorevla_rl.scoring import geometry
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring.simulation import initial_state, simulate
 from explorevla_rl.scoring.trajectory import resample_grouped
@@ -566,12 +567,13 @@ class PDMScorer:
     def _metrics(self, local: torch.Tensor, scene_index: torch.Tensor, ctx: M.MetricContext) -> dict:
         """Map- and agent-based sub-metrics of ``local [n, 41, 11]`` states (x, y relative to the scene
         origin; no EP, no comfort)."""
-        areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx)
-        nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx)
+        ego = geometry.ego_obb(local[..., :3])  # fields [n, 41]: every metric's ego boxes
+        areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx, ego=ego)
+        nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx, ego=ego)
         dac = M.drivable_area(areas)
-        center, step = M.center_steps(local)
+        center, step = M.center_steps(local, ego=ego)
         oncoming = areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC]
-        ttc, ttc_idx = M.time_to_collision(local, areas, rear_inter, scene_index, ctx)
+        ttc, ttc_idx = M.time_to_collision(local, areas, rear_inter, scene_index, ctx, ego=ego)
         out = {
             "nc": nc,
             "dac": dac,
@@ -586,7 +588,7 @@ class PDMScorer:
             out["_mult"] = nc * dac
         else:
             out["ddc"] = M.driving_direction(step, oncoming & ~center_inter)
-            out["tlc"] = M.traffic_light_compliance(local, scene_index, ctx)
+            out["tlc"] = M.traffic_light_compliance(local, scene_index, ctx, ego=ego)
             out["lk"] = M.lane_keeping(M.lane_keeping_far(center, scene_index, ctx), center_inter)
             out["hc"] = torch.ones_like(nc)
             out["ep"] = torch.ones_like(nc)
