@@ -324,6 +324,18 @@ def _first_hit(
     return torch.where(hit, first, torch.zeros_like(first)), hit
 
 
+def ego_contacts(
+    ego: OBB, scene_index: torch.Tensor, ctx: MetricContext
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(row, step, agent) of every step's ego box touching an agent's box of the same step (NC's
+    contacts, and TTC's unprojected ones).
+
+    Shapes:
+        ego fields [n, 41] -> row, step, agent int64 [H]
+    """
+    return _contact_hits(ego, scene_index, torch.arange(ego.cx.shape[1], device=ego.cx.device), ctx)
+
+
 def no_at_fault_collision(
     states: torch.Tensor,
     areas: torch.Tensor,
@@ -331,21 +343,23 @@ def no_at_fault_collision(
     ctx: MetricContext,
     *,
     ego: OBB | None = None,
+    contacts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """NC in {0, 0.5, 1} and the step of the first at-fault collision (inf when none).
 
     Each track's first contact decides: not at fault (ego stopped, rear hit, lateral hit outside multiple
     lanes / non-drivable area) ignores the track afterwards; at fault gives 0 (agents) or 0.5 (static
-    objects).
+    objects). ``ego`` and ``contacts`` (`ego_contacts`) may be passed when already computed.
 
     Shapes:
         states [n, 41, 11], areas bool [n, 41, 3] -> nc [n], collision_time_idx [n]
     """
     n = states.shape[0]
-    frames = torch.arange(NUM_STATES, device=states.device)
     ego = geometry.ego_obb(states[..., :3]) if ego is None else ego
     A = ctx.agent_obb.cx.shape[1]
-    t_first, hit = _first_hit(*_contact_hits(ego, scene_index, frames, ctx), n, A)  # [n, A]
+    if contacts is None:
+        contacts = ego_contacts(ego, scene_index, ctx)
+    t_first, hit = _first_hit(*contacts, n, A)  # [n, A]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
     rows = torch.arange(n, device=states.device)[:, None].expand(n, A)
@@ -379,11 +393,13 @@ def time_to_collision(
     ctx: MetricContext,
     *,
     ego: OBB | None = None,
+    contacts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """TTC in {0, 1} and the first violating step (inf when none).
 
     The ego box at step i is moved along its heading by speed x {0, 0.3, 0.6, 0.9} s and tested against
-    frame i + k; each track's first hit in (i, k) order decides (v1 steps 0..40, v2 0..31).
+    frame i + k; each track's first hit in (i, k) order decides (v1 steps 0..40, v2 0..31). With
+    ``contacts`` (`ego_contacts`: the unmoved boxes, offset 0) only the moved boxes are tested.
 
     Shapes:
         states [n, 41, 11], areas bool [n, 41, 3], rear_in_intersection bool [n, 41] -> ttc [n], idx [n]
@@ -398,21 +414,30 @@ def time_to_collision(
         ego = geometry.ego_obb(st[..., :3])
     else:  # the first S steps of the whole trajectory's boxes
         ego = OBB(*(x[:, :S] for x in (ego.cx, ego.cy, ego.cos, ego.sin)), ego.half_length, ego.half_width)
-    offs = torch.tensor(TTC_OFFSETS, dtype=states.dtype, device=device) * DT_S  # [K]
-    shift = speed[..., None] * offs  # [n, S, K]
+    k0 = 0 if contacts is None else 1  # the first offset tested here (offset 0 comes with the contacts)
+    Kt = K - k0
+    offs = torch.tensor(TTC_OFFSETS[k0:], dtype=states.dtype, device=device) * DT_S  # [Kt]
+    shift = speed[..., None] * offs  # [n, S, Kt]
     proj = OBB(
-        (ego.cx[..., None] + ego.cos[..., None] * shift).reshape(n, S * K),
-        (ego.cy[..., None] + ego.sin[..., None] * shift).reshape(n, S * K),
-        ego.cos[..., None].expand(n, S, K).reshape(n, S * K),
-        ego.sin[..., None].expand(n, S, K).reshape(n, S * K),
+        (ego.cx[..., None] + ego.cos[..., None] * shift).reshape(n, S * Kt),
+        (ego.cy[..., None] + ego.sin[..., None] * shift).reshape(n, S * Kt),
+        ego.cos[..., None].expand(n, S, Kt).reshape(n, S * Kt),
+        ego.sin[..., None].expand(n, S, Kt).reshape(n, S * Kt),
         ego.half_length,
         ego.half_width,
     )
-    frames = (torch.arange(S, device=device)[:, None] + torch.tensor(TTC_OFFSETS, device=device)).reshape(-1)
+    steps = torch.arange(S, device=device)[:, None]
+    frames = (steps + torch.tensor(TTC_OFFSETS, device=device)).reshape(-1)  # [S * K], column j = i K + k
     A = ctx.agent_obb.cx.shape[1]
     if A == 0:
         return states.new_ones(n), states.new_full((n,), math.inf)
-    r, j, a = _contact_hits(proj, scene_index, frames, ctx)  # [H]
+    tested = (steps + torch.tensor(TTC_OFFSETS[k0:], device=device)).reshape(-1)  # [S * Kt]
+    r, jt, a = _contact_hits(proj, scene_index, tested, ctx)  # [H]
+    j = torch.div(jt, Kt, rounding_mode="floor") * K + jt % Kt + k0  # column in (i, k) order
+    if contacts is not None:
+        r0, m0, a0 = contacts
+        sel = (m0 < S).nonzero().flatten()
+        r, j, a = torch.cat([r0[sel], r]), torch.cat([m0[sel] * K, j]), torch.cat([a0[sel], a])
     moving = (speed >= STOPPED_TTC_SPEED_MPS).reshape(-1)  # [n * S]
     keep = torch.index_select(moving, 0, r * S + torch.div(j, K, rounding_mode="floor")).nonzero().flatten()
     j_first, hit = _first_hit(r[keep], j[keep], a[keep], n, A)  # [n, A]

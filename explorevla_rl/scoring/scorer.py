@@ -569,11 +569,14 @@ class PDMScorer:
         origin; no EP, no comfort)."""
         ego = geometry.ego_obb(local[..., :3])  # fields [n, 41]: every metric's ego boxes
         areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx, ego=ego)
-        nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx, ego=ego)
+        contacts = M.ego_contacts(ego, scene_index, ctx)  # shared by NC and TTC (its unmoved boxes)
+        nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx, ego=ego, contacts=contacts)
         dac = M.drivable_area(areas)
         center, step = M.center_steps(local, ego=ego)
         oncoming = areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC]
-        ttc, ttc_idx = M.time_to_collision(local, areas, rear_inter, scene_index, ctx, ego=ego)
+        ttc, ttc_idx = M.time_to_collision(
+            local, areas, rear_inter, scene_index, ctx, ego=ego, contacts=contacts
+        )
         out = {
             "nc": nc,
             "dac": dac,
