@@ -75,11 +75,14 @@ SCORED_FIELDS = (
 
 def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
     """Scenes ``[lo, hi)`` of a batch as a dict of contiguous tensors of `SCORED_FIELDS` (no images, no
-    strings); polygon vertex padding beyond the longest real ring is cut."""
+    strings). Polygon rings travel packed: ``polygon_xy`` is replaced by ``polygon_vertices [Nv, 2]``,
+    the real vertices in (scene, polygon, vertex) order, and ``polygon_max_vertices`` (see `_as_scenes`)."""
     out = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
-    nv = out["polygon_num_vertices"]
-    if nv.numel():
-        out["polygon_xy"] = out["polygon_xy"][:, :, : max(int(nv.max()), 1)]
+    xy = out.pop("polygon_xy")  # [b, Q, V, 2]
+    nv = out["polygon_num_vertices"].clamp(min=0, max=xy.shape[2])  # [b, Q]
+    real = torch.arange(xy.shape[2], device=xy.device) < nv[..., None]  # [b, Q, V]
+    out["polygon_vertices"] = xy[real]  # [Nv, 2]
+    out["polygon_max_vertices"] = torch.tensor(xy.shape[2])
     return {name: x.contiguous().clone() for name, x in out.items()}
 
 
@@ -106,7 +109,14 @@ def from_wire(value: Any) -> Any:
 
 
 def _as_scenes(fields: dict[str, torch.Tensor]) -> SimpleNamespace:
-    """A stand-in for a `Scene` batch with the scored fields (what `PDMScorer._prepare` reads)."""
+    """A stand-in for a `Scene` batch with the scored fields (what `PDMScorer._prepare` reads); the packed
+    polygon rings of `scene_fields` unpacked, padding vertices 0 (the scorer reads only real vertices)."""
+    fields = dict(fields)
+    packed, V = fields.pop("polygon_vertices"), int(fields.pop("polygon_max_vertices"))
+    nv = fields["polygon_num_vertices"].clamp(min=0, max=V)  # [b, Q]
+    xy = packed.new_zeros(*nv.shape, V, 2)
+    xy[torch.arange(V, device=nv.device) < nv[..., None]] = packed
+    fields["polygon_xy"] = xy
     return SimpleNamespace(**fields, batch_size=torch.Size([fields["ego_pose"].shape[0]]))
 
 
