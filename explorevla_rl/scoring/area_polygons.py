@@ -84,10 +84,13 @@ class PolygonSet:
         strips_per_edge: float = 2.0,
         max_convex_edges: int = 8,
         origin: torch.Tensor | None = None,
+        summarise: bool = True,
     ) -> PolygonSet:
         """From padded rings ``polygon_xy [B, Q, V, 2]``, vertex counts ``[B, Q]`` and validity ``[B, Q]``.
 
         With ``origin [B, 2]`` the polygons are stored relative to it (only real vertices are shifted).
+        ``summarise=False`` leaves the strips' free-gap summaries to the queries, which build those of
+        the strips they use (`spatial_index.EdgeStrips.summarised`): cheaper for one query.
         """
         B, Q, V, _ = polygon_xy.shape
         device, dtype = polygon_xy.device, polygon_xy.dtype
@@ -177,6 +180,7 @@ class PolygonSet:
             ray_index[pid[ray]],
             ray_poly.numel(),
             strips_per_edge=strips_per_edge,
+            summarise=summarise,
         )
         return cls(
             num_polygons=Q,
@@ -449,13 +453,20 @@ def polygon_pair_bits(
     g = _rows(pr, kp) * T + tp
     pc = _rows(pp, kp)
     r = _rows(polygons.ray_index, pc)  # [C]
-    for i in range(0, g.numel(), _BLOCK):
-        sl = slice(i, i + _BLOCK)
-        gs, rs = g[sl], r[sl]
+
+    def block_points(i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        gs, rs = g[i : i + _BLOCK], r[i : i + _BLOCK]
         x, y = _rows(px, gs), _rows(py, gs)  # [c, K]
         swap = _rows(polygons.ray_swap, rs)[:, None]  # [c, 1] mirrored polygons take mirrored points
-        x, y = torch.where(swap, y, x), torch.where(swap, x, y)
-        bits.append(_bits(points_in_strips(polygons.strips, rs, x, y)))  # [c]
+        return rs, torch.where(swap, y, x), torch.where(swap, x, y)
+
+    strips = polygons.strips
+    if strips.hull is None:  # summaries of the strips these points fall in only (built lazily)
+        sids = [strips.strip_of(rs, y) for rs, _, y in map(block_points, range(0, g.numel(), _BLOCK))]
+        strips = strips.summarised(torch.cat(sids) if sids else r[:0])
+    for i in range(0, g.numel(), _BLOCK):
+        rs, x, y = block_points(i)
+        bits.append(_bits(points_in_strips(strips, rs, x, y)))  # [c]
     groups.append(g)
     polys.append(pc)
     if not bits:

@@ -98,8 +98,11 @@ class MetricContext:
     start_progress_m: torch.Tensor | None = None
 
 
-def build_context(scenes, *, version: str) -> MetricContext:
+def build_context(scenes, *, version: str, summarise: bool = True) -> MetricContext:
     """Prepare the per-scene tensors of a batch of scenes ``[B]`` for ``version`` ("v1" or "v2").
+
+    ``summarise=False`` leaves the polygon strips' summaries to the queries (`area_polygons.PolygonSet`):
+    cheaper for a context used by one call.
 
     v2 removes every track whose frame-0 box intersects the initial ego box (log-replay traffic); the
     collision classification reads each track's first appearance within the version's frames.
@@ -154,7 +157,9 @@ def build_context(scenes, *, version: str) -> MetricContext:
     Q = scenes.polygon_xy.shape[1]
     poly_xy = scenes.polygon_xy  # global; shifted to the local frame vertex by vertex where used
     poly_valid = scenes.polygon_layer >= 0
-    polygons = area_polygons.PolygonSet.build(poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin)
+    polygons = area_polygons.PolygonSet.build(
+        poly_xy, scenes.polygon_num_vertices, poly_valid, origin=origin, summarise=summarise
+    )
     # centerline
     centerline = scenes.centerline[..., :2] - origin[:, None, :]
     has_line = centerline.shape[1] >= 2

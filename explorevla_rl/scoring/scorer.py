@@ -502,10 +502,11 @@ class PDMScorer:
             "poses (x, y, heading) in the rear-axle frame; use strict=False to score them 0"
         )
 
-    def _prepare(self, scenes: Scene) -> dict:
+    def _prepare(self, scenes: Scene, *, summarise: bool = True) -> dict:
         """Everything per scene: metric context, initial states, history, and the resampled per-scene rows
-        (``extra``: the reference, then the human with the v2 filter) scored with the proposals."""
-        ctx = M.build_context(scenes, version=self.version)
+        (``extra``: the reference, then the human with the v2 filter) scored with the proposals.
+        ``summarise=False``: a context for this call only (`metrics.build_context`)."""
+        ctx = M.build_context(scenes, version=self.version, summarise=summarise)
         B = scenes.batch_size[0]
         cur = -1
         s0 = initial_state(
@@ -623,7 +624,8 @@ class PDMScorer:
         Shapes:
             flat [b * per_scene, P, 3], prev_flat [b * per_scene, P', 3] or None -> columns [b * per_scene]
         """
-        per = self._prepare(scenes)
+        # one context for every span of this call: strip summaries only where the spans look
+        per = self._prepare(scenes, summarise=False)
         b = scenes.batch_size[0]
         scene_index = torch.arange(b, device=flat.device).repeat_interleave(per_scene)
         rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)

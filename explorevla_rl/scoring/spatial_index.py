@@ -24,6 +24,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -69,7 +70,9 @@ class EdgeStrips:
         [sum(num_strips)] (the strip's edges fill chunks ``chunk_first + [0, chunk_count)`` of ``W`` edges);
         chunks [6, Y, W] (ax, ay, bx, by, bx - ax, by - ay; padding edges at infinity);
         y_top [R] (highest vertex); hull [2, sum(num_strips)] (no edge of the strip left / right of it),
-        gap [2, sum(num_strips)] (the widest inside free gap, open interval; empty when none)
+        gap [2, sum(num_strips)] (the widest inside free gap, open interval; empty when none); hull and
+        gap are None when built with ``summarise=False``: `summarised` then computes those of the strips
+        a query needs; scale: the coordinate scale of the rounding allowance
 
     Example:
         >>> import torch
@@ -86,8 +89,9 @@ class EdgeStrips:
     chunk_count: torch.Tensor
     chunks: torch.Tensor
     y_top: torch.Tensor
-    hull: torch.Tensor
-    gap: torch.Tensor
+    hull: torch.Tensor | None
+    gap: torch.Tensor | None
+    scale: torch.Tensor
 
     @classmethod
     def build(
@@ -99,10 +103,12 @@ class EdgeStrips:
         *,
         strips_per_edge: float = 2.0,
         chunk_edges: int = 4,
+        summarise: bool = True,
     ) -> EdgeStrips:
         """From edges ``start, end [Ne, 2]`` of polygons ``polygon int64 [Ne]`` in ``[0, num_polygons)``.
 
-        A polygon with ``m`` edges gets ``ceil(strips_per_edge * m)`` strips.
+        A polygon with ``m`` edges gets ``ceil(strips_per_edge * m)`` strips. ``summarise=False`` leaves
+        the hull and free-gap summaries to the queries (`summarised`): cheaper when few strips are used.
         """
         R = num_polygons
         device, dtype = start.device, start.dtype
@@ -150,7 +156,9 @@ class EdgeStrips:
         scale = (start.abs().sum(-1).amax() if start.numel() else start.new_zeros(())) + (
             end.abs().sum(-1).amax() if end.numel() else 0.0
         )
-        hull, gap = _free_gaps(chunks, chunk_first, chunk_count, S, y0, height, scale)
+        hull, gap = (
+            _free_gaps(chunks, chunk_first, chunk_count, S, y0, height, scale) if summarise else (None, None)
+        )
         return cls(
             num_strips=S,
             strip_first=strip_first,
@@ -162,7 +170,39 @@ class EdgeStrips:
             y_top=y1,
             hull=hull,
             gap=gap,
+            scale=torch.as_tensor(scale, dtype=dtype, device=device),
         )
+
+    def strip_of(self, polygon: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+        """The strip (row) each point's y falls in, clamped to its polygon's strips.
+
+        Shapes:
+            polygon int64 [n], py [n, K] -> int64 [n * K]
+        """
+        u = (py - self.y0[polygon, None]) / self.height[polygon, None]  # [n, K]
+        last = (self.num_strips[polygon, None] - 1).to(u.dtype)  # [n, 1]
+        k = torch.minimum(torch.nan_to_num(torch.floor(u), nan=0.0).clamp(min=0), last).to(torch.int64)
+        return (self.strip_first[polygon, None] + k).flatten()
+
+    def summarised(self, strip: torch.Tensor) -> EdgeStrips:
+        """These strips with the summaries of (at least) the strips ``strip int64 [M]`` (itself when they
+        are all there); strips left out get none (every point of theirs is ray cast)."""
+        if self.hull is not None:
+            return self
+        total = self.chunk_count.numel()
+        need = torch.zeros(total, dtype=torch.bool, device=strip.device)
+        need[strip] = True
+        hull, gap = _free_gaps(
+            self.chunks,
+            self.chunk_first,
+            self.chunk_count,
+            self.num_strips,
+            self.y0,
+            self.height,
+            self.scale,
+            need=need,
+        )
+        return dataclasses.replace(self, hull=hull, gap=gap)
 
 
 # half the listing margin: the slab over which edges' x-ranges are taken (covers every point of a strip)
@@ -173,8 +213,9 @@ _GAP_CHUNKS = (1, 2, 4)
 _GAP_REL = 1e-9
 
 
-def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height, scale):
-    """Hull ``[2, S]`` and widest inside free gap ``[2, S]`` of every strip (see the module docstring).
+def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height, scale, *, need=None):
+    """Hull ``[2, S]`` and widest inside free gap ``[2, S]`` of every strip (see the module docstring), or
+    only of the strips where ``need`` (bool ``[S]``) is set.
 
     Strips of up to `_GAP_CHUNKS` chunks get a summary; the others decide nothing (always ray cast).
     """
@@ -199,7 +240,8 @@ def _free_gaps(chunks, chunk_first, chunk_count, num_strips, y0, height, scale):
     )
     prev = 0
     for c in _GAP_CHUNKS:
-        sel = ((chunk_count > prev) & (chunk_count <= c)).nonzero().flatten()  # [S']
+        group = (chunk_count > prev) & (chunk_count <= c)
+        sel = (group if need is None else group & need).nonzero().flatten()  # [S']
         prev = c
         if sel.numel() == 0:
             continue
@@ -270,10 +312,8 @@ def points_in_strips(
         polygon int64 [n] (index into the strips' polygons), px, py [n, K] -> inside bool [n, K]
     """
     n, K = px.shape
-    u = (py - strips.y0[polygon, None]) / strips.height[polygon, None]  # [n, K]
-    last = (strips.num_strips[polygon, None] - 1).to(u.dtype)  # [n, 1]
-    k = torch.minimum(torch.nan_to_num(torch.floor(u), nan=0.0).clamp(min=0), last).to(torch.int64)
-    sid = (strips.strip_first[polygon, None] + k).flatten()  # [n * K]
+    sid = strips.strip_of(polygon, py)  # [n * K]
+    strips = strips.summarised(sid)
     fx, fy = px.flatten(), py.flatten()
     y_out = (fy < strips.y0[polygon, None].expand(n, K).flatten()) | (
         fy > strips.y_top[polygon, None].expand(n, K).flatten()

@@ -74,3 +74,27 @@ def test_points_outside_the_y_range_and_nan_are_outside():
     assert S.points_in_strips(strips, torch.tensor([0]), px, py).tolist() == [
         [False, False, True, False, False]
     ]
+
+
+def test_lazy_summaries_are_the_eager_ones_of_the_strips_used():
+    start = torch.cat([torch.tensor(r, dtype=F64) for r in RINGS])
+    end = torch.cat([torch.tensor(r, dtype=F64).roll(-1, 0) for r in RINGS])
+    polygon = torch.cat([torch.full((len(r),), q, dtype=torch.int64) for q, r in enumerate(RINGS)])
+    eager = S.EdgeStrips.build(start, end, polygon, len(RINGS))
+    lazy = S.EdgeStrips.build(start, end, polygon, len(RINGS), summarise=False)
+    assert lazy.hull is None and lazy.gap is None
+    pts = _probe(RINGS, torch.Generator().manual_seed(3))
+    poly = torch.full((len(pts),), 2, dtype=torch.int64)  # the curved lane: many strips, a few used
+    sid = lazy.strip_of(poly, pts[:, 1:])
+    used = lazy.summarised(sid)
+    assert lazy.hull is None  # a new object: the lazy one is never changed (threads may share it)
+    rows = torch.unique(sid)
+    assert torch.equal(used.hull[:, rows], eager.hull[:, rows])
+    assert torch.equal(used.gap[:, rows], eager.gap[:, rows])
+    unused = torch.ones(eager.hull.shape[1], dtype=torch.bool)
+    unused[rows] = False
+    assert bool(unused.any()) and bool(torch.isinf(used.gap[:, unused]).all())  # no summary: nothing decided
+    for q in range(len(RINGS)):
+        poly = torch.full((len(pts),), q, dtype=torch.int64)
+        args = (poly, pts[:, :1], pts[:, 1:])
+        assert torch.equal(S.points_in_strips(lazy, *args), S.points_in_strips(eager, *args)), q
