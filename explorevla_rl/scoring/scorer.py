@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import itertools
 import math
+import multiprocessing
 import uuid
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -202,6 +204,7 @@ class PDMScorer:
         self.parallel = parallel
         self.return_internals = bool(return_internals)
         self._pool: ScoringProcesses | None = None
+        self._warned_daemon = False
 
     # ----------------------------------------------------------------------------------------------
     def __call__(
@@ -349,8 +352,21 @@ class PDMScorer:
         return index.to(torch.int64)
 
     def _processes(self, device: torch.device) -> ScoringProcesses | None:
-        """The worker processes of ``parallel="processes"`` on CPU (started on first use), else None."""
+        """The worker processes of ``parallel="processes"`` on CPU (started on first use), else None (also
+        in a daemonic process, which may not start processes: it then scores alone, with a warning)."""
         if self.parallel != "processes" or self.num_workers < 2 or device.type != "cpu":
+            return None
+        if multiprocessing.current_process().daemon:
+            if not self._warned_daemon:
+                warnings.warn(
+                    f"PDMScorer(parallel='processes') runs in a daemonic process "
+                    f"({multiprocessing.current_process().name}, e.g. a DataLoader or collector worker), "
+                    "which cannot start worker processes: scoring in this process (use parallel='threads' "
+                    "here)",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self._warned_daemon = True
             return None
         if self._pool is None:
             self._pool = ScoringProcesses(self.num_workers - 1)

@@ -1,5 +1,6 @@
 """PDMScorer.prepare (scenes prepared once) and parallel="processes": the same numbers as a plain call."""
 
+import multiprocessing
 import os
 import pickle
 import signal
@@ -146,3 +147,13 @@ def test_a_scorer_pickles_without_its_processes(small, one_row_per_worker):
         copy.close()
     finally:
         scorer.close()
+
+
+def test_a_daemonic_process_scores_alone_with_a_warning(small, one_row_per_worker, monkeypatch):
+    scenes, poses, _, _ = small
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes")
+    monkeypatch.setitem(multiprocessing.current_process()._config, "daemon", True)
+    with pytest.warns(RuntimeWarning, match="daemonic process .* cannot start worker processes"):
+        out = scorer(scenes, poses)
+    assert scorer._pool is None
+    assert torch.equal(out["score"], PDMScorer("v1")(scenes, poses)["score"])
