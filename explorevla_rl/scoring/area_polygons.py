@@ -1,8 +1,8 @@
 """Map polygons prepared for strict point-in-polygon of groups of points (pure torch, float64, any device).
 
 Point-in-polygon is strict (a point on the boundary is outside, as GEOS ``contains`` / ``within``).
-Convex polygons are tested by half-planes, first for whole boxes holding a group of points (a chunk of
-steps, then one step), then point by point where a box straddles an edge; non-convex polygons through their
+Convex polygons are tested by half-planes, first for whole boxes holding the groups of points of a chunk
+of steps, then point by point where a chunk's box straddles an edge; non-convex polygons through their
 edge strips (`spatial_index.EdgeStrips`; horizontal strips, or vertical ones for polygons that vertical lines
 cross less often, stored with x and y swapped). The group-level decisions only skip work: every answer
 is the per-point answer.
@@ -315,10 +315,11 @@ def polygon_pair_bits(
     rounding (e.g. the ego box for its corners, centre and rear axle); without them the groups' axis-aligned
     bounding boxes are used. Convex polygons: a box inside every half-plane by more than a rounding
     allowance has all its points inside, one outside a half-plane by more than it has none; this is asked
-    first of a box holding `_CHUNK_STEPS` consecutive steps' boxes, then of each step's box, and only the
-    remaining (step, polygon) pairs test each point, with the same arithmetic, so the answer is the
-    per-point answer. Non-convex polygons (after a per-step bounding-box test) go point by point through
-    their strips' free gaps and ray casting (`spatial_index.points_in_strips`).
+    of a box holding `_CHUNK_STEPS` consecutive steps' boxes, and the steps of the remaining (chunk,
+    polygon) pairs test each point (a per-step box test in between measured slower), so the answer is the
+    per-point answer; steps with no point inside are left out. Non-convex polygons (after a per-step
+    bounding-box test) go point by point through their strips' free gaps and ray casting
+    (`spatial_index.points_in_strips`).
 
     ``points`` may also be given as contiguous ``(x, y)`` tensors ``[n, T, K]`` each.
 
@@ -379,7 +380,6 @@ def polygon_pair_bits(
     cv = is_convex.nonzero().flatten()  # convex (row, polygon) pairs
     L = _CHUNK_STEPS
     offsets = torch.arange(L, device=device)
-    flat_box = [x.reshape(-1) for x in (bcx, bcy, bcos, bsin)]  # [n * T]
     block = max(1, _BLOCK // chunk.cx.shape[1])
     for i in range(0, cv.numel(), block):
         ks = cv[i : i + block]
@@ -406,28 +406,15 @@ def polygon_pair_bits(
                 groups.append(g)
                 polys.append(_rows(ps, kk))
                 continue
-            # the steps of undecided chunks: the same test per step box, then per point where still open
-            s_box = OBB(*(_rows(x, g)[:, None] for x in flat_box), half_l, half_w)  # [u, 1]
-            if not scalar_half:
-                s_box.half_length, s_box.half_width = (
-                    _rows(x.reshape(-1), g)[:, None] for x in (half_l, half_w)
-                )
-            he = [_rows(h, kk) for h in (hxs, hys, hcs)]  # [u, Ec]
-            low, high = _halfplane_bounds(*he, s_box)  # [u, 1]
-            sel = (high[:, 0] >= -allowance).nonzero().flatten()  # not wholly outside one half-plane
-            g, kk = _rows(g, sel), _rows(kk, sel)
-            all_in = _rows(low[:, 0], sel) > allowance
-            bit = torch.where(all_in, full, 0)
-            amb = (~all_in).nonzero().flatten()
-            if amb.numel():
-                ga, ka = _rows(g, amb), _rows(kk, amb)
-                hc3, hx3, hy3 = (_rows(h, ka)[:, None, :] for h in (hcs, hxs, hys))  # [k'', 1, Ec]
-                val = torch.addcmul(hc3, _rows(px, ga)[:, :, None], hx3)  # [k'', K, Ec]
-                val.addcmul_(_rows(py, ga)[:, :, None], hy3)
-                bit[amb] = _bits(val.amin(-1) > 0)
-            bits.append(bit)
-            groups.append(g)
-            polys.append(_rows(ps, kk))
+            # the steps of undecided chunks: every point (cheaper than a per-step box test first)
+            hc3, hx3, hy3 = (_rows(h, kk)[:, None, :] for h in (hcs, hxs, hys))  # [u, 1, Ec]
+            val = torch.addcmul(hc3, _rows(px, g)[:, :, None], hx3)  # [u, K, Ec]
+            val.addcmul_(_rows(py, g)[:, :, None], hy3)
+            bit = _bits(val.amin(-1) > 0)
+            some = (bit != 0).nonzero().flatten()  # steps with no point inside add nothing
+            bits.append(_rows(bit, some))
+            groups.append(_rows(g, some))
+            polys.append(_rows(ps, _rows(kk, some)))
     # other polygons: per step, the axis-aligned and the oriented box of the polygon, then ray casting over
     # the edges of each point's strip
     nc = (~is_convex).nonzero().flatten()  # non-convex (row, polygon) pairs
