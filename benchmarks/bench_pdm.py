@@ -53,8 +53,9 @@ STAGES = {
     "simulate": "LQR + bicycle simulation",
     "build_context": "per-scene context",
     "ego_areas": "ego areas (point in polygon)",
-    "no_at_fault_collision": "NC (box contacts)",
-    "time_to_collision": "TTC (projected contacts)",
+    "ego_contacts": "ego-agent contacts (NC, and TTC's unmoved boxes)",
+    "no_at_fault_collision": "NC (at-fault rules)",
+    "time_to_collision": "TTC (moved-box contacts)",
     "traffic_light_compliance": "TLC (box vs red polygons)",
     "lane_keeping_far": "LK (distance to centerline)",
     "progress_raw": "progress (projection)",
@@ -190,18 +191,20 @@ def main() -> int:
     torch.set_num_threads(1)
     prof_lines = []
     for version in ("v1", "v2"):
-        prof_lines.append(
-            f"\nProfile, {version}, B x G = {big}, 1 thread (cProfile cumulative CPU seconds; "
-            "the rest is the scorer's own glue and the small metrics):\n"
-        )
-        prof_lines.append("| stage | seconds | share |")
-        prof_lines.append("|---|---|---|")
-        rows = profile(PDMScorer(version), scenes, poses)
-        total = rows[0][1]
-        for label, sec in rows:
-            prof_lines.append(f"| {label} | {sec:.3f} | {100 * sec / total:.0f}% |")
-        rest = total - sum(sec for _, sec in rows[1:])  # the stages do not call each other
-        prof_lines.append(f"| rest | {rest:.3f} | {100 * rest / total:.0f}% |")
+        scorer = PDMScorer(version)
+        for mode, given in (("plain", scenes), ("prepared", scorer.prepare(scenes))):
+            prof_lines.append(
+                f"\nProfile, {version}, {mode}, B x G = {big}, 1 thread (cProfile cumulative CPU seconds; "
+                "the rest is the scorer's own glue and the small metrics):\n"
+            )
+            prof_lines.append("| stage | seconds | share |")
+            prof_lines.append("|---|---|---|")
+            rows = profile(scorer, given, poses)
+            total = rows[0][1]
+            for label, sec in rows:
+                prof_lines.append(f"| {label} | {sec:.3f} | {100 * sec / total:.0f}% |")
+            rest = total - sum(sec for _, sec in rows[1:])  # the stages do not call each other
+            prof_lines.append(f"| rest | {rest:.3f} | {100 * rest / total:.0f}% |")
     print("\n".join(prof_lines))
     load = os.getloadavg()
     best = {
