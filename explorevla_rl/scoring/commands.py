@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +34,8 @@ from explorevla_rl.scoring.scorer import PARALLEL, PDMScorer
 __all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"]
 
 TOLERANCE = 1e-6
+#: calls timed per batch by the throughput measurement (their median is reported)
+TIMING_ROUNDS = 3
 MAX_DEFAULT_WORKERS = 8
 #: (label, scorer version, human filter, expected-output prefix)
 MODES = (("v1", "v1", False, "v1"), ("v2", "v2", False, "v2/raw"), ("v2_hf", "v2", True, "v2/human_filtered"))
@@ -203,26 +206,32 @@ def throughput(
 ) -> tuple[dict, int]:
     """Score all proposals replicated ``repeat`` times as one batch per sampling; proposals/s per version.
 
-    Each batch is scored twice: from its scenes (``proposals_per_s``: the call builds the scenes' metric
-    context and scores their reference rows) and from scenes prepared beforehand by `PDMScorer.prepare`
+    Each batch is scored from its scenes (``proposals_per_s``: the call builds the scenes' metric context
+    and scores their reference rows) and from scenes prepared beforehand by `PDMScorer.prepare`
     (``prepared_proposals_per_s``, as NAVSIM scores from its metric cache; ``prepare_seconds`` is the
-    preparation's time, not counted in the other). Returns ``({"v1": {...}, "v2": {...}}, mismatches)``
-    where mismatches counts replicated scores (either way) that differ from the single-copy scores (a
-    batch must give the same numbers as each proposal alone).
+    preparation's time, not counted in the other); each time is the median of `TIMING_ROUNDS` calls.
+    Returns ``({"v1": {...}, "v2": {...}}, mismatches)`` where mismatches counts replicated scores (either
+    way) that differ from the single-copy scores (a batch must give the same numbers as each proposal
+    alone).
     """
+
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     groups = case_proposals(cases)
     result, mismatches = {}, 0
 
     def timed(fn, *args, **kwargs):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        value = fn(*args, **kwargs)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        return value, time.perf_counter() - start
+        """The value of one call and the median wall time of `TIMING_ROUNDS` calls."""
+        seconds = []
+        for _ in range(TIMING_ROUNDS):
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            start = time.perf_counter()
+            value = fn(*args, **kwargs)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            seconds.append(time.perf_counter() - start)
+        return value, statistics.median(seconds)
 
     for version in ("v1", "v2"):
         scorer = PDMScorer(version, chunk_size=chunk_size, num_workers=num_workers, parallel=parallel)
