@@ -214,7 +214,6 @@ def throughput(
     way) that differ from the single-copy scores (a batch must give the same numbers as each proposal
     alone).
     """
-
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     groups = case_proposals(cases)
