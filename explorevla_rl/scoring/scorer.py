@@ -7,9 +7,13 @@ benchmark does (one official call per proposal); a batch gives the same numbers 
 The per-scene rows (the reference and, with the v2 human filter, the logged human trajectory) and the
 ``B x G`` proposals are simulated and scored as one sequence of rows, cut into spans of at most
 ``chunk_size`` rows so memory stays bounded for any ``B x G``. With ``num_workers > 1``, groups of scenes
-(or, for fewer scenes than workers, the spans) are scored concurrently in threads (torch releases the GIL
-inside its kernels). Every metric is per row, so no cut changes a score (simulated states may differ by
-round-off, ~1e-18, where a BLAS product rounds differently for another number of rows).
+(or, for fewer scenes than workers, the spans) are scored concurrently, in threads or, with
+``parallel="processes"``, in worker processes (`workers.py`; faster on CPU). Every metric is per row, so no
+cut changes a score (simulated states may differ by round-off, ~1e-18, where a BLAS product rounds
+differently for another number of rows).
+
+Scenes scored again and again can be prepared once (`PDMScorer.prepare` -> `PreparedScenes`, what NAVSIM
+keeps in its metric cache): a call on prepared scenes simulates and scores only the proposals.
 
 Example:
     >>> import os, torch
@@ -150,16 +154,21 @@ class PDMScorer:
         strict: raise a ``ValueError`` naming the invalid rows instead of scoring them 0.
         chunk_size: rows (proposals and the per-scene reference rows) simulated and scored together
             (memory is bounded by it).
-        num_workers: threads scoring groups of scenes (or row spans) concurrently (1: the calling thread
-            only); 2 uses both cores of a 2-core CPU: pair it with ``torch.set_num_threads(1)``. Results
-            do not depend on it.
+        num_workers: threads or processes scoring groups of scenes (or row spans) concurrently (1: the
+            calling thread only); 2 uses both cores of a 2-core CPU: pair it with
+            ``torch.set_num_threads(1)``. Results do not depend on it.
+        parallel: ``"threads"`` (of this process) or ``"processes"`` (``num_workers - 1`` worker processes
+            beside this one, started on first use, one core each: about twice as fast on two cores for
+            batches of thousands of rows; CPU only, `close` stops them).
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``
             (inf = none), ``comfort_flags`` [B, G, 6] (v1) and ``prev_states`` (v2 with previous proposals).
 
     Call:
         ``scorer(scenes [B], proposals [B, G, P, 3], *, interval_s=0.5, prev_proposals=None,
-        prev_interval_s=0.5)``; proposals are in the current rear-axle frame at ``t = interval_s * (1..P)``;
+        prev_interval_s=0.5)``, or ``scorer(prepared, proposals, scene_index=[B])`` on `PreparedScenes`
+        (``scene_index``: which prepared scene each row of proposals belongs to; may be left out when all
+        are scored in order); proposals are in the current rear-axle frame at ``t = interval_s * (1..P)``;
         ``prev_proposals [B, G, P', 3]`` (v2) are the previous frame's proposals relative to the ego pose
         0.5 s earlier (ego history index 2), for two-frame extended comfort; without them EC is NaN and
         EPDMS uses the /14 weights.
@@ -171,6 +180,8 @@ class PDMScorer:
     Example:
         >>> PDMScorer("v2", human_filter=True).version
         'v2'
+        >>> PDMScorer("v1", num_workers=2, parallel="processes").parallel  # processes start on first use
+        'processes'
     """
 
     def __init__(
