@@ -9,8 +9,8 @@ The per-scene rows (the reference and, with the v2 human filter, the logged huma
 ``chunk_size`` rows so memory stays bounded for any ``B x G``. With ``num_workers > 1``, groups of scenes
 (or, for fewer scenes than workers, the spans) are scored concurrently, in threads or, with
 ``parallel="processes"``, in worker processes (`workers.py`; faster on CPU). Every metric is per row, so no
-cut changes a score (simulated states may differ by round-off, ~1e-18, where a BLAS product rounds
-differently for another number of rows).
+cut changes a discrete score; continuous values (simulated states, EP, the final score) may differ by
+round-off, ~1e-16, where a vectorized CPU kernel rounds a row differently for another number of rows.
 
 Scenes scored again and again can be prepared once (`PDMScorer.prepare` -> `PreparedScenes`, what NAVSIM
 keeps in its metric cache): a call on prepared scenes simulates and scores only the proposals.

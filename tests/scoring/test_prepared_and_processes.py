@@ -11,22 +11,10 @@ import torch
 from explorevla_rl.scoring import PDMScorer
 from explorevla_rl.scoring.workers import KEEP_PREPARED, ScoringProcesses
 
+from ._same import assert_same
+
 KINDS = [("v1", False), ("v2", False), ("v2", True)]
 IDS = ["v1", "v2", "v2_hf"]
-#: simulated internals: the BLAS product of the velocity fit may round per batch size
-ROUNDED = ("states", "prev_states", "progress_raw", "reference_progress_raw")
-
-
-def assert_same(want, got, context):
-    assert set(got.keys()) == set(want.keys()), context
-    for key in want.keys():  # noqa: SIM118 (TensorDict)
-        a, b = want[key].nan_to_num(-1), got[key].nan_to_num(-1)
-        if key in ROUNDED:
-            assert torch.allclose(a, b, rtol=0.0, atol=1e-12), (context, key)
-        else:
-            assert torch.equal(a, b), (context, key)
-
-
 @pytest.mark.parametrize(("version", "human_filter"), KINDS, ids=IDS)
 def test_prepared_scenes_score_as_a_plain_call(small, version, human_filter):
     scenes, poses, prev, _ = small

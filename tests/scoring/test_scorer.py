@@ -10,6 +10,8 @@ from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scoring import InvalidReason, PDMScorer
 from explorevla_rl.scoring.scorer import MIN_ROWS_PER_WORKER
 
+from ._same import assert_same
+
 F64 = torch.float64
 
 
@@ -69,8 +71,7 @@ def test_batch_equals_single_and_chunking(small, version):
     scenes, poses, prev, _ = small
     full = PDMScorer(version)(scenes, poses, prev_proposals=prev)
     chunked = PDMScorer(version, chunk_size=5)(scenes, poses, prev_proposals=prev)
-    for key in full.keys():  # noqa: SIM118 (TensorDict)
-        assert torch.equal(full[key].nan_to_num(-1), chunked[key].nan_to_num(-1)), key
+    assert_same(full, chunked, "chunk_size=5")
     one = PDMScorer(version)
     for b, g in [(0, 0), (1, 3), (4, 7), (5, 2)]:
         single = one(
@@ -96,14 +97,7 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
         split = PDMScorer(version, chunk_size=chunk, num_workers=workers, **kw)
         assert len(split._scene_groups(b, 8)) == min(b, workers)
         out = split(scenes[:b], poses[:b], prev_proposals=None if prev is None else prev[:b])
-        assert set(out.keys()) == set(full.keys())
-        for key in full.keys():  # noqa: SIM118 (TensorDict)
-            want, got = full[key][:b].nan_to_num(-1), out[key].nan_to_num(-1)
-            if key in ("states", "prev_states", "progress_raw", "reference_progress_raw"):
-                # simulated internals: the BLAS product of the velocity fit may round per batch size
-                assert torch.allclose(want, got, rtol=0.0, atol=1e-12), (b, chunk, workers, key)
-            else:
-                assert torch.equal(want, got), (b, chunk, workers, key)
+        assert_same(full[:b], out, (b, chunk, workers))
 
 
 @pytest.mark.parametrize(

@@ -249,7 +249,8 @@ def test_non_finite_reference_gives_nan_rows_only():
     states = simulate(batch, s0)
     assert torch.isfinite(states[[0, 2]]).all()
     assert torch.isnan(states[1, 1:]).any()
-    torch.testing.assert_close(states[0], states[2], atol=0, rtol=0)
+    # identical rows: equal up to the round-off of where a row falls in a vectorized kernel
+    torch.testing.assert_close(states[0], states[2], atol=1e-12, rtol=0)
 
 
 def test_shape_errors_name_the_expected_layout():
