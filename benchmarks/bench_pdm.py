@@ -80,6 +80,49 @@ def build_inputs(size: int):
 
 MODES = ("plain", "prepared")
 
+#: the yardstick: a fixed float64 elementwise workload (torch, one thread), timed alone and in two processes
+YARDSTICK_ROUNDS = 2000
+
+
+def cpu_model() -> str:
+    """The CPU's model name and clock (Linux ``/proc/cpuinfo``), else what `platform` knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            fields = (line.partition(":") for line in fh)
+            info = {key.strip(): value.strip() for key, _, value in fields if value}
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = info.get("model name", platform.machine())
+    return f"{model} at {float(info['cpu MHz']):,.0f} MHz" if "cpu MHz" in info else model
+
+
+def _yardstick_run(queue=None) -> float:
+    torch.set_num_threads(1)
+    x = torch.linspace(0.0, 1.0, 100_000, dtype=torch.float64)
+    start = time.perf_counter()
+    for _ in range(YARDSTICK_ROUNDS):
+        x.mul(x).add_(x)
+    seconds = time.perf_counter() - start
+    if queue is not None:
+        queue.put(seconds)
+    return seconds
+
+
+def yardstick() -> tuple[float, float]:
+    """Seconds of the fixed workload alone, and the mean of two copies run at once in two processes (how
+    much a second core adds on this machine: two cores give equal numbers; a shared core, about twice)."""
+    import multiprocessing
+
+    alone = min(_yardstick_run() for _ in range(3))
+    context = multiprocessing.get_context("spawn" if sys.platform == "win32" else "fork")
+    queue = context.Queue()
+    other = context.Process(target=_yardstick_run, args=(queue,))
+    other.start()
+    mine = _yardstick_run()
+    theirs = queue.get()
+    other.join()
+    return alone, (mine + theirs) / 2
+
 
 def parse_setting(text: str) -> tuple[int, int, str]:
     """``"TxW"`` -> (torch threads, scorer worker threads, "threads"); ``"TxWp"``: worker processes."""
@@ -167,6 +210,7 @@ def main() -> int:
         "| CPU s / call (this process) | prepare s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    stick_alone_s, stick_pair_s = yardstick()
     load_before = os.getloadavg()
     results = {}
     for version in ("v1", "v2"):
@@ -219,9 +263,10 @@ def main() -> int:
     }
     header = [
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
-        f"- machine: 2-core x86_64 CPU, no GPU ({os.cpu_count()} logical CPUs), shared with other jobs:",
+        f"- machine: {cpu_model()}, {os.cpu_count()} logical CPUs, no GPU, shared with other jobs:",
         f"  load average {load_before[0]:.1f} before the table, {load_mid[0]:.1f} after it, "
-        f"{load[0]:.1f} after the profile",
+        f"{load[0]:.1f} after the profile; yardstick (a fixed one-thread torch workload):",
+        f"  {stick_alone_s:.3f} s alone, {stick_pair_s:.3f} s each with two processes at once",
         f"- command: `python benchmarks/bench_pdm.py --repeats {args.repeats} --settings "
         + " ".join(f"{t}x{w}" + ("p" if p == "processes" else "") for t, w, p in settings)
         + "`",

@@ -277,24 +277,32 @@ def _chunk_boxes(cx, cy, cos, sin, half_l, half_w, steps: int) -> OBB:
     n, T = cx.shape
     C = -(-T // steps)
     pad = C * steps - T
-
-    def chunks(x):  # [n, T] -> [n, C, steps], the last step repeated as padding
-        x = torch.as_tensor(x, dtype=cx.dtype, device=cx.device).expand(n, T)
-        return torch.cat([x, x[:, -1:].expand(n, pad)], 1).reshape(n, C, steps)
-
-    x, y, c, s, hl, hw = (chunks(v) for v in (cx, cy, cos, sin, half_l, half_w))
+    scalar = not torch.is_tensor(half_l) and not torch.is_tensor(half_w)
+    fields = [cx, cy, cos, sin] + ([] if scalar else [half_l, half_w])
+    stacked = torch.stack([torch.as_tensor(f, dtype=cx.dtype, device=cx.device).expand(n, T) for f in fields])
+    if pad:  # the last step repeated as padding
+        stacked = torch.cat([stacked, stacked[..., -1:].expand(-1, -1, pad)], -1)
+    stacked = stacked.reshape(len(fields), n, C, steps)  # [F, n, C, steps]
+    x, y, c, s = stacked[:4]
     cr, sr = c[..., :1], s[..., :1]  # [n, C, 1] reference heading
     dx, dy = x - x[..., :1], y - y[..., :1]
-    along, across = dx * cr + dy * sr, dy * cr - dx * sr  # centres in the chunk frame
-    cd, sd = (c * cr + s * sr).abs(), (s * cr - c * sr).abs()  # |cos|, |sin| of the heading change
-    ex, ey = hl * cd + hw * sd, hl * sd + hw * cd  # each step box's extents in the chunk frame
+    along = torch.addcmul(dx * cr, dy, sr)  # centres in the chunk frame
+    across = torch.addcmul(dy * cr, dx, sr, value=-1)
+    cd = torch.addcmul(c * cr, s, sr).abs_()  # |cos|, |sin| of the heading change
+    sd = torch.addcmul(s * cr, c, sr, value=-1).abs_()
+    if scalar:  # each step box's extents in the chunk frame
+        ex, ey = torch.add(cd * half_l, sd, alpha=half_w), torch.add(sd * half_l, cd, alpha=half_w)
+    else:
+        hl, hw = stacked[4], stacked[5]
+        ex, ey = torch.addcmul(hl * cd, hw, sd), torch.addcmul(hl * sd, hw, cd)
     a_lo, a_hi = (along - ex).amin(-1), (along + ex).amax(-1)  # [n, C]
     b_lo, b_hi = (across - ey).amin(-1), (across + ey).amax(-1)
     am, bm = (a_lo + a_hi) / 2, (b_lo + b_hi) / 2
     cr, sr = cr[..., 0], sr[..., 0]
+    x0, y0 = x[..., 0], y[..., 0]
     return OBB(
-        x[..., 0] + am * cr - bm * sr,
-        y[..., 0] + am * sr + bm * cr,
+        torch.addcmul(x0, am, cr) - bm * sr,
+        torch.addcmul(y0, am, sr) + bm * cr,
         cr,
         sr,
         (a_hi - a_lo) / 2,
