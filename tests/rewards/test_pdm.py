@@ -114,6 +114,9 @@ def test_scorer_threads_give_the_same_reward(reference):
     td = TensorDict(action=proposals.reshape(B * G, 8, 3).float(), group_id=rows, batch_size=[B * G])
     threaded = PDMReward("v1", num_workers=2)
     assert threaded.scorer.num_workers == 2
-    torch.testing.assert_close(threaded(td, scenes[rows]), PDMReward("v1")(td, scenes[rows]), atol=0, rtol=0)
+    # equal up to one float32 step: the scorer's float64 EP may round by ~1e-16 with the batch's split
+    torch.testing.assert_close(
+        threaded(td, scenes[rows]), PDMReward("v1")(td, scenes[rows]), atol=1e-7, rtol=0
+    )
     with pytest.raises(ValueError, match="num_workers must be a positive number of threads"):
         PDMReward("v1", num_workers=0)
