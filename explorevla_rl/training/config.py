@@ -222,7 +222,8 @@ def small_cpu(**overrides: Any) -> GRPOConfig:
     a LoRA rank below the tiny model's width. A well-trained stage-1 policy is a sharp Gaussian (std
     ~0.04), so its G samples barely differ and the paper's lr 3e-6 did not move it in 30 steps; with a
     floor on the sampling std (``min_log_std=-2.0``: std >= 0.135) the group spreads out and lr 1e-5
-    improves the test PDMS (89.9 -> 92.0 +- 0.4 over 3 GRPO seeds; lr 3e-5 or 60 steps overshoot), see
+    improved the test PDMS of one stage-1 checkpoint (89.9 -> 91.6 +- 0.5 over 3 GRPO seeds; lr 3e-5 or 60
+    steps overshoot) but not that of another, trained on another CPU (89.6 -> 89.6 +- 0.2), see
     benchmarks/results/training.md. The paper's values stay in `paper`.
     """
     values: dict[str, Any] = dict(
