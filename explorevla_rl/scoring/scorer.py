@@ -158,7 +158,7 @@ class PDMScorer:
             calling thread only); 2 uses both cores of a 2-core CPU: pair it with
             ``torch.set_num_threads(1)``. Results do not depend on it.
         parallel: ``"threads"`` (of this process) or ``"processes"`` (``num_workers - 1`` worker processes
-            beside this one, started on first use, one core each: about twice as fast on two cores for
+            beside this one, started on first use, one core each: up to twice as fast on two cores for
             batches of thousands of rows; CPU only, `close` stops them).
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``

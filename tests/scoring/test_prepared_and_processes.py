@@ -15,6 +15,8 @@ from ._same import assert_same
 
 KINDS = [("v1", False), ("v2", False), ("v2", True)]
 IDS = ["v1", "v2", "v2_hf"]
+
+
 @pytest.mark.parametrize(("version", "human_filter"), KINDS, ids=IDS)
 def test_prepared_scenes_score_as_a_plain_call(small, version, human_filter):
     scenes, poses, prev, _ = small
