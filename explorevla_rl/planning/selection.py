@@ -1,9 +1,10 @@
 """Scoring PDM-Closed's proposals for selection (``PDMScorer.score_proposals`` inside the planner).
 
 The unrolled proposals are simulated with the scorer's LQR tracker and bicycle model from the true ego
-state, then scored against the planner observation (`observation.scoring_scene`) with the sub-metrics of
-`explorevla_rl.scoring.metrics`. Unlike the benchmark call, all proposals of a scene are one scorer call,
-so ego progress is normalised by the largest masked progress over all of them (NAVSIM's MPC-style use).
+state, then scored against the planner observation (`observation.scoring_scene`) with the scorer's
+sub-metrics (`scoring.pipeline.row_metrics`) and weights (`scoring.aggregate`). Unlike the benchmark call,
+all proposals of a scene are one scorer call, so ego progress is normalised by the largest masked progress
+over all of them (NAVSIM's MPC-style use).
 
 * v1 (NAVSIM v1.1): ``NC * DAC * (5 EP + 5 TTC + 2 C) / 12``; EP = masked / max masked if max > 5 m,
   else 1 (0 where NC * DAC = 0).
@@ -22,14 +23,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from explorevla_rl.scoring import aggregate
 from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
+from explorevla_rl.scoring.pipeline import row_metrics
 from explorevla_rl.scoring.simulation import initial_state, simulate
 
 __all__ = ["score_proposals", "select_best"]
-
-V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}
-V2_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}
 
 
 def select_best(scores: Tensor) -> Tensor:
@@ -68,34 +68,16 @@ def score_proposals(obs_scenes, proposals: Tensor, *, version: str) -> dict[str,
     scene_index = torch.arange(B, device=proposals.device).repeat_interleave(N)
     local = flat.clone()
     local[..., :2] = local[..., :2] - ctx.origin[scene_index][:, None, :]
-    areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx)
-    nc, _ = M.no_at_fault_collision(local, areas, scene_index, ctx)
-    dac = M.drivable_area(areas)
-    ttc, _ = M.time_to_collision(local, areas, rear_inter, scene_index, ctx)
-    center, step = M.center_steps(local)
-    oncoming = areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC]
-    raw = M.progress_raw(center, scene_index, ctx)
-    out = {"nc": nc, "dac": dac, "ttc": ttc, "progress_raw": raw}
-    if version == "v1":
-        out["ddc"] = M.driving_direction(step, oncoming)
-        mult = nc * dac
-        out["comfort"] = comfort_fn.comfort_v1(flat).all(-1).to(torch.float64)
-    else:
-        out["ddc"] = M.driving_direction(step, oncoming & ~center_inter)
-        out["tlc"] = M.traffic_light_compliance(local, scene_index, ctx)
-        out["lk"] = M.lane_keeping(M.lane_keeping_far(center, scene_index, ctx), center_inter)
-        out["hc"] = torch.ones_like(nc)
-        mult = nc * dac * out["ddc"] * out["tlc"]
-    out = {k: v.reshape(B, N) for k, v in out.items()}
-    mult = mult.reshape(B, N)
+    m = row_metrics(local, scene_index, ctx, version)
+    keys = ("nc", "dac", "ddc", "ttc", "progress_raw") + (("tlc", "lk", "hc") if version == "v2" else ())
+    out = {k: m[k].reshape(B, N) for k in keys}
+    mult = m["_mult"].reshape(B, N)
     group_max = (out["progress_raw"] * mult).amax(-1, keepdim=True).expand(B, N)  # over the N proposals
     out["ep"] = M.ego_progress(out["progress_raw"], mult, group_max, version=version)
     if version == "v1":
-        w = V1_WEIGHTS
-        weighted = w["ep"] * out["ep"] + w["ttc"] * out["ttc"] + w["comfort"] * out["comfort"]
-    else:
-        w = V2_WEIGHTS
-        weighted = w["ep"] * out["ep"] + w["ttc"] * out["ttc"] + w["lk"] * out["lk"] + w["hc"] * out["hc"]
-    out["score"] = mult * weighted / sum(w.values())
+        out["comfort"] = comfort_fn.comfort_v1(flat).all(-1).to(torch.float64).reshape(B, N)
+        out["score"] = aggregate.pdms_v1(mult, ep=out["ep"], ttc=out["ttc"], comfort=out["comfort"])
+    else:  # no previous frame: EPDMS without EC
+        out["score"] = aggregate.epdms(out, torch.full_like(mult, float("nan")))["epdms"]
     out["states"] = states
     return out

@@ -5,8 +5,8 @@ simulated and scored once, and every candidate's ego progress is normalised pair
 benchmark does (one official call per proposal); a batch gives the same numbers as scoring each alone.
 
 The per-scene rows (the reference and, with the v2 human filter, the logged human trajectory) and the
-``B x G`` proposals are simulated and scored as one sequence of rows, cut into spans of at most
-``chunk_size`` rows so memory stays bounded for any ``B x G``. With ``num_workers > 1``, groups of scenes
+``B x G`` proposals are simulated and scored as one sequence of rows (`pipeline.py`), cut into spans of at
+most ``chunk_size`` rows so memory stays bounded for any ``B x G``. With ``num_workers > 1``, groups of scenes
 (or, for fewer scenes than workers, the spans) are scored concurrently, in threads or, with
 ``parallel="processes"``, in worker processes (`workers.py`; faster on CPU). Every metric is per row, so no
 cut changes a discrete score; continuous values (simulated states, EP, the final score) may differ by
@@ -41,24 +41,18 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.scoring import comfort as comfort_fn
-from explorevla_rl.scoring import geometry
 from explorevla_rl.scoring import metrics as M
-from explorevla_rl.scoring.simulation import initial_state, simulate
-from explorevla_rl.scoring.trajectory import resample_grouped
+from explorevla_rl.scoring import pipeline
+from explorevla_rl.scoring.pipeline import Rows, Setup, cat
 from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, to_wire
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
-V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}  # v1.1 PDMScorerConfig (driving direction weight 0)
-V2_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}  # v2.2 pdm_scorer.yaml
-EC_WEIGHT = 2.0
 V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
 V2_KEYS = (
     "nc",
@@ -75,9 +69,6 @@ V2_KEYS = (
     "epdms",
     "score",
 )
-#: metrics the v2 human filter may override (EC never)
-FILTERED = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
-EC_MAX_GAP_S = 0.55  # one-stage adjacency (run_pdm_score_one_stage.infer_start_adjacent_mapping)
 #: how ``num_workers > 1`` run: threads of this process, or worker processes (CPU; `workers.py`)
 PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
@@ -91,16 +82,6 @@ class InvalidReason(IntEnum):
     NON_FINITE = 1  # NaN or inf in the poses
     WRONG_SHAPE = 2  # poses not [P >= 1, 3]
     SIMULATION_FAILED = 3  # the tracker produced non-finite states
-
-
-class _Rows(NamedTuple):
-    """The proposals of one call as rows: poses [N, P, 3], prev [N, P', 3] or None, scene_index [N]."""
-
-    poses: torch.Tensor
-    prev: torch.Tensor | None
-    scene_index: torch.Tensor
-    interval_s: float
-    prev_interval_s: float
 
 
 @dataclass(eq=False)
@@ -138,11 +119,6 @@ class PreparedScenes:
     @property
     def device(self) -> torch.device:
         return self.per["s0"].device
-
-
-def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
-    """``torch.cat`` that returns a single part as is (no copy)."""
-    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 class PDMScorer:
@@ -307,11 +283,10 @@ class PDMScorer:
         if scenes.batch_dims == 0:
             scenes = stack_scenes([scenes])
         self._check_route(scenes)
-        per = self._prepare(scenes)
-        extra, extra_index = self._extra_rows(per)
-        rows = _Rows(extra.new_zeros(0, 1, 3), None, extra_index[:0], 0.5, 0.5)
-        every, _ = self._score_spans(rows, per, extra, extra_index, 1)
-        reference = self._reference_terms(every, scenes.batch_size[0])
+        per = pipeline.prepare_scenes(scenes, self._setup)
+        extra, extra_index = pipeline.extra_rows(per)
+        every, _ = self._score_spans(Rows.none(extra), per, extra, extra_index, 1)
+        reference = pipeline.reference_terms(every, scenes.batch_size[0], self._setup)
         del per["extra"]
         return PreparedScenes(self.version, self.human_filter, per, reference)
 
@@ -488,6 +463,10 @@ class PDMScorer:
         )
         return {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
 
+    @property
+    def _setup(self) -> Setup:
+        return Setup(self.version, self.human_filter, self.return_internals)
+
     def _score_keys(self) -> tuple[str, ...]:
         return V1_KEYS if self.version == "v1" else V2_KEYS
 
@@ -529,103 +508,6 @@ class PDMScorer:
             "poses (x, y, heading) in the rear-axle frame; use strict=False to score them 0"
         )
 
-    def _prepare(self, scenes: Scene, *, summarise: bool = True) -> dict:
-        """Everything per scene: metric context, initial states, history, and the resampled per-scene rows
-        (``extra``: the reference, then the human with the v2 filter) scored with the proposals.
-        ``summarise=False``: a context for this call only (`metrics.build_context`)."""
-        ctx = M.build_context(scenes, version=self.version, summarise=summarise)
-        B = scenes.batch_size[0]
-        cur = -1
-        s0 = initial_state(
-            scenes.ego_pose[:, cur],
-            scenes.ego_velocity_mps[:, cur],
-            scenes.ego_acceleration_mps2[:, cur],
-            scenes.ego_steering_rad[:, cur],
-        )  # [B, 11]
-        t0 = scenes.ego_time_us[:, cur]
-        ref_count = scenes.reference_valid.sum(-1)
-        ref = resample_grouped(
-            scenes.reference_poses,
-            scenes.ego_pose[:, cur],
-            scenes.reference_interval_s.to(torch.float64),
-            t0,
-            ref_count,
-        )
-        # every row starts at its scene's initial state: project that box centre once per scene
-        local0 = s0[:, None, :].clone()  # [B, 1, 11], x, y in the scene frame (as the rows' states)
-        local0[..., :2] -= ctx.origin[:, None, :]
-        center0, _ = M.center_steps(local0)  # [B, 1, 2]
-        ctx.start_progress_m = M.progress_start(center0, ctx)  # [B]
-        per = {"ctx": ctx, "s0": s0, "t0": t0, "extra": [ref]}  # extra: per-scene rows [B, 41, 3] each
-        if self.version == "v2":
-            # a scene without an increasing ego history has no past trajectory: HC = 1 (as NAVSIM with None)
-            times = scenes.ego_time_us
-            has_history = (times[:, 1:] > times[:, :-1]).all(-1)
-            grid = times[:, -1:] + torch.tensor([-1_500_000, -1_000_000, -500_000, 0], device=times.device)
-            times = torch.where(has_history[:, None], times, grid)
-            hist, hist_valid = comfort_fn.history_states(
-                times, scenes.ego_pose, scenes.ego_velocity_mps, scenes.ego_acceleration_mps2
-            )
-            per["history"], per["history_valid"], per["has_history"] = hist, hist_valid, has_history
-            prev = 2  # the previous frame starts 0.5 s earlier (ego history index 2)
-            per["prev_s0"] = initial_state(
-                scenes.ego_pose[:, prev],
-                scenes.ego_velocity_mps[:, prev],
-                scenes.ego_acceleration_mps2[:, prev],
-                scenes.ego_steering_rad[:, prev],
-            )
-            per["prev_pose"] = scenes.ego_pose[:, prev]
-            per["prev_t"] = scenes.ego_time_us[:, prev]
-            gap_s = (t0 - per["prev_t"]).to(torch.float64) * 1e-6
-            per["ec_overlap"] = torch.round(gap_s / M.DT_S).to(torch.int64)
-            per["ec_ok"] = (gap_s > 0) & (gap_s < EC_MAX_GAP_S)
-            if self.human_filter:
-                eight = torch.full_like(t0, scenes.expert_poses.shape[-2])
-                human = resample_grouped(
-                    scenes.expert_poses,
-                    scenes.ego_pose[:, cur],
-                    torch.full((B,), 0.5, dtype=torch.float64, device=s0.device),
-                    t0,
-                    eight,
-                )
-                per["extra"].append(human)
-                per["has_expert"] = scenes.has_expert
-        return per
-
-    def _metrics(self, local: torch.Tensor, scene_index: torch.Tensor, ctx: M.MetricContext) -> dict:
-        """Map- and agent-based sub-metrics of ``local [n, 41, 11]`` states (x, y relative to the scene
-        origin; no EP, no comfort)."""
-        ego = geometry.ego_obb(local[..., :3])  # fields [n, 41]: every metric's ego boxes
-        areas, center_inter, rear_inter = M.ego_areas(local, scene_index, ctx, ego=ego)
-        contacts = M.ego_contacts(ego, scene_index, ctx)  # shared by NC and TTC (its unmoved boxes)
-        nc, coll_idx = M.no_at_fault_collision(local, areas, scene_index, ctx, ego=ego, contacts=contacts)
-        dac = M.drivable_area(areas)
-        center, step = M.center_steps(local, ego=ego)
-        oncoming = areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC]
-        ttc, ttc_idx = M.time_to_collision(
-            local, areas, rear_inter, scene_index, ctx, ego=ego, contacts=contacts
-        )
-        out = {
-            "nc": nc,
-            "dac": dac,
-            "ttc": ttc,
-            "collision_time_idx": coll_idx,
-            "ttc_time_idx": ttc_idx,
-            "progress_raw": M.progress_raw(center, scene_index, ctx),
-            "ego_areas": areas,
-        }
-        if self.version == "v1":
-            out["ddc"] = M.driving_direction(step, oncoming)
-            out["_mult"] = nc * dac
-        else:
-            out["ddc"] = M.driving_direction(step, oncoming & ~center_inter)
-            out["tlc"] = M.traffic_light_compliance(local, scene_index, ctx, ego=ego)
-            out["lk"] = M.lane_keeping(M.lane_keeping_far(center, scene_index, ctx), center_inter)
-            out["hc"] = torch.ones_like(nc)
-            out["ep"] = torch.ones_like(nc)
-            out["_mult"] = nc * dac * out["ddc"] * out["tlc"]
-        return out
-
     def _scene_groups(self, num_scenes: int, per_scene: int) -> list[tuple[int, int]]:
         """``[lo, hi)`` scene ranges scored in concurrent threads: ``num_workers`` near-equal groups when
         there are enough scenes and rows (at least `MIN_ROWS_PER_WORKER` proposals each), else one."""
@@ -652,15 +534,16 @@ class PDMScorer:
             flat [b * per_scene, P, 3], prev_flat [b * per_scene, P', 3] or None -> columns [b * per_scene]
         """
         # one context for every span of this call: strip summaries only where the spans look
-        per = self._prepare(scenes, summarise=False)
+        per = pipeline.prepare_scenes(scenes, self._setup, summarise=False)
         b = scenes.batch_size[0]
         scene_index = torch.arange(b, device=flat.device).repeat_interleave(per_scene)
-        rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
-        extra, extra_index = self._extra_rows(per)
+        rows = Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+        extra, extra_index = pipeline.extra_rows(per)
         every, props = self._score_spans(rows, per, extra, extra_index, workers)
         E = extra.shape[0]
-        reference = self._reference_terms({k: v[:E] for k, v in every.items()}, b)
-        return self._finish({k: v[E:] for k, v in every.items()}, props, per, reference, scene_index)
+        reference = pipeline.reference_terms({k: v[:E] for k, v in every.items()}, b, self._setup)
+        rest = {k: v[E:] for k, v in every.items()}
+        return pipeline.finish_rows(rest, props, per, reference, scene_index, self._setup)
 
     def _score_prepared(
         self,
@@ -677,33 +560,13 @@ class PDMScorer:
         Shapes:
             flat [n, P, 3], prev_flat [n, P', 3] or None, scene_index int64 [n] -> columns [n]
         """
-        rows = _Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+        rows = Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
         none = flat.new_zeros(0, M.NUM_STATES, 3)
         every, props = self._score_spans(rows, prepared.per, none, scene_index[:0], workers)
-        return self._finish(every, props, prepared.per, prepared.reference, scene_index)
-
-    @staticmethod
-    def _extra_rows(per: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """The per-scene rows ``[E, 41, 3]`` (global poses: the reference, then the human with the v2
-        filter) and their scene indices ``[E]``."""
-        extra = _cat(per["extra"])
-        B = per["s0"].shape[0]
-        return extra, torch.arange(B, device=extra.device).repeat(len(per["extra"]))
-
-    def _reference_terms(self, every: dict, num_scenes: int) -> dict:
-        """What proposals read of the per-scene rows' metrics ``every [E]``: the reference's masked and raw
-        progress ``[B]`` and, with the human filter, the human's filtered metrics ``[B]``."""
-        B = num_scenes
-        out = {
-            "masked": every["progress_raw"][:B] * every["_mult"][:B],
-            "raw": every["progress_raw"][:B],
-        }
-        if self.human_filter:
-            out["human"] = {k: every[k][B : 2 * B] for k in FILTERED if k in every}
-        return out
+        return pipeline.finish_rows(every, props, prepared.per, prepared.reference, scene_index, self._setup)
 
     def _score_spans(
-        self, rows: _Rows, per: dict, extra: torch.Tensor, extra_index: torch.Tensor, workers: int
+        self, rows: Rows, per: dict, extra: torch.Tensor, extra_index: torch.Tensor, workers: int
     ) -> tuple[dict, dict]:
         """Score the per-scene rows ``extra [E, 41, 3]`` then the proposals, in spans of at most
         ``chunk_size`` rows.
@@ -715,15 +578,15 @@ class PDMScorer:
         spans = self._spans(total, workers)
 
         def run(span: tuple[int, int]) -> tuple[dict, dict]:
-            return self._score_span(span, rows, per, extra, extra_index)
+            return pipeline.score_span(span, rows, per, extra, extra_index, self._setup)
 
         if workers > 1 and len(spans) > 1:
             with ThreadPoolExecutor(max_workers=min(workers, len(spans))) as pool:
                 pieces = list(pool.map(run, spans))
         else:
             pieces = [run(span) for span in spans]
-        every = {k: _cat([p[0][k] for p in pieces]) for k in pieces[0][0]}
-        props = {k: _cat([p[1][k] for p in pieces if k in p[1]]) for k in pieces[-1][1]}
+        every = {k: cat([p[0][k] for p in pieces]) for k in pieces[0][0]}
+        props = {k: cat([p[1][k] for p in pieces if k in p[1]]) for k in pieces[-1][1]}
         return every, props
 
     def _spans(self, total: int, workers: int = 1) -> list[tuple[int, int]]:
@@ -734,159 +597,3 @@ class PDMScorer:
             count = workers * math.ceil(count / workers)
         edges = [total * j // count for j in range(count + 1)]
         return [(lo, hi) for lo, hi in itertools.pairwise(edges) if hi > lo]
-
-    def _score_span(
-        self,
-        span: tuple[int, int],
-        rows: _Rows,
-        per: dict,
-        extra: torch.Tensor,
-        extra_index: torch.Tensor,
-    ) -> tuple[dict, dict]:
-        """Simulate and score rows ``[lo, hi)`` of ``[per-scene rows (E) | proposals (N)]``.
-
-        Shapes:
-            extra [E, 41, 3] global references, extra_index [E]; returns (metrics of all hi - lo rows,
-            comfort and internals of the proposal rows among them)
-        """
-        lo, hi = span
-        num_extra = extra.shape[0]
-        e_lo, e_hi = min(lo, num_extra), min(hi, num_extra)  # per-scene rows in the span
-        p_lo, p_hi = max(lo - num_extra, 0), max(hi - num_extra, 0)  # proposal rows in the span
-        refs, index = [], []
-        if e_hi > e_lo:
-            refs.append(extra[e_lo:e_hi])
-            index.append(extra_index[e_lo:e_hi])
-        if p_hi > p_lo:
-            p_index = rows.scene_index[p_lo:p_hi]
-            origin = torch.cat([per["ctx"].origin[p_index], per["s0"][p_index, 2:3]], -1)  # rear-axle pose
-            refs.append(resample_grouped(rows.poses[p_lo:p_hi], origin, rows.interval_s, per["t0"][p_index]))
-            index.append(p_index)
-        scene_index = _cat(index)  # [n]
-        s0 = per["s0"][scene_index]  # [n, 11]
-        states = simulate(_cat(refs), s0)  # [n, 41, 11] global
-        n_extra = e_hi - e_lo
-        sim_bad = torch.isnan((states - states).sum((1, 2)))  # [n]: x - x is NaN only for inf / NaN
-        replace = sim_bad.clone()
-        replace[:n_extra] = False  # an untrackable proposal is scored from its initial state (and flagged)
-        if bool(replace.any()):
-            states = torch.where(replace[:, None, None], s0[:, None, :].expand_as(states), states)
-        local = states.clone()  # [n, 41, 11] with x, y in the scene frame
-        local[..., :2] -= per["ctx"].origin[scene_index][:, None, :]
-        every = self._metrics(local, scene_index, per["ctx"])
-        if not self.return_internals:
-            every.pop("ego_areas")
-        props: dict = {}
-        if p_hi == p_lo:
-            return every, props
-        mine = local[n_extra:]  # [m, 41, 11] proposal states (comfort reads no position)
-        p_index = scene_index[n_extra:]
-        props["_sim_bad"] = sim_bad[n_extra:]
-        if self.version == "v1":
-            props["comfort_flags"] = comfort_fn.comfort_v1(mine)  # [m, 6]
-        else:
-            hc = comfort_fn.history_comfort(per["history"][p_index], per["history_valid"][p_index], mine)
-            props["hc"] = torch.where(per["has_history"][p_index], hc, torch.ones_like(hc)).to(torch.float64)
-            if rows.prev is not None:
-                ec, prev_states = self._extended_comfort(
-                    rows.prev[p_lo:p_hi], mine, p_index, per, rows.prev_interval_s
-                )
-                props["ec"] = ec
-                if self.return_internals:
-                    props["prev_states"] = prev_states
-        if self.return_internals:
-            props["states"] = states[n_extra:]  # [m, 41, 11] global
-        return every, props
-
-    def _finish(self, m: dict, props: dict, per: dict, reference: dict, scene_index: torch.Tensor) -> dict:
-        """EP against each scene's reference, the aggregate scores and the output columns of the proposals.
-
-        Shapes:
-            m, props: per-proposal metrics ``[N]``, reference: `_reference_terms` ``[B]``, scene_index
-            ``[N]``; returns columns ``[N]``
-        """
-        m = dict(m)
-        ref_masked = reference["masked"][scene_index]
-        mult = m.pop("_mult")
-        ep = M.ego_progress(m["progress_raw"], mult, ref_masked, version=self.version)
-        out = {"_sim_bad": props["_sim_bad"]}
-        if self.version == "v1":
-            flags = props["comfort_flags"]
-            c = flags.all(-1).to(torch.float64)
-            w = V1_WEIGHTS
-            score = mult * (w["ep"] * ep + w["ttc"] * m["ttc"] + w["comfort"] * c) / sum(w.values())
-            out.update(nc=m["nc"], dac=m["dac"], ddc=m["ddc"], ep=ep, ttc=m["ttc"], comfort=c, score=score)
-            if self.return_internals:
-                out["comfort_flags"] = flags
-        else:
-            ec = props["ec"] if "ec" in props else torch.full_like(ep, math.nan)
-            sub = {k: m[k] for k in ("nc", "dac", "ddc", "tlc")}
-            sub.update(ep=ep, ttc=m["ttc"], lk=m["lk"], hc=props["hc"])
-            raw = self._aggregate_v2(sub, ec)
-            if self.human_filter:
-                human = reference["human"]
-                zero = {k: ((human[k] == 0.0) & per["has_expert"])[scene_index] for k in human}
-                filtered = {
-                    k: torch.where(zero[k], torch.ones_like(v), v) if k in zero else v for k, v in sub.items()
-                }
-                agg = self._aggregate_v2(filtered, ec)
-                agg["pdm_score_without_ec"] = raw["pdm_score_without_ec"]  # the official filter leaves it
-                sub = filtered
-            else:
-                agg = raw
-            out.update(sub)
-            out.update(agg)
-            out["ec"] = ec
-            out["score"] = agg["epdms"]
-            if self.return_internals and "prev_states" in props:
-                out["prev_states"] = props["prev_states"]
-        if self.return_internals:
-            out.update(
-                states=props["states"],
-                ego_areas=m["ego_areas"],
-                progress_raw=m["progress_raw"],
-                reference_progress_raw=reference["raw"][scene_index],
-                collision_time_idx=m["collision_time_idx"],
-                ttc_time_idx=m["ttc_time_idx"],
-            )
-        return out
-
-    @staticmethod
-    def _aggregate_v2(sub: dict, ec: torch.Tensor) -> dict:
-        mult = sub["nc"] * sub["dac"] * sub["ddc"] * sub["tlc"]
-        weighted = sum(w * sub[k] for k, w in V2_WEIGHTS.items())
-        wsum = sum(V2_WEIGHTS.values())
-        has_ec = ~torch.isnan(ec)
-        epdms = torch.where(
-            has_ec,
-            mult * (weighted + EC_WEIGHT * torch.nan_to_num(ec)) / (wsum + EC_WEIGHT),
-            mult * weighted / wsum,
-        )
-        return {
-            "multiplicative_metrics_prod": mult,
-            "pdm_score_without_ec": mult * weighted / wsum,
-            "epdms": epdms,
-        }
-
-    def _extended_comfort(
-        self,
-        prev: torch.Tensor,
-        states: torch.Tensor,
-        scene_index: torch.Tensor,
-        per: dict,
-        interval_s: float,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """EC from the previous frame's proposal simulated from the ego state 0.5 s earlier (NaN if none)."""
-        finite = torch.isfinite(prev).flatten(1).all(-1)
-        prev = torch.where(finite[:, None, None], prev, torch.zeros_like(prev))
-        ref = resample_grouped(prev, per["prev_pose"][scene_index], interval_s, per["prev_t"][scene_index])
-        prev_states = simulate(ref, per["prev_s0"][scene_index])
-        ok = finite & per["ec_ok"][scene_index] & ~torch.isnan((prev_states - prev_states).sum((1, 2)))
-        ec = torch.full((states.shape[0],), math.nan, dtype=torch.float64, device=states.device)
-        overlap = per["ec_overlap"][scene_index]
-        for o in torch.unique(overlap[ok]).tolist():
-            sel = (ok & (overlap == o)).nonzero().flatten()
-            ec[sel] = comfort_fn.extended_comfort(states[sel], prev_states[sel], overlap=int(o)).to(
-                torch.float64
-            )
-        return ec, prev_states

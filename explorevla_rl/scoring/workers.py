@@ -43,7 +43,7 @@ __all__ = ["KEEP_PREPARED", "SCORED_FIELDS", "ScoringProcesses", "from_wire", "s
 KEEP_PREPARED = 4
 #: seconds between liveness checks while waiting on a queue
 _POLL_S = 1.0
-#: the `Scene` fields the scorer reads (`PDMScorer._prepare`, `metrics.build_context`)
+#: the `Scene` fields the scorer reads (`pipeline.prepare_scenes`, `metrics.build_context`)
 SCORED_FIELDS = (
     "ego_time_us",
     "ego_pose",
@@ -109,8 +109,9 @@ def from_wire(value: Any) -> Any:
 
 
 def _as_scenes(fields: dict[str, torch.Tensor]) -> SimpleNamespace:
-    """A stand-in for a `Scene` batch with the scored fields (what `PDMScorer._prepare` reads); the packed
-    polygon rings of `scene_fields` unpacked, padding vertices 0 (the scorer reads only real vertices)."""
+    """A stand-in for a `Scene` batch with the scored fields (what `pipeline.prepare_scenes` reads); the
+    packed polygon rings of `scene_fields` unpacked, padding vertices 0 (the scorer reads only real
+    vertices)."""
     fields = dict(fields)
     packed, V = fields.pop("polygon_vertices"), int(fields.pop("polygon_max_vertices"))
     nv = fields["polygon_num_vertices"].clamp(min=0, max=V)  # [b, Q]
