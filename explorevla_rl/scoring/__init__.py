@@ -1,7 +1,9 @@
 """NAVSIM PDMS (v1.1) and EPDMS (v2.2) in pure torch, batched over scenes and candidates.
 
 `PDMScorer` is the entry point; the sub-metrics are pure functions in `explorevla_rl.scoring.metrics`,
-the geometry in `explorevla_rl.scoring.geometry`, the simulation in `explorevla_rl.scoring.simulation`.
+the geometry in `explorevla_rl.scoring.geometry`, the simulation in `explorevla_rl.scoring.simulation`,
+the weights of the final scores in `explorevla_rl.scoring.aggregate`, and the path of a call's rows
+from poses to output columns in `explorevla_rl.scoring.pipeline`.
 
 Example:
     >>> from explorevla_rl.scoring import PDMScorer, InvalidReason

@@ -28,7 +28,15 @@ __all__ = ["EgoAreaIndex", "ego_areas"]
 
 
 class EgoAreaIndex(IntEnum):
-    """Columns of the ego-area flags."""
+    """Columns of the ego-area flags (`ego_areas`' first output ``[n, 41, 3]``).
+
+    Example:
+        >>> import torch
+        >>> areas = torch.zeros(1, 41, 3, dtype=torch.bool)
+        >>> areas[0, 7, EgoAreaIndex.NON_DRIVABLE_AREA] = True
+        >>> areas[..., EgoAreaIndex.NON_DRIVABLE_AREA].any(-1).tolist()  # DAC 0: one step off the road
+        [True]
+    """
 
     MULTIPLE_LANES = 0
     NON_DRIVABLE_AREA = 1

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from explorevla_rl.scoring.savgol import savgol, savgol_bank, time_step_s
-from explorevla_rl.scoring.simulation import StateIndex
+from explorevla_rl.scoring.simulation import DT_S, StateIndex
 from explorevla_rl.scoring.trajectory import principal_value, unwrap_angles
 
 __all__ = [
@@ -51,8 +51,7 @@ MAX_ABS_YAW_RATE_RPS = 0.95
 EC_ACCEL_MPS2, EC_JERK_MPS3, EC_YAW_RATE_RPS, EC_YAW_ACCEL_RPS2 = 0.7, 0.5, 0.1, 0.1
 # Pacifica rear axle -> box centre (VehicleParameters.rear_axle_to_center)
 REAR_AXLE_TO_CENTER_M = (4.049 + 1.127) / 2 - 1.127
-HISTORY_STEP_US = int(0.1 * 1e6)
-DT_S = 0.1
+HISTORY_STEP_US = int(DT_S * 1e6)
 
 
 def round8(x: Tensor) -> Tensor:

@@ -47,7 +47,14 @@ _CONT_V2 = ("ep", "pdm_score_without_ec", "epdms")
 
 @dataclass
 class MetricRow:
-    """One line of the comparison table."""
+    """One line of the comparison table: a compared quantity over every proposal of the cases.
+
+    Example:
+        >>> import torch
+        >>> row = _row("v1/ep", torch.tensor([0.5, 1.0]), torch.tensor([0.5, 0.9]), exact=False, cases=1)
+        >>> row.values, row.mismatches, round(row.max_abs_diff, 6)
+        (2, 1, 0.1)
+    """
 
     metric: str
     cases: int

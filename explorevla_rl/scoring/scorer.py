@@ -76,7 +76,14 @@ MIN_ROWS_PER_WORKER = 1024
 
 
 class InvalidReason(IntEnum):
-    """Why a proposal was not scored (its score is 0)."""
+    """Why a proposal was not scored (its score is 0).
+
+    Example:
+        >>> import torch
+        >>> reason = PDMScorer._check(torch.tensor([[[[0.0, 0.0, 0.0]], [[float("inf"), 0.0, 0.0]]]]))
+        >>> [InvalidReason(int(r)).name for r in reason[0]]
+        ['OK', 'NON_FINITE']
+    """
 
     OK = 0
     NON_FINITE = 1  # NaN or inf in the poses

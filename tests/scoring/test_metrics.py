@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from explorevla_rl.scenes.scene import stack_scenes
+from explorevla_rl.scoring import collisions
 from explorevla_rl.scoring import metrics as M
 
 F64 = torch.float64
@@ -186,7 +187,7 @@ def test_human_filter_only_on_zero():
 
 @pytest.mark.parametrize("version", ["v1", "v2"])
 def test_pruned_contacts_equal_the_dense_box_test(public_cases, version):
-    """The (row, agent) and distance pruning of `_contacts` never drops a touching pair."""
+    """The (row, agent) and distance pruning of `collisions._contacts` never drops a touching pair."""
     from explorevla_rl.scenes.reference import case_to_scene
     from explorevla_rl.scoring import geometry as G
 
@@ -212,7 +213,7 @@ def test_pruned_contacts_equal_the_dense_box_test(public_cases, version):
         G.EGO_HALF_LENGTH_M,
         G.EGO_HALF_WIDTH_M,
     )
-    got = M._contacts(ego, sid, frames, ctx)  # [n, M, A]
+    got = collisions._contacts(ego, sid, frames, ctx)  # [n, M, A]
 
     def at(x):  # [B, A, F] -> [n, M, A]
         return x[:, :, frames].transpose(1, 2)[sid]
