@@ -46,7 +46,14 @@ CONTEXT_INTERVAL_S = 0.1
 
 
 class PoseIndex(IntEnum):
-    """Columns of a pose ``[..., 3]``."""
+    """Columns of a pose ``[..., 3]``.
+
+    Example:
+        >>> import torch
+        >>> pose = torch.tensor([10.0, -2.0, 0.5])
+        >>> pose[PoseIndex.HEADING].item(), pose[[PoseIndex.X, PoseIndex.Y]].tolist()
+        (0.5, [10.0, -2.0])
+    """
 
     X = 0
     Y = 1
@@ -54,7 +61,15 @@ class PoseIndex(IntEnum):
 
 
 class Command(IntEnum):
-    """The driving command (NAVSIM's one-hot order)."""
+    """The driving command (NAVSIM's one-hot order).
+
+    Example:
+        >>> import torch
+        >>> torch.nn.functional.one_hot(torch.tensor(Command.RIGHT), len(Command)).tolist()
+        [0, 0, 1, 0]
+        >>> COMMAND_TEXT[Command(0)]
+        'turn left'
+    """
 
     LEFT = 0
     STRAIGHT = 1
@@ -71,7 +86,12 @@ COMMAND_TEXT = {
 
 
 class AgentClass(IntEnum):
-    """Object classes of the PDM context (nuPlan's tracked-object types that NAVSIM uses)."""
+    """Object classes of the PDM context (nuPlan's tracked-object types that NAVSIM uses).
+
+    Example:
+        >>> AgentClass.PEDESTRIAN in AGENT_CLASSES, AgentClass.TRAFFIC_CONE in AGENT_CLASSES  # moving kinds
+        (True, False)
+    """
 
     VEHICLE = 0
     PEDESTRIAN = 1
@@ -87,7 +107,12 @@ AGENT_CLASSES = (AgentClass.VEHICLE, AgentClass.PEDESTRIAN, AgentClass.BICYCLE)
 
 
 class MapLayer(IntEnum):
-    """Polygon layers of NAVSIM's ``PDMDrivableMap``."""
+    """Polygon layers of NAVSIM's ``PDMDrivableMap``.
+
+    Example:
+        >>> [layer.name for layer in DRIVABLE_LAYERS]  # lanes lie inside roadblocks: not listed again
+        ['ROADBLOCK', 'INTERSECTION', 'CARPARK_AREA']
+    """
 
     ROADBLOCK = 0
     LANE = 1

@@ -96,7 +96,18 @@ _CATEGORY_CLASSES = (
 
 
 class ConversionError(ValueError):
-    """A nuScenes release that cannot be converted; the message names the file or record and the fix."""
+    """A nuScenes release that cannot be converted; the message names the file or record and the fix.
+
+    Example:
+        >>> import tempfile
+        >>> tmp = tempfile.mkdtemp()
+        >>> convert_nuscenes(tmp, version="v1.0-test", out_dir=os.path.join(tmp, "out"))  # no annotations
+        Traceback (most recent call last):
+        ...
+        explorevla_rl.convert.nuscenes.ConversionError: version 'v1.0-test' is not one of ['v1.0-mini', ...]
+        >>> issubclass(ConversionError, ValueError)
+        True
+    """
 
 
 @dataclass(kw_only=True)

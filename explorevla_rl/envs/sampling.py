@@ -28,7 +28,19 @@ import torch
 
 
 class ScenesExhausted(RuntimeError):  # noqa: N818 (an end-of-data signal, like StopIteration)
-    """Raised when a sequential walk is asked for more scenes after it has drawn all of its shard."""
+    """Raised when a sequential walk is asked for more scenes after it has drawn all of its shard.
+
+    Example:
+        >>> sampler = SequentialSampler(3, batch_size=2)
+        >>> sampler.sample()[0].tolist(), sampler.sample()[0].tolist(), sampler.exhausted
+        ([0, 1], [2, 2], True)
+        >>> sampler.sample()
+        Traceback (most recent call last):
+        ...
+        explorevla_rl.envs.sampling.ScenesExhausted: the sequential walk over shard 0 of 1 (3 of 3 scenes) ...
+        >>> issubclass(ScenesExhausted, RuntimeError)
+        True
+    """
 
 
 @dataclass(frozen=True)
@@ -96,6 +108,17 @@ class SceneSampler(abc.ABC):
 
     ``sample()`` returns ``(indices int64 [batch_size], padding bool [batch_size])``; ``padding`` marks
     rows that only fill a batch (the end of a sequential walk) and must not be counted.
+
+    Example:
+        >>> sampler = make_sampler("sequential", 5, batch_size=2, shard=(1, 2))  # as `SceneReplayEnv` does
+        >>> isinstance(sampler, SceneSampler), sampler.indices.tolist()
+        (True, [1, 3])
+        >>> sampler.sample(), sampler.exhausted
+        ((tensor([1, 3]), tensor([False, False])), True)
+        >>> make_sampler("random", 5, batch_size=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: batch_size must be an int >= 1, got 0
     """
 
     def __init__(self, num_items: int, *, batch_size: int, shard: Shard | tuple[int, ...] | None = None,

@@ -25,7 +25,20 @@ from explorevla_rl.scenes.scene import Scene
 
 @runtime_checkable
 class SceneSource(Protocol):
-    """Anything with ``len()`` and ``batch(indices) -> Scene [B]`` (`SceneDataset` is one)."""
+    """Anything with ``len()`` and ``batch(indices) -> Scene [B]`` (`SceneDataset` is one).
+
+    Example:
+        >>> from explorevla_rl.scenes.scene import stack_scenes
+        >>> class Blanks:
+        ...     def __len__(self):
+        ...         return 3
+        ...     def batch(self, indices):
+        ...         return stack_scenes([Scene.blank(token=f"scene_{int(i)}") for i in indices])
+        >>> isinstance(Blanks(), SceneSource), isinstance([Scene.blank()], SceneSource)  # a list has no batch
+        (True, False)
+        >>> list(as_scene_source(Blanks()).batch([2, 0]).token)
+        ['scene_2', 'scene_0']
+    """
 
     def __len__(self) -> int: ...
 

@@ -39,7 +39,19 @@ from explorevla_rl.scenes.scene import Scene
 
 @runtime_checkable
 class RewardFn(Protocol):
-    """What `RewardModule` accepts: a named callable ``(td [N], scenes [N]) -> Tensor [N] float32``."""
+    """What `RewardModule` accepts: a named callable ``(td [N], scenes [N]) -> Tensor [N] float32``.
+
+    Example:
+        >>> from explorevla_rl.rewards.module import RewardModule
+        >>> def progress(td, scenes):
+        ...     return td["action"][:, -1, 0]  # forward distance of the last pose
+        >>> isinstance(progress, RewardFn)  # no `name` yet
+        False
+        >>> progress.name = "progress"
+        >>> td = TensorDict(action=torch.ones(2, 8, 3), batch_size=[2])
+        >>> isinstance(progress, RewardFn), RewardModule([progress])(td, None)["reward_terms", "progress"]
+        (True, tensor([1., 1.]))
+    """
 
     name: str
 

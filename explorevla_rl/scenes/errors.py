@@ -29,6 +29,22 @@ class SceneFormatError(ValueError):
         offset: byte offset of the damaged record in ``file`` (``None`` when unknown).
         record: which record or scene (e.g. ``"chunk 3"``, ``"scene 'tok'"``).
         hint: what to do about it.
+
+    Example:
+        >>> import pickle, tempfile
+        >>> from explorevla_rl.scenes.mcap_io import write_log
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> scene = Scene.blank(token="tok")
+        >>> scene.ego_pose = scene.ego_pose.float()  # the format stores float64 poses
+        >>> try:
+        ...     write_log(os.path.join(tempfile.mkdtemp(), "a.mcap"), [scene], log_name="a")
+        ... except SceneFormatError as err:
+        ...     error = err
+        >>> error.problem, error.record, error.hint
+        ("field 'ego_pose' has dtype torch.float32, the format stores torch.float64", "scene 'tok'",
+         'convert it with .to(torch.float64)')
+        >>> str(pickle.loads(pickle.dumps(error))) == str(error)  # intact through DataLoader workers
+        True
     """
 
     def __init__(

@@ -15,8 +15,7 @@ Example:
     >>> write_log(path, [Scene.blank(token="a"), Scene.blank(token="b")], log_name="log")
     >>> check_log(path)
     []
-    >>> data = open(path, "rb").read()
-    >>> _ = open(path, "wb").write(data[: len(data) // 2])       # cut the file in half
+    >>> os.truncate(path, os.path.getsize(path) // 2)            # cut the file in half
     >>> print(check_log(path)[0].problem)                        # doctest: +ELLIPSIS
     the file was cut short: ...
     >>> report = salvage_log(path, path + ".salvaged")
@@ -51,7 +50,18 @@ _OPCODES = {int(op) for op in Opcode}
 
 @dataclass
 class Problem:
-    """One damaged place in a file."""
+    """One damaged place in a file.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "notes.mcap"
+        >>> _ = path.write_text("not a scene log")
+        >>> [problem] = check_log(path)
+        >>> problem.record, problem.offset
+        ('magic', 0)
+        >>> print(problem)
+        /...notes.mcap: magic at byte offset 0: bad magic bytes: not an MCAP file
+    """
 
     file: str
     offset: int | None
@@ -65,7 +75,21 @@ class Problem:
 
 @dataclass
 class ScanReport:
-    """What a linear scan of one file found (``messages``, ``schemas``... only from intact records)."""
+    """What a linear scan of one file found (``messages``, ``schemas``... only from intact records).
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> path = os.path.join(tempfile.mkdtemp(), "log.mcap")
+        >>> mcap_io.write_log(path, [Scene.blank(token="a"), Scene.blank(token="b")], log_name="log")
+        >>> report = scan_log(path)
+        >>> report.chunks_ok, report.chunks_total, report.data_crc_ok, report.first_problem
+        (1, 1, True, None)
+        >>> os.truncate(path, report.size - 8)  # lose the closing magic bytes
+        >>> report = scan_log(path)
+        >>> report.chunks_ok, report.chunks_total, report.data_crc_ok, report.first_problem.record
+        (1, 1, True, 'closing magic')
+    """
 
     file: str
     size: int
@@ -253,7 +277,23 @@ def check_log(path: str | os.PathLike) -> list[Problem]:
 # --------------------------------------------------------------------------------------------------
 @dataclass
 class SalvageReport:
-    """What `salvage_log` kept."""
+    """What `salvage_log` kept.
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> path = Path(tempfile.mkdtemp()) / "log.mcap"
+        >>> scenes = [Scene.blank(token=t, image_hw=(256, 448)) for t in "abc"]  # one chunk per scene
+        >>> mcap_io.write_log(path, scenes, log_name="log")
+        >>> data = bytearray(path.read_bytes())
+        >>> data[len(data) // 8] ^= 0xFF  # damage one byte of the first chunk
+        >>> _ = path.write_bytes(data)
+        >>> report = salvage_log(path, path.with_name("salvaged.mcap"))
+        >>> report.chunks_kept, report.chunks_total, report.scenes_kept, report.scenes_expected
+        (3, 4, 2, 3)
+        >>> report.problems[0].record, check_log(report.out)
+        ('chunk 0', [])
+    """
 
     source: str
     out: str

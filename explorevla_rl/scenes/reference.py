@@ -451,6 +451,15 @@ class ProposalGroup:
         poses [B, G, P, 3] (rear-axle frame, NaN-free), prev_poses [B, G, P', 3] or None,
         valid bool [B, G] (False where a case has fewer proposals of this sampling: padding rows),
         proposal_index int64 [B, G] (index into the case's ``proposals``, -1 for padding).
+
+    Example:
+        >>> import itertools
+        >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
+        >>> regular, dense = case_proposals(list(itertools.islice(load_cases(path), 3)))
+        >>> regular.num_poses, regular.interval_s, regular.poses.shape, regular.proposal_index[2].tolist()
+        (8, 0.5, torch.Size([3, 8, 8, 3]), [0, 1, 2, 3, 5, 6, -1, -1])
+        >>> dense.num_poses, dense.case_index, dense.poses.shape, dense.valid.tolist()
+        (40, [2], torch.Size([1, 2, 40, 3]), [[True, True]])
     """
 
     num_poses: int

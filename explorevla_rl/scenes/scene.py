@@ -84,6 +84,17 @@ class Scene:
         reference  reference_poses float64 [R, 3] (rear-axle frame, t = dt .. R*dt);
                    reference_interval_s float64 []; reference_valid bool [R]
     Frame k of the 51 context frames is at t = k * 0.1 s.
+
+    Example:
+        >>> import itertools, os
+        >>> from explorevla_rl.scenes.reference import case_to_scene, load_cases
+        >>> cases = load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz"))
+        >>> a, b = (case_to_scene(case) for case in itertools.islice(cases, 2))
+        >>> a.token, a.ego_pose.shape, a.polygon_xy.shape, b.polygon_xy.shape
+        ('public_0000', torch.Size([4, 3]), torch.Size([3, 4, 2]), torch.Size([5, 4, 2]))
+        >>> batch = stack_scenes([a, b])
+        >>> batch.num_scenes, batch.ego_pose_global().shape, (batch.polygon_layer == -1).sum(-1).tolist()
+        (2, torch.Size([2, 3]), [2, 0])
     """
 
     # identity

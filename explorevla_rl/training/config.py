@@ -41,6 +41,15 @@ class GRPOConfig:
 
     Rows are trajectories: one collection holds ``batch_size`` rows, i.e. ``batch_size // group_size``
     scenes with ``group_size`` sampled trajectories each. Minibatches hold whole groups.
+
+    Example:
+        >>> config = GRPOConfig(group_size=4, batch_size=24, minibatch_size=8)
+        >>> config.scenes_per_batch, GRPOConfig.from_dict(config.to_dict()) == config
+        (6, True)
+        >>> config.replace(collector_workers=4)
+        Traceback (most recent call last):
+        ...
+        ValueError: collector_workers=4 does not divide the 6 scenes ... to one of [1, 2, 3, 6] or change ...
     """
 
     # ---- data and inputs

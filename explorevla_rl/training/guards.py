@@ -43,7 +43,22 @@ FIRST_ROWS = 5
 
 
 class NonFiniteBatchWarning(RuntimeWarning):
-    """A collected batch or a loss had NaN/inf values; the loop skipped it."""
+    """A collected batch or a loss had NaN/inf values; the loop skipped it.
+
+    Example:
+        >>> import warnings
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(action=torch.zeros(2, 8, 3), batch_size=[2])
+        >>> td["action"][1, 0, 0] = float("inf")
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("error", NonFiniteBatchWarning)  # stop a run at its first skipped batch
+        ...     warnings.warn(describe(find_non_finite(td), step=3), NonFiniteBatchWarning)
+        Traceback (most recent call last):
+        ...
+        explorevla_rl.training.guards.NonFiniteBatchWarning: step 3: non-finite values in 'action' on 1 ...
+        >>> issubclass(NonFiniteBatchWarning, RuntimeWarning)
+        True
+    """
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,16 @@ __all__ = ["DrivingLayouts", "Segment", "SequenceLayout"]
 
 @dataclass(frozen=True)
 class Segment:
-    """A run of ``length`` positions; ``full=True`` gives full attention inside it (an image block)."""
+    """A run of ``length`` positions; ``full=True`` gives full attention inside it (an image block).
+
+    Example:
+        >>> SequenceLayout((Segment("text", 2), Segment("image", 3, full=True))).block_ids().tolist()
+        [-1, -1, 1, 1, 1]
+        >>> Segment("image", 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: Segment 'image' needs length > 0, got 0
+    """
 
     name: str
     length: int

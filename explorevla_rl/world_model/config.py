@@ -44,6 +44,15 @@ class TokenizerConfig:
     ``downsample`` must be a power of two (each factor 2 is one stride-2 stage); the latent grid is
     ``image_hw / downsample``. Depth in metres is clipped to ``[depth_min_m, depth_max_m]`` and
     log-normalized to [-1, 1] before encoding.
+
+    Example:
+        >>> cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
+        >>> cfg.tokens_hw, cfg.tokens_per_frame, cfg.codebook_bits, cfg.num_stages
+        ((2, 4), 8, 4, 3)
+        >>> TokenizerConfig(image_hw=(20, 32), downsample=8)
+        Traceback (most recent call last):
+        ...
+        ValueError: TokenizerConfig.image_hw (20, 32) must be divisible by downsample 8
     """
 
     image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
@@ -125,6 +134,16 @@ class ModelConfig:
 
     The trajectory slot holds the trajectory embedding in world-model mode and ``P`` learned plan queries
     in planning mode; the trajectory head reads the plan queries' hidden states.
+
+    Example:
+        >>> import json
+        >>> cfg = ModelConfig(dim=32, num_heads=2, joint_future_block=True)
+        >>> config_from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # a checkpoint's config.json
+        True
+        >>> ModelConfig(dim=30, num_heads=4)
+        Traceback (most recent call last):
+        ...
+        ValueError: ModelConfig.dim (30) must be divisible by num_heads (4)
     """
 
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
@@ -191,6 +210,15 @@ class Stage1Config:
     trajectory loss (Gaussian NLL + ``l1_weight`` x L1) of the plan queries. The small defaults use
     ``lr=1e-3`` (a few hundred steps on CPU); ``paper()`` uses the paper's ``defaults.STAGE1_LR``.
     ``calibration_scenes`` train-split scenes calibrate the `EntropyNormalizer` saved with the checkpoint.
+
+    Example:
+        >>> cfg = Stage1Config.paper(scenes="scenes", out="runs/stage1", sft_steps=0)
+        >>> cfg.out.name, cfg.lr == defaults.STAGE1_LR, cfg.model.tokenizer.tokens_hw
+        ('stage1', True, (16, 28))
+        >>> Stage1Config(scenes="scenes", out="runs/stage1", pretrain_steps=0, sft_steps=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: Stage1Config needs pretrain_steps + sft_steps > 0
     """
 
     scenes: Path

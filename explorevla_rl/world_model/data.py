@@ -42,6 +42,14 @@ class SceneArrays:
         image uint8 [N, T+1, 3, H, W]; depth_m [N, T+1, H, W]; future_image uint8 [N, 3, H, W];
         future_depth_m [N, H, W]; state [N, S]; command int64 [N]; expert float32 [N, P, 3];
         indices int64 [N] (rows in the source dataset); scene_type: list[str]
+
+    Example:
+        >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
+        >>> batch = stack_scenes([Scene.blank(image_hw=(16, 16)) for _ in range(3)])
+        >>> batch.command = torch.tensor([0, 2, 3])
+        >>> part = SceneArrays.from_scenes(batch, torch.tensor([10, 11, 12])).select(torch.tensor([2, 0]))
+        >>> part.indices.tolist(), part.command.tolist(), part.state[:, 4:].argmax(-1).tolist()
+        ([12, 10], [3, 0], [3, 0])
     """
 
     image: torch.Tensor
@@ -118,6 +126,16 @@ class TokenizedScenes:
     Shapes:
         frame_codes [N, T+1, M]; future_rgb [N, M]; future_depth [N, M]; state [N, S]; command [N];
         expert [N, P, 3]
+
+    Example:
+        >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)).eval()
+        >>> arrays = SceneArrays.from_scenes(stack_scenes([Scene.blank(image_hw=(16, 32))] * 3))
+        >>> codes = tokenize_arrays(tok, arrays).select(torch.tensor([0, 2]))
+        >>> len(codes), codes.frame_codes.shape, codes.future_depth.shape, int(codes.frame_codes.max()) < 16
+        (2, torch.Size([2, 2, 8]), torch.Size([2, 8]), True)
     """
 
     frame_codes: torch.Tensor

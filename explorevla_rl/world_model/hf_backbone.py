@@ -73,6 +73,16 @@ class BackboneConfig:
     from `tokenize_commands` with the LM's own text tokenizer; each is right-padded with ``pad_token_id``
     to ``text_len`` (padding keys are masked). ``depth_code_offset`` defaults to ``rgb_code_offset``: one
     image vocabulary for both modalities, as Show-o has one.
+
+    Example:
+        >>> import json
+        >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, command_token_ids=((1, 2),) * 4)
+        >>> BackboneConfig(**json.loads(json.dumps(cfg.to_dict()))) == cfg, cfg.depth_code_offset
+        (True, 20)
+        >>> cfg.check_vocabulary(vocab_size=40, codebook_size=32)
+        Traceback (most recent call last):
+        ...
+        ValueError: BackboneConfig.rgb_code_offset=20 + codebook_size 32 exceeds the LM vocabulary ...
     """
 
     rgb_code_offset: int
@@ -164,6 +174,21 @@ class HFPrefix:
 
     Shapes:
         kv: per layer (k, v) [B, H_kv, Lp, head_dim]; key_padding bool [B, Lp]
+
+    Example:
+        >>> from transformers import PhiConfig, PhiForCausalLM
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
+        >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=16, intermediate_size=32,
+        ...                               num_hidden_layers=1, num_attention_heads=2))
+        >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, text_len=3,
+        ...                      command_token_ids=((1, 2), (1, 3), (1, 4), (1, 5, 6)))
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
+        >>> model = HFUnifiedModel(lm, config=cfg, tokenizer=tok).eval()
+        >>> codes, state = torch.zeros(2, 2, 1, dtype=torch.long), torch.zeros(2, 8)  # 2 frames of 1 token
+        >>> prefix = model.prefix(codes, state, torch.tensor([1, 3]))  # Lp = 3 text + ego + 2
+        >>> prefix.batch_size, prefix.kv[0][0].shape, prefix.key_padding[:, :3].tolist()
+        (2, torch.Size([2, 2, 6, 8]), [[False, False, True], [False, False, False]])
     """
 
     kv: list[tuple[torch.Tensor, torch.Tensor]]

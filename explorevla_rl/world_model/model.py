@@ -64,6 +64,16 @@ class Prefix:
 
     Shapes:
         kv: per layer (k, v) [B, H, Lp, D/H]; key_padding bool [B, Lp]
+
+    Example:
+        >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+        >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
+        >>> model = UnifiedModel(ModelConfig(tokenizer=tiny, dim=16, num_layers=1, num_heads=2)).eval()
+        >>> codes, state = torch.zeros(2, 2, 4, dtype=torch.long), torch.zeros(2, 8)  # 2 frames of 4 tokens
+        >>> prefix = model.prefix(codes, state, torch.tensor([1, 3]))  # Lp = 4 text + ego + 8
+        >>> shared = prefix.repeat_interleave(3)  # 3 candidates per scene, rows b*3 .. b*3+2
+        >>> shared.batch_size, shared.kv[0][0].shape, prefix.key_padding[:, :4].tolist()
+        (6, torch.Size([6, 2, 13, 8]), [[False, False, False, True], [False, False, False, False]])
     """
 
     kv: list[KV]
