@@ -76,3 +76,44 @@ def test_command_fails_on_a_changed_reference(public_cases, tmp_path, capsys):
     assert main(["score-cases", str(path)]) == 1
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("v1/nc "))
     assert line.split()[3] == "1"  # one mismatch
+
+
+def _moved(case: dict, dx_m: float, dy_m: float) -> dict:
+    """``case`` with every global x, y moved by (dx_m, dy_m): ego states, map, agents and every simulated
+    state; poses in the ego frame (proposals, reference, human, previous frame) stay as they are."""
+    case = json.loads(json.dumps(case))
+
+    def xy(row):  # [x, y, ...] in place
+        row[0] += dx_m
+        row[1] += dy_m
+
+    for state in [case["ego"], case.get("prev_ego"), *case["ego_past"]]:
+        if state is not None:
+            state["x"] += dx_m
+            state["y"] += dy_m
+    for polygon in case["map"]["polygons"]:
+        for row in polygon["exterior"]:
+            xy(row)
+    for row in case["map"]["centerline"]:
+        xy(row)
+    for agent in case["agents"]:
+        for row in agent["poses"]:
+            xy(row)
+    rows = [*case["reference"]["sim_states"], *((case.get("human") or {}).get("sim_states") or [])]
+    for proposal in case["proposals"]:
+        rows += [*proposal["sim_states"], *proposal["interp_states"]]
+        rows += proposal["v2"]["prev_sim_states"] or []
+    for row in rows:
+        xy(row)
+    return case
+
+
+def test_cases_moved_to_utm_scale_still_match_official_navsim(public_cases):
+    """Translation to UTM-scale coordinates (x ~ 6.5e5 m, y ~ 4.9e6 m, as nuPlan's maps) changes no score:
+    every output still matches the official numbers of the unmoved case."""
+    moved = [_moved(case, 6.5e5, 4.9e6) for case in public_cases[::4]]
+    assert moved[0]["ego"]["x"] > 6e5 and moved[0]["proposals"][0]["sim_states"][0][1] > 4.8e6
+    rows = check_cases(moved)
+    bad = [r for r in rows if r.mismatches]
+    assert not bad, "\n" + format_table(bad)
+    assert all(r.cases == 50 for r in rows)
