@@ -108,6 +108,25 @@ def test_offroad_fails_dac(road, along):
     assert r["dac"] == 0.0
 
 
+def test_car_park_is_drivable_and_a_lane_alone_is_not(road, along):
+    """DAC counts roadblocks, intersections and car parks; lanes and lane connectors are not drivable area."""
+    from explorevla_rl import schema
+
+    def rect(x0, x1):
+        return torch.tensor([[x0, -1.75], [x1, -1.75], [x1, 5.25], [x0, 5.25]], dtype=F64)
+
+    scene = road()
+    scene.polygon_xy[0] = rect(-60.0, 10.0)  # the roadblock now ends at x = 10 ...
+    scene.polygon_xy[2] = rect(10.0, 160.0)  # ... and polygon 2 covers the rest of the road
+    states = along(5.0 * T)  # 0 -> 20 m: the corners pass from the roadblock into polygon 2
+    scene.polygon_layer[2] = int(schema.MapLayer.CARPARK_AREA)
+    assert _run(scene, states)["dac"] == 1.0
+    scene.polygon_layer[2] = int(schema.MapLayer.LANE)
+    assert _run(scene, states)["dac"] == 0.0
+    scene.polygon_layer[2] = int(schema.MapLayer.INTERSECTION)
+    assert _run(scene, states)["dac"] == 1.0
+
+
 @pytest.mark.parametrize(("run", "expected"), [(20, 0.0), (19, 1.0)])
 def test_lane_keeping_twenty_steps(run, expected):
     far = torch.zeros(1, 41, dtype=torch.bool)
