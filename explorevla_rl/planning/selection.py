@@ -26,8 +26,8 @@ from torch import Tensor
 from explorevla_rl.scoring import aggregate
 from explorevla_rl.scoring import comfort as comfort_fn
 from explorevla_rl.scoring import metrics as M
-from explorevla_rl.scoring.pipeline import row_metrics
-from explorevla_rl.scoring.simulation import initial_state, simulate
+from explorevla_rl.scoring.pipeline import ego_state, row_metrics
+from explorevla_rl.scoring.simulation import simulate
 
 __all__ = ["score_proposals", "select_best"]
 
@@ -38,16 +38,6 @@ def select_best(scores: Tensor) -> Tensor:
     N = scores.shape[-1]
     idx = torch.arange(N, device=scores.device).expand_as(scores)
     return torch.where(scores == best, idx, torch.full_like(idx, N)).amin(-1)
-
-
-def initial_states(scenes) -> Tensor:
-    """The simulator's first state of each scene (logged t0 ego state). Returns [B, 11]."""
-    return initial_state(
-        scenes.ego_pose[:, -1],
-        scenes.ego_velocity_mps[:, -1],
-        scenes.ego_acceleration_mps2[:, -1],
-        scenes.ego_steering_rad[:, -1],
-    )
 
 
 def score_proposals(obs_scenes, proposals: Tensor, *, version: str) -> dict[str, Tensor]:
@@ -62,7 +52,7 @@ def score_proposals(obs_scenes, proposals: Tensor, *, version: str) -> dict[str,
         raise ValueError(f"version must be 'v1' (PDMS) or 'v2' (EPDMS), got {version!r}")
     B, N = proposals.shape[:2]
     ctx = M.build_context(obs_scenes, version=version)
-    s0 = initial_states(obs_scenes)  # [B, 11]
+    s0 = ego_state(obs_scenes, -1)  # [B, 11]: the logged t0 ego state
     states = simulate(proposals, s0[:, None, :].expand(B, N, s0.shape[-1]))  # [B, N, 41, 11]
     flat = states.reshape(B * N, *states.shape[2:])  # [n, 41, 11]
     scene_index = torch.arange(B, device=proposals.device).repeat_interleave(N)

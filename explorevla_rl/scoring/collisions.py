@@ -10,13 +10,11 @@ Example:
     >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
     >>> from explorevla_rl.scoring import metrics
-    >>> from explorevla_rl.scoring.simulation import initial_state, simulate
+    >>> from explorevla_rl.scoring.pipeline import ego_state
     >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
     >>> scenes = stack_scenes([case_to_scene(case)])
     >>> ctx = metrics.build_context(scenes, version="v1")
-    >>> s0 = initial_state(scenes.ego_pose[:, -1], scenes.ego_velocity_mps[:, -1],
-    ...                    scenes.ego_acceleration_mps2[:, -1], scenes.ego_steering_rad[:, -1])
-    >>> stay = s0[:, None, :].expand(1, 41, 11).clone()  # the ego standing at its initial state
+    >>> stay = ego_state(scenes, -1)[:, None, :].expand(1, 41, 11).clone()  # the ego standing at t0
     >>> stay[..., :2] -= ctx.origin[:, None, :]  # the context's local frame
     >>> stay[..., 3:5] = 0.0  # stopped: a stopped ego is never at fault
     >>> areas, _, _ = metrics.ego_areas(stay, torch.tensor([0]), ctx)

@@ -45,6 +45,8 @@ __all__ = [
     "EC_MAX_GAP_S",
     "Rows",
     "Setup",
+    "check_route",
+    "ego_state",
     "extra_rows",
     "finish_rows",
     "prepare_scenes",
@@ -99,6 +101,34 @@ def cat(parts: list[Tensor]) -> Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
+def ego_state(scenes: Scene, index: int) -> Tensor:
+    """The simulator's state ``[B, 11]`` of each scene's logged ego at history index ``index`` (-1: t0,
+    where every row starts; 2: the previous frame's start, 0.5 s earlier)."""
+    return initial_state(
+        scenes.ego_pose[:, index],
+        scenes.ego_velocity_mps[:, index],
+        scenes.ego_acceleration_mps2[:, index],
+        scenes.ego_steering_rad[:, index],
+    )
+
+
+def check_route(scenes: Scene) -> None:
+    """Every scene needs a route centerline (EP, DDC and LK are measured along it)."""
+    valid = scenes.centerline_valid  # [B, C]
+    has_route = valid.any(-1) if valid.shape[-1] > 0 else valid.new_zeros(valid.shape[:-1])
+    if bool(has_route.all()):
+        return
+    missing = (~has_route).nonzero().flatten().tolist()
+    tokens = list(scenes.token) if isinstance(scenes.token, (list, tuple)) else [scenes.token]
+    shown = ", ".join(f"{b} ({tokens[b]!r})" for b in missing[:10])
+    more = f" and {len(missing) - 10} more" if len(missing) > 10 else ""
+    raise ValueError(
+        f"{len(missing)} scene(s) have no route centerline (centerline_valid has no True entry): "
+        f"scene {shown}{more}. PDMS needs one for ego progress, driving direction and lane keeping: "
+        "convert the scenes with a map, or use a reward without PDMS"
+    )
+
+
 def prepare_scenes(scenes: Scene, setup: Setup, *, summarise: bool = True) -> dict:
     """Everything per scene: metric context, initial states, history, and the resampled per-scene rows
     (``extra``: the reference, then the human with the v2 filter) scored with the proposals.
@@ -112,12 +142,7 @@ def prepare_scenes(scenes: Scene, setup: Setup, *, summarise: bool = True) -> di
     ctx = M.build_context(scenes, version=setup.version, summarise=summarise)
     B = scenes.batch_size[0]
     cur = -1
-    s0 = initial_state(
-        scenes.ego_pose[:, cur],
-        scenes.ego_velocity_mps[:, cur],
-        scenes.ego_acceleration_mps2[:, cur],
-        scenes.ego_steering_rad[:, cur],
-    )  # [B, 11]
+    s0 = ego_state(scenes, cur)  # [B, 11]
     t0 = scenes.ego_time_us[:, cur]
     ref_count = scenes.reference_valid.sum(-1)
     ref = resample_grouped(
@@ -144,12 +169,7 @@ def prepare_scenes(scenes: Scene, setup: Setup, *, summarise: bool = True) -> di
         )
         per["history"], per["history_valid"], per["has_history"] = hist, hist_valid, has_history
         prev = 2  # the previous frame starts 0.5 s earlier (ego history index 2)
-        per["prev_s0"] = initial_state(
-            scenes.ego_pose[:, prev],
-            scenes.ego_velocity_mps[:, prev],
-            scenes.ego_acceleration_mps2[:, prev],
-            scenes.ego_steering_rad[:, prev],
-        )
+        per["prev_s0"] = ego_state(scenes, prev)
         per["prev_pose"] = scenes.ego_pose[:, prev]
         per["prev_t"] = scenes.ego_time_us[:, prev]
         gap_s = (t0 - per["prev_t"]).to(torch.float64) * 1e-6

@@ -253,7 +253,7 @@ class PDMScorer:
                 {k: v.reshape(B, G) for k, v in empty.items()}, batch_size=[B, G], device=device
             )
         if prepared is None:
-            self._check_route(scenes)
+            pipeline.check_route(scenes)
         if reason.ndim == 2 and proposals.shape[-1] == 3 and proposals.shape[-2] >= 1:
             flat = proposals.reshape(N, proposals.shape[-2], 3)
             flat = torch.where(
@@ -289,7 +289,7 @@ class PDMScorer:
         [B', G, P, 3], scene_index=[B'])`` (``scene_index`` may be left out when ``B' = B``)."""
         if scenes.batch_dims == 0:
             scenes = stack_scenes([scenes])
-        self._check_route(scenes)
+        pipeline.check_route(scenes)
         per = pipeline.prepare_scenes(scenes, self._setup)
         extra, extra_index = pipeline.extra_rows(per)
         every, _ = self._score_spans(Rows.none(extra), per, extra, extra_index, 1)
@@ -485,23 +485,6 @@ class PDMScorer:
             return reason.fill_(int(InvalidReason.WRONG_SHAPE))
         finite = torch.isfinite(proposals).flatten(2).all(-1)
         return torch.where(finite, reason, torch.full_like(reason, int(InvalidReason.NON_FINITE)))
-
-    @staticmethod
-    def _check_route(scenes: Scene) -> None:
-        """Every scene needs a route centerline (EP, DDC and LK are measured along it)."""
-        valid = scenes.centerline_valid  # [B, C]
-        has_route = valid.any(-1) if valid.shape[-1] > 0 else valid.new_zeros(valid.shape[:-1])
-        if bool(has_route.all()):
-            return
-        missing = (~has_route).nonzero().flatten().tolist()
-        tokens = list(scenes.token) if isinstance(scenes.token, (list, tuple)) else [scenes.token]
-        shown = ", ".join(f"{b} ({tokens[b]!r})" for b in missing[:10])
-        more = f" and {len(missing) - 10} more" if len(missing) > 10 else ""
-        raise ValueError(
-            f"{len(missing)} scene(s) have no route centerline (centerline_valid has no True entry): "
-            f"scene {shown}{more}. PDMS needs one for ego progress, driving direction and lane keeping: "
-            "convert the scenes with a map, or use a reward without PDMS"
-        )
 
     @staticmethod
     def _raise(reason: torch.Tensor) -> None:
