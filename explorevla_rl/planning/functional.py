@@ -19,7 +19,7 @@ Example:
     [3.0]
     >>> s, v = F.idm_step(torch.tensor(0.0), torch.tensor(10.0), lead_s_m=torch.tensor(100.0),
     ...                   lead_v_mps=torch.tensor(0.0), lead_rear_m=torch.tensor(2.588),
-    ...                   target_mps=torch.tensor(15.0))
+    ...                   target_mps=torch.tensor(15.0), dt_s=0.1)
     >>> round(s.item(), 6), round(v.item(), 6)
     (1.0, 10.122647)
 """
@@ -204,13 +204,13 @@ def idm_step(
     lead_v_mps: Tensor,
     lead_rear_m: Tensor,
     target_mps: Tensor,
-    dt_s: float = 0.1,
+    dt_s: float,
 ) -> tuple[Tensor, Tensor]:
     """One explicit-Euler IDM step of PDM-Closed (``BatchIDMPolicy.propagate``, exponent 10).
 
     ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a b))``, ``gap = max(s_lead - s - l_rear, s0)``,
     ``a = clip(a_max (1 - (v / v_target)^10 - (s* / gap)^2), -b, a_max)``; progress advances with the
-    old speed.
+    old speed. ``dt_s`` is the step (PDM-Closed: `planning.observation.DT_S`).
 
     Shapes:
         all tensors broadcast together -> (progress_m, speed_mps) of the broadcast shape

@@ -44,7 +44,7 @@ MAP_RADIUS_M = 100.0
 SAMPLE_STEP = 2  # forecast resolution in 0.1 s steps
 NUM_SAMPLES = 26  # samples k = 0, 2, ..., 50
 NUM_FRAMES = 51  # steps 0..50 read sample i // 2
-DT_S = 0.1
+DT_S = 0.1  # PDM-Closed's planning step (its proposals and output are sampled at 0.1 s)
 _SENSOR_FIELDS = {
     "camera_image": (0, 3, 0, 0),
     "camera_depth_m": (0, 0, 0),

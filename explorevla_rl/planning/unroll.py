@@ -26,13 +26,12 @@ import torch
 from torch import Tensor
 
 from explorevla_rl.planning import functional as F
-from explorevla_rl.planning.observation import SAMPLE_STEP, PlannerObservation
+from explorevla_rl.planning.observation import DT_S, SAMPLE_STEP, PlannerObservation
 from explorevla_rl.scoring.geometry import EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, ego_footprint
 
 __all__ = ["Corridor", "UnrollState", "build_corridor", "init_unroll", "light_obstacles", "run_steps"]
 
 OUTPUT_HORIZON_STEPS = 50  # the corridor length uses the output trajectory's 50 steps
-DT_S = 0.1
 
 
 @dataclass

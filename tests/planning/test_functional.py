@@ -80,6 +80,7 @@ def test_idm_step_by_hand():
         lead_v_mps=torch.tensor(0.0, dtype=F64),
         lead_rear_m=torch.tensor(2.588, dtype=F64),
         target_mps=torch.tensor(target, dtype=F64),
+        dt_s=0.1,
     )
     assert s.item() == pytest.approx(1.0)  # old speed x 0.1 s
     assert v1.item() == pytest.approx(v + 0.1 * accel, abs=1e-12)
@@ -94,6 +95,7 @@ def test_idm_gap_is_floored_and_deceleration_clipped():
         lead_v_mps=torch.tensor(0.0, dtype=F64),
         lead_rear_m=torch.tensor(0.0, dtype=F64),
         target_mps=torch.tensor(10.0, dtype=F64),
+        dt_s=0.1,
     )
     assert s.item() == pytest.approx(50.5) and v.item() == pytest.approx(4.7)
 
