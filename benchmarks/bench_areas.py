@@ -1,9 +1,12 @@
-"""Ego areas, box contacts, centerline queries and the per-scene context: CPU seconds per call, side by side.
+"""Ego areas, box contacts, centerline queries, the per-scene context and the simulation: CPU seconds per
+call, side by side.
 
-Runs the scorer's per-row metric functions (`explorevla_rl.scoring.metrics`) on B x G = 4096 simulated
-proposals of the public reference cases (8 x 0.5 s, G = 8) for the working tree and for a baseline git
-revision of the package (extracted with ``git archive`` into a temporary folder), alternating the two in
-separate processes, and checks that both give identical outputs.
+Runs the scorer's per-row metric functions (`explorevla_rl.scoring.metrics`) and the LQR / bicycle
+simulation (`explorevla_rl.scoring.simulation.simulate`, tracking the simulated poses from their first
+state) on B x G = 4096 (``--size``) simulated proposals of the public reference cases (8 x 0.5 s, G = 8)
+for the working tree and for a baseline git revision of the package (extracted with ``git archive`` into
+a temporary folder), alternating the two in separate processes, and checks that both give identical
+outputs.
 
     python benchmarks/bench_areas.py [--baseline REV] [--size 4096] [--repeats 5] [--rounds 2]
 """
@@ -27,6 +30,7 @@ STAGES = (
     "progress_raw",
     "lane_keeping_far",
     "traffic_light_compliance",
+    "simulate",
 )
 
 _WORKER = r"""
@@ -35,6 +39,7 @@ import torch
 torch.set_num_threads(1)
 from explorevla_rl.scoring import metrics as M  # first: the package under test, not the tree's
 from explorevla_rl.scoring.scorer import PDMScorer
+from explorevla_rl.scoring.simulation import simulate
 from benchmarks.bench_pdm import build_inputs
 
 size, repeats, out_path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
@@ -56,6 +61,7 @@ calls = {
     "progress_raw": lambda: M.progress_raw(center, si, ctx),
     "lane_keeping_far": lambda: M.lane_keeping_far(center, si, ctx2),
     "traffic_light_compliance": lambda: M.traffic_light_compliance(local, si, ctx2),
+    "simulate": lambda: simulate(states[..., :3].contiguous(), states[:, 0].contiguous()),
 }
 times, outputs = {}, {}
 for name, fn in calls.items():

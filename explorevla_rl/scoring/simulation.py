@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import math
 from enum import IntEnum
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -67,20 +68,41 @@ STEER_ALPHA = DT_MODEL_S / (DT_MODEL_S + STEERING_TIME_CONSTANT_S)
 _TWO_PI = 2.0 * math.pi
 
 
-def wrap_angle(angle_rad: Tensor) -> Tensor:
+class _LoopConstants(NamedTuple):
+    """The simulation loop's scalar constants (`_simulate_rows` makes 0-d tensors of them once a call)."""
+
+    dt: float = DT_S
+    dt_model: float = DT_MODEL_S
+    wheel_base: float = WHEEL_BASE_M
+    two_pi: float = _TWO_PI
+    pi: float = math.pi
+    stopping_velocity: float = STOPPING_VELOCITY_MPS
+    r_lat: float = R_LAT
+    q_heading: float = Q_LAT[1]
+    accel_alpha: float = ACCEL_ALPHA
+    neg_steer_alpha: float = -STEER_ALPHA
+    # the longitudinal gain is LON_GAIN when moving, -STOPPING_GAIN when stopping
+    gain_moving: float = (LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN
+    gain_stop: float = -STOPPING_GAIN
+
+
+def wrap_angle(angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI) -> Tensor:
     """``atan2(sin a, cos a)`` (NAVSIM ``normalize_angle``) to round-off, as ``a - 2 pi round(a / 2 pi)``.
 
-    Four cheap elementwise ops instead of three transcendental ones, in the hot loop.
+    Four cheap elementwise ops instead of three transcendental ones, in the hot loop (which passes
+    ``two_pi`` as a 0-d tensor: the same values, without wrapping a float in every op).
     """
-    return angle_rad - _TWO_PI * torch.round(angle_rad / _TWO_PI)
+    return angle_rad - torch.round(angle_rad / two_pi) * two_pi
 
 
-def principal_value(angle_rad: Tensor) -> Tensor:
+def principal_value(
+    angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI, pi: float | Tensor = math.pi
+) -> Tensor:
     """nuPlan ``principal_value`` (wrap to ``[-pi, pi)``) to round-off: ``a - 2 pi floor((a + pi) / 2 pi)``.
 
-    Cheaper than ``torch.remainder`` in the hot loop.
+    Cheaper than ``torch.remainder`` in the hot loop (constants as for `wrap_angle`).
     """
-    return angle_rad - _TWO_PI * torch.floor((angle_rad + math.pi) / _TWO_PI)
+    return angle_rad - torch.floor((angle_rad + pi) / two_pi) * two_pi
 
 
 class StateIndex(IntEnum):
@@ -345,49 +367,48 @@ def _simulate_rows(reference: Tensor, initial: Tensor) -> Tensor:
     x, y, h = initial[:, 0], initial[:, 1], initial[:, 2]
     v, a, delta = initial[:, 3], initial[:, 5], initial[:, 7]
     omega = initial[:, 9]
-    yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # v tan(delta) / L of the current state
+    # the loop's constants as 0-d tensors of the state's dtype and device: an op with a 0-d tensor gives the
+    # same values as with a Python float and skips wrapping the float in every op
+    const = _LoopConstants(*(initial.new_tensor(value) for value in _LoopConstants()))
+    yaw_rate_kin = v * torch.tan(delta) / const.wheel_base  # v tan(delta) / L of the current state
     zeros = torch.zeros_like(x)
     rows = [initial]  # 41 x [R, 11]
-    # the longitudinal gain is LON_GAIN when moving, -STOPPING_GAIN when stopping
-    gain_moving = initial.new_tensor((LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN)  # 0-d, in dtype
-    gain_stop = initial.new_tensor(-STOPPING_GAIN)
-    q0, q1 = Q_LAT[0], Q_LAT[1]
     for i in range(NUM_STEPS):
         # tracking errors against the reference pose at the same index
         e_lat = (y - ref_y_i[i]) * ref_cos_i[i] - (x - ref_x_i[i]) * ref_sin_i[i]
-        e_head = wrap_angle(h - ref_h_i[i])
+        e_head = wrap_angle(h - ref_h_i[i], const.two_pi)
 
         # longitudinal: stopping P-controller or one-step LQR on the velocity 10 steps ahead
-        moving = ref_moving_i[i] | (v > STOPPING_VELOCITY_MPS)  # [R] bool
-        a_cmd = (v - v_ref_i[i]) * torch.where(moving, gain_moving, gain_stop)
+        moving = ref_moving_i[i] | (v > const.stopping_velocity)  # [R] bool
+        a_cmd = (v - v_ref_i[i]) * torch.where(moving, const.gain_moving, const.gain_stop)
 
         # lateral: the 10-step composition of x_{k+1} = A_k x_k + B u + g_k, with the linearization
         # speeds u_k = v + k a dt, in closed form: Phi[0, 1], Phi[0, 2], Gamma_0, Gamma_1 are linear in
         # (v, A, v^2, v A, A^2) with A = a dt, the affine terms too with per-step curvature moments
-        acc = a_cmd * DT_S
+        acc = a_cmd * const.dt
         terms = torch.stack([v, acc, v * v, v * acc, acc * acc])  # [5, R]
-        phi_01, phi_12, phi_02, gamma_0, gamma_1 = poly @ terms  # [5, R]
-        w0, w1, w2, w3, w4 = moments_i[i] * terms  # [5, R]
+        phi_01, phi_12, phi_02, gamma_0, gamma_1 = (poly @ terms).unbind(0)  # 5 x [R]
+        w0, w1, w2, w3, w4 = (moments_i[i] * terms).unbind(0)  # 5 x [R]
         e0 = e_lat + phi_01 * e_head + phi_02 * delta + (w2 + w3 + w4)
-        e1 = wrap_angle(e_head + phi_12 * delta + (w0 + w1))
+        e1 = wrap_angle(e_head + phi_12 * delta + (w0 + w1), const.two_pi)
         # one-step LQR on the composed system; the steering-angle error has weight 0 in Q_lat
-        weighted_0 = gamma_0 if q0 == 1.0 else q0 * gamma_0
-        weighted_1 = q1 * gamma_1
+        weighted_0 = gamma_0 if Q_LAT[0] == 1.0 else gamma_0 * Q_LAT[0]
+        weighted_1 = gamma_1 * const.q_heading
         steer_cmd = (weighted_0 * e0 + weighted_1 * e1) / (
-            weighted_0 * gamma_0 + weighted_1 * gamma_1 + R_LAT
+            weighted_0 * gamma_0 + weighted_1 * gamma_1 + const.r_lat
         )  # minus the command; the sign is folded into the steering lag below
 
         # kinematic bicycle with first-order lags (the old state on every right-hand side)
-        a_new = ACCEL_ALPHA * (a_cmd - a) + a
-        steer_rate = (-STEER_ALPHA * steer_cmd) * moving
-        v_dt = v * DT_MODEL_S
+        a_new = (a_cmd - a) * const.accel_alpha + a
+        steer_rate = (steer_cmd * const.neg_steer_alpha) * moving
+        v_dt = v * const.dt_model
         x = x + v_dt * torch.cos(h)
         y = y + v_dt * torch.sin(h)
-        h = principal_value(h + yaw_rate_kin * DT_MODEL_S)
-        v = v + a_new * DT_MODEL_S
-        delta = torch.clamp(delta + steer_rate * DT_MODEL_S, -MAX_STEERING_RAD, MAX_STEERING_RAD)
-        yaw_rate_kin = v * torch.tan(delta) / WHEEL_BASE_M  # the new yaw rate, and the next heading rate
-        omega_dot = (yaw_rate_kin - omega) / DT_MODEL_S
+        h = principal_value(h + yaw_rate_kin * const.dt_model, const.two_pi, const.pi)
+        v = v + a_new * const.dt_model
+        delta = torch.clamp(delta + steer_rate * const.dt_model, -MAX_STEERING_RAD, MAX_STEERING_RAD)
+        yaw_rate_kin = v * torch.tan(delta) / const.wheel_base  # the new yaw rate, and the next heading rate
+        omega_dot = (yaw_rate_kin - omega) / const.dt_model
         a, omega = a_new, yaw_rate_kin
         rows.append(torch.stack([x, y, h, v, zeros, a, zeros, delta, steer_rate, omega, omega_dot], dim=-1))
     return torch.stack(rows, dim=1)  # [R, 41, 11]
