@@ -69,21 +69,21 @@ _TWO_PI = 2.0 * math.pi
 
 
 class _LoopConstants(NamedTuple):
-    """The simulation loop's scalar constants (`_simulate_rows` makes 0-d tensors of them once a call)."""
+    """The simulation loop's scalar constants: floats here, 0-d tensors in `_simulate_rows` (once a call)."""
 
-    dt: float = DT_S
-    dt_model: float = DT_MODEL_S
-    wheel_base: float = WHEEL_BASE_M
-    two_pi: float = _TWO_PI
-    pi: float = math.pi
-    stopping_velocity: float = STOPPING_VELOCITY_MPS
-    r_lat: float = R_LAT
-    q_heading: float = Q_LAT[1]
-    accel_alpha: float = ACCEL_ALPHA
-    neg_steer_alpha: float = -STEER_ALPHA
+    dt: float | Tensor = DT_S
+    dt_model: float | Tensor = DT_MODEL_S
+    wheel_base: float | Tensor = WHEEL_BASE_M
+    two_pi: float | Tensor = _TWO_PI
+    pi: float | Tensor = math.pi
+    stopping_velocity: float | Tensor = STOPPING_VELOCITY_MPS
+    r_lat: float | Tensor = R_LAT
+    q_heading: float | Tensor = Q_LAT[1]
+    accel_alpha: float | Tensor = ACCEL_ALPHA
+    neg_steer_alpha: float | Tensor = -STEER_ALPHA
     # the longitudinal gain is LON_GAIN when moving, -STOPPING_GAIN when stopping
-    gain_moving: float = (LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN
-    gain_stop: float = -STOPPING_GAIN
+    gain_moving: float | Tensor = (LON_GAIN + STOPPING_GAIN) + -STOPPING_GAIN
+    gain_stop: float | Tensor = -STOPPING_GAIN
 
 
 def wrap_angle(angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI) -> Tensor:
