@@ -47,14 +47,10 @@ def epdms(sub: dict[str, Tensor], ec: Tensor) -> dict[str, Tensor]:
     mult = sub["nc"] * sub["dac"] * sub["ddc"] * sub["tlc"]
     weighted = sum(w * sub[k] for k, w in V2_WEIGHTS.items())
     wsum = sum(V2_WEIGHTS.values())
-    has_ec = ~torch.isnan(ec)
-    score = torch.where(
-        has_ec,
-        mult * (weighted + EC_WEIGHT * torch.nan_to_num(ec)) / (wsum + EC_WEIGHT),
-        mult * weighted / wsum,
-    )
+    without_ec = mult * weighted / wsum
+    with_ec = mult * (weighted + EC_WEIGHT * torch.nan_to_num(ec)) / (wsum + EC_WEIGHT)
     return {
         "multiplicative_metrics_prod": mult,
-        "pdm_score_without_ec": mult * weighted / wsum,
-        "epdms": score,
+        "pdm_score_without_ec": without_ec,
+        "epdms": torch.where(torch.isnan(ec), without_ec, with_ec),
     }
