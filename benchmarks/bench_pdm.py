@@ -9,7 +9,11 @@ Every setting ``TxW`` (T torch intra-op threads, W scorer worker threads, ``PDMS
 ``TxWp``: W worker processes, ``parallel="processes"``) is timed in two modes: ``plain`` calls pass the
 scenes, so each call builds their metric context and scores their reference rows; ``prepared`` calls
 pass `PreparedScenes` made once by ``PDMScorer.prepare`` (what NAVSIM's metric cache holds; the official
-timing, too, excludes building it), whose preparation time is reported beside. For each version and size
+timing, too, excludes building it), whose preparation time is reported beside. ``prepared + 1 row`` calls
+score one more row per scene on prepared scenes (its logged human trajectory, the same 8 x 0.5 s sampling,
+standing in for the PDM-Closed reference) and count only the G proposals: the official pairwise call, too,
+starts from cached scene objects and simulates and scores the reference with every proposal (so it scores
+two rows per proposal; this mode, 1 + 1/G). For each version and size
 the settings and modes take turns, call by call, so a change in the machine's load hits them alike. The
 markdown goes to stdout (and to ``--out`` when given).
 
@@ -78,7 +82,9 @@ def build_inputs(size: int):
     return batch, poses
 
 
-MODES = ("plain", "prepared")
+#: how the scenes reach a call (see the module docstring): plain scenes, prepared scenes, and prepared scenes
+#: with one more row per scene scored in the call, as the official pairwise call scores its reference
+MODES = ("plain", "prepared", "prepared + 1 row")
 
 #: the yardstick: a fixed float64 elementwise workload (torch, one thread), timed alone and in two processes
 YARDSTICK_ROUNDS = 2000
@@ -154,18 +160,25 @@ def time_settings(version, settings, scenes, poses, repeats: int) -> tuple[dict,
     t0 = time.perf_counter()
     prepared = PDMScorer(version).prepare(scenes)
     prepare_s = time.perf_counter() - t0
-    inputs = {"plain": scenes, "prepared": prepared}
+    # the scene's human trajectory as one more row per scene (the reference row of a pairwise call)
+    human = torch.where(scenes.has_expert[:, None, None], scenes.expert_poses, poses[:, 0])  # [B, 8, 3]
+    plus_one = torch.cat([poses, human[:, None].to(poses.dtype)], 1)  # [B, G + 1, 8, 3]
+    inputs = {
+        "plain": (scenes, poses),
+        "prepared": (prepared, poses),
+        "prepared + 1 row": (prepared, plus_one),
+    }
     keys = [(s, m) for s in settings for m in MODES]
     for setting, mode in keys:  # warm-up (allocator, caches, thread pools, worker processes)
         torch.set_num_threads(setting[0])
-        scorers[setting](inputs[mode], poses)
+        scorers[setting](*inputs[mode])
     wall = {k: [] for k in keys}
     cpu = {k: [] for k in keys}
     for _ in range(repeats):
         for setting, mode in keys:
             torch.set_num_threads(setting[0])
             w0, c0 = time.perf_counter(), time.process_time()
-            scorers[setting](inputs[mode], poses)
+            scorers[setting](*inputs[mode])
             wall[(setting, mode)].append(time.perf_counter() - w0)
             cpu[(setting, mode)].append(time.process_time() - c0)
     for scorer in scorers.values():
@@ -222,7 +235,7 @@ def main() -> int:
             for (setting, mode), (wall, cpu) in timed.items():
                 rate = n / wall
                 results[(version, size, setting, mode)] = rate
-                prep = f"{prepare_s:.4f}" if mode == "prepared" else ""
+                prep = f"{prepare_s:.4f}" if mode != "plain" else ""
                 line = (
                     f"| {version} | {size} | {setting_name(setting)} | {mode} | {wall:.4f} | {rate:,.0f} | "
                     f"{official * rate:,.0f} | {cpu:.4f} | {prep} |"
@@ -275,8 +288,10 @@ def main() -> int:
         "  as in the official timing; threads x workers = torch intra-op threads x `PDMScorer(num_workers=)`",
         "  (threads, or worker processes with `parallel=\"processes\"`); scenes: `plain` = a Scene batch per",
         "  call (context and reference rows built in the call), `prepared` = `PDMScorer.prepare` once",
-        "  (prepare s: its one-thread time for the whole batch, not in the call's time); the CPU column",
-        "  counts this process only (not the worker processes)",
+        "  (prepare s: its one-thread time for the whole batch, not in the call's time), `prepared + 1 row`",
+        "  = prepared scenes with one more row per scene scored in the call (the human trajectory standing",
+        "  in for the reference that every official pairwise call scores; only the G proposals counted);",
+        "  the CPU column counts this process only (not the worker processes)",
         "- official: NAVSIM pairwise protocol, 21.1 ms / proposal (v1), 28.5 ms (v2, N = 1;",
         "  32.1 ms at N = 64), official_timing.md of the reference set (Intel Xeon, 2 logical CPUs)",
         "",
