@@ -33,9 +33,12 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import itertools
 import math
 import multiprocessing
+import threading
 import uuid
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -73,6 +76,31 @@ V2_KEYS = (
 PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
+
+_collector_lock = threading.Lock()
+_collector_holds = [0, False]  # calls in progress (any thread), whether the collector was on before the first
+
+
+@contextlib.contextmanager
+def collector_paused():
+    """Python's cyclic garbage collector off while a scorer call runs (as `timeit` does), then as it was.
+
+    A call makes tens of thousands of short-lived tensors and no reference cycles; they would trigger
+    collections, and a full one walks the caller's whole heap (hundreds of thousands of objects once torch
+    is imported: about 0.2 s, as long as the call). Reference counting still frees every tensor at once.
+    """
+    with _collector_lock:
+        if _collector_holds[0] == 0:
+            _collector_holds[1] = gc.isenabled()
+            gc.disable()
+        _collector_holds[0] += 1
+    try:
+        yield
+    finally:
+        with _collector_lock:
+            _collector_holds[0] -= 1
+            if _collector_holds[0] == 0 and _collector_holds[1]:
+                gc.enable()
 
 
 class InvalidReason(IntEnum):
@@ -211,6 +239,18 @@ class PDMScorer:
         prev_proposals: torch.Tensor | None = None,
         prev_interval_s: float = 0.5,
     ) -> TensorDict:
+        with collector_paused():
+            return self._call(scenes, proposals, scene_index, interval_s, prev_proposals, prev_interval_s)
+
+    def _call(
+        self,
+        scenes: Scene | PreparedScenes,
+        proposals: torch.Tensor,
+        scene_index: torch.Tensor | None,
+        interval_s: float,
+        prev_proposals: torch.Tensor | None,
+        prev_interval_s: float,
+    ) -> TensorDict:
         prepared = scenes if isinstance(scenes, PreparedScenes) else None
         if prepared is None:
             if scene_index is not None:
@@ -287,6 +327,10 @@ class PDMScorer:
         """Prepare ``scenes [B]`` once for many calls: `PreparedScenes` (metric context, initial states and
         the per-scene rows' scores), on the scenes' device. Score them with ``scorer(prepared, proposals
         [B', G, P, 3], scene_index=[B'])`` (``scene_index`` may be left out when ``B' = B``)."""
+        with collector_paused():
+            return self._prepare(scenes)
+
+    def _prepare(self, scenes: Scene) -> PreparedScenes:
         if scenes.batch_dims == 0:
             scenes = stack_scenes([scenes])
         pipeline.check_route(scenes)

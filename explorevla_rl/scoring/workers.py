@@ -25,6 +25,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import queue
 import traceback
@@ -126,6 +127,10 @@ def _worker_main(requests, results, parent_pid: int) -> None:
     from explorevla_rl.scoring.scorer import PDMScorer
 
     torch.set_num_threads(1)
+    # What the process inherited stays out of the cyclic collector: a full collection walks every object
+    # (hundreds of thousands once torch is imported; about 0.2 s) and, in a forked process, writes to
+    # each one's header, copying the parent's memory page by page.
+    gc.freeze()
     scorers: dict[tuple, PDMScorer] = {}
     prepared: OrderedDict[str, Any] = OrderedDict()
     while True:

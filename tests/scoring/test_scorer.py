@@ -202,3 +202,40 @@ def test_no_proposals_gives_an_empty_result(small):
     scenes, poses, _, _ = small
     out = PDMScorer("v1")(scenes, poses[:, :0])
     assert tuple(out.batch_size) == (6, 0) and out["score"].numel() == 0
+
+
+def test_collector_is_paused_during_a_call_and_restored(small, monkeypatch):
+    import gc
+
+    from explorevla_rl.scoring import pipeline
+    from explorevla_rl.scoring.scorer import collector_paused
+
+    scenes, poses, _, _ = small
+    seen = []
+    score_span = pipeline.score_span
+
+    def spy(*args, **kwargs):
+        seen.append(gc.isenabled())
+        return score_span(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "score_span", spy)
+    was = gc.isenabled()
+    try:
+        gc.enable()
+        scorer = PDMScorer("v1")
+        scorer(scenes, poses)
+        scorer.prepare(scenes)
+        assert seen and not any(seen) and gc.isenabled()
+        with collector_paused():  # nested holds: the outermost restores
+            with collector_paused():
+                assert not gc.isenabled()
+            assert not gc.isenabled()
+        assert gc.isenabled()
+        with pytest.raises(ValueError, match=r"\[B, G, P, 3\]"):
+            scorer(scenes, poses[0])
+        assert gc.isenabled()  # restored after an error too
+        gc.disable()
+        scorer(scenes, poses)
+        assert not gc.isenabled()  # off before the call: stays off
+    finally:
+        gc.enable() if was else gc.disable()
