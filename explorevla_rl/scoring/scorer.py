@@ -76,6 +76,9 @@ V2_KEYS = (
 PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
+#: fewest rows per share worth a worker process (processes do not contend for one interpreter, so
+#: smaller shares pay: 1.2-1.5x at 1024 rows on 2 cores, `benchmarks/bench_pdm.py`)
+MIN_ROWS_PER_PROCESS = 512
 
 _collector_lock = threading.Lock()
 _collector_holds = [0, False]  # calls in progress (any thread), whether the collector was on before the first
@@ -448,7 +451,9 @@ class PDMScorer:
     def _run_scenes(self, scenes: Scene, flat: torch.Tensor, prev_flat, G: int, times) -> dict:
         """Score ``B`` scenes' ``[B * G]`` rows: in one group, or in groups of whole scenes (context build
         included) in threads or processes."""
-        groups = self._scene_groups(scenes.batch_size[0], G)
+        pool = self._processes(flat.device)
+        min_rows = MIN_ROWS_PER_WORKER if pool is None else MIN_ROWS_PER_PROCESS
+        groups = self._scene_groups(scenes.batch_size[0], G, min_rows)
         if len(groups) == 1:  # one group of scenes; its row spans may still run concurrently
             workers = 1 if self.parallel == "processes" else self.num_workers
             return self._score_scenes(scenes, flat, prev_flat, G, *times, workers)
@@ -457,10 +462,10 @@ class PDMScorer:
             lo, hi = group[0] * G, group[1] * G
             return flat[lo:hi], None if prev_flat is None else prev_flat[lo:hi]
 
-        pool = self._processes(flat.device)
         if pool is not None:
             requests = [
-                ("scenes", (scene_fields(scenes, *g), to_wire(rows(g)), G, *times)) for g in groups[1:]
+                ("scenes", (to_wire(scene_fields(scenes, *g)), to_wire(rows(g)), G, *times))
+                for g in groups[1:]
             ]
             first = groups[0]
             parts = self._in_processes(
@@ -484,7 +489,7 @@ class PDMScorer:
         in processes."""
         pool = self._processes(flat.device)
         n = flat.shape[0]
-        shares = self.num_workers if n >= self.num_workers * MIN_ROWS_PER_WORKER else 1
+        shares = self.num_workers if n >= self.num_workers * MIN_ROWS_PER_PROCESS else 1
         if pool is None or shares < 2:
             workers = 1 if pool is not None else self.num_workers
             return self._score_prepared(prepared, flat, prev_flat, scene_index, *times, workers)
@@ -542,11 +547,11 @@ class PDMScorer:
             "poses (x, y, heading) in the rear-axle frame; use strict=False to score them 0"
         )
 
-    def _scene_groups(self, num_scenes: int, per_scene: int) -> list[tuple[int, int]]:
-        """``[lo, hi)`` scene ranges scored in concurrent threads: ``num_workers`` near-equal groups when
-        there are enough scenes and rows (at least `MIN_ROWS_PER_WORKER` proposals each), else one."""
+    def _scene_groups(self, num_scenes: int, per_scene: int, min_rows: int) -> list[tuple[int, int]]:
+        """``[lo, hi)`` scene ranges scored concurrently (threads or processes): ``num_workers`` near-equal
+        groups when there are enough scenes and rows (at least ``min_rows`` proposals each), else one."""
         workers = min(self.num_workers, num_scenes)
-        if workers < 2 or num_scenes * per_scene < workers * MIN_ROWS_PER_WORKER:
+        if workers < 2 or num_scenes * per_scene < workers * min_rows:
             return [(0, num_scenes)]
         edges = [num_scenes * j // workers for j in range(workers + 1)]
         return list(itertools.pairwise(edges))

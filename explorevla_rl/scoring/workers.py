@@ -4,12 +4,12 @@ Threads share one interpreter, and the scorer's many small torch calls contend f
 so two processes on two cores score about twice as fast as one. A `ScoringProcesses` pool starts its
 processes on first use and keeps them: forked where the platform can (no re-import of the caller's main
 module, no start-up cost; each runs torch on one thread, as DataLoader workers do), else spawned. Each
-takes requests from its own queue and answers on its own queue. Large inputs (scene fields, prepared
-scenes) travel through shared memory (``torch.multiprocessing``), so a request carries handles, not
-copies; proposals and answers (a few hundred kB) are copied through the queue's pipe as NumPy arrays
-(`to_wire`), which costs far less than a shared-memory segment per tensor. Prepared scenes
-(`PreparedScenes`) are sent to a process once and kept there (the latest `KEEP_PREPARED` of them), so
-later calls on them send only the proposals.
+takes requests from its own queue and answers on its own queue. Scene fields, proposals and answers
+(a few MB at most) are copied through the queue's pipe as NumPy arrays (`to_wire`), which costs far less
+than a shared-memory segment per tensor (1.4 against 11.5 ms for 16 scenes' fields, 19 against 22 ms for
+256). Prepared scenes (`PreparedScenes`), sent to a process once and kept there (the latest
+`KEEP_PREPARED` of them), travel through shared memory (``torch.multiprocessing``); later calls on them
+send only the proposals.
 
 A worker that raises sends its traceback back and the call raises it; a worker that dies (killed, out of
 memory) fails the call with its exit code; a worker whose parent is gone exits.
@@ -75,16 +75,17 @@ SCORED_FIELDS = (
 
 
 def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
-    """Scenes ``[lo, hi)`` of a batch as a dict of contiguous tensors of `SCORED_FIELDS` (no images, no
-    strings). Polygon rings travel packed: ``polygon_xy`` is replaced by ``polygon_vertices [Nv, 2]``,
-    the real vertices in (scene, polygon, vertex) order, and ``polygon_max_vertices`` (see `_as_scenes`)."""
+    """Scenes ``[lo, hi)`` of a batch as a dict of tensors of `SCORED_FIELDS` (no images, no strings; views
+    where slicing allows, so send them with `to_wire`). Polygon rings travel packed: ``polygon_xy`` is
+    replaced by ``polygon_vertices [Nv, 2]``, the real vertices in (scene, polygon, vertex) order, and
+    ``polygon_max_vertices`` (see `_as_scenes`)."""
     out = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
     xy = out.pop("polygon_xy")  # [b, Q, V, 2]
     nv = out["polygon_num_vertices"].clamp(min=0, max=xy.shape[2])  # [b, Q]
     real = torch.arange(xy.shape[2], device=xy.device) < nv[..., None]  # [b, Q, V]
     out["polygon_vertices"] = xy[real]  # [Nv, 2]
     out["polygon_max_vertices"] = torch.tensor(xy.shape[2])
-    return {name: x.contiguous().clone() for name, x in out.items()}
+    return out
 
 
 def to_wire(value: Any) -> Any:
@@ -157,7 +158,7 @@ def _worker_main(requests, results, parent_pid: int) -> None:
                 fields, rows, per_scene, interval_s, prev_interval_s = payload
                 flat, prev = from_wire(rows)
                 answer = scorer._score_scenes(
-                    _as_scenes(fields), flat, prev, per_scene, interval_s, prev_interval_s, 1
+                    _as_scenes(from_wire(fields)), flat, prev, per_scene, interval_s, prev_interval_s, 1
                 )
             elif kind == "prepared":
                 key, rows, interval_s, prev_interval_s = payload

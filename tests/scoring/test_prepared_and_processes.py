@@ -59,6 +59,7 @@ def test_parallel_argument_is_checked():
 def one_row_per_worker(monkeypatch):
     """Split even the six-scene batch over the workers."""
     monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_PROCESS", 1)
 
 
 @pytest.mark.parametrize(("version", "human_filter"), KINDS, ids=IDS)
@@ -69,7 +70,7 @@ def test_processes_score_as_one_process(small, one_row_per_worker, version, huma
     want = PDMScorer(version, **kw)(scenes, poses, prev_proposals=prev)
     scorer = PDMScorer(version, num_workers=3, parallel="processes", **kw)
     try:
-        assert scorer._scene_groups(6, 8) == [(0, 2), (2, 4), (4, 6)]
+        assert scorer._scene_groups(6, 8, 1) == [(0, 2), (2, 4), (4, 6)]
         assert_same(want, scorer(scenes, poses, prev_proposals=prev), "scene groups in processes")
         assert scorer._pool.started and scorer._pool.num_processes == 2
         prepared = scorer.prepare(scenes)

@@ -57,6 +57,7 @@ def test_command_passes_and_writes_json(public_cases, tmp_path, capsys):
 def test_command_with_two_workers_matches_single_scoring(public_cases, tmp_path, capsys, monkeypatch,
                                                          parallel):
     monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)  # split at this size
+    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_PROCESS", 1)
     path = tmp_path / "few.jsonl.gz"
     _write(path, public_cases[:3])
     out_json = tmp_path / "out.json"

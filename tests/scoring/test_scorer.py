@@ -95,7 +95,7 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
     # (scenes, chunk, workers): scene groups in threads; groups cut in spans; one scene's spans in threads
     for b, chunk, workers in [(6, 4096, 2), (6, 7, 3), (1, 5, 2), (6, 13, 1)]:
         split = PDMScorer(version, chunk_size=chunk, num_workers=workers, **kw)
-        assert len(split._scene_groups(b, 8)) == min(b, workers)
+        assert len(split._scene_groups(b, 8, 1)) == min(b, workers)
         out = split(scenes[:b], poses[:b], prev_proposals=None if prev is None else prev[:b])
         assert_same(full[:b], out, (b, chunk, workers))
 
