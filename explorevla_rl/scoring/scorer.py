@@ -77,8 +77,8 @@ PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
 #: fewest rows per share worth a worker process (processes do not contend for one interpreter, so
-#: smaller shares pay: 1.2-1.5x at 1024 rows on 2 cores, `benchmarks/bench_pdm.py`)
-MIN_ROWS_PER_PROCESS = 512
+#: small shares pay: on 2 cores, 1.2-1.3x at 256 rows, 1.1-1.4x at 512, 1.4-1.6x at 1024)
+MIN_ROWS_PER_PROCESS = 128
 
 _collector_lock = threading.Lock()
 _collector_holds = [0, False]  # calls in progress (any thread), whether the collector was on before the first
