@@ -52,7 +52,7 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
-from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, to_wire
+from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, scene_view, to_wire
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
@@ -471,12 +471,12 @@ class PDMScorer:
             parts = self._in_processes(
                 pool,
                 requests,
-                lambda: self._score_scenes(scenes[first[0] : first[1]], *rows(first), G, *times, 1),
+                lambda: self._score_scenes(scene_view(scenes, *first), *rows(first), G, *times, 1),
             )
         else:
 
             def run(group: tuple[int, int]) -> dict:
-                return self._score_scenes(scenes[group[0] : group[1]], *rows(group), G, *times, 1)
+                return self._score_scenes(scene_view(scenes, *group), *rows(group), G, *times, 1)
 
             with ThreadPoolExecutor(max_workers=len(groups)) as pool_:
                 parts = list(pool_.map(run, groups))

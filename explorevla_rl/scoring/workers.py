@@ -38,7 +38,15 @@ import numpy as np
 import torch
 import torch.multiprocessing as mp
 
-__all__ = ["KEEP_PREPARED", "SCORED_FIELDS", "ScoringProcesses", "from_wire", "scene_fields", "to_wire"]
+__all__ = [
+    "KEEP_PREPARED",
+    "SCORED_FIELDS",
+    "ScoringProcesses",
+    "from_wire",
+    "scene_fields",
+    "scene_view",
+    "to_wire",
+]
 
 #: prepared scene sets a worker keeps (least recently used dropped first)
 KEEP_PREPARED = 4
@@ -72,6 +80,13 @@ SCORED_FIELDS = (
     "reference_interval_s",
     "reference_valid",
 )
+
+
+def scene_view(scenes, lo: int, hi: int) -> SimpleNamespace:
+    """Scenes ``[lo, hi)`` of a batch as what the scorer reads: views of `SCORED_FIELDS` and the batch size
+    (slicing a `Scene` itself slices every field, images included: about 30 times as long)."""
+    fields = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
+    return SimpleNamespace(**fields, batch_size=torch.Size([hi - lo]))
 
 
 def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
