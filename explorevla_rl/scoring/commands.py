@@ -35,7 +35,7 @@ __all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"
 
 TOLERANCE = 1e-6
 #: calls timed per batch by the throughput measurement (their median is reported)
-TIMING_ROUNDS = 3
+TIMING_ROUNDS = 5
 MAX_DEFAULT_WORKERS = 8
 #: (label, scorer version, human filter, expected-output prefix)
 MODES = (("v1", "v1", False, "v1"), ("v2", "v2", False, "v2/raw"), ("v2_hf", "v2", True, "v2/human_filtered"))
