@@ -148,3 +148,26 @@ def test_a_daemonic_process_scores_alone_with_a_warning(small, one_row_per_worke
         out = scorer(scenes, poses)
     assert scorer._pool is None
     assert torch.equal(out["score"], PDMScorer("v1")(scenes, poses)["score"])
+
+
+def test_processes_split_smaller_batches_than_threads(small):
+    """Worker processes take shares from `MIN_ROWS_PER_PROCESS` rows each, threads from
+    `MIN_ROWS_PER_WORKER`: a 288-row batch is split over two processes, not over two threads."""
+    from explorevla_rl.scoring.scorer import MIN_ROWS_PER_PROCESS, MIN_ROWS_PER_WORKER
+
+    scenes, poses, _, _ = small
+    poses = poses.repeat(1, 6, 1, 1)  # [6, 48, 8, 3]: 288 rows
+    assert 2 * MIN_ROWS_PER_PROCESS <= 288 < 2 * MIN_ROWS_PER_WORKER
+    want = PDMScorer("v1", return_internals=True)(scenes, poses)
+    threads = PDMScorer("v1", num_workers=2, return_internals=True)
+    assert threads._scene_groups(6, 48, MIN_ROWS_PER_WORKER) == [(0, 6)]
+    assert_same(want, threads(scenes, poses), "threads")
+    scorer = PDMScorer("v1", num_workers=2, parallel="processes", return_internals=True)
+    try:
+        assert_same(want, scorer(scenes, poses), "scene groups in processes")
+        assert scorer._pool.started  # the batch was split: a worker process scored half of it
+        prepared = scorer.prepare(scenes)
+        assert_same(want, scorer(prepared, poses), "prepared rows in processes")
+        assert prepared.key in scorer._pool._kept[0]
+    finally:
+        scorer.close()
