@@ -2,8 +2,9 @@
 
 `PDMScorer` is the entry point; the sub-metrics are pure functions in `explorevla_rl.scoring.metrics`,
 the geometry in `explorevla_rl.scoring.geometry`, the simulation in `explorevla_rl.scoring.simulation`,
-the weights of the final scores in `explorevla_rl.scoring.aggregate`, and the path of a call's rows
-from poses to output columns in `explorevla_rl.scoring.pipeline`.
+the weights of the final scores in `explorevla_rl.scoring.aggregate`, the path of a call's rows
+from poses to output columns in `explorevla_rl.scoring.pipeline`, and invalid proposals' reason codes in
+`explorevla_rl.scoring.validity`.
 
 Example:
     >>> from explorevla_rl.scoring import PDMScorer, InvalidReason

@@ -33,17 +33,13 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import itertools
 import math
 import multiprocessing
-import threading
 import uuid
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import torch
 from tensordict import TensorDict
@@ -51,7 +47,9 @@ from tensordict import TensorDict
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
+from explorevla_rl.scoring.collector import collector_paused
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
+from explorevla_rl.scoring.validity import InvalidReason, proposal_reasons, raise_invalid
 from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, scene_view, to_wire
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
@@ -79,48 +77,6 @@ MIN_ROWS_PER_WORKER = 1024
 #: fewest rows per share worth a worker process (processes do not contend for one interpreter, so
 #: small shares pay: on 2 cores, 1.2-1.3x at 256 rows, 1.1-1.4x at 512, 1.4-1.6x at 1024)
 MIN_ROWS_PER_PROCESS = 128
-
-_collector_lock = threading.Lock()
-_collector_holds = [0, False]  # calls in progress (any thread), whether the collector was on before the first
-
-
-@contextlib.contextmanager
-def collector_paused():
-    """Python's cyclic garbage collector off while a scorer call runs (as `timeit` does), then as it was.
-
-    A call makes tens of thousands of short-lived tensors and no reference cycles; they would trigger
-    collections, and a full one walks the caller's whole heap (hundreds of thousands of objects once torch
-    is imported: about 0.2 s, as long as the call). Reference counting still frees every tensor at once.
-    """
-    with _collector_lock:
-        if _collector_holds[0] == 0:
-            _collector_holds[1] = gc.isenabled()
-            gc.disable()
-        _collector_holds[0] += 1
-    try:
-        yield
-    finally:
-        with _collector_lock:
-            _collector_holds[0] -= 1
-            if _collector_holds[0] == 0 and _collector_holds[1]:
-                gc.enable()
-
-
-class InvalidReason(IntEnum):
-    """Why a proposal was not scored (its score is 0).
-
-    Example:
-        >>> import torch
-        >>> reason = PDMScorer._check(torch.tensor([[[[0.0, 0.0, 0.0]], [[float("inf"), 0.0, 0.0]]]]))
-        >>> [InvalidReason(int(r)).name for r in reason[0]]
-        ['OK', 'NON_FINITE']
-    """
-
-    OK = 0
-    NON_FINITE = 1  # NaN or inf in the poses
-    WRONG_SHAPE = 2  # poses not [P >= 1, 3]
-    SIMULATION_FAILED = 3  # the tracker produced non-finite states
-
 
 @dataclass(eq=False)
 class PreparedScenes:
@@ -284,9 +240,9 @@ class PDMScorer:
         if prepared is None and scenes.ego_pose.device != device:
             scenes = scenes.to(device)
         proposals = proposals.to(torch.float64)
-        reason = self._check(proposals)  # [B, G]
+        reason = proposal_reasons(proposals)  # [B, G]
         if self.strict and bool((reason != InvalidReason.OK).any()):
-            self._raise(reason)
+            raise_invalid(reason)
         N = B * G
         if N == 0:
             empty = {k: proposals.new_zeros(0) for k in self._score_keys()}
@@ -316,7 +272,7 @@ class PDMScorer:
         reason = reason.reshape(N).clone()
         reason[(reason == InvalidReason.OK) & sim_bad] = InvalidReason.SIMULATION_FAILED
         if self.strict and bool((reason != InvalidReason.OK).any()):
-            self._raise(reason.reshape(B, G))
+            raise_invalid(reason.reshape(B, G))
         invalid = reason != InvalidReason.OK
         for k in self._score_keys():
             out[k] = torch.where(invalid, torch.zeros_like(out[k]), out[k])
@@ -525,27 +481,6 @@ class PDMScorer:
 
     def _score_keys(self) -> tuple[str, ...]:
         return V1_KEYS if self.version == "v1" else V2_KEYS
-
-    @staticmethod
-    def _check(proposals: torch.Tensor) -> torch.Tensor:
-        B, G = proposals.shape[:2]
-        reason = torch.zeros(B, G, dtype=torch.int64, device=proposals.device)
-        if proposals.shape[-1] != 3 or proposals.shape[-2] < 1:
-            return reason.fill_(int(InvalidReason.WRONG_SHAPE))
-        finite = torch.isfinite(proposals).flatten(2).all(-1)
-        return torch.where(finite, reason, torch.full_like(reason, int(InvalidReason.NON_FINITE)))
-
-    @staticmethod
-    def _raise(reason: torch.Tensor) -> None:
-        bad = (reason != InvalidReason.OK).nonzero().tolist()
-        shown = ", ".join(
-            f"(scene {b}, proposal {g}): {InvalidReason(int(reason[b, g])).name}" for b, g in bad[:10]
-        )
-        more = f" and {len(bad) - 10} more" if len(bad) > 10 else ""
-        raise ValueError(
-            f"{len(bad)} invalid proposal(s): {shown}{more}. Proposals must be finite [B, G, P, 3] "
-            "poses (x, y, heading) in the rear-axle frame; use strict=False to score them 0"
-        )
 
     def _scene_groups(self, num_scenes: int, per_scene: int, min_rows: int) -> list[tuple[int, int]]:
         """``[lo, hi)`` scene ranges scored concurrently (threads or processes): ``num_workers`` near-equal

@@ -208,7 +208,7 @@ def test_collector_is_paused_during_a_call_and_restored(small, monkeypatch):
     import gc
 
     from explorevla_rl.scoring import pipeline
-    from explorevla_rl.scoring.scorer import collector_paused
+    from explorevla_rl.scoring.collector import collector_paused
 
     scenes, poses, _, _ = small
     seen = []
