@@ -94,7 +94,8 @@ def scene_fields(scenes, lo: int, hi: int) -> dict[str, torch.Tensor]:
     where slicing allows, so send them with `to_wire`). Polygon rings travel packed: ``polygon_xy`` is
     replaced by ``polygon_vertices [Nv, 2]``, the real vertices in (scene, polygon, vertex) order, and
     ``polygon_max_vertices`` (see `_as_scenes`)."""
-    out = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
+    out = vars(scene_view(scenes, lo, hi))
+    del out["batch_size"]
     xy = out.pop("polygon_xy")  # [b, Q, V, 2]
     nv = out["polygon_num_vertices"].clamp(min=0, max=xy.shape[2])  # [b, Q]
     real = torch.arange(xy.shape[2], device=xy.device) < nv[..., None]  # [b, Q, V]
