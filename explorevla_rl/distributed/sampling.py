@@ -7,8 +7,8 @@ from the step's seed (the same on every rank) and keeps its contiguous share (`s
   ``W * B`` would (`explorevla_rl.envs.sampling.RandomSampler` over every scene); rank r keeps scenes
   ``[r B, (r + 1) B)``. No scene is scored twice in a step, groups never split, and rank 0 of 1 draws
   what ``RandomSampler`` draws.
-* `SharedNoisePolicy`: samples the trajectory actor's Gaussian with standard-normal noise drawn for the
-  step's whole ``[W * n, P, 3]`` batch from a generator seeded per step, of which rank r uses its rows.
+* `SharedNoisePolicy`: samples the trajectory actor's distribution with standard-normal noise drawn for
+  the step's whole batch (``[W * n, K]``) from a generator seeded per step, of which rank r uses its rows.
   The noise no longer comes from the global torch RNG, so evaluation or any other use of that RNG
   (which may differ between ranks) never changes the training samples.
 
@@ -62,8 +62,9 @@ class StepShardSampler(RandomSampler):
 class SharedNoisePolicy(TensorDictModuleBase):
     """A trajectory actor that samples with per-step noise shared by all ranks (sliced by rank).
 
-    ``action = loc + scale * eps`` with ``eps`` rows ``[r n, (r + 1) n)`` of a standard-normal
-    ``[W * n, P, 3]`` draw from a generator seeded with ``set_seed(seed)`` (the loop seeds it per step);
+    ``action = dist.from_noise(eps)`` (the actor's noise model) with ``eps`` rows ``[r n, (r + 1) n)`` of
+    a standard-normal ``[W * n, K]`` draw from a generator seeded with ``set_seed(seed)`` (the loop seeds it
+    per step);
     ``action_log_prob`` is the actor distribution's log-density of that action. Outside
     ``ExplorationType.RANDOM`` it returns the mean, like the actor. Keys are the actor's.
 
@@ -121,14 +122,14 @@ class SharedNoisePolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         params, prob = self.actor.module[0], self.actor.module[1]
         tensordict = params(tensordict)  # writes loc, scale [*R, P, 3]
-        dist = prob.get_dist(tensordict)
-        loc = dist.base_dist.loc
+        dist = prob.get_dist(tensordict)  # a TrajectoryDistribution
+        loc = dist.deterministic_sample
         if exploration_type() in (ExplorationType.RANDOM, None):
             rows = tensordict.batch_size.numel()
             start, stop = self.rank * rows, (self.rank + 1) * rows
-            eps = torch.randn((self.world_size * rows, *loc.shape[tensordict.batch_dims:]), dtype=loc.dtype,
-                              device=loc.device, generator=self._generator(loc.device))  # [W n, P, 3]
-            action = loc + dist.base_dist.scale * eps[start:stop].reshape(loc.shape)
+            eps = torch.randn((self.world_size * rows, *dist.noise_shape), dtype=loc.dtype, device=loc.device,
+                              generator=self._generator(loc.device))  # [W n, K]
+            action = dist.from_noise(eps[start:stop].reshape(*dist.batch_shape, *dist.noise_shape))
         else:
             action = loc
         action = action.detach()

@@ -79,7 +79,9 @@ class SceneReplayEnv(EnvBase):
 
     Shapes (keys of `explorevla_rl.schema`, N = B * G): observation ``IMAGE_KEY`` uint8 ``[N, T+1, 3, H, W]``,
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
-    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``; action
+    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``,
+    ``EXPERT_ACTION_KEY`` float32 ``[N, 8, 3]`` and ``EXPERT_VALID_KEY`` bool ``[N]`` (the logged expert
+    trajectory, for behaviour cloning; not an input of the policy); action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
     ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. Group ids are unique
     over resets and shards. Every row ends after its one step, so every reset redraws the whole
@@ -143,6 +145,10 @@ class SceneReplayEnv(EnvBase):
                schema.SCENE_INDEX_KEY: Bounded(low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64,
                                                device=dev),
                schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
+               "expert": Composite(action=Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32,
+                                                    device=dev),
+                                   valid=Categorical(2, shape=n, dtype=torch.bool, device=dev), shape=n,
+                                   device=dev),
                schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
             shape=n, device=dev)
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
@@ -175,6 +181,10 @@ class SceneReplayEnv(EnvBase):
         out.set(schema.SCENE_INDEX_KEY, index.repeat_interleave(g).to(out.device))
         out.set(schema.GROUP_ID_KEY, group.repeat_interleave(g).to(out.device))
         out.set(schema.PADDING_KEY, padding.repeat_interleave(g).to(out.device))
+        valid = scenes.has_expert.reshape(b)  # [B]
+        expert = torch.where(valid[:, None, None], scenes.expert_poses, 0.0).to(torch.float32)  # [B, P, 3]
+        out.set(schema.EXPERT_ACTION_KEY, expert.repeat_interleave(g, dim=0).to(out.device))
+        out.set(schema.EXPERT_VALID_KEY, valid.repeat_interleave(g).to(out.device))
         # repeat_interleave, not indexing: it copies the scenes' str lists in one go
         self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes.repeat_interleave(g, dim=0))
         return out if self.device is None else out.to(self.device)
@@ -200,7 +210,8 @@ class SceneReplayEnv(EnvBase):
         scenes = self._scenes_of(tensordict.get(schema.SCENE_INDEX_KEY))
         rewards = self.reward_module(tensordict, scenes)  # reward [N, 1], reward_terms [N]
         obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
-                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY]
+                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.EXPERT_ACTION_KEY,
+                    schema.EXPERT_VALID_KEY]
         out = tensordict.select(*obs_keys)
         out.update(rewards.to(out.device))
         done = torch.ones(n, 1, dtype=torch.bool, device=out.device)

@@ -25,8 +25,9 @@ from typing import Literal, NamedTuple
 
 import torch
 
+from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS
+
 AdvantageScale = Literal["group", "batch", "none"]
-ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")
 
 #: largest log-difference fed to ``exp`` in the surrogate and the k3 term (``e^20 ~ 4.9e8``); beyond it the
 #: surrogate's unclipped ratio stops growing and k3 continues linearly, so neither overflows float32
@@ -35,15 +36,20 @@ MAX_LOG_DIFF = 20.0
 
 __all__ = [
     "ADVANTAGE_SCALES",
+    "KL_ESTIMATORS",
     "MAX_LOG_DIFF",
     "GroupAdvantages",
     "clipped_surrogate",
     "effective_sample_size",
     "gaussian_kl",
     "group_advantages",
+    "k1_kl",
+    "k2_kl",
     "k3_kl",
+    "kl_estimate",
     "log_ratio",
 ]
+
 
 
 def log_ratio(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor) -> torch.Tensor:
@@ -81,8 +87,37 @@ def clipped_surrogate(log_weight: torch.Tensor, advantage: torch.Tensor, *, eps_
     return gain, clamped != log_weight
 
 
+def k1_kl(ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
+    """Schulman's k1 estimator of ``KL(pi || pi_ref)`` from samples of ``pi``: ``new - ref``.
+
+    Unbiased for the value but of high variance and often negative; as a loss its expected gradient is
+    ``E_pi[grad log pi] = 0`` on-policy, so it does not pull the policy towards the reference: log it,
+    do not optimise it.
+
+    Shapes:
+        ref_log_prob [*R], log_prob [*R] -> [*R]
+    """
+    return log_prob - ref_log_prob
+
+
+def k2_kl(ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
+    """Schulman's k2 estimator ``(new - ref)^2 / 2`` (biased, non-negative, low variance).
+
+    As a loss on samples of ``pi`` its gradient ``E_pi[(log pi - log pi_ref) grad log pi]`` is exactly the
+    gradient of ``KL(pi || pi_ref)`` on-policy: the penalty that matches the KL in the objective.
+
+    Shapes:
+        ref_log_prob [*R], log_prob [*R] -> [*R]
+    """
+    return 0.5 * (log_prob - ref_log_prob).pow(2)
+
+
 def k3_kl(ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
     """Schulman's k3 estimator of ``KL(pi || pi_ref)`` from samples of ``pi``.
+
+    Unbiased and non-negative for the value; as a loss, though, its gradient on samples of ``pi`` is
+    ``E_pi[(1 - pi_ref / pi) grad log pi] = -E_ref[grad log pi]``, the gradient of the *reverse*
+    ``KL(pi_ref || pi)`` (GRPO's usual choice; use `k2_kl` for the forward KL's gradient).
 
     ``exp(ref - new) - (ref - new) - 1`` (computed with ``expm1``): non-negative, zero when equal.
     Where ``d = ref - new`` exceeds ``MAX_LOG_DIFF`` (``K``) the exponential is continued by its tangent,
@@ -95,6 +130,18 @@ def k3_kl(ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
     diff = ref_log_prob - log_prob
     excess = (diff - MAX_LOG_DIFF).clamp_min(0.0)  # zero (with a zero gradient) below the cap
     return torch.expm1(diff.clamp(max=MAX_LOG_DIFF)) + math.exp(MAX_LOG_DIFF) * excess - diff
+
+
+def kl_estimate(estimator: str, ref_log_prob: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
+    """The sample-based estimate named ``estimator`` (``"k1"``, ``"k2"`` or ``"k3"``) per row.
+
+    Shapes:
+        ref_log_prob [*R], log_prob [*R] -> [*R]
+    """
+    functions = {"k1": k1_kl, "k2": k2_kl, "k3": k3_kl}
+    if estimator not in functions:
+        raise ValueError(f"sample-based KL estimator must be one of {sorted(functions)}, got {estimator!r}")
+    return functions[estimator](ref_log_prob, log_prob)
 
 
 def gaussian_kl(loc_p: torch.Tensor, scale_p: torch.Tensor, loc_q: torch.Tensor, scale_q: torch.Tensor,

@@ -2,7 +2,7 @@
 
 TorchRL's own ``torchrl.objectives.llm.GRPOLoss`` is token-only (it needs masked categorical
 distributions). This loss treats one sampled trajectory as one "token": the importance ratio of a row is
-``exp(new - old)`` of the whole-trajectory log-probs from the actor's Gaussian, and the maths lives in
+``exp(new - old)`` of the whole-trajectory log-probs from the actor's distribution, and the maths lives in
 `explorevla_rl.losses.functional`.
 
 See `GRPOLoss` for a runnable example.
@@ -10,66 +10,77 @@ See `GRPOLoss` for a runnable example.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictSequential
+from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.objectives.common import LossModule
 
-from explorevla_rl import defaults, schema
+from explorevla_rl import choices, defaults, schema
 from explorevla_rl.losses import functional as F
 from explorevla_rl.policies.lora import adapters_disabled, has_adapters
 
 __all__ = ["KL_ESTIMATORS", "GRPOLoss"]
 
-KL_ESTIMATORS = ("k3", "analytic")
-
-
-def _normal_params(dist: D.Distribution) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """(loc, scale, event_dims) of an ``Independent(Normal)`` such as TorchRL's ``IndependentNormal``."""
-    if not (isinstance(dist, D.Independent) and isinstance(dist.base_dist, D.Normal)):
-        raise TypeError(f"kl_estimator='analytic' needs an Independent(Normal) policy distribution, got "
-                        f"{type(dist).__name__}; use kl_estimator='k3'")
-    return dist.base_dist.loc, dist.base_dist.scale, dist.reinterpreted_batch_ndims
+KL_ESTIMATORS = choices.KL_ESTIMATORS
 
 
 class GRPOLoss(LossModule):
-    """Clipped GRPO objective on whole-trajectory log-probs plus ``kl_coef`` times a KL to a reference.
+    """Clipped GRPO objective on whole-trajectory log-probs, anchored to a reference policy.
 
     Per row i (one sampled trajectory): ``r_i = exp(log pi(a_i) - log pi_old(a_i))``,
-    ``gain_i = min(r_i A_i, clip(r_i, 1 - eps_low, 1 + eps_high) A_i)``; ``loss_objective = -mean(gain)``;
-    ``loss_kl = kl_coef * mean(KL_i)`` with ``KL_i`` the k3 estimate ``exp(ref - new) - (ref - new) - 1``
-    or the analytic Gaussian ``KL(pi || pi_ref)``; ``loss_entropy = -entropy_coef * mean(H)`` when
-    ``entropy_coef > 0``. Sum the ``loss_*`` entries and backpropagate.
+    ``gain_i = min(r_i A_i, clip(r_i, 1 - eps_low, 1 + eps_high) A_i)``; ``loss_objective = -mean(gain)``.
+    The anchors, each off at weight 0:
 
-    Reference log-probs: with the k3 estimator, a precomputed ``ref_action_log_prob`` in the input is
-    used when present; otherwise (and always for the analytic KL, which needs the reference
-    distribution) the loss evaluates the reference itself under ``torch.no_grad()``: ``reference_actor``
-    when given, else the actor with its LoRA adapters disabled (the same model in memory).
+    - ``loss_kl = kl_coef * mean(KL_i)``: ``kl_estimator`` ``"k1"``, ``"k2"``, ``"k3"`` (sample estimates
+      from the stored action's log-probs under the policy and the reference; their gradients differ:
+      k1's is zero in expectation, k2's is that of ``KL(pi || ref)``, k3's that of ``KL(ref || pi)``, see
+      `explorevla_rl.losses.functional`) or ``"analytic"`` (``torch.distributions.kl_divergence(pi, ref)``,
+      exact for Gaussians and for `explorevla_rl.policies.TrajectoryDistribution`);
+    - ``loss_hold = hold_coef * mean(|pi.hold_residual(ref)|^2)``: for distributions that explore only
+      some directions of the action (smooth or kinematic trajectory noise), the squared move of the mean
+      in the directions they hold, which neither the ratio nor the KL sees;
+    - ``loss_bc = bc_coef * mean(|mean(pi) - a*| / bc_scale)``: behaviour cloning of the expert action
+      ``a*`` (rows whose ``expert_valid`` entry is False, when there is one, are left out);
+    - ``loss_entropy = -entropy_coef * mean(H)``.
+
+    Sum the ``loss_*`` entries and backpropagate.
+
+    Reference: precomputed entries are used when present (``ref_action_log_prob`` for the sample
+    estimators, ``ref_params``, the reference distribution's parameters, for ``"analytic"`` and the hold
+    term; `reference_log_prob` / `reference_params` make them once per batch); otherwise the loss evaluates
+    the reference itself under ``torch.no_grad()``: ``reference_actor`` when given, else the actor with its
+    LoRA adapters disabled (the same model in memory). The reference must use the actor's distribution.
 
     Args:
         actor_network: a ``ProbabilisticActor`` such as `explorevla_rl.policies.make_trajectory_actor`;
             ``actor_network.get_dist(td)`` must give the policy distribution.
         clip_epsilon: ``eps_low`` (and ``eps_high`` unless ``clip_epsilon_high`` is given).
         clip_epsilon_high: DAPO's Clip-Higher upper bound; default ``clip_epsilon``.
-        kl_coef: the KL weight beta; 0 skips the reference entirely (no extra forward).
-        kl_estimator: ``"k3"`` or ``"analytic"``.
+        kl_coef, kl_estimator: the KL weight beta (0 skips the reference unless the hold term needs it) and
+            its estimator (`KL_ESTIMATORS`).
+        hold_coef: weight of the held-direction penalty (0: off).
+        bc_coef, bc_scale: weight of the behaviour-cloning term and the per-coordinate scale its L1 error
+            is divided by (a tensor broadcasting to the action's event shape; default 1).
         reference_actor: a separate reference policy (e.g. a frozen copy when the actor has no adapters);
             it is only ever evaluated under ``torch.no_grad()``.
         entropy_coef: weight of the entropy bonus.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-row ``loss_*`` entries).
 
     Keys (`set_keys`, nested keys allowed): ``action``, ``action_log_prob`` (the sampling policy's),
-    ``advantage`` (``[*R]`` or ``[*R, 1]``), ``ref_action_log_prob``.
+    ``advantage`` (``[*R]`` or ``[*R, 1]``), ``ref_action_log_prob``, ``ref_params``, ``expert_action``,
+    ``expert_valid``.
 
-    Output: ``loss_objective``, ``loss_kl`` (0 when ``kl_coef == 0``), ``loss_entropy`` (when
-    ``entropy_coef > 0``) and the detached diagnostics ``clip_fraction`` (rows with the ratio outside
-    the clip interval), ``kl_approx`` (``mean(old - new)``, the k1 KL to the sampling policy, as
-    TorchRL's PPO), ``kl_ref`` (the mean KL to the reference, when computed), ``ess`` (normalised
-    effective sample size of the ratios), ``entropy``, ``ratio_mean``, ``ratio_max``.
+    Output: the ``loss_*`` terms above (``loss_hold`` / ``loss_bc`` / ``loss_entropy`` when their weight
+    is > 0) and the detached diagnostics ``clip_fraction`` (rows with the ratio outside the clip interval),
+    ``kl_approx`` (``mean(old - new)``, the k1 KL to the sampling policy, as TorchRL's PPO), ``kl_ref`` (the
+    mean KL to the reference, when computed), ``hold_m`` (rms held move, metres for trajectories),
+    ``bc_error`` (the mean scaled L1 error to the expert), ``ess`` (normalised effective sample size of the
+    ratios), ``entropy``, ``ratio_mean``, ``ratio_max``.
 
     Example:
         >>> import torch
@@ -93,6 +104,7 @@ class GRPOLoss(LossModule):
         >>> out = GRPOLoss(actor)(td)
         >>> float(out["ratio_mean"]), float(out["loss_kl"].detach())  # same parameters: ratio 1, KL 0
         (1.0, 0.0)
+        >>> out["loss_objective"].backward()  # the policy-gradient step
     """
 
     @dataclass
@@ -103,6 +115,9 @@ class GRPOLoss(LossModule):
         action_log_prob: NestedKey = schema.ACTION_LOG_PROB_KEY
         advantage: NestedKey = schema.ADVANTAGE_KEY
         ref_action_log_prob: NestedKey = schema.REF_ACTION_LOG_PROB_KEY
+        ref_params: NestedKey = schema.REF_PARAMS_KEY
+        expert_action: NestedKey = schema.EXPERT_ACTION_KEY
+        expert_valid: NestedKey = schema.EXPERT_VALID_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -111,7 +126,8 @@ class GRPOLoss(LossModule):
 
     def __init__(self, actor_network: ProbabilisticTensorDictSequential, *,
                  clip_epsilon: float = defaults.CLIP_EPSILON, clip_epsilon_high: float | None = None,
-                 kl_coef: float = defaults.KL_COEF, kl_estimator: str = "k3",
+                 kl_coef: float = defaults.KL_COEF, kl_estimator: str = "k3", hold_coef: float = 0.0,
+                 bc_coef: float = 0.0, bc_scale: torch.Tensor | None = None,
                  reference_actor: ProbabilisticTensorDictSequential | None = None, entropy_coef: float = 0.0,
                  reduction: str = "mean") -> None:
         super().__init__()
@@ -123,25 +139,30 @@ class GRPOLoss(LossModule):
             raise ValueError(f"clip_epsilon must be in [0, 1), got {clip_epsilon}")
         if eps_high < 0.0:
             raise ValueError(f"clip_epsilon_high must be >= 0, got {eps_high}")
-        if kl_coef < 0.0:
-            raise ValueError(f"kl_coef must be >= 0, got {kl_coef}")
-        if entropy_coef < 0.0:
-            raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef}")
+        for name, value in (("kl_coef", kl_coef), ("hold_coef", hold_coef), ("bc_coef", bc_coef),
+                            ("entropy_coef", entropy_coef)):
+            if not value >= 0.0:  # also refuses NaN
+                raise ValueError(f"{name} must be a finite weight >= 0, got {value}")
         if kl_estimator not in KL_ESTIMATORS:
             raise ValueError(f"kl_estimator must be one of {KL_ESTIMATORS}, got {kl_estimator!r}")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
-        if (kl_coef > 0 and kl_estimator == "analytic" and reference_actor is None
-                and not has_adapters(actor_network)):
-            raise ValueError("kl_estimator='analytic' needs a reference distribution: apply LoRA to the "
-                             "model (explorevla_rl.policies.apply_lora; the reference is the model with "
-                             "adapters disabled) or pass reference_actor=")
+        analytic = kl_coef > 0 and kl_estimator == "analytic"
+        if (analytic or hold_coef > 0) and reference_actor is None and not has_adapters(actor_network):
+            what = "kl_estimator='analytic'" if analytic else "hold_coef > 0"
+            raise ValueError(f"{what} needs a reference distribution: apply LoRA to the model "
+                             "(explorevla_rl.policies.apply_lora; the reference is the model with adapters "
+                             "disabled) or pass reference_actor=")
         self.actor_network = actor_network
         self.reference_actor = reference_actor
         self.clip_epsilon_low = float(clip_epsilon)
         self.clip_epsilon_high = float(eps_high)
         self.kl_coef = float(kl_coef)
         self.kl_estimator = kl_estimator
+        self.hold_coef = float(hold_coef)
+        self.bc_coef = float(bc_coef)
+        scale = None if bc_scale is None else torch.as_tensor(bc_scale).detach().float()
+        self.register_buffer("bc_scale", scale)
         self.entropy_coef = float(entropy_coef)
         self.reduction = reduction
         self._in_keys = None
@@ -171,12 +192,12 @@ class GRPOLoss(LossModule):
     def out_keys(self) -> list[str]:
         if self._out_keys is not None:
             return self._out_keys
-        keys = ["loss_objective", "loss_kl"]  # follows kl_coef / entropy_coef when they are changed
-        if self.entropy_coef > 0:
-            keys.append("loss_entropy")
+        keys = ["loss_objective", "loss_kl"]  # follows the weights when they are changed
+        keys += [name for name, coef in (("loss_hold", self.hold_coef), ("loss_bc", self.bc_coef),
+                                         ("loss_entropy", self.entropy_coef)) if coef > 0]
         keys += ["clip_fraction", "kl_approx", "ess", "entropy", "ratio_mean", "ratio_max"]
-        if self.kl_coef > 0:
-            keys.append("kl_ref")
+        keys += [name for name, coef in (("kl_ref", self.kl_coef), ("hold_m", self.hold_coef),
+                                         ("bc_error", self.bc_coef)) if coef > 0]
         return keys
 
     @out_keys.setter
@@ -198,30 +219,51 @@ class GRPOLoss(LossModule):
         self._check_keys(tensordict, list(self.actor_network.in_keys), "the actor's")
         return tensordict.select(*self.actor_network.in_keys)
 
-    @torch.no_grad()
-    def reference_distribution(self, tensordict: TensorDictBase) -> D.Distribution:
-        """The reference policy's distribution on ``tensordict``'s observations (no grad).
-
-        ``reference_actor`` when given, else the actor with its LoRA adapters disabled.
-        """
-        inputs = self._actor_inputs(tensordict)
+    def _reference_actor(self) -> tuple[ProbabilisticTensorDictSequential, bool]:
+        """(the reference actor, whether the actor's adapters must be disabled to run it)."""
         if self.reference_actor is not None:
-            return self.reference_actor.get_dist(inputs)
+            return self.reference_actor, False
         if not has_adapters(self.actor_network):
             raise ValueError(f"no reference policy: the input has no "
                              f"{self.tensor_keys.ref_action_log_prob!r} entry, no reference_actor was given "
                              f"and the actor has no LoRA adapters to disable; apply "
                              f"explorevla_rl.policies.apply_lora, pass reference_actor=, precompute the "
-                             f"reference log-prob, or set kl_coef=0")
-        with adapters_disabled(self.actor_network):
-            return self.actor_network.get_dist(inputs)
+                             f"reference log-prob, or set kl_coef=0 and hold_coef=0")
+        return self.actor_network, True
+
+    @torch.no_grad()
+    def reference_params(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The reference policy's distribution parameters on ``tensordict``'s observations (no grad).
+
+        Store them under the ``ref_params`` key once per batch to skip the reference forward in every
+        update of the analytic KL and the hold term. Shapes: td [*R] -> TensorDict [*R] (``loc``, ...).
+        """
+        inputs = self._actor_inputs(tensordict)
+        actor, disable = self._reference_actor()
+        with adapters_disabled(actor) if disable else contextlib.nullcontext():
+            params = actor.get_dist_params(inputs)
+        return params.select(*self._param_keys())
+
+    def _param_keys(self) -> list[NestedKey]:
+        module = next(m for m in reversed(list(self.actor_network.modules()))
+                      if isinstance(m, ProbabilisticTensorDictModule))
+        return list(module.in_keys)
+
+    def reference_distribution(self, tensordict: TensorDictBase) -> D.Distribution:
+        """The reference policy's distribution: from the stored ``ref_params`` when present, else evaluated
+        (no grad): ``reference_actor`` when given, else the actor with its LoRA adapters disabled."""
+        key = self.tensor_keys.ref_params
+        params = tensordict.get(key) if key in tensordict.keys(include_nested=True) else None
+        if params is None:
+            params = self.reference_params(tensordict)
+        return self.actor_network.build_dist_from_params(params)
 
     @torch.no_grad()
     def reference_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Log-prob of the stored action under the reference policy, ``[*R]`` (no grad).
 
         Store it under the ``ref_action_log_prob`` key once per batch to skip the reference forward in
-        every epoch of the k3 loss.
+        every epoch of the sample-based KL estimators.
         """
         self._check_keys(tensordict, [self.tensor_keys.action], "reference_log_prob")
         action = tensordict.get(self.tensor_keys.action).detach()
@@ -243,14 +285,18 @@ class GRPOLoss(LossModule):
         self._check_keys(tensordict, [*self.actor_network.in_keys, keys.action, keys.action_log_prob,
                                       keys.advantage], "GRPOLoss")
         action = tensordict.get(keys.action).detach()  # data, even if sampled with rsample under grad
+        present = set(tensordict.keys(include_nested=True))
         # the reference first: its no-grad activations are freed before the policy's graph is built,
-        # so the KL term adds no activation memory at the peak
-        ref_dist, ref_lp = None, None
-        if self.kl_coef > 0:
-            if self.kl_estimator == "analytic":
-                ref_dist = self.reference_distribution(tensordict)
-            elif keys.ref_action_log_prob not in tensordict.keys(include_nested=True):
-                ref_lp = self.reference_distribution(tensordict).log_prob(action)  # [*R]
+        # so the anchors add no activation memory at the peak
+        analytic = self.kl_coef > 0 and self.kl_estimator == "analytic"
+        ref_dist = self.reference_distribution(tensordict) if analytic or self.hold_coef > 0 else None
+        ref_lp = None
+        if self.kl_coef > 0 and not analytic:
+            if keys.ref_action_log_prob in present:
+                ref_lp = tensordict.get(keys.ref_action_log_prob).detach()
+            else:
+                ref_lp = (ref_dist if ref_dist is not None
+                          else self.reference_distribution(tensordict)).log_prob(action)  # [*R]
         dist = self.actor_network.get_dist(self._actor_inputs(tensordict))
         new_lp = dist.log_prob(action)  # [*R]
         rows = new_lp.shape
@@ -261,22 +307,44 @@ class GRPOLoss(LossModule):
         gain, clipped = F.clipped_surrogate(log_w, advantage, eps_low=self.clip_epsilon_low,
                                             eps_high=self.clip_epsilon_high)
         out = {"loss_objective": -self._reduce_loss(gain, tensordict)}
+        diagnostics: dict[str, torch.Tensor] = {}
 
+        kl = torch.zeros_like(new_lp)
+        if analytic:
+            kl = D.kl_divergence(dist, ref_dist)  # [*R]
+        elif self.kl_coef > 0:
+            if ref_lp.shape == (*rows, 1):
+                ref_lp = ref_lp.squeeze(-1)
+            if ref_lp.shape != rows:
+                raise ValueError(f"reference log-prob has shape {tuple(ref_lp.shape)}, the policy's "
+                                 f"{tuple(rows)}: reference_actor must have the actor's distribution")
+            kl = F.kl_estimate(self.kl_estimator, ref_lp, new_lp)  # [*R]
+        out["loss_kl"] = self.kl_coef * self._reduce_loss(kl, tensordict)
         if self.kl_coef > 0:
-            if ref_dist is not None:
-                loc, scale, event_dims = _normal_params(dist)
-                ref_loc, ref_scale, _ = _normal_params(ref_dist)
-                kl = F.gaussian_kl(loc, scale, ref_loc, ref_scale, event_dims=event_dims)  # [*R]
-            else:
-                if ref_lp is None:
-                    ref_lp = self._row_tensor(tensordict, keys.ref_action_log_prob, rows).detach()
-                elif ref_lp.shape != rows:
-                    raise ValueError(f"reference log-prob has shape {tuple(ref_lp.shape)}, the policy's "
-                                     f"{tuple(rows)}: reference_actor must have the actor's distribution")
-                kl = F.k3_kl(ref_lp, new_lp)  # [*R]
-            out["loss_kl"] = self.kl_coef * self._reduce_loss(kl, tensordict)
-        else:
-            out["loss_kl"] = self._reduce_loss(torch.zeros_like(new_lp), tensordict)
+            diagnostics["kl_ref"] = kl.mean()
+
+        if self.hold_coef > 0:
+            if not callable(getattr(dist, "hold_residual", None)):
+                raise TypeError(f"hold_coef > 0 needs a policy distribution with hold_residual (the "
+                                f"trajectory noise models'), got {type(dist).__name__}; set hold_coef=0")
+            held = dist.hold_residual(ref_dist).pow(2).flatten(len(rows)).sum(-1)  # [*R]
+            out["loss_hold"] = self.hold_coef * self._reduce_loss(held, tensordict)
+            diagnostics["hold_m"] = held.mean().sqrt()
+
+        if self.bc_coef > 0:
+            self._check_keys(tensordict, [keys.expert_action], "the behaviour-cloning term (bc_coef > 0)")
+            expert = tensordict.get(keys.expert_action).to(dist.mean.dtype)  # [*R, *E]
+            if expert.shape != dist.mean.shape:
+                raise ValueError(f"{keys.expert_action!r} has shape {tuple(expert.shape)}, the policy's mean "
+                                 f"{tuple(dist.mean.shape)}: one expert action per row")
+            scale = 1.0 if self.bc_scale is None else self.bc_scale.to(expert)
+            has_expert = torch.ones(rows, dtype=torch.bool, device=expert.device)  # [*R]
+            if keys.expert_valid in present:
+                has_expert = tensordict.get(keys.expert_valid).reshape(rows).bool()
+            error = ((dist.mean - expert).abs() / scale).flatten(len(rows)).mean(-1)  # [*R]
+            out["loss_bc"] = self.bc_coef * self._reduce_loss(error, tensordict, mask=has_expert)
+            diagnostics["bc_error"] = (error[has_expert].mean() if bool(has_expert.any())
+                                       else error.new_zeros(()))
 
         entropy = dist.entropy()  # [*R]
         if self.entropy_coef > 0:
@@ -290,7 +358,6 @@ class GRPOLoss(LossModule):
             out["entropy"] = entropy.mean()
             out["ratio_mean"] = ratio.mean()
             out["ratio_max"] = ratio.max()
-            if self.kl_coef > 0:
-                out["kl_ref"] = kl.mean()
+            out.update(diagnostics)
         out = {k: (v if k.startswith("loss_") else v.detach()) for k, v in out.items()}
         return TensorDict(out, batch_size=[])

@@ -1,9 +1,10 @@
 """The trajectory policy: a TorchRL ``ProbabilisticActor`` over the model's Gaussian trajectory head.
 
-The model's ``plan(image, state, command) -> (loc, log_std)`` gives a diagonal Gaussian over the
-``P x 3`` waypoints (x, y, heading in the rear-axle frame). The actor samples a whole trajectory as one
-action (an ``IndependentNormal`` with both the pose and the coordinate axes as event dimensions), so
-``action_log_prob`` is one number per row, which is what the GRPO ratio needs.
+The model's ``plan(image, state, command) -> (loc, log_std)`` gives the planned mean over the ``P x 3``
+waypoints (x, y, heading in the rear-axle frame) and the head's own std. The actor samples a whole
+trajectory as one action from a `TrajectoryDistribution` under a noise model
+(`explorevla_rl.policies.noise`: per-pose Gaussian with the head's std by default, smooth time-basis or
+kinematic noise), so ``action_log_prob`` is one number per row, which is what the GRPO ratio needs.
 
 Example:
     >>> import torch
@@ -40,18 +41,16 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ProbabilisticActor
-from torchrl.modules.distributions import IndependentNormal
 
 from explorevla_rl import schema
+from explorevla_rl.policies.distribution import TrajectoryDistribution
+from explorevla_rl.policies.noise import NoiseModel
 
 __all__ = ["LOC_KEY", "SCALE_KEY", "TrajectoryGaussian", "make_trajectory_actor"]
 
 #: intermediate keys the actor writes (the Gaussian's parameters), TorchRL's usual names
 LOC_KEY = "loc"
 SCALE_KEY = "scale"
-#: the trajectory is one event: poses and coordinates ([P, 3])
-EVENT_DIMS = 2
-
 
 class TrajectoryGaussian(nn.Module):
     """Calls ``model.plan`` and returns the Gaussian's ``(loc, scale)`` over the waypoints.
@@ -139,7 +138,7 @@ def _first_of_runs(image: torch.Tensor, state: torch.Tensor,
     return starts.nonzero().squeeze(1), owner
 
 
-def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
+def make_trajectory_actor(model: nn.Module, *, noise: NoiseModel | None = None, deterministic: bool = False,
                           log_std_bounds: tuple[float, float] | None = None,
                           spec: Any = None, share_identical_rows: bool = True) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` reading the observation keys and writing ``action`` and ``action_log_prob``.
@@ -147,6 +146,8 @@ def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
     Args:
         model: anything with ``plan(image, state, command) -> (loc [N, 8, 3], log_std [N, 8, 3])``, normally
             the unified model (with LoRA adapters from `explorevla_rl.policies.apply_lora` for GRPO).
+        noise: how samples explore around the mean (`explorevla_rl.policies.noise`); default
+            `PerPoseNoise()`: an independent Gaussian per coordinate with the head's std.
         deterministic: the default interaction type: ``False`` samples (``ExplorationType.RANDOM``),
             ``True`` returns the mean (``ExplorationType.DETERMINISTIC``). A surrounding
             ``set_exploration_type`` (as in collectors and losses) overrides it either way.
@@ -158,7 +159,7 @@ def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
     Keys: reads `schema.IMAGE_KEY`, `schema.STATE_KEY`, `schema.COMMAND_KEY`; writes ``"loc"``,
     ``"scale"``, `schema.ACTION_KEY` ``[*R, 8, 3]`` and `schema.ACTION_LOG_PROB_KEY` ``[*R]`` (also in
     deterministic mode, where it is the log-density at the mean). ``actor.get_dist(td)`` gives the
-    ``IndependentNormal`` (event shape ``[8, 3]``) without sampling, which is what the loss uses.
+    `TrajectoryDistribution` (event shape ``[8, 3]``) without sampling, which is what the loss uses.
     """
     params = TensorDictModule(TrajectoryGaussian(model, log_std_bounds=log_std_bounds,
                                                  share_identical_rows=share_identical_rows),
@@ -166,7 +167,7 @@ def make_trajectory_actor(model: nn.Module, *, deterministic: bool = False,
                               out_keys=[LOC_KEY, SCALE_KEY])
     interaction = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     return ProbabilisticActor(params, in_keys=[LOC_KEY, SCALE_KEY], out_keys=[schema.ACTION_KEY], spec=spec,
-                              distribution_class=IndependentNormal,
-                              distribution_kwargs={"event_dim": EVENT_DIMS, "tanh_loc": False},
+                              distribution_class=TrajectoryDistribution,
+                              distribution_kwargs={"noise": noise},
                               return_log_prob=True, log_prob_key=schema.ACTION_LOG_PROB_KEY,
                               default_interaction_type=interaction)

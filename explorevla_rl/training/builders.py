@@ -150,11 +150,12 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
     return model.eval()
 
 
-def build_actor(model: nn.Module) -> nn.Module:
-    """The trajectory policy (`explorevla_rl.policies.make_trajectory_actor`)."""
+def build_actor(model: nn.Module, config: GRPOConfig | None = None) -> nn.Module:
+    """The trajectory policy (`explorevla_rl.policies.make_trajectory_actor`) exploring with the config's
+    noise model (``config=None``: the per-pose Gaussian of the head)."""
     from explorevla_rl.policies import make_trajectory_actor
 
-    return make_trajectory_actor(model)
+    return make_trajectory_actor(model, noise=None if config is None else config.noise_model())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -435,14 +436,33 @@ def seed_collection(env: Any, collector: Any, seed: int) -> None:
     collector.set_seed(seed)
 
 
+def build_probe(config: GRPOConfig, env: Any, device: torch.device, *, seed: int) -> Any:
+    """The run's `ProbeSet`: the first ``probe_scenes`` training scenes, G samples each, the env's reward,
+    noise seeded with ``seed``."""
+    from explorevla_rl.training.probe import ProbeSet
+
+    count = min(config.probe_scenes, len(env.source))
+    scenes = env.source.batch(list(range(count)))
+    quality = "pdms" if config.pdm_version == "v1" else "epdms"
+    return ProbeSet(scenes, env.reward_module, group_size=config.group_size,
+                    seed=seed, quality=quality, device=device)
+
+
 # --------------------------------------------------------------------------------------------------
 # Loss and optimisation
 def build_loss(config: GRPOConfig, actor: nn.Module) -> nn.Module:
-    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and KL settings."""
+    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and anchors (KL, hold, behaviour cloning).
+
+    The behaviour-cloning error is scaled per coordinate by the model's ``pose_scale`` (as stage 1's L1).
+    """
     from explorevla_rl.losses import GRPOLoss
 
+    model_config = next((m.config for m in actor.modules()
+                         if hasattr(getattr(m, "config", None), "pose_scale")), None)
+    bc_scale = None if model_config is None else torch.tensor(model_config.pose_scale, dtype=torch.float32)
     return GRPOLoss(actor, clip_epsilon=config.clip_epsilon, clip_epsilon_high=config.clip_epsilon_high,
-                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator)
+                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator, hold_coef=config.hold_coef,
+                    bc_coef=config.bc_coef, bc_scale=bc_scale)
 
 
 def build_advantage(config: GRPOConfig) -> nn.Module:

@@ -26,11 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
+from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS
 
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
-KL_ESTIMATORS = ("k3", "analytic")
-ADVANTAGE_SCALES = ("group", "batch", "none")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 COLLECTOR_BACKENDS = ("process", "ray")
 
@@ -71,8 +70,17 @@ class GRPOConfig:
     clip_epsilon: float = defaults.CLIP_EPSILON
     clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
     kl_coef: float = defaults.KL_COEF
+    #: "k1", "k2" (gradient of KL(pi || ref)), "k3" (gradient of KL(ref || pi)) or "analytic" (closed form)
     kl_estimator: str = "k3"
+    hold_coef: float = 0.0  #: weight of the penalty on the mean's move in directions the noise holds
+    bc_coef: float = 0.0  #: weight of behaviour cloning on the expert trajectory (L1 / model pose scale)
     advantage_scale: str = "group"  #: "group" (GRPO), "none" (Dr. GRPO) or "batch"
+    # ---- exploration
+    #: how samples explore around the planned mean: "per_pose" (the head's Gaussian per coordinate),
+    #: "time_basis" (smooth x/y offsets) or "kinematic" (smooth speed/direction offsets), see
+    #: explorevla_rl.policies.noise
+    noise: str = "per_pose"
+    noise_settings: dict[str, Any] = field(default_factory=dict)  #: the noise model's arguments (stds ...)
     # ---- LoRA
     lora_rank: int = defaults.LORA_RANK
     lora_alpha: float = defaults.LORA_ALPHA
@@ -90,6 +98,10 @@ class GRPOConfig:
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
+    #: a fixed probe set (the first `probe_scenes` scenes of train_split, G samples each with fixed noise)
+    #: scored every `probe_every` steps: a learning curve that is not confounded by the scene draw
+    probe_every: int = 0
+    probe_scenes: int = 32
     checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
     logger: str = "csv"
     exp_name: str = "grpo"
@@ -130,9 +142,9 @@ class GRPOConfig:
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate={self.learning_rate} must be > 0 (the paper uses "
                              f"{defaults.STAGE2_LR})")
-        for name in ("weight_decay", "kl_coef", "bonus_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        for name in ("weight_decay", "kl_coef", "bonus_weight", "hold_coef", "bc_coef"):
+            if not getattr(self, name) >= 0:  # also refuses NaN
+                raise ValueError(f"{name}={getattr(self, name)} must be a finite number >= 0")
         if not self.max_grad_norm > 0:
             raise ValueError(f"max_grad_norm={self.max_grad_norm} must be > 0")
         for name in ("clip_epsilon", "clip_epsilon_high"):
@@ -152,8 +164,14 @@ class GRPOConfig:
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
+        _choice(self, "noise", NOISE_MODELS)
+        self.noise_settings = dict(self.noise_settings)
+        self.noise_model()  # checks the settings
+        if self.noise != "per_pose" and self.min_log_std is not None:
+            raise ValueError(f"min_log_std={self.min_log_std} floors the per-pose Gaussian's std, but noise="
+                             f"{self.noise!r} has fixed stds (noise_settings); set min_log_std=None")
         _choice(self, "logger", LOGGERS)
-        for name in ("eval_every", "checkpoint_every"):
+        for name in ("eval_every", "checkpoint_every", "probe_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0 (0 switches it off)")
         if (not isinstance(self.collector_workers, int) or isinstance(self.collector_workers, bool)
@@ -167,6 +185,7 @@ class GRPOConfig:
                              f"/ group_size={self.group_size}): each worker scores whole groups; set "
                              f"collector_workers to one of {divisors} or change batch_size")
         _choice(self, "collector_backend", COLLECTOR_BACKENDS)
+        _positive_int(self, "probe_scenes")
         for name in ("eval_max_scenes", "stop_after"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -180,6 +199,15 @@ class GRPOConfig:
     def scenes_per_batch(self) -> int:
         """Scenes (groups) per collection."""
         return self.batch_size // self.group_size
+
+    def noise_model(self) -> Any:
+        """The exploration noise model (`explorevla_rl.policies.noise`) of ``noise``, ``noise_settings``."""
+        from explorevla_rl.policies.noise import make_noise  # torch: not needed to parse a command line
+
+        try:
+            return make_noise(self.noise, **self.noise_settings)
+        except ValueError as err:
+            raise ValueError(f"noise={self.noise!r}, noise_settings={self.noise_settings}: {err}") from err
 
     @property
     def checkpoint_path(self) -> Path:

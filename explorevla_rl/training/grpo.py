@@ -55,7 +55,7 @@ from explorevla_rl import distributed, schema
 from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
-from explorevla_rl.training.metrics import ForwardTimer, loss_scalars, reward_scalars
+from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, loss_scalars, reward_scalars
 
 #: fields that must be equal for a checkpoint to be resumed by a config
 RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
@@ -64,7 +64,7 @@ RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "ba
                  "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
                  "min_log_std")
 #: streams of `distributed.split_seed` derived from a step's seed (the scene draw uses the step seed itself)
-NOISE_STREAM, SHUFFLE_STREAM = 1, 2
+NOISE_STREAM, SHUFFLE_STREAM, PROBE_STREAM = 1, 2, 3
 
 
 def step_seed(seed: int, step: int) -> int:
@@ -257,8 +257,8 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
             ``"gloo"`` or ``"nccl"``.
 
     Returns:
-        ``{"steps", "checkpoint", "evals": {step: evaluate(...)}, "history": [per-step scalars],
-        "stopped_early", "out_dir", "config"}``
+        ``{"steps", "checkpoint", "evals": {step: evaluate(...)}, "probes": {step: ProbeSet(...)},
+        "history": [per-step scalars], "stopped_early", "out_dir", "config"}``
     """
     device = builders.resolve_device(config.device)
     with distributed.distributed_session(backend=backend, device=device) as dist_info:
@@ -277,7 +277,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
 
     # ---- 1. the parts
     model, normalizer = builders.build_model(config, device)
-    actor = builders.build_actor(model)
+    actor = builders.build_actor(model, config)
     if reward is None:
         reward = builders.build_reward(config, model, normalizer)
     env = builders.build_env(local, scenes, reward, device, shard=dist_info.shard)
@@ -302,9 +302,13 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     optimizer = builders.build_optimizer(config, model)
     params = [p for group in optimizer.param_groups for p in group["params"]]
     logger = builders.build_logger(config) if main else None
+    probe = None
+    if config.probe_every and main:
+        probe_seed = distributed.split_seed(config.seed, PROBE_STREAM)
+        probe = builders.build_probe(config, env, device, seed=probe_seed)
 
     # ---- 2. resume
-    start_step, history, evals = 0, [], {}
+    start_step, history, evals, probes = 0, [], {}, {}
     ckpt_path = config.checkpoint_path
     resume_payload = None
     if distributed.broadcast_object(config.resume and ckpt_path.exists()):  # rank 0's view decides
@@ -317,12 +321,13 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             payload = load_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer)
             history = list(payload["position"].get("history", []))
             evals = dict(payload["position"].get("evals", {}))
+            probes = dict(payload["position"].get("probes", {}))
         skipped_batches = int(history[-1].get("train/skipped_batches", 0)) if history else 0
 
         def checkpoint(step: int) -> Path:
             if main:  # atomic write by rank 0; the others wait so that nobody runs ahead of a checkpoint
                 position = {"step": step, "frames": step * config.batch_size, "history": history,
-                            "evals": evals}
+                            "evals": evals, "probes": probes}
                 save_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer,
                                     position=position, config=_saved_config(config))
             distributed.barrier()
@@ -333,10 +338,18 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             model.train()
             return distributed.broadcast_object(result)
 
+        def run_probe(step: int) -> dict[str, float]:
+            result = probe(actor) if probe is not None else None
+            model.train()
+            probes[str(step)] = distributed.broadcast_object(result)
+            return probes[str(step)]
+
         # ---- 3. the starting policy
         model.train()
         if start_step == 0:
             evals["0"] = evaluate()
+            if config.probe_every:
+                run_probe(0)
 
         # ---- 4. the loop
         timer = ForwardTimer(policy)
@@ -362,7 +375,10 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
 
             # the reference log-probs once for all epochs (on this rank's rows), then every rank's rows
             t1 = time.perf_counter()
-            if config.kl_coef > 0 and config.kl_estimator == "k3":
+            analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
+            if analytic or config.hold_coef > 0:
+                local_rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(local_rows))
+            if config.kl_coef > 0 and not analytic:
                 local_rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(local_rows))
             tc = time.perf_counter()
             rows = distributed.all_gather_rows(local_rows) if world > 1 else local_rows  # [N]
@@ -394,6 +410,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             # log
             quality, bonus = builders.reward_parts(config, rows.get(schema.REWARD_TERMS_KEY))
             scalars = {**reward_scalars(rows, quality=quality, bonus=bonus),
+                       **exploration_scalars(rows, group_size=config.group_size),
                        **(loss_scalars(outputs, grad_norms) if outputs else {}),
                        "optim/learning_rate": float(optimizer.param_groups[0]["lr"]),
                        "optim/skipped_updates": float(skipped),
@@ -402,6 +419,8 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
                        "perf/env_s": max(collect_s - sample_s, 0.0), "perf/update_s": update_s,
                        "perf/comm_s": comm_s,
                        "perf/scenes_per_s": config.scenes_per_batch / max(collect_s + update_s, 1e-9)}
+            if config.probe_every and (step % config.probe_every == 0 or step == config.steps):
+                scalars.update(run_probe(step))
             if config.eval_every and step % config.eval_every == 0 and step != config.steps:
                 evals[str(step)] = evaluate()
                 scalars.update({f"eval/{k}": v for k, v in evals[str(step)].items() if isinstance(v, float)})
@@ -432,7 +451,8 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             logger.log_metrics({f"eval/{k}": v for k, v in evals[str(step)].items() if isinstance(v, float)},
                                step=step)
         checkpoint(step)
-    summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "history": history,
+    summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "probes": probes,
+               "history": history,
                "stopped_early": stopped_early, "out_dir": str(out_dir), "config": _saved_config(config)}
     if not stopped_early and main:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))

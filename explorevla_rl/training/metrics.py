@@ -52,9 +52,29 @@ def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor, bonus: torch.
     return out
 
 
+def exploration_scalars(rows: TensorDictBase, *, group_size: int) -> dict[str, float]:
+    """How the G samples of a group spread, per axis, and the best reward of a group.
+
+    ``explore/std_x_m``, ``explore/std_y_m``, ``explore/std_heading_rad``: the standard deviation over a
+    group's samples of each coordinate, averaged over poses and groups; ``reward/best_of_group``: the
+    mean over groups of the highest reward.
+
+    Shapes:
+        rows [N] (N = B * G, groups adjacent) with "action" [N, P, 3] and ("next", "reward") [N, 1]
+    """
+    action = rows.get(schema.ACTION_KEY).float()
+    groups = action.shape[0] // group_size
+    spread = action.reshape(groups, group_size, *action.shape[1:]).std(dim=1)  # [B, P, 3]
+    reward = rows.get(schema.REWARD_KEY).reshape(groups, group_size).float()  # [B, G]
+    return {"explore/std_x_m": float(spread[..., 0].mean()), "explore/std_y_m": float(spread[..., 1].mean()),
+            "explore/std_heading_rad": float(spread[..., 2].mean()),
+            "reward/best_of_group": float(reward.max(dim=1).values.mean())}
+
+
 #: GRPOLoss outputs -> logged names
 _LOSS_NAMES = {"loss_objective": "loss/objective", "loss_kl": "loss/kl", "loss_entropy": "loss/entropy",
-               "kl_ref": "policy/kl_ref", "kl_approx": "policy/kl_approx",
+               "loss_hold": "loss/hold", "loss_bc": "loss/bc", "hold_m": "policy/hold_m",
+               "bc_error": "policy/bc_error", "kl_ref": "policy/kl_ref", "kl_approx": "policy/kl_approx",
                "clip_fraction": "policy/clip_fraction",
                "ess": "policy/ess", "entropy": "policy/entropy", "ratio_mean": "policy/ratio_mean",
                "ratio_max": "policy/ratio_max"}
@@ -72,7 +92,8 @@ def loss_scalars(outputs: Sequence[TensorDictBase], grad_norms: Sequence[torch.T
         values = [float(o.get(key)) for o in outputs if key in o]
         if values:
             out[name] = max(values) if key == "ratio_max" else sum(values) / len(values)
-    out["loss/total"] = sum(out.get(n, 0.0) for n in ("loss/objective", "loss/kl", "loss/entropy"))
+    parts = ("loss/objective", "loss/kl", "loss/entropy", "loss/hold", "loss/bc")
+    out["loss/total"] = sum(out.get(n, 0.0) for n in parts)
     out["optim/grad_norm"] = float(torch.stack([g.detach().float().cpu() for g in grad_norms]).mean())
     return out
 

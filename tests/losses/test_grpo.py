@@ -188,7 +188,7 @@ def test_missing_reference_and_bad_arguments():
     with pytest.raises(ValueError, match="kl_estimator='analytic' needs a reference"):
         GRPOLoss(actor, kl_estimator="analytic")
     with pytest.raises(ValueError, match="kl_estimator must be one of"):
-        GRPOLoss(actor, kl_estimator="k2")
+        GRPOLoss(actor, kl_estimator="k4")
     with pytest.raises(ValueError, match="clip_epsilon must be"):
         GRPOLoss(actor, clip_epsilon=1.5)
     with pytest.raises(TypeError, match="ProbabilisticActor"):
