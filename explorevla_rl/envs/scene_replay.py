@@ -109,6 +109,7 @@ class SceneReplayEnv(EnvBase):
         self.group_size = group_size
         self.source: SceneSource = as_scene_source(scenes, split=split)
         self.reward_module = self._as_reward_module(reward)
+        self.reward_module.bind_source(self.source)  # terms may prepare the scenes once (PDMReward does)
         self.sampling = sampling
         self.sampler: SceneSampler = make_sampler(sampling, len(self.source), batch_size=num_scenes,
                                                   shard=shard, seed=seed)

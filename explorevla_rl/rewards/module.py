@@ -86,6 +86,14 @@ class RewardModule:
         self._outputs.setdefault(GATE_OPEN, torch.bool)
         self._outputs.setdefault(INVALID, torch.bool)
 
+    def bind_source(self, source: object) -> None:
+        """Tell every term (and the parts of gated terms) that defines ``bind_source`` which scene source its
+        rows' ``"scene_index"`` refers to (`SceneReplayEnv` does this with its own source)."""
+        for term in self.terms:
+            for part in (term, getattr(term, "quality", None), getattr(term, "bonus", None)):
+                if callable(getattr(part, "bind_source", None)):
+                    part.bind_source(source)
+
     def outputs(self) -> dict[str, torch.dtype]:
         """Every entry written under ``"reward_terms"`` and its dtype."""
         return dict(self._outputs)

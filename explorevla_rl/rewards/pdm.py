@@ -16,6 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from explorevla_rl import schema
 from explorevla_rl.rewards.base import RewardTerm, group_size_of
+from explorevla_rl.rewards.scene_cache import PreparedSceneCache
 from explorevla_rl.scenes.scene import Scene
 
 #: sub-scores of each version that the scorer reports and this term passes through. v2's extended
@@ -38,6 +39,10 @@ class PDMReward(RewardTerm):
     with ``subscores=True``, each sub-score under its NAVSIM name (``"nc"``, ``"dac"``, ...).
     ``num_workers`` scorer threads (or worker processes with ``parallel="processes"``, faster on CPU for
     batches of thousands of rows) score groups of scenes concurrently (`PDMScorer`).
+
+    Bound to a scene source (`bind_source`, which `SceneReplayEnv` calls with its own), the term scores rows
+    that carry ``"scene_index"`` from scenes prepared once (`PreparedSceneCache`, NAVSIM's metric cache):
+    the same numbers, and a step pays only for its proposals.
 
     Shapes:
         td [N] ("action" [N, 8, 3]), scenes [N] -> entries [N] (float32; ``invalid`` bool)
@@ -64,6 +69,11 @@ class PDMReward(RewardTerm):
         self.scorer = PDMScorer(version=version, human_filter=human_filter, chunk_size=chunk_size,
                                 num_workers=num_workers, parallel=parallel)
         self.extra_outputs = {"invalid": torch.bool, **{s: torch.float32 for s in self.subscores}}
+        self.cache: PreparedSceneCache | None = None
+
+    def bind_source(self, source: object) -> None:
+        """Score rows of ``source``'s scenes (by their ``"scene_index"``) from scenes prepared once."""
+        self.cache = PreparedSceneCache(self.scorer, source)
 
     def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
         action = td.get(schema.ACTION_KEY)  # [N, P, 3]
@@ -73,7 +83,11 @@ class PDMReward(RewardTerm):
         device = scenes.ego_pose.device
         proposals = action.to(device=device, dtype=torch.float64)
         proposals = proposals.reshape(b, g, *action.shape[1:])  # [B, G, P, 3]
-        out = self.scorer(scenes[::g], proposals, interval_s=self.interval_s)  # [B, G]
+        if self.cache is not None and schema.SCENE_INDEX_KEY in td:
+            index = td.get(schema.SCENE_INDEX_KEY).reshape(b, g)[:, 0]  # [B]: a group shares its scene
+            out = self.cache.score(index, proposals, interval_s=self.interval_s)  # [B, G]
+        else:
+            out = self.scorer(scenes[::g], proposals, interval_s=self.interval_s)  # [B, G]
         result = TensorDict({self.name: out["score"].reshape(n).to(torch.float32),
                              "invalid": out["invalid"].reshape(n).bool()}, batch_size=[n])
         for sub in self.subscores:

@@ -120,3 +120,41 @@ def test_scorer_threads_give_the_same_reward(reference):
     )
     with pytest.raises(ValueError, match="num_workers must be a positive number of threads"):
         PDMReward("v1", num_workers=0)
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_prepared_scene_cache_gives_the_plain_scores_and_prepares_once(reference, version):
+    from explorevla_rl.envs.source import as_scene_source
+    from explorevla_rl.rewards.scene_cache import PreparedSceneCache
+
+    scenes, proposals, _ = reference
+    term = PDMReward(version)
+    cache = PreparedSceneCache(term.scorer, as_scene_source(scenes), block_size=3)
+    calls = []
+    prepare = term.scorer.prepare
+    term.scorer.prepare = lambda s: calls.append(len(s)) or prepare(s)
+    for order in ([3, 1, 0, 2], [2, 3, 0, 1]):
+        index = torch.tensor(order)
+        cached = cache.score(index, proposals[index])
+        plain = term.scorer(scenes[index], proposals[index])
+        for key in ("score", "invalid", *SUBSCORES[version]):
+            assert torch.equal(cached[key], plain[key]), key
+    assert calls == [3, 1] and cache.num_prepared == B  # two blocks, each prepared once
+    with pytest.raises(IndexError, match=r"outside the source's 4 scenes"):
+        cache.score(torch.tensor([4]), proposals[:1])
+    with pytest.raises(ValueError, match="pass one source index per scene"):
+        cache.score(torch.tensor([0, 1]), proposals[:1])
+
+
+def test_the_env_scores_from_prepared_scenes(reference):
+    scenes, proposals, _ = reference
+    env = SceneReplayEnv(scenes, num_scenes=2, group_size=G, seed=3)
+    term = env.reward_module.terms[0]
+    assert term.cache is not None and term.cache.num_prepared == 0
+    td = env.reset()
+    index = td[schema.SCENE_INDEX_KEY][::G]
+    td["action"] = proposals[index].reshape(2 * G, 8, 3).float()
+    out = env.step(td)["next"]
+    plain = term.scorer(scenes[index], proposals[index].float().double())["score"].flatten()
+    assert torch.equal(out["reward_terms", "pdms"], plain.float())
+    assert term.cache.num_prepared == B  # the whole (small) source in one block
