@@ -258,3 +258,63 @@ def test_grpo_updates_move_the_policy_towards_higher_reward():
             out["loss_objective"].backward()
             opt.step()
     assert float((planner.loc.detach() - target).pow(2).mean()) < 0.2 * start
+
+
+@pytest.mark.parametrize("estimator", ["k1", "k2", "k3"])
+def test_sample_kl_estimators_have_the_documented_gradients(estimator):
+    """On-policy samples: k1's gradient averages to 0, k2's to grad KL(pi || ref), k3's to grad
+    KL(ref || pi)."""
+    torch.manual_seed(0)
+    n = 200_000
+    loc = torch.zeros(n, 1, requires_grad=True)
+    scale = torch.full((n, 1), 1.0)
+    ref_loc, ref_scale = torch.full((n, 1), 0.3), torch.full((n, 1), 0.6)
+    pi = torch.distributions.Normal(loc, scale)
+    ref = torch.distributions.Normal(ref_loc, ref_scale)
+    action = pi.sample()
+    new_lp, ref_lp = pi.log_prob(action).sum(-1), ref.log_prob(action).sum(-1)
+    from explorevla_rl.losses import functional as F
+
+    F.kl_estimate(estimator, ref_lp, new_lp).mean().backward()
+    grad = float(loc.grad.sum())
+    forward = (0.0 - 0.3) / 0.6**2  # d/dm KL(N(m, 1) || N(0.3, 0.6)) at m = 0
+    reverse = (0.0 - 0.3) / 1.0**2  # d/dm KL(N(0.3, 0.6) || N(m, 1)) at m = 0
+    expected = {"k1": 0.0, "k2": forward, "k3": reverse}[estimator]
+    assert grad == pytest.approx(expected, abs=0.03)
+
+
+def test_hold_and_behaviour_cloning_terms():
+    from explorevla_rl.policies.noise import TimeBasisNoise
+
+    model = TinyPlanner()
+    apply_lora(model, rank=2, alpha=4)
+    noise = TimeBasisNoise(degree=1, x_std_m=(1.0,), y_std_m=(1.0,), heading="held")
+    actor = make_trajectory_actor(model, noise=noise)
+    td = _sampled(actor)
+    td["advantage"] = torch.zeros(4)
+    td["expert", "action"] = torch.ones(4, 8, 3)
+    td["expert", "valid"] = torch.tensor([True, True, False, True])
+    scale = torch.tensor([20.0, 5.0, 0.5])
+    loss = GRPOLoss(actor, kl_coef=0.0, hold_coef=2.0, bc_coef=0.5, bc_scale=scale)
+    out = loss(td)
+    assert float(out["loss_hold"].detach()) == 0.0  # adapters fresh: the mean is the reference's
+    mean = actor.get_dist(td.clone()).mean.detach()
+    bc = ((mean - 1.0).abs() / scale).flatten(1).mean(-1)[[0, 1, 3]].mean()
+    assert float(out["loss_bc"].detach()) == pytest.approx(0.5 * float(bc), rel=1e-5)
+    assert float(out["bc_error"]) == pytest.approx(float(bc), rel=1e-5)
+    # push the reference (adapters off) away by a pose-4 bump the linear basis cannot make
+    with torch.no_grad():
+        ref_params = loss.reference_params(td)
+        ref_params["loc"][:, 3, 0] -= 1.0
+    td["ref_params"] = ref_params
+    held = noise.hold_residual(mean, ref_params["loc"]).pow(2).flatten(1).sum(-1)
+    out = loss(td)
+    assert float(held.min()) > 0.5
+    assert float(out["loss_hold"].detach()) == pytest.approx(2.0 * float(held.mean()), rel=1e-5)
+    assert float(out["hold_m"]) == pytest.approx(float(held.mean().sqrt()), rel=1e-5)
+    out["loss_hold"].backward()  # the hold term trains the adapters
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainable_parameters(model))
+    with pytest.raises(KeyError, match="behaviour-cloning term"):
+        loss(td.exclude(("expert", "action")))
+    with pytest.raises(ValueError, match="hold_coef must be a finite weight"):
+        GRPOLoss(actor, hold_coef=float("nan"))

@@ -53,7 +53,7 @@ def test_coefficients_round_trip_and_samples_hold_nothing(noise):
 def test_time_basis_offsets_by_hand():
     noise = TimeBasisNoise(degree=2, heading="held")
     loc = torch.zeros(1, 8, 3, dtype=_DTYPE)
-    action = noise.perturb(loc, torch.tensor([[2.0, 1.0, 0.0, -4.0]], dtype=_DTYPE))  # x: 2 s + s^2, y: -4 s^2
+    action = noise.perturb(loc, torch.tensor([[2.0, 1.0, 0.0, -4.0]], dtype=_DTYPE))  # x 2s + s^2, y -4s^2
     s = torch.arange(1, 9, dtype=_DTYPE) / 8  # t / T
     torch.testing.assert_close(action[0, :, 0], 2 * s + s**2)
     torch.testing.assert_close(action[0, :, 1], -4 * s**2)
