@@ -350,6 +350,8 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             evals["0"] = evaluate()
             if config.probe_every:
                 run_probe(0)
+                if logger is not None:
+                    logger.log_metrics(probes["0"], step=0)
 
         # ---- 4. the loop
         timer = ForwardTimer(policy)
