@@ -27,7 +27,8 @@ KEYS = ("perf/sample_s", "perf/env_s", "perf/update_s", "perf/scenes_per_s")
 def run(share: bool, args: argparse.Namespace) -> dict[str, float]:
     """Mean per-step scalars (the first step left out) and the run's CPU seconds."""
     make = actor_module.make_trajectory_actor
-    builders.build_actor = lambda model: make(model, share_identical_rows=share)
+    builders.build_actor = lambda model, config=None: make(
+        model, share_identical_rows=share, noise=None if config is None else config.noise_model())
     config = small_cpu(scenes=args.scenes, stage1_checkpoint=args.stage1, out_dir=tempfile.mkdtemp(),
                        steps=args.steps, logger="none", progress=False, eval_every=0)
     start = time.process_time()
