@@ -34,6 +34,7 @@ except ModuleNotFoundError:  # a fresh clone run as `python examples/grpo_navsim
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from explorevla_rl import defaults
+from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, to_json
@@ -186,6 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     plots = plot_comparison(test_scenes.batch(list(range(k))),
                             {"stage 1": results["stage1"]["trajectories"][:k],
                              "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots")
+    scalars = Path(config.out_dir) / "logs" / config.exp_name / "scalars"
+    if scalars.is_dir():  # the run's CSV logs (logger="csv")
+        plots.append(plot_training_curves(scalars, out / "plots" / "curves.png", evals=summary["evals"],
+                                          score="pdms" if config.pdm_version == "v1" else "epdms",
+                                          title=f"GRPO learning curves ({config.steps} steps, seed {config.seed}; "
+                                                "the probe: fixed train scenes and noise)"))
     print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
     timing["plots_s"] = time.perf_counter() - t
 
