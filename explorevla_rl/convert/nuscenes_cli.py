@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 
 from explorevla_rl import defaults
-from explorevla_rl.convert.nuscenes import MAX_KEYFRAME_GAP_S
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 
@@ -49,15 +48,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="convert only the first N nuScenes scenes of each split (a quick look)")
     parser.add_argument("--splits", nargs="+", default=None, metavar="SPLIT", choices=("train", "val"),
                         help="which output splits to write (default: train val)")
-    parser.add_argument("--max-keyframe-gap-s", type=float, default=MAX_KEYFRAME_GAP_S, metavar="S",
-                        help="drop keyframes whose window has keyframes more than S seconds apart (default "
-                        "%(default)s; nuScenes keyframes are 0.5 s apart)")
+    parser.add_argument("--max-keyframe-gap-s", type=float, default=None, metavar="S",
+                        help="drop keyframes whose window has keyframes more than S seconds apart (default: "
+                        "convert.nuscenes.MAX_KEYFRAME_GAP_S, 1.5 x the 0.5 s between nuScenes keyframes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from explorevla_rl.convert.nuscenes import ConversionError, convert_nuscenes
+    from explorevla_rl.convert.nuscenes import MAX_KEYFRAME_GAP_S, ConversionError, convert_nuscenes
 
     if args.max_scenes is not None and args.max_scenes < 1:
         print(f"error: --max-scenes must be >= 1, got {args.max_scenes}", file=sys.stderr)
@@ -70,7 +69,8 @@ def _run(args: argparse.Namespace) -> int:
             args.dataroot, version=args.version, out_dir=args.out, depth_root=args.depth,
             image_hw=(int(args.image_size[0]), int(args.image_size[1])), max_scenes=args.max_scenes,
             splits=args.splits, progress=not args.no_progress,
-            max_keyframe_gap_s=args.max_keyframe_gap_s,
+            max_keyframe_gap_s=(MAX_KEYFRAME_GAP_S if args.max_keyframe_gap_s is None
+                                else args.max_keyframe_gap_s),
         )
     except ConversionError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -20,11 +20,15 @@ import shutil
 import sys
 from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from explorevla_rl.scenes.dataset import INDEX_FILE, LOGS_DIR, SceneDataset, load_index
 from explorevla_rl.scenes.errors import SceneFormatError
-from explorevla_rl.scenes.mcap_check import Problem, check_log, salvage_log
-from explorevla_rl.scenes.mcap_io import LogReader
+
+if TYPE_CHECKING:
+    from explorevla_rl.scenes.mcap_check import Problem
+
+# the dataset, MCAP and checking modules (torch, tensordict) are imported by the functions that use them,
+# so that building the command line parser stays light
 
 _SYNTHETIC_CLI = "explorevla_rl.scenes.synthetic.cli"
 
@@ -78,6 +82,9 @@ def register(subparsers) -> None:
 # --------------------------------------------------------------------------------------------------
 def summarize(path: str | Path) -> dict:
     """Counts of a dataset directory or one log: scenes, by split, by scene type, by source, files."""
+    from explorevla_rl.scenes.dataset import SceneDataset
+    from explorevla_rl.scenes.mcap_io import LogReader
+
     path = Path(path)
     if path.is_file():
         with LogReader(path) as reader:
@@ -120,6 +127,10 @@ def _info(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------------
 def check_dataset(root: str | Path) -> dict[str, list[Problem]]:
     """Problems of every log of a dataset (relative file -> problems), plus index/log mismatches."""
+    from explorevla_rl.scenes.dataset import INDEX_FILE, LOGS_DIR, load_index
+    from explorevla_rl.scenes.mcap_check import Problem, check_log
+    from explorevla_rl.scenes.mcap_io import LogReader
+
     root = Path(root)
     index = load_index(root)
     listed: dict[str, set[str]] = {}
@@ -151,6 +162,10 @@ def check_dataset(root: str | Path) -> dict[str, list[Problem]]:
 
 def salvage_dataset(root: str | Path, out: str | Path, problems: dict[str, list[Problem]]) -> list[str]:
     """Write a dataset at ``out``: intact logs copied, damaged ones salvaged, the index of what survived."""
+    from explorevla_rl.scenes.dataset import INDEX_FILE, LOGS_DIR, load_index
+    from explorevla_rl.scenes.mcap_check import salvage_log
+    from explorevla_rl.scenes.mcap_io import LogReader
+
     root, out = Path(root), Path(out)
     if out.resolve() == root.resolve():
         raise ValueError(f"--salvage OUT must differ from the dataset itself ({root})")
@@ -183,6 +198,8 @@ def salvage_dataset(root: str | Path, out: str | Path, problems: dict[str, list[
 
 def _salvage(path: Path, target: Path, problems: dict[str, list[Problem]]) -> list[str]:
     """Salvage the dataset or log ``path`` into ``target``; the lines to print."""
+    from explorevla_rl.scenes.mcap_check import salvage_log
+
     if path.is_dir():
         return salvage_dataset(path, target, problems)
     target = target / path.name if target.is_dir() or not target.suffix else target
@@ -197,6 +214,8 @@ def _salvage(path: Path, target: Path, problems: dict[str, list[Problem]]) -> li
 
 
 def _check(args: argparse.Namespace) -> int:
+    from explorevla_rl.scenes.mcap_check import check_log
+
     path = Path(args.path)
     try:
         if path.is_dir():

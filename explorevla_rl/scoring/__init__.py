@@ -12,6 +12,23 @@ Example:
     ('v1', 1)
 """
 
-from explorevla_rl.scoring.scorer import V1_KEYS, V2_KEYS, InvalidReason, PDMScorer
+from __future__ import annotations
 
-__all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer"]
+import importlib
+
+# loaded on first use, so that importing a light submodule (`parallel`, the CLI's `commands`) stays light
+_EXPORTS = {name: "explorevla_rl.scoring.scorer" for name in ("V1_KEYS", "V2_KEYS", "InvalidReason",
+                                                              "PDMScorer")}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

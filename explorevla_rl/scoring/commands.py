@@ -24,12 +24,17 @@ import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+from explorevla_rl.scoring.parallel import PARALLEL
 
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
-from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.scoring.scorer import PARALLEL, PDMScorer
+if TYPE_CHECKING:
+    import torch
+
+    from explorevla_rl.scenes.scene import Scene
+
+# torch, the scorer and the case reader are imported by the functions that use them, so that building the
+# command line parser stays light
 
 __all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"]
 
@@ -75,6 +80,10 @@ def _score_mode(
     parallel: str = "threads",
 ) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
     """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
+    from explorevla_rl.scenes.reference import case_proposals
+    from explorevla_rl.scenes.scene import stack_scenes
+    from explorevla_rl.scoring.scorer import PDMScorer
+
     scorer = PDMScorer(
         version,
         human_filter=human_filter,
@@ -98,6 +107,8 @@ def _score_mode(
 
 def _row(metric: str, mine: torch.Tensor, expected: torch.Tensor, *, exact: bool, cases: int) -> MetricRow:
     """Compare per proposal; ``inf`` (none) in ours equals ``NaN`` (null) in the reference."""
+    import torch
+
     mine, expected = mine.to(torch.float64), expected.to(torch.float64)
     none_mine = torch.isinf(mine) | torch.isnan(mine)
     none_exp = torch.isnan(expected)
@@ -120,6 +131,10 @@ def check_cases(
     parallel: str = "threads",
 ) -> list[MetricRow]:
     """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
+    import torch
+
+    from explorevla_rl.scenes.reference import case_to_scene, expected_outputs
+
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     expected = [expected_outputs(c) for c in cases]
@@ -221,6 +236,12 @@ def throughput(
     way) that differ from the single-copy scores (a batch must give the same numbers as each proposal
     alone).
     """
+    import torch
+
+    from explorevla_rl.scenes.reference import case_proposals, case_to_scene
+    from explorevla_rl.scenes.scene import stack_scenes
+    from explorevla_rl.scoring.scorer import PDMScorer
+
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     groups = case_proposals(cases)
@@ -292,6 +313,8 @@ def format_table(rows: Sequence[MetricRow]) -> str:
 
 def score_cases(args: argparse.Namespace) -> int:
     """Entry point of ``score-cases``; returns 0 when every value matches, 1 otherwise."""
+    from explorevla_rl.scenes.reference import load_cases
+
     cases = list(load_cases(args.file))
     if not cases:
         raise ValueError(f"{args.file}: no cases found (expected one JSON object per line)")

@@ -48,6 +48,7 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.collector import collector_paused
+from explorevla_rl.scoring.parallel import PARALLEL
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
 from explorevla_rl.scoring.validity import InvalidReason, proposal_reasons, raise_invalid
 from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, scene_view, to_wire
@@ -70,8 +71,6 @@ V2_KEYS = (
     "epdms",
     "score",
 )
-#: how ``num_workers > 1`` run: threads of this process, or worker processes (CPU; `workers.py`)
-PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
 #: fewest rows per share worth a worker process (processes do not contend for one interpreter, so

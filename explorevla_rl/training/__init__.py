@@ -6,9 +6,30 @@ Example:
     8
 """
 
-from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
-from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
-from explorevla_rl.training.grpo import train_grpo
+from __future__ import annotations
 
-__all__ = ["GRPOConfig", "load_training_state", "paper", "read_training_state", "save_training_state",
-           "small_cpu", "train_grpo"]
+import importlib
+
+# loaded on first use, so that importing `config` or the CLI's `commands` stays light (no torch)
+_EXPORTS = {
+    "load_training_state": "explorevla_rl.training.checkpoint",
+    "read_training_state": "explorevla_rl.training.checkpoint",
+    "save_training_state": "explorevla_rl.training.checkpoint",
+    "GRPOConfig": "explorevla_rl.training.config",
+    "paper": "explorevla_rl.training.config",
+    "small_cpu": "explorevla_rl.training.config",
+    "train_grpo": "explorevla_rl.training.grpo",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -18,15 +18,47 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
+import re
 import types
 import typing
 from typing import Any
 
+from explorevla_rl.training import config as config_module
 from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
 
 PRESETS = {"paper": paper, "small_cpu": small_cpu}
 _SKIP = ("extra",)
+#: fields whose value is one of a fixed set (the flag lists them and refuses anything else)
+CHOICES = {"pdm_version": config_module.PDM_VERSIONS, "kl_estimator": config_module.KL_ESTIMATORS,
+           "advantage_scale": config_module.ADVANTAGE_SCALES, "logger": config_module.LOGGERS,
+           "collector_backend": config_module.COLLECTOR_BACKENDS}
+_FIELD = re.compile(r"^\s+(\w+):[^=]+=.*?(?:#:\s*(.*))?$")
+_COMMENT = re.compile(r"^\s+#:\s?(.*)$")
+
+
+def field_comments(cls: type) -> dict[str, str]:
+    """Each dataclass field's ``#:`` comment (on its line, or the ``#:`` lines just above it), by name.
+
+    Example:
+        >>> field_comments(GRPOConfig)["group_size"]
+        'G trajectories per scene'
+    """
+    out: dict[str, str] = {}
+    above: list[str] = []
+    for line in inspect.getsource(cls).splitlines():
+        comment = _COMMENT.match(line)
+        if comment:
+            above.append(comment.group(1).strip())
+            continue
+        field = _FIELD.match(line)
+        if field and not line.lstrip().startswith(("def ", "@", "#")):
+            text = field.group(2) or " ".join(above)
+            if text:
+                out.setdefault(field.group(1), text.strip())
+        above = []
+    return out
 
 
 def _flag(name: str) -> str:
@@ -42,20 +74,36 @@ def _base_type(annotation: Any) -> tuple[Any, bool]:
     return annotation, False
 
 
+def _preset_defaults(name: str) -> str:
+    """``"default 3e-06 (paper), 1e-05 (small_cpu)"``, or one value when the presets agree."""
+    values = {preset: getattr(make(), name) for preset, make in PRESETS.items()}
+    if len(set(map(repr, values.values()))) == 1:
+        return f"default {next(iter(values.values()))!r}"
+    return "default " + ", ".join(f"{value!r} ({preset})" for preset, value in values.items())
+
+
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add one flag per `GRPOConfig` field; unset flags stay ``None`` so that presets fill them."""
+    """Add one flag per `GRPOConfig` field; unset flags stay ``None`` so that presets fill them.
+
+    Each flag's help is the field's ``#:`` comment in `explorevla_rl.training.config` and the presets'
+    defaults; fields with a fixed set of values (`CHOICES`) list it.
+    """
     hints = typing.get_type_hints(GRPOConfig)
+    comments = field_comments(GRPOConfig)
     group = parser.add_argument_group("GRPOConfig fields (defaults: the chosen --preset)")
     for field in dataclasses.fields(GRPOConfig):
         if field.name in _SKIP:
             continue
         kind, _ = _base_type(hints[field.name])
-        helptext = f"default {field.default!r}" if field.default is not dataclasses.MISSING else None
+        helptext = f"{comments.get(field.name, field.name)} ({_preset_defaults(field.name)})"
         if kind is bool:
             group.add_argument(_flag(field.name), action=argparse.BooleanOptionalAction, default=None,
                                help=helptext)
         elif typing.get_origin(kind) is tuple:
             group.add_argument(_flag(field.name), nargs="+", default=None, metavar="NAME", help=helptext)
+        elif field.name in CHOICES:
+            group.add_argument(_flag(field.name), type=kind, default=None, choices=CHOICES[field.name],
+                               help=helptext)
         else:
             group.add_argument(_flag(field.name), type=kind, default=None, help=helptext)
 

@@ -56,8 +56,8 @@ class GRPOConfig:
     scenes: str = "runs/grpo_navsim/scenes"  #: dataset directory (`SceneDataset`)
     stage1_checkpoint: str = "runs/grpo_navsim/stage1"  #: `world_model.load_checkpoint` path
     out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
-    train_split: str = "train"
-    eval_split: str = "test"
+    train_split: str = "train"  #: dataset split GRPO samples its scenes from
+    eval_split: str = "test"  #: split scored before, during (eval_every) and after training
     # ---- sampling
     group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
     batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
@@ -65,17 +65,17 @@ class GRPOConfig:
     steps: int = 100  #: collections (each followed by `epochs` passes of minibatch updates)
     epochs: int = 1  #: K passes over each collection
     # ---- optimisation
-    learning_rate: float = defaults.STAGE2_LR
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    clip_epsilon: float = defaults.CLIP_EPSILON
+    learning_rate: float = defaults.STAGE2_LR  #: AdamW learning rate
+    weight_decay: float = 0.0  #: AdamW weight decay
+    max_grad_norm: float = 1.0  #: gradients are clipped to this global norm
+    clip_epsilon: float = defaults.CLIP_EPSILON  #: PPO-style clip range of the importance ratio
     clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
-    kl_coef: float = defaults.KL_COEF
-    kl_estimator: str = "k3"
+    kl_coef: float = defaults.KL_COEF  #: weight beta of the KL penalty to the reference policy (0: none)
+    kl_estimator: str = "k3"  #: "k3" (sampled estimate) or "analytic" (Gaussian KL)
     advantage_scale: str = "group"  #: "group" (GRPO), "none" (Dr. GRPO) or "batch"
     # ---- LoRA
-    lora_rank: int = defaults.LORA_RANK
-    lora_alpha: float = defaults.LORA_ALPHA
+    lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
+    lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
     lora_target_modules: tuple[str, ...] | None = None  #: None = the model's default list
     train_head: bool = True  #: also train the trajectory head
     #: floor on the policy's log_std (per coordinate, before exp); None keeps the stage-1 model's own
@@ -84,18 +84,18 @@ class GRPOConfig:
     min_log_std: float | None = None
     # ---- reward
     reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
-    pdm_version: str = "v1"
-    safety_delta: float = defaults.SAFETY_DELTA
-    bonus_weight: float = defaults.BONUS_WEIGHT
+    pdm_version: str = "v1"  #: NAVSIM scorer of the reward and of evaluation: "v1" (PDMS) or "v2" (EPDMS)
+    safety_delta: float = defaults.SAFETY_DELTA  #: the bonus counts only where PDMS > delta
+    bonus_weight: float = defaults.BONUS_WEIGHT  #: lambda: the weight of the exploration bonus
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
     checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
-    logger: str = "csv"
-    exp_name: str = "grpo"
+    logger: str = "csv"  #: TorchRL logger under out_dir/logs: "csv", "tensorboard", "wandb" or "none"
+    exp_name: str = "grpo"  #: experiment name of the logger
     progress: bool = True  #: tqdm progress bar
     # ---- run control
-    seed: int = 0
+    seed: int = 0  #: seeds the scene draws, the sampling noise and the minibatch order
     device: str = "auto"  #: "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     resume: bool = False  #: continue from ``out_dir/checkpoints/last.pt`` when it exists
     stop_after: int | None = None  #: stop this invocation after so many steps (resume later)

@@ -122,16 +122,20 @@ def _sample_futures(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the world-model commands to the ``explorevla-rl`` parser."""
+    preset_default = "default: the --preset's (Stage1Config, or Stage1Config.paper)"
     p = subparsers.add_parser("train-tokenizer", help="train the LFQ image tokenizer (RGB + depth)")
-    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory (train/test splits)")
     p.add_argument("--out", type=Path, required=True, help="tokenizer checkpoint directory")
-    p.add_argument("--preset", choices=("small", "paper"), default="small")
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--preset", choices=("small", "paper"), default="small",
+                   help="small: the CPU-scale tokenizer; paper: 256x448 images, K=8192 (default %(default)s)")
+    p.add_argument("--steps", type=int, default=300, help="optimizer steps (default %(default)s)")
+    p.add_argument("--batch-size", type=int, default=16, help="frames per step (default %(default)s)")
+    p.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seeds initialisation and batches (default %(default)s)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device: cpu, cuda, cuda:1, ... (default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_tokenizer)
 
     p = subparsers.add_parser("train-stage1", help="stage 1: tokenizer, world-model pre-training, SFT")
@@ -141,53 +145,64 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--preset",
         choices=("small", "paper"),
         default="small",
-        help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5",
+        help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5 (default %(default)s)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
-    p.add_argument("--tokenizer", type=Path, default=None, help="use this tokenizer checkpoint")
-    p.add_argument("--pretrain-steps", type=int, default=None)
-    p.add_argument("--sft-steps", type=int, default=None)
-    p.add_argument("--tokenizer-steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--tokenizer", type=Path, default=None,
+                   help="use this tokenizer checkpoint (from train-tokenizer) instead of training one")
+    p.add_argument("--pretrain-steps", type=int, default=None,
+                   help=f"world-model pre-training steps (future-frame tokens; {preset_default})")
+    p.add_argument("--sft-steps", type=int, default=None,
+                   help=f"supervised fine-tuning steps of the trajectory head ({preset_default})")
+    p.add_argument("--tokenizer-steps", type=int, default=None,
+                   help=f"tokenizer steps when no --tokenizer is given ({preset_default})")
+    p.add_argument("--batch-size", type=int, default=None, help=f"scenes per step ({preset_default})")
+    p.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate ({preset_default})")
     p.add_argument(
         "--counterfactuals",
         type=int,
         default=None,
-        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only)",
+        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only; "
+        f"{preset_default})",
     )
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--device", default=None)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"seeds initialisation and batches ({preset_default})")
+    p.add_argument("--device", default=None,
+                   help=f"torch device: cpu, cuda, cuda:1, ... ({preset_default})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_stage1)
 
     p = subparsers.add_parser(
         "analyze-bonus", help="the paper's Table 3: bonus of speed vs direction changes"
     )
-    p.add_argument("--scenes", type=Path, required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
     p.add_argument("--json", type=Path, default=None, help="write the table as JSON here")
     p.add_argument("--plot", type=Path, default=None, help="write the bonus-vs-L2 scatter plot (png) here")
-    p.add_argument("--split", default="test")
-    p.add_argument("--scene-type", default="straight")
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
+    p.add_argument("--scene-type", default="straight",
+                   help="scenes of this type are perturbed (the synthetic world's road types: straight, "
+                   "curve, intersection, merge; default %(default)s)")
     p.add_argument(
         "--signal",
         choices=("entropy_gain", "entropy"),
         default="entropy_gain",
         help="bonus from the entropy gain over the model's own plan (default) or from the raw entropy",
     )
-    p.add_argument("--samples-per-scene", type=int, default=4)
-    p.add_argument("--max-scenes", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--samples-per-scene", type=int, default=4,
+                   help="perturbations of each kind per scene (default %(default)s)")
+    p.add_argument("--max-scenes", type=int, default=None, metavar="N",
+                   help="use only the first N scenes of that type (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the perturbations (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_analyze_bonus)
 
     p = subparsers.add_parser("sample-futures", help="picture: current, true and predicted future frames")
-    p.add_argument("--scenes", type=Path, required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
     p.add_argument("--out", type=Path, required=True, help="png path")
-    p.add_argument("--split", default="test")
-    p.add_argument("--rows", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
+    p.add_argument("--rows", type=int, default=4, help="scenes shown, one per row (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seeds which scenes are picked (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_sample_futures)

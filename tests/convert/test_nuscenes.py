@@ -246,7 +246,7 @@ def test_command_line(release, tmp_path, capsys):
     register(parser.add_subparsers())
     args = parser.parse_args(["convert", "nuscenes", "--dataroot", str(release), "--version", fx.VERSION,
                               "--out", str(tmp_path / "out"), "--image-size", "8", "16", "--no-progress"])
-    assert args.func(args) == 0 and args.max_keyframe_gap_s == 0.75
+    assert args.func(args) == 0 and args.max_keyframe_gap_s is None  # the converter's MAX_KEYFRAME_GAP_S
     assert "wrote 3 scenes (train: 2, val: 1) from 2 nuScenes scenes" in capsys.readouterr().out
     assert len(SceneDataset(tmp_path / "out")) == 3
     args = parser.parse_args(["convert", "nuscenes", "--dataroot", str(tmp_path / "none"), "--version",

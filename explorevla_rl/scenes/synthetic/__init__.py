@@ -8,8 +8,26 @@ Example:
     'merge'
 """
 
-from explorevla_rl.scenes.synthetic.generate import generate_dataset
-from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
-from explorevla_rl.scenes.synthetic.world import generate_scene
+from __future__ import annotations
 
-__all__ = ["ROAD_TYPES", "generate_dataset", "generate_scene"]
+import importlib
+
+# loaded on first use, so that importing a submodule (the command line's `cli`) stays light
+_EXPORTS = {
+    "generate_dataset": "explorevla_rl.scenes.synthetic.generate",
+    "ROAD_TYPES": "explorevla_rl.scenes.synthetic.roads",
+    "generate_scene": "explorevla_rl.scenes.synthetic.world",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
