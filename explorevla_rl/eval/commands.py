@@ -54,7 +54,7 @@ def _run(args: argparse.Namespace) -> int:
 
     model = load_policy_model(args.checkpoint, device=args.device)
     result = evaluate(model, args.scenes, split=args.split, version=args.version, best_of_n=args.best_of_n,
-                      batch_size=args.batch_size, max_scenes=args.max_scenes)
+                      batch_size=args.batch_size, max_scenes=args.max_scenes, seed=args.seed)
     name = _run_name(args.checkpoint)
     rows = {name: result}
     if args.best_of_n is not None:
@@ -62,22 +62,41 @@ def _run(args: argparse.Namespace) -> int:
     table = markdown_table(rows, version=args.version)
     print(f"{args.split} split, {result['num_scenes']} scenes, NAVSIM {args.version}\n")
     print(table)
-    _write(args.out, {"checkpoint": str(args.checkpoint), "split": args.split, **result}, table)
+    if args.best_of_n is not None:
+        table += "\n\n" + best_of_n_note(args.best_of_n, seed=args.seed)
+        print("\n" + best_of_n_note(args.best_of_n, seed=args.seed))
+    _write(args.out, {"checkpoint": str(args.checkpoint), "split": args.split, "seed": args.seed, **result},
+           table)
     return 0
 
 
+def best_of_n_note(n: int, *, seed: int) -> str:
+    """The footnote of a table's † rows.
+
+    Example:
+        >>> best_of_n_note(6, seed=0)[:61]
+        '† best of 6: for each scene the policy samples 6 trajectories'
+    """
+    return (f"† best of {n}: for each scene the policy samples {n} trajectories (seed {seed}) and the PDM "
+            "scorer keeps the highest-scoring one; an oracle upper bound that needs the scorer at test time, "
+            "not a score of the policy's own plan (the row above it)")
+
+
 def _run_nuscenes(args: argparse.Namespace) -> int:
-    from explorevla_rl.eval.nuscenes_metrics import evaluate_planning, table8
+    from explorevla_rl.eval.nuscenes_metrics import REAR_AXLE_EGO_CENTER_OFFSET_M, evaluate_planning, table8
     from explorevla_rl.training.builders import load_policy_model
 
     if args.best_of_n is not None:
         print("error: --best-of-n picks samples by PDM score; it does not apply to --metric nuscenes",
               file=sys.stderr)
         return 2
+    offset_m = args.ego_center_offset_m
+    if offset_m is None:
+        offset_m = REAR_AXLE_EGO_CENTER_OFFSET_M
     model = load_policy_model(args.checkpoint, device=args.device)
     try:
         result = evaluate_planning(model, args.scenes, split=args.split, batch_size=args.batch_size,
-                                   max_scenes=args.max_scenes, ego_center_offset_m=args.ego_center_offset_m)
+                                   max_scenes=args.max_scenes, ego_center_offset_m=offset_m)
     except ValueError as err:
         print(f"error: {err} (a converted nuScenes dataset has the splits train and val: pass --split val)",
               file=sys.stderr)
@@ -87,15 +106,13 @@ def _run_nuscenes(args: argparse.Namespace) -> int:
           f"(L2 in m, collision in %)\n")
     print(table)
     payload = {"checkpoint": str(args.checkpoint), "split": args.split, "metric": "nuscenes",
-               "ego_center_offset_m": args.ego_center_offset_m, **result}
+               "ego_center_offset_m": offset_m, **result}
     _write(args.out, payload, table)
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``eval`` command."""
-    from explorevla_rl.eval.nuscenes_metrics import REAR_AXLE_EGO_CENTER_OFFSET_M
-
     parser = subparsers.add_parser("eval", description=__doc__.splitlines()[0],
                                    help="PDMS / EPDMS or nuScenes L2 / collision tables of a checkpoint")
     parser.add_argument("--scenes", required=True, help="scene dataset directory")
@@ -103,18 +120,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="GRPO checkpoint file (checkpoints/last.pt) or stage-1 checkpoint directory")
     parser.add_argument("--metric", choices=METRICS, default="pdms",
                         help="pdms: NAVSIM PDM score table; nuscenes: L2 and collision rate at 1/2/3 s, "
-                        "ST-P3 and UniAD protocols (Table 8)")
-    parser.add_argument("--split", default="test", help="which split (converted nuScenes data: val)")
+                        "ST-P3 and UniAD protocols (Table 8) (default %(default)s)")
+    parser.add_argument("--split", default="test",
+                        help="which split of the dataset (default %(default)s; converted nuScenes data: val)")
     parser.add_argument("--version", choices=("v1", "v2"), default="v1",
-                        help="v1: PDMS (NC, DAC, TTC, Comf., EP); v2: EPDMS (--metric pdms)")
+                        help="v1: PDMS (NC, DAC, TTC, Comf., EP); v2: EPDMS (--metric pdms; default "
+                        "%(default)s)")
     parser.add_argument("--best-of-n", type=int, nargs="?", const=defaults.BEST_OF_N, default=None,
-                        help=f"also report the best of N samples chosen by the scorer (default N "
-                             f"{defaults.BEST_OF_N} when given without a value; --metric pdms)")
-    parser.add_argument("--ego-center-offset-m", type=float, default=REAR_AXLE_EGO_CENTER_OFFSET_M,
-                        help="--metric nuscenes: ego box centre ahead of each rear-axle waypoint (default "
-                        f"{REAR_AXLE_EGO_CENTER_OFFSET_M:.2f} m, where ST-P3 / UniAD put it)")
-    parser.add_argument("--out", default=None, help="write metrics.json and table.md here")
-    parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--max-scenes", type=int, default=None)
-    parser.add_argument("--device", default="auto")
+                        metavar="N",
+                        help=f"also report the best of N samples per scene, chosen by the scorer (the † row: "
+                             f"an oracle upper bound); N {defaults.BEST_OF_N} when given without a value "
+                             "(--metric pdms)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the --best-of-n samples: equal seeds give equal tables (default "
+                        "%(default)s)")
+    parser.add_argument("--ego-center-offset-m", type=float, default=None, metavar="M",
+                        help="--metric nuscenes: ego box centre ahead of each rear-axle waypoint (default: "
+                        "where ST-P3 / UniAD put it, eval.nuscenes_metrics.REAR_AXLE_EGO_CENTER_OFFSET_M)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="write metrics.json and table.md here")
+    parser.add_argument("--batch-size", type=int, default=16,
+                        help="scenes planned and scored per forward pass (default %(default)s)")
+    parser.add_argument("--max-scenes", type=int, default=None, metavar="N",
+                        help="evaluate only the first N scenes of the split (default: all)")
+    parser.add_argument("--device", default="auto",
+                        help="auto (cuda when available), cpu, cuda, cuda:1, ... (default %(default)s)")
     parser.set_defaults(func=_run)

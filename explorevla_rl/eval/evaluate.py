@@ -115,15 +115,40 @@ def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes
     return action
 
 
+def sampling_seed(seed: int, first_scene: int) -> int:
+    """The seed of the best-of-N draw for the batch that starts at scene ``first_scene``.
+
+    Example:
+        >>> sampling_seed(0, 0) != sampling_seed(0, 16) != sampling_seed(1, 0)
+        True
+    """
+    return (int(seed) * 1_000_003 + int(first_scene)) % (2**62)
+
+
+def _sampled(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *, num_samples: int,
+             scene_index: Sequence[int], seed: int) -> torch.Tensor:
+    """`plan_trajectories` with ``num_samples`` drawn from the global RNG seeded with ``seed`` (then restored).
+
+    Shapes: scenes Scene [b] -> [b, num_samples, P, 3]
+    """
+    device = _policy_device(policy)
+    cuda = [device.index or 0] if device is not None and device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):
+        torch.manual_seed(seed)
+        return plan_trajectories(policy, scenes, num_samples=num_samples, scene_index=scene_index)
+
+
 def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_n: int | None = None,
              split: str | None = None, batch_size: int = 16, max_scenes: int | None = None,
-             return_trajectories: bool = False) -> dict[str, Any]:
+             seed: int = 0, return_trajectories: bool = False) -> dict[str, Any]:
     """Score a policy on every scene of ``scenes`` (a `SceneDataset`, a `Scene` batch or a dataset path).
 
     Args:
         version: ``"v1"`` (PDMS: NC, DAC, TTC, comfort, EP) or ``"v2"`` (EPDMS).
         best_of_n: also report the best of N sampled trajectories per scene, chosen by the scorer
             (``defaults.BEST_OF_N`` = 6 in the paper); ``None`` skips it.
+        seed: seeds the best-of-N samples (each batch's draw from ``sampling_seed(seed, first scene)``,
+            the caller's RNG state restored after it): equal seeds and batch sizes give equal results.
         split: which split when ``scenes`` is a path.
         batch_size: scenes scored per forward.
         max_scenes: only the first so many scenes.
@@ -146,8 +171,8 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         proposals = plan.to(batch.ego_pose.device, torch.float64)[:, None]  # [b, 1, P, 3]
         mean_scores.append(scorer(batch, proposals)[:, 0])  # [b]
         if best_of_n is not None:
-            samples = plan_trajectories(policy, batch, num_samples=best_of_n,
-                                        scene_index=index)  # [b, n, P, 3]
+            samples = _sampled(policy, batch, num_samples=best_of_n, scene_index=index,
+                               seed=sampling_seed(seed, index[0]))  # [b, n, P, 3]
             scores = scorer(batch, samples.to(batch.ego_pose.device, torch.float64))  # [b, n]
             best_scores.append(select_best(scores)[0])  # [b]
         if return_trajectories:

@@ -95,3 +95,35 @@ def test_policies_that_look_scenes_up_by_index_see_the_source_indices(cases):
     assert torch.equal(plan, scenes.expert_poses[1:3].float())
     with pytest.raises(ValueError, match="scene_index has 1 entries for a batch of 2 scenes"):
         plan_trajectories(ExpertPolicy(scenes), scenes[1:3], scene_index=[1])
+
+
+class NoisyPolicy:
+    """Test policy: proposal 0 of each case, plus global-RNG noise when sampling."""
+
+    def __init__(self, cases):
+        self.poses = torch.tensor([_proposals(c)[0]["poses"] for c in cases], dtype=torch.float32)
+
+    def __call__(self, td):
+        index = td["scene_index"]
+        action = self.poses[index].clone()
+        if exploration_type() != ExplorationType.DETERMINISTIC:
+            action[..., :2] += 1.5 * torch.randn(action.shape[:-1] + (2,))
+        return td.set("action", action)
+
+
+def test_best_of_n_is_reproducible_from_its_seed_and_leaves_the_global_rng_alone(cases):
+    scenes = stack_scenes([case_to_scene(c) for c in cases])
+    policy = NoisyPolicy(cases)
+
+    def run(seed):
+        torch.manual_seed(1234 + seed)  # the caller's RNG state must not matter
+        return evaluate(policy, scenes, best_of_n=4, batch_size=3, seed=seed)["best_of_4"]
+
+    first, again, other = run(0), run(0), run(7)
+    assert first == again
+    assert first != other  # another seed, other samples (1.5 m of noise changes the scores)
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    evaluate(policy, scenes, best_of_n=4, batch_size=3)
+    assert torch.equal(torch.rand(3), expected)
