@@ -22,11 +22,13 @@ class GroupRelativeAdvantage(TensorDictModuleBase):
     ``scale="group"`` divides by the group's std + ``eps`` (GRPO), ``"batch"`` by the batch's reward std +
     ``eps``, ``"none"`` by nothing (Dr. GRPO). Groups whose rewards are all equal get advantage 0 and are
     flagged per row under ``zero_variance_key``; `count_zero_variance_groups` counts them. Any batch
-    shape works (rows are flattened); rewards may carry the usual trailing ``1``.
+    shape works (rows are flattened). The advantage has the reward's shape: ``[*R, 1]`` for the env's
+    ``("next", "reward")``, as TorchRL's value estimators write it, so that TorchRL losses such as
+    ``ClipPPOLoss`` read it as they read GAE's (`GRPOLoss` accepts ``[*R]`` and ``[*R, 1]``).
 
     Shapes:
-        td [*R] with reward [*R] or [*R, 1] and group_id int64 [*R] -> writes advantage [*R] (float32) and
-        zero_variance_group bool [*R]
+        td [*R] with reward [*R, 1] (or [*R]) and group_id int64 [*R] -> writes advantage [*R, 1] (or [*R];
+        float32) and zero_variance_group bool [*R]
 
     Example:
         >>> import torch
@@ -35,8 +37,8 @@ class GroupRelativeAdvantage(TensorDictModuleBase):
         ...                  "group_id": torch.tensor([7, 7, 9, 9])}, batch_size=[4])
         >>> module = GroupRelativeAdvantage(scale="group")
         >>> td = module(td)
-        >>> td["advantage"]
-        tensor([-0.7071,  0.7071,  0.0000,  0.0000])
+        >>> td["advantage"].squeeze(-1), td["advantage"].shape
+        (tensor([-0.7071,  0.7071,  0.0000,  0.0000]), torch.Size([4, 1]))
         >>> module.count_zero_variance_groups(td)
         1
     """
@@ -69,13 +71,12 @@ class GroupRelativeAdvantage(TensorDictModuleBase):
         group_ids = tensordict.get(self.group_key)
         rewards = tensordict.get(self.reward_key)
         rows = group_ids.shape  # [*R]
-        if rewards.shape == (*rows, 1):
-            rewards = rewards.squeeze(-1)  # [*R, 1] -> [*R]
-        if rewards.shape != rows:
+        if rewards.shape not in (rows, (*rows, 1)):
             raise ValueError(f"{self.reward_key!r} has shape {tuple(rewards.shape)}, expected "
-                             f"{tuple(rows)} or {(*tuple(rows), 1)} to match {self.group_key!r}")
+                             f"{(*tuple(rows), 1)} or {tuple(rows)} to match {self.group_key!r}")
         result = self.compute(rewards.reshape(-1), group_ids.reshape(-1))  # flat [N]
-        tensordict.set(self.advantage_key, result.advantage.reshape(rows).float())
+        # the reward's shape: [*R, 1] (TorchRL's convention for per-step values) or [*R]
+        tensordict.set(self.advantage_key, result.advantage.reshape(rewards.shape).float())
         tensordict.set(self.zero_variance_key, result.zero_variance.reshape(rows))
         return tensordict
 
