@@ -23,6 +23,8 @@ Example:
     >>> out = env.step(td)
     >>> out["next", "reward"].squeeze(-1), out["next", "done"].all().item()
     (tensor([1., 1., 1., 1.]), True)
+    >>> env.reward_key, out["next", "reward_terms", "forward"]
+    ('reward', tensor([1., 1., 1., 1.]))
     >>> check_env_specs(env)
 """
 
@@ -81,10 +83,10 @@ class SceneReplayEnv(EnvBase):
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
     ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``; action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
-    ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. Group ids are unique
-    over resets and shards. Every row ends after its one step, so every reset redraws the whole
-    batch. Because the reward spec holds the terms too, use
-    ``schema.REWARD_KEY`` rather than ``env.reward_key``.
+    ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. ``"reward"`` is the only
+    reward key (``env.reward_key``); the terms are an observation (in ``observation_spec``; a reset
+    writes them as zeros, as TorchRL's ``RewardSum`` does its ``episode_reward``). Group ids are unique
+    over resets and shards. Every row ends after its one step, so every reset redraws the whole batch.
 
     Example:
         >>> from explorevla_rl.scenes.scene import Scene
@@ -143,7 +145,8 @@ class SceneReplayEnv(EnvBase):
                schema.SCENE_INDEX_KEY: Bounded(low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64,
                                                device=dev),
                schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
-               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
+               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev),
+               schema.REWARD_TERMS_KEY[-1]: self.reward_module.terms_spec(n, device=dev)},
             shape=n, device=dev)
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
         self.reward_spec = self.reward_module.reward_spec(n, device=dev)
@@ -175,6 +178,9 @@ class SceneReplayEnv(EnvBase):
         out.set(schema.SCENE_INDEX_KEY, index.repeat_interleave(g).to(out.device))
         out.set(schema.GROUP_ID_KEY, group.repeat_interleave(g).to(out.device))
         out.set(schema.PADDING_KEY, padding.repeat_interleave(g).to(out.device))
+        # the reward terms are an observation: zeros until the step scores the rows
+        out.set(schema.REWARD_TERMS_KEY[-1], self.observation_spec[schema.REWARD_TERMS_KEY[-1]].zero()
+                .to(out.device))
         # repeat_interleave, not indexing: it copies the scenes' str lists in one go
         self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes.repeat_interleave(g, dim=0))
         return out if self.device is None else out.to(self.device)

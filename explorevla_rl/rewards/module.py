@@ -114,7 +114,15 @@ class RewardModule:
 
     def reward_spec(self, batch_shape: torch.Size | Sequence[int], *, device: torch.device | str | None = None
                     ) -> Composite:
-        """The TorchRL spec of the output (``reward`` ``[*batch, 1]``, ``reward_terms/*`` ``[*batch]``)."""
+        """The TorchRL reward spec: ``reward`` float32 ``[*batch, 1]``, the env's only reward key."""
+        shape = torch.Size(batch_shape)
+        return Composite(reward=Unbounded(shape=(*shape, 1), dtype=torch.float32, device=device),
+                         shape=shape, device=device)
+
+    def terms_spec(self, batch_shape: torch.Size | Sequence[int], *, device: torch.device | str | None = None
+                   ) -> Composite:
+        """The spec of ``reward_terms`` (each entry ``[*batch]``): an observation of the env, as TorchRL's
+        ``RewardSum`` makes its ``episode_reward``, so that ``env.reward_key`` stays ``"reward"``."""
         shape = torch.Size(batch_shape)
         leaves = {}
         for key, dtype in self._outputs.items():
@@ -122,9 +130,7 @@ class RewardModule:
                 leaves[key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
             else:
                 leaves[key] = Unbounded(shape=shape, dtype=dtype, device=device)
-        return Composite(reward=Unbounded(shape=(*shape, 1), dtype=torch.float32, device=device),
-                         reward_terms=Composite(leaves, shape=shape, device=device),
-                         shape=shape, device=device)
+        return Composite(leaves, shape=shape, device=device)
 
     def __repr__(self) -> str:
         return f"RewardModule(terms={self.terms!r}, weights={self.weights})"

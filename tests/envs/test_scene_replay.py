@@ -48,6 +48,20 @@ def test_check_env_specs_passes():
     check_env_specs(env, break_when_any_done="both")  # and through the auto-reset path
 
 
+def test_reward_is_the_only_reward_key_and_generic_torchrl_code_reads_it():
+    from torchrl.envs import RewardSum, TransformedEnv
+
+    env = make_env(seed=0)
+    assert env.reward_key == "reward" and env.reward_keys == ["reward"]
+    assert ("reward_terms", NegL2ToExpert.name) in env.observation_spec.keys(include_nested=True)
+    assert not env.reset()["reward_terms", NegL2ToExpert.name].any()  # zeros before the step
+    summed = TransformedEnv(env, RewardSum())  # a transform that looks the reward up by env.reward_key
+    td = summed.rollout(1)
+    torch.testing.assert_close(td["next", "episode_reward"], td["next", "reward"])
+    torch.testing.assert_close(td["next", "reward_terms", NegL2ToExpert.name], td["next", "reward"].squeeze(-1))
+    check_env_specs(summed)
+
+
 def test_step_rewards_done_and_terms():
     env = make_env(seed=1)
     td = env.reset()

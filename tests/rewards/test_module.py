@@ -63,13 +63,14 @@ def test_non_finite_actions_get_zero_reward_whatever_the_terms():
     assert out["reward_terms", "invalid"].tolist() == [False, True, False]
 
 
-def test_spec_matches_output():
+def test_specs_match_output():
     module = RewardModule([WithExtras(), Const("a", 1.0)])
-    spec = module.reward_spec((3,))
+    reward, terms = module.reward_spec((3,)), module.terms_spec((3,))
     out = module(td_of(3), None)
-    assert spec.is_in(out)
-    assert isinstance(spec["reward_terms", "flag"], Categorical) and isinstance(spec["reward"], Unbounded)
-    assert set(spec["reward_terms"].keys()) == set(out["reward_terms"].keys())
+    assert reward.is_in(out.select("reward")) and terms.is_in(out["reward_terms"])
+    assert list(reward.keys()) == ["reward"] and isinstance(reward["reward"], Unbounded)
+    assert isinstance(terms["flag"], Categorical)
+    assert set(terms.keys()) == set(out["reward_terms"].keys())
 
 
 @pytest.mark.parametrize("terms, weights, match", [
