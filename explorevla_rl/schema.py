@@ -141,11 +141,25 @@ ACTION_LOG_PROB_KEY = "action_log_prob"  # float32 [N]: log-prob under the sampl
 REF_ACTION_LOG_PROB_KEY = "ref_action_log_prob"  # float32 [N]: log-prob under the reference policy
 ADVANTAGE_KEY = "advantage"  # float32 [N, 1] (the reward's shape, as TorchRL's value estimators write it)
 REWARD_KEY = ("next", "reward")  # float32 [N, 1]
-REWARD_TERMS_KEY = ("next", "reward_terms")  # sub-TensorDict: float32 [N] per term name
-GATE_OPEN_KEY = ("next", "reward_terms", "gate_open")  # bool [N]
+REWARD_TERMS_KEY = ("next", "reward_terms")  # sub-TensorDict: float32 [N] per term name (an observation)
 PADDING_KEY = "padding"  # bool [N]: row only fills the last batch of a sequential walk (drop in evaluation)
 DONE_KEY = "done"  # bool [N, 1]
 TERMINATED_KEY = "terminated"  # bool [N, 1]
+
+# --------------------------------------------------------------------------------------------------
+# Entries under REWARD_TERMS_KEY (each [N]) that the built-in reward terms and `RewardModule` write.
+# A plug-in term writes its own `name`; these are the names the library itself reads back.
+PDMS_TERM = "pdms"  # float32: NAVSIM v1 PDMS of the row (`PDMReward("v1")`)
+EPDMS_TERM = "epdms"  # float32: NAVSIM v2 EPDMS (`PDMReward("v2")`)
+INVALID_TERM = "invalid"  # bool: the scorer refused the row (or its action is not finite): reward 0
+BONUS_TERM = "bonus"  # float32: the exploration bonus b in [0, 1] (`ExplorationBonus`)
+ENTROPY_TERM = "entropy"  # float32: the raw mean token entropy behind the bonus
+SAFETY_GATED_TERM = "safety_gated"  # float32: PDMS + lambda * b where PDMS > delta, else PDMS
+GATE_OPEN_TERM = "gate_open"  # bool: the gate let the bonus in (all False when no term gates one)
+BONUS_CONTRIBUTION_TERM = "bonus_contribution"  # float32: lambda * b where the gate is open, else 0
+#: PDMReward's headline entry per NAVSIM version
+SCORE_TERMS = {"v1": PDMS_TERM, "v2": EPDMS_TERM}
+GATE_OPEN_KEY = (*REWARD_TERMS_KEY, GATE_OPEN_TERM)  # bool [N]
 
 #: ego-status feature layout of ``STATE_KEY``: v_x, v_y (m/s), a_x, a_y (m/s^2), command one-hot (4)
 STATE_FEATURES = ("velocity_x_mps", "velocity_y_mps", "acceleration_x_mps2", "acceleration_y_mps2",

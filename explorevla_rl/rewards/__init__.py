@@ -13,7 +13,7 @@ Example:
 from explorevla_rl.rewards.base import RewardFn, RewardTerm, group_size_of
 from explorevla_rl.rewards.bonus import ExplorationBonus
 from explorevla_rl.rewards.gate import SafetyGatedReward
-from explorevla_rl.rewards.module import RewardModule
+from explorevla_rl.rewards.module import RewardModule, RewardParts
 from explorevla_rl.rewards.pdm import PDMReward
 from explorevla_rl.rewards.plugins import ENTRY_POINT_GROUP, available_reward_terms, load_reward_term
 
@@ -23,6 +23,7 @@ __all__ = [
     "PDMReward",
     "RewardFn",
     "RewardModule",
+    "RewardParts",
     "RewardTerm",
     "SafetyGatedReward",
     "available_reward_terms",

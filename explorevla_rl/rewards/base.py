@@ -9,6 +9,10 @@ A term may also report extra per-row entries (sub-scores, flags): subclass `Rewa
 ``extra_outputs`` (name -> dtype) and return them from ``evaluate``. `RewardModule` writes the main value
 and every extra under ``("next", "reward_terms", <name>)``.
 
+A term says which of its entries is a driving-quality score (``quality_entry``, e.g. the PDMS) and which
+an exploration bonus (``bonus_entry``); `RewardModule.parts` sums them into the reward's quality and bonus
+parts, which training diagnostics read (`term_parts`). Both default to None: a term that is neither.
+
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -78,6 +82,10 @@ class RewardTerm:
     name: str = ""
     #: extra per-row entries that ``evaluate`` writes beside ``name`` (entry name -> dtype)
     extra_outputs: ClassVar[dict[str, torch.dtype]] = {}
+    #: the entry holding a driving-quality score (a PDMS), None when the term has none
+    quality_entry: str | None = None
+    #: the entry holding the exploration bonus this term adds to the reward, None when it adds none
+    bonus_entry: str | None = None
 
     def __call__(self, td: TensorDictBase, scenes: Scene) -> torch.Tensor:
         return self.evaluate(td, scenes)[self.name]
@@ -109,6 +117,22 @@ def term_outputs(term: object) -> dict[str, torch.dtype]:
     if isinstance(term, RewardTerm):
         return term.outputs()
     return {term_name(term): torch.float32}
+
+
+def term_parts(term: object) -> tuple[str | None, str | None]:
+    """``(quality_entry, bonus_entry)`` of a term (None for a plain callable that does not set them).
+
+    Example:
+        >>> term_parts(lambda td, scenes: None)
+        (None, None)
+    """
+    parts = (getattr(term, "quality_entry", None), getattr(term, "bonus_entry", None))
+    entries = term_outputs(term) if any(parts) else {}
+    for kind, entry in zip(("quality_entry", "bonus_entry"), parts):
+        if entry is not None and entry not in entries:
+            raise ValueError(f"reward term {term_name(term)!r} names {kind}={entry!r}, which is not one of its "
+                             f"entries {sorted(entries)}")
+    return parts
 
 
 def evaluate_term(term: object, td: TensorDictBase, scenes: Scene) -> TensorDict:

@@ -57,11 +57,11 @@ class ExplorationBonus(RewardTerm):
         ['bonus', 'entropy']
     """
 
-    extra_outputs: ClassVar[dict[str, torch.dtype]] = {"entropy": torch.float32}
+    extra_outputs: ClassVar[dict[str, torch.dtype]] = {schema.ENTROPY_TERM: torch.float32}
 
     def __init__(self, model: torch.nn.Module, normalizer: Callable[[torch.Tensor], torch.Tensor], *,
                  context: Callable[[], contextlib.AbstractContextManager] | None = None,
-                 entropy_fn: Callable[..., torch.Tensor] | None = None, name: str = "bonus") -> None:
+                 entropy_fn: Callable[..., torch.Tensor] | None = None, name: str = schema.BONUS_TERM) -> None:
         if entropy_fn is None:
             from explorevla_rl.world_model.entropy import token_entropy
 
@@ -71,6 +71,7 @@ class ExplorationBonus(RewardTerm):
         self.context = context
         self.entropy_fn = entropy_fn
         self.name = name
+        self.bonus_entry = name  # the whole value is an exploration bonus
 
     def _model_device(self, fallback: torch.device) -> torch.device:
         param = next(iter(self.model.parameters()), None)
@@ -99,7 +100,7 @@ class ExplorationBonus(RewardTerm):
         bonus = bonus.reshape(n).to(action.device, torch.float32)
         zero = torch.zeros_like(bonus)
         return TensorDict({self.name: torch.where(finite, bonus, zero),
-                           "entropy": torch.where(finite, entropy, zero)}, batch_size=[n])
+                           schema.ENTROPY_TERM: torch.where(finite, entropy, zero)}, batch_size=[n])
 
     def __repr__(self) -> str:
         return f"ExplorationBonus(model={type(self.model).__name__}, name={self.name!r})"

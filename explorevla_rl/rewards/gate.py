@@ -19,8 +19,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from explorevla_rl import defaults
-from explorevla_rl.rewards.base import RewardTerm, evaluate_term, term_name, term_outputs
+from explorevla_rl import defaults, schema
+from explorevla_rl.rewards.base import RewardTerm, evaluate_term, term_name, term_outputs, term_parts
 from explorevla_rl.rewards.functional import safety_gate, safety_gated_reward
 from explorevla_rl.scenes.scene import Scene
 
@@ -32,7 +32,8 @@ class SafetyGatedReward(RewardTerm):
     are reward terms; their own entries (``"pdms"``, ``"invalid"``, ``"bonus"``, ...) are passed through,
     plus ``"gate_open"`` (bool: the bonus was added) and ``"bonus_contribution"`` (``weight * b`` where
     the gate is open, else 0), so that training can log how often the gate opens and how much of the
-    reward the bonus gives. The bonus is computed for every row (one batched call), then gated.
+    reward the bonus gives. The bonus is computed for every row (one batched call), then gated. Its
+    quality part is the quality term's (``quality_entry``) and its bonus part ``"bonus_contribution"``.
 
     Shapes:
         td [N], scenes [N] -> entries [N] (float32; ``gate_open`` bool)
@@ -49,10 +50,11 @@ class SafetyGatedReward(RewardTerm):
         tensor([1.0100, 0.9000])
     """
 
-    name = "safety_gated"
+    name = schema.SAFETY_GATED_TERM
+    bonus_entry = schema.BONUS_CONTRIBUTION_TERM
 
     def __init__(self, *, quality: object, bonus: object, delta: float = defaults.SAFETY_DELTA,
-                 weight: float = defaults.BONUS_WEIGHT, name: str = "safety_gated") -> None:
+                 weight: float = defaults.BONUS_WEIGHT, name: str = schema.SAFETY_GATED_TERM) -> None:
         self.quality = quality
         self.bonus = bonus
         self.delta = float(delta)
@@ -63,12 +65,15 @@ class SafetyGatedReward(RewardTerm):
         extras: dict[str, torch.dtype] = {}
         for part in (quality, bonus):
             for key, dtype in term_outputs(part).items():
-                if key in extras or key in (name, "gate_open", "bonus_contribution"):
+                if key in extras or key in (name, schema.GATE_OPEN_TERM, schema.BONUS_CONTRIBUTION_TERM):
                     raise ValueError(f"SafetyGatedReward: entry {key!r} is written by more than one part "
                                      f"(quality {self._quality_name!r}, bonus {self._bonus_name!r}); "
                                      "give the parts distinct names")
                 extras[key] = dtype
-        self.extra_outputs = {**extras, "gate_open": torch.bool, "bonus_contribution": torch.float32}
+        self.extra_outputs = {**extras, schema.GATE_OPEN_TERM: torch.bool,
+                              schema.BONUS_CONTRIBUTION_TERM: torch.float32}
+        # the gated value is the quality where the gate is shut: the quality term's score is the quality part
+        self.quality_entry = term_parts(quality)[0] or self._quality_name
 
     def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
         q_out = evaluate_term(self.quality, td, scenes)
@@ -79,8 +84,8 @@ class SafetyGatedReward(RewardTerm):
         gate = safety_gate(q, delta=self.delta)
         out = q_out.update(b_out)
         out.set(self.name, reward.to(torch.float32))
-        out.set("gate_open", gate)
-        out.set("bonus_contribution", torch.where(gate, self.weight * b, torch.zeros_like(b)).float())
+        out.set(schema.GATE_OPEN_TERM, gate)
+        out.set(schema.BONUS_CONTRIBUTION_TERM, torch.where(gate, self.weight * b, torch.zeros_like(b)).float())
         return out
 
     def __repr__(self) -> str:

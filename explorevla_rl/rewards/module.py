@@ -20,17 +20,30 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 
 from explorevla_rl import schema
-from explorevla_rl.rewards.base import evaluate_term, term_name, term_outputs
+from explorevla_rl.rewards.base import evaluate_term, term_name, term_outputs, term_parts
 from explorevla_rl.scenes.scene import Scene
 
-GATE_OPEN = "gate_open"
-INVALID = "invalid"
+GATE_OPEN = schema.GATE_OPEN_TERM
+INVALID = schema.INVALID_TERM
+
+
+class RewardParts(NamedTuple):
+    """The reward's driving-quality part and exploration-bonus part, each ``[N]`` or None (no such term).
+
+    Example:
+        >>> RewardParts(quality=None, bonus=None).quality is None
+        True
+    """
+
+    quality: torch.Tensor | None
+    bonus: torch.Tensor | None
 
 
 class RewardModule:
@@ -43,6 +56,10 @@ class RewardModule:
     reports it, the rows whose action has a non-finite value). Entry names must be unique.
     Rows whose ``"action"`` is not finite get reward 0 whatever the terms say, so that one NaN
     trajectory never poisons a batch.
+
+    `parts` splits the reward into its quality part (the weighted sum of the terms' ``quality_entry``,
+    e.g. the PDMS) and its bonus part (their ``bonus_entry``), for the diagnostics that compare them; a
+    reward with no quality term (e.g. comfort alone) has quality part None and trains all the same.
 
     Shapes:
         td [N], scenes [N] -> TensorDict [N]: reward [N, 1], reward_terms/<entry> [N]
@@ -58,6 +75,8 @@ class RewardModule:
         tensor([1.5000, 1.5000, 1.5000])
         >>> sorted(RewardModule([a, b]).outputs())
         ['a', 'b', 'gate_open', 'invalid']
+        >>> RewardModule([a, b]).parts(TensorDict(a=torch.ones(3), b=torch.ones(3), batch_size=[3]))
+        RewardParts(quality=None, bonus=None)
     """
 
     def __init__(self, terms: Sequence[object], *, weights: Sequence[float] | None = None) -> None:
@@ -81,6 +100,15 @@ class RewardModule:
                                      "reward-term entries must have unique names (rename one term)")
                 owners[key] = name
                 self._outputs[key] = dtype
+        #: (entry, weight) of every term's quality and bonus entries, in term order
+        self.quality_entries: list[tuple[str, float]] = []
+        self.bonus_entries: list[tuple[str, float]] = []
+        for term, weight in zip(terms, self.weights):
+            quality, bonus = term_parts(term)
+            if quality is not None:
+                self.quality_entries.append((quality, weight))
+            if bonus is not None:
+                self.bonus_entries.append((bonus, weight))
         self._has_gate = GATE_OPEN in self._outputs
         self._has_invalid = INVALID in self._outputs
         self._outputs.setdefault(GATE_OPEN, torch.bool)
@@ -89,6 +117,23 @@ class RewardModule:
     def outputs(self) -> dict[str, torch.dtype]:
         """Every entry written under ``"reward_terms"`` and its dtype."""
         return dict(self._outputs)
+
+    def parts(self, terms: TensorDictBase) -> RewardParts:
+        """The quality and bonus parts of the rewards whose ``reward_terms`` are ``terms``.
+
+        ``quality = sum of weight * entry`` over the terms' ``quality_entry`` (the PDMS of `PDMReward`,
+        of a `SafetyGatedReward`'s quality term), ``bonus`` likewise over ``bonus_entry`` (an
+        `ExplorationBonus`, a gated term's ``"bonus_contribution"``); None where no term has one.
+
+        Shapes:
+            terms [N] (``("next", "reward_terms")`` of the rows) -> (quality [N] | None, bonus [N] | None)
+        """
+        def weighted_sum(entries: list[tuple[str, float]]) -> torch.Tensor | None:
+            if not entries:
+                return None
+            return sum(weight * terms.get(entry).to(torch.float32) for entry, weight in entries)
+
+        return RewardParts(quality=weighted_sum(self.quality_entries), bonus=weighted_sum(self.bonus_entries))
 
     def __call__(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
         n = td.shape[0]

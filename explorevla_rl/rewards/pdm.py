@@ -26,7 +26,6 @@ SUBSCORES: dict[str, tuple[str, ...]] = {
     "v1": ("nc", "dac", "ddc", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc"),
 }
-_NAMES = {"v1": "pdms", "v2": "epdms"}
 
 
 class PDMReward(RewardTerm):
@@ -52,18 +51,19 @@ class PDMReward(RewardTerm):
     def __init__(self, version: str = "v1", *, subscores: bool = True, human_filter: bool = False,
                  chunk_size: int = 4096, num_workers: int = 1, parallel: str = "threads",
                  interval_s: float = schema.POSE_INTERVAL_S, name: str | None = None) -> None:
-        if version not in _NAMES:
-            raise ValueError(f"PDMReward version must be one of {sorted(_NAMES)}, got {version!r}")
+        if version not in schema.SCORE_TERMS:
+            raise ValueError(f"PDMReward version must be one of {sorted(schema.SCORE_TERMS)}, got {version!r}")
         # imported here: the scorer pulls in scipy.signal (seconds), which envs with other rewards skip
         from explorevla_rl.scoring.scorer import PDMScorer
 
         self.version = version
-        self.name = name or _NAMES[version]
+        self.name = name or schema.SCORE_TERMS[version]
+        self.quality_entry = self.name  # the score is the reward's quality part
         self.interval_s = float(interval_s)
         self.subscores = SUBSCORES[version] if subscores else ()
         self.scorer = PDMScorer(version=version, human_filter=human_filter, chunk_size=chunk_size,
                                 num_workers=num_workers, parallel=parallel)
-        self.extra_outputs = {"invalid": torch.bool, **{s: torch.float32 for s in self.subscores}}
+        self.extra_outputs = {schema.INVALID_TERM: torch.bool, **{s: torch.float32 for s in self.subscores}}
 
     def evaluate(self, td: TensorDictBase, scenes: Scene) -> TensorDict:
         action = td.get(schema.ACTION_KEY)  # [N, P, 3]

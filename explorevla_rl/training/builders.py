@@ -226,22 +226,6 @@ def _running_normalizer_message(config: GRPOConfig) -> str:
 _CONFIG_REWARDS: weakref.WeakSet = weakref.WeakSet()
 
 
-def reward_parts(config: GRPOConfig, terms: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """The quality part Q and the bonus part B of each row's reward (R = Q + B), from the reward terms.
-
-    Shapes:
-        terms: TensorDict [N] of ``("next", "reward_terms")`` -> (Q [N], B [N])
-    """
-    score = "pdms" if config.pdm_version == "v1" else "epdms"
-    quality = terms.get(score)
-    if config.reward == "pdms":
-        return quality, torch.zeros_like(quality)
-    if config.reward == "bonus":
-        bonus = terms.get("bonus")
-        return torch.zeros_like(bonus), bonus
-    return quality, terms.get("bonus_contribution")
-
-
 def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device,
               shard: tuple[int, int] = (0, 1)) -> Any:
     """`SceneReplayEnv` drawing ``scenes_per_batch`` scenes per reset, each repeated ``group_size`` times.

@@ -249,9 +249,8 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
         config: the run (`GRPOConfig`); ``batch_size`` and ``minibatch_size`` are totals over all ranks.
         scenes: training scenes (a `SceneDataset` or a `Scene` batch) instead of ``config.train_split``
             of ``config.scenes``.
-        reward: a `RewardModule` (or reward terms) instead of the one ``config.reward`` names; its
-            ``reward_terms`` must hold the entries `builders.reward_parts` reads, or pass
-            ``config.reward="pdms"``-style terms.
+        reward: a `RewardModule` (or reward terms) instead of the one ``config.reward`` names; any
+            terms train (`RewardModule.parts` finds their quality and bonus parts for the diagnostics).
         eval_fn: ``eval_fn(actor, config) -> dict`` instead of `evaluate_on_split` (run on rank 0 only).
         backend: ``torch.distributed`` backend under torchrun: ``"auto"`` (NCCL on CUDA, gloo on CPU),
             ``"gloo"`` or ``"nccl"``.
@@ -392,7 +391,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             update_s = time.perf_counter() - t1
 
             # log
-            quality, bonus = builders.reward_parts(config, rows.get(schema.REWARD_TERMS_KEY))
+            quality, bonus = env.reward_module.parts(rows.get(schema.REWARD_TERMS_KEY))
             scalars = {**reward_scalars(rows, quality=quality, bonus=bonus),
                        **(loss_scalars(outputs, grad_norms) if outputs else {}),
                        "optim/learning_rate": float(optimizer.param_groups[0]["lr"]),

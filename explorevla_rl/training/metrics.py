@@ -9,9 +9,11 @@ Example:
     ...                    ("next", "reward_terms", "gate_open"): torch.tensor([True, False]),
     ...                    "group_id": torch.tensor([0, 0]), "advantage": torch.tensor([1.0, -1.0])},
     ...                   batch_size=[2])
-    >>> s = reward_scalars(rows, quality=rows["next", "reward_terms", "pdms"], bonus=torch.zeros(2))
+    >>> s = reward_scalars(rows, quality=rows["next", "reward_terms", "pdms"], bonus=None)
     >>> s["reward/total"], s["reward/pdms"], s["reward/gate_open"], s["advantage/bonus_share"]
     (0.75, 0.75, 0.5, 0.0)
+    >>> "advantage/bonus_share" in reward_scalars(rows, quality=None, bonus=None)  # n/a: no quality term
+    False
 """
 
 from __future__ import annotations
@@ -27,15 +29,18 @@ from explorevla_rl import schema
 from explorevla_rl.training import functional as F
 
 
-def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor, bonus: torch.Tensor) -> dict[str, float]:
+def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor | None,
+                   bonus: torch.Tensor | None) -> dict[str, float]:
     """Means of the reward and of every reward term, the gate-open fraction, and advantage diagnostics.
 
     Float terms are averaged (``reward/<name>``); bool terms (``gate_open``, ``invalid``) give the
-    fraction of rows where they are True.
+    fraction of rows where they are True. ``quality`` and ``bonus`` are the reward's parts
+    (`RewardModule.parts`); ``advantage/bonus_share`` needs the quality part and is not logged (n/a)
+    when the reward has none; a reward with no bonus part has share 0.
 
     Shapes:
         rows [N] with ("next", "reward") [N, 1], ("next", "reward_terms", *) [N], "group_id" [N],
-        "advantage" [N]; quality, bonus [N] (the two parts of the reward, R = quality + bonus)
+        "advantage" [N, 1] or [N]; quality, bonus [N] or None
     """
     out: dict[str, float] = {"reward/total": float(rows.get(schema.REWARD_KEY).float().mean())}
     terms = rows.get(schema.REWARD_TERMS_KEY)
@@ -44,7 +49,9 @@ def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor, bonus: torch.
         name = key if isinstance(key, str) else "/".join(key)
         out[f"reward/{name}"] = float(value.double().mean())
     group_id = rows.get(schema.GROUP_ID_KEY)
-    out["advantage/bonus_share"] = float(F.bonus_share(quality, bonus, group_id))
+    if quality is not None:
+        bonus = torch.zeros_like(quality) if bonus is None else bonus
+        out["advantage/bonus_share"] = float(F.bonus_share(quality, bonus, group_id))
     out["advantage/zero_variance_groups"] = float(F.zero_variance_fraction(
         rows.get(schema.REWARD_KEY).reshape(-1), group_id))
     if schema.ADVANTAGE_KEY in rows:

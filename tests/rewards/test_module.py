@@ -63,6 +63,40 @@ def test_non_finite_actions_get_zero_reward_whatever_the_terms():
     assert out["reward_terms", "invalid"].tolist() == [False, True, False]
 
 
+class Quality(Const):
+    quality_entry = "q"
+
+    def __init__(self, value):
+        super().__init__("q", value)
+
+
+class Bonus(Const):
+    bonus_entry = "b"
+
+    def __init__(self, value):
+        super().__init__("b", value)
+
+
+def test_parts_are_the_weighted_quality_and_bonus_entries():
+    module = RewardModule([Quality(0.8), Bonus(0.25), Const("comfort", 1.0)], weights=[2.0, 0.5, 1.0])
+    parts = module.parts(module(td_of(2), None)["reward_terms"])
+    torch.testing.assert_close(parts.quality, torch.full((2,), 1.6))
+    torch.testing.assert_close(parts.bonus, torch.full((2,), 0.125))
+    gated = RewardModule([SafetyGatedReward(quality=Quality(0.95), bonus=Bonus(0.2), delta=0.9, weight=0.5)])
+    parts = gated.parts(gated(td_of(2), None)["reward_terms"])  # the gated term's quality and contribution
+    torch.testing.assert_close(parts.quality, torch.full((2,), 0.95))
+    torch.testing.assert_close(parts.bonus, torch.full((2,), 0.1))
+    comfort_only = RewardModule([Const("comfort", 1.0)])
+    assert comfort_only.parts(comfort_only(td_of(2), None)["reward_terms"]) == (None, None)
+
+
+def test_a_part_entry_must_be_one_of_the_terms_entries():
+    bad = Const("a", 1.0)
+    bad.quality_entry = "pdms"
+    with pytest.raises(ValueError, match=r"names quality_entry='pdms', which is not one of its entries \['a'\]"):
+        RewardModule([bad])
+
+
 def test_specs_match_output():
     module = RewardModule([WithExtras(), Const("a", 1.0)])
     reward, terms = module.reward_spec((3,)), module.terms_spec((3,))

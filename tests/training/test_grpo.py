@@ -39,7 +39,17 @@ def progress_reward(td, scenes):
     return -(td["action"][:, :, 0] - target).pow(2).mean(-1)
 
 
-progress_reward.name = "pdms"  # read as the quality part by the loop's logging
+progress_reward.name = "pdms"
+progress_reward.quality_entry = "pdms"  # the reward's quality part, as PDMReward's score is
+
+
+def smoothness_reward(td, scenes):
+    """Toy comfort-only term (no quality entry): minus the squared second difference of the x coordinates."""
+    x = td["action"][:, :, 0]
+    return -(x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]).pow(2).mean(-1)
+
+
+smoothness_reward.name = "smoothness"
 
 
 def _eval(actor, config):
@@ -56,6 +66,17 @@ def _config(tmp_path, **changes):
 
 def _train(config):
     return train_grpo(config, scenes=_scenes(), reward=[progress_reward], eval_fn=_eval)
+
+
+def test_a_reward_without_a_quality_term_trains_and_its_quality_diagnostics_are_not_logged(tmp_path):
+    _stage1(tmp_path / "stage1")
+    config = _config(tmp_path, steps=3, checkpoint_every=0)
+    summary = train_grpo(config, scenes=_scenes(), reward=[smoothness_reward], eval_fn=_eval)
+    history = summary["history"]
+    assert [h["step"] for h in history] == [1, 2, 3]
+    assert "reward/smoothness" in history[-1] and "policy/kl_ref" in history[-1]
+    assert all("advantage/bonus_share" not in h for h in history)  # n/a: it needs a quality part
+    assert history[-1]["reward/total"] == pytest.approx(history[-1]["reward/smoothness"])
 
 
 def _trainable(path):

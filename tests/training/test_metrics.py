@@ -29,6 +29,13 @@ def test_reward_scalars_hand_computed():
     assert s["advantage/abs_mean"] == pytest.approx(0.35)
 
 
+def test_reward_scalars_without_a_quality_part_leave_the_bonus_share_out():
+    rows = _rows()
+    assert "advantage/bonus_share" not in reward_scalars(rows, quality=None, bonus=None)
+    terms = rows["next", "reward_terms"]
+    assert reward_scalars(rows, quality=terms["pdms"], bonus=None)["advantage/bonus_share"] == 0.0
+
+
 def test_loss_scalars_mean_and_max():
     outs = [TensorDict({"loss_objective": torch.tensor(-1.0), "loss_kl": torch.tensor(0.5),
                         "ratio_max": torch.tensor(r), "clip_fraction": torch.tensor(c)}, batch_size=[])
