@@ -127,7 +127,7 @@ def sampling_seed(seed: int, first_scene: int) -> int:
 
 def _sampled(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *, num_samples: int,
              scene_index: Sequence[int], seed: int) -> torch.Tensor:
-    """`plan_trajectories` with ``num_samples`` drawn from the global RNG seeded with ``seed`` (then restored).
+    """`plan_trajectories` with ``num_samples`` drawn from the global RNG seeded with ``seed``, then restored.
 
     Shapes: scenes Scene [b] -> [b, num_samples, P, 3]
     """

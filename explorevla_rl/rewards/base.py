@@ -130,8 +130,8 @@ def term_parts(term: object) -> tuple[str | None, str | None]:
     entries = term_outputs(term) if any(parts) else {}
     for kind, entry in zip(("quality_entry", "bonus_entry"), parts):
         if entry is not None and entry not in entries:
-            raise ValueError(f"reward term {term_name(term)!r} names {kind}={entry!r}, which is not one of its "
-                             f"entries {sorted(entries)}")
+            raise ValueError(f"reward term {term_name(term)!r} names {kind}={entry!r}, which is not one of "
+                             f"its entries {sorted(entries)}")
     return parts
 
 

@@ -61,7 +61,8 @@ class ExplorationBonus(RewardTerm):
 
     def __init__(self, model: torch.nn.Module, normalizer: Callable[[torch.Tensor], torch.Tensor], *,
                  context: Callable[[], contextlib.AbstractContextManager] | None = None,
-                 entropy_fn: Callable[..., torch.Tensor] | None = None, name: str = schema.BONUS_TERM) -> None:
+                 entropy_fn: Callable[..., torch.Tensor] | None = None,
+                 name: str = schema.BONUS_TERM) -> None:
         if entropy_fn is None:
             from explorevla_rl.world_model.entropy import token_entropy
 

@@ -85,7 +85,8 @@ class SafetyGatedReward(RewardTerm):
         out = q_out.update(b_out)
         out.set(self.name, reward.to(torch.float32))
         out.set(schema.GATE_OPEN_TERM, gate)
-        out.set(schema.BONUS_CONTRIBUTION_TERM, torch.where(gate, self.weight * b, torch.zeros_like(b)).float())
+        contribution = torch.where(gate, self.weight * b, torch.zeros_like(b)).float()
+        out.set(schema.BONUS_CONTRIBUTION_TERM, contribution)
         return out
 
     def __repr__(self) -> str:

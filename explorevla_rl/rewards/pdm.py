@@ -52,7 +52,8 @@ class PDMReward(RewardTerm):
                  chunk_size: int = 4096, num_workers: int = 1, parallel: str = "threads",
                  interval_s: float = schema.POSE_INTERVAL_S, name: str | None = None) -> None:
         if version not in schema.SCORE_TERMS:
-            raise ValueError(f"PDMReward version must be one of {sorted(schema.SCORE_TERMS)}, got {version!r}")
+            raise ValueError(f"PDMReward version must be one of {sorted(schema.SCORE_TERMS)}, got "
+                             f"{version!r}")
         # imported here: the scorer pulls in scipy.signal (seconds), which envs with other rewards skip
         from explorevla_rl.scoring.scorer import PDMScorer
 

@@ -58,7 +58,8 @@ def test_reward_is_the_only_reward_key_and_generic_torchrl_code_reads_it():
     summed = TransformedEnv(env, RewardSum())  # a transform that looks the reward up by env.reward_key
     td = summed.rollout(1)
     torch.testing.assert_close(td["next", "episode_reward"], td["next", "reward"])
-    torch.testing.assert_close(td["next", "reward_terms", NegL2ToExpert.name], td["next", "reward"].squeeze(-1))
+    terms = td["next", "reward_terms"]
+    torch.testing.assert_close(terms[NegL2ToExpert.name], td["next", "reward"].squeeze(-1))
     check_env_specs(summed)
 
 

@@ -107,7 +107,7 @@ class NoisyPolicy:
         index = td["scene_index"]
         action = self.poses[index].clone()
         if exploration_type() != ExplorationType.DETERMINISTIC:
-            action[..., :2] += 1.5 * torch.randn(action.shape[:-1] + (2,))
+            action[..., :2] += 1.5 * torch.randn((*action.shape[:-1], 2))
         return td.set("action", action)
 
 

@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.objectives import ClipPPOLoss
 
-from explorevla_rl.losses import GRPOLoss, GroupRelativeAdvantage, functional
+from explorevla_rl.losses import GroupRelativeAdvantage, GRPOLoss, functional
 from explorevla_rl.policies import make_trajectory_actor
 
 

@@ -93,7 +93,7 @@ def test_parts_are_the_weighted_quality_and_bonus_entries():
 def test_a_part_entry_must_be_one_of_the_terms_entries():
     bad = Const("a", 1.0)
     bad.quality_entry = "pdms"
-    with pytest.raises(ValueError, match=r"names quality_entry='pdms', which is not one of its entries \['a'\]"):
+    with pytest.raises(ValueError, match=r"quality_entry='pdms', which is not one of its entries \['a'\]"):
         RewardModule([bad])
 
 
