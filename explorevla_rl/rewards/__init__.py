@@ -10,23 +10,34 @@ Example:
     ('RewardModule', 'safety_gated')
 """
 
-from explorevla_rl.rewards.base import RewardFn, RewardTerm, group_size_of
-from explorevla_rl.rewards.bonus import ExplorationBonus
-from explorevla_rl.rewards.gate import SafetyGatedReward
-from explorevla_rl.rewards.module import RewardModule, RewardParts
-from explorevla_rl.rewards.pdm import PDMReward
-from explorevla_rl.rewards.plugins import ENTRY_POINT_GROUP, available_reward_terms, load_reward_term
+from __future__ import annotations
 
-__all__ = [
-    "ENTRY_POINT_GROUP",
-    "ExplorationBonus",
-    "PDMReward",
-    "RewardFn",
-    "RewardModule",
-    "RewardParts",
-    "RewardTerm",
-    "SafetyGatedReward",
-    "available_reward_terms",
-    "group_size_of",
-    "load_reward_term",
-]
+import importlib
+
+# loaded on first use, so that `plugins` (names of the terms, for the command line) imports no torch
+_EXPORTS = {
+    "RewardFn": "explorevla_rl.rewards.base",
+    "RewardTerm": "explorevla_rl.rewards.base",
+    "group_size_of": "explorevla_rl.rewards.base",
+    "ExplorationBonus": "explorevla_rl.rewards.bonus",
+    "SafetyGatedReward": "explorevla_rl.rewards.gate",
+    "RewardModule": "explorevla_rl.rewards.module",
+    "RewardParts": "explorevla_rl.rewards.module",
+    "PDMReward": "explorevla_rl.rewards.pdm",
+    "ENTRY_POINT_GROUP": "explorevla_rl.rewards.plugins",
+    "available_reward_terms": "explorevla_rl.rewards.plugins",
+    "load_reward_term": "explorevla_rl.rewards.plugins",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -7,23 +7,27 @@ A plug-in is a package that declares, in its ``pyproject.toml``::
 
 and is then loaded with ``load_reward_term("lane_centering")`` (``examples/reward_plugin/`` is one).
 
+Names are listed and checked without importing torch or any term (`available_reward_terms`,
+`check_reward_name`, `parse_term_spec`), so that the command line can offer them at once.
+
 Example:
-    >>> from explorevla_rl.rewards.plugins import load_reward_term
+    >>> from explorevla_rl.rewards.plugins import load_reward_term, parse_term_spec
     >>> load_reward_term("explorevla_rl.rewards.pdm:PDMReward", version="v1").name
     'pdms'
     >>> load_reward_term("no_such_term")
     Traceback (most recent call last):
     ...
     LookupError: no reward term named 'no_such_term': ...
+    >>> parse_term_spec("lane_centering:0.1"), parse_term_spec("my_pkg.terms:Comfort")
+    (('lane_centering', 0.1), ('my_pkg.terms:Comfort', 1.0))
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import math
 from typing import Any
-
-from explorevla_rl.rewards.base import term_name
 
 ENTRY_POINT_GROUP = "explorevla_rl.rewards"
 
@@ -41,6 +45,50 @@ def available_reward_terms() -> dict[str, str]:
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         names.setdefault(ep.name, ep.value)
     return names
+
+
+def is_dotted_path(spec: str) -> bool:
+    """Whether ``spec`` reads as an import path (``"pkg.mod:Name"`` or ``"pkg.mod.Name"``), not a name."""
+    return ":" in spec or "." in spec
+
+
+def check_reward_name(spec: str, *, extra: dict[str, str] | None = None, what: str = "reward term") -> None:
+    """Refuse a name that is neither a known term (``extra``, built-ins, plug-ins) nor an import path.
+
+    Nothing is imported: an import path is only checked when the term is loaded. The error lists every
+    known name.
+    """
+    if spec in (extra or {}) or spec in BUILTIN_TERMS or is_dotted_path(spec):
+        return  # without listing the installed plug-ins (a scan of every installed package)
+    known = {**(extra or {}), **available_reward_terms()}
+    if spec not in known:
+        raise LookupError(_unknown(spec, known, what))
+
+
+def _unknown(spec: str, known: dict[str, str], what: str = "reward term") -> str:
+    return (f"no {what} named {spec!r}: known names are {sorted(known)} (built-ins and entry points of group "
+            f"{ENTRY_POINT_GROUP!r}); or pass an import path 'package.module:Name'")
+
+
+def parse_term_spec(spec: str) -> tuple[str, float]:
+    """``"NAME[:WEIGHT]"`` -> ``(NAME, WEIGHT)`` (weight 1 when absent); NAME may be an import path.
+
+    A trailing ``:<number>`` is the weight, so ``"pkg.mod:Name"`` keeps its colon and ``"pkg.mod:Name:0.5"``
+    has weight 0.5. The weight must be finite.
+    """
+    name, sep, tail = spec.rpartition(":")
+    if sep:
+        try:
+            weight = float(tail)
+        except ValueError:
+            return spec, 1.0
+        if not name:
+            raise ValueError(f"reward term {spec!r} has a weight but no name; write NAME:WEIGHT, e.g. "
+                             "lane_centering:0.1")
+        if not math.isfinite(weight):
+            raise ValueError(f"reward term {spec!r}: the weight {tail!r} must be a finite number")
+        return name, weight
+    return spec, 1.0
 
 
 def _import_object(path: str) -> Any:
@@ -70,11 +118,9 @@ def _resolve(spec: str) -> Any:
     matches = [ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == spec]
     if matches:
         return matches[0].load()
-    if ":" in spec or "." in spec:
+    if is_dotted_path(spec):
         return _import_object(spec)
-    raise LookupError(f"no reward term named {spec!r}: known names are {sorted(available_reward_terms())} "
-                      f"(built-ins and entry points of group {ENTRY_POINT_GROUP!r}); or pass a dotted path "
-                      "'package.module:Name'")
+    raise LookupError(_unknown(spec, available_reward_terms()))
 
 
 def load_reward_term(spec: str, **kwargs: Any) -> Any:
@@ -85,6 +131,8 @@ def load_reward_term(spec: str, **kwargs: Any) -> Any:
     found may be a class or factory (called with ``kwargs``) or a ready term (a callable with a
     ``name``; then ``kwargs`` must be empty).
     """
+    from explorevla_rl.rewards.base import term_name
+
     obj = _resolve(spec)
     if isinstance(obj, type) or not hasattr(obj, "name"):
         if not callable(obj):

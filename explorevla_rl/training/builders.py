@@ -159,21 +159,44 @@ def build_actor(model: nn.Module) -> nn.Module:
 
 # --------------------------------------------------------------------------------------------------
 # Reward and env
+#: names that stand for the run's own terms: the PDM score of ``config.pdm_version``, and the exploration
+#: bonus of the stage-1 world model (which needs the model, so it is built here, not by `load_reward_term`)
+PDM_NAMES = ("pdm", "pdms")
+BONUS_NAMES = ("exploration_bonus", "bonus", "safety_gated")
+
+
+def reward_term_names(config: GRPOConfig) -> list[str]:
+    """The names of every term of the configured reward (``config.reward``, then ``reward_terms``)."""
+    from explorevla_rl.rewards.plugins import parse_term_spec
+
+    names = [] if config.reward is None else [config.reward]
+    return names + [parse_term_spec(spec)[0] for spec in config.reward_terms]
+
+
+def needs_bonus(config: GRPOConfig) -> bool:
+    """Whether the configured reward holds the world-model exploration bonus."""
+    return any(name in BONUS_NAMES for name in reward_term_names(config))
+
+
 def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
-    """The reward of ``config.reward``.
+    """The reward of ``config.reward`` plus ``config.reward_terms`` (a `RewardModule`).
+
+    ``config.reward`` is a recipe of the paper's Table 5 or any one term:
 
     * ``"safety_gated"``: PDMS + lambda * bonus where PDMS > delta (the paper's eq. 7);
-    * ``"pdms"``: PDMS alone (the baseline row of Table 5);
-    * ``"bonus"``: the exploration bonus alone (PDMS still computed and logged, with weight 0).
+    * ``"pdms"`` (or ``"pdm"``): PDMS alone (the baseline row of Table 5);
+    * ``"bonus"``: the exploration bonus alone (PDMS still computed and logged, with weight 0);
+    * ``"exploration_bonus"``: the bonus alone; any other name: `load_reward_term` (a plug-in's entry
+      point or an import path), built with no arguments.
 
-    The bonus is the stage-1 world model's normalized token entropy: the same model with its LoRA
-    adapters disabled.
+    Each ``reward_terms`` item ``"NAME[:WEIGHT]"`` adds that term with that weight. The bonus is the
+    stage-1 world model's normalized token entropy: the same model with its LoRA adapters disabled.
     """
     from explorevla_rl.policies import adapters_disabled
     from explorevla_rl.rewards import ExplorationBonus
 
     bonus = None
-    if config.reward != "pdms":
+    if needs_bonus(config):
         bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
     reward = _combine_reward(config, bonus)
     _CONFIG_REWARDS.add(reward)
@@ -188,36 +211,66 @@ def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") 
     The normalizer must be the checkpoint's calibrated (fixed) one: a running normalizer would move
     apart in every worker and is refused by `check_collector_workers`.
     """
+    return _combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config) else None)
+
+
+def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
+    """The exploration bonus of the frozen stage-1 world model at ``config.stage1_checkpoint``.
+
+    Its entropy normalizer must be calibrated (fixed): stage 1 calibrates it (`train-stage1`).
+    """
     from explorevla_rl.rewards import ExplorationBonus
     from explorevla_rl.world_model.checkpoint import load_checkpoint
 
-    bonus = None
-    if config.reward != "pdms":
-        model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
-        model.requires_grad_(False)
-        if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
-            raise ValueError(_running_normalizer_message(config))
-        normalizer.training = False
-        bonus = ExplorationBonus(model, normalizer)
-    return _combine_reward(config, bonus)
+    if not Path(config.stage1_checkpoint).exists():
+        raise FileNotFoundError(f"reward {reward_term_names(config)} holds the exploration bonus, which "
+                                "needs the stage-1 world model, but "
+                                f"stage1_checkpoint={config.stage1_checkpoint!r} "
+                                "does not exist; train stage 1 (`explorevla-rl train-stage1`) or choose a "
+                                "reward without the bonus (e.g. reward='pdms')")
+    model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
+    model.requires_grad_(False)
+    if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
+        raise ValueError(_running_normalizer_message(config))
+    normalizer.training = False
+    return ExplorationBonus(model, normalizer)
 
 
 def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:
-    from explorevla_rl.rewards import PDMReward, RewardModule, SafetyGatedReward
+    from explorevla_rl.rewards import RewardModule
+    from explorevla_rl.rewards.plugins import parse_term_spec
 
-    quality = PDMReward(config.pdm_version)
-    if config.reward == "pdms":
-        return RewardModule([quality])
-    if config.reward == "bonus":
-        return RewardModule([bonus, quality], weights=[1.0, 0.0])
-    return RewardModule([SafetyGatedReward(quality=quality, bonus=bonus, delta=config.safety_delta,
-                                           weight=config.bonus_weight)])
+    terms: list[Any] = []
+    weights: list[float] = []
+    if config.reward == "bonus":  # Table 5's bonus-only row: PDMS is still scored and logged
+        terms, weights = [bonus, _term(config, "pdms", bonus)], [1.0, 0.0]
+    elif config.reward is not None:
+        terms, weights = [_term(config, config.reward, bonus)], [1.0]
+    for spec in config.reward_terms:
+        name, weight = parse_term_spec(spec)
+        terms.append(_term(config, name, bonus))
+        weights.append(weight)
+    return RewardModule(terms, weights=weights)
+
+
+def _term(config: GRPOConfig, name: str, bonus: Any) -> Any:
+    """One term by name: the run's PDM score, bonus or gated reward, else `load_reward_term(name)`."""
+    from explorevla_rl.rewards import PDMReward, SafetyGatedReward, load_reward_term
+
+    if name in PDM_NAMES:
+        return PDMReward(config.pdm_version)
+    if name == "safety_gated":
+        return SafetyGatedReward(quality=PDMReward(config.pdm_version), bonus=bonus,
+                                 delta=config.safety_delta, weight=config.bonus_weight)
+    if name in BONUS_NAMES:
+        return bonus
+    return load_reward_term(name)
 
 
 def _running_normalizer_message(config: GRPOConfig) -> str:
-    return (f"collector_workers={config.collector_workers} with reward={config.reward!r}: the stage-1 "
-            f"checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy normalizer, and a "
-            "running one would drift apart in each worker process; calibrate it in stage 1 "
+    return (f"collector_workers={config.collector_workers} with reward {reward_term_names(config)}: the "
+            f"stage-1 checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy "
+            "normalizer, and a running one would drift apart in each worker process; calibrate it in stage 1 "
             "(`explorevla-rl train-stage1` does, see world_model.stage1.calibrate_normalizer), or set "
             "collector_workers=0, or reward='pdms'")
 

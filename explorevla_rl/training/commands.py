@@ -3,6 +3,8 @@
 Every `GRPOConfig` field is a flag (``--group-size 8``, ``--lora-target-modules q_proj v_proj``,
 ``--no-train-head``); ``--preset`` picks the starting values (``paper`` or ``small_cpu``) and flags given
 on the command line override them. ``--resume`` continues from ``OUT_DIR/checkpoints/last.pt``.
+``--reward NAME`` takes a recipe, any installed reward term (plug-ins too) or an import path, and
+``--reward-term NAME[:WEIGHT]`` (repeatable) adds weighted terms.
 
 Example:
     >>> import argparse
@@ -82,6 +84,16 @@ def _preset_defaults(name: str) -> str:
     return "default " + ", ".join(f"{value!r} ({preset})" for preset, value in values.items())
 
 
+def _reward_help() -> str:
+    """What ``--reward`` accepts, with every name installed here (plug-ins included)."""
+    from explorevla_rl.rewards.plugins import available_reward_terms
+
+    terms = ", ".join(sorted(available_reward_terms()))
+    return (f"the reward: a recipe ({', '.join(config_module.REWARDS)}: PDMS + gated bonus, PDMS alone, "
+            f"the bonus alone), a reward-term name ({terms}; plug-ins are entry points of group "
+            "'explorevla_rl.rewards') or an import path pkg.module:Name")
+
+
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """Add one flag per `GRPOConfig` field; unset flags stay ``None`` so that presets fill them.
 
@@ -96,7 +108,17 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             continue
         kind, _ = _base_type(hints[field.name])
         helptext = f"{comments.get(field.name, field.name)} ({_preset_defaults(field.name)})"
-        if kind is bool:
+        if field.name == "reward":
+            group.add_argument(_flag(field.name), default=None, metavar="NAME",
+                               help=f"{_reward_help()} ({_preset_defaults(field.name)})")
+        elif field.name == "reward_terms":
+            group.add_argument("--reward-term", dest="reward_terms", action="append", default=None,
+                               metavar="NAME[:WEIGHT]",
+                               help="add a term to the reward with that weight (default 1); repeatable: "
+                               "--reward-term pdm --reward-term lane_centering:0.1 is PDMS + 0.1 x lane "
+                               "centering. Without --reward, the reward is these terms alone; NAME as for "
+                               "--reward")
+        elif kind is bool:
             group.add_argument(_flag(field.name), action=argparse.BooleanOptionalAction, default=None,
                                help=helptext)
         elif typing.get_origin(kind) is tuple:
@@ -112,8 +134,11 @@ def config_from_args(args: argparse.Namespace) -> GRPOConfig:
     """The preset's config with every flag given on the command line applied (validated)."""
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(GRPOConfig)
                  if f.name not in _SKIP and getattr(args, f.name, None) is not None}
-    if overrides.get("lora_target_modules") is not None:
-        overrides["lora_target_modules"] = tuple(overrides["lora_target_modules"])
+    for name in ("lora_target_modules", "reward_terms"):
+        if overrides.get(name) is not None:
+            overrides[name] = tuple(overrides[name])
+    if overrides.get("reward_terms") and "reward" not in overrides:
+        overrides["reward"] = None  # --reward-term alone: the reward is those terms, not the preset's recipe
     return PRESETS[args.preset](**overrides)
 
 

@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
+from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
 
+#: the reward recipes of the paper's Table 5 (`training.builders.build_reward`); any term name works too
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
 KL_ESTIMATORS = ("k3", "analytic")
@@ -83,7 +85,12 @@ class GRPOConfig:
     #: of nats per update; below the floor log_std gets no gradient (only the mean trains there)
     min_log_std: float | None = None
     # ---- reward
-    reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
+    #: "safety_gated" (PDMS + gated bonus), "pdms", "bonus" (bonus alone, PDMS logged), any reward-term
+    #: name (`explorevla_rl.rewards.available_reward_terms`: built-ins and installed plug-ins) or an
+    #: import path "pkg.mod:Name"; None: only the reward_terms
+    reward: str | None = "safety_gated"
+    #: more terms added to the reward, each "NAME[:WEIGHT]" (weight 1 by default): R = reward + sum w_i t_i
+    reward_terms: tuple[str, ...] = ()
     pdm_version: str = "v1"  #: NAVSIM scorer of the reward and of evaluation: "v1" (PDMS) or "v2" (EPDMS)
     safety_delta: float = defaults.SAFETY_DELTA  #: the bonus counts only where PDMS > delta
     bonus_weight: float = defaults.BONUS_WEIGHT  #: lambda: the weight of the exploration bonus
@@ -109,6 +116,8 @@ class GRPOConfig:
     def __post_init__(self) -> None:
         if isinstance(self.lora_target_modules, list):
             self.lora_target_modules = tuple(self.lora_target_modules)
+        if isinstance(self.reward_terms, list):
+            self.reward_terms = tuple(self.reward_terms)
         _positive_int(self, "group_size", "steps", "epochs", "batch_size", "minibatch_size", "lora_rank")
         if self.group_size < 2:
             raise ValueError(f"group_size={self.group_size}: a group of one trajectory has zero advantage; "
@@ -148,7 +157,7 @@ class GRPOConfig:
                              "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
         if self.lora_alpha <= 0:
             raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
-        _choice(self, "reward", REWARDS)
+        _check_reward(self)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
@@ -193,6 +202,7 @@ class GRPOConfig:
         out = dataclasses.asdict(self)
         if out["lora_target_modules"] is not None:
             out["lora_target_modules"] = list(out["lora_target_modules"])
+        out["reward_terms"] = list(out["reward_terms"])
         return out
 
     @classmethod
@@ -212,6 +222,24 @@ def _positive_int(config: GRPOConfig, *names: str) -> None:
         value = getattr(config, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}={value!r} must be a positive integer")
+
+
+def _check_reward(config: GRPOConfig) -> None:
+    """``reward`` and every ``reward_terms`` name must be a recipe, a known term or an import path."""
+    if config.reward is None and not config.reward_terms:
+        raise ValueError("reward=None needs reward_terms (e.g. ('pdm:1.0', 'lane_centering:0.1')); or set "
+                         f"reward to one of {REWARDS} or a reward-term name")
+    recipes = {name: "recipe" for name in REWARDS}
+    specs = [("reward", config.reward)] if config.reward is not None else []
+    specs += [("reward_terms", spec) for spec in config.reward_terms]
+    for field_name, spec in specs:
+        if not isinstance(spec, str):
+            raise ValueError(f"{field_name} holds {spec!r}; reward terms are named by str (NAME[:WEIGHT])")
+        name = parse_term_spec(spec)[0] if field_name == "reward_terms" else spec
+        try:
+            check_reward_name(name, extra=recipes)
+        except LookupError as err:
+            raise ValueError(f"{field_name}: {err}") from None
 
 
 def _choice(config: GRPOConfig, name: str, allowed: tuple[str, ...]) -> None:

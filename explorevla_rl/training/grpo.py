@@ -60,6 +60,7 @@ from explorevla_rl.training.metrics import ForwardTimer, loss_scalars, reward_sc
 #: fields that must be equal for a checkpoint to be resumed by a config
 RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
                  "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
+                 "reward_terms",
                  "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
                  "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
                  "min_log_std")
@@ -89,9 +90,11 @@ def _saved_config(config: GRPOConfig) -> dict[str, Any]:
 
 def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> None:
     mine = _saved_config(config)
+    newer = GRPOConfig().to_dict()  # a field added after the checkpoint was written has its default there
     for name in RESUME_FIELDS:
-        if mine.get(name) != saved.get(name):
-            raise ValueError(f"cannot resume {path}: it was written with {name}={saved.get(name)!r}, this "
+        theirs = saved.get(name, newer[name])
+        if mine.get(name) != theirs:
+            raise ValueError(f"cannot resume {path}: it was written with {name}={theirs!r}, this "
                              f"run has {name}={mine.get(name)!r}; resume with the same settings or choose a "
                              "new out_dir")
 

@@ -1,8 +1,4 @@
 import importlib.metadata
-import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -11,8 +7,6 @@ from tensordict import TensorDict
 
 from explorevla_rl.rewards import ENTRY_POINT_GROUP, RewardModule, available_reward_terms, load_reward_term
 from explorevla_rl.rewards.gate import SafetyGatedReward
-
-PLUGIN = Path(__file__).resolve().parents[2] / "examples" / "reward_plugin"
 
 
 def test_dotted_paths_both_spellings():
@@ -36,20 +30,6 @@ def test_dotted_paths_both_spellings():
 def test_bad_specs(spec, error, match):
     with pytest.raises(error, match=match):
         load_reward_term(spec)
-
-
-@pytest.fixture
-def installed_plugin(tmp_path, monkeypatch):
-    """pip-install examples/reward_plugin into a private directory put on sys.path."""
-    src = tmp_path / "src_copy"
-    shutil.copytree(PLUGIN, src)  # builds write into the source tree: build from a copy
-    target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                    "--no-index", "--target", str(target), str(src)], check=True, capture_output=True)
-    monkeypatch.syspath_prepend(str(target))
-    importlib.invalidate_caches()
-    yield target
-    sys.modules.pop("lane_centering_reward", None)
 
 
 def test_installed_plugin_is_found_by_entry_point_name(installed_plugin):

@@ -28,7 +28,10 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(learning_rate=0.0), r"learning_rate=0.0 must be > 0"),
     (dict(clip_epsilon=1.5), r"clip_epsilon=1.5 must lie in \(0, 1\)"),
     (dict(safety_delta=1.2), r"safety_delta=1.2"),
-    (dict(reward="l2"), r"reward='l2' is not one of"),
+    (dict(reward="l2"), r"reward: no reward term named 'l2': known names are \[.*'pdm'.*'safety_gated'"),
+    (dict(reward=None), r"reward=None needs reward_terms"),
+    (dict(reward_terms=("pdm:x1", "nope:0.5")), r"reward_terms: no reward term named 'nope'"),
+    (dict(reward_terms=("pdm:inf",)), r"the weight 'inf' must be a finite number"),
     (dict(kl_estimator="k2"), r"kl_estimator='k2'"),
     (dict(device="gpu0"), r"device='gpu0'"),
     (dict(steps=0), r"steps=0 must be a positive integer"),
@@ -51,3 +54,9 @@ def test_replace_validates_and_dict_round_trip():
         c.replace(batch_size=20)
     with pytest.raises(ValueError, match=r"unknown GRPOConfig field\(s\) \['colour'\]"):
         GRPOConfig.from_dict({"colour": 1})
+
+
+def test_reward_terms_round_trip_and_accept_names_and_import_paths():
+    config = paper(reward=None, reward_terms=["pdm", "lane_centering_reward:LaneCentering:0.1"])
+    assert config.reward_terms == ("pdm", "lane_centering_reward:LaneCentering:0.1")  # a list becomes a tuple
+    assert GRPOConfig.from_dict(config.to_dict()) == config
