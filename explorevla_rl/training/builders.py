@@ -204,14 +204,17 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
 
 
 def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
-    """The reward of ``config.reward`` for a collector worker, which loads the stage-1 model itself.
+    """The configured reward where no stage-1 policy is at hand: a collector worker, or a run whose policy
+    is the caller's own (``train_grpo(actor=...)``); the bonus's world model is loaded from the checkpoint.
 
     The bonus needs only the frozen stage-1 world model (the policy with its adapters off is that model),
-    so a worker builds it from ``config.stage1_checkpoint`` with no adapters and no link to the learner.
+    so it is built from ``config.stage1_checkpoint`` with no adapters and no link to the learner.
     The normalizer must be the checkpoint's calibrated (fixed) one: a running normalizer would move
     apart in every worker and is refused by `check_collector_workers`.
     """
-    return _combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config) else None)
+    reward = _combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config) else None)
+    _CONFIG_REWARDS.add(reward)  # collector workers rebuild it from the config
+    return reward
 
 
 def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
@@ -231,7 +234,12 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
     model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
     model.requires_grad_(False)
     if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
-        raise ValueError(_running_normalizer_message(config))
+        if config.collector_workers:
+            raise ValueError(_running_normalizer_message(config))
+        raise ValueError(f"reward {reward_term_names(config)}: the exploration bonus of the frozen stage-1 "
+                         f"world model needs a calibrated (fixed) entropy normalizer, and the checkpoint "
+                         f"{config.stage1_checkpoint!r} holds none; calibrate it in stage 1 (`explorevla-rl "
+                         "train-stage1` does), pass reward= yourself, or choose a reward without the bonus")
     normalizer.training = False
     return ExplorationBonus(model, normalizer)
 
@@ -474,12 +482,39 @@ def seed_collection(env: Any, collector: Any, seed: int) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # Loss and optimisation
-def build_loss(config: GRPOConfig, actor: nn.Module) -> nn.Module:
-    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and KL settings."""
+def build_loss(config: GRPOConfig, actor: nn.Module, *,
+               reference_actor: nn.Module | None = None) -> nn.Module:
+    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and KL settings.
+
+    The KL reference is ``reference_actor`` when given, else the actor with its LoRA adapters disabled.
+    """
     from explorevla_rl.losses import GRPOLoss
 
     return GRPOLoss(actor, clip_epsilon=config.clip_epsilon, clip_epsilon_high=config.clip_epsilon_high,
-                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator)
+                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator, reference_actor=reference_actor)
+
+
+def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor: nn.Module | None) -> None:
+    """Refuse a caller's policy that the loop cannot train, before any work, saying what to change."""
+    from explorevla_rl.policies.lora import has_adapters
+
+    if actor is None:
+        raise ValueError("reference_actor= was given without actor=: the built-in policy's reference is the "
+                         "stage-1 model with its adapters disabled; pass actor= too, or drop reference_actor")
+    for what, module in (("actor", actor), ("reference_actor", reference_actor)):
+        if module is not None and not callable(getattr(module, "get_dist", None)):
+            raise TypeError(f"{what} must be a TorchRL ProbabilisticActor (with get_dist), got "
+                            f"{type(module).__name__}; see docs/custom_policy.md")
+    if not any(p.requires_grad for p in actor.parameters()):
+        raise ValueError("actor= has no parameter that requires grad: nothing would train")
+    if config.min_log_std is not None:
+        raise ValueError(f"min_log_std={config.min_log_std} floors the built-in model's std; with your own "
+                         "actor= set min_log_std=None (the small_cpu preset sets -2.0) and bound the std in "
+                         "the actor itself")
+    if config.kl_coef > 0 and reference_actor is None and not has_adapters(actor):
+        raise ValueError(f"kl_coef={config.kl_coef} needs a reference policy: actor= has no LoRA adapters to "
+                         "disable, so pass reference_actor= (e.g. copy.deepcopy(actor).requires_grad_(False) "
+                         "before training) or set kl_coef=0")
 
 
 def build_advantage(config: GRPOConfig) -> nn.Module:

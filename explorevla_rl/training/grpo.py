@@ -242,7 +242,8 @@ def evaluate_on_split(actor: Any, config: GRPOConfig) -> dict[str, Any]:
 
 def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
                eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None = None,
-               backend: str = "auto") -> dict[str, Any]:
+               backend: str = "auto", actor: nn.Module | None = None,
+               reference_actor: nn.Module | None = None) -> dict[str, Any]:
     """Run (or resume) GRPO stage 2 as configured; return the run summary (also in ``summary.json``).
 
     Under ``torchrun`` (``WORLD_SIZE > 1``) the ranks train one policy together (module docstring);
@@ -257,20 +258,31 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
         eval_fn: ``eval_fn(actor, config) -> dict`` instead of `evaluate_on_split` (run on rank 0 only).
         backend: ``torch.distributed`` backend under torchrun: ``"auto"`` (NCCL on CUDA, gloo on CPU),
             ``"gloo"`` or ``"nccl"``.
+        actor: your own policy (a TorchRL ``ProbabilisticActor`` reading the env's observation keys and
+            writing ``"action"`` ``[N, 8, 3]`` and ``"action_log_prob"``, an ``Independent(Normal)``
+            distribution such as TorchRL's ``IndependentNormal``) instead of the stage-1 model with LoRA
+            adapters: every parameter that requires grad trains, and the loop's checkpoints, resume,
+            guards, metrics and evaluation work as for the built-in policy (docs/custom_policy.md).
+            ``config.stage1_checkpoint`` is then only read for a reward with the exploration bonus.
+        reference_actor: the KL reference for ``actor`` (e.g. a frozen copy of it before training); needed
+            when ``kl_coef > 0`` and ``actor`` has no LoRA adapters to disable.
 
     Returns:
         ``{"steps", "checkpoint", "evals": {step: evaluate(...)}, "history": [per-step scalars],
         "stopped_early", "out_dir", "config"}``
     """
     device = builders.resolve_device(config.device)
+    if actor is not None or reference_actor is not None:
+        builders.check_own_actor(config, actor, reference_actor)
     with distributed.distributed_session(backend=backend, device=device) as dist_info:
         _check_world_size(config, dist_info.world_size)
         return _train(config, dist_info, distributed.rank_device(device, dist_info.local_rank), scenes=scenes,
-                      reward=reward, eval_fn=eval_fn)
+                      reward=reward, eval_fn=eval_fn, actor=actor, reference_actor=reference_actor)
 
 
 def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.device, *, scenes: Any,
-           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None) -> dict[str, Any]:
+           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None,
+           actor: nn.Module | None = None, reference_actor: nn.Module | None = None) -> dict[str, Any]:
     world, rank, main = dist_info.world_size, dist_info.rank, dist_info.is_main
     local = _local_config(config, world)
     out_dir = Path(config.out_dir)
@@ -278,10 +290,16 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     seed_everything(config.seed)
 
     # ---- 1. the parts
-    model, normalizer = builders.build_model(config, device)
-    actor = builders.build_actor(model)
-    if reward is None:
-        reward = builders.build_reward(config, model, normalizer)
+    if actor is None:  # the stage-1 model with LoRA adapters
+        model, normalizer = builders.build_model(config, device)
+        actor = builders.build_actor(model)
+        if reward is None:
+            reward = builders.build_reward(config, model, normalizer)
+    else:  # the caller's own policy: it is the model that trains and is checkpointed
+        model, normalizer = actor.to(device), None
+        reference_actor = None if reference_actor is None else reference_actor.to(device)
+        if reward is None:
+            reward = builders.build_worker_reward(config, device)
     env = builders.build_env(local, scenes, reward, device, shard=dist_info.shard)
     in_process = config.collector_workers == 0
     if in_process and world > 1:  # every rank draws the step's whole batch of scenes and keeps its share
@@ -292,7 +310,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     if eval_fn is None:  # the default evaluation's split is checked before any work
         builders.check_split(config.scenes, config.eval_split, field="eval_split")
         eval_fn = evaluate_on_split
-    loss_module = builders.build_loss(config, actor)
+    loss_module = builders.build_loss(config, actor, reference_actor=reference_actor)
     loss_fn: Callable[[TensorDictBase], TensorDictBase] = loss_module
     if world > 1:
         ddp = nn.parallel.DistributedDataParallel(_LossTerms(loss_module), find_unused_parameters=True,

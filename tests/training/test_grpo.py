@@ -1,5 +1,6 @@
 """The GRPO loop end to end on a tiny model and hand-made scenes (test-only reward and evaluation)."""
 
+import copy
 import json
 import os
 import signal
@@ -114,6 +115,74 @@ def test_interrupted_and_resumed_run_ends_with_identical_parameters(tmp_path):
         assert torch.equal(a[name], b[name]), name
     # and the run really trained: the adapters moved away from their initial values
     assert any(float(v.abs().sum()) > 0 for k, v in a.items() if "lora_B" in k)
+
+
+class _StatePlanner(torch.nn.Module):
+    """A policy of one's own: trajectory [8, 3] from the ego status, a learned std."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = torch.nn.Linear(8, 24)
+        self.log_std = torch.nn.Parameter(torch.full((8, 3), -1.0))
+
+    def forward(self, state):
+        loc = self.net(state).unflatten(-1, (8, 3))
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def _own_actor():
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import ProbabilisticActor
+    from torchrl.modules.distributions import IndependentNormal
+
+    torch.manual_seed(0)
+    module = TensorDictModule(_StatePlanner(), in_keys=[("observation", "state")], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"],
+                              distribution_class=IndependentNormal,
+                              distribution_kwargs={"event_dim": 2, "tanh_loc": False}, return_log_prob=True,
+                              log_prob_key="action_log_prob")
+
+
+def _train_own(config):
+    actor = _own_actor()
+    reference = copy.deepcopy(actor).requires_grad_(False)
+    summary = train_grpo(config, scenes=_scenes(), reward=[progress_reward], eval_fn=_eval, actor=actor,
+                         reference_actor=reference)
+    return summary, actor
+
+
+def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
+    own = dict(min_log_std=None, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
+    straight, actor = _train_own(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, **own))
+    history = straight["history"]
+    assert [h["step"] for h in history] == [1, 2, 3, 4, 5, 6]
+    assert history[-1]["policy/kl_ref"] > 0 and history[-1]["advantage/bonus_share"] == 0.0
+    assert history[-1]["reward/total"] > history[0]["reward/total"]
+    stored = _trainable(straight["checkpoint"])
+    assert sorted(stored) == sorted(n for n, _ in actor.named_parameters())
+    for name, value in actor.named_parameters():
+        assert torch.equal(stored[name], value.detach()), name
+    first, _ = _train_own(_config(tmp_path, out_dir=str(tmp_path / "killed"), steps=6, stop_after=3, **own))
+    assert first["stopped_early"]
+    resumed, _ = _train_own(_config(tmp_path, out_dir=str(tmp_path / "killed"), steps=6, resume=True, **own))
+    assert [h["step"] for h in resumed["history"]] == [1, 2, 3, 4, 5, 6]
+    for name, value in _trainable(resumed["checkpoint"]).items():
+        assert torch.equal(value, stored[name]), name
+
+
+@pytest.mark.parametrize("changes, with_reference, match", [
+    (dict(), True, r"min_log_std=-2.0 floors the built-in model's std"),
+    (dict(min_log_std=None), False, r"kl_coef=0.01 needs a reference policy: .* pass reference_actor="),
+])
+def test_your_own_actor_is_refused_with_settings_that_cannot_train_it(tmp_path, changes, with_reference,
+                                                                          match):
+    actor = _own_actor()
+    reference = copy.deepcopy(actor) if with_reference else None
+    with pytest.raises(ValueError, match=match):
+        train_grpo(_config(tmp_path, **changes), scenes=_scenes(), reward=[progress_reward], eval_fn=_eval,
+                   actor=actor, reference_actor=reference)
+    with pytest.raises(ValueError, match="reference_actor= was given without actor="):
+        train_grpo(_config(tmp_path), reference_actor=actor)
 
 
 def test_resume_refuses_a_checkpoint_of_other_settings(tmp_path):
