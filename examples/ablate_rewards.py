@@ -19,10 +19,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-# the main job's helpers (importing it also makes the package importable from a fresh clone)
-from grpo_navsim import grpo_config, parse_args, prepare_scenes, prepare_stage1
+# the main job's helpers: `python examples/ablate_rewards.py` puts examples/ first on sys.path
+from grpo_navsim import build_parser, grpo_config, prepare_scenes, prepare_stage1
 
 from explorevla_rl import defaults
 from explorevla_rl.eval.evaluate import evaluate
@@ -49,12 +47,19 @@ def _mean_rows(results: list[dict], version: str) -> dict:
     return row
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """This script's flags, then the main job's (sizes, steps, --out, ...), which it shares."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                parents=[build_parser(add_help=False)])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="GRPO seeds of every row; cells are means over them, with the PDMS std")
+    p.add_argument("--skip-delta-sweep", action="store_true", help="only Table 5 (no Table 6 delta sweep)")
+    return p.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--skip-delta-sweep", action="store_true")
-    own, rest = p.parse_known_args(argv)
-    args = parse_args(rest)
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     scenes_dir = prepare_scenes(args)
@@ -63,13 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     version = "v1"
 
     runs: dict[str, dict | None] = dict(TABLE5)
-    sweep = [] if own.skip_delta_sweep else [f"delta = {delta}" for delta in DELTAS]
+    sweep = [] if args.skip_delta_sweep else [f"delta = {delta}" for delta in DELTAS]
     for name, delta in zip(sweep, DELTAS):
         if delta != defaults.SAFETY_DELTA:  # the default delta is Table 5's last row: not run twice
             runs[name] = {"reward": "safety_gated", "safety_delta": delta}
     results: dict[str, list[dict]] = {name: [] for name in runs}
     for name, changes in runs.items():
-        for seed in own.seeds:
+        for seed in args.seeds:
             if changes is None:
                 checkpoint = stage1_dir
             else:
@@ -88,18 +93,18 @@ def main(argv: list[str] | None = None) -> int:
     rows = {name: _mean_rows(r, version) for name, r in results.items()}
     table5 = markdown_table({n: rows[n] for n in TABLE5}, version=version)
     std = ", ".join(f"{n}: {rows[n]['pdms_std'] * 100:.1f}" for n in rows)
-    print("\nTable 5 (rewards), test split, mean over seeds", own.seeds)
+    print("\nTable 5 (rewards), test split, mean over seeds", args.seeds)
     print(table5)
-    text = f"Table 5 (rewards), seeds {own.seeds}\n\n{table5}\n"
-    if not own.skip_delta_sweep:
+    text = f"Table 5 (rewards), seeds {args.seeds}\n\n{table5}\n"
+    if not args.skip_delta_sweep:
         table6 = markdown_table({n: rows[n] for n in sweep}, version=version)
         print("\nTable 6 (safety threshold delta of the gated reward)")
         print(table6)
-        text += f"\nTable 6 (delta), seeds {own.seeds}\n\n{table6}\n"
+        text += f"\nTable 6 (delta), seeds {args.seeds}\n\n{table6}\n"
     print(f"\nPDMS std over seeds (x100): {std}")
     text += f"\nPDMS std over seeds (x100): {std}\n"
     (args.out / "ablation.md").write_text(text)
-    (args.out / "ablation.json").write_text(to_json({"seeds": own.seeds, "rows": rows, "runs": results,
+    (args.out / "ablation.json").write_text(to_json({"seeds": args.seeds, "rows": rows, "runs": results,
                                                      "command": " ".join(["python", *sys.argv])}))
     print(f"wrote {args.out / 'ablation.md'} and {args.out / 'ablation.json'}")
     return 0

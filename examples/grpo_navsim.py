@@ -28,11 +28,6 @@ from pathlib import Path
 
 import torch
 
-try:
-    import explorevla_rl  # noqa: F401  (installed with `pip install -e .`)
-except ModuleNotFoundError:  # a fresh clone run as `python examples/grpo_navsim.py` without installing
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from explorevla_rl import defaults
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
@@ -55,33 +50,41 @@ MODEL_SIZES = {
 }
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
+    """The main job's flags (``add_help=False``: a parent parser for scripts that add their own)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], add_help=add_help,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/grpo_navsim"), help="everything is written here")
     p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
-    p.add_argument("--test-fraction", type=float, default=0.2)
-    p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny")
-    p.add_argument("--tokenizer-steps", type=int, default=150)
-    p.add_argument("--pretrain-steps", type=int, default=300)
-    p.add_argument("--sft-steps", type=int, default=1200)
+    p.add_argument("--test-fraction", type=float, default=0.2, help="share of the scenes in the test split")
+    p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
+                   help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
+    p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
+    p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
+    p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=30, help="GRPO steps (collections)")
     p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
-    p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE)
+    p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE, help="GRPO trajectories per scene")
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
     p.add_argument("--min-log-std", type=float, default=None,
                    help="floor on the policy's sampling log-std (default: the small_cpu preset's)")
-    p.add_argument("--reward", choices=REWARDS, default="safety_gated")
-    p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N)
+    p.add_argument("--reward", choices=REWARDS, default="safety_gated",
+                   help="GRPO reward: PDMS + gated bonus, PDMS alone, or the bonus alone")
+    p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N,
+                   help="samples per scene of the evaluation's best-of-N (†) rows")
     p.add_argument("--num-plots", type=int, default=6, help="test scenes to plot")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the scenes, both stages and the evaluation")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (1 is the fastest on a shared or 2-core machine: two threads that "
                         "compete with other jobs made the tokenizer steps 10x slower)")
-    p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def prepare_scenes(args: argparse.Namespace) -> Path:
