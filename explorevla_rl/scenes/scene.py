@@ -57,44 +57,96 @@ VARIABLE_DIMS: dict[str, tuple[tuple[int, str], ...]] = {
 PAD_VALUES = {"polygon_layer": -1, "light_polygon_index": -1, "agent_class": -1}
 
 
-@tensorclass
-class Scene:
-    """One driving scene (or a batch of them), in the shapes below (batch dims omitted).
+#: every field of `Scene`: name -> (dtype and shape without the batch dims, meaning); shown by ``help(Scene)``
+#: and in docs/keys.md. Axis letters as in `explorevla_rl.schema`; T+1 camera frames, F future frames.
+SCENE_FIELDS: dict[str, tuple[str, str]] = {
+    # identity
+    "token": ("str", "unique scene id"),
+    "log_name": ("str", "the log the scene was cut from"),
+    "source": ("str", "where it comes from: synthetic, navsim, nuscenes or reference (`schema.SOURCES`)"),
+    "data_split": ("str", "the dataset split (train, test, navtrain, ...)"),
+    "scene_type": ("str", "the synthetic world's road type, or the converter's label"),
+    "command_text": ("str", "the driving command as text (empty: the text of `command`)"),
+    "timestamp_us": ("int64 []", "time of the current frame t0 (us)"),
+    "format_version": ("int64 []", "scene format version"),
+    # ego
+    "ego_time_us": ("int64 [4]", "times of the ego history, t0 - 1.5 s .. t0 at 2 Hz (us)"),
+    "ego_pose": ("float64 [4, 3]", "rear-axle pose x, y (m), heading (rad), global frame; the last is t0"),
+    "ego_velocity_mps": ("float64 [4, 2]", "velocity, body frame (m/s)"),
+    "ego_acceleration_mps2": ("float64 [4, 2]", "acceleration, body frame (m/s^2)"),
+    "ego_steering_rad": ("float64 [4]", "steering angle (rad)"),
+    "command": ("int64 []", "the driving command, `schema.Command`"),
+    # camera
+    "camera_image": ("uint8 [T+1, 3, H, W]", "front camera frames, past .. current (0.5 s apart)"),
+    "camera_depth_m": ("float32 [T+1, H, W]", "metric depth of those frames (m; 0: unknown)"),
+    "future_image": ("uint8 [F, 3, H, W]", "the frames at t0 + 0.5 s, ... (the world model's targets)"),
+    "future_depth_m": ("float32 [F, H, W]", "their metric depth (m)"),
+    "camera_intrinsics": ("float32 [3, 3]", "pinhole intrinsics of the (resized) images (pixels)"),
+    "camera_extrinsics": ("float32 [4, 4]", "camera -> rear-axle transform"),
+    # expert
+    "expert_poses": ("float64 [8, 3]", "the logged (human) trajectory, rear-axle frame of t0, t = 0.5 .. 4 "
+                     "s"),
+    "has_expert": ("bool []", "the expert trajectory is known"),
+    # agents
+    "agent_class": ("int64 [A]", "`schema.AgentClass` (-1: padding)"),
+    "agent_size_m": ("float64 [A, 3]", "box length, width, height (m)"),
+    "agent_present": ("bool [A, 51]", "the agent exists at frame k (t = k * 0.1 s, 0 .. 5 s)"),
+    "agent_pose": ("float64 [A, 51, 3]", "box centre x, y (m), heading (rad) per frame, global frame"),
+    "agent_velocity_mps": ("float64 [A, 51, 2]", "velocity per frame, global frame (m/s)"),
+    "agent_valid": ("bool [A]", "a real agent (False: padding of a batch)"),
+    "agent_tokens": ("str [A]", "agent track ids"),
+    # map
+    "polygon_xy": ("float64 [Q, V, 2]", "map polygons as open rings, global frame (m)"),
+    "polygon_num_vertices": ("int64 [Q]", "vertices used of each ring (the rest is padding)"),
+    "polygon_layer": ("int64 [Q]", "`schema.MapLayer` (-1: padding)"),
+    "polygon_on_route": ("bool [Q]", "the polygon lies on the route"),
+    "polygon_tokens": ("str [Q]", "map object ids"),
+    # route
+    "centerline": ("float64 [C, 3]", "route centerline x, y (m), heading (rad), global frame"),
+    "centerline_valid": ("bool [C]", "a real centerline point (False: padding)"),
+    # traffic lights
+    "light_polygon_index": ("int64 [L]", "the lane-connector polygon each light controls (-1: padding)"),
+    "light_red": ("bool [L, 51]", "the light is red at frame k (t = k * 0.1 s)"),
+    "light_valid": ("bool [L]", "a real light (False: padding)"),
+    # reference (PDM-Closed) trajectory
+    "reference_poses": ("float64 [R, 3]", "the ego-progress reference (PDM-Closed's plan), rear-axle "
+                        "frame of t0, t = dt .. R dt"),
+    "reference_interval_s": ("float64 []", "dt of the reference poses (s)"),
+    "reference_valid": ("bool [R]", "a real reference pose (False: padding)"),
+}
 
-    Shapes:
-        identity   token, log_name, source, data_split, scene_type, command_text: str;
-                   timestamp_us int64 [], format_version int64 []
-        ego        ego_time_us int64 [4]; ego_pose float64 [4, 3] (global rear axle, t0-1.5 s .. t0);
-                   ego_velocity_mps, ego_acceleration_mps2 float64 [4, 2] (body frame);
-                   ego_steering_rad float64 [4]; command int64 [] (`schema.Command`)
-        camera     camera_image uint8 [T+1, 3, H, W]; camera_depth_m float32 [T+1, H, W] (past..current);
-                   future_image uint8 [F, 3, H, W]; future_depth_m float32 [F, H, W] (+0.5 s ...);
-                   camera_intrinsics float32 [3, 3]; camera_extrinsics float32 [4, 4] (camera -> rear axle)
-        expert     expert_poses float64 [8, 3] (rear-axle frame, t = 0.5 .. 4.0 s); has_expert bool []
-        agents     agent_class int64 [A] (`schema.AgentClass`); agent_size_m float64 [A, 3] (l, w, h);
-                   agent_present bool [A, 51]; agent_pose float64 [A, 51, 3] (box centre, global);
-                   agent_velocity_mps float64 [A, 51, 2] (global); agent_valid bool [A];
-                   agent_tokens [A] str
-        map        polygon_xy float64 [Q, V, 2] (open rings, global); polygon_num_vertices int64 [Q];
-                   polygon_layer int64 [Q] (`schema.MapLayer`); polygon_on_route bool [Q];
-                   polygon_tokens [Q] str
-        route      centerline float64 [C, 3] (x, y, heading, global); centerline_valid bool [C]
-        lights     light_polygon_index int64 [L] (into the polygons); light_red bool [L, 51];
-                   light_valid bool [L]
-        reference  reference_poses float64 [R, 3] (rear-axle frame, t = dt .. R*dt);
-                   reference_interval_s float64 []; reference_valid bool [R]
-    Frame k of the 51 context frames is at t = k * 0.1 s.
+
+def field_table(fields: dict[str, tuple[str, str]] | None = None) -> str:
+    """The fields as a text table (``help(Scene)`` shows it; docs/keys.md has it as markdown).
 
     Example:
-        >>> import itertools, os
-        >>> from explorevla_rl.scenes.reference import case_to_scene, load_cases
-        >>> cases = load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz"))
-        >>> a, b = (case_to_scene(case) for case in itertools.islice(cases, 2))
+        >>> print(field_table({"token": ("str", "unique scene id")}))
+        token  str  unique scene id
+    """
+    fields = SCENE_FIELDS if fields is None else fields
+    name_w = max(map(len, fields))
+    type_w = max(len(kind) for kind, _ in fields.values())
+    return "\n".join(f"{name:<{name_w}}  {kind:<{type_w}}  {meaning}"
+                     for name, (kind, meaning) in fields.items())
+
+
+class Scene:
+    """One driving scene (or a batch of them): the fields below (``SCENE_FIELDS``), batch dims omitted.
+
+    ``Scene.blank(...)`` makes one of zeros; `stack_scenes` batches scenes, padding the variable axes (A, Q,
+    V, C, L, R) and marking the padding with the ``*_valid`` masks, counts and -1 codes. Frame k of the 51
+    context frames (agents, lights) is at t = k * 0.1 s.
+
+    Example:
+        >>> a = Scene.blank(num_agents=1, num_polygons=3, token="a")
+        >>> b = Scene.blank(num_agents=2, num_polygons=5, token="b")
         >>> a.token, a.ego_pose.shape, a.polygon_xy.shape, b.polygon_xy.shape
-        ('public_0000', torch.Size([4, 3]), torch.Size([3, 4, 2]), torch.Size([5, 4, 2]))
+        ('a', torch.Size([4, 3]), torch.Size([3, 4, 2]), torch.Size([5, 4, 2]))
         >>> batch = stack_scenes([a, b])
         >>> batch.num_scenes, batch.ego_pose_global().shape, (batch.polygon_layer == -1).sum(-1).tolist()
         (2, torch.Size([2, 3]), [2, 0])
+        >>> "expert_poses" in Scene.__doc__  # help(Scene) lists every field
+        True
     """
 
     # identity
@@ -280,6 +332,13 @@ class Scene:
         bad = (self.light_polygon_index[self.light_valid] >= sizes["Q"]).any() if sizes["L"] else False
         if bool(bad):
             raise ValueError(f"{where}: a traffic light points past the {sizes['Q']} polygons")
+
+
+# tensorclass replaces the class docstring with its signature: keep the docstring and add the field table
+_DOC = Scene.__doc__
+Scene = tensorclass(Scene)
+Scene.__doc__ = f"{_DOC}\n    Fields (name, dtype and shape, meaning):\n\n" + "\n".join(
+    f"        {line}" for line in field_table().splitlines()) + "\n"
 
 
 def _pad_to(t: torch.Tensor, dims: Sequence[tuple[int, int]], value: float) -> torch.Tensor:
