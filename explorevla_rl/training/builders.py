@@ -173,6 +173,12 @@ def reward_term_names(config: GRPOConfig) -> list[str]:
     return names + [parse_term_spec(spec)[0] for spec in config.reward_terms]
 
 
+def describe_reward(config: GRPOConfig) -> str:
+    """``reward='safety_gated'`` (and ``reward_terms=(...)`` when there are some), as errors name it."""
+    text = f"reward={config.reward!r}"
+    return text + f" + reward_terms={config.reward_terms!r}" if config.reward_terms else text
+
+
 def needs_bonus(config: GRPOConfig) -> bool:
     """Whether the configured reward holds the world-model exploration bonus."""
     return any(name in BONUS_NAMES for name in reward_term_names(config))
@@ -226,7 +232,7 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
     from explorevla_rl.world_model.checkpoint import load_checkpoint
 
     if not Path(config.stage1_checkpoint).exists():
-        raise FileNotFoundError(f"reward {reward_term_names(config)} holds the exploration bonus, which "
+        raise FileNotFoundError(f"{describe_reward(config)} holds the exploration bonus, which "
                                 "needs the stage-1 world model, but "
                                 f"stage1_checkpoint={config.stage1_checkpoint!r} "
                                 "does not exist; train stage 1 (`explorevla-rl train-stage1`) or choose a "
@@ -236,7 +242,7 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
     if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
         if config.collector_workers:
             raise ValueError(_running_normalizer_message(config))
-        raise ValueError(f"reward {reward_term_names(config)}: the exploration bonus of the frozen stage-1 "
+        raise ValueError(f"{describe_reward(config)}: the exploration bonus of the frozen stage-1 "
                          f"world model needs a calibrated (fixed) entropy normalizer, and the checkpoint "
                          f"{config.stage1_checkpoint!r} holds none; calibrate it in stage 1 (`explorevla-rl "
                          "train-stage1` does), pass reward= yourself, or choose a reward without the bonus")
@@ -276,7 +282,7 @@ def _term(config: GRPOConfig, name: str, bonus: Any) -> Any:
 
 
 def _running_normalizer_message(config: GRPOConfig) -> str:
-    return (f"collector_workers={config.collector_workers} with reward {reward_term_names(config)}: the "
+    return (f"collector_workers={config.collector_workers} with {describe_reward(config)}: the "
             f"stage-1 checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy "
             "normalizer, and a running one would drift apart in each worker process; calibrate it in stage 1 "
             "(`explorevla-rl train-stage1` does, see world_model.stage1.calibrate_normalizer), or set "
