@@ -122,14 +122,18 @@ class SharedNoisePolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         params, prob = self.actor.module[0], self.actor.module[1]
         tensordict = params(tensordict)  # writes loc, scale [*R, P, 3]
-        dist = prob.get_dist(tensordict)  # a TrajectoryDistribution
-        loc = dist.deterministic_sample
+        dist = prob.get_dist(tensordict)  # a TrajectoryDistribution, or a user's Independent(Normal)
+        # a TrajectoryDistribution turns standard-normal noise into trajectories itself; a plain Gaussian
+        # is loc + scale * noise
+        noise_shape = getattr(dist, "noise_shape", dist.event_shape)
+        loc = dist.mean
         if exploration_type() in (ExplorationType.RANDOM, None):
             rows = tensordict.batch_size.numel()
             start, stop = self.rank * rows, (self.rank + 1) * rows
-            eps = torch.randn((self.world_size * rows, *dist.noise_shape), dtype=loc.dtype, device=loc.device,
+            eps = torch.randn((self.world_size * rows, *noise_shape), dtype=loc.dtype, device=loc.device,
                               generator=self._generator(loc.device))  # [W n, K]
-            action = dist.from_noise(eps[start:stop].reshape(*dist.batch_shape, *dist.noise_shape))
+            eps = eps[start:stop].reshape(*dist.batch_shape, *noise_shape)
+            action = dist.from_noise(eps) if hasattr(dist, "from_noise") else loc + dist.stddev * eps
         else:
             action = loc
         action = action.detach()

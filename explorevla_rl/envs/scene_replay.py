@@ -23,6 +23,8 @@ Example:
     >>> out = env.step(td)
     >>> out["next", "reward"].squeeze(-1), out["next", "done"].all().item()
     (tensor([1., 1., 1., 1.]), True)
+    >>> env.reward_key, out["next", "reward_terms", "forward"]
+    ('reward', tensor([1., 1., 1., 1.]))
     >>> check_env_specs(env)
 """
 
@@ -83,10 +85,10 @@ class SceneReplayEnv(EnvBase):
     ``EXPERT_ACTION_KEY`` float32 ``[N, 8, 3]`` and ``EXPERT_VALID_KEY`` bool ``[N]`` (the logged expert
     trajectory, for behaviour cloning; not an input of the policy); action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
-    ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. Group ids are unique
-    over resets and shards. Every row ends after its one step, so every reset redraws the whole
-    batch. Because the reward spec holds the terms too, use
-    ``schema.REWARD_KEY`` rather than ``env.reward_key``.
+    ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. ``"reward"`` is the only
+    reward key (``env.reward_key``); the terms are an observation (in ``observation_spec``; a reset
+    writes them as zeros, as TorchRL's ``RewardSum`` does its ``episode_reward``). Group ids are unique
+    over resets and shards. Every row ends after its one step, so every reset redraws the whole batch.
 
     Example:
         >>> from explorevla_rl.scenes.scene import Scene
@@ -150,7 +152,8 @@ class SceneReplayEnv(EnvBase):
                                                     device=dev),
                                    valid=Categorical(2, shape=n, dtype=torch.bool, device=dev), shape=n,
                                    device=dev),
-               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
+               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev),
+               schema.REWARD_TERMS_KEY[-1]: self.reward_module.terms_spec(n, device=dev)},
             shape=n, device=dev)
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
         self.reward_spec = self.reward_module.reward_spec(n, device=dev)
@@ -186,6 +189,9 @@ class SceneReplayEnv(EnvBase):
         expert = torch.where(valid[:, None, None], scenes.expert_poses, 0.0).to(torch.float32)  # [B, P, 3]
         out.set(schema.EXPERT_ACTION_KEY, expert.repeat_interleave(g, dim=0).to(out.device))
         out.set(schema.EXPERT_VALID_KEY, valid.repeat_interleave(g).to(out.device))
+        # the reward terms are an observation: zeros until the step scores the rows
+        out.set(schema.REWARD_TERMS_KEY[-1], self.observation_spec[schema.REWARD_TERMS_KEY[-1]].zero()
+                .to(out.device))
         # repeat_interleave, not indexing: it copies the scenes' str lists in one go
         self._last_reset = (out.get(schema.SCENE_INDEX_KEY), scenes.repeat_interleave(g, dim=0))
         return out if self.device is None else out.to(self.device)
@@ -213,7 +219,7 @@ class SceneReplayEnv(EnvBase):
         obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
                     schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.EXPERT_ACTION_KEY,
                     schema.EXPERT_VALID_KEY]
-        out = tensordict.select(*obs_keys)
+        out = tensordict.select(*obs_keys, strict=False)  # the expert entries ride along when present
         out.update(rewards.to(out.device))
         done = torch.ones(n, 1, dtype=torch.bool, device=out.device)
         out.set(schema.DONE_KEY, done)

@@ -160,21 +160,50 @@ def build_actor(model: nn.Module, config: GRPOConfig | None = None) -> nn.Module
 
 # --------------------------------------------------------------------------------------------------
 # Reward and env
+#: names that stand for the run's own terms: the PDM score of ``config.pdm_version``, and the exploration
+#: bonus of the stage-1 world model (which needs the model, so it is built here, not by `load_reward_term`)
+PDM_NAMES = ("pdm", "pdms")
+BONUS_NAMES = ("exploration_bonus", "bonus", "safety_gated")
+
+
+def reward_term_names(config: GRPOConfig) -> list[str]:
+    """The names of every term of the configured reward (``config.reward``, then ``reward_terms``)."""
+    from explorevla_rl.rewards.plugins import parse_term_spec
+
+    names = [] if config.reward is None else [config.reward]
+    return names + [parse_term_spec(spec)[0] for spec in config.reward_terms]
+
+
+def describe_reward(config: GRPOConfig) -> str:
+    """``reward='safety_gated'`` (and ``reward_terms=(...)`` when there are some), as errors name it."""
+    text = f"reward={config.reward!r}"
+    return text + f" + reward_terms={config.reward_terms!r}" if config.reward_terms else text
+
+
+def needs_bonus(config: GRPOConfig) -> bool:
+    """Whether the configured reward holds the world-model exploration bonus."""
+    return any(name in BONUS_NAMES for name in reward_term_names(config))
+
+
 def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
-    """The reward of ``config.reward``.
+    """The reward of ``config.reward`` plus ``config.reward_terms`` (a `RewardModule`).
+
+    ``config.reward`` is a recipe of the paper's Table 5 or any one term:
 
     * ``"safety_gated"``: PDMS + lambda * bonus where PDMS > delta (the paper's eq. 7);
-    * ``"pdms"``: PDMS alone (the baseline row of Table 5);
-    * ``"bonus"``: the exploration bonus alone (PDMS still computed and logged, with weight 0).
+    * ``"pdms"`` (or ``"pdm"``): PDMS alone (the baseline row of Table 5);
+    * ``"bonus"``: the exploration bonus alone (PDMS still computed and logged, with weight 0);
+    * ``"exploration_bonus"``: the bonus alone; any other name: `load_reward_term` (a plug-in's entry
+      point or an import path), built with no arguments.
 
-    The bonus is the stage-1 world model's normalized token entropy: the same model with its LoRA
-    adapters disabled.
+    Each ``reward_terms`` item ``"NAME[:WEIGHT]"`` adds that term with that weight. The bonus is the
+    stage-1 world model's normalized token entropy: the same model with its LoRA adapters disabled.
     """
     from explorevla_rl.policies import adapters_disabled
     from explorevla_rl.rewards import ExplorationBonus
 
     bonus = None
-    if config.reward != "pdms":
+    if needs_bonus(config):
         bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
     reward = _combine_reward(config, bonus)
     _CONFIG_REWARDS.add(reward)
@@ -182,65 +211,87 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
 
 
 def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
-    """The reward of ``config.reward`` for a collector worker, which loads the stage-1 model itself.
+    """The configured reward where no stage-1 policy is at hand: a collector worker, or a run whose policy
+    is the caller's own (``train_grpo(actor=...)``); the bonus's world model is loaded from the checkpoint.
 
     The bonus needs only the frozen stage-1 world model (the policy with its adapters off is that model),
-    so a worker builds it from ``config.stage1_checkpoint`` with no adapters and no link to the learner.
+    so it is built from ``config.stage1_checkpoint`` with no adapters and no link to the learner.
     The normalizer must be the checkpoint's calibrated (fixed) one: a running normalizer would move
     apart in every worker and is refused by `check_collector_workers`.
+    """
+    reward = _combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config) else None)
+    _CONFIG_REWARDS.add(reward)  # collector workers rebuild it from the config
+    return reward
+
+
+def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
+    """The exploration bonus of the frozen stage-1 world model at ``config.stage1_checkpoint``.
+
+    Its entropy normalizer must be calibrated (fixed): stage 1 calibrates it (`train-stage1`).
     """
     from explorevla_rl.rewards import ExplorationBonus
     from explorevla_rl.world_model.checkpoint import load_checkpoint
 
-    bonus = None
-    if config.reward != "pdms":
-        model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
-        model.requires_grad_(False)
-        if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
+    if not Path(config.stage1_checkpoint).exists():
+        raise FileNotFoundError(f"{describe_reward(config)} holds the exploration bonus, which "
+                                "needs the stage-1 world model, but "
+                                f"stage1_checkpoint={config.stage1_checkpoint!r} "
+                                "does not exist; train stage 1 (`explorevla-rl train-stage1`) or choose a "
+                                "reward without the bonus (e.g. reward='pdms')")
+    model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
+    model.requires_grad_(False)
+    if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
+        if config.collector_workers:
             raise ValueError(_running_normalizer_message(config))
-        normalizer.training = False
-        bonus = ExplorationBonus(model, normalizer)
-    return _combine_reward(config, bonus)
+        raise ValueError(f"{describe_reward(config)}: the exploration bonus of the frozen stage-1 "
+                         f"world model needs a calibrated (fixed) entropy normalizer, and the checkpoint "
+                         f"{config.stage1_checkpoint!r} holds none; calibrate it in stage 1 (`explorevla-rl "
+                         "train-stage1` does), pass reward= yourself, or choose a reward without the bonus")
+    normalizer.training = False
+    return ExplorationBonus(model, normalizer)
 
 
 def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:
-    from explorevla_rl.rewards import PDMReward, RewardModule, SafetyGatedReward
+    from explorevla_rl.rewards import RewardModule
+    from explorevla_rl.rewards.plugins import parse_term_spec
 
-    quality = PDMReward(config.pdm_version)
-    if config.reward == "pdms":
-        return RewardModule([quality])
-    if config.reward == "bonus":
-        return RewardModule([bonus, quality], weights=[1.0, 0.0])
-    return RewardModule([SafetyGatedReward(quality=quality, bonus=bonus, delta=config.safety_delta,
-                                           weight=config.bonus_weight)])
+    terms: list[Any] = []
+    weights: list[float] = []
+    if config.reward == "bonus":  # Table 5's bonus-only row: PDMS is still scored and logged
+        terms, weights = [bonus, _term(config, "pdms", bonus)], [1.0, 0.0]
+    elif config.reward is not None:
+        terms, weights = [_term(config, config.reward, bonus)], [1.0]
+    for spec in config.reward_terms:
+        name, weight = parse_term_spec(spec)
+        terms.append(_term(config, name, bonus))
+        weights.append(weight)
+    return RewardModule(terms, weights=weights)
+
+
+def _term(config: GRPOConfig, name: str, bonus: Any) -> Any:
+    """One term by name: the run's PDM score, bonus or gated reward, else `load_reward_term(name)`."""
+    from explorevla_rl.rewards import PDMReward, SafetyGatedReward, load_reward_term
+
+    if name in PDM_NAMES:
+        return PDMReward(config.pdm_version)
+    if name == "safety_gated":
+        return SafetyGatedReward(quality=PDMReward(config.pdm_version), bonus=bonus,
+                                 delta=config.safety_delta, weight=config.bonus_weight)
+    if name in BONUS_NAMES:
+        return bonus
+    return load_reward_term(name)
 
 
 def _running_normalizer_message(config: GRPOConfig) -> str:
-    return (f"collector_workers={config.collector_workers} with reward={config.reward!r}: the stage-1 "
-            f"checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy normalizer, and a "
-            "running one would drift apart in each worker process; calibrate it in stage 1 "
+    return (f"collector_workers={config.collector_workers} with {describe_reward(config)}: the "
+            f"stage-1 checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy "
+            "normalizer, and a running one would drift apart in each worker process; calibrate it in stage 1 "
             "(`explorevla-rl train-stage1` does, see world_model.stage1.calibrate_normalizer), or set "
             "collector_workers=0, or reward='pdms'")
 
 
 #: the reward modules `build_reward` made from a config: collector workers rebuild those from the config
 _CONFIG_REWARDS: weakref.WeakSet = weakref.WeakSet()
-
-
-def reward_parts(config: GRPOConfig, terms: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """The quality part Q and the bonus part B of each row's reward (R = Q + B), from the reward terms.
-
-    Shapes:
-        terms: TensorDict [N] of ``("next", "reward_terms")`` -> (Q [N], B [N])
-    """
-    score = "pdms" if config.pdm_version == "v1" else "epdms"
-    quality = terms.get(score)
-    if config.reward == "pdms":
-        return quality, torch.zeros_like(quality)
-    if config.reward == "bonus":
-        bonus = terms.get("bonus")
-        return torch.zeros_like(bonus), bonus
-    return quality, terms.get("bonus_contribution")
 
 
 def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device,
@@ -443,17 +494,17 @@ def build_probe(config: GRPOConfig, env: Any, device: torch.device, *, seed: int
 
     count = min(config.probe_scenes, len(env.source))
     scenes = env.source.batch(list(range(count)))
-    quality = "pdms" if config.pdm_version == "v1" else "epdms"
-    return ProbeSet(scenes, env.reward_module, group_size=config.group_size,
-                    seed=seed, quality=quality, device=device)
+    return ProbeSet(scenes, env.reward_module, group_size=config.group_size, seed=seed, device=device)
 
 
 # --------------------------------------------------------------------------------------------------
 # Loss and optimisation
-def build_loss(config: GRPOConfig, actor: nn.Module) -> nn.Module:
+def build_loss(config: GRPOConfig, actor: nn.Module, *,
+               reference_actor: nn.Module | None = None) -> nn.Module:
     """`explorevla_rl.losses.GRPOLoss` with the config's clip range and anchors (KL, hold, behaviour cloning).
 
-    The behaviour-cloning error is scaled per coordinate by the model's ``pose_scale`` (as stage 1's L1).
+    The reference is ``reference_actor`` when given, else the actor with its LoRA adapters disabled. The
+    behaviour-cloning error is scaled per coordinate by the model's ``pose_scale`` (as stage 1's L1).
     """
     from explorevla_rl.losses import GRPOLoss
 
@@ -462,7 +513,31 @@ def build_loss(config: GRPOConfig, actor: nn.Module) -> nn.Module:
     bc_scale = None if model_config is None else torch.tensor(model_config.pose_scale, dtype=torch.float32)
     return GRPOLoss(actor, clip_epsilon=config.clip_epsilon, clip_epsilon_high=config.clip_epsilon_high,
                     kl_coef=config.kl_coef, kl_estimator=config.kl_estimator, hold_coef=config.hold_coef,
-                    bc_coef=config.bc_coef, bc_scale=bc_scale)
+                    bc_coef=config.bc_coef, bc_scale=bc_scale,
+                    reference_actor=reference_actor)
+
+
+def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor: nn.Module | None) -> None:
+    """Refuse a caller's policy that the loop cannot train, before any work, saying what to change."""
+    from explorevla_rl.policies.lora import has_adapters
+
+    if actor is None:
+        raise ValueError("reference_actor= was given without actor=: the built-in policy's reference is the "
+                         "stage-1 model with its adapters disabled; pass actor= too, or drop reference_actor")
+    for what, module in (("actor", actor), ("reference_actor", reference_actor)):
+        if module is not None and not callable(getattr(module, "get_dist", None)):
+            raise TypeError(f"{what} must be a TorchRL ProbabilisticActor (with get_dist), got "
+                            f"{type(module).__name__}; see docs/custom_policy.md")
+    if not any(p.requires_grad for p in actor.parameters()):
+        raise ValueError("actor= has no parameter that requires grad: nothing would train")
+    if config.min_log_std is not None:
+        raise ValueError(f"min_log_std={config.min_log_std} floors the built-in model's std; with your own "
+                         "actor= set min_log_std=None (the small_cpu preset sets -2.0) and bound the std in "
+                         "the actor itself")
+    if config.kl_coef > 0 and reference_actor is None and not has_adapters(actor):
+        raise ValueError(f"kl_coef={config.kl_coef} needs a reference policy: actor= has no LoRA adapters to "
+                         "disable, so pass reference_actor= (e.g. copy.deepcopy(actor).requires_grad_(False) "
+                         "before training) or set kl_coef=0")
 
 
 def build_advantage(config: GRPOConfig) -> nn.Module:

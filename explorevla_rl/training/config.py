@@ -26,8 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
-from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS
+from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS
+from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
 
+#: the reward recipes of the paper's Table 5 (`training.builders.build_reward`); any term name works too
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
@@ -55,8 +57,8 @@ class GRPOConfig:
     scenes: str = "runs/grpo_navsim/scenes"  #: dataset directory (`SceneDataset`)
     stage1_checkpoint: str = "runs/grpo_navsim/stage1"  #: `world_model.load_checkpoint` path
     out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
-    train_split: str = "train"
-    eval_split: str = "test"
+    train_split: str = "train"  #: dataset split GRPO samples its scenes from
+    eval_split: str = "test"  #: split scored before, during (eval_every) and after training
     # ---- sampling
     group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
     batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
@@ -64,12 +66,12 @@ class GRPOConfig:
     steps: int = 100  #: collections (each followed by `epochs` passes of minibatch updates)
     epochs: int = 1  #: K passes over each collection
     # ---- optimisation
-    learning_rate: float = defaults.STAGE2_LR
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    clip_epsilon: float = defaults.CLIP_EPSILON
+    learning_rate: float = defaults.STAGE2_LR  #: AdamW learning rate
+    weight_decay: float = 0.0  #: AdamW weight decay
+    max_grad_norm: float = 1.0  #: gradients are clipped to this global norm
+    clip_epsilon: float = defaults.CLIP_EPSILON  #: PPO-style clip range of the importance ratio
     clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
-    kl_coef: float = defaults.KL_COEF
+    kl_coef: float = defaults.KL_COEF  #: weight beta of the KL penalty to the reference policy (0: none)
     #: "k1", "k2" (gradient of KL(pi || ref)), "k3" (gradient of KL(ref || pi)) or "analytic" (closed form)
     kl_estimator: str = "k3"
     hold_coef: float = 0.0  #: weight of the penalty on the mean's move in directions the noise holds
@@ -82,8 +84,8 @@ class GRPOConfig:
     noise: str = "per_pose"
     noise_settings: dict[str, Any] = field(default_factory=dict)  #: the noise model's arguments (stds ...)
     # ---- LoRA
-    lora_rank: int = defaults.LORA_RANK
-    lora_alpha: float = defaults.LORA_ALPHA
+    lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
+    lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
     lora_target_modules: tuple[str, ...] | None = None  #: None = the model's default list
     train_head: bool = True  #: also train the trajectory head
     #: floor on the policy's log_std (per coordinate, before exp); None keeps the stage-1 model's own
@@ -91,10 +93,15 @@ class GRPOConfig:
     #: of nats per update; below the floor log_std gets no gradient (only the mean trains there)
     min_log_std: float | None = None
     # ---- reward
-    reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
-    pdm_version: str = "v1"
-    safety_delta: float = defaults.SAFETY_DELTA
-    bonus_weight: float = defaults.BONUS_WEIGHT
+    #: "safety_gated" (PDMS + gated bonus), "pdms", "bonus" (bonus alone, PDMS logged), any reward-term
+    #: name (`explorevla_rl.rewards.available_reward_terms`: built-ins and installed plug-ins) or an
+    #: import path "pkg.mod:Name"; None: only the reward_terms
+    reward: str | None = "safety_gated"
+    #: more terms added to the reward, each "NAME[:WEIGHT]" (weight 1 by default): R = reward + sum w_i t_i
+    reward_terms: tuple[str, ...] = ()
+    pdm_version: str = "v1"  #: NAVSIM scorer of the reward and of evaluation: "v1" (PDMS) or "v2" (EPDMS)
+    safety_delta: float = defaults.SAFETY_DELTA  #: the bonus counts only where PDMS > delta
+    bonus_weight: float = defaults.BONUS_WEIGHT  #: lambda: the weight of the exploration bonus
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
@@ -103,11 +110,11 @@ class GRPOConfig:
     probe_every: int = 0
     probe_scenes: int = 32
     checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
-    logger: str = "csv"
-    exp_name: str = "grpo"
+    logger: str = "csv"  #: TorchRL logger under out_dir/logs: "csv", "tensorboard", "wandb" or "none"
+    exp_name: str = "grpo"  #: experiment name of the logger
     progress: bool = True  #: tqdm progress bar
     # ---- run control
-    seed: int = 0
+    seed: int = 0  #: seeds the scene draws, the sampling noise and the minibatch order
     device: str = "auto"  #: "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     resume: bool = False  #: continue from ``out_dir/checkpoints/last.pt`` when it exists
     stop_after: int | None = None  #: stop this invocation after so many steps (resume later)
@@ -121,6 +128,8 @@ class GRPOConfig:
     def __post_init__(self) -> None:
         if isinstance(self.lora_target_modules, list):
             self.lora_target_modules = tuple(self.lora_target_modules)
+        if isinstance(self.reward_terms, list):
+            self.reward_terms = tuple(self.reward_terms)
         _positive_int(self, "group_size", "steps", "epochs", "batch_size", "minibatch_size", "lora_rank")
         if self.group_size < 2:
             raise ValueError(f"group_size={self.group_size}: a group of one trajectory has zero advantage; "
@@ -160,13 +169,16 @@ class GRPOConfig:
                              "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
         if self.lora_alpha <= 0:
             raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
-        _choice(self, "reward", REWARDS)
+        _check_reward(self)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
         _choice(self, "noise", NOISE_MODELS)
         self.noise_settings = dict(self.noise_settings)
-        self.noise_model()  # checks the settings
+        unknown = sorted(set(self.noise_settings) - set(NOISE_SETTINGS[self.noise]))
+        if unknown:  # the values are checked by the model itself when the run builds it (torch)
+            raise ValueError(f"noise_settings {unknown} are not settings of noise={self.noise!r}; it takes "
+                             f"{list(NOISE_SETTINGS[self.noise])}")
         if self.noise != "per_pose" and self.min_log_std is not None:
             raise ValueError(f"min_log_std={self.min_log_std} floors the per-pose Gaussian's std, but noise="
                              f"{self.noise!r} has fixed stds (noise_settings); set min_log_std=None")
@@ -221,6 +233,7 @@ class GRPOConfig:
         out = dataclasses.asdict(self)
         if out["lora_target_modules"] is not None:
             out["lora_target_modules"] = list(out["lora_target_modules"])
+        out["reward_terms"] = list(out["reward_terms"])
         return out
 
     @classmethod
@@ -240,6 +253,24 @@ def _positive_int(config: GRPOConfig, *names: str) -> None:
         value = getattr(config, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}={value!r} must be a positive integer")
+
+
+def _check_reward(config: GRPOConfig) -> None:
+    """``reward`` and every ``reward_terms`` name must be a recipe, a known term or an import path."""
+    if config.reward is None and not config.reward_terms:
+        raise ValueError("reward=None needs reward_terms (e.g. ('pdm:1.0', 'lane_centering:0.1')); or set "
+                         f"reward to one of {REWARDS} or a reward-term name")
+    recipes = {name: "recipe" for name in REWARDS}
+    specs = [("reward", config.reward)] if config.reward is not None else []
+    specs += [("reward_terms", spec) for spec in config.reward_terms]
+    for field_name, spec in specs:
+        if not isinstance(spec, str):
+            raise ValueError(f"{field_name} holds {spec!r}; reward terms are named by str (NAME[:WEIGHT])")
+        name = parse_term_spec(spec)[0] if field_name == "reward_terms" else spec
+        try:
+            check_reward_name(name, extra=recipes)
+        except LookupError as err:
+            raise ValueError(f"{field_name}: {err}") from None
 
 
 def _choice(config: GRPOConfig, name: str, allowed: tuple[str, ...]) -> None:

@@ -60,6 +60,7 @@ from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, lo
 #: fields that must be equal for a checkpoint to be resumed by a config
 RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
                  "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
+                 "reward_terms",
                  "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
                  "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
                  "min_log_std")
@@ -89,9 +90,11 @@ def _saved_config(config: GRPOConfig) -> dict[str, Any]:
 
 def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> None:
     mine = _saved_config(config)
+    newer = GRPOConfig().to_dict()  # a field added after the checkpoint was written has its default there
     for name in RESUME_FIELDS:
-        if mine.get(name) != saved.get(name):
-            raise ValueError(f"cannot resume {path}: it was written with {name}={saved.get(name)!r}, this "
+        theirs = saved.get(name, newer[name])
+        if mine.get(name) != theirs:
+            raise ValueError(f"cannot resume {path}: it was written with {name}={theirs!r}, this "
                              f"run has {name}={mine.get(name)!r}; resume with the same settings or choose a "
                              "new out_dir")
 
@@ -239,7 +242,8 @@ def evaluate_on_split(actor: Any, config: GRPOConfig) -> dict[str, Any]:
 
 def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
                eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None = None,
-               backend: str = "auto") -> dict[str, Any]:
+               backend: str = "auto", actor: nn.Module | None = None,
+               reference_actor: nn.Module | None = None) -> dict[str, Any]:
     """Run (or resume) GRPO stage 2 as configured; return the run summary (also in ``summary.json``).
 
     Under ``torchrun`` (``WORLD_SIZE > 1``) the ranks train one policy together (module docstring);
@@ -249,26 +253,36 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
         config: the run (`GRPOConfig`); ``batch_size`` and ``minibatch_size`` are totals over all ranks.
         scenes: training scenes (a `SceneDataset` or a `Scene` batch) instead of ``config.train_split``
             of ``config.scenes``.
-        reward: a `RewardModule` (or reward terms) instead of the one ``config.reward`` names; its
-            ``reward_terms`` must hold the entries `builders.reward_parts` reads, or pass
-            ``config.reward="pdms"``-style terms.
+        reward: a `RewardModule` (or reward terms) instead of the one ``config.reward`` names; any
+            terms train (`RewardModule.parts` finds their quality and bonus parts for the diagnostics).
         eval_fn: ``eval_fn(actor, config) -> dict`` instead of `evaluate_on_split` (run on rank 0 only).
         backend: ``torch.distributed`` backend under torchrun: ``"auto"`` (NCCL on CUDA, gloo on CPU),
             ``"gloo"`` or ``"nccl"``.
+        actor: your own policy (a TorchRL ``ProbabilisticActor`` reading the env's observation keys and
+            writing ``"action"`` ``[N, 8, 3]`` and ``"action_log_prob"``, an ``Independent(Normal)``
+            distribution such as TorchRL's ``IndependentNormal``) instead of the stage-1 model with LoRA
+            adapters: every parameter that requires grad trains, and the loop's checkpoints, resume,
+            guards, metrics and evaluation work as for the built-in policy (docs/custom_policy.md).
+            ``config.stage1_checkpoint`` is then only read for a reward with the exploration bonus.
+        reference_actor: the KL reference for ``actor`` (e.g. a frozen copy of it before training); needed
+            when ``kl_coef > 0`` and ``actor`` has no LoRA adapters to disable.
 
     Returns:
         ``{"steps", "checkpoint", "evals": {step: evaluate(...)}, "probes": {step: ProbeSet(...)},
         "history": [per-step scalars], "stopped_early", "out_dir", "config"}``
     """
     device = builders.resolve_device(config.device)
+    if actor is not None or reference_actor is not None:
+        builders.check_own_actor(config, actor, reference_actor)
     with distributed.distributed_session(backend=backend, device=device) as dist_info:
         _check_world_size(config, dist_info.world_size)
         return _train(config, dist_info, distributed.rank_device(device, dist_info.local_rank), scenes=scenes,
-                      reward=reward, eval_fn=eval_fn)
+                      reward=reward, eval_fn=eval_fn, actor=actor, reference_actor=reference_actor)
 
 
 def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.device, *, scenes: Any,
-           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None) -> dict[str, Any]:
+           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None,
+           actor: nn.Module | None = None, reference_actor: nn.Module | None = None) -> dict[str, Any]:
     world, rank, main = dist_info.world_size, dist_info.rank, dist_info.is_main
     local = _local_config(config, world)
     out_dir = Path(config.out_dir)
@@ -276,10 +290,16 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     seed_everything(config.seed)
 
     # ---- 1. the parts
-    model, normalizer = builders.build_model(config, device)
-    actor = builders.build_actor(model, config)
-    if reward is None:
-        reward = builders.build_reward(config, model, normalizer)
+    if actor is None:  # the stage-1 model with LoRA adapters
+        model, normalizer = builders.build_model(config, device)
+        actor = builders.build_actor(model, config)
+        if reward is None:
+            reward = builders.build_reward(config, model, normalizer)
+    else:  # the caller's own policy: it is the model that trains and is checkpointed
+        model, normalizer = actor.to(device), None
+        reference_actor = None if reference_actor is None else reference_actor.to(device)
+        if reward is None:
+            reward = builders.build_worker_reward(config, device)
     env = builders.build_env(local, scenes, reward, device, shard=dist_info.shard)
     in_process = config.collector_workers == 0
     if in_process and world > 1:  # every rank draws the step's whole batch of scenes and keeps its share
@@ -290,7 +310,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     if eval_fn is None:  # the default evaluation's split is checked before any work
         builders.check_split(config.scenes, config.eval_split, field="eval_split")
         eval_fn = evaluate_on_split
-    loss_module = builders.build_loss(config, actor)
+    loss_module = builders.build_loss(config, actor, reference_actor=reference_actor)
     loss_fn: Callable[[TensorDictBase], TensorDictBase] = loss_module
     if world > 1:
         ddp = nn.parallel.DistributedDataParallel(_LossTerms(loss_module), find_unused_parameters=True,
@@ -410,7 +430,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             update_s = time.perf_counter() - t1
 
             # log
-            quality, bonus = builders.reward_parts(config, rows.get(schema.REWARD_TERMS_KEY))
+            quality, bonus = env.reward_module.parts(rows.get(schema.REWARD_TERMS_KEY))
             scalars = {**reward_scalars(rows, quality=quality, bonus=bonus),
                        **exploration_scalars(rows, group_size=config.group_size),
                        **(loss_scalars(outputs, grad_norms) if outputs else {}),

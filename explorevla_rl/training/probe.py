@@ -18,9 +18,9 @@ Example:
     ...     def plan(self, image, state, command):
     ...         return self.head(state).view(-1, 8, 3), torch.zeros(state.shape[0], 8, 3)
     >>> forward = lambda td, scenes: td["action"][:, -1, 0]        # a toy quality term
-    >>> forward.name = "pdms"
+    >>> forward.name = forward.quality_entry = "progress"
     >>> scenes = stack_scenes([Scene.blank(token=f"s{i}", image_hw=(8, 8)) for i in range(3)])
-    >>> probe = ProbeSet(scenes, RewardModule([forward]), group_size=4, seed=0, quality="pdms")
+    >>> probe = ProbeSet(scenes, RewardModule([forward]), group_size=4, seed=0)
     >>> actor = make_trajectory_actor(Planner())
     >>> first, again = probe(actor), probe(actor)
     >>> sorted(first)[:3], first == again                          # same policy, same numbers
@@ -50,27 +50,27 @@ class ProbeSet:
         reward: the run's reward (a `RewardModule`); its running normalizers are not moved by a probe.
         group_size: samples per scene (G).
         seed: seeds the standard-normal noise, drawn once and reused by every call.
-        quality: the reward term that is the driving quality (``"pdms"`` or ``"epdms"``), reported apart.
         device: where the probe runs (the policy's device).
 
-    Returns (means over the probe): ``probe/reward`` and ``probe/quality`` of the samples,
-    ``probe/reward_best_of_group`` (the best sample of each scene), ``probe/plan_reward`` and
-    ``probe/plan_quality`` of the planned mean.
+    Returns (means over the probe): ``probe/reward`` of the samples, ``probe/reward_best_of_group`` (the
+    best sample of each scene), ``probe/plan_reward`` of the planned mean, and ``probe/quality`` /
+    ``probe/plan_quality``, the reward's quality part (`RewardModule.parts`, e.g. the PDMS) of both, when
+    the reward has one.
 
     Example:
         >>> from explorevla_rl.scenes.scene import Scene
-        >>> ProbeSet(Scene.blank(), None, group_size=2, seed=0, quality="pdms").num_scenes
+        >>> ProbeSet(Scene.blank(), None, group_size=2, seed=0).num_scenes
         1
     """
 
-    def __init__(self, scenes: Scene, reward: Any, *, group_size: int, seed: int, quality: str,
+    def __init__(self, scenes: Scene, reward: Any, *, group_size: int, seed: int,
                  device: torch.device | str | None = None) -> None:
         if scenes.batch_dims == 0:
             scenes = scenes.unsqueeze(0)
         if group_size < 1:
             raise ValueError(f"group_size must be >= 1, got {group_size}")
         self.scenes = scenes if device is None else scenes.to(device)
-        self.reward, self.group_size, self.seed, self.quality = reward, int(group_size), int(seed), quality
+        self.reward, self.group_size, self.seed = reward, int(group_size), int(seed)
         b = self.num_scenes
         obs = scene_observation(self.scenes)  # [B]
         obs.set(schema.SCENE_INDEX_KEY, torch.arange(b))
@@ -90,9 +90,10 @@ class ProbeSet:
             self._eps = torch.randn(shape, generator=generator, dtype=dist.loc.dtype)  # [B*G, K]
         return self._eps.to(dist.loc.device)
 
-    def _score(self, rows: TensorDictBase, scenes: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    def _score(self, rows: TensorDictBase, scenes: Scene) -> tuple[torch.Tensor, torch.Tensor | None]:
         out = self.reward(rows, scenes)
-        return out["reward"].reshape(-1).float(), out["reward_terms", self.quality].reshape(-1).float()
+        quality = self.reward.parts(out["reward_terms"]).quality
+        return out["reward"].reshape(-1).float(), None if quality is None else quality.reshape(-1).float()
 
     @torch.no_grad()
     def __call__(self, actor: Any) -> dict[str, float]:
@@ -118,10 +119,12 @@ class ProbeSet:
             if was_training:
                 actor.train()
         best = reward.reshape(self.num_scenes, self.group_size).max(dim=1).values  # [B]
-        return {"probe/reward": float(reward.mean()), "probe/quality": float(quality.mean()),
-                "probe/reward_best_of_group": float(best.mean()),
-                "probe/plan_reward": float(plan_reward.mean()),
-                "probe/plan_quality": float(plan_quality.mean())}
+        out = {"probe/reward": float(reward.mean()), "probe/reward_best_of_group": float(best.mean()),
+               "probe/plan_reward": float(plan_reward.mean())}
+        if quality is not None:
+            out["probe/quality"] = float(quality.mean())
+            out["probe/plan_quality"] = float(plan_quality.mean())
+        return out
 
 
 def _normalizers(reward: Any) -> list[Any]:

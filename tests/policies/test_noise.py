@@ -38,7 +38,12 @@ MODELS = [PerPoseNoise(), TimeBasisNoise(), TimeBasisNoise(heading="held"), Kine
 
 
 def test_the_registry_matches_the_torch_free_names():
+    import inspect
+
     assert tuple(NOISE_MODELS) == choices.NOISE_MODELS
+    for name, model in NOISE_MODELS.items():
+        params = [p for p in inspect.signature(model).parameters if p not in ("num_poses", "interval_s")]
+        assert tuple(params) == choices.NOISE_SETTINGS[name], name
 
 
 @pytest.mark.parametrize("noise", MODELS, ids=repr)

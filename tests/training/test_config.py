@@ -28,13 +28,16 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(learning_rate=0.0), r"learning_rate=0.0 must be > 0"),
     (dict(clip_epsilon=1.5), r"clip_epsilon=1.5 must lie in \(0, 1\)"),
     (dict(safety_delta=1.2), r"safety_delta=1.2"),
-    (dict(reward="l2"), r"reward='l2' is not one of"),
+    (dict(reward="l2"), r"reward: no reward term named 'l2': known names are \[.*'pdm'.*'safety_gated'"),
+    (dict(reward=None), r"reward=None needs reward_terms"),
+    (dict(reward_terms=("pdm:x1", "nope:0.5")), r"reward_terms: no reward term named 'nope'"),
+    (dict(reward_terms=("pdm:inf",)), r"the weight 'inf' must be a finite number"),
     (dict(kl_estimator="k4"), r"kl_estimator='k4' is not one of \('k1', 'k2', 'k3', 'analytic'\)"),
     (dict(hold_coef=float("nan")), r"hold_coef=nan must be a finite number >= 0"),
     (dict(bc_coef=-1.0), r"bc_coef=-1.0 must be a finite number >= 0"),
     (dict(noise="smooth"), r"noise='smooth' is not one of \('per_pose', 'time_basis', 'kinematic'\)"),
-    (dict(noise="kinematic", min_log_std=None, noise_settings={"speed_std_mps": [1.0]}),
-     r"noise='kinematic'.*speed_std_mps needs one std per time-basis coefficient \(degree=2\)"),
+    (dict(noise="kinematic", min_log_std=None, noise_settings={"x_std_m": [1.0]}),
+     r"noise_settings \['x_std_m'\] are not settings of noise='kinematic'; it takes \['degree', 'speed_std"),
     (dict(noise="kinematic", min_log_std=-2.0), r"min_log_std=-2.0 floors the per-pose Gaussian's std"),
     (dict(probe_every=-1), r"probe_every=-1 must be >= 0"),
     (dict(probe_scenes=0), r"probe_scenes=0 must be a positive integer"),
@@ -59,3 +62,16 @@ def test_replace_validates_and_dict_round_trip():
         c.replace(batch_size=20)
     with pytest.raises(ValueError, match=r"unknown GRPOConfig field\(s\) \['colour'\]"):
         GRPOConfig.from_dict({"colour": 1})
+
+
+def test_reward_terms_round_trip_and_accept_names_and_import_paths():
+    config = paper(reward=None, reward_terms=["pdm", "lane_centering_reward:LaneCentering:0.1"])
+    assert config.reward_terms == ("pdm", "lane_centering_reward:LaneCentering:0.1")  # a list becomes a tuple
+    assert GRPOConfig.from_dict(config.to_dict()) == config
+
+
+def test_noise_settings_values_are_checked_when_the_model_is_built():
+    config = small_cpu(noise="kinematic", min_log_std=None, noise_settings={"speed_std_mps": [1.0]})
+    with pytest.raises(ValueError, match=r"noise='kinematic'.*speed_std_mps needs one std per time-basis "
+                                         r"coefficient \(degree=2\)"):
+        config.noise_model()

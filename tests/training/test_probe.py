@@ -17,7 +17,7 @@ def forward_progress(td, scenes):
     return td["action"][:, -1, 0]
 
 
-forward_progress.name = "pdms"
+forward_progress.name = forward_progress.quality_entry = "progress"
 
 
 class CountingNormalizer:
@@ -43,7 +43,7 @@ class NormalizedTerm:
 
 def _probe(reward, group_size=4):
     scenes = stack_scenes([Scene.blank(token=f"s{i}", image_hw=(8, 8)) for i in range(3)])
-    return ProbeSet(scenes, reward, group_size=group_size, seed=5, quality="pdms")
+    return ProbeSet(scenes, reward, group_size=group_size, seed=5)
 
 
 def test_same_policy_same_numbers_and_the_numbers_follow_the_policy():
