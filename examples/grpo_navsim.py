@@ -58,6 +58,10 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/grpo_navsim"), help="everything is written here")
     p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of the scenes in the test split")
+    p.add_argument("--extra-train-scenes", type=int, default=640,
+                   help="more training scenes after the --num-scenes; the test split stays the same 40 scenes. "
+                        "On 160 training scenes stage 1 memorises them and GRPO's gains there do not reach the "
+                        "test split (benchmarks/results/training.md)")
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
     p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
@@ -92,10 +96,11 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent."""
     scenes_dir = args.out / "scenes"
     if not (scenes_dir / "index.json").is_file():
-        print(f"[1/5] generating {args.num_scenes} synthetic scenes in {scenes_dir}")
+        total = args.num_scenes + args.extra_train_scenes
+        print(f"[1/5] generating {total} synthetic scenes in {scenes_dir}")
         generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
-                         test_fraction=args.test_fraction, image_hw=MODEL_SIZES[args.model_size][1],
-                         progress=not args.no_progress)
+                         test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
+                         image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress)
     else:
         print(f"[1/5] using the scenes in {scenes_dir}")
     return scenes_dir

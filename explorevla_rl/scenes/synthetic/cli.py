@@ -28,12 +28,15 @@ def _run_generate(args: argparse.Namespace) -> int:
     if h < 1 or w < 1:
         raise SystemExit(f"--image-size must be two positive integers H W, got {h} {w}")
     start = time.perf_counter()
+    if args.extra_train_scenes < 0:
+        raise SystemExit(f"--extra-train-scenes must be >= 0, got {args.extra_train_scenes}")
     out = generate_dataset(args.out, num_scenes=args.num_scenes, seed=args.seed,
-                           test_fraction=args.test_fraction, image_hw=(h, w), workers=args.workers,
-                           progress=not args.quiet)
+                           test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
+                           image_hw=(h, w), workers=args.workers, progress=not args.quiet)
     took = time.perf_counter() - start
-    print(f"wrote {args.num_scenes} synthetic scenes to {out} in {took:.1f} s "
-          f"({args.num_scenes / took:.1f} scenes/s, {args.workers} worker(s))")
+    total = args.num_scenes + args.extra_train_scenes
+    print(f"wrote {total} synthetic scenes to {out} in {took:.1f} s "
+          f"({total / took:.1f} scenes/s, {args.workers} worker(s))")
     return 0
 
 
@@ -46,6 +49,8 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--num-scenes", type=int, required=True, help="number of scenes (both splits)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (same seed -> identical files)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of scenes in the test split")
+    p.add_argument("--extra-train-scenes", type=int, default=0,
+                   help="more training scenes after the --num-scenes (the test split stays as it is)")
     p.add_argument("--image-size", type=int, nargs=2, default=[64, 112], metavar=("H", "W"),
                    help="camera image height and width (default 64 112)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),

@@ -56,19 +56,27 @@ def scene_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, dtype=np.uint64)[0] >> 1)
 
 
-def plan_dataset(*, num_scenes: int, seed: int, test_fraction: float = 0.2) -> list[ScenePlan]:
-    """The per-scene plan: road types cycle through `ROAD_TYPES`; the last scenes form the test split."""
+def plan_dataset(*, num_scenes: int, seed: int, test_fraction: float = 0.2,
+                 extra_train_scenes: int = 0) -> list[ScenePlan]:
+    """The per-scene plan: road types cycle through `ROAD_TYPES`; the last scenes form the test split.
+
+    ``extra_train_scenes`` more training scenes follow the ``num_scenes`` (indices ``num_scenes ..``), so
+    that a larger training split leaves the test split of ``(num_scenes, seed, test_fraction)`` as it is,
+    scene for scene.
+    """
     if num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
+    if extra_train_scenes < 0:
+        raise ValueError(f"extra_train_scenes must be >= 0, got {extra_train_scenes}")
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
     n_test = round(num_scenes * test_fraction)
     if test_fraction > 0 and num_scenes >= 2:
         n_test = min(max(n_test, 1), num_scenes - 1)
     plans = []
-    for i in range(num_scenes):
-        split = "train" if i < num_scenes - n_test else "test"
-        j = i if split == "train" else i - (num_scenes - n_test)
+    for i in range(num_scenes + extra_train_scenes):
+        split = "train" if i < num_scenes - n_test or i >= num_scenes else "test"
+        j = i - (num_scenes - n_test) if split == "test" else (i if i < num_scenes else i - n_test)
         log = j // SCENES_PER_LOG
         token = hashlib.sha1(f"explorevla-synthetic:{seed}:{i}".encode()).hexdigest()[:16]
         plans.append(ScenePlan(index=i, seed=scene_seed(seed, i), road_type=ROAD_TYPES[i % len(ROAD_TYPES)],
@@ -102,11 +110,14 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
 
 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
-                     image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
-    """Generate ``num_scenes`` scenes and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
+                     extra_train_scenes: int = 0, image_hw: tuple[int, int] = (64, 112), workers: int = 1,
+                     progress: bool = False) -> Path:
+    """Generate ``num_scenes`` scenes (and ``extra_train_scenes`` more training scenes, `plan_dataset`) and
+    write them with `explorevla_rl.scenes.dataset.write_dataset`."""
     from explorevla_rl.scenes.dataset import write_dataset
 
-    plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction)
+    plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction,
+                         extra_train_scenes=extra_train_scenes)
     scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress)
     by_split: dict[str, list[Scene]] = {"train": [], "test": []}
     for plan, scene in zip(plans, scenes):

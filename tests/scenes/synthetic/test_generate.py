@@ -35,8 +35,23 @@ def test_plan_groups_scenes_into_logs_and_splits():
     assert times == sorted(times) and len(set(times)) == len(times)
 
 
+def test_extra_training_scenes_leave_the_test_split_as_it_is():
+    plans = plan_dataset(num_scenes=50, seed=1, test_fraction=0.2)
+    more = plan_dataset(num_scenes=50, seed=1, test_fraction=0.2, extra_train_scenes=30)
+    assert [p for p in more if p.split == "test"] == [p for p in plans if p.split == "test"]
+    assert [p for p in more[:40]] == [p for p in plans[:40]]  # the first training scenes too
+    extra = more[50:]
+    assert len(extra) == 30 and {p.split for p in extra} == {"train"}
+    assert len({p.token for p in more}) == 80 and len({p.seed for p in more}) == 80
+    assert len({p.log_name for p in more if p.split == "train"}) == 4  # 70 train scenes, 20 per log
+    times = [p.timestamp_us for p in more if p.log_name == extra[-1].log_name]
+    assert len(set(times)) == len(times)
+
+
 @pytest.mark.parametrize(("kwargs", "match"), [({"num_scenes": 0}, "num_scenes must be >= 1"),
-                                               ({"num_scenes": 3, "test_fraction": 1.0}, "test_fraction")])
+                                               ({"num_scenes": 3, "test_fraction": 1.0}, "test_fraction"),
+                                               ({"num_scenes": 3, "extra_train_scenes": -1},
+                                                "extra_train_scenes must be >= 0")])
 def test_bad_arguments_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         plan_dataset(seed=0, **kwargs)
