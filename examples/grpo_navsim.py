@@ -59,9 +59,9 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of the scenes in the test split")
     p.add_argument("--extra-train-scenes", type=int, default=640,
-                   help="more training scenes after the --num-scenes; the test split stays the same 40 scenes. "
-                        "On 160 training scenes stage 1 memorises them and GRPO's gains there do not reach the "
-                        "test split (benchmarks/results/training.md)")
+                   help="more training scenes after the --num-scenes; the test split stays the same 40 "
+                        "scenes. On 160 training scenes stage 1 memorises them and GRPO's gains there do not "
+                        "reach the test split (benchmarks/results/training.md)")
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
     p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
