@@ -19,6 +19,7 @@ _EXPORTS = {
     "paper": "explorevla_rl.training.config",
     "small_cpu": "explorevla_rl.training.config",
     "train_grpo": "explorevla_rl.training.grpo",
+    "ProbeSet": "explorevla_rl.training.probe",
 }
 __all__ = sorted(_EXPORTS)
 
