@@ -1,11 +1,13 @@
 """Reward ablations on the synthetic world: the structure of the paper's Table 5 and Table 6.
 
 Table 5 compares the stage-1 policy with GRPO under three rewards: PDMS alone, the exploration bonus
-alone, and both (the safety-gated reward). Table 6 sweeps the safety threshold delta of the gated reward
-over 0, 0.3, 0.6 and 0.9. Every GRPO row starts from the same stage-1 checkpoint and is evaluated on the
-test split (mean trajectory); with several ``--seeds`` each cell is the mean and the table also gives the
-standard deviation of the PDMS. The scenes and stage 1 are shared with ``examples/grpo_navsim.py``
-(same ``--out``), and made if absent.
+alone, and both (the safety-gated reward). A control row trains with every reward set to 0: the
+advantages vanish and only the anchors (behaviour cloning, KL, hold) move the policy, so it separates
+what the reward teaches from what the anchors do. Table 6 sweeps the safety threshold delta of the gated
+reward over 0, 0.3, 0.6 and 0.9. Every GRPO row starts from the same stage-1 checkpoint and is evaluated
+on the test split (mean trajectory); with several ``--seeds`` each cell is the mean and the table also
+gives the standard deviation of the PDMS. The scenes and stage 1 are shared with
+``examples/grpo_navsim.py`` (same ``--out``), and made if absent.
 
     python examples/ablate_rewards.py --seeds 0 1 2
 """
@@ -25,13 +27,17 @@ from grpo_navsim import build_parser, grpo_config, prepare_scenes, prepare_stage
 from explorevla_rl import defaults
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.tables import COLUMNS, markdown_table, to_json
+from explorevla_rl.rewards import PDMReward, RewardModule
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.training.builders import load_policy_model, resolve_device
 from explorevla_rl.training.grpo import train_grpo
 
 #: Table 5 rows: name -> GRPOConfig changes (None: the stage-1 policy itself)
-TABLE5 = {"stage 1": None, "PDMS reward": {"reward": "pdms"}, "bonus only": {"reward": "bonus"},
+TABLE5 = {"stage 1": None, "control: no reward (anchors only)": {"reward": "pdms"},
+          "PDMS reward": {"reward": "pdms"}, "bonus only": {"reward": "bonus"},
           "PDMS + gated bonus": {"reward": "safety_gated"}}
+#: the row trained with every reward 0 (the PDMS is still scored and logged, with weight 0)
+CONTROL = "control: no reward (anchors only)"
 #: Table 6 rows: the safety threshold delta of the gated reward
 DELTAS = (0.0, 0.3, 0.6, 0.9)
 
@@ -83,8 +89,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"== {name}, seed {seed} -> {out_dir}")
                 config = grpo_config(args, scenes_dir, stage1_dir, out_dir, device=device, seed=seed,
                                      eval_every=0, **changes)
-                checkpoint = Path(train_grpo(config)["checkpoint"])
-            torch.manual_seed(seed)
+                reward = None
+                if name == CONTROL:
+                    reward = RewardModule([PDMReward(config.pdm_version)], weights=[0.0])
+                checkpoint = Path(train_grpo(config, reward=reward)["checkpoint"])
             model = load_policy_model(checkpoint, device=device)
             results[name].append(evaluate(model, test_scenes, version=version))
     for name, delta in zip(sweep, DELTAS):
