@@ -448,7 +448,8 @@ class ProposalGroup:
     """Proposals of several cases that share one sampling, ready for the scorer.
 
     Shapes:
-        poses [B, G, P, 3] (rear-axle frame, NaN-free), prev_poses [B, G, P', 3] or None,
+        poses [B, G, P, 3] (rear-axle frame, NaN-free), prev_poses [B, G, P', 3] or None (the previous
+        frames' proposals, at ``prev_interval_s * (1..P')`` relative to the ego 0.5 s earlier),
         valid bool [B, G] (False where a case has fewer proposals of this sampling: padding rows),
         proposal_index int64 [B, G] (index into the case's ``proposals``, -1 for padding).
 
@@ -469,13 +470,15 @@ class ProposalGroup:
     prev_poses: torch.Tensor | None
     valid: torch.Tensor
     proposal_index: torch.Tensor
+    prev_interval_s: float = 0.5
 
 
 def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
     """Group the proposals of ``cases`` by ``(num_poses, interval_length)`` into ``[B, G, P, 3]`` blocks.
 
     Only cases with at least one proposal of a sampling take part in its group; padding rows repeat the
-    group's first proposal of that case and are marked ``valid=False``.
+    group's first proposal of that case and are marked ``valid=False``. The previous frames of a group
+    come as one tensor with their own interval when they all share one sampling, else not at all.
     """
     keys: dict[tuple[int, float], dict[int, list[int]]] = {}
     for c, case in enumerate(cases):
@@ -488,6 +491,7 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
         width = max(len(v) for v in members.values())
         poses = torch.zeros(len(case_index), width, num_poses, 3, dtype=_F64)
         prev_list: list[list[list] | None] = []
+        prev_sampling: set[tuple[int, float]] = set()
         valid = torch.zeros(len(case_index), width, dtype=torch.bool)
         index = torch.full((len(case_index), width), -1, dtype=torch.int64)
         for b, c in enumerate(case_index):
@@ -496,13 +500,19 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
                 j = props[g] if g < len(props) else props[0]
                 prop = cases[c]["proposals"][j]
                 poses[b, g] = _f64(prop["poses"])
-                prev_list.append(prop.get("prev_frame", {}).get("poses"))
+                prev_frame = prop.get("prev_frame") or {}
+                prev_list.append(prev_frame.get("poses"))
+                sampling = prev_frame.get("sampling") or {}
+                prev_sampling.add(
+                    (len(prev_frame.get("poses") or ()), float(sampling.get("interval_length", 0.5)))
+                )
                 if g < len(props):
                     valid[b, g] = True
                     index[b, g] = j
-        prev_poses = None
-        if all(p is not None for p in prev_list) and len({len(p) for p in prev_list}) == 1:
+        prev_poses, prev_interval_s = None, 0.5
+        if all(p is not None for p in prev_list) and len(prev_sampling) == 1:
             prev_poses = _f64(prev_list).reshape(len(case_index), width, -1, 3)
+            prev_interval_s = next(iter(prev_sampling))[1]
         groups.append(
             ProposalGroup(
                 num_poses=num_poses,
@@ -512,6 +522,7 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
                 prev_poses=prev_poses,
                 valid=valid,
                 proposal_index=index,
+                prev_interval_s=prev_interval_s,
             )
         )
     return groups

@@ -87,7 +87,13 @@ def _score_mode(
     for group in case_proposals(cases):
         batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
         prev = None if group.prev_poses is None or version == "v1" else group.prev_poses.to(device)
-        res = scorer(batch, group.poses.to(device), interval_s=group.interval_s, prev_proposals=prev).cpu()
+        res = scorer(
+            batch,
+            group.poses.to(device),
+            interval_s=group.interval_s,
+            prev_proposals=prev,
+            prev_interval_s=group.prev_interval_s,
+        ).cpu()
         for b, c in enumerate(group.case_index):
             for g in range(group.poses.shape[1]):
                 if group.valid[b, g]:
@@ -246,10 +252,11 @@ def throughput(
             batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
             poses = group.poses.to(device)
             prev = None if version == "v1" or group.prev_poses is None else group.prev_poses.to(device)
-            single = scorer(batch, poses, interval_s=group.interval_s, prev_proposals=prev)["score"]
+            times = {"interval_s": group.interval_s, "prev_interval_s": group.prev_interval_s}
+            single = scorer(batch, poses, prev_proposals=prev, **times)["score"]
             big = poses.repeat(1, repeat, 1, 1)  # [B, G * R, P, 3]
             big_prev = None if prev is None else prev.repeat(1, repeat, 1, 1)
-            kw = {"interval_s": group.interval_s, "prev_proposals": big_prev}
+            kw = {**times, "prev_proposals": big_prev}
             out, s = timed(scorer, batch, big, **kw)
             scores, seconds = out["score"], seconds + s
             prepared, s = timed(scorer.prepare, batch)

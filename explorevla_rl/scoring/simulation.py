@@ -126,6 +126,14 @@ class StateIndex(IntEnum):
     ANGULAR_ACCELERATION = 10
 
 
+def _as_float64(value, device: torch.device | None) -> Tensor:
+    """``value`` as a float64 tensor; numbers and lists go to float64 directly (through float32, a global
+    x of 6.5e5 m would lose 3 cm and a speed 1e-7 m/s)."""
+    if isinstance(value, Tensor):
+        return value.to(device=device, dtype=torch.float64)
+    return torch.as_tensor(value, dtype=torch.float64, device=device)
+
+
 def initial_state(
     pose: Tensor, velocity_mps: Tensor, acceleration_mps2: Tensor, steering_rad: Tensor
 ) -> Tensor:
@@ -145,19 +153,21 @@ def initial_state(
         >>> s.dtype, s.tolist()
         (torch.float64, [1.0, 2.0, 0.5, 5.0, 0.0, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0])
     """
-    pose = torch.as_tensor(pose)
-    dtype, device = torch.float64, pose.device
+    dtype = torch.float64
+    device = pose.device if isinstance(pose, Tensor) else None
+    pose = _as_float64(pose, device)
+    device = pose.device
     parts = {
-        "pose": (pose.to(dtype), 3),
-        "velocity_mps": (torch.as_tensor(velocity_mps, device=device).to(dtype), 2),
-        "acceleration_mps2": (torch.as_tensor(acceleration_mps2, device=device).to(dtype), 2),
+        "pose": (pose, 3),
+        "velocity_mps": (_as_float64(velocity_mps, device), 2),
+        "acceleration_mps2": (_as_float64(acceleration_mps2, device), 2),
     }
     for name, (value, width) in parts.items():
         if value.ndim == 0 or value.shape[-1] != width:
             raise ValueError(
                 f"initial_state: {name} must have a last axis of size {width}, got {tuple(value.shape)}"
             )
-    steering = torch.as_tensor(steering_rad, device=device).to(dtype)[..., None]
+    steering = _as_float64(steering_rad, device)[..., None]
     lead = torch.broadcast_shapes(
         parts["pose"][0].shape[:-1],
         parts["velocity_mps"][0].shape[:-1],

@@ -13,7 +13,8 @@ batched torch, including its integer-microsecond time handling:
   the knots (``np.unwrap``), interpolated and wrapped back to ``[-pi, pi)``.
 
 The time grids depend only on ``(num_poses, interval_s, origin_time_us)`` and are built once with NumPy
-(cached); everything that touches poses is torch and keeps the input's device and dtype.
+(cached); everything that touches poses is torch on the input's device, in float64 at least (global
+coordinates at UTM scale need it: `global_dtype`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "global_dtype",
     "knot_times_us",
     "principal_value",
     "query_times_us",
@@ -69,11 +71,28 @@ def unwrap_angles(angle_rad: Tensor, dim: int = -1) -> Tensor:
     return torch.cat([head, tail], dim=dim)
 
 
+def global_dtype(*tensors: Tensor) -> torch.dtype:
+    """The dtype of global coordinates computed from ``tensors``: their promoted dtype, at least float64.
+
+    Example:
+        >>> global_dtype(torch.zeros(2, dtype=torch.float32), torch.zeros(2, dtype=torch.float32))
+        torch.float64
+    """
+    dtype = torch.float64
+    for t in tensors:
+        dtype = torch.promote_types(dtype, t.dtype)
+    return dtype
+
+
 def relative_to_global(poses_rel: Tensor, origin: Tensor) -> Tensor:
     """Map poses given in the frame of ``origin`` to the global frame (nuPlan ``relative_to_absolute_poses``).
 
     ``X = x0 + cos(h0) x - sin(h0) y``, ``Y = y0 + sin(h0) x + cos(h0) y``,
     ``H = atan2(sin(h0 + h), cos(h0 + h))`` (in ``(-pi, pi]``), with the SE(2) matrix-product arithmetic.
+
+    Global coordinates come back in float64 (or a wider input dtype): float32 holds a UTM-scale
+    position (``y ~ 4.9e6`` m) only to 0.5 m, so neither the origin nor the result is ever cast down
+    to the poses' dtype (float32 policy outputs included).
 
     Shapes:
         poses_rel: ``[..., P, 3]`` (x_m, y_m, heading_rad), origin: ``[..., 3]`` (broadcast against the
@@ -89,7 +108,8 @@ def relative_to_global(poses_rel: Tensor, origin: Tensor) -> Tensor:
             f"relative_to_global expects poses_rel [..., P, 3] and origin [..., 3], got "
             f"{tuple(poses_rel.shape)} and {tuple(origin.shape)}; the last axis must be (x, y, heading)"
         )
-    origin = origin.to(poses_rel.dtype)
+    dtype = global_dtype(poses_rel, origin)
+    poses_rel, origin = poses_rel.to(dtype), origin.to(device=poses_rel.device, dtype=dtype)
     x0, y0, h0 = origin[..., None, 0], origin[..., None, 1], origin[..., None, 2]
     cos0, sin0 = torch.cos(h0), torch.sin(h0)
     x, y, h = poses_rel[..., 0], poses_rel[..., 1], poses_rel[..., 2]
@@ -221,7 +241,8 @@ def resample_to_states(
     num_poses = poses_rel.shape[-2]
     knots = knot_times_us(num_poses, float(interval_s), int(origin_time_us))
     queries = query_times_us(int(num_states), float(dt_s), int(origin_time_us))
-    origin = origin.to(device=poses_rel.device, dtype=poses_rel.dtype)
+    dtype = global_dtype(poses_rel, origin)
+    poses_rel, origin = poses_rel.to(dtype), origin.to(device=poses_rel.device, dtype=dtype)
     global_poses = relative_to_global(poses_rel, origin)  # [..., P, 3]
     lead = torch.broadcast_shapes(global_poses.shape[:-2], origin.shape[:-1])
     global_poses = global_poses.expand(*lead, num_poses, 3)
@@ -273,7 +294,7 @@ def resample_grouped(
     keys = torch.stack(
         [interval_s.double().cpu(), origin_time_us.double().cpu(), num_poses.double().cpu()], -1
     )  # [n, 3]
-    out = poses_rel.new_zeros(n, num_states, 3)
+    out = poses_rel.new_zeros(n, num_states, 3, dtype=global_dtype(poses_rel, origin))
     for key in torch.unique(keys, dim=0):
         sel = (keys == key).all(-1).nonzero().flatten().to(poses_rel.device)
         interval, t_us, count = float(key[0]), int(key[1]), int(key[2])

@@ -102,6 +102,22 @@ def test_proposal_groups_by_sampling(cases):
     assert case["proposals"][j]["kind"] == "ref_dense"
     assert dense.poses[b, g].tolist() == case["proposals"][j]["poses"]
     assert dense.prev_poses.shape[-2:] == (8, 3)
+    assert [g.prev_interval_s for g in groups] == [0.5, 0.5]
+
+
+def test_previous_frames_keep_their_own_sampling(cases):
+    """The previous frame's interval comes from its ``sampling``, not an assumed 0.5 s; a group whose
+    previous frames differ in sampling gets none (rather than one read with the wrong times)."""
+    case = copy.deepcopy(cases[0])
+    for prop in case["proposals"]:
+        prev = prop["prev_frame"]
+        prev["poses"] = [p for p in prev["poses"] for _ in range(2)]  # 16 poses
+        prev["sampling"] = {"num_poses": 16, "interval_length": 0.25}
+    (group,) = case_proposals([case])
+    assert group.prev_interval_s == 0.25 and group.prev_poses.shape[-2] == 16
+    case["proposals"][0]["prev_frame"]["sampling"]["interval_length"] = 0.5
+    (group,) = case_proposals([case])
+    assert group.prev_poses is None
 
 
 def test_expected_outputs(cases):

@@ -2,6 +2,7 @@
 
 import gzip
 import json
+import math
 
 import pytest
 
@@ -79,33 +80,41 @@ def test_command_fails_on_a_changed_reference(public_cases, tmp_path, capsys):
     assert line.split()[3] == "1"  # one mismatch
 
 
-def _moved(case: dict, dx_m: float, dy_m: float) -> dict:
-    """``case`` with every global x, y moved by (dx_m, dy_m): ego states, map, agents and every simulated
-    state; poses in the ego frame (proposals, reference, human, previous frame) stay as they are."""
+def _moved(case: dict, dx_m: float, dy_m: float, rotation_rad: float = 0.0) -> dict:
+    """``case`` rotated by ``rotation_rad`` about the global origin, then moved by (dx_m, dy_m): ego states,
+    map, agents (poses and global velocities) and every simulated state; poses in the ego frame
+    (proposals, reference, human, previous frame) and body-frame velocities stay as they are."""
     case = json.loads(json.dumps(case))
+    cos, sin = math.cos(rotation_rad), math.sin(rotation_rad)
 
-    def xy(row):  # [x, y, ...] in place
-        row[0] += dx_m
-        row[1] += dy_m
+    def xy(row, heading: bool = False):  # [x, y, (heading), ...] in place
+        x, y = row[0], row[1]
+        row[0] = cos * x - sin * y + dx_m if rotation_rad else x + dx_m
+        row[1] = sin * x + cos * y + dy_m if rotation_rad else y + dy_m
+        if heading and rotation_rad:
+            row[2] = math.atan2(math.sin(row[2] + rotation_rad), math.cos(row[2] + rotation_rad))
 
     for state in [case["ego"], case.get("prev_ego"), *case["ego_past"]]:
         if state is not None:
-            state["x"] += dx_m
-            state["y"] += dy_m
+            row = [state["x"], state["y"], state["heading"]]
+            xy(row, heading=True)
+            state["x"], state["y"], state["heading"] = row
     for polygon in case["map"]["polygons"]:
         for row in polygon["exterior"]:
             xy(row)
     for row in case["map"]["centerline"]:
-        xy(row)
+        xy(row, heading=True)
     for agent in case["agents"]:
         for row in agent["poses"]:
-            xy(row)
+            xy(row, heading=True)
+        for v in agent["velocities"]:
+            v[0], v[1] = cos * v[0] - sin * v[1], sin * v[0] + cos * v[1]
     rows = [*case["reference"]["sim_states"], *((case.get("human") or {}).get("sim_states") or [])]
     for proposal in case["proposals"]:
         rows += [*proposal["sim_states"], *proposal["interp_states"]]
         rows += proposal["v2"]["prev_sim_states"] or []
     for row in rows:
-        xy(row)
+        xy(row, heading=True)
     return case
 
 
@@ -118,3 +127,20 @@ def test_cases_moved_to_utm_scale_still_match_official_navsim(public_cases):
     bad = [r for r in rows if r.mismatches]
     assert not bad, "\n" + format_table(bad)
     assert all(r.cases == 50 for r in rows)
+
+
+def test_cases_turned_towards_pi_at_utm_scale_match_official_navsim_in_the_previous_frame(public_cases):
+    """Each case turned so that its ego heads within 3e-3 rad of +pi or -pi (its paths cross the wrap) and
+    moved to UTM scale (1e5 to 5e6 m): every output, the previous frame's simulated states included,
+    still matches the official numbers of the unmoved case."""
+    offsets = [(1e5, 1e5), (6.5e5, 4.9e6), (5e6, 5e6), (3e5, 3e6)]
+    moved = []
+    for k, case in enumerate(public_cases[3::16]):
+        target = (math.pi - 1e-3 * (k % 3 + 1)) * (1 if k % 2 else -1)
+        moved.append(_moved(case, *offsets[k % len(offsets)], rotation_rad=target - case["ego"]["heading"]))
+    assert max(abs(abs(c["prev_ego"]["heading"]) - math.pi) for c in moved) < 0.2
+    rows = check_cases(moved)
+    bad = [r for r in rows if r.mismatches]
+    assert not bad, "\n" + format_table(bad)
+    prev = next(r for r in rows if r.metric == "v2/prev_sim_states")
+    assert prev.cases == 13 and prev.values == 104

@@ -352,3 +352,41 @@ def test_matches_the_literal_official_algorithm_on_stress_inputs():
     theirs = torch.from_numpy(numpy_simulate(ref.numpy(), s0.numpy()))
     assert (ours[..., StateIndex.STEERING_ANGLE].abs() >= math.pi / 3 - 1e-12).any(dim=-1).sum() > 10
     assert _max_state_diff(ours, theirs) < 1e-8
+
+
+def test_initial_state_from_python_numbers_keeps_float64_values():
+    """Numbers and lists go to float64 directly, not through float32 (a 6.5e5 m x would lose 3 cm)."""
+    x_m, y_m, v_mps = 6.5e5 + 0.123456, 4.9e6 + 0.654321, 7.38259967
+    s = initial_state([x_m, y_m, 3.1], [v_mps, 0.0], [0.89021332, 0.0], 0.01)
+    assert s.dtype == F64
+    assert s[: StateIndex.VELOCITY_X + 1].tolist() == [x_m, y_m, 3.1, v_mps]
+    assert s[StateIndex.ACCELERATION_X].item() == 0.89021332 and s[StateIndex.STEERING_ANGLE].item() == 0.01
+
+
+@pytest.mark.parametrize("offset_m", [(1e5, 1e5), (6.5e5, 4.9e6), (5e6, 5e6)])
+def test_previous_frames_at_utm_scale_near_pi_with_long_displacements_are_exact(offset_m):
+    """The previous frame's proposals (relative to the ego 0.5 s earlier) at UTM scale, headings near +-pi
+    and up to 160 m long, simulate as the same frames at the origin shifted back (translation changes
+    nothing in exact arithmetic: a float32 step or a lost low digit would show here)."""
+    g = torch.Generator().manual_seed(3)
+    n = 256
+    speed = 40.0 * torch.rand(n, 1, generator=g, dtype=F64)
+    accel = 6.0 * (torch.rand(n, 1, generator=g, dtype=F64) - 0.5)
+    curvature = 0.1 * (torch.rand(n, 1, generator=g, dtype=F64) - 0.5)
+    t = torch.arange(1, 9, dtype=F64) * 0.5
+    s = speed * t + 0.5 * accel * t**2
+    yaw = curvature * s
+    poses = torch.stack([torch.sin(yaw) / curvature, (1 - torch.cos(yaw)) / curvature, yaw], -1)  # [n, 8, 3]
+    heading = math.pi - 2e-3 * torch.rand(n, generator=g, dtype=F64)
+    heading = torch.where(torch.rand(n, generator=g) < 0.5, heading, -heading)  # both sides of +-pi
+    xy = 100.0 * torch.rand(n, 2, generator=g, dtype=F64)
+    local = torch.cat([xy, heading[:, None]], -1)  # [n, 3] previous ego poses near the origin
+    shift = torch.tensor([*offset_m, 0.0], dtype=F64)
+    states = []
+    for origin in (local, local + shift):
+        s0 = initial_state(origin, torch.cat([speed, 0 * speed], -1), torch.cat([accel, 0 * accel], -1), 0.0)
+        ref = resample_to_states(poses, origin, interval_s=0.5, origin_time_us=9_500_000)
+        states.append(simulate(ref, s0))
+    states[1][..., :2] -= shift[:2]
+    assert s.amax() > 150.0  # long previous-frame displacements
+    assert _max_state_diff(states[1], states[0]) < 1e-7

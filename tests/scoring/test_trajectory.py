@@ -147,3 +147,22 @@ def test_grouped_resampling_equals_one_call_per_row():
         assert torch.equal(out[i], one[0]), i
     same = resample_grouped(poses, origin, 0.5, torch.full((5,), 10_000_000))  # one group: one call
     assert torch.equal(same, resample_to_states(poses, origin, interval_s=0.5, origin_time_us=10_000_000))
+
+
+@pytest.mark.parametrize("offset_m", [(1e5, 1e5), (6.5e5, 4.9e6), (5e6, -5e6)])
+def test_float32_poses_at_utm_scale_give_the_float64_global_poses(offset_m):
+    """A policy's float32 poses never pull the global origin down to float32 (0.5 m steps at 4.9e6 m)."""
+    g = torch.Generator().manual_seed(1)
+    scale = torch.tensor([12.0, 1.0, 0.2])
+    poses32 = torch.cumsum(torch.rand(6, 8, 3, generator=g), dim=1) * scale  # [6, 8, 3] float32
+    origin = torch.rand(6, 3, generator=g, dtype=F64) * 100.0
+    origin[:, 0] += offset_m[0]
+    origin[:, 1] += offset_m[1]
+    origin[:, 2] = math.pi - 1e-3 * origin[:, 2] / 100.0  # headings near +pi
+    want = resample_to_states(poses32.double(), origin, interval_s=0.5, origin_time_us=9_500_000)
+    got = resample_to_states(poses32, origin, interval_s=0.5, origin_time_us=9_500_000)
+    assert got.dtype == F64
+    assert (got - want).abs().max().item() == 0.0
+    grouped = resample_grouped(poses32, origin, 0.5, torch.full((6,), 9_500_000), torch.full((6,), 8))
+    assert grouped.dtype == F64 and (grouped - want).abs().max().item() == 0.0
+    assert relative_to_global(poses32, origin).dtype == F64
