@@ -12,7 +12,8 @@ Reads top to bottom:
    metrics, save the final checkpoint.
 
 Every ``checkpoint_every`` steps the model (``model.safetensors`` + ``config.json``) and the trainer state
-(``trainer_state.pt``: optimizer, scheduler, step) are written atomically; ``resume=True`` continues from
+(optimizer, scheduler, step: safetensors + JSON, no pickle, `stage1_checkpoint`) are written atomically, the
+trainer state's manifest last; ``resume=True`` continues from them once the manifest vouches for all of
 them. Losses go to ``OUT/logs/stage1/scalars/*.csv`` (TorchRL ``CSVLogger``).
 
 Data parallel (``torchrun --nproc_per_node=W -m explorevla_rl.cli train-stage1 ...``): step s draws its
@@ -66,6 +67,12 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
+from explorevla_rl.world_model.stage1_checkpoint import (
+    TRAINER_MANIFEST,
+    has_trainer_state,
+    read_trainer_state,
+    write_trainer_state,
+)
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 from explorevla_rl.world_model.tokenizer_training import (
     fit_tokenizer,
@@ -82,7 +89,7 @@ __all__ = [
     "train_stage1",
 ]
 
-TRAINER_STATE = "trainer_state.pt"
+TRAINER_STATE = TRAINER_MANIFEST
 COUNTERFACTUALS = "counterfactuals.pt"
 
 
@@ -272,12 +279,6 @@ def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 
     return {"test_future_ce": ce / tokens, "test_future_token_acc": acc / tokens, "test_plan_ade_m": ade / n}
 
 
-def _save_trainer_state(path: Path, state: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def _counterfactual_tokens(
     config: Stage1Config, tokenizer: ImageTokenizer, train: SceneArrays, scenes: Sequence | None
 ) -> dict[str, torch.Tensor]:
@@ -445,10 +446,9 @@ def _train_stage1(
 
     # 2.-3. pre-training and SFT -----------------------------------------------------------------------
     total = config.pretrain_steps + config.sft_steps
-    state_path = out / TRAINER_STATE
-    if distributed.broadcast_object(config.resume and state_path.is_file() and (out / CONFIG).is_file()):
+    if distributed.broadcast_object(config.resume and has_trainer_state(out) and (out / CONFIG).is_file()):
+        trainer_state = read_trainer_state(out, map_location=device)  # verified before the model is read
         model, _ = load_checkpoint(out, device=device)
-        trainer_state = torch.load(state_path, map_location=device, weights_only=False)
     else:
         model, trainer_state = UnifiedModel(mc, tokenizer=tokenizer).to(device), None
     params = [p for p in model.parameters() if p.requires_grad]
@@ -480,9 +480,7 @@ def _train_stage1(
                 extra={"step": step, "total_steps": total, **extra},
                 extra_normalizers=others,
             )
-            _save_trainer_state(
-                state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
-            )
+            write_trainer_state(out, step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict())
         distributed.barrier()
 
     model.train()

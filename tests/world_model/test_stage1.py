@@ -1,14 +1,17 @@
 import csv
+import json
+import pathlib
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers, read_extra
 from explorevla_rl.world_model.config import Stage1Config
 from explorevla_rl.world_model.data import SceneArrays, tokenize_arrays
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1 import TRAINER_STATE, stage1_loss, train_stage1
+from explorevla_rl.world_model.stage1 import stage1_loss, train_stage1
 
 from .conftest import tiny_config
 
@@ -86,10 +89,43 @@ def test_train_stage1_runs_logs_and_resumes(tmp_path):
     extra = read_extra(out)
     assert extra["complete"] and extra["step"] == 6 and "test_future_ce" in extra
     assert (out / "tokenizer" / "config.json").is_file()
-    assert torch.load(out / TRAINER_STATE, weights_only=False)["step"] == 6
+    assert json.loads((out / "trainer_state.json").read_text())["step"] == 6
+    assert not (out / "trainer_state.pt").exists()  # no pickle is written
     # resume with two more SFT steps: it continues at step 6 instead of starting over
     train_stage1(_config(tmp_path, sft_steps=5, resume=True), train_arrays=train, test_arrays=test)
     assert read_extra(out)["step"] == 8
     with open(out / "logs" / "stage1" / "scalars" / "loss.csv") as fh:
         steps = [int(row[0]) for row in csv.reader(fh)]
     assert steps == list(range(8))
+
+
+class _Payload:
+    """Unpickling this writes a marker file: what a crafted trainer state could do."""
+
+    def __init__(self, marker: pathlib.Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (pathlib.Path.write_text, (self.marker, "payload ran"))
+
+
+class _Killed(BaseException):
+    """A kill at a chosen instant (a BaseException: nothing on the way catches it)."""
+
+
+def _weights(out):
+    return load_file(str(out / "model.safetensors"))
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_resume_never_unpickles_a_trainer_state(tmp_path):
+    """A crafted ``trainer_state.pt`` in a stage-1 directory is refused by name, never unpickled."""
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path, sft_steps=1), train_arrays=train, test_arrays=test)
+    for name in ("trainer_state.json", "trainer_state.safetensors"):
+        (out / name).unlink(missing_ok=True)
+    marker = tmp_path / "marker"
+    torch.save({"step": 2, "optimizer": _Payload(marker), "scheduler": {}}, out / "trainer_state.pt")
+    with pytest.raises(ValueError, match=r"trainer_state\.pt is a pickle .* not loaded"):
+        train_stage1(_config(tmp_path, sft_steps=3, resume=True), train_arrays=train, test_arrays=test)
+    assert not marker.exists()
