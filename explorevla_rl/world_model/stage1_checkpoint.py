@@ -4,11 +4,14 @@ A resumable stage-1 directory holds the model checkpoint (``model.safetensors`` 
 `world_model.checkpoint`) and::
 
     trainer_state.safetensors   every tensor of the optimizer and scheduler state
-    trainer_state.json          the rest as plain JSON, and the step (written last, atomically)
+    trainer_state.json          the rest as plain JSON, the step, and the SHA-256 of the three files above
+                                (the manifest: written last, atomically)
 
 Nothing here unpickles: tensors come from safetensors, everything else from JSON, so a crafted file can
-at worst fail to load. A ``trainer_state.pt`` written by an older version (a pickle) is refused, not
-loaded.
+at worst fail to load. The checkpoint is one unit: `read_trainer_state` checks the manifest's hashes
+against the files on disk and the step recorded in ``config.json``, and refuses a directory where a kill
+between two writes left files of different steps, naming the files and steps. A ``trainer_state.pt``
+written by an older version (a pickle) is refused, not loaded.
 
 Example:
     >>> import tempfile, torch
@@ -30,6 +33,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -41,7 +45,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from explorevla_rl.world_model.checkpoint import atomic_write_bytes
+from explorevla_rl.world_model.checkpoint import CONFIG, WEIGHTS, atomic_write_bytes
 
 __all__ = [
     "LEGACY_TRAINER_STATE",
@@ -58,7 +62,17 @@ TRAINER_MANIFEST = "trainer_state.json"
 LEGACY_TRAINER_STATE = "trainer_state.pt"
 FORMAT = "explorevla-rl/stage1-trainer-state"
 FORMAT_VERSION = 1
+#: the files whose hashes the manifest records, in write order
+_UNIT = (WEIGHTS, CONFIG, TRAINER_TENSORS)
 _TENSOR, _TUPLE, _ITEMS, _FLOAT = "__tensor__", "__tuple__", "__items__", "__float__"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _encode(value: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
@@ -112,7 +126,7 @@ def write_trainer_state(
     """Write the trainer state of ``step`` beside the model checkpoint already saved in ``directory``.
 
     ``optimizer`` and ``scheduler`` are their ``state_dict()``. The tensors go to `TRAINER_TENSORS`,
-    then the manifest (`TRAINER_MANIFEST`), last.
+    then the manifest (`TRAINER_MANIFEST`) with the hashes of the model files and the tensors, last.
     """
     out = Path(directory)
     tensors: dict[str, torch.Tensor] = {}
@@ -125,6 +139,7 @@ def write_trainer_state(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "step": int(step),
+        "sha256": {name: _sha256(out / name) for name in _UNIT},
         **body,
     }
     atomic_write_bytes(out / TRAINER_MANIFEST, json.dumps(manifest, indent=1).encode())
@@ -136,6 +151,14 @@ def has_trainer_state(directory: str | os.PathLike) -> bool:
     return (out / TRAINER_MANIFEST).is_file() or (out / LEGACY_TRAINER_STATE).is_file()
 
 
+def _config_step(out: Path) -> int | None:
+    try:
+        step = json.loads((out / CONFIG).read_text()).get("extra", {}).get("step")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return step if isinstance(step, int) and not isinstance(step, bool) else None
+
+
 def read_trainer_state(
     directory: str | os.PathLike, *, map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
@@ -143,8 +166,9 @@ def read_trainer_state(
 
     Raises:
         ValueError: a legacy pickle (``trainer_state.pt``); a manifest that is not the format's JSON; a
-            damaged tensor file.
-        FileNotFoundError: no trainer state.
+            file whose hash differs from the manifest's (a kill between two writes, or an edit), or a
+            ``config.json`` at another step: the message names the files and steps; a damaged tensor file.
+        FileNotFoundError: no trainer state (or a file of the unit missing).
     """
     out = Path(directory)
     manifest_path = out / TRAINER_MANIFEST
@@ -165,9 +189,25 @@ def read_trainer_state(
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{manifest_path}: format_version {manifest.get('format_version')!r} is not "
                          f"supported (this library reads {FORMAT_VERSION})")
-    step = manifest.get("step")
-    if not isinstance(step, int) or isinstance(step, bool):
-        raise ValueError(f"{manifest_path}: its step entry is missing or malformed")
+    step, hashes = manifest.get("step"), manifest.get("sha256")
+    if not isinstance(step, int) or isinstance(step, bool) or not isinstance(hashes, dict):
+        raise ValueError(f"{manifest_path}: its step and sha256 entries are missing or malformed")
+    changed = []
+    for name in _UNIT:
+        path = out / name
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is missing from the stage-1 checkpoint; {restart}")
+        if hashes.get(name) != _sha256(path):
+            changed.append(name)
+    config_step = _config_step(out)
+    if changed or config_step != step:
+        files = ", ".join(changed) if changed else "none"
+        raise ValueError(
+            f"the stage-1 checkpoint in {out} is not one unit: {TRAINER_MANIFEST} was written at step "
+            f"{step}, {CONFIG} says step {config_step}, and the files changed since the manifest: "
+            f"{files} (a run killed between writing the model and the trainer state, or an edited "
+            f"file); resuming would mix steps. {restart}"
+        )
     try:
         tensors = load_file(str(out / TRAINER_TENSORS), device=str(map_location))
     except (SafetensorError, OSError, ValueError) as err:

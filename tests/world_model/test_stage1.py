@@ -129,3 +129,60 @@ def test_resume_never_unpickles_a_trainer_state(tmp_path):
     with pytest.raises(ValueError, match=r"trainer_state\.pt is a pickle .* not loaded"):
         train_stage1(_config(tmp_path, sft_steps=3, resume=True), train_arrays=train, test_arrays=test)
     assert not marker.exists()
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_a_kill_between_model_and_trainer_state_is_refused_on_resume(tmp_path, monkeypatch):
+    """Killed after the step-4 model was written but before its trainer state: the directory holds a step-4
+    model and a step-2 optimizer; resuming would mix them, so it is refused naming both steps."""
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    calls = {"n": 0}
+    original = torch.optim.AdamW.state_dict
+
+    def state_dict_then_killed(self):  # the trainer state is read right after the model is saved
+        calls["n"] += 1
+        if calls["n"] == 2:  # the checkpoint of step 4
+            raise _Killed
+        return original(self)
+
+    monkeypatch.setattr(torch.optim.AdamW, "state_dict", state_dict_then_killed)
+    with pytest.raises(_Killed):
+        train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
+    monkeypatch.setattr(torch.optim.AdamW, "state_dict", original)
+    assert read_extra(tmp_path / "ckpt")["step"] == 4
+    with pytest.raises(ValueError, match=r"not one unit: trainer_state\.json was written at step 2, "
+                                         r"config\.json says step 4.*model\.safetensors, config\.json"):
+        train_stage1(_config(tmp_path, resume=True), train_arrays=train, test_arrays=test)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_resume_after_a_clean_kill_ends_with_the_uninterrupted_weights(tmp_path, monkeypatch):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    whole = train_stage1(_config(tmp_path / "whole"), train_arrays=train, test_arrays=test)
+    original = torch.optim.AdamW.step
+    steps = {"n": 0}
+
+    def step_then_killed(self, *args, **kwargs):  # killed in step 5, after the step-4 checkpoint
+        steps["n"] += 1
+        if steps["n"] == 5:
+            raise _Killed
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_killed)
+    with pytest.raises(_Killed):
+        train_stage1(_config(tmp_path / "cut"), train_arrays=train, test_arrays=test)
+    monkeypatch.setattr(torch.optim.AdamW, "step", original)
+    cut = train_stage1(_config(tmp_path / "cut", resume=True), train_arrays=train, test_arrays=test)
+    a, b = _weights(whole), _weights(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_an_edited_model_file_is_refused_on_resume(tmp_path):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
+    data = bytearray((out / "model.safetensors").read_bytes())
+    data[-1] ^= 0x01  # same size, one bit of one weight
+    (out / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"changed since the manifest: model\.safetensors \("):
+        train_stage1(_config(tmp_path, sft_steps=4, resume=True), train_arrays=train, test_arrays=test)

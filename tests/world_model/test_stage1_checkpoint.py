@@ -8,6 +8,7 @@ import torch
 
 from explorevla_rl.world_model.stage1_checkpoint import (
     TRAINER_MANIFEST,
+    TRAINER_TENSORS,
     read_trainer_state,
     write_trainer_state,
 )
@@ -43,6 +44,15 @@ def test_optimizer_and_scheduler_round_trip_exactly(tmp_path):
             assert torch.equal(got["state"][pid][key], value)
 
 
+def test_a_truncated_tensor_file_is_refused_by_name(tmp_path):
+    _, opt, sched = _unit(tmp_path)
+    write_trainer_state(tmp_path, step=5, optimizer=opt.state_dict(), scheduler=sched.state_dict())
+    data = (tmp_path / TRAINER_TENSORS).read_bytes()
+    (tmp_path / TRAINER_TENSORS).write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=r"changed since the manifest: trainer_state\.safetensors"):
+        read_trainer_state(tmp_path)
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [
@@ -50,7 +60,7 @@ def test_optimizer_and_scheduler_round_trip_exactly(tmp_path):
         ("[" * 100_000 + "]" * 100_000, r"trainer_state\.json: not valid JSON \(RecursionError"),
         (json.dumps({"format": "other"}), r"not a stage-1 trainer state"),
         (json.dumps({"format": "explorevla-rl/stage1-trainer-state", "format_version": 1, "step": "5"}),
-         r"step entry is missing or malformed"),
+         r"step and sha256 entries are missing or malformed"),
     ],
 )
 def test_a_damaged_manifest_is_refused_by_name(tmp_path, text, match):
