@@ -6,8 +6,12 @@ Layout of a cache directory::
     strings.json   per scene: identity strings, token lists (unpadded) and its own sizes
     tensors/       the tensor fields of the stacked ``Scene [N]`` (`tensordict` memmap, one file per field)
 
-`SceneCache.build` writes it into a temporary directory and renames it into place, under a file lock, so
-concurrent processes build it once and never see half a cache. `SceneCache.gather` returns a padded
+`SceneCache.build` writes it into a temporary directory (``<name>.building-<pid>``) and renames it into
+place, under a file lock, so concurrent processes build it once and never see half a cache. The memmap
+files are allocated in full before they are written (``posix_fallocate``), after a free-space check: a full
+disk raises ``OSError`` (``ENOSPC``) naming the path and the bytes needed, where a growing mapping would
+kill the process with SIGBUS. Temporary directories of builds whose process died are removed by the next
+build or open (`remove_stale_builds`). `SceneCache.gather` returns a padded
 ``Scene [B]`` equal to ``stack_scenes(scenes, sizes)``; `SceneCache.scene` returns one scene unpadded, equal
 to the scene as written.
 
@@ -28,7 +32,9 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
+import glob
 import json
 import os
 import shutil
@@ -83,6 +89,79 @@ def build_lock(directory: Path, *, optional: bool = False):
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_builds(directory: str | os.PathLike) -> list[Path]:
+    """Remove the ``<name>.building-<pid>`` directories beside ``directory`` whose process is gone (a build
+    killed before it could clean up); returns what was removed. Builds of live processes are left alone.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> (root / "all.building-999999999").mkdir(); (root / f"all.building-{os.getpid()}").mkdir()
+        >>> [p.name for p in remove_stale_builds(root / "all")], sorted(p.name for p in root.iterdir())
+        (['all.building-999999999'], ['all.building-...'])
+    """
+    directory = Path(directory)
+    removed = []
+    for tmp in sorted(directory.parent.glob(f"{glob.escape(directory.name)}.building-*")):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not tmp.exists():
+                removed.append(tmp)
+    return removed
+
+
+def _no_space(path: Path, needed: int, free: int, err: OSError | None = None) -> OSError:
+    detail = f" ({err.strerror})" if err is not None and err.strerror else ""
+    return OSError(
+        errno.ENOSPC,
+        f"no space for the scene cache at {path}: it needs {needed:,} bytes, {free:,} are free{detail}; "
+        "free some space (or put the dataset on a larger disk), or read it with "
+        "SceneDataset(..., cache=False)",
+        str(path),
+    )
+
+
+def _reserve(directory: Path, needed: int) -> None:
+    """Allocate the blocks of every memmap file under ``directory`` now, so that no page written through the
+    mapping can meet a full disk (SIGBUS); a full disk raises ENOSPC here instead."""
+    for file in sorted(directory.rglob("*.memmap")):
+        fd = os.open(file, os.O_RDWR)
+        try:
+            size = os.fstat(fd).st_size
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except OSError as err:
+                if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise _no_space(directory.parent, needed, shutil.disk_usage(directory).free, err) from err
+                if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                    raise
+                _write_zeros(fd, size, directory, needed)  # a file system without fallocate
+        finally:
+            os.close(fd)
+
+
+def _write_zeros(fd: int, size: int, directory: Path, needed: int) -> None:
+    block = bytes(1 << 20)
+    for offset in range(0, size, len(block)):
+        try:
+            os.pwrite(fd, block[: min(len(block), size - offset)], offset)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise _no_space(directory.parent, needed, shutil.disk_usage(directory).free, err) from err
+            raise
 
 
 class SceneCache:
@@ -144,6 +223,7 @@ class SceneCache:
         tmp = directory.with_name(f"{directory.name}.building-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
+        remove_stale_builds(directory)
         try:
             rows = range(num_scenes) if rows is None else rows
             strings = cls._fill(tmp, zip(rows, scenes), num_scenes, dict(sizes))
@@ -181,8 +261,13 @@ class SceneCache:
                     )
                     for name in _TENSOR_FIELDS
                 }
-                # a sparse file per field (zeros), then the fields padded with -1 filled in place
+                # a file per field, allocated in full (zeros), then the fields padded with -1 filled in place
+                needed = num_scenes * sum(t.numel() * t.element_size() for t in template.values())
+                free = shutil.disk_usage(tmp).free
+                if needed > free:
+                    raise _no_space(tmp.parent, needed, free)
                 memmap = TensorDict(template, batch_size=[]).expand(num_scenes).memmap_like(tmp / "tensors")
+                _reserve(tmp / "tensors", needed)
                 for name, value in PAD_VALUES.items():
                     memmap.get(name).fill_(value)
             own = _own_sizes(scene)

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from explorevla_rl.scenes.cache import SceneCache, build_lock
+from explorevla_rl.scenes.cache import SceneCache, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
@@ -392,6 +392,7 @@ class SceneDataset:
             self._cache_looked = True
             if (self.cache_dir / "meta.json").is_file():
                 with build_lock(self.cache_dir, optional=True):
+                    remove_stale_builds(self.cache_dir)
                     self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
         return self._cache
 

@@ -1,5 +1,9 @@
+import errno
 import json
 import os
+import re
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -98,3 +102,74 @@ def test_cache_build_refuses_mismatched_scenes(tmp_path):
     cache = SceneCache.build(tmp_path / "c", [random_scene(0, num_agents=1)], sizes=sizes, source_hash="x")
     with pytest.raises(IndexError, match="out of range for a cache of 1"):
         cache.gather([1])
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A 2 MiB tmpfs (root only): a disk that fills up."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mount = tmp_path / "fs"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)
+
+
+_BUILD_TOO_BIG = """
+import sys
+from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.scenes.cache import SceneCache
+scenes = [Scene.blank(num_agents=3, token=f"s{i}", image_hw=(64, 64)) for i in range(40)]
+sizes = {"A": 3, "Q": 0, "V": 4, "C": 2, "L": 0, "R": 50}
+SceneCache.build(sys.argv[1], scenes, sizes=sizes, source_hash="h")
+"""
+
+
+def test_a_full_disk_raises_enospc_naming_path_and_bytes_instead_of_sigbus(small_tmpfs):
+    """40 scenes of 64x64 frames need about 4 MB on a 2 MiB disk: an OSError, not a SIGBUS, and no
+    temporary build directory left behind."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    run = subprocess.run([sys.executable, "-c", _BUILD_TOO_BIG, str(small_tmpfs / "c")], capture_output=True,
+                         text=True, env=env, timeout=120)
+    assert run.returncode == 1, (run.returncode, run.stderr[-2000:])  # -7 = killed by SIGBUS
+    assert re.search(rf"OSError: \[Errno 28\] no space for the scene cache at {small_tmpfs}: it needs "
+                     r"[\d,]+ bytes, [\d,]+ are free", run.stderr), run.stderr[-2000:]
+    assert list(small_tmpfs.iterdir()) == []
+
+
+def test_memmap_files_are_allocated_before_they_are_written(small_tmpfs):
+    """The free-space check can pass and the disk still fill before the pages are written (another writer):
+    the files' blocks are reserved up front, so that fails with ENOSPC too."""
+    from explorevla_rl.scenes.cache import _reserve
+
+    tensors = small_tmpfs / "c.building-1" / "tensors"
+    tensors.mkdir(parents=True)
+    with open(tensors / "camera_image.memmap", "wb") as fh:
+        fh.truncate(4 << 20)  # a sparse 4 MiB file on the 2 MiB disk, as a memmap is created
+    with pytest.raises(OSError, match=r"no space for the scene cache at .*: it needs 4,194,304 bytes") as err:
+        _reserve(tensors, 4 << 20)
+    assert err.value.errno == errno.ENOSPC
+
+
+def test_stale_build_directories_of_dead_processes_are_removed_on_open(tmp_path):
+    root = write_dataset(tmp_path / "ds", {"train": _scenes()[:2]})
+    ds = SceneDataset(root)
+    ds.batch([0])
+    cache_dir = root / "cache" / "all"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True)
+    stale = cache_dir.with_name(f"all.building-{int(dead.stdout)}")  # a build killed with SIGKILL
+    (stale / "tensors").mkdir(parents=True)
+    alive = cache_dir.with_name(f"all.building-{os.getppid()}")  # a build still running elsewhere
+    alive.mkdir()
+    SceneDataset(root)[0]  # opening the cache
+    assert not stale.exists() and alive.exists()
+    stale = cache_dir.with_name(f"train.building-{int(dead.stdout)}")
+    (stale / "tensors").mkdir(parents=True)
+    SceneDataset(root, split="train").batch([1])  # a build of cache/train
+    assert not stale.exists() and alive.exists()
