@@ -28,6 +28,8 @@ Example:
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
@@ -36,17 +38,20 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TextIO
 
 import torch
 
 from explorevla_rl.scenes.cache import SceneCache, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
+from explorevla_rl.scenes.mcap_records import atomic_write
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
 
 INDEX_FILE = "index.json"
 LOGS_DIR = "logs"
 CACHE_DIR = "cache"
+WRITE_LOCK = ".write.lock"
 _LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _SIZE_GROUPS = ("A", "Q", "V", "C", "L", "R")
 
@@ -59,6 +64,10 @@ class DatasetWriter:
     so an interrupted conversion never leaves an index that lists files it did not finish; logs already
     written stay complete (each is written atomically). Use it as a context manager: the index is written
     only when the block ends without an exception.
+
+    From its first log to `close`, the writer holds an exclusive lock on the directory (``fcntl.flock`` on
+    ``.write.lock`` in it): a second writer of the same directory, in this process or another, fails with
+    ``BlockingIOError`` naming the directory and the process that holds it, instead of mixing two datasets.
 
     Example:
         >>> import tempfile
@@ -82,13 +91,48 @@ class DatasetWriter:
         self._sizes: dict[str, int] = {}
         self._split_rank: dict[str, int] = {}
         self._started = False
+        self._lock: TextIO | None = None
+        self._closed = False
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
+        try:
+            if exc_type is None and not self._closed:
+                self.close()
+        finally:
+            self._unlock()
+
+    def _take_lock(self) -> None:
+        """Hold the directory's write lock (or fail naming who holds it)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / WRITE_LOCK
+        lock = open(path, "a+")  # noqa: SIM115  (held until close)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            lock.seek(0)
+            holder = lock.read().strip() or "unknown"
+            lock.close()
+            raise BlockingIOError(
+                errno.EWOULDBLOCK,
+                f"the dataset at {self.out_dir} is being written by another writer (process {holder} holds "
+                f"{path}); wait for it to finish, or write to another directory",
+            ) from err
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        self._lock = lock
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            self._lock.truncate(0)  # a finished dataset holds no process id (the same scenes, the same bytes)
+            self._lock.flush()
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
 
     def check(self, scene: Scene, split: str) -> Scene:
         """Check one scene against the dataset so far; returns it with ``data_split`` filled in."""
@@ -139,6 +183,7 @@ class DatasetWriter:
                              "log in one write_log call")
         checked = [self.check(scene, name) for scene, name in zip(scenes, splits)]
         if not self._started:  # the old index would list files this writer is replacing
+            self._take_lock()
             (self.out_dir / INDEX_FILE).unlink(missing_ok=True)
             self._started = True
         ordered = sorted(checked, key=lambda s: int(s.timestamp_us))  # stable: ties keep their order
@@ -159,7 +204,9 @@ class DatasetWriter:
 
     def close(self, *, order: Sequence[str] | None = None) -> Path:
         """Write ``index.json``: scenes split by split (in order of first appearance), each split in the
-        order written, or in ``order`` (every token once). Returns ``out_dir``."""
+        order written, or in ``order`` (every token once). Returns ``out_dir``. Closing twice writes once."""
+        if self._closed:
+            return self.out_dir
         if not self._entries:
             raise ValueError(f"no scenes given to write under {self.out_dir}")
         if order is None:
@@ -174,9 +221,10 @@ class DatasetWriter:
             "sizes": {g: self._sizes.get(g, 0) for g in _SIZE_GROUPS},
             "scenes": entries,
         }
-        tmp = self.out_dir / (INDEX_FILE + ".partial")
-        tmp.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, self.out_dir / INDEX_FILE)
+        text = (json.dumps(index, indent=1, sort_keys=True) + "\n").encode()
+        atomic_write(self.out_dir / INDEX_FILE, lambda stream: stream.write(text))
+        self._closed = True
+        self._unlock()
         return self.out_dir
 
 
@@ -198,11 +246,11 @@ def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequ
             order.append(scene.token)
     if not order:
         raise ValueError(f"no scenes given to write under {out_dir}")
-    writer = DatasetWriter(out_dir)
-    for log_name in sorted(by_log):
-        splits, scenes = zip(*by_log[log_name])
-        writer.write_log(list(scenes), split=list(splits))
-    return writer.close(order=order)
+    with DatasetWriter(out_dir) as writer:
+        for log_name in sorted(by_log):
+            splits, scenes = zip(*by_log[log_name])
+            writer.write_log(list(scenes), split=list(splits))
+        return writer.close(order=order)
 
 
 def load_index(path: str | os.PathLike) -> dict:

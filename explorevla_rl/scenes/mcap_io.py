@@ -10,8 +10,8 @@ File layout (format version `FORMAT_VERSION`):
 Every message of one scene has the same log time: the scene's ``timestamp_us`` in ns, made strictly
 increasing within the file (a scene whose timestamp is not later than the previous one's gets the previous
 time + 1 ns), so a log time names one scene. Files hold no wall-clock time: the same scenes give the same
-bytes. Writes go to ``<path>.partial`` and are renamed into place after ``fsync``: a file at ``path`` is
-always complete.
+bytes. Writes go to a temporary file of their own (``<path>.<pid>-<random>.partial``) and are renamed into
+place after ``fsync``: a file at ``path`` is always complete.
 
 Example:
     >>> import tempfile, os, torch

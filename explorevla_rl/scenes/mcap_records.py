@@ -2,7 +2,8 @@
 
 `chunk_messages` decompresses one chunk record, checks its CRC and indexes its messages by log time and
 channel without building a record object per message; `read_record` parses one record at a known offset;
-`atomic_write` writes a file through ``<path>.partial`` and a rename.
+`atomic_write` writes a file through a temporary file of its own (``<name>.<pid>-<random>.partial``) and a
+rename.
 
 Example:
     >>> import io
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import io
 import os
+import secrets
 import struct
 import zlib
 from pathlib import Path
@@ -55,11 +57,14 @@ DECODE_ERRORS = (
 
 
 def atomic_write(path: Path, fill) -> None:
-    """Call ``fill(stream)`` on ``<path>.partial``, fsync, then rename onto ``path`` (never half a file)."""
+    """Call ``fill(stream)`` on a temporary file beside ``path``, fsync, then rename onto ``path`` (never
+    half a file). The temporary name is unique (``<name>.<pid>-<random>.partial``), so writers of one path
+    never write into each other's file."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.partial")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, as for open()
     try:
-        with open(tmp, "wb") as stream:
+        with open(fd, "wb") as stream:
             fill(stream)
             stream.flush()
             os.fsync(stream.fileno())

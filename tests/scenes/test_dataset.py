@@ -1,6 +1,10 @@
 import hashlib
 import json
+import os
 import pickle
+import re
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -171,3 +175,59 @@ def test_streaming_writer_errors_and_interruption(tmp_path):
         writer.write_log([random_scene(50, log_name="d", split="train")], split="train")
     with pytest.raises(ValueError, match="no scenes given"):
         DatasetWriter(tmp_path / "empty").close()
+
+
+def test_a_second_writer_of_one_directory_fails_naming_the_holder(tmp_path):
+    from explorevla_rl.scenes import DatasetWriter
+
+    splits = _splits()
+    first = DatasetWriter(tmp_path / "ds")
+    first.write_log([s for s in splits["train"] if s.log_name == "log_0"], split="train")
+    second = DatasetWriter(tmp_path / "ds")
+    busy = rf"the dataset at {tmp_path / 'ds'} is being written by another writer \(process {os.getpid()}"
+    with pytest.raises(BlockingIOError, match=busy + r" holds .*\.write\.lock\)"):
+        second.write_log([random_scene(60, log_name="log_7", split="train")], split="train")
+    assert not (tmp_path / "ds" / "logs" / "log_7.mcap").exists()
+    first.close()
+    write_dataset(tmp_path / "ds", splits)  # free again once the first writer closed
+    assert len(SceneDataset(tmp_path / "ds", cache=False)) == 6
+
+
+def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_path):
+    from explorevla_rl.scenes import DatasetWriter
+
+    holder = DatasetWriter(tmp_path / "ds")
+    holder.write_log([random_scene(0, log_name="log_0", split="train")], split="train")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    run = subprocess.run(
+        [sys.executable, "-m", "explorevla_rl.cli", "scenes", "generate", "--out", str(tmp_path / "ds"),
+         "--num-scenes", "2", "--seed", "0", "--image-size", "16", "32"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert run.returncode != 0 and "is being written by another writer" in run.stderr, run.stderr[-2000:]
+    assert sorted(p.name for p in (tmp_path / "ds" / "logs").iterdir()) == ["log_0.mcap"]
+    holder.close()
+    assert SceneDataset(tmp_path / "ds", cache=False).tokens == ["tok_0"]
+
+
+def test_writers_of_one_path_never_share_a_temporary_file(tmp_path):
+    """Each atomic write has a temporary file of its own: a write into the same path while another is
+    under way (another process writing the same log) leaves both complete, the last rename winning."""
+    from explorevla_rl.scenes.mcap_records import atomic_write
+
+    target = tmp_path / "log.mcap"
+    seen = []
+
+    def inner(stream):
+        stream.write(b"inner")
+        seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+
+    def outer(stream):
+        stream.write(b"outer")
+        atomic_write(target, inner)
+
+    atomic_write(target, outer)
+    own = rf"log\.mcap\.{os.getpid()}-[0-9a-f]{{8}}\.partial"  # this process, a random part
+    assert len(seen) == 2 and all(re.fullmatch(own, name) for name in seen)
+    assert target.read_bytes() == b"outer"
+    assert [p.name for p in tmp_path.iterdir()] == ["log.mcap"]
