@@ -50,7 +50,7 @@ from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.collector import collector_paused
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
 from explorevla_rl.scoring.validity import InvalidReason, proposal_reasons, raise_invalid
-from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, scene_view, to_wire
+from explorevla_rl.scoring.workers import CALL_TIMEOUT_S, ScoringProcesses, scene_fields, scene_view, to_wire
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
@@ -130,6 +130,9 @@ class PDMScorer:
         parallel: ``"threads"`` (of this process) or ``"processes"`` (``num_workers - 1`` worker processes
             beside this one, started on first use, one core each: up to twice as fast on two cores for
             batches of thousands of rows; CPU only, `close` stops them).
+        worker_timeout_s: with ``parallel="processes"``, seconds a worker process may take to answer its
+            share of one call (``None``: no limit); past it the call raises `TimeoutError` and the processes
+            are stopped (a stopped or stuck worker cannot hang a call).
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``
             (inf = none), ``comfort_flags`` [B, G, 6] (v1) and ``prev_states`` (v2 with previous proposals).
@@ -163,6 +166,7 @@ class PDMScorer:
         chunk_size: int = 4096,
         num_workers: int = 1,
         parallel: str = "threads",
+        worker_timeout_s: float | None = CALL_TIMEOUT_S,
         return_internals: bool = False,
     ) -> None:
         if version not in ("v1", "v2"):
@@ -177,12 +181,16 @@ class PDMScorer:
             raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
         if parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
+        timeout = worker_timeout_s
+        if timeout is not None and not (isinstance(timeout, int | float) and 0 < timeout < math.inf):
+            raise ValueError(f"worker_timeout_s must be a positive number of seconds or None: {timeout!r}")
         self.version = version
         self.human_filter = bool(human_filter)
         self.strict = bool(strict)
         self.chunk_size = int(chunk_size)
         self.num_workers = int(num_workers)
         self.parallel = parallel
+        self.worker_timeout_s = None if worker_timeout_s is None else float(worker_timeout_s)
         self.return_internals = bool(return_internals)
         self._pool: ScoringProcesses | None = None
         self._warned_daemon = False
@@ -365,7 +373,7 @@ class PDMScorer:
                 self._warned_daemon = True
             return None
         if self._pool is None:
-            self._pool = ScoringProcesses(self.num_workers - 1)
+            self._pool = ScoringProcesses(self.num_workers - 1, timeout_s=self.worker_timeout_s)
         return self._pool
 
     def _config(self) -> tuple:
@@ -392,11 +400,17 @@ class PDMScorer:
                 parts = [local()]
             finally:
                 torch.set_num_threads(threads)
+        except BaseException:
+            self.close()  # a worker that died before it got its request, or a failure here: start afresh
+            raise
         finally:
             answers, error = [], None
-            for worker in range(sent):
+            for worker in range(sent if self._pool is pool else 0):
                 try:
                     answers.append(pool.receive(worker))
+                except TimeoutError as exc:  # unresponsive: stopped below with the others, unread
+                    error = error or exc
+                    break
                 except RuntimeError as exc:  # every answer is read before raising (no stale answers)
                     error = error or exc
             if error is not None:

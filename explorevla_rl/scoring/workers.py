@@ -12,7 +12,10 @@ than a shared-memory segment per tensor (1.4 against 11.5 ms for 16 scenes' fiel
 send only the proposals.
 
 A worker that raises sends its traceback back and the call raises it; a worker that dies (killed, out of
-memory) fails the call with its exit code; a worker whose parent is gone exits.
+memory) fails the call with its exit code; a worker that gives no answer within ``timeout_s`` (stopped,
+stuck) fails it with `TimeoutError`; either way the processes are stopped (killed if they do not stop) and
+the next call starts new ones. Queues of dead workers never hold up the exit of the calling process (their
+feeder threads are not waited for); a worker whose parent is gone exits.
 
 Example:
     >>> from explorevla_rl.scoring.workers import ScoringProcesses
@@ -28,6 +31,7 @@ import contextlib
 import gc
 import os
 import queue
+import time
 import traceback
 import weakref
 from collections import OrderedDict
@@ -39,6 +43,7 @@ import torch
 import torch.multiprocessing as mp
 
 __all__ = [
+    "CALL_TIMEOUT_S",
     "KEEP_PREPARED",
     "SCORED_FIELDS",
     "ScoringProcesses",
@@ -52,6 +57,10 @@ __all__ = [
 KEEP_PREPARED = 4
 #: seconds between liveness checks while waiting on a queue
 _POLL_S = 1.0
+#: default seconds a worker may take to answer one request before the call fails (`ScoringProcesses`)
+CALL_TIMEOUT_S = 600.0
+#: seconds a worker gets to stop by itself before it is killed
+_STOP_GRACE_S = 2.0
 #: the `Scene` fields the scorer reads (`pipeline.prepare_scenes`, `metrics.build_context`)
 SCORED_FIELDS = (
     "ego_time_us",
@@ -190,14 +199,22 @@ def _worker_main(requests, results, parent_pid: int) -> None:
             results.put(("error", traceback.format_exc()))
 
 
-def _stop(processes: list, requests: list) -> None:
-    for q in requests:
-        with contextlib.suppress(OSError, ValueError):  # a closed queue: its process is gone
-            q.put(None)
-    for p in processes:
-        p.join(timeout=5.0)
+def _stop(processes: list, requests: list, results: list) -> None:
+    """Stop the workers: ask the live ones, kill what has not stopped (a stopped process ignores SIGTERM
+    until continued; SIGKILL ends it), and let no queue's feeder thread hold up this process's exit (one
+    writing to a dead worker's pipe would block forever)."""
+    for p, q in zip(processes, requests):
         if p.is_alive():
-            p.terminate()
+            with contextlib.suppress(OSError, ValueError):  # a closed queue: its process is gone
+                q.put(None)
+    for p in processes:
+        p.join(timeout=_STOP_GRACE_S)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=_STOP_GRACE_S)
+    for q in (*requests, *results):
+        q.cancel_join_thread()
+        q.close()
 
 
 class ScoringProcesses:
@@ -205,18 +222,23 @@ class ScoringProcesses:
 
     Args:
         num_processes: worker processes (the calling process scores a share too).
+        timeout_s: seconds a worker may take to answer one request (``None``: no limit); past it `receive`
+            raises `TimeoutError`.
 
     Example:
-        >>> pool = ScoringProcesses(2)
-        >>> pool.started
-        False
+        >>> pool = ScoringProcesses(2, timeout_s=60.0)
+        >>> pool.started, pool.timeout_s
+        (False, 60.0)
         >>> pool.close()
     """
 
-    def __init__(self, num_processes: int) -> None:
+    def __init__(self, num_processes: int, *, timeout_s: float | None = CALL_TIMEOUT_S) -> None:
         if int(num_processes) < 1:
             raise ValueError(f"num_processes must be a positive number, got {num_processes}")
+        if timeout_s is not None and not (isinstance(timeout_s, int | float) and timeout_s > 0):
+            raise ValueError(f"timeout_s must be a positive number of seconds or None, got {timeout_s!r}")
         self.num_processes = int(num_processes)
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._processes: list = []
         self._requests: list = []
         self._results: list = []
@@ -237,12 +259,22 @@ class ScoringProcesses:
             self._requests.append(requests)
             self._results.append(results)
             self._kept.append(OrderedDict())
-        self._finalizer = weakref.finalize(self, _stop, self._processes, self._requests)
+        self._finalizer = weakref.finalize(self, _stop, self._processes, self._requests, self._results)
+
+    def _died(self, worker: int) -> RuntimeError:
+        proc = self._processes[worker]
+        return RuntimeError(
+            f"PDM scoring worker process {worker} (pid {proc.pid}) died with exit code {proc.exitcode}; the "
+            "scorer starts new processes on its next call"
+        )
 
     def send(self, worker: int, kind: str, config: tuple, payload: tuple) -> None:
-        """Queue one request for ``worker``; `receive` returns its answer."""
+        """Queue one request for ``worker``; `receive` returns its answer. A dead worker raises at once (its
+        pipe would never be read)."""
         if not self.started:
             self._start()
+        if not self._processes[worker].is_alive():
+            raise self._died(worker)
         self._requests[worker].put((kind, config, payload))
 
     def keep(self, worker: int, config: tuple, prepared) -> None:
@@ -259,7 +291,9 @@ class ScoringProcesses:
             kept.popitem(last=False)
 
     def receive(self, worker: int) -> Any:
-        """The answer to ``worker``'s oldest request; raises when it failed or the process died."""
+        """The answer to ``worker``'s oldest request; raises when it failed, the process died
+        (`RuntimeError`) or gave no answer within ``timeout_s`` (`TimeoutError`)."""
+        start = time.monotonic()
         while True:
             try:
                 status, value = self._results[worker].get(timeout=_POLL_S)
@@ -267,9 +301,14 @@ class ScoringProcesses:
             except queue.Empty:
                 proc = self._processes[worker]
                 if not proc.is_alive():
-                    raise RuntimeError(
-                        f"PDM scoring worker process {worker} (pid {proc.pid}) died with exit code "
-                        f"{proc.exitcode}; the scorer starts new processes on its next call"
+                    raise self._died(worker) from None
+                waited = time.monotonic() - start
+                if self.timeout_s is not None and waited > self.timeout_s:
+                    raise TimeoutError(
+                        f"PDM scoring worker process {worker} (pid {proc.pid}) gave no answer in "
+                        f"{waited:.0f} s (timeout_s={self.timeout_s:g}: the process is stopped or stuck); "
+                        "the call fails, the worker processes are stopped and the next call starts new ones "
+                        "(a larger timeout_s allows longer calls)"
                     ) from None
         if status == "error":
             raise RuntimeError(f"PDM scoring worker process {worker} failed:\n{value}")

@@ -171,3 +171,60 @@ def test_processes_split_smaller_batches_than_threads(small):
         assert prepared.key in scorer._pool._kept[0]
     finally:
         scorer.close()
+
+
+_WORKER_FAULT = """
+import itertools, os, signal, sys, time
+import explorevla_rl.scoring.scorer as scorer_module
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases
+from explorevla_rl.scenes.scene import stack_scenes
+from explorevla_rl.scoring import PDMScorer
+
+scorer_module.MIN_ROWS_PER_PROCESS = scorer_module.MIN_ROWS_PER_WORKER = 1  # split even a small call
+cases = [c for c in itertools.islice(load_cases(sys.argv[1]), 40)
+         if all(p["sampling"]["num_poses"] == 8 for p in c["proposals"])]
+cases = cases[:12]  # the worker's 6 scenes' fields: about 95 kB, more than a pipe holds (64 kB)
+scenes, poses = stack_scenes([case_to_scene(c) for c in cases]), case_proposals(cases)[0].poses
+kw = {} if sys.argv[2] == "killed" else {"worker_timeout_s": 3.0}
+scorer = PDMScorer("v1", num_workers=2, parallel="processes", **kw)
+scorer(scenes, poses)
+pid = scorer._pool._processes[0].pid
+os.kill(pid, signal.SIGKILL if sys.argv[2] == "killed" else signal.SIGSTOP)
+time.sleep(0.5)
+start = time.monotonic()
+try:
+    scorer(scenes, poses)
+except (RuntimeError, TimeoutError) as err:
+    print(f"{type(err).__name__} after {time.monotonic() - start:.0f} s: {err}")
+print("worker gone:", not os.path.exists(f"/proc/{pid}"), flush=True)
+"""
+
+
+@pytest.mark.parametrize(
+    ("fault", "expected"),
+    [
+        ("killed", r"RuntimeError after \d+ s: PDM scoring worker process 0 \(pid \d+\) died with exit "
+                   r"code -9"),
+        ("stopped", r"TimeoutError after [3-9] s: PDM scoring worker process 0 \(pid \d+\) gave no answer in "
+                    r"\d s \(timeout_s=3: the process is stopped or stuck\)"),
+    ],
+)
+def test_a_dead_or_stopped_worker_fails_the_call_and_the_process_still_exits(public_cases, fault, expected):
+    """A worker killed while idle: the next call fails by name and the process exits (its request queue's
+    feeder thread, blocked on the dead worker's full pipe, used to hold up the exit forever). A stopped
+    worker: the call fails after ``worker_timeout_s`` instead of waiting forever, and the worker is killed."""
+    import re
+    import subprocess
+    import sys
+
+    from .conftest import ASSET
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    try:
+        run = subprocess.run([sys.executable, "-c", _WORKER_FAULT, ASSET, fault], capture_output=True,
+                             text=True, env=env, timeout=120)
+    except subprocess.TimeoutExpired as err:
+        pytest.fail(f"the process did not exit within 120 s: {err.stdout!r}")
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert re.search(expected, run.stdout), run.stdout
+    assert "worker gone: True" in run.stdout
