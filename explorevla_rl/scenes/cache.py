@@ -2,7 +2,8 @@
 
 Layout of a cache directory::
 
-    meta.json      format version, cache layout version, source hash, sizes, scene count, skipped files
+    meta.json      format version, cache layout version, source hash, sizes, scene count, skipped files,
+                   and the size of every other file of the cache (checked on every open)
     strings.json   per scene: identity strings, token lists (unpadded) and its own sizes
     tensors/       the tensor fields of the stacked ``Scene [N]`` (`tensordict` memmap, one file per field)
 
@@ -11,7 +12,9 @@ place, under a file lock, so concurrent processes build it once and never see ha
 files are allocated in full before they are written (``posix_fallocate``), after a free-space check: a full
 disk raises ``OSError`` (``ENOSPC``) naming the path and the bytes needed, where a growing mapping would
 kill the process with SIGBUS. Temporary directories of builds whose process died are removed by the next
-build or open (`remove_stale_builds`). `SceneCache.gather` returns a padded
+build or open (`remove_stale_builds`). `SceneCache.load` refuses a cache whose files are missing or of
+another size than recorded (`SceneFormatError`: a truncated memmap would read as zeros); `load_if_valid`
+then warns and returns ``None``, so the dataset rebuilds it. `SceneCache.gather` returns a padded
 ``Scene [B]`` equal to ``stack_scenes(scenes, sizes)``; `SceneCache.scene` returns one scene unpadded, equal
 to the scene as written.
 
@@ -38,16 +41,18 @@ import glob
 import json
 import os
 import shutil
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 
+from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.proto import scene_v1
 from explorevla_rl.scenes.scene import FORMAT_VERSION, PAD_VALUES, VARIABLE_DIMS, Scene
 
-CACHE_LAYOUT_VERSION = 1
+CACHE_LAYOUT_VERSION = 2  # 2: meta.json records the size of every file
 _STRINGS = tuple(name for _, name, repeated in scene_v1.STATE_STRINGS if not repeated)
 _TOKEN_LISTS = {"agent_tokens": "A", "polygon_tokens": "Q"}
 _TENSOR_FIELDS = tuple(name for _, name, _ in scene_v1.STATE_TENSORS + scene_v1.SENSOR_TENSORS)
@@ -227,6 +232,7 @@ class SceneCache:
         try:
             rows = range(num_scenes) if rows is None else rows
             strings = cls._fill(tmp, zip(rows, scenes), num_scenes, dict(sizes))
+            (tmp / "strings.json").write_text(json.dumps(strings))
             meta = {
                 "format_version": FORMAT_VERSION,
                 "cache_layout_version": CACHE_LAYOUT_VERSION,
@@ -234,8 +240,10 @@ class SceneCache:
                 "num_scenes": num_scenes,
                 "sizes": dict(sizes),
                 **(extra_meta or {}),
+                "files": {
+                    str(f.relative_to(tmp)): f.stat().st_size for f in sorted(tmp.rglob("*")) if f.is_file()
+                },
             }
-            (tmp / "strings.json").write_text(json.dumps(strings))
             (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
             if directory.exists():
                 shutil.rmtree(directory)
@@ -302,11 +310,40 @@ class SceneCache:
 
     @classmethod
     def load(cls, directory: str | os.PathLike) -> SceneCache:
+        """Open the cache at ``directory`` after checking that every file it recorded is there, at its size.
+
+        Raises:
+            SceneFormatError: a file is missing, has another size than when the cache was built, or does
+                not parse; the message names the file.
+        """
         directory = Path(directory)
-        meta = json.loads((directory / "meta.json").read_text())
-        strings = json.loads((directory / "strings.json").read_text())
-        tensors = TensorDict.load_memmap(directory / "tensors")
-        return cls(directory, meta=meta, strings=strings, tensors=tensors)
+        hint = f"delete {directory} (SceneDataset rebuilds it from the logs)"
+        meta_path = directory / "meta.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as err:
+            raise SceneFormatError(meta_path, f"unreadable scene-cache manifest ({err})", hint=hint) from err
+        files = meta.get("files") if isinstance(meta, dict) else None
+        if not isinstance(files, dict):
+            raise SceneFormatError(meta_path, "the scene-cache manifest lists no files", hint=hint)
+        for name, size in sorted(files.items()):
+            path = directory / name
+            if not path.is_file():
+                raise SceneFormatError(path, "a file of the scene cache is missing", hint=hint)
+            if path.stat().st_size != size:
+                raise SceneFormatError(
+                    path,
+                    f"the scene-cache file has {path.stat().st_size} bytes, {size} when the cache was built "
+                    "(truncated or replaced: it would read as zeros or another scene's data)",
+                    hint=hint,
+                )
+        try:
+            strings = json.loads((directory / "strings.json").read_text())
+            tensors = TensorDict.load_memmap(directory / "tensors")
+            return cls(directory, meta=meta, strings=strings, tensors=tensors)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            raise SceneFormatError(directory, f"unreadable scene cache ({type(err).__name__}: {err})",
+                                   hint=hint) from err
 
     @classmethod
     def load_if_valid(cls, directory: str | os.PathLike, *, source_hash: str) -> SceneCache | None:
@@ -319,12 +356,17 @@ class SceneCache:
         except json.JSONDecodeError:
             return None  # a foreign or damaged meta file: the caller rebuilds the cache
         if (
-            meta.get("source_hash") != source_hash
+            not isinstance(meta, dict)
+            or meta.get("source_hash") != source_hash
             or meta.get("format_version") != FORMAT_VERSION
             or meta.get("cache_layout_version") != CACHE_LAYOUT_VERSION
         ):
             return None
-        return cls.load(directory)
+        try:
+            return cls.load(directory)
+        except SceneFormatError as err:
+            warnings.warn(f"{err}; the cache is rebuilt", stacklevel=2)
+            return None
 
     # ---------------------------------------------------------------------------------------------
     def _stack(self, name: str, rows: list[int]) -> NonTensorStack:

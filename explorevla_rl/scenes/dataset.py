@@ -45,7 +45,7 @@ import torch
 from explorevla_rl.scenes.cache import SceneCache, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
-from explorevla_rl.scenes.mcap_records import atomic_write
+from explorevla_rl.scenes.mcap_records import atomic_write, footer_crcs
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
 
 INDEX_FILE = "index.json"
@@ -461,11 +461,14 @@ class SceneDataset:
         return self.path / CACHE_DIR / (self.split or "all")
 
     def source_hash(self) -> str:
-        """Hash of what the cache is built from: the index, every log's size and mtime, the kept scenes."""
+        """Hash of what the cache is built from: the index, every log's size, mtime and stored CRCs (its
+        summary and data-section CRCs: any rewrite changes them, same size and mtime or not), the kept
+        scenes."""
         digest = hashlib.sha256((self.path / INDEX_FILE).read_bytes())
         for file in sorted(set(self.files)):
             stat = (self.path / file).stat()
-            digest.update(f"{file}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+            crcs = footer_crcs(self.path / file)
+            digest.update(f"{file}:{stat.st_size}:{stat.st_mtime_ns}:{crcs}\n".encode())
         digest.update(json.dumps(self.tokens).encode())
         return digest.hexdigest()
 

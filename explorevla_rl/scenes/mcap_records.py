@@ -56,6 +56,41 @@ DECODE_ERRORS = (
 )
 
 
+def footer_crcs(path: str | os.PathLike) -> str:
+    """The CRCs an MCAP file stores of itself, as hex: its summary CRC (footer) and data-section CRC
+    (``DataEnd``); ``""`` when the file has no readable footer. Reads about 60 bytes: a cheap fingerprint of
+    the content (any rewrite changes them) for caches keyed on files.
+
+    Example:
+        >>> import io, tempfile
+        >>> from mcap.writer import Writer
+        >>> path = Path(tempfile.mkdtemp()) / "a.mcap"
+        >>> with open(path, "wb") as fh:
+        ...     w = Writer(fh); w.start(); w.finish()
+        >>> len(footer_crcs(path)), footer_crcs(Path(tempfile.mkdtemp()) / "missing.mcap")
+        (16, '')
+    """
+    try:
+        with open(path, "rb") as fh:
+            size = fh.seek(0, os.SEEK_END)
+            footer_at = size - len(MAGIC) - FOOTER_BYTES
+            if footer_at < len(MAGIC):
+                return ""
+            fh.seek(footer_at)
+            tail = fh.read(FOOTER_BYTES)
+            summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
+            data_end = (summary_start or footer_at) - (1 + 8 + 4)  # DataEnd: opcode, length, CRC
+            data_crc = 0
+            if len(MAGIC) <= data_end < footer_at:
+                fh.seek(data_end)
+                record = fh.read(1 + 8 + 4)
+                if record[:1] == bytes([Opcode.DATA_END]):
+                    (data_crc,) = struct.unpack_from("<I", record, 9)
+    except (OSError, struct.error):
+        return ""
+    return f"{summary_crc:08x}{data_crc:08x}"
+
+
 def atomic_write(path: Path, fill) -> None:
     """Call ``fill(stream)`` on a temporary file beside ``path``, fsync, then rename onto ``path`` (never
     half a file). The temporary name is unique (``<name>.<pid>-<random>.partial``), so writers of one path

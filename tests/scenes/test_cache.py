@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from explorevla_rl.scenes import SceneDataset, stack_scenes, write_dataset
+from explorevla_rl.scenes import SceneDataset, SceneFormatError, stack_scenes, write_dataset
 from explorevla_rl.scenes.cache import SceneCache
 
 from .io_factories import assert_scenes_equal, random_scene
@@ -173,3 +173,56 @@ def test_stale_build_directories_of_dead_processes_are_removed_on_open(tmp_path)
     (stale / "tensors").mkdir(parents=True)
     SceneDataset(root, split="train").batch([1])  # a build of cache/train
     assert not stale.exists() and alive.exists()
+
+
+def _depth_scenes(depth_m: float):
+    scenes = []
+    for i in range(3):
+        s = random_scene(i, log_name="log_0")
+        s.camera_depth_m = torch.full_like(s.camera_depth_m, depth_m)
+        scenes.append(s)
+    return scenes
+
+
+@pytest.mark.parametrize("damage", ["truncated", "deleted"])
+def test_a_damaged_cache_file_is_detected_on_open_and_rebuilt(tmp_path, damage):
+    """A truncated memmap file read as zeros (empty depth), a deleted one raised AttributeError: the
+    manifest's file sizes catch both on open; the dataset warns naming the file and rebuilds."""
+    root = write_dataset(tmp_path / "ds", {"train": _depth_scenes(7.0)})
+    assert SceneDataset(root).batch([2]).camera_depth_m.eq(7.0).all()
+    target = root / "cache" / "all" / "tensors" / "camera_depth_m.memmap"
+    if damage == "truncated":
+        os.truncate(target, target.stat().st_size // 2)
+    else:
+        target.unlink()
+    why = r"(has \d+ bytes, \d+ when the cache was built|missing)"
+    with pytest.warns(UserWarning, match=rf"{target}: .*{why}"):
+        batch = SceneDataset(root).batch([2])
+    assert batch.camera_depth_m.eq(7.0).all()
+    if damage == "deleted":
+        target.unlink()
+    else:
+        os.truncate(target, 10)
+    with pytest.raises(SceneFormatError, match=r"camera_depth_m\.memmap"):  # the cache itself refuses
+        SceneCache.load(target.parent.parent)
+
+
+def test_a_same_size_rewrite_of_a_log_with_its_mtime_kept_rebuilds_the_cache(tmp_path):
+    """The log's own CRCs (summary, data section) are part of the cache key: a rewrite of the same size,
+    its mtime put back, no longer serves the old scene."""
+    def scene(seed):  # one scene whose index entry does not depend on the seed
+        s = random_scene(seed, token="tok_0", log_name="log_0", timestamp_us=1_000_000)
+        s.scene_type, s.source = "straight", "synthetic"
+        return s
+
+    root = write_dataset(tmp_path / "ds", {"train": [scene(110)]})
+    log, index = root / "logs" / "log_0.mcap", (root / "index.json").read_bytes()
+    before = SceneDataset(root).batch([0]).agent_pose.clone()
+    stat = log.stat()
+    write_dataset(root, {"train": [scene(111)]})
+    assert log.stat().st_size == stat.st_size  # the same size (random values compress alike)
+    assert (root / "index.json").read_bytes() == index
+    os.utime(log, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    fresh = SceneDataset(root).batch([0]).agent_pose
+    assert not torch.equal(fresh, before)
+    assert torch.equal(fresh, SceneDataset(root, cache=False).batch([0]).agent_pose)
