@@ -29,6 +29,7 @@ import os
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -92,6 +93,11 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
             f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
             "each line must hold one JSON object (a reference case)"
         ) from err
+    except RecursionError as err:
+        raise ValueError(
+            f"{path}, line {line_no}: JSON nested too deeply to read (a reference case nests a few levels): "
+            "the line is damaged or not a reference case"
+        ) from err
     if not isinstance(case, dict):
         raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
     missing = [k for k in _REQUIRED_KEYS if k not in case]
@@ -100,6 +106,10 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
             f"{path}, line {line_no}: case is missing the keys {missing}; "
             f"a reference case has {list(_REQUIRED_KEYS)}"
         )
+    try:
+        _read_proposals(case)  # their sizes are checked before anything is allocated from them
+    except CaseFormatError as err:
+        raise CaseFormatError(err.case_id, err.key, err.problem, f"{path}, line {line_no}") from err
     yield case
 
 
@@ -110,6 +120,7 @@ class CaseFormatError(ValueError):
         case_id: the case's ``case_id`` (``"?"`` when it has none).
         key: the key path, e.g. ``"map.centerline"``, ``"agents[0].class"``.
         problem: what is wrong with it and what it must hold.
+        where: the file and line it was read from (``load_cases``), or ``None``.
 
     Example:
         >>> err = CaseFormatError("public_0007", "map.centerline",
@@ -120,14 +131,15 @@ class CaseFormatError(ValueError):
         case 'public_0007': key map.centerline must be a list of [x, y, heading] rows, row 0 has 2 values
     """
 
-    def __init__(self, case_id: str, key: str, problem: str) -> None:
+    def __init__(self, case_id: str, key: str, problem: str, where: str | None = None) -> None:
         self.case_id = case_id
         self.key = key
         self.problem = problem
-        super().__init__(f"case {case_id!r}: key {key} {problem}")
+        self.where = where
+        super().__init__(f"{where + ': ' if where else ''}case {case_id!r}: key {key} {problem}")
 
     def __reduce__(self):  # keep the fields through pickling (DataLoader workers)
-        return (CaseFormatError, (self.case_id, self.key, self.problem))
+        return (CaseFormatError, (self.case_id, self.key, self.problem, self.where))
 
 
 _Path = tuple[str | int, ...]
@@ -195,6 +207,15 @@ class _Fields:
             raise self.error(path, f"must be a finite number{unit}, got {value}")
         return float(value)
 
+    def output(self, parent: dict | list, path: _Path) -> float:
+        """An official output number: finite, NaN or null (none: NaN), not a string or a list."""
+        value = self.get(parent, path)
+        if value is None:
+            return math.nan
+        if not _is_float(value):
+            raise self.error(path, f"must be a number or null, got {_describe(value)}")
+        return float(value)
+
     def integer(self, parent: dict | list, path: _Path, *, unit: str = "") -> int:
         value = self.get(parent, path)
         if isinstance(value, bool) or not isinstance(value, int) or abs(value) > _INT64_MAX:
@@ -235,13 +256,25 @@ class _Fields:
             raise self.error(path, f"{what} of finite numbers, row {row} is {value[row]}")
         return out
 
-    def flags(self, parent: dict | list, path: _Path, count: int) -> torch.Tensor:
-        """A list of ``count`` 0/1 flags, bool ``[count]``."""
+    def flags(
+        self,
+        parent: dict | list,
+        path: _Path,
+        count: int,
+        when: str = "10 Hz, 0..5 s",
+        *,
+        booleans: bool = False,
+    ) -> torch.Tensor:
+        """A list of ``count`` 0/1 flags (or ``true``/``false`` with ``booleans``), bool ``[count]``."""
         value = self.get(parent, path)
-        what = f"must be a list of {count} flags (0/1, 10 Hz, 0..5 s)"
+        what = f"must be a list of {count} flags (0/1, {when})"
         if not isinstance(value, list) or len(value) != count:
             raise self.error(path, f"{what}, got {_describe(value)}")
-        bad = next((i for i, v in enumerate(value) if not _is_float(v) or v not in (0, 1)), None)
+
+        def flag(v) -> bool:
+            return (_is_float(v) or (booleans and isinstance(v, bool))) and v in (0, 1)
+
+        bad = next((i for i, v in enumerate(value) if not flag(v)), None)
         if bad is not None:
             raise self.error(path, f"{what}, item {bad} is {_describe(value[bad])}")
         return torch.tensor(value, dtype=torch.bool)
@@ -473,24 +506,71 @@ class ProposalGroup:
     prev_interval_s: float = 0.5
 
 
+class _Proposal(NamedTuple):
+    sampling: tuple[int, float]
+    poses: torch.Tensor  # [P, 3]
+    prev_sampling: tuple[int, float] | None
+    prev_poses: torch.Tensor | None  # [P', 3]
+
+
+def _sampling(fields: _Fields, parent: dict, path: _Path) -> tuple[int, float]:
+    sampling = fields.mapping(parent, path)
+    num = fields.integer(sampling, (*path, "num_poses"))
+    interval = fields.number(sampling, (*path, "interval_length"), unit=" (s)")
+    if num < 1 or interval <= 0:
+        raise fields.error(
+            path, f"must have num_poses >= 1 and interval_length > 0, got {num} and {interval}"
+        )
+    return num, interval
+
+
+def _read_proposals(case: dict) -> list[_Proposal]:
+    """Every proposal's sampling and poses (and its previous frame's), checked against each other: a
+    ``num_poses`` that is not the number of poses listed is refused before anything is sized by it."""
+    fields = _Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    listed = fields.items(case, ("proposals",))
+    out = []
+    for j in range(len(listed)):
+        where = ("proposals", j)
+        prop = fields.mapping(listed, where)
+        sampling = _sampling(fields, prop, (*where, "sampling"))
+        poses = fields.rows(prop, (*where, "poses"), "x, y, heading", count=sampling[0])
+        prev_sampling = prev_poses = None
+        if prop.get("prev_frame") is not None:
+            frame = fields.mapping(prop, (*where, "prev_frame"))
+            if "sampling" in frame:
+                prev_sampling = _sampling(fields, frame, (*where, "prev_frame", "sampling"))
+            count = None if prev_sampling is None else prev_sampling[0]
+            prev_poses = fields.rows(frame, (*where, "prev_frame", "poses"), "x, y, heading", count=count)
+            if len(prev_poses) == 0:
+                raise fields.error((*where, "prev_frame", "poses"), "must hold one pose or more")
+            prev_sampling = prev_sampling or (len(prev_poses), 0.5)
+        out.append(_Proposal(sampling, poses, prev_sampling, prev_poses))
+    return out
+
+
 def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
     """Group the proposals of ``cases`` by ``(num_poses, interval_length)`` into ``[B, G, P, 3]`` blocks.
 
     Only cases with at least one proposal of a sampling take part in its group; padding rows repeat the
     group's first proposal of that case and are marked ``valid=False``. The previous frames of a group
     come as one tensor with their own interval when they all share one sampling, else not at all.
+
+    Raises:
+        CaseFormatError: a proposal's sampling or poses are missing or malformed, or ``num_poses`` is not
+            the number of poses listed (checked before any tensor is allocated).
     """
+    read = [_read_proposals(case) for case in cases]  # checked before any block is allocated
     keys: dict[tuple[int, float], dict[int, list[int]]] = {}
-    for c, case in enumerate(cases):
-        for j, prop in enumerate(case["proposals"]):
-            key = (int(prop["sampling"]["num_poses"]), float(prop["sampling"]["interval_length"]))
-            keys.setdefault(key, {}).setdefault(c, []).append(j)
+    for c, props in enumerate(read):
+        for j, prop in enumerate(props):
+            keys.setdefault(prop.sampling, {}).setdefault(c, []).append(j)
     groups = []
     for (num_poses, interval_s), members in sorted(keys.items()):
         case_index = sorted(members)
         width = max(len(v) for v in members.values())
         poses = torch.zeros(len(case_index), width, num_poses, 3, dtype=_F64)
-        prev_list: list[list[list] | None] = []
+        prev_list: list[torch.Tensor | None] = []
         prev_sampling: set[tuple[int, float]] = set()
         valid = torch.zeros(len(case_index), width, dtype=torch.bool)
         index = torch.full((len(case_index), width), -1, dtype=torch.int64)
@@ -498,20 +578,16 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
             props = members[c]
             for g in range(width):
                 j = props[g] if g < len(props) else props[0]
-                prop = cases[c]["proposals"][j]
-                poses[b, g] = _f64(prop["poses"])
-                prev_frame = prop.get("prev_frame") or {}
-                prev_list.append(prev_frame.get("poses"))
-                sampling = prev_frame.get("sampling") or {}
-                prev_sampling.add(
-                    (len(prev_frame.get("poses") or ()), float(sampling.get("interval_length", 0.5)))
-                )
+                prop = read[c][j]
+                poses[b, g] = prop.poses
+                prev_list.append(prop.prev_poses)
+                prev_sampling.add(prop.prev_sampling)
                 if g < len(props):
                     valid[b, g] = True
                     index[b, g] = j
         prev_poses, prev_interval_s = None, 0.5
         if all(p is not None for p in prev_list) and len(prev_sampling) == 1:
-            prev_poses = _f64(prev_list).reshape(len(case_index), width, -1, 3)
+            prev_poses = torch.stack(prev_list).reshape(len(case_index), width, -1, 3)
             prev_interval_s = next(iter(prev_sampling))[1]
         groups.append(
             ProposalGroup(
@@ -528,6 +604,10 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
     return groups
 
 
+#: simulated states per trajectory (0..4 s at 10 Hz) and their columns (`scoring.simulation.StateIndex`)
+NUM_STATES = 41
+StateColumns = ("x", "y", "heading", "vx", "vy", "ax", "ay", "steering", "steering_rate", "yaw_rate",
+                "yaw_acceleration")
 _V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
 _V2_KEYS = (
     "nc",
@@ -545,10 +625,6 @@ _V2_KEYS = (
 )
 
 
-def _idx(value) -> float:
-    return math.nan if value is None else float(value)
-
-
 def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
     """The official numbers of one case, each as a tensor over its proposals (leading dim = #proposals).
 
@@ -557,35 +633,68 @@ def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
     under ``v2/``, ``v1/ego_areas`` [n, 41, 3] (multiple lanes, non-drivable, oncoming), ``v1/comfort_flags``
     [n, 6], ``sim_states`` [n, 41, 11], ``prev_sim_states`` [n, 41, 11]; the human's and reference's states as
     ``human/sim_states`` [41, 11], ``reference/sim_states`` [41, 11], ``human/v2/<metric>`` scalars.
+
+    Raises:
+        CaseFormatError: an output is missing or of the wrong type or shape (the message names the key).
     """
-    props = case["proposals"]
+    f = _Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    listed = f.items(case, ("proposals",))
+    props = [f.mapping(listed, ("proposals", j)) for j in range(len(listed))]
+    where = [("proposals", j) for j in range(len(props))]
     out: dict[str, torch.Tensor] = {}
+
+    def numbers(*keys: str) -> torch.Tensor:  # one output of every proposal, [n]
+        values = []
+        for p, w in zip(props, where):
+            node, path = p, w
+            for key in keys[:-1]:
+                path = (*path, key)
+                node = f.mapping(node, path)
+            values.append(f.output(node, (*path, keys[-1])))
+        return torch.tensor(values, dtype=_F64)
+
+    def states(key_path: tuple[str, ...], columns: str) -> torch.Tensor:  # [n, 41, C]
+        width = len(columns.split(","))
+        rows = []
+        for p, w in zip(props, where):
+            node = p
+            for key in key_path[:-1]:
+                node = f.mapping(node, (*w, key))
+            rows.append(f.rows(node, (*w, *key_path), columns, count=NUM_STATES))
+        return torch.stack(rows) if rows else torch.zeros(0, NUM_STATES, width, dtype=_F64)
+
     for k in _V1_KEYS:
-        out[f"v1/{k}"] = _f64([float(p["v1"][k]) for p in props])
+        out[f"v1/{k}"] = numbers("v1", k)
     for mode in ("raw", "human_filtered"):
         for k in _V2_KEYS:
-            out[f"v2/{mode}/{k}"] = _f64([float(p["v2"][mode][k]) for p in props])
+            out[f"v2/{mode}/{k}"] = numbers("v2", mode, k)
     for version in ("v1", "v2"):
-        internals = [p[version]["internals"] for p in props]
-        for k in ("progress_raw", "ref_progress_raw"):
-            out[f"{version}/{k}"] = _f64([float(i[k]) for i in internals])
-        for k in ("collision_time_idx", "ttc_time_idx"):
-            out[f"{version}/{k}"] = _f64([_idx(i[k]) for i in internals])
-    areas = [p["v1"]["internals"]["ego_areas"] for p in props]
-    out["v1/ego_areas"] = torch.tensor(
-        [[a["multiple_lanes"], a["non_drivable_area"], a["oncoming_traffic"]] for a in areas],
-        dtype=torch.bool,
-    ).transpose(1, 2)
-    out["v1/comfort_flags"] = torch.tensor(
-        [p["v1"]["internals"]["comfort_flags"] for p in props], dtype=torch.bool
+        for k in ("progress_raw", "ref_progress_raw", "collision_time_idx", "ttc_time_idx"):
+            out[f"{version}/{k}"] = numbers(version, "internals", k)  # null: none (NaN)
+    areas, comfort = [], []
+    for p, w in zip(props, where):
+        internals = f.mapping(f.mapping(p, (*w, "v1")), (*w, "v1", "internals"))
+        base = (*w, "v1", "internals")
+        area = f.mapping(internals, (*base, "ego_areas"))
+        areas.append(torch.stack([
+            f.flags(area, (*base, "ego_areas", k), NUM_STATES, "41 states at 10 Hz", booleans=True)
+            for k in ("multiple_lanes", "non_drivable_area", "oncoming_traffic")
+        ], -1))
+        comfort.append(f.flags(internals, (*base, "comfort_flags"), 6, "the 6 comfort checks", booleans=True))
+    out["v1/ego_areas"] = torch.stack(areas) if areas else torch.zeros(0, NUM_STATES, 3, dtype=torch.bool)
+    out["v1/comfort_flags"] = torch.stack(comfort) if comfort else torch.zeros(0, 6, dtype=torch.bool)
+    state_columns = ", ".join(StateColumns)
+    out["sim_states"] = states(("sim_states",), state_columns)
+    out["interp_states"] = states(("interp_states",), "x, y, heading")
+    out["prev_sim_states"] = states(("v2", "prev_sim_states"), state_columns)
+    reference = f.mapping(case, ("reference",))
+    out["reference/sim_states"] = f.rows(
+        reference, ("reference", "sim_states"), state_columns, count=NUM_STATES
     )
-    out["sim_states"] = _f64([p["sim_states"] for p in props])
-    out["interp_states"] = _f64([p["interp_states"] for p in props])
-    out["prev_sim_states"] = _f64([p["v2"]["prev_sim_states"] for p in props])
-    out["reference/sim_states"] = _f64(case["reference"]["sim_states"])
-    human = case.get("human")
-    if human is not None:
-        out["human/sim_states"] = _f64(human["sim_states"])
-        for k, v in human.get("v2_scores", {}).items():
-            out[f"human/v2/{k}"] = _f64(float(v))
+    if case.get("human") is not None:
+        human = f.mapping(case, ("human",))
+        out["human/sim_states"] = f.rows(human, ("human", "sim_states"), state_columns, count=NUM_STATES)
+        scores = f.mapping(human, ("human", "v2_scores")) if "v2_scores" in human else {}
+        for k in scores:
+            out[f"human/v2/{k}"] = torch.tensor(f.output(scores, ("human", "v2_scores", k)), dtype=_F64)
     return out

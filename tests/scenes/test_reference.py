@@ -268,3 +268,69 @@ def test_case_format_error_keeps_its_fields_through_pickling():
         "is missing",
         "case 'c1': key map.centerline is missing",
     )
+
+
+def _line(path, cases):
+    with open(path, "w") as fh:
+        for case in cases:
+            fh.write(json.dumps(case) + "\n")
+    return path
+
+
+def test_a_num_poses_that_is_not_the_pose_count_is_refused_before_allocating(cases, tmp_path):
+    """num_poses = 10**9 sized a [B, G, 10**9, 3] float64 block (192 GB): refused by name, with the line."""
+    case = copy.deepcopy(cases[0])
+    case["proposals"][3]["sampling"]["num_poses"] = 10**9
+    path = _line(tmp_path / "big.jsonl", [cases[1], case])
+    pattern = (rf"{path}, line 2: case '{case['case_id']}': key proposals\[3\]\.poses must be a list of "
+               r"\[x, y, heading\] rows \(1000000000 of them\), got 8 rows")
+    with pytest.raises(CaseFormatError, match=pattern) as err:
+        list(load_cases(path))
+    assert err.value.where == f"{path}, line 2" and err.value.key == "proposals[3].poses"
+    with pytest.raises(CaseFormatError, match=r"key proposals\[3\]\.poses .* got 8 rows"):
+        case_proposals([case])  # a case built in memory is checked as well
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "problem"),
+    [
+        (lambda p: p.update(poses=p["poses"][:5]), r"proposals\[0\]\.poses", r"\(8 of them\), got 5 rows"),
+        (lambda p: p["poses"][2].pop(), r"proposals\[0\]\.poses", "row 2 has 2 values"),
+        (lambda p: p["sampling"].update(interval_length="0.5"), r"proposals\[0\]\.sampling\.interval_length",
+         "must be a number"),
+        (lambda p: p["prev_frame"].update(poses=p["prev_frame"]["poses"][:3]),
+         r"proposals\[0\]\.prev_frame\.poses", r"\(8 of them\), got 3 rows"),
+    ],
+)
+def test_malformed_proposals_name_the_line_and_key(cases, tmp_path, edit, key, problem):
+    case = copy.deepcopy(cases[0])
+    edit(case["proposals"][0])
+    path = _line(tmp_path / "bad.jsonl", [case])
+    where = rf"{path}, line 1: case '{case['case_id']}'"
+    with pytest.raises(CaseFormatError, match=rf"{where}: key {key} .*{problem}"):
+        list(load_cases(path))
+
+
+def test_deeply_nested_json_names_file_and_line(cases, tmp_path):
+    path = tmp_path / "deep.jsonl"
+    path.write_text(json.dumps(cases[0]) + "\n" + "[" * 200_000 + "]" * 200_000 + "\n")
+    with pytest.raises(ValueError, match=rf"{path}, line 2: JSON nested too deeply to read"):
+        list(load_cases(path))
+
+
+@pytest.mark.parametrize(
+    ("edit", "key"),
+    [
+        (lambda c: c["proposals"][1].update(sim_states=c["proposals"][1]["sim_states"][:40]),
+         r"proposals\[1\]\.sim_states must be a list of \[x, .*\] rows \(41 of them\), got 40 rows"),
+        (lambda c: c["proposals"][2]["v1"].update(score="high"),
+         r"proposals\[2\]\.v1\.score must be a number"),
+        (lambda c: c["proposals"][0]["v1"]["internals"]["ego_areas"].pop("oncoming_traffic"),
+         r"proposals\[0\]\.v1\.internals\.ego_areas\.oncoming_traffic is missing"),
+    ],
+)
+def test_damaged_official_outputs_name_the_key(cases, edit, key):
+    case = copy.deepcopy(cases[0])
+    edit(case)
+    with pytest.raises(CaseFormatError, match=rf"case '{case['case_id']}': key {key}"):
+        expected_outputs(case)
