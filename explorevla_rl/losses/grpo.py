@@ -22,6 +22,7 @@ from torchrl.objectives.common import LossModule
 from explorevla_rl import defaults, schema
 from explorevla_rl.losses import functional as F
 from explorevla_rl.policies.lora import adapters_disabled, has_adapters
+from explorevla_rl.validation import check_number
 
 __all__ = ["KL_ESTIMATORS", "GRPOLoss"]
 
@@ -119,14 +120,10 @@ class GRPOLoss(LossModule):
             raise TypeError(f"actor_network must be a ProbabilisticActor (with get_dist), got "
                             f"{type(actor_network).__name__}; build it with make_trajectory_actor(model)")
         eps_high = clip_epsilon if clip_epsilon_high is None else clip_epsilon_high
-        if not 0.0 <= clip_epsilon < 1.0:
-            raise ValueError(f"clip_epsilon must be in [0, 1), got {clip_epsilon}")
-        if eps_high < 0.0:
-            raise ValueError(f"clip_epsilon_high must be >= 0, got {eps_high}")
-        if kl_coef < 0.0:
-            raise ValueError(f"kl_coef must be >= 0, got {kl_coef}")
-        if entropy_coef < 0.0:
-            raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef}")
+        check_number("clip_epsilon", clip_epsilon, ge=0.0, lt=1.0)
+        check_number("clip_epsilon_high", eps_high, ge=0.0)
+        check_number("kl_coef", kl_coef, ge=0.0)
+        check_number("entropy_coef", entropy_coef, ge=0.0)
         if kl_estimator not in KL_ESTIMATORS:
             raise ValueError(f"kl_estimator must be one of {KL_ESTIMATORS}, got {kl_estimator!r}")
         if reduction not in ("mean", "sum", "none"):

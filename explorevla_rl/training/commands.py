@@ -24,6 +24,7 @@ import typing
 from typing import Any
 
 from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
+from explorevla_rl.validation import finite_float
 
 PRESETS = {"paper": paper, "small_cpu": small_cpu}
 _SKIP = ("extra",)
@@ -56,8 +57,9 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                                help=helptext)
         elif typing.get_origin(kind) is tuple:
             group.add_argument(_flag(field.name), nargs="+", default=None, metavar="NAME", help=helptext)
-        else:
-            group.add_argument(_flag(field.name), type=kind, default=None, help=helptext)
+        else:  # float flags refuse nan and inf as argparse refuses other bad values
+            group.add_argument(_flag(field.name), type=finite_float if kind is float else kind, default=None,
+                               help=helptext)
 
 
 def config_from_args(args: argparse.Namespace) -> GRPOConfig:

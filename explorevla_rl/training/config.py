@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
+from explorevla_rl.validation import check_number
 
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
@@ -127,27 +128,17 @@ class GRPOConfig:
                              f"{self.batch_size}; "
                              f"set minibatch_size to a divisor of {self.batch_size} that is a multiple of "
                              f"{self.group_size}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate={self.learning_rate} must be > 0 (the paper uses "
-                             f"{defaults.STAGE2_LR})")
+        check_number("learning_rate", self.learning_rate, gt=0, hint=f"the paper uses {defaults.STAGE2_LR}")
         for name in ("weight_decay", "kl_coef", "bonus_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
-        if not self.max_grad_norm > 0:
-            raise ValueError(f"max_grad_norm={self.max_grad_norm} must be > 0")
+            check_number(name, getattr(self, name), ge=0)
+        check_number("max_grad_norm", self.max_grad_norm, gt=0)
         for name in ("clip_epsilon", "clip_epsilon_high"):
-            value = getattr(self, name)
-            if value is not None and not 0 < value < 1:
-                raise ValueError(f"{name}={value} must lie in (0, 1) (the paper uses "
-                                 f"{defaults.CLIP_EPSILON})")
-        if not 0 <= self.safety_delta <= 1:
-            raise ValueError(f"safety_delta={self.safety_delta} must lie in [0, 1]: it is a PDM score "
-                             "threshold")
-        if self.min_log_std is not None and not -20.0 <= self.min_log_std <= 2.0:
-            raise ValueError(f"min_log_std={self.min_log_std} is not a plausible log standard deviation; "
-                             "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
-        if self.lora_alpha <= 0:
-            raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
+            check_number(name, getattr(self, name), gt=0, lt=1, optional=name == "clip_epsilon_high",
+                         hint=f"the paper uses {defaults.CLIP_EPSILON}")
+        check_number("safety_delta", self.safety_delta, ge=0, le=1, hint="it is a PDM score threshold")
+        check_number("min_log_std", self.min_log_std, ge=-20.0, le=2.0, optional=True,
+                     hint="a plausible log standard deviation (e.g. -1.5: a 0.22 m std), or None")
+        check_number("lora_alpha", self.lora_alpha, gt=0)
         _choice(self, "reward", REWARDS)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)

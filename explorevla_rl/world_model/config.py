@@ -27,14 +27,19 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.validation import check_number
 
 __all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "config_from_dict"]
 
 
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
-        if not value > 0:
-            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+        check_number(f"{owner}.{name}", value, gt=0)
+
+
+def _non_negative(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        check_number(f"{owner}.{name}", value, ge=0)
 
 
 @dataclass
@@ -87,6 +92,12 @@ class TokenizerConfig:
             base_channels=self.base_channels,
             max_channels=self.max_channels,
             depth_min_m=self.depth_min_m,
+            depth_max_m=self.depth_max_m,
+        )
+        _non_negative(
+            "TokenizerConfig",
+            entropy_loss_weight=self.entropy_loss_weight,
+            commitment_loss_weight=self.commitment_loss_weight,
         )
         if not self.depth_max_m > self.depth_min_m:
             raise ValueError(
@@ -186,10 +197,13 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.attn_implementation must be 'sdpa' or 'eager', got {self.attn_implementation!r}"
             )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
-        if len(self.pose_scale) != 3 or min(self.pose_scale) <= 0:
+        check_number("ModelConfig.dropout", self.dropout, ge=0.0, lt=1.0)
+        if len(self.pose_scale) != 3:
             raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale}")
+        for axis, scale in zip(("x", "y", "heading"), self.pose_scale):
+            check_number(f"ModelConfig.pose_scale ({axis})", scale, gt=0)
+        check_number("ModelConfig.log_std_min", self.log_std_min)
+        check_number("ModelConfig.log_std_max", self.log_std_max)
         if not self.log_std_min < self.log_std_max:
             raise ValueError("ModelConfig.log_std_min must be < log_std_max")
 
@@ -263,15 +277,23 @@ class Stage1Config:
             tokenizer_lr=self.tokenizer_lr,
             checkpoint_every=self.checkpoint_every,
             log_every=self.log_every,
+            grad_clip=self.grad_clip,
+        )
+        _non_negative(
+            "Stage1Config",
+            weight_decay=self.weight_decay,
+            image_loss_weight=self.image_loss_weight,
+            traj_loss_weight=self.traj_loss_weight,
+            l1_weight=self.l1_weight,
+            counterfactual_max_angle_rad=self.counterfactual_max_angle_rad,
         )
         for name in ("tokenizer_steps", "pretrain_steps", "sft_steps", "calibration_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Stage1Config.{name} must be >= 0, got {getattr(self, name)}")
         self.counterfactual_speed_range = tuple(float(v) for v in self.counterfactual_speed_range)
-        if not 0.0 <= self.counterfactual_fraction <= 1.0:
-            raise ValueError(
-                f"Stage1Config.counterfactual_fraction must be in [0, 1], got {self.counterfactual_fraction}"
-            )
+        for bound, factor in zip(("low", "high"), self.counterfactual_speed_range):
+            check_number(f"Stage1Config.counterfactual_speed_range ({bound})", factor, gt=0)
+        check_number("Stage1Config.counterfactual_fraction", self.counterfactual_fraction, ge=0.0, le=1.0)
         if self.counterfactuals_per_scene < 0 or self.counterfactual_max_angle_rad < 0:
             raise ValueError(
                 "Stage1Config.counterfactuals_per_scene and counterfactual_max_angle_rad must be >= 0"

@@ -191,6 +191,9 @@ def test_missing_reference_and_bad_arguments():
         GRPOLoss(actor, kl_estimator="k2")
     with pytest.raises(ValueError, match="clip_epsilon must be"):
         GRPOLoss(actor, clip_epsilon=1.5)
+    for name in ("kl_coef", "entropy_coef", "clip_epsilon", "clip_epsilon_high"):  # NaN passed `< 0` checks
+        with pytest.raises(ValueError, match=rf"{name} must .*\(a finite number\), got nan"):
+            GRPOLoss(actor, **{name: math.nan})
     with pytest.raises(TypeError, match="ProbabilisticActor"):
         GRPOLoss(torch.nn.Linear(2, 2))
     with pytest.raises(KeyError, match=r"lacks the keys \[\(.*observation.*image"):

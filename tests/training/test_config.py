@@ -1,3 +1,5 @@
+import math
+
 import pytest
 
 from explorevla_rl import defaults
@@ -25,15 +27,15 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(minibatch_size=12, batch_size=48), r"minibatch_size=12 is not a multiple of group_size=8"),
     (dict(minibatch_size=24, batch_size=32), r"minibatch_size=24 does not divide batch_size=32"),
     (dict(group_size=1, batch_size=4, minibatch_size=4), r"group_size=1.*>= 2"),
-    (dict(learning_rate=0.0), r"learning_rate=0.0 must be > 0"),
-    (dict(clip_epsilon=1.5), r"clip_epsilon=1.5 must lie in \(0, 1\)"),
-    (dict(safety_delta=1.2), r"safety_delta=1.2"),
+    (dict(learning_rate=0.0), r"learning_rate must be > 0 \(a finite number\), got 0.0; the paper uses"),
+    (dict(clip_epsilon=1.5), r"clip_epsilon must be in \(0, 1\) \(a finite number\), got 1.5"),
+    (dict(safety_delta=1.2), r"safety_delta must be in \[0, 1\] .*got 1.2"),
     (dict(reward="l2"), r"reward='l2' is not one of"),
     (dict(kl_estimator="k2"), r"kl_estimator='k2'"),
     (dict(device="gpu0"), r"device='gpu0'"),
     (dict(steps=0), r"steps=0 must be a positive integer"),
     (dict(eval_every=-1), r"eval_every=-1 must be >= 0"),
-    (dict(min_log_std=5.0), r"min_log_std=5.0 is not a plausible log standard deviation"),
+    (dict(min_log_std=5.0), r"min_log_std must be in \[-20.0, 2.0\] .*got 5.0; a plausible log standard"),
     (dict(collector_workers=3), r"collector_workers=3 does not divide the 4 scenes of a collection"),
     (dict(collector_workers=True), r"collector_workers=True must be an int >= 0"),
     (dict(collector_backend="mpi"), r"collector_backend='mpi' is not one of \('process', 'ray'\)"),
@@ -51,3 +53,22 @@ def test_replace_validates_and_dict_round_trip():
         c.replace(batch_size=20)
     with pytest.raises(ValueError, match=r"unknown GRPOConfig field\(s\) \['colour'\]"):
         GRPOConfig.from_dict({"colour": 1})
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("name", ["learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon",
+                                  "clip_epsilon_high", "kl_coef", "lora_alpha", "min_log_std", "safety_delta",
+                                  "bonus_weight"])
+def test_every_float_field_refuses_nan_and_inf_by_name(name, value):
+    """NaN passed every `< 0` check (kl_coef=nan trained with loss/kl 0.0 and wrote NaN to summary.json)."""
+    with pytest.raises(ValueError, match=rf"^{name} must .*\(a finite number\), got {value!r}"):
+        GRPOConfig(**{name: value})
+
+
+def test_the_grpo_command_refuses_a_nan_flag_as_argparse_does(capsys):
+    from explorevla_rl.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["grpo", "--preset", "small_cpu", "--kl-coef", "nan"])
+    assert exit_.value.code == 2
+    assert "argument --kl-coef: 'nan' is not a finite number" in capsys.readouterr().err

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from vector_quantize_pytorch import LFQ
@@ -63,3 +65,27 @@ def test_config_validation():
 
     assert cfg.lr == defaults.STAGE1_LR and cfg.model.tokenizer.codebook_size == defaults.CODEBOOK_SIZE_REAL
     assert ModelConfig(**ModelConfig().to_dict()) == ModelConfig()
+
+
+@pytest.mark.parametrize(
+    ("build", "name"),
+    [
+        (lambda v: Stage1Config(scenes="a", out="b", lr=v), "Stage1Config.lr"),
+        (lambda v: Stage1Config(scenes="a", out="b", weight_decay=v), "Stage1Config.weight_decay"),
+        (lambda v: Stage1Config(scenes="a", out="b", grad_clip=v), "Stage1Config.grad_clip"),
+        (lambda v: Stage1Config(scenes="a", out="b", traj_loss_weight=v), "Stage1Config.traj_loss_weight"),
+        (lambda v: Stage1Config(scenes="a", out="b", counterfactual_max_angle_rad=v),
+         "Stage1Config.counterfactual_max_angle_rad"),
+        (lambda v: Stage1Config(scenes="a", out="b", counterfactual_speed_range=(0.5, v)),
+         r"Stage1Config.counterfactual_speed_range \(high\)"),
+        (lambda v: ModelConfig(pose_scale=(v, 5.0, 0.5)), r"ModelConfig.pose_scale \(x\)"),
+        (lambda v: ModelConfig(log_std_min=-v), "ModelConfig.log_std_min"),
+        (lambda v: ModelConfig(mlp_ratio=v), "ModelConfig.mlp_ratio"),
+        (lambda v: TokenizerConfig(depth_max_m=v), "TokenizerConfig.depth_max_m"),
+        (lambda v: TokenizerConfig(entropy_loss_weight=v), "TokenizerConfig.entropy_loss_weight"),
+    ],
+)
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+def test_every_float_setting_refuses_nan_and_inf_by_name(build, name, value):
+    with pytest.raises(ValueError, match=rf"^{name} must .*\(a finite number\), got -?{value!r}"):
+        build(value)
