@@ -49,8 +49,16 @@ from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.collector import collector_paused
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
-from explorevla_rl.scoring.validity import InvalidReason, proposal_reasons, raise_invalid
+from explorevla_rl.scoring.validity import (
+    InvalidReason,
+    check_prev_proposals,
+    check_proposals,
+    prev_reasons,
+    proposal_reasons,
+    raise_invalid,
+)
 from explorevla_rl.scoring.workers import CALL_TIMEOUT_S, ScoringProcesses, scene_fields, scene_view, to_wire
+from explorevla_rl.validation import check_number
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
@@ -181,9 +189,7 @@ class PDMScorer:
             raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
         if parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
-        timeout = worker_timeout_s
-        if timeout is not None and not (isinstance(timeout, int | float) and 0 < timeout < math.inf):
-            raise ValueError(f"worker_timeout_s must be a positive number of seconds or None: {timeout!r}")
+        check_number("worker_timeout_s", worker_timeout_s, gt=0, optional=True, hint="seconds, or None")
         self.version = version
         self.human_filter = bool(human_filter)
         self.strict = bool(strict)
@@ -227,11 +233,7 @@ class PDMScorer:
                 )
             if scenes.batch_dims == 0:
                 scenes = stack_scenes([scenes])
-        if not isinstance(proposals, torch.Tensor) or proposals.ndim != 4:
-            shape = (
-                tuple(proposals.shape) if isinstance(proposals, torch.Tensor) else type(proposals).__name__
-            )
-            raise ValueError(f"proposals must be a tensor [B, G, P, 3] (rear-axle frame), got {shape}")
+        check_proposals(proposals)
         B, G = proposals.shape[:2]
         device = proposals.device
         if prepared is None and scenes.batch_size[0] != B:
@@ -241,14 +243,13 @@ class PDMScorer:
             )
         if prepared is not None:
             scene_index = self._check_prepared(prepared, scene_index, B, device)
-        if prev_proposals is not None and tuple(prev_proposals.shape[:2]) != (B, G):
-            raise ValueError(
-                f"prev_proposals must be [B={B}, G={G}, P, 3], got {tuple(prev_proposals.shape)}"
-            )
+        check_prev_proposals(prev_proposals, B, G)
         if prepared is None and scenes.ego_pose.device != device:
             scenes = scenes.to(device)
         proposals = proposals.to(torch.float64)
         reason = proposal_reasons(proposals)  # [B, G]
+        if prev_proposals is not None and self.version == "v2":  # v1 has no EC: it reads none of them
+            reason = prev_reasons(prev_proposals.to(device), reason)
         if self.strict and bool((reason != InvalidReason.OK).any()):
             raise_invalid(reason)
         N = B * G
@@ -269,7 +270,7 @@ class PDMScorer:
         else:
             flat = proposals.new_zeros(N, 1, 3)
         prev_flat = None
-        if prev_proposals is not None and prev_proposals.shape[-1] == 3 and prev_proposals.ndim == 4:
+        if prev_proposals is not None:
             prev_flat = prev_proposals.to(device=device, dtype=torch.float64).reshape(N, -1, 3)
         times = (float(interval_s), float(prev_interval_s))
         if prepared is None:

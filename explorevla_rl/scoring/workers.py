@@ -42,6 +42,8 @@ import numpy as np
 import torch
 import torch.multiprocessing as mp
 
+from explorevla_rl.validation import check_number
+
 __all__ = [
     "CALL_TIMEOUT_S",
     "KEEP_PREPARED",
@@ -235,8 +237,7 @@ class ScoringProcesses:
     def __init__(self, num_processes: int, *, timeout_s: float | None = CALL_TIMEOUT_S) -> None:
         if int(num_processes) < 1:
             raise ValueError(f"num_processes must be a positive number, got {num_processes}")
-        if timeout_s is not None and not (isinstance(timeout_s, int | float) and timeout_s > 0):
-            raise ValueError(f"timeout_s must be a positive number of seconds or None, got {timeout_s!r}")
+        check_number("timeout_s", timeout_s, gt=0, optional=True, hint="seconds, or None")
         self.num_processes = int(num_processes)
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._processes: list = []

@@ -239,3 +239,47 @@ def test_collector_is_paused_during_a_call_and_restored(small, monkeypatch):
         assert not gc.isenabled()  # off before the call: stays off
     finally:
         gc.enable() if was else gc.disable()
+
+
+@pytest.mark.parametrize("dtype", [torch.bool, torch.int64, torch.complex128])
+def test_proposals_that_are_not_floating_point_are_refused(small, dtype):
+    """A bool tensor was scored as 0/1 poses (0.53); a complex one lost its imaginary part."""
+    scenes, poses, _, _ = small
+    with pytest.raises(ValueError, match=rf"proposals must be a floating-point tensor .* got dtype {dtype}"):
+        PDMScorer("v1")(scenes, poses.to(dtype))
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda prev: prev[..., :2],  # 2 values per pose
+        lambda prev: prev[:, :, :0],  # no pose
+        lambda prev: prev[0],  # [G, P, 3]
+        lambda prev: prev[:, :3],  # G = 3
+        lambda prev: prev.to(torch.bool),
+        lambda prev: prev.tolist(),
+    ],
+)
+def test_previous_proposals_of_the_wrong_shape_or_dtype_are_refused(small, make):
+    """They were ignored without a word (EC NaN, the score on /14 weights)."""
+    scenes, poses, prev, _ = small
+    want = r"prev_proposals must be a floating-point tensor \[B=6, G=8, P' >= 1, 3\] .*, got"
+    with pytest.raises(ValueError, match=want):
+        PDMScorer("v2")(scenes, poses, prev_proposals=make(prev))
+
+
+def test_a_non_finite_previous_proposal_flags_its_row(small):
+    scenes, poses, prev, _ = small
+    clean = PDMScorer("v2")(scenes, poses, prev_proposals=prev)
+    bad = prev.clone()
+    bad[3, 4, 2, 1] = float("nan")
+    out = PDMScorer("v2")(scenes, poses, prev_proposals=bad)
+    assert out["invalid"].sum().item() == 1
+    assert out["invalid_reason"][3, 4].item() == InvalidReason.PREV_NON_FINITE
+    assert out["score"][3, 4].item() == 0.0
+    keep = ~out["invalid"]
+    assert torch.equal(out["score"][keep], clean["score"][keep])
+    with pytest.raises(ValueError, match=r"\(scene 3, proposal 4\): PREV_NON_FINITE"):
+        PDMScorer("v2", strict=True)(scenes, poses, prev_proposals=bad)
+    assert torch.equal(PDMScorer("v1")(scenes, poses, prev_proposals=bad)["score"],
+                       PDMScorer("v1")(scenes, poses)["score"])  # v1 reads no previous frame
