@@ -32,10 +32,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "as NAVSIM's scene filter does (4 history + 10 future frames at 2 Hz), and write one scene per "
         "window: ego history, front camera frames resized to --image-size, depth (from --depth or "
         "zeros), the 8-pose expert trajectory, agents at 10 Hz, the map excerpt, route and traffic "
-        "lights from the nuPlan maps, and a reference trajectory. See docs/navsim.md.",
+        "lights from the nuPlan maps, and a reference trajectory. See docs/navsim.md. The logs are Python "
+        "pickles, and unpickling a file can run any code it holds: convert only logs from a trusted source "
+        "(the official OpenScene download); see docs/security.md.",
     )
     parser.add_argument("--logs", required=True, metavar="DIR",
-                        help="folder of OpenScene log pickles (openscene-v1.1/meta_datas/<split>)")
+                        help="folder of OpenScene log pickles (openscene-v1.1/meta_datas/<split>); they "
+                        "are unpickled, so they must come from a trusted source")
     parser.add_argument("--sensors", required=True, metavar="DIR",
                         help="sensor blob root (openscene-v1.1/sensor_blobs/<split>); camera data_path "
                         "entries are relative to it")

@@ -200,6 +200,9 @@ def log_files(logs_dir: str | os.PathLike) -> list[Path]:
 def load_log(path: str | os.PathLike, *, require_annotations: bool = True) -> list[dict]:
     """The frame dicts of one OpenScene pickle, each checked for the keys the converter reads.
 
+    The file is unpickled (OpenScene ships its logs as pickles): a crafted file runs its code here, so
+    read only logs from a trusted source.
+
     Raises:
         OpenSceneFormatError: the file is not a pickled list of dicts, a frame lacks a key (a camera, a
             camera field, ``anns`` when ``require_annotations``), or ``lidar_path`` / a camera

@@ -167,3 +167,19 @@ def test_converted_scenes_score_the_logged_drive_as_safe(pdm_closed):
     # the logged drive stays on the road (map, ego poses and frames agree) and hits nothing
     assert out["dac"].flatten().tolist() == [1.0] * 6 and out["nc"].flatten().tolist() == [1.0] * 6
     assert bool((out["ep"] > 0.5).all()) and bool((out["score"] > 0.8).all())
+
+
+def test_the_help_says_the_pickled_logs_must_come_from_a_trusted_source(capsys):
+    with pytest.raises(SystemExit):
+        main(["convert", "navsim", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "unpickling a file can run any code it holds: convert only logs from a trusted source" in text
+    assert "they are unpickled, so they must come from a trusted source" in text
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/navsim.md"])
+def test_the_docs_say_the_pickled_logs_must_come_from_a_trusted_source(doc):
+    from pathlib import Path
+
+    text = " ".join((Path(__file__).resolve().parents[2] / doc).read_text().split())
+    assert "convert only logs from a trusted source" in text and "docs/security.md" in text
