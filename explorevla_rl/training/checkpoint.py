@@ -27,8 +27,13 @@ Example:
 
 from __future__ import annotations
 
+import errno
+import io
 import os
+import pickle
 import random
+import re
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -164,15 +169,32 @@ def check_model_config(payload: Mapping[str, Any], model: torch.nn.Module, *,
 # --------------------------------------------------------------------------------------------------
 # Atomic file writes
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory)."""
+    """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory).
+
+    The object is serialized in memory first, so a full disk fails in a plain write: ``OSError`` (ENOSPC)
+    naming the file and the bytes it needed. A failed write removes its temporary file; the previous
+    checkpoint at ``path`` stays as it was.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    data = buffer.getbuffer()
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            free = shutil.disk_usage(path.parent).free
+            raise OSError(err.errno, f"no space left to write the checkpoint {path}: it needs {len(data):,} "
+                          f"bytes, {free:,} are free; free some space or point out_dir at another disk "
+                          f"(the previous checkpoint, if any, is intact)", str(path)) from err
+        raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
@@ -219,9 +241,16 @@ def read_training_state(path: str | os.PathLike, *,
                                 "first")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, ValueError) as err:
-        raise ValueError(f"{path}: not a readable training checkpoint ({err}); delete it to start "
-                         "afresh") from err
+    except pickle.UnpicklingError as err:  # objects other than tensors and plain values: never unpickled
+        found = re.search(r"GLOBAL ([\w.]+)", str(err))
+        what = f" ({found.group(1)})" if found else ""
+        raise ValueError(f"{path}: not a GRPO checkpoint: it holds Python objects{what} other than tensors "
+                         "and plain values, which are never unpickled (they could run code); delete it to "
+                         "start afresh, or point out_dir elsewhere") from err
+    except (RuntimeError, EOFError, ValueError, OSError, AttributeError, IndexError, KeyError, TypeError,
+            UnicodeDecodeError, MemoryError, OverflowError) as err:
+        raise ValueError(f"{path}: not a readable training checkpoint ({type(err).__name__}: "
+                         f"{str(err)[:300]}); delete it to start afresh") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"{path}: not an explorevla-rl GRPO checkpoint (format {found!r}, "

@@ -127,3 +127,35 @@ def test_a_model_of_another_size_is_refused_naming_the_fields(tmp_path):
     same = unified(16, 1)
     same.config = dataclasses.replace(same.config, log_std_min=-2.0)  # a sampling bound is not the size
     ckpt.check_model_config(ckpt.read_training_state(path), same)
+
+
+class _Marker:
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):  # unpickling this would write a file
+        return (open, (str(self.path), "w"))
+
+
+def test_a_pickle_of_objects_is_refused_by_name_and_never_unpickled(tmp_path):
+    path, marker = tmp_path / "last.pt", tmp_path / "marker"
+    torch.save({"format": ckpt.FORMAT, "payload": _Marker(marker)}, path)
+    with pytest.raises(ValueError, match=rf"{path}: not a GRPO checkpoint: it holds Python objects "
+                                         r"\(io\.open\) other than tensors and plain values, which are "
+                                         "never unpickled"):
+        ckpt.read_training_state(path)
+    assert not marker.exists()
+
+
+def test_a_full_disk_raises_enospc_naming_the_file_and_keeps_the_previous_checkpoint(small_tmpfs):
+    """torch.save on a full disk raised 'enforce fail at inline_container.cc' and left last.pt.tmp."""
+    path = small_tmpfs / "checkpoints" / "last.pt"
+    small = torch.nn.Linear(2, 2)
+    ckpt.save_training_state(path, model=small, position={"step": 1}, include_rng=False)
+    big = torch.nn.Linear(1024, 1024)  # 4 MB of float32 weights on a 2 MiB disk
+    full = rf"no space left to write the checkpoint {path}: it needs [\d,]+ bytes, [\d,]+ are free"
+    with pytest.raises(OSError, match=full) as err:
+        ckpt.save_training_state(path, model=big, position={"step": 2}, include_rng=False)
+    assert err.value.errno == 28
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
+    assert ckpt.read_training_state(path)["position"] == {"step": 1}
