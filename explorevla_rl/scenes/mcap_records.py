@@ -25,9 +25,11 @@ Example:
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import secrets
+import shutil
 import struct
 import zlib
 from pathlib import Path
@@ -94,16 +96,31 @@ def footer_crcs(path: str | os.PathLike) -> str:
 def atomic_write(path: Path, fill) -> None:
     """Call ``fill(stream)`` on a temporary file beside ``path``, fsync, then rename onto ``path`` (never
     half a file). The temporary name is unique (``<name>.<pid>-<random>.partial``), so writers of one path
-    never write into each other's file."""
+    never write into each other's file. A full disk raises ``OSError`` (ENOSPC) naming ``path``; the
+    temporary file is removed."""
     path = Path(path)
     tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.partial")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, as for open()
+    written = 0
     try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, as for open()
         with open(fd, "wb") as stream:
-            fill(stream)
-            stream.flush()
+            try:
+                fill(stream)
+                stream.flush()
+            finally:
+                written = stream.tell()
             os.fsync(stream.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        free = shutil.disk_usage(path.parent).free
+        raise OSError(
+            err.errno,
+            f"no space left on the device while writing {path} ({written:,} bytes written, {free:,} free); "
+            "free some space or write to another disk (the files already there are complete)",
+            str(path),
+        ) from err
     finally:
         if tmp.exists():
             tmp.unlink()

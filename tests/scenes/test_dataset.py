@@ -231,3 +231,15 @@ def test_writers_of_one_path_never_share_a_temporary_file(tmp_path):
     assert len(seen) == 2 and all(re.fullmatch(own, name) for name in seen)
     assert target.read_bytes() == b"outer"
     assert [p.name for p in tmp_path.iterdir()] == ["log.mcap"]
+
+
+def test_a_full_disk_names_the_log_being_written_and_leaves_no_partial_file(small_tmpfs):
+    """Writing 12 logs of about 190 kB to a 2 MiB disk: ENOSPC named the log (it named no file)."""
+    scenes = [random_scene(i, log_name=f"log_{i:02d}", image_hw=(64, 112)) for i in range(12)]
+    with pytest.raises(OSError, match=rf"no space left on the device while writing {small_tmpfs}/ds/logs/"
+                                      r"log_\d+\.mcap \([\d,]+ bytes written, [\d,]+ free\)") as err:
+        write_dataset(small_tmpfs / "ds", {"train": scenes})
+    assert err.value.errno == 28
+    logs = sorted(p.name for p in (small_tmpfs / "ds" / "logs").iterdir())
+    assert logs and all(name.endswith(".mcap") for name in logs)  # complete logs only
+    assert not (small_tmpfs / "ds" / "index.json").exists()
