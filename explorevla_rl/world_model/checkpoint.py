@@ -2,7 +2,10 @@
 
 Each file is written atomically (to ``name.tmp``, then ``os.replace``), ``config.json`` last, so a
 directory with a ``config.json`` always holds a complete checkpoint. The tokenizer alone is saved the
-same way (``kind: "tokenizer"``).
+same way (``kind: "tokenizer"``). Loading reads the weights file's header first and builds the model
+described by ``config.json`` on the meta device: a config that does not match the weights (another
+size, a crafted ``dim``) is refused before a model of its size is allocated, and a cut or damaged
+weights file is refused by name.
 
 Example:
     >>> import tempfile, torch
@@ -28,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
@@ -72,6 +76,17 @@ def _save(path: str | os.PathLike, module: torch.nn.Module, meta: dict[str, Any]
     return out
 
 
+def _config(cls, meta: dict[str, Any], key: str, path: Path):
+    """``cls(**meta[key])``, or a ValueError naming the config file (an unknown field, a bad value)."""
+    values = meta.get(key)
+    if not isinstance(values, dict):
+        raise ValueError(f"{path / CONFIG}: '{key}' must be an object of {cls.__name__} fields")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path / CONFIG}: not a valid {cls.__name__} ({err})") from err
+
+
 def _read_config(path: Path, kind: str) -> dict[str, Any]:
     cfg_path, weights = path / CONFIG, path / WEIGHTS
     if not cfg_path.is_file() or not weights.is_file():
@@ -85,6 +100,10 @@ def _read_config(path: Path, kind: str) -> dict[str, Any]:
         raise ValueError(
             f"{cfg_path}: invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
         ) from err
+    except (UnicodeDecodeError, RecursionError) as err:
+        raise ValueError(f"{cfg_path}: not a checkpoint config ({type(err).__name__}: {err})") from err
+    if not isinstance(meta, dict):
+        raise ValueError(f"{cfg_path}: expected a JSON object, got {type(meta).__name__}")
     if meta.get("kind") != kind:
         raise ValueError(f"{path} holds a {meta.get('kind')!r} checkpoint, expected {kind!r}")
     if meta.get("format_version") != FORMAT_VERSION:
@@ -95,12 +114,36 @@ def _read_config(path: Path, kind: str) -> dict[str, Any]:
     return meta
 
 
-def _load_weights(module: torch.nn.Module, path: Path, device: torch.device | str) -> None:
-    state = load_file(str(path / WEIGHTS), device=str(device))
-    expected = module.state_dict()
-    reshaped = [f"{name} {tuple(value.shape)} vs {tuple(expected[name].shape)}"
-                for name, value in state.items()
-                if name in expected and tuple(value.shape) != tuple(expected[name].shape)]
+def _weight_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes stored in ``path/model.safetensors``, read from its header (no tensor is loaded)."""
+    weights = path / WEIGHTS
+    try:
+        with safe_open(str(weights), framework="pt") as fh:
+            return {name: tuple(fh.get_slice(name).get_shape()) for name in fh.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(
+            f"{weights}: not a readable safetensors file ({err}): it was cut short or damaged; restore it "
+            "from a copy of the checkpoint, or train again"
+        ) from err
+
+
+def _build_checked(build, path: Path, shapes: dict[str, tuple[int, ...]], what: str) -> torch.nn.Module:
+    """``build()`` once on the meta device (no memory) to compare its tensor names and shapes with the
+    weights file's, then for real: a config that does not describe the weights is refused before a
+    model of its size is allocated."""
+    try:
+        with torch.device("meta"):
+            skeleton = build()
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path / CONFIG}: not a valid {what} config ({err})") from err
+    _check_shapes(skeleton, path, shapes)
+    return build()
+
+
+def _check_shapes(module: torch.nn.Module, path: Path, shapes: dict[str, tuple[int, ...]]) -> None:
+    expected = {name: tuple(t.shape) for name, t in module.state_dict().items()}
+    reshaped = [f"{name} {shape} vs {expected[name]}" for name, shape in shapes.items()
+                if name in expected and shape != expected[name]]
     if reshaped:
         sizes = getattr(module, "config", None)
         built = (f" (config: dim {sizes.dim}, num_layers {sizes.num_layers}, num_heads {sizes.num_heads})"
@@ -110,11 +153,34 @@ def _load_weights(module: torch.nn.Module, path: Path, device: torch.device | st
             f"{', '.join(reshaped[:4])}{' ...' if len(reshaped) > 4 else ''} (file vs config); save the "
             "checkpoint again with save_checkpoint, or restore the config.json written with these weights"
         )
-    missing, unexpected = module.load_state_dict(state, strict=False)
+    missing = sorted(set(expected) - set(shapes))
+    unexpected = sorted(set(shapes) - set(expected))
     if missing or unexpected:
         raise ValueError(
             f"{path / WEIGHTS} does not match the config: missing {missing[:5]}, unexpected {unexpected[:5]}"
         )
+
+
+def _plausible_layers(config: ModelConfig, path: Path, shapes: dict[str, tuple[int, ...]]) -> None:
+    """A config cannot have more layers than the weights file has tensors (building them would take as
+    long as the number asks, even on the meta device)."""
+    if config.num_layers > len(shapes):
+        raise ValueError(
+            f"{path / CONFIG} asks for {config.num_layers} transformer layers, but {path / WEIGHTS} holds "
+            f"only {len(shapes)} tensors: the config does not belong to these weights"
+        )
+
+
+def _load_weights(module: torch.nn.Module, path: Path, device: torch.device | str) -> None:
+    try:
+        state = load_file(str(path / WEIGHTS), device=str(device))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(
+            f"{path / WEIGHTS}: not a readable safetensors file ({err}): it was cut short or damaged; "
+            "restore it from a copy of the checkpoint, or train again"
+        ) from err
+    _check_shapes(module, path, {name: tuple(value.shape) for name, value in state.items()})
+    module.load_state_dict(state)
 
 
 def save_checkpoint(
@@ -146,7 +212,10 @@ def load_checkpoint(
     """Load ``(model in eval mode, normalizer or None)`` from a `save_checkpoint` directory."""
     path = Path(path)
     meta = _read_config(path, "unified_model")
-    model = UnifiedModel(ModelConfig(**meta["model"]))
+    shapes = _weight_shapes(path)
+    config = _config(ModelConfig, meta, "model", path)
+    _plausible_layers(config, path, shapes)
+    model = _build_checked(lambda: UnifiedModel(config), path, shapes, "model")
     _load_weights(model, path, device)
     model.to(device).eval()
     norm = None if meta.get("normalizer") is None else EntropyNormalizer.from_state_dict(meta["normalizer"])
@@ -173,7 +242,9 @@ def save_tokenizer(
 def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> ImageTokenizer:
     path = Path(path)
     meta = _read_config(path, "tokenizer")
-    tok = ImageTokenizer(TokenizerConfig(**meta["tokenizer"]))
+    shapes = _weight_shapes(path)
+    config = _config(TokenizerConfig, meta, "tokenizer", path)
+    tok = _build_checked(lambda: ImageTokenizer(config), path, shapes, "tokenizer")
     _load_weights(tok, path, device)
     return tok.to(device).eval()
 

@@ -69,3 +69,43 @@ def test_weights_of_another_model_size_name_the_tensors(tiny_model, tmp_path):
                                          r"describes \(config: dim 16, num_layers 2, num_heads 4\): "
                                          r".* \(32,\) vs \(16,\)"):
         load_checkpoint(path)
+
+
+@pytest.mark.parametrize("keep", [0.5, 5])  # half the file; 5 bytes (the header length cut)
+def test_a_truncated_weights_file_is_refused_by_name(tiny_model, tmp_path, keep):
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    weights = path / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: int(len(data) * keep) if keep < 1 else keep])
+    with pytest.raises(ValueError, match=rf"{weights}: not a readable safetensors file \(.*\): it was cut "
+                                         "short or damaged"):
+        load_checkpoint(path)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("dim", 65536, r"holds weights of another model size than .*\(config: dim 65536"),  # a 17 GB model
+        ("num_layers", 10**9, r"asks for 1000000000 transformer layers, but .* holds only \d+ tensors"),
+        ("mlp_ratio", float("nan"), r"not a valid ModelConfig \(ModelConfig.mlp_ratio must be > 0"),
+        ("no_such_field", 1, r"not a valid ModelConfig \(.*unexpected keyword argument 'no_such_field'"),
+    ],
+)
+def test_a_crafted_config_is_refused_before_its_model_is_allocated(tiny_model, tmp_path, field, value, match):
+    """The config is checked against the weights' header (model built on the meta device) first: a
+    crafted dim of 65536 allocated 17 GB before the weights were compared."""
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    meta = json.loads((path / "config.json").read_text())
+    meta["model"][field] = value
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=match):
+        load_checkpoint(path)
+
+
+def test_a_crafted_tokenizer_config_is_refused_naming_the_tensors(tiny_model, tmp_path):
+    path = save_tokenizer(tmp_path / "tok", tiny_model.tokenizer)
+    meta = json.loads((path / "config.json").read_text())
+    meta["tokenizer"]["max_channels"] *= 64
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"holds weights of another model size .* \(file vs config\)"):
+        load_tokenizer(path)
