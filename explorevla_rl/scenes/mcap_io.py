@@ -392,7 +392,7 @@ class LogReader:
             scenes = self.metadata[SCENES_METADATA]
             self.tokens: list[str] = json.loads(scenes["tokens"])
             self.log_times_ns: list[int] = json.loads(scenes["log_time_ns"])
-        except (KeyError, ValueError) as err:
+        except (KeyError, ValueError, RecursionError) as err:  # RecursionError: JSON nested too deep
             raise SceneFormatError(
                 self.file,
                 f"metadata unreadable: {err}",

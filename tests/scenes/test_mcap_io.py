@@ -193,3 +193,17 @@ def test_camera_frame_transform_follows_the_extrinsics(tmp_path):
     assert len(camera) == 1 and camera[0].parent_frame_id == "ego"
     assert camera[0].translation.x == pytest.approx(1.5) and camera[0].translation.z == pytest.approx(1.6)
     assert 2 * math.atan2(camera[0].rotation.z, camera[0].rotation.w) == pytest.approx(yaw, abs=1e-6)
+
+
+def test_scene_index_metadata_nested_too_deeply_is_a_scene_format_error(tmp_path):
+    """A crafted metadata string of 100 000 nested lists raised a raw RecursionError from json.loads."""
+    path = tmp_path / "deep.mcap"
+    with open(path, "wb") as stream:
+        writer = mcap_io.open_writer(stream)
+        mcap_io.register_layout(writer)
+        writer.add_metadata(mcap_io.LOG_METADATA, {"format_version": "1", "log_name": "x", "num_scenes": "1"})
+        writer.add_metadata(mcap_io.SCENES_METADATA, {"tokens": "[" * 100_000 + "]" * 100_000,
+                                                      "log_time_ns": "[0]"})
+        writer.finish()
+    with pytest.raises(SceneFormatError, match=rf"{path}: metadata unreadable: maximum recursion depth"):
+        LogReader(path)
