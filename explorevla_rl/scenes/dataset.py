@@ -274,7 +274,7 @@ def load_index(path: str | os.PathLike) -> dict:
         index = json.loads(index_path.read_text())
         version = int(index["format_version"])
         index["scenes"], index["sizes"]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RecursionError) as err:
         raise SceneFormatError(
             index_path,
             f"unreadable dataset index ({type(err).__name__}: {err})",
@@ -287,7 +287,43 @@ def load_index(path: str | os.PathLike) -> dict:
             f"this library reads <= {FORMAT_VERSION}",
             hint="upgrade explorevla-rl",
         )
+    _check_index(index, index_path)
     return index
+
+
+#: what every entry of ``index.json``'s ``scenes`` holds, and the type of each value
+_ENTRY_KEYS = {"token": str, "file": str, "log_name": str, "split": str, "scene_type": str, "source": str,
+               "start_ns": int, "end_ns": int}
+
+
+def _check_index(index: dict, index_path: Path) -> None:
+    """Every size a non-negative int, every scene entry an object with `_ENTRY_KEYS` of the right types
+    and a ``file`` inside ``logs/``; a `SceneFormatError` names the entry and the key."""
+
+    def bad(problem: str) -> SceneFormatError:
+        return SceneFormatError(index_path, f"damaged dataset index: {problem}",
+                                hint="rewrite the dataset with write_dataset / `scenes generate`")
+
+    sizes = index["sizes"]
+    if not isinstance(sizes, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes.values()
+    ):
+        raise bad(f"'sizes' must map size groups to non-negative integers, got {str(sizes)[:80]}")
+    scenes = index["scenes"]
+    if not isinstance(scenes, list):
+        raise bad(f"'scenes' must be a list of scene entries, got {type(scenes).__name__}")
+    for i, entry in enumerate(scenes):
+        if not isinstance(entry, dict):
+            raise bad(f"scenes[{i}] must be an object, got {type(entry).__name__}")
+        for key, kind in _ENTRY_KEYS.items():
+            if key not in entry:
+                raise bad(f"scenes[{i}] has no {key!r} (an entry holds {sorted(_ENTRY_KEYS)})")
+            if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
+                what = "an integer" if kind is int else "a string"
+                raise bad(f"scenes[{i}].{key} must be {what}, got {entry[key]!r:.60}")
+        file = Path(entry["file"])
+        if file.is_absolute() or ".." in file.parts or file.parts[:1] != (LOGS_DIR,):
+            raise bad(f"scenes[{i}].file {entry['file']!r} must be a path inside {LOGS_DIR}/ of the dataset")
 
 
 class SceneDataset:

@@ -243,3 +243,25 @@ def test_a_full_disk_names_the_log_being_written_and_leaves_no_partial_file(smal
     logs = sorted(p.name for p in (small_tmpfs / "ds" / "logs").iterdir())
     assert logs and all(name.endswith(".mcap") for name in logs)  # complete logs only
     assert not (small_tmpfs / "ds" / "index.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "problem"),
+    [
+        (lambda index: index["scenes"][2].pop("split"), r"scenes\[2\] has no 'split'"),
+        (lambda index: index["scenes"][1].update(start_ns="late"),
+         r"scenes\[1\]\.start_ns must be an integer, got 'late'"),
+        (lambda index: index["scenes"][0].update(file="../../etc/passwd"),
+         r"scenes\[0\]\.file '\.\./\.\./etc/passwd' must be a path inside logs/"),
+        (lambda index: index.update(scenes={"tok_0": {}}), "'scenes' must be a list"),
+        (lambda index: index["sizes"].update(A=-1), "'sizes' must map size groups to non-negative integers"),
+    ],
+)
+def test_a_damaged_index_entry_is_named(dataset_dir, edit, problem):
+    """A missing 'split' raised KeyError 'split' from deep inside SceneDataset."""
+    path = dataset_dir / "index.json"
+    index = json.loads(path.read_text())
+    edit(index)
+    path.write_text(json.dumps(index))
+    with pytest.raises(SceneFormatError, match=rf"{path}: damaged dataset index: {problem}"):
+        SceneDataset(dataset_dir)
