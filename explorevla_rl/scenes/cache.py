@@ -45,6 +45,7 @@ import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 
@@ -94,6 +95,37 @@ def build_lock(directory: Path, *, optional: bool = False):
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def as_indices(indices: Sequence[int] | torch.Tensor) -> torch.Tensor:
+    """Scene indices as int64 ``[B]``; floats and bools are refused, not truncated (``1.7`` is not scene 1).
+
+    Example:
+        >>> as_indices([2, 0]).tolist(), as_indices(torch.tensor([1], dtype=torch.int32)).dtype
+        ([2, 0], torch.int64)
+        >>> as_indices([0, 1.5])
+        Traceback (most recent call last):
+        ...
+        TypeError: scene indices must be integers, got float 1.5 at position 1
+    """
+    if isinstance(indices, torch.Tensor):
+        if indices.dtype == torch.bool or indices.is_floating_point() or indices.is_complex():
+            raise TypeError(f"scene indices must be an integer tensor, got {indices.dtype}")
+        return indices.to(torch.int64).reshape(-1)
+    if isinstance(indices, int | np.integer) and not isinstance(indices, bool):
+        indices = [indices]
+    values = list(indices)
+    for i, value in enumerate(values):
+        integer_tensor = isinstance(value, torch.Tensor) and value.ndim == 0 and not (
+            value.dtype == torch.bool or value.is_floating_point() or value.is_complex()
+        )
+        integer = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+        if not (integer or integer_tensor):
+            shown = value.item() if isinstance(value, torch.Tensor) and value.numel() == 1 else value
+            raise TypeError(
+                f"scene indices must be integers, got {type(shown).__name__} {shown!r} at position {i}"
+            )
+    return torch.as_tensor([int(v) for v in values], dtype=torch.int64)
 
 
 def _process_alive(pid: int) -> bool:
@@ -385,7 +417,7 @@ class SceneCache:
 
     def gather(self, indices: Sequence[int] | torch.Tensor) -> Scene:
         """Scenes ``indices`` as one padded ``Scene [B]`` (the cache's sizes on every variable axis)."""
-        index = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
+        index = as_indices(indices)
         if index.numel() and (int(index.min()) < -len(self) or int(index.max()) >= len(self)):
             raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
         index = index % max(len(self), 1)
@@ -401,6 +433,7 @@ class SceneCache:
 
     def scene(self, i: int) -> Scene:
         """Scene ``i`` unpadded: its own sizes, exactly as written."""
+        i = int(as_indices([i])[0]) if not isinstance(i, torch.Tensor) else int(as_indices(i)[0])
         if not -len(self) <= i < len(self):
             raise IndexError(f"scene index {i} out of range for a cache of {len(self)} scenes")
         i = i % len(self)

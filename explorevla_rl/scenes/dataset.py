@@ -42,7 +42,7 @@ from typing import TextIO
 
 import torch
 
-from explorevla_rl.scenes.cache import SceneCache, build_lock, remove_stale_builds
+from explorevla_rl.scenes.cache import SceneCache, as_indices, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
 from explorevla_rl.scenes.mcap_records import atomic_write, footer_crcs
@@ -453,7 +453,7 @@ class SceneDataset:
             if key not in self._position:
                 raise KeyError(f"no scene {key!r} in {self!r}")
             return self._position[key]
-        i = int(key)
+        i = int(as_indices([key])[0])  # a float or bool key is refused, not truncated
         if not -len(self) <= i < len(self):
             raise IndexError(f"scene index {i} out of range for {len(self)} scenes")
         return i % len(self)
@@ -484,7 +484,7 @@ class SceneDataset:
         """Scenes ``indices`` as ``Scene [B]`` padded to ``self.sizes``."""
         if self.use_cache:
             return self.cache().gather(indices)
-        rows = torch.as_tensor(indices, dtype=torch.int64).reshape(-1).tolist()
+        rows = as_indices(indices).tolist()
         return stack_scenes([self.read(i) for i in rows], sizes=self.sizes)
 
     def __iter__(self):

@@ -210,3 +210,25 @@ def test_a_same_size_rewrite_of_a_log_with_its_mtime_kept_rebuilds_the_cache(tmp
     fresh = SceneDataset(root).batch([0]).agent_pose
     assert not torch.equal(fresh, before)
     assert torch.equal(fresh, SceneDataset(root, cache=False).batch([0]).agent_pose)
+
+
+@pytest.mark.parametrize(
+    ("indices", "match"),
+    [
+        ([0.0, 1.7], r"scene indices must be integers, got float 0.0 at position 0"),
+        ([0, 1.7], r"scene indices must be integers, got float 1.7 at position 1"),
+        ([True, 0], r"scene indices must be integers, got bool True at position 0"),
+        (torch.tensor([0.0, 2.9]), r"scene indices must be an integer tensor, got torch.float32"),
+        (torch.tensor([True, False]), r"scene indices must be an integer tensor, got torch.bool"),
+    ],
+)
+@pytest.mark.parametrize("cache", [True, False])
+def test_float_and_bool_indices_are_refused_not_truncated(tmp_path, indices, match, cache):
+    """ds.batch([0, 1.7]) gave scenes 0 and 1 (1.7 truncated); a bool mask gave scenes 1 and 0."""
+    ds = SceneDataset(write_dataset(tmp_path / "ds", {"train": _scenes()[:3]}), cache=cache)
+    with pytest.raises(TypeError, match=match):
+        ds.batch(indices)
+    with pytest.raises(TypeError, match=r"scene indices must be integers, got float 1.5"):
+        ds[1.5]
+    assert list(ds.batch(torch.tensor([2, 0])).token) == ["tok_2", "tok_0"]  # integer tensors as before
+    assert ds[torch.tensor(1)].token == "tok_1"
