@@ -78,7 +78,9 @@ class Shard:
         return self.world_size * self.num_workers
 
     def indices(self, num_items: int) -> torch.Tensor:
-        """The scene indices this shard owns, int64 ``[n_shard]``."""
+        """The scene indices this shard owns, int64 ``[n_shard]`` (none when ``index >= num_items``)."""
+        if self.index >= num_items:  # more shards than scenes: this one owns nothing
+            return torch.zeros(0, dtype=torch.int64)
         return torch.arange(self.index, num_items, self.count, dtype=torch.int64)
 
     @classmethod

@@ -91,3 +91,15 @@ def test_make_sampler_rejects_unknown_kind():
 
 def test_shard_from_distributed_without_a_process_group():
     assert Shard.from_distributed(worker=1, num_workers=2) == Shard(0, 1, 1, 2)
+
+
+@pytest.mark.parametrize("shard", [(5, 8), (1, 2, 5, 8)])
+def test_a_shard_beyond_the_scene_count_owns_no_scenes_and_says_so(shard):
+    """Shard 5 of 8 over 3 scenes raised torch's 'upper bound and lower bound inconsistent with step sign'."""
+    assert Shard.from_arg(shard).indices(3).tolist() == []
+    with pytest.raises(ValueError, match=r"shard \d+ of \d+ owns no scenes: the dataset has only 3"):
+        RandomSampler(3, batch_size=2, shard=shard)
+    walk = SequentialSampler(3, batch_size=2, shard=shard)
+    assert walk.exhausted
+    with pytest.raises(ScenesExhausted, match=r"shard \d+ of \d+ \(0 of 3 scenes\)"):
+        walk.sample()
