@@ -51,6 +51,8 @@ from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack
 INDEX_FILE = "index.json"
 LOGS_DIR = "logs"
 CACHE_DIR = "cache"
+#: what building the cache inside a dataset that cannot be written raises (errno)
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
 WRITE_LOCK = ".write.lock"
 _LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _SIZE_GROUPS = ("A", "Q", "V", "C", "L", "R")
@@ -334,7 +336,8 @@ class SceneDataset:
         split: keep only this split (``None``: every split, in index order).
         cache: read batches through the memmap cache under ``path/cache/<split or all>/`` (built by the
             first ``batch`` call, rebuilt when a log or the index changes; single scenes come from it once it
-            exists, from MCAP before); ``False`` decodes MCAP on every read.
+            exists, from MCAP before); ``False`` decodes MCAP on every read. A dataset that cannot be
+            written (read-only, another user's) gets its cache under `fallback_cache_dir`, with a warning.
         skip_bad_files: check every file's records and CRCs on opening and leave out damaged or missing files
             (counted in a warning); by default a damaged file raises `SceneFormatError` when read.
 
@@ -474,10 +477,11 @@ class SceneDataset:
             return None
         if self._cache is None and not self._cache_looked:
             self._cache_looked = True
-            if (self.cache_dir / "meta.json").is_file():
-                with build_lock(self.cache_dir, optional=True):
-                    remove_stale_builds(self.cache_dir)
-                    self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
+            for directory in (self.cache_dir, self.fallback_cache_dir):
+                if self._cache is None and (directory / "meta.json").is_file():
+                    with build_lock(directory, optional=True):
+                        remove_stale_builds(directory)
+                        self._cache = SceneCache.load_if_valid(directory, source_hash=self.source_hash())
         return self._cache
 
     def batch(self, indices: Sequence[int] | torch.Tensor) -> Scene:
@@ -494,7 +498,16 @@ class SceneDataset:
     # ---------------------------------------------------------------------------------------------
     @property
     def cache_dir(self) -> Path:
+        """Where the cache is built: ``path/cache/<split or all>`` (`fallback_cache_dir` when that fails)."""
         return self.path / CACHE_DIR / (self.split or "all")
+
+    @property
+    def fallback_cache_dir(self) -> Path:
+        """The cache of a dataset that cannot be written (read-only, not owned): under the user's cache
+        directory (``$XDG_CACHE_HOME`` or ``~/.cache``), keyed by the dataset's absolute path."""
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        key = hashlib.sha256(str(self.path.resolve()).encode()).hexdigest()[:16]
+        return base / "explorevla-rl" / "scene-cache" / key / (self.split or "all")
 
     def source_hash(self) -> str:
         """Hash of what the cache is built from: the index, every log's size, mtime and stored CRCs (its
@@ -512,14 +525,29 @@ class SceneDataset:
         """The memmap cache of this dataset (split), built now if missing or out of date."""
         if self._cache is None:
             source_hash = self.source_hash()
-            with build_lock(self.cache_dir, optional=True):  # another process may be building it now
-                cache = SceneCache.load_if_valid(self.cache_dir, source_hash=source_hash)
-                if cache is None:
-                    cache = self._build_cache(source_hash)
+            cache = self._ready_cache()
+            if cache is None:
+                try:
+                    cache = self._open_or_build(self.cache_dir, source_hash)
+                except OSError as err:
+                    if err.errno not in _NOT_WRITABLE:
+                        raise
+                    fallback = self.fallback_cache_dir
+                    warnings.warn(
+                        f"the dataset at {self.path} cannot be written ({os.strerror(err.errno)}: "
+                        f"{err.filename or self.cache_dir}): its scene cache is built in {fallback} instead",
+                        stacklevel=2,
+                    )
+                    cache = self._open_or_build(fallback, source_hash)
             self._cache = cache
         return self._cache
 
-    def _build_cache(self, source_hash: str) -> SceneCache:
+    def _open_or_build(self, directory: Path, source_hash: str) -> SceneCache:
+        with build_lock(directory, optional=True):  # another process may be building it now
+            cache = SceneCache.load_if_valid(directory, source_hash=source_hash)
+            return cache if cache is not None else self._build_cache(source_hash, directory)
+
+    def _build_cache(self, source_hash: str, directory: Path) -> SceneCache:
         # read each log once, front to back (its scenes are in log-time order), one scene in memory at a time
         rows = sorted(range(len(self)), key=lambda i: (self.files[i], self._entries[i]["start_ns"]))
 
@@ -547,7 +575,7 @@ class SceneDataset:
                             yield scene
 
         return SceneCache.build(
-            self.cache_dir,
+            directory,
             in_file_order(),
             sizes=self.sizes,
             rows=rows,

@@ -232,3 +232,22 @@ def test_float_and_bool_indices_are_refused_not_truncated(tmp_path, indices, mat
         ds[1.5]
     assert list(ds.batch(torch.tensor([2, 0])).token) == ["tok_2", "tok_0"]  # integer tensors as before
     assert ds[torch.tensor(1)].token == "tok_1"
+
+
+def test_a_read_only_dataset_gets_its_cache_in_the_user_cache_directory(small_tmpfs, tmp_path, monkeypatch):
+    """The default cache inside a read-only dataset raised OSError EROFS; it is now built under
+    $XDG_CACHE_HOME with a warning saying so, and found there by the next open."""
+    root = write_dataset(small_tmpfs / "ds", {"train": _scenes()[:3]})
+    remount = subprocess.run(["mount", "-o", "remount,ro", str(small_tmpfs)], capture_output=True)
+    if remount.returncode != 0:
+        pytest.skip(f"cannot remount the tmpfs read-only: {remount.stderr.decode().strip()}")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "user-cache"))
+    ds = SceneDataset(root)
+    with pytest.warns(UserWarning, match=rf"the dataset at {root} cannot be written \(Read-only file system: "
+                                         rf".*\): its scene cache is built in {tmp_path}/user-cache/"):
+        batch = ds.batch([2, 0])
+    assert list(batch.token) == ["tok_2", "tok_0"]
+    assert ds.cache().directory == ds.fallback_cache_dir and (ds.fallback_cache_dir / "meta.json").is_file()
+    again = SceneDataset(root)
+    assert again._ready_cache() is not None  # found without a build, without a warning
+    assert_scenes_equal(again[1], SceneDataset(root, cache=False)[1])
