@@ -34,6 +34,7 @@ import pickle
 import random
 import re
 import shutil
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -248,7 +249,8 @@ def read_training_state(path: str | os.PathLike, *,
                          "and plain values, which are never unpickled (they could run code); delete it to "
                          "start afresh, or point out_dir elsewhere") from err
     except (RuntimeError, EOFError, ValueError, OSError, AttributeError, IndexError, KeyError, TypeError,
-            UnicodeDecodeError, MemoryError, OverflowError) as err:
+            UnicodeDecodeError, MemoryError, OverflowError, struct.error, AssertionError) as err:
+        # AssertionError: torch's own checks of a damaged archive (``saved_id must be a tuple``)
         raise ValueError(f"{path}: not a readable training checkpoint ({type(err).__name__}: "
                          f"{str(err)[:300]}); delete it to start afresh") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

@@ -5,7 +5,8 @@ directory with a ``config.json`` always holds a complete checkpoint. The tokeniz
 same way (``kind: "tokenizer"``). Loading reads the weights file's header first and builds the model
 described by ``config.json`` on the meta device: a config that does not match the weights (another
 size, a crafted ``dim``) is refused before a model of its size is allocated, and a cut or damaged
-weights file is refused by name.
+weights file is refused by name; ``config.json`` records the SHA-256 of the weights, so a changed byte
+of a tensor is refused too.
 
 Example:
     >>> import tempfile, torch
@@ -25,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -70,10 +72,28 @@ def _save(path: str | os.PathLike, module: torch.nn.Module, meta: dict[str, Any]
     tmp = out / (WEIGHTS + ".tmp")
     save_file(tensors, str(tmp))
     os.replace(tmp, out / WEIGHTS)
-    atomic_write_bytes(
-        out / CONFIG, json.dumps({"format_version": FORMAT_VERSION, **meta}, indent=2).encode()
-    )
+    meta = {"format_version": FORMAT_VERSION, **meta, "weights_sha256": _sha256(out / WEIGHTS)}
+    atomic_write_bytes(out / CONFIG, json.dumps(meta, indent=2).encode())
     return out
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _check_weights_hash(path: Path, meta: dict[str, Any]) -> None:
+    """The weights file is the one ``config.json`` was written with (checkpoints older than the hash have
+    none and are not checked)."""
+    want = meta.get("weights_sha256")
+    if want is not None and want != _sha256(path / WEIGHTS):
+        raise ValueError(
+            f"{path / WEIGHTS} is not the file {path / CONFIG} was written with (its SHA-256 differs): it "
+            "was damaged or replaced; restore it from a copy of the checkpoint, or train again"
+        )
 
 
 def _config(cls, meta: dict[str, Any], key: str, path: Path):
@@ -85,6 +105,18 @@ def _config(cls, meta: dict[str, Any], key: str, path: Path):
         return cls(**values)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path / CONFIG}: not a valid {cls.__name__} ({err})") from err
+
+
+def _normalizer(state: Any, path: Path, key: str) -> EntropyNormalizer:
+    """The normalizer stored under ``key`` of ``config.json``, or a ValueError naming the file and key."""
+    if not isinstance(state, dict):
+        raise ValueError(
+            f"{path / CONFIG}: '{key}' must be a normalizer state object, got {type(state).__name__}"
+        )
+    try:
+        return EntropyNormalizer.from_state_dict(state)
+    except (KeyError, ValueError, TypeError) as err:
+        raise ValueError(f"{path / CONFIG}: '{key}' is not a normalizer state ({err})") from err
 
 
 def _read_config(path: Path, kind: str) -> dict[str, Any]:
@@ -134,8 +166,8 @@ def _build_checked(build, path: Path, shapes: dict[str, tuple[int, ...]], what: 
     try:
         with torch.device("meta"):
             skeleton = build()
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{path / CONFIG}: not a valid {what} config ({err})") from err
+    except (TypeError, ValueError, RuntimeError, OverflowError) as err:  # RuntimeError: sizes overflow
+        raise ValueError(f"{path / CONFIG}: not a valid {what} config ({type(err).__name__}: {err})") from err
     _check_shapes(skeleton, path, shapes)
     return build()
 
@@ -213,21 +245,25 @@ def load_checkpoint(
     path = Path(path)
     meta = _read_config(path, "unified_model")
     shapes = _weight_shapes(path)
+    _check_weights_hash(path, meta)
     config = _config(ModelConfig, meta, "model", path)
     _plausible_layers(config, path, shapes)
     model = _build_checked(lambda: UnifiedModel(config), path, shapes, "model")
     _load_weights(model, path, device)
     model.to(device).eval()
-    norm = None if meta.get("normalizer") is None else EntropyNormalizer.from_state_dict(meta["normalizer"])
+    norm = None if meta.get("normalizer") is None else _normalizer(meta["normalizer"], path, "normalizer")
     return model, norm
 
 
 def load_normalizers(path: str | os.PathLike) -> dict[str, EntropyNormalizer]:
     """Every normalizer of a checkpoint, by signal name (the main one under its ``signal``)."""
     meta = _read_config(Path(path), "unified_model")
-    out = {k: EntropyNormalizer.from_state_dict(v) for k, v in meta.get("normalizers", {}).items()}
+    listed = meta.get("normalizers", {})
+    if not isinstance(listed, dict):
+        raise ValueError(f"{Path(path) / CONFIG}: 'normalizers' must be an object of normalizer states")
+    out = {k: _normalizer(v, Path(path), f"normalizers.{k}") for k, v in listed.items()}
     if meta.get("normalizer") is not None:
-        main = EntropyNormalizer.from_state_dict(meta["normalizer"])
+        main = _normalizer(meta["normalizer"], Path(path), "normalizer")
         out[main.signal] = main
     return out
 
@@ -243,6 +279,7 @@ def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu
     path = Path(path)
     meta = _read_config(path, "tokenizer")
     shapes = _weight_shapes(path)
+    _check_weights_hash(path, meta)
     config = _config(TokenizerConfig, meta, "tokenizer", path)
     tok = _build_checked(lambda: ImageTokenizer(config), path, shapes, "tokenizer")
     _load_weights(tok, path, device)

@@ -75,6 +75,11 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _body_hash(body: dict[str, Any]) -> str:
+    """SHA-256 of the optimizer and scheduler entries of the manifest (an edit of them is caught)."""
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
 def _encode(value: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
     """``value`` as JSON values; each tensor goes to ``tensors`` under a fresh key and is referenced."""
     if isinstance(value, torch.Tensor):
@@ -140,6 +145,7 @@ def write_trainer_state(
         "format_version": FORMAT_VERSION,
         "step": int(step),
         "sha256": {name: _sha256(out / name) for name in _UNIT},
+        "body_sha256": _body_hash(body),
         **body,
     }
     atomic_write_bytes(out / TRAINER_MANIFEST, json.dumps(manifest, indent=1).encode())
@@ -167,7 +173,8 @@ def read_trainer_state(
     Raises:
         ValueError: a legacy pickle (``trainer_state.pt``); a manifest that is not the format's JSON; a
             file whose hash differs from the manifest's (a kill between two writes, or an edit), or a
-            ``config.json`` at another step: the message names the files and steps; a damaged tensor file.
+            ``config.json`` at another step: the message names the files and steps; an edited or malformed
+            optimizer / scheduler entry; a damaged tensor file.
         FileNotFoundError: no trainer state (or a file of the unit missing).
     """
     out = Path(directory)
@@ -208,14 +215,23 @@ def read_trainer_state(
             f"{files} (a run killed between writing the model and the trainer state, or an edited "
             f"file); resuming would mix steps. {restart}"
         )
+    body = {"optimizer": manifest.get("optimizer"), "scheduler": manifest.get("scheduler")}
+    if manifest.get("body_sha256") != _body_hash(body):
+        raise ValueError(f"{manifest_path}: its optimizer and scheduler entries were edited since they were "
+                         f"written (their SHA-256 differs); {restart}")
     try:
         tensors = load_file(str(out / TRAINER_TENSORS), device=str(map_location))
     except (SafetensorError, OSError, ValueError) as err:
         raise ValueError(
             f"{out / TRAINER_TENSORS}: not a readable safetensors file ({err}); {restart}"
         ) from err
-    return {
-        "step": step,
-        "optimizer": _decode(manifest.get("optimizer"), tensors, out),
-        "scheduler": _decode(manifest.get("scheduler"), tensors, out),
-    }
+    try:
+        return {
+            "step": step,
+            "optimizer": _decode(body["optimizer"], tensors, out),
+            "scheduler": _decode(body["scheduler"], tensors, out),
+        }
+    except (TypeError, ValueError, KeyError, AttributeError) as err:
+        raise ValueError(
+            f"{manifest_path}: the optimizer or scheduler state is malformed ({err}); {restart}"
+        ) from err

@@ -159,3 +159,12 @@ def test_a_full_disk_raises_enospc_naming_the_file_and_keeps_the_previous_checkp
     assert err.value.errno == 28
     assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
     assert ckpt.read_training_state(path)["position"] == {"step": 1}
+
+
+@pytest.mark.parametrize("data", [b"G\x00", b"J\x01", b"\x80\x02X\x05\x00"])  # found by fuzz_readers.py
+def test_bytes_that_trip_the_unpickler_are_named(tmp_path, data):
+    """Cut pickles raised struct.error ('unpack requires a buffer of 8 bytes') out of torch.load."""
+    path = tmp_path / "last.pt"
+    path.write_bytes(data)
+    with pytest.raises(ValueError, match=rf"{path}: not a readable training checkpoint"):
+        ckpt.read_training_state(path)

@@ -109,3 +109,40 @@ def test_a_crafted_tokenizer_config_is_refused_naming_the_tensors(tiny_model, tm
     (path / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"holds weights of another model size .* \(file vs config\)"):
         load_tokenizer(path)
+
+
+@pytest.mark.parametrize(  # found by benchmarks/fuzz_readers.py
+    ("key", "value", "match"),
+    [
+        ("normalizer", 0, r"'normalizer' must be a normalizer state object, got int"),
+        ("normalizer", {"mode": "x"}, r"'normalizer' is not a normalizer state"),
+        ("normalizers", {"entropy_gain": []}, r"'normalizers.entropy_gain' must be a normalizer state"),
+    ],
+)
+def test_a_damaged_normalizer_entry_is_named(tiny_model, tmp_path, key, value, match):
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    meta = json.loads((path / "config.json").read_text())
+    meta[key] = value
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=rf"{path / 'config.json'}: {match}"):
+        load_checkpoint(path) if key == "normalizer" else load_normalizers(path)
+
+
+def test_a_size_that_overflows_even_on_the_meta_device_is_named(tiny_model, tmp_path):
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    meta = json.loads((path / "config.json").read_text())
+    meta["model"].update(dim=10**9, num_heads=1)  # fc1 of 4e9 x 1e9: torch's size computation overflows
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"config.json: not a valid model config \(RuntimeError: .*overflow"):
+        load_checkpoint(path)
+
+
+def test_a_changed_weight_byte_is_refused_by_the_recorded_hash(tiny_model, tmp_path):
+    """A flipped bit inside a tensor loaded as other weights without a word."""
+    path = save_checkpoint(tmp_path / "ckpt", tiny_model)
+    weights = path / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-3] ^= 0x10
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"model.safetensors is not the file .*config.json was written with"):
+        load_checkpoint(path)

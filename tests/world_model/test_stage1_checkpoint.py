@@ -75,3 +75,14 @@ def test_a_value_json_cannot_hold_is_refused_when_writing(tmp_path):
     _unit(tmp_path)
     with pytest.raises(TypeError, match=r"scheduler\.lr_lambdas\[0\] is a function"):
         write_trainer_state(tmp_path, step=1, optimizer={}, scheduler={"lr_lambdas": [lambda s: s]})
+
+
+def test_an_edited_optimizer_entry_is_refused(tmp_path):
+    """The JSON half of the trainer state has a hash of its own: a changed learning rate is caught."""
+    _, opt, sched = _unit(tmp_path)
+    write_trainer_state(tmp_path, step=5, optimizer=opt.state_dict(), scheduler=sched.state_dict())
+    manifest = json.loads((tmp_path / TRAINER_MANIFEST).read_text())
+    manifest["optimizer"]["param_groups"][0]["lr"] = 1.0
+    (tmp_path / TRAINER_MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"trainer_state\.json: its optimizer and scheduler entries were"):
+        read_trainer_state(tmp_path)
