@@ -1,4 +1,4 @@
-"""Fuzz the scene-log and reference-case readers with many hypothesis examples; print what they did.
+"""Fuzz the scene-log, reference-case and checkpoint readers with many hypothesis examples; print outcomes.
 
 Runs the oracles of ``tests/fuzz/harness.py`` (the default test suite runs the same ones with few examples)
 on ``--examples`` damaged inputs per target, never stopping at a failure: every outcome is counted, and every
@@ -7,11 +7,18 @@ grouped by where it was raised, with the first input that showed it.
 
     python benchmarks/fuzz_readers.py --examples 2000
     python benchmarks/fuzz_readers.py --examples 200 --targets load_cases,case_to_scene --seed 3
+    python benchmarks/fuzz_readers.py --examples 2000 --memory-gib 1 \
+        --targets score_cases_bytes,score_cases_edits,grpo_checkpoint,stage1_checkpoint,trainer_state
+
+The address space is capped at what the process maps after start-up plus ``--memory-gib``: an input that
+makes a reader try a larger allocation shows as a leak (``MemoryError`` or an allocator error anywhere in
+the exception chain), not as a killed process.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import resource
@@ -33,7 +40,12 @@ from fuzz.mutations import case_edit, damaged, mcap_boundaries  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, seed, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-TARGETS = ("read_log", "log_reader", "scenes_check", "dataset", "load_cases", "case_to_scene")
+TARGETS = ("read_log", "log_reader", "scenes_check", "dataset", "load_cases", "case_to_scene",
+           "score_cases_bytes", "score_cases_edits", "grpo_checkpoint", "stage1_checkpoint", "trainer_state")
+#: checkpoint targets -> the loader of `checkpoint_harness.LOADERS` they run
+CHECKPOINT_TARGETS = {
+    "grpo_checkpoint": "grpo", "stage1_checkpoint": "stage1", "trainer_state": "trainer_state"
+}
 
 
 class Tally:
@@ -105,6 +117,60 @@ def _reference_runner(name: str, work: Path, case: dict, tally: Tally):
     return run
 
 
+def _scoring_runner(name: str, work: Path, case: dict, tally: Tally):
+    """What ``score-cases`` reads (`harness.fuzz_scoring_file`): a full case (3 proposals, every output),
+    damaged as bytes (``.jsonl`` / ``.jsonl.gz``) or edited as JSON."""
+    intact = {
+        suffix: harness.write_cases(work / f"scoring{suffix}", [case]) for suffix in (".jsonl", ".jsonl.gz")
+    }
+    boundaries = {suffix: [0, len(data) // 2, max(len(data) - 8, 0)] for suffix, data in intact.items()}
+
+    @given(st.data())
+    def run(data):
+        if name == "score_cases_bytes":
+            suffix = data.draw(st.sampled_from(sorted(intact)))
+            bytes_, text = data.draw(damaged(intact[suffix], boundaries[suffix]))
+            path = work / f"scoring_damaged{suffix}"
+            path.write_bytes(bytes_)
+            described = f"1 case{suffix} ({len(intact[suffix])} bytes): {text}"
+            tally.add(harness.fuzz_scoring_file(path), described)
+            return
+        keys, op, value, text = data.draw(case_edit(case))
+        path = work / "scoring_edited.jsonl"
+        harness.write_cases(path, [harness.mutate_case(case, keys, op, value)])
+        tally.add(harness.fuzz_scoring_file(path, keys=[k for k in keys if isinstance(k, str)]), text)
+
+    return run
+
+
+def _checkpoint_runner(name: str, seeds, tally: Tally):
+    """A checkpoint loader on one damaged file of its checkpoint: bytes damaged (flips, cuts, inserts ...)
+    or, for a JSON file, the JSON edited (a key deleted, a wrong type, NaN, 10**9 ...)."""
+    from fuzz import checkpoint_harness
+
+    loader = CHECKPOINT_TARGETS[name]
+    files = checkpoint_harness.LOADERS[loader][0]
+
+    @given(st.data())
+    def run(data):
+        file = data.draw(st.sampled_from(files))
+        intact = seeds.data[file]
+        if file.endswith(("_config", "_json")) and data.draw(st.booleans()):
+            value = json.loads(intact)
+            keys, op, new, text = data.draw(case_edit(value))
+            seeds.files[file].write_text(json.dumps(harness.mutate_case(value, keys, op, new)))
+        else:
+            bytes_, text = data.draw(damaged(intact, [0, 8, len(intact) // 2, max(len(intact) - 8, 0)]))
+            seeds.files[file].write_bytes(bytes_)
+        try:
+            tally.add(checkpoint_harness.fuzz_checkpoint(loader, seeds, file),
+                      f"{seeds.files[file].name} of {file} ({len(intact)} bytes): {text}")
+        finally:
+            seeds.restore()
+
+    return run
+
+
 def _limit_memory(extra_gib: float) -> None:
     """Cap the address space at what is mapped now plus ``extra_gib`` (a runaway allocation: MemoryError)."""
     with open("/proc/self/status") as fh:
@@ -143,10 +209,20 @@ def main(argv: list[str] | None = None) -> int:
         seeds = harness.mcap_seeds(work)
         dataset = harness.dataset_seed(work)
         case = harness.reference_case()
+        scoring = harness.scoring_case()
+        checkpoints = None
+        if set(names) & set(CHECKPOINT_TARGETS):
+            from fuzz import checkpoint_harness
+
+            checkpoints = checkpoint_harness.checkpoint_seeds(work / "checkpoints")
         for name in names:
             tally = Tally()
             if name in ("load_cases", "case_to_scene"):
                 run = _reference_runner(name, work, case, tally)
+            elif name.startswith("score_cases"):
+                run = _scoring_runner(name, work, scoring, tally)
+            elif name in CHECKPOINT_TARGETS:
+                run = _checkpoint_runner(name, checkpoints, tally)
             else:
                 run = _mcap_runner(name, work, seeds, dataset, tally)
             start = time.perf_counter()

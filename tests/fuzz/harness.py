@@ -49,7 +49,7 @@ from explorevla_rl.scenes.dataset import SceneDataset, write_dataset
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_check import check_log
 from explorevla_rl.scenes.mcap_io import LogReader, read_log, write_log
-from explorevla_rl.scenes.reference import case_to_scene, load_cases
+from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
 from explorevla_rl.scenes.scene import Scene
 
 REPO = Path(__file__).resolve().parents[2]
@@ -360,6 +360,50 @@ def fuzz_reference_file(path: Path, keys: Sequence[str] = ()) -> Outcome:
     return Outcome(
         "case_to_scene", labels[0] if len(set(labels)) == 1 else "mixed: " + ", ".join(sorted(set(labels)))
     )
+
+
+def scoring_case(num_proposals: int = 3) -> dict:
+    """Case `REFERENCE_CASE_ID` with its first ``num_proposals`` proposals and every official output (what
+    ``score-cases`` reads)."""
+    for case in load_cases(REFERENCE_ASSET):
+        if case["case_id"] == REFERENCE_CASE_ID:
+            case["proposals"] = case["proposals"][:num_proposals]
+            return case
+    raise LookupError(f"{REFERENCE_CASE_ID} is not in {REFERENCE_ASSET}")
+
+
+def fuzz_scoring_file(path: Path, keys: Sequence[str] = ()) -> Outcome:
+    """What ``score-cases`` reads of a file: `load_cases`, then `case_to_scene`, `case_proposals` and
+    `expected_outputs` of every case; each returns or raises ``ValueError`` naming the file and line or the
+    case or key."""
+    try:
+        cases = list(load_cases(path))
+    except ValueError as err:
+        return _names_file("load_cases", err, path, type(err).__name__)
+    except Exception as err:
+        return leak("load_cases", err)
+    readers = (("case_to_scene", case_to_scene), ("case_proposals", lambda c: case_proposals([c])),
+               ("expected_outputs", expected_outputs))
+    labels = []
+    for case in cases:
+        for name, read in readers:
+            try:
+                read(case)
+            except ValueError as err:
+                if not _names_case(err, case, keys):
+                    return Outcome(name, f"LEAK {type(err).__name__} naming no case or key",
+                                   f"message names neither the case nor the key {list(keys)}: {err} -- "
+                                   f"{_frames(err)}")
+                labels.append(f"ValueError from {name}")
+                break
+            except Exception as err:
+                return leak(name, err)
+        else:
+            labels.append("read the case, its proposals and outputs")
+    if not labels:
+        return Outcome("load_cases", "no cases")
+    return Outcome("score-cases reader", labels[0] if len(set(labels)) == 1 else "mixed: " + ", ".join(
+        sorted(set(labels))))
 
 
 def mutate_case(case: dict, path: Sequence, op: str, value=None) -> dict:

@@ -131,6 +131,7 @@ _WRONG_VALUES = (
     {},
     [[1.0, 2.0]],
     [None],
+    10**9,
     10**30,
     math.nan,
     math.inf,
