@@ -166,8 +166,11 @@ def _build_checked(build, path: Path, shapes: dict[str, tuple[int, ...]], what: 
     try:
         with torch.device("meta"):
             skeleton = build()
-    except (TypeError, ValueError, RuntimeError, OverflowError) as err:  # RuntimeError: sizes overflow
-        raise ValueError(f"{path / CONFIG}: not a valid {what} config ({type(err).__name__}: {err})") from err
+    except (TypeError, ValueError, RuntimeError, OverflowError) as err:  # sizes that overflow torch's
+        first = (str(err).strip().splitlines() or [""])[0][:300]  # (its C++ frames left out)
+        raise ValueError(
+            f"{path / CONFIG}: not a valid {what} config ({type(err).__name__}: {first})"
+        ) from err
     _check_shapes(skeleton, path, shapes)
     return build()
 

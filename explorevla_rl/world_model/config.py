@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,20 @@ from explorevla_rl import defaults, schema
 from explorevla_rl.validation import check_number
 
 __all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "config_from_dict"]
+
+
+#: upper bounds of the integer sizes: far above any model this library builds; a config beyond them is a
+#: damaged or crafted file (building the model loops over some of them, even on the meta device)
+MAX_SIZES = {"dim": 1 << 16, "num_layers": 1024, "num_heads": 1024, "num_frames": 256, "state_dim": 4096,
+             "num_poses": 4096, "text_len": 1 << 16, "image_side": 1 << 14, "codebook_size": 1 << 24,
+             "channels": 1 << 16}
+
+
+def _sizes(owner: str, **values: tuple[int, int]) -> None:
+    """Each ``name=(value, limit)`` an int in ``[1, limit]``, refused by name otherwise."""
+    for name, (value, limit) in values.items():
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= limit:
+            raise ValueError(f"{owner}.{name} must be an integer in [1, {limit}], got {value!r}")
 
 
 def _positive(owner: str, **values: float) -> None:
@@ -71,9 +86,14 @@ class TokenizerConfig:
     commitment_loss_weight: float = 0.25
 
     def __post_init__(self) -> None:
-        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
-        if len(self.image_hw) != 2:
+        if not isinstance(self.image_hw, tuple | list) or len(self.image_hw) != 2:
             raise ValueError(f"TokenizerConfig.image_hw must be (H, W), got {self.image_hw!r}")
+        side, channels = MAX_SIZES["image_side"], MAX_SIZES["channels"]
+        _sizes("TokenizerConfig", image_height=(self.image_hw[0], side), image_width=(self.image_hw[1], side),
+               codebook_size=(self.codebook_size, MAX_SIZES["codebook_size"]),
+               downsample=(self.downsample, side), base_channels=(self.base_channels, channels),
+               max_channels=(self.max_channels, channels))
+        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
         if self.codebook_size < 2 or self.codebook_size & (self.codebook_size - 1):
             raise ValueError(
                 "TokenizerConfig.codebook_size must be a power of two (LFQ uses log2 K bits), "
@@ -177,6 +197,14 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if isinstance(self.tokenizer, dict):
             self.tokenizer = TokenizerConfig(**self.tokenizer)
+        if not isinstance(self.tokenizer, TokenizerConfig):
+            raise ValueError(
+                f"ModelConfig.tokenizer must be a TokenizerConfig or its dict, got {self.tokenizer!r}"
+            )
+        _sizes("ModelConfig", **{name: (getattr(self, name), MAX_SIZES[name]) for name in (
+            "dim", "num_layers", "num_heads", "num_frames", "state_dim", "num_poses", "text_len")})
+        if not isinstance(self.pose_scale, tuple | list):
+            raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale!r}")
         self.pose_scale = tuple(float(v) for v in self.pose_scale)
         _positive(
             "ModelConfig",

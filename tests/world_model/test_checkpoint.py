@@ -86,7 +86,11 @@ def test_a_truncated_weights_file_is_refused_by_name(tiny_model, tmp_path, keep)
     ("field", "value", "match"),
     [
         ("dim", 65536, r"holds weights of another model size than .*\(config: dim 65536"),  # a 17 GB model
-        ("num_layers", 10**9, r"asks for 1000000000 transformer layers, but .* holds only \d+ tensors"),
+        ("num_layers", 10**9, r"not a valid ModelConfig \(ModelConfig.num_layers must be an integer in "
+                              r"\[1, 1024\], got 1000000000"),
+        ("num_layers", 1000, r"asks for 1000 transformer layers, but .* holds only \d+ tensors"),
+        ("num_frames", 10**9, r"ModelConfig.num_frames must be an integer in \[1, 256\]"),  # looped over
+        ("tokenizer", 1.5, r"ModelConfig.tokenizer must be a TokenizerConfig or its dict, got 1.5"),
         ("mlp_ratio", float("nan"), r"not a valid ModelConfig \(ModelConfig.mlp_ratio must be > 0"),
         ("no_such_field", 1, r"not a valid ModelConfig \(.*unexpected keyword argument 'no_such_field'"),
     ],
@@ -131,9 +135,10 @@ def test_a_damaged_normalizer_entry_is_named(tiny_model, tmp_path, key, value, m
 def test_a_size_that_overflows_even_on_the_meta_device_is_named(tiny_model, tmp_path):
     path = save_checkpoint(tmp_path / "ckpt", tiny_model)
     meta = json.loads((path / "config.json").read_text())
-    meta["model"].update(dim=10**9, num_heads=1)  # fc1 of 4e9 x 1e9: torch's size computation overflows
+    meta["model"].update(mlp_ratio=1e30)  # an MLP of 1e30 x dim: torch's size computation overflows
     (path / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=r"config.json: not a valid model config \(RuntimeError: .*overflow"):
+    one_line = r"config.json: not a valid model config \(TypeError: .*Overflow[^\n]*\)$"
+    with pytest.raises(ValueError, match=one_line):
         load_checkpoint(path)
 
 
