@@ -28,6 +28,7 @@ Example:
 from __future__ import annotations
 
 import errno
+import hashlib
 import io
 import os
 import pickle
@@ -230,7 +231,44 @@ def save_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
         "model_config": model_config_of(model),
         "rng": rng_state() if include_rng else None,
     }
+    payload["content_sha256"] = content_hash(payload)
     return atomic_torch_save(payload, path)
+
+
+def content_hash(payload: Mapping[str, Any]) -> str:
+    """SHA-256 of a checkpoint's content (every tensor's dtype, shape and bytes, every plain value), its
+    ``content_sha256`` entry left out: a changed byte of a stored tensor no longer loads silently.
+
+    Example:
+        >>> a = {"w": torch.ones(2), "step": 3}
+        >>> content_hash(a) == content_hash({"step": 3, "w": torch.ones(2)}), content_hash(a) == content_hash(
+        ...     {"w": torch.tensor([1.0, 2.0]), "step": 3})
+        (True, False)
+    """
+    digest = hashlib.sha256()
+
+    def walk(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().to("cpu").contiguous()
+            digest.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(value, Mapping):
+            digest.update(b"{")
+            for key in sorted(value, key=repr):
+                if key != "content_sha256":
+                    digest.update(repr(key).encode())
+                    walk(value[key])
+            digest.update(b"}")
+        elif isinstance(value, list | tuple):
+            digest.update(b"[" if isinstance(value, list) else b"(")
+            for item in value:
+                walk(item)
+            digest.update(b"]")
+        else:
+            digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+    walk(payload)
+    return digest.hexdigest()
 
 
 def read_training_state(path: str | os.PathLike, *,
@@ -260,6 +298,10 @@ def read_training_state(path: str | os.PathLike, *,
     if payload.get("format_version", 0) > FORMAT_VERSION:
         raise ValueError(f"{path}: checkpoint format version {payload['format_version']} is newer than this "
                          f"library's {FORMAT_VERSION}; upgrade explorevla-rl")
+    stored = payload.get("content_sha256")  # checkpoints written before the hash have none
+    if stored is not None and stored != content_hash(payload):
+        raise ValueError(f"{path}: the checkpoint's content differs from what was written (its SHA-256 "
+                         "differs): the file was damaged or edited; delete it to start afresh")
     return payload
 
 

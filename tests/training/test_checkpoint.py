@@ -168,3 +168,18 @@ def test_bytes_that_trip_the_unpickler_are_named(tmp_path, data):
     path.write_bytes(data)
     with pytest.raises(ValueError, match=rf"{path}: not a readable training checkpoint"):
         ckpt.read_training_state(path)
+
+
+def test_a_changed_byte_of_a_stored_tensor_is_refused(tmp_path):
+    """torch's archive reader checks no CRC: a flipped bit inside a parameter loaded as another value."""
+    model = torch.nn.Linear(4, 4)
+    with torch.no_grad():
+        model.weight.fill_(1.2345)
+    path = ckpt.save_training_state(tmp_path / "last.pt", model=model, position={"step": 1},
+                                    include_rng=False)
+    data = bytearray(path.read_bytes())
+    at = bytes(data).index(np.float32(1.2345).tobytes() * 4)  # the weight's bytes in the archive
+    data[at + 5] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=rf"{path}: the checkpoint's content differs from what was written"):
+        ckpt.read_training_state(path)
