@@ -3,7 +3,9 @@
 A checkpoint is one ``torch.save`` file written to ``<path>.tmp``, flushed and fsync-ed, then moved over
 ``path`` with `os.replace` (atomic on POSIX), and the directory entry is fsync-ed: a run killed at any
 instant leaves either the previous checkpoint or the new one, never a torn file. Files load with
-``torch.load(weights_only=True)``: the RNG states are stored as tensors and plain Python values.
+``torch.load(weights_only=True)``: the RNG states are stored as tensors and plain Python values; a file
+holding other objects is refused, never unpickled. The payload records the SHA-256 of its own content
+(`content_hash`), so a changed byte of a stored tensor is refused instead of loaded.
 
 Only parameters that train (``requires_grad``; the LoRA adapters and optionally the head) are stored; the
 frozen base comes from the stage-1 checkpoint the run started from.
