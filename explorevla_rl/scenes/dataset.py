@@ -106,6 +106,13 @@ class DatasetWriter:
         finally:
             self._unlock()
 
+    def check_free(self) -> None:
+        """Fail now (``BlockingIOError``) if another writer holds the directory, without keeping the lock:
+        a caller with minutes of work before its first log (``scenes generate``) learns it at once. The
+        lock that protects the files is taken by the first `write_log`."""
+        self._take_lock()
+        self._unlock()
+
     def _take_lock(self) -> None:
         """Hold the directory's write lock (or fail naming who holds it)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)

@@ -3,8 +3,6 @@ import json
 import os
 import pickle
 import re
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -194,17 +192,17 @@ def test_a_second_writer_of_one_directory_fails_naming_the_holder(tmp_path):
 
 
 def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_path):
+    """`scenes generate` into a directory another writer holds: it fails (before: it mixed the logs and
+    exited 0), and the first writer's dataset is intact."""
+    from explorevla_rl.cli import main
     from explorevla_rl.scenes import DatasetWriter
 
     holder = DatasetWriter(tmp_path / "ds")
     holder.write_log([random_scene(0, log_name="log_0", split="train")], split="train")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    run = subprocess.run(
-        [sys.executable, "-m", "explorevla_rl.cli", "scenes", "generate", "--out", str(tmp_path / "ds"),
-         "--num-scenes", "2", "--seed", "0", "--image-size", "16", "32"],
-        capture_output=True, text=True, env=env, timeout=300,
-    )
-    assert run.returncode != 0 and "is being written by another writer" in run.stderr, run.stderr[-2000:]
+    argv = ["scenes", "generate", "--out", str(tmp_path / "ds"), "--num-scenes", "2", "--seed", "0",
+            "--image-size", "16", "32", "--workers", "1"]
+    with pytest.raises(BlockingIOError, match="is being written by another writer"):
+        main(argv)
     assert sorted(p.name for p in (tmp_path / "ds" / "logs").iterdir()) == ["log_0.mcap"]
     holder.close()
     assert SceneDataset(tmp_path / "ds", cache=False).tokens == ["tok_0"]

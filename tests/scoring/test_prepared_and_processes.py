@@ -200,6 +200,40 @@ print("worker gone:", not os.path.exists(f"/proc/{pid}"), flush=True)
 """
 
 
+def test_a_stopped_worker_times_out_by_name_and_close_kills_it():
+    """A SIGSTOPped worker hung `receive` forever; `timeout_s` fails it naming the worker, and stopping
+    the pool kills the stopped process (which ignores SIGTERM until continued)."""
+    pool = ScoringProcesses(1, timeout_s=1.0)
+    try:
+        pool.send(0, "keep", (("version", "v1"),), ("key", None))
+        pool.receive(0)
+        proc = pool._processes[0]
+        os.kill(proc.pid, signal.SIGSTOP)
+        pool.send(0, "keep", (("version", "v1"),), ("key2", None))
+        stuck = rf"worker process 0 \(pid {proc.pid}\) gave no answer in \d+ s \(timeout_s=1: the process is"
+        with pytest.raises(TimeoutError, match=stuck):
+            pool.receive(0)
+    finally:
+        pool.close()
+    assert not proc.is_alive()
+
+
+def test_a_dead_worker_fails_at_send_instead_of_filling_its_pipe():
+    pool = ScoringProcesses(1)
+    try:
+        pool.send(0, "keep", (("version", "v1"),), ("key", None))
+        pool.receive(0)
+        proc = pool._processes[0]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(timeout=10)
+        died = rf"worker process 0 \(pid {proc.pid}\) died with exit code -9"
+        with pytest.raises(RuntimeError, match=died):
+            pool.send(0, "keep", (("version", "v1"),), ("big", torch.zeros(1 << 18)))  # 1 MiB: over a pipe
+    finally:
+        pool.close()
+
+
+@pytest.mark.slow  # two subprocesses that import torch and score 12 cases (10 to 20 s under load)
 @pytest.mark.parametrize(
     ("fault", "expected"),
     [

@@ -104,9 +104,10 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
                      image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
     """Generate ``num_scenes`` scenes and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
-    from explorevla_rl.scenes.dataset import write_dataset
+    from explorevla_rl.scenes.dataset import DatasetWriter, write_dataset
 
     plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction)
+    DatasetWriter(out_dir).check_free()  # before minutes of generation, not after
     scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress)
     by_split: dict[str, list[Scene]] = {"train": [], "test": []}
     for plan, scene in zip(plans, scenes):
