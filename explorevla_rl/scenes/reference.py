@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import gzip
 import json
-import math
 import os
 import zlib
 from collections.abc import Iterator, Sequence
@@ -34,6 +33,7 @@ from typing import NamedTuple
 import torch
 
 from explorevla_rl import schema
+from explorevla_rl.scenes.reference_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -113,190 +113,10 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     yield case
 
 
-class CaseFormatError(ValueError):
-    """A reference case with a nested key missing, or holding a value of the wrong type, shape or range.
-
-    Attributes:
-        case_id: the case's ``case_id`` (``"?"`` when it has none).
-        key: the key path, e.g. ``"map.centerline"``, ``"agents[0].class"``.
-        problem: what is wrong with it and what it must hold.
-        where: the file and line it was read from (``load_cases``), or ``None``.
-
-    Example:
-        >>> err = CaseFormatError("public_0007", "map.centerline",
-        ...                       "must be a list of [x, y, heading] rows, row 0 has 2 values")
-        >>> isinstance(err, ValueError), err.key
-        (True, 'map.centerline')
-        >>> print(err)
-        case 'public_0007': key map.centerline must be a list of [x, y, heading] rows, row 0 has 2 values
-    """
-
-    def __init__(self, case_id: str, key: str, problem: str, where: str | None = None) -> None:
-        self.case_id = case_id
-        self.key = key
-        self.problem = problem
-        self.where = where
-        super().__init__(f"{where + ': ' if where else ''}case {case_id!r}: key {key} {problem}")
-
-    def __reduce__(self):  # keep the fields through pickling (DataLoader workers)
-        return (CaseFormatError, (self.case_id, self.key, self.problem, self.where))
-
-
-_Path = tuple[str | int, ...]
-_INT64_MAX = 2**63 - 1
-
-
-def _key(path: _Path) -> str:
-    """``("agents", 0, "class")`` -> ``"agents[0].class"``."""
-    text = ""
-    for part in path:
-        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
-    return text
-
-
-def _describe(value) -> str:
-    if isinstance(value, dict):
-        return "an object"
-    if isinstance(value, list):
-        return f"a list of {len(value)} item{'' if len(value) == 1 else 's'}"
-    text = repr(value)
-    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
-
-
-def _is_float(value) -> bool:
-    """A JSON number that fits a float64 (``True`` / ``False`` are not numbers here)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return False
-    return not isinstance(value, int) or abs(value) < 2**1023
-
-
-class _Fields:
-    """Typed reads of one case's nested keys; each failure is a `CaseFormatError` naming the key path.
-
-    Every reader takes the parent (a dict, or a list for an item) and the full key path of the value.
-    """
-
-    def __init__(self, case_id: str) -> None:
-        self.case_id = case_id
-
-    def error(self, path: _Path, problem: str) -> CaseFormatError:
-        return CaseFormatError(self.case_id, _key(path), problem)
-
-    def get(self, parent: dict | list, path: _Path):
-        if isinstance(parent, dict) and path[-1] not in parent:
-            raise self.error(path, "is missing")
-        return parent[path[-1]]
-
-    def mapping(self, parent: dict | list, path: _Path) -> dict:
-        value = self.get(parent, path)
-        if not isinstance(value, dict):
-            raise self.error(path, f"must be a JSON object, got {_describe(value)}")
-        return value
-
-    def items(self, parent: dict | list, path: _Path) -> list:
-        value = self.get(parent, path)
-        if not isinstance(value, list):
-            raise self.error(path, f"must be a list, got {_describe(value)}")
-        return value
-
-    def number(self, parent: dict | list, path: _Path, *, unit: str = "") -> float:
-        value = self.get(parent, path)
-        if not _is_float(value):
-            raise self.error(path, f"must be a number{unit}, got {_describe(value)}")
-        if not math.isfinite(value):
-            raise self.error(path, f"must be a finite number{unit}, got {value}")
-        return float(value)
-
-    def output(self, parent: dict | list, path: _Path) -> float:
-        """An official output number: finite, NaN or null (none: NaN), not a string or a list."""
-        value = self.get(parent, path)
-        if value is None:
-            return math.nan
-        if not _is_float(value):
-            raise self.error(path, f"must be a number or null, got {_describe(value)}")
-        return float(value)
-
-    def integer(self, parent: dict | list, path: _Path, *, unit: str = "") -> int:
-        value = self.get(parent, path)
-        if isinstance(value, bool) or not isinstance(value, int) or abs(value) > _INT64_MAX:
-            raise self.error(path, f"must be an int64 integer{unit}, got {_describe(value)}")
-        return value
-
-    def name(self, parent: dict | list, path: _Path, enum) -> int:
-        value = self.get(parent, path)
-        if not isinstance(value, str) or value not in enum.__members__:
-            raise self.error(path, f"must be one of {list(enum.__members__)}, got {_describe(value)}")
-        return int(enum[value])
-
-    def rows(
-        self, parent: dict | list, path: _Path, columns: str, *, count: int | None = None
-    ) -> torch.Tensor:
-        """A list of rows of finite numbers, float64 ``[N, C]``; ``columns`` names a row's C values
-        (``"x, y, heading"``), ``count`` is the number N of rows expected (any when ``None``)."""
-        value = self.get(parent, path)
-        width = len(columns.split(","))
-        what = f"must be a list of [{columns}] rows" + ("" if count is None else f" ({count} of them)")
-        if not isinstance(value, list):
-            raise self.error(path, f"{what}, got {_describe(value)}")
-        if count is not None and len(value) != count:
-            raise self.error(path, f"{what}, got {len(value)} rows")
-        try:
-            out = torch.tensor(value, dtype=_F64)
-        except (TypeError, ValueError, RuntimeError, OverflowError) as err:
-            raise self.error(path, f"{what}, {_first_bad_row(value, width) or err}") from err
-        if not value:
-            return out.reshape(0, width)
-        if out.ndim != 2 or out.shape[1] != width:
-            raise self.error(
-                path, f"{what}, {_first_bad_row(value, width) or f'got shape {list(out.shape)}'}"
-            )
-        finite = torch.isfinite(out).all(dim=1)  # [N]
-        if not bool(finite.all()):
-            row = int((~finite).nonzero()[0])
-            raise self.error(path, f"{what} of finite numbers, row {row} is {value[row]}")
-        return out
-
-    def flags(
-        self,
-        parent: dict | list,
-        path: _Path,
-        count: int,
-        when: str = "10 Hz, 0..5 s",
-        *,
-        booleans: bool = False,
-    ) -> torch.Tensor:
-        """A list of ``count`` 0/1 flags (or ``true``/``false`` with ``booleans``), bool ``[count]``."""
-        value = self.get(parent, path)
-        what = f"must be a list of {count} flags (0/1, {when})"
-        if not isinstance(value, list) or len(value) != count:
-            raise self.error(path, f"{what}, got {_describe(value)}")
-
-        def flag(v) -> bool:
-            return (_is_float(v) or (booleans and isinstance(v, bool))) and v in (0, 1)
-
-        bad = next((i for i, v in enumerate(value) if not flag(v)), None)
-        if bad is not None:
-            raise self.error(path, f"{what}, item {bad} is {_describe(value[bad])}")
-        return torch.tensor(value, dtype=torch.bool)
-
-
-def _first_bad_row(value: list, width: int) -> str | None:
-    """Why ``value`` is not a list of rows of ``width`` numbers (``None`` when no row breaks the rule)."""
-    for i, row in enumerate(value):
-        if not isinstance(row, list):
-            return f"row {i} is {_describe(row)}"
-        if len(row) != width:
-            return f"row {i} has {len(row)} values"
-        for j, v in enumerate(row):
-            if not _is_float(v):
-                return f"row {i} value {j} is {_describe(v)}"
-    return None
-
-
 _EGO_VALUES = ("x", "y", "heading", "vx", "vy", "ax", "ay")
 
 
-def _ego_row(fields: _Fields, parent: dict | list, path: _Path) -> tuple[list[float], ...]:
+def _ego_row(fields: Fields, parent: dict | list, path: KeyPath) -> tuple[list[float], ...]:
     """``([x, y, heading], [vx, vy], [ax, ay], steering)`` of one ego state object (finite numbers)."""
     state = fields.mapping(parent, path)
     x, y, heading, vx, vy, ax, ay = (fields.number(state, (*path, k)) for k in _EGO_VALUES)
@@ -304,7 +124,7 @@ def _ego_row(fields: _Fields, parent: dict | list, path: _Path) -> tuple[list[fl
     return [x, y, heading], [vx, vy], [ax, ay], steering
 
 
-def _mapped_lights(fields: _Fields, case: dict, tokens: list[str], route: set[str]) -> list[tuple[int, dict]]:
+def _mapped_lights(fields: Fields, case: dict, tokens: list[str], route: set[str]) -> list[tuple[int, dict]]:
     """``(index, light)`` of the traffic lights whose lane connector is a map polygon; an off-map light off
     the route is dropped (NAVSIM only turns lights on route lanes into obstacles), an off-map light on the
     route is an error."""
@@ -341,7 +161,7 @@ def case_to_scene(case: dict) -> Scene:
     """
     if not isinstance(case, dict):
         raise TypeError(f"case_to_scene takes one case (a dict from load_cases), got {type(case).__name__}")
-    fields = _Fields(str(case.get("case_id", "?")))
+    fields = Fields(str(case.get("case_id", "?")))
     T = schema.NUM_CONTEXT_FRAMES
 
     # read and check everything first: the map, the lights on it, the reference trajectory
@@ -402,7 +222,7 @@ def case_to_scene(case: dict) -> Scene:
     if "prev_ego" in case:
         rows[2] = _ego_row(fields, case, ("prev_ego",))
         times_us[2] = fields.integer(case["prev_ego"], ("prev_ego", "time_us"), unit=" (microseconds)")
-    if any(abs(t) > _INT64_MAX for t in times_us):
+    if any(abs(t) > INT64_MAX for t in times_us):
         raise fields.error(("ego_past",), f"gives times past the int64 microseconds range: {times_us}")
     scene.timestamp_us = torch.tensor(t0_us, dtype=torch.int64)
     scene.ego_time_us = torch.tensor(times_us, dtype=torch.int64)
@@ -513,7 +333,7 @@ class _Proposal(NamedTuple):
     prev_poses: torch.Tensor | None  # [P', 3]
 
 
-def _sampling(fields: _Fields, parent: dict, path: _Path) -> tuple[int, float]:
+def _sampling(fields: Fields, parent: dict, path: KeyPath) -> tuple[int, float]:
     sampling = fields.mapping(parent, path)
     num = fields.integer(sampling, (*path, "num_poses"))
     interval = fields.number(sampling, (*path, "interval_length"), unit=" (s)")
@@ -527,7 +347,7 @@ def _sampling(fields: _Fields, parent: dict, path: _Path) -> tuple[int, float]:
 def _read_proposals(case: dict) -> list[_Proposal]:
     """Every proposal's sampling and poses (and its previous frame's), checked against each other: a
     ``num_poses`` that is not the number of poses listed is refused before anything is sized by it."""
-    fields = _Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    fields = Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
     listed = fields.items(case, ("proposals",))
     out = []
     for j in range(len(listed)):
@@ -637,7 +457,7 @@ def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
     Raises:
         CaseFormatError: an output is missing or of the wrong type or shape (the message names the key).
     """
-    f = _Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    f = Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
     listed = f.items(case, ("proposals",))
     props = [f.mapping(listed, ("proposals", j)) for j in range(len(listed))]
     where = [("proposals", j) for j in range(len(props))]
