@@ -2,12 +2,19 @@
 
 Layout of a cache directory::
 
-    meta.json      format version, cache layout version, source hash, sizes, scene count, skipped files
+    meta.json      format version, cache layout version, source hash, sizes, scene count, skipped files,
+                   and the size of every other file of the cache (checked on every open)
     strings.json   per scene: identity strings, token lists (unpadded) and its own sizes
     tensors/       the tensor fields of the stacked ``Scene [N]`` (`tensordict` memmap, one file per field)
 
-`SceneCache.build` writes it into a temporary directory and renames it into place, under a file lock, so
-concurrent processes build it once and never see half a cache. `SceneCache.gather` returns a padded
+`SceneCache.build` writes it into a temporary directory (``<name>.building-<pid>``) and renames it into
+place, under a file lock, so concurrent processes build it once and never see half a cache. The memmap
+files are allocated in full before they are written (``posix_fallocate``), after a free-space check: a full
+disk raises ``OSError`` (``ENOSPC``) naming the path and the bytes needed, where a growing mapping would
+kill the process with SIGBUS. Temporary directories of builds whose process died are removed by the next
+build or open (`remove_stale_builds`). `SceneCache.load` refuses a cache whose files are missing or of
+another size than recorded (`SceneFormatError`: a truncated memmap would read as zeros); `load_if_valid`
+then warns and returns ``None``, so the dataset rebuilds it. `SceneCache.gather` returns a padded
 ``Scene [B]`` equal to ``stack_scenes(scenes, sizes)``; `SceneCache.scene` returns one scene unpadded, equal
 to the scene as written.
 
@@ -28,20 +35,25 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
+import glob
 import json
 import os
 import shutil
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 
+from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.proto import scene_v1
 from explorevla_rl.scenes.scene import FORMAT_VERSION, PAD_VALUES, VARIABLE_DIMS, Scene
 
-CACHE_LAYOUT_VERSION = 1
+CACHE_LAYOUT_VERSION = 2  # 2: meta.json records the size of every file
 _STRINGS = tuple(name for _, name, repeated in scene_v1.STATE_STRINGS if not repeated)
 _TOKEN_LISTS = {"agent_tokens": "A", "polygon_tokens": "Q"}
 _TENSOR_FIELDS = tuple(name for _, name, _ in scene_v1.STATE_TENSORS + scene_v1.SENSOR_TENSORS)
@@ -83,6 +95,110 @@ def build_lock(directory: Path, *, optional: bool = False):
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def as_indices(indices: Sequence[int] | torch.Tensor) -> torch.Tensor:
+    """Scene indices as int64 ``[B]``; floats and bools are refused, not truncated (``1.7`` is not scene 1).
+
+    Example:
+        >>> as_indices([2, 0]).tolist(), as_indices(torch.tensor([1], dtype=torch.int32)).dtype
+        ([2, 0], torch.int64)
+        >>> as_indices([0, 1.5])
+        Traceback (most recent call last):
+        ...
+        TypeError: scene indices must be integers, got float 1.5 at position 1
+    """
+    if isinstance(indices, torch.Tensor):
+        if indices.dtype == torch.bool or indices.is_floating_point() or indices.is_complex():
+            raise TypeError(f"scene indices must be an integer tensor, got {indices.dtype}")
+        return indices.to(torch.int64).reshape(-1)
+    if isinstance(indices, int | np.integer) and not isinstance(indices, bool):
+        indices = [indices]
+    values = list(indices)
+    for i, value in enumerate(values):
+        integer_tensor = isinstance(value, torch.Tensor) and value.ndim == 0 and not (
+            value.dtype == torch.bool or value.is_floating_point() or value.is_complex()
+        )
+        integer = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+        if not (integer or integer_tensor):
+            shown = value.item() if isinstance(value, torch.Tensor) and value.numel() == 1 else value
+            raise TypeError(
+                f"scene indices must be integers, got {type(shown).__name__} {shown!r} at position {i}"
+            )
+    return torch.as_tensor([int(v) for v in values], dtype=torch.int64)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_builds(directory: str | os.PathLike) -> list[Path]:
+    """Remove the ``<name>.building-<pid>`` directories beside ``directory`` whose process is gone (a build
+    killed before it could clean up); returns what was removed. Builds of live processes are left alone.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> (root / "all.building-999999999").mkdir(); (root / f"all.building-{os.getpid()}").mkdir()
+        >>> [p.name for p in remove_stale_builds(root / "all")], sorted(p.name for p in root.iterdir())
+        (['all.building-999999999'], ['all.building-...'])
+    """
+    directory = Path(directory)
+    removed = []
+    for tmp in sorted(directory.parent.glob(f"{glob.escape(directory.name)}.building-*")):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not tmp.exists():
+                removed.append(tmp)
+    return removed
+
+
+def _no_space(path: Path, needed: int, free: int, err: OSError | None = None) -> OSError:
+    detail = f" ({err.strerror})" if err is not None and err.strerror else ""
+    return OSError(
+        errno.ENOSPC,
+        f"no space for the scene cache at {path}: it needs {needed:,} bytes, {free:,} are free{detail}; "
+        "free some space (or put the dataset on a larger disk), or read it with "
+        "SceneDataset(..., cache=False)",
+        str(path),
+    )
+
+
+def _reserve(directory: Path, needed: int) -> None:
+    """Allocate the blocks of every memmap file under ``directory`` now, so that no page written through the
+    mapping can meet a full disk (SIGBUS); a full disk raises ENOSPC here instead."""
+    for file in sorted(directory.rglob("*.memmap")):
+        fd = os.open(file, os.O_RDWR)
+        try:
+            size = os.fstat(fd).st_size
+            try:
+                os.posix_fallocate(fd, 0, size)
+            except OSError as err:
+                if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise _no_space(directory.parent, needed, shutil.disk_usage(directory).free, err) from err
+                if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                    raise
+                _write_zeros(fd, size, directory, needed)  # a file system without fallocate
+        finally:
+            os.close(fd)
+
+
+def _write_zeros(fd: int, size: int, directory: Path, needed: int) -> None:
+    block = bytes(1 << 20)
+    for offset in range(0, size, len(block)):
+        try:
+            os.pwrite(fd, block[: min(len(block), size - offset)], offset)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise _no_space(directory.parent, needed, shutil.disk_usage(directory).free, err) from err
+            raise
 
 
 class SceneCache:
@@ -144,9 +260,11 @@ class SceneCache:
         tmp = directory.with_name(f"{directory.name}.building-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
+        remove_stale_builds(directory)
         try:
             rows = range(num_scenes) if rows is None else rows
             strings = cls._fill(tmp, zip(rows, scenes), num_scenes, dict(sizes))
+            (tmp / "strings.json").write_text(json.dumps(strings))
             meta = {
                 "format_version": FORMAT_VERSION,
                 "cache_layout_version": CACHE_LAYOUT_VERSION,
@@ -154,8 +272,10 @@ class SceneCache:
                 "num_scenes": num_scenes,
                 "sizes": dict(sizes),
                 **(extra_meta or {}),
+                "files": {
+                    str(f.relative_to(tmp)): f.stat().st_size for f in sorted(tmp.rglob("*")) if f.is_file()
+                },
             }
-            (tmp / "strings.json").write_text(json.dumps(strings))
             (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
             if directory.exists():
                 shutil.rmtree(directory)
@@ -181,8 +301,13 @@ class SceneCache:
                     )
                     for name in _TENSOR_FIELDS
                 }
-                # a sparse file per field (zeros), then the fields padded with -1 filled in place
+                # a file per field, allocated in full (zeros), then the fields padded with -1 filled in place
+                needed = num_scenes * sum(t.numel() * t.element_size() for t in template.values())
+                free = shutil.disk_usage(tmp).free
+                if needed > free:
+                    raise _no_space(tmp.parent, needed, free)
                 memmap = TensorDict(template, batch_size=[]).expand(num_scenes).memmap_like(tmp / "tensors")
+                _reserve(tmp / "tensors", needed)
                 for name, value in PAD_VALUES.items():
                     memmap.get(name).fill_(value)
             own = _own_sizes(scene)
@@ -217,11 +342,40 @@ class SceneCache:
 
     @classmethod
     def load(cls, directory: str | os.PathLike) -> SceneCache:
+        """Open the cache at ``directory`` after checking that every file it recorded is there, at its size.
+
+        Raises:
+            SceneFormatError: a file is missing, has another size than when the cache was built, or does
+                not parse; the message names the file.
+        """
         directory = Path(directory)
-        meta = json.loads((directory / "meta.json").read_text())
-        strings = json.loads((directory / "strings.json").read_text())
-        tensors = TensorDict.load_memmap(directory / "tensors")
-        return cls(directory, meta=meta, strings=strings, tensors=tensors)
+        hint = f"delete {directory} (SceneDataset rebuilds it from the logs)"
+        meta_path = directory / "meta.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as err:
+            raise SceneFormatError(meta_path, f"unreadable scene-cache manifest ({err})", hint=hint) from err
+        files = meta.get("files") if isinstance(meta, dict) else None
+        if not isinstance(files, dict):
+            raise SceneFormatError(meta_path, "the scene-cache manifest lists no files", hint=hint)
+        for name, size in sorted(files.items()):
+            path = directory / name
+            if not path.is_file():
+                raise SceneFormatError(path, "a file of the scene cache is missing", hint=hint)
+            if path.stat().st_size != size:
+                raise SceneFormatError(
+                    path,
+                    f"the scene-cache file has {path.stat().st_size} bytes, {size} when the cache was built "
+                    "(truncated or replaced: it would read as zeros or another scene's data)",
+                    hint=hint,
+                )
+        try:
+            strings = json.loads((directory / "strings.json").read_text())
+            tensors = TensorDict.load_memmap(directory / "tensors")
+            return cls(directory, meta=meta, strings=strings, tensors=tensors)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            raise SceneFormatError(directory, f"unreadable scene cache ({type(err).__name__}: {err})",
+                                   hint=hint) from err
 
     @classmethod
     def load_if_valid(cls, directory: str | os.PathLike, *, source_hash: str) -> SceneCache | None:
@@ -234,12 +388,17 @@ class SceneCache:
         except json.JSONDecodeError:
             return None  # a foreign or damaged meta file: the caller rebuilds the cache
         if (
-            meta.get("source_hash") != source_hash
+            not isinstance(meta, dict)
+            or meta.get("source_hash") != source_hash
             or meta.get("format_version") != FORMAT_VERSION
             or meta.get("cache_layout_version") != CACHE_LAYOUT_VERSION
         ):
             return None
-        return cls.load(directory)
+        try:
+            return cls.load(directory)
+        except SceneFormatError as err:
+            warnings.warn(f"{err}; the cache is rebuilt", stacklevel=2)
+            return None
 
     # ---------------------------------------------------------------------------------------------
     def _stack(self, name: str, rows: list[int]) -> NonTensorStack:
@@ -258,7 +417,7 @@ class SceneCache:
 
     def gather(self, indices: Sequence[int] | torch.Tensor) -> Scene:
         """Scenes ``indices`` as one padded ``Scene [B]`` (the cache's sizes on every variable axis)."""
-        index = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
+        index = as_indices(indices)
         if index.numel() and (int(index.min()) < -len(self) or int(index.max()) >= len(self)):
             raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
         index = index % max(len(self), 1)
@@ -274,6 +433,7 @@ class SceneCache:
 
     def scene(self, i: int) -> Scene:
         """Scene ``i`` unpadded: its own sizes, exactly as written."""
+        i = int(as_indices([i])[0]) if not isinstance(i, torch.Tensor) else int(as_indices(i)[0])
         if not -len(self) <= i < len(self):
             raise IndexError(f"scene index {i} out of range for a cache of {len(self)} scenes")
         i = i % len(self)

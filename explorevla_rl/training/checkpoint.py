@@ -3,7 +3,9 @@
 A checkpoint is one ``torch.save`` file written to ``<path>.tmp``, flushed and fsync-ed, then moved over
 ``path`` with `os.replace` (atomic on POSIX), and the directory entry is fsync-ed: a run killed at any
 instant leaves either the previous checkpoint or the new one, never a torn file. Files load with
-``torch.load(weights_only=True)``: the RNG states are stored as tensors and plain Python values.
+``torch.load(weights_only=True)``: the RNG states are stored as tensors and plain Python values; a file
+holding other objects is refused, never unpickled. The payload records the SHA-256 of its own content
+(`content_hash`), so a changed byte of a stored tensor is refused instead of loaded.
 
 Only parameters that train (``requires_grad``; the LoRA adapters and optionally the head) are stored; the
 frozen base comes from the stage-1 checkpoint the run started from.
@@ -27,8 +29,15 @@ Example:
 
 from __future__ import annotations
 
+import errno
+import hashlib
+import io
 import os
+import pickle
 import random
+import re
+import shutil
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -164,15 +173,32 @@ def check_model_config(payload: Mapping[str, Any], model: torch.nn.Module, *,
 # --------------------------------------------------------------------------------------------------
 # Atomic file writes
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory)."""
+    """``torch.save`` to ``path`` atomically (temporary file, fsync, `os.replace`, fsync of the directory).
+
+    The object is serialized in memory first, so a full disk fails in a plain write: ``OSError`` (ENOSPC)
+    naming the file and the bytes it needed. A failed write removes its temporary file; the previous
+    checkpoint at ``path`` stays as it was.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    data = buffer.getbuffer()
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            free = shutil.disk_usage(path.parent).free
+            raise OSError(err.errno, f"no space left to write the checkpoint {path}: it needs {len(data):,} "
+                          f"bytes, {free:,} are free; free some space or point out_dir at another disk "
+                          f"(the previous checkpoint, if any, is intact)", str(path)) from err
+        raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
@@ -207,7 +233,44 @@ def save_training_state(path: str | os.PathLike, *, model: torch.nn.Module,
         "model_config": model_config_of(model),
         "rng": rng_state() if include_rng else None,
     }
+    payload["content_sha256"] = content_hash(payload)
     return atomic_torch_save(payload, path)
+
+
+def content_hash(payload: Mapping[str, Any]) -> str:
+    """SHA-256 of a checkpoint's content (every tensor's dtype, shape and bytes, every plain value), its
+    ``content_sha256`` entry left out: a changed byte of a stored tensor no longer loads silently.
+
+    Example:
+        >>> a = {"w": torch.ones(2), "step": 3}
+        >>> content_hash(a) == content_hash({"step": 3, "w": torch.ones(2)}), content_hash(a) == content_hash(
+        ...     {"w": torch.tensor([1.0, 2.0]), "step": 3})
+        (True, False)
+    """
+    digest = hashlib.sha256()
+
+    def walk(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().to("cpu").contiguous()
+            digest.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(value, Mapping):
+            digest.update(b"{")
+            for key in sorted(value, key=repr):
+                if key != "content_sha256":
+                    digest.update(repr(key).encode())
+                    walk(value[key])
+            digest.update(b"}")
+        elif isinstance(value, list | tuple):
+            digest.update(b"[" if isinstance(value, list) else b"(")
+            for item in value:
+                walk(item)
+            digest.update(b"]")
+        else:
+            digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+    walk(payload)
+    return digest.hexdigest()
 
 
 def read_training_state(path: str | os.PathLike, *,
@@ -219,9 +282,17 @@ def read_training_state(path: str | os.PathLike, *,
                                 "first")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, ValueError) as err:
-        raise ValueError(f"{path}: not a readable training checkpoint ({err}); delete it to start "
-                         "afresh") from err
+    except pickle.UnpicklingError as err:  # objects other than tensors and plain values: never unpickled
+        found = re.search(r"GLOBAL ([\w.]+)", str(err))
+        what = f" ({found.group(1)})" if found else ""
+        raise ValueError(f"{path}: not a GRPO checkpoint: it holds Python objects{what} other than tensors "
+                         "and plain values, which are never unpickled (they could run code); delete it to "
+                         "start afresh, or point out_dir elsewhere") from err
+    except (RuntimeError, EOFError, ValueError, OSError, AttributeError, IndexError, KeyError, TypeError,
+            UnicodeDecodeError, MemoryError, OverflowError, struct.error, AssertionError) as err:
+        # AssertionError: torch's own checks of a damaged archive (``saved_id must be a tuple``)
+        raise ValueError(f"{path}: not a readable training checkpoint ({type(err).__name__}: "
+                         f"{str(err)[:300]}); delete it to start afresh") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"{path}: not an explorevla-rl GRPO checkpoint (format {found!r}, "
@@ -229,6 +300,10 @@ def read_training_state(path: str | os.PathLike, *,
     if payload.get("format_version", 0) > FORMAT_VERSION:
         raise ValueError(f"{path}: checkpoint format version {payload['format_version']} is newer than this "
                          f"library's {FORMAT_VERSION}; upgrade explorevla-rl")
+    stored = payload.get("content_sha256")  # checkpoints written before the hash have none
+    if stored is not None and stored != content_hash(payload):
+        raise ValueError(f"{path}: the checkpoint's content differs from what was written (its SHA-256 "
+                         "differs): the file was damaged or edited; delete it to start afresh")
     return payload
 
 

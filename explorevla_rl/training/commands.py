@@ -29,6 +29,7 @@ from typing import Any
 
 from explorevla_rl.training import config as config_module
 from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
+from explorevla_rl.validation import finite_float
 
 PRESETS = {"paper": paper, "small_cpu": small_cpu}
 _SKIP = ("extra",)
@@ -126,8 +127,9 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         elif field.name in CHOICES:
             group.add_argument(_flag(field.name), type=kind, default=None, choices=CHOICES[field.name],
                                help=helptext)
-        else:
-            group.add_argument(_flag(field.name), type=kind, default=None, help=helptext)
+        else:  # float flags refuse nan and inf as argparse refuses other bad values
+            group.add_argument(_flag(field.name), type=finite_float if kind is float else kind, default=None,
+                               help=helptext)
 
 
 def config_from_args(args: argparse.Namespace) -> GRPOConfig:
