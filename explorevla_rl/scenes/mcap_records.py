@@ -2,7 +2,8 @@
 
 `chunk_messages` decompresses one chunk record, checks its CRC and indexes its messages by log time and
 channel without building a record object per message; `read_record` parses one record at a known offset;
-`atomic_write` writes a file through ``<path>.partial`` and a rename.
+`atomic_write` writes a file through a temporary file of its own (``<name>.<pid>-<random>.partial``) and a
+rename.
 
 Example:
     >>> import io
@@ -24,8 +25,11 @@ Example:
 
 from __future__ import annotations
 
+import errno
 import io
 import os
+import secrets
+import shutil
 import struct
 import zlib
 from pathlib import Path
@@ -54,16 +58,69 @@ DECODE_ERRORS = (
 )
 
 
-def atomic_write(path: Path, fill) -> None:
-    """Call ``fill(stream)`` on ``<path>.partial``, fsync, then rename onto ``path`` (never half a file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
+def footer_crcs(path: str | os.PathLike) -> str:
+    """The CRCs an MCAP file stores of itself, as hex: its summary CRC (footer) and data-section CRC
+    (``DataEnd``); ``""`` when the file has no readable footer. Reads about 60 bytes: a cheap fingerprint of
+    the content (any rewrite changes them) for caches keyed on files.
+
+    Example:
+        >>> import io, tempfile
+        >>> from mcap.writer import Writer
+        >>> path = Path(tempfile.mkdtemp()) / "a.mcap"
+        >>> with open(path, "wb") as fh:
+        ...     w = Writer(fh); w.start(); w.finish()
+        >>> len(footer_crcs(path)), footer_crcs(Path(tempfile.mkdtemp()) / "missing.mcap")
+        (16, '')
+    """
     try:
-        with open(tmp, "wb") as stream:
-            fill(stream)
-            stream.flush()
+        with open(path, "rb") as fh:
+            size = fh.seek(0, os.SEEK_END)
+            footer_at = size - len(MAGIC) - FOOTER_BYTES
+            if footer_at < len(MAGIC):
+                return ""
+            fh.seek(footer_at)
+            tail = fh.read(FOOTER_BYTES)
+            summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
+            data_end = (summary_start or footer_at) - (1 + 8 + 4)  # DataEnd: opcode, length, CRC
+            data_crc = 0
+            if len(MAGIC) <= data_end < footer_at:
+                fh.seek(data_end)
+                record = fh.read(1 + 8 + 4)
+                if record[:1] == bytes([Opcode.DATA_END]):
+                    (data_crc,) = struct.unpack_from("<I", record, 9)
+    except (OSError, struct.error):
+        return ""
+    return f"{summary_crc:08x}{data_crc:08x}"
+
+
+def atomic_write(path: Path, fill) -> None:
+    """Call ``fill(stream)`` on a temporary file beside ``path``, fsync, then rename onto ``path`` (never
+    half a file). The temporary name is unique (``<name>.<pid>-<random>.partial``), so writers of one path
+    never write into each other's file. A full disk raises ``OSError`` (ENOSPC) naming ``path``; the
+    temporary file is removed."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.partial")
+    written = 0
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, as for open()
+        with open(fd, "wb") as stream:
+            try:
+                fill(stream)
+                stream.flush()
+            finally:
+                written = stream.tell()
             os.fsync(stream.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        free = shutil.disk_usage(path.parent).free
+        raise OSError(
+            err.errno,
+            f"no space left on the device while writing {path} ({written:,} bytes written, {free:,} free); "
+            "free some space or write to another disk (the files already there are complete)",
+            str(path),
+        ) from err
     finally:
         if tmp.exists():
             tmp.unlink()

@@ -22,19 +22,39 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.validation import check_number
 
 __all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "config_from_dict"]
 
 
+#: upper bounds of the integer sizes: far above any model this library builds; a config beyond them is a
+#: damaged or crafted file (building the model loops over some of them, even on the meta device)
+MAX_SIZES = {"dim": 1 << 16, "num_layers": 1024, "num_heads": 1024, "num_frames": 256, "state_dim": 4096,
+             "num_poses": 4096, "text_len": 1 << 16, "image_side": 1 << 14, "codebook_size": 1 << 24,
+             "channels": 1 << 16}
+
+
+def _sizes(owner: str, **values: tuple[int, int]) -> None:
+    """Each ``name=(value, limit)`` an int in ``[1, limit]``, refused by name otherwise."""
+    for name, (value, limit) in values.items():
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= limit:
+            raise ValueError(f"{owner}.{name} must be an integer in [1, {limit}], got {value!r}")
+
+
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
-        if not value > 0:
-            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+        check_number(f"{owner}.{name}", value, gt=0)
+
+
+def _non_negative(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        check_number(f"{owner}.{name}", value, ge=0)
 
 
 @dataclass
@@ -66,9 +86,14 @@ class TokenizerConfig:
     commitment_loss_weight: float = 0.25
 
     def __post_init__(self) -> None:
-        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
-        if len(self.image_hw) != 2:
+        if not isinstance(self.image_hw, tuple | list) or len(self.image_hw) != 2:
             raise ValueError(f"TokenizerConfig.image_hw must be (H, W), got {self.image_hw!r}")
+        side, channels = MAX_SIZES["image_side"], MAX_SIZES["channels"]
+        _sizes("TokenizerConfig", image_height=(self.image_hw[0], side), image_width=(self.image_hw[1], side),
+               codebook_size=(self.codebook_size, MAX_SIZES["codebook_size"]),
+               downsample=(self.downsample, side), base_channels=(self.base_channels, channels),
+               max_channels=(self.max_channels, channels))
+        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
         if self.codebook_size < 2 or self.codebook_size & (self.codebook_size - 1):
             raise ValueError(
                 "TokenizerConfig.codebook_size must be a power of two (LFQ uses log2 K bits), "
@@ -87,6 +112,12 @@ class TokenizerConfig:
             base_channels=self.base_channels,
             max_channels=self.max_channels,
             depth_min_m=self.depth_min_m,
+            depth_max_m=self.depth_max_m,
+        )
+        _non_negative(
+            "TokenizerConfig",
+            entropy_loss_weight=self.entropy_loss_weight,
+            commitment_loss_weight=self.commitment_loss_weight,
         )
         if not self.depth_max_m > self.depth_min_m:
             raise ValueError(
@@ -166,6 +197,14 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if isinstance(self.tokenizer, dict):
             self.tokenizer = TokenizerConfig(**self.tokenizer)
+        if not isinstance(self.tokenizer, TokenizerConfig):
+            raise ValueError(
+                f"ModelConfig.tokenizer must be a TokenizerConfig or its dict, got {self.tokenizer!r}"
+            )
+        _sizes("ModelConfig", **{name: (getattr(self, name), MAX_SIZES[name]) for name in (
+            "dim", "num_layers", "num_heads", "num_frames", "state_dim", "num_poses", "text_len")})
+        if not isinstance(self.pose_scale, tuple | list):
+            raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale!r}")
         self.pose_scale = tuple(float(v) for v in self.pose_scale)
         _positive(
             "ModelConfig",
@@ -186,10 +225,13 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.attn_implementation must be 'sdpa' or 'eager', got {self.attn_implementation!r}"
             )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
-        if len(self.pose_scale) != 3 or min(self.pose_scale) <= 0:
+        check_number("ModelConfig.dropout", self.dropout, ge=0.0, lt=1.0)
+        if len(self.pose_scale) != 3:
             raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale}")
+        for axis, scale in zip(("x", "y", "heading"), self.pose_scale):
+            check_number(f"ModelConfig.pose_scale ({axis})", scale, gt=0)
+        check_number("ModelConfig.log_std_min", self.log_std_min)
+        check_number("ModelConfig.log_std_max", self.log_std_max)
         if not self.log_std_min < self.log_std_max:
             raise ValueError("ModelConfig.log_std_min must be < log_std_max")
 
@@ -263,15 +305,23 @@ class Stage1Config:
             tokenizer_lr=self.tokenizer_lr,
             checkpoint_every=self.checkpoint_every,
             log_every=self.log_every,
+            grad_clip=self.grad_clip,
+        )
+        _non_negative(
+            "Stage1Config",
+            weight_decay=self.weight_decay,
+            image_loss_weight=self.image_loss_weight,
+            traj_loss_weight=self.traj_loss_weight,
+            l1_weight=self.l1_weight,
+            counterfactual_max_angle_rad=self.counterfactual_max_angle_rad,
         )
         for name in ("tokenizer_steps", "pretrain_steps", "sft_steps", "calibration_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Stage1Config.{name} must be >= 0, got {getattr(self, name)}")
         self.counterfactual_speed_range = tuple(float(v) for v in self.counterfactual_speed_range)
-        if not 0.0 <= self.counterfactual_fraction <= 1.0:
-            raise ValueError(
-                f"Stage1Config.counterfactual_fraction must be in [0, 1], got {self.counterfactual_fraction}"
-            )
+        for bound, factor in zip(("low", "high"), self.counterfactual_speed_range):
+            check_number(f"Stage1Config.counterfactual_speed_range ({bound})", factor, gt=0)
+        check_number("Stage1Config.counterfactual_fraction", self.counterfactual_fraction, ge=0.0, le=1.0)
         if self.counterfactuals_per_scene < 0 or self.counterfactual_max_angle_rad < 0:
             raise ValueError(
                 "Stage1Config.counterfactuals_per_scene and counterfactual_max_angle_rad must be >= 0"

@@ -191,6 +191,9 @@ def test_missing_reference_and_bad_arguments():
         GRPOLoss(actor, kl_estimator="k4")
     with pytest.raises(ValueError, match="clip_epsilon must be"):
         GRPOLoss(actor, clip_epsilon=1.5)
+    for name in ("kl_coef", "entropy_coef", "clip_epsilon", "clip_epsilon_high"):  # NaN passed `< 0` checks
+        with pytest.raises(ValueError, match=rf"{name} must .*\(a finite number\), got nan"):
+            GRPOLoss(actor, **{name: math.nan})
     with pytest.raises(TypeError, match="ProbabilisticActor"):
         GRPOLoss(torch.nn.Linear(2, 2))
     with pytest.raises(KeyError, match=r"lacks the keys \[\(.*observation.*image"):
@@ -316,5 +319,5 @@ def test_hold_and_behaviour_cloning_terms():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainable_parameters(model))
     with pytest.raises(KeyError, match="behaviour-cloning term"):
         loss(td.exclude(("expert", "action")))
-    with pytest.raises(ValueError, match="hold_coef must be a finite weight"):
+    with pytest.raises(ValueError, match=r"hold_coef must be >= 0(\.0)? \(a finite number\), got nan"):
         GRPOLoss(actor, hold_coef=float("nan"))

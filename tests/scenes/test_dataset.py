@@ -1,6 +1,8 @@
 import hashlib
 import json
+import os
 import pickle
+import re
 
 import pytest
 import torch
@@ -171,3 +173,93 @@ def test_streaming_writer_errors_and_interruption(tmp_path):
         writer.write_log([random_scene(50, log_name="d", split="train")], split="train")
     with pytest.raises(ValueError, match="no scenes given"):
         DatasetWriter(tmp_path / "empty").close()
+
+
+def test_a_second_writer_of_one_directory_fails_naming_the_holder(tmp_path):
+    from explorevla_rl.scenes import DatasetWriter
+
+    splits = _splits()
+    first = DatasetWriter(tmp_path / "ds")
+    first.write_log([s for s in splits["train"] if s.log_name == "log_0"], split="train")
+    second = DatasetWriter(tmp_path / "ds")
+    busy = rf"the dataset at {tmp_path / 'ds'} is being written by another writer \(process {os.getpid()}"
+    with pytest.raises(BlockingIOError, match=busy + r" holds .*\.write\.lock\)"):
+        second.write_log([random_scene(60, log_name="log_7", split="train")], split="train")
+    assert not (tmp_path / "ds" / "logs" / "log_7.mcap").exists()
+    first.close()
+    write_dataset(tmp_path / "ds", splits)  # free again once the first writer closed
+    assert len(SceneDataset(tmp_path / "ds", cache=False)) == 6
+
+
+def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_path):
+    """`scenes generate` into a directory another writer holds: it fails (before: it mixed the logs and
+    exited 0), and the first writer's dataset is intact."""
+    from explorevla_rl.cli import main
+    from explorevla_rl.scenes import DatasetWriter
+
+    holder = DatasetWriter(tmp_path / "ds")
+    holder.write_log([random_scene(0, log_name="log_0", split="train")], split="train")
+    argv = ["scenes", "generate", "--out", str(tmp_path / "ds"), "--num-scenes", "2", "--seed", "0",
+            "--image-size", "16", "32", "--workers", "1"]
+    with pytest.raises(BlockingIOError, match="is being written by another writer"):
+        main(argv)
+    assert sorted(p.name for p in (tmp_path / "ds" / "logs").iterdir()) == ["log_0.mcap"]
+    holder.close()
+    assert SceneDataset(tmp_path / "ds", cache=False).tokens == ["tok_0"]
+
+
+def test_writers_of_one_path_never_share_a_temporary_file(tmp_path):
+    """Each atomic write has a temporary file of its own: a write into the same path while another is
+    under way (another process writing the same log) leaves both complete, the last rename winning."""
+    from explorevla_rl.scenes.mcap_records import atomic_write
+
+    target = tmp_path / "log.mcap"
+    seen = []
+
+    def inner(stream):
+        stream.write(b"inner")
+        seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+
+    def outer(stream):
+        stream.write(b"outer")
+        atomic_write(target, inner)
+
+    atomic_write(target, outer)
+    own = rf"log\.mcap\.{os.getpid()}-[0-9a-f]{{8}}\.partial"  # this process, a random part
+    assert len(seen) == 2 and all(re.fullmatch(own, name) for name in seen)
+    assert target.read_bytes() == b"outer"
+    assert [p.name for p in tmp_path.iterdir()] == ["log.mcap"]
+
+
+def test_a_full_disk_names_the_log_being_written_and_leaves_no_partial_file(small_tmpfs):
+    """Writing 12 logs of about 190 kB to a 2 MiB disk: ENOSPC named the log (it named no file)."""
+    scenes = [random_scene(i, log_name=f"log_{i:02d}", image_hw=(64, 112)) for i in range(12)]
+    with pytest.raises(OSError, match=rf"no space left on the device while writing {small_tmpfs}/ds/logs/"
+                                      r"log_\d+\.mcap \([\d,]+ bytes written, [\d,]+ free\)") as err:
+        write_dataset(small_tmpfs / "ds", {"train": scenes})
+    assert err.value.errno == 28
+    logs = sorted(p.name for p in (small_tmpfs / "ds" / "logs").iterdir())
+    assert logs and all(name.endswith(".mcap") for name in logs)  # complete logs only
+    assert not (small_tmpfs / "ds" / "index.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "problem"),
+    [
+        (lambda index: index["scenes"][2].pop("split"), r"scenes\[2\] has no 'split'"),
+        (lambda index: index["scenes"][1].update(start_ns="late"),
+         r"scenes\[1\]\.start_ns must be an integer, got 'late'"),
+        (lambda index: index["scenes"][0].update(file="../../etc/passwd"),
+         r"scenes\[0\]\.file '\.\./\.\./etc/passwd' must be a path inside logs/"),
+        (lambda index: index.update(scenes={"tok_0": {}}), "'scenes' must be a list"),
+        (lambda index: index["sizes"].update(A=-1), "'sizes' must map size groups to non-negative integers"),
+    ],
+)
+def test_a_damaged_index_entry_is_named(dataset_dir, edit, problem):
+    """A missing 'split' raised KeyError 'split' from deep inside SceneDataset."""
+    path = dataset_dir / "index.json"
+    index = json.loads(path.read_text())
+    edit(index)
+    path.write_text(json.dumps(index))
+    with pytest.raises(SceneFormatError, match=rf"{path}: damaged dataset index: {problem}"):
+        SceneDataset(dataset_dir)
