@@ -191,9 +191,9 @@ def test_a_second_writer_of_one_directory_fails_naming_the_holder(tmp_path):
     assert len(SceneDataset(tmp_path / "ds", cache=False)) == 6
 
 
-def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_path):
-    """`scenes generate` into a directory another writer holds: it fails (before: it mixed the logs and
-    exited 0), and the first writer's dataset is intact."""
+def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_path, capsys):
+    """`scenes generate` into a directory another writer holds: it fails with one line naming the holder
+    and exit code 2 (before: it mixed the logs and exited 0), and the first writer's dataset is intact."""
     from explorevla_rl.cli import main
     from explorevla_rl.scenes import DatasetWriter
 
@@ -201,8 +201,10 @@ def test_generate_into_a_directory_being_written_fails_and_leaves_it_alone(tmp_p
     holder.write_log([random_scene(0, log_name="log_0", split="train")], split="train")
     argv = ["scenes", "generate", "--out", str(tmp_path / "ds"), "--num-scenes", "2", "--seed", "0",
             "--image-size", "16", "32", "--workers", "1"]
+    assert main(argv) == 2
+    assert "is being written by another writer" in capsys.readouterr().err
     with pytest.raises(BlockingIOError, match="is being written by another writer"):
-        main(argv)
+        main([*argv, "--debug"])  # the exception itself behind --debug
     assert sorted(p.name for p in (tmp_path / "ds" / "logs").iterdir()) == ["log_0.mcap"]
     holder.close()
     assert SceneDataset(tmp_path / "ds", cache=False).tokens == ["tok_0"]
