@@ -230,14 +230,15 @@ def time_to_collision(
     """TTC in {0, 1} and the first violating step (inf when none).
 
     The ego box at step i is moved along its heading by speed x {0, 0.3, 0.6, 0.9} s and tested against
-    frame i + k; each track's first hit in (i, k) order decides (v1 steps 0..40, v2 0..31). With
-    ``contacts`` (`ego_contacts`: the unmoved boxes, offset 0) only the moved boxes are tested.
+    frame i + k; each track's first hit in (i, k) order decides (v1 steps 0..40, v2 0..31, or every step
+    of shorter rows: the closed-loop world tests one state at a time against agent boxes it projects).
+    With ``contacts`` (`ego_contacts`: the unmoved boxes, offset 0) only the moved boxes are tested.
 
     Shapes:
         states [n, 41, 11], areas bool [n, 41, 3], rear_in_intersection bool [n, 41] -> ttc [n], idx [n]
     """
     n = states.shape[0]
-    S = TTC_STEPS[ctx.version]
+    S = min(TTC_STEPS[ctx.version], states.shape[1])
     K = len(TTC_OFFSETS)
     device = states.device
     st = states[:, :S]

@@ -3,7 +3,9 @@ pedestrians (on sidewalks and crossing), cyclists, parked cars, cones and barrie
 
 Every agent moves along a path of the `RoadMap` (lane centres, sidewalks, intersection movements) with a
 speed profile; vehicles at intersections obey their traffic light through the same IDM as the ego. Poses
-are box centres in the road frame at the 51 frames of 0.1 s, velocities are their time derivative.
+are box centres in the road frame at the 51 frames of 0.1 s (any number with ``num_frames``: the closed-loop
+world asks for 20 s), velocities are their time derivative. Moving agents keep their path and planned
+motion along it (`Agent.path`, ``s_m``, ``speed_mps``, ``lateral_m``), which the closed-loop world drives on.
 
 Example:
     >>> import numpy as np
@@ -27,15 +29,21 @@ from explorevla_rl.scenes.synthetic.planner import DT_S, NUM_FRAMES, IDMParams, 
 from explorevla_rl.scenes.synthetic.roads import AgentLane, RoadMap, curve_speed_limit
 from explorevla_rl.schema import AgentClass
 
-_T = np.arange(NUM_FRAMES) * DT_S
+def _times(num_frames: int) -> np.ndarray:
+    return np.arange(num_frames) * DT_S
 
 
 @dataclass
 class Agent:
     """One tracked or static object.
 
+    Moving agents also carry the path they follow and their planned motion along it (arc length, speed and
+    lateral offset to the left of the path, per frame); static ones have ``path=None``. ``spawn_index`` is
+    the agent's position in `spawn_agents`' list (the same agent whatever the number of frames).
+
     Shapes:
-        size_m [3] (length, width, height); pose [51, 3] (box centre); velocity_mps [51, 2]; present [51]
+        size_m [3] (length, width, height); pose [T, 3] (box centre); velocity_mps [T, 2]; present [T];
+        s_m, speed_mps, lateral_m [T] (T = 51 frames of 0.1 s unless asked otherwise)
 
     Example:
         >>> import numpy as np
@@ -51,6 +59,11 @@ class Agent:
     velocity_mps: np.ndarray
     present: np.ndarray
     role: str
+    path: Path | None = None
+    s_m: np.ndarray | None = None
+    speed_mps: np.ndarray | None = None
+    lateral_m: np.ndarray | None = None
+    spawn_index: int = -1
 
 
 def _size(rng: np.random.Generator, cls: AgentClass) -> np.ndarray:
@@ -66,9 +79,10 @@ def _size(rng: np.random.Generator, cls: AgentClass) -> np.ndarray:
 
 
 def along_path(path: Path, s0_m: float, speed_mps: np.ndarray | float, *, cls: AgentClass,
-               size_m: np.ndarray, role: str, lateral_m: np.ndarray | float = 0.0) -> Agent:
-    """An agent moving along ``path`` from ``s0_m`` at ``speed_mps`` (scalar or [51], may be negative)."""
-    v = np.broadcast_to(np.asarray(speed_mps, dtype=np.float64), (NUM_FRAMES,))
+               size_m: np.ndarray, role: str, lateral_m: np.ndarray | float = 0.0,
+               num_frames: int = NUM_FRAMES) -> Agent:
+    """An agent moving along ``path`` from ``s0_m`` at ``speed_mps`` (scalar or [T], may be negative)."""
+    v = np.broadcast_to(np.asarray(speed_mps, dtype=np.float64), (num_frames,))
     s = s0_m + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT_S)])
     return _agent_from_s(path, s, v, cls=cls, size_m=size_m, role=role, lateral_m=lateral_m)
 
@@ -86,13 +100,15 @@ def _agent_from_s(path: Path, s: np.ndarray, v: np.ndarray, *, cls: AgentClass, 
     present = (s >= 0.0) & (s <= path.length_m)
     pose = np.concatenate([xy, np.arctan2(np.sin(heading), np.cos(heading))[:, None]], axis=-1)
     return Agent(cls=cls, size_m=np.asarray(size_m, dtype=np.float64), pose=pose, velocity_mps=vel,
-                 present=present, role=role)
+                 present=present, role=role, path=path, s_m=s, speed_mps=np.array(v, dtype=np.float64),
+                 lateral_m=np.array(lat, dtype=np.float64))
 
 
-def static(xy: np.ndarray, heading: float, *, cls: AgentClass, size_m: np.ndarray, role: str) -> Agent:
-    pose = np.tile(np.array([xy[0], xy[1], heading]), (NUM_FRAMES, 1))
-    return Agent(cls=cls, size_m=size_m, pose=pose, velocity_mps=np.zeros((NUM_FRAMES, 2)),
-                 present=np.ones(NUM_FRAMES, dtype=bool), role=role)
+def static(xy: np.ndarray, heading: float, *, cls: AgentClass, size_m: np.ndarray, role: str,
+           num_frames: int = NUM_FRAMES) -> Agent:
+    pose = np.tile(np.array([xy[0], xy[1], heading]), (num_frames, 1))
+    return Agent(cls=cls, size_m=size_m, pose=pose, velocity_mps=np.zeros((num_frames, 2)),
+                 present=np.ones(num_frames, dtype=bool), role=role)
 
 
 def _lane_s(path: Path, xy: np.ndarray) -> float:
@@ -100,8 +116,10 @@ def _lane_s(path: Path, xy: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------------------------------
-def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> list[Agent]:
+def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float, num_frames: int) -> list[Agent]:
     agents: list[Agent] = []
+    t_s = _times(num_frames)
+    T = num_frames
     ego_xy = road.route.interp(np.array([road.ego_s_m]))[0][0]
     limit = float(road.speed_limit_mps.max())
     lanes = [ln for ln in road.agent_lanes if ln.kind in ("lane", "ramp")]
@@ -114,11 +132,12 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
         s_lead = road.ego_s_m + EGO_FRONT_M + gap + size[0] / 2
         mode = rng.choice(["cruise", "brake", "stopped"], p=[0.6, 0.25, 0.15])
         v_lead = min(ego_v * rng.uniform(0.5, 1.1), limit) if mode != "stopped" else 0.0
-        speed = np.full(NUM_FRAMES, v_lead)
+        speed = np.full(T, v_lead)
         if mode == "brake":
             t_b, dec = rng.uniform(0.5, 2.5), rng.uniform(1.0, 2.5)
-            speed = np.maximum(0.0, v_lead - dec * np.clip(_T - t_b, 0.0, None))
-        agents.append(along_path(road.route, s_lead, speed, cls=veh, size_m=size, role=f"lead_{mode}"))
+            speed = np.maximum(0.0, v_lead - dec * np.clip(t_s - t_b, 0.0, None))
+        agents.append(along_path(road.route, s_lead, speed, cls=veh, size_m=size, role=f"lead_{mode}",
+                                 num_frames=T))
     # vehicles in the other same-direction lanes, and cut-ins from the adjacent lanes
     for lane in lanes:
         if lane is ego_lane:
@@ -129,22 +148,22 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
             size = _size(rng, veh)
             shift = (lane.lane_index - ego_lane.lane_index) * road.lane_width_m
             t_c, dur = rng.uniform(0.3, 2.0), rng.uniform(2.0, 3.5)
-            lat = shift * smoothstep((_T - t_c) / dur)
+            lat = shift * smoothstep((t_s - t_c) / dur)
             s0 = s_ego + EGO_FRONT_M + rng.uniform(6.0, 22.0) + size[0] / 2
             agents.append(along_path(lane.path, s0, ego_v * rng.uniform(0.7, 1.0), cls=veh, size_m=size,
-                                     role="cut_in", lateral_m=lat))
+                                     role="cut_in", lateral_m=lat, num_frames=T))
         for _ in range(int(rng.integers(0, 3))):
             size = _size(rng, veh)
             agents.append(along_path(lane.path, s_ego + rng.uniform(-30.0, 70.0),
                                      limit * rng.uniform(0.6, 1.0),
-                                     cls=veh, size_m=size, role="same_direction"))
+                                     cls=veh, size_m=size, role="same_direction", num_frames=T))
     # a merging vehicle on the ramp ahead of the ego (when the ego is on the main road)
     if road.road_type == "merge" and not road.info["on_ramp"]:
         ramp = next(ln for ln in road.agent_lanes if ln.kind == "ramp")
         s_ego = _lane_s(ramp.path, ego_xy)
         size = _size(rng, veh)
         agents.append(along_path(ramp.path, s_ego + rng.uniform(8.0, 30.0), ego_v * rng.uniform(0.7, 1.0),
-                                 cls=veh, size_m=size, role="merging"))
+                                 cls=veh, size_m=size, role="merging", num_frames=T))
     # oncoming traffic
     for lane in (ln for ln in road.agent_lanes if ln.kind == "oncoming"):
         s_ego = _lane_s(lane.path, ego_xy)
@@ -152,7 +171,7 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
             size = _size(rng, veh)
             agents.append(along_path(lane.path, s_ego + rng.uniform(-20.0, 120.0),
                                      limit * rng.uniform(0.7, 1.0),
-                                     cls=veh, size_m=size, role="oncoming"))
+                                     cls=veh, size_m=size, role="oncoming", num_frames=T))
     # cyclist on the right of the rightmost lane
     right = max((ln for ln in road.agent_lanes if ln.kind == "lane"), key=lambda ln: ln.lane_index)
     if rng.random() < 0.3:
@@ -160,8 +179,8 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
         agents.append(along_path(right.path, s_ego + rng.uniform(-15.0, 50.0), rng.uniform(3.5, 6.0),
                                  cls=AgentClass.BICYCLE, size_m=_size(rng, AgentClass.BICYCLE),
                                  role="cyclist",
-                                 lateral_m=-(road.lane_width_m / 2 - 0.6)))
-    _pedestrians(road, rng, ego_xy, agents)
+                                 lateral_m=-(road.lane_width_m / 2 - 0.6), num_frames=T))
+    _pedestrians(road, rng, ego_xy, agents, T)
     # parked cars
     for lane in (ln for ln in road.agent_lanes if ln.kind == "parking"):
         s_ego = _lane_s(lane.path, ego_xy)
@@ -169,7 +188,7 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
             size = _size(rng, AgentClass.VEHICLE)
             size[1] = min(size[1], 1.9)
             xy, h = lane.path.interp(np.array([s]))
-            agents.append(static(xy[0], float(h[0]), cls=veh, size_m=size, role="parked"))
+            agents.append(static(xy[0], float(h[0]), cls=veh, size_m=size, role="parked", num_frames=T))
     # a lane closure (cones and a barrier) in a lane that is not the ego's, or barriers by the road
     if rng.random() < 0.35:
         choices = [ln for ln in road.agent_lanes if ln.kind in ("lane", "oncoming") and ln is not ego_lane]
@@ -181,7 +200,7 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
                 cls = AgentClass.BARRIER if i == 0 else AgentClass.TRAFFIC_CONE
                 xy, h = lane.path.interp(np.array([s0 + 3.0 * i]))
                 agents.append(static(xy[0], float(h[0]) + np.pi / 2 * (cls == AgentClass.BARRIER), cls=cls,
-                                     size_m=_size(rng, cls), role="closure"))
+                                     size_m=_size(rng, cls), role="closure", num_frames=T))
         else:
             walk = next(ln for ln in road.agent_lanes if ln.kind == "sidewalk")
             s0 = _lane_s(walk.path, ego_xy) + rng.uniform(0.0, 60.0)
@@ -189,11 +208,12 @@ def _corridor_agents(road: RoadMap, rng: np.random.Generator, ego_v: float) -> l
                 xy, h = walk.path.interp(np.array([s0 + 2.2 * i]))
                 agents.append(static(xy[0] + 0.5 * np.array([np.sin(h[0]), -np.cos(h[0])]), float(h[0]),
                                      cls=AgentClass.BARRIER, size_m=_size(rng, AgentClass.BARRIER),
-                                     role="roadside"))
+                                     role="roadside", num_frames=T))
     return agents
 
 
-def _pedestrians(road: RoadMap, rng: np.random.Generator, ego_xy: np.ndarray, agents: list[Agent]) -> None:
+def _pedestrians(road: RoadMap, rng: np.random.Generator, ego_xy: np.ndarray, agents: list[Agent],
+                 num_frames: int) -> None:
     ped = AgentClass.PEDESTRIAN
     walks = [ln for ln in road.agent_lanes if ln.kind == "sidewalk"]
     for _ in range(int(rng.integers(0, 4))):
@@ -201,7 +221,7 @@ def _pedestrians(road: RoadMap, rng: np.random.Generator, ego_xy: np.ndarray, ag
         s_ego = _lane_s(walk.path, ego_xy)
         speed = rng.uniform(0.8, 1.6) * (1 if rng.random() < 0.5 else -1)
         agents.append(along_path(walk.path, s_ego + rng.uniform(-20.0, 60.0), speed, cls=ped,
-                                 size_m=_size(rng, ped), role="sidewalk"))
+                                 size_m=_size(rng, ped), role="sidewalk", num_frames=num_frames))
     if road.road_type in ("straight", "curve") and rng.random() < 0.25:
         # a pedestrian crossing the road ahead, from the right sidewalk to the left one
         s_c = road.ego_s_m + rng.uniform(25.0, 55.0)
@@ -213,12 +233,12 @@ def _pedestrians(road: RoadMap, rng: np.random.Generator, ego_xy: np.ndarray, ag
         cross = Path.from_xy(np.stack([start - 3.0 * right, end]))
         speed = rng.uniform(1.1, 1.6)
         agents.append(along_path(cross, rng.uniform(0.0, 6.0), speed, cls=ped, size_m=_size(rng, ped),
-                                 role="crossing_pedestrian"))
+                                 role="crossing_pedestrian", num_frames=num_frames))
 
 
 # --------------------------------------------------------------------------------------------------
 def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
-                         red_by_group: np.ndarray) -> list[Agent]:
+                         red_by_group: np.ndarray, num_frames: int) -> list[Agent]:
     agents: list[Agent] = []
     ego_xy = road.route.interp(np.array([road.ego_s_m]))[0][0]
     limit = float(road.speed_limit_mps.max())
@@ -231,7 +251,8 @@ def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
         params = IDMParams(front_m=size[0] / 2, speed_factor=rng.uniform(0.8, 1.0))
         speed = curve_speed_limit(lane.path.curvature(), limit)
         plan = plan_idm(lane.path, s0_m=s0, v0_mps=min(v0, float(np.interp(s0, lane.path.s, speed))),
-                        speed_limit_mps=speed, params=params, stop_line_m=lane.stop_s_m, red=red)
+                        speed_limit_mps=speed, params=params, stop_line_m=lane.stop_s_m, red=red,
+                        num_frames=num_frames)
         return _agent_from_s(lane.path, plan.s_m, plan.v_mps, cls=veh, size_m=size, role=role)
 
     # a lead vehicle on the ego's own movement
@@ -255,8 +276,8 @@ def _intersection_agents(road: RoadMap, rng: np.random.Generator, ego_v: float,
             size = _size(rng, veh)
             agents.append(along_path(lane.path, s_ego + rng.uniform(-20.0, 30.0),
                                      limit * rng.uniform(0.7, 1.0),
-                                     cls=veh, size_m=size, role="oncoming_leaving"))
-    _pedestrians(road, rng, ego_xy, agents)
+                                     cls=veh, size_m=size, role="oncoming_leaving", num_frames=num_frames))
+    _pedestrians(road, rng, ego_xy, agents, num_frames)
     return agents
 
 
@@ -275,10 +296,20 @@ def _group(road: RoadMap, lane: AgentLane) -> int:
 
 
 def spawn_agents(road: RoadMap, rng: np.random.Generator, *, ego_v_mps: float,
-                 red_by_group: np.ndarray | None) -> list[Agent]:
-    """All agents of a scene (``red_by_group [2, 51]`` for intersections)."""
+                 red_by_group: np.ndarray | None, num_frames: int = NUM_FRAMES) -> list[Agent]:
+    """All agents of a scene over ``num_frames`` frames of 0.1 s (``red_by_group [2, num_frames]`` for
+    intersections).
+
+    The random draws do not depend on ``num_frames``: the same ``rng`` state gives the same agents, their
+    first 51 frames equal to a logged scene's (intersection vehicles, which look 2 s ahead at their light,
+    may differ in the last 2 s when the light changes after 5 s)."""
     if road.road_type == "intersection":
-        if red_by_group is None:
-            raise ValueError("an intersection needs its light states red_by_group [2, 51]")
-        return _intersection_agents(road, rng, ego_v_mps, red_by_group)
-    return _corridor_agents(road, rng, ego_v_mps)
+        if red_by_group is None or red_by_group.shape[-1] < num_frames:
+            got = None if red_by_group is None else tuple(red_by_group.shape)
+            raise ValueError(f"an intersection needs its light states red_by_group [2, {num_frames}], got {got}")
+        agents = _intersection_agents(road, rng, ego_v_mps, red_by_group[:, :num_frames], num_frames)
+    else:
+        agents = _corridor_agents(road, rng, ego_v_mps, num_frames)
+    for i, agent in enumerate(agents):
+        agent.spawn_index = i
+    return agents

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import re
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,11 +71,55 @@ def plan_dataset(*, num_scenes: int, seed: int, test_fraction: float = 0.2) -> l
         split = "train" if i < num_scenes - n_test else "test"
         j = i if split == "train" else i - (num_scenes - n_test)
         log = j // SCENES_PER_LOG
-        token = hashlib.sha1(f"explorevla-synthetic:{seed}:{i}".encode()).hexdigest()[:16]
+        token = _scene_token(seed, i)
         plans.append(ScenePlan(index=i, seed=scene_seed(seed, i), road_type=ROAD_TYPES[i % len(ROAD_TYPES)],
                                split=split, log_name=f"synthetic-s{seed}-{split}-{log:03d}",
                                timestamp_us=BASE_TIME_US + (j % SCENES_PER_LOG) * SCENE_SPACING_US,
                                token=token))
+    return plans
+
+
+def _scene_token(seed: int, index: int) -> str:
+    return hashlib.sha1(f"explorevla-synthetic:{seed}:{index}".encode()).hexdigest()[:16]
+
+
+_LOG_NAME = re.compile(r"^synthetic-s(-?\d+)-")
+
+
+def plans_of_dataset(path: str | os.PathLike, split: str | None = None) -> list[ScenePlan]:
+    """The `ScenePlan` of every scene of a dataset written by `generate_dataset` (one split, or all), in
+    the dataset's order: what rebuilds each scene's world (its seed and road type) from its token.
+
+    The dataset seed is read from the log names (``synthetic-s<seed>-...``) and every token matched to its
+    scene index; a dataset that is not the synthetic world's raises a ``ValueError`` naming the scene."""
+    from explorevla_rl.scenes.dataset import load_index
+
+    entries = load_index(path)["scenes"]
+    if split is not None:
+        available = sorted({e["split"] for e in entries})
+        chosen = [e for e in entries if e["split"] == split]
+        if not chosen:
+            raise ValueError(f"no split {split!r} in the dataset at {path}: it has {available}")
+    else:
+        chosen = entries
+    plans = []
+    cache: dict[int, dict[str, int]] = {}
+    for e in chosen:
+        match = _LOG_NAME.match(str(e.get("log_name", "")))
+        if e.get("source") != "synthetic" or match is None:
+            raise ValueError(f"scene {e.get('token')!r} of {path} (log {e.get('log_name')!r}, source "
+                             f"{e.get('source')!r}) is not a scene of `scenes generate`: only synthetic "
+                             "datasets can be rebuilt as closed-loop worlds")
+        seed = int(match.group(1))
+        if seed not in cache:
+            cache[seed] = {_scene_token(seed, i): i for i in range(len(entries))}
+        index = cache[seed].get(e["token"])
+        if index is None or ROAD_TYPES[index % len(ROAD_TYPES)] != e.get("scene_type"):
+            raise ValueError(f"scene {e['token']!r} of {path} matches no scene of dataset seed {seed} with "
+                             f"{len(entries)} scenes; was the dataset edited after `scenes generate`?")
+        plans.append(ScenePlan(index=index, seed=scene_seed(seed, index), road_type=e["scene_type"],
+                               split=e["split"], log_name=e["log_name"], timestamp_us=int(e["start_ns"]) // 1000,
+                               token=e["token"]))
     return plans
 
 

@@ -28,8 +28,9 @@ ROAD_TYPES = ("straight", "curve", "intersection", "merge")
 _SAGITTA_M = 0.01  # polygon chords deviate from the true curve by at most this much
 _TAPER_STEP_M = 5.0  # vertex spacing where a lane's width varies (the merge taper)
 _DENSE_STEP_M = 0.5  # spacing of lane centre paths and the route centerline
-_LOOKAHEAD_M = 170.0  # road length ahead of the ego
+LOOKAHEAD_M = 170.0  # road length ahead of the ego in a logged scene (closed loop asks for more)
 _BEHIND_M = 60.0  # road length behind the ego
+_ARM_M = 140.0  # length of the intersection arms the ego does not start on, with the default lookahead
 
 
 @dataclass
@@ -220,9 +221,9 @@ def _corridor_road(road_type: str, rng: np.random.Generator, ref: Path, ego_s_re
     return road
 
 
-def build_straight(rng: np.random.Generator) -> RoadMap:
+def build_straight(rng: np.random.Generator, *, lookahead_m: float = LOOKAHEAD_M) -> RoadMap:
     """2-6 lane straight road, ego lanes on the right, optional oncoming lanes and a parking strip."""
-    ref = integrate_curvature(np.zeros(3), lengths_m=[_BEHIND_M + _LOOKAHEAD_M], curvatures=[(0.0, 0.0)])
+    ref = integrate_curvature(np.zeros(3), lengths_m=[_BEHIND_M + lookahead_m], curvatures=[(0.0, 0.0)])
     n_lanes = int(rng.integers(1, 4))
     n_oncoming = int(rng.integers(0, 3))
     width = float(rng.uniform(3.3, 3.8))
@@ -231,7 +232,7 @@ def build_straight(rng: np.random.Generator) -> RoadMap:
                           width, limit, parking=bool(rng.random() < 0.4))
 
 
-def build_curve(rng: np.random.Generator) -> RoadMap:
+def build_curve(rng: np.random.Generator, *, lookahead_m: float = LOOKAHEAD_M) -> RoadMap:
     """A curve (clothoid - arc - clothoid) of radius 30-300 m turning left or right by 30-100 degrees."""
     radius = float(rng.choice([30.0, 50.0, 80.0, 150.0, 300.0]))
     sign = 1.0 if rng.random() < 0.5 else -1.0
@@ -240,7 +241,7 @@ def build_curve(rng: np.random.Generator) -> RoadMap:
     clothoid = min(rng.uniform(15.0, 40.0), 0.8 * theta * radius)
     arc = max(theta * radius - clothoid, 1.0)
     pre = _BEHIND_M + rng.uniform(5.0, 40.0)
-    ref = integrate_curvature(np.zeros(3), lengths_m=[pre, clothoid, arc, clothoid, _LOOKAHEAD_M],
+    ref = integrate_curvature(np.zeros(3), lengths_m=[pre, clothoid, arc, clothoid, lookahead_m],
                               curvatures=[(0, 0), (0, kappa), (kappa, kappa), (kappa, 0), (0, 0)])
     n_lanes = int(rng.integers(1, 3))
     n_oncoming = int(rng.integers(0, 3))
@@ -249,10 +250,10 @@ def build_curve(rng: np.random.Generator) -> RoadMap:
     return _corridor_road("curve", rng, ref, _BEHIND_M, n_lanes, n_oncoming, width, limit, parking=False)
 
 
-def build_merge(rng: np.random.Generator) -> RoadMap:
+def build_merge(rng: np.random.Generator, *, lookahead_m: float = LOOKAHEAD_M) -> RoadMap:
     """A main road joined by an acceleration lane on the right that tapers out; the ego is on either."""
     b = _Builder(rng)
-    total = _BEHIND_M + _LOOKAHEAD_M + 40.0
+    total = _BEHIND_M + lookahead_m + 40.0
     ref = integrate_curvature(np.zeros(3), lengths_m=[total], curvatures=[(0.0, 0.0)])
     n_main = int(rng.integers(1, 3))
     n_oncoming = 1 if n_main == 1 else int(rng.integers(0, 2))  # room beside a single merged-into lane
@@ -332,7 +333,7 @@ def _connector_path(entry: np.ndarray, exit_: np.ndarray) -> Path:
                 heading=path.heading + u[:, 0] * heading_err)
 
 
-def build_intersection(rng: np.random.Generator) -> RoadMap:
+def build_intersection(rng: np.random.Generator, *, lookahead_m: float = LOOKAHEAD_M) -> RoadMap:
     """A 4-way signalised intersection; the ego approaches from the west and turns left, goes straight or
     turns right. Lights: the east-west connectors share one phase group (0), north-south the other (1)."""
     b = _Builder(rng)
@@ -341,7 +342,8 @@ def build_intersection(rng: np.random.Generator) -> RoadMap:
     hx = n_ns * width + rng.uniform(5.0, 8.0)
     hy = n_ew * width + rng.uniform(5.0, 8.0)
     limit = float(rng.choice([11.1, 13.9]))
-    arm_len = {"W": _BEHIND_M + rng.uniform(15.0, 55.0), "E": 140.0, "N": 140.0, "S": 140.0}
+    far = _ARM_M + max(lookahead_m - LOOKAHEAD_M, 0.0)  # the other arms grow with the lookahead
+    arm_len = {"W": _BEHIND_M + rng.uniform(15.0, 55.0), "E": far, "N": far, "S": far}
     # arm -> (outward unit vector angle, distance of the square edge, lanes per direction)
     arms = {"W": (np.pi, hx, n_ew), "E": (0.0, hx, n_ew),
             "N": (np.pi / 2, hy, n_ns), "S": (-np.pi / 2, hy, n_ns)}
@@ -422,8 +424,13 @@ _BUILDERS = {"straight": build_straight, "curve": build_curve, "intersection": b
              "merge": build_merge}
 
 
-def build_road(road_type: str, rng: np.random.Generator) -> RoadMap:
-    """Build a road of ``road_type`` (one of `ROAD_TYPES`)."""
+def build_road(road_type: str, rng: np.random.Generator, *, lookahead_m: float = LOOKAHEAD_M) -> RoadMap:
+    """Build a road of ``road_type`` (one of `ROAD_TYPES`) reaching ``lookahead_m`` ahead of the ego.
+
+    The lookahead changes only lengths, never a random draw: a longer road from the same ``rng`` state is
+    the same road, extended (what the closed-loop world drives on)."""
     if road_type not in _BUILDERS:
         raise ValueError(f"unknown road_type {road_type!r}; choose one of {ROAD_TYPES}")
-    return _BUILDERS[road_type](rng)
+    if not lookahead_m >= LOOKAHEAD_M:
+        raise ValueError(f"lookahead_m={lookahead_m} is shorter than a logged scene's road ({LOOKAHEAD_M} m)")
+    return _BUILDERS[road_type](rng, lookahead_m=float(lookahead_m))

@@ -49,7 +49,8 @@ from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES, RoadMap, build_road
 
 #: time of t0 in every synthetic log's clock before the per-scene offset (us)
 BASE_TIME_US = 1_700_000_000_000_000
-_CORRIDOR_HALF_WIDTH_M = EGO_WIDTH_M / 2 + 0.45
+#: half width of the corridor the expert brakes for obstacles in (ego half width + 0.45 m)
+CORRIDOR_HALF_WIDTH_M = EGO_WIDTH_M / 2 + 0.45
 _MAX_ATTEMPTS = 6
 
 
@@ -128,7 +129,7 @@ def _drop_agent_overlaps(agents: list[Agent]) -> list[Agent]:
 def _obstacles(road: RoadMap, agents: list[Agent]) -> Obstacles:
     velocity = np.stack([a.velocity_mps for a in agents]) if agents else np.zeros((0, NUM_FRAMES, 2))
     return corridor_obstacles(road.route, _agent_corners(agents), velocity, _present(agents),
-                              half_width_m=_CORRIDOR_HALF_WIDTH_M)
+                              half_width_m=CORRIDOR_HALF_WIDTH_M)
 
 
 def _plan(road: RoadMap, obstacles: Obstacles, params: IDMParams, *, v0: float, a0: float | None,
@@ -163,7 +164,10 @@ def _initial_speed(road: RoadMap, rng: np.random.Generator, red_by_group: np.nda
 
 
 def build_world(*, seed: int, road_type: str) -> dict:
-    """Road, lights, agents and the expert / reference plans of one scene, in the road frame."""
+    """Road, lights, agents and the expert / reference plans of one scene, in the road frame.
+
+    Also returns ``agent_seed`` (the agents' generator seed) and ``rng`` (positioned where
+    `generate_scene` draws the global placement), from which the closed-loop world rebuilds the scene."""
     if road_type not in ROAD_TYPES:
         raise ValueError(f"unknown road_type {road_type!r}; choose one of {ROAD_TYPES}")
     rng = np.random.default_rng(seed)
@@ -201,10 +205,16 @@ def build_world(*, seed: int, road_type: str) -> dict:
         light_kind = "green"
         red_by_group = np.stack([np.zeros(NUM_FRAMES, dtype=bool), np.ones(NUM_FRAMES, dtype=bool)])
     return {"road": road, "agents": agents, "expert": expert, "reference": reference, "a0": a0, "v0": v0,
-            "red_by_group": red_by_group, "light_kind": light_kind, "rng": rng}
+            "red_by_group": red_by_group, "light_kind": light_kind, "rng": rng, "agent_seed": agent_seed,
+            "expert_params": expert_params}
 
 
-def _history(road: RoadMap, v0: float, a0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def global_placement(rng: np.random.Generator) -> np.ndarray:
+    """The random SE(2) transform ``(x, y, theta)`` from the road frame to global coordinates."""
+    return np.array([rng.uniform(-5000.0, 5000.0), rng.uniform(-5000.0, 5000.0), rng.uniform(-np.pi, np.pi)])
+
+
+def ego_history(road: RoadMap, v0: float, a0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ego states at t0 - 1.5, -1.0, -0.5, 0 s: constant acceleration ``a0`` back in time along the route.
 
     Returns poses [4, 3] (road frame), velocity [4, 2], acceleration [4, 2] (body), steering [4]."""
@@ -229,11 +239,23 @@ def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64
         raise ValueError(f"image_hw must be (height, width) with both >= 1, got {tuple(image_hw)}")
     image_hw = (int(image_hw[0]), int(image_hw[1]))
     w = build_world(seed=seed, road_type=road_type)
+    scene, _ = scene_from_world(w, seed=seed, image_hw=image_hw, split=split, log_name=log_name,
+                                timestamp_us=timestamp_us, token=token)
+    render_scene_frames(scene, image_hw=image_hw)
+    return scene
+
+
+def scene_from_world(w: dict, *, seed: int, image_hw: tuple[int, int], split: str = "train",
+                     log_name: str | None = None, timestamp_us: int | None = None,
+                     token: str | None = None) -> tuple[Scene, np.ndarray]:
+    """The `Scene` of a `build_world` result (camera frames left black) and its global placement
+    ``(x, y, theta)`` (drawn from ``w["rng"]``, which this advances)."""
+    road_type = w["road"].road_type
     road, agents, expert, reference = w["road"], w["agents"], w["expert"], w["reference"]
     rng: np.random.Generator = w["rng"]
     # a random global SE(2) placement of the road frame
-    g = np.array([rng.uniform(-5000.0, 5000.0), rng.uniform(-5000.0, 5000.0), rng.uniform(-np.pi, np.pi)])
-    hist_pose, hist_vel, hist_acc, hist_steer = _history(road, w["v0"], w["a0"])
+    g = global_placement(rng)
+    hist_pose, hist_vel, hist_acc, hist_steer = ego_history(road, w["v0"], w["a0"])
     hist_global = np.concatenate([apply_se2(g, hist_pose[:, :2]), wrap_angle(hist_pose[:, 2:] + g[2])], -1)
     origin_road = hist_pose[-1]
     exp_poses = plan_poses(road.route, expert)
@@ -306,5 +328,4 @@ def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64
         reference_valid=torch.ones(len(reference_rel), dtype=torch.bool),
         batch_size=[],
     )
-    render_scene_frames(scene, image_hw=image_hw)
-    return scene
+    return scene, g
