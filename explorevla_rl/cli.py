@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "explorevla_rl.world_model.commands",
     "explorevla_rl.training.commands",
     "explorevla_rl.eval.commands",
+    "explorevla_rl.eval.closed_loop_cli",
     "explorevla_rl.convert.commands",
 )
 

@@ -27,7 +27,7 @@ Example:
     >>> batch = collate_scenarios([build_scenario(seed=4, road_type="straight", duration_s=2.0)])
     >>> state = initial_state(batch, torch.tensor([0]))
     >>> pose, _, present = mover_boxes(batch, torch.tensor([0]), torch.tensor([0]), state)
-    >>> bool(torch.equal(pose[present], batch.mover_plan_pose[0, :, 0][present]))  # frame 0: on the plan
+    >>> bool(torch.equal(pose[present], batch.mover_plan_pose[:, :, 0][present]))  # frame 0: on the plan
     True
 """
 

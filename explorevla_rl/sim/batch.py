@@ -5,7 +5,7 @@ Example:
     >>> from explorevla_rl.sim.batch import collate_scenarios
     >>> batch = collate_scenarios([build_scenario(seed=s, road_type="merge", duration_s=2.0) for s in (1, 2)])
     >>> batch.agent_pose.shape[0], batch.agent_pose.shape[2], batch.agent_pose.dtype
-    (2, 41, torch.float64)
+    (2, 71, torch.float64)
 """
 
 from __future__ import annotations

@@ -33,6 +33,7 @@ KL_ESTIMATORS = ("k3", "analytic")
 ADVANTAGE_SCALES = ("group", "batch", "none")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 COLLECTOR_BACKENDS = ("process", "ray")
+ENVS = ("scene_replay", "closed_loop")
 
 
 @dataclass
@@ -58,6 +59,9 @@ class GRPOConfig:
     out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
     train_split: str = "train"
     eval_split: str = "test"
+    #: "scene_replay": one step per scene (the paper); "closed_loop": episodes in the closed-loop world
+    #: (`explorevla_rl.training.closed_loop_grpo`)
+    env: str = "scene_replay"
     # ---- sampling
     group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
     batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
@@ -148,6 +152,7 @@ class GRPOConfig:
                              "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
         if self.lora_alpha <= 0:
             raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
+        _choice(self, "env", ENVS)
         _choice(self, "reward", REWARDS)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)

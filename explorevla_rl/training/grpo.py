@@ -260,6 +260,10 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
         ``{"steps", "checkpoint", "evals": {step: evaluate(...)}, "history": [per-step scalars],
         "stopped_early", "out_dir", "config"}``
     """
+    if config.env == "closed_loop":  # multi-step episodes in the closed-loop world: a loop of its own
+        from explorevla_rl.training.closed_loop_grpo import train_closed_loop_grpo
+
+        return train_closed_loop_grpo(config, scenes=scenes, eval_fn=eval_fn)
     device = builders.resolve_device(config.device)
     with distributed.distributed_session(backend=backend, device=device) as dist_info:
         _check_world_size(config, dist_info.world_size)

@@ -30,22 +30,26 @@ CAMERA_X_M = 1.6  # camera position in the rear-axle frame
 CAMERA_Z_M = 1.6
 HFOV_DEG = 64.0
 MAX_DEPTH_M = 100.0
-_PIECE_M = 3.0  # lane markings are cut into pieces of at most this length for the nearest-piece search
+MARKING_RANGE_M = 70.0  # lane markings are drawn on road points nearer than this
+MARKING_HALF_WIDTH_M = 0.08
+CHECKER_M = 3.0  # the grass checkerboard's square
+DASH_M = 3.0  # dashed markings: dashes of DASH_M, gaps of twice that
+PIECE_M = 3.0  # lane markings are cut into pieces of at most this length for the nearest-piece search
 _MARK_NEIGHBOURS = 6
 
-_SKY_TOP = np.array([70.0, 120.0, 200.0])
-_SKY_HORIZON = np.array([180.0, 205.0, 230.0])
-_GRASS = np.array([86.0, 122.0, 64.0])
-_ASPHALT = np.array([78.0, 78.0, 84.0])
-_CARPARK = np.array([112.0, 106.0, 98.0])
-_MARKING = np.array([235.0, 235.0, 225.0])
-_CLASS_COLOUR = {
+SKY_TOP = np.array([70.0, 120.0, 200.0])
+SKY_HORIZON = np.array([180.0, 205.0, 230.0])
+GRASS = np.array([86.0, 122.0, 64.0])
+ASPHALT = np.array([78.0, 78.0, 84.0])
+CARPARK = np.array([112.0, 106.0, 98.0])
+MARKING = np.array([235.0, 235.0, 225.0])
+CLASS_COLOUR = {
     schema.AgentClass.VEHICLE: (40.0, 90.0, 200.0), schema.AgentClass.PEDESTRIAN: (220.0, 60.0, 60.0),
     schema.AgentClass.BICYCLE: (230.0, 160.0, 40.0), schema.AgentClass.TRAFFIC_CONE: (250.0, 120.0, 20.0),
     schema.AgentClass.BARRIER: (200.0, 200.0, 60.0), schema.AgentClass.CZONE_SIGN: (250.0, 200.0, 0.0),
     schema.AgentClass.GENERIC_OBJECT: (150.0, 150.0, 150.0),
 }
-_LIGHT_DIR = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
+LIGHT_DIR = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
 # camera axes (x right, y down, z forward) expressed in the rear-axle frame (x forward, y left, z up)
 _CAM_TO_EGO_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -65,7 +69,7 @@ def camera_extrinsics() -> np.ndarray:
     return m
 
 
-def _rays(image_hw: tuple[int, int]) -> np.ndarray:
+def camera_rays(image_hw: tuple[int, int]) -> np.ndarray:
     """Ray directions ``[H*W, 3]`` in the rear-axle frame, scaled so that the camera z component is 1."""
     h, w = image_hw
     k = camera_intrinsics(image_hw)
@@ -111,26 +115,29 @@ def scene_map(scene) -> dict:
         if layer[q] >= 0 and nv[q] >= 3:
             rings[int(layer[q])].append(xy[q, : nv[q]])
     road = rings[schema.MapLayer.ROADBLOCK] + rings[schema.MapLayer.INTERSECTION]
-    drivable = road + rings[schema.MapLayer.CARPARK_AREA]
-    segments, dashed = _marking_segments(rings[schema.MapLayer.LANE], drivable)
-    # pieces of at most _PIECE_M, indexed by their midpoints, remembering where along their segment they start
+    seg, dashed, along = marking_pieces(rings[schema.MapLayer.LANE], road + rings[schema.MapLayer.CARPARK_AREA])
+    tree = cKDTree(seg.mean(axis=1)) if len(seg) else None
+    return {"road": road, "carpark": rings[schema.MapLayer.CARPARK_AREA], "segments": seg, "dashed": dashed,
+            "along": along, "tree": tree}
+
+
+def marking_pieces(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The lane markings the camera draws, cut into pieces of at most `PIECE_M`: their segments
+    ``[P, 2, 2]``, whether each is dashed ``[P]`` (between lanes; solid on the road edge) and where along
+    its marking each piece starts ``[P]`` (metres: the dash pattern's phase)."""
+    segments, dashed = _marking_segments(lanes, drivable)
     pieces, piece_dashed, piece_along = [], [], []
     for (a, b), dash in zip(segments, dashed):
         length = float(np.hypot(*(b - a)))
-        n = max(1, int(np.ceil(length / _PIECE_M)))
+        n = max(1, int(np.ceil(length / PIECE_M)))
         u = np.linspace(0.0, 1.0, n + 1)
         pts = a[None] + u[:, None] * (b - a)[None]
         pieces.append(np.stack([pts[:-1], pts[1:]], axis=1))
         piece_dashed.append(np.full(n, dash))
         piece_along.append(u[:-1] * length)
-    if pieces:
-        seg = np.concatenate(pieces)
-        out = {"segments": seg, "dashed": np.concatenate(piece_dashed), "along": np.concatenate(piece_along),
-               "tree": cKDTree(seg.mean(axis=1))}
-    else:
-        out = {"segments": np.zeros((0, 2, 2)), "dashed": np.zeros(0, dtype=bool), "along": np.zeros(0),
-               "tree": None}
-    return {"road": road, "carpark": rings[schema.MapLayer.CARPARK_AREA], **out}
+    if not pieces:
+        return np.zeros((0, 2, 2)), np.zeros(0, dtype=bool), np.zeros(0)
+    return np.concatenate(pieces), np.concatenate(piece_dashed), np.concatenate(piece_along)
 
 
 def _marking_segments(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -193,32 +200,32 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
     ego = np.asarray(torch.as_tensor(ego_pose_global, dtype=torch.float64).cpu().numpy(), dtype=np.float64)
     h, w = image_hw
     md = map_data if map_data is not None else scene_map(scene)
-    rays = _rays(image_hw)  # [P, 3]
+    rays = camera_rays(image_hw)  # [P, 3]
     origin = np.array([CAMERA_X_M, 0.0, CAMERA_Z_M])
     depth = np.full(len(rays), MAX_DEPTH_M)
     # sky gradient by elevation
     elev = np.clip(rays[:, 2] / np.hypot(rays[:, 0], rays[:, 1]), 0.0, 0.6) / 0.6
-    rgb = _SKY_HORIZON[None] * (1 - elev[:, None]) + _SKY_TOP[None] * elev[:, None]
+    rgb = SKY_HORIZON[None] * (1 - elev[:, None]) + SKY_TOP[None] * elev[:, None]
     # ground
     ground = rays[:, 2] < -1e-6
     t_ground = np.where(ground, -CAMERA_Z_M / np.where(ground, rays[:, 2], -1.0), np.inf)
     ground &= t_ground < MAX_DEPTH_M * 1.5
     gi = np.nonzero(ground)[0]
     gp = origin[None, :2] + t_ground[gi, None] * rays[gi, :2]  # [G, 2] ego frame
-    colour = np.repeat(_GRASS[None], len(gi), axis=0)
+    colour = np.repeat(GRASS[None], len(gi), axis=0)
     world = gp @ np.array([[np.cos(ego[2]), np.sin(ego[2])], [-np.sin(ego[2]), np.cos(ego[2])]]) + ego[:2]
-    checker = (np.floor(world[:, 0] / 3.0) + np.floor(world[:, 1] / 3.0)) % 2
+    checker = (np.floor(world[:, 0] / CHECKER_M) + np.floor(world[:, 1] / CHECKER_M)) % 2
     colour = colour * (0.92 + 0.08 * checker)[:, None]
     if md["carpark"]:
-        colour[_points_in_polygons(world, md["carpark"]).any(-1)] = _CARPARK
+        colour[_points_in_polygons(world, md["carpark"]).any(-1)] = CARPARK
     on_road = _points_in_polygons(world, md["road"]).any(-1)
-    colour[on_road] = _ASPHALT
-    near = np.nonzero(on_road & (t_ground[gi] < 70.0))[0]  # markings on road points nearer than 70 m
+    colour[on_road] = ASPHALT
+    near = np.nonzero(on_road & (t_ground[gi] < MARKING_RANGE_M))[0]  # markings on nearby road points
     if md["tree"] is not None and len(near):
         seg = md["segments"]
         k = min(_MARK_NEIGHBOURS, len(seg))
         # the nearest piece midpoints (a point within 0.5 m of a piece is within 2 m of its midpoint)
-        _, cand = md["tree"].query(world[near], k=k, distance_upper_bound=_PIECE_M / 2 + 0.5)
+        _, cand = md["tree"].query(world[near], k=k, distance_upper_bound=PIECE_M / 2 + 0.5)
         cand = np.asarray(cand).reshape(len(near), k)
         valid = cand < len(seg)
         cand = np.where(valid, cand, 0)
@@ -229,11 +236,11 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
         tt = np.clip((rel * d).sum(-1) / len2, 0.0, 1.0)
         dist = np.hypot(*np.moveaxis(rel - tt[..., None] * d, -1, 0))  # [G', k]
         along = md["along"][cand] + tt * np.sqrt(len2)
-        on_dash = ~md["dashed"][cand] | ((np.floor(along / 3.0) % 3) == 0)
+        on_dash = ~md["dashed"][cand] | ((np.floor(along / DASH_M) % 3) == 0)
         footprint = t_ground[gi[near]] / camera_intrinsics(image_hw)[0, 0] * 1.5  # metres per pixel
-        half = np.maximum(0.08, footprint / 2)[:, None]
-        strength = (np.clip(0.08 / half, 0.0, 1.0) * ((dist < half) & on_dash & valid)).max(-1)
-        colour[near] = colour[near] * (1 - strength[:, None]) + _MARKING[None] * strength[:, None]
+        half = np.maximum(MARKING_HALF_WIDTH_M, footprint / 2)[:, None]
+        strength = (np.clip(MARKING_HALF_WIDTH_M / half, 0.0, 1.0) * ((dist < half) & on_dash & valid)).max(-1)
+        colour[near] = colour[near] * (1 - strength[:, None]) + MARKING[None] * strength[:, None]
     rgb[gi] = colour
     depth[gi] = np.minimum(t_ground[gi], MAX_DEPTH_M)
     # agent boxes
@@ -272,9 +279,9 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
             normal_local[np.arange(len(idx)), ax] = sign
             nx = c[b] * normal_local[:, 0] - s[b] * normal_local[:, 1]
             ny = s[b] * normal_local[:, 0] + c[b] * normal_local[:, 1]
-            lam = nx * _LIGHT_DIR[0] + ny * _LIGHT_DIR[1] + normal_local[:, 2] * _LIGHT_DIR[2]
+            lam = nx * LIGHT_DIR[0] + ny * LIGHT_DIR[1] + normal_local[:, 2] * LIGHT_DIR[2]
             lam = np.clip(lam, 0.0, 1.0)
-            base = np.array([_CLASS_COLOUR[schema.AgentClass(int(k))] for k in cls])[b]
+            base = np.array([CLASS_COLOUR[schema.AgentClass(int(k))] for k in cls])[b]
             rgb[idx] = base * (0.45 + 0.55 * lam)[:, None]
             depth[idx] = t_best[idx]
     img = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(h, w, 3).transpose(2, 0, 1)

@@ -60,10 +60,10 @@ def test_road_polygons_are_drawn_as_asphalt():
     s = _scene_with_box(60.0, road=True)
     rgb, _ = render_camera(s, s.ego_pose[-1], 0, image_hw=HW)
     bottom_centre = rgb[:, -1, HW[1] // 2].float()
-    asphalt = torch.tensor(render._ASPHALT, dtype=torch.float32)
+    asphalt = torch.tensor(render.ASPHALT, dtype=torch.float32)
     torch.testing.assert_close(bottom_centre, asphalt, atol=1, rtol=0)
     bottom_corner = rgb[:, -1, 0].float()  # 2.8 m to the side at the bottom row: off the road
-    assert not torch.allclose(bottom_corner, torch.tensor(render._ASPHALT, dtype=torch.float32), atol=5)
+    assert not torch.allclose(bottom_corner, torch.tensor(render.ASPHALT, dtype=torch.float32), atol=5)
 
 
 @pytest.mark.parametrize("road_type", ["straight", "curve", "intersection", "merge"])
