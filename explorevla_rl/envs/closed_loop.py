@@ -8,9 +8,10 @@ route or an invalid action, and with ``truncated`` at the time limit (15 s by de
 
 Per step ``("next", "reward")`` is ``NC x DAC x (5 progress K + 5 TTC + 2 comfort) / 12 / K`` (K steps per
 episode: a whole clean episode returns about 1) with the terms under ``("next", "reward_terms", ...)``;
-the step that ends an episode also carries its closed-loop score (``reward_terms/cls``, 0 before).
-A reset of every row draws new scenarios (B of them, each on G adjacent rows sharing a ``group_id``); a
-reset of some rows only (TorchRL's auto-reset under collectors) restarts their episodes.
+the step that ends an episode also carries its closed-loop score (``reward_terms/episode_score``, 0
+before). ``reset()`` draws new scenarios (B of them, each on G adjacent rows sharing a ``group_id``); a
+reset with a ``"_reset"`` mask (TorchRL's auto-reset of ended rows under collectors) restarts those rows'
+episodes.
 
 Example:
     >>> import torch
@@ -48,8 +49,8 @@ from explorevla_rl.sim.world import STEP_TERMS, ClosedLoopWorld
 
 __all__ = ["EPISODE_SCORE_KEY", "ClosedLoopEnv"]
 
-#: the closed-loop score of an episode, set on the step that ends it
-EPISODE_SCORE_KEY = ("next", "reward_terms", "cls")
+#: the closed-loop score (CLS) of an episode, set on the step that ends it (0 before)
+EPISODE_SCORE_KEY = ("next", "reward_terms", "episode_score")
 
 
 def _image_hw_of(source: ScenarioSet) -> tuple[int, int]:
@@ -80,7 +81,7 @@ class ClosedLoopEnv(EnvBase):
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
     ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, ``PADDING_KEY`` bool ``[N]``; ``"action"`` float32
     ``[N, 8, 3]``; ``("next", "reward")`` ``[N, 1]``; ``("next", "reward_terms", name)`` float32 ``[N]`` for
-    ``nc, dac, ttc, comfort, progress, cls`` and bool ``invalid``; ``done``, ``terminated``, ``truncated``
+    ``nc, dac, ttc, comfort, progress, episode_score`` and bool ``invalid``; ``done``, ``terminated``, ``truncated``
     bool ``[N, 1]``. ``env.world`` is the `ClosedLoopWorld` of the last full reset (its ``scores()`` give
     every episode score; ``None`` before the first reset).
 
@@ -135,7 +136,7 @@ class ClosedLoopEnv(EnvBase):
                schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
             shape=n, device=dev)
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
-        terms = {k: Unbounded(shape=n, dtype=torch.float32, device=dev) for k in (*STEP_TERMS, "cls")}
+        terms = {k: Unbounded(shape=n, dtype=torch.float32, device=dev) for k in (*STEP_TERMS, "episode_score")}
         terms["invalid"] = Categorical(2, shape=n, dtype=torch.bool, device=dev)
         self.reward_spec = Composite(reward=Unbounded(shape=(*n, 1), dtype=torch.float32, device=dev),
                                      reward_terms=Composite(terms, shape=n, device=dev), shape=n, device=dev)
@@ -187,7 +188,7 @@ class ClosedLoopEnv(EnvBase):
     # ----------------------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None or bool(mask.all()) or self.world is None:
+        if mask is None or self.world is None:
             self._new_world()
         else:
             self.world.reset(mask.reshape(-1))
@@ -203,7 +204,7 @@ class ClosedLoopEnv(EnvBase):
         ended_now = out["done"] & out["stepped"]
         cls = torch.where(ended_now, self.world.scores()["cls"], torch.zeros_like(out["reward"]))
         terms = {k: out[k].float() for k in STEP_TERMS}
-        terms["cls"] = cls.float()
+        terms["episode_score"] = cls.float()
         terms["invalid"] = out["invalid"]
         result = self._observation()
         result.set(schema.REWARD_KEY[1:][0], out["reward"].float()[:, None])

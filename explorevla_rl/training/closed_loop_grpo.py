@@ -153,9 +153,10 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
     source = scenes if isinstance(scenes, ScenarioSet) else ScenarioSet(
         scenes if scenes is not None else config.scenes, split=None if scenes is not None else config.train_split,
         duration_s=settings.duration_s)
+    model_hw = getattr(getattr(getattr(model, "config", None), "tokenizer", None), "image_hw", None)
     env = ClosedLoopEnv(source, num_scenes=config.scenes_per_batch, group_size=config.group_size,
                         reactive=settings.reactive, replan_interval_s=settings.replan_interval_s, seed=config.seed,
-                        device=device)
+                        device=device, image_hw=tuple(model_hw) if model_hw is not None else None)
     builders.check_model_fits_scenes(actor, env)
     if eval_fn is None:
         builders.check_split(config.scenes, config.eval_split, field="eval_split")
