@@ -43,8 +43,9 @@ def _test_scenes(out: Path, num_test: int, seed: int, image_hw: tuple[int, int])
         return path
     total = num_test + num_test // 4  # a small train split beside the test split (never used here)
     print(f"writing {num_test} closed-loop test scenes (dataset seed {seed}) to {path}", flush=True)
-    return generate_dataset(path, num_scenes=total, seed=seed, test_fraction=num_test / total, image_hw=image_hw,
-                            workers=1)
+    return generate_dataset(
+        path, num_scenes=total, seed=seed, test_fraction=num_test / total, image_hw=image_hw, workers=1
+    )
 
 
 def _stage2(run: Path, out: Path, seed: int, *, env: str, steps: int | None) -> Path:
@@ -59,10 +60,17 @@ def _stage2(run: Path, out: Path, seed: int, *, env: str, steps: int | None) -> 
         return own
     name = "grpo" if env == "scene_replay" else "closed_loop_grpo"
     out_dir = out / f"{name}_seed{seed}"
-    config = GRPOConfig.from_dict(stored).replace(seed=seed, env=env, out_dir=str(out_dir), resume=True,
-                                                  progress=False, scenes=str(run / "scenes"),
-                                                  stage1_checkpoint=str(run / "stage1"), device="cpu",
-                                                  **({"steps": steps} if steps else {}))
+    config = GRPOConfig.from_dict(stored).replace(
+        seed=seed,
+        env=env,
+        out_dir=str(out_dir),
+        resume=True,
+        progress=False,
+        scenes=str(run / "scenes"),
+        stage1_checkpoint=str(run / "stage1"),
+        device="cpu",
+        **({"steps": steps} if steps else {}),
+    )
     if not (out_dir / "summary.json").is_file():
         print(f"training {name} seed {seed} -> {out_dir}", flush=True)
         start = time.perf_counter()
@@ -72,8 +80,24 @@ def _stage2(run: Path, out: Path, seed: int, *, env: str, steps: int | None) -> 
 
 
 def _row(result: dict) -> dict:
-    keep = ("cls", "route_completion", "hd_score", "collision_rate", "offroad_rate", "nc", "dac", "ddc",
-            "making_progress", "ep", "ttc", "speed_limit", "comfort", "scene_steps_per_s", "seconds", "num_scenes")
+    keep = (
+        "cls",
+        "route_completion",
+        "hd_score",
+        "collision_rate",
+        "offroad_rate",
+        "nc",
+        "dac",
+        "ddc",
+        "making_progress",
+        "ep",
+        "ttc",
+        "speed_limit",
+        "comfort",
+        "scene_steps_per_s",
+        "seconds",
+        "num_scenes",
+    )
     return {k: result[k] for k in keep}
 
 
@@ -84,11 +108,17 @@ def _fmt(values: list[float], scale: float = 100.0) -> str:
 
 
 def _table(results: dict, groups: dict[str, list[str]]) -> str:
-    cols = [("CLS-NR", "non_reactive", "cls"), ("CLS-R", "reactive", "cls"),
-            ("RC-NR", "non_reactive", "route_completion"), ("RC-R", "reactive", "route_completion"),
-            ("HD-NR", "non_reactive", "hd_score"), ("coll.-NR %", "non_reactive", "collision_rate"),
-            ("coll.-R %", "reactive", "collision_rate"), ("off-road-NR %", "non_reactive", "offroad_rate"),
-            ("PDMS (open loop)", "open_loop", "pdms")]
+    cols = [
+        ("CLS-NR", "non_reactive", "cls"),
+        ("CLS-R", "reactive", "cls"),
+        ("RC-NR", "non_reactive", "route_completion"),
+        ("RC-R", "reactive", "route_completion"),
+        ("HD-NR", "non_reactive", "hd_score"),
+        ("coll.-NR %", "non_reactive", "collision_rate"),
+        ("coll.-R %", "reactive", "collision_rate"),
+        ("off-road-NR %", "non_reactive", "offroad_rate"),
+        ("PDMS (open loop)", "open_loop", "pdms"),
+    ]
     lines = ["| policy | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for label, names in groups.items():
         cells = []
@@ -101,7 +131,9 @@ def _table(results: dict, groups: dict[str, list[str]]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="the main job's output (scenes/, stage1/, grpo/checkpoints/)")
+    parser.add_argument(
+        "--run", required=True, help="the main job's output (scenes/, stage1/, grpo/checkpoints/)"
+    )
     parser.add_argument("--out", required=True)
     parser.add_argument("--grpo-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--closed-loop-grpo-seeds", type=int, nargs="*", default=[])
@@ -122,13 +154,17 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     image_hw = _model_image_hw(run / "stage1")
     scenes = _test_scenes(out, args.num_test, args.scenario_seed, image_hw)
-    policies: dict[str, object] = {"expert": "expert", "constant_velocity": "constant_velocity",
-                                   "stage1": run / "stage1"}
+    policies: dict[str, object] = {
+        "expert": "expert",
+        "constant_velocity": "constant_velocity",
+        "stage1": run / "stage1",
+    }
     for seed in args.grpo_seeds:
         policies[f"stage2_seed{seed}"] = _stage2(run, out, seed, env="scene_replay", steps=None)
     for seed in args.closed_loop_grpo_seeds:
-        policies[f"closed_loop_grpo_seed{seed}"] = _stage2(run, out, seed, env="closed_loop",
-                                                           steps=args.closed_loop_grpo_steps)
+        policies[f"closed_loop_grpo_seed{seed}"] = _stage2(
+            run, out, seed, env="closed_loop", steps=args.closed_loop_grpo_steps
+        )
     source = ScenarioSet(scenes, split="test")
     start = time.perf_counter()
     print(f"building {len(source)} scenarios", flush=True)
@@ -139,13 +175,21 @@ def main() -> int:
         entry: dict[str, object] = {"policy": str(policy)}
         model = load_policy_model(policy) if isinstance(policy, Path) else policy
         for block, reactive in (("non_reactive", False), ("reactive", True)):
-            result = evaluate_closed_loop(model, source, reactive=reactive, batch_size=args.batch_size,
-                                          keep_world=0 if not reactive else None)
+            result = evaluate_closed_loop(
+                model,
+                source,
+                reactive=reactive,
+                batch_size=args.batch_size,
+                keep_world=0 if not reactive else None,
+            )
             entry[block] = _row(result)
             entry[f"{block}_per_scene"] = result["per_scene"]
-            print(f"{name:>24} {block:>12}: CLS {result['cls']:.3f} RC {result['route_completion']:.3f} "
-                  f"collision {result['collision_rate']:.2f} off-road {result['offroad_rate']:.2f} "
-                  f"({result['scene_steps_per_s']:.1f} scene-steps/s)", flush=True)
+            print(
+                f"{name:>24} {block:>12}: CLS {result['cls']:.3f} RC {result['route_completion']:.3f} "
+                f"collision {result['collision_rate']:.2f} off-road {result['offroad_rate']:.2f} "
+                f"({result['scene_steps_per_s']:.1f} scene-steps/s)",
+                flush=True,
+            )
             if not reactive and isinstance(policy, Path):
                 save_filmstrip(result["world"], result["world_row"], out / f"filmstrip_{name}.png")
         if isinstance(policy, Path):
@@ -155,17 +199,32 @@ def main() -> int:
         results[name] = entry
     stage2 = [n for n in results if n.startswith("stage2_")]
     closed = [n for n in results if n.startswith("closed_loop_grpo_")]
-    groups = {"expert (privileged)": ["expert"], "constant velocity": ["constant_velocity"],
-              "stage 1 (imitation)": ["stage1"], **{f"stage 2, {n.split('_')[-1]}": [n] for n in stage2}}
+    groups = {
+        "expert (privileged)": ["expert"],
+        "constant velocity": ["constant_velocity"],
+        "stage 1 (imitation)": ["stage1"],
+        **{f"stage 2, {n.split('_')[-1]}": [n] for n in stage2},
+    }
     if len(stage2) > 1:
         groups[f"stage 2, mean ± std over {len(stage2)} seeds"] = stage2
     groups.update({f"closed-loop GRPO, {n.split('_')[-1]}": [n] for n in closed})
     table = _table(results, groups)
-    deltas = {n: {block: results[n][block]["cls"] - results["stage1"][block]["cls"]
-                  for block in ("non_reactive", "reactive")} for n in stage2 + closed}
-    payload = {"run": str(run), "test_scenes": str(scenes), "num_test": len(source), "image_hw": list(image_hw),
-               "policies": {k: str(v) for k, v in policies.items()}, "results": results,
-               "cls_minus_stage1": deltas}
+    deltas = {
+        n: {
+            block: results[n][block]["cls"] - results["stage1"][block]["cls"]
+            for block in ("non_reactive", "reactive")
+        }
+        for n in stage2 + closed
+    }
+    payload = {
+        "run": str(run),
+        "test_scenes": str(scenes),
+        "num_test": len(source),
+        "image_hw": list(image_hw),
+        "policies": {k: str(v) for k, v in policies.items()},
+        "results": results,
+        "cls_minus_stage1": deltas,
+    }
     (out / "closed_loop_eval.json").write_text(json.dumps(payload, indent=2))
     (out / "table.md").write_text(table + "\n")
     print("\n" + table)

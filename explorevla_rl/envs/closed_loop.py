@@ -81,8 +81,9 @@ class ClosedLoopEnv(EnvBase):
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
     ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, ``PADDING_KEY`` bool ``[N]``; ``"action"`` float32
     ``[N, 8, 3]``; ``("next", "reward")`` ``[N, 1]``; ``("next", "reward_terms", name)`` float32 ``[N]`` for
-    ``nc, dac, ttc, comfort, progress, episode_score`` and bool ``invalid``; ``done``, ``terminated``, ``truncated``
-    bool ``[N, 1]``. ``env.world`` is the `ClosedLoopWorld` of the last full reset (its ``scores()`` give
+    ``nc, dac, ttc, comfort, progress, episode_score`` and bool ``invalid``; ``done``, ``terminated``,
+    ``truncated`` bool ``[N, 1]``. ``env.world`` is the `ClosedLoopWorld` of the last full reset (its
+    ``scores()`` give
     every episode score; ``None`` before the first reset).
 
     Example:
@@ -92,24 +93,39 @@ class ClosedLoopEnv(EnvBase):
         (torch.Size([1]), 2)
     """
 
-    def __init__(self, scenarios: ScenarioSet | str | os.PathLike | Sequence[Scenario], *, num_scenes: int = 1,
-                 group_size: int = 1, reactive: bool = False, replan_interval_s: float = 0.5,
-                 duration_s: float | None = None, image_hw: tuple[int, int] | None = None,
-                 sampling: str = "random", seed: int | None = None, device: torch.device | str | None = None,
-                 shard: Shard | tuple[int, ...] | None = None, split: str | None = None) -> None:
+    def __init__(
+        self,
+        scenarios: ScenarioSet | str | os.PathLike | Sequence[Scenario],
+        *,
+        num_scenes: int = 1,
+        group_size: int = 1,
+        reactive: bool = False,
+        replan_interval_s: float = 0.5,
+        duration_s: float | None = None,
+        image_hw: tuple[int, int] | None = None,
+        sampling: str = "random",
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+        shard: Shard | tuple[int, ...] | None = None,
+        split: str | None = None,
+    ) -> None:
         for name, value in (("num_scenes", num_scenes), ("group_size", group_size)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ClosedLoopEnv: {name} must be an int >= 1, got {value!r}")
         super().__init__(batch_size=[num_scenes * group_size], device=device)
-        self.source = scenarios if isinstance(scenarios, ScenarioSet) else \
-            ScenarioSet(scenarios, split=split, duration_s=duration_s)
+        self.source = (
+            scenarios
+            if isinstance(scenarios, ScenarioSet)
+            else ScenarioSet(scenarios, split=split, duration_s=duration_s)
+        )
         self.num_scenes, self.group_size = num_scenes, group_size
         self.reactive = bool(reactive)
         self.replan_interval_s = float(replan_interval_s)
         self.image_hw = tuple(image_hw) if image_hw is not None else _image_hw_of(self.source)
         self.sampling = sampling
-        self.sampler: SceneSampler = make_sampler(sampling, len(self.source), batch_size=num_scenes, shard=shard,
-                                                  seed=seed)
+        self.sampler: SceneSampler = make_sampler(
+            sampling, len(self.source), batch_size=num_scenes, shard=shard, seed=seed
+        )
         self._num_resets = 0
         self.world: ClosedLoopWorld | None = None
         self._rows: dict[str, torch.Tensor] = {}
@@ -127,22 +143,40 @@ class ClosedLoopEnv(EnvBase):
                 image=Bounded(low=0, high=255, shape=(*n, frames, 3, H, W), dtype=torch.uint8, device=dev),
                 state=Unbounded(shape=(*n, schema.STATE_DIM), dtype=torch.float32, device=dev),
                 command=Categorical(len(schema.Command), shape=n, dtype=torch.int64, device=dev),
-                shape=n, device=dev),
-            **{schema.LANGUAGE_KEY: NonTensor(shape=n, batched=True, device=dev,
-                                              example_data=schema.COMMAND_TEXT[schema.Command.STRAIGHT]),
-               schema.SCENE_INDEX_KEY: Bounded(low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64,
-                                               device=dev),
-               schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
-               schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev)},
-            shape=n, device=dev)
+                shape=n,
+                device=dev,
+            ),
+            **{
+                schema.LANGUAGE_KEY: NonTensor(
+                    shape=n,
+                    batched=True,
+                    device=dev,
+                    example_data=schema.COMMAND_TEXT[schema.Command.STRAIGHT],
+                ),
+                schema.SCENE_INDEX_KEY: Bounded(
+                    low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64, device=dev
+                ),
+                schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
+                schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev),
+            },
+            shape=n,
+            device=dev,
+        )
         self.action_spec = Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32, device=dev)
-        terms = {k: Unbounded(shape=n, dtype=torch.float32, device=dev) for k in (*STEP_TERMS, "episode_score")}
+        terms = {
+            k: Unbounded(shape=n, dtype=torch.float32, device=dev) for k in (*STEP_TERMS, "episode_score")
+        }
         terms["invalid"] = Categorical(2, shape=n, dtype=torch.bool, device=dev)
-        self.reward_spec = Composite(reward=Unbounded(shape=(*n, 1), dtype=torch.float32, device=dev),
-                                     reward_terms=Composite(terms, shape=n, device=dev), shape=n, device=dev)
+        self.reward_spec = Composite(
+            reward=Unbounded(shape=(*n, 1), dtype=torch.float32, device=dev),
+            reward_terms=Composite(terms, shape=n, device=dev),
+            shape=n,
+            device=dev,
+        )
         flag = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=dev)
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=n,
-                                   device=dev)
+        self.done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=n, device=dev
+        )
 
     @property
     def group_ids(self) -> torch.Tensor:
@@ -164,22 +198,35 @@ class ClosedLoopEnv(EnvBase):
         b, g = self.num_scenes, self.group_size
         index, padding = self.sampler.sample()  # [B], [B]
         shard = self.sampler.shard
-        group = (self._num_resets * b + torch.arange(b)) * shard.count + shard.index  # unique over resets/shards
+        group = (
+            self._num_resets * b + torch.arange(b)
+        ) * shard.count + shard.index  # unique over resets/shards
         self._num_resets += 1
         scenarios = self.source.batch(index.tolist())
         rows = torch.arange(b).repeat_interleave(g)
-        self.world = ClosedLoopWorld(scenarios, rows=rows, reactive=self.reactive,
-                                     replan_interval_s=self.replan_interval_s, image_hw=self.image_hw,
-                                     device=self.device)
-        self._rows = {schema.SCENE_INDEX_KEY: index.repeat_interleave(g), schema.GROUP_ID_KEY: group.repeat_interleave(g),
-                      schema.PADDING_KEY: padding.repeat_interleave(g)}
+        self.world = ClosedLoopWorld(
+            scenarios,
+            rows=rows,
+            reactive=self.reactive,
+            replan_interval_s=self.replan_interval_s,
+            image_hw=self.image_hw,
+            device=self.device,
+        )
+        self._rows = {
+            schema.SCENE_INDEX_KEY: index.repeat_interleave(g),
+            schema.GROUP_ID_KEY: group.repeat_interleave(g),
+            schema.PADDING_KEY: padding.repeat_interleave(g),
+        }
 
     def _observation(self) -> TensorDict:
         o = self.world.observation()
         command = o["command"]
         state = schema.ego_state_features(o["velocity_mps"], o["acceleration_mps2"], command)
-        out = TensorDict({schema.IMAGE_KEY: o["image"].clone(), schema.STATE_KEY: state, schema.COMMAND_KEY: command},
-                         batch_size=self.batch_size, device=self.device)
+        out = TensorDict(
+            {schema.IMAGE_KEY: o["image"].clone(), schema.STATE_KEY: state, schema.COMMAND_KEY: command},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
         out.set(schema.LANGUAGE_KEY, [schema.COMMAND_TEXT[schema.Command(c)] for c in command.tolist()])
         for key, value in self._rows.items():
             out.set(key, value.to(self.device))
@@ -197,9 +244,11 @@ class ClosedLoopEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(schema.ACTION_KEY, None)
         if action is None:
-            raise KeyError(f"ClosedLoopEnv.step: no {schema.ACTION_KEY!r} entry; the action is a trajectory of "
-                           f"{schema.NUM_POSES} poses (x, y, heading) in the current rear-axle frame, float32 "
-                           f"[{self.batch_size[0]}, {schema.NUM_POSES}, 3]")
+            raise KeyError(
+                f"ClosedLoopEnv.step: no {schema.ACTION_KEY!r} entry; the action is a trajectory of "
+                f"{schema.NUM_POSES} poses (x, y, heading) in the current rear-axle frame, float32 "
+                f"[{self.batch_size[0]}, {schema.NUM_POSES}, 3]"
+            )
         out = self.world.step(action)
         ended_now = out["done"] & out["stepped"]
         cls = torch.where(ended_now, self.world.scores()["cls"], torch.zeros_like(out["reward"]))

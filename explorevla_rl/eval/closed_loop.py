@@ -61,8 +61,9 @@ class ClosedLoopExpert(TensorDictModuleBase):
         return tensordict
 
 
-def closed_loop_policy(policy: Any, env: ClosedLoopEnv, *, device: torch.device | str = "cpu"
-                       ) -> Callable[[TensorDictBase], TensorDictBase]:
+def closed_loop_policy(
+    policy: Any, env: ClosedLoopEnv, *, device: torch.device | str = "cpu"
+) -> Callable[[TensorDictBase], TensorDictBase]:
     """A ``td -> td`` policy for ``env``: a built-in name, a checkpoint path, a model with ``plan``, or a
     TensorDict module / callable as it is."""
     from explorevla_rl.eval.evaluate import as_policy
@@ -75,8 +76,10 @@ def closed_loop_policy(policy: Any, env: ClosedLoopEnv, *, device: torch.device 
         return ConstantVelocityPolicy()
     if isinstance(policy, str | Path):
         if not Path(policy).exists():
-            raise FileNotFoundError(f"policy {str(policy)!r} is neither one of {BUILT_IN_POLICIES} nor an existing "
-                                    "checkpoint (a stage-1 directory or a GRPO checkpoints/last.pt)")
+            raise FileNotFoundError(
+                f"policy {str(policy)!r} is neither one of {BUILT_IN_POLICIES} nor an existing "
+                "checkpoint (a stage-1 directory or a GRPO checkpoints/last.pt)"
+            )
         from explorevla_rl.training.builders import load_policy_model
 
         policy = load_policy_model(policy, device=device)
@@ -91,10 +94,19 @@ def _summary(records: list[dict[str, Any]]) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate_closed_loop(policy: Any, scenarios: ScenarioSet | str | Sequence[Scenario], *, reactive: bool = False,
-                         split: str | None = "test", batch_size: int = 64, max_scenes: int | None = None,
-                         image_hw: tuple[int, int] | None = None, replan_interval_s: float = 0.5,
-                         device: torch.device | str | None = None, keep_world: int | None = None) -> dict[str, Any]:
+def evaluate_closed_loop(
+    policy: Any,
+    scenarios: ScenarioSet | str | Sequence[Scenario],
+    *,
+    reactive: bool = False,
+    split: str | None = "test",
+    batch_size: int = 64,
+    max_scenes: int | None = None,
+    image_hw: tuple[int, int] | None = None,
+    replan_interval_s: float = 0.5,
+    device: torch.device | str | None = None,
+    keep_world: int | None = None,
+) -> dict[str, Any]:
     """Drive ``policy`` through the scenarios and score every episode.
 
     Args:
@@ -112,16 +124,28 @@ def evaluate_closed_loop(policy: Any, scenarios: ScenarioSet | str | Sequence[Sc
     """
     if batch_size < 1:
         raise ValueError(f"batch_size={batch_size} must be >= 1")
-    source = scenarios if isinstance(scenarios, ScenarioSet) else \
-        ScenarioSet(scenarios, split=split if isinstance(scenarios, str | Path) else None,
-                    max_scenarios=max_scenes)
+    source = (
+        scenarios
+        if isinstance(scenarios, ScenarioSet)
+        else ScenarioSet(
+            scenarios, split=split if isinstance(scenarios, str | Path) else None, max_scenarios=max_scenes
+        )
+    )
     if max_scenes is not None and isinstance(scenarios, ScenarioSet):
         source = ScenarioSet(source.batch(range(min(len(source), max_scenes))))
     dev = torch.device(device) if device is not None else torch.device("cpu")
     batches = -(-len(source) // batch_size)
     per_batch = -(-len(source) // batches)  # even batches: the last one pads as little as it can
-    env = ClosedLoopEnv(source, num_scenes=per_batch, reactive=reactive, sampling="sequential",
-                        image_hw=image_hw, replan_interval_s=replan_interval_s, device=dev, seed=0)
+    env = ClosedLoopEnv(
+        source,
+        num_scenes=per_batch,
+        reactive=reactive,
+        sampling="sequential",
+        image_hw=image_hw,
+        replan_interval_s=replan_interval_s,
+        device=dev,
+        seed=0,
+    )
     act = closed_loop_policy(policy, env, device=dev)
     records: list[dict[str, Any]] = []
     kept: dict[str, Any] = {}
@@ -143,12 +167,24 @@ def evaluate_closed_loop(policy: Any, scenarios: ScenarioSet | str | Sequence[Sc
                     continue
                 sc = world.scenarios[int(world.row_scenario[row])]
                 steps_done += int(world.steps[row])
-                records.append({"index": index[row], "token": sc.token, "road_type": sc.road_type,
-                                "end_reason": EndReason(int(world.end_reason[row])).name.lower(),
-                                **{k: float(v[row]) for k, v in scores.items()}})
+                records.append(
+                    {
+                        "index": index[row],
+                        "token": sc.token,
+                        "road_type": sc.road_type,
+                        "end_reason": EndReason(int(world.end_reason[row])).name.lower(),
+                        **{k: float(v[row]) for k, v in scores.items()},
+                    }
+                )
                 if keep_world is not None and index[row] == keep_world:
                     kept = {"world": world, "world_row": row}
     summary = _summary(records)
-    return {"num_scenes": len(records), "reactive": bool(reactive), **summary,
-            "scene_steps_per_s": steps_done / max(seconds, 1e-9), "seconds": seconds,
-            "per_scene": records, **kept}
+    return {
+        "num_scenes": len(records),
+        "reactive": bool(reactive),
+        **summary,
+        "scene_steps_per_s": steps_done / max(seconds, 1e-9),
+        "seconds": seconds,
+        "per_scene": records,
+        **kept,
+    }

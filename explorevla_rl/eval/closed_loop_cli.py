@@ -26,46 +26,97 @@ import argparse
 import json
 from pathlib import Path
 
-_KEEP = ("cls", "nc", "dac", "ddc", "making_progress", "ep", "ttc", "speed_limit", "comfort", "route_completion",
-         "hd_score", "collision_rate", "offroad_rate", "invalid", "progress_m", "steps", "scene_steps_per_s",
-         "seconds", "num_scenes")
+_KEEP = (
+    "cls",
+    "nc",
+    "dac",
+    "ddc",
+    "making_progress",
+    "ep",
+    "ttc",
+    "speed_limit",
+    "comfort",
+    "route_completion",
+    "hd_score",
+    "collision_rate",
+    "offroad_rate",
+    "invalid",
+    "progress_m",
+    "steps",
+    "scene_steps_per_s",
+    "seconds",
+    "num_scenes",
+)
 
 
 def _block(result: dict) -> dict:
     return {**{k: result[k] for k in _KEEP}, "per_scene": result["per_scene"]}
 
 
-def run_closed_loop(*, scenes: str, policy: str, reactive: bool, split: str = "test", max_scenes: int | None = None,
-                    batch_size: int = 64, duration_s: float = 15.0, replan_interval_s: float = 0.5,
-                    device: str = "cpu", render: str | None = None, render_index: int = 0) -> dict:
+def run_closed_loop(
+    *,
+    scenes: str,
+    policy: str,
+    reactive: bool,
+    split: str = "test",
+    max_scenes: int | None = None,
+    batch_size: int = 64,
+    duration_s: float = 15.0,
+    replan_interval_s: float = 0.5,
+    device: str = "cpu",
+    render: str | None = None,
+    render_index: int = 0,
+) -> dict:
     """What the command prints: the summary dict (see the module docstring)."""
     from explorevla_rl.eval.closed_loop import evaluate_closed_loop
     from explorevla_rl.sim.source import ScenarioSet
 
     source = ScenarioSet(scenes, split=split, duration_s=duration_s, max_scenarios=max_scenes)
     common = dict(batch_size=batch_size, replan_interval_s=replan_interval_s, device=device)
-    nr = evaluate_closed_loop(policy, source, reactive=False, keep_world=render_index if render else None, **common)
+    nr = evaluate_closed_loop(
+        policy, source, reactive=False, keep_world=render_index if render else None, **common
+    )
     r = evaluate_closed_loop(policy, source, reactive=True, **common) if reactive else None
     if render:
         if "world" not in nr:
-            raise ValueError(f"--render-index {render_index} is not a scenario of the split ({nr['num_scenes']} "
-                             "scenarios)")
+            raise ValueError(
+                f"--render-index {render_index} is not a scenario of the split ({nr['num_scenes']} scenarios)"
+            )
         from explorevla_rl.sim.bev import save_filmstrip, save_gif
 
         save = save_gif if str(render).lower().endswith(".gif") else save_filmstrip
         save(nr["world"], nr["world_row"], render)
-    return {"num_scenes": nr["num_scenes"], "cls_nr": nr["cls"], "cls_r": r["cls"] if r else None,
-            "route_completion": nr["route_completion"], "collision_rate": nr["collision_rate"],
-            "offroad_rate": nr["offroad_rate"], "scene_steps_per_s": nr["scene_steps_per_s"],
-            "policy": str(policy), "split": split, "duration_s": duration_s, "replan_interval_s": replan_interval_s,
-            "non_reactive": _block(nr), "reactive": _block(r) if r else None}
+    return {
+        "num_scenes": nr["num_scenes"],
+        "cls_nr": nr["cls"],
+        "cls_r": r["cls"] if r else None,
+        "route_completion": nr["route_completion"],
+        "collision_rate": nr["collision_rate"],
+        "offroad_rate": nr["offroad_rate"],
+        "scene_steps_per_s": nr["scene_steps_per_s"],
+        "policy": str(policy),
+        "split": split,
+        "duration_s": duration_s,
+        "replan_interval_s": replan_interval_s,
+        "non_reactive": _block(nr),
+        "reactive": _block(r) if r else None,
+    }
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = run_closed_loop(scenes=args.scenes, policy=args.policy, reactive=args.reactive, split=args.split,
-                          max_scenes=args.max_scenes, batch_size=args.batch_size, duration_s=args.duration_s,
-                          replan_interval_s=args.replan_interval_s, device=args.device, render=args.render,
-                          render_index=args.render_index)
+    out = run_closed_loop(
+        scenes=args.scenes,
+        policy=args.policy,
+        reactive=args.reactive,
+        split=args.split,
+        max_scenes=args.max_scenes,
+        batch_size=args.batch_size,
+        duration_s=args.duration_s,
+        replan_interval_s=args.replan_interval_s,
+        device=args.device,
+        render=args.render,
+        render_index=args.render_index,
+    )
     brief = {k: v for k, v in out.items() if k not in ("non_reactive", "reactive")}
     print(json.dumps(brief, indent=2))
     if args.json:
@@ -80,16 +131,26 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``closed-loop`` command."""
-    parser = subparsers.add_parser("closed-loop", description=__doc__.splitlines()[0],
-                                   help="closed-loop scores (CLS-NR / CLS-R, route completion) of a policy")
+    parser = subparsers.add_parser(
+        "closed-loop",
+        description=__doc__.splitlines()[0],
+        help="closed-loop scores (CLS-NR / CLS-R, route completion) of a policy",
+    )
     parser.add_argument("--scenes", required=True, help="a synthetic scene dataset (`scenes generate`)")
-    parser.add_argument("--policy", required=True,
-                        help="expert, constant_velocity, a stage-1 checkpoint directory or a GRPO last.pt")
+    parser.add_argument(
+        "--policy",
+        required=True,
+        help="expert, constant_velocity, a stage-1 checkpoint directory or a GRPO last.pt",
+    )
     parser.add_argument("--reactive", action="store_true", help="also run with reactive agents (CLS-R)")
     parser.add_argument("--split", default="test")
     parser.add_argument("--json", default=None, help="write the summary (with per-scene scores) here")
-    parser.add_argument("--render", default=None, help="OUT.gif (animation) or OUT.png (filmstrip) of one episode")
-    parser.add_argument("--render-index", type=int, default=0, help="which scenario of the split --render draws")
+    parser.add_argument(
+        "--render", default=None, help="OUT.gif (animation) or OUT.png (filmstrip) of one episode"
+    )
+    parser.add_argument(
+        "--render-index", type=int, default=0, help="which scenario of the split --render draws"
+    )
     parser.add_argument("--max-scenes", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=64, help="scenarios driven together")
     parser.add_argument("--duration-s", type=float, default=15.0, help="episode length")

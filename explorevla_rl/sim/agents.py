@@ -103,8 +103,9 @@ def _path_points(batch: ScenarioBatch, scenario: Tensor, s: Tensor) -> tuple[Ten
     return F.path_interp(p.key, p.xy, p.heading, first, last, offset, length, s)
 
 
-def mover_boxes(batch: ScenarioBatch, scenario: Tensor, frame: Tensor,
-                state: AgentState) -> tuple[Tensor, Tensor, Tensor]:
+def mover_boxes(
+    batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: AgentState
+) -> tuple[Tensor, Tensor, Tensor]:
     """Box-centre poses, velocities and presence of the movers at ``frame`` from their state.
 
     Shapes:
@@ -134,8 +135,9 @@ def _wrap(angle: Tensor) -> Tensor:
     return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
-def agents_at(batch: ScenarioBatch, scenario: Tensor, frame: Tensor,
-              state: AgentState | None) -> tuple[Tensor, Tensor, Tensor]:
+def agents_at(
+    batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: AgentState | None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Every agent's box-centre pose, velocity and presence at ``frame``: the log, or with ``state`` the
     reactive movers' own boxes (the other agents are the same in the log and the plans).
 
@@ -171,8 +173,14 @@ def _ego_boxes(ego_state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return torch.stack([cx, cy], -1), heading, speed
 
 
-def step_reactive(batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: AgentState,
-                  agents: tuple[Tensor, Tensor, Tensor], ego_state: Tensor) -> AgentState:
+def step_reactive(
+    batch: ScenarioBatch,
+    scenario: Tensor,
+    frame: Tensor,
+    state: AgentState,
+    agents: tuple[Tensor, Tensor, Tensor],
+    ego_state: Tensor,
+) -> AgentState:
     """Advance the reactive movers from ``frame`` to ``frame + 1`` (0.1 s).
 
     ``agents`` are every agent's boxes at ``frame`` (`agents_at`), ``ego_state`` the ego's simulated
@@ -212,8 +220,13 @@ def step_reactive(batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: 
     # the ego's future boxes count only while the ego is not in the lane already (ahead or behind): they
     # are for an ego about to enter it, not for one following or leading in it
     entering = ~in_lane[..., A : A + 1]  # [B, M, 1]
-    gaps = torch.cat([gaps[..., : A + 1], torch.where(entering, gaps[..., A + 1 :],
-                                                      torch.full_like(gaps[..., A + 1 :], math.inf))], -1)
+    gaps = torch.cat(
+        [
+            gaps[..., : A + 1],
+            torch.where(entering, gaps[..., A + 1 :], torch.full_like(gaps[..., A + 1 :], math.inf)),
+        ],
+        -1,
+    )
     gap, lead_v = F.nearest_lead(gaps, speeds)
     # red lights at the stop line, for movers behind their plan
     v = state.v_mps
@@ -233,7 +246,9 @@ def step_reactive(batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: 
     plan_s1 = take(batch.mover_s_m, scenario, frame + 1)
     closing = v - lead_v
     in_range = gap < F.desired_gap(v, closing) + v * INTERACTION_MARGIN_S
-    accel = F.idm_acceleration(v, plan_v.clamp(min=0.5), gap_m=gap, closing_mps=closing).clamp(min=-MAX_BRAKE_MPS2)
+    accel = F.idm_acceleration(v, plan_v.clamp(min=0.5), gap_m=gap, closing_mps=closing).clamp(
+        min=-MAX_BRAKE_MPS2
+    )
     decay = 1.0 - DT_S / RECOVERY_TIME_S
     v_free = plan_v1 - state.speed_deficit_mps * decay
     v_idm = (v + accel * DT_S).clamp(min=0.0)
@@ -244,4 +259,3 @@ def step_reactive(batch: ScenarioBatch, scenario: Tensor, frame: Tensor, state: 
     v_new = torch.where(on_plan, plan_v1, v_new)
     deficit = torch.where(on_plan, torch.zeros_like(v_new), plan_v1 - v_new)
     return AgentState(s_new, v_new, on_plan, deficit)
-

@@ -36,16 +36,25 @@ from explorevla_rl.sim.world import ClosedLoopWorld, EndReason
 
 __all__ = ["draw_step", "save_filmstrip", "save_gif"]
 
-_CLASS_COLOUR = {int(schema.AgentClass.VEHICLE): "tab:blue", int(schema.AgentClass.PEDESTRIAN): "tab:red",
-                 int(schema.AgentClass.BICYCLE): "tab:orange"}
+_CLASS_COLOUR = {
+    int(schema.AgentClass.VEHICLE): "tab:blue",
+    int(schema.AgentClass.PEDESTRIAN): "tab:red",
+    int(schema.AgentClass.BICYCLE): "tab:orange",
+}
 _STATIC_COLOUR = "gold"
 _VIEW_M = 45.0
 
 
 def _box(cx: float, cy: float, h: float, length: float, width: float) -> np.ndarray:
     c, s = np.cos(h), np.sin(h)
-    pts = np.array([[length / 2, width / 2], [-length / 2, width / 2], [-length / 2, -width / 2],
-                    [length / 2, -width / 2]])
+    pts = np.array(
+        [
+            [length / 2, width / 2],
+            [-length / 2, width / 2],
+            [-length / 2, -width / 2],
+            [length / 2, -width / 2],
+        ]
+    )
     return np.stack([cx + c * pts[:, 0] - s * pts[:, 1], cy + s * pts[:, 0] + c * pts[:, 1]], -1)
 
 
@@ -70,8 +79,16 @@ def draw_step(ax, world: ClosedLoopWorld, row: int, step: int) -> None:
     for li, q in enumerate(sc.light_polygon_index):
         if sc.polygon_on_route[q]:
             red = bool(sc.light_red[li, min(frame, sc.num_frames - 1)])
-            ax.add_patch(Polygon(sc.polygons[q], closed=True, facecolor="none", lw=1.5, zorder=2,
-                                 edgecolor="tab:red" if red else "tab:green"))
+            ax.add_patch(
+                Polygon(
+                    sc.polygons[q],
+                    closed=True,
+                    facecolor="none",
+                    lw=1.5,
+                    zorder=2,
+                    edgecolor="tab:red" if red else "tab:green",
+                )
+            )
     ax.plot(sc.route_xy[:, 0], sc.route_xy[:, 1], color="tab:purple", lw=0.8, ls="--", zorder=2)
     pose = world.agent_pose[row, : sc.num_agents, frame].cpu().numpy()
     present = world.agent_present[row, : sc.num_agents, frame].cpu().numpy()
@@ -79,11 +96,21 @@ def draw_step(ax, world: ClosedLoopWorld, row: int, step: int) -> None:
         cls = int(sc.agent_class[a])
         colour = _CLASS_COLOUR.get(cls, _STATIC_COLOUR)
         corners = _box(*pose[a], sc.agent_size_m[a, 0], sc.agent_size_m[a, 1])
-        ax.add_patch(Polygon(corners, closed=True, facecolor=colour, edgecolor="k", lw=0.4, zorder=3,
-                             alpha=0.9 if present[a] else 0.15))
+        ax.add_patch(
+            Polygon(
+                corners,
+                closed=True,
+                facecolor=colour,
+                edgecolor="k",
+                lw=0.4,
+                zorder=3,
+                alpha=0.9 if present[a] else 0.15,
+            )
+        )
     corners, _ = geometry.ego_footprint(world.ego[row, frame, :3])
-    ax.add_patch(Polygon(corners.cpu().numpy(), closed=True, facecolor="black", edgecolor="k", zorder=4,
-                         alpha=0.85))
+    ax.add_patch(
+        Polygon(corners.cpu().numpy(), closed=True, facecolor="black", edgecolor="k", zorder=4, alpha=0.85)
+    )
     driven = world.ego[row, : frame + 1, :2].cpu().numpy()
     ax.plot(driven[:, 0], driven[:, 1], color="black", lw=1.2, zorder=4)
     if step < int(world.steps[row]):
@@ -130,7 +157,9 @@ def save_filmstrip(world: ClosedLoopWorld, row: int, path: str | os.PathLike, *,
     return out
 
 
-def save_gif(world: ClosedLoopWorld, row: int, path: str | os.PathLike, *, seconds_per_step: float = 0.5) -> Path:
+def save_gif(
+    world: ClosedLoopWorld, row: int, path: str | os.PathLike, *, seconds_per_step: float = 0.5
+) -> Path:
     """An animated GIF of every replanning step of ``row`` (Pillow)."""
     import matplotlib
 
@@ -150,5 +179,7 @@ def save_gif(world: ClosedLoopWorld, row: int, path: str | os.PathLike, *, secon
         images.append(Image.open(buffer).convert("P", palette=Image.ADAPTIVE))
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(out, save_all=True, append_images=images[1:], duration=int(seconds_per_step * 1000), loop=0)
+    images[0].save(
+        out, save_all=True, append_images=images[1:], duration=int(seconds_per_step * 1000), loop=0
+    )
     return out

@@ -46,7 +46,8 @@ def _road_frame(sc: Scenario) -> dict[str, np.ndarray]:
         c, s = np.cos(g[2]), np.sin(g[2])
         vel = sc.agent_velocity_mps
         cached = {
-            "xy": to_local(g, sc.agent_pose[..., :2]), "heading": sc.agent_pose[..., 2] - g[2],
+            "xy": to_local(g, sc.agent_pose[..., :2]),
+            "heading": sc.agent_pose[..., 2] - g[2],
             "velocity": np.stack([c * vel[..., 0] + s * vel[..., 1], -s * vel[..., 0] + c * vel[..., 1]], -1),
         }
         sc.info["_road_log"] = cached
@@ -60,7 +61,9 @@ def _ego_red(sc: Scenario) -> np.ndarray | None:
     return sc.light_red[hit][0] if hit.any() else None
 
 
-def plan_row(sc: Scenario, state: np.ndarray, frame: int, agent_pose_now: np.ndarray | None = None) -> np.ndarray:
+def plan_row(
+    sc: Scenario, state: np.ndarray, frame: int, agent_pose_now: np.ndarray | None = None
+) -> np.ndarray:
     """The expert's trajectory ``[8, 3]`` (rear-axle frame) from ego ``state [11]`` (global) at ``frame``.
 
     ``agent_pose_now [A, 3]`` (global box centres at ``frame``) shifts the log's future by each agent's
@@ -76,18 +79,33 @@ def plan_row(sc: Scenario, state: np.ndarray, frame: int, agent_pose_now: np.nda
         xy = xy + (now - log["xy"][:, frame])[:, None, :]
     heading = log["heading"][:, window]
     size = sc.agent_size_m
-    corners = box_corners(xy, heading, size[:, None, 0], size[:, None, 1]) if len(xy) else np.zeros((0, NUM_FRAMES, 4, 2))
-    obstacles = corridor_obstacles(road.route, corners, log["velocity"][:, window], sc.agent_present[:, window],
-                                   half_width_m=CORRIDOR_HALF_WIDTH_M)
+    corners = (
+        box_corners(xy, heading, size[:, None, 0], size[:, None, 1])
+        if len(xy)
+        else np.zeros((0, NUM_FRAMES, 4, 2))
+    )
+    obstacles = corridor_obstacles(
+        road.route,
+        corners,
+        log["velocity"][:, window],
+        sc.agent_present[:, window],
+        half_width_m=CORRIDOR_HALF_WIDTH_M,
+    )
     ego_xy = to_local(g, state[None, :2])
     ego_pose = np.array([ego_xy[0, 0], ego_xy[0, 1], state[StateIndex.HEADING] - g[2]])
     s0, _ = road.route.project(ego_xy)
     red = _ego_red(sc)
-    plan = plan_idm(road.route, s0_m=float(s0[0]), v0_mps=max(float(state[StateIndex.VELOCITY_X]), 0.0),
-                    a0_mps2=float(state[StateIndex.ACCELERATION_X]), speed_limit_mps=road.speed_limit_mps,
-                    params=sc.expert_params, obstacles=obstacles,
-                    stop_line_m=sc.ego_stop[0] if sc.ego_stop is not None else None,
-                    red=red[window] if red is not None else None)
+    plan = plan_idm(
+        road.route,
+        s0_m=float(s0[0]),
+        v0_mps=max(float(state[StateIndex.VELOCITY_X]), 0.0),
+        a0_mps2=float(state[StateIndex.ACCELERATION_X]),
+        speed_limit_mps=road.speed_limit_mps,
+        params=sc.expert_params,
+        obstacles=obstacles,
+        stop_line_m=sc.ego_stop[0] if sc.ego_stop is not None else None,
+        red=red[window] if red is not None else None,
+    )
     poses = plan_poses(road.route, plan)[_STEP::_STEP][: schema.NUM_POSES]
     return poses_to_local(ego_pose, poses)
 
@@ -100,7 +118,9 @@ def _to_rear_axle_frame(poses: Tensor, origin: Tensor) -> Tensor:
     return torch.stack([c * dx + s * dy, -s * dx + c * dy, torch.atan2(torch.sin(dh), torch.cos(dh))], -1)
 
 
-def compensate_tracking(world, idx: Tensor, target: Tensor, *, iterations: int = TRACKING_ITERATIONS) -> Tensor:
+def compensate_tracking(
+    world, idx: Tensor, target: Tensor, *, iterations: int = TRACKING_ITERATIONS
+) -> Tensor:
     """Poses ``[n, 8, 3]`` whose tracked simulation passes through ``target``'s positions.
 
     The tracker lags on tight turns (the ego runs wide by up to half a metre on the smallest connectors):
@@ -119,7 +139,9 @@ def compensate_tracking(world, idx: Tensor, target: Tensor, *, iterations: int =
     return poses
 
 
-def expert_actions(world, rows: Tensor | None = None, *, tracking_iterations: int = TRACKING_ITERATIONS) -> Tensor:
+def expert_actions(
+    world, rows: Tensor | None = None, *, tracking_iterations: int = TRACKING_ITERATIONS
+) -> Tensor:
     """The expert's trajectories for a `sim.world.ClosedLoopWorld`'s rows (default: all; done rows get
     zeros), float32 ``[B, 8, 3]`` on the world's device, corrected for the tracker's lag
     (`compensate_tracking`; ``tracking_iterations=0``: the planner's poses as they are)."""

@@ -8,7 +8,8 @@ Example:
     >>> F.idm_acceleration(torch.tensor([10.0]), torch.tensor([10.0]), gap_m=torch.tensor([1e9]),
     ...                    closing_mps=torch.tensor([0.0])).tolist()  # free road at the desired speed
     [0.0]
-    >>> F.closed_loop_score({"nc": torch.tensor([1.0]), "dac": torch.tensor([1.0]), "ddc": torch.tensor([1.0]),
+    >>> one = torch.tensor([1.0])
+    >>> F.closed_loop_score({"nc": one, "dac": one, "ddc": torch.tensor([1.0]),
     ...                      "making_progress": torch.tensor([1.0]), "ep": torch.tensor([1.0]),
     ...                      "ttc": torch.tensor([1.0]), "speed_limit": torch.tensor([0.5]),
     ...                      "comfort": torch.tensor([1.0])}).tolist()  # (5 + 5 + 4 * 0.5 + 2) / 16
@@ -50,8 +51,16 @@ MIN_EXPERT_PROGRESS_M = 5.0  # below this the expert did not move: progress coun
 MAX_OVERSPEED_MPS = 2.23  # nuPlan speed_limit_compliance: mean overspeed that scores 0
 
 
-def path_interp(key: Tensor, xy: Tensor, heading: Tensor, first: Tensor, last: Tensor, offset: Tensor,
-                length: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+def path_interp(
+    key: Tensor,
+    xy: Tensor,
+    heading: Tensor,
+    first: Tensor,
+    last: Tensor,
+    offset: Tensor,
+    length: Tensor,
+    s: Tensor,
+) -> tuple[Tensor, Tensor]:
     """Points and headings of polylines at arc lengths ``s``, beyond the ends straight on (as
     `scenes.synthetic.geometry.Path.interp`).
 
@@ -79,9 +88,18 @@ def path_interp(key: Tensor, xy: Tensor, heading: Tensor, first: Tensor, last: T
     return out + over * torch.stack([torch.cos(h), torch.sin(h)], -1), h
 
 
-def idm_acceleration(v_mps: Tensor, v_desired_mps: Tensor, *, gap_m: Tensor, closing_mps: Tensor,
-                     a_max_mps2: float = 1.5, b_comf_mps2: float = 2.0, headway_s: float = 1.5,
-                     min_gap_m: float = 2.5, exponent: float = 4.0) -> Tensor:
+def idm_acceleration(
+    v_mps: Tensor,
+    v_desired_mps: Tensor,
+    *,
+    gap_m: Tensor,
+    closing_mps: Tensor,
+    a_max_mps2: float = 1.5,
+    b_comf_mps2: float = 2.0,
+    headway_s: float = 1.5,
+    min_gap_m: float = 2.5,
+    exponent: float = 4.0,
+) -> Tensor:
     """The intelligent driver model's acceleration behind a lead ``gap_m`` ahead closing at ``closing_mps``.
 
     ``a = a_max (1 - (v / v0)^d - (s* / s)^2)``, ``s* = s0 + max(0, v T + v dv / (2 sqrt(a_max b)))``
@@ -91,23 +109,43 @@ def idm_acceleration(v_mps: Tensor, v_desired_mps: Tensor, *, gap_m: Tensor, clo
         all [...] -> [...] m/s^2
     """
     free = 1.0 - (v_mps / v_desired_mps.clamp(min=0.5)) ** exponent
-    s_star = min_gap_m + (v_mps * headway_s + v_mps * closing_mps / (2.0 * math.sqrt(a_max_mps2 * b_comf_mps2))
-                          ).clamp(min=0.0)
+    s_star = min_gap_m + (
+        v_mps * headway_s + v_mps * closing_mps / (2.0 * math.sqrt(a_max_mps2 * b_comf_mps2))
+    ).clamp(min=0.0)
     interaction = (s_star / gap_m.clamp(min=0.1)) ** 2
     return a_max_mps2 * (free - interaction)
 
 
-def desired_gap(v_mps: Tensor, closing_mps: Tensor, *, a_max_mps2: float = 1.5, b_comf_mps2: float = 2.0,
-                headway_s: float = 1.5, min_gap_m: float = 2.5) -> Tensor:
+def desired_gap(
+    v_mps: Tensor,
+    closing_mps: Tensor,
+    *,
+    a_max_mps2: float = 1.5,
+    b_comf_mps2: float = 2.0,
+    headway_s: float = 1.5,
+    min_gap_m: float = 2.5,
+) -> Tensor:
     """IDM's desired gap ``s*`` (m). Shapes: [...] -> [...]."""
-    return min_gap_m + (v_mps * headway_s + v_mps * closing_mps / (2.0 * math.sqrt(a_max_mps2 * b_comf_mps2))
-                        ).clamp(min=0.0)
+    return min_gap_m + (
+        v_mps * headway_s + v_mps * closing_mps / (2.0 * math.sqrt(a_max_mps2 * b_comf_mps2))
+    ).clamp(min=0.0)
 
 
-def corridor_gaps(sample_xy: Tensor, sample_heading: Tensor, sample_along_m: Tensor, half_width_m: Tensor,
-                  box_center: Tensor, box_heading: Tensor, box_half_length: Tensor, box_half_width: Tensor,
-                  box_speed_mps: Tensor, box_valid: Tensor, *, margin_m: float = 0.3,
-                  behind_m: float = 60.0) -> tuple[Tensor, Tensor, Tensor]:
+def corridor_gaps(
+    sample_xy: Tensor,
+    sample_heading: Tensor,
+    sample_along_m: Tensor,
+    half_width_m: Tensor,
+    box_center: Tensor,
+    box_heading: Tensor,
+    box_half_length: Tensor,
+    box_half_width: Tensor,
+    box_speed_mps: Tensor,
+    box_valid: Tensor,
+    *,
+    margin_m: float = 0.3,
+    behind_m: float = 60.0,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Which boxes are in each path's corridor, and how far ahead.
 
     Each path is sampled ahead of its agent (``sample_along_m`` from the agent's front bumper); a box is in
@@ -173,17 +211,26 @@ def closed_loop_score(metrics: dict[str, Tensor]) -> Tensor:
     return product * weighted
 
 
-def hd_score(step_nc: Tensor, step_dac: Tensor, step_ttc: Tensor, step_comfort: Tensor, steps_done: Tensor,
-             route_completion: Tensor) -> Tensor:
+def hd_score(
+    step_nc: Tensor,
+    step_dac: Tensor,
+    step_ttc: Tensor,
+    step_comfort: Tensor,
+    steps_done: Tensor,
+    route_completion: Tensor,
+) -> Tensor:
     """HUGSIM-style HD-Score: route completion times the mean over the executed steps of
     ``NC x DAC x (5 TTC + 2 comfort) / 7``.
 
     Shapes:
-        step_* [B, K] (entries past ``steps_done`` are ignored), steps_done int [B], route_completion [B] -> [B]
+        step_* [B, K] (entries past ``steps_done`` are ignored), steps_done int [B], route_completion [B]
+        -> [B]
     """
     K = step_nc.shape[-1]
     valid = torch.arange(K, device=step_nc.device) < steps_done[:, None]
-    weighted = (HD_WEIGHTS["ttc"] * step_ttc + HD_WEIGHTS["comfort"] * step_comfort) / sum(HD_WEIGHTS.values())
+    weighted = (HD_WEIGHTS["ttc"] * step_ttc + HD_WEIGHTS["comfort"] * step_comfort) / sum(
+        HD_WEIGHTS.values()
+    )
     per_step = torch.where(valid, step_nc * step_dac * weighted, torch.zeros_like(weighted))
     mean = per_step.sum(-1) / steps_done.clamp(min=1).to(per_step.dtype)
     return route_completion * mean

@@ -44,7 +44,9 @@ def _first(mask: np.ndarray) -> int:
     return int(hits[0])
 
 
-def extend_schedule(kind: str, logged_red: np.ndarray, *, num_frames: int, rng: np.random.Generator) -> np.ndarray:
+def extend_schedule(
+    kind: str, logged_red: np.ndarray, *, num_frames: int, rng: np.random.Generator
+) -> np.ndarray:
     """The red states ``[2, num_frames]`` of both phase groups: the logged 51 frames, then the cycle.
 
     Shapes:
@@ -63,10 +65,18 @@ def extend_schedule(kind: str, logged_red: np.ndarray, *, num_frames: int, rng: 
         phases = [(1, n + carry)]
     elif kind == "red_to_green":
         switch = _first(~logged_red[0])
-        phases = [(1, switch - 10), (None, 10), (0, max(_frames(rng.uniform(*GREEN_S[0])), n - switch + carry))]
+        phases = [
+            (1, switch - 10),
+            (None, 10),
+            (0, max(_frames(rng.uniform(*GREEN_S[0])), n - switch + carry)),
+        ]
     else:
         switch = _first(logged_red[0])
-        phases = [(0, switch), (None, 10), (1, max(_frames(rng.uniform(*GREEN_S[1])), n - switch - 10 + carry))]
+        phases = [
+            (0, switch),
+            (None, 10),
+            (1, max(_frames(rng.uniform(*GREEN_S[1])), n - switch - 10 + carry)),
+        ]
     total = sum(f for _, f in phases)
     group = phases[-1][0]
     while total < num_frames:
@@ -77,10 +87,12 @@ def extend_schedule(kind: str, logged_red: np.ndarray, *, num_frames: int, rng: 
     start = 0
     for green, frames in phases:
         if green is not None:
-            red[green, start:start + frames] = False
+            red[green, start : start + frames] = False
         start += frames
     red = red[:, :num_frames]
     if not (red[:, :n] == logged_red).all():
-        raise ValueError(f"the {kind!r} schedule does not reproduce the logged light states; the logged "
-                         "pattern is not one the synthetic world makes")
+        raise ValueError(
+            f"the {kind!r} schedule does not reproduce the logged light states; the logged "
+            "pattern is not one the synthetic world makes"
+        )
     return red

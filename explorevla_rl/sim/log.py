@@ -54,10 +54,16 @@ def react_to_expert(sc: Scenario) -> Scenario:
         pose[:, k + 1] = m_pose[0, :M].numpy()
         velocity[:, k + 1] = m_vel[0, :M].numpy()
         present[:, k + 1] = m_present[0, :M].numpy()
-    agent_pose, agent_velocity, agent_present = (np.array(x) for x in (sc.agent_pose, sc.agent_velocity_mps,
-                                                                        sc.agent_present))
+    agent_pose, agent_velocity, agent_present = (
+        np.array(x) for x in (sc.agent_pose, sc.agent_velocity_mps, sc.agent_present)
+    )
     agent_pose[sc.mover_index] = pose
     agent_velocity[sc.mover_index] = velocity
     agent_present[sc.mover_index] = present
-    return dataclasses.replace(sc, agent_pose=agent_pose, agent_velocity_mps=agent_velocity,
-                               agent_present=agent_present, info=dict(sc.info))
+    return dataclasses.replace(
+        sc,
+        agent_pose=agent_pose,
+        agent_velocity_mps=agent_velocity,
+        agent_present=agent_present,
+        info=dict(sc.info),
+    )

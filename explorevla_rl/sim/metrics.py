@@ -49,19 +49,36 @@ def map_context(batch: ScenarioBatch) -> M.MetricContext:
     empty = torch.zeros(S, 0, 1, dtype=f64, device=device)
     no_lights = torch.zeros(S, 0, 1, 2, dtype=f64, device=device)
     return M.MetricContext(
-        version="v1", origin=batch.origin, agent_obb=OBB(empty, empty, empty, empty, empty, empty),
-        agent_present=empty.bool(), agent_radius=empty[..., 0], agent_is_agent=empty[..., 0].bool(),
-        agent_stopped=empty[..., 0].bool(), polygons=batch.polygons, polygon_layer=batch.polygon_layer,
-        polygon_on_route=batch.polygon_on_route & (batch.polygon_layer >= 0), centerline=batch.route_local,
-        centerline_valid=batch.route_valid, centerline_project=batch.route_index, centerline_within=None,
-        light_start=no_lights, light_end=no_lights, light_edge_valid=no_lights[..., 0].bool(),
+        version="v1",
+        origin=batch.origin,
+        agent_obb=OBB(empty, empty, empty, empty, empty, empty),
+        agent_present=empty.bool(),
+        agent_radius=empty[..., 0],
+        agent_is_agent=empty[..., 0].bool(),
+        agent_stopped=empty[..., 0].bool(),
+        polygons=batch.polygons,
+        polygon_layer=batch.polygon_layer,
+        polygon_on_route=batch.polygon_on_route & (batch.polygon_layer >= 0),
+        centerline=batch.route_local,
+        centerline_valid=batch.route_valid,
+        centerline_project=batch.route_index,
+        centerline_within=None,
+        light_start=no_lights,
+        light_end=no_lights,
+        light_edge_valid=no_lights[..., 0].bool(),
         light_box=torch.zeros(S, 0, 4, dtype=f64, device=device),
         light_active=torch.zeros(S, 0, M.NUM_STATES, dtype=torch.bool, device=device),
     )
 
 
-def agent_context(ctx: M.MetricContext, pose_local: Tensor, size_m: Tensor, present: Tensor, speed_mps: Tensor,
-                  agent_class: Tensor) -> M.MetricContext:
+def agent_context(
+    ctx: M.MetricContext,
+    pose_local: Tensor,
+    size_m: Tensor,
+    present: Tensor,
+    speed_mps: Tensor,
+    agent_class: Tensor,
+) -> M.MetricContext:
     """``ctx`` with the agents' boxes of each row at its own frames (one "scene" per row).
 
     Shapes:
@@ -75,12 +92,27 @@ def agent_context(ctx: M.MetricContext, pose_local: Tensor, size_m: Tensor, pres
     for c in schema.AGENT_CLASSES:
         is_agent = is_agent | (agent_class == int(c))
     return dataclasses.replace(
-        ctx, agent_obb=obb, agent_present=present, agent_radius=torch.hypot(size_m[..., 0], size_m[..., 1]) / 2,
-        agent_is_agent=is_agent, agent_stopped=~is_agent | (speed_mps <= STOPPED_EGO_SPEED_MPS))
+        ctx,
+        agent_obb=obb,
+        agent_present=present,
+        agent_radius=torch.hypot(size_m[..., 0], size_m[..., 1]) / 2,
+        agent_is_agent=is_agent,
+        agent_stopped=~is_agent | (speed_mps <= STOPPED_EGO_SPEED_MPS),
+    )
 
 
-def step_checks(states: Tensor, scenario: Tensor, ctx: M.MetricContext, *, agent_pose: Tensor, agent_velocity: Tensor,
-                agent_present: Tensor, size_m: Tensor, agent_class: Tensor, contacted: Tensor) -> dict[str, Tensor]:
+def step_checks(
+    states: Tensor,
+    scenario: Tensor,
+    ctx: M.MetricContext,
+    *,
+    agent_pose: Tensor,
+    agent_velocity: Tensor,
+    agent_present: Tensor,
+    size_m: Tensor,
+    agent_class: Tensor,
+    contacted: Tensor,
+) -> dict[str, Tensor]:
     """NC, DAC and TTC of the states executed in one replanning step, and what the episode keeps.
 
     Args:
@@ -115,13 +147,27 @@ def step_checks(states: Tensor, scenario: Tensor, ctx: M.MetricContext, *, agent
     A = agent_pose.shape[1]
     per_state = moved.permute(0, 2, 1, 3, 4).reshape(n * W, A, _TTC_FRAMES, 3)
     present = agent_present.permute(0, 2, 1).reshape(n * W, A, 1).expand(-1, -1, _TTC_FRAMES)
-    tctx = agent_context(ctx, per_state, size_m.repeat_interleave(W, 0), present,
-                         speed0.repeat_interleave(W, 0), agent_class.repeat_interleave(W, 0))
-    ttc_rows, _ = M.time_to_collision(states.reshape(n * W, 1, -1), areas.reshape(n * W, 1, -1),
-                                      rear_inter.reshape(n * W, 1), torch.arange(n * W, device=device), tctx)
+    tctx = agent_context(
+        ctx,
+        per_state,
+        size_m.repeat_interleave(W, 0),
+        present,
+        speed0.repeat_interleave(W, 0),
+        agent_class.repeat_interleave(W, 0),
+    )
+    ttc_rows, _ = M.time_to_collision(
+        states.reshape(n * W, 1, -1),
+        areas.reshape(n * W, 1, -1),
+        rear_inter.reshape(n * W, 1),
+        torch.arange(n * W, device=device),
+        tctx,
+    )
     ttc = ttc_rows.reshape(n, W).amin(-1)
     return {
-        "nc": nc, "dac": M.drivable_area(areas), "ttc": ttc, "contact": contact,
-        "oncoming": areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC], "center": torch.stack([ego.cx, ego.cy], -1),
+        "nc": nc,
+        "dac": M.drivable_area(areas),
+        "ttc": ttc,
+        "contact": contact,
+        "oncoming": areas[..., M.EgoAreaIndex.ONCOMING_TRAFFIC],
+        "center": torch.stack([ego.cx, ego.cy], -1),
     }
-

@@ -77,7 +77,11 @@ class GroundRaster:
         """From road-frame rings (asphalt wins over car park where both cover a point)."""
         rings = [(ring, CARPARK) for ring in carpark] + [(ring, ASPHALT) for ring in road]
         if not rings:
-            return cls(np.zeros(2), np.full((1, 1), -1 - GRASS, dtype=np.int32), np.zeros((0, BLOCK, BLOCK), np.uint8))
+            return cls(
+                np.zeros(2),
+                np.full((1, 1), -1 - GRASS, dtype=np.int32),
+                np.zeros((0, BLOCK, BLOCK), np.uint8),
+            )
         lo = np.min([r.min(0) for r, _ in rings], axis=0) - 1.0
         hi = np.max([r.max(0) for r, _ in rings], axis=0) + 1.0
         tile_m = TILE * TEXEL_M
@@ -90,8 +94,12 @@ class GroundRaster:
         for ty in range(n_tiles[1]):
             for tx in range(n_tiles[0]):
                 t0 = origin + np.array([tx, ty]) * tile_m
-                hit = ((boxes[:, 0] <= t0[0] + tile_m) & (boxes[:, 2] >= t0[0])
-                       & (boxes[:, 1] <= t0[1] + tile_m) & (boxes[:, 3] >= t0[1])).nonzero()[0]
+                hit = (
+                    (boxes[:, 0] <= t0[0] + tile_m)
+                    & (boxes[:, 2] >= t0[0])
+                    & (boxes[:, 1] <= t0[1] + tile_m)
+                    & (boxes[:, 3] >= t0[1])
+                ).nonzero()[0]
                 if len(hit) == 0:
                     continue
                 image = Image.new("L", (TILE, TILE), GRASS)
@@ -118,9 +126,16 @@ class GroundRaster:
         texel = np.floor((xy - self.origin) / TEXEL_M).astype(np.int64)
         bx, by = texel[..., 0] // BLOCK, texel[..., 1] // BLOCK
         inside = (bx >= 0) & (by >= 0) & (bx < self.coarse.shape[1]) & (by < self.coarse.shape[0])
-        c = np.where(inside, self.coarse[by.clip(0, self.coarse.shape[0] - 1), bx.clip(0, self.coarse.shape[1] - 1)],
-                     -1 - GRASS)
-        fine = self.blocks[c.clip(min=0), texel[..., 1] % BLOCK, texel[..., 0] % BLOCK] if len(self.blocks) else 0
+        c = np.where(
+            inside,
+            self.coarse[by.clip(0, self.coarse.shape[0] - 1), bx.clip(0, self.coarse.shape[1] - 1)],
+            -1 - GRASS,
+        )
+        fine = (
+            self.blocks[c.clip(min=0), texel[..., 1] % BLOCK, texel[..., 0] % BLOCK]
+            if len(self.blocks)
+            else 0
+        )
         return np.where(c < 0, -1 - c, fine)
 
 
@@ -139,8 +154,15 @@ class MarkingGrid:
         (True, 8)
     """
 
-    def __init__(self, segments: np.ndarray, dashed: np.ndarray, along: np.ndarray, origin: np.ndarray,
-                 cell: np.ndarray, slots: np.ndarray) -> None:
+    def __init__(
+        self,
+        segments: np.ndarray,
+        dashed: np.ndarray,
+        along: np.ndarray,
+        origin: np.ndarray,
+        cell: np.ndarray,
+        slots: np.ndarray,
+    ) -> None:
         self.segments, self.dashed, self.along = segments, dashed, along
         self.origin, self.cell, self.slots = origin, cell, slots
 
@@ -148,8 +170,14 @@ class MarkingGrid:
     def build(cls, lanes: list[np.ndarray], drivable: list[np.ndarray]) -> MarkingGrid:
         seg, dashed, along = synthetic.marking_pieces(lanes, drivable)
         if len(seg) == 0:
-            return cls(np.zeros((1, 2, 2)), np.zeros(1, bool), np.zeros(1), np.zeros(2),
-                       np.full((1, 1), -1, np.int32), np.full((1, _MAX_PIECES), -1, np.int32))
+            return cls(
+                np.zeros((1, 2, 2)),
+                np.zeros(1, bool),
+                np.zeros(1),
+                np.zeros(2),
+                np.full((1, 1), -1, np.int32),
+                np.full((1, _MAX_PIECES), -1, np.int32),
+            )
         lo = seg.reshape(-1, 2).min(0) - 2 * CELL_M
         hi = seg.reshape(-1, 2).max(0) + 2 * CELL_M
         origin = np.floor(lo / CELL_M) * CELL_M
@@ -206,8 +234,13 @@ class Renderer:
         (8, 14)
     """
 
-    def __init__(self, scenarios: Sequence[Scenario], *, image_hw: tuple[int, int],
-                 device: torch.device | str | None = None) -> None:
+    def __init__(
+        self,
+        scenarios: Sequence[Scenario],
+        *,
+        image_hw: tuple[int, int],
+        device: torch.device | str | None = None,
+    ) -> None:
         self.image_hw = (int(image_hw[0]), int(image_hw[1]))
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         dev, f64 = self.device, torch.float64
@@ -229,13 +262,20 @@ class Renderer:
         footprint = t[gi][near] / synthetic.camera_intrinsics(self.image_hw)[0, 0] * 1.5
         half = np.maximum(synthetic.MARKING_HALF_WIDTH_M, footprint / 2)
         self._mark_half = torch.tensor(half, dtype=torch.float32, device=dev)  # [Gn]
-        self._mark_strength = torch.tensor(np.clip(synthetic.MARKING_HALF_WIDTH_M / half, 0.0, 1.0),
-                                           dtype=torch.float32, device=dev)
+        self._mark_strength = torch.tensor(
+            np.clip(synthetic.MARKING_HALF_WIDTH_M / half, 0.0, 1.0), dtype=torch.float32, device=dev
+        )
         self._ray_y = torch.tensor(rays.reshape(H, W, 3)[0, :, 1], dtype=torch.float32, device=dev)  # [W]
         self._ray_z = torch.tensor(rays.reshape(H, W, 3)[:, 0, 2], dtype=torch.float32, device=dev)  # [H]
-        self._palette = {k: torch.tensor(v, dtype=torch.float32, device=dev) for k, v in
-                         (("grass", synthetic.GRASS), ("carpark", synthetic.CARPARK), ("asphalt", synthetic.ASPHALT),
-                          ("marking", synthetic.MARKING))}
+        self._palette = {
+            k: torch.tensor(v, dtype=torch.float32, device=dev)
+            for k, v in (
+                ("grass", synthetic.GRASS),
+                ("carpark", synthetic.CARPARK),
+                ("asphalt", synthetic.ASPHALT),
+                ("marking", synthetic.MARKING),
+            )
+        }
         colours = [synthetic.CLASS_COLOUR[schema.AgentClass(c)] for c in range(len(schema.AgentClass))]
         self._class_colour = torch.tensor(colours, dtype=torch.float32, device=dev)  # [classes, 3]
         self._light = torch.tensor(synthetic.LIGHT_DIR, dtype=torch.float32, device=dev)
@@ -252,16 +292,24 @@ class Renderer:
             rasters.append(maps[0])
             grids.append(maps[1])
         self._placement = torch.tensor(np.stack([sc.placement for sc in scenarios]), dtype=f64, device=dev)
-        self._agent_size = [torch.tensor(sc.agent_size_m, dtype=torch.float32, device=dev) for sc in scenarios]
+        self._agent_size = [
+            torch.tensor(sc.agent_size_m, dtype=torch.float32, device=dev) for sc in scenarios
+        ]
         self._agent_class = [torch.tensor(sc.agent_class, device=dev) for sc in scenarios]
         # ground rasters, flattened
         coarse, coarse_off = _cat_offsets([r.coarse.reshape(-1) for r in rasters])
         blocks, block_off = _cat_offsets([r.blocks for r in rasters])
         self._coarse = torch.tensor(coarse, device=dev)
         self._coarse_off = torch.tensor(coarse_off, device=dev)
-        self._coarse_shape = torch.tensor([r.coarse.shape for r in rasters], device=dev)  # [S, 2] (rows, cols)
-        self._raster_origin = torch.tensor(np.stack([r.origin for r in rasters]), dtype=torch.float32, device=dev)
-        self._blocks = torch.tensor(blocks if len(blocks) else np.zeros((1, BLOCK, BLOCK), np.uint8), device=dev)
+        self._coarse_shape = torch.tensor(
+            [r.coarse.shape for r in rasters], device=dev
+        )  # [S, 2] (rows, cols)
+        self._raster_origin = torch.tensor(
+            np.stack([r.origin for r in rasters]), dtype=torch.float32, device=dev
+        )
+        self._blocks = torch.tensor(
+            blocks if len(blocks) else np.zeros((1, BLOCK, BLOCK), np.uint8), device=dev
+        )
         self._block_off = torch.tensor(block_off, device=dev)
         # marking grids, flattened
         seg, seg_off = _cat_offsets([g.segments for g in grids])
@@ -281,14 +329,20 @@ class Renderer:
 
     # ----------------------------------------------------------------------------------------------
     def _ground_class(self, scn: Tensor, road_xy: Tensor) -> Tensor:
-        """Classes of road-frame points ``[n, G, 2]`` -> int64 [n, G] (the torch twin of `GroundRaster.lookup`)."""
+        """Classes of road-frame points ``[n, G, 2]`` -> int64 [n, G] (`GroundRaster.lookup` in torch)."""
         texel = torch.floor((road_xy - self._raster_origin[scn][:, None]) / TEXEL_M).to(torch.int64)
-        bx, by = texel[..., 0].div(BLOCK, rounding_mode="floor"), texel[..., 1].div(BLOCK, rounding_mode="floor")
+        bx, by = (
+            texel[..., 0].div(BLOCK, rounding_mode="floor"),
+            texel[..., 1].div(BLOCK, rounding_mode="floor"),
+        )
         rows, cols = self._coarse_shape[scn, 0][:, None], self._coarse_shape[scn, 1][:, None]
         inside = (bx >= 0) & (by >= 0) & (bx < cols) & (by < rows)
         flat = self._coarse_off[scn][:, None] + by.clamp(min=0) * cols + bx.clamp(min=0)
-        c = torch.where(inside, self._coarse[flat.clamp(max=self._coarse.numel() - 1)],
-                        torch.full_like(flat, -1 - GRASS, dtype=self._coarse.dtype)).to(torch.int64)
+        c = torch.where(
+            inside,
+            self._coarse[flat.clamp(max=self._coarse.numel() - 1)],
+            torch.full_like(flat, -1 - GRASS, dtype=self._coarse.dtype),
+        ).to(torch.int64)
         block = (self._block_off[scn][:, None] + c.clamp(min=0)).clamp(max=self._blocks.shape[0] - 1)
         fine = self._blocks[block, texel[..., 1] % BLOCK, texel[..., 0] % BLOCK].to(torch.int64)
         return torch.where(c < 0, -1 - c, fine)
@@ -302,8 +356,11 @@ class Renderer:
         rows, cols = self._cell_shape[scn, 0][:, None], self._cell_shape[scn, 1][:, None]
         inside = (cell[..., 0] >= 0) & (cell[..., 1] >= 0) & (cell[..., 0] < cols) & (cell[..., 1] < rows)
         flat = self._cell_off[scn][:, None] + cell[..., 1].clamp(min=0) * cols + cell[..., 0].clamp(min=0)
-        slot = torch.where(inside & on_road, self._cell[flat.clamp(max=self._cell.numel() - 1)].to(torch.int64),
-                           torch.full_like(flat, -1))
+        slot = torch.where(
+            inside & on_road,
+            self._cell[flat.clamp(max=self._cell.numel() - 1)].to(torch.int64),
+            torch.full_like(flat, -1),
+        )
         q = (slot >= 0).reshape(-1).nonzero().flatten()  # measured points, flat over [n, Gn]
         if q.numel() == 0:
             return out.reshape(n, Gn)
@@ -321,10 +378,14 @@ class Renderer:
         along = self._along[piece] + tt * torch.sqrt(len2)
         on_dash = ~self._dashed[piece] | (torch.floor(along / synthetic.DASH_M) % 3 == 0)
         g = q[qi] % Gn
-        value = torch.where((dist < self._mark_half[g]) & on_dash, self._mark_strength[g], torch.zeros_like(dist))
+        value = torch.where(
+            (dist < self._mark_half[g]) & on_dash, self._mark_strength[g], torch.zeros_like(dist)
+        )
         return out.scatter_reduce(0, q[qi], value, reduce="amax").reshape(n, Gn)
 
-    def _agents(self, scn: Tensor, ego: Tensor, agent_pose: Tensor, agent_present: Tensor) -> tuple[Tensor, Tensor]:
+    def _agents(
+        self, scn: Tensor, ego: Tensor, agent_pose: Tensor, agent_present: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Nearest agent-box hit per pixel: depth [n, H, W] (inf: none) and colour [n, H, W, 3]."""
         n, A = agent_present.shape
         H, W = self.image_hw
@@ -345,10 +406,12 @@ class Renderer:
         keep = agent_present & (bx + reach > 0.05) & (bx - reach < synthetic.MAX_DEPTH_M * 1.5)
         A_vis = int(keep.sum(-1).max()) if keep.numel() else 0
         if A_vis == 0:
-            return (torch.full((n, H, W), math.inf, device=dev),
-                    torch.zeros(n, H, W, 3, device=dev))
+            return (torch.full((n, H, W), math.inf, device=dev), torch.zeros(n, H, W, 3, device=dev))
         order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :A_vis]  # visible first
-        take = lambda x: torch.gather(x, 1, order if x.ndim == 2 else order[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
+
+        def take(x: Tensor) -> Tensor:
+            return torch.gather(x, 1, order if x.ndim == 2 else order[..., None].expand(-1, -1, x.shape[-1]))
+
         bx, by, yaw, size, cls, keep = take(bx), take(by), take(yaw), take(size), take(cls), take(keep)
         cy_, sy_ = torch.cos(yaw), torch.sin(yaw)  # [n, A]
         # the column rays (1, ray_y) in each box frame; the origin is the camera
@@ -358,12 +421,11 @@ class Renderer:
         dxb = cy_[..., None] + sy_[..., None] * ry  # [n, A, W]
         dyb = -sy_[..., None] + cy_[..., None] * ry
         hl, hw, hh = size[..., 0:1] / 2, size[..., 1:2] / 2, size[..., 2:3]
-        safe = lambda v: torch.where(v.abs() < 1e-12, torch.full_like(v, 1e-12), v)  # noqa: E731
-        tx1, tx2 = (-hl - ox[..., None]) / safe(dxb), (hl - ox[..., None]) / safe(dxb)
-        ty1, ty2 = (-hw - oy[..., None]) / safe(dyb), (hw - oy[..., None]) / safe(dyb)
+        tx1, tx2 = (-hl - ox[..., None]) / _nonzero(dxb), (hl - ox[..., None]) / _nonzero(dxb)
+        ty1, ty2 = (-hw - oy[..., None]) / _nonzero(dyb), (hw - oy[..., None]) / _nonzero(dyb)
         txn, txf = torch.minimum(tx1, tx2), torch.maximum(tx1, tx2)
         tyn, tyf = torch.minimum(ty1, ty2), torch.maximum(ty1, ty2)
-        rz = safe(self._ray_z)[None, None, :]  # [1, 1, H]
+        rz = _nonzero(self._ray_z)[None, None, :]  # [1, 1, H]
         tz1, tz2 = (0.0 - synthetic.CAMERA_Z_M) / rz, (hh - synthetic.CAMERA_Z_M) / rz
         tzn, tzf = torch.minimum(tz1, tz2), torch.maximum(tz1, tz2)  # [n, A, H]
         t_xy_near = torch.maximum(txn, tyn)  # [n, A, W]
@@ -384,14 +446,17 @@ class Renderer:
         nlx = torch.where(xf, -torch.sign(dxv), torch.zeros_like(dxv))
         nly = torch.where(xf, torch.zeros_like(dyv), -torch.sign(dyv))
         nx, ny = cb * nlx - sb * nly, sb * nlx + cb * nly
-        lam = torch.where(zf, self._light[2].expand_as(nx), nx * self._light[0] + ny * self._light[1]).clamp(0.0, 1.0)
+        lam = torch.where(zf, self._light[2].expand_as(nx), nx * self._light[0] + ny * self._light[1]).clamp(
+            0.0, 1.0
+        )
         base = self._class_colour[torch.gather(cls[:, :, None, None].expand(-1, -1, H, W), 1, pick)[:, 0]]
         return depth, base * (0.45 + 0.55 * lam)[..., None]
 
     @torch.no_grad()
-    def render(self, scenario: Tensor, ego_pose: Tensor, agent_pose: Tensor,
-               agent_present: Tensor) -> tuple[Tensor, Tensor]:
-        """Draw rows of scenarios ``scenario`` from ``ego_pose`` with their agents (see the class docstring)."""
+    def render(
+        self, scenario: Tensor, ego_pose: Tensor, agent_pose: Tensor, agent_present: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Draw rows of scenarios ``scenario`` from ``ego_pose`` with their agents (the class docstring)."""
         H, W = self.image_hw
         n = scenario.shape[0]
         dev, f64 = self.device, torch.float64
@@ -403,8 +468,10 @@ class Renderer:
         c, s = torch.cos(ego[:, 2:3]), torch.sin(ego[:, 2:3])
         gx, gy = self._ground_xy[None, :, 0], self._ground_xy[None, :, 1]
         world = torch.stack([ego[:, 0:1] + c * gx - s * gy, ego[:, 1:2] + s * gx + c * gy], -1)  # [n, G, 2]
-        checker = (torch.floor(world[..., 0] / synthetic.CHECKER_M)
-                   + torch.floor(world[..., 1] / synthetic.CHECKER_M)) % 2
+        checker = (
+            torch.floor(world[..., 0] / synthetic.CHECKER_M)
+            + torch.floor(world[..., 1] / synthetic.CHECKER_M)
+        ) % 2
         colour = self._palette["grass"] * (0.92 + 0.08 * checker.float())[..., None]
         g = self._placement[scn]
         gc, gs = torch.cos(g[:, 2:3]), torch.sin(g[:, 2:3])
@@ -416,7 +483,9 @@ class Renderer:
         colour = torch.where(on_road[..., None], self._palette["asphalt"], colour)
         near = self._near
         strength = self._markings(scn, road_xy[:, near], on_road[:, near])
-        colour[:, near] = colour[:, near] * (1 - strength[..., None]) + self._palette["marking"] * strength[..., None]
+        colour[:, near] = (
+            colour[:, near] * (1 - strength[..., None]) + self._palette["marking"] * strength[..., None]
+        )
         rgb[:, self._ground_index] = colour
         depth[:, self._ground_index] = self._ground_t.clamp(max=synthetic.MAX_DEPTH_M).float()[None]
         # agent boxes in front of the ground or sky
@@ -429,6 +498,11 @@ class Renderer:
         return image, depth.reshape(n, H, W)
 
 
+def _nonzero(v: Tensor) -> Tensor:
+    """``v`` with values closer to 0 than 1e-12 replaced by 1e-12 (a safe divisor for the slab tests)."""
+    return torch.where(v.abs() < 1e-12, torch.full_like(v, 1e-12), v)
+
+
 def _scenario_maps(sc: Scenario) -> tuple[GroundRaster, MarkingGrid]:
     """The raster and marking grid of a scenario's map, in its road frame."""
     g = sc.placement
@@ -437,5 +511,7 @@ def _scenario_maps(sc: Scenario) -> tuple[GroundRaster, MarkingGrid]:
         rings[layer].append(to_local(g, ring))
     road = rings[schema.MapLayer.ROADBLOCK] + rings[schema.MapLayer.INTERSECTION]
     carpark = rings[schema.MapLayer.CARPARK_AREA]
-    return (GroundRaster.build(road=road, carpark=carpark),
-            MarkingGrid.build(rings[schema.MapLayer.LANE], road + carpark))
+    return (
+        GroundRaster.build(road=road, carpark=carpark),
+        MarkingGrid.build(rings[schema.MapLayer.LANE], road + carpark),
+    )

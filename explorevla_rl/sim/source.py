@@ -33,12 +33,19 @@ class ScenarioSet:
 
     Example:
         >>> from explorevla_rl.sim.scenario import build_scenario
-        >>> ScenarioSet([build_scenario(seed=2, road_type="merge", duration_s=2.0)], duration_s=2.0).tokens[0][:4]
+        >>> sc = build_scenario(seed=2, road_type="merge", duration_s=2.0)
+        >>> ScenarioSet([sc], duration_s=2.0).tokens[0][:4]
         '998b'
     """
 
-    def __init__(self, source: str | os.PathLike | Sequence[Scenario], *, split: str | None = None,
-                 duration_s: float | None = None, max_scenarios: int | None = None) -> None:
+    def __init__(
+        self,
+        source: str | os.PathLike | Sequence[Scenario],
+        *,
+        split: str | None = None,
+        duration_s: float | None = None,
+        max_scenarios: int | None = None,
+    ) -> None:
         self._built: dict[int, Scenario] = {}
         if isinstance(source, str | os.PathLike):
             from explorevla_rl.scenes.synthetic.generate import plans_of_dataset
@@ -52,8 +59,10 @@ class ScenarioSet:
                 raise ValueError("ScenarioSet needs at least one scenario")
             durations = {sc.duration_s for sc in scenarios}
             if len(durations) != 1 or (duration_s is not None and durations != {float(duration_s)}):
-                raise ValueError(f"the scenarios last {sorted(durations)} s, expected one duration "
-                                 f"{duration_s if duration_s is not None else ''}; build them alike")
+                raise ValueError(
+                    f"the scenarios last {sorted(durations)} s, expected one duration "
+                    f"{duration_s if duration_s is not None else ''}; build them alike"
+                )
             self.path = None
             self.plans = None
             self.duration_s = durations.pop()
@@ -79,9 +88,16 @@ class ScenarioSet:
             raise IndexError(f"scenario index {i} out of range for {self._size} scenarios")
         if i not in self._built:
             p = self.plans[i]
-            self._built[i] = build_scenario(seed=p.seed, road_type=p.road_type, duration_s=self.duration_s,
-                                            split=p.split, log_name=p.log_name, timestamp_us=p.timestamp_us,
-                                            token=p.token, index=i)
+            self._built[i] = build_scenario(
+                seed=p.seed,
+                road_type=p.road_type,
+                duration_s=self.duration_s,
+                split=p.split,
+                log_name=p.log_name,
+                timestamp_us=p.timestamp_us,
+                token=p.token,
+                index=i,
+            )
         return self._built[i]
 
     def batch(self, indices: Sequence[int]) -> list[Scenario]:

@@ -21,7 +21,8 @@ Example:
     >>> import torch
     >>> from explorevla_rl.sim.scenario import build_scenario
     >>> from explorevla_rl.sim.world import ClosedLoopWorld
-    >>> world = ClosedLoopWorld([build_scenario(seed=5, road_type="straight", duration_s=2.0)], image_hw=(8, 14))
+    >>> scenario = build_scenario(seed=5, road_type="straight", duration_s=2.0)
+    >>> world = ClosedLoopWorld([scenario], image_hw=(8, 14))
     >>> v = float(world.observation()["velocity_mps"][0, 0])
     >>> action = torch.zeros(1, 8, 3)
     >>> action[0, :, 0] = v * 0.5 * torch.arange(1, 9)  # straight on at the current speed
@@ -52,13 +53,27 @@ from explorevla_rl.sim.batch import collate_scenarios
 from explorevla_rl.sim.metrics import map_context, step_checks
 from explorevla_rl.sim.scenario import DT_S, Scenario
 
-__all__ = ["ClosedLoopWorld", "EndReason", "REWARD_WEIGHTS", "SCORE_KEYS", "STEP_TERMS"]
+__all__ = ["REWARD_WEIGHTS", "SCORE_KEYS", "STEP_TERMS", "ClosedLoopWorld", "EndReason"]
 
 #: the per-step reward: NC x DAC x (5 progress x K + 5 TTC + 2 comfort) / 12 / K (K steps per episode)
 REWARD_WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
 STEP_TERMS = ("nc", "dac", "ttc", "comfort", "progress")
-SCORE_KEYS = ("cls", "nc", "dac", "ddc", "making_progress", "ep", "ttc", "speed_limit", "comfort",
-              "route_completion", "hd_score", "collision", "offroad", "invalid")
+SCORE_KEYS = (
+    "cls",
+    "nc",
+    "dac",
+    "ddc",
+    "making_progress",
+    "ep",
+    "ttc",
+    "speed_limit",
+    "comfort",
+    "route_completion",
+    "hd_score",
+    "collision",
+    "offroad",
+    "invalid",
+)
 _COMMAND_LOOKAHEAD_M = 80.0  # the command looks this far along the route (as the scenes' command)
 _COMMAND_TURN_RAD = math.pi / 6
 _US_PER_FRAME = round(DT_S * 1e6)
@@ -83,8 +98,10 @@ class EndReason(IntEnum):
 def _substeps(replan_interval_s: float) -> int:
     n = round(replan_interval_s / DT_S)
     if not 1 <= n <= 40 or abs(n * DT_S - replan_interval_s) > 1e-9:
-        raise ValueError(f"replan_interval_s={replan_interval_s} must be a multiple of {DT_S} s between {DT_S} "
-                         "and 4.0 s (the tracked plan covers 4 s)")
+        raise ValueError(
+            f"replan_interval_s={replan_interval_s} must be a multiple of {DT_S} s between {DT_S} "
+            "and 4.0 s (the tracked plan covers 4 s)"
+        )
     return n
 
 
@@ -111,9 +128,16 @@ class ClosedLoopWorld:
         (2, 2, True)
     """
 
-    def __init__(self, scenarios: Sequence[Scenario], *, rows: Sequence[int] | Tensor | None = None,
-                 reactive: bool = False, replan_interval_s: float = 0.5,
-                 image_hw: tuple[int, int] | None = (64, 112), device: torch.device | str | None = None) -> None:
+    def __init__(
+        self,
+        scenarios: Sequence[Scenario],
+        *,
+        rows: Sequence[int] | Tensor | None = None,
+        reactive: bool = False,
+        replan_interval_s: float = 0.5,
+        image_hw: tuple[int, int] | None = (64, 112),
+        device: torch.device | str | None = None,
+    ) -> None:
         self.scenarios = list(scenarios)
         if not self.scenarios:
             raise ValueError("ClosedLoopWorld needs at least one scenario")
@@ -181,8 +205,11 @@ class ClosedLoopWorld:
 
     def reset(self, rows: Tensor | None = None) -> None:
         """Restart the episodes of ``rows`` (bool ``[B]``; default all) from their scenario's start."""
-        mask = torch.ones(self.num_rows, dtype=torch.bool, device=self.device) if rows is None else \
-            torch.as_tensor(rows, device=self.device).reshape(-1).bool()
+        mask = (
+            torch.ones(self.num_rows, dtype=torch.bool, device=self.device)
+            if rows is None
+            else torch.as_tensor(rows, device=self.device).reshape(-1).bool()
+        )
         idx = mask.nonzero().flatten()
         if idx.numel() == 0:
             return None
@@ -191,15 +218,23 @@ class ClosedLoopWorld:
         self.frame[idx] = 0
         self.steps[idx] = 0
         self.ego[idx] = 0.0
-        self.ego[idx, 0] = initial_state(b.ego_pose[scn, -1], b.ego_velocity_mps[scn, -1],
-                                         b.ego_acceleration_mps2[scn, -1], b.ego_steering_rad[scn, -1])
+        self.ego[idx, 0] = initial_state(
+            b.ego_pose[scn, -1],
+            b.ego_velocity_mps[scn, -1],
+            b.ego_acceleration_mps2[scn, -1],
+            b.ego_steering_rad[scn, -1],
+        )
         self.agent_state.assign(idx, agent_model.initial_state(b, scn))
         zero = torch.zeros_like(idx)
         pose, vel, present = agent_model.agents_at(b, scn, zero, None)
         self.agent_pose[idx] = 0.0
         self.agent_velocity[idx] = 0.0
         self.agent_present[idx] = False
-        self.agent_pose[idx, :, 0], self.agent_velocity[idx, :, 0], self.agent_present[idx, :, 0] = pose, vel, present
+        self.agent_pose[idx, :, 0], self.agent_velocity[idx, :, 0], self.agent_present[idx, :, 0] = (
+            pose,
+            vel,
+            present,
+        )
         self.contacted[idx] = False
         for v in self.step_terms.values():
             v[idx] = 0.0
@@ -207,7 +242,9 @@ class ClosedLoopWorld:
         self.oncoming[idx] = False
         local = self.ego[idx, 0:1, :2] - b.origin[scn][:, None]
         self.route_s[idx] = 0.0
-        self.route_s[idx, 0] = polyline_project(local, scn, b.route_local, b.route_valid, index=b.route_index)[:, 0]
+        self.route_s[idx, 0] = polyline_project(
+            local, scn, b.route_local, b.route_valid, index=b.route_index
+        )[:, 0]
         self.center[idx] = 0.0
         self.center[idx, 0] = M.center_steps(torch.cat([local, self.ego[idx, 0:1, 2:]], -1))[0][:, 0]
         self.overspeed[idx] = 0.0
@@ -231,7 +268,9 @@ class ClosedLoopWorld:
         state = self.current_state()
         v = state[:, StateIndex.VELOCITY_X]
         first = self.frame == 0
-        acc_y = torch.where(first, state[:, StateIndex.ACCELERATION_Y], v * state[:, StateIndex.ANGULAR_VELOCITY])
+        acc_y = torch.where(
+            first, state[:, StateIndex.ACCELERATION_Y], v * state[:, StateIndex.ANGULAR_VELOCITY]
+        )
         return {
             "image": self.images,
             "velocity_mps": torch.stack([v, state[:, StateIndex.VELOCITY_Y]], -1),
@@ -261,11 +300,16 @@ class ClosedLoopWorld:
         shape = (B, schema.NUM_POSES, 3)
         if not isinstance(action, Tensor) or tuple(action.shape) != shape or not action.is_floating_point():
             got = tuple(action.shape) if isinstance(action, Tensor) else type(action).__name__
-            warnings.warn(f"ClosedLoopWorld.step: the action has shape/type {got}, expected a float tensor "
-                          f"{shape} (8 poses x, y, heading in the rear-axle frame); every running episode "
-                          "ends as invalid", RuntimeWarning, stacklevel=3)
-            return torch.zeros(shape, dtype=torch.float64, device=self.device), \
-                torch.ones(B, dtype=torch.bool, device=self.device)
+            warnings.warn(
+                f"ClosedLoopWorld.step: the action has shape/type {got}, expected a float tensor "
+                f"{shape} (8 poses x, y, heading in the rear-axle frame); every running episode "
+                "ends as invalid",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return torch.zeros(shape, dtype=torch.float64, device=self.device), torch.ones(
+                B, dtype=torch.bool, device=self.device
+            )
         action = action.to(device=self.device, dtype=torch.float64)
         bad = ~torch.isfinite(action).flatten(1).all(-1)
         return torch.where(bad[:, None, None], torch.zeros_like(action), action), bad
@@ -288,11 +332,19 @@ class ClosedLoopWorld:
         idx = (running & ~bad).nonzero().flatten()
         if idx.numel():
             self._step_rows(idx, action[idx], out)
-        out.update(done=self.done.clone(), terminated=self.terminated.clone(), truncated=self.truncated.clone(),
-                   invalid=self.invalid.clone(), end_reason=self.end_reason.clone(), stepped=stepped)
+        out.update(
+            done=self.done.clone(),
+            terminated=self.terminated.clone(),
+            truncated=self.truncated.clone(),
+            invalid=self.invalid.clone(),
+            end_reason=self.end_reason.clone(),
+            stepped=stepped,
+        )
         return out
 
-    def _end(self, rows: Tensor, reason: EndReason, *, invalid: bool = False, truncated: bool = False) -> None:
+    def _end(
+        self, rows: Tensor, reason: EndReason, *, invalid: bool = False, truncated: bool = False
+    ) -> None:
         rows = rows & ~self.done
         if truncated:
             self.truncated |= rows
@@ -309,7 +361,9 @@ class ClosedLoopWorld:
         k = self.frame[idx]
         cur = self.ego[idx, k]  # [n, 11]
         t_us = self.batch.t0_us[self.row_scenario[idx]] + k * _US_PER_FRAME
-        ref = resample_grouped(action.to(torch.float64), cur[:, :3], schema.POSE_INTERVAL_S, t_us)  # [n, 41, 3]
+        ref = resample_grouped(
+            action.to(torch.float64), cur[:, :3], schema.POSE_INTERVAL_S, t_us
+        )  # [n, 41, 3]
         return simulate(ref, cur)
 
     def _step_rows(self, idx: Tensor, action: Tensor, out: dict[str, Tensor]) -> None:
@@ -325,8 +379,14 @@ class ClosedLoopWorld:
             bad_rows[idx[~finite]] = True
             self._end(bad_rows, EndReason.INVALID_ACTION, invalid=True)
             keep = finite.nonzero().flatten()
-            idx, action, plan_states, scn, k, cur = idx[keep], action[keep], plan_states[keep], scn[keep], \
-                k[keep], cur[keep]
+            idx, action, plan_states, scn, k, cur = (
+                idx[keep],
+                action[keep],
+                plan_states[keep],
+                scn[keep],
+                k[keep],
+                cur[keep],
+            )
             n = idx.numel()
             if n == 0:
                 return
@@ -337,11 +397,17 @@ class ClosedLoopWorld:
         self.plans[idx, self.steps[idx]] = action.to(torch.float32)
         # agents over the executed frames
         state = self.agent_state
-        sub = agent_model.AgentState(state.s_m[idx], state.v_mps[idx], state.on_plan[idx], state.speed_deficit_mps[idx])
+        sub = agent_model.AgentState(
+            state.s_m[idx], state.v_mps[idx], state.on_plan[idx], state.speed_deficit_mps[idx]
+        )
         for j in range(W):
             fj = k + j
             if self.reactive:
-                boxes = (self.agent_pose[idx, :, fj], self.agent_velocity[idx, :, fj], self.agent_present[idx, :, fj])
+                boxes = (
+                    self.agent_pose[idx, :, fj],
+                    self.agent_velocity[idx, :, fj],
+                    self.agent_present[idx, :, fj],
+                )
                 ego_j = plan_states[:, j]
                 sub = agent_model.step_reactive(b, scn, fj, sub, boxes, ego_j)
                 pose, vel, present = agent_model.agents_at(b, scn, fj + 1, sub)
@@ -360,13 +426,24 @@ class ClosedLoopWorld:
         a_pose[..., :2] = a_pose[..., :2] - origin[:, None, None]
         a_vel = self.agent_velocity[rows, :, frames].transpose(1, 2)
         a_present = self.agent_present[rows, :, frames].transpose(1, 2)
-        checks = step_checks(local, scn, self.ctx, agent_pose=a_pose, agent_velocity=a_vel, agent_present=a_present,
-                             size_m=b.agent_size_m[scn], agent_class=b.agent_class[scn], contacted=self.contacted[idx])
+        checks = step_checks(
+            local,
+            scn,
+            self.ctx,
+            agent_pose=a_pose,
+            agent_velocity=a_vel,
+            agent_present=a_present,
+            size_m=b.agent_size_m[scn],
+            agent_class=b.agent_class[scn],
+            contacted=self.contacted[idx],
+        )
         self.contacted[idx] |= checks["contact"]
         self.oncoming[rows, frames] = checks["oncoming"]
         self.center[rows, frames] = checks["center"]
         comfort = comfort_fn.comfort_v1(plan_states).all(-1).to(torch.float64)  # the plan's PDM comfort
-        s_now = polyline_project(local[:, -1:, :2], scn, b.route_local, b.route_valid, index=b.route_index)[:, 0]
+        s_now = polyline_project(local[:, -1:, :2], scn, b.route_local, b.route_valid, index=b.route_index)[
+            :, 0
+        ]
         self.route_s[idx[:, None], frames] = s_now[:, None].expand(n, W)
         speed = executed[..., StateIndex.VELOCITY_X]
         self.overspeed[idx] += (speed - b.speed_limit_mps[scn][:, None]).clamp(min=0.0).sum(-1)
@@ -378,12 +455,25 @@ class ClosedLoopWorld:
         rc_now = F.progress_ratio(s_now - s0, route_len)
         progress = rc_now - rc_before
         K = float(self.max_steps)
-        terms = {"nc": checks["nc"], "dac": checks["dac"], "ttc": checks["ttc"], "comfort": comfort,
-                 "progress": progress}
+        terms = {
+            "nc": checks["nc"],
+            "dac": checks["dac"],
+            "ttc": checks["ttc"],
+            "comfort": comfort,
+            "progress": progress,
+        }
         wsum = sum(REWARD_WEIGHTS.values())
-        reward = checks["nc"] * checks["dac"] * (REWARD_WEIGHTS["progress"] * progress * K
-                                                 + REWARD_WEIGHTS["ttc"] * checks["ttc"]
-                                                 + REWARD_WEIGHTS["comfort"] * comfort) / wsum / K
+        reward = (
+            checks["nc"]
+            * checks["dac"]
+            * (
+                REWARD_WEIGHTS["progress"] * progress * K
+                + REWARD_WEIGHTS["ttc"] * checks["ttc"]
+                + REWARD_WEIGHTS["comfort"] * comfort
+            )
+            / wsum
+            / K
+        )
         step_no = self.steps[idx]
         for name, value in terms.items():
             self.step_terms[name][idx, step_no] = value
@@ -419,19 +509,26 @@ class ClosedLoopWorld:
         f = self.frame[idx] - back
         scn = self.row_scenario[idx]
         ar = torch.arange(idx.numel(), device=self.device)
-        pose = torch.where((f >= 0)[:, None], self.ego[idx[ar], f.clamp(min=0), :3],
-                           self.batch.ego_pose[scn, -2])
+        pose = torch.where(
+            (f >= 0)[:, None], self.ego[idx[ar], f.clamp(min=0), :3], self.batch.ego_pose[scn, -2]
+        )
         return self._render(idx, pose, f.clamp(min=0))
 
     def _command(self, scn: Tensor, s_m: Tensor) -> Tensor:
         b = self.batch
         query = torch.stack([s_m, s_m + _COMMAND_LOOKAHEAD_M], -1)  # [n, 2]
         first, last, offset, length = (x[scn] for x in b.route_path)
-        _, heading = F.path_interp(b.paths.key, b.paths.xy, b.paths.heading, first, last, offset, length, query)
+        _, heading = F.path_interp(
+            b.paths.key, b.paths.xy, b.paths.heading, first, last, offset, length, query
+        )
         turn = heading[:, 1] - heading[:, 0]
         command = torch.full_like(scn, int(schema.Command.STRAIGHT))
-        command = torch.where(turn > _COMMAND_TURN_RAD, torch.full_like(command, int(schema.Command.LEFT)), command)
-        return torch.where(turn < -_COMMAND_TURN_RAD, torch.full_like(command, int(schema.Command.RIGHT)), command)
+        command = torch.where(
+            turn > _COMMAND_TURN_RAD, torch.full_like(command, int(schema.Command.LEFT)), command
+        )
+        return torch.where(
+            turn < -_COMMAND_TURN_RAD, torch.full_like(command, int(schema.Command.RIGHT)), command
+        )
 
     # ----------------------------------------------------------------------------------------------
     def progress_m(self) -> Tensor:
@@ -441,7 +538,7 @@ class ClosedLoopWorld:
 
     def scores(self) -> dict[str, Tensor]:
         """The episode scores of every row so far (final once the row is done), float64 ``[B]`` each."""
-        B, K = self.num_rows, self.max_steps
+        K = self.max_steps
         steps = self.steps
         valid = torch.arange(K, device=self.device) < steps[:, None]
         terms = self.step_terms
@@ -461,15 +558,32 @@ class ClosedLoopWorld:
         making_progress = (ep >= F.MAKING_PROGRESS_RATIO).to(torch.float64)
         slc = F.speed_limit_compliance(self.overspeed, self.frame)
         comfort = self._episode_comfort()
-        parts = {"nc": nc, "dac": dac, "ddc": ddc, "making_progress": making_progress, "ep": ep, "ttc": ttc,
-                 "speed_limit": slc, "comfort": comfort}
+        parts = {
+            "nc": nc,
+            "dac": dac,
+            "ddc": ddc,
+            "making_progress": making_progress,
+            "ep": ep,
+            "ttc": ttc,
+            "speed_limit": slc,
+            "comfort": comfort,
+        }
         cls = F.closed_loop_score(parts)
         hd = F.hd_score(terms["nc"], terms["dac"], terms["ttc"], terms["comfort"], steps, ep)
         invalid = self.invalid.to(torch.float64)
-        out = {**parts, "cls": cls * (1 - invalid), "route_completion": ep, "hd_score": hd * (1 - invalid),
-               "collision": (nc < 1).to(torch.float64), "offroad": (dac < 1).to(torch.float64), "invalid": invalid}
-        return {k: out[k] for k in SCORE_KEYS} | {"steps": steps.to(torch.float64),
-                                                  "progress_m": self.progress_m()}
+        out = {
+            **parts,
+            "cls": cls * (1 - invalid),
+            "route_completion": ep,
+            "hd_score": hd * (1 - invalid),
+            "collision": (nc < 1).to(torch.float64),
+            "offroad": (dac < 1).to(torch.float64),
+            "invalid": invalid,
+        }
+        return {k: out[k] for k in SCORE_KEYS} | {
+            "steps": steps.to(torch.float64),
+            "progress_m": self.progress_m(),
+        }
 
     def _episode_comfort(self) -> Tensor:
         """nuPlan-style comfort of each row's executed states (the six PDM v2 checks: windows 8 / 15)."""
@@ -483,35 +597,59 @@ class ClosedLoopWorld:
         return out
 
     # ----------------------------------------------------------------------------------------------
-    _STATE = ("frame", "steps", "ego", "agent_pose", "agent_velocity", "agent_present", "contacted", "plans",
-              "oncoming", "center", "route_s", "overspeed", "terminated", "truncated", "invalid", "end_reason",
-              "images", "command")
+    _STATE = (
+        "frame",
+        "steps",
+        "ego",
+        "agent_pose",
+        "agent_velocity",
+        "agent_present",
+        "contacted",
+        "plans",
+        "oncoming",
+        "center",
+        "route_s",
+        "overspeed",
+        "terminated",
+        "truncated",
+        "invalid",
+        "end_reason",
+        "images",
+        "command",
+    )
 
     def state_dict(self) -> dict[str, object]:
         """Everything that changes during episodes (the scenarios are rebuilt from their seeds)."""
         state = {name: getattr(self, name).clone() for name in self._STATE}
         state["step_terms"] = {k: v.clone() for k, v in self.step_terms.items()}
-        state["agent_state"] = {f: getattr(self.agent_state, f).clone()
-                                for f in ("s_m", "v_mps", "on_plan", "speed_deficit_mps")}
+        state["agent_state"] = {
+            f: getattr(self.agent_state, f).clone() for f in ("s_m", "v_mps", "on_plan", "speed_deficit_mps")
+        }
         state["identity"] = self.identity()
         return state
 
     def identity(self) -> dict[str, object]:
-        return {"tokens": [sc.token for sc in self.scenarios], "rows": self.row_scenario.tolist(),
-                "reactive": self.reactive, "replan_interval_s": self.replan_interval_s,
-                "duration_s": self.duration_s, "image_hw": self.image_hw}
+        return {
+            "tokens": [sc.token for sc in self.scenarios],
+            "rows": self.row_scenario.tolist(),
+            "reactive": self.reactive,
+            "replan_interval_s": self.replan_interval_s,
+            "duration_s": self.duration_s,
+            "image_hw": self.image_hw,
+        }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Resume episodes saved by `state_dict` (same scenarios, rows and settings, or a ValueError)."""
         mine, theirs = self.identity(), state.get("identity")
         if theirs != mine:
             diff = sorted(k for k in mine if not isinstance(theirs, dict) or theirs.get(k) != mine[k])
-            raise ValueError(f"the saved world state is of another world (differs in {diff}); rebuild the world "
-                             "with the same scenarios, rows, reactive, replan_interval_s and image_hw")
+            raise ValueError(
+                f"the saved world state is of another world (differs in {diff}); rebuild the world "
+                "with the same scenarios, rows, reactive, replan_interval_s and image_hw"
+            )
         for name in self._STATE:
             getattr(self, name).copy_(state[name])
         for k, v in state["step_terms"].items():
             self.step_terms[k].copy_(v)
         for f, v in state["agent_state"].items():
             getattr(self.agent_state, f).copy_(v)
-

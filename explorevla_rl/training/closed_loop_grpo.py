@@ -56,12 +56,39 @@ from explorevla_rl.training.metrics import loss_scalars
 __all__ = ["ClosedLoopSettings", "collect_episodes", "train_closed_loop_grpo"]
 
 #: the config fields a closed-loop checkpoint must share with the run that resumes it
-RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
-                 "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "kl_coef",
-                 "kl_estimator", "advantage_scale", "learning_rate", "weight_decay", "max_grad_norm",
-                 "clip_epsilon", "clip_epsilon_high", "min_log_std", "env")
-_KEEP = (schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.ACTION_KEY, schema.ACTION_LOG_PROB_KEY,
-         schema.GROUP_ID_KEY, schema.SCENE_INDEX_KEY)
+RESUME_FIELDS = (
+    "scenes",
+    "stage1_checkpoint",
+    "train_split",
+    "group_size",
+    "batch_size",
+    "minibatch_size",
+    "epochs",
+    "seed",
+    "lora_rank",
+    "lora_alpha",
+    "lora_target_modules",
+    "train_head",
+    "kl_coef",
+    "kl_estimator",
+    "advantage_scale",
+    "learning_rate",
+    "weight_decay",
+    "max_grad_norm",
+    "clip_epsilon",
+    "clip_epsilon_high",
+    "min_log_std",
+    "env",
+)
+_KEEP = (
+    schema.IMAGE_KEY,
+    schema.STATE_KEY,
+    schema.COMMAND_KEY,
+    schema.ACTION_KEY,
+    schema.ACTION_LOG_PROB_KEY,
+    schema.GROUP_ID_KEY,
+    schema.SCENE_INDEX_KEY,
+)
 EPISODE_KEY = "episode"  # int64 [R]: the row of the env batch a step belongs to
 
 
@@ -81,8 +108,9 @@ class ClosedLoopSettings:
 
 
 @torch.no_grad()
-def collect_episodes(env: ClosedLoopEnv, policy: Callable[[TensorDictBase], TensorDictBase]
-                     ) -> tuple[TensorDictBase, dict[str, torch.Tensor]]:
+def collect_episodes(
+    env: ClosedLoopEnv, policy: Callable[[TensorDictBase], TensorDictBase]
+) -> tuple[TensorDictBase, dict[str, torch.Tensor]]:
     """Reset ``env`` (new scenarios) and drive every row to the end of its episode, sampling actions.
 
     Returns the steps the rows took (observation, action, log-prob, group and ``episode``: the row) and the
@@ -113,8 +141,10 @@ def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> N
         mine[name] = str(Path(mine[name]).resolve())
     for name in RESUME_FIELDS:
         if mine.get(name) != saved.get(name):
-            raise ValueError(f"cannot resume {path}: it was written with {name}={saved.get(name)!r}, this run "
-                             f"has {name}={mine.get(name)!r}; resume with the same settings or a new out_dir")
+            raise ValueError(
+                f"cannot resume {path}: it was written with {name}={saved.get(name)!r}, this run "
+                f"has {name}={mine.get(name)!r}; resume with the same settings or a new out_dir"
+            )
 
 
 def closed_loop_eval(actor: Any, config: GRPOConfig, settings: ClosedLoopSettings) -> dict[str, Any]:
@@ -122,26 +152,41 @@ def closed_loop_eval(actor: Any, config: GRPOConfig, settings: ClosedLoopSetting
     from explorevla_rl.eval.closed_loop import evaluate_closed_loop
     from explorevla_rl.training.grpo import evaluate_on_split
 
-    source = ScenarioSet(config.scenes, split=config.eval_split, duration_s=settings.duration_s,
-                         max_scenarios=config.eval_max_scenes)
-    closed = evaluate_closed_loop(actor, source, batch_size=settings.eval_batch_size,
-                                  replan_interval_s=settings.replan_interval_s)
+    source = ScenarioSet(
+        config.scenes,
+        split=config.eval_split,
+        duration_s=settings.duration_s,
+        max_scenarios=config.eval_max_scenes,
+    )
+    closed = evaluate_closed_loop(
+        actor, source, batch_size=settings.eval_batch_size, replan_interval_s=settings.replan_interval_s
+    )
     closed = {k: v for k, v in closed.items() if isinstance(v, float | int) and not isinstance(v, bool)}
-    return {**evaluate_on_split(actor, config), "closed_loop": closed,
-            "closed_loop_cls": closed["cls"], "closed_loop_route_completion": closed["route_completion"]}
+    return {
+        **evaluate_on_split(actor, config),
+        "closed_loop": closed,
+        "closed_loop_cls": closed["cls"],
+        "closed_loop_route_completion": closed["route_completion"],
+    }
 
 
-def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
-                           eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None = None,
-                           settings: ClosedLoopSettings = ClosedLoopSettings()) -> dict[str, Any]:
+def train_closed_loop_grpo(
+    config: GRPOConfig,
+    *,
+    scenes: Any = None,
+    eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None = None,
+    settings: ClosedLoopSettings = ClosedLoopSettings(),
+) -> dict[str, Any]:
     """Run (or resume) closed-loop GRPO as configured; return the run summary (also in ``summary.json``).
 
     ``scenes`` (a `ScenarioSet` or scenarios) replaces ``config.train_split`` of ``config.scenes``;
     ``eval_fn(actor, config)`` replaces `closed_loop_eval`.
     """
     if config.collector_workers:
-        raise ValueError(f"collector_workers={config.collector_workers}: closed-loop GRPO steps its world in "
-                         "this process; set collector_workers=0")
+        raise ValueError(
+            f"collector_workers={config.collector_workers}: closed-loop GRPO steps its world in "
+            "this process; set collector_workers=0"
+        )
     device = builders.resolve_device(config.device)
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -150,26 +195,42 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
     model, normalizer = builders.build_model(config, device)
     actor = builders.build_actor(model)
     policy = SharedNoisePolicy(actor)
-    source = scenes if isinstance(scenes, ScenarioSet) else ScenarioSet(
-        scenes if scenes is not None else config.scenes, split=None if scenes is not None else config.train_split,
-        duration_s=settings.duration_s)
+    source = (
+        scenes
+        if isinstance(scenes, ScenarioSet)
+        else ScenarioSet(
+            scenes if scenes is not None else config.scenes,
+            split=None if scenes is not None else config.train_split,
+            duration_s=settings.duration_s,
+        )
+    )
     model_hw = getattr(getattr(getattr(model, "config", None), "tokenizer", None), "image_hw", None)
-    env = ClosedLoopEnv(source, num_scenes=config.scenes_per_batch, group_size=config.group_size,
-                        reactive=settings.reactive, replan_interval_s=settings.replan_interval_s, seed=config.seed,
-                        device=device, image_hw=tuple(model_hw) if model_hw is not None else None)
+    env = ClosedLoopEnv(
+        source,
+        num_scenes=config.scenes_per_batch,
+        group_size=config.group_size,
+        reactive=settings.reactive,
+        replan_interval_s=settings.replan_interval_s,
+        seed=config.seed,
+        device=device,
+        image_hw=tuple(model_hw) if model_hw is not None else None,
+    )
     builders.check_model_fits_scenes(actor, env)
     if eval_fn is None:
         builders.check_split(config.scenes, config.eval_split, field="eval_split")
 
         def eval_fn(a: Any, c: GRPOConfig) -> dict[str, Any]:
             return closed_loop_eval(a, c, settings)
+
     loss_module = builders.build_loss(config, actor)
     advantage_module = builders.build_advantage(config)
     optimizer = builders.build_optimizer(config, model)
     params = [p for group in optimizer.param_groups for p in group["params"]]
     logger = builders.build_logger(config)
-    saved_config = {**config.to_dict(),
-                    **{k: str(Path(getattr(config, k)).resolve()) for k in ("scenes", "stage1_checkpoint")}}
+    saved_config = {
+        **config.to_dict(),
+        **{k: str(Path(getattr(config, k)).resolve()) for k in ("scenes", "stage1_checkpoint")},
+    }
     # ---- 2. resume, and the starting policy
     start_step, history, evals = 0, [], {}
     ckpt_path = config.checkpoint_path
@@ -182,8 +243,14 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
 
     def checkpoint(step: int) -> Path:
         position = {"step": step, "history": history, "evals": evals, "closed_loop": asdict(settings)}
-        return save_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer,
-                                   position=position, config=saved_config)
+        return save_training_state(
+            ckpt_path,
+            model=model,
+            optimizer=optimizer,
+            normalizer=normalizer,
+            position=position,
+            config=saved_config,
+        )
 
     def evaluate() -> dict[str, Any]:
         result = eval_fn(actor, config)
@@ -194,8 +261,13 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
     if start_step == 0:
         evals["0"] = evaluate()
     # ---- 3. the loop
-    progress = tqdm(total=config.steps, initial=start_step, desc="grpo (closed loop)", disable=not config.progress,
-                    dynamic_ncols=True)
+    progress = tqdm(
+        total=config.steps,
+        initial=start_step,
+        desc="grpo (closed loop)",
+        disable=not config.progress,
+        dynamic_ncols=True,
+    )
     groups_per_minibatch = config.minibatch_size // config.group_size
     stopped_early, step = False, start_step
     for step in range(start_step + 1, config.steps + 1):
@@ -206,8 +278,13 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
         rows, scores = collect_episodes(env, policy)
         collect_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        episodes = TensorDict({schema.REWARD_KEY: scores["cls"].float()[:, None].to(device),
-                               schema.GROUP_ID_KEY: env.group_ids}, batch_size=[env.batch_size[0]])
+        episodes = TensorDict(
+            {
+                schema.REWARD_KEY: scores["cls"].float()[:, None].to(device),
+                schema.GROUP_ID_KEY: env.group_ids,
+            },
+            batch_size=[env.batch_size[0]],
+        )
         episodes = advantage_module(episodes)
         rows.set(schema.ADVANTAGE_KEY, episodes.get(schema.ADVANTAGE_KEY)[rows.get(EPISODE_KEY)])
         if config.kl_coef > 0 and config.kl_estimator == "k3":
@@ -216,8 +293,11 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
         outputs, grad_norms, skipped = [], [], 0
         found = guards.find_non_finite(rows)
         if found:
-            warnings.warn(f"{guards.describe(found, step=step)}; the batch is skipped (no update)",
-                          guards.NonFiniteBatchWarning, stacklevel=2)
+            warnings.warn(
+                f"{guards.describe(found, step=step)}; the batch is skipped (no update)",
+                guards.NonFiniteBatchWarning,
+                stacklevel=2,
+            )
         else:
             shuffle = torch.Generator().manual_seed(split_seed(seed, SHUFFLE_STREAM))
             group_of_row = rows.get(EPISODE_KEY) // config.group_size  # [R]: the env's group index
@@ -238,10 +318,15 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
                     outputs.append(out.detach())
         update_s = time.perf_counter() - t1
         scalars = {f"closed_loop/{k}": float(v.mean()) for k, v in scores.items()}
-        scalars.update({"advantage/abs_mean": float(episodes.get(schema.ADVANTAGE_KEY).abs().mean()),
-                        "train/steps_per_episode": rows.shape[0] / env.batch_size[0],
-                        "optim/skipped_updates": float(skipped), "perf/collect_s": collect_s,
-                        "perf/update_s": update_s})
+        scalars.update(
+            {
+                "advantage/abs_mean": float(episodes.get(schema.ADVANTAGE_KEY).abs().mean()),
+                "train/steps_per_episode": rows.shape[0] / env.batch_size[0],
+                "optim/skipped_updates": float(skipped),
+                "perf/collect_s": collect_s,
+                "perf/update_s": update_s,
+            }
+        )
         if outputs:
             scalars.update(loss_scalars(outputs, grad_norms))
         if config.eval_every and step % config.eval_every == 0 and step != config.steps:
@@ -261,9 +346,16 @@ def train_closed_loop_grpo(config: GRPOConfig, *, scenes: Any = None,
     if not stopped_early:
         evals[str(step)] = evaluate()
         checkpoint(step)
-    summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "history": history,
-               "stopped_early": stopped_early, "out_dir": str(out_dir), "config": saved_config,
-               "closed_loop": asdict(settings)}
+    summary = {
+        "steps": step,
+        "checkpoint": str(ckpt_path),
+        "evals": evals,
+        "history": history,
+        "stopped_early": stopped_early,
+        "out_dir": str(out_dir),
+        "config": saved_config,
+        "closed_loop": asdict(settings),
+    }
     if not stopped_early:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary

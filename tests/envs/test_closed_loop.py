@@ -16,9 +16,11 @@ from explorevla_rl.sim.scenario import build_scenario
 HW = (8, 14)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _scenarios():
-    return tuple(build_scenario(seed=s, road_type=t, duration_s=1.0) for s, t in ((21, "straight"), (22, "merge")))
+    return tuple(
+        build_scenario(seed=s, road_type=t, duration_s=1.0) for s, t in ((21, "straight"), (22, "merge"))
+    )
 
 
 def _env(**kwargs):
@@ -51,8 +53,13 @@ def test_episode_runs_to_its_end_and_reports_its_score():
 def test_collector_restarts_ended_rows_and_keeps_going():
     env = _env(num_scenes=2, group_size=1, seed=2)
     frames = 2 * (env.max_steps + 1)
-    collector = Collector(env, ConstantVelocityPolicy(), frames_per_batch=frames, total_frames=frames,
-                          auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        ConstantVelocityPolicy(),
+        frames_per_batch=frames,
+        total_frames=frames,
+        auto_register_policy_transforms=False,
+    )
     batch = next(iter(collector))
     collector.shutdown()
     assert batch.batch_size == (2, env.max_steps + 1)
@@ -62,8 +69,12 @@ def test_collector_restarts_ended_rows_and_keeps_going():
 
 
 def test_parallel_env_runs_two_workers():
-    env = ParallelEnv(2, functools.partial(_env, num_scenes=1), create_env_kwargs=[{"shard": (0, 2)}, {"shard": (1, 2)}],
-                      mp_start_method="fork")
+    env = ParallelEnv(
+        2,
+        functools.partial(_env, num_scenes=1),
+        create_env_kwargs=[{"shard": (0, 2)}, {"shard": (1, 2)}],
+        mp_start_method="fork",
+    )
     try:
         env.set_seed(0)
         data = env.rollout(2, ConstantVelocityPolicy(), break_when_any_done=False)
@@ -81,6 +92,9 @@ def test_bad_actions_end_episodes_but_a_missing_action_is_an_error():
     td[schema.ACTION_KEY] = action
     out = env.step(td)
     assert out["next", "reward_terms", "invalid"].tolist() == [True, False]
-    assert out["next", "reward"][0].item() == 0.0 and out["next", "terminated"].squeeze(-1).tolist() == [True, False]
+    assert out["next", "reward"][0].item() == 0.0 and out["next", "terminated"].squeeze(-1).tolist() == [
+        True,
+        False,
+    ]
     with pytest.raises(KeyError, match="no 'action' entry"):
         env.step(env.reset().exclude(schema.ACTION_KEY))

@@ -23,18 +23,43 @@ def test_expert_beats_constant_velocity_and_every_score_is_reported():
 
 def test_unknown_policy_is_named():
     with pytest.raises(FileNotFoundError, match="neither one of"):
-        evaluate_closed_loop("fast_driver", [build_scenario(seed=1, road_type="merge", duration_s=1.0)], image_hw=None)
+        evaluate_closed_loop(
+            "fast_driver", [build_scenario(seed=1, road_type="merge", duration_s=1.0)], image_hw=None
+        )
 
 
 def test_command_writes_the_summary_and_an_animation(tmp_path, capsys):
     scenes = generate_dataset(tmp_path / "scenes", num_scenes=4, seed=3, test_fraction=0.5, image_hw=(8, 14))
     out, gif = tmp_path / "cl.json", tmp_path / "episode.gif"
-    code = main(["closed-loop", "--scenes", str(scenes), "--policy", "constant_velocity", "--reactive",
-                 "--json", str(out), "--render", str(gif), "--duration-s", "1.0", "--batch-size", "2"])
+    code = main(
+        [
+            "closed-loop",
+            "--scenes",
+            str(scenes),
+            "--policy",
+            "constant_velocity",
+            "--reactive",
+            "--json",
+            str(out),
+            "--render",
+            str(gif),
+            "--duration-s",
+            "1.0",
+            "--batch-size",
+            "2",
+        ]
+    )
     assert code == 0 and gif.stat().st_size > 0
     summary = json.loads(out.read_text())
-    for key in ("num_scenes", "cls_nr", "cls_r", "route_completion", "collision_rate", "offroad_rate",
-                "scene_steps_per_s"):
+    for key in (
+        "num_scenes",
+        "cls_nr",
+        "cls_r",
+        "route_completion",
+        "collision_rate",
+        "offroad_rate",
+        "scene_steps_per_s",
+    ):
         assert summary[key] is not None, key
     assert summary["num_scenes"] == 2 and len(summary["reactive"]["per_scene"]) == 2
     assert '"cls_nr"' in capsys.readouterr().out

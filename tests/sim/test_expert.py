@@ -15,7 +15,9 @@ def test_expert_scores_high_in_closed_loop(reactive):
     while not bool(world.done.all()):
         world.step(expert_actions(world))
     scores = world.scores()
-    assert float(scores["cls"].mean()) > 0.9  # its IDM brakes with up to 6 m/s^3: comfort may fail (CLS 0.875)
+    assert (
+        float(scores["cls"].mean()) > 0.9
+    )  # its IDM brakes with up to 6 m/s^3: comfort may fail (CLS 0.875)
     assert float(scores["cls"].min()) >= 0.875
     assert not scores["collision"].any() and not scores["offroad"].any()
 

@@ -16,10 +16,16 @@ def test_frames_match_the_synthetic_renderer(road_type):
     logged = generate_scene(seed=SEEDS[road_type], road_type=road_type, image_hw=(32, 56))
     renderer = Renderer([sc], image_hw=(32, 56))
     for k, frame in ((1, 0), (0, -5)):
-        pose = torch.tensor(sc.agent_pose[:, 0] + frame * 0.1 * np.concatenate(
-            [sc.agent_velocity_mps[:, 0], np.zeros((sc.num_agents, 1))], -1))[None]
-        rgb, depth = renderer.render(torch.tensor([0]), torch.tensor(sc.ego_pose[[-1 - (1 - k)]]), pose,
-                                     torch.tensor(sc.agent_present[:, 0])[None])
+        pose = torch.tensor(
+            sc.agent_pose[:, 0]
+            + frame * 0.1 * np.concatenate([sc.agent_velocity_mps[:, 0], np.zeros((sc.num_agents, 1))], -1)
+        )[None]
+        rgb, depth = renderer.render(
+            torch.tensor([0]),
+            torch.tensor(sc.ego_pose[[-1 - (1 - k)]]),
+            pose,
+            torch.tensor(sc.agent_present[:, 0])[None],
+        )
         same = (rgb[0] == logged.camera_image[k]).all(0).float().mean()
         assert same > 0.98, same
         assert (depth[0] - logged.camera_depth_m[k]).abs().max() < 1e-3
@@ -42,8 +48,10 @@ def test_ground_raster_is_exact_away_from_edges():
 
 def test_marking_grid_lists_every_piece_that_can_reach_a_point():
     rng = np.random.default_rng(1)
-    lanes = [np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 3.5], [0.0, 3.5]]),
-             np.array([[0.0, 3.5], [30.0, 3.5], [30.0, 7.0], [0.0, 7.0]])]
+    lanes = [
+        np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 3.5], [0.0, 3.5]]),
+        np.array([[0.0, 3.5], [30.0, 3.5], [30.0, 7.0], [0.0, 7.0]]),
+    ]
     grid = MarkingGrid.build(lanes, lanes)
     pts = rng.uniform(-1.0, 31.0, size=(3000, 2)) * np.array([1.0, 0.25])
     cell = np.floor((pts - grid.origin) / 2.0).astype(int)

@@ -1,4 +1,4 @@
-"""A scenario is its logged scene, run on: same ego start, agents, lights; a longer road; the expert's route."""
+"""A scenario is its logged scene run on: the same start, agents and lights; a longer road; a route."""
 
 import numpy as np
 import pytest
@@ -30,8 +30,9 @@ def test_scenario_starts_as_the_logged_scene(road_type):
 def test_plans_are_the_logged_motion_and_the_log_starts_from_them():
     sc = scenario("merge")
     logged = generate_scene(seed=SEEDS["merge"], road_type="merge", image_hw=(4, 6))
-    np.testing.assert_allclose(sc.mover_plan_pose[:, :51, :2], logged.agent_pose[sc.mover_index].numpy()[..., :2],
-                               atol=5e-3)
+    np.testing.assert_allclose(
+        sc.mover_plan_pose[:, :51, :2], logged.agent_pose[sc.mover_index].numpy()[..., :2], atol=5e-3
+    )
     np.testing.assert_array_equal(sc.agent_pose[sc.mover_index, 0], sc.mover_plan_pose[:, 0])
 
 

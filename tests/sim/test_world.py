@@ -15,7 +15,11 @@ T = torch.arange(1, 9, dtype=torch.float32) * 0.5
 
 
 def _straight_on(world, speed=None):
-    v = world.observation()["velocity_mps"][:, 0].float() if speed is None else torch.full((world.num_rows,), speed)
+    v = (
+        world.observation()["velocity_mps"][:, 0].float()
+        if speed is None
+        else torch.full((world.num_rows,), speed)
+    )
     action = torch.zeros(world.num_rows, 8, 3)
     action[..., 0] = v[:, None] * T
     return action
@@ -138,7 +142,9 @@ def test_a_standing_policy_makes_almost_no_progress_and_the_time_limit_truncates
         world.step(torch.zeros(1, 8, 3))
     scores = world.scores()
     assert world.truncated.all() and not world.terminated.any() and world.steps.tolist() == [world.max_steps]
-    assert scores["ep"].item() < 0.05 and scores["making_progress"].item() == 0.0 and scores["cls"].item() == 0.0
+    assert (
+        scores["ep"].item() < 0.05 and scores["making_progress"].item() == 0.0 and scores["cls"].item() == 0.0
+    )
 
 
 def test_observation_starts_as_the_logged_scene():
@@ -146,7 +152,9 @@ def test_observation_starts_as_the_logged_scene():
     logged = generate_scene(seed=SEEDS["intersection"], road_type="intersection", image_hw=(16, 28))
     obs = ClosedLoopWorld([sc], image_hw=(16, 28)).observation()
     np.testing.assert_array_equal(obs["velocity_mps"][0].numpy(), logged.ego_velocity_mps[-1].numpy())
-    np.testing.assert_array_equal(obs["acceleration_mps2"][0].numpy(), logged.ego_acceleration_mps2[-1].numpy())
+    np.testing.assert_array_equal(
+        obs["acceleration_mps2"][0].numpy(), logged.ego_acceleration_mps2[-1].numpy()
+    )
     assert obs["command"].tolist() == [int(logged.command)]
     same = (obs["image"][0] == logged.camera_image).all(1).float().mean()
     assert same > 0.98  # the batched camera draws the logged frames (texel-exact road edges)

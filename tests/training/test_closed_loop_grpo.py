@@ -16,11 +16,26 @@ HW = (16, 16)
 
 def _setup(tmp_path, **changes):
     torch.manual_seed(0)
-    cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=HW, codebook_size=16), dim=16, num_layers=1, num_heads=2)
+    cfg = ModelConfig(
+        tokenizer=TokenizerConfig(image_hw=HW, codebook_size=16), dim=16, num_layers=1, num_heads=2
+    )
     save_checkpoint(tmp_path / "stage1", UnifiedModel(cfg))
-    values = dict(group_size=2, batch_size=4, minibatch_size=2, steps=2, epochs=1, out_dir=str(tmp_path / "run"),
-                  stage1_checkpoint=str(tmp_path / "stage1"), lora_rank=2, lora_alpha=4, checkpoint_every=1,
-                  progress=False, learning_rate=1e-2, env="closed_loop", device="cpu")
+    values = dict(
+        group_size=2,
+        batch_size=4,
+        minibatch_size=2,
+        steps=2,
+        epochs=1,
+        out_dir=str(tmp_path / "run"),
+        stage1_checkpoint=str(tmp_path / "stage1"),
+        lora_rank=2,
+        lora_alpha=4,
+        checkpoint_every=1,
+        progress=False,
+        learning_rate=1e-2,
+        env="closed_loop",
+        device="cpu",
+    )
     values.update(changes)
     return small_cpu(**values)
 
@@ -31,7 +46,9 @@ def _scenarios():
 
 def _train(config):
     settings = ClosedLoopSettings(duration_s=1.0)
-    return train_closed_loop_grpo(config, scenes=_scenarios(), eval_fn=lambda a, c: {"cls": 0.5}, settings=settings)
+    return train_closed_loop_grpo(
+        config, scenes=_scenarios(), eval_fn=lambda a, c: {"cls": 0.5}, settings=settings
+    )
 
 
 def test_closed_loop_grpo_updates_and_resumes_to_the_same_parameters(tmp_path):

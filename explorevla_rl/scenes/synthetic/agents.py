@@ -29,6 +29,7 @@ from explorevla_rl.scenes.synthetic.planner import DT_S, NUM_FRAMES, IDMParams, 
 from explorevla_rl.scenes.synthetic.roads import AgentLane, RoadMap, curve_speed_limit
 from explorevla_rl.schema import AgentClass
 
+
 def _times(num_frames: int) -> np.ndarray:
     return np.arange(num_frames) * DT_S
 
@@ -306,7 +307,8 @@ def spawn_agents(road: RoadMap, rng: np.random.Generator, *, ego_v_mps: float,
     if road.road_type == "intersection":
         if red_by_group is None or red_by_group.shape[-1] < num_frames:
             got = None if red_by_group is None else tuple(red_by_group.shape)
-            raise ValueError(f"an intersection needs its light states red_by_group [2, {num_frames}], got {got}")
+            raise ValueError(f"an intersection needs its light states red_by_group [2, {num_frames}], "
+                             f"got {got}")
         agents = _intersection_agents(road, rng, ego_v_mps, red_by_group[:, :num_frames], num_frames)
     else:
         agents = _corridor_agents(road, rng, ego_v_mps, num_frames)

@@ -118,8 +118,8 @@ def plans_of_dataset(path: str | os.PathLike, split: str | None = None) -> list[
             raise ValueError(f"scene {e['token']!r} of {path} matches no scene of dataset seed {seed} with "
                              f"{len(entries)} scenes; was the dataset edited after `scenes generate`?")
         plans.append(ScenePlan(index=index, seed=scene_seed(seed, index), road_type=e["scene_type"],
-                               split=e["split"], log_name=e["log_name"], timestamp_us=int(e["start_ns"]) // 1000,
-                               token=e["token"]))
+                               split=e["split"], log_name=e["log_name"],
+                               timestamp_us=int(e["start_ns"]) // 1000, token=e["token"]))
     return plans
 
 

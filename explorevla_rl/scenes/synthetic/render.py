@@ -115,13 +115,15 @@ def scene_map(scene) -> dict:
         if layer[q] >= 0 and nv[q] >= 3:
             rings[int(layer[q])].append(xy[q, : nv[q]])
     road = rings[schema.MapLayer.ROADBLOCK] + rings[schema.MapLayer.INTERSECTION]
-    seg, dashed, along = marking_pieces(rings[schema.MapLayer.LANE], road + rings[schema.MapLayer.CARPARK_AREA])
+    drivable = road + rings[schema.MapLayer.CARPARK_AREA]
+    seg, dashed, along = marking_pieces(rings[schema.MapLayer.LANE], drivable)
     tree = cKDTree(seg.mean(axis=1)) if len(seg) else None
     return {"road": road, "carpark": rings[schema.MapLayer.CARPARK_AREA], "segments": seg, "dashed": dashed,
             "along": along, "tree": tree}
 
 
-def marking_pieces(lanes: list[np.ndarray], drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def marking_pieces(lanes: list[np.ndarray],
+                   drivable: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The lane markings the camera draws, cut into pieces of at most `PIECE_M`: their segments
     ``[P, 2, 2]``, whether each is dashed ``[P]`` (between lanes; solid on the road edge) and where along
     its marking each piece starts ``[P]`` (metres: the dash pattern's phase)."""
@@ -239,7 +241,8 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
         on_dash = ~md["dashed"][cand] | ((np.floor(along / DASH_M) % 3) == 0)
         footprint = t_ground[gi[near]] / camera_intrinsics(image_hw)[0, 0] * 1.5  # metres per pixel
         half = np.maximum(MARKING_HALF_WIDTH_M, footprint / 2)[:, None]
-        strength = (np.clip(MARKING_HALF_WIDTH_M / half, 0.0, 1.0) * ((dist < half) & on_dash & valid)).max(-1)
+        weight = np.clip(MARKING_HALF_WIDTH_M / half, 0.0, 1.0)
+        strength = (weight * ((dist < half) & on_dash & valid)).max(-1)
         colour[near] = colour[near] * (1 - strength[:, None]) + MARKING[None] * strength[:, None]
     rgb[gi] = colour
     depth[gi] = np.minimum(t_ground[gi], MAX_DEPTH_M)
