@@ -7,7 +7,8 @@ start, agents and lights; `scenes.synthetic.world.build_world`), then makes it l
   straights and arms, `scenes.synthetic.roads.build_road(lookahead_m=...)`);
 * every agent's planned motion (its *plan*) runs for the episode plus the planner's 5 s horizon (the same
   agents from the same draws, `spawn_agents(num_frames=...)`); its first 51 frames are the logged
-  scene's agents (to a few millimetres on curves, where the longer lanes are resampled);
+  scene's agents (to a few millimetres on curves, where the longer lanes are resampled; a pedestrian
+  crossing a curve up to 6 cm);
 * the lights run their phase cycle on (`sim.lights.extend_schedule`);
 * the world's expert drives the whole episode (the same IDM as the scene's expert, against the plans):
   its progress is the route the ego is asked to complete;
@@ -45,8 +46,8 @@ DT_S = schema.CONTEXT_INTERVAL_S  # the world's clock: 10 Hz
 PLAN_HORIZON_S = 5.0  # the log runs this far past the episode (a planner's lookahead at its last step)
 _ROAD_SPEED_MPS = 25.0  # road length added per second of episode
 _SAME_START_M = 1e-6  # the rebuilt road's route must meet the logged one at the ego's start
-_SAME_AGENTS_M = 5e-2  # ... and its agents the logged ones over the first seconds (a pedestrian crossing a
-# curve starts from sidewalk points that the longer, resampled sidewalks move by about a centimetre)
+_SAME_AGENTS_M = 0.25  # ... and its agents the logged ones over the first seconds (a pedestrian crossing a
+# curve starts from sidewalk points that the longer, resampled sidewalks move: up to 6.3 cm in 325 scenes)
 _MOVER_CLASSES = (schema.AgentClass.VEHICLE, schema.AgentClass.BICYCLE)
 
 
