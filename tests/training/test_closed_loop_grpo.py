@@ -1,5 +1,6 @@
 """Closed-loop GRPO end to end on a tiny model: episodes of groups, advantages per episode, resume."""
 
+import pytest
 import torch
 
 from explorevla_rl.sim.scenario import build_scenario
@@ -51,12 +52,23 @@ def _train(config):
     )
 
 
-def test_closed_loop_grpo_updates_and_resumes_to_the_same_parameters(tmp_path):
+def test_closed_loop_grpo_logs_its_episodes_and_updates_the_adapters(tmp_path):
+    config = _setup(tmp_path, steps=1, checkpoint_every=0)
+    summary = _train(config)
+    last = summary["history"][-1]
+    for key in ("closed_loop/cls", "closed_loop/route_completion", "loss/objective", "policy/ess",
+                "train/steps_per_episode"):
+        assert key in last
+    assert 1 <= last["train/steps_per_episode"] <= 2  # 1 s episodes: at most two 0.5 s steps
+    trained = read_training_state(config.checkpoint_path)["trainable"]
+    # peft starts every adapter's B matrix at zero: an update moves them
+    assert any(bool(v.abs().sum() > 0) for k, v in trained.items() if "lora_B" in k)
+
+
+@pytest.mark.slow  # three short training runs
+def test_closed_loop_grpo_resumes_to_the_same_parameters(tmp_path):
     config = _setup(tmp_path)
-    first = _train(config)
-    assert [h["step"] for h in first["history"]] == [1, 2]
-    for key in ("closed_loop/cls", "loss/objective", "policy/ess", "train/steps_per_episode"):
-        assert key in first["history"][-1]
+    _train(config)
     done = read_training_state(config.checkpoint_path)["trainable"]
     # a run stopped after one step and resumed ends with the same adapters
     other = config.replace(out_dir=str(tmp_path / "other"), stop_after=1)
