@@ -314,7 +314,11 @@ class Renderer:
         # marking grids, flattened
         seg, seg_off = _cat_offsets([g.segments for g in grids])
         f32 = torch.float32  # road-frame coordinates are within a few km: float32 is exact to a millimetre
-        self._seg = torch.tensor(seg, dtype=f32, device=dev)
+        seg_t = torch.tensor(seg, dtype=f32, device=dev)  # [P, 2, 2]: separate contiguous columns are faster
+        self._seg_a = (seg_t[:, 0, 0].contiguous(), seg_t[:, 0, 1].contiguous())
+        self._seg_d = ((seg_t[:, 1, 0] - seg_t[:, 0, 0]).contiguous(), (seg_t[:, 1, 1] - seg_t[:, 0, 1]).contiguous())
+        len2 = (self._seg_d[0] * self._seg_d[0] + self._seg_d[1] * self._seg_d[1]).clamp(min=1e-12)
+        self._seg_len2, self._seg_len = len2, torch.sqrt(len2)
         self._dashed = torch.tensor(np.concatenate([g.dashed for g in grids]), device=dev)
         self._along = torch.tensor(np.concatenate([g.along for g in grids]), dtype=f32, device=dev)
         cell, cell_off = _cat_offsets([g.cell.reshape(-1) for g in grids])
@@ -367,15 +371,15 @@ class Renderer:
         row = q.div(Gn, rounding_mode="floor")
         cand = self._slots[self._slot_off[scn][row] + slot.reshape(-1)[q]].to(torch.int64)  # [Q, K]
         qi, k = (cand >= 0).nonzero(as_tuple=True)  # (point, piece) pairs
-        piece = self._seg_off[scn][row[qi]] + cand[qi, k]
-        point = road_xy.reshape(-1, 2)[q[qi]]  # [R, 2]
-        a = self._seg[piece, 0]
-        d = self._seg[piece, 1] - a
-        len2 = (d * d).sum(-1).clamp(min=1e-12)
-        rel = point - a
-        tt = ((rel * d).sum(-1) / len2).clamp(0.0, 1.0)
-        dist = torch.linalg.vector_norm(rel - tt[:, None] * d, dim=-1)
-        along = self._along[piece] + tt * torch.sqrt(len2)
+        piece = self._seg_off[scn][row[qi]] + cand[qi, k]  # [R]
+        point = q[qi]
+        rx = road_xy[..., 0].reshape(-1)[point] - self._seg_a[0][piece]
+        ry = road_xy[..., 1].reshape(-1)[point] - self._seg_a[1][piece]
+        dx, dy = self._seg_d[0][piece], self._seg_d[1][piece]
+        tt = ((rx * dx + ry * dy) / self._seg_len2[piece]).clamp(0.0, 1.0)
+        ex, ey = rx - tt * dx, ry - tt * dy
+        dist = torch.sqrt(ex * ex + ey * ey)
+        along = self._along[piece] + tt * self._seg_len[piece]
         on_dash = ~self._dashed[piece] | (torch.floor(along / synthetic.DASH_M) % 3 == 0)
         g = q[qi] % Gn
         value = torch.where(
@@ -428,29 +432,27 @@ class Renderer:
         rz = _nonzero(self._ray_z)[None, None, :]  # [1, 1, H]
         tz1, tz2 = (0.0 - synthetic.CAMERA_Z_M) / rz, (hh - synthetic.CAMERA_Z_M) / rz
         tzn, tzf = torch.minimum(tz1, tz2), torch.maximum(tz1, tz2)  # [n, A, H]
-        t_xy_near = torch.maximum(txn, tyn)  # [n, A, W]
+        # the entry face: a side (x or y of the box, per column) or the top (per row); culled boxes enter at inf
         x_face = txn >= tyn
-        t_far = torch.minimum(torch.minimum(txf, tyf)[:, :, None, :], tzf[..., None])  # [n, A, H, W]
-        z_face = tzn[..., None] > t_xy_near[:, :, None, :]
-        t_near = torch.where(z_face, tzn[..., None], t_xy_near[:, :, None, :])
-        hit = (t_near <= t_far) & (t_near > 0.05) & keep[..., None, None]
-        t_hit = torch.where(hit, t_near, torch.full_like(t_near, math.inf))
+        t_xy_near = torch.where(keep[..., None], torch.maximum(txn, tyn), math.inf)
+        t_near = torch.maximum(t_xy_near[:, :, None, :], tzn[..., None])  # [n, A, H, W]
+        t_far = torch.minimum(torch.minimum(txf, tyf)[:, :, None, :], tzf[..., None])
+        t_hit = torch.where((t_near <= t_far) & (t_near > 0.05), t_near, math.inf)
         depth, best = t_hit.min(1)  # [n, H, W]
-        pick = best[:, None]
-        zf = torch.gather(z_face, 1, pick)[:, 0]  # [n, H, W]
-        xf = torch.gather(x_face[:, :, None, :].expand(-1, -1, H, -1), 1, pick)[:, 0]
-        dxv = torch.gather(dxb[:, :, None, :].expand(-1, -1, H, -1), 1, pick)[:, 0]
-        dyv = torch.gather(dyb[:, :, None, :].expand(-1, -1, H, -1), 1, pick)[:, 0]
-        cb = torch.gather(cy_[:, :, None, None].expand(-1, -1, H, W), 1, pick)[:, 0]
-        sb = torch.gather(sy_[:, :, None, None].expand(-1, -1, H, W), 1, pick)[:, 0]
-        nlx = torch.where(xf, -torch.sign(dxv), torch.zeros_like(dxv))
-        nly = torch.where(xf, torch.zeros_like(dyv), -torch.sign(dyv))
-        nx, ny = cb * nlx - sb * nly, sb * nlx + cb * nly
-        lam = torch.where(zf, self._light[2].expand_as(nx), nx * self._light[0] + ny * self._light[1]).clamp(
-            0.0, 1.0
-        )
-        base = self._class_colour[torch.gather(cls[:, :, None, None].expand(-1, -1, H, W), 1, pick)[:, 0]]
-        return depth, base * (0.45 + 0.55 * lam)[..., None]
+        # Lambert shading of the side faces per column (the face normal in the ego frame), then per pixel
+        zero = torch.zeros_like(dxb)
+        nlx = torch.where(x_face, -torch.sign(dxb), zero)
+        nly = torch.where(x_face, zero, -torch.sign(dyb))
+        c3, s3 = cy_[..., None], sy_[..., None]
+        side = (c3 * nlx - s3 * nly) * self._light[0] + (s3 * nlx + c3 * nly) * self._light[1]  # [n, A, W]
+        flat = best.reshape(n, H * W)
+        pixel = torch.arange(H * W, device=dev)
+        col, row = pixel % W, pixel.div(W, rounding_mode="floor")
+        at_col = flat * W + col  # [n, H W] into [n, A W]
+        top = tzn.reshape(n, -1).gather(1, flat * H + row) > t_xy_near.reshape(n, -1).gather(1, at_col)
+        lam = torch.where(top, self._light[2], side.reshape(n, -1).gather(1, at_col)).clamp(0.0, 1.0)
+        base = self._class_colour[cls.gather(1, flat)]  # [n, H W, 3]
+        return depth, (base * (0.45 + 0.55 * lam)[..., None]).reshape(n, H, W, 3)
 
     @torch.no_grad()
     def render(
