@@ -316,7 +316,7 @@ class Renderer:
         f32 = torch.float32  # road-frame coordinates are within a few km: float32 is exact to a millimetre
         seg_t = torch.tensor(seg, dtype=f32, device=dev)  # [P, 2, 2]: separate contiguous columns are faster
         self._seg_a = (seg_t[:, 0, 0].contiguous(), seg_t[:, 0, 1].contiguous())
-        self._seg_d = ((seg_t[:, 1, 0] - seg_t[:, 0, 0]).contiguous(), (seg_t[:, 1, 1] - seg_t[:, 0, 1]).contiguous())
+        self._seg_d = tuple((seg_t[:, 1, i] - seg_t[:, 0, i]).contiguous() for i in (0, 1))
         len2 = (self._seg_d[0] * self._seg_d[0] + self._seg_d[1] * self._seg_d[1]).clamp(min=1e-12)
         self._seg_len2, self._seg_len = len2, torch.sqrt(len2)
         self._dashed = torch.tensor(np.concatenate([g.dashed for g in grids]), device=dev)
@@ -432,7 +432,7 @@ class Renderer:
         rz = _nonzero(self._ray_z)[None, None, :]  # [1, 1, H]
         tz1, tz2 = (0.0 - synthetic.CAMERA_Z_M) / rz, (hh - synthetic.CAMERA_Z_M) / rz
         tzn, tzf = torch.minimum(tz1, tz2), torch.maximum(tz1, tz2)  # [n, A, H]
-        # the entry face: a side (x or y of the box, per column) or the top (per row); culled boxes enter at inf
+        # the entry face: a side (x or y of the box, per column) or the top (per row); culled boxes: at inf
         x_face = txn >= tyn
         t_xy_near = torch.where(keep[..., None], torch.maximum(txn, tyn), math.inf)
         t_near = torch.maximum(t_xy_near[:, :, None, :], tzn[..., None])  # [n, A, H, W]
