@@ -223,7 +223,7 @@ class ClosedLoopEnv(EnvBase):
         command = o["command"]
         state = schema.ego_state_features(o["velocity_mps"], o["acceleration_mps2"], command)
         out = TensorDict(
-            {schema.IMAGE_KEY: o["image"].clone(), schema.STATE_KEY: state, schema.COMMAND_KEY: command},
+            {schema.IMAGE_KEY: o["image"], schema.STATE_KEY: state, schema.COMMAND_KEY: command},
             batch_size=self.batch_size,
             device=self.device,
         )

@@ -264,7 +264,8 @@ class ClosedLoopWorld:
         return self.ego[torch.arange(self.num_rows, device=self.device), self.frame]
 
     def observation(self) -> dict[str, Tensor]:
-        """What the policy sees now: camera frames, ego velocity and acceleration (body frame), command."""
+        """What the policy sees now: camera frames, ego velocity and acceleration (body frame), command
+        (copies: later steps do not change them)."""
         state = self.current_state()
         v = state[:, StateIndex.VELOCITY_X]
         first = self.frame == 0
@@ -272,7 +273,7 @@ class ClosedLoopWorld:
             first, state[:, StateIndex.ACCELERATION_Y], v * state[:, StateIndex.ANGULAR_VELOCITY]
         )
         return {
-            "image": self.images,
+            "image": self.images.clone(),
             "velocity_mps": torch.stack([v, state[:, StateIndex.VELOCITY_Y]], -1),
             "acceleration_mps2": torch.stack([state[:, StateIndex.ACCELERATION_X], acc_y], -1),
             "command": self.command.clone(),
