@@ -1,8 +1,8 @@
 """Closed-loop evaluation: drive a policy through every scenario of a split in `ClosedLoopEnv` and score it.
 
-A policy is ``"expert"`` (the world's privileged planner, `sim.expert`), ``"constant_velocity"``, a
-checkpoint (a stage-1 directory or a GRPO ``last.pt``; its mean trajectory, TorchRL's DETERMINISTIC
-exploration type) or any TensorDict module writing ``"action"``. Scenarios run ``batch_size`` at a time,
+A policy is ``"expert"`` (the world's privileged planner, `sim.expert`), ``"constant_velocity"``,
+``"stop"``, a checkpoint (a stage-1 directory or a GRPO ``last.pt``; its mean trajectory, TorchRL's
+DETERMINISTIC exploration type) or any TensorDict module writing ``"action"``. Scenarios run ``batch_size`` at a time,
 each to its end; the summary averages the episode scores of `sim.world.ClosedLoopWorld.scores` over
 the scenarios (definitions in ``docs/closed_loop.md``) and counts the throughput in scene-steps per
 second (replanning steps of all scenarios, policy and rendering included, over wall-clock time).
@@ -35,9 +35,32 @@ from explorevla_rl.sim.scenario import Scenario
 from explorevla_rl.sim.source import ScenarioSet
 from explorevla_rl.sim.world import SCORE_KEYS, EndReason
 
-__all__ = ["BUILT_IN_POLICIES", "ClosedLoopExpert", "closed_loop_policy", "evaluate_closed_loop"]
+__all__ = ["BUILT_IN_POLICIES", "ClosedLoopExpert", "StopPolicy", "closed_loop_policy",
+           "evaluate_closed_loop"]
 
-BUILT_IN_POLICIES = ("expert", "constant_velocity")
+BUILT_IN_POLICIES = ("expert", "constant_velocity", "stop")
+
+
+class StopPolicy(TensorDictModuleBase):
+    """Stand still: every pose at the origin (the tracker brakes to a stop and stays there).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({schema.STATE_KEY: torch.zeros(2, 8)}, batch_size=[2])
+        >>> float(StopPolicy()(td)["action"].abs().sum())
+        0.0
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_keys = [schema.STATE_KEY]
+        self.out_keys = [schema.ACTION_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get(schema.STATE_KEY)
+        tensordict.set(schema.ACTION_KEY, state.new_zeros(*state.shape[:-1], schema.NUM_POSES, 3))
+        return tensordict
 
 
 class ClosedLoopExpert(TensorDictModuleBase):
@@ -74,6 +97,8 @@ def closed_loop_policy(
         from explorevla_rl.envs.baselines import ConstantVelocityPolicy
 
         return ConstantVelocityPolicy()
+    if isinstance(policy, str) and policy == "stop":
+        return StopPolicy()
     if isinstance(policy, str | Path):
         if not Path(policy).exists():
             raise FileNotFoundError(

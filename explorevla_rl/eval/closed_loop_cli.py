@@ -1,7 +1,7 @@
 """``explorevla-rl closed-loop``: drive a policy through a synthetic split in closed loop and score it.
 
-``--policy`` is ``expert`` (the world's privileged planner), ``constant_velocity`` or a checkpoint (a
-stage-1 directory or a GRPO ``last.pt``). The non-reactive world (the log replayed) always runs;
+``--policy`` is ``expert`` (the world's privileged planner), ``constant_velocity``, ``stop`` or a
+checkpoint (a stage-1 directory or a GRPO ``last.pt``). The non-reactive world (the log replayed) always runs;
 ``--reactive`` also runs the reactive one (IDM agents that see the ego). Prints and writes (``--json``)
 
     {"num_scenes", "cls_nr", "cls_r", "route_completion", "collision_rate", "offroad_rate",
@@ -140,7 +140,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--policy",
         required=True,
-        help="expert, constant_velocity, a stage-1 checkpoint directory or a GRPO last.pt",
+        help="expert, constant_velocity, stop, a stage-1 checkpoint directory or a GRPO last.pt",
     )
     parser.add_argument("--reactive", action="store_true", help="also run with reactive agents (CLS-R)")
     parser.add_argument("--split", default="test")
