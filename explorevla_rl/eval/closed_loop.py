@@ -2,10 +2,11 @@
 
 A policy is ``"expert"`` (the world's privileged planner, `sim.expert`), ``"constant_velocity"``,
 ``"stop"``, a checkpoint (a stage-1 directory or a GRPO ``last.pt``; its mean trajectory, TorchRL's
-DETERMINISTIC exploration type) or any TensorDict module writing ``"action"``. Scenarios run ``batch_size`` at a time,
-each to its end; the summary averages the episode scores of `sim.world.ClosedLoopWorld.scores` over
-the scenarios (definitions in ``docs/closed_loop.md``) and counts the throughput in scene-steps per
-second (replanning steps of all scenarios, policy and rendering included, over wall-clock time).
+DETERMINISTIC exploration type) or any TensorDict module writing ``"action"``. Scenarios run
+``batch_size`` at a time, each to its end; the summary averages the episode scores of
+`sim.world.ClosedLoopWorld.scores` over the scenarios (definitions in ``docs/closed_loop.md``) and counts
+the throughput in scene-steps per second (replanning steps of all scenarios, policy and rendering
+included, over wall-clock time).
 
 Example:
     >>> from explorevla_rl.sim.scenario import build_scenario
