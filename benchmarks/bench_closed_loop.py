@@ -9,7 +9,11 @@ spent in the camera is timed inside it. Printed side by side (same process, same
   poses: the ratio of their per-frame times;
 * how long a scenario takes to build (rebuilding the scene, its 20 s log, the render maps).
 
-    python benchmarks/bench_closed_loop.py [--num-scenes 64] [--duration-s 15] [--json OUT]
+With ``--check SCENES`` it first compares, on the test split of a dataset written by `scenes generate`,
+the world's first step with the PDM scorer's simulation of the same trajectories (the logged expert, a
+slower and a bending one per scene) and its first camera frames with the stored ones.
+
+    python benchmarks/bench_closed_loop.py [--num-scenes 64] [--duration-s 15] [--check SCENES] [--json OUT]
 """
 
 from __future__ import annotations
@@ -53,15 +57,53 @@ def _drive(world, steps_cap: int | None = None) -> tuple[float, float, int, floa
     return seconds, spent[0], steps, cpu
 
 
+def check_against_logs(path: str, max_scenes: int = 40) -> dict:
+    """First-step states against `PDMScorer` (return_internals) and t0 / t0 - 0.5 s frames against the log."""
+    from explorevla_rl.scenes.dataset import SceneDataset
+    from explorevla_rl.scenes.scene import stack_scenes
+    from explorevla_rl.scoring import PDMScorer
+    from explorevla_rl.sim.source import ScenarioSet
+    from explorevla_rl.sim.world import ClosedLoopWorld
+
+    dataset, source = SceneDataset(path, split="test"), ScenarioSet(path, split="test")
+    n = min(max_scenes, len(source))
+    scenes = stack_scenes([dataset[i] for i in range(n)])
+    world = ClosedLoopWorld(source.batch(range(n)), rows=torch.arange(n).repeat_interleave(3),
+                            image_hw=tuple(scenes.camera_image.shape[-2:]))
+    expert = scenes.expert_poses.float()
+    k = torch.arange(1, 9, dtype=torch.float32)
+    bend = torch.stack([torch.zeros(8), 0.05 * k**2, 0.02 * k], -1)
+    actions = torch.stack([expert, expert * torch.tensor([0.7, 1.0, 1.0]), expert + bend], 1)  # [n, 3, 8, 3]
+    obs = world.observation()
+    frames = obs["image"][::3]  # [n, 2, 3, H, W]
+    same = (frames == scenes.camera_image).all(2).float().mean((0, 2, 3))  # [2]: t0 - 0.5 s, t0
+    world.step(actions.reshape(-1, 8, 3))
+    scorer = PDMScorer("v1", return_internals=True)(scenes, actions.double())["states"].reshape(-1, 41, 11)
+    W = world.substeps + 1
+    got, want = world.ego[:, :W], scorer[:, :W]
+    out = {"scenes": n, "rows": 3 * n, "max_xy_m": float((got[..., :2] - want[..., :2]).abs().max()),
+           "max_heading_rad": float((got[..., 2] - want[..., 2]).abs().max()),
+           "max_any_state": float((got - want).abs().max()),
+           "frame_pixels_identical_past": float(same[0]), "frame_pixels_identical_now": float(same[1])}
+    print(f"first step vs the PDM scorer on {n} logged scenes x 3 trajectories: max |xy| "
+          f"{out['max_xy_m']:.1e} m, heading {out['max_heading_rad']:.1e} rad, any state column "
+          f"{out['max_any_state']:.1e}")
+    print(f"camera vs the logged frames: {100 * out['frame_pixels_identical_now']:.2f} % of the pixels "
+          f"identical at t0, {100 * out['frame_pixels_identical_past']:.2f} % at t0 - 0.5 s")
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-scenes", type=int, default=64)
     parser.add_argument("--duration-s", type=float, default=15.0)
     parser.add_argument("--image-size", type=int, nargs=2, default=[64, 112])
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--check", default=None, help="a synthetic dataset to check the first step against")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    checks = check_against_logs(args.check) if args.check else None
 
     from explorevla_rl.scenes.synthetic.generate import plan_dataset
     from explorevla_rl.scenes.synthetic.render import render_camera, scene_map
@@ -92,6 +134,7 @@ def main() -> int:
         "load_avg_1min": os.getloadavg()[0],
         "build_s_per_scenario": build_s,
         "world_and_maps_s_per_scenario": maps_s,
+        "check": checks,
     }
     for mode, world in worlds.items():
         seconds, camera_s, steps, cpu = _drive(world)
