@@ -53,9 +53,11 @@ def _train(config):
 
 
 def test_closed_loop_grpo_logs_its_episodes_and_updates_the_adapters(tmp_path):
-    config = _setup(tmp_path, steps=1, checkpoint_every=0)
+    # a wide sampling std: the untrained model's episodes differ within a group (the advantage is not 0)
+    config = _setup(tmp_path, steps=1, checkpoint_every=0, min_log_std=0.5)
     summary = _train(config)
     last = summary["history"][-1]
+    assert last["advantage/abs_mean"] > 0
     for key in ("closed_loop/cls", "closed_loop/route_completion", "loss/objective", "policy/ess",
                 "train/steps_per_episode"):
         assert key in last
