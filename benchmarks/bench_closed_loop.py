@@ -13,7 +13,7 @@ With ``--check SCENES`` it first compares, on the test split of a dataset writte
 the world's first step with the PDM scorer's simulation of the same trajectories (the logged expert, a
 slower and a bending one per scene) and its first camera frames with the stored ones.
 
-    python benchmarks/bench_closed_loop.py [--num-scenes 64] [--duration-s 15] [--check SCENES] [--json OUT]
+    python benchmarks/bench_closed_loop.py [--num-scenes 64] [--threads 1] [--check SCENES] [--json OUT]
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
 import time
 
 import torch
@@ -98,8 +99,11 @@ def main() -> int:
     parser.add_argument("--num-scenes", type=int, default=64)
     parser.add_argument("--duration-s", type=float, default=15.0)
     parser.add_argument("--image-size", type=int, nargs=2, default=[64, 112])
-    parser.add_argument("--threads", type=int, default=2)
+    # one torch thread: the world's ops are small, and on a shared 2-core machine two OpenMP threads
+    # spent ten times longer synchronising than computing (benchmarks/results/closed_loop.md)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--check", default=None, help="a synthetic dataset to check the first step against")
+    parser.add_argument("--cache", default=None, help="a pickle of the built scenarios (reused)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -114,10 +118,16 @@ def main() -> int:
         : args.num_scenes
     ]
     start = time.perf_counter()
-    scenarios = [
-        build_scenario(seed=p.seed, road_type=p.road_type, duration_s=args.duration_s) for p in plans
-    ]
-    build_s = (time.perf_counter() - start) / len(scenarios)
+    if args.cache and os.path.exists(args.cache):
+        with open(args.cache, "rb") as f:
+            scenarios, build_s = pickle.load(f)
+    else:
+        scenarios = [build_scenario(seed=p.seed, road_type=p.road_type, duration_s=args.duration_s)
+                     for p in plans]
+        build_s = (time.perf_counter() - start) / len(scenarios)
+        if args.cache:
+            with open(args.cache, "wb") as f:
+                pickle.dump((scenarios, build_s), f)
     image_hw = tuple(args.image_size)
     start = time.perf_counter()
     worlds = {

@@ -407,7 +407,10 @@ class Renderer:
         by = (-s * dx + c * dy).float()
         yaw = (agent_pose[..., 2] - ego[:, 2:3]).float()
         reach = torch.linalg.vector_norm(size[..., :2], dim=-1) / 2
-        keep = agent_present & (bx + reach > 0.05) & (bx - reach < synthetic.MAX_DEPTH_M * 1.5)
+        # only boxes whose bounding circle reaches the camera's horizontal field of view (a wedge)
+        half_fov = math.radians(synthetic.HFOV_DEG) / 2
+        in_fov = by.abs() <= bx * math.tan(half_fov) + reach / math.cos(half_fov)
+        keep = agent_present & (bx + reach > 0.05) & (bx - reach < synthetic.MAX_DEPTH_M * 1.5) & in_fov
         A_vis = int(keep.sum(-1).max()) if keep.numel() else 0
         if A_vis == 0:
             return (torch.full((n, H, W), math.inf, device=dev), torch.zeros(n, H, W, 3, device=dev))
