@@ -29,6 +29,7 @@ SECTIONS = (
     ("world_model", "World model"),
     ("grpo", "GRPO step memory"),
     ("training", "GRPO training"),
+    ("closed_loop", "Closed loop"),
     ("scale", "Scale-out"),
     ("soak", "Soak test"),
     ("fuzz", "Fuzzing the readers"),
