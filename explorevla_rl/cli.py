@@ -30,6 +30,7 @@ _COMMAND_MODULES = (
     "explorevla_rl.world_model.commands",
     "explorevla_rl.training.commands",
     "explorevla_rl.eval.commands",
+    "explorevla_rl.eval.closed_loop_cli",
     "explorevla_rl.convert.commands",
 )
 #: what a command may raise on bad input: printed as one ``error:`` line (the traceback with ``--debug``)

@@ -35,6 +35,7 @@ REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 COLLECTOR_BACKENDS = ("process", "ray")
+ENVS = ("scene_replay", "closed_loop")
 
 
 @dataclass
@@ -60,6 +61,9 @@ class GRPOConfig:
     out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
     train_split: str = "train"  #: dataset split GRPO samples its scenes from
     eval_split: str = "test"  #: split scored before, during (eval_every) and after training
+    #: "scene_replay": one step per scene (the paper); "closed_loop": episodes in the closed-loop world
+    #: (`explorevla_rl.training.closed_loop_grpo`)
+    env: str = "scene_replay"
     # ---- sampling
     group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
     batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
@@ -160,6 +164,7 @@ class GRPOConfig:
         check_number("min_log_std", self.min_log_std, ge=-20.0, le=2.0, optional=True,
                      hint="a plausible log standard deviation (e.g. -1.5: a 0.22 m std), or None")
         check_number("lora_alpha", self.lora_alpha, gt=0)
+        _choice(self, "env", ENVS)
         _check_reward(self)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
