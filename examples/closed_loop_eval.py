@@ -70,6 +70,7 @@ def _stage2(run: Path, out: Path, seed: int, *, env: str, steps: int | None) -> 
         stage1_checkpoint=str(run / "stage1"),
         device="cpu",
         **({"steps": steps} if steps else {}),
+        **({"bc_coef": 0.0} if env == "closed_loop" else {}),  # no logged expert after the first step
     )
     if not (out_dir / "summary.json").is_file():
         print(f"training {name} seed {seed} -> {out_dir}", flush=True)

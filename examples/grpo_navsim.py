@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import defaults
+from explorevla_rl.choices import NOISE_MODELS
 from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
@@ -67,13 +68,15 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
-    p.add_argument("--steps", type=int, default=30, help="GRPO steps (collections)")
+    p.add_argument("--steps", type=int, default=None, help="GRPO steps (collections; default: the small_cpu preset's)")
     p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
     p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE, help="GRPO trajectories per scene")
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
+    p.add_argument("--noise", choices=NOISE_MODELS, default=None,
+                   help="exploration noise (default: the small_cpu preset's, kinematic; per_pose is the paper's)")
     p.add_argument("--min-log-std", type=float, default=None,
-                   help="floor on the policy's sampling log-std (default: the small_cpu preset's)")
+                   help="floor on the sampling log-std of --noise per_pose (default: the small_cpu preset's)")
     p.add_argument("--reward", choices=REWARDS, default="safety_gated",
                    help="GRPO reward: PDMS + gated bonus, PDMS alone, or the bonus alone")
     p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N,
@@ -131,12 +134,13 @@ def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, ou
     scenes = args.scenes_per_step
     minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
     values: dict[str, object] = dict(
-        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir), steps=args.steps,
+        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir),
         group_size=args.group_size, batch_size=scenes * args.group_size,
         minibatch_size=minibatch_scenes * args.group_size, reward=args.reward, seed=args.seed,
         device=str(device), resume=True, progress=not args.no_progress)
-    if args.learning_rate is not None:
-        values["learning_rate"] = args.learning_rate
+    for name in ("steps", "learning_rate", "noise"):  # given on the command line, else the preset's
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
     if args.min_log_std is not None:
         values["min_log_std"] = args.min_log_std
     values.update(changes)
@@ -177,9 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name, checkpoint in (("stage1", stage1_dir), ("stage2", Path(summary["checkpoint"]))):
         model = load_policy_model(checkpoint, device=device)
-        torch.manual_seed(args.seed)  # the same best-of-N draws for both stages
         results[name] = evaluate(model, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
-                                 return_trajectories=True)
+                                 seed=args.seed, return_trajectories=True)  # the same draws for both stages
     best = f"best_of_{args.best_of_n}"
     table = markdown_table({"stage 1 (imitation)": results["stage1"], "stage 2 (GRPO)": results["stage2"],
                             f"stage 1, best of {args.best_of_n}†": results["stage1"][best],
@@ -194,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     k = min(args.num_plots, len(test_scenes))
     plots = plot_comparison(test_scenes.batch(list(range(k))),
                             {"stage 1": results["stage1"]["trajectories"][:k],
-                             "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots")
+                             "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots",
+                            version=config.pdm_version)
     scalars = Path(config.out_dir) / "logs" / config.exp_name / "scalars"
     if scalars.is_dir():  # the run's CSV logs (logger="csv")
         plots.append(plot_training_curves(scalars, out / "plots" / "curves.png", evals=summary["evals"],

@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import numbers
 
@@ -114,4 +115,26 @@ def finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def json_object(text: str) -> dict:
+    """An ``argparse`` ``type=`` for dict flags: a JSON object, else the usual argparse error (exit 2).
+
+    Example:
+        >>> parser = argparse.ArgumentParser(prog="x", exit_on_error=False)
+        >>> _ = parser.add_argument("--noise-settings", type=json_object)
+        >>> parser.parse_args(["--noise-settings", '{"speed_std_mps": [0.5]}']).noise_settings
+        {'speed_std_mps': [0.5]}
+        >>> parser.parse_args(["--noise-settings", "speed=0.5"])
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentError: argument --noise-settings: 'speed=0.5' is not a JSON object (e.g. '{"name": 1.0}')
+    """
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object (e.g. '{{\"name\": 1.0}}')")
     return value

@@ -30,6 +30,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from explorevla_rl import schema
 from explorevla_rl.distributed.functional import shard_bounds
 from explorevla_rl.envs.sampling import RandomSampler, Shard
+from explorevla_rl.policies.distribution import action_from_noise, noise_shape_of
 
 __all__ = ["SharedNoisePolicy", "StepShardSampler"]
 
@@ -125,7 +126,7 @@ class SharedNoisePolicy(TensorDictModuleBase):
         dist = prob.get_dist(tensordict)  # a TrajectoryDistribution, or a user's Independent(Normal)
         # a TrajectoryDistribution turns standard-normal noise into trajectories itself; a plain Gaussian
         # is loc + scale * noise
-        noise_shape = getattr(dist, "noise_shape", dist.event_shape)
+        noise_shape = noise_shape_of(dist)
         loc = dist.mean
         if exploration_type() in (ExplorationType.RANDOM, None):
             rows = tensordict.batch_size.numel()
@@ -133,7 +134,7 @@ class SharedNoisePolicy(TensorDictModuleBase):
             eps = torch.randn((self.world_size * rows, *noise_shape), dtype=loc.dtype, device=loc.device,
                               generator=self._generator(loc.device))  # [W n, K]
             eps = eps[start:stop].reshape(*dist.batch_shape, *noise_shape)
-            action = dist.from_noise(eps) if hasattr(dist, "from_noise") else loc + dist.stddev * eps
+            action = action_from_noise(dist, eps)
         else:
             action = loc
         action = action.detach()

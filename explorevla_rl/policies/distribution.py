@@ -32,7 +32,7 @@ from torch import distributions as D
 
 from explorevla_rl.policies.noise import NoiseModel, PerPoseNoise
 
-__all__ = ["TrajectoryDistribution"]
+__all__ = ["TrajectoryDistribution", "action_from_noise", "noise_shape_of"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -116,6 +116,21 @@ class TrajectoryDistribution(D.Distribution):
         """How far this mean moved from ``other``'s in directions ``other`` does not explore, ``[*R, P, 3]``.
         """
         return self.noise.hold_residual(self.loc, other.loc)
+
+
+def noise_shape_of(dist: D.Distribution) -> torch.Size:
+    """The standard-normal noise one sample of ``dist`` takes: ``[K]`` coefficients of a
+    `TrajectoryDistribution`, the event shape ``[P, 3]`` of a plain Gaussian (a user's actor)."""
+    return getattr(dist, "noise_shape", dist.event_shape)
+
+
+def action_from_noise(dist: D.Distribution, eps: Tensor) -> Tensor:
+    """The trajectories ``[*R, P, 3]`` that standard-normal noise ``eps`` ``[*R, *noise_shape_of(dist)]``
+    gives: a `TrajectoryDistribution` maps it through its noise model, a plain Gaussian is
+    ``mean + stddev * eps``. Shared noise (seeded, sharded, fixed probe noise) goes through here."""
+    if isinstance(dist, TrajectoryDistribution):
+        return dist.from_noise(eps)
+    return dist.mean + dist.stddev * eps
 
 
 @D.register_kl(TrajectoryDistribution, TrajectoryDistribution)

@@ -532,12 +532,24 @@ def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor
         raise ValueError("actor= has no parameter that requires grad: nothing would train")
     if config.min_log_std is not None:
         raise ValueError(f"min_log_std={config.min_log_std} floors the built-in model's std; with your own "
-                         "actor= set min_log_std=None (the small_cpu preset sets -2.0) and bound the std in "
-                         "the actor itself")
+                         "actor= set min_log_std=None (small_cpu sets -2.0 with noise='per_pose') and bound "
+                         "the std in the actor itself")
+    if config.hold_coef > 0 and not _samples_trajectory_noise(actor):
+        raise ValueError(f"hold_coef={config.hold_coef} holds the mean in the directions a trajectory noise model "
+                         "does not explore, and the actor's distribution is not a TrajectoryDistribution; set "
+                         "hold_coef=0, or build the actor with explorevla_rl.policies.make_trajectory_actor")
     if config.kl_coef > 0 and reference_actor is None and not has_adapters(actor):
         raise ValueError(f"kl_coef={config.kl_coef} needs a reference policy: actor= has no LoRA adapters to "
                          "disable, so pass reference_actor= (e.g. copy.deepcopy(actor).requires_grad_(False) "
                          "before training) or set kl_coef=0")
+
+
+def _samples_trajectory_noise(actor: nn.Module) -> bool:
+    """Whether ``actor``'s distribution (TorchRL's ``distribution_class``) is a `TrajectoryDistribution`."""
+    from explorevla_rl.policies.distribution import TrajectoryDistribution
+
+    classes = [getattr(m, "distribution_class", None) for m in actor.modules()]
+    return any(isinstance(c, type) and issubclass(c, TrajectoryDistribution) for c in classes)
 
 
 def build_advantage(config: GRPOConfig) -> nn.Module:

@@ -187,13 +187,18 @@ def train_closed_loop_grpo(
             f"collector_workers={config.collector_workers}: closed-loop GRPO steps its world in "
             "this process; set collector_workers=0"
         )
+    if config.bc_coef > 0:
+        raise ValueError(
+            f"bc_coef={config.bc_coef}: behaviour cloning needs a logged expert trajectory for every row, "
+            "and a closed-loop episode leaves the log after its first step; set bc_coef=0 (--bc-coef 0)"
+        )
     device = builders.resolve_device(config.device)
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(config.seed)
     # ---- 1. the parts
     model, normalizer = builders.build_model(config, device)
-    actor = builders.build_actor(model)
+    actor = builders.build_actor(model, config)
     policy = SharedNoisePolicy(actor)
     source = (
         scenes
@@ -287,8 +292,11 @@ def train_closed_loop_grpo(
         )
         episodes = advantage_module(episodes)
         rows.set(schema.ADVANTAGE_KEY, episodes.get(schema.ADVANTAGE_KEY)[rows.get(EPISODE_KEY)])
-        if config.kl_coef > 0 and config.kl_estimator == "k3":
-            with torch.no_grad():
+        analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
+        with torch.no_grad():  # the reference once for every update
+            if analytic or config.hold_coef > 0:
+                rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
+            if config.kl_coef > 0 and not analytic:
                 rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
         outputs, grad_norms, skipped = [], [], 0
         found = guards.find_non_finite(rows)

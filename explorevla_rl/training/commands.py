@@ -29,14 +29,14 @@ from typing import Any
 
 from explorevla_rl.training import config as config_module
 from explorevla_rl.training.config import GRPOConfig, paper, small_cpu
-from explorevla_rl.validation import finite_float
+from explorevla_rl.validation import finite_float, json_object
 
 PRESETS = {"paper": paper, "small_cpu": small_cpu}
 _SKIP = ("extra",)
 #: fields whose value is one of a fixed set (the flag lists them and refuses anything else)
 CHOICES = {"pdm_version": config_module.PDM_VERSIONS, "kl_estimator": config_module.KL_ESTIMATORS,
            "advantage_scale": config_module.ADVANTAGE_SCALES, "logger": config_module.LOGGERS,
-           "collector_backend": config_module.COLLECTOR_BACKENDS}
+           "collector_backend": config_module.COLLECTOR_BACKENDS, "noise": config_module.NOISE_MODELS}
 _FIELD = re.compile(r"^\s+(\w+):[^=]+=.*?(?:#:\s*(.*))?$")
 _COMMENT = re.compile(r"^\s+#:\s?(.*)$")
 
@@ -122,6 +122,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         elif kind is bool:
             group.add_argument(_flag(field.name), action=argparse.BooleanOptionalAction, default=None,
                                help=helptext)
+        elif typing.get_origin(kind) is dict:  # e.g. --noise-settings '{"speed_std_mps": [0.5, 0.25]}'
+            group.add_argument(_flag(field.name), type=json_object, default=None, metavar="JSON", help=helptext)
         elif typing.get_origin(kind) is tuple:
             group.add_argument(_flag(field.name), nargs="+", default=None, metavar="NAME", help=helptext)
         elif field.name in CHOICES:

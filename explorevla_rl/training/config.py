@@ -282,17 +282,24 @@ def paper(**overrides: Any) -> GRPOConfig:
 def small_cpu(**overrides: Any) -> GRPOConfig:
     """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
 
-    Keeps the paper's group size, clip range, KL coefficient, gate and bonus weight; smaller batches and
-    a LoRA rank below the tiny model's width. A well-trained stage-1 policy is a sharp Gaussian (std
-    ~0.04), so its G samples barely differ and the paper's lr 3e-6 did not move it in 30 steps; with a
-    floor on the sampling std (``min_log_std=-2.0``: std >= 0.135) the group spreads out and lr 1e-5
-    improved the test PDMS of one stage-1 checkpoint (89.9 -> 91.6 +- 0.5 over 3 GRPO seeds; lr 3e-5 or 60
-    steps overshoot) but not that of another, trained on another CPU (89.6 -> 89.6 +- 0.2), see
+    Keeps the paper's group size, clip range, gate and bonus weight; smaller batches and a LoRA rank
+    below the tiny model's width. Exploration is the kinematic noise model: each sampled trajectory is
+    the planned one with a smooth speed offset and a smooth direction offset (fixed stds), so every
+    sample is a drivable alternative plan; independent per-pose noise (``noise="per_pose"``, the
+    paper's sampling) breaks samples rather than varying plans. The policy is anchored to stage 1
+    (the analytic KL at 0.3, a hold penalty on the mean's moves that the noise does not explore, and
+    behaviour cloning on the logged expert), because on the synthetic world unanchored GRPO trades
+    rare safety failures for small progress gains as it trains longer. ``noise="per_pose"`` floors the
+    policy's own std instead (``min_log_std=-2.0`` unless given). What each choice measured:
     benchmarks/results/training.md. The paper's values stay in `paper`.
     """
     values: dict[str, Any] = dict(
-        batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
-        learning_rate=1e-5, min_log_std=-2.0, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=60, epochs=2,
+        learning_rate=5e-5, min_log_std=None, noise="kinematic", kl_coef=0.3, kl_estimator="analytic",
+        hold_coef=1.0, bc_coef=3.0, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        probe_every=10,
     )
+    if overrides.get("noise") == "per_pose" and "min_log_std" not in overrides:
+        values["min_log_std"] = -2.0  # per-pose noise uses the policy's own std, floored (std >= 0.135)
     values.update(overrides)
     return GRPOConfig(**values)

@@ -37,6 +37,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from explorevla_rl import schema
 from explorevla_rl.envs.scene_replay import scene_observation
+from explorevla_rl.policies.distribution import action_from_noise, noise_shape_of
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = ["ProbeSet"]
@@ -84,11 +85,11 @@ class ProbeSet:
         return int(self.scenes.batch_size[0])
 
     def _noise(self, dist: Any) -> torch.Tensor:
-        shape = (*dist.batch_shape, *dist.noise_shape)
+        shape = (*dist.batch_shape, *noise_shape_of(dist))
         if self._eps is None or self._eps.shape != shape:
             generator = torch.Generator().manual_seed(self.seed)
-            self._eps = torch.randn(shape, generator=generator, dtype=dist.loc.dtype)  # [B*G, K]
-        return self._eps.to(dist.loc.device)
+            self._eps = torch.randn(shape, generator=generator, dtype=dist.mean.dtype)  # [B*G, K]
+        return self._eps.to(dist.mean.device)
 
     def _score(self, rows: TensorDictBase, scenes: Scene) -> tuple[torch.Tensor, torch.Tensor | None]:
         out = self.reward(rows, scenes)
@@ -107,9 +108,9 @@ class ProbeSet:
             with set_exploration_type(ExplorationType.RANDOM):
                 rows = self.sample_obs.to(device)
                 dist = actor.get_dist(rows)
-                rows.set(schema.ACTION_KEY, dist.from_noise(self._noise(dist)).float())  # [B*G, P, 3]
+                rows.set(schema.ACTION_KEY, action_from_noise(dist, self._noise(dist)).float())  # [B*G, P, 3]
                 plan = self.plan_obs.to(device)
-                mean = dist.deterministic_sample[:: self.group_size]  # [B, P, 3]
+                mean = dist.mean[:: self.group_size]  # [B, P, 3]
                 plan.set(schema.ACTION_KEY, mean.float())
             reward, quality = self._score(rows, self.sample_scenes.to(device))
             plan_reward, plan_quality = self._score(plan, self.scenes.to(device))

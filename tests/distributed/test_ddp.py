@@ -3,9 +3,10 @@
 Tolerance: the ranks compute the same sums in other groupings (each rank's forward sees half the rows,
 DDP adds two half-batch gradient means, the loss diagnostics are averaged over ranks), so float32 results
 agree to rounding, not bit for bit: parameters within 1e-5 absolute after a few Adam steps (observed
-differences are below 1e-6), logged scalars within 1e-5 relative or 1e-5 absolute (the GRPO objective and
-the KL estimates are means of differences of log-probabilities of magnitude ~1e2, whose float32 rounding is
-~1e-5 absolute, and they sit near zero where only an absolute bound means anything). Both ranks end with
+differences are below 1e-6), logged scalars within 1e-4 relative or 1e-5 absolute (the GRPO objective and
+the KL estimates are means of differences of log-probabilities of magnitude ~1e2, and the kinematic noise
+model's log-probabilities go through a least-squares solve for its coefficients: float32 rounding of
+~2e-5 relative was observed; near zero only an absolute bound means anything). Both ranks end with
 the same parameters exactly (DDP hands them the same averaged gradients).
 """
 
@@ -16,7 +17,7 @@ from . import ddp_job
 from .launch import torchrun_job
 
 PARAM_ATOL = 1e-5
-SCALAR_RTOL = 1e-5
+SCALAR_RTOL = 1e-4
 SCALAR_ATOL = 1e-5
 
 

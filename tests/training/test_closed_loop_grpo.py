@@ -36,6 +36,7 @@ def _setup(tmp_path, **changes):
         learning_rate=1e-2,
         env="closed_loop",
         device="cpu",
+        bc_coef=0.0,  # the preset's behaviour cloning needs logged experts, which closed loop lacks
     )
     values.update(changes)
     return small_cpu(**values)
@@ -54,7 +55,7 @@ def _train(config):
 
 def test_closed_loop_grpo_logs_its_episodes_and_updates_the_adapters(tmp_path):
     # a wide sampling std: the untrained model's episodes differ within a group (the advantage is not 0)
-    config = _setup(tmp_path, steps=1, checkpoint_every=0, min_log_std=0.5)
+    config = _setup(tmp_path, steps=1, checkpoint_every=0, noise="per_pose", min_log_std=0.5)
     summary = _train(config)
     last = summary["history"][-1]
     assert last["advantage/abs_mean"] > 0
@@ -78,3 +79,10 @@ def test_closed_loop_grpo_resumes_to_the_same_parameters(tmp_path):
     _train(other.replace(stop_after=None, resume=True))
     resumed = read_training_state(other.checkpoint_path)["trainable"]
     assert all(torch.equal(done[k], resumed[k]) for k in done)
+
+
+def test_closed_loop_grpo_refuses_behaviour_cloning(tmp_path):
+    # a closed-loop episode leaves the log after its first step: no expert trajectory for later rows
+    config = _setup(tmp_path, steps=1, bc_coef=1.0)
+    with pytest.raises(ValueError, match=r"bc_coef=1\.0: behaviour cloning needs a logged expert.*set bc_coef=0"):
+        _train(config)

@@ -98,3 +98,14 @@ def test_grpo_trains_a_plugin_reward_chosen_on_the_command_line(installed_plugin
     assert last["reward/total"] == pytest.approx(last["reward/lane_centering"] + 0.5 * last["reward/pdms"])
     assert "advantage/bonus_share" in last  # PDMS is the quality part
     capsys.readouterr()
+
+
+def test_noise_flags_choose_the_model_and_its_settings_as_json():
+    config = config_from_args(_parse("--preset", "small_cpu", "--noise", "kinematic",
+                                     "--noise-settings", '{"speed_std_mps": [0.5, 0.25]}'))
+    assert config.noise == "kinematic" and config.noise_settings == {"speed_std_mps": [0.5, 0.25]}
+    assert config_from_args(_parse("--preset", "small_cpu", "--noise", "per_pose")).min_log_std == -2.0
+    with pytest.raises(SystemExit):
+        _parse("--noise-settings", "speed=0.5")
+    with pytest.raises(ValueError, match=r"noise_settings \['width'\] are not settings of noise='kinematic'"):
+        config_from_args(_parse("--preset", "small_cpu", "--noise-settings", '{"width": 1}'))

@@ -19,7 +19,10 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     assert c.steps == 5 and c.seed == 3
     assert c.group_size == defaults.GROUP_SIZE and c.safety_delta == defaults.SAFETY_DELTA
     assert c.scenes_per_batch * c.group_size == c.batch_size
-    assert paper().min_log_std is None and c.min_log_std == -2.0 and c.learning_rate == 1e-5
+    assert paper().min_log_std is None and paper().noise == "per_pose"
+    assert c.noise == "kinematic" and c.min_log_std is None and c.kl_estimator == "analytic"
+    assert small_cpu(noise="per_pose").min_log_std == -2.0  # per-pose noise gets the preset's std floor
+    assert small_cpu(noise="per_pose", min_log_std=-1.0).min_log_std == -1.0
 
 
 @pytest.mark.parametrize(("changes", "match"), [

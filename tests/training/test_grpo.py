@@ -152,7 +152,7 @@ def _train_own(config):
 
 
 def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
-    own = dict(min_log_std=None, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
+    own = dict(hold_coef=0.0, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
     straight, actor = _train_own(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, **own))
     history = straight["history"]
     assert [h["step"] for h in history] == [1, 2, 3, 4, 5, 6]
@@ -171,8 +171,9 @@ def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp
 
 
 @pytest.mark.parametrize("changes, with_reference, match", [
-    (dict(), True, r"min_log_std=-2.0 floors the built-in model's std"),
-    (dict(min_log_std=None), False, r"kl_coef=0.01 needs a reference policy: .* pass reference_actor="),
+    (dict(noise="per_pose"), True, r"min_log_std=-2.0 floors the built-in model's std"),
+    (dict(kl_coef=0.01, hold_coef=0.0), False, r"kl_coef=0.01 needs a reference policy: .* pass reference_actor="),
+    (dict(), True, r"hold_coef=1.0 holds the mean .* is not a TrajectoryDistribution; set hold_coef=0"),
 ])
 def test_your_own_actor_is_refused_with_settings_that_cannot_train_it(tmp_path, changes, with_reference,
                                                                           match):
