@@ -68,13 +68,15 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
-    p.add_argument("--steps", type=int, default=None, help="GRPO steps (collections; default: the small_cpu preset's)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="GRPO steps (collections; default: the small_cpu preset's)")
     p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
     p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE, help="GRPO trajectories per scene")
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
     p.add_argument("--noise", choices=NOISE_MODELS, default=None,
-                   help="exploration noise (default: the small_cpu preset's, kinematic; per_pose is the paper's)")
+                   help="exploration noise (default: the small_cpu preset's, kinematic; per_pose is the "
+                        "paper's)")
     p.add_argument("--min-log-std", type=float, default=None,
                    help="floor on the sampling log-std of --noise per_pose (default: the small_cpu preset's)")
     p.add_argument("--reward", choices=REWARDS, default="safety_gated",

@@ -129,12 +129,12 @@ def json_object(text: str) -> dict:
         >>> parser.parse_args(["--noise-settings", "speed=0.5"])
         Traceback (most recent call last):
         ...
-        argparse.ArgumentError: argument --noise-settings: 'speed=0.5' is not a JSON object (e.g. '{"name": 1.0}')
+        argparse.ArgumentError: argument --noise-settings: 'speed=0.5' is not a JSON object like {"std": 0.5}
     """
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
         value = None
     if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object (e.g. '{{\"name\": 1.0}}')")
+        raise argparse.ArgumentTypeError(f'{text!r} is not a JSON object like {{"std": 0.5}}')
     return value

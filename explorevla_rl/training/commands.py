@@ -123,7 +123,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             group.add_argument(_flag(field.name), action=argparse.BooleanOptionalAction, default=None,
                                help=helptext)
         elif typing.get_origin(kind) is dict:  # e.g. --noise-settings '{"speed_std_mps": [0.5, 0.25]}'
-            group.add_argument(_flag(field.name), type=json_object, default=None, metavar="JSON", help=helptext)
+            group.add_argument(_flag(field.name), type=json_object, default=None, metavar="JSON",
+                               help=helptext)
         elif typing.get_origin(kind) is tuple:
             group.add_argument(_flag(field.name), nargs="+", default=None, metavar="NAME", help=helptext)
         elif field.name in CHOICES:

@@ -84,5 +84,6 @@ def test_closed_loop_grpo_resumes_to_the_same_parameters(tmp_path):
 def test_closed_loop_grpo_refuses_behaviour_cloning(tmp_path):
     # a closed-loop episode leaves the log after its first step: no expert trajectory for later rows
     config = _setup(tmp_path, steps=1, bc_coef=1.0)
-    with pytest.raises(ValueError, match=r"bc_coef=1\.0: behaviour cloning needs a logged expert.*set bc_coef=0"):
+    match = r"bc_coef=1\.0: behaviour cloning needs a logged expert.*set bc_coef=0"
+    with pytest.raises(ValueError, match=match):
         _train(config)

@@ -172,7 +172,8 @@ def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp
 
 @pytest.mark.parametrize("changes, with_reference, match", [
     (dict(noise="per_pose"), True, r"min_log_std=-2.0 floors the built-in model's std"),
-    (dict(kl_coef=0.01, hold_coef=0.0), False, r"kl_coef=0.01 needs a reference policy: .* pass reference_actor="),
+    (dict(kl_coef=0.01, hold_coef=0.0), False,
+     r"kl_coef=0.01 needs a reference policy: .* pass reference_actor="),
     (dict(), True, r"hold_coef=1.0 holds the mean .* is not a TrajectoryDistribution; set hold_coef=0"),
 ])
 def test_your_own_actor_is_refused_with_settings_that_cannot_train_it(tmp_path, changes, with_reference,
