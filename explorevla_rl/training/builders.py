@@ -537,7 +537,8 @@ def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor
     if config.hold_coef > 0 and not _samples_trajectory_noise(actor):
         raise ValueError(f"hold_coef={config.hold_coef} holds the mean in the directions a trajectory noise "
                          "model does not explore, and the actor's distribution is not a "
-                         "TrajectoryDistribution; set hold_coef=0, or build the actor with explorevla_rl.policies.make_trajectory_actor")
+                         "TrajectoryDistribution; set hold_coef=0, or build the actor with "
+                         "explorevla_rl.policies.make_trajectory_actor")
     if config.kl_coef > 0 and reference_actor is None and not has_adapters(actor):
         raise ValueError(f"kl_coef={config.kl_coef} needs a reference policy: actor= has no LoRA adapters to "
                          "disable, so pass reference_actor= (e.g. copy.deepcopy(actor).requires_grad_(False) "
