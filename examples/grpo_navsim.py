@@ -29,6 +29,8 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import defaults
+from explorevla_rl.choices import NOISE_MODELS
+from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, to_json
@@ -57,18 +59,26 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/grpo_navsim"), help="everything is written here")
     p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of the scenes in the test split")
+    p.add_argument("--extra-train-scenes", type=int, default=640,
+                   help="more training scenes after the --num-scenes; the test split stays the same 40 "
+                        "scenes. On 160 training scenes stage 1 memorises them and GRPO's gains there do not "
+                        "reach the test split (benchmarks/results/training.md)")
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
     p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
-    p.add_argument("--steps", type=int, default=30, help="GRPO steps (collections)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="GRPO steps (collections; default: the small_cpu preset's)")
     p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
     p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE, help="GRPO trajectories per scene")
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
+    p.add_argument("--noise", choices=NOISE_MODELS, default=None,
+                   help="exploration noise (default: the small_cpu preset's, kinematic; per_pose is the "
+                        "paper's)")
     p.add_argument("--min-log-std", type=float, default=None,
-                   help="floor on the policy's sampling log-std (default: the small_cpu preset's)")
+                   help="floor on the sampling log-std of --noise per_pose (default: the small_cpu preset's)")
     p.add_argument("--reward", choices=REWARDS, default="safety_gated",
                    help="GRPO reward: PDMS + gated bonus, PDMS alone, or the bonus alone")
     p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N,
@@ -91,10 +101,11 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent."""
     scenes_dir = args.out / "scenes"
     if not (scenes_dir / "index.json").is_file():
-        print(f"[1/5] generating {args.num_scenes} synthetic scenes in {scenes_dir}")
+        total = args.num_scenes + args.extra_train_scenes
+        print(f"[1/5] generating {total} synthetic scenes in {scenes_dir}")
         generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
-                         test_fraction=args.test_fraction, image_hw=MODEL_SIZES[args.model_size][1],
-                         progress=not args.no_progress)
+                         test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
+                         image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress)
     else:
         print(f"[1/5] using the scenes in {scenes_dir}")
     return scenes_dir
@@ -125,12 +136,13 @@ def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, ou
     scenes = args.scenes_per_step
     minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
     values: dict[str, object] = dict(
-        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir), steps=args.steps,
+        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir),
         group_size=args.group_size, batch_size=scenes * args.group_size,
         minibatch_size=minibatch_scenes * args.group_size, reward=args.reward, seed=args.seed,
         device=str(device), resume=True, progress=not args.no_progress)
-    if args.learning_rate is not None:
-        values["learning_rate"] = args.learning_rate
+    for name in ("steps", "learning_rate", "noise"):  # given on the command line, else the preset's
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
     if args.min_log_std is not None:
         values["min_log_std"] = args.min_log_std
     values.update(changes)
@@ -171,9 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name, checkpoint in (("stage1", stage1_dir), ("stage2", Path(summary["checkpoint"]))):
         model = load_policy_model(checkpoint, device=device)
-        torch.manual_seed(args.seed)  # the same best-of-N draws for both stages
         results[name] = evaluate(model, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
-                                 return_trajectories=True)
+                                 seed=args.seed, return_trajectories=True)  # the same draws for both stages
     best = f"best_of_{args.best_of_n}"
     table = markdown_table({"stage 1 (imitation)": results["stage1"], "stage 2 (GRPO)": results["stage2"],
                             f"stage 1, best of {args.best_of_n}†": results["stage1"][best],
@@ -188,7 +199,14 @@ def main(argv: list[str] | None = None) -> int:
     k = min(args.num_plots, len(test_scenes))
     plots = plot_comparison(test_scenes.batch(list(range(k))),
                             {"stage 1": results["stage1"]["trajectories"][:k],
-                             "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots")
+                             "stage 2": results["stage2"]["trajectories"][:k]}, out / "plots",
+                            version=config.pdm_version)
+    scalars = Path(config.out_dir) / "logs" / config.exp_name / "scalars"
+    if scalars.is_dir():  # the run's CSV logs (logger="csv")
+        plots.append(plot_training_curves(scalars, out / "plots" / "curves.png", evals=summary["evals"],
+                                          score="pdms" if config.pdm_version == "v1" else "epdms",
+                                          title=f"GRPO learning curves ({config.steps} steps, seed "
+                                                f"{config.seed}; the probe: fixed train scenes and noise)"))
     print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
     timing["plots_s"] = time.perf_counter() - t
 

@@ -81,7 +81,9 @@ class SceneReplayEnv(EnvBase):
 
     Shapes (keys of `explorevla_rl.schema`, N = B * G): observation ``IMAGE_KEY`` uint8 ``[N, T+1, 3, H, W]``,
     ``STATE_KEY`` float32 ``[N, 8]``, ``COMMAND_KEY`` int64 ``[N]``, ``LANGUAGE_KEY`` str ``[N]``,
-    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``; action
+    ``SCENE_INDEX_KEY`` / ``GROUP_ID_KEY`` int64 ``[N]``, `schema.PADDING_KEY` bool ``[N]``,
+    ``EXPERT_ACTION_KEY`` float32 ``[N, 8, 3]`` and ``EXPERT_VALID_KEY`` bool ``[N]`` (the logged expert
+    trajectory, for behaviour cloning; not an input of the policy); action
     ``"action"`` float32 ``[N, 8, 3]``; ``("next", "reward")`` float32 ``[N, 1]``;
     ``("next", "reward_terms", name)`` ``[N]`` per entry of the reward module. ``"reward"`` is the only
     reward key (``env.reward_key``); the terms are an observation (in ``observation_spec``; a reset
@@ -109,6 +111,7 @@ class SceneReplayEnv(EnvBase):
         self.group_size = group_size
         self.source: SceneSource = as_scene_source(scenes, split=split)
         self.reward_module = self._as_reward_module(reward)
+        self.reward_module.bind_source(self.source)  # terms may prepare the scenes once (PDMReward does)
         self.sampling = sampling
         self.sampler: SceneSampler = make_sampler(sampling, len(self.source), batch_size=num_scenes,
                                                   shard=shard, seed=seed)
@@ -145,6 +148,10 @@ class SceneReplayEnv(EnvBase):
                schema.SCENE_INDEX_KEY: Bounded(low=0, high=len(self.source) - 1, shape=n, dtype=torch.int64,
                                                device=dev),
                schema.GROUP_ID_KEY: Unbounded(shape=n, dtype=torch.int64, device=dev),
+               "expert": Composite(action=Unbounded(shape=(*n, schema.NUM_POSES, 3), dtype=torch.float32,
+                                                    device=dev),
+                                   valid=Categorical(2, shape=n, dtype=torch.bool, device=dev), shape=n,
+                                   device=dev),
                schema.PADDING_KEY: Categorical(2, shape=n, dtype=torch.bool, device=dev),
                schema.REWARD_TERMS_KEY[-1]: self.reward_module.terms_spec(n, device=dev)},
             shape=n, device=dev)
@@ -178,6 +185,10 @@ class SceneReplayEnv(EnvBase):
         out.set(schema.SCENE_INDEX_KEY, index.repeat_interleave(g).to(out.device))
         out.set(schema.GROUP_ID_KEY, group.repeat_interleave(g).to(out.device))
         out.set(schema.PADDING_KEY, padding.repeat_interleave(g).to(out.device))
+        valid = scenes.has_expert.reshape(b)  # [B]
+        expert = torch.where(valid[:, None, None], scenes.expert_poses, 0.0).to(torch.float32)  # [B, P, 3]
+        out.set(schema.EXPERT_ACTION_KEY, expert.repeat_interleave(g, dim=0).to(out.device))
+        out.set(schema.EXPERT_VALID_KEY, valid.repeat_interleave(g).to(out.device))
         # the reward terms are an observation: zeros until the step scores the rows
         out.set(schema.REWARD_TERMS_KEY[-1], self.observation_spec[schema.REWARD_TERMS_KEY[-1]].zero()
                 .to(out.device))
@@ -206,8 +217,9 @@ class SceneReplayEnv(EnvBase):
         scenes = self._scenes_of(tensordict.get(schema.SCENE_INDEX_KEY))
         rewards = self.reward_module(tensordict, scenes)  # reward [N, 1], reward_terms [N]
         obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
-                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY]
-        out = tensordict.select(*obs_keys)
+                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.EXPERT_ACTION_KEY,
+                    schema.EXPERT_VALID_KEY]
+        out = tensordict.select(*obs_keys, strict=False)  # the expert entries ride along when present
         out.update(rewards.to(out.device))
         done = torch.ones(n, 1, dtype=torch.bool, device=out.device)
         out.set(schema.DONE_KEY, done)

@@ -150,11 +150,12 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
     return model.eval()
 
 
-def build_actor(model: nn.Module) -> nn.Module:
-    """The trajectory policy (`explorevla_rl.policies.make_trajectory_actor`)."""
+def build_actor(model: nn.Module, config: GRPOConfig | None = None) -> nn.Module:
+    """The trajectory policy (`explorevla_rl.policies.make_trajectory_actor`) exploring with the config's
+    noise model (``config=None``: the per-pose Gaussian of the head)."""
     from explorevla_rl.policies import make_trajectory_actor
 
-    return make_trajectory_actor(model)
+    return make_trajectory_actor(model, noise=None if config is None else config.noise_model())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -486,18 +487,34 @@ def seed_collection(env: Any, collector: Any, seed: int) -> None:
     collector.set_seed(seed)
 
 
+def build_probe(config: GRPOConfig, env: Any, device: torch.device, *, seed: int) -> Any:
+    """The run's `ProbeSet`: the first ``probe_scenes`` training scenes, G samples each, the env's reward,
+    noise seeded with ``seed``."""
+    from explorevla_rl.training.probe import ProbeSet
+
+    count = min(config.probe_scenes, len(env.source))
+    scenes = env.source.batch(list(range(count)))
+    return ProbeSet(scenes, env.reward_module, group_size=config.group_size, seed=seed, device=device)
+
+
 # --------------------------------------------------------------------------------------------------
 # Loss and optimisation
 def build_loss(config: GRPOConfig, actor: nn.Module, *,
                reference_actor: nn.Module | None = None) -> nn.Module:
-    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and KL settings.
+    """`explorevla_rl.losses.GRPOLoss` with the config's clip range and anchors (KL, hold, behaviour cloning).
 
-    The KL reference is ``reference_actor`` when given, else the actor with its LoRA adapters disabled.
+    The reference is ``reference_actor`` when given, else the actor with its LoRA adapters disabled. The
+    behaviour-cloning error is scaled per coordinate by the model's ``pose_scale`` (as stage 1's L1).
     """
     from explorevla_rl.losses import GRPOLoss
 
+    model_config = next((m.config for m in actor.modules()
+                         if hasattr(getattr(m, "config", None), "pose_scale")), None)
+    bc_scale = None if model_config is None else torch.tensor(model_config.pose_scale, dtype=torch.float32)
     return GRPOLoss(actor, clip_epsilon=config.clip_epsilon, clip_epsilon_high=config.clip_epsilon_high,
-                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator, reference_actor=reference_actor)
+                    kl_coef=config.kl_coef, kl_estimator=config.kl_estimator, hold_coef=config.hold_coef,
+                    bc_coef=config.bc_coef, bc_scale=bc_scale,
+                    reference_actor=reference_actor)
 
 
 def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor: nn.Module | None) -> None:
@@ -515,12 +532,25 @@ def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor
         raise ValueError("actor= has no parameter that requires grad: nothing would train")
     if config.min_log_std is not None:
         raise ValueError(f"min_log_std={config.min_log_std} floors the built-in model's std; with your own "
-                         "actor= set min_log_std=None (the small_cpu preset sets -2.0) and bound the std in "
-                         "the actor itself")
+                         "actor= set min_log_std=None (small_cpu sets -2.0 with noise='per_pose') and bound "
+                         "the std in the actor itself")
+    if config.hold_coef > 0 and not _samples_trajectory_noise(actor):
+        raise ValueError(f"hold_coef={config.hold_coef} holds the mean in the directions a trajectory noise "
+                         "model does not explore, and the actor's distribution is not a "
+                         "TrajectoryDistribution; set hold_coef=0, or build the actor with "
+                         "explorevla_rl.policies.make_trajectory_actor")
     if config.kl_coef > 0 and reference_actor is None and not has_adapters(actor):
         raise ValueError(f"kl_coef={config.kl_coef} needs a reference policy: actor= has no LoRA adapters to "
                          "disable, so pass reference_actor= (e.g. copy.deepcopy(actor).requires_grad_(False) "
                          "before training) or set kl_coef=0")
+
+
+def _samples_trajectory_noise(actor: nn.Module) -> bool:
+    """Whether ``actor``'s distribution (TorchRL's ``distribution_class``) is a `TrajectoryDistribution`."""
+    from explorevla_rl.policies.distribution import TrajectoryDistribution
+
+    classes = [getattr(m, "distribution_class", None) for m in actor.modules()]
+    return any(isinstance(c, type) and issubclass(c, TrajectoryDistribution) for c in classes)
 
 
 def build_advantage(config: GRPOConfig) -> nn.Module:

@@ -1,0 +1,22 @@
+"""The names of every enumerated option, in one torch-free place (configs and command lines read them).
+
+Example:
+    >>> from explorevla_rl import choices
+    >>> choices.NOISE_MODELS, choices.KL_ESTIMATORS
+    (('per_pose', 'time_basis', 'kinematic'), ('k1', 'k2', 'k3', 'analytic'))
+    >>> choices.NOISE_SETTINGS["kinematic"]
+    ('degree', 'speed_std_mps', 'direction_std_rad')
+"""
+
+#: exploration noise models (`explorevla_rl.policies.noise`)
+NOISE_MODELS: tuple[str, ...] = ("per_pose", "time_basis", "kinematic")
+#: the settings each noise model takes (its constructor's keyword arguments; the model checks the values)
+NOISE_SETTINGS: dict[str, tuple[str, ...]] = {
+    "per_pose": ("min_std",),
+    "time_basis": ("degree", "x_std_m", "y_std_m", "heading"),
+    "kinematic": ("degree", "speed_std_mps", "direction_std_rad"),
+}
+#: KL estimators of `explorevla_rl.losses.GRPOLoss`: Schulman's sample estimators and the closed form
+KL_ESTIMATORS: tuple[str, ...] = ("k1", "k2", "k3", "analytic")
+#: advantage scalings of `explorevla_rl.losses.functional.group_advantages` ("none" is Dr. GRPO's)
+ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")
