@@ -1,0 +1,115 @@
+"""Does GRPO improve the plan on scenes it never saw? Train seeds, then a paired held-out comparison.
+
+For each GRPO seed: `train_grpo` from the run's stage 1 with the ``small_cpu`` preset and ``--set``
+overrides, then the mean trajectory of stage 1 and of the final stage 2 scored with PDMS v1 on every
+scene of a held-out dataset (all of its splits; generate it from another dataset seed than the training
+world). The comparison is paired: the same scenes, the per-scene difference, and the standard error of
+its mean, so a gain smaller than about two standard errors is noise. ``--zero-reward`` is the control
+that trains with every reward 0: only the anchors (KL, hold, behaviour cloning) move the policy. The
+run's own test split is scored too, for the record (never choose a setting on it).
+
+Usage (the main job's run and a 960-scene held-out world):
+    explorevla-rl scenes generate --out runs/heldout --num-scenes 960 --seed 21
+    OMP_NUM_THREADS=1 python benchmarks/grpo_heldout.py --run runs/grpo_navsim --heldout runs/heldout \
+        --seeds 0 1 2 3 4 --name defaults --out runs/heldout_results
+    ... --set '{"noise": "per_pose", "learning_rate": 1e-5}' --steps 30 --name per_pose
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+
+from explorevla_rl.eval.evaluate import as_policy, planned_batches
+from explorevla_rl.rewards import RewardModule
+from explorevla_rl.scenes.dataset import SceneDataset
+from explorevla_rl.scoring.scorer import PDMScorer
+from explorevla_rl.training.builders import load_policy_model
+from explorevla_rl.training.config import small_cpu
+from explorevla_rl.training.grpo import train_grpo
+
+SUBSCORES = ("score", "nc", "dac", "ttc", "comfort", "ep")
+#: a scene counts as better / worse when its PDMS moved by more than this (one PDMS point)
+CHANGED = 0.01
+
+
+def heldout_scores(checkpoint: Path, scenes, prepared, scorer: PDMScorer) -> dict[str, torch.Tensor]:
+    """Per-scene PDMS and sub-scores ``[N]`` of the checkpoint's mean trajectory."""
+    policy = as_policy(load_policy_model(checkpoint))
+    plan = torch.cat([p for _, _, p in planned_batches(policy, scenes, batch_size=64)])  # [N, P, 3]
+    out = scorer(prepared, plan[:, None].double())  # [N, 1]
+    return {k: out[k][:, 0].double() for k in SUBSCORES}
+
+
+def paired(new: dict[str, torch.Tensor], base: dict[str, torch.Tensor]) -> dict[str, float]:
+    diff = new["score"] - base["score"]  # [N]
+    out = {k: float(new[k].mean()) for k in SUBSCORES}
+    out.update(delta=float(diff.mean()), se=float(diff.std() / math.sqrt(diff.numel())),
+               better=int((diff > CHANGED).sum()), worse=int((diff < -CHANGED).sum()))
+    return out
+
+
+def zero_reward() -> RewardModule:
+    def pdms(td, scenes):
+        return torch.zeros(td.shape[0], device=td.device)
+
+    pdms.name = "pdms"
+    return RewardModule([pdms])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="a main-job run directory (scenes/, stage1/)")
+    p.add_argument("--heldout", type=Path, required=True, help="a dataset none of whose scenes trained")
+    p.add_argument("--out", type=Path, required=True, help="GRPO runs and results.json go here")
+    p.add_argument("--name", required=True, help="the configuration's name (a folder under --out)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=None, help="GRPO steps (default: the preset's)")
+    p.add_argument("--set", default="{}", help="GRPOConfig overrides as a JSON object")
+    p.add_argument("--zero-reward", action="store_true", help="the control: every reward 0")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    overrides = json.loads(args.set)
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    heldout = SceneDataset(args.heldout)
+    scenes = heldout.batch(list(range(len(heldout))))
+    scorer = PDMScorer("v1")
+    prepared = scorer.prepare(scenes)
+    base = heldout_scores(args.run / "stage1", heldout, prepared, scorer)
+    results_path = args.out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results["stage1"] = {k: float(v.mean()) for k, v in base.items()}
+    print(f"stage 1: held-out PDMS {100 * results['stage1']['score']:.2f} on {len(heldout)} scenes",
+          flush=True)
+    for seed in args.seeds:
+        out_dir = args.out / args.name / f"seed{seed}"
+        config = small_cpu(scenes=str(args.run / "scenes"), stage1_checkpoint=str(args.run / "stage1"),
+                           out_dir=str(out_dir), seed=seed, logger="none", progress=False, eval_every=0,
+                           checkpoint_every=0, resume=True, **overrides)
+        start = time.perf_counter()
+        # the loop's own evaluation scores the run's test split before and after (the record)
+        summary = train_grpo(config, reward=zero_reward() if args.zero_reward else None)
+        wall_s = time.perf_counter() - start
+        row = paired(heldout_scores(Path(summary["checkpoint"]), heldout, prepared, scorer), base)
+        evals = summary["evals"]  # the run's test split, step 0 (stage 1) and the last step
+        row.update(seed=seed, steps=config.steps, wall_s=wall_s, test_pdms_stage1=evals["0"]["pdms"],
+                   test_pdms=evals[str(config.steps)]["pdms"],
+                   kl_ref=summary["history"][-1].get("policy/kl_ref"))
+        results[f"{args.name}/seed{seed}"] = row
+        args.out.mkdir(parents=True, exist_ok=True)
+        results_path.write_text(json.dumps(results, indent=1))
+        print(f"{args.name} seed {seed} ({config.steps} steps, {wall_s:.0f} s): held-out PDMS "
+              f"{100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- {100 * row['se']:.2f} "
+              f"(better {row['better']}, worse {row['worse']}); test {100 * row['test_pdms']:.2f}",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
