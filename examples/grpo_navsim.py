@@ -36,7 +36,7 @@ from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, to_json
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic import generate_dataset
-from explorevla_rl.training.builders import load_policy_model, resolve_device
+from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
 from explorevla_rl.world_model.checkpoint import read_extra
@@ -182,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[4/5] evaluating on the test split ({len(test_scenes)} scenes, best of {args.best_of_n})")
     results = {}
     for name, checkpoint in (("stage1", stage1_dir), ("stage2", Path(summary["checkpoint"]))):
-        model = load_policy_model(checkpoint, device=device)
-        results[name] = evaluate(model, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
+        # the mean plan is the model's; the best-of-N samples are drawn with GRPO's exploration noise
+        actor = build_actor(load_policy_model(checkpoint, device=device), config)
+        results[name] = evaluate(actor, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
                                  seed=args.seed, return_trajectories=True)  # the same draws for both stages
     best = f"best_of_{args.best_of_n}"
     table = markdown_table({"stage 1 (imitation)": results["stage1"], "stage 2 (GRPO)": results["stage2"],
@@ -191,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
                             f"stage 2, best of {args.best_of_n}†": results["stage2"][best]},
                            version=config.pdm_version)
     print(table)
-    print(f"† best of {args.best_of_n} samples per scene, chosen by the PDM scorer (an oracle upper bound)")
+    print(f"† best of {args.best_of_n} samples per scene (GRPO's exploration noise, {config.noise}), "
+          "chosen by the PDM scorer (an oracle upper bound)")
     timing["eval_s"] = time.perf_counter() - t
 
     # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
