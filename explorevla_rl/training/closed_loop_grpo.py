@@ -15,7 +15,7 @@
    steps of their episodes) through the same `GRPOLoss` as the one-step loop, with gradient clipping;
    log; checkpoint;
 4. evaluate the final policy (closed loop, non-reactive, on ``eval_split``; and the open-loop PDMS of
-   `training.grpo.evaluate_on_split`), write the last checkpoint and ``summary.json``.
+   `training.evaluation.evaluate_on_split`), write the last checkpoint and ``summary.json``.
 
 The loss is the mean over every (episode, step) row of the minibatch (longer episodes weigh more), one
 advantage per episode. The config's reward fields (``reward``, the bonus) do not apply: the closed-loop
@@ -50,8 +50,8 @@ from explorevla_rl.sim.source import ScenarioSet
 from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
-from explorevla_rl.training.grpo import NOISE_STREAM, SHUFFLE_STREAM, seed_everything, step_seed
 from explorevla_rl.training.metrics import loss_scalars
+from explorevla_rl.training.seeding import NOISE_STREAM, SHUFFLE_STREAM, seed_everything, step_seed
 
 __all__ = ["ClosedLoopSettings", "collect_episodes", "train_closed_loop_grpo"]
 
@@ -150,7 +150,7 @@ def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> N
 def closed_loop_eval(actor: Any, config: GRPOConfig, settings: ClosedLoopSettings) -> dict[str, Any]:
     """The default evaluation: closed loop (non-reactive) and open-loop PDMS on ``config.eval_split``."""
     from explorevla_rl.eval.closed_loop import evaluate_closed_loop
-    from explorevla_rl.training.grpo import evaluate_on_split
+    from explorevla_rl.training.evaluation import evaluate_on_split
 
     source = ScenarioSet(
         config.scenes,

@@ -38,14 +38,12 @@ Example:
 from __future__ import annotations
 
 import json
-import random
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -55,7 +53,15 @@ from explorevla_rl import distributed, schema
 from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
+from explorevla_rl.training.evaluation import evaluate_on_split
 from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, loss_scalars, reward_scalars
+from explorevla_rl.training.seeding import (
+    NOISE_STREAM,
+    PROBE_STREAM,
+    SHUFFLE_STREAM,
+    seed_everything,
+    step_seed,
+)
 
 #: fields that must be equal for a checkpoint to be resumed by a config
 RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
@@ -64,22 +70,6 @@ RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "ba
                  "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
                  "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
                  "min_log_std")
-#: streams of `distributed.split_seed` derived from a step's seed (the scene draw uses the step seed itself)
-NOISE_STREAM, SHUFFLE_STREAM, PROBE_STREAM = 1, 2, 3
-
-
-def step_seed(seed: int, step: int) -> int:
-    """The seed of step ``step``'s scene draw (distinct per (seed, step), within int64)."""
-    return (int(seed) * 1_000_003 + int(step) * 7_919) % (2**62)
-
-
-def seed_everything(seed: int) -> None:
-    """Seed torch (CPU and CUDA), numpy and Python's ``random``."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
 def _saved_config(config: GRPOConfig) -> dict[str, Any]:
     """The config as stored in checkpoints, with absolute data and model paths."""
     values = config.to_dict()
@@ -230,14 +220,6 @@ def _update(config: GRPOConfig, rows: TensorDictBase, *, loss_fn: Callable[[Tens
     tc = time.perf_counter()
     outputs = _reduce_loss_outputs(outputs, world)
     return outputs, grad_norms, skipped, comm_s + time.perf_counter() - tc
-
-
-def evaluate_on_split(actor: Any, config: GRPOConfig) -> dict[str, Any]:
-    """The default evaluation: `explorevla_rl.eval.evaluate` on ``config.eval_split`` of ``config.scenes``."""
-    from explorevla_rl.eval.evaluate import evaluate
-
-    return evaluate(actor, config.scenes, split=config.eval_split, version=config.pdm_version,
-                    max_scenes=config.eval_max_scenes)
 
 
 def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,

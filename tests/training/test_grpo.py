@@ -229,7 +229,7 @@ def _initial_trainable(config):
     """The trainable parameters a run starts from (built as the loop builds them)."""
     from explorevla_rl.training import builders
     from explorevla_rl.training.checkpoint import trainable_state_dict
-    from explorevla_rl.training.grpo import seed_everything
+    from explorevla_rl.training.seeding import seed_everything
 
     seed_everything(config.seed)
     model, _ = builders.build_model(config, torch.device("cpu"))
