@@ -111,7 +111,7 @@ def main() -> int:
 
     from explorevla_rl.scenes.synthetic.generate import plan_dataset
     from explorevla_rl.scenes.synthetic.render import render_camera, scene_map
-    from explorevla_rl.sim.scenario import build_scenario
+    from explorevla_rl.sim.builder import build_scenario
     from explorevla_rl.sim.world import ClosedLoopWorld
 
     plans = [p for p in plan_dataset(num_scenes=5 * args.num_scenes, seed=123) if p.split == "test"][

@@ -18,7 +18,7 @@ Example:
     >>> from torchrl.envs.utils import check_env_specs
     >>> from explorevla_rl import schema
     >>> from explorevla_rl.envs.closed_loop import ClosedLoopEnv
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> scenarios = [build_scenario(seed=s, road_type="straight", duration_s=1.0) for s in (1, 2)]
     >>> env = ClosedLoopEnv(scenarios, num_scenes=1, group_size=2, image_hw=(8, 14), seed=0)
     >>> td = env.reset()
@@ -87,7 +87,7 @@ class ClosedLoopEnv(EnvBase):
     every episode score; ``None`` before the first reset).
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> env = ClosedLoopEnv([build_scenario(seed=3, road_type="merge", duration_s=1.0)], image_hw=(4, 6))
         >>> env.batch_size, env.max_steps
         (torch.Size([1]), 2)

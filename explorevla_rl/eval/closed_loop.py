@@ -9,7 +9,7 @@ the throughput in scene-steps per second (replanning steps of all scenarios, pol
 included, over wall-clock time).
 
 Example:
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.eval.closed_loop import evaluate_closed_loop
     >>> scenarios = [build_scenario(seed=s, road_type="straight", duration_s=1.0) for s in (1, 2)]
     >>> out = evaluate_closed_loop("expert", scenarios, image_hw=(8, 14))
@@ -68,7 +68,7 @@ class ClosedLoopExpert(TensorDictModuleBase):
     """The world's own planner as a policy of a `ClosedLoopEnv` (it reads the env's world: privileged).
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> env = ClosedLoopEnv([build_scenario(seed=1, road_type="curve", duration_s=1.0)], image_hw=(4, 6))
         >>> ClosedLoopExpert(env)(env.reset())["action"].shape
         torch.Size([1, 8, 3])

@@ -21,7 +21,7 @@ The non-reactive log is this same model driven by the world's expert instead of 
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.batch import collate_scenarios
     >>> from explorevla_rl.sim.agents import initial_state, mover_boxes
     >>> batch = collate_scenarios([build_scenario(seed=4, road_type="straight", duration_s=2.0)])

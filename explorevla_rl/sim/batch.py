@@ -1,7 +1,7 @@
 """Scenarios as padded torch tensors: what the batched world steps read, one row per scenario.
 
 Example:
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.batch import collate_scenarios
     >>> batch = collate_scenarios([build_scenario(seed=s, road_type="merge", duration_s=2.0) for s in (1, 2)])
     >>> batch.agent_pose.shape[0], batch.agent_pose.shape[2], batch.agent_pose.dtype
@@ -47,7 +47,7 @@ class ScenarioBatch:
         logged ego history
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> batch = collate_scenarios([build_scenario(seed=9, road_type="curve", duration_s=1.0)])
         >>> batch.num_frames, batch.route_length_m.shape, batch.paths.key.dtype
         (61, torch.Size([1]), torch.float64)

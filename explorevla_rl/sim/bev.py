@@ -9,7 +9,7 @@ episode.
 
 Example:
     >>> import tempfile, os, torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.world import ClosedLoopWorld
     >>> from explorevla_rl.sim.expert import expert_actions
     >>> from explorevla_rl.sim.bev import save_filmstrip

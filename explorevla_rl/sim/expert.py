@@ -10,7 +10,7 @@ tracker, the expert corrects its poses for the tracker's lag on tight turns (`co
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.world import ClosedLoopWorld
     >>> from explorevla_rl.sim.expert import expert_actions
     >>> world = ClosedLoopWorld([build_scenario(seed=2, road_type="merge", duration_s=1.0)], image_hw=None)

@@ -9,7 +9,7 @@ Movers that never had to brake keep their plan's numbers exactly.
 
 Example:
     >>> import numpy as np
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> sc = build_scenario(seed=7, road_type="merge", duration_s=3.0)  # react_to_expert already applied
     >>> rows = sc.mover_index
     >>> bool(np.array_equal(sc.agent_pose[rows, 0], sc.mover_plan_pose[:, 0]))  # both start alike

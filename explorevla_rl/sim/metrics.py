@@ -14,7 +14,7 @@ the same frames with the scorer's own code (`scoring.metrics`, `scoring.collisio
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.batch import collate_scenarios
     >>> from explorevla_rl.sim.metrics import map_context
     >>> ctx = map_context(collate_scenarios([build_scenario(seed=2, road_type="curve", duration_s=2.0)]))

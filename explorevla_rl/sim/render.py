@@ -16,7 +16,7 @@ where a ground class edge crosses a texel (`benchmarks/results/closed_loop.md` m
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.render import Renderer
     >>> sc = build_scenario(seed=0, road_type="straight", duration_s=1.0)
     >>> renderer = Renderer([sc], image_hw=(16, 28))
@@ -229,7 +229,7 @@ class Renderer:
         -> rgb uint8 [n, 3, H, W], depth_m float32 [n, H, W]
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> Renderer([build_scenario(seed=3, road_type="merge", duration_s=1.0)], image_hw=(8, 14)).image_hw
         (8, 14)
     """

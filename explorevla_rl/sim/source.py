@@ -1,7 +1,7 @@
 """Where scenarios come from: a synthetic dataset split (each scene rebuilt on first use), or a list.
 
 Example:
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.source import ScenarioSet
     >>> scenarios = ScenarioSet([build_scenario(seed=1, road_type="curve", duration_s=1.0)])
     >>> len(scenarios), scenarios[0].road_type, scenarios.duration_s
@@ -14,7 +14,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from explorevla_rl.sim.scenario import Scenario, build_scenario
+from explorevla_rl.sim.builder import build_scenario
+from explorevla_rl.sim.scenario import Scenario
 
 __all__ = ["ScenarioSet"]
 
@@ -32,7 +33,7 @@ class ScenarioSet:
     Indices are those of the dataset split (the ``scene_index`` of `envs.SceneReplayEnv` on the same split).
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> sc = build_scenario(seed=2, road_type="merge", duration_s=2.0)
         >>> ScenarioSet([sc], duration_s=2.0).tokens[0][:4]
         '998b'

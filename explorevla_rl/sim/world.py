@@ -19,7 +19,7 @@ for the same trajectory of the logged scene (tested).
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.world import ClosedLoopWorld
     >>> scenario = build_scenario(seed=5, road_type="straight", duration_s=2.0)
     >>> world = ClosedLoopWorld([scenario], image_hw=(8, 14))
@@ -121,7 +121,7 @@ class ClosedLoopWorld:
     ``command`` int64 ``[B]``; `scores` gives ``[B]`` per `SCORE_KEYS`.
 
     Example:
-        >>> from explorevla_rl.sim.scenario import build_scenario
+        >>> from explorevla_rl.sim.builder import build_scenario
         >>> world = ClosedLoopWorld([build_scenario(seed=1, road_type="curve", duration_s=1.0)], rows=[0, 0],
         ...                         image_hw=None)
         >>> world.num_rows, world.max_steps, world.reset() is None

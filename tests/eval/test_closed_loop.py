@@ -7,7 +7,7 @@ import pytest
 from explorevla_rl.cli import main
 from explorevla_rl.eval.closed_loop import evaluate_closed_loop
 from explorevla_rl.scenes.synthetic.generate import generate_dataset
-from explorevla_rl.sim.scenario import build_scenario
+from explorevla_rl.sim.builder import build_scenario
 
 
 def test_expert_beats_constant_velocity_and_every_score_is_reported():

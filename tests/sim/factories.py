@@ -9,7 +9,8 @@ import numpy as np
 
 from explorevla_rl import schema
 from explorevla_rl.scenes.synthetic.geometry import apply_se2
-from explorevla_rl.sim.scenario import Scenario, build_scenario
+from explorevla_rl.sim.builder import build_scenario
+from explorevla_rl.sim.scenario import Scenario
 
 SEEDS = {"straight": 11, "curve": 12, "intersection": 13, "merge": 14}
 

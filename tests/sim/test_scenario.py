@@ -5,7 +5,8 @@ import pytest
 
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
 from explorevla_rl.scenes.synthetic.world import generate_scene
-from explorevla_rl.sim.scenario import build_scenario, horizon_frames
+from explorevla_rl.sim.builder import build_scenario
+from explorevla_rl.sim.scenario import horizon_frames
 from sim.factories import SEEDS, scenario
 
 

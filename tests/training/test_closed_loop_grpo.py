@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from explorevla_rl.sim.scenario import build_scenario
+from explorevla_rl.sim.builder import build_scenario
 from explorevla_rl.sim.source import ScenarioSet
 from explorevla_rl.training.checkpoint import read_training_state
 from explorevla_rl.training.closed_loop_grpo import ClosedLoopSettings, train_closed_loop_grpo
