@@ -51,35 +51,11 @@ from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.metrics import loss_scalars
+from explorevla_rl.training.resume import check_resumable, stored_config
 from explorevla_rl.training.seeding import NOISE_STREAM, SHUFFLE_STREAM, seed_everything, step_seed
 
 __all__ = ["ClosedLoopSettings", "collect_episodes", "train_closed_loop_grpo"]
 
-#: the config fields a closed-loop checkpoint must share with the run that resumes it
-RESUME_FIELDS = (
-    "scenes",
-    "stage1_checkpoint",
-    "train_split",
-    "group_size",
-    "batch_size",
-    "minibatch_size",
-    "epochs",
-    "seed",
-    "lora_rank",
-    "lora_alpha",
-    "lora_target_modules",
-    "train_head",
-    "kl_coef",
-    "kl_estimator",
-    "advantage_scale",
-    "learning_rate",
-    "weight_decay",
-    "max_grad_norm",
-    "clip_epsilon",
-    "clip_epsilon_high",
-    "min_log_std",
-    "env",
-)
 _KEEP = (
     schema.IMAGE_KEY,
     schema.STATE_KEY,
@@ -133,18 +109,6 @@ def collect_episodes(
             steps.append(kept)
             td = step_mdp(env.step(td), keep_other=True)
     return torch.cat(steps), env.world.scores()
-
-
-def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> None:
-    mine = config.to_dict()
-    for name in ("scenes", "stage1_checkpoint"):
-        mine[name] = str(Path(mine[name]).resolve())
-    for name in RESUME_FIELDS:
-        if mine.get(name) != saved.get(name):
-            raise ValueError(
-                f"cannot resume {path}: it was written with {name}={saved.get(name)!r}, this run "
-                f"has {name}={mine.get(name)!r}; resume with the same settings or a new out_dir"
-            )
 
 
 def closed_loop_eval(actor: Any, config: GRPOConfig, settings: ClosedLoopSettings) -> dict[str, Any]:
@@ -232,15 +196,12 @@ def train_closed_loop_grpo(
     optimizer = builders.build_optimizer(config, model)
     params = [p for group in optimizer.param_groups for p in group["params"]]
     logger = builders.build_logger(config)
-    saved_config = {
-        **config.to_dict(),
-        **{k: str(Path(getattr(config, k)).resolve()) for k in ("scenes", "stage1_checkpoint")},
-    }
+    saved_config = stored_config(config)
     # ---- 2. resume, and the starting policy
     start_step, history, evals = 0, [], {}
     ckpt_path = config.checkpoint_path
     if config.resume and ckpt_path.exists():
-        _check_resumable(config, read_training_state(ckpt_path)["config"], ckpt_path)
+        check_resumable(config, read_training_state(ckpt_path)["config"], ckpt_path)
         payload = load_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer)
         start_step = int(payload["position"]["step"])
         history = list(payload["position"].get("history", []))

@@ -55,6 +55,7 @@ from explorevla_rl.training.checkpoint import load_training_state, read_training
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.evaluation import evaluate_on_split
 from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, loss_scalars, reward_scalars
+from explorevla_rl.training.resume import check_resumable, stored_config
 from explorevla_rl.training.seeding import (
     NOISE_STREAM,
     PROBE_STREAM,
@@ -62,31 +63,6 @@ from explorevla_rl.training.seeding import (
     seed_everything,
     step_seed,
 )
-
-#: fields that must be equal for a checkpoint to be resumed by a config
-RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
-                 "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
-                 "reward_terms",
-                 "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
-                 "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
-                 "min_log_std")
-def _saved_config(config: GRPOConfig) -> dict[str, Any]:
-    """The config as stored in checkpoints, with absolute data and model paths."""
-    values = config.to_dict()
-    for name in ("scenes", "stage1_checkpoint"):
-        values[name] = str(Path(values[name]).resolve())
-    return values
-
-
-def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> None:
-    mine = _saved_config(config)
-    newer = GRPOConfig().to_dict()  # a field added after the checkpoint was written has its default there
-    for name in RESUME_FIELDS:
-        theirs = saved.get(name, newer[name])
-        if mine.get(name) != theirs:
-            raise ValueError(f"cannot resume {path}: it was written with {name}={theirs!r}, this "
-                             f"run has {name}={mine.get(name)!r}; resume with the same settings or choose a "
-                             "new out_dir")
 
 
 def _check_world_size(config: GRPOConfig, world_size: int) -> None:
@@ -319,7 +295,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     resume_payload = None
     if distributed.broadcast_object(config.resume and ckpt_path.exists()):  # rank 0's view decides
         resume_payload = read_training_state(ckpt_path)
-        _check_resumable(config, resume_payload["config"], ckpt_path)
+        check_resumable(config, resume_payload["config"], ckpt_path)
         start_step = int(resume_payload["position"]["step"])
     collector = builders.build_collector(local, env, policy, num_steps=max(config.steps - start_step, 1))
     try:
@@ -335,7 +311,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
                 position = {"step": step, "frames": step * config.batch_size, "history": history,
                             "evals": evals, "probes": probes}
                 save_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer,
-                                    position=position, config=_saved_config(config))
+                                    position=position, config=stored_config(config))
             distributed.barrier()
             return ckpt_path
 
@@ -461,7 +437,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
         checkpoint(step)
     summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "probes": probes,
                "history": history,
-               "stopped_early": stopped_early, "out_dir": str(out_dir), "config": _saved_config(config)}
+               "stopped_early": stopped_early, "out_dir": str(out_dir), "config": stored_config(config)}
     if not stopped_early and main:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
