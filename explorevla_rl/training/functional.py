@@ -15,9 +15,13 @@ from __future__ import annotations
 
 import torch
 
+from explorevla_rl.losses.functional import group_advantages
 
-def group_mean(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` over the rows sharing each row's ``group_id``.
+
+def group_center(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """``values`` minus their group mean: the numerator of the group-relative advantage, computed by
+    `explorevla_rl.losses.functional.group_advantages` itself (``scale="none"``), so the diagnostics and
+    the loss share one definition (a group whose values are all equal is exactly 0).
 
     Shapes:
         values [N], group_id int64 [N] -> [N]
@@ -25,20 +29,7 @@ def group_mean(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
     if values.shape != group_id.shape or values.ndim != 1:
         raise ValueError(f"values {tuple(values.shape)} and group_id {tuple(group_id.shape)} must both "
                          "be [N]")
-    _, inverse = torch.unique(group_id, return_inverse=True)  # [N] -> 0..num_groups-1
-    num_groups = int(inverse.max()) + 1 if inverse.numel() else 0
-    sums = values.new_zeros(num_groups).index_add_(0, inverse, values)  # [num_groups]
-    counts = values.new_zeros(num_groups).index_add_(0, inverse, torch.ones_like(values))
-    return (sums / counts)[inverse]
-
-
-def group_center(values: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
-    """``values`` minus their group mean (the numerator of the group-relative advantage).
-
-    Shapes:
-        values [N], group_id [N] -> [N]
-    """
-    return values - group_mean(values, group_id)
+    return group_advantages(values, group_id, scale="none").advantage
 
 
 def bonus_share(quality: torch.Tensor, bonus: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
@@ -58,15 +49,14 @@ def bonus_share(quality: torch.Tensor, bonus: torch.Tensor, group_id: torch.Tens
     return torch.where(total > 0, b / total.clamp_min(torch.finfo(total.dtype).tiny), total.new_zeros(()))
 
 
-def zero_variance_fraction(reward: torch.Tensor, group_id: torch.Tensor, *,
-                           atol: float = 1e-8) -> torch.Tensor:
-    """Fraction of groups whose rewards are all equal (they give zero advantage).
+def zero_variance_fraction(reward: torch.Tensor, group_id: torch.Tensor) -> torch.Tensor:
+    """Fraction of groups whose rewards are all exactly equal: the groups the loss gives zero advantage
+    (`explorevla_rl.losses.functional.group_advantages`'s own count, so the logged number is the loss's).
 
     Shapes:
         reward [N], group_id [N] -> []
     """
-    spread = group_center(reward.double(), group_id).abs()  # [N]
-    _, inverse = torch.unique(group_id, return_inverse=True)
-    num_groups = int(inverse.max()) + 1 if inverse.numel() else 0
-    max_spread = spread.new_zeros(num_groups).scatter_reduce_(0, inverse, spread, reduce="amax")
-    return (max_spread <= atol).double().mean() if num_groups else spread.new_zeros(())
+    out = group_advantages(reward.double(), group_id, scale="none")
+    if int(out.num_groups) == 0:
+        return reward.new_zeros((), dtype=torch.float64)
+    return out.num_zero_variance_groups.double() / out.num_groups.double()

@@ -4,10 +4,9 @@ import torch
 from explorevla_rl.training import functional as F
 
 
-def test_group_mean_handles_unsorted_and_uneven_groups():
+def test_group_center_handles_unsorted_and_uneven_groups():
     gid = torch.tensor([7, 3, 7, 3, 3])
-    v = torch.tensor([1.0, 2.0, 3.0, 4.0, 6.0])
-    assert F.group_mean(v, gid).tolist() == [2.0, 4.0, 2.0, 4.0, 4.0]
+    v = torch.tensor([1.0, 2.0, 3.0, 4.0, 6.0])  # group means 2 (id 7) and 4 (id 3)
     assert F.group_center(v, gid).tolist() == [-1.0, -2.0, 1.0, 0.0, 2.0]
 
 
@@ -28,8 +27,10 @@ def test_zero_variance_fraction_counts_groups():
     gid = torch.tensor([0, 0, 1, 1, 2, 2])
     r = torch.tensor([0.5, 0.5, 0.1, 0.9, 1.0, 1.0])
     assert float(F.zero_variance_fraction(r, gid)) == pytest.approx(2 / 3)
+    # the loss's definition: exactly equal rewards only (a 1e-12 spread is a spread)
+    assert float(F.zero_variance_fraction(r + torch.tensor([0, 1e-12, 0, 0, 0, 0]).double(), gid)) == 1 / 3
 
 
 def test_shape_errors():
     with pytest.raises(ValueError, match=r"values \(2, 1\) and group_id \(2,\) must both be \[N\]"):
-        F.group_mean(torch.zeros(2, 1), torch.zeros(2, dtype=torch.long))
+        F.group_center(torch.zeros(2, 1), torch.zeros(2, dtype=torch.long))
