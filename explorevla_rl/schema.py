@@ -44,6 +44,17 @@ EGO_HISTORY_INTERVAL_S = 0.5
 NUM_CONTEXT_FRAMES = 51
 CONTEXT_INTERVAL_S = 0.1
 
+# --------------------------------------------------------------------------------------------------
+# The ego vehicle, nuPlan's Pacifica (``get_pacifica_parameters``)
+EGO_WIDTH_M = 1.1485 * 2.0
+EGO_FRONT_LENGTH_M = 4.049
+EGO_REAR_LENGTH_M = 1.127
+EGO_WHEEL_BASE_M = 3.089
+EGO_LENGTH_M = EGO_FRONT_LENGTH_M + EGO_REAR_LENGTH_M
+EGO_HALF_LENGTH_M = EGO_LENGTH_M / 2.0
+EGO_HALF_WIDTH_M = EGO_WIDTH_M / 2.0
+EGO_REAR_AXLE_TO_CENTER_M = EGO_HALF_LENGTH_M - EGO_REAR_LENGTH_M
+
 
 class PoseIndex(IntEnum):
     """Columns of a pose ``[..., 3]``.

@@ -43,7 +43,7 @@ import shapely.affinity
 from shapely import STRtree
 
 from explorevla_rl.convert import nuplan_route
-from explorevla_rl.convert.nuplan_route import Block, DrivableMap, LaneEdge, NuPlanLayer, SceneMap
+from explorevla_rl.convert.nuplan_types import Block, DrivableMap, LaneEdge, NuPlanLayer, SceneMap
 
 __all__ = [
     "MAP_LOCATIONS", "MAP_VERSION", "TOY_MAP_NAME", "TOY_MAP_VERSION", "TOY_ORIGIN_XY", "Block",

@@ -1,7 +1,8 @@
 """The lane graph of a nuPlan map and what NAVSIM's metric caching derives from it for one scene.
 
 * `LaneEdge` (a lane or lane connector) and `Block` (a roadblock or roadblock connector) are the graph nodes
-  that `nuplan_map.NuPlanMap` builds from the GeoPackage;
+  that `nuplan_map.NuPlanMap` builds from the GeoPackage (the types live in `nuplan_types`; the algorithms
+  ask a map only the queries of `nuplan_types.LaneGraph`);
 * `load_route` resolves the logged roadblock ids (roadblock first, then roadblock connector);
 * `correct_route` repairs the route once from the ego rear-axle pose: a start off the route is joined by a
   backward (or forward) breadth-first search, gaps between consecutive blocks are filled, loops are cut;
@@ -29,23 +30,16 @@ Example:
 
 from __future__ import annotations
 
-import functools
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from enum import IntEnum
-from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
-from shapely import STRtree
 from shapely.geometry.base import BaseGeometry
 
 from explorevla_rl import schema
+from explorevla_rl.convert.nuplan_types import Block, DrivableMap, LaneEdge, LaneGraph, NuPlanLayer, SceneMap
 from explorevla_rl.scoring.geometry import EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, EGO_REAR_AXLE_TO_CENTER_M
-
-if TYPE_CHECKING:
-    from explorevla_rl.convert.nuplan_map import NuPlanMap
 
 __all__ = [
     "BACKWARD_SEARCH_DEPTH",
@@ -75,97 +69,6 @@ __all__ = [
 ]
 
 
-class NuPlanLayer(IntEnum):
-    """The nuPlan devkit's ``SemanticMapLayer`` values of the layers this reader answers queries for.
-
-    Example:
-        >>> NuPlanLayer(17).name, int(NuPlanLayer.LANE_CONNECTOR)
-        ('ROADBLOCK', 11)
-    """
-
-    LANE = 0
-    INTERSECTION = 1
-    STOP_LINE = 2
-    LANE_CONNECTOR = 11
-    CARPARK_AREA = 15
-    ROADBLOCK = 17
-    ROADBLOCK_CONNECTOR = 18
-
-
-# --------------------------------------------------------------------------------------------------
-# graph nodes
-@dataclass(frozen=True)
-class LaneEdge:
-    """A lane (``lanes_polygons``) or lane connector (``lane_connectors``): a node of the lane graph.
-
-    ``roadblock_id`` is the lane group (lane) or lane group connector (connector); incoming / outgoing ids
-    are lane connectors for a lane and ``[exit lane]`` / ``[entry lane]`` for a connector.
-    ``stop_line_ids`` lists the connector's ``traffic_light_stop_line_fids``.
-
-    Example:
-        >>> import shapely
-        >>> edge = LaneEdge(id="7", layer=NuPlanLayer.LANE, roadblock_id="1", polygon=shapely.box(0, 0, 4, 4),
-        ...                 baseline=shapely.LineString([(0, 0), (2, 0), (2, 2)]), speed_limit_mps=None)
-        >>> edge.discrete_path.round(4).tolist()
-        [[0.0, 0.0, 0.0], [2.0, 0.0, 1.5708], [2.0, 2.0, 1.5708]]
-    """
-
-    id: str
-    layer: NuPlanLayer
-    roadblock_id: str
-    polygon: BaseGeometry
-    baseline: shapely.LineString
-    speed_limit_mps: float | None
-    incoming_ids: tuple[str, ...] = ()
-    outgoing_ids: tuple[str, ...] = ()
-    lane_index: int | None = None
-    left_boundary_id: str | None = None
-    right_boundary_id: str | None = None
-    stop_line_ids: tuple[str, ...] = ()
-
-    @property
-    def has_traffic_light(self) -> bool:
-        """A lane connector with stop lines listed (the devkit's ``has_traffic_lights``)."""
-        return bool(self.stop_line_ids)
-
-    @property
-    def length_m(self) -> float:
-        return float(self.baseline.length)
-
-    @functools.cached_property
-    def discrete_path(self) -> np.ndarray:
-        """The baseline's vertices as poses ``[V, 3]`` (x, y, heading to the next vertex; the last vertex
-        repeats the previous heading), float64."""
-        xy = shapely.get_coordinates(self.baseline)  # [V, 2]
-        d = np.diff(xy, axis=0)  # [V-1, 2]
-        heading = np.arctan2(d[:, 1], d[:, 0])
-        return np.column_stack([xy, np.append(heading, heading[-1:])])
-
-
-@dataclass(frozen=True)
-class Block:
-    """A roadblock (``lane_groups_polygons``) or roadblock connector (``lane_group_connectors``).
-
-    Example:
-        >>> import shapely
-        >>> Block(id="300", layer=NuPlanLayer.ROADBLOCK_CONNECTOR, polygon=shapely.box(0, 0, 1, 1),
-        ...       edge_ids=("3000",), incoming_ids=("100",), outgoing_ids=("200",)).is_connector
-        True
-    """
-
-    id: str
-    layer: NuPlanLayer
-    polygon: BaseGeometry
-    edge_ids: tuple[str, ...]
-    incoming_ids: tuple[str, ...]
-    outgoing_ids: tuple[str, ...]
-    intersection_id: str | None = None
-
-    @property
-    def is_connector(self) -> bool:
-        return self.layer == NuPlanLayer.ROADBLOCK_CONNECTOR
-
-
 # --------------------------------------------------------------------------------------------------
 # constants of NAVSIM's PDM-Closed
 REAR_AXLE_TO_CENTER_M = EGO_REAR_AXLE_TO_CENTER_M  # Pacifica rear axle -> box centre
@@ -178,74 +81,13 @@ LOOP_AREA_M2 = 1.0
 CENTERLINE_SEARCH_DEPTH = 30  # roadblocks in the centerline window
 
 
-@dataclass
-class DrivableMap:
-    """NAVSIM's ``PDMDrivableMap``: tokens, `schema.MapLayer` types and shapely polygons, in build order.
-
-    Example:
-        >>> import shapely
-        >>> dm = DrivableMap(tokens=["1", "2"], layers=[0, 1], polygons=[shapely.box(0, 0, 2, 2),
-        ...                                                            shapely.box(1, 1, 3, 3)])
-        >>> dm.intersecting_tokens(shapely.Point(1.5, 1.5))
-        ['1', '2']
-    """
-
-    tokens: list[str]
-    layers: list[int]
-    polygons: list[BaseGeometry]
-
-    @functools.cached_property
-    def tree(self) -> STRtree:
-        return STRtree(self.polygons)
-
-    def intersecting_tokens(self, geometry: BaseGeometry) -> list[str]:
-        """Tokens of the polygons intersecting ``geometry``, in STRtree query order (as NAVSIM's
-        ``PDMOccupancyMap.intersects``)."""
-        return [self.tokens[i] for i in self.tree.query(geometry, predicate="intersects")]
-
-
-@dataclass
-class SceneMap:
-    """What one scene takes from the map: the drivable excerpt as open rings, route and centerline.
-
-    ``route_lane_ids`` are the corrected route's lanes and lane connectors (what ``polygon_on_route``
-    marks); ``logged_route_lane_ids`` those of the route as logged (NAVSIM v2 takes the red lights of its
-    evaluation from these).
-
-    Shapes:
-        polygon_xy: list of Q arrays [V, 2] float64 (open rings, global; a MultiPolygon gives one ring per
-        part, all with its token); centerline [C, 3] float64 (x, y, heading, global).
-
-    Example:
-        >>> import numpy as np
-        >>> sm = SceneMap(polygon_xy=[np.zeros((3, 2))], polygon_layer=[1], polygon_tokens=["7"],
-        ...               polygon_on_route=[True], centerline=np.zeros((0, 3)),
-        ...               lane_connector_polygon_index={}, speed_limit_mps=None, route_roadblock_ids=["1"],
-        ...               starting_lane_id="7")
-        >>> sm.polygon_tokens, sm.route_lane_ids
-        (['7'], [])
-    """
-
-    polygon_xy: list[np.ndarray]
-    polygon_layer: list[int]
-    polygon_tokens: list[str]
-    polygon_on_route: list[bool]
-    centerline: np.ndarray
-    lane_connector_polygon_index: dict[str, int]
-    speed_limit_mps: float | None
-    route_roadblock_ids: list[str]
-    starting_lane_id: str | None
-    route_lane_ids: list[str] = field(default_factory=list)
-    logged_route_lane_ids: list[str] = field(default_factory=list)
-
-
 # --------------------------------------------------------------------------------------------------
 # route
 def _wrap(angle):
     return np.arctan2(np.sin(angle), np.cos(angle))
 
 
-def load_route(nuplan_map: NuPlanMap, roadblock_ids: Sequence[str]) -> list[str]:
+def load_route(nuplan_map: LaneGraph, roadblock_ids: Sequence[str]) -> list[str]:
     """The route ids without repeats (first occurrence kept) that resolve to a roadblock or connector.
 
     An id the map does not hold is dropped with a warning (nuPlan routes are known to hold a few).
@@ -265,7 +107,7 @@ def load_route(nuplan_map: NuPlanMap, roadblock_ids: Sequence[str]) -> list[str]
     return known
 
 
-def route_lane_ids(nuplan_map: NuPlanMap, block_ids: Sequence[str]) -> list[str]:
+def route_lane_ids(nuplan_map: LaneGraph, block_ids: Sequence[str]) -> list[str]:
     """The interior lanes / lane connectors of the route blocks, in route order, without repeats."""
     lanes: dict[str, None] = {}
     for block_id in block_ids:
@@ -274,7 +116,7 @@ def route_lane_ids(nuplan_map: NuPlanMap, block_ids: Sequence[str]) -> list[str]
     return list(lanes)
 
 
-def _nearest_vertex(nuplan_map: NuPlanMap, edge_id: str, pose: np.ndarray) -> tuple[float, float]:
+def _nearest_vertex(nuplan_map: LaneGraph, edge_id: str, pose: np.ndarray) -> tuple[float, float]:
     """(distance_m, |heading error|_rad) of the baseline vertex of ``edge_id`` nearest the rear axle."""
     path = nuplan_map.edge(edge_id).discrete_path  # [V, 3]
     dist = np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1])  # [V]
@@ -282,7 +124,7 @@ def _nearest_vertex(nuplan_map: NuPlanMap, edge_id: str, pose: np.ndarray) -> tu
     return float(dist[k]), float(abs(_wrap(path[k, 2] - pose[2])))
 
 
-def roadblock_candidates(nuplan_map: NuPlanMap, ego_pose: np.ndarray,
+def roadblock_candidates(nuplan_map: LaneGraph, ego_pose: np.ndarray,
                          route_ids: Sequence[str]) -> tuple[str, list[str]]:
     """(best block id, candidate block ids) for the ego rear-axle pose ``[3]``: blocks within 1 m whose lane
     vertex nearest the ego lies within 3 m and pi/4 (on-route ones first), else the closest block."""
@@ -312,7 +154,7 @@ def roadblock_candidates(nuplan_map: NuPlanMap, ego_pose: np.ndarray,
     return found[int(np.argmin(closest))], found
 
 
-def bfs_blocks(nuplan_map: NuPlanMap, start_id: str, target_ids: Sequence[str] | str, *, max_depth: int,
+def bfs_blocks(nuplan_map: LaneGraph, start_id: str, target_ids: Sequence[str] | str, *, max_depth: int,
                forward: bool = True) -> list[str] | None:
     """NAVSIM's breadth-first search over the roadblock graph; the path in driving order, or ``None``.
 
@@ -355,7 +197,7 @@ def bfs_blocks(nuplan_map: NuPlanMap, start_id: str, target_ids: Sequence[str] |
     return None
 
 
-def remove_route_loops(nuplan_map: NuPlanMap, route_ids: Sequence[str]) -> list[str]:
+def remove_route_loops(nuplan_map: LaneGraph, route_ids: Sequence[str]) -> list[str]:
     """Cut the route before the first roadblock connector that overlaps an earlier one by more than 1 m^2."""
     seen: list = []
     for k, block_id in enumerate(route_ids):
@@ -368,7 +210,7 @@ def remove_route_loops(nuplan_map: NuPlanMap, route_ids: Sequence[str]) -> list[
     return list(route_ids)
 
 
-def correct_route(nuplan_map: NuPlanMap, *, ego_pose: np.ndarray,
+def correct_route(nuplan_map: LaneGraph, *, ego_pose: np.ndarray,
                   route_roadblock_ids: Sequence[str]) -> list[str]:
     """The corrected route (NAVSIM's ``route_roadblock_correction``, then reloaded without repeats).
 
@@ -417,7 +259,7 @@ def ego_footprint_polygon(ego_pose: np.ndarray) -> shapely.Polygon:
                             for lo, la in corners])
 
 
-def starting_lane(nuplan_map: NuPlanMap, *, drivable: DrivableMap, ego_pose: np.ndarray,
+def starting_lane(nuplan_map: LaneGraph, *, drivable: DrivableMap, ego_pose: np.ndarray,
                   route_lane_ids: Sequence[str]) -> str | None:
     """The lane the ego starts on (NAVSIM's ``_get_starting_lane``), ``None`` without route lanes.
 
@@ -445,7 +287,7 @@ def starting_lane(nuplan_map: NuPlanMap, *, drivable: DrivableMap, ego_pose: np.
     return best
 
 
-def dijkstra_lanes(nuplan_map: NuPlanMap, *, start_id: str, target_block_id: str,
+def dijkstra_lanes(nuplan_map: LaneGraph, *, start_id: str, target_block_id: str,
                    allowed_ids: Sequence[str]) -> tuple[list[str], bool]:
     """NAVSIM's Dijkstra from lane ``start_id`` to any lane of block ``target_block_id``: (path, found).
 
@@ -489,7 +331,7 @@ def dijkstra_lanes(nuplan_map: NuPlanMap, *, start_id: str, target_block_id: str
     return path[::-1], found
 
 
-def discrete_centerline(nuplan_map: NuPlanMap, *, route_roadblock_ids: Sequence[str],
+def discrete_centerline(nuplan_map: LaneGraph, *, route_roadblock_ids: Sequence[str],
                         route_lane_ids: Sequence[str], starting_lane_id: str | None,
                         search_depth: int = CENTERLINE_SEARCH_DEPTH) -> np.ndarray:
     """The route centerline ``[C, 3]`` (x, y, heading; global, float64); ``[0, 3]`` without a start lane.
@@ -510,7 +352,7 @@ def discrete_centerline(nuplan_map: NuPlanMap, *, route_roadblock_ids: Sequence[
 
 # --------------------------------------------------------------------------------------------------
 # the PDM excerpt of one scene
-def drivable_map(nuplan_map: NuPlanMap, *, center_xy, radius_m: float) -> DrivableMap:
+def drivable_map(nuplan_map: LaneGraph, *, center_xy, radius_m: float) -> DrivableMap:
     """NAVSIM's typed drivable map around ``center_xy`` (the ego box centre in metric caching).
 
     The box query runs over roadblocks, roadblock connectors, intersections and carpark areas; the map holds,
@@ -543,7 +385,7 @@ def drivable_map(nuplan_map: NuPlanMap, *, center_xy, radius_m: float) -> Drivab
     return out
 
 
-def scene_map(nuplan_map: NuPlanMap, *, ego_pose, route_roadblock_ids: Sequence[str],
+def scene_map(nuplan_map: LaneGraph, *, ego_pose, route_roadblock_ids: Sequence[str],
               radius_m: float = 100.0) -> SceneMap:
     """The map part of one scene, as NAVSIM's metric caching builds it.
 

@@ -56,6 +56,7 @@ from explorevla_rl.scenes.mcap_records import (
     atomic_write,
     chunk_messages,
     read_record,
+    scan_log,
 )
 from explorevla_rl.scenes.proto import scene_v1, viewer
 from explorevla_rl.scenes.proto.codec import decode_scene, encode_scene
@@ -291,8 +292,6 @@ class LogReader:
         footer_at = size - 8 - FOOTER_BYTES
         tail = self._read_at(footer_at, FOOTER_BYTES + 8) if footer_at > 8 else b""
         if len(tail) != FOOTER_BYTES + 8 or tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
-            from explorevla_rl.scenes.mcap_check import scan_log
-
             first = scan_log(self.path).first_problem
             offset, record = (first.offset, first.record) if first else (size, "footer")
             raise self._damaged(

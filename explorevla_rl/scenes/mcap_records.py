@@ -3,7 +3,9 @@
 `chunk_messages` decompresses one chunk record, checks its CRC and indexes its messages by log time and
 channel without building a record object per message; `read_record` parses one record at a known offset;
 `atomic_write` writes a file through a temporary file of its own (``<name>.<pid>-<random>.partial``) and a
-rename.
+rename. `scan_log` walks every record of a file (the magic, each record's length prefix, every chunk
+decompressed and CRC-checked, the data-section and summary CRCs, the closing magic) into a `ScanReport` of
+`Problem`s and intact records: the reader's diagnosis of a damaged file and the salvager's input.
 
 Example:
     >>> import io
@@ -27,11 +29,13 @@ from __future__ import annotations
 
 import errno
 import io
+import mmap
 import os
 import secrets
 import shutil
 import struct
 import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zstandard
@@ -39,6 +43,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, MetadataIndex, Schema
+from mcap.stream_reader import breakup_chunk
 
 from explorevla_rl.scenes.errors import SALVAGE_HINT, SceneFormatError
 
@@ -204,3 +209,221 @@ def chunk_messages(
             out.setdefault(log_time, {})[channel_id] = view[pos + 9 + 22 : end]
         pos = end
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# the record walker (checker, salvager, and the reader's diagnosis of a file cut short)
+_OPCODES = {int(op) for op in Opcode}
+
+
+@dataclass
+class Problem:
+    """One damaged place in a file.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "notes.mcap"
+        >>> _ = path.write_text("not a scene log")
+        >>> [problem] = scan_log(path).problems
+        >>> problem.record, problem.offset
+        ('magic', 0)
+        >>> print(problem)
+        /...notes.mcap: magic at byte offset 0: bad magic bytes: not an MCAP file
+    """
+
+    file: str
+    offset: int | None
+    record: str
+    problem: str
+
+    def __str__(self) -> str:
+        where = f"byte offset {self.offset}" if self.offset is not None else "offset unknown"
+        return f"{self.file}: {self.record} at {where}: {self.problem}"
+
+
+@dataclass
+class ScanReport:
+    """What a linear scan of one file found (``messages``, ``schemas``... only from intact records).
+
+    Example:
+        >>> import tempfile
+        >>> from explorevla_rl.scenes import mcap_io
+        >>> from explorevla_rl.scenes.scene import Scene
+        >>> path = os.path.join(tempfile.mkdtemp(), "log.mcap")
+        >>> mcap_io.write_log(path, [Scene.blank(token="a"), Scene.blank(token="b")], log_name="log")
+        >>> report = scan_log(path)
+        >>> report.chunks_ok, report.chunks_total, report.data_crc_ok, report.first_problem
+        (1, 1, True, None)
+        >>> os.truncate(path, report.size - 8)  # lose the closing magic bytes
+        >>> report = scan_log(path)
+        >>> report.chunks_ok, report.chunks_total, report.data_crc_ok, report.first_problem.record
+        (1, 1, True, 'closing magic')
+    """
+
+    file: str
+    size: int
+    problems: list[Problem] = field(default_factory=list)
+    chunks_total: int = 0
+    chunks_ok: int = 0
+    messages: list[Message] = field(default_factory=list)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: the data-section CRC in ``DataEnd`` matched (``None``: not stored, or the file ends before it)
+    data_crc_ok: bool | None = None
+    #: Schema / Channel records of the summary section, merged into ``schemas`` / ``channels`` only once the
+    #: footer's summary CRC matches them (a damaged summary can carry a changed id, name or topic)
+    summary_schemas: dict[int, Schema] = field(default_factory=dict)
+    summary_channels: dict[int, Channel] = field(default_factory=dict)
+
+    @property
+    def first_problem(self) -> Problem | None:
+        return self.problems[0] if self.problems else None
+
+
+def _parse(opcode: int, body: bytes):
+    stream = ReadDataStream(io.BytesIO(body))
+    kinds = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.CHUNK: Chunk}
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    return kinds[opcode].read(stream)
+
+
+def scan_log(path: str | os.PathLike, *, collect: bool = False) -> ScanReport:
+    """Walk every record of ``path``; with ``collect`` keep the records of intact chunks for salvage."""
+    path = Path(path)
+    file = str(path)
+    size = path.stat().st_size
+    report = ScanReport(file=file, size=size)
+    if size == 0:
+        report.problems.append(Problem(file, 0, "header", "the file is empty"))
+        return report
+    with open(path, "rb") as stream, mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        _scan(data, report, collect)
+    return report
+
+
+def _scan(data, report: ScanReport, collect: bool) -> None:
+    file, size, add = report.file, report.size, report.problems.append
+    if data[:8] != MAGIC:
+        add(Problem(file, 0, "magic", "bad magic bytes: not an MCAP file"))
+        return
+    pos, in_summary, summary_start, footer_seen, data_problem = 8, False, None, False, False
+    while pos < size:
+        if size - pos < 9:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    "record header",
+                    f"the file was cut short: {size - pos} bytes left where a 9-byte record header starts",
+                )
+            )
+            return
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        name = Opcode(opcode).name if opcode in _OPCODES else f"0x{opcode:02x}"
+        if opcode not in _OPCODES:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    "record",
+                    f"unknown record opcode {name}: a damaged byte, or a damaged length in the record before",
+                )
+            )
+            return
+        end = pos + 9 + length
+        if end > size:
+            add(
+                Problem(
+                    file,
+                    pos,
+                    f"{name.lower()} record",
+                    f"the file was cut short: the record needs {length} bytes, "
+                    f"the file ends {size - pos - 9} bytes after its header",
+                )
+            )
+            return
+        body = bytes(data[pos + 9 : end])
+        if opcode == Opcode.CHUNK:
+            number = report.chunks_total
+            report.chunks_total += 1
+            try:
+                records = breakup_chunk(_parse(opcode, body), validate_crc=True)
+            except DECODE_ERRORS as err:
+                add(Problem(file, pos, f"chunk {number}", f"damaged chunk ({type(err).__name__}: {err})"))
+                data_problem = True
+            else:
+                report.chunks_ok += 1
+                if collect:
+                    for record in records:
+                        _keep(report, record)
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.MESSAGE):
+            try:
+                record = _parse(opcode, body)
+            except DECODE_ERRORS as err:
+                add(Problem(file, pos, f"{name.lower()} record", f"unreadable ({err})"))
+                data_problem = data_problem or not in_summary
+            else:
+                if collect or opcode == Opcode.METADATA:
+                    _keep(report, record, in_summary=in_summary)
+        elif opcode == Opcode.DATA_END:
+            (stored,) = struct.unpack_from("<I", data, pos + 9)
+            report.data_crc_ok = None if stored == 0 else stored == zlib.crc32(data[:pos])
+            if report.data_crc_ok is False and not data_problem:
+                add(
+                    Problem(
+                        file,
+                        pos,
+                        "data section",
+                        "data-section CRC mismatch: a byte between the start of "
+                        "the file and this offset changed (header, metadata or "
+                        "an index record)",
+                    )
+                )
+            in_summary, summary_start = True, end
+        elif opcode == Opcode.FOOTER:
+            footer_seen = True
+            start, _, stored = struct.unpack_from("<QQI", data, pos + 9)
+            crc_from = start if start else summary_start
+            checkable = stored != 0 and crc_from is not None
+            summary_ok = checkable and stored == zlib.crc32(data[crc_from : pos + 25])
+            if checkable and not summary_ok:
+                add(
+                    Problem(
+                        file,
+                        crc_from,
+                        "summary",
+                        "summary CRC mismatch: the index at the end of the file is damaged",
+                    )
+                )
+            if summary_ok:  # records from the data section (CRC-checked chunks) come first
+                for sid, schema in report.summary_schemas.items():
+                    report.schemas.setdefault(sid, schema)
+                for cid, channel in report.summary_channels.items():
+                    report.channels.setdefault(cid, channel)
+            if data[end:] != MAGIC:
+                add(
+                    Problem(
+                        file,
+                        end,
+                        "closing magic",
+                        f"expected the 8 magic bytes after the footer, found {size - end} other bytes",
+                    )
+                )
+            return
+        pos = end
+    if not footer_seen:
+        add(Problem(file, size, "footer", "the file was cut short: it ends without a footer"))
+
+
+def _keep(report: ScanReport, record, *, in_summary: bool = False) -> None:
+    if isinstance(record, Message):
+        if not in_summary:
+            report.messages.append(record)
+    elif isinstance(record, Schema):
+        (report.summary_schemas if in_summary else report.schemas).setdefault(record.id, record)
+    elif isinstance(record, Channel):
+        (report.summary_channels if in_summary else report.channels).setdefault(record.id, record)
+    elif isinstance(record, Metadata):
+        report.metadata.setdefault(record.name, dict(record.metadata))

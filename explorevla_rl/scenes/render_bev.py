@@ -24,7 +24,7 @@ from matplotlib.patches import Patch
 from matplotlib.patches import Polygon as PolygonPatch
 
 from explorevla_rl import schema
-from explorevla_rl.scoring.geometry import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M
+from explorevla_rl.schema import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M
 
 _LAYER_STYLE = {
     schema.MapLayer.ROADBLOCK: dict(facecolor="#d9d9d9", edgecolor="#9a9a9a", lw=0.6, zorder=1),

@@ -13,16 +13,13 @@ Example:
 from __future__ import annotations
 
 from enum import IntEnum
-from typing import TYPE_CHECKING
 
 import torch
 
 from explorevla_rl import schema
 from explorevla_rl.scoring import geometry
 from explorevla_rl.scoring.area_polygons import polygon_pair_bits
-
-if TYPE_CHECKING:  # metrics imports this module
-    from explorevla_rl.scoring.metrics import MetricContext
+from explorevla_rl.scoring.context import MetricContext
 
 __all__ = ["EgoAreaIndex", "ego_areas"]
 

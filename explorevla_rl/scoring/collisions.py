@@ -1,6 +1,6 @@
 """NC and TTC: ego-agent box contacts, the at-fault rules and the time-to-collision projection (pure torch).
 
-Both read the per-scene agent boxes of a `metrics.MetricContext` and the rows' ego boxes. Contacts are found
+Both read the per-scene agent boxes of a `context.MetricContext` and the rows' ego boxes. Contacts are found
 in three levels (`_contact_hits`: per (row, agent) reach, per-frame centre distance, then the exact
 separating-axis test), so only pairs that cannot touch are skipped. Each track's first contact decides NC;
 TTC moves every step's box 0.3, 0.6 and 0.9 s along its heading and tests it against those frames.
@@ -25,21 +25,17 @@ Example:
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import torch
 
 from explorevla_rl.scoring import geometry
 from explorevla_rl.scoring.area_flags import EgoAreaIndex
+from explorevla_rl.scoring.context import STOPPED_EGO_SPEED_MPS, MetricContext
 from explorevla_rl.scoring.geometry import OBB
 from explorevla_rl.scoring.simulation import DT_S
 
-if TYPE_CHECKING:  # metrics imports this module
-    from explorevla_rl.scoring.metrics import MetricContext
-
 __all__ = ["ego_contacts", "no_at_fault_collision", "time_to_collision"]
 
-STOPPED_EGO_SPEED_MPS = 5e-2  # NC: ego (and track) stopped at <= 0.05 m/s
 STOPPED_TTC_SPEED_MPS = 5e-3  # TTC: steps below 0.005 m/s are skipped
 AHEAD_DEG, BEHIND_DEG = 30.0, 150.0
 TTC_OFFSETS = (0, 3, 6, 9)  # projection steps (x 0.1 s)

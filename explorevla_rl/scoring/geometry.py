@@ -24,7 +24,17 @@ from dataclasses import dataclass
 
 import torch
 
-# polyline queries live in their own module; re-exported for callers of `geometry`
+# the ego's dimensions live in the schema (scenes below the scorer draw the ego too); polyline queries live in
+# their own module; both re-exported for callers of `geometry`
+from explorevla_rl.schema import (
+    EGO_FRONT_LENGTH_M,
+    EGO_HALF_LENGTH_M,
+    EGO_HALF_WIDTH_M,
+    EGO_REAR_AXLE_TO_CENTER_M,
+    EGO_REAR_LENGTH_M,
+    EGO_WHEEL_BASE_M,
+    EGO_WIDTH_M,
+)
 from explorevla_rl.scoring.polyline import polyline_distance_within, polyline_project
 from explorevla_rl.scoring.spatial_index import ray_cross_and_boundary
 
@@ -47,15 +57,6 @@ __all__ = [
     "segments_intersect",
 ]
 
-# nuPlan's Pacifica (``get_pacifica_parameters``)
-EGO_WIDTH_M = 1.1485 * 2.0
-EGO_FRONT_LENGTH_M = 4.049
-EGO_REAR_LENGTH_M = 1.127
-EGO_WHEEL_BASE_M = 3.089
-EGO_LENGTH_M = EGO_FRONT_LENGTH_M + EGO_REAR_LENGTH_M
-EGO_HALF_LENGTH_M = EGO_LENGTH_M / 2.0
-EGO_HALF_WIDTH_M = EGO_WIDTH_M / 2.0
-EGO_REAR_AXLE_TO_CENTER_M = EGO_HALF_LENGTH_M - EGO_REAR_LENGTH_M
 
 
 # --------------------------------------------------------------------------------------------------

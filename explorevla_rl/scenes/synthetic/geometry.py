@@ -22,13 +22,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-# nuPlan Pacifica (spec/pdms.md section 3)
-EGO_LENGTH_M = 5.176
-EGO_WIDTH_M = 2.297
+from explorevla_rl.schema import (
+    EGO_FRONT_LENGTH_M,
+    EGO_LENGTH_M,
+    EGO_REAR_LENGTH_M,
+    EGO_WIDTH_M,
+)
+
+# nuPlan's Pacifica (`schema`), with the names the synthetic world uses
 EGO_HEIGHT_M = 1.777
-EGO_FRONT_M = 4.049  # rear axle -> front bumper
-EGO_REAR_M = 1.127  # rear axle -> rear bumper
-EGO_WHEEL_BASE_M = 3.089
+EGO_FRONT_M = EGO_FRONT_LENGTH_M  # rear axle -> front bumper
+EGO_REAR_M = EGO_REAR_LENGTH_M  # rear axle -> rear bumper
 REAR_AXLE_TO_CENTER_M = EGO_LENGTH_M / 2 - EGO_REAR_M  # 1.461
 
 

@@ -23,8 +23,6 @@ from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
 from explorevla_rl.scenes.synthetic.geometry import (
     EGO_FRONT_M,
     EGO_REAR_M,
-    EGO_WHEEL_BASE_M,
-    EGO_WIDTH_M,
     Path,
     apply_se2,
     box_corners,
@@ -46,6 +44,7 @@ from explorevla_rl.scenes.synthetic.planner import (
 )
 from explorevla_rl.scenes.synthetic.render import render_scene_frames
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES, RoadMap, build_road
+from explorevla_rl.schema import EGO_WHEEL_BASE_M, EGO_WIDTH_M
 
 #: time of t0 in every synthetic log's clock before the per-scene offset (us)
 BASE_TIME_US = 1_700_000_000_000_000
