@@ -3,7 +3,7 @@ call, side by side.
 
 Runs the scorer's per-row metric functions (`explorevla_rl.scoring.metrics`) and the LQR / bicycle
 simulation (`explorevla_rl.scoring.simulation.simulate`, tracking the simulated poses from their first
-state) on B x G = 4096 (``--size``) simulated proposals of the public reference cases (8 x 0.5 s, G = 8)
+state) on B x G = 4096 (``--size``) simulated proposals of the public parity cases (8 x 0.5 s, G = 8)
 for the working tree and for a baseline git revision of the package (extracted with ``git archive`` into
 a temporary folder), alternating the two in separate processes, and checks that both give identical
 outputs.

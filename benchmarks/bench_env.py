@@ -29,7 +29,7 @@ from torchrl.envs.utils import check_env_specs
 
 from explorevla_rl import schema
 from explorevla_rl.envs import SceneReplayEnv
-from explorevla_rl.envs.baselines import ConstantVelocityPolicy, ExpertPolicy
+from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy, ExpertPolicy
 from explorevla_rl.rewards import ExplorationBonus, PDMReward, RewardModule, RewardTerm, SafetyGatedReward
 from explorevla_rl.rewards.base import evaluate_term, term_name, term_outputs
 from explorevla_rl.scenes.dataset import SceneDataset

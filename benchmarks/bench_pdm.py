@@ -1,9 +1,9 @@
 """PDM scorer throughput: proposals per second for B x G in {1, 8, 64, 512, 4096}, v1 and v2, on CPU.
 
-Scenes are the public reference cases (8 x 0.5 s proposals), repeated to reach B scenes with G = 8
+Scenes are the public parity cases (8 x 0.5 s proposals), repeated to reach B scenes with G = 8
 proposals each (G = 1 for a single proposal). The ratio column compares with the official NAVSIM
 pipeline's time per proposal on the same machine class (one official ``pdm_score`` call per proposal,
-``official_timing.md`` of the reference set). A profile of the largest batch shows where the time goes.
+``official_timing.md`` of the parity set). A profile of the largest batch shows where the time goes.
 
 Every setting ``TxW`` (T torch intra-op threads, W scorer worker threads, ``PDMScorer(num_workers=W)``;
 ``TxWp``: W worker processes, ``parallel="processes"``) is timed in two modes: ``plain`` calls pass the
@@ -38,7 +38,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases  # noqa: E402
+from explorevla_rl.scenes.parity_cases import case_proposals, case_to_scene, load_cases  # noqa: E402
 from explorevla_rl.scenes.scene import stack_scenes  # noqa: E402
 from explorevla_rl.scoring.scorer import PDMScorer  # noqa: E402
 
@@ -46,7 +46,7 @@ ASSET = os.path.join(ROOT, "tests", "assets", "pdm_cases_public.jsonl.gz")
 
 # Official NAVSIM pipeline, seconds per proposal, pairwise protocol (one `pdm_score` call per proposal),
 # Intel Xeon, 2 logical CPUs, single process, Python 3.11.7.
-# Source: official_timing.md of the PDM reference set (table "pairwise s/proposal"):
+# Source: official_timing.md of the PDM parity set (table "pairwise s/proposal"):
 OFFICIAL_S_PER_PROPOSAL = {
     "v1": 0.0211,  # v1, N = 1 (0.0236 at N = 8, 0.0215 at N = 64)
     "v2": 0.0285,  # v2, N = 1 (0.0314 at N = 8, 0.0321 at N = 64; about 32 ms)
@@ -283,7 +283,7 @@ def main() -> int:
         f"- command: `python benchmarks/bench_pdm.py --repeats {args.repeats} --settings "
         + " ".join(f"{t}x{w}" + ("p" if p == "processes" else "") for t, w, p in settings)
         + "`",
-        f"- torch {torch.__version__}, float64, {platform.python_version()}; inputs: public reference cases",
+        f"- torch {torch.__version__}, float64, {platform.python_version()}; inputs: public parity cases",
         "  (8 x 0.5 s proposals), G = 8 (G = 1 at B x G = 1); v2 raw (no human filter, no EC),",
         "  as in the official timing; threads x workers = torch intra-op threads x `PDMScorer(num_workers=)`",
         "  (threads, or worker processes with `parallel=\"processes\"`); scenes: `plain` = a Scene batch per",
@@ -293,7 +293,7 @@ def main() -> int:
         "  in for the reference that every official pairwise call scores; only the G proposals counted);",
         "  the CPU column counts this process only (not the worker processes)",
         "- official: NAVSIM pairwise protocol, 21.1 ms / proposal (v1), 28.5 ms (v2, N = 1;",
-        "  32.1 ms at N = 64), official_timing.md of the reference set (Intel Xeon, 2 logical CPUs)",
+        "  32.1 ms at N = 64), official_timing.md of the parity set (Intel Xeon, 2 logical CPUs)",
         "",
     ]
     targets = [

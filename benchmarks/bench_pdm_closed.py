@@ -38,7 +38,7 @@ from explorevla_rl.scenes.synthetic.world import build_world  # noqa: E402
 from explorevla_rl.scoring import PDMScorer  # noqa: E402
 
 # Official NAVSIM v1.1, one `simulate_proposals` + one `score_proposals` call on N + 1 trajectories, seconds
-# per scene, Intel Xeon, 2 logical CPUs, single process (official_timing.md of the PDM reference set, table
+# per scene, Intel Xeon, 2 logical CPUs, single process (official_timing.md of the PDM parity set, table
 # "batched s/scene", v1). PDM-Closed's own call scores its 15 proposals (N + 1 = 15).
 OFFICIAL_BATCHED_V1_S = {8: 0.0581, 64: 0.2832}
 

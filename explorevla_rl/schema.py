@@ -137,7 +137,7 @@ DRIVABLE_LAYERS = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_A
 #: layers used by the multiple-lanes test and the on-route test
 LANE_LAYERS = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
 
-SOURCES = ("synthetic", "navsim", "nuscenes", "reference")
+SOURCES = ("synthetic", "navsim", "nuscenes", "parity_case")
 
 # --------------------------------------------------------------------------------------------------
 # TensorDict keys (TorchRL conventions; `torchrl.data.vla` names for the observation)

@@ -17,7 +17,7 @@ from explorevla_rl.distributed.process_group import (
     rank_device,
     resolve_backend,
 )
-from explorevla_rl.distributed.sampling import SharedNoisePolicy, StepShardSampler
+from explorevla_rl.distributed.step_draws import SharedNoisePolicy, StepShardSampler
 
 __all__ = ["DistInfo", "SharedNoisePolicy", "StepShardSampler", "all_gather_rows", "all_reduce", "any_rank",
            "barrier", "broadcast_object", "combine_ess", "distributed_session", "info", "is_main",

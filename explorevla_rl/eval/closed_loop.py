@@ -95,7 +95,7 @@ def closed_loop_policy(
     if isinstance(policy, str) and policy == "expert":
         return ClosedLoopExpert(env)
     if isinstance(policy, str) and policy == "constant_velocity":
-        from explorevla_rl.envs.baselines import ConstantVelocityPolicy
+        from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
 
         return ConstantVelocityPolicy()
     if isinstance(policy, str) and policy == "stop":

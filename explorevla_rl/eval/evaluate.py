@@ -84,7 +84,7 @@ def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes
     ``num_samples=None``: the deterministic trajectory (the Gaussian's mean); else ``num_samples``
     sampled ones per scene. ``scene_index`` (the scenes' indices in their source) is written to the
     observation's ``"scene_index"``, as the env does, for policies that look scenes up by it
-    (`explorevla_rl.envs.baselines.ExpertPolicy`).
+    (`explorevla_rl.envs.baseline_policies.ExpertPolicy`).
 
     Shapes:
         scenes Scene [B] -> [B, P, 3] (deterministic) or [B, num_samples, P, 3] float32, policy's device

@@ -1,4 +1,4 @@
-"""Reference planners on our scenes: NAVSIM's PDM-Closed, batched over scenes, scored by our PDM scorer.
+"""Planners on our scenes: NAVSIM's PDM-Closed (its plan is the reference trajectory), batched, on our scorer.
 
 `PDMClosedPlanner` plans a batch of scenes; `with_pdm_closed_reference` writes its trajectory into the
 scenes' ``reference_*`` fields (the ego-progress reference of the PDM score). The pure math is in

@@ -1,4 +1,4 @@
-"""`PDMClosedPlanner`: NAVSIM's PDM-Closed reference planner, batched over scenes, on our scorer.
+"""`PDMClosedPlanner`: NAVSIM's PDM-Closed (its plan: the reference trajectory), batched over scenes.
 
 One call plans every scene of a batch: 3 lateral paths (the route centerline and offsets -1 m, +1 m) x 5
 IDM policies (0.2 .. 1.0 of the speed limit) = 15 proposals, unrolled 40 steps of 0.1 s, simulated with the

@@ -63,7 +63,7 @@ SCENE_FIELDS: dict[str, tuple[str, str]] = {
     # identity
     "token": ("str", "unique scene id"),
     "log_name": ("str", "the log the scene was cut from"),
-    "source": ("str", "where it comes from: synthetic, navsim, nuscenes or reference (`schema.SOURCES`)"),
+    "source": ("str", "where it comes from: synthetic, navsim, nuscenes or parity_case"),
     "data_split": ("str", "the dataset split (train, test, navtrain, ...)"),
     "scene_type": ("str", "the synthetic world's road type, or the converter's label"),
     "command_text": ("str", "the driving command as text (empty: the text of `command`)"),

@@ -7,7 +7,7 @@ TTC moves every step's box 0.3, 0.6 and 0.9 s along its heading and tests it aga
 
 Example:
     >>> import os
-    >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
     >>> from explorevla_rl.scoring import metrics
     >>> from explorevla_rl.scoring.pipeline import ego_state

@@ -1,4 +1,4 @@
-"""``explorevla-rl score-cases FILE``: score NAVSIM reference cases and compare with the official numbers.
+"""``explorevla-rl score-cases FILE``: score NAVSIM parity cases and compare with the official numbers.
 
 Every proposal is scored with v1 (PDMS) and v2 (EPDMS, raw and human-filtered); every sub-score, final
 score, simulated state and internal (progress, first collision / TTC step, ego areas, comfort flags) is
@@ -80,7 +80,7 @@ def _score_mode(
     parallel: str = "threads",
 ) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
     """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
-    from explorevla_rl.scenes.reference import case_proposals
+    from explorevla_rl.scenes.parity_cases import case_proposals
     from explorevla_rl.scenes.scene import stack_scenes
     from explorevla_rl.scoring.scorer import PDMScorer
 
@@ -139,7 +139,7 @@ def check_cases(
     """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
     import torch
 
-    from explorevla_rl.scenes.reference import case_to_scene, expected_outputs
+    from explorevla_rl.scenes.parity_cases import case_to_scene, expected_outputs
 
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
@@ -244,7 +244,7 @@ def throughput(
     """
     import torch
 
-    from explorevla_rl.scenes.reference import case_proposals, case_to_scene
+    from explorevla_rl.scenes.parity_cases import case_proposals, case_to_scene
     from explorevla_rl.scenes.scene import stack_scenes
     from explorevla_rl.scoring.scorer import PDMScorer
 
@@ -320,7 +320,7 @@ def format_table(rows: Sequence[MetricRow]) -> str:
 
 def score_cases(args: argparse.Namespace) -> int:
     """Entry point of ``score-cases``; returns 0 when every value matches, 1 otherwise."""
-    from explorevla_rl.scenes.reference import load_cases
+    from explorevla_rl.scenes.parity_cases import load_cases
 
     cases = list(load_cases(args.file))
     if not cases:
@@ -369,10 +369,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``score-cases`` to the ``explorevla-rl`` command."""
     p = subparsers.add_parser(
         "score-cases",
-        help="score NAVSIM reference cases and compare with the official numbers",
+        help="score NAVSIM parity cases and compare with the official numbers",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument("file", help="reference cases, .jsonl or .jsonl.gz (one case per line)")
+    p.add_argument("file", help="parity cases, .jsonl or .jsonl.gz (one case per line)")
     p.add_argument(
         "--repeat",
         type=int,

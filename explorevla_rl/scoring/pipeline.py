@@ -13,7 +13,7 @@ depends on how the rows were cut: every metric is per row.
 
 Example:
     >>> import os, torch
-    >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
     >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
     >>> setup = Setup("v1")

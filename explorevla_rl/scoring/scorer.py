@@ -17,7 +17,7 @@ keeps in its metric cache): a call on prepared scenes simulates and scores only 
 
 Example:
     >>> import os, torch
-    >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
     >>> from explorevla_rl.scoring.scorer import PDMScorer
     >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
@@ -47,7 +47,7 @@ from tensordict import TensorDict
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
-from explorevla_rl.scoring.collector import collector_paused
+from explorevla_rl.scoring.gc_pause import gc_paused
 from explorevla_rl.scoring.parallel import PARALLEL
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
 from explorevla_rl.scoring.validity import (
@@ -97,7 +97,7 @@ class PreparedScenes:
 
     Example:
         >>> import os, torch
-        >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+        >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
         >>> from explorevla_rl.scenes.scene import stack_scenes
         >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
         >>> scorer = PDMScorer("v1")
@@ -211,7 +211,7 @@ class PDMScorer:
         prev_proposals: torch.Tensor | None = None,
         prev_interval_s: float = 0.5,
     ) -> TensorDict:
-        with collector_paused():
+        with gc_paused():
             return self._call(scenes, proposals, scene_index, interval_s, prev_proposals, prev_interval_s)
 
     def _call(
@@ -294,7 +294,7 @@ class PDMScorer:
         """Prepare ``scenes [B]`` once for many calls: `PreparedScenes` (metric context, initial states and
         the per-scene rows' scores), on the scenes' device. Score them with ``scorer(prepared, proposals
         [B', G, P, 3], scene_index=[B'])`` (``scene_index`` may be left out when ``B' = B``)."""
-        with collector_paused():
+        with gc_paused():
             return self._prepare(scenes)
 
     def _prepare(self, scenes: Scene) -> PreparedScenes:

@@ -16,7 +16,7 @@ A vectorized re-implementation of ``PDMSimulator.simulate_proposals`` (``BatchLQ
 
 Only the time loop is a Python loop; every other operation is over the whole batch, on the input's
 device. The reformulations are exact in real arithmetic; against the official code the states agree to
-round-off (checked to the 1e-8 storage rounding on all 200 reference cases, and to ~1e-12 against a
+round-off (checked to the 1e-8 storage rounding on all 200 parity cases, and to ~1e-12 against a
 literal NumPy transcription in ``benchmarks/bench_simulation.py``).
 """
 
@@ -188,7 +188,7 @@ def initial_state(
 
 
 # --------------------------------------------------------------------------------------------------
-# Reference profiles (batch_lqr_utils.get_velocity_curvature_profiles_with_derivatives_from_poses)
+# Profiles of the tracked trajectory (get_velocity_curvature_profiles_with_derivatives_from_poses)
 
 
 def _integration_weights(num: int) -> Tensor:
@@ -240,19 +240,19 @@ def _banded_regularizer(num: int) -> Tensor:
     return reg
 
 
-def fit_velocity_profile(reference: Tensor) -> Tensor:
+def fit_velocity_profile(trajectory: Tensor) -> Tensor:
     """Least-squares velocity profile of a pose sequence (initial velocity + accelerations).
 
     Shapes:
-        reference ``[..., N, 3]``; returns ``[..., N - 1]`` (m/s at the first N - 1 poses).
+        trajectory ``[..., N, 3]``; returns ``[..., N - 1]`` (m/s at the first N - 1 poses).
     """
-    d = torch.diff(reference[..., :2], dim=-2)  # [..., M, 2]
-    heading = reference[..., :-1, 2]
+    d = torch.diff(trajectory[..., :2], dim=-2)  # [..., M, 2]
+    heading = trajectory[..., :-1, 2]
     along = torch.cos(heading) * d[..., 0] + torch.sin(heading) * d[..., 1]  # [..., M]
-    return along @ _velocity_operator(along.shape[-1], reference.device, reference.dtype)
+    return along @ _velocity_operator(along.shape[-1], trajectory.device, trajectory.dtype)
 
 
-def fit_curvature_profile(reference: Tensor, velocity: Tensor) -> Tensor:
+def fit_curvature_profile(trajectory: Tensor, velocity: Tensor) -> Tensor:
     """Least-squares curvature profile given the fitted velocities (initial curvature + rates).
 
     NAVSIM solves ``(C^T C + Q) x = C^T dtheta`` with ``C[i, 0] = dt v_i``, ``C[i, j] = dt^2 v_i``
@@ -264,9 +264,9 @@ def fit_curvature_profile(reference: Tensor, velocity: Tensor) -> Tensor:
     pivoting is needed), batched; non-finite inputs propagate to NaN rows.
 
     Shapes:
-        reference ``[..., N, 3]``, velocity ``[..., M]`` with ``M = N - 1``; returns ``[..., M]`` (1/m).
+        trajectory ``[..., N, 3]``, velocity ``[..., M]`` with ``M = N - 1``; returns ``[..., M]`` (1/m).
     """
-    heading_t = reference[..., 2].movedim(-1, 0)  # [N, ...]
+    heading_t = trajectory[..., 2].movedim(-1, 0)  # [N, ...]
     return _curvature_time_major(heading_t, velocity.movedim(-1, 0)).movedim(0, -1)
 
 
@@ -305,14 +305,14 @@ def _curvature_time_major(heading_t: Tensor, velocity_t: Tensor) -> Tensor:
 # Simulation loop
 
 
-def simulate(reference: Tensor, initial: Tensor) -> Tensor:
-    """Track ``reference`` from ``initial`` with the LQR tracker and the kinematic bicycle model.
+def simulate(trajectory: Tensor, initial: Tensor) -> Tensor:
+    """Track ``trajectory`` from ``initial`` with the LQR tracker and the kinematic bicycle model.
 
-    Non-finite references propagate to non-finite states (callers flag such rows invalid).
+    Non-finite trajectories propagate to non-finite states (callers flag such rows invalid).
 
     Shapes:
-        reference ``[..., 41, 3]`` (global x_m, y_m, heading_rad at 10 Hz), initial ``[..., 11]``
-        (broadcast against reference's leading dims); returns ``[..., 41, 11]`` (:class:`StateIndex`),
+        trajectory ``[..., 41, 3]`` (global x_m, y_m, heading_rad at 10 Hz), initial ``[..., 11]``
+        (broadcast against trajectory's leading dims); returns ``[..., 41, 11]`` (:class:`StateIndex`),
         row 0 = ``initial``.
 
     Example:
@@ -323,46 +323,46 @@ def simulate(reference: Tensor, initial: Tensor) -> Tensor:
         >>> states.shape, round(states[-1, StateIndex.X].item(), 3), round(states[-1, StateIndex.Y].item(), 9)
         (torch.Size([41, 11]), 20.0, 0.0)
     """
-    reference, initial, lead = _flat_inputs(reference, initial)
-    return _simulate_rows(reference, initial).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
+    trajectory, initial, lead = _flat_inputs(trajectory, initial)
+    return _simulate_rows(trajectory, initial).reshape(*lead, NUM_STEPS + 1, len(StateIndex))
 
 
-def _flat_inputs(reference: Tensor, initial: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+def _flat_inputs(trajectory: Tensor, initial: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
     """Check, promote to float64 and broadcast: ``[R, 41, 3]``, ``[R, 11]`` and the leading shape."""
-    if reference.ndim < 2 or reference.shape[-2:] != (NUM_STEPS + 1, 3):
+    if trajectory.ndim < 2 or trajectory.shape[-2:] != (NUM_STEPS + 1, 3):
         raise ValueError(
-            f"simulate expects reference [..., {NUM_STEPS + 1}, 3] (x, y, heading at 10 Hz), got "
-            f"{tuple(reference.shape)}; resample trajectories with scoring.trajectory.resample_to_states"
+            f"simulate expects trajectory [..., {NUM_STEPS + 1}, 3] (x, y, heading at 10 Hz), got "
+            f"{tuple(trajectory.shape)}; resample trajectories with scoring.trajectory.resample_to_states"
         )
     if initial.shape[-1] != len(StateIndex):
         raise ValueError(f"simulate expects initial [..., {len(StateIndex)}], got {tuple(initial.shape)}")
-    if not reference.is_floating_point():
-        reference = reference.double()
-    dtype = torch.promote_types(reference.dtype, torch.float64)
-    reference = reference.to(dtype)
-    initial = initial.to(device=reference.device, dtype=dtype)
-    lead = torch.broadcast_shapes(reference.shape[:-2], initial.shape[:-1])
-    reference = reference.expand(*lead, NUM_STEPS + 1, 3).reshape(-1, NUM_STEPS + 1, 3)  # [R, 41, 3]
+    if not trajectory.is_floating_point():
+        trajectory = trajectory.double()
+    dtype = torch.promote_types(trajectory.dtype, torch.float64)
+    trajectory = trajectory.to(dtype)
+    initial = initial.to(device=trajectory.device, dtype=dtype)
+    lead = torch.broadcast_shapes(trajectory.shape[:-2], initial.shape[:-1])
+    trajectory = trajectory.expand(*lead, NUM_STEPS + 1, 3).reshape(-1, NUM_STEPS + 1, 3)  # [R, 41, 3]
     initial = initial.expand(*lead, len(StateIndex)).reshape(-1, len(StateIndex))  # [R, 11]
-    return reference, initial, lead
+    return trajectory, initial, lead
 
 
-def _simulate_rows(reference: Tensor, initial: Tensor) -> Tensor:
+def _simulate_rows(trajectory: Tensor, initial: Tensor) -> Tensor:
     """:func:`simulate` of checked float64 rows.
 
     Shapes:
-        reference ``[R, 41, 3]``, initial ``[R, 11]``; returns ``[R, 41, 11]``.
+        trajectory ``[R, 41, 3]``, initial ``[R, 11]``; returns ``[R, 41, 11]``.
     """
-    dtype, device = reference.dtype, reference.device
+    dtype, device = trajectory.dtype, trajectory.device
 
     # time-major copies so that every per-step slice is contiguous
-    ref_t = reference.permute(1, 2, 0).contiguous()  # [41, 3, R]
+    ref_t = trajectory.permute(1, 2, 0).contiguous()  # [41, 3, R]
     ref_x, ref_y, ref_h = ref_t[:, 0], ref_t[:, 1], ref_t[:, 2]
     ref_sin, ref_cos = torch.sin(ref_h), torch.cos(ref_h)  # [41, R]
     along = ref_cos[:-1] * torch.diff(ref_x, dim=0) + ref_sin[:-1] * torch.diff(ref_y, dim=0)  # [40, R]
     operator = _velocity_operator(NUM_STEPS, device, dtype)  # [40, 40]
     velocity_t = operator.T @ along  # [40, R]
-    v_ref_all = velocity_t[_reference_index(device)]  # [40, R]: lookahead reference velocity per step
+    v_ref_all = velocity_t[_lookahead_index(device)]  # [40, R]: lookahead trajectory velocity per step
     curvature_t = _curvature_time_major(ref_h, velocity_t)  # [40, R]
     moments = _curvature_moments(curvature_t)  # [5, 40, R], premultiplied by -dt and -dt^2
     poly = _lateral_polynomials(device, dtype)  # [5, 5]
@@ -384,7 +384,7 @@ def _simulate_rows(reference: Tensor, initial: Tensor) -> Tensor:
     zeros = torch.zeros_like(x)
     rows = [initial]  # 41 x [R, 11]
     for i in range(NUM_STEPS):
-        # tracking errors against the reference pose at the same index
+        # tracking errors against the trajectory pose at the same index
         e_lat = (y - ref_y_i[i]) * ref_cos_i[i] - (x - ref_x_i[i]) * ref_sin_i[i]
         e_head = wrap_angle(h - ref_h_i[i], const.two_pi)
 
@@ -460,8 +460,8 @@ def _lateral_polynomials(device: torch.device, dtype: torch.dtype) -> Tensor:
 
 
 @functools.lru_cache(maxsize=16)
-def _reference_index(device: torch.device) -> Tensor:
-    """``min(i + 10, 39)``: the lookahead index of the reference velocity at step i."""
+def _lookahead_index(device: torch.device) -> Tensor:
+    """``min(i + 10, 39)``: the lookahead index of the trajectory velocity at step i."""
     return torch.clamp(torch.arange(NUM_STEPS) + HORIZON, max=NUM_STEPS - 1).to(device)
 
 

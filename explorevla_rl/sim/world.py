@@ -8,7 +8,7 @@ row's trajectory (8 poses at 0.5 s, rear-axle frame, as the policy writes it) an
    on the scorer's microsecond clock), executing the first ``replan_interval_s`` (default 0.5 s);
 2. moves the agents over those frames: the log replayed (non-reactive), or reactive IDM drivers that see
    the ego (`sim.agents`); the lights run their schedule;
-3. checks the executed states (`sim.metrics.step_checks`: NC with nuPlan's at-fault logic, DAC, TTC),
+3. checks the executed states (`sim.step_checks.step_checks`: NC with nuPlan's at-fault logic, DAC, TTC),
    the plan's comfort (PDM comfort of its 4 s tracked simulation), progress along the route and speed;
 4. ends rows (at-fault collision, leaving the drivable area, route completed, time limit, invalid action)
    and re-renders the camera from each row's new pose (`sim.render.Renderer`).
@@ -50,8 +50,8 @@ from explorevla_rl.scoring.trajectory import resample_grouped
 from explorevla_rl.sim import agents as agent_model
 from explorevla_rl.sim import functional as F
 from explorevla_rl.sim.batch import collate_scenarios
-from explorevla_rl.sim.metrics import map_context, step_checks
 from explorevla_rl.sim.scenario import DT_S, Scenario
+from explorevla_rl.sim.step_checks import map_context, step_checks
 
 __all__ = ["REWARD_WEIGHTS", "SCORE_KEYS", "STEP_TERMS", "ClosedLoopWorld", "EndReason"]
 

@@ -9,7 +9,7 @@ from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 from explorevla_rl import schema
-from explorevla_rl.envs.baselines import ConstantVelocityPolicy
+from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
 from explorevla_rl.envs.closed_loop import EPISODE_SCORE_KEY, ClosedLoopEnv
 from explorevla_rl.sim.scenario import build_scenario
 

@@ -10,7 +10,7 @@ from torchrl.envs import ParallelEnv
 from envs.factories import NegL2ToExpert, tiny_scenes
 from explorevla_rl import schema
 from explorevla_rl.envs import SceneReplayEnv
-from explorevla_rl.envs.baselines import ConstantVelocityPolicy, ExpertPolicy
+from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy, ExpertPolicy
 from explorevla_rl.rewards import RewardModule
 
 

@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 from explorevla_rl import schema
 from explorevla_rl.envs import GYM_ID, SceneReplayEnv
-from explorevla_rl.envs.baselines import ExpertPolicy
+from explorevla_rl.envs.baseline_policies import ExpertPolicy
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic.generate import generate_dataset
 

@@ -8,7 +8,7 @@ from torchrl.collectors import Collector
 
 from explorevla_rl import defaults, schema
 from explorevla_rl.envs import SceneReplayEnv
-from explorevla_rl.envs.baselines import ExpertPolicy
+from explorevla_rl.envs.baseline_policies import ExpertPolicy
 from explorevla_rl.policies.actor import make_trajectory_actor
 from explorevla_rl.policies.lora import adapters_disabled, apply_lora
 from explorevla_rl.rewards import ExplorationBonus, PDMReward, RewardModule, SafetyGatedReward

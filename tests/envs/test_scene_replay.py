@@ -8,7 +8,7 @@ from torchrl.envs.utils import check_env_specs
 from envs.factories import NegL2ToExpert, tiny_scenes
 from explorevla_rl import schema
 from explorevla_rl.envs import PADDING_KEY, SceneReplayEnv, ScenesExhausted
-from explorevla_rl.envs.baselines import ConstantVelocityPolicy, ExpertPolicy
+from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy, ExpertPolicy
 from explorevla_rl.rewards import RewardModule
 
 

@@ -6,7 +6,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from explorevla_rl.eval.evaluate import evaluate
-from explorevla_rl.scenes.reference import case_to_scene, load_cases
+from explorevla_rl.scenes.parity_cases import case_to_scene, load_cases
 from explorevla_rl.scenes.scene import stack_scenes
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets", "pdm_cases_public.jsonl.gz")
@@ -82,7 +82,7 @@ def test_bad_arguments(cases):
 
 
 def test_policies_that_look_scenes_up_by_index_see_the_source_indices(cases):
-    from explorevla_rl.envs.baselines import ExpertPolicy
+    from explorevla_rl.envs.baseline_policies import ExpertPolicy
     from explorevla_rl.eval.evaluate import plan_trajectories
     from explorevla_rl.scoring.scorer import PDMScorer
 

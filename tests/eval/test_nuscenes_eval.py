@@ -89,7 +89,7 @@ def test_l2_by_hand_on_the_left_turn(converted):
 def test_constant_velocity_lags_the_accelerating_expert(converted):
     """Scene A accelerates at 1 m/s^2; the state's speed is the backward difference, 0.25 m/s below the true
     speed at t0, so after n steps the plan is 0.25 * 0.5 n + 0.5 * (0.5 n)^2 = 0.125 n (n + 1) m short."""
-    from explorevla_rl.envs.baselines import ConstantVelocityPolicy
+    from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
 
     m = evaluate_planning(ConstantVelocityPolicy(), converted, split="train", batch_size=1)
     assert m["per_step"]["l2"] == pytest.approx([0.125 * n * (n + 1) for n in range(1, 7)])

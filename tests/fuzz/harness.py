@@ -13,7 +13,7 @@ The documented contract:
   skip_bad_files=True)`` opens, leaves out what it cannot read and reads the rest exactly; ``explorevla-rl
   scenes check`` exits 0 (sound) or 1 (damaged), never with a traceback, and ``--salvage`` writes a file
   that checks clean and holds only scenes as written.
-* Reference cases (`explorevla_rl.scenes.reference`): `load_cases` raises ``ValueError`` naming the file and
+* Parity cases (`explorevla_rl.scenes.parity_cases`): `load_cases` raises ``ValueError`` naming the file and
   the line; `case_to_scene` returns a `Scene` or raises ``ValueError`` naming the case or the key.
 
 Example:
@@ -49,7 +49,7 @@ from explorevla_rl.scenes.dataset import SceneDataset, write_dataset
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_check import check_log
 from explorevla_rl.scenes.mcap_io import LogReader, read_log, write_log
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
+from explorevla_rl.scenes.parity_cases import case_proposals, case_to_scene, expected_outputs, load_cases
 from explorevla_rl.scenes.scene import Scene
 
 REPO = Path(__file__).resolve().parents[2]
@@ -302,7 +302,7 @@ def fuzz_dataset(root: Path, originals: Sequence[Scene]) -> Outcome:
 
 
 # --------------------------------------------------------------------------------------------------
-# reference cases
+# parity cases
 def reference_case() -> dict:
     """Case `REFERENCE_CASE_ID` of the public asset without what `case_to_scene` never reads (proposals)."""
     for case in load_cases(REFERENCE_ASSET):

@@ -11,7 +11,7 @@ import pytest
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_check import check_log, salvage_log
 from explorevla_rl.scenes.mcap_io import LogReader, read_log
-from explorevla_rl.scenes.reference import case_to_scene, load_cases
+from explorevla_rl.scenes.parity_cases import case_to_scene, load_cases
 
 from .harness import mcap_seeds, mutate_case, reference_case, run_scenes_check, write_cases
 from .known_leaks import KNOWN_LEAKS, known_leak

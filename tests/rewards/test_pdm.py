@@ -9,7 +9,7 @@ from explorevla_rl import schema
 from explorevla_rl.envs import SceneReplayEnv
 from explorevla_rl.rewards import PDMReward, RewardModule
 from explorevla_rl.rewards.pdm import SUBSCORES
-from explorevla_rl.scenes.reference import case_to_scene, expected_outputs, load_cases
+from explorevla_rl.scenes.parity_cases import case_to_scene, expected_outputs, load_cases
 from explorevla_rl.scenes.scene import stack_scenes
 
 ASSET = os.path.join(os.path.dirname(__file__), "..", "assets", "pdm_cases_public.jsonl.gz")
@@ -18,7 +18,7 @@ B, G = 4, 8
 
 @pytest.fixture(scope="module")
 def reference():
-    """B reference cases with G proposals of 8 x 0.5 s: scenes [B], proposals [B, G, 8, 3], official."""
+    """B parity cases with G proposals of 8 x 0.5 s: scenes [B], proposals [B, G, 8, 3], official."""
     def plain(case):
         samplings = {(p["sampling"]["num_poses"], p["sampling"]["interval_length"])
                      for p in case["proposals"]}

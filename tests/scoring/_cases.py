@@ -1,4 +1,4 @@
-"""The public NAVSIM reference cases as tensors, for the trajectory, simulation and comfort tests.
+"""The public NAVSIM parity cases as tensors, for the trajectory, simulation and comfort tests.
 
 The gz file is parsed once per test session (module-level cache). Only what these tests compare is
 extracted: inputs (ego states, trajectories) and the official outputs (resampled and simulated states,

@@ -1,4 +1,4 @@
-"""Factories for the scorer tests: the public reference cases and a tiny hand-built straight road."""
+"""Factories for the scorer tests: the public parity cases and a tiny hand-built straight road."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases
+from explorevla_rl.scenes.parity_cases import case_proposals, case_to_scene, load_cases
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 
 F64 = torch.float64
@@ -111,7 +111,7 @@ def road_scene(
     scene.reference_interval_s = torch.tensor(0.5, dtype=F64)
     scene.expert_poses = poses.clone()
     scene.has_expert = torch.tensor(True)
-    scene.source = "reference"
+    scene.source = "parity_case"
     scene.validate()
     return scene
 

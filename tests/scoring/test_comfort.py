@@ -28,7 +28,7 @@ def _history(cases):
     return history_states(cases.past_time_us, cases.past_pose, cases.past_velocity, cases.past_acceleration)
 
 
-# ---------------------------------------------------------------- reference cases
+# ---------------------------------------------------------------- parity cases
 
 
 def test_v1_comfort_flags_match_navsim_on_all_proposals():
@@ -117,7 +117,7 @@ def test_each_v1_flag_trips_on_its_own_signal():
     batch[1, :, StateIndex.ACCELERATION_Y] = 5.0  # above 4.89
     t = torch.arange(41, dtype=F64) * 0.1
     # v1 fits one quadratic over all 41 states for jerk, so only a steady ramp trips it (with the
-    # acceleration bound, as in the reference cases)
+    # acceleration bound, as in the parity cases)
     batch[2, :, StateIndex.ACCELERATION_Y] = 9.0 * t  # |a| ramps at 9 m/s^3
     batch[3, :, StateIndex.ACCELERATION_X] = 2.0 - 4.5 * t  # lon jerk -4.5 m/s^3
     batch[4, :, StateIndex.HEADING] = 1.0 * t**2  # yaw accel 2.0 rad/s^2 (yaw rate < 0.95 until 0.47 s)

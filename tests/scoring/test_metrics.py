@@ -207,7 +207,7 @@ def test_human_filter_only_on_zero():
 @pytest.mark.parametrize("version", ["v1", "v2"])
 def test_pruned_contacts_equal_the_dense_box_test(public_cases, version):
     """The (row, agent) and distance pruning of `collisions._contacts` never drops a touching pair."""
-    from explorevla_rl.scenes.reference import case_to_scene
+    from explorevla_rl.scenes.parity_cases import case_to_scene
     from explorevla_rl.scoring import geometry as G
 
     scenes = stack_scenes([case_to_scene(c) for c in public_cases[:6]])

@@ -1,8 +1,8 @@
-"""The claims of docs/metrics.md "Scoring your own trajectories", checked on the public reference cases."""
+"""The claims of docs/metrics.md "Scoring your own trajectories", checked on the public parity cases."""
 
 import torch
 
-from explorevla_rl.scenes.reference import case_to_scene
+from explorevla_rl.scenes.parity_cases import case_to_scene
 from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scoring import PDMScorer
 

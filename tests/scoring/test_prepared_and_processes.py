@@ -176,7 +176,7 @@ def test_processes_split_smaller_batches_than_threads(small):
 _WORKER_FAULT = """
 import itertools, os, signal, sys, time
 import explorevla_rl.scoring.scorer as scorer_module
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, load_cases
+from explorevla_rl.scenes.parity_cases import case_proposals, case_to_scene, load_cases
 from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scoring import PDMScorer
 

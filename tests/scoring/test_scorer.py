@@ -204,11 +204,11 @@ def test_no_proposals_gives_an_empty_result(small):
     assert tuple(out.batch_size) == (6, 0) and out["score"].numel() == 0
 
 
-def test_collector_is_paused_during_a_call_and_restored(small, monkeypatch):
+def test_gc_is_paused_during_a_call_and_restored(small, monkeypatch):
     import gc
 
     from explorevla_rl.scoring import pipeline
-    from explorevla_rl.scoring.collector import collector_paused
+    from explorevla_rl.scoring.gc_pause import gc_paused
 
     scenes, poses, _, _ = small
     seen = []
@@ -226,8 +226,8 @@ def test_collector_is_paused_during_a_call_and_restored(small, monkeypatch):
         scorer(scenes, poses)
         scorer.prepare(scenes)
         assert seen and not any(seen) and gc.isenabled()
-        with collector_paused():  # nested holds: the outermost restores
-            with collector_paused():
+        with gc_paused():  # nested holds: the outermost restores
+            with gc_paused():
                 assert not gc.isenabled()
             assert not gc.isenabled()
         assert gc.isenabled()

@@ -254,7 +254,7 @@ def test_non_finite_reference_gives_nan_rows_only():
 
 
 def test_shape_errors_name_the_expected_layout():
-    with pytest.raises(ValueError, match=r"reference \[\.\.\., 41, 3\]"):
+    with pytest.raises(ValueError, match=r"trajectory \[\.\.\., 41, 3\]"):
         simulate(torch.zeros(40, 3, dtype=F64), torch.zeros(11, dtype=F64))
     with pytest.raises(ValueError, match=r"initial \[\.\.\., 11\]"):
         simulate(torch.zeros(41, 3, dtype=F64), torch.zeros(7, dtype=F64))
@@ -312,7 +312,7 @@ def _literal_navsim_simulate():
 
 
 def test_matches_the_literal_official_algorithm_on_stress_inputs():
-    # beyond the reference cases: UTM coordinates, reversing, large tracking errors, nonzero initial
+    # beyond the parity cases: UTM coordinates, reversing, large tracking errors, nonzero initial
     # steering and accelerations, steering saturation at pi / 3
     numpy_simulate = _literal_navsim_simulate()
     g = torch.Generator().manual_seed(5)

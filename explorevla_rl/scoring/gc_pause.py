@@ -1,4 +1,4 @@
-"""`collector_paused`: Python's cyclic garbage collector off while a scorer call runs, then as it was.
+"""`gc_paused`: Python's cyclic garbage collector (gc) off while a scorer call runs, then as it was.
 
 A scorer call makes tens of thousands of short-lived tensors and no reference cycles. Those allocations
 would set collections off, and a full one walks the caller's whole heap: hundreds of thousands of objects
@@ -8,9 +8,9 @@ threads: the collector is switched back on when the last one ends, and only if i
 
 Example:
     >>> import gc
-    >>> from explorevla_rl.scoring.collector import collector_paused
+    >>> from explorevla_rl.scoring.gc_pause import gc_paused
     >>> was = gc.isenabled()
-    >>> with collector_paused():
+    >>> with gc_paused():
     ...     gc.isenabled()
     False
     >>> gc.isenabled() == was
@@ -24,7 +24,7 @@ import gc
 import threading
 from collections.abc import Iterator
 
-__all__ = ["collector_paused"]
+__all__ = ["gc_paused"]
 
 _lock = threading.Lock()
 _holds = 0  # holds in progress, in any thread
@@ -32,7 +32,7 @@ _was_enabled = False  # whether the collector was on when the first of them bega
 
 
 @contextlib.contextmanager
-def collector_paused() -> Iterator[None]:
+def gc_paused() -> Iterator[None]:
     """Pause the cyclic garbage collector for the ``with`` block (see the module docstring)."""
     global _holds, _was_enabled
     with _lock:

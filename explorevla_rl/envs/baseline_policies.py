@@ -1,4 +1,4 @@
-"""Reference policies for the scene-replay env: constant velocity, and the logged expert.
+"""Baseline policies for the scene-replay env: constant velocity, and the logged expert.
 
 Both are TensorDict modules writing ``"action"`` float32 ``[N, 8, 3]`` (rear-axle frame), so they run
 under ``env.rollout`` and the TorchRL collectors like any actor.
@@ -7,7 +7,7 @@ Example:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from explorevla_rl import schema
-    >>> from explorevla_rl.envs.baselines import ConstantVelocityPolicy
+    >>> from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
     >>> td = TensorDict({schema.STATE_KEY: torch.tensor([[2.0, 0.0, 0, 0, 0, 1, 0, 0]])}, batch_size=[1])
     >>> ConstantVelocityPolicy()(td)[schema.ACTION_KEY][0, :3]
     tensor([[1., 0., 0.],

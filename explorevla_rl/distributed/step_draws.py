@@ -13,7 +13,7 @@ from the step's seed (the same on every rank) and keeps its contiguous share (`s
   (which may differ between ranks) never changes the training samples.
 
 Example:
-    >>> from explorevla_rl.distributed.sampling import StepShardSampler
+    >>> from explorevla_rl.distributed.step_draws import StepShardSampler
     >>> one = StepShardSampler(10, batch_size=4, rank=0, world_size=1, seed=3)
     >>> halves = [StepShardSampler(10, batch_size=2, rank=r, world_size=2, seed=3) for r in (0, 1)]
     >>> one.sample()[0].tolist() == halves[0].sample()[0].tolist() + halves[1].sample()[0].tolist()

@@ -1,4 +1,4 @@
-"""Reader of the PDM reference cases."""
+"""Reader of the PDM parity cases."""
 
 import copy
 import gzip
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference import (
+from explorevla_rl.scenes.parity_cases import (
     CaseFormatError,
     case_proposals,
     case_to_scene,
@@ -59,7 +59,7 @@ def test_missing_keys_and_missing_file(tmp_path):
 def test_case_to_scene_fields(cases):
     case = next(c for c in cases if c["traffic_lights"] and c["agents"])
     scene = case_to_scene(case)
-    assert scene.source == "reference" and scene.token == case["case_id"]
+    assert scene.source == "parity_case" and scene.token == case["case_id"]
     assert scene.agent_class.tolist() == [int(schema.AgentClass[a["class"]]) for a in case["agents"]]
     assert scene.agent_pose.shape == (len(case["agents"]), 51, 3)
     tokens = [p["token"] for p in case["map"]["polygons"]]

@@ -16,7 +16,7 @@ Example:
     >>> import torch
     >>> from explorevla_rl.sim.scenario import build_scenario
     >>> from explorevla_rl.sim.batch import collate_scenarios
-    >>> from explorevla_rl.sim.metrics import map_context
+    >>> from explorevla_rl.sim.step_checks import map_context
     >>> ctx = map_context(collate_scenarios([build_scenario(seed=2, road_type="curve", duration_s=2.0)]))
     >>> ctx.version, ctx.agent_obb.cx.shape
     ('v1', torch.Size([1, 0, 1]))

@@ -1,12 +1,12 @@
-"""Typed reads of a reference case's nested keys: every failure is a `CaseFormatError` naming the key path.
+"""Typed reads of a parity case's nested keys: every failure is a `CaseFormatError` naming the key path.
 
 `Fields` reads one value at a key path (``("agents", 0, "poses")``) as the type, shape and range the case
 schema gives it (a finite number, an int64, a name of an enum, ``[N, C]`` rows of finite numbers, 0/1 flags),
-or raises `CaseFormatError` saying what it holds and what it must hold. `explorevla_rl.scenes.reference`
+or raises `CaseFormatError` saying what it holds and what it must hold. `explorevla_rl.scenes.parity_cases`
 reads cases through it.
 
 Example:
-    >>> from explorevla_rl.scenes.reference_fields import CaseFormatError, Fields
+    >>> from explorevla_rl.scenes.parity_fields import CaseFormatError, Fields
     >>> fields = Fields("c1")
     >>> fields.rows({"poses": [[0.0, 1.0, 0.5]]}, ("poses",), "x, y, heading").tolist()
     [[0.0, 1.0, 0.5]]
@@ -29,7 +29,7 @@ _F64 = torch.float64
 
 
 class CaseFormatError(ValueError):
-    """A reference case with a nested key missing, or holding a value of the wrong type, shape or range.
+    """A parity case with a nested key missing, or holding a value of the wrong type, shape or range.
 
     Attributes:
         case_id: the case's ``case_id`` (``"?"`` when it has none).

@@ -1,23 +1,23 @@
-"""Reader for the PDM reference cases (one JSON object per line, scored by the official NAVSIM code).
+"""Reader for the PDM parity cases (one JSON object per line, scored by the official NAVSIM code).
 
-The format is described in ``tests/assets`` 's companion schema (``SCHEMA.md`` of the reference set): each
+The format is described in ``tests/assets`` 's companion schema (``SCHEMA.md`` of the parity set): each
 case holds one scene (ego, map, agents, traffic lights, the PDM-Closed stand-in reference trajectory, the
 logged human trajectory) and 8 proposals with every official v1 / v2 output.
 
 * `load_cases` streams the cases of a ``.jsonl`` or ``.jsonl.gz`` file;
-* `case_to_scene` turns one case into a `Scene` (``source="reference"``);
+* `case_to_scene` turns one case into a `Scene` (``source="parity_case"``);
 * `case_proposals` groups a case's proposals by trajectory sampling (most are 8 x 0.5 s, ``ref_dense``
   ones 40 x 0.1 s), so that each group can be scored as one ``[B, G, P, 3]`` tensor;
 * `expected_outputs` collects the official numbers of a case as flat float64 tensors.
 
 Example:
     >>> import os
-    >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
+    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
     >>> case = next(load_cases(path))
     >>> scene = case_to_scene(case)
     >>> scene.source, scene.ego_pose.shape, scene.reference_poses.shape, bool(scene.has_expert)
-    ('reference', torch.Size([4, 3]), torch.Size([50, 3]), True)
+    ('parity_case', torch.Size([4, 3]), torch.Size([50, 3]), True)
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import NamedTuple
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
+from explorevla_rl.scenes.parity_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -59,7 +59,7 @@ def load_cases(path: str | os.PathLike) -> Iterator[dict]:
     """
     path = os.fspath(path)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"reference case file {path!r} does not exist")
+        raise FileNotFoundError(f"parity case file {path!r} does not exist")
     compressed = path.endswith(".gz")
     line_no = 0
     with (gzip.open if compressed else open)(path, "rb") as fh:
@@ -82,7 +82,7 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     except UnicodeDecodeError as err:
         raise ValueError(
             f"{path}, line {line_no}: not UTF-8 (byte 0x{raw[err.start]:02x} at byte {err.start + 1} of the "
-            "line); reference case files are UTF-8 JSON lines: the file is damaged, regenerate it"
+            "line); parity case files are UTF-8 JSON lines: the file is damaged, regenerate it"
         ) from err
     if not line.strip():
         return
@@ -91,12 +91,12 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     except json.JSONDecodeError as err:
         raise ValueError(
             f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
-            "each line must hold one JSON object (a reference case)"
+            "each line must hold one JSON object (a parity case)"
         ) from err
     except RecursionError as err:
         raise ValueError(
-            f"{path}, line {line_no}: JSON nested too deeply to read (a reference case nests a few levels): "
-            "the line is damaged or not a reference case"
+            f"{path}, line {line_no}: JSON nested too deeply to read (a parity case nests a few levels): "
+            "the line is damaged or not a parity case"
         ) from err
     if not isinstance(case, dict):
         raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
@@ -104,7 +104,7 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     if missing:
         raise ValueError(
             f"{path}, line {line_no}: case is missing the keys {missing}; "
-            f"a reference case has {list(_REQUIRED_KEYS)}"
+            f"a parity case has {list(_REQUIRED_KEYS)}"
         )
     try:
         _read_proposals(case)  # their sizes are checked before anything is allocated from them
@@ -145,7 +145,7 @@ def _mapped_lights(fields: Fields, case: dict, tokens: list[str], route: set[str
 
 
 def case_to_scene(case: dict) -> Scene:
-    """One reference case as a `Scene` (``source="reference"``, no camera data).
+    """One parity case as a `Scene` (``source="parity_case"``, no camera data).
 
     Agents keep their 51 frames (10 Hz, 0..5 s) and their class; polygons keep their layer, and a polygon is
     on-route when its token is in ``route_lane_ids``; a traffic light points at the polygon with its lane
@@ -201,7 +201,7 @@ def case_to_scene(case: dict) -> Scene:
         token=fields.case_id,
     )
     scene.log_name = fields.case_id
-    scene.source = "reference"
+    scene.source = "parity_case"
     scene.data_split = "reference"
     scene.scene_type = str(case.get("scene_type", ""))
 

@@ -4,7 +4,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from explorevla_rl.distributed.sampling import SharedNoisePolicy, StepShardSampler
+from explorevla_rl.distributed.step_draws import SharedNoisePolicy, StepShardSampler
 from explorevla_rl.envs.sampling import RandomSampler
 from explorevla_rl.policies import make_trajectory_actor
 
