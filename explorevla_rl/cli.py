@@ -11,8 +11,9 @@ or after the command) shows the traceback instead.
 
 Example:
     >>> from explorevla_rl.cli import build_parser, main
-    >>> build_parser().prog
-    'explorevla-rl'
+    >>> args = build_parser().parse_args(["score-cases", "cases.jsonl.gz", "--debug"])
+    >>> args.command, args.file, args.debug
+    ('score-cases', 'cases.jsonl.gz', True)
     >>> main(["grpo", "--group-size", "1"])  # prints "error: group_size=1: ..." to stderr
     2
 """
@@ -60,13 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name != name:  # a real import error inside the module: surface it
-                raise
-            continue
-        module.register(subparsers)
+        importlib.import_module(name).register(subparsers)
     _add_debug_flag(parser)
     return parser
 

@@ -137,8 +137,6 @@ DRIVABLE_LAYERS = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_A
 #: layers used by the multiple-lanes test and the on-route test
 LANE_LAYERS = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
 
-SOURCES = ("synthetic", "navsim", "nuscenes", "parity_case")
-
 # --------------------------------------------------------------------------------------------------
 # TensorDict keys (TorchRL conventions; `torchrl.data.vla` names for the observation)
 IMAGE_KEY = ("observation", "image")  # uint8 [N, T+1, 3, H, W]: past and current front frames

@@ -48,7 +48,6 @@ __all__ = [
     "path_interpolate",
     "path_project",
     "path_rows",
-    "point_segment_distance",
     "points_in_polygon",
     "polygon_centroid",
     "polygon_distance",
@@ -295,12 +294,6 @@ def _point_segment_sq(px: Tensor, py: Tensor, ax: Tensor, ay: Tensor, dx: Tensor
     t = torch.where(len2 > 0, (rx * dx + ry * dy) / torch.where(len2 > 0, len2, 1.0), 0.0).clamp(0.0, 1.0)
     ex, ey = rx - t * dx, ry - t * dy
     return ex * ex + ey * ey
-
-
-def point_segment_distance(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
-    """Distance of points to segments ``[a, b]`` (broadcast). Shapes: [..., 2] each -> [...]."""
-    d = b - a
-    return torch.sqrt(_point_segment_sq(p[..., 0], p[..., 1], a[..., 0], a[..., 1], d[..., 0], d[..., 1]))
 
 
 def _cross(o: Tensor, a: Tensor, b: Tensor) -> Tensor:

@@ -115,8 +115,11 @@ class PDMClosedPlanner:
         [B, 5] (float64).
 
     Example:
-        >>> PDMClosedPlanner(version="v2").version
-        'v2'
+        >>> from explorevla_rl.scenes.synthetic import generate_scene
+        >>> scenes = stack_scenes([generate_scene(seed=0, road_type="straight", image_hw=(8, 8))])
+        >>> out = PDMClosedPlanner(version="v2").plan(scenes)  # selected by EPDMS
+        >>> out["poses"].shape, out["proposal_scores"].shape, out["proposal_scores"].max().item()
+        (torch.Size([1, 40, 3]), torch.Size([1, 15]), 1.0)
     """
 
     def __init__(self, *, version: str = "v1") -> None:

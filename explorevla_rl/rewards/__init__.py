@@ -5,9 +5,15 @@ float32 with a ``name``. `RewardModule` composes terms into the env's ``("next",
 writes each part under ``("next", "reward_terms", name)``.
 
 Example:
-    >>> from explorevla_rl.rewards import RewardModule, SafetyGatedReward
-    >>> RewardModule.__name__, SafetyGatedReward.name
-    ('RewardModule', 'safety_gated')
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from explorevla_rl.rewards import RewardModule
+    >>> def progress(td, scenes):
+    ...     return td["action"][:, -1, 0]  # forward distance of the last pose (m)
+    >>> progress.name = "progress"
+    >>> out = RewardModule([progress])(TensorDict(action=torch.ones(2, 8, 3), batch_size=[2]), None)
+    >>> out["reward"].shape, out["reward"].flatten().tolist(), out["reward_terms", "progress"].tolist()
+    (torch.Size([2, 1]), [1.0, 1.0], [1.0, 1.0])
 """
 
 from __future__ import annotations

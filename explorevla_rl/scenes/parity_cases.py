@@ -10,14 +10,18 @@ logged human trajectory) and 8 proposals with every official v1 / v2 output.
   ones 40 x 0.1 s), so that each group can be scored as one ``[B, G, P, 3]`` tensor;
 * `expected_outputs` collects the official numbers of a case as flat float64 tensors.
 
+The repository's set is ``tests/assets/pdm_cases_public.jsonl.gz`` (`explorevla-rl score-cases` scores it).
+
 Example:
-    >>> import os
-    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
-    >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
-    >>> case = next(load_cases(path))
-    >>> scene = case_to_scene(case)
-    >>> scene.source, scene.ego_pose.shape, scene.reference_poses.shape, bool(scene.has_expert)
-    ('parity_case', torch.Size([4, 3]), torch.Size([50, 3]), True)
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from explorevla_rl.scenes.parity_cases import load_cases
+    >>> path = Path(tempfile.mkdtemp()) / "cases.jsonl"
+    >>> _ = path.write_text('{"case_id": "a", "ego": {}}')
+    >>> next(load_cases(path))
+    Traceback (most recent call last):
+    ...
+    ValueError: ...cases.jsonl, line 1: case is missing the keys ['ego_past', 'map', 'agents', ...
 """
 
 from __future__ import annotations
@@ -307,13 +311,16 @@ class ProposalGroup:
         proposal_index int64 [B, G] (index into the case's ``proposals``, -1 for padding).
 
     Example:
-        >>> import itertools
-        >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
-        >>> regular, dense = case_proposals(list(itertools.islice(load_cases(path), 3)))
-        >>> regular.num_poses, regular.interval_s, regular.poses.shape, regular.proposal_index[2].tolist()
-        (8, 0.5, torch.Size([3, 8, 8, 3]), [0, 1, 2, 3, 5, 6, -1, -1])
+        >>> def proposal(num_poses, interval_s):  # straight ahead at 1 m/s
+        ...     return {"sampling": {"num_poses": num_poses, "interval_length": interval_s},
+        ...             "poses": [[interval_s * k, 0.0, 0.0] for k in range(1, num_poses + 1)]}
+        >>> cases = [{"case_id": "a", "proposals": [proposal(8, 0.5), proposal(8, 0.5)]},
+        ...          {"case_id": "b", "proposals": [proposal(8, 0.5), proposal(40, 0.1)]}]
+        >>> regular, dense = case_proposals(cases)
+        >>> regular.num_poses, regular.interval_s, regular.poses.shape, regular.proposal_index.tolist()
+        (8, 0.5, torch.Size([2, 2, 8, 3]), [[0, 1], [0, -1]])
         >>> dense.num_poses, dense.case_index, dense.poses.shape, dense.valid.tolist()
-        (40, [2], torch.Size([1, 2, 40, 3]), [[True, True]])
+        (40, [1], torch.Size([1, 1, 40, 3]), [[True]])
     """
 
     num_poses: int

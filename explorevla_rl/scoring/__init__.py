@@ -7,9 +7,14 @@ from poses to output columns in `explorevla_rl.scoring.pipeline`, and invalid pr
 `explorevla_rl.scoring.validity`.
 
 Example:
+    >>> import torch
+    >>> from explorevla_rl.scenes.scene import stack_scenes
+    >>> from explorevla_rl.scenes.synthetic import generate_scene
     >>> from explorevla_rl.scoring import PDMScorer, InvalidReason
-    >>> PDMScorer("v1").version, int(InvalidReason.NON_FINITE)
-    ('v1', 1)
+    >>> scenes = stack_scenes([generate_scene(seed=0, road_type="straight", image_hw=(8, 8))])
+    >>> out = PDMScorer("v2")(scenes, torch.full((1, 1, 8, 3), float("nan"), dtype=torch.float64))
+    >>> out["epdms"].item(), InvalidReason(out["invalid_reason"].item()).name
+    (0.0, 'NON_FINITE')
 """
 
 from __future__ import annotations

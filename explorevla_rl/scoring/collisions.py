@@ -6,13 +6,11 @@ separating-axis test), so only pairs that cannot touch are skipped. Each track's
 TTC moves every step's box 0.3, 0.6 and 0.9 s along its heading and tests it against those frames.
 
 Example:
-    >>> import os
-    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
+    >>> from explorevla_rl.scenes.synthetic import generate_scene
     >>> from explorevla_rl.scoring import metrics
     >>> from explorevla_rl.scoring.pipeline import ego_state
-    >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
-    >>> scenes = stack_scenes([case_to_scene(case)])
+    >>> scenes = stack_scenes([generate_scene(seed=0, road_type="straight", image_hw=(8, 8))])
     >>> ctx = metrics.build_context(scenes, version="v1")
     >>> stay = ego_state(scenes, -1)[:, None, :].expand(1, 41, 11).clone()  # the ego standing at t0
     >>> stay[..., :2] -= ctx.origin[:, None, :]  # the context's local frame

@@ -51,7 +51,6 @@ __all__ = [
     "ego_footprint",
     "ego_obb",
     "obb_intersects",
-    "point_in_box",
     "polyline_distance_within",
     "polyline_project",
     "segments_intersect",
@@ -159,14 +158,6 @@ def obb_intersects(a: OBB, b: OBB) -> torch.Tensor:
     # axis b.l
     sep = sep | ((-dx * b.sin + dy * b.cos).abs() > b.half_width + a.half_length * c_fl + a.half_width * c_ll)
     return ~sep
-
-
-def point_in_box(point: torch.Tensor, box: OBB) -> torch.Tensor:
-    """Non-strict containment of points ``[..., 2]`` in boxes ``[...]`` -> bool ``[...]``."""
-    dx, dy = point[..., 0] - box.cx, point[..., 1] - box.cy
-    return ((dx * box.cos + dy * box.sin).abs() <= box.half_length) & (
-        (-dx * box.sin + dy * box.cos).abs() <= box.half_width
-    )
 
 
 # --------------------------------------------------------------------------------------------------

@@ -12,17 +12,15 @@
 depends on how the rows were cut: every metric is per row.
 
 Example:
-    >>> import os, torch
-    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
     >>> from explorevla_rl.scenes.scene import stack_scenes
-    >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
+    >>> from explorevla_rl.scenes.synthetic import generate_scene
     >>> setup = Setup("v1")
-    >>> per = prepare_scenes(stack_scenes([case_to_scene(case)]), setup)
+    >>> scenes = stack_scenes([generate_scene(seed=0, road_type="straight", image_hw=(8, 8))])
+    >>> per = prepare_scenes(scenes, setup)
     >>> extra, extra_index = extra_rows(per)  # the reference row of the one scene
     >>> every, props = score_span((0, 1), Rows.none(extra), per, extra, extra_index, setup)
-    >>> want = case["proposals"][0]["v1"]["internals"]["ref_progress_raw"]  # NAVSIM's reference progress
-    >>> abs(every["progress_raw"].item() - want) < 1e-6, props  # no proposal rows in this span
-    (True, {})
+    >>> round(every["progress_raw"].item(), 1), props  # the reference's progress (m); no proposal rows
+    (34.1, {})
 """
 
 from __future__ import annotations

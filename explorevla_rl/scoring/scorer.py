@@ -15,17 +15,18 @@ round-off, ~1e-16, where a vectorized CPU kernel rounds a row differently for an
 Scenes scored again and again can be prepared once (`PDMScorer.prepare` -> `PreparedScenes`, what NAVSIM
 keeps in its metric cache): a call on prepared scenes simulates and scores only the proposals.
 
+`explorevla-rl score-cases` checks every output against NAVSIM's own numbers on the parity cases.
+
 Example:
-    >>> import os, torch
-    >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
+    >>> import torch
     >>> from explorevla_rl.scenes.scene import stack_scenes
+    >>> from explorevla_rl.scenes.synthetic import generate_scene
     >>> from explorevla_rl.scoring.scorer import PDMScorer
-    >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
-    >>> scenes = stack_scenes([case_to_scene(case)])
-    >>> poses = torch.tensor([case["proposals"][0]["poses"]], dtype=torch.float64)[None]  # [1, 1, 8, 3]
-    >>> out = PDMScorer("v1")(scenes, poses)
-    >>> round(out["score"].item(), 6) == round(case["proposals"][0]["v1"]["score"], 6)
-    True
+    >>> scene = generate_scene(seed=0, road_type="straight", image_hw=(8, 8))
+    >>> scenes = stack_scenes([scene])
+    >>> out = PDMScorer("v1")(scenes, scene.expert_poses[None, None])  # the logged expert: [1, 1, 8, 3]
+    >>> out["nc"].item(), out["dac"].item(), round(out["ep"].item(), 3), round(out["score"].item(), 3)
+    (1.0, 1.0, 0.997, 0.999)
     >>> bad = PDMScorer("v1")(scenes, torch.full((1, 1, 8, 3), float("nan"), dtype=torch.float64))
     >>> bad["score"].item(), bad["invalid"].item(), bad["invalid_reason"].item()
     (0.0, True, 1)
@@ -96,14 +97,14 @@ class PreparedScenes:
     Made by `PDMScorer.prepare`; index its scenes with ``scene_index`` in the call.
 
     Example:
-        >>> import os, torch
-        >>> from explorevla_rl.scenes.parity_cases import load_cases, case_to_scene
+        >>> import torch
         >>> from explorevla_rl.scenes.scene import stack_scenes
-        >>> case = next(load_cases(os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")))
+        >>> from explorevla_rl.scenes.synthetic import generate_scene
+        >>> scene = generate_scene(seed=0, road_type="straight", image_hw=(8, 8))
         >>> scorer = PDMScorer("v1")
-        >>> scenes = stack_scenes([case_to_scene(case)])
+        >>> scenes = stack_scenes([scene])
         >>> prepared = scorer.prepare(scenes)
-        >>> poses = torch.tensor([[p["poses"] for p in case["proposals"]]], dtype=torch.float64)
+        >>> poses = torch.stack([scene.expert_poses, 0.5 * scene.expert_poses])[None]  # [1, 2, 8, 3]
         >>> len(prepared), torch.equal(scorer(prepared, poses)["score"], scorer(scenes, poses)["score"])
         (1, True)
     """
@@ -158,8 +159,12 @@ class PDMScorer:
         or EPDMS), ``"invalid"`` bool and ``"invalid_reason"`` int64 (`InvalidReason`).
 
     Example:
-        >>> PDMScorer("v2", human_filter=True).version
-        'v2'
+        >>> from explorevla_rl.scenes.scene import stack_scenes
+        >>> from explorevla_rl.scenes.synthetic import generate_scene
+        >>> scene = generate_scene(seed=0, road_type="straight", image_hw=(8, 8))
+        >>> out = PDMScorer("v2", human_filter=True)(stack_scenes([scene]), scene.expert_poses[None, None])
+        >>> round(out["epdms"].item(), 3), out["invalid"].item()
+        (0.999, False)
         >>> PDMScorer("v1", num_workers=2, parallel="processes").parallel  # processes start on first use
         'processes'
     """
