@@ -8,7 +8,7 @@ import pytest
 
 from explorevla_rl import cli
 
-HEAVY = ("torch", "tensordict", "torchrl", "matplotlib", "scipy", "transformers")
+HEAVY = ("torch", "tensordict", "torchrl", "matplotlib", "scipy", "transformers", "gymnasium")
 
 
 def _commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()):
@@ -25,6 +25,17 @@ def test_building_the_parser_imports_no_heavy_module():
             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_importing_the_package_imports_no_subpackage_and_no_gymnasium():
+    code = ("import sys\nimport explorevla_rl\n"
+            "print(sorted(m for m in sys.modules if m.startswith('explorevla_rl.') or m in "
+            f"{HEAVY!r}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    code = "import gymnasium\nfrom explorevla_rl.envs import GYM_ID\nprint(GYM_ID in gymnasium.registry)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"
 
 
 def test_every_flag_of_every_command_has_help():

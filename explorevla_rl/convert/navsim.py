@@ -27,15 +27,18 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 from collections import OrderedDict, deque
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
+from tqdm import tqdm
 
 from explorevla_rl import defaults, schema
 from explorevla_rl.convert.depth import DepthSource
@@ -54,8 +57,9 @@ from explorevla_rl.convert.openscene import (
     to_local,
     window_log,
 )
+from explorevla_rl.planning import with_pdm_closed_reference
 from explorevla_rl.scenes.dataset import DatasetWriter
-from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.scenes.scene import Scene, stack_scenes
 
 __all__ = [
     "CAMERA",
@@ -371,8 +375,6 @@ def _with_pdm_closed(scenes: list[Scene], speed_limits: list[float | None], *,
                      batch_size: int = 64) -> list[Scene]:
     """``scenes`` with PDM-Closed's plan as the reference, planned ``batch_size`` scenes at a time (each
     scene keeps its own sizes; a missing speed limit is NaN: the planner's fallback)."""
-    from explorevla_rl.planning import with_pdm_closed_reference
-    from explorevla_rl.scenes.scene import stack_scenes
 
     out = []
     for start in range(0, len(scenes), batch_size):
@@ -470,7 +472,6 @@ def _convert_log(path: Path, *, options: ConvertOptions, sensors_dir: Path, maps
 
 def _log_results(files: list[Path], *, workers: int, max_scenes: int | None, progress: bool, **kwargs):
     """`_LogResult` of each log in order: in this process, or ``workers`` spawned processes (one log each)."""
-    from tqdm import tqdm
 
     bar = tqdm(total=len(files), desc="navsim logs", unit="log", disable=not progress)
     if workers <= 1:
@@ -485,8 +486,6 @@ def _log_results(files: list[Path], *, workers: int, max_scenes: int | None, pro
             yield result
         bar.close()
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         # at most 2 logs per worker in flight, so finished logs do not pile up in memory

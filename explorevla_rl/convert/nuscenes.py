@@ -50,8 +50,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image
+from tqdm import tqdm
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.scenes.dataset import DatasetWriter
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -542,9 +544,7 @@ def convert_nuscenes(dataroot: str | os.PathLike, *, version: str, out_dir: str 
     Raises:
         ConversionError: a missing folder, table or image, an unknown split, or no scene at all.
     """
-    from tqdm import tqdm
 
-    from explorevla_rl.scenes.dataset import DatasetWriter
 
     if version not in _SPLIT_NAMES:
         raise ConversionError(f"version {version!r} is not one of {sorted(_SPLIT_NAMES)}")

@@ -43,6 +43,7 @@ from torchrl.envs import EnvBase
 
 from explorevla_rl import schema
 from explorevla_rl.envs.sampling import SceneSampler, Shard, make_sampler
+from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.sim.scenario import Scenario
 from explorevla_rl.sim.source import ScenarioSet
 from explorevla_rl.sim.world import STEP_TERMS, ClosedLoopWorld
@@ -55,7 +56,6 @@ EPISODE_SCORE_KEY = ("next", "reward_terms", "episode_score")
 
 def _image_hw_of(source: ScenarioSet) -> tuple[int, int]:
     if source.path is not None:
-        from explorevla_rl.scenes.dataset import SceneDataset
 
         return tuple(SceneDataset(source.path, split=source.split)[0].camera_image.shape[-2:])
     return (64, 112)

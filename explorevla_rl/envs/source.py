@@ -20,6 +20,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.scene import Scene
 
 
@@ -80,7 +81,6 @@ def _open_dataset(path: Path, split: str | None) -> SceneSource:
     if not any(path.iterdir()):
         raise FileNotFoundError(f"scene dataset directory {str(path)!r} is empty: expected index.json and "
                                 "logs/*.mcap (make one with `explorevla-rl scenes generate --out DIR`)")
-    from explorevla_rl.scenes.dataset import SceneDataset
 
     return SceneDataset(path, split=split)
 

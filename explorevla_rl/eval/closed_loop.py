@@ -30,7 +30,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from explorevla_rl import schema
+from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
 from explorevla_rl.envs.closed_loop import ClosedLoopEnv
+from explorevla_rl.eval.evaluate import as_policy
 from explorevla_rl.sim.expert import expert_actions
 from explorevla_rl.sim.scenario import Scenario
 from explorevla_rl.sim.source import ScenarioSet
@@ -90,12 +92,10 @@ def closed_loop_policy(
 ) -> Callable[[TensorDictBase], TensorDictBase]:
     """A ``td -> td`` policy for ``env``: a built-in name, a checkpoint path, a model with ``plan``, or a
     TensorDict module / callable as it is."""
-    from explorevla_rl.eval.evaluate import as_policy
 
     if isinstance(policy, str) and policy == "expert":
         return ClosedLoopExpert(env)
     if isinstance(policy, str) and policy == "constant_velocity":
-        from explorevla_rl.envs.baseline_policies import ConstantVelocityPolicy
 
         return ConstantVelocityPolicy()
     if isinstance(policy, str) and policy == "stop":

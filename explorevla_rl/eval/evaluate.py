@@ -24,7 +24,10 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.envs.scene_replay import scene_observation
+from explorevla_rl.envs.source import as_scene_source
 from explorevla_rl.eval.tables import select_best, summarize
+from explorevla_rl.scoring.scorer import PDMScorer
 
 
 def as_policy(actor_or_policy: Any) -> Callable[[TensorDictBase], TensorDictBase]:
@@ -48,7 +51,6 @@ def planned_batches(policy: Callable[[TensorDictBase], TensorDictBase], scenes: 
     ``max_scenes`` stops after that many. The policy's training mode is restored at the end, also when
     the loop stops early or fails. The evaluation loops (`evaluate`, ``evaluate_planning``) are built on it.
     """
-    from explorevla_rl.envs.source import as_scene_source
 
     if batch_size < 1:
         raise ValueError(f"batch_size={batch_size} must be >= 1")
@@ -89,7 +91,6 @@ def plan_trajectories(policy: Callable[[TensorDictBase], TensorDictBase], scenes
     Shapes:
         scenes Scene [B] -> [B, P, 3] (deterministic) or [B, num_samples, P, 3] float32, policy's device
     """
-    from explorevla_rl.envs.scene_replay import scene_observation
 
     obs = scene_observation(scenes)  # [B]
     b = obs.shape[0]
@@ -159,7 +160,6 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         [0, 1] (`explorevla_rl.eval.tables.summarize`), plus ``"best_of_<N>"``: the same for the
         best-of-N rows.
     """
-    from explorevla_rl.scoring.scorer import PDMScorer
 
     if best_of_n is not None and best_of_n < 1:
         raise ValueError(f"best_of_n={best_of_n} must be >= 1 (the paper uses {defaults.BEST_OF_N}) or None")

@@ -26,8 +26,11 @@ from typing import Any
 
 import torch
 
+from explorevla_rl.eval.tables import COLUMNS
 from explorevla_rl.scenes.render_bev import EGO_BOX_M
 from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.scoring.scorer import PDMScorer
+from explorevla_rl.scoring.trajectory import relative_to_global
 
 #: colours of the compared trajectories, in order (stage 1 orange, stage 2 blue, ...)
 COLOURS = ("tab:orange", "tab:blue", "tab:green", "tab:red", "tab:purple")
@@ -36,7 +39,6 @@ LINE_STYLES = (("--", "s", 3.0), ("-", "o", 1.4), ("-.", "^", 1.6), (":", "D", 1
 
 
 def _global(poses_rel: torch.Tensor, scene: Scene) -> torch.Tensor:
-    from explorevla_rl.scoring.trajectory import relative_to_global
 
     return relative_to_global(poses_rel.detach().cpu().double(), scene.ego_pose_global().cpu().double())
 
@@ -117,7 +119,6 @@ def score_label(name: str, scores: Mapping[str, float], *, version: str = "v1") 
         >>> score_label("stage 2", {"nc": 1, "dac": 0, "ttc": 1, "comfort": 1, "ep": 0.5, "score": 0})
         'stage 2: PDMS 0.0, fails DAC (EP 50)'
     """
-    from explorevla_rl.eval.tables import COLUMNS
 
     failing = []
     for key, _, header in COLUMNS[version]:
@@ -153,7 +154,6 @@ def plot_comparison(scenes: Scene, trajectories: Mapping[str, torch.Tensor], out
     out_dir.mkdir(parents=True, exist_ok=True)
     labels = {name: [name] * scenes.batch_size[0] for name in trajectories}
     if version is not None:
-        from explorevla_rl.scoring.scorer import PDMScorer
 
         scorer = PDMScorer(version)
         for name, traj in trajectories.items():

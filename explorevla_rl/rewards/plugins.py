@@ -131,7 +131,7 @@ def load_reward_term(spec: str, **kwargs: Any) -> Any:
     found may be a class or factory (called with ``kwargs``) or a ready term (a callable with a
     ``name``; then ``kwargs`` must be empty).
     """
-    from explorevla_rl.rewards.base import term_name
+    from explorevla_rl.rewards.base import term_name  # torch: kept out of the CLI's parser
 
     obj = _resolve(spec)
     if isinstance(obj, type) or not hasattr(obj, "name"):

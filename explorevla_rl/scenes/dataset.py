@@ -44,6 +44,7 @@ import torch
 
 from explorevla_rl.scenes.cache import SceneCache, as_indices, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
+from explorevla_rl.scenes.mcap_check import check_log
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
 from explorevla_rl.scenes.mcap_records import atomic_write, footer_crcs
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
@@ -396,7 +397,6 @@ class SceneDataset:
 
     # ---------------------------------------------------------------------------------------------
     def _drop_bad_files(self, entries: list[dict]) -> list[dict]:
-        from explorevla_rl.scenes.mcap_check import check_log
 
         bad: dict[str, str] = {}
         for file in sorted({e["file"] for e in entries}):

@@ -14,6 +14,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from explorevla_rl.scenes.synthetic.generate import plans_of_dataset
 from explorevla_rl.sim.scenario import Scenario, build_scenario
 
 __all__ = ["ScenarioSet"]
@@ -48,7 +49,6 @@ class ScenarioSet:
     ) -> None:
         self._built: dict[int, Scenario] = {}
         if isinstance(source, str | os.PathLike):
-            from explorevla_rl.scenes.synthetic.generate import plans_of_dataset
 
             self.path: Path | None = Path(source)
             self.plans = plans_of_dataset(self.path, split)

@@ -50,6 +50,7 @@ from explorevla_rl.scoring.trajectory import resample_grouped
 from explorevla_rl.sim import agents as agent_model
 from explorevla_rl.sim import functional as F
 from explorevla_rl.sim.batch import collate_scenarios
+from explorevla_rl.sim.render import Renderer
 from explorevla_rl.sim.scenario import DT_S, Scenario
 from explorevla_rl.sim.step_checks import map_context, step_checks
 
@@ -161,7 +162,6 @@ class ClosedLoopWorld:
         self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.renderer = None
         if self.image_hw is not None:
-            from explorevla_rl.sim.render import Renderer
 
             self.renderer = Renderer(self.scenarios, image_hw=self.image_hw, device=self.device)
         self._allocate()

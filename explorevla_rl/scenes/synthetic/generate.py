@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from explorevla_rl.scenes.dataset import DatasetWriter, load_index, write_dataset
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
 from explorevla_rl.scenes.synthetic.world import BASE_TIME_US, generate_scene
@@ -92,7 +93,6 @@ def plans_of_dataset(path: str | os.PathLike, split: str | None = None) -> list[
 
     The dataset seed is read from the log names (``synthetic-s<seed>-...``) and every token matched to its
     scene index; a dataset that is not the synthetic world's raises a ``ValueError`` naming the scene."""
-    from explorevla_rl.scenes.dataset import load_index
 
     entries = load_index(path)["scenes"]
     if split is not None:
@@ -149,7 +149,6 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
                      image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
     """Generate ``num_scenes`` scenes and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
-    from explorevla_rl.scenes.dataset import DatasetWriter, write_dataset
 
     plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction)
     DatasetWriter(out_dir).check_free()  # before minutes of generation, not after
