@@ -8,8 +8,12 @@
 3. `reference_terms`: what proposals read of their scene's per-scene rows (the reference's progress, the
    human's sub-scores); `finish_rows`: EP against it, the aggregate score and the output columns.
 
-`PDMScorer` (``scorer.py``) checks the inputs, cuts the rows into spans and dispatches them; nothing here
-depends on how the rows were cut: every metric is per row.
+4. `score_scenes` / `score_prepared`: a group of scenes (or of prepared rows) through steps 1-3 in spans of
+   at most ``chunk_size`` rows (`spans`, `score_spans`, optionally in threads).
+
+`PDMScorer` (``scorer.py``) checks the inputs; `workers.ScoringEngine` cuts a call into groups and runs
+them here, in threads or worker processes. Nothing here depends on how the rows were cut (every metric is
+per row), and nothing here imports the scorer or its workers.
 
 Example:
     >>> from explorevla_rl.scenes.scene import stack_scenes
@@ -25,7 +29,9 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -41,19 +47,27 @@ from explorevla_rl.scoring.trajectory import resample_grouped
 
 __all__ = [
     "EC_MAX_GAP_S",
+    "MIN_ROWS_PER_WORKER",
     "Rows",
     "Setup",
     "check_route",
     "ego_state",
     "extra_rows",
     "finish_rows",
+    "prepare_and_score_reference",
     "prepare_scenes",
     "reference_terms",
     "row_metrics",
+    "score_prepared",
+    "score_scenes",
     "score_span",
+    "score_spans",
+    "spans",
 ]
 
 EC_MAX_GAP_S = 0.55  # one-stage adjacency (run_pdm_score_one_stage.infer_start_adjacent_mapping)
+#: fewest rows per concurrent span worth a thread (below it, one span is faster)
+MIN_ROWS_PER_WORKER = 1024
 
 
 @dataclass(frozen=True)
@@ -377,3 +391,98 @@ def finish_rows(m: dict, props: dict, per: dict, reference: dict, scene_index: T
             ttc_time_idx=m["ttc_time_idx"],
         )
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# a group of rows in spans: what the scorer's calling thread, its threads and its worker processes run
+def spans(total: int, *, chunk_size: int, workers: int = 1) -> list[tuple[int, int]]:
+    """``[lo, hi)`` row spans of near-equal size, at most ``chunk_size`` rows each, and a multiple of
+    ``workers`` spans when every worker gets at least `MIN_ROWS_PER_WORKER` rows.
+
+    Example:
+        >>> spans(10, chunk_size=4)
+        [(0, 3), (3, 6), (6, 10)]
+    """
+    count = math.ceil(total / chunk_size)
+    if workers > 1 and total >= workers * MIN_ROWS_PER_WORKER:
+        count = workers * math.ceil(count / workers)
+    edges = [total * j // count for j in range(count + 1)]
+    return [(lo, hi) for lo, hi in itertools.pairwise(edges) if hi > lo]
+
+
+def score_spans(
+    rows: Rows, per: dict, extra: Tensor, extra_index: Tensor, setup: Setup, *, chunk_size: int,
+    workers: int = 1,
+) -> tuple[dict, dict]:
+    """Score the per-scene rows ``extra [E, 41, 3]`` then the proposals, in spans of at most ``chunk_size``
+    rows (in ``workers`` threads when there are enough rows).
+
+    Returns the concatenated span results: ``every`` covers all ``E + N`` rows (``E`` per-scene rows
+    first), ``props`` only the ``N`` proposal rows.
+    """
+    total = extra.shape[0] + rows.poses.shape[0]
+    cut = spans(total, chunk_size=chunk_size, workers=workers)
+
+    def run(span: tuple[int, int]) -> tuple[dict, dict]:
+        return score_span(span, rows, per, extra, extra_index, setup)
+
+    if workers > 1 and len(cut) > 1:
+        with ThreadPoolExecutor(max_workers=min(workers, len(cut))) as pool:
+            pieces = list(pool.map(run, cut))
+    else:
+        pieces = [run(span) for span in cut]
+    every = {k: cat([p[0][k] for p in pieces]) for k in pieces[0][0]}
+    props = {k: cat([p[1][k] for p in pieces if k in p[1]]) for k in pieces[-1][1]}
+    return every, props
+
+
+def score_scenes(
+    scenes: Scene, flat: Tensor, prev_flat: Tensor | None, per_scene: int, interval_s: float,
+    prev_interval_s: float, setup: Setup, *, chunk_size: int, workers: int = 1,
+) -> dict:
+    """Prepare, simulate and score ``b`` scenes with ``per_scene`` proposals each (rows scene-major); the
+    per-scene rows (reference, human) are scored in the same spans as the proposals.
+
+    Shapes:
+        flat [b * per_scene, P, 3], prev_flat [b * per_scene, P', 3] or None -> columns [b * per_scene]
+    """
+    # one context for every span of this call: strip summaries only where the spans look
+    per = prepare_scenes(scenes, setup, summarise=False)
+    b = scenes.batch_size[0]
+    scene_index = torch.arange(b, device=flat.device).repeat_interleave(per_scene)
+    rows = Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+    extra, extra_index = extra_rows(per)
+    every, props = score_spans(rows, per, extra, extra_index, setup, chunk_size=chunk_size, workers=workers)
+    E = extra.shape[0]
+    reference = reference_terms({k: v[:E] for k, v in every.items()}, b, setup)
+    rest = {k: v[E:] for k, v in every.items()}
+    return finish_rows(rest, props, per, reference, scene_index, setup)
+
+
+def prepare_and_score_reference(scenes: Scene, setup: Setup, *, chunk_size: int) -> tuple[dict, dict]:
+    """``(per, reference)`` of ``scenes [B]``: the prepared per-scene data and what proposals read of
+    their per-scene rows (`reference_terms`), for `score_prepared`."""
+    check_route(scenes)
+    per = prepare_scenes(scenes, setup)
+    extra, extra_index = extra_rows(per)
+    every, _ = score_spans(Rows.none(extra), per, extra, extra_index, setup, chunk_size=chunk_size)
+    reference = reference_terms(every, scenes.batch_size[0], setup)
+    del per["extra"]
+    return per, reference
+
+
+def score_prepared(
+    per: dict, reference: dict, flat: Tensor, prev_flat: Tensor | None, scene_index: Tensor,
+    interval_s: float, prev_interval_s: float, setup: Setup, *, chunk_size: int, workers: int = 1,
+) -> dict:
+    """Simulate and score proposal rows of prepared scenes (their per-scene rows are already scored).
+
+    Shapes:
+        flat [n, P, 3], prev_flat [n, P', 3] or None, scene_index int64 [n] -> columns [n]
+    """
+    rows = Rows(flat, prev_flat, scene_index, interval_s, prev_interval_s)
+    none = flat.new_zeros(0, M.NUM_STATES, 3)
+    every, props = score_spans(
+        rows, per, none, scene_index[:0], setup, chunk_size=chunk_size, workers=workers
+    )
+    return finish_rows(every, props, per, reference, scene_index, setup)

@@ -1,4 +1,9 @@
-"""Worker processes for `PDMScorer(parallel="processes")`: shares of one call scored on other CPU cores.
+"""How a `PDMScorer` call's rows run: in the calling thread, in threads, or in worker processes.
+
+`ScoringEngine` owns a scorer's execution: it cuts a call into groups of whole scenes (or, for prepared
+scenes, shares of rows) and runs each through the plain span functions of `pipeline` (`score_scenes`,
+`score_prepared`), in threads of this process or, with ``parallel="processes"``, in worker processes
+(`ScoringProcesses`). The pipeline never imports this module; this module never imports the scorer.
 
 Threads share one interpreter, and the scorer's many small torch calls contend for it; processes do not,
 so two processes on two cores score about twice as fast as one. A `ScoringProcesses` pool starts its
@@ -6,10 +11,14 @@ processes on first use and keeps them: forked where the platform can (no re-impo
 module, no start-up cost; each runs torch on one thread, as DataLoader workers do), else spawned. Each
 takes requests from its own queue and answers on its own queue. Scene fields, proposals and answers
 (a few MB at most) are copied through the queue's pipe as NumPy arrays (`to_wire`), which costs far less
-than a shared-memory segment per tensor (1.4 against 11.5 ms for 16 scenes' fields, 19 against 22 ms for
-256). Prepared scenes (`PreparedScenes`), sent to a process once and kept there (the latest
-`KEEP_PREPARED` of them), travel through shared memory (``torch.multiprocessing``); later calls on them
-send only the proposals.
+than a shared-memory segment per tensor (benchmarks/results/pdm.md). Prepared scenes, sent to a process
+once and kept there (the latest `KEEP_PREPARED` of them), travel through shared memory
+(``torch.multiprocessing``); later calls on them send only the proposals.
+
+One process layer: worker processes are either the scorer's (``parallel="processes"``: `score-cases`,
+evaluation, a single-process training run) or the caller's (the GRPO collector's reward workers, which are
+daemonic processes and may not start processes of their own). A scorer inside a daemonic process
+therefore scores in its own process, with one warning; processes are never stacked on processes.
 
 A worker that raises sends its traceback back and the call raises it; a worker that dies (killed, out of
 memory) fails the call with its exit code; a worker that gives no answer within ``timeout_s`` (stopped,
@@ -29,12 +38,17 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import itertools
+import multiprocessing
 import os
 import queue
 import time
 import traceback
+import warnings
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 from typing import Any
 
@@ -42,12 +56,17 @@ import numpy as np
 import torch
 import torch.multiprocessing as mp
 
+from explorevla_rl.scoring import pipeline
+from explorevla_rl.scoring.parallel import PARALLEL
+from explorevla_rl.scoring.pipeline import Setup
 from explorevla_rl.validation import check_number
 
 __all__ = [
     "CALL_TIMEOUT_S",
     "KEEP_PREPARED",
+    "MIN_ROWS_PER_PROCESS",
     "SCORED_FIELDS",
+    "ScoringEngine",
     "ScoringProcesses",
     "from_wire",
     "scene_fields",
@@ -57,6 +76,9 @@ __all__ = [
 
 #: prepared scene sets a worker keeps (least recently used dropped first)
 KEEP_PREPARED = 4
+#: fewest rows per share worth a worker process (processes do not contend for one interpreter, so small
+#: shares pay; measured in benchmarks/results/pdm.md)
+MIN_ROWS_PER_PROCESS = 128
 #: seconds between liveness checks while waiting on a queue
 _POLL_S = 1.0
 #: default seconds a worker may take to answer one request before the call fails (`ScoringProcesses`)
@@ -151,15 +173,15 @@ def _as_scenes(fields: dict[str, torch.Tensor]) -> SimpleNamespace:
 
 
 def _worker_main(requests, results, parent_pid: int) -> None:
-    """One worker process: answer requests until told to stop or the parent is gone."""
-    from explorevla_rl.scoring.scorer import PDMScorer
+    """One worker process: answer requests until told to stop or the parent is gone.
 
+    A request is ``(kind, (setup, chunk_size), payload)``; the rows are scored by `pipeline`'s span
+    functions in this process's one thread."""
     torch.set_num_threads(1)
     # What the process inherited stays out of the cyclic collector: a full collection walks every object
     # (hundreds of thousands once torch is imported; about 0.2 s) and, in a forked process, writes to
     # each one's header, copying the parent's memory page by page.
     gc.freeze()
-    scorers: dict[tuple, PDMScorer] = {}
     prepared: OrderedDict[str, Any] = OrderedDict()
     while True:
         try:
@@ -172,9 +194,7 @@ def _worker_main(requests, results, parent_pid: int) -> None:
             return
         kind, config, payload = message
         try:
-            scorer = scorers.get(config)
-            if scorer is None:
-                scorer = scorers[config] = PDMScorer(**dict(config))
+            setup, chunk_size = config
             if kind == "keep":
                 key, value = payload
                 prepared[key] = value
@@ -184,15 +204,18 @@ def _worker_main(requests, results, parent_pid: int) -> None:
             elif kind == "scenes":
                 fields, rows, per_scene, interval_s, prev_interval_s = payload
                 flat, prev = from_wire(rows)
-                answer = scorer._score_scenes(
-                    _as_scenes(from_wire(fields)), flat, prev, per_scene, interval_s, prev_interval_s, 1
+                answer = pipeline.score_scenes(
+                    _as_scenes(from_wire(fields)), flat, prev, per_scene, interval_s, prev_interval_s, setup,
+                    chunk_size=chunk_size,
                 )
             elif kind == "prepared":
                 key, rows, interval_s, prev_interval_s = payload
                 flat, prev, scene_index = from_wire(rows)
                 prepared.move_to_end(key)
-                answer = scorer._score_prepared(
-                    prepared[key], flat, prev, scene_index, interval_s, prev_interval_s, 1
+                per, reference = prepared[key]
+                answer = pipeline.score_prepared(
+                    per, reference, flat, prev, scene_index, interval_s, prev_interval_s, setup,
+                    chunk_size=chunk_size,
                 )
             else:
                 raise ValueError(f"unknown request kind {kind!r}")
@@ -278,16 +301,16 @@ class ScoringProcesses:
             raise self._died(worker)
         self._requests[worker].put((kind, config, payload))
 
-    def keep(self, worker: int, config: tuple, prepared) -> None:
-        """Make sure ``worker`` holds ``prepared`` (sent once; the latest `KEEP_PREPARED` kept)."""
+    def keep(self, worker: int, config: tuple, key: str, value: Any) -> None:
+        """Make sure ``worker`` holds ``value`` under ``key`` (sent once; the latest `KEEP_PREPARED` kept)."""
         kept = self._kept[worker] if self.started else None
-        if kept is not None and prepared.key in kept:
-            kept.move_to_end(prepared.key)
+        if kept is not None and key in kept:
+            kept.move_to_end(key)
             return
-        self.send(worker, "keep", config, (prepared.key, prepared))
+        self.send(worker, "keep", config, (key, value))
         self.receive(worker)
         kept = self._kept[worker]
-        kept[prepared.key] = None
+        kept[key] = None
         while len(kept) > KEEP_PREPARED:
             kept.popitem(last=False)
 
@@ -321,3 +344,198 @@ class ScoringProcesses:
             self._finalizer()
         self._processes, self._requests, self._results, self._kept = [], [], [], []
         self._finalizer = None
+
+
+class ScoringEngine:
+    """Runs the rows of `PDMScorer` calls: in the calling thread, in ``num_workers`` threads, or in
+    ``num_workers - 1`` worker processes beside the calling one (``parallel="processes"``, CPU only).
+
+    Args:
+        setup: the scorer's `pipeline.Setup` (version, human filter, internals).
+        chunk_size: rows simulated and scored together (memory is bounded by it).
+        num_workers: threads or processes scoring concurrently (1: the calling thread only).
+        parallel: ``"threads"`` or ``"processes"`` (`PARALLEL`).
+        timeout_s: seconds a worker process may take to answer its share of one call (``None``: no limit).
+
+    Example:
+        >>> import torch
+        >>> from explorevla_rl.scenes.scene import stack_scenes
+        >>> from explorevla_rl.scenes.synthetic import generate_scene
+        >>> scene = generate_scene(seed=0, road_type="straight", image_hw=(8, 8))
+        >>> engine = ScoringEngine(Setup("v1"), chunk_size=4096, num_workers=1, parallel="threads")
+        >>> out = engine.run_scenes(stack_scenes([scene]), scene.expert_poses[None], None, 1, (0.5, 0.5))
+        >>> round(out["score"].item(), 3), engine.scene_groups(6, 8, min_rows=1)
+        (0.999, [(0, 6)])
+    """
+
+    def __init__(self, setup: Setup, *, chunk_size: int, num_workers: int, parallel: str,
+                 timeout_s: float | None = CALL_TIMEOUT_S) -> None:
+        if int(chunk_size) < 1:
+            raise ValueError(f"chunk_size must be a positive number of proposals, got {chunk_size}")
+        if int(num_workers) < 1:
+            raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
+        if parallel not in PARALLEL:
+            raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
+        check_number("worker_timeout_s", timeout_s, gt=0, optional=True, hint="seconds, or None")
+        self.setup = setup
+        self.chunk_size = int(chunk_size)
+        self.num_workers = int(num_workers)
+        self.parallel = parallel
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
+        self.pool: ScoringProcesses | None = None
+        self._warned_daemon = False
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["pool"] = None  # processes stay with their owner
+        return state
+
+    @property
+    def config(self) -> tuple:
+        """What a worker process needs to score like this engine (in its one thread)."""
+        return (self.setup, self.chunk_size)
+
+    def close(self) -> None:
+        """Stop the worker processes (a later call starts new ones)."""
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    def processes(self, device: torch.device) -> ScoringProcesses | None:
+        """The worker processes of ``parallel="processes"`` on CPU (started on first use), else None (also
+        in a daemonic process, which may not start processes: it then scores alone, with a warning)."""
+        if self.parallel != "processes" or self.num_workers < 2 or device.type != "cpu":
+            return None
+        if multiprocessing.current_process().daemon:
+            if not self._warned_daemon:
+                warnings.warn(
+                    f"PDMScorer(parallel='processes') runs in a daemonic process "
+                    f"({multiprocessing.current_process().name}, e.g. a DataLoader or collector worker), "
+                    "which cannot start worker processes: scoring in this process (use parallel='threads' "
+                    "here)",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+                self._warned_daemon = True
+            return None
+        if self.pool is None:
+            self.pool = ScoringProcesses(self.num_workers - 1, timeout_s=self.timeout_s)
+        return self.pool
+
+    def scene_groups(self, num_scenes: int, per_scene: int, *, min_rows: int) -> list[tuple[int, int]]:
+        """``[lo, hi)`` scene ranges scored concurrently (threads or processes): ``num_workers`` near-equal
+        groups when there are enough scenes and rows (at least ``min_rows`` proposals each), else one."""
+        workers = min(self.num_workers, num_scenes)
+        if workers < 2 or num_scenes * per_scene < workers * min_rows:
+            return [(0, num_scenes)]
+        edges = [num_scenes * j // workers for j in range(workers + 1)]
+        return list(itertools.pairwise(edges))
+
+    def prepare(self, scenes) -> tuple[dict, dict]:
+        """``(per, reference)`` of ``scenes`` (`pipeline.prepare_and_score_reference`)."""
+        return pipeline.prepare_and_score_reference(scenes, self.setup, chunk_size=self.chunk_size)
+
+    def run_scenes(self, scenes, flat: torch.Tensor, prev_flat, G: int, times: tuple[float, float]) -> dict:
+        """Score ``B`` scenes' ``[B * G]`` rows: in one group, or in groups of whole scenes (context build
+        included) in threads or processes.
+
+        Shapes:
+            flat [B * G, P, 3], prev_flat [B * G, P', 3] or None -> columns [B * G]
+        """
+        pool = self.processes(flat.device)
+        min_rows = pipeline.MIN_ROWS_PER_WORKER if pool is None else MIN_ROWS_PER_PROCESS
+        groups = self.scene_groups(scenes.batch_size[0], G, min_rows=min_rows)
+        setup, kw = self.setup, {"chunk_size": self.chunk_size}
+        if len(groups) == 1:  # one group of scenes; its row spans may still run concurrently
+            workers = 1 if self.parallel == "processes" else self.num_workers
+            return pipeline.score_scenes(scenes, flat, prev_flat, G, *times, setup, **kw, workers=workers)
+
+        def rows(group: tuple[int, int]) -> tuple:
+            lo, hi = group[0] * G, group[1] * G
+            return flat[lo:hi], None if prev_flat is None else prev_flat[lo:hi]
+
+        def run(group: tuple[int, int]) -> dict:
+            return pipeline.score_scenes(scene_view(scenes, *group), *rows(group), G, *times, setup, **kw)
+
+        if pool is not None:
+            requests = [
+                ("scenes", (to_wire(scene_fields(scenes, *g)), to_wire(rows(g)), G, *times))
+                for g in groups[1:]
+            ]
+            parts = self._in_processes(pool, requests, lambda: run(groups[0]))
+        else:
+            with ThreadPoolExecutor(max_workers=len(groups)) as threads:
+                parts = list(threads.map(run, groups))
+        return {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
+
+    def run_prepared(self, key: str, per: dict, reference: dict, flat: torch.Tensor, prev_flat,
+                     scene_index: torch.Tensor, times: tuple[float, float]) -> dict:
+        """Score ``[n]`` proposal rows of prepared scenes (``key`` names them in the worker processes): in
+        spans (threads), or in equal shares of rows in processes.
+
+        Shapes:
+            flat [n, P, 3], prev_flat [n, P', 3] or None, scene_index int64 [n] -> columns [n]
+        """
+        pool = self.processes(flat.device)
+        n = flat.shape[0]
+        shares = self.num_workers if n >= self.num_workers * MIN_ROWS_PER_PROCESS else 1
+        kw = {"chunk_size": self.chunk_size}
+        if pool is None or shares < 2:
+            workers = 1 if pool is not None else self.num_workers
+            return pipeline.score_prepared(
+                per, reference, flat, prev_flat, scene_index, *times, self.setup, **kw, workers=workers
+            )
+        edges = [n * j // shares for j in range(shares + 1)]
+        cuts = list(itertools.pairwise(edges))
+        for worker in range(len(cuts) - 1):
+            pool.keep(worker, self.config, key, (per, reference))
+
+        def cut(x, lo, hi):
+            return None if x is None else x[lo:hi].clone()
+
+        requests = [
+            ("prepared", (key, to_wire((flat[lo:hi], cut(prev_flat, lo, hi), scene_index[lo:hi])), *times))
+            for lo, hi in cuts[1:]
+        ]
+        lo0, hi0 = cuts[0]
+        parts = self._in_processes(
+            pool,
+            requests,
+            lambda: pipeline.score_prepared(
+                per, reference, flat[lo0:hi0], cut(prev_flat, lo0, hi0), scene_index[lo0:hi0], *times,
+                self.setup, **kw,
+            ),
+        )
+        return {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
+
+    def _in_processes(self, pool: ScoringProcesses, requests: list, local: Callable[[], dict]) -> list[dict]:
+        """Send ``requests`` ``[(kind, payload)]`` to workers 0.., run ``local()`` here meanwhile; every
+        answer (``local``'s first) once all came back. A failure is raised after every worker answered."""
+        sent = 0
+        try:
+            for worker, (kind, payload) in enumerate(requests):
+                pool.send(worker, kind, self.config, payload)
+                sent += 1
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)  # this process scores one share, as each worker: one core each
+            try:
+                parts = [local()]
+            finally:
+                torch.set_num_threads(threads)
+        except BaseException:
+            self.close()  # a worker that died before it got its request, or a failure here: start afresh
+            raise
+        finally:
+            answers, error = [], None
+            for worker in range(sent if self.pool is pool else 0):
+                try:
+                    answers.append(pool.receive(worker))
+                except TimeoutError as exc:  # unresponsive: stopped below with the others, unread
+                    error = error or exc
+                    break
+                except RuntimeError as exc:  # every answer is read before raising (no stale answers)
+                    error = error or exc
+            if error is not None:
+                self.close()
+                raise error
+        return parts + answers

@@ -57,8 +57,8 @@ def test_command_passes_and_writes_json(public_cases, tmp_path, capsys):
 @pytest.mark.parametrize("parallel", ["processes", "threads"])
 def test_command_with_two_workers_matches_single_scoring(public_cases, tmp_path, capsys, monkeypatch,
                                                          parallel):
-    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)  # split at this size
-    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_PROCESS", 1)
+    monkeypatch.setattr("explorevla_rl.scoring.pipeline.MIN_ROWS_PER_WORKER", 1)  # split at this size
+    monkeypatch.setattr("explorevla_rl.scoring.workers.MIN_ROWS_PER_PROCESS", 1)
     path = tmp_path / "few.jsonl.gz"
     _write(path, public_cases[:3])
     out_json = tmp_path / "out.json"

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from explorevla_rl.scenes.scene import stack_scenes
-from explorevla_rl.scoring import InvalidReason, PDMScorer
-from explorevla_rl.scoring.scorer import MIN_ROWS_PER_WORKER
+from explorevla_rl.scoring import InvalidReason, PDMScorer, pipeline
+from explorevla_rl.scoring.pipeline import MIN_ROWS_PER_WORKER
 
 from ._same import assert_same
 
@@ -91,11 +91,11 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
     prev = None if version == "v1" else prev
     kw = {"human_filter": human_filter, "return_internals": True}
     full = PDMScorer(version, **kw)(scenes, poses, prev_proposals=prev)
-    monkeypatch.setattr("explorevla_rl.scoring.scorer.MIN_ROWS_PER_WORKER", 1)
+    monkeypatch.setattr("explorevla_rl.scoring.pipeline.MIN_ROWS_PER_WORKER", 1)
     # (scenes, chunk, workers): scene groups in threads; groups cut in spans; one scene's spans in threads
     for b, chunk, workers in [(6, 4096, 2), (6, 7, 3), (1, 5, 2), (6, 13, 1)]:
         split = PDMScorer(version, chunk_size=chunk, num_workers=workers, **kw)
-        assert len(split._scene_groups(b, 8, 1)) == min(b, workers)
+        assert len(split._engine.scene_groups(b, 8, min_rows=1)) == min(b, workers)
         out = split(scenes[:b], poses[:b], prev_proposals=None if prev is None else prev[:b])
         assert_same(full[:b], out, (b, chunk, workers))
 
@@ -105,7 +105,7 @@ def test_threads_and_spans_change_no_value(small, monkeypatch, version, human_fi
     [(1, 4096, 2), (600, 4096, 2), (2100, 4096, 2), (9000, 4096, 2), (10, 3, 1)],
 )
 def test_spans_cover_the_rows_in_bounded_balanced_pieces(total, chunk, workers):
-    spans = PDMScorer("v1", chunk_size=chunk)._spans(total, workers)
+    spans = pipeline.spans(total, chunk_size=chunk, workers=workers)
     assert spans[0][0] == 0 and spans[-1][1] == total
     assert all(a[1] == b[0] for a, b in itertools.pairwise(spans))
     sizes = [hi - lo for lo, hi in spans]
