@@ -421,7 +421,8 @@ class SceneCache:
         if index.numel() and (int(index.min()) < -len(self) or int(index.max()) >= len(self)):
             raise IndexError(f"scene index out of range for a cache of {len(self)} scenes")
         index = index % max(len(self), 1)
-        # index_select per field: about 2x faster than indexing the memmap TensorDict at once
+        # index_select per field: faster than indexing the TensorDict at once (benchmarks/results/
+        # design_notes.md)
         out = TensorDict(
             {name: torch.index_select(value, 0, index) for name, value in self._fields},
             batch_size=[index.numel()],

@@ -2,7 +2,8 @@
 
 A scorer call makes tens of thousands of short-lived tensors and no reference cycles. Those allocations
 would set collections off, and a full one walks the caller's whole heap: hundreds of thousands of objects
-once torch is imported, about 0.2 s, as long as a 4,096-row call. Reference counting still frees every
+once torch is imported, a large fraction of a 4,096-row call (benchmarks/results/design_notes.md).
+Reference counting still frees every
 tensor at once; `timeit` pauses the collector for the same reason. Holds nest and may come from several
 threads: the collector is switched back on when the last one ends, and only if it was on before the first.
 

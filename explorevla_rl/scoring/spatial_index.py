@@ -136,7 +136,7 @@ class EdgeStrips:
         rank = torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
         strip = strip_first[polygon[edge]] + k_lo[edge] + rank  # [X]
         total = int(S.sum())
-        if total < 2**31:  # int32 keys sort about 2x faster
+        if total < 2**31:  # int32 keys sort faster (benchmarks/results/design_notes.md)
             strip, order = torch.sort(strip.to(torch.int32), stable=True)
             strip = strip.to(torch.int64)
         else:

@@ -117,7 +117,8 @@ SCORED_FIELDS = (
 
 def scene_view(scenes, lo: int, hi: int) -> SimpleNamespace:
     """Scenes ``[lo, hi)`` of a batch as what the scorer reads: views of `SCORED_FIELDS` and the batch size
-    (slicing a `Scene` itself slices every field, images included: about 30 times as long)."""
+    (slicing a `Scene` itself slices every field, images included: several times as long,
+    benchmarks/results/design_notes.md)."""
     fields = {name: getattr(scenes, name)[lo:hi] for name in SCORED_FIELDS}
     return SimpleNamespace(**fields, batch_size=torch.Size([hi - lo]))
 
@@ -179,8 +180,8 @@ def _worker_main(requests, results, parent_pid: int) -> None:
     functions in this process's one thread."""
     torch.set_num_threads(1)
     # What the process inherited stays out of the cyclic collector: a full collection walks every object
-    # (hundreds of thousands once torch is imported; about 0.2 s) and, in a forked process, writes to
-    # each one's header, copying the parent's memory page by page.
+    # (hundreds of thousands once torch is imported; benchmarks/results/design_notes.md) and, in a forked
+    # process, writes to each one's header, copying the parent's memory page by page.
     gc.freeze()
     prepared: OrderedDict[str, Any] = OrderedDict()
     while True:

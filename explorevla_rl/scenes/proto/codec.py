@@ -80,6 +80,6 @@ def decode_scene(state_bytes: bytes, sensors_bytes: bytes) -> Scene:
                 raise ValueError(f"field {name!r} is missing")
             tensors[name] = _read_array(getattr(msg, name), dtype, name)
     td = TensorDict(tensors, batch_size=[])
-    for _, name, repeated in scene_v1.STATE_STRINGS:  # token lists stay plain lists: 50x faster than a stack
+    for _, name, repeated in scene_v1.STATE_STRINGS:  # token lists stay plain lists, not a stack of strings
         td.set_non_tensor(name, list(getattr(state, name)) if repeated else getattr(state, name))
     return Scene.from_tensordict(td)
