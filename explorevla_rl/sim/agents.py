@@ -42,7 +42,7 @@ from torch import Tensor
 from explorevla_rl.scoring import geometry
 from explorevla_rl.sim import functional as F
 from explorevla_rl.sim.batch import ScenarioBatch
-from explorevla_rl.sim.scenario import DT_S
+from explorevla_rl.sim.scenario_data import DT_S
 
 __all__ = ["AgentState", "agents_at", "initial_state", "mover_boxes", "step_reactive", "take"]
 

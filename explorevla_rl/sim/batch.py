@@ -20,7 +20,7 @@ from torch import Tensor
 from explorevla_rl import schema
 from explorevla_rl.scoring import area_polygons
 from explorevla_rl.scoring.polyline import PolylineIndex
-from explorevla_rl.sim.scenario import Scenario
+from explorevla_rl.sim.scenario_data import Scenario
 
 __all__ = ["FlatPaths", "ScenarioBatch", "collate_scenarios"]
 

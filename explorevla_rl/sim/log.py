@@ -26,7 +26,7 @@ import torch
 from explorevla_rl.scoring.simulation import StateIndex
 from explorevla_rl.sim import agents as agent_model
 from explorevla_rl.sim.batch import collate_scenarios
-from explorevla_rl.sim.scenario import Scenario
+from explorevla_rl.sim.scenario_data import Scenario
 
 __all__ = ["react_to_expert"]
 

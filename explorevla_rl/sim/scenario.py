@@ -27,124 +27,26 @@ Example:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from explorevla_rl import schema
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
 from explorevla_rl.scenes.synthetic.geometry import apply_se2, box_corners, wrap_angle
-from explorevla_rl.scenes.synthetic.planner import IDMParams, Obstacles, Plan, corridor_obstacles, plan_idm
+from explorevla_rl.scenes.synthetic.planner import Obstacles, Plan, corridor_obstacles, plan_idm
 from explorevla_rl.scenes.synthetic.roads import LOOKAHEAD_M, ROAD_TYPES, RoadMap, build_road
 from explorevla_rl.scenes.synthetic.world import CORRIDOR_HALF_WIDTH_M, build_world, scene_from_world
 from explorevla_rl.sim.lights import extend_schedule
+from explorevla_rl.sim.log import react_to_expert
+from explorevla_rl.sim.scenario_data import DT_S, PLAN_HORIZON_S, Scenario, horizon_frames
 
 __all__ = ["DT_S", "PLAN_HORIZON_S", "Scenario", "build_scenario", "horizon_frames"]
 
-DT_S = schema.CONTEXT_INTERVAL_S  # the world's clock: 10 Hz
-PLAN_HORIZON_S = 5.0  # the log runs this far past the episode (a planner's lookahead at its last step)
 _ROAD_SPEED_MPS = 25.0  # road length added per second of episode
 _SAME_START_M = 1e-6  # the rebuilt road's route must meet the logged one at the ego's start
 _SAME_AGENTS_M = 0.25  # ... and its agents the logged ones over the first seconds (a pedestrian crossing a
 # curve starts from sidewalk points that the longer, resampled sidewalks move: up to 6.3 cm in 325 scenes)
 _MOVER_CLASSES = (schema.AgentClass.VEHICLE, schema.AgentClass.BICYCLE)
-
-
-def horizon_frames(duration_s: float) -> int:
-    """Frames of 0.1 s the log covers: the episode plus `PLAN_HORIZON_S`, both ends included."""
-    return round((duration_s + PLAN_HORIZON_S) / DT_S) + 1
-
-
-@dataclass
-class Scenario:
-    """A scenario's world, global frame (float64) unless said otherwise; frames at 10 Hz from t0.
-
-    ``road`` (road frame) and ``placement`` (road frame -> global ``(x, y, theta)``) are what the
-    world's planner reads. Movers are the vehicles and cyclists that reactive agents simulate along their
-    ``mover_path_*`` (dense polylines); the others replay the log. ``agent_*`` is the log, ``mover_plan_*``
-    the movers' plans (the log before they reacted to the expert).
-
-    Shapes:
-        ego_* [4, ...]: the logged ego history (t0 - 1.5 s ... t0); agent_pose [A, T, 3] (box centres),
-        agent_velocity_mps [A, T, 2], agent_present [A, T], agent_size_m [A, 3], agent_class [A];
-        polygons: list of rings [V, 2] with polygon_layer / polygon_on_route [Q]; light_polygon_index,
-        light_group [L], light_red [L, T]; route_xy [C, 2], route_heading_rad / route_s_m [C];
-        mover_index [M] (rows of the agent arrays), mover_path_xy [M] list of [Lp, 2], mover_path_heading_rad,
-        mover_path_s_m lists of [Lp], mover_s_m / mover_speed_mps / mover_lateral_m [M, T] (the plans along
-        the paths), mover_plan_pose [M, T, 3], mover_plan_velocity_mps [M, T, 2], mover_plan_present [M, T],
-        mover_stop_s_m [M] (NaN: no light), mover_light_group [M] (-1: none); expert_s_m / expert_v_mps [T]
-
-    Example:
-        >>> sc = build_scenario(seed=0, road_type="intersection", duration_s=2.0)
-        >>> sc.light_red.shape[1] == sc.num_frames, sc.road_type
-        (True, 'intersection')
-    """
-
-    token: str
-    seed: int
-    road_type: str
-    split: str
-    log_name: str
-    duration_s: float
-    t0_us: int
-    placement: np.ndarray
-    road: RoadMap
-    scene: Scene
-    expert_params: IDMParams
-    ego_pose: np.ndarray
-    ego_velocity_mps: np.ndarray
-    ego_acceleration_mps2: np.ndarray
-    ego_steering_rad: np.ndarray
-    ego_time_us: np.ndarray
-    polygons: list[np.ndarray]
-    polygon_layer: np.ndarray
-    polygon_on_route: np.ndarray
-    light_polygon_index: np.ndarray
-    light_group: np.ndarray
-    light_red: np.ndarray
-    ego_stop: tuple[float, int] | None
-    route_xy: np.ndarray
-    route_heading_rad: np.ndarray
-    route_s_m: np.ndarray
-    ego_s0_m: float
-    speed_limit_mps: float
-    agent_class: np.ndarray
-    agent_size_m: np.ndarray
-    agent_pose: np.ndarray
-    agent_velocity_mps: np.ndarray
-    agent_present: np.ndarray
-    agent_roles: list[str]
-    mover_index: np.ndarray
-    mover_path_xy: list[np.ndarray]
-    mover_path_heading_rad: list[np.ndarray]
-    mover_path_s_m: list[np.ndarray]
-    mover_s_m: np.ndarray
-    mover_speed_mps: np.ndarray
-    mover_lateral_m: np.ndarray
-    mover_plan_pose: np.ndarray
-    mover_plan_velocity_mps: np.ndarray
-    mover_plan_present: np.ndarray
-    mover_stop_s_m: np.ndarray
-    mover_light_group: np.ndarray
-    expert_s_m: np.ndarray
-    expert_v_mps: np.ndarray
-    expert_pose: np.ndarray
-    route_length_m: float
-    index: int = -1
-    info: dict = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.agent_pose.shape[1])
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.agent_pose.shape[0])
-
-    @property
-    def command(self) -> int:
-        return int(self.scene.command)
 
 
 def _to_global(g: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -252,8 +154,6 @@ def build_scenario(
         red=red_groups[stop[1]] if stop and red_groups is not None else None,
         num_frames=T,
     )
-    from explorevla_rl.sim.log import react_to_expert  # the agent model needs the collated scenario
-
     return react_to_expert(
         _assemble(seed, road_type, duration_s, scene, g, road, agents, red_groups, expert, logged, index)
     )
