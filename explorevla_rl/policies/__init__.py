@@ -1,24 +1,44 @@
-"""The trajectory policy (TorchRL ``ProbabilisticActor``) and its LoRA adapters (peft)."""
+"""The trajectory policy (TorchRL ``ProbabilisticActor``), its exploration noise models and LoRA (peft).
 
-from explorevla_rl.policies.actor import TrajectoryGaussian, make_trajectory_actor
-from explorevla_rl.policies.lora import (
-    adapters_disabled,
-    apply_lora,
-    has_adapters,
-    load_adapters,
-    merge_adapters,
-    save_adapters,
-    trainable_parameters,
-)
+Example:
+    >>> from explorevla_rl.policies import KinematicNoise, make_trajectory_actor
+    >>> KinematicNoise().num_coefficients, callable(make_trajectory_actor)
+    (4, True)
+"""
 
-__all__ = [
-    "TrajectoryGaussian",
-    "adapters_disabled",
-    "apply_lora",
-    "has_adapters",
-    "load_adapters",
-    "make_trajectory_actor",
-    "merge_adapters",
-    "save_adapters",
-    "trainable_parameters",
-]
+from __future__ import annotations
+
+import importlib
+
+# loaded on first use: the command line reads the noise models' names (explorevla_rl.choices) without
+# importing torch, torchrl or peft
+_EXPORTS = {
+    "TrajectoryGaussian": "explorevla_rl.policies.actor",
+    "make_trajectory_actor": "explorevla_rl.policies.actor",
+    "TrajectoryDistribution": "explorevla_rl.policies.distribution",
+    "KinematicNoise": "explorevla_rl.policies.noise",
+    "NoiseModel": "explorevla_rl.policies.noise",
+    "PerPoseNoise": "explorevla_rl.policies.noise",
+    "TimeBasisNoise": "explorevla_rl.policies.noise",
+    "make_noise": "explorevla_rl.policies.noise",
+    "adapters_disabled": "explorevla_rl.policies.lora",
+    "apply_lora": "explorevla_rl.policies.lora",
+    "has_adapters": "explorevla_rl.policies.lora",
+    "load_adapters": "explorevla_rl.policies.lora",
+    "merge_adapters": "explorevla_rl.policies.lora",
+    "save_adapters": "explorevla_rl.policies.lora",
+    "trainable_parameters": "explorevla_rl.policies.lora",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

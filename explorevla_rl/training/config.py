@@ -26,14 +26,13 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
+from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS
 from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
 from explorevla_rl.validation import check_number
 
 #: the reward recipes of the paper's Table 5 (`training.builders.build_reward`); any term name works too
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
-KL_ESTIMATORS = ("k3", "analytic")
-ADVANTAGE_SCALES = ("group", "batch", "none")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 COLLECTOR_BACKENDS = ("process", "ray")
 ENVS = ("scene_replay", "closed_loop")
@@ -78,8 +77,17 @@ class GRPOConfig:
     clip_epsilon: float = defaults.CLIP_EPSILON  #: PPO-style clip range of the importance ratio
     clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
     kl_coef: float = defaults.KL_COEF  #: weight beta of the KL penalty to the reference policy (0: none)
-    kl_estimator: str = "k3"  #: "k3" (sampled estimate) or "analytic" (Gaussian KL)
+    #: "k1", "k2" (gradient of KL(pi || ref)), "k3" (gradient of KL(ref || pi)) or "analytic" (closed form)
+    kl_estimator: str = "k3"
+    hold_coef: float = 0.0  #: weight of the penalty on the mean's move in directions the noise holds
+    bc_coef: float = 0.0  #: weight of behaviour cloning on the expert trajectory (L1 / model pose scale)
     advantage_scale: str = "group"  #: "group" (GRPO), "none" (Dr. GRPO) or "batch"
+    # ---- exploration
+    #: how samples explore around the planned mean: "per_pose" (the head's Gaussian per coordinate),
+    #: "time_basis" (smooth x/y offsets) or "kinematic" (smooth speed/direction offsets), see
+    #: explorevla_rl.policies.noise
+    noise: str = "per_pose"
+    noise_settings: dict[str, Any] = field(default_factory=dict)  #: the noise model's arguments (stds ...)
     # ---- LoRA
     lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
     lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
@@ -102,6 +110,10 @@ class GRPOConfig:
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
+    #: a fixed probe set (the first `probe_scenes` scenes of train_split, G samples each with fixed noise)
+    #: scored every `probe_every` steps: a learning curve that is not confounded by the scene draw
+    probe_every: int = 0
+    probe_scenes: int = 32
     checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
     logger: str = "csv"  #: TorchRL logger under out_dir/logs: "csv", "tensorboard", "wandb" or "none"
     exp_name: str = "grpo"  #: experiment name of the logger
@@ -142,7 +154,7 @@ class GRPOConfig:
                              f"set minibatch_size to a divisor of {self.batch_size} that is a multiple of "
                              f"{self.group_size}")
         check_number("learning_rate", self.learning_rate, gt=0, hint=f"the paper uses {defaults.STAGE2_LR}")
-        for name in ("weight_decay", "kl_coef", "bonus_weight"):
+        for name in ("weight_decay", "kl_coef", "bonus_weight", "hold_coef", "bc_coef"):
             check_number(name, getattr(self, name), ge=0)
         check_number("max_grad_norm", self.max_grad_norm, gt=0)
         for name in ("clip_epsilon", "clip_epsilon_high"):
@@ -157,8 +169,17 @@ class GRPOConfig:
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
+        _choice(self, "noise", NOISE_MODELS)
+        self.noise_settings = dict(self.noise_settings)
+        unknown = sorted(set(self.noise_settings) - set(NOISE_SETTINGS[self.noise]))
+        if unknown:  # the values are checked by the model itself when the run builds it (torch)
+            raise ValueError(f"noise_settings {unknown} are not settings of noise={self.noise!r}; it takes "
+                             f"{list(NOISE_SETTINGS[self.noise])}")
+        if self.noise != "per_pose" and self.min_log_std is not None:
+            raise ValueError(f"min_log_std={self.min_log_std} floors the per-pose Gaussian's std, but noise="
+                             f"{self.noise!r} has fixed stds (noise_settings); set min_log_std=None")
         _choice(self, "logger", LOGGERS)
-        for name in ("eval_every", "checkpoint_every"):
+        for name in ("eval_every", "checkpoint_every", "probe_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0 (0 switches it off)")
         if (not isinstance(self.collector_workers, int) or isinstance(self.collector_workers, bool)
@@ -172,6 +193,7 @@ class GRPOConfig:
                              f"/ group_size={self.group_size}): each worker scores whole groups; set "
                              f"collector_workers to one of {divisors} or change batch_size")
         _choice(self, "collector_backend", COLLECTOR_BACKENDS)
+        _positive_int(self, "probe_scenes")
         for name in ("eval_max_scenes", "stop_after"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -185,6 +207,15 @@ class GRPOConfig:
     def scenes_per_batch(self) -> int:
         """Scenes (groups) per collection."""
         return self.batch_size // self.group_size
+
+    def noise_model(self) -> Any:
+        """The exploration noise model (`explorevla_rl.policies.noise`) of ``noise``, ``noise_settings``."""
+        from explorevla_rl.policies.noise import make_noise  # torch: not needed to parse a command line
+
+        try:
+            return make_noise(self.noise, **self.noise_settings)
+        except ValueError as err:
+            raise ValueError(f"noise={self.noise!r}, noise_settings={self.noise_settings}: {err}") from err
 
     @property
     def checkpoint_path(self) -> Path:
@@ -251,17 +282,24 @@ def paper(**overrides: Any) -> GRPOConfig:
 def small_cpu(**overrides: Any) -> GRPOConfig:
     """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
 
-    Keeps the paper's group size, clip range, KL coefficient, gate and bonus weight; smaller batches and
-    a LoRA rank below the tiny model's width. A well-trained stage-1 policy is a sharp Gaussian (std
-    ~0.04), so its G samples barely differ and the paper's lr 3e-6 did not move it in 30 steps; with a
-    floor on the sampling std (``min_log_std=-2.0``: std >= 0.135) the group spreads out and lr 1e-5
-    improved the test PDMS of one stage-1 checkpoint (89.9 -> 91.6 +- 0.5 over 3 GRPO seeds; lr 3e-5 or 60
-    steps overshoot) but not that of another, trained on another CPU (89.6 -> 89.6 +- 0.2), see
+    Keeps the paper's group size, clip range, gate and bonus weight; smaller batches and a LoRA rank
+    below the tiny model's width. Exploration is the kinematic noise model: each sampled trajectory is
+    the planned one with a smooth speed offset and a smooth direction offset (fixed stds), so every
+    sample is a drivable alternative plan; independent per-pose noise (``noise="per_pose"``, the
+    paper's sampling) breaks samples rather than varying plans. The policy is anchored to stage 1
+    (the analytic KL at 0.3, a hold penalty on the mean's moves that the noise does not explore, and
+    behaviour cloning on the logged expert), because on the synthetic world unanchored GRPO trades
+    rare safety failures for small progress gains as it trains longer. ``noise="per_pose"`` floors the
+    policy's own std instead (``min_log_std=-2.0`` unless given). What each choice measured:
     benchmarks/results/training.md. The paper's values stay in `paper`.
     """
     values: dict[str, Any] = dict(
-        batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=30, epochs=2,
-        learning_rate=1e-5, min_log_std=-2.0, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        batch_size=4 * defaults.GROUP_SIZE, minibatch_size=2 * defaults.GROUP_SIZE, steps=60, epochs=2,
+        learning_rate=5e-5, min_log_std=None, noise="kinematic", kl_coef=0.3, kl_estimator="analytic",
+        hold_coef=1.0, bc_coef=3.0, lora_rank=8, lora_alpha=16, checkpoint_every=10, eval_every=0,
+        probe_every=10,
     )
+    if overrides.get("noise") == "per_pose" and "min_log_std" not in overrides:
+        values["min_log_std"] = -2.0  # per-pose noise uses the policy's own std, floored (std >= 0.135)
     values.update(overrides)
     return GRPOConfig(**values)
