@@ -138,6 +138,25 @@ DRIVABLE_LAYERS = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_A
 LANE_LAYERS = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
 
 # --------------------------------------------------------------------------------------------------
+# The PDM scorer's output columns (NAVSIM's names; ``score`` is PDMS in v1, EPDMS in v2)
+PDM_V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
+PDM_V2_KEYS = (
+    "nc",
+    "dac",
+    "ddc",
+    "tlc",
+    "ep",
+    "ttc",
+    "lk",
+    "hc",
+    "ec",
+    "multiplicative_metrics_prod",
+    "pdm_score_without_ec",
+    "epdms",
+    "score",
+)
+
+# --------------------------------------------------------------------------------------------------
 # TensorDict keys (TorchRL conventions; `torchrl.data.vla` names for the observation)
 IMAGE_KEY = ("observation", "image")  # uint8 [N, T+1, 3, H, W]: past and current front frames
 STATE_KEY = ("observation", "state")  # float32 [N, S]: ego status, see `ego_state_features`

@@ -435,21 +435,6 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
 NUM_STATES = 41
 StateColumns = ("x", "y", "heading", "vx", "vy", "ax", "ay", "steering", "steering_rate", "yaw_rate",
                 "yaw_acceleration")
-_V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
-_V2_KEYS = (
-    "nc",
-    "dac",
-    "ddc",
-    "tlc",
-    "ep",
-    "ttc",
-    "lk",
-    "hc",
-    "ec",
-    "multiplicative_metrics_prod",
-    "pdm_score_without_ec",
-    "epdms",
-)
 
 
 def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
@@ -490,10 +475,10 @@ def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
             rows.append(f.rows(node, (*w, *key_path), columns, count=NUM_STATES))
         return torch.stack(rows) if rows else torch.zeros(0, NUM_STATES, width, dtype=_F64)
 
-    for k in _V1_KEYS:
+    for k in schema.PDM_V1_KEYS:
         out[f"v1/{k}"] = numbers("v1", k)
     for mode in ("raw", "human_filtered"):
-        for k in _V2_KEYS:
+        for k in schema.PDM_V2_KEYS[:-1]:  # a case stores EPDMS once, as epdms
             out[f"v2/{mode}/{k}"] = numbers("v2", mode, k)
     for version in ("v1", "v2"):
         for k in ("progress_raw", "ref_progress_raw", "collision_time_idx", "ttc_time_idx"):

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import torch
 from tensordict import TensorDict
 
+from explorevla_rl import schema
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.gc_pause import gc_paused
@@ -57,22 +58,9 @@ from explorevla_rl.scoring.workers import CALL_TIMEOUT_S, ScoringEngine
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
-V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
-V2_KEYS = (
-    "nc",
-    "dac",
-    "ddc",
-    "tlc",
-    "ep",
-    "ttc",
-    "lk",
-    "hc",
-    "ec",
-    "multiplicative_metrics_prod",
-    "pdm_score_without_ec",
-    "epdms",
-    "score",
-)
+V1_KEYS = schema.PDM_V1_KEYS  # the output columns, named in the schema
+V2_KEYS = schema.PDM_V2_KEYS
+
 
 @dataclass(eq=False)
 class PreparedScenes:

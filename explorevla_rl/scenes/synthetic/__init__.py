@@ -10,7 +10,7 @@ Example:
 
 from __future__ import annotations
 
-import importlib
+from explorevla_rl.lazy import lazy_exports
 
 # loaded on first use, so that importing a submodule (the command line's `cli`) stays light
 _EXPORTS = {
@@ -19,15 +19,4 @@ _EXPORTS = {
     "generate_scene": "explorevla_rl.scenes.synthetic.world",
 }
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
