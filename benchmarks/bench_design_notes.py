@@ -19,7 +19,7 @@ import gc
 import os
 import platform
 import statistics
-import time
+import timeit
 
 import torch
 from tensordict import TensorDict
@@ -31,12 +31,8 @@ from explorevla_rl.scoring.workers import scene_view
 
 
 def _median_s(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median seconds of one call of ``fn`` over ``repeats`` calls (`timeit`, which pauses the collector)."""
+    return statistics.median(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def main() -> None:
