@@ -16,11 +16,7 @@ ALLOWED_UPWARD = {
     ("explorevla_rl.world_model.stage1", "explorevla_rl.distributed"),
     ("explorevla_rl.world_model.stage1", "explorevla_rl.distributed.functional"),
 }
-ALLOWED_CIRCLE_EDGES = {
-    # training/grpo.py hands `--env closed_loop` to closed_loop_grpo.py, which imports grpo.py's seeding
-    # helpers; move 7 (the GRPO loop read top to bottom) dispatches in the caller instead
-    ("explorevla_rl.training.grpo", "explorevla_rl.training.closed_loop_grpo"),
-}
+ALLOWED_CIRCLE_EDGES: set[tuple[str, str]] = set()  # none left (an edge to ignore, with its move)
 
 
 @pytest.fixture(scope="module")

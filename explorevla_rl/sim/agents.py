@@ -21,7 +21,7 @@ The non-reactive log is this same model driven by the world's expert instead of 
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> from explorevla_rl.sim.batch import collate_scenarios
     >>> from explorevla_rl.sim.agents import initial_state, mover_boxes
     >>> batch = collate_scenarios([build_scenario(seed=4, road_type="straight", duration_s=2.0)])
@@ -42,7 +42,7 @@ from torch import Tensor
 from explorevla_rl.scoring import geometry
 from explorevla_rl.sim import functional as F
 from explorevla_rl.sim.batch import ScenarioBatch
-from explorevla_rl.sim.scenario_data import DT_S
+from explorevla_rl.sim.scenario import DT_S
 
 __all__ = ["AgentState", "agents_at", "initial_state", "mover_boxes", "step_reactive", "take"]
 

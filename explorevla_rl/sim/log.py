@@ -9,7 +9,7 @@ Movers that never had to brake keep their plan's numbers exactly.
 
 Example:
     >>> import numpy as np
-    >>> from explorevla_rl.sim.scenario import build_scenario
+    >>> from explorevla_rl.sim.builder import build_scenario
     >>> sc = build_scenario(seed=7, road_type="merge", duration_s=3.0)  # react_to_expert already applied
     >>> rows = sc.mover_index
     >>> bool(np.array_equal(sc.agent_pose[rows, 0], sc.mover_plan_pose[:, 0]))  # both start alike
@@ -26,7 +26,7 @@ import torch
 from explorevla_rl.scoring.simulation import StateIndex
 from explorevla_rl.sim import agents as agent_model
 from explorevla_rl.sim.batch import collate_scenarios
-from explorevla_rl.sim.scenario_data import Scenario
+from explorevla_rl.sim.scenario import Scenario
 
 __all__ = ["react_to_expert"]
 

@@ -38,14 +38,12 @@ Example:
 from __future__ import annotations
 
 import json
-import random
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -55,48 +53,16 @@ from explorevla_rl import distributed, schema
 from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
+from explorevla_rl.training.evaluation import evaluate_on_split
 from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, loss_scalars, reward_scalars
-
-#: fields that must be equal for a checkpoint to be resumed by a config
-RESUME_FIELDS = ("scenes", "stage1_checkpoint", "train_split", "group_size", "batch_size", "minibatch_size",
-                 "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
-                 "reward_terms",
-                 "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator", "advantage_scale",
-                 "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon", "clip_epsilon_high",
-                 "min_log_std")
-#: streams of `distributed.split_seed` derived from a step's seed (the scene draw uses the step seed itself)
-NOISE_STREAM, SHUFFLE_STREAM, PROBE_STREAM = 1, 2, 3
-
-
-def step_seed(seed: int, step: int) -> int:
-    """The seed of step ``step``'s scene draw (distinct per (seed, step), within int64)."""
-    return (int(seed) * 1_000_003 + int(step) * 7_919) % (2**62)
-
-
-def seed_everything(seed: int) -> None:
-    """Seed torch (CPU and CUDA), numpy and Python's ``random``."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _saved_config(config: GRPOConfig) -> dict[str, Any]:
-    """The config as stored in checkpoints, with absolute data and model paths."""
-    values = config.to_dict()
-    for name in ("scenes", "stage1_checkpoint"):
-        values[name] = str(Path(values[name]).resolve())
-    return values
-
-
-def _check_resumable(config: GRPOConfig, saved: dict[str, Any], path: Path) -> None:
-    mine = _saved_config(config)
-    newer = GRPOConfig().to_dict()  # a field added after the checkpoint was written has its default there
-    for name in RESUME_FIELDS:
-        theirs = saved.get(name, newer[name])
-        if mine.get(name) != theirs:
-            raise ValueError(f"cannot resume {path}: it was written with {name}={theirs!r}, this "
-                             f"run has {name}={mine.get(name)!r}; resume with the same settings or choose a "
-                             "new out_dir")
+from explorevla_rl.training.resume import check_resumable, stored_config
+from explorevla_rl.training.seeding import (
+    NOISE_STREAM,
+    PROBE_STREAM,
+    SHUFFLE_STREAM,
+    seed_everything,
+    step_seed,
+)
 
 
 def _check_world_size(config: GRPOConfig, world_size: int) -> None:
@@ -232,14 +198,6 @@ def _update(config: GRPOConfig, rows: TensorDictBase, *, loss_fn: Callable[[Tens
     return outputs, grad_norms, skipped, comm_s + time.perf_counter() - tc
 
 
-def evaluate_on_split(actor: Any, config: GRPOConfig) -> dict[str, Any]:
-    """The default evaluation: `explorevla_rl.eval.evaluate` on ``config.eval_split`` of ``config.scenes``."""
-    from explorevla_rl.eval.evaluate import evaluate
-
-    return evaluate(actor, config.scenes, split=config.eval_split, version=config.pdm_version,
-                    max_scenes=config.eval_max_scenes)
-
-
 def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
                eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None = None,
                backend: str = "auto", actor: nn.Module | None = None,
@@ -337,7 +295,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     resume_payload = None
     if distributed.broadcast_object(config.resume and ckpt_path.exists()):  # rank 0's view decides
         resume_payload = read_training_state(ckpt_path)
-        _check_resumable(config, resume_payload["config"], ckpt_path)
+        check_resumable(config, resume_payload["config"], ckpt_path)
         start_step = int(resume_payload["position"]["step"])
     collector = builders.build_collector(local, env, policy, num_steps=max(config.steps - start_step, 1))
     try:
@@ -353,7 +311,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
                 position = {"step": step, "frames": step * config.batch_size, "history": history,
                             "evals": evals, "probes": probes}
                 save_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer,
-                                    position=position, config=_saved_config(config))
+                                    position=position, config=stored_config(config))
             distributed.barrier()
             return ckpt_path
 
@@ -479,7 +437,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
         checkpoint(step)
     summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "probes": probes,
                "history": history,
-               "stopped_early": stopped_early, "out_dir": str(out_dir), "config": _saved_config(config)}
+               "stopped_early": stopped_early, "out_dir": str(out_dir), "config": stored_config(config)}
     if not stopped_early and main:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
