@@ -44,6 +44,17 @@ EGO_HISTORY_INTERVAL_S = 0.5
 NUM_CONTEXT_FRAMES = 51
 CONTEXT_INTERVAL_S = 0.1
 
+# --------------------------------------------------------------------------------------------------
+# The ego vehicle, nuPlan's Pacifica (``get_pacifica_parameters``)
+EGO_WIDTH_M = 1.1485 * 2.0
+EGO_FRONT_LENGTH_M = 4.049
+EGO_REAR_LENGTH_M = 1.127
+EGO_WHEEL_BASE_M = 3.089
+EGO_LENGTH_M = EGO_FRONT_LENGTH_M + EGO_REAR_LENGTH_M
+EGO_HALF_LENGTH_M = EGO_LENGTH_M / 2.0
+EGO_HALF_WIDTH_M = EGO_WIDTH_M / 2.0
+EGO_REAR_AXLE_TO_CENTER_M = EGO_HALF_LENGTH_M - EGO_REAR_LENGTH_M
+
 
 class PoseIndex(IntEnum):
     """Columns of a pose ``[..., 3]``.
@@ -126,7 +137,24 @@ DRIVABLE_LAYERS = (MapLayer.ROADBLOCK, MapLayer.INTERSECTION, MapLayer.CARPARK_A
 #: layers used by the multiple-lanes test and the on-route test
 LANE_LAYERS = (MapLayer.LANE, MapLayer.LANE_CONNECTOR)
 
-SOURCES = ("synthetic", "navsim", "nuscenes", "reference")
+# --------------------------------------------------------------------------------------------------
+# The PDM scorer's output columns (NAVSIM's names; ``score`` is PDMS in v1, EPDMS in v2)
+PDM_V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
+PDM_V2_KEYS = (
+    "nc",
+    "dac",
+    "ddc",
+    "tlc",
+    "ep",
+    "ttc",
+    "lk",
+    "hc",
+    "ec",
+    "multiplicative_metrics_prod",
+    "pdm_score_without_ec",
+    "epdms",
+    "score",
+)
 
 # --------------------------------------------------------------------------------------------------
 # TensorDict keys (TorchRL conventions; `torchrl.data.vla` names for the observation)
