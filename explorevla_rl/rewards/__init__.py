@@ -18,7 +18,7 @@ Example:
 
 from __future__ import annotations
 
-import importlib
+from explorevla_rl.lazy import lazy_exports
 
 # loaded on first use, so that `plugins` (names of the terms, for the command line) imports no torch
 _EXPORTS = {
@@ -37,13 +37,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
