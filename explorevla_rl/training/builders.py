@@ -21,9 +21,33 @@ from typing import Any
 
 import torch
 from torch import nn
+from torchrl.collectors import Collector
 
 from explorevla_rl import schema
+from explorevla_rl.envs import SceneReplayEnv, Shard
+from explorevla_rl.envs.source import SceneBatchSource
+from explorevla_rl.losses import GroupRelativeAdvantage, GRPOLoss
+from explorevla_rl.policies import adapters_disabled, apply_lora, make_trajectory_actor
+from explorevla_rl.policies.distribution import TrajectoryDistribution
+from explorevla_rl.policies.lora import has_adapters
+from explorevla_rl.rewards import (
+    ExplorationBonus,
+    PDMReward,
+    RewardModule,
+    SafetyGatedReward,
+    load_reward_term,
+)
+from explorevla_rl.rewards.plugins import parse_term_spec
+from explorevla_rl.scenes.dataset import SceneDataset, load_index
+from explorevla_rl.training.checkpoint import (
+    check_model_config,
+    load_trainable_state_dict,
+    read_training_state,
+)
 from explorevla_rl.training.config import GRPOConfig
+from explorevla_rl.training.probe import ProbeSet
+from explorevla_rl.world_model.checkpoint import load_checkpoint
+from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
@@ -52,9 +76,6 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     (``model.config.log_std_min``), so the policy and its reference (the same model, adapters disabled)
     sample with that floor.
     """
-    from explorevla_rl.policies import apply_lora
-    from explorevla_rl.world_model.checkpoint import load_checkpoint
-    from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
     path = Path(config.stage1_checkpoint)
     if not path.exists():
@@ -86,7 +107,6 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
     The stored model config is compared field by field (``dim 16 vs 32``), then the trainable parameters'
     names and shapes (which also catches other LoRA settings).
     """
-    from explorevla_rl.training.checkpoint import check_model_config, read_training_state
 
     payload = read_training_state(path)
     check_model_config(payload, model, source=f"checkpoint {path}")
@@ -127,12 +147,6 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
     trained adapter parameters; the stage-1 model is loaded, adapted the same way, and those are copied in.
     The run's ``min_log_std`` is not applied (see `build_model`).
     """
-    from explorevla_rl.training.checkpoint import (
-        check_model_config,
-        load_trainable_state_dict,
-        read_training_state,
-    )
-    from explorevla_rl.world_model.checkpoint import load_checkpoint
 
     device = resolve_device(device)
     path = Path(checkpoint)
@@ -153,7 +167,6 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
 def build_actor(model: nn.Module, config: GRPOConfig | None = None) -> nn.Module:
     """The trajectory policy (`explorevla_rl.policies.make_trajectory_actor`) exploring with the config's
     noise model (``config=None``: the per-pose Gaussian of the head)."""
-    from explorevla_rl.policies import make_trajectory_actor
 
     return make_trajectory_actor(model, noise=None if config is None else config.noise_model())
 
@@ -168,7 +181,6 @@ BONUS_NAMES = ("exploration_bonus", "bonus", "safety_gated")
 
 def reward_term_names(config: GRPOConfig) -> list[str]:
     """The names of every term of the configured reward (``config.reward``, then ``reward_terms``)."""
-    from explorevla_rl.rewards.plugins import parse_term_spec
 
     names = [] if config.reward is None else [config.reward]
     return names + [parse_term_spec(spec)[0] for spec in config.reward_terms]
@@ -199,8 +211,6 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
     Each ``reward_terms`` item ``"NAME[:WEIGHT]"`` adds that term with that weight. The bonus is the
     stage-1 world model's normalized token entropy: the same model with its LoRA adapters disabled.
     """
-    from explorevla_rl.policies import adapters_disabled
-    from explorevla_rl.rewards import ExplorationBonus
 
     bonus = None
     if needs_bonus(config):
@@ -229,8 +239,6 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
 
     Its entropy normalizer must be calibrated (fixed): stage 1 calibrates it (`train-stage1`).
     """
-    from explorevla_rl.rewards import ExplorationBonus
-    from explorevla_rl.world_model.checkpoint import load_checkpoint
 
     if not Path(config.stage1_checkpoint).exists():
         raise FileNotFoundError(f"{describe_reward(config)} holds the exploration bonus, which "
@@ -252,8 +260,6 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
 
 
 def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:
-    from explorevla_rl.rewards import RewardModule
-    from explorevla_rl.rewards.plugins import parse_term_spec
 
     terms: list[Any] = []
     weights: list[float] = []
@@ -270,7 +276,6 @@ def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:
 
 def _term(config: GRPOConfig, name: str, bonus: Any) -> Any:
     """One term by name: the run's PDM score, bonus or gated reward, else `load_reward_term(name)`."""
-    from explorevla_rl.rewards import PDMReward, SafetyGatedReward, load_reward_term
 
     if name in PDM_NAMES:
         return PDMReward(config.pdm_version)
@@ -301,7 +306,6 @@ def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device
     ``scenes=None`` opens ``config.train_split`` of the dataset at ``config.scenes``. ``shard`` is
     ``(rank, world_size)`` of a distributed run: this rank draws only its slice of the scenes.
     """
-    from explorevla_rl.envs import SceneReplayEnv
 
     if scenes is None:
         scenes, split = config.scenes, config.train_split
@@ -318,7 +322,6 @@ def check_split(scenes: str | Path, split: str, *, field: str) -> None:
 
     A path that is no dataset is left to `SceneReplayEnv` (whose errors say how to make one).
     """
-    from explorevla_rl.scenes.dataset import load_index
 
     if not (Path(scenes) / "index.json").is_file():
         return
@@ -344,7 +347,6 @@ def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps
     `seed_collection`, making resumed runs draw the same scenes), never on what the previous iteration's
     automatic reset left behind.
     """
-    from torchrl.collectors import Collector
 
     check_model_fits_scenes(actor, env)
     common = dict(frames_per_batch=config.batch_size, total_frames=num_steps * config.batch_size,
@@ -428,7 +430,6 @@ def check_collector_workers(config: GRPOConfig, env: Any) -> None:
 
 
 def _bonus_normalizers(reward: Any) -> list[Any]:
-    from explorevla_rl.rewards import ExplorationBonus
 
     out = []
     for term in reward.terms:
@@ -440,8 +441,6 @@ def _bonus_normalizers(reward: Any) -> list[Any]:
 
 def _worker_scenes(source: Any) -> tuple[Any, str | None]:
     """``(scenes, split)`` a worker opens: a dataset path and split (reopened), a Scene batch, a source."""
-    from explorevla_rl.envs.source import SceneBatchSource
-    from explorevla_rl.scenes.dataset import SceneDataset
 
     if isinstance(source, SceneDataset):
         return str(source.path), source.split
@@ -458,7 +457,6 @@ def make_worker_env(config_values: dict[str, Any], *, rank: int, world_size: int
 
     Module-level and fed plain values, so that TorchRL can pickle it into a spawned worker process.
     """
-    from explorevla_rl.envs import SceneReplayEnv, Shard
 
     config = GRPOConfig.from_dict(config_values)
     workers = config.collector_workers
@@ -479,7 +477,6 @@ def seed_collection(env: Any, collector: Any, seed: int) -> None:
     worker's env and torch RNG are seeded from ``seed`` (worker i gets the i-th seed of the chain TorchRL's
     `MultiSyncCollector.set_seed` draws), so a fixed number of workers gives the same draw run to run.
     """
-    from torchrl.collectors import Collector
 
     if collector is None or isinstance(collector, Collector):  # in-process: the loop's env collects
         env.set_seed(seed)
@@ -490,7 +487,6 @@ def seed_collection(env: Any, collector: Any, seed: int) -> None:
 def build_probe(config: GRPOConfig, env: Any, device: torch.device, *, seed: int) -> Any:
     """The run's `ProbeSet`: the first ``probe_scenes`` training scenes, G samples each, the env's reward,
     noise seeded with ``seed``."""
-    from explorevla_rl.training.probe import ProbeSet
 
     count = min(config.probe_scenes, len(env.source))
     scenes = env.source.batch(list(range(count)))
@@ -506,7 +502,6 @@ def build_loss(config: GRPOConfig, actor: nn.Module, *,
     The reference is ``reference_actor`` when given, else the actor with its LoRA adapters disabled. The
     behaviour-cloning error is scaled per coordinate by the model's ``pose_scale`` (as stage 1's L1).
     """
-    from explorevla_rl.losses import GRPOLoss
 
     model_config = next((m.config for m in actor.modules()
                          if hasattr(getattr(m, "config", None), "pose_scale")), None)
@@ -519,7 +514,6 @@ def build_loss(config: GRPOConfig, actor: nn.Module, *,
 
 def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor: nn.Module | None) -> None:
     """Refuse a caller's policy that the loop cannot train, before any work, saying what to change."""
-    from explorevla_rl.policies.lora import has_adapters
 
     if actor is None:
         raise ValueError("reference_actor= was given without actor=: the built-in policy's reference is the "
@@ -547,7 +541,6 @@ def check_own_actor(config: GRPOConfig, actor: nn.Module | None, reference_actor
 
 def _samples_trajectory_noise(actor: nn.Module) -> bool:
     """Whether ``actor``'s distribution (TorchRL's ``distribution_class``) is a `TrajectoryDistribution`."""
-    from explorevla_rl.policies.distribution import TrajectoryDistribution
 
     classes = [getattr(m, "distribution_class", None) for m in actor.modules()]
     return any(isinstance(c, type) and issubclass(c, TrajectoryDistribution) for c in classes)
@@ -555,7 +548,6 @@ def _samples_trajectory_noise(actor: nn.Module) -> bool:
 
 def build_advantage(config: GRPOConfig) -> nn.Module:
     """`explorevla_rl.losses.GroupRelativeAdvantage` with the config's scaling."""
-    from explorevla_rl.losses import GroupRelativeAdvantage
 
     return GroupRelativeAdvantage(scale=config.advantage_scale)
 
