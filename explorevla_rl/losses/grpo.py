@@ -11,6 +11,7 @@ See `GRPOLoss` for a runnable example.
 from __future__ import annotations
 
 import contextlib
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +23,6 @@ from torchrl.objectives.common import LossModule
 
 from explorevla_rl import choices, defaults, schema
 from explorevla_rl.losses import functional as F
-from explorevla_rl.policies.lora import adapters_disabled, has_adapters
 from explorevla_rl.validation import check_number
 
 __all__ = ["KL_ESTIMATORS", "GRPOLoss"]
@@ -146,7 +146,7 @@ class GRPOLoss(LossModule):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         analytic = kl_coef > 0 and kl_estimator == "analytic"
-        if (analytic or hold_coef > 0) and reference_actor is None and not has_adapters(actor_network):
+        if (analytic or hold_coef > 0) and reference_actor is None and not _has_adapters(actor_network):
             what = "kl_estimator='analytic'" if analytic else "hold_coef > 0"
             raise ValueError(f"{what} needs a reference distribution: apply LoRA to the model "
                              "(explorevla_rl.policies.apply_lora; the reference is the model with adapters "
@@ -221,7 +221,7 @@ class GRPOLoss(LossModule):
         """(the reference actor, whether the actor's adapters must be disabled to run it)."""
         if self.reference_actor is not None:
             return self.reference_actor, False
-        if not has_adapters(self.actor_network):
+        if not _has_adapters(self.actor_network):
             raise ValueError(f"no reference policy: the input has no "
                              f"{self.tensor_keys.ref_action_log_prob!r} entry, no reference_actor was given "
                              f"and the actor has no LoRA adapters to disable; apply "
@@ -238,7 +238,7 @@ class GRPOLoss(LossModule):
         """
         inputs = self._actor_inputs(tensordict)
         actor, disable = self._reference_actor()
-        with adapters_disabled(actor) if disable else contextlib.nullcontext():
+        with _adapters_disabled(actor) if disable else contextlib.nullcontext():
             params = actor.get_dist_params(inputs)
         return params.select(*self._param_keys())
 
@@ -359,3 +359,19 @@ class GRPOLoss(LossModule):
             out.update(diagnostics)
         out = {k: (v if k.startswith("loss_") else v.detach()) for k, v in out.items()}
         return TensorDict(out, batch_size=[])
+
+
+def _has_adapters(module: torch.nn.Module) -> bool:
+    """Whether ``module`` holds peft LoRA layers. peft is imported only once LoRA is in play (importing
+    it costs seconds): a module with adapters has already imported it, so without peft there are none."""
+    if "peft" not in sys.modules:
+        return False
+    from explorevla_rl.policies.lora import has_adapters
+
+    return has_adapters(module)
+
+
+def _adapters_disabled(module: torch.nn.Module) -> contextlib.AbstractContextManager:
+    from explorevla_rl.policies.lora import adapters_disabled
+
+    return adapters_disabled(module)
