@@ -27,6 +27,8 @@ import json
 import math
 import numbers
 
+from explorevla_rl import defaults
+
 __all__ = ["check_number", "finite_float", "range_text"]
 
 
@@ -138,3 +140,19 @@ def json_object(text: str) -> dict:
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f'{text!r} is not a JSON object like {{"std": 0.5}}')
     return value
+
+
+def check_clip_epsilon(name: str, value: object, *, optional: bool = False) -> float | None:
+    """A PPO-style clip range (``clip_epsilon``, ``clip_epsilon_high``): ``0 < value < 1``. The one rule
+    for the config, the command line and `explorevla_rl.losses.GRPOLoss`.
+
+    Example:
+        >>> check_clip_epsilon("clip_epsilon", 0.2)
+        0.2
+        >>> check_clip_epsilon("clip_epsilon", 0.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: clip_epsilon must be in (0, 1) (a finite number), got 0.0; the paper uses 0.1
+    """
+    return check_number(name, value, gt=0, lt=1, optional=optional,
+                        hint=f"the paper uses {defaults.CLIP_EPSILON}")

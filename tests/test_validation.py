@@ -46,3 +46,24 @@ def test_finite_float_flags(text, problem):
     assert finite_float("-2.5e-3") == -2.5e-3
     with pytest.raises(argparse.ArgumentTypeError, match=rf"'{text}' {problem}"):
         finite_float(text)
+
+
+def test_the_clip_range_is_one_rule_for_the_config_and_the_loss():
+    import torch
+
+    from explorevla_rl.losses import GRPOLoss
+    from explorevla_rl.policies import make_trajectory_actor
+    from explorevla_rl.training.config import small_cpu
+
+    class Planner(torch.nn.Module):
+        def plan(self, image, state, command):
+            return torch.zeros(state.shape[0], 8, 3), torch.zeros(state.shape[0], 8, 3)
+
+    actor = make_trajectory_actor(Planner())
+    for bad in (0.0, 1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"clip_epsilon must be in \(0, 1\)"):
+            small_cpu(clip_epsilon=bad)
+        with pytest.raises(ValueError, match=r"clip_epsilon must be in \(0, 1\)"):
+            GRPOLoss(actor, clip_epsilon=bad, kl_coef=0.0)
+    with pytest.raises(ValueError, match=r"clip_epsilon_high must be in \(0, 1\)"):
+        GRPOLoss(actor, clip_epsilon=0.1, clip_epsilon_high=1.5, kl_coef=0.0)

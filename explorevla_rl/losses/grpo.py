@@ -23,7 +23,7 @@ from torchrl.objectives.common import LossModule
 
 from explorevla_rl import choices, defaults, schema
 from explorevla_rl.losses import functional as F
-from explorevla_rl.validation import check_number
+from explorevla_rl.validation import check_clip_epsilon, check_number
 
 __all__ = ["KL_ESTIMATORS", "GRPOLoss"]
 
@@ -136,8 +136,8 @@ class GRPOLoss(LossModule):
             raise TypeError(f"actor_network must be a ProbabilisticActor (with get_dist), got "
                             f"{type(actor_network).__name__}; build it with make_trajectory_actor(model)")
         eps_high = clip_epsilon if clip_epsilon_high is None else clip_epsilon_high
-        check_number("clip_epsilon", clip_epsilon, ge=0.0, lt=1.0)
-        check_number("clip_epsilon_high", eps_high, ge=0.0)
+        check_clip_epsilon("clip_epsilon", clip_epsilon)
+        check_clip_epsilon("clip_epsilon_high", eps_high)
         for name, value in (("kl_coef", kl_coef), ("hold_coef", hold_coef), ("bc_coef", bc_coef),
                             ("entropy_coef", entropy_coef)):
             check_number(name, value, ge=0.0)

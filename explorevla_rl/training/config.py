@@ -28,7 +28,7 @@ from typing import Any
 from explorevla_rl import defaults
 from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS
 from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
-from explorevla_rl.validation import check_number
+from explorevla_rl.validation import check_clip_epsilon, check_number
 
 #: the reward recipes of the paper's Table 5 (`training.builders.build_reward`); any term name works too
 REWARDS = ("safety_gated", "pdms", "bonus")
@@ -157,9 +157,8 @@ class GRPOConfig:
         for name in ("weight_decay", "kl_coef", "bonus_weight", "hold_coef", "bc_coef"):
             check_number(name, getattr(self, name), ge=0)
         check_number("max_grad_norm", self.max_grad_norm, gt=0)
-        for name in ("clip_epsilon", "clip_epsilon_high"):
-            check_number(name, getattr(self, name), gt=0, lt=1, optional=name == "clip_epsilon_high",
-                         hint=f"the paper uses {defaults.CLIP_EPSILON}")
+        check_clip_epsilon("clip_epsilon", self.clip_epsilon)
+        check_clip_epsilon("clip_epsilon_high", self.clip_epsilon_high, optional=True)
         check_number("safety_delta", self.safety_delta, ge=0, le=1, hint="it is a PDM score threshold")
         check_number("min_log_std", self.min_log_std, ge=-20.0, le=2.0, optional=True,
                      hint="a plausible log standard deviation (e.g. -1.5: a 0.22 m std), or None")
