@@ -15,7 +15,6 @@ import dataclasses
 import functools
 import importlib.util
 import pickle
-import weakref
 from pathlib import Path
 from typing import Any
 
@@ -215,9 +214,7 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
     bonus = None
     if needs_bonus(config):
         bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
-    reward = _combine_reward(config, bonus)
-    _CONFIG_REWARDS.add(reward)
-    return reward
+    return _from_config(_combine_reward(config, bonus))
 
 
 def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
@@ -229,9 +226,8 @@ def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") 
     The normalizer must be the checkpoint's calibrated (fixed) one: a running normalizer would move
     apart in every worker and is refused by `check_collector_workers`.
     """
-    reward = _combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config) else None)
-    _CONFIG_REWARDS.add(reward)  # collector workers rebuild it from the config
-    return reward
+    return _from_config(_combine_reward(config, frozen_stage1_bonus(config, device) if needs_bonus(config)
+                                        else None))
 
 
 def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
@@ -295,8 +291,18 @@ def _running_normalizer_message(config: GRPOConfig) -> str:
             "collector_workers=0, or reward='pdms'")
 
 
-#: the reward modules `build_reward` made from a config: collector workers rebuild those from the config
-_CONFIG_REWARDS: weakref.WeakSet = weakref.WeakSet()
+#: set on the reward modules that `build_reward` / `build_worker_reward` make: collector workers rebuild
+#: those from the config instead of receiving the module (whose world model would be pickled along)
+FROM_CONFIG_ATTR = "built_from_config"
+
+
+def _from_config(reward: Any) -> Any:
+    setattr(reward, FROM_CONFIG_ATTR, True)
+    return reward
+
+
+def _built_from_config(reward: Any) -> bool:
+    return bool(getattr(reward, FROM_CONFIG_ATTR, False))
 
 
 def build_env(config: GRPOConfig, scenes: Any, reward: Any, device: torch.device,
@@ -395,7 +401,7 @@ def worker_env_factories(config: GRPOConfig, env: Any) -> list[functools.partial
     workers = config.collector_workers
     check_collector_workers(config, env)
     shard = env.sampler.shard
-    reward = None if env.reward_module in _CONFIG_REWARDS else env.reward_module
+    reward = None if _built_from_config(env.reward_module) else env.reward_module
     scenes, split = _worker_scenes(env.source)
     for what, value in (("reward", reward), ("scenes", scenes)):
         if value is None:
@@ -423,7 +429,7 @@ def check_collector_workers(config: GRPOConfig, env: Any) -> None:
         raise ValueError(f"collector_workers={workers} x world_size={shard.world_size} = {shards} scene "
                          f"shards, but the training scenes hold only {num_scenes}: every worker needs scenes "
                          f"of its own; set collector_workers <= {most} or add scenes")
-    if env.reward_module in _CONFIG_REWARDS:
+    if _built_from_config(env.reward_module):
         for normalizer in _bonus_normalizers(env.reward_module):
             if normalizer.mode != "fixed" or not normalizer.calibrated:
                 raise ValueError(_running_normalizer_message(config))
