@@ -8,9 +8,6 @@ import pytest
 # Imports that still break a rule, each in a file another branch is changing this round; the move that
 # removes it is named. An entry that no longer occurs fails the test: delete it with its fix.
 ALLOWED_UPWARD = {
-    # eval -> training: closed-loop evaluation loads a checkpoint path through the training builders;
-    # move 1 (stage-1 and GRPO wiring into training/, the callers passing what they built) removes it
-    ("explorevla_rl.eval.closed_loop", "explorevla_rl.training.builders"),
     # world_model -> distributed: stage-1 training still lives in world_model/; move 1 moves
     # world_model/stage1.py into training/
     ("explorevla_rl.world_model.stage1", "explorevla_rl.distributed"),

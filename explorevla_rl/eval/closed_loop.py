@@ -90,8 +90,8 @@ class ClosedLoopExpert(TensorDictModuleBase):
 def closed_loop_policy(
     policy: Any, env: ClosedLoopEnv, *, device: torch.device | str = "cpu"
 ) -> Callable[[TensorDictBase], TensorDictBase]:
-    """A ``td -> td`` policy for ``env``: a built-in name, a checkpoint path, a model with ``plan``, or a
-    TensorDict module / callable as it is."""
+    """A ``td -> td`` policy for ``env``: a built-in name, a model with ``plan``, or a TensorDict module /
+    callable as it is."""
 
     if isinstance(policy, str) and policy == "expert":
         return ClosedLoopExpert(env)
@@ -100,15 +100,13 @@ def closed_loop_policy(
         return ConstantVelocityPolicy()
     if isinstance(policy, str) and policy == "stop":
         return StopPolicy()
-    if isinstance(policy, str | Path):
-        if not Path(policy).exists():
-            raise FileNotFoundError(
-                f"policy {str(policy)!r} is neither one of {BUILT_IN_POLICIES} nor an existing "
-                "checkpoint (a stage-1 directory or a GRPO checkpoints/last.pt)"
-            )
-        from explorevla_rl.training.builders import load_policy_model
-
-        policy = load_policy_model(policy, device=device)
+    if isinstance(policy, str | Path):  # loading checkpoints is the training layer's (load_policy_model)
+        error = TypeError if Path(policy).exists() else FileNotFoundError
+        raise error(
+            f"policy {str(policy)!r} is neither one of {BUILT_IN_POLICIES} nor a model: to drive a "
+            "checkpoint (a stage-1 directory or a GRPO checkpoints/last.pt), pass "
+            "explorevla_rl.training.builders.load_policy_model(path), as `explorevla-rl closed-loop` does"
+        )
     return as_policy(policy)
 
 

@@ -68,9 +68,16 @@ def run_closed_loop(
     render_index: int = 0,
 ) -> dict:
     """What the command prints: the summary dict (see the module docstring)."""
-    from explorevla_rl.eval.closed_loop import evaluate_closed_loop
+    from explorevla_rl.eval.closed_loop import BUILT_IN_POLICIES, evaluate_closed_loop
     from explorevla_rl.sim.source import ScenarioSet
 
+    if policy not in BUILT_IN_POLICIES:  # a checkpoint
+        if not Path(policy).exists():
+            raise FileNotFoundError(f"--policy {policy!r} is neither one of {BUILT_IN_POLICIES} nor an "
+                                    "existing checkpoint (a stage-1 directory or a GRPO checkpoints/last.pt)")
+        from explorevla_rl.training.builders import load_policy_model
+
+        policy = load_policy_model(policy, device=device)
     source = ScenarioSet(scenes, split=split, duration_s=duration_s, max_scenarios=max_scenes)
     common = dict(batch_size=batch_size, replan_interval_s=replan_interval_s, device=device)
     nr = evaluate_closed_loop(

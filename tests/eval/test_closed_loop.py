@@ -63,3 +63,14 @@ def test_command_writes_the_summary_and_an_animation(tmp_path, capsys):
         assert summary[key] is not None, key
     assert summary["num_scenes"] == 2 and len(summary["reactive"]["per_scene"]) == 2
     assert '"cls_nr"' in capsys.readouterr().out
+
+
+def test_a_checkpoint_path_is_loaded_by_the_command_not_by_the_evaluation(tmp_path):
+    # the evaluation (eval layer) takes models; loading a checkpoint is the training layer's
+    with pytest.raises(TypeError, match=r"nor a model: to drive a checkpoint .* load_policy_model\(path\)"):
+        evaluate_closed_loop(str(tmp_path), [build_scenario(seed=1, road_type="merge", duration_s=1.0)],
+                             image_hw=None)
+    from explorevla_rl.eval.closed_loop_cli import run_closed_loop
+
+    with pytest.raises(FileNotFoundError, match=r"--policy '.*missing' is neither one of .* nor an existing"):
+        run_closed_loop(scenes=str(tmp_path), policy=str(tmp_path / "missing"), reactive=False)
