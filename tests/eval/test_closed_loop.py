@@ -67,7 +67,7 @@ def test_command_writes_the_summary_and_an_animation(tmp_path, capsys):
 
 def test_a_checkpoint_path_is_loaded_by_the_command_not_by_the_evaluation(tmp_path):
     # the evaluation (eval layer) takes models; loading a checkpoint is the training layer's
-    with pytest.raises(TypeError, match=r"nor a model: to drive a checkpoint .* load_policy_model\(path\)"):
+    with pytest.raises(TypeError, match=r"nor a model: to drive a checkpoint .*load_policy_model\(path\)"):
         evaluate_closed_loop(str(tmp_path), [build_scenario(seed=1, road_type="merge", duration_s=1.0)],
                              image_hw=None)
     from explorevla_rl.eval.closed_loop_cli import run_closed_loop
