@@ -43,8 +43,10 @@ class ExplorationBonus(RewardTerm):
     replaced by zeros for the call). Writes the bonus under ``name`` and the raw mean entropy under
     ``"entropy"``.
 
-    ``entropy_fn`` defaults to ``explorevla_rl.world_model.entropy.token_entropy``; pass another
-    function of the same signature for another world model.
+    ``signal`` picks the world model's signal: ``"entropy"`` (default; `token_entropy`, the paper's plain
+    mean token entropy, eq. 5-6) or ``"entropy_gain"`` (`entropy_gain`: the same minus the entropy of
+    the model's own plan for the scene; pair it with the checkpoint's ``"entropy_gain"`` normalizer).
+    ``entropy_fn`` replaces both: another function of the same signature, for another world model.
 
     Shapes:
         td [N] (observation keys and "action" [N, 8, 3]), scenes [N] -> bonus [N], entropy [N] float32
@@ -58,14 +60,26 @@ class ExplorationBonus(RewardTerm):
     """
 
     extra_outputs: ClassVar[dict[str, torch.dtype]] = {"entropy": torch.float32}
+    SIGNALS: ClassVar[tuple[str, ...]] = ("entropy", "entropy_gain")
 
     def __init__(self, model: torch.nn.Module, normalizer: Callable[[torch.Tensor], torch.Tensor], *,
                  context: Callable[[], contextlib.AbstractContextManager] | None = None,
-                 entropy_fn: Callable[..., torch.Tensor] | None = None, name: str = "bonus") -> None:
+                 entropy_fn: Callable[..., torch.Tensor] | None = None, signal: str = "entropy",
+                 name: str = "bonus") -> None:
+        if signal not in self.SIGNALS:
+            raise ValueError(f"ExplorationBonus signal must be one of {self.SIGNALS}, got {signal!r}")
+        signal_of_normalizer = getattr(normalizer, "signal", None)
+        if entropy_fn is None and signal_of_normalizer is not None and signal_of_normalizer != signal:
+            raise ValueError(
+                f"ExplorationBonus(signal={signal!r}) got a normalizer calibrated on "
+                f"{signal_of_normalizer!r}; pass the checkpoint's normalizer of that signal "
+                "(world_model.checkpoint.load_normalizers)"
+            )
         if entropy_fn is None:
-            from explorevla_rl.world_model.entropy import token_entropy
+            from explorevla_rl.world_model.entropy import entropy_gain, token_entropy
 
-            entropy_fn = token_entropy
+            entropy_fn = token_entropy if signal == "entropy" else entropy_gain
+        self.signal = signal
         self.model = model
         self.normalizer = normalizer
         self.context = context
@@ -102,4 +116,5 @@ class ExplorationBonus(RewardTerm):
                            "entropy": torch.where(finite, entropy, zero)}, batch_size=[n])
 
     def __repr__(self) -> str:
-        return f"ExplorationBonus(model={type(self.model).__name__}, name={self.name!r})"
+        model = type(self.model).__name__
+        return f"ExplorationBonus(model={model}, signal={self.signal!r}, name={self.name!r})"

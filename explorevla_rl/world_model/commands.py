@@ -1,4 +1,5 @@
-"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``.
+"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``,
+``eval-world-model``.
 
 Example:
     >>> import argparse
@@ -120,6 +121,22 @@ def _sample_futures(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_world_model(args: argparse.Namespace) -> int:
+    from explorevla_rl.world_model.evaluation import run_eval_world_model
+
+    result = run_eval_world_model(
+        args.scenes,
+        args.checkpoint,
+        split=args.split,
+        max_scenes=args.max_scenes,
+        json_out=args.json,
+        device=args.device,
+        steps=args.steps,
+    )
+    print(json.dumps({k: result[k] for k in ("tokenizer", "future", "num_scenes")}, indent=2))
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the world-model commands to the ``explorevla-rl`` parser."""
     p = subparsers.add_parser("train-tokenizer", help="train the LFQ image tokenizer (RGB + depth)")
@@ -191,3 +208,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=_sample_futures)
+
+    p = subparsers.add_parser(
+        "eval-world-model",
+        help="tokenizer and future-prediction quality on synthetic scenes (agents, copy-last baseline, "
+        "action sensitivity)",
+    )
+    p.add_argument("--scenes", type=Path, required=True, help="synthetic scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
+    p.add_argument("--json", type=Path, default=None, help="write the results (and the dataset used) here")
+    p.add_argument("--split", default="test")
+    p.add_argument(
+        "--max-scenes",
+        type=int,
+        default=100,
+        help="the first N scenes of the split (the main job's dataset has 40 test scenes: generate one "
+        "with >= N, e.g. scenes generate --num-scenes 500)",
+    )
+    p.add_argument("--steps", type=int, default=8, help="MaskGIT decoding steps of the predicted futures")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=_eval_world_model)

@@ -19,12 +19,15 @@ import math
 import torch
 
 __all__ = [
+    "agent_error_sums",
     "categorical_entropy",
     "cosine_mask_ratio",
     "gaussian_nll",
+    "gradient_l1",
     "log_normalize_depth",
     "log_unnormalize_depth",
     "masked_token_loss",
+    "psnr_db",
     "random_token_mask",
 ]
 
@@ -113,3 +116,45 @@ def log_unnormalize_depth(value: torch.Tensor, *, depth_min_m: float, depth_max_
     """
     lo, hi = math.log(depth_min_m), math.log(depth_max_m)
     return torch.exp((value.float().clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo) + lo)
+
+
+def gradient_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference of the horizontal and of the vertical finite differences (an edge loss).
+
+    Sharp, small, high-contrast structures (lane markings, distant agents) cost little under a plain L1
+    because they cover few pixels; their edges are where this term is large.
+
+    Shapes:
+        pred, target [N, C, H, W] -> scalar (sum of the two directions' means)
+    """
+    dx = (pred[..., :, 1:] - pred[..., :, :-1]) - (target[..., :, 1:] - target[..., :, :-1])
+    dy = (pred[..., 1:, :] - pred[..., :-1, :]) - (target[..., 1:, :] - target[..., :-1, :])
+    return dx.abs().mean() + dy.abs().mean()
+
+
+def psnr_db(pred: torch.Tensor, target: torch.Tensor, *, peak: float = 1.0) -> torch.Tensor:
+    """Peak signal-to-noise ratio of each image (dB; the MSE is floored at 1e-10).
+
+    Shapes:
+        pred, target [N, ...] (same shape, values in [0, peak]) -> [N]
+    """
+    mse = (pred.float() - target.float()).square().flatten(1).mean(-1).clamp(min=1e-10)
+    return 10.0 * torch.log10(peak**2 / mse)
+
+
+def agent_error_sums(
+    pred: torch.Tensor, target: torch.Tensor, background: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Absolute errors summed over the agents' pixels: of ``pred`` and of ``background`` (the same image
+    with the agents left out, i.e. painted with what surrounds them), both against ``target``.
+
+    Their ratio is the agent error ratio: 1 when the agents vanished from ``pred``, 0 when they are
+    reproduced exactly. Summing first lets callers pool the ratio over many images.
+
+    Shapes:
+        pred, target, background [N, C, H, W] or [N, H, W]; mask bool [N, H, W] -> two scalars
+    """
+    m = mask if pred.ndim == mask.ndim else mask[:, None].expand_as(pred)
+    err = (pred.float() - target.float()).abs()
+    ref = (background.float() - target.float()).abs()
+    return err[m].sum(), ref[m].sum()

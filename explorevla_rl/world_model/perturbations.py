@@ -3,7 +3,9 @@
 * speed change: the same path, travelled ``factor`` times as far at every pose (arc-length resampling of
   the polyline through the origin and the poses; beyond the last pose it extends along the last segment);
 * direction change: a different path, the whole trajectory rotated by ``angle_rad`` about the rear axle
-  (positions rotated, headings shifted).
+  (positions rotated, headings shifted);
+* lateral shift: the same path moved sideways by ``offset_m`` (to the left for > 0) in the current
+  rear-axle frame, headings kept (the counterfactual of `eval-world-model`'s action sensitivity).
 
 Example:
     >>> import torch
@@ -15,6 +17,8 @@ Example:
     >>> faster = speed_change(straight, torch.tensor(2.0))
     >>> round(float(turned[0, 2]), 3), round(float(l2_error(straight, faster)), 3)
     (0.1, 9.0)
+    >>> lateral_shift(straight, torch.tensor(1.5))[0].tolist()
+    [2.0, 1.5, 0.0]
 """
 
 from __future__ import annotations
@@ -23,7 +27,14 @@ import math
 
 import torch
 
-__all__ = ["direction_change", "l2_error", "sample_direction_angles", "sample_speed_factors", "speed_change"]
+__all__ = [
+    "direction_change",
+    "l2_error",
+    "lateral_shift",
+    "sample_direction_angles",
+    "sample_speed_factors",
+    "speed_change",
+]
 
 
 def speed_change(poses: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
@@ -58,6 +69,17 @@ def direction_change(poses: torch.Tensor, angle_rad: torch.Tensor) -> torch.Tens
     c, s = torch.cos(a), torch.sin(a)
     x, y, h = poses.unbind(-1)
     return torch.stack([c * x - s * y, s * x + c * y, h + a], dim=-1)
+
+
+def lateral_shift(poses: torch.Tensor, offset_m: torch.Tensor) -> torch.Tensor:
+    """Move every pose ``offset_m`` along the current rear-axle frame's y axis (left for > 0).
+
+    Shapes:
+        poses [..., P, 3], offset_m [...] -> [..., P, 3]
+    """
+    shift = torch.zeros_like(poses)
+    shift[..., 1] = offset_m[..., None].to(poses.dtype)
+    return poses + shift
 
 
 def l2_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

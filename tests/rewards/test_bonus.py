@@ -102,3 +102,22 @@ def test_context_wraps_the_call_and_bad_shapes_are_named(model, normalizer):
     wrong = ExplorationBonus(model, normalizer, entropy_fn=lambda m, i, s, c, t: t[..., 0, 0].flatten())
     with pytest.raises(ValueError, match=r"expected \(2, 3\)"):
         wrong(step_td(), None)
+
+
+def test_entropy_gain_signal_is_the_entropy_above_the_models_own_plan(model, normalizer):
+    from explorevla_rl.world_model.entropy import entropy_gain
+
+    td = step_td()
+    gain_norm = EntropyNormalizer(signal="entropy_gain")
+    gain_norm.calibrate(torch.tensor([-0.1]), torch.tensor([0.2]))
+    out = ExplorationBonus(model, gain_norm, signal="entropy_gain").evaluate(td, None)
+    expected = entropy_gain(model, td[schema.IMAGE_KEY][::G], td[schema.STATE_KEY][::G],
+                            td[schema.COMMAND_KEY][::G], td[schema.ACTION_KEY].view(B, G, -1, 3))
+    torch.testing.assert_close(out["entropy"], expected.flatten())
+    torch.testing.assert_close(out["bonus"], gain_norm(expected).flatten())
+    plain = ExplorationBonus(model, normalizer).evaluate(td, None)  # default: the plain token entropy
+    assert plain["entropy"].min() > 0 and not torch.allclose(plain["entropy"], out["entropy"])
+    with pytest.raises(ValueError, match="calibrated on 'entropy_gain'"):
+        ExplorationBonus(model, gain_norm)
+    with pytest.raises(ValueError, match="signal must be one of"):
+        ExplorationBonus(model, normalizer, signal="gain")

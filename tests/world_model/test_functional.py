@@ -50,3 +50,34 @@ def test_depth_normalization_round_trip():
     assert torch.allclose(u[[0, 2]], torch.tensor([-1.0, 1.0]))
     back = WF.log_unnormalize_depth(u, depth_min_m=1.0, depth_max_m=80.0)
     assert torch.allclose(back, torch.tensor([1.0, 5.0, 80.0, 80.0]), rtol=1e-5)
+
+
+def test_psnr_of_a_known_error():
+    target = torch.zeros(2, 3, 4, 4)
+    pred = target.clone()
+    pred[0] += 0.1  # MSE 0.01 -> 20 dB
+    psnr = WF.psnr_db(pred, target)
+    assert torch.allclose(psnr, torch.tensor([20.0, 100.0]))  # the second: MSE floored at 1e-10
+
+
+def test_agent_error_sums_by_hand():
+    target = torch.zeros(1, 1, 2, 2)
+    target[0, 0, 0, 0] = 1.0  # the agent pixel
+    background = torch.zeros(1, 1, 2, 2)  # the agent painted with the road
+    mask = torch.tensor([[[True, False], [False, False]]])
+    err, ref = WF.agent_error_sums(torch.full((1, 1, 2, 2), 0.25), target, background, mask)
+    assert (float(err), float(ref)) == (0.75, 1.0)
+    vanished, _ = WF.agent_error_sums(background, target, background, mask)
+    assert float(vanished / ref) == 1.0
+    depth_err, _ = WF.agent_error_sums(target[:, 0], target[:, 0], background[:, 0], mask)  # [N, H, W]
+    assert float(depth_err) == 0.0
+
+
+def test_gradient_l1_sees_edges_that_a_shift_moves():
+    target = torch.zeros(1, 1, 4, 6)
+    target[..., 2] = 1.0  # a one-pixel vertical line
+    assert float(WF.gradient_l1(target, target)) == 0.0
+    assert float(WF.gradient_l1(target + 0.25, target)) == 0.0  # a constant offset has no edges
+    moved = torch.roll(target, 1, dims=-1)
+    # horizontal differences: 4 rows x 4 of 5 columns differ by 1; vertical: none
+    assert math.isclose(float(WF.gradient_l1(moved, target)), 16 / 20, rel_tol=1e-6)

@@ -49,3 +49,13 @@ def test_samplers_ranges():
     assert (d >= 0.3).all() and (d <= 0.6).all() and (f < 1).any() and (f > 1).any()
     a = sample_direction_angles((1000,), low_rad=0.1, high_rad=0.2, generator=g)
     assert (a.abs() >= 0.1).all() and (a.abs() <= 0.2).all() and (a < 0).any() and (a > 0).any()
+
+
+def test_lateral_shift_moves_every_pose_sideways_and_keeps_headings():
+    from explorevla_rl.world_model.perturbations import lateral_shift
+
+    traj = _arc()[None].expand(2, 8, 3)
+    out = lateral_shift(traj, torch.tensor([1.5, -2.0], dtype=torch.float64))
+    assert torch.equal(out[..., [0, 2]], traj[..., [0, 2]])
+    assert torch.allclose(out[..., 1] - traj[..., 1], torch.tensor([[1.5], [-2.0]], dtype=torch.float64))
+    assert torch.allclose(l2_error(out, traj), torch.tensor([1.5, 2.0], dtype=torch.float64))

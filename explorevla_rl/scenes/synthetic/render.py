@@ -180,10 +180,13 @@ def _agents_at(scene, frame_index: int) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index: int, *,
                   image_hw: tuple[int, int],
-                  map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  map_data: dict | None = None,
+                  draw_agents: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw the front camera at ``ego_pose_global`` (rear axle, ``[3]`` f64) and 10 Hz frame ``frame_index``.
 
-    ``map_data`` is `scene_map` of the scene (computed when not given).
+    ``map_data`` is `scene_map` of the scene (computed when not given). ``draw_agents=False`` leaves the
+    agent boxes out (what is behind them, road or sky, is drawn instead): the pixels where the two
+    renders differ in depth are the agents' pixels.
 
     Shapes:
         -> rgb uint8 [3, H, W], depth_m float32 [H, W]
@@ -238,7 +241,7 @@ def render_camera(scene, ego_pose_global: torch.Tensor | np.ndarray, frame_index
     depth[gi] = np.minimum(t_ground[gi], MAX_DEPTH_M)
     # agent boxes
     pose, size, cls, _ = _agents_at(scene, frame_index)
-    if len(pose):
+    if len(pose) and draw_agents:
         centre = to_local(ego, pose[:, :2])  # [A, 2]
         yaw = wrap_angle(pose[:, 2] - ego[2])
         c, s = np.cos(yaw), np.sin(yaw)
@@ -295,9 +298,11 @@ def pose_at(trajectory: np.ndarray, t_s: float, *, interval_s: float) -> np.ndar
 def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: float = 0.5,
                   interval_s: float = schema.POSE_INTERVAL_S,
                   image_hw: tuple[int, int] | None = None,
-                  map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  map_data: dict | None = None,
+                  draw_agents: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """The camera frame ``horizon_s`` ahead if the ego drives ``trajectory`` (``[P, 3]``, current rear-axle
-    frame, poses every ``interval_s``). Works for any scene and any trajectory."""
+    frame, poses every ``interval_s``). Works for any scene and any trajectory (``draw_agents``: as in
+    `render_camera`)."""
     traj = torch.as_tensor(trajectory, dtype=torch.float64).cpu().numpy()
     if traj.ndim != 2 or traj.shape[1] != 3:
         raise ValueError(f"trajectory has shape {tuple(traj.shape)}, expected (P, 3) in the rear-axle frame")
@@ -308,22 +313,32 @@ def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: fl
                      wrap_angle(ego0[2] + rel[2])])
     hw = image_hw if image_hw is not None else tuple(scene.future_image.shape[-2:])
     frame = round(horizon_s / schema.CONTEXT_INTERVAL_S)
-    return render_camera(scene, pose, frame, image_hw=hw, map_data=map_data)
+    return render_camera(scene, pose, frame, image_hw=hw, map_data=map_data, draw_agents=draw_agents)
+
+
+def render_frames(scene, *, image_hw: tuple[int, int], draw_agents: bool = True,
+                  map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames, in that order
+    (``draw_agents``: as in `render_camera`; with it False, the frames of the same scene without agents).
+
+    Shapes:
+        -> rgb uint8 [3, 3, H, W], depth_m float32 [3, H, W]
+    """
+    past_frame = -round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)
+    md = map_data if map_data is not None else scene_map(scene)
+    frames = [render_camera(scene, pose, frame, image_hw=image_hw, map_data=md, draw_agents=draw_agents)
+              for pose, frame in ((scene.ego_pose[-2], past_frame), (scene.ego_pose[-1], 0))]
+    frames.append(render_future(scene, scene.expert_poses, image_hw=image_hw, map_data=md,
+                                draw_agents=draw_agents))
+    return torch.stack([f[0] for f in frames]), torch.stack([f[1] for f in frames])
 
 
 def render_scene_frames(scene, *, image_hw: tuple[int, int]) -> None:
     """Fill a scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames in place."""
-    past_frame = -round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)
-    images, depths = [], []
-    md = scene_map(scene)
-    for pose, frame in ((scene.ego_pose[-2], past_frame), (scene.ego_pose[-1], 0)):
-        rgb, depth = render_camera(scene, pose, frame, image_hw=image_hw, map_data=md)
-        images.append(rgb)
-        depths.append(depth)
-    scene.camera_image = torch.stack(images)
-    scene.camera_depth_m = torch.stack(depths)
-    rgb, depth = render_future(scene, scene.expert_poses, image_hw=image_hw, map_data=md)
-    scene.future_image = rgb[None]
-    scene.future_depth_m = depth[None]
+    rgb, depth = render_frames(scene, image_hw=image_hw)
+    scene.camera_image = rgb[:2]
+    scene.camera_depth_m = depth[:2]
+    scene.future_image = rgb[2:]
+    scene.future_depth_m = depth[2:]
     scene.camera_intrinsics = torch.tensor(camera_intrinsics(image_hw), dtype=torch.float32)
     scene.camera_extrinsics = torch.tensor(camera_extrinsics(), dtype=torch.float32)
