@@ -62,7 +62,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--num-scenes", type=int, default=200, help="synthetic scenes to generate (train + test)")
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny")
-    p.add_argument("--tokenizer-steps", type=int, default=150)
+    p.add_argument("--retrain-tokenizer", action="store_true",
+                   help="train the image tokenizer in stage 1 instead of loading the weights shipped for the "
+                        "synthetic world's 64 x 112 frames (the tiny, small and base sizes)")
+    p.add_argument("--tokenizer-steps", type=int, default=150, help="with --retrain-tokenizer")
     p.add_argument("--pretrain-steps", type=int, default=300)
     p.add_argument("--sft-steps", type=int, default=1200)
     p.add_argument("--steps", type=int, default=30, help="GRPO steps (collections)")
@@ -97,22 +100,31 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     return scenes_dir
 
 
+def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, *,
+                  device: torch.device, **changes: object) -> Stage1Config:
+    """Step 2's settings: the ``--model-size`` model, the command line's stage-1 steps, ``changes``."""
+    model_kwargs, image_hw = MODEL_SIZES[args.model_size]
+    if model_kwargs is None:
+        model_config = ModelConfig.paper()
+    else:
+        model_config = ModelConfig(tokenizer=TokenizerConfig(image_hw=image_hw), **model_kwargs)
+    values: dict[str, object] = dict(
+        scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
+        retrain_tokenizer=args.retrain_tokenizer, pretrain_steps=args.pretrain_steps,
+        sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
+        progress=not args.no_progress)
+    values.update(changes)
+    return Stage1Config(**values)
+
+
 def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.device) -> Path:
     """Step 2: the stage-1 checkpoint under ``args.out / "stage1"``, trained unless a complete one exists."""
     stage1_dir = args.out / "stage1"
     if (stage1_dir / "config.json").is_file() and read_extra(stage1_dir).get("complete", False):
         print(f"[2/5] using the stage-1 checkpoint in {stage1_dir}")
         return stage1_dir
-    model_kwargs, image_hw = MODEL_SIZES[args.model_size]
-    if model_kwargs is None:
-        model_config = ModelConfig.paper()
-    else:
-        model_config = ModelConfig(tokenizer=TokenizerConfig(image_hw=image_hw), **model_kwargs)
     print(f"[2/5] stage 1 ({args.model_size} model) -> {stage1_dir}")
-    train_stage1(Stage1Config(scenes=scenes_dir, out=stage1_dir, model=model_config,
-                              tokenizer_steps=args.tokenizer_steps, pretrain_steps=args.pretrain_steps,
-                              sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
-                              progress=not args.no_progress))
+    train_stage1(stage1_config(args, scenes_dir, stage1_dir, device=device))
     return stage1_dir
 
 

@@ -19,6 +19,7 @@ Example:
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
     direction_change,
     l2_error,
+    lateral_shift,
     sample_direction_angles,
     sample_speed_factors,
     speed_change,
@@ -239,12 +241,24 @@ def _scatter(
 
 @torch.no_grad()
 def plot_future_samples(
-    model: UnifiedModel, data: SceneArrays, out_png: str | Path, *, num_rows: int = 4, steps: int = 8
+    model: UnifiedModel,
+    data: SceneArrays,
+    out_png: str | Path,
+    *,
+    num_rows: int = 4,
+    steps: int = 8,
+    scenes: Sequence | None = None,
+    shifts_m: Sequence[float] = (1.5, -1.5),
 ) -> Path:
     """The paper's Figure 7 layout: per scene, the current frame, the true and the predicted future
     frame (0.5 s, expert trajectory), for RGB and depth (predicted: greedy MaskGIT decoding, then the
     tokenizer's decoder). The tokenizer's own reconstruction of the true future sits beside it, so that
-    what the tokenizer loses is not mistaken for what the world model gets wrong."""
+    what the tokenizer loses is not mistaken for what the world model gets wrong.
+
+    With ``scenes`` (the unbatched synthetic scenes of ``data``'s rows), counterfactual rows follow: for
+    the first scene, the expert trajectory shifted sideways by each of ``shifts_m`` (left > 0), the true
+    render of that future (`explorevla_rl.scenes.synthetic.render.render_future`) beside the model's
+    prediction for the shifted trajectory."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,9 +275,33 @@ def plot_future_samples(
         part.expert[:, None].to(device),
         steps=steps,
     )
+    rows = [  # (label, current, true future rgb, true depth, predicted rgb, predicted depth)
+        (f"scene {i}, expert", part.image[i, -1], part.future_image[i], part.future_depth_m[i], rgb[i, 0],
+         depth[i, 0])
+        for i in range(n)
+    ]
+    if scenes is not None and shifts_m:
+        from explorevla_rl.world_model.counterfactuals import render_counterfactuals
+
+        shifted = lateral_shift(
+            part.expert[:1, None].double().expand(1, len(shifts_m), -1, -1),
+            torch.tensor([list(shifts_m)], dtype=torch.float64),
+        ).float()  # [1, S, P, 3]
+        true_rgb, true_depth = render_counterfactuals(scenes[:1], shifted)  # [1, S, 3, H, W], [1, S, H, W]
+        cf_rgb, cf_depth = decode_future(
+            model, part.image[:1].to(device), part.state[:1].to(device), part.command[:1].to(device),
+            shifted.to(device), steps=steps,
+        )
+        for j, shift in enumerate(shifts_m):
+            side = "left" if shift > 0 else "right"
+            label = f"scene 0, shifted\n{abs(shift):g} m {side}"
+            rows.append((label, part.image[0, -1], true_rgb[0, j], true_depth[0, j], cf_rgb[0, j],
+                         cf_depth[0, j]))
     tok = model.tokenizer
-    rgb_rec = tok.decode_rgb(tok.encode_rgb(part.future_image.to(device))).cpu()  # [n, 3, H, W]
-    depth_rec = tok.decode_depth(tok.encode_depth(part.future_depth_m.to(device))).cpu()  # [n, H, W]
+    truth_rgb = torch.stack([r[2] for r in rows]).to(device)
+    truth_depth = torch.stack([r[3] for r in rows]).to(device).float()
+    rgb_rec = tok.decode_rgb(tok.encode_rgb(truth_rgb)).cpu()  # [rows, 3, H, W]
+    depth_rec = tok.decode_depth(tok.encode_depth(truth_depth)).cpu()  # [rows, H, W]
     titles = [
         "current RGB",
         "true future RGB",
@@ -273,17 +311,17 @@ def plot_future_samples(
         "true depth, tokenized",
         "predicted future depth",
     ]
-    fig, axes = plt.subplots(n, 7, figsize=(19, 1.9 * n), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(len(rows), 7, figsize=(19, 1.9 * len(rows)), dpi=110, squeeze=False)
     dmax = model.config.tokenizer.depth_max_m
-    for i in range(n):
+    for i, (label, current, true_rgb_i, true_depth_i, pred_rgb, pred_depth) in enumerate(rows):
         panels = [
-            part.image[i, -1].permute(1, 2, 0).numpy(),
-            part.future_image[i].permute(1, 2, 0).numpy(),
+            current.permute(1, 2, 0).numpy(),
+            true_rgb_i.permute(1, 2, 0).numpy(),
             rgb_rec[i].permute(1, 2, 0).numpy(),
-            rgb[i, 0].permute(1, 2, 0).cpu().numpy(),
-            part.future_depth_m[i].clamp(max=dmax).numpy(),
+            pred_rgb.permute(1, 2, 0).cpu().numpy(),
+            true_depth_i.clamp(max=dmax).numpy(),
             depth_rec[i].numpy(),
-            depth[i, 0].cpu().numpy(),
+            pred_depth.cpu().numpy(),
         ]
         for j, (ax, img) in enumerate(zip(axes[i], panels)):
             if j < 4:
@@ -294,6 +332,7 @@ def plot_future_samples(
             ax.set_yticks([])
             if i == 0:
                 ax.set_title(titles[j], fontsize=9)
+        axes[i, 0].set_ylabel(label, fontsize=8)
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -173,7 +173,7 @@ def save_tokenizer(
 def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> ImageTokenizer:
     path = Path(path)
     meta = _read_config(path, "tokenizer")
-    tok = ImageTokenizer(TokenizerConfig(**meta["tokenizer"]))
+    tok = ImageTokenizer(TokenizerConfig.from_dict(meta["tokenizer"]))
     _load_weights(tok, path, device)
     return tok.to(device).eval()
 

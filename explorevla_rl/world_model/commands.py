@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 __all__ = ["register"]
@@ -56,20 +57,36 @@ def _train_stage1(args: argparse.Namespace) -> int:
 
 
 def _train_tokenizer(args: argparse.Namespace) -> int:
+    import torch
+
+    from explorevla_rl.scenes import SceneDataset
     from explorevla_rl.world_model.checkpoint import save_tokenizer
     from explorevla_rl.world_model.config import TokenizerConfig
     from explorevla_rl.world_model.data import load_scene_arrays
     from explorevla_rl.world_model.tokenizer_training import (
+        counterfactual_frames,
         fit_tokenizer,
         reconstruction_metrics,
         training_frames,
     )
 
+    torch.set_num_threads(args.threads)
     config = TokenizerConfig.paper() if args.preset == "paper" else TokenizerConfig()
     train = load_scene_arrays(args.scenes, split="train")
     test = load_scene_arrays(args.scenes, split="test")
     rgb, depth = training_frames(train)
-    tok, _ = fit_tokenizer(
+    if args.counterfactuals > 0:  # rendered again: synthetic scenes only
+        ds = SceneDataset(args.scenes, split="train")
+        cf_rgb, cf_depth = counterfactual_frames(
+            [ds[i] for i in range(len(ds))], per_scene=args.counterfactuals, seed=args.seed
+        )
+        rgb, depth = torch.cat([rgb, cf_rgb]), torch.cat([depth, cf_depth])
+    command = " ".join(["explorevla-rl", *sys.argv[1:]])
+
+    def save(step: int, tok) -> None:
+        save_tokenizer(args.out, tok, extra={"steps": step, "complete": False, "command": command})
+
+    tok, history = fit_tokenizer(
         rgb,
         depth,
         config,
@@ -79,9 +96,23 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         progress=not args.no_progress,
+        checkpoint_every=args.checkpoint_every,
+        on_checkpoint=save,
     )
     metrics = reconstruction_metrics(tok, *training_frames(test))
-    save_tokenizer(args.out, tok, extra={"steps": args.steps, "test": metrics})
+    if set(SceneDataset(args.scenes, split="test").sources) == {"synthetic"}:
+        from explorevla_rl.world_model.evaluation import render_backgrounds, tokenizer_metrics
+
+        ds_test = SceneDataset(args.scenes, split="test")
+        bg_rgb, bg_depth = render_backgrounds([ds_test[i] for i in range(len(ds_test))])
+        frames_rgb = torch.cat([test.image, test.future_image[:, None]], 1).flatten(0, 1)
+        frames_depth = torch.cat([test.depth_m, test.future_depth_m[:, None]], 1).flatten(0, 1)
+        metrics["agents"] = tokenizer_metrics(tok, frames_rgb, frames_depth, bg_rgb.flatten(0, 1),
+                                              bg_depth.flatten(0, 1))
+    last = {k: sum(h[k] for h in history[-50:]) / len(history[-50:]) for k in history[-1]}
+    save_tokenizer(args.out, tok, extra={"steps": args.steps, "complete": True, "command": command,
+                                         "num_train_frames": int(rgb.shape[0]), "train_loss_last50": last,
+                                         "test": metrics})
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -109,6 +140,7 @@ def _analyze_bonus(args: argparse.Namespace) -> int:
 def _sample_futures(args: argparse.Namespace) -> int:
     import torch
 
+    from explorevla_rl.scenes import SceneDataset
     from explorevla_rl.world_model.analysis import plot_future_samples
     from explorevla_rl.world_model.checkpoint import load_checkpoint
     from explorevla_rl.world_model.data import load_scene_arrays
@@ -117,7 +149,15 @@ def _sample_futures(args: argparse.Namespace) -> int:
     data = load_scene_arrays(args.scenes, split=args.split)
     gen = torch.Generator().manual_seed(args.seed)
     rows = torch.randperm(len(data), generator=gen)[: args.rows]
-    print(plot_future_samples(model, data.select(rows), args.out, num_rows=args.rows))
+    part = data.select(rows)
+    scenes = None
+    if args.shifts:  # the counterfactual rows: rendered again, so synthetic scenes only
+        ds = SceneDataset(args.scenes, split=args.split)
+        if ds.sources[int(part.indices[0])] != "synthetic":
+            raise SystemExit("sample-futures --shifts needs synthetic scenes (pass --shifts with no value)")
+        scenes = [ds[int(part.indices[0])]]
+    png = plot_future_samples(model, part, args.out, num_rows=args.rows, scenes=scenes, shifts_m=args.shifts)
+    print(png)
     return 0
 
 
@@ -146,6 +186,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument(
+        "--counterfactuals",
+        type=int,
+        default=0,
+        help="futures per train scene rendered along counterfactual trajectories, added to the training "
+        "frames (synthetic scenes only)",
+    )
+    p.add_argument("--checkpoint-every", type=int, default=0, help="also save the tokenizer every N steps")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
@@ -205,6 +254,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="png path")
     p.add_argument("--split", default="test")
     p.add_argument("--rows", type=int, default=4)
+    p.add_argument(
+        "--shifts",
+        type=float,
+        nargs="*",
+        default=[1.5, -1.5],
+        help="counterfactual rows for the first scene: the expert trajectory shifted sideways by these "
+        "metres (left > 0), true render beside prediction (synthetic scenes; no value: none)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=_sample_futures)

@@ -1,7 +1,8 @@
 """Validated configuration dataclasses of the world model: tokenizer, unified model, stage-1 training.
 
-The defaults are small enough to train on a laptop CPU in minutes: 64 x 112 images, 16 x 16 patches as
-in the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer. The
+The defaults are small enough for a laptop CPU: 64 x 112 images, 8 x 8 patches (8 x 14 tokens per frame,
+enough to keep lane markings and distant agents), a 1024-code LFQ codebook (the package ships trained
+weights for this tokenizer, `explorevla_rl.world_model.pretrained`), a 4-layer d=128 transformer. The
 ``paper()`` presets hold the paper's scale (256 x 448 images, 16 x 16 patches, K = 8192, stage-1
 learning rate 3e-5), read from `explorevla_rl.defaults`.
 
@@ -9,7 +10,7 @@ Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> tok = TokenizerConfig()
     >>> tok.tokens_hw, tok.codebook_size
-    ((4, 7), 256)
+    ((8, 14), 1024)
     >>> ModelConfig.paper().tokenizer.tokens_hw
     (16, 28)
     >>> TokenizerConfig(codebook_size=300)
@@ -37,33 +38,61 @@ def _positive(owner: str, **values: float) -> None:
             raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
 
 
+#: what a tokenizer config saved before ``architecture`` existed was built with
+_LEGACY_TOKENIZER = {"architecture": "conv", "space_to_depth": 1, "l1_weight": 1.0, "mse_weight": 0.0}
+
+
 @dataclass
 class TokenizerConfig:
     """The convolutional LFQ image tokenizer (one for RGB, one for log-depth, same shape).
 
-    ``downsample`` must be a power of two (each factor 2 is one stride-2 stage); the latent grid is
-    ``image_hw / downsample``. Depth in metres is clipped to ``[depth_min_m, depth_max_m]`` and
-    log-normalized to [-1, 1] before encoding.
+    ``downsample`` must be a power of two: the frame is first cut into ``space_to_depth`` x
+    ``space_to_depth`` pixel blocks stacked as channels (so the first convolutions run at that lower
+    resolution), then each further factor 2 is one stride-2 stage; the latent grid is
+    ``image_hw / downsample``. ``architecture`` ``"residual"`` uses residual blocks (GroupNorm, SiLU,
+    two 3 x 3 convolutions), ``"conv"`` the single convolution blocks of earlier checkpoints. Depth in
+    metres is clipped to ``[depth_min_m, depth_max_m]`` and log-normalized to [-1, 1] before encoding.
+
+    Reconstruction loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error (in [-1, 1] units). The squared
+    error is what keeps small high-contrast objects: an L1 gradient has the same size at every pixel, so
+    the few pixels of a lane marking or a distant car (a few per cent of the frame) lose to the large flat
+    areas, while a squared error's gradient grows with the error where those objects are missing.
 
     Example:
         >>> cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
         >>> cfg.tokens_hw, cfg.tokens_per_frame, cfg.codebook_bits, cfg.num_stages
-        ((2, 4), 8, 4, 3)
+        ((2, 4), 8, 4, 2)
         >>> TokenizerConfig(image_hw=(20, 32), downsample=8)
         Traceback (most recent call last):
         ...
         ValueError: TokenizerConfig.image_hw (20, 32) must be divisible by downsample 8
+        >>> TokenizerConfig.from_dict({"downsample": 16}).architecture  # saved before the field existed
+        'conv'
     """
 
     image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
-    downsample: int = 16
-    codebook_size: int = 256
-    base_channels: int = 8
-    max_channels: int = 64
+    downsample: int = 8
+    codebook_size: int = 1024
+    base_channels: int = 32
+    max_channels: int = 128
+    space_to_depth: int = 2
+    architecture: str = "residual"
     depth_min_m: float = 1.0
     depth_max_m: float = 100.0
     entropy_loss_weight: float = 0.1
     commitment_loss_weight: float = 0.25
+    l1_weight: float = 0.0
+    mse_weight: float = 10.0
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TokenizerConfig:
+        """From ``dataclasses.asdict`` (a checkpoint's JSON); configs saved before ``architecture`` existed
+        get the values they were built with."""
+        values = dict(data)
+        if "architecture" not in values:
+            for name, value in _LEGACY_TOKENIZER.items():
+                values.setdefault(name, value)
+        return cls(**values)
 
     def __post_init__(self) -> None:
         self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
@@ -76,6 +105,21 @@ class TokenizerConfig:
             )
         if self.downsample < 2 or self.downsample & (self.downsample - 1):
             raise ValueError(f"TokenizerConfig.downsample must be a power of two >= 2, got {self.downsample}")
+        if self.space_to_depth < 1 or self.space_to_depth & (self.space_to_depth - 1) or \
+                self.space_to_depth >= self.downsample:
+            raise ValueError(
+                "TokenizerConfig.space_to_depth must be a power of two below downsample "
+                f"({self.downsample}), got {self.space_to_depth}"
+            )
+        if self.architecture not in ("residual", "conv"):
+            raise ValueError(
+                f"TokenizerConfig.architecture must be 'residual' or 'conv', got {self.architecture!r}"
+            )
+        if min(self.l1_weight, self.mse_weight) < 0 or self.l1_weight + self.mse_weight == 0:
+            raise ValueError(
+                "TokenizerConfig.l1_weight and mse_weight must be >= 0 and not both 0, got "
+                f"{self.l1_weight}, {self.mse_weight}"
+            )
         for side in self.image_hw:
             if side % self.downsample:
                 raise ValueError(
@@ -100,7 +144,8 @@ class TokenizerConfig:
 
     @property
     def num_stages(self) -> int:
-        return int(math.log2(self.downsample))
+        """Stride-2 stages after the space-to-depth rearrangement."""
+        return int(math.log2(self.downsample // self.space_to_depth))
 
     @property
     def tokens_hw(self) -> tuple[int, int]:
@@ -165,7 +210,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.tokenizer, dict):
-            self.tokenizer = TokenizerConfig(**self.tokenizer)
+            self.tokenizer = TokenizerConfig.from_dict(self.tokenizer)
         self.pose_scale = tuple(float(v) for v in self.pose_scale)
         _positive(
             "ModelConfig",
@@ -211,6 +256,14 @@ class Stage1Config:
     ``lr=1e-3`` (a few hundred steps on CPU); ``paper()`` uses the paper's ``defaults.STAGE1_LR``.
     ``calibration_scenes`` train-split scenes calibrate the `EntropyNormalizer` saved with the checkpoint.
 
+    The image loss is ``image_loss_weight * (rgb_loss_weight * RGB + depth_loss_weight * depth) / 2``;
+    a weight of 0 drops that generation objective (the paper's Table 4 ablation; with both 0 there is
+    nothing to pre-train, so ``pretrain_steps`` must be 0).
+
+    Tokenizer: ``tokenizer_checkpoint`` if given; otherwise the tokenizer shipped with the package for
+    the model's `TokenizerConfig` (`explorevla_rl.world_model.pretrained`: the synthetic world's
+    64 x 112 tokenizer) unless ``retrain_tokenizer``; otherwise one is trained (``tokenizer_*``).
+
     Example:
         >>> cfg = Stage1Config.paper(scenes="scenes", out="runs/stage1", sft_steps=0)
         >>> cfg.out.name, cfg.lr == defaults.STAGE1_LR, cfg.model.tokenizer.tokens_hw
@@ -225,6 +278,7 @@ class Stage1Config:
     out: Path
     model: ModelConfig = field(default_factory=ModelConfig)
     tokenizer_checkpoint: Path | None = None
+    retrain_tokenizer: bool = False
     tokenizer_steps: int = 300
     tokenizer_batch_size: int = 8
     tokenizer_lr: float = 2e-3
@@ -235,6 +289,8 @@ class Stage1Config:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     image_loss_weight: float = 1.0
+    rgb_loss_weight: float = 1.0
+    depth_loss_weight: float = 1.0
     traj_loss_weight: float = 1.0
     l1_weight: float = 1.0
     calibration_scenes: int = 64
@@ -243,6 +299,7 @@ class Stage1Config:
     counterfactual_fraction: float = 0.5
     counterfactual_speed_range: tuple[float, float] = (0.5, 1.6)
     counterfactual_max_angle_rad: float = 0.0
+    counterfactual_max_shift_m: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
@@ -272,12 +329,28 @@ class Stage1Config:
             raise ValueError(
                 f"Stage1Config.counterfactual_fraction must be in [0, 1], got {self.counterfactual_fraction}"
             )
-        if self.counterfactuals_per_scene < 0 or self.counterfactual_max_angle_rad < 0:
+        if min(self.counterfactuals_per_scene, self.counterfactual_max_angle_rad,
+               self.counterfactual_max_shift_m) < 0:
             raise ValueError(
-                "Stage1Config.counterfactuals_per_scene and counterfactual_max_angle_rad must be >= 0"
+                "Stage1Config.counterfactuals_per_scene, counterfactual_max_angle_rad and "
+                "counterfactual_max_shift_m must be >= 0"
             )
         if self.pretrain_steps + self.sft_steps == 0:
             raise ValueError("Stage1Config needs pretrain_steps + sft_steps > 0")
+        if min(self.rgb_loss_weight, self.depth_loss_weight, self.image_loss_weight) < 0:
+            raise ValueError(
+                "Stage1Config.image_loss_weight, rgb_loss_weight and depth_loss_weight must be >= 0"
+            )
+        if self.pretrain_steps > 0 and not self.trains_generation:
+            raise ValueError(
+                "Stage1Config without a generation objective (image/rgb/depth loss weights 0) has nothing "
+                f"to pre-train: set pretrain_steps=0 (got {self.pretrain_steps})"
+            )
+
+    @property
+    def trains_generation(self) -> bool:
+        """Whether any future-frame (RGB or depth) objective is trained."""
+        return self.image_loss_weight > 0 and (self.rgb_loss_weight > 0 or self.depth_loss_weight > 0)
 
     @classmethod
     def paper(cls, *, scenes: Path, out: Path, **overrides: Any) -> Stage1Config:

@@ -4,16 +4,20 @@ Logged data holds one future per scene, the expert's, and in the synthetic world
 expert trajectory is nearly predictable from the frames and the ego status, so a world model trained on
 it alone can ignore its trajectory input. Where a renderer can draw the future for any trajectory (the
 synthetic world's `render_future`), stage 1 can add futures of counterfactual trajectories so that the
-model must read the trajectory. Only *speed* counterfactuals are drawn by default: the same path driven
-slower or faster, the variation that real driving logs are full of; leaving the path (a direction change)
-stays out of the training distribution, which is what the exploration bonus should flag.
+model must read the trajectory. Two kinds are drawn: *speed* counterfactuals (the same path driven slower
+or faster, the variation that real driving logs are full of) and, with ``max_shift_m > 0``, *lateral
+shifts* (the path moved sideways, headings kept: the ego a little left or right of where it drove).
+Turning away from the path (a direction change: a new heading) stays out of the training distribution,
+which is what the exploration bonus should flag.
 
 Example:
     >>> import torch
     >>> from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories
     >>> expert = torch.stack([torch.arange(1, 9.0) * 4, torch.zeros(8), torch.zeros(8)], -1)[None]
-    >>> counterfactual_trajectories(expert, per_scene=3, generator=torch.Generator().manual_seed(0)).shape
-    torch.Size([1, 3, 8, 3])
+    >>> cf = counterfactual_trajectories(expert, per_scene=3, max_shift_m=2.0,
+    ...                                  generator=torch.Generator().manual_seed(0))
+    >>> cf.shape, bool((cf[..., 1].abs() <= 2.0).all()), bool((cf[..., 2] == 0).all())
+    (torch.Size([1, 3, 8, 3]), True, True)
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from explorevla_rl.world_model.perturbations import direction_change, speed_change
+from explorevla_rl.world_model.perturbations import direction_change, lateral_shift, speed_change
 
 __all__ = ["counterfactual_trajectories", "render_counterfactuals"]
 
@@ -35,10 +39,12 @@ def counterfactual_trajectories(
     per_scene: int,
     speed_range: tuple[float, float] = (0.5, 1.6),
     max_angle_rad: float = 0.0,
+    max_shift_m: float = 0.0,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Draw ``per_scene`` counterfactuals of each expert trajectory: speed factor ~ U(speed_range) and,
-    if ``max_angle_rad > 0``, a rotation ~ U(-max, max).
+    """Draw ``per_scene`` counterfactuals of each expert trajectory: speed factor ~ U(speed_range),
+    then, if ``max_angle_rad > 0``, a rotation ~ U(-max, max) and, if ``max_shift_m > 0``, a lateral shift
+    ~ U(-max, max) metres.
 
     Shapes:
         expert [N, P, 3] -> [N, per_scene, P, 3] (same dtype)
@@ -53,6 +59,9 @@ def counterfactual_trajectories(
     if max_angle_rad > 0:
         angle = (2 * torch.rand(n, per_scene, generator=generator, dtype=torch.float64) - 1) * max_angle_rad
         out = direction_change(out, angle)
+    if max_shift_m > 0:
+        shift = (2 * torch.rand(n, per_scene, generator=generator, dtype=torch.float64) - 1) * max_shift_m
+        out = lateral_shift(out, shift)
     return out.to(expert.dtype)
 
 

@@ -2,8 +2,8 @@
 
 Reads top to bottom:
 
-1. load the train and test splits into memory; train the tokenizer unless one is given (or resumed);
-   tokenize every frame once;
+1. load the train and test splits into memory; load the tokenizer (given, resumed, or the one shipped
+   for the model's `TokenizerConfig`) or train one; tokenize every frame once;
 2. pre-training (``pretrain_steps``): the ground-truth trajectory is the input, masked-token loss on the
    future RGB and depth tokens (cosine mask schedule); the plan head is not trained;
 3. SFT (``sft_steps``): the same image loss plus the trajectory loss of the plan queries
@@ -58,7 +58,7 @@ from explorevla_rl.world_model.config import Stage1Config
 from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
 from explorevla_rl.world_model.data import SceneArrays, TokenizedScenes, load_scene_arrays, tokenize_arrays
 from explorevla_rl.world_model.entropy import prefix_entropy
-from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.model import Prefix, UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
     direction_change,
@@ -66,6 +66,7 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
+from explorevla_rl.world_model.pretrained import shipped_tokenizer_dir
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 from explorevla_rl.world_model.tokenizer_training import (
     fit_tokenizer,
@@ -103,6 +104,8 @@ def stage1_loss(
     world_trajectory: torch.Tensor | None = None,
     traj_loss_weight: float = 1.0,
     image_loss_weight: float = 1.0,
+    rgb_loss_weight: float = 1.0,
+    depth_loss_weight: float = 1.0,
     l1_weight: float = 1.0,
     shard: tuple[int, int] = (0, 1),
 ) -> dict[str, torch.Tensor]:
@@ -113,7 +116,8 @@ def stage1_loss(
     the ground-truth trajectory as input (or ``world_trajectory`` [R, P, 3], the trajectory whose future
     ``batch.future_rgb/future_depth`` hold, e.g. a counterfactual). With ``train_trajectory`` the plan
     head's Gaussian NLL and L1 against ``batch.expert`` (coordinates divided by
-    ``ModelConfig.pose_scale``) are added.
+    ``ModelConfig.pose_scale``) are added. The image loss is ``(rgb_loss_weight * RGB + depth_loss_weight
+    * depth) / 2``; with no image loss at all (every weight 0) the future frames are not run.
 
     ``shard=(rank, world_size)``: the masks are drawn for the whole batch (so every rank draws what one
     process draws) and the loss is computed on rank ``rank``'s contiguous share of the rows, scaled so that
@@ -126,6 +130,17 @@ def stage1_loss(
     R, M, K = len(batch), model.tokens_per_frame, model.mask_id
     rank, world_size = shard
     device = batch.frame_codes.device
+    generation = image_loss_weight > 0 and (rgb_loss_weight > 0 or depth_loss_weight > 0)
+    if not generation:
+        if not train_trajectory:
+            raise ValueError("stage1_loss with no image loss (weights 0) needs train_trajectory=True")
+        if world_size > 1:
+            start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
+            batch = batch.select(torch.arange(start, stop, device=device))
+        prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
+        out = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
+        out["loss"] = out.pop("traj_loss")
+        return out
     ratio = WF.cosine_mask_ratio(torch.rand(R, generator=generator)).to(device)
     mask_rgb = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
     mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
@@ -148,7 +163,7 @@ def stage1_loss(
     )  # [R, 1, M, K]
     rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb) * rgb_scale
     depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth) * depth_scale
-    image_loss = 0.5 * (rgb_loss + depth_loss)
+    image_loss = 0.5 * (rgb_loss_weight * rgb_loss + depth_loss_weight * depth_loss)
     out = {
         "rgb_loss": rgb_loss.detach(),
         "depth_loss": depth_loss.detach(),
@@ -156,17 +171,26 @@ def stage1_loss(
     }
     loss = image_loss_weight * image_loss
     if train_trajectory:
-        loc, log_std = model.plan_from_prefix(prefix)
-        nll = WF.gaussian_nll(loc, log_std, batch.expert)
-        l1 = ((loc - batch.expert).abs() / model.pose_scale).mean()
-        loss = loss + traj_loss_weight * (nll + l1_weight * l1)
-        out.update(
-            traj_nll=nll.detach(),
-            traj_l1=l1.detach(),
-            plan_ade_m=(loc - batch.expert)[..., :2].norm(dim=-1).mean().detach(),
-        )
+        traj = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
+        loss = loss + traj.pop("traj_loss")
+        out.update(traj)
     out["loss"] = loss
     return out
+
+
+def _trajectory_loss(
+    model: UnifiedModel, prefix: Prefix, batch: TokenizedScenes, *, traj_loss_weight: float, l1_weight: float
+) -> dict[str, torch.Tensor]:
+    """The plan head's weighted loss (``traj_loss``, with its gradient) and detached diagnostics."""
+    loc, log_std = model.plan_from_prefix(prefix)
+    nll = WF.gaussian_nll(loc, log_std, batch.expert)
+    l1 = ((loc - batch.expert).abs() / model.pose_scale).mean()
+    return {
+        "traj_loss": traj_loss_weight * (nll + l1_weight * l1),
+        "traj_nll": nll.detach(),
+        "traj_l1": l1.detach(),
+        "plan_ade_m": (loc - batch.expert)[..., :2].norm(dim=-1).mean().detach(),
+    }
 
 
 @contextlib.contextmanager
@@ -296,6 +320,7 @@ def _counterfactual_tokens(
         per_scene=config.counterfactuals_per_scene,
         speed_range=config.counterfactual_speed_range,
         max_angle_rad=config.counterfactual_max_angle_rad,
+        max_shift_m=config.counterfactual_max_shift_m,
         generator=gen,
     )
     rgb, depth = render_counterfactuals(scenes, traj)  # [N, k, 3, H, W], [N, k, H, W]
@@ -393,10 +418,13 @@ def _train_stage1(
     tok_dir = out / "tokenizer"
     # rank 0's view of OUT decides for every rank (rank 0 may be writing there while the others look)
     resume_tokenizer = distributed.broadcast_object(config.resume and (tok_dir / CONFIG).is_file())
+    shipped = None if config.retrain_tokenizer else shipped_tokenizer_dir(mc.tokenizer)
     if config.tokenizer_checkpoint is not None:
-        tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
+        tokenizer, tokenizer_source = load_tokenizer(config.tokenizer_checkpoint, device=device), "given"
     elif resume_tokenizer:
-        tokenizer = load_tokenizer(tok_dir, device=device)
+        tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
+    elif shipped is not None:
+        tokenizer, tokenizer_source = load_tokenizer(shipped, device=device), "shipped"
     elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it
         rgb, depth = training_frames(train)
         with _lfq_local_statistics():
@@ -425,9 +453,10 @@ def _train_stage1(
             },
         )
         distributed.barrier()
+        tokenizer_source = "trained"
     else:
         distributed.barrier()
-        tokenizer = load_tokenizer(tok_dir, device=device)
+        tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
     if tokenizer.config != mc.tokenizer:
         raise ValueError(
             f"the tokenizer checkpoint's config {tokenizer.config} differs from "
@@ -504,6 +533,8 @@ def _train_stage1(
             world_trajectory=world_trajectory,
             traj_loss_weight=config.traj_loss_weight,
             image_loss_weight=config.image_loss_weight,
+            rgb_loss_weight=config.rgb_loss_weight,
+            depth_loss_weight=config.depth_loss_weight,
             l1_weight=config.l1_weight,
             shard=dist_info.shard,
         )
@@ -543,6 +574,7 @@ def _train_stage1(
         normalizer,
         {"entropy_gain": gain_normalizer},
         complete=True,
+        tokenizer_source=tokenizer_source,
         **metrics,
         **calib_stats,
         train_seconds=train_seconds + float(previous.get("train_seconds", 0.0)),

@@ -1,9 +1,11 @@
 """Image tokenizer: a small convolutional encoder/decoder around vector-quantize-pytorch's `LFQ`.
 
 Two tokenizers of the same shape: one for RGB (uint8 -> [-1, 1]) and one for depth (metric depth,
-clipped and log-normalized to [-1, 1], one channel), each with its own ``2^bits`` codebook. Each factor 2
-of ``downsample`` is one stride-2 stage; the latent has ``log2 K`` channels, quantized by LFQ to
-``{-1, 1}^bits`` (index MSB-first), flattened row-major over the token grid.
+clipped and log-normalized to [-1, 1], one channel), each with its own ``2^bits`` codebook. The frame is
+rearranged into ``space_to_depth`` x ``space_to_depth`` pixel blocks (``PixelUnshuffle``), then each
+further factor 2 of ``downsample`` is one stride-2 stage; the latent has ``log2 K`` channels, quantized
+by LFQ to ``{-1, 1}^bits`` (index MSB-first), flattened row-major over the token grid. The decoder
+mirrors it (nearest-neighbour upsampling, ``PixelShuffle`` at the end).
 
 Example:
     >>> import torch
@@ -29,9 +31,59 @@ from explorevla_rl.world_model.config import TokenizerConfig
 __all__ = ["FrameTokenizer", "ImageTokenizer"]
 
 
+def _groups(channels: int) -> int:
+    return 8 if channels % 8 == 0 else 1
+
+
 def _block(c_in: int, c_out: int) -> nn.Sequential:
-    groups = 8 if c_out % 8 == 0 else 1
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(groups, c_out), nn.SiLU())
+    """The ``"conv"`` architecture's block: 3 x 3 convolution, GroupNorm, SiLU."""
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(_groups(c_out), c_out), nn.SiLU())
+
+
+class _Residual(nn.Module):
+    """``x + conv(silu(norm(conv(silu(norm(x))))))`` with 3 x 3 convolutions (the ``"residual"`` block)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        g = _groups(channels)
+        self.norm1, self.conv1 = nn.GroupNorm(g, channels), nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm2, self.conv2 = nn.GroupNorm(g, channels), nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.conv1(nn.functional.silu(self.norm1(x)))
+        return x + self.conv2(nn.functional.silu(self.norm2(h)))
+
+
+def _coders(config: TokenizerConfig, in_channels: int) -> tuple[nn.Sequential, nn.Sequential]:
+    """Encoder ``[N, C, H, W] -> [N, bits, h, w]`` and decoder back, for ``config.architecture``."""
+    chans = [min(config.base_channels * 2**i, config.max_channels) for i in range(config.num_stages + 1)]
+    bits, s2d = config.codebook_bits, config.space_to_depth
+    if config.architecture == "conv":
+        block: type[nn.Module] | None = None
+        same = lambda c: _block(c, c)  # noqa: E731
+    else:
+        block = _Residual
+        same = block
+    enc: list[nn.Module] = [nn.PixelUnshuffle(s2d)] if s2d > 1 else []
+    enc += [nn.Conv2d(in_channels * s2d * s2d, chans[0], 3, padding=1)]
+    for i in range(config.num_stages):
+        enc += [same(chans[i]), nn.Conv2d(chans[i], chans[i + 1], 4, stride=2, padding=1)]
+    enc += [same(chans[-1])]
+    if block is not None:
+        enc += [nn.GroupNorm(_groups(chans[-1]), chans[-1]), nn.SiLU()]
+    enc += [nn.Conv2d(chans[-1], bits, 1)]
+    dec: list[nn.Module] = [nn.Conv2d(bits, chans[-1], 3, padding=1), same(chans[-1])]
+    for i in reversed(range(config.num_stages)):
+        dec += [
+            nn.Upsample(scale_factor=2, mode="nearest"),
+            nn.Conv2d(chans[i + 1], chans[i], 3, padding=1),
+            same(chans[i]),
+        ]
+    if block is not None:
+        dec += [nn.GroupNorm(_groups(chans[0]), chans[0]), nn.SiLU()]
+    dec += [nn.Conv2d(chans[0], in_channels * s2d * s2d, 3, padding=1)]
+    dec += [nn.PixelShuffle(s2d)] if s2d > 1 else []
+    return nn.Sequential(*enc), nn.Sequential(*dec)
 
 
 class FrameTokenizer(nn.Module):
@@ -54,24 +106,7 @@ class FrameTokenizer(nn.Module):
     def __init__(self, config: TokenizerConfig, *, in_channels: int) -> None:
         super().__init__()
         self.config = config
-        chans = [min(config.base_channels * 2**i, config.max_channels) for i in range(config.num_stages + 1)]
-        enc: list[nn.Module] = [nn.Conv2d(in_channels, chans[0], 3, padding=1)]
-        for i in range(config.num_stages):
-            enc += [_block(chans[i], chans[i]), nn.Conv2d(chans[i], chans[i + 1], 4, stride=2, padding=1)]
-        enc += [_block(chans[-1], chans[-1]), nn.Conv2d(chans[-1], config.codebook_bits, 1)]
-        self.encoder = nn.Sequential(*enc)
-        dec: list[nn.Module] = [
-            nn.Conv2d(config.codebook_bits, chans[-1], 3, padding=1),
-            _block(chans[-1], chans[-1]),
-        ]
-        for i in reversed(range(config.num_stages)):
-            dec += [
-                nn.Upsample(scale_factor=2, mode="nearest"),
-                nn.Conv2d(chans[i + 1], chans[i], 3, padding=1),
-                _block(chans[i], chans[i]),
-            ]
-        dec += [nn.Conv2d(chans[0], in_channels, 3, padding=1)]
-        self.decoder = nn.Sequential(*dec)
+        self.encoder, self.decoder = _coders(config, in_channels)
         self.quantizer = LFQ(
             dim=config.codebook_bits,
             codebook_size=config.codebook_size,
@@ -153,20 +188,25 @@ class ImageTokenizer(nn.Module):
         return WF.log_unnormalize_depth(unit, depth_min_m=c.depth_min_m, depth_max_m=c.depth_max_m)
 
     def loss(self, image: torch.Tensor, depth_m: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Training loss: L1 reconstruction of both modalities plus the LFQ auxiliary losses.
+        """Training loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error of both modalities (in [-1, 1]
+        units) plus the LFQ auxiliary losses.
 
         Shapes:
             image uint8 [N, 3, H, W], depth_m [N, H, W] -> dict of scalars (``loss`` is the total)
         """
+        c = self.config
         x_rgb, x_depth = self.rgb_to_unit(image), self.depth_to_unit(depth_m)
         rec_rgb, _, aux_rgb = self.rgb(x_rgb)
         rec_depth, _, aux_depth = self.depth(x_depth)
-        l1_rgb = (rec_rgb - x_rgb).abs().mean()
-        l1_depth = (rec_depth - x_depth).abs().mean()
-        total = l1_rgb + l1_depth + aux_rgb + aux_depth
+        err_rgb, err_depth = rec_rgb - x_rgb, rec_depth - x_depth
+        l1_rgb, l1_depth = err_rgb.abs().mean(), err_depth.abs().mean()
+        mse_rgb, mse_depth = err_rgb.square().mean(), err_depth.square().mean()
+        total = c.l1_weight * (l1_rgb + l1_depth) + c.mse_weight * (mse_rgb + mse_depth) + aux_rgb + aux_depth
         return {
             "loss": total,
             "l1_rgb": l1_rgb.detach(),
             "l1_depth": l1_depth.detach(),
+            "mse_rgb": mse_rgb.detach(),
+            "mse_depth": mse_depth.detach(),
             "lfq_aux": (aux_rgb + aux_depth).detach(),
         }

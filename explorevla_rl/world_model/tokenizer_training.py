@@ -1,9 +1,11 @@
 """Train the LFQ image tokenizer (RGB and depth) and measure its reconstruction quality.
 
-Training frames are every past, current and future frame of the training scenes; the loss is L1
-reconstruction plus LFQ's entropy and commitment terms (`ImageTokenizer.loss`); AdamW with a cosine
-decay. Quality: PSNR of RGB (dB, images in [0, 1]) and absolute relative error of depth over pixels whose
-true depth lies inside the tokenizer's depth range (the far bound, the sky, excluded).
+Training frames are every past, current and future frame of the training scenes (and, for synthetic
+scenes, futures rendered along counterfactual trajectories: `counterfactual_frames`); the loss is the
+config's L1 / squared-error reconstruction plus LFQ's entropy and commitment terms
+(`ImageTokenizer.loss`); AdamW with a cosine decay. Quality: PSNR of RGB (dB, images in [0, 1]) and
+absolute relative error of depth over pixels whose true depth lies inside the tokenizer's depth range
+(the far bound, the sky, excluded).
 
 Example:
     >>> import torch
@@ -15,12 +17,13 @@ Example:
     >>> tok, history = fit_tokenizer(images, depth, tiny,
     ...                              steps=2, batch_size=2, progress=False)
     >>> len(history), sorted(history[0])
-    (2, ['l1_depth', 'l1_rgb', 'lfq_aux', 'loss'])
+    (2, ['l1_depth', 'l1_rgb', 'lfq_aux', 'loss', 'mse_depth', 'mse_rgb'])
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import torch
 from tqdm.auto import tqdm
@@ -29,7 +32,7 @@ from explorevla_rl.world_model.config import TokenizerConfig
 from explorevla_rl.world_model.data import SceneArrays
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 
-__all__ = ["fit_tokenizer", "reconstruction_metrics", "training_frames"]
+__all__ = ["counterfactual_frames", "fit_tokenizer", "reconstruction_metrics", "training_frames"]
 
 
 def training_frames(arrays: SceneArrays) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,6 +40,37 @@ def training_frames(arrays: SceneArrays) -> tuple[torch.Tensor, torch.Tensor]:
     rgb = torch.cat([arrays.image.flatten(0, 1), arrays.future_image])
     depth = torch.cat([arrays.depth_m.flatten(0, 1), arrays.future_depth_m])
     return rgb, depth
+
+
+def counterfactual_frames(
+    scenes: Sequence,
+    *,
+    per_scene: int,
+    seed: int = 0,
+    speed_range: tuple[float, float] = (0.4, 1.8),
+    max_angle_rad: float = math.radians(20.0),
+    max_shift_m: float = 2.5,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Futures of synthetic scenes along counterfactual trajectories (speed, heading and lateral changes
+    of the expert's, `counterfactuals.counterfactual_trajectories`), so that the tokenizer also sees views
+    the logs never show (turned off the road, beside the lane).
+
+    Shapes:
+        len(scenes) = N unbatched scenes -> rgb uint8 [N * per_scene, 3, H, W], depth_m [N * per_scene, H, W]
+    """
+    from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
+
+    expert = torch.stack([s.expert_poses.float() for s in scenes])  # [N, P, 3]
+    traj = counterfactual_trajectories(
+        expert,
+        per_scene=per_scene,
+        speed_range=speed_range,
+        max_angle_rad=max_angle_rad,
+        max_shift_m=max_shift_m,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    rgb, depth = render_counterfactuals(scenes, traj)  # [N, k, 3, H, W], [N, k, H, W]
+    return rgb.flatten(0, 1), depth.flatten(0, 1)
 
 
 def fit_tokenizer(
@@ -51,8 +85,13 @@ def fit_tokenizer(
     device: torch.device | str = "cpu",
     progress: bool = True,
     tokenizer: ImageTokenizer | None = None,
+    checkpoint_every: int = 0,
+    on_checkpoint: Callable[[int, ImageTokenizer], None] | None = None,
 ) -> tuple[ImageTokenizer, list[dict[str, float]]]:
     """Train (or continue training) a tokenizer; returns it in eval mode and the per-step losses.
+
+    Every ``checkpoint_every`` steps (0: never) ``on_checkpoint(step, tokenizer)`` is called with the
+    tokenizer in eval mode (training continues after it).
 
     Shapes:
         images uint8 [N, 3, H, W], depth_m [N, H, W]
@@ -82,6 +121,10 @@ def fit_tokenizer(
         sched.step()
         history.append({k: float(v.detach()) for k, v in out.items()})
         bar.set_postfix(l1_rgb=f"{history[-1]['l1_rgb']:.3f}", l1_depth=f"{history[-1]['l1_depth']:.3f}")
+        step = len(history)
+        if checkpoint_every and on_checkpoint is not None and step % checkpoint_every == 0 and step < steps:
+            on_checkpoint(step, tok.eval())
+            tok.train()
     return tok.eval(), history
 
 
