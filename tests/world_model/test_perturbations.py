@@ -59,3 +59,15 @@ def test_lateral_shift_moves_every_pose_sideways_and_keeps_headings():
     assert torch.equal(out[..., [0, 2]], traj[..., [0, 2]])
     assert torch.allclose(out[..., 1] - traj[..., 1], torch.tensor([[1.5], [-2.0]], dtype=torch.float64))
     assert torch.allclose(l2_error(out, traj), torch.tensor([1.5, 2.0], dtype=torch.float64))
+
+
+def test_counterfactuals_with_lateral_shifts_keep_headings_and_stay_in_range():
+    from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories
+
+    expert = torch.stack([torch.arange(1, 9.0) * 3, torch.zeros(8), torch.zeros(8)], -1)[None]
+    cf = counterfactual_trajectories(expert, per_scene=50, max_shift_m=2.0, speed_range=(1.0, 1.0),
+                                     generator=torch.Generator().manual_seed(0))
+    offset = cf[0, :, :, 1]  # [50, 8]: one offset per counterfactual, the same at every pose
+    assert torch.allclose(offset, offset[:, :1].expand(-1, 8))
+    assert offset.abs().max() <= 2.0 and offset.min() < -1.0 and offset.max() > 1.0
+    assert torch.allclose(cf[0, :, :, 0], expert[0, :, 0].expand(50, 8)) and (cf[..., 2] == 0).all()

@@ -93,3 +93,54 @@ def test_train_stage1_runs_logs_and_resumes(tmp_path):
     with open(out / "logs" / "stage1" / "scalars" / "loss.csv") as fh:
         steps = [int(row[0]) for row in csv.reader(fh)]
     assert steps == list(range(8))
+
+
+def test_generation_weights_drop_their_objective():
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config())
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays(4))
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    both = stage1_loss(model, batch, train_trajectory=True, generator=gen())
+    rgb_only = stage1_loss(model, batch, train_trajectory=True, generator=gen(), depth_loss_weight=0.0)
+    torch.testing.assert_close(rgb_only["image_loss"], 0.5 * both["rgb_loss"])
+    torch.testing.assert_close(rgb_only["loss"] - both["loss"], -0.5 * both["depth_loss"])
+    none = stage1_loss(model, batch, train_trajectory=True, generator=gen(), rgb_loss_weight=0.0,
+                       depth_loss_weight=0.0)
+    assert "rgb_loss" not in none  # the future frames are not run at all
+    traj = both["loss"] - both["image_loss"]
+    torch.testing.assert_close(none["loss"], traj)
+    none["loss"].backward()
+    assert model.rgb_head.weight.grad is None and model.traj_head[0].weight.grad is not None
+    with pytest.raises(ValueError, match="needs train_trajectory=True"):
+        stage1_loss(model, batch, train_trajectory=False, generator=gen(), image_loss_weight=0.0)
+
+
+def test_planning_only_config_needs_no_pretraining(tmp_path):
+    with pytest.raises(ValueError, match="nothing to pre-train"):
+        _config(tmp_path, rgb_loss_weight=0.0, depth_loss_weight=0.0)
+    cfg = _config(tmp_path, rgb_loss_weight=0.0, depth_loss_weight=0.0, pretrain_steps=0)
+    assert not cfg.trains_generation and _config(tmp_path, depth_loss_weight=0.0).trains_generation
+    with pytest.raises(ValueError, match="must be >= 0"):
+        _config(tmp_path, counterfactual_max_shift_m=-1.0)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")  # a 2-step model is not calibratable
+def test_stage1_loads_the_shipped_tokenizer_for_its_config(tmp_path, monkeypatch):
+    import explorevla_rl.world_model.stage1 as stage1_module
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+    torch.manual_seed(5)
+    shipped = ImageTokenizer(tiny_config().tokenizer)
+    save_tokenizer(tmp_path / "shipped", shipped)
+    monkeypatch.setattr(stage1_module, "shipped_tokenizer_dir",
+                        lambda config: tmp_path / "shipped" if config == tiny_config().tokenizer else None)
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path, pretrain_steps=1, sft_steps=1), train_arrays=train, test_arrays=test)
+    model, _ = load_checkpoint(out)
+    assert read_extra(out)["tokenizer_source"] == "shipped" and not (out / "tokenizer").exists()
+    for name, value in shipped.state_dict().items():
+        torch.testing.assert_close(model.tokenizer.state_dict()[name], value)
+    again = train_stage1(_config(tmp_path, out=tmp_path / "retrained", pretrain_steps=1, sft_steps=1,
+                                 retrain_tokenizer=True), train_arrays=train, test_arrays=test)
+    assert read_extra(again)["tokenizer_source"] == "trained" and (again / "tokenizer").is_dir()

@@ -63,3 +63,43 @@ def test_config_validation():
 
     assert cfg.lr == defaults.STAGE1_LR and cfg.model.tokenizer.codebook_size == defaults.CODEBOOK_SIZE_REAL
     assert ModelConfig(**ModelConfig().to_dict()) == ModelConfig()
+
+
+def test_space_to_depth_and_residual_blocks_keep_the_token_grid():
+    cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16, base_channels=8, max_channels=16,
+                          space_to_depth=2)
+    assert cfg.num_stages == 2  # 2 x 2 blocks, then two stride-2 stages: 8 x 8 patches
+    tok = ImageTokenizer(cfg).eval()
+    assert isinstance(tok.rgb.encoder[0], torch.nn.PixelUnshuffle)
+    assert isinstance(tok.rgb.decoder[-1], torch.nn.PixelShuffle)
+    codes = tok.encode_rgb(torch.randint(0, 256, (3, 3, 16, 32), dtype=torch.uint8))
+    assert codes.shape == (3, 8) and tok.decode_rgb(codes).shape == (3, 3, 16, 32)
+    with pytest.raises(ValueError, match="space_to_depth must be a power of two below downsample"):
+        TokenizerConfig(image_hw=(16, 32), downsample=8, space_to_depth=8)
+
+
+def test_configs_saved_before_the_architecture_field_load_as_the_conv_tokenizer():
+    old = {"image_hw": [64, 112], "downsample": 16, "codebook_size": 256, "base_channels": 8,
+           "max_channels": 64, "depth_min_m": 1.0, "depth_max_m": 100.0, "entropy_loss_weight": 0.1,
+           "commitment_loss_weight": 0.25}
+    cfg = TokenizerConfig.from_dict(old)
+    assert (cfg.architecture, cfg.space_to_depth, cfg.l1_weight, cfg.mse_weight) == ("conv", 1, 1.0, 0.0)
+    assert cfg.num_stages == 4 and ModelConfig(tokenizer=old).tokenizer == cfg
+    tok = ImageTokenizer(cfg)
+    assert not isinstance(tok.rgb.encoder[0], torch.nn.PixelUnshuffle)
+    assert TokenizerConfig.from_dict(TokenizerConfig().__dict__) == TokenizerConfig()
+
+
+def test_loss_weights_pick_l1_or_squared_error():
+    images = torch.randint(0, 256, (2, 3, 16, 32), dtype=torch.uint8)
+    depth = torch.rand(2, 16, 32) * 20 + 1
+    base = dict(image_hw=(16, 32), downsample=8, codebook_size=16, base_channels=8, max_channels=16)
+    torch.manual_seed(0)
+    mse = ImageTokenizer(TokenizerConfig(**base, l1_weight=0.0, mse_weight=10.0)).eval().loss(images, depth)
+    torch.manual_seed(0)
+    l1 = ImageTokenizer(TokenizerConfig(**base, l1_weight=1.0, mse_weight=0.0)).eval().loss(images, depth)
+    torch.testing.assert_close(mse["mse_rgb"], l1["mse_rgb"])  # the same weights: the same errors
+    torch.testing.assert_close(mse["loss"] - mse["lfq_aux"], 10 * (mse["mse_rgb"] + mse["mse_depth"]))
+    torch.testing.assert_close(l1["loss"] - l1["lfq_aux"], l1["l1_rgb"] + l1["l1_depth"])
+    with pytest.raises(ValueError, match="not both 0"):
+        TokenizerConfig(**base, l1_weight=0.0, mse_weight=0.0)
