@@ -49,8 +49,9 @@ class TokenizerConfig:
     ``downsample`` must be a power of two: the frame is first cut into ``space_to_depth`` x
     ``space_to_depth`` pixel blocks stacked as channels (so the first convolutions run at that lower
     resolution), then each further factor 2 is one stride-2 stage; the latent grid is
-    ``image_hw / downsample``. ``architecture`` ``"residual"`` uses residual blocks (GroupNorm, SiLU,
-    two 3 x 3 convolutions), ``"conv"`` the single convolution blocks of earlier checkpoints. Depth in
+    ``image_hw / downsample``. ``architecture`` ``"residual"`` uses residual blocks (a per-pixel channel
+    norm, SiLU, two 3 x 3 convolutions: a patch's code depends on its neighbourhood only), ``"conv"`` the
+    single convolution blocks (with GroupNorm) of earlier checkpoints. Depth in
     metres is clipped to ``[depth_min_m, depth_max_m]`` and log-normalized to [-1, 1] before encoding.
 
     Reconstruction loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error (in [-1, 1] units). The squared

@@ -28,7 +28,7 @@ from vector_quantize_pytorch import LFQ
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.config import TokenizerConfig
 
-__all__ = ["FrameTokenizer", "ImageTokenizer"]
+__all__ = ["ChannelNorm", "FrameTokenizer", "ImageTokenizer"]
 
 
 def _groups(channels: int) -> int:
@@ -40,14 +40,43 @@ def _block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(_groups(c_out), c_out), nn.SiLU())
 
 
+class ChannelNorm(nn.Module):
+    """Layer normalization over the channels of each pixel (no statistics across pixels).
+
+    GroupNorm normalizes by statistics of the whole image, so the code of a patch would depend on
+    everything else in the frame: pixel-identical patches of sky got up to 47 different codes over 100
+    frames. Normalizing each pixel on its own keeps a patch's code a function of its neighbourhood only.
+
+    Shapes:
+        x [N, C, H, W] -> [N, C, H, W]
+
+    Example:
+        >>> import torch
+        >>> y = ChannelNorm(4)(torch.randn(2, 4, 3, 5) * 7 + 3)
+        >>> bool(y.mean(1).abs().max() < 1e-5), bool(((y.var(1, unbiased=False) - 1).abs() < 1e-3).all())
+        (True, True)
+    """
+
+    def __init__(self, channels: int, *, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(1, channels, 1, 1))
+        self.bias = nn.Parameter(torch.zeros(1, channels, 1, 1))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean = x.mean(1, keepdim=True)
+        var = x.var(1, keepdim=True, unbiased=False)
+        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+
+
 class _Residual(nn.Module):
-    """``x + conv(silu(norm(conv(silu(norm(x))))))`` with 3 x 3 convolutions (the ``"residual"`` block)."""
+    """``x + conv(silu(norm(conv(silu(norm(x))))))`` with 3 x 3 convolutions and `ChannelNorm` (the
+    ``"residual"`` block)."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()
-        g = _groups(channels)
-        self.norm1, self.conv1 = nn.GroupNorm(g, channels), nn.Conv2d(channels, channels, 3, padding=1)
-        self.norm2, self.conv2 = nn.GroupNorm(g, channels), nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm1, self.conv1 = ChannelNorm(channels), nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm2, self.conv2 = ChannelNorm(channels), nn.Conv2d(channels, channels, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.conv1(nn.functional.silu(self.norm1(x)))
@@ -70,7 +99,7 @@ def _coders(config: TokenizerConfig, in_channels: int) -> tuple[nn.Sequential, n
         enc += [same(chans[i]), nn.Conv2d(chans[i], chans[i + 1], 4, stride=2, padding=1)]
     enc += [same(chans[-1])]
     if block is not None:
-        enc += [nn.GroupNorm(_groups(chans[-1]), chans[-1]), nn.SiLU()]
+        enc += [ChannelNorm(chans[-1]), nn.SiLU()]
     enc += [nn.Conv2d(chans[-1], bits, 1)]
     dec: list[nn.Module] = [nn.Conv2d(bits, chans[-1], 3, padding=1), same(chans[-1])]
     for i in reversed(range(config.num_stages)):
@@ -80,7 +109,7 @@ def _coders(config: TokenizerConfig, in_channels: int) -> tuple[nn.Sequential, n
             same(chans[i]),
         ]
     if block is not None:
-        dec += [nn.GroupNorm(_groups(chans[0]), chans[0]), nn.SiLU()]
+        dec += [ChannelNorm(chans[0]), nn.SiLU()]
     dec += [nn.Conv2d(chans[0], in_channels * s2d * s2d, 3, padding=1)]
     dec += [nn.PixelShuffle(s2d)] if s2d > 1 else []
     return nn.Sequential(*enc), nn.Sequential(*dec)
