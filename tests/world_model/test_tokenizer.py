@@ -103,3 +103,19 @@ def test_loss_weights_pick_l1_or_squared_error():
     torch.testing.assert_close(l1["loss"] - l1["lfq_aux"], l1["l1_rgb"] + l1["l1_depth"])
     with pytest.raises(ValueError, match="not both 0"):
         TokenizerConfig(**base, l1_weight=0.0, mse_weight=0.0)
+
+
+def test_a_patchs_code_depends_on_its_neighbourhood_only():
+    torch.manual_seed(0)
+    base = dict(image_hw=(16, 128), downsample=8, codebook_size=16, base_channels=8, max_channels=16)
+    g = torch.Generator().manual_seed(1)
+    left = torch.randint(0, 256, (1, 3, 16, 64), generator=g, dtype=torch.uint8)
+    a = torch.cat([left, torch.zeros(1, 3, 16, 64, dtype=torch.uint8)], -1)
+    b = torch.cat([left, torch.full((1, 3, 16, 64), 255, dtype=torch.uint8)], -1)  # far away: other pixels
+    local = ImageTokenizer(TokenizerConfig(**base)).eval()  # channel norm: no statistics across pixels
+    codes_a, codes_b = local.encode_rgb(a), local.encode_rgb(b)
+    assert torch.equal(codes_a[:, :2], codes_b[:, :2]) and not torch.equal(codes_a, codes_b)
+    # GroupNorm (the "conv" architecture) normalizes by the whole frame: the far half moves the latents
+    glob = ImageTokenizer(TokenizerConfig(**base, architecture="conv", space_to_depth=1)).eval()
+    z_a, z_b = glob.rgb.encoder(glob.rgb_to_unit(a)), glob.rgb.encoder(glob.rgb_to_unit(b))
+    assert not torch.allclose(z_a[..., :2], z_b[..., :2], atol=1e-3)
