@@ -12,8 +12,8 @@ Example:
     >>> from explorevla_rl.world_model.analysis import format_table
     >>> row = {"l2_mean": 5.8, "l2_std": 2.0, "bonus_mean": 0.04, "bonus_std": 0.03, "entropy_mean": 1.0,
     ...        "entropy_std": 0.1}
-    >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[0])
-    | perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |
+    >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[2])
+    | speed change | 5.80 +/- 2.00 | 0.040 +/- 0.030 | 1.0000 +/- 0.1000 | - | - |
 """
 
 from __future__ import annotations
@@ -73,12 +73,13 @@ def analyze_bonus(
     json_out: str | Path | None = None,
     plot: str | Path | None = None,
     device: str = "cpu",
-    signal: str = "entropy_gain",
+    signal: str = "entropy",
 ) -> dict[str, Any]:
     """Table 3 for a checkpoint: L2 and bonus (mean, std) of speed and direction perturbations.
 
-    ``signal`` picks the bonus: ``"entropy_gain"`` (`entropy_gain` with its normalizer, the default) or
-    ``"entropy"`` (`token_entropy`); both are reported (``entropy_bonus_*``, ``gain_bonus_*``).
+    ``signal`` picks the bonus: ``"entropy"`` (`token_entropy`, the paper's plain normalized mean token
+    entropy and GRPO's bonus; the default) or ``"entropy_gain"`` (`entropy_gain` with its normalizer);
+    both are reported (``entropy_bonus_*``, ``gain_bonus_*``).
     Returns ``{"num_scenes", "samples_per_scene", "speed": {...}, "direction": {...}, "expert": {...}}``
     (each: ``l2_mean, l2_std, bonus_mean, bonus_std`` and the raw values); writes it as JSON to
     ``json_out`` and the scatter plot of bonus against L2 to ``plot`` when given.
@@ -189,36 +190,46 @@ def bonus_table(
             l2[:, cols["direction"]].flatten(),
             b[:, cols["direction"]].flatten(),
             Path(plot),
+            signal=signal,
         )
     return result
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """Markdown Table 3 (mean +/- std per perturbation type)."""
+    """Markdown Table 3 (mean +/- std per perturbation type): the bonus of the ``signal`` the table was
+    made with, the raw entropy, the entropy gain and the bonus of the other signal."""
+    signal = result.get("signal", "entropy")
+    other = "entropy_gain" if signal == "entropy" else "entropy"
+    other_key = "gain_bonus" if other == "entropy_gain" else "entropy_bonus"
     lines = [
-        "| perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |",
-        "|---|---|---|---|---|",
+        f"| perturbation | L2 error (m) | bonus ({signal}) | raw entropy (nats) | entropy gain over plan "
+        f"(nats) | bonus ({other}) |",
+        "|---|---|---|---|---|---|",
     ]
+
+    def cell(r: dict[str, Any], key: str, digits: int) -> str:
+        if f"{key}_mean" not in r:
+            return "-"
+        return f"{r[f'{key}_mean']:.{digits}f} +/- {r[f'{key}_std']:.{digits}f}"
+
     for name in ("speed", "direction"):
         r = result[name]
-        gain = (
-            f"{r['entropy_gain_mean']:.4f} +/- {r['entropy_gain_std']:.4f}"
-            if "entropy_gain_mean" in r
-            else "-"
-        )
         lines.append(
-            f"| {name} change | {r['l2_mean']:.2f} +/- {r['l2_std']:.2f} | {r['bonus_mean']:.3f} +/- "
-            f"{r['bonus_std']:.3f} | {r['entropy_mean']:.4f} +/- {r['entropy_std']:.4f} | {gain} |"
+            f"| {name} change | {cell(r, 'l2', 2)} | {cell(r, 'bonus', 3)} | {cell(r, 'entropy', 4)} | "
+            f"{cell(r, 'entropy_gain', 4)} | {cell(r, other_key, 3)} |"
         )
-    lines.append(
-        f"\n{result['num_scenes']} straight-driving scenes, bonus from the "
-        f"{result.get('signal', 'entropy')!r} signal."
-    )
+    lines.append(f"\n{result['num_scenes']} straight-driving scenes, bonus from the {signal!r} signal.")
     return "\n".join(lines)
 
 
 def _scatter(
-    l2_speed: torch.Tensor, b_speed: torch.Tensor, l2_dir: torch.Tensor, b_dir: torch.Tensor, path: Path
+    l2_speed: torch.Tensor,
+    b_speed: torch.Tensor,
+    l2_dir: torch.Tensor,
+    b_dir: torch.Tensor,
+    path: Path,
+    *,
+    signal: str,
 ) -> None:
     import matplotlib
 
@@ -229,7 +240,8 @@ def _scatter(
     ax.scatter(l2_speed.numpy(), b_speed.numpy(), s=10, alpha=0.6, label="speed change")
     ax.scatter(l2_dir.numpy(), b_dir.numpy(), s=10, alpha=0.6, label="direction change")
     ax.set_xlabel("L2 error to expert (m)")
-    ax.set_ylabel("exploration bonus")
+    ax.set_ylabel("exploration bonus" + (" (plain mean token entropy)" if signal == "entropy" else
+                                         " (entropy gain over the plan)"))
     ax.set_ylim(-0.05, 1.05)
     ax.legend()
     ax.set_title("Bonus vs. deviation (straight scenes)")

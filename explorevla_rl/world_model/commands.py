@@ -238,9 +238,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scene-type", default="straight")
     p.add_argument(
         "--signal",
-        choices=("entropy_gain", "entropy"),
-        default="entropy_gain",
-        help="bonus from the entropy gain over the model's own plan (default) or from the raw entropy",
+        choices=("entropy", "entropy_gain"),
+        default="entropy",
+        help="bonus from the plain mean token entropy (default: the paper's eq. 5-6, what GRPO uses) or "
+        "from the entropy gain over the model's own plan; the table shows both",
     )
     p.add_argument("--samples-per-scene", type=int, default=4)
     p.add_argument("--max-scenes", type=int, default=None)
