@@ -259,7 +259,9 @@ class Stage1Config:
 
     The image loss is ``image_loss_weight * (rgb_loss_weight * RGB + depth_loss_weight * depth) / 2``;
     a weight of 0 drops that generation objective (the paper's Table 4 ablation; with both 0 there is
-    nothing to pre-train, so ``pretrain_steps`` must be 0).
+    nothing to pre-train, so ``pretrain_steps`` must be 0). ``sft_image_rows``: in SFT only the first so
+    many rows of each batch also carry the image loss (the future frames, most of a step's cost, run for
+    those rows only; the trajectory loss uses all); ``None``: every row.
 
     Tokenizer: ``tokenizer_checkpoint`` if given; otherwise the tokenizer shipped with the package for
     the model's `TokenizerConfig` (`explorevla_rl.world_model.pretrained`: the synthetic world's
@@ -294,6 +296,7 @@ class Stage1Config:
     depth_loss_weight: float = 1.0
     traj_loss_weight: float = 1.0
     l1_weight: float = 1.0
+    sft_image_rows: int | None = None
     calibration_scenes: int = 64
     #: counterfactual futures (synthetic scenes: rendered with `render_future`), see `counterfactuals`
     counterfactuals_per_scene: int = 0
@@ -341,6 +344,11 @@ class Stage1Config:
         if min(self.rgb_loss_weight, self.depth_loss_weight, self.image_loss_weight) < 0:
             raise ValueError(
                 "Stage1Config.image_loss_weight, rgb_loss_weight and depth_loss_weight must be >= 0"
+            )
+        if self.sft_image_rows is not None and not 0 < self.sft_image_rows <= self.batch_size:
+            raise ValueError(
+                f"Stage1Config.sft_image_rows must be in [1, batch_size={self.batch_size}] or None, got "
+                f"{self.sft_image_rows}"
             )
         if self.pretrain_steps > 0 and not self.trains_generation:
             raise ValueError(

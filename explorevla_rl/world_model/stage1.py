@@ -107,6 +107,7 @@ def stage1_loss(
     rgb_loss_weight: float = 1.0,
     depth_loss_weight: float = 1.0,
     l1_weight: float = 1.0,
+    image_rows: int | None = None,
     shard: tuple[int, int] = (0, 1),
 ) -> dict[str, torch.Tensor]:
     """Stage-1 loss of one batch (``loss`` plus detached diagnostics).
@@ -118,6 +119,8 @@ def stage1_loss(
     head's Gaussian NLL and L1 against ``batch.expert`` (coordinates divided by
     ``ModelConfig.pose_scale``) are added. The image loss is ``(rgb_loss_weight * RGB + depth_loss_weight
     * depth) / 2``; with no image loss at all (every weight 0) the future frames are not run.
+    ``image_rows``: only the first so many rows of the batch carry the image loss (the trajectory loss
+    still uses every row; the future frames run for those rows only); ``None``: all.
 
     ``shard=(rank, world_size)``: the masks are drawn for the whole batch (so every rank draws what one
     process draws) and the loss is computed on rank ``rank``'s contiguous share of the rows, scaled so that
@@ -144,6 +147,8 @@ def stage1_loss(
     ratio = WF.cosine_mask_ratio(torch.rand(R, generator=generator)).to(device)
     mask_rgb = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
     mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
+    imaged = torch.arange(R, device=device) < (R if image_rows is None else image_rows)  # [R]
+    mask_rgb, mask_depth = mask_rgb & imaged[:, None], mask_depth & imaged[:, None]
     rgb_scale = depth_scale = 1.0
     if world_size > 1:
         start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
@@ -151,18 +156,29 @@ def stage1_loss(
         depth_scale = world_size * _count_share(mask_depth, start, stop)
         mine = torch.arange(start, stop, device=device)
         batch, mask_rgb, mask_depth = batch.select(mine), mask_rgb[start:stop], mask_depth[start:stop]
+        imaged = imaged[start:stop]
         world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
     prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
-    rgb_in = torch.where(mask_rgb, K, batch.future_rgb)  # [R, M]
-    depth_in = torch.where(mask_depth, K, batch.future_depth)
-    rgb_logits, depth_logits = model.future_logits_from_prefix(
-        prefix,
-        (batch.expert if world_trajectory is None else world_trajectory)[:, None],
-        rgb_in[:, None],
-        depth_in[:, None],
-    )  # [R, 1, M, K]
-    rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb) * rgb_scale
-    depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth) * depth_scale
+    rows = imaged.nonzero()[:, 0]  # this share's rows with the image loss
+    trajectory = batch.expert if world_trajectory is None else world_trajectory
+    if len(rows) < len(batch):
+        image_prefix = type(prefix)(kv=[(k[rows], v[rows]) for k, v in prefix.kv],
+                                    key_padding=prefix.key_padding[rows])
+        target_rgb, target_depth = batch.future_rgb[rows], batch.future_depth[rows]
+        mask_rgb, mask_depth, trajectory = mask_rgb[rows], mask_depth[rows], trajectory[rows]
+    else:
+        image_prefix, target_rgb, target_depth = prefix, batch.future_rgb, batch.future_depth
+    if len(rows):
+        rgb_logits, depth_logits = model.future_logits_from_prefix(
+            image_prefix,
+            trajectory[:, None],
+            torch.where(mask_rgb, K, target_rgb)[:, None],
+            torch.where(mask_depth, K, target_depth)[:, None],
+        )  # [r, 1, M, K]
+        rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], target_rgb, mask_rgb) * rgb_scale
+        depth_loss = WF.masked_token_loss(depth_logits[:, 0], target_depth, mask_depth) * depth_scale
+    else:  # a rank whose share has no image rows
+        rgb_loss = depth_loss = torch.zeros((), device=device)
     image_loss = 0.5 * (rgb_loss_weight * rgb_loss + depth_loss_weight * depth_loss)
     out = {
         "rgb_loss": rgb_loss.detach(),
@@ -536,6 +552,7 @@ def _train_stage1(
             rgb_loss_weight=config.rgb_loss_weight,
             depth_loss_weight=config.depth_loss_weight,
             l1_weight=config.l1_weight,
+            image_rows=config.sft_image_rows if sft else None,
             shard=dist_info.shard,
         )
         opt.zero_grad(set_to_none=True)

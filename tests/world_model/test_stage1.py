@@ -144,3 +144,24 @@ def test_stage1_loads_the_shipped_tokenizer_for_its_config(tmp_path, monkeypatch
     again = train_stage1(_config(tmp_path, out=tmp_path / "retrained", pretrain_steps=1, sft_steps=1,
                                  retrain_tokenizer=True), train_arrays=train, test_arrays=test)
     assert read_extra(again)["tokenizer_source"] == "trained" and (again / "tokenizer").is_dir()
+
+
+def test_image_rows_limit_the_image_loss_to_the_first_rows():
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config())
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays(6))
+    other = tokenize_arrays(model.tokenizer, tiny_arrays(6))
+    other.future_rgb[2:] = (other.future_rgb[2:] + 1) % 16  # other future targets for rows 2-5 only
+    other.future_depth[2:] = (other.future_depth[2:] + 3) % 16
+
+    def loss(data, rows):
+        return stage1_loss(model, data, train_trajectory=True, generator=torch.Generator().manual_seed(4),
+                           image_rows=rows)
+
+    torch.testing.assert_close(loss(batch, 2)["rgb_loss"], loss(other, 2)["rgb_loss"])  # rows 2-5 unused
+    torch.testing.assert_close(loss(batch, 2)["depth_loss"], loss(other, 2)["depth_loss"])
+    assert not torch.allclose(loss(batch, None)["rgb_loss"], loss(other, None)["rgb_loss"])
+    torch.testing.assert_close(loss(batch, 6)["loss"], loss(batch, None)["loss"])
+    torch.testing.assert_close(loss(batch, 2)["traj_nll"], loss(batch, None)["traj_nll"])  # every row
+    with pytest.raises(ValueError, match="sft_image_rows must be in"):
+        Stage1Config(scenes="a", out="b", sft_image_rows=17)
