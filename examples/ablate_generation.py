@@ -17,14 +17,11 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-# the main job's helpers (importing it also makes the package importable from a fresh clone)
-from grpo_navsim import parse_args, prepare_scenes, stage1_config
+# the main job's helpers: `python examples/ablate_generation.py` puts examples/ first on sys.path
+from grpo_navsim import build_parser, prepare_scenes, stage1_config
 
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.tables import COLUMNS, markdown_table, to_json
@@ -42,12 +39,21 @@ TABLE4 = {
 }
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """This script's flags, then the main job's (sizes, steps, --out, ...), which it shares."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                parents=[build_parser(add_help=False)])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                   help="stage-1 seeds of every row; cells are means over them, with the PDMS std")
+    p.add_argument("--rows", nargs="+", choices=sorted(TABLE4), default=list(TABLE4),
+                   help="which rows to train: none (planning only), rgb, depth, both")
+    return p.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--rows", nargs="+", choices=sorted(TABLE4), default=list(TABLE4))
-    own, rest = p.parse_known_args(argv)
-    args = parse_args(rest)
+    args = parse_args(argv)
+    own = args
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     scenes_dir = prepare_scenes(args)

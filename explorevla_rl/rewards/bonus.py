@@ -59,13 +59,13 @@ class ExplorationBonus(RewardTerm):
         ['bonus', 'entropy']
     """
 
-    extra_outputs: ClassVar[dict[str, torch.dtype]] = {"entropy": torch.float32}
+    extra_outputs: ClassVar[dict[str, torch.dtype]] = {schema.ENTROPY_TERM: torch.float32}
     SIGNALS: ClassVar[tuple[str, ...]] = ("entropy", "entropy_gain")
 
     def __init__(self, model: torch.nn.Module, normalizer: Callable[[torch.Tensor], torch.Tensor], *,
                  context: Callable[[], contextlib.AbstractContextManager] | None = None,
                  entropy_fn: Callable[..., torch.Tensor] | None = None, signal: str = "entropy",
-                 name: str = "bonus") -> None:
+                 name: str = schema.BONUS_TERM) -> None:
         if signal not in self.SIGNALS:
             raise ValueError(f"ExplorationBonus signal must be one of {self.SIGNALS}, got {signal!r}")
         signal_of_normalizer = getattr(normalizer, "signal", None)
@@ -85,6 +85,7 @@ class ExplorationBonus(RewardTerm):
         self.context = context
         self.entropy_fn = entropy_fn
         self.name = name
+        self.bonus_entry = name  # the whole value is an exploration bonus
 
     def _model_device(self, fallback: torch.device) -> torch.device:
         param = next(iter(self.model.parameters()), None)
@@ -113,7 +114,7 @@ class ExplorationBonus(RewardTerm):
         bonus = bonus.reshape(n).to(action.device, torch.float32)
         zero = torch.zeros_like(bonus)
         return TensorDict({self.name: torch.where(finite, bonus, zero),
-                           "entropy": torch.where(finite, entropy, zero)}, batch_size=[n])
+                           schema.ENTROPY_TERM: torch.where(finite, entropy, zero)}, batch_size=[n])
 
     def __repr__(self) -> str:
         model = type(self.model).__name__

@@ -28,6 +28,8 @@ Example:
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
@@ -36,17 +38,22 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TextIO
 
 import torch
 
-from explorevla_rl.scenes.cache import SceneCache, build_lock
+from explorevla_rl.scenes.cache import SceneCache, as_indices, build_lock, remove_stale_builds
 from explorevla_rl.scenes.errors import SceneFormatError
 from explorevla_rl.scenes.mcap_io import LogReader, check_scene, log_times_ns, write_log
+from explorevla_rl.scenes.mcap_records import atomic_write, footer_crcs
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene, scene_sizes, stack_scenes
 
 INDEX_FILE = "index.json"
 LOGS_DIR = "logs"
 CACHE_DIR = "cache"
+#: what building the cache inside a dataset that cannot be written raises (errno)
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+WRITE_LOCK = ".write.lock"
 _LOG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _SIZE_GROUPS = ("A", "Q", "V", "C", "L", "R")
 
@@ -59,6 +66,10 @@ class DatasetWriter:
     so an interrupted conversion never leaves an index that lists files it did not finish; logs already
     written stay complete (each is written atomically). Use it as a context manager: the index is written
     only when the block ends without an exception.
+
+    From its first log to `close`, the writer holds an exclusive lock on the directory (``fcntl.flock`` on
+    ``.write.lock`` in it): a second writer of the same directory, in this process or another, fails with
+    ``BlockingIOError`` naming the directory and the process that holds it, instead of mixing two datasets.
 
     Example:
         >>> import tempfile
@@ -82,13 +93,55 @@ class DatasetWriter:
         self._sizes: dict[str, int] = {}
         self._split_rank: dict[str, int] = {}
         self._started = False
+        self._lock: TextIO | None = None
+        self._closed = False
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
+        try:
+            if exc_type is None and not self._closed:
+                self.close()
+        finally:
+            self._unlock()
+
+    def check_free(self) -> None:
+        """Fail now (``BlockingIOError``) if another writer holds the directory, without keeping the lock:
+        a caller with minutes of work before its first log (``scenes generate``) learns it at once. The
+        lock that protects the files is taken by the first `write_log`."""
+        self._take_lock()
+        self._unlock()
+
+    def _take_lock(self) -> None:
+        """Hold the directory's write lock (or fail naming who holds it)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / WRITE_LOCK
+        lock = open(path, "a+")  # noqa: SIM115  (held until close)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            lock.seek(0)
+            holder = lock.read().strip() or "unknown"
+            lock.close()
+            raise BlockingIOError(
+                errno.EWOULDBLOCK,
+                f"the dataset at {self.out_dir} is being written by another writer (process {holder} holds "
+                f"{path}); wait for it to finish, or write to another directory",
+            ) from err
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        self._lock = lock
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            self._lock.truncate(0)  # a finished dataset holds no process id (the same scenes, the same bytes)
+            self._lock.flush()
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
 
     def check(self, scene: Scene, split: str) -> Scene:
         """Check one scene against the dataset so far; returns it with ``data_split`` filled in."""
@@ -139,6 +192,7 @@ class DatasetWriter:
                              "log in one write_log call")
         checked = [self.check(scene, name) for scene, name in zip(scenes, splits)]
         if not self._started:  # the old index would list files this writer is replacing
+            self._take_lock()
             (self.out_dir / INDEX_FILE).unlink(missing_ok=True)
             self._started = True
         ordered = sorted(checked, key=lambda s: int(s.timestamp_us))  # stable: ties keep their order
@@ -159,7 +213,9 @@ class DatasetWriter:
 
     def close(self, *, order: Sequence[str] | None = None) -> Path:
         """Write ``index.json``: scenes split by split (in order of first appearance), each split in the
-        order written, or in ``order`` (every token once). Returns ``out_dir``."""
+        order written, or in ``order`` (every token once). Returns ``out_dir``. Closing twice writes once."""
+        if self._closed:
+            return self.out_dir
         if not self._entries:
             raise ValueError(f"no scenes given to write under {self.out_dir}")
         if order is None:
@@ -174,9 +230,10 @@ class DatasetWriter:
             "sizes": {g: self._sizes.get(g, 0) for g in _SIZE_GROUPS},
             "scenes": entries,
         }
-        tmp = self.out_dir / (INDEX_FILE + ".partial")
-        tmp.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, self.out_dir / INDEX_FILE)
+        text = (json.dumps(index, indent=1, sort_keys=True) + "\n").encode()
+        atomic_write(self.out_dir / INDEX_FILE, lambda stream: stream.write(text))
+        self._closed = True
+        self._unlock()
         return self.out_dir
 
 
@@ -198,11 +255,11 @@ def write_dataset(out_dir: str | os.PathLike, scenes_by_split: Mapping[str, Sequ
             order.append(scene.token)
     if not order:
         raise ValueError(f"no scenes given to write under {out_dir}")
-    writer = DatasetWriter(out_dir)
-    for log_name in sorted(by_log):
-        splits, scenes = zip(*by_log[log_name])
-        writer.write_log(list(scenes), split=list(splits))
-    return writer.close(order=order)
+    with DatasetWriter(out_dir) as writer:
+        for log_name in sorted(by_log):
+            splits, scenes = zip(*by_log[log_name])
+            writer.write_log(list(scenes), split=list(splits))
+        return writer.close(order=order)
 
 
 def load_index(path: str | os.PathLike) -> dict:
@@ -226,7 +283,7 @@ def load_index(path: str | os.PathLike) -> dict:
         index = json.loads(index_path.read_text())
         version = int(index["format_version"])
         index["scenes"], index["sizes"]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RecursionError) as err:
         raise SceneFormatError(
             index_path,
             f"unreadable dataset index ({type(err).__name__}: {err})",
@@ -239,7 +296,43 @@ def load_index(path: str | os.PathLike) -> dict:
             f"this library reads <= {FORMAT_VERSION}",
             hint="upgrade explorevla-rl",
         )
+    _check_index(index, index_path)
     return index
+
+
+#: what every entry of ``index.json``'s ``scenes`` holds, and the type of each value
+_ENTRY_KEYS = {"token": str, "file": str, "log_name": str, "split": str, "scene_type": str, "source": str,
+               "start_ns": int, "end_ns": int}
+
+
+def _check_index(index: dict, index_path: Path) -> None:
+    """Every size a non-negative int, every scene entry an object with `_ENTRY_KEYS` of the right types
+    and a ``file`` inside ``logs/``; a `SceneFormatError` names the entry and the key."""
+
+    def bad(problem: str) -> SceneFormatError:
+        return SceneFormatError(index_path, f"damaged dataset index: {problem}",
+                                hint="rewrite the dataset with write_dataset / `scenes generate`")
+
+    sizes = index["sizes"]
+    if not isinstance(sizes, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes.values()
+    ):
+        raise bad(f"'sizes' must map size groups to non-negative integers, got {str(sizes)[:80]}")
+    scenes = index["scenes"]
+    if not isinstance(scenes, list):
+        raise bad(f"'scenes' must be a list of scene entries, got {type(scenes).__name__}")
+    for i, entry in enumerate(scenes):
+        if not isinstance(entry, dict):
+            raise bad(f"scenes[{i}] must be an object, got {type(entry).__name__}")
+        for key, kind in _ENTRY_KEYS.items():
+            if key not in entry:
+                raise bad(f"scenes[{i}] has no {key!r} (an entry holds {sorted(_ENTRY_KEYS)})")
+            if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
+                what = "an integer" if kind is int else "a string"
+                raise bad(f"scenes[{i}].{key} must be {what}, got {entry[key]!r:.60}")
+        file = Path(entry["file"])
+        if file.is_absolute() or ".." in file.parts or file.parts[:1] != (LOGS_DIR,):
+            raise bad(f"scenes[{i}].file {entry['file']!r} must be a path inside {LOGS_DIR}/ of the dataset")
 
 
 class SceneDataset:
@@ -250,7 +343,8 @@ class SceneDataset:
         split: keep only this split (``None``: every split, in index order).
         cache: read batches through the memmap cache under ``path/cache/<split or all>/`` (built by the
             first ``batch`` call, rebuilt when a log or the index changes; single scenes come from it once it
-            exists, from MCAP before); ``False`` decodes MCAP on every read.
+            exists, from MCAP before); ``False`` decodes MCAP on every read. A dataset that cannot be
+            written (read-only, another user's) gets its cache under `fallback_cache_dir`, with a warning.
         skip_bad_files: check every file's records and CRCs on opening and leave out damaged or missing files
             (counted in a warning); by default a damaged file raises `SceneFormatError` when read.
 
@@ -369,7 +463,7 @@ class SceneDataset:
             if key not in self._position:
                 raise KeyError(f"no scene {key!r} in {self!r}")
             return self._position[key]
-        i = int(key)
+        i = int(as_indices([key])[0])  # a float or bool key is refused, not truncated
         if not -len(self) <= i < len(self):
             raise IndexError(f"scene index {i} out of range for {len(self)} scenes")
         return i % len(self)
@@ -390,16 +484,18 @@ class SceneDataset:
             return None
         if self._cache is None and not self._cache_looked:
             self._cache_looked = True
-            if (self.cache_dir / "meta.json").is_file():
-                with build_lock(self.cache_dir, optional=True):
-                    self._cache = SceneCache.load_if_valid(self.cache_dir, source_hash=self.source_hash())
+            for directory in (self.cache_dir, self.fallback_cache_dir):
+                if self._cache is None and (directory / "meta.json").is_file():
+                    with build_lock(directory, optional=True):
+                        remove_stale_builds(directory)
+                        self._cache = SceneCache.load_if_valid(directory, source_hash=self.source_hash())
         return self._cache
 
     def batch(self, indices: Sequence[int] | torch.Tensor) -> Scene:
         """Scenes ``indices`` as ``Scene [B]`` padded to ``self.sizes``."""
         if self.use_cache:
             return self.cache().gather(indices)
-        rows = torch.as_tensor(indices, dtype=torch.int64).reshape(-1).tolist()
+        rows = as_indices(indices).tolist()
         return stack_scenes([self.read(i) for i in rows], sizes=self.sizes)
 
     def __iter__(self):
@@ -409,14 +505,26 @@ class SceneDataset:
     # ---------------------------------------------------------------------------------------------
     @property
     def cache_dir(self) -> Path:
+        """Where the cache is built: ``path/cache/<split or all>`` (`fallback_cache_dir` when that fails)."""
         return self.path / CACHE_DIR / (self.split or "all")
 
+    @property
+    def fallback_cache_dir(self) -> Path:
+        """The cache of a dataset that cannot be written (read-only, not owned): under the user's cache
+        directory (``$XDG_CACHE_HOME`` or ``~/.cache``), keyed by the dataset's absolute path."""
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        key = hashlib.sha256(str(self.path.resolve()).encode()).hexdigest()[:16]
+        return base / "explorevla-rl" / "scene-cache" / key / (self.split or "all")
+
     def source_hash(self) -> str:
-        """Hash of what the cache is built from: the index, every log's size and mtime, the kept scenes."""
+        """Hash of what the cache is built from: the index, every log's size, mtime and stored CRCs (its
+        summary and data-section CRCs: any rewrite changes them, same size and mtime or not), the kept
+        scenes."""
         digest = hashlib.sha256((self.path / INDEX_FILE).read_bytes())
         for file in sorted(set(self.files)):
             stat = (self.path / file).stat()
-            digest.update(f"{file}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+            crcs = footer_crcs(self.path / file)
+            digest.update(f"{file}:{stat.st_size}:{stat.st_mtime_ns}:{crcs}\n".encode())
         digest.update(json.dumps(self.tokens).encode())
         return digest.hexdigest()
 
@@ -424,14 +532,29 @@ class SceneDataset:
         """The memmap cache of this dataset (split), built now if missing or out of date."""
         if self._cache is None:
             source_hash = self.source_hash()
-            with build_lock(self.cache_dir, optional=True):  # another process may be building it now
-                cache = SceneCache.load_if_valid(self.cache_dir, source_hash=source_hash)
-                if cache is None:
-                    cache = self._build_cache(source_hash)
+            cache = self._ready_cache()
+            if cache is None:
+                try:
+                    cache = self._open_or_build(self.cache_dir, source_hash)
+                except OSError as err:
+                    if err.errno not in _NOT_WRITABLE:
+                        raise
+                    fallback = self.fallback_cache_dir
+                    warnings.warn(
+                        f"the dataset at {self.path} cannot be written ({os.strerror(err.errno)}: "
+                        f"{err.filename or self.cache_dir}): its scene cache is built in {fallback} instead",
+                        stacklevel=2,
+                    )
+                    cache = self._open_or_build(fallback, source_hash)
             self._cache = cache
         return self._cache
 
-    def _build_cache(self, source_hash: str) -> SceneCache:
+    def _open_or_build(self, directory: Path, source_hash: str) -> SceneCache:
+        with build_lock(directory, optional=True):  # another process may be building it now
+            cache = SceneCache.load_if_valid(directory, source_hash=source_hash)
+            return cache if cache is not None else self._build_cache(source_hash, directory)
+
+    def _build_cache(self, source_hash: str, directory: Path) -> SceneCache:
         # read each log once, front to back (its scenes are in log-time order), one scene in memory at a time
         rows = sorted(range(len(self)), key=lambda i: (self.files[i], self._entries[i]["start_ns"]))
 
@@ -459,7 +582,7 @@ class SceneDataset:
                             yield scene
 
         return SceneCache.build(
-            self.cache_dir,
+            directory,
             in_file_order(),
             sizes=self.sizes,
             rows=rows,

@@ -24,15 +24,16 @@ from __future__ import annotations
 
 import gzip
 import json
-import math
 import os
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
 from explorevla_rl import schema
+from explorevla_rl.scenes.reference_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -92,6 +93,11 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
             f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
             "each line must hold one JSON object (a reference case)"
         ) from err
+    except RecursionError as err:
+        raise ValueError(
+            f"{path}, line {line_no}: JSON nested too deeply to read (a reference case nests a few levels): "
+            "the line is damaged or not a reference case"
+        ) from err
     if not isinstance(case, dict):
         raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
     missing = [k for k in _REQUIRED_KEYS if k not in case]
@@ -100,170 +106,17 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
             f"{path}, line {line_no}: case is missing the keys {missing}; "
             f"a reference case has {list(_REQUIRED_KEYS)}"
         )
+    try:
+        _read_proposals(case)  # their sizes are checked before anything is allocated from them
+    except CaseFormatError as err:
+        raise CaseFormatError(err.case_id, err.key, err.problem, f"{path}, line {line_no}") from err
     yield case
-
-
-class CaseFormatError(ValueError):
-    """A reference case with a nested key missing, or holding a value of the wrong type, shape or range.
-
-    Attributes:
-        case_id: the case's ``case_id`` (``"?"`` when it has none).
-        key: the key path, e.g. ``"map.centerline"``, ``"agents[0].class"``.
-        problem: what is wrong with it and what it must hold.
-
-    Example:
-        >>> err = CaseFormatError("public_0007", "map.centerline",
-        ...                       "must be a list of [x, y, heading] rows, row 0 has 2 values")
-        >>> isinstance(err, ValueError), err.key
-        (True, 'map.centerline')
-        >>> print(err)
-        case 'public_0007': key map.centerline must be a list of [x, y, heading] rows, row 0 has 2 values
-    """
-
-    def __init__(self, case_id: str, key: str, problem: str) -> None:
-        self.case_id = case_id
-        self.key = key
-        self.problem = problem
-        super().__init__(f"case {case_id!r}: key {key} {problem}")
-
-    def __reduce__(self):  # keep the fields through pickling (DataLoader workers)
-        return (CaseFormatError, (self.case_id, self.key, self.problem))
-
-
-_Path = tuple[str | int, ...]
-_INT64_MAX = 2**63 - 1
-
-
-def _key(path: _Path) -> str:
-    """``("agents", 0, "class")`` -> ``"agents[0].class"``."""
-    text = ""
-    for part in path:
-        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
-    return text
-
-
-def _describe(value) -> str:
-    if isinstance(value, dict):
-        return "an object"
-    if isinstance(value, list):
-        return f"a list of {len(value)} item{'' if len(value) == 1 else 's'}"
-    text = repr(value)
-    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
-
-
-def _is_float(value) -> bool:
-    """A JSON number that fits a float64 (``True`` / ``False`` are not numbers here)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return False
-    return not isinstance(value, int) or abs(value) < 2**1023
-
-
-class _Fields:
-    """Typed reads of one case's nested keys; each failure is a `CaseFormatError` naming the key path.
-
-    Every reader takes the parent (a dict, or a list for an item) and the full key path of the value.
-    """
-
-    def __init__(self, case_id: str) -> None:
-        self.case_id = case_id
-
-    def error(self, path: _Path, problem: str) -> CaseFormatError:
-        return CaseFormatError(self.case_id, _key(path), problem)
-
-    def get(self, parent: dict | list, path: _Path):
-        if isinstance(parent, dict) and path[-1] not in parent:
-            raise self.error(path, "is missing")
-        return parent[path[-1]]
-
-    def mapping(self, parent: dict | list, path: _Path) -> dict:
-        value = self.get(parent, path)
-        if not isinstance(value, dict):
-            raise self.error(path, f"must be a JSON object, got {_describe(value)}")
-        return value
-
-    def items(self, parent: dict | list, path: _Path) -> list:
-        value = self.get(parent, path)
-        if not isinstance(value, list):
-            raise self.error(path, f"must be a list, got {_describe(value)}")
-        return value
-
-    def number(self, parent: dict | list, path: _Path, *, unit: str = "") -> float:
-        value = self.get(parent, path)
-        if not _is_float(value):
-            raise self.error(path, f"must be a number{unit}, got {_describe(value)}")
-        if not math.isfinite(value):
-            raise self.error(path, f"must be a finite number{unit}, got {value}")
-        return float(value)
-
-    def integer(self, parent: dict | list, path: _Path, *, unit: str = "") -> int:
-        value = self.get(parent, path)
-        if isinstance(value, bool) or not isinstance(value, int) or abs(value) > _INT64_MAX:
-            raise self.error(path, f"must be an int64 integer{unit}, got {_describe(value)}")
-        return value
-
-    def name(self, parent: dict | list, path: _Path, enum) -> int:
-        value = self.get(parent, path)
-        if not isinstance(value, str) or value not in enum.__members__:
-            raise self.error(path, f"must be one of {list(enum.__members__)}, got {_describe(value)}")
-        return int(enum[value])
-
-    def rows(
-        self, parent: dict | list, path: _Path, columns: str, *, count: int | None = None
-    ) -> torch.Tensor:
-        """A list of rows of finite numbers, float64 ``[N, C]``; ``columns`` names a row's C values
-        (``"x, y, heading"``), ``count`` is the number N of rows expected (any when ``None``)."""
-        value = self.get(parent, path)
-        width = len(columns.split(","))
-        what = f"must be a list of [{columns}] rows" + ("" if count is None else f" ({count} of them)")
-        if not isinstance(value, list):
-            raise self.error(path, f"{what}, got {_describe(value)}")
-        if count is not None and len(value) != count:
-            raise self.error(path, f"{what}, got {len(value)} rows")
-        try:
-            out = torch.tensor(value, dtype=_F64)
-        except (TypeError, ValueError, RuntimeError, OverflowError) as err:
-            raise self.error(path, f"{what}, {_first_bad_row(value, width) or err}") from err
-        if not value:
-            return out.reshape(0, width)
-        if out.ndim != 2 or out.shape[1] != width:
-            raise self.error(
-                path, f"{what}, {_first_bad_row(value, width) or f'got shape {list(out.shape)}'}"
-            )
-        finite = torch.isfinite(out).all(dim=1)  # [N]
-        if not bool(finite.all()):
-            row = int((~finite).nonzero()[0])
-            raise self.error(path, f"{what} of finite numbers, row {row} is {value[row]}")
-        return out
-
-    def flags(self, parent: dict | list, path: _Path, count: int) -> torch.Tensor:
-        """A list of ``count`` 0/1 flags, bool ``[count]``."""
-        value = self.get(parent, path)
-        what = f"must be a list of {count} flags (0/1, 10 Hz, 0..5 s)"
-        if not isinstance(value, list) or len(value) != count:
-            raise self.error(path, f"{what}, got {_describe(value)}")
-        bad = next((i for i, v in enumerate(value) if not _is_float(v) or v not in (0, 1)), None)
-        if bad is not None:
-            raise self.error(path, f"{what}, item {bad} is {_describe(value[bad])}")
-        return torch.tensor(value, dtype=torch.bool)
-
-
-def _first_bad_row(value: list, width: int) -> str | None:
-    """Why ``value`` is not a list of rows of ``width`` numbers (``None`` when no row breaks the rule)."""
-    for i, row in enumerate(value):
-        if not isinstance(row, list):
-            return f"row {i} is {_describe(row)}"
-        if len(row) != width:
-            return f"row {i} has {len(row)} values"
-        for j, v in enumerate(row):
-            if not _is_float(v):
-                return f"row {i} value {j} is {_describe(v)}"
-    return None
 
 
 _EGO_VALUES = ("x", "y", "heading", "vx", "vy", "ax", "ay")
 
 
-def _ego_row(fields: _Fields, parent: dict | list, path: _Path) -> tuple[list[float], ...]:
+def _ego_row(fields: Fields, parent: dict | list, path: KeyPath) -> tuple[list[float], ...]:
     """``([x, y, heading], [vx, vy], [ax, ay], steering)`` of one ego state object (finite numbers)."""
     state = fields.mapping(parent, path)
     x, y, heading, vx, vy, ax, ay = (fields.number(state, (*path, k)) for k in _EGO_VALUES)
@@ -271,7 +124,7 @@ def _ego_row(fields: _Fields, parent: dict | list, path: _Path) -> tuple[list[fl
     return [x, y, heading], [vx, vy], [ax, ay], steering
 
 
-def _mapped_lights(fields: _Fields, case: dict, tokens: list[str], route: set[str]) -> list[tuple[int, dict]]:
+def _mapped_lights(fields: Fields, case: dict, tokens: list[str], route: set[str]) -> list[tuple[int, dict]]:
     """``(index, light)`` of the traffic lights whose lane connector is a map polygon; an off-map light off
     the route is dropped (NAVSIM only turns lights on route lanes into obstacles), an off-map light on the
     route is an error."""
@@ -308,7 +161,7 @@ def case_to_scene(case: dict) -> Scene:
     """
     if not isinstance(case, dict):
         raise TypeError(f"case_to_scene takes one case (a dict from load_cases), got {type(case).__name__}")
-    fields = _Fields(str(case.get("case_id", "?")))
+    fields = Fields(str(case.get("case_id", "?")))
     T = schema.NUM_CONTEXT_FRAMES
 
     # read and check everything first: the map, the lights on it, the reference trajectory
@@ -369,7 +222,7 @@ def case_to_scene(case: dict) -> Scene:
     if "prev_ego" in case:
         rows[2] = _ego_row(fields, case, ("prev_ego",))
         times_us[2] = fields.integer(case["prev_ego"], ("prev_ego", "time_us"), unit=" (microseconds)")
-    if any(abs(t) > _INT64_MAX for t in times_us):
+    if any(abs(t) > INT64_MAX for t in times_us):
         raise fields.error(("ego_past",), f"gives times past the int64 microseconds range: {times_us}")
     scene.timestamp_us = torch.tensor(t0_us, dtype=torch.int64)
     scene.ego_time_us = torch.tensor(times_us, dtype=torch.int64)
@@ -448,7 +301,8 @@ class ProposalGroup:
     """Proposals of several cases that share one sampling, ready for the scorer.
 
     Shapes:
-        poses [B, G, P, 3] (rear-axle frame, NaN-free), prev_poses [B, G, P', 3] or None,
+        poses [B, G, P, 3] (rear-axle frame, NaN-free), prev_poses [B, G, P', 3] or None (the previous
+        frames' proposals, at ``prev_interval_s * (1..P')`` relative to the ego 0.5 s earlier),
         valid bool [B, G] (False where a case has fewer proposals of this sampling: padding rows),
         proposal_index int64 [B, G] (index into the case's ``proposals``, -1 for padding).
 
@@ -469,40 +323,92 @@ class ProposalGroup:
     prev_poses: torch.Tensor | None
     valid: torch.Tensor
     proposal_index: torch.Tensor
+    prev_interval_s: float = 0.5
+
+
+class _Proposal(NamedTuple):
+    sampling: tuple[int, float]
+    poses: torch.Tensor  # [P, 3]
+    prev_sampling: tuple[int, float] | None
+    prev_poses: torch.Tensor | None  # [P', 3]
+
+
+def _sampling(fields: Fields, parent: dict, path: KeyPath) -> tuple[int, float]:
+    sampling = fields.mapping(parent, path)
+    num = fields.integer(sampling, (*path, "num_poses"))
+    interval = fields.number(sampling, (*path, "interval_length"), unit=" (s)")
+    if num < 1 or interval <= 0:
+        raise fields.error(
+            path, f"must have num_poses >= 1 and interval_length > 0, got {num} and {interval}"
+        )
+    return num, interval
+
+
+def _read_proposals(case: dict) -> list[_Proposal]:
+    """Every proposal's sampling and poses (and its previous frame's), checked against each other: a
+    ``num_poses`` that is not the number of poses listed is refused before anything is sized by it."""
+    fields = Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    listed = fields.items(case, ("proposals",))
+    out = []
+    for j in range(len(listed)):
+        where = ("proposals", j)
+        prop = fields.mapping(listed, where)
+        sampling = _sampling(fields, prop, (*where, "sampling"))
+        poses = fields.rows(prop, (*where, "poses"), "x, y, heading", count=sampling[0])
+        prev_sampling = prev_poses = None
+        if prop.get("prev_frame") is not None:
+            frame = fields.mapping(prop, (*where, "prev_frame"))
+            if "sampling" in frame:
+                prev_sampling = _sampling(fields, frame, (*where, "prev_frame", "sampling"))
+            count = None if prev_sampling is None else prev_sampling[0]
+            prev_poses = fields.rows(frame, (*where, "prev_frame", "poses"), "x, y, heading", count=count)
+            if len(prev_poses) == 0:
+                raise fields.error((*where, "prev_frame", "poses"), "must hold one pose or more")
+            prev_sampling = prev_sampling or (len(prev_poses), 0.5)
+        out.append(_Proposal(sampling, poses, prev_sampling, prev_poses))
+    return out
 
 
 def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
     """Group the proposals of ``cases`` by ``(num_poses, interval_length)`` into ``[B, G, P, 3]`` blocks.
 
     Only cases with at least one proposal of a sampling take part in its group; padding rows repeat the
-    group's first proposal of that case and are marked ``valid=False``.
+    group's first proposal of that case and are marked ``valid=False``. The previous frames of a group
+    come as one tensor with their own interval when they all share one sampling, else not at all.
+
+    Raises:
+        CaseFormatError: a proposal's sampling or poses are missing or malformed, or ``num_poses`` is not
+            the number of poses listed (checked before any tensor is allocated).
     """
+    read = [_read_proposals(case) for case in cases]  # checked before any block is allocated
     keys: dict[tuple[int, float], dict[int, list[int]]] = {}
-    for c, case in enumerate(cases):
-        for j, prop in enumerate(case["proposals"]):
-            key = (int(prop["sampling"]["num_poses"]), float(prop["sampling"]["interval_length"]))
-            keys.setdefault(key, {}).setdefault(c, []).append(j)
+    for c, props in enumerate(read):
+        for j, prop in enumerate(props):
+            keys.setdefault(prop.sampling, {}).setdefault(c, []).append(j)
     groups = []
     for (num_poses, interval_s), members in sorted(keys.items()):
         case_index = sorted(members)
         width = max(len(v) for v in members.values())
         poses = torch.zeros(len(case_index), width, num_poses, 3, dtype=_F64)
-        prev_list: list[list[list] | None] = []
+        prev_list: list[torch.Tensor | None] = []
+        prev_sampling: set[tuple[int, float]] = set()
         valid = torch.zeros(len(case_index), width, dtype=torch.bool)
         index = torch.full((len(case_index), width), -1, dtype=torch.int64)
         for b, c in enumerate(case_index):
             props = members[c]
             for g in range(width):
                 j = props[g] if g < len(props) else props[0]
-                prop = cases[c]["proposals"][j]
-                poses[b, g] = _f64(prop["poses"])
-                prev_list.append(prop.get("prev_frame", {}).get("poses"))
+                prop = read[c][j]
+                poses[b, g] = prop.poses
+                prev_list.append(prop.prev_poses)
+                prev_sampling.add(prop.prev_sampling)
                 if g < len(props):
                     valid[b, g] = True
                     index[b, g] = j
-        prev_poses = None
-        if all(p is not None for p in prev_list) and len({len(p) for p in prev_list}) == 1:
-            prev_poses = _f64(prev_list).reshape(len(case_index), width, -1, 3)
+        prev_poses, prev_interval_s = None, 0.5
+        if all(p is not None for p in prev_list) and len(prev_sampling) == 1:
+            prev_poses = torch.stack(prev_list).reshape(len(case_index), width, -1, 3)
+            prev_interval_s = next(iter(prev_sampling))[1]
         groups.append(
             ProposalGroup(
                 num_poses=num_poses,
@@ -512,11 +418,16 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
                 prev_poses=prev_poses,
                 valid=valid,
                 proposal_index=index,
+                prev_interval_s=prev_interval_s,
             )
         )
     return groups
 
 
+#: simulated states per trajectory (0..4 s at 10 Hz) and their columns (`scoring.simulation.StateIndex`)
+NUM_STATES = 41
+StateColumns = ("x", "y", "heading", "vx", "vy", "ax", "ay", "steering", "steering_rate", "yaw_rate",
+                "yaw_acceleration")
 _V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
 _V2_KEYS = (
     "nc",
@@ -534,10 +445,6 @@ _V2_KEYS = (
 )
 
 
-def _idx(value) -> float:
-    return math.nan if value is None else float(value)
-
-
 def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
     """The official numbers of one case, each as a tensor over its proposals (leading dim = #proposals).
 
@@ -546,35 +453,68 @@ def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
     under ``v2/``, ``v1/ego_areas`` [n, 41, 3] (multiple lanes, non-drivable, oncoming), ``v1/comfort_flags``
     [n, 6], ``sim_states`` [n, 41, 11], ``prev_sim_states`` [n, 41, 11]; the human's and reference's states as
     ``human/sim_states`` [41, 11], ``reference/sim_states`` [41, 11], ``human/v2/<metric>`` scalars.
+
+    Raises:
+        CaseFormatError: an output is missing or of the wrong type or shape (the message names the key).
     """
-    props = case["proposals"]
+    f = Fields(str(case.get("case_id", "?")) if isinstance(case, dict) else "?")
+    listed = f.items(case, ("proposals",))
+    props = [f.mapping(listed, ("proposals", j)) for j in range(len(listed))]
+    where = [("proposals", j) for j in range(len(props))]
     out: dict[str, torch.Tensor] = {}
+
+    def numbers(*keys: str) -> torch.Tensor:  # one output of every proposal, [n]
+        values = []
+        for p, w in zip(props, where):
+            node, path = p, w
+            for key in keys[:-1]:
+                path = (*path, key)
+                node = f.mapping(node, path)
+            values.append(f.output(node, (*path, keys[-1])))
+        return torch.tensor(values, dtype=_F64)
+
+    def states(key_path: tuple[str, ...], columns: str) -> torch.Tensor:  # [n, 41, C]
+        width = len(columns.split(","))
+        rows = []
+        for p, w in zip(props, where):
+            node = p
+            for key in key_path[:-1]:
+                node = f.mapping(node, (*w, key))
+            rows.append(f.rows(node, (*w, *key_path), columns, count=NUM_STATES))
+        return torch.stack(rows) if rows else torch.zeros(0, NUM_STATES, width, dtype=_F64)
+
     for k in _V1_KEYS:
-        out[f"v1/{k}"] = _f64([float(p["v1"][k]) for p in props])
+        out[f"v1/{k}"] = numbers("v1", k)
     for mode in ("raw", "human_filtered"):
         for k in _V2_KEYS:
-            out[f"v2/{mode}/{k}"] = _f64([float(p["v2"][mode][k]) for p in props])
+            out[f"v2/{mode}/{k}"] = numbers("v2", mode, k)
     for version in ("v1", "v2"):
-        internals = [p[version]["internals"] for p in props]
-        for k in ("progress_raw", "ref_progress_raw"):
-            out[f"{version}/{k}"] = _f64([float(i[k]) for i in internals])
-        for k in ("collision_time_idx", "ttc_time_idx"):
-            out[f"{version}/{k}"] = _f64([_idx(i[k]) for i in internals])
-    areas = [p["v1"]["internals"]["ego_areas"] for p in props]
-    out["v1/ego_areas"] = torch.tensor(
-        [[a["multiple_lanes"], a["non_drivable_area"], a["oncoming_traffic"]] for a in areas],
-        dtype=torch.bool,
-    ).transpose(1, 2)
-    out["v1/comfort_flags"] = torch.tensor(
-        [p["v1"]["internals"]["comfort_flags"] for p in props], dtype=torch.bool
+        for k in ("progress_raw", "ref_progress_raw", "collision_time_idx", "ttc_time_idx"):
+            out[f"{version}/{k}"] = numbers(version, "internals", k)  # null: none (NaN)
+    areas, comfort = [], []
+    for p, w in zip(props, where):
+        internals = f.mapping(f.mapping(p, (*w, "v1")), (*w, "v1", "internals"))
+        base = (*w, "v1", "internals")
+        area = f.mapping(internals, (*base, "ego_areas"))
+        areas.append(torch.stack([
+            f.flags(area, (*base, "ego_areas", k), NUM_STATES, "41 states at 10 Hz", booleans=True)
+            for k in ("multiple_lanes", "non_drivable_area", "oncoming_traffic")
+        ], -1))
+        comfort.append(f.flags(internals, (*base, "comfort_flags"), 6, "the 6 comfort checks", booleans=True))
+    out["v1/ego_areas"] = torch.stack(areas) if areas else torch.zeros(0, NUM_STATES, 3, dtype=torch.bool)
+    out["v1/comfort_flags"] = torch.stack(comfort) if comfort else torch.zeros(0, 6, dtype=torch.bool)
+    state_columns = ", ".join(StateColumns)
+    out["sim_states"] = states(("sim_states",), state_columns)
+    out["interp_states"] = states(("interp_states",), "x, y, heading")
+    out["prev_sim_states"] = states(("v2", "prev_sim_states"), state_columns)
+    reference = f.mapping(case, ("reference",))
+    out["reference/sim_states"] = f.rows(
+        reference, ("reference", "sim_states"), state_columns, count=NUM_STATES
     )
-    out["sim_states"] = _f64([p["sim_states"] for p in props])
-    out["interp_states"] = _f64([p["interp_states"] for p in props])
-    out["prev_sim_states"] = _f64([p["v2"]["prev_sim_states"] for p in props])
-    out["reference/sim_states"] = _f64(case["reference"]["sim_states"])
-    human = case.get("human")
-    if human is not None:
-        out["human/sim_states"] = _f64(human["sim_states"])
-        for k, v in human.get("v2_scores", {}).items():
-            out[f"human/v2/{k}"] = _f64(float(v))
+    if case.get("human") is not None:
+        human = f.mapping(case, ("human",))
+        out["human/sim_states"] = f.rows(human, ("human", "sim_states"), state_columns, count=NUM_STATES)
+        scores = f.mapping(human, ("human", "v2_scores")) if "v2_scores" in human else {}
+        for k in scores:
+            out[f"human/v2/{k}"] = torch.tensor(f.output(scores, ("human", "v2_scores", k)), dtype=_F64)
     return out

@@ -24,12 +24,17 @@ import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+from explorevla_rl.scoring.parallel import PARALLEL
 
-from explorevla_rl.scenes.reference import case_proposals, case_to_scene, expected_outputs, load_cases
-from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.scoring.scorer import PARALLEL, PDMScorer
+if TYPE_CHECKING:
+    import torch
+
+    from explorevla_rl.scenes.scene import Scene
+
+# torch, the scorer and the case reader are imported by the functions that use them, so that building the
+# command line parser stays light
 
 __all__ = ["MetricRow", "check_cases", "format_table", "register", "score_cases"]
 
@@ -75,6 +80,10 @@ def _score_mode(
     parallel: str = "threads",
 ) -> dict[tuple[int, int], dict[str, torch.Tensor]]:
     """Score every proposal of ``cases`` once; returns ``{(case, proposal): {key: value}}``."""
+    from explorevla_rl.scenes.reference import case_proposals
+    from explorevla_rl.scenes.scene import stack_scenes
+    from explorevla_rl.scoring.scorer import PDMScorer
+
     scorer = PDMScorer(
         version,
         human_filter=human_filter,
@@ -87,7 +96,13 @@ def _score_mode(
     for group in case_proposals(cases):
         batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
         prev = None if group.prev_poses is None or version == "v1" else group.prev_poses.to(device)
-        res = scorer(batch, group.poses.to(device), interval_s=group.interval_s, prev_proposals=prev).cpu()
+        res = scorer(
+            batch,
+            group.poses.to(device),
+            interval_s=group.interval_s,
+            prev_proposals=prev,
+            prev_interval_s=group.prev_interval_s,
+        ).cpu()
         for b, c in enumerate(group.case_index):
             for g in range(group.poses.shape[1]):
                 if group.valid[b, g]:
@@ -98,6 +113,8 @@ def _score_mode(
 
 def _row(metric: str, mine: torch.Tensor, expected: torch.Tensor, *, exact: bool, cases: int) -> MetricRow:
     """Compare per proposal; ``inf`` (none) in ours equals ``NaN`` (null) in the reference."""
+    import torch
+
     mine, expected = mine.to(torch.float64), expected.to(torch.float64)
     none_mine = torch.isinf(mine) | torch.isnan(mine)
     none_exp = torch.isnan(expected)
@@ -120,6 +137,10 @@ def check_cases(
     parallel: str = "threads",
 ) -> list[MetricRow]:
     """Score ``cases`` with every mode and compare every output; one `MetricRow` per compared quantity."""
+    import torch
+
+    from explorevla_rl.scenes.reference import case_to_scene, expected_outputs
+
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     expected = [expected_outputs(c) for c in cases]
@@ -221,6 +242,12 @@ def throughput(
     way) that differ from the single-copy scores (a batch must give the same numbers as each proposal
     alone).
     """
+    import torch
+
+    from explorevla_rl.scenes.reference import case_proposals, case_to_scene
+    from explorevla_rl.scenes.scene import stack_scenes
+    from explorevla_rl.scoring.scorer import PDMScorer
+
     device = torch.device(device)
     scenes = [case_to_scene(c) for c in cases]
     groups = case_proposals(cases)
@@ -246,10 +273,11 @@ def throughput(
             batch = stack_scenes([scenes[i] for i in group.case_index]).to(device)
             poses = group.poses.to(device)
             prev = None if version == "v1" or group.prev_poses is None else group.prev_poses.to(device)
-            single = scorer(batch, poses, interval_s=group.interval_s, prev_proposals=prev)["score"]
+            times = {"interval_s": group.interval_s, "prev_interval_s": group.prev_interval_s}
+            single = scorer(batch, poses, prev_proposals=prev, **times)["score"]
             big = poses.repeat(1, repeat, 1, 1)  # [B, G * R, P, 3]
             big_prev = None if prev is None else prev.repeat(1, repeat, 1, 1)
-            kw = {"interval_s": group.interval_s, "prev_proposals": big_prev}
+            kw = {**times, "prev_proposals": big_prev}
             out, s = timed(scorer, batch, big, **kw)
             scores, seconds = out["score"], seconds + s
             prepared, s = timed(scorer.prepare, batch)
@@ -292,6 +320,8 @@ def format_table(rows: Sequence[MetricRow]) -> str:
 
 def score_cases(args: argparse.Namespace) -> int:
     """Entry point of ``score-cases``; returns 0 when every value matches, 1 otherwise."""
+    from explorevla_rl.scenes.reference import load_cases
+
     cases = list(load_cases(args.file))
     if not cases:
         raise ValueError(f"{args.file}: no cases found (expected one JSON object per line)")

@@ -48,9 +48,18 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.scoring import metrics as M
 from explorevla_rl.scoring import pipeline
 from explorevla_rl.scoring.collector import collector_paused
+from explorevla_rl.scoring.parallel import PARALLEL
 from explorevla_rl.scoring.pipeline import Rows, Setup, cat
-from explorevla_rl.scoring.validity import InvalidReason, proposal_reasons, raise_invalid
-from explorevla_rl.scoring.workers import ScoringProcesses, scene_fields, scene_view, to_wire
+from explorevla_rl.scoring.validity import (
+    InvalidReason,
+    check_prev_proposals,
+    check_proposals,
+    prev_reasons,
+    proposal_reasons,
+    raise_invalid,
+)
+from explorevla_rl.scoring.workers import CALL_TIMEOUT_S, ScoringProcesses, scene_fields, scene_view, to_wire
+from explorevla_rl.validation import check_number
 
 __all__ = ["V1_KEYS", "V2_KEYS", "InvalidReason", "PDMScorer", "PreparedScenes"]
 
@@ -70,8 +79,6 @@ V2_KEYS = (
     "epdms",
     "score",
 )
-#: how ``num_workers > 1`` run: threads of this process, or worker processes (CPU; `workers.py`)
-PARALLEL = ("threads", "processes")
 #: fewest rows per concurrent span worth a thread (below it, one span is faster)
 MIN_ROWS_PER_WORKER = 1024
 #: fewest rows per share worth a worker process (processes do not contend for one interpreter, so
@@ -130,6 +137,9 @@ class PDMScorer:
         parallel: ``"threads"`` (of this process) or ``"processes"`` (``num_workers - 1`` worker processes
             beside this one, started on first use, one core each: up to twice as fast on two cores for
             batches of thousands of rows; CPU only, `close` stops them).
+        worker_timeout_s: with ``parallel="processes"``, seconds a worker process may take to answer its
+            share of one call (``None``: no limit); past it the call raises `TimeoutError` and the processes
+            are stopped (a stopped or stuck worker cannot hang a call).
         return_internals: also return ``states`` [B, G, 41, 11], ``ego_areas`` [B, G, 41, 3],
             ``progress_raw``, ``reference_progress_raw``, ``collision_time_idx``, ``ttc_time_idx``
             (inf = none), ``comfort_flags`` [B, G, 6] (v1) and ``prev_states`` (v2 with previous proposals).
@@ -163,6 +173,7 @@ class PDMScorer:
         chunk_size: int = 4096,
         num_workers: int = 1,
         parallel: str = "threads",
+        worker_timeout_s: float | None = CALL_TIMEOUT_S,
         return_internals: bool = False,
     ) -> None:
         if version not in ("v1", "v2"):
@@ -177,12 +188,14 @@ class PDMScorer:
             raise ValueError(f"num_workers must be a positive number of threads, got {num_workers}")
         if parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
+        check_number("worker_timeout_s", worker_timeout_s, gt=0, optional=True, hint="seconds, or None")
         self.version = version
         self.human_filter = bool(human_filter)
         self.strict = bool(strict)
         self.chunk_size = int(chunk_size)
         self.num_workers = int(num_workers)
         self.parallel = parallel
+        self.worker_timeout_s = None if worker_timeout_s is None else float(worker_timeout_s)
         self.return_internals = bool(return_internals)
         self._pool: ScoringProcesses | None = None
         self._warned_daemon = False
@@ -219,11 +232,7 @@ class PDMScorer:
                 )
             if scenes.batch_dims == 0:
                 scenes = stack_scenes([scenes])
-        if not isinstance(proposals, torch.Tensor) or proposals.ndim != 4:
-            shape = (
-                tuple(proposals.shape) if isinstance(proposals, torch.Tensor) else type(proposals).__name__
-            )
-            raise ValueError(f"proposals must be a tensor [B, G, P, 3] (rear-axle frame), got {shape}")
+        check_proposals(proposals)
         B, G = proposals.shape[:2]
         device = proposals.device
         if prepared is None and scenes.batch_size[0] != B:
@@ -233,14 +242,13 @@ class PDMScorer:
             )
         if prepared is not None:
             scene_index = self._check_prepared(prepared, scene_index, B, device)
-        if prev_proposals is not None and tuple(prev_proposals.shape[:2]) != (B, G):
-            raise ValueError(
-                f"prev_proposals must be [B={B}, G={G}, P, 3], got {tuple(prev_proposals.shape)}"
-            )
+        check_prev_proposals(prev_proposals, B, G)
         if prepared is None and scenes.ego_pose.device != device:
             scenes = scenes.to(device)
         proposals = proposals.to(torch.float64)
         reason = proposal_reasons(proposals)  # [B, G]
+        if prev_proposals is not None and self.version == "v2":  # v1 has no EC: it reads none of them
+            reason = prev_reasons(prev_proposals.to(device), reason)
         if self.strict and bool((reason != InvalidReason.OK).any()):
             raise_invalid(reason)
         N = B * G
@@ -261,7 +269,7 @@ class PDMScorer:
         else:
             flat = proposals.new_zeros(N, 1, 3)
         prev_flat = None
-        if prev_proposals is not None and prev_proposals.shape[-1] == 3 and prev_proposals.ndim == 4:
+        if prev_proposals is not None:
             prev_flat = prev_proposals.to(device=device, dtype=torch.float64).reshape(N, -1, 3)
         times = (float(interval_s), float(prev_interval_s))
         if prepared is None:
@@ -365,7 +373,7 @@ class PDMScorer:
                 self._warned_daemon = True
             return None
         if self._pool is None:
-            self._pool = ScoringProcesses(self.num_workers - 1)
+            self._pool = ScoringProcesses(self.num_workers - 1, timeout_s=self.worker_timeout_s)
         return self._pool
 
     def _config(self) -> tuple:
@@ -392,11 +400,17 @@ class PDMScorer:
                 parts = [local()]
             finally:
                 torch.set_num_threads(threads)
+        except BaseException:
+            self.close()  # a worker that died before it got its request, or a failure here: start afresh
+            raise
         finally:
             answers, error = [], None
-            for worker in range(sent):
+            for worker in range(sent if self._pool is pool else 0):
                 try:
                     answers.append(pool.receive(worker))
+                except TimeoutError as exc:  # unresponsive: stopped below with the others, unread
+                    error = error or exc
+                    break
                 except RuntimeError as exc:  # every answer is read before raising (no stale answers)
                     error = error or exc
             if error is not None:

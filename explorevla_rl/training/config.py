@@ -26,13 +26,17 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
+from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
+from explorevla_rl.validation import check_number
 
+#: the reward recipes of the paper's Table 5 (`training.builders.build_reward`); any term name works too
 REWARDS = ("safety_gated", "pdms", "bonus")
 PDM_VERSIONS = ("v1", "v2")
 KL_ESTIMATORS = ("k3", "analytic")
 ADVANTAGE_SCALES = ("group", "batch", "none")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 COLLECTOR_BACKENDS = ("process", "ray")
+ENVS = ("scene_replay", "closed_loop")
 
 
 @dataclass
@@ -56,8 +60,11 @@ class GRPOConfig:
     scenes: str = "runs/grpo_navsim/scenes"  #: dataset directory (`SceneDataset`)
     stage1_checkpoint: str = "runs/grpo_navsim/stage1"  #: `world_model.load_checkpoint` path
     out_dir: str = "runs/grpo"  #: checkpoints, logs and the final summary go here
-    train_split: str = "train"
-    eval_split: str = "test"
+    train_split: str = "train"  #: dataset split GRPO samples its scenes from
+    eval_split: str = "test"  #: split scored before, during (eval_every) and after training
+    #: "scene_replay": one step per scene (the paper); "closed_loop": episodes in the closed-loop world
+    #: (`explorevla_rl.training.closed_loop_grpo`)
+    env: str = "scene_replay"
     # ---- sampling
     group_size: int = defaults.GROUP_SIZE  #: G trajectories per scene
     batch_size: int = 4 * defaults.GROUP_SIZE  #: rows per collection (scenes x G)
@@ -65,17 +72,17 @@ class GRPOConfig:
     steps: int = 100  #: collections (each followed by `epochs` passes of minibatch updates)
     epochs: int = 1  #: K passes over each collection
     # ---- optimisation
-    learning_rate: float = defaults.STAGE2_LR
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    clip_epsilon: float = defaults.CLIP_EPSILON
+    learning_rate: float = defaults.STAGE2_LR  #: AdamW learning rate
+    weight_decay: float = 0.0  #: AdamW weight decay
+    max_grad_norm: float = 1.0  #: gradients are clipped to this global norm
+    clip_epsilon: float = defaults.CLIP_EPSILON  #: PPO-style clip range of the importance ratio
     clip_epsilon_high: float | None = None  #: asymmetric upper clip (DAPO); None = clip_epsilon
-    kl_coef: float = defaults.KL_COEF
-    kl_estimator: str = "k3"
+    kl_coef: float = defaults.KL_COEF  #: weight beta of the KL penalty to the reference policy (0: none)
+    kl_estimator: str = "k3"  #: "k3" (sampled estimate) or "analytic" (Gaussian KL)
     advantage_scale: str = "group"  #: "group" (GRPO), "none" (Dr. GRPO) or "batch"
     # ---- LoRA
-    lora_rank: int = defaults.LORA_RANK
-    lora_alpha: float = defaults.LORA_ALPHA
+    lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
+    lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
     lora_target_modules: tuple[str, ...] | None = None  #: None = the model's default list
     train_head: bool = True  #: also train the trajectory head
     #: floor on the policy's log_std (per coordinate, before exp); None keeps the stage-1 model's own
@@ -83,19 +90,24 @@ class GRPOConfig:
     #: of nats per update; below the floor log_std gets no gradient (only the mean trains there)
     min_log_std: float | None = None
     # ---- reward
-    reward: str = "safety_gated"  #: "safety_gated" (PDMS + gated bonus), "pdms" or "bonus"
-    pdm_version: str = "v1"
-    safety_delta: float = defaults.SAFETY_DELTA
-    bonus_weight: float = defaults.BONUS_WEIGHT
+    #: "safety_gated" (PDMS + gated bonus), "pdms", "bonus" (bonus alone, PDMS logged), any reward-term
+    #: name (`explorevla_rl.rewards.available_reward_terms`: built-ins and installed plug-ins) or an
+    #: import path "pkg.mod:Name"; None: only the reward_terms
+    reward: str | None = "safety_gated"
+    #: more terms added to the reward, each "NAME[:WEIGHT]" (weight 1 by default): R = reward + sum w_i t_i
+    reward_terms: tuple[str, ...] = ()
+    pdm_version: str = "v1"  #: NAVSIM scorer of the reward and of evaluation: "v1" (PDMS) or "v2" (EPDMS)
+    safety_delta: float = defaults.SAFETY_DELTA  #: the bonus counts only where PDMS > delta
+    bonus_weight: float = defaults.BONUS_WEIGHT  #: lambda: the weight of the exploration bonus
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
     checkpoint_every: int = 10  #: write ``out_dir/checkpoints/last.pt`` every so many steps (0: at the end)
-    logger: str = "csv"
-    exp_name: str = "grpo"
+    logger: str = "csv"  #: TorchRL logger under out_dir/logs: "csv", "tensorboard", "wandb" or "none"
+    exp_name: str = "grpo"  #: experiment name of the logger
     progress: bool = True  #: tqdm progress bar
     # ---- run control
-    seed: int = 0
+    seed: int = 0  #: seeds the scene draws, the sampling noise and the minibatch order
     device: str = "auto"  #: "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     resume: bool = False  #: continue from ``out_dir/checkpoints/last.pt`` when it exists
     stop_after: int | None = None  #: stop this invocation after so many steps (resume later)
@@ -109,6 +121,8 @@ class GRPOConfig:
     def __post_init__(self) -> None:
         if isinstance(self.lora_target_modules, list):
             self.lora_target_modules = tuple(self.lora_target_modules)
+        if isinstance(self.reward_terms, list):
+            self.reward_terms = tuple(self.reward_terms)
         _positive_int(self, "group_size", "steps", "epochs", "batch_size", "minibatch_size", "lora_rank")
         if self.group_size < 2:
             raise ValueError(f"group_size={self.group_size}: a group of one trajectory has zero advantage; "
@@ -127,28 +141,19 @@ class GRPOConfig:
                              f"{self.batch_size}; "
                              f"set minibatch_size to a divisor of {self.batch_size} that is a multiple of "
                              f"{self.group_size}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate={self.learning_rate} must be > 0 (the paper uses "
-                             f"{defaults.STAGE2_LR})")
+        check_number("learning_rate", self.learning_rate, gt=0, hint=f"the paper uses {defaults.STAGE2_LR}")
         for name in ("weight_decay", "kl_coef", "bonus_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
-        if not self.max_grad_norm > 0:
-            raise ValueError(f"max_grad_norm={self.max_grad_norm} must be > 0")
+            check_number(name, getattr(self, name), ge=0)
+        check_number("max_grad_norm", self.max_grad_norm, gt=0)
         for name in ("clip_epsilon", "clip_epsilon_high"):
-            value = getattr(self, name)
-            if value is not None and not 0 < value < 1:
-                raise ValueError(f"{name}={value} must lie in (0, 1) (the paper uses "
-                                 f"{defaults.CLIP_EPSILON})")
-        if not 0 <= self.safety_delta <= 1:
-            raise ValueError(f"safety_delta={self.safety_delta} must lie in [0, 1]: it is a PDM score "
-                             "threshold")
-        if self.min_log_std is not None and not -20.0 <= self.min_log_std <= 2.0:
-            raise ValueError(f"min_log_std={self.min_log_std} is not a plausible log standard deviation; "
-                             "use a value in [-20, 2] (e.g. -1.5: a 0.22 m std) or None")
-        if self.lora_alpha <= 0:
-            raise ValueError(f"lora_alpha={self.lora_alpha} must be > 0")
-        _choice(self, "reward", REWARDS)
+            check_number(name, getattr(self, name), gt=0, lt=1, optional=name == "clip_epsilon_high",
+                         hint=f"the paper uses {defaults.CLIP_EPSILON}")
+        check_number("safety_delta", self.safety_delta, ge=0, le=1, hint="it is a PDM score threshold")
+        check_number("min_log_std", self.min_log_std, ge=-20.0, le=2.0, optional=True,
+                     hint="a plausible log standard deviation (e.g. -1.5: a 0.22 m std), or None")
+        check_number("lora_alpha", self.lora_alpha, gt=0)
+        _choice(self, "env", ENVS)
+        _check_reward(self)
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
@@ -193,6 +198,7 @@ class GRPOConfig:
         out = dataclasses.asdict(self)
         if out["lora_target_modules"] is not None:
             out["lora_target_modules"] = list(out["lora_target_modules"])
+        out["reward_terms"] = list(out["reward_terms"])
         return out
 
     @classmethod
@@ -212,6 +218,24 @@ def _positive_int(config: GRPOConfig, *names: str) -> None:
         value = getattr(config, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}={value!r} must be a positive integer")
+
+
+def _check_reward(config: GRPOConfig) -> None:
+    """``reward`` and every ``reward_terms`` name must be a recipe, a known term or an import path."""
+    if config.reward is None and not config.reward_terms:
+        raise ValueError("reward=None needs reward_terms (e.g. ('pdm:1.0', 'lane_centering:0.1')); or set "
+                         f"reward to one of {REWARDS} or a reward-term name")
+    recipes = {name: "recipe" for name in REWARDS}
+    specs = [("reward", config.reward)] if config.reward is not None else []
+    specs += [("reward_terms", spec) for spec in config.reward_terms]
+    for field_name, spec in specs:
+        if not isinstance(spec, str):
+            raise ValueError(f"{field_name} holds {spec!r}; reward terms are named by str (NAME[:WEIGHT])")
+        name = parse_term_spec(spec)[0] if field_name == "reward_terms" else spec
+        try:
+            check_reward_name(name, extra=recipes)
+        except LookupError as err:
+            raise ValueError(f"{field_name}: {err}") from None
 
 
 def _choice(config: GRPOConfig, name: str, allowed: tuple[str, ...]) -> None:

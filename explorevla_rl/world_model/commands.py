@@ -20,9 +20,32 @@ from pathlib import Path
 
 __all__ = ["register"]
 
+#: `config.TOKENIZER_PRESETS`'s names (listed here so that building the parser imports no torch; a test
+#: keeps both equal)
+TOKENIZER_PRESET_NAMES = ("default", "fine")
+TOKENIZER_PRESET_HELP = (
+    "the small preset's tokenizer: default (16 x 16 patches, 4 x 7 tokens, K=256) or fine (8 x 8 patches, "
+    "8 x 14 tokens, K=1024, residual blocks, squared error: keeps lane markings and most agents, several "
+    "times slower to train; TokenizerConfig.fine) (default %(default)s)"
+)
+
+
+def _tokenizer_config(args: argparse.Namespace):
+    """The `TokenizerConfig` of ``--preset`` and ``--tokenizer-preset``."""
+    from explorevla_rl.world_model.config import TokenizerConfig
+
+    if args.preset == "paper":
+        if args.tokenizer_preset != "default":
+            raise ValueError(
+                f"--tokenizer-preset {args.tokenizer_preset} is a preset of the small 64 x 112 frames; "
+                "with --preset paper leave it out"
+            )
+        return TokenizerConfig.paper()
+    return TokenizerConfig.preset(args.tokenizer_preset)
+
 
 def _stage1_config(args: argparse.Namespace):
-    from explorevla_rl.world_model.config import Stage1Config
+    from explorevla_rl.world_model.config import ModelConfig, Stage1Config
 
     overrides = {
         k: v
@@ -34,15 +57,17 @@ def _stage1_config(args: argparse.Namespace):
             "tokenizer_steps": args.tokenizer_steps,
             "seed": args.seed,
             "device": args.device,
-            "tokenizer_checkpoint": args.tokenizer,
+            "tokenizer_checkpoint": args.tokenizer_checkpoint,
             "counterfactuals_per_scene": args.counterfactuals,
         }.items()
         if v is not None
     }
     common = dict(resume=args.resume, progress=not args.no_progress)
+    tokenizer = _tokenizer_config(args)
     if args.preset == "paper":
         return Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
-    return Stage1Config(scenes=args.scenes, out=args.out, **common, **overrides)
+    return Stage1Config(scenes=args.scenes, out=args.out, model=ModelConfig(tokenizer=tokenizer), **common,
+                        **overrides)
 
 
 def _train_stage1(args: argparse.Namespace) -> int:
@@ -61,7 +86,6 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
 
     from explorevla_rl.scenes import SceneDataset
     from explorevla_rl.world_model.checkpoint import save_tokenizer
-    from explorevla_rl.world_model.config import TokenizerConfig
     from explorevla_rl.world_model.data import load_scene_arrays
     from explorevla_rl.world_model.tokenizer_training import (
         counterfactual_frames,
@@ -71,7 +95,7 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
     )
 
     torch.set_num_threads(args.threads)
-    config = TokenizerConfig.paper() if args.preset == "paper" else TokenizerConfig()
+    config = _tokenizer_config(args)
     train = load_scene_arrays(args.scenes, split="train")
     test = load_scene_arrays(args.scenes, split="test")
     rgb, depth = training_frames(train)
@@ -154,7 +178,7 @@ def _sample_futures(args: argparse.Namespace) -> int:
     if args.shifts:  # the counterfactual rows: rendered again, so synthetic scenes only
         ds = SceneDataset(args.scenes, split=args.split)
         if ds.sources[int(part.indices[0])] != "synthetic":
-            raise SystemExit("sample-futures --shifts needs synthetic scenes (pass --shifts with no value)")
+            raise ValueError("sample-futures --shifts needs synthetic scenes (pass --shifts with no value)")
         scenes = [ds[int(part.indices[0])]]
     png = plot_future_samples(model, part, args.out, num_rows=args.rows, scenes=scenes, shifts_m=args.shifts)
     print(png)
@@ -179,25 +203,32 @@ def _eval_world_model(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the world-model commands to the ``explorevla-rl`` parser."""
+    preset_default = "default: the --preset's (Stage1Config, or Stage1Config.paper)"
     p = subparsers.add_parser("train-tokenizer", help="train the LFQ image tokenizer (RGB + depth)")
-    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory (train/test splits)")
     p.add_argument("--out", type=Path, required=True, help="tokenizer checkpoint directory")
-    p.add_argument("--preset", choices=("small", "paper"), default="small")
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--preset", choices=("small", "paper"), default="small",
+                   help="small: the CPU-scale tokenizer; paper: 256x448 images, K=8192 (default %(default)s)")
+    p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESET_NAMES), default="default",
+                   help=TOKENIZER_PRESET_HELP)
+    p.add_argument("--steps", type=int, default=300, help="optimizer steps (default %(default)s)")
+    p.add_argument("--batch-size", type=int, default=16, help="frames per step (default %(default)s)")
+    p.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate (default %(default)s)")
     p.add_argument(
         "--counterfactuals",
         type=int,
         default=0,
         help="futures per train scene rendered along counterfactual trajectories, added to the training "
-        "frames (synthetic scenes only)",
+        "frames (synthetic scenes only; default %(default)s)",
     )
-    p.add_argument("--checkpoint-every", type=int, default=0, help="also save the tokenizer every N steps")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="also save the tokenizer every N steps (default %(default)s: only at the end)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seeds initialisation and batches (default %(default)s)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device: cpu, cuda, cuda:1, ... (default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_tokenizer)
 
     p = subparsers.add_parser("train-stage1", help="stage 1: tokenizer, world-model pre-training, SFT")
@@ -207,35 +238,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--preset",
         choices=("small", "paper"),
         default="small",
-        help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5",
+        help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5 (default %(default)s)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
-    p.add_argument("--tokenizer", type=Path, default=None, help="use this tokenizer checkpoint")
-    p.add_argument("--pretrain-steps", type=int, default=None)
-    p.add_argument("--sft-steps", type=int, default=None)
-    p.add_argument("--tokenizer-steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESET_NAMES), default="default",
+                   help=TOKENIZER_PRESET_HELP)
+    p.add_argument("--tokenizer-checkpoint", "--tokenizer", dest="tokenizer_checkpoint", type=Path,
+                   default=None, metavar="DIR",
+                   help="start from this tokenizer (a train-tokenizer output of the same preset) instead of "
+                   "training one")
+    p.add_argument("--pretrain-steps", type=int, default=None,
+                   help=f"world-model pre-training steps (future-frame tokens; {preset_default})")
+    p.add_argument("--sft-steps", type=int, default=None,
+                   help=f"supervised fine-tuning steps of the trajectory head ({preset_default})")
+    p.add_argument("--tokenizer-steps", type=int, default=None,
+                   help=f"tokenizer steps when no --tokenizer-checkpoint is given ({preset_default})")
+    p.add_argument("--batch-size", type=int, default=None, help=f"scenes per step ({preset_default})")
+    p.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate ({preset_default})")
     p.add_argument(
         "--counterfactuals",
         type=int,
         default=None,
-        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only)",
+        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only; "
+        f"{preset_default})",
     )
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--device", default=None)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"seeds initialisation and batches ({preset_default})")
+    p.add_argument("--device", default=None,
+                   help=f"torch device: cpu, cuda, cuda:1, ... ({preset_default})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_stage1)
 
     p = subparsers.add_parser(
         "analyze-bonus", help="the paper's Table 3: bonus of speed vs direction changes"
     )
-    p.add_argument("--scenes", type=Path, required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
     p.add_argument("--json", type=Path, default=None, help="write the table as JSON here")
     p.add_argument("--plot", type=Path, default=None, help="write the bonus-vs-L2 scatter plot (png) here")
-    p.add_argument("--split", default="test")
-    p.add_argument("--scene-type", default="straight")
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
+    p.add_argument("--scene-type", default="straight",
+                   help="scenes of this type are perturbed (the synthetic world's road types: straight, "
+                   "curve, intersection, merge; default %(default)s)")
     p.add_argument(
         "--signal",
         choices=("entropy", "entropy_gain"),
@@ -243,18 +287,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="bonus from the plain mean token entropy (default: the paper's eq. 5-6, what GRPO uses) or "
         "from the entropy gain over the model's own plan; the table shows both",
     )
-    p.add_argument("--samples-per-scene", type=int, default=4)
-    p.add_argument("--max-scenes", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--samples-per-scene", type=int, default=4,
+                   help="perturbations of each kind per scene (default %(default)s)")
+    p.add_argument("--max-scenes", type=int, default=None, metavar="N",
+                   help="use only the first N scenes of that type (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the perturbations (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_analyze_bonus)
 
     p = subparsers.add_parser("sample-futures", help="picture: current, true and predicted future frames")
-    p.add_argument("--scenes", type=Path, required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
     p.add_argument("--out", type=Path, required=True, help="png path")
-    p.add_argument("--split", default="test")
-    p.add_argument("--rows", type=int, default=4)
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
+    p.add_argument("--rows", type=int, default=4, help="scenes shown, one per row (default %(default)s)")
     p.add_argument(
         "--shifts",
         type=float,
@@ -263,8 +309,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="counterfactual rows for the first scene: the expert trajectory shifted sideways by these "
         "metres (left > 0), true render beside prediction (synthetic scenes; no value: none)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--seed", type=int, default=0, help="seeds which scenes are picked (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_sample_futures)
 
     p = subparsers.add_parser(
@@ -275,7 +321,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=Path, required=True, help="synthetic scene dataset directory")
     p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
     p.add_argument("--json", type=Path, default=None, help="write the results (and the dataset used) here")
-    p.add_argument("--split", default="test")
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
     p.add_argument(
         "--max-scenes",
         type=int,
@@ -283,6 +329,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the first N scenes of the split (the main job's dataset has 40 test scenes: generate one "
         "with >= N, e.g. scenes generate --num-scenes 500)",
     )
-    p.add_argument("--steps", type=int, default=8, help="MaskGIT decoding steps of the predicted futures")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=int, default=8,
+                   help="MaskGIT decoding steps of the predicted futures (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_eval_world_model)

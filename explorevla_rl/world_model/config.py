@@ -1,8 +1,10 @@
 """Validated configuration dataclasses of the world model: tokenizer, unified model, stage-1 training.
 
-The defaults are small enough for a laptop CPU: 64 x 112 images, 8 x 8 patches (8 x 14 tokens per frame,
-enough to keep lane markings and distant agents), a 1024-code LFQ codebook (the package ships trained
-weights for this tokenizer, `explorevla_rl.world_model.pretrained`), a 4-layer d=128 transformer. The
+The defaults are small enough to train on a laptop CPU in minutes: 64 x 112 images, 16 x 16 patches as
+in the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer.
+`TokenizerConfig.fine` is the finer tokenizer of the same frames (8 x 8 patches: 8 x 14 tokens, K = 1024,
+residual blocks, squared-error reconstruction), which keeps lane markings and most agents but takes longer
+to train (train it once with ``train-tokenizer --tokenizer fine`` and pass it to stage 1). The
 ``paper()`` presets hold the paper's scale (256 x 448 images, 16 x 16 patches, K = 8192, stage-1
 learning rate 3e-5), read from `explorevla_rl.defaults`.
 
@@ -10,6 +12,8 @@ Example:
     >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
     >>> tok = TokenizerConfig()
     >>> tok.tokens_hw, tok.codebook_size
+    ((4, 7), 256)
+    >>> TokenizerConfig.fine().tokens_hw, TokenizerConfig.fine().codebook_size
     ((8, 14), 1024)
     >>> ModelConfig.paper().tokenizer.tokens_hw
     (16, 28)
@@ -23,23 +27,48 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.validation import check_number
 
-__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "config_from_dict"]
+__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config", "config_from_dict"]
+
+
+#: upper bounds of the integer sizes: far above any model this library builds; a config beyond them is a
+#: damaged or crafted file (building the model loops over some of them, even on the meta device)
+MAX_SIZES = {"dim": 1 << 16, "num_layers": 1024, "num_heads": 1024, "num_frames": 256, "state_dim": 4096,
+             "num_poses": 4096, "text_len": 1 << 16, "image_side": 1 << 14, "codebook_size": 1 << 24,
+             "channels": 1 << 16}
+
+
+def _sizes(owner: str, **values: tuple[int, int]) -> None:
+    """Each ``name=(value, limit)`` an int in ``[1, limit]``, refused by name otherwise."""
+    for name, (value, limit) in values.items():
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= limit:
+            raise ValueError(f"{owner}.{name} must be an integer in [1, {limit}], got {value!r}")
 
 
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
-        if not value > 0:
-            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+        check_number(f"{owner}.{name}", value, gt=0)
 
 
-#: what a tokenizer config saved before ``architecture`` existed was built with
-_LEGACY_TOKENIZER = {"architecture": "conv", "space_to_depth": 1, "l1_weight": 1.0, "mse_weight": 0.0}
+def _non_negative(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        check_number(f"{owner}.{name}", value, ge=0)
+
+
+#: the named tokenizer presets of the synthetic world's 64 x 112 frames (``--tokenizer NAME`` of
+#: train-tokenizer, train-stage1 and the main job): the fields each changes from `TokenizerConfig`'s defaults
+TOKENIZER_PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "fine": {"downsample": 8, "codebook_size": 1024, "base_channels": 32, "max_channels": 128,
+             "space_to_depth": 2, "architecture": "residual", "l1_weight": 0.0, "mse_weight": 10.0},
+}
 
 
 @dataclass
@@ -51,7 +80,7 @@ class TokenizerConfig:
     resolution), then each further factor 2 is one stride-2 stage; the latent grid is
     ``image_hw / downsample``. ``architecture`` ``"residual"`` uses residual blocks (a per-pixel channel
     norm, SiLU, two 3 x 3 convolutions: a patch's code depends on its neighbourhood only), ``"conv"`` the
-    single convolution blocks (with GroupNorm) of earlier checkpoints. Depth in
+    single convolution blocks with GroupNorm (the default). Depth in
     metres is clipped to ``[depth_min_m, depth_max_m]`` and log-normalized to [-1, 1] before encoding.
 
     Reconstruction loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error (in [-1, 1] units). The squared
@@ -62,43 +91,55 @@ class TokenizerConfig:
     Example:
         >>> cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
         >>> cfg.tokens_hw, cfg.tokens_per_frame, cfg.codebook_bits, cfg.num_stages
-        ((2, 4), 8, 4, 2)
+        ((2, 4), 8, 4, 3)
         >>> TokenizerConfig(image_hw=(20, 32), downsample=8)
         Traceback (most recent call last):
         ...
         ValueError: TokenizerConfig.image_hw (20, 32) must be divisible by downsample 8
-        >>> TokenizerConfig.from_dict({"downsample": 16}).architecture  # saved before the field existed
-        'conv'
+        >>> TokenizerConfig.preset("fine").architecture, TokenizerConfig.preset("default").architecture
+        ('residual', 'conv')
     """
 
     image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
-    downsample: int = 8
-    codebook_size: int = 1024
-    base_channels: int = 32
-    max_channels: int = 128
-    space_to_depth: int = 2
-    architecture: str = "residual"
+    downsample: int = 16
+    codebook_size: int = 256
+    base_channels: int = 8
+    max_channels: int = 64
+    space_to_depth: int = 1
+    architecture: str = "conv"
     depth_min_m: float = 1.0
     depth_max_m: float = 100.0
     entropy_loss_weight: float = 0.1
     commitment_loss_weight: float = 0.25
-    l1_weight: float = 0.0
-    mse_weight: float = 10.0
+    l1_weight: float = 1.0
+    mse_weight: float = 0.0
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TokenizerConfig:
-        """From ``dataclasses.asdict`` (a checkpoint's JSON); configs saved before ``architecture`` existed
-        get the values they were built with."""
-        values = dict(data)
-        if "architecture" not in values:
-            for name, value in _LEGACY_TOKENIZER.items():
-                values.setdefault(name, value)
-        return cls(**values)
+    def preset(cls, name: str, **overrides: Any) -> TokenizerConfig:
+        """The named preset of `TOKENIZER_PRESETS` (``"default"``, ``"fine"``) with ``overrides``."""
+        if name not in TOKENIZER_PRESETS:
+            raise ValueError(
+                f"unknown tokenizer preset {name!r}: expected one of {sorted(TOKENIZER_PRESETS)}"
+            )
+        return cls(**{**TOKENIZER_PRESETS[name], **overrides})
+
+    @classmethod
+    def fine(cls, **overrides: Any) -> TokenizerConfig:
+        """8 x 8 patches (8 x 14 tokens of a 64 x 112 frame), K = 1024, residual blocks after a 2 x 2
+        space-to-depth, squared-error reconstruction: keeps lane markings and most agents that the default
+        16 x 16 patches lose (measured in benchmarks/results/world_model.md), at several times the training
+        cost."""
+        return cls.preset("fine", **overrides)
 
     def __post_init__(self) -> None:
-        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
-        if len(self.image_hw) != 2:
+        if not isinstance(self.image_hw, tuple | list) or len(self.image_hw) != 2:
             raise ValueError(f"TokenizerConfig.image_hw must be (H, W), got {self.image_hw!r}")
+        side, channels = MAX_SIZES["image_side"], MAX_SIZES["channels"]
+        _sizes("TokenizerConfig", image_height=(self.image_hw[0], side), image_width=(self.image_hw[1], side),
+               codebook_size=(self.codebook_size, MAX_SIZES["codebook_size"]),
+               downsample=(self.downsample, side), space_to_depth=(self.space_to_depth, side),
+               base_channels=(self.base_channels, channels), max_channels=(self.max_channels, channels))
+        self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
         if self.codebook_size < 2 or self.codebook_size & (self.codebook_size - 1):
             raise ValueError(
                 "TokenizerConfig.codebook_size must be a power of two (LFQ uses log2 K bits), "
@@ -116,11 +157,9 @@ class TokenizerConfig:
             raise ValueError(
                 f"TokenizerConfig.architecture must be 'residual' or 'conv', got {self.architecture!r}"
             )
-        if min(self.l1_weight, self.mse_weight) < 0 or self.l1_weight + self.mse_weight == 0:
-            raise ValueError(
-                "TokenizerConfig.l1_weight and mse_weight must be >= 0 and not both 0, got "
-                f"{self.l1_weight}, {self.mse_weight}"
-            )
+        _non_negative("TokenizerConfig", l1_weight=self.l1_weight, mse_weight=self.mse_weight)
+        if self.l1_weight + self.mse_weight == 0:
+            raise ValueError("TokenizerConfig.l1_weight and mse_weight must not both be 0")
         for side in self.image_hw:
             if side % self.downsample:
                 raise ValueError(
@@ -132,6 +171,12 @@ class TokenizerConfig:
             base_channels=self.base_channels,
             max_channels=self.max_channels,
             depth_min_m=self.depth_min_m,
+            depth_max_m=self.depth_max_m,
+        )
+        _non_negative(
+            "TokenizerConfig",
+            entropy_loss_weight=self.entropy_loss_weight,
+            commitment_loss_weight=self.commitment_loss_weight,
         )
         if not self.depth_max_m > self.depth_min_m:
             raise ValueError(
@@ -167,6 +212,36 @@ class TokenizerConfig:
             base_channels=64,
             max_channels=256,
         )
+
+
+def check_tokenizer_config(found: TokenizerConfig, expected: TokenizerConfig, *, source: object) -> None:
+    """Refuse a tokenizer (``found``, read from ``source``) whose config is not ``expected``, naming every
+    field that differs and the preset the tokenizer was trained with.
+
+    Example:
+        >>> check_tokenizer_config(TokenizerConfig(), TokenizerConfig(), source="tok")  # equal: no error
+        >>> check_tokenizer_config(TokenizerConfig.fine(), TokenizerConfig(), source="tok")
+        Traceback (most recent call last):
+        ...
+        ValueError: tok: the tokenizer's config differs from ModelConfig.tokenizer in downsample
+        (tokenizer 8, model 16), codebook_size (1024, 256), ...; it is the 'fine' preset: build the model
+        with that preset (train-stage1 --tokenizer-preset fine, TokenizerConfig.preset('fine')) or train ...
+    """
+    if found == expected:
+        return
+    diffs = [(f.name, getattr(found, f.name), getattr(expected, f.name)) for f in dataclasses.fields(found)
+             if getattr(found, f.name) != getattr(expected, f.name)]
+    listed = ", ".join(f"{name} ({a!r}, {b!r})" if i else f"{name} (tokenizer {a!r}, model {b!r})"
+                       for i, (name, a, b) in enumerate(diffs))
+    presets = [name for name in TOKENIZER_PRESETS
+               if TokenizerConfig.preset(name, image_hw=found.image_hw) == found]
+    hint = (f"it is the {presets[0]!r} preset: build the model with that preset (train-stage1 "
+            f"--tokenizer-preset {presets[0]}, TokenizerConfig.preset({presets[0]!r}))"
+            if presets else "build the model with the tokenizer's config")
+    raise ValueError(
+        f"{source}: the tokenizer's config differs from ModelConfig.tokenizer in {listed}; {hint} or train a "
+        "tokenizer of the model's config (train-tokenizer)"
+    )
 
 
 @dataclass
@@ -211,7 +286,15 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.tokenizer, dict):
-            self.tokenizer = TokenizerConfig.from_dict(self.tokenizer)
+            self.tokenizer = TokenizerConfig(**self.tokenizer)
+        if not isinstance(self.tokenizer, TokenizerConfig):
+            raise ValueError(
+                f"ModelConfig.tokenizer must be a TokenizerConfig or its dict, got {self.tokenizer!r}"
+            )
+        _sizes("ModelConfig", **{name: (getattr(self, name), MAX_SIZES[name]) for name in (
+            "dim", "num_layers", "num_heads", "num_frames", "state_dim", "num_poses", "text_len")})
+        if not isinstance(self.pose_scale, tuple | list):
+            raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale!r}")
         self.pose_scale = tuple(float(v) for v in self.pose_scale)
         _positive(
             "ModelConfig",
@@ -232,10 +315,13 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.attn_implementation must be 'sdpa' or 'eager', got {self.attn_implementation!r}"
             )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
-        if len(self.pose_scale) != 3 or min(self.pose_scale) <= 0:
+        check_number("ModelConfig.dropout", self.dropout, ge=0.0, lt=1.0)
+        if len(self.pose_scale) != 3:
             raise ValueError(f"ModelConfig.pose_scale must be 3 positive numbers, got {self.pose_scale}")
+        for axis, scale in zip(("x", "y", "heading"), self.pose_scale):
+            check_number(f"ModelConfig.pose_scale ({axis})", scale, gt=0)
+        check_number("ModelConfig.log_std_min", self.log_std_min)
+        check_number("ModelConfig.log_std_max", self.log_std_max)
         if not self.log_std_min < self.log_std_max:
             raise ValueError("ModelConfig.log_std_min must be < log_std_max")
 
@@ -263,9 +349,9 @@ class Stage1Config:
     many rows of each batch also carry the image loss (the future frames, most of a step's cost, run for
     those rows only; the trajectory loss uses all); ``None``: every row.
 
-    Tokenizer: ``tokenizer_checkpoint`` if given; otherwise the tokenizer shipped with the package for
-    the model's `TokenizerConfig` (`explorevla_rl.world_model.pretrained`: the synthetic world's
-    64 x 112 tokenizer) unless ``retrain_tokenizer``; otherwise one is trained (``tokenizer_*``).
+    Tokenizer: ``tokenizer_checkpoint``, a directory written by ``train-tokenizer`` (`save_tokenizer`),
+    if given; its config must equal ``model.tokenizer`` (train it with the same preset). Otherwise one is
+    trained first (``tokenizer_*``, saved under ``out/tokenizer``).
 
     Example:
         >>> cfg = Stage1Config.paper(scenes="scenes", out="runs/stage1", sft_steps=0)
@@ -281,7 +367,6 @@ class Stage1Config:
     out: Path
     model: ModelConfig = field(default_factory=ModelConfig)
     tokenizer_checkpoint: Path | None = None
-    retrain_tokenizer: bool = False
     tokenizer_steps: int = 300
     tokenizer_batch_size: int = 8
     tokenizer_lr: float = 2e-3
@@ -324,15 +409,23 @@ class Stage1Config:
             tokenizer_lr=self.tokenizer_lr,
             checkpoint_every=self.checkpoint_every,
             log_every=self.log_every,
+            grad_clip=self.grad_clip,
+        )
+        _non_negative(
+            "Stage1Config",
+            weight_decay=self.weight_decay,
+            image_loss_weight=self.image_loss_weight,
+            traj_loss_weight=self.traj_loss_weight,
+            l1_weight=self.l1_weight,
+            counterfactual_max_angle_rad=self.counterfactual_max_angle_rad,
         )
         for name in ("tokenizer_steps", "pretrain_steps", "sft_steps", "calibration_scenes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Stage1Config.{name} must be >= 0, got {getattr(self, name)}")
         self.counterfactual_speed_range = tuple(float(v) for v in self.counterfactual_speed_range)
-        if not 0.0 <= self.counterfactual_fraction <= 1.0:
-            raise ValueError(
-                f"Stage1Config.counterfactual_fraction must be in [0, 1], got {self.counterfactual_fraction}"
-            )
+        for bound, factor in zip(("low", "high"), self.counterfactual_speed_range):
+            check_number(f"Stage1Config.counterfactual_speed_range ({bound})", factor, gt=0)
+        check_number("Stage1Config.counterfactual_fraction", self.counterfactual_fraction, ge=0.0, le=1.0)
         if min(self.counterfactuals_per_scene, self.counterfactual_max_angle_rad,
                self.counterfactual_max_shift_m) < 0:
             raise ValueError(
@@ -341,10 +434,8 @@ class Stage1Config:
             )
         if self.pretrain_steps + self.sft_steps == 0:
             raise ValueError("Stage1Config needs pretrain_steps + sft_steps > 0")
-        if min(self.rgb_loss_weight, self.depth_loss_weight, self.image_loss_weight) < 0:
-            raise ValueError(
-                "Stage1Config.image_loss_weight, rgb_loss_weight and depth_loss_weight must be >= 0"
-            )
+        _non_negative("Stage1Config", rgb_loss_weight=self.rgb_loss_weight,
+                      depth_loss_weight=self.depth_loss_weight)
         if self.sft_image_rows is not None and not 0 < self.sft_image_rows <= self.batch_size:
             raise ValueError(
                 f"Stage1Config.sft_image_rows must be in [1, batch_size={self.batch_size}] or None, got "

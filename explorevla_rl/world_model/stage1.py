@@ -2,8 +2,9 @@
 
 Reads top to bottom:
 
-1. load the train and test splits into memory; load the tokenizer (given, resumed, or the one shipped
-   for the model's `TokenizerConfig`) or train one; tokenize every frame once;
+1. load the train and test splits into memory; load the tokenizer (``tokenizer_checkpoint``, a
+   ``train-tokenizer`` output whose config must equal the model's, or resumed) or train one; tokenize
+   every frame once;
 2. pre-training (``pretrain_steps``): the ground-truth trajectory is the input, masked-token loss on the
    future RGB and depth tokens (cosine mask schedule); the plan head is not trained;
 3. SFT (``sft_steps``): the same image loss plus the trajectory loss of the plan queries
@@ -12,7 +13,8 @@ Reads top to bottom:
    metrics, save the final checkpoint.
 
 Every ``checkpoint_every`` steps the model (``model.safetensors`` + ``config.json``) and the trainer state
-(``trainer_state.pt``: optimizer, scheduler, step) are written atomically; ``resume=True`` continues from
+(optimizer, scheduler, step: safetensors + JSON, no pickle, `stage1_checkpoint`) are written atomically, the
+trainer state's manifest last; ``resume=True`` continues from them once the manifest vouches for all of
 them. Losses go to ``OUT/logs/stage1/scalars/*.csv`` (TorchRL ``CSVLogger``).
 
 Data parallel (``torchrun --nproc_per_node=W -m explorevla_rl.cli train-stage1 ...``): step s draws its
@@ -54,7 +56,7 @@ from explorevla_rl.world_model.checkpoint import (
     save_checkpoint,
     save_tokenizer,
 )
-from explorevla_rl.world_model.config import Stage1Config
+from explorevla_rl.world_model.config import Stage1Config, check_tokenizer_config
 from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
 from explorevla_rl.world_model.data import SceneArrays, TokenizedScenes, load_scene_arrays, tokenize_arrays
 from explorevla_rl.world_model.entropy import prefix_entropy
@@ -66,7 +68,12 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
-from explorevla_rl.world_model.pretrained import shipped_tokenizer_dir
+from explorevla_rl.world_model.stage1_checkpoint import (
+    TRAINER_MANIFEST,
+    has_trainer_state,
+    read_trainer_state,
+    write_trainer_state,
+)
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 from explorevla_rl.world_model.tokenizer_training import (
     fit_tokenizer,
@@ -83,7 +90,7 @@ __all__ = [
     "train_stage1",
 ]
 
-TRAINER_STATE = "trainer_state.pt"
+TRAINER_STATE = TRAINER_MANIFEST
 COUNTERFACTUALS = "counterfactuals.pt"
 
 
@@ -312,12 +319,6 @@ def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 
     return {"test_future_ce": ce / tokens, "test_future_token_acc": acc / tokens, "test_plan_ade_m": ade / n}
 
 
-def _save_trainer_state(path: Path, state: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def _counterfactual_tokens(
     config: Stage1Config, tokenizer: ImageTokenizer, train: SceneArrays, scenes: Sequence | None
 ) -> dict[str, torch.Tensor]:
@@ -434,13 +435,12 @@ def _train_stage1(
     tok_dir = out / "tokenizer"
     # rank 0's view of OUT decides for every rank (rank 0 may be writing there while the others look)
     resume_tokenizer = distributed.broadcast_object(config.resume and (tok_dir / CONFIG).is_file())
-    shipped = None if config.retrain_tokenizer else shipped_tokenizer_dir(mc.tokenizer)
     if config.tokenizer_checkpoint is not None:
-        tokenizer, tokenizer_source = load_tokenizer(config.tokenizer_checkpoint, device=device), "given"
+        tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
+        check_tokenizer_config(tokenizer.config, mc.tokenizer, source=config.tokenizer_checkpoint)
+        tokenizer_source = "given"
     elif resume_tokenizer:
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
-    elif shipped is not None:
-        tokenizer, tokenizer_source = load_tokenizer(shipped, device=device), "shipped"
     elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it
         rgb, depth = training_frames(train)
         with _lfq_local_statistics():
@@ -473,11 +473,7 @@ def _train_stage1(
     else:
         distributed.barrier()
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
-    if tokenizer.config != mc.tokenizer:
-        raise ValueError(
-            f"the tokenizer checkpoint's config {tokenizer.config} differs from "
-            f"ModelConfig.tokenizer {mc.tokenizer}"
-        )
+    check_tokenizer_config(tokenizer.config, mc.tokenizer, source=tok_dir)
     train_tokens = tokenize_arrays(tokenizer, train).to(device)
     cf = None
     if config.counterfactuals_per_scene > 0:  # rank 0 renders them into OUT; the others read them
@@ -490,10 +486,9 @@ def _train_stage1(
 
     # 2.-3. pre-training and SFT -----------------------------------------------------------------------
     total = config.pretrain_steps + config.sft_steps
-    state_path = out / TRAINER_STATE
-    if distributed.broadcast_object(config.resume and state_path.is_file() and (out / CONFIG).is_file()):
+    if distributed.broadcast_object(config.resume and has_trainer_state(out) and (out / CONFIG).is_file()):
+        trainer_state = read_trainer_state(out, map_location=device)  # verified before the model is read
         model, _ = load_checkpoint(out, device=device)
-        trainer_state = torch.load(state_path, map_location=device, weights_only=False)
     else:
         model, trainer_state = UnifiedModel(mc, tokenizer=tokenizer).to(device), None
     params = [p for p in model.parameters() if p.requires_grad]
@@ -525,9 +520,7 @@ def _train_stage1(
                 extra={"step": step, "total_steps": total, **extra},
                 extra_normalizers=others,
             )
-            _save_trainer_state(
-                state_path, {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
-            )
+            write_trainer_state(out, step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict())
         distributed.barrier()
 
     model.train()

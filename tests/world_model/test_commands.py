@@ -10,7 +10,7 @@ def test_world_model_commands_are_registered():
     args = parser.parse_args(
         ["analyze-bonus", "--scenes", "d", "--checkpoint", "c", "--json", "t.json", "--plot", "p.png"]
     )
-    assert str(args.json) == "t.json" and str(args.plot) == "p.png" and args.signal == "entropy_gain"
+    assert str(args.json) == "t.json" and str(args.plot) == "p.png" and args.signal == "entropy"
     args = parser.parse_args(["train-tokenizer", "--scenes", "d", "--out", "t"])
     assert args.steps == 300 and args.func.__name__ == "_train_tokenizer"
     args = parser.parse_args(["sample-futures", "--scenes", "d", "--checkpoint", "c", "--out", "f.png"])
@@ -46,3 +46,25 @@ def test_stage1_config_from_arguments(tmp_path):
 def test_missing_required_argument_exits():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train-stage1", "--scenes", "d"])
+
+
+def test_tokenizer_preset_and_checkpoint_flags(tmp_path):
+    from explorevla_rl.world_model.commands import _stage1_config, _tokenizer_config
+    from explorevla_rl.world_model.config import TokenizerConfig
+
+    parser = build_parser()
+    base = ["train-stage1", "--scenes", "d", "--out", "c"]
+    default = _stage1_config(parser.parse_args(base))
+    assert default.model.tokenizer == TokenizerConfig() and default.tokenizer_checkpoint is None
+    fine = _stage1_config(parser.parse_args([*base, "--tokenizer-preset", "fine", "--tokenizer-checkpoint",
+                                             str(tmp_path / "tok")]))
+    assert fine.model.tokenizer == TokenizerConfig.fine() and fine.tokenizer_checkpoint == tmp_path / "tok"
+    old_flag = _stage1_config(parser.parse_args([*base, "--tokenizer", "t"]))  # the earlier name of the flag
+    assert str(old_flag.tokenizer_checkpoint) == "t"
+    tok_args = parser.parse_args(["train-tokenizer", "--scenes", "d", "--out", "t",
+                                  "--tokenizer-preset", "fine"])
+    assert _tokenizer_config(tok_args) == TokenizerConfig.fine()
+    with pytest.raises(ValueError, match="--tokenizer-preset fine is a preset of the small 64 x 112 frames"):
+        _stage1_config(parser.parse_args([*base, "--preset", "paper", "--tokenizer-preset", "fine"]))
+    with pytest.raises(SystemExit):
+        parser.parse_args([*base, "--tokenizer-preset", "coarse"])

@@ -1,14 +1,18 @@
 import csv
+import dataclasses
+import json
+import pathlib
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers, read_extra
 from explorevla_rl.world_model.config import Stage1Config
 from explorevla_rl.world_model.data import SceneArrays, tokenize_arrays
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1 import TRAINER_STATE, stage1_loss, train_stage1
+from explorevla_rl.world_model.stage1 import stage1_loss, train_stage1
 
 from .conftest import tiny_config
 
@@ -86,7 +90,8 @@ def test_train_stage1_runs_logs_and_resumes(tmp_path):
     extra = read_extra(out)
     assert extra["complete"] and extra["step"] == 6 and "test_future_ce" in extra
     assert (out / "tokenizer" / "config.json").is_file()
-    assert torch.load(out / TRAINER_STATE, weights_only=False)["step"] == 6
+    assert json.loads((out / "trainer_state.json").read_text())["step"] == 6
+    assert not (out / "trainer_state.pt").exists()  # no pickle is written
     # resume with two more SFT steps: it continues at step 6 instead of starting over
     train_stage1(_config(tmp_path, sft_steps=5, resume=True), train_arrays=train, test_arrays=test)
     assert read_extra(out)["step"] == 8
@@ -125,25 +130,37 @@ def test_planning_only_config_needs_no_pretraining(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:calibration gave high bound")  # a 2-step model is not calibratable
-def test_stage1_loads_the_shipped_tokenizer_for_its_config(tmp_path, monkeypatch):
-    import explorevla_rl.world_model.stage1 as stage1_module
+def test_stage1_starts_from_a_given_tokenizer_checkpoint(tmp_path):
     from explorevla_rl.world_model.checkpoint import save_tokenizer
     from explorevla_rl.world_model.tokenizer import ImageTokenizer
 
     torch.manual_seed(5)
-    shipped = ImageTokenizer(tiny_config().tokenizer)
-    save_tokenizer(tmp_path / "shipped", shipped)
-    monkeypatch.setattr(stage1_module, "shipped_tokenizer_dir",
-                        lambda config: tmp_path / "shipped" if config == tiny_config().tokenizer else None)
+    given = ImageTokenizer(tiny_config().tokenizer)
+    save_tokenizer(tmp_path / "tok", given)
     train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
-    out = train_stage1(_config(tmp_path, pretrain_steps=1, sft_steps=1), train_arrays=train, test_arrays=test)
+    config = _config(tmp_path, pretrain_steps=1, sft_steps=1, tokenizer_checkpoint=tmp_path / "tok")
+    out = train_stage1(config, train_arrays=train, test_arrays=test)
     model, _ = load_checkpoint(out)
-    assert read_extra(out)["tokenizer_source"] == "shipped" and not (out / "tokenizer").exists()
-    for name, value in shipped.state_dict().items():
+    assert read_extra(out)["tokenizer_source"] == "given" and not (out / "tokenizer").exists()
+    for name, value in given.state_dict().items():  # the tokenizer is used as it is, not trained further
         torch.testing.assert_close(model.tokenizer.state_dict()[name], value)
-    again = train_stage1(_config(tmp_path, out=tmp_path / "retrained", pretrain_steps=1, sft_steps=1,
-                                 retrain_tokenizer=True), train_arrays=train, test_arrays=test)
-    assert read_extra(again)["tokenizer_source"] == "trained" and (again / "tokenizer").is_dir()
+    trained = train_stage1(_config(tmp_path, out=tmp_path / "trained", pretrain_steps=1, sft_steps=1),
+                           train_arrays=train, test_arrays=test)
+    assert read_extra(trained)["tokenizer_source"] == "trained" and (trained / "tokenizer").is_dir()
+
+
+def test_a_tokenizer_checkpoint_of_another_config_is_refused_naming_the_fields(tmp_path):
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+    other = dataclasses.replace(tiny_config().tokenizer, codebook_size=32)
+    save_tokenizer(tmp_path / "tok", ImageTokenizer(other))
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    with pytest.raises(ValueError, match=r"tok: the tokenizer's config differs from ModelConfig.tokenizer in "
+                                         r"codebook_size \(tokenizer 32, model 16\); build the model"):
+        train_stage1(_config(tmp_path, sft_steps=1, tokenizer_checkpoint=tmp_path / "tok"),
+                     train_arrays=train, test_arrays=test)
+    assert not (tmp_path / "ckpt" / "model.safetensors").exists()  # refused before any training
 
 
 def test_image_rows_limit_the_image_loss_to_the_first_rows():
@@ -165,3 +182,92 @@ def test_image_rows_limit_the_image_loss_to_the_first_rows():
     torch.testing.assert_close(loss(batch, 2)["traj_nll"], loss(batch, None)["traj_nll"])  # every row
     with pytest.raises(ValueError, match="sft_image_rows must be in"):
         Stage1Config(scenes="a", out="b", sft_image_rows=17)
+
+
+class _Payload:
+    """Unpickling this writes a marker file: what a crafted trainer state could do."""
+
+    def __init__(self, marker: pathlib.Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (pathlib.Path.write_text, (self.marker, "payload ran"))
+
+
+class _Killed(BaseException):
+    """A kill at a chosen instant (a BaseException: nothing on the way catches it)."""
+
+
+def _weights(out):
+    return load_file(str(out / "model.safetensors"))
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_resume_never_unpickles_a_trainer_state(tmp_path):
+    """A crafted ``trainer_state.pt`` in a stage-1 directory is refused by name, never unpickled."""
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path, sft_steps=1), train_arrays=train, test_arrays=test)
+    for name in ("trainer_state.json", "trainer_state.safetensors"):
+        (out / name).unlink(missing_ok=True)
+    marker = tmp_path / "marker"
+    torch.save({"step": 2, "optimizer": _Payload(marker), "scheduler": {}}, out / "trainer_state.pt")
+    with pytest.raises(ValueError, match=r"trainer_state\.pt is a pickle .* not loaded"):
+        train_stage1(_config(tmp_path, sft_steps=3, resume=True), train_arrays=train, test_arrays=test)
+    assert not marker.exists()
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_a_kill_between_model_and_trainer_state_is_refused_on_resume(tmp_path, monkeypatch):
+    """Killed after the step-4 model was written but before its trainer state: the directory holds a step-4
+    model and a step-2 optimizer; resuming would mix them, so it is refused naming both steps."""
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    calls = {"n": 0}
+    original = torch.optim.AdamW.state_dict
+
+    def state_dict_then_killed(self):  # the trainer state is read right after the model is saved
+        calls["n"] += 1
+        if calls["n"] == 2:  # the checkpoint of step 4
+            raise _Killed
+        return original(self)
+
+    monkeypatch.setattr(torch.optim.AdamW, "state_dict", state_dict_then_killed)
+    with pytest.raises(_Killed):
+        train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
+    monkeypatch.setattr(torch.optim.AdamW, "state_dict", original)
+    assert read_extra(tmp_path / "ckpt")["step"] == 4
+    with pytest.raises(ValueError, match=r"not one unit: trainer_state\.json was written at step 2, "
+                                         r"config\.json says step 4.*model\.safetensors, config\.json"):
+        train_stage1(_config(tmp_path, resume=True), train_arrays=train, test_arrays=test)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_resume_after_a_clean_kill_ends_with_the_uninterrupted_weights(tmp_path, monkeypatch):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    whole = train_stage1(_config(tmp_path / "whole"), train_arrays=train, test_arrays=test)
+    original = torch.optim.AdamW.step
+    steps = {"n": 0}
+
+    def step_then_killed(self, *args, **kwargs):  # killed in step 5, after the step-4 checkpoint
+        steps["n"] += 1
+        if steps["n"] == 5:
+            raise _Killed
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_killed)
+    with pytest.raises(_Killed):
+        train_stage1(_config(tmp_path / "cut"), train_arrays=train, test_arrays=test)
+    monkeypatch.setattr(torch.optim.AdamW, "step", original)
+    cut = train_stage1(_config(tmp_path / "cut", resume=True), train_arrays=train, test_arrays=test)
+    a, b = _weights(whole), _weights(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_an_edited_model_file_is_refused_on_resume(tmp_path):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    out = train_stage1(_config(tmp_path), train_arrays=train, test_arrays=test)
+    data = bytearray((out / "model.safetensors").read_bytes())
+    data[-1] ^= 0x01  # same size, one bit of one weight
+    (out / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"changed since the manifest: model\.safetensors \("):
+        train_stage1(_config(tmp_path, sft_steps=4, resume=True), train_arrays=train, test_arrays=test)

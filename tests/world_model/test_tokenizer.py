@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from vector_quantize_pytorch import LFQ
@@ -78,16 +80,29 @@ def test_space_to_depth_and_residual_blocks_keep_the_token_grid():
         TokenizerConfig(image_hw=(16, 32), downsample=8, space_to_depth=8)
 
 
-def test_configs_saved_before_the_architecture_field_load_as_the_conv_tokenizer():
+def test_the_default_is_main_s_tokenizer_and_fine_is_the_8x8_residual_preset():
+    # a config.json written before the architecture and loss fields existed reads as the default
     old = {"image_hw": [64, 112], "downsample": 16, "codebook_size": 256, "base_channels": 8,
            "max_channels": 64, "depth_min_m": 1.0, "depth_max_m": 100.0, "entropy_loss_weight": 0.1,
            "commitment_loss_weight": 0.25}
-    cfg = TokenizerConfig.from_dict(old)
+    cfg = TokenizerConfig(**old)
+    assert cfg == TokenizerConfig() and ModelConfig(tokenizer=old).tokenizer == cfg
     assert (cfg.architecture, cfg.space_to_depth, cfg.l1_weight, cfg.mse_weight) == ("conv", 1, 1.0, 0.0)
-    assert cfg.num_stages == 4 and ModelConfig(tokenizer=old).tokenizer == cfg
-    tok = ImageTokenizer(cfg)
-    assert not isinstance(tok.rgb.encoder[0], torch.nn.PixelUnshuffle)
-    assert TokenizerConfig.from_dict(TokenizerConfig().__dict__) == TokenizerConfig()
+    assert cfg.tokens_hw == (4, 7) and cfg.num_stages == 4
+    assert not isinstance(ImageTokenizer(cfg).rgb.encoder[0], torch.nn.PixelUnshuffle)
+    fine = TokenizerConfig.fine()
+    assert fine == TokenizerConfig.preset("fine") and fine.tokens_hw == (8, 14) and fine.codebook_size == 1024
+    assert (fine.architecture, fine.space_to_depth, fine.num_stages) == ("residual", 2, 2)
+    assert TokenizerConfig.fine(image_hw=(16, 32)).tokens_hw == (2, 4)
+    with pytest.raises(ValueError, match=r"unknown tokenizer preset 'coarse': expected one of \['default'"):
+        TokenizerConfig.preset("coarse")
+
+
+def test_the_cli_lists_the_tokenizer_presets_of_the_config():
+    from explorevla_rl.world_model.commands import TOKENIZER_PRESET_NAMES
+    from explorevla_rl.world_model.config import TOKENIZER_PRESETS
+
+    assert sorted(TOKENIZER_PRESET_NAMES) == sorted(TOKENIZER_PRESETS)
 
 
 def test_loss_weights_pick_l1_or_squared_error():
@@ -101,7 +116,7 @@ def test_loss_weights_pick_l1_or_squared_error():
     torch.testing.assert_close(mse["mse_rgb"], l1["mse_rgb"])  # the same weights: the same errors
     torch.testing.assert_close(mse["loss"] - mse["lfq_aux"], 10 * (mse["mse_rgb"] + mse["mse_depth"]))
     torch.testing.assert_close(l1["loss"] - l1["lfq_aux"], l1["l1_rgb"] + l1["l1_depth"])
-    with pytest.raises(ValueError, match="not both 0"):
+    with pytest.raises(ValueError, match="l1_weight and mse_weight must not both be 0"):
         TokenizerConfig(**base, l1_weight=0.0, mse_weight=0.0)
 
 
@@ -112,10 +127,34 @@ def test_a_patchs_code_depends_on_its_neighbourhood_only():
     left = torch.randint(0, 256, (1, 3, 16, 64), generator=g, dtype=torch.uint8)
     a = torch.cat([left, torch.zeros(1, 3, 16, 64, dtype=torch.uint8)], -1)
     b = torch.cat([left, torch.full((1, 3, 16, 64), 255, dtype=torch.uint8)], -1)  # far away: other pixels
-    local = ImageTokenizer(TokenizerConfig(**base)).eval()  # channel norm: no statistics across pixels
+    local = ImageTokenizer(TokenizerConfig(**base, architecture="residual")).eval()  # channel norm: per pixel
     codes_a, codes_b = local.encode_rgb(a), local.encode_rgb(b)
     assert torch.equal(codes_a[:, :2], codes_b[:, :2]) and not torch.equal(codes_a, codes_b)
     # GroupNorm (the "conv" architecture) normalizes by the whole frame: the far half moves the latents
     glob = ImageTokenizer(TokenizerConfig(**base, architecture="conv", space_to_depth=1)).eval()
     z_a, z_b = glob.rgb.encoder(glob.rgb_to_unit(a)), glob.rgb.encoder(glob.rgb_to_unit(b))
     assert not torch.allclose(z_a[..., :2], z_b[..., :2], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("build", "name"),
+    [
+        (lambda v: Stage1Config(scenes="a", out="b", lr=v), "Stage1Config.lr"),
+        (lambda v: Stage1Config(scenes="a", out="b", weight_decay=v), "Stage1Config.weight_decay"),
+        (lambda v: Stage1Config(scenes="a", out="b", grad_clip=v), "Stage1Config.grad_clip"),
+        (lambda v: Stage1Config(scenes="a", out="b", traj_loss_weight=v), "Stage1Config.traj_loss_weight"),
+        (lambda v: Stage1Config(scenes="a", out="b", counterfactual_max_angle_rad=v),
+         "Stage1Config.counterfactual_max_angle_rad"),
+        (lambda v: Stage1Config(scenes="a", out="b", counterfactual_speed_range=(0.5, v)),
+         r"Stage1Config.counterfactual_speed_range \(high\)"),
+        (lambda v: ModelConfig(pose_scale=(v, 5.0, 0.5)), r"ModelConfig.pose_scale \(x\)"),
+        (lambda v: ModelConfig(log_std_min=-v), "ModelConfig.log_std_min"),
+        (lambda v: ModelConfig(mlp_ratio=v), "ModelConfig.mlp_ratio"),
+        (lambda v: TokenizerConfig(depth_max_m=v), "TokenizerConfig.depth_max_m"),
+        (lambda v: TokenizerConfig(entropy_loss_weight=v), "TokenizerConfig.entropy_loss_weight"),
+    ],
+)
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+def test_every_float_setting_refuses_nan_and_inf_by_name(build, name, value):
+    with pytest.raises(ValueError, match=rf"^{name} must .*\(a finite number\), got -?{value!r}"):
+        build(value)
