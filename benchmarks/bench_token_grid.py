@@ -1,14 +1,14 @@
-"""What more tokens per frame cost: the main job's tiny world model with the old and the new token grid.
+"""What more tokens per frame cost: the main job's tiny world model with the default and the fine tokenizer.
 
-The old grid: 16 x 16 patches, 4 x 7 tokens per 64 x 112 frame, K = 256 (sequence 125); the new one:
-8 x 8 patches, 8 x 14 tokens, K = 1024 (sequence 461). For each (and the new grid with 2 attention heads
-instead of 4) the script times, interleaved so that the machine's load hits every variant alike:
+The default grid (`TokenizerConfig()`): 16 x 16 patches, 4 x 7 tokens per 64 x 112 frame, K = 256
+(sequence 125); the fine one (`TokenizerConfig.fine()`): 8 x 8 patches, 8 x 14 tokens, K = 1024
+(sequence 461). For each (and the fine grid with 2 attention heads instead of 4) the script times, interleaved so that the machine's load hits every variant alike:
 
 1. one stage-1 SFT step (batch 16: image + trajectory loss, backward, AdamW);
 2. one GRPO bonus call (`token_entropy`, 4 scenes x G = 8 candidates, tokenizer included);
 3. encoding one frame with the tokenizer (RGB, batch 64);
 
-and prints the medians and their ratios to the old grid.
+and prints the medians and their ratios to the default grid.
 
 Run: ``OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_token_grid.py [--repeats 7] [--threads 1]``
 """
@@ -27,13 +27,12 @@ from explorevla_rl.world_model.entropy import token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
 from explorevla_rl.world_model.stage1 import stage1_loss
 
-OLD = TokenizerConfig(downsample=16, codebook_size=256, base_channels=8, max_channels=64, space_to_depth=1,
-                      architecture="conv", l1_weight=1.0, mse_weight=0.0)
-NEW = TokenizerConfig()
+DEFAULT = TokenizerConfig()
+FINE = TokenizerConfig.fine()
 VARIANTS = {  # name -> (tokenizer, attention heads); the main job's "tiny" model: d = 64, 2 layers
-    "old grid (4 x 7, K 256)": (OLD, 4),
-    "new grid (8 x 14, K 1024)": (NEW, 4),
-    "new grid, 2 heads": (NEW, 2),
+    "default grid (4 x 7, K 256)": (DEFAULT, 4),
+    "fine grid (8 x 14, K 1024)": (FINE, 4),
+    "fine grid, 2 heads": (FINE, 2),
 }
 
 

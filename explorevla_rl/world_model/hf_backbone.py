@@ -29,7 +29,7 @@ Example:
     >>> from explorevla_rl.world_model.config import TokenizerConfig
     >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
     >>> from explorevla_rl.world_model.hf_backbone import BackboneConfig, HFUnifiedModel
-    >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=16, codebook_size=16))
+    >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), codebook_size=16))
     >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=32, intermediate_size=64,
     ...                               num_hidden_layers=1, num_attention_heads=2, pad_token_id=0))
     >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, text_len=3,
@@ -183,7 +183,7 @@ class HFPrefix:
         ...                               num_hidden_layers=1, num_attention_heads=2))
         >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, text_len=3,
         ...                      command_token_ids=((1, 2), (1, 3), (1, 4), (1, 5, 6)))
-        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), downsample=16, codebook_size=16))
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
         >>> model = HFUnifiedModel(lm, config=cfg, tokenizer=tok).eval()
         >>> codes, state = torch.zeros(2, 2, 1, dtype=torch.long), torch.zeros(2, 8)  # 2 frames of 1 token
         >>> prefix = model.prefix(codes, state, torch.tensor([1, 3]))  # Lp = 3 text + ego + 2
@@ -225,7 +225,7 @@ class HFUnifiedModel(nn.Module):
         >>> from transformers import PhiConfig, PhiForCausalLM
         >>> from explorevla_rl.world_model.config import TokenizerConfig
         >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
-        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), downsample=16, codebook_size=16))
+        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
         >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=16, intermediate_size=32,
         ...                               num_hidden_layers=1, num_attention_heads=2))
         >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, command_token_ids=((1,),) * 4)
