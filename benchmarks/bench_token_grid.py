@@ -2,7 +2,8 @@
 
 The default grid (`TokenizerConfig()`): 16 x 16 patches, 4 x 7 tokens per 64 x 112 frame, K = 256
 (sequence 125); the fine one (`TokenizerConfig.fine()`): 8 x 8 patches, 8 x 14 tokens, K = 1024
-(sequence 461). For each (and the fine grid with 2 attention heads instead of 4) the script times, interleaved so that the machine's load hits every variant alike:
+(sequence 461). For each (and the fine grid with 2 attention heads instead of 4) the script times,
+interleaved so that the machine's load hits every variant alike:
 
 1. one stage-1 SFT step (batch 16: image + trajectory loss, backward, AdamW);
 2. one GRPO bonus call (`token_entropy`, 4 scenes x G = 8 candidates, tokenizer included);
