@@ -19,7 +19,10 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     assert c.steps == 5 and c.seed == 3
     assert c.group_size == defaults.GROUP_SIZE and c.safety_delta == defaults.SAFETY_DELTA
     assert c.scenes_per_batch * c.group_size == c.batch_size
-    assert paper().min_log_std is None and c.min_log_std == -2.0 and c.learning_rate == 1e-5
+    assert paper().min_log_std is None and paper().noise == "per_pose"
+    assert c.noise == "kinematic" and c.min_log_std is None and c.kl_estimator == "analytic"
+    assert small_cpu(noise="per_pose").min_log_std == -2.0  # per-pose noise gets the preset's std floor
+    assert small_cpu(noise="per_pose", min_log_std=-1.0).min_log_std == -1.0
 
 
 @pytest.mark.parametrize(("changes", "match"), [
@@ -34,7 +37,15 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     (dict(reward=None), r"reward=None needs reward_terms"),
     (dict(reward_terms=("pdm:x1", "nope:0.5")), r"reward_terms: no reward term named 'nope'"),
     (dict(reward_terms=("pdm:inf",)), r"the weight 'inf' must be a finite number"),
-    (dict(kl_estimator="k2"), r"kl_estimator='k2'"),
+    (dict(kl_estimator="k4"), r"kl_estimator='k4' is not one of \('k1', 'k2', 'k3', 'analytic'\)"),
+    (dict(hold_coef=float("nan")), r"hold_coef must be >= 0 \(a finite number\), got nan"),
+    (dict(bc_coef=-1.0), r"bc_coef must be >= 0 \(a finite number\), got -1.0"),
+    (dict(noise="smooth"), r"noise='smooth' is not one of \('per_pose', 'time_basis', 'kinematic'\)"),
+    (dict(noise="kinematic", min_log_std=None, noise_settings={"x_std_m": [1.0]}),
+     r"noise_settings \['x_std_m'\] are not settings of noise='kinematic'; it takes \['degree', 'speed_std"),
+    (dict(noise="kinematic", min_log_std=-2.0), r"min_log_std=-2.0 floors the per-pose Gaussian's std"),
+    (dict(probe_every=-1), r"probe_every=-1 must be >= 0"),
+    (dict(probe_scenes=0), r"probe_scenes=0 must be a positive integer"),
     (dict(device="gpu0"), r"device='gpu0'"),
     (dict(steps=0), r"steps=0 must be a positive integer"),
     (dict(eval_every=-1), r"eval_every=-1 must be >= 0"),
@@ -64,10 +75,17 @@ def test_reward_terms_round_trip_and_accept_names_and_import_paths():
     assert GRPOConfig.from_dict(config.to_dict()) == config
 
 
+def test_noise_settings_values_are_checked_when_the_model_is_built():
+    config = small_cpu(noise="kinematic", min_log_std=None, noise_settings={"speed_std_mps": [1.0]})
+    with pytest.raises(ValueError, match=r"noise='kinematic'.*speed_std_mps needs one std per time-basis "
+                                         r"coefficient \(degree=2\)"):
+        config.noise_model()
+
+
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
 @pytest.mark.parametrize("name", ["learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon",
                                   "clip_epsilon_high", "kl_coef", "lora_alpha", "min_log_std", "safety_delta",
-                                  "bonus_weight"])
+                                  "bonus_weight", "hold_coef", "bc_coef"])
 def test_every_float_field_refuses_nan_and_inf_by_name(name, value):
     """NaN passed every `< 0` check (kl_coef=nan trained with loss/kl 0.0 and wrote NaN to summary.json)."""
     with pytest.raises(ValueError, match=rf"^{name} must .*\(a finite number\), got {value!r}"):
