@@ -418,6 +418,10 @@ def _train_stage1(
     train_scenes: Sequence | None,
 ) -> Path:
     out, main, world = config.out, dist_info.is_main, dist_info.world_size
+    given = None  # a given tokenizer is read and checked first: a mismatch is refused before any work
+    if config.tokenizer_checkpoint is not None:
+        given = load_tokenizer(config.tokenizer_checkpoint, device=device)
+        check_tokenizer_config(given.config, config.model.tokenizer, source=config.tokenizer_checkpoint)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs")) if main else None
@@ -435,10 +439,8 @@ def _train_stage1(
     tok_dir = out / "tokenizer"
     # rank 0's view of OUT decides for every rank (rank 0 may be writing there while the others look)
     resume_tokenizer = distributed.broadcast_object(config.resume and (tok_dir / CONFIG).is_file())
-    if config.tokenizer_checkpoint is not None:
-        tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
-        check_tokenizer_config(tokenizer.config, mc.tokenizer, source=config.tokenizer_checkpoint)
-        tokenizer_source = "given"
+    if given is not None:
+        tokenizer, tokenizer_source = given, "given"
     elif resume_tokenizer:
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
     elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it

@@ -160,7 +160,7 @@ def test_a_tokenizer_checkpoint_of_another_config_is_refused_naming_the_fields(t
                                          r"codebook_size \(tokenizer 32, model 16\); build the model"):
         train_stage1(_config(tmp_path, sft_steps=1, tokenizer_checkpoint=tmp_path / "tok"),
                      train_arrays=train, test_arrays=test)
-    assert not (tmp_path / "ckpt" / "model.safetensors").exists()  # refused before any training
+    assert not (tmp_path / "ckpt").exists()  # refused before anything is written
 
 
 def test_image_rows_limit_the_image_loss_to_the_first_rows():
