@@ -5,14 +5,20 @@ float32 with a ``name``. `RewardModule` composes terms into the env's ``("next",
 writes each part under ``("next", "reward_terms", name)``.
 
 Example:
-    >>> from explorevla_rl.rewards import RewardModule, SafetyGatedReward
-    >>> RewardModule.__name__, SafetyGatedReward.name
-    ('RewardModule', 'safety_gated')
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from explorevla_rl.rewards import RewardModule
+    >>> def progress(td, scenes):
+    ...     return td["action"][:, -1, 0]  # forward distance of the last pose (m)
+    >>> progress.name = "progress"
+    >>> out = RewardModule([progress])(TensorDict(action=torch.ones(2, 8, 3), batch_size=[2]), None)
+    >>> out["reward"].shape, out["reward"].flatten().tolist(), out["reward_terms", "progress"].tolist()
+    (torch.Size([2, 1]), [1.0, 1.0], [1.0, 1.0])
 """
 
 from __future__ import annotations
 
-import importlib
+from explorevla_rl.lazy import lazy_exports
 
 # loaded on first use, so that `plugins` (names of the terms, for the command line) imports no torch
 _EXPORTS = {
@@ -31,13 +37,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

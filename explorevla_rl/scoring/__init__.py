@@ -7,28 +7,22 @@ from poses to output columns in `explorevla_rl.scoring.pipeline`, and invalid pr
 `explorevla_rl.scoring.validity`.
 
 Example:
+    >>> import torch
+    >>> from explorevla_rl.scenes.scene import stack_scenes
+    >>> from explorevla_rl.scenes.synthetic import generate_scene
     >>> from explorevla_rl.scoring import PDMScorer, InvalidReason
-    >>> PDMScorer("v1").version, int(InvalidReason.NON_FINITE)
-    ('v1', 1)
+    >>> scenes = stack_scenes([generate_scene(seed=0, road_type="straight", image_hw=(8, 8))])
+    >>> out = PDMScorer("v2")(scenes, torch.full((1, 1, 8, 3), float("nan"), dtype=torch.float64))
+    >>> out["epdms"].item(), InvalidReason(out["invalid_reason"].item()).name
+    (0.0, 'NON_FINITE')
 """
 
 from __future__ import annotations
 
-import importlib
+from explorevla_rl.lazy import lazy_exports
 
 # loaded on first use, so that importing a light submodule (`parallel`, the CLI's `commands`) stays light
 _EXPORTS = {name: "explorevla_rl.scoring.scorer" for name in ("V1_KEYS", "V2_KEYS", "InvalidReason",
                                                               "PDMScorer")}
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -1,23 +1,27 @@
-"""Reader for the PDM reference cases (one JSON object per line, scored by the official NAVSIM code).
+"""Reader for the PDM parity cases (one JSON object per line, scored by the official NAVSIM code).
 
-The format is described in ``tests/assets`` 's companion schema (``SCHEMA.md`` of the reference set): each
+The format is described in ``tests/assets`` 's companion schema (``SCHEMA.md`` of the parity set): each
 case holds one scene (ego, map, agents, traffic lights, the PDM-Closed stand-in reference trajectory, the
 logged human trajectory) and 8 proposals with every official v1 / v2 output.
 
 * `load_cases` streams the cases of a ``.jsonl`` or ``.jsonl.gz`` file;
-* `case_to_scene` turns one case into a `Scene` (``source="reference"``);
+* `case_to_scene` turns one case into a `Scene` (``source="parity_case"``);
 * `case_proposals` groups a case's proposals by trajectory sampling (most are 8 x 0.5 s, ``ref_dense``
   ones 40 x 0.1 s), so that each group can be scored as one ``[B, G, P, 3]`` tensor;
 * `expected_outputs` collects the official numbers of a case as flat float64 tensors.
 
+The repository's set is ``tests/assets/pdm_cases_public.jsonl.gz`` (`explorevla-rl score-cases` scores it).
+
 Example:
-    >>> import os
-    >>> from explorevla_rl.scenes.reference import load_cases, case_to_scene
-    >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
-    >>> case = next(load_cases(path))
-    >>> scene = case_to_scene(case)
-    >>> scene.source, scene.ego_pose.shape, scene.reference_poses.shape, bool(scene.has_expert)
-    ('reference', torch.Size([4, 3]), torch.Size([50, 3]), True)
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from explorevla_rl.scenes.parity_cases import load_cases
+    >>> path = Path(tempfile.mkdtemp()) / "cases.jsonl"
+    >>> _ = path.write_text('{"case_id": "a", "ego": {}}')
+    >>> next(load_cases(path))
+    Traceback (most recent call last):
+    ...
+    ValueError: ...cases.jsonl, line 1: case is missing the keys ['ego_past', 'map', 'agents', ...
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from typing import NamedTuple
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.reference_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
+from explorevla_rl.scenes.parity_fields import INT64_MAX, CaseFormatError, Fields, KeyPath
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = [
@@ -59,7 +63,7 @@ def load_cases(path: str | os.PathLike) -> Iterator[dict]:
     """
     path = os.fspath(path)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"reference case file {path!r} does not exist")
+        raise FileNotFoundError(f"parity case file {path!r} does not exist")
     compressed = path.endswith(".gz")
     line_no = 0
     with (gzip.open if compressed else open)(path, "rb") as fh:
@@ -82,7 +86,7 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     except UnicodeDecodeError as err:
         raise ValueError(
             f"{path}, line {line_no}: not UTF-8 (byte 0x{raw[err.start]:02x} at byte {err.start + 1} of the "
-            "line); reference case files are UTF-8 JSON lines: the file is damaged, regenerate it"
+            "line); parity case files are UTF-8 JSON lines: the file is damaged, regenerate it"
         ) from err
     if not line.strip():
         return
@@ -91,12 +95,12 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     except json.JSONDecodeError as err:
         raise ValueError(
             f"{path}, line {line_no}: not valid JSON ({err.msg} at column {err.colno}); "
-            "each line must hold one JSON object (a reference case)"
+            "each line must hold one JSON object (a parity case)"
         ) from err
     except RecursionError as err:
         raise ValueError(
-            f"{path}, line {line_no}: JSON nested too deeply to read (a reference case nests a few levels): "
-            "the line is damaged or not a reference case"
+            f"{path}, line {line_no}: JSON nested too deeply to read (a parity case nests a few levels): "
+            "the line is damaged or not a parity case"
         ) from err
     if not isinstance(case, dict):
         raise ValueError(f"{path}, line {line_no}: expected a JSON object, got {type(case).__name__}")
@@ -104,7 +108,7 @@ def _parse_line(path: str, line_no: int, raw: bytes) -> Iterator[dict]:
     if missing:
         raise ValueError(
             f"{path}, line {line_no}: case is missing the keys {missing}; "
-            f"a reference case has {list(_REQUIRED_KEYS)}"
+            f"a parity case has {list(_REQUIRED_KEYS)}"
         )
     try:
         _read_proposals(case)  # their sizes are checked before anything is allocated from them
@@ -145,7 +149,7 @@ def _mapped_lights(fields: Fields, case: dict, tokens: list[str], route: set[str
 
 
 def case_to_scene(case: dict) -> Scene:
-    """One reference case as a `Scene` (``source="reference"``, no camera data).
+    """One parity case as a `Scene` (``source="parity_case"``, no camera data).
 
     Agents keep their 51 frames (10 Hz, 0..5 s) and their class; polygons keep their layer, and a polygon is
     on-route when its token is in ``route_lane_ids``; a traffic light points at the polygon with its lane
@@ -201,7 +205,7 @@ def case_to_scene(case: dict) -> Scene:
         token=fields.case_id,
     )
     scene.log_name = fields.case_id
-    scene.source = "reference"
+    scene.source = "parity_case"
     scene.data_split = "reference"
     scene.scene_type = str(case.get("scene_type", ""))
 
@@ -307,13 +311,16 @@ class ProposalGroup:
         proposal_index int64 [B, G] (index into the case's ``proposals``, -1 for padding).
 
     Example:
-        >>> import itertools
-        >>> path = os.path.join("tests", "assets", "pdm_cases_public.jsonl.gz")
-        >>> regular, dense = case_proposals(list(itertools.islice(load_cases(path), 3)))
-        >>> regular.num_poses, regular.interval_s, regular.poses.shape, regular.proposal_index[2].tolist()
-        (8, 0.5, torch.Size([3, 8, 8, 3]), [0, 1, 2, 3, 5, 6, -1, -1])
+        >>> def proposal(num_poses, interval_s):  # straight ahead at 1 m/s
+        ...     return {"sampling": {"num_poses": num_poses, "interval_length": interval_s},
+        ...             "poses": [[interval_s * k, 0.0, 0.0] for k in range(1, num_poses + 1)]}
+        >>> cases = [{"case_id": "a", "proposals": [proposal(8, 0.5), proposal(8, 0.5)]},
+        ...          {"case_id": "b", "proposals": [proposal(8, 0.5), proposal(40, 0.1)]}]
+        >>> regular, dense = case_proposals(cases)
+        >>> regular.num_poses, regular.interval_s, regular.poses.shape, regular.proposal_index.tolist()
+        (8, 0.5, torch.Size([2, 2, 8, 3]), [[0, 1], [0, -1]])
         >>> dense.num_poses, dense.case_index, dense.poses.shape, dense.valid.tolist()
-        (40, [2], torch.Size([1, 2, 40, 3]), [[True, True]])
+        (40, [1], torch.Size([1, 1, 40, 3]), [[True]])
     """
 
     num_poses: int
@@ -428,21 +435,6 @@ def case_proposals(cases: Sequence[dict]) -> list[ProposalGroup]:
 NUM_STATES = 41
 StateColumns = ("x", "y", "heading", "vx", "vy", "ax", "ay", "steering", "steering_rate", "yaw_rate",
                 "yaw_acceleration")
-_V1_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "comfort", "score")
-_V2_KEYS = (
-    "nc",
-    "dac",
-    "ddc",
-    "tlc",
-    "ep",
-    "ttc",
-    "lk",
-    "hc",
-    "ec",
-    "multiplicative_metrics_prod",
-    "pdm_score_without_ec",
-    "epdms",
-)
 
 
 def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
@@ -483,10 +475,10 @@ def expected_outputs(case: dict) -> dict[str, torch.Tensor]:
             rows.append(f.rows(node, (*w, *key_path), columns, count=NUM_STATES))
         return torch.stack(rows) if rows else torch.zeros(0, NUM_STATES, width, dtype=_F64)
 
-    for k in _V1_KEYS:
+    for k in schema.PDM_V1_KEYS:
         out[f"v1/{k}"] = numbers("v1", k)
     for mode in ("raw", "human_filtered"):
-        for k in _V2_KEYS:
+        for k in schema.PDM_V2_KEYS[:-1]:  # a case stores EPDMS once, as epdms
             out[f"v2/{mode}/{k}"] = numbers("v2", mode, k)
     for version in ("v1", "v2"):
         for k in ("progress_raw", "ref_progress_raw", "collision_time_idx", "ttc_time_idx"):
