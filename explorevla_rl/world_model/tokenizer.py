@@ -44,8 +44,9 @@ class ChannelNorm(nn.Module):
     """Layer normalization over the channels of each pixel (no statistics across pixels).
 
     GroupNorm normalizes by statistics of the whole image, so the code of a patch would depend on
-    everything else in the frame: pixel-identical patches of sky got up to 47 different codes over 100
-    frames. Normalizing each pixel on its own keeps a patch's code a function of its neighbourhood only.
+    everything else in the frame (pixel-identical patches of sky get different codes in different frames;
+    measured in benchmarks/results/world_model.md). Normalizing each pixel on its own keeps a patch's code
+    a function of its neighbourhood only.
 
     Shapes:
         x [N, C, H, W] -> [N, C, H, W]
