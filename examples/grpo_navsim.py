@@ -40,7 +40,7 @@ from explorevla_rl.training.builders import build_actor, load_policy_model, reso
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
 from explorevla_rl.world_model.checkpoint import read_extra
-from explorevla_rl.world_model.config import ModelConfig, Stage1Config, TokenizerConfig
+from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.stage1 import train_stage1
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
@@ -65,7 +65,15 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                         "reach the test split (benchmarks/results/training.md)")
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
-    p.add_argument("--tokenizer-steps", type=int, default=150, help="stage 1: image tokenizer steps")
+    p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESETS), default="default",
+                   help="stage 1's image tokenizer for the 64 x 112 sizes (TokenizerConfig.preset): default "
+                        "(16 x 16 patches, K=256) or fine (8 x 8 patches, K=1024; slower to train: train it "
+                        "once with train-tokenizer and pass --tokenizer-checkpoint)")
+    p.add_argument("--tokenizer-checkpoint", type=Path, default=None, metavar="DIR",
+                   help="stage 1 starts from this tokenizer (a train-tokenizer output of the same preset) "
+                        "instead of training one")
+    p.add_argument("--tokenizer-steps", type=int, default=150,
+                   help="stage 1: image tokenizer steps (without --tokenizer-checkpoint)")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=None,
@@ -111,22 +119,35 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     return scenes_dir
 
 
+def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, *,
+                  device: torch.device, **changes: object) -> Stage1Config:
+    """Step 2's settings: the ``--model-size`` model, the command line's stage-1 steps, ``changes``."""
+    model_kwargs, image_hw = MODEL_SIZES[args.model_size]
+    if model_kwargs is None:
+        if args.tokenizer_preset != "default":
+            raise ValueError(f"--tokenizer-preset {args.tokenizer_preset} is a preset of the 64 x 112 sizes; "
+                             "--model-size paper uses the paper's tokenizer: leave it out")
+        model_config = ModelConfig.paper()
+    else:
+        model_config = ModelConfig(tokenizer=TokenizerConfig.preset(args.tokenizer_preset, image_hw=image_hw),
+                                   **model_kwargs)
+    values: dict[str, object] = dict(
+        scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
+        tokenizer_checkpoint=args.tokenizer_checkpoint, pretrain_steps=args.pretrain_steps,
+        sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
+        progress=not args.no_progress)
+    values.update(changes)
+    return Stage1Config(**values)
+
+
 def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.device) -> Path:
     """Step 2: the stage-1 checkpoint under ``args.out / "stage1"``, trained unless a complete one exists."""
     stage1_dir = args.out / "stage1"
     if (stage1_dir / "config.json").is_file() and read_extra(stage1_dir).get("complete", False):
         print(f"[2/5] using the stage-1 checkpoint in {stage1_dir}")
         return stage1_dir
-    model_kwargs, image_hw = MODEL_SIZES[args.model_size]
-    if model_kwargs is None:
-        model_config = ModelConfig.paper()
-    else:
-        model_config = ModelConfig(tokenizer=TokenizerConfig(image_hw=image_hw), **model_kwargs)
     print(f"[2/5] stage 1 ({args.model_size} model) -> {stage1_dir}")
-    train_stage1(Stage1Config(scenes=scenes_dir, out=stage1_dir, model=model_config,
-                              tokenizer_steps=args.tokenizer_steps, pretrain_steps=args.pretrain_steps,
-                              sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
-                              progress=not args.no_progress))
+    train_stage1(stage1_config(args, scenes_dir, stage1_dir, device=device))
     return stage1_dir
 
 

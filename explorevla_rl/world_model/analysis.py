@@ -12,13 +12,14 @@ Example:
     >>> from explorevla_rl.world_model.analysis import format_table
     >>> row = {"l2_mean": 5.8, "l2_std": 2.0, "bonus_mean": 0.04, "bonus_std": 0.03, "entropy_mean": 1.0,
     ...        "entropy_std": 0.1}
-    >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[0])
-    | perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |
+    >>> print(format_table({"num_scenes": 3, "speed": row, "direction": row}).splitlines()[2])
+    | speed change | 5.80 +/- 2.00 | 0.040 +/- 0.030 | 1.0000 +/- 0.1000 | - | - |
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
     direction_change,
     l2_error,
+    lateral_shift,
     sample_direction_angles,
     sample_speed_factors,
     speed_change,
@@ -71,12 +73,13 @@ def analyze_bonus(
     json_out: str | Path | None = None,
     plot: str | Path | None = None,
     device: str = "cpu",
-    signal: str = "entropy_gain",
+    signal: str = "entropy",
 ) -> dict[str, Any]:
     """Table 3 for a checkpoint: L2 and bonus (mean, std) of speed and direction perturbations.
 
-    ``signal`` picks the bonus: ``"entropy_gain"`` (`entropy_gain` with its normalizer, the default) or
-    ``"entropy"`` (`token_entropy`); both are reported (``entropy_bonus_*``, ``gain_bonus_*``).
+    ``signal`` picks the bonus: ``"entropy"`` (`token_entropy`, the paper's plain normalized mean token
+    entropy and GRPO's bonus; the default) or ``"entropy_gain"`` (`entropy_gain` with its normalizer);
+    both are reported (``entropy_bonus_*``, ``gain_bonus_*``).
     Returns ``{"num_scenes", "samples_per_scene", "speed": {...}, "direction": {...}, "expert": {...}}``
     (each: ``l2_mean, l2_std, bonus_mean, bonus_std`` and the raw values); writes it as JSON to
     ``json_out`` and the scatter plot of bonus against L2 to ``plot`` when given.
@@ -187,36 +190,46 @@ def bonus_table(
             l2[:, cols["direction"]].flatten(),
             b[:, cols["direction"]].flatten(),
             Path(plot),
+            signal=signal,
         )
     return result
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """Markdown Table 3 (mean +/- std per perturbation type)."""
+    """Markdown Table 3 (mean +/- std per perturbation type): the bonus of the ``signal`` the table was
+    made with, the raw entropy, the entropy gain and the bonus of the other signal."""
+    signal = result.get("signal", "entropy")
+    other = "entropy_gain" if signal == "entropy" else "entropy"
+    other_key = "gain_bonus" if other == "entropy_gain" else "entropy_bonus"
     lines = [
-        "| perturbation | L2 error (m) | bonus | raw entropy (nats) | entropy gain over plan (nats) |",
-        "|---|---|---|---|---|",
+        f"| perturbation | L2 error (m) | bonus ({signal}) | raw entropy (nats) | entropy gain over plan "
+        f"(nats) | bonus ({other}) |",
+        "|---|---|---|---|---|---|",
     ]
+
+    def cell(r: dict[str, Any], key: str, digits: int) -> str:
+        if f"{key}_mean" not in r:
+            return "-"
+        return f"{r[f'{key}_mean']:.{digits}f} +/- {r[f'{key}_std']:.{digits}f}"
+
     for name in ("speed", "direction"):
         r = result[name]
-        gain = (
-            f"{r['entropy_gain_mean']:.4f} +/- {r['entropy_gain_std']:.4f}"
-            if "entropy_gain_mean" in r
-            else "-"
-        )
         lines.append(
-            f"| {name} change | {r['l2_mean']:.2f} +/- {r['l2_std']:.2f} | {r['bonus_mean']:.3f} +/- "
-            f"{r['bonus_std']:.3f} | {r['entropy_mean']:.4f} +/- {r['entropy_std']:.4f} | {gain} |"
+            f"| {name} change | {cell(r, 'l2', 2)} | {cell(r, 'bonus', 3)} | {cell(r, 'entropy', 4)} | "
+            f"{cell(r, 'entropy_gain', 4)} | {cell(r, other_key, 3)} |"
         )
-    lines.append(
-        f"\n{result['num_scenes']} straight-driving scenes, bonus from the "
-        f"{result.get('signal', 'entropy')!r} signal."
-    )
+    lines.append(f"\n{result['num_scenes']} straight-driving scenes, bonus from the {signal!r} signal.")
     return "\n".join(lines)
 
 
 def _scatter(
-    l2_speed: torch.Tensor, b_speed: torch.Tensor, l2_dir: torch.Tensor, b_dir: torch.Tensor, path: Path
+    l2_speed: torch.Tensor,
+    b_speed: torch.Tensor,
+    l2_dir: torch.Tensor,
+    b_dir: torch.Tensor,
+    path: Path,
+    *,
+    signal: str,
 ) -> None:
     import matplotlib
 
@@ -227,7 +240,8 @@ def _scatter(
     ax.scatter(l2_speed.numpy(), b_speed.numpy(), s=10, alpha=0.6, label="speed change")
     ax.scatter(l2_dir.numpy(), b_dir.numpy(), s=10, alpha=0.6, label="direction change")
     ax.set_xlabel("L2 error to expert (m)")
-    ax.set_ylabel("exploration bonus")
+    ax.set_ylabel("exploration bonus" + (" (plain mean token entropy)" if signal == "entropy" else
+                                         " (entropy gain over the plan)"))
     ax.set_ylim(-0.05, 1.05)
     ax.legend()
     ax.set_title("Bonus vs. deviation (straight scenes)")
@@ -239,12 +253,24 @@ def _scatter(
 
 @torch.no_grad()
 def plot_future_samples(
-    model: UnifiedModel, data: SceneArrays, out_png: str | Path, *, num_rows: int = 4, steps: int = 8
+    model: UnifiedModel,
+    data: SceneArrays,
+    out_png: str | Path,
+    *,
+    num_rows: int = 4,
+    steps: int = 8,
+    scenes: Sequence | None = None,
+    shifts_m: Sequence[float] = (1.5, -1.5),
 ) -> Path:
     """The paper's Figure 7 layout: per scene, the current frame, the true and the predicted future
     frame (0.5 s, expert trajectory), for RGB and depth (predicted: greedy MaskGIT decoding, then the
     tokenizer's decoder). The tokenizer's own reconstruction of the true future sits beside it, so that
-    what the tokenizer loses is not mistaken for what the world model gets wrong."""
+    what the tokenizer loses is not mistaken for what the world model gets wrong.
+
+    With ``scenes`` (the unbatched synthetic scenes of ``data``'s rows), counterfactual rows follow: for
+    the first scene, the expert trajectory shifted sideways by each of ``shifts_m`` (left > 0), the true
+    render of that future (`explorevla_rl.scenes.synthetic.render.render_future`) beside the model's
+    prediction for the shifted trajectory."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,9 +287,33 @@ def plot_future_samples(
         part.expert[:, None].to(device),
         steps=steps,
     )
+    rows = [  # (label, current, true future rgb, true depth, predicted rgb, predicted depth)
+        (f"scene {i}, expert", part.image[i, -1], part.future_image[i], part.future_depth_m[i], rgb[i, 0],
+         depth[i, 0])
+        for i in range(n)
+    ]
+    if scenes is not None and shifts_m:
+        from explorevla_rl.world_model.counterfactuals import render_counterfactuals
+
+        shifted = lateral_shift(
+            part.expert[:1, None].double().expand(1, len(shifts_m), -1, -1),
+            torch.tensor([list(shifts_m)], dtype=torch.float64),
+        ).float()  # [1, S, P, 3]
+        true_rgb, true_depth = render_counterfactuals(scenes[:1], shifted)  # [1, S, 3, H, W], [1, S, H, W]
+        cf_rgb, cf_depth = decode_future(
+            model, part.image[:1].to(device), part.state[:1].to(device), part.command[:1].to(device),
+            shifted.to(device), steps=steps,
+        )
+        for j, shift in enumerate(shifts_m):
+            side = "left" if shift > 0 else "right"
+            label = f"scene 0, shifted\n{abs(shift):g} m {side}"
+            rows.append((label, part.image[0, -1], true_rgb[0, j], true_depth[0, j], cf_rgb[0, j],
+                         cf_depth[0, j]))
     tok = model.tokenizer
-    rgb_rec = tok.decode_rgb(tok.encode_rgb(part.future_image.to(device))).cpu()  # [n, 3, H, W]
-    depth_rec = tok.decode_depth(tok.encode_depth(part.future_depth_m.to(device))).cpu()  # [n, H, W]
+    truth_rgb = torch.stack([r[2] for r in rows]).to(device)
+    truth_depth = torch.stack([r[3] for r in rows]).to(device).float()
+    rgb_rec = tok.decode_rgb(tok.encode_rgb(truth_rgb)).cpu()  # [rows, 3, H, W]
+    depth_rec = tok.decode_depth(tok.encode_depth(truth_depth)).cpu()  # [rows, H, W]
     titles = [
         "current RGB",
         "true future RGB",
@@ -273,17 +323,17 @@ def plot_future_samples(
         "true depth, tokenized",
         "predicted future depth",
     ]
-    fig, axes = plt.subplots(n, 7, figsize=(19, 1.9 * n), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(len(rows), 7, figsize=(19, 1.9 * len(rows)), dpi=110, squeeze=False)
     dmax = model.config.tokenizer.depth_max_m
-    for i in range(n):
+    for i, (label, current, true_rgb_i, true_depth_i, pred_rgb, pred_depth) in enumerate(rows):
         panels = [
-            part.image[i, -1].permute(1, 2, 0).numpy(),
-            part.future_image[i].permute(1, 2, 0).numpy(),
+            current.permute(1, 2, 0).numpy(),
+            true_rgb_i.permute(1, 2, 0).numpy(),
             rgb_rec[i].permute(1, 2, 0).numpy(),
-            rgb[i, 0].permute(1, 2, 0).cpu().numpy(),
-            part.future_depth_m[i].clamp(max=dmax).numpy(),
+            pred_rgb.permute(1, 2, 0).cpu().numpy(),
+            true_depth_i.clamp(max=dmax).numpy(),
             depth_rec[i].numpy(),
-            depth[i, 0].cpu().numpy(),
+            pred_depth.cpu().numpy(),
         ]
         for j, (ax, img) in enumerate(zip(axes[i], panels)):
             if j < 4:
@@ -294,6 +344,7 @@ def plot_future_samples(
             ax.set_yticks([])
             if i == 0:
                 ax.set_title(titles[j], fontsize=9)
+        axes[i, 0].set_ylabel(label, fontsize=8)
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,5 @@
-"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``.
+"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``,
+``eval-world-model``.
 
 Example:
     >>> import argparse
@@ -14,13 +15,37 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 __all__ = ["register"]
 
+#: `config.TOKENIZER_PRESETS`'s names (listed here so that building the parser imports no torch; a test
+#: keeps both equal)
+TOKENIZER_PRESET_NAMES = ("default", "fine")
+TOKENIZER_PRESET_HELP = (
+    "the small preset's tokenizer: default (16 x 16 patches, 4 x 7 tokens, K=256) or fine (8 x 8 patches, "
+    "8 x 14 tokens, K=1024, residual blocks, squared error: keeps lane markings and most agents, several "
+    "times slower to train; TokenizerConfig.fine) (default %(default)s)"
+)
+
+
+def _tokenizer_config(args: argparse.Namespace):
+    """The `TokenizerConfig` of ``--preset`` and ``--tokenizer-preset``."""
+    from explorevla_rl.world_model.config import TokenizerConfig
+
+    if args.preset == "paper":
+        if args.tokenizer_preset != "default":
+            raise ValueError(
+                f"--tokenizer-preset {args.tokenizer_preset} is a preset of the small 64 x 112 frames; "
+                "with --preset paper leave it out"
+            )
+        return TokenizerConfig.paper()
+    return TokenizerConfig.preset(args.tokenizer_preset)
+
 
 def _stage1_config(args: argparse.Namespace):
-    from explorevla_rl.world_model.config import Stage1Config
+    from explorevla_rl.world_model.config import ModelConfig, Stage1Config
 
     overrides = {
         k: v
@@ -32,15 +57,17 @@ def _stage1_config(args: argparse.Namespace):
             "tokenizer_steps": args.tokenizer_steps,
             "seed": args.seed,
             "device": args.device,
-            "tokenizer_checkpoint": args.tokenizer,
+            "tokenizer_checkpoint": args.tokenizer_checkpoint,
             "counterfactuals_per_scene": args.counterfactuals,
         }.items()
         if v is not None
     }
     common = dict(resume=args.resume, progress=not args.no_progress)
+    tokenizer = _tokenizer_config(args)
     if args.preset == "paper":
         return Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
-    return Stage1Config(scenes=args.scenes, out=args.out, **common, **overrides)
+    return Stage1Config(scenes=args.scenes, out=args.out, model=ModelConfig(tokenizer=tokenizer), **common,
+                        **overrides)
 
 
 def _train_stage1(args: argparse.Namespace) -> int:
@@ -55,20 +82,35 @@ def _train_stage1(args: argparse.Namespace) -> int:
 
 
 def _train_tokenizer(args: argparse.Namespace) -> int:
+    import torch
+
+    from explorevla_rl.scenes import SceneDataset
     from explorevla_rl.world_model.checkpoint import save_tokenizer
-    from explorevla_rl.world_model.config import TokenizerConfig
     from explorevla_rl.world_model.data import load_scene_arrays
     from explorevla_rl.world_model.tokenizer_training import (
+        counterfactual_frames,
         fit_tokenizer,
         reconstruction_metrics,
         training_frames,
     )
 
-    config = TokenizerConfig.paper() if args.preset == "paper" else TokenizerConfig()
+    torch.set_num_threads(args.threads)
+    config = _tokenizer_config(args)
     train = load_scene_arrays(args.scenes, split="train")
     test = load_scene_arrays(args.scenes, split="test")
     rgb, depth = training_frames(train)
-    tok, _ = fit_tokenizer(
+    if args.counterfactuals > 0:  # rendered again: synthetic scenes only
+        ds = SceneDataset(args.scenes, split="train")
+        cf_rgb, cf_depth = counterfactual_frames(
+            [ds[i] for i in range(len(ds))], per_scene=args.counterfactuals, seed=args.seed
+        )
+        rgb, depth = torch.cat([rgb, cf_rgb]), torch.cat([depth, cf_depth])
+    command = " ".join(["explorevla-rl", *sys.argv[1:]])
+
+    def save(step: int, tok) -> None:
+        save_tokenizer(args.out, tok, extra={"steps": step, "complete": False, "command": command})
+
+    tok, history = fit_tokenizer(
         rgb,
         depth,
         config,
@@ -78,9 +120,23 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         progress=not args.no_progress,
+        checkpoint_every=args.checkpoint_every,
+        on_checkpoint=save,
     )
     metrics = reconstruction_metrics(tok, *training_frames(test))
-    save_tokenizer(args.out, tok, extra={"steps": args.steps, "test": metrics})
+    if set(SceneDataset(args.scenes, split="test").sources) == {"synthetic"}:
+        from explorevla_rl.world_model.evaluation import render_backgrounds, tokenizer_metrics
+
+        ds_test = SceneDataset(args.scenes, split="test")
+        bg_rgb, bg_depth = render_backgrounds([ds_test[i] for i in range(len(ds_test))])
+        frames_rgb = torch.cat([test.image, test.future_image[:, None]], 1).flatten(0, 1)
+        frames_depth = torch.cat([test.depth_m, test.future_depth_m[:, None]], 1).flatten(0, 1)
+        metrics["agents"] = tokenizer_metrics(tok, frames_rgb, frames_depth, bg_rgb.flatten(0, 1),
+                                              bg_depth.flatten(0, 1))
+    last = {k: sum(h[k] for h in history[-50:]) / len(history[-50:]) for k in history[-1]}
+    save_tokenizer(args.out, tok, extra={"steps": args.steps, "complete": True, "command": command,
+                                         "num_train_frames": int(rgb.shape[0]), "train_loss_last50": last,
+                                         "test": metrics})
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -108,6 +164,7 @@ def _analyze_bonus(args: argparse.Namespace) -> int:
 def _sample_futures(args: argparse.Namespace) -> int:
     import torch
 
+    from explorevla_rl.scenes import SceneDataset
     from explorevla_rl.world_model.analysis import plot_future_samples
     from explorevla_rl.world_model.checkpoint import load_checkpoint
     from explorevla_rl.world_model.data import load_scene_arrays
@@ -116,7 +173,31 @@ def _sample_futures(args: argparse.Namespace) -> int:
     data = load_scene_arrays(args.scenes, split=args.split)
     gen = torch.Generator().manual_seed(args.seed)
     rows = torch.randperm(len(data), generator=gen)[: args.rows]
-    print(plot_future_samples(model, data.select(rows), args.out, num_rows=args.rows))
+    part = data.select(rows)
+    scenes = None
+    if args.shifts:  # the counterfactual rows: rendered again, so synthetic scenes only
+        ds = SceneDataset(args.scenes, split=args.split)
+        if ds.sources[int(part.indices[0])] != "synthetic":
+            raise ValueError("sample-futures --shifts needs synthetic scenes (pass --shifts with no value)")
+        scenes = [ds[int(part.indices[0])]]
+    png = plot_future_samples(model, part, args.out, num_rows=args.rows, scenes=scenes, shifts_m=args.shifts)
+    print(png)
+    return 0
+
+
+def _eval_world_model(args: argparse.Namespace) -> int:
+    from explorevla_rl.world_model.evaluation import run_eval_world_model
+
+    result = run_eval_world_model(
+        args.scenes,
+        args.checkpoint,
+        split=args.split,
+        max_scenes=args.max_scenes,
+        json_out=args.json,
+        device=args.device,
+        steps=args.steps,
+    )
+    print(json.dumps({k: result[k] for k in ("tokenizer", "future", "num_scenes")}, indent=2))
     return 0
 
 
@@ -128,9 +209,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="tokenizer checkpoint directory")
     p.add_argument("--preset", choices=("small", "paper"), default="small",
                    help="small: the CPU-scale tokenizer; paper: 256x448 images, K=8192 (default %(default)s)")
+    p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESET_NAMES), default="default",
+                   help=TOKENIZER_PRESET_HELP)
     p.add_argument("--steps", type=int, default=300, help="optimizer steps (default %(default)s)")
     p.add_argument("--batch-size", type=int, default=16, help="frames per step (default %(default)s)")
     p.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate (default %(default)s)")
+    p.add_argument(
+        "--counterfactuals",
+        type=int,
+        default=0,
+        help="futures per train scene rendered along counterfactual trajectories, added to the training "
+        "frames (synthetic scenes only; default %(default)s)",
+    )
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="also save the tokenizer every N steps (default %(default)s: only at the end)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default %(default)s)")
     p.add_argument("--seed", type=int, default=0,
                    help="seeds initialisation and batches (default %(default)s)")
     p.add_argument("--device", default="cpu",
@@ -148,14 +241,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="small: CPU-scale defaults; paper: 256x448, K=8192, lr 3e-5 (default %(default)s)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
-    p.add_argument("--tokenizer", type=Path, default=None,
-                   help="use this tokenizer checkpoint (from train-tokenizer) instead of training one")
+    p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESET_NAMES), default="default",
+                   help=TOKENIZER_PRESET_HELP)
+    p.add_argument("--tokenizer-checkpoint", "--tokenizer", dest="tokenizer_checkpoint", type=Path,
+                   default=None, metavar="DIR",
+                   help="start from this tokenizer (a train-tokenizer output of the same preset) instead of "
+                   "training one")
     p.add_argument("--pretrain-steps", type=int, default=None,
                    help=f"world-model pre-training steps (future-frame tokens; {preset_default})")
     p.add_argument("--sft-steps", type=int, default=None,
                    help=f"supervised fine-tuning steps of the trajectory head ({preset_default})")
     p.add_argument("--tokenizer-steps", type=int, default=None,
-                   help=f"tokenizer steps when no --tokenizer is given ({preset_default})")
+                   help=f"tokenizer steps when no --tokenizer-checkpoint is given ({preset_default})")
     p.add_argument("--batch-size", type=int, default=None, help=f"scenes per step ({preset_default})")
     p.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate ({preset_default})")
     p.add_argument(
@@ -185,9 +282,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "curve, intersection, merge; default %(default)s)")
     p.add_argument(
         "--signal",
-        choices=("entropy_gain", "entropy"),
-        default="entropy_gain",
-        help="bonus from the entropy gain over the model's own plan (default) or from the raw entropy",
+        choices=("entropy", "entropy_gain"),
+        default="entropy",
+        help="bonus from the plain mean token entropy (default: the paper's eq. 5-6, what GRPO uses) or "
+        "from the entropy gain over the model's own plan; the table shows both",
     )
     p.add_argument("--samples-per-scene", type=int, default=4,
                    help="perturbations of each kind per scene (default %(default)s)")
@@ -203,6 +301,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="png path")
     p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
     p.add_argument("--rows", type=int, default=4, help="scenes shown, one per row (default %(default)s)")
+    p.add_argument(
+        "--shifts",
+        type=float,
+        nargs="*",
+        default=[1.5, -1.5],
+        help="counterfactual rows for the first scene: the expert trajectory shifted sideways by these "
+        "metres (left > 0), true render beside prediction (synthetic scenes; no value: none)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seeds which scenes are picked (default %(default)s)")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
     p.set_defaults(func=_sample_futures)
+
+    p = subparsers.add_parser(
+        "eval-world-model",
+        help="tokenizer and future-prediction quality on synthetic scenes (agents, copy-last baseline, "
+        "action sensitivity)",
+    )
+    p.add_argument("--scenes", type=Path, required=True, help="synthetic scene dataset directory")
+    p.add_argument("--checkpoint", type=Path, required=True, help="stage-1 checkpoint directory")
+    p.add_argument("--json", type=Path, default=None, help="write the results (and the dataset used) here")
+    p.add_argument("--split", default="test", help="which split of the dataset (default %(default)s)")
+    p.add_argument(
+        "--max-scenes",
+        type=int,
+        default=100,
+        help="the first N scenes of the split (the main job's dataset has 40 test scenes: generate one "
+        "with >= N, e.g. scenes generate --num-scenes 500)",
+    )
+    p.add_argument("--steps", type=int, default=8,
+                   help="MaskGIT decoding steps of the predicted futures (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
+    p.set_defaults(func=_eval_world_model)

@@ -1,7 +1,10 @@
 """Validated configuration dataclasses of the world model: tokenizer, unified model, stage-1 training.
 
 The defaults are small enough to train on a laptop CPU in minutes: 64 x 112 images, 16 x 16 patches as
-in the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer. The
+in the paper (4 x 7 tokens per frame), a 256-code LFQ codebook, a 4-layer d=128 transformer.
+`TokenizerConfig.fine` is the finer tokenizer of the same frames (8 x 8 patches: 8 x 14 tokens, K = 1024,
+residual blocks, squared-error reconstruction), which keeps lane markings and most agents but takes longer
+to train (train it once with ``train-tokenizer --tokenizer fine`` and pass it to stage 1). The
 ``paper()`` presets hold the paper's scale (256 x 448 images, 16 x 16 patches, K = 8192, stage-1
 learning rate 3e-5), read from `explorevla_rl.defaults`.
 
@@ -10,6 +13,8 @@ Example:
     >>> tok = TokenizerConfig()
     >>> tok.tokens_hw, tok.codebook_size
     ((4, 7), 256)
+    >>> TokenizerConfig.fine().tokens_hw, TokenizerConfig.fine().codebook_size
+    ((8, 14), 1024)
     >>> ModelConfig.paper().tokenizer.tokens_hw
     (16, 28)
     >>> TokenizerConfig(codebook_size=300)
@@ -30,7 +35,7 @@ from typing import Any
 from explorevla_rl import defaults, schema
 from explorevla_rl.validation import check_number
 
-__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "config_from_dict"]
+__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config", "config_from_dict"]
 
 
 #: upper bounds of the integer sizes: far above any model this library builds; a config beyond them is a
@@ -57,13 +62,31 @@ def _non_negative(owner: str, **values: float) -> None:
         check_number(f"{owner}.{name}", value, ge=0)
 
 
+#: the named tokenizer presets of the synthetic world's 64 x 112 frames (``--tokenizer NAME`` of
+#: train-tokenizer, train-stage1 and the main job): the fields each changes from `TokenizerConfig`'s defaults
+TOKENIZER_PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "fine": {"downsample": 8, "codebook_size": 1024, "base_channels": 32, "max_channels": 128,
+             "space_to_depth": 2, "architecture": "residual", "l1_weight": 0.0, "mse_weight": 10.0},
+}
+
+
 @dataclass
 class TokenizerConfig:
     """The convolutional LFQ image tokenizer (one for RGB, one for log-depth, same shape).
 
-    ``downsample`` must be a power of two (each factor 2 is one stride-2 stage); the latent grid is
-    ``image_hw / downsample``. Depth in metres is clipped to ``[depth_min_m, depth_max_m]`` and
-    log-normalized to [-1, 1] before encoding.
+    ``downsample`` must be a power of two: the frame is first cut into ``space_to_depth`` x
+    ``space_to_depth`` pixel blocks stacked as channels (so the first convolutions run at that lower
+    resolution), then each further factor 2 is one stride-2 stage; the latent grid is
+    ``image_hw / downsample``. ``architecture`` ``"residual"`` uses residual blocks (a per-pixel channel
+    norm, SiLU, two 3 x 3 convolutions: a patch's code depends on its neighbourhood only), ``"conv"`` the
+    single convolution blocks with GroupNorm (the default). Depth in
+    metres is clipped to ``[depth_min_m, depth_max_m]`` and log-normalized to [-1, 1] before encoding.
+
+    Reconstruction loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error (in [-1, 1] units). The squared
+    error is what keeps small high-contrast objects: an L1 gradient has the same size at every pixel, so
+    the few pixels of a lane marking or a distant car (a few per cent of the frame) lose to the large flat
+    areas, while a squared error's gradient grows with the error where those objects are missing.
 
     Example:
         >>> cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
@@ -73,6 +96,8 @@ class TokenizerConfig:
         Traceback (most recent call last):
         ...
         ValueError: TokenizerConfig.image_hw (20, 32) must be divisible by downsample 8
+        >>> TokenizerConfig.preset("fine").architecture, TokenizerConfig.preset("default").architecture
+        ('residual', 'conv')
     """
 
     image_hw: tuple[int, int] = defaults.IMAGE_HW_SMALL
@@ -80,10 +105,31 @@ class TokenizerConfig:
     codebook_size: int = 256
     base_channels: int = 8
     max_channels: int = 64
+    space_to_depth: int = 1
+    architecture: str = "conv"
     depth_min_m: float = 1.0
     depth_max_m: float = 100.0
     entropy_loss_weight: float = 0.1
     commitment_loss_weight: float = 0.25
+    l1_weight: float = 1.0
+    mse_weight: float = 0.0
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TokenizerConfig:
+        """The named preset of `TOKENIZER_PRESETS` (``"default"``, ``"fine"``) with ``overrides``."""
+        if name not in TOKENIZER_PRESETS:
+            raise ValueError(
+                f"unknown tokenizer preset {name!r}: expected one of {sorted(TOKENIZER_PRESETS)}"
+            )
+        return cls(**{**TOKENIZER_PRESETS[name], **overrides})
+
+    @classmethod
+    def fine(cls, **overrides: Any) -> TokenizerConfig:
+        """8 x 8 patches (8 x 14 tokens of a 64 x 112 frame), K = 1024, residual blocks after a 2 x 2
+        space-to-depth, squared-error reconstruction: keeps lane markings and most agents that the default
+        16 x 16 patches lose (measured in benchmarks/results/world_model.md), at several times the training
+        cost."""
+        return cls.preset("fine", **overrides)
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_hw, tuple | list) or len(self.image_hw) != 2:
@@ -91,8 +137,8 @@ class TokenizerConfig:
         side, channels = MAX_SIZES["image_side"], MAX_SIZES["channels"]
         _sizes("TokenizerConfig", image_height=(self.image_hw[0], side), image_width=(self.image_hw[1], side),
                codebook_size=(self.codebook_size, MAX_SIZES["codebook_size"]),
-               downsample=(self.downsample, side), base_channels=(self.base_channels, channels),
-               max_channels=(self.max_channels, channels))
+               downsample=(self.downsample, side), space_to_depth=(self.space_to_depth, side),
+               base_channels=(self.base_channels, channels), max_channels=(self.max_channels, channels))
         self.image_hw = tuple(int(v) for v in self.image_hw)  # JSON gives lists
         if self.codebook_size < 2 or self.codebook_size & (self.codebook_size - 1):
             raise ValueError(
@@ -101,6 +147,19 @@ class TokenizerConfig:
             )
         if self.downsample < 2 or self.downsample & (self.downsample - 1):
             raise ValueError(f"TokenizerConfig.downsample must be a power of two >= 2, got {self.downsample}")
+        if self.space_to_depth < 1 or self.space_to_depth & (self.space_to_depth - 1) or \
+                self.space_to_depth >= self.downsample:
+            raise ValueError(
+                "TokenizerConfig.space_to_depth must be a power of two below downsample "
+                f"({self.downsample}), got {self.space_to_depth}"
+            )
+        if self.architecture not in ("residual", "conv"):
+            raise ValueError(
+                f"TokenizerConfig.architecture must be 'residual' or 'conv', got {self.architecture!r}"
+            )
+        _non_negative("TokenizerConfig", l1_weight=self.l1_weight, mse_weight=self.mse_weight)
+        if self.l1_weight + self.mse_weight == 0:
+            raise ValueError("TokenizerConfig.l1_weight and mse_weight must not both be 0")
         for side in self.image_hw:
             if side % self.downsample:
                 raise ValueError(
@@ -131,7 +190,8 @@ class TokenizerConfig:
 
     @property
     def num_stages(self) -> int:
-        return int(math.log2(self.downsample))
+        """Stride-2 stages after the space-to-depth rearrangement."""
+        return int(math.log2(self.downsample // self.space_to_depth))
 
     @property
     def tokens_hw(self) -> tuple[int, int]:
@@ -152,6 +212,36 @@ class TokenizerConfig:
             base_channels=64,
             max_channels=256,
         )
+
+
+def check_tokenizer_config(found: TokenizerConfig, expected: TokenizerConfig, *, source: object) -> None:
+    """Refuse a tokenizer (``found``, read from ``source``) whose config is not ``expected``, naming every
+    field that differs and the preset the tokenizer was trained with.
+
+    Example:
+        >>> check_tokenizer_config(TokenizerConfig(), TokenizerConfig(), source="tok")  # equal: no error
+        >>> check_tokenizer_config(TokenizerConfig.fine(), TokenizerConfig(), source="tok")
+        Traceback (most recent call last):
+        ...
+        ValueError: tok: the tokenizer's config differs from ModelConfig.tokenizer in downsample
+        (tokenizer 8, model 16), codebook_size (1024, 256), ...; it is the 'fine' preset: build the model
+        with that preset (train-stage1 --tokenizer-preset fine, TokenizerConfig.preset('fine')) or train ...
+    """
+    if found == expected:
+        return
+    diffs = [(f.name, getattr(found, f.name), getattr(expected, f.name)) for f in dataclasses.fields(found)
+             if getattr(found, f.name) != getattr(expected, f.name)]
+    listed = ", ".join(f"{name} ({a!r}, {b!r})" if i else f"{name} (tokenizer {a!r}, model {b!r})"
+                       for i, (name, a, b) in enumerate(diffs))
+    presets = [name for name in TOKENIZER_PRESETS
+               if TokenizerConfig.preset(name, image_hw=found.image_hw) == found]
+    hint = (f"it is the {presets[0]!r} preset: build the model with that preset (train-stage1 "
+            f"--tokenizer-preset {presets[0]}, TokenizerConfig.preset({presets[0]!r}))"
+            if presets else "build the model with the tokenizer's config")
+    raise ValueError(
+        f"{source}: the tokenizer's config differs from ModelConfig.tokenizer in {listed}; {hint} or train a "
+        "tokenizer of the model's config (train-tokenizer)"
+    )
 
 
 @dataclass
@@ -253,6 +343,16 @@ class Stage1Config:
     ``lr=1e-3`` (a few hundred steps on CPU); ``paper()`` uses the paper's ``defaults.STAGE1_LR``.
     ``calibration_scenes`` train-split scenes calibrate the `EntropyNormalizer` saved with the checkpoint.
 
+    The image loss is ``image_loss_weight * (rgb_loss_weight * RGB + depth_loss_weight * depth) / 2``;
+    a weight of 0 drops that generation objective (the paper's Table 4 ablation; with both 0 there is
+    nothing to pre-train, so ``pretrain_steps`` must be 0). ``sft_image_rows``: in SFT only the first so
+    many rows of each batch also carry the image loss (the future frames, most of a step's cost, run for
+    those rows only; the trajectory loss uses all); ``None``: every row.
+
+    Tokenizer: ``tokenizer_checkpoint``, a directory written by ``train-tokenizer`` (`save_tokenizer`),
+    if given; its config must equal ``model.tokenizer`` (train it with the same preset). Otherwise one is
+    trained first (``tokenizer_*``, saved under ``out/tokenizer``).
+
     Example:
         >>> cfg = Stage1Config.paper(scenes="scenes", out="runs/stage1", sft_steps=0)
         >>> cfg.out.name, cfg.lr == defaults.STAGE1_LR, cfg.model.tokenizer.tokens_hw
@@ -277,14 +377,18 @@ class Stage1Config:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     image_loss_weight: float = 1.0
+    rgb_loss_weight: float = 1.0
+    depth_loss_weight: float = 1.0
     traj_loss_weight: float = 1.0
     l1_weight: float = 1.0
+    sft_image_rows: int | None = None
     calibration_scenes: int = 64
     #: counterfactual futures (synthetic scenes: rendered with `render_future`), see `counterfactuals`
     counterfactuals_per_scene: int = 0
     counterfactual_fraction: float = 0.5
     counterfactual_speed_range: tuple[float, float] = (0.5, 1.6)
     counterfactual_max_angle_rad: float = 0.0
+    counterfactual_max_shift_m: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
@@ -322,12 +426,31 @@ class Stage1Config:
         for bound, factor in zip(("low", "high"), self.counterfactual_speed_range):
             check_number(f"Stage1Config.counterfactual_speed_range ({bound})", factor, gt=0)
         check_number("Stage1Config.counterfactual_fraction", self.counterfactual_fraction, ge=0.0, le=1.0)
-        if self.counterfactuals_per_scene < 0 or self.counterfactual_max_angle_rad < 0:
+        if min(self.counterfactuals_per_scene, self.counterfactual_max_angle_rad,
+               self.counterfactual_max_shift_m) < 0:
             raise ValueError(
-                "Stage1Config.counterfactuals_per_scene and counterfactual_max_angle_rad must be >= 0"
+                "Stage1Config.counterfactuals_per_scene, counterfactual_max_angle_rad and "
+                "counterfactual_max_shift_m must be >= 0"
             )
         if self.pretrain_steps + self.sft_steps == 0:
             raise ValueError("Stage1Config needs pretrain_steps + sft_steps > 0")
+        _non_negative("Stage1Config", rgb_loss_weight=self.rgb_loss_weight,
+                      depth_loss_weight=self.depth_loss_weight)
+        if self.sft_image_rows is not None and not 0 < self.sft_image_rows <= self.batch_size:
+            raise ValueError(
+                f"Stage1Config.sft_image_rows must be in [1, batch_size={self.batch_size}] or None, got "
+                f"{self.sft_image_rows}"
+            )
+        if self.pretrain_steps > 0 and not self.trains_generation:
+            raise ValueError(
+                "Stage1Config without a generation objective (image/rgb/depth loss weights 0) has nothing "
+                f"to pre-train: set pretrain_steps=0 (got {self.pretrain_steps})"
+            )
+
+    @property
+    def trains_generation(self) -> bool:
+        """Whether any future-frame (RGB or depth) objective is trained."""
+        return self.image_loss_weight > 0 and (self.rgb_loss_weight > 0 or self.depth_loss_weight > 0)
 
     @classmethod
     def paper(cls, *, scenes: Path, out: Path, **overrides: Any) -> Stage1Config:

@@ -2,8 +2,9 @@
 
 Reads top to bottom:
 
-1. load the train and test splits into memory; train the tokenizer unless one is given (or resumed);
-   tokenize every frame once;
+1. load the train and test splits into memory; load the tokenizer (``tokenizer_checkpoint``, a
+   ``train-tokenizer`` output whose config must equal the model's, or resumed) or train one; tokenize
+   every frame once;
 2. pre-training (``pretrain_steps``): the ground-truth trajectory is the input, masked-token loss on the
    future RGB and depth tokens (cosine mask schedule); the plan head is not trained;
 3. SFT (``sft_steps``): the same image loss plus the trajectory loss of the plan queries
@@ -55,11 +56,11 @@ from explorevla_rl.world_model.checkpoint import (
     save_checkpoint,
     save_tokenizer,
 )
-from explorevla_rl.world_model.config import Stage1Config
+from explorevla_rl.world_model.config import Stage1Config, check_tokenizer_config
 from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
 from explorevla_rl.world_model.data import SceneArrays, TokenizedScenes, load_scene_arrays, tokenize_arrays
 from explorevla_rl.world_model.entropy import prefix_entropy
-from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.model import Prefix, UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 from explorevla_rl.world_model.perturbations import (
     direction_change,
@@ -110,7 +111,10 @@ def stage1_loss(
     world_trajectory: torch.Tensor | None = None,
     traj_loss_weight: float = 1.0,
     image_loss_weight: float = 1.0,
+    rgb_loss_weight: float = 1.0,
+    depth_loss_weight: float = 1.0,
     l1_weight: float = 1.0,
+    image_rows: int | None = None,
     shard: tuple[int, int] = (0, 1),
 ) -> dict[str, torch.Tensor]:
     """Stage-1 loss of one batch (``loss`` plus detached diagnostics).
@@ -120,7 +124,10 @@ def stage1_loss(
     the ground-truth trajectory as input (or ``world_trajectory`` [R, P, 3], the trajectory whose future
     ``batch.future_rgb/future_depth`` hold, e.g. a counterfactual). With ``train_trajectory`` the plan
     head's Gaussian NLL and L1 against ``batch.expert`` (coordinates divided by
-    ``ModelConfig.pose_scale``) are added.
+    ``ModelConfig.pose_scale``) are added. The image loss is ``(rgb_loss_weight * RGB + depth_loss_weight
+    * depth) / 2``; with no image loss at all (every weight 0) the future frames are not run.
+    ``image_rows``: only the first so many rows of the batch carry the image loss (the trajectory loss
+    still uses every row; the future frames run for those rows only); ``None``: all.
 
     ``shard=(rank, world_size)``: the masks are drawn for the whole batch (so every rank draws what one
     process draws) and the loss is computed on rank ``rank``'s contiguous share of the rows, scaled so that
@@ -133,9 +140,22 @@ def stage1_loss(
     R, M, K = len(batch), model.tokens_per_frame, model.mask_id
     rank, world_size = shard
     device = batch.frame_codes.device
+    generation = image_loss_weight > 0 and (rgb_loss_weight > 0 or depth_loss_weight > 0)
+    if not generation:
+        if not train_trajectory:
+            raise ValueError("stage1_loss with no image loss (weights 0) needs train_trajectory=True")
+        if world_size > 1:
+            start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
+            batch = batch.select(torch.arange(start, stop, device=device))
+        prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
+        out = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
+        out["loss"] = out.pop("traj_loss")
+        return out
     ratio = WF.cosine_mask_ratio(torch.rand(R, generator=generator)).to(device)
     mask_rgb = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
     mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
+    imaged = torch.arange(R, device=device) < (R if image_rows is None else image_rows)  # [R]
+    mask_rgb, mask_depth = mask_rgb & imaged[:, None], mask_depth & imaged[:, None]
     rgb_scale = depth_scale = 1.0
     if world_size > 1:
         start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
@@ -143,19 +163,30 @@ def stage1_loss(
         depth_scale = world_size * _count_share(mask_depth, start, stop)
         mine = torch.arange(start, stop, device=device)
         batch, mask_rgb, mask_depth = batch.select(mine), mask_rgb[start:stop], mask_depth[start:stop]
+        imaged = imaged[start:stop]
         world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
     prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
-    rgb_in = torch.where(mask_rgb, K, batch.future_rgb)  # [R, M]
-    depth_in = torch.where(mask_depth, K, batch.future_depth)
-    rgb_logits, depth_logits = model.future_logits_from_prefix(
-        prefix,
-        (batch.expert if world_trajectory is None else world_trajectory)[:, None],
-        rgb_in[:, None],
-        depth_in[:, None],
-    )  # [R, 1, M, K]
-    rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], batch.future_rgb, mask_rgb) * rgb_scale
-    depth_loss = WF.masked_token_loss(depth_logits[:, 0], batch.future_depth, mask_depth) * depth_scale
-    image_loss = 0.5 * (rgb_loss + depth_loss)
+    rows = imaged.nonzero()[:, 0]  # this share's rows with the image loss
+    trajectory = batch.expert if world_trajectory is None else world_trajectory
+    if len(rows) < len(batch):
+        image_prefix = type(prefix)(kv=[(k[rows], v[rows]) for k, v in prefix.kv],
+                                    key_padding=prefix.key_padding[rows])
+        target_rgb, target_depth = batch.future_rgb[rows], batch.future_depth[rows]
+        mask_rgb, mask_depth, trajectory = mask_rgb[rows], mask_depth[rows], trajectory[rows]
+    else:
+        image_prefix, target_rgb, target_depth = prefix, batch.future_rgb, batch.future_depth
+    if len(rows):
+        rgb_logits, depth_logits = model.future_logits_from_prefix(
+            image_prefix,
+            trajectory[:, None],
+            torch.where(mask_rgb, K, target_rgb)[:, None],
+            torch.where(mask_depth, K, target_depth)[:, None],
+        )  # [r, 1, M, K]
+        rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], target_rgb, mask_rgb) * rgb_scale
+        depth_loss = WF.masked_token_loss(depth_logits[:, 0], target_depth, mask_depth) * depth_scale
+    else:  # a rank whose share has no image rows
+        rgb_loss = depth_loss = torch.zeros((), device=device)
+    image_loss = 0.5 * (rgb_loss_weight * rgb_loss + depth_loss_weight * depth_loss)
     out = {
         "rgb_loss": rgb_loss.detach(),
         "depth_loss": depth_loss.detach(),
@@ -163,17 +194,26 @@ def stage1_loss(
     }
     loss = image_loss_weight * image_loss
     if train_trajectory:
-        loc, log_std = model.plan_from_prefix(prefix)
-        nll = WF.gaussian_nll(loc, log_std, batch.expert)
-        l1 = ((loc - batch.expert).abs() / model.pose_scale).mean()
-        loss = loss + traj_loss_weight * (nll + l1_weight * l1)
-        out.update(
-            traj_nll=nll.detach(),
-            traj_l1=l1.detach(),
-            plan_ade_m=(loc - batch.expert)[..., :2].norm(dim=-1).mean().detach(),
-        )
+        traj = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
+        loss = loss + traj.pop("traj_loss")
+        out.update(traj)
     out["loss"] = loss
     return out
+
+
+def _trajectory_loss(
+    model: UnifiedModel, prefix: Prefix, batch: TokenizedScenes, *, traj_loss_weight: float, l1_weight: float
+) -> dict[str, torch.Tensor]:
+    """The plan head's weighted loss (``traj_loss``, with its gradient) and detached diagnostics."""
+    loc, log_std = model.plan_from_prefix(prefix)
+    nll = WF.gaussian_nll(loc, log_std, batch.expert)
+    l1 = ((loc - batch.expert).abs() / model.pose_scale).mean()
+    return {
+        "traj_loss": traj_loss_weight * (nll + l1_weight * l1),
+        "traj_nll": nll.detach(),
+        "traj_l1": l1.detach(),
+        "plan_ade_m": (loc - batch.expert)[..., :2].norm(dim=-1).mean().detach(),
+    }
 
 
 @contextlib.contextmanager
@@ -297,6 +337,7 @@ def _counterfactual_tokens(
         per_scene=config.counterfactuals_per_scene,
         speed_range=config.counterfactual_speed_range,
         max_angle_rad=config.counterfactual_max_angle_rad,
+        max_shift_m=config.counterfactual_max_shift_m,
         generator=gen,
     )
     rgb, depth = render_counterfactuals(scenes, traj)  # [N, k, 3, H, W], [N, k, H, W]
@@ -377,6 +418,10 @@ def _train_stage1(
     train_scenes: Sequence | None,
 ) -> Path:
     out, main, world = config.out, dist_info.is_main, dist_info.world_size
+    given = None  # a given tokenizer is read and checked first: a mismatch is refused before any work
+    if config.tokenizer_checkpoint is not None:
+        given = load_tokenizer(config.tokenizer_checkpoint, device=device)
+        check_tokenizer_config(given.config, config.model.tokenizer, source=config.tokenizer_checkpoint)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs")) if main else None
@@ -394,10 +439,10 @@ def _train_stage1(
     tok_dir = out / "tokenizer"
     # rank 0's view of OUT decides for every rank (rank 0 may be writing there while the others look)
     resume_tokenizer = distributed.broadcast_object(config.resume and (tok_dir / CONFIG).is_file())
-    if config.tokenizer_checkpoint is not None:
-        tokenizer = load_tokenizer(config.tokenizer_checkpoint, device=device)
+    if given is not None:
+        tokenizer, tokenizer_source = given, "given"
     elif resume_tokenizer:
-        tokenizer = load_tokenizer(tok_dir, device=device)
+        tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
     elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it
         rgb, depth = training_frames(train)
         with _lfq_local_statistics():
@@ -426,14 +471,11 @@ def _train_stage1(
             },
         )
         distributed.barrier()
+        tokenizer_source = "trained"
     else:
         distributed.barrier()
-        tokenizer = load_tokenizer(tok_dir, device=device)
-    if tokenizer.config != mc.tokenizer:
-        raise ValueError(
-            f"the tokenizer checkpoint's config {tokenizer.config} differs from "
-            f"ModelConfig.tokenizer {mc.tokenizer}"
-        )
+        tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
+    check_tokenizer_config(tokenizer.config, mc.tokenizer, source=tok_dir)
     train_tokens = tokenize_arrays(tokenizer, train).to(device)
     cf = None
     if config.counterfactuals_per_scene > 0:  # rank 0 renders them into OUT; the others read them
@@ -502,7 +544,10 @@ def _train_stage1(
             world_trajectory=world_trajectory,
             traj_loss_weight=config.traj_loss_weight,
             image_loss_weight=config.image_loss_weight,
+            rgb_loss_weight=config.rgb_loss_weight,
+            depth_loss_weight=config.depth_loss_weight,
             l1_weight=config.l1_weight,
+            image_rows=config.sft_image_rows if sft else None,
             shard=dist_info.shard,
         )
         opt.zero_grad(set_to_none=True)
@@ -541,6 +586,7 @@ def _train_stage1(
         normalizer,
         {"entropy_gain": gain_normalizer},
         complete=True,
+        tokenizer_source=tokenizer_source,
         **metrics,
         **calib_stats,
         train_seconds=train_seconds + float(previous.get("train_seconds", 0.0)),

@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 import json
 import pathlib
 
@@ -97,6 +98,90 @@ def test_train_stage1_runs_logs_and_resumes(tmp_path):
     with open(out / "logs" / "stage1" / "scalars" / "loss.csv") as fh:
         steps = [int(row[0]) for row in csv.reader(fh)]
     assert steps == list(range(8))
+
+
+def test_generation_weights_drop_their_objective():
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config())
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays(4))
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    both = stage1_loss(model, batch, train_trajectory=True, generator=gen())
+    rgb_only = stage1_loss(model, batch, train_trajectory=True, generator=gen(), depth_loss_weight=0.0)
+    torch.testing.assert_close(rgb_only["image_loss"], 0.5 * both["rgb_loss"])
+    torch.testing.assert_close(rgb_only["loss"] - both["loss"], -0.5 * both["depth_loss"])
+    none = stage1_loss(model, batch, train_trajectory=True, generator=gen(), rgb_loss_weight=0.0,
+                       depth_loss_weight=0.0)
+    assert "rgb_loss" not in none  # the future frames are not run at all
+    traj = both["loss"] - both["image_loss"]
+    torch.testing.assert_close(none["loss"], traj)
+    none["loss"].backward()
+    assert model.rgb_head.weight.grad is None and model.traj_head[0].weight.grad is not None
+    with pytest.raises(ValueError, match="needs train_trajectory=True"):
+        stage1_loss(model, batch, train_trajectory=False, generator=gen(), image_loss_weight=0.0)
+
+
+def test_planning_only_config_needs_no_pretraining(tmp_path):
+    with pytest.raises(ValueError, match="nothing to pre-train"):
+        _config(tmp_path, rgb_loss_weight=0.0, depth_loss_weight=0.0)
+    cfg = _config(tmp_path, rgb_loss_weight=0.0, depth_loss_weight=0.0, pretrain_steps=0)
+    assert not cfg.trains_generation and _config(tmp_path, depth_loss_weight=0.0).trains_generation
+    with pytest.raises(ValueError, match="must be >= 0"):
+        _config(tmp_path, counterfactual_max_shift_m=-1.0)
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")  # a 2-step model is not calibratable
+def test_stage1_starts_from_a_given_tokenizer_checkpoint(tmp_path):
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+    torch.manual_seed(5)
+    given = ImageTokenizer(tiny_config().tokenizer)
+    save_tokenizer(tmp_path / "tok", given)
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    config = _config(tmp_path, pretrain_steps=1, sft_steps=1, tokenizer_checkpoint=tmp_path / "tok")
+    out = train_stage1(config, train_arrays=train, test_arrays=test)
+    model, _ = load_checkpoint(out)
+    assert read_extra(out)["tokenizer_source"] == "given" and not (out / "tokenizer").exists()
+    for name, value in given.state_dict().items():  # the tokenizer is used as it is, not trained further
+        torch.testing.assert_close(model.tokenizer.state_dict()[name], value)
+    trained = train_stage1(_config(tmp_path, out=tmp_path / "trained", pretrain_steps=1, sft_steps=1),
+                           train_arrays=train, test_arrays=test)
+    assert read_extra(trained)["tokenizer_source"] == "trained" and (trained / "tokenizer").is_dir()
+
+
+def test_a_tokenizer_checkpoint_of_another_config_is_refused_naming_the_fields(tmp_path):
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.tokenizer import ImageTokenizer
+
+    other = dataclasses.replace(tiny_config().tokenizer, codebook_size=32)
+    save_tokenizer(tmp_path / "tok", ImageTokenizer(other))
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    with pytest.raises(ValueError, match=r"tok: the tokenizer's config differs from ModelConfig.tokenizer in "
+                                         r"codebook_size \(tokenizer 32, model 16\); build the model"):
+        train_stage1(_config(tmp_path, sft_steps=1, tokenizer_checkpoint=tmp_path / "tok"),
+                     train_arrays=train, test_arrays=test)
+    assert not (tmp_path / "ckpt").exists()  # refused before anything is written
+
+
+def test_image_rows_limit_the_image_loss_to_the_first_rows():
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config())
+    batch = tokenize_arrays(model.tokenizer, tiny_arrays(6))
+    other = tokenize_arrays(model.tokenizer, tiny_arrays(6))
+    other.future_rgb[2:] = (other.future_rgb[2:] + 1) % 16  # other future targets for rows 2-5 only
+    other.future_depth[2:] = (other.future_depth[2:] + 3) % 16
+
+    def loss(data, rows):
+        return stage1_loss(model, data, train_trajectory=True, generator=torch.Generator().manual_seed(4),
+                           image_rows=rows)
+
+    torch.testing.assert_close(loss(batch, 2)["rgb_loss"], loss(other, 2)["rgb_loss"])  # rows 2-5 unused
+    torch.testing.assert_close(loss(batch, 2)["depth_loss"], loss(other, 2)["depth_loss"])
+    assert not torch.allclose(loss(batch, None)["rgb_loss"], loss(other, None)["rgb_loss"])
+    torch.testing.assert_close(loss(batch, 6)["loss"], loss(batch, None)["loss"])
+    torch.testing.assert_close(loss(batch, 2)["traj_nll"], loss(batch, None)["traj_nll"])  # every row
+    with pytest.raises(ValueError, match="sft_image_rows must be in"):
+        Stage1Config(scenes="a", out="b", sft_image_rows=17)
 
 
 class _Payload:
