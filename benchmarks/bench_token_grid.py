@@ -22,11 +22,11 @@ import time
 
 import torch
 
+from explorevla_rl.training.stage1 import stage1_loss
 from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.data import TokenizedScenes
 from explorevla_rl.world_model.entropy import token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1 import stage1_loss
 
 DEFAULT = TokenizerConfig()
 FINE = TokenizerConfig.fine()

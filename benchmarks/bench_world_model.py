@@ -19,12 +19,12 @@ import time
 
 import torch
 
+from explorevla_rl.training.stage1 import stage1_loss
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.config import ModelConfig
 from explorevla_rl.world_model.data import TokenizedScenes
 from explorevla_rl.world_model.entropy import token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1 import stage1_loss
 
 
 def _time(fn, repeats: int) -> float:

@@ -27,8 +27,8 @@ from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.tables import COLUMNS, markdown_table, to_json
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.training.builders import resolve_device
+from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import load_checkpoint, read_extra
-from explorevla_rl.world_model.stage1 import train_stage1
 
 #: Table 4 rows: key -> (label, Stage1Config changes)
 TABLE4 = {

@@ -39,9 +39,9 @@ from explorevla_rl.scenes.synthetic import generate_dataset
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import read_extra
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
-from explorevla_rl.world_model.stage1 import train_stage1
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
 MODEL_SIZES = {

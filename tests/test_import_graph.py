@@ -5,14 +5,9 @@ from __future__ import annotations
 import import_graph
 import pytest
 
-# Imports that still break a rule, each in a file another branch is changing this round; the move that
-# removes it is named. An entry that no longer occurs fails the test: delete it with its fix.
-ALLOWED_UPWARD = {
-    # world_model -> distributed: stage-1 training still lives in world_model/; move 1 moves
-    # world_model/stage1.py into training/
-    ("explorevla_rl.world_model.stage1", "explorevla_rl.distributed"),
-    ("explorevla_rl.world_model.stage1", "explorevla_rl.distributed.functional"),
-}
+# Imports that break a rule, each with the move that will remove it; none is left. An entry that no longer
+# occurs fails the test: delete it with its fix.
+ALLOWED_UPWARD: set[tuple[str, str]] = set()
 ALLOWED_CIRCLE_EDGES: set[tuple[str, str]] = set()  # none left (an edge to ignore, with its move)
 
 

@@ -1,4 +1,5 @@
-"""Stage-2 training: the GRPO config, the loop, its builders and atomic checkpoints.
+"""Training: stage 1 (`train_stage1`: the tokenizer, world-model pre-training and supervised fine-tuning)
+and stage 2 (the GRPO config, the loop, its builders and atomic checkpoints).
 
 Example:
     >>> from explorevla_rl.training import GRPOConfig, train_grpo
@@ -20,6 +21,7 @@ _EXPORTS = {
     "small_cpu": "explorevla_rl.training.config",
     "train_grpo": "explorevla_rl.training.grpo",
     "ProbeSet": "explorevla_rl.training.probe",
+    "train_stage1": "explorevla_rl.training.stage1",
 }
 __all__ = sorted(_EXPORTS)
 

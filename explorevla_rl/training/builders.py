@@ -287,7 +287,7 @@ def _running_normalizer_message(config: GRPOConfig) -> str:
     return (f"collector_workers={config.collector_workers} with {describe_reward(config)}: the "
             f"stage-1 checkpoint {config.stage1_checkpoint!r} holds no calibrated (fixed) entropy "
             "normalizer, and a running one would drift apart in each worker process; calibrate it in stage 1 "
-            "(`explorevla-rl train-stage1` does, see world_model.stage1.calibrate_normalizer), or set "
+            "(`explorevla-rl train-stage1` does, see training.stage1.calibrate_normalizer), or set "
             "collector_workers=0, or reward='pdms'")
 
 

@@ -2,8 +2,9 @@
 
 Modules: `config` (validated dataclasses), `tokenizer` (conv encoder/decoder + vector-quantize-pytorch
 LFQ), `attention` (omni-attention mask), `layers`, `model` (`UnifiedModel`), `functional` (pure maths),
-`entropy` (`token_entropy`), `normalizer` (`EntropyNormalizer`), `checkpoint`, `stage1` (`train_stage1`),
-`perturbations`, `analysis` (Table 3), `commands` (CLI). Names below load on first use.
+`entropy` (`token_entropy`), `normalizer` (`EntropyNormalizer`), `checkpoint`, `perturbations`, `analysis`
+(Table 3), `evaluation` (what the world model sees), `commands` (CLI). Training it (stage 1, the tokenizer)
+lives in `explorevla_rl.training` (`train_stage1`). Names below load on first use.
 
 Example:
     >>> from explorevla_rl.world_model import EntropyNormalizer, ModelConfig
@@ -13,7 +14,7 @@ Example:
 
 from __future__ import annotations
 
-import importlib
+from explorevla_rl.lazy import lazy_exports
 
 _EXPORTS = {
     "ModelConfig": "explorevla_rl.world_model.config",
@@ -25,19 +26,9 @@ _EXPORTS = {
     "EntropyNormalizer": "explorevla_rl.world_model.normalizer",
     "save_checkpoint": "explorevla_rl.world_model.checkpoint",
     "load_checkpoint": "explorevla_rl.world_model.checkpoint",
-    "train_stage1": "explorevla_rl.world_model.stage1",
     "analyze_bonus": "explorevla_rl.world_model.analysis",
 }
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -71,8 +71,8 @@ def _stage1_config(args: argparse.Namespace):
 
 
 def _train_stage1(args: argparse.Namespace) -> int:
+    from explorevla_rl.training.stage1 import train_stage1
     from explorevla_rl.world_model.checkpoint import read_extra
-    from explorevla_rl.world_model.stage1 import train_stage1
 
     out = train_stage1(_stage1_config(args))
     extra = read_extra(out)
@@ -85,14 +85,14 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
     import torch
 
     from explorevla_rl.scenes import SceneDataset
-    from explorevla_rl.world_model.checkpoint import save_tokenizer
-    from explorevla_rl.world_model.data import load_scene_arrays
-    from explorevla_rl.world_model.tokenizer_training import (
+    from explorevla_rl.training.tokenizer_training import (
         counterfactual_frames,
         fit_tokenizer,
         reconstruction_metrics,
         training_frames,
     )
+    from explorevla_rl.world_model.checkpoint import save_tokenizer
+    from explorevla_rl.world_model.data import load_scene_arrays
 
     torch.set_num_threads(args.threads)
     config = _tokenizer_config(args)

@@ -18,11 +18,11 @@ from explorevla_rl.scenes.scene import Scene, stack_scenes
 from explorevla_rl.training.checkpoint import read_training_state
 from explorevla_rl.training.config import small_cpu
 from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import load_checkpoint, save_checkpoint
 from explorevla_rl.world_model.config import ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.data import SceneArrays
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1 import train_stage1
 
 IMAGE_HW = (16, 16)
 

@@ -33,9 +33,9 @@ import torch
 from world_model.conftest import tiny_config
 
 from explorevla_rl.training.checkpoint import FORMAT, read_training_state, save_training_state
+from explorevla_rl.training.stage1_checkpoint import read_trainer_state, write_trainer_state
 from explorevla_rl.world_model.checkpoint import load_checkpoint, save_checkpoint
 from explorevla_rl.world_model.model import UnifiedModel
-from explorevla_rl.world_model.stage1_checkpoint import read_trainer_state, write_trainer_state
 
 from .harness import Outcome, leak
 

@@ -7,7 +7,7 @@ from explorevla_rl.world_model.analysis import bonus_table, format_table, plot_f
 from explorevla_rl.world_model.counterfactuals import counterfactual_trajectories, render_counterfactuals
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
-from .test_stage1 import tiny_arrays
+from .conftest import tiny_arrays
 
 
 def test_bonus_table_fields_and_l2(tiny_model, tmp_path):

@@ -4,9 +4,9 @@ import pytest
 import torch
 from vector_quantize_pytorch import LFQ
 
+from explorevla_rl.training.tokenizer_training import fit_tokenizer, reconstruction_metrics
 from explorevla_rl.world_model.config import ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
-from explorevla_rl.world_model.tokenizer_training import fit_tokenizer, reconstruction_metrics
 
 
 def _tok():

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from explorevla_rl.world_model.stage1_checkpoint import (
+from explorevla_rl.training.stage1_checkpoint import (
     TRAINER_MANIFEST,
     TRAINER_TENSORS,
     read_trainer_state,

@@ -25,7 +25,7 @@ counterfactuals, logs (losses averaged over ranks), writes checkpoints, calibrat
 rank loads what it wrote. W ranks end with the parameters of one process, up to float rounding.
 
 Example:
-    >>> from explorevla_rl.world_model.stage1 import Stage1Config, lr_factor
+    >>> from explorevla_rl.training.stage1 import Stage1Config, lr_factor
     >>> round(lr_factor(0, total=100, warmup=10), 2), round(lr_factor(100, total=100, warmup=10), 2)
     (0.1, 0.1)
 """
@@ -47,6 +47,17 @@ from tqdm.auto import tqdm
 
 from explorevla_rl import distributed
 from explorevla_rl.distributed.functional import shard_bounds
+from explorevla_rl.training.stage1_checkpoint import (
+    TRAINER_MANIFEST,
+    has_trainer_state,
+    read_trainer_state,
+    write_trainer_state,
+)
+from explorevla_rl.training.tokenizer_training import (
+    fit_tokenizer,
+    reconstruction_metrics,
+    training_frames,
+)
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.checkpoint import (
     CONFIG,
@@ -68,18 +79,7 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
-from explorevla_rl.world_model.stage1_checkpoint import (
-    TRAINER_MANIFEST,
-    has_trainer_state,
-    read_trainer_state,
-    write_trainer_state,
-)
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
-from explorevla_rl.world_model.tokenizer_training import (
-    fit_tokenizer,
-    reconstruction_metrics,
-    training_frames,
-)
 
 __all__ = [
     "Stage1Config",

@@ -10,7 +10,7 @@ absolute relative error of depth over pixels whose true depth lies inside the to
 Example:
     >>> import torch
     >>> from explorevla_rl.world_model.config import TokenizerConfig
-    >>> from explorevla_rl.world_model.tokenizer_training import fit_tokenizer
+    >>> from explorevla_rl.training.tokenizer_training import fit_tokenizer
     >>> images = torch.randint(0, 255, (4, 3, 16, 16), dtype=torch.uint8)
     >>> depth = torch.rand(4, 16, 16) * 20 + 1
     >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)

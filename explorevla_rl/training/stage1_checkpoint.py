@@ -16,7 +16,7 @@ written by an older version (a pickle) is refused, not loaded.
 Example:
     >>> import tempfile, torch
     >>> from pathlib import Path
-    >>> from explorevla_rl.world_model.stage1_checkpoint import read_trainer_state, write_trainer_state
+    >>> from explorevla_rl.training.stage1_checkpoint import read_trainer_state, write_trainer_state
     >>> out = Path(tempfile.mkdtemp())
     >>> _ = (out / "model.safetensors").write_bytes(b"weights"), (out / "config.json").write_text(
     ...     '{"extra": {"step": 3}}')
