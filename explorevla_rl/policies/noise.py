@@ -36,6 +36,7 @@ Example:
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -59,7 +60,7 @@ def _positive_stds(name: str, values: Sequence[float], degree: int) -> tuple[flo
     return values
 
 
-class NoiseModel:
+class NoiseModel(ABC):
     """The contract of a noise model (subclasses set `name` and implement `basis` and `std`).
 
     Shapes (R rows, P poses, K = `num_coefficients`):
@@ -86,11 +87,13 @@ class NoiseModel:
         self.num_poses, self.interval_s = int(num_poses), float(interval_s)
 
     # ---- what a subclass provides
+    @abstractmethod
     def basis(self, loc: Tensor) -> Tensor:
-        raise NotImplementedError
+        """The offsets' basis ``[*R, P * 3, K]`` around the planned ``loc`` ``[*R, P, 3]``."""
 
+    @abstractmethod
     def std(self, loc: Tensor, scale: Tensor) -> Tensor:
-        raise NotImplementedError
+        """The coefficients' stds ``[*R, K]`` (``scale``: the planner's own std, ``[*R, P, 3]``)."""
 
     def config(self) -> dict[str, object]:
         """The constructor's arguments (for checkpoints and logs)."""
