@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl.eval.evaluate import as_policy, planned_batches
-from explorevla_rl.rewards import RewardModule
+from explorevla_rl.rewards import PDMReward, RewardModule
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scoring.scorer import PDMScorer
 from explorevla_rl.training.builders import load_policy_model
@@ -52,14 +52,6 @@ def paired(new: dict[str, torch.Tensor], base: dict[str, torch.Tensor]) -> dict[
     out.update(delta=float(diff.mean()), se=float(diff.std() / math.sqrt(diff.numel())),
                better=int((diff > CHANGED).sum()), worse=int((diff < -CHANGED).sum()))
     return out
-
-
-def zero_reward() -> RewardModule:
-    def pdms(td, scenes):
-        return torch.zeros(td.shape[0], device=td.device)
-
-    pdms.name = "pdms"
-    return RewardModule([pdms])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                            checkpoint_every=0, resume=True, **overrides)
         start = time.perf_counter()
         # the loop's own evaluation scores the run's test split before and after (the record)
-        summary = train_grpo(config, reward=zero_reward() if args.zero_reward else None)
+        # the control (as examples/ablate_rewards.py's): the PDM reward weighted 0, every advantage 0
+        control = RewardModule([PDMReward(config.pdm_version)], weights=[0.0]) if args.zero_reward else None
+        summary = train_grpo(config, reward=control)
         wall_s = time.perf_counter() - start
         row = paired(heldout_scores(Path(summary["checkpoint"]), heldout, prepared, scorer), base)
         evals = summary["evals"]  # the run's test split, step 0 (stage 1) and the last step
