@@ -74,6 +74,9 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                         "instead of training one")
     p.add_argument("--tokenizer-steps", type=int, default=150,
                    help="stage 1: image tokenizer steps (without --tokenizer-checkpoint)")
+    p.add_argument("--privileged-agents", action="store_true",
+                   help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
+                        "privileged), not only the camera; see benchmarks/results/training.md")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=None,
@@ -127,10 +130,10 @@ def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, 
         if args.tokenizer_preset != "default":
             raise ValueError(f"--tokenizer-preset {args.tokenizer_preset} is a preset of the 64 x 112 sizes; "
                              "--model-size paper uses the paper's tokenizer: leave it out")
-        model_config = ModelConfig.paper()
+        model_config = dataclasses.replace(ModelConfig.paper(), privileged_agents=args.privileged_agents)
     else:
         model_config = ModelConfig(tokenizer=TokenizerConfig.preset(args.tokenizer_preset, image_hw=image_hw),
-                                   **model_kwargs)
+                                   privileged_agents=args.privileged_agents, **model_kwargs)
     values: dict[str, object] = dict(
         scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
         tokenizer_checkpoint=args.tokenizer_checkpoint, pretrain_steps=args.pretrain_steps,

@@ -5,7 +5,7 @@ Example:
     >>> choices.NOISE_MODELS, choices.KL_ESTIMATORS
     (('per_pose', 'time_basis', 'kinematic'), ('k1', 'k2', 'k3', 'analytic'))
     >>> choices.NOISE_SETTINGS["kinematic"]
-    ('degree', 'speed_std_mps', 'direction_std_rad')
+    ('degree', 'speed_std_mps', 'direction_std_rad', 'explore_direction')
 """
 
 #: exploration noise models (`explorevla_rl.policies.noise`)
@@ -14,7 +14,7 @@ NOISE_MODELS: tuple[str, ...] = ("per_pose", "time_basis", "kinematic")
 NOISE_SETTINGS: dict[str, tuple[str, ...]] = {
     "per_pose": ("min_std",),
     "time_basis": ("degree", "x_std_m", "y_std_m", "heading"),
-    "kinematic": ("degree", "speed_std_mps", "direction_std_rad"),
+    "kinematic": ("degree", "speed_std_mps", "direction_std_rad", "explore_direction"),
 }
 #: KL estimators of `explorevla_rl.losses.GRPOLoss`: Schulman's sample estimators and the closed form
 KL_ESTIMATORS: tuple[str, ...] = ("k1", "k2", "k3", "analytic")

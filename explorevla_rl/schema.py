@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from enum import IntEnum
+from typing import Any
 
 import torch
 
@@ -162,6 +163,9 @@ IMAGE_KEY = ("observation", "image")  # uint8 [N, T+1, 3, H, W]: past and curren
 STATE_KEY = ("observation", "state")  # float32 [N, S]: ego status, see `ego_state_features`
 LANGUAGE_KEY = "language_instruction"  # NonTensor str [N]: the command as text
 COMMAND_KEY = ("observation", "command")  # int64 [N]: `Command`
+#: float32 [N, 5]: what the scene's tracks say about the agents ahead (`PRIVILEGED_AGENT_FEATURES`); only a
+#: model built with ``ModelConfig.privileged_agents`` reads it (a diagnosis model, not a camera-only policy)
+PRIVILEGED_AGENTS_KEY = ("observation", "privileged_agents")
 SCENE_INDEX_KEY = "scene_index"  # int64 [N]: row of the scene in its dataset
 GROUP_ID_KEY = "group_id"  # int64 [N]: rows of one group share it (adjacent rows)
 ACTION_KEY = "action"  # float32 [N, P, 3]: x, y, heading in the current rear-axle frame
@@ -196,6 +200,14 @@ GATE_OPEN_KEY = (*REWARD_TERMS_KEY, GATE_OPEN_TERM)  # bool [N]
 STATE_FEATURES = ("velocity_x_mps", "velocity_y_mps", "acceleration_x_mps2", "acceleration_y_mps2",
                   "command_left", "command_straight", "command_right", "command_unknown")
 STATE_DIM = len(STATE_FEATURES)
+#: privileged agent features under ``PRIVILEGED_AGENTS_KEY`` (`explorevla_rl.scenes.privileged`): distance
+#: and closing speed of the nearest agents ahead in the ego's corridor, and the agents within 30 m
+PRIVILEGED_NEAREST = 2
+PRIVILEGED_AGENT_FEATURES = ("agent_0_distance_m", "agent_0_closing_speed_mps", "agent_1_distance_m",
+                             "agent_1_closing_speed_mps", "agents_within_30m")
+PRIVILEGED_AGENTS_DIM = len(PRIVILEGED_AGENT_FEATURES)
+#: scales that bring each privileged feature to order 1 (the model divides by them)
+PRIVILEGED_AGENT_SCALES = (60.0, 10.0, 60.0, 10.0, 10.0)
 
 
 def ego_state_features(velocity_mps: torch.Tensor, acceleration_mps2: torch.Tensor,
@@ -207,6 +219,33 @@ def ego_state_features(velocity_mps: torch.Tensor, acceleration_mps2: torch.Tens
     """
     one_hot = torch.nn.functional.one_hot(command.long(), num_classes=len(Command))
     return torch.cat([velocity_mps.float(), acceleration_mps2.float(), one_hot.float()], dim=-1)
+
+
+#: the error when a privileged model meets an observation without the privileged agent features
+PRIVILEGED_AGENTS_MISSING = (
+    f"a ModelConfig.privileged_agents model reads {PRIVILEGED_AGENTS_KEY}, which this observation lacks; "
+    "observations of SceneReplayEnv and scene_observation carry it (the closed-loop env does not)")
+
+
+def reads_privileged_agents(model: object) -> bool:
+    """Whether ``model`` (or the model under its LoRA wrapper) was built with
+    ``ModelConfig.privileged_agents`` and so reads ``PRIVILEGED_AGENTS_KEY`` after the ego status."""
+    config = getattr(model, "config", None)
+    if config is not None and not hasattr(config, "privileged_agents"):  # a peft wrapper's own config
+        config = getattr(getattr(getattr(model, "base_model", None), "model", None), "config", None)
+    return bool(getattr(config, "privileged_agents", False))
+
+
+def observation_state(observation: Any, *, privileged_agents: bool) -> torch.Tensor:
+    """The state a model reads from an observation TensorDict: ``STATE_KEY`` ``[N, S]``, followed for a
+    privileged model by ``PRIVILEGED_AGENTS_KEY``: ``[N, S + 5]``."""
+    state = observation.get(STATE_KEY)
+    if not privileged_agents:
+        return state
+    agents = observation.get(PRIVILEGED_AGENTS_KEY, None)
+    if agents is None:
+        raise KeyError(PRIVILEGED_AGENTS_MISSING)
+    return torch.cat([state, agents.to(state.dtype)], dim=-1)
 
 
 def _fmt(expected: Sequence[int | None]) -> str:
@@ -236,7 +275,9 @@ def check_state_command(state: torch.Tensor, command: torch.Tensor, *, n: int,
 
     Raises a ``ValueError`` naming the key, or the command range, when they do not match.
     """
-    check_shape(state, (n, state_dim), key="state", hint="ego status from schema.ego_state_features")
+    check_shape(state, (n, state_dim), key="state",
+                hint="ego status from schema.ego_state_features, then, for a ModelConfig.privileged_agents "
+                     "model, the PRIVILEGED_AGENTS_KEY features")
     check_shape(command, (n,), key="command", hint="int64 schema.Command per row")
     if command.numel() and (int(command.min()) < 0 or int(command.max()) >= len(Command)):
         raise ValueError(

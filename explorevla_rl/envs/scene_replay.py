@@ -43,14 +43,17 @@ from explorevla_rl.envs.source import SceneSource, as_scene_source
 from explorevla_rl.rewards.module import RewardModule
 from explorevla_rl.rewards.pdm import PDMReward
 from explorevla_rl.rewards.plugins import load_reward_term
+from explorevla_rl.scenes.privileged import agent_features
 from explorevla_rl.scenes.scene import Scene
 
 
 def scene_observation(scenes: Scene) -> TensorDict:
-    """The observation entries of a scene batch ``[B]`` (image, state, command, language).
+    """The observation entries of a scene batch ``[B]`` (image, state, command, language, and the
+    privileged agent features that only a ``ModelConfig.privileged_agents`` model reads).
 
     Shapes:
-        scenes [B] -> image uint8 [B, T+1, 3, H, W], state float32 [B, 8], command int64 [B], language [B] str
+        scenes [B] -> image uint8 [B, T+1, 3, H, W], state float32 [B, 8], command int64 [B], language [B]
+        str, privileged_agents float32 [B, 5]
     """
     command = scenes.command.to(torch.int64)  # [B]
     state = schema.ego_state_features(scenes.ego_velocity_mps[..., -1, :],
@@ -58,7 +61,8 @@ def scene_observation(scenes: Scene) -> TensorDict:
     texts = [t if t else schema.COMMAND_TEXT[schema.Command(c)]
              for t, c in zip(list(scenes.command_text), command.tolist())]
     out = TensorDict({schema.IMAGE_KEY: scenes.camera_image, schema.STATE_KEY: state,
-                      schema.COMMAND_KEY: command}, batch_size=scenes.batch_size)
+                      schema.COMMAND_KEY: command,
+                      schema.PRIVILEGED_AGENTS_KEY: agent_features(scenes)}, batch_size=scenes.batch_size)
     out.set(schema.LANGUAGE_KEY, texts)
     return out
 
@@ -142,6 +146,8 @@ class SceneReplayEnv(EnvBase):
                               device=dev),
                 state=Unbounded(shape=(*n, schema.STATE_DIM), dtype=torch.float32, device=dev),
                 command=Categorical(len(schema.Command), shape=n, dtype=torch.int64, device=dev),
+                privileged_agents=Unbounded(shape=(*n, schema.PRIVILEGED_AGENTS_DIM), dtype=torch.float32,
+                                            device=dev),
                 shape=n, device=dev),
             **{schema.LANGUAGE_KEY: NonTensor(shape=n, batched=True, device=dev,
                                               example_data=schema.COMMAND_TEXT[schema.Command.STRAIGHT]),
@@ -216,9 +222,9 @@ class SceneReplayEnv(EnvBase):
                            hint=hint)
         scenes = self._scenes_of(tensordict.get(schema.SCENE_INDEX_KEY))
         rewards = self.reward_module(tensordict, scenes)  # reward [N, 1], reward_terms [N]
-        obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.LANGUAGE_KEY,
-                    schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY, schema.EXPERT_ACTION_KEY,
-                    schema.EXPERT_VALID_KEY]
+        obs_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY, schema.PRIVILEGED_AGENTS_KEY,
+                    schema.LANGUAGE_KEY, schema.SCENE_INDEX_KEY, schema.GROUP_ID_KEY, schema.PADDING_KEY,
+                    schema.EXPERT_ACTION_KEY, schema.EXPERT_VALID_KEY]
         out = tensordict.select(*obs_keys, strict=False)  # the expert entries ride along when present
         out.update(rewards.to(out.device))
         done = torch.ones(n, 1, dtype=torch.bool, device=out.device)

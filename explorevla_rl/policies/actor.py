@@ -91,12 +91,17 @@ class TrajectoryGaussian(nn.Module):
         if log_std_bounds is not None and not log_std_bounds[0] < log_std_bounds[1]:
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds}")
         self.model = model
+        self.reads_privileged_agents = schema.reads_privileged_agents(model)
         self.log_std_bounds = log_std_bounds
         self.share_identical_rows = bool(share_identical_rows)
 
-    def forward(self, image: torch.Tensor, state: torch.Tensor,
-                command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor,
+                privileged_agents: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         rows = command.shape  # [*R]
+        if self.reads_privileged_agents and privileged_agents is None:
+            raise KeyError(schema.PRIVILEGED_AGENTS_MISSING)
+        if privileged_agents is not None:  # a privileged model reads [ego status | agent features]
+            state = torch.cat([state, privileged_agents.to(state.dtype)], dim=-1)  # [*R, S + 5]
         if image.shape[: len(rows)] != rows or state.shape[: len(rows)] != rows:
             raise ValueError(f"observation batch shapes disagree: image {tuple(image.shape)}, state "
                              f"{tuple(state.shape)}, command {tuple(command.shape)}; expected image "
@@ -156,15 +161,18 @@ def make_trajectory_actor(model: nn.Module, *, noise: NoiseModel | None = None, 
         share_identical_rows: one ``plan`` call per run of identical consecutive observations
             (`TrajectoryGaussian`).
 
-    Keys: reads `schema.IMAGE_KEY`, `schema.STATE_KEY`, `schema.COMMAND_KEY`; writes ``"loc"``,
+    Keys: reads `schema.IMAGE_KEY`, `schema.STATE_KEY`, `schema.COMMAND_KEY` (and
+    `schema.PRIVILEGED_AGENTS_KEY` for a ``ModelConfig.privileged_agents`` model); writes ``"loc"``,
     ``"scale"``, `schema.ACTION_KEY` ``[*R, 8, 3]`` and `schema.ACTION_LOG_PROB_KEY` ``[*R]`` (also in
     deterministic mode, where it is the log-density at the mean). ``actor.get_dist(td)`` gives the
     `TrajectoryDistribution` (event shape ``[8, 3]``) without sampling, which is what the loss uses.
     """
+    in_keys = [schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY]
+    if schema.reads_privileged_agents(model):
+        in_keys.append(schema.PRIVILEGED_AGENTS_KEY)
     params = TensorDictModule(TrajectoryGaussian(model, log_std_bounds=log_std_bounds,
                                                  share_identical_rows=share_identical_rows),
-                              in_keys=[schema.IMAGE_KEY, schema.STATE_KEY, schema.COMMAND_KEY],
-                              out_keys=[LOC_KEY, SCALE_KEY])
+                              in_keys=in_keys, out_keys=[LOC_KEY, SCALE_KEY])
     interaction = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     return ProbabilisticActor(params, in_keys=[LOC_KEY, SCALE_KEY], out_keys=[schema.ACTION_KEY], spec=spec,
                               distribution_class=TrajectoryDistribution,

@@ -240,7 +240,9 @@ class KinematicNoise(NoiseModel):
     ``speed_std_mps[j]`` is the std of the ``(t/T)^(j+1)`` speed offset (m/s at the horizon),
     ``direction_std_rad[j]`` that of the direction offset (rad at the horizon). Offsets start from zero at
     the current pose, so a sample neither jumps in speed nor in heading, and its headings turn with its
-    path. Every pose row (x, y, heading) enters the coefficients.
+    path. Every pose row (x, y, heading) enters the coefficients. With ``explore_direction=False`` only
+    the speed offsets are explored (``K = degree``): the path's shape is held, so `hold_residual` measures
+    any sideways move of the mean (and ``direction_std_rad`` is unused).
 
     Example:
         >>> import torch
@@ -255,23 +257,28 @@ class KinematicNoise(NoiseModel):
     name = "kinematic"
 
     def __init__(self, *, degree: int = 2, speed_std_mps: Sequence[float] = (1.0, 0.5),
-                 direction_std_rad: Sequence[float] = (0.03, 0.03), num_poses: int = schema.NUM_POSES,
-                 interval_s: float = schema.POSE_INTERVAL_S) -> None:
+                 direction_std_rad: Sequence[float] = (0.03, 0.03), explore_direction: bool = True,
+                 num_poses: int = schema.NUM_POSES, interval_s: float = schema.POSE_INTERVAL_S) -> None:
         super().__init__(num_poses=num_poses, interval_s=interval_s)
+        if not isinstance(explore_direction, bool):
+            raise ValueError(f"explore_direction must be True or False, got {explore_direction!r}")
         self.degree = int(degree)
         self.speed_std_mps = _positive_stds("speed_std_mps", speed_std_mps, self.degree)
         self.direction_std_rad = _positive_stds("direction_std_rad", direction_std_rad, self.degree)
-        self.num_coefficients = 2 * self.degree
+        self.explore_direction = explore_direction
+        self.num_coefficients = (2 if explore_direction else 1) * self.degree
 
     def config(self) -> dict[str, object]:
         return {"degree": self.degree, "speed_std_mps": list(self.speed_std_mps),
-                "direction_std_rad": list(self.direction_std_rad)}
+                "direction_std_rad": list(self.direction_std_rad), "explore_direction": self.explore_direction}
 
     def basis(self, loc: Tensor) -> Tensor:
-        return PF.kinematic_basis(loc, degree=self.degree, interval_s=self.interval_s)  # [*R, P*3, K]
+        basis = PF.kinematic_basis(loc, degree=self.degree, interval_s=self.interval_s)  # [*R, P*3, 2J]
+        return basis if self.explore_direction else basis[..., : self.degree]  # [*R, P*3, K]
 
     def std(self, loc: Tensor, scale: Tensor) -> Tensor:
-        std = torch.tensor((*self.speed_std_mps, *self.direction_std_rad), dtype=loc.dtype, device=loc.device)
+        stds = (*self.speed_std_mps, *(self.direction_std_rad if self.explore_direction else ()))
+        std = torch.tensor(stds, dtype=loc.dtype, device=loc.device)
         return std.expand(*loc.shape[:-2], self.num_coefficients)
 
 
@@ -285,7 +292,7 @@ def make_noise(name: str, **kwargs: object) -> NoiseModel:
 
     Example:
         >>> make_noise("kinematic", degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02])
-        KinematicNoise(degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02])
+        KinematicNoise(degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02], explore_direction=True)
     """
     if name not in NOISE_MODELS:
         raise ValueError(f"unknown noise model {name!r}; choose one of {sorted(NOISE_MODELS)}")

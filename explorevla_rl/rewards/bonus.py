@@ -101,7 +101,8 @@ class ExplorationBonus(RewardTerm):
         traj = torch.where(finite[:, None, None], action, torch.zeros_like(action)).float()
         traj = traj.to(device).reshape(b, g, *action.shape[1:])  # [B, G, P, 3]
         image = td.get(schema.IMAGE_KEY)[::g].to(device)  # [B, T+1, 3, H, W]
-        state = td.get(schema.STATE_KEY)[::g].to(device)  # [B, S]
+        privileged = schema.reads_privileged_agents(self.model)
+        state = schema.observation_state(td, privileged_agents=privileged)[::g].to(device)  # [B, S (+ 5)]
         command = td.get(schema.COMMAND_KEY)[::g].to(device)  # [B]
         ctx = self.context() if self.context is not None else contextlib.nullcontext()
         with torch.no_grad(), ctx:

@@ -476,7 +476,7 @@ def _train_stage1(
         distributed.barrier()
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
     check_tokenizer_config(tokenizer.config, mc.tokenizer, source=tok_dir)
-    train_tokens = tokenize_arrays(tokenizer, train).to(device)
+    train_tokens = tokenize_arrays(tokenizer, train, privileged_agents=mc.privileged_agents).to(device)
     cf = None
     if config.counterfactuals_per_scene > 0:  # rank 0 renders them into OUT; the others read them
         if main:
@@ -484,7 +484,7 @@ def _train_stage1(
         distributed.barrier()
         if not main:
             cf = torch.load(config.out / COUNTERFACTUALS, weights_only=True)
-    test_tokens = tokenize_arrays(tokenizer, test).to(device)
+    test_tokens = tokenize_arrays(tokenizer, test, privileged_agents=mc.privileged_agents).to(device)
 
     # 2.-3. pre-training and SFT -----------------------------------------------------------------------
     total = config.pretrain_steps + config.sft_steps

@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -65,9 +66,11 @@ def _stage1_config(args: argparse.Namespace):
     common = dict(resume=args.resume, progress=not args.no_progress)
     tokenizer = _tokenizer_config(args)
     if args.preset == "paper":
-        return Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
-    return Stage1Config(scenes=args.scenes, out=args.out, model=ModelConfig(tokenizer=tokenizer), **common,
-                        **overrides)
+        config = Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
+        config.model = dataclasses.replace(config.model, privileged_agents=args.privileged_agents)
+        return config
+    model = ModelConfig(tokenizer=tokenizer, privileged_agents=args.privileged_agents)
+    return Stage1Config(scenes=args.scenes, out=args.out, model=model, **common, **overrides)
 
 
 def _train_stage1(args: argparse.Namespace) -> int:
@@ -247,6 +250,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    default=None, metavar="DIR",
                    help="start from this tokenizer (a train-tokenizer output of the same preset) instead of "
                    "training one")
+    p.add_argument("--privileged-agents", action="store_true",
+                   help="the model also reads the true agents ahead (explorevla_rl.scenes.privileged): a "
+                   "diagnosis model that sees what the camera-only policy may miss, not a deployable policy")
     p.add_argument("--pretrain-steps", type=int, default=None,
                    help=f"world-model pre-training steps (future-frame tokens; {preset_default})")
     p.add_argument("--sft-steps", type=int, default=None,

@@ -283,6 +283,14 @@ class ModelConfig:
     pose_scale: tuple[float, float, float] = (20.0, 5.0, 0.5)
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    #: the ego MLP also reads the privileged agent features (`schema.PRIVILEGED_AGENTS_KEY`): a diagnosis
+    #: model that knows where the agents ahead are, which a camera-only policy does not
+    privileged_agents: bool = False
+
+    @property
+    def input_state_dim(self) -> int:
+        """Width of the state the model reads: the ego status, then the privileged agent features if used."""
+        return self.state_dim + (schema.PRIVILEGED_AGENTS_DIM if self.privileged_agents else 0)
 
     def __post_init__(self) -> None:
         if isinstance(self.tokenizer, dict):
@@ -324,6 +332,10 @@ class ModelConfig:
         check_number("ModelConfig.log_std_max", self.log_std_max)
         if not self.log_std_min < self.log_std_max:
             raise ValueError("ModelConfig.log_std_min must be < log_std_max")
+        if not isinstance(self.privileged_agents, bool):
+            raise ValueError(
+                f"ModelConfig.privileged_agents must be True or False, got {self.privileged_agents!r}"
+            )
 
     @classmethod
     def paper(cls) -> ModelConfig:

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import schema
+from explorevla_rl.scenes.privileged import agent_features
 from explorevla_rl.scenes.scene import Scene
 
 __all__ = ["SceneArrays", "TokenizedScenes", "load_scene_arrays", "scene_state", "tokenize_arrays"]
@@ -41,7 +42,8 @@ class SceneArrays:
     Shapes:
         image uint8 [N, T+1, 3, H, W]; depth_m [N, T+1, H, W]; future_image uint8 [N, 3, H, W];
         future_depth_m [N, H, W]; state [N, S]; command int64 [N]; expert float32 [N, P, 3];
-        indices int64 [N] (rows in the source dataset); scene_type: list[str]
+        indices int64 [N] (rows in the source dataset); scene_type: list[str]; privileged_agents
+        float32 [N, 5] (`explorevla_rl.scenes.privileged`: read only by a privileged model)
 
     Example:
         >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
@@ -61,6 +63,7 @@ class SceneArrays:
     expert: torch.Tensor
     indices: torch.Tensor
     scene_type: list[str]
+    privileged_agents: torch.Tensor
 
     def __len__(self) -> int:
         return self.image.shape[0]
@@ -88,6 +91,7 @@ class SceneArrays:
             expert=scenes.expert_poses.float(),
             indices=torch.arange(B) if indices is None else indices.long(),
             scene_type=list(scene_type) if not isinstance(scene_type, str) else [scene_type] * B,
+            privileged_agents=agent_features(scenes),
         )
 
     def select(self, rows: torch.Tensor) -> SceneArrays:
@@ -156,8 +160,11 @@ class TokenizedScenes:
 
 
 @torch.no_grad()
-def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: int = 64) -> TokenizedScenes:
-    """Run the frozen tokenizer over every frame once."""
+def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: int = 64,
+                    privileged_agents: bool = False) -> TokenizedScenes:
+    """Run the frozen tokenizer over every frame once. With ``privileged_agents`` the state is the ego
+    status followed by the privileged agent features (the input of a ``ModelConfig.privileged_agents``
+    model): ``[N, S + 5]``."""
     device = next(tokenizer.parameters()).device
     frames, rgb, depth = [], [], []
     for start in range(0, len(arrays), chunk):
@@ -171,7 +178,8 @@ def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: i
         frame_codes=torch.cat(frames),
         future_rgb=torch.cat(rgb),
         future_depth=torch.cat(depth),
-        state=arrays.state.clone(),
+        state=(torch.cat([arrays.state, arrays.privileged_agents], 1)  # [N, S + 5]
+               if privileged_agents else arrays.state.clone()),
         command=arrays.command.clone(),
         expert=arrays.expert.clone(),
     )

@@ -141,7 +141,7 @@ class UnifiedModel(nn.Module):
         self.rgb_embed = nn.Embedding(K + 1, D)  # + mask token
         self.depth_embed = nn.Embedding(K + 1, D)
         self.pos_embed = nn.Parameter(torch.zeros(self.layout.length, D))
-        self.ego_mlp = nn.Sequential(nn.Linear(config.state_dim, D), nn.GELU(), nn.Linear(D, D))
+        self.ego_mlp = nn.Sequential(nn.Linear(config.input_state_dim, D), nn.GELU(), nn.Linear(D, D))
         traj_in = 3 * (1 + 2 * 4)
         self.traj_mlp = nn.Sequential(nn.Linear(traj_in, D), nn.GELU(), nn.Linear(D, D))
         self.plan_queries = nn.Parameter(torch.zeros(P, D))
@@ -160,6 +160,11 @@ class UnifiedModel(nn.Module):
         self.depth_head = nn.Linear(D, K)
         self.traj_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 6))
         self.register_buffer("pose_scale", torch.tensor(config.pose_scale), persistent=False)
+        # the ego status enters as it is; privileged agent features are brought to order 1
+        state_scale = torch.ones(config.input_state_dim)
+        if config.privileged_agents:
+            state_scale[config.state_dim:] = torch.tensor(schema.PRIVILEGED_AGENT_SCALES)
+        self.register_buffer("state_scale", state_scale, persistent=False)
         self.apply(self._init_weights)
         nn.init.normal_(self.pos_embed, std=0.02)
         nn.init.normal_(self.plan_queries, std=0.02)
@@ -200,7 +205,7 @@ class UnifiedModel(nn.Module):
         return codes.view(N, c.num_frames, -1)
 
     def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:
-        schema.check_state_command(state, command, n=n, state_dim=self.config.state_dim)
+        schema.check_state_command(state, command, n=n, state_dim=self.config.input_state_dim)
 
     def embed_trajectory(self, trajectories: torch.Tensor) -> torch.Tensor:
         """Shapes: [..., P, 3] (x m, y m, heading rad) -> [..., P, D]."""
@@ -220,7 +225,7 @@ class UnifiedModel(nn.Module):
         x = torch.cat(
             [
                 self.text_embed(text_ids),
-                self.ego_mlp(state.to(self.pos_embed.dtype))[:, None],
+                self.ego_mlp(state.to(self.pos_embed.dtype) / self.state_scale)[:, None],
                 self.rgb_embed(frame_codes.flatten(1)),
             ],
             dim=1,
@@ -347,7 +352,7 @@ class UnifiedModel(nn.Module):
         x = torch.cat(
             [
                 self.text_embed(text_ids),
-                self.ego_mlp(state.to(self.pos_embed.dtype))[:, None],
+                self.ego_mlp(state.to(self.pos_embed.dtype) / self.state_scale)[:, None],
                 self.rgb_embed(frame_codes.flatten(1)),
                 self.embed_trajectory(trajectories),
                 self.rgb_embed(masked),

@@ -34,7 +34,8 @@ def _curving_plans(n=5, seed=0):
 
 
 MODELS = [PerPoseNoise(), TimeBasisNoise(), TimeBasisNoise(heading="held"), KinematicNoise(),
-          KinematicNoise(degree=3, speed_std_mps=(1.0, 0.5, 0.2), direction_std_rad=(0.02, 0.02, 0.01))]
+          KinematicNoise(degree=3, speed_std_mps=(1.0, 0.5, 0.2), direction_std_rad=(0.02, 0.02, 0.01)),
+          KinematicNoise(explore_direction=False)]
 
 
 def test_the_registry_matches_the_torch_free_names():
@@ -162,6 +163,22 @@ def test_hold_residual_is_the_move_the_basis_cannot_make():
     torch.testing.assert_close(noise.hold_residual(heading_only, ref), heading_only)
 
 
+def test_speed_only_kinematic_noise_keeps_the_path_and_holds_a_turn():
+    both, speed_only = KinematicNoise(), KinematicNoise(explore_direction=False)
+    assert (speed_only.num_coefficients, both.num_coefficients) == (2, 4)
+    loc = _curving_plans()
+    c = torch.tensor([[1.5, -0.5]], dtype=_DTYPE).expand(loc.shape[0], 2)
+    # the same speed offsets as the full model with zero direction offsets: the path only stretches
+    full = torch.cat([c, torch.zeros_like(c)], dim=1)
+    torch.testing.assert_close(speed_only.perturb(loc, c), both.perturb(loc, full))
+    torch.testing.assert_close(speed_only.std(loc, torch.ones_like(loc)),
+                               torch.tensor([1.0, 0.5], dtype=_DTYPE).expand(loc.shape[0], 2))
+    turned = both.perturb(loc, torch.tensor([[0.0, 0.0, 0.05, 0.0]], dtype=_DTYPE).expand(loc.shape[0], 4))
+    assert float(speed_only.hold_residual(turned, loc).abs().max()) > 1e-3  # a turn is held, not explored
+    assert float(both.hold_residual(turned, loc).abs().max()) < 1e-9
+    assert speed_only.config()["explore_direction"] is False
+
+
 def test_bad_settings_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown noise model 'smooth'"):
         make_noise("smooth")
@@ -171,6 +188,8 @@ def test_bad_settings_are_refused_by_name():
         TimeBasisNoise(x_std_m=(1.0, float("nan")))
     with pytest.raises(ValueError, match="heading must be one of"):
         TimeBasisNoise(heading="free")
+    with pytest.raises(ValueError, match="explore_direction must be True or False"):
+        KinematicNoise(explore_direction="no")
     with pytest.raises(ValueError, match="got unexpected settings"):
         make_noise("kinematic", x_std_m=(1.0, 1.0))
     with pytest.raises(ValueError, match=r"trajectories must be \[\*R, 8, 3\]"):
