@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import defaults
-from explorevla_rl.choices import NOISE_MODELS
+from explorevla_rl.choices import NOISE_MODELS, POLICIES
 from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
@@ -81,7 +81,12 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=None,
                    help="GRPO steps (collections; default: the small_cpu preset's)")
-    p.add_argument("--scenes-per-step", type=int, default=4, help="scenes per GRPO collection")
+    p.add_argument("--policy", choices=POLICIES, default="residual",
+                   help="what GRPO trains: a small residual head over the frozen stage-1 planner (default), "
+                        "or LoRA adapters and the head of the stage-1 model (the paper's; "
+                        "see benchmarks/results/training.md)")
+    p.add_argument("--scenes-per-step", type=int, default=None,
+                   help="scenes per GRPO collection (default: the small_cpu preset's for --policy)")
     p.add_argument("--group-size", type=int, default=defaults.GROUP_SIZE, help="GRPO trajectories per scene")
     p.add_argument("--learning-rate", type=float, default=None,
                    help="GRPO learning rate (default: the small_cpu preset's)")
@@ -157,13 +162,13 @@ def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.dev
 def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, out_dir: Path, *,
                 device: torch.device, **changes: object) -> GRPOConfig:
     """Step 3's settings: the ``small_cpu`` preset with the command line's sizes (and ``changes``)."""
-    scenes = args.scenes_per_step
-    minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
     values: dict[str, object] = dict(
-        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir),
-        group_size=args.group_size, batch_size=scenes * args.group_size,
-        minibatch_size=minibatch_scenes * args.group_size, reward=args.reward, seed=args.seed,
-        device=str(device), resume=True, progress=not args.no_progress)
+        scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir), policy=args.policy,
+        group_size=args.group_size, reward=args.reward, seed=args.seed, device=str(device), resume=True,
+        progress=not args.no_progress)
+    scenes = args.scenes_per_step or small_cpu(policy=args.policy).scenes_per_batch
+    minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
+    values.update(batch_size=scenes * args.group_size, minibatch_size=minibatch_scenes * args.group_size)
     for name in ("steps", "learning_rate", "noise"):  # given on the command line, else the preset's
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)

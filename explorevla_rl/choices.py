@@ -16,6 +16,9 @@ NOISE_SETTINGS: dict[str, tuple[str, ...]] = {
     "time_basis": ("degree", "x_std_m", "y_std_m", "heading"),
     "kinematic": ("degree", "speed_std_mps", "direction_std_rad", "explore_direction"),
 }
+#: what GRPO trains (`GRPOConfig.policy`): LoRA adapters and the head of the stage-1 model, or a small
+#: residual head over the frozen stage-1 planner (`explorevla_rl.policies.residual`)
+POLICIES: tuple[str, ...] = ("lora", "residual")
 #: KL estimators of `explorevla_rl.losses.GRPOLoss`: Schulman's sample estimators and the closed form
 KL_ESTIMATORS: tuple[str, ...] = ("k1", "k2", "k3", "analytic")
 #: advantage scalings of `explorevla_rl.losses.functional.group_advantages` ("none" is Dr. GRPO's)

@@ -200,6 +200,8 @@ GATE_OPEN_KEY = (*REWARD_TERMS_KEY, GATE_OPEN_TERM)  # bool [N]
 STATE_FEATURES = ("velocity_x_mps", "velocity_y_mps", "acceleration_x_mps2", "acceleration_y_mps2",
                   "command_left", "command_straight", "command_right", "command_unknown")
 STATE_DIM = len(STATE_FEATURES)
+#: scales that bring each ego-status feature to order 1 (a head that reads the raw state divides by them)
+STATE_FEATURE_SCALES = (10.0, 10.0, 3.0, 3.0, 1.0, 1.0, 1.0, 1.0)
 #: privileged agent features under ``PRIVILEGED_AGENTS_KEY`` (`explorevla_rl.scenes.privileged`): distance
 #: and closing speed of the nearest agents ahead in the ego's corridor, and the agents within 30 m
 PRIVILEGED_NEAREST = 2

@@ -19,6 +19,7 @@ _EXPORTS = {
     "KinematicNoise": "explorevla_rl.policies.noise",
     "NoiseModel": "explorevla_rl.policies.noise",
     "PerPoseNoise": "explorevla_rl.policies.noise",
+    "ResidualPlanner": "explorevla_rl.policies.residual",
     "TimeBasisNoise": "explorevla_rl.policies.noise",
     "make_noise": "explorevla_rl.policies.noise",
     "adapters_disabled": "explorevla_rl.policies.lora",

@@ -270,7 +270,8 @@ class KinematicNoise(NoiseModel):
 
     def config(self) -> dict[str, object]:
         return {"degree": self.degree, "speed_std_mps": list(self.speed_std_mps),
-                "direction_std_rad": list(self.direction_std_rad), "explore_direction": self.explore_direction}
+                "direction_std_rad": list(self.direction_std_rad),
+                "explore_direction": self.explore_direction}
 
     def basis(self, loc: Tensor) -> Tensor:
         basis = PF.kinematic_basis(loc, degree=self.degree, interval_s=self.interval_s)  # [*R, P*3, 2J]

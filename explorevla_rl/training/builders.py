@@ -26,7 +26,7 @@ from explorevla_rl import schema
 from explorevla_rl.envs import SceneReplayEnv, Shard
 from explorevla_rl.envs.source import SceneBatchSource
 from explorevla_rl.losses import GroupRelativeAdvantage, GRPOLoss
-from explorevla_rl.policies import adapters_disabled, apply_lora, make_trajectory_actor
+from explorevla_rl.policies import ResidualPlanner, adapters_disabled, apply_lora, make_trajectory_actor
 from explorevla_rl.policies.distribution import TrajectoryDistribution
 from explorevla_rl.policies.lora import has_adapters
 from explorevla_rl.rewards import (
@@ -82,6 +82,13 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
                                 "(`explorevla-rl train-stage1 --scenes DIR --out CKPT`) or run "
                                 "examples/grpo_navsim.py, which does both")
     model, normalizer = load_checkpoint(path, device=device)
+    if normalizer is None:
+        normalizer = EntropyNormalizer(mode="running")
+    if config.policy == "residual":  # the stage-1 planner frozen, a small head trains
+        residual = ResidualPlanner(model, config.noise_model()).to(device)
+        if config.resume and config.checkpoint_path.exists():
+            check_checkpoint_fits(config.checkpoint_path, residual)
+        return residual, normalizer
     targets = list(config.lora_target_modules) if config.lora_target_modules else None
     try:
         apply_lora(model, rank=config.lora_rank, alpha=config.lora_alpha, target_modules=targets,
@@ -95,8 +102,6 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     model.to(device)
     if config.min_log_std is not None:
         set_min_log_std(model, config.min_log_std)
-    if normalizer is None:
-        normalizer = EntropyNormalizer(mode="running")
     return model, normalizer
 
 
@@ -170,6 +175,20 @@ def build_actor(model: nn.Module, config: GRPOConfig | None = None) -> nn.Module
     return make_trajectory_actor(model, noise=None if config is None else config.noise_model())
 
 
+def build_reference(model: nn.Module, config: GRPOConfig) -> nn.Module | None:
+    """The KL reference of `build_model`'s policy: None for LoRA (the loss disables the adapters), the
+    frozen stage-1 planner for ``policy="residual"`` (what the residual planner is at its start)."""
+
+    if not isinstance(model, ResidualPlanner):
+        return None
+    return build_actor(model.planner, config).requires_grad_(False)
+
+
+def world_model_of(model: nn.Module) -> nn.Module:
+    """The stage-1 unified model inside `build_model`'s policy (the exploration bonus reads it)."""
+    return model.planner if isinstance(model, ResidualPlanner) else model
+
+
 # --------------------------------------------------------------------------------------------------
 # Reward and env
 #: names that stand for the run's own terms: the PDM score of ``config.pdm_version``, and the exploration
@@ -212,8 +231,10 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
     """
 
     bonus = None
-    if needs_bonus(config):
-        bonus = ExplorationBonus(model, normalizer, context=lambda: adapters_disabled(model))
+    if needs_bonus(config):  # the stage-1 world model: adapters off, or the residual's frozen planner
+        world = world_model_of(model)
+        context = (lambda: adapters_disabled(world)) if has_adapters(world) else None
+        bonus = ExplorationBonus(world, normalizer, context=context)
     return _from_config(_combine_reward(config, bonus))
 
 

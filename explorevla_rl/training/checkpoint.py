@@ -29,6 +29,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import io
@@ -125,6 +126,16 @@ def model_config_of(model: torch.nn.Module) -> dict[str, Any] | None:
     return _plain(to_dict())
 
 
+def _config_defaults(model: torch.nn.Module) -> dict[str, Any]:
+    """The default settings of ``model``'s config class, or ``{}`` when it has no argument-free default."""
+    config_type = type(getattr(model, "config", None))
+    if not dataclasses.is_dataclass(config_type):
+        return {}
+    required = [f.name for f in dataclasses.fields(config_type)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    return {} if required else _plain(config_type().to_dict())
+
+
 def _plain(value: Any) -> Any:
     """Tuples as lists, recursively (what a stored config compares as)."""
     if isinstance(value, Mapping):
@@ -159,7 +170,9 @@ def check_model_config(payload: Mapping[str, Any], model: torch.nn.Module, *,
     saved, mine = payload.get("model_config"), model_config_of(model)
     if saved is None or mine is None:
         return
-    saved_flat, mine_flat = _flat(_plain(saved)), _flat(mine)
+    # a field absent from an older checkpoint reads as its default, as loading a stage-1 config does
+    saved_flat = {**_flat(_config_defaults(model)), **_flat(_plain(saved))}
+    mine_flat = _flat(mine)
     names = sorted(set(saved_flat) | set(mine_flat))
     differing = [f"{name} {saved_flat.get(name)!r} vs {mine_flat.get(name)!r}" for name in names
                  if name.split(".")[-1] not in _FREE_MODEL_FIELDS

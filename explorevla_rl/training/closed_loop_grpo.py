@@ -191,7 +191,7 @@ def train_closed_loop_grpo(
         def eval_fn(a: Any, c: GRPOConfig) -> dict[str, Any]:
             return closed_loop_eval(a, c, settings)
 
-    loss_module = builders.build_loss(config, actor)
+    loss_module = builders.build_loss(config, actor, reference_actor=builders.build_reference(model, config))
     advantage_module = builders.build_advantage(config)
     optimizer = builders.build_optimizer(config, model)
     params = [p for group in optimizer.param_groups for p in group["params"]]

@@ -36,7 +36,8 @@ _SKIP = ("extra",)
 #: fields whose value is one of a fixed set (the flag lists them and refuses anything else)
 CHOICES = {"pdm_version": config_module.PDM_VERSIONS, "kl_estimator": config_module.KL_ESTIMATORS,
            "advantage_scale": config_module.ADVANTAGE_SCALES, "logger": config_module.LOGGERS,
-           "collector_backend": config_module.COLLECTOR_BACKENDS, "noise": config_module.NOISE_MODELS}
+           "collector_backend": config_module.COLLECTOR_BACKENDS, "noise": config_module.NOISE_MODELS,
+           "policy": config_module.POLICIES}
 _FIELD = re.compile(r"^\s+(\w+):[^=]+=.*?(?:#:\s*(.*))?$")
 _COMMENT = re.compile(r"^\s+#:\s?(.*)$")
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
-from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS
+from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS, POLICIES
 from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
 from explorevla_rl.validation import check_clip_epsilon, check_number
 
@@ -88,6 +88,10 @@ class GRPOConfig:
     #: explorevla_rl.policies.noise
     noise: str = "per_pose"
     noise_settings: dict[str, Any] = field(default_factory=dict)  #: the noise model's arguments (stds ...)
+    #: what trains: "lora" (LoRA adapters and the trajectory head of the stage-1 model) or "residual" (a
+    #: small head from the ego status to the noise model's coefficients, added to the frozen stage-1
+    #: plan: `explorevla_rl.policies.ResidualPlanner`; the reference policy is stage 1 itself)
+    policy: str = "lora"
     # ---- LoRA
     lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
     lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
@@ -169,6 +173,10 @@ class GRPOConfig:
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
         _choice(self, "noise", NOISE_MODELS)
+        _choice(self, "policy", POLICIES)
+        if self.policy == "residual" and self.min_log_std is not None:
+            raise ValueError(f"min_log_std={self.min_log_std} floors the stage-1 model's std, which "
+                             "policy='residual' keeps frozen; set min_log_std=None (use a fixed-std noise)")
         self.noise_settings = dict(self.noise_settings)
         unknown = sorted(set(self.noise_settings) - set(NOISE_SETTINGS[self.noise]))
         if unknown:  # the values are checked by the model itself when the run builds it (torch)
@@ -278,6 +286,18 @@ def paper(**overrides: Any) -> GRPOConfig:
     return GRPOConfig(**overrides)
 
 
+#: what ``small_cpu(policy="residual")`` changes (any of them may still be overridden): a small head over
+#: the frozen planner takes larger steps on larger batches (32 scenes), explores speed only, and needs
+#: no anchor (it cannot move the plan outside its basis); the advantages are scaled by the batch's reward
+#: std, because GRPO's per-group std turns the step against the expected reward here
+#: (benchmarks/results/training.md)
+RESIDUAL_SETTINGS: dict[str, Any] = dict(
+    batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=200, epochs=1,
+    learning_rate=1e-2, kl_coef=0.0, hold_coef=0.0, bc_coef=0.0, advantage_scale="batch",
+    noise_settings={"explore_direction": False},
+)
+
+
 def small_cpu(**overrides: Any) -> GRPOConfig:
     """A few-minute run on a 2-core CPU with the tiny synthetic model (the main job's preset).
 
@@ -300,5 +320,7 @@ def small_cpu(**overrides: Any) -> GRPOConfig:
     )
     if overrides.get("noise") == "per_pose" and "min_log_std" not in overrides:
         values["min_log_std"] = -2.0  # per-pose noise uses the policy's own std, floored (std >= 0.135)
+    if overrides.get("policy") == "residual":
+        values.update(RESIDUAL_SETTINGS)
     values.update(overrides)
     return GRPOConfig(**values)

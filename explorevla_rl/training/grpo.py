@@ -255,6 +255,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     if actor is None:  # the stage-1 model with LoRA adapters
         model, normalizer = builders.build_model(config, device)
         actor = builders.build_actor(model, config)
+        reference_actor = builders.build_reference(model, config)  # None: the adapters disabled
         if reward is None:
             reward = builders.build_reward(config, model, normalizer)
     else:  # the caller's own policy: it is the model that trains and is checkpointed

@@ -30,7 +30,7 @@ RESUME_FIELDS = (
     "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
     "reward_terms", "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator",
     "advantage_scale", "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon",
-    "clip_epsilon_high", "min_log_std", "noise", "noise_settings", "hold_coef", "bc_coef",
+    "clip_epsilon_high", "min_log_std", "noise", "noise_settings", "hold_coef", "bc_coef", "policy",
 )
 
 

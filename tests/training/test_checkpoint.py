@@ -127,6 +127,14 @@ def test_a_model_of_another_size_is_refused_naming_the_fields(tmp_path):
     same = unified(16, 1)
     same.config = dataclasses.replace(same.config, log_std_min=-2.0)  # a sampling bound is not the size
     ckpt.check_model_config(ckpt.read_training_state(path), same)
+    # a checkpoint older than a setting reads it as the default; a checkpoint that set it differently not
+    older = ckpt.read_training_state(path)
+    del older["model_config"]["privileged_agents"]
+    ckpt.check_model_config(older, same)
+    privileged = unified(16, 1)
+    privileged.config = dataclasses.replace(privileged.config, privileged_agents=True)
+    with pytest.raises(ValueError, match=r"privileged_agents False vs True"):
+        ckpt.check_model_config(older, privileged)
 
 
 class _Marker:

@@ -23,6 +23,17 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
     assert c.noise == "kinematic" and c.min_log_std is None and c.kl_estimator == "analytic"
     assert small_cpu(noise="per_pose").min_log_std == -2.0  # per-pose noise gets the preset's std floor
     assert small_cpu(noise="per_pose", min_log_std=-1.0).min_log_std == -1.0
+    assert c.policy == "lora" and paper().policy == "lora"
+
+
+def test_the_residual_preset_changes_only_its_settings_and_yields_to_overrides():
+    residual = small_cpu(policy="residual")
+    assert (residual.scenes_per_batch, residual.steps, residual.learning_rate) == (32, 200, 1e-2)
+    assert (residual.kl_coef, residual.hold_coef, residual.bc_coef) == (0.0, 0.0, 0.0)
+    assert residual.advantage_scale == "batch" and residual.noise_settings == {"explore_direction": False}
+    assert residual.clip_epsilon == small_cpu().clip_epsilon and residual.reward == small_cpu().reward
+    assert small_cpu(policy="residual", steps=7, learning_rate=3e-3).steps == 7
+    assert small_cpu(policy="residual", learning_rate=3e-3).learning_rate == 3e-3
 
 
 @pytest.mark.parametrize(("changes", "match"), [
@@ -45,6 +56,9 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
      r"noise_settings \['x_std_m'\] are not settings of noise='kinematic'; it takes \['degree', 'speed_std"),
     (dict(noise="kinematic", min_log_std=-2.0), r"min_log_std=-2.0 floors the per-pose Gaussian's std"),
     (dict(probe_every=-1), r"probe_every=-1 must be >= 0"),
+    (dict(policy="full"), r"policy='full' is not one of \('lora', 'residual'\)"),
+    (dict(policy="residual", min_log_std=-2.0), r"min_log_std=-2.0 floors the stage-1 model's std, which "
+                                                r"policy='residual' keeps frozen"),
     (dict(probe_scenes=0), r"probe_scenes=0 must be a positive integer"),
     (dict(device="gpu0"), r"device='gpu0'"),
     (dict(steps=0), r"steps=0 must be a positive integer"),

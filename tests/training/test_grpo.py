@@ -151,6 +151,29 @@ def _train_own(config):
     return summary, actor
 
 
+def test_the_residual_policy_trains_only_its_head_and_its_checkpoint_loads_back(tmp_path):
+    from explorevla_rl.policies import ResidualPlanner
+    from explorevla_rl.training.builders import load_policy_model
+    from explorevla_rl.world_model.checkpoint import load_checkpoint
+
+    _stage1(tmp_path / "stage1")
+    config = _config(tmp_path, policy="residual", noise="kinematic", steps=6, checkpoint_every=0,
+                     noise_settings={"explore_direction": False}, advantage_scale="batch", kl_coef=0.01,
+                     kl_estimator="analytic")
+    summary = _train(config)
+    history = summary["history"]
+    assert history[-1]["reward/total"] > history[0]["reward/total"]
+    assert history[-1]["policy/kl_ref"] > 0  # the reference is stage 1, which it has left
+    trained = load_policy_model(summary["checkpoint"])
+    assert isinstance(trained, ResidualPlanner)
+    assert sorted(_trainable(summary["checkpoint"])) == ["head.0.bias", "head.0.weight", "head.2.bias",
+                                                         "head.2.weight"]
+    assert float(trained.head[-1].bias.abs().sum()) > 0  # the head learnt
+    stage1, _ = load_checkpoint(tmp_path / "stage1")
+    for (name, frozen), (_, kept) in zip(stage1.named_parameters(), trained.planner.named_parameters()):
+        assert torch.equal(frozen, kept), name  # the planner never moved
+
+
 def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
     own = dict(hold_coef=0.0, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
     straight, actor = _train_own(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, **own))

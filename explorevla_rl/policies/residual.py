@@ -1,0 +1,99 @@
+"""A frozen planner plus a small learned correction in a noise model's coefficient space.
+
+GRPO that updates the whole planner moves every scene's plan a little in directions its noisy gradient
+happens to point, and the expected-reward direction is small beside that noise
+(`benchmarks/results/training.md`). `ResidualPlanner` keeps the stage-1 planner frozen and learns only
+a head from the observed state to ``K`` coefficients of a noise model's basis (for the speed-only
+kinematic noise: smooth speed offsets along the planned path), added to the frozen plan. The head's last
+layer starts at zero, so the residual planner starts as the stage-1 planner exactly, and its samples and
+log-probs use the same basis: exploration and correction live in one low-dimensional space.
+
+Example:
+    >>> import torch
+    >>> from torch import nn
+    >>> from explorevla_rl.policies.noise import KinematicNoise
+    >>> from explorevla_rl.policies.residual import ResidualPlanner
+    >>> class Straight(nn.Module):  # any planner with the unified model's `plan` signature
+    ...     def plan(self, image, state, command):
+    ...         loc = torch.zeros(state.shape[0], 8, 3)
+    ...         loc[..., 0] = torch.arange(1.0, 9.0) * state[:, :1] * 0.5   # keeps its speed
+    ...         return loc, torch.zeros_like(loc)
+    >>> residual = ResidualPlanner(Straight(), KinematicNoise(explore_direction=False))
+    >>> state = torch.tensor([[6.0, 0, 0, 0, 0, 1, 0, 0]])
+    >>> image, command = torch.zeros(1, 2, 3, 4, 4, dtype=torch.uint8), torch.tensor([1])
+    >>> loc, _ = residual.plan(image, state, command)
+    >>> float(loc[0, -1, 0])                       # the frozen plan, unchanged at the start
+    24.0
+    >>> _ = residual.head[-1].bias.data.copy_(torch.tensor([-1.0, 0.0]))   # learnt: 1 m/s slower by 4 s
+    >>> round(float(residual.plan(image, state, command)[0][0, -1, 0].detach()), 2)
+    22.0
+    >>> sorted(n for n, p in residual.named_parameters() if p.requires_grad)[:2]
+    ['head.0.bias', 'head.0.weight']
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from explorevla_rl import schema
+from explorevla_rl.policies.noise import NoiseModel
+
+__all__ = ["ResidualPlanner"]
+
+
+class ResidualPlanner(nn.Module):
+    """``plan = frozen planner's plan + noise.basis(plan) @ head(state)``; only the head trains.
+
+    Args:
+        planner: anything with ``plan(image, state, command) -> (loc [N, P, 3], log_std [N, P, 3])``
+            (normally the stage-1 `UnifiedModel`); frozen and kept in eval mode.
+        noise: the noise model whose ``K`` coefficients the head outputs (and the actor explores in).
+        hidden: width of the head's hidden layer.
+
+    The head reads the state the planner reads (``[N, S]``, the ego status and, for a
+    ``ModelConfig.privileged_agents`` planner, the privileged agent features), divided by
+    `schema.STATE_FEATURE_SCALES` (and `schema.PRIVILEGED_AGENT_SCALES`) to bring it to order 1. ``config``
+    is the planner's, so checkpoints and the privileged-agent wiring see the planner.
+    """
+
+    def __init__(self, planner: nn.Module, noise: NoiseModel, *, hidden: int = 32) -> None:
+        super().__init__()
+        if not callable(getattr(planner, "plan", None)):
+            raise TypeError(f"{type(planner).__name__} has no plan(image, state, command) -> (loc, log_std)")
+        if hidden < 1:
+            raise ValueError(f"hidden={hidden} must be >= 1")
+        self.planner = planner.requires_grad_(False).eval()
+        self.noise = noise
+        config = getattr(planner, "config", None)
+        privileged = schema.reads_privileged_agents(planner)
+        scales = (*schema.STATE_FEATURE_SCALES, *(schema.PRIVILEGED_AGENT_SCALES if privileged else ()))
+        state_dim = getattr(config, "input_state_dim", len(scales))
+        if state_dim != len(scales):
+            raise ValueError(f"{type(planner).__name__} reads a state of {state_dim} features; the residual "
+                             f"head knows the scales of {len(scales)} (schema.STATE_FEATURES"
+                             f"{' + PRIVILEGED_AGENT_FEATURES' if privileged else ''})")
+        self.register_buffer("state_scale", torch.tensor(scales), persistent=False)
+        self.head = nn.Sequential(nn.Linear(state_dim, hidden), nn.Tanh(),
+                                  nn.Linear(hidden, noise.num_coefficients))  # [N, S] -> [N, K]
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    @property
+    def config(self) -> Any:
+        return getattr(self.planner, "config", None)
+
+    def train(self, mode: bool = True) -> ResidualPlanner:
+        super().train(mode)
+        self.planner.eval()  # frozen: dropout and the like stay off
+        return self
+
+    def plan(self, image: torch.Tensor, state: torch.Tensor,
+             command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shapes: image [N, T+1, 3, H, W], state [N, S], command [N] -> loc, log_std [N, P, 3]."""
+        with torch.no_grad():
+            base, log_std = self.planner.plan(image, state, command)  # [N, P, 3] each
+        coefficients = self.head(state.to(self.state_scale.dtype) / self.state_scale)  # [N, K]
+        return self.noise.perturb(base, coefficients.to(base.dtype)), log_std

@@ -1,0 +1,90 @@
+"""ResidualPlanner: starts as its planner, trains only its head, moves plans in the noise basis."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from explorevla_rl import schema
+from explorevla_rl.policies import KinematicNoise, ResidualPlanner, make_trajectory_actor
+from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
+from explorevla_rl.world_model.model import UnifiedModel
+from tests.training.test_grpo import _config, _eval, _scenes, progress_reward
+
+HW = (16, 16)
+SPEED_ONLY = KinematicNoise(explore_direction=False)
+
+
+def _unified(privileged=False):
+    torch.manual_seed(0)
+    cfg = ModelConfig(tokenizer=TokenizerConfig(image_hw=HW, codebook_size=16), dim=16, num_layers=1,
+                      num_heads=2, privileged_agents=privileged)
+    return UnifiedModel(cfg)
+
+
+def _inputs(n=3, state_dim=schema.STATE_DIM):
+    g = torch.Generator().manual_seed(0)
+    image = torch.randint(0, 256, (n, 2, 3, *HW), dtype=torch.uint8, generator=g)
+    return image, torch.randn(n, state_dim, generator=g), torch.randint(0, 4, (n,), generator=g)
+
+
+def test_it_starts_as_the_planner_and_only_its_head_trains():
+    model = _unified()
+    residual = ResidualPlanner(model, SPEED_ONLY)
+    image, state, command = _inputs()
+    torch.testing.assert_close(residual.plan(image, state, command), model.plan(image, state, command))
+    trainable = {n for n, p in residual.named_parameters() if p.requires_grad}
+    assert trainable == {"head.0.weight", "head.0.bias", "head.2.weight", "head.2.bias"}
+    residual.train()
+    assert not residual.planner.training  # the frozen planner stays in eval mode
+
+
+def test_the_head_moves_the_plan_along_its_basis_and_gets_the_gradient():
+    model = _unified()
+    residual = ResidualPlanner(model, SPEED_ONLY)
+    image, state, command = _inputs()
+    with torch.no_grad():
+        residual.head[-1].bias.copy_(torch.tensor([1.5, -0.5]))
+    loc, _ = residual.plan(image, state, command)
+    base, _ = model.plan(image, state, command)
+    expected = SPEED_ONLY.perturb(base, torch.tensor([[1.5, -0.5]]).expand(3, 2))
+    torch.testing.assert_close(loc, expected)
+    held = SPEED_ONLY.hold_residual(loc.detach(), base)
+    assert float(held.abs().max()) < 1e-4  # a pure speed change of the plan
+    loc[..., 0].sum().backward()
+    assert residual.head[-1].bias.grad is not None and residual.head[-1].bias.grad[0] > 0
+    assert all(p.grad is None for p in residual.planner.parameters())
+
+
+def test_a_privileged_planner_gives_the_head_the_agents_too():
+    residual = ResidualPlanner(_unified(privileged=True), SPEED_ONLY)
+    assert schema.reads_privileged_agents(residual) and residual.config.privileged_agents
+    assert residual.head[0].in_features == schema.STATE_DIM + schema.PRIVILEGED_AGENTS_DIM
+    assert schema.PRIVILEGED_AGENTS_KEY in make_trajectory_actor(residual, noise=SPEED_ONLY).in_keys
+
+
+def test_bad_planners_and_settings_are_refused():
+    with pytest.raises(TypeError, match=r"has no plan\(image, state, command\)"):
+        ResidualPlanner(nn.Linear(2, 2), SPEED_ONLY)
+    with pytest.raises(ValueError, match="hidden=0 must be >= 1"):
+        ResidualPlanner(_unified(), SPEED_ONLY, hidden=0)
+    odd = _unified()
+    odd.config = ModelConfig(tokenizer=odd.config.tokenizer, dim=16, num_layers=1, num_heads=2, state_dim=5)
+    with pytest.raises(ValueError, match="reads a state of 5 features; the residual head knows the scales"):
+        ResidualPlanner(odd, SPEED_ONLY)
+
+
+def test_grpo_trains_the_head_towards_the_toy_reward(tmp_path):
+    residual = ResidualPlanner(_unified(), SPEED_ONLY)
+    actor = make_trajectory_actor(residual, noise=SPEED_ONLY)
+    reference = copy.deepcopy(actor).requires_grad_(False)
+    config = _config(tmp_path, steps=8, checkpoint_every=0, noise="kinematic",
+                     noise_settings={"explore_direction": False}, hold_coef=0.0, kl_coef=0.0,
+                     advantage_scale="batch", stage1_checkpoint=str(tmp_path / "none"))
+    summary = train_grpo(config, scenes=_scenes(), reward=[progress_reward], eval_fn=_eval, actor=actor,
+                         reference_actor=reference)
+    history = summary["history"]
+    assert history[-1]["reward/total"] > history[0]["reward/total"]
+    assert all(p.grad is None or not p.requires_grad for p in residual.planner.parameters())
