@@ -27,7 +27,9 @@ and collects and scores its contiguous share (whole groups); the rows are gather
 reward metrics are those of the whole batch; each minibatch's groups are split evenly over the ranks and
 `DistributedDataParallel` averages the gradients, which equals the one-process minibatch gradient;
 gradients are clipped after the average. Rank 0 evaluates, logs and writes checkpoints; every rank loads
-them. A W-rank run ends with the parameters of a one-process run, up to float rounding.
+them. A W-rank run ends with the parameters of a one-process run, up to float rounding. The loop reaches
+the other ranks only through its `distributed.Runtime` (whose collectives are the identity in one
+process) and times a step's phases (``collect``, ``sample``, ``update``, ``comm``) with one `Stopwatch`.
 
 Example:
     >>> from explorevla_rl.training.grpo import step_seed
@@ -38,11 +40,11 @@ Example:
 from __future__ import annotations
 
 import json
-import time
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -54,7 +56,13 @@ from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.evaluation import evaluate_on_split
-from explorevla_rl.training.metrics import ForwardTimer, exploration_scalars, loss_scalars, reward_scalars
+from explorevla_rl.training.metrics import (
+    ForwardTimer,
+    exploration_scalars,
+    loss_scalars,
+    perf_scalars,
+    reward_scalars,
+)
 from explorevla_rl.training.resume import check_resumable, stored_config
 from explorevla_rl.training.seeding import (
     NOISE_STREAM,
@@ -63,6 +71,7 @@ from explorevla_rl.training.seeding import (
     seed_everything,
     step_seed,
 )
+from explorevla_rl.training.stopwatch import Stopwatch
 
 
 def _check_world_size(config: GRPOConfig, world_size: int) -> None:
@@ -107,30 +116,43 @@ def _check_groups(rows: Any, group_size: int) -> None:
                            f"{group_size}; the env must repeat each scene group_size times on adjacent rows")
 
 
-class _LossTerms(nn.Module):
-    """The loss as a module returning a dict of tensors (what `DistributedDataParallel` wraps)."""
+def _add_reference(rows: TensorDictBase, config: GRPOConfig, loss_module: Any) -> None:
+    """Write the reference policy's parameters or log-probs (adapters off) that the KL and hold terms read,
+    once per step for all epochs."""
+    analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
+    if analytic or config.hold_coef > 0:
+        rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
+    if config.kl_coef > 0 and not analytic:
+        rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
 
-    def __init__(self, loss_module: nn.Module) -> None:
-        super().__init__()
-        self.loss_module = loss_module
 
-    def forward(self, rows: TensorDictBase) -> dict[str, torch.Tensor]:
-        return dict(self.loss_module(rows).items())
+def _non_finite_batch(rows: TensorDictBase, *, step: int, runtime: distributed.Runtime) -> bool:
+    """True (on every rank alike: the rows are the same) when an entry of the batch is NaN or inf; rank 0
+    warns with the step, the key and the first bad rows."""
+    found = guards.find_non_finite(rows)
+    bad = runtime.any(bool(found))
+    if bad and runtime.is_main and found:
+        message = guards.describe(found, step=step)
+        warnings.warn(f"{message}; the batch is skipped (no update) and counted in train/skipped_batches",
+                      guards.NonFiniteBatchWarning, stacklevel=4)
+    return bad
 
 
-def _reduce_loss_outputs(outputs: Sequence[TensorDictBase], world_size: int) -> list[TensorDictBase]:
+def _reduce_loss_outputs(outputs: Sequence[TensorDictBase], runtime: distributed.Runtime
+                         ) -> list[TensorDictBase]:
     """The per-update loss outputs of the whole minibatch from each rank's share (equal row counts).
 
     Means are averaged over ranks, ``ratio_max`` is the maximum and ``ess`` is recombined from each
     share's ratio mean and ESS (`distributed.combine_ess`). One all-reduce per statistic kind per step.
     """
-    if world_size == 1 or not outputs:
+    if not runtime.enabled or not outputs:
         return list(outputs)
+    world_size = runtime.world_size
     keys = sorted(outputs[0].keys())
     values = torch.stack([torch.stack([o.get(k).detach().double().reshape(()) for k in keys])
                           for o in outputs])  # [U, K]
-    means = distributed.all_reduce(values, op="sum") / world_size
-    maxima = distributed.all_reduce(values, op="max")
+    means = runtime.all_reduce(values, op="sum") / world_size
+    maxima = runtime.all_reduce(values, op="max")
     reduced = []
     for u in range(len(outputs)):
         out = dict(zip(keys, means[u]))
@@ -139,41 +161,37 @@ def _reduce_loss_outputs(outputs: Sequence[TensorDictBase], world_size: int) -> 
         reduced.append(out)
     if "ess" in keys and "ratio_mean" in keys:
         m, e = values[:, keys.index("ratio_mean")], values[:, keys.index("ess")]
-        sums = distributed.all_reduce(torch.stack([m, m.square() / e], dim=-1), op="sum")  # [U, 2]
+        sums = runtime.all_reduce(torch.stack([m, m.square() / e], dim=-1), op="sum")  # [U, 2]
         for u, out in enumerate(reduced):
             out["ess"] = sums[u, 0].square() / (world_size * sums[u, 1])
     return [TensorDict(out, batch_size=[]) for out in reduced]
 
 
-def _sync_running_normalizer(normalizer: Any, world_size: int) -> None:
+def _sync_running_normalizer(normalizer: Any, runtime: distributed.Runtime) -> None:
     """Average a running-mode entropy normalizer's bounds over ranks (each moved them with its own rows)."""
-    if world_size == 1 or getattr(normalizer, "mode", None) != "running" or not normalizer.calibrated:
+    if not runtime.enabled or getattr(normalizer, "mode", None) != "running" or not normalizer.calibrated:
         return
-    bounds = distributed.all_reduce(torch.tensor([normalizer.low, normalizer.high], dtype=torch.float64))
-    normalizer.low, normalizer.high = (float(v) for v in bounds / world_size)
+    bounds = runtime.all_reduce(torch.tensor([normalizer.low, normalizer.high], dtype=torch.float64))
+    normalizer.low, normalizer.high = (float(v) for v in bounds / runtime.world_size)
 
 
 def _update(config: GRPOConfig, rows: TensorDictBase, *, loss_fn: Callable[[TensorDictBase], TensorDictBase],
             optimizer: torch.optim.Optimizer, params: list[torch.Tensor], shuffle: torch.Generator, step: int,
-            dist_info: distributed.DistInfo, device: torch.device,
-            ) -> tuple[list[TensorDictBase], list[torch.Tensor], int, float]:
+            runtime: distributed.Runtime) -> tuple[list[TensorDictBase], list[torch.Tensor], int]:
     """``epochs`` passes of shuffled minibatches of whole groups; returns the (rank-reduced) loss outputs,
-    the gradient norms, the number of skipped updates and the seconds spent in explicit collectives.
+    the gradient norms and the number of skipped updates.
 
-    Each minibatch's groups are split evenly over the ranks (`distributed.rank_minibatch_rows`); a
-    non-finite loss on any rank or a non-finite averaged gradient skips the update on every rank.
+    Each minibatch's groups are split evenly over the ranks (`Runtime.minibatch_rows`); a non-finite loss
+    on any rank or a non-finite averaged gradient skips the update on every rank.
 
     Shapes:
         rows [N] (the whole batch, with advantages) -> outputs: one scalar TensorDict per update
     """
-    rank, world = dist_info.rank, dist_info.world_size
-    outputs, grad_norms, skipped, comm_s = [], [], 0, 0.0
+    outputs, grad_norms, skipped = [], [], 0
     for _epoch in range(config.epochs):
         for index in _minibatch_indices(config.scenes_per_batch, config.group_size,
                                         config.minibatch_size // config.group_size, rows.device, shuffle):
-            mine = distributed.rank_minibatch_rows(index, group_size=config.group_size, rank=rank,
-                                                   world_size=world)
-            out = loss_fn(rows[mine])
+            out = loss_fn(rows[runtime.minibatch_rows(index, group_size=config.group_size)])
             loss = sum(value for key, value in out.items() if key.startswith("loss_"))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()  # under DDP the gradients are averaged over the ranks here
@@ -181,21 +199,16 @@ def _update(config: GRPOConfig, rows: TensorDictBase, *, loss_fn: Callable[[Tens
             bad_loss = guards.non_finite_losses(out)
             if bad_loss:
                 message = guards.describe(bad_loss, step=step, what="loss outputs")
-                where = f" on rank {rank}" if world > 1 else ""
+                where = f" on rank {runtime.rank}" if runtime.enabled else ""
                 warnings.warn(f"{message}{where}; the update is skipped (optim/skipped_updates)",
-                              guards.NonFiniteBatchWarning, stacklevel=3)
-            tc = time.perf_counter()
-            bad_update = distributed.any_rank(bool(bad_loss), device=device)
-            comm_s += time.perf_counter() - tc
-            if bad_update or not bool(torch.isfinite(grad_norm)):
+                              guards.NonFiniteBatchWarning, stacklevel=4)
+            if runtime.any(bool(bad_loss)) or not bool(torch.isfinite(grad_norm)):
                 skipped += 1  # an overflowing ratio or KL: never write NaN into the adapters
             else:
                 optimizer.step()
             grad_norms.append(grad_norm)
             outputs.append(out.detach())
-    tc = time.perf_counter()
-    outputs = _reduce_loss_outputs(outputs, world)
-    return outputs, grad_norms, skipped, comm_s + time.perf_counter() - tc
+    return _reduce_loss_outputs(outputs, runtime), grad_norms, skipped
 
 
 def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
@@ -242,16 +255,29 @@ def train_grpo(config: GRPOConfig, *, scenes: Any = None, reward: Any = None,
                       reward=reward, eval_fn=eval_fn, actor=actor, reference_actor=reference_actor)
 
 
-def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.device, *, scenes: Any,
-           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None,
-           actor: nn.Module | None = None, reference_actor: nn.Module | None = None) -> dict[str, Any]:
-    world, rank, main = dist_info.world_size, dist_info.rank, dist_info.is_main
-    local = _local_config(config, world)
-    out_dir = Path(config.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    seed_everything(config.seed)
+@dataclass
+class _Parts:
+    """What a GRPO run is made of, built by `_build_parts` (phase 1 of `_train`)."""
 
-    # ---- 1. the parts
+    model: nn.Module  # what trains and is checkpointed (the stage-1 model, or the caller's own policy)
+    normalizer: Any  # the entropy normalizer the reward uses (checkpointed); None for a caller's own policy
+    actor: nn.Module  # the policy that is evaluated
+    env: Any
+    policy: nn.Module  # what the collector samples with
+    eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]]
+    loss_module: Any
+    loss_fn: Callable[[TensorDictBase], TensorDictBase]  # the loss whose backward gives the whole gradient
+    advantage_module: Any
+    optimizer: torch.optim.Optimizer
+    logger: Any  # rank 0 only
+    probe: Any  # rank 0 only, when config.probe_every
+
+
+def _build_parts(config: GRPOConfig, runtime: distributed.Runtime, device: torch.device, *, scenes: Any,
+                 reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None,
+                 actor: nn.Module | None, reference_actor: nn.Module | None) -> _Parts:
+    """The parts of the run in a fixed order (the global RNG that seeds the model is drawn in this order)."""
+    local = _local_config(config, runtime.world_size)
     if actor is None:  # the stage-1 model with LoRA adapters
         model, normalizer = builders.build_model(config, device)
         actor = builders.build_actor(model, config)
@@ -262,68 +288,125 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
         reference_actor = None if reference_actor is None else reference_actor.to(device)
         if reward is None:
             reward = builders.build_worker_reward(config, device)
-    env = builders.build_env(local, scenes, reward, device, shard=dist_info.shard)
+    env = builders.build_env(local, scenes, reward, device, shard=runtime.shard)
+    # collected in this process: the noise (and every rank's scenes) drawn per step for the whole batch;
+    # collector workers seed their own draws
     in_process = config.collector_workers == 0
-    if in_process and world > 1:  # every rank draws the step's whole batch of scenes and keeps its share
-        env.sampler = distributed.StepShardSampler(len(env.source), batch_size=local.scenes_per_batch,
-                                                   rank=rank, world_size=world, seed=config.seed)
-    # in-process sampling noise comes from a per-step generator (collector workers seed their own)
-    policy = distributed.SharedNoisePolicy(actor, rank=rank, world_size=world) if in_process else actor
+    policy = runtime.sampling_policy(actor, env=env, seed=config.seed) if in_process else actor
     if eval_fn is None:  # the default evaluation's split is checked before any work
         builders.check_split(config.scenes, config.eval_split, field="eval_split")
         eval_fn = evaluate_on_split
     loss_module = builders.build_loss(config, actor, reference_actor=reference_actor)
-    loss_fn: Callable[[TensorDictBase], TensorDictBase] = loss_module
-    if world > 1:
-        ddp = nn.parallel.DistributedDataParallel(_LossTerms(loss_module), find_unused_parameters=True,
-                                                  forward_sync_buffers=False)
-
-        def loss_fn(rows: TensorDictBase) -> TensorDictBase:
-            return TensorDict(ddp(rows), batch_size=[])
+    loss_fn = runtime.data_parallel(loss_module)
     advantage_module = builders.build_advantage(config)
     optimizer = builders.build_optimizer(config, model)
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    logger = builders.build_logger(config) if main else None
+    logger = builders.build_logger(config) if runtime.is_main else None
     probe = None
-    if config.probe_every and main:
+    if config.probe_every and runtime.is_main:
         probe_seed = distributed.split_seed(config.seed, PROBE_STREAM)
         probe = builders.build_probe(config, env, device, seed=probe_seed)
+    return _Parts(model=model, normalizer=normalizer, actor=actor, env=env, policy=policy, eval_fn=eval_fn,
+                  loss_module=loss_module, loss_fn=loss_fn, advantage_module=advantage_module,
+                  optimizer=optimizer, logger=logger, probe=probe)
+
+
+class _Learned(NamedTuple):
+    """What a step learned from its batch (`_learn`)."""
+
+    rows: TensorDictBase  # [N] every rank's rows, with advantages unless the batch was skipped
+    outputs: list[TensorDictBase]  # the rank-reduced loss outputs, one per minibatch update
+    grad_norms: list[torch.Tensor]  # the pre-clip gradient norm of each update
+    skipped_updates: int
+    batch_skipped: bool  # NaN/inf in the batch: no update was tried
+
+
+def _learn(config: GRPOConfig, parts: _Parts, local_rows: TensorDictBase, *, step: int, seed: int,
+           runtime: distributed.Runtime) -> _Learned:
+    """One step's learning from this rank's collected rows: the reference once for all epochs (on this
+    rank's rows), then on every rank's rows a NaN/inf check (a bad batch is skipped by every rank alike),
+    the group-relative advantages and the `_update` passes.
+
+    Shapes:
+        local_rows [n] -> rows [N]
+    """
+    _add_reference(local_rows, config, parts.loss_module)
+    rows = runtime.gather_rows(local_rows)  # [N]
+    _sync_running_normalizer(parts.normalizer, runtime)
+    if _non_finite_batch(rows, step=step, runtime=runtime):
+        return _Learned(rows, [], [], 0, True)
+    rows = parts.advantage_module(rows)  # group-relative, on the whole batch
+    shuffle = torch.Generator().manual_seed(distributed.split_seed(seed, SHUFFLE_STREAM))
+    params = [p for group in parts.optimizer.param_groups for p in group["params"]]
+    outputs, grad_norms, skipped = _update(config, rows, loss_fn=parts.loss_fn, optimizer=parts.optimizer,
+                                           params=params, shuffle=shuffle, step=step, runtime=runtime)
+    return _Learned(rows, outputs, grad_norms, skipped, False)
+
+
+def _step_scalars(config: GRPOConfig, parts: _Parts, learned: _Learned, *, skipped_batches: int
+                  ) -> dict[str, float]:
+    """The step's reward, exploration, loss and optimiser scalars (docs/metrics.md, "Training scalars")."""
+    rows = learned.rows
+    quality, bonus = parts.env.reward_module.parts(rows.get(schema.REWARD_TERMS_KEY))
+    return {**reward_scalars(rows, quality=quality, bonus=bonus),
+            **exploration_scalars(rows, group_size=config.group_size),
+            **(loss_scalars(learned.outputs, learned.grad_norms) if learned.outputs else {}),
+            "optim/learning_rate": float(parts.optimizer.param_groups[0]["lr"]),
+            "optim/skipped_updates": float(learned.skipped_updates),
+            "train/skipped_batches": float(skipped_batches)}
+
+
+def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.device, *, scenes: Any,
+           reward: Any, eval_fn: Callable[[Any, GRPOConfig], dict[str, Any]] | None,
+           actor: nn.Module | None = None, reference_actor: nn.Module | None = None) -> dict[str, Any]:
+    watch = Stopwatch()  # a step's phases: collect (the policy's "sample" inside), update (the "comm" inside)
+    runtime = distributed.runtime_for(dist_info, device=device, timer=watch.phase)
+    out_dir = Path(config.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(config.seed)
+
+    # ---- 1. the parts
+    parts = _build_parts(config, runtime, device, scenes=scenes, reward=reward, eval_fn=eval_fn, actor=actor,
+                         reference_actor=reference_actor)
+    model, env, policy, logger = parts.model, parts.env, parts.policy, parts.logger
 
     # ---- 2. resume
     start_step, history, evals, probes = 0, [], {}, {}
     ckpt_path = config.checkpoint_path
     resume_payload = None
-    if distributed.broadcast_object(config.resume and ckpt_path.exists()):  # rank 0's view decides
+    if runtime.broadcast(config.resume and ckpt_path.exists()):  # rank 0's view decides
         resume_payload = read_training_state(ckpt_path)
         check_resumable(config, resume_payload["config"], ckpt_path)
         start_step = int(resume_payload["position"]["step"])
-    collector = builders.build_collector(local, env, policy, num_steps=max(config.steps - start_step, 1))
+    collector = builders.build_collector(_local_config(config, runtime.world_size), env, policy,
+                                         num_steps=max(config.steps - start_step, 1))
     try:
         if resume_payload is not None:  # after the collector is built: its first reset must not move the RNGs
-            payload = load_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer)
+            payload = load_training_state(ckpt_path, model=model, optimizer=parts.optimizer,
+                                          normalizer=parts.normalizer)
             history = list(payload["position"].get("history", []))
             evals = dict(payload["position"].get("evals", {}))
             probes = dict(payload["position"].get("probes", {}))
         skipped_batches = int(history[-1].get("train/skipped_batches", 0)) if history else 0
 
         def checkpoint(step: int) -> Path:
-            if main:  # atomic write by rank 0; the others wait so that nobody runs ahead of a checkpoint
+            if runtime.is_main:  # atomic write by rank 0; the others wait so that nobody runs ahead of it
                 position = {"step": step, "frames": step * config.batch_size, "history": history,
                             "evals": evals, "probes": probes}
-                save_training_state(ckpt_path, model=model, optimizer=optimizer, normalizer=normalizer,
-                                    position=position, config=stored_config(config))
-            distributed.barrier()
+                save_training_state(ckpt_path, model=model, optimizer=parts.optimizer,
+                                    normalizer=parts.normalizer, position=position,
+                                    config=stored_config(config))
+            runtime.barrier()
             return ckpt_path
 
         def evaluate() -> dict[str, Any]:
-            result = eval_fn(actor, config) if main else None
+            result = parts.eval_fn(parts.actor, config) if runtime.is_main else None
             model.train()
-            return distributed.broadcast_object(result)
+            return runtime.broadcast(result)
 
         def run_probe(step: int) -> dict[str, float]:
-            result = probe(actor) if probe is not None else None
+            result = parts.probe(parts.actor) if parts.probe is not None else None
             model.train()
-            probes[str(step)] = distributed.broadcast_object(result)
+            probes[str(step)] = runtime.broadcast(result)
             return probes[str(step)]
 
         # ---- 3. the starting policy
@@ -338,7 +421,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
         # ---- 4. the loop
         timer = ForwardTimer(policy)
         progress = tqdm(total=config.steps, initial=start_step, desc="grpo",
-                        disable=not (config.progress and main), dynamic_ncols=True)
+                        disable=not (config.progress and runtime.is_main), dynamic_ncols=True)
         running_reward = None
         iterator = iter(collector)
         stopped_early = False
@@ -349,60 +432,23 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             builders.seed_collection(env, collector, seed)
             if isinstance(policy, distributed.SharedNoisePolicy):
                 policy.set_seed(distributed.split_seed(seed, NOISE_STREAM))
+            watch.reset()
             timer.reset()
-            t0 = time.perf_counter()
-            batch = next(iterator)
-            collect_s = time.perf_counter() - t0
-            sample_s = timer.seconds
+            with watch.phase("collect"):
+                batch = next(iterator)
+            watch.add("sample", timer.seconds)
             local_rows = batch.reshape(-1)  # [n, 1] -> [n]
             _check_groups(local_rows, config.group_size)
 
-            # the reference log-probs once for all epochs (on this rank's rows), then every rank's rows
-            t1 = time.perf_counter()
-            analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
-            if analytic or config.hold_coef > 0:
-                local_rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(local_rows))
-            if config.kl_coef > 0 and not analytic:
-                local_rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(local_rows))
-            tc = time.perf_counter()
-            rows = distributed.all_gather_rows(local_rows) if world > 1 else local_rows  # [N]
-            _sync_running_normalizer(normalizer, world)
-            comm_s = time.perf_counter() - tc
+            # update: advantages and minibatch passes on every rank's rows
+            with watch.phase("update"):
+                learned = _learn(config, parts, local_rows, step=step, seed=seed, runtime=runtime)
+                collector.update_policy_weights_()
+            skipped_batches += int(learned.batch_skipped)
 
-            # NaN/inf anywhere in the batch: skip it (every rank decides alike: the rows are the same)
-            found = guards.find_non_finite(rows)
-            tc = time.perf_counter()
-            bad_batch = distributed.any_rank(bool(found), device=device)
-            comm_s += time.perf_counter() - tc
-            outputs, grad_norms, skipped = [], [], 0
-            if bad_batch:
-                skipped_batches += 1
-                if main and found:
-                    message = guards.describe(found, step=step)
-                    warnings.warn(f"{message}; the batch is skipped (no update) and counted in "
-                                  "train/skipped_batches", guards.NonFiniteBatchWarning, stacklevel=2)
-            else:
-                rows = advantage_module(rows)  # group-relative, on the whole batch
-                shuffle = torch.Generator().manual_seed(distributed.split_seed(seed, SHUFFLE_STREAM))
-                outputs, grad_norms, skipped, update_comm_s = _update(
-                    config, rows, loss_fn=loss_fn, optimizer=optimizer, params=params, shuffle=shuffle,
-                    step=step, dist_info=dist_info, device=device)
-                comm_s += update_comm_s
-            collector.update_policy_weights_()
-            update_s = time.perf_counter() - t1
-
-            # log
-            quality, bonus = env.reward_module.parts(rows.get(schema.REWARD_TERMS_KEY))
-            scalars = {**reward_scalars(rows, quality=quality, bonus=bonus),
-                       **exploration_scalars(rows, group_size=config.group_size),
-                       **(loss_scalars(outputs, grad_norms) if outputs else {}),
-                       "optim/learning_rate": float(optimizer.param_groups[0]["lr"]),
-                       "optim/skipped_updates": float(skipped),
-                       "train/skipped_batches": float(skipped_batches),
-                       "perf/collect_s": collect_s, "perf/sample_s": sample_s,
-                       "perf/env_s": max(collect_s - sample_s, 0.0), "perf/update_s": update_s,
-                       "perf/comm_s": comm_s,
-                       "perf/scenes_per_s": config.scenes_per_batch / max(collect_s + update_s, 1e-9)}
+            # log, probe, evaluate
+            scalars = {**_step_scalars(config, parts, learned, skipped_batches=skipped_batches),
+                       **perf_scalars(watch, scenes=config.scenes_per_batch)}
             if config.probe_every and (step % config.probe_every == 0 or step == config.steps):
                 scalars.update(run_probe(step))
             if config.eval_every and step % config.eval_every == 0 and step != config.steps:
@@ -438,6 +484,6 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
     summary = {"steps": step, "checkpoint": str(ckpt_path), "evals": evals, "probes": probes,
                "history": history,
                "stopped_early": stopped_early, "out_dir": str(out_dir), "config": stored_config(config)}
-    if not stopped_early and main:
+    if not stopped_early and runtime.is_main:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -27,6 +27,7 @@ from torch import nn
 
 from explorevla_rl import schema
 from explorevla_rl.training import functional as F
+from explorevla_rl.training.stopwatch import Stopwatch
 
 
 def reward_scalars(rows: TensorDictBase, *, quality: torch.Tensor | None,
@@ -103,6 +104,24 @@ def loss_scalars(outputs: Sequence[TensorDictBase], grad_norms: Sequence[torch.T
     out["loss/total"] = sum(out.get(n, 0.0) for n in parts)
     out["optim/grad_norm"] = float(torch.stack([g.detach().float().cpu() for g in grad_norms]).mean())
     return out
+
+
+def perf_scalars(watch: Stopwatch, *, scenes: int) -> dict[str, float]:
+    """The ``perf/*`` scalars of a step from its `Stopwatch` phases ``collect``, ``sample`` (the policy's
+    forward inside ``collect``), ``update`` and ``comm`` (the loop's collectives), for ``scenes`` scenes.
+
+    Example:
+        >>> watch = Stopwatch()
+        >>> watch.add("collect", 3.0); watch.add("sample", 1.0); watch.add("update", 1.0)
+        >>> s = perf_scalars(watch, scenes=8)
+        >>> s["perf/env_s"], s["perf/comm_s"], s["perf/scenes_per_s"]
+        (2.0, 0.0, 2.0)
+    """
+    collect_s, sample_s, update_s = watch.seconds("collect"), watch.seconds("sample"), watch.seconds("update")
+    return {"perf/collect_s": collect_s, "perf/sample_s": sample_s,
+            "perf/env_s": max(collect_s - sample_s, 0.0), "perf/update_s": update_s,
+            "perf/comm_s": watch.seconds("comm"),
+            "perf/scenes_per_s": scenes / max(collect_s + update_s, 1e-9)}
 
 
 class ForwardTimer:

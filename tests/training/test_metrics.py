@@ -58,3 +58,18 @@ def test_forward_timer_counts_calls_until_reset():
     timer.remove()
     module(torch.ones(1, 2))
     assert timer.calls == 0
+
+
+def test_perf_scalars_from_the_stopwatch_phases():
+    from explorevla_rl.training.metrics import perf_scalars
+    from explorevla_rl.training.stopwatch import Stopwatch
+
+    watch = Stopwatch()
+    for name, seconds in (("collect", 3.0), ("sample", 1.0), ("update", 1.0), ("comm", 0.25)):
+        watch.add(name, seconds)
+    assert perf_scalars(watch, scenes=8) == {"perf/collect_s": 3.0, "perf/sample_s": 1.0, "perf/env_s": 2.0,
+                                             "perf/update_s": 1.0, "perf/comm_s": 0.25,
+                                             "perf/scenes_per_s": 2.0}
+    watch.reset()
+    watch.add("sample", 0.5)  # a forward hook can overlap the collect phase's ends: env time never negative
+    assert perf_scalars(watch, scenes=8)["perf/env_s"] == 0.0
