@@ -28,6 +28,7 @@ from explorevla_rl.envs.scene_replay import scene_observation
 from explorevla_rl.envs.source import as_scene_source
 from explorevla_rl.eval.tables import select_best, summarize
 from explorevla_rl.scoring.scorer import PDMScorer
+from explorevla_rl.seeds import offset_seed
 
 
 def as_policy(actor_or_policy: Any) -> Callable[[TensorDictBase], TensorDictBase]:
@@ -123,7 +124,7 @@ def sampling_seed(seed: int, first_scene: int) -> int:
         >>> sampling_seed(0, 0) != sampling_seed(0, 16) != sampling_seed(1, 0)
         True
     """
-    return (int(seed) * 1_000_003 + int(first_scene)) % (2**62)
+    return offset_seed(seed, first_scene)
 
 
 def _sampled(policy: Callable[[TensorDictBase], TensorDictBase], scenes: Any, *, num_samples: int,

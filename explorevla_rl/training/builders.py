@@ -38,6 +38,7 @@ from explorevla_rl.rewards import (
 )
 from explorevla_rl.rewards.plugins import parse_term_spec
 from explorevla_rl.scenes.dataset import SceneDataset, load_index
+from explorevla_rl.seeds import offset_seed
 from explorevla_rl.training.checkpoint import (
     check_model_config,
     load_trainable_state_dict,
@@ -472,7 +473,7 @@ def make_worker_env(config_values: dict[str, Any], *, rank: int, world_size: int
         scenes, split = config.scenes, config.train_split
     return SceneReplayEnv(scenes, reward=reward, num_scenes=config.scenes_per_batch // workers,
                           group_size=config.group_size, sampling="random",
-                          seed=config.seed * 1_000_003 + rank * workers + worker, device=device, split=split,
+                          seed=offset_seed(config.seed, rank * workers + worker), device=device, split=split,
                           shard=Shard(rank, world_size, worker, workers))
 
 

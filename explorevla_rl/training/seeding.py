@@ -20,6 +20,8 @@ import random
 import numpy as np
 import torch
 
+from explorevla_rl.seeds import offset_seed
+
 __all__ = ["NOISE_STREAM", "PROBE_STREAM", "SHUFFLE_STREAM", "seed_everything", "step_seed"]
 
 #: streams of `distributed.split_seed` derived from a step's seed (the scene draw uses the step seed itself)
@@ -27,8 +29,8 @@ NOISE_STREAM, SHUFFLE_STREAM, PROBE_STREAM = 1, 2, 3
 
 
 def step_seed(seed: int, step: int) -> int:
-    """The seed of step ``step``'s scene draw (distinct per (seed, step), within int64)."""
-    return (int(seed) * 1_000_003 + int(step) * 7_919) % (2**62)
+    """The seed of step ``step``'s scene draw (`offset_seed` with offset ``7919 * step``; below 2**62)."""
+    return offset_seed(seed, int(step) * 7_919)
 
 
 def seed_everything(seed: int) -> None:

@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 
 from explorevla_rl import distributed
 from explorevla_rl.distributed.functional import shard_bounds
+from explorevla_rl.seeds import offset_seed
 from explorevla_rl.training.stage1_checkpoint import (
     TRAINER_MANIFEST,
     has_trainer_state,
@@ -531,7 +532,7 @@ def _train_stage1(
     )
     t0 = time.perf_counter()
     for step in bar:
-        gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
+        gen = torch.Generator().manual_seed(offset_seed(config.seed, step))
         rows = torch.randint(0, len(train_tokens), (config.batch_size,), generator=gen).to(device)
         sft = step >= config.pretrain_steps
         batch, world_trajectory = _mix_counterfactuals(
