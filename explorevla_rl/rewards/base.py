@@ -161,10 +161,16 @@ def check_term_output(value: object, num_rows: int, *, name: str) -> torch.Tenso
 
 
 def group_size_of(td: TensorDictBase) -> int:
-    """The group size G of a step TensorDict ``[N]`` whose groups are adjacent, equal-sized runs.
+    """The group size G of a step TensorDict ``[N]`` from its ``"group_id"``, checked: the rows must be laid
+    out as ``[B, G]`` flattened, each group's G rows adjacent and every group the same size (what
+    `explorevla_rl.envs.SceneReplayEnv` writes). An id may come back in a later, non-adjacent group.
 
-    Reads ``"group_id"``; returns 1 (every row its own group) when it is missing or the rows are not
-    laid out as ``[N // G, G]`` blocks, so that callers stay correct, only less batched.
+    Without ``"group_id"`` (or without rows) every row is its own group: 1. The GRPO loop checks each
+    collected batch with this function once (`explorevla_rl.training.grpo`); the terms that score a
+    group's rows together (`PDMReward`, `ExplorationBonus`) read G through it.
+
+    Raises:
+        ValueError: the ids are not in adjacent runs of one length (the message gives the run lengths).
     """
     if schema.GROUP_ID_KEY not in td:
         return 1
@@ -172,11 +178,14 @@ def group_size_of(td: TensorDictBase) -> int:
     n = gid.shape[0]
     if n == 0:
         return 1
-    change = torch.nonzero(gid[1:] != gid[:-1]).flatten()
-    g = int(change[0]) + 1 if change.numel() else n
-    if n % g:
-        return 1
-    blocks = gid.reshape(n // g, g)  # [B, G]
-    same_within = bool((blocks == blocks[:, :1]).all())
-    distinct_between = bool((blocks[1:, 0] != blocks[:-1, 0]).all()) if blocks.shape[0] > 1 else True
-    return g if same_within and distinct_between else 1
+    starts = torch.cat([gid.new_zeros(1), torch.nonzero(gid[1:] != gid[:-1]).flatten() + 1])  # [runs]
+    lengths = torch.diff(torch.cat([starts, starts.new_full((1,), n)]))  # [runs] rows per run of one id
+    g = int(lengths[0])
+    if bool((lengths != g).any()):
+        shown = lengths[:8].tolist()
+        more = f" ... ({lengths.numel()} runs)" if lengths.numel() > 8 else ""
+        raise ValueError(f"{schema.GROUP_ID_KEY!r} lays the {n} rows out in runs of {shown}{more} rows of "
+                         "one id; a group's rows must be adjacent and every group the same size (rows "
+                         "[B * G], i.e. [B, G] flattened, as SceneReplayEnv writes them): put each group's "
+                         "rows together, or leave 'group_id' out to score every row on its own")
+    return g

@@ -52,6 +52,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from explorevla_rl import distributed, schema
+from explorevla_rl.rewards.base import group_size_of
 from explorevla_rl.training import builders, guards
 from explorevla_rl.training.checkpoint import load_training_state, read_training_state, save_training_state
 from explorevla_rl.training.config import GRPOConfig
@@ -109,10 +110,16 @@ def _minibatch_indices(num_groups: int, group_size: int, groups_per_minibatch: i
     return [chunk.reshape(-1).to(device) for chunk in rows.split(groups_per_minibatch)]
 
 
-def _check_groups(rows: Any, group_size: int) -> None:
-    group_id = rows.get(schema.GROUP_ID_KEY).reshape(-1, group_size)  # [B, G]
-    if not bool((group_id == group_id[:, :1]).all()):
-        raise RuntimeError("the collected rows are not in whole adjacent groups of group_size="
+def _check_groups(rows: TensorDictBase, group_size: int) -> None:
+    """The one check of a collected batch's group layout: whole adjacent groups of ``group_size`` rows."""
+    try:
+        found = group_size_of(rows)
+    except ValueError as err:
+        raise RuntimeError(f"the collected rows are not in whole adjacent groups of group_size="
+                           f"{group_size}; the env must repeat each scene group_size times on adjacent rows "
+                           f"({err})") from err
+    if found != group_size:
+        raise RuntimeError(f"the collected rows are in groups of {found} rows, the run's group_size is "
                            f"{group_size}; the env must repeat each scene group_size times on adjacent rows")
 
 

@@ -369,3 +369,18 @@ def test_a_v2_pdm_reward_trains_without_skipped_batches(tmp_path):
     history = train_grpo(config, scenes=scenes, reward=[PDMReward("v2")], eval_fn=_eval)["history"]
     assert [h["train/skipped_batches"] for h in history] == [0.0, 0.0]
     assert all(0.0 <= h["reward/epdms"] <= 1.0 for h in history), history[-1]
+
+
+def test_the_loop_refuses_collected_rows_not_in_groups_of_group_size():
+    from tensordict import TensorDict
+
+    from explorevla_rl.training.grpo import _check_groups
+
+    def rows(gid):
+        return TensorDict(group_id=torch.tensor(gid), batch_size=[len(gid)])
+
+    _check_groups(rows([4, 4, 9, 9]), 2)
+    with pytest.raises(RuntimeError, match=r"in groups of 1 rows, the run's group_size is 2"):
+        _check_groups(rows([0, 1, 0, 1]), 2)  # interleaved groups
+    with pytest.raises(RuntimeError, match=r"not in whole adjacent groups of group_size=2.*runs of \[2, 4\]"):
+        _check_groups(rows([0, 0, 1, 1, 1, 1]), 2)
