@@ -63,6 +63,9 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                    help="more training scenes after the --num-scenes; the test split stays the same 40 "
                         "scenes. On 160 training scenes stage 1 memorises them and GRPO's gains there do not "
                         "reach the test split (benchmarks/results/training.md)")
+    p.add_argument("--extra-test-scenes", type=int, default=360,
+                   help="more test scenes after the 40 of --num-scenes: 40 scenes measure a PDMS mean to "
+                        "about +-4 points, 400 to about +-1.3 (training does not read them)")
     p.add_argument("--model-size", choices=sorted(MODEL_SIZES), default="tiny",
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
     p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESETS), default="default",
@@ -117,10 +120,11 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent."""
     scenes_dir = args.out / "scenes"
     if not (scenes_dir / "index.json").is_file():
-        total = args.num_scenes + args.extra_train_scenes
+        total = args.num_scenes + args.extra_train_scenes + args.extra_test_scenes
         print(f"[1/5] generating {total} synthetic scenes in {scenes_dir}")
         generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
                          test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
+                         extra_test_scenes=args.extra_test_scenes,
                          image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress)
     else:
         print(f"[1/5] using the scenes in {scenes_dir}")

@@ -28,13 +28,16 @@ def _run_generate(args: argparse.Namespace) -> int:
     if h < 1 or w < 1:
         raise SystemExit(f"--image-size must be two positive integers H W, got {h} {w}")
     start = time.perf_counter()
-    if args.extra_train_scenes < 0:
-        raise SystemExit(f"--extra-train-scenes must be >= 0, got {args.extra_train_scenes}")
+    for flag, value in (("--extra-train-scenes", args.extra_train_scenes),
+                        ("--extra-test-scenes", args.extra_test_scenes)):
+        if value < 0:
+            raise SystemExit(f"{flag} must be >= 0, got {value}")
     out = generate_dataset(args.out, num_scenes=args.num_scenes, seed=args.seed,
                            test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
-                           image_hw=(h, w), workers=args.workers, progress=not args.quiet)
+                           extra_test_scenes=args.extra_test_scenes, image_hw=(h, w), workers=args.workers,
+                           progress=not args.quiet)
     took = time.perf_counter() - start
-    total = args.num_scenes + args.extra_train_scenes
+    total = args.num_scenes + args.extra_train_scenes + args.extra_test_scenes
     print(f"wrote {total} synthetic scenes to {out} in {took:.1f} s "
           f"({total / took:.1f} scenes/s, {args.workers} worker(s))")
     return 0
@@ -51,6 +54,8 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of scenes in the test split")
     p.add_argument("--extra-train-scenes", type=int, default=0,
                    help="more training scenes after the --num-scenes (the test split stays as it is)")
+    p.add_argument("--extra-test-scenes", type=int, default=0,
+                   help="more test scenes after those (the other scenes stay as they are)")
     p.add_argument("--image-size", type=int, nargs=2, default=[64, 112], metavar=("H", "W"),
                    help="camera image height and width (default 64 112)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),

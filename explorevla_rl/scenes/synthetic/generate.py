@@ -59,26 +59,33 @@ def scene_seed(seed: int, index: int) -> int:
 
 
 def plan_dataset(*, num_scenes: int, seed: int, test_fraction: float = 0.2,
-                 extra_train_scenes: int = 0) -> list[ScenePlan]:
+                 extra_train_scenes: int = 0, extra_test_scenes: int = 0) -> list[ScenePlan]:
     """The per-scene plan: road types cycle through `ROAD_TYPES`; the last scenes form the test split.
 
-    ``extra_train_scenes`` more training scenes follow the ``num_scenes`` (indices ``num_scenes ..``), so
-    that a larger training split leaves the test split of ``(num_scenes, seed, test_fraction)`` as it is,
-    scene for scene.
+    ``extra_train_scenes`` more training scenes follow the ``num_scenes`` (indices ``num_scenes ..``),
+    then ``extra_test_scenes`` more test scenes, so that a larger training or test split leaves the splits
+    of ``(num_scenes, seed, test_fraction)`` as they are, scene for scene (the extra test scenes come after
+    the others in the test split).
     """
     if num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
-    if extra_train_scenes < 0:
-        raise ValueError(f"extra_train_scenes must be >= 0, got {extra_train_scenes}")
+    for name, value in (("extra_train_scenes", extra_train_scenes), ("extra_test_scenes", extra_test_scenes)):
+        if value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
     n_test = round(num_scenes * test_fraction)
     if test_fraction > 0 and num_scenes >= 2:
         n_test = min(max(n_test, 1), num_scenes - 1)
     plans = []
-    for i in range(num_scenes + extra_train_scenes):
-        split = "train" if i < num_scenes - n_test or i >= num_scenes else "test"
-        j = i - (num_scenes - n_test) if split == "test" else (i if i < num_scenes else i - n_test)
+    first_extra_test = num_scenes + extra_train_scenes
+    for i in range(first_extra_test + extra_test_scenes):
+        if i >= first_extra_test:  # an extra test scene: after the test split's own
+            split, j = "test", n_test + i - first_extra_test
+        elif i < num_scenes - n_test or i >= num_scenes:
+            split, j = "train", (i if i < num_scenes else i - n_test)
+        else:
+            split, j = "test", i - (num_scenes - n_test)
         log = j // SCENES_PER_LOG
         token = _scene_token(seed, i)
         plans.append(ScenePlan(index=i, seed=scene_seed(seed, i), road_type=ROAD_TYPES[i % len(ROAD_TYPES)],
@@ -155,13 +162,13 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
 
 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
-                     extra_train_scenes: int = 0, image_hw: tuple[int, int] = (64, 112), workers: int = 1,
-                     progress: bool = False) -> Path:
-    """Generate ``num_scenes`` scenes (and ``extra_train_scenes`` more training scenes, `plan_dataset`) and
-    write them with `explorevla_rl.scenes.dataset.write_dataset`."""
+                     extra_train_scenes: int = 0, extra_test_scenes: int = 0,
+                     image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
+    """Generate ``num_scenes`` scenes (and ``extra_train_scenes`` / ``extra_test_scenes`` more training /
+    test scenes, `plan_dataset`) and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
 
     plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction,
-                         extra_train_scenes=extra_train_scenes)
+                         extra_train_scenes=extra_train_scenes, extra_test_scenes=extra_test_scenes)
     DatasetWriter(out_dir).check_free()  # before minutes of generation, not after
     scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress)
     by_split: dict[str, list[Scene]] = {"train": [], "test": []}

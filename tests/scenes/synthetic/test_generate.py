@@ -48,10 +48,23 @@ def test_extra_training_scenes_leave_the_test_split_as_it_is():
     assert len(set(times)) == len(times)
 
 
+def test_extra_test_scenes_come_after_every_other_scene_and_change_none_of_them():
+    more = plan_dataset(num_scenes=50, seed=1, test_fraction=0.2, extra_train_scenes=30)
+    most = plan_dataset(num_scenes=50, seed=1, test_fraction=0.2, extra_train_scenes=30, extra_test_scenes=25)
+    assert most[:80] == more  # every scene of the smaller dataset, in its place
+    extra = most[80:]
+    assert len(extra) == 25 and {p.split for p in extra} == {"test"}
+    tests = [p for p in most if p.split == "test"]
+    assert tests[:10] == [p for p in more if p.split == "test"] and tests[10:] == extra
+    assert len({p.token for p in most}) == 105 and len({(p.log_name, p.timestamp_us) for p in tests}) == 35
+
+
 @pytest.mark.parametrize(("kwargs", "match"), [({"num_scenes": 0}, "num_scenes must be >= 1"),
                                                ({"num_scenes": 3, "test_fraction": 1.0}, "test_fraction"),
                                                ({"num_scenes": 3, "extra_train_scenes": -1},
-                                                "extra_train_scenes must be >= 0")])
+                                                "extra_train_scenes must be >= 0"),
+                                               ({"num_scenes": 3, "extra_test_scenes": -2},
+                                                "extra_test_scenes must be >= 0, got -2")])
 def test_bad_arguments_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         plan_dataset(seed=0, **kwargs)
