@@ -61,8 +61,10 @@ def sample_groups(run: Path, *, group_size: int, repeats: int, seed: int,
             action = noise.perturb(loc[:, None].expand(-1, group_size, -1, -1), std[:, None] * eps)
             eps_all.append(eps)
             pdms_all.append(scorer(prepared, action)["score"].double())  # [b, G]
-    names = [f"{kind}_{j}" for kind in ("speed", "direction") for j in range(noise.num_coefficients // 2)]
-    if noise.name != "kinematic":
+    if noise.name == "kinematic":
+        kinds = ("speed", "direction") if noise.explore_direction else ("speed",)
+        names = [f"{kind}_{j}" for kind in kinds for j in range(noise.degree)]
+    else:
         names = [f"c{k}" for k in range(noise.num_coefficients)]
     return torch.cat(eps_all), torch.cat(pdms_all), names
 
@@ -98,13 +100,17 @@ def main(argv: list[str] | None = None) -> int:
     result["groups_faster_ranks_higher"] = int((slope > 1e-9).sum())
     result["groups_slower_ranks_higher"] = int((slope < -1e-9).sum())
     result["groups_flat"] = int((slope.abs() <= 1e-9).sum())
+    result["mean_slope_where_higher_wins"] = float(slope[slope > 1e-9].mean())
+    result["mean_slope_where_lower_wins"] = float(slope[slope < -1e-9].mean())
     print(f"{eps.shape[0]} groups of {args.group_size} (training scenes x {args.repeats}); "
           f"E[A eps_k] +- SE per advantage scale:")
     for scale, row in result["directions"].items():
         cells = "  ".join(f"{n} {m:+.4f} +- {s:.4f}" for n, m, s in zip(names, row["mean"], row["se"]))
         print(f"  {scale:6s} {cells}")
     print(f"first coefficient: higher samples rank higher in {result['groups_faster_ranks_higher']} groups, "
-          f"lower in {result['groups_slower_ranks_higher']}, no difference in {result['groups_flat']}")
+          f"lower in {result['groups_slower_ranks_higher']}, no difference in {result['groups_flat']}; "
+          f"E[(R - mean) eps_0] in those groups {result['mean_slope_where_higher_wins']:+.4f} / "
+          f"{result['mean_slope_where_lower_wins']:+.4f}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))

@@ -57,6 +57,19 @@ class ResidualPlanner(nn.Module):
     ``ModelConfig.privileged_agents`` planner, the privileged agent features), divided by
     `schema.STATE_FEATURE_SCALES` (and `schema.PRIVILEGED_AGENT_SCALES`) to bring it to order 1. ``config``
     is the planner's, so checkpoints and the privileged-agent wiring see the planner.
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> from explorevla_rl.policies.noise import KinematicNoise
+        >>> class Still(nn.Module):
+        ...     def plan(self, image, state, command):
+        ...         return torch.zeros(state.shape[0], 8, 3), torch.zeros(state.shape[0], 8, 3)
+        >>> residual = ResidualPlanner(Still(), KinematicNoise(explore_direction=False), hidden=4)
+        >>> loc, _ = residual.plan(torch.zeros(2, 2, 3, 4, 4, dtype=torch.uint8), torch.zeros(2, 8),
+        ...                        torch.ones(2, dtype=torch.long))
+        >>> loc.shape, float(loc.abs().max()), sum(p.numel() for p in residual.head.parameters())
+        (torch.Size([2, 8, 3]), 0.0, 46)
     """
 
     def __init__(self, planner: nn.Module, noise: NoiseModel, *, hidden: int = 32) -> None:

@@ -196,10 +196,12 @@ def test_grpo_steps_with_two_reward_workers(run_files, tmp_path):
     config = run_config(tmp_path, *run_files, collector_workers=2, steps=3, learning_rate=1e-2)
     summary = train_grpo(config, eval_fn=lambda actor, config: {"pdms": 0.0})
     assert [h["step"] for h in summary["history"]] == [1, 2, 3]
-    # one update per step (epochs=1, one minibatch): a ratio of exactly 1 at steps 2 and 3 means the
-    # workers sampled with the weights of the previous update (update_policy_weights_ reached them)
+    # one update per step (epochs=1, one minibatch): a ratio of 1 at steps 2 and 3 means the workers
+    # sampled with the weights of the previous update (update_policy_weights_ reached them). "1" up to the
+    # float32 rounding of log-probs of magnitude ~1e2 recomputed in another process (the kinematic noise's
+    # least-squares coefficients: 2e-5 observed); stale weights after an lr 1e-2 step move it by > 1e-2
     for h in summary["history"]:
-        assert h["policy/ratio_max"] == pytest.approx(1.0, abs=1e-5), h["step"]
+        assert h["policy/ratio_max"] == pytest.approx(1.0, abs=1e-4), h["step"]
     assert summary["history"][1]["optim/grad_norm"] > 0
     assert all(torch.isfinite(torch.tensor(h["reward/total"])) for h in summary["history"])
     assert summary["history"][0]["reward/bonus"] > 0  # scored with the world model in the workers
