@@ -112,6 +112,9 @@ def plot_training_curves(scalars: str | Path | Mapping[str, Series], out_png: st
     line(ax, "policy/kl_ref", "KL to the reference (nats)", color="tab:red")
     line(ax, "policy/hold_m", "held move of the mean (m, rms)", color="tab:gray")
     ax.set(title="distance from the reference policy", ylabel="nats / m")
+    if not ax.lines:  # the loss computes neither without its term
+        ax.text(0.5, 0.5, "not measured in this run:\nno KL or hold term (kl_coef = hold_coef = 0)",
+                ha="center", va="center", transform=ax.transAxes, color="tab:gray")
 
     ax = axes[1, 0]
     line(ax, "explore/std_x_m", "x (m)", color="tab:blue")
