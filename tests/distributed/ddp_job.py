@@ -129,6 +129,8 @@ def main(argv: list[str]) -> None:
                 payload[kind] = run_grpo(tmp, out / "grpo")
             elif kind == "grpo_stop":  # killed-like after 2 of 4 steps, checkpoint every step
                 payload[kind] = run_grpo(tmp, out / "resumed", steps=4, checkpoint_every=1, stop_after=2)
+            elif kind == "grpo_four":  # the same 4 steps without a stop
+                payload[kind] = run_grpo(tmp, out / "straight", steps=4, checkpoint_every=1)
             elif kind == "grpo_resume":
                 payload[kind] = run_grpo(tmp, out / "resumed", steps=4, checkpoint_every=1, resume=True)
             elif kind == "grpo_nan":
@@ -142,8 +144,8 @@ def main(argv: list[str]) -> None:
             elif kind == "stage1_more":  # resume the finished stage-1 run with 2 more SFT steps
                 payload[kind] = run_stage1(out / "stage1", sft_steps=4, resume=True)
             else:
-                raise SystemExit(f"unknown job {kind!r}; use grpo, grpo_stop, grpo_resume, grpo_nan, "
-                                 "stage1 or stage1_more")
+                raise SystemExit(f"unknown job {kind!r}; use grpo, grpo_stop, grpo_four, grpo_resume, "
+                                 "grpo_nan, stage1 or stage1_more")
     torch.save(payload, f"{result}.rank{os.environ.get('RANK', '0')}.pt")
 
 

@@ -17,6 +17,7 @@ from . import ddp_job
 from .launch import torchrun_job
 
 PARAM_ATOL = 1e-5
+LONG_RUN_PARAM_ATOL = 3e-4  # 4 GRPO steps (16 Adam steps at lr 1e-2): rounding grows with the steps
 SCALAR_RTOL = 1e-4
 SCALAR_ATOL = 1e-5
 
@@ -62,14 +63,17 @@ def test_two_rank_stage1_equals_one_process(runs, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_rank_grpo_stopped_and_resumed_equals_one_process(tmp_path):
+def test_two_rank_grpo_stopped_and_resumed_equals_the_uninterrupted_run(tmp_path):
     ddp_job.make_stage1_checkpoint(tmp_path / "stage1")
     torchrun_job("grpo_stop", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
-    ranks = torchrun_job("grpo_resume", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
-    resumed = ranks[0]["grpo_resume"]
-    one = ddp_job.run_grpo(tmp_path, tmp_path / "one", steps=4, checkpoint_every=1)
+    ranks = torchrun_job("grpo_four,grpo_resume", tmp_path, tmp_path / "two", nproc=2, timeout_s=150)
+    resumed, straight = ranks[0]["grpo_resume"], ranks[0]["grpo_four"]
     assert [h["step"] for h in resumed["history"]] == [1, 2, 3, 4]
-    _assert_same_params(one["trainable"], resumed["trainable"], atol=PARAM_ATOL)
+    _assert_same_params(straight["trainable"], resumed["trainable"], atol=0.0)  # a resume changes nothing
+    # and the run is still the one-process run, to rounding: 16 Adam steps at lr 1e-2 amplify the float32
+    # grouping differences of the two ranks (7.4e-5 observed after 4 steps, below 1e-6 after 3)
+    one = ddp_job.run_grpo(tmp_path, tmp_path / "one", steps=4, checkpoint_every=1)
+    _assert_same_params(one["trainable"], straight["trainable"], atol=LONG_RUN_PARAM_ATOL)
 
 
 @pytest.mark.slow
