@@ -13,6 +13,10 @@ Usage (the main job's run and a 960-scene held-out world):
     OMP_NUM_THREADS=1 python benchmarks/grpo_heldout.py --run runs/grpo_navsim --heldout runs/heldout \
         --seeds 0 1 2 3 4 --name defaults --out runs/heldout_results
     ... --set '{"noise": "per_pose", "learning_rate": 1e-5}' --steps 30 --name per_pose
+
+``--evaluate NAME=CHECKPOINT ...`` scores trained checkpoints instead of training (paired against the
+run's stage 1, as above), e.g. on the run's own test split (``--heldout runs/grpo_navsim/scenes
+--heldout-split test``).
 """
 
 from __future__ import annotations
@@ -59,17 +63,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", type=Path, required=True, help="a main-job run directory (scenes/, stage1/)")
     p.add_argument("--heldout", type=Path, required=True, help="a dataset none of whose scenes trained")
     p.add_argument("--out", type=Path, required=True, help="GRPO runs and results.json go here")
-    p.add_argument("--name", required=True, help="the configuration's name (a folder under --out)")
+    p.add_argument("--name", default=None, help="the configuration's name (a folder under --out)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=None, help="GRPO steps (default: the preset's)")
     p.add_argument("--set", default="{}", help="GRPOConfig overrides as a JSON object")
     p.add_argument("--zero-reward", action="store_true", help="the control: every reward 0")
+    p.add_argument("--heldout-split", default=None, help="score one split of --heldout (default: all)")
+    p.add_argument("--evaluate", nargs="+", default=None, metavar="NAME=CHECKPOINT",
+                   help="score these GRPO checkpoints against stage 1 instead of training")
     args = p.parse_args(argv)
+    if args.name is None and args.evaluate is None:
+        p.error("--name is needed to train (or give --evaluate NAME=CHECKPOINT ...)")
     torch.set_num_threads(1)
     overrides = json.loads(args.set)
     if args.steps is not None:
         overrides["steps"] = args.steps
-    heldout = SceneDataset(args.heldout)
+    heldout = SceneDataset(args.heldout, split=args.heldout_split)
     scenes = heldout.batch(list(range(len(heldout))))
     scorer = PDMScorer("v1")
     prepared = scorer.prepare(scenes)
@@ -79,6 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     results["stage1"] = {k: float(v.mean()) for k, v in base.items()}
     print(f"stage 1: held-out PDMS {100 * results['stage1']['score']:.2f} on {len(heldout)} scenes",
           flush=True)
+    for spec in args.evaluate or ():
+        name, sep, checkpoint = spec.partition("=")
+        if not sep or not name or not checkpoint:
+            raise SystemExit(f"--evaluate takes NAME=CHECKPOINT, got {spec!r}")
+        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), base)
+        changes = " / ".join(f"{k} {100 * (row[k] - results['stage1'][k]):+.1f}" for k in SUBSCORES[1:])
+        print(f"{name}: held-out PDMS {100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- "
+              f"{100 * row['se']:.2f} (better {row['better']}, worse {row['worse']}; {changes})", flush=True)
+    if args.evaluate:
+        return 0
     for seed in args.seeds:
         out_dir = args.out / args.name / f"seed{seed}"
         config = small_cpu(scenes=str(args.run / "scenes"), stage1_checkpoint=str(args.run / "stage1"),
