@@ -107,14 +107,19 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
 
 
 def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
-    """Refuse a GRPO checkpoint written for another model (size, LoRA settings), naming what differs.
+    """Refuse a GRPO checkpoint written for another model (size, policy, LoRA settings), naming what differs.
 
-    The stored model config is compared field by field (``dim 16 vs 32``), then the trainable parameters'
-    names and shapes (which also catches other LoRA settings).
+    The stored model config is compared field by field (``dim 16 vs 32``), then what trains (``policy``),
+    then the trainable parameters' names and shapes (which also catches other LoRA settings).
     """
 
     payload = read_training_state(path)
     check_model_config(payload, model, source=f"checkpoint {path}")
+    stored_policy = payload.get("config", {}).get("policy", "lora")  # older checkpoints: LoRA
+    policy = "residual" if isinstance(model, ResidualPlanner) else "lora"
+    if stored_policy != policy:
+        raise ValueError(f"checkpoint {path} was trained with policy={stored_policy!r}, this run builds "
+                         f"policy={policy!r}; resume with --policy {stored_policy} or start a new out_dir")
     params = dict(model.named_parameters())
     trainable = sorted(n for n, p in params.items() if p.requires_grad)
     stored = payload["trainable"]

@@ -71,6 +71,16 @@ def test_resuming_with_other_lora_settings_names_the_parameter_shapes(run_files,
         builders.build_model(config.replace(lora_rank=4), CPU)
 
 
+def test_resuming_with_the_other_policy_names_it(run_files, tmp_path):
+    lora = run_config(tmp_path, *run_files, resume=True)
+    _grpo_checkpoint(lora)
+    residual = lora.replace(policy="residual", noise_settings={"explore_direction": False})
+    match = r"was trained with policy='lora', this run builds policy='residual'; resume with --policy lora"
+    with pytest.raises(ValueError, match=match):
+        builders.build_model(residual, CPU)
+    assert builders.build_model(residual.replace(resume=False), CPU)  # a new run is fine
+
+
 def test_a_missing_train_split_names_the_field_and_the_splits(run_files, tmp_path):
     config = run_config(tmp_path, *run_files, train_split="val")
     with pytest.raises(ValueError, match=r"train_split='val': the scene dataset at .* has no such split, "
