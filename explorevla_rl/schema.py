@@ -238,6 +238,12 @@ def reads_privileged_agents(model: object) -> bool:
     return bool(getattr(config, "privileged_agents", False))
 
 
+def with_privileged_agents(state: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+    """The input of a ``ModelConfig.privileged_agents`` model: the ego status, then the privileged agent
+    features. Shapes: state [..., S], agents [..., 5] -> [..., S + 5] (state's dtype)."""
+    return torch.cat([state, agents.to(state.dtype)], dim=-1)
+
+
 def observation_state(observation: Any, *, privileged_agents: bool) -> torch.Tensor:
     """The state a model reads from an observation TensorDict: ``STATE_KEY`` ``[N, S]``, followed for a
     privileged model by ``PRIVILEGED_AGENTS_KEY``: ``[N, S + 5]``."""
@@ -247,7 +253,7 @@ def observation_state(observation: Any, *, privileged_agents: bool) -> torch.Ten
     agents = observation.get(PRIVILEGED_AGENTS_KEY, None)
     if agents is None:
         raise KeyError(PRIVILEGED_AGENTS_MISSING)
-    return torch.cat([state, agents.to(state.dtype)], dim=-1)
+    return with_privileged_agents(state, agents)
 
 
 def _fmt(expected: Sequence[int | None]) -> str:

@@ -101,7 +101,7 @@ class TrajectoryGaussian(nn.Module):
         if self.reads_privileged_agents and privileged_agents is None:
             raise KeyError(schema.PRIVILEGED_AGENTS_MISSING)
         if privileged_agents is not None:  # a privileged model reads [ego status | agent features]
-            state = torch.cat([state, privileged_agents.to(state.dtype)], dim=-1)  # [*R, S + 5]
+            state = schema.with_privileged_agents(state, privileged_agents)  # [*R, S + 5]
         if image.shape[: len(rows)] != rows or state.shape[: len(rows)] != rows:
             raise ValueError(f"observation batch shapes disagree: image {tuple(image.shape)}, state "
                              f"{tuple(state.shape)}, command {tuple(command.shape)}; expected image "

@@ -178,7 +178,7 @@ def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: i
         frame_codes=torch.cat(frames),
         future_rgb=torch.cat(rgb),
         future_depth=torch.cat(depth),
-        state=(torch.cat([arrays.state, arrays.privileged_agents], 1)  # [N, S + 5]
+        state=(schema.with_privileged_agents(arrays.state, arrays.privileged_agents)  # [N, S + 5]
                if privileged_agents else arrays.state.clone()),
         command=arrays.command.clone(),
         expert=arrays.expert.clone(),
