@@ -38,6 +38,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from explorevla_rl import schema
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.convert.nuplan_types import Block, DrivableMap, LaneEdge, LaneGraph, NuPlanLayer, SceneMap
 from explorevla_rl.scoring.geometry import EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, EGO_REAR_AXLE_TO_CENTER_M
 
@@ -83,10 +84,6 @@ CENTERLINE_SEARCH_DEPTH = 30  # roadblocks in the centerline window
 
 # --------------------------------------------------------------------------------------------------
 # route
-def _wrap(angle):
-    return np.arctan2(np.sin(angle), np.cos(angle))
-
-
 def load_route(nuplan_map: LaneGraph, roadblock_ids: Sequence[str]) -> list[str]:
     """The route ids without repeats (first occurrence kept) that resolve to a roadblock or connector.
 
@@ -121,7 +118,7 @@ def _nearest_vertex(nuplan_map: LaneGraph, edge_id: str, pose: np.ndarray) -> tu
     path = nuplan_map.edge(edge_id).discrete_path  # [V, 3]
     dist = np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1])  # [V]
     k = int(np.argmin(dist))
-    return float(dist[k]), float(abs(_wrap(path[k, 2] - pose[2])))
+    return float(dist[k]), float(abs(wrap_angle(path[k, 2] - pose[2])))
 
 
 def roadblock_candidates(nuplan_map: LaneGraph, ego_pose: np.ndarray,

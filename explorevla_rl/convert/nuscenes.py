@@ -53,6 +53,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from explorevla_rl import defaults, schema
+from explorevla_rl.angles import principal_value
 from explorevla_rl.scenes.dataset import DatasetWriter
 from explorevla_rl.scenes.scene import Scene
 
@@ -149,7 +150,7 @@ def to_local_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """
     c, s = math.cos(origin[2]), math.sin(origin[2])
     d = poses[:, :2] - origin[:2]  # [N, 2]
-    heading = (poses[:, 2] - origin[2] + math.pi) % (2 * math.pi) - math.pi
+    heading = principal_value(poses[:, 2] - origin[2])
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], heading], axis=-1)
 
 
@@ -204,10 +205,10 @@ def interpolate_keyframes(values: np.ndarray, annotated: np.ndarray, *, angle_co
     b = np.where(exact[:, None], a, b)
     delta = b - a
     for col in angle_columns:
-        delta[:, col] = (delta[:, col] + math.pi) % (2 * math.pi) - math.pi
+        delta[:, col] = principal_value(delta[:, col])
     out = a + w * delta
     for col in angle_columns:
-        out[:, col] = (out[:, col] + math.pi) % (2 * math.pi) - math.pi
+        out[:, col] = principal_value(out[:, col])
     return np.where(present[:, None], out, 0.0), present
 
 

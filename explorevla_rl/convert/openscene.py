@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from explorevla_rl import schema
+from explorevla_rl.angles import principal_value
 
 __all__ = [
     "CAMERA_NAMES",
@@ -66,7 +67,6 @@ __all__ = [
     "to_global",
     "to_local",
     "window_log",
-    "wrap_angle",
 ]
 
 #: the 8 cameras every OpenScene frame carries (NAVSIM's ``Cameras.from_camera_dict`` reads each one)
@@ -338,11 +338,6 @@ def ego_pose(frame: dict) -> np.ndarray:
     return np.array([xy[0], xy[1], float(quaternion_yaw(frame["ego2global_rotation"]))])
 
 
-def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
-    """Angles wrapped to ``[-pi, pi)``."""
-    return (np.asarray(angle_rad, dtype=np.float64) + math.pi) % (2 * math.pi) - math.pi
-
-
 def to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Global poses in the frame of ``origin`` (NAVSIM's ``convert_absolute_to_relative_se2_array``).
 
@@ -351,7 +346,8 @@ def to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """
     c, s = math.cos(origin[2]), math.sin(origin[2])
     d = np.asarray(poses, dtype=np.float64) - origin  # [N, 3]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(d[:, 2])], axis=-1)
+    heading = principal_value(d[:, 2])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], heading], axis=-1)
 
 
 def to_global(origin: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -364,7 +360,7 @@ def to_global(origin: np.ndarray, local: np.ndarray) -> np.ndarray:
     p = np.asarray(local, dtype=np.float64)
     x = origin[0] + c * p[:, 0] - s * p[:, 1]
     y = origin[1] + s * p[:, 0] + c * p[:, 1]
-    return np.stack([x, y, wrap_angle(p[:, 2] + origin[2])], axis=-1)
+    return np.stack([x, y, principal_value(p[:, 2] + origin[2])], axis=-1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -456,7 +452,7 @@ def interpolate_tracks(*, boxes: Sequence[np.ndarray], names: Sequence[Sequence[
     single = seen.sum(axis=1) == 1  # [A]
     value[single] = state[single, first_key[single]][:, None, :]
     present[single] = True
-    value[..., 2] = wrap_angle(value[..., 2])
+    value[..., 2] = principal_value(value[..., 2])
 
     agent_class = np.array([_agent_class(names[k][i]) for k, i in first], dtype=np.int64)
     size = np.array([np.asarray(boxes[k], dtype=np.float64).reshape(-1, 7)[i, 3:6] for k, i in first])

@@ -38,10 +38,14 @@ from explorevla_rl.sim.scenario import Scenario
 from explorevla_rl.sim.source import ScenarioSet
 from explorevla_rl.sim.world import SCORE_KEYS, EndReason
 
-__all__ = ["BUILT_IN_POLICIES", "ClosedLoopExpert", "StopPolicy", "closed_loop_policy",
+__all__ = ["BUILT_IN_POLICIES", "SUMMARY_KEYS", "ClosedLoopExpert", "StopPolicy", "closed_loop_policy",
            "evaluate_closed_loop"]
 
 BUILT_IN_POLICIES = ("expert", "constant_velocity", "stop")
+#: the means a closed-loop evaluation reports (`evaluate_closed_loop`), beside ``per_scene``; the
+#: collision and off-road flags' means under their rate names
+SUMMARY_KEYS = (*(k for k in SCORE_KEYS if k not in ("collision", "offroad")), "collision_rate",
+                "offroad_rate", "progress_m", "steps", "scene_steps_per_s", "seconds", "num_scenes")
 
 
 class StopPolicy(TensorDictModuleBase):

@@ -26,31 +26,11 @@ import argparse
 import json
 from pathlib import Path
 
-_KEEP = (
-    "cls",
-    "nc",
-    "dac",
-    "ddc",
-    "making_progress",
-    "ep",
-    "ttc",
-    "speed_limit",
-    "comfort",
-    "route_completion",
-    "hd_score",
-    "collision_rate",
-    "offroad_rate",
-    "invalid",
-    "progress_m",
-    "steps",
-    "scene_steps_per_s",
-    "seconds",
-    "num_scenes",
-)
-
 
 def _block(result: dict) -> dict:
-    return {**{k: result[k] for k in _KEEP}, "per_scene": result["per_scene"]}
+    from explorevla_rl.eval.closed_loop import SUMMARY_KEYS  # torch: imported when the command runs
+
+    return {**{k: result[k] for k in SUMMARY_KEYS}, "per_scene": result["per_scene"]}
 
 
 def run_closed_loop(

@@ -32,6 +32,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scoring.trajectory import unwrap_angles
 
 __all__ = [
@@ -55,7 +56,6 @@ __all__ = [
     "polyline_polygon_within",
     "segment_distance",
     "shared_record_fill",
-    "wrap_angle",
 ]
 
 # IDM of PDM-Closed (``BatchIDMPolicy`` as configured by NAVSIM's metric caching)
@@ -65,11 +65,6 @@ IDM_ACCEL_MAX_MPS2 = 1.5
 IDM_DECEL_MAX_MPS2 = 3.0
 IDM_ACCEL_EXPONENT = 10  # not the textbook 4
 INTERP_MIN_PROGRESS_M = 1e-5  # ``PDMPath.interpolate`` clips queries to [1e-5, length]
-
-
-def wrap_angle(angle_rad: Tensor) -> Tensor:
-    """``atan2(sin a, cos a)`` (NAVSIM ``normalize_angle``), in ``(-pi, pi]``."""
-    return torch.atan2(torch.sin(angle_rad), torch.cos(angle_rad))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.planning import functional as F
 from explorevla_rl.planning.observation import PlannerObservation, build_observation, scoring_scene
 from explorevla_rl.planning.selection import score_proposals, select_best
@@ -64,7 +65,7 @@ def _to_local(poses: Tensor, origin: Tensor) -> Tensor:
     o = origin.reshape(shape)
     dx, dy = poses[..., 0] - o[..., 0], poses[..., 1] - o[..., 1]
     c, s = torch.cos(o[..., 2]), torch.sin(o[..., 2])
-    return torch.stack([c * dx + s * dy, -s * dx + c * dy, F.wrap_angle(poses[..., 2] - o[..., 2])], -1)
+    return torch.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(poses[..., 2] - o[..., 2])], -1)
 
 
 def unroll_proposals(scenes: Scene, obs: PlannerObservation, targets_mps: Tensor) -> UnrollState:

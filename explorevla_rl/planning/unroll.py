@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.planning import functional as F
 from explorevla_rl.planning.observation import DT_S, SAMPLE_STEP, PlannerObservation
 from explorevla_rl.scoring.geometry import EGO_HALF_LENGTH_M, EGO_HALF_WIDTH_M, ego_footprint
@@ -292,7 +293,7 @@ def _lead_update(
         agent = torch.zeros_like(has)
         speed = heading = torch.zeros_like(best_d)
     lead_v = torch.where(
-        agent, speed * torch.cos(F.wrap_angle(heading - pose_prev[..., 2])), torch.zeros_like(speed)
+        agent, speed * torch.cos(wrap_angle(heading - pose_prev[..., 2])), torch.zeros_like(speed)
     )
     length = path.length_m[:, :, None].expand(B, P, K)
     lead_s = torch.where(has, s_prev + torch.where(has, best_d, torch.zeros_like(best_d)), length)

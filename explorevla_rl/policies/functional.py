@@ -32,17 +32,11 @@ __all__ = [
     "segment_directions",
     "time_basis",
     "time_basis_pose_basis",
-    "wrap_angle",
 ]
 
 #: length (m) added along the mean heading when a segment's direction is taken: a stopped plan's
 #: segments then point where the car points, and the direction stays smooth in ``loc``
 MIN_SEGMENT_M = 0.1
-
-
-def wrap_angle(angle_rad: Tensor) -> Tensor:
-    """Angles wrapped to ``(-pi, pi]``. Shapes: any -> same."""
-    return torch.atan2(torch.sin(angle_rad), torch.cos(angle_rad))
 
 
 def pose_times_s(num_poses: int, interval_s: float, *, like: Tensor) -> Tensor:

@@ -44,6 +44,7 @@ import torch
 from torch import Tensor
 
 from explorevla_rl import schema
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.policies import functional as PF
 
 __all__ = ["NOISE_MODELS", "KinematicNoise", "NoiseModel", "PerPoseNoise", "TimeBasisNoise", "make_noise"]
@@ -230,7 +231,7 @@ class TimeBasisNoise(NoiseModel):
         turn = PF.segment_directions(action) - PF.segment_directions(loc)  # [*R, P]
         # a pose's heading turns with the mean of the segments before and after it (the last: before)
         after = torch.cat([turn[..., 1:], turn[..., -1:]], dim=-1)
-        heading = loc[..., 2] + PF.wrap_angle(0.5 * (PF.wrap_angle(turn) + PF.wrap_angle(after)))
+        heading = loc[..., 2] + wrap_angle(0.5 * (wrap_angle(turn) + wrap_angle(after)))
         return torch.cat([action[..., :2], heading[..., None]], dim=-1)
 
 

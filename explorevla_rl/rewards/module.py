@@ -27,7 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 
 from explorevla_rl import schema
-from explorevla_rl.rewards.base import evaluate_term, term_name, term_outputs, term_parts
+from explorevla_rl.rewards.base import RewardFn, evaluate_term, term_name, term_outputs, term_parts
 from explorevla_rl.scenes.scene import Scene
 
 GATE_OPEN = schema.GATE_OPEN_TERM
@@ -79,7 +79,7 @@ class RewardModule:
         RewardParts(quality=None, bonus=None)
     """
 
-    def __init__(self, terms: Sequence[object], *, weights: Sequence[float] | None = None) -> None:
+    def __init__(self, terms: Sequence[RewardFn], *, weights: Sequence[float] | None = None) -> None:
         terms = list(terms)
         if not terms:
             raise ValueError("RewardModule needs at least one reward term (e.g. PDMReward('v1'))")

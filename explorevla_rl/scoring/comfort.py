@@ -17,9 +17,10 @@ import math
 import torch
 from torch import Tensor
 
+from explorevla_rl.angles import principal_value
 from explorevla_rl.scoring.savgol import savgol, savgol_bank, time_step_s
 from explorevla_rl.scoring.simulation import DT_S, StateIndex
-from explorevla_rl.scoring.trajectory import principal_value, unwrap_angles
+from explorevla_rl.scoring.trajectory import unwrap_angles
 
 __all__ = [
     "COMFORT_FLAG_NAMES",

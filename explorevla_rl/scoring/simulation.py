@@ -37,9 +37,9 @@ __all__ = [
     "fit_curvature_profile",
     "fit_velocity_profile",
     "initial_state",
-    "principal_value",
+    "principal_value_by_floor",
     "simulate",
-    "wrap_angle",
+    "wrap_angle_by_rounding",
 ]
 
 # Pacifica (nuPlan get_pacifica_parameters) and the tracker / motion-model defaults (spec section 2.3).
@@ -86,8 +86,9 @@ class _LoopConstants(NamedTuple):
     gain_stop: float | Tensor = -STOPPING_GAIN
 
 
-def wrap_angle(angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI) -> Tensor:
-    """``atan2(sin a, cos a)`` (NAVSIM ``normalize_angle``) to round-off, as ``a - 2 pi round(a / 2 pi)``.
+def wrap_angle_by_rounding(angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI) -> Tensor:
+    """`explorevla_rl.angles.wrap_angle` (NAVSIM ``normalize_angle``) to round-off:
+    ``a - 2 pi round(a / 2 pi)``.
 
     Four cheap elementwise ops instead of three transcendental ones, in the hot loop (which passes
     ``two_pi`` as a 0-d tensor: the same values, without wrapping a float in every op).
@@ -95,12 +96,13 @@ def wrap_angle(angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI) -> Tensor:
     return angle_rad - torch.round(angle_rad / two_pi) * two_pi
 
 
-def principal_value(
+def principal_value_by_floor(
     angle_rad: Tensor, two_pi: float | Tensor = _TWO_PI, pi: float | Tensor = math.pi
 ) -> Tensor:
-    """nuPlan ``principal_value`` (wrap to ``[-pi, pi)``) to round-off: ``a - 2 pi floor((a + pi) / 2 pi)``.
+    """`explorevla_rl.angles.principal_value` (nuPlan's, ``[-pi, pi)``) to round-off:
+    ``a - 2 pi floor((a + pi) / 2 pi)``.
 
-    Cheaper than ``torch.remainder`` in the hot loop (constants as for `wrap_angle`).
+    Cheaper than ``torch.remainder`` in the hot loop (constants as for `wrap_angle_by_rounding`).
     """
     return angle_rad - torch.floor((angle_rad + pi) / two_pi) * two_pi
 
@@ -272,7 +274,7 @@ def fit_curvature_profile(trajectory: Tensor, velocity: Tensor) -> Tensor:
 
 def _curvature_time_major(heading_t: Tensor, velocity_t: Tensor) -> Tensor:
     """:func:`fit_curvature_profile` on time-major tensors: heading ``[N, ...]``, velocity ``[M, ...]``."""
-    dtheta = wrap_angle(torch.diff(heading_t, dim=0))  # [M, ...]
+    dtheta = wrap_angle_by_rounding(torch.diff(heading_t, dim=0))  # [M, ...]
     num = dtheta.shape[0]
     w = _integration_weights(num).tolist()
     q_scaled = [INITIAL_CURVATURE_PENALTY / w[0] ** 2] + [CURVATURE_RATE_PENALTY / wj**2 for wj in w[1:]]
@@ -386,7 +388,7 @@ def _simulate_rows(trajectory: Tensor, initial: Tensor) -> Tensor:
     for i in range(NUM_STEPS):
         # tracking errors against the trajectory pose at the same index
         e_lat = (y - ref_y_i[i]) * ref_cos_i[i] - (x - ref_x_i[i]) * ref_sin_i[i]
-        e_head = wrap_angle(h - ref_h_i[i], const.two_pi)
+        e_head = wrap_angle_by_rounding(h - ref_h_i[i], const.two_pi)
 
         # longitudinal: stopping P-controller or one-step LQR on the velocity 10 steps ahead
         moving = ref_moving_i[i] | (v > const.stopping_velocity)  # [R] bool
@@ -400,7 +402,7 @@ def _simulate_rows(trajectory: Tensor, initial: Tensor) -> Tensor:
         phi_01, phi_12, phi_02, gamma_0, gamma_1 = (poly @ terms).unbind(0)  # 5 x [R]
         w0, w1, w2, w3, w4 = (moments_i[i] * terms).unbind(0)  # 5 x [R]
         e0 = e_lat + phi_01 * e_head + phi_02 * delta + (w2 + w3 + w4)
-        e1 = wrap_angle(e_head + phi_12 * delta + (w0 + w1), const.two_pi)
+        e1 = wrap_angle_by_rounding(e_head + phi_12 * delta + (w0 + w1), const.two_pi)
         # one-step LQR on the composed system; the steering-angle error has weight 0 in Q_lat
         weighted_0 = gamma_0 if Q_LAT[0] == 1.0 else gamma_0 * Q_LAT[0]
         weighted_1 = gamma_1 * const.q_heading
@@ -414,7 +416,7 @@ def _simulate_rows(trajectory: Tensor, initial: Tensor) -> Tensor:
         v_dt = v * const.dt_model
         x = x + v_dt * torch.cos(h)
         y = y + v_dt * torch.sin(h)
-        h = principal_value(h + yaw_rate_kin * const.dt_model, const.two_pi, const.pi)
+        h = principal_value_by_floor(h + yaw_rate_kin * const.dt_model, const.two_pi, const.pi)
         v = v + a_new * const.dt_model
         delta = torch.clamp(delta + steer_rate * const.dt_model, -MAX_STEERING_RAD, MAX_STEERING_RAD)
         yaw_rate_kin = v * torch.tan(delta) / const.wheel_base  # the new yaw rate, and the next heading rate

@@ -27,10 +27,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from explorevla_rl.angles import principal_value
+
 __all__ = [
     "global_dtype",
     "knot_times_us",
-    "principal_value",
     "query_times_us",
     "relative_to_global",
     "resample_grouped",
@@ -39,16 +40,6 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
-
-
-def principal_value(angle_rad: Tensor) -> Tensor:
-    """Wrap angles to ``[-pi, pi)`` as nuPlan's ``principal_value`` does: ``(a + pi) mod 2pi - pi``.
-
-    Example:
-        >>> principal_value(torch.tensor([math.pi, -math.pi, 3 * math.pi / 2], dtype=torch.float64))
-        tensor([-3.1416, -3.1416, -1.5708], dtype=torch.float64)
-    """
-    return torch.remainder(angle_rad + math.pi, _TWO_PI) - math.pi
 
 
 def unwrap_angles(angle_rad: Tensor, dim: int = -1) -> Tensor:
@@ -63,7 +54,7 @@ def unwrap_angles(angle_rad: Tensor, dim: int = -1) -> Tensor:
         tensor([3.0000, 3.2832, 3.1000], dtype=torch.float64)
     """
     diff = torch.diff(angle_rad, dim=dim)
-    wrapped = torch.remainder(diff + math.pi, _TWO_PI) - math.pi
+    wrapped = principal_value(diff)
     wrapped = torch.where((wrapped == -math.pi) & (diff > 0), torch.full_like(wrapped, math.pi), wrapped)
     correction = torch.where(diff.abs() < math.pi, torch.zeros_like(diff), wrapped - diff)
     head = angle_rad.narrow(dim, 0, 1)

@@ -39,6 +39,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scoring import geometry
 from explorevla_rl.sim import functional as F
 from explorevla_rl.sim.batch import ScenarioBatch
@@ -122,17 +123,13 @@ def mover_boxes(
     velocity = state.v_mps[..., None] * tangent + lat_rate[..., None] * normal
     valid = batch.mover_valid[scenario]
     present = (state.s_m >= 0.0) & (state.s_m <= batch.mover_path[3][scenario]) & valid
-    pose = torch.cat([xy, _wrap(heading)[..., None]], -1)
+    pose = torch.cat([xy, wrap_angle(heading)[..., None]], -1)
     # on its plan: the plan's own numbers
     on = state.on_plan
     pose = torch.where(on[..., None], take(batch.mover_plan_pose, scenario, frame), pose)
     velocity = torch.where(on[..., None], take(batch.mover_plan_velocity_mps, scenario, frame), velocity)
     present = torch.where(on, take(batch.mover_plan_present, scenario, frame), present) & valid
     return pose, velocity, present
-
-
-def _wrap(angle: Tensor) -> Tensor:
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 def agents_at(

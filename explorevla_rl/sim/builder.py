@@ -30,9 +30,10 @@ from __future__ import annotations
 import numpy as np
 
 from explorevla_rl import schema
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
-from explorevla_rl.scenes.synthetic.geometry import apply_se2, box_corners, wrap_angle
+from explorevla_rl.scenes.synthetic.geometry import apply_se2, box_corners
 from explorevla_rl.scenes.synthetic.planner import Obstacles, Plan, corridor_obstacles, plan_idm
 from explorevla_rl.scenes.synthetic.roads import LOOKAHEAD_M, ROAD_TYPES, RoadMap, build_road
 from explorevla_rl.scenes.synthetic.world import CORRIDOR_HALF_WIDTH_M, build_world, scene_from_world

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from explorevla_rl import schema
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.synthetic.geometry import box_corners, poses_to_local, to_local
 from explorevla_rl.scenes.synthetic.planner import NUM_FRAMES, corridor_obstacles, plan_idm, plan_poses
 from explorevla_rl.scenes.synthetic.world import CORRIDOR_HALF_WIDTH_M
@@ -115,7 +116,7 @@ def _to_rear_axle_frame(poses: Tensor, origin: Tensor) -> Tensor:
     c, s = torch.cos(origin[:, None, 2]), torch.sin(origin[:, None, 2])
     dx, dy = poses[..., 0] - origin[:, None, 0], poses[..., 1] - origin[:, None, 1]
     dh = poses[..., 2] - origin[:, None, 2]
-    return torch.stack([c * dx + s * dy, -s * dx + c * dy, torch.atan2(torch.sin(dh), torch.cos(dh))], -1)
+    return torch.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(dh)], -1)
 
 
 def compensate_tracking(
@@ -134,7 +135,7 @@ def compensate_tracking(
         states = world.track(idx, poses)  # [n, 41, 11]
         tracked = _to_rear_axle_frame(states[:, step::step, :3], cur[:, :3])  # [n, 8, 3]
         error = target - tracked
-        error[..., 2] = torch.atan2(torch.sin(error[..., 2]), torch.cos(error[..., 2]))
+        error[..., 2] = wrap_angle(error[..., 2])
         poses = poses + error
     return poses
 

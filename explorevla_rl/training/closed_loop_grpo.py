@@ -31,7 +31,6 @@ Example:
 from __future__ import annotations
 
 import json
-import time
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -53,6 +52,7 @@ from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.metrics import loss_scalars
 from explorevla_rl.training.resume import check_resumable, stored_config
 from explorevla_rl.training.seeding import NOISE_STREAM, SHUFFLE_STREAM, seed_everything, step_seed
+from explorevla_rl.training.stopwatch import Stopwatch
 
 __all__ = ["ClosedLoopSettings", "collect_episodes", "train_closed_loop_grpo"]
 
@@ -236,64 +236,64 @@ def train_closed_loop_grpo(
     )
     groups_per_minibatch = config.minibatch_size // config.group_size
     stopped_early, step = False, start_step
+    watch = Stopwatch()
     for step in range(start_step + 1, config.steps + 1):
         seed = step_seed(config.seed, step)
         env.set_seed(seed)
         policy.set_seed(split_seed(seed, NOISE_STREAM))
-        t0 = time.perf_counter()
-        rows, scores = collect_episodes(env, policy)
-        collect_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        episodes = TensorDict(
-            {
-                schema.REWARD_KEY: scores["cls"].float()[:, None].to(device),
-                schema.GROUP_ID_KEY: env.group_ids,
-            },
-            batch_size=[env.batch_size[0]],
-        )
-        episodes = advantage_module(episodes)
-        rows.set(schema.ADVANTAGE_KEY, episodes.get(schema.ADVANTAGE_KEY)[rows.get(EPISODE_KEY)])
-        analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
-        with torch.no_grad():  # the reference once for every update
-            if analytic or config.hold_coef > 0:
-                rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
-            if config.kl_coef > 0 and not analytic:
-                rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
-        outputs, grad_norms, skipped = [], [], 0
-        found = guards.find_non_finite(rows)
-        if found:
-            warnings.warn(
-                f"{guards.describe(found, step=step)}; the batch is skipped (no update)",
-                guards.NonFiniteBatchWarning,
-                stacklevel=2,
+        watch.reset()
+        with watch.phase("collect"):
+            rows, scores = collect_episodes(env, policy)
+        with watch.phase("update"):
+            episodes = TensorDict(
+                {
+                    schema.REWARD_KEY: scores["cls"].float()[:, None].to(device),
+                    schema.GROUP_ID_KEY: env.group_ids,
+                },
+                batch_size=[env.batch_size[0]],
             )
-        else:
-            shuffle = torch.Generator().manual_seed(split_seed(seed, SHUFFLE_STREAM))
-            group_of_row = rows.get(EPISODE_KEY) // config.group_size  # [R]: the env's group index
-            for _epoch in range(config.epochs):
-                order = torch.randperm(config.scenes_per_batch, generator=shuffle)
-                for chosen in order.split(groups_per_minibatch):
-                    mine = torch.isin(group_of_row, chosen.to(group_of_row.device)).nonzero().flatten()
-                    out = loss_module(rows[mine])
-                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-                    if guards.non_finite_losses(out) or not bool(torch.isfinite(grad_norm)):
-                        skipped += 1
-                    else:
-                        optimizer.step()
-                    grad_norms.append(grad_norm)
-                    outputs.append(out.detach())
-        update_s = time.perf_counter() - t1
+            episodes = advantage_module(episodes)
+            rows.set(schema.ADVANTAGE_KEY, episodes.get(schema.ADVANTAGE_KEY)[rows.get(EPISODE_KEY)])
+            analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
+            with torch.no_grad():  # the reference once for every update
+                if analytic or config.hold_coef > 0:
+                    rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
+                if config.kl_coef > 0 and not analytic:
+                    rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
+            outputs, grad_norms, skipped = [], [], 0
+            found = guards.find_non_finite(rows)
+            if found:
+                warnings.warn(
+                    f"{guards.describe(found, step=step)}; the batch is skipped (no update)",
+                    guards.NonFiniteBatchWarning,
+                    stacklevel=2,
+                )
+            else:
+                shuffle = torch.Generator().manual_seed(split_seed(seed, SHUFFLE_STREAM))
+                group_of_row = rows.get(EPISODE_KEY) // config.group_size  # [R]: the env's group index
+                for _epoch in range(config.epochs):
+                    order = torch.randperm(config.scenes_per_batch, generator=shuffle)
+                    for chosen in order.split(groups_per_minibatch):
+                        mine = torch.isin(group_of_row, chosen.to(group_of_row.device)).nonzero().flatten()
+                        out = loss_module(rows[mine])
+                        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                        optimizer.zero_grad(set_to_none=True)
+                        loss.backward()
+                        grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                        if guards.non_finite_losses(out) or not bool(torch.isfinite(grad_norm)):
+                            skipped += 1
+                        else:
+                            optimizer.step()
+                        grad_norms.append(grad_norm)
+                        outputs.append(out.detach())
         scalars = {f"closed_loop/{k}": float(v.mean()) for k, v in scores.items()}
         scalars.update(
             {
                 "advantage/abs_mean": float(episodes.get(schema.ADVANTAGE_KEY).abs().mean()),
                 "train/steps_per_episode": rows.shape[0] / env.batch_size[0],
                 "optim/skipped_updates": float(skipped),
-                "perf/collect_s": collect_s,
-                "perf/update_s": update_s,
+                "perf/collect_s": watch.seconds("collect"),
+                "perf/update_s": watch.seconds("update"),
             }
         )
         if outputs:

@@ -35,7 +35,7 @@ from typing import Any
 from explorevla_rl import defaults, schema
 from explorevla_rl.validation import check_number
 
-__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config", "config_from_dict"]
+__all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config"]
 
 
 #: upper bounds of the integer sizes: far above any model this library builds; a config beyond them is a
@@ -259,7 +259,7 @@ class ModelConfig:
     Example:
         >>> import json
         >>> cfg = ModelConfig(dim=32, num_heads=2, joint_future_block=True)
-        >>> config_from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # a checkpoint's config.json
+        >>> ModelConfig(**json.loads(json.dumps(cfg.to_dict()))) == cfg  # a checkpoint's config.json
         True
         >>> ModelConfig(dim=30, num_heads=4)
         Traceback (most recent call last):
@@ -481,7 +481,3 @@ class Stage1Config:
         values.update(overrides)
         return cls(scenes=scenes, out=out, **values)
 
-
-def config_from_dict(data: dict[str, Any]) -> ModelConfig:
-    """Rebuild a `ModelConfig` from its ``to_dict()`` (e.g. a checkpoint's JSON)."""
-    return ModelConfig(**data)

@@ -2,12 +2,15 @@
 
 Tolerance: the ranks compute the same sums in other groupings (each rank's forward sees half the rows,
 DDP adds two half-batch gradient means, the loss diagnostics are averaged over ranks), so float32 results
-agree to rounding, not bit for bit: parameters within 1e-5 absolute after a few Adam steps (observed
-differences are below 1e-6), logged scalars within 1e-4 relative or 1e-5 absolute (the GRPO objective and
-the KL estimates are means of differences of log-probabilities of magnitude ~1e2, and the kinematic noise
-model's log-probabilities go through a least-squares solve for its coefficients: float32 rounding of
-~2e-5 relative was observed; near zero only an absolute bound means anything). Both ranks end with
-the same parameters exactly (DDP hands them the same averaged gradients).
+agree to rounding, not bit for bit. Parameters: within 1e-4 absolute after 12 Adam steps at lr 1e-2
+(Adam divides each gradient by its own running size, so a rounding difference in a small gradient moves
+the step; observed below 1e-6 on one x86_64 CPU and up to 1.8e-5 on another, while the LoRA B matrices,
+zero at the start, move by up to 0.1). Logged scalars: within 1e-3 relative or 1e-5 absolute (the GRPO
+objective and the KL estimates are means of differences of log-probabilities of magnitude ~1e2, and the
+kinematic noise model's log-probabilities go through a least-squares solve for its coefficients: 2e-5
+relative was observed, and 1.5e-4 on step 3's largest ratio on the second CPU; near zero only an
+absolute bound means anything). Both ranks end with the same parameters exactly (DDP hands them the
+same averaged gradients).
 """
 
 import pytest
@@ -16,9 +19,9 @@ import torch
 from . import ddp_job
 from .launch import torchrun_job
 
-PARAM_ATOL = 1e-5
+PARAM_ATOL = 1e-4
 LONG_RUN_PARAM_ATOL = 3e-4  # 4 GRPO steps (16 Adam steps at lr 1e-2): rounding grows with the steps
-SCALAR_RTOL = 1e-4
+SCALAR_RTOL = 1e-3
 SCALAR_ATOL = 1e-5
 
 
@@ -34,7 +37,8 @@ def _assert_same_params(one: dict, two: dict, *, atol: float) -> None:
     assert one.keys() == two.keys() and one
     for name, value in one.items():
         if value.is_floating_point():
-            torch.testing.assert_close(two[name], value, rtol=0.0, atol=atol, msg=name)
+            worst = float((two[name] - value).abs().max())
+            assert worst <= atol, f"{name}: largest difference {worst:.3g} > {atol:g}"
         else:
             assert torch.equal(two[name], value), name
 

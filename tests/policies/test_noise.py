@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from explorevla_rl import choices
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.policies import functional as PF
 from explorevla_rl.policies.distribution import TrajectoryDistribution
 from explorevla_rl.policies.noise import (
@@ -96,7 +97,7 @@ def _heading_off_path_rad(sample):
     chord = PF.segment_directions(sample)  # [n, 8]
     start = torch.zeros_like(sample[..., :1, 2])
     mid_heading = 0.5 * (torch.cat([start, sample[..., :-1, 2]], -1) + sample[..., 2])
-    return PF.wrap_angle(chord - mid_heading).abs()
+    return wrap_angle(chord - mid_heading).abs()
 
 
 def test_kinematic_samples_keep_their_headings_on_their_paths():

@@ -10,7 +10,7 @@ from explorevla_rl import schema
 from explorevla_rl.envs.scene_replay import scene_observation
 from explorevla_rl.policies import apply_lora, make_trajectory_actor
 from explorevla_rl.scenes.scene import Scene, stack_scenes
-from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig, config_from_dict
+from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.data import tokenize_arrays
 from explorevla_rl.world_model.model import UnifiedModel
 from tests.world_model.conftest import tiny_arrays
@@ -36,9 +36,9 @@ def test_the_config_widens_the_model_input_and_survives_a_checkpoint_round_trip(
     cfg = ModelConfig(privileged_agents=True)
     assert cfg.input_state_dim == schema.STATE_DIM + schema.PRIVILEGED_AGENTS_DIM
     assert ModelConfig().input_state_dim == schema.STATE_DIM
-    assert config_from_dict(cfg.to_dict()) == cfg
+    assert ModelConfig(**cfg.to_dict()) == cfg
     old = {k: v for k, v in ModelConfig().to_dict().items() if k != "privileged_agents"}  # older checkpoints
-    assert config_from_dict(old).privileged_agents is False
+    assert ModelConfig(**old).privileged_agents is False
     with pytest.raises(ValueError, match="privileged_agents must be True or False"):
         ModelConfig(privileged_agents="yes")
 

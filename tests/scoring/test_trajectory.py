@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from explorevla_rl.angles import principal_value
 from explorevla_rl.scoring.trajectory import (
     knot_times_us,
-    principal_value,
     query_times_us,
     relative_to_global,
     resample_grouped,

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.synthetic.geometry import EGO_FRONT_M, Path, smoothstep
 from explorevla_rl.scenes.synthetic.planner import DT_S, NUM_FRAMES, IDMParams, plan_idm
 from explorevla_rl.scenes.synthetic.roads import AgentLane, RoadMap, curve_speed_limit
@@ -99,7 +100,7 @@ def _agent_from_s(path: Path, s: np.ndarray, v: np.ndarray, *, cls: AgentClass, 
     vel = np.gradient(xy, DT_S, axis=0)
     vel = np.where(np.abs(v)[:, None] < 1e-9, 0.0, vel)
     present = (s >= 0.0) & (s <= path.length_m)
-    pose = np.concatenate([xy, np.arctan2(np.sin(heading), np.cos(heading))[:, None]], axis=-1)
+    pose = np.concatenate([xy, wrap_angle(heading)[:, None]], axis=-1)
     return Agent(cls=cls, size_m=np.asarray(size_m, dtype=np.float64), pose=pose, velocity_mps=vel,
                  present=present, role=role, path=path, s_m=s, speed_mps=np.array(v, dtype=np.float64),
                  lateral_m=np.array(lat, dtype=np.float64))

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.schema import (
     EGO_FRONT_LENGTH_M,
     EGO_LENGTH_M,
@@ -34,11 +35,6 @@ EGO_HEIGHT_M = 1.777
 EGO_FRONT_M = EGO_FRONT_LENGTH_M  # rear axle -> front bumper
 EGO_REAR_M = EGO_REAR_LENGTH_M  # rear axle -> rear bumper
 REAR_AXLE_TO_CENTER_M = EGO_LENGTH_M / 2 - EGO_REAR_M  # 1.461
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 @dataclass(frozen=True)

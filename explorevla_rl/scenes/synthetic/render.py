@@ -24,7 +24,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from explorevla_rl import schema
-from explorevla_rl.scenes.synthetic.geometry import to_local, wrap_angle
+from explorevla_rl.angles import wrap_angle
+from explorevla_rl.scenes.synthetic.geometry import to_local
 
 CAMERA_X_M = 1.6  # camera position in the rear-axle frame
 CAMERA_Z_M = 1.6

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.synthetic.geometry import Path, concat_paths, integrate_curvature, smoothstep
 from explorevla_rl.schema import Command, MapLayer
 
@@ -328,7 +329,7 @@ def _connector_path(entry: np.ndarray, exit_: np.ndarray) -> Path:
                                step_m=0.1)
     # remove the (sub-millimetre) integration error so the connector meets its lanes exactly
     u = (path.s / path.length_m)[:, None]
-    heading_err = np.arctan2(np.sin(exit_[2] - path.heading[-1]), np.cos(exit_[2] - path.heading[-1]))
+    heading_err = wrap_angle(exit_[2] - path.heading[-1])
     return Path(xy=path.xy + u * (exit_[:2] - path.xy[-1]), s=path.s,
                 heading=path.heading + u[:, 0] * heading_err)
 

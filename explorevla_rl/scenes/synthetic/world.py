@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from explorevla_rl import schema
+from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene
 from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
 from explorevla_rl.scenes.synthetic.geometry import (
@@ -29,7 +30,6 @@ from explorevla_rl.scenes.synthetic.geometry import (
     boxes_overlap,
     ego_corners,
     poses_to_local,
-    wrap_angle,
 )
 from explorevla_rl.scenes.synthetic.planner import (
     DT_S,
