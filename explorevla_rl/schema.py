@@ -194,7 +194,6 @@ GATE_OPEN_TERM = "gate_open"  # bool: the gate let the bonus in (all False when 
 BONUS_CONTRIBUTION_TERM = "bonus_contribution"  # float32: lambda * b where the gate is open, else 0
 #: PDMReward's headline entry per NAVSIM version
 SCORE_TERMS = {"v1": PDMS_TERM, "v2": EPDMS_TERM}
-GATE_OPEN_KEY = (*REWARD_TERMS_KEY, GATE_OPEN_TERM)  # bool [N]
 
 #: ego-status feature layout of ``STATE_KEY``: v_x, v_y (m/s), a_x, a_y (m/s^2), command one-hot (4)
 STATE_FEATURES = ("velocity_x_mps", "velocity_y_mps", "acceleration_x_mps2", "acceleration_y_mps2",

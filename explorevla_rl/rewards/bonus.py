@@ -31,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from explorevla_rl import schema
 from explorevla_rl.rewards.base import RewardTerm, group_size_of
 from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.world_model.entropy import entropy_gain, token_entropy
 
 
 class ExplorationBonus(RewardTerm):
@@ -76,8 +77,6 @@ class ExplorationBonus(RewardTerm):
                 "(world_model.checkpoint.load_normalizers)"
             )
         if entropy_fn is None:
-            from explorevla_rl.world_model.entropy import entropy_gain, token_entropy
-
             entropy_fn = token_entropy if signal == "entropy" else entropy_gain
         self.signal = signal
         self.model = model

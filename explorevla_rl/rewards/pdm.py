@@ -90,7 +90,7 @@ class PDMReward(RewardTerm):
         else:
             out = self.scorer(scenes[::g], proposals, interval_s=self.interval_s)  # [B, G]
         result = TensorDict({self.name: out["score"].reshape(n).to(torch.float32),
-                             "invalid": out["invalid"].reshape(n).bool()}, batch_size=[n])
+                             schema.INVALID_TERM: out["invalid"].reshape(n).bool()}, batch_size=[n])
         for sub in self.subscores:
             result.set(sub, out[sub].reshape(n).to(torch.float32))
         return result.to(action.device)

@@ -1,8 +1,8 @@
 """Reader for the PDM parity cases (one JSON object per line, scored by the official NAVSIM code).
 
-The format is described in ``tests/assets`` 's companion schema (``SCHEMA.md`` of the parity set): each
-case holds one scene (ego, map, agents, traffic lights, the PDM-Closed stand-in reference trajectory, the
-logged human trajectory) and 8 proposals with every official v1 / v2 output.
+The format is described in the repository's ``tests/assets/README.md``: each case holds one scene (ego,
+map, agents, traffic lights, the PDM-Closed stand-in reference trajectory, the logged human trajectory)
+and 8 proposals with every official v1 / v2 output.
 
 * `load_cases` streams the cases of a ``.jsonl`` or ``.jsonl.gz`` file;
 * `case_to_scene` turns one case into a `Scene` (``source="parity_case"``);

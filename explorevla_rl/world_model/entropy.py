@@ -23,7 +23,9 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 
@@ -31,6 +33,17 @@ from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.model import Prefix, UnifiedModel
 
 __all__ = ["decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
+
+
+@contextlib.contextmanager
+def _eval_mode(model: torch.nn.Module) -> Iterator[None]:
+    """Run the block with ``model`` in eval mode (no dropout), then give it back its own mode."""
+    was_training = model.training
+    model.eval()
+    try:
+        yield
+    finally:
+        model.train(was_training)
 
 
 def _chunks(total: int, size: int) -> list[slice]:
@@ -60,15 +73,11 @@ def token_entropy(
     """
     if mode not in ("single_pass", "iterative"):
         raise ValueError(f"token_entropy mode must be 'single_pass' or 'iterative', got {mode!r}")
-    was_training = model.training
-    model.eval()
-    try:
+    with _eval_mode(model):
         prefix = model.prefix(model.frame_codes(image), state, command)
         return prefix_entropy(
             model, prefix, trajectories, mode=mode, candidate_chunk=candidate_chunk, steps=steps
         )
-    finally:
-        model.train(was_training)
 
 
 @torch.no_grad()
@@ -91,9 +100,7 @@ def entropy_gain(
     Shapes:
         image [B, T+1, 3, H, W], state [B, S], command [B], trajectories [B, G, P, 3] -> [B, G]
     """
-    was_training = model.training
-    model.eval()
-    try:
+    with _eval_mode(model):
         prefix = model.prefix(model.frame_codes(image), state, command)
         plan, _ = model.plan_from_prefix(prefix)  # [B, P, 3]
         candidates = torch.cat(
@@ -101,8 +108,6 @@ def entropy_gain(
         )  # [B, 1 + G, P, 3]
         h = prefix_entropy(model, prefix, candidates, candidate_chunk=candidate_chunk)  # [B, 1 + G]
         return h[:, 1:] - h[:, :1]
-    finally:
-        model.train(was_training)
 
 
 @torch.no_grad()
@@ -171,14 +176,10 @@ def decode_future(
         image [B, T+1, 3, H, W], ..., trajectories [B, G, P, 3] ->
         rgb float [B, G, 3, H, W] in [0, 1], depth_m [B, G, H, W]
     """
-    was_training = model.training
-    model.eval()
-    try:
+    with _eval_mode(model):
         prefix = model.prefix(model.frame_codes(image), state, command)
         rgb_codes, depth_codes, _ = _iterative_entropy(model, prefix, trajectories, steps=steps)
         B, G, M = rgb_codes.shape
         rgb = model.tokenizer.decode_rgb(rgb_codes.reshape(B * G, M))
         depth = model.tokenizer.decode_depth(depth_codes.reshape(B * G, M))
         return rgb.view(B, G, *rgb.shape[1:]), depth.view(B, G, *depth.shape[1:])
-    finally:
-        model.train(was_training)
