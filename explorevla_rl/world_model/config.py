@@ -87,6 +87,8 @@ class TokenizerConfig:
     error is what keeps small high-contrast objects: an L1 gradient has the same size at every pixel, so
     the few pixels of a lane marking or a distant car (a few per cent of the frame) lose to the large flat
     areas, while a squared error's gradient grows with the error where those objects are missing.
+    ``edge_weight`` > 0 weighs each pixel's error by ``1 + edge_weight * edges`` (`functional.edge_map` of
+    the true frame, in [0, 1]): more of the loss where markings and agent outlines are.
 
     Example:
         >>> cfg = TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)
@@ -113,6 +115,7 @@ class TokenizerConfig:
     commitment_loss_weight: float = 0.25
     l1_weight: float = 1.0
     mse_weight: float = 0.0
+    edge_weight: float = 0.0
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> TokenizerConfig:
@@ -157,7 +160,8 @@ class TokenizerConfig:
             raise ValueError(
                 f"TokenizerConfig.architecture must be 'residual' or 'conv', got {self.architecture!r}"
             )
-        _non_negative("TokenizerConfig", l1_weight=self.l1_weight, mse_weight=self.mse_weight)
+        _non_negative("TokenizerConfig", l1_weight=self.l1_weight, mse_weight=self.mse_weight,
+                      edge_weight=self.edge_weight)
         if self.l1_weight + self.mse_weight == 0:
             raise ValueError("TokenizerConfig.l1_weight and mse_weight must not both be 0")
         for side in self.image_hw:

@@ -22,8 +22,8 @@ __all__ = [
     "agent_error_sums",
     "categorical_entropy",
     "cosine_mask_ratio",
+    "edge_map",
     "gaussian_nll",
-    "gradient_l1",
     "log_normalize_depth",
     "log_unnormalize_depth",
     "masked_token_loss",
@@ -118,18 +118,25 @@ def log_unnormalize_depth(value: torch.Tensor, *, depth_min_m: float, depth_max_
     return torch.exp((value.float().clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo) + lo)
 
 
-def gradient_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean absolute difference of the horizontal and of the vertical finite differences (an edge loss).
+def edge_map(image: torch.Tensor) -> torch.Tensor:
+    """Where an image has edges: the largest absolute difference to a horizontal or vertical neighbour,
+    over the channels, halved (so images in [-1, 1] give values in [0, 1]).
 
-    Sharp, small, high-contrast structures (lane markings, distant agents) cost little under a plain L1
-    because they cover few pixels; their edges are where this term is large.
+    Both pixels of a differing pair are marked, so a one-pixel lane marking is an edge on its own pixels
+    and on its neighbours'. Flat areas are 0; the map weights a reconstruction loss towards the small,
+    high-contrast structures (markings, distant agents) that a plain mean spends few pixels on.
 
     Shapes:
-        pred, target [N, C, H, W] -> scalar (sum of the two directions' means)
+        image [N, C, H, W] -> [N, 1, H, W]
     """
-    dx = (pred[..., :, 1:] - pred[..., :, :-1]) - (target[..., :, 1:] - target[..., :, :-1])
-    dy = (pred[..., 1:, :] - pred[..., :-1, :]) - (target[..., 1:, :] - target[..., :-1, :])
-    return dx.abs().mean() + dy.abs().mean()
+    dx = (image[..., :, 1:] - image[..., :, :-1]).abs().amax(1, keepdim=True)  # [N, 1, H, W-1]
+    dy = (image[..., 1:, :] - image[..., :-1, :]).abs().amax(1, keepdim=True)  # [N, 1, H-1, W]
+    edges = torch.zeros_like(image[:, :1])
+    edges[..., :, 1:] = dx
+    edges[..., :, :-1] = torch.maximum(edges[..., :, :-1], dx)
+    edges[..., 1:, :] = torch.maximum(edges[..., 1:, :], dy)
+    edges[..., :-1, :] = torch.maximum(edges[..., :-1, :], dy)
+    return 0.5 * edges
 
 
 def psnr_db(pred: torch.Tensor, target: torch.Tensor, *, peak: float = 1.0) -> torch.Tensor:

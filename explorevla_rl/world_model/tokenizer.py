@@ -219,7 +219,8 @@ class ImageTokenizer(nn.Module):
 
     def loss(self, image: torch.Tensor, depth_m: torch.Tensor) -> dict[str, torch.Tensor]:
         """Training loss: ``l1_weight`` x L1 + ``mse_weight`` x squared error of both modalities (in [-1, 1]
-        units) plus the LFQ auxiliary losses.
+        units; each pixel weighted by ``1 + edge_weight * edges`` when ``edge_weight`` > 0) plus the LFQ
+        auxiliary losses. The logged ``l1_*`` and ``mse_*`` are the unweighted means.
 
         Shapes:
             image uint8 [N, 3, H, W], depth_m [N, H, W] -> dict of scalars (``loss`` is the total)
@@ -231,7 +232,15 @@ class ImageTokenizer(nn.Module):
         err_rgb, err_depth = rec_rgb - x_rgb, rec_depth - x_depth
         l1_rgb, l1_depth = err_rgb.abs().mean(), err_depth.abs().mean()
         mse_rgb, mse_depth = err_rgb.square().mean(), err_depth.square().mean()
-        total = c.l1_weight * (l1_rgb + l1_depth) + c.mse_weight * (mse_rgb + mse_depth) + aux_rgb + aux_depth
+        if c.edge_weight > 0:  # the loss weighs each pixel by 1 + w * edges of the true frame
+            w_rgb = 1.0 + c.edge_weight * WF.edge_map(x_rgb)  # [N, 1, H, W]
+            w_depth = 1.0 + c.edge_weight * WF.edge_map(x_depth)
+            l1 = (w_rgb * err_rgb.abs()).mean() + (w_depth * err_depth.abs()).mean()
+            mse = (w_rgb * err_rgb.square()).mean() + (w_depth * err_depth.square()).mean()
+            rec = c.l1_weight * l1 + c.mse_weight * mse
+        else:
+            rec = c.l1_weight * (l1_rgb + l1_depth) + c.mse_weight * (mse_rgb + mse_depth)
+        total = rec + aux_rgb + aux_depth
         return {
             "loss": total,
             "l1_rgb": l1_rgb.detach(),

@@ -73,11 +73,15 @@ def test_agent_error_sums_by_hand():
     assert float(depth_err) == 0.0
 
 
-def test_gradient_l1_sees_edges_that_a_shift_moves():
-    target = torch.zeros(1, 1, 4, 6)
-    target[..., 2] = 1.0  # a one-pixel vertical line
-    assert float(WF.gradient_l1(target, target)) == 0.0
-    assert float(WF.gradient_l1(target + 0.25, target)) == 0.0  # a constant offset has no edges
-    moved = torch.roll(target, 1, dims=-1)
-    # horizontal differences: 4 rows x 4 of 5 columns differ by 1; vertical: none
-    assert math.isclose(float(WF.gradient_l1(moved, target)), 16 / 20, rel_tol=1e-6)
+def test_edge_map_marks_both_sides_of_an_edge_and_nothing_flat():
+    image = torch.full((1, 3, 4, 6), -1.0)
+    image[:, 1, :, 2] = 1.0  # a one-pixel vertical line in one channel: a step of 2
+    edges = WF.edge_map(image)
+    assert edges.shape == (1, 1, 4, 6)
+    expected = torch.zeros(4, 6)
+    expected[:, 1:4] = 1.0  # the line and both neighbours
+    torch.testing.assert_close(edges[0, 0], expected)
+    assert float(WF.edge_map(torch.full((2, 1, 3, 3), 0.3)).abs().max()) == 0.0
+    step = torch.zeros(1, 1, 3, 3)
+    step[..., 2:, :] = 0.5  # a horizontal step of 0.5 between rows 1 and 2
+    torch.testing.assert_close(WF.edge_map(step)[0, 0], torch.tensor([[0.0] * 3, [0.25] * 3, [0.25] * 3]))

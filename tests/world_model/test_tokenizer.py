@@ -120,6 +120,31 @@ def test_loss_weights_pick_l1_or_squared_error():
         TokenizerConfig(**base, l1_weight=0.0, mse_weight=0.0)
 
 
+def test_edge_weight_weighs_each_pixel_by_the_edges_of_the_true_frame():
+    from explorevla_rl.world_model import functional as WF
+
+    base = dict(image_hw=(16, 32), downsample=8, codebook_size=16, base_channels=8, max_channels=16,
+                l1_weight=0.0, mse_weight=10.0)
+    g = torch.Generator().manual_seed(3)
+    images = torch.randint(0, 256, (2, 3, 16, 32), generator=g, dtype=torch.uint8)
+    depth = torch.rand(2, 16, 32, generator=torch.Generator().manual_seed(4)) * 20 + 1
+    torch.manual_seed(0)
+    tok = ImageTokenizer(TokenizerConfig(**base, edge_weight=3.0)).eval()
+    out = tok.loss(images, depth)
+    x_rgb, x_depth = tok.rgb_to_unit(images), tok.depth_to_unit(depth)
+    err_rgb, err_depth = tok.rgb(x_rgb)[0] - x_rgb, tok.depth(x_depth)[0] - x_depth
+    expected = 10 * (((1 + 3 * WF.edge_map(x_rgb)) * err_rgb.square()).mean()
+                     + ((1 + 3 * WF.edge_map(x_depth)) * err_depth.square()).mean())
+    torch.testing.assert_close(out["loss"] - out["lfq_aux"], expected)
+    assert float(out["loss"] - out["lfq_aux"]) > float(10 * (out["mse_rgb"] + out["mse_depth"]))
+    flat = torch.full((2, 3, 16, 32), 90, dtype=torch.uint8), torch.full((2, 16, 32), 7.0)
+    torch.manual_seed(0)
+    plain = ImageTokenizer(TokenizerConfig(**base)).eval().loss(*flat)
+    torch.testing.assert_close(tok.loss(*flat)["loss"], plain["loss"])  # no edges: no extra weight
+    with pytest.raises(ValueError, match="edge_weight"):
+        TokenizerConfig(**base, edge_weight=-1.0)
+
+
 def test_a_patchs_code_depends_on_its_neighbourhood_only():
     torch.manual_seed(0)
     base = dict(image_hw=(16, 128), downsample=8, codebook_size=16, base_channels=8, max_channels=16)
