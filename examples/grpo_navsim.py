@@ -70,13 +70,15 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                    help="stage-1 transformer and image size (paper: the paper's image scale and codebook)")
     p.add_argument("--tokenizer-preset", choices=sorted(TOKENIZER_PRESETS), default="default",
                    help="stage 1's image tokenizer for the 64 x 112 sizes (TokenizerConfig.preset): default "
-                        "(16 x 16 patches, K=256) or fine (8 x 8 patches, K=1024; slower to train: train it "
-                        "once with train-tokenizer and pass --tokenizer-checkpoint)")
+                        "(16 x 16 patches, K=256) or fine (8 x 8 patches, K=1024; the package ships its "
+                        "weights, and stage 1 and GRPO's bonus run about 4x slower)")
     p.add_argument("--tokenizer-checkpoint", type=Path, default=None, metavar="DIR",
                    help="stage 1 starts from this tokenizer (a train-tokenizer output of the same preset) "
                         "instead of training one")
     p.add_argument("--tokenizer-steps", type=int, default=150,
-                   help="stage 1: image tokenizer steps (without --tokenizer-checkpoint)")
+                   help="stage 1: image tokenizer steps (when one is trained)")
+    p.add_argument("--train-tokenizer", action="store_true",
+                   help="train the fine preset's tokenizer instead of starting from the shipped weights")
     p.add_argument("--privileged-agents", action="store_true",
                    help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
                         "privileged), not only the camera; see benchmarks/results/training.md")
@@ -145,7 +147,8 @@ def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, 
                                    privileged_agents=args.privileged_agents, **model_kwargs)
     values: dict[str, object] = dict(
         scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
-        tokenizer_checkpoint=args.tokenizer_checkpoint, pretrain_steps=args.pretrain_steps,
+        tokenizer_checkpoint=args.tokenizer_checkpoint, pretrained_tokenizer=not args.train_tokenizer,
+        pretrain_steps=args.pretrain_steps,
         sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
         progress=not args.no_progress)
     values.update(changes)

@@ -3,8 +3,9 @@
 Reads top to bottom:
 
 1. load the train and test splits into memory; load the tokenizer (``tokenizer_checkpoint``, a
-   ``train-tokenizer`` output whose config must equal the model's, or resumed) or train one; tokenize
-   every frame once;
+   ``train-tokenizer`` output whose config must equal the model's, or resumed, or the package's weights
+   for the model's tokenizer: `explorevla_rl.world_model.pretrained`) or train one; tokenize every frame
+   once;
 2. pre-training (``pretrain_steps``): the ground-truth trajectory is the input, masked-token loss on the
    future RGB and depth tokens (cosine mask schedule); the plan head is not trained;
 3. SFT (``sft_steps``): the same image loss plus the trajectory loss of the plan queries
@@ -80,6 +81,7 @@ from explorevla_rl.world_model.perturbations import (
     sample_speed_factors,
     speed_change,
 )
+from explorevla_rl.world_model.pretrained import pretrained_tokenizer_dir
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
 
 __all__ = [
@@ -423,6 +425,8 @@ def _train_stage1(
     if config.tokenizer_checkpoint is not None:
         given = load_tokenizer(config.tokenizer_checkpoint, device=device)
         check_tokenizer_config(given.config, config.model.tokenizer, source=config.tokenizer_checkpoint)
+    # the package's weights for this tokenizer, if it ships any (world_model/pretrained.py)
+    shipped = pretrained_tokenizer_dir(config.model.tokenizer) if config.pretrained_tokenizer else None
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     logger = CSVLogger(exp_name="stage1", log_dir=str(out / "logs")) if main else None
@@ -444,6 +448,8 @@ def _train_stage1(
         tokenizer, tokenizer_source = given, "given"
     elif resume_tokenizer:
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
+    elif shipped is not None:
+        tokenizer, tokenizer_source = load_tokenizer(shipped, device=device), "pretrained"
     elif main:  # rank 0 fits and saves the tokenizer; the others wait and load it
         rgb, depth = training_frames(train)
         with _lfq_local_statistics():

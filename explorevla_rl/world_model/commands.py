@@ -63,7 +63,8 @@ def _stage1_config(args: argparse.Namespace):
         }.items()
         if v is not None
     }
-    common = dict(resume=args.resume, progress=not args.no_progress)
+    common = dict(resume=args.resume, progress=not args.no_progress,
+                  pretrained_tokenizer=not args.train_tokenizer)
     tokenizer = _tokenizer_config(args)
     if args.preset == "paper":
         config = Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
@@ -250,6 +251,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    default=None, metavar="DIR",
                    help="start from this tokenizer (a train-tokenizer output of the same preset) instead of "
                    "training one")
+    p.add_argument("--train-tokenizer", action="store_true",
+                   help="train a tokenizer even where the package ships weights for the preset (fine: "
+                   "explorevla_rl.world_model.pretrained)")
     p.add_argument("--privileged-agents", action="store_true",
                    help="the model also reads the true agents ahead (explorevla_rl.scenes.privileged): a "
                    "diagnosis model that sees what the camera-only policy may miss, not a deployable policy")
@@ -332,8 +336,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--max-scenes",
         type=int,
         default=100,
-        help="the first N scenes of the split (the main job's dataset has 40 test scenes: generate one "
-        "with >= N, e.g. scenes generate --num-scenes 500)",
+        help="the first N scenes of the split (default %(default)s; the main job's dataset has 400 test "
+        "scenes)",
     )
     p.add_argument("--steps", type=int, default=8,
                    help="MaskGIT decoding steps of the predicted futures (default %(default)s)")

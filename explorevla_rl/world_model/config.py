@@ -366,8 +366,10 @@ class Stage1Config:
     those rows only; the trajectory loss uses all); ``None``: every row.
 
     Tokenizer: ``tokenizer_checkpoint``, a directory written by ``train-tokenizer`` (`save_tokenizer`),
-    if given; its config must equal ``model.tokenizer`` (train it with the same preset). Otherwise one is
-    trained first (``tokenizer_*``, saved under ``out/tokenizer``).
+    if given; its config must equal ``model.tokenizer`` (train it with the same preset). Otherwise, with
+    ``pretrained_tokenizer`` and a tokenizer the package ships weights for (the fine preset,
+    `explorevla_rl.world_model.pretrained`), those; otherwise one is trained first (``tokenizer_*``, saved
+    under ``out/tokenizer``).
 
     Example:
         >>> cfg = Stage1Config.paper(scenes="scenes", out="runs/stage1", sft_steps=0)
@@ -383,6 +385,7 @@ class Stage1Config:
     out: Path
     model: ModelConfig = field(default_factory=ModelConfig)
     tokenizer_checkpoint: Path | None = None
+    pretrained_tokenizer: bool = True
     tokenizer_steps: int = 300
     tokenizer_batch_size: int = 8
     tokenizer_lr: float = 2e-3
