@@ -79,6 +79,13 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                    help="stage 1: image tokenizer steps (when one is trained)")
     p.add_argument("--train-tokenizer", action="store_true",
                    help="train the fine preset's tokenizer instead of starting from the shipped weights")
+    p.add_argument("--counterfactuals", type=int, default=0, metavar="K",
+                   help="stage 1 also learns K futures per training scene rendered along other trajectories "
+                        "(speed factors 0.5 to 1.6, and --counterfactual-shift-m): the world model learns "
+                        "what a trajectory changes (default %(default)s)")
+    p.add_argument("--counterfactual-shift-m", type=float, default=0.0, metavar="M",
+                   help="the counterfactual trajectories are also shifted sideways by up to M metres "
+                        "(default %(default)s)")
     p.add_argument("--privileged-agents", action="store_true",
                    help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
                         "privileged), not only the camera; see benchmarks/results/training.md")
@@ -148,7 +155,8 @@ def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, 
     values: dict[str, object] = dict(
         scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
         tokenizer_checkpoint=args.tokenizer_checkpoint, pretrained_tokenizer=not args.train_tokenizer,
-        pretrain_steps=args.pretrain_steps,
+        counterfactuals_per_scene=args.counterfactuals,
+        counterfactual_max_shift_m=args.counterfactual_shift_m, pretrain_steps=args.pretrain_steps,
         sft_steps=args.sft_steps, seed=args.seed, device=str(device), resume=True,
         progress=not args.no_progress)
     values.update(changes)

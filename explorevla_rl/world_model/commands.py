@@ -60,6 +60,7 @@ def _stage1_config(args: argparse.Namespace):
             "device": args.device,
             "tokenizer_checkpoint": args.tokenizer_checkpoint,
             "counterfactuals_per_scene": args.counterfactuals,
+            "counterfactual_max_shift_m": args.counterfactual_shift_m,
         }.items()
         if v is not None
     }
@@ -269,9 +270,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--counterfactuals",
         type=int,
         default=None,
-        help="counterfactual (speed-changed) futures rendered per train scene (synthetic scenes only; "
-        f"{preset_default})",
+        help="counterfactual futures rendered per train scene along speed-changed (and, with "
+        f"--counterfactual-shift-m, shifted) trajectories (synthetic scenes only; {preset_default})",
     )
+    p.add_argument("--counterfactual-shift-m", type=float, default=None, metavar="M",
+                   help="counterfactual trajectories are also shifted sideways by up to M metres "
+                   f"({preset_default})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"seeds initialisation and batches ({preset_default})")
     p.add_argument("--device", default=None,

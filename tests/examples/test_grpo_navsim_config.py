@@ -1,0 +1,32 @@
+"""The main job's stage-1 settings: what its flags put into `Stage1Config`."""
+
+import importlib.util
+from pathlib import Path
+
+import torch
+
+from explorevla_rl.world_model.config import TokenizerConfig
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def _main_job(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    spec = importlib.util.spec_from_file_location("example_grpo_navsim", EXAMPLES / "grpo_navsim.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_main_job_passes_tokenizer_and_counterfactual_flags_to_stage1(monkeypatch, tmp_path):
+    job = _main_job(monkeypatch)
+    cpu = torch.device("cpu")
+    default = job.stage1_config(job.parse_args([]), tmp_path / "scenes", tmp_path / "s1", device=cpu)
+    assert default.model.tokenizer == TokenizerConfig() and default.pretrained_tokenizer
+    assert default.counterfactuals_per_scene == 0 and default.counterfactual_max_shift_m == 0.0
+    args = job.parse_args(["--tokenizer-preset", "fine", "--train-tokenizer", "--counterfactuals", "16",
+                           "--counterfactual-shift-m", "2", "--pretrain-steps", "1800"])
+    cfg = job.stage1_config(args, tmp_path / "scenes", tmp_path / "s1", device=cpu)
+    assert cfg.model.tokenizer == TokenizerConfig.fine() and not cfg.pretrained_tokenizer
+    settings = (cfg.counterfactuals_per_scene, cfg.counterfactual_max_shift_m, cfg.pretrain_steps)
+    assert settings == (16, 2.0, 1800)
