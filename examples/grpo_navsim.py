@@ -33,7 +33,7 @@ from explorevla_rl.choices import NOISE_MODELS, POLICIES
 from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
-from explorevla_rl.eval.tables import markdown_table, to_json
+from explorevla_rl.eval.tables import markdown_table, paired_difference, to_json
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic import generate_dataset
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
@@ -238,6 +238,10 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"† best of {args.best_of_n} samples per scene (GRPO's exploration noise, {config.noise}), "
           "chosen by the PDM scorer (an oracle upper bound)")
+    change = paired_difference(results["stage2"]["scene_scores"], results["stage1"]["scene_scores"])
+    print(f"stage 2 - stage 1: {100 * change['delta']:+.2f} +- {100 * change['se']:.2f} points (paired "
+          f"standard error over {change['num_scenes']} scenes; better in {change['better']}, worse in "
+          f"{change['worse']})")
     timing["eval_s"] = time.perf_counter() - t
 
     # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
@@ -256,8 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
     timing["plots_s"] = time.perf_counter() - t
 
-    metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens")}
+    metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens", "scene_scores")}
                for name, r in results.items()}
+    metrics["stage2_minus_stage1"] = change
     metrics["grpo"] = {"steps": summary["steps"], "reward": config.reward,
                        "config": dataclasses.asdict(config),
                        "last_step": summary["history"][-1] if summary["history"] else None}
@@ -267,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "table.md").write_text(table + "\n")
     delta = metrics["stage2"]["pdms"] - metrics["stage1"]["pdms"] if config.pdm_version == "v1" else None
     print(json.dumps({"stage1_pdms": metrics["stage1"].get("pdms"),
-                      "stage2_pdms": metrics["stage2"].get("pdms"), "delta": delta,
+                      "stage2_pdms": metrics["stage2"].get("pdms"), "delta": delta, "delta_se": change["se"],
                       "metrics": str(out / "metrics.json"), "timing_s": timing}, indent=2))
     return 0
 

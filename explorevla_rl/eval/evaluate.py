@@ -154,7 +154,9 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         split: which split when ``scenes`` is a path.
         batch_size: scenes scored per forward.
         max_scenes: only the first so many scenes.
-        return_trajectories: also return ``"trajectories"`` ``[B, P, 3]`` and ``"tokens"`` (not JSON).
+        return_trajectories: also return ``"trajectories"`` ``[B, P, 3]``, ``"tokens"`` and
+            ``"scene_scores"`` ``[B]`` (the mean trajectory's score per scene, for paired comparisons:
+            `explorevla_rl.eval.tables.paired_difference`); not JSON.
 
     Returns:
         ``{"version", "num_scenes", "num_invalid", <score name>, <every sub-score>, ...}`` with means in
@@ -187,4 +189,5 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
     if return_trajectories:
         out["trajectories"] = torch.cat(trajectories)
         out["tokens"] = tokens
+        out["scene_scores"] = torch.cat(mean_scores)["score"]  # [B]
     return out

@@ -108,6 +108,30 @@ def summarize(scores: TensorDictBase, *, version: str = "v1") -> dict[str, Any]:
     return out
 
 
+def paired_difference(new: torch.Tensor, base: torch.Tensor) -> dict[str, float | int]:
+    """The mean per-scene difference ``new - base`` of two policies scored on the same scenes, its standard
+    error, and how many scenes moved by more than one point (0.01) either way.
+
+    Pairing removes what the scenes share (an easy scene is easy for both), so the standard error is that
+    of the difference, not of either mean: the number to read a stage-2 gain against.
+
+    Shapes:
+        new, base [N] (per-scene scores in [0, 1], the same scenes in the same order) -> dict of scalars
+
+    Example:
+        >>> d = paired_difference(torch.tensor([0.9, 0.8, 1.0, 0.7]), torch.tensor([0.8, 0.8, 0.9, 0.7]))
+        >>> round(d["delta"], 3), round(d["se"], 4), d["better"], d["worse"], d["num_scenes"]
+        (0.05, 0.0289, 2, 0, 4)
+    """
+    if new.shape != base.shape or new.dim() != 1 or new.numel() == 0:
+        raise ValueError(f"paired_difference needs two [N] score vectors of the same scenes (N >= 1), got "
+                         f"{tuple(new.shape)} and {tuple(base.shape)}")
+    diff = new.double() - base.double()  # [N]
+    se = float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else float("nan")
+    return {"delta": float(diff.mean()), "se": se, "better": int((diff > 0.01).sum()),
+            "worse": int((diff < -0.01).sum()), "num_scenes": int(diff.numel())}
+
+
 def _cell(value: Any) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"

@@ -69,6 +69,19 @@ def test_evaluate_v2_and_trajectories(cases):
     assert out["nc"] == pytest.approx(sum(r["nc"] for r in raw) / 2, abs=1e-6)
     assert out["epdms"] == pytest.approx(sum(r["pdm_score_without_ec"] for r in raw) / 2, abs=1e-5)
     assert out["tokens"] == list(scenes.token[:2])
+    # the per-scene scores behind the mean, for paired comparisons (no EC: the score without it)
+    expected = torch.tensor([r["pdm_score_without_ec"] for r in raw], dtype=torch.float64)
+    torch.testing.assert_close(out["scene_scores"].double(), expected, atol=1e-5, rtol=0)
+    assert float(out["scene_scores"].mean()) == pytest.approx(out["epdms"], abs=1e-9)
+
+
+def test_paired_difference_refuses_unpaired_scores():
+    from explorevla_rl.eval.tables import paired_difference
+
+    same = paired_difference(torch.ones(3), torch.ones(3))
+    assert same["delta"] == 0.0 and same["se"] == 0.0 and same["better"] == same["worse"] == 0
+    with pytest.raises(ValueError, match=r"two \[N\] score vectors of the same scenes"):
+        paired_difference(torch.ones(3), torch.ones(4))
 
 
 def test_bad_arguments(cases):
