@@ -5,9 +5,10 @@ keeps the lane markings and the agents takes about 4,000 steps, 20 minutes or mo
 longer than a whole stage 1. The package therefore ships those weights (`PRETRAINED_TOKENIZERS`), and
 stage 1 starts from them when its model uses that tokenizer and no other is given
 (``Stage1Config.pretrained_tokenizer``; ``train-stage1 --train-tokenizer`` or the main job's
-``--train-tokenizer`` train one instead). `REPRODUCE` is the command that made them; it gives the same
-weights on the CPU it ran on (float rounding differs across CPUs). The measured quality is in
-``benchmarks/results/world_model.md``.
+``--train-tokenizer`` train one instead). `REPRODUCE` is the training that made them, as commands (the
+weights were trained through the Python API with the same data, settings and seed; the two paths gave
+bit-identical weights over 30 steps on the same CPU; float rounding differs across CPUs). The measured
+quality is in ``benchmarks/results/world_model.md``.
 
 Example:
     >>> from explorevla_rl.world_model.config import TokenizerConfig
