@@ -267,6 +267,21 @@ class GRPOLoss(LossModule):
         action = tensordict.get(self.tensor_keys.action).detach()
         return self.reference_distribution(tensordict).log_prob(action)
 
+    @property
+    def _analytic_kl(self) -> bool:
+        return self.kl_coef > 0 and self.kl_estimator == "analytic"
+
+    @torch.no_grad()
+    def add_reference(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Store what `forward` reads of the reference policy, so that it runs once per batch instead of in
+        every update: ``ref_params`` for the analytic KL and the hold term, ``ref_action_log_prob`` for the
+        sample-based KL estimators; nothing when neither anchor is on. Returns ``tensordict``."""
+        if self._analytic_kl or self.hold_coef > 0:
+            tensordict.set(self.tensor_keys.ref_params, self.reference_params(tensordict))
+        if self.kl_coef > 0 and not self._analytic_kl:
+            tensordict.set(self.tensor_keys.ref_action_log_prob, self.reference_log_prob(tensordict))
+        return tensordict
+
     # ------------------------------------------------------------------------------------------ forward
     def _row_tensor(self, tensordict: TensorDictBase, key: NestedKey, shape: torch.Size) -> torch.Tensor:
         value = tensordict.get(key)
@@ -286,7 +301,7 @@ class GRPOLoss(LossModule):
         present = set(tensordict.keys(include_nested=True))
         # the reference first: its no-grad activations are freed before the policy's graph is built,
         # so the anchors add no activation memory at the peak
-        analytic = self.kl_coef > 0 and self.kl_estimator == "analytic"
+        analytic = self._analytic_kl
         ref_dist = self.reference_distribution(tensordict) if analytic or self.hold_coef > 0 else None
         ref_lp = None
         if self.kl_coef > 0 and not analytic:

@@ -254,12 +254,7 @@ def train_closed_loop_grpo(
             )
             episodes = advantage_module(episodes)
             rows.set(schema.ADVANTAGE_KEY, episodes.get(schema.ADVANTAGE_KEY)[rows.get(EPISODE_KEY)])
-            analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
-            with torch.no_grad():  # the reference once for every update
-                if analytic or config.hold_coef > 0:
-                    rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
-                if config.kl_coef > 0 and not analytic:
-                    rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
+            loss_module.add_reference(rows)  # the reference once for every update
             outputs, grad_norms, skipped = [], [], 0
             found = guards.find_non_finite(rows)
             if found:

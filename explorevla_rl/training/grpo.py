@@ -123,16 +123,6 @@ def _check_groups(rows: TensorDictBase, group_size: int) -> None:
                            f"{group_size}; the env must repeat each scene group_size times on adjacent rows")
 
 
-def _add_reference(rows: TensorDictBase, config: GRPOConfig, loss_module: Any) -> None:
-    """Write the reference policy's parameters or log-probs (adapters off) that the KL and hold terms read,
-    once per step for all epochs."""
-    analytic = config.kl_coef > 0 and config.kl_estimator == "analytic"
-    if analytic or config.hold_coef > 0:
-        rows.set(schema.REF_PARAMS_KEY, loss_module.reference_params(rows))
-    if config.kl_coef > 0 and not analytic:
-        rows.set(schema.REF_ACTION_LOG_PROB_KEY, loss_module.reference_log_prob(rows))
-
-
 def _non_finite_batch(rows: TensorDictBase, *, step: int, runtime: distributed.Runtime) -> bool:
     """True (on every rank alike: the rows are the same) when an entry of the batch is NaN or inf; rank 0
     warns with the step, the key and the first bad rows."""
@@ -337,7 +327,7 @@ def _learn(config: GRPOConfig, parts: _Parts, local_rows: TensorDictBase, *, ste
     Shapes:
         local_rows [n] -> rows [N]
     """
-    _add_reference(local_rows, config, parts.loss_module)
+    parts.loss_module.add_reference(local_rows)  # once for all epochs, on this rank's rows
     rows = runtime.gather_rows(local_rows)  # [N]
     _sync_running_normalizer(parts.normalizer, runtime)
     if _non_finite_batch(rows, step=step, runtime=runtime):

@@ -135,6 +135,30 @@ def test_reference_adapters_off_equals_base_model_before_and_after_update():
     assert torch.allclose(loss(with_key)["loss_kl"], out["loss_kl"])
 
 
+def test_add_reference_stores_what_the_loss_reads_and_changes_no_value():
+    base = TinyPlanner()
+    actor = make_trajectory_actor(apply_lora(base, rank=4))
+    with torch.no_grad():
+        for p in trainable_parameters(actor):
+            p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(0)))
+    td = _sampled(actor, n=6)
+    td["advantage"] = torch.linspace(-1, 1, 6)
+    cases = {"k3": ({"kl_coef": 0.1}, {"ref_action_log_prob"}),
+             "analytic": ({"kl_coef": 0.1, "kl_estimator": "analytic"}, {"ref_params"}),
+             "hold": ({"kl_coef": 0.0, "hold_coef": 1.0}, {"ref_params"}),
+             "k2 + hold": ({"kl_coef": 0.1, "kl_estimator": "k2", "hold_coef": 1.0},
+                           {"ref_params", "ref_action_log_prob"}),
+             "none": ({"kl_coef": 0.0}, set())}
+    for name, (kwargs, added) in cases.items():
+        loss = GRPOLoss(actor, **kwargs)
+        stored = loss.add_reference(td.clone())
+        assert set(stored.keys()) - set(td.keys()) == added, name
+        plain, precomputed = loss(td.clone()), loss(stored)
+        for key in ("loss_objective", "loss_kl", "loss_hold"):
+            if key in plain:
+                torch.testing.assert_close(precomputed[key], plain[key], msg=f"{name}: {key}")
+
+
 def test_gradients_only_on_trainable_parameters():
     model = apply_lora(TinyPlanner(), rank=4)
     actor = make_trajectory_actor(model)
