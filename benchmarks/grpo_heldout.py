@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import torch
 
 from explorevla_rl.eval.evaluate import as_policy, planned_batches
+from explorevla_rl.eval.tables import paired_difference
 from explorevla_rl.rewards import PDMReward, RewardModule
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scoring.scorer import PDMScorer
@@ -38,8 +38,6 @@ from explorevla_rl.training.config import small_cpu
 from explorevla_rl.training.grpo import train_grpo
 
 SUBSCORES = ("score", "nc", "dac", "ttc", "comfort", "ep")
-#: a scene counts as better / worse when its PDMS moved by more than this (one PDMS point)
-CHANGED = 0.01
 
 
 def heldout_scores(checkpoint: Path, scenes, prepared, scorer: PDMScorer) -> dict[str, torch.Tensor]:
@@ -51,11 +49,10 @@ def heldout_scores(checkpoint: Path, scenes, prepared, scorer: PDMScorer) -> dic
 
 
 def paired(new: dict[str, torch.Tensor], base: dict[str, torch.Tensor]) -> dict[str, float]:
-    diff = new["score"] - base["score"]  # [N]
-    out = {k: float(new[k].mean()) for k in SUBSCORES}
-    out.update(delta=float(diff.mean()), se=float(diff.std() / math.sqrt(diff.numel())),
-               better=int((diff > CHANGED).sum()), worse=int((diff < -CHANGED).sum()))
-    return out
+    """Sub-score means of ``new`` and its paired PDMS change over ``base`` (`paired_difference`)."""
+    change = paired_difference(new["score"], base["score"])  # [N] each
+    return {**{k: float(new[k].mean()) for k in SUBSCORES},
+            **{k: change[k] for k in ("delta", "se", "better", "worse")}}
 
 
 def main(argv: list[str] | None = None) -> int:
