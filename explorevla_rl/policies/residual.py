@@ -24,7 +24,7 @@ Example:
     >>> loc, _ = residual.plan(image, state, command)
     >>> float(loc[0, -1, 0])                       # the frozen plan, unchanged at the start
     24.0
-    >>> _ = residual.head[-1].bias.data.copy_(torch.tensor([-1.0, 0.0]))   # learnt: 1 m/s slower by 4 s
+    >>> _ = residual.head[-1].bias.data.copy_(torch.tensor([-1.0, 0.0]))   # one std (1 m/s) slower by 4 s
     >>> round(float(residual.plan(image, state, command)[0][0, -1, 0].detach()), 2)
     22.0
     >>> sorted(n for n, p in residual.named_parameters() if p.requires_grad)[:2]
@@ -56,7 +56,10 @@ class ResidualPlanner(nn.Module):
     The head reads the state the planner reads (``[N, S]``, the ego status and, for a
     ``ModelConfig.privileged_agents`` planner, the privileged agent features), divided by
     `schema.STATE_FEATURE_SCALES` (and `schema.PRIVILEGED_AGENT_SCALES`) to bring it to order 1. ``config``
-    is the planner's, so checkpoints and the privileged-agent wiring see the planner.
+    is the planner's, so checkpoints and the privileged-agent wiring see the planner. The head's outputs
+    are in units of the noise model's stds (``noise.std``): a speed offset in m/s and a direction offset in
+    rad differ in scale a hundredfold, and in std units one learning rate moves each by a share of what
+    its axis explores.
 
     Example:
         >>> import torch
@@ -108,5 +111,6 @@ class ResidualPlanner(nn.Module):
         """Shapes: image [N, T+1, 3, H, W], state [N, S], command [N] -> loc, log_std [N, P, 3]."""
         with torch.no_grad():
             base, log_std = self.planner.plan(image, state, command)  # [N, P, 3] each
-        coefficients = self.head(state.to(self.state_scale.dtype) / self.state_scale)  # [N, K]
-        return self.noise.perturb(base, coefficients.to(base.dtype)), log_std
+        unit = self.head(state.to(self.state_scale.dtype) / self.state_scale)  # [N, K], in exploration stds
+        coefficients = unit.to(base.dtype) * self.noise.std(base, log_std.exp())  # [N, K]
+        return self.noise.perturb(base, coefficients), log_std

@@ -287,14 +287,15 @@ def paper(**overrides: Any) -> GRPOConfig:
 
 
 #: what ``small_cpu(policy="residual")`` changes (any of them may still be overridden): a small head over
-#: the frozen planner takes larger steps on larger batches (32 scenes), explores speed only, and needs
-#: no anchor (it cannot move the plan outside its basis); the advantages are scaled by the batch's reward
-#: std, because GRPO's per-group std turns the step against the expected reward here
-#: (benchmarks/results/training.md)
+#: the frozen planner takes larger steps on larger batches (32 scenes), explores speed and a narrow
+#: direction offset (0.005 rad at the horizon: wider direction noise near the road's edge teaches the mean
+#: to keep away from the edge rather than to follow the lane), and needs no anchor (it cannot move the
+#: plan outside its basis); the advantages are scaled by the batch's reward std, because GRPO's
+#: per-group std turns the step against the expected reward here (benchmarks/results/training.md)
 RESIDUAL_SETTINGS: dict[str, Any] = dict(
     batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=200, epochs=1,
     learning_rate=1e-2, kl_coef=0.0, hold_coef=0.0, bc_coef=0.0, advantage_scale="batch",
-    noise_settings={"explore_direction": False},
+    noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005)},
 )
 
 

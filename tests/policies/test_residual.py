@@ -49,7 +49,8 @@ def test_the_head_moves_the_plan_along_its_basis_and_gets_the_gradient():
         residual.head[-1].bias.copy_(torch.tensor([1.5, -0.5]))
     loc, _ = residual.plan(image, state, command)
     base, _ = model.plan(image, state, command)
-    expected = SPEED_ONLY.perturb(base, torch.tensor([[1.5, -0.5]]).expand(3, 2))
+    stds = torch.tensor(SPEED_ONLY.speed_std_mps)  # the head speaks in exploration stds
+    expected = SPEED_ONLY.perturb(base, (torch.tensor([[1.5, -0.5]]) * stds).expand(3, 2))
     torch.testing.assert_close(loc, expected)
     held = SPEED_ONLY.hold_residual(loc.detach(), base)
     assert float(held.abs().max()) < 1e-4  # a pure speed change of the plan
