@@ -25,9 +25,12 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
+from explorevla_rl import schema
+from explorevla_rl.envs.scene_replay import scene_observation
 from explorevla_rl.eval.evaluate import as_policy, planned_batches
 from explorevla_rl.eval.tables import paired_difference
 from explorevla_rl.rewards import PDMReward, RewardModule
@@ -48,11 +51,26 @@ def heldout_scores(checkpoint: Path, scenes, prepared, scorer: PDMScorer) -> dic
     return {k: out[k][:, 0].double() for k in SUBSCORES}
 
 
-def paired(new: dict[str, torch.Tensor], base: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Sub-score means of ``new`` and its paired PDMS change over ``base`` (`paired_difference`)."""
+def paired(new: dict[str, torch.Tensor], base: dict[str, torch.Tensor],
+           commands: torch.Tensor | None = None) -> dict[str, Any]:
+    """Sub-score means of ``new`` and its paired PDMS change over ``base`` (`paired_difference`); with
+    ``commands`` ``[N]`` also the mean change per driving command (``by_command``)."""
     change = paired_difference(new["score"], base["score"])  # [N] each
-    return {**{k: float(new[k].mean()) for k in SUBSCORES},
-            **{k: change[k] for k in ("delta", "se", "better", "worse")}}
+    row: dict[str, Any] = {**{k: float(new[k].mean()) for k in SUBSCORES},
+                           **{k: change[k] for k in ("delta", "se", "better", "worse")}}
+    if commands is not None:
+        row["by_command"] = {schema.Command(int(c)).name.lower(): {
+            "scenes": int((commands == c).sum()),
+            "delta": float((new["score"] - base["score"])[commands == c].mean())}
+            for c in commands.unique().tolist()}
+    return row
+
+
+def command_text(row: dict[str, Any]) -> str:
+    """``"; by command: left +6.3 (133), ..."`` from a `paired` row, or ``""`` without ``by_command``."""
+    by_command = row.get("by_command", {})
+    parts = [f"{name} {100 * v['delta']:+.2f} ({v['scenes']})" for name, v in by_command.items()]
+    return f"; by command: {', '.join(parts)}" if parts else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", default="{}", help="GRPOConfig overrides as a JSON object")
     p.add_argument("--zero-reward", action="store_true", help="the control: every reward 0")
     p.add_argument("--heldout-split", default=None, help="score one split of --heldout (default: all)")
+    p.add_argument("--by-command", action="store_true",
+                   help="also print the paired change per driving command (left / straight / right)")
     p.add_argument("--evaluate", nargs="+", default=None, metavar="NAME=CHECKPOINT",
                    help="score these GRPO checkpoints against stage 1 instead of training")
     args = p.parse_args(argv)
@@ -80,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     scorer = PDMScorer("v1")
     prepared = scorer.prepare(scenes)
     base = heldout_scores(args.run / "stage1", heldout, prepared, scorer)
+    commands = scene_observation(scenes)[schema.COMMAND_KEY] if args.by_command else None  # [N]
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results["stage1"] = {k: float(v.mean()) for k, v in base.items()}
@@ -89,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
         name, sep, checkpoint = spec.partition("=")
         if not sep or not name or not checkpoint:
             raise SystemExit(f"--evaluate takes NAME=CHECKPOINT, got {spec!r}")
-        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), base)
+        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), base, commands)
         changes = " / ".join(f"{k} {100 * (row[k] - results['stage1'][k]):+.1f}" for k in SUBSCORES[1:])
         print(f"{name}: held-out PDMS {100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- "
-              f"{100 * row['se']:.2f} (better {row['better']}, worse {row['worse']}; {changes})", flush=True)
+              f"{100 * row['se']:.2f} (better {row['better']}, worse {row['worse']}; {changes})"
+              f"{command_text(row)}", flush=True)
     if args.evaluate:
         return 0
     for seed in args.seeds:
@@ -106,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         control = RewardModule([PDMReward(config.pdm_version)], weights=[0.0]) if args.zero_reward else None
         summary = train_grpo(config, reward=control)
         wall_s = time.perf_counter() - start
-        row = paired(heldout_scores(Path(summary["checkpoint"]), heldout, prepared, scorer), base)
+        row = paired(heldout_scores(Path(summary["checkpoint"]), heldout, prepared, scorer), base, commands)
         evals = summary["evals"]  # the run's test split, step 0 (stage 1) and the last step
         row.update(seed=seed, steps=config.steps, wall_s=wall_s, test_pdms_stage1=evals["0"]["pdms"],
                    test_pdms=evals[str(config.steps)]["pdms"],
@@ -116,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         results_path.write_text(json.dumps(results, indent=1))
         print(f"{args.name} seed {seed} ({config.steps} steps, {wall_s:.0f} s): held-out PDMS "
               f"{100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- {100 * row['se']:.2f} "
-              f"(better {row['better']}, worse {row['worse']}); test {100 * row['test_pdms']:.2f}",
-              flush=True)
+              f"(better {row['better']}, worse {row['worse']}); test {100 * row['test_pdms']:.2f}"
+              f"{command_text(row)}", flush=True)
     return 0
 
 

@@ -21,5 +21,7 @@ NOISE_SETTINGS: dict[str, tuple[str, ...]] = {
 POLICIES: tuple[str, ...] = ("lora", "residual")
 #: KL estimators of `explorevla_rl.losses.GRPOLoss`: Schulman's sample estimators and the closed form
 KL_ESTIMATORS: tuple[str, ...] = ("k1", "k2", "k3", "analytic")
+#: learning-rate schedules of GRPO (`explorevla_rl.training.functional.scheduled_learning_rate`)
+LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 #: advantage scalings of `explorevla_rl.losses.functional.group_advantages` ("none" is Dr. GRPO's)
 ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")

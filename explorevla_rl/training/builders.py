@@ -40,11 +40,13 @@ from explorevla_rl.rewards.plugins import parse_term_spec
 from explorevla_rl.scenes.dataset import SceneDataset, load_index
 from explorevla_rl.seeds import offset_seed
 from explorevla_rl.training.checkpoint import (
+    RESIDUAL_STD_UNITS_SINCE,
     check_model_config,
     load_trainable_state_dict,
     read_training_state,
 )
 from explorevla_rl.training.config import GRPOConfig
+from explorevla_rl.training.functional import scheduled_learning_rate
 from explorevla_rl.training.probe import ProbeSet
 from explorevla_rl.world_model.checkpoint import load_checkpoint
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
@@ -115,6 +117,7 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
 
     payload = read_training_state(path)
     check_model_config(payload, model, source=f"checkpoint {path}")
+    check_residual_units(payload, path)
     stored_policy = payload.get("config", {}).get("policy", "lora")  # older checkpoints: LoRA
     policy = "residual" if isinstance(model, ResidualPlanner) else "lora"
     if stored_policy != policy:
@@ -132,6 +135,22 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
                          f"{unknown[:3]}, other shapes (checkpoint vs model) {reshaped[:3]}; resume with "
                          "the stage-1 checkpoint and LoRA settings (lora_rank, lora_target_modules, "
                          "train_head) it was trained with, or start a new out_dir")
+
+
+def check_residual_units(payload: dict[str, Any], path: str | Path) -> None:
+    """Refuse a residual-policy checkpoint whose head output raw coefficients (format version 1).
+
+    Since format version `RESIDUAL_STD_UNITS_SINCE` the residual head's outputs are multiplied by the
+    noise model's stds; an older head loaded as it is would plan other trajectories without a word.
+    """
+    policy = payload.get("config", {}).get("policy", "lora")
+    version = payload.get("format_version", 0)
+    if policy == "residual" and version < RESIDUAL_STD_UNITS_SINCE:
+        raise ValueError(f"checkpoint {path} (format version {version}) holds a residual head that outputs "
+                         "raw noise coefficients; this library's head outputs them in units of the noise "
+                         "model's stds, so the stored head would plan other trajectories. Retrain it "
+                         "(explorevla-rl grpo --policy residual ...) or use the library version that "
+                         "wrote it")
 
 
 def set_min_log_std(model: nn.Module, min_log_std: float) -> None:
@@ -164,6 +183,7 @@ def load_policy_model(checkpoint: str | Path, *, device: torch.device | str = "c
         model, _ = load_checkpoint(path, device=device)
         return model.eval()
     payload = read_training_state(path)
+    check_residual_units(payload, path)
     config = GRPOConfig.from_dict(payload["config"])
     # the sampling-std floor is a training-time exploration setting: the loaded policy samples (best-of-N)
     # from its head's own std, bounded as the stage-1 model was; its mean is the same either way
@@ -592,6 +612,14 @@ def build_optimizer(config: GRPOConfig, model: nn.Module) -> torch.optim.Optimiz
         raise ValueError("the model has no trainable parameters; apply LoRA (build_model does) before "
                          "building the optimizer")
     return torch.optim.AdamW(params, lr=config.learning_rate, weight_decay=config.weight_decay)
+
+
+def apply_lr_schedule(config: GRPOConfig, optimizer: torch.optim.Optimizer, step: int) -> None:
+    """Set every parameter group's rate to the config's schedule at ``step`` (1-based; both GRPO loops
+    call it before a step's updates; `explorevla_rl.training.functional.scheduled_learning_rate`)."""
+    lr = scheduled_learning_rate(config.lr_schedule, config.learning_rate, step, config.steps)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
 
 
 # --------------------------------------------------------------------------------------------------

@@ -47,7 +47,10 @@ import numpy as np
 import torch
 
 FORMAT = "explorevla-rl/grpo-checkpoint"
-FORMAT_VERSION = 1
+#: 2: a residual policy's head outputs its coefficients in units of the noise model's stds (1: raw units)
+FORMAT_VERSION = 2
+#: the first version whose residual heads speak in exploration stds (`ResidualPlanner`)
+RESIDUAL_STD_UNITS_SINCE = 2
 
 
 # --------------------------------------------------------------------------------------------------

@@ -244,6 +244,7 @@ def train_closed_loop_grpo(
         watch.reset()
         with watch.phase("collect"):
             rows, scores = collect_episodes(env, policy)
+        builders.apply_lr_schedule(config, optimizer, step)
         with watch.phase("update"):
             episodes = TensorDict(
                 {

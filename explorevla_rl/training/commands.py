@@ -37,7 +37,7 @@ _SKIP = ("extra",)
 CHOICES = {"pdm_version": config_module.PDM_VERSIONS, "kl_estimator": config_module.KL_ESTIMATORS,
            "advantage_scale": config_module.ADVANTAGE_SCALES, "logger": config_module.LOGGERS,
            "collector_backend": config_module.COLLECTOR_BACKENDS, "noise": config_module.NOISE_MODELS,
-           "policy": config_module.POLICIES}
+           "policy": config_module.POLICIES, "lr_schedule": config_module.LR_SCHEDULES}
 _FIELD = re.compile(r"^\s+(\w+):[^=]+=.*?(?:#:\s*(.*))?$")
 _COMMENT = re.compile(r"^\s+#:\s?(.*)$")
 

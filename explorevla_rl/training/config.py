@@ -26,7 +26,14 @@ from pathlib import Path
 from typing import Any
 
 from explorevla_rl import defaults
-from explorevla_rl.choices import ADVANTAGE_SCALES, KL_ESTIMATORS, NOISE_MODELS, NOISE_SETTINGS, POLICIES
+from explorevla_rl.choices import (
+    ADVANTAGE_SCALES,
+    KL_ESTIMATORS,
+    LR_SCHEDULES,
+    NOISE_MODELS,
+    NOISE_SETTINGS,
+    POLICIES,
+)
 from explorevla_rl.rewards.plugins import check_reward_name, parse_term_spec
 from explorevla_rl.validation import check_clip_epsilon, check_number
 
@@ -72,6 +79,8 @@ class GRPOConfig:
     epochs: int = 1  #: K passes over each collection
     # ---- optimisation
     learning_rate: float = defaults.STAGE2_LR  #: AdamW learning rate
+    #: "constant", or "cosine" (from learning_rate down to a tenth of it at the last of `steps`)
+    lr_schedule: str = "constant"
     weight_decay: float = 0.0  #: AdamW weight decay
     max_grad_norm: float = 1.0  #: gradients are clipped to this global norm
     clip_epsilon: float = defaults.CLIP_EPSILON  #: PPO-style clip range of the importance ratio
@@ -172,6 +181,7 @@ class GRPOConfig:
         _choice(self, "pdm_version", PDM_VERSIONS)
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
+        _choice(self, "lr_schedule", LR_SCHEDULES)
         _choice(self, "noise", NOISE_MODELS)
         _choice(self, "policy", POLICIES)
         if self.policy == "residual" and self.min_log_std is not None:
@@ -291,10 +301,13 @@ def paper(**overrides: Any) -> GRPOConfig:
 #: direction offset (0.005 rad at the horizon: wider direction noise near the road's edge teaches the mean
 #: to keep away from the edge rather than to follow the lane), and needs no anchor (it cannot move the
 #: plan outside its basis); the advantages are scaled by the batch's reward std, because GRPO's
-#: per-group std turns the step against the expected reward here (benchmarks/results/training.md)
+#: per-group std turns the step against the expected reward here; the rate decays (cosine), because at a
+#: constant rate the head wanders off what it found once its gradient is mostly noise
+#: (benchmarks/results/training.md)
 RESIDUAL_SETTINGS: dict[str, Any] = dict(
-    batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=200, epochs=1,
-    learning_rate=1e-2, kl_coef=0.0, hold_coef=0.0, bc_coef=0.0, advantage_scale="batch",
+    batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=600, epochs=1,
+    learning_rate=1e-2, lr_schedule="cosine", kl_coef=0.0, hold_coef=0.0, bc_coef=0.0,
+    advantage_scale="batch",
     noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005)},
 )
 

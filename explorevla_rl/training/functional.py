@@ -13,6 +13,8 @@ Example:
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from explorevla_rl.losses.functional import group_advantages
@@ -60,3 +62,32 @@ def zero_variance_fraction(reward: torch.Tensor, group_id: torch.Tensor) -> torc
     if int(out.num_groups) == 0:
         return reward.new_zeros((), dtype=torch.float64)
     return out.num_zero_variance_groups.double() / out.num_groups.double()
+
+
+#: where the cosine schedule ends, as a fraction of the base learning rate
+COSINE_FINAL_FRACTION = 0.1
+
+
+def scheduled_learning_rate(schedule: str, base_lr: float, step: int, steps: int) -> float:
+    """The learning rate of update ``step`` (1-based) of ``steps``.
+
+    ``"constant"``: ``base_lr`` throughout. ``"cosine"``: half a cosine from ``base_lr`` at step 1 down to
+    `COSINE_FINAL_FRACTION` x ``base_lr`` at the last step. A constant rate keeps Adam stepping by about
+    the same amount once the gradient is mostly noise, so a long run wanders off what it found; the
+    decay lets it settle. A function of the step alone, so a resumed run continues the same schedule.
+
+    Example:
+        >>> [round(scheduled_learning_rate("cosine", 1.0, s, 5), 3) for s in range(1, 6)]
+        [1.0, 0.868, 0.55, 0.232, 0.1]
+        >>> scheduled_learning_rate("constant", 0.01, 7, 10)
+        0.01
+    """
+    if schedule == "constant":
+        return base_lr
+    if schedule != "cosine":
+        raise ValueError(f"unknown learning-rate schedule {schedule!r}; choose 'constant' or 'cosine'")
+    if not 1 <= step <= steps:
+        raise ValueError(f"step {step} is outside the run's steps 1..{steps}")
+    progress = (step - 1) / max(steps - 1, 1)  # 0 at the first update, 1 at the last
+    decay = 0.5 * (1 + math.cos(math.pi * progress))  # 1 -> 0
+    return base_lr * (COSINE_FINAL_FRACTION + (1 - COSINE_FINAL_FRACTION) * decay)

@@ -439,6 +439,7 @@ def _train(config: GRPOConfig, dist_info: distributed.DistInfo, device: torch.de
             _check_groups(local_rows, config.group_size)
 
             # update: advantages and minibatch passes on every rank's rows
+            builders.apply_lr_schedule(config, parts.optimizer, step)
             with watch.phase("update"):
                 learned = _learn(config, parts, local_rows, step=step, seed=seed, runtime=runtime)
                 collector.update_policy_weights_()

@@ -29,7 +29,7 @@ RESUME_FIELDS = (
     "scenes", "stage1_checkpoint", "train_split", "env", "group_size", "batch_size", "minibatch_size",
     "epochs", "seed", "lora_rank", "lora_alpha", "lora_target_modules", "train_head", "reward",
     "reward_terms", "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator",
-    "advantage_scale", "learning_rate", "weight_decay", "max_grad_norm", "clip_epsilon",
+    "advantage_scale", "learning_rate", "lr_schedule", "weight_decay", "max_grad_norm", "clip_epsilon",
     "clip_epsilon_high", "min_log_std", "noise", "noise_settings", "hold_coef", "bc_coef", "policy",
 )
 

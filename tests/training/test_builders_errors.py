@@ -7,7 +7,7 @@ import shutil
 import pytest
 import torch
 
-from explorevla_rl.training import builders
+from explorevla_rl.training import builders, checkpoint
 from explorevla_rl.training.checkpoint import save_training_state
 from explorevla_rl.training.grpo import train_grpo
 from explorevla_rl.world_model.checkpoint import save_checkpoint
@@ -79,6 +79,20 @@ def test_resuming_with_the_other_policy_names_it(run_files, tmp_path):
     with pytest.raises(ValueError, match=match):
         builders.build_model(residual, CPU)
     assert builders.build_model(residual.replace(resume=False), CPU)  # a new run is fine
+
+
+def test_a_residual_head_saved_in_raw_coefficient_units_is_refused(run_files, tmp_path):
+    residual = run_config(tmp_path, *run_files, resume=True, policy="residual")
+    path = _grpo_checkpoint(residual)
+    payload = torch.load(path, weights_only=True)
+    payload["format_version"] = 1  # written before the head spoke in exploration stds
+    payload["content_sha256"] = checkpoint.content_hash(payload)
+    torch.save(payload, path)
+    match = r"format version 1\) holds a residual head that outputs raw noise coefficients.*Retrain it"
+    with pytest.raises(ValueError, match=match):
+        builders.build_model(residual, CPU)
+    with pytest.raises(ValueError, match=match):
+        builders.load_policy_model(path)
 
 
 def test_a_missing_train_split_names_the_field_and_the_splits(run_files, tmp_path):

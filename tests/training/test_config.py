@@ -28,11 +28,13 @@ def test_small_cpu_keeps_the_method_settings_and_accepts_overrides():
 
 def test_the_residual_preset_changes_only_its_settings_and_yields_to_overrides():
     residual = small_cpu(policy="residual")
-    assert (residual.scenes_per_batch, residual.steps, residual.learning_rate) == (32, 200, 1e-2)
+    assert (residual.scenes_per_batch, residual.steps, residual.learning_rate) == (32, 600, 1e-2)
+    assert residual.lr_schedule == "cosine" and small_cpu().lr_schedule == "constant"
     assert (residual.kl_coef, residual.hold_coef, residual.bc_coef) == (0.0, 0.0, 0.0)
     assert residual.advantage_scale == "batch"
     noise = residual.noise_model()  # speed and a narrow direction offset
-    assert noise.explore_direction and noise.direction_std_rad == (0.005, 0.005) and noise.num_coefficients == 4
+    assert noise.explore_direction and noise.direction_std_rad == (0.005, 0.005)
+    assert noise.num_coefficients == 4
     assert residual.clip_epsilon == small_cpu().clip_epsilon and residual.reward == small_cpu().reward
     assert small_cpu(policy="residual", steps=7, learning_rate=3e-3).steps == 7
     assert small_cpu(policy="residual", learning_rate=3e-3).learning_rate == 3e-3

@@ -1,3 +1,5 @@
+import itertools
+
 import pytest
 import torch
 
@@ -34,3 +36,16 @@ def test_zero_variance_fraction_counts_groups():
 def test_shape_errors():
     with pytest.raises(ValueError, match=r"values \(2, 1\) and group_id \(2,\) must both be \[N\]"):
         F.group_center(torch.zeros(2, 1), torch.zeros(2, dtype=torch.long))
+
+
+def test_the_cosine_schedule_runs_from_the_base_rate_to_a_tenth_and_constant_stays():
+    rates = [F.scheduled_learning_rate("cosine", 0.02, s, 9) for s in range(1, 10)]
+    assert rates[0] == pytest.approx(0.02) and rates[-1] == pytest.approx(0.02 * F.COSINE_FINAL_FRACTION)
+    assert rates[4] == pytest.approx(0.02 * (F.COSINE_FINAL_FRACTION + 1) / 2)  # half way: the mean
+    assert all(a > b for a, b in itertools.pairwise(rates))  # strictly falling
+    assert F.scheduled_learning_rate("cosine", 0.02, 1, 1) == pytest.approx(0.02)  # one step: the base rate
+    assert {F.scheduled_learning_rate("constant", 0.02, s, 9) for s in range(1, 10)} == {0.02}
+    with pytest.raises(ValueError, match="unknown learning-rate schedule 'linear'"):
+        F.scheduled_learning_rate("linear", 0.02, 1, 9)
+    with pytest.raises(ValueError, match=r"step 10 is outside the run's steps 1..9"):
+        F.scheduled_learning_rate("cosine", 0.02, 10, 9)

@@ -101,6 +101,13 @@ def test_loop_logs_every_scalar_and_improves_the_toy_reward(tmp_path):
     assert set(saved["evals"]) == {"0", "6"} and saved["steps"] == 6
 
 
+def test_the_cosine_schedule_sets_each_steps_learning_rate(tmp_path):
+    _stage1(tmp_path / "stage1")
+    summary = _train(_config(tmp_path, steps=3, checkpoint_every=0, lr_schedule="cosine"))
+    rates = [h["optim/learning_rate"] for h in summary["history"]]
+    assert rates == pytest.approx([1e-2, 0.55e-2, 0.1e-2])  # base, half way, a tenth
+
+
 def test_interrupted_and_resumed_run_ends_with_identical_parameters(tmp_path):
     _stage1(tmp_path / "stage1")
     straight = _train(_config(tmp_path, out_dir=str(tmp_path / "straight")))
