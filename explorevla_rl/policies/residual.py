@@ -3,8 +3,8 @@
 GRPO that updates the whole planner moves every scene's plan a little in directions its noisy gradient
 happens to point, and the expected-reward direction is small beside that noise
 (`benchmarks/results/training.md`). `ResidualPlanner` keeps the stage-1 planner frozen and learns only
-a head from the observed state to ``K`` coefficients of a noise model's basis (for the speed-only
-kinematic noise: smooth speed offsets along the planned path), added to the frozen plan. The head's last
+a head from the observed state to ``K`` coefficients of a noise model's basis (for the kinematic noise:
+smooth speed and direction offsets along the planned path), added to the frozen plan. The head's last
 layer starts at zero, so the residual planner starts as the stage-1 planner exactly, and its samples and
 log-probs use the same basis: exploration and correction live in one low-dimensional space.
 
