@@ -1,4 +1,4 @@
-"""Pure maths of the training diagnostics (no state, no TorchRL).
+"""Pure maths of training: the diagnostics and the learning-rate schedule (no state, no TorchRL).
 
 Example:
     >>> import torch
