@@ -209,6 +209,9 @@ PRIVILEGED_AGENT_FEATURES = ("agent_0_distance_m", "agent_0_closing_speed_mps", 
 PRIVILEGED_AGENTS_DIM = len(PRIVILEGED_AGENT_FEATURES)
 #: scales that bring each privileged feature to order 1 (the model divides by them)
 PRIVILEGED_AGENT_SCALES = (60.0, 10.0, 60.0, 10.0, 10.0)
+#: scales that bring a planned pose (x_m, y_m, heading_rad) to order 1 (a head that reads a plan divides by
+#: them): about the distance 4 s ahead at 5 m/s, a lane's width, and a sharp turn's heading change
+PLAN_FEATURE_SCALES = (20.0, 4.0, 0.5)
 
 
 def ego_state_features(velocity_mps: torch.Tensor, acceleration_mps2: torch.Tensor,

@@ -52,6 +52,9 @@ class ResidualPlanner(nn.Module):
             (normally the stage-1 `UnifiedModel`); frozen and kept in eval mode.
         noise: the noise model whose ``K`` coefficients the head outputs (and the actor explores in).
         hidden: width of the head's hidden layer.
+        reads_plan: the head also reads the frozen plan's poses (``[N, P * 3]``, divided by
+            `schema.PLAN_FEATURE_SCALES`): what the planner saw in the frames, summarised, so the
+            correction can depend on the scene (how sharp the turn ahead is), not only on the ego status.
 
     The head reads the state the planner reads (``[N, S]``, the ego status and, for a
     ``ModelConfig.privileged_agents`` planner, the privileged agent features), divided by
@@ -75,7 +78,8 @@ class ResidualPlanner(nn.Module):
         (torch.Size([2, 8, 3]), 0.0, 46)
     """
 
-    def __init__(self, planner: nn.Module, noise: NoiseModel, *, hidden: int = 32) -> None:
+    def __init__(self, planner: nn.Module, noise: NoiseModel, *, hidden: int = 32,
+                 reads_plan: bool = False) -> None:
         super().__init__()
         if not callable(getattr(planner, "plan", None)):
             raise TypeError(f"{type(planner).__name__} has no plan(image, state, command) -> (loc, log_std)")
@@ -92,8 +96,11 @@ class ResidualPlanner(nn.Module):
                              f"head knows the scales of {len(scales)} (schema.STATE_FEATURES"
                              f"{' + PRIVILEGED_AGENT_FEATURES' if privileged else ''})")
         self.register_buffer("state_scale", torch.tensor(scales), persistent=False)
-        self.head = nn.Sequential(nn.Linear(state_dim, hidden), nn.Tanh(),
-                                  nn.Linear(hidden, noise.num_coefficients))  # [N, S] -> [N, K]
+        self.register_buffer("plan_scale", torch.tensor(schema.PLAN_FEATURE_SCALES), persistent=False)
+        self.reads_plan = reads_plan
+        in_dim = state_dim + (schema.NUM_POSES * 3 if reads_plan else 0)
+        self.head = nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(),
+                                  nn.Linear(hidden, noise.num_coefficients))  # [N, S (+ P * 3)] -> [N, K]
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
 
@@ -111,6 +118,13 @@ class ResidualPlanner(nn.Module):
         """Shapes: image [N, T+1, 3, H, W], state [N, S], command [N] -> loc, log_std [N, P, 3]."""
         with torch.no_grad():
             base, log_std = self.planner.plan(image, state, command)  # [N, P, 3] each
-        unit = self.head(state.to(self.state_scale.dtype) / self.state_scale)  # [N, K], in exploration stds
+        features = state.to(self.state_scale.dtype) / self.state_scale  # [N, S]
+        if self.reads_plan:
+            if base.shape[-2] != schema.NUM_POSES:
+                raise ValueError(f"the planner planned {base.shape[-2]} poses; a head that reads the plan "
+                                 f"reads {schema.NUM_POSES} (schema.NUM_POSES)")
+            plan = (base.to(features.dtype) / self.plan_scale).flatten(1)  # [N, P, 3] -> [N, P * 3]
+            features = torch.cat([features, plan], dim=-1)  # [N, S + P * 3]
+        unit = self.head(features)  # [N, K], in exploration stds
         coefficients = unit.to(base.dtype) * self.noise.std(base, log_std.exp())  # [N, K]
         return self.noise.perturb(base, coefficients), log_std

@@ -88,7 +88,8 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     if normalizer is None:
         normalizer = EntropyNormalizer(mode="running")
     if config.policy == "residual":  # the stage-1 planner frozen, a small head trains
-        residual = ResidualPlanner(model, config.noise_model()).to(device)
+        residual = ResidualPlanner(model, config.noise_model(),
+                                   reads_plan=config.residual_reads_plan).to(device)
         if config.resume and config.checkpoint_path.exists():
             check_checkpoint_fits(config.checkpoint_path, residual)
         return residual, normalizer

@@ -101,6 +101,8 @@ class GRPOConfig:
     #: small head from the ego status to the noise model's coefficients, added to the frozen stage-1
     #: plan: `explorevla_rl.policies.ResidualPlanner`; the reference policy is stage 1 itself)
     policy: str = "lora"
+    #: policy="residual": the head also reads the frozen plan's poses, not only the ego status
+    residual_reads_plan: bool = False
     # ---- LoRA
     lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
     lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)

@@ -31,6 +31,7 @@ RESUME_FIELDS = (
     "reward_terms", "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator",
     "advantage_scale", "learning_rate", "lr_schedule", "weight_decay", "max_grad_norm", "clip_epsilon",
     "clip_epsilon_high", "min_log_std", "noise", "noise_settings", "hold_coef", "bc_coef", "policy",
+    "residual_reads_plan",
 )
 
 

@@ -66,6 +66,35 @@ def test_a_privileged_planner_gives_the_head_the_agents_too():
     assert schema.PRIVILEGED_AGENTS_KEY in make_trajectory_actor(residual, noise=SPEED_ONLY).in_keys
 
 
+class _Turning(nn.Module):
+    """A planner whose plan curves left by ``state[:, 1]`` metres at the horizon, whatever the state says."""
+
+    def plan(self, image, state, command):
+        loc = torch.zeros(state.shape[0], schema.NUM_POSES, 3)
+        loc[..., 0] = torch.arange(1.0, schema.NUM_POSES + 1) * 2.0
+        loc[..., 1] = state[:, 1:2] * torch.linspace(0, 1, schema.NUM_POSES) ** 2
+        return loc, torch.zeros_like(loc)
+
+
+def test_a_head_that_reads_the_plan_corrects_scenes_with_one_state_differently():
+    residual = ResidualPlanner(_Turning(), KinematicNoise(), reads_plan=True)
+    assert residual.head[0].in_features == schema.STATE_DIM + schema.NUM_POSES * 3
+    image, state, command = _inputs(2)
+    state[:, 1] = torch.tensor([0.0, 4.0])  # a straight plan and one 4 m to the left
+    base, _ = residual.planner.plan(image, state, command)
+    torch.testing.assert_close(residual.plan(image, state, command)[0], base)  # starts as its planner
+    with torch.no_grad():  # the direction coefficients follow the plan's final lateral offset
+        residual.head[0].weight.zero_()
+        residual.head[0].bias.zero_()
+        final_y = schema.STATE_DIM + (schema.NUM_POSES - 1) * 3 + 1  # the input holding y_P / 4 m
+        residual.head[0].weight[0, final_y] = 1.0
+        residual.head[-1].weight.zero_()
+        residual.head[-1].weight[2:, 0] = 1.0
+    loc, _ = residual.plan(image, state, command)
+    moved = (loc.detach() - base)[..., 1].abs().amax(-1)  # [2] metres moved sideways
+    assert float(moved[0]) < 1e-6 < float(moved[1])  # the straight plan is left alone, the turn is not
+
+
 def test_bad_planners_and_settings_are_refused():
     with pytest.raises(TypeError, match=r"has no plan\(image, state, command\)"):
         ResidualPlanner(nn.Linear(2, 2), SPEED_ONLY)
@@ -75,6 +104,11 @@ def test_bad_planners_and_settings_are_refused():
     odd.config = ModelConfig(tokenizer=odd.config.tokenizer, dim=16, num_layers=1, num_heads=2, state_dim=5)
     with pytest.raises(ValueError, match="reads a state of 5 features; the residual head knows the scales"):
         ResidualPlanner(odd, SPEED_ONLY)
+    class Short(nn.Module):
+        def plan(self, image, state, command):
+            return torch.zeros(state.shape[0], 4, 3), torch.zeros(state.shape[0], 4, 3)
+    with pytest.raises(ValueError, match="planned 4 poses; a head that reads the plan reads 8"):
+        ResidualPlanner(Short(), SPEED_ONLY, reads_plan=True).plan(*_inputs(2))
 
 
 def test_grpo_trains_the_head_towards_the_toy_reward(tmp_path):
