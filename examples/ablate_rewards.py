@@ -15,6 +15,7 @@ gives the standard deviation of the PDMS. The scenes and stage 1 are shared with
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import sys
 from pathlib import Path
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             if changes is None:
                 checkpoint = stage1_dir
             else:
-                tag = name.replace(" ", "_").replace("+", "plus").replace("=", "")
+                tag = re.sub(r"[^a-z0-9.]+", "_", name.lower().replace("+", "plus")).strip("_")  # folder
                 out_dir = args.out / "ablate" / f"{tag}_seed{seed}"
                 print(f"== {name}, seed {seed} -> {out_dir}")
                 config = grpo_config(args, scenes_dir, stage1_dir, out_dir, device=device, seed=seed,
