@@ -87,6 +87,7 @@ from explorevla_rl.world_model.tokenizer import ImageTokenizer
 __all__ = [
     "Stage1Config",
     "calibrate_normalizer",
+    "counterfactual_token_weights",
     "evaluate_stage1",
     "lr_factor",
     "stage1_loss",
@@ -119,6 +120,7 @@ def stage1_loss(
     l1_weight: float = 1.0,
     image_rows: int | None = None,
     shard: tuple[int, int] = (0, 1),
+    token_weights: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Stage-1 loss of one batch (``loss`` plus detached diagnostics).
 
@@ -131,6 +133,8 @@ def stage1_loss(
     * depth) / 2``; with no image loss at all (every weight 0) the future frames are not run.
     ``image_rows``: only the first so many rows of the batch carry the image loss (the trajectory loss
     still uses every row; the future frames run for those rows only); ``None``: all.
+    ``token_weights``: per-token weights ``([R, M], [R, M])`` of the RGB and depth cross-entropies (a
+    weighted mean over the masked positions), e.g. `counterfactual_token_weights`; ``None``: all 1.
 
     ``shard=(rank, world_size)``: the masks are drawn for the whole batch (so every rank draws what one
     process draws) and the loss is computed on rank ``rank``'s contiguous share of the rows, scaled so that
@@ -159,13 +163,18 @@ def stage1_loss(
     mask_depth = WF.random_token_mask(R, M, ratio=ratio, generator=generator, device=device)
     imaged = torch.arange(R, device=device) < (R if image_rows is None else image_rows)  # [R]
     mask_rgb, mask_depth = mask_rgb & imaged[:, None], mask_depth & imaged[:, None]
+    if token_weights is None:
+        weight_rgb = weight_depth = torch.ones(R, M, device=device)
+    else:
+        weight_rgb, weight_depth = (w.to(device).float() for w in token_weights)  # [R, M] each
     rgb_scale = depth_scale = 1.0
     if world_size > 1:
         start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
-        rgb_scale = world_size * _count_share(mask_rgb, start, stop)
-        depth_scale = world_size * _count_share(mask_depth, start, stop)
+        rgb_scale = world_size * _count_share(mask_rgb * weight_rgb, start, stop)
+        depth_scale = world_size * _count_share(mask_depth * weight_depth, start, stop)
         mine = torch.arange(start, stop, device=device)
         batch, mask_rgb, mask_depth = batch.select(mine), mask_rgb[start:stop], mask_depth[start:stop]
+        weight_rgb, weight_depth = weight_rgb[start:stop], weight_depth[start:stop]
         imaged = imaged[start:stop]
         world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
     prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
@@ -176,6 +185,7 @@ def stage1_loss(
                                     key_padding=prefix.key_padding[rows])
         target_rgb, target_depth = batch.future_rgb[rows], batch.future_depth[rows]
         mask_rgb, mask_depth, trajectory = mask_rgb[rows], mask_depth[rows], trajectory[rows]
+        weight_rgb, weight_depth = weight_rgb[rows], weight_depth[rows]
     else:
         image_prefix, target_rgb, target_depth = prefix, batch.future_rgb, batch.future_depth
     if len(rows):
@@ -185,8 +195,9 @@ def stage1_loss(
             torch.where(mask_rgb, K, target_rgb)[:, None],
             torch.where(mask_depth, K, target_depth)[:, None],
         )  # [r, 1, M, K]
-        rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], target_rgb, mask_rgb) * rgb_scale
-        depth_loss = WF.masked_token_loss(depth_logits[:, 0], target_depth, mask_depth) * depth_scale
+        rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], target_rgb, mask_rgb, weight_rgb) * rgb_scale
+        depth_loss = WF.masked_token_loss(depth_logits[:, 0], target_depth, mask_depth,
+                                          weight_depth) * depth_scale
     else:  # a rank whose share has no image rows
         rgb_loss = depth_loss = torch.zeros((), device=device)
     image_loss = 0.5 * (rgb_loss_weight * rgb_loss + depth_loss_weight * depth_loss)
@@ -235,7 +246,8 @@ def _lfq_local_statistics() -> Iterator[None]:
 
 
 def _count_share(mask: torch.Tensor, start: int, stop: int) -> torch.Tensor:
-    """Masked tokens of rows ``[start, stop)`` over those of the whole batch (1 when none is masked)."""
+    """Masked tokens (or their weights: ``mask * weight``) of rows ``[start, stop)`` over those of the whole
+    batch (1 when none is masked)."""
     share = mask[start:stop].sum().clamp(min=1).double()
     return (share / mask.sum().clamp(min=1).double()).float()
 
@@ -386,6 +398,25 @@ def _mix_counterfactuals(
         expert=batch.expert,
     )
     return mixed, traj
+
+
+def counterfactual_token_weights(
+    mixed: TokenizedScenes, logged: TokenizedScenes, change_weight: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token loss weights that pay for what a trajectory changes: ``1 + change_weight`` where a row's
+    future target (``mixed``, e.g. a counterfactual's) differs from the logged future of the same scene
+    (``logged``), 1 elsewhere (every token of a row that kept its logged future).
+
+    Most of a counterfactual's future tokens equal the logged future's, so the plain cross-entropy is
+    nearly indifferent to the trajectory input; the tokens that differ are the ones a world model must get
+    from the trajectory (`benchmarks/results/world_model.md`).
+
+    Shapes:
+        mixed, logged [R] -> rgb, depth weights [R, M]
+    """
+    rgb = 1.0 + change_weight * (mixed.future_rgb != logged.future_rgb).float()  # [R, M]
+    depth = 1.0 + change_weight * (mixed.future_depth != logged.future_depth).float()
+    return rgb, depth
 
 
 def train_stage1(
@@ -541,9 +572,11 @@ def _train_stage1(
         gen = torch.Generator().manual_seed(offset_seed(config.seed, step))
         rows = torch.randint(0, len(train_tokens), (config.batch_size,), generator=gen).to(device)
         sft = step >= config.pretrain_steps
-        batch, world_trajectory = _mix_counterfactuals(
-            train_tokens.select(rows), rows, cf, config.counterfactual_fraction, gen
-        )
+        logged = train_tokens.select(rows)
+        batch, world_trajectory = _mix_counterfactuals(logged, rows, cf, config.counterfactual_fraction, gen)
+        token_weights = None
+        if cf is not None and config.counterfactual_change_weight > 0:
+            token_weights = counterfactual_token_weights(batch, logged, config.counterfactual_change_weight)
         losses = objective(
             batch,
             train_trajectory=sft,
@@ -556,6 +589,7 @@ def _train_stage1(
             l1_weight=config.l1_weight,
             image_rows=config.sft_image_rows if sft else None,
             shard=dist_info.shard,
+            token_weights=token_weights,
         )
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()  # under DDP the gradients are averaged over the ranks here

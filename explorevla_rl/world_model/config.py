@@ -408,6 +408,9 @@ class Stage1Config:
     counterfactual_speed_range: tuple[float, float] = (0.5, 1.6)
     counterfactual_max_angle_rad: float = 0.0
     counterfactual_max_shift_m: float = 0.0
+    #: extra loss weight on the future tokens where a counterfactual's future differs from the logged one
+    #: (`explorevla_rl.training.stage1.counterfactual_token_weights`); 0: the plain cross-entropy
+    counterfactual_change_weight: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
@@ -437,6 +440,7 @@ class Stage1Config:
             traj_loss_weight=self.traj_loss_weight,
             l1_weight=self.l1_weight,
             counterfactual_max_angle_rad=self.counterfactual_max_angle_rad,
+            counterfactual_change_weight=self.counterfactual_change_weight,
         )
         for name in ("tokenizer_steps", "pretrain_steps", "sft_steps", "calibration_scenes"):
             if getattr(self, name) < 0:

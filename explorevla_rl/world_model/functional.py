@@ -76,15 +76,17 @@ def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
     return -(log_p.exp() * log_p).sum(dim=-1)
 
 
-def masked_token_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean cross-entropy over the masked positions (Show-o's t2i loss: no shift, masked positions only).
+def masked_token_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
+                      weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean cross-entropy over the masked positions (Show-o's t2i loss: no shift, masked positions only);
+    with ``weight``, the weighted mean over them (``sum(w ce) / sum(w)`` on the masked positions).
 
     Shapes:
-        logits [R, M, K], targets int64 [R, M], mask bool [R, M] -> scalar
+        logits [R, M, K], targets int64 [R, M], mask bool [R, M], weight [R, M] or None -> scalar
     """
     ce = torch.nn.functional.cross_entropy(logits.flatten(0, 1).float(), targets.flatten(), reduction="none")
-    weight = mask.flatten().float()
-    return (ce * weight).sum() / weight.sum().clamp(min=1.0)
+    w = mask.flatten().float() if weight is None else mask.flatten().float() * weight.flatten().float()
+    return (ce * w).sum() / w.sum().clamp(min=1.0)
 
 
 def gaussian_nll(loc: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

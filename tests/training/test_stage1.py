@@ -7,7 +7,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from explorevla_rl.training.stage1 import stage1_loss, train_stage1
+from explorevla_rl.training import stage1 as stage1_module
+from explorevla_rl.training.stage1 import counterfactual_token_weights, stage1_loss, train_stage1
 from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers, read_extra
 from explorevla_rl.world_model.config import Stage1Config
 from explorevla_rl.world_model.data import tokenize_arrays
@@ -160,6 +161,59 @@ def test_image_rows_limit_the_image_loss_to_the_first_rows():
     torch.testing.assert_close(loss(batch, 2)["traj_nll"], loss(batch, None)["traj_nll"])  # every row
     with pytest.raises(ValueError, match="sft_image_rows must be in"):
         Stage1Config(scenes="a", out="b", sft_image_rows=17)
+
+
+def test_counterfactual_token_weights_pay_for_the_changed_tokens():
+    model = UnifiedModel(tiny_config())
+    logged = tokenize_arrays(model.tokenizer, tiny_arrays(6))
+    mixed = dataclasses.replace(logged, future_rgb=logged.future_rgb.clone(),
+                                future_depth=logged.future_depth.clone())
+    mixed.future_rgb[1, :3] = (mixed.future_rgb[1, :3] + 1) % 16  # row 1 took a counterfactual future
+    mixed.future_depth[1, 5] = (mixed.future_depth[1, 5] + 1) % 16
+    rgb, depth = counterfactual_token_weights(mixed, logged, 4.0)
+    expected = torch.ones_like(rgb)
+    expected[1, :3] = 5.0
+    torch.testing.assert_close(rgb, expected)
+    assert float(depth.sum()) == depth.numel() + 4.0 and float(depth[1, 5]) == 5.0
+
+    def loss(**kw):
+        return stage1_loss(model, logged, train_trajectory=False, generator=torch.Generator().manual_seed(3),
+                           **kw)
+
+    ones = (torch.ones_like(rgb), torch.ones_like(depth))
+    torch.testing.assert_close(loss(token_weights=ones)["rgb_loss"], loss()["rgb_loss"])
+    first_two = torch.zeros_like(rgb)
+    first_two[:2] = 1.0  # weight 0 on rows 2-5: the loss of the first two rows, as image_rows=2 gives
+    torch.testing.assert_close(loss(token_weights=(first_two, first_two))["rgb_loss"],
+                               loss(image_rows=2)["rgb_loss"])
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")  # a 6-step model is not calibratable
+def test_stage1_weights_the_tokens_a_counterfactual_changes(tmp_path, monkeypatch):
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+
+    def fake_render(scenes, trajectories):  # [N, k, P, 3] -> other frames for every counterfactual
+        g = torch.Generator().manual_seed(5)
+        n, k = trajectories.shape[:2]
+        return (torch.randint(0, 256, (n, k, 3, 16, 32), generator=g, dtype=torch.uint8),
+                torch.rand(n, k, 16, 32, generator=g) * 30 + 1)
+
+    seen = []
+
+    def spy(mixed, logged, change_weight):
+        out = counterfactual_token_weights(mixed, logged, change_weight)
+        seen.append((change_weight, float(out[0].max())))
+        return out
+
+    monkeypatch.setattr(stage1_module, "render_counterfactuals", fake_render)
+    monkeypatch.setattr(stage1_module, "counterfactual_token_weights", spy)
+    config = _config(tmp_path, counterfactuals_per_scene=2, counterfactual_fraction=1.0,
+                     counterfactual_change_weight=3.0)
+    train_stage1(config, train_arrays=train, test_arrays=test, train_scenes=[None] * 8)
+    assert len(seen) == 6 and {w for w, _ in seen} == {3.0}
+    assert max(top for _, top in seen) == 4.0  # every row took another future: changed tokens weigh 1 + 3
+    with pytest.raises(ValueError, match="counterfactual_change_weight"):
+        _config(tmp_path, counterfactual_change_weight=-1.0)
 
 
 class _Payload:

@@ -38,6 +38,18 @@ def test_masked_token_loss_only_masked_positions():
     assert torch.allclose(WF.masked_token_loss(logits, targets, mask), ce)
 
 
+def test_weighted_masked_token_loss_is_the_weighted_mean_of_the_masked_positions():
+    logits = torch.randn(1, 3, 5)
+    targets = torch.tensor([[0, 1, 2]])
+    mask = torch.tensor([[True, True, False]])
+    weight = torch.tensor([[1.0, 3.0, 100.0]])  # the unmasked position's weight does not count
+    ce = torch.nn.functional.cross_entropy(logits[0], targets[0], reduction="none")
+    expected = (ce[0] + 3 * ce[1]) / 4
+    torch.testing.assert_close(WF.masked_token_loss(logits, targets, mask, weight), expected)
+    torch.testing.assert_close(WF.masked_token_loss(logits, targets, mask, torch.ones(1, 3)),
+                               WF.masked_token_loss(logits, targets, mask))
+
+
 def test_gaussian_nll_matches_torch():
     loc, log_std, x = torch.randn(4, 8, 3), torch.randn(4, 8, 3) * 0.3, torch.randn(4, 8, 3)
     ref = -torch.distributions.Normal(loc, log_std.exp()).log_prob(x).mean()
