@@ -119,9 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for seed in args.seeds:
         out_dir = args.out / args.name / f"seed{seed}"
-        config = small_cpu(scenes=str(args.run / "scenes"), stage1_checkpoint=str(args.run / "stage1"),
-                           out_dir=str(out_dir), seed=seed, logger="none", progress=False, eval_every=0,
-                           checkpoint_every=0, resume=True, **overrides)
+        values = dict(scenes=str(args.run / "scenes"), stage1_checkpoint=str(args.run / "stage1"),
+                      out_dir=str(out_dir), seed=seed, logger="none", progress=False, eval_every=0,
+                      checkpoint_every=0, resume=True)
+        config = small_cpu(**(values | overrides))  # --set may name other training scenes too
         start = time.perf_counter()
         # the loop's own evaluation scores the run's test split before and after (the record)
         # the control (as examples/ablate_rewards.py's): the PDM reward weighted 0, every advantage 0

@@ -61,6 +61,7 @@ def _stage1_config(args: argparse.Namespace):
             "tokenizer_checkpoint": args.tokenizer_checkpoint,
             "counterfactuals_per_scene": args.counterfactuals,
             "counterfactual_max_shift_m": args.counterfactual_shift_m,
+            "counterfactual_change_weight": args.counterfactual_change_weight,
         }.items()
         if v is not None
     }
@@ -275,6 +276,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--counterfactual-shift-m", type=float, default=None, metavar="M",
                    help="counterfactual trajectories are also shifted sideways by up to M metres "
+                   f"({preset_default})")
+    p.add_argument("--counterfactual-change-weight", type=float, default=None, metavar="W",
+                   help="the future tokens a counterfactual changes weigh 1 + W in the loss "
                    f"({preset_default})")
     p.add_argument("--seed", type=int, default=None,
                    help=f"seeds initialisation and batches ({preset_default})")

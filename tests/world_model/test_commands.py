@@ -33,10 +33,13 @@ def test_stage1_config_from_arguments(tmp_path):
             "7",
             "--counterfactuals",
             "2",
+            "--counterfactual-change-weight",
+            "4",
         ]
     )
     cfg = _stage1_config(args)
     assert cfg.sft_steps == 7 and cfg.counterfactuals_per_scene == 2 and cfg.lr == 1e-3
+    assert cfg.counterfactual_change_weight == 4.0
     paper = _stage1_config(
         parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--preset", "paper"])
     )
