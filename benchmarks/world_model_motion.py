@@ -9,6 +9,11 @@ and right, 0.5x and 1.5x speed), on the first ``--max-scenes`` test scenes:
   change changes the frame at all;
 * **tokenized render closer**: the share of scenes where the tokenizer's reconstruction of the render of
   T' is closer to it than to the expert's render: whether the tokens can hold the difference;
+* **changed tokens**: the share of RGB tokens whose code differs between the two renders (what the loss
+  of a counterfactual row asks to change);
+* **logit KL**: the mean per-token KL divergence (nats) from the model's one-pass token distribution for
+  the expert's trajectory to the one for T' (every future token masked): whether the model's
+  distribution reads the change at all, before decoding;
 * **prediction moves**: RGB mean squared error between the predictions for T' and for the expert: how
   much the model's prediction follows the change (compare it with the render gap);
 * **closer**: the action sensitivity of that counterfactual (as `eval-world-model`).
@@ -62,19 +67,25 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
     truth = expert_rgb.float() / 255.0  # [N, 1, 3, H, W]
     render = cf_rgb.float() / 255.0
     tok = model.tokenizer
-    rec = torch.stack([tok.decode_rgb(tok.encode_rgb(cf_rgb[:, j])) for j in range(cf.shape[1])], 1)
+    codes = torch.stack([tok.encode_rgb(cf_rgb[:, j]) for j in range(cf.shape[1])], 1)  # [N, C, M]
+    rec = torch.stack([tok.decode_rgb(codes[:, j]) for j in range(cf.shape[1])], 1)
+    changed = (codes != tok.encode_rgb(expert_rgb[:, 0])[:, None]).double().mean(-1)  # [N, C]
+    kls = []
     preds, probes = [], {f: [] for f in STATE_SPEED_FACTORS}
     for start in range(0, len(arrays), chunk):
         sl = slice(start, start + chunk)
         image, state, command = arrays.image[sl], arrays.state[sl], arrays.command[sl]
         traj = torch.cat([arrays.expert[sl, None], cf[sl]], dim=1).float()  # [b, 1 + C, P, 3]
         preds.append(decode_future(model, image, state, command, traj)[0])  # [b, 1 + C, 3, H, W]
+        logp = model.future_logits(image, state, command, traj)[0].float().log_softmax(-1)  # [b, 1+C, M, K]
+        kl = (logp[:, 1:].exp() * (logp[:, 1:] - logp[:, :1])).sum(-1).mean(-1)  # [b, C] nats per token
+        kls.append(kl)
         if state_speed:
             for factor in STATE_SPEED_FACTORS:
                 scaled = state.clone()
                 scaled[:, [0, 2]] *= factor  # v_x (m/s) and a_x (m/s^2), `schema.STATE_FEATURES`
                 probes[factor].append(decode_future(model, image, scaled, command, traj[:, :1])[0][:, 0])
-    pred = torch.cat(preds)
+    pred, kl = torch.cat(preds), torch.cat(kls)
     out: dict[str, dict[str, float]] = {}
     for j, (name, _, _) in enumerate(COUNTERFACTUALS):
         own, expert = _mse(pred[:, 1 + j], render[:, j]), _mse(pred[:, 1 + j], truth[:, 0])
@@ -82,6 +93,8 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
             "render_gap": float(_mse(render[:, j], truth[:, 0]).mean()),
             "tokenized_render_closer": float((_mse(rec[:, j], render[:, j])
                                               < _mse(rec[:, j], truth[:, 0])).double().mean()),
+            "changed_tokens": float(changed[:, j].mean()),
+            "logit_kl_nats": float(kl[:, j].mean()),
             "prediction_moves": float(_mse(pred[:, 1 + j], pred[:, 0]).mean()),
             "closer": float((own < expert).double().mean()),
         }
@@ -111,10 +124,12 @@ def main(argv: list[str] | None = None) -> int:
     result = motion_breakdown(model, arrays, [ds[i] for i in rows], horizon_s=args.horizon_s,
                               state_speed=args.state_speed)
     print(f"{len(rows)} {args.split} scenes, futures {args.horizon_s} s ahead (RGB MSE, images in [0, 1])")
-    print("| change | render gap | tokenized render closer | prediction moves | closer (sensitivity) |")
-    print("|---|---|---|---|---|")
+    print("| change | render gap | tokenized render closer | changed tokens | logit KL (nats) "
+          "| prediction moves | closer (sensitivity) |")
+    print("|---|---|---|---|---|---|---|")
     for name, row in result.items():
         cells = [f"{row[k]:.4f}" if k in row else "" for k in ("render_gap", "tokenized_render_closer",
+                                                                 "changed_tokens", "logit_kl_nats",
                                                                  "prediction_moves", "closer")]
         print(f"| {name} | " + " | ".join(cells) + " |")
     if args.json is not None:
