@@ -407,9 +407,10 @@ def counterfactual_token_weights(
     future target (``mixed``, e.g. a counterfactual's) differs from the logged future of the same scene
     (``logged``), 1 elsewhere (every token of a row that kept its logged future).
 
-    Most of a counterfactual's future tokens equal the logged future's, so the plain cross-entropy is
-    nearly indifferent to the trajectory input; the tokens that differ are the ones a world model must get
-    from the trajectory (`benchmarks/results/world_model.md`).
+    The tokens that differ are the ones a world model can only get from the trajectory input, so the
+    loss pays most for them. On the synthetic world a counterfactual flips most tokens anyway (LFQ codes
+    change with small image shifts), so the weight is barely selective there and did not make the
+    predictions follow speed changes (`benchmarks/results/world_model.md`).
 
     Shapes:
         mixed, logged [R] -> rgb, depth weights [R, M]
