@@ -124,6 +124,12 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
     if stored_policy != policy:
         raise ValueError(f"checkpoint {path} was trained with policy={stored_policy!r}, this run builds "
                          f"policy={policy!r}; resume with --policy {stored_policy} or start a new out_dir")
+    if isinstance(model, ResidualPlanner):
+        stored_reads = bool(payload.get("config", {}).get("residual_reads_plan", False))  # older: False
+        if stored_reads != model.reads_plan:
+            raise ValueError(f"checkpoint {path} was trained with residual_reads_plan={stored_reads}, this "
+                             f"run builds residual_reads_plan={model.reads_plan}; resume with the same "
+                             "setting (--residual-reads-plan) or start a new out_dir")
     params = dict(model.named_parameters())
     trainable = sorted(n for n, p in params.items() if p.requires_grad)
     stored = payload["trainable"]

@@ -181,6 +181,21 @@ def test_the_residual_policy_trains_only_its_head_and_its_checkpoint_loads_back(
         assert torch.equal(frozen, kept), name  # the planner never moved
 
 
+def test_a_residual_head_that_reads_the_plan_loads_back_reading_it(tmp_path):
+    from explorevla_rl import schema
+    from explorevla_rl.training.builders import load_policy_model
+
+    _stage1(tmp_path / "stage1")
+    config = _config(tmp_path, policy="residual", noise="kinematic", steps=2, checkpoint_every=0,
+                     noise_settings={"explore_direction": False}, advantage_scale="batch", kl_coef=0.0,
+                     residual_reads_plan=True)
+    trained = load_policy_model(_train(config)["checkpoint"])
+    assert trained.reads_plan and trained.head[0].in_features == schema.STATE_DIM + schema.NUM_POSES * 3
+    match = "trained with residual_reads_plan=True, this run builds residual_reads_plan=False"
+    with pytest.raises(ValueError, match=match):
+        _train(config.replace(residual_reads_plan=False, resume=True, steps=3))
+
+
 def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
     own = dict(hold_coef=0.0, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
     straight, actor = _train_own(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, **own))
