@@ -14,6 +14,8 @@ and right, 0.5x and 1.5x speed), on the first ``--max-scenes`` test scenes:
 * **logit KL**: the mean per-token KL divergence (nats) from the model's one-pass token distribution for
   the expert's trajectory to the one for T' (every future token masked): whether the model's
   distribution reads the change at all, before decoding;
+* **embedding change**: how far the model's trajectory embedding of T' is from the expert's, at the first
+  pose (the one 0.5 s ahead, where the future frame is) and over all poses (L2 per pose token);
 * **prediction moves**: RGB mean squared error between the predictions for T' and for the expert: how
   much the model's prediction follows the change (compare it with the render gap);
 * **closer**: the action sensitivity of that counterfactual (as `eval-world-model`).
@@ -71,6 +73,9 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
     rec = torch.stack([tok.decode_rgb(codes[:, j]) for j in range(cf.shape[1])], 1)
     changed = (codes != tok.encode_rgb(expert_rgb[:, 0])[:, None]).double().mean(-1)  # [N, C]
     kls = []
+    expert_embedding = model.embed_trajectory(arrays.expert.float())  # [N, P, D]
+    embedding_change = torch.stack([(model.embed_trajectory(cf[:, j].float()) - expert_embedding).norm(dim=-1)
+                                    for j in range(cf.shape[1])], 1)  # [N, C, P]
     preds, probes = [], {f: [] for f in STATE_SPEED_FACTORS}
     for start in range(0, len(arrays), chunk):
         sl = slice(start, start + chunk)
@@ -94,6 +99,8 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
             "tokenized_render_closer": float((_mse(rec[:, j], render[:, j])
                                               < _mse(rec[:, j], truth[:, 0])).double().mean()),
             "changed_tokens": float(changed[:, j].mean()),
+            "embedding_change_first_pose": float(embedding_change[:, j, 0].mean()),
+            "embedding_change_mean": float(embedding_change[:, j].mean()),
             "logit_kl_nats": float(kl[:, j].mean()),
             "prediction_moves": float(_mse(pred[:, 1 + j], pred[:, 0]).mean()),
             "closer": float((own < expert).double().mean()),
@@ -124,13 +131,14 @@ def main(argv: list[str] | None = None) -> int:
     result = motion_breakdown(model, arrays, [ds[i] for i in rows], horizon_s=args.horizon_s,
                               state_speed=args.state_speed)
     print(f"{len(rows)} {args.split} scenes, futures {args.horizon_s} s ahead (RGB MSE, images in [0, 1])")
-    print("| change | render gap | tokenized render closer | changed tokens | logit KL (nats) "
-          "| prediction moves | closer (sensitivity) |")
-    print("|---|---|---|---|---|---|---|")
+    columns = {"render_gap": "render gap", "tokenized_render_closer": "tokenized render closer",
+               "changed_tokens": "changed tokens", "embedding_change_first_pose": "embedding change, pose 1",
+               "embedding_change_mean": "embedding change, mean", "logit_kl_nats": "logit KL (nats)",
+               "prediction_moves": "prediction moves", "closer": "closer (sensitivity)"}
+    print("| change | " + " | ".join(columns.values()) + " |")
+    print("|---" * (len(columns) + 1) + "|")
     for name, row in result.items():
-        cells = [f"{row[k]:.4f}" if k in row else "" for k in ("render_gap", "tokenized_render_closer",
-                                                                 "changed_tokens", "logit_kl_nats",
-                                                                 "prediction_moves", "closer")]
+        cells = [f"{row[k]:.4f}" if k in row else "" for k in columns]
         print(f"| {name} | " + " | ".join(cells) + " |")
     if args.json is not None:
         args.json.write_text(json.dumps({"command": vars(args) | {"scenes": str(args.scenes),
