@@ -72,11 +72,10 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
     codes = torch.stack([tok.encode_rgb(cf_rgb[:, j]) for j in range(cf.shape[1])], 1)  # [N, C, M]
     rec = torch.stack([tok.decode_rgb(codes[:, j]) for j in range(cf.shape[1])], 1)
     changed = (codes != tok.encode_rgb(expert_rgb[:, 0])[:, None]).double().mean(-1)  # [N, C]
-    kls = []
     expert_embedding = model.embed_trajectory(arrays.expert.float())  # [N, P, D]
     embedding_change = torch.stack([(model.embed_trajectory(cf[:, j].float()) - expert_embedding).norm(dim=-1)
                                     for j in range(cf.shape[1])], 1)  # [N, C, P]
-    preds, probes = [], {f: [] for f in STATE_SPEED_FACTORS}
+    preds, kls, probes = [], [], {f: [] for f in STATE_SPEED_FACTORS}
     for start in range(0, len(arrays), chunk):
         sl = slice(start, start + chunk)
         image, state, command = arrays.image[sl], arrays.state[sl], arrays.command[sl]
