@@ -5,7 +5,7 @@ Example:
     >>> choices.NOISE_MODELS, choices.KL_ESTIMATORS
     (('per_pose', 'time_basis', 'kinematic'), ('k1', 'k2', 'k3', 'analytic'))
     >>> choices.NOISE_SETTINGS["kinematic"]
-    ('degree', 'speed_std_mps', 'direction_std_rad', 'explore_direction')
+    ('degree', 'speed_std_mps', 'direction_std_rad', 'explore_direction', 'smoothing_std', 'smoothing_degree')
 """
 
 #: exploration noise models (`explorevla_rl.policies.noise`)
@@ -14,7 +14,8 @@ NOISE_MODELS: tuple[str, ...] = ("per_pose", "time_basis", "kinematic")
 NOISE_SETTINGS: dict[str, tuple[str, ...]] = {
     "per_pose": ("min_std",),
     "time_basis": ("degree", "x_std_m", "y_std_m", "heading"),
-    "kinematic": ("degree", "speed_std_mps", "direction_std_rad", "explore_direction"),
+    "kinematic": ("degree", "speed_std_mps", "direction_std_rad", "explore_direction", "smoothing_std",
+                  "smoothing_degree"),
 }
 #: what GRPO trains (`GRPOConfig.policy`): LoRA adapters and the head of the stage-1 model, or a small
 #: residual head over the frozen stage-1 planner (`explorevla_rl.policies.residual`)

@@ -16,6 +16,7 @@ _EXPORTS = {
     "TrajectoryGaussian": "explorevla_rl.policies.actor",
     "make_trajectory_actor": "explorevla_rl.policies.actor",
     "TrajectoryDistribution": "explorevla_rl.policies.distribution",
+    "FittedPlanner": "explorevla_rl.policies.fitted",
     "KinematicNoise": "explorevla_rl.policies.noise",
     "NoiseModel": "explorevla_rl.policies.noise",
     "PerPoseNoise": "explorevla_rl.policies.noise",

@@ -28,8 +28,10 @@ from torch import Tensor
 __all__ = [
     "basis_coefficients",
     "kinematic_basis",
+    "polynomial_fit_matrix",
     "pose_times_s",
     "segment_directions",
+    "smoothing_column",
     "time_basis",
     "time_basis_pose_basis",
 ]
@@ -37,6 +39,10 @@ __all__ = [
 #: length (m) added along the mean heading when a segment's direction is taken: a stopped plan's
 #: segments then point where the car points, and the direction stays smooth in ``loc``
 MIN_SEGMENT_M = 0.1
+#: length (m) of a fixed jitter direction added to `smoothing_column`, so that the column of a plan that
+#: is smooth already does not vanish (its least squares stay regular); a step of 1 along it moves a pose
+#: by at most this much beyond the fit
+MIN_SMOOTHING_M = 0.05
 
 
 def pose_times_s(num_poses: int, interval_s: float, *, like: Tensor) -> Tensor:
@@ -54,6 +60,44 @@ def time_basis(times_s: Tensor, *, horizon_s: float, degree: int) -> Tensor:
         raise ValueError(f"degree must be >= 1, got {degree}")
     powers = torch.arange(1, degree + 1, dtype=times_s.dtype, device=times_s.device)
     return (times_s[:, None] / horizon_s) ** powers  # [T, J]
+
+
+def polynomial_fit_matrix(times_s: Tensor, *, degree: int) -> Tensor:
+    """The least-squares fit onto `time_basis` (polynomials of ``degree``, 0 at ``t = 0``) as a matrix.
+
+    ``F @ values`` replaces ``values`` at ``times_s`` by their fitted polynomial (through the current pose).
+
+    Shapes:
+        times_s [T] -> F [T, T]
+    """
+    if not 1 <= degree < len(times_s):
+        raise ValueError(f"a polynomial fit of {len(times_s)} poses needs a degree in 1 .. "
+                         f"{len(times_s) - 1}, got {degree}")
+    phi = time_basis(times_s, horizon_s=float(times_s[-1]), degree=degree)  # [T, J]
+    return phi @ torch.linalg.pinv(phi)  # [T, T]
+
+
+def smoothing_column(loc: Tensor, *, degree: int, interval_s: float,
+                     min_smoothing_m: float = MIN_SMOOTHING_M) -> Tensor:
+    """The pose-space direction from a plan to its polynomial fit in time (x, y and heading alike).
+
+    Moving ``loc`` one unit along it replaces every axis of the plan by its degree-``degree`` least-squares
+    polynomial in time through the current pose (`polynomial_fit_matrix`): the plan without its
+    pose-to-pose jitter (a fit of degree 2 has a constant acceleration on each axis). Added to it, a fixed
+    direction of ``min_smoothing_m`` metres (the fit's residual of a bump at the last pose's x) keeps the
+    column of a plan that is such a polynomial already from vanishing.
+
+    Shapes:
+        loc [*R, P, 3] -> [*R, P * 3, 1] (rows pose-major, as every basis here)
+    """
+    P = loc.shape[-2]
+    times = pose_times_s(P, interval_s, like=loc)  # [P]
+    fit = polynomial_fit_matrix(times, degree=degree)  # [P, P]
+    floor = fit[:, -1] - torch.eye(P, dtype=loc.dtype, device=loc.device)[:, -1]  # [P]: a bump at pose P
+    floor_xyh = torch.zeros(P, 3, dtype=loc.dtype, device=loc.device)
+    floor_xyh[:, 0] = min_smoothing_m * floor / floor.norm()
+    column = fit @ loc - loc + floor_xyh  # [*R, P, 3]
+    return column.reshape(*loc.shape[:-2], P * 3, 1)  # [*R, P*3, 1]
 
 
 def time_basis_pose_basis(num_poses: int, *, degree: int, interval_s: float, axes: tuple[int, ...],

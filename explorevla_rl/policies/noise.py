@@ -245,6 +245,12 @@ class KinematicNoise(NoiseModel):
     the speed offsets are explored (``K = degree``): the path's shape is held, so `hold_residual` measures
     any sideways move of the mean (and ``direction_std_rad`` is unused).
 
+    ``smoothing_std > 0`` adds one last coefficient: the step from the plan towards its degree-
+    ``smoothing_degree`` polynomial fit in time (`functional.smoothing_column`; 1 = the fit itself), with
+    that std. It is the one direction here that can remove a plan's pose-to-pose jitter (a stage-1 plan
+    whose last pose falls short fails comfort); along a plan that is smooth already it moves the plan by at
+    most `functional.MIN_SMOOTHING_M`.
+
     Example:
         >>> import torch
         >>> noise = KinematicNoise()
@@ -259,6 +265,7 @@ class KinematicNoise(NoiseModel):
 
     def __init__(self, *, degree: int = 2, speed_std_mps: Sequence[float] = (1.0, 0.5),
                  direction_std_rad: Sequence[float] = (0.03, 0.03), explore_direction: bool = True,
+                 smoothing_std: float = 0.0, smoothing_degree: int = 2,
                  num_poses: int = schema.NUM_POSES, interval_s: float = schema.POSE_INTERVAL_S) -> None:
         super().__init__(num_poses=num_poses, interval_s=interval_s)
         if not isinstance(explore_direction, bool):
@@ -267,21 +274,36 @@ class KinematicNoise(NoiseModel):
         self.speed_std_mps = _positive_stds("speed_std_mps", speed_std_mps, self.degree)
         self.direction_std_rad = _positive_stds("direction_std_rad", direction_std_rad, self.degree)
         self.explore_direction = explore_direction
-        self.num_coefficients = (2 if explore_direction else 1) * self.degree
+        self.smoothing_std = float(smoothing_std)
+        if not (math.isfinite(self.smoothing_std) and self.smoothing_std >= 0):
+            raise ValueError(f"smoothing_std must be a finite std >= 0 (0: no smoothing coefficient), "
+                             f"got {smoothing_std}")
+        self.smoothing_degree = int(smoothing_degree)
+        if not 1 <= self.smoothing_degree < self.num_poses:
+            raise ValueError(f"smoothing_degree must be in 1 .. {self.num_poses - 1} (a fit of "
+                             f"{self.num_poses} poses), got {smoothing_degree}")
+        self.num_coefficients = (2 if explore_direction else 1) * self.degree + (self.smoothing_std > 0)
 
     def config(self) -> dict[str, object]:
         return {"degree": self.degree, "speed_std_mps": list(self.speed_std_mps),
                 "direction_std_rad": list(self.direction_std_rad),
-                "explore_direction": self.explore_direction}
+                "explore_direction": self.explore_direction,
+                "smoothing_std": self.smoothing_std, "smoothing_degree": self.smoothing_degree}
 
     def basis(self, loc: Tensor) -> Tensor:
         basis = PF.kinematic_basis(loc, degree=self.degree, interval_s=self.interval_s)  # [*R, P*3, 2J]
-        return basis if self.explore_direction else basis[..., : self.degree]  # [*R, P*3, K]
+        basis = basis if self.explore_direction else basis[..., : self.degree]
+        if self.smoothing_std > 0:
+            smooth = PF.smoothing_column(loc, degree=self.smoothing_degree, interval_s=self.interval_s)
+            basis = torch.cat([basis, smooth], dim=-1)  # [*R, P*3, K]: ..., the step to the fit
+        return basis  # [*R, P*3, K]
 
     def std(self, loc: Tensor, scale: Tensor) -> Tensor:
-        stds = (*self.speed_std_mps, *(self.direction_std_rad if self.explore_direction else ()))
+        stds = (*self.speed_std_mps, *(self.direction_std_rad if self.explore_direction else ()),
+                *((self.smoothing_std,) if self.smoothing_std > 0 else ()))
         std = torch.tensor(stds, dtype=loc.dtype, device=loc.device)
         return std.expand(*loc.shape[:-2], self.num_coefficients)
+
 
 
 #: noise model names (``GRPOConfig.noise``) -> classes
@@ -294,7 +316,8 @@ def make_noise(name: str, **kwargs: object) -> NoiseModel:
 
     Example:
         >>> make_noise("kinematic", degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02])
-        KinematicNoise(degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02], explore_direction=True)
+        KinematicNoise(degree=1, speed_std_mps=[0.5], direction_std_rad=[0.02], explore_direction=True,
+                       smoothing_std=0.0, smoothing_degree=2)
     """
     if name not in NOISE_MODELS:
         raise ValueError(f"unknown noise model {name!r}; choose one of {sorted(NOISE_MODELS)}")

@@ -36,7 +36,15 @@ def _curving_plans(n=5, seed=0):
 
 MODELS = [PerPoseNoise(), TimeBasisNoise(), TimeBasisNoise(heading="held"), KinematicNoise(),
           KinematicNoise(degree=3, speed_std_mps=(1.0, 0.5, 0.2), direction_std_rad=(0.02, 0.02, 0.01)),
-          KinematicNoise(explore_direction=False)]
+          KinematicNoise(explore_direction=False), KinematicNoise(smoothing_std=0.5),
+          KinematicNoise(explore_direction=False, smoothing_std=1.0, smoothing_degree=3)]
+
+
+def _jittery(loc):
+    """``loc`` with its last pose 4 m short, as a stage-1 plan whose last pose falls short."""
+    out = loc.clone()
+    out[..., -1, 0] -= 4.0
+    return out
 
 
 def test_the_registry_matches_the_torch_free_names():
@@ -55,6 +63,52 @@ def test_coefficients_round_trip_and_samples_hold_nothing(noise):
     action = noise.perturb(loc, c)
     torch.testing.assert_close(noise.coefficients(action, loc), c, atol=1e-9, rtol=0)
     assert float(noise.hold_residual(action, loc).abs().max()) < 1e-9
+
+
+def test_polynomial_fit_matrix_reproduces_polynomials_and_fits_by_hand():
+    times = 0.5 * torch.arange(1, 9, dtype=_DTYPE)
+    fit = PF.polynomial_fit_matrix(times, degree=2)
+    quadratic = 3.0 * times - 0.25 * times**2  # through the origin: in the span
+    torch.testing.assert_close(fit @ quadratic, quadratic, atol=1e-12, rtol=0)
+    # degree 1 through the origin: slope sum(t x) / sum(t^2), by hand for x = 1 at the last pose only
+    line = PF.polynomial_fit_matrix(times, degree=1) @ torch.eye(8, dtype=_DTYPE)[-1]
+    torch.testing.assert_close(line, times * 4.0 / float((times**2).sum()), atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match=r"needs a degree in 1 \.\. 7, got 8"):
+        PF.polynomial_fit_matrix(times, degree=8)
+
+
+def test_a_unit_smoothing_step_gives_the_fit_and_a_smooth_plan_barely_moves():
+    noise = KinematicNoise(smoothing_std=0.5)
+    assert noise.num_coefficients == 5 and noise.std(torch.zeros(1, 8, 3), None)[0, -1] == 0.5
+    smooth = _curving_plans(n=3)[..., :3]
+    smooth[..., 0] = 5.0 * 0.5 * torch.arange(1, 9, dtype=_DTYPE)  # straight x at 5 m/s: in the span
+    smooth[..., 1:] = 0.0
+    step = torch.zeros(3, 5, dtype=_DTYPE)
+    step[:, -1] = 1.0
+    moved = noise.perturb(smooth, step) - smooth
+    assert 0 < float(moved.norm(dim=(-1, -2)).max()) <= PF.MIN_SMOOTHING_M + 1e-12  # only the floor
+    jittery = _jittery(smooth)
+    fitted = noise.perturb(jittery, step)
+    times = 0.5 * torch.arange(1, 9, dtype=_DTYPE)
+    expected_x = PF.polynomial_fit_matrix(times, degree=2) @ jittery[0, :, 0]
+    torch.testing.assert_close(fitted[0, :, 0], expected_x + moved[0, :, 0], atol=1e-12, rtol=0)
+    speeds = torch.diff(expected_x, prepend=expected_x.new_zeros(1)) / 0.5  # [8] m/s per segment
+    torch.testing.assert_close(torch.diff(speeds, n=2), torch.zeros(6, dtype=_DTYPE), atol=1e-9, rtol=0)
+    assert float(jittery[0, -1, 0] - jittery[0, -2, 0]) < 0 < float(speeds[-1])  # no more backing up
+
+
+def test_smoothing_removes_the_comfort_failure_of_a_short_last_pose():
+    from explorevla_rl.scenes.synthetic.world import generate_scene
+    from explorevla_rl.scoring.scorer import PDMScorer
+
+    scene = generate_scene(seed=3, road_type="straight", image_hw=(8, 14))
+    plan = _jittery(scene.expert_poses.double()[None])  # [1, 8, 3]
+    noise = KinematicNoise(smoothing_std=0.5)
+    step = torch.zeros(1, 5, dtype=_DTYPE)
+    step[:, -1] = 1.0
+    candidates = torch.stack([plan, noise.perturb(plan, step)], dim=1)  # [1, 2, 8, 3]
+    comfort = PDMScorer("v1")(scene.unsqueeze(0), candidates)["comfort"]
+    assert comfort.tolist() == [[0.0, 1.0]]
 
 
 def test_time_basis_offsets_by_hand():
@@ -191,6 +245,10 @@ def test_bad_settings_are_refused_by_name():
         TimeBasisNoise(heading="free")
     with pytest.raises(ValueError, match="explore_direction must be True or False"):
         KinematicNoise(explore_direction="no")
+    with pytest.raises(ValueError, match=r"smoothing_std must be a finite std >= 0 \(0: no smoothing"):
+        KinematicNoise(smoothing_std=-0.1)
+    with pytest.raises(ValueError, match=r"smoothing_degree must be in 1 \.\. 7"):
+        KinematicNoise(smoothing_std=0.5, smoothing_degree=0)
     with pytest.raises(ValueError, match="got unexpected settings"):
         make_noise("kinematic", x_std_m=(1.0, 1.0))
     with pytest.raises(ValueError, match=r"trajectories must be \[\*R, 8, 3\]"):

@@ -11,7 +11,7 @@ from explorevla_rl.policies import KinematicNoise, ResidualPlanner, make_traject
 from explorevla_rl.training.grpo import train_grpo
 from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.model import UnifiedModel
-from tests.training.test_grpo import _config, _eval, _scenes, progress_reward
+from tests.training.test_grpo import _config, _eval, _scenes, progress_reward, smoothness_reward
 
 HW = (16, 16)
 SPEED_ONLY = KinematicNoise(explore_direction=False)
@@ -123,3 +123,24 @@ def test_grpo_trains_the_head_towards_the_toy_reward(tmp_path):
     history = summary["history"]
     assert history[-1]["reward/total"] > history[0]["reward/total"]
     assert all(p.grad is None or not p.requires_grad for p in residual.planner.parameters())
+
+
+def test_grpo_learns_to_smooth_a_jittery_plan_along_the_smoothing_coefficient(tmp_path):
+    # tiny speed stds: the smoothing step decides the toy reward (minus the squared second difference of x)
+    noise = KinematicNoise(explore_direction=False, speed_std_mps=(0.01, 0.01), smoothing_std=0.5)
+    residual = ResidualPlanner(_unified(), noise)
+    image, state, command = _inputs()
+    base, _ = residual.planner.plan(image, state, command)
+    jitter = noise.basis(base)[..., -1].norm(dim=-1)  # [3]: the untrained planner's plan is far from smooth
+    assert float(jitter.min()) > 0.1
+    actor = make_trajectory_actor(residual, noise=noise)
+    reference = copy.deepcopy(actor).requires_grad_(False)
+    config = _config(tmp_path, steps=8, checkpoint_every=0, noise="kinematic",
+                     noise_settings={"explore_direction": False, "speed_std_mps": (0.01, 0.01),
+                                     "smoothing_std": 0.5}, hold_coef=0.0, kl_coef=0.0,
+                     advantage_scale="batch", stage1_checkpoint=str(tmp_path / "none"))
+    summary = train_grpo(config, scenes=_scenes(), reward=[smoothness_reward], eval_fn=_eval, actor=actor,
+                         reference_actor=reference)
+    history = summary["history"]
+    assert history[-1]["reward/total"] > 0.5 * history[0]["reward/total"]  # rewards are < 0: halved at least
+    assert float(residual.head[-1].bias[-1]) > 0.05  # the head steps towards the fit: smoother plans
