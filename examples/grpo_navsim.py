@@ -7,10 +7,11 @@ On a fresh clone, with no arguments, this script
    checkpoint when a complete one is there;
 3. runs GRPO (stage 2) with R = PDMS + lambda * bonus where PDMS > delta;
 4. evaluates the stage-1 and stage-2 policies on the test split (PDMS and every sub-score, plus the
-   best-of-N rows), prints the table and writes ``metrics.json``;
+   best-of-N rows and a no-RL control: stage 1's plans replaced by their polynomial fit in time), prints
+   the table and writes ``metrics.json``;
 5. saves bird's-eye plots of stage-1 against stage-2 trajectories on the same test scenes.
 
-Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in 2-5
+Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in about 9
 minutes on a 2-core CPU; ``--num-scenes``, ``--steps``, ``--model-size`` and ``--device cuda`` scale it.
 
     python examples/grpo_navsim.py
@@ -34,6 +35,7 @@ from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, paired_difference, to_json
+from explorevla_rl.policies.fitted import FittedPlanner
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic import generate_dataset
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
@@ -230,18 +232,31 @@ def main(argv: list[str] | None = None) -> int:
         actor = build_actor(load_policy_model(checkpoint, device=device), config)
         results[name] = evaluate(actor, test_scenes, version=config.pdm_version, best_of_n=args.best_of_n,
                                  seed=args.seed, return_trajectories=True)  # the same draws for both stages
+    # the no-RL control: stage 1's plans replaced by their polynomial fit in time (what GRPO's smoothing
+    # coefficient, when the noise has one, can learn at most for every scene)
+    degree = int(config.noise_settings.get("smoothing_degree", 2))
+    fitted = build_actor(FittedPlanner(load_policy_model(stage1_dir, device=device), degree=degree), config)
+    results["stage1_fitted"] = evaluate(fitted, test_scenes, version=config.pdm_version, seed=args.seed,
+                                        return_trajectories=True)
     best = f"best_of_{args.best_of_n}"
-    table = markdown_table({"stage 1 (imitation)": results["stage1"], "stage 2 (GRPO)": results["stage2"],
+    table = markdown_table({"stage 1 (imitation)": results["stage1"],
+                            f"stage 1, plans fitted (degree {degree}, no RL)‡": results["stage1_fitted"],
+                            "stage 2 (GRPO)": results["stage2"],
                             f"stage 1, best of {args.best_of_n}†": results["stage1"][best],
                             f"stage 2, best of {args.best_of_n}†": results["stage2"][best]},
                            version=config.pdm_version)
     print(table)
     print(f"† best of {args.best_of_n} samples per scene (GRPO's exploration noise, {config.noise}), "
           "chosen by the PDM scorer (an oracle upper bound)")
+    print(f"‡ every stage-1 plan replaced by its degree-{degree} polynomial fit in time: the part of a gain "
+          "that a deterministic smoother gives without RL")
     change = paired_difference(results["stage2"]["scene_scores"], results["stage1"]["scene_scores"])
     print(f"stage 2 - stage 1: {100 * change['delta']:+.2f} +- {100 * change['se']:.2f} points (paired "
           f"standard error over {change['num_scenes']} scenes; better in {change['better']}, worse in "
           f"{change['worse']})")
+    control = paired_difference(results["stage2"]["scene_scores"], results["stage1_fitted"]["scene_scores"])
+    print(f"stage 2 - stage 1 fitted: {100 * control['delta']:+.2f} +- {100 * control['se']:.2f} points "
+          f"(what RL adds beyond the smoother)")
     timing["eval_s"] = time.perf_counter() - t
 
     # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
@@ -263,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens", "scene_scores")}
                for name, r in results.items()}
     metrics["stage2_minus_stage1"] = change
+    metrics["stage2_minus_stage1_fitted"] = control
     metrics["grpo"] = {"steps": summary["steps"], "reward": config.reward,
                        "config": dataclasses.asdict(config),
                        "last_step": summary["history"][-1] if summary["history"] else None}

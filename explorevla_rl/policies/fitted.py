@@ -5,22 +5,6 @@ synthetic world, a last pose that falls short and fails NAVSIM's comfort check).
 ``smoothing_std > 0`` lets GRPO learn a step towards the plan's polynomial fit; `FittedPlanner` takes the
 whole step for every scene, with no learning, so that a table can show how much of a stage-2 gain a
 deterministic smoother alone would give.
-
-Example:
-    >>> import torch
-    >>> from torch import nn
-    >>> from explorevla_rl.policies.fitted import FittedPlanner
-    >>> class Jittery(nn.Module):  # any planner with the unified model's `plan` signature
-    ...     def plan(self, image, state, command):
-    ...         loc = torch.zeros(state.shape[0], 8, 3)
-    ...         loc[..., 0] = 2.5 * torch.arange(1.0, 9.0)          # 5 m/s ...
-    ...         loc[..., -1, 0] -= 2.0                               # ... with a last pose 2 m short
-    ...         return loc, torch.zeros_like(loc)
-    >>> image, state = torch.zeros(1, 2, 3, 4, 4, dtype=torch.uint8), torch.zeros(1, 8)
-    >>> loc, _ = FittedPlanner(Jittery(), degree=2).plan(image, state, torch.tensor([1]))
-    >>> speeds = torch.diff(loc[0, :, 0], prepend=torch.zeros(1)) / 0.5   # m/s per segment
-    >>> bool((torch.diff(speeds, n=2).abs() < 1e-4).all())               # a constant deceleration now
-    True
 """
 
 from __future__ import annotations
@@ -41,6 +25,22 @@ class FittedPlanner(nn.Module):
     time through the current pose (`functional.polynomial_fit_matrix`); the log-std is the planner's.
 
     ``config`` is the planner's (checkpoints, privileged-agent wiring). Nothing here trains.
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> from explorevla_rl.policies.fitted import FittedPlanner
+        >>> class Jittery(nn.Module):  # any planner with the unified model's `plan` signature
+        ...     def plan(self, image, state, command):
+        ...         loc = torch.zeros(state.shape[0], 8, 3)
+        ...         loc[..., 0] = 2.5 * torch.arange(1.0, 9.0)          # 5 m/s ...
+        ...         loc[..., -1, 0] -= 2.0                               # ... with a last pose 2 m short
+        ...         return loc, torch.zeros_like(loc)
+        >>> image, state = torch.zeros(1, 2, 3, 4, 4, dtype=torch.uint8), torch.zeros(1, 8)
+        >>> loc, _ = FittedPlanner(Jittery(), degree=2).plan(image, state, torch.tensor([1]))
+        >>> speeds = torch.diff(loc[0, :, 0], prepend=torch.zeros(1)) / 0.5   # m/s per segment
+        >>> bool((torch.diff(speeds, n=2).abs() < 1e-4).all())               # a constant deceleration now
+        True
     """
 
     def __init__(self, planner: nn.Module, *, degree: int = 2,

@@ -304,13 +304,16 @@ def paper(**overrides: Any) -> GRPOConfig:
 #: to keep away from the edge rather than to follow the lane), and needs no anchor (it cannot move the
 #: plan outside its basis); the advantages are scaled by the batch's reward std, because GRPO's
 #: per-group std turns the step against the expected reward here; the rate decays (cosine), because at a
-#: constant rate the head wanders off what it found once its gradient is mostly noise
-#: (benchmarks/results/training.md)
+#: constant rate the head wanders off what it found once its gradient is mostly noise; and it explores a
+#: step towards the plan's degree-2 polynomial fit in time (std 0.5 of the whole step), because the stage-1
+#: planner's poses jitter (a last pose that falls short fails comfort in 8 % of the scenes) and no speed or
+#: direction offset can remove that (benchmarks/results/training.md)
 RESIDUAL_SETTINGS: dict[str, Any] = dict(
     batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=600, epochs=1,
     learning_rate=1e-2, lr_schedule="cosine", kl_coef=0.0, hold_coef=0.0, bc_coef=0.0,
     advantage_scale="batch",
-    noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005)},
+    noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005), "smoothing_std": 0.5,
+                    "smoothing_degree": 2},
 )
 
 

@@ -32,9 +32,10 @@ def test_the_residual_preset_changes_only_its_settings_and_yields_to_overrides()
     assert residual.lr_schedule == "cosine" and small_cpu().lr_schedule == "constant"
     assert (residual.kl_coef, residual.hold_coef, residual.bc_coef) == (0.0, 0.0, 0.0)
     assert residual.advantage_scale == "batch"
-    noise = residual.noise_model()  # speed and a narrow direction offset
+    noise = residual.noise_model()  # speed, a narrow direction offset and the step to the degree-2 fit
     assert noise.explore_direction and noise.direction_std_rad == (0.005, 0.005)
-    assert noise.num_coefficients == 4
+    assert (noise.smoothing_std, noise.smoothing_degree) == (0.5, 2) and small_cpu().noise_settings == {}
+    assert noise.num_coefficients == 5
     assert residual.clip_epsilon == small_cpu().clip_epsilon and residual.reward == small_cpu().reward
     assert small_cpu(policy="residual", steps=7, learning_rate=3e-3).steps == 7
     assert small_cpu(policy="residual", learning_rate=3e-3).learning_rate == 3e-3
