@@ -35,6 +35,7 @@ from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, paired_difference, to_json
+from explorevla_rl.policies import functional as PF
 from explorevla_rl.policies.fitted import FittedPlanner
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic import generate_dataset
@@ -234,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                                  seed=args.seed, return_trajectories=True)  # the same draws for both stages
     # the no-RL control: stage 1's plans replaced by their polynomial fit in time (what GRPO's smoothing
     # coefficient, when the noise has one, can learn at most for every scene)
-    degree = int(config.noise_settings.get("smoothing_degree", 2))
+    degree = getattr(config.noise_model(), "smoothing_degree", PF.SMOOTHING_DEGREE)
     fitted = build_actor(FittedPlanner(load_policy_model(stage1_dir, device=device), degree=degree), config)
     results["stage1_fitted"] = evaluate(fitted, test_scenes, version=config.pdm_version, seed=args.seed,
                                         return_trajectories=True)

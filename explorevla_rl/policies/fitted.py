@@ -43,7 +43,7 @@ class FittedPlanner(nn.Module):
         True
     """
 
-    def __init__(self, planner: nn.Module, *, degree: int = 2,
+    def __init__(self, planner: nn.Module, *, degree: int = PF.SMOOTHING_DEGREE,
                  interval_s: float = schema.POSE_INTERVAL_S) -> None:
         super().__init__()
         if not callable(getattr(planner, "plan", None)):

@@ -43,6 +43,9 @@ MIN_SEGMENT_M = 0.1
 #: is smooth already does not vanish (its least squares stay regular); a step of 1 along it moves a pose
 #: by at most this much beyond the fit
 MIN_SMOOTHING_M = 0.05
+#: degree of the polynomial fit that smoothing steps towards unless told: a constant acceleration per axis
+#: (the best fit of stage-1 plans on the synthetic world, `benchmarks/stage1_smoothing.py`)
+SMOOTHING_DEGREE = 2
 
 
 def pose_times_s(num_poses: int, interval_s: float, *, like: Tensor) -> Tensor:
@@ -77,22 +80,20 @@ def polynomial_fit_matrix(times_s: Tensor, *, degree: int) -> Tensor:
     return phi @ torch.linalg.pinv(phi)  # [T, T]
 
 
-def smoothing_column(loc: Tensor, *, degree: int, interval_s: float,
-                     min_smoothing_m: float = MIN_SMOOTHING_M) -> Tensor:
+def smoothing_column(loc: Tensor, fit: Tensor, *, min_smoothing_m: float = MIN_SMOOTHING_M) -> Tensor:
     """The pose-space direction from a plan to its polynomial fit in time (x, y and heading alike).
 
-    Moving ``loc`` one unit along it replaces every axis of the plan by its degree-``degree`` least-squares
-    polynomial in time through the current pose (`polynomial_fit_matrix`): the plan without its
-    pose-to-pose jitter (a fit of degree 2 has a constant acceleration on each axis). Added to it, a fixed
-    direction of ``min_smoothing_m`` metres (the fit's residual of a bump at the last pose's x) keeps the
-    column of a plan that is such a polynomial already from vanishing.
+    ``fit`` is `polynomial_fit_matrix` of the plan's pose times. Moving ``loc`` one unit along the column
+    replaces every axis of the plan by its least-squares polynomial in time through the current pose: the
+    plan without its pose-to-pose jitter (a fit of degree 2 has a constant acceleration on each axis).
+    Added to it, a fixed direction of ``min_smoothing_m`` metres (the fit's residual of a bump at the last
+    pose's x) keeps the column of a plan that is such a polynomial already from vanishing.
 
     Shapes:
-        loc [*R, P, 3] -> [*R, P * 3, 1] (rows pose-major, as every basis here)
+        loc [*R, P, 3], fit [P, P] -> [*R, P * 3, 1] (rows pose-major, as every basis here)
     """
     P = loc.shape[-2]
-    times = pose_times_s(P, interval_s, like=loc)  # [P]
-    fit = polynomial_fit_matrix(times, degree=degree)  # [P, P]
+    fit = fit.to(dtype=loc.dtype, device=loc.device)
     floor = fit[:, -1] - torch.eye(P, dtype=loc.dtype, device=loc.device)[:, -1]  # [P]: a bump at pose P
     floor_xyh = torch.zeros(P, 3, dtype=loc.dtype, device=loc.device)
     floor_xyh[:, 0] = min_smoothing_m * floor / floor.norm()

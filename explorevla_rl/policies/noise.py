@@ -265,7 +265,7 @@ class KinematicNoise(NoiseModel):
 
     def __init__(self, *, degree: int = 2, speed_std_mps: Sequence[float] = (1.0, 0.5),
                  direction_std_rad: Sequence[float] = (0.03, 0.03), explore_direction: bool = True,
-                 smoothing_std: float = 0.0, smoothing_degree: int = 2,
+                 smoothing_std: float = 0.0, smoothing_degree: int = PF.SMOOTHING_DEGREE,
                  num_poses: int = schema.NUM_POSES, interval_s: float = schema.POSE_INTERVAL_S) -> None:
         super().__init__(num_poses=num_poses, interval_s=interval_s)
         if not isinstance(explore_direction, bool):
@@ -279,9 +279,11 @@ class KinematicNoise(NoiseModel):
             raise ValueError(f"smoothing_std must be a finite std >= 0 (0: no smoothing coefficient), "
                              f"got {smoothing_std}")
         self.smoothing_degree = int(smoothing_degree)
-        if not 1 <= self.smoothing_degree < self.num_poses:
-            raise ValueError(f"smoothing_degree must be in 1 .. {self.num_poses - 1} (a fit of "
-                             f"{self.num_poses} poses), got {smoothing_degree}")
+        times = PF.pose_times_s(self.num_poses, self.interval_s, like=torch.zeros((), dtype=torch.float64))
+        try:
+            self._fit = PF.polynomial_fit_matrix(times, degree=self.smoothing_degree)  # [P, P]
+        except ValueError as err:
+            raise ValueError(f"smoothing_degree: {err}") from None
         self.num_coefficients = (2 if explore_direction else 1) * self.degree + (self.smoothing_std > 0)
 
     def config(self) -> dict[str, object]:
@@ -294,7 +296,7 @@ class KinematicNoise(NoiseModel):
         basis = PF.kinematic_basis(loc, degree=self.degree, interval_s=self.interval_s)  # [*R, P*3, 2J]
         basis = basis if self.explore_direction else basis[..., : self.degree]
         if self.smoothing_std > 0:
-            smooth = PF.smoothing_column(loc, degree=self.smoothing_degree, interval_s=self.interval_s)
+            smooth = PF.smoothing_column(loc, self._fit)  # [*R, P*3, 1]
             basis = torch.cat([basis, smooth], dim=-1)  # [*R, P*3, K]: ..., the step to the fit
         return basis  # [*R, P*3, K]
 

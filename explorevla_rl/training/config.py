@@ -312,8 +312,7 @@ RESIDUAL_SETTINGS: dict[str, Any] = dict(
     batch_size=32 * defaults.GROUP_SIZE, minibatch_size=16 * defaults.GROUP_SIZE, steps=600, epochs=1,
     learning_rate=1e-2, lr_schedule="cosine", kl_coef=0.0, hold_coef=0.0, bc_coef=0.0,
     advantage_scale="batch",
-    noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005), "smoothing_std": 0.5,
-                    "smoothing_degree": 2},
+    noise_settings={"explore_direction": True, "direction_std_rad": (0.005, 0.005), "smoothing_std": 0.5},
 )
 
 

@@ -247,7 +247,7 @@ def test_bad_settings_are_refused_by_name():
         KinematicNoise(explore_direction="no")
     with pytest.raises(ValueError, match=r"smoothing_std must be a finite std >= 0 \(0: no smoothing"):
         KinematicNoise(smoothing_std=-0.1)
-    with pytest.raises(ValueError, match=r"smoothing_degree must be in 1 \.\. 7"):
+    with pytest.raises(ValueError, match=r"smoothing_degree: a polynomial fit of 8 poses needs a degree in"):
         KinematicNoise(smoothing_std=0.5, smoothing_degree=0)
     with pytest.raises(ValueError, match="got unexpected settings"):
         make_noise("kinematic", x_std_m=(1.0, 1.0))
