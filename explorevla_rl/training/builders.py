@@ -130,6 +130,12 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
             raise ValueError(f"checkpoint {path} was trained with residual_reads_plan={stored_reads}, this "
                              f"run builds residual_reads_plan={model.reads_plan}; resume with the same "
                              "setting (--residual-reads-plan) or start a new out_dir")
+        stored_noise = GRPOConfig.from_dict(payload["config"]).noise_model()  # the head's coefficients
+        if repr(stored_noise) != repr(model.noise):
+            raise ValueError(f"checkpoint {path} was trained with the noise model {stored_noise!r}, this "
+                             f"run builds {model.noise!r}; the residual head outputs that model's "
+                             "coefficients, so resume with the same noise and noise_settings (--noise, "
+                             "--noise-settings) or start a new out_dir")
     params = dict(model.named_parameters())
     trainable = sorted(n for n, p in params.items() if p.requires_grad)
     stored = payload["trainable"]

@@ -81,6 +81,18 @@ def test_resuming_with_the_other_policy_names_it(run_files, tmp_path):
     assert builders.build_model(residual.replace(resume=False), CPU)  # a new run is fine
 
 
+def test_resuming_a_residual_head_with_another_noise_model_names_both(run_files, tmp_path):
+    residual = run_config(tmp_path, *run_files, resume=True, policy="residual",
+                          noise_settings={"explore_direction": False})
+    _grpo_checkpoint(residual)
+    smoothing = residual.replace(noise_settings={"explore_direction": False, "smoothing_std": 0.5})
+    match = (r"was trained with the noise model KinematicNoise\(.*smoothing_std=0.0.*\), this run builds "
+             r"KinematicNoise\(.*smoothing_std=0.5.*\); the residual head outputs that model's coefficients")
+    with pytest.raises(ValueError, match=match):
+        builders.build_model(smoothing, CPU)
+    assert builders.build_model(residual, CPU)  # the same noise: fine
+
+
 def test_a_residual_head_saved_in_raw_coefficient_units_is_refused(run_files, tmp_path):
     residual = run_config(tmp_path, *run_files, resume=True, policy="residual")
     path = _grpo_checkpoint(residual)
