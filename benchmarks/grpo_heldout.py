@@ -22,7 +22,9 @@ run's stage 1, as above), e.g. on the run's own test split (``--heldout runs/grp
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -71,6 +73,19 @@ def command_text(row: dict[str, Any]) -> str:
     by_command = row.get("by_command", {})
     parts = [f"{name} {100 * v['delta']:+.2f} ({v['scenes']})" for name, v in by_command.items()]
     return f"; by command: {', '.join(parts)}" if parts else ""
+
+
+def merge_results(path: Path, entries: dict[str, Any]) -> None:
+    """Add ``entries`` to the JSON object at ``path``: read, update and replace it under a lock, so that
+    runs sharing one ``--out`` (e.g. seeds in parallel processes) keep each other's entries."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        results = json.loads(path.read_text()) if path.is_file() else {}
+        results.update(entries)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        os.replace(tmp, path)  # a reader never sees half a file
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,8 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                    test_pdms=evals[str(config.steps)]["pdms"],
                    kl_ref=summary["history"][-1].get("policy/kl_ref"))
         results[f"{args.name}/seed{seed}"] = row
-        args.out.mkdir(parents=True, exist_ok=True)
-        results_path.write_text(json.dumps(results, indent=1))
+        merge_results(results_path, {"stage1": results["stage1"], f"{args.name}/seed{seed}": row})
         print(f"{args.name} seed {seed} ({config.steps} steps, {wall_s:.0f} s): held-out PDMS "
               f"{100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- {100 * row['se']:.2f} "
               f"(better {row['better']}, worse {row['worse']}); test {100 * row['test_pdms']:.2f}"
