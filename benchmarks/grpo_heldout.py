@@ -45,9 +45,12 @@ from explorevla_rl.training.grpo import train_grpo
 SUBSCORES = ("score", "nc", "dac", "ttc", "comfort", "ep")
 
 
-def heldout_scores(checkpoint: Path, scenes, prepared, scorer: PDMScorer) -> dict[str, torch.Tensor]:
-    """Per-scene PDMS and sub-scores ``[N]`` of the checkpoint's mean trajectory."""
-    policy = as_policy(load_policy_model(checkpoint))
+def heldout_scores(checkpoint: Path | torch.nn.Module, scenes, prepared,
+                   scorer: PDMScorer) -> dict[str, torch.Tensor]:
+    """Per-scene PDMS and sub-scores ``[N]`` of the mean trajectory of a checkpoint (a path) or of a planner
+    already in memory."""
+    model = checkpoint if isinstance(checkpoint, torch.nn.Module) else load_policy_model(checkpoint)
+    policy = as_policy(model)
     plan = torch.cat([p for _, _, p in planned_batches(policy, scenes, batch_size=64)])  # [N, P, 3]
     out = scorer(prepared, plan[:, None].double())  # [N, 1]
     return {k: out[k][:, 0].double() for k in SUBSCORES}

@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 import torch
+from grpo_heldout import heldout_scores  # this folder is on sys.path when the script runs
 
-from explorevla_rl.eval.evaluate import as_policy, planned_batches
 from explorevla_rl.eval.tables import paired_difference
 from explorevla_rl.policies import FittedPlanner, ResidualPlanner, make_trajectory_actor
 from explorevla_rl.scenes.dataset import SceneDataset
@@ -29,14 +29,6 @@ from explorevla_rl.scoring.scorer import PDMScorer
 from explorevla_rl.training.builders import load_policy_model
 from explorevla_rl.training.config import RESIDUAL_SETTINGS, small_cpu
 from explorevla_rl.training.grpo import train_grpo
-
-
-def mean_plan_scores(planner: torch.nn.Module, dataset: SceneDataset, prepared,
-                     scorer: PDMScorer) -> torch.Tensor:
-    """PDMS ``[N]`` of the planner's mean plan on every scene of ``dataset``."""
-    batches = planned_batches(as_policy(planner), dataset, batch_size=64)
-    plan = torch.cat([p for _, _, p in batches])  # [N, P, 3]
-    return scorer(prepared, plan[:, None].double())["score"][:, 0].double()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     prepared = {name: scorer.prepare(ds.batch(list(range(len(ds))))) for name, ds in sets.items()}
     stage1 = load_policy_model(args.run / "stage1")
     fitted = FittedPlanner(load_policy_model(args.run / "stage1"))
-    base = {name: (mean_plan_scores(stage1, ds, prepared[name], scorer),
-                   mean_plan_scores(fitted, ds, prepared[name], scorer)) for name, ds in sets.items()}
+    base = {name: (heldout_scores(stage1, ds, prepared[name], scorer)["score"],
+                   heldout_scores(fitted, ds, prepared[name], scorer)["score"]) for name, ds in sets.items()}
     for name, (s1, fit) in base.items():
         change = paired_difference(fit, s1)
         print(f"{name}: stage 1 {100 * float(s1.mean()):.2f}, fitted (no RL) {100 * float(fit.mean()):.2f} "
@@ -76,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         wall_s = time.perf_counter() - start
         head.eval()
         for name, ds in sets.items():
-            new = mean_plan_scores(head, ds, prepared[name], scorer)
+            new = heldout_scores(head, ds, prepared[name], scorer)["score"]
             s1, fit = base[name]
             over_s1, over_fit = paired_difference(new, s1), paired_difference(new, fit)
             print(f"seed {seed} ({config.steps} steps, {wall_s:.0f} s), {name}: PDMS "

@@ -44,8 +44,8 @@ def stage1_plans(model: torch.nn.Module, scenes, *, batch_size: int = 100) -> to
 
 def fitted(plans: torch.Tensor, degree: int) -> torch.Tensor:
     """Every axis of ``plans`` [N, P, 3] replaced by its degree-``degree`` polynomial fit in time."""
-    times = PF.pose_times_s(plans.shape[-2], schema.POSE_INTERVAL_S, like=plans)  # [P]
-    return PF.polynomial_fit_matrix(times, degree=degree) @ plans  # [P, P] @ [N, P, 3] -> [N, P, 3]
+    fit = PF.pose_fit_matrix(plans.shape[-2], schema.POSE_INTERVAL_S, degree=degree).to(plans)  # [P, P]
+    return fit @ plans  # [P, P] @ [N, P, 3] -> [N, P, 3]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,8 +50,8 @@ class FittedPlanner(nn.Module):
             raise TypeError(f"{type(planner).__name__} has no plan(image, state, command) -> (loc, log_std)")
         self.planner = planner.requires_grad_(False).eval()
         self.degree, self.interval_s = int(degree), float(interval_s)
-        times = PF.pose_times_s(schema.NUM_POSES, self.interval_s, like=torch.zeros((), dtype=torch.float64))
-        self.register_buffer("fit", PF.polynomial_fit_matrix(times, degree=self.degree), persistent=False)
+        fit = PF.pose_fit_matrix(schema.NUM_POSES, self.interval_s, degree=self.degree)  # [P, P]
+        self.register_buffer("fit", fit, persistent=False)
 
     @property
     def config(self) -> Any:

@@ -29,6 +29,7 @@ __all__ = [
     "basis_coefficients",
     "kinematic_basis",
     "polynomial_fit_matrix",
+    "pose_fit_matrix",
     "pose_times_s",
     "segment_directions",
     "smoothing_column",
@@ -80,10 +81,20 @@ def polynomial_fit_matrix(times_s: Tensor, *, degree: int) -> Tensor:
     return phi @ torch.linalg.pinv(phi)  # [T, T]
 
 
+def pose_fit_matrix(num_poses: int, interval_s: float, *, degree: int) -> Tensor:
+    """`polynomial_fit_matrix` of a plan's pose times ``interval_s * (1 .. P)``, in float64.
+
+    Shapes:
+        -> F [P, P]
+    """
+    times = pose_times_s(num_poses, interval_s, like=torch.zeros((), dtype=torch.float64))  # [P]
+    return polynomial_fit_matrix(times, degree=degree)
+
+
 def smoothing_column(loc: Tensor, fit: Tensor, *, min_smoothing_m: float = MIN_SMOOTHING_M) -> Tensor:
     """The pose-space direction from a plan to its polynomial fit in time (x, y and heading alike).
 
-    ``fit`` is `polynomial_fit_matrix` of the plan's pose times. Moving ``loc`` one unit along the column
+    ``fit`` is the plan's `pose_fit_matrix`. Moving ``loc`` one unit along the column
     replaces every axis of the plan by its least-squares polynomial in time through the current pose: the
     plan without its pose-to-pose jitter (a fit of degree 2 has a constant acceleration on each axis).
     Added to it, a fixed direction of ``min_smoothing_m`` metres (the fit's residual of a bump at the last

@@ -279,9 +279,8 @@ class KinematicNoise(NoiseModel):
             raise ValueError(f"smoothing_std must be a finite std >= 0 (0: no smoothing coefficient), "
                              f"got {smoothing_std}")
         self.smoothing_degree = int(smoothing_degree)
-        times = PF.pose_times_s(self.num_poses, self.interval_s, like=torch.zeros((), dtype=torch.float64))
         try:
-            self._fit = PF.polynomial_fit_matrix(times, degree=self.smoothing_degree)  # [P, P]
+            self._fit = PF.pose_fit_matrix(self.num_poses, self.interval_s, degree=self.smoothing_degree)
         except ValueError as err:
             raise ValueError(f"smoothing_degree: {err}") from None
         self.num_coefficients = (2 if explore_direction else 1) * self.degree + (self.smoothing_std > 0)
@@ -305,7 +304,6 @@ class KinematicNoise(NoiseModel):
                 *((self.smoothing_std,) if self.smoothing_std > 0 else ()))
         std = torch.tensor(stds, dtype=loc.dtype, device=loc.device)
         return std.expand(*loc.shape[:-2], self.num_coefficients)
-
 
 
 #: noise model names (``GRPOConfig.noise``) -> classes
