@@ -45,6 +45,7 @@ from explorevla_rl.training.grpo import train_grpo
 from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import read_extra
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
+from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
 MODEL_SIZES = {
@@ -89,6 +90,9 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--counterfactual-shift-m", type=float, default=0.0, metavar="M",
                    help="the counterfactual trajectories are also shifted sideways by up to M metres "
                         "(default %(default)s)")
+    p.add_argument("--future-warp", action="store_true",
+                   help="the world model also reads the current frame warped to each trajectory's pose at "
+                        "the future frame's time (explorevla_rl.world_model.warp, the synthetic camera)")
     p.add_argument("--privileged-agents", action="store_true",
                    help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
                         "privileged), not only the camera; see benchmarks/results/training.md")
@@ -147,14 +151,17 @@ def stage1_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, 
                   device: torch.device, **changes: object) -> Stage1Config:
     """Step 2's settings: the ``--model-size`` model, the command line's stage-1 steps, ``changes``."""
     model_kwargs, image_hw = MODEL_SIZES[args.model_size]
+    warp_camera = SYNTHETIC_CAMERA if args.future_warp else None
     if model_kwargs is None:
         if args.tokenizer_preset != "default":
             raise ValueError(f"--tokenizer-preset {args.tokenizer_preset} is a preset of the 64 x 112 sizes; "
                              "--model-size paper uses the paper's tokenizer: leave it out")
-        model_config = dataclasses.replace(ModelConfig.paper(), privileged_agents=args.privileged_agents)
+        model_config = dataclasses.replace(ModelConfig.paper(), privileged_agents=args.privileged_agents,
+                                           future_warp_camera=warp_camera)
     else:
         model_config = ModelConfig(tokenizer=TokenizerConfig.preset(args.tokenizer_preset, image_hw=image_hw),
-                                   privileged_agents=args.privileged_agents, **model_kwargs)
+                                   privileged_agents=args.privileged_agents, future_warp_camera=warp_camera,
+                                   **model_kwargs)
     values: dict[str, object] = dict(
         scenes=scenes_dir, out=stage1_dir, model=model_config, tokenizer_steps=args.tokenizer_steps,
         tokenizer_checkpoint=args.tokenizer_checkpoint, pretrained_tokenizer=not args.train_tokenizer,

@@ -83,6 +83,7 @@ from explorevla_rl.world_model.perturbations import (
 )
 from explorevla_rl.world_model.pretrained import pretrained_tokenizer_dir
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
+from explorevla_rl.world_model.warp import warped_codes
 
 __all__ = [
     "Stage1Config",
@@ -96,6 +97,13 @@ __all__ = [
 
 TRAINER_STATE = TRAINER_MANIFEST
 COUNTERFACTUALS = "counterfactuals.pt"
+
+
+def batch_prefix(model: UnifiedModel, batch: TokenizedScenes) -> Prefix:
+    """``model.prefix`` of a batch, with its current frame for a model that warps it for the future."""
+    if model.warps_future:
+        return model.prefix(batch.frame_codes, batch.state, batch.command, current_image=batch.current_image)
+    return model.prefix(batch.frame_codes, batch.state, batch.command)
 
 
 def lr_factor(step: int, *, total: int, warmup: int) -> float:
@@ -154,7 +162,7 @@ def stage1_loss(
         if world_size > 1:
             start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
             batch = batch.select(torch.arange(start, stop, device=device))
-        prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
+        prefix = batch_prefix(model, batch)
         out = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
         out["loss"] = out.pop("traj_loss")
         return out
@@ -177,15 +185,16 @@ def stage1_loss(
         weight_rgb, weight_depth = weight_rgb[start:stop], weight_depth[start:stop]
         imaged = imaged[start:stop]
         world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
-    prefix = model.prefix(batch.frame_codes, batch.state, batch.command)
+    prefix = batch_prefix(model, batch)
     rows = imaged.nonzero()[:, 0]  # this share's rows with the image loss
     trajectory = batch.expert if world_trajectory is None else world_trajectory
+    warp_codes = batch.warp_codes  # [R, M], cached along ``trajectory``, or None
     if len(rows) < len(batch):
-        image_prefix = type(prefix)(kv=[(k[rows], v[rows]) for k, v in prefix.kv],
-                                    key_padding=prefix.key_padding[rows])
+        image_prefix = prefix.select(rows)
         target_rgb, target_depth = batch.future_rgb[rows], batch.future_depth[rows]
         mask_rgb, mask_depth, trajectory = mask_rgb[rows], mask_depth[rows], trajectory[rows]
         weight_rgb, weight_depth = weight_rgb[rows], weight_depth[rows]
+        warp_codes = None if warp_codes is None else warp_codes[rows]
     else:
         image_prefix, target_rgb, target_depth = prefix, batch.future_rgb, batch.future_depth
     if len(rows):
@@ -194,6 +203,7 @@ def stage1_loss(
             trajectory[:, None],
             torch.where(mask_rgb, K, target_rgb)[:, None],
             torch.where(mask_depth, K, target_depth)[:, None],
+            warp_codes=None if warp_codes is None else warp_codes[:, None],
         )  # [r, 1, M, K]
         rgb_loss = WF.masked_token_loss(rgb_logits[:, 0], target_rgb, mask_rgb, weight_rgb) * rgb_scale
         depth_loss = WF.masked_token_loss(depth_logits[:, 0], target_depth, mask_depth,
@@ -284,7 +294,7 @@ def calibrate_normalizer(
     for start in range(0, n, chunk):
         rows = torch.arange(start, min(start + chunk, n))
         part = data.select(rows)
-        prefix = model.prefix(part.frame_codes, part.state, part.command)
+        prefix = batch_prefix(model, part)
         plan, _ = model.plan_from_prefix(prefix)  # [R, P, 3]
         cand = torch.cat([plan[:, None], candidates[rows].to(plan.device)], dim=1)  # [R, 4, P, 3]
         h_part = prefix_entropy(model, prefix, cand).cpu()
@@ -319,7 +329,7 @@ def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 
     ce, acc, ade, n = 0.0, 0.0, 0.0, 0
     for start in range(0, len(data), chunk):
         part = data.select(torch.arange(start, min(start + chunk, len(data))))
-        prefix = model.prefix(part.frame_codes, part.state, part.command)
+        prefix = batch_prefix(model, part)
         rgb, depth = model.future_logits_from_prefix(prefix, part.expert[:, None])
         logits = torch.cat([rgb[:, 0], depth[:, 0]], dim=1)  # [R, 2M, K]
         target = torch.cat([part.future_rgb, part.future_depth], dim=1)
@@ -337,10 +347,22 @@ def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 
 def _counterfactual_tokens(
     config: Stage1Config, tokenizer: ImageTokenizer, train: SceneArrays, scenes: Sequence | None
 ) -> dict[str, torch.Tensor]:
-    """Render and tokenize ``counterfactuals_per_scene`` futures per train scene (cached in OUT)."""
+    """Render and tokenize ``counterfactuals_per_scene`` futures per train scene (cached in OUT), and for a
+    warping model (``ModelConfig.future_warp_camera``) the current frames warped along them (``"warp"``).
+
+    Shapes:
+        -> {"trajectory": [N, k, P, 3], "rgb": [N, k, M], "depth": [N, k, M], "warp": [N, k, M]}
+    """
     cache = config.out / COUNTERFACTUALS
+    camera = config.model.future_warp_camera
+    device = next(tokenizer.parameters()).device
     if config.resume and cache.is_file():
-        return torch.load(cache, weights_only=True)
+        out = torch.load(cache, weights_only=True)
+        if camera is None or "warp" in out:
+            return out
+        out["warp"] = _counterfactual_warp_codes(tokenizer, train, out["trajectory"], camera, device)
+        _save_atomic(out, cache)
+        return out
     if scenes is None:
         from explorevla_rl.scenes import SceneDataset
 
@@ -356,7 +378,6 @@ def _counterfactual_tokens(
         generator=gen,
     )
     rgb, depth = render_counterfactuals(scenes, traj)  # [N, k, 3, H, W], [N, k, H, W]
-    device = next(tokenizer.parameters()).device
     with torch.no_grad():
         n, k = traj.shape[:2]
         rgb_codes = torch.cat([tokenizer.encode_rgb(c.to(device)).cpu() for c in rgb.flatten(0, 1).split(64)])
@@ -364,10 +385,33 @@ def _counterfactual_tokens(
             [tokenizer.encode_depth(c.to(device)).cpu() for c in depth.flatten(0, 1).split(64)]
         )
     out = {"trajectory": traj.float(), "rgb": rgb_codes.view(n, k, -1), "depth": depth_codes.view(n, k, -1)}
-    tmp = cache.with_name(cache.name + ".tmp")
-    torch.save(out, tmp)
-    os.replace(tmp, cache)
+    if camera is not None:
+        out["warp"] = _counterfactual_warp_codes(tokenizer, train, out["trajectory"], camera, device)
+    _save_atomic(out, cache)
     return out
+
+
+def _counterfactual_warp_codes(
+    tokenizer: ImageTokenizer,
+    train: SceneArrays,
+    trajectories: torch.Tensor,
+    camera: tuple[float, float, float],
+    device: torch.device,
+) -> torch.Tensor:
+    """The current frames warped along their counterfactual trajectories, tokenized.
+    Shapes: trajectories [N, k, P, 3] -> [N, k, M]."""
+    parts = []
+    for start in range(0, len(train), 64):
+        sl = slice(start, start + 64)
+        image = train.image[sl, -1].to(device)
+        parts.append(warped_codes(tokenizer, image, trajectories[sl].to(device), camera=camera).cpu())
+    return torch.cat(parts)
+
+
+def _save_atomic(value: dict[str, torch.Tensor], path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(value, tmp)
+    os.replace(tmp, path)
 
 
 def _mix_counterfactuals(
@@ -396,6 +440,9 @@ def _mix_counterfactuals(
         state=batch.state,
         command=batch.command,
         expert=batch.expert,
+        current_image=batch.current_image,
+        warp_codes=None if batch.warp_codes is None else torch.where(
+            use_d[:, None], cf["warp"][src, pick].to(device), batch.warp_codes),
     )
     return mixed, traj
 
@@ -515,7 +562,8 @@ def _train_stage1(
         distributed.barrier()
         tokenizer, tokenizer_source = load_tokenizer(tok_dir, device=device), "trained"
     check_tokenizer_config(tokenizer.config, mc.tokenizer, source=tok_dir)
-    train_tokens = tokenize_arrays(tokenizer, train, privileged_agents=mc.privileged_agents).to(device)
+    train_tokens = tokenize_arrays(tokenizer, train, privileged_agents=mc.privileged_agents,
+                                   warp_camera=mc.future_warp_camera).to(device)
     cf = None
     if config.counterfactuals_per_scene > 0:  # rank 0 renders them into OUT; the others read them
         if main:

@@ -47,6 +47,7 @@ def _tokenizer_config(args: argparse.Namespace):
 
 def _stage1_config(args: argparse.Namespace):
     from explorevla_rl.world_model.config import ModelConfig, Stage1Config
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
     overrides = {
         k: v
@@ -68,11 +69,14 @@ def _stage1_config(args: argparse.Namespace):
     common = dict(resume=args.resume, progress=not args.no_progress,
                   pretrained_tokenizer=not args.train_tokenizer)
     tokenizer = _tokenizer_config(args)
+    warp_camera = SYNTHETIC_CAMERA if args.future_warp else None
     if args.preset == "paper":
         config = Stage1Config.paper(scenes=args.scenes, out=args.out, **common, **overrides)
-        config.model = dataclasses.replace(config.model, privileged_agents=args.privileged_agents)
+        config.model = dataclasses.replace(config.model, privileged_agents=args.privileged_agents,
+                                           future_warp_camera=warp_camera)
         return config
-    model = ModelConfig(tokenizer=tokenizer, privileged_agents=args.privileged_agents)
+    model = ModelConfig(tokenizer=tokenizer, privileged_agents=args.privileged_agents,
+                        future_warp_camera=warp_camera)
     return Stage1Config(scenes=args.scenes, out=args.out, model=model, **common, **overrides)
 
 
@@ -259,6 +263,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--privileged-agents", action="store_true",
                    help="the model also reads the true agents ahead (explorevla_rl.scenes.privileged): a "
                    "diagnosis model that sees what the camera-only policy may miss, not a deployable policy")
+    p.add_argument("--future-warp", action="store_true",
+                   help="the future positions also read the current frame warped to each trajectory's "
+                   "pose at the future frame's time (explorevla_rl.world_model.warp; the synthetic world's "
+                   "camera)")
     p.add_argument("--pretrain-steps", type=int, default=None,
                    help=f"world-model pre-training steps (future-frame tokens; {preset_default})")
     p.add_argument("--sft-steps", type=int, default=None,

@@ -290,6 +290,10 @@ class ModelConfig:
     #: the ego MLP also reads the privileged agent features (`schema.PRIVILEGED_AGENTS_KEY`): a diagnosis
     #: model that knows where the agents ahead are, which a camera-only policy does not
     privileged_agents: bool = False
+    #: the future positions also read the codes of the current frame warped to the trajectory's pose at
+    #: the future frame's time (`explorevla_rl.world_model.warp`), for a camera (hfov deg, forward of the
+    #: rear axle m, height m), e.g. `warp.SYNTHETIC_CAMERA`; None: the trajectory enters as poses only
+    future_warp_camera: tuple[float, float, float] | None = None
 
     @property
     def input_state_dim(self) -> int:
@@ -339,6 +343,18 @@ class ModelConfig:
         if not isinstance(self.privileged_agents, bool):
             raise ValueError(
                 f"ModelConfig.privileged_agents must be True or False, got {self.privileged_agents!r}"
+            )
+        if self.future_warp_camera is not None:
+            camera = self.future_warp_camera
+            if not isinstance(camera, tuple | list) or len(camera) != 3:
+                raise ValueError(
+                    "ModelConfig.future_warp_camera must be None or (hfov deg, forward m, height m), "
+                    f"got {camera!r}"
+                )
+            self.future_warp_camera = (
+                check_number("ModelConfig.future_warp_camera (hfov deg)", camera[0], gt=0, lt=180),
+                check_number("ModelConfig.future_warp_camera (forward m)", camera[1]),
+                check_number("ModelConfig.future_warp_camera (height m)", camera[2], gt=0),
             )
 
     @classmethod

@@ -24,6 +24,7 @@ import torch
 from explorevla_rl import schema
 from explorevla_rl.scenes.privileged import agent_features
 from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.world_model.warp import warped_codes
 
 __all__ = ["SceneArrays", "TokenizedScenes", "load_scene_arrays", "scene_state", "tokenize_arrays"]
 
@@ -125,11 +126,16 @@ def load_scene_arrays(
 
 @dataclass
 class TokenizedScenes:
-    """Integer codes of the frames (the tokenizer's output) plus the non-image inputs.
+    """Integer codes of the frames (the tokenizer's output) plus the non-image inputs, and the current
+    frame itself (what a model with ``ModelConfig.future_warp_camera`` warps for the future).
+
+    ``warp_codes``: the codes of the current frame warped along the trajectory whose future ``future_rgb``
+    holds (the expert's; a counterfactual's once stage 1 swaps it in), cached for a warping model so that a
+    training step does not warp; ``None`` for a model without a warp camera.
 
     Shapes:
         frame_codes [N, T+1, M]; future_rgb [N, M]; future_depth [N, M]; state [N, S]; command [N];
-        expert [N, P, 3]
+        expert [N, P, 3]; current_image uint8 [N, 3, H, W]; warp_codes [N, M] or None
 
     Example:
         >>> from explorevla_rl.scenes.scene import Scene, stack_scenes
@@ -148,25 +154,31 @@ class TokenizedScenes:
     state: torch.Tensor
     command: torch.Tensor
     expert: torch.Tensor
+    current_image: torch.Tensor
+    warp_codes: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.frame_codes.shape[0]
 
     def select(self, rows: torch.Tensor) -> TokenizedScenes:
-        return TokenizedScenes(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return TokenizedScenes(**{k: None if v is None else v[rows] for k, v in values.items()})
 
     def to(self, device: torch.device | str) -> TokenizedScenes:
-        return TokenizedScenes(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return TokenizedScenes(**{k: None if v is None else v.to(device) for k, v in values.items()})
 
 
 @torch.no_grad()
 def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: int = 64,
-                    privileged_agents: bool = False) -> TokenizedScenes:
+                    privileged_agents: bool = False,
+                    warp_camera: tuple[float, float, float] | None = None) -> TokenizedScenes:
     """Run the frozen tokenizer over every frame once. With ``privileged_agents`` the state is the ego
     status followed by the privileged agent features (the input of a ``ModelConfig.privileged_agents``
-    model): ``[N, S + 5]``."""
+    model): ``[N, S + 5]``. With ``warp_camera`` (a model's ``future_warp_camera``) the current frames
+    warped along the expert trajectories are tokenized too (``warp_codes``)."""
     device = next(tokenizer.parameters()).device
-    frames, rgb, depth = [], [], []
+    frames, rgb, depth, warp = [], [], [], []
     for start in range(0, len(arrays), chunk):
         sl = slice(start, start + chunk)
         img = arrays.image[sl].to(device)
@@ -174,6 +186,9 @@ def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: i
         frames.append(tokenizer.encode_rgb(img.flatten(0, 1)).view(n, t, -1).cpu())
         rgb.append(tokenizer.encode_rgb(arrays.future_image[sl].to(device)).cpu())
         depth.append(tokenizer.encode_depth(arrays.future_depth_m[sl].to(device)).cpu())
+        if warp_camera is not None:
+            expert = arrays.expert[sl, None].to(device)  # [n, 1, P, 3]
+            warp.append(warped_codes(tokenizer, img[:, -1], expert, camera=warp_camera)[:, 0].cpu())
     return TokenizedScenes(
         frame_codes=torch.cat(frames),
         future_rgb=torch.cat(rgb),
@@ -182,4 +197,6 @@ def tokenize_arrays(tokenizer: torch.nn.Module, arrays: SceneArrays, *, chunk: i
                if privileged_agents else arrays.state.clone()),
         command=arrays.command.clone(),
         expert=arrays.expert.clone(),
+        current_image=arrays.image[:, -1].clone(),
+        warp_codes=torch.cat(warp) if warp_camera is not None else None,
     )

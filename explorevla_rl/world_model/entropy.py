@@ -74,7 +74,7 @@ def token_entropy(
     if mode not in ("single_pass", "iterative"):
         raise ValueError(f"token_entropy mode must be 'single_pass' or 'iterative', got {mode!r}")
     with _eval_mode(model):
-        prefix = model.prefix(model.frame_codes(image), state, command)
+        prefix = model.scene_prefix(image, state, command)
         return prefix_entropy(
             model, prefix, trajectories, mode=mode, candidate_chunk=candidate_chunk, steps=steps
         )
@@ -101,7 +101,7 @@ def entropy_gain(
         image [B, T+1, 3, H, W], state [B, S], command [B], trajectories [B, G, P, 3] -> [B, G]
     """
     with _eval_mode(model):
-        prefix = model.prefix(model.frame_codes(image), state, command)
+        prefix = model.scene_prefix(image, state, command)
         plan, _ = model.plan_from_prefix(prefix)  # [B, P, 3]
         candidates = torch.cat(
             [plan[:, None].to(trajectories.dtype), trajectories], dim=1
@@ -177,7 +177,7 @@ def decode_future(
         rgb float [B, G, 3, H, W] in [0, 1], depth_m [B, G, H, W]
     """
     with _eval_mode(model):
-        prefix = model.prefix(model.frame_codes(image), state, command)
+        prefix = model.scene_prefix(image, state, command)
         rgb_codes, depth_codes, _ = _iterative_entropy(model, prefix, trajectories, steps=steps)
         B, G, M = rgb_codes.shape
         rgb = model.tokenizer.decode_rgb(rgb_codes.reshape(B * G, M))

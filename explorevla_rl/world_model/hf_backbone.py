@@ -198,6 +198,10 @@ class HFPrefix:
     def batch_size(self) -> int:
         return self.key_padding.shape[0]
 
+    def select(self, rows: torch.Tensor) -> HFPrefix:
+        """The prefix of the scenes ``rows`` (int64 [R]) only."""
+        return HFPrefix(kv=[(k[rows], v[rows]) for k, v in self.kv], key_padding=self.key_padding[rows])
+
 
 def _cache_tensors(cache: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(keys, values) of each layer of a transformers ``DynamicCache`` (4.5x ``layers`` and 5.x)."""
@@ -404,6 +408,13 @@ class HFUnifiedModel(nn.Module):
         """Gaussian trajectory head on the plan queries. Shapes: -> loc, log_std [B, P, 3]."""
         queries = self.plan_queries.to(self._dtype).expand(prefix.batch_size, -1, -1)  # [B, P, D]
         return self._gaussian(self._suffix(prefix, queries, self.plan_layout))
+
+    #: an HF backbone reads the trajectory as poses only (no warped current frame)
+    warps_future = False
+
+    def scene_prefix(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> HFPrefix:
+        """`prefix` of the observation. Shapes: image uint8 [B, T+1, 3, H, W], ... -> HFPrefix."""
+        return self.prefix(self.frame_codes(image), state, command)
 
     def plan(
         self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor

@@ -14,6 +14,11 @@ positions, so `prefix` computes its keys/values once per scene and both heads re
   embeddings or the mask token, and two linear heads give the code logits (no shift, as in Show-o).
   The G candidates of a scene run as G suffixes over the one shared prefix.
 
+With ``ModelConfig.future_warp_camera`` the future positions also read the codes of the current frame
+warped to each trajectory's pose at the future frame's time (`explorevla_rl.world_model.warp`): a motion
+prior that says where the view moves, so that the model can copy what stays in sight and imagine what
+comes into it. The prefix then carries the current frame (``model.scene_prefix``).
+
 The image tokenizer is held frozen inside the model (``model.tokenizer``).
 
 Example:
@@ -45,6 +50,7 @@ from explorevla_rl.world_model.attention import DrivingLayouts, SequenceLayout
 from explorevla_rl.world_model.config import ModelConfig
 from explorevla_rl.world_model.layers import KV, Block, fourier_features
 from explorevla_rl.world_model.tokenizer import ImageTokenizer
+from explorevla_rl.world_model.warp import warped_codes
 
 __all__ = ["LORA_TARGET_MODULES", "Prefix", "UnifiedModel", "command_text_vocabulary"]
 
@@ -60,10 +66,11 @@ def command_text_vocabulary() -> list[str]:
 
 @dataclass
 class Prefix:
-    """Keys/values of the shared prefix ``[text | ego | frames]`` for each layer, and its padding.
+    """Keys/values of the shared prefix ``[text | ego | frames]`` for each layer, and its padding; the
+    current frame itself where the model warps it for the future (``ModelConfig.future_warp_camera``).
 
     Shapes:
-        kv: per layer (k, v) [B, H, Lp, D/H]; key_padding bool [B, Lp]
+        kv: per layer (k, v) [B, H, Lp, D/H]; key_padding bool [B, Lp]; current_image uint8 [B, 3, H, W]
 
     Example:
         >>> from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
@@ -78,6 +85,7 @@ class Prefix:
 
     kv: list[KV]
     key_padding: torch.Tensor
+    current_image: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -86,7 +94,14 @@ class Prefix:
     def repeat_interleave(self, repeats: int) -> Prefix:
         """Each scene's prefix repeated for its ``repeats`` candidates (rows b*G .. b*G+G-1)."""
         kv = [(k.repeat_interleave(repeats, 0), v.repeat_interleave(repeats, 0)) for k, v in self.kv]
-        return Prefix(kv=kv, key_padding=self.key_padding.repeat_interleave(repeats, 0))
+        image = None if self.current_image is None else self.current_image.repeat_interleave(repeats, 0)
+        return Prefix(kv=kv, key_padding=self.key_padding.repeat_interleave(repeats, 0), current_image=image)
+
+    def select(self, rows: torch.Tensor) -> Prefix:
+        """The prefix of the scenes ``rows`` (int64 [R]) only."""
+        image = None if self.current_image is None else self.current_image[rows]
+        return Prefix(kv=[(k[rows], v[rows]) for k, v in self.kv], key_padding=self.key_padding[rows],
+                      current_image=image)
 
 
 class UnifiedModel(nn.Module):
@@ -158,6 +173,8 @@ class UnifiedModel(nn.Module):
         self.norm = nn.LayerNorm(D)
         self.rgb_head = nn.Linear(D, K)
         self.depth_head = nn.Linear(D, K)
+        # the warped current frame's codes, added at the future RGB and depth positions
+        self.warp_embed = nn.Embedding(K, D) if config.future_warp_camera is not None else None
         self.traj_head = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 6))
         self.register_buffer("pose_scale", torch.tensor(config.pose_scale), persistent=False)
         # the ego status enters as it is; privileged agent features are brought to order 1
@@ -207,14 +224,78 @@ class UnifiedModel(nn.Module):
     def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:
         schema.check_state_command(state, command, n=n, state_dim=self.config.input_state_dim)
 
+    def warp_codes(self, current_image: torch.Tensor, trajectories: torch.Tensor) -> torch.Tensor:
+        """Codes of the current frame warped to each trajectory's pose at the future frame's time
+        (`explorevla_rl.world_model.warp.warped_codes` with this model's tokenizer and camera).
+
+        Shapes:
+            current_image uint8 [B, 3, H, W], trajectories [B, G, P, 3] -> int64 [B, G, M]
+        """
+        camera = self.config.future_warp_camera
+        if camera is None:
+            raise ValueError("warp_codes needs ModelConfig.future_warp_camera (this model has none)")
+        h, w = self.config.tokenizer.image_hw
+        schema.check_shape(current_image, (trajectories.shape[0], 3, h, w), key="current_image",
+                           dtype=torch.uint8,
+                           hint="the current frame of each scene, uint8, at TokenizerConfig.image_hw")
+        return warped_codes(self.tokenizer, current_image, trajectories, camera=camera)
+
+    def _warp_embedding(
+        self, current_image: torch.Tensor | None, trajectories: torch.Tensor, codes: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """``warp_embed`` of the warp codes (``codes`` where given, else `warp_codes`) for the future
+        positions, or None without a warp camera.
+
+        Shapes:
+            current_image uint8 [B, 3, H, W], trajectories [B, G, P, 3], codes int64 [B, G, M] -> [B*G, M, D]
+        """
+        if self.warp_embed is None:
+            return None
+        if codes is None:
+            if current_image is None:
+                raise ValueError(
+                    "this model warps the current frame for the future (ModelConfig.future_warp_camera), "
+                    "but its prefix has no current_image: build it with model.scene_prefix(image, state, "
+                    "command) or model.prefix(..., current_image=image[:, -1])"
+                )
+            codes = self.warp_codes(current_image, trajectories)
+        B, G = trajectories.shape[:2]
+        schema.check_shape(codes, (B, G, self.tokens_per_frame), key="warp_codes",
+                           hint="one frame of codes per candidate trajectory")
+        return self.warp_embed(codes.flatten(0, 1))
+
     def embed_trajectory(self, trajectories: torch.Tensor) -> torch.Tensor:
         """Shapes: [..., P, 3] (x m, y m, heading rad) -> [..., P, D]."""
         x = trajectories.to(self.pos_embed.dtype) / self.pose_scale
         return self.traj_mlp(fourier_features(x, num_frequencies=4))
 
     # ---- prefix ---------------------------------------------------------------------------------
-    def prefix(self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> Prefix:
+    @property
+    def warps_future(self) -> bool:
+        """Whether the future positions read the warped current frame (``ModelConfig.future_warp_camera``)."""
+        return self.warp_embed is not None
+
+    def scene_prefix(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> Prefix:
+        """`prefix` of the observation: its frames tokenized, its current frame kept for the warp.
+
+        Shapes:
+            image uint8 [B, T+1, 3, H, W], state [B, S], command int64 [B] -> Prefix
+        """
+        current = image[:, -1] if self.warps_future else None
+        return self.prefix(self.frame_codes(image), state, command, current_image=current)
+
+    def prefix(
+        self,
+        frame_codes: torch.Tensor,
+        state: torch.Tensor,
+        command: torch.Tensor,
+        *,
+        current_image: torch.Tensor | None = None,
+    ) -> Prefix:
         """Run ``[text | ego | frames]`` once and keep each layer's keys/values.
+
+        ``current_image`` (uint8 [B, 3, H, W], the last frame) is kept for a model that warps it for the
+        future (``ModelConfig.future_warp_camera``); planning does not need it.
 
         Shapes:
             frame_codes int64 [B, T+1, M], state [B, S], command int64 [B] -> Prefix (Lp positions)
@@ -241,7 +322,7 @@ class UnifiedModel(nn.Module):
         for block in self.blocks:
             x, layer_kv = block(x, mask=mask)
             kv.append(layer_kv)
-        return Prefix(kv=kv, key_padding=key_padding)
+        return Prefix(kv=kv, key_padding=key_padding, current_image=current_image)
 
     def _suffix(self, prefix: Prefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
         """Run suffix embeddings ``x [R, Ls, D]`` (R = a multiple of the prefix batch) over the prefix."""
@@ -274,11 +355,16 @@ class UnifiedModel(nn.Module):
         trajectories: torch.Tensor,
         rgb_codes: torch.Tensor | None = None,
         depth_codes: torch.Tensor | None = None,
+        *,
+        warp_codes: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Code logits of the future frames for each candidate trajectory.
 
         ``rgb_codes``/``depth_codes`` int64 [B, G, M] are the (partly masked, ``mask_id`` = K) inputs at the
-        future positions; ``None`` masks them all (the single-pass entropy setting).
+        future positions; ``None`` masks them all (the single-pass entropy setting). A model with a warp
+        camera adds the embedding of each trajectory's `warp_codes` at both frames' positions (computed
+        from ``prefix.current_image``, or ``warp_codes`` int64 [B, G, M] where given, e.g. cached by
+        stage 1).
 
         Shapes:
             trajectories [B, G, P, 3] -> rgb_logits, depth_logits [B, G, M, K]
@@ -307,6 +393,9 @@ class UnifiedModel(nn.Module):
             ],
             dim=1,
         )  # [B*G, P+2M, D]
+        warp = self._warp_embedding(prefix.current_image, trajectories, warp_codes)  # [B*G, M, D] or None
+        if warp is not None:
+            x = x + torch.cat([torch.zeros_like(x[:, :P]), warp, warp], dim=1)
         h = self._suffix(prefix, x, self.layout)  # [B*G, P+2M, D]
         rgb = self.rgb_head(h[:, P : P + M]).view(B, G, M, -1)
         depth = self.depth_head(h[:, P + M :]).view(B, G, M, -1)
@@ -328,8 +417,7 @@ class UnifiedModel(nn.Module):
             image [B, T+1, 3, H, W], state [B, S], command [B], trajectories [B, G, P, 3] ->
             rgb_logits, depth_logits [B, G, M, K]
         """
-        prefix = self.prefix(self.frame_codes(image), state, command)
-        return self.future_logits_from_prefix(prefix, trajectories)
+        return self.future_logits_from_prefix(self.scene_prefix(image, state, command), trajectories)
 
     def full_sequence_logits(
         self,
@@ -337,10 +425,13 @@ class UnifiedModel(nn.Module):
         state: torch.Tensor,
         command: torch.Tensor,
         trajectories: torch.Tensor,
+        *,
+        current_image: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reference path without prefix sharing: one full forward per row (all future tokens masked).
 
-        Used to check the prefix-shared path and as the benchmark's baseline.
+        Used to check the prefix-shared path and as the benchmark's baseline; ``current_image`` as in
+        `prefix`.
 
         Shapes:
             frame_codes [R, T+1, M], state [R, S], command [R], trajectories [R, P, 3] -> [R, M, K] x 2
@@ -360,6 +451,10 @@ class UnifiedModel(nn.Module):
             ],
             dim=1,
         )  # [R, L, D]
+        warp = self._warp_embedding(current_image, trajectories[:, None], None)  # [R, M, D] or None
+        if warp is not None:
+            start = self.layout.offset("trajectory") + P
+            x = x + torch.cat([torch.zeros_like(x[:, :start]), warp, warp], dim=1)
         x = x + self.pos_embed
         key_padding = torch.zeros(R, self.layout.length, dtype=torch.bool, device=x.device)
         key_padding[:, : self.config.text_len] = text_ids == 0

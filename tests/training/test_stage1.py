@@ -303,3 +303,51 @@ def test_an_edited_model_file_is_refused_on_resume(tmp_path):
     (out / "model.safetensors").write_bytes(bytes(data))
     with pytest.raises(ValueError, match=r"changed since the manifest: model\.safetensors \("):
         train_stage1(_config(tmp_path, sft_steps=4, resume=True), train_arrays=train, test_arrays=test)
+
+
+def test_the_cached_warp_codes_give_the_loss_of_warping_in_the_step():
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
+
+    torch.manual_seed(0)
+    model = UnifiedModel(tiny_config(future_warp_camera=SYNTHETIC_CAMERA))
+    arrays = tiny_arrays(6)
+    cached = tokenize_arrays(model.tokenizer, arrays, warp_camera=SYNTHETIC_CAMERA)
+    assert cached.warp_codes.shape == (6, model.tokens_per_frame)
+    assert torch.equal(cached.warp_codes, model.warp_codes(arrays.image[:, -1], arrays.expert[:, None])[:, 0])
+    on_the_fly = dataclasses.replace(cached, warp_codes=None)  # the model warps cached.current_image
+    loss = stage1_loss(model, cached, train_trajectory=True, generator=torch.Generator().manual_seed(0))
+    again = stage1_loss(model, on_the_fly, train_trajectory=True, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(loss["loss"], again["loss"])
+    # another current frame changes the loss: the rows read their own frame
+    other = dataclasses.replace(on_the_fly, current_image=on_the_fly.current_image.flip(0))
+    moved = stage1_loss(model, other, train_trajectory=True, generator=torch.Generator().manual_seed(0))
+    assert float(moved["loss"].detach()) != float(loss["loss"].detach())
+
+
+@pytest.mark.filterwarnings("ignore:calibration gave high bound")
+def test_stage1_trains_a_warp_model_and_caches_the_counterfactuals_warps(tmp_path, monkeypatch):
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA, warped_codes
+
+    def fake_render(scenes, trajectories):
+        n, k = trajectories.shape[:2]
+        g = torch.Generator().manual_seed(5)
+        return (torch.randint(0, 256, (n, k, 3, 16, 32), generator=g, dtype=torch.uint8),
+                torch.rand(n, k, 16, 32, generator=g) * 30 + 1)
+
+    monkeypatch.setattr(stage1_module, "render_counterfactuals", fake_render)
+    train, test = tiny_arrays(8, seed=0), tiny_arrays(4, seed=1)
+    config = _config(tmp_path, model=tiny_config(future_warp_camera=SYNTHETIC_CAMERA),
+                     counterfactuals_per_scene=2, counterfactual_max_shift_m=2.0)
+    out = train_stage1(config, train_arrays=train, test_arrays=test, train_scenes=[None] * 8)
+    model, _ = load_checkpoint(out)
+    assert model.warps_future and read_extra(out)["complete"]
+    cf = torch.load(out / stage1_module.COUNTERFACTUALS, weights_only=True)
+    assert cf["warp"].shape == (8, 2, model.tokens_per_frame)
+    expected = warped_codes(model.tokenizer, train.image[:, -1], cf["trajectory"], camera=SYNTHETIC_CAMERA)
+    assert torch.equal(cf["warp"], expected)
+    # a cache written without the warps (by a model without a camera) gets them on resume
+    torch.save({k: v for k, v in cf.items() if k != "warp"}, out / stage1_module.COUNTERFACTUALS)
+    train_stage1(dataclasses.replace(config, sft_steps=4, resume=True), train_arrays=train,
+                 test_arrays=test, train_scenes=[None] * 8)
+    again = torch.load(out / stage1_module.COUNTERFACTUALS, weights_only=True)
+    assert torch.equal(again["warp"], expected)

@@ -151,3 +151,19 @@ def test_a_changed_weight_byte_is_refused_by_the_recorded_hash(tiny_model, tmp_p
     weights.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=r"model.safetensors is not the file .*config.json was written with"):
         load_checkpoint(path)
+
+
+def test_a_warp_model_round_trips_with_its_camera(tmp_path):
+    from explorevla_rl.world_model.model import UnifiedModel
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
+
+    from .conftest import tiny_config
+
+    model = UnifiedModel(tiny_config(future_warp_camera=list(SYNTHETIC_CAMERA))).eval()
+    assert model.config.future_warp_camera == SYNTHETIC_CAMERA  # a list (as in JSON) becomes the tuple
+    save_checkpoint(tmp_path / "ckpt", model, EntropyNormalizer())
+    loaded, _ = load_checkpoint(tmp_path / "ckpt")
+    image, state, command, traj = tiny_inputs()
+    assert loaded.config.future_warp_camera == SYNTHETIC_CAMERA
+    assert torch.equal(token_entropy(model, image, state, command, traj),
+                       token_entropy(loaded, image, state, command, traj))

@@ -39,7 +39,11 @@ def test_stage1_config_from_arguments(tmp_path):
     )
     cfg = _stage1_config(args)
     assert cfg.sft_steps == 7 and cfg.counterfactuals_per_scene == 2 and cfg.lr == 1e-3
-    assert cfg.counterfactual_change_weight == 4.0
+    assert cfg.counterfactual_change_weight == 4.0 and cfg.model.future_warp_camera is None
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
+
+    warp = _stage1_config(parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--future-warp"]))
+    assert warp.model.future_warp_camera == SYNTHETIC_CAMERA
     paper = _stage1_config(
         parser.parse_args(["train-stage1", "--scenes", "d", "--out", "c", "--preset", "paper"])
     )

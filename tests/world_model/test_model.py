@@ -71,3 +71,60 @@ def test_peft_lora_wraps_the_model(tiny_model):
     with torch.no_grad():
         out = peft_model.base_model.model.plan(image, state, command)[0]
     assert torch.allclose(ref, out, atol=1e-6)  # LoRA B = 0 at init
+
+
+def _warp_model() -> UnifiedModel:
+    from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
+
+    torch.manual_seed(0)
+    return UnifiedModel(tiny_config(future_warp_camera=SYNTHETIC_CAMERA)).eval()
+
+
+def test_a_warp_model_reads_the_current_frame_warped_to_the_trajectory():
+    model = _warp_model()
+    image, state, command, traj = tiny_inputs(B=2, G=4)
+    with torch.no_grad():
+        # standing still at the future frame's time: the warp is the current frame itself
+        still = torch.zeros(2, 1, 8, 3)
+        assert torch.equal(model.warp_codes(image[:, -1], still)[:, 0], model.frame_codes(image)[:, -1])
+        rgb, depth = model.future_logits(image, state, command, traj)
+        codes = model.frame_codes(image).repeat_interleave(4, 0)
+        rgb_ref, depth_ref = model.full_sequence_logits(
+            codes, state.repeat_interleave(4, 0), command.repeat_interleave(4, 0), traj.flatten(0, 1),
+            current_image=image[:, -1].repeat_interleave(4, 0),
+        )
+        assert torch.allclose(rgb.flatten(0, 1), rgb_ref, atol=1e-5)
+        assert torch.allclose(depth.flatten(0, 1), depth_ref, atol=1e-5)
+        # the warp embedding enters: zeroing it changes the logits, and only those of the future frames
+        model.warp_embed.weight.zero_()
+        rgb_off, _ = model.future_logits(image, state, command, traj)
+    assert not torch.allclose(rgb, rgb_off)
+    assert model.warps_future and not UnifiedModel(tiny_config()).warps_future
+
+
+def test_a_warp_model_without_the_current_frame_says_how_to_give_it():
+    model = _warp_model()
+    image, state, command, traj = tiny_inputs(B=2, G=2)
+    prefix = model.prefix(model.frame_codes(image), state, command)
+    with pytest.raises(ValueError, match=r"no current_image: build it with model.scene_prefix"):
+        model.future_logits_from_prefix(prefix, traj)
+    with pytest.raises(ValueError, match="current_image"):
+        model.warp_codes(image[:, -1, :, :8], traj)  # wrong size
+    with pytest.raises(ValueError, match=r"needs ModelConfig\.future_warp_camera"):
+        UnifiedModel(tiny_config()).warp_codes(image[:, -1], traj)
+    loc, _ = model.plan_from_prefix(prefix)  # planning does not need it
+    assert loc.shape == (2, 8, 3)
+
+
+@pytest.mark.parametrize(
+    ("camera", "match"),
+    [
+        ((64.0, 1.6), r"future_warp_camera must be None or \(hfov deg, forward m, height m\)"),
+        ((200.0, 1.6, 1.6), r"future_warp_camera \(hfov deg\)"),
+        ((64.0, 1.6, -1.0), r"future_warp_camera \(height m\)"),
+        ((64.0, "ahead", 1.6), r"future_warp_camera \(forward m\)"),
+    ],
+)
+def test_a_bad_warp_camera_is_named(camera, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_config(future_warp_camera=camera)
