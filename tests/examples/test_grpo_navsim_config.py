@@ -6,6 +6,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl.world_model.config import TokenizerConfig
+from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -24,9 +25,11 @@ def test_the_main_job_passes_tokenizer_and_counterfactual_flags_to_stage1(monkey
     default = job.stage1_config(job.parse_args([]), tmp_path / "scenes", tmp_path / "s1", device=cpu)
     assert default.model.tokenizer == TokenizerConfig() and default.pretrained_tokenizer
     assert default.counterfactuals_per_scene == 0 and default.counterfactual_max_shift_m == 0.0
+    assert default.model.future_warp_camera is None
     args = job.parse_args(["--tokenizer-preset", "fine", "--train-tokenizer", "--counterfactuals", "16",
-                           "--counterfactual-shift-m", "2", "--pretrain-steps", "1800"])
+                           "--counterfactual-shift-m", "2", "--pretrain-steps", "1800", "--future-warp"])
     cfg = job.stage1_config(args, tmp_path / "scenes", tmp_path / "s1", device=cpu)
     assert cfg.model.tokenizer == TokenizerConfig.fine() and not cfg.pretrained_tokenizer
+    assert cfg.model.future_warp_camera == SYNTHETIC_CAMERA
     settings = (cfg.counterfactuals_per_scene, cfg.counterfactual_max_shift_m, cfg.pretrain_steps)
     assert settings == (16, 2.0, 1800)
