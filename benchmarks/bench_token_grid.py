@@ -50,6 +50,7 @@ def _workloads(tok: TokenizerConfig, heads: int):
         state=torch.randn(R, 8, generator=g),
         command=torch.randint(0, 4, (R,), generator=g),
         expert=torch.randn(R, 8, 3, generator=g),
+        current_image=torch.randint(0, 256, (R, 3, h, w), generator=g, dtype=torch.uint8),
     )
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     image = torch.randint(0, 256, (4, 2, 3, h, w), generator=g, dtype=torch.uint8)

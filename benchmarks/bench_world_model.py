@@ -8,7 +8,10 @@ Run: ``OMP_NUM_THREADS=2 PYTHONPATH=. python benchmarks/bench_world_model.py [--
    (c) one batched full-sequence forward of all 64 rows (no sharing);
    the ratios b/a and c/a are printed (all three give the same numbers; checked here).
 2. one stage-1 training step (batch 16, SFT: image + trajectory loss), with the top operators by self
-   CPU time (what dominates).
+   CPU time (what dominates);
+3. what the warped current frame costs the bonus (``ModelConfig.future_warp_camera``): `token_entropy`
+   of the main job's tiny transformer with the fine tokenizer, without and with the warp, and the warp
+   and its tokenization alone (`UnifiedModel.warp_codes`), for the same B x G candidates.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ import torch
 
 from explorevla_rl.training.stage1 import stage1_loss
 from explorevla_rl.world_model import functional as WF
-from explorevla_rl.world_model.config import ModelConfig
+from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.data import TokenizedScenes
 from explorevla_rl.world_model.entropy import token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
 
 def _time(fn, repeats: int) -> float:
@@ -109,6 +113,7 @@ def main() -> None:
         state=torch.randn(R, cfg.state_dim, device=device),
         command=torch.randint(0, 4, (R,), device=device),
         expert=torch.randn(R, cfg.num_poses, 3, device=device),
+        current_image=torch.randint(0, 256, (R, 3, h, w), dtype=torch.uint8, device=device),
     )
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
 
@@ -123,6 +128,30 @@ def main() -> None:
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
         step()
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
+    _warp_cost(args, device, B, G)
+
+
+def _warp_cost(args: argparse.Namespace, device: torch.device, B: int, G: int) -> None:
+    """Section 3: the bonus of the fine-tokenizer tiny model without and with the warp."""
+    fine = TokenizerConfig.fine()
+    plain = UnifiedModel(ModelConfig(tokenizer=fine, dim=64, num_layers=2, num_heads=4)).to(device).eval()
+    warping = UnifiedModel(ModelConfig(tokenizer=fine, dim=64, num_layers=2, num_heads=4,
+                                       future_warp_camera=SYNTHETIC_CAMERA)).to(device).eval()
+    h, w = fine.image_hw
+    image = torch.randint(0, 256, (B, plain.config.num_frames, 3, h, w), dtype=torch.uint8, device=device)
+    state = torch.randn(B, plain.config.state_dim, device=device)
+    command = torch.randint(0, 4, (B,), device=device)
+    traj = torch.randn(B, G, plain.config.num_poses, 3, device=device) * torch.tensor([8.0, 1.0, 0.1])
+    with torch.no_grad():
+        t_plain = _time(lambda: token_entropy(plain, image, state, command, traj), args.repeats)
+        t_warp = _time(lambda: token_entropy(warping, image, state, command, traj), args.repeats)
+        t_codes = _time(lambda: warping.warp_codes(image[:, -1], traj), args.repeats)
+    print(
+        f"bonus B={B} x G={G}, fine tokenizer (M={fine.tokens_per_frame}, K={fine.codebook_size}), d=64, "
+        f"2 layers: without the warp {t_plain * 1e3:.1f} ms | with it {t_warp * 1e3:.1f} ms "
+        f"(x{t_warp / t_plain:.2f}) | the warp and its tokenization alone {t_codes * 1e3:.1f} ms "
+        f"({t_codes / (B * G) * 1e3:.2f} ms a candidate)"
+    )
 
 
 if __name__ == "__main__":

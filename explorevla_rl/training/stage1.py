@@ -99,7 +99,7 @@ TRAINER_STATE = TRAINER_MANIFEST
 COUNTERFACTUALS = "counterfactuals.pt"
 
 
-def batch_prefix(model: UnifiedModel, batch: TokenizedScenes) -> Prefix:
+def _batch_prefix(model: UnifiedModel, batch: TokenizedScenes) -> Prefix:
     """``model.prefix`` of a batch, with its current frame for a model that warps it for the future."""
     if model.warps_future:
         return model.prefix(batch.frame_codes, batch.state, batch.command, current_image=batch.current_image)
@@ -162,7 +162,7 @@ def stage1_loss(
         if world_size > 1:
             start, stop = shard_bounds(R, rank=rank, world_size=world_size, what="stage-1 batch rows")
             batch = batch.select(torch.arange(start, stop, device=device))
-        prefix = batch_prefix(model, batch)
+        prefix = _batch_prefix(model, batch)
         out = _trajectory_loss(model, prefix, batch, traj_loss_weight=traj_loss_weight, l1_weight=l1_weight)
         out["loss"] = out.pop("traj_loss")
         return out
@@ -185,7 +185,7 @@ def stage1_loss(
         weight_rgb, weight_depth = weight_rgb[start:stop], weight_depth[start:stop]
         imaged = imaged[start:stop]
         world_trajectory = None if world_trajectory is None else world_trajectory[start:stop]
-    prefix = batch_prefix(model, batch)
+    prefix = _batch_prefix(model, batch)
     rows = imaged.nonzero()[:, 0]  # this share's rows with the image loss
     trajectory = batch.expert if world_trajectory is None else world_trajectory
     warp_codes = batch.warp_codes  # [R, M], cached along ``trajectory``, or None
@@ -294,7 +294,7 @@ def calibrate_normalizer(
     for start in range(0, n, chunk):
         rows = torch.arange(start, min(start + chunk, n))
         part = data.select(rows)
-        prefix = batch_prefix(model, part)
+        prefix = _batch_prefix(model, part)
         plan, _ = model.plan_from_prefix(prefix)  # [R, P, 3]
         cand = torch.cat([plan[:, None], candidates[rows].to(plan.device)], dim=1)  # [R, 4, P, 3]
         h_part = prefix_entropy(model, prefix, cand).cpu()
@@ -329,7 +329,7 @@ def evaluate_stage1(model: UnifiedModel, data: TokenizedScenes, *, chunk: int = 
     ce, acc, ade, n = 0.0, 0.0, 0.0, 0
     for start in range(0, len(data), chunk):
         part = data.select(torch.arange(start, min(start + chunk, len(data))))
-        prefix = batch_prefix(model, part)
+        prefix = _batch_prefix(model, part)
         rgb, depth = model.future_logits_from_prefix(prefix, part.expert[:, None])
         logits = torch.cat([rgb[:, 0], depth[:, 0]], dim=1)  # [R, 2M, K]
         target = torch.cat([part.future_rgb, part.future_depth], dim=1)
