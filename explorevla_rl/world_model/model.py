@@ -330,7 +330,9 @@ class UnifiedModel(nn.Module):
         B, Lp = prefix.batch_size, self.prefix_layout.length
         if R % B:
             raise ValueError(f"{R} suffix rows cannot share a prefix of {B} scenes")
-        shared = prefix.repeat_interleave(R // B) if R != B else prefix
+        shared = prefix
+        if R != B:  # the keys and values only: the suffix does not read the current frame
+            shared = Prefix(kv=prefix.kv, key_padding=prefix.key_padding).repeat_interleave(R // B)
         x = x + self.pos_embed[Lp : Lp + Ls]
         padding = torch.cat([shared.key_padding, shared.key_padding.new_zeros(R, Ls)], dim=1)  # [R, Lp+Ls]
         mask = layout.additive_mask(key_padding=padding, rows=slice(Lp, Lp + Ls), device=x.device)
