@@ -35,6 +35,11 @@ from typing import Any
 from explorevla_rl import defaults, schema
 from explorevla_rl.validation import check_number
 
+#: the planner's defaults, shared by both backbones (`ModelConfig`, `hf_backbone.BackboneConfig`): the
+#: scales that bring a pose (x m, y m, heading rad) to order 1, and the clamp of its log-std head
+POSE_SCALE: tuple[float, float, float] = (20.0, 5.0, 0.5)
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
 __all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config"]
 
 
@@ -284,9 +289,9 @@ class ModelConfig:
     joint_future_block: bool = False
     attn_implementation: str = "sdpa"
     #: scales that bring trajectory coordinates (x m, y m, heading rad) to order 1
-    pose_scale: tuple[float, float, float] = (20.0, 5.0, 0.5)
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
+    pose_scale: tuple[float, float, float] = POSE_SCALE
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
     #: the ego MLP also reads the privileged agent features (`schema.PRIVILEGED_AGENTS_KEY`): a diagnosis
     #: model that knows where the agents ahead are, which a camera-only policy does not
     privileged_agents: bool = False

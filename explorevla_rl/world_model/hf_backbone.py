@@ -55,6 +55,7 @@ from torch import nn
 
 from explorevla_rl import defaults, schema
 from explorevla_rl.world_model.attention import DrivingLayouts, SequenceLayout
+from explorevla_rl.world_model.config import LOG_STD_MAX, LOG_STD_MIN, POSE_SCALE
 from explorevla_rl.world_model.layers import fourier_features
 
 __all__ = [
@@ -95,9 +96,9 @@ class BackboneConfig:
     state_dim: int = schema.STATE_DIM
     num_poses: int = schema.NUM_POSES
     joint_future_block: bool = False
-    pose_scale: tuple[float, float, float] = (20.0, 5.0, 0.5)
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
+    pose_scale: tuple[float, float, float] = POSE_SCALE
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
 
     def __post_init__(self) -> None:
         self.command_token_ids = tuple(tuple(int(i) for i in ids) for ids in self.command_token_ids)

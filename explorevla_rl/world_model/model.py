@@ -64,6 +64,18 @@ def command_text_vocabulary() -> list[str]:
     return [_PAD, _BOS, *words]
 
 
+def _add_warp(x: torch.Tensor, warp: torch.Tensor | None, *, future_start: int) -> torch.Tensor:
+    """``x`` with the warp embedding added at both future frames' positions (RGB, then depth), which
+    follow ``future_start`` and end the sequence; ``x`` itself where there is no warp.
+
+    Shapes:
+        x [R, L, D], warp [R, M, D] with L = future_start + 2M -> [R, L, D]
+    """
+    if warp is None:
+        return x
+    return torch.cat([x[:, :future_start], x[:, future_start:] + warp.repeat(1, 2, 1)], dim=1)
+
+
 @dataclass
 class Prefix:
     """Keys/values of the shared prefix ``[text | ego | frames]`` for each layer, and its padding; the
@@ -396,8 +408,7 @@ class UnifiedModel(nn.Module):
             dim=1,
         )  # [B*G, P+2M, D]
         warp = self._warp_embedding(prefix.current_image, trajectories, warp_codes)  # [B*G, M, D] or None
-        if warp is not None:
-            x = x + torch.cat([torch.zeros_like(x[:, :P]), warp, warp], dim=1)
+        x = _add_warp(x, warp, future_start=P)
         h = self._suffix(prefix, x, self.layout)  # [B*G, P+2M, D]
         rgb = self.rgb_head(h[:, P : P + M]).view(B, G, M, -1)
         depth = self.depth_head(h[:, P + M :]).view(B, G, M, -1)
@@ -454,9 +465,7 @@ class UnifiedModel(nn.Module):
             dim=1,
         )  # [R, L, D]
         warp = self._warp_embedding(current_image, trajectories[:, None], None)  # [R, M, D] or None
-        if warp is not None:
-            start = self.layout.offset("trajectory") + P
-            x = x + torch.cat([torch.zeros_like(x[:, :start]), warp, warp], dim=1)
+        x = _add_warp(x, warp, future_start=self.layout.offset("trajectory") + P)
         x = x + self.pos_embed
         key_padding = torch.zeros(R, self.layout.length, dtype=torch.bool, device=x.device)
         key_padding[:, : self.config.text_len] = text_ids == 0
