@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.model import UnifiedModel, _add_warp
 
 from .conftest import tiny_config, tiny_inputs
 
@@ -128,3 +128,13 @@ def test_a_warp_model_without_the_current_frame_says_how_to_give_it():
 def test_a_bad_warp_camera_is_named(camera, match):
     with pytest.raises(ValueError, match=match):
         tiny_config(future_warp_camera=camera)
+
+
+def test_the_warp_embedding_is_added_at_both_future_frames_only():
+    x = torch.zeros(2, 3 + 2 * 4, 5)  # [R, L, D]: 3 positions before the future, then RGB M = 4, depth M = 4
+    warp = torch.arange(2 * 4 * 5, dtype=torch.float32).view(2, 4, 5)  # [R, M, D]
+    out = _add_warp(x, warp, future_start=3)
+    assert torch.equal(out[:, :3], x[:, :3])
+    assert torch.equal(out[:, 3:7], warp)  # the future RGB positions
+    assert torch.equal(out[:, 7:], warp)  # the future depth positions
+    assert _add_warp(x, None, future_start=3) is x
