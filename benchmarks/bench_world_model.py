@@ -141,7 +141,8 @@ def _warp_cost(args: argparse.Namespace, device: torch.device, B: int, G: int) -
     image = torch.randint(0, 256, (B, plain.config.num_frames, 3, h, w), dtype=torch.uint8, device=device)
     state = torch.randn(B, plain.config.state_dim, device=device)
     command = torch.randint(0, 4, (B,), device=device)
-    traj = torch.randn(B, G, plain.config.num_poses, 3, device=device) * torch.tensor([8.0, 1.0, 0.1])
+    spread = torch.tensor([8.0, 1.0, 0.1], device=device)  # x m, y m, heading rad
+    traj = torch.randn(B, G, plain.config.num_poses, 3, device=device) * spread
     with torch.no_grad():
         t_plain = _time(lambda: token_entropy(plain, image, state, command, traj), args.repeats)
         t_warp = _time(lambda: token_entropy(warping, image, state, command, traj), args.repeats)

@@ -26,6 +26,7 @@ import torch
 
 from explorevla_rl.scenes import SceneDataset
 from explorevla_rl.scenes.synthetic.render import render_future
+from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.evaluation import COUNTERFACTUALS, counterfactual_set
 from explorevla_rl.world_model.warp import FUTURE_POSE_INDEX, SYNTHETIC_CAMERA, ground_plane_warp
 
@@ -33,10 +34,6 @@ from explorevla_rl.world_model.warp import FUTURE_POSE_INDEX, SYNTHETIC_CAMERA, 
 def _mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Per-image mean squared error of images in [0, 1]. Shapes: [N, 3, H, W] x 2 -> [N]."""
     return ((a - b) ** 2).flatten(1).mean(1)
-
-
-def _psnr_db(mse: torch.Tensor) -> float:
-    return float((10 * torch.log10(1.0 / mse.clamp_min(1e-12))).mean())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,8 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     expert = batch.expert_poses.double()  # [N, P, 3]
     warped, _ = ground_plane_warp(current, expert[:, FUTURE_POSE_INDEX].float(), camera=SYNTHETIC_CAMERA)
     print(f"{n} {args.split} scenes, futures 0.5 s ahead, the synthetic camera {SYNTHETIC_CAMERA}")
-    print(f"PSNR of the future: the warp along the expert {_psnr_db(_mse(warped, logged)):.2f} dB | "
-          f"copy-last {_psnr_db(_mse(current, logged)):.2f} dB")
+    warp_db, copy_db = float(WF.psnr_db(warped, logged).mean()), float(WF.psnr_db(current, logged).mean())
+    print(f"PSNR of the future: the warp along the expert {warp_db:.2f} dB | copy-last {copy_db:.2f} dB")
     print("| change | render gap (MSE) | warp nearer its own render |")
     print("|---|---|---|")
     changed = counterfactual_set(expert)  # [N, C, P, 3]
