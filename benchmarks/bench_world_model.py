@@ -12,6 +12,10 @@ Run: ``OMP_NUM_THREADS=2 PYTHONPATH=. python benchmarks/bench_world_model.py [--
 3. what the warped current frame costs the bonus (``ModelConfig.future_warp_camera``): `token_entropy`
    of the main job's tiny transformer with the fine tokenizer, without and with the warp, and the warp
    and its tokenization alone (`UnifiedModel.warp_codes`), for the same B x G candidates.
+4. the tokenizer's encoder on 128 frames (what the bonus of a warping model encodes a step: B x G warped
+   frames), for the default and the fine preset: the library's path (channels-last memory, `ChannelNorm`
+   through ``layer_norm``) against the same weights run in NCHW memory with the norm written as a mean
+   and a variance over dim 1 (the implementation before 2026-12-24); the share of codes that agree.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.data import TokenizedScenes
 from explorevla_rl.world_model.entropy import token_entropy
 from explorevla_rl.world_model.model import UnifiedModel
+from explorevla_rl.world_model.tokenizer import ChannelNorm, ImageTokenizer
 from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
 
@@ -129,6 +134,7 @@ def main() -> None:
         step()
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
     _warp_cost(args, device, B, G)
+    _encoder_layout(args, device)
 
 
 def _warp_cost(args: argparse.Namespace, device: torch.device, B: int, G: int) -> None:
@@ -153,6 +159,45 @@ def _warp_cost(args: argparse.Namespace, device: torch.device, B: int, G: int) -
         f"(x{t_warp / t_plain:.2f}) | the warp and its tokenization alone {t_codes * 1e3:.1f} ms "
         f"({t_codes / (B * G) * 1e3:.2f} ms a candidate)"
     )
+
+
+def _nchw_forward(module: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``module`` (an encoder, its blocks) run in NCHW memory, `ChannelNorm` as a mean and a variance over
+    dim 1: the reference path of section 4."""
+    x = x.contiguous()
+    if isinstance(module, ChannelNorm):
+        mean, var = x.mean(1, keepdim=True), x.var(1, keepdim=True, unbiased=False)
+        return (x - mean) * torch.rsqrt(var + module.eps) * module.weight + module.bias
+    if isinstance(module, torch.nn.Sequential):
+        for child in module:
+            x = _nchw_forward(child, x)
+        return x
+    if hasattr(module, "norm1"):  # the residual block: x + conv2(silu(norm2(conv1(silu(norm1(x))))))
+        silu = torch.nn.functional.silu
+        h = module.conv1(silu(_nchw_forward(module.norm1, x)).contiguous())
+        return x + module.conv2(silu(_nchw_forward(module.norm2, h)).contiguous()).contiguous()
+    return module(x).contiguous()
+
+
+def _encoder_layout(args: argparse.Namespace, device: torch.device) -> None:
+    """Section 4: the encoder's memory layout and norm, side by side on the same weights."""
+    for preset in ("default", "fine"):
+        tokenizer = ImageTokenizer(TokenizerConfig.preset(preset)).to(device).eval()
+        h, w = tokenizer.config.image_hw
+        frames = torch.randint(0, 256, (128, 3, h, w), dtype=torch.uint8, device=device)
+        with torch.no_grad():
+            def reference() -> torch.Tensor:
+                z = _nchw_forward(tokenizer.rgb.encoder, tokenizer.rgb_to_unit(frames))  # [N, bits, h, w]
+                return tokenizer.rgb.quantizer(z)[1].flatten(1)
+
+            agree = float((reference() == tokenizer.encode_rgb(frames)).double().mean())
+            t_ref = _time(reference, args.repeats)
+            t_lib = _time(lambda: tokenizer.encode_rgb(frames), args.repeats)
+        print(
+            f"encoder, {preset} tokenizer ({tokenizer.config.architecture}), 128 frames of {h} x {w}: "
+            f"NCHW, mean/var norm {t_ref * 1e3:.1f} ms | channels-last, layer_norm {t_lib * 1e3:.1f} ms "
+            f"(x{t_ref / t_lib:.2f} faster) | codes that agree {100 * agree:.3f} %"
+        )
 
 
 if __name__ == "__main__":

@@ -65,9 +65,11 @@ class ChannelNorm(nn.Module):
         self.eps = eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        mean = x.mean(1, keepdim=True)
-        var = x.var(1, keepdim=True, unbiased=False)
-        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+        # [N, C, H, W] -> [N, H, W, C]: layer_norm's fused kernel over the last dimension (a view for a
+        # channels-last x, as the tokenizer runs; a reduction over dim 1 of NCHW memory is several times slower)
+        y = nn.functional.layer_norm(x.permute(0, 2, 3, 1), (x.shape[1],), self.weight.view(-1),
+                                     self.bias.view(-1), self.eps)
+        return y.permute(0, 3, 1, 2)  # [N, C, H, W], channels-last in memory
 
 
 class _Residual(nn.Module):
@@ -116,6 +118,12 @@ def _coders(config: TokenizerConfig, in_channels: int) -> tuple[nn.Sequential, n
     return nn.Sequential(*enc), nn.Sequential(*dec)
 
 
+def _channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` [N, C, H, W] with the channels innermost in memory (same values): the coders' convolutions and
+    `ChannelNorm` run about twice as fast on it on CPU (`benchmarks/bench_world_model.py`)."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 class FrameTokenizer(nn.Module):
     """Encoder -> LFQ -> decoder for images with ``in_channels`` channels in [-1, 1].
 
@@ -146,12 +154,12 @@ class FrameTokenizer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reconstruction [N, C, H, W], indices [N, M] and the LFQ auxiliary loss (0 in eval mode)."""
-        z = self.encoder(x)  # [N, bits, h, w]
+        z = self.encoder(_channels_last(x))  # [N, bits, h, w]
         quantized, indices, aux = self.quantizer(z)
-        return self.decoder(quantized), indices.flatten(1), aux
+        return self.decoder(_channels_last(quantized)).contiguous(), indices.flatten(1), aux
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        _, indices, _ = self.quantizer(self.encoder(x))
+        _, indices, _ = self.quantizer(self.encoder(_channels_last(x)))
         return indices.flatten(1)  # [N, h*w]
 
     def decode(self, indices: torch.Tensor) -> torch.Tensor:
@@ -161,7 +169,7 @@ class FrameTokenizer(nn.Module):
                 f"decode expects {h * w} indices per frame ({h} x {w} grid), got {indices.shape[-1]}"
             )
         codes = self.quantizer.indices_to_codes(indices.reshape(-1, h, w))  # [N, bits, h, w]
-        return self.decoder(codes)
+        return self.decoder(_channels_last(codes)).contiguous()
 
 
 class ImageTokenizer(nn.Module):
