@@ -182,22 +182,27 @@ def _nchw_forward(module: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
 def _encoder_layout(args: argparse.Namespace, device: torch.device) -> None:
     """Section 4: the encoder's memory layout and norm, side by side on the same weights."""
     for preset in ("default", "fine"):
-        tokenizer = ImageTokenizer(TokenizerConfig.preset(preset)).to(device).eval()
-        h, w = tokenizer.config.image_hw
-        frames = torch.randint(0, 256, (128, 3, h, w), dtype=torch.uint8, device=device)
-        with torch.no_grad():
-            def reference() -> torch.Tensor:
-                z = _nchw_forward(tokenizer.rgb.encoder, tokenizer.rgb_to_unit(frames))  # [N, bits, h, w]
-                return tokenizer.rgb.quantizer(z)[1].flatten(1)
+        _encoder_row(ImageTokenizer(TokenizerConfig.preset(preset)).to(device).eval(), preset, args, device)
 
-            agree = float((reference() == tokenizer.encode_rgb(frames)).double().mean())
-            t_ref = _time(reference, args.repeats)
-            t_lib = _time(lambda: tokenizer.encode_rgb(frames), args.repeats)
-        print(
-            f"encoder, {preset} tokenizer ({tokenizer.config.architecture}), 128 frames of {h} x {w}: "
-            f"NCHW, mean/var norm {t_ref * 1e3:.1f} ms | channels-last, layer_norm {t_lib * 1e3:.1f} ms "
-            f"(x{t_ref / t_lib:.2f} faster) | codes that agree {100 * agree:.3f} %"
-        )
+
+@torch.no_grad()
+def _encoder_row(tokenizer: ImageTokenizer, preset: str, args: argparse.Namespace,
+                 device: torch.device) -> None:
+    h, w = tokenizer.config.image_hw
+    frames = torch.randint(0, 256, (128, 3, h, w), dtype=torch.uint8, device=device)
+
+    def reference() -> torch.Tensor:
+        z = _nchw_forward(tokenizer.rgb.encoder, tokenizer.rgb_to_unit(frames))  # [N, bits, h, w]
+        return tokenizer.rgb.quantizer(z)[1].flatten(1)  # [N, M]
+
+    agree = float((reference() == tokenizer.encode_rgb(frames)).double().mean())
+    t_ref = _time(reference, args.repeats)
+    t_lib = _time(lambda: tokenizer.encode_rgb(frames), args.repeats)
+    print(
+        f"encoder, {preset} tokenizer ({tokenizer.config.architecture}), 128 frames of {h} x {w}: "
+        f"NCHW, mean/var norm {t_ref * 1e3:.1f} ms | channels-last, layer_norm {t_lib * 1e3:.1f} ms "
+        f"(x{t_ref / t_lib:.2f} faster) | codes that agree {100 * agree:.3f} %"
+    )
 
 
 if __name__ == "__main__":

@@ -31,11 +31,6 @@ from explorevla_rl.world_model.evaluation import COUNTERFACTUALS, counterfactual
 from explorevla_rl.world_model.warp import FUTURE_POSE_INDEX, SYNTHETIC_CAMERA, ground_plane_warp
 
 
-def _mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Per-image mean squared error of images in [0, 1]. Shapes: [N, 3, H, W] x 2 -> [N]."""
-    return ((a - b) ** 2).flatten(1).mean(1)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=Path, required=True, help="synthetic scene dataset directory")
@@ -61,8 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         render = torch.stack([render_future(scenes[i], changed[i, j])[0] for i in range(n)]).float() / 255
         pose = changed[:, j, FUTURE_POSE_INDEX].float()  # [N, 3]
         warp_j, _ = ground_plane_warp(current, pose, camera=SYNTHETIC_CAMERA)
-        nearer = (_mse(warp_j, render) < _mse(warp_j, logged)).float().mean()
-        print(f"| {name} | {float(_mse(render, logged).mean()):.4f} | {float(nearer):.2f} |")
+        nearer = (WF.image_mse(warp_j, render) < WF.image_mse(warp_j, logged)).float().mean()
+        print(f"| {name} | {float(WF.image_mse(render, logged).mean()):.4f} | {float(nearer):.2f} |")
     return 0
 
 

@@ -43,6 +43,7 @@ import torch
 
 from explorevla_rl.scenes import SceneDataset
 from explorevla_rl.scenes.synthetic.render import render_future
+from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.checkpoint import load_checkpoint
 from explorevla_rl.world_model.counterfactuals import render_counterfactuals
 from explorevla_rl.world_model.data import SceneArrays
@@ -51,11 +52,6 @@ from explorevla_rl.world_model.evaluation import COUNTERFACTUALS, counterfactual
 
 #: ego-status scalings of the --state-speed probe
 STATE_SPEED_FACTORS = (0.5, 1.5)
-
-
-def _mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Per-image mean squared error. Shapes: [..., 3, H, W] x 2 -> [...]."""
-    return (a - b).square().flatten(-3).mean(-1)
 
 
 @torch.no_grad()
@@ -92,21 +88,21 @@ def motion_breakdown(model, arrays: SceneArrays, scenes, *, horizon_s: float, ch
     pred, kl = torch.cat(preds), torch.cat(kls)
     out: dict[str, dict[str, float]] = {}
     for j, (name, _, _) in enumerate(COUNTERFACTUALS):
-        own, expert = _mse(pred[:, 1 + j], render[:, j]), _mse(pred[:, 1 + j], truth[:, 0])
+        own, expert = WF.image_mse(pred[:, 1 + j], render[:, j]), WF.image_mse(pred[:, 1 + j], truth[:, 0])
         out[name] = {
-            "render_gap": float(_mse(render[:, j], truth[:, 0]).mean()),
-            "tokenized_render_closer": float((_mse(rec[:, j], render[:, j])
-                                              < _mse(rec[:, j], truth[:, 0])).double().mean()),
+            "render_gap": float(WF.image_mse(render[:, j], truth[:, 0]).mean()),
+            "tokenized_render_closer": float((WF.image_mse(rec[:, j], render[:, j])
+                                              < WF.image_mse(rec[:, j], truth[:, 0])).double().mean()),
             "changed_tokens": float(changed[:, j].mean()),
             "embedding_change_first_pose": float(embedding_change[:, j, 0].mean()),
             "embedding_change_mean": float(embedding_change[:, j].mean()),
             "logit_kl_nats": float(kl[:, j].mean()),
-            "prediction_moves": float(_mse(pred[:, 1 + j], pred[:, 0]).mean()),
+            "prediction_moves": float(WF.image_mse(pred[:, 1 + j], pred[:, 0]).mean()),
             "closer": float((own < expert).double().mean()),
         }
     for factor, parts in probes.items():
         if parts:
-            moved = _mse(torch.cat(parts), pred[:, 0])  # [N]
+            moved = WF.image_mse(torch.cat(parts), pred[:, 0])  # [N]
             out[f"ego status v_x x{factor}"] = {"prediction_moves": float(moved.mean())}
     return out
 

@@ -236,9 +236,9 @@ def evaluate_world_model(
         # action sensitivity: prediction for T' against the renders of T' and of the expert trajectory
         pred = rgb[:, 1:]  # [b, C, 3, H, W]
         render = cf_rgb[sl].float() / 255.0
-        to_own = (pred - render).square().flatten(2).mean(-1)  # [b, C]
-        to_expert = (pred - truth[:, None]).square().flatten(2).mean(-1)
-        informative = (render - truth[:, None]).square().flatten(2).mean(-1) >= min_render_mse
+        to_own = WF.image_mse(pred, render)  # [b, C]
+        to_expert = WF.image_mse(pred, truth[:, None])
+        informative = WF.image_mse(render, truth[:, None]) >= min_render_mse
         pool.add("closer", (to_own < to_expert).double())
         pool.add("informative", informative.double())
     closer = torch.cat(pool.values["closer"]).view(n, k)

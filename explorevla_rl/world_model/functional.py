@@ -24,6 +24,7 @@ __all__ = [
     "cosine_mask_ratio",
     "edge_map",
     "gaussian_nll",
+    "image_mse",
     "log_normalize_depth",
     "log_unnormalize_depth",
     "masked_token_loss",
@@ -139,6 +140,15 @@ def edge_map(image: torch.Tensor) -> torch.Tensor:
     edges[..., 1:, :] = torch.maximum(edges[..., 1:, :], dy)
     edges[..., :-1, :] = torch.maximum(edges[..., :-1, :], dy)
     return 0.5 * edges
+
+
+def image_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of each image over its channels and pixels.
+
+    Shapes:
+        pred, target [..., C, H, W] (broadcastable) -> [...]
+    """
+    return (pred.float() - target.float()).square().flatten(-3).mean(-1)
 
 
 def psnr_db(pred: torch.Tensor, target: torch.Tensor, *, peak: float = 1.0) -> torch.Tensor:

@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from explorevla_rl.world_model import functional as WF
@@ -70,6 +71,17 @@ def test_psnr_of_a_known_error():
     pred[0] += 0.1  # MSE 0.01 -> 20 dB
     psnr = WF.psnr_db(pred, target)
     assert torch.allclose(psnr, torch.tensor([20.0, 100.0]))  # the second: MSE floored at 1e-10
+
+
+def test_image_mse_by_hand_over_the_last_three_dimensions():
+    target = torch.zeros(2, 5, 3, 4, 4)  # [B, C, 3, H, W]
+    pred = target.clone()
+    pred[1, 2, 0] = 0.3  # one channel of one image: MSE 0.09 / 3
+    mse = WF.image_mse(pred, target)
+    assert mse.shape == (2, 5)
+    assert torch.allclose(mse[1, 2], torch.tensor(0.03))
+    assert float(mse.sum()) == pytest.approx(0.03)
+    assert torch.equal(WF.image_mse(pred, target[:, :1]), mse)  # the target broadcasts over C
 
 
 def test_agent_error_sums_by_hand():

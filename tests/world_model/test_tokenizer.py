@@ -6,7 +6,7 @@ from vector_quantize_pytorch import LFQ
 
 from explorevla_rl.training.tokenizer_training import fit_tokenizer, reconstruction_metrics
 from explorevla_rl.world_model.config import ModelConfig, Stage1Config, TokenizerConfig
-from explorevla_rl.world_model.tokenizer import ImageTokenizer
+from explorevla_rl.world_model.tokenizer import ChannelNorm, ImageTokenizer
 
 
 def _tok():
@@ -183,3 +183,25 @@ def test_a_patchs_code_depends_on_its_neighbourhood_only():
 def test_every_float_setting_refuses_nan_and_inf_by_name(build, name, value):
     with pytest.raises(ValueError, match=rf"^{name} must .*\(a finite number\), got -?{value!r}"):
         build(value)
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_channel_norm_is_a_per_pixel_layer_norm_in_either_memory_layout(layout):
+    torch.manual_seed(0)
+    norm = ChannelNorm(6)
+    with torch.no_grad():
+        norm.weight.copy_(torch.randn(1, 6, 1, 1))
+        norm.bias.copy_(torch.randn(1, 6, 1, 1))
+    x = (torch.randn(2, 6, 3, 5) * 4 + 2).contiguous(memory_format=layout)
+    mean, var = x.mean(1, keepdim=True), x.var(1, keepdim=True, unbiased=False)
+    expected = (x - mean) / torch.sqrt(var + norm.eps) * norm.weight + norm.bias
+    assert torch.allclose(norm(x), expected, atol=1e-5)
+
+
+def test_codes_and_images_come_back_contiguous_whatever_the_input_layout():
+    tok = _tok()
+    image = torch.randint(0, 256, (3, 3, 16, 32), dtype=torch.uint8)
+    codes = tok.encode_rgb(image)
+    assert torch.equal(tok.encode_rgb(image.contiguous(memory_format=torch.channels_last)), codes)
+    assert codes.is_contiguous()
+    assert tok.decode_rgb(codes).is_contiguous() and tok.decode_depth(codes).is_contiguous()
