@@ -283,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
     timing["plots_s"] = time.perf_counter() - t
 
-    metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens", "scene_scores")}
+    metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens", "scene_scores",
+                                                                     "best_scene_scores")}
                for name, r in results.items()}
     metrics["stage2_minus_stage1"] = change
     metrics["stage2_minus_stage1_fitted"] = control

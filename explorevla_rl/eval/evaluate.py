@@ -156,7 +156,8 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         max_scenes: only the first so many scenes.
         return_trajectories: also return ``"trajectories"`` ``[B, P, 3]``, ``"tokens"`` and
             ``"scene_scores"`` ``[B]`` (the mean trajectory's score per scene, for paired comparisons:
-            `explorevla_rl.eval.tables.paired_difference`); not JSON.
+            `explorevla_rl.eval.tables.paired_difference`), and with ``best_of_n`` ``"best_scene_scores"``
+            ``[B]`` (the best sample's score per scene); not JSON.
 
     Returns:
         ``{"version", "num_scenes", "num_invalid", <score name>, <every sub-score>, ...}`` with means in
@@ -190,4 +191,6 @@ def evaluate(actor_or_policy: Any, scenes: Any, *, version: str = "v1", best_of_
         out["trajectories"] = torch.cat(trajectories)
         out["tokens"] = tokens
         out["scene_scores"] = torch.cat(mean_scores)["score"]  # [B]
+        if best_of_n is not None:
+            out["best_scene_scores"] = torch.cat(best_scores)["score"]  # [B]
     return out

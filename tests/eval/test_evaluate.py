@@ -59,6 +59,16 @@ def test_evaluate_matches_the_official_scores_of_the_reference_cases(cases):
     assert out[f"best_of_{n}"]["pdms"] >= out["pdms"]
 
 
+def test_best_scene_scores_are_each_scenes_best_official_score(cases):
+    scenes = stack_scenes([case_to_scene(c) for c in cases])
+    n = NUM_SAMPLES
+    out = evaluate(ReplayPolicy(cases), scenes, version="v1", best_of_n=n, batch_size=3,
+                   return_trajectories=True)
+    best = torch.tensor([max(p["v1"]["score"] for p in _proposals(c)) for c in cases], dtype=torch.float64)
+    torch.testing.assert_close(out["best_scene_scores"].double(), best, atol=1e-5, rtol=0)
+    assert "best_scene_scores" not in evaluate(ReplayPolicy(cases), scenes, return_trajectories=True)
+
+
 def test_evaluate_v2_and_trajectories(cases):
     scenes = stack_scenes([case_to_scene(c) for c in cases])
     out = evaluate(ReplayPolicy(cases), scenes, version="v2", max_scenes=2, return_trajectories=True)

@@ -1,0 +1,85 @@
+"""How much of the gap to stage 1's best of N do trained GRPO heads close, on any set of scenes?
+
+The oracle: for each scene, stage 1's planner samples N trajectories with GRPO's exploration noise (the
+``small_cpu`` preset's, with ``--set`` overrides) and the PDM scorer keeps the best (the main job's
+"stage 1, best of 6" row). Each head's mean plan is scored on the same scenes; its share of the gap is
+``(head - stage 1) / (best of N - stage 1)``. ``--from-scene K`` scores the whole split (so the sampling
+draws are the main job's, scene for scene) and reports scenes K and after only: e.g. the 1,000 test scenes
+of a world generated with ``--extra-test-scenes`` that follow the main job's 400.
+
+Usage (the main job's run, five heads of `benchmarks/grpo_heldout.py`, the held-out world val2):
+    OMP_NUM_THREADS=1 python benchmarks/oracle_gap.py --run runs/grpo_navsim --scenes runs/val2 \
+        --split train --set '{"policy": "residual"}' --heads s0=runs/sm/sm0.5/seed0/checkpoints/last.pt ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from explorevla_rl.eval.evaluate import evaluate
+from explorevla_rl.eval.tables import paired_difference
+from explorevla_rl.scenes.dataset import SceneDataset
+from explorevla_rl.training.builders import build_actor, load_policy_model
+from explorevla_rl.training.config import small_cpu
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="a main-job run directory (scenes/, stage1/)")
+    p.add_argument("--scenes", type=Path, required=True, help="the scenes to score")
+    p.add_argument("--split", default="test", help="their split ('all': every split; default test)")
+    p.add_argument("--heads", nargs="+", default=[], metavar="NAME=CHECKPOINT",
+                   help="GRPO checkpoints whose mean plans are scored against the oracle")
+    p.add_argument("--set", default='{"policy": "residual"}', help="GRPOConfig overrides (the noise)")
+    p.add_argument("--best-of-n", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0, help="seed of the best-of-N draws")
+    p.add_argument("--from-scene", type=int, default=0, help="report scenes from this index on")
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    config = small_cpu(scenes=str(args.run / "scenes"), stage1_checkpoint=str(args.run / "stage1"),
+                       out_dir=str(args.run / "oracle_gap"), **json.loads(args.set))
+    scenes = SceneDataset(args.scenes, split=None if args.split == "all" else args.split)
+    if not 0 <= args.from_scene < len(scenes):
+        raise SystemExit(f"--from-scene {args.from_scene} is outside the {len(scenes)} scenes of "
+                         f"{args.scenes}")
+    kept = slice(args.from_scene, None)
+
+    def scores(checkpoint: Path, best_of_n: int | None) -> dict:
+        actor = build_actor(load_policy_model(checkpoint), config)
+        return evaluate(actor, scenes, version=config.pdm_version, best_of_n=best_of_n, seed=args.seed,
+                        return_trajectories=True)
+
+    stage1 = scores(args.run / "stage1", args.best_of_n)
+    base, oracle = stage1["scene_scores"][kept], stage1["best_scene_scores"][kept]  # [N] each
+    gap = float((oracle - base).mean())
+    print(f"{len(base)} scenes of {args.scenes} ({args.split}, from scene {args.from_scene}); noise "
+          f"{config.noise}: stage 1 {100 * float(base.mean()):.2f}, best of {args.best_of_n} "
+          f"{100 * float(oracle.mean()):.2f}, gap {100 * gap:+.2f} (half: {50 * gap:+.2f})")
+    rows = {"scenes": len(base), "stage1": float(base.mean()), "best_of_n": float(oracle.mean()), "heads": {}}
+    for spec in args.heads:
+        name, sep, checkpoint = spec.partition("=")
+        if not sep or not name or not checkpoint:
+            raise SystemExit(f"--heads takes NAME=CHECKPOINT, got {spec!r}")
+        head = scores(Path(checkpoint), None)["scene_scores"][kept]
+        change = paired_difference(head, base)
+        share = change["delta"] / gap if gap > 0 else float("nan")
+        rows["heads"][name] = {"score": float(head.mean()), "delta": change["delta"], "se": change["se"],
+                               "share_of_gap": share}
+        print(f"{name}: {100 * float(head.mean()):.2f}, {100 * change['delta']:+.2f} +- "
+              f"{100 * change['se']:.2f} over stage 1: {100 * share:.0f} % of the gap", flush=True)
+    if rows["heads"]:
+        shares = [r["share_of_gap"] for r in rows["heads"].values()]
+        print(f"mean share {100 * sum(shares) / len(shares):.0f} % (from {100 * min(shares):.0f} % to "
+              f"{100 * max(shares):.0f} %)")
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
