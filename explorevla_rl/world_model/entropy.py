@@ -32,7 +32,13 @@ import torch
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.model import Prefix, UnifiedModel
 
-__all__ = ["decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
+__all__ = ["LOGITS_CHUNK_BYTES", "decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
+
+#: the automatic candidate chunk keeps one modality's logits of a chunk under this many bytes. A block
+#: above glibc's largest mmap threshold (32 MiB) is mapped fresh by every allocation and its pages faulted
+#: in one by one: at the fine tokenizer's M = 112, K = 1024 the whole 16 x 8 candidates of a GRPO step
+#: (59 MB a modality) spent more time in the kernel than in the entropy (`benchmarks/bench_world_model.py`)
+LOGITS_CHUNK_BYTES = 8 * 2**20
 
 
 @contextlib.contextmanager
@@ -50,6 +56,17 @@ def _chunks(total: int, size: int) -> list[slice]:
     return [slice(i, min(i + size, total)) for i in range(0, total, size)]
 
 
+def _candidate_chunk(model: UnifiedModel, scenes: int, chunk: int | None) -> int:
+    """``chunk`` candidates a suffix batch, or (None) as many as keep ``scenes`` x chunk rows of one
+    modality's float32 logits ``[rows, M, K]`` within `LOGITS_CHUNK_BYTES` (at least one)."""
+    if chunk is not None:
+        if chunk < 1:
+            raise ValueError(f"candidate_chunk={chunk} must be >= 1 (or None: sized by LOGITS_CHUNK_BYTES)")
+        return chunk
+    row_bytes = model.tokens_per_frame * model.tokenizer.config.codebook_size * 4  # float32 [M, K]
+    return max(1, LOGITS_CHUNK_BYTES // (max(1, scenes) * row_bytes))
+
+
 @torch.no_grad()
 def token_entropy(
     model: UnifiedModel,
@@ -59,14 +76,16 @@ def token_entropy(
     trajectories: torch.Tensor,
     *,
     mode: str = "single_pass",
-    candidate_chunk: int = 16,
+    candidate_chunk: int | None = None,
     steps: int = 8,
 ) -> torch.Tensor:
     """Mean entropy (nats) of the future RGB and depth token distributions for each candidate.
 
     Runs in eval mode and restores the model's mode. ``candidate_chunk`` bounds memory: at most that
     many candidates of a scene run in one suffix batch (the prefix is still computed once); the logits
-    of one chunk are ``B x chunk x 2M x K`` floats (8 x 16 x 896 x 8192 x 4 B = 3.8 GB at the paper's scale).
+    of one chunk are ``B x chunk x 2M x K`` floats (8 x 16 x 896 x 8192 x 4 B = 3.8 GB at the paper's
+    scale). ``None`` (the default) sizes it so that one modality's logits of a chunk stay within
+    `LOGITS_CHUNK_BYTES`; the entropies do not depend on it.
 
     Shapes:
         image uint8 [B, T+1, 3, H, W], state [B, S], command int64 [B], trajectories [B, G, P, 3] -> [B, G]
@@ -88,7 +107,7 @@ def entropy_gain(
     command: torch.Tensor,
     trajectories: torch.Tensor,
     *,
-    candidate_chunk: int = 16,
+    candidate_chunk: int | None = None,
 ) -> torch.Tensor:
     """Token entropy of each candidate minus that of the model's own plan (its Gaussian mean) for the scene.
 
@@ -117,13 +136,13 @@ def prefix_entropy(
     trajectories: torch.Tensor,
     *,
     mode: str = "single_pass",
-    candidate_chunk: int = 16,
+    candidate_chunk: int | None = None,
     steps: int = 8,
 ) -> torch.Tensor:
     """`token_entropy` on an already computed scene prefix (``model.prefix``). Shapes: -> [B, G]."""
-    G = trajectories.shape[1]
+    B, G = trajectories.shape[:2]
     out = []
-    for part in _chunks(G, max(1, candidate_chunk)):
+    for part in _chunks(G, _candidate_chunk(model, B, candidate_chunk)):
         traj = trajectories[:, part]
         if mode == "single_pass":
             rgb, depth = model.future_logits_from_prefix(prefix, traj)

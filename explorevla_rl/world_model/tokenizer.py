@@ -28,7 +28,12 @@ from vector_quantize_pytorch import LFQ
 from explorevla_rl.world_model import functional as WF
 from explorevla_rl.world_model.config import TokenizerConfig
 
-__all__ = ["ChannelNorm", "FrameTokenizer", "ImageTokenizer"]
+__all__ = ["ACTIVATION_CHUNK_BYTES", "ChannelNorm", "FrameTokenizer", "ImageTokenizer"]
+
+#: `FrameTokenizer.encode` and ``decode`` run their frames in chunks whose largest activation stays within
+#: this many bytes: a block above glibc's largest mmap threshold (32 MiB) is mapped fresh by each
+#: allocation and its pages are faulted in one by one (the bonus of a GRPO step encodes 128 warped frames)
+ACTIVATION_CHUNK_BYTES = 8 * 2**20
 
 
 def _groups(channels: int) -> int:
@@ -159,8 +164,10 @@ class FrameTokenizer(nn.Module):
         return self.decoder(_channels_last(quantized)).contiguous(), indices.flatten(1), aux
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        _, indices, _ = self.quantizer(self.encoder(_channels_last(x)))
-        return indices.flatten(1)  # [N, h*w]
+        """Codes of frames, `frames_per_chunk` at a time (each frame's codes depend on it alone)."""
+        parts = [self.quantizer(self.encoder(_channels_last(part)))[1].flatten(1)
+                 for part in x.split(self.frames_per_chunk)]
+        return torch.cat(parts)  # [N, h*w]
 
     def decode(self, indices: torch.Tensor) -> torch.Tensor:
         h, w = self.config.tokens_hw
@@ -169,7 +176,17 @@ class FrameTokenizer(nn.Module):
                 f"decode expects {h * w} indices per frame ({h} x {w} grid), got {indices.shape[-1]}"
             )
         codes = self.quantizer.indices_to_codes(indices.reshape(-1, h, w))  # [N, bits, h, w]
-        return self.decoder(_channels_last(codes)).contiguous()
+        parts = [self.decoder(_channels_last(part)) for part in codes.split(self.frames_per_chunk)]
+        return torch.cat(parts).contiguous()  # [N, C, H, W]
+
+    @property
+    def frames_per_chunk(self) -> int:
+        """Frames that `encode` and `decode` run at once: as many as keep the largest activation (the
+        full-resolution stage, ``base_channels`` at ``image_hw / space_to_depth``) within
+        `ACTIVATION_CHUNK_BYTES`."""
+        c = self.config
+        h, w = (side // c.space_to_depth for side in c.image_hw)
+        return max(1, ACTIVATION_CHUNK_BYTES // (c.base_channels * h * w * 4))  # float32 [base, h, w]
 
 
 class ImageTokenizer(nn.Module):

@@ -205,3 +205,17 @@ def test_codes_and_images_come_back_contiguous_whatever_the_input_layout():
     assert torch.equal(tok.encode_rgb(image.contiguous(memory_format=torch.channels_last)), codes)
     assert codes.is_contiguous()
     assert tok.decode_rgb(codes).is_contiguous() and tok.decode_depth(codes).is_contiguous()
+
+
+def test_encode_and_decode_in_chunks_give_what_one_batch_gives(monkeypatch):
+    from explorevla_rl.world_model import tokenizer as T
+
+    tok = _tok()
+    image = torch.randint(0, 256, (5, 3, 16, 32), dtype=torch.uint8)
+    codes, rgb = tok.encode_rgb(image), tok.decode_rgb(tok.encode_rgb(image))
+    assert tok.rgb.frames_per_chunk >= 5  # a tiny frame: one chunk
+    frame_bytes = 8 * 16 * 32 * 4  # base_channels x H x W float32 (no space-to-depth)
+    monkeypatch.setattr(T, "ACTIVATION_CHUNK_BYTES", 2 * frame_bytes)
+    assert tok.rgb.frames_per_chunk == 2
+    assert torch.equal(tok.encode_rgb(image), codes)
+    assert torch.allclose(tok.decode_rgb(codes), rgb, atol=1e-6)
