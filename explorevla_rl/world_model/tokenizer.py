@@ -158,10 +158,15 @@ class FrameTokenizer(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Reconstruction [N, C, H, W], indices [N, M] and the LFQ auxiliary loss (0 in eval mode)."""
-        z = self.encoder(_channels_last(x))  # [N, bits, h, w]
+        """Reconstruction [N, C, H, W], indices [N, M] and the LFQ auxiliary loss (0 in eval mode).
+
+        The training pass keeps the caller's memory layout (NCHW): a tokenizer trained from a seed then
+        rounds as it always did, so the main job's stage 1 stays the one its results were measured on.
+        `encode` and `decode` run channels-last; their codes equal this pass's (`bench_world_model.py`).
+        """
+        z = self.encoder(x)  # [N, bits, h, w]
         quantized, indices, aux = self.quantizer(z)
-        return self.decoder(_channels_last(quantized)).contiguous(), indices.flatten(1), aux
+        return self.decoder(quantized).contiguous(), indices.flatten(1), aux
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Codes of frames, `frames_per_chunk` at a time (each frame's codes depend on it alone)."""

@@ -219,3 +219,15 @@ def test_encode_and_decode_in_chunks_give_what_one_batch_gives(monkeypatch):
     assert tok.rgb.frames_per_chunk == 2
     assert torch.equal(tok.encode_rgb(image), codes)
     assert torch.allclose(tok.decode_rgb(codes), rgb, atol=1e-6)
+
+
+@pytest.mark.parametrize("architecture", ["conv", "residual"])
+def test_the_training_pass_and_encode_give_the_same_codes(architecture):
+    torch.manual_seed(0)
+    tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16, base_channels=8,
+                                         max_channels=16, architecture=architecture)).eval()
+    image = torch.randint(0, 256, (6, 3, 16, 32), dtype=torch.uint8)
+    with torch.no_grad():
+        recon, indices, _ = tok.rgb(tok.rgb_to_unit(image))  # NCHW, as training runs
+        assert torch.equal(indices, tok.encode_rgb(image))  # channels-last, in chunks
+        assert torch.allclose(recon, tok.rgb.decode(indices), atol=1e-5)
