@@ -39,6 +39,13 @@ from explorevla_rl.validation import check_number
 #: scales that bring a pose (x m, y m, heading rad) to order 1, and the clamp of its log-std head
 POSE_SCALE: tuple[float, float, float] = (20.0, 5.0, 0.5)
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+#: the largest block the world model's batched inference allocates at once: the tokenizer's `encode` and
+#: `decode` take their frames, and `token_entropy` its candidates, in chunks whose largest tensor (an
+#: activation, one modality's logits) stays within it. A block above glibc's largest mmap threshold
+#: (32 MiB) is mapped fresh by every allocation and its pages faulted in one by one: a gated GRPO step of
+#: the fine tokenizer's warping model spent a quarter of its time in the kernel so
+#: (`benchmarks/results/world_model.md`, round 6)
+ALLOCATION_CHUNK_BYTES = 8 * 2**20
 
 __all__ = ["ModelConfig", "Stage1Config", "TokenizerConfig", "check_tokenizer_config"]
 

@@ -30,15 +30,10 @@ from collections.abc import Iterator
 import torch
 
 from explorevla_rl.world_model import functional as WF
+from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES
 from explorevla_rl.world_model.model import Prefix, UnifiedModel
 
-__all__ = ["LOGITS_CHUNK_BYTES", "decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
-
-#: the automatic candidate chunk keeps one modality's logits of a chunk under this many bytes. A block
-#: above glibc's largest mmap threshold (32 MiB) is mapped fresh by every allocation and its pages faulted
-#: in one by one: at the fine tokenizer's M = 112, K = 1024 the whole 16 x 8 candidates of a GRPO step
-#: (59 MB a modality) spent more time in the kernel than in the entropy (`benchmarks/bench_world_model.py`)
-LOGITS_CHUNK_BYTES = 8 * 2**20
+__all__ = ["decode_future", "entropy_gain", "prefix_entropy", "token_entropy"]
 
 
 @contextlib.contextmanager
@@ -58,13 +53,14 @@ def _chunks(total: int, size: int) -> list[slice]:
 
 def _candidate_chunk(model: UnifiedModel, scenes: int, chunk: int | None) -> int:
     """``chunk`` candidates a suffix batch, or (None) as many as keep ``scenes`` x chunk rows of one
-    modality's float32 logits ``[rows, M, K]`` within `LOGITS_CHUNK_BYTES` (at least one)."""
+    modality's float32 logits ``[rows, M, K]`` within `ALLOCATION_CHUNK_BYTES` (at least one)."""
     if chunk is not None:
         if chunk < 1:
-            raise ValueError(f"candidate_chunk={chunk} must be >= 1 (or None: sized by LOGITS_CHUNK_BYTES)")
+            raise ValueError(f"candidate_chunk={chunk} must be >= 1 (or None: sized by "
+                             "world_model.config.ALLOCATION_CHUNK_BYTES)")
         return chunk
     row_bytes = model.tokens_per_frame * model.tokenizer.config.codebook_size * 4  # float32 [M, K]
-    return max(1, LOGITS_CHUNK_BYTES // (max(1, scenes) * row_bytes))
+    return max(1, ALLOCATION_CHUNK_BYTES // (max(1, scenes) * row_bytes))
 
 
 @torch.no_grad()
@@ -85,7 +81,7 @@ def token_entropy(
     many candidates of a scene run in one suffix batch (the prefix is still computed once); the logits
     of one chunk are ``B x chunk x 2M x K`` floats (8 x 16 x 896 x 8192 x 4 B = 3.8 GB at the paper's
     scale). ``None`` (the default) sizes it so that one modality's logits of a chunk stay within
-    `LOGITS_CHUNK_BYTES`; the entropies do not depend on it.
+    `ALLOCATION_CHUNK_BYTES`; the entropies do not depend on it.
 
     Shapes:
         image uint8 [B, T+1, 3, H, W], state [B, S], command int64 [B], trajectories [B, G, P, 3] -> [B, G]

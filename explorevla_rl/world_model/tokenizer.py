@@ -9,7 +9,7 @@ mirrors it (nearest-neighbour upsampling, ``PixelShuffle`` at the end).
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.world_model.config import TokenizerConfig
+    >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
     >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
     >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)).eval()
     >>> codes = tok.encode_rgb(torch.zeros(2, 3, 16, 32, dtype=torch.uint8))
@@ -26,14 +26,9 @@ from torch import nn
 from vector_quantize_pytorch import LFQ
 
 from explorevla_rl.world_model import functional as WF
-from explorevla_rl.world_model.config import TokenizerConfig
+from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
 
-__all__ = ["ACTIVATION_CHUNK_BYTES", "ChannelNorm", "FrameTokenizer", "ImageTokenizer"]
-
-#: `FrameTokenizer.encode` and ``decode`` run their frames in chunks whose largest activation stays within
-#: this many bytes: a block above glibc's largest mmap threshold (32 MiB) is mapped fresh by each
-#: allocation and its pages are faulted in one by one (the bonus of a GRPO step encodes 128 warped frames)
-ACTIVATION_CHUNK_BYTES = 8 * 2**20
+__all__ = ["ChannelNorm", "FrameTokenizer", "ImageTokenizer"]
 
 
 def _groups(channels: int) -> int:
@@ -138,7 +133,7 @@ class FrameTokenizer(nn.Module):
 
     Example:
         >>> import torch
-        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
         >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
         >>> ft = FrameTokenizer(tiny, in_channels=1)
         >>> recon, indices, aux = ft(torch.zeros(1, 1, 16, 16))
@@ -188,10 +183,10 @@ class FrameTokenizer(nn.Module):
     def frames_per_chunk(self) -> int:
         """Frames that `encode` and `decode` run at once: as many as keep the largest activation (the
         full-resolution stage, ``base_channels`` at ``image_hw / space_to_depth``) within
-        `ACTIVATION_CHUNK_BYTES`."""
+        `explorevla_rl.world_model.config.ALLOCATION_CHUNK_BYTES`."""
         c = self.config
         h, w = (side // c.space_to_depth for side in c.image_hw)
-        return max(1, ACTIVATION_CHUNK_BYTES // (c.base_channels * h * w * 4))  # float32 [base, h, w]
+        return max(1, ALLOCATION_CHUNK_BYTES // (c.base_channels * h * w * 4))  # float32 [base, h, w]
 
 
 class ImageTokenizer(nn.Module):
@@ -203,7 +198,7 @@ class ImageTokenizer(nn.Module):
 
     Example:
         >>> import torch
-        >>> from explorevla_rl.world_model.config import TokenizerConfig
+        >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
         >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16))
         >>> tok.encode_depth(torch.full((1, 16, 16), 5.0)).shape
         torch.Size([1, 4])

@@ -82,9 +82,9 @@ def test_the_automatic_candidate_chunk_bounds_the_logits_and_changes_no_entropy(
     whole = token_entropy(tiny_model, image, state, command, traj, candidate_chunk=5)
     row_bytes = tiny_model.tokens_per_frame * tiny_model.tokenizer.config.codebook_size * 4
     assert E._candidate_chunk(tiny_model, 2, None) >= 5  # tiny logits: every candidate in one chunk
-    monkeypatch.setattr(E, "LOGITS_CHUNK_BYTES", 2 * 2 * row_bytes)  # two candidates of 2 scenes
+    monkeypatch.setattr(E, "ALLOCATION_CHUNK_BYTES", 2 * 2 * row_bytes)  # two candidates of 2 scenes
     assert E._candidate_chunk(tiny_model, 2, None) == 2
-    monkeypatch.setattr(E, "LOGITS_CHUNK_BYTES", 1)  # smaller than one row: still one candidate a chunk
+    monkeypatch.setattr(E, "ALLOCATION_CHUNK_BYTES", 1)  # smaller than one row: still one candidate a chunk
     assert E._candidate_chunk(tiny_model, 2, None) == 1
     assert torch.allclose(token_entropy(tiny_model, image, state, command, traj), whole, atol=1e-6)
     with pytest.raises(ValueError, match="candidate_chunk=0 must be >= 1"):

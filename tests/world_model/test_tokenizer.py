@@ -215,7 +215,7 @@ def test_encode_and_decode_in_chunks_give_what_one_batch_gives(monkeypatch):
     codes, rgb = tok.encode_rgb(image), tok.decode_rgb(tok.encode_rgb(image))
     assert tok.rgb.frames_per_chunk >= 5  # a tiny frame: one chunk
     frame_bytes = 8 * 16 * 32 * 4  # base_channels x H x W float32 (no space-to-depth)
-    monkeypatch.setattr(T, "ACTIVATION_CHUNK_BYTES", 2 * frame_bytes)
+    monkeypatch.setattr(T, "ALLOCATION_CHUNK_BYTES", 2 * frame_bytes)
     assert tok.rgb.frames_per_chunk == 2
     assert torch.equal(tok.encode_rgb(image), codes)
     assert torch.allclose(tok.decode_rgb(codes), rgb, atol=1e-6)
