@@ -14,8 +14,9 @@ Run: ``OMP_NUM_THREADS=2 PYTHONPATH=. python benchmarks/bench_world_model.py [--
    and its tokenization alone (`UnifiedModel.warp_codes`), for the same B x G candidates.
 4. the tokenizer's encoder on 128 frames (what the bonus of a warping model encodes a step: B x G warped
    frames), for the default and the fine preset: the library's path (channels-last memory, `ChannelNorm`
-   through ``layer_norm``) against the same weights run in NCHW memory with the norm written as a mean
-   and a variance over dim 1 (the implementation before 2026-12-24); the share of codes that agree.
+   through ``layer_norm``, frames in chunks of `FrameTokenizer.frames_per_chunk`) against the same
+   weights run in NCHW memory with the norm written as a mean and a variance over dim 1 (the
+   implementation before 2026-12-24); the share of codes that agree.
 """
 
 from __future__ import annotations

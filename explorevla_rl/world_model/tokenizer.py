@@ -66,7 +66,7 @@ class ChannelNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # [N, C, H, W] -> [N, H, W, C]: layer_norm's fused kernel over the last dimension (a view for a
-        # channels-last x, as the tokenizer runs; a reduction over dim 1 of NCHW memory is far slower)
+        # channels-last x, as encode and decode run; a reduction over dim 1 of NCHW memory is far slower)
         y = nn.functional.layer_norm(x.permute(0, 2, 3, 1), (x.shape[1],), self.weight.view(-1),
                                      self.bias.view(-1), self.eps)
         return y.permute(0, 3, 1, 2)  # [N, C, H, W], channels-last in memory
