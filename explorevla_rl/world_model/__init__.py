@@ -1,10 +1,11 @@
 """World model: LFQ image tokenizer, unified planning + generation transformer, token-entropy bonus.
 
 Modules: `config` (validated dataclasses), `tokenizer` (conv encoder/decoder + vector-quantize-pytorch
-LFQ), `attention` (omni-attention mask), `layers`, `model` (`UnifiedModel`), `functional` (pure maths),
-`entropy` (`token_entropy`), `normalizer` (`EntropyNormalizer`), `checkpoint`, `perturbations`, `analysis`
-(Table 3), `evaluation` (what the world model sees), `commands` (CLI). Training it (stage 1, the tokenizer)
-lives in `explorevla_rl.training` (`train_stage1`). Names below load on first use.
+LFQ), `attention` (omni-attention mask), `layers`, `model` (`UnifiedModel`), `prefix` (the per-scene
+prefix both backbones reuse), `functional` (pure maths), `entropy` (`token_entropy`), `normalizer`
+(`EntropyNormalizer`), `checkpoint`, `perturbations`, `analysis` (Table 3), `evaluation` (what the world
+model sees), `commands` (CLI). Training it (stage 1, the tokenizer) lives in `explorevla_rl.training`
+(`train_stage1`). Names below load on first use.
 
 Example:
     >>> from explorevla_rl.world_model import EntropyNormalizer, ModelConfig

@@ -57,10 +57,10 @@ from explorevla_rl import defaults, schema
 from explorevla_rl.world_model.attention import DrivingLayouts, SequenceLayout
 from explorevla_rl.world_model.config import LOG_STD_MAX, LOG_STD_MIN, POSE_SCALE
 from explorevla_rl.world_model.layers import fourier_features
+from explorevla_rl.world_model.prefix import Prefix
 
 __all__ = [
     "BackboneConfig",
-    "HFPrefix",
     "HFUnifiedModel",
     "tokenize_commands",
 ]
@@ -167,41 +167,6 @@ def tokenize_commands(text_tokenizer: Any, *, bos_token_id: int | None = None) -
         ids = list(text_tokenizer(schema.COMMAND_TEXT[cmd], add_special_tokens=False)["input_ids"])
         table.append(tuple(([] if bos_token_id is None else [bos_token_id]) + ids))
     return tuple(table)
-
-
-@dataclass
-class HFPrefix:
-    """Keys/values of ``[text | ego | frames]`` per LM layer, and the padding of those keys.
-
-    Shapes:
-        kv: per layer (k, v) [B, H_kv, Lp, head_dim]; key_padding bool [B, Lp]
-
-    Example:
-        >>> from transformers import PhiConfig, PhiForCausalLM
-        >>> from explorevla_rl.world_model.config import TokenizerConfig
-        >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
-        >>> lm = PhiForCausalLM(PhiConfig(vocab_size=40, hidden_size=16, intermediate_size=32,
-        ...                               num_hidden_layers=1, num_attention_heads=2))
-        >>> cfg = BackboneConfig(rgb_code_offset=20, mask_token_id=39, text_len=3,
-        ...                      command_token_ids=((1, 2), (1, 3), (1, 4), (1, 5, 6)))
-        >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), codebook_size=16))
-        >>> model = HFUnifiedModel(lm, config=cfg, tokenizer=tok).eval()
-        >>> codes, state = torch.zeros(2, 2, 1, dtype=torch.long), torch.zeros(2, 8)  # 2 frames of 1 token
-        >>> prefix = model.prefix(codes, state, torch.tensor([1, 3]))  # Lp = 3 text + ego + 2
-        >>> prefix.batch_size, prefix.kv[0][0].shape, prefix.key_padding[:, :3].tolist()
-        (2, torch.Size([2, 2, 6, 8]), [[False, False, True], [False, False, False]])
-    """
-
-    kv: list[tuple[torch.Tensor, torch.Tensor]]
-    key_padding: torch.Tensor
-
-    @property
-    def batch_size(self) -> int:
-        return self.key_padding.shape[0]
-
-    def select(self, rows: torch.Tensor) -> HFPrefix:
-        """The prefix of the scenes ``rows`` (int64 [R]) only."""
-        return HFPrefix(kv=[(k[rows], v[rows]) for k, v in self.kv], key_padding=self.key_padding[rows])
 
 
 def _cache_tensors(cache: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -366,11 +331,11 @@ class HFUnifiedModel(nn.Module):
         )
 
     # ---- prefix ---------------------------------------------------------------------------------
-    def prefix(self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> HFPrefix:
+    def prefix(self, frame_codes: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> Prefix:
         """Run ``[text | ego | frames]`` once and keep each layer's keys/values.
 
         Shapes:
-            frame_codes int64 [B, T+1, M], state [B, S], command int64 [B] -> HFPrefix (Lp positions)
+            frame_codes int64 [B, T+1, M], state [B, S], command int64 [B] -> Prefix (Lp positions)
         """
         x, key_padding = self._prefix_embeddings(frame_codes, state, command)
         mask = self.prefix_layout.additive_mask(key_padding=key_padding, dtype=x.dtype, device=x.device)
@@ -378,9 +343,9 @@ class HFUnifiedModel(nn.Module):
         cache = out.get("cache")  # transformers 5.x; 4.x names it past_key_values
         if cache is None:
             cache = out.past_key_values
-        return HFPrefix(kv=_cache_tensors(cache), key_padding=key_padding)
+        return Prefix(kv=_cache_tensors(cache), key_padding=key_padding)
 
-    def _suffix(self, prefix: HFPrefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
+    def _suffix(self, prefix: Prefix, x: torch.Tensor, layout: SequenceLayout) -> torch.Tensor:
         """Final hidden states [R, Ls, D] of suffix embeddings ``x [R, Ls, D]`` over the shared prefix."""
         from transformers import DynamicCache
 
@@ -405,7 +370,7 @@ class HFUnifiedModel(nn.Module):
         c = self.config
         return out[..., :3] * self.pose_scale, out[..., 3:].clamp(c.log_std_min, c.log_std_max)
 
-    def plan_from_prefix(self, prefix: HFPrefix) -> tuple[torch.Tensor, torch.Tensor]:
+    def plan_from_prefix(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
         """Gaussian trajectory head on the plan queries. Shapes: -> loc, log_std [B, P, 3]."""
         queries = self.plan_queries.to(self._dtype).expand(prefix.batch_size, -1, -1)  # [B, P, D]
         return self._gaussian(self._suffix(prefix, queries, self.plan_layout))
@@ -413,8 +378,8 @@ class HFUnifiedModel(nn.Module):
     #: an HF backbone reads the trajectory as poses only (no warped current frame)
     warps_future = False
 
-    def scene_prefix(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> HFPrefix:
-        """`prefix` of the observation. Shapes: image uint8 [B, T+1, 3, H, W], ... -> HFPrefix."""
+    def scene_prefix(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor) -> Prefix:
+        """`prefix` of the observation. Shapes: image uint8 [B, T+1, 3, H, W], ... -> Prefix."""
         return self.prefix(self.frame_codes(image), state, command)
 
     def plan(
@@ -432,7 +397,7 @@ class HFUnifiedModel(nn.Module):
 
     def future_logits_from_prefix(
         self,
-        prefix: HFPrefix,
+        prefix: Prefix,
         trajectories: torch.Tensor,
         rgb_codes: torch.Tensor | None = None,
         depth_codes: torch.Tensor | None = None,
