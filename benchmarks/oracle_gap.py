@@ -5,7 +5,9 @@ The oracle: for each scene, stage 1's planner samples N trajectories with GRPO's
 "stage 1, best of 6" row). Each head's mean plan is scored on the same scenes; its share of the gap is
 ``(head - stage 1) / (best of N - stage 1)``. ``--from-scene K`` scores the whole split (so the sampling
 draws are the main job's, scene for scene) and reports scenes K and after only: e.g. the 1,000 test scenes
-of a world generated with ``--extra-test-scenes`` that follow the main job's 400.
+of a world generated with ``--extra-test-scenes`` that follow the main job's 400. ``--mean-of-heads`` also
+scores the plan averaged over all the heads (a seed ensemble): what it gains over the heads' own mean
+score is the part of their shortfall that is their seeds' noise, which averaging weights could remove.
 
 Usage (the main job's run, five heads of `benchmarks/grpo_heldout.py`, the held-out world val2):
     OMP_NUM_THREADS=1 python benchmarks/oracle_gap.py --run runs/grpo_navsim --scenes runs/val2 \
@@ -19,12 +21,27 @@ import json
 from pathlib import Path
 
 import torch
+from torch import nn
 
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.tables import paired_difference
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.training.builders import build_actor, load_policy_model
 from explorevla_rl.training.config import small_cpu
+
+
+class MeanOfPlanners(nn.Module):
+    """A planner whose plan is the mean of several planners' plans (``loc`` and ``log_std`` averaged)."""
+
+    def __init__(self, planners: list[nn.Module]) -> None:
+        super().__init__()
+        self.planners = nn.ModuleList(planners)
+
+    def plan(self, image: torch.Tensor, state: torch.Tensor, command: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shapes: as each planner's: ... -> loc, log_std [N, P, 3]."""
+        locs, log_stds = zip(*(planner.plan(image, state, command) for planner in self.planners))
+        return torch.stack(locs).mean(0), torch.stack(log_stds).mean(0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--best-of-n", type=int, default=6)
     p.add_argument("--seed", type=int, default=0, help="seed of the best-of-N draws")
     p.add_argument("--from-scene", type=int, default=0, help="report scenes from this index on")
+    p.add_argument("--mean-of-heads", action="store_true",
+                   help="also score the plan averaged over all --heads (a seed ensemble)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -49,33 +68,49 @@ def main(argv: list[str] | None = None) -> int:
                          f"{args.scenes}")
     kept = slice(args.from_scene, None)
 
-    def scores(checkpoint: Path, best_of_n: int | None) -> dict:
-        actor = build_actor(load_policy_model(checkpoint), config)
-        return evaluate(actor, scenes, version=config.pdm_version, best_of_n=best_of_n, seed=args.seed,
-                        return_trajectories=True)
+    def scores(model: nn.Module, best_of_n: int | None) -> dict:
+        return evaluate(build_actor(model, config), scenes, version=config.pdm_version, best_of_n=best_of_n,
+                        seed=args.seed, return_trajectories=True)
 
-    stage1 = scores(args.run / "stage1", args.best_of_n)
+    heads = {}
+    for spec in args.heads:
+        name, sep, checkpoint = spec.partition("=")
+        if not sep or not name or not checkpoint:
+            raise SystemExit(f"--heads takes NAME=CHECKPOINT, got {spec!r}")
+        heads[name] = Path(checkpoint)
+    if args.mean_of_heads and len(heads) < 2:
+        raise SystemExit(f"--mean-of-heads averages two or more --heads, got {len(heads)}")
+    stage1 = scores(load_policy_model(args.run / "stage1"), args.best_of_n)
     base, oracle = stage1["scene_scores"][kept], stage1["best_scene_scores"][kept]  # [N] each
     gap = float((oracle - base).mean())
     print(f"{len(base)} scenes of {args.scenes} ({args.split}, from scene {args.from_scene}); noise "
           f"{config.noise}: stage 1 {100 * float(base.mean()):.2f}, best of {args.best_of_n} "
           f"{100 * float(oracle.mean()):.2f}, gap {100 * gap:+.2f} (half: {50 * gap:+.2f})")
     rows = {"scenes": len(base), "stage1": float(base.mean()), "best_of_n": float(oracle.mean()), "heads": {}}
-    for spec in args.heads:
-        name, sep, checkpoint = spec.partition("=")
-        if not sep or not name or not checkpoint:
-            raise SystemExit(f"--heads takes NAME=CHECKPOINT, got {spec!r}")
-        head = scores(Path(checkpoint), None)["scene_scores"][kept]
+
+    def report(name: str, model: nn.Module) -> torch.Tensor:
+        """Score ``model``'s mean plan, print and record its share of the gap; its scene scores [N]."""
+        head = scores(model, None)["scene_scores"][kept]
         change = paired_difference(head, base)
         share = change["delta"] / gap if gap > 0 else float("nan")
         rows["heads"][name] = {"score": float(head.mean()), "delta": change["delta"], "se": change["se"],
                                "share_of_gap": share}
         print(f"{name}: {100 * float(head.mean()):.2f}, {100 * change['delta']:+.2f} +- "
               f"{100 * change['se']:.2f} over stage 1: {100 * share:.0f} % of the gap", flush=True)
-    if rows["heads"]:
-        shares = [r["share_of_gap"] for r in rows["heads"].values()]
+        return head
+
+    head_scores = [report(name, load_policy_model(checkpoint)) for name, checkpoint in heads.items()]
+    if head_scores:
+        shares = [rows["heads"][name]["share_of_gap"] for name in heads]
         print(f"mean share {100 * sum(shares) / len(shares):.0f} % (from {100 * min(shares):.0f} % to "
               f"{100 * max(shares):.0f} %)")
+    if args.mean_of_heads:
+        ensemble = MeanOfPlanners([load_policy_model(checkpoint) for checkpoint in heads.values()])
+        mean_plan = report("mean of the heads' plans", ensemble)
+        over = paired_difference(mean_plan, torch.stack(head_scores).mean(0))
+        rows["mean_of_heads_over_heads"] = {"delta": over["delta"], "se": over["se"]}
+        print(f"mean of the heads' plans over the heads' mean score: {100 * over['delta']:+.2f} +- "
+              f"{100 * over['se']:.2f}")
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
