@@ -4,10 +4,11 @@ Table 5 compares the stage-1 policy with GRPO under three rewards: PDMS alone, t
 alone, and both (the safety-gated reward). A control row trains with every reward set to 0: the
 advantages vanish and only the anchors (behaviour cloning, KL, hold) move the policy, so it separates
 what the reward teaches from what the anchors do. Table 6 sweeps the safety threshold delta of the gated
-reward over 0, 0.3, 0.6 and 0.9. Every GRPO row starts from the same stage-1 checkpoint and is evaluated
-on the test split (mean trajectory); with several ``--seeds`` each cell is the mean and the table also
-gives the standard deviation of the PDMS. The scenes and stage 1 are shared with
-``examples/grpo_navsim.py`` (same ``--out``), and made if absent.
+reward over 0, 0.3, 0.6 and 0.9. ``--gain-row`` adds a Table 5 row whose bonus is the entropy gain over
+the model's own plan instead of the paper's plain entropy (``GRPOConfig.bonus_signal``). Every GRPO row
+starts from the same stage-1 checkpoint and is evaluated on the test split (mean trajectory); with
+several ``--seeds`` each cell is the mean and the table also gives the standard deviation of the PDMS.
+The scenes and stage 1 are shared with ``examples/grpo_navsim.py`` (same ``--out``), and made if absent.
 
     python examples/ablate_rewards.py --seeds 0 1 2
 """
@@ -37,6 +38,8 @@ from explorevla_rl.training.grpo import train_grpo
 TABLE5 = {"stage 1": None, "control: no reward (anchors only)": {"reward": "pdms"},
           "PDMS reward": {"reward": "pdms"}, "bonus only": {"reward": "bonus"},
           "PDMS + gated bonus": {"reward": "safety_gated"}}
+#: the row that ``--gain-row`` adds to Table 5: the gated reward with the entropy-gain bonus
+GAIN_ROW = "PDMS + gated entropy-gain bonus"
 #: the row trained with every reward 0 (the PDMS is still scored and logged, with weight 0)
 CONTROL = "control: no reward (anchors only)"
 #: Table 6 rows: the safety threshold delta of the gated reward
@@ -62,6 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="GRPO seeds of every row; cells are means over them, with the PDMS std")
     p.add_argument("--skip-delta-sweep", action="store_true", help="only Table 5 (no Table 6 delta sweep)")
+    p.add_argument("--gain-row", action="store_true",
+                   help=f"add the Table 5 row {GAIN_ROW!r} (bonus_signal='entropy_gain')")
     return p.parse_args(argv)
 
 
@@ -75,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     version = "v1"
 
     runs: dict[str, dict | None] = dict(TABLE5)
+    if args.gain_row:
+        runs[GAIN_ROW] = {"reward": "safety_gated", "bonus_signal": "entropy_gain"}
+    table5_rows = list(runs)  # before the delta sweep joins
     sweep = [] if args.skip_delta_sweep else [f"delta = {delta}" for delta in DELTAS]
     for name, delta in zip(sweep, DELTAS):
         if delta != defaults.SAFETY_DELTA:  # the default delta is Table 5's last row: not run twice
@@ -100,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         if delta == defaults.SAFETY_DELTA:
             results[name] = results["PDMS + gated bonus"]
     rows = {name: _mean_rows(r, version) for name, r in results.items()}
-    table5 = markdown_table({n: rows[n] for n in TABLE5}, version=version)
+    table5 = markdown_table({n: rows[n] for n in table5_rows}, version=version)
     std = ", ".join(f"{n}: {rows[n]['pdms_std'] * 100:.1f}" for n in rows)
     print("\nTable 5 (rewards), test split, mean over seeds", args.seeds)
     print(table5)

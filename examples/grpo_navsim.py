@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from explorevla_rl import defaults
-from explorevla_rl.choices import NOISE_MODELS, POLICIES
+from explorevla_rl.choices import BONUS_SIGNALS, NOISE_MODELS, POLICIES
 from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
 from explorevla_rl.eval.plots import plot_comparison
@@ -116,6 +116,9 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                    help="floor on the sampling log-std of --noise per_pose (default: the small_cpu preset's)")
     p.add_argument("--reward", choices=REWARDS, default="safety_gated",
                    help="GRPO reward: PDMS + gated bonus, PDMS alone, or the bonus alone")
+    p.add_argument("--bonus-signal", choices=BONUS_SIGNALS, default="entropy",
+                   help="the bonus's signal: the paper's plain mean token entropy, or its gain over the "
+                        "entropy of the model's own plan")
     p.add_argument("--best-of-n", type=int, default=defaults.BEST_OF_N,
                    help="samples per scene of the evaluation's best-of-N (†) rows")
     p.add_argument("--num-plots", type=int, default=6, help="test scenes to plot")
@@ -189,8 +192,8 @@ def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, ou
     """Step 3's settings: the ``small_cpu`` preset with the command line's sizes (and ``changes``)."""
     values: dict[str, object] = dict(
         scenes=str(scenes_dir), stage1_checkpoint=str(stage1_dir), out_dir=str(out_dir), policy=args.policy,
-        group_size=args.group_size, reward=args.reward, seed=args.seed, device=str(device), resume=True,
-        progress=not args.no_progress)
+        group_size=args.group_size, reward=args.reward, bonus_signal=args.bonus_signal, seed=args.seed,
+        device=str(device), resume=True, progress=not args.no_progress)
     scenes = args.scenes_per_step or small_cpu(policy=args.policy).scenes_per_batch
     minibatch_scenes = scenes // 2 if scenes % 2 == 0 else scenes  # whole groups, a divisor of the batch
     values.update(batch_size=scenes * args.group_size, minibatch_size=minibatch_scenes * args.group_size)
@@ -227,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     config = grpo_config(args, scenes_dir, stage1_dir, out / "grpo", device=device)
     print(f"[3/5] GRPO: {config.steps} steps x {config.scenes_per_batch} scenes x G={config.group_size}, "
-          f"reward={config.reward} (delta={config.safety_delta}, lambda={config.bonus_weight})")
+          f"reward={config.reward} (delta={config.safety_delta}, lambda={config.bonus_weight}, bonus signal "
+          f"{config.bonus_signal})")
     summary = train_grpo(config)
     timing["grpo_s"] = time.perf_counter() - t
 

@@ -26,3 +26,6 @@ KL_ESTIMATORS: tuple[str, ...] = ("k1", "k2", "k3", "analytic")
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 #: advantage scalings of `explorevla_rl.losses.functional.group_advantages` ("none" is Dr. GRPO's)
 ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")
+#: the world model's signals behind the exploration bonus (`explorevla_rl.rewards.ExplorationBonus`): the
+#: paper's plain mean token entropy, or that entropy above the entropy of the model's own plan
+BONUS_SIGNALS: tuple[str, ...] = ("entropy", "entropy_gain")

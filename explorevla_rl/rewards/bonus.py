@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from explorevla_rl import schema
+from explorevla_rl.choices import BONUS_SIGNALS
 from explorevla_rl.rewards.base import RewardTerm, group_size_of
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.world_model.entropy import entropy_gain, token_entropy
@@ -61,7 +62,7 @@ class ExplorationBonus(RewardTerm):
     """
 
     extra_outputs: ClassVar[dict[str, torch.dtype]] = {schema.ENTROPY_TERM: torch.float32}
-    SIGNALS: ClassVar[tuple[str, ...]] = ("entropy", "entropy_gain")
+    SIGNALS: ClassVar[tuple[str, ...]] = BONUS_SIGNALS
 
     def __init__(self, model: torch.nn.Module, normalizer: Callable[[torch.Tensor], torch.Tensor], *,
                  context: Callable[[], contextlib.AbstractContextManager] | None = None,

@@ -48,7 +48,7 @@ from explorevla_rl.training.checkpoint import (
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.functional import scheduled_learning_rate
 from explorevla_rl.training.probe import ProbeSet
-from explorevla_rl.world_model.checkpoint import load_checkpoint
+from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
 
@@ -70,8 +70,9 @@ def resolve_device(name: str | torch.device) -> torch.device:
 def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, Any]:
     """The stage-1 unified model with fresh LoRA adapters, and its entropy normalizer.
 
-    The normalizer comes from the stage-1 checkpoint when it stores calibrated bounds; otherwise a
-    running-mode normalizer is made (its state is checkpointed with the run). Settings that cannot fit the
+    The normalizer is the stage-1 checkpoint's, of ``config.bonus_signal`` (`bonus_normalizer`), when it
+    stores calibrated bounds; otherwise a running-mode normalizer is made (its state is checkpointed with
+    the run). Settings that cannot fit the
     model fail here, before scenes, env or collector are built: LoRA targets that match no module, and
     (``resume=True``) a run checkpoint written for a model of another size (`check_checkpoint_fits`).
     ``config.min_log_std`` raises the model's lower bound on the head's ``log_std``
@@ -85,8 +86,10 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
                                 "(`explorevla-rl train-stage1 --scenes DIR --out CKPT`) or run "
                                 "examples/grpo_navsim.py, which does both")
     model, normalizer = load_checkpoint(path, device=device)
+    if needs_bonus(config):
+        normalizer = bonus_normalizer(config)
     if normalizer is None:
-        normalizer = EntropyNormalizer(mode="running")
+        normalizer = EntropyNormalizer(mode="running", signal=config.bonus_signal)
     if config.policy == "residual":  # the stage-1 planner frozen, a small head trains
         residual = ResidualPlanner(model, config.noise_model(),
                                    reads_plan=config.residual_reads_plan).to(device)
@@ -273,8 +276,25 @@ def build_reward(config: GRPOConfig, model: nn.Module, normalizer: Any) -> Any:
     if needs_bonus(config):  # the stage-1 world model: adapters off, or the residual's frozen planner
         world = world_model_of(model)
         context = (lambda: adapters_disabled(world)) if has_adapters(world) else None
-        bonus = ExplorationBonus(world, normalizer, context=context)
+        bonus = ExplorationBonus(world, normalizer, context=context, signal=config.bonus_signal)
     return _from_config(_combine_reward(config, bonus))
+
+
+def bonus_normalizer(config: GRPOConfig) -> EntropyNormalizer | None:
+    """The stage-1 checkpoint's normalizer of ``config.bonus_signal`` (None: the checkpoint stores none).
+
+    Stage 1 calibrates one per signal (`training.stage1.calibrate_normalizer`); a checkpoint that holds
+    normalizers but not this signal's is refused, since bounds calibrated on one signal misread another.
+    """
+    normalizers = load_normalizers(config.stage1_checkpoint)
+    if not normalizers:
+        return None
+    if config.bonus_signal not in normalizers:
+        raise ValueError(f"bonus_signal={config.bonus_signal!r}: the stage-1 checkpoint "
+                         f"{config.stage1_checkpoint!r} holds normalizers of {sorted(normalizers)} only; "
+                         "retrain stage 1 (`explorevla-rl train-stage1` calibrates one for each signal) or "
+                         "set bonus_signal (--bonus-signal) to one of those")
+    return normalizers[config.bonus_signal]
 
 
 def build_worker_reward(config: GRPOConfig, device: torch.device | str = "cpu") -> Any:
@@ -302,8 +322,9 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
                                 f"stage1_checkpoint={config.stage1_checkpoint!r} "
                                 "does not exist; train stage 1 (`explorevla-rl train-stage1`) or choose a "
                                 "reward without the bonus (e.g. reward='pdms')")
-    model, normalizer = load_checkpoint(config.stage1_checkpoint, device=device)
+    model, _ = load_checkpoint(config.stage1_checkpoint, device=device)
     model.requires_grad_(False)
+    normalizer = bonus_normalizer(config)
     if normalizer is None or normalizer.mode != "fixed" or not normalizer.calibrated:
         if config.collector_workers:
             raise ValueError(_running_normalizer_message(config))
@@ -312,7 +333,7 @@ def frozen_stage1_bonus(config: GRPOConfig, device: torch.device | str = "cpu") 
                          f"{config.stage1_checkpoint!r} holds none; calibrate it in stage 1 (`explorevla-rl "
                          "train-stage1` does), pass reward= yourself, or choose a reward without the bonus")
     normalizer.training = False
-    return ExplorationBonus(model, normalizer)
+    return ExplorationBonus(model, normalizer, signal=config.bonus_signal)
 
 
 def _combine_reward(config: GRPOConfig, bonus: Any) -> Any:

@@ -37,7 +37,8 @@ _SKIP = ("extra",)
 CHOICES = {"pdm_version": config_module.PDM_VERSIONS, "kl_estimator": config_module.KL_ESTIMATORS,
            "advantage_scale": config_module.ADVANTAGE_SCALES, "logger": config_module.LOGGERS,
            "collector_backend": config_module.COLLECTOR_BACKENDS, "noise": config_module.NOISE_MODELS,
-           "policy": config_module.POLICIES, "lr_schedule": config_module.LR_SCHEDULES}
+           "policy": config_module.POLICIES, "lr_schedule": config_module.LR_SCHEDULES,
+           "bonus_signal": config_module.BONUS_SIGNALS}
 _FIELD = re.compile(r"^\s+(\w+):[^=]+=.*?(?:#:\s*(.*))?$")
 _COMMENT = re.compile(r"^\s+#:\s?(.*)$")
 

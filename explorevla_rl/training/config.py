@@ -28,6 +28,7 @@ from typing import Any
 from explorevla_rl import defaults
 from explorevla_rl.choices import (
     ADVANTAGE_SCALES,
+    BONUS_SIGNALS,
     KL_ESTIMATORS,
     LR_SCHEDULES,
     NOISE_MODELS,
@@ -122,6 +123,10 @@ class GRPOConfig:
     pdm_version: str = "v1"  #: NAVSIM scorer of the reward and of evaluation: "v1" (PDMS) or "v2" (EPDMS)
     safety_delta: float = defaults.SAFETY_DELTA  #: the bonus counts only where PDMS > delta
     bonus_weight: float = defaults.BONUS_WEIGHT  #: lambda: the weight of the exploration bonus
+    #: the world model's signal behind the bonus: "entropy" (the paper's plain normalized mean token
+    #: entropy) or "entropy_gain" (that entropy above the entropy of the model's own plan for the scene,
+    #: with the stage-1 checkpoint's "entropy_gain" normalizer)
+    bonus_signal: str = "entropy"
     # ---- evaluation, logging, checkpoints
     eval_every: int = 0  #: evaluate every so many steps (0: only before and after)
     eval_max_scenes: int | None = None  #: evaluate on at most this many scenes of eval_split
@@ -184,6 +189,7 @@ class GRPOConfig:
         _choice(self, "kl_estimator", KL_ESTIMATORS)
         _choice(self, "advantage_scale", ADVANTAGE_SCALES)
         _choice(self, "lr_schedule", LR_SCHEDULES)
+        _choice(self, "bonus_signal", BONUS_SIGNALS)
         _choice(self, "noise", NOISE_MODELS)
         _choice(self, "policy", POLICIES)
         if self.policy == "residual" and self.min_log_std is not None:

@@ -25,6 +25,7 @@ from typing import Any
 
 import torch
 
+from explorevla_rl.choices import BONUS_SIGNALS
 from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers
 from explorevla_rl.world_model.data import SceneArrays, load_scene_arrays
 from explorevla_rl.world_model.entropy import decode_future, entropy_gain, token_entropy
@@ -86,7 +87,7 @@ def analyze_bonus(
     """
     model, _ = load_checkpoint(checkpoint, device=device)
     normalizers = load_normalizers(checkpoint)
-    for name in ("entropy", "entropy_gain"):
+    for name in BONUS_SIGNALS:
         if name not in normalizers:
             raise ValueError(
                 f"checkpoint {checkpoint} has no calibrated {name!r} normalizer (it has "
@@ -133,8 +134,8 @@ def bonus_table(
     ``normalizer`` maps `token_entropy`, ``gain_normalizer`` (optional) maps `entropy_gain`;
     ``signal`` ("entropy" or "entropy_gain") says which one gives ``bonus_*``.
     """
-    if signal not in ("entropy", "entropy_gain"):
-        raise ValueError(f"signal must be 'entropy' or 'entropy_gain', got {signal!r}")
+    if signal not in BONUS_SIGNALS:
+        raise ValueError(f"signal must be one of {BONUS_SIGNALS}, got {signal!r}")
     if signal == "entropy_gain" and gain_normalizer is None:
         raise ValueError(
             "signal='entropy_gain' needs gain_normalizer (the checkpoint's 'entropy_gain' normalizer)"

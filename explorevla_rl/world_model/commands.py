@@ -19,6 +19,8 @@ import json
 import sys
 from pathlib import Path
 
+from explorevla_rl.choices import BONUS_SIGNALS
+
 __all__ = ["register"]
 
 #: `config.TOKENIZER_PRESETS`'s names (listed here so that building the parser imports no torch; a test
@@ -308,7 +310,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "curve, intersection, merge; default %(default)s)")
     p.add_argument(
         "--signal",
-        choices=("entropy", "entropy_gain"),
+        choices=BONUS_SIGNALS,
         default="entropy",
         help="bonus from the plain mean token entropy (default: the paper's eq. 5-6, what GRPO uses) or "
         "from the entropy gain over the model's own plan; the table shows both",

@@ -35,7 +35,7 @@ def test_the_minimal_loop_trains_its_own_actor_on_a_few_scenes(scenes, capsys):
 
 
 @pytest.mark.parametrize("script, expected", [
-    ("ablate_rewards", ("Reward ablations", "--seeds", "--skip-delta-sweep", "--steps")),
+    ("ablate_rewards", ("Reward ablations", "--seeds", "--skip-delta-sweep", "--gain-row", "--steps")),
     ("ablate_generation", ("Table 4", "--seeds", "--rows", "--tokenizer-preset")),
     ("grpo_minimal", ("in one plain loop", "--group-size", "--kl-coef")),
     ("grpo_navsim", ("post-train a stage-1 driving policy", "--model-size")),
