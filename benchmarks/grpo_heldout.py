@@ -5,7 +5,10 @@ overrides, then the mean trajectory of stage 1 and of the final stage 2 scored w
 scene of a held-out dataset (all of its splits; generate it from another dataset seed than the training
 world). The comparison is paired: the same scenes, the per-scene difference, and the standard error of
 its mean, so a gain smaller than about two standard errors is noise. ``--zero-reward`` is the control
-that trains with every reward 0: only the anchors (KL, hold, behaviour cloning) move the policy. The
+that trains with every reward 0: only the anchors (KL, hold, behaviour cloning) move the policy.
+``--bonus-group-mean`` is the control of the bonus's content: the safety-gated reward with each
+candidate's bonus replaced by its group's mean (`explorevla_rl.rewards.GroupMean`), so the scene's bonus
+level and the gate's step stay and the differences between a scene's trajectories go. The
 run's own test split is scored too, for the record (never choose a setting on it).
 
 Usage (the main job's run and a 960-scene held-out world):
@@ -35,10 +38,10 @@ from explorevla_rl import schema
 from explorevla_rl.envs.scene_replay import scene_observation
 from explorevla_rl.eval.evaluate import as_policy, planned_batches
 from explorevla_rl.eval.tables import paired_difference
-from explorevla_rl.rewards import PDMReward, RewardModule
+from explorevla_rl.rewards import GroupMean, PDMReward, RewardModule, SafetyGatedReward
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scoring.scorer import PDMScorer
-from explorevla_rl.training.builders import load_policy_model
+from explorevla_rl.training.builders import frozen_stage1_bonus, load_policy_model
 from explorevla_rl.training.config import small_cpu
 from explorevla_rl.training.grpo import train_grpo
 
@@ -101,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="GRPO steps (default: the preset's)")
     p.add_argument("--set", default="{}", help="GRPOConfig overrides as a JSON object")
     p.add_argument("--zero-reward", action="store_true", help="the control: every reward 0")
+    p.add_argument("--bonus-group-mean", action="store_true",
+                   help="the bonus's control: the gated reward with each bonus replaced by its group's mean")
     p.add_argument("--heldout-split", default=None, help="score one split of --heldout (default: all)")
     p.add_argument("--by-command", action="store_true",
                    help="also print the paired change per driving command (left / straight / right)")
@@ -145,6 +150,14 @@ def main(argv: list[str] | None = None) -> int:
         # the loop's own evaluation scores the run's test split before and after (the record)
         # the control (as examples/ablate_rewards.py's): the PDM reward weighted 0, every advantage 0
         control = RewardModule([PDMReward(config.pdm_version)], weights=[0.0]) if args.zero_reward else None
+        if args.bonus_group_mean:
+            if config.reward != "safety_gated" or config.reward_terms:
+                raise SystemExit(f"--bonus-group-mean replaces the bonus of reward='safety_gated', got "
+                                 f"reward={config.reward!r}, reward_terms={config.reward_terms}")
+            gated = SafetyGatedReward(quality=PDMReward(config.pdm_version),
+                                      bonus=GroupMean(frozen_stage1_bonus(config)),
+                                      delta=config.safety_delta, weight=config.bonus_weight)
+            control = RewardModule([gated])
         summary = train_grpo(config, reward=control)
         wall_s = time.perf_counter() - start
         row = paired(heldout_scores(Path(summary["checkpoint"]), heldout, prepared, scorer), base, commands)

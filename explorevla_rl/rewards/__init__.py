@@ -27,6 +27,7 @@ _EXPORTS = {
     "group_size_of": "explorevla_rl.rewards.base",
     "ExplorationBonus": "explorevla_rl.rewards.bonus",
     "SafetyGatedReward": "explorevla_rl.rewards.gate",
+    "GroupMean": "explorevla_rl.rewards.group_mean",
     "RewardModule": "explorevla_rl.rewards.module",
     "RewardParts": "explorevla_rl.rewards.module",
     "PDMReward": "explorevla_rl.rewards.pdm",
