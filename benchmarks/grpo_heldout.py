@@ -18,7 +18,8 @@ Usage (the main job's run and a 960-scene held-out world):
     ... --set '{"noise": "per_pose", "learning_rate": 1e-5}' --steps 30 --name per_pose
 
 ``--evaluate NAME=CHECKPOINT ...`` scores trained checkpoints instead of training (paired against the
-run's stage 1, as above), e.g. on the run's own test split (``--heldout runs/grpo_navsim/scenes
+run's stage 1, as above, or with ``--against CHECKPOINT`` against another head: two rewards' heads of
+one seed, scene by scene), e.g. on the run's own test split (``--heldout runs/grpo_navsim/scenes
 --heldout-split test``).
 """
 
@@ -111,9 +112,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="also print the paired change per driving command (left / straight / right)")
     p.add_argument("--evaluate", nargs="+", default=None, metavar="NAME=CHECKPOINT",
                    help="score these GRPO checkpoints against stage 1 instead of training")
+    p.add_argument("--against", type=Path, default=None, metavar="CHECKPOINT",
+                   help="with --evaluate: pair each checkpoint against this one instead of stage 1")
     args = p.parse_args(argv)
     if args.name is None and args.evaluate is None:
         p.error("--name is needed to train (or give --evaluate NAME=CHECKPOINT ...)")
+    if args.against is not None and args.evaluate is None:
+        p.error("--against pairs the --evaluate checkpoints against another; give --evaluate too")
     torch.set_num_threads(1)
     overrides = json.loads(args.set)
     if args.steps is not None:
@@ -129,13 +134,18 @@ def main(argv: list[str] | None = None) -> int:
     results["stage1"] = {k: float(v.mean()) for k, v in base.items()}
     print(f"stage 1: held-out PDMS {100 * results['stage1']['score']:.2f} on {len(heldout)} scenes",
           flush=True)
+    reference, reference_name = base, "stage 1"
+    if args.against is not None:
+        reference, reference_name = heldout_scores(args.against, heldout, prepared, scorer), str(args.against)
+        print(f"{reference_name}: held-out PDMS {100 * float(reference['score'].mean()):.2f}", flush=True)
     for spec in args.evaluate or ():
         name, sep, checkpoint = spec.partition("=")
         if not sep or not name or not checkpoint:
             raise SystemExit(f"--evaluate takes NAME=CHECKPOINT, got {spec!r}")
-        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), base, commands)
-        changes = " / ".join(f"{k} {100 * (row[k] - results['stage1'][k]):+.1f}" for k in SUBSCORES[1:])
-        print(f"{name}: held-out PDMS {100 * row['score']:.2f}, paired delta {100 * row['delta']:+.2f} +- "
+        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), reference, commands)
+        changes = " / ".join(f"{k} {100 * (row[k] - float(reference[k].mean())):+.1f}" for k in SUBSCORES[1:])
+        print(f"{name}: held-out PDMS {100 * row['score']:.2f}, paired delta over {reference_name} "
+              f"{100 * row['delta']:+.2f} +- "
               f"{100 * row['se']:.2f} (better {row['better']}, worse {row['worse']}; {changes})"
               f"{command_text(row)}", flush=True)
     if args.evaluate:
