@@ -88,6 +88,8 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     model, normalizer = load_checkpoint(path, device=device)
     if needs_bonus(config):
         normalizer = bonus_normalizer(config)
+        if config.resume and config.checkpoint_path.exists():
+            check_bonus_signal_fits(config)
     if normalizer is None:
         normalizer = EntropyNormalizer(mode="running", signal=config.bonus_signal)
     if config.policy == "residual":  # the stage-1 planner frozen, a small head trains
@@ -151,6 +153,19 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
                          f"{unknown[:3]}, other shapes (checkpoint vs model) {reshaped[:3]}; resume with "
                          "the stage-1 checkpoint and LoRA settings (lora_rank, lora_target_modules, "
                          "train_head) it was trained with, or start a new out_dir")
+
+
+def check_bonus_signal_fits(config: GRPOConfig) -> None:
+    """Refuse to resume a run whose checkpoint was trained with another ``bonus_signal``.
+
+    The run checkpoint restores the bonus's normalizer, calibrated on the signal the run started with;
+    read with another signal, its bounds would map the new signal to other bonuses without a word.
+    """
+    stored = read_training_state(config.checkpoint_path).get("config", {}).get("bonus_signal", "entropy")
+    if stored != config.bonus_signal:
+        raise ValueError(f"checkpoint {config.checkpoint_path} was trained with bonus_signal={stored!r}, "
+                         f"this run asks for bonus_signal={config.bonus_signal!r}; resume with "
+                         f"--bonus-signal {stored} or start a new out_dir")
 
 
 def check_residual_units(payload: dict[str, Any], path: str | Path) -> None:

@@ -83,3 +83,8 @@ def test_a_run_with_the_gain_signal_writes_the_gain_entropy_and_its_bonus(run_fi
     assert torch.allclose(terms[schema.BONUS_TERM], normalizer(gain).to(terms[schema.BONUS_TERM].dtype))
     summary = train_grpo(config, eval_fn=lambda actor, config: {"pdms": 0.0})
     assert summary["history"][-1]["step"] == 1
+    resumed = config.replace(resume=True, steps=2)
+    assert builders.build_model(resumed, CPU)  # the same signal: resumes
+    with pytest.raises(ValueError, match=r"trained with bonus_signal='entropy_gain', this run asks for "
+                                         r"bonus_signal='entropy'; resume with --bonus-signal entropy_gain"):
+        builders.build_model(resumed.replace(bonus_signal="entropy"), CPU)
