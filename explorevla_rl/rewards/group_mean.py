@@ -44,6 +44,20 @@ class GroupMean(RewardTerm):
 
     Shapes:
         td [N] (rows laid out [B, G], ``"group_id"``), scenes [N] -> entries [N]
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from explorevla_rl.rewards import SafetyGatedReward
+        >>> q = lambda td, scenes: td["q"]
+        >>> q.name = "pdms"
+        >>> b = lambda td, scenes: td["b"]
+        >>> b.name = "bonus"
+        >>> td = TensorDict(q=torch.tensor([0.95, 0.5]), b=torch.tensor([0.0, 0.4]),
+        ...                 group_id=torch.tensor([3, 3]), batch_size=[2])
+        >>> gated = SafetyGatedReward(quality=q, bonus=GroupMean(b), delta=0.9, weight=0.5)
+        >>> gated(td, None)  # the first row: 0.95 + 0.5 * (0.0 + 0.4) / 2
+        tensor([1.0500, 0.5000])
     """
 
     def __init__(self, term: object) -> None:
