@@ -99,13 +99,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * change['se']:.2f} over stage 1: {100 * share:.0f} % of the gap", flush=True)
         return head
 
-    head_scores = [report(name, load_policy_model(checkpoint)) for name, checkpoint in heads.items()]
+    models = {name: load_policy_model(checkpoint) for name, checkpoint in heads.items()}
+    head_scores = [report(name, model) for name, model in models.items()]
     if head_scores:
         shares = [rows["heads"][name]["share_of_gap"] for name in heads]
         print(f"mean share {100 * sum(shares) / len(shares):.0f} % (from {100 * min(shares):.0f} % to "
               f"{100 * max(shares):.0f} %)")
     if args.mean_of_heads:
-        ensemble = MeanOfPlanners([load_policy_model(checkpoint) for checkpoint in heads.values()])
+        ensemble = MeanOfPlanners(list(models.values()))
         mean_plan = report("mean of the heads' plans", ensemble)
         over = paired_difference(mean_plan, torch.stack(head_scores).mean(0))
         rows["mean_of_heads_over_heads"] = {"delta": over["delta"], "se": over["se"]}

@@ -526,19 +526,15 @@ def check_collector_workers(config: GRPOConfig, env: Any) -> None:
                          f"shards, but the training scenes hold only {num_scenes}: every worker needs scenes "
                          f"of its own; set collector_workers <= {most} or add scenes")
     if _built_from_config(env.reward_module):
-        for normalizer in _bonus_normalizers(env.reward_module):
-            if normalizer.mode != "fixed" or not normalizer.calibrated:
+        for bonus in bonus_terms(env.reward_module):
+            if bonus.normalizer.mode != "fixed" or not bonus.normalizer.calibrated:
                 raise ValueError(_running_normalizer_message(config))
 
 
-def _bonus_normalizers(reward: Any) -> list[Any]:
-
-    out = []
-    for term in reward.terms:
-        for part in (term, getattr(term, "bonus", None)):
-            if isinstance(part, ExplorationBonus):
-                out.append(part.normalizer)
-    return out
+def bonus_terms(reward: Any) -> list[ExplorationBonus]:
+    """The exploration bonuses of a `RewardModule`: its terms that are one, and the bonus of a gated term."""
+    return [part for term in reward.terms for part in (term, getattr(term, "bonus", None))
+            if isinstance(part, ExplorationBonus)]
 
 
 def _worker_scenes(source: Any) -> tuple[Any, str | None]:

@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from explorevla_rl import schema
-from explorevla_rl.rewards import ExplorationBonus
 from explorevla_rl.training import builders
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.grpo import train_grpo
@@ -31,13 +30,6 @@ def run_files(tmp_path_factory):
     return scenes, stage1, both, bounds
 
 
-def _bonus_of(reward) -> ExplorationBonus:
-    """The exploration bonus of a built reward (a term itself, or the bonus of a gated term)."""
-    (bonus,) = [part for term in reward.terms for part in (term, getattr(term, "bonus", None))
-                if isinstance(part, ExplorationBonus)]
-    return bonus
-
-
 def test_an_unknown_signal_is_refused_with_the_choices():
     with pytest.raises(ValueError, match=r"bonus_signal='gain' is not one of \('entropy', 'entropy_gain'\)"):
         GRPOConfig(bonus_signal="gain")
@@ -50,8 +42,8 @@ def test_the_bonus_reads_the_signal_with_the_checkpoints_normalizer_of_it(run_fi
     config = run_config(tmp_path, scenes, both, bonus_signal=signal)
     model, normalizer = builders.build_model(config, CPU)
     assert normalizer.signal == signal and (normalizer.low, normalizer.high) == bounds[signal]
-    for bonus in (_bonus_of(builders.build_reward(config, model, normalizer)),
-                  builders.frozen_stage1_bonus(config)):
+    (built,) = builders.bonus_terms(builders.build_reward(config, model, normalizer))
+    for bonus in (built, builders.frozen_stage1_bonus(config)):
         assert bonus.signal == signal and bonus.normalizer.signal == signal
 
 
