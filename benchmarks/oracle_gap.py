@@ -8,6 +8,9 @@ draws are the main job's, scene for scene) and reports scenes K and after only: 
 of a world generated with ``--extra-test-scenes`` that follow the main job's 400. ``--mean-of-heads`` also
 scores the plan averaged over all the heads (a seed ensemble): what it gains over the heads' own mean
 score is the part of their shortfall that is their seeds' noise, which averaging weights could remove.
+Each share comes with its 95 % interval over scenes (`explorevla_rl.eval.gap_share`: the scenes resampled,
+every row of a scene together), and so does the heads' mean share: how far the drawn scenes alone could
+move it.
 
 Usage (the main job's run, five heads of `benchmarks/grpo_heldout.py`, the held-out world val2):
     OMP_NUM_THREADS=1 python benchmarks/oracle_gap.py --run runs/grpo_navsim --scenes runs/val2 \
@@ -24,6 +27,7 @@ import torch
 from torch import nn
 
 from explorevla_rl.eval.evaluate import evaluate
+from explorevla_rl.eval.gap_share import gap_share
 from explorevla_rl.eval.tables import paired_difference
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.training.builders import build_actor, load_policy_model
@@ -42,6 +46,11 @@ class MeanOfPlanners(nn.Module):
         """Shapes: as each planner's: ... -> loc, log_std [N, P, 3]."""
         locs, log_stds = zip(*(planner.plan(image, state, command) for planner in self.planners))
         return torch.stack(locs).mean(0), torch.stack(log_stds).mean(0)
+
+
+def interval_text(share: dict) -> str:
+    """``"95 % interval over scenes: 31 % to 60 %"`` for a `gap_share` result."""
+    return f"95 % interval over scenes: {100 * share['low']:.0f} % to {100 * share['high']:.0f} %"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,19 +101,24 @@ def main(argv: list[str] | None = None) -> int:
         """Score ``model``'s mean plan, print and record its share of the gap; its scene scores [N]."""
         head = scores(model, None)["scene_scores"][kept]
         change = paired_difference(head, base)
-        share = change["delta"] / gap if gap > 0 else float("nan")
+        share = gap_share(head, base, oracle, seed=args.seed)
         rows["heads"][name] = {"score": float(head.mean()), "delta": change["delta"], "se": change["se"],
-                               "share_of_gap": share}
+                               "share_of_gap": share["share"],
+                               "share_interval": [share["low"], share["high"]]}
         print(f"{name}: {100 * float(head.mean()):.2f}, {100 * change['delta']:+.2f} +- "
-              f"{100 * change['se']:.2f} over stage 1: {100 * share:.0f} % of the gap", flush=True)
+              f"{100 * change['se']:.2f} over stage 1: {100 * share['share']:.0f} % of the gap "
+              f"({interval_text(share)})", flush=True)
         return head
 
     models = {name: load_policy_model(checkpoint) for name, checkpoint in heads.items()}
     head_scores = [report(name, model) for name, model in models.items()]
     if head_scores:
         shares = [rows["heads"][name]["share_of_gap"] for name in heads]
-        print(f"mean share {100 * sum(shares) / len(shares):.0f} % (from {100 * min(shares):.0f} % to "
-              f"{100 * max(shares):.0f} %)")
+        mean_share = gap_share(torch.stack(head_scores), base, oracle, seed=args.seed)
+        rows["mean_share"] = {"share": mean_share["share"],
+                              "interval": [mean_share["low"], mean_share["high"]]}
+        print(f"mean share {100 * mean_share['share']:.0f} % (from {100 * min(shares):.0f} % to "
+              f"{100 * max(shares):.0f} %; {interval_text(mean_share)})")
     if args.mean_of_heads:
         ensemble = MeanOfPlanners(list(models.values()))
         mean_plan = report("mean of the heads' plans", ensemble)

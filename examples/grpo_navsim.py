@@ -33,6 +33,7 @@ from explorevla_rl import defaults
 from explorevla_rl.choices import BONUS_SIGNALS, NOISE_MODELS, POLICIES
 from explorevla_rl.eval.curves import plot_training_curves
 from explorevla_rl.eval.evaluate import evaluate
+from explorevla_rl.eval.gap_share import gap_share
 from explorevla_rl.eval.plots import plot_comparison
 from explorevla_rl.eval.tables import markdown_table, paired_difference, to_json
 from explorevla_rl.policies import functional as PF
@@ -269,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
     control = paired_difference(results["stage2"]["scene_scores"], results["stage1_fitted"]["scene_scores"])
     print(f"stage 2 - stage 1 fitted: {100 * control['delta']:+.2f} +- {100 * control['se']:.2f} points "
           f"(what RL adds beyond the smoother)")
+    closed = gap_share(results["stage2"]["scene_scores"], results["stage1"]["scene_scores"],
+                       results["stage1"]["best_scene_scores"], seed=args.seed)
+    print(f"stage 2 closes {100 * closed['share']:.0f} % of the gap to stage 1's best of {args.best_of_n} "
+          f"(95 % interval over scenes: {100 * closed['low']:.0f} % to {100 * closed['high']:.0f} %)")
     timing["eval_s"] = time.perf_counter() - t
 
     # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
@@ -292,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                for name, r in results.items()}
     metrics["stage2_minus_stage1"] = change
     metrics["stage2_minus_stage1_fitted"] = control
+    metrics["stage2_share_of_best_of_n_gap"] = closed
     metrics["grpo"] = {"steps": summary["steps"], "reward": config.reward,
                        "config": dataclasses.asdict(config),
                        "last_step": summary["history"][-1] if summary["history"] else None}
