@@ -1,7 +1,7 @@
 """How much of the gap between a baseline and an oracle a policy closes, with an interval over scenes.
 
-The GRPO target reads a stage-2 policy against two rows of the same test scenes: stage 1's mean plan (the
-baseline) and stage 1's best of N (an oracle that keeps, per scene, the sample the scorer likes best).
+A stage-2 policy is read against two rows of the same test scenes: stage 1's mean plan (the baseline) and
+stage 1's best of N (an oracle that keeps, per scene, the sample the scorer likes best).
 The share of the gap is ``mean(new - base) / mean(oracle - base)``: 0 is stage 1, 1 is the oracle. It is
 a ratio of two means over the same scenes, so its uncertainty comes from which scenes were drawn; the
 interval resamples scenes (all rows of a scene together, a paired bootstrap, `scipy.stats.bootstrap`).
@@ -61,11 +61,11 @@ def gap_share(new: torch.Tensor, base: torch.Tensor, oracle: torch.Tensor, *, co
         nan = float("nan")
         return {"share": nan, "low": nan, "high": nan, "gap": gap, "num_scenes": int(base.numel())}
 
-    def share(base_s: np.ndarray, oracle_s: np.ndarray, *seeds: np.ndarray, axis: int = -1) -> np.ndarray:
-        """Mean over seeds of mean(new - base) / mean(oracle - base); arrays [..., N] -> [...]."""
+    def share(base_s: np.ndarray, oracle_s: np.ndarray, *policies: np.ndarray, axis: int = -1) -> np.ndarray:
+        """Mean over the policies of mean(new - base) / mean(oracle - base); arrays [..., N] -> [...]."""
         gap_s = (oracle_s - base_s).mean(axis=axis)
         gap_s = np.where(gap_s > 0.0, gap_s, np.nan)  # a resample with no gap has no share
-        return np.mean([(s - base_s).mean(axis=axis) / gap_s for s in seeds], axis=0)
+        return np.mean([(p - base_s).mean(axis=axis) / gap_s for p in policies], axis=0)
 
     estimate = float(share(base_np, oracle_np, *rows_np))
     result = stats.bootstrap((base_np, oracle_np, *rows_np), share, paired=True, vectorized=True,
