@@ -9,7 +9,7 @@ mirrors it (nearest-neighbour upsampling, ``PixelShuffle`` at the end).
 
 Example:
     >>> import torch
-    >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
+    >>> from explorevla_rl.world_model.config import TokenizerConfig
     >>> from explorevla_rl.world_model.tokenizer import ImageTokenizer
     >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 32), downsample=8, codebook_size=16)).eval()
     >>> codes = tok.encode_rgb(torch.zeros(2, 3, 16, 32, dtype=torch.uint8))
@@ -133,7 +133,7 @@ class FrameTokenizer(nn.Module):
 
     Example:
         >>> import torch
-        >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
         >>> tiny = TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16)
         >>> ft = FrameTokenizer(tiny, in_channels=1)
         >>> recon, indices, aux = ft(torch.zeros(1, 1, 16, 16))
@@ -198,7 +198,7 @@ class ImageTokenizer(nn.Module):
 
     Example:
         >>> import torch
-        >>> from explorevla_rl.world_model.config import ALLOCATION_CHUNK_BYTES, TokenizerConfig
+        >>> from explorevla_rl.world_model.config import TokenizerConfig
         >>> tok = ImageTokenizer(TokenizerConfig(image_hw=(16, 16), downsample=8, codebook_size=16))
         >>> tok.encode_depth(torch.full((1, 16, 16), 5.0)).shape
         torch.Size([1, 4])
