@@ -95,6 +95,19 @@ def merge_results(path: Path, entries: dict[str, Any]) -> None:
         os.replace(tmp, path)  # a reader never sees half a file
 
 
+def named_checkpoint(spec: str) -> tuple[str, Path]:
+    """``"NAME=CHECKPOINT"`` -> ``(NAME, Path(CHECKPOINT))``: an argparse ``type`` for named checkpoints.
+
+    >>> named_checkpoint("s0=runs/s0/checkpoints/last.pt")
+    ('s0', PosixPath('runs/s0/checkpoints/last.pt'))
+    """
+    name, sep, checkpoint = spec.partition("=")
+    if not sep or not name or not checkpoint:
+        raise argparse.ArgumentTypeError(f"takes NAME=CHECKPOINT (e.g. s0=runs/s0/checkpoints/last.pt), "
+                                         f"got {spec!r}")
+    return name, Path(checkpoint)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", type=Path, required=True, help="a main-job run directory (scenes/, stage1/)")
@@ -110,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--heldout-split", default=None, help="score one split of --heldout (default: all)")
     p.add_argument("--by-command", action="store_true",
                    help="also print the paired change per driving command (left / straight / right)")
-    p.add_argument("--evaluate", nargs="+", default=None, metavar="NAME=CHECKPOINT",
+    p.add_argument("--evaluate", nargs="+", type=named_checkpoint, default=None, metavar="NAME=CHECKPOINT",
                    help="score these GRPO checkpoints against stage 1 instead of training")
     p.add_argument("--against", type=Path, default=None, metavar="CHECKPOINT",
                    help="with --evaluate: pair each checkpoint against this one instead of stage 1")
@@ -138,11 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.against is not None:
         reference, reference_name = heldout_scores(args.against, heldout, prepared, scorer), str(args.against)
         print(f"{reference_name}: held-out PDMS {100 * float(reference['score'].mean()):.2f}", flush=True)
-    for spec in args.evaluate or ():
-        name, sep, checkpoint = spec.partition("=")
-        if not sep or not name or not checkpoint:
-            raise SystemExit(f"--evaluate takes NAME=CHECKPOINT, got {spec!r}")
-        row = paired(heldout_scores(Path(checkpoint), heldout, prepared, scorer), reference, commands)
+    for name, checkpoint in args.evaluate or ():
+        row = paired(heldout_scores(checkpoint, heldout, prepared, scorer), reference, commands)
         changes = " / ".join(f"{k} {100 * (row[k] - float(reference[k].mean())):+.1f}" for k in SUBSCORES[1:])
         print(f"{name}: held-out PDMS {100 * row['score']:.2f}, paired delta over {reference_name} "
               f"{100 * row['delta']:+.2f} +- "

@@ -24,6 +24,7 @@ import json
 from pathlib import Path
 
 import torch
+from grpo_heldout import named_checkpoint  # this folder is on sys.path when the script runs
 from torch import nn
 
 from explorevla_rl.eval.evaluate import evaluate
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", type=Path, required=True, help="a main-job run directory (scenes/, stage1/)")
     p.add_argument("--scenes", type=Path, required=True, help="the scenes to score")
     p.add_argument("--split", default="test", help="their split ('all': every split; default test)")
-    p.add_argument("--heads", nargs="+", default=[], metavar="NAME=CHECKPOINT",
+    p.add_argument("--heads", nargs="+", type=named_checkpoint, default=[], metavar="NAME=CHECKPOINT",
                    help="GRPO checkpoints whose mean plans are scored against the oracle")
     p.add_argument("--set", default='{"policy": "residual"}', help="GRPOConfig overrides (the noise)")
     p.add_argument("--best-of-n", type=int, default=6)
@@ -81,12 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         return evaluate(build_actor(model, config), scenes, version=config.pdm_version, best_of_n=best_of_n,
                         seed=args.seed, return_trajectories=True)
 
-    heads = {}
-    for spec in args.heads:
-        name, sep, checkpoint = spec.partition("=")
-        if not sep or not name or not checkpoint:
-            raise SystemExit(f"--heads takes NAME=CHECKPOINT, got {spec!r}")
-        heads[name] = Path(checkpoint)
+    heads = dict(args.heads)
     if args.mean_of_heads and len(heads) < 2:
         raise SystemExit(f"--mean-of-heads averages two or more --heads, got {len(heads)}")
     stage1 = scores(load_policy_model(args.run / "stage1"), args.best_of_n)
