@@ -5,11 +5,13 @@ On a fresh clone, with no arguments, this script
 1. generates the synthetic scenes (train and test splits) if they are absent;
 2. trains stage 1 (tokenizer, world-model pre-training, planning fine-tuning), or loads the cached
    checkpoint when a complete one is there;
-3. runs GRPO (stage 2) with R = PDMS + lambda * bonus where PDMS > delta;
-4. evaluates the stage-1 and stage-2 policies on the test split (PDMS and every sub-score, plus the
+3. with ``--perception``, trains the agent perception (a small network that reads the frames and
+   predicts the agents ahead, supervised by the training scenes' logged agents) for the residual head;
+4. runs GRPO (stage 2) with R = PDMS + lambda * bonus where PDMS > delta;
+5. evaluates the stage-1 and stage-2 policies on the test split (PDMS and every sub-score, plus the
    best-of-N rows and a no-RL control: stage 1's plans replaced by their polynomial fit in time), prints
    the table and writes ``metrics.json``;
-5. saves bird's-eye plots of stage-1 against stage-2 trajectories on the same test scenes.
+6. saves bird's-eye plots of stage-1 against stage-2 trajectories on the same test scenes.
 
 Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in about 9
 minutes on a 2-core CPU; ``--num-scenes``, ``--steps``, ``--model-size`` and ``--device cuda`` scale it.
@@ -43,8 +45,9 @@ from explorevla_rl.scenes.synthetic import generate_dataset
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
+from explorevla_rl.training.perception import perception_quality, train_agent_perception
 from explorevla_rl.training.stage1 import train_stage1
-from explorevla_rl.world_model.checkpoint import read_extra
+from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra, save_agent_perception
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
@@ -97,6 +100,11 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--privileged-agents", action="store_true",
                    help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
                         "privileged), not only the camera; see benchmarks/results/training.md")
+    p.add_argument("--perception", action="store_true",
+                   help="the residual GRPO head also reads the agents ahead as a small network sees them in "
+                        "the frames (trained on the logged agents; explorevla_rl.world_model."
+                        "AgentPerception); not the default: what it gains on held-out scenes is within noise "
+                        "(benchmarks/results/training.md, round 6)")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=None,
@@ -133,7 +141,15 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    return build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.perception and args.policy != "residual":
+        parser.error(f"--perception is read by the residual head; --policy {args.policy} has none (drop "
+                     "--perception or use --policy residual)")
+    if args.perception and args.privileged_agents:
+        parser.error("--privileged-agents already gives the head the true agents; --perception is for a "
+                     "camera-only model (drop one of them)")
+    return args
 
 
 def prepare_scenes(args: argparse.Namespace) -> Path:
@@ -141,13 +157,13 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
     scenes_dir = args.out / "scenes"
     if not (scenes_dir / "index.json").is_file():
         total = args.num_scenes + args.extra_train_scenes + args.extra_test_scenes
-        print(f"[1/5] generating {total} synthetic scenes in {scenes_dir}")
+        print(f"[1/6] generating {total} synthetic scenes in {scenes_dir}")
         generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
                          test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
                          extra_test_scenes=args.extra_test_scenes,
                          image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress)
     else:
-        print(f"[1/5] using the scenes in {scenes_dir}")
+        print(f"[1/6] using the scenes in {scenes_dir}")
     return scenes_dir
 
 
@@ -181,11 +197,37 @@ def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.dev
     """Step 2: the stage-1 checkpoint under ``args.out / "stage1"``, trained unless a complete one exists."""
     stage1_dir = args.out / "stage1"
     if (stage1_dir / "config.json").is_file() and read_extra(stage1_dir).get("complete", False):
-        print(f"[2/5] using the stage-1 checkpoint in {stage1_dir}")
+        print(f"[2/6] using the stage-1 checkpoint in {stage1_dir}")
         return stage1_dir
-    print(f"[2/5] stage 1 ({args.model_size} model) -> {stage1_dir}")
+    print(f"[2/6] stage 1 ({args.model_size} model) -> {stage1_dir}")
     train_stage1(stage1_config(args, scenes_dir, stage1_dir, device=device))
     return stage1_dir
+
+
+
+
+def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
+                       device: torch.device) -> tuple[Path, dict[str, dict[str, float]]]:
+    """Step 3: the agent perception under ``args.out / "perception"``, trained on the training split's
+    logged agents unless it exists; and its R^2 on the train and test splits (test: a record)."""
+    perception_dir = args.out / "perception"
+    train = SceneDataset(scenes_dir, split="train")
+    train_scenes = train.batch(list(range(len(train))))
+    if (perception_dir / "config.json").is_file():
+        print(f"[3/6] using the agent perception in {perception_dir}")
+        net = load_agent_perception(perception_dir, device=device)
+    else:
+        print(f"[3/6] agent perception -> {perception_dir}")
+        net = train_agent_perception(train_scenes, seed=args.seed, device=device)
+        save_agent_perception(perception_dir, net, extra={"split": "train", "num_scenes": len(train),
+                                                          "seed": args.seed})
+    test = SceneDataset(scenes_dir, split="test")
+    quality = {"train": perception_quality(net, train_scenes),
+               "test": perception_quality(net, test.batch(list(range(len(test)))))}
+    shown = [f"{name[3:]} {quality['train'][name]:.2f} / {quality['test'][name]:.2f}"
+             for name in quality["train"]]
+    print("      R^2 of the perceived agent features (train / test): " + ", ".join(shown))
+    return perception_dir, quality
 
 
 def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, out_dir: Path, *,
@@ -227,18 +269,29 @@ def main(argv: list[str] | None = None) -> int:
     stage1_dir = prepare_stage1(args, scenes_dir, device)
     timing["stage1_s"] = time.perf_counter() - t
 
-    # ---- 3. stage 2: GRPO with the safety-gated exploration reward
+    # ---- 3. the agent perception the residual head reads (cached when present)
     t = time.perf_counter()
-    config = grpo_config(args, scenes_dir, stage1_dir, out / "grpo", device=device)
-    print(f"[3/5] GRPO: {config.steps} steps x {config.scenes_per_batch} scenes x G={config.group_size}, "
+    perception: dict[str, object] = {}
+    if args.perception:  # the residual head of a camera-only model (parse_args checks)
+        perception_dir, perception["r2"] = prepare_perception(args, scenes_dir, device)
+        perception["checkpoint"] = str(perception_dir)
+    else:
+        print("[3/6] no agent perception (the head reads the ego status; --perception adds it)")
+    timing["perception_s"] = time.perf_counter() - t
+
+    # ---- 4. stage 2: GRPO with the safety-gated exploration reward
+    t = time.perf_counter()
+    config = grpo_config(args, scenes_dir, stage1_dir, out / "grpo", device=device,
+                         perception_checkpoint=perception.get("checkpoint"))
+    print(f"[4/6] GRPO: {config.steps} steps x {config.scenes_per_batch} scenes x G={config.group_size}, "
           f"reward={config.reward} (delta={config.safety_delta}, lambda={config.bonus_weight}, bonus signal "
           f"{config.bonus_signal})")
     summary = train_grpo(config)
     timing["grpo_s"] = time.perf_counter() - t
 
-    # ---- 4. evaluation of both stages on the test split
+    # ---- 5. evaluation of both stages on the test split
     t = time.perf_counter()
-    print(f"[4/5] evaluating on the test split ({len(test_scenes)} scenes, best of {args.best_of_n})")
+    print(f"[5/6] evaluating on the test split ({len(test_scenes)} scenes, best of {args.best_of_n})")
     results = {}
     for name, checkpoint in (("stage1", stage1_dir), ("stage2", Path(summary["checkpoint"]))):
         # the mean plan is the model's; the best-of-N samples are drawn with GRPO's exploration noise
@@ -276,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(95 % interval over scenes: {100 * closed['low']:.0f} % to {100 * closed['high']:.0f} %)")
     timing["eval_s"] = time.perf_counter() - t
 
-    # ---- 5. bird's-eye plots: stage 1 against stage 2 on the same test scenes
+    # ---- 6. bird's-eye plots: stage 1 against stage 2 on the same test scenes
     t = time.perf_counter()
     k = min(args.num_plots, len(test_scenes))
     plots = plot_comparison(test_scenes.batch(list(range(k))),
@@ -289,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
                                           score="pdms" if config.pdm_version == "v1" else "epdms",
                                           title=f"GRPO learning curves ({config.steps} steps, seed "
                                                 f"{config.seed}; the probe: fixed train scenes and noise)"))
-    print(f"[5/5] {len(plots)} plots in {out / 'plots'}")
+    print(f"[6/6] {len(plots)} plots in {out / 'plots'}")
     timing["plots_s"] = time.perf_counter() - t
 
     metrics = {name: {k: v for k, v in r.items() if k not in ("trajectories", "tokens", "scene_scores",
@@ -301,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     metrics["grpo"] = {"steps": summary["steps"], "reward": config.reward,
                        "config": dataclasses.asdict(config),
                        "last_step": summary["history"][-1] if summary["history"] else None}
+    metrics["perception"] = perception
     metrics["timing_s"] = timing
     metrics["command"] = " ".join(["python", *sys.argv])
     (out / "metrics.json").write_text(to_json(metrics))

@@ -55,6 +55,10 @@ class ResidualPlanner(nn.Module):
         reads_plan: the head also reads the frozen plan's poses (``[N, P * 3]``, divided by
             `schema.PLAN_FEATURE_SCALES`): what the planner saw in the frames, summarised, so the
             correction can depend on the scene (how sharp the turn ahead is), not only on the ego status.
+        perception: the head also reads the agents ahead as this network sees them in the frames
+            (``perception(image, ego status) -> [N, 5]``, `explorevla_rl.world_model.AgentPerception`,
+            divided by `schema.PRIVILEGED_AGENT_SCALES`); frozen and kept in eval mode. The policy stays
+            camera-only: the network reads the frames and the ego status, never the logged agents.
 
     The head reads the state the planner reads (``[N, S]``, the ego status and, for a
     ``ModelConfig.privileged_agents`` planner, the privileged agent features), divided by
@@ -79,7 +83,7 @@ class ResidualPlanner(nn.Module):
     """
 
     def __init__(self, planner: nn.Module, noise: NoiseModel, *, hidden: int = 32,
-                 reads_plan: bool = False) -> None:
+                 reads_plan: bool = False, perception: nn.Module | None = None) -> None:
         super().__init__()
         if not callable(getattr(planner, "plan", None)):
             raise TypeError(f"{type(planner).__name__} has no plan(image, state, command) -> (loc, log_std)")
@@ -95,12 +99,18 @@ class ResidualPlanner(nn.Module):
             raise ValueError(f"{type(planner).__name__} reads a state of {state_dim} features; the residual "
                              f"head knows the scales of {len(scales)} (schema.STATE_FEATURES"
                              f"{' + PRIVILEGED_AGENT_FEATURES' if privileged else ''})")
+        if perception is not None and privileged:
+            raise ValueError(f"{type(planner).__name__} reads the privileged agent features, so the head "
+                             "already reads the true agents; give perception= to a camera-only planner")
+        self.perception = None if perception is None else perception.requires_grad_(False).eval()
         self.register_buffer("state_scale", torch.tensor(scales), persistent=False)
+        self.register_buffer("agent_scale", torch.tensor(schema.PRIVILEGED_AGENT_SCALES), persistent=False)
         self.register_buffer("plan_scale", torch.tensor(schema.PLAN_FEATURE_SCALES), persistent=False)
         self.reads_plan = reads_plan
-        in_dim = state_dim + (schema.NUM_POSES * 3 if reads_plan else 0)
+        in_dim = (state_dim + (schema.NUM_POSES * 3 if reads_plan else 0)
+                  + (schema.PRIVILEGED_AGENTS_DIM if perception is not None else 0))
         self.head = nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(),
-                                  nn.Linear(hidden, noise.num_coefficients))  # [N, S (+ P * 3)] -> [N, K]
+                                  nn.Linear(hidden, noise.num_coefficients))  # [N, in_dim] -> [N, K]
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
 
@@ -111,6 +121,8 @@ class ResidualPlanner(nn.Module):
     def train(self, mode: bool = True) -> ResidualPlanner:
         super().train(mode)
         self.planner.eval()  # frozen: dropout and the like stay off
+        if self.perception is not None:
+            self.perception.eval()
         return self
 
     def plan(self, image: torch.Tensor, state: torch.Tensor,
@@ -125,6 +137,11 @@ class ResidualPlanner(nn.Module):
                                  f"reads {schema.NUM_POSES} (schema.NUM_POSES)")
             plan = (base.to(features.dtype) / self.plan_scale).flatten(1)  # [N, P, 3] -> [N, P * 3]
             features = torch.cat([features, plan], dim=-1)  # [N, S + P * 3]
+        if self.perception is not None:
+            with torch.no_grad():
+                agents = self.perception(image, state[:, : schema.STATE_DIM])  # [N, 5], m, m/s, count
+            agents = agents.to(features.dtype) / self.agent_scale  # [N, 5], order 1
+            features = torch.cat([features, agents], dim=-1)  # [N, in_dim]
         unit = self.head(features)  # [N, K], in exploration stds
         coefficients = unit.to(base.dtype) * self.noise.std(base, log_std.exp())  # [N, K]
         return self.noise.perturb(base, coefficients), log_std

@@ -48,7 +48,7 @@ from explorevla_rl.training.checkpoint import (
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.functional import scheduled_learning_rate
 from explorevla_rl.training.probe import ProbeSet
-from explorevla_rl.world_model.checkpoint import load_checkpoint, load_normalizers
+from explorevla_rl.world_model.checkpoint import load_agent_perception, load_checkpoint, load_normalizers
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
 
@@ -93,8 +93,15 @@ def build_model(config: GRPOConfig, device: torch.device) -> tuple[nn.Module, An
     if normalizer is None:
         normalizer = EntropyNormalizer(mode="running", signal=config.bonus_signal)
     if config.policy == "residual":  # the stage-1 planner frozen, a small head trains
-        residual = ResidualPlanner(model, config.noise_model(),
-                                   reads_plan=config.residual_reads_plan).to(device)
+        perception = None
+        if config.perception_checkpoint is not None:
+            if not Path(config.perception_checkpoint).exists():
+                raise FileNotFoundError(f"perception_checkpoint={config.perception_checkpoint!r} does not "
+                                        "exist; train one (`explorevla-rl train-perception --scenes DIR "
+                                        "--out DIR`) or set perception_checkpoint=None")
+            perception = load_agent_perception(config.perception_checkpoint, device=device)
+        residual = ResidualPlanner(model, config.noise_model(), reads_plan=config.residual_reads_plan,
+                                   perception=perception).to(device)
         if config.resume and config.checkpoint_path.exists():
             check_checkpoint_fits(config.checkpoint_path, residual)
         return residual, normalizer
@@ -135,6 +142,12 @@ def check_checkpoint_fits(path: str | Path, model: nn.Module) -> None:
             raise ValueError(f"checkpoint {path} was trained with residual_reads_plan={stored_reads}, this "
                              f"run builds residual_reads_plan={model.reads_plan}; resume with the same "
                              "setting (--residual-reads-plan) or start a new out_dir")
+        stored_perception = payload.get("config", {}).get("perception_checkpoint")  # older: None
+        if (stored_perception is None) != (model.perception is None):
+            built = "with" if model.perception is not None else "without"
+            raise ValueError(f"checkpoint {path} was trained with perception_checkpoint="
+                             f"{stored_perception!r}, this run builds a head {built} agent perception; "
+                             "resume with the same setting (--perception-checkpoint) or start a new out_dir")
         stored_noise = GRPOConfig.from_dict(payload["config"]).noise_model()  # the head's coefficients
         if repr(stored_noise) != repr(model.noise):
             raise ValueError(f"checkpoint {path} was trained with the noise model {stored_noise!r}, this "

@@ -104,6 +104,9 @@ class GRPOConfig:
     policy: str = "lora"
     #: policy="residual": the head also reads the frozen plan's poses, not only the ego status
     residual_reads_plan: bool = False
+    #: policy="residual": the head also reads the agents ahead as this `AgentPerception` checkpoint
+    #: (``explorevla-rl train-perception``) sees them in the frames; None: the ego status alone
+    perception_checkpoint: str | None = None
     # ---- LoRA
     lora_rank: int = defaults.LORA_RANK  #: rank of the LoRA adapters
     lora_alpha: float = defaults.LORA_ALPHA  #: LoRA scaling alpha (the update is scaled by alpha / rank)
@@ -192,6 +195,10 @@ class GRPOConfig:
         _choice(self, "bonus_signal", BONUS_SIGNALS)
         _choice(self, "noise", NOISE_MODELS)
         _choice(self, "policy", POLICIES)
+        if self.perception_checkpoint is not None and self.policy != "residual":
+            raise ValueError(f"perception_checkpoint={self.perception_checkpoint!r} is read by the residual "
+                             f"policy's head, but policy={self.policy!r}; set policy='residual' or "
+                             "perception_checkpoint=None")
         if self.policy == "residual" and self.min_log_std is not None:
             raise ValueError(f"min_log_std={self.min_log_std} floors the stage-1 model's std, which "
                              "policy='residual' keeps frozen; set min_log_std=None (use a fixed-std noise)")

@@ -64,6 +64,27 @@ def zero_variance_fraction(reward: torch.Tensor, group_id: torch.Tensor) -> torc
     return out.num_zero_variance_groups.double() / out.num_groups.double()
 
 
+def r_squared(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The coefficient of determination of each column: 1 - mean squared error / variance of the target
+    (1: exact; 0: no better than the target's mean; negative: worse). A column whose target is constant
+    gives NaN.
+
+    Shapes: predicted, target [N, F] -> [F]
+
+    Example:
+        >>> r_squared(torch.tensor([[1.0], [2.0], [4.0]]), torch.tensor([[1.0], [3.0], [5.0]])).tolist()
+        [0.75]
+    """
+    if predicted.shape != target.shape or predicted.ndim != 2:
+        raise ValueError(f"predicted {tuple(predicted.shape)} and target {tuple(target.shape)} must both be "
+                         "[N, F]")
+    predicted, target = predicted.double(), target.double()
+    variance = target.var(0, unbiased=False)  # [F]
+    error = (predicted - target).square().mean(0)  # [F]
+    return torch.where(variance > 0, 1 - error / variance.clamp_min(torch.finfo(variance.dtype).tiny),
+                       variance.new_full(variance.shape, math.nan))
+
+
 #: where the cosine schedule ends, as a fraction of the base learning rate
 COSINE_FINAL_FRACTION = 0.1
 

@@ -31,15 +31,16 @@ RESUME_FIELDS = (
     "reward_terms", "pdm_version", "safety_delta", "bonus_weight", "kl_coef", "kl_estimator",
     "advantage_scale", "learning_rate", "lr_schedule", "weight_decay", "max_grad_norm", "clip_epsilon",
     "clip_epsilon_high", "min_log_std", "noise", "noise_settings", "hold_coef", "bc_coef", "policy",
-    "residual_reads_plan",
+    "residual_reads_plan", "perception_checkpoint",
 )
 
 
 def stored_config(config: GRPOConfig) -> dict[str, Any]:
     """The config as checkpoints and summaries store it: its dict, data and model paths absolute."""
     values = config.to_dict()
-    for name in ("scenes", "stage1_checkpoint"):
-        values[name] = str(Path(values[name]).resolve())
+    for name in ("scenes", "stage1_checkpoint", "perception_checkpoint"):
+        if values[name] is not None:
+            values[name] = str(Path(values[name]).resolve())
     return values
 
 

@@ -3,7 +3,8 @@
 Modules: `config` (validated dataclasses), `tokenizer` (conv encoder/decoder + vector-quantize-pytorch
 LFQ), `attention` (omni-attention mask), `layers`, `model` (`UnifiedModel`), `prefix` (the per-scene
 prefix both backbones reuse), `functional` (pure maths), `entropy` (`token_entropy`), `normalizer`
-(`EntropyNormalizer`), `checkpoint`, `perturbations`, `analysis` (Table 3), `evaluation` (what the world
+(`EntropyNormalizer`), `agent_perception` (`AgentPerception`: the agents ahead, seen in the frames),
+`checkpoint`, `perturbations`, `analysis` (Table 3), `evaluation` (what the world
 model sees), `commands` (CLI). Training it (stage 1, the tokenizer) lives in `explorevla_rl.training`
 (`train_stage1`). Names below load on first use.
 
@@ -28,6 +29,10 @@ _EXPORTS = {
     "save_checkpoint": "explorevla_rl.world_model.checkpoint",
     "load_checkpoint": "explorevla_rl.world_model.checkpoint",
     "analyze_bonus": "explorevla_rl.world_model.analysis",
+    "AgentPerception": "explorevla_rl.world_model.agent_perception",
+    "AgentPerceptionConfig": "explorevla_rl.world_model.agent_perception",
+    "save_agent_perception": "explorevla_rl.world_model.checkpoint",
+    "load_agent_perception": "explorevla_rl.world_model.checkpoint",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -36,6 +36,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from explorevla_rl.world_model.agent_perception import AgentPerception, AgentPerceptionConfig
 from explorevla_rl.world_model.config import ModelConfig, TokenizerConfig
 from explorevla_rl.world_model.model import UnifiedModel
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
@@ -43,10 +44,12 @@ from explorevla_rl.world_model.tokenizer import ImageTokenizer
 
 __all__ = [
     "atomic_write_bytes",
+    "load_agent_perception",
     "load_checkpoint",
     "load_normalizers",
     "load_tokenizer",
     "read_extra",
+    "save_agent_perception",
     "save_checkpoint",
     "save_tokenizer",
 ]
@@ -124,7 +127,7 @@ def _read_config(path: Path, kind: str) -> dict[str, Any]:
     if not cfg_path.is_file() or not weights.is_file():
         raise FileNotFoundError(
             f"{path} is not a {kind} checkpoint: expected {CONFIG} and {WEIGHTS} in it "
-            f"(make one with explorevla-rl train-stage1 / train-tokenizer)"
+            f"(make one with explorevla-rl train-stage1 / train-tokenizer / train-perception)"
         )
     try:
         meta = json.loads(cfg_path.read_text())
@@ -287,6 +290,26 @@ def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu
     tok = _build_checked(lambda: ImageTokenizer(config), path, shapes, "tokenizer")
     _load_weights(tok, path, device)
     return tok.to(device).eval()
+
+
+def save_agent_perception(
+    path: str | os.PathLike, net: AgentPerception, *, extra: dict[str, Any] | None = None
+) -> Path:
+    """Save an `AgentPerception` (its weights and target standardization, ``kind: "agent_perception"``)."""
+    meta = {"kind": "agent_perception", "perception": net.config.to_dict(), "extra": extra or {}}
+    return _save(path, net, meta)
+
+
+def load_agent_perception(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AgentPerception:
+    """Load a `save_agent_perception` directory: the network frozen, in eval mode."""
+    path = Path(path)
+    meta = _read_config(path, "agent_perception")
+    shapes = _weight_shapes(path)
+    _check_weights_hash(path, meta)
+    config = _config(AgentPerceptionConfig, meta, "perception", path)
+    net = _build_checked(lambda: AgentPerception(config), path, shapes, "agent perception")
+    _load_weights(net, path, device)
+    return net.to(device).eval().requires_grad_(False)
 
 
 def read_extra(path: str | os.PathLike) -> dict[str, Any]:

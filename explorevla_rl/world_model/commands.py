@@ -1,5 +1,5 @@
-"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``analyze-bonus``, ``sample-futures``,
-``eval-world-model``.
+"""CLI of the world model: ``train-tokenizer``, ``train-stage1``, ``train-perception``, ``analyze-bonus``,
+``sample-futures``, ``eval-world-model``.
 
 Example:
     >>> import argparse
@@ -153,6 +153,29 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_perception(args: argparse.Namespace) -> int:
+    import torch
+
+    from explorevla_rl.scenes import SceneDataset
+    from explorevla_rl.training.perception import perception_quality, train_agent_perception
+    from explorevla_rl.world_model.checkpoint import save_agent_perception
+
+    torch.set_num_threads(args.threads)
+    train = SceneDataset(args.scenes, split=args.split)
+    scenes = train.batch(list(range(len(train))))
+    settings = {k: v for k, v in (("epochs", args.epochs), ("learning_rate", args.lr)) if v is not None}
+    net = train_agent_perception(scenes, seed=args.seed, device=args.device, **settings)
+    quality = {"train": perception_quality(net, scenes)}
+    if args.eval_split is not None:
+        held = SceneDataset(args.scenes, split=args.eval_split)
+        quality[args.eval_split] = perception_quality(net, held.batch(list(range(len(held)))))
+    save_agent_perception(args.out, net, extra={"command": " ".join(["explorevla-rl", *sys.argv[1:]]),
+                                                "split": args.split, "num_scenes": len(train),
+                                                "seed": args.seed, "r2": quality})
+    print(json.dumps(quality, indent=2))
+    return 0
+
+
 def _analyze_bonus(args: argparse.Namespace) -> int:
     from explorevla_rl.world_model.analysis import analyze_bonus, format_table
 
@@ -242,6 +265,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="torch device: cpu, cuda, cuda:1, ... (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_tokenizer)
+
+    p = subparsers.add_parser(
+        "train-perception",
+        help="the agents ahead from the camera: a small network supervised by the logged agents "
+             "(explorevla_rl.world_model.AgentPerception), read by the residual GRPO head "
+             "(grpo --perception-checkpoint)")
+    p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
+    p.add_argument("--out", type=Path, required=True, help="perception checkpoint directory")
+    p.add_argument("--split", default="train", help="the split it learns from (default %(default)s)")
+    p.add_argument("--eval-split", default=None,
+                   help="also report R^2 on this split (e.g. test; it is not trained on)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help="passes over the scenes (default: train_agent_perception's)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="AdamW learning rate (default: train_agent_perception's)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seeds weights and shuffles (default %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, ... (default %(default)s)")
+    p.set_defaults(func=_train_perception)
 
     p = subparsers.add_parser("train-stage1", help="stage 1: tokenizer, world-model pre-training, SFT")
     p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory (train/test splits)")

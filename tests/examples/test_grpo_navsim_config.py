@@ -3,6 +3,7 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 
 from explorevla_rl.world_model.config import TokenizerConfig
@@ -33,3 +34,13 @@ def test_the_main_job_passes_tokenizer_and_counterfactual_flags_to_stage1(monkey
     assert cfg.model.future_warp_camera == SYNTHETIC_CAMERA
     settings = (cfg.counterfactuals_per_scene, cfg.counterfactual_max_shift_m, cfg.pretrain_steps)
     assert settings == (16, 2.0, 1800)
+
+
+def test_the_main_job_refuses_perception_where_no_camera_only_residual_head_reads_it(monkeypatch, capsys):
+    job = _main_job(monkeypatch)
+    assert not job.parse_args([]).perception and job.parse_args(["--perception"]).perception
+    for flags, says in ((["--policy", "lora"], "--policy lora has none"),
+                        (["--privileged-agents"], "already gives the head the true agents")):
+        with pytest.raises(SystemExit):
+            job.parse_args(["--perception", *flags])
+        assert says in capsys.readouterr().err

@@ -95,11 +95,54 @@ def test_a_head_that_reads_the_plan_corrects_scenes_with_one_state_differently()
     assert float(moved[0]) < 1e-6 < float(moved[1])  # the straight plan is left alone, the turn is not
 
 
+class _Seen(nn.Module):
+    """A stand-in perception: says there is an agent ``distance_m`` ahead, whatever the frames show."""
+
+    def __init__(self, distance_m):
+        super().__init__()
+        self.distance_m = distance_m
+        self.weight = nn.Parameter(torch.ones(1))  # frozen by the residual planner
+        self.calls = []
+
+    def forward(self, image, state):
+        self.calls.append(tuple(state.shape))
+        agents = torch.zeros(state.shape[0], schema.PRIVILEGED_AGENTS_DIM)
+        agents[:, 0] = torch.as_tensor(self.distance_m, dtype=torch.float32)
+        return agents * self.weight
+
+
+def test_a_head_with_perception_reads_what_it_sees_and_keeps_it_frozen():
+    seen = _Seen(10.0)
+    residual = ResidualPlanner(_unified(), SPEED_ONLY, perception=seen)
+    assert residual.head[0].in_features == schema.STATE_DIM + schema.PRIVILEGED_AGENTS_DIM
+    assert not schema.reads_privileged_agents(residual)  # camera-only: the env's true agents are not read
+    image, state, command = _inputs(2)
+    base, _ = residual.planner.plan(image, state, command)
+    torch.testing.assert_close(residual.plan(image, state, command)[0], base)  # starts as its planner
+    assert seen.calls == [(2, schema.STATE_DIM)]  # it reads the ego status only
+    with torch.no_grad():  # the speed offset follows the perceived distance (an input scaled by 60 m)
+        residual.head[0].weight.zero_()
+        residual.head[0].bias.zero_()
+        residual.head[0].weight[0, schema.STATE_DIM] = 1.0
+        residual.head[-1].weight.zero_()
+        residual.head[-1].weight[0, 0] = 1.0
+    near, _ = residual.plan(image, state, command)
+    seen.distance_m = 50.0
+    far, _ = residual.plan(image, state, command)
+    assert bool((far[:, -1, 0] > near[:, -1, 0] + 0.1).all())  # a far agent: faster
+    residual.train()
+    assert not seen.training and not seen.weight.requires_grad
+    trainable = {n for n, p in residual.named_parameters() if p.requires_grad}
+    assert trainable == {"head.0.weight", "head.0.bias", "head.2.weight", "head.2.bias"}
+
+
 def test_bad_planners_and_settings_are_refused():
     with pytest.raises(TypeError, match=r"has no plan\(image, state, command\)"):
         ResidualPlanner(nn.Linear(2, 2), SPEED_ONLY)
     with pytest.raises(ValueError, match="hidden=0 must be >= 1"):
         ResidualPlanner(_unified(), SPEED_ONLY, hidden=0)
+    with pytest.raises(ValueError, match="already reads the true agents; give perception= to a camera-only"):
+        ResidualPlanner(_unified(privileged=True), SPEED_ONLY, perception=_Seen(10.0))
     odd = _unified()
     odd.config = ModelConfig(tokenizer=odd.config.tokenizer, dim=16, num_layers=1, num_heads=2, state_dim=5)
     with pytest.raises(ValueError, match="reads a state of 5 features; the residual head knows the scales"):

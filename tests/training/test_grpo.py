@@ -196,6 +196,32 @@ def test_a_residual_head_that_reads_the_plan_loads_back_reading_it(tmp_path):
         _train(config.replace(residual_reads_plan=False, resume=True, steps=3))
 
 
+def test_a_residual_head_with_agent_perception_loads_back_reading_it(tmp_path):
+    from explorevla_rl import schema
+    from explorevla_rl.training.builders import load_policy_model
+    from explorevla_rl.world_model.agent_perception import AgentPerception, AgentPerceptionConfig
+    from explorevla_rl.world_model.checkpoint import save_agent_perception
+
+    _stage1(tmp_path / "stage1")
+    torch.manual_seed(2)
+    seen = AgentPerception(AgentPerceptionConfig(image_hw=IMAGE_HW, channels=(4,), hidden=4))
+    save_agent_perception(tmp_path / "perception", seen)
+    config = _config(tmp_path, policy="residual", noise="kinematic", steps=2, checkpoint_every=0,
+                     noise_settings={"explore_direction": False}, advantage_scale="batch", kl_coef=0.0,
+                     perception_checkpoint=str(tmp_path / "perception"))
+    trained = load_policy_model(_train(config)["checkpoint"])
+    assert trained.head[0].in_features == schema.STATE_DIM + schema.PRIVILEGED_AGENTS_DIM
+    image = torch.zeros(2, 2, 3, *IMAGE_HW, dtype=torch.uint8)
+    state = torch.zeros(2, schema.STATE_DIM)
+    torch.testing.assert_close(trained.perception(image, state), seen(image, state).detach())
+    with pytest.raises(ValueError, match=r"trained with perception_checkpoint=.*a head without agent perc"):
+        _train(config.replace(perception_checkpoint=None, resume=True, steps=3))
+    with pytest.raises(FileNotFoundError, match=r"does not exist; train one \(`explorevla-rl train-perc"):
+        _train(config.replace(perception_checkpoint=str(tmp_path / "missing"), out_dir=str(tmp_path / "r2")))
+    with pytest.raises(ValueError, match="is read by the residual policy's head, but policy='lora'"):
+        config.replace(policy="lora")
+
+
 def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
     own = dict(hold_coef=0.0, stage1_checkpoint=str(tmp_path / "none"))  # no stage-1 model at all
     straight, actor = _train_own(_config(tmp_path, out_dir=str(tmp_path / "straight"), steps=6, **own))

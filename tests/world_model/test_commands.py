@@ -75,3 +75,21 @@ def test_tokenizer_preset_and_checkpoint_flags(tmp_path):
         _stage1_config(parser.parse_args([*base, "--preset", "paper", "--tokenizer-preset", "fine"]))
     with pytest.raises(SystemExit):
         parser.parse_args([*base, "--tokenizer-preset", "coarse"])
+
+
+def test_train_perception_writes_a_checkpoint_and_reports_r2(tmp_path, capsys):
+    import json
+
+    from explorevla_rl import cli
+    from explorevla_rl.scenes.synthetic import generate_dataset
+    from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra
+
+    generate_dataset(tmp_path / "scenes", num_scenes=10, seed=0, test_fraction=0.3, image_hw=(16, 32))
+    assert cli.main(["train-perception", "--scenes", str(tmp_path / "scenes"), "--out", str(tmp_path / "p"),
+                     "--eval-split", "test", "--epochs", "2"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"train", "test"} and "r2_agent_0_distance_m" in printed["test"]
+    net = load_agent_perception(tmp_path / "p")
+    assert net.config.image_hw == (16, 32)
+    extra = read_extra(tmp_path / "p")
+    assert extra["split"] == "train" and extra["num_scenes"] == 7 and extra["r2"] == printed
