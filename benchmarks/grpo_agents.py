@@ -174,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                        out_dir=str(args.out / f"{args.mode}_seed{args.seed}"), seed=args.seed, logger="none",
                        progress=False, eval_every=0, checkpoint_every=0, resume=False,
                        **({} if args.steps is None else {"steps": args.steps}))
+    torch.manual_seed(args.seed)  # the head's first layer is drawn here, before the loop seeds its own draws
     head = AgentsHead(model, config.noise_model(), args.mode, ridge)
     actor = make_trajectory_actor(head, noise=config.noise_model())
     start = time.perf_counter()
