@@ -281,15 +281,22 @@ def save_tokenizer(
     return _save(path, tokenizer, meta)
 
 
-def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> ImageTokenizer:
+def _load_one_module(path: str | os.PathLike, kind: str, config_cls: type, key: str,
+                     build: Any, device: torch.device | str) -> torch.nn.Module:
+    """A checkpoint of one config (``config.json[key]``) and one module, checked as `load_checkpoint`
+    checks: the kind, the weights' hash, and the config against the weights' shapes before building."""
     path = Path(path)
-    meta = _read_config(path, "tokenizer")
+    meta = _read_config(path, kind)
     shapes = _weight_shapes(path)
     _check_weights_hash(path, meta)
-    config = _config(TokenizerConfig, meta, "tokenizer", path)
-    tok = _build_checked(lambda: ImageTokenizer(config), path, shapes, "tokenizer")
-    _load_weights(tok, path, device)
-    return tok.to(device).eval()
+    config = _config(config_cls, meta, key, path)
+    module = _build_checked(lambda: build(config), path, shapes, kind.replace("_", " "))
+    _load_weights(module, path, device)
+    return module.to(device).eval()
+
+
+def load_tokenizer(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> ImageTokenizer:
+    return _load_one_module(path, "tokenizer", TokenizerConfig, "tokenizer", ImageTokenizer, device)
 
 
 def save_agent_perception(
@@ -302,14 +309,9 @@ def save_agent_perception(
 
 def load_agent_perception(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AgentPerception:
     """Load a `save_agent_perception` directory: the network frozen, in eval mode."""
-    path = Path(path)
-    meta = _read_config(path, "agent_perception")
-    shapes = _weight_shapes(path)
-    _check_weights_hash(path, meta)
-    config = _config(AgentPerceptionConfig, meta, "perception", path)
-    net = _build_checked(lambda: AgentPerception(config), path, shapes, "agent perception")
-    _load_weights(net, path, device)
-    return net.to(device).eval().requires_grad_(False)
+    net = _load_one_module(path, "agent_perception", AgentPerceptionConfig, "perception", AgentPerception,
+                           device)
+    return net.requires_grad_(False)
 
 
 def read_extra(path: str | os.PathLike) -> dict[str, Any]:
