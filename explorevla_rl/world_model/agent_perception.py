@@ -48,6 +48,14 @@ class AgentPerceptionConfig:
             the others 3 x 3).
         hidden: width of the hidden layer between the flattened feature map (with the ego status) and the
             outputs.
+
+    Example:
+        >>> AgentPerceptionConfig(image_hw=[32, 48]).image_hw         # stored as a tuple
+        (32, 48)
+        >>> AgentPerceptionConfig(frames=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: AgentPerceptionConfig.frames must be an int >= 1, got 0
     """
 
     image_hw: tuple[int, int] = (64, 112)
@@ -84,6 +92,14 @@ class AgentPerception(nn.Module):
     Shapes:
         image uint8 [N, T+1, 3, H, W] (``T + 1 >= config.frames``), state [N, S] (the ego status,
         `schema.STATE_FEATURES`) -> float32 [N, 5]
+
+    Example:
+        >>> import torch
+        >>> net = AgentPerception(AgentPerceptionConfig(image_hw=(16, 16), channels=(4,), hidden=4))
+        >>> _ = net.target_mean.fill_(30.0)      # training sets the targets' mean and std
+        >>> _ = torch.nn.init.zeros_(net.mlp[-1].weight), torch.nn.init.zeros_(net.mlp[-1].bias)
+        >>> net(torch.zeros(1, 2, 3, 16, 16, dtype=torch.uint8), torch.zeros(1, 8)).tolist()
+        [[30.0, 30.0, 30.0, 30.0, 30.0]]
     """
 
     def __init__(self, config: AgentPerceptionConfig | None = None) -> None:
