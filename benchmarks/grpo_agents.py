@@ -90,13 +90,7 @@ class AgentsHead(nn.Module):
     def plan(self, image, state, command):
         ego = state[:, :EGO]  # [N, S]; state[:, S:] the true agents [N, 5]
         with torch.no_grad():
-            captured: list[torch.Tensor] = []
-            hook = self.known.model.traj_head.register_forward_hook(
-                lambda _m, args, _o: captured.append(args[0].mean(1)))  # [N, D] mean over the plan queries
-            try:
-                loc, log_std = self.known.model.plan(image, ego, command)
-            finally:
-                hook.remove()
+            loc, log_std, features = plan_with_features(self.known.model, image, ego, command)
             agents = state[:, EGO:].clone()  # [N, 5]
             if self.mode == "true_distance":
                 agents[:, CLOSING] = 0
@@ -104,7 +98,7 @@ class AgentsHead(nn.Module):
                 agents[:, DISTANCES] = CORRIDOR_LENGTH_M
                 agents[:, COUNT] = 0
             elif self.mode == "ridge":
-                x = torch.cat([captured[0], ego], 1).to(self.ridge_weight.dtype)  # [N, D + S]
+                x = torch.cat([features, ego], 1).to(self.ridge_weight.dtype)  # [N, D + S]
                 agents = (x @ self.ridge_weight + self.ridge_bias).to(state.dtype)
         self.known.given = (loc, log_std)
         try:
@@ -113,18 +107,29 @@ class AgentsHead(nn.Module):
             self.known.given = None
 
 
+def plan_with_features(model: nn.Module, image, state, command):
+    """The stage-1 plan and what its trajectory head read: the plan queries' hidden state, averaged.
+
+    Shapes: -> loc, log_std [N, P, 3], features [N, D]
+    """
+    captured: list[torch.Tensor] = []
+    hook = model.traj_head.register_forward_hook(lambda _m, args, _o: captured.append(args[0].mean(1)))
+    try:
+        loc, log_std = model.plan(image, state, command)
+    finally:
+        hook.remove()
+    return loc, log_std, captured[0]
+
+
 @torch.no_grad()
 def planner_features(model: nn.Module, scenes, batch_size: int = 100) -> torch.Tensor:
     """The stage-1 planner's plan-query features with the ego status. Shapes: scenes [N] -> [N, D + S]."""
-    captured, out = [], []
-    hook = model.traj_head.register_forward_hook(lambda _m, args, _o: captured.append(args[0].mean(1)))
-    try:
-        for start in range(0, scenes.batch_size[0], batch_size):
-            obs = scene_observation(scenes[start:start + batch_size])
-            model.plan(obs[schema.IMAGE_KEY], obs[schema.STATE_KEY], obs[schema.COMMAND_KEY])
-            out.append(torch.cat([captured.pop(), obs[schema.STATE_KEY]], 1))
-    finally:
-        hook.remove()
+    out = []
+    for start in range(0, scenes.batch_size[0], batch_size):
+        obs = scene_observation(scenes[start:start + batch_size])
+        features = plan_with_features(model, obs[schema.IMAGE_KEY], obs[schema.STATE_KEY],
+                                      obs[schema.COMMAND_KEY])[2]
+        out.append(torch.cat([features, obs[schema.STATE_KEY]], 1))
     return torch.cat(out).double()
 
 

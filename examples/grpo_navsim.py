@@ -45,9 +45,9 @@ from explorevla_rl.scenes.synthetic import generate_dataset
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
-from explorevla_rl.training.perception import perception_quality, train_agent_perception
+from explorevla_rl.training.perception import split_quality, train_perception_checkpoint
 from explorevla_rl.training.stage1 import train_stage1
-from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra, save_agent_perception
+from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
@@ -211,19 +211,14 @@ def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
     """Step 3: the agent perception under ``args.out / "perception"``, trained on the training split's
     logged agents unless it exists; and its R^2 on the train and test splits (test: a record)."""
     perception_dir = args.out / "perception"
-    train = SceneDataset(scenes_dir, split="train")
-    train_scenes = train.batch(list(range(len(train))))
     if (perception_dir / "config.json").is_file():
         print(f"[3/6] using the agent perception in {perception_dir}")
         net = load_agent_perception(perception_dir, device=device)
+        quality = {split: split_quality(net, scenes_dir, split) for split in ("train", "test")}
     else:
         print(f"[3/6] agent perception -> {perception_dir}")
-        net = train_agent_perception(train_scenes, seed=args.seed, device=device)
-        save_agent_perception(perception_dir, net, extra={"split": "train", "num_scenes": len(train),
-                                                          "seed": args.seed})
-    test = SceneDataset(scenes_dir, split="test")
-    quality = {"train": perception_quality(net, train_scenes),
-               "test": perception_quality(net, test.batch(list(range(len(test)))))}
+        _, quality = train_perception_checkpoint(scenes_dir, perception_dir, eval_splits=("test",),
+                                                 seed=args.seed, device=device)
     shown = [f"{name[3:]} {quality['train'][name]:.2f} / {quality['test'][name]:.2f}"
              for name in quality["train"]]
     print("      R^2 of the perceived agent features (train / test): " + ", ".join(shown))

@@ -21,16 +21,23 @@ Example:
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
+from typing import Any
+
 import torch
 
 from explorevla_rl import schema
 from explorevla_rl.envs.scene_replay import scene_observation
+from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.privileged import agent_features
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.training.functional import r_squared
 from explorevla_rl.world_model.agent_perception import AgentPerception, AgentPerceptionConfig
+from explorevla_rl.world_model.checkpoint import save_agent_perception
 
-__all__ = ["perception_inputs", "perception_quality", "train_agent_perception"]
+__all__ = ["perception_inputs", "perception_quality", "split_quality", "train_agent_perception",
+           "train_perception_checkpoint"]
 
 
 def perception_inputs(scenes: Scene) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -93,3 +100,25 @@ def perception_quality(net: AgentPerception, scenes: Scene, *, batch_size: int =
                            for i in range(0, image.shape[0], batch_size)])  # [N, 5]
     r2 = r_squared(predicted, agents)  # [5]
     return {f"r2_{name}": float(v) for name, v in zip(schema.PRIVILEGED_AGENT_FEATURES, r2, strict=True)}
+
+
+def split_quality(net: AgentPerception, scenes_dir: str | os.PathLike, split: str | None) -> dict[str, float]:
+    """`perception_quality` on every scene of one split of a dataset directory (None: every split)."""
+    dataset = SceneDataset(scenes_dir, split=split)
+    return perception_quality(net, dataset.batch(list(range(len(dataset)))))
+
+
+def train_perception_checkpoint(scenes_dir: str | os.PathLike, out: str | os.PathLike, *,
+                                split: str = "train", eval_splits: Sequence[str] = (), seed: int = 0,
+                                device: torch.device | str = "cpu", extra: dict[str, Any] | None = None,
+                                **settings: Any) -> tuple[AgentPerception, dict[str, dict[str, float]]]:
+    """Train on ``split`` of a dataset directory (``settings``: `train_agent_perception`'s), measure on it
+    and on ``eval_splits``, save to ``out`` with the R^2 in its ``extra``; return the network and the R^2."""
+    dataset = SceneDataset(scenes_dir, split=split)
+    scenes = dataset.batch(list(range(len(dataset))))
+    net = train_agent_perception(scenes, seed=seed, device=device, **settings)
+    quality = {split: perception_quality(net, scenes)}
+    quality.update({name: split_quality(net, scenes_dir, name) for name in eval_splits})
+    save_agent_perception(out, net, extra={**(extra or {}), "split": split, "num_scenes": len(dataset),
+                                           "seed": seed, "r2": quality})
+    return net, quality

@@ -156,22 +156,14 @@ def _train_tokenizer(args: argparse.Namespace) -> int:
 def _train_perception(args: argparse.Namespace) -> int:
     import torch
 
-    from explorevla_rl.scenes import SceneDataset
-    from explorevla_rl.training.perception import perception_quality, train_agent_perception
-    from explorevla_rl.world_model.checkpoint import save_agent_perception
+    from explorevla_rl.training.perception import train_perception_checkpoint
 
     torch.set_num_threads(args.threads)
-    train = SceneDataset(args.scenes, split=args.split)
-    scenes = train.batch(list(range(len(train))))
     settings = {k: v for k, v in (("epochs", args.epochs), ("learning_rate", args.lr)) if v is not None}
-    net = train_agent_perception(scenes, seed=args.seed, device=args.device, **settings)
-    quality = {"train": perception_quality(net, scenes)}
-    if args.eval_split is not None:
-        held = SceneDataset(args.scenes, split=args.eval_split)
-        quality[args.eval_split] = perception_quality(net, held.batch(list(range(len(held)))))
-    save_agent_perception(args.out, net, extra={"command": " ".join(["explorevla-rl", *sys.argv[1:]]),
-                                                "split": args.split, "num_scenes": len(train),
-                                                "seed": args.seed, "r2": quality})
+    eval_splits = () if args.eval_split is None else (args.eval_split,)
+    _, quality = train_perception_checkpoint(
+        args.scenes, args.out, split=args.split, eval_splits=eval_splits, seed=args.seed, device=args.device,
+        extra={"command": " ".join(["explorevla-rl", *sys.argv[1:]])}, **settings)
     print(json.dumps(quality, indent=2))
     return 0
 
