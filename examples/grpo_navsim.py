@@ -42,6 +42,7 @@ from explorevla_rl.policies import functional as PF
 from explorevla_rl.policies.fitted import FittedPlanner
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.synthetic import generate_dataset
+from explorevla_rl.scenes.synthetic.render import check_past_frames
 from explorevla_rl.training.builders import build_actor, load_policy_model, resolve_device
 from explorevla_rl.training.config import REWARDS, GRPOConfig, small_cpu
 from explorevla_rl.training.grpo import train_grpo
@@ -50,6 +51,10 @@ from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
 from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
+
+#: step 3's extra labelled scenes for the agent perception: how many, and their dataset seed (--seed + this)
+PERCEPTION_SCENES = 4000
+PERCEPTION_SEED_OFFSET = 101
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
 MODEL_SIZES = {
@@ -105,6 +110,14 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                         "the frames (trained on the logged agents; explorevla_rl.world_model."
                         "AgentPerception); not the default: what it gains on held-out scenes is within noise "
                         "(benchmarks/results/training.md, round 6)")
+    p.add_argument("--past-frames", type=int, default=defaults.NUM_PAST_FRAMES,
+                   help="camera frames before the current one in the generated scenes, 0.5 s apart (up "
+                        "to 3). The stage-1 model reads the latest two (the paper's); --perception reads all")
+    p.add_argument("--perception-scenes", type=int, default=PERCEPTION_SCENES, metavar="N",
+                   help="with --perception: N more labelled scenes of the same world (dataset seed --seed + "
+                        f"{PERCEPTION_SEED_OFFSET}, none of them trained on by GRPO or tested) that the "
+                        "perception also learns from; its closing speeds need thousands "
+                        "(benchmarks/results/training.md, round 7)")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
     p.add_argument("--steps", type=int, default=None,
@@ -146,6 +159,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.perception and args.policy != "residual":
         parser.error(f"--perception is read by the residual head; --policy {args.policy} has none (drop "
                      "--perception or use --policy residual)")
+    try:
+        check_past_frames(args.past_frames)
+    except ValueError as e:
+        parser.error(f"--past-frames: {e}")
+    if args.perception_scenes < 0:
+        parser.error(f"--perception-scenes must be >= 0, got {args.perception_scenes}")
     if args.perception and args.privileged_agents:
         parser.error("--privileged-agents already gives the head the true agents; --perception is for a "
                      "camera-only model (drop one of them)")
@@ -161,9 +180,15 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
         generate_dataset(scenes_dir, num_scenes=args.num_scenes, seed=args.seed,
                          test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
                          extra_test_scenes=args.extra_test_scenes,
-                         image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress)
+                         image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress,
+                         past_frames=args.past_frames)
     else:
         print(f"[1/6] using the scenes in {scenes_dir}")
+        frames = SceneDataset(scenes_dir)[0].camera_image.shape[0]
+        if frames != args.past_frames + 1:
+            raise SystemExit(f"the scenes in {scenes_dir} hold {frames} camera frames each, --past-frames "
+                             f"{args.past_frames} asks for {args.past_frames + 1}: pass --past-frames "
+                             f"{frames - 1}, or another --out to generate new scenes")
     return scenes_dir
 
 
@@ -211,14 +236,25 @@ def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
     """Step 3: the agent perception under ``args.out / "perception"``, trained on the training split's
     logged agents unless it exists; and its R^2 on the train and test splits (test: a record)."""
     perception_dir = args.out / "perception"
+    extra_dirs = []
+    if args.perception_scenes > 0 and not (perception_dir / "config.json").is_file():
+        extra_dir = args.out / "perception_scenes"
+        if not (extra_dir / "index.json").is_file():
+            print(f"[3/6] generating {args.perception_scenes} labelled scenes for the perception in "
+                  f"{extra_dir}")
+            generate_dataset(extra_dir, num_scenes=args.perception_scenes,
+                             seed=args.seed + PERCEPTION_SEED_OFFSET, test_fraction=0.0,
+                             image_hw=MODEL_SIZES[args.model_size][1], workers=2,
+                             progress=not args.no_progress, past_frames=args.past_frames)
+        extra_dirs.append(extra_dir)
     if (perception_dir / "config.json").is_file():
         print(f"[3/6] using the agent perception in {perception_dir}")
         net = load_agent_perception(perception_dir, device=device)
         quality = {split: split_quality(net, scenes_dir, split) for split in ("train", "test")}
     else:
         print(f"[3/6] agent perception -> {perception_dir}")
-        _, quality = train_perception_checkpoint(scenes_dir, perception_dir, eval_splits=("test",),
-                                                 seed=args.seed, device=device)
+        _, quality = train_perception_checkpoint(scenes_dir, perception_dir, extra_scenes=extra_dirs,
+                                                 eval_splits=("test",), seed=args.seed, device=device)
     shown = [f"{name[3:]} {quality['train'][name]:.2f} / {quality['test'][name]:.2f}"
              for name in quality["train"]]
     print("      R^2 of the perceived agent features (train / test): " + ", ".join(shown))

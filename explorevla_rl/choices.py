@@ -29,3 +29,6 @@ ADVANTAGE_SCALES: tuple[str, ...] = ("group", "batch", "none")
 #: the world model's signals behind the exploration bonus (`explorevla_rl.rewards.ExplorationBonus`): the
 #: paper's plain mean token entropy, or that entropy above the entropy of the model's own plan
 BONUS_SIGNALS: tuple[str, ...] = ("entropy", "entropy_gain")
+#: what an agent perception's first convolution sees (`world_model.AgentPerceptionConfig.inputs`): the
+#: frames stacked as channels, or the current frame and its differences to each earlier frame
+PERCEPTION_INPUTS: tuple[str, ...] = ("frames", "differences")

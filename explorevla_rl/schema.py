@@ -279,6 +279,23 @@ def check_shape(tensor: torch.Tensor, expected: Sequence[int | None], *, key: st
         raise ValueError(f"{key!r} has dtype {tensor.dtype}, expected {dtype}. {hint}".rstrip())
 
 
+def latest_frames(image: torch.Tensor, num_frames: int, *, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Check an observation's camera frames and return the latest ``num_frames`` of them (a model reads
+    that many; scenes may hold more history). Raises a ``ValueError`` naming `IMAGE_KEY` otherwise.
+
+    Shapes:
+        uint8 [N, T+1, 3, H, W] (T+1 >= num_frames) -> uint8 [N, num_frames, 3, H, W]
+    """
+    h, w = image_hw
+    check_shape(image, (None, None, 3, h, w), key="image", dtype=torch.uint8,
+                hint="past and current frames, uint8, at the tokenizer's image_hw")
+    if image.shape[1] < num_frames:
+        raise ValueError(f"'image' has shape {tuple(image.shape)}: {image.shape[1]} frames, the model reads "
+                         f"the latest {num_frames} (its config's num_frames); give scenes with more past "
+                         "frames (`scenes generate --past-frames`) or a model with fewer")
+    return image[:, image.shape[1] - num_frames:]
+
+
 def check_state_command(state: torch.Tensor, command: torch.Tensor, *, n: int,
                         state_dim: int = STATE_DIM) -> None:
     """Check ``("observation", "state")`` ``[n, state_dim]`` and ``("observation", "command")`` ``[n]``.

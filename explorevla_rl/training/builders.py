@@ -481,7 +481,8 @@ def build_collector(config: GRPOConfig, env: Any, actor: nn.Module, *, num_steps
 
 
 def check_model_fits_scenes(policy: nn.Module, env: Any) -> None:
-    """Refuse scenes whose camera frames the policy's model cannot read (another image size or frame count).
+    """Refuse scenes whose camera frames the policy's model cannot read (another image size, or fewer frames
+    than the model reads: it reads the latest ``num_frames``, so scenes may hold more).
 
     Looks for the unified model inside ``policy`` (a module with ``config.tokenizer.image_hw``); other
     models are left to their own shape checks.
@@ -492,11 +493,12 @@ def check_model_fits_scenes(policy: nn.Module, env: Any) -> None:
         return
     frames, _, height, width = env.observation_spec[schema.IMAGE_KEY].shape[-4:]
     want_h, want_w = model_config.tokenizer.image_hw
-    if (height, width) != (want_h, want_w) or frames != model_config.num_frames:
+    if (height, width) != (want_h, want_w) or frames < model_config.num_frames:
         raise ValueError(f"the scenes' camera frames are {frames} x {height}x{width} but the stage-1 model "
-                         f"was built for {model_config.num_frames} x {want_h}x{want_w} (num_frames x "
+                         f"reads the latest {model_config.num_frames} of {want_h}x{want_w} (num_frames x "
                          "tokenizer.image_hw); use a stage-1 checkpoint trained on scenes of this size, or "
-                         f"generate the scenes with image_hw=({want_h}, {want_w})")
+                         f"generate the scenes with image_hw=({want_h}, {want_w}) and at least "
+                         f"{model_config.num_frames - 1} past frames")
 
 
 def worker_env_factories(config: GRPOConfig, env: Any) -> list[functools.partial]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -36,38 +36,84 @@ from explorevla_rl.training.functional import r_squared
 from explorevla_rl.world_model.agent_perception import AgentPerception, AgentPerceptionConfig
 from explorevla_rl.world_model.checkpoint import save_agent_perception
 
-__all__ = ["perception_inputs", "perception_quality", "split_quality", "train_agent_perception",
-           "train_perception_checkpoint"]
+__all__ = ["PerceptionInputs", "dataset_perception_inputs", "perception_inputs", "perception_quality",
+           "split_quality", "train_agent_perception", "train_perception_checkpoint"]
 
 
-def perception_inputs(scenes: Scene) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What `AgentPerception` reads and what it should say, for a scene batch.
+class PerceptionInputs(NamedTuple):
+    """What `AgentPerception` reads and what it should say, for N scenes.
 
-    Shapes: scenes [N] -> image uint8 [N, T+1, 3, H, W], state [N, S], agents float32 [N, 5]
+    Shapes: image uint8 [N, T+1, 3, H, W], state [N, S], agents float32 [N, 5]
     """
+
+    image: torch.Tensor
+    state: torch.Tensor
+    agents: torch.Tensor
+
+    @staticmethod
+    def cat(parts: Sequence[PerceptionInputs], *, sources: Sequence[str] | None = None) -> PerceptionInputs:
+        """The parts' scenes one after the other; a ``ValueError`` naming the source (``sources[i]``, or
+        the part's index) whose frames differ from the first part's."""
+        if not parts:
+            raise ValueError("no perception inputs to join: give at least one scene set")
+        want = tuple(parts[0].image.shape[1:])
+        for i, part in enumerate(parts):
+            if tuple(part.image.shape[1:]) != want:
+                name = sources[i] if sources is not None else f"part {i}"
+                first = sources[0] if sources is not None else "part 0"
+                raise ValueError(f"the scenes of {name} have frames {tuple(part.image.shape[1:])} "
+                                 f"([T+1, 3, H, W]), those of {first} {want}: generate every perception "
+                                 "training set with the same --image-size and --past-frames")
+        return PerceptionInputs(*(torch.cat(list(field)) for field in zip(*parts)))
+
+
+def perception_inputs(scenes: Scene) -> PerceptionInputs:
+    """What `AgentPerception` reads and what it should say, for a scene batch. Shapes: scenes [N]."""
     obs = scene_observation(scenes)
-    return obs[schema.IMAGE_KEY], obs[schema.STATE_KEY], agent_features(scenes)
+    return PerceptionInputs(obs[schema.IMAGE_KEY], obs[schema.STATE_KEY], agent_features(scenes))
 
 
-def train_agent_perception(scenes: Scene, config: AgentPerceptionConfig | None = None, *, epochs: int = 30,
-                           batch_size: int = 64, learning_rate: float = 2e-3, weight_decay: float = 1e-3,
+def dataset_perception_inputs(scenes_dir: str | os.PathLike, split: str | None, *,
+                              chunk: int = 256) -> PerceptionInputs:
+    """`perception_inputs` of every scene of one split of a dataset directory (None: every split), read
+    ``chunk`` scenes at a time (only the frames, the ego status and the agent features stay in memory)."""
+    dataset = SceneDataset(scenes_dir, split=split)
+    if len(dataset) == 0:
+        raise ValueError(f"the scene dataset at {scenes_dir} has no scenes in split {split!r}")
+    n = len(dataset)
+    return PerceptionInputs.cat([perception_inputs(dataset.batch(list(range(i, min(i + chunk, n)))))
+                                 for i in range(0, n, chunk)])
+
+
+def train_agent_perception(scenes: Scene | PerceptionInputs, config: AgentPerceptionConfig | None = None, *,
+                           frames: int | None = None, inputs: str | None = None, epochs: int = 15,
+                           batch_size: int = 64, learning_rate: float = 1e-3, weight_decay: float = 1e-3,
                            seed: int = 0, device: torch.device | str = "cpu") -> AgentPerception:
     """An `AgentPerception` fitted to the logged agents of ``scenes`` (frozen, in eval mode).
 
-    ``config`` defaults to the frames' own size. The shuffles and the initial weights come from ``seed``
-    alone (a private generator; the global RNG state is restored afterwards).
+    ``config`` defaults to the frames' own size, the latest ``frames`` of them (None: every frame the
+    scenes hold; the more history, the better a closing speed can be read) and ``inputs`` (one of
+    `choices.PERCEPTION_INPUTS`; None: the config's default); give either ``config`` or those two. The shuffles and the initial
+    weights come from ``seed`` alone (a private generator; the global RNG state is restored afterwards).
 
-    Shapes: scenes [N] (the training scenes)
+    Shapes: scenes [N] (the training scenes, or their `PerceptionInputs`)
     """
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"epochs={epochs} and batch_size={batch_size} must both be >= 1")
     if learning_rate <= 0:
         raise ValueError(f"learning_rate={learning_rate} must be > 0")
-    image, state, agents = perception_inputs(scenes)
+    image, state, agents = scenes if isinstance(scenes, PerceptionInputs) else perception_inputs(scenes)
     n = image.shape[0]
     if n < 2:
         raise ValueError(f"training the agent perception needs two or more scenes, got {n}")
-    config = config or AgentPerceptionConfig(image_hw=tuple(image.shape[-2:]))
+    if config is None:
+        chosen = {"inputs": inputs} if inputs is not None else {}
+        config = AgentPerceptionConfig(image_hw=tuple(image.shape[-2:]),
+                                       frames=image.shape[1] if frames is None else frames, **chosen)
+    elif frames is not None or inputs is not None:
+        raise ValueError(f"frames={frames} and inputs={inputs!r} are for the default config; set them in the "
+                         f"config given instead (AgentPerceptionConfig.frames={config.frames}, "
+                         f"inputs={config.inputs!r})")
     device = torch.device(device)
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
@@ -92,9 +138,11 @@ def train_agent_perception(scenes: Scene, config: AgentPerceptionConfig | None =
 
 
 @torch.no_grad()
-def perception_quality(net: AgentPerception, scenes: Scene, *, batch_size: int = 256) -> dict[str, float]:
-    """R^2 of each predicted agent feature on ``scenes``, under ``"r2_<feature name>"``."""
-    image, state, agents = perception_inputs(scenes)
+def perception_quality(net: AgentPerception, scenes: Scene | PerceptionInputs, *,
+                       batch_size: int = 256) -> dict[str, float]:
+    """R^2 of each predicted agent feature on ``scenes`` (a batch, or its `PerceptionInputs`), under
+    ``"r2_<feature name>"``."""
+    image, state, agents = scenes if isinstance(scenes, PerceptionInputs) else perception_inputs(scenes)
     device = net.target_mean.device
     predicted = torch.cat([net(image[i:i + batch_size].to(device), state[i:i + batch_size].to(device)).cpu()
                            for i in range(0, image.shape[0], batch_size)])  # [N, 5]
@@ -104,21 +152,27 @@ def perception_quality(net: AgentPerception, scenes: Scene, *, batch_size: int =
 
 def split_quality(net: AgentPerception, scenes_dir: str | os.PathLike, split: str | None) -> dict[str, float]:
     """`perception_quality` on every scene of one split of a dataset directory (None: every split)."""
-    dataset = SceneDataset(scenes_dir, split=split)
-    return perception_quality(net, dataset.batch(list(range(len(dataset)))))
+    return perception_quality(net, dataset_perception_inputs(scenes_dir, split))
 
 
 def train_perception_checkpoint(scenes_dir: str | os.PathLike, out: str | os.PathLike, *,
-                                split: str = "train", eval_splits: Sequence[str] = (), seed: int = 0,
+                                split: str = "train", extra_scenes: Sequence[str | os.PathLike] = (),
+                                eval_splits: Sequence[str] = (), seed: int = 0,
                                 device: torch.device | str = "cpu", extra: dict[str, Any] | None = None,
                                 **settings: Any) -> tuple[AgentPerception, dict[str, dict[str, float]]]:
-    """Train on ``split`` of a dataset directory (``settings``: `train_agent_perception`'s), measure on it
-    and on ``eval_splits``, save to ``out`` with the R^2 in its ``extra``; return the network and the R^2."""
-    dataset = SceneDataset(scenes_dir, split=split)
-    scenes = dataset.batch(list(range(len(dataset))))
-    net = train_agent_perception(scenes, seed=seed, device=device, **settings)
-    quality = {split: perception_quality(net, scenes)}
+    """Train on ``split`` of a dataset directory and on every scene of the ``extra_scenes`` directories
+    (more labelled scenes of the same world, generated from other dataset seeds; ``settings``:
+    `train_agent_perception`'s), measure on ``split`` and on ``eval_splits`` of ``scenes_dir``, save to
+    ``out`` with the R^2 in its ``extra``; return the network and the R^2."""
+    own = dataset_perception_inputs(scenes_dir, split)
+    sources = [f"{scenes_dir} (split {split})", *(str(d) for d in extra_scenes)]
+    inputs = PerceptionInputs.cat([own, *(dataset_perception_inputs(d, None) for d in extra_scenes)],
+                                  sources=sources)
+    net = train_agent_perception(inputs, seed=seed, device=device, **settings)
+    quality = {split: perception_quality(net, own)}
     quality.update({name: split_quality(net, scenes_dir, name) for name in eval_splits})
-    save_agent_perception(out, net, extra={**(extra or {}), "split": split, "num_scenes": len(dataset),
-                                           "seed": seed, "r2": quality})
+    save_agent_perception(out, net, extra={**(extra or {}), "split": split, "num_scenes": own.image.shape[0],
+                                           "extra_scenes": [str(d) for d in extra_scenes],
+                                           "num_training_scenes": inputs.image.shape[0], "seed": seed,
+                                           "r2": quality})
     return net, quality

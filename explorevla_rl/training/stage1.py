@@ -512,12 +512,14 @@ def _train_stage1(
     train = load_scene_arrays(config.scenes, split="train") if train_arrays is None else train_arrays
     test = load_scene_arrays(config.scenes, split="test") if test_arrays is None else test_arrays
     mc = config.model
-    if tuple(train.image.shape[-2:]) != mc.tokenizer.image_hw or train.image.shape[1] != mc.num_frames:
+    if tuple(train.image.shape[-2:]) != mc.tokenizer.image_hw or train.image.shape[1] < mc.num_frames:
         raise ValueError(
             f"scenes in {config.scenes} have frames {tuple(train.image.shape[1:])}, the model config "
-            f"expects {mc.num_frames} frames of {mc.tokenizer.image_hw}: set ModelConfig.num_frames "
+            f"expects at least {mc.num_frames} frames of {mc.tokenizer.image_hw}: set ModelConfig.num_frames "
             "and TokenizerConfig.image_hw to match the dataset"
         )
+    # the model reads the latest num_frames frames of each observation; scenes may hold more
+    train, test = train.latest_frames(mc.num_frames), test.latest_frames(mc.num_frames)
 
     # 1. tokenizer --------------------------------------------------------------------------------
     tok_dir = out / "tokenizer"

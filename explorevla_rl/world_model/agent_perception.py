@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from explorevla_rl import schema
+from explorevla_rl.choices import PERCEPTION_INPUTS
 
 __all__ = ["AgentPerception", "AgentPerceptionConfig"]
 
@@ -43,7 +44,11 @@ class AgentPerceptionConfig:
     Args:
         image_hw: the frames' (height, width) in pixels.
         frames: how many of the latest frames it reads (2: the current one and the one before, so that a
-            closing speed can be seen).
+            closing speed can be seen; the scenes' whole history, up to 4, when `train_agent_perception`
+            chooses).
+        inputs: what the first convolution sees, one of `choices.PERCEPTION_INPUTS`: ``"frames"``, the
+            frames stacked as channels; ``"differences"``, the current frame, then its difference to each
+            earlier frame (the motion a closing speed is read from, made explicit).
         channels: output channels of the stride-2 convolutions, in order (the first has a 5 x 5 kernel,
             the others 3 x 3).
         hidden: width of the hidden layer between the flattened feature map (with the ego status) and the
@@ -60,6 +65,7 @@ class AgentPerceptionConfig:
 
     image_hw: tuple[int, int] = (64, 112)
     frames: int = 2
+    inputs: str = "differences"
     channels: tuple[int, ...] = (16, 32, 32, 16)
     hidden: int = 64
 
@@ -70,6 +76,9 @@ class AgentPerceptionConfig:
                              f"got {self.image_hw!r}")
         if not isinstance(self.frames, int) or self.frames < 1:
             raise ValueError(f"AgentPerceptionConfig.frames must be an int >= 1, got {self.frames!r}")
+        if self.inputs not in PERCEPTION_INPUTS:
+            raise ValueError(f"AgentPerceptionConfig.inputs must be one of {PERCEPTION_INPUTS}, got "
+                             f"{self.inputs!r}")
         channels = tuple(self.channels)
         if not channels or any(not isinstance(c, int) or c < 1 for c in channels):
             raise ValueError(f"AgentPerceptionConfig.channels must be one or more positive ints, got "
@@ -134,7 +143,10 @@ class AgentPerception(nn.Module):
             raise ValueError(f"AgentPerception reads the ego status [N, {schema.STATE_DIM}] "
                              f"(schema.STATE_FEATURES) for N = {image.shape[0]} frames, got "
                              f"{tuple(state.shape)}")
-        x = image[:, -c.frames:].flatten(1, 2).to(self.target_mean.dtype) / 255.0  # [N, frames * 3, H, W]
+        x = image[:, -c.frames:].to(self.target_mean.dtype) / 255.0  # [N, frames, 3, H, W]
+        if c.inputs == "differences":  # the current frame, then current - each earlier one
+            x = torch.cat([x[:, -1:], x[:, -1:] - x[:, :-1]], dim=1)  # [N, frames, 3, H, W]
+        x = x.flatten(1, 2)  # [N, frames * 3, H, W]
         ego = state.to(x.dtype) / self.state_scale  # [N, S], order 1
         return self.mlp(torch.cat([self.conv(x).flatten(1), ego], dim=1))  # [N, 5]
 

@@ -99,13 +99,14 @@ def _check_weights_hash(path: Path, meta: dict[str, Any]) -> None:
         )
 
 
-def _config(cls, meta: dict[str, Any], key: str, path: Path):
-    """``cls(**meta[key])``, or a ValueError naming the config file (an unknown field, a bad value)."""
+def _config(cls, meta: dict[str, Any], key: str, path: Path, older: dict[str, Any] | None = None):
+    """``cls(**meta[key])``, or a ValueError naming the config file (an unknown field, a bad value).
+    ``older``: the values of fields that checkpoints written before those fields existed lack."""
     values = meta.get(key)
     if not isinstance(values, dict):
         raise ValueError(f"{path / CONFIG}: '{key}' must be an object of {cls.__name__} fields")
     try:
-        return cls(**values)
+        return cls(**{**(older or {}), **values})
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path / CONFIG}: not a valid {cls.__name__} ({err})") from err
 
@@ -282,14 +283,16 @@ def save_tokenizer(
 
 
 def _load_one_module(path: str | os.PathLike, kind: str, config_cls: type, key: str,
-                     build: Any, device: torch.device | str) -> torch.nn.Module:
+                     build: Any, device: torch.device | str,
+                     older: dict[str, Any] | None = None) -> torch.nn.Module:
     """A checkpoint of one config (``config.json[key]``) and one module, checked as `load_checkpoint`
-    checks: the kind, the weights' hash, and the config against the weights' shapes before building."""
+    checks: the kind, the weights' hash, and the config against the weights' shapes before building
+    (``older``: as in `_config`)."""
     path = Path(path)
     meta = _read_config(path, kind)
     shapes = _weight_shapes(path)
     _check_weights_hash(path, meta)
-    config = _config(config_cls, meta, key, path)
+    config = _config(config_cls, meta, key, path, older)
     module = _build_checked(lambda: build(config), path, shapes, kind.replace("_", " "))
     _load_weights(module, path, device)
     return module.to(device).eval()
@@ -308,9 +311,10 @@ def save_agent_perception(
 
 
 def load_agent_perception(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AgentPerception:
-    """Load a `save_agent_perception` directory: the network frozen, in eval mode."""
+    """Load a `save_agent_perception` directory: the network frozen, in eval mode. A checkpoint from before
+    `AgentPerceptionConfig.inputs` existed read stacked frames."""
     net = _load_one_module(path, "agent_perception", AgentPerceptionConfig, "perception", AgentPerception,
-                           device)
+                           device, older={"inputs": "frames"})
     return net.requires_grad_(False)
 
 

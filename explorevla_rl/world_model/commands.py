@@ -19,7 +19,7 @@ import json
 import sys
 from pathlib import Path
 
-from explorevla_rl.choices import BONUS_SIGNALS
+from explorevla_rl.choices import BONUS_SIGNALS, PERCEPTION_INPUTS
 
 __all__ = ["register"]
 
@@ -159,11 +159,14 @@ def _train_perception(args: argparse.Namespace) -> int:
     from explorevla_rl.training.perception import train_perception_checkpoint
 
     torch.set_num_threads(args.threads)
-    settings = {k: v for k, v in (("epochs", args.epochs), ("learning_rate", args.lr)) if v is not None}
+    given = (("epochs", args.epochs), ("learning_rate", args.lr), ("frames", args.frames),
+             ("inputs", args.inputs))
+    settings = {k: v for k, v in given if v is not None}
     eval_splits = () if args.eval_split is None else (args.eval_split,)
     _, quality = train_perception_checkpoint(
-        args.scenes, args.out, split=args.split, eval_splits=eval_splits, seed=args.seed, device=args.device,
-        extra={"command": " ".join(["explorevla-rl", *sys.argv[1:]])}, **settings)
+        args.scenes, args.out, split=args.split, extra_scenes=args.extra_scenes, eval_splits=eval_splits,
+        seed=args.seed, device=args.device, extra={"command": " ".join(["explorevla-rl", *sys.argv[1:]])},
+        **settings)
     print(json.dumps(quality, indent=2))
     return 0
 
@@ -266,6 +269,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=Path, required=True, help="scene dataset directory")
     p.add_argument("--out", type=Path, required=True, help="perception checkpoint directory")
     p.add_argument("--split", default="train", help="the split it learns from (default %(default)s)")
+    p.add_argument("--extra-scenes", type=Path, nargs="+", default=[], metavar="DIR",
+                   help="more labelled scenes to learn from, every split of each dataset (the same world "
+                        "from other dataset seeds, `scenes generate --seed S`; never held-out or test ones)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="the latest frames it reads (default: all the scenes hold)")
+    p.add_argument("--inputs", choices=PERCEPTION_INPUTS, default=None,
+                   help="the frames stacked, or the current frame and its differences to the earlier ones "
+                        "(default: train_agent_perception's)")
     p.add_argument("--eval-split", default=None,
                    help="also report R^2 on this split (e.g. test; it is not trained on)")
     p.add_argument("--epochs", type=int, default=None,

@@ -16,7 +16,7 @@ Example:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -101,6 +101,22 @@ class SceneArrays:
             v = getattr(self, f.name)
             values[f.name] = [v[int(i)] for i in rows] if isinstance(v, list) else v[rows]
         return SceneArrays(**values)
+
+    def latest_frames(self, num_frames: int) -> SceneArrays:
+        """The same scenes with only their latest ``num_frames`` camera frames (what a model of
+        ``ModelConfig.num_frames`` reads); a ``ValueError`` when the scenes hold fewer.
+
+        Shapes:
+            image [N, T+1, 3, H, W] -> [N, num_frames, 3, H, W]; depth_m likewise
+        """
+        have = self.image.shape[1]
+        if num_frames < 1 or num_frames > have:
+            raise ValueError(f"the scenes hold {have} camera frames each (T+1), {num_frames} were asked for: "
+                             "generate scenes with more (`scenes generate --past-frames`, up to 3) or lower "
+                             "ModelConfig.num_frames")
+        if num_frames == have:
+            return self
+        return replace(self, image=self.image[:, -num_frames:], depth_m=self.depth_m[:, -num_frames:])
 
 
 def load_scene_arrays(

@@ -76,13 +76,15 @@ def render_backgrounds(scenes: Sequence) -> tuple[torch.Tensor, torch.Tensor]:
     """The past, current and future (expert) frames of each synthetic scene without its agents.
 
     Shapes:
-        len(scenes) = N unbatched scenes -> rgb uint8 [N, 3, 3, H, W], depth_m [N, 3, H, W]
+        len(scenes) = N unbatched scenes with T+1 camera frames -> rgb uint8 [N, T+2, 3, H, W],
+        depth_m [N, T+2, H, W]
     """
     from explorevla_rl.scenes.synthetic.render import render_frames
 
     rgb, depth = [], []
     for scene in scenes:
-        r, d = render_frames(scene, image_hw=tuple(scene.camera_image.shape[-2:]), draw_agents=False)
+        r, d = render_frames(scene, image_hw=tuple(scene.camera_image.shape[-2:]),
+                             past_frames=scene.camera_image.shape[0] - 1, draw_agents=False)
         rgb.append(r)
         depth.append(d)
     return torch.stack(rgb), torch.stack(depth)

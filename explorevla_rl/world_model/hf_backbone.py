@@ -276,17 +276,13 @@ class HFUnifiedModel(nn.Module):
     # ---- inputs ---------------------------------------------------------------------------------
     @torch.no_grad()
     def frame_codes(self, image: torch.Tensor) -> torch.Tensor:
-        """Tokenize past+current frames. Shapes: uint8 [N, T+1, 3, H, W] -> int64 [N, T+1, M]."""
-        h, w = self.tokenizer.config.image_hw
+        """Tokenize the latest ``num_frames`` frames of an observation (it may hold more).
+
+        Shapes: uint8 [N, T+1, 3, H, W] (T+1 >= num_frames) -> int64 [N, num_frames, M]
+        """
         T1 = self.config.num_frames
-        schema.check_shape(
-            image,
-            (None, T1, 3, h, w),
-            key="image",
-            dtype=torch.uint8,
-            hint="past and current frames, uint8, at the tokenizer's image_hw",
-        )
-        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N*(T+1), M]
+        image = schema.latest_frames(image, T1, image_hw=self.tokenizer.config.image_hw)
+        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N * num_frames, M]
         return codes.view(image.shape[0], T1, -1)
 
     def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:

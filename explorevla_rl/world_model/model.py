@@ -178,18 +178,14 @@ class UnifiedModel(nn.Module):
     # ---- inputs ---------------------------------------------------------------------------------
     @torch.no_grad()
     def frame_codes(self, image: torch.Tensor) -> torch.Tensor:
-        """Tokenize past+current frames. Shapes: uint8 [N, T+1, 3, H, W] -> int64 [N, T+1, M]."""
+        """Tokenize the latest ``ModelConfig.num_frames`` frames of an observation (it may hold more).
+
+        Shapes: uint8 [N, T+1, 3, H, W] (T+1 >= num_frames) -> int64 [N, num_frames, M]
+        """
         c = self.config
-        h, w = c.tokenizer.image_hw
-        schema.check_shape(
-            image,
-            (None, c.num_frames, 3, h, w),
-            key="image",
-            dtype=torch.uint8,
-            hint="past and current frames, uint8, at TokenizerConfig.image_hw",
-        )
+        image = schema.latest_frames(image, c.num_frames, image_hw=c.tokenizer.image_hw)
         N = image.shape[0]
-        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N*(T+1), M]
+        codes = self.tokenizer.encode_rgb(image.flatten(0, 1))  # [N * num_frames, M]
         return codes.view(N, c.num_frames, -1)
 
     def _check_state(self, state: torch.Tensor, command: torch.Tensor, n: int) -> None:

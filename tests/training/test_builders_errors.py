@@ -121,6 +121,22 @@ def test_scenes_of_another_image_size_than_the_model_fail_before_collecting(run_
     config = run_config(tmp_path, wide, run_files[1])
     model, normalizer = builders.build_model(config, CPU)
     env = builders.build_env(config, None, builders.build_reward(config, model, normalizer), CPU)
-    with pytest.raises(ValueError, match=r"camera frames are 2 x 16x48 but the stage-1 model was built for "
-                                         r"2 x 16x32 \(num_frames x tokenizer.image_hw\)"):
+    with pytest.raises(ValueError, match=r"camera frames are 2 x 16x48 but the stage-1 model reads the "
+                                         r"latest 2 of 16x32 \(num_frames x tokenizer.image_hw\)"):
         builders.build_collector(config, env, builders.build_actor(model), num_steps=1)
+
+
+def test_scenes_with_fewer_frames_than_the_model_reads_fail_and_more_are_fine(run_files, tmp_path):
+    from explorevla_rl.scenes.synthetic.generate import generate_dataset
+
+    for past_frames in (0, 3):
+        scenes = generate_dataset(tmp_path / f"p{past_frames}", num_scenes=3, seed=1, test_fraction=0.34,
+                                  image_hw=(16, 32), past_frames=past_frames)
+        config = run_config(tmp_path, scenes, run_files[1])
+        model, normalizer = builders.build_model(config, CPU)
+        env = builders.build_env(config, None, builders.build_reward(config, model, normalizer), CPU)
+        if past_frames == 0:
+            with pytest.raises(ValueError, match=r"camera frames are 1 x 16x32 .* at least 1 past frames"):
+                builders.build_collector(config, env, builders.build_actor(model), num_steps=1)
+        else:
+            builders.build_collector(config, env, builders.build_actor(model), num_steps=1)

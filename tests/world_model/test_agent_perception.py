@@ -7,7 +7,12 @@ from explorevla_rl import schema
 from explorevla_rl.scenes.scene import stack_scenes
 from explorevla_rl.scenes.synthetic.world import ROAD_TYPES, generate_scene
 from explorevla_rl.training.functional import r_squared
-from explorevla_rl.training.perception import perception_inputs, perception_quality, train_agent_perception
+from explorevla_rl.training.perception import (
+    PerceptionInputs,
+    perception_inputs,
+    perception_quality,
+    train_agent_perception,
+)
 from explorevla_rl.world_model.agent_perception import AgentPerception, AgentPerceptionConfig
 from explorevla_rl.world_model.checkpoint import load_agent_perception, load_checkpoint, save_agent_perception
 
@@ -45,6 +50,7 @@ def test_it_answers_in_the_units_of_the_privileged_features():
     (dict(image_hw=(16,)), "image_hw must be two positive ints"),
     (dict(channels=()), "channels must be one or more positive ints"),
     (dict(hidden=0), "hidden must be an int >= 1"),
+    (dict(inputs="flow"), r"inputs must be one of \('frames', 'differences'\), got 'flow'"),
 ])
 def test_a_bad_config_is_refused(change, match):
     with pytest.raises(ValueError, match=match):
@@ -117,3 +123,62 @@ def test_r_squared_against_hand_computed_values():
     assert r_squared(target, target)[0].item() == 1.0
     with pytest.raises(ValueError, match=r"predicted \(3,\) and target \(3, 2\) must both be \[N, F\]"):
         r_squared(predicted[:, 0], target)
+
+
+def test_differences_are_the_stacked_frames_linearly_reparametrized():
+    # conv(current, current - previous) with weights (C, D) equals conv(previous, current) with weights
+    # (-D, C + D): the two inputs span the same functions, only the optimisation differs
+    torch.manual_seed(2)
+    stacked = AgentPerception(AgentPerceptionConfig(**{**SMALL.to_dict(), "inputs": "frames"}))
+    diff = AgentPerception(SMALL)
+    diff.load_state_dict(stacked.state_dict())
+    with torch.no_grad():
+        w = stacked.conv[0].weight  # [out, 6, k, k]: previous frame's 3 channels, then the current one's
+        diff.conv[0].weight.copy_(torch.cat([w[:, :3] + w[:, 3:], -w[:, :3]], dim=1))
+    image, state = _frames()
+    with torch.no_grad():
+        torch.testing.assert_close(diff(image, state), stacked(image, state), atol=1e-4, rtol=1e-4)
+        # and a differences network sees what changed between the frames
+        still = image.clone()
+        still[:, 0] = still[:, 1]
+        assert not torch.allclose(diff(still, state), diff(image, state))
+
+
+def test_the_default_config_reads_every_frame_held_and_frames_with_a_config_is_refused(scenes):
+    image, state, agents = perception_inputs(scenes)
+    longer = PerceptionInputs(torch.cat([image, image], dim=1), state, agents)  # [N, 4, 3, H, W]
+    net = train_agent_perception(longer, epochs=1, batch_size=8)
+    assert net.config.frames == 4 and net.config.inputs == "differences" and net.config.image_hw == HW
+    two = train_agent_perception(longer, epochs=1, batch_size=8, frames=2, inputs="frames")
+    assert (two.config.frames, two.config.inputs) == (2, "frames")
+    with pytest.raises(ValueError, match=r"frames=3 and inputs=None are for the default config; .*frames=2"):
+        train_agent_perception(longer, SMALL, frames=3)
+
+
+def test_perception_inputs_join_only_alike_frames():
+    a = PerceptionInputs(*_frames(n=2), torch.zeros(2, 5))
+    b = PerceptionInputs(*_frames(n=3), torch.ones(3, 5))
+    joined = PerceptionInputs.cat([a, b])
+    assert joined.image.shape[0] == 5 and torch.equal(joined.agents[2:], torch.ones(3, 5))
+    c = PerceptionInputs(*_frames(n=1, frames=4), torch.zeros(1, 5))
+    with pytest.raises(ValueError, match=r"the scenes of more have frames \(4, 3, 16, 32\) .*those of own "
+                                         r"\(2, 3, 16, 32\): generate .* --past-frames"):
+        PerceptionInputs.cat([a, c], sources=["own", "more"])
+    with pytest.raises(ValueError, match="no perception inputs to join"):
+        PerceptionInputs.cat([])
+
+
+def test_a_checkpoint_from_before_the_inputs_choice_reads_stacked_frames(tmp_path):
+    import json
+
+    torch.manual_seed(4)
+    old = AgentPerception(AgentPerceptionConfig(**{**SMALL.to_dict(), "inputs": "frames"}))
+    save_agent_perception(tmp_path / "p", old)
+    config = tmp_path / "p" / "config.json"
+    meta = json.loads(config.read_text())
+    del meta["perception"]["inputs"]  # as round 6 wrote it
+    config.write_text(json.dumps(meta))
+    loaded = load_agent_perception(tmp_path / "p")
+    assert loaded.config.inputs == "frames"
+    image, state = _frames()
+    torch.testing.assert_close(loaded(image, state), old(image, state).detach())

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from explorevla_rl.cli import build_parser
@@ -93,3 +95,29 @@ def test_train_perception_writes_a_checkpoint_and_reports_r2(tmp_path, capsys):
     assert net.config.image_hw == (16, 32)
     extra = read_extra(tmp_path / "p")
     assert extra["split"] == "train" and extra["num_scenes"] == 7 and extra["r2"] == printed
+    assert extra["num_training_scenes"] == 7 and extra["extra_scenes"] == []
+
+
+def test_train_perception_learns_from_more_labelled_scenes_of_the_same_history(tmp_path, capsys):
+    import json
+
+    from explorevla_rl import cli
+    from explorevla_rl.scenes.synthetic import generate_dataset
+    from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra
+
+    generate_dataset(tmp_path / "scenes", num_scenes=6, seed=0, test_fraction=0.34, image_hw=(16, 32),
+                     past_frames=3)
+    generate_dataset(tmp_path / "more", num_scenes=5, seed=9, test_fraction=0.4, image_hw=(16, 32),
+                     past_frames=3)
+    args = ["train-perception", "--scenes", str(tmp_path / "scenes"), "--out", str(tmp_path / "p"),
+            "--extra-scenes", str(tmp_path / "more"), "--epochs", "1", "--frames", "3", "--inputs", "frames"]
+    assert cli.main(args) == 0
+    assert set(json.loads(capsys.readouterr().out)) == {"train"}
+    extra = read_extra(tmp_path / "p")
+    assert extra["num_scenes"] == 4 and extra["num_training_scenes"] == 9  # 4 own + all 5 of the other
+    net = load_agent_perception(tmp_path / "p")
+    assert (net.config.frames, net.config.inputs) == (3, "frames")
+    generate_dataset(tmp_path / "short", num_scenes=2, seed=5, test_fraction=0.0, image_hw=(16, 32))
+    assert cli.main([*args[:5], "--extra-scenes", str(tmp_path / "short")]) != 0
+    assert re.search(r"the scenes of .*short have frames \(2, 3, 16, 32\) .* same --image-size and "
+                     r"--past-frames", capsys.readouterr().err)

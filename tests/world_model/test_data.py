@@ -41,3 +41,17 @@ def test_from_scenes_needs_a_batch():
 
     with pytest.raises(ValueError, match="takes a batch of scenes"):
         SceneArrays.from_scenes(Scene.blank(image_hw=(16, 32)))
+
+
+def test_latest_frames_keeps_the_newest_and_refuses_more_than_held(tmp_path):
+    from explorevla_rl.scenes.synthetic.generate import generate_dataset
+
+    path = generate_dataset(tmp_path / "ds", num_scenes=3, seed=3, test_fraction=0.0, image_hw=(16, 32),
+                            past_frames=3)
+    arrays = load_scene_arrays(path, split="train")
+    assert arrays.image.shape[1:] == (4, 3, 16, 32) and arrays.depth_m.shape[1:] == (4, 16, 32)
+    two = arrays.latest_frames(2)
+    assert torch.equal(two.image, arrays.image[:, 2:]) and torch.equal(two.depth_m, arrays.depth_m[:, 2:])
+    assert torch.equal(two.future_image, arrays.future_image) and arrays.latest_frames(4) is arrays
+    with pytest.raises(ValueError, match=r"hold 4 camera frames each .*5 were asked for"):
+        arrays.latest_frames(5)

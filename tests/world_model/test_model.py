@@ -138,3 +138,15 @@ def test_the_warp_embedding_is_added_at_both_future_frames_only():
     assert torch.equal(out[:, 3:7], warp)  # the future RGB positions
     assert torch.equal(out[:, 7:], warp)  # the future depth positions
     assert _add_warp(x, None, future_start=3) is x
+
+
+def test_the_model_reads_the_latest_frames_of_a_longer_history(tiny_model):
+    image, state, command, _ = tiny_inputs(B=2)  # [2, 2, 3, H, W]
+    older = torch.randint(0, 256, image[:, :2].shape, dtype=torch.uint8)
+    longer = torch.cat([older, image], dim=1)  # [2, 4, 3, H, W]: two more frames before
+    with torch.no_grad():
+        assert torch.equal(tiny_model.frame_codes(longer), tiny_model.frame_codes(image))
+        loc, _ = tiny_model.plan(longer, state, command)
+        torch.testing.assert_close(loc, tiny_model.plan(image, state, command)[0])
+    with pytest.raises(ValueError, match=r"1 frames, the model reads the latest 2 .*--past-frames"):
+        tiny_model.frame_codes(image[:, 1:])

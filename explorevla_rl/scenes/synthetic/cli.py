@@ -18,6 +18,8 @@ import os
 import time
 from pathlib import Path
 
+from explorevla_rl import defaults
+
 
 def _run_generate(args: argparse.Namespace) -> int:
     from explorevla_rl.scenes.synthetic.generate import generate_dataset
@@ -25,6 +27,12 @@ def _run_generate(args: argparse.Namespace) -> int:
     if args.num_scenes < 1:
         raise SystemExit(f"--num-scenes must be >= 1, got {args.num_scenes}")
     h, w = args.image_size
+    from explorevla_rl.scenes.synthetic.render import check_past_frames
+
+    try:
+        check_past_frames(args.past_frames)
+    except ValueError as e:
+        raise SystemExit(f"--past-frames: {e}") from None
     if h < 1 or w < 1:
         raise SystemExit(f"--image-size must be two positive integers H W, got {h} {w}")
     start = time.perf_counter()
@@ -35,7 +43,7 @@ def _run_generate(args: argparse.Namespace) -> int:
     out = generate_dataset(args.out, num_scenes=args.num_scenes, seed=args.seed,
                            test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
                            extra_test_scenes=args.extra_test_scenes, image_hw=(h, w), workers=args.workers,
-                           progress=not args.quiet)
+                           progress=not args.quiet, past_frames=args.past_frames)
     took = time.perf_counter() - start
     total = args.num_scenes + args.extra_train_scenes + args.extra_test_scenes
     print(f"wrote {total} synthetic scenes to {out} in {took:.1f} s "
@@ -44,7 +52,8 @@ def _run_generate(args: argparse.Namespace) -> int:
 
 
 def add_generate_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``generate --out DIR --num-scenes N --seed S [--test-fraction F --image-size H W --workers K]``."""
+    """Add ``generate --out DIR --num-scenes N --seed S [--test-fraction F --image-size H W --past-frames P
+    --workers K]``."""
     p = subparsers.add_parser("generate", help="write a train and a test split of synthetic scenes",
                               description="Generate procedural driving scenes (straight roads, curves, "
                                           "intersections, merges) and write them as MCAP logs.")
@@ -58,6 +67,9 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
                    help="more test scenes after those (the other scenes stay as they are)")
     p.add_argument("--image-size", type=int, nargs=2, default=[64, 112], metavar=("H", "W"),
                    help="camera image height and width (default 64 112)")
+    p.add_argument("--past-frames", type=int, default=defaults.NUM_PAST_FRAMES,
+                   help="camera frames before the current one, 0.5 s apart (up to 3: t0 - 1.5 s); the "
+                        "rest of each scene does not depend on it")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="worker processes (the files do not depend on it)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

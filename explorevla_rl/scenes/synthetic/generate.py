@@ -25,8 +25,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from explorevla_rl import defaults
 from explorevla_rl.scenes.dataset import DatasetWriter, load_index, write_dataset
 from explorevla_rl.scenes.scene import Scene
+from explorevla_rl.scenes.synthetic.render import check_past_frames
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES
 from explorevla_rl.scenes.synthetic.world import BASE_TIME_US, generate_scene
 
@@ -138,22 +140,25 @@ def plans_of_dataset(path: str | os.PathLike, split: str | None = None) -> list[
     return plans
 
 
-def _make(args: tuple[ScenePlan, tuple[int, int]]) -> Scene:
-    plan, image_hw = args
+def _make(args: tuple[ScenePlan, tuple[int, int], int]) -> Scene:
+    plan, image_hw, past_frames = args
     return generate_scene(seed=plan.seed, road_type=plan.road_type, image_hw=image_hw, split=plan.split,
-                          log_name=plan.log_name, timestamp_us=plan.timestamp_us, token=plan.token)
+                          log_name=plan.log_name, timestamp_us=plan.timestamp_us, token=plan.token,
+                          past_frames=past_frames)
 
 
-def _make_pickled(args: tuple[ScenePlan, tuple[int, int]]) -> bytes:
+def _make_pickled(args: tuple[ScenePlan, tuple[int, int], int]) -> bytes:
     # plain pickle bytes: torch's multiprocessing pickler would pass every tensor as a shared-memory file
     # descriptor and run out of them on large datasets
     return pickle.dumps(_make(args), protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 112), workers: int = 1,
-                    progress: bool = False) -> list[Scene]:
-    """Generate the planned scenes (in plan order), with ``workers`` processes."""
-    jobs = [(p, tuple(image_hw)) for p in plans]
+                    progress: bool = False, past_frames: int = defaults.NUM_PAST_FRAMES) -> list[Scene]:
+    """Generate the planned scenes (in plan order), with ``workers`` processes and ``past_frames`` camera
+    frames before each current one (`generate_scene`)."""
+    check_past_frames(past_frames)  # here, not once per worker
+    jobs = [(p, tuple(image_hw), past_frames) for p in plans]
     if workers <= 1:
         return [_make(j) for j in tqdm(jobs, disable=not progress, desc="scenes", unit="scene")]
     with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -163,14 +168,17 @@ def generate_scenes(plans: list[ScenePlan], *, image_hw: tuple[int, int] = (64, 
 
 def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, test_fraction: float = 0.2,
                      extra_train_scenes: int = 0, extra_test_scenes: int = 0,
-                     image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False) -> Path:
+                     image_hw: tuple[int, int] = (64, 112), workers: int = 1, progress: bool = False,
+                     past_frames: int = defaults.NUM_PAST_FRAMES) -> Path:
     """Generate ``num_scenes`` scenes (and ``extra_train_scenes`` / ``extra_test_scenes`` more training /
-    test scenes, `plan_dataset`) and write them with `explorevla_rl.scenes.dataset.write_dataset`."""
+    test scenes, `plan_dataset`), each with ``past_frames`` camera frames before its current one, and write
+    them with `explorevla_rl.scenes.dataset.write_dataset`."""
 
     plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction,
                          extra_train_scenes=extra_train_scenes, extra_test_scenes=extra_test_scenes)
     DatasetWriter(out_dir).check_free()  # before minutes of generation, not after
-    scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress)
+    scenes = generate_scenes(plans, image_hw=image_hw, workers=workers, progress=progress,
+                             past_frames=past_frames)
     by_split: dict[str, list[Scene]] = {"train": [], "test": []}
     for plan, scene in zip(plans, scenes):
         by_split[plan.split].append(scene)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from explorevla_rl import schema
+from explorevla_rl import defaults, schema
 from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.synthetic.geometry import to_local
 
@@ -327,29 +327,45 @@ def render_future(scene, trajectory: torch.Tensor | np.ndarray, *, horizon_s: fl
     return render_camera(scene, pose, frame, image_hw=hw, map_data=map_data, draw_agents=draw_agents)
 
 
-def render_frames(scene, *, image_hw: tuple[int, int], draw_agents: bool = True,
+def render_frames(scene, *, image_hw: tuple[int, int], past_frames: int = defaults.NUM_PAST_FRAMES,
+                  draw_agents: bool = True,
                   map_data: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """A scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames, in that order
-    (``draw_agents``: as in `render_camera`; with it False, the frames of the same scene without agents).
+    """A scene's ``past_frames`` past frames (t0 - 0.5 s each, oldest first), its current frame and its
+    future frame (+0.5 s along the expert), in that order. The past frames stand at the ego history's
+    poses, so ``past_frames`` is at most ``schema.NUM_EGO_HISTORY - 1`` (3: back to t0 - 1.5 s); the
+    agents there are their logged states extrapolated back at constant velocity. ``draw_agents``: as in
+    `render_camera`; with it False, the frames of the same scene without agents.
 
     Shapes:
-        -> rgb uint8 [3, 3, H, W], depth_m float32 [3, H, W]
+        -> rgb uint8 [past_frames + 2, 3, H, W], depth_m float32 [past_frames + 2, H, W]
     """
-    past_frame = -round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)
+    check_past_frames(past_frames)
+    step = round(schema.EGO_HISTORY_INTERVAL_S / schema.CONTEXT_INTERVAL_S)  # 10 Hz frames per history step
     md = map_data if map_data is not None else scene_map(scene)
-    frames = [render_camera(scene, pose, frame, image_hw=image_hw, map_data=md, draw_agents=draw_agents)
-              for pose, frame in ((scene.ego_pose[-2], past_frame), (scene.ego_pose[-1], 0))]
+    frames = [render_camera(scene, scene.ego_pose[-1 - k], -k * step, image_hw=image_hw, map_data=md,
+                            draw_agents=draw_agents)
+              for k in range(past_frames, -1, -1)]  # oldest .. current
     frames.append(render_future(scene, scene.expert_poses, image_hw=image_hw, map_data=md,
                                 draw_agents=draw_agents))
     return torch.stack([f[0] for f in frames]), torch.stack([f[1] for f in frames])
 
 
-def render_scene_frames(scene, *, image_hw: tuple[int, int]) -> None:
-    """Fill a scene's past (t0 - 0.5 s), current and future (+0.5 s along the expert) frames in place."""
-    rgb, depth = render_frames(scene, image_hw=image_hw)
-    scene.camera_image = rgb[:2]
-    scene.camera_depth_m = depth[:2]
-    scene.future_image = rgb[2:]
-    scene.future_depth_m = depth[2:]
+def check_past_frames(past_frames: int) -> None:
+    """Refuse a number of past camera frames the ego history cannot place (0 .. 3)."""
+    top = schema.NUM_EGO_HISTORY - 1
+    if isinstance(past_frames, bool) or not isinstance(past_frames, int) or not 0 <= past_frames <= top:
+        raise ValueError(f"past_frames must be an int from 0 to {top} (the ego history reaches back "
+                         f"{top * schema.EGO_HISTORY_INTERVAL_S:g} s), got {past_frames!r}")
+
+
+def render_scene_frames(scene, *, image_hw: tuple[int, int],
+                        past_frames: int = defaults.NUM_PAST_FRAMES) -> None:
+    """Fill a scene's camera frames (``past_frames`` past ones and the current one) and its future frame
+    (+0.5 s along the expert) in place."""
+    rgb, depth = render_frames(scene, image_hw=image_hw, past_frames=past_frames)
+    scene.camera_image = rgb[:-1]
+    scene.camera_depth_m = depth[:-1]
+    scene.future_image = rgb[-1:]
+    scene.future_depth_m = depth[-1:]
     scene.camera_intrinsics = torch.tensor(camera_intrinsics(image_hw), dtype=torch.float32)
     scene.camera_extrinsics = torch.tensor(camera_extrinsics(), dtype=torch.float32)

@@ -17,7 +17,7 @@ import hashlib
 import numpy as np
 import torch
 
-from explorevla_rl import schema
+from explorevla_rl import defaults, schema
 from explorevla_rl.angles import wrap_angle
 from explorevla_rl.scenes.scene import FORMAT_VERSION, Scene
 from explorevla_rl.scenes.synthetic.agents import Agent, spawn_agents
@@ -42,7 +42,7 @@ from explorevla_rl.scenes.synthetic.planner import (
     plan_idm,
     plan_poses,
 )
-from explorevla_rl.scenes.synthetic.render import render_scene_frames
+from explorevla_rl.scenes.synthetic.render import check_past_frames, render_scene_frames
 from explorevla_rl.scenes.synthetic.roads import ROAD_TYPES, RoadMap, build_road
 from explorevla_rl.schema import EGO_WHEEL_BASE_M, EGO_WIDTH_M
 
@@ -230,17 +230,19 @@ def ego_history(road: RoadMap, v0: float, a0: float) -> tuple[np.ndarray, np.nda
 
 def generate_scene(*, seed: int, road_type: str, image_hw: tuple[int, int] = (64, 112), split: str = "train",
                    log_name: str | None = None, timestamp_us: int | None = None,
-                   token: str | None = None) -> Scene:
-    """One synthetic scene of ``road_type`` (one of `ROAD_TYPES`) from ``seed``.
+                   token: str | None = None, past_frames: int = defaults.NUM_PAST_FRAMES) -> Scene:
+    """One synthetic scene of ``road_type`` (one of `ROAD_TYPES`) from ``seed``, with ``past_frames`` camera
+    frames before the current one (0.5 s apart, up to 3; the rest of the scene does not depend on it).
 
     ``log_name``, ``timestamp_us`` and ``token`` default to values derived from the seed."""
     if len(image_hw) != 2 or min(int(image_hw[0]), int(image_hw[1])) < 1:
         raise ValueError(f"image_hw must be (height, width) with both >= 1, got {tuple(image_hw)}")
     image_hw = (int(image_hw[0]), int(image_hw[1]))
+    check_past_frames(past_frames)
     w = build_world(seed=seed, road_type=road_type)
     scene, _ = scene_from_world(w, seed=seed, image_hw=image_hw, split=split, log_name=log_name,
                                 timestamp_us=timestamp_us, token=token)
-    render_scene_frames(scene, image_hw=image_hw)
+    render_scene_frames(scene, image_hw=image_hw, past_frames=past_frames)
     return scene
 
 

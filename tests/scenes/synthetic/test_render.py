@@ -6,6 +6,7 @@ from explorevla_rl import schema
 from explorevla_rl.scenes.scene import Scene
 from explorevla_rl.scenes.synthetic import render
 from explorevla_rl.scenes.synthetic.render import MAX_DEPTH_M, render_camera, render_future
+from explorevla_rl.scenes.synthetic.world import generate_scene
 
 from .factories import scene
 
@@ -91,3 +92,28 @@ def test_render_future_follows_the_given_trajectory():
 def test_render_future_rejects_a_bad_trajectory():
     with pytest.raises(ValueError, match=r"expected \(P, 3\)"):
         render_future(scene(2, "straight"), torch.zeros(8, 2))
+
+
+def test_past_frames_stand_at_the_ego_history_and_extend_the_same_scene():
+    s = scene(3, "intersection")
+    longer = generate_scene(seed=3, road_type="intersection", image_hw=(16, 28), past_frames=3)
+    assert longer.camera_image.shape == (4, 3, 16, 28) and longer.camera_depth_m.shape == (4, 16, 28)
+    # the two latest frames, the future frame and everything else are those of the default scene
+    assert torch.equal(longer.camera_image[-2:], s.camera_image)
+    assert torch.equal(longer.future_image, s.future_image)
+    assert torch.equal(longer.agent_pose, s.agent_pose) and torch.equal(longer.ego_pose, s.ego_pose)
+    # the oldest frame is the camera at the ego's pose 1.5 s earlier, agents 15 frames back
+    oldest, _ = render_camera(longer, longer.ego_pose[0], -15, image_hw=(16, 28))
+    assert torch.equal(oldest, longer.camera_image[0])
+    assert not torch.equal(longer.camera_image[0], longer.camera_image[-1])
+
+
+@pytest.mark.parametrize("past_frames", [-1, 4, 1.0, True])
+def test_past_frames_beyond_the_ego_history_are_refused(past_frames):
+    with pytest.raises(ValueError, match=r"past_frames must be an int from 0 to 3 .*1.5 s"):
+        generate_scene(seed=0, road_type="straight", image_hw=(16, 28), past_frames=past_frames)
+
+
+def test_no_past_frame_leaves_the_current_one_alone():
+    s = generate_scene(seed=1, road_type="curve", image_hw=(16, 28), past_frames=0)
+    assert s.camera_image.shape[0] == 1 and torch.equal(s.camera_image[0], scene(1, "curve").camera_image[-1])
