@@ -55,6 +55,8 @@ from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 #: step 3's extra labelled scenes for the agent perception: how many, and their dataset seed (--seed + this)
 PERCEPTION_SCENES = 4000
 PERCEPTION_SEED_OFFSET = 101
+#: --past-frames with --perception (its closing speeds are read from 1.5 s of frames)
+PERCEPTION_PAST_FRAMES = 3
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
 MODEL_SIZES = {
@@ -110,9 +112,10 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                         "the frames (trained on the logged agents; explorevla_rl.world_model."
                         "AgentPerception); not the default: what it gains on held-out scenes is within noise "
                         "(benchmarks/results/training.md, round 6)")
-    p.add_argument("--past-frames", type=int, default=defaults.NUM_PAST_FRAMES,
+    p.add_argument("--past-frames", type=int, default=None,
                    help="camera frames before the current one in the generated scenes, 0.5 s apart (up "
-                        "to 3). The stage-1 model reads the latest two (the paper's); --perception reads all")
+                        f"to 3; default: {PERCEPTION_PAST_FRAMES} with --perception, which reads them all, "
+                        f"else {defaults.NUM_PAST_FRAMES}). The stage-1 model reads the latest two either way")
     p.add_argument("--perception-scenes", type=int, default=PERCEPTION_SCENES, metavar="N",
                    help="with --perception: N more labelled scenes of the same world (dataset seed --seed + "
                         f"{PERCEPTION_SEED_OFFSET}, none of them trained on by GRPO or tested) that the "
@@ -159,6 +162,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.perception and args.policy != "residual":
         parser.error(f"--perception is read by the residual head; --policy {args.policy} has none (drop "
                      "--perception or use --policy residual)")
+    if args.past_frames is None:
+        args.past_frames = PERCEPTION_PAST_FRAMES if args.perception else defaults.NUM_PAST_FRAMES
     try:
         check_past_frames(args.past_frames)
     except ValueError as e:

@@ -44,6 +44,17 @@ class PerceptionInputs(NamedTuple):
     """What `AgentPerception` reads and what it should say, for N scenes.
 
     Shapes: image uint8 [N, T+1, 3, H, W], state [N, S], agents float32 [N, 5]
+
+    Example:
+        >>> from explorevla_rl.scenes.scene import stack_scenes
+        >>> from explorevla_rl.scenes.synthetic.world import generate_scene
+        >>> def labelled(seeds):  # scenes with three past frames, their inputs and logged agents
+        ...     return perception_inputs(stack_scenes([generate_scene(seed=s, road_type="merge",
+        ...                                                         image_hw=(16, 32), past_frames=3)
+        ...                                           for s in seeds]))
+        >>> both = PerceptionInputs.cat([labelled([0, 1]), labelled([7])])
+        >>> tuple(both.image.shape), tuple(both.agents.shape)
+        ((3, 4, 3, 16, 32), (3, 5))
     """
 
     image: torch.Tensor

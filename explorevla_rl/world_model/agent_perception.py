@@ -1,16 +1,19 @@
 """`AgentPerception`: the agents ahead of the ego, as the front camera shows them.
 
-A small convolutional network that reads the last two front-camera frames and the ego status and
-predicts the agent features of `explorevla_rl.scenes.privileged` (distance and closing speed of the two
-nearest agents in the ego's corridor ahead, the number of agents within 30 m). It is trained by
-supervision on the logged agents of the training scenes (`explorevla_rl.training.perception`), like the
-auxiliary detection heads of end-to-end driving models; at run time it reads only the camera and the ego
-status, so a policy that reads its output stays camera-only.
+A small convolutional network that reads the latest front-camera frames (the current one and its
+differences to the earlier ones, by default) and the ego status and predicts the agent features of
+`explorevla_rl.scenes.privileged` (distance and closing speed of the two nearest agents in the ego's
+corridor ahead, the number of agents within 30 m). It is trained by supervision on the logged agents of
+labelled scenes (`explorevla_rl.training.perception`), like the auxiliary detection heads of end-to-end
+driving models; at run time it reads only the camera and the ego status, so a policy that reads its
+output stays camera-only.
 
 Why it exists: a residual GRPO head that reads the true agent features gains about one PDMS point more
 than one that reads the ego status alone, while the stage-1 planner's own features predict the nearest
 agent's distance poorly (`benchmarks/results/training.md`, round 6). `ResidualPlanner(perception=...)`
-gives the head what this network sees.
+gives the head what this network sees. A closing speed is a change of a few pixels between frames: it
+is read from four frames (``scenes generate --past-frames 3``) and thousands of labelled scenes, not from
+two frames of the 800 training scenes (round 7).
 
 Example:
     >>> import torch

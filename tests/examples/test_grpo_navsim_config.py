@@ -44,3 +44,23 @@ def test_the_main_job_refuses_perception_where_no_camera_only_residual_head_read
         with pytest.raises(SystemExit):
             job.parse_args(["--perception", *flags])
         assert says in capsys.readouterr().err
+
+
+def test_the_main_job_keeps_the_frames_its_perception_reads(monkeypatch, capsys, tmp_path):
+    job = _main_job(monkeypatch)
+    assert job.parse_args([]).past_frames == 1  # the paper's: what stage 1 reads
+    with_perception = job.parse_args(["--perception"])
+    assert (with_perception.past_frames, with_perception.perception_scenes) == (3, 4000)
+    assert job.parse_args(["--perception", "--past-frames", "1"]).past_frames == 1
+    for flags, says in ((["--past-frames", "4"], "--past-frames: past_frames must be an int from 0 to 3"),
+                        (["--perception-scenes", "-1"], "--perception-scenes must be >= 0, got -1")):
+        with pytest.raises(SystemExit):
+            job.parse_args(flags)
+        assert says in capsys.readouterr().err
+    # scenes already in --out with another history are refused by name, not silently mixed
+    from explorevla_rl.scenes.synthetic import generate_dataset
+
+    generate_dataset(tmp_path / "scenes", num_scenes=2, seed=0, test_fraction=0.5, image_hw=(16, 32))
+    with pytest.raises(SystemExit, match=r"hold 2 camera frames each, --past-frames 3 asks for 4: pass "
+                                         r"--past-frames 1, or another --out"):
+        job.prepare_scenes(job.parse_args(["--out", str(tmp_path), "--perception"]))
