@@ -57,6 +57,8 @@ PERCEPTION_SCENES = 4000
 PERCEPTION_SEED_OFFSET = 101
 #: --past-frames with --perception (its closing speeds are read from 1.5 s of frames)
 PERCEPTION_PAST_FRAMES = 3
+#: whether the camera-only residual head reads the agent perception when --perception is not given
+PERCEPTION_BY_DEFAULT = True
 
 #: --model-size -> (transformer, image size); "paper" is the paper's image scale and codebook
 MODEL_SIZES = {
@@ -107,15 +109,16 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--privileged-agents", action="store_true",
                    help="a diagnosis run: the policy also reads the true agents ahead (explorevla_rl.scenes."
                         "privileged), not only the camera; see benchmarks/results/training.md")
-    p.add_argument("--perception", action="store_true",
+    p.add_argument("--perception", action=argparse.BooleanOptionalAction, default=None,
                    help="the residual GRPO head also reads the agents ahead as a small network sees them in "
-                        "the frames (trained on the logged agents; explorevla_rl.world_model."
-                        "AgentPerception); not the default: what it gains on held-out scenes is within noise "
-                        "(benchmarks/results/training.md, round 6)")
+                        "the frames (trained on logged agents; explorevla_rl.world_model.AgentPerception). "
+                        f"Default: {'on' if PERCEPTION_BY_DEFAULT else 'off'} for the camera-only residual "
+                        "head, off for --policy lora and --privileged-agents "
+                        "(benchmarks/results/training.md, round 7)")
     p.add_argument("--past-frames", type=int, default=None,
                    help="camera frames before the current one in the generated scenes, 0.5 s apart (up "
                         f"to 3; default: {PERCEPTION_PAST_FRAMES} with --perception, which reads them all, "
-                        f"else {defaults.NUM_PAST_FRAMES}). The stage-1 model reads the latest two either way")
+                        f"else {defaults.NUM_PAST_FRAMES}). The stage-1 model reads the latest two anyway")
     p.add_argument("--perception-scenes", type=int, default=PERCEPTION_SCENES, metavar="N",
                    help="with --perception: N more labelled scenes of the same world (dataset seed --seed + "
                         f"{PERCEPTION_SEED_OFFSET}, none of them trained on by GRPO or tested) that the "
@@ -159,11 +162,11 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.perception = wants_perception(args)
     if args.perception and args.policy != "residual":
         parser.error(f"--perception is read by the residual head; --policy {args.policy} has none (drop "
                      "--perception or use --policy residual)")
-    if args.past_frames is None:
-        args.past_frames = PERCEPTION_PAST_FRAMES if args.perception else defaults.NUM_PAST_FRAMES
+    args.past_frames = wanted_past_frames(args)
     try:
         check_past_frames(args.past_frames)
     except ValueError as e:
@@ -176,9 +179,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def wants_perception(args: argparse.Namespace) -> bool:
+    """``--perception``, or its default: on for the camera-only residual head (`PERCEPTION_BY_DEFAULT`)."""
+    if getattr(args, "perception", None) is not None:
+        return bool(args.perception)
+    return PERCEPTION_BY_DEFAULT and args.policy == "residual" and not args.privileged_agents
+
+
+def wanted_past_frames(args: argparse.Namespace) -> int:
+    """``--past-frames``, or its default: the history the perception reads when it runs, else the paper's."""
+    if getattr(args, "past_frames", None) is not None:
+        return int(args.past_frames)
+    return PERCEPTION_PAST_FRAMES if wants_perception(args) else defaults.NUM_PAST_FRAMES
+
+
 def prepare_scenes(args: argparse.Namespace) -> Path:
-    """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent."""
+    """Step 1: the synthetic dataset under ``args.out / "scenes"``, generated when absent (scenes already
+    there are used whatever their history, unless the perception needs a longer one)."""
     scenes_dir = args.out / "scenes"
+    past_frames = wanted_past_frames(args)
     if not (scenes_dir / "index.json").is_file():
         total = args.num_scenes + args.extra_train_scenes + args.extra_test_scenes
         print(f"[1/6] generating {total} synthetic scenes in {scenes_dir}")
@@ -186,14 +205,14 @@ def prepare_scenes(args: argparse.Namespace) -> Path:
                          test_fraction=args.test_fraction, extra_train_scenes=args.extra_train_scenes,
                          extra_test_scenes=args.extra_test_scenes,
                          image_hw=MODEL_SIZES[args.model_size][1], workers=2, progress=not args.no_progress,
-                         past_frames=args.past_frames)
+                         past_frames=past_frames)
     else:
         print(f"[1/6] using the scenes in {scenes_dir}")
         frames = SceneDataset(scenes_dir)[0].camera_image.shape[0]
-        if frames != args.past_frames + 1:
-            raise SystemExit(f"the scenes in {scenes_dir} hold {frames} camera frames each, --past-frames "
-                             f"{args.past_frames} asks for {args.past_frames + 1}: pass --past-frames "
-                             f"{frames - 1}, or another --out to generate new scenes")
+        if wants_perception(args) and frames < past_frames + 1:
+            raise SystemExit(f"the scenes in {scenes_dir} hold {frames} camera frames each, the perception "
+                             f"reads {past_frames + 1} (--past-frames {past_frames}): pass --past-frames "
+                             f"{frames - 1} or --no-perception, or another --out to generate new scenes")
     return scenes_dir
 
 
@@ -312,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         perception_dir, perception["r2"] = prepare_perception(args, scenes_dir, device)
         perception["checkpoint"] = str(perception_dir)
     else:
-        print("[3/6] no agent perception (the head reads the ego status; --perception adds it)")
+        print("[3/6] no agent perception (the head reads the ego status)")
     timing["perception_s"] = time.perf_counter() - t
 
     # ---- 4. stage 2: GRPO with the safety-gated exploration reward

@@ -104,8 +104,9 @@ def train_agent_perception(scenes: Scene | PerceptionInputs, config: AgentPercep
 
     ``config`` defaults to the frames' own size, the latest ``frames`` of them (None: every frame the
     scenes hold; the more history, the better a closing speed can be read) and ``inputs`` (one of
-    `choices.PERCEPTION_INPUTS`; None: the config's default); give either ``config`` or those two. The shuffles and the initial
-    weights come from ``seed`` alone (a private generator; the global RNG state is restored afterwards).
+    `choices.PERCEPTION_INPUTS`; None: the config's default); give either ``config`` or those two. The
+    shuffles and the initial weights come from ``seed`` alone (a private generator; the global RNG state
+    is restored afterwards).
 
     Shapes: scenes [N] (the training scenes, or their `PerceptionInputs`)
     """

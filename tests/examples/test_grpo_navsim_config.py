@@ -38,7 +38,10 @@ def test_the_main_job_passes_tokenizer_and_counterfactual_flags_to_stage1(monkey
 
 def test_the_main_job_refuses_perception_where_no_camera_only_residual_head_reads_it(monkeypatch, capsys):
     job = _main_job(monkeypatch)
-    assert not job.parse_args([]).perception and job.parse_args(["--perception"]).perception
+    assert job.parse_args([]).perception and not job.parse_args(["--no-perception"]).perception
+    # where nothing reads it, the default leaves it off; asking for it there is refused
+    assert not job.parse_args(["--policy", "lora"]).perception
+    assert not job.parse_args(["--privileged-agents"]).perception
     for flags, says in ((["--policy", "lora"], "--policy lora has none"),
                         (["--privileged-agents"], "already gives the head the true agents")):
         with pytest.raises(SystemExit):
@@ -48,10 +51,10 @@ def test_the_main_job_refuses_perception_where_no_camera_only_residual_head_read
 
 def test_the_main_job_keeps_the_frames_its_perception_reads(monkeypatch, capsys, tmp_path):
     job = _main_job(monkeypatch)
-    assert job.parse_args([]).past_frames == 1  # the paper's: what stage 1 reads
-    with_perception = job.parse_args(["--perception"])
+    assert job.parse_args(["--no-perception"]).past_frames == 1  # the paper's: what stage 1 reads
+    with_perception = job.parse_args([])
     assert (with_perception.past_frames, with_perception.perception_scenes) == (3, 4000)
-    assert job.parse_args(["--perception", "--past-frames", "1"]).past_frames == 1
+    assert job.parse_args(["--past-frames", "1"]).past_frames == 1
     for flags, says in ((["--past-frames", "4"], "--past-frames: past_frames must be an int from 0 to 3"),
                         (["--perception-scenes", "-1"], "--perception-scenes must be >= 0, got -1")):
         with pytest.raises(SystemExit):
@@ -61,6 +64,12 @@ def test_the_main_job_keeps_the_frames_its_perception_reads(monkeypatch, capsys,
     from explorevla_rl.scenes.synthetic import generate_dataset
 
     generate_dataset(tmp_path / "scenes", num_scenes=2, seed=0, test_fraction=0.5, image_hw=(16, 32))
-    with pytest.raises(SystemExit, match=r"hold 2 camera frames each, --past-frames 3 asks for 4: pass "
-                                         r"--past-frames 1, or another --out"):
-        job.prepare_scenes(job.parse_args(["--out", str(tmp_path), "--perception"]))
+    with pytest.raises(SystemExit, match=r"hold 2 camera frames each, the perception reads 4 \(--past-frames "
+                                         r"3\): pass --past-frames 1 or --no-perception, or another --out"):
+        job.prepare_scenes(job.parse_args(["--out", str(tmp_path)]))
+    # without the perception the scenes there serve whatever their history
+    plain = job.parse_args(["--out", str(tmp_path), "--no-perception"])
+    assert job.prepare_scenes(plain) == tmp_path / "scenes"
+    # a script with the main job's flags as a parent parser (examples/ablate_rewards.py) gets the same default
+    parent = job.build_parser(add_help=False).parse_args(["--out", str(tmp_path / "other")])
+    assert parent.past_frames is None and job.wanted_past_frames(parent) == 3
