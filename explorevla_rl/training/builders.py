@@ -48,6 +48,7 @@ from explorevla_rl.training.checkpoint import (
 from explorevla_rl.training.config import GRPOConfig
 from explorevla_rl.training.functional import scheduled_learning_rate
 from explorevla_rl.training.probe import ProbeSet
+from explorevla_rl.world_model.agent_perception import AgentPerception
 from explorevla_rl.world_model.checkpoint import load_agent_perception, load_checkpoint, load_normalizers
 from explorevla_rl.world_model.normalizer import EntropyNormalizer
 
@@ -484,14 +485,21 @@ def check_model_fits_scenes(policy: nn.Module, env: Any) -> None:
     """Refuse scenes whose camera frames the policy's model cannot read (another image size, or fewer frames
     than the model reads: it reads the latest ``num_frames``, so scenes may hold more).
 
-    Looks for the unified model inside ``policy`` (a module with ``config.tokenizer.image_hw``); other
-    models are left to their own shape checks.
+    Looks for the unified model inside ``policy`` (a module with ``config.tokenizer.image_hw``) and for an
+    agent perception (`AgentPerception`, which reads the latest ``config.frames``); other models are left
+    to their own shape checks.
     """
+    frames, _, height, width = env.observation_spec[schema.IMAGE_KEY].shape[-4:]
+    perception = next((m for m in policy.modules() if isinstance(m, AgentPerception)), None)
+    if perception is not None and frames < perception.config.frames:
+        raise ValueError(f"the scenes hold {frames} camera frames each, the agent perception reads the "
+                         f"latest {perception.config.frames}: generate the scenes with --past-frames "
+                         f"{perception.config.frames - 1} (`scenes generate`), or train the perception on "
+                         f"scenes of this history (`train-perception --frames {frames}`)")
     model_config = next((m.config for m in policy.modules()
                          if hasattr(getattr(m, "config", None), "tokenizer")), None)
     if model_config is None:
         return
-    frames, _, height, width = env.observation_spec[schema.IMAGE_KEY].shape[-4:]
     want_h, want_w = model_config.tokenizer.image_hw
     if (height, width) != (want_h, want_w) or frames < model_config.num_frames:
         raise ValueError(f"the scenes' camera frames are {frames} x {height}x{width} but the stage-1 model "

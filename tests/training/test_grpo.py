@@ -220,6 +220,12 @@ def test_a_residual_head_with_agent_perception_loads_back_reading_it(tmp_path):
         _train(config.replace(perception_checkpoint=str(tmp_path / "missing"), out_dir=str(tmp_path / "r2")))
     with pytest.raises(ValueError, match="is read by the residual policy's head, but policy='lora'"):
         config.replace(policy="lora")
+    longer = AgentPerception(AgentPerceptionConfig(image_hw=IMAGE_HW, frames=4, channels=(4,), hidden=4))
+    save_agent_perception(tmp_path / "perception4", longer)
+    with pytest.raises(ValueError, match=r"the scenes hold 2 camera frames each, the agent perception reads "
+                                         r"the latest 4: generate the scenes with --past-frames 3"):
+        _train(config.replace(perception_checkpoint=str(tmp_path / "perception4"),
+                              out_dir=str(tmp_path / "r4")))
 
 
 def test_your_own_actor_trains_with_the_loops_checkpoints_resume_and_metrics(tmp_path):
