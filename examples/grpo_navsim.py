@@ -5,8 +5,9 @@ On a fresh clone, with no arguments, this script
 1. generates the synthetic scenes (train and test splits) if they are absent;
 2. trains stage 1 (tokenizer, world-model pre-training, planning fine-tuning), or loads the cached
    checkpoint when a complete one is there;
-3. with ``--perception``, trains the agent perception (a small network that reads the frames and
-   predicts the agents ahead, supervised by the training scenes' logged agents) for the residual head;
+3. loads the agent perception the residual head reads (a small network that reads the last four frames
+   and predicts the agents ahead; the package ships its weights, ``--train-perception`` trains one on
+   logged agents, ``--no-perception`` leaves it out);
 4. runs GRPO (stage 2) with R = PDMS + lambda * bonus where PDMS > delta;
 5. evaluates the stage-1 and stage-2 policies on the test split (PDMS and every sub-score, plus the
    best-of-N rows and a no-RL control: stage 1's plans replaced by their polynomial fit in time), prints
@@ -50,6 +51,7 @@ from explorevla_rl.training.perception import split_quality, train_perception_ch
 from explorevla_rl.training.stage1 import train_stage1
 from explorevla_rl.world_model.checkpoint import load_agent_perception, read_extra
 from explorevla_rl.world_model.config import TOKENIZER_PRESETS, ModelConfig, Stage1Config, TokenizerConfig
+from explorevla_rl.world_model.pretrained import pretrained_perception_dir
 from explorevla_rl.world_model.warp import SYNTHETIC_CAMERA
 
 #: step 3's extra labelled scenes for the agent perception: how many, and their dataset seed (--seed + this)
@@ -119,10 +121,13 @@ def build_parser(*, add_help: bool = True) -> argparse.ArgumentParser:
                    help="camera frames before the current one in the generated scenes, 0.5 s apart (up "
                         f"to 3; default: {PERCEPTION_PAST_FRAMES} with --perception, which reads them all, "
                         f"else {defaults.NUM_PAST_FRAMES}). The stage-1 model reads the latest two anyway")
+    p.add_argument("--train-perception", action="store_true",
+                   help="train the agent perception instead of starting from the shipped weights (which "
+                        "read four 64 x 112 frames; other sizes and histories always train one)")
     p.add_argument("--perception-scenes", type=int, default=PERCEPTION_SCENES, metavar="N",
-                   help="with --perception: N more labelled scenes of the same world (dataset seed --seed + "
-                        f"{PERCEPTION_SEED_OFFSET}, none of them trained on by GRPO or tested) that the "
-                        "perception also learns from; its closing speeds need thousands "
+                   help="when the perception is trained: N more labelled scenes of the same world (dataset "
+                        f"seed --seed + {PERCEPTION_SEED_OFFSET}, none of them trained on by GRPO or tested) "
+                        "that it also learns from; its closing speeds need thousands "
                         "(benchmarks/results/training.md, round 7)")
     p.add_argument("--pretrain-steps", type=int, default=300, help="stage 1: world-model pre-training steps")
     p.add_argument("--sft-steps", type=int, default=1200, help="stage 1: trajectory fine-tuning steps")
@@ -253,12 +258,22 @@ def prepare_stage1(args: argparse.Namespace, scenes_dir: Path, device: torch.dev
     return stage1_dir
 
 
-
-
 def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
                        device: torch.device) -> tuple[Path, dict[str, dict[str, float]]]:
-    """Step 3: the agent perception under ``args.out / "perception"``, trained on the training split's
-    logged agents unless it exists; and its R^2 on the train and test splits (test: a record)."""
+    """Step 3: the agent perception. The shipped weights when they read these scenes' frames
+    (`explorevla_rl.world_model.pretrained`), unless ``--train-perception``; otherwise one under
+    ``args.out / "perception"``, trained on the training split's logged agents and on ``--perception-scenes``
+    more labelled scenes unless it exists. Returns it and its R^2 on the train and test splits (test: a
+    record)."""
+    shipped = None if args.train_perception else pretrained_perception_dir(
+        MODEL_SIZES[args.model_size][1], frames=args.past_frames + 1)
+    if shipped is not None:
+        print(f"[3/6] using the shipped agent perception (explorevla_rl/world_model/weights/{shipped.name}; "
+              "--train-perception trains one)")
+        net = load_agent_perception(shipped, device=device)
+        quality = {split: split_quality(net, scenes_dir, split) for split in ("train", "test")}
+        _print_quality(quality)
+        return shipped, quality
     perception_dir = args.out / "perception"
     extra_dirs = []
     if args.perception_scenes > 0 and not (perception_dir / "config.json").is_file():
@@ -279,10 +294,14 @@ def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
         print(f"[3/6] agent perception -> {perception_dir}")
         _, quality = train_perception_checkpoint(scenes_dir, perception_dir, extra_scenes=extra_dirs,
                                                  eval_splits=("test",), seed=args.seed, device=device)
+    _print_quality(quality)
+    return perception_dir, quality
+
+
+def _print_quality(quality: dict[str, dict[str, float]]) -> None:
     shown = [f"{name[3:]} {quality['train'][name]:.2f} / {quality['test'][name]:.2f}"
              for name in quality["train"]]
     print("      R^2 of the perceived agent features (train / test): " + ", ".join(shown))
-    return perception_dir, quality
 
 
 def grpo_config(args: argparse.Namespace, scenes_dir: Path, stage1_dir: Path, out_dir: Path, *,

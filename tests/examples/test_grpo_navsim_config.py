@@ -73,3 +73,22 @@ def test_the_main_job_keeps_the_frames_its_perception_reads(monkeypatch, capsys,
     # a script with the main job's flags as a parent parser (examples/ablate_rewards.py) gets the same default
     parent = job.build_parser(add_help=False).parse_args(["--out", str(tmp_path / "other")])
     assert parent.past_frames is None and job.wanted_past_frames(parent) == 3
+
+
+def test_the_main_job_starts_from_the_shipped_perception_unless_told_to_train_one(monkeypatch, tmp_path):
+    job = _main_job(monkeypatch)
+    calls = []
+    monkeypatch.setattr(job, "split_quality", lambda net, scenes, split: {"r2_x": 1.0})
+    measured = {"train": {"r2_x": 1.0}, "test": {"r2_x": 1.0}}
+    monkeypatch.setattr(job, "train_perception_checkpoint",
+                        lambda *a, **k: calls.append(k) or (None, measured))
+    cpu = torch.device("cpu")
+    path, _ = job.prepare_perception(job.parse_args(["--out", str(tmp_path)]), tmp_path / "scenes", cpu)
+    assert path.name == "agent_perception" and not calls  # the package's weights, nothing trained
+    monkeypatch.setattr(job, "generate_dataset", lambda out, **k: calls.append(("generate", k)))
+    args = job.parse_args(["--out", str(tmp_path), "--train-perception", "--perception-scenes", "7"])
+    path, _ = job.prepare_perception(args, tmp_path / "scenes", cpu)
+    assert path == tmp_path / "perception"
+    generated, trained = calls
+    assert (generated[1]["num_scenes"], generated[1]["seed"], generated[1]["past_frames"]) == (7, 101, 3)
+    assert trained["extra_scenes"] == [tmp_path / "perception_scenes"]

@@ -58,3 +58,27 @@ def test_stage1_starts_from_the_shipped_tokenizer_unless_told_to_train_one(scene
     trained = train_stage1(Stage1Config(out=tmp_path / "trained", pretrained_tokenizer=False, **common),
                            train_arrays=arrays, test_arrays=arrays)
     assert read_extra(trained)["tokenizer_source"] == "trained" and (trained / "tokenizer").is_dir()
+
+
+def test_the_shipped_perception_reads_the_agents_ahead_of_scenes_it_never_saw():
+    from explorevla_rl.training.perception import perception_inputs, perception_quality
+    from explorevla_rl.world_model.checkpoint import load_agent_perception
+    from explorevla_rl.world_model.pretrained import (
+        PRETRAINED_PERCEPTION,
+        REPRODUCE,
+        pretrained_perception_dir,
+    )
+
+    path = pretrained_perception_dir((64, 112), frames=4)
+    assert path == PRETRAINED_PERCEPTION and pretrained_perception_dir((64, 112), frames=2) is None
+    assert pretrained_perception_dir((256, 448), frames=4) is None
+    net = load_agent_perception(path)
+    assert (net.config.frames, net.config.inputs) == (4, "differences")
+    assert "train-perception" in REPRODUCE["agent_perception"]
+    # 48 scenes of a dataset seed it was not trained on (it learnt from seeds 0 and 101), four frames each
+    plans = plan_dataset(num_scenes=48, seed=5, test_fraction=0.0)
+    fresh = stack_scenes(generate_scenes(plans, past_frames=3))
+    quality = perception_quality(net, fresh)
+    assert quality["r2_agent_0_distance_m"] > 0.6  # val2's 960 scenes: 0.91
+    with pytest.raises(ValueError, match=r"T\+1 >= 4"):  # two frames are not enough for it
+        net(perception_inputs(fresh).image[:, -2:], perception_inputs(fresh).state)
