@@ -14,7 +14,7 @@ On a fresh clone, with no arguments, this script
    the table and writes ``metrics.json``;
 6. saves bird's-eye plots of stage-1 against stage-2 trajectories on the same test scenes.
 
-Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in about 9
+Everything goes under ``--out`` (default ``runs/grpo_navsim/``). The defaults finish in about 10 to 15
 minutes on a 2-core CPU; ``--num-scenes``, ``--steps``, ``--model-size`` and ``--device cuda`` scale it.
 
     python examples/grpo_navsim.py
