@@ -83,3 +83,11 @@ def test_check_dataset_notices_index_and_files_disagreeing(dataset_dir):
 def test_scenes_without_subcommand_prints_help(capsys):
     assert main(["scenes"]) == 2
     assert "info" in capsys.readouterr().out
+
+
+def test_generate_refuses_a_history_the_ego_cannot_place_before_writing_anything(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["scenes", "generate", "--out", str(out), "--num-scenes", "2", "--past-frames", "4"]) == 2
+    assert "past_frames must be an int from 0 to 3 (the ego history reaches back 1.5 s), got 4" in \
+        capsys.readouterr().err
+    assert not out.exists()

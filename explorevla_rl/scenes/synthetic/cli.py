@@ -27,12 +27,6 @@ def _run_generate(args: argparse.Namespace) -> int:
     if args.num_scenes < 1:
         raise SystemExit(f"--num-scenes must be >= 1, got {args.num_scenes}")
     h, w = args.image_size
-    from explorevla_rl.scenes.synthetic.render import check_past_frames
-
-    try:
-        check_past_frames(args.past_frames)
-    except ValueError as e:
-        raise SystemExit(f"--past-frames: {e}") from None
     if h < 1 or w < 1:
         raise SystemExit(f"--image-size must be two positive integers H W, got {h} {w}")
     start = time.perf_counter()

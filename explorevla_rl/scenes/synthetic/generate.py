@@ -174,6 +174,7 @@ def generate_dataset(out_dir: str | os.PathLike, *, num_scenes: int, seed: int, 
     test scenes, `plan_dataset`), each with ``past_frames`` camera frames before its current one, and write
     them with `explorevla_rl.scenes.dataset.write_dataset`."""
 
+    check_past_frames(past_frames)  # before anything is written
     plans = plan_dataset(num_scenes=num_scenes, seed=seed, test_fraction=test_fraction,
                          extra_train_scenes=extra_train_scenes, extra_test_scenes=extra_test_scenes)
     DatasetWriter(out_dir).check_free()  # before minutes of generation, not after
