@@ -265,37 +265,36 @@ def prepare_perception(args: argparse.Namespace, scenes_dir: Path,
     ``args.out / "perception"``, trained on the training split's logged agents and on ``--perception-scenes``
     more labelled scenes unless it exists. Returns it and its R^2 on the train and test splits (test: a
     record)."""
-    shipped = None if args.train_perception else pretrained_perception_dir(
-        MODEL_SIZES[args.model_size][1], frames=args.past_frames + 1)
-    if shipped is not None:
-        print(f"[3/6] using the shipped agent perception (explorevla_rl/world_model/weights/{shipped.name}; "
-              "--train-perception trains one)")
-        net = load_agent_perception(shipped, device=device)
-        quality = {split: split_quality(net, scenes_dir, split) for split in ("train", "test")}
-        _print_quality(quality)
-        return shipped, quality
-    perception_dir = args.out / "perception"
-    extra_dirs = []
-    if args.perception_scenes > 0 and not (perception_dir / "config.json").is_file():
-        extra_dir = args.out / "perception_scenes"
-        if not (extra_dir / "index.json").is_file():
-            print(f"[3/6] generating {args.perception_scenes} labelled scenes for the perception in "
-                  f"{extra_dir}")
-            generate_dataset(extra_dir, num_scenes=args.perception_scenes,
-                             seed=args.seed + PERCEPTION_SEED_OFFSET, test_fraction=0.0,
-                             image_hw=MODEL_SIZES[args.model_size][1], workers=2,
-                             progress=not args.no_progress, past_frames=args.past_frames)
-        extra_dirs.append(extra_dir)
+    image_hw = MODEL_SIZES[args.model_size][1]
+    shipped = None if args.train_perception else pretrained_perception_dir(image_hw,
+                                                                            frames=args.past_frames + 1)
+    perception_dir = shipped if shipped is not None else args.out / "perception"
     if (perception_dir / "config.json").is_file():
-        print(f"[3/6] using the agent perception in {perception_dir}")
+        where = (f"the shipped agent perception (explorevla_rl/world_model/weights/{perception_dir.name}; "
+                 "--train-perception trains one)" if shipped is not None
+                 else f"the agent perception in {perception_dir}")
+        print(f"[3/6] using {where}")
         net = load_agent_perception(perception_dir, device=device)
         quality = {split: split_quality(net, scenes_dir, split) for split in ("train", "test")}
     else:
+        extra_dirs = [perception_scenes(args, image_hw)] if args.perception_scenes > 0 else []
         print(f"[3/6] agent perception -> {perception_dir}")
         _, quality = train_perception_checkpoint(scenes_dir, perception_dir, extra_scenes=extra_dirs,
                                                  eval_splits=("test",), seed=args.seed, device=device)
     _print_quality(quality)
     return perception_dir, quality
+
+
+def perception_scenes(args: argparse.Namespace, image_hw: tuple[int, int]) -> Path:
+    """The ``--perception-scenes`` more labelled scenes under ``args.out / "perception_scenes"``, generated
+    when absent (dataset seed ``--seed`` + `PERCEPTION_SEED_OFFSET`, the run's history)."""
+    extra_dir = args.out / "perception_scenes"
+    if not (extra_dir / "index.json").is_file():
+        print(f"[3/6] generating {args.perception_scenes} labelled scenes for the perception in {extra_dir}")
+        generate_dataset(extra_dir, num_scenes=args.perception_scenes,
+                         seed=args.seed + PERCEPTION_SEED_OFFSET, test_fraction=0.0, image_hw=image_hw,
+                         workers=2, progress=not args.no_progress, past_frames=args.past_frames)
+    return extra_dir
 
 
 def _print_quality(quality: dict[str, dict[str, float]]) -> None:
