@@ -36,12 +36,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from grpo_steering import offset_plans  # this folder is on sys.path when the script runs
 from sklearn.ensemble import HistGradientBoostingRegressor
 
 from explorevla_rl import schema
 from explorevla_rl.envs.scene_replay import scene_observation
 from explorevla_rl.losses.functional import group_advantages
-from explorevla_rl.policies.noise import KinematicNoise
 from explorevla_rl.scenes.dataset import SceneDataset
 from explorevla_rl.scenes.privileged import CORRIDOR_LENGTH_M, agent_features
 from explorevla_rl.scenes.scene import Scene
@@ -58,7 +58,6 @@ def menu(model: torch.nn.Module, scenes: Scene, offsets_mps: torch.Tensor, score
 
     Shapes: -> pdms [N, O]; state [N, 8]; policy [N, D]; agents [N, 5] (`explorevla_rl.scenes.privileged`)
     """
-    noise = KinematicNoise()
     captured: list[torch.Tensor] = []
     hook = model.traj_head.register_forward_hook(lambda _m, args, _o: captured.append(args[0].mean(1)))
     pdms, state, policy, locs = [], [], [], []
@@ -68,10 +67,7 @@ def menu(model: torch.nn.Module, scenes: Scene, offsets_mps: torch.Tensor, score
             batch = scenes[start:start + batch_size]
             obs = scene_observation(batch)
             loc, _ = model.plan(obs[schema.IMAGE_KEY], obs[schema.STATE_KEY], obs[schema.COMMAND_KEY])
-            b, o = loc.shape[0], offsets_mps.numel()
-            coeff = torch.zeros(b, o, noise.num_coefficients)
-            coeff[..., 0] = offsets_mps  # constant speed offset, metres/second at the horizon
-            candidates = noise.perturb(loc[:, None].expand(b, o, -1, -1).double(), coeff.double())
+            candidates = offset_plans(loc, offsets_mps, axis="speed")  # [b, O, P, 3]
             out = scorer(scorer.prepare(batch), candidates)  # [b, O]
             pdms.append(out["score"].double())
             locs.append(loc.double())
@@ -89,11 +85,8 @@ def offset_pdms(data: dict, index: torch.Tensor, offset_mps: torch.Tensor, score
 
     Shapes: index [b], offset_mps [b, G] -> [b, G]
     """
-    coefficients = offset_mps.new_zeros(*offset_mps.shape, KinematicNoise().num_coefficients)
-    coefficients[..., 0] = offset_mps
-    loc = data["loc"][index][:, None].expand(-1, offset_mps.shape[1], -1, -1)  # [b, G, P, 3]
-    return scorer(data["prepared"], KinematicNoise().perturb(loc, coefficients),
-                  scene_index=index)["score"].double()
+    candidates = offset_plans(data["loc"][index], offset_mps, axis="speed")  # [b, G, P, 3]
+    return scorer(data["prepared"], candidates, scene_index=index)["score"].double()
 
 
 def features(data: dict[str, torch.Tensor], name: str, n: int) -> np.ndarray:

@@ -35,6 +35,23 @@ DEFAULT_OFFSETS = {"direction": (-0.08, -0.04, -0.02, -0.01, 0.0, 0.01, 0.02, 0.
                    "speed": (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)}
 
 
+def offset_plans(loc: torch.Tensor, offsets: torch.Tensor, *, axis: str = "direction") -> torch.Tensor:
+    """The plans ``loc`` driven at constant offsets of one kinematic axis (its first coefficient, the
+    others zero): ``axis`` "direction" in rad at the horizon (positive: left), "speed" in m/s at the
+    horizon (positive: faster).
+
+    Shapes: loc [b, P, 3], offsets [O] (the same for every plan) or [b, O] -> [b, O, P, 3] float64
+    """
+    if axis not in DEFAULT_OFFSETS:
+        raise ValueError(f"axis must be one of {sorted(DEFAULT_OFFSETS)}, got {axis!r}")
+    noise = KinematicNoise()  # coefficients: speed_0, speed_1, direction_0, direction_1
+    b = loc.shape[0]
+    offsets = offsets.double().expand(b, offsets.shape[-1])  # [b, O]
+    coefficients = offsets.new_zeros(*offsets.shape, noise.num_coefficients)  # [b, O, K]
+    coefficients[..., 0 if axis == "speed" else noise.degree] = offsets
+    return noise.perturb(loc[:, None].double().expand(-1, offsets.shape[1], -1, -1), coefficients)
+
+
 @torch.no_grad()
 def steering_menu(model: torch.nn.Module, scenes, offsets: torch.Tensor, *, axis: str = "direction",
                   batch_size: int = 100) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,20 +59,13 @@ def steering_menu(model: torch.nn.Module, scenes, offsets: torch.Tensor, *, axis
 
     Shapes: offsets [O] -> pdms [N, O] (0..1), command int64 [N]
     """
-    if axis not in DEFAULT_OFFSETS:
-        raise ValueError(f"axis must be one of {sorted(DEFAULT_OFFSETS)}, got {axis!r}")
-    noise = KinematicNoise()  # coefficients: speed_0, speed_1, direction_0, direction_1
-    column = 0 if axis == "speed" else noise.degree  # the axis's first coefficient
     scorer = PDMScorer("v1")
     pdms, commands = [], []
     for start in range(0, scenes.batch_size[0], batch_size):
         batch = scenes[start:start + batch_size]
         obs = scene_observation(batch)
         loc, _ = model.plan(obs[schema.IMAGE_KEY], obs[schema.STATE_KEY], obs[schema.COMMAND_KEY])
-        b, o = loc.shape[0], offsets.numel()
-        coefficients = torch.zeros(b, o, noise.num_coefficients, dtype=torch.float64)  # [b, O, K]
-        coefficients[..., column] = offsets.double()
-        candidates = noise.perturb(loc[:, None].expand(b, o, -1, -1).double(), coefficients)  # [b, O, P, 3]
+        candidates = offset_plans(loc, offsets, axis=axis)  # [b, O, P, 3]
         pdms.append(scorer(scorer.prepare(batch), candidates)["score"].double())  # [b, O]
         commands.append(obs[schema.COMMAND_KEY])
     return torch.cat(pdms), torch.cat(commands)
